@@ -1,0 +1,12 @@
+# Benchmarks: one executable per bench_<name>.cpp, run on demand (`perm_bench_<name>`), never in CI timings.
+find_package(benchmark REQUIRED)
+file(GLOB PERM_BENCH_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/bench_*.cpp)
+foreach(src ${PERM_BENCH_SOURCES})
+  get_filename_component(name ${src} NAME_WE)
+  string(REPLACE "bench_" "perm_bench_" target ${name})
+  add_executable(${target} ${src})
+  target_link_libraries(${target} PRIVATE perm benchmark::benchmark)
+  target_compile_definitions(${target} PRIVATE PERM_ASSETS_DIR="${PROJECT_SOURCE_DIR}/assets")
+  target_compile_options(${target} PRIVATE ${PERM_WARNINGS} ${PERM_ARCH_FLAGS})
+  set_target_properties(${target} PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)
+endforeach()

@@ -1,0 +1,12 @@
+// Sub-command registration for the `perm` CLI: one function per area, defined in cmd_<area>.cpp.
+#pragma once
+
+#include <CLI/CLI.hpp>
+
+namespace perm::cli {
+
+void register_io_commands(CLI::App& app);     // info, convert
+void register_codec_commands(CLI::App& app);  // codec fit | eval | info
+void register_scalp_commands(CLI::App& app);  // head, roots, scalp-mask
+
+}  // namespace perm::cli

@@ -1,0 +1,1 @@
+# libFuzzer targets for every reader (filled in by the io area).

@@ -1,0 +1,62 @@
+// Strand geometry: cleaning, arc-length resampling, statistics, and the paper's metrics and losses.
+//
+// Metrics follow PERM_REFERENCE §7: position error = mean Euclidean distance over all points (roots
+// included); curvature error = mean |kappa_a - kappa_b| over interior triples with kappa the inverse
+// circumradius; L_geo = pos (mean L1 over coordinates) + rot (1 - cos of segment directions) + cur
+// (|sin of turning angle| differences). Units are those of the input (metres in our frame).
+#pragma once
+
+#include <cstddef>
+#include <string>
+
+#include "perm/strands.h"
+
+namespace perm {
+
+// What sanitize() removed, so callers can report it.
+struct SanitizeReport {
+  size_t kept = 0;
+  size_t dropped_too_few_points = 0;  // fewer than 2 points
+  size_t dropped_non_finite = 0;      // any NaN/inf coordinate
+  size_t dropped_zero_length = 0;     // total length <= min_length
+  size_t dropped() const { return dropped_too_few_points + dropped_non_finite + dropped_zero_length; }
+  std::string summary() const;
+};
+
+// Drop strands with < 2 points, non-finite coordinates, or total length <= min_length. Never silent:
+// the report says how many of each kind went.
+Strands sanitize(const Strands& in, float min_length = 0.0f, SanitizeReport* report = nullptr);
+
+// Arc-length resampling of every strand to exactly n points (n >= 2), root kept as point 0 and tip as
+// point n-1. Input strands must have >= 2 points and positive length (see sanitize()); throws otherwise.
+Strands resample(const Strands& in, size_t n = 100);
+
+// Total polyline length of strand i.
+float strand_length(const Strands& s, size_t i);
+
+struct StrandStats {
+  size_t strands = 0, points = 0;
+  size_t min_points = 0, max_points = 0;
+  double length_min = 0, length_mean = 0, length_max = 0;   // polyline length
+  double segment_mean = 0;                                  // mean segment length
+  float bbox_min[3] = {0, 0, 0}, bbox_max[3] = {0, 0, 0};
+  std::string to_string(const std::string& unit = "m") const;
+};
+StrandStats strand_stats(const Strands& s);
+
+// PERM_REFERENCE §7.2. Both strand sets must have the same uniform point count (>= 3 for curvature).
+double position_error(const Strands& a, const Strands& b);
+double curvature_error(const Strands& a, const Strands& b);
+
+// Inverse circumradius of the triple (p0, p1, p2) as §7.2 defines it (a = p0 - p2, b = p1 - p2).
+float curvature(const float* p0, const float* p1, const float* p2);
+
+// L_geo of §7.1 between two strand sets of equal uniform size, with gradients w.r.t. `pred` if
+// grad_pred is non-null (#P*3, overwritten).
+struct GeoLoss {
+  double pos = 0, rot = 0, cur = 0;
+  double total() const { return pos + rot + cur; }
+};
+GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred = nullptr);
+
+}  // namespace perm

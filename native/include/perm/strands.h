@@ -1,0 +1,42 @@
+// Strands: the one hair representation that crosses every boundary of the product.
+//
+// Flat float32 positions (#P by 3, row-major, x y z interleaved) plus per-strand offsets (#C+1): strand i
+// owns points [offsets[i], offsets[i+1]). This is the layout Blender's Curves, numpy and every hair file
+// format want, so it is handed over without copies. Frame: whatever the producer says; everything the
+// product makes itself is in Blender's frame (metres, +Z up, face toward -Y).
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+namespace perm {
+
+struct Strands {
+  std::vector<float> points;        // #P*3 positions
+  std::vector<int32_t> offsets{0};  // #C+1, offsets[0] == 0, non-decreasing, back() == #P
+
+  size_t num_strands() const { return offsets.empty() ? 0 : offsets.size() - 1; }
+  size_t num_points() const { return points.size() / 3; }
+  size_t strand_size(size_t i) const { return size_t(offsets[i + 1] - offsets[i]); }
+  const float* strand(size_t i) const { return points.data() + 3 * size_t(offsets[i]); }
+  float* strand(size_t i) { return points.data() + 3 * size_t(offsets[i]); }
+
+  // Every strand has exactly n points (the common case after resampling); n = 0 if there are no strands
+  // or the counts differ.
+  size_t uniform_size() const;
+
+  // Append one strand of n points (xyz interleaved).
+  void add_strand(const float* xyz, size_t n);
+
+  // Strands with `count` strands of `n` points each, positions zero.
+  static Strands uniform(size_t count, size_t n);
+
+  // Throws std::invalid_argument naming the problem if offsets/points are inconsistent.
+  void validate(const std::string& what = "strands") const;
+
+  bool operator==(const Strands& o) const { return points == o.points && offsets == o.offsets; }
+};
+
+}  // namespace perm

@@ -1,0 +1,17 @@
+# The Python module: C++ extension `perm._perm` plus the thin package in perm/, assembled in
+# ${PROJECT_BINARY_DIR}/python so that PYTHONPATH=<build>/python makes `import perm` work.
+set(PYTHON_EXECUTABLE ${PERM_PYTHON_EXECUTABLE})
+set(PYBIND11_FINDPYTHON OFF)
+find_package(pybind11 CONFIG REQUIRED)
+file(GLOB PERM_PY_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/src/*.cpp)
+pybind11_add_module(_perm ${PERM_PY_SOURCES})
+target_link_libraries(_perm PRIVATE perm)
+target_compile_options(_perm PRIVATE ${PERM_WARNINGS} ${PERM_ARCH_FLAGS})
+set(PERM_PY_OUT ${PROJECT_BINARY_DIR}/python/perm)
+set_target_properties(_perm PROPERTIES LIBRARY_OUTPUT_DIRECTORY ${PERM_PY_OUT})
+file(GLOB PERM_PY_FILES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/perm/*.py)
+add_custom_target(perm_python_package ALL
+  COMMAND ${CMAKE_COMMAND} -E make_directory ${PERM_PY_OUT}
+  COMMAND ${CMAKE_COMMAND} -E copy_if_different ${PERM_PY_FILES} ${PERM_PY_OUT}
+  DEPENDS ${PERM_PY_FILES})
+add_dependencies(_perm perm_python_package)

@@ -1,0 +1,259 @@
+#include "perm/hair.h"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <sstream>
+#include <stdexcept>
+
+namespace perm {
+namespace {
+
+struct V3 {
+  double x, y, z;
+};
+inline V3 load(const float* p) { return {p[0], p[1], p[2]}; }
+inline V3 sub(V3 a, V3 b) { return {a.x - b.x, a.y - b.y, a.z - b.z}; }
+inline V3 add(V3 a, V3 b) { return {a.x + b.x, a.y + b.y, a.z + b.z}; }
+inline V3 mul(V3 a, double s) { return {a.x * s, a.y * s, a.z * s}; }
+inline double dot(V3 a, V3 b) { return a.x * b.x + a.y * b.y + a.z * b.z; }
+inline V3 cross(V3 a, V3 b) { return {a.y * b.z - a.z * b.y, a.z * b.x - a.x * b.z, a.x * b.y - a.y * b.x}; }
+inline double norm(V3 a) { return std::sqrt(dot(a, a)); }
+
+size_t require_same_uniform(const Strands& a, const Strands& b, size_t min_points, const char* what) {
+  const size_t n = a.uniform_size();
+  if (n == 0 || b.uniform_size() != n || a.num_strands() != b.num_strands())
+    throw std::invalid_argument(std::string(what) +
+                                ": both strand sets need the same number of strands and the same point count "
+                                "per strand (resample first); got " +
+                                std::to_string(a.num_strands()) + " and " + std::to_string(b.num_strands()) +
+                                " strands");
+  if (n < min_points)
+    throw std::invalid_argument(std::string(what) + ": needs at least " + std::to_string(min_points) +
+                                " points per strand, got " + std::to_string(n));
+  return n;
+}
+
+}  // namespace
+
+std::string SanitizeReport::summary() const {
+  std::ostringstream o;
+  o << "kept " << kept << " strands";
+  if (dropped())
+    o << ", dropped " << dropped() << " (" << dropped_too_few_points << " with < 2 points, " << dropped_non_finite
+      << " with NaN/inf, " << dropped_zero_length << " of zero length)";
+  return o.str();
+}
+
+float strand_length(const Strands& s, size_t i) {
+  const float* p = s.strand(i);
+  double len = 0;
+  for (size_t k = 1; k < s.strand_size(i); ++k) len += norm(sub(load(p + 3 * k), load(p + 3 * (k - 1))));
+  return float(len);
+}
+
+Strands sanitize(const Strands& in, float min_length, SanitizeReport* report) {
+  in.validate("sanitize input");
+  SanitizeReport r;
+  Strands out;
+  out.points.reserve(in.points.size());
+  out.offsets.reserve(in.offsets.size());
+  for (size_t i = 0; i < in.num_strands(); ++i) {
+    const size_t n = in.strand_size(i);
+    const float* p = in.strand(i);
+    if (n < 2) {
+      ++r.dropped_too_few_points;
+      continue;
+    }
+    bool finite = true;
+    for (size_t k = 0; k < 3 * n && finite; ++k) finite = std::isfinite(p[k]);
+    if (!finite) {
+      ++r.dropped_non_finite;
+      continue;
+    }
+    if (!(strand_length(in, i) > min_length)) {
+      ++r.dropped_zero_length;
+      continue;
+    }
+    out.add_strand(p, n);
+    ++r.kept;
+  }
+  if (report) *report = r;
+  return out;
+}
+
+Strands resample(const Strands& in, size_t n) {
+  if (n < 2) throw std::invalid_argument("resample: need at least 2 points per strand, got " + std::to_string(n));
+  in.validate("resample input");
+  const size_t c = in.num_strands();
+  Strands out = Strands::uniform(c, n);
+  std::string error;
+#pragma omp parallel for schedule(dynamic, 256)
+  for (long long ii = 0; ii < (long long)c; ++ii) {
+    const size_t i = size_t(ii);
+    const size_t m = in.strand_size(i);
+    const float* p = in.strand(i);
+    float* q = out.strand(i);
+    if (m < 2) {
+#pragma omp critical
+      error = "resample: strand " + std::to_string(i) + " has " + std::to_string(m) + " points (need >= 2)";
+      continue;
+    }
+    // Cumulative arc length in double: long strands with many tiny segments lose precision in float.
+    std::vector<double> cum(m, 0.0);
+    for (size_t k = 1; k < m; ++k) cum[k] = cum[k - 1] + norm(sub(load(p + 3 * k), load(p + 3 * (k - 1))));
+    const double total = cum[m - 1];
+    if (!(total > 0) || !std::isfinite(total)) {
+#pragma omp critical
+      error = "resample: strand " + std::to_string(i) + " has zero or non-finite length (sanitize first)";
+      continue;
+    }
+    size_t seg = 0;
+    for (size_t j = 0; j < n; ++j) {
+      const double t = total * double(j) / double(n - 1);
+      while (seg + 2 < m && cum[seg + 1] < t) ++seg;
+      const double span = cum[seg + 1] - cum[seg];
+      const double a = span > 0 ? std::clamp((t - cum[seg]) / span, 0.0, 1.0) : 0.0;
+      for (int d = 0; d < 3; ++d) q[3 * j + d] = float(p[3 * seg + d] + a * (p[3 * (seg + 1) + d] - p[3 * seg + d]));
+    }
+    // Exact root and tip (no interpolation rounding at the ends).
+    for (int d = 0; d < 3; ++d) {
+      q[d] = p[d];
+      q[3 * (n - 1) + d] = p[3 * (m - 1) + d];
+    }
+  }
+  if (!error.empty()) throw std::invalid_argument(error);
+  return out;
+}
+
+std::string StrandStats::to_string(const std::string& unit) const {
+  std::ostringstream o;
+  o << strands << " strands, " << points << " points (" << min_points << ".." << max_points << " per strand)\n"
+    << "length " << unit << ": min " << length_min << ", mean " << length_mean << ", max " << length_max << "\n"
+    << "mean segment " << segment_mean << " " << unit << "\n"
+    << "bbox " << unit << ": [" << bbox_min[0] << ", " << bbox_min[1] << ", " << bbox_min[2] << "] .. ["
+    << bbox_max[0] << ", " << bbox_max[1] << ", " << bbox_max[2] << "]";
+  return o.str();
+}
+
+StrandStats strand_stats(const Strands& s) {
+  s.validate("strand_stats input");
+  StrandStats st;
+  st.strands = s.num_strands();
+  st.points = s.num_points();
+  if (st.strands == 0) return st;
+  st.min_points = std::numeric_limits<size_t>::max();
+  st.length_min = std::numeric_limits<double>::infinity();
+  double sum_len = 0;
+  size_t segments = 0;
+  for (size_t i = 0; i < st.strands; ++i) {
+    const size_t n = s.strand_size(i);
+    st.min_points = std::min(st.min_points, n);
+    st.max_points = std::max(st.max_points, n);
+    const double len = strand_length(s, i);
+    sum_len += len;
+    segments += n > 0 ? n - 1 : 0;
+    st.length_min = std::min(st.length_min, len);
+    st.length_max = std::max(st.length_max, len);
+  }
+  st.length_mean = sum_len / double(st.strands);
+  st.segment_mean = segments ? sum_len / double(segments) : 0.0;
+  for (int d = 0; d < 3; ++d) {
+    st.bbox_min[d] = std::numeric_limits<float>::infinity();
+    st.bbox_max[d] = -std::numeric_limits<float>::infinity();
+  }
+  for (size_t k = 0; k < st.points; ++k)
+    for (int d = 0; d < 3; ++d) {
+      st.bbox_min[d] = std::min(st.bbox_min[d], s.points[3 * k + d]);
+      st.bbox_max[d] = std::max(st.bbox_max[d], s.points[3 * k + d]);
+    }
+  return st;
+}
+
+double position_error(const Strands& a, const Strands& b) {
+  require_same_uniform(a, b, 1, "position_error");
+  const size_t p = a.num_points();
+  double sum = 0;
+#pragma omp parallel for reduction(+ : sum)
+  for (long long k = 0; k < (long long)p; ++k) sum += norm(sub(load(&a.points[3 * k]), load(&b.points[3 * k])));
+  return sum / double(p);
+}
+
+float curvature(const float* p0, const float* p1, const float* p2) {
+  const V3 a = sub(load(p0), load(p2)), b = sub(load(p1), load(p2));
+  return float(2.0 * norm(cross(a, b)) / (norm(a) * norm(b) * norm(sub(a, b)) + 1e-7));
+}
+
+double curvature_error(const Strands& a, const Strands& b) {
+  const size_t n = require_same_uniform(a, b, 3, "curvature_error");
+  const size_t c = a.num_strands();
+  double sum = 0;
+#pragma omp parallel for reduction(+ : sum)
+  for (long long i = 0; i < (long long)c; ++i) {
+    const float* pa = a.strand(size_t(i));
+    const float* pb = b.strand(size_t(i));
+    for (size_t k = 0; k + 2 < n; ++k)
+      sum += std::fabs(double(curvature(pa + 3 * k, pa + 3 * k + 3, pa + 3 * k + 6)) -
+                       double(curvature(pb + 3 * k, pb + 3 * k + 3, pb + 3 * k + 6)));
+  }
+  return sum / double(c * (n - 2));
+}
+
+GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred) {
+  const size_t n = require_same_uniform(pred, target, 3, "geo_loss");
+  const size_t c = pred.num_strands();
+  const double inv_pos = 1.0 / double(c * n * 3), inv_rot = 1.0 / double(c * (n - 1)),
+               inv_cur = 1.0 / double(c * (n - 2));
+  double pos = 0, rot = 0, cur = 0;
+#pragma omp parallel for reduction(+ : pos, rot, cur) schedule(static)
+  for (long long ii = 0; ii < (long long)c; ++ii) {
+    const size_t i = size_t(ii);
+    const float* p = pred.strand(i);
+    const float* t = target.strand(i);
+    float* g = grad_pred ? grad_pred + 3 * size_t(pred.offsets[i]) : nullptr;
+    std::vector<V3> dp(n - 1), dt(n - 1), gd(n - 1, V3{0, 0, 0});
+    std::vector<double> lp(n - 1);
+    for (size_t k = 0; k < 3 * n; ++k) {
+      const double d = double(p[k]) - double(t[k]);
+      pos += std::fabs(d);
+      if (g) g[k] = float((d > 0 ? 1.0 : d < 0 ? -1.0 : 0.0) * inv_pos);
+    }
+    // Unit segment directions (F.normalize with eps 1e-12).
+    for (size_t k = 0; k + 1 < n; ++k) {
+      const V3 vp = sub(load(p + 3 * k + 3), load(p + 3 * k)), vt = sub(load(t + 3 * k + 3), load(t + 3 * k));
+      lp[k] = std::max(norm(vp), 1e-12);
+      dp[k] = mul(vp, 1.0 / lp[k]);
+      dt[k] = mul(vt, 1.0 / std::max(norm(vt), 1e-12));
+      rot += 1.0 - dot(dp[k], dt[k]);
+      gd[k] = add(gd[k], mul(dt[k], -inv_rot));
+    }
+    // Curvature term: |b_pred - b_target| with b = |d[k+1] x d[k]|.
+    for (size_t k = 0; k + 2 < n; ++k) {
+      const V3 cp = cross(dp[k + 1], dp[k]);
+      const double bp = norm(cp), bt = norm(cross(dt[k + 1], dt[k]));
+      const double diff = bp - bt;
+      cur += std::fabs(diff);
+      if (g && bp > 0 && diff != 0) {
+        const V3 gc = mul(cp, (diff > 0 ? inv_cur : -inv_cur) / bp);  // dL/dc
+        // c = a x b with a = d[k+1], b = d[k]: dL/da = b x gc, dL/db = gc x a.
+        gd[k + 1] = add(gd[k + 1], cross(dp[k], gc));
+        gd[k] = add(gd[k], cross(gc, dp[k + 1]));
+      }
+    }
+    if (g) {
+      // Through normalisation: dd/dv = (I - d d^T)/|v|; v_k = p[k+1] - p[k].
+      for (size_t k = 0; k + 1 < n; ++k) {
+        const V3 gv = mul(sub(gd[k], mul(dp[k], dot(dp[k], gd[k]))), 1.0 / lp[k]);
+        g[3 * k + 3] += float(gv.x), g[3 * k + 4] += float(gv.y), g[3 * k + 5] += float(gv.z);
+        g[3 * k] -= float(gv.x), g[3 * k + 1] -= float(gv.y), g[3 * k + 2] -= float(gv.z);
+      }
+    }
+  }
+  GeoLoss l;
+  l.pos = pos * inv_pos;
+  l.rot = rot * inv_rot;
+  l.cur = cur * inv_cur;
+  return l;
+}
+
+}  // namespace perm

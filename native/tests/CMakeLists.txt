@@ -1,0 +1,21 @@
+# GoogleTest suites (one file per area, all in one executable) and the pytest suite, all run by ctest.
+find_package(GTest REQUIRED)
+include(GoogleTest)
+file(GLOB PERM_TEST_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/cpp/*.cpp)
+add_executable(perm_tests ${PERM_TEST_SOURCES})
+target_link_libraries(perm_tests PRIVATE perm GTest::gtest GTest::gtest_main)
+target_include_directories(perm_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/cpp ${PROJECT_SOURCE_DIR}/native/src)
+target_compile_definitions(perm_tests PRIVATE PERM_TEST_DATA_DIR="${CMAKE_CURRENT_SOURCE_DIR}/data"
+                                              PERM_ASSETS_DIR="${PROJECT_SOURCE_DIR}/assets")
+target_compile_options(perm_tests PRIVATE ${PERM_WARNINGS} ${PERM_ARCH_FLAGS})
+gtest_discover_tests(perm_tests DISCOVERY_TIMEOUT 60 PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=2")
+
+if(PERM_BUILD_PYTHON)
+  # pytest for the Python module, with Debian's interpreter (the one the module is built for).
+  add_test(NAME pytest
+           COMMAND ${PERM_PYTHON_EXECUTABLE} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/python)
+  set_tests_properties(pytest PROPERTIES
+    ENVIRONMENT "PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_CLI=${PROJECT_BINARY_DIR}/bin/perm;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets"
+    # pytest exits 5 when it collects no test: that must fail, and it does (non-zero).
+    TIMEOUT 1800)
+endif()

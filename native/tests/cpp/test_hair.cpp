@@ -1,0 +1,128 @@
+// Strands, sanitizing, resampling, metrics and L_geo (with its gradient against finite differences).
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <random>
+
+#include "perm/hair.h"
+
+using namespace perm;
+
+namespace {
+
+// A helix of `n` points: radius r, pitch per point h, root at the origin.
+Strands helix(size_t count, size_t n, float r, float h, unsigned seed = 1) {
+  std::mt19937 rng(seed);
+  std::uniform_real_distribution<float> jitter(-0.01f, 0.01f);
+  Strands s;
+  std::vector<float> p(3 * n);
+  for (size_t c = 0; c < count; ++c) {
+    for (size_t k = 0; k < n; ++k) {
+      const float t = 0.3f * float(k);
+      p[3 * k] = r * std::cos(t) - r + jitter(rng);
+      p[3 * k + 1] = r * std::sin(t) + jitter(rng);
+      p[3 * k + 2] = -h * float(k);
+    }
+    s.add_strand(p.data(), n);
+  }
+  return s;
+}
+
+}  // namespace
+
+TEST(Strands, ValidateRejectsInconsistentOffsets) {
+  Strands s = Strands::uniform(2, 3);
+  s.validate();
+  s.offsets[1] = 5;  // decreasing after
+  EXPECT_THROW(s.validate(), std::invalid_argument);
+  s = Strands::uniform(2, 3);
+  s.points.pop_back();
+  EXPECT_THROW(s.validate(), std::invalid_argument);
+}
+
+TEST(Hair, SanitizeDropsBadStrandsAndCountsThem) {
+  Strands s;
+  const float good[] = {0, 0, 0, 0, 0, 1};
+  const float single[] = {0, 0, 0};
+  const float nan[] = {0, 0, 0, NAN, 0, 1};
+  const float zero[] = {1, 1, 1, 1, 1, 1};
+  s.add_strand(good, 2);
+  s.add_strand(single, 1);
+  s.add_strand(nan, 2);
+  s.add_strand(zero, 2);
+  s.add_strand(good, 2);
+  SanitizeReport r;
+  Strands out = sanitize(s, 0.0f, &r);
+  EXPECT_EQ(out.num_strands(), 2u);
+  EXPECT_EQ(r.kept, 2u);
+  EXPECT_EQ(r.dropped_too_few_points, 1u);
+  EXPECT_EQ(r.dropped_non_finite, 1u);
+  EXPECT_EQ(r.dropped_zero_length, 1u);
+  EXPECT_EQ(r.dropped(), 3u);
+}
+
+TEST(Hair, ResampleKeepsEndsAndSpacesEvenly) {
+  Strands s = helix(3, 37, 0.02f, 0.004f);
+  Strands r = resample(s, 100);
+  ASSERT_EQ(r.uniform_size(), 100u);
+  for (size_t i = 0; i < 3; ++i) {
+    for (int d = 0; d < 3; ++d) {
+      EXPECT_EQ(r.strand(i)[d], s.strand(i)[d]);
+      EXPECT_EQ(r.strand(i)[3 * 99 + d], s.strand(i)[3 * 36 + d]);
+    }
+    // Resampled points lie on the polyline, so the resampled length can only be shorter, by a little.
+    EXPECT_LE(strand_length(r, i), strand_length(s, i) * 1.0001f);
+    EXPECT_GT(strand_length(r, i), strand_length(s, i) * 0.97f);
+  }
+  // A straight line resamples to exactly even spacing.
+  Strands line;
+  const float pts[] = {0, 0, 0, 0, 0, 0.1f, 0, 0, 1};
+  line.add_strand(pts, 3);
+  Strands l = resample(line, 11);
+  for (size_t k = 0; k < 11; ++k) EXPECT_NEAR(l.points[3 * k + 2], 0.1f * float(k), 1e-6f);
+}
+
+TEST(Hair, ResampleRejectsDegenerateStrands) {
+  Strands s;
+  const float zero[] = {1, 1, 1, 1, 1, 1};
+  s.add_strand(zero, 2);
+  EXPECT_THROW(resample(s, 10), std::invalid_argument);
+  EXPECT_THROW(resample(helix(1, 5, 1, 1), 1), std::invalid_argument);
+}
+
+TEST(Hair, PositionErrorIsMeanPointDistance) {
+  Strands a = helix(4, 10, 0.02f, 0.01f);
+  Strands b = a;
+  for (size_t k = 0; k < b.num_points(); ++k) b.points[3 * k + 1] += 0.003f;  // shift every point 3 mm
+  EXPECT_NEAR(position_error(a, b), 0.003, 1e-6);
+  EXPECT_EQ(position_error(a, a), 0.0);
+  EXPECT_THROW(position_error(a, helix(3, 10, 1, 1)), std::invalid_argument);
+}
+
+TEST(Hair, CurvatureOfACircleIsInverseRadius) {
+  const float r = 0.05f;
+  float p[9];
+  for (int k = 0; k < 3; ++k) {
+    p[3 * k] = r * std::cos(0.2f * k), p[3 * k + 1] = r * std::sin(0.2f * k), p[3 * k + 2] = 0;
+  }
+  EXPECT_NEAR(curvature(p, p + 3, p + 6), 1.0f / r, 1e-2f);
+  // Straight strand vs circle-ish strand: the error is the mean curvature difference.
+  Strands a = helix(2, 20, 0.02f, 0.0f, 3), b = a;
+  EXPECT_EQ(curvature_error(a, b), 0.0);
+}
+
+TEST(Hair, GeoLossGradientMatchesFiniteDifferences) {
+  Strands target = helix(2, 8, 0.02f, 0.004f, 5);
+  Strands pred = helix(2, 8, 0.025f, 0.003f, 9);
+  std::vector<float> g(pred.points.size());
+  geo_loss(pred, target, g.data());
+  const double eps = 1e-4;
+  for (size_t k = 0; k < pred.points.size(); k += 1) {
+    Strands pp = pred, pm = pred;
+    pp.points[k] += float(eps);
+    pm.points[k] -= float(eps);
+    const double fd = (geo_loss(pp, target).total() - geo_loss(pm, target).total()) / (2 * eps);
+    EXPECT_NEAR(g[k], fd, 2e-3 + 2e-2 * std::fabs(fd)) << "coordinate " << k;
+  }
+  EXPECT_EQ(geo_loss(target, target).total(), 0.0);
+}
