@@ -48,8 +48,11 @@ StrandStats strand_stats(const Strands& s);
 double position_error(const Strands& a, const Strands& b);
 double curvature_error(const Strands& a, const Strands& b);
 
-// Inverse circumradius of the triple (p0, p1, p2) as §7.2 defines it (a = p0 - p2, b = p1 - p2).
-float curvature(const float* p0, const float* p1, const float* p2);
+// Inverse circumradius of the triple (p0, p1, p2) as §7.2 defines it (a = p0 - p2, b = p1 - p2):
+// 2|a x b| / (|a||b||a - b| + eps). The paper's eps is 1e-7 in cm^3; the default here is the same
+// amount in m^3 (our frame), so metric values agree with the paper's after unit conversion.
+constexpr double kCurvatureEps = 1e-13;
+float curvature(const float* p0, const float* p1, const float* p2, double eps = kCurvatureEps);
 
 // L_geo of §7.1 between two strand sets of equal uniform size, with gradients w.r.t. `pred` if
 // grad_pred is non-null (#P*3, overwritten).

@@ -179,9 +179,9 @@ double position_error(const Strands& a, const Strands& b) {
   return sum / double(p);
 }
 
-float curvature(const float* p0, const float* p1, const float* p2) {
+float curvature(const float* p0, const float* p1, const float* p2, double eps) {
   const V3 a = sub(load(p0), load(p2)), b = sub(load(p1), load(p2));
-  return float(2.0 * norm(cross(a, b)) / (norm(a) * norm(b) * norm(sub(a, b)) + 1e-7));
+  return float(2.0 * norm(cross(a, b)) / (norm(a) * norm(b) * norm(sub(a, b)) + eps));
 }
 
 double curvature_error(const Strands& a, const Strands& b) {

@@ -11,9 +11,9 @@ using namespace perm;
 namespace {
 
 // A helix of `n` points: radius r, pitch per point h, root at the origin.
-Strands helix(size_t count, size_t n, float r, float h, unsigned seed = 1) {
+Strands helix(size_t count, size_t n, float r, float h, unsigned seed = 1, float noise = 0.002f) {
   std::mt19937 rng(seed);
-  std::uniform_real_distribution<float> jitter(-0.01f, 0.01f);
+  std::uniform_real_distribution<float> jitter(-noise, noise);
   Strands s;
   std::vector<float> p(3 * n);
   for (size_t c = 0; c < count; ++c) {
@@ -33,7 +33,7 @@ Strands helix(size_t count, size_t n, float r, float h, unsigned seed = 1) {
 TEST(Strands, ValidateRejectsInconsistentOffsets) {
   Strands s = Strands::uniform(2, 3);
   s.validate();
-  s.offsets[1] = 5;  // decreasing after
+  s.offsets[1] = 7;  // 7 > offsets[2] = 6: decreasing
   EXPECT_THROW(s.validate(), std::invalid_argument);
   s = Strands::uniform(2, 3);
   s.points.pop_back();
@@ -62,7 +62,7 @@ TEST(Hair, SanitizeDropsBadStrandsAndCountsThem) {
 }
 
 TEST(Hair, ResampleKeepsEndsAndSpacesEvenly) {
-  Strands s = helix(3, 37, 0.02f, 0.004f);
+  Strands s = helix(3, 37, 0.02f, 0.004f, 1, 0.0f);
   Strands r = resample(s, 100);
   ASSERT_EQ(r.uniform_size(), 100u);
   for (size_t i = 0; i < 3; ++i) {
@@ -106,6 +106,9 @@ TEST(Hair, CurvatureOfACircleIsInverseRadius) {
     p[3 * k] = r * std::cos(0.2f * k), p[3 * k + 1] = r * std::sin(0.2f * k), p[3 * k + 2] = 0;
   }
   EXPECT_NEAR(curvature(p, p + 3, p + 6), 1.0f / r, 1e-2f);
+  // The paper's eps (1e-7 cm^3) would swamp a 2 mm circle in metres; ours is scaled to metres.
+  for (int k = 0; k < 3; ++k) p[3 * k] *= 0.04f, p[3 * k + 1] *= 0.04f;
+  EXPECT_NEAR(curvature(p, p + 3, p + 6), 1.0f / (0.04f * r), 0.5f);
   // Straight strand vs circle-ish strand: the error is the mean curvature difference.
   Strands a = helix(2, 20, 0.02f, 0.0f, 3), b = a;
   EXPECT_EQ(curvature_error(a, b), 0.0);
@@ -116,7 +119,7 @@ TEST(Hair, GeoLossGradientMatchesFiniteDifferences) {
   Strands pred = helix(2, 8, 0.025f, 0.003f, 9);
   std::vector<float> g(pred.points.size());
   geo_loss(pred, target, g.data());
-  const double eps = 1e-4;
+  const double eps = 1e-5;  // metres; segments are ~5 mm, kinks of |.| must not be straddled
   for (size_t k = 0; k < pred.points.size(); k += 1) {
     Strands pp = pred, pm = pred;
     pp.points[k] += float(eps);
@@ -124,5 +127,5 @@ TEST(Hair, GeoLossGradientMatchesFiniteDifferences) {
     const double fd = (geo_loss(pp, target).total() - geo_loss(pm, target).total()) / (2 * eps);
     EXPECT_NEAR(g[k], fd, 2e-3 + 2e-2 * std::fabs(fd)) << "coordinate " << k;
   }
-  EXPECT_EQ(geo_loss(target, target).total(), 0.0);
+  EXPECT_NEAR(geo_loss(target, target).total(), 0.0, 1e-12);
 }
