@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# Installs the Debian 12 packages Perm Hair builds and tests with. Idempotent: when everything is already
+# installed it does nothing (no apt-get update), so repeated runs are fast. Needs root for the install.
+set -euo pipefail
+
+PACKAGES=(
+  build-essential cmake ninja-build pkg-config git
+  libeigen3-dev libfftw3-dev libpng-dev nlohmann-json3-dev libcli11-dev
+  libgtest-dev libbenchmark-dev
+  clang libclang-rt-14-dev
+  python3 python3-dev python3-numpy python3-pytest pybind11-dev python3-pybind11
+  blender
+)
+
+missing=()
+for p in "${PACKAGES[@]}"; do
+  dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")
+done
+if [ ${#missing[@]} -eq 0 ]; then
+  echo "install_deps: all ${#PACKAGES[@]} packages present"
+  exit 0
+fi
+echo "install_deps: installing ${missing[*]}"
+SUDO=""
+[ "$(id -u)" -eq 0 ] || SUDO="sudo"
+export DEBIAN_FRONTEND=noninteractive
+$SUDO apt-get update -qq
+$SUDO apt-get install -y -qq --no-install-recommends "${missing[@]}"
