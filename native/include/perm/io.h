@@ -1,0 +1,108 @@
+// Hair files, root sets and coordinate frames.
+//
+// Hair formats (chosen by file extension, or named explicitly for byte buffers):
+//   .data  USC-HairSalon / Perm (PERM_REFERENCE §3.1): int32 #C, then per strand int32 n + n*3 float32,
+//          little-endian, no header. Ragged counts, 0- and 1-point strands are kept as read.
+//   .hair  Cem Yuksel's format: 128-byte header ("HAIR", #C, #P, array flags, default segments / thickness /
+//          transparency / colour, 88-byte info), then the segments (uint16 #C, segments = points - 1),
+//          points (float32 #P*3), thickness (#P), transparency (#P) and colour (#P*3) arrays, each only if
+//          its flag bit is set. Extras come back in HairAttributes.
+//   .ply   vertex element with x y z (float or double) plus a strand element. We write
+//            element vertex P / property float x, y, z / element strand C / property int vertex_count
+//          (binary_little_endian by default, ascii on request). On read we accept ascii,
+//          binary_little_endian and binary_big_endian; the strand element may be called strand, strands,
+//          curve, curves, hair or polyline and carry a count (vertex_count, num_vertices, count, nverts,
+//          num_points, points) or `segments` (= points - 1), or a list of vertex indices (vertex_indices or
+//          vertex_index); without a strand element a per-vertex strand_id / curve_id / hair_id groups
+//          consecutive vertices.
+//   .obj   polylines: `v x y z` and `l i j ...` (1-based or negative indices). Pair lines (PERM §3.2) and long
+//          chains are both accepted; segments are chained head to tail into strands, in the order of each
+//          strand's first vertex. We write one `l` chain per strand, or pairs with WriteOptions::obj_pairs.
+//          OBJ cannot hold 0-point strands (writing one throws).
+// Text formats are written with the shortest round-trip float text, so every writer -> reader pair gives
+// bit-equal floats. Text readers reject NaN/inf coordinates; binary readers keep them (see sanitize()).
+//
+// Every reader checks each count against the bytes that remain before allocating, and throws
+// std::runtime_error naming the file and field, e.g.
+//   "hair.data: strand 17 claims 4000000 points (48000000 bytes) but only 1200 bytes remain".
+//
+// Frames (all right-handed; see frame_transform()):
+//   blender  ours: metres, +Z up, face toward -Y
+//   perm     official Perm: centimetres, +Y up, face toward +Z      blender = (x, -z, y) / 100
+//   usc      USC-HairSalon: metres,      +Y up, face toward +Z      blender = (x, -z, y)
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <string>
+#include <vector>
+
+#include "perm/roots.h"
+#include "perm/strands.h"
+
+namespace perm {
+
+enum class HairFormat { Data, Hair, Ply, Obj };
+
+// Format from the (case-insensitive) extension of `path`; throws std::invalid_argument for any other.
+HairFormat hair_format_from_path(const std::string& path);
+const char* hair_format_name(HairFormat f);  // "data", "hair", "ply", "obj"
+
+// Cem Yuksel .hair extras. Per-point arrays are empty when the file does not carry them.
+struct HairAttributes {
+  uint32_t default_segments = 0;                 // segments per strand when there is no segments array
+  float default_thickness = 1.0f;                // when there is no thickness array
+  float default_transparency = 0.0f;             // when there is no transparency array
+  float default_color[3] = {1.0f, 1.0f, 1.0f};   // RGB in [0, 1] when there is no colour array
+  std::string info;                              // free text, at most 88 bytes (NULs stripped on read)
+  bool has_segments_array = false;               // read: the file had a segments array (write ignores it)
+  std::vector<float> thickness;                  // #P, or empty
+  std::vector<float> transparency;               // #P, or empty
+  std::vector<float> colors;                     // #P*3 RGB, or empty
+};
+
+struct WriteOptions {
+  bool ascii = false;       // .ply: ascii instead of binary_little_endian
+  bool obj_pairs = false;   // .obj: one `l i j` line per segment (PERM §3.2) instead of one chain per strand
+  const HairAttributes* attributes = nullptr;  // .hair: defaults and per-point arrays to write (sizes checked)
+  std::string comment;      // .ply / .obj comment line; .hair info when attributes is null
+};
+
+// Read a hair file, format by extension. `attributes` (optional) receives the .hair extras (for other
+// formats it is reset to defaults). Points keep the file's units and frame.
+Strands read_hair(const std::string& path, HairAttributes* attributes = nullptr);
+// The same from bytes in memory (fuzzers, network); `name` is used in error messages.
+Strands parse_hair(const uint8_t* data, size_t size, HairFormat format, const std::string& name = "<memory>",
+                   HairAttributes* attributes = nullptr);
+
+// Write `strands` (validated first) in the format of the extension; writes to a temporary file beside `path`
+// and renames it, so a failed write never leaves a half file in place of the user's.
+void write_hair(const std::string& path, const Strands& strands, const WriteOptions& options = {});
+std::vector<uint8_t> encode_hair(const Strands& strands, HairFormat format, const WriteOptions& options = {});
+
+// Perm root files (PERM_REFERENCE §3.3): line 1 N, then 2N lines "x y z" alternating position and normal.
+// Normals are normalised on read; a zero or non-finite normal is an error naming its root.
+RootSet read_roots(const std::string& path);
+RootSet parse_roots(const std::string& text, const std::string& name = "<memory>");
+// Needs one normal per root (unit or not, non-zero). Full float precision (round-trips bit-exactly).
+void write_roots(const std::string& path, const RootSet& roots);
+std::string format_roots(const RootSet& roots);
+
+// ---- frames -------------------------------------------------------------------------------------------
+enum class Frame { Blender, Perm, Usc };
+Frame frame_from_name(const std::string& name);  // "blender", "perm", "usc" (case-insensitive); throws
+const char* frame_name(Frame f);
+
+// p_dst = scale * R * p_src (R a signed axis permutation, row-major 3x3).
+struct FrameTransform {
+  float rotation[9];
+  double scale;
+};
+FrameTransform frame_transform(Frame src, Frame dst);
+
+// In place. Points are rotated and scaled; normals (RootSet) only rotated.
+void convert_frame(float* xyz, size_t count, Frame src, Frame dst, bool directions = false);  // count points
+void convert_frame(Strands& strands, Frame src, Frame dst);
+void convert_frame(RootSet& roots, Frame src, Frame dst);
+
+}  // namespace perm

@@ -1,0 +1,184 @@
+// Private helpers shared by the io readers and writers: bounded byte cursor, little-endian loads, file
+// slurp / atomic write, and exact float text.
+#pragma once
+
+#include <charconv>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <stdexcept>
+#include <string>
+#include <string_view>
+#include <vector>
+
+#include "perm/io.h"
+
+namespace perm::io_detail {
+
+#if defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_BIG_ENDIAN__
+constexpr bool kHostLittleEndian = false;
+#else
+constexpr bool kHostLittleEndian = true;
+#endif
+
+[[noreturn]] inline void fail(const std::string& name, const std::string& what) {
+  throw std::runtime_error(name + ": " + what);
+}
+
+template <typename T>
+inline T byteswap_value(T v) {
+  unsigned char b[sizeof(T)];
+  std::memcpy(b, &v, sizeof(T));
+  for (size_t i = 0; i < sizeof(T) / 2; ++i) std::swap(b[i], b[sizeof(T) - 1 - i]);
+  std::memcpy(&v, b, sizeof(T));
+  return v;
+}
+
+// Load a T stored in the given byte order at p (no alignment needed).
+template <typename T>
+inline T load(const uint8_t* p, bool little_endian = true) {
+  T v;
+  std::memcpy(&v, p, sizeof(T));
+  return little_endian == kHostLittleEndian ? v : byteswap_value(v);
+}
+
+template <typename T>
+inline void append_le(std::vector<uint8_t>& out, T v) {
+  if (!kHostLittleEndian) v = byteswap_value(v);
+  const auto* b = reinterpret_cast<const uint8_t*>(&v);
+  out.insert(out.end(), b, b + sizeof(T));
+}
+
+// Copy n little-endian float32 values from src into dst.
+inline void load_floats_le(float* dst, const uint8_t* src, size_t n) {
+  if (kHostLittleEndian) {
+    if (n) std::memcpy(dst, src, n * sizeof(float));
+  } else {
+    for (size_t i = 0; i < n; ++i) dst[i] = load<float>(src + 4 * i);
+  }
+}
+inline void append_floats_le(std::vector<uint8_t>& out, const float* src, size_t n) {
+  if (kHostLittleEndian) {
+    const auto* b = reinterpret_cast<const uint8_t*>(src);
+    out.insert(out.end(), b, b + n * sizeof(float));
+  } else {
+    for (size_t i = 0; i < n; ++i) append_le(out, src[i]);
+  }
+}
+
+// A bounded cursor over bytes: every take() checks the bytes left and names the field on failure.
+class ByteReader {
+ public:
+  ByteReader(const uint8_t* data, size_t size, const std::string& name) : p_(data), end_(data + size), name_(name) {}
+  size_t remaining() const { return size_t(end_ - p_); }
+  const std::string& name() const { return name_; }
+  const uint8_t* take(size_t n, const std::string& field) {
+    if (n > remaining())
+      fail(name_, field + " needs " + std::to_string(n) + " bytes but only " + std::to_string(remaining()) +
+                      " remain");
+    const uint8_t* q = p_;
+    p_ += n;
+    return q;
+  }
+  template <typename T>
+  T read(const std::string& field, bool little_endian = true) {
+    return load<T>(take(sizeof(T), field), little_endian);
+  }
+
+ private:
+  const uint8_t* p_;
+  const uint8_t* end_;
+  std::string name_;
+};
+
+// Whole file into memory; errors name the path.
+std::vector<uint8_t> read_file_bytes(const std::string& path);
+// Write to path + ".tmp-<pid>" then rename over path.
+void write_file_atomic(const std::string& path, const uint8_t* data, size_t size);
+
+// Shortest text that parses back to the same float (std::to_chars), appended to out.
+inline void append_float(std::string& out, float v) {
+  char buf[32];
+  auto r = std::to_chars(buf, buf + sizeof(buf), v);
+  out.append(buf, r.ptr);
+}
+inline void append_int(std::string& out, long long v) {
+  char buf[24];
+  auto r = std::to_chars(buf, buf + sizeof(buf), v);
+  out.append(buf, r.ptr);
+}
+
+// Parse a float token exactly (std::from_chars); false on junk, out-of-range or trailing characters.
+inline bool parse_float(std::string_view tok, float& v) {
+  if (!tok.empty() && tok.front() == '+') tok.remove_prefix(1);
+  if (tok.empty()) return false;
+  auto r = std::from_chars(tok.data(), tok.data() + tok.size(), v);
+  return r.ec == std::errc() && r.ptr == tok.data() + tok.size();
+}
+inline bool parse_double(std::string_view tok, double& v) {
+  if (!tok.empty() && tok.front() == '+') tok.remove_prefix(1);
+  if (tok.empty()) return false;
+  auto r = std::from_chars(tok.data(), tok.data() + tok.size(), v);
+  return r.ec == std::errc() && r.ptr == tok.data() + tok.size();
+}
+inline bool parse_int(std::string_view tok, long long& v) {
+  if (!tok.empty() && tok.front() == '+') tok.remove_prefix(1);
+  if (tok.empty()) return false;
+  auto r = std::from_chars(tok.data(), tok.data() + tok.size(), v);
+  return r.ec == std::errc() && r.ptr == tok.data() + tok.size();
+}
+
+// Splits text into lines and lines into whitespace-separated tokens, tracking the 1-based line number.
+class LineReader {
+ public:
+  LineReader(std::string_view text) : text_(text) {}
+  // Next line without its terminator ("\n", "\r\n" or "\r"); false at the end.
+  bool next(std::string_view& line) {
+    if (pos_ >= text_.size()) return false;
+    size_t e = pos_;
+    while (e < text_.size() && text_[e] != '\n' && text_[e] != '\r') ++e;
+    line = text_.substr(pos_, e - pos_);
+    if (e < text_.size() && text_[e] == '\r' && e + 1 < text_.size() && text_[e + 1] == '\n') ++e;
+    pos_ = e + 1;
+    ++line_no_;
+    return true;
+  }
+  size_t line_no() const { return line_no_; }
+  size_t offset() const { return pos_ > text_.size() ? text_.size() : pos_; }
+
+ private:
+  std::string_view text_;
+  size_t pos_ = 0;
+  size_t line_no_ = 0;
+};
+
+inline bool is_space(char c) { return c == ' ' || c == '\t' || c == '\v' || c == '\f'; }
+
+// Next whitespace-separated token of `line` starting at `pos` (advanced); empty view when none remain.
+inline std::string_view next_token(std::string_view line, size_t& pos) {
+  while (pos < line.size() && is_space(line[pos])) ++pos;
+  const size_t b = pos;
+  while (pos < line.size() && !is_space(line[pos])) ++pos;
+  return line.substr(b, pos - b);
+}
+
+inline std::string quote(std::string_view tok) {
+  std::string s(tok.substr(0, 40));
+  if (tok.size() > 40) s += "...";
+  return "'" + s + "'";
+}
+
+// Format-specific parsers and encoders (hair_<format>.cpp).
+Strands parse_data(const uint8_t* data, size_t size, const std::string& name);
+std::vector<uint8_t> encode_data(const Strands& s);
+Strands parse_cy_hair(const uint8_t* data, size_t size, const std::string& name, HairAttributes* attributes);
+std::vector<uint8_t> encode_cy_hair(const Strands& s, const WriteOptions& options);
+Strands parse_ply(const uint8_t* data, size_t size, const std::string& name);
+std::vector<uint8_t> encode_ply(const Strands& s, const WriteOptions& options);
+Strands parse_obj_polylines(const uint8_t* data, size_t size, const std::string& name);
+std::vector<uint8_t> encode_obj_polylines(const Strands& s, const WriteOptions& options);
+
+// Throws naming the writer when a point is NaN/inf (text formats refuse to write what they cannot read).
+void require_finite_points(const Strands& s, const char* writer);
+
+}  // namespace perm::io_detail
