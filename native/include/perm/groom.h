@@ -1,0 +1,120 @@
+// The procedural groom engine: hairstyles as small parameter sets, grown on the head. It makes the
+// training data (no hair dataset may be used), so every style is a deterministic function of
+// (style parameters, root position): the same root always gets the same strand, whatever else is grown.
+//
+// Frame: ours (metres, +Z up, face toward -Y). A style splits the way Perm splits hair: GlobalParams
+// (the haircut: lengths, flow, parting, volume, gravity, cut, baldness) and LocalParams (the curls:
+// type I-VI after Loussouarn et al. 2007, wave, clumping, frizz, flyaways).
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <string>
+#include <vector>
+
+#include "perm/roots.h"
+#include "perm/strands.h"
+
+namespace perm::groom {
+
+enum class Parting : int { none = 0, left = 1, right = 2, centre = 3 };
+enum class Family : int {
+  buzz = 0, pixie, bob, layered, long_straight, slicked_back, side_part, centre_part, afro, ponytail,
+  undercut, receding, count
+};
+const char* family_name(Family f);
+Family family_from_name(const std::string& name);  // throws std::invalid_argument listing valid names
+const char* parting_name(Parting p);
+
+struct GlobalParams {
+  // Strand arc length (m) by scalp region; blended smoothly by azimuth/elevation around the head.
+  float length_top = 0.20f, length_front = 0.15f, length_side = 0.18f, length_back = 0.22f;
+  Parting parting = Parting::none;
+  float parting_offset = 0.02f;   // m from the midline toward the parting side (left = +X)
+  float whorl = 0.3f;             // 0..1 swirl around the crown
+  float comb_back = 0.0f;         // 0..1: 0 follows the natural fall/parting, 1 combed straight back
+  float lift = 0.25f;             // 0..1: angle off the scalp at the root (0 flat, 1 along the normal)
+  float volume = 0.0f;            // 0..1: outward push along the length (afro: high)
+  float gravity = 0.8f;           // 0..1: how strongly the strand bends down
+  float stiffness = 0.5f;         // 0..1: resistance to bending near the root
+  float fringe = 0.0f;            // 0..1: front hair combed forward over the forehead
+  float cut_height = -1.0f;       // m, ends cut where they fall below this Z (bob); < -0.9 = no cut
+  float cut_slope = 0.0f;         // m of extra length per m toward the back (A-line bob), >= 0
+  float undercut_height = -1.0f;  // m: roots below this Z on sides/back get undercut_length; < -0.9 = none
+  float undercut_length = 0.006f; // m
+  float bald_crown = 0.0f;        // 0..1 radius fraction of a bald crown patch
+  float recede = 0.0f;            // 0..1 temple recession
+  float ponytail = 0.0f;          // 0 or 1: gather hair to a tie point at the back of the head
+  float ponytail_height = 0.05f;  // m above the head centre for the tie point
+};
+
+struct LocalParams {
+  int curl_type = 1;              // 1..6: I straight, II wavy, III curly, IV very curly, V/VI coily
+  float curl_radius = 0.0f;       // m, helix radius (derived from the type by the prior; 0 = none)
+  float curl_period = 0.05f;      // m of centreline per turn
+  float curl_start = 0.03f;       // m from the root before curls start
+  float curl_taper = 0.0f;        // -1..1: radius change toward the tip (relative)
+  float wave_amplitude = 0.0f;    // m, planar wave (type II)
+  float wave_period = 0.08f;      // m
+  float clump = 0.0f;             // 0..1: pull toward the clump centre strand at the tip
+  float clump_size = 0.02f;       // m, clump radius on the scalp
+  float frizz = 0.0f;             // m, random displacement amplitude at the tip
+  float flyaway_fraction = 0.0f;  // 0..0.2 of strands that stray
+  float length_jitter = 0.1f;     // 0..0.5 relative random length variation per strand
+};
+
+struct Style {
+  uint64_t seed = 0;  // per-strand randomness (phases, jitter); deterministic
+  Family family = Family::layered;
+  GlobalParams global;
+  LocalParams local;
+};
+
+// Throws std::invalid_argument naming the first bad field (NaN, negative length, curl type out of 1..6...).
+void validate(const Style& style);
+
+// The prior: a random style by seed (family drawn too), or within a family.
+Style sample_style(uint64_t seed);
+Style sample_style(uint64_t seed, Family family);
+// Local parameters typical of a curl type, drawn by seed (the prior uses it; pairs use it to re-curl).
+LocalParams sample_local(uint64_t seed, int curl_type);
+
+// Style <-> JSON text (saved beside dataset files).
+std::string to_json(const Style& style);
+Style style_from_json(const std::string& text);
+
+// What the hair grows around. sdf(p, grad) returns the signed distance (m, negative inside) to the head
+// and body and writes its unit gradient. centre is the head centre; radius its mean radius (m).
+struct Environment {
+  std::function<float(const float* p, float* grad)> sdf;
+  float centre[3] = {0, 0, 0};
+  float radius = 0.09f;
+};
+
+// An environment for tests and a fallback: a sphere head of `radius` at the origin plus a neck and
+// shoulder proxy (capsules), with an analytic signed distance.
+Environment sphere_environment(float radius = 0.09f);
+// Signed distance of the neck + shoulders proxy for a head of the given centre/radius (to combine with a
+// head's own distance by min).
+float body_proxy_sdf(const float* p, const float* head_centre, float head_radius, float* grad);
+
+struct GrowOptions {
+  int points = 100;            // points per output strand (arc-length resampled)
+  float surface_margin = 0.001f;  // m kept between hair and the head surface
+};
+
+// Grows the style at every root. has_hair[i] = 0 where the style is bald (the strand is then a short
+// stub along the normal, length 1 mm, so output stays aligned with the roots). Parallel, deterministic.
+Strands grow(const Style& style, const Environment& env, const RootSet& roots, const GrowOptions& options,
+             std::vector<uint8_t>* has_hair = nullptr);
+
+// Statistics of a grown groom (for the prior's report and tests).
+struct GroomStats {
+  double length_mean = 0, length_std = 0;      // m, over haired strands
+  double curvature_mean = 0, curvature_std = 0;  // 1/m, per-point inverse circumradius
+  double penetration_rate = 0;                 // fraction of points more than 1 mm inside (sdf < -1 mm)
+  double bald_fraction = 0;                    // fraction of roots without hair
+};
+GroomStats groom_stats(const Strands& strands, const std::vector<uint8_t>& has_hair, const Environment& env);
+
+}  // namespace perm::groom

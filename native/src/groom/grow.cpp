@@ -1,0 +1,392 @@
+// Growing a style at roots: comb field, length map, guide-free growth under gravity with collisions,
+// then the local modifiers (curl, wave, clumping, frizz, flyaways) and arc-length resampling.
+//
+// Every strand is a function of (style, root) only, computed independently: that is what lets the same
+// style be evaluated at strand roots (a groom) or at texel roots (a geometry texture) with equal results.
+#include <algorithm>
+#include <cmath>
+#include <stdexcept>
+#include <vector>
+
+#include "groom_detail.h"
+#include "perm/groom.h"
+#include "perm/hair.h"
+
+namespace perm::groom {
+using namespace detail;
+namespace {
+
+constexpr float kPi = 3.14159265358979f;
+const V kUp{0, 0, 1};
+const V kBack{0, 1, 0};  // the face looks toward -Y, so +Y points to the back of the head
+
+// Where a root sits on the head, in head-relative terms.
+struct RootFrame {
+  V p, n;        // root position, unit surface normal
+  V q;           // p - head centre
+  V dir;         // unit q
+  float az = 0;  // azimuth around +Z: 0 at the face (-Y), +pi/2 at the character's left (+X)
+  float elev = 0;  // dir.z
+};
+
+RootFrame make_frame(const Environment& env, const float* p, const float* n) {
+  RootFrame f;
+  f.p = V(p);
+  f.q = f.p - V(env.centre);
+  f.dir = normalized(f.q, kUp);
+  f.n = n ? normalized(V(n), f.dir) : f.dir;
+  f.az = std::atan2(f.q.x, -f.q.y);
+  f.elev = f.dir.z;
+  return f;
+}
+
+V crown_direction() { return normalized(V(0, 0.45f, 0.89f)); }
+
+bool is_bald(const GlobalParams& g, const RootFrame& f) {
+  if (g.bald_crown > 0) {
+    const float ang = std::acos(std::clamp(dot(f.dir, crown_direction()), -1.0f, 1.0f));
+    if (ang < g.bald_crown * 0.65f) return true;
+  }
+  if (g.recede > 0 && std::cos(f.az) > 0) {
+    // Temples recede more than the centre of the forehead (an M-shaped hairline).
+    const float polar = std::acos(std::clamp(f.elev, -1.0f, 1.0f));  // 0 at the top
+    const float temple = std::fabs(std::sin(f.az));
+    const float limit = 1.35f - g.recede * (0.45f + 0.55f * temple) * std::cos(f.az);
+    if (polar > limit) return true;
+  }
+  return false;
+}
+
+float region_length(const GlobalParams& g, const RootFrame& f) {
+  const float c = std::cos(f.az), s = std::sin(f.az);
+  const float wf = std::max(0.0f, c) * std::max(0.0f, c), wb = std::max(0.0f, -c) * std::max(0.0f, -c), ws = s * s;
+  const float around = (wf * g.length_front + wb * g.length_back + ws * g.length_side) / std::max(1e-6f, wf + wb + ws);
+  const float wt = smoothstep(0.55f, 0.9f, f.elev);
+  float L = wt * g.length_top + (1 - wt) * around;
+  if (g.undercut_height > -0.9f && f.q.z < g.undercut_height && f.elev < 0.75f)
+    L = g.undercut_length;
+  return L;
+}
+
+// Unit comb direction in the tangent plane at the root.
+V comb_direction(const GlobalParams& g, const RootFrame& f) {
+  const V down = normalized(tangential(V(0, 0, -1), f.n), normalized(tangential(kBack, f.n)));
+  // Natural fall: away from the crown, then down.
+  V away = normalized(tangential(f.dir - crown_direction(), f.n), down);
+  V d = normalized(away * 0.6f + down * 0.4f, down);
+  if (g.parting != Parting::none) {
+    const float off = g.parting == Parting::left ? g.parting_offset : g.parting == Parting::right ? -g.parting_offset : 0.0f;
+    const float side = f.p.x >= off ? 1.0f : -1.0f;  // world x of the root vs the part line
+    const V across = normalized(tangential(V(side, 0, 0), f.n), down);
+    const float top = smoothstep(0.2f, 0.6f, f.elev) * smoothstep(-0.2f, 0.3f, std::cos(f.az) + 0.5f);
+    d = normalized(d * (1 - top) + (across * 0.8f + down * 0.2f) * top, down);
+  }
+  if (g.comb_back > 0) {
+    const V back = normalized(tangential(kBack - V(0, 0, 0.3f), f.n), down);
+    d = normalized(d * (1 - g.comb_back) + back * g.comb_back, down);
+  }
+  if (g.fringe > 0) {
+    const float front = smoothstep(0.3f, 0.8f, std::cos(f.az)) * smoothstep(0.1f, 0.5f, f.elev);
+    const V fwd = normalized(tangential(V(0, -1, -0.6f), f.n), down);
+    d = normalized(d * (1 - g.fringe * front) + fwd * (g.fringe * front), down);
+  }
+  if (g.whorl > 0) {
+    const float ang = std::acos(std::clamp(dot(f.dir, crown_direction()), -1.0f, 1.0f));
+    const float w = g.whorl * std::exp(-ang / 0.35f);
+    d = normalized(d + normalized(cross(f.n, away)) * w, down);
+  }
+  return d;
+}
+
+// Keeps p at least `margin` outside the head/body; returns true if it moved.
+bool push_out(const Environment& env, V& p, float margin) {
+  float grad[3];
+  const float pp[3] = {p.x, p.y, p.z};
+  const float phi = env.sdf(pp, grad);
+  if (phi >= margin) return false;
+  p += normalized(V(grad), kUp) * (margin - phi);
+  return true;
+}
+
+// Arc-length resampling of one polyline to n points.
+void resample_polyline(const std::vector<V>& in, std::vector<V>& out, size_t n) {
+  out.resize(n);
+  std::vector<float> cum(in.size(), 0.0f);
+  for (size_t k = 1; k < in.size(); ++k) cum[k] = cum[k - 1] + length(in[k] - in[k - 1]);
+  const float total = cum.back();
+  size_t seg = 0;
+  for (size_t j = 0; j < n; ++j) {
+    const float t = total * float(j) / float(n - 1);
+    while (seg + 2 < in.size() && cum[seg + 1] < t) ++seg;
+    const float span = cum[seg + 1] - cum[seg];
+    const float a = span > 0 ? std::clamp((t - cum[seg]) / span, 0.0f, 1.0f) : 0.0f;
+    out[j] = in[seg] + (in[seg + 1] - in[seg]) * a;
+  }
+  out.front() = in.front();
+  out.back() = in.back();
+}
+
+void grow_one(const Style& style, const Environment& env, const RootFrame& f, const GrowOptions& opt, float* out) {
+  const GlobalParams& g = style.global;
+  const LocalParams& l = style.local;
+  Rng rng(hash_point(&f.p.x, style.seed));
+  float L = region_length(g, f) * (1.0f + l.length_jitter * (2 * rng.uniform01() - 1));
+  L = std::max(L, 0.002f);
+  const V out_dir = normalized(f.p - V(env.centre), f.n);
+
+  // Centreline length: curls coil the strand, so its centreline is shorter than the strand itself.
+  const float curl_len = std::max(0.0f, L - l.curl_start);
+  const float coil = l.curl_radius > 0 ? l.curl_period / std::sqrt(std::pow(2 * kPi * l.curl_radius, 2.0f) +
+                                                                      l.curl_period * l.curl_period)
+                                       : 1.0f;
+  const float Lc = std::min(L, l.curl_start) + curl_len * coil;
+
+  // 1) Centreline growth: M points, fixed step, bending under gravity, sliding on the head.
+  const int M = std::clamp(int(Lc / 0.005f) + 2, 6, 80);
+  const float h = Lc / float(M - 1);
+  std::vector<V> c;
+  c.reserve(M);
+  c.push_back(f.p);
+  const V comb = comb_direction(g, f);
+  const float lift_angle = (0.05f + 0.85f * g.lift) * (kPi / 2);
+  V d = normalized(comb * std::cos(lift_angle) + f.n * std::sin(lift_angle), f.n);
+  const bool tail = g.ponytail > 0.5f;
+  const V tie = V(env.centre) + V(0, env.radius * 1.08f, g.ponytail_height);
+  bool tied = false;
+  const float bend_rate = 30.0f;  // 1/m: direction change per metre at full gravity
+  for (int k = 1; k < M; ++k) {
+    const float t = float(k) / float(M - 1);
+    V p = c.back();
+    if (tail && !tied) {
+      const V to_tie = tie - p;
+      if (length(to_tie) < 0.012f) {
+        tied = true;
+        d = normalized(V(0.3f * (rng.uniform01() - 0.5f), 0.35f, -1.0f));
+      } else {
+        d = normalized(d * 0.3f + normalized(to_tie) * 0.7f, d);
+      }
+    }
+    if (!tail || tied) {
+      const float bend = g.gravity * bend_rate * h * std::pow(t, 0.3f + 1.5f * g.stiffness);
+      d = normalized(d + V(0, 0, -bend), d);
+      if (g.volume > 0) {
+        const V radial = normalized(p - V(env.centre), out_dir);
+        d = normalized(d + radial * (g.volume * bend_rate * h * 0.5f), d);
+      }
+    }
+    V pn = p + d * h;
+    // The margin ramps in over the first centimetre so the strand leaves its root (on the surface) smoothly.
+    const float margin = opt.surface_margin * std::min(1.0f, float(k) * h / 0.01f);
+    for (int it = 0; it < 2; ++it) {
+      if (!push_out(env, pn, margin)) break;
+      pn = p + normalized(pn - p, d) * h;
+    }
+    d = normalized(pn - p, d);
+    c.push_back(pn);
+  }
+
+  // 2) Blunt cut (bob): end the strand where it first falls below the cut line.
+  if (g.cut_height > -0.9f) {
+    const float z_cut = env.centre[2] + g.cut_height - g.cut_slope * std::max(0.0f, -f.q.y);
+    for (size_t k = 2; k < c.size(); ++k) {
+      if (c[k].z < z_cut && c[k - 1].z >= z_cut) {
+        const float a = (c[k - 1].z - z_cut) / std::max(1e-9f, c[k - 1].z - c[k].z);
+        c[k] = c[k - 1] + (c[k] - c[k - 1]) * a;
+        c.resize(k + 1);
+        break;
+      }
+    }
+    if (c.size() < 2 || length(c.back() - c.front()) < 1e-4f) c = {f.p, f.p + f.n * 0.005f};
+  }
+
+  // 3) Fine centreline with a rotation-minimising frame (double reflection).
+  const size_t F = std::max<size_t>(size_t(opt.points) * 3, 64);
+  std::vector<V> fine;
+  resample_polyline(c, fine, F);
+  std::vector<float> s(F, 0.0f);
+  for (size_t k = 1; k < F; ++k) s[k] = s[k - 1] + length(fine[k] - fine[k - 1]);
+  const float centre_len = std::max(s.back(), 1e-6f);
+  std::vector<V> T(F), N(F);
+  for (size_t k = 0; k < F; ++k)
+    T[k] = normalized(k + 1 < F ? fine[k + 1] - fine[k] : fine[k] - fine[k - 1], d);
+  N[0] = normalized(tangential(f.n, T[0]), normalized(cross(T[0], kUp), V(1, 0, 0)));
+  for (size_t k = 0; k + 1 < F; ++k) {
+    const V v1 = fine[k + 1] - fine[k];
+    const float c1 = dot(v1, v1);
+    if (c1 < 1e-20f) {
+      N[k + 1] = N[k];
+      continue;
+    }
+    const V rL = N[k] - v1 * (2 / c1 * dot(v1, N[k]));
+    const V tL = T[k] - v1 * (2 / c1 * dot(v1, T[k]));
+    const V v2 = T[k + 1] - tL;
+    const float c2 = dot(v2, v2);
+    N[k + 1] = normalized(c2 > 1e-20f ? rL - v2 * (2 / c2 * dot(v2, rL)) : rL, N[k]);
+  }
+
+  // 4) Local modifiers. Clumps share a cell of the scalp: strands there pull toward one centre and, when
+  // strongly clumped, curl in phase (ringlets).
+  const float cell = 2 * l.clump_size;
+  const float cell_key[3] = {std::floor(f.p.x / cell), std::floor(f.p.y / cell), std::floor(f.p.z / cell)};
+  Rng cell_rng(hash_point(cell_key, style.seed ^ 0xc1u));
+  const V clump_centre = V((cell_key[0] + 0.25f + 0.5f * cell_rng.uniform01()) * cell,
+                           (cell_key[1] + 0.25f + 0.5f * cell_rng.uniform01()) * cell,
+                           (cell_key[2] + 0.25f + 0.5f * cell_rng.uniform01()) * cell);
+  const V clump_offset = tangential(clump_centre - f.p, f.n);
+  const float clump_phase = cell_rng.uniform(0, 2 * kPi);
+  const float own_phase = rng.uniform(0, 2 * kPi);
+  const float phase = l.clump > 0.3f ? clump_phase : own_phase;
+  const float radius = l.curl_radius * (1.0f + 0.2f * (2 * rng.uniform01() - 1));
+  const float period_c = l.curl_period * coil;  // centreline length per turn
+  const float wave_phase = rng.uniform(0, 2 * kPi);
+  const bool flyaway = rng.uniform01() < l.flyaway_fraction;
+  const V fly_dir = normalized(V(rng.normal(), rng.normal(), rng.normal()) + out_dir * 1.5f, out_dir);
+  V frizz_dir[3];
+  float frizz_freq[3], frizz_phase[3];
+  for (int i = 0; i < 3; ++i) {
+    frizz_dir[i] = normalized(V(rng.normal(), rng.normal(), rng.normal()));
+    frizz_freq[i] = rng.uniform(8.0f, 40.0f);
+    frizz_phase[i] = rng.uniform(0, 2 * kPi);
+  }
+  std::vector<V> pts(F);
+  for (size_t k = 0; k < F; ++k) {
+    const float t = s[k] / centre_len;
+    const V B = cross(T[k], N[k]);
+    V p = fine[k];
+    const float sc = s[k] - l.curl_start;
+    if (sc > 0) {
+      const float ramp = smoothstep(0.0f, 0.012f, sc);
+      if (radius > 0) {
+        const float r = radius * ramp * std::max(0.1f, 1.0f + l.curl_taper * t);
+        const float th = phase + 2 * kPi * sc / period_c;
+        p += (N[k] * std::cos(th) + B * std::sin(th)) * r;
+      }
+      if (l.wave_amplitude > 0) p += B * (l.wave_amplitude * ramp * std::sin(wave_phase + 2 * kPi * sc / l.wave_period));
+    }
+    if (l.clump > 0) p += clump_offset * (l.clump * t * t);
+    if (l.frizz > 0) {
+      const float a = l.frizz * std::pow(t, 1.5f);
+      for (int i = 0; i < 3; ++i) p += frizz_dir[i] * (a * std::sin(frizz_phase[i] + 2 * kPi * frizz_freq[i] * s[k]));
+    }
+    if (flyaway) p += fly_dir * (0.25f * L * t * t);
+    if (k > 0) push_out(env, p, opt.surface_margin * std::min(1.0f, s[k] / 0.01f));
+    pts[k] = p;
+  }
+  pts[0] = f.p;
+
+  std::vector<V> res;
+  resample_polyline(pts, res, size_t(opt.points));
+  for (size_t k = 0; k < res.size(); ++k) out[3 * k] = res[k].x, out[3 * k + 1] = res[k].y, out[3 * k + 2] = res[k].z;
+}
+
+}  // namespace
+
+float body_proxy_sdf(const float* p, const float* c, float R, float* grad) {
+  auto capsule = [&](V a, V b, float r, V& g) {
+    const V P(p), ab = b - a;
+    const float t = std::clamp(dot(P - a, ab) / dot(ab, ab), 0.0f, 1.0f);
+    const V diff = P - (a + ab * t);
+    const float dist = length(diff);
+    g = normalized(diff, kUp);
+    return dist - r;
+  };
+  const V C(c);
+  V g1, g2;
+  const float neck = capsule(C + V(0, 0.12f * R, -0.55f * R), C + V(0, 0.25f * R, -2.5f * R), 0.62f * R, g1);
+  const float shoulders = capsule(C + V(-2.3f * R, 0.25f * R, -2.75f * R), C + V(2.3f * R, 0.25f * R, -2.75f * R),
+                                  0.7f * R, g2);
+  const bool first = neck < shoulders;
+  const V g = first ? g1 : g2;
+  if (grad) grad[0] = g.x, grad[1] = g.y, grad[2] = g.z;
+  return first ? neck : shoulders;
+}
+
+Environment sphere_environment(float radius) {
+  Environment env;
+  env.radius = radius;
+  env.sdf = [radius](const float* p, float* grad) {
+    const V P(p);
+    const float d = length(P) - radius;
+    const V g = normalized(P, kUp);
+    const float origin[3] = {0, 0, 0};
+    float gb[3];
+    const float b = body_proxy_sdf(p, origin, radius, gb);
+    if (b < d) {
+      if (grad) grad[0] = gb[0], grad[1] = gb[1], grad[2] = gb[2];
+      return b;
+    }
+    if (grad) grad[0] = g.x, grad[1] = g.y, grad[2] = g.z;
+    return d;
+  };
+  return env;
+}
+
+Strands grow(const Style& style, const Environment& env, const RootSet& roots, const GrowOptions& opt,
+             std::vector<uint8_t>* has_hair) {
+  validate(style);
+  if (!env.sdf) throw std::invalid_argument("groom: environment has no signed distance function");
+  if (opt.points < 3 || opt.points > 10000)
+    throw std::invalid_argument("groom: points per strand must be in 3..10000, got " + std::to_string(opt.points));
+  if (roots.positions.size() % 3 != 0 || (!roots.normals.empty() && roots.normals.size() != roots.positions.size()))
+    throw std::invalid_argument("groom: root positions/normals sizes do not match");
+  for (float v : roots.positions)
+    if (!std::isfinite(v)) throw std::invalid_argument("groom: root positions contain NaN/inf");
+  const size_t n = roots.size();
+  Strands out = Strands::uniform(n, size_t(opt.points));
+  if (has_hair) has_hair->assign(n, 1);
+#pragma omp parallel for schedule(dynamic, 64)
+  for (long long ii = 0; ii < (long long)n; ++ii) {
+    const size_t i = size_t(ii);
+    const RootFrame f =
+        make_frame(env, &roots.positions[3 * i], roots.normals.empty() ? nullptr : &roots.normals[3 * i]);
+    float* dst = out.strand(i);
+    if (is_bald(style.global, f)) {
+      if (has_hair) (*has_hair)[i] = 0;
+      for (int k = 0; k < opt.points; ++k) {
+        const V p = f.p + f.n * (0.001f * float(k) / float(opt.points - 1));
+        dst[3 * k] = p.x, dst[3 * k + 1] = p.y, dst[3 * k + 2] = p.z;
+      }
+      continue;
+    }
+    grow_one(style, env, f, opt, dst);
+  }
+  return out;
+}
+
+GroomStats groom_stats(const Strands& s, const std::vector<uint8_t>& has_hair, const Environment& env) {
+  if (has_hair.size() != s.num_strands())
+    throw std::invalid_argument("groom_stats: has_hair has " + std::to_string(has_hair.size()) + " entries for " +
+                                std::to_string(s.num_strands()) + " strands");
+  GroomStats st;
+  double sl = 0, sl2 = 0, sk = 0, sk2 = 0;
+  size_t haired = 0, kcount = 0, inside = 0;
+  for (size_t i = 0; i < s.num_strands(); ++i) {
+    const float* p = s.strand(i);
+    const size_t n = s.strand_size(i);
+    for (size_t k = 1; k < n; ++k) {
+      float g[3];
+      if (env.sdf(p + 3 * k, g) < -0.001f) ++inside;
+    }
+    if (!has_hair[i]) continue;
+    ++haired;
+    const double L = strand_length(s, i);
+    sl += L, sl2 += L * L;
+    for (size_t k = 0; k + 2 < n; ++k) {
+      const double kap = curvature(p + 3 * k, p + 3 * k + 3, p + 3 * k + 6);
+      sk += kap, sk2 += kap * kap, ++kcount;
+    }
+  }
+  st.bald_fraction = s.num_strands() ? 1.0 - double(haired) / double(s.num_strands()) : 0.0;
+  st.penetration_rate = s.num_points() ? double(inside) / double(s.num_points()) : 0.0;
+  if (haired) {
+    st.length_mean = sl / haired;
+    st.length_std = std::sqrt(std::max(0.0, sl2 / haired - st.length_mean * st.length_mean));
+  }
+  if (kcount) {
+    st.curvature_mean = sk / kcount;
+    st.curvature_std = std::sqrt(std::max(0.0, sk2 / kcount - st.curvature_mean * st.curvature_mean));
+  }
+  return st;
+}
+
+}  // namespace perm::groom
