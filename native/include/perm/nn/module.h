@@ -1,0 +1,76 @@
+// Module: the composition interface of the neural engine (no autograd tape; explicit modules).
+//
+// forward(x) computes the output and caches what backward needs (in training and in eval mode; a
+// forward that will not be differentiated still caches, which only costs memory). backward(gy) takes the
+// gradient of the loss w.r.t. the last forward's output, returns the gradient w.r.t. its input, and ADDS
+// the parameter gradients to Parameter::grad (zero them with zero_grad() before a step). One forward
+// per backward: a module used twice in a graph needs two instances (or run backward between).
+// Modules with several inputs or outputs (modulated conv, concat) have their own typed forward/backward.
+#pragma once
+
+#include <memory>
+#include <string>
+#include <utility>
+#include <vector>
+
+#include "perm/nn/tensor.h"
+
+namespace perm::nn {
+
+struct NamedParameter {
+  std::string name;  // dotted, e.g. "b8.conv0.weight"
+  Parameter* param;
+};
+struct NamedBuffer {
+  std::string name;  // e.g. "bn.running_mean"
+  Tensor* buffer;    // non-trainable state, saved and loaded with the parameters
+};
+
+class Module {
+ public:
+  virtual ~Module() = default;
+  virtual Tensor forward(const Tensor& x) = 0;
+  virtual Tensor backward(const Tensor& grad_out) = 0;
+
+  // Append this module's parameters / buffers with names prefix + local name (prefix is "" or ends with
+  // '.'). Also sets Parameter::name. Default: none.
+  virtual void collect_parameters(const std::string& prefix, std::vector<NamedParameter>& out) {}
+  virtual void collect_buffers(const std::string& prefix, std::vector<NamedBuffer>& out) {}
+  // Training mode matters for batch norm only; propagates to children.
+  virtual void set_training(bool on) { training_ = on; }
+  bool training() const { return training_; }
+
+  std::vector<NamedParameter> parameters(const std::string& prefix = "");
+  std::vector<NamedBuffer> buffers(const std::string& prefix = "");
+  void zero_grad();
+
+ protected:
+  bool training_ = true;
+};
+
+// Children run in order; child i is named by its given name (e.g. "0", "conv"), like torch.nn.Sequential.
+class Sequential : public Module {
+ public:
+  Sequential() = default;
+  Sequential& add(const std::string& name, std::unique_ptr<Module> m);
+  template <class M, class... A>
+  M& emplace(const std::string& name, A&&... args) {
+    auto p = std::make_unique<M>(std::forward<A>(args)...);
+    M& ref = *p;
+    add(name, std::move(p));
+    return ref;
+  }
+  size_t size() const { return children_.size(); }
+  Module& operator[](size_t i) { return *children_[i].second; }
+
+  Tensor forward(const Tensor& x) override;
+  Tensor backward(const Tensor& grad_out) override;
+  void collect_parameters(const std::string& prefix, std::vector<NamedParameter>& out) override;
+  void collect_buffers(const std::string& prefix, std::vector<NamedBuffer>& out) override;
+  void set_training(bool on) override;
+
+ private:
+  std::vector<std::pair<std::string, std::unique_ptr<Module>>> children_;
+};
+
+}  // namespace perm::nn

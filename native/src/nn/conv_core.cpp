@@ -1,0 +1,216 @@
+// im2col + GEMM convolution kernels (see conv_core.h for the determinism contract).
+#include "conv_core.h"
+
+#include <Eigen/Core>
+#include <algorithm>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+namespace perm::nn::detail {
+
+namespace {
+
+using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+using CMap = Eigen::Map<const RowMat, Eigen::Unaligned, Eigen::OuterStride<>>;
+using MMap = Eigen::Map<RowMat, Eigen::Unaligned, Eigen::OuterStride<>>;
+
+inline int64_t ceil_div(int64_t a, int64_t b) { return a >= 0 ? (a + b - 1) / b : -((-a) / b); }
+
+// Pixel chunk of a tile: keeps a K x chunk column buffer around 2 MB (cache-friendly) but >= 128 wide
+// so the GEMM stays efficient.
+int64_t pixel_chunk(int64_t K, int64_t P) {
+  int64_t c = (int64_t(1) << 19) / std::max<int64_t>(K, 1);
+  c = std::max<int64_t>(128, c / 64 * 64);
+  return std::min(c, P);
+}
+
+// Input-channel block for the backward kernels (parallel over channel blocks).
+int channel_block(int cin) { return std::clamp(cin / 8, 1, 32); }
+
+bool is_pointwise(const ConvGeom& g) { return g.k == 1 && g.stride == 1 && g.pad == 0; }
+
+// Visit, for channel c, kernel tap (ky,kx) and output pixels [p0,p1), the runs of output pixels of one
+// output row: fn(dst_offset, iy_valid, src_row, j_lo, j_hi, run, ix0) where output pixel j of the run
+// reads input column ix0 + j*stride (valid for j in [j_lo,j_hi)).
+template <class Fn>
+inline void for_runs(const ConvGeom& g, int ky, int kx, int64_t p0, int64_t p1, Fn&& fn) {
+  const int s = g.stride;
+  int64_t p = p0;
+  while (p < p1) {
+    int oy = int(p / g.wo), ox = int(p % g.wo);
+    int run = int(std::min<int64_t>(g.wo - ox, p1 - p));
+    int iy = oy * s - g.pad + ky;
+    int ix0 = ox * s - g.pad + kx;
+    bool row_ok = iy >= 0 && iy < g.h;
+    int j_lo = 0, j_hi = 0;
+    if (row_ok) {
+      j_lo = int(std::clamp<int64_t>(ceil_div(-ix0, s), 0, run));
+      j_hi = int(std::clamp<int64_t>(ceil_div(int64_t(g.w) - ix0, s), 0, run));
+      if (j_hi < j_lo) j_hi = j_lo;
+    }
+    fn(p - p0, row_ok, iy, j_lo, j_hi, run, ix0);
+    p += run;
+  }
+}
+
+// col [(c-c0)*k*k + ky*k + kx, p-p0] = x[c, iy, ix] (0 outside).
+void im2col(const ConvGeom& g, const float* x, int c0, int c1, int64_t p0, int64_t p1, float* col) {
+  const int64_t L = p1 - p0;
+  const int s = g.stride;
+  for (int c = c0; c < c1; ++c) {
+    const float* xp = x + int64_t(c) * g.in_plane();
+    for (int ky = 0; ky < g.k; ++ky)
+      for (int kx = 0; kx < g.k; ++kx) {
+        float* dst = col + (int64_t(c - c0) * g.k * g.k + ky * g.k + kx) * L;
+        for_runs(g, ky, kx, p0, p1, [&](int64_t off, bool row_ok, int iy, int j_lo, int j_hi, int run, int ix0) {
+          float* d = dst + off;
+          if (!row_ok) {
+            std::fill(d, d + run, 0.f);
+            return;
+          }
+          const float* src = xp + int64_t(iy) * g.w + ix0;
+          std::fill(d, d + j_lo, 0.f);
+          if (s == 1)
+            for (int j = j_lo; j < j_hi; ++j) d[j] = src[j];
+          else
+            for (int j = j_lo; j < j_hi; ++j) d[j] = src[int64_t(j) * s];
+          std::fill(d + j_hi, d + run, 0.f);
+        });
+      }
+  }
+}
+
+// Adjoint of im2col: x[c, iy, ix] += col[...]. Taps are visited in a fixed order.
+void col2im(const ConvGeom& g, const float* col, int c0, int c1, int64_t p0, int64_t p1, float* x) {
+  const int64_t L = p1 - p0;
+  const int s = g.stride;
+  for (int c = c0; c < c1; ++c) {
+    float* xp = x + int64_t(c) * g.in_plane();
+    for (int ky = 0; ky < g.k; ++ky)
+      for (int kx = 0; kx < g.k; ++kx) {
+        const float* srcc = col + (int64_t(c - c0) * g.k * g.k + ky * g.k + kx) * L;
+        for_runs(g, ky, kx, p0, p1, [&](int64_t off, bool row_ok, int iy, int j_lo, int j_hi, int, int ix0) {
+          if (!row_ok) return;
+          const float* sv = srcc + off;
+          float* d = xp + int64_t(iy) * g.w + ix0;
+          if (s == 1)
+            for (int j = j_lo; j < j_hi; ++j) d[j] += sv[j];
+          else
+            for (int j = j_lo; j < j_hi; ++j) d[int64_t(j) * s] += sv[j];
+        });
+      }
+  }
+}
+
+}  // namespace
+
+ConvGeom ConvGeom::make(int cin, int h, int w, int cout, int k, int stride, int pad) {
+  if (cin <= 0 || cout <= 0 || h <= 0 || w <= 0 || k <= 0 || stride <= 0 || pad < 0)
+    throw std::invalid_argument("conv: invalid geometry (channels " + std::to_string(cin) + "->" +
+                                std::to_string(cout) + ", size " + std::to_string(h) + "x" +
+                                std::to_string(w) + ", k " + std::to_string(k) + ", stride " +
+                                std::to_string(stride) + ", pad " + std::to_string(pad) + ")");
+  ConvGeom g;
+  g.cin = cin, g.h = h, g.w = w, g.cout = cout, g.k = k, g.stride = stride, g.pad = pad;
+  int64_t ho = (int64_t(h) + 2 * pad - k), wo = (int64_t(w) + 2 * pad - k);
+  if (ho < 0 || wo < 0)
+    throw std::invalid_argument("conv: kernel " + std::to_string(k) + " larger than the padded input " +
+                                std::to_string(h) + "x" + std::to_string(w));
+  g.ho = int(ho / stride + 1);
+  g.wo = int(wo / stride + 1);
+  return g;
+}
+
+void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y) {
+  const int64_t K = g.K(), P = g.P(), chunk = pixel_chunk(K, P);
+  const int64_t nchunks = (P + chunk - 1) / chunk, tiles = int64_t(n) * nchunks;
+  const bool pw = is_pointwise(g);
+  CMap W(wm, g.cout, K, Eigen::OuterStride<>(K));
+#pragma omp parallel
+  {
+    std::vector<float> col(pw ? 0 : size_t(K * chunk));
+#pragma omp for schedule(static)
+    for (int64_t t = 0; t < tiles; ++t) {
+      int64_t b = t / nchunks, p0 = (t % nchunks) * chunk, p1 = std::min(P, p0 + chunk), L = p1 - p0;
+      const float* xb = x + b * g.cin * g.in_plane();
+      MMap Y(y + b * g.cout * P + p0, g.cout, L, Eigen::OuterStride<>(P));
+      if (pw) {
+        CMap X(xb + p0, K, L, Eigen::OuterStride<>(P));
+        Y.noalias() = W * X;
+      } else {
+        im2col(g, xb, 0, g.cin, p0, p1, col.data());
+        CMap C(col.data(), K, L, Eigen::OuterStride<>(L));
+        Y.noalias() = W * C;
+      }
+    }
+  }
+}
+
+void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx) {
+  const int64_t K = g.K(), P = g.P(), kk = int64_t(g.k) * g.k;
+  const int cb = channel_block(g.cin);
+  const int64_t nblocks = (g.cin + cb - 1) / cb, tiles = int64_t(n) * nblocks;
+  const int64_t chunk = pixel_chunk(cb * kk, P);
+  const bool pw = is_pointwise(g);
+#pragma omp parallel
+  {
+    std::vector<float> col(pw ? 0 : size_t(cb * kk * chunk));
+#pragma omp for schedule(static)
+    for (int64_t t = 0; t < tiles; ++t) {
+      int64_t b = t / nblocks;
+      int c0 = int((t % nblocks) * cb), c1 = std::min(g.cin, c0 + cb);
+      int64_t rows = (c1 - c0) * kk;
+      float* gxb = gx + b * g.cin * g.in_plane();
+      std::fill(gxb + c0 * g.in_plane(), gxb + c1 * g.in_plane(), 0.f);
+      CMap Wt(wm + c0 * kk, g.cout, rows, Eigen::OuterStride<>(K));  // columns of this channel block
+      for (int64_t p0 = 0; p0 < P; p0 += chunk) {
+        int64_t p1 = std::min(P, p0 + chunk), L = p1 - p0;
+        CMap G(gy + b * g.cout * P + p0, g.cout, L, Eigen::OuterStride<>(P));
+        if (pw) {
+          MMap X(gxb + c0 * P + p0, rows, L, Eigen::OuterStride<>(P));
+          X.noalias() = Wt.transpose() * G;
+        } else {
+          MMap C(col.data(), rows, L, Eigen::OuterStride<>(L));
+          C.noalias() = Wt.transpose() * G;
+          col2im(g, col.data(), c0, c1, p0, p1, gxb);
+        }
+      }
+    }
+  }
+}
+
+void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float* gy, float* gwm) {
+  const int64_t K = g.K(), P = g.P(), kk = int64_t(g.k) * g.k;
+  const int cb = channel_block(g.cin);
+  const int64_t nblocks = (g.cin + cb - 1) / cb;
+  const int64_t chunk = pixel_chunk(cb * kk, P);
+  const bool pw = is_pointwise(g);
+#pragma omp parallel
+  {
+    std::vector<float> col(pw ? 0 : size_t(cb * kk * chunk));
+#pragma omp for schedule(static)
+    for (int64_t t = 0; t < nblocks; ++t) {
+      int c0 = int(t * cb), c1 = std::min(g.cin, c0 + cb);
+      int64_t rows = (c1 - c0) * kk;
+      MMap GW(gwm + c0 * kk, g.cout, rows, Eigen::OuterStride<>(K));
+      for (int b = 0; b < n; ++b) {
+        const float* xb = x + int64_t(b) * g.cin * g.in_plane();
+        for (int64_t p0 = 0; p0 < P; p0 += chunk) {
+          int64_t p1 = std::min(P, p0 + chunk), L = p1 - p0;
+          CMap G(gy + int64_t(b) * g.cout * P + p0, g.cout, L, Eigen::OuterStride<>(P));
+          if (pw) {
+            CMap X(xb + c0 * P + p0, rows, L, Eigen::OuterStride<>(P));
+            GW.noalias() += G * X.transpose();
+          } else {
+            im2col(g, xb, c0, c1, p0, p1, col.data());
+            CMap C(col.data(), rows, L, Eigen::OuterStride<>(L));
+            GW.noalias() += G * C.transpose();
+          }
+        }
+      }
+    }
+  }
+}
+
+}  // namespace perm::nn::detail

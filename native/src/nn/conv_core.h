@@ -1,0 +1,28 @@
+// Private conv kernels on raw NCHW buffers: im2col in tiles + serial Eigen GEMM per tile, tiles spread
+// over OpenMP threads. Tiles depend only on the shapes (never on the thread count), and every output
+// element is summed in a fixed order, so results are bitwise identical with any number of threads.
+#pragma once
+
+#include <cstdint>
+
+namespace perm::nn::detail {
+
+// A convolution from an image [Cin,H,W] to [Cout,Ho,Wo] with a k x k kernel, stride, zero padding.
+struct ConvGeom {
+  int cin = 0, h = 0, w = 0;
+  int cout = 0, ho = 0, wo = 0;
+  int k = 1, stride = 1, pad = 0;
+  int64_t K() const { return int64_t(cin) * k * k; }    // GEMM inner size
+  int64_t P() const { return int64_t(ho) * wo; }        // output pixels
+  int64_t in_plane() const { return int64_t(h) * w; }
+  static ConvGeom make(int cin, int h, int w, int cout, int k, int stride, int pad);
+};
+
+// y[n] = Wm * im2col(x[n]); Wm [Cout, K] row-major; x [N,Cin,H,W]; y [N,Cout,Ho,Wo] (overwritten).
+void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y);
+// gx[n] = col2im(Wm^T * gy[n]) (overwritten).
+void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx);
+// gwm += sum_n gy[n] * im2col(x[n])^T  (gwm [Cout, K]).
+void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float* gy, float* gwm);
+
+}  // namespace perm::nn::detail
