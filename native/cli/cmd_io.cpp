@@ -1,5 +1,148 @@
-// Placeholder until the io area lands its sub-commands.
+// `perm info FILE` and `perm convert IN OUT`: statistics and format/frame conversion of hair and root files.
+#include <algorithm>
+#include <cctype>
+#include <cstdio>
+#include <memory>
+#include <string>
+
 #include "commands.h"
+#include "perm/hair.h"
+#include "perm/io.h"
+
 namespace perm::cli {
-void register_io_commands(CLI::App&) {}
+namespace {
+
+std::string lower_extension(const std::string& path) {
+  const size_t slash = path.find_last_of("/\\"), dot = path.find_last_of('.');
+  if (dot == std::string::npos || (slash != std::string::npos && dot < slash)) return "";
+  std::string e = path.substr(dot + 1);
+  std::transform(e.begin(), e.end(), e.begin(), [](unsigned char c) { return char(std::tolower(c)); });
+  return e;
+}
+
+void print_roots_info(const std::string& path) {
+  const RootSet r = read_roots(path);
+  std::printf("%s: Perm root set, %zu roots\n", path.c_str(), r.size());
+  if (r.size() == 0) return;
+  float lo[3] = {r.positions[0], r.positions[1], r.positions[2]}, hi[3] = {lo[0], lo[1], lo[2]};
+  for (size_t i = 0; i < r.size(); ++i)
+    for (int k = 0; k < 3; ++k) {
+      lo[k] = std::min(lo[k], r.positions[3 * i + k]);
+      hi[k] = std::max(hi[k], r.positions[3 * i + k]);
+    }
+  std::printf("bbox min (%g, %g, %g) max (%g, %g, %g)\n", lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]);
+}
+
+void print_hair_info(const std::string& path) {
+  HairAttributes a;
+  const Strands s = read_hair(path, &a);
+  const HairFormat f = hair_format_from_path(path);
+  std::printf("%s: hair file, format .%s\n", path.c_str(), hair_format_name(f));
+  const StrandStats st = strand_stats(s);
+  std::printf("%s\n", st.to_string("file units").c_str());
+  if (f == HairFormat::Hair) {
+    std::printf(".hair: segments array %s, default segments %u, thickness %s (default %g), transparency %s "
+                "(default %g), colour %s (default %g %g %g)\n",
+                a.has_segments_array ? "yes" : "no", a.default_segments, a.thickness.empty() ? "no" : "per point",
+                a.default_thickness, a.transparency.empty() ? "no" : "per point", a.default_transparency,
+                a.colors.empty() ? "no" : "per point", a.default_color[0], a.default_color[1], a.default_color[2]);
+    if (!a.info.empty()) std::printf(".hair info: %s\n", a.info.c_str());
+  }
+}
+
+struct ConvertArgs {
+  std::string in, out;
+  size_t resample = 0;
+  std::string from_frame, to_frame;
+  bool sanitize = false, ascii = false, obj_pairs = false;
+  float min_length = 0.0f;
+};
+
+void run_convert(const ConvertArgs& c) {
+  if (c.from_frame.empty() != c.to_frame.empty())
+    throw std::invalid_argument("convert: --from-frame and --to-frame go together");
+  const bool reframe = !c.from_frame.empty();
+  const Frame src = reframe ? frame_from_name(c.from_frame) : Frame::Blender;
+  const Frame dst = reframe ? frame_from_name(c.to_frame) : Frame::Blender;
+  const std::string ein = lower_extension(c.in), eout = lower_extension(c.out);
+
+  // Root sets convert only to root sets (frame change).
+  if (ein == "txt" || eout == "txt") {
+    if (ein != eout) throw std::invalid_argument("convert: root files (.txt) convert only to .txt");
+    if (c.resample || c.sanitize) throw std::invalid_argument("convert: --resample/--sanitize apply to hair files");
+    RootSet r = read_roots(c.in);
+    std::printf("read %s: %zu roots\n", c.in.c_str(), r.size());
+    if (reframe) {
+      convert_frame(r, src, dst);
+      std::printf("frame %s -> %s\n", frame_name(src), frame_name(dst));
+    }
+    write_roots(c.out, r);
+    std::printf("wrote %s: %zu roots\n", c.out.c_str(), r.size());
+    return;
+  }
+
+  const HairFormat fout = hair_format_from_path(c.out);  // fail on a bad extension before any work
+  HairAttributes attrs;
+  Strands s = read_hair(c.in, &attrs);
+  std::printf("read %s: %zu strands, %zu points\n", c.in.c_str(), s.num_strands(), s.num_points());
+  bool keep_attributes = hair_format_from_path(c.in) == HairFormat::Hair && fout == HairFormat::Hair;
+  if (c.sanitize) {
+    SanitizeReport rep;
+    s = sanitize(s, c.min_length, &rep);
+    std::printf("sanitize: %s\n", rep.summary().c_str());
+    keep_attributes = keep_attributes && rep.dropped() == 0;
+  }
+  if (c.resample) {
+    s = resample(s, c.resample);
+    std::printf("resample: %zu points per strand\n", c.resample);
+    keep_attributes = false;  // per-point attributes no longer line up
+  }
+  if (reframe) {
+    convert_frame(s, src, dst);
+    std::printf("frame %s -> %s\n", frame_name(src), frame_name(dst));
+  }
+  WriteOptions o;
+  o.ascii = c.ascii;
+  o.obj_pairs = c.obj_pairs;
+  o.comment = "converted by perm from " + c.in;
+  if (keep_attributes) o.attributes = &attrs;
+  write_hair(c.out, s, o);
+  std::printf("wrote %s: %zu strands, %zu points (%s%s)\n", c.out.c_str(), s.num_strands(), s.num_points(),
+              hair_format_name(fout), fout == HairFormat::Ply ? (c.ascii ? " ascii" : " binary") : "");
+}
+
+}  // namespace
+
+void register_io_commands(CLI::App& app) {
+  auto file = std::make_shared<std::string>();
+  CLI::App* info = app.add_subcommand("info", "Statistics of a hair file (.data .hair .ply .obj) or root set (.txt)");
+  info->add_option("file", *file, "hair file, root set (.txt) or model file")->required();
+  info->callback([file] {
+    const std::string ext = lower_extension(*file);
+    if (ext == "txt") return print_roots_info(*file);
+    if (ext == "safetensors") {
+      // Hook: model and codec files belong to the codec area's `perm codec info`.
+      std::printf("%s: codec/model files: see `perm codec info`\n", file->c_str());
+      return;
+    }
+    print_hair_info(*file);
+  });
+
+  auto c = std::make_shared<ConvertArgs>();
+  CLI::App* conv = app.add_subcommand(
+      "convert", "Convert between hair formats (by extension), optionally sanitize, resample and change frame");
+  conv->add_option("input", c->in, "input hair file (.data .hair .ply .obj) or root set (.txt)")->required();
+  conv->add_option("output", c->out, "output file; format from its extension")->required();
+  conv->add_option("--resample", c->resample, "arc-length resample every strand to N points (needs --sanitize "
+                                              "if the file has 0/1-point or zero-length strands)")
+      ->check(CLI::Range(size_t(2), size_t(1) << 20));
+  conv->add_option("--from-frame", c->from_frame, "frame of the input: blender | perm | usc");
+  conv->add_option("--to-frame", c->to_frame, "frame of the output: blender | perm | usc");
+  conv->add_flag("--sanitize", c->sanitize, "drop strands with < 2 points, NaN/inf or length <= --min-length");
+  conv->add_option("--min-length", c->min_length, "with --sanitize: minimum strand length (file units)");
+  conv->add_flag("--ascii", c->ascii, ".ply: write ascii instead of binary_little_endian");
+  conv->add_flag("--obj-pairs", c->obj_pairs, ".obj: one 'l i j' line per segment (Perm style)");
+  conv->callback([c] { run_convert(*c); });
+}
+
 }  // namespace perm::cli
