@@ -6,7 +6,7 @@
 #include <cstring>
 #include <stdexcept>
 
-#include "nn_test_util.h"
+#include "test_nn_util.h"
 #include "perm/nn/ops.h"
 
 using namespace perm::nn;
