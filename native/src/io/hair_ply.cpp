@@ -303,9 +303,16 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
         const std::string field_name = e.name + " " + std::to_string(i) + " " + p.name;
         const double v = src.value(p.type, field_name);
         switch (p.role) {
-          case Role::X: case Role::Y: case Role::Z:
-            xyz[3 * i + size_t(p.role == Role::X ? 0 : p.role == Role::Y ? 1 : 2)] = float(v);
+          case Role::X: case Role::Y: case Role::Z: {
+            // A double beyond the float range becomes +-inf (binary keeps it, text rejects it).
+            const float f = std::abs(v) <= double(std::numeric_limits<float>::max()) || std::isnan(v)
+                                ? float(v)
+                                : std::copysign(std::numeric_limits<float>::infinity(), float(v > 0 ? 1 : -1));
+            if (enc == Encoding::Ascii && !std::isfinite(f))
+              fail(name, field_name + ": " + std::to_string(v) + " is outside the float32 range");
+            xyz[3 * i + size_t(p.role == Role::X ? 0 : p.role == Role::Y ? 1 : 2)] = f;
             break;
+          }
           case Role::StrandId: ids[i] = v; break;
           case Role::Count:
             counts[i] = as_count(v, 0, double(vertex->count), name, field_name);

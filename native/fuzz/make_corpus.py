@@ -1,0 +1,86 @@
+"""Regenerate the seed corpora in corpus/<target>/ (small valid and broken files).
+
+Run with the built module on the path:  PYTHONPATH=<build>/python /usr/bin/python3 native/fuzz/make_corpus.py
+Seeds for mesh_obj and png are hand-written / built with zlib, independent of perm.
+"""
+import os
+import struct
+import zlib
+
+import numpy as np
+
+import perm
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+
+
+def put(target, name, data):
+    d = os.path.join(HERE, "corpus", target)
+    os.makedirs(d, exist_ok=True)
+    with open(os.path.join(d, name), "wb") as f:
+        f.write(data if isinstance(data, bytes) else data.encode())
+
+
+def groom():
+    rng = np.random.default_rng(0)
+    counts = [3, 1, 5, 2]
+    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return perm.Strands(rng.standard_normal((offsets[-1], 3)).astype(np.float32), offsets)
+
+
+def main():
+    s = groom()
+    u = perm.Strands.from_array(np.linspace(0, 1, 2 * 4 * 3, dtype=np.float32).reshape(2, 4, 3))
+    for fmt in ("data", "hair", "ply", "obj"):
+        good = perm.encode_hair(s, fmt)
+        put(fmt, "ragged." + fmt, good)
+        put(fmt, "uniform." + fmt, perm.encode_hair(u, fmt))
+        put(fmt, "empty." + fmt, perm.encode_hair(perm.Strands(), fmt))
+        put(fmt, "truncated." + fmt, good[: len(good) * 2 // 3])
+    put("ply", "ragged_ascii.ply", perm.encode_hair(s, "ply", ascii=True))
+    put("obj", "pairs.obj", perm.encode_hair(s, "obj", obj_pairs=True))
+    a = perm.HairAttributes()
+    a.thickness = np.ones(s.num_points, np.float32)
+    a.colors = np.zeros((s.num_points, 3), np.float32)
+    a.transparency = np.zeros(s.num_points, np.float32)
+    put("hair", "attributes.hair", perm.encode_hair(s, "hair", attributes=a))
+    put("data", "huge_count.data", struct.pack("<iii", 2, 0x7FFFFFF0, 0))
+    put("data", "negative.data", struct.pack("<ii", 1, -4))
+    put("hair", "huge_count.hair", b"HAIR" + struct.pack("<IIII", 0xFFFFFFFF, 0xFFFFFFFF, 0x1F, 1) + b"\0" * 112)
+    put("ply", "variants.ply",
+        "ply\nformat ascii 1.0\ncomment c\nelement vertex 4\nproperty double x\nproperty double y\n"
+        "property double z\nproperty int strand_id\nelement face 0\nproperty list uchar int vertex_indices\n"
+        "end_header\n0 0 0 1\n1 0 0 1\n0 1 0 2\n0 2 0 2\n")
+    put("ply", "lists.ply",
+        "ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\nproperty float z\n"
+        "element curve 2\nproperty list uchar int vertex_indices\nend_header\n0 0 0\n1 1 1\n2 2 2\n2 0 1\n1 2\n")
+    put("ply", "segments_be.ply",
+        b"ply\nformat binary_big_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+        b"property float z\nelement strand 1\nproperty ushort segments\nend_header\n"
+        + struct.pack(">6f", 0, 0, 0, 1, 2, 3) + struct.pack(">H", 1))
+    put("obj", "negative.obj", "v 0 0 0\nv 1 0 0\nl -2 -1\nv 2 2 2\nv 3 3 3\nv 4 4 4\nl -3 -2 -1\nl 6\n")
+    put("obj", "loop.obj", "v 0 0 0\nv 1 0 0\nv 1 1 0\nl 1 2 3 1\n")
+    put("obj", "branch.obj", "v 0 0 0\nv 1 0 0\nv 1 1 0\nl 1 2\nl 1 3\n")
+    put("roots", "two.txt", "2\n0.5 17.25 3\n0 6.283185 0\n-1 16 -3\n0.1 0.9 0.2\n")
+    put("roots", "zero_normal.txt", "1\n0 0 0\n0 0 0\n")
+    put("roots", "huge.txt", "2000000000\n0 0 0\n0 0 1\n")
+    put("roots", "nan.txt", "1\nnan 0 0\n0 0 1\n")
+    put("mesh_obj", "tri.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvt 1 0\nvt 0 1\nf 1/1 2/2 3/3\n")
+    put("mesh_obj", "quad_neg.obj", "v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nf -4 -3 -2 -1\n")
+    put("mesh_obj", "bad_index.obj", "v 0 0 0\nf 1 2 3\n")
+
+    def png(w, h, color_type, channels, rows):
+        def chunk(t, d):
+            return struct.pack(">I", len(d)) + t + d + struct.pack(">I", zlib.crc32(t + d) & 0xFFFFFFFF)
+        raw = b"".join(b"\0" + bytes(r) for r in rows)
+        return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, color_type, 0, 0, 0))
+                + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+    put("png", "grey2x2.png", png(2, 2, 0, 1, [[0, 255], [255, 0]]))
+    put("png", "rgba1x1.png", png(1, 1, 6, 4, [[1, 2, 3, 4]]))
+    good = png(3, 1, 2, 3, [[9] * 9])
+    put("png", "truncated.png", good[:30])
+    put("png", "huge_dims.png", png(0x7FFFFFFF, 0x7FFFFFFF, 0, 1, [[0]]))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,57 @@
+# Standalone clang build of the libFuzzer targets: compiles only the reader sources they need, with
+# -fsanitize=fuzzer,address,undefined. Driven by ../CMakeLists.txt through ExternalProject_Add; can also be
+# configured by hand:  cmake -S native/fuzz/standalone -B build-fuzz -DCMAKE_CXX_COMPILER=clang++ -DPERM_ROOT=$PWD
+cmake_minimum_required(VERSION 3.20)
+project(perm_fuzz LANGUAGES CXX)
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE RelWithDebInfo)
+endif()
+if(NOT PERM_ROOT)
+  get_filename_component(PERM_ROOT ${CMAKE_CURRENT_SOURCE_DIR}/../../.. ABSOLUTE)
+endif()
+set(SRC ${PERM_ROOT}/native/src)
+set(SAN -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer)
+
+# Library code: instrumented for coverage (fuzzer-no-link) and sanitizers.
+set(PERM_FUZZ_LIB_SOURCES
+  ${SRC}/hair/strands.cpp
+  ${SRC}/io/hair_io.cpp ${SRC}/io/hair_data.cpp ${SRC}/io/hair_cy.cpp ${SRC}/io/hair_ply.cpp
+  ${SRC}/io/hair_obj.cpp ${SRC}/io/roots_txt.cpp ${SRC}/io/frame.cpp)
+add_library(perm_fuzz_io STATIC ${PERM_FUZZ_LIB_SOURCES})
+target_include_directories(perm_fuzz_io PUBLIC ${PERM_ROOT}/native/include ${SRC})
+target_compile_options(perm_fuzz_io PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
+target_link_options(perm_fuzz_io PUBLIC ${SAN})
+
+set(PERM_FUZZ_TARGETS data hair ply obj roots)
+
+# Readers owned by the scalp area: fuzzed once their sources exist.
+if(EXISTS ${SRC}/scalp/mesh_obj.cpp)
+  add_library(perm_fuzz_mesh STATIC ${SRC}/scalp/mesh_obj.cpp)
+  target_include_directories(perm_fuzz_mesh PUBLIC ${PERM_ROOT}/native/include ${SRC})
+  target_compile_options(perm_fuzz_mesh PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
+  target_link_options(perm_fuzz_mesh PUBLIC ${SAN})
+  list(APPEND PERM_FUZZ_TARGETS mesh_obj)
+endif()
+if(EXISTS ${SRC}/io/image_png.cpp)
+  find_package(PNG REQUIRED)
+  add_library(perm_fuzz_png STATIC ${SRC}/io/image_png.cpp)
+  target_include_directories(perm_fuzz_png PUBLIC ${PERM_ROOT}/native/include ${SRC})
+  target_compile_options(perm_fuzz_png PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
+  target_link_options(perm_fuzz_png PUBLIC ${SAN})
+  target_link_libraries(perm_fuzz_png PUBLIC PNG::PNG)
+  list(APPEND PERM_FUZZ_TARGETS png)
+endif()
+
+foreach(t ${PERM_FUZZ_TARGETS})
+  add_executable(fuzz_${t} ${CMAKE_CURRENT_SOURCE_DIR}/../fuzz_${t}.cpp)
+  target_compile_options(fuzz_${t} PRIVATE -fsanitize=fuzzer)
+  target_link_options(fuzz_${t} PRIVATE -fsanitize=fuzzer)
+  target_link_libraries(fuzz_${t} PRIVATE perm_fuzz_io)
+  if(t STREQUAL "mesh_obj")
+    target_link_libraries(fuzz_${t} PRIVATE perm_fuzz_mesh)
+  elseif(t STREQUAL "png")
+    target_link_libraries(fuzz_${t} PRIVATE perm_fuzz_png)
+  endif()
+endforeach()
