@@ -127,7 +127,7 @@ void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, flo
   const int64_t nchunks = (P + chunk - 1) / chunk, tiles = int64_t(n) * nchunks;
   const bool pw = is_pointwise(g);
   CMap W(wm, g.cout, K, Eigen::OuterStride<>(K));
-#pragma omp parallel
+#pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
     std::vector<float> col(pw ? 0 : size_t(K * chunk));
 #pragma omp for schedule(static)
@@ -153,7 +153,7 @@ void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* 
   const int64_t nblocks = (g.cin + cb - 1) / cb, tiles = int64_t(n) * nblocks;
   const int64_t chunk = pixel_chunk(cb * kk, P);
   const bool pw = is_pointwise(g);
-#pragma omp parallel
+#pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
     std::vector<float> col(pw ? 0 : size_t(cb * kk * chunk));
 #pragma omp for schedule(static)
@@ -186,7 +186,7 @@ void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float*
   const int64_t nblocks = (g.cin + cb - 1) / cb;
   const int64_t chunk = pixel_chunk(cb * kk, P);
   const bool pw = is_pointwise(g);
-#pragma omp parallel
+#pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
     std::vector<float> col(pw ? 0 : size_t(cb * kk * chunk));
 #pragma omp for schedule(static)

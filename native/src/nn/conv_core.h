@@ -7,6 +7,10 @@
 
 namespace perm::nn::detail {
 
+// Below this much work (elements touched, or multiply-adds / 8) a parallel region costs more than it
+// saves, especially on a loaded machine: run serially. Depends only on shapes, so results do not change.
+inline bool worth_threads(int64_t work) { return work >= (int64_t(1) << 15); }
+
 // A convolution from an image [Cin,H,W] to [Cout,Ho,Wo] with a k x k kernel, stride, zero padding.
 struct ConvGeom {
   int cin = 0, h = 0, w = 0;

@@ -23,7 +23,7 @@ template <class A, class B>
 void par_gemm(const A& a, const B& b, MMap c, bool accumulate) {
   const Eigen::Index n = c.cols(), blk = 64;
   const Eigen::Index nb = (n + blk - 1) / blk;
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (c.rows() * c.cols() * a.cols() >= (Eigen::Index(1) << 18))
   for (Eigen::Index t = 0; t < nb; ++t) {
     Eigen::Index j = t * blk, w = std::min(blk, n - j);
     if (accumulate)

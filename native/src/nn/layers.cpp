@@ -4,6 +4,7 @@
 #include <cmath>
 #include <stdexcept>
 
+#include "conv_core.h"
 #include "gemm.h"
 #include "perm/nn/init.h"
 
@@ -223,7 +224,7 @@ Tensor ModulatedConv2d::forward(const Tensor& x, const Tensor& styles) {
   wg.mul_(weight_gain);
   // u = x * s (input-channel modulation)
   u_ = Tensor(x.shape());
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
   for (int64_t pl = 0; pl < n * in_channels; ++pl) {
     float s = styles[pl];
     for (int64_t i = 0; i < hw; ++i) u_[pl * hw + i] = x[pl * hw + i] * s;
@@ -254,7 +255,7 @@ Tensor ModulatedConv2d::forward(const Tensor& x, const Tensor& styles) {
     }
   Tensor y(z_.shape());
   const int64_t ohw = z_.dim(2) * z_.dim(3);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(z_.numel()))
   for (int64_t pl = 0; pl < n * out_channels; ++pl) {
     float d = d_[pl];
     for (int64_t i = 0; i < ohw; ++i) y[pl * ohw + i] = z_[pl * ohw + i] * d;
@@ -272,7 +273,7 @@ std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
   if (demodulate) {
     gz = Tensor(gy.shape());
     gd = Tensor({n, out_channels});
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel()))
     for (int64_t pl = 0; pl < n * out_channels; ++pl) {
       float d = d_[pl];
       double s = 0;
@@ -293,7 +294,7 @@ std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
     gu = conv_transpose2d_backward(gt, u_, wg, 2, &gwg);
   }
   Tensor gx(x_.shape()), gs({n, in_channels});
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(x_.numel()))
   for (int64_t pl = 0; pl < n * in_channels; ++pl) {
     float s = s_[pl];
     double acc = 0;
@@ -317,7 +318,7 @@ std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
           acc += double(q[b * out_channels + o]) * w2_[int64_t(o) * in_channels + i];
         gs[b * in_channels + i] += float(acc * s_[b * in_channels + i]);
       }
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(weight.value.numel() * n))
     for (int64_t oi = 0; oi < int64_t(out_channels) * in_channels; ++oi) {
       int64_t o = oi / in_channels, i = oi % in_channels;
       double acc = 0;
@@ -378,7 +379,7 @@ BiasAct::BiasAct(int channels, Act act, float gain, float lr_mul)
 Tensor BiasAct::forward(const Tensor& x) {
   const int64_t c = bias.value.numel(), inner = inner_size(x, c, "BiasAct input"), np = x.dim(0) * c;
   pre_ = Tensor(x.shape());
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
   for (int64_t pl = 0; pl < np; ++pl) {
     float b = bias.value[pl % c] * lr_mul_;
     for (int64_t i = 0; i < inner; ++i) pre_[pl * inner + i] = x[pl * inner + i] + b;
@@ -457,7 +458,7 @@ Tensor BatchNorm2d::forward(const Tensor& x) {
     if (cnt < 2)
       throw std::invalid_argument("BatchNorm2d: training needs more than one value per channel, got input " +
                                   shape_str(x.shape()));
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
     for (int64_t ch = 0; ch < c; ++ch) {
       double s = 0, s2 = 0;
       for (int64_t b = 0; b < n; ++b)
@@ -483,7 +484,7 @@ Tensor BatchNorm2d::forward(const Tensor& x) {
   }
   xhat_ = Tensor(x.shape());
   Tensor y(x.shape());
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
   for (int64_t pl = 0; pl < n * c; ++pl) {
     int64_t ch = pl % c;
     float mu = mean[ch], is = inv_std_[ch], g = weight.value[ch], b = bias.value[ch];
@@ -500,7 +501,7 @@ Tensor BatchNorm2d::backward(const Tensor& gy) {
   gy.expect_shape(xhat_.shape(), "BatchNorm2d grad_out");
   const int64_t c = weight.value.numel(), n = gy.dim(0), hw = gy.dim(2) * gy.dim(3), cnt = n * hw;
   Tensor gx(gy.shape());
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel()))
   for (int64_t ch = 0; ch < c; ++ch) {
     double sg = 0, sgx = 0;
     for (int64_t b = 0; b < n; ++b)

@@ -39,7 +39,7 @@ Tensor conv2d(const Tensor& x, const Tensor& weight, const Tensor& bias, int str
   if (!bias.empty()) {
     bias.expect_shape({g.cout}, "conv2d bias");
     const int64_t P = g.P();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(y.numel()))
     for (int64_t pl = 0; pl < int64_t(n) * g.cout; ++pl) {
       float b = bias[pl % g.cout];
       float* yp = y.data() + pl * P;
@@ -63,7 +63,7 @@ Tensor conv2d_backward(const Tensor& gy, const Tensor& x, const Tensor& weight, 
   if (grad_bias && !grad_bias->empty()) {
     grad_bias->expect_shape({g.cout}, "conv2d_backward grad_bias");
     const int64_t P = g.P();
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel()))
     for (int o = 0; o < g.cout; ++o) {
       double s = 0;
       for (int b = 0; b < n; ++b) {
@@ -170,7 +170,7 @@ Tensor upfirdn2d(const Tensor& x, const Tensor& f, int up, int down, FirPad pad,
   auto g = fir_geom(x.shape(), f, up, down, pad);
   Tensor y({x.dim(0), x.dim(1), g.ho, g.wo});
   const int64_t np = planes(x);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(y.numel() * g.fh * g.fw))
   for (int64_t pl = 0; pl < np; ++pl) {
     const float* xp = x.data() + pl * g.h * g.w;
     float* yp = y.data() + pl * int64_t(g.ho) * g.wo;
@@ -190,7 +190,7 @@ Tensor upfirdn2d_backward(const Tensor& gy, const Shape& x_shape, const Tensor& 
   gy.expect_shape({x_shape[0], x_shape[1], g.ho, g.wo}, "upfirdn2d_backward grad_out");
   Tensor gx = Tensor::zeros(x_shape);
   const int64_t np = x_shape[0] * x_shape[1];
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel() * g.fh * g.fw))
   for (int64_t pl = 0; pl < np; ++pl) {
     float* xp = gx.data() + pl * g.h * g.w;
     const float* yp = gy.data() + pl * int64_t(g.ho) * g.wo;
@@ -248,7 +248,7 @@ Tensor resize_bilinear(const Tensor& x, int oh, int ow, bool align_corners) {
   auto ty = lerp_table(h, oh, align_corners), tx = lerp_table(w, ow, align_corners);
   Tensor y({x.dim(0), x.dim(1), oh, ow});
   const int64_t np = planes(x);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(y.numel()))
   for (int64_t pl = 0; pl < np; ++pl) {
     const float* xp = x.data() + pl * h * w;
     float* yp = y.data() + pl * int64_t(oh) * ow;
@@ -276,7 +276,7 @@ Tensor resize_bilinear_backward(const Tensor& gy, const Shape& x_shape, bool ali
   auto ty = lerp_table(h, oh, align_corners), tx = lerp_table(w, ow, align_corners);
   Tensor gx = Tensor::zeros(x_shape);
   const int64_t np = x_shape[0] * x_shape[1];
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel()))
   for (int64_t pl = 0; pl < np; ++pl) {
     float* xp = gx.data() + pl * h * w;
     const float* yp = gy.data() + pl * int64_t(oh) * ow;
@@ -344,7 +344,7 @@ Tensor sample_nearest(const Tensor& tex, const Tensor& uv) {
   const int64_t n = tex.dim(0), c = tex.dim(1), p = uv.dim(1);
   const int h = int(tex.dim(2)), w = int(tex.dim(3));
   Tensor out({n, p, c});
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(out.numel()))
   for (int64_t t = 0; t < n * p; ++t) {
     int64_t b = t / p;
     int64_t idx = nearest_index(uv[2 * t], uv[2 * t + 1], h, w);
@@ -363,7 +363,7 @@ Tensor sample_nearest_backward(const Tensor& gy, const Shape& tex_shape, const T
   uv.expect_shape({n, -1, 2}, "sample_nearest_backward uv");
   gy.expect_shape({n, p, c}, "sample_nearest_backward grad_out");
   Tensor g = Tensor::zeros(tex_shape);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel()))
   for (int64_t pl = 0; pl < n * c; ++pl) {  // one texture plane per task: no races, fixed order
     int64_t b = pl / c, ch = pl % c;
     float* gp = g.data() + pl * h * w;
@@ -381,7 +381,7 @@ Tensor sample_bilinear(const Tensor& tex, const Tensor& uv) {
   const int64_t n = tex.dim(0), c = tex.dim(1), p = uv.dim(1);
   const int h = int(tex.dim(2)), w = int(tex.dim(3));
   Tensor out({n, p, c});
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(out.numel()))
   for (int64_t t = 0; t < n * p; ++t) {
     int64_t b = t / p;
     Bilin q = bilinear_taps(uv[2 * t], uv[2 * t + 1], h, w);
@@ -404,7 +404,7 @@ Tensor sample_bilinear_backward(const Tensor& gy, const Tensor& tex, const Tenso
   const int h = int(tex.dim(2)), w = int(tex.dim(3));
   gy.expect_shape({n, p, c}, "sample_bilinear_backward grad_out");
   Tensor g = Tensor::zeros(tex.shape());
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel()))
   for (int64_t pl = 0; pl < n * c; ++pl) {
     int64_t b = pl / c, ch = pl % c;
     float* gp = g.data() + pl * h * w;
@@ -418,7 +418,7 @@ Tensor sample_bilinear_backward(const Tensor& gy, const Tensor& tex, const Tenso
   }
   if (grad_uv) {
     *grad_uv = Tensor::zeros(uv.shape());
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel()))
     for (int64_t t = 0; t < n * p; ++t) {
       int64_t b = t / p;
       Bilin q = bilinear_taps(uv[2 * t], uv[2 * t + 1], h, w);
@@ -449,7 +449,7 @@ Tensor max_pool2d(const Tensor& x, int k, std::vector<int64_t>* argmax) {
   Tensor y({x.dim(0), x.dim(1), oh, ow});
   if (argmax) argmax->assign(size_t(y.numel()), 0);
   const int64_t np = planes(x);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
   for (int64_t pl = 0; pl < np; ++pl) {
     const float* xp = x.data() + pl * h * w;
     for (int oy = 0; oy < oh; ++oy)
@@ -490,7 +490,7 @@ Tensor adaptive_avg_pool2d(const Tensor& x, int oh, int ow) {
   const int h = int(x.dim(2)), w = int(x.dim(3));
   Tensor y({x.dim(0), x.dim(1), oh, ow});
   const int64_t np = planes(x);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
   for (int64_t pl = 0; pl < np; ++pl) {
     const float* xp = x.data() + pl * h * w;
     for (int oy = 0; oy < oh; ++oy)
@@ -512,7 +512,7 @@ Tensor adaptive_avg_pool2d_backward(const Tensor& gy, const Shape& x_shape) {
   const int h = int(x_shape[2]), w = int(x_shape[3]), oh = int(gy.dim(2)), ow = int(gy.dim(3));
   Tensor gx = Tensor::zeros(x_shape);
   const int64_t np = x_shape[0] * x_shape[1];
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (detail::worth_threads(gx.numel()))
   for (int64_t pl = 0; pl < np; ++pl) {
     float* xp = gx.data() + pl * h * w;
     for (int oy = 0; oy < oh; ++oy)

@@ -57,4 +57,27 @@ inline void check_grad(const std::function<Tensor()>& fwd, Tensor& t, const Tens
                         << " vs central difference " << worst_n;
 }
 
+// y[n,o,oy,ox] = b[o] + sum w[o,i,ky,kx] x[n,i,oy*s-p+ky, ox*s-p+kx]   (cross-correlation, zero padding)
+inline Tensor naive_conv(const Tensor& x, const Tensor& w, const Tensor& b, int s, int p) {
+  int N = int(x.dim(0)), C = int(x.dim(1)), H = int(x.dim(2)), W = int(x.dim(3));
+  int O = int(w.dim(0)), k = int(w.dim(2));
+  int Ho = (H + 2 * p - k) / s + 1, Wo = (W + 2 * p - k) / s + 1;
+  Tensor y({N, O, Ho, Wo});
+  for (int n = 0; n < N; ++n)
+    for (int o = 0; o < O; ++o)
+      for (int oy = 0; oy < Ho; ++oy)
+        for (int ox = 0; ox < Wo; ++ox) {
+          double acc = b.empty() ? 0.0 : b[o];
+          for (int i = 0; i < C; ++i)
+            for (int ky = 0; ky < k; ++ky)
+              for (int kx = 0; kx < k; ++kx) {
+                int iy = oy * s - p + ky, ix = ox * s - p + kx;
+                if (iy < 0 || iy >= H || ix < 0 || ix >= W) continue;
+                acc += double(w.at({o, i, ky, kx})) * x.at({n, i, iy, ix});
+              }
+          y.at({n, o, oy, ox}) = float(acc);
+        }
+  return y;
+}
+
 }  // namespace nn_test
