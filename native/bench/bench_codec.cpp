@@ -61,7 +61,9 @@ void BM_Decode(benchmark::State& state) {
 }
 BENCHMARK(BM_Decode)->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(1.0);
 
-// Decode into a Strands object (allocation of 120 MB included): what a caller of decode() pays.
+// Decode into a new Strands object: what a caller of decode() pays, 120 MB allocation included. On VMs
+// where first-touch page faults are slow (measured ~110 MB/s on the Firecracker dev machines) this is
+// dominated by the allocation, not by the codec; reuse buffers with decode_into() in hot loops.
 void BM_DecodeStrands(benchmark::State& state) {
   const RowMatrixXf coeffs = random_matrix(kBatch, kMaxCoeffs, 0.05f);
   const RowMatrixXf roots = random_matrix(kBatch, 3, 0.1f);
@@ -72,6 +74,21 @@ void BM_DecodeStrands(benchmark::State& state) {
   state.counters["strands_per_s"] = benchmark::Counter(double(kBatch), benchmark::Counter::kIsIterationInvariantRate);
 }
 BENCHMARK(BM_DecodeStrands)->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(1.0);
+
+// Streaming PCA fit: features (FFT) + float64 second moments, per strand.
+void BM_FitAdd(benchmark::State& state) {
+  const size_t n = 20000;
+  const RowMatrixXf coeffs = random_matrix(n, kMaxCoeffs, 0.05f);
+  const RowMatrixXf roots = random_matrix(n, 3, 0.1f);
+  const Strands s = codec().decode(coeffs, roots);
+  for (auto _ : state) {
+    CodecFitter fit;
+    fit.add(s);
+    benchmark::DoNotOptimize(fit.num_strands());
+  }
+  state.counters["strands_per_s"] = benchmark::Counter(double(n), benchmark::Counter::kIsIterationInvariantRate);
+}
+BENCHMARK(BM_FitAdd)->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(1.0);
 
 void BM_Encode(benchmark::State& state) {
   const RowMatrixXf coeffs = random_matrix(kBatch, kMaxCoeffs, 0.05f);

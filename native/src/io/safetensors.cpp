@@ -47,6 +47,8 @@ std::string shape_str(const std::vector<int64_t>& s) {
   return r + "]";
 }
 
+// Messages never dump() header values: dumping is recursive and a hostile header can nest arbitrarily deep.
+
 // Element count of `shape`, or false on a negative extent or an overflow of 2^62.
 bool checked_numel(const std::vector<int64_t>& shape, uint64_t& n) {
   n = 1;
@@ -200,7 +202,7 @@ TensorFile parse_safetensors(const uint8_t* bytes, size_t size, const std::strin
     }
     for (const json& d : v["shape"]) {
       if (!d.is_number_unsigned() && !(d.is_number_integer() && d.get<int64_t>() >= 0))
-        throw tfail("shape entries must be non-negative integers, got " + d.dump());
+        throw tfail(std::string("shape entries must be non-negative integers, got a ") + d.type_name());
       if (d.get<uint64_t>() > uint64_t(std::numeric_limits<int64_t>::max())) throw tfail("shape entry too large");
       t.shape.push_back(d.get<int64_t>());
     }
@@ -208,7 +210,7 @@ TensorFile parse_safetensors(const uint8_t* bytes, size_t size, const std::strin
     for (int k = 0; k < 2; ++k) {
       const json& o = v["data_offsets"][size_t(k)];
       if (!o.is_number_unsigned() && !(o.is_number_integer() && o.get<int64_t>() >= 0))
-        throw tfail("data_offsets must be non-negative integers, got " + o.dump());
+        throw tfail(std::string("data_offsets must be non-negative integers, got a ") + o.type_name());
       off[k] = o.get<uint64_t>();
     }
     if (off[1] < off[0])

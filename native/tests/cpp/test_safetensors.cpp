@@ -136,6 +136,13 @@ TEST(Safetensors, RejectsWrongShapesOverlapsAndHoles) {
       "too large");
 }
 
+TEST(Safetensors, DeeplyNestedHeaderIsRejectedWithoutStackOverflow) {
+  const size_t depth = 200000;
+  const std::string header = R"({"a": {"dtype": "F32", "shape": )" + std::string(depth, '[') + std::string(depth, ']') +
+                             R"(, "data_offsets": [0, 4]}})";
+  expect_rejected(with_header(header, std::vector<uint8_t>(4, 0)), "shape entries");
+}
+
 TEST(Safetensors, RandomCorruptionNeverCrashes) {
   const std::vector<uint8_t> good = serialize_safetensors(sample_file());
   std::mt19937 rng(7);
