@@ -12,8 +12,15 @@
 #include <string>
 #include <vector>
 
+#include "perm/mesh.h"
 #include "perm/roots.h"
 #include "perm/strands.h"
+#include "perm/texture.h"
+
+namespace perm {
+class Head;
+class StrandCodec;
+}  // namespace perm
 
 namespace perm::groom {
 
@@ -38,6 +45,7 @@ struct GlobalParams {
   float gravity = 0.8f;           // 0..1: how strongly the strand bends down
   float stiffness = 0.5f;         // 0..1: resistance to bending near the root
   float fringe = 0.0f;            // 0..1: front hair combed forward over the forehead
+  float fringe_length = 0.09f;    // m, length of the fringe (it ends above the eyes, not at the chin)
   float cut_height = -1.0f;       // m, ends cut where they fall below this Z (bob); < -0.9 = no cut
   float cut_slope = 0.0f;         // m of extra length per m toward the back (A-line bob), >= 0
   float undercut_height = -1.0f;  // m: roots below this Z on sides/back get undercut_length; < -0.9 = none
@@ -83,20 +91,36 @@ LocalParams sample_local(uint64_t seed, int curl_type);
 std::string to_json(const Style& style);
 Style style_from_json(const std::string& text);
 
+// The neck and shoulders the hair falls onto: two capsules (segment end points and radius, metres, our
+// frame; origin of our head between the ear canals). Adult proportions: neck circumference ~36 cm,
+// shoulder tops ~17 cm below the ear canals, ~46 cm across.
+struct BodyProxy {
+  float neck_a[3] = {0.0f, 0.012f, -0.05f}, neck_b[3] = {0.0f, 0.02f, -0.20f};
+  float neck_radius = 0.057f;
+  float shoulder_a[3] = {-0.17f, 0.025f, -0.235f}, shoulder_b[3] = {0.17f, 0.025f, -0.235f};
+  float shoulder_radius = 0.06f;
+};
+// Signed distance (m) to the proxy; grad (3 floats, unit) if non-null.
+float body_proxy_sdf(const BodyProxy& body, const float* p, float* grad);
+// A closed triangle mesh of the proxy (for renders).
+Mesh body_proxy_mesh(const BodyProxy& body, int segments = 32);
+
 // What the hair grows around. sdf(p, grad) returns the signed distance (m, negative inside) to the head
-// and body and writes its unit gradient. centre is the head centre; radius its mean radius (m).
+// and body and writes its unit gradient. centre is the pivot of the comb field and length map (the
+// spherical map's centroid on our head); radius the head's mean scalp radius (m).
 struct Environment {
   std::function<float(const float* p, float* grad)> sdf;
   float centre[3] = {0, 0, 0};
   float radius = 0.09f;
+  BodyProxy body;
 };
 
-// An environment for tests and a fallback: a sphere head of `radius` at the origin plus a neck and
-// shoulder proxy (capsules), with an analytic signed distance.
+// An environment for tests and a fallback: a sphere head of `radius` at the origin plus the body proxy,
+// with an analytic signed distance.
 Environment sphere_environment(float radius = 0.09f);
-// Signed distance of the neck + shoulders proxy for a head of the given centre/radius (to combine with a
-// head's own distance by min).
-float body_proxy_sdf(const float* p, const float* head_centre, float head_radius, float* grad);
+
+// Our head (its signed-distance grid) plus the neck/shoulder proxy. The head must outlive the result.
+Environment head_environment(const Head& head);
 
 struct GrowOptions {
   int points = 100;            // points per output strand (arc-length resampled)
@@ -108,11 +132,17 @@ struct GrowOptions {
 Strands grow(const Style& style, const Environment& env, const RootSet& roots, const GrowOptions& options,
              std::vector<uint8_t>* has_hair = nullptr);
 
+// The style as a geometry texture, with no fitting: grow the strand at every valid texel root and encode
+// it. Channels = codec.num_coeffs(); mask = valid texel with hair. Texels without hair get the code of an
+// all-zero strand (as the official textures do, PERM_REFERENCE §5.7 step 3).
+GeometryTexture groom_texture(const Style& style, const Environment& env, const TexelRoots& texels,
+                              const StrandCodec& codec);
+
 // Statistics of a grown groom (for the prior's report and tests).
 struct GroomStats {
   double length_mean = 0, length_std = 0;      // m, over haired strands
   double curvature_mean = 0, curvature_std = 0;  // 1/m, per-point inverse circumradius
-  double penetration_rate = 0;                 // fraction of points more than 1 mm inside (sdf < -1 mm)
+  double penetration_rate = 0;                 // fraction of non-root hair points > 1 mm inside (sdf < -1 mm)
   double bald_fraction = 0;                    // fraction of roots without hair
 };
 GroomStats groom_stats(const Strands& strands, const std::vector<uint8_t>& has_hair, const Environment& env);

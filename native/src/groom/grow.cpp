@@ -63,6 +63,10 @@ float region_length(const GlobalParams& g, const RootFrame& f) {
   const float around = (wf * g.length_front + wb * g.length_back + ws * g.length_side) / std::max(1e-6f, wf + wb + ws);
   const float wt = smoothstep(0.55f, 0.9f, f.elev);
   float L = wt * g.length_top + (1 - wt) * around;
+  if (g.fringe > 0) {  // same region weight as the fringe's comb direction
+    const float front = g.fringe * smoothstep(0.3f, 0.8f, c) * smoothstep(0.1f, 0.5f, f.elev);
+    L = L * (1 - front) + std::min(L, g.fringe_length) * front;
+  }
   if (g.undercut_height > -0.9f && f.q.z < g.undercut_height && f.elev < 0.75f)
     L = g.undercut_length;
   return L;
@@ -74,6 +78,12 @@ V comb_direction(const GlobalParams& g, const RootFrame& f) {
   // Natural fall: away from the crown, then down.
   V away = normalized(tangential(f.dir - crown_direction(), f.n), down);
   V d = normalized(away * 0.6f + down * 0.4f, down);
+  // Hair off the front of the head is swept to the sides, clear of the face, unless it is a fringe.
+  {
+    const float front = smoothstep(0.15f, 0.7f, std::cos(f.az)) * (1 - g.fringe);
+    const V aside = normalized(tangential(V(f.p.x >= 0 ? 1.0f : -1.0f, 0.35f, -0.2f), f.n), down);
+    d = normalized(d * (1 - 0.85f * front) + aside * (0.85f * front), down);
+  }
   if (g.parting != Parting::none) {
     const float off = g.parting == Parting::left ? g.parting_offset : g.parting == Parting::right ? -g.parting_offset : 0.0f;
     const float side = f.p.x >= off ? 1.0f : -1.0f;  // world x of the root vs the part line
@@ -98,11 +108,13 @@ V comb_direction(const GlobalParams& g, const RootFrame& f) {
   return d;
 }
 
-// Keeps p at least `margin` outside the head/body; returns true if it moved.
-bool push_out(const Environment& env, V& p, float margin) {
+// Keeps p at least `margin` outside the head/body; returns true if it moved. *clearance receives the
+// signed distance after the move (approximately; exact when nothing moved).
+bool push_out(const Environment& env, V& p, float margin, float* clearance = nullptr) {
   float grad[3];
   const float pp[3] = {p.x, p.y, p.z};
   const float phi = env.sdf(pp, grad);
+  if (clearance) *clearance = std::max(phi, margin);
   if (phi >= margin) return false;
   p += normalized(V(grad), kUp) * (margin - phi);
   return true;
@@ -145,8 +157,11 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   const int M = std::clamp(int(Lc / 0.005f) + 2, 6, 80);
   const float h = Lc / float(M - 1);
   std::vector<V> c;
+  std::vector<float> clear;  // clearance of each centreline point from the head/body (m)
   c.reserve(M);
+  clear.reserve(M);
   c.push_back(f.p);
+  clear.push_back(0.0f);
   const V comb = comb_direction(g, f);
   const float lift_angle = (0.05f + 0.85f * g.lift) * (kPi / 2);
   V d = normalized(comb * std::cos(lift_angle) + f.n * std::sin(lift_angle), f.n);
@@ -177,12 +192,14 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
     V pn = p + d * h;
     // The margin ramps in over the first centimetre so the strand leaves its root (on the surface) smoothly.
     const float margin = opt.surface_margin * std::min(1.0f, float(k) * h / 0.01f);
+    float clearance = 0;
     for (int it = 0; it < 2; ++it) {
-      if (!push_out(env, pn, margin)) break;
+      if (!push_out(env, pn, margin, &clearance)) break;
       pn = p + normalized(pn - p, d) * h;
     }
     d = normalized(pn - p, d);
     c.push_back(pn);
+    clear.push_back(clearance);
   }
 
   // 2) Blunt cut (bob): end the strand where it first falls below the cut line.
@@ -193,14 +210,15 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
         const float a = (c[k - 1].z - z_cut) / std::max(1e-9f, c[k - 1].z - c[k].z);
         c[k] = c[k - 1] + (c[k] - c[k - 1]) * a;
         c.resize(k + 1);
+        clear.resize(k + 1);
         break;
       }
     }
-    if (c.size() < 2 || length(c.back() - c.front()) < 1e-4f) c = {f.p, f.p + f.n * 0.005f};
+    if (c.size() < 2 || length(c.back() - c.front()) < 1e-4f) c = {f.p, f.p + f.n * 0.005f}, clear = {0.0f, 0.0f};
   }
 
   // 3) Fine centreline with a rotation-minimising frame (double reflection).
-  const size_t F = std::max<size_t>(size_t(opt.points) * 3, 64);
+  const size_t F = std::max<size_t>(size_t(opt.points) * 2, 64);
   std::vector<V> fine;
   resample_polyline(c, fine, F);
   std::vector<float> s(F, 0.0f);
@@ -248,6 +266,8 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
     frizz_freq[i] = rng.uniform(8.0f, 40.0f);
     frizz_phase[i] = rng.uniform(0, 2 * kPi);
   }
+  const float reach = radius * (1 + std::fabs(l.curl_taper)) + l.wave_amplitude + 1.8f * l.frizz +
+                      l.clump * length(clump_offset) + (flyaway ? 0.25f * L : 0.0f);
   std::vector<V> pts(F);
   for (size_t k = 0; k < F; ++k) {
     const float t = s[k] / centre_len;
@@ -269,7 +289,13 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
       for (int i = 0; i < 3; ++i) p += frizz_dir[i] * (a * std::sin(frizz_phase[i] + 2 * kPi * frizz_freq[i] * s[k]));
     }
     if (flyaway) p += fly_dir * (0.25f * L * t * t);
-    if (k > 0) push_out(env, p, opt.surface_margin * std::min(1.0f, s[k] / 0.01f));
+    if (k > 0) {
+      // The SDF is 1-Lipschitz: a fine point within h of centreline point j, displaced by at most
+      // reach, cannot be inside if clear[j] - h > reach + margin. Skips most distance lookups.
+      const size_t j = std::min(clear.size() - 1, size_t(s[k] / h + 0.5f));
+      if (clear[j] - h <= reach + opt.surface_margin)
+        push_out(env, p, opt.surface_margin * std::min(1.0f, s[k] / 0.01f));
+    }
     pts[k] = p;
   }
   pts[0] = f.p;
@@ -281,40 +307,71 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
 
 }  // namespace
 
-float body_proxy_sdf(const float* p, const float* c, float R, float* grad) {
-  auto capsule = [&](V a, V b, float r, V& g) {
-    const V P(p), ab = b - a;
-    const float t = std::clamp(dot(P - a, ab) / dot(ab, ab), 0.0f, 1.0f);
-    const V diff = P - (a + ab * t);
-    const float dist = length(diff);
-    g = normalized(diff, kUp);
-    return dist - r;
-  };
-  const V C(c);
+namespace {
+float capsule_sdf(const float* p, const float* a_, const float* b_, float r, V& g) {
+  const V P(p), a(a_), ab = V(b_) - a;
+  const float t = std::clamp(dot(P - a, ab) / dot(ab, ab), 0.0f, 1.0f);
+  const V diff = P - (a + ab * t);
+  g = normalized(diff, kUp);
+  return length(diff) - r;
+}
+}  // namespace
+
+float body_proxy_sdf(const BodyProxy& body, const float* p, float* grad) {
   V g1, g2;
-  const float neck = capsule(C + V(0, 0.12f * R, -0.55f * R), C + V(0, 0.25f * R, -2.5f * R), 0.62f * R, g1);
-  const float shoulders = capsule(C + V(-2.3f * R, 0.25f * R, -2.75f * R), C + V(2.3f * R, 0.25f * R, -2.75f * R),
-                                  0.7f * R, g2);
+  const float neck = capsule_sdf(p, body.neck_a, body.neck_b, body.neck_radius, g1);
+  const float shoulders = capsule_sdf(p, body.shoulder_a, body.shoulder_b, body.shoulder_radius, g2);
   const bool first = neck < shoulders;
   const V g = first ? g1 : g2;
   if (grad) grad[0] = g.x, grad[1] = g.y, grad[2] = g.z;
   return first ? neck : shoulders;
 }
 
+Mesh body_proxy_mesh(const BodyProxy& body, int segments) {
+  if (segments < 4 || segments > 512) throw std::invalid_argument("body_proxy_mesh: segments must be in 4..512");
+  Mesh m;
+  // A capsule = a UV sphere whose two hemispheres are moved to the segment's ends.
+  auto capsule = [&](const float* a_, const float* b_, float r) {
+    const V a(a_), b(b_), axis = normalized(b - a);
+    const V u = normalized(cross(axis, std::fabs(axis.z) < 0.9f ? kUp : V(1, 0, 0)));
+    const V w = cross(axis, u);
+    const int rings = segments / 2;
+    const int32_t base = int32_t(m.num_vertices());
+    for (int i = 0; i <= rings; ++i) {
+      const float th = kPi * float(i) / float(rings);  // 0 at the a end
+      const V centre = i <= rings / 2 ? a : b;
+      for (int j = 0; j < segments; ++j) {
+        const float ph = 2 * kPi * float(j) / float(segments);
+        const V p = centre + (axis * -std::cos(th) + (u * std::cos(ph) + w * std::sin(ph)) * std::sin(th)) * r;
+        m.vertices.insert(m.vertices.end(), {p.x, p.y, p.z});
+      }
+    }
+    for (int i = 0; i < rings; ++i)
+      for (int j = 0; j < segments; ++j) {
+        const int32_t v00 = base + i * segments + j, v01 = base + i * segments + (j + 1) % segments;
+        const int32_t v10 = v00 + segments, v11 = v01 + segments;
+        m.faces.insert(m.faces.end(), {v00, v11, v10, v00, v01, v11});
+      }
+  };
+  capsule(body.neck_a, body.neck_b, body.neck_radius);
+  capsule(body.shoulder_a, body.shoulder_b, body.shoulder_radius);
+  return m;
+}
+
 Environment sphere_environment(float radius) {
   Environment env;
   env.radius = radius;
-  env.sdf = [radius](const float* p, float* grad) {
+  const BodyProxy body = env.body;
+  env.sdf = [radius, body](const float* p, float* grad) {
     const V P(p);
     const float d = length(P) - radius;
-    const V g = normalized(P, kUp);
-    const float origin[3] = {0, 0, 0};
     float gb[3];
-    const float b = body_proxy_sdf(p, origin, radius, gb);
+    const float b = body_proxy_sdf(body, p, gb);
     if (b < d) {
       if (grad) grad[0] = gb[0], grad[1] = gb[1], grad[2] = gb[2];
       return b;
     }
+    const V g = normalized(P, kUp);
     if (grad) grad[0] = g.x, grad[1] = g.y, grad[2] = g.z;
     return d;
   };
@@ -359,16 +416,14 @@ GroomStats groom_stats(const Strands& s, const std::vector<uint8_t>& has_hair, c
                                 std::to_string(s.num_strands()) + " strands");
   GroomStats st;
   double sl = 0, sl2 = 0, sk = 0, sk2 = 0;
-  size_t haired = 0, kcount = 0, inside = 0;
+  size_t haired = 0, kcount = 0, inside = 0, hair_points = 0;
   for (size_t i = 0; i < s.num_strands(); ++i) {
     const float* p = s.strand(i);
     const size_t n = s.strand_size(i);
-    for (size_t k = 1; k < n; ++k) {
-      float g[3];
-      if (env.sdf(p + 3 * k, g) < -0.001f) ++inside;
-    }
-    if (!has_hair[i]) continue;
+    if (!has_hair[i]) continue;  // bald stubs are not hair
     ++haired;
+    for (size_t k = 1; k < n; ++k, ++hair_points)
+      if (env.sdf(p + 3 * k, nullptr) < -0.001f) ++inside;
     const double L = strand_length(s, i);
     sl += L, sl2 += L * L;
     for (size_t k = 0; k + 2 < n; ++k) {
@@ -377,7 +432,7 @@ GroomStats groom_stats(const Strands& s, const std::vector<uint8_t>& has_hair, c
     }
   }
   st.bald_fraction = s.num_strands() ? 1.0 - double(haired) / double(s.num_strands()) : 0.0;
-  st.penetration_rate = s.num_points() ? double(inside) / double(s.num_points()) : 0.0;
+  st.penetration_rate = hair_points ? double(inside) / double(hair_points) : 0.0;
   if (haired) {
     st.length_mean = sl / haired;
     st.length_std = std::sqrt(std::max(0.0, sl2 / haired - st.length_mean * st.length_mean));

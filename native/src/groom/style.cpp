@@ -72,6 +72,7 @@ void validate(const Style& s) {
   in_range(g.gravity, 0.0f, 1.0f, "global.gravity");
   in_range(g.stiffness, 0.0f, 1.0f, "global.stiffness");
   in_range(g.fringe, 0.0f, 1.0f, "global.fringe");
+  in_range(g.fringe_length, 0.005f, 0.4f, "global.fringe_length (m)");
   in_range(g.cut_height, -1.0f, 0.3f, "global.cut_height (m, relative to the head centre)");
   in_range(g.cut_slope, 0.0f, 2.0f, "global.cut_slope");
   in_range(g.undercut_height, -1.0f, 0.3f, "global.undercut_height (m, relative to the head centre)");
@@ -126,9 +127,15 @@ LocalParams sample_local(uint64_t seed, int curl_type) {
       l.curl_start = r.uniform(0.003f, 0.015f);
       break;
   }
-  l.clump = r.uniform(0.0f, 1.0f) < 0.6f ? r.uniform(0.1f, 0.6f) : 0.0f;
-  l.clump_size = r.uniform(0.008f, 0.025f);
-  l.frizz = r.uniform(0.0f, 1.0f) < 0.4f ? r.uniform(0.0002f, 0.002f) : 0.0f;
+  // Curly hair forms defined ringlets (strong clumps curling in phase); straight hair clumps loosely.
+  if (curl_type >= 3) {
+    l.clump = r.uniform(0.35f, 0.8f);
+    l.clump_size = r.uniform(0.005f, 0.012f);
+  } else {
+    l.clump = r.uniform(0.0f, 1.0f) < 0.6f ? r.uniform(0.1f, 0.5f) : 0.0f;
+    l.clump_size = r.uniform(0.008f, 0.025f);
+  }
+  l.frizz = r.uniform(0.0f, 1.0f) < 0.4f ? r.uniform(0.0002f, curl_type >= 3 ? 0.0008f : 0.002f) : 0.0f;
   l.flyaway_fraction = r.uniform(0.0f, 1.0f) < 0.5f ? r.uniform(0.0f, 0.02f) : 0.0f;
   l.length_jitter = r.uniform(0.03f, 0.18f);
   return l;
@@ -165,6 +172,7 @@ Style sample_style(uint64_t seed, Family f) {
   g.parting = draw_parting(r);
   g.parting_offset = g.parting == Parting::centre ? 0.0f : r.uniform(0.015f, 0.04f);
   g.whorl = r.uniform(0.0f, 0.6f);
+  g.fringe_length = r.uniform(0.06f, 0.12f);
   g.lift = r.uniform(0.1f, 0.35f);
   g.gravity = r.uniform(0.6f, 1.0f);
   g.stiffness = r.uniform(0.2f, 0.8f);
@@ -256,7 +264,7 @@ std::string to_json(const Style& s) {
                  {"length_back", g.length_back}, {"parting", parting_name(g.parting)},
                  {"parting_offset", g.parting_offset}, {"whorl", g.whorl}, {"comb_back", g.comb_back},
                  {"lift", g.lift}, {"volume", g.volume}, {"gravity", g.gravity}, {"stiffness", g.stiffness},
-                 {"fringe", g.fringe}, {"cut_height", g.cut_height}, {"cut_slope", g.cut_slope},
+                 {"fringe", g.fringe}, {"fringe_length", g.fringe_length}, {"cut_height", g.cut_height}, {"cut_slope", g.cut_slope},
                  {"undercut_height", g.undercut_height}, {"undercut_length", g.undercut_length},
                  {"bald_crown", g.bald_crown}, {"recede", g.recede}, {"ponytail", g.ponytail},
                  {"ponytail_height", g.ponytail_height}};
@@ -301,6 +309,7 @@ Style style_from_json(const std::string& text) {
     get(g, "global", "comb_back", G.comb_back), get(g, "global", "lift", G.lift);
     get(g, "global", "volume", G.volume), get(g, "global", "gravity", G.gravity);
     get(g, "global", "stiffness", G.stiffness), get(g, "global", "fringe", G.fringe);
+    get(g, "global", "fringe_length", G.fringe_length);
     get(g, "global", "cut_height", G.cut_height), get(g, "global", "cut_slope", G.cut_slope);
     get(g, "global", "undercut_height", G.undercut_height), get(g, "global", "undercut_length", G.undercut_length);
     get(g, "global", "bald_crown", G.bald_crown), get(g, "global", "recede", G.recede);

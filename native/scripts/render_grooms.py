@@ -1,0 +1,219 @@
+"""Render hair files on our head with Blender Cycles (CPU, headless) into a contact sheet.
+
+    blender -b -P native/scripts/render_grooms.py -- --head assets/head/head.obj \
+        [--body body.obj] --out sheet.png [--columns 4] [--size 320] [--samples 16] \
+        [--labels "a,b,..."] HAIR.data [HAIR.data ...]
+
+Each hair file (USC/Perm .data: int32 count, then per strand int32 n + n*3 float32, our frame: metres,
++Z up, face toward -Y) becomes a hair Curves object with a Principled Hair BSDF and is rendered from a 3/4
+view; the tiles are put side by side. Works on Blender 3.4 (mesh -> Mesh to Curve -> convert) and 4.x
+(Curves.add_curves).
+"""
+import argparse
+import math
+import os
+import struct
+import sys
+import tempfile
+
+import bpy
+import mathutils
+import numpy as np
+
+
+def parse_args():
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--head", required=True)
+    ap.add_argument("--body", default="")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--columns", type=int, default=4)
+    ap.add_argument("--size", type=int, default=320)
+    ap.add_argument("--samples", type=int, default=16)
+    ap.add_argument("--radius", type=float, default=0.00035, help="strand radius, metres")
+    ap.add_argument("--melanin", default="", help="comma-separated melanin per file (0..1)")
+    ap.add_argument("--azimuth", type=float, default=35.0)
+    ap.add_argument("hair", nargs="+")
+    return ap.parse_args(argv)
+
+
+def read_data(path):
+    raw = open(path, "rb").read()
+    (count,) = struct.unpack_from("<i", raw, 0)
+    pos, pts, sizes = 4, [], []
+    for _ in range(count):
+        (n,) = struct.unpack_from("<i", raw, pos)
+        pos += 4
+        pts.append(np.frombuffer(raw, np.float32, 3 * n, pos).reshape(n, 3))
+        sizes.append(n)
+        pos += 12 * n
+    return np.concatenate(pts).astype(np.float32), np.array(sizes, np.int64)
+
+
+def import_obj(path):
+    before = set(bpy.data.objects)
+    if hasattr(bpy.ops.wm, "obj_import"):
+        bpy.ops.wm.obj_import(filepath=path, forward_axis="Y", up_axis="Z")
+    else:
+        bpy.ops.import_scene.obj(filepath=path, axis_forward="Y", axis_up="Z")
+    obj = [o for o in bpy.data.objects if o not in before][0]
+    obj.rotation_euler = (0.0, 0.0, 0.0)
+    for p in obj.data.polygons:
+        p.use_smooth = True
+    return obj
+
+
+def make_curves(name, points, sizes, radius):
+    """A hair Curves object from flat points (P,3) float32 and per-strand sizes."""
+    if "add_curves" in bpy.types.Curves.bl_rna.functions:
+        curves = bpy.data.hair_curves.new(name)
+        curves.add_curves([int(s) for s in sizes])
+        curves.position_data.foreach_set("vector", points.ravel())
+        obj = bpy.data.objects.new(name, curves)
+        bpy.context.scene.collection.objects.link(obj)
+    else:
+        mesh = bpy.data.meshes.new(name + "_tmp")
+        mesh.vertices.add(len(points))
+        mesh.vertices.foreach_set("co", points.ravel())
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        idx = np.arange(len(points))
+        is_last = np.zeros(len(points), bool)
+        is_last[starts + sizes - 1] = True
+        a = idx[~is_last]
+        edges = np.stack([a, a + 1], 1).astype(np.int32)
+        mesh.edges.add(len(edges))
+        mesh.edges.foreach_set("vertices", edges.ravel())
+        mesh.update()
+        obj = bpy.data.objects.new(name, mesh)
+        bpy.context.scene.collection.objects.link(obj)
+        group = bpy.data.node_groups.new(name + "_m2c", "GeometryNodeTree")
+        group.inputs.new("NodeSocketGeometry", "Geometry")
+        group.outputs.new("NodeSocketGeometry", "Geometry")
+        gin = group.nodes.new("NodeGroupInput")
+        gout = group.nodes.new("NodeGroupOutput")
+        m2c = group.nodes.new("GeometryNodeMeshToCurve")
+        group.links.new(gin.outputs[0], m2c.inputs["Mesh"])
+        group.links.new(m2c.outputs["Curve"], gout.inputs[0])
+        mod = obj.modifiers.new("m2c", "NODES")
+        mod.node_group = group
+        for o in bpy.context.view_layer.objects:
+            o.select_set(False)
+        bpy.context.view_layer.objects.active = obj
+        obj.select_set(True)
+        bpy.ops.object.convert(target="CURVES")
+        obj = bpy.context.view_layer.objects.active
+    attr = obj.data.attributes.get("radius") or obj.data.attributes.new("radius", "FLOAT", "POINT")
+    n = len(obj.data.points)
+    t = np.zeros(n, np.float32)
+    # Taper toward the tip.
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+    for s, c in zip(starts, sizes):
+        t[s:s + c] = np.linspace(1.0, 0.35, c)
+    attr.data.foreach_set("value", (radius * t).astype(np.float32))
+    return obj
+
+
+def hair_material(melanin):
+    mat = bpy.data.materials.new("hair")
+    mat.use_nodes = True
+    nt = mat.node_tree
+    for n in list(nt.nodes):
+        nt.nodes.remove(n)
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    bsdf = nt.nodes.new("ShaderNodeBsdfHairPrincipled")
+    bsdf.parametrization = "MELANIN"
+    bsdf.inputs["Melanin"].default_value = melanin
+    bsdf.inputs["Roughness"].default_value = 0.3
+    nt.links.new(bsdf.outputs[0], out.inputs["Surface"])
+    return mat
+
+
+def plain_material(name, rgb, roughness=0.5):
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    bsdf = mat.node_tree.nodes["Principled BSDF"]
+    bsdf.inputs["Base Color"].default_value = (*rgb, 1.0)
+    bsdf.inputs["Roughness"].default_value = roughness
+    return mat
+
+
+def setup_scene(args):
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    scene = bpy.context.scene
+    head = import_obj(args.head)
+    head.data.materials.append(plain_material("skin", (0.80, 0.60, 0.50), 0.55))
+    if args.body:
+        body = import_obj(args.body)
+        body.data.materials.append(plain_material("shirt", (0.25, 0.3, 0.38), 0.8))
+    az = math.radians(args.azimuth)
+    dist = 1.35
+    cam_data = bpy.data.cameras.new("cam")
+    cam_data.lens = 85
+    cam = bpy.data.objects.new("cam", cam_data)
+    scene.collection.objects.link(cam)
+    target = mathutils.Vector((0.0, 0.0, -0.06))
+    cam.location = target + mathutils.Vector((dist * math.sin(az), -dist * math.cos(az), 0.22))
+    cam.rotation_euler = (target - cam.location).to_track_quat("-Z", "Y").to_euler()
+    scene.camera = cam
+    for name, loc, energy, size in (("key", (0.8, -1.0, 0.9), 60.0, 0.8), ("fill", (-1.1, -0.6, 0.2), 20.0, 1.2),
+                                    ("rim", (0.0, 1.1, 0.8), 40.0, 0.6)):
+        ld = bpy.data.lights.new(name, "AREA")
+        ld.energy = energy
+        ld.size = size
+        lo = bpy.data.objects.new(name, ld)
+        lo.location = loc
+        lo.rotation_euler = (-mathutils.Vector(loc)).to_track_quat("-Z", "Y").to_euler()
+        scene.collection.objects.link(lo)
+    world = bpy.data.worlds.new("world")
+    world.use_nodes = True
+    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.06, 0.07, 0.09, 1.0)
+    scene.world = world
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = args.samples
+    scene.cycles.use_denoising = False
+    scene.render.resolution_x = args.size
+    scene.render.resolution_y = args.size
+    scene.render.resolution_percentage = 100
+    scene.render.image_settings.file_format = "PNG"
+    return scene
+
+
+def main():
+    args = parse_args()
+    scene = setup_scene(args)
+    melanin = [float(m) for m in args.melanin.split(",")] if args.melanin else []
+    tiles = []
+    tmp = tempfile.mkdtemp(prefix="perm_render_")
+    for i, path in enumerate(args.hair):
+        points, sizes = read_data(path)
+        obj = make_curves(f"hair{i}", points, sizes, args.radius)
+        m = melanin[i % len(melanin)] if melanin else [0.15, 0.5, 0.85, 0.3, 0.7][i % 5]
+        obj.data.materials.append(hair_material(m))
+        scene.render.filepath = os.path.join(tmp, f"tile{i}.png")
+        bpy.ops.render.render(write_still=True)
+        img = bpy.data.images.load(scene.render.filepath)
+        px = np.array(img.pixels[:], np.float32).reshape(args.size, args.size, 4)
+        tiles.append(px)
+        bpy.data.images.remove(img)
+        bpy.data.objects.remove(obj)
+        print(f"rendered {path} ({len(sizes)} strands) [{i + 1}/{len(args.hair)}]", flush=True)
+    cols = min(args.columns, len(tiles))
+    rows = (len(tiles) + cols - 1) // cols
+    sheet = np.zeros((rows * args.size, cols * args.size, 4), np.float32)
+    sheet[..., 3] = 1
+    for i, t in enumerate(tiles):
+        r, c = i // cols, i % cols
+        # Blender pixel rows start at the bottom: tile row r from the top sits at the sheet's upper rows.
+        y0 = (rows - 1 - r) * args.size
+        sheet[y0:y0 + args.size, c * args.size:(c + 1) * args.size] = t
+    out = bpy.data.images.new("sheet", cols * args.size, rows * args.size, alpha=True)
+    out.pixels.foreach_set(sheet.ravel())
+    out.filepath_raw = args.out
+    out.file_format = "PNG"
+    out.save()
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
