@@ -84,6 +84,7 @@ Strands parse_cy_hair(const uint8_t* data, size_t size, const std::string& name,
   if (hair_count == 0 && point_count != 0)
     fail(name, "hair_count is 0 but point_count is " + std::to_string(point_count));
 
+  reserve_huge(s.points, 3 * size_t(point_count));
   s.points.resize(3 * size_t(point_count));
   load_floats_le(s.points.data(), r.take(size_t(pt_bytes), "points array"), 3 * size_t(point_count));
   if (flags & kThicknessBit) {

@@ -20,24 +20,25 @@ Strands parse_data(const uint8_t* data, size_t size, const std::string& name) {
   std::vector<const uint8_t*> starts(static_cast<size_t>(count));
   size_t total = 0;
   for (int32_t i = 0; i < count; ++i) {
-    const std::string field = "strand " + std::to_string(i);
+    auto field = [i] { return "strand " + std::to_string(i); };
     if (r.remaining() < 4)
-      fail(name, field + " point count needs 4 bytes but only " + std::to_string(r.remaining()) + " remain");
-    const int32_t n = r.read<int32_t>(field);
-    if (n < 0) fail(name, field + " has a negative point count (" + std::to_string(n) + ")");
+      fail(name, field() + " point count needs 4 bytes but only " + std::to_string(r.remaining()) + " remain");
+    const int32_t n = load<int32_t>(r.take(4, "strand point count"));
+    if (n < 0) fail(name, field() + " has a negative point count (" + std::to_string(n) + ")");
     if (size_t(n) > r.remaining() / 12)
-      fail(name, field + " claims " + std::to_string(n) + " points (" + std::to_string(12ull * size_t(n)) +
+      fail(name, field() + " claims " + std::to_string(n) + " points (" + std::to_string(12ull * size_t(n)) +
                      " bytes) but only " + std::to_string(r.remaining()) + " bytes remain");
-    starts[size_t(i)] = r.take(12 * size_t(n), field);
+    starts[size_t(i)] = r.take(12 * size_t(n), "strand points");
     total += size_t(n);
     if (total > size_t(std::numeric_limits<int32_t>::max()))
-      fail(name, field + ": more than 2^31-1 points in total");
+      fail(name, field() + ": more than 2^31-1 points in total");
     s.offsets[size_t(i) + 1] = int32_t(total);
   }
   if (r.remaining() != 0)
     fail(name, std::to_string(r.remaining()) + " unexpected bytes after the last strand (" + std::to_string(count) +
                    " strands); not a .data file?");
   // Pass 2: copy the coordinates.
+  reserve_huge(s.points, 3 * total);
   s.points.resize(3 * total);
   for (int32_t i = 0; i < count; ++i) {
     const size_t n = size_t(s.offsets[size_t(i) + 1] - s.offsets[size_t(i)]);

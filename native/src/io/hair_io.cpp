@@ -2,7 +2,12 @@
 #include <algorithm>
 #include <cctype>
 #include <cstdio>
+#include <cerrno>
+#include <cstring>
 #include <fstream>
+#include <fcntl.h>
+#include <sys/mman.h>
+#include <sys/stat.h>
 #include <unistd.h>
 
 #include "io/io_detail.h"
@@ -10,16 +15,65 @@
 namespace perm {
 namespace io_detail {
 
-std::vector<uint8_t> read_file_bytes(const std::string& path) {
-  std::ifstream f(path, std::ios::binary | std::ios::ate);
-  if (!f) throw std::runtime_error(path + ": cannot open for reading");
-  const std::streamoff end = f.tellg();
-  if (end < 0) throw std::runtime_error(path + ": cannot determine the file size (not a regular file?)");
-  std::vector<uint8_t> bytes(static_cast<size_t>(end));
-  f.seekg(0);
-  if (!bytes.empty() && !f.read(reinterpret_cast<char*>(bytes.data()), end))
-    throw std::runtime_error(path + ": read error");
-  return bytes;
+namespace {
+constexpr size_t kHugeThreshold = size_t(8) << 20;  // below this, plain heap memory is fast enough
+constexpr uintptr_t kHugePage = uintptr_t(2) << 20;
+void advise_huge(void* p, size_t bytes) {
+#ifdef MADV_HUGEPAGE
+  const uintptr_t b = (uintptr_t(p) + kHugePage - 1) & ~(kHugePage - 1);
+  const uintptr_t e = (uintptr_t(p) + bytes) & ~(kHugePage - 1);
+  if (e > b) ::madvise(reinterpret_cast<void*>(b), e - b, MADV_HUGEPAGE);  // advice only: failure is harmless
+#else
+  (void)p, (void)bytes;
+#endif
+}
+}  // namespace
+
+FileBuffer::FileBuffer(const std::string& path) {
+  const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
+  if (fd < 0) throw std::runtime_error(path + ": cannot open for reading (" + std::strerror(errno) + ")");
+  struct stat st;
+  if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+    ::close(fd);
+    throw std::runtime_error(path + ": not a regular file");
+  }
+  const size_t n = size_t(st.st_size);
+  if (n >= kHugeThreshold) {
+    void* m = ::mmap(nullptr, n, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
+    if (m != MAP_FAILED) {
+      advise_huge(m, n);
+      data_ = static_cast<uint8_t*>(m);
+      mapped_ = n;
+    }
+  }
+  if (!data_) {
+    small_.resize(n);
+    data_ = small_.data();
+  }
+  size_t got = 0;
+  while (got < n) {
+    const ssize_t r = ::read(fd, data_ + got, n - got);
+    if (r < 0 && errno == EINTR) continue;
+    if (r < 0) {
+      const int err = errno;
+      ::close(fd);
+      if (mapped_) ::munmap(data_, mapped_);
+      throw std::runtime_error(path + ": read error (" + std::strerror(err) + ")");
+    }
+    if (r == 0) break;  // the file shrank while we read: parse what is there
+    got += size_t(r);
+  }
+  ::close(fd);
+  size_ = got;
+}
+
+FileBuffer::~FileBuffer() {
+  if (mapped_) ::munmap(data_, mapped_);
+}
+
+void reserve_huge(std::vector<float>& v, size_t n) {
+  v.reserve(n);
+  if (n * sizeof(float) >= kHugeThreshold) advise_huge(v.data(), n * sizeof(float));
 }
 
 void write_file_atomic(const std::string& path, const uint8_t* data, size_t size) {
@@ -92,7 +146,7 @@ Strands parse_hair(const uint8_t* data, size_t size, HairFormat format, const st
 
 Strands read_hair(const std::string& path, HairAttributes* attributes) {
   const HairFormat f = hair_format_from_path(path);
-  const std::vector<uint8_t> bytes = read_file_bytes(path);
+  const FileBuffer bytes(path);
   return parse_hair(bytes.data(), bytes.size(), f, path, attributes);
 }
 

@@ -19,18 +19,18 @@ Strands parse_obj_polylines(const uint8_t* data, size_t size, const std::string&
     size_t pos = 0;
     const std::string_view key = next_token(line, pos);
     if (key.empty() || key.front() == '#') continue;
-    const std::string where = "line " + std::to_string(lines.line_no());
+    auto where = [&] { return "line " + std::to_string(lines.line_no()); };
     if (key == "v") {
       for (int k = 0; k < 3; ++k) {
         const std::string_view tok = next_token(line, pos);
         float f;
         if (!parse_float(tok, f) || !std::isfinite(f))
-          fail(name, where + ": vertex " + std::to_string(xyz.size() / 3 + 1) + " coordinate " + "xyz"[k] +
+          fail(name, where() + ": vertex " + std::to_string(xyz.size() / 3 + 1) + " coordinate " + "xyz"[k] +
                          ": expected a finite number, got " + (tok.empty() ? "nothing" : quote(tok)));
         xyz.push_back(f);
       }
       if (xyz.size() / 3 > size_t(std::numeric_limits<int32_t>::max()))
-        fail(name, where + ": more than 2^31-1 vertices");
+        fail(name, where() + ": more than 2^31-1 vertices");
       // Extra values (w, or r g b colours) are ignored.
     } else if (key == "l") {
       const int64_t nv = int64_t(xyz.size() / 3);
@@ -41,23 +41,23 @@ Strands parse_obj_polylines(const uint8_t* data, size_t size, const std::string&
         const std::string_view vtok = tok.substr(0, tok.find('/'));
         long long idx = 0;
         if (!parse_int(vtok, idx) || idx == 0)
-          fail(name, where + ": line index " + quote(tok) + " is not a non-zero integer");
+          fail(name, where() + ": line index " + quote(tok) + " is not a non-zero integer");
         const long long resolved = idx > 0 ? idx - 1 : nv + idx;  // negative: relative to the vertices so far
         if (resolved < 0 || resolved >= nv)
-          fail(name, where + ": line index " + std::to_string(idx) + " is out of range (" + std::to_string(nv) +
+          fail(name, where() + ": line index " + std::to_string(idx) + " is out of range (" + std::to_string(nv) +
                          " vertices defined so far)");
         const int32_t cur = int32_t(resolved);
         if (prev >= 0) {
-          if (cur == prev) fail(name, where + ": segment from vertex " + std::to_string(cur + 1) + " to itself");
+          if (cur == prev) fail(name, where() + ": segment from vertex " + std::to_string(cur + 1) + " to itself");
           edges.emplace_back(prev, cur);
         }
         prev = cur;
         ++count;
       }
-      if (count == 0) fail(name, where + ": 'l' line without indices");
+      if (count == 0) fail(name, where() + ": 'l' line without indices");
       if (count == 1) singles.push_back(prev);
     } else if (key == "f") {
-      fail(name, where + ": face ('f') found; a hair .obj holds only polylines (v and l)");
+      fail(name, where() + ": face ('f') found; a hair .obj holds only polylines (v and l)");
     }
     // vn, vt, o, g, s, usemtl, mtllib, ...: ignored.
   }
@@ -82,7 +82,7 @@ Strands parse_obj_polylines(const uint8_t* data, size_t size, const std::string&
   std::vector<char> is_single(nv, 0);
   for (int32_t v : singles) is_single[size_t(v)] = 1;
   Strands s;
-  s.points.reserve(3 * (edges.size() + singles.size() + 1));
+  reserve_huge(s.points, 3 * (edges.size() + singles.size() + 1));
   std::vector<char> visited(nv, 0);
   for (size_t v = 0; v < nv; ++v) {
     if (is_single[v]) {

@@ -75,11 +75,13 @@ class ValueSource {
 
   // One value of `type` as double (exact for every PLY type); float32 text is parsed as float so that the
   // shortest round-trip text gives back the same bits.
-  double value(Type type, const std::string& field) {
-    if (enc_ == Encoding::Ascii) return ascii_value(type, field);
+  // `label()` names the field; it is only called to build an error message.
+  template <typename Label>
+  double value(Type type, const Label& label) {
+    if (enc_ == Encoding::Ascii) return ascii_value(type, label);
     const size_t n = type_size(type);
     if (n > remaining())
-      fail(name_, field + " needs " + std::to_string(n) + " bytes but the file ends (" +
+      fail(name_, label() + " needs " + std::to_string(n) + " bytes but the file ends (" +
                       std::to_string(remaining()) + " bytes remain)");
     const bool le = enc_ == Encoding::BinaryLE;
     const uint8_t* q = p_;
@@ -104,22 +106,23 @@ class ValueSource {
   }
 
  private:
-  double ascii_value(Type type, const std::string& field) {
+  template <typename Label>
+  double ascii_value(Type type, const Label& label) {
     while (p_ < end_ && (is_space(char(*p_)) || *p_ == '\n' || *p_ == '\r')) ++p_;
     const uint8_t* b = p_;
     while (p_ < end_ && !(is_space(char(*p_)) || *p_ == '\n' || *p_ == '\r')) ++p_;
     std::string_view tok(reinterpret_cast<const char*>(b), size_t(p_ - b));
-    if (tok.empty()) fail(name_, field + ": expected a number but the file ends");
+    if (tok.empty()) fail(name_, label() + ": expected a number but the file ends");
     if (type == Type::Float32) {
       float f;
       if (!parse_float(tok, f) || !std::isfinite(f))
-        fail(name_, field + ": expected a finite float, got " + quote(tok));
+        fail(name_, label() + ": expected a finite float, got " + quote(tok));
       return double(f);
     }
     double d;
     if (!parse_double(tok, d) || !std::isfinite(d))
-      fail(name_, field + ": expected a finite number, got " + quote(tok));
-    if (is_integer(type) && d != std::floor(d)) fail(name_, field + ": expected an integer, got " + quote(tok));
+      fail(name_, label() + ": expected a finite number, got " + quote(tok));
+    if (is_integer(type) && d != std::floor(d)) fail(name_, label() + ": expected an integer, got " + quote(tok));
     return d;
   }
 
@@ -138,9 +141,10 @@ size_t min_row_bytes(const Element& e, Encoding enc) {
 }
 
 // Integral, in [lo, hi]; names the field otherwise.
-int64_t as_count(double v, double lo, double hi, const std::string& name, const std::string& field) {
+template <typename Label>
+int64_t as_count(double v, double lo, double hi, const std::string& name, const Label& label) {
   if (!(v >= lo && v <= hi) || v != std::floor(v))
-    fail(name, field + " = " + std::to_string(v) + " is not an integer in [" + std::to_string(int64_t(lo)) + ", " +
+    fail(name, label() + " = " + std::to_string(v) + " is not an integer in [" + std::to_string(int64_t(lo)) + ", " +
                    std::to_string(int64_t(hi)) + "]");
   return int64_t(v);
 }
@@ -269,6 +273,7 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
                      " bytes remain");
     const size_t n = size_t(e.count);
     if (&e == vertex) {
+      reserve_huge(xyz, 3 * n);
       xyz.resize(3 * n);
       if (has_id) ids.resize(n);
     } else if (&e == strand) {
@@ -280,27 +285,27 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
     for (size_t i = 0; i < n; ++i) {
       for (const Property& p : e.props) {
         if (p.is_list) {
-          const std::string field = e.name + " " + std::to_string(i) + " " + p.name + " count";
+          auto field = [&] { return e.name + " " + std::to_string(i) + " " + p.name + " count"; };
           const double lc = src.value(p.count_type, field);
           const int64_t len = as_count(lc, 0, double(std::numeric_limits<int32_t>::max()), name, field);
           const size_t min_bytes = enc == Encoding::Ascii ? 1 : type_size(p.type);
           if (size_t(len) > src.remaining() / min_bytes)
-            fail(name, field + " claims " + std::to_string(len) + " items but only " +
+            fail(name, field() + " claims " + std::to_string(len) + " items but only " +
                            std::to_string(src.remaining()) + " bytes remain");
-          const std::string item = e.name + " " + std::to_string(i) + " " + p.name;
+          auto item = [&] { return e.name + " " + std::to_string(i) + " " + p.name; };
           for (int64_t k = 0; k < len; ++k) {
             const double v = src.value(p.type, item);
             if (p.role == Role::Indices) {
               const int64_t idx = as_count(v, 0, double(vertex->count) - 1, name, item);
               indices.push_back(int32_t(idx));
               if (indices.size() > size_t(std::numeric_limits<int32_t>::max()))
-                fail(name, item + ": more than 2^31-1 indices in total");
+                fail(name, item() + ": more than 2^31-1 indices in total");
             }
           }
           if (p.role == Role::Indices) index_starts.push_back(int32_t(indices.size()));
           continue;
         }
-        const std::string field_name = e.name + " " + std::to_string(i) + " " + p.name;
+        auto field_name = [&] { return e.name + " " + std::to_string(i) + " " + p.name; };
         const double v = src.value(p.type, field_name);
         switch (p.role) {
           case Role::X: case Role::Y: case Role::Z: {
@@ -309,7 +314,7 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
                                 ? float(v)
                                 : std::copysign(std::numeric_limits<float>::infinity(), float(v > 0 ? 1 : -1));
             if (enc == Encoding::Ascii && !std::isfinite(f))
-              fail(name, field_name + ": " + std::to_string(v) + " is outside the float32 range");
+              fail(name, field_name() + ": " + std::to_string(v) + " is outside the float32 range");
             xyz[3 * i + size_t(p.role == Role::X ? 0 : p.role == Role::Y ? 1 : 2)] = f;
             break;
           }

@@ -72,16 +72,16 @@ class ByteReader {
   ByteReader(const uint8_t* data, size_t size, const std::string& name) : p_(data), end_(data + size), name_(name) {}
   size_t remaining() const { return size_t(end_ - p_); }
   const std::string& name() const { return name_; }
-  const uint8_t* take(size_t n, const std::string& field) {
+  const uint8_t* take(size_t n, std::string_view field) {
     if (n > remaining())
-      fail(name_, field + " needs " + std::to_string(n) + " bytes but only " + std::to_string(remaining()) +
+      fail(name_, std::string(field) + " needs " + std::to_string(n) + " bytes but only " + std::to_string(remaining()) +
                       " remain");
     const uint8_t* q = p_;
     p_ += n;
     return q;
   }
   template <typename T>
-  T read(const std::string& field, bool little_endian = true) {
+  T read(std::string_view field, bool little_endian = true) {
     return load<T>(take(sizeof(T), field), little_endian);
   }
 
@@ -91,8 +91,26 @@ class ByteReader {
   std::string name_;
 };
 
-// Whole file into memory; errors name the path.
-std::vector<uint8_t> read_file_bytes(const std::string& path);
+// A whole file in memory (read, not mapped: a file truncated while we parse cannot fault us). Large files go
+// into anonymous memory advised for transparent huge pages: on our VMs page faults dominate the read time.
+class FileBuffer {
+ public:
+  explicit FileBuffer(const std::string& path);  // errors name the path
+  ~FileBuffer();
+  FileBuffer(const FileBuffer&) = delete;
+  FileBuffer& operator=(const FileBuffer&) = delete;
+  const uint8_t* data() const { return data_; }
+  size_t size() const { return size_; }
+
+ private:
+  uint8_t* data_ = nullptr;
+  size_t size_ = 0;
+  size_t mapped_ = 0;  // bytes mmap'ed (0: data_ points into small_)
+  std::vector<uint8_t> small_;
+};
+
+// Reserve `n` elements of `v` and advise huge pages for that block before it is first touched.
+void reserve_huge(std::vector<float>& v, size_t n);
 // Write to path + ".tmp-<pid>" then rename over path.
 void write_file_atomic(const std::string& path, const uint8_t* data, size_t size);
 

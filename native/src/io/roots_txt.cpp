@@ -64,8 +64,8 @@ RootSet parse_roots(const std::string& text, const std::string& name) {
 }
 
 RootSet read_roots(const std::string& path) {
-  const std::vector<uint8_t> bytes = read_file_bytes(path);
-  return parse_roots(std::string(bytes.begin(), bytes.end()), path);
+  const FileBuffer bytes(path);
+  return parse_roots(std::string(reinterpret_cast<const char*>(bytes.data()), bytes.size()), path);
 }
 
 std::string format_roots(const RootSet& roots) {
