@@ -1,5 +1,118 @@
-// Placeholder until the scalp area lands its sub-commands.
+// Scalp sub-commands: head (regenerate the head assets), roots, scalp-mask, scalp-uv.
+#include <cstdio>
+#include <filesystem>
+#include <fstream>
+#include <iostream>
+#include <sstream>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
 #include "commands.h"
+#include "perm/scalp.h"
+
 namespace perm::cli {
-void register_scalp_commands(CLI::App&) {}
+namespace {
+
+
+std::string default_head_dir() { return std::string(PERM_SOURCE_DIR) + "/assets/head"; }
+
+}  // namespace
+
+void register_scalp_commands(CLI::App& app) {
+  {
+    auto* cmd = app.add_subcommand("head", "Generate the head mesh, scalp, mask, roots and head.json");
+    auto out_dir = std::make_shared<std::string>("assets/head");
+    auto cell = std::make_shared<float>(HeadParams{}.cell);
+    cmd->add_option("--out-dir", *out_dir, "Output directory (created if missing)")->capture_default_str();
+    cmd->add_option("--cell", *cell, "Polygonisation grid spacing, metres")->capture_default_str();
+    cmd->callback([out_dir, cell] {
+      std::filesystem::create_directories(*out_dir);
+      HeadParams p;
+      p.cell = *cell;
+      const Head head = Head::generate(p);
+      head.save(*out_dir);
+      const auto& b = head.scalp_bounds();
+      std::printf("head: %zu vertices, %zu triangles (%zu scalp)\n", head.mesh().num_vertices(),
+                  head.mesh().num_faces(), head.num_scalp_faces());
+      std::printf("centroid: %.6f %.6f %.6f m\n", head.centroid()[0], head.centroid()[1], head.centroid()[2]);
+      std::printf("scalp bounds: u [%.6f, %.6f]  v [%.6f, %.6f]\n", b.u_min, b.u_max, b.v_min, b.v_max);
+      std::printf("%s\n", head.measure().to_string().c_str());
+      std::printf("wrote %s/{head.obj,scalp.obj,scalp_mask.png,head.json,roots_10k.txt}\n", out_dir->c_str());
+    });
+  }
+  {
+    auto* cmd = app.add_subcommand("roots", "Sample hair roots on the scalp (Perm root text format)");
+    struct Opts { size_t count = 10000; uint64_t seed = 0; bool poisson = false; std::string out, head, mask; };
+    auto o = std::make_shared<Opts>();
+    o->head = default_head_dir();
+    cmd->add_option("--count", o->count, "Number of roots (1..1000000)")->capture_default_str();
+    cmd->add_option("--seed", o->seed, "Random seed")->capture_default_str();
+    cmd->add_flag("--poisson", o->poisson, "Poisson-disk (blue noise) instead of uniform by area");
+    cmd->add_option("--mask", o->mask, "Keep only roots on white texels of this PNG mask");
+    cmd->add_option("--head", o->head, "Head directory (written by `perm head`)")->capture_default_str();
+    cmd->add_option("--out", o->out, "Output root file (.txt)")->required();
+    cmd->callback([o] {
+      const Head head = Head::load(o->head);
+      Image mask;
+      if (!o->mask.empty()) mask = read_png(o->mask);
+      float spacing = 0;
+      const RootSet roots = head.sample_roots(o->count, o->seed, o->poisson, o->mask.empty() ? nullptr : &mask, &spacing);
+      Head::write_roots(o->out, roots);
+      std::printf("wrote %zu roots to %s", roots.size(), o->out.c_str());
+      if (o->poisson) std::printf(" (minimum spacing %.2f mm)", spacing * 1000);
+      std::printf("\n");
+    });
+  }
+  {
+    auto* cmd = app.add_subcommand("scalp-mask", "Write the scalp mask (white where the uv maps onto the scalp)");
+    auto out = std::make_shared<std::string>();
+    auto size = std::make_shared<int>(256);
+    auto head_dir = std::make_shared<std::string>(default_head_dir());
+    cmd->add_option("--out", *out, "Output PNG")->required();
+    cmd->add_option("--size", *size, "Texture size (2..4096)")->capture_default_str();
+    cmd->add_option("--head", *head_dir, "Head directory")->capture_default_str();
+    cmd->callback([out, size, head_dir] {
+      const Image img = Head::load(*head_dir).scalp_mask(*size);
+      write_png(*out, img);
+      size_t white = 0;
+      for (uint8_t v : img.pixels) white += v > 127;
+      std::printf("wrote %s (%dx%d, %.1f%% scalp)\n", out->c_str(), img.width, img.height,
+                  100.0 * white / img.pixels.size());
+    });
+  }
+  {
+    auto* cmd = app.add_subcommand("scalp-uv", "Map points (x y z per line, metres) to spherical and rescaled uv");
+    auto in = std::make_shared<std::string>();
+    auto head_dir = std::make_shared<std::string>(default_head_dir());
+    cmd->add_option("--points", *in, "Text file with one point per line ('-' = stdin)")->required();
+    cmd->add_option("--head", *head_dir, "Head directory")->capture_default_str();
+    cmd->callback([in, head_dir] {
+      const Head head = Head::load(*head_dir);
+      std::ifstream file;
+      std::istream* is = &std::cin;
+      if (*in != "-") {
+        file.open(*in);
+        if (!file) throw std::runtime_error(*in + ": cannot open");
+        is = &file;
+      }
+      std::string line;
+      size_t line_no = 0;
+      std::printf("# u v w u_hat v_hat\n");
+      while (std::getline(*is, line)) {
+        ++line_no;
+        if (line.find_first_not_of(" \t\r") == std::string::npos || line[0] == '#') continue;
+        std::istringstream ls(line);
+        float p[3];
+        if (!(ls >> p[0] >> p[1] >> p[2]))
+          throw std::runtime_error(*in + ":" + std::to_string(line_no) + ": expected three numbers x y z");
+        float uvw[3], uvh[2];
+        cartesian_to_spherical(p, 1, head.centroid(), uvw);
+        rescale_uv(uvw, 1, head.scalp_bounds(), uvh);
+        std::printf("%.7f %.7f %.7f %.7f %.7f\n", uvw[0], uvw[1], uvw[2], uvh[0], uvh[1]);
+      }
+    });
+  }
+}
+
 }  // namespace perm::cli
