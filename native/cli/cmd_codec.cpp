@@ -4,6 +4,7 @@
 #include <cstdio>
 #include <memory>
 #include <numeric>
+#include <stdexcept>
 #include <sstream>
 #include <string>
 #include <vector>
@@ -66,6 +67,13 @@ void run_fit(const FitArgs& a) {
   const Frame dst = frame_from_name(a.frame);
   const Frame src = a.from_frame.empty() ? dst : frame_from_name(a.from_frame);
   if (a.coeffs < 1 || a.coeffs > kMaxCoeffs) throw std::invalid_argument("--coeffs must be in [1, 64]");
+  {  // fail before a long fit, not after it, if the output cannot be written
+    const std::string probe = a.out + ".tmp-perm";
+    std::FILE* f = std::fopen(probe.c_str(), "wb");
+    if (!f) throw std::runtime_error(a.out + ": cannot write here (missing directory or no permission?)");
+    std::fclose(f);
+    std::remove(probe.c_str());
+  }
   CodecFitter fitter;
   for (const std::string& path : a.files) {  // one file in memory at a time
     SanitizeReport rep;
