@@ -81,9 +81,9 @@ namespace {
 Tensor tconv_matrix(const Tensor& w) {
   int64_t co = w.dim(0), ci = w.dim(1), kk = w.dim(2) * w.dim(3);
   Tensor m({ci, co * kk});
-  for (int64_t o = 0; o < co; ++o)
-    for (int64_t i = 0; i < ci; ++i)
-      for (int64_t t = 0; t < kk; ++t) m[i * co * kk + o * kk + t] = w[(o * ci + i) * kk + t];
+  for (int64_t i = 0; i < ci; ++i)  // sequential writes; reads are kk-long contiguous runs
+    for (int64_t o = 0; o < co; ++o)
+      for (int64_t t = 0; t < kk; ++t) m[(i * co + o) * kk + t] = w[(o * ci + i) * kk + t];
   return m;
 }
 detail::ConvGeom tconv_geom(const Tensor& x, const Tensor& w, int stride, const char* what) {
@@ -166,10 +166,72 @@ inline void fir_taps(const FirGeom& g, const float* f, int oy, int ox, Fn&& fn) 
 }
 }  // namespace
 
+namespace {
+// Fast path for down == 1 (every StyleGAN2 use): per plane, build the zero-inserted, padded plane
+// [Hp, Wp] in a buffer, then accumulate the taps row by row (vectorisable inner loops).
+void fir_plane_forward(const FirGeom& g, const float* f, float gain, const float* xp, float* yp,
+                       std::vector<float>& buf) {
+  const int hp = g.ho + g.fh - 1, wp = g.wo + g.fw - 1;
+  buf.assign(size_t(hp) * wp, 0.f);
+  for (int iy = 0; iy < g.h; ++iy) {
+    int Y = iy * g.up + g.pad.y0;
+    if (Y < 0 || Y >= hp) continue;
+    for (int ix = 0; ix < g.w; ++ix) {
+      int X = ix * g.up + g.pad.x0;
+      if (X >= 0 && X < wp) buf[size_t(Y) * wp + X] = xp[int64_t(iy) * g.w + ix];
+    }
+  }
+  std::fill(yp, yp + int64_t(g.ho) * g.wo, 0.f);
+  for (int oy = 0; oy < g.ho; ++oy) {
+    float* yr = yp + int64_t(oy) * g.wo;
+    for (int a = 0; a < g.fh; ++a) {
+      const float* br = buf.data() + size_t(oy + a) * wp;
+      for (int b = 0; b < g.fw; ++b) {
+        const float c = f[(g.fh - 1 - a) * g.fw + (g.fw - 1 - b)] * gain;
+        for (int ox = 0; ox < g.wo; ++ox) yr[ox] += c * br[ox + b];
+      }
+    }
+  }
+}
+
+void fir_plane_backward(const FirGeom& g, const float* f, float gain, const float* gyp, float* gxp,
+                        std::vector<float>& buf) {
+  const int hp = g.ho + g.fh - 1, wp = g.wo + g.fw - 1;
+  buf.assign(size_t(hp) * wp, 0.f);
+  for (int oy = 0; oy < g.ho; ++oy) {
+    const float* gr = gyp + int64_t(oy) * g.wo;
+    for (int a = 0; a < g.fh; ++a) {
+      float* br = buf.data() + size_t(oy + a) * wp;
+      for (int b = 0; b < g.fw; ++b) {
+        const float c = f[(g.fh - 1 - a) * g.fw + (g.fw - 1 - b)] * gain;
+        for (int ox = 0; ox < g.wo; ++ox) br[ox + b] += c * gr[ox];
+      }
+    }
+  }
+  for (int iy = 0; iy < g.h; ++iy) {
+    int Y = iy * g.up + g.pad.y0;
+    for (int ix = 0; ix < g.w; ++ix) {
+      int X = ix * g.up + g.pad.x0;
+      gxp[int64_t(iy) * g.w + ix] = (Y >= 0 && Y < hp && X >= 0 && X < wp) ? buf[size_t(Y) * wp + X] : 0.f;
+    }
+  }
+}
+}  // namespace
+
 Tensor upfirdn2d(const Tensor& x, const Tensor& f, int up, int down, FirPad pad, float gain) {
   auto g = fir_geom(x.shape(), f, up, down, pad);
   Tensor y({x.dim(0), x.dim(1), g.ho, g.wo});
   const int64_t np = planes(x);
+  if (down == 1) {
+#pragma omp parallel if (detail::worth_threads(y.numel() * g.fh * g.fw))
+    {
+      std::vector<float> buf;
+#pragma omp for schedule(static)
+      for (int64_t pl = 0; pl < np; ++pl)
+        fir_plane_forward(g, f.data(), gain, x.data() + pl * g.h * g.w, y.data() + pl * int64_t(g.ho) * g.wo, buf);
+    }
+    return y;
+  }
 #pragma omp parallel for schedule(static) if (detail::worth_threads(y.numel() * g.fh * g.fw))
   for (int64_t pl = 0; pl < np; ++pl) {
     const float* xp = x.data() + pl * g.h * g.w;
@@ -190,6 +252,17 @@ Tensor upfirdn2d_backward(const Tensor& gy, const Shape& x_shape, const Tensor& 
   gy.expect_shape({x_shape[0], x_shape[1], g.ho, g.wo}, "upfirdn2d_backward grad_out");
   Tensor gx = Tensor::zeros(x_shape);
   const int64_t np = x_shape[0] * x_shape[1];
+  if (down == 1) {
+#pragma omp parallel if (detail::worth_threads(gy.numel() * g.fh * g.fw))
+    {
+      std::vector<float> buf;
+#pragma omp for schedule(static)
+      for (int64_t pl = 0; pl < np; ++pl)
+        fir_plane_backward(g, f.data(), gain, gy.data() + pl * int64_t(g.ho) * g.wo, gx.data() + pl * g.h * g.w,
+                           buf);
+    }
+    return gx;
+  }
 #pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel() * g.fh * g.fw))
   for (int64_t pl = 0; pl < np; ++pl) {
     float* xp = gx.data() + pl * g.h * g.w;

@@ -6,6 +6,8 @@
 #include <cstdlib>
 #include <cstring>
 #include <limits>
+#include <mutex>
+#include <unordered_map>
 #include <new>
 #include <sstream>
 #include <stdexcept>
@@ -36,12 +38,66 @@ int64_t checked_numel(const Shape& s) {
 }
 }  // namespace
 
+// Storage pool: large blocks freed by a Tensor are kept (up to kPoolCap bytes) and reused for the next
+// Tensor of the same size. Without it every big activation is a fresh mmap whose first touch page-faults
+// (measured: ~half the time of a 128-channel 256x256 up-sampling conv went to page faults).
+namespace {
+constexpr size_t kPoolMin = size_t(1) << 20, kPoolCap = size_t(1) << 30;
+struct Pool {
+  std::mutex mu;
+  std::unordered_multimap<size_t, float*> free_blocks;
+  size_t cached = 0;
+  ~Pool() {
+    for (auto& b : free_blocks) std::free(b.second);
+  }
+};
+Pool& pool() {
+  static Pool* p = new Pool;  // never destroyed: Tensors may outlive static destruction order
+  return *p;
+}
+float* pool_alloc(size_t bytes) {
+  if (bytes >= kPoolMin) {
+    Pool& p = pool();
+    std::lock_guard<std::mutex> lock(p.mu);
+    auto it = p.free_blocks.find(bytes);
+    if (it != p.free_blocks.end()) {
+      float* q = it->second;
+      p.free_blocks.erase(it);
+      p.cached -= bytes;
+      return q;
+    }
+  }
+  float* q = static_cast<float*>(std::aligned_alloc(64, bytes));
+  if (!q) throw std::bad_alloc();
+  return q;
+}
+void pool_free(float* q, size_t bytes) {
+  if (bytes >= kPoolMin) {
+    Pool& p = pool();
+    std::lock_guard<std::mutex> lock(p.mu);
+    if (p.cached + bytes <= kPoolCap) {
+      p.free_blocks.emplace(bytes, q);
+      p.cached += bytes;
+      return;
+    }
+  }
+  std::free(q);
+}
+}  // namespace
+
+void release_cached_memory() {
+  Pool& p = pool();
+  std::lock_guard<std::mutex> lock(p.mu);
+  for (auto& b : p.free_blocks) std::free(b.second);
+  p.free_blocks.clear();
+  p.cached = 0;
+}
+
 Tensor::Tensor(const Shape& shape) : shape_(shape), numel_(checked_numel(shape)) {
   if (numel_ == 0) return;
   size_t bytes = (size_t(numel_) * sizeof(float) + 63) / 64 * 64;
-  float* p = static_cast<float*>(std::aligned_alloc(64, bytes));
-  if (!p) throw std::bad_alloc();
-  storage_ = std::shared_ptr<float>(p, [](float* q) { std::free(q); });
+  float* p = pool_alloc(bytes);
+  storage_ = std::shared_ptr<float>(p, [bytes](float* q) { pool_free(q, bytes); });
   data_ = p;
 }
 

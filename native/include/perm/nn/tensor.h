@@ -75,6 +75,11 @@ class Tensor {
   float* data_ = nullptr;
 };
 
+// Tensor storage of 1 MiB and more is recycled through a process-wide pool (at most 1 GiB kept) so
+// repeated forward/backward passes do not page-fault on fresh memory. This returns the cached blocks to
+// the system (e.g. after a fit, so Blender gets its memory back).
+void release_cached_memory();
+
 // A trainable tensor: `value` and the gradient `grad` (same shape, accumulated by backward; zero it with
 // zero_grad). `name` is set by Module::parameters (dotted, like a PyTorch state-dict key).
 struct Parameter {

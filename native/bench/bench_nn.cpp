@@ -1,0 +1,114 @@
+// nn benchmarks: the machine's Eigen float GEMM rate, and conv2d / modulated conv / up-sampling conv
+// throughput as GFLOP/s counters with their share of the GEMM rate (counter pct_gemm).
+// Run: build/bin/perm_bench_nn [--benchmark_filter=Conv]   (OMP_NUM_THREADS picks the thread count)
+#include <benchmark/benchmark.h>
+
+#include <Eigen/Core>
+#include <chrono>
+
+#include "perm/nn/layers.h"
+
+using namespace perm::nn;
+using Clock = std::chrono::steady_clock;
+
+namespace {
+
+using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+
+// Best-of-5 GFLOP/s of an m x k times k x n Eigen GEMM (Eigen's own OpenMP threads).
+double gemm_gflops(int m, int k, int n) {
+  RowMat a = RowMat::Random(m, k), b = RowMat::Random(k, n), c(m, n);
+  c.noalias() = a * b;  // warm-up
+  double best = 1e30;
+  for (int r = 0; r < 5; ++r) {
+    auto t0 = Clock::now();
+    c.noalias() = a * b;
+    best = std::min(best, std::chrono::duration<double>(Clock::now() - t0).count());
+  }
+  benchmark::DoNotOptimize(c.data());
+  return 2.0 * m * k * n / best / 1e9;
+}
+
+double reference_gemm_rate() {
+  static double rate = gemm_gflops(1024, 1024, 1024);
+  return rate;
+}
+
+// Times fn() per iteration and reports GFLOP/s and percent of the 1024^3 GEMM rate.
+template <class Fn>
+void run_timed(benchmark::State& state, double flops, Fn&& fn) {
+  double rate = reference_gemm_rate();
+  fn();  // warm-up (allocations, caches)
+  double secs = 0;
+  for (auto _ : state) {
+    auto t0 = Clock::now();
+    fn();
+    secs += std::chrono::duration<double>(Clock::now() - t0).count();
+  }
+  double gf = flops * double(state.iterations()) / secs / 1e9;
+  state.counters["GFLOPs"] = gf;
+  state.counters["pct_gemm"] = 100.0 * gf / rate;
+  state.counters["gemm_1024_GFLOPs"] = rate;
+}
+
+void BM_EigenGemm(benchmark::State& state) {
+  int m = int(state.range(0)), k = int(state.range(1)), n = int(state.range(2));
+  RowMat a = RowMat::Random(m, k), b = RowMat::Random(k, n), c(m, n);
+  run_timed(state, 2.0 * m * k * n, [&] {
+    c.noalias() = a * b;
+    benchmark::DoNotOptimize(c.data());
+  });
+}
+// 1024^3; the GEMMs of a 3x3 conv 512->512 at 32x32 and 128->128 at 256x256 (a 4096-pixel tile).
+BENCHMARK(BM_EigenGemm)->Args({1024, 1024, 1024})->Args({512, 4608, 1024})->Args({128, 1152, 4096})
+    ->Unit(benchmark::kMillisecond)->UseRealTime();
+
+void BM_Conv2d3x3(benchmark::State& state) {
+  int c = int(state.range(0)), r = int(state.range(1));
+  bool backward = state.range(2) != 0;
+  Rng rng(1);
+  Tensor x({1, c, r, r}), w({c, c, 3, 3}), b({c});
+  rng.fill_normal(x);
+  rng.fill_normal(w, 0.f, 0.02f);
+  b.zero();
+  double fwd_flops = 2.0 * c * c * 9.0 * r * r;
+  if (!backward) {
+    run_timed(state, fwd_flops, [&] { benchmark::DoNotOptimize(conv2d(x, w, b, 1, 1).data()); });
+  } else {
+    Tensor gy = conv2d(x, w, b, 1, 1), gw = Tensor::zeros(w.shape());
+    run_timed(state, 2 * fwd_flops, [&] {
+      benchmark::DoNotOptimize(conv2d_backward(gy, x, w, 1, 1, &gw, nullptr).data());
+    });
+  }
+}
+// (channels, resolution, backward?)
+BENCHMARK(BM_Conv2d3x3)->Args({512, 32, 0})->Args({128, 256, 0})->Args({512, 32, 1})->Args({128, 256, 1})
+    ->Unit(benchmark::kMillisecond)->UseRealTime();
+
+void BM_ModulatedConv(benchmark::State& state) {
+  int c = int(state.range(0)), r = int(state.range(1)), up = int(state.range(2));
+  bool backward = state.range(3) != 0;
+  Rng rng(2);
+  ModulatedConv2d m(c, c, 3, true, up);
+  m.init(rng);
+  Tensor x({1, c, r, r}), s({1, c});
+  rng.fill_normal(x);
+  rng.fill_normal(s);
+  // up=2: the transposed conv touches every input pixel with all 9 taps (same GEMM size as a 3x3 conv
+  // at the input resolution); the FIR costs extra but is not counted.
+  double fwd_flops = 2.0 * c * c * 9.0 * r * r;
+  Tensor y = m.forward(x, s);
+  if (!backward) {
+    run_timed(state, fwd_flops, [&] { benchmark::DoNotOptimize(m.forward(x, s).data()); });
+  } else {
+    Tensor gy = y.clone();
+    run_timed(state, 2 * fwd_flops, [&] { benchmark::DoNotOptimize(m.backward(gy).first.data()); });
+  }
+}
+// (channels, input resolution, up, backward?): the 32x32 guide generator's b32.conv1 and b32.conv0
+BENCHMARK(BM_ModulatedConv)->Args({512, 32, 1, 0})->Args({512, 16, 2, 0})->Args({512, 32, 1, 1})
+    ->Args({512, 16, 2, 1})->Args({128, 128, 2, 0})->Unit(benchmark::kMillisecond)->UseRealTime();
+
+}  // namespace
+
+BENCHMARK_MAIN();
