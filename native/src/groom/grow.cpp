@@ -120,6 +120,14 @@ bool push_out(const Environment& env, V& p, float margin, float* clearance = nul
   return true;
 }
 
+// The margin kept at arc length s from the root. It ramps in over the first centimetre, from slightly
+// below zero, so a strand leaves its root smoothly: the root lies on the mesh, where the distance grid
+// can be off by a fraction of a millimetre, and a full push there would kink short hair.
+float ramped_margin(float margin, float s) {
+  const float start = -0.0008f;
+  return start + (margin - start) * std::min(1.0f, s / 0.01f);
+}
+
 // Arc-length resampling of one polyline to n points.
 void resample_polyline(const std::vector<V>& in, std::vector<V>& out, size_t n) {
   out.resize(n);
@@ -190,8 +198,7 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
       }
     }
     V pn = p + d * h;
-    // The margin ramps in over the first centimetre so the strand leaves its root (on the surface) smoothly.
-    const float margin = opt.surface_margin * std::min(1.0f, float(k) * h / 0.01f);
+    const float margin = ramped_margin(opt.surface_margin, float(k) * h);
     float clearance = 0;
     for (int it = 0; it < 2; ++it) {
       if (!push_out(env, pn, margin, &clearance)) break;
@@ -250,11 +257,17 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   const V clump_centre = V((cell_key[0] + 0.25f + 0.5f * cell_rng.uniform01()) * cell,
                            (cell_key[1] + 0.25f + 0.5f * cell_rng.uniform01()) * cell,
                            (cell_key[2] + 0.25f + 0.5f * cell_rng.uniform01()) * cell);
-  const V clump_offset = tangential(clump_centre - f.p, f.n);
+  // A clump cannot pull a strand sideways by more than a third of its length.
+  V clump_offset = tangential(clump_centre - f.p, f.n);
+  if (length(clump_offset) > 0.3f * L) clump_offset = clump_offset * (0.3f * L / length(clump_offset));
   const float clump_phase = cell_rng.uniform(0, 2 * kPi);
   const float own_phase = rng.uniform(0, 2 * kPi);
   const float phase = l.clump > 0.3f ? clump_phase : own_phase;
-  const float radius = l.curl_radius * (1.0f + 0.2f * (2 * rng.uniform01() - 1));
+  // Short hair cannot carry a curl, wave or frizz larger than itself: amplitudes fade in with length.
+  const float radius = l.curl_radius * (1.0f + 0.2f * (2 * rng.uniform01() - 1)) *
+                       std::min(1.0f, curl_len / std::max(1e-4f, l.curl_period));
+  const float wave_amp = l.wave_amplitude * std::min(1.0f, curl_len / l.wave_period);
+  const float frizz = l.frizz * std::min(1.0f, L / 0.1f);
   const float period_c = l.curl_period * coil;  // centreline length per turn
   const float wave_phase = rng.uniform(0, 2 * kPi);
   const bool flyaway = rng.uniform01() < l.flyaway_fraction;
@@ -266,7 +279,7 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
     frizz_freq[i] = rng.uniform(8.0f, 40.0f);
     frizz_phase[i] = rng.uniform(0, 2 * kPi);
   }
-  const float reach = radius * (1 + std::fabs(l.curl_taper)) + l.wave_amplitude + 1.8f * l.frizz +
+  const float reach = radius * (1 + std::fabs(l.curl_taper)) + wave_amp + 1.8f * frizz +
                       l.clump * length(clump_offset) + (flyaway ? 0.25f * L : 0.0f);
   std::vector<V> pts(F);
   for (size_t k = 0; k < F; ++k) {
@@ -281,11 +294,11 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
         const float th = phase + 2 * kPi * sc / period_c;
         p += (N[k] * std::cos(th) + B * std::sin(th)) * r;
       }
-      if (l.wave_amplitude > 0) p += B * (l.wave_amplitude * ramp * std::sin(wave_phase + 2 * kPi * sc / l.wave_period));
+      if (wave_amp > 0) p += B * (wave_amp * ramp * std::sin(wave_phase + 2 * kPi * sc / l.wave_period));
     }
     if (l.clump > 0) p += clump_offset * (l.clump * t * t);
-    if (l.frizz > 0) {
-      const float a = l.frizz * std::pow(t, 1.5f);
+    if (frizz > 0) {
+      const float a = frizz * std::pow(t, 1.5f);
       for (int i = 0; i < 3; ++i) p += frizz_dir[i] * (a * std::sin(frizz_phase[i] + 2 * kPi * frizz_freq[i] * s[k]));
     }
     if (flyaway) p += fly_dir * (0.25f * L * t * t);
@@ -294,7 +307,7 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
       // reach, cannot be inside if clear[j] - h > reach + margin. Skips most distance lookups.
       const size_t j = std::min(clear.size() - 1, size_t(s[k] / h + 0.5f));
       if (clear[j] - h <= reach + opt.surface_margin)
-        push_out(env, p, opt.surface_margin * std::min(1.0f, s[k] / 0.01f));
+        push_out(env, p, ramped_margin(opt.surface_margin, s[k]));
     }
     pts[k] = p;
   }
