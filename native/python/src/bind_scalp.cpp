@@ -1,5 +1,223 @@
-// Placeholder until the scalp area lands its bindings.
+// Python bindings of the scalp area: Head (mesh, scalp map, ray casting, signed distance, roots, mask)
+// and the free spherical-map functions. Arrays: float32, C-contiguous; metres in our frame.
+#include <memory>
+
 #include "bindings.h"
+#include "perm/scalp.h"
+
 namespace perm::py {
-void bind_scalp(pyb::module_&) {}
+namespace {
+
+using FArr = pyb::array_t<float, pyb::array::c_style | pyb::array::forcecast>;
+
+FArr centroid_arg(pyb::handle c) {
+  FArr a = as_float_array(c, "centroid");
+  if (a.size() != 3) throw pyb::value_error("centroid: expected 3 numbers");
+  return a;
+}
+
+pyb::array_t<float> copy_floats(const std::vector<float>& v, std::vector<pyb::ssize_t> shape) {
+  return to_numpy(std::vector<float>(v), std::move(shape));
+}
+
+}  // namespace
+
+void bind_scalp(pyb::module_& m) {
+  m.def("cartesian_to_spherical",
+        [](pyb::handle points, pyb::handle centroid) {
+          FArr p = as_float_array(points, "points", 3);
+          FArr c = centroid_arg(centroid);
+          const size_t n = size_t(p.shape(0));
+          std::vector<float> out(n * 3);
+          {
+            pyb::gil_scoped_release rel;
+            cartesian_to_spherical(p.data(), n, c.data(), out.data());
+          }
+          return to_numpy(std::move(out), {pyb::ssize_t(n), 3});
+        },
+        pyb::arg("points"), pyb::arg("centroid"),
+        "PERM_REFERENCE §5.2 in our frame: points (N,3) float32 metres -> (u, v, w) (N,3); u, v in [0,1], w metres.");
+  m.def("spherical_to_cartesian",
+        [](pyb::handle uvw, pyb::handle centroid) {
+          FArr a = as_float_array(uvw, "uvw", 3);
+          FArr c = centroid_arg(centroid);
+          const size_t n = size_t(a.shape(0));
+          std::vector<float> out(n * 3);
+          {
+            pyb::gil_scoped_release rel;
+            spherical_to_cartesian(a.data(), n, c.data(), out.data());
+          }
+          return to_numpy(std::move(out), {pyb::ssize_t(n), 3});
+        },
+        pyb::arg("uvw"), pyb::arg("centroid"), "§5.3 exact inverse: (u, v, w) (N,3) -> points (N,3) metres.");
+  auto bounds_of = [](pyb::handle b) {
+    FArr a = as_float_array(b, "bounds");
+    if (a.size() != 4) throw pyb::value_error("bounds: expected [u_min, u_max, v_min, v_max]");
+    if (!(a.data()[1] > a.data()[0] && a.data()[3] > a.data()[2]))
+      throw pyb::value_error("bounds: expected u_min < u_max and v_min < v_max");
+    return ScalpBounds{a.data()[0], a.data()[1], a.data()[2], a.data()[3]};
+  };
+  m.def("rescale_uv",
+        [bounds_of](pyb::handle uv, pyb::handle bounds) {
+          FArr a = as_float_array(uv, "uv", 2);
+          const ScalpBounds b = bounds_of(bounds);
+          std::vector<float> out(size_t(a.shape(0)) * 2);
+          rescale_uv(a.data(), size_t(a.shape(0)), b, out.data());
+          return to_numpy(std::move(out), {a.shape(0), 2});
+        },
+        pyb::arg("uv"), pyb::arg("bounds"),
+        "Spherical uv (N,2) -> normalised scalp uv (N,2), clamped to [0,1]; bounds = [u_min, u_max, v_min, v_max].");
+  m.def("unrescale_uv",
+        [bounds_of](pyb::handle uv, pyb::handle bounds) {
+          FArr a = as_float_array(uv, "uv_hat", 2);
+          const ScalpBounds b = bounds_of(bounds);
+          std::vector<float> out(size_t(a.shape(0)) * 2);
+          unrescale_uv(a.data(), size_t(a.shape(0)), b, out.data());
+          return to_numpy(std::move(out), {a.shape(0), 2});
+        },
+        pyb::arg("uv_hat"), pyb::arg("bounds"), "Inverse of rescale_uv (also clamped to [0,1]).");
+  m.def("uv_to_texel", &uv_to_texel, pyb::arg("x"), pyb::arg("size"),
+        "Nearest texel of normalised coordinate x in [0,1] on a size-wide axis: round(x (size-1)).");
+  m.def("texel_to_uv", &texel_to_uv, pyb::arg("j"), pyb::arg("size"), "Centre of texel j: j / (size-1).");
+  m.attr("OFFICIAL_SCALP_BOUNDS") = std::vector<float>{0.1870f, 0.8018f, 0.4011f, 0.8047f};
+
+  pyb::class_<Head, std::shared_ptr<Head>>(m, "Head",
+      "Our generated head (metres, +Z up, face toward -Y, origin between the tragions) with its scalp.")
+      .def_static("generate", [](float cell, size_t target_triangles) {
+            HeadParams p;
+            p.cell = cell;
+            p.target_triangles = target_triangles;
+            pyb::gil_scoped_release rel;
+            return std::make_shared<Head>(Head::generate(p));
+          }, pyb::arg("cell") = HeadParams{}.cell, pyb::arg("target_triangles") = HeadParams{}.target_triangles,
+          "Generate the head (deterministic).")
+      .def_static("load", [](const std::string& dir) {
+            pyb::gil_scoped_release rel;
+            return std::make_shared<Head>(Head::load(dir));
+          }, pyb::arg("dir"), "Load head.obj + head.json from a directory written by `perm head` (assets/head).")
+      .def("save", &Head::save, pyb::arg("dir"), pyb::call_guard<pyb::gil_scoped_release>(),
+           "Write head.obj, scalp.obj, scalp_mask.png, head.json, roots_10k.txt into an existing directory.")
+      .def_property_readonly("vertices", [](const Head& h) {
+            return copy_floats(h.mesh().vertices, {pyb::ssize_t(h.mesh().num_vertices()), 3}); },
+          "(V,3) float32 metres")
+      .def_property_readonly("faces", [](const Head& h) {
+            return to_numpy(std::vector<int32_t>(h.mesh().faces), {pyb::ssize_t(h.mesh().num_faces()), 3}); },
+          "(F,3) int32, counter-clockwise from outside; rows [0, num_scalp_faces) are the scalp")
+      .def_property_readonly("vertex_normals", [](const Head& h) {
+            return copy_floats(h.vertex_normals(), {pyb::ssize_t(h.mesh().num_vertices()), 3}); }, "(V,3) unit")
+      .def_property_readonly("num_scalp_faces", &Head::num_scalp_faces)
+      .def_property_readonly("centroid", [](const Head& h) {
+            return std::vector<float>(h.centroid(), h.centroid() + 3); }, "centre of the spherical map, metres")
+      .def_property_readonly("scalp_bounds", [](const Head& h) {
+            const ScalpBounds& b = h.scalp_bounds();
+            return std::vector<float>{b.u_min, b.u_max, b.v_min, b.v_max}; }, "[u_min, u_max, v_min, v_max]")
+      .def_property_readonly("scalp_area", &Head::scalp_area, "m^2")
+      .def("measure", [](const Head& h) {
+            const HeadMeasurements m = h.measure();
+            pyb::dict d;
+            d["head_length"] = m.head_length; d["head_breadth"] = m.head_breadth; d["head_height"] = m.head_height;
+            d["face_width"] = m.face_width; d["ear_to_ear"] = m.ear_to_ear;
+            d["neck_circumference"] = m.neck_circumference; d["volume"] = m.volume; d["area"] = m.area;
+            d["scalp_area"] = m.scalp_area;
+            return d; }, "Anthropometric measurements in metres (areas m^2, volume m^3).")
+      .def("cartesian_to_spherical", [](const Head& h, pyb::handle points) {
+            FArr p = as_float_array(points, "points", 3);
+            const size_t n = size_t(p.shape(0));
+            std::vector<float> out(n * 3);
+            { pyb::gil_scoped_release rel; cartesian_to_spherical(p.data(), n, h.centroid(), out.data()); }
+            return to_numpy(std::move(out), {pyb::ssize_t(n), 3}); }, pyb::arg("points"),
+          "(N,3) metres -> (u, v, w) (N,3) around this head's centroid.")
+      .def("spherical_to_cartesian", [](const Head& h, pyb::handle uv) {
+            FArr a = as_float_array(uv, "uv");
+            if (a.ndim() != 2 || (a.shape(1) != 2 && a.shape(1) != 3))
+              throw pyb::value_error("uv: expected shape (N,2) or (N,3)");
+            const size_t n = size_t(a.shape(0));
+            std::vector<float> out(n * 3);
+            std::vector<uint8_t> hit(n, 1);
+            {
+              pyb::gil_scoped_release rel;
+              if (a.shape(1) == 3) spherical_to_cartesian(a.data(), n, h.centroid(), out.data());
+              else h.uv_to_points(a.data(), n, out.data(), hit.data());
+            }
+            return pyb::make_tuple(to_numpy(std::move(out), {pyb::ssize_t(n), 3}),
+                                   to_numpy(std::move(hit), {pyb::ssize_t(n)}).attr("astype")("bool")); },
+          pyb::arg("uv"),
+          "(N,3) uvw -> exact points; (N,2) uv -> first hit of the ray from the centroid. Returns (points (N,3),"
+          " hit (N,) bool); misses are NaN rows with hit False.")
+      .def("raycast", [](const Head& h, pyb::handle origins, pyb::handle dirs) {
+            FArr o = as_float_array(origins, "origins", 3), d = as_float_array(dirs, "dirs", 3);
+            if (o.shape(0) != d.shape(0)) throw pyb::value_error("origins and dirs: different lengths");
+            const size_t n = size_t(o.shape(0));
+            std::vector<RayHit> hits(n);
+            std::vector<float> t(n);
+            std::vector<int32_t> face(n);
+            {
+              pyb::gil_scoped_release rel;
+              h.bvh().raycast(o.data(), d.data(), n, hits.data());
+            }
+            for (size_t i = 0; i < n; ++i) { t[i] = hits[i].hit() ? hits[i].t : INFINITY; face[i] = hits[i].face; }
+            return pyb::make_tuple(to_numpy(std::move(t), {pyb::ssize_t(n)}), to_numpy(std::move(face), {pyb::ssize_t(n)})); },
+          pyb::arg("origins"), pyb::arg("dirs"),
+          "Closest hits: origins, dirs (N,3) -> (t (N,) float32 in units of |dir|, inf = miss; face (N,) int32, -1 = miss).")
+      .def("closest_point", [](const Head& h, pyb::handle points) {
+            FArr p = as_float_array(points, "points", 3);
+            const size_t n = size_t(p.shape(0));
+            std::vector<float> q(n * 3), dist(n);
+            std::vector<int32_t> face(n);
+            {
+              pyb::gil_scoped_release rel;
+#pragma omp parallel for schedule(dynamic, 256)
+              for (long long i = 0; i < (long long)n; ++i) {
+                const ClosestPoint c = h.bvh().closest_point(p.data() + 3 * i);
+                for (int k = 0; k < 3; ++k) q[3 * i + k] = c.point[k];
+                dist[i] = c.distance;
+                face[i] = c.face;
+              }
+            }
+            return pyb::make_tuple(to_numpy(std::move(q), {pyb::ssize_t(n), 3}), to_numpy(std::move(dist), {pyb::ssize_t(n)}),
+                                   to_numpy(std::move(face), {pyb::ssize_t(n)})); },
+          pyb::arg("points"), "(N,3) -> (closest points (N,3), distances (N,), faces (N,) int32).")
+      .def("signed_distance", [](const Head& h, pyb::handle points, bool exact) {
+            FArr p = as_float_array(points, "points", 3);
+            const size_t n = size_t(p.shape(0));
+            std::vector<float> out(n);
+            {
+              pyb::gil_scoped_release rel;
+              if (exact) h.bvh().signed_distance(p.data(), n, out.data());
+              else h.sdf_grid().sample(p.data(), n, out.data());
+            }
+            return to_numpy(std::move(out), {pyb::ssize_t(n)}); },
+          pyb::arg("points"), pyb::arg("exact") = true,
+          "(N,3) metres -> (N,) signed distance (negative inside). exact=False uses the 4 mm SDF grid (trilinear).")
+      .def("sdf_gradient", [](const Head& h, pyb::handle points) {
+            FArr p = as_float_array(points, "points", 3);
+            const size_t n = size_t(p.shape(0));
+            std::vector<float> out(n), g(n * 3);
+            { pyb::gil_scoped_release rel; h.sdf_grid().sample(p.data(), n, out.data(), g.data()); }
+            return pyb::make_tuple(to_numpy(std::move(out), {pyb::ssize_t(n)}), to_numpy(std::move(g), {pyb::ssize_t(n), 3})); },
+          pyb::arg("points"), "Grid signed distance (N,) and its trilinear gradient (N,3).")
+      .def("sample_roots", [](const Head& h, size_t count, uint64_t seed, bool poisson, pyb::object mask) {
+            Image img;
+            const Image* mp = nullptr;
+            if (!mask.is_none()) {
+              auto a = pyb::array_t<uint8_t, pyb::array::c_style | pyb::array::forcecast>::ensure(mask);
+              if (!a || a.ndim() != 2) throw pyb::value_error("mask: expected a (H,W) uint8 array");
+              img.height = int(a.shape(0)); img.width = int(a.shape(1)); img.channels = 1;
+              img.pixels.assign(a.data(), a.data() + a.size());
+              mp = &img;
+            }
+            RootSet r;
+            float spacing = 0;
+            { pyb::gil_scoped_release rel; r = h.sample_roots(count, seed, poisson, mp, &spacing); }
+            const pyb::ssize_t n = pyb::ssize_t(r.size());
+            return pyb::make_tuple(to_numpy(std::move(r.positions), {n, 3}), to_numpy(std::move(r.normals), {n, 3}), spacing); },
+          pyb::arg("count"), pyb::arg("seed") = 0, pyb::arg("poisson") = false, pyb::arg("mask") = pyb::none(),
+          "Roots on the scalp: (positions (N,3) metres, unit normals (N,3), minimum spacing metres (Poisson) or 0).")
+      .def("scalp_mask", [](const Head& h, int size) {
+            Image img;
+            { pyb::gil_scoped_release rel; img = h.scalp_mask(size); }
+            return to_numpy(std::move(img.pixels), {size, size}); },
+          pyb::arg("size") = 256, "(size, size) uint8 0/255; rows = v_hat, columns = u_hat.");
+}
+
 }  // namespace perm::py
