@@ -162,7 +162,7 @@ TensorFile parse_safetensors(const uint8_t* bytes, size_t size, const std::strin
   json header;
   try {
     header = json::parse(hbeg, hbeg + header_len);
-  } catch (const json::parse_error& e) {
+  } catch (const json::exception& e) {  // parse_error, and out_of_range for numbers beyond double
     throw fail(std::string("header is not valid JSON: ") + e.what());
   }
   if (!header.is_object()) throw fail("header is not a JSON object");

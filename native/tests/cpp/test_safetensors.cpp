@@ -109,6 +109,7 @@ TEST(Safetensors, RejectsBadJsonAndBadFields) {
   const std::vector<uint8_t> d4(4, 0);
   expect_rejected(with_header(R"({"a": {"dtype": "F32", "shape": [1], "data_offsets": [0, 4]})", d4), "JSON");
   expect_rejected(with_header(R"([1, 2, 3])", d4), "'{'");
+  expect_rejected(with_header(R"({"__metadata__": {"k": 1e999999}})", {}), "JSON");  // number overflow
   expect_rejected(with_header(R"({"a": {"dtype": "F33", "shape": [1], "data_offsets": [0, 4]}})", d4),
                   "unknown dtype 'F33'");
   expect_rejected(with_header(R"({"a": {"dtype": "F32", "shape": [-1], "data_offsets": [0, 4]}})", d4),
