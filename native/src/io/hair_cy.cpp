@@ -138,7 +138,7 @@ std::vector<uint8_t> encode_cy_hair(const Strands& s, const WriteOptions& option
   const uint32_t default_segments = uniform > 0 ? uint32_t(uniform - 1) : a.default_segments;
 
   std::vector<uint8_t> out;
-  out.reserve(kHeaderSize + 2 * c + 4 * s.points.size() + 4 * (a.thickness.size() + a.transparency.size() +
+  reserve_huge(out, kHeaderSize + 2 * c + 4 * s.points.size() + 4 * (a.thickness.size() + a.transparency.size() +
                                                               a.colors.size()));
   out.insert(out.end(), {'H', 'A', 'I', 'R'});
   append_le(out, uint32_t(c));

@@ -51,7 +51,7 @@ std::vector<uint8_t> encode_data(const Strands& s) {
   if (s.num_strands() > size_t(std::numeric_limits<int32_t>::max()))
     throw std::invalid_argument(".data writer: too many strands for an int32 count");
   std::vector<uint8_t> out;
-  out.reserve(4 + 4 * s.num_strands() + 4 * s.points.size());
+  reserve_huge(out, 4 + 4 * s.num_strands() + 4 * s.points.size());
   append_le(out, int32_t(s.num_strands()));
   for (size_t i = 0; i < s.num_strands(); ++i) {
     const size_t n = s.strand_size(i);

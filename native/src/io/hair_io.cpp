@@ -18,7 +18,10 @@ namespace io_detail {
 namespace {
 constexpr size_t kHugeThreshold = size_t(8) << 20;  // below this, plain heap memory is fast enough
 constexpr uintptr_t kHugePage = uintptr_t(2) << 20;
+}  // namespace
+
 void advise_huge(void* p, size_t bytes) {
+  if (bytes < kHugeThreshold) return;
 #ifdef MADV_HUGEPAGE
   const uintptr_t b = (uintptr_t(p) + kHugePage - 1) & ~(kHugePage - 1);
   const uintptr_t e = (uintptr_t(p) + bytes) & ~(kHugePage - 1);
@@ -27,7 +30,6 @@ void advise_huge(void* p, size_t bytes) {
   (void)p, (void)bytes;
 #endif
 }
-}  // namespace
 
 FileBuffer::FileBuffer(const std::string& path) {
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
@@ -71,10 +73,6 @@ FileBuffer::~FileBuffer() {
   if (mapped_) ::munmap(data_, mapped_);
 }
 
-void reserve_huge(std::vector<float>& v, size_t n) {
-  v.reserve(n);
-  if (n * sizeof(float) >= kHugeThreshold) advise_huge(v.data(), n * sizeof(float));
-}
 
 void write_file_atomic(const std::string& path, const uint8_t* data, size_t size) {
   const std::string tmp = path + ".tmp-" + std::to_string(::getpid());
@@ -93,6 +91,33 @@ void write_file_atomic(const std::string& path, const uint8_t* data, size_t size
     std::remove(tmp.c_str());
     throw std::runtime_error(path + ": cannot rename the temporary file into place");
   }
+}
+
+void append_point_lines(std::vector<uint8_t>& out, const float* xyz, size_t count, const char* prefix,
+                        size_t reserve_extra) {
+  constexpr size_t kChunk = 65536;  // points per chunk
+  const size_t chunks = (count + kChunk - 1) / kChunk;
+  std::vector<std::string> text(chunks);
+  const std::string pre(prefix);
+  #pragma omp parallel for schedule(dynamic, 1) if (chunks > 1)
+  for (long long c = 0; c < (long long)chunks; ++c) {
+    const size_t b = size_t(c) * kChunk, e = std::min(count, b + kChunk);
+    std::string& t = text[size_t(c)];
+    t.reserve((e - b) * (pre.size() + 40));
+    for (size_t i = b; i < e; ++i) {
+      t += pre;
+      append_float(t, xyz[3 * i]);
+      t += ' ';
+      append_float(t, xyz[3 * i + 1]);
+      t += ' ';
+      append_float(t, xyz[3 * i + 2]);
+      t += '\n';
+    }
+  }
+  size_t total = out.size() + reserve_extra;
+  for (const std::string& t : text) total += t.size();
+  reserve_huge(out, total);
+  for (const std::string& t : text) out.insert(out.end(), t.begin(), t.end());
 }
 
 void require_finite_points(const Strands& s, const char* writer) {

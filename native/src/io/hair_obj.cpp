@@ -12,6 +12,10 @@ Strands parse_obj_polylines(const uint8_t* data, size_t size, const std::string&
   LineReader lines(text);
   std::string_view line;
   std::vector<float> xyz;
+  // At most one vertex per line and per 8 bytes ("v 0 0 0\n"): reserving that bound (virtual memory until
+  // touched) avoids regrowth copies.
+  const size_t max_lines = size_t(std::count(text.begin(), text.end(), '\n')) + 1;
+  reserve_huge(xyz, 3 * std::min(max_lines, size / 8 + 1));
   // Directed segments a -> b (0-based), in file order; single-index lines give 1-point strands.
   std::vector<std::pair<int32_t, int32_t>> edges;
   std::vector<int32_t> singles;
@@ -111,24 +115,16 @@ std::vector<uint8_t> encode_obj_polylines(const Strands& s, const WriteOptions& 
     if (s.strand_size(i) == 0)
       throw std::invalid_argument(".obj writer: strand " + std::to_string(i) +
                                   " has 0 points; an OBJ polyline cannot hold it (sanitize first)");
-  std::string t;
-  t.reserve(s.points.size() * 12 + s.num_points() * 16);
-  t += "# perm hair strands: one 'l' polyline per strand, root first\n";
+  std::string head = "# perm hair strands: one 'l' polyline per strand, root first\n";
   if (!options.comment.empty()) {
     std::string c = options.comment;
     std::replace(c.begin(), c.end(), '\n', ' ');
     std::replace(c.begin(), c.end(), '\r', ' ');
-    t += "# " + c + "\n";
+    head += "# " + c + "\n";
   }
-  for (size_t i = 0; i < s.num_points(); ++i) {
-    t += "v ";
-    append_float(t, s.points[3 * i]);
-    t += ' ';
-    append_float(t, s.points[3 * i + 1]);
-    t += ' ';
-    append_float(t, s.points[3 * i + 2]);
-    t += '\n';
-  }
+  std::vector<uint8_t> out(head.begin(), head.end());
+  std::string t;
+  t.reserve(s.num_points() * 9 + s.num_strands() * 4);
   for (size_t i = 0; i < s.num_strands(); ++i) {
     const long long b = s.offsets[i] + 1, e = s.offsets[i + 1] + 1;  // 1-based, [b, e)
     if (e - b == 1 || !options.obj_pairs) {
@@ -148,7 +144,9 @@ std::vector<uint8_t> encode_obj_polylines(const Strands& s, const WriteOptions& 
       }
     }
   }
-  return std::vector<uint8_t>(t.begin(), t.end());
+  append_point_lines(out, s.points.data(), s.num_points(), "v ", t.size());
+  out.insert(out.end(), t.begin(), t.end());
+  return out;
 }
 
 }  // namespace perm::io_detail

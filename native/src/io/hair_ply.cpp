@@ -72,6 +72,14 @@ class ValueSource {
       : p_(data), end_(data + size), enc_(enc), name_(name) {}
 
   size_t remaining() const { return size_t(end_ - p_); }
+  bool binary() const { return enc_ != Encoding::Ascii; }
+  bool little_endian() const { return enc_ == Encoding::BinaryLE; }
+  // n raw body bytes (binary only); the caller has checked n <= remaining().
+  const uint8_t* take_raw(size_t n) {
+    const uint8_t* q = p_;
+    p_ += n;
+    return q;
+  }
 
   // One value of `type` as double (exact for every PLY type); float32 text is parsed as float so that the
   // shortest round-trip text gives back the same bits.
@@ -282,6 +290,21 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
       if (lists) index_starts.reserve(n + 1);
       else counts.resize(n);
     }
+    // Fast path: binary vertices that are exactly float x, y, z (what we write).
+    if (&e == vertex && src.binary() && e.props.size() == 3 && !has_id &&
+        std::all_of(e.props.begin(), e.props.end(), [&](const Property& p) {
+          return !p.is_list && p.type == Type::Float32 && p.role == (&p == &e.props[0]   ? Role::X
+                                                                     : &p == &e.props[1] ? Role::Y
+                                                                                         : Role::Z);
+        })) {
+      const uint8_t* raw = src.take_raw(12 * n);
+      if (src.little_endian()) {
+        load_floats_le(xyz.data(), raw, 3 * n);
+      } else {
+        for (size_t k = 0; k < 3 * n; ++k) xyz[k] = load<float>(raw + 4 * k, false);
+      }
+      continue;
+    }
     for (size_t i = 0; i < n; ++i) {
       for (const Property& p : e.props) {
         if (p.is_list) {
@@ -386,25 +409,18 @@ std::vector<uint8_t> encode_ply(const Strands& s, const WriteOptions& options) {
   h += "element strand " + std::to_string(s.num_strands()) + "\nproperty int vertex_count\nend_header\n";
   std::vector<uint8_t> out(h.begin(), h.end());
   if (!options.ascii) {
-    out.reserve(out.size() + 4 * s.points.size() + 4 * s.num_strands());
+    reserve_huge(out, out.size() + 4 * s.points.size() + 4 * s.num_strands());
     append_floats_le(out, s.points.data(), s.points.size());
     for (size_t i = 0; i < s.num_strands(); ++i) append_le(out, int32_t(s.strand_size(i)));
     return out;
   }
   std::string t;
-  t.reserve(s.points.size() * 12 + s.num_strands() * 4);
-  for (size_t i = 0; i < s.num_points(); ++i) {
-    append_float(t, s.points[3 * i]);
-    t += ' ';
-    append_float(t, s.points[3 * i + 1]);
-    t += ' ';
-    append_float(t, s.points[3 * i + 2]);
-    t += '\n';
-  }
+  t.reserve(s.num_strands() * 5);
   for (size_t i = 0; i < s.num_strands(); ++i) {
     append_int(t, (long long)s.strand_size(i));
     t += '\n';
   }
+  append_point_lines(out, s.points.data(), s.num_points(), "", t.size());
   out.insert(out.end(), t.begin(), t.end());
   return out;
 }

@@ -109,8 +109,14 @@ class FileBuffer {
   std::vector<uint8_t> small_;
 };
 
+// Advise transparent huge pages for [p, p + bytes) if it is large (advice only; never fails).
+void advise_huge(void* p, size_t bytes);
 // Reserve `n` elements of `v` and advise huge pages for that block before it is first touched.
-void reserve_huge(std::vector<float>& v, size_t n);
+template <typename T>
+void reserve_huge(std::vector<T>& v, size_t n) {
+  v.reserve(n);
+  advise_huge(v.data(), n * sizeof(T));
+}
 // Write to path + ".tmp-<pid>" then rename over path.
 void write_file_atomic(const std::string& path, const uint8_t* data, size_t size);
 
@@ -125,6 +131,12 @@ inline void append_int(std::string& out, long long v) {
   auto r = std::to_chars(buf, buf + sizeof(buf), v);
   out.append(buf, r.ptr);
 }
+
+// Append one line "<prefix>x y z\n" per point (shortest round-trip floats) to out; chunks are formatted in
+// parallel (OpenMP) and joined in order, so the bytes do not depend on the thread count.
+// `reserve_extra`: bytes the caller appends afterwards (reserved now, to avoid a regrowth copy).
+void append_point_lines(std::vector<uint8_t>& out, const float* xyz, size_t count, const char* prefix,
+                        size_t reserve_extra = 0);
 
 // Parse a float token exactly (std::from_chars); false on junk, out-of-range or trailing characters.
 inline bool parse_float(std::string_view tok, float& v) {

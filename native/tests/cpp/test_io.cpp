@@ -429,3 +429,11 @@ TEST(IoFiles, ExtensionsAndAtomicWrite) {
   EXPECT_TRUE(bit_equal(perm::read_hair(path), ragged_groom())) << "a failed write must not touch the old file";
   std::filesystem::remove_all(dir);
 }
+
+TEST(IoRoundTrip, LargeTextFilesSpanManyFormatterChunks) {
+  // > 65536 points: the text writers format in parallel chunks, which must join in order.
+  perm::Strands s = perm::Strands::uniform(1500, 100);
+  for (size_t i = 0; i < s.points.size(); ++i) s.points[i] = std::sin(float(i)) * 0.37f;
+  EXPECT_TRUE(bit_equal(decode(encode(s, HairFormat::Obj), HairFormat::Obj), s));
+  EXPECT_TRUE(bit_equal(decode(encode(s, HairFormat::Ply, true), HairFormat::Ply), s));
+}
