@@ -429,7 +429,6 @@ Tensor sample_nearest(const Tensor& tex, const Tensor& uv) {
 }
 
 Tensor sample_nearest_backward(const Tensor& gy, const Shape& tex_shape, const Tensor& uv) {
-  Tensor shape_only;  // validate with a fake texture shape
   if (tex_shape.size() != 4) throw std::invalid_argument("sample_nearest_backward: texture must be 4-d");
   const int64_t n = tex_shape[0], c = tex_shape[1], p = uv.dim(1);
   const int h = int(tex_shape[2]), w = int(tex_shape[3]);

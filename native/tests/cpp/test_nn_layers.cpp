@@ -273,7 +273,6 @@ TEST(NnBatchNorm, TrainUsesBatchStatsAndUpdatesRunningStats) {
   Tensor gy = randn(y.shape(), rng);
   Tensor gx = bn.backward(gy);
   Tensor gw = bn.weight.grad.clone(), gb = bn.bias.grad.clone();
-  BatchNorm2d probe = bn;  // forward in the probe must not keep updating the stats we test
   auto f = [&] {
     BatchNorm2d b2 = bn;
     return b2.forward(x);

@@ -31,8 +31,6 @@ TEST(NnAdam, TwoStepsMatchHandComputedUpdates) {
       EXPECT_NEAR(p.value[i], w[i], 1e-6) << "step " << t << " element " << i;
     }
   }
-  // First step of Adam moves every coordinate by exactly lr * sign(g).
-  EXPECT_NEAR(1.0 - 0.1, 1.0 - 0.1 * 1, 1e-12);
   EXPECT_EQ(adam.steps(), 2);
 }
 
