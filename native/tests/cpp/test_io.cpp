@@ -437,3 +437,26 @@ TEST(IoRoundTrip, LargeTextFilesSpanManyFormatterChunks) {
   EXPECT_TRUE(bit_equal(decode(encode(s, HairFormat::Obj), HairFormat::Obj), s));
   EXPECT_TRUE(bit_equal(decode(encode(s, HairFormat::Ply, true), HairFormat::Ply), s));
 }
+
+TEST(IoSamples, HandBuiltFilesOfEveryFormatAgree) {
+  // native/tests/data/io: the same 3 strands (3, 1, 2 points) built by hand (struct / text), not by perm.
+  const std::string dir = std::string(PERM_TEST_DATA_DIR) + "/io/";
+  perm::HairAttributes attrs;
+  const perm::Strands ref = perm::read_hair(dir + "tiny.data");
+  ASSERT_EQ(ref.offsets, (std::vector<int32_t>{0, 3, 4, 6}));
+  EXPECT_EQ(ref.points[7], 2.0f);
+  EXPECT_EQ(ref.points[8], -0.25f);
+  EXPECT_EQ(ref.points[16], -3.5f);
+  EXPECT_TRUE(bit_equal(perm::read_hair(dir + "tiny.hair", &attrs), ref));
+  EXPECT_TRUE(attrs.has_segments_array);
+  EXPECT_EQ(attrs.info, "hand-built test file");
+  ASSERT_EQ(attrs.thickness.size(), 6u);
+  EXPECT_EQ(attrs.thickness[5], 0.6f);
+  EXPECT_EQ(attrs.default_color[1], 0.5f);
+  EXPECT_TRUE(bit_equal(perm::read_hair(dir + "tiny_pairs.obj"), ref));
+  EXPECT_TRUE(bit_equal(perm::read_hair(dir + "tiny_ascii.ply"), ref));
+  const perm::RootSet r = perm::read_roots(dir + "tiny_roots.txt");
+  ASSERT_EQ(r.size(), 2u);
+  EXPECT_EQ(r.normals[1], 1.0f);
+  EXPECT_FLOAT_EQ(r.normals[3], 0.6f);
+}
