@@ -8,5 +8,6 @@ namespace perm::cli {
 void register_io_commands(CLI::App& app);     // info, convert
 void register_codec_commands(CLI::App& app);  // codec fit | eval | info
 void register_scalp_commands(CLI::App& app);  // head, roots, scalp-mask
+void register_groom_commands(CLI::App& app);  // groom sample | dataset | stats | body
 
 }  // namespace perm::cli

@@ -87,6 +87,11 @@ Style sample_style(uint64_t seed, Family family);
 // Local parameters typical of a curl type, drawn by seed (the prior uses it; pairs use it to re-curl).
 LocalParams sample_local(uint64_t seed, int curl_type);
 
+// Pairs for disentanglement tests: the same haircut (global parameters and per-strand seed) with the
+// curls of another curl type, and the same curls on another haircut.
+Style with_other_curls(const Style& style, uint64_t seed);
+Style with_other_haircut(const Style& style, uint64_t seed);
+
 // Style <-> JSON text (saved beside dataset files).
 std::string to_json(const Style& style);
 Style style_from_json(const std::string& text);

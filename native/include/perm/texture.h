@@ -6,6 +6,8 @@
 #pragma once
 
 #include <cstdint>
+#include <map>
+#include <string>
 #include <vector>
 
 #include "perm/roots.h"
@@ -31,6 +33,13 @@ struct TexelRoots {
   size_t num_valid() const;
 };
 TexelRoots texel_roots(const Head& head, int resolution);
+
+// Geometry texture files (safetensors): `texture` F32 [C, H, W], `mask` U8 [1, H, W], and
+// __metadata__ {"format": "perm-texture", "version": "1", ...extra}. Reading validates names, dtypes,
+// shapes and mask values (0/1) and names the file in every error. Writing is atomic.
+void write_texture(const std::string& path, const GeometryTexture& texture,
+                   const std::map<std::string, std::string>& metadata = {});
+GeometryTexture read_texture(const std::string& path, std::map<std::string, std::string>* metadata = nullptr);
 
 // Nearest texel (row, col) of every root for a texture of `resolution` (§5.6): roots #N*3 (our frame) ->
 // texel index row*R + col, #N.

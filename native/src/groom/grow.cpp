@@ -47,12 +47,15 @@ bool is_bald(const GlobalParams& g, const RootFrame& f) {
     const float ang = std::acos(std::clamp(dot(f.dir, crown_direction()), -1.0f, 1.0f));
     if (ang < g.bald_crown * 0.65f) return true;
   }
-  if (g.recede > 0 && std::cos(f.az) > 0) {
-    // Temples recede more than the centre of the forehead (an M-shaped hairline).
-    const float polar = std::acos(std::clamp(f.elev, -1.0f, 1.0f));  // 0 at the top
-    const float temple = std::fabs(std::sin(f.az));
-    const float limit = 1.35f - g.recede * (0.45f + 0.55f * temple) * std::cos(f.az);
-    if (polar > limit) return true;
+  if (g.recede > 0 && std::fabs(f.az) < 1.2f) {
+    // An M-shaped recession of the frontal hairline: the temples (about 45 degrees off the face) go
+    // back most. Polar angles are measured from the top of the head around the centre (at ear height),
+    // where our head's frontal hairline sits at about 0.74 rad (centre) to 0.86 rad (temples).
+    const float polar = std::acos(std::clamp(f.elev, -1.0f, 1.0f));
+    const float a = std::fabs(f.az);
+    const float temple = std::exp(-std::pow((a - 0.8f) / 0.35f, 2.0f));
+    const float hairline = 0.74f + 0.12f * std::min(1.0f, a / 0.8f);
+    if (polar > hairline - g.recede * (0.12f + 0.4f * temple)) return true;
   }
   return false;
 }

@@ -254,6 +254,24 @@ Style sample_style(uint64_t seed) {
   return sample_style(seed, Family(f));
 }
 
+Style with_other_curls(const Style& style, uint64_t seed) {
+  detail::Rng r(seed ^ 0xc0ffeeULL);
+  int type = 1 + int(r.uniform(0.0f, 5.999f));
+  if (type == style.local.curl_type) type = type % 6 + 1;
+  Style out = style;
+  out.local = sample_local(seed, type);
+  return out;
+}
+
+Style with_other_haircut(const Style& style, uint64_t seed) {
+  Style out = sample_style(seed);
+  if (out.family == style.family) out = sample_style(seed, Family((int(style.family) + 1) % int(Family::count)));
+  out.seed = style.seed;
+  out.local = style.local;
+  validate(out);
+  return out;
+}
+
 std::string to_json(const Style& s) {
   const GlobalParams& g = s.global;
   const LocalParams& l = s.local;

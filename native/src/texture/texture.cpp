@@ -5,6 +5,7 @@
 #include <stdexcept>
 #include <string>
 
+#include "perm/safetensors.h"
 #include "perm/scalp.h"
 
 namespace perm {
@@ -49,6 +50,39 @@ TexelRoots texel_roots(const Head& head, int resolution) {
     const float l = std::sqrt(nn[0] * nn[0] + nn[1] * nn[1] + nn[2] * nn[2]);
     for (int d = 0; d < 3; ++d) t.roots.normals[3 * i + d] = l > 0 ? nn[d] / l : 0.0f;
   }
+  return t;
+}
+
+void write_texture(const std::string& path, const GeometryTexture& t, const std::map<std::string, std::string>& metadata) {
+  const size_t hw = size_t(t.height) * size_t(t.width);
+  if (t.channels <= 0 || t.height <= 0 || t.width <= 0 || t.coeffs.size() != size_t(t.channels) * hw ||
+      t.mask.size() != hw)
+    throw std::invalid_argument("write_texture " + path + ": texture sizes are inconsistent");
+  TensorFile f;
+  f.tensors["texture"] = Tensor::from(t.coeffs, {t.channels, t.height, t.width});
+  f.tensors["mask"] = Tensor::from(t.mask, {1, t.height, t.width});
+  f.metadata = metadata;
+  f.metadata["format"] = "perm-texture";
+  f.metadata["version"] = "1";
+  write_safetensors(path, f);
+}
+
+GeometryTexture read_texture(const std::string& path, std::map<std::string, std::string>* metadata) {
+  const TensorFile f = read_safetensors(path);
+  auto fmt = f.metadata.find("format");
+  if (fmt == f.metadata.end() || fmt->second != "perm-texture")
+    throw std::invalid_argument(path + ": not a Perm geometry texture (metadata 'format' must be 'perm-texture')");
+  const Tensor& tex = f.at("texture");
+  if (tex.dtype != DType::F32 || tex.shape.size() != 3)
+    throw std::invalid_argument(path + ": tensor 'texture' must be F32 [C, H, W]");
+  GeometryTexture t;
+  t.channels = int(tex.shape[0]), t.height = int(tex.shape[1]), t.width = int(tex.shape[2]);
+  f.expect("mask", DType::U8, {1, tex.shape[1], tex.shape[2]});
+  t.coeffs = tex.as<float>("texture");
+  t.mask = f.at("mask").as<uint8_t>("mask");
+  for (uint8_t m : t.mask)
+    if (m > 1) throw std::invalid_argument(path + ": tensor 'mask' must hold only 0 and 1");
+  if (metadata) *metadata = f.metadata;
   return t;
 }
 
