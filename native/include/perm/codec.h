@@ -42,7 +42,7 @@ void strand_from_features(const float* feature, float* rel);
 
 // Frame/unit record stored with a codec (safetensors metadata).
 struct CodecInfo {
-  std::string frame = "blender";  // "blender" (metres, +Z up, face -Y) or "perm" (cm, +Y up, face +Z) ...
+  std::string frame = "blender";  // a frame_name() of perm/io.h: "blender" (m, +Z up), "perm" (cm), "usc" (m)
   std::string units = "m";
   uint64_t num_strands_fitted = 0;
 };
