@@ -257,7 +257,7 @@ float head_implicit(const float pin[3], const HeadParams& params) {
               0.015f);                                                                      // jaw
   face = smin(face, ellipsoid(p, {0, -0.079f, -0.086f}, {0.024f, 0.017f, 0.017f}), 0.012f);  // chin
   d = smin(d, face, 0.025f);
-  d = smin(d, capsule(p, {0.036f, -0.083f, 0.031f}, {0.0f, -0.088f, 0.028f}, 0.0095f, 0.0085f), 0.012f);  // brow
+  d = smin(d, capsule(p, {0.036f, -0.082f, 0.031f}, {0.0f, -0.0865f, 0.028f}, 0.0095f, 0.0085f), 0.012f);  // brow
   // Eyes: sockets carved, then the eyeballs and lids put back.
   d = smax(d, -sphere(p, {0.032f, -0.1f, 0.01f}, 0.0165f), 0.008f);
   d = smin(d, sphere(p, {0.032f, -0.0815f, 0.0095f}, 0.0125f), 0.003f);

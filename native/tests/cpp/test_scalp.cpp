@@ -62,7 +62,7 @@ TEST(Head, WatertightAndConsistentlyOriented) {
 TEST(Head, AdultProportions) {
   const perm::HeadMeasurements m = head().measure();
   SCOPED_TRACE(m.to_string());
-  EXPECT_GE(m.head_length, 0.19); EXPECT_LE(m.head_length, 0.20 + 1e-3);
+  EXPECT_GE(m.head_length, 0.19); EXPECT_LE(m.head_length, 0.20);
   EXPECT_GE(m.head_breadth, 0.145); EXPECT_LE(m.head_breadth, 0.156);
   EXPECT_GE(m.head_height, 0.22); EXPECT_LE(m.head_height, 0.235);
   EXPECT_GE(m.face_width, 0.13); EXPECT_LE(m.face_width, 0.14);
