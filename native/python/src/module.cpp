@@ -2,10 +2,11 @@
 #include "bindings.h"
 
 PYBIND11_MODULE(_perm, m) {
-  m.doc() = "Native core of Perm Hair: strands, hair files, freq-PCA codec, head and scalp.";
+  m.doc() = "Native core of Perm Hair: strands, hair files, freq-PCA codec, head and scalp, groom engine.";
   m.attr("__version__") = PERM_VERSION;
   perm::py::bind_hair(m);
   perm::py::bind_io(m);
   perm::py::bind_codec(m);
   perm::py::bind_scalp(m);
+  perm::py::bind_groom(m);
 }
