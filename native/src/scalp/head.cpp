@@ -264,7 +264,7 @@ float head_implicit(const float pin[3], const HeadParams& params) {
   // Nose.
   float nose = capsule(p, {0, -0.094f, 0.02f}, {0, -0.113f, -0.017f}, 0.0065f, 0.0095f);
   nose = smin(nose, sphere(p, {0, -0.1135f, -0.0195f}, 0.0105f), 0.006f);
-  nose = smin(nose, ellipsoid(p, {0.0125f, -0.103f, -0.0245f}, {0.0085f, 0.009f, 0.0075f}), 0.006f);
+  nose = smin(nose, ellipsoid(p, {0.0115f, -0.1015f, -0.0235f}, {0.0085f, 0.0095f, 0.0075f}), 0.009f);  // ala, fused (no nostril tunnel)
   d = smin(d, nose, 0.008f);
   // Lips.
   float lips = ellipsoid(p, {0, -0.0945f, -0.0445f}, {0.023f, 0.008f, 0.0065f});

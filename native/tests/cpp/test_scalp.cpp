@@ -55,6 +55,8 @@ TEST(Head, WatertightAndConsistentlyOriented) {
     if (n != 1 || rev == directed.end() || rev->second != 1) ++bad;
   }
   EXPECT_EQ(bad, 0u) << "edges not shared by exactly two oppositely oriented faces";
+  // Genus 0 (no tunnels through nose or ears): Euler characteristic V - E + F = 2.
+  EXPECT_EQ(long(m.num_vertices()) - long(directed.size() / 2) + long(m.num_faces()), 2);
   const perm::HeadMeasurements meas = head().measure();
   EXPECT_GT(meas.volume, 0.003) << "volume must be positive (outward normals): " << meas.volume;
 }
