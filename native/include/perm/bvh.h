@@ -39,9 +39,11 @@ class MeshBVH {
   // Batched: origins, dirs #N*3; hits #N. OpenMP over rays.
   void raycast(const float* origins, const float* dirs, size_t n, RayHit* hits) const;
 
-  ClosestPoint closest_point(const float p[3]) const;
+  // max_distance: a known upper bound on the distance (prunes the search); if no triangle lies within
+  // it, the search is repeated without the bound.
+  ClosestPoint closest_point(const float p[3], float max_distance = 3.4e38f) const;
   // Negative inside, positive outside.
-  float signed_distance(const float p[3]) const;
+  float signed_distance(const float p[3], float max_distance = 3.4e38f) const;
   // Batched: points #N*3 -> out #N. OpenMP.
   void signed_distance(const float* points, size_t n, float* out) const;
 

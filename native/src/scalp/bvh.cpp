@@ -251,9 +251,10 @@ void MeshBVH::raycast(const float* origins, const float* dirs, size_t n, RayHit*
   for (long long i = 0; i < (long long)n; ++i) hits[i] = raycast(origins + 3 * i, dirs + 3 * i);
 }
 
-ClosestPoint MeshBVH::closest_point(const float p[3]) const {
+ClosestPoint MeshBVH::closest_point(const float p[3], float max_distance) const {
   ClosestPoint best;
-  float best_d2 = INFINITY;
+  const float bound = max_distance < 1e18f ? max_distance * max_distance : INFINITY;
+  float best_d2 = bound;
   int32_t stack[64];
   int sp = 0;
   if (nodes_.empty()) return best;
@@ -285,12 +286,13 @@ ClosestPoint MeshBVH::closest_point(const float p[3]) const {
     if (dl <= dr) { stack[sp++] = right; stack[sp++] = left; }
     else { stack[sp++] = left; stack[sp++] = right; }
   }
+  if (best.face < 0 && bound != INFINITY) return closest_point(p);
   best.distance = std::sqrt(best_d2);
   return best;
 }
 
-float MeshBVH::signed_distance(const float p[3]) const {
-  const ClosestPoint cp = closest_point(p);
+float MeshBVH::signed_distance(const float p[3], float max_distance) const {
+  const ClosestPoint cp = closest_point(p, max_distance);
   if (cp.face < 0) return INFINITY;
   const int32_t f = cp.face;
   const int32_t* t = &faces_[3 * f];
@@ -329,11 +331,14 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
   g.values.resize(size_t(g.nx) * g.ny * g.nz);
 #pragma omp parallel for schedule(dynamic, 1)
   for (int k = 0; k < g.nz; ++k)
-    for (int j = 0; j < g.ny; ++j)
+    for (int j = 0; j < g.ny; ++j) {
+      float prev = INFINITY;  // distance is 1-Lipschitz: |d(p_i)| <= |d(p_{i-1})| + cell bounds the search
       for (int i = 0; i < g.nx; ++i) {
         const float p[3] = {g.origin[0] + cell * i, g.origin[1] + cell * j, g.origin[2] + cell * k};
-        g.values[(size_t(k) * g.ny + j) * g.nx + i] = bvh.signed_distance(p);
+        const float v = bvh.signed_distance(p, std::fabs(prev) + cell * 1.001f + 1e-6f);
+        g.values[(size_t(k) * g.ny + j) * g.nx + i] = prev = v;
       }
+    }
   return g;
 }
 
