@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "commands.h"
+#include "perm/io.h"
 #include "perm/scalp.h"
 
 namespace perm::cli {
@@ -58,7 +59,7 @@ void register_scalp_commands(CLI::App& app) {
       if (!o->mask.empty()) mask = read_png(o->mask);
       float spacing = 0;
       const RootSet roots = head.sample_roots(o->count, o->seed, o->poisson, o->mask.empty() ? nullptr : &mask, &spacing);
-      Head::write_roots(o->out, roots);
+      write_roots(o->out, roots);
       std::printf("wrote %zu roots to %s", roots.size(), o->out.c_str());
       if (o->poisson) std::printf(" (minimum spacing %.2f mm)", spacing * 1000);
       std::printf("\n");

@@ -67,7 +67,8 @@ class Head {
   static Head generate(const HeadParams& params = {});
   // Loads dir/head.obj and dir/head.json (as written by save()). Errors name the file and the field.
   static Head load(const std::string& dir);
-  // Writes head.obj, scalp.obj, scalp_mask.png, head.json and roots_10k.txt into dir (must exist).
+  // Writes head.obj, scalp.obj, scalp_mask.png, head.json and roots_10k.txt (perm::write_roots) into dir
+  // (must exist).
   void save(const std::string& dir) const;
 
   // Whole head, watertight; faces [0, num_scalp_faces()) are the scalp. uvs = rescaled spherical uv
@@ -102,9 +103,6 @@ class Head {
   // left/right symmetric by OR-ing with its mirror (column j <-> size-1-j). size in [2, 4096].
   Image scalp_mask(int size = 256) const;
 
-  // Perm's root text format (PERM_REFERENCE §3.3): line 1 N, then 2N lines alternating position and
-  // normal (metres, our frame).
-  static void write_roots(const std::string& path, const RootSet& roots);
 
   HeadParams params;
 

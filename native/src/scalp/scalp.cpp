@@ -1,5 +1,6 @@
 // Head, spherical scalp map, scalp region, roots and mask (perm/scalp.h).
 #include "perm/scalp.h"
+#include "perm/io.h"
 
 #include <algorithm>
 #include <cmath>
@@ -510,22 +511,6 @@ HeadMeasurements Head::measure() const {
 // ---------------------------------------------------------------------------------------------------
 // Files.
 
-void Head::write_roots(const std::string& path, const RootSet& roots) {
-  if (roots.positions.size() % 3 != 0 || (!roots.normals.empty() && roots.normals.size() != roots.positions.size()))
-    throw std::invalid_argument(path + ": root set positions/normals sizes are inconsistent");
-  FILE* f = std::fopen(path.c_str(), "wb");
-  if (!f) throw std::runtime_error(path + ": cannot open root file for writing");
-  std::fprintf(f, "%zu\n", roots.size());
-  for (size_t i = 0; i < roots.size(); ++i) {
-    const float* p = &roots.positions[3 * i];
-    std::fprintf(f, "%.9g %.9g %.9g\n", p[0], p[1], p[2]);
-    if (roots.normals.empty()) std::fprintf(f, "0 0 1\n");
-    else std::fprintf(f, "%.9g %.9g %.9g\n", roots.normals[3 * i], roots.normals[3 * i + 1], roots.normals[3 * i + 2]);
-  }
-  const bool ok = std::fflush(f) == 0 && !std::ferror(f);
-  std::fclose(f);
-  if (!ok) throw std::runtime_error(path + ": write error");
-}
 
 void Head::save(const std::string& dir) const {
   const std::string comment =
@@ -536,7 +521,7 @@ void Head::save(const std::string& dir) const {
   write_mesh_obj(dir + "/scalp.obj", scalp_mesh(),
                  "Perm Hair scalp submesh of head.obj; uv = rescaled spherical scalp uv (non-overlapping).");
   write_png(dir + "/scalp_mask.png", scalp_mask(256));
-  write_roots(dir + "/roots_10k.txt", sample_roots(10000, 0, false));
+  perm::write_roots(dir + "/roots_10k.txt", sample_roots(10000, 0, false));
   const HeadMeasurements m = measure();
   nlohmann::json j;
   j["generator"] = "perm::make_head (native/src/scalp/head.cpp)";
