@@ -24,7 +24,15 @@ target_include_directories(perm_fuzz_io PUBLIC ${PERM_ROOT}/native/include ${SRC
 target_compile_options(perm_fuzz_io PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
 target_link_options(perm_fuzz_io PUBLIC ${SAN})
 
-set(PERM_FUZZ_TARGETS data hair ply obj roots)
+set(PERM_FUZZ_TARGETS data hair ply obj roots safetensors style)
+
+# Model/codec container and groom style readers.
+find_package(nlohmann_json 3 REQUIRED)
+add_library(perm_fuzz_st STATIC ${SRC}/io/safetensors.cpp ${SRC}/groom/style.cpp)
+target_include_directories(perm_fuzz_st PUBLIC ${PERM_ROOT}/native/include ${SRC})
+target_compile_options(perm_fuzz_st PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
+target_link_options(perm_fuzz_st PUBLIC ${SAN})
+target_link_libraries(perm_fuzz_st PUBLIC nlohmann_json::nlohmann_json)
 
 # Readers owned by the scalp area: fuzzed once their sources exist.
 if(EXISTS ${SRC}/scalp/mesh_obj.cpp)
@@ -53,5 +61,7 @@ foreach(t ${PERM_FUZZ_TARGETS})
     target_link_libraries(fuzz_${t} PRIVATE perm_fuzz_mesh)
   elseif(t STREQUAL "png")
     target_link_libraries(fuzz_${t} PRIVATE perm_fuzz_png)
+  elseif(t STREQUAL "safetensors" OR t STREQUAL "style")
+    target_link_libraries(fuzz_${t} PRIVATE perm_fuzz_st)
   endif()
 endforeach()
