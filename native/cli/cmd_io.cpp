@@ -8,6 +8,7 @@
 #include "commands.h"
 #include "perm/hair.h"
 #include "perm/io.h"
+#include "perm/safetensors.h"
 
 namespace perm::cli {
 namespace {
@@ -111,6 +112,25 @@ void run_convert(const ConvertArgs& c) {
               hair_format_name(fout), fout == HairFormat::Ply ? (c.ascii ? " ascii" : " binary") : "");
 }
 
+// Any safetensors file (codec, geometry texture, model): its format, metadata and tensors.
+void print_tensor_file_info(const std::string& path) {
+  const TensorFile f = read_safetensors(path);
+  auto fmt = f.metadata.find("format");
+  std::printf("%s: %s, %zu tensors\n", path.c_str(), fmt == f.metadata.end() ? "safetensors" : fmt->second.c_str(),
+              f.tensors.size());
+  for (const auto& [k, v] : f.metadata) {
+    if (k == "format") continue;
+    const std::string shown = v.size() > 120 ? v.substr(0, 117) + "..." : v;
+    std::printf("  meta %-20s %s\n", k.c_str(), shown.c_str());
+  }
+  for (const auto& [name, t] : f.tensors) {
+    std::string shape;
+    for (size_t i = 0; i < t.shape.size(); ++i) shape += (i ? ", " : "") + std::to_string(t.shape[i]);
+    std::printf("  %-32s %-4s [%s]\n", name.c_str(), dtype_name(t.dtype), shape.c_str());
+  }
+  if (fmt != f.metadata.end() && fmt->second == "perm-codec") std::printf("(see also `perm codec info %s`)\n", path.c_str());
+}
+
 }  // namespace
 
 void register_io_commands(CLI::App& app) {
@@ -120,11 +140,7 @@ void register_io_commands(CLI::App& app) {
   info->callback([file] {
     const std::string ext = lower_extension(*file);
     if (ext == "txt") return print_roots_info(*file);
-    if (ext == "safetensors") {
-      // Hook: model and codec files belong to the codec area's `perm codec info`.
-      std::printf("%s: codec/model files: see `perm codec info`\n", file->c_str());
-      return;
-    }
+    if (ext == "safetensors") return print_tensor_file_info(*file);
     print_hair_info(*file);
   });
 

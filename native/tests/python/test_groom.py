@@ -93,3 +93,28 @@ def test_texture_of_a_style_decodes_to_the_grown_strands(env, head, tmp_path):
     np.testing.assert_array_equal(c2, coeffs)
     np.testing.assert_array_equal(m2, mask)
     assert meta["format"] == "perm-texture"
+
+
+def test_cli_dataset_writes_styles_textures_and_grooms(perm_cli, tmp_path):
+    import subprocess
+
+    run = lambda *a: subprocess.run([perm_cli, *a], capture_output=True, text=True, timeout=300)
+    r = run("groom", "dataset", "--seeds", "3-4", "--strands", "800", "--out", str(tmp_path / "g"))
+    assert r.returncode == 0, r.stderr
+    r = run("codec", "fit", str(tmp_path / "g" / "style_3.data"), str(tmp_path / "g" / "style_4.data"),
+            "--out", str(tmp_path / "codec.safetensors"))
+    assert r.returncode == 0, r.stderr
+    r = run("groom", "dataset", "--seeds", "5-5", "--pairs", "--codec", str(tmp_path / "codec.safetensors"),
+            "--resolution", "32", "--out", str(tmp_path / "t"))
+    assert r.returncode == 0, r.stderr
+    names = sorted(p.name for p in (tmp_path / "t").iterdir())
+    assert names == sorted(f"style_5{s}.{e}" for s in ("", "_curls", "_haircut") for e in ("json", "safetensors"))
+    info = run("info", str(tmp_path / "t" / "style_5.safetensors"))
+    assert info.returncode == 0 and "perm-texture" in info.stdout and "[64, 32, 32]" in info.stdout, info.stdout
+    coeffs, mask, meta = perm.read_texture(str(tmp_path / "t" / "style_5.safetensors"))
+    assert json.loads(meta["style"])["seed"] == 5
+    # A bad seed range and a missing codec fail before any work, with a message.
+    r = run("groom", "dataset", "--seeds", "9-3", "--out", str(tmp_path / "x"))
+    assert r.returncode != 0 and "--seeds" in r.stderr
+    r = run("groom", "dataset", "--seeds", "1", "--codec", str(tmp_path / "missing.safetensors"), "--out", str(tmp_path / "x"))
+    assert r.returncode != 0 and "missing.safetensors" in r.stderr
