@@ -134,7 +134,8 @@ float ramped_margin(float margin, float s) {
 // Arc-length resampling of one polyline to n points.
 void resample_polyline(const std::vector<V>& in, std::vector<V>& out, size_t n) {
   out.resize(n);
-  std::vector<float> cum(in.size(), 0.0f);
+  thread_local std::vector<float> cum;
+  cum.assign(in.size(), 0.0f);
   for (size_t k = 1; k < in.size(); ++k) cum[k] = cum[k - 1] + length(in[k] - in[k - 1]);
   const float total = cum.back();
   size_t seg = 0;
@@ -167,10 +168,11 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   // 1) Centreline growth: M points, fixed step, bending under gravity, sliding on the head.
   const int M = std::clamp(int(Lc / 0.005f) + 2, 6, 80);
   const float h = Lc / float(M - 1);
-  std::vector<V> c;
-  std::vector<float> clear;  // clearance of each centreline point from the head/body (m)
-  c.reserve(M);
-  clear.reserve(M);
+  // Per-thread scratch: growing is called for millions of strands, so no allocation per strand.
+  thread_local std::vector<V> c, fine, T, N, pts, res;
+  thread_local std::vector<float> clear, s;  // clear: clearance of each centreline point (m)
+  c.clear();
+  clear.clear();
   c.push_back(f.p);
   clear.push_back(0.0f);
   const V comb = comb_direction(g, f);
@@ -228,13 +230,13 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   }
 
   // 3) Fine centreline with a rotation-minimising frame (double reflection).
-  const size_t F = std::max<size_t>(size_t(opt.points) * 2, 64);
-  std::vector<V> fine;
+  const size_t F = std::max<size_t>(size_t(opt.points) * 3 / 2, 64);
   resample_polyline(c, fine, F);
-  std::vector<float> s(F, 0.0f);
+  s.assign(F, 0.0f);
   for (size_t k = 1; k < F; ++k) s[k] = s[k - 1] + length(fine[k] - fine[k - 1]);
   const float centre_len = std::max(s.back(), 1e-6f);
-  std::vector<V> T(F), N(F);
+  T.resize(F);
+  N.resize(F);
   for (size_t k = 0; k < F; ++k)
     T[k] = normalized(k + 1 < F ? fine[k + 1] - fine[k] : fine[k] - fine[k - 1], d);
   N[0] = normalized(tangential(f.n, T[0]), normalized(cross(T[0], kUp), V(1, 0, 0)));
@@ -284,7 +286,7 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   }
   const float reach = radius * (1 + std::fabs(l.curl_taper)) + wave_amp + 1.8f * frizz +
                       l.clump * length(clump_offset) + (flyaway ? 0.25f * L : 0.0f);
-  std::vector<V> pts(F);
+  pts.resize(F);
   for (size_t k = 0; k < F; ++k) {
     const float t = s[k] / centre_len;
     const V B = cross(T[k], N[k]);
@@ -316,7 +318,6 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   }
   pts[0] = f.p;
 
-  std::vector<V> res;
   resample_polyline(pts, res, size_t(opt.points));
   for (size_t k = 0; k < res.size(); ++k) out[3 * k] = res[k].x, out[3 * k + 1] = res[k].y, out[3 * k + 2] = res[k].z;
 }

@@ -1,4 +1,5 @@
 // The groom engine on our head: its environment and geometry textures made directly from a style.
+#include <algorithm>
 #include <cmath>
 #include <stdexcept>
 
@@ -48,20 +49,9 @@ GeometryTexture groom_texture(const Style& style, const Environment& env, const 
   const size_t n = size_t(R) * size_t(R);
   if (texels.valid.size() != n || texels.roots.size() != n)
     throw std::invalid_argument("groom_texture: texel roots do not match their resolution");
-  // Grow only at valid texels.
-  RootSet roots;
-  std::vector<size_t> index;
-  for (size_t i = 0; i < n; ++i) {
-    if (!texels.valid[i]) continue;
-    index.push_back(i);
-    roots.positions.insert(roots.positions.end(), &texels.roots.positions[3 * i], &texels.roots.positions[3 * i] + 3);
-    roots.normals.insert(roots.normals.end(), &texels.roots.normals[3 * i], &texels.roots.normals[3 * i] + 3);
-  }
-  std::vector<uint8_t> has_hair;
-  GrowOptions opt;
-  opt.points = kStrandSamples;
-  const Strands strands = grow(style, env, roots, opt, &has_hair);
-  const RowMatrixXf code = codec.encode(strands);  // #valid by K
+  std::vector<size_t> index;  // valid texels
+  for (size_t i = 0; i < n; ++i)
+    if (texels.valid[i]) index.push_back(i);
   const int K = codec.num_coeffs();
   GeometryTexture t;
   t.channels = K, t.height = R, t.width = R;
@@ -70,11 +60,30 @@ GeometryTexture groom_texture(const Style& style, const Environment& env, const 
   const Eigen::VectorXf& zero_code = codec.encode_offset();  // the code of an all-zero strand
   for (int k = 0; k < K; ++k)
     for (size_t i = 0; i < n; ++i) t.coeffs[size_t(k) * n + i] = zero_code[k];
-  for (size_t j = 0; j < index.size(); ++j) {
-    if (!has_hair[j]) continue;
-    const size_t i = index[j];
-    t.mask[i] = 1;
-    for (int k = 0; k < K; ++k) t.coeffs[size_t(k) * n + i] = code(Eigen::Index(j), k);
+  // Grow and encode in chunks: a few MB of strands at a time stay in the allocator's reused heap (a single
+  // 50 MB buffer would be fresh pages, whose first touch costs more than growing them on these machines).
+  GrowOptions opt;
+  opt.points = kStrandSamples;
+  constexpr size_t kChunk = 4096;
+  RootSet roots;
+  std::vector<uint8_t> has_hair;
+  for (size_t begin = 0; begin < index.size(); begin += kChunk) {
+    const size_t end = std::min(index.size(), begin + kChunk);
+    roots.positions.clear();
+    roots.normals.clear();
+    for (size_t j = begin; j < end; ++j) {
+      const size_t i = index[j];
+      roots.positions.insert(roots.positions.end(), &texels.roots.positions[3 * i], &texels.roots.positions[3 * i] + 3);
+      roots.normals.insert(roots.normals.end(), &texels.roots.normals[3 * i], &texels.roots.normals[3 * i] + 3);
+    }
+    const Strands strands = grow(style, env, roots, opt, &has_hair);
+    const RowMatrixXf code = codec.encode(strands);  // #chunk by K
+    for (size_t j = begin; j < end; ++j) {
+      if (!has_hair[j - begin]) continue;
+      const size_t i = index[j];
+      t.mask[i] = 1;
+      for (int k = 0; k < K; ++k) t.coeffs[size_t(k) * n + i] = code(Eigen::Index(j - begin), k);
+    }
   }
   return t;
 }
