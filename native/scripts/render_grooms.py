@@ -6,8 +6,7 @@
 
 Each hair file (USC/Perm .data: int32 count, then per strand int32 n + n*3 float32, our frame: metres,
 +Z up, face toward -Y) becomes a hair Curves object with a Principled Hair BSDF and is rendered from a 3/4
-view; the tiles are put side by side. Works on Blender 3.4 (mesh -> Mesh to Curve -> convert) and 4.x
-(Curves.add_curves).
+view; the tiles are put side by side. Works on Blender 3.4 and 4.x (see addon/perm_hair/curves.py).
 """
 import argparse
 import math
@@ -19,6 +18,10 @@ import tempfile
 import bpy
 import mathutils
 import numpy as np
+
+# The add-on's Curves writer (addon/perm_hair/curves.py): one implementation of both Blender routes.
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "addon"))
+from perm_hair.curves import make_curves  # noqa: E402
 
 
 def parse_args():
@@ -60,56 +63,6 @@ def import_obj(path):
     obj.rotation_euler = (0.0, 0.0, 0.0)
     for p in obj.data.polygons:
         p.use_smooth = True
-    return obj
-
-
-def make_curves(name, points, sizes, radius):
-    """A hair Curves object from flat points (P,3) float32 and per-strand sizes."""
-    if "add_curves" in bpy.types.Curves.bl_rna.functions:
-        curves = bpy.data.hair_curves.new(name)
-        curves.add_curves([int(s) for s in sizes])
-        curves.position_data.foreach_set("vector", points.ravel())
-        obj = bpy.data.objects.new(name, curves)
-        bpy.context.scene.collection.objects.link(obj)
-    else:
-        mesh = bpy.data.meshes.new(name + "_tmp")
-        mesh.vertices.add(len(points))
-        mesh.vertices.foreach_set("co", points.ravel())
-        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        idx = np.arange(len(points))
-        is_last = np.zeros(len(points), bool)
-        is_last[starts + sizes - 1] = True
-        a = idx[~is_last]
-        edges = np.stack([a, a + 1], 1).astype(np.int32)
-        mesh.edges.add(len(edges))
-        mesh.edges.foreach_set("vertices", edges.ravel())
-        mesh.update()
-        obj = bpy.data.objects.new(name, mesh)
-        bpy.context.scene.collection.objects.link(obj)
-        group = bpy.data.node_groups.new(name + "_m2c", "GeometryNodeTree")
-        group.inputs.new("NodeSocketGeometry", "Geometry")
-        group.outputs.new("NodeSocketGeometry", "Geometry")
-        gin = group.nodes.new("NodeGroupInput")
-        gout = group.nodes.new("NodeGroupOutput")
-        m2c = group.nodes.new("GeometryNodeMeshToCurve")
-        group.links.new(gin.outputs[0], m2c.inputs["Mesh"])
-        group.links.new(m2c.outputs["Curve"], gout.inputs[0])
-        mod = obj.modifiers.new("m2c", "NODES")
-        mod.node_group = group
-        for o in bpy.context.view_layer.objects:
-            o.select_set(False)
-        bpy.context.view_layer.objects.active = obj
-        obj.select_set(True)
-        bpy.ops.object.convert(target="CURVES")
-        obj = bpy.context.view_layer.objects.active
-    attr = obj.data.attributes.get("radius") or obj.data.attributes.new("radius", "FLOAT", "POINT")
-    n = len(obj.data.points)
-    t = np.zeros(n, np.float32)
-    # Taper toward the tip.
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
-    for s, c in zip(starts, sizes):
-        t[s:s + c] = np.linspace(1.0, 0.35, c)
-    attr.data.foreach_set("value", (radius * t).astype(np.float32))
     return obj
 
 

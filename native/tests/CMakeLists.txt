@@ -19,3 +19,16 @@ if(PERM_BUILD_PYTHON)
     # pytest exits 5 when it collects no test: that must fail, and it does (non-zero).
     TIMEOUT 1800)
 endif()
+
+# Tests inside headless Blender (blender_tests/, pytest in Blender's Python), when Blender is installed.
+find_program(PERM_BLENDER blender)
+if(PERM_BLENDER AND PERM_BUILD_PYTHON)
+  add_test(NAME blender_tests
+           COMMAND ${PERM_BLENDER} -b --factory-startup --python-exit-code 1
+                   -P ${PROJECT_SOURCE_DIR}/blender_tests/run.py --)
+  set_tests_properties(blender_tests PROPERTIES
+    ENVIRONMENT "PERM_PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets"
+    TIMEOUT 900 LABELS blender)
+else()
+  message(WARNING "blender not found: the headless-Blender tests are not registered")
+endif()
