@@ -84,7 +84,7 @@ V comb_direction(const GlobalParams& g, const RootFrame& f) {
   // Hair off the front of the head is swept to the sides, clear of the face, unless it is a fringe.
   {
     const float front = smoothstep(0.15f, 0.7f, std::cos(f.az)) * (1 - g.fringe);
-    const V aside = normalized(tangential(V(f.p.x >= 0 ? 1.0f : -1.0f, 0.35f, -0.2f), f.n), down);
+    const V aside = normalized(tangential(V(f.p.x >= 0 ? 1.0f : -1.0f, 0.6f, 0.15f), f.n), down);
     d = normalized(d * (1 - 0.85f * front) + aside * (0.85f * front), down);
   }
   if (g.parting != Parting::none) {
@@ -176,14 +176,17 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   c.push_back(f.p);
   clear.push_back(0.0f);
   const V comb = comb_direction(g, f);
-  const float lift_angle = (0.05f + 0.85f * g.lift) * (kPi / 2);
+  // Hair leaves the scalp at a modest angle and then lies on it under its weight (afros use `volume`).
+  const float lift_angle = (0.03f + 0.6f * g.lift) * (kPi / 2);
   V d = normalized(comb * std::cos(lift_angle) + f.n * std::sin(lift_angle), f.n);
   const bool tail = g.ponytail > 0.5f;
   const V tie = V(env.centre) + V(0, env.radius * 1.08f, g.ponytail_height);
   bool tied = false;
-  const float bend_rate = 30.0f;  // 1/m: direction change per metre at full gravity
+  const float bend_rate = 40.0f;  // 1/m: direction change per metre at full gravity
+  // Stiffness: the first few centimetres from the root resist bending (absolute arc length, so long
+  // and short hair bend alike near the scalp).
+  const float stiff_len = 0.01f + 0.05f * g.stiffness;
   for (int k = 1; k < M; ++k) {
-    const float t = float(k) / float(M - 1);
     V p = c.back();
     if (tail && !tied) {
       const V to_tie = tie - p;
@@ -195,7 +198,7 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
       }
     }
     if (!tail || tied) {
-      const float bend = g.gravity * bend_rate * h * std::pow(t, 0.3f + 1.5f * g.stiffness);
+      const float bend = g.gravity * bend_rate * h * smoothstep(0.0f, stiff_len, float(k) * h);
       d = normalized(d + V(0, 0, -bend), d);
       if (g.volume > 0) {
         const V radial = normalized(p - V(env.centre), out_dir);
@@ -285,7 +288,7 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
     frizz_phase[i] = rng.uniform(0, 2 * kPi);
   }
   const float reach = radius * (1 + std::fabs(l.curl_taper)) + wave_amp + 1.8f * frizz +
-                      l.clump * length(clump_offset) + (flyaway ? 0.25f * L : 0.0f);
+                      l.clump * length(clump_offset) + (flyaway ? 0.12f * L : 0.0f);
   pts.resize(F);
   for (size_t k = 0; k < F; ++k) {
     const float t = s[k] / centre_len;
@@ -306,7 +309,7 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
       const float a = frizz * std::pow(t, 1.5f);
       for (int i = 0; i < 3; ++i) p += frizz_dir[i] * (a * std::sin(frizz_phase[i] + 2 * kPi * frizz_freq[i] * s[k]));
     }
-    if (flyaway) p += fly_dir * (0.25f * L * t * t);
+    if (flyaway) p += fly_dir * (0.12f * L * t * t);
     if (k > 0) {
       // The SDF is 1-Lipschitz: a fine point within h of centreline point j, displaced by at most
       // reach, cannot be inside if clear[j] - h > reach + margin. Skips most distance lookups.

@@ -90,9 +90,11 @@ TEST(Groom, StraightHairHasNearZeroCurvatureVarianceAndCurlsRaiseCurvature) {
     by_type.push_back(groom_stats(st, hair, env));
     RecordProperty("curvature_mean_type_" + std::to_string(type), std::to_string(by_type.back().curvature_mean));
   }
-  // Type I: only the gentle bends of combing and gravity (curvature std of a few 1/m, bend radii of
-  // decimetres). Curls are helices of centimetre radius: mean curvature far above, rising with the type.
-  EXPECT_LT(by_type[0].curvature_std, 12.0) << "type I";
+  // Type I: only the bends of combing and gravity (where hair leaves the head it turns down over a few
+  // centimetres: curvature std well under 20 1/m). Curls are helices of centimetre radius: mean
+  // curvature far above, rising with the type.
+  EXPECT_LT(by_type[0].curvature_std, 20.0) << "type I";
+  EXPECT_LT(by_type[0].curvature_std, 0.35 * by_type[2].curvature_mean) << "type I spread vs type III curls";
   EXPECT_LT(by_type[0].curvature_mean, 10.0) << "type I";
   EXPECT_GT(by_type[2].curvature_mean, 4 * by_type[0].curvature_mean) << "type III vs I";
   EXPECT_GT(by_type[3].curvature_mean, by_type[2].curvature_mean) << "type IV vs III";
