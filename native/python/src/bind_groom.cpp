@@ -57,6 +57,14 @@ void bind_groom(pyb::module_& m) {
   m.def("groom_with_other_curls",
         [](const std::string& j, uint64_t seed) { return groom::to_json(groom::with_other_curls(groom::style_from_json(j), seed)); },
         pyb::arg("style_json"), pyb::arg("seed"), "The same haircut with other curls (another curl type).");
+  m.def("groom_with_curl_type",
+        [](const std::string& j, int curl_type, uint64_t seed) {
+          groom::Style s = groom::style_from_json(j);
+          s.local = groom::sample_local(seed, curl_type);
+          return groom::to_json(s);
+        },
+        pyb::arg("style_json"), pyb::arg("curl_type"), pyb::arg("seed") = 0,
+        "The same haircut with local parameters typical of curl type 1..6 (I..VI).");
   m.def("groom_with_other_haircut",
         [](const std::string& j, uint64_t seed) { return groom::to_json(groom::with_other_haircut(groom::style_from_json(j), seed)); },
         pyb::arg("style_json"), pyb::arg("seed"), "The same curls on another haircut.");
