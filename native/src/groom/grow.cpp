@@ -180,6 +180,9 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   const float lift_angle = (0.03f + 0.6f * g.lift) * (kPi / 2);
   V d = normalized(comb * std::cos(lift_angle) + f.n * std::sin(lift_angle), f.n);
   const bool tail = g.ponytail > 0.5f;
+  // A fringe strand: a front root of a style with a fringe (same region weight as its comb direction).
+  const bool fringe_strand =
+      g.fringe * smoothstep(0.3f, 0.8f, std::cos(f.az)) * smoothstep(0.1f, 0.5f, f.elev) > 0.3f;
   const V tie = V(env.centre) + V(0, env.radius * 1.08f, g.ponytail_height);
   bool tied = false;
   const float bend_rate = 40.0f;  // 1/m: direction change per metre at full gravity
@@ -203,6 +206,17 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
       if (g.volume > 0) {
         const V radial = normalized(p - V(env.centre), out_dir);
         d = normalized(d + radial * (g.volume * bend_rate * h * 0.5f), d);
+      }
+    }
+    // Hair that would fall in front of the face is tucked beside it (fringes excepted): inside a corridor
+    // in front of the face, steer sideways and back.
+    if (!fringe_strand) {
+      const V q = p - V(env.centre);
+      const float half_width = 0.8f * env.radius;
+      if (q.y < -0.35f * env.radius && std::fabs(q.x) < half_width && q.z < 0.7f * env.radius &&
+          q.z > -1.6f * env.radius) {
+        const float inside = 1.0f - std::fabs(q.x) / half_width;
+        d = normalized(d + V(q.x >= 0 ? 1.0f : -1.0f, 0.6f, 0.0f) * (bend_rate * 1.5f * h * inside), d);
       }
     }
     V pn = p + d * h;
