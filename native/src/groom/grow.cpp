@@ -113,14 +113,20 @@ V comb_direction(const GlobalParams& g, const RootFrame& f) {
 
 // Keeps p at least `margin` outside the head/body; returns true if it moved. *clearance receives the
 // signed distance after the move (approximately; exact when nothing moved).
+// Iterates: near thin or concave parts (the ears) one step along the gradient can land inside again.
 bool push_out(const Environment& env, V& p, float margin, float* clearance = nullptr) {
-  float grad[3];
-  const float pp[3] = {p.x, p.y, p.z};
-  const float phi = env.sdf(pp, grad);
+  bool moved = false;
+  float phi = 0;
+  for (int it = 0; it < 4; ++it) {
+    float grad[3];
+    const float pp[3] = {p.x, p.y, p.z};
+    phi = env.sdf(pp, grad);
+    if (phi >= margin) break;
+    p += normalized(V(grad), kUp) * (margin - phi);
+    moved = true;
+  }
   if (clearance) *clearance = std::max(phi, margin);
-  if (phi >= margin) return false;
-  p += normalized(V(grad), kUp) * (margin - phi);
-  return true;
+  return moved;
 }
 
 // The margin kept at arc length s from the root. It ramps in over the first centimetre, from slightly
@@ -304,6 +310,8 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   const float reach = radius * (1 + std::fabs(l.curl_taper)) + wave_amp + 1.8f * frizz +
                       l.clump * length(clump_offset) + (flyaway ? 0.12f * L : 0.0f);
   pts.resize(F);
+  thread_local std::vector<uint8_t> near;  // fine point k was close enough to the surface to be checked
+  near.assign(F, 0);
   for (size_t k = 0; k < F; ++k) {
     const float t = s[k] / centre_len;
     const V B = cross(T[k], N[k]);
@@ -328,14 +336,22 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
       // The SDF is 1-Lipschitz: a fine point within h of centreline point j, displaced by at most
       // reach, cannot be inside if clear[j] - h > reach + margin. Skips most distance lookups.
       const size_t j = std::min(clear.size() - 1, size_t(s[k] / h + 0.5f));
-      if (clear[j] - h <= reach + opt.surface_margin)
-        push_out(env, p, ramped_margin(opt.surface_margin, s[k]));
+      near[k] = clear[j] - h <= reach + opt.surface_margin;
+      if (near[k]) push_out(env, p, ramped_margin(opt.surface_margin, s[k]));
     }
     pts[k] = p;
   }
   pts[0] = f.p;
+  near[0] = 1;
 
   resample_polyline(pts, res, size_t(opt.points));
+  // Output points lie on chords between fine points, which can cut into concave parts: re-check the
+  // ones whose fine neighbourhood was near the surface.
+  for (size_t k = 1; k < res.size(); ++k) {
+    const size_t j = std::min(F - 1, (k * (F - 1) + (res.size() - 1) / 2) / (res.size() - 1));
+    if (near[j] || near[j > 0 ? j - 1 : 0] || near[std::min(F - 1, j + 1)])
+      push_out(env, res[k], ramped_margin(opt.surface_margin, centre_len * float(k) / float(res.size() - 1)));
+  }
   for (size_t k = 0; k < res.size(); ++k) out[3 * k] = res[k].x, out[3 * k + 1] = res[k].y, out[3 * k + 2] = res[k].z;
 }
 
