@@ -37,6 +37,16 @@ def test_prior_styles_grow_on_the_head_without_penetration(env, roots):
         assert np.mean(d < -0.001) <= 0.001
 
 
+def test_large_curls_stay_out_of_the_ears_and_face(env, roots):
+    # Type III curls (the largest radius) around the ears were the hardest case for the 0.1 % bound.
+    worst = 0.0
+    for seed in range(12):
+        style = perm.groom_with_curl_type(perm.groom_sample_style(seed, "centre_part"), 3, seed)
+        strands, has_hair = env.grow(style, *roots)
+        worst = max(worst, env.stats(strands, has_hair)["penetration_rate"])
+    assert worst <= 0.001, f"{worst * 100:.3f} % of points more than 1 mm inside"
+
+
 def test_same_seed_same_strands_and_style_json_round_trips(env, roots):
     style = perm.groom_sample_style(21, "bob")
     a, _ = env.grow(style, *roots)
