@@ -21,7 +21,9 @@ import numpy as np
 
 # The add-on's Curves writer (addon/perm_hair/curves.py): one implementation of both Blender routes.
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "addon"))
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from perm_hair.curves import make_curves  # noqa: E402
+from render_common import add_area_lights, add_camera, import_obj, plain_material, setup_cycles  # noqa: E402
 
 
 def parse_args():
@@ -53,19 +55,6 @@ def read_data(path):
     return np.concatenate(pts).astype(np.float32), np.array(sizes, np.int64)
 
 
-def import_obj(path):
-    before = set(bpy.data.objects)
-    if hasattr(bpy.ops.wm, "obj_import"):
-        bpy.ops.wm.obj_import(filepath=path, forward_axis="Y", up_axis="Z")
-    else:
-        bpy.ops.import_scene.obj(filepath=path, axis_forward="Y", axis_up="Z")
-    obj = [o for o in bpy.data.objects if o not in before][0]
-    obj.rotation_euler = (0.0, 0.0, 0.0)
-    for p in obj.data.polygons:
-        p.use_smooth = True
-    return obj
-
-
 def hair_material(melanin):
     mat = bpy.data.materials.new("hair")
     mat.use_nodes = True
@@ -81,15 +70,6 @@ def hair_material(melanin):
     return mat
 
 
-def plain_material(name, rgb, roughness=0.5):
-    mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
-    bsdf = mat.node_tree.nodes["Principled BSDF"]
-    bsdf.inputs["Base Color"].default_value = (*rgb, 1.0)
-    bsdf.inputs["Roughness"].default_value = roughness
-    return mat
-
-
 def setup_scene(args):
     bpy.ops.wm.read_factory_settings(use_empty=True)
     scene = bpy.context.scene
@@ -99,36 +79,11 @@ def setup_scene(args):
         body = import_obj(args.body)
         body.data.materials.append(plain_material("shirt", (0.25, 0.3, 0.38), 0.8))
     az = math.radians(args.azimuth)
-    dist = 1.35
-    cam_data = bpy.data.cameras.new("cam")
-    cam_data.lens = 85
-    cam = bpy.data.objects.new("cam", cam_data)
-    scene.collection.objects.link(cam)
     target = mathutils.Vector((0.0, 0.0, -0.06))
-    cam.location = target + mathutils.Vector((dist * math.sin(az), -dist * math.cos(az), 0.22))
-    cam.rotation_euler = (target - cam.location).to_track_quat("-Z", "Y").to_euler()
-    scene.camera = cam
-    for name, loc, energy, size in (("key", (0.8, -1.0, 0.9), 60.0, 0.8), ("fill", (-1.1, -0.6, 0.2), 20.0, 1.2),
-                                    ("rim", (0.0, 1.1, 0.8), 40.0, 0.6)):
-        ld = bpy.data.lights.new(name, "AREA")
-        ld.energy = energy
-        ld.size = size
-        lo = bpy.data.objects.new(name, ld)
-        lo.location = loc
-        lo.rotation_euler = (-mathutils.Vector(loc)).to_track_quat("-Z", "Y").to_euler()
-        scene.collection.objects.link(lo)
-    world = bpy.data.worlds.new("world")
-    world.use_nodes = True
-    world.node_tree.nodes["Background"].inputs["Color"].default_value = (0.06, 0.07, 0.09, 1.0)
-    scene.world = world
-    scene.render.engine = "CYCLES"
-    scene.cycles.device = "CPU"
-    scene.cycles.samples = args.samples
-    scene.cycles.use_denoising = False
-    scene.render.resolution_x = args.size
-    scene.render.resolution_y = args.size
-    scene.render.resolution_percentage = 100
-    scene.render.image_settings.file_format = "PNG"
+    add_camera(scene, target + mathutils.Vector((1.35 * math.sin(az), -1.35 * math.cos(az), 0.22)), target)
+    add_area_lights(scene, (("key", (0.8, -1.0, 0.9), 60.0, 0.8), ("fill", (-1.1, -0.6, 0.2), 20.0, 1.2),
+                            ("rim", (0.0, 1.1, 0.8), 40.0, 0.6)))
+    setup_cycles(scene, args.samples, args.size, args.size)
     return scene
 
 
