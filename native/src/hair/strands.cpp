@@ -1,5 +1,7 @@
 #include "perm/strands.h"
 
+#include "perm/memory.h"
+
 #include <stdexcept>
 
 namespace perm {
@@ -21,6 +23,7 @@ void Strands::add_strand(const float* xyz, size_t n) {
 
 Strands Strands::uniform(size_t count, size_t n) {
   Strands s;
+  reserve_huge(s.points, count * n * 3);  // before the zero fill touches it
   s.points.assign(count * n * 3, 0.0f);
   s.offsets.resize(count + 1);
   for (size_t i = 0; i <= count; ++i) s.offsets[i] = int32_t(i * n);

@@ -15,22 +15,6 @@
 namespace perm {
 namespace io_detail {
 
-namespace {
-constexpr size_t kHugeThreshold = size_t(8) << 20;  // below this, plain heap memory is fast enough
-constexpr uintptr_t kHugePage = uintptr_t(2) << 20;
-}  // namespace
-
-void advise_huge(void* p, size_t bytes) {
-  if (bytes < kHugeThreshold) return;
-#ifdef MADV_HUGEPAGE
-  const uintptr_t b = (uintptr_t(p) + kHugePage - 1) & ~(kHugePage - 1);
-  const uintptr_t e = (uintptr_t(p) + bytes) & ~(kHugePage - 1);
-  if (e > b) ::madvise(reinterpret_cast<void*>(b), e - b, MADV_HUGEPAGE);  // advice only: failure is harmless
-#else
-  (void)p, (void)bytes;
-#endif
-}
-
 FileBuffer::FileBuffer(const std::string& path) {
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) throw std::runtime_error(path + ": cannot open for reading (" + std::strerror(errno) + ")");

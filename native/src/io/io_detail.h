@@ -2,6 +2,8 @@
 // slurp / atomic write, and exact float text.
 #pragma once
 
+#include "perm/memory.h"
+
 #include <charconv>
 #include <cmath>
 #include <cstdint>
@@ -109,14 +111,10 @@ class FileBuffer {
   std::vector<uint8_t> small_;
 };
 
-// Advise transparent huge pages for [p, p + bytes) if it is large (advice only; never fails).
-void advise_huge(void* p, size_t bytes);
-// Reserve `n` elements of `v` and advise huge pages for that block before it is first touched.
-template <typename T>
-void reserve_huge(std::vector<T>& v, size_t n) {
-  v.reserve(n);
-  advise_huge(v.data(), n * sizeof(T));
-}
+// advise_huge / reserve_huge: perm/memory.h (shared with the other areas).
+using perm::advise_huge;
+using perm::reserve_huge;
+using perm::kHugeThreshold;
 // Write to path + ".tmp-<pid>" then rename over path.
 void write_file_atomic(const std::string& path, const uint8_t* data, size_t size);
 
