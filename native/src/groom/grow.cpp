@@ -296,7 +296,7 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
                        std::min(1.0f, curl_len / std::max(1e-4f, l.curl_period));
   const float wave_amp = l.wave_amplitude * std::min(1.0f, curl_len / l.wave_period);
   const float frizz = l.frizz * std::min(1.0f, L / 0.1f);
-  const float period_c = l.curl_period * coil;  // centreline length per turn
+  const float period_c = l.curl_period;  // centreline length per turn (coil above keeps the arc length)
   const float wave_phase = rng.uniform(0, 2 * kPi);
   const bool flyaway = rng.uniform01() < l.flyaway_fraction;
   const V fly_dir = normalized(V(rng.normal(), rng.normal(), rng.normal()) + out_dir * 1.5f, out_dir);

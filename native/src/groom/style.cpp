@@ -111,19 +111,19 @@ LocalParams sample_local(uint64_t seed, int curl_type) {
       break;
     case 3:
       l.curl_radius = r.uniform(0.008f, 0.014f);
-      l.curl_period = r.uniform(0.04f, 0.07f);
+      l.curl_period = r.uniform(0.024f, 0.042f);
       break;
     case 4:
       l.curl_radius = r.uniform(0.005f, 0.008f);
-      l.curl_period = r.uniform(0.025f, 0.04f);
+      l.curl_period = r.uniform(0.015f, 0.024f);
       break;
     case 5:
       l.curl_radius = r.uniform(0.0035f, 0.005f);
-      l.curl_period = r.uniform(0.016f, 0.025f);
+      l.curl_period = r.uniform(0.010f, 0.015f);
       break;
     case 6:
       l.curl_radius = r.uniform(0.0025f, 0.0035f);
-      l.curl_period = r.uniform(0.010f, 0.016f);
+      l.curl_period = r.uniform(0.006f, 0.010f);
       l.curl_start = r.uniform(0.003f, 0.015f);
       break;
   }

@@ -75,6 +75,16 @@ TEST(Groom, StrandsStartAtTheirRootsAndHaveTheRequestedLength) {
     for (int d = 0; d < 3; ++d) ASSERT_EQ(st.strand(i)[d], roots.positions[3 * i + d]);
     EXPECT_NEAR(strand_length(st, i), 0.3f, 0.03f) << "strand " << i;
   }
+  // Curls coil the centreline, not the strand: a curly strand keeps its length too.
+  for (int type = 3; type <= 6; ++type) {
+    s.local = sample_local(7, type);
+    s.local.length_jitter = 0, s.local.frizz = 0, s.local.flyaway_fraction = 0, s.local.clump = 0;
+    const Strands c = grow(s, env, roots, {});
+    double mean = 0;
+    for (size_t i = 0; i < c.num_strands(); ++i) mean += strand_length(c, i);
+    mean /= double(c.num_strands());
+    EXPECT_NEAR(mean, 0.3, 0.045) << "curl type " << type;
+  }
 }
 
 TEST(Groom, StraightHairHasNearZeroCurvatureVarianceAndCurlsRaiseCurvature) {
