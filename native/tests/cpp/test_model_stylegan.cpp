@@ -233,11 +233,15 @@ StyleGanConfig tiny_config(int res = 16, AffineKind kind = AffineKind::StyleSpli
   return c;
 }
 
-// Random non-trivial values for everything that starts at zero (biases, noise strengths).
+// Perturb biases and noise strengths (which start at 0, or 1 for the affines) by N(0, scale^2) so every
+// term of the forward pass is exercised. (Replacing the affine bias 1 would put the styles near 0, where
+// the demodulated conv, homogeneous of degree 0 in s, is extremely curved.)
 void randomise_all(Network& net, Rng& rng, float scale = 0.3f) {
   for (auto& p : net.parameters())
-    if (p.name.find("bias") != std::string::npos || p.name.find("noise_strength") != std::string::npos)
-      rng.fill_normal(p.param->value, 0.f, scale);
+    if (p.name.find("bias") != std::string::npos || p.name.find("noise_strength") != std::string::npos) {
+      Tensor d = randn(p.param->value.shape(), rng, scale);
+      p.param->value.add_(d);
+    }
 }
 
 Tensor concat_out(const TextureOutput& o) {
@@ -425,10 +429,35 @@ TEST(ModelSGSynthesis, WIndexSharing) {
 
 // ---- gradients ---------------------------------------------------------------------------------------------
 
-// The tiny networks are strongly curved (StyleSplit products, demodulation over 4-6 channels) and a
-// step of the central difference crosses lrelu kinks of the 8x8 maps: 1e-2 is off by ~10%, 1e-3 agrees
-// within a few per cent (float32 noise below that). A wrong factor or index fails by far more.
-constexpr double kEps = 1e-3, kTol = 5e-2, kFloor = 0.1;
+// Gradient check by directional derivatives: along v = g/|g| (must give |g|) and two random unit
+// directions (must give <g,v>), each within 5% of |g|. Per-element central differences of these tiny
+// float32 networks are unreliable: large steps cross lrelu kinks, small ones drown in rounding; a
+// direction uses the whole gradient. A correct gradient agrees at one of four steps, a wrong one at none.
+void check_grad_steps(const std::function<Tensor()>& fwd, Tensor& t, const Tensor& g, const Tensor& w,
+                      const std::string& what, Rng& rng, double tol = 5e-2) {
+  ASSERT_EQ(t.numel(), g.numel()) << what;
+  const double gnorm = std::sqrt(nn_test::dot(g, g));
+  ASSERT_GT(gnorm, 0.0) << what << ": gradient is exactly zero";
+  for (int d = 0; d < 3; ++d) {
+    Tensor v = d == 0 ? g.clone() : randn(t.shape(), rng);
+    v.mul_(float(1.0 / std::sqrt(nn_test::dot(v, v))));
+    const double expect = nn_test::dot(v, g);
+    double best = 1e30, best_n = 0;
+    const Tensor keep = t.clone();
+    for (double eps : {1e-2, 3e-3, 1e-3, 3e-4}) {
+      t.add_(v, float(eps));
+      double lp = nn_test::dot(w, fwd());
+      std::memcpy(t.data(), keep.data(), sizeof(float) * t.numel());
+      t.add_(v, float(-eps));
+      double lm = nn_test::dot(w, fwd());
+      std::memcpy(t.data(), keep.data(), sizeof(float) * t.numel());
+      double num = (lp - lm) / (2 * eps), err = std::fabs(num - expect) / gnorm;
+      if (err < best) best = err, best_n = num;
+    }
+    EXPECT_LE(best, tol) << what << (d == 0 ? " along the gradient" : " along a random direction")
+                         << ": analytic " << expect << " vs central difference " << best_n << " (|g| " << gnorm << ")";
+  }
+}
 
 void check_generator_gradients(AffineKind kind) {
   GuideGenerator g(tiny_config(8, kind));
@@ -445,7 +474,7 @@ void check_generator_gradients(AffineKind kind) {
   g.zero_grad();
   g.synthesize(ws);
   Tensor gws = g.synthesize_backward(gi, gm);
-  check_grad(fwd, ws, gws, r, "d/d ws", kEps, kTol, 40, kFloor);
+  check_grad_steps(fwd, ws, gws, r, "d/d ws", rng);
   const std::set<std::string> sample = {
       "backbone.synthesis.b4.const",
       "backbone.synthesis.b4.conv1.weight",
@@ -466,7 +495,7 @@ void check_generator_gradients(AffineKind kind) {
   for (auto& p : g.parameters())
     if (sample.count(p.name)) {
       Tensor analytic = p.param->grad.clone();
-      check_grad(fwd, p.param->value, analytic, r, p.name, kEps, kTol, 12, kFloor);
+      check_grad_steps(fwd, p.param->value, analytic, r, p.name, rng);
       ++checked;
     }
   EXPECT_EQ(checked, 12);  // 10 common + 2 of the affine variant
@@ -495,7 +524,7 @@ TEST(ModelSGGrad, ResidualDecoderDenormalisation) {
   d.zero_grad();
   d.synthesize(ws);
   Tensor gws = d.synthesize_backward(r, Tensor());
-  check_grad(fwd, ws, gws, r, "residual d/d ws", kEps, kTol, 20, kFloor);
+  check_grad_steps(fwd, ws, gws, r, "residual d/d ws", rng);
 }
 
 TEST(ModelSGMapping, ForwardTruncationAndGradient) {
@@ -578,3 +607,152 @@ TEST(ModelSGDeterminism, SameSeedSameBits) {
 }
 
 
+
+// ---- guide discriminator -----------------------------------------------------------------------------------
+
+namespace {
+
+// Zero-pad p on every side, then (true) convolve with the 1331 filter and keep every down-th sample.
+Tensor naive_fir(const Tensor& x, int p, int down) {
+  const float f1[4] = {1, 3, 3, 1};
+  int N = int(x.dim(0)), C = int(x.dim(1)), H = int(x.dim(2)), W = int(x.dim(3));
+  int Hf = H + 2 * p - 3, Wf = W + 2 * p - 3;
+  int Ho = (Hf - 1) / down + 1, Wo = (Wf - 1) / down + 1;
+  Tensor y({N, C, Ho, Wo});
+  for (int n = 0; n < N; ++n)
+    for (int c = 0; c < C; ++c)
+      for (int i = 0; i < Ho; ++i)
+        for (int j = 0; j < Wo; ++j) {
+          double acc = 0;
+          for (int ky = 0; ky < 4; ++ky)
+            for (int kx = 0; kx < 4; ++kx) {
+              int iy = i * down + ky - p, ix = j * down + kx - p;
+              if (iy >= 0 && iy < H && ix >= 0 && ix < W) acc += f1[ky] * f1[kx] / 64.0 * x.at({n, c, iy, ix});
+            }
+          y.at({n, c, i, j}) = float(acc);
+        }
+  return y;
+}
+
+Tensor naive_conv_layer(const Conv2dLayer& L, const Tensor& x, float gain) {
+  const auto& cv = L.conv;
+  Tensor w = cv.weight.value.clone();
+  w.mul_(1.f / std::sqrt(float(cv.in_channels * cv.kernel * cv.kernel)));
+  Tensor y;
+  if (L.down == 1) y = naive_conv(x, w, cv.bias.value, 1, cv.kernel / 2);
+  else if (cv.kernel == 1) y = naive_conv(naive_fir(x, 1, 2), w, cv.bias.value, 1, 0);
+  else y = naive_conv(naive_fir(x, 2, 1), w, cv.bias.value, 2, 0);
+  for (int64_t i = 0; i < y.numel(); ++i) y[i] = L.act == perm::nn::Act::LReLU ? lrelu2(y[i]) * gain : y[i] * gain;
+  return y;
+}
+
+Tensor naive_discriminator(const GuideDiscriminator& D, const Tensor& tex, const Tensor& mask) {
+  int N = int(tex.dim(0)), Ct = int(tex.dim(1)), R = int(tex.dim(2));
+  Tensor x({N, Ct + 1, R, R});
+  for (int n = 0; n < N; ++n)
+    for (int c = 0; c <= Ct; ++c)
+      for (int i = 0; i < R; ++i)
+        for (int j = 0; j < R; ++j)
+          x.at({n, c, i, j}) = c < Ct ? tex.at({n, c, i, j}) : mask.at({n, 0, i, j}) * 2.f - 1.f;
+  const float g = std::sqrt(0.5f);
+  for (auto& b : D.blocks) {
+    if (b->fromrgb) x = naive_conv_layer(*b->fromrgb, x, 1.f);
+    Tensor y = naive_conv_layer(b->skip, x, g);
+    x = naive_add(naive_conv_layer(b->conv1, naive_conv_layer(b->conv0, x, 1.f), g), y);
+  }
+  // minibatch stddev: group G, sample n in group n % (N/G)
+  int C = int(x.dim(1)), G = std::min(D.config.mbstd_group, N), M = N / G;
+  Tensor xs({N, C + 1, 4, 4});
+  for (int m = 0; m < M; ++m) {
+    double acc = 0;
+    for (int c = 0; c < C; ++c)
+      for (int p = 0; p < 16; ++p) {
+        double mu = 0, var = 0;
+        for (int k = 0; k < G; ++k) mu += x[(int64_t(k * M + m) * C + c) * 16 + p];
+        mu /= G;
+        for (int k = 0; k < G; ++k) {
+          double d = x[(int64_t(k * M + m) * C + c) * 16 + p] - mu;
+          var += d * d;
+        }
+        acc += std::sqrt(var / G + 1e-8);
+      }
+    for (int k = 0; k < G; ++k) {
+      int n = k * M + m;
+      for (int c = 0; c < C; ++c)
+        for (int p = 0; p < 16; ++p) xs[(int64_t(n) * (C + 1) + c) * 16 + p] = x[(int64_t(n) * C + c) * 16 + p];
+      for (int p = 0; p < 16; ++p) xs[(int64_t(n) * (C + 1) + C) * 16 + p] = float(acc / (C * 16));
+    }
+  }
+  Tensor h = naive_conv_layer(*D.conv, xs, 1.f).reshape({N, -1}).clone();
+  h = naive_fc(h, *D.fc);
+  for (int64_t i = 0; i < h.numel(); ++i) h[i] = lrelu2(h[i]);
+  return naive_fc(h, *D.out);
+}
+
+DiscriminatorConfig tiny_disc(int res = 16) {
+  DiscriminatorConfig c;
+  c.img_resolution = res;
+  c.texture_channels = 2;
+  c.channel_base = 64;
+  c.channel_max = 4;
+  c.mbstd_group = 4;  // over 2 samples the stddev is |a-b|/2, a kink for central differences
+  return c;
+}
+
+}  // namespace
+
+TEST(ModelSGDiscriminator, PaperParameterCountAndNames) {
+  GuideDiscriminator D;
+  // §4.3 layer by layer: b32 fromrgb 1x1 11->512; per block conv0 3x3, conv1 3x3 (+bias), skip 1x1 (no
+  // bias); epilogue conv 3x3 513->512, fc 8192->512, out 512->1.
+  const int64_t C = 512;
+  int64_t block = (C * C * 9 + C) * 2 + C * C;
+  int64_t expect = (11 * C + C) + 3 * block + (513 * C * 9 + C) + (8192 * C + C) + (C + 1);
+  EXPECT_EQ(count_parameters(D.parameters()), expect);
+  auto m = param_shapes(D);
+  expect_entry(m, "b32.fromrgb.weight", {512, 11, 1, 1});
+  expect_entry(m, "b32.conv1.weight", {512, 512, 3, 3});
+  expect_entry(m, "b16.skip.weight", {512, 512, 1, 1});
+  expect_entry(m, "b4.conv.weight", {512, 513, 3, 3});
+  expect_entry(m, "b4.fc.weight", {512, 8192});
+  expect_entry(m, "b4.out.weight", {1, 512});
+  EXPECT_EQ(m.count("b16.fromrgb.weight"), 0u);
+  EXPECT_EQ(m.count("b8.skip.bias"), 0u);
+}
+
+TEST(ModelSGDiscriminator, MatchesNaiveReferenceAndGradients) {
+  GuideDiscriminator D(tiny_disc(16));
+  ASSERT_EQ(D.blocks.size(), 2u);  // b16, b8
+  Rng rng(9);
+  D.init(rng);
+  randomise_all(D, rng);
+  Tensor tex = randn({4, 2, 16, 16}, rng), mask(Shape{4, 1, 16, 16});
+  rng.fill_uniform(mask, 0.f, 1.f);
+  Tensor y = D.forward(tex, mask);
+  Tensor ref = naive_discriminator(D, tex, mask);
+  ASSERT_TRUE(y.same_shape(ref)) << perm::nn::shape_str(y.shape());
+  EXPECT_LE(y.max_abs_diff(ref), 1e-4f * std::max(1.f, float(std::fabs(ref[0]))));
+
+  auto fwd = [&] { return D.forward(tex, mask); };
+  Tensor r = randn({4, 1}, rng);
+  D.zero_grad();
+  fwd();
+  auto [gt, gm] = D.backward(r);
+  auto check_elems = [&](Tensor& t, const Tensor& analytic, const std::string& what) {
+    check_grad_steps(fwd, t, analytic, r, what, rng);
+  };
+  check_elems(tex, gt, "D d/d texture");
+  check_elems(mask, gm, "D d/d mask");
+  const std::set<std::string> sample = {"b16.fromrgb.weight", "b16.conv1.weight", "b16.skip.weight",
+                                        "b8.conv0.bias", "b4.conv.weight", "b4.fc.weight", "b4.out.bias"};
+  int checked = 0;
+  for (auto& p : D.parameters())
+    if (sample.count(p.name)) {
+      Tensor analytic = p.param->grad.clone();
+      check_elems(p.param->value, analytic, "D " + p.name);
+      ++checked;
+    }
+  EXPECT_EQ(checked, 7);
+  EXPECT_THROW(D.forward(randn({6, 2, 16, 16}, rng), Tensor::zeros({6, 1, 16, 16})), std::invalid_argument)
+      << "batch 6 is not a multiple of the mbstd group 4";
+}

@@ -1,6 +1,6 @@
 // StyleGAN2 networks of Perm (PERM_REFERENCE §4.1–4.3, 4.5, 4.6) on the nn engine: mapping, synthesis
 // (skip architecture), the PCA decoder head, the guide generator (RawNeuralTexture, G_ema) and the residual
-// decoder (the synthesis path of ResNeuralTexture), plus the guide discriminator.
+// decoder (the synthesis path of ResNeuralTexture), and the guide discriminator (training).
 //
 // Every network has an explicit forward (caches what backward needs) and backward (returns input gradients,
 // ADDS parameter gradients), like perm::nn modules. Parameter and buffer names are the PyTorch state-dict
@@ -8,6 +8,7 @@
 // safetensors file loads by name. Tensors are float32; ws are [N, num_ws, w_dim]; images NCHW.
 #pragma once
 
+#include <algorithm>
 #include <memory>
 #include <string>
 #include <utility>
@@ -241,6 +242,78 @@ class ResidualDecoder : public Network {
   SynthesisNetwork synthesis;
   PCADecoderHead decoder;
   Tensor mean, std_dev;  // buffers "mean", "std" [1,C,1,1]; identity (0, 1) until loaded
+};
+
+// ---- guide discriminator (§4.3; training only) -------------------------------------------------------------
+
+// StyleGAN2 Conv2dLayer: k x k conv with weight gain 1/sqrt(Cin k^2), optional down = 2 (1331 FIR, then a
+// stride-2 conv; for k = 1 the FIR itself decimates), bias, act * default_gain(act) * gain.
+// x [N,Cin,H,W] -> [N,Cout,H/down,W/down]. Names weight [Cout,Cin,k,k], bias [Cout]; buffer resample_filter.
+class Conv2dLayer {
+ public:
+  Conv2dLayer(int in_channels, int out_channels, int kernel, nn::Act act, int down = 1, bool bias = true);
+  void init(nn::Rng& rng);
+  Tensor forward(const Tensor& x, float gain = 1.f);
+  Tensor backward(const Tensor& gy);  // -> grad x
+  void collect_parameters(const std::string& prefix, std::vector<nn::NamedParameter>& out);
+  void collect_buffers(const std::string& prefix, std::vector<nn::NamedBuffer>& out);
+  nn::Conv2d conv;
+  nn::Act act;
+  int down;
+  Tensor resample_filter;  // [4,4]
+ private:
+  float gain_ = 1.f;
+  Tensor z_;  // conv output incl. bias (pre-activation)
+  nn::Shape x_shape_;
+};
+
+// ResNet discriminator block at resolution res: (fromrgb 1x1 on the first block) -> conv0 3x3 ->
+// conv1 3x3 down 2 (gain sqrt(0.5)) + skip 1x1 down 2 no bias (gain sqrt(0.5)). [N,C,res,res] -> [N,Cout,res/2,res/2].
+class DiscriminatorBlock {
+ public:
+  DiscriminatorBlock(int in_channels /* 0: first block, takes the image */, int tmp_channels, int out_channels,
+                     int img_channels, int resolution);
+  void init(nn::Rng& rng);
+  Tensor forward(const Tensor& x);
+  Tensor backward(const Tensor& gy);
+  void collect_parameters(const std::string& prefix, std::vector<nn::NamedParameter>& out);
+  void collect_buffers(const std::string& prefix, std::vector<nn::NamedBuffer>& out);
+  int resolution;
+  std::unique_ptr<Conv2dLayer> fromrgb;
+  Conv2dLayer conv0, conv1, skip;
+  Tensor resample_filter;  // [4,4]
+};
+
+struct DiscriminatorConfig {
+  int img_resolution = 32;  // R, power of two >= 8
+  int texture_channels = 10;  // guide texture channels; the mask adds one (input 11)
+  int channel_base = 32768;
+  int channel_max = 512;
+  int mbstd_group = 4;
+  int channels_at(int res) const { return std::min(channel_base / res, channel_max); }
+  void validate(const std::string& what = "DiscriminatorConfig") const;
+};
+DiscriminatorConfig paper_discriminator_config();
+
+// Guide discriminator: x = concat(texture, mask*2-1) -> blocks bR … b8 -> epilogue b4: minibatch-stddev
+// (group mbstd_group, 1 channel), conv 3x3 (C+1 -> C), FC(16C -> C, lrelu), FC(C -> 1) -> logits [N,1].
+// Names bR.fromrgb.*, bR.conv0.*, bR.conv1.*, bR.skip.weight, b4.conv.*, b4.fc.*, b4.out.*.
+class GuideDiscriminator : public Network {
+ public:
+  explicit GuideDiscriminator(const DiscriminatorConfig& cfg = paper_discriminator_config());
+  void init(nn::Rng& rng);
+  // texture [N,Ct,R,R], mask [N,1,R,R] (in [0,1]) -> logits [N,1]. N must be a multiple of min(N, mbstd_group).
+  Tensor forward(const Tensor& texture, const Tensor& mask);
+  std::pair<Tensor, Tensor> backward(const Tensor& grad_logits);  // -> {grad texture, grad mask}
+  void collect_parameters(const std::string& prefix, std::vector<nn::NamedParameter>& out) override;
+  void collect_buffers(const std::string& prefix, std::vector<nn::NamedBuffer>& out) override;
+  DiscriminatorConfig config;
+  std::vector<std::unique_ptr<DiscriminatorBlock>> blocks;
+  nn::MinibatchStd mbstd;
+  std::unique_ptr<Conv2dLayer> conv;
+  std::unique_ptr<nn::FullyConnected> fc, out;
+ private:
+  nn::Shape conv_out_shape_;
 };
 
 }  // namespace perm::model
