@@ -6,6 +6,7 @@
 #include <string>
 
 #include "perm/nn/ops.h"
+#include "model/model_detail.h"
 
 namespace perm::model {
 
@@ -14,9 +15,7 @@ using nn::NamedParameter;
 using nn::Tensor;
 
 namespace {
-void check_positive(int v, const std::string& what) {
-  if (v <= 0) throw std::invalid_argument(what + ": expected a positive integer, got " + std::to_string(v));
-}
+using detail::check_positive;
 }  // namespace
 
 // ---- Subsample2 -----------------------------------------------------------------------------------------

@@ -8,6 +8,7 @@
 
 #include "perm/nn/init.h"
 #include "perm/nn/ops.h"
+#include "model/model_detail.h"
 
 namespace perm::model {
 
@@ -17,9 +18,7 @@ using nn::Tensor;
 
 namespace {
 
-void check_positive(int v, const std::string& what) {
-  if (v <= 0) throw std::invalid_argument(what + ": expected a positive integer, got " + std::to_string(v));
-}
+using detail::check_positive;
 
 void collect_bn(nn::BatchNorm2d& bn, const std::string& p, std::vector<NamedParameter>& out) {
   bn.collect_parameters(p, out);
