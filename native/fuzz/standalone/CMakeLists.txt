@@ -16,7 +16,7 @@ set(SAN -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-f
 
 # Library code: instrumented for coverage (fuzzer-no-link) and sanitizers.
 set(PERM_FUZZ_LIB_SOURCES
-  ${SRC}/hair/strands.cpp
+  ${SRC}/hair/strands.cpp ${SRC}/hair/memory.cpp
   ${SRC}/io/hair_io.cpp ${SRC}/io/hair_data.cpp ${SRC}/io/hair_cy.cpp ${SRC}/io/hair_ply.cpp
   ${SRC}/io/hair_obj.cpp ${SRC}/io/roots_txt.cpp ${SRC}/io/frame.cpp)
 add_library(perm_fuzz_io STATIC ${PERM_FUZZ_LIB_SOURCES})
