@@ -114,10 +114,10 @@ V comb_direction(const GlobalParams& g, const RootFrame& f) {
 // Keeps p at least `margin` outside the head/body; returns true if it moved. *clearance receives the
 // signed distance after the move (approximately; exact when nothing moved).
 // Iterates: near thin or concave parts (the ears) one step along the gradient can land inside again.
-bool push_out(const Environment& env, V& p, float margin, float* clearance = nullptr) {
+bool push_out(const Environment& env, V& p, float margin, float* clearance = nullptr, int max_steps = 4) {
   bool moved = false;
   float phi = 0;
-  for (int it = 0; it < 4; ++it) {
+  for (int it = 0; it < max_steps; ++it) {
     float grad[3];
     const float pp[3] = {p.x, p.y, p.z};
     phi = env.sdf(pp, grad);
@@ -229,7 +229,8 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
     const float margin = ramped_margin(opt.surface_margin, float(k) * h);
     float clearance = 0;
     for (int it = 0; it < 2; ++it) {
-      if (!push_out(env, pn, margin, &clearance)) break;
+      // One step per try here: the loop re-checks after re-projecting onto the step length anyway.
+      if (!push_out(env, pn, margin, &clearance, 1)) break;
       pn = p + normalized(pn - p, d) * h;
     }
     d = normalized(pn - p, d);
