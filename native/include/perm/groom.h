@@ -105,7 +105,8 @@ struct BodyProxy {
   float shoulder_a[3] = {-0.17f, 0.025f, -0.235f}, shoulder_b[3] = {0.17f, 0.025f, -0.235f};
   float shoulder_radius = 0.06f;
 };
-// Signed distance (m) to the proxy; grad (3 floats, unit) if non-null.
+// Signed distance (m) to the proxy; grad (3 floats, unit) if non-null. More than 2 cm above the proxy
+// it returns the height above its top instead (a lower bound on the distance, still > 2 cm).
 float body_proxy_sdf(const BodyProxy& body, const float* p, float* grad);
 // A closed triangle mesh of the proxy (for renders).
 Mesh body_proxy_mesh(const BodyProxy& body, int segments = 32);

@@ -369,6 +369,14 @@ float capsule_sdf(const float* p, const float* a_, const float* b_, float r, V& 
 }  // namespace
 
 float body_proxy_sdf(const BodyProxy& body, const float* p, float* grad) {
+  // Most hair points are well above the neck: the height above the proxy's top is a lower bound on the
+  // distance to it, and enough for callers that only need to know it is positive and large.
+  const float top = std::max(std::max(body.neck_a[2], body.neck_b[2]) + body.neck_radius,
+                             std::max(body.shoulder_a[2], body.shoulder_b[2]) + body.shoulder_radius);
+  if (p[2] > top + 0.02f) {
+    if (grad) grad[0] = 0, grad[1] = 0, grad[2] = 1;
+    return p[2] - top;
+  }
   V g1, g2;
   const float neck = capsule_sdf(p, body.neck_a, body.neck_b, body.neck_radius, g1);
   const float shoulders = capsule_sdf(p, body.shoulder_a, body.shoulder_b, body.shoulder_radius, g2);
