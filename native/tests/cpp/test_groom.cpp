@@ -141,8 +141,8 @@ TEST(Groom, BaldPatternsAndBobCut) {
   Style s = sample_style(4, Family::receding);
   s.global.bald_crown = 0.6f;
   std::vector<uint8_t> hair;
-  grow(s, env, roots, {}, &hair);
-  const GroomStats gs = groom_stats(grow(s, env, roots, {}, &hair), hair, env);
+  const Strands grown = grow(s, env, roots, {}, &hair);
+  const GroomStats gs = groom_stats(grown, hair, env);
   EXPECT_GT(gs.bald_fraction, 0.05);
   EXPECT_LT(gs.bald_fraction, 0.9);
   Style bob = sample_style(4, Family::bob);
