@@ -6,6 +6,11 @@ Two routes, chosen by feature detection:
 - Blender 3.4-3.6: a temporary mesh of polylines, a Geometry Nodes "Mesh to Curve" modifier, then
   ``object.convert(target='CURVES')``; the converted curves are then reordered to match the input.
 Once the topology exists, updates only rewrite positions (``set_positions``).
+
+Attachment (``attach``): ``surface`` + ``surface_uv_map``, a CURVE-domain FLOAT2 ``surface_uv_coordinate``,
+parenting with an identity parent inverse (hair object space = surface object space), the surface's rest
+position, and a Geometry Nodes modifier with a "Deform Curves on Surface" node: deforming or moving the
+surface moves the roots with it. ``hair_material`` makes a Principled Hair BSDF material for Cycles.
 """
 import bpy
 import numpy as np
@@ -112,5 +117,149 @@ def set_radius(obj, sizes, radius, tip=0.35):
     """Per-point radius (m), tapering linearly from `radius` at the root to tip*radius at the tip."""
     sizes = np.asarray(sizes, np.int64)
     attr = obj.data.attributes.get("radius") or obj.data.attributes.new("radius", "FLOAT", "POINT")
-    t = np.concatenate([np.linspace(1.0, tip, int(s), dtype=np.float32) for s in sizes]) if len(sizes) else []
-    attr.data.foreach_set("value", (radius * np.asarray(t, np.float32)).astype(np.float32))
+    if len(sizes) == 0:
+        return
+    starts = np.repeat(np.cumsum(sizes) - sizes, sizes)
+    along = (np.arange(int(sizes.sum())) - starts) / np.repeat(np.maximum(sizes - 1, 1), sizes)
+    t = 1.0 - (1.0 - tip) * along
+    attr.data.foreach_set("value", (radius * t).astype(np.float32))
+
+
+def set_curve_type(obj, curve_type="CATMULL_ROM"):
+    """'CATMULL_ROM' (Blender's default for new curves) or 'POLY'. 4.x: Curves.set_types; 3.4 keeps the
+    default (its type-count cache does not follow a written attribute)."""
+    if curve_type not in ("CATMULL_ROM", "POLY"):
+        raise ValueError("set_curve_type: curve_type must be CATMULL_ROM or POLY, got %r" % (curve_type,))
+    if "set_types" in obj.data.bl_rna.functions:
+        obj.data.set_types(type=curve_type)
+        return True
+    return curve_type == "CATMULL_ROM"
+
+
+def _new_group_socket(group, in_out, name, socket_type="NodeSocketGeometry"):
+    if hasattr(group, "interface"):  # 4.0+
+        group.interface.new_socket(name, in_out=in_out, socket_type=socket_type)
+    elif in_out == "INPUT":
+        group.inputs.new(socket_type, name)
+    else:
+        group.outputs.new(socket_type, name)
+
+
+def deform_on_surface_group(name="Perm Deform Curves on Surface"):
+    """A node group: Group Input -> Deform Curves on Surface -> Group Output (shared by hair objects)."""
+    group = bpy.data.node_groups.get(name)
+    if group is not None:
+        return group
+    group = bpy.data.node_groups.new(name, "GeometryNodeTree")
+    _new_group_socket(group, "INPUT", "Geometry")
+    _new_group_socket(group, "OUTPUT", "Geometry")
+    if hasattr(group, "is_modifier"):
+        group.is_modifier = True
+    gin = group.nodes.new("NodeGroupInput")
+    gout = group.nodes.new("NodeGroupOutput")
+    deform = group.nodes.new("GeometryNodeDeformCurvesOnSurface")
+    gin.location, deform.location, gout.location = (-300, 0), (0, 0), (300, 0)
+    group.links.new(gin.outputs[0], deform.inputs[0])
+    group.links.new(deform.outputs[0], gout.inputs[0])
+    return group
+
+
+def set_surface_uv(obj, uv):
+    """Per-curve surface uv (C, 2) float32 in the surface's UV map (where each root sits)."""
+    uv = np.ascontiguousarray(uv, np.float32).reshape(-1, 2)
+    if len(uv) != len(obj.data.curves):
+        raise ValueError("set_surface_uv: %d uvs for %d curves" % (len(uv), len(obj.data.curves)))
+    attr = obj.data.attributes.get("surface_uv_coordinate")
+    if attr is None or attr.domain != "CURVE" or attr.data_type != "FLOAT2":
+        if attr is not None:
+            obj.data.attributes.remove(attr)
+        attr = obj.data.attributes.new("surface_uv_coordinate", "FLOAT2", "CURVE")
+    attr.data.foreach_set("vector", uv.ravel())
+
+
+def attach(obj, surface, uv_map, uv):
+    """Attach hair Curves `obj` to mesh object `surface` (roots given in the surface's object space).
+
+    uv (C, 2): each root's coordinate in the UV map named `uv_map` of the surface (non-overlapping there).
+    """
+    if surface.type != "MESH":
+        raise ValueError("attach: the surface %r is a %s, expected a mesh" % (surface.name, surface.type))
+    if uv_map not in surface.data.uv_layers:
+        raise ValueError("attach: the surface %r has no UV map %r" % (surface.name, uv_map))
+    obj.data.surface = surface
+    obj.data.surface_uv_map = uv_map
+    set_surface_uv(obj, uv)
+    obj.parent = surface
+    obj.matrix_parent_inverse.identity()
+    obj.matrix_world = surface.matrix_world.copy()
+    surface.add_rest_position_attribute = True
+    mod = obj.modifiers.get("Surface Deform") or obj.modifiers.new("Surface Deform", "NODES")
+    mod.node_group = deform_on_surface_group()
+    return mod
+
+
+def hair_material(name="Perm Hair", melanin=0.65, redness=0.35, roughness=0.3):
+    """A Principled Hair BSDF material (melanin parametrisation) for Cycles; reused when it exists."""
+    mat = bpy.data.materials.get(name)
+    if mat is not None:
+        return mat
+    mat = bpy.data.materials.new(name)
+    mat.use_nodes = True
+    nt = mat.node_tree
+    nt.nodes.clear()
+    out = nt.nodes.new("ShaderNodeOutputMaterial")
+    bsdf = nt.nodes.new("ShaderNodeBsdfHairPrincipled")
+    bsdf.parametrization = "MELANIN"
+    for key, value in (("Melanin", melanin), ("Melanin Redness", redness), ("Roughness", roughness)):
+        if key in bsdf.inputs:
+            bsdf.inputs[key].default_value = value
+    bsdf.location, out.location = (-300, 0), (0, 0)
+    nt.links.new(bsdf.outputs[0], out.inputs["Surface"])
+    return mat
+
+
+def set_material(obj, mat):
+    if not obj.data.materials:
+        obj.data.materials.append(mat)
+    else:
+        obj.data.materials[0] = mat
+
+
+def get_surface_uv(obj):
+    attr = obj.data.attributes.get("surface_uv_coordinate")
+    out = np.empty(len(obj.data.curves) * 2, np.float32)
+    attr.data.foreach_get("vector", out)
+    return out.reshape(-1, 2)
+
+
+def evaluated_positions(obj, depsgraph=None):
+    """Point positions (P, 3) float32 after modifiers (the deformed hair), in the hair's object space."""
+    depsgraph = depsgraph or bpy.context.evaluated_depsgraph_get()
+    ev = obj.evaluated_get(depsgraph)
+    out = np.empty(len(ev.data.points) * 3, np.float32)
+    ev.data.attributes["position"].data.foreach_get("vector", out)
+    return out.reshape(-1, 3)
+
+
+def replace_topology(obj, points, sizes):
+    """Give `obj` new Curves data with `sizes` curves holding `points`, keeping its surface, UV map name,
+    materials and modifiers (the object, its ID properties and its parent stay)."""
+    points = np.ascontiguousarray(points, np.float32).reshape(-1, 3)
+    sizes = np.asarray(sizes, np.int64)
+    old = obj.data
+    if has_add_curves():
+        data = bpy.data.hair_curves.new(old.name)
+        data.add_curves([int(s) for s in sizes])
+    else:
+        tmp = make_curves(obj.name + "_tmp", points, sizes)
+        data = tmp.data
+        bpy.data.objects.remove(tmp)
+    data.surface = old.surface
+    data.surface_uv_map = old.surface_uv_map
+    for m in old.materials:
+        data.materials.append(m)
+    obj.data = data
+    set_positions(obj, points)
+    if old.users == 0:
+        bpy.data.hair_curves.remove(old)
+    return obj

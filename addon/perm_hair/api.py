@@ -1,0 +1,218 @@
+"""The add-on's headless Python API (works with ``blender -b``; no UI needed).
+
+    from perm_hair import api
+    hair = api.generate(seed_theta=3, seed_beta=5, roots=10000)   # head + attached Perm hair Curves object
+    api.randomize(hair, theta=True, beta=False, seed=7)
+    api.transfer_curls(hair, other)                                # hair takes other's β (curls)
+    mid = api.interpolate(hair, other, 0.5, mode="both")           # a new object between the two
+    api.export(hair, "/tmp/hair.ply")                              # .data .hair .ply (native), .abc (4.2+)
+    api.render("/tmp/hair.png", samples=16, size=512)             # Cycles CPU still of the scene
+
+Objects are bpy.types.Object; all positions are metres in the head's object space (Blender frame).
+Errors are ValueError / RuntimeError naming the field or file.
+"""
+import math
+import os
+
+import bpy
+import numpy as np
+
+from . import curves, hair, scene
+from .core import edits, native
+from .core.params import HairParams
+
+
+def _params(**kw):
+    p = HairParams()
+    for k, v in kw.items():
+        if not hasattr(p, k):
+            raise ValueError("generate: unknown parameter %r" % k)
+        setattr(p, k, v)
+    return p.validate()
+
+
+def generate(surface=None, name="Perm Hair", **params):
+    """A new Perm hair object (HairParams fields as keywords: seed_theta, seed_beta, truncation, roots,
+    points, radius, theta_sliders, beta_sliders, model_path, smooth_k...). surface: our head object, or None
+    to import it (reused when the scene already has one)."""
+    p = _params(**params)
+    if surface is None:
+        surface = next((o for o in bpy.context.scene.objects if scene.is_our_head(o)), None)
+    return hair.create(p, surface=surface, name=name)
+
+
+def set_params(obj, **changes):
+    """Change parameters of a Perm hair object and regenerate (returns the core Result with ms timings)."""
+    p = hair.get_params(obj)
+    for k, v in changes.items():
+        if not hasattr(p, k):
+            raise ValueError("set_params: unknown parameter %r" % k)
+        setattr(p, k, v)
+    res = hair.set_params(obj, p)
+    from . import props
+    props.params_to_props(obj, p)
+    return res
+
+
+def randomize(obj, theta=True, beta=True, seed=None):
+    """New seeds for θ and/or β (seed None: drawn from numpy's global generator)."""
+    rng = np.random.default_rng(seed)
+    ch = {}
+    if theta:
+        ch["seed_theta"] = int(rng.integers(0, 2 ** 31 - 1))
+    if beta:
+        ch["seed_beta"] = int(rng.integers(0, 2 ** 31 - 1))
+    return set_params(obj, **ch)
+
+
+def transfer_curls(target, source):
+    """target keeps its θ (haircut, guide strands) and takes source's β (curls)."""
+    for o, what in ((target, "target"), (source, "source")):
+        if not hair.is_perm_hair(o):
+            raise ValueError("transfer_curls: the %s %r is not a Perm hair object" % (what, getattr(o, "name", o)))
+    tt, tb, _ = hair.get_latents(target)
+    _, sb, _ = hair.get_latents(source)
+    th, be = edits.transfer_curls(tt, tb, sb)
+    return hair.regenerate(target, theta=th, beta=be)
+
+
+def interpolate(a, b, t, mode="both", name=None):
+    """A new Perm hair object with latents between a's and b's (linear in W+); a's other parameters."""
+    for o in (a, b):
+        if not hair.is_perm_hair(o):
+            raise ValueError("interpolate: %r is not a Perm hair object" % getattr(o, "name", o))
+    ta, ba, _ = hair.get_latents(a)
+    tb, bb, _ = hair.get_latents(b)
+    th, be = edits.interpolate((ta, ba), (tb, bb), t, mode)
+    surface = a.data.surface
+    obj = hair.create(hair.get_params(a), surface=surface, name=name or "%s x %s" % (a.name, b.name),
+                      theta=th, beta=be)
+    return obj
+
+
+def interpolate_keyframed(a, b, frames, mode="both", name=None):
+    """A new object that moves from a (frame start) to b (frame start + frames): its 'perm_interp_t' is
+    keyframed and a frame-change handler regenerates it."""
+    obj = interpolate(a, b, 0.0, mode, name)
+    ta, ba, _ = hair.get_latents(a)
+    tb, bb, _ = hair.get_latents(b)
+    obj["perm_interp_a"] = np.concatenate([ta.ravel(), ba.ravel()])
+    obj["perm_interp_b"] = np.concatenate([tb.ravel(), bb.ravel()])
+    obj["perm_interp_mode"] = mode
+    obj["perm_interp_t"] = 0.0
+    f0 = bpy.context.scene.frame_start
+    obj.keyframe_insert('["perm_interp_t"]', frame=f0)
+    obj["perm_interp_t"] = 1.0
+    obj.keyframe_insert('["perm_interp_t"]', frame=f0 + int(frames))
+    obj["perm_interp_t"] = 0.0
+    return obj
+
+
+def _interp_frame(scene_, depsgraph=None):
+    for obj in scene_.objects:
+        if not hair.is_perm_hair(obj) or "perm_interp_a" not in obj:
+            continue
+        t = float(obj.get("perm_interp_t", 0.0))
+        if obj.animation_data and obj.animation_data.action:
+            fc = obj.animation_data.action.fcurves.find('["perm_interp_t"]')
+            if fc is not None:
+                t = float(fc.evaluate(scene_.frame_current))
+        s = [int(x) for x in obj["perm_shapes"]]
+        n = s[0] * s[1]
+        A = np.asarray(obj["perm_interp_a"], np.float32)
+        B = np.asarray(obj["perm_interp_b"], np.float32)
+        th, be = edits.interpolate((A[:n].reshape(s[0], s[1]), A[n:].reshape(s[2], s[3])),
+                                   (B[:n].reshape(s[0], s[1]), B[n:].reshape(s[2], s[3])), t,
+                                   obj["perm_interp_mode"])
+        hair.regenerate(obj, theta=th, beta=be)
+
+
+def strands_of(obj):
+    """perm.Strands of the object's current points (object space, metres)."""
+    perm = native.load()
+    pts = curves.get_positions(obj)
+    sizes = curves.get_sizes(obj)
+    offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int32)
+    return perm.Strands(np.ascontiguousarray(pts), offsets)
+
+
+def export(obj, path):
+    """Write the hair: .data / .hair / .ply with perm's writers, .abc with Blender's exporter (4.2+)."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext in (".data", ".hair", ".ply"):
+        native.load().write_hair(path, strands_of(obj))
+        return path
+    if ext == ".abc":
+        if bpy.app.version < (4, 2, 0) or not hasattr(bpy.ops.wm, "alembic_export"):
+            raise RuntimeError("Alembic export of hair Curves needs Blender 4.2+ built with Alembic "
+                               "(this is %s%s)" % (bpy.app.version_string,
+                                                    "" if hasattr(bpy.ops.wm, "alembic_export") else ", without Alembic"))
+        vl = bpy.context.view_layer
+        for o in vl.objects:
+            o.select_set(o is obj)
+        bpy.ops.wm.alembic_export(filepath=path, selected=True)
+        return path
+    raise ValueError("export: %s: unknown extension %r (expected .data, .hair, .ply or .abc)" % (path, ext))
+
+
+def _look_at(obj, target):
+    from mathutils import Vector
+    d = Vector(target) - obj.location
+    obj.rotation_euler = d.to_track_quat("-Z", "Y").to_euler()
+
+
+def render(path, samples=16, size=512, camera=None):
+    """A Cycles CPU still of the scene, from the front-left of our head unless the scene has a camera."""
+    sc = bpy.context.scene
+    if camera is None and sc.camera is None:
+        cam = bpy.data.objects.new("Perm Camera", bpy.data.cameras.new("Perm Camera"))
+        cam.data.lens = 85
+        cam.location = (-0.55, -1.05, 0.12)
+        sc.collection.objects.link(cam)
+        _look_at(cam, (0.0, 0.0, 0.0))
+        sc.camera = cam
+        for loc, power in (((-1.0, -1.2, 1.2), 120.0), ((1.2, -0.6, 0.6), 50.0), ((0.3, 1.2, 1.0), 80.0)):
+            light = bpy.data.objects.new("Perm Light", bpy.data.lights.new("Perm Light", "AREA"))
+            light.data.energy = power
+            light.data.size = 1.0
+            light.location = loc
+            _look_at(light, (0.0, 0.0, 0.0))
+            sc.collection.objects.link(light)
+    elif camera is not None:
+        sc.camera = camera
+    sc.render.engine = "CYCLES"
+    sc.cycles.device = "CPU"
+    sc.cycles.samples = int(samples)
+    sc.cycles.use_denoising = False
+    sc.render.resolution_x = sc.render.resolution_y = int(size)
+    sc.render.resolution_percentage = 100
+    if sc.world is None:
+        sc.world = bpy.data.worlds.new("Perm World")
+    sc.world.color = (0.05, 0.05, 0.06)
+    sc.render.filepath = path
+    sc.render.image_settings.file_format = "PNG"
+    bpy.ops.render.render(write_still=True)
+    return path
+
+
+def save_blend(path):
+    bpy.ops.wm.save_as_mainfile(filepath=path, check_existing=False, copy=True)
+    return path
+
+
+def register_handlers():
+    if _interp_frame_persistent not in bpy.app.handlers.frame_change_post:
+        bpy.app.handlers.frame_change_post.append(_interp_frame_persistent)
+
+
+def unregister_handlers():
+    if _interp_frame_persistent in bpy.app.handlers.frame_change_post:
+        bpy.app.handlers.frame_change_post.remove(_interp_frame_persistent)
+
+
+@bpy.app.handlers.persistent
+def _interp_frame_persistent(scene_, depsgraph=None):
+    try:
+        _interp_frame(scene_, depsgraph)
+    except (ValueError, RuntimeError) as err:
+        print("Perm Hair: interpolation frame:", err)

@@ -1,0 +1,162 @@
+"""From parameters to point arrays for Blender (bpy-free): the add-on's calls into perm.
+
+A HairEngine serves one hair object. Its output has a fixed topology for given (roots, points): every root
+gets a strand of `points` points, strands the model drops (bald, short) collapse onto their root, so a θ or
+β change only rewrites positions. Caches: latents by parameters, roots by (count, seed), and the model's own
+per-stage caches (θ unchanged -> G, F reused; β unchanged -> D reused; roots unchanged -> texel lookup).
+Shapes: roots [N, 3] float32 metres (Blender frame, the head's object space); positions [N * points, 3].
+"""
+import time
+
+import numpy as np
+
+from . import native
+from .model import get_model, head_dir
+from .edits import smooth
+from .params import HairParams, theta_latent, beta_latent
+
+_heads = {}
+
+
+def get_head():
+    perm = native.load()
+    d = head_dir()
+    if d not in _heads:
+        _heads[d] = perm.Head.load(d)
+    return _heads[d]
+
+
+def sample_roots(count, seed):
+    """(positions [N, 3], normals [N, 3]) float32 on our scalp, deterministic in (count, seed)."""
+    pos, nrm = get_head().sample_roots(int(count), int(seed))[:2]
+    return np.ascontiguousarray(pos, np.float32), np.ascontiguousarray(nrm, np.float32)
+
+
+def resample_uniform(strands, points):
+    """[C, points, 3] float32 from perm.Strands of equal length (arc-length resampling in perm)."""
+    perm = native.load()
+    n = strands.num_strands
+    if n == 0:
+        return np.zeros((0, points, 3), np.float32)
+    if strands.uniform_size == points:
+        return np.asarray(strands.points, np.float32).reshape(n, points, 3)
+    return np.asarray(perm.resample(strands, points).points, np.float32).reshape(n, points, 3)
+
+
+class Result:
+    """positions [N*points, 3] float32, sizes [N] int, kept [K] int32, guides [G*points, 3], report, ms."""
+
+
+class HairEngine:
+    def __init__(self):
+        self._roots_key = None
+        self.roots = None
+        self.normals = None
+        self._lat_key = {}
+        self._lat = {}
+        self.last = None
+
+    def set_roots(self, roots):
+        """Explicit roots [N, 3] (restored from a .blend); None = sample from (count, seed) again."""
+        if roots is None:
+            self._roots_key = None
+            return
+        r = np.ascontiguousarray(roots, np.float32).reshape(-1, 3)
+        if not np.isfinite(r).all() or len(r) == 0:
+            raise ValueError("roots: expected finite float32 [N, 3], N > 0")
+        self.roots, self.normals = r, None
+        self._roots_key = ("explicit", len(r))
+
+    def ensure_roots(self, p):
+        key = (int(p.roots), int(p.root_seed))
+        if self._roots_key is None or (self._roots_key[0] != "explicit" and self._roots_key != key):
+            self.roots, self.normals = sample_roots(*key)
+            self._roots_key = key
+        return self.roots
+
+    def latents(self, p, entry=None):
+        """(θ, β) W+ float32 for the parameters (cached on seeds, ψ and sliders)."""
+        entry = entry or get_model(p.model_path)
+        tk = (entry.key, p.seed_theta, p.truncation, tuple(p.theta_sliders))
+        bk = (entry.key, p.seed_beta, tuple(p.beta_sliders))
+        if self._lat_key.get("t") != tk:
+            self._lat["t"], self._lat_key["t"] = theta_latent(entry, p), tk
+        if self._lat_key.get("b") != bk:
+            self._lat["b"], self._lat_key["b"] = beta_latent(entry, p), bk
+        return self._lat["t"], self._lat["b"]
+
+    def generate(self, p, theta=None, beta=None, subset=None, guides=False):
+        """Result for parameters p; theta/beta override the parameter latents (edits, restored files).
+
+        subset: indices into the roots (preview while dragging); positions then cover only those strands.
+        """
+        p = p.validate() if isinstance(p, HairParams) else HairParams.from_dict(p)
+        entry = get_model(p.model_path)
+        t0 = time.perf_counter()
+        roots = self.ensure_roots(p)
+        if theta is None or beta is None:
+            lt, lb = self.latents(p, entry)
+            theta = lt if theta is None else theta
+            beta = lb if beta is None else beta
+        use = roots if subset is None else roots[subset]
+        out = entry.model.generate(np.asarray(theta, np.float32), np.asarray(beta, np.float32), use, filter=True)
+        t1 = time.perf_counter()
+        n, P = len(use), int(p.points)
+        pts = np.empty((n, P, 3), np.float32)
+        pts[:] = use[:, None, :]  # dropped strands collapse onto their roots
+        kept = np.asarray(out.kept, np.int64)
+        if len(kept):
+            strands = out.strands
+            if int(p.smooth_k) < 64:
+                codec = getattr(entry.model, "codec", None)
+                sm = smooth(np.asarray(strands.points, np.float32).reshape(len(kept), -1, 3), p.smooth_k, codec)
+                strands = native.load().Strands.from_array(sm)
+            pts[kept] = resample_uniform(strands, P)
+        r = Result()
+        r.positions = pts.reshape(-1, 3)
+        r.sizes = np.full(n, P, np.int32)
+        r.kept = kept
+        r.subset = subset
+        r.report = dict(out.report)
+        r.guides = resample_uniform(out.guide_strands, P).reshape(-1, 3) if guides else None
+        r.theta, r.beta = np.asarray(theta, np.float32), np.asarray(beta, np.float32)
+        r.ms = {"model": 1000 * (t1 - t0), "post": 1000 * (time.perf_counter() - t1)}
+        r.timings = entry.model.last_timings() if hasattr(entry.model, "last_timings") else {}
+        self.last = r
+        return r
+
+
+def preview_subset(n, fraction):
+    """Every k-th strand, k = round(1 / fraction): the strands refreshed while a slider is dragged."""
+    k = max(1, int(round(1.0 / max(fraction, 1e-3))))
+    return np.arange(0, n, k, dtype=np.int64)
+
+
+class Debouncer:
+    """Coalesces slider changes: `touch()` on every change; `due(now)` says whether to regenerate now and
+    whether that is a preview (changes still arriving) or the final full update (quiet for `settle` s)."""
+
+    def __init__(self, preview_interval=0.05, settle=0.25):
+        self.preview_interval = preview_interval
+        self.settle = settle
+        self.last_change = None
+        self.last_run = 0.0
+        self.pending = False
+
+    def touch(self, now=None):
+        self.last_change = time.monotonic() if now is None else now
+        self.pending = True
+
+    def due(self, now=None):
+        """None (nothing to do yet), 'preview' or 'full'."""
+        if not self.pending:
+            return None
+        now = time.monotonic() if now is None else now
+        if now - self.last_change >= self.settle:
+            self.pending = False
+            self.last_run = now
+            return "full"
+        if now - self.last_run >= self.preview_interval:
+            self.last_run = now
+            return "preview"
+        return None

@@ -1,0 +1,115 @@
+"""Models and their slider directions (bpy-free).
+
+``get_model(path)`` loads (and caches) a Perm model file; an empty path means the shipped default
+(``assets/models/*.safetensors`` when there is one, else ``perm.Model.random("compact")``). While the native
+module has no ``Model`` yet, a FakeModel with the same interface stands in (``is_fake``).
+
+Directions: θ sliders move along the principal directions of W (PCA of mapped samples z ~ N(0, I)), scaled
+by each direction's standard deviation, so slider value 1 = one σ. β's prior is N(0, I) in W (isotropic), so
+every orthonormal basis is principal; we use a fixed seeded one (σ = 1). Both are applied to every W+ row.
+"""
+import glob
+import os
+
+import numpy as np
+
+from . import native
+from .fake_model import FakeModel
+
+MAX_DIRECTIONS = 16
+PCA_SAMPLES = 2048
+
+_models = {}  # key -> ModelEntry
+
+
+class ModelEntry:
+    """A loaded model plus what the add-on derives from it once (directions)."""
+
+    def __init__(self, model, key, is_fake):
+        self.model = model
+        self.key = key
+        self.is_fake = is_fake
+        self.theta_dirs, self.theta_sigma, self.theta_var = theta_directions(model)
+        self.beta_dirs, self.beta_sigma = beta_directions(model)
+
+    @property
+    def name(self):
+        return getattr(self.model, "name", self.key)
+
+    def theta_names(self):
+        return ["PC%d (%.0f%%)" % (i + 1, 100 * v) for i, v in enumerate(self.theta_var)]
+
+    def beta_names(self):
+        return ["Curl %d" % (i + 1) for i in range(len(self.beta_sigma))]
+
+
+def default_model_path():
+    """The shipped model file, or '' (random compact weights) when none ships yet."""
+    for base in (os.path.join(native.HERE, "models"), os.path.join(native.REPO, "assets", "models")):
+        files = sorted(glob.glob(os.path.join(base, "*.safetensors")))
+        if files:
+            return files[0]
+    return ""
+
+
+def head_dir():
+    for d in (os.environ.get("PERM_ASSETS_DIR") and os.path.join(os.environ["PERM_ASSETS_DIR"], "head"),
+              os.path.join(native.HERE, "assets", "head"), os.path.join(native.REPO, "assets", "head")):
+        if d and os.path.isfile(os.path.join(d, "head.obj")):
+            return d
+    raise RuntimeError("Perm Hair: our head (assets/head/head.obj) was not found next to the add-on or in "
+                       "PERM_ASSETS_DIR")
+
+
+def has_native_model():
+    perm = native.load()
+    return perm is not None and hasattr(perm, "Model")
+
+
+def get_model(path=""):
+    """ModelEntry for a model file ('' = default). Raises RuntimeError/ValueError naming the file."""
+    perm = native.load()
+    if perm is None:
+        raise RuntimeError(native.status())
+    path = path or default_model_path()
+    key = os.path.abspath(path) if path else "<random compact>"
+    if key in _models:
+        return _models[key]
+    if path:
+        if not os.path.isfile(path):
+            raise RuntimeError("%s: model file not found" % path)
+        if not has_native_model():
+            raise RuntimeError("%s: this build of the perm module cannot load model files (no perm.Model)" % path)
+        model, fake = perm.Model.load(path, head_dir=head_dir()), False
+    elif has_native_model():
+        model, fake = perm.Model.random(config="compact", seed=0, head_dir=head_dir()), False
+    else:
+        model, fake = FakeModel(0, "fake-compact"), True
+    entry = ModelEntry(model, key, fake)
+    _models[key] = entry
+    return entry
+
+
+def forget_models():
+    _models.clear()
+
+
+def theta_directions(model, count=MAX_DIRECTIONS, samples=PCA_SAMPLES, seed=12345):
+    """(dirs [k, w_dim] orthonormal, sigma [k], variance ratio [k]) of W = mapping(z), z ~ N(0, I)."""
+    z_dim = getattr(model, "z_dim", model.w_dim)
+    z = np.random.default_rng(seed).standard_normal((samples, z_dim)).astype(np.float32)
+    w = np.asarray(model.map(z), np.float64)
+    w -= w.mean(0)
+    # SVD of the centred samples: rows of vt are the principal directions, s**2/(n-1) their variances.
+    _, s, vt = np.linalg.svd(w, full_matrices=False)
+    var = s ** 2 / (samples - 1)
+    k = min(count, len(s))
+    return (vt[:k].astype(np.float32), np.sqrt(var[:k]).astype(np.float32),
+            (var[:k] / var.sum()).astype(np.float32))
+
+
+def beta_directions(model, count=MAX_DIRECTIONS, seed=54321):
+    """(dirs [k, w_dim] orthonormal, sigma [k] = 1): a fixed basis of β's isotropic prior."""
+    a = np.random.default_rng(seed).standard_normal((model.w_dim, count))
+    q, _ = np.linalg.qr(a)
+    return q.T.astype(np.float32), np.ones(count, np.float32)

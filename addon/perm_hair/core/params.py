@@ -1,0 +1,90 @@
+"""The parameters of one Perm hair object and how they become latents (bpy-free).
+
+θ = T(seed_θ, ψ) + Σ_i a_i σ_i d_i   (W+ [theta_ws, w_dim]; T = model.sample_theta, d_i the PCA directions)
+β = B(seed_β)    + Σ_j b_j σ_j e_j   (W+ [beta_ws, w_dim])
+Slider values a_i, b_j are in units of σ. Every field is validated (ValueError naming the field).
+"""
+from dataclasses import dataclass, field, asdict
+
+import numpy as np
+
+from .model import MAX_DIRECTIONS
+
+ROOTS_MIN, ROOTS_MAX = 1000, 100000
+POINTS_MIN, POINTS_MAX = 4, 100
+
+
+@dataclass
+class HairParams:
+    model_path: str = ""           # '' = the shipped default
+    seed_theta: int = 0
+    seed_beta: int = 0
+    truncation: float = 0.7        # ψ
+    theta_sliders: list = field(default_factory=lambda: [0.0] * MAX_DIRECTIONS)  # σ units
+    beta_sliders: list = field(default_factory=lambda: [0.0] * MAX_DIRECTIONS)
+    roots: int = 10000             # density: strands on the scalp
+    root_seed: int = 0
+    points: int = 32               # points per strand written to Blender (model strands have 100)
+    radius: float = 0.0001         # root radius, metres
+    show_guides: bool = False
+    preview_fraction: float = 0.25  # share of strands updated while a slider is being dragged
+    smooth_k: int = 64             # strand coefficients kept (64 = no smoothing; fewer = smoother)
+
+    def validate(self):
+        def num(name, lo, hi, integer=False):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+                raise ValueError("parameter %s: expected a number, got %r" % (name, v))
+            if integer and int(v) != v:
+                raise ValueError("parameter %s: expected an integer, got %r" % (name, v))
+            if not lo <= v <= hi:
+                raise ValueError("parameter %s: expected %s..%s, got %r" % (name, lo, hi, v))
+        num("seed_theta", 0, 2 ** 31 - 1, True)
+        num("seed_beta", 0, 2 ** 31 - 1, True)
+        num("root_seed", 0, 2 ** 31 - 1, True)
+        num("truncation", 0.0, 2.0)
+        num("roots", ROOTS_MIN, ROOTS_MAX, True)
+        num("points", POINTS_MIN, POINTS_MAX, True)
+        num("radius", 1e-6, 0.01)
+        num("preview_fraction", 0.01, 1.0)
+        num("smooth_k", 1, 64, True)
+        for name in ("theta_sliders", "beta_sliders"):
+            a = np.asarray(getattr(self, name), np.float64)
+            if a.ndim != 1 or len(a) > MAX_DIRECTIONS or not np.isfinite(a).all() or (np.abs(a) > 10).any():
+                raise ValueError("parameter %s: expected up to %d finite values in -10..10" % (name, MAX_DIRECTIONS))
+        if not isinstance(self.model_path, str):
+            raise ValueError("parameter model_path: expected a string")
+        return self
+
+    def to_dict(self):
+        d = asdict(self)
+        d["theta_sliders"] = [float(x) for x in self.theta_sliders]
+        d["beta_sliders"] = [float(x) for x in self.beta_sliders]
+        return d
+
+    @classmethod
+    def from_dict(cls, d):
+        known = {k: v for k, v in dict(d).items() if k in cls.__dataclass_fields__}
+        unknown = set(dict(d)) - set(known)
+        if unknown:
+            raise ValueError("parameters: unknown field(s) %s" % ", ".join(sorted(unknown)))
+        return cls(**known).validate()
+
+
+def _offset(dirs, sigma, sliders):
+    a = np.zeros(len(dirs), np.float32)
+    s = np.asarray(sliders, np.float32)[: len(dirs)]
+    a[: len(s)] = s
+    return (a * sigma) @ dirs  # [w_dim]
+
+
+def theta_latent(entry, p):
+    """W+ θ [theta_ws, w_dim] float32 for the parameters p on the model entry."""
+    base = np.asarray(entry.model.sample_theta(int(p.seed_theta), truncation=float(p.truncation)), np.float32)
+    return (base + _offset(entry.theta_dirs, entry.theta_sigma, p.theta_sliders)[None]).astype(np.float32)
+
+
+def beta_latent(entry, p):
+    """W+ β [beta_ws, w_dim] float32."""
+    base = np.asarray(entry.model.sample_beta(int(p.seed_beta)), np.float32)
+    return (base + _offset(entry.beta_dirs, entry.beta_sigma, p.beta_sliders)[None]).astype(np.float32)

@@ -1,0 +1,213 @@
+"""Operators (bpy layer). Every failure is reported with self.report({'ERROR'}, message) and CANCELLED:
+bad model files, bad parameters, a missing native module never raise into Blender."""
+import os
+import random
+
+import bpy
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, StringProperty
+
+from . import api, hair, live, props, scene
+from .core import native
+from .core.model import MAX_DIRECTIONS
+
+ERRORS = (ValueError, RuntimeError, OSError, KeyError)
+
+
+def _active_hair(context):
+    obj = context.active_object
+    return obj if hair.is_perm_hair(obj) else None
+
+
+class _HairOp:
+    @classmethod
+    def poll(cls, context):
+        return _active_hair(context) is not None
+
+    def _regen(self, obj, changed):
+        try:
+            params = props.props_to_params(obj.perm_hair_settings)
+            hair.set_params(obj, params, changed)
+            obj["perm_error"] = ""
+        except ERRORS as err:
+            obj["perm_error"] = str(err)
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class PERM_OT_add_hair(bpy.types.Operator):
+    """Add Perm hair on our head (the selected head, or a new one from assets/head)"""
+    bl_idname = "perm.add_hair"
+    bl_label = "Perm Hair"
+    bl_options = {"REGISTER", "UNDO"}
+
+    seed_theta: IntProperty(name="Seed θ", min=0, default=0)
+    seed_beta: IntProperty(name="Seed β", min=0, default=0)
+    roots: IntProperty(name="Density", min=1000, max=100000, default=10000)
+    points: IntProperty(name="Points", min=4, max=100, default=32)
+    model_path: StringProperty(name="Model", subtype="FILE_PATH", default="")
+
+    def execute(self, context):
+        if native.load() is None:
+            self.report({"ERROR"}, native.status())
+            return {"CANCELLED"}
+        sel = context.active_object
+        surface = sel if scene.is_our_head(sel) else None
+        try:
+            obj = api.generate(seed_theta=self.seed_theta, seed_beta=self.seed_beta, roots=self.roots,
+                               points=self.points, model_path=bpy.path.abspath(self.model_path) if self.model_path else "",
+                               surface=surface)
+        except ERRORS as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        for o in context.view_layer.objects:
+            o.select_set(False)
+        obj.select_set(True)
+        context.view_layer.objects.active = obj
+        return {"FINISHED"}
+
+
+class PERM_OT_update(_HairOp, bpy.types.Operator):
+    """Regenerate the hair from the panel's settings now"""
+    bl_idname = "perm.update"
+    bl_label = "Update Hair"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        obj = _active_hair(context)
+        live._pending.pop(obj.name, None)
+        return self._regen(obj, {"model_path", "seed_theta", "seed_beta", "theta_sliders", "beta_sliders"})
+
+
+class PERM_OT_random(_HairOp, bpy.types.Operator):
+    """New random seed for the haircut (θ) or the curls (β)"""
+    bl_idname = "perm.random"
+    bl_label = "Random"
+    bl_options = {"REGISTER", "UNDO"}
+
+    which: EnumProperty(items=[("THETA", "θ", "haircut"), ("BETA", "β", "curls")], default="THETA")
+    seed: IntProperty(name="Seed", default=-1, description="-1 = draw one")
+
+    def execute(self, context):
+        obj = _active_hair(context)
+        s = obj.perm_hair_settings
+        seed = self.seed if self.seed >= 0 else random.randrange(0, 2 ** 31 - 1)
+        props._muted[0] += 1
+        try:
+            if self.which == "THETA":
+                s.seed_theta = seed
+            else:
+                s.seed_beta = seed
+        finally:
+            props._muted[0] -= 1
+        return self._regen(obj, {"seed_theta"} if self.which == "THETA" else {"seed_beta"})
+
+
+class PERM_OT_reset(_HairOp, bpy.types.Operator):
+    """Sliders back to 0 (the seeds' own hair)"""
+    bl_idname = "perm.reset"
+    bl_label = "Reset"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        obj = _active_hair(context)
+        s = obj.perm_hair_settings
+        props._muted[0] += 1
+        try:
+            s.theta_sliders = [0.0] * MAX_DIRECTIONS
+            s.beta_sliders = [0.0] * MAX_DIRECTIONS
+        finally:
+            props._muted[0] -= 1
+        return self._regen(obj, {"theta_sliders", "beta_sliders"})
+
+
+def _other_hair(context, obj):
+    others = [o for o in context.selected_objects if o is not obj and hair.is_perm_hair(o)]
+    return others[0] if len(others) == 1 else None
+
+
+class PERM_OT_transfer_curls(_HairOp, bpy.types.Operator):
+    """Give the active Perm hair the curls (β) of the other selected Perm hair; its haircut stays"""
+    bl_idname = "perm.transfer_curls"
+    bl_label = "Transfer Curls"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        obj = _active_hair(context)
+        src = _other_hair(context, obj)
+        if src is None:
+            self.report({"ERROR"}, "Transfer Curls: select exactly one other Perm hair object (the source)")
+            return {"CANCELLED"}
+        try:
+            api.transfer_curls(obj, src)
+        except ERRORS as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class PERM_OT_interpolate(_HairOp, bpy.types.Operator):
+    """Interpolate the active and the other selected Perm hair (θ, β or both), as a new object or keyframes"""
+    bl_idname = "perm.interpolate"
+    bl_label = "Interpolate"
+    bl_options = {"REGISTER", "UNDO"}
+
+    t: FloatProperty(name="t", min=0.0, max=1.0, default=0.5)
+    mode: EnumProperty(items=[("both", "Both", ""), ("theta", "Haircut θ", ""), ("beta", "Curls β", "")],
+                       default="both")
+    keyframes: IntProperty(name="Keyframes", min=0, max=250, default=0,
+                           description="0 = one new object at t; n > 0 = a new object keyed over n frames")
+
+    def execute(self, context):
+        a = _active_hair(context)
+        b = _other_hair(context, a)
+        if b is None:
+            self.report({"ERROR"}, "Interpolate: select exactly two Perm hair objects")
+            return {"CANCELLED"}
+        try:
+            if self.keyframes:
+                api.interpolate_keyframed(a, b, self.keyframes, mode=self.mode)
+            else:
+                api.interpolate(a, b, self.t, mode=self.mode)
+        except ERRORS as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class PERM_OT_bake(_HairOp, bpy.types.Operator):
+    """A plain Curves copy detached from the model"""
+    bl_idname = "perm.bake"
+    bl_label = "Bake"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        hair.bake(_active_hair(context))
+        return {"FINISHED"}
+
+
+class PERM_OT_export(_HairOp, bpy.types.Operator):
+    """Export the hair as .data / .hair / .ply (native writers), or .abc with Blender's Alembic exporter"""
+    bl_idname = "perm.export"
+    bl_label = "Export Perm Hair"
+    filepath: StringProperty(subtype="FILE_PATH")
+    filter_glob: StringProperty(default="*.data;*.hair;*.ply;*.abc", options={"HIDDEN"})
+
+    def invoke(self, context, event):
+        if not self.filepath:
+            self.filepath = bpy.path.ensure_ext(_active_hair(context).name, ".ply")
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        try:
+            path = api.export(_active_hair(context), bpy.path.abspath(self.filepath))
+        except ERRORS as err:
+            self.report({"ERROR"}, str(err))
+            return {"CANCELLED"}
+        self.report({"INFO"}, "Perm Hair: wrote %s" % path)
+        return {"FINISHED"}
+
+
+CLASSES = (PERM_OT_add_hair, PERM_OT_update, PERM_OT_random, PERM_OT_reset, PERM_OT_transfer_curls,
+           PERM_OT_interpolate, PERM_OT_bake, PERM_OT_export)

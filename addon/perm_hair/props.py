@@ -1,0 +1,86 @@
+"""The Perm panel's properties (bpy layer): one PropertyGroup per object, ``Object.perm_hair_settings``.
+
+Every update callback only records what changed and hands it to ``live`` (timers, debounced); no model code
+runs inside a bpy callback. ``params_to_props`` mirrors stored parameters without triggering updates.
+"""
+import bpy
+from bpy.props import BoolProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty, StringProperty
+
+from .core.model import MAX_DIRECTIONS
+from .core.params import HairParams, POINTS_MAX, POINTS_MIN, ROOTS_MAX, ROOTS_MIN
+
+_muted = [0]
+
+
+def _changed(name):
+    def update(self, context):
+        if _muted[0]:
+            return
+        from . import live
+        obj = self.id_data
+        live.schedule(obj, name)
+    return update
+
+
+class PermHairSettings(bpy.types.PropertyGroup):
+    model_path: StringProperty(name="Model", subtype="FILE_PATH", default="",
+                               description="Perm model file (.safetensors); empty = the shipped default",
+                               update=_changed("model_path"))
+    seed_theta: IntProperty(name="Seed θ", min=0, default=0, description="Haircut seed", update=_changed("seed_theta"))
+    seed_beta: IntProperty(name="Seed β", min=0, default=0, description="Curl seed", update=_changed("seed_beta"))
+    truncation: FloatProperty(name="Truncation ψ", min=0.0, max=2.0, soft_max=1.0, default=0.7,
+                              update=_changed("truncation"))
+    theta_sliders: FloatVectorProperty(name="θ directions", size=MAX_DIRECTIONS, min=-10, max=10, soft_min=-3,
+                                       soft_max=3, default=[0.0] * MAX_DIRECTIONS, update=_changed("theta_sliders"))
+    beta_sliders: FloatVectorProperty(name="β directions", size=MAX_DIRECTIONS, min=-10, max=10, soft_min=-3,
+                                      soft_max=3, default=[0.0] * MAX_DIRECTIONS, update=_changed("beta_sliders"))
+    roots: IntProperty(name="Density", min=ROOTS_MIN, max=ROOTS_MAX, default=10000,
+                       description="Strands on the scalp", update=_changed("roots"))
+    root_seed: IntProperty(name="Root seed", min=0, default=0, update=_changed("root_seed"))
+    points: IntProperty(name="Points", min=POINTS_MIN, max=POINTS_MAX, default=32,
+                        description="Points per strand", update=_changed("points"))
+    radius: FloatProperty(name="Radius", min=1e-6, max=0.01, default=0.0001, precision=5, unit="LENGTH",
+                          update=_changed("radius"))
+    show_guides: BoolProperty(name="Show guide strands", default=False, update=_changed("show_guides"))
+    preview_fraction: FloatProperty(name="Preview fraction", min=0.01, max=1.0, default=0.25,
+                                    description="Share of strands refreshed while dragging",
+                                    update=_changed("preview_fraction"))
+    smooth_k: IntProperty(name="Smooth k", min=1, max=64, default=64,
+                          description="Strand coefficients kept (64 = off; fewer = smoother)", update=_changed("smooth_k"))
+    interp_t: FloatProperty(name="t", min=0.0, max=1.0, default=0.5)
+
+
+FIELDS = ("model_path", "seed_theta", "seed_beta", "truncation", "roots", "root_seed", "points", "radius",
+          "show_guides", "preview_fraction", "smooth_k")
+
+
+def props_to_params(settings):
+    d = {k: getattr(settings, k) for k in FIELDS}
+    d["theta_sliders"] = [float(x) for x in settings.theta_sliders]
+    d["beta_sliders"] = [float(x) for x in settings.beta_sliders]
+    d["model_path"] = bpy.path.abspath(d["model_path"]) if d["model_path"] else ""
+    return HairParams.from_dict(d)
+
+
+def params_to_props(obj, params):
+    s = getattr(obj, "perm_hair_settings", None)
+    if s is None:
+        return
+    _muted[0] += 1
+    try:
+        for k in FIELDS:
+            setattr(s, k, getattr(params, k))
+        s.theta_sliders = list(params.theta_sliders)[:MAX_DIRECTIONS] + [0.0] * (MAX_DIRECTIONS - len(params.theta_sliders))
+        s.beta_sliders = list(params.beta_sliders)[:MAX_DIRECTIONS] + [0.0] * (MAX_DIRECTIONS - len(params.beta_sliders))
+    finally:
+        _muted[0] -= 1
+
+
+def register():
+    bpy.utils.register_class(PermHairSettings)
+    bpy.types.Object.perm_hair_settings = PointerProperty(type=PermHairSettings)
+
+
+def unregister():
+    del bpy.types.Object.perm_hair_settings
+    bpy.utils.unregister_class(PermHairSettings)

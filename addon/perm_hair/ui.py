@@ -1,0 +1,136 @@
+"""Panel, preferences and menu entries (bpy layer)."""
+import json
+
+import bpy
+from bpy.props import StringProperty
+
+from . import hair, scene
+from .core import native
+from .core.model import get_model
+
+ADDON_ID = __package__  # 'perm_hair' (legacy add-on) or 'bl_ext.<repo>.perm_hair' (4.2+ extension)
+
+
+def _prefs_update(self, context):
+    native.set_extra_path(bpy.path.abspath(self.native_path) if self.native_path else "")
+    native.load(force=True)
+
+
+class PermHairPreferences(bpy.types.AddonPreferences):
+    bl_idname = ADDON_ID
+    native_path: StringProperty(name="Native module folder", subtype="DIR_PATH", default="",
+                                description="Folder holding the perm package (e.g. build/python)",
+                                update=_prefs_update)
+
+    def draw(self, context):
+        layout = self.layout
+        msg = native.status()
+        if msg:
+            box = layout.box()
+            box.alert = True
+            for line in _wrap(msg):
+                box.label(text=line, icon="ERROR" if line is _wrap(msg)[0] else "BLANK1")
+        else:
+            layout.label(text="Perm native module %s loaded from %s" % (
+                native.load().__version__, native.load().__file__), icon="CHECKMARK")
+        layout.prop(self, "native_path")
+
+
+def _wrap(text, width=70):
+    words, lines, cur = text.split(), [], ""
+    for w in words:
+        if len(cur) + len(w) + 1 > width:
+            lines.append(cur)
+            cur = w
+        else:
+            cur = (cur + " " + w).strip()
+    return lines + [cur] if cur else lines
+
+
+def _message(layout, text, icon="ERROR"):
+    box = layout.box()
+    box.alert = True
+    for i, line in enumerate(_wrap(text, 40)):
+        box.label(text=line, icon=icon if i == 0 else "BLANK1")
+
+
+class PERM_PT_hair(bpy.types.Panel):
+    bl_label = "Perm Hair"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "Perm"
+
+    def draw(self, context):
+        layout = self.layout
+        msg = native.status()
+        if msg:
+            _message(layout, msg)
+            return
+        obj = context.active_object
+        if not hair.is_perm_hair(obj):
+            layout.label(text="Select a Perm hair object, or:")
+            layout.operator("perm.add_hair", icon="OUTLINER_OB_CURVES")
+            return
+        s = obj.perm_hair_settings
+        if obj.get("perm_error"):
+            _message(layout, obj["perm_error"])
+        layout.prop(s, "model_path")
+        try:
+            entry = get_model(hair.get_params(obj).model_path)
+        except (ValueError, RuntimeError, OSError) as err:
+            _message(layout, str(err))
+            return
+        if entry.is_fake:
+            layout.label(text="Stand-in model (perm.Model not built yet)", icon="INFO")
+        col = layout.column(align=True)
+        row = col.row(align=True)
+        row.prop(s, "seed_theta")
+        row.operator("perm.random", text="", icon="FILE_REFRESH").which = "THETA"
+        row = col.row(align=True)
+        row.prop(s, "seed_beta")
+        row.operator("perm.random", text="", icon="FILE_REFRESH").which = "BETA"
+        col.prop(s, "truncation")
+        box = layout.box()
+        box.label(text="Haircut θ (principal directions of W)")
+        c = box.column(align=True)
+        for i, name in enumerate(entry.theta_names()):
+            c.prop(s, "theta_sliders", index=i, text=name, slider=True)
+        box = layout.box()
+        box.label(text="Curls β")
+        c = box.column(align=True)
+        for i, name in enumerate(entry.beta_names()):
+            c.prop(s, "beta_sliders", index=i, text=name, slider=True)
+        col = layout.column(align=True)
+        col.prop(s, "roots")
+        col.prop(s, "points")
+        col.prop(s, "radius")
+        col.prop(s, "smooth_k")
+        col.prop(s, "preview_fraction")
+        col.prop(s, "show_guides")
+        row = layout.row(align=True)
+        row.operator("perm.reset")
+        row.operator("perm.update")
+        layout.separator()
+        col = layout.column(align=True)
+        col.operator("perm.transfer_curls", icon="MOD_SCREW")
+        row = col.row(align=True)
+        row.prop(s, "interp_t")
+        row.operator("perm.interpolate").t = s.interp_t
+        col.operator("perm.bake", icon="OUTLINER_DATA_CURVES")
+        col.operator("perm.export", icon="EXPORT")
+        rep = obj.get("perm_report")
+        if rep:
+            r = json.loads(rep)
+            layout.label(text="%d of %d strands (bald %d, short %d)" % (r.get("kept", 0), r.get("roots", 0),
+                                                                     r.get("bald", 0), r.get("short", 0)))
+
+
+def menu_add(self, context):
+    self.layout.operator("perm.add_hair", text="Perm Hair", icon="OUTLINER_OB_CURVES")
+
+
+def menu_export(self, context):
+    self.layout.operator("perm.export", text="Perm Hair (.data/.hair/.ply/.abc)")
+
+
+CLASSES = (PermHairPreferences, PERM_PT_hair)
