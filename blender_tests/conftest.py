@@ -18,3 +18,17 @@ def empty_scene():
 @pytest.fixture(scope="session")
 def assets_dir():
     return pathlib.Path(os.environ.get("PERM_ASSETS_DIR", REPO / "assets"))
+
+
+@pytest.fixture(scope="session")
+def addon():
+    """The perm_hair add-on, registered once for the session (classes survive factory resets)."""
+    import perm_hair
+    if not hasattr(bpy.types.Object, "perm_hair_settings"):
+        perm_hair.register()
+    return perm_hair
+
+
+@pytest.fixture()
+def tmp_dir(tmp_path):
+    return tmp_path

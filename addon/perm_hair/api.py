@@ -96,8 +96,8 @@ def interpolate_keyframed(a, b, frames, mode="both", name=None):
     obj = interpolate(a, b, 0.0, mode, name)
     ta, ba, _ = hair.get_latents(a)
     tb, bb, _ = hair.get_latents(b)
-    obj["perm_interp_a"] = np.concatenate([ta.ravel(), ba.ravel()])
-    obj["perm_interp_b"] = np.concatenate([tb.ravel(), bb.ravel()])
+    obj["perm_interp_a"] = np.concatenate([ta.ravel(), ba.ravel()]).tolist()
+    obj["perm_interp_b"] = np.concatenate([tb.ravel(), bb.ravel()]).tolist()
     obj["perm_interp_mode"] = mode
     obj["perm_interp_t"] = 0.0
     f0 = bpy.context.scene.frame_start
@@ -119,8 +119,8 @@ def _interp_frame(scene_, depsgraph=None):
                 t = float(fc.evaluate(scene_.frame_current))
         s = [int(x) for x in obj["perm_shapes"]]
         n = s[0] * s[1]
-        A = np.asarray(obj["perm_interp_a"], np.float32)
-        B = np.asarray(obj["perm_interp_b"], np.float32)
+        A = np.asarray(obj["perm_interp_a"].to_list(), np.float32)
+        B = np.asarray(obj["perm_interp_b"].to_list(), np.float32)
         th, be = edits.interpolate((A[:n].reshape(s[0], s[1]), A[n:].reshape(s[2], s[3])),
                                    (B[:n].reshape(s[0], s[1]), B[n:].reshape(s[2], s[3])), t,
                                    obj["perm_interp_mode"])

@@ -39,7 +39,9 @@ def _engine(obj):
 
 def _floats(obj, key):
     v = obj.get(key)
-    return None if v is None else np.asarray(v, np.float32)
+    if v is None:
+        return None
+    return np.asarray(v.to_list() if hasattr(v, "to_list") else v, np.float64).astype(np.float32)
 
 
 def get_params(obj):
@@ -59,9 +61,10 @@ def _store(obj, params, theta, beta, roots, roots_key):
     obj["perm_hair"] = 1
     obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
     obj["perm_shapes"] = [int(theta.shape[0]), int(theta.shape[1]), int(beta.shape[0]), int(beta.shape[1])]
-    obj["perm_theta"] = np.ascontiguousarray(theta, np.float32).ravel()
-    obj["perm_beta"] = np.ascontiguousarray(beta, np.float32).ravel()
-    obj["perm_roots"] = np.ascontiguousarray(roots, np.float32).ravel()
+    # Lists of Python floats become double ID-property arrays: float32 values round-trip exactly.
+    obj["perm_theta"] = np.asarray(theta, np.float32).ravel().tolist()
+    obj["perm_beta"] = np.asarray(beta, np.float32).ravel().tolist()
+    obj["perm_roots"] = np.asarray(roots, np.float32).ravel().tolist()
     obj["perm_roots_key"] = [int(roots_key[0]), int(roots_key[1])]
 
 

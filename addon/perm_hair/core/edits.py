@@ -3,7 +3,7 @@
 - transfer_curls: the target keeps its θ (haircut, hence its guide strands) and takes the source's β.
 - interpolate: linear in W+ (θ only, β only, or both) — W+ is where StyleGAN interpolation is meaningful.
 - smooth: strand coefficients >= k dropped (freq-PCA codec truncation, PERM_REFERENCE §2); the codec is
-  the model's when it has one, else one fitted to these very strands (64 coefficients).
+  the model's (``model.codec``, K = 64) when it has one, else one fitted to these very strands.
 """
 import numpy as np
 
@@ -53,3 +53,4 @@ def smooth(strands_array, k, codec=None):
     coeffs = np.asarray(codec.encode(a), np.float32)[:, :k]
     out = codec.truncate(k).decode(np.ascontiguousarray(coeffs), np.ascontiguousarray(a[:, 0]))
     return np.asarray(out.points, np.float32).reshape(a.shape)
+

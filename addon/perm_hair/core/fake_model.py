@@ -86,9 +86,11 @@ class FakeModel:
             c = self._b @ beta.mean(0)
             amp = 0.01 * (1 + np.tanh(c[0]))
             freq = 6 + 3 * np.tanh(c[1])
-            ph = np.float32(6.283) * s * freq
-            out[:, :, 0] += amp * np.sin(ph)[None] * s[None]
-            out[:, :, 1] += amp * np.cos(ph)[None] * s[None]
+            # each strand its own phase (from its root), as real curls have
+            phase = (np.float32(1e3) * (roots[:, 0] * 7.1 + roots[:, 1] * 3.3 + roots[:, 2] * 5.7)) % 6.283
+            ph = np.float32(6.283) * s[None] * freq + phase[:, None]
+            out[:, :, 0] += amp * np.sin(ph) * s[None]
+            out[:, :, 1] += amp * np.cos(ph) * s[None]
         out[:, 0] = roots
         return out.astype(np.float32)
 
@@ -117,6 +119,20 @@ class FakeModel:
         out.report = {"roots": len(roots), "kept": len(kept), "bald": len(roots) - len(kept), "short": 0}
         self._timings = {"guide": 0.0, "superres": 0.0, "residual": 0.0, "sample_decode": 0.0}
         return out
+
+    @property
+    def codec(self):
+        """A freq-PCA codec (K = 64) fitted to this model's own strands over a few seeds (shape first, curls
+        in the high coefficients, like the real model's codec)."""
+        if getattr(self, "_codec", None) is None:
+            import perm
+            rng = np.random.default_rng(7)
+            d = rng.normal(size=(800, 3))
+            d[:, 2] = np.abs(d[:, 2])
+            roots = (0.09 * d / np.linalg.norm(d, axis=1, keepdims=True)).astype(np.float32)
+            batches = [self._strands(self.sample_theta(t), self.sample_beta(b), roots) for t in range(3) for b in range(2)]
+            self._codec = perm.StrandCodec.fit(np.concatenate(batches))
+        return self._codec
 
     def last_timings(self):
         return dict(self._timings)

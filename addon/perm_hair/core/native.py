@@ -6,7 +6,7 @@ preferences and the panel show verbatim.
 
 Search order: an already importable ``perm``; the folder in ``PERM_PYTHONPATH``; the add-on preference
 path (``set_extra_path``); ``<add-on>/native`` (a copy shipped in the zip); the repository's ``build/python``
-when the add-on runs from a checkout. In Blender 4.2+ extensions the wheel puts ``perm`` on sys.path.
+when the add-on runs from a checkout. When PERM_PYTHONPATH is set, only it is searched. In Blender 4.2+ extensions the wheel puts ``perm`` on sys.path.
 """
 import glob
 import importlib
@@ -27,9 +27,12 @@ def _abi_tag():
 
 
 def candidate_paths():
+    """Folders to look for the perm package in. An explicit PERM_PYTHONPATH is the only one (no fallback
+    to another build behind the user's back)."""
+    if os.environ.get("PERM_PYTHONPATH"):
+        return [os.environ["PERM_PYTHONPATH"]]
     paths = []
-    for p in (os.environ.get("PERM_PYTHONPATH"), _state["extra"], os.path.join(HERE, "native"),
-              os.path.join(REPO, "build", "python")):
+    for p in (_state["extra"], os.path.join(HERE, "native"), os.path.join(REPO, "build", "python")):
         if p and p not in paths:
             paths.append(p)
     return paths
