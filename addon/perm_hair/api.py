@@ -161,7 +161,7 @@ def _look_at(obj, target):
     obj.rotation_euler = d.to_track_quat("-Z", "Y").to_euler()
 
 
-def render(path, samples=16, size=512, camera=None):
+def render(path, samples=16, size=512, camera=None, background=(0.05, 0.05, 0.06)):
     """A Cycles CPU still of the scene, from the front-left of our head unless the scene has a camera."""
     sc = bpy.context.scene
     if camera is None and sc.camera is None:
@@ -188,7 +188,9 @@ def render(path, samples=16, size=512, camera=None):
     sc.render.resolution_percentage = 100
     if sc.world is None:
         sc.world = bpy.data.worlds.new("Perm World")
-    sc.world.color = (0.05, 0.05, 0.06)
+    sc.world.color = background
+    if sc.world.use_nodes and "Background" in sc.world.node_tree.nodes:
+        sc.world.node_tree.nodes["Background"].inputs[0].default_value = (*background, 1.0)
     sc.render.filepath = path
     sc.render.image_settings.file_format = "PNG"
     bpy.ops.render.render(write_still=True)

@@ -32,3 +32,13 @@ if(PERM_BLENDER AND PERM_BUILD_PYTHON)
 else()
   message(WARNING "blender not found: the headless-Blender tests are not registered")
 endif()
+
+# The same headless-Blender suite in Blender 4.3 (Debian 13 chroot made by native/scripts/install_blender43.sh,
+# which test.sh runs first; the script rebuilds the module for the chroot's Python 3.13 and runs the suite).
+set(PERM_TRIXIE_ROOT /srv/perm-trixie CACHE PATH "Debian 13 chroot with Blender 4.3 (install_blender43.sh)")
+if(PERM_BUILD_PYTHON AND EXISTS ${PERM_TRIXIE_ROOT}/usr/bin/blender)
+  add_test(NAME blender43_tests
+           COMMAND bash ${PROJECT_SOURCE_DIR}/native/scripts/install_blender43.sh --test)
+  set_tests_properties(blender43_tests PROPERTIES
+    ENVIRONMENT "PERM_TRIXIE_ROOT=${PERM_TRIXIE_ROOT}" TIMEOUT 1800 LABELS blender RUN_SERIAL TRUE)
+endif()
