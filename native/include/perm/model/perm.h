@@ -1,0 +1,197 @@
+// The assembled Perm model M(θ, β, R) (PERM_REFERENCE §6): guide generator G(θ) -> upsampler F -> low-rank
+// texture [10,R,R] ⊕ residual decoder D(β) [54,R,R] -> 64-channel texture -> nearest texel of every root ->
+// codec decode (K = 64) -> strands. Plus the model file format, the configurations and latent sampling.
+//
+// Frame: everything in and out is ours (metres, Blender: +Z up, face -Y). The model's scalp map (centroid +
+// scalp bounds, perm/scalp.h) sends roots to texels; the guide roots are ray cast on the head given at load.
+// Latents: θ in W+ [theta_ws, w_dim] (or Z [z_dim] through sample/map), β in W+ [beta_ws, w_dim].
+//
+// Caching (what slider drags rely on): generate() keeps the inputs of the last call and reruns a stage only
+// when its inputs changed bit for bit — θ: G, F; β: D; roots: the texel lookup; any: the decode.
+// Gradients: backward() after generate() gives d loss / d θ and d loss / d β (both W+) from d loss / d strand
+// points (and optionally d loss / d texture), through the same cached forward.
+// Not thread-safe: one call at a time per PermModel (the Python wrapper holds a lock).
+#pragma once
+
+#include <array>
+#include <cstdint>
+#include <map>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "perm/codec.h"
+#include "perm/model/encoder.h"
+#include "perm/model/stylegan.h"
+#include "perm/model/unet.h"
+#include "perm/scalp.h"
+#include "perm/strands.h"
+
+namespace perm {
+class Head;
+struct TensorFile;
+}
+
+namespace perm::model {
+
+// All sizes of a Perm model + its scalp map. Channel counts are fixed by the codec split: the guide texture
+// has kGuideCoeffs = 10 channels, the residual kResidualCoeffs = 54, the full texture 64.
+struct PermConfig {
+  std::string name = "custom";   // "paper", "compact", "tiny" or "custom"
+  StyleGanConfig guide;          // G: mapping + synthesis at the guide resolution, img_channels 10
+  UpsamplerConfig superres;      // F: guide_resolution = guide.img_resolution, resolution = residual's
+  StyleGanConfig residual;       // D: mapping_layers 0, img_channels 54, img_resolution = texture resolution
+  EncoderConfig encoder;         // E: in_channels 55, w_dim = residual.w_dim
+  std::array<float, 3> centroid{0.f, 0.f, 0.f};  // scalp map centroid (our frame, metres)
+  ScalpBounds bounds;            // scalp bounds of the spherical map
+  int truncation_cutoff = -1;    // θ truncation applies to ws [0, cutoff) (-1: all)
+
+  int texture_resolution() const { return residual.img_resolution; }
+  int guide_resolution() const { return guide.img_resolution; }
+  int theta_ws() const { return guide.num_ws(); }
+  int beta_ws() const { return residual.num_ws(); }
+  // Throws std::invalid_argument naming `what` and the inconsistent field.
+  void validate(const std::string& what = "PermConfig") const;
+  std::string to_json() const;  // the "config" metadata entry of a model file
+  static PermConfig from_json(const std::string& text, const std::string& what = "config");
+};
+
+// The published sizes (parameter counts 26,267,066 / 17,268,430 / 55,061,694), with the official head's
+// scalp map converted to our frame (centroid (0, 0.047434865, 0) m, bounds 0.1870/0.8018/0.4011/0.8047).
+PermConfig paper_config();
+// Our shipped default: the same architecture, guide 32², texture 128², narrower channels (sized for a full M
+// at 10k roots in <= 100 ms on 2 cores). Scalp map: pass our head's (Head::centroid/scalp_bounds).
+PermConfig compact_config();
+// Very small (guide 8², texture 32², w_dim 32): tests and CI training runs.
+PermConfig tiny_config();
+// By name ("paper", "compact", "tiny"); std::invalid_argument otherwise.
+PermConfig config_by_name(const std::string& name);
+
+// Artefact filtering of user-facing output (PERM_REFERENCE §9.4): strands whose root lies on a bald texel
+// (guide mask < mask_threshold at the root's nearest guide texel) and strands shorter than min_length.
+struct FilterOptions {
+  bool enabled = true;
+  float mask_threshold = 0.5f;
+  float min_length = 0.01f;  // metres (the official advice is 2 cm; our buzz cuts are ~1 cm)
+};
+struct FilterReport {
+  size_t roots = 0, kept = 0, bald = 0, short_strands = 0;
+};
+
+struct PermOutput {
+  Strands strands;                  // kept strands, 100 points each, our frame
+  std::vector<int32_t> kept;        // index into the roots of every strand in `strands`
+  Strands guide_strands;            // guide_resolution² strands at the guide roots (K = 10 decode)
+  nn::Tensor texture;               // [1,64,R,R] full coefficient texture
+  nn::Tensor guide_texture;         // [1,10,g,g]
+  nn::Tensor mask;                  // [1,1,g,g] guide mask in (-0.001, 1.001)
+  FilterReport report;
+  std::map<std::string, double> timings_ms;  // stage -> milliseconds of this call ("guide", "superres", ...)
+};
+
+class PermModel {
+ public:
+  // Zero weights, identity codecs are not valid: call init() (random) or load().
+  explicit PermModel(const PermConfig& cfg);
+  ~PermModel();
+  PermModel(PermModel&&) noexcept;
+  PermModel& operator=(PermModel&&) noexcept;
+
+  // Random weights (the networks' own initialisers, deterministic in seed) and the given codec (K = 64; the
+  // guide networks use its first 10 rows).
+  void init(uint64_t seed, const StrandCodec& codec);
+  // Model file (safetensors, see save()). Validates metadata, configuration and every tensor (name, dtype,
+  // shape) before changing anything; errors name the file and the first mismatch.
+  static PermModel load(const std::string& path);
+  static PermModel load_memory(const uint8_t* bytes, size_t size, const std::string& source);
+  // Tensors "guide.*", "superres.*" (incl. I64 "superres.knn_index"), "residual.*" (decoder, encoder, mean,
+  // std) and each network's codec "<net>.strand_codec.{mean_shape,blend_shapes}"; __metadata__ {"format":
+  // "perm-model", "version": "1", "config", "frame": "blender", "units": "m", "licence", "source", "metrics"}
+  // + `metadata` (overrides). Atomic write.
+  void save(const std::string& path, const std::map<std::string, std::string>& metadata = {}) const;
+
+  // Guide roots: the guide texels ray cast on `head` from the model's centroid (§5.5). Required before
+  // generate(); a ray that misses the head leaves its guide strand at the centroid (reported by guide_misses()).
+  void set_head(const Head& head);
+  size_t guide_misses() const { return guide_misses_; }
+
+  const PermConfig& config() const { return cfg_; }
+  const std::map<std::string, std::string>& metadata() const { return metadata_; }
+  void set_metadata(const std::map<std::string, std::string>& m) { metadata_ = m; }
+  const StrandCodec& codec() const { return codec_; }         // K = 64 (the residual network's copy)
+  const StrandCodec& guide_codec() const { return guide_codec_; }  // K = 10
+
+  // ---- latents ----
+  // z [n, z_dim] -> w [n, w_dim] (no truncation).
+  nn::Tensor map(const nn::Tensor& z);
+  // θ_avg = w_avg repeated [theta_ws, w_dim]; β_avg = encoder w_avg repeated [beta_ws, w_dim].
+  nn::Tensor theta_avg() const;
+  nn::Tensor beta_avg() const;
+  // θ by seed: z ~ N(0, I) (our Rng, stream "theta") -> mapping -> truncation psi on ws [0, cutoff).
+  nn::Tensor sample_theta(uint64_t seed, float psi = 1.f);
+  // β by seed: w ~ N(0, I) (stream "beta"), repeated to [beta_ws, w_dim].
+  nn::Tensor sample_beta(uint64_t seed);
+  // Both; shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as
+  // z for θ and as w for β.
+  std::pair<nn::Tensor, nn::Tensor> sample(uint64_t seed, float psi = 1.f, bool shared_draw = false);
+  // θ given as W [w_dim] or W+ [theta_ws, w_dim] -> W+ (copy); same for β. Validates shape and finiteness.
+  nn::Tensor theta_wplus(const nn::Tensor& theta) const;
+  nn::Tensor beta_wplus(const nn::Tensor& beta) const;
+  // β from a residual texture through the encoder (μ, no sampling): residual [1,54,R,R] (coefficients),
+  // mask [1,1,R,R] in [0,1] -> [beta_ws, w_dim].
+  nn::Tensor encode_beta(const nn::Tensor& residual, const nn::Tensor& mask);
+
+  // ---- M(θ, β, R) ----
+  // theta, beta: W or W+ (see above). roots #n*3 (our frame). Cached per stage (see the file comment).
+  const PermOutput& generate(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
+                             const FilterOptions& filter = {});
+  const PermOutput& last_output() const { return out_; }
+  // Texel (row*R + col) of every root of the last generate(), #n.
+  const std::vector<int32_t>& root_texels() const { return texels_; }
+  // Gradients through the last generate(): grad_points = d loss / d strand points, one row of 100*3 floats
+  // per strand of the last output (kept strands only; the roots are constants); grad_texture (optional, may be
+  // empty) = d loss / d texture [1,64,R,R]. Returns {d loss / d θ, d loss / d β}, both W+.
+  std::pair<nn::Tensor, nn::Tensor> backward(const float* grad_points, const nn::Tensor& grad_texture = {});
+  // Drop all cached stages (e.g. after editing weights).
+  void invalidate();
+
+  // Networks (training and tests use them directly).
+  GuideGenerator& guide() { return *guide_; }
+  Upsampler& superres() { return *superres_; }
+  ResidualDecoder& residual() { return *residual_; }
+  Encoder& encoder() { return *encoder_; }
+  // Σ trainable parameters of G, F, D+E.
+  std::array<int64_t, 3> parameter_counts();
+
+ private:
+  PermModel() = default;
+  void build();
+  void load_file(const TensorFile& file);
+  void set_codec(const StrandCodec& codec);
+  void compute_guide_strands();
+
+  PermConfig cfg_;
+  std::map<std::string, std::string> metadata_;
+  std::unique_ptr<GuideGenerator> guide_;
+  std::unique_ptr<Upsampler> superres_;
+  std::unique_ptr<ResidualDecoder> residual_;
+  std::unique_ptr<Encoder> encoder_;
+  StrandCodec codec_, guide_codec_, superres_codec_;  // each network's own copy (K = 64, 10, 10)
+  std::vector<float> guide_roots_;  // #g²*3
+  size_t guide_misses_ = 0;
+
+  // caches
+  nn::Tensor theta_, beta_;        // W+ inputs of the cached stages
+  std::vector<float> roots_;
+  bool have_theta_ = false, have_beta_ = false, have_roots_ = false;
+  nn::Tensor low_, high_;          // [1,10,R,R], [1,54,R,R]
+  std::vector<int32_t> texels_, guide_texel_of_root_;
+  PermOutput out_;
+  std::vector<float> relative_;    // kept strands' root-relative points (for short-strand filtering)
+};
+
+// numpy's legacy np.random.RandomState(seed).randn(n) (MT19937 + the polar Gaussian), float64, bit-exact:
+// the official sampling draws (§9.1).
+std::vector<double> legacy_randn(uint32_t seed, size_t n);
+
+}  // namespace perm::model

@@ -1,0 +1,572 @@
+// PermModel: assembly of G, F, D (+E) into M(θ, β, R) with per-stage caches, gradients, model files.
+#include "perm/model/perm.h"
+
+#include <Eigen/Core>
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <set>
+#include <stdexcept>
+
+#include "perm/model/weights.h"
+#include "perm/safetensors.h"
+#include "perm/scalp.h"
+
+namespace perm::model {
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double ms_since(Clock::time_point t0) {
+  return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+}
+
+uint64_t splitmix(uint64_t x) {
+  x += 0x9E3779B97F4A7C15ull;
+  x = (x ^ (x >> 30)) * 0xBF58476D1CE4E5B9ull;
+  x = (x ^ (x >> 27)) * 0x94D049BB133111EBull;
+  return x ^ (x >> 31);
+}
+// Independent random streams per latent: the seed mixed with a stream tag.
+constexpr uint64_t kThetaStream = 0x7468657461ull;  // "theta"
+constexpr uint64_t kBetaStream = 0x62657461ull;     // "beta"
+
+bool same_bits(const nn::Tensor& a, const nn::Tensor& b) {
+  return a.shape() == b.shape() && (a.numel() == 0 || std::memcmp(a.data(), b.data(), sizeof(float) * a.numel()) == 0);
+}
+
+void check_finite(const nn::Tensor& t, const std::string& what) {
+  for (int64_t i = 0; i < t.numel(); ++i)
+    if (!std::isfinite(t[i]))
+      throw std::invalid_argument(what + ": value " + std::to_string(i) + " is not finite");
+}
+
+// W [w_dim] / [1,w_dim] or W+ [ws,w_dim] / [1,ws,w_dim] -> W+ [ws,w_dim] (a copy).
+nn::Tensor to_wplus(const nn::Tensor& t, int ws, int w_dim, const std::string& what) {
+  const auto& s = t.shape();
+  nn::Tensor out({ws, w_dim});
+  const bool w = (s.size() == 1 && s[0] == w_dim) || (s.size() == 2 && s[0] == 1 && s[1] == w_dim && ws != 1);
+  const bool wp = (s.size() == 2 && s[0] == ws && s[1] == w_dim) || (s.size() == 3 && s[0] == 1 && s[1] == ws && s[2] == w_dim);
+  if (w) {
+    for (int i = 0; i < ws; ++i) std::memcpy(out.data() + size_t(i) * w_dim, t.data(), sizeof(float) * w_dim);
+  } else if (wp) {
+    std::memcpy(out.data(), t.data(), sizeof(float) * out.numel());
+  } else {
+    throw std::invalid_argument(what + ": expected shape [" + std::to_string(w_dim) + "] (W) or [" +
+                                std::to_string(ws) + "," + std::to_string(w_dim) + "] (W+), got " +
+                                nn::shape_str(s));
+  }
+  check_finite(out, what);
+  return out;
+}
+
+std::vector<int64_t> codec_shape(int k) { return {k, kFreqBins, kFeatureCols}; }
+
+void add_codec(TensorFile& f, const std::string& prefix, const StrandCodec& c) {
+  f.tensors[prefix + "strand_codec.mean_shape"] = perm::Tensor::from<float>(c.mean_shape(), {1, kFreqBins, kFeatureCols});
+  f.tensors[prefix + "strand_codec.blend_shapes"] = perm::Tensor::from<float>(c.blend_shapes(), codec_shape(c.num_coeffs()));
+}
+
+StrandCodec read_codec(const TensorFile& f, const std::string& prefix, int k) {
+  const auto& m = f.expect(prefix + "strand_codec.mean_shape", DType::F32, {1, kFreqBins, kFeatureCols});
+  const auto& b = f.expect(prefix + "strand_codec.blend_shapes", DType::F32, codec_shape(k));
+  try {
+    return StrandCodec(m.as<float>(), b.as<float>(), {}, CodecInfo{}, 1e-3);
+  } catch (const std::exception& e) {
+    throw std::invalid_argument(f.source + ": " + prefix + "strand_codec: " + e.what());
+  }
+}
+
+}  // namespace
+
+// ---- construction -------------------------------------------------------------------------------------------
+
+PermModel::PermModel(const PermConfig& cfg) : cfg_(cfg) {
+  cfg_.validate();
+  build();
+}
+PermModel::~PermModel() = default;
+PermModel::PermModel(PermModel&&) noexcept = default;
+PermModel& PermModel::operator=(PermModel&&) noexcept = default;
+
+void PermModel::build() {
+  guide_ = std::make_unique<GuideGenerator>(cfg_.guide);
+  superres_ = std::make_unique<Upsampler>(cfg_.superres);
+  superres_->set_training(false);
+  residual_ = std::make_unique<ResidualDecoder>(cfg_.residual);
+  encoder_ = std::make_unique<Encoder>(cfg_.encoder);
+  encoder_->set_training(false);
+  invalidate();
+}
+
+void PermModel::invalidate() {
+  have_theta_ = have_beta_ = have_roots_ = false;
+  out_ = PermOutput{};
+}
+
+void PermModel::set_codec(const StrandCodec& codec) {
+  if (codec.num_coeffs() != kMaxCoeffs)
+    throw std::invalid_argument("PermModel: the codec has " + std::to_string(codec.num_coeffs()) +
+                                " coefficients, expected " + std::to_string(kMaxCoeffs));
+  codec_ = codec;
+  guide_codec_ = codec.truncate(kGuideCoeffs);
+  superres_codec_ = guide_codec_;
+}
+
+void PermModel::init(uint64_t seed, const StrandCodec& codec) {
+  set_codec(codec);
+  nn::Rng rng(seed);
+  guide_->init(rng);
+  superres_->init(rng);
+  residual_->init(rng);
+  encoder_->init(rng);
+  invalidate();
+}
+
+std::array<int64_t, 3> PermModel::parameter_counts() {
+  return {count_parameters(guide_->parameters()), count_parameters(superres_->parameters()),
+          count_parameters(residual_->parameters()) + encoder_->num_trainable()};
+}
+
+// ---- model files --------------------------------------------------------------------------------------------
+
+void PermModel::save(const std::string& path, const std::map<std::string, std::string>& metadata) const {
+  if (codec_.num_coeffs() == 0) throw std::logic_error("PermModel::save: the model has no weights (init or load it)");
+  auto* self = const_cast<PermModel*>(this);  // parameters() hands out mutable pointers; nothing is written
+  TensorFile f;
+  add_weights(f, self->guide_->parameters(), self->guide_->buffers(), "guide.");
+  add_weights(f, self->superres_->parameters(), self->superres_->buffers(), "superres.");
+  add_weights(f, self->residual_->parameters(), self->residual_->buffers(), "residual.");
+  add_weights(f, self->encoder_->parameters("encoder."), self->encoder_->buffers("encoder."), "residual.");
+  f.tensors["superres.knn_index"] = perm::Tensor::from<int64_t>(superres_->knn_index(), {int64_t(superres_->knn_index().size())});
+  add_codec(f, "guide.", guide_codec_);
+  add_codec(f, "superres.", superres_codec_);
+  add_codec(f, "residual.", codec_);
+  f.metadata = {{"format", "perm-model"}, {"version", "1"},   {"frame", "blender"}, {"units", "m"},
+                {"licence", "unspecified"}, {"source", "unspecified"}, {"metrics", "{}"}};
+  for (const auto& [k, v] : metadata_) f.metadata[k] = v;
+  for (const auto& [k, v] : metadata) f.metadata[k] = v;
+  f.metadata["format"] = "perm-model";
+  f.metadata["version"] = "1";
+  f.metadata["frame"] = "blender";
+  f.metadata["units"] = "m";
+  f.metadata["config"] = cfg_.to_json();
+  write_safetensors(path, f);
+}
+
+PermModel PermModel::load(const std::string& path) {
+  TensorFile f = read_safetensors(path);
+  PermModel m;
+  m.load_file(f);
+  return m;
+}
+
+PermModel PermModel::load_memory(const uint8_t* bytes, size_t size, const std::string& source) {
+  TensorFile f = parse_safetensors(bytes, size, source);
+  PermModel m;
+  m.load_file(f);
+  return m;
+}
+
+void PermModel::load_file(const TensorFile& f) {
+  const std::string& src = f.source;
+  auto meta = [&](const std::string& key) -> const std::string& {
+    auto it = f.metadata.find(key);
+    if (it == f.metadata.end())
+      throw std::invalid_argument(src + ": not a Perm model file (metadata has no '" + key + "')");
+    return it->second;
+  };
+  if (meta("format") != "perm-model")
+    throw std::invalid_argument(src + ": metadata format is '" + meta("format") + "', expected 'perm-model'");
+  if (meta("version") != "1")
+    throw std::invalid_argument(src + ": model file version '" + meta("version") + "' is not supported (expected 1)");
+  if (meta("frame") != "blender")
+    throw std::invalid_argument(src + ": model frame '" + meta("frame") +
+                                "' (only 'blender' models load; convert with python3 -m perm.convert)");
+  cfg_ = PermConfig::from_json(meta("config"), src + ": config");
+  build();
+
+  // Every tensor the configuration has, with its dtype and shape; anything else is an error.
+  struct Want {
+    DType dtype;
+    std::vector<int64_t> shape;
+  };
+  std::map<std::string, Want> want;
+  auto expect_net = [&](const std::vector<nn::NamedParameter>& ps, const std::vector<nn::NamedBuffer>& bs,
+                        const std::string& prefix) {
+    for (const auto& p : ps) want[prefix + p.name] = {DType::F32, {p.param->value.shape().begin(), p.param->value.shape().end()}};
+    for (const auto& b : bs) want[prefix + b.name] = {DType::F32, {b.buffer->shape().begin(), b.buffer->shape().end()}};
+  };
+  expect_net(guide_->parameters(), guide_->buffers(), "guide.");
+  expect_net(superres_->parameters(), superres_->buffers(), "superres.");
+  expect_net(residual_->parameters(), residual_->buffers(), "residual.");
+  expect_net(encoder_->parameters("encoder."), encoder_->buffers("encoder."), "residual.");
+  const int64_t r = cfg_.superres.resolution;
+  want["superres.knn_index"] = {DType::I64, {r * r * cfg_.superres.knn}};
+  for (const auto& [net, k] : {std::pair<std::string, int>{"guide.", kGuideCoeffs}, {"superres.", kGuideCoeffs}, {"residual.", kMaxCoeffs}}) {
+    want[net + "strand_codec.mean_shape"] = {DType::F32, {1, kFreqBins, kFeatureCols}};
+    want[net + "strand_codec.blend_shapes"] = {DType::F32, codec_shape(k)};
+  }
+  for (const auto& [name, w] : want) {
+    if (!f.has(name))
+      throw std::invalid_argument(src + ": missing tensor '" + name + "' (configuration '" + cfg_.name + "')");
+    f.expect(name, w.dtype, w.shape);
+  }
+  for (const auto& [name, t] : f.tensors)
+    if (!want.count(name))
+      throw std::invalid_argument(src + ": unexpected tensor '" + name + "' (not part of configuration '" +
+                                  cfg_.name + "')");
+
+  load_weights(f, guide_->parameters(), guide_->buffers(), "guide.", false);
+  load_weights(f, superres_->parameters(), superres_->buffers(), "superres.", false);
+  load_weights(f, residual_->parameters(), residual_->buffers(), "residual.", false);
+  load_weights(f, encoder_->parameters("encoder."), encoder_->buffers("encoder."), "residual.", false);
+  superres_->set_knn_index(f.at("superres.knn_index").as<int64_t>("superres.knn_index"), src + ": superres.knn_index");
+  codec_ = read_codec(f, "residual.", kMaxCoeffs);
+  guide_codec_ = read_codec(f, "guide.", kGuideCoeffs);
+  superres_codec_ = read_codec(f, "superres.", kGuideCoeffs);
+  // Non-finite weights would only surface as NaN hair much later: reject them here.
+  for (const auto& [name, w] : want) {
+    const perm::Tensor& t = f.at(name);
+    if (t.dtype != DType::F32) continue;
+    const float* p = reinterpret_cast<const float*>(t.data.data());
+    for (size_t i = 0; i < t.numel(); ++i)
+      if (!std::isfinite(p[i]))
+        throw std::invalid_argument(src + ": tensor '" + name + "' has a non-finite value at " + std::to_string(i));
+  }
+  const float* std_dev = residual_->std_dev.data();
+  for (int64_t i = 0; i < residual_->std_dev.numel(); ++i)
+    if (!(std_dev[i] > 0)) throw std::invalid_argument(src + ": residual.std must be positive");
+  metadata_ = f.metadata;
+  invalidate();
+}
+
+// ---- scalp --------------------------------------------------------------------------------------------------
+
+void PermModel::set_head(const Head& head) {
+  const int g = cfg_.guide_resolution(), r = cfg_.texture_resolution();
+  const size_t n = size_t(g) * g;
+  // Guide texel (h', w') sits where nearest-downsampling puts it: texel (floor(h' r/g), floor(w' r/g)) of the
+  // r-grid (§5.5: 8k/255 for 32 -> 256).
+  std::vector<float> uv_hat(2 * n), uv(2 * n);
+  for (int h = 0; h < g; ++h)
+    for (int w = 0; w < g; ++w) {
+      const size_t i = size_t(h) * g + w;
+      uv_hat[2 * i] = texel_to_uv(int(int64_t(w) * r / g), r);
+      uv_hat[2 * i + 1] = texel_to_uv(int(int64_t(h) * r / g), r);
+    }
+  unrescale_uv(uv_hat.data(), n, cfg_.bounds, uv.data());
+  guide_roots_.assign(3 * n, 0.f);
+  size_t misses = 0;
+  for (size_t i = 0; i < n; ++i) {
+    float d[3];
+    const float u = uv[2 * i], v = uv[2 * i + 1];
+    RayHit hit;
+    if (u > 0 && u < 1 && v > 0 && v < 1) {
+      spherical_direction(u, v, d);
+      hit = head.bvh().raycast(cfg_.centroid.data(), d);
+    }
+    for (int k = 0; k < 3; ++k) guide_roots_[3 * i + k] = cfg_.centroid[k] + (hit.hit() ? hit.t * d[k] : 0.f);
+    if (!hit.hit()) ++misses;
+  }
+  guide_misses_ = misses;
+  if (have_theta_) compute_guide_strands();
+}
+
+void PermModel::compute_guide_strands() {
+  const int g = cfg_.guide_resolution();
+  const size_t n = size_t(g) * g;
+  if (guide_roots_.size() != 3 * n) return;
+  // guide texture [1,10,g,g] channel-major -> rows of 10 coefficients per texel.
+  std::vector<float> coeffs(n * kGuideCoeffs);
+  const float* t = out_.guide_texture.data();
+  for (int c = 0; c < kGuideCoeffs; ++c)
+    for (size_t i = 0; i < n; ++i) coeffs[i * kGuideCoeffs + c] = t[c * n + i];
+  out_.guide_strands = Strands::uniform(n, kStrandSamples);
+  guide_codec_.decode_into(coeffs.data(), kGuideCoeffs, n, kGuideCoeffs, guide_roots_.data(),
+                           out_.guide_strands.points.data());
+}
+
+// ---- latents ------------------------------------------------------------------------------------------------
+
+nn::Tensor PermModel::map(const nn::Tensor& z) {
+  z.expect_shape({-1, cfg_.guide.z_dim}, "map: z");
+  check_finite(z, "map: z");
+  nn::Tensor ws = guide_->map(z, 1.f, -1);  // [n, num_ws, w_dim], every ws equal
+  const int64_t n = z.dim(0), w = cfg_.guide.w_dim, k = cfg_.theta_ws();
+  nn::Tensor out({n, w});
+  for (int64_t i = 0; i < n; ++i) std::memcpy(out.data() + i * w, ws.data() + i * k * w, sizeof(float) * w);
+  return out;
+}
+
+nn::Tensor PermModel::theta_avg() const {
+  const nn::Tensor& a = guide_->mapping.w_avg;
+  return to_wplus(a, cfg_.theta_ws(), cfg_.guide.w_dim, "theta_avg");
+}
+
+nn::Tensor PermModel::beta_avg() const {
+  return to_wplus(encoder_->w_avg, cfg_.beta_ws(), cfg_.residual.w_dim, "beta_avg");
+}
+
+nn::Tensor PermModel::sample_theta(uint64_t seed, float psi) {
+  if (!std::isfinite(psi)) throw std::invalid_argument("sample_theta: truncation psi must be finite");
+  nn::Rng rng(splitmix(seed ^ kThetaStream));
+  nn::Tensor z({1, cfg_.guide.z_dim});
+  rng.fill_normal(z);
+  return guide_->map(z, psi, cfg_.truncation_cutoff).reshape({cfg_.theta_ws(), cfg_.guide.w_dim}).clone();
+}
+
+nn::Tensor PermModel::sample_beta(uint64_t seed) {
+  nn::Rng rng(splitmix(seed ^ kBetaStream));
+  nn::Tensor w({cfg_.residual.w_dim});
+  rng.fill_normal(w);
+  return to_wplus(w, cfg_.beta_ws(), cfg_.residual.w_dim, "sample_beta");
+}
+
+std::pair<nn::Tensor, nn::Tensor> PermModel::sample(uint64_t seed, float psi, bool shared_draw) {
+  if (!shared_draw) return {sample_theta(seed, psi), sample_beta(seed)};
+  if (seed > 0xffffffffull) throw std::invalid_argument("sample: shared_draw seeds must be in [0, 2^32) (numpy)");
+  if (cfg_.guide.z_dim != cfg_.residual.w_dim)
+    throw std::invalid_argument("sample: shared_draw needs z_dim == the residual w_dim");
+  if (!std::isfinite(psi)) throw std::invalid_argument("sample: truncation psi must be finite");
+  const std::vector<double> r = legacy_randn(uint32_t(seed), size_t(cfg_.guide.z_dim));
+  nn::Tensor z({1, cfg_.guide.z_dim});
+  for (size_t i = 0; i < r.size(); ++i) z[int64_t(i)] = float(r[i]);
+  nn::Tensor theta = guide_->map(z, psi, cfg_.truncation_cutoff).reshape({cfg_.theta_ws(), cfg_.guide.w_dim}).clone();
+  return {theta, to_wplus(z.reshape({cfg_.residual.w_dim}), cfg_.beta_ws(), cfg_.residual.w_dim, "beta")};
+}
+
+nn::Tensor PermModel::theta_wplus(const nn::Tensor& theta) const {
+  return to_wplus(theta, cfg_.theta_ws(), cfg_.guide.w_dim, "theta");
+}
+nn::Tensor PermModel::beta_wplus(const nn::Tensor& beta) const {
+  return to_wplus(beta, cfg_.beta_ws(), cfg_.residual.w_dim, "beta");
+}
+
+nn::Tensor PermModel::encode_beta(const nn::Tensor& residual, const nn::Tensor& mask) {
+  const int r = cfg_.texture_resolution();
+  residual.expect_shape({1, kResidualCoeffs, r, r}, "encode_beta: residual texture");
+  mask.expect_shape({1, 1, r, r}, "encode_beta: mask");
+  check_finite(residual, "encode_beta: residual texture");
+  check_finite(mask, "encode_beta: mask");
+  nn::Tensor x = encoder_input(residual, mask, residual_->mean, residual_->std_dev);
+  EncoderOutput o = encoder_->forward(x);  // empty eps: w = μ
+  return to_wplus(o.mu.reshape({cfg_.residual.w_dim}), cfg_.beta_ws(), cfg_.residual.w_dim, "beta");
+}
+
+// ---- M(θ, β, R) ---------------------------------------------------------------------------------------------
+
+const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
+                                      const FilterOptions& filter) {
+  if (codec_.num_coeffs() == 0) throw std::logic_error("PermModel::generate: the model has no weights (init or load it)");
+  if (guide_roots_.empty()) throw std::logic_error("PermModel::generate: call set_head() first");
+  if (n > 4000000) throw std::invalid_argument("generate: " + std::to_string(n) + " roots (at most 4,000,000)");
+  if (n && !roots) throw std::invalid_argument("generate: roots is null");
+  for (size_t i = 0; i < 3 * n; ++i)
+    if (!std::isfinite(roots[i])) throw std::invalid_argument("generate: root " + std::to_string(i / 3) + " is not finite");
+  nn::Tensor th = theta_wplus(theta), be = beta_wplus(beta);
+  out_.timings_ms.clear();
+  const int R = cfg_.texture_resolution();
+  const int64_t RR = int64_t(R) * R;
+
+  bool changed = false;
+  if (!have_theta_ || !same_bits(th, theta_)) {
+    auto t0 = Clock::now();
+    TextureOutput gt = guide_->synthesize(th.reshape({1, cfg_.theta_ws(), cfg_.guide.w_dim}));
+    out_.guide_texture = gt.image;
+    out_.mask = gt.mask;
+    out_.timings_ms["guide"] = ms_since(t0);
+    t0 = Clock::now();
+    low_ = superres_->forward(gt.image, gt.mask);
+    out_.timings_ms["superres"] = ms_since(t0);
+    theta_ = th;
+    have_theta_ = true;
+    compute_guide_strands();
+    changed = true;
+  }
+  if (!have_beta_ || !same_bits(be, beta_)) {
+    auto t0 = Clock::now();
+    high_ = residual_->synthesize(be.reshape({1, cfg_.beta_ws(), cfg_.residual.w_dim})).image;
+    out_.timings_ms["residual"] = ms_since(t0);
+    beta_ = be;
+    have_beta_ = true;
+    changed = true;
+  }
+  if (!have_roots_ || roots_.size() != 3 * n || (n && std::memcmp(roots_.data(), roots, sizeof(float) * 3 * n) != 0)) {
+    auto t0 = Clock::now();
+    roots_.assign(roots, roots + 3 * n);
+    std::vector<float> uvw(3 * n), uv(2 * n), uv_hat(2 * n);
+    cartesian_to_spherical(roots, n, cfg_.centroid.data(), uvw.data());
+    for (size_t i = 0; i < n; ++i) {
+      uv[2 * i] = uvw[3 * i];
+      uv[2 * i + 1] = uvw[3 * i + 1];
+    }
+    rescale_uv(uv.data(), n, cfg_.bounds, uv_hat.data());
+    texels_.resize(n);
+    guide_texel_of_root_.resize(n);
+    const auto& knn = superres_->knn_index();
+    const int k = cfg_.superres.knn;
+    for (size_t i = 0; i < n; ++i) {
+      const int col = uv_to_texel(uv_hat[2 * i], R), row = uv_to_texel(uv_hat[2 * i + 1], R);
+      texels_[i] = row * R + col;
+      guide_texel_of_root_[i] = int32_t(knn[size_t(texels_[i]) * k]);  // nearest guide texel (sorted knn)
+    }
+    have_roots_ = true;
+    out_.timings_ms["roots"] = ms_since(t0);
+    changed = true;
+  }
+  (void)changed;  // the decode below always reruns: it is cheap and filter options may differ
+
+  auto t0 = Clock::now();
+  // Full texture [1,64,R,R] = [low | high].
+  out_.texture = nn::Tensor({1, kMaxCoeffs, R, R});
+  std::memcpy(out_.texture.data(), low_.data(), sizeof(float) * kGuideCoeffs * RR);
+  std::memcpy(out_.texture.data() + kGuideCoeffs * RR, high_.data(), sizeof(float) * kResidualCoeffs * RR);
+
+  // Bald roots are dropped before decoding; short strands after.
+  std::vector<int32_t> cand;
+  cand.reserve(n);
+  out_.report = FilterReport{};
+  out_.report.roots = n;
+  const float* mask = out_.mask.data();
+  for (size_t i = 0; i < n; ++i) {
+    if (filter.enabled && mask[guide_texel_of_root_[i]] < filter.mask_threshold) {
+      ++out_.report.bald;
+      continue;
+    }
+    cand.push_back(int32_t(i));
+  }
+  const size_t m = cand.size();
+  std::vector<float> coeffs(m * kMaxCoeffs), croots(3 * m);
+  const float* tex = out_.texture.data();
+#pragma omp parallel for schedule(static) if (m > 4096)
+  for (long long j = 0; j < (long long)m; ++j) {
+    const int32_t i = cand[j], t = texels_[i];
+    for (int c = 0; c < kMaxCoeffs; ++c) coeffs[j * kMaxCoeffs + c] = tex[c * RR + t];
+    for (int d = 0; d < 3; ++d) croots[3 * j + d] = roots[3 * size_t(i) + d];
+  }
+  Strands s = Strands::uniform(m, kStrandSamples);
+  codec_.decode_into(coeffs.data(), kMaxCoeffs, m, kMaxCoeffs, croots.data(), s.points.data());
+  std::vector<uint8_t> keep(m, 1);
+  if (filter.enabled && filter.min_length > 0) {
+#pragma omp parallel for schedule(static) if (m > 4096)
+    for (long long j = 0; j < (long long)m; ++j) {
+      const float* p = s.points.data() + j * kStrandSamples * 3;
+      double len = 0;
+      for (int q = 1; q < kStrandSamples; ++q) {
+        const float dx = p[3 * q] - p[3 * q - 3], dy = p[3 * q + 1] - p[3 * q - 2], dz = p[3 * q + 2] - p[3 * q - 1];
+        len += std::sqrt(double(dx) * dx + double(dy) * dy + double(dz) * dz);
+      }
+      keep[j] = len >= filter.min_length;
+    }
+  }
+  out_.kept.clear();
+  size_t w = 0;
+  for (size_t j = 0; j < m; ++j) {
+    if (!keep[j]) {
+      ++out_.report.short_strands;
+      continue;
+    }
+    if (w != j)
+      std::memmove(s.points.data() + w * kStrandSamples * 3, s.points.data() + j * kStrandSamples * 3,
+                   sizeof(float) * kStrandSamples * 3);
+    out_.kept.push_back(cand[j]);
+    ++w;
+  }
+  if (w != m) {
+    s.points.resize(w * kStrandSamples * 3);
+    s.offsets.resize(w + 1);
+  }
+  out_.strands = std::move(s);
+  out_.report.kept = w;
+  out_.timings_ms["decode"] = ms_since(t0);
+  return out_;
+}
+
+std::pair<nn::Tensor, nn::Tensor> PermModel::backward(const float* grad_points, const nn::Tensor& grad_texture) {
+  if (!have_theta_ || !have_beta_ || !have_roots_) throw std::logic_error("PermModel::backward: call generate() first");
+  const int R = cfg_.texture_resolution();
+  const int64_t RR = int64_t(R) * R;
+  if (!grad_texture.empty()) grad_texture.expect_shape({1, kMaxCoeffs, R, R}, "backward: grad_texture");
+  const size_t k = out_.kept.size();
+  if (k && !grad_points) throw std::invalid_argument("backward: grad_points is null");
+
+  // d rel / d c: rel(297) = d0 + c·D (D: 64×297) -> dL/dc = D · g_rel, for all kept strands at once.
+  using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
+  Eigen::Map<const RowMat> gp(grad_points, Eigen::Index(k), kStrandSamples * 3);
+  RowMat gc = gp.rightCols(kSpatialSize) * codec_.decode_basis().transpose();  // [k, 64]
+
+  nn::Tensor gtex = grad_texture.empty() ? nn::Tensor::zeros({1, kMaxCoeffs, R, R}) : grad_texture.clone();
+  float* g = gtex.data();
+  for (size_t j = 0; j < k; ++j) {  // serial scatter: several roots may share a texel
+    const int32_t t = texels_[out_.kept[j]];
+    for (int c = 0; c < kMaxCoeffs; ++c) g[c * RR + t] += gc(Eigen::Index(j), c);
+  }
+  nn::Tensor g_low({1, kGuideCoeffs, R, R}), g_high({1, kResidualCoeffs, R, R});
+  std::memcpy(g_low.data(), g, sizeof(float) * kGuideCoeffs * RR);
+  std::memcpy(g_high.data(), g + kGuideCoeffs * RR, sizeof(float) * kResidualCoeffs * RR);
+
+  nn::Tensor g_mask;
+  nn::Tensor g_guide = superres_->backward(g_low, &g_mask);
+  nn::Tensor g_theta = guide_->synthesize_backward(g_guide, g_mask);
+  nn::Tensor g_beta = residual_->synthesize_backward(g_high, {});
+  return {g_theta.reshape({cfg_.theta_ws(), cfg_.guide.w_dim}), g_beta.reshape({cfg_.beta_ws(), cfg_.residual.w_dim})};
+}
+
+// ---- numpy's legacy Gaussian stream --------------------------------------------------------------------------
+
+namespace {
+struct MT19937 {
+  uint32_t key[624];
+  int pos = 624;
+  explicit MT19937(uint32_t seed) {
+    key[0] = seed;
+    for (int i = 1; i < 624; ++i) key[i] = 1812433253u * (key[i - 1] ^ (key[i - 1] >> 30)) + uint32_t(i);
+  }
+  uint32_t next() {
+    if (pos == 624) {
+      for (int i = 0; i < 624; ++i) {
+        const uint32_t y = (key[i] & 0x80000000u) | (key[(i + 1) % 624] & 0x7fffffffu);
+        key[i] = key[(i + 397) % 624] ^ (y >> 1) ^ ((y & 1u) ? 0x9908b0dfu : 0u);
+      }
+      pos = 0;
+    }
+    uint32_t y = key[pos++];
+    y ^= y >> 11;
+    y ^= (y << 7) & 0x9d2c5680u;
+    y ^= (y << 15) & 0xefc60000u;
+    y ^= y >> 18;
+    return y;
+  }
+  double next_double() {  // 53-bit, as numpy's legacy random_sample
+    const uint32_t a = next() >> 5, b = next() >> 6;
+    return (a * 67108864.0 + b) / 9007199254740992.0;
+  }
+};
+}  // namespace
+
+std::vector<double> legacy_randn(uint32_t seed, size_t n) {
+  MT19937 mt(seed);
+  std::vector<double> out(n);
+  bool has = false;
+  double spare = 0;
+  for (size_t i = 0; i < n; ++i) {
+    if (has) {
+      out[i] = spare;
+      has = false;
+      continue;
+    }
+    double x1, x2, r2;
+    do {
+      x1 = 2.0 * mt.next_double() - 1.0;
+      x2 = 2.0 * mt.next_double() - 1.0;
+      r2 = x1 * x1 + x2 * x2;
+    } while (r2 >= 1.0 || r2 == 0.0);
+    const double f = std::sqrt(-2.0 * std::log(r2) / r2);
+    spare = f * x1;
+    has = true;
+    out[i] = f * x2;
+  }
+  return out;
+}
+
+}  // namespace perm::model

@@ -1,0 +1,445 @@
+// model: the assembled Perm model. Configurations (paper counts, JSON), model files (round trip, every
+// kind of bad file), M(θ, β, R) against a straightforward re-computation, cache correctness, filtering,
+// gradients of the whole M against central differences, latent sampling incl. numpy's legacy stream.
+#include <gtest/gtest.h>
+
+#include <cmath>
+#include <cstdio>
+#include <fstream>
+#include <memory>
+#include <nlohmann/json.hpp>
+#include <string>
+#include <vector>
+
+#include "perm/codec.h"
+#include "perm/model/perm.h"
+#include "perm/safetensors.h"
+#include "perm/scalp.h"
+#include "perm/texture.h"
+
+using namespace perm;
+using namespace perm::model;
+
+namespace {
+
+const Head& head() {
+  static Head h = Head::load(std::string(PERM_ASSETS_DIR) + "/head");
+  return h;
+}
+
+// A 64-coefficient codec fitted on smooth random strands hanging from the origin (~15 cm, wavy).
+const StrandCodec& test_codec() {
+  static StrandCodec c = [] {
+    nn::Rng rng(7);
+    const size_t n = 400;
+    Strands s = Strands::uniform(n, kStrandSamples);
+    for (size_t i = 0; i < n; ++i) {
+      float a[3][4];
+      for (auto& row : a)
+        for (float& v : row) v = rng.normal();
+      for (int q = 0; q < kStrandSamples; ++q) {
+        const float t = q / 99.f;
+        float* p = s.points.data() + (i * kStrandSamples + q) * 3;
+        for (int d = 0; d < 3; ++d)
+          p[d] = 0.01f * t * (a[d][0] + a[d][1] * std::sin(6.f * t) + a[d][2] * std::cos(11.f * t) +
+                              0.3f * a[d][3] * std::sin(29.f * t));
+        p[2] -= 0.15f * t;
+      }
+    }
+    CodecFitter f;
+    f.add(s);
+    return f.finish(kMaxCoeffs);
+  }();
+  return c;
+}
+
+PermModel tiny_model(uint64_t seed = 1) {
+  PermModel m(tiny_config());
+  m.init(seed, test_codec());
+  m.set_head(head());
+  return m;
+}
+
+std::vector<float> test_roots(size_t n, uint64_t seed = 3) { return head().sample_roots(n, seed).positions; }
+
+std::string tmp_path(const std::string& name) { return ::testing::TempDir() + "perm_model_" + name; }
+
+std::vector<uint8_t> file_bytes(const std::string& path) {
+  std::ifstream in(path, std::ios::binary);
+  return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
+}
+
+template <class F>
+std::string error_of(F&& f) {
+  try {
+    f();
+  } catch (const std::exception& e) {
+    return e.what();
+  }
+  return "";
+}
+
+}  // namespace
+
+// ---- configurations -----------------------------------------------------------------------------------------
+
+TEST(ModelPerm, PaperConfigurationHasThePublishedParameterCounts) {
+  PermModel m(paper_config());
+  auto c = m.parameter_counts();
+  EXPECT_EQ(c[0], 26267066);
+  EXPECT_EQ(c[1], 17268430);
+  EXPECT_EQ(c[2], 55061694);
+  EXPECT_EQ(m.config().theta_ws(), 8);
+  EXPECT_EQ(m.config().beta_ws(), 14);
+}
+
+TEST(ModelPerm, CompactAndTinyScalpMapsAreOurHeads) {
+  for (const auto& cfg : {compact_config(), tiny_config()}) {
+    for (int k = 0; k < 3; ++k) EXPECT_NEAR(cfg.centroid[k], head().centroid()[k], 1e-6) << cfg.name;
+    EXPECT_NEAR(cfg.bounds.u_min, head().scalp_bounds().u_min, 1e-6);
+    EXPECT_NEAR(cfg.bounds.u_max, head().scalp_bounds().u_max, 1e-6);
+    EXPECT_NEAR(cfg.bounds.v_min, head().scalp_bounds().v_min, 1e-6);
+    EXPECT_NEAR(cfg.bounds.v_max, head().scalp_bounds().v_max, 1e-6);
+  }
+}
+
+TEST(ModelPerm, ConfigJsonRoundTripsAndBadFieldsAreNamed) {
+  for (const auto& cfg : {paper_config(), compact_config(), tiny_config()}) {
+    PermConfig back = PermConfig::from_json(cfg.to_json());
+    EXPECT_EQ(back.to_json(), cfg.to_json());
+  }
+  auto j = nlohmann::json::parse(tiny_config().to_json());
+  j["guide"]["w_dim"] = "wide";
+  EXPECT_NE(error_of([&] { PermConfig::from_json(j.dump()); }).find("config.guide.w_dim"), std::string::npos);
+  j = nlohmann::json::parse(tiny_config().to_json());
+  j["superres"]["resolution"] = 64;  // != residual.img_resolution
+  EXPECT_NE(error_of([&] { PermConfig::from_json(j.dump()); }).find("superres.resolution"), std::string::npos);
+  j = nlohmann::json::parse(tiny_config().to_json());
+  j["residual"]["img_channels"] = 53;
+  EXPECT_NE(error_of([&] { PermConfig::from_json(j.dump()); }).find("residual.img_channels"), std::string::npos);
+  EXPECT_NE(error_of([&] { PermConfig::from_json("{not json"); }).find("not valid JSON"), std::string::npos);
+  EXPECT_THROW(config_by_name("huge"), std::invalid_argument);
+}
+
+// ---- M(θ, β, R) ---------------------------------------------------------------------------------------------
+
+// The output against a re-computation written here from the networks' own outputs: nearest texel by the
+// spherical map, 64 coefficients = [F(G(θ)) | D(β)], decode with the codec, add the root.
+TEST(ModelPerm, GenerateMatchesAStraightforwardAssembly) {
+  PermModel m = tiny_model();
+  auto [theta, beta] = m.sample(5);
+  const auto roots = test_roots(300);
+  FilterOptions off;
+  off.enabled = false;
+  const PermOutput& out = m.generate(theta, beta, roots.data(), 300, off);
+  ASSERT_EQ(out.strands.num_strands(), 300u);
+
+  const PermConfig& cfg = m.config();
+  const int R = cfg.texture_resolution();
+  auto gt = m.guide().synthesize(theta.reshape({1, cfg.theta_ws(), cfg.guide.w_dim}));
+  nn::Tensor low = m.superres().forward(gt.image, gt.mask);
+  nn::Tensor high = m.residual().synthesize(beta.reshape({1, cfg.beta_ws(), cfg.residual.w_dim})).image;
+  // Our head's scalp map = the tiny config's, so the texture module's nearest_texels must agree.
+  const auto texel = nearest_texels(head(), roots.data(), 300, R);
+  float worst = 0;
+  for (size_t i = 0; i < 300; ++i) {
+    ASSERT_EQ(m.root_texels()[i], texel[i]);
+    std::vector<float> c(kMaxCoeffs);
+    for (int k = 0; k < kGuideCoeffs; ++k) c[k] = low[int64_t(k) * R * R + texel[i]];
+    for (int k = 0; k < kResidualCoeffs; ++k) c[kGuideCoeffs + k] = high[int64_t(k) * R * R + texel[i]];
+    std::vector<float> pts(kStrandSamples * 3);
+    m.codec().decode_into(c.data(), kMaxCoeffs, 1, kMaxCoeffs, roots.data() + 3 * i, pts.data());
+    for (int q = 0; q < kStrandSamples * 3; ++q)
+      worst = std::max(worst, std::fabs(pts[q] - out.strands.points[i * kStrandSamples * 3 + q]));
+  }
+  EXPECT_LT(worst, 1e-5f);
+  // Guide strands: one per guide texel, rooted on the head.
+  EXPECT_EQ(out.guide_strands.num_strands(), size_t(cfg.guide_resolution() * cfg.guide_resolution()));
+  EXPECT_EQ(m.guide_misses(), 0u);
+}
+
+TEST(ModelPerm, CachedStagesGiveTheUncachedResult) {
+  PermModel a = tiny_model(), b = tiny_model();
+  auto [t1, b1] = a.sample(1);
+  auto [t2, b2] = a.sample(2);
+  const auto r1 = test_roots(200, 1), r2 = test_roots(250, 2);
+  a.generate(t1, b1, r1.data(), 200);
+  // β only: G and F must not rerun.
+  const PermOutput& o1 = a.generate(t1, b2, r1.data(), 200);
+  EXPECT_EQ(o1.timings_ms.count("guide"), 0u);
+  EXPECT_EQ(o1.timings_ms.count("residual"), 1u);
+  const std::vector<float> beta_only = o1.strands.points;
+  // θ only.
+  const PermOutput& o2 = a.generate(t2, b2, r1.data(), 200);
+  EXPECT_EQ(o2.timings_ms.count("guide"), 1u);
+  EXPECT_EQ(o2.timings_ms.count("residual"), 0u);
+  const std::vector<float> theta_only = o2.strands.points;
+  // Roots only.
+  const PermOutput& o3 = a.generate(t2, b2, r2.data(), 250);
+  EXPECT_EQ(o3.timings_ms.count("guide") + o3.timings_ms.count("residual"), 0u);
+  EXPECT_EQ(o3.timings_ms.count("roots"), 1u);
+  const std::vector<float> roots_only = o3.strands.points;
+
+  EXPECT_EQ(b.generate(t1, b2, r1.data(), 200).strands.points, beta_only);
+  b.invalidate();
+  EXPECT_EQ(b.generate(t2, b2, r1.data(), 200).strands.points, theta_only);
+  b.invalidate();
+  EXPECT_EQ(b.generate(t2, b2, r2.data(), 250).strands.points, roots_only);
+}
+
+TEST(ModelPerm, DeterministicAndSeedsDiffer) {
+  PermModel a = tiny_model(3), b = tiny_model(3), c = tiny_model(4);
+  auto [ta, ba] = a.sample(9, 0.7f);
+  auto [tb, bb] = b.sample(9, 0.7f);
+  EXPECT_EQ(ta.max_abs_diff(tb), 0.f);
+  EXPECT_EQ(ba.max_abs_diff(bb), 0.f);
+  const auto roots = test_roots(100);
+  EXPECT_EQ(a.generate(ta, ba, roots.data(), 100).strands.points, b.generate(tb, bb, roots.data(), 100).strands.points);
+  auto [tc, bc] = c.sample(9, 0.7f);
+  EXPECT_NE(c.generate(tc, bc, roots.data(), 100).strands.points, a.generate(ta, ba, roots.data(), 100).strands.points);
+  // θ and β come from independent streams by default, from one shared vector in the official mode.
+  EXPECT_GT(a.sample_beta(9).reshape({-1}).max_abs_diff(a.sample_beta(10).reshape({-1})), 0.1f);
+}
+
+TEST(ModelPerm, TruncationPullsThetaTowardTheAverage) {
+  PermModel m = tiny_model();
+  nn::Tensor avg = m.theta_avg(), t1 = m.sample_theta(4, 1.f), t0 = m.sample_theta(4, 0.f), th = m.sample_theta(4, 0.5f);
+  EXPECT_LT(t0.max_abs_diff(avg), 1e-6f);
+  for (int64_t i = 0; i < th.numel(); ++i) EXPECT_NEAR(th[i], 0.5f * (avg[i] + t1[i]), 1e-5f);
+}
+
+TEST(ModelPerm, LegacyRandnIsNumpysStream) {
+  // np.random.RandomState(0).randn(4) and RandomState(42).randn(2) (published in countless tutorials).
+  auto r0 = legacy_randn(0, 4);
+  EXPECT_NEAR(r0[0], 1.764052345967664, 1e-12);
+  EXPECT_NEAR(r0[1], 0.4001572083672233, 1e-12);
+  EXPECT_NEAR(r0[2], 0.9787379841057392, 1e-12);
+  EXPECT_NEAR(r0[3], 2.240893199201458, 1e-12);
+  auto r42 = legacy_randn(42, 2);
+  EXPECT_NEAR(r42[0], 0.4967141530112327, 1e-12);
+  EXPECT_NEAR(r42[1], -0.13826430117118466, 1e-12);
+}
+
+TEST(ModelPerm, SharedDrawUsesOneVectorForThetaAndBeta) {
+  PermModel m = tiny_model();
+  auto [theta, beta] = m.sample(11, 1.f, true);
+  const auto r = legacy_randn(11, 32);
+  for (int w = 0; w < m.config().beta_ws(); ++w)
+    for (int i = 0; i < 32; ++i) EXPECT_EQ(beta.at({w, i}), float(r[i]));
+  nn::Tensor z({1, 32});
+  for (int i = 0; i < 32; ++i) z[i] = float(r[i]);
+  nn::Tensor w = m.map(z);
+  for (int i = 0; i < 32; ++i) EXPECT_EQ(theta.at({0, i}), w[i]);
+}
+
+TEST(ModelPerm, LatentShapesAreValidated) {
+  PermModel m = tiny_model();
+  auto [t, b] = m.sample(0);
+  const auto roots = test_roots(10);
+  EXPECT_NE(error_of([&] { m.generate(nn::Tensor::zeros({3, 32}), b, roots.data(), 10); }).find("theta"), std::string::npos);
+  nn::Tensor bad = b.clone();
+  bad[5] = NAN;
+  EXPECT_NE(error_of([&] { m.generate(t, bad, roots.data(), 10); }).find("beta"), std::string::npos);
+  std::vector<float> r = roots;
+  r[4] = INFINITY;
+  EXPECT_NE(error_of([&] { m.generate(t, b, r.data(), 10); }).find("root 1"), std::string::npos);
+  // W (one vector) is accepted and broadcast.
+  nn::Tensor w = nn::Tensor::zeros({32});
+  EXPECT_NO_THROW(m.generate(w, w, roots.data(), 10));
+}
+
+TEST(ModelPerm, FilteringDropsBaldAndShortStrandsAndReportsThem) {
+  PermModel m = tiny_model();
+  auto [t, b] = m.sample(2);
+  const auto roots = test_roots(400);
+  FilterOptions f;
+  f.min_length = 0;
+  f.mask_threshold = -1.f;  // nothing is bald
+  EXPECT_EQ(m.generate(t, b, roots.data(), 400, f).report.kept, 400u);
+  f.mask_threshold = 2.f;  // everything is bald
+  const PermOutput& all_bald = m.generate(t, b, roots.data(), 400, f);
+  EXPECT_EQ(all_bald.report.bald, 400u);
+  EXPECT_EQ(all_bald.strands.num_strands(), 0u);
+  // A threshold between the mask's extremes keeps exactly the roots whose nearest guide texel passes.
+  f.mask_threshold = 0.5f;
+  const PermOutput& half = m.generate(t, b, roots.data(), 400, f);
+  size_t expect_bald = 0;
+  for (size_t i = 0; i < 400; ++i) {
+    const int64_t tex = m.root_texels()[i];
+    const int64_t gi = m.superres().knn_index()[size_t(tex) * m.config().superres.knn];
+    expect_bald += half.mask[gi] < 0.5f;
+  }
+  EXPECT_EQ(half.report.bald, expect_bald);
+  EXPECT_EQ(half.report.kept + half.report.bald, 400u);
+  // Short strands: a minimum length above every strand's drops them all, and kept[] indexes the roots.
+  f.mask_threshold = -1.f;
+  f.min_length = 0.f;
+  const PermOutput& all = m.generate(t, b, roots.data(), 400, f);
+  std::vector<float> lengths;
+  for (size_t i = 0; i < 400; ++i) {
+    const float* p = all.strands.points.data() + i * kStrandSamples * 3;
+    float len = 0;
+    for (int q = 1; q < kStrandSamples; ++q)
+      len += std::hypot(p[3 * q] - p[3 * q - 3], p[3 * q + 1] - p[3 * q - 2], p[3 * q + 2] - p[3 * q - 1]);
+    lengths.push_back(len);
+  }
+  std::vector<float> sorted = lengths;
+  std::sort(sorted.begin(), sorted.end());
+  f.min_length = sorted[200];
+  const PermOutput& longer = m.generate(t, b, roots.data(), 400, f);
+  EXPECT_EQ(longer.report.short_strands, 200u);
+  for (size_t j = 0; j < longer.kept.size(); ++j) EXPECT_GE(lengths[longer.kept[j]], sorted[200]);
+  EXPECT_EQ(longer.strands.points[0], roots[3 * longer.kept[0]]);
+}
+
+// d loss / d θ and d loss / d β (W+) of L = Σ a·points + Σ b·texture, against central differences.
+TEST(ModelPerm, GradientsOfTheWholeModelMatchFiniteDifferences) {
+  PermModel m = tiny_model(8);
+  auto [theta, beta] = m.sample(3);
+  const auto roots = test_roots(120);
+  FilterOptions off;
+  off.enabled = false;
+  const PermOutput& o = m.generate(theta, beta, roots.data(), 120, off);
+  nn::Rng rng(5);
+  nn::Tensor a({int64_t(o.strands.points.size())}), bt(o.texture.shape());
+  rng.fill_normal(a);
+  rng.fill_normal(bt, 0.f, 0.1f);
+  auto loss = [&](const nn::Tensor& th, const nn::Tensor& be) {
+    const PermOutput& out = m.generate(th, be, roots.data(), 120, off);
+    double l = 0;
+    for (size_t i = 0; i < out.strands.points.size(); ++i) l += double(a[int64_t(i)]) * out.strands.points[i];
+    for (int64_t i = 0; i < bt.numel(); ++i) l += double(bt[i]) * out.texture[i];
+    return l;
+  };
+  loss(theta, beta);
+  auto [gt, gb] = m.backward(a.data(), bt);
+  ASSERT_EQ(gt.shape(), theta.shape());
+  ASSERT_EQ(gb.shape(), beta.shape());
+  const float eps = 1e-3f;  // the nets are curved enough that 1e-2 is off by ~10 %
+  int checked = 0;
+  for (int trial = 0; trial < 12; ++trial) {
+    const bool th = trial % 2 == 0;
+    nn::Tensor& x = th ? theta : beta;
+    const int64_t i = int64_t(rng.next_u64() % uint64_t(x.numel()));
+    const float x0 = x[i];
+    x[i] = x0 + eps;
+    const double lp = loss(theta, beta);
+    x[i] = x0 - eps;
+    const double lm = loss(theta, beta);
+    x[i] = x0;
+    const double fd = (lp - lm) / (2 * eps), an = th ? gt[i] : gb[i];
+    EXPECT_NEAR(an, fd, 0.03 * std::max(1.0, std::fabs(fd))) << (th ? "theta" : "beta") << " index " << i;
+    ++checked;
+  }
+  EXPECT_EQ(checked, 12);
+}
+
+// ---- model files --------------------------------------------------------------------------------------------
+
+TEST(ModelPerm, SaveLoadRoundTripIsExact) {
+  PermModel m = tiny_model(6);
+  const std::string path = tmp_path("roundtrip.safetensors");
+  m.save(path, {{"licence", "test"}, {"metrics", "{\"x\": 1}"}});
+  PermModel back = PermModel::load(path);
+  back.set_head(head());
+  EXPECT_EQ(back.config().to_json(), m.config().to_json());
+  EXPECT_EQ(back.metadata().at("licence"), "test");
+  EXPECT_EQ(back.metadata().at("format"), "perm-model");
+  EXPECT_EQ(back.superres().knn_index(), m.superres().knn_index());
+  auto [t, b] = m.sample(4);
+  auto [t2, b2] = back.sample(4);
+  EXPECT_EQ(t.max_abs_diff(t2), 0.f);
+  const auto roots = test_roots(150);
+  EXPECT_EQ(back.generate(t, b, roots.data(), 150).strands.points, m.generate(t, b, roots.data(), 150).strands.points);
+  std::remove(path.c_str());
+}
+
+TEST(ModelPerm, BadModelFilesFailWithTheFirstMismatchNamed) {
+  PermModel m = tiny_model(6);
+  const std::string path = tmp_path("bad.safetensors");
+  m.save(path);
+  const TensorFile good = read_safetensors(path);
+  auto load_of = [&](TensorFile f) {
+    f.source = "bad.safetensors";
+    const auto bytes = serialize_safetensors(f);
+    return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "bad.safetensors"); });
+  };
+  {
+    TensorFile f = good;
+    f.tensors.erase("guide.backbone.mapping.fc1.weight");
+    EXPECT_NE(load_of(f).find("missing tensor 'guide.backbone.mapping.fc1.weight'"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    f.tensors["residual.mean"] = perm::Tensor::from<float>(std::vector<float>(53, 0.f), {1, 53, 1, 1});
+    EXPECT_NE(load_of(f).find("residual.mean"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    const auto knn = f.tensors["superres.knn_index"].as<int64_t>();
+    std::vector<int32_t> k32(knn.begin(), knn.end());
+    f.tensors["superres.knn_index"] = perm::Tensor::from<int32_t>(k32, {int64_t(k32.size())});
+    EXPECT_NE(load_of(f).find("superres.knn_index"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    auto knn = f.tensors["superres.knn_index"].as<int64_t>();
+    knn[17] = 9999;
+    f.tensors["superres.knn_index"] = perm::Tensor::from<int64_t>(knn, {int64_t(knn.size())});
+    EXPECT_NE(load_of(f).find("entry 17"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    f.tensors["guide.extra"] = perm::Tensor::from<float>({1.f}, {1});
+    EXPECT_NE(load_of(f).find("unexpected tensor 'guide.extra'"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    auto v = f.tensors["residual.decoder.net.0.weight"].as<float>();
+    v[3] = NAN;
+    f.tensors["residual.decoder.net.0.weight"] = perm::Tensor::from<float>(v, f.tensors["residual.decoder.net.0.weight"].shape);
+    EXPECT_NE(load_of(f).find("non-finite"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    f.metadata["format"] = "perm-codec";
+    EXPECT_NE(load_of(f).find("expected 'perm-model'"), std::string::npos);
+    f.metadata.erase("format");
+    EXPECT_NE(load_of(f).find("not a Perm model file"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    f.metadata["frame"] = "perm";
+    EXPECT_NE(load_of(f).find("perm.convert"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    f.metadata["config"] = "{\"name\": \"tiny\"}";
+    EXPECT_NE(load_of(f).find("config.guide"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    auto v = f.tensors["residual.strand_codec.blend_shapes"].as<float>();
+    v[0] += 0.5f;  // rows no longer orthonormal
+    f.tensors["residual.strand_codec.blend_shapes"] = perm::Tensor::from<float>(v, f.tensors["residual.strand_codec.blend_shapes"].shape);
+    EXPECT_NE(load_of(f).find("residual.strand_codec"), std::string::npos);
+  }
+  // Truncated files: every prefix fails cleanly.
+  const auto bytes = file_bytes(path);
+  for (size_t cut : {size_t(0), size_t(7), size_t(100), bytes.size() / 2, bytes.size() - 1})
+    EXPECT_THROW(PermModel::load_memory(bytes.data(), cut, "cut.safetensors"), std::invalid_argument) << cut;
+  EXPECT_THROW(PermModel::load(tmp_path("does_not_exist.safetensors")), std::runtime_error);
+  std::remove(path.c_str());
+}
+
+TEST(ModelPerm, EncodeBetaGivesWPlusOfTheMean) {
+  PermModel m = tiny_model();
+  const int R = m.config().texture_resolution();
+  nn::Tensor res({1, kResidualCoeffs, R, R}), mask = nn::Tensor::full({1, 1, R, R}, 1.f);
+  nn::Rng rng(2);
+  rng.fill_normal(res, 0.f, 0.01f);
+  nn::Tensor b = m.encode_beta(res, mask);
+  ASSERT_EQ(b.shape(), (nn::Shape{m.config().beta_ws(), 32}));
+  for (int i = 0; i < 32; ++i) EXPECT_EQ(b.at({0, i}), b.at({m.config().beta_ws() - 1, i}));
+  EXPECT_THROW(m.encode_beta(res, nn::Tensor::full({1, 1, R, R + 1}, 1.f)), std::invalid_argument);
+}
