@@ -434,7 +434,7 @@ def rotate_features(f):
 def official_to_ours_point(p):
     """Official point (cm, +Y up, face +Z) -> ours (m, +Z up, face -Y)."""
     x, y, z = (float(v) for v in p)
-    return [x / 100.0, -z / 100.0, y / 100.0]
+    return [round(x / 100.0, 12) + 0.0, round(-z / 100.0, 12) + 0.0, round(y / 100.0, 12) + 0.0]  # no -0.0
 
 
 def _f32(a):

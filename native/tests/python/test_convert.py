@@ -432,11 +432,20 @@ def test_native_safetensors_reader_reads_the_model_file(converted):
     np.testing.assert_array_equal(tensors["residual.std"], mine["residual.std"])
 
 
-def test_converted_small_model_loads_and_generates(converted):
-    if not hasattr(perm, "Model") or not hasattr(perm.Model, "load"):
-        pytest.skip("perm.Model.load (the lead's model loader) is not in this build yet")
-    model = perm.Model.load(converted["blender"]["path"])
-    if not hasattr(model, "sample"):
-        pytest.skip("perm.Model has no sample() yet")
-    out = model.sample(0)
-    assert out is not None
+def test_converted_small_model_loads_and_generates(converted, assets_dir):
+    loader = getattr(perm, "PermModel", None) or getattr(perm, "Model", None)
+    if loader is None or not hasattr(loader, "load"):
+        pytest.skip("the native model loader (perm.PermModel.load) is not in this build yet")
+    head = perm.Head.load(str(assets_dir / "head"))
+    model = loader.load(converted["blender"]["path"], head)
+    assert model.metadata["source"] == converted["blender"]["meta"]["source"]
+    assert list(model.parameter_counts()) == [converted["blender"]["report"]["parameters"][k]
+                                              for k in ("guide", "superres", "residual")]
+    assert (model.theta_ws, model.beta_ws) == (4, 6)  # 8² guide, 16² residual (w-index sharing)
+    theta, beta = model.sample(0)
+    roots = np.asarray(head.sample_roots(50, 1)[0], np.float32)
+    out = model.generate(theta, beta, roots, filter=False)
+    assert out.strands.num_strands == 50 and out.strands.num_points == 50 * 100
+    assert np.isfinite(out.strands.points).all() and np.isfinite(out.texture).all()
+    with pytest.raises(ValueError, match="frame 'perm'"):  # the debugging frame is not a loadable model
+        loader.load(converted["perm"]["path"], head)
