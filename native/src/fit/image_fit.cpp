@@ -173,7 +173,7 @@ PointFitResult fit_points(const Strands& init, const Camera& camera, const Image
     if (it == o.iterations) break;
     // Adam (bias-corrected), per coordinate.
     const float c1 = 1 - std::pow(b1, float(it + 1)), c2 = 1 - std::pow(b2, float(it + 1));
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (n > 60000)
     for (long long i = 0; i < (long long)n; ++i) {
       if (fixed[size_t(i) / 3]) continue;
       m[i] = b1 * m[i] + (1 - b1) * grad[i];

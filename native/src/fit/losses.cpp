@@ -8,6 +8,8 @@
 namespace perm::fit {
 namespace {
 
+constexpr long long kParallelMin = 1 << 15;  // smaller arrays run on one thread
+
 void same_size(const std::vector<float>& a, const std::vector<float>& b, const char* what) {
   if (a.size() != b.size() || a.empty())
     throw std::invalid_argument(std::string(what) + ": rendered and target images differ in size (" +
@@ -20,7 +22,7 @@ float mask_iou_loss(const std::vector<float>& alpha, const std::vector<float>& t
                     float eps) {
   same_size(alpha, target, "mask_iou_loss");
   double I = 0, A = 0, M = 0;
-#pragma omp parallel for reduction(+ : I, A, M) schedule(static)
+#pragma omp parallel for reduction(+ : I, A, M) schedule(static) if ((long long)alpha.size() > kParallelMin)
   for (long long p = 0; p < (long long)alpha.size(); ++p) {
     I += double(alpha[p]) * target[p];
     A += alpha[p];
@@ -31,7 +33,7 @@ float mask_iou_loss(const std::vector<float>& alpha, const std::vector<float>& t
     grad->resize(alpha.size());
     // L = 1 - I/U; dI/da = m, dU/da = 1 - m.
     const double u2 = U * U;
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if ((long long)alpha.size() > kParallelMin)
     for (long long p = 0; p < (long long)alpha.size(); ++p)
       (*grad)[p] = float(-(target[p] * U - I * (1.0 - target[p])) / u2);
   }
@@ -44,7 +46,7 @@ float mask_bce_loss(const std::vector<float>& alpha, const std::vector<float>& t
   const double inv_n = 1.0 / double(alpha.size());
   if (grad) grad->resize(alpha.size());
   double L = 0;
-#pragma omp parallel for reduction(+ : L) schedule(static)
+#pragma omp parallel for reduction(+ : L) schedule(static) if ((long long)alpha.size() > kParallelMin)
   for (long long p = 0; p < (long long)alpha.size(); ++p) {
     const float a = std::min(hi, std::max(lo, alpha[p]));
     const float m = target[p];
@@ -62,7 +64,7 @@ float orientation_loss(const std::vector<float>& o, const std::vector<float>& ph
                                 std::to_string(o.size()) + ", " + std::to_string(n) + ", " +
                                 std::to_string(conf.size()) + ", " + std::to_string(mask.size()) + ")");
   double L = 0, Wsum = 0;
-#pragma omp parallel for reduction(+ : L, Wsum) schedule(static)
+#pragma omp parallel for reduction(+ : L, Wsum) schedule(static) if ((long long)n > kParallelMin)
   for (long long p = 0; p < (long long)n; ++p) {
     const double w = double(conf[p]) * mask[p];
     if (w == 0) continue;
@@ -72,7 +74,7 @@ float orientation_loss(const std::vector<float>& o, const std::vector<float>& ph
   const double inv = 1.0 / (Wsum + eps);
   if (grad) {
     grad->assign(2 * n, 0.0f);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if ((long long)n > kParallelMin)
     for (long long p = 0; p < (long long)n; ++p) {
       const double w = double(conf[p]) * mask[p];
       if (w == 0) continue;
@@ -97,7 +99,7 @@ float penetration_loss(const Strands& strands, const SdfGrid& sdf, float margin,
   if (count == 0) return 0;
   const double inv = 1.0 / double(count);
   double L = 0;
-#pragma omp parallel for reduction(+ : L) schedule(static)
+#pragma omp parallel for reduction(+ : L) schedule(static) if ((long long)n > kParallelMin)
   for (long long i = 0; i < (long long)n; ++i) {
     if (!use[i]) continue;
     float g[3];

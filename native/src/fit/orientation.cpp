@@ -74,7 +74,7 @@ std::vector<float> responses(const std::vector<float>& grey, int W, int H, const
   // Scales one after the other, orientations in parallel: each orientation owns its slot, so the sum
   // over scales runs in a fixed order (deterministic).
   for (int s = 0; s < S; ++s) {
-#pragma omp parallel
+#pragma omp parallel if (size_t(W) * H > 65536)
     {
       FftBuf buf(n);
 #pragma omp for schedule(dynamic, 1)
@@ -128,7 +128,7 @@ OrientationMap estimate(const std::vector<float>& F, int W, int H, int K) {
   std::vector<float> peak(np);
   std::vector<int> arg(np);
   double mean_peak = 0;
-#pragma omp parallel for reduction(+ : mean_peak) schedule(static)
+#pragma omp parallel for reduction(+ : mean_peak) schedule(static) if (np > 65536)
   for (long long p = 0; p < (long long)np; ++p) {
     int best = 0;
     float fb = F[size_t(p)];
@@ -139,7 +139,7 @@ OrientationMap estimate(const std::vector<float>& F, int W, int H, int K) {
     mean_peak += fb;
   }
   const float e = float(0.1 * mean_peak / double(np)) + 1e-12f;
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (np > 65536)
   for (long long p = 0; p < (long long)np; ++p) {
     const int b = arg[p];
     const float fm = F[size_t((b + K - 1) % K) * np + p], f0 = peak[p], fp = F[size_t((b + 1) % K) * np + p];
@@ -161,6 +161,50 @@ OrientationMap estimate(const std::vector<float>& F, int W, int H, int K) {
     map.confidence[p] = std::clamp(float(std::sqrt(num / dsum) / (double(f0) + e)), 0.0f, 1.0f);
   }
   return map;
+}
+
+// One refinement step: confidence-weighted Gaussian smoothing (sigma px) of the doubled-angle field
+// c (cos 2phi, sin 2phi); the new confidence is the coherence |sum c e^{2i phi}| / sum c of the neighbourhood
+// times the old confidence (isolated, inconsistent directions lose confidence; consistent ones keep it).
+void blur(std::vector<float>& img, int W, int H, float sigma) {
+  const int r = std::max(1, int(std::ceil(3 * sigma)));
+  std::vector<float> k(size_t(2 * r + 1));
+  float sum = 0;
+  for (int i = -r; i <= r; ++i) sum += k[size_t(i + r)] = std::exp(-0.5f * float(i * i) / (sigma * sigma));
+  for (float& v : k) v /= sum;
+  std::vector<float> tmp(img.size());
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      float a = 0;
+      for (int i = -r; i <= r; ++i) a += k[size_t(i + r)] * img[size_t(y) * W + std::clamp(x + i, 0, W - 1)];
+      tmp[size_t(y) * W + x] = a;
+    }
+  for (int y = 0; y < H; ++y)
+    for (int x = 0; x < W; ++x) {
+      float a = 0;
+      for (int i = -r; i <= r; ++i) a += k[size_t(i + r)] * tmp[size_t(std::clamp(y + i, 0, H - 1)) * W + x];
+      img[size_t(y) * W + x] = a;
+    }
+}
+
+void refine(OrientationMap& m, float sigma) {
+  const size_t np = m.phi.size();
+  std::vector<float> vx(np), vy(np), w = m.confidence;
+  for (size_t p = 0; p < np; ++p) {
+    vx[p] = m.confidence[p] * std::cos(2 * m.phi[p]);
+    vy[p] = m.confidence[p] * std::sin(2 * m.phi[p]);
+  }
+  blur(vx, m.width, m.height, sigma);
+  blur(vy, m.width, m.height, sigma);
+  blur(w, m.width, m.height, sigma);
+  for (size_t p = 0; p < np; ++p) {
+    double phi = 0.5 * std::atan2(vy[p], vx[p]);
+    if (phi < 0) phi += kPi;
+    if (phi >= kPi) phi -= kPi;
+    m.phi[p] = float(phi);
+    const float coherence = std::sqrt(vx[p] * vx[p] + vy[p] * vy[p]) / (w[p] + 1e-12f);
+    m.confidence[p] = std::clamp(m.confidence[p] * coherence, 0.0f, 1.0f);
+  }
 }
 
 void hsv_to_rgb(float h, float s, float v, uint8_t* rgb) {
@@ -195,12 +239,8 @@ OrientationMap orientation_map(const std::vector<float>& grey, int W, int H, con
   if (o.iterations < 1 || o.iterations > 10) throw std::invalid_argument("orientation_map: iterations: expected 1..10");
   for (float v : grey)
     if (!std::isfinite(v)) throw std::invalid_argument("orientation_map: non-finite grey value");
-  OrientationMap map;
-  std::vector<float> input = grey;
-  for (int it = 0; it < o.iterations; ++it) {
-    map = estimate(responses(input, W, H, o), W, H, o.orientations);
-    input = map.confidence;
-  }
+  OrientationMap map = estimate(responses(grey, W, H, o), W, H, o.orientations);
+  for (int it = 1; it < o.iterations; ++it) refine(map, 0.5f * *std::min_element(o.wavelengths.begin(), o.wavelengths.end()));
   return map;
 }
 

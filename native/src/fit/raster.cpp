@@ -11,6 +11,8 @@ namespace perm::fit {
 namespace {
 
 constexpr int kTile = 16;
+// Below this much work the threads cost more than they save (and on a loaded machine much more).
+constexpr size_t kParallelMin = 20000;
 
 struct Projected {
   std::vector<float> uv;       // #P*2
@@ -43,7 +45,7 @@ Projected project_all(const Strands& s, const Camera& c) {
   p.uv.resize(2 * n);
   p.depth.resize(n);
   p.valid.resize(n);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (n > kParallelMin)
   for (long long i = 0; i < (long long)n; ++i)
     p.valid[i] = c.project(&s.points[3 * i], &p.uv[2 * i], &p.depth[i]) ? 1 : 0;
   return p;
@@ -138,7 +140,7 @@ RasterOutput rasterize(const Strands& strands, const Camera& camera, const Raste
   const float inv_r2 = 1.0f / (opt.radius_px * opt.radius_px);
   const float op = opt.opacity, half = 0.5f * opt.opacity;
 
-#pragma omp parallel for schedule(dynamic, 1)
+#pragma omp parallel for schedule(dynamic, 1) if (segs.size() > kParallelMin / 4)
   for (int tile = 0; tile < tw * th; ++tile) {
     const int tx = tile % tw, ty = tile / tw;
     const int x0 = tx * kTile, y0 = ty * kTile;
@@ -206,7 +208,7 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
 
   // Per segment: d loss / d (u0, v0, u1, v1, z0, z1).
   std::vector<float> sg(segs.size() * 6);
-#pragma omp parallel for schedule(dynamic, 256)
+#pragma omp parallel for schedule(dynamic, 256) if (segs.size() > kParallelMin / 4)
   for (long long si = 0; si < (long long)segs.size(); ++si) {
     const Seg& g = segs[size_t(si)];
     double p0x = 0, p0y = 0, p1x = 0, p1y = 0, z0 = 0, z1 = 0, gc0 = 0, gc1 = 0;
@@ -273,7 +275,7 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
     guv[3 * k + 3] += o[2]; guv[3 * k + 4] += o[3]; guv[3 * k + 5] += o[5];
   }
   grad_points.assign(3 * n, 0.0f);
-#pragma omp parallel for schedule(static)
+#pragma omp parallel for schedule(static) if (n > kParallelMin)
   for (long long i = 0; i < (long long)n; ++i) {
     const float* g = &guv[3 * i];
     if (!proj.valid[i] || (g[0] == 0 && g[1] == 0 && g[2] == 0)) continue;

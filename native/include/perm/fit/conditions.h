@@ -12,7 +12,7 @@
 namespace perm::fit {
 
 struct ConditionOptions {
-  RasterOptions raster{1.5f, 0.5f, 1e-4f};  // mask / depth / orientation footprint
+  RasterOptions raster{1.5f, 0.7f, 1e-4f};  // mask / depth / orientation footprint
   float line_radius_px = 0.8f;             // thin strands for the line map
   int line_max_strands = 3000;             // every k-th strand so lines stay legible (0 = all)
 };

@@ -9,8 +9,9 @@
 // the neighbouring bins, so the error is far below pi/K), and
 //   confidence = sqrt( sum_k d(theta_k, phi)^2 (F(phi) - F(theta_k))^2 / sum_k d(theta_k, phi)^2 ) / (F(phi) + e)
 // (Paris' variance, divided by the peak so it lies in [0, 1]; e = 0.1 * mean peak response keeps flat
-// regions low). d = angular distance modulo pi. Optional refinement (iterations > 1): the confidence map
-// is filtered again as the next input (Chai et al. 2012).
+// regions low). d = angular distance modulo pi. Optional refinement (iterations > 1): each extra iteration
+// smooths the doubled-angle field confidence * (cos 2phi, sin 2phi) with a Gaussian of sigma = min lambda / 2
+// and multiplies the confidence by the local coherence (isolated, inconsistent directions fade).
 #pragma once
 
 #include <string>
@@ -25,7 +26,7 @@ struct OrientationOptions {
   std::vector<float> wavelengths = {4, 8, 16};    // lambda per scale, pixels (each in [2, 256])
   float along_ratio = 1.0f;                        // sa / lambda
   float across_ratio = 0.5f;                       // sc / lambda
-  int iterations = 1;                              // 1 = no refinement
+  int iterations = 1;                              // 1 = no refinement (1..10)
 };
 
 struct OrientationMap {

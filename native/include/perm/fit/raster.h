@@ -24,7 +24,7 @@ namespace perm::fit {
 
 struct RasterOptions {
   float radius_px = 1.5f;  // footprint support radius R, pixels
-  float opacity = 0.5f;    // peak per-segment coverage in (0, 1)
+  float opacity = 0.7f;    // peak per-segment coverage in (0, 1); > 0.5 so one strand counts as covered
   float eps = 1e-4f;       // in the orientation / depth normalisation
 };
 
