@@ -25,27 +25,48 @@ def _link(obj, collection):
 
 
 def _convert_route(name, points, sizes, collection):
+    """3.4-3.6: mesh of polylines -> Geometry Nodes Mesh to Curve -> object.convert. With equal sizes
+    (every Perm hair) the mesh holds one edge per strand and a Resample Curve node makes the points: the
+    topology is all that matters here, positions are written afterwards (100x fewer mesh vertices)."""
+    uniform = len(sizes) > 0 and int(sizes.min()) == int(sizes.max()) and int(sizes[0]) > 2
     mesh = bpy.data.meshes.new(name + "_polylines")
-    mesh.vertices.add(len(points))
-    mesh.vertices.foreach_set("co", points.ravel())
-    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-    last = np.zeros(len(points), bool)
-    last[starts + sizes - 1] = True
-    a = np.nonzero(~last)[0]
-    edges = np.stack([a, a + 1], 1).astype(np.int32)
-    mesh.edges.add(len(edges))
-    mesh.edges.foreach_set("vertices", edges.ravel())
+    if uniform:
+        n, P = len(sizes), int(sizes[0])
+        ends = points.reshape(n, P, 3)[:, [0, P - 1]].copy()
+        ends[:, 1] += np.float32(1e-3)  # a non-degenerate edge even for a collapsed strand
+        mesh.vertices.add(2 * n)
+        mesh.vertices.foreach_set("co", ends.ravel())
+        edges = np.arange(2 * n, dtype=np.int32)
+        mesh.edges.add(n)
+        mesh.edges.foreach_set("vertices", edges)
+    else:
+        mesh.vertices.add(len(points))
+        mesh.vertices.foreach_set("co", points.ravel())
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        last = np.zeros(len(points), bool)
+        last[starts + sizes - 1] = True
+        a = np.nonzero(~last)[0]
+        edges = np.stack([a, a + 1], 1).astype(np.int32)
+        mesh.edges.add(len(edges))
+        mesh.edges.foreach_set("vertices", edges.ravel())
     mesh.update()
     obj = bpy.data.objects.new(name, mesh)
     _link(obj, collection)
     group = bpy.data.node_groups.new(name + "_mesh_to_curve", "GeometryNodeTree")
-    group.inputs.new("NodeSocketGeometry", "Geometry")
-    group.outputs.new("NodeSocketGeometry", "Geometry")
+    _new_group_socket(group, "INPUT", "Geometry")
+    _new_group_socket(group, "OUTPUT", "Geometry")
     gin = group.nodes.new("NodeGroupInput")
     gout = group.nodes.new("NodeGroupOutput")
     m2c = group.nodes.new("GeometryNodeMeshToCurve")
     group.links.new(gin.outputs[0], m2c.inputs["Mesh"])
-    group.links.new(m2c.outputs["Curve"], gout.inputs[0])
+    curve_out = m2c.outputs["Curve"]
+    if uniform:
+        res = group.nodes.new("GeometryNodeResampleCurve")
+        res.mode = "COUNT"
+        res.inputs["Count"].default_value = P
+        group.links.new(curve_out, res.inputs["Curve"])
+        curve_out = res.outputs["Curve"]
+    group.links.new(curve_out, gout.inputs[0])
     obj.modifiers.new("mesh_to_curve", "NODES").node_group = group
     view_layer = bpy.context.view_layer
     previous_active = view_layer.objects.active
@@ -118,6 +139,10 @@ def set_radius(obj, sizes, radius, tip=0.35):
     sizes = np.asarray(sizes, np.int64)
     attr = obj.data.attributes.get("radius") or obj.data.attributes.new("radius", "FLOAT", "POINT")
     if len(sizes) == 0:
+        return
+    if int(sizes.min()) == int(sizes.max()):  # equal strands: one taper, tiled
+        taper = np.linspace(1.0, tip, int(sizes[0]), dtype=np.float32) * np.float32(radius)
+        attr.data.foreach_set("value", np.tile(taper, len(sizes)))
         return
     starts = np.repeat(np.cumsum(sizes) - sizes, sizes)
     along = (np.arange(int(sizes.sum())) - starts) / np.repeat(np.maximum(sizes - 1, 1), sizes)

@@ -183,12 +183,17 @@ def create(params=None, surface=None, name="Perm Hair", collection=None, theta=N
 def set_params(obj, params, changed=None):
     """Store new parameters and regenerate; changed = field names that differ (None: computed)."""
     params = params.validate()
+    old_text = obj["perm_params"]
     old = get_params(obj)
     if changed is None:
         a, b = old.to_dict(), params.to_dict()
         changed = {k for k in a if a[k] != b[k]}
     obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
-    return regenerate(obj, changed)
+    try:
+        return regenerate(obj, changed)
+    except Exception:
+        obj["perm_params"] = old_text  # a failed update leaves the object as it was
+        raise
 
 
 def bake(obj, name=None):

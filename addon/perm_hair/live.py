@@ -12,7 +12,7 @@ from .core.params import HairParams
 
 _pending = {}  # object name -> set of changed parameter names
 _debounce = Debouncer()
-_state = {"timer": False, "last_error": ""}
+_state = {"last_error": ""}
 TOPOLOGY = {"roots", "root_seed", "points", "model_path"}
 
 
@@ -22,16 +22,15 @@ def schedule(obj, name):
         return
     _pending.setdefault(obj.name, set()).add(name)
     _debounce.touch()
-    if not _state["timer"]:
-        _state["timer"] = True
-        bpy.app.timers.register(_tick, first_interval=0.02)
+    if not bpy.app.timers.is_registered(_tick):
+        bpy.app.timers.register(_tick, first_interval=0.02, persistent=True)
 
 
 def _apply(obj, changed, preview):
     from . import hair, props
+    old = json.loads(obj["perm_params"])
     try:
         params = props.props_to_params(obj.perm_hair_settings)
-        old = json.loads(obj["perm_params"])
         obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
         if preview:
             subset = preview_subset(params.roots, params.preview_fraction)
@@ -43,6 +42,7 @@ def _apply(obj, changed, preview):
         obj["perm_error"] = ""
         return res
     except (ValueError, RuntimeError, OSError) as err:
+        obj["perm_params"] = json.dumps(old, sort_keys=True)  # the hair keeps what it was made with
         obj["perm_error"] = str(err)
         _state["last_error"] = str(err)
         print("Perm Hair:", err)
@@ -69,7 +69,6 @@ def _tick():
 
 
 def _stop():
-    _state["timer"] = False
     return None
 
 

@@ -24,11 +24,13 @@ class _HairOp:
         return _active_hair(context) is not None
 
     def _regen(self, obj, changed):
+        old = obj["perm_params"]
         try:
             params = props.props_to_params(obj.perm_hair_settings)
             hair.set_params(obj, params, changed)
             obj["perm_error"] = ""
         except ERRORS as err:
+            obj["perm_params"] = old
             obj["perm_error"] = str(err)
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}

@@ -1,0 +1,91 @@
+"""The add-on's bpy-free core: debouncing, parameter validation, directions, latent edits."""
+import numpy as np
+import pytest
+
+
+def test_debouncer_previews_while_dragging_then_one_full_update():
+    from perm_hair.core.engine import Debouncer
+    d = Debouncer(preview_interval=0.05, settle=0.25)
+    assert d.due(0.0) is None
+    d.touch(1.00)
+    assert d.due(1.00) == "preview"      # first change: immediate preview
+    d.touch(1.02)
+    assert d.due(1.03) is None            # too soon for another preview
+    d.touch(1.06)
+    assert d.due(1.07) == "preview"
+    assert d.due(1.20) == "preview"       # still dragging (last change 0.14 s ago)
+    assert d.due(1.32) == "full"          # quiet for 0.26 s
+    assert d.due(1.50) is None            # nothing pending
+
+
+def test_preview_subset_fraction():
+    from perm_hair.core.engine import preview_subset
+    s = preview_subset(10000, 0.25)
+    assert len(s) == 2500 and s[0] == 0 and s[1] == 4
+    assert len(preview_subset(10000, 1.0)) == 10000
+
+
+def test_params_validation_names_the_field():
+    from perm_hair.core.params import HairParams
+    HairParams().validate()
+    for field, value in (("roots", 10), ("roots", 200000), ("points", 1), ("truncation", float("inf")),
+                         ("seed_theta", -1), ("seed_beta", 1.5), ("radius", 0.0), ("smooth_k", 65),
+                         ("theta_sliders", [float("nan")]), ("beta_sliders", [0.0] * 17)):
+        p = HairParams()
+        setattr(p, field, value)
+        with pytest.raises(ValueError, match="parameter " + field):
+            p.validate()
+    with pytest.raises(ValueError, match="unknown field"):
+        HairParams.from_dict({"roots": 1000, "colour": 3})
+    d = HairParams(seed_theta=4, theta_sliders=[0.5] * 16).to_dict()
+    assert HairParams.from_dict(d) == HairParams(seed_theta=4, theta_sliders=[0.5] * 16)
+
+
+def test_theta_directions_are_principal_directions_of_w():
+    from perm_hair.core import model
+    entry = model.get_model("")
+    d, sigma, var = entry.theta_dirs, entry.theta_sigma, entry.theta_var
+    np.testing.assert_allclose(d @ d.T, np.eye(len(d)), atol=1e-4)
+    assert (np.diff(sigma) <= 1e-6).all() and var.sum() <= 1.0 + 1e-6
+    # Fresh samples of W: their variance along d_0 beats any other direction we try, and matches sigma_0.
+    z = np.random.default_rng(99).standard_normal((2048, getattr(entry.model, "z_dim", entry.model.w_dim)))
+    w = np.asarray(entry.model.map(z.astype(np.float32)), np.float64)
+    w -= w.mean(0)
+    v0 = np.var(w @ d[0])
+    assert v0 == pytest.approx(sigma[0] ** 2, rel=0.15)
+    rnd = np.random.default_rng(1).standard_normal((20, w.shape[1]))
+    rnd /= np.linalg.norm(rnd, axis=1, keepdims=True)
+    assert v0 > np.var(w @ rnd.T, axis=0).max()
+    b = entry.beta_dirs
+    np.testing.assert_allclose(b @ b.T, np.eye(len(b)), atol=1e-5)
+
+
+def test_latents_follow_the_sliders():
+    from perm_hair.core import model, params
+    entry = model.get_model("")
+    p = params.HairParams(seed_theta=3, seed_beta=4, theta_sliders=[0.0, 2.0], beta_sliders=[-1.0])
+    t = params.theta_latent(entry, p)
+    base = entry.model.sample_theta(3, truncation=p.truncation)
+    np.testing.assert_allclose(t - base, np.tile(2.0 * entry.theta_sigma[1] * entry.theta_dirs[1], (len(t), 1)),
+                               atol=1e-5)
+    b = params.beta_latent(entry, p)
+    np.testing.assert_allclose(b - entry.model.sample_beta(4), np.tile(-entry.beta_dirs[0], (len(b), 1)), atol=1e-5)
+
+
+def test_interpolation_and_transfer_math():
+    from perm_hair.core import edits
+    rng = np.random.default_rng(0)
+    a = (rng.normal(size=(8, 4)).astype(np.float32), rng.normal(size=(3, 4)).astype(np.float32))
+    b = (rng.normal(size=(8, 4)).astype(np.float32), rng.normal(size=(3, 4)).astype(np.float32))
+    th, be = edits.interpolate(a, b, 0.25, "both")
+    np.testing.assert_allclose(th, 0.75 * a[0] + 0.25 * b[0], atol=1e-6)
+    np.testing.assert_allclose(be, 0.75 * a[1] + 0.25 * b[1], atol=1e-6)
+    th, be = edits.interpolate(a, b, 0.25, "theta")
+    np.testing.assert_array_equal(be, a[1])
+    with pytest.raises(ValueError, match="t must be"):
+        edits.interpolate(a, b, float("nan"))
+    th, be = edits.transfer_curls(a[0], a[1], b[1])
+    np.testing.assert_array_equal(th, a[0])
+    np.testing.assert_array_equal(be, b[1])
+    with pytest.raises(ValueError, match="different models"):
+        edits.transfer_curls(a[0], a[1], b[1][:2])
