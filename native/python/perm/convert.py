@@ -493,6 +493,9 @@ def write_safetensors(path, tensors, metadata, force=False):
         raise FileExistsError(f"{path}: exists; pass force=True (--force) to replace it")
     fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=folder)
     try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)  # mkstemp's 0600 would make the model private to its converter
         with os.fdopen(fd, "wb") as f:
             f.write(len(text).to_bytes(8, "little"))
             f.write(text)

@@ -404,6 +404,22 @@ def test_reader_rejects_corrupt_torch_blobs():
         pr.load_pickle_bytes(pp.dumps(pp.Reduced(load, (pickle.dumps(12345, 2) + blob[20:],))), "b.pkl")
 
 
+def test_corrupted_bytes_give_a_clean_error_or_a_valid_tree(tmp_path):
+    src = _make(tmp_path)
+    data = (src / FILES["superres"]).read_bytes()
+    rng = np.random.default_rng(5)
+    for _ in range(60):
+        b = bytearray(data)
+        for pos in rng.integers(0, len(b), size=rng.integers(1, 4)):
+            b[pos] = rng.integers(0, 256)
+        try:
+            top = pr.load_pickle_bytes(bytes(b), "flip.pkl")
+            if isinstance(top, dict) and "G" in top:
+                pr.state_dict(top["G"], "flip.pkl")
+        except pr.PickleFormatError as e:
+            assert str(e).startswith("flip.pkl")
+
+
 def test_reader_never_imports_or_runs_what_the_pickle_names(tmp_path):
     marker = tmp_path / "ran"
 
