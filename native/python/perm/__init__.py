@@ -6,3 +6,4 @@ Python conveniences. Arrays are float32 and C-contiguous; frames and units are s
 """
 from ._perm import *  # noqa: F401,F403
 from ._perm import __version__  # noqa: F401
+from .model import Model, assets_dir, default_head, default_codec, default_model_path  # noqa: F401,E402

@@ -10,4 +10,5 @@ PYBIND11_MODULE(_perm, m) {
   perm::py::bind_scalp(m);
   perm::py::bind_groom(m);
   perm::py::bind_train(m);
+  perm::py::bind_model(m);
 }

@@ -559,7 +559,9 @@ std::vector<double> legacy_randn(uint32_t seed, size_t n) {
     do {
       x1 = 2.0 * mt.next_double() - 1.0;
       x2 = 2.0 * mt.next_double() - 1.0;
-      r2 = x1 * x1 + x2 * x2;
+      // Two separately rounded products, as numpy computes them (no fused multiply-add).
+      volatile double p1 = x1 * x1, p2 = x2 * x2;
+      r2 = p1 + p2;
     } while (r2 >= 1.0 || r2 == 0.0);
     const double f = std::sqrt(-2.0 * std::log(r2) / r2);
     spare = f * x1;

@@ -1,0 +1,161 @@
+"""perm.Model: the Perm model M(theta, beta, R) with the conveniences around the native PermModel.
+
+Frames and units: ours everywhere (metres, +Z up, face toward -Y). Latents are float32 numpy arrays:
+theta and beta in W (w_dim,) or W+ (ws, w_dim). Every heavy call releases the GIL; one call at a time per
+model (calls from several threads are serialised).
+"""
+from __future__ import annotations
+
+import json
+import os
+import threading
+
+import numpy as np
+
+from . import _perm
+
+__all__ = ["Model", "assets_dir", "default_head", "default_codec", "default_model_path"]
+
+_head_cache: dict = {}
+_head_lock = threading.Lock()
+
+
+def assets_dir() -> str:
+    """The assets folder: $PERM_ASSETS_DIR, else the repository's assets/ found above this package."""
+    env = os.environ.get("PERM_ASSETS_DIR")
+    if env:
+        return env
+    here = os.path.dirname(os.path.abspath(__file__))
+    for _ in range(6):
+        cand = os.path.join(here, "assets")
+        if os.path.isfile(os.path.join(cand, "head", "head.obj")):
+            return cand
+        here = os.path.dirname(here)
+    raise FileNotFoundError("assets folder not found: set PERM_ASSETS_DIR to the repository's assets/")
+
+
+def default_head(head_dir: str | None = None) -> "_perm.Head":
+    """Our head (assets/head), loaded once per folder."""
+    d = os.path.abspath(head_dir or os.path.join(assets_dir(), "head"))
+    with _head_lock:
+        if d not in _head_cache:
+            _head_cache[d] = _perm.Head.load(d)
+        return _head_cache[d]
+
+
+def default_model_path() -> str | None:
+    """assets/models/perm_compact.safetensors when it is shipped, else None."""
+    p = os.path.join(assets_dir(), "models", "perm_compact.safetensors")
+    return p if os.path.isfile(p) else None
+
+
+def default_codec(head=None) -> "_perm.StrandCodec":
+    """The shipped codec (assets/models/codec.safetensors), else one fitted on a few groom-engine styles."""
+    p = os.path.join(assets_dir(), "models", "codec.safetensors")
+    if os.path.isfile(p):
+        return _perm.StrandCodec.load(p)
+    head = head or default_head()
+    env = _perm.GroomEnvironment(head)
+    pos, normals, _ = head.sample_roots(800, seed=1)
+    strands = []
+    for seed in range(6):
+        s, _has_hair = env.grow(_perm.groom_sample_style(seed), pos, normals, 100)
+        strands.append(s)
+    return _perm.StrandCodec.fit(strands, 64, True)
+
+
+class Model:
+    """The Perm model. Build with Model.load(path) or Model.random(config)."""
+
+    def __init__(self, native: "_perm.PermModel"):
+        self._m = native
+
+    # ---- construction ----
+    @classmethod
+    def load(cls, path: str | None = None, head_dir: str | None = None) -> "Model":
+        """Load a model file (default: the shipped compact model). ValueError names the first defect."""
+        if path is None:
+            path = default_model_path()
+            if path is None:
+                raise FileNotFoundError("no model file given and none shipped in assets/models/")
+        if not os.path.isfile(path):
+            raise FileNotFoundError(f"model file not found: {path}")
+        return cls(_perm.PermModel.load(os.fspath(path), default_head(head_dir)))
+
+    @classmethod
+    def random(cls, config: str = "compact", seed: int = 0, codec=None, head_dir: str | None = None) -> "Model":
+        """Random weights in a named configuration ('compact', 'tiny', 'paper'): for tests and demos."""
+        head = default_head(head_dir)
+        return cls(_perm.PermModel.random(config, int(seed), codec or default_codec(head), head))
+
+    def save(self, path: str, metadata: dict | None = None) -> None:
+        self._m.save(os.fspath(path), {str(k): str(v) for k, v in (metadata or {}).items()})
+
+    # ---- description ----
+    @property
+    def config(self) -> dict:
+        return json.loads(self._m.config_json)
+
+    @property
+    def metadata(self) -> dict:
+        return dict(self._m.metadata)
+
+    @property
+    def native(self) -> "_perm.PermModel":
+        return self._m
+
+    name = property(lambda self: self._m.name)
+    w_dim = property(lambda self: self._m.w_dim)
+    z_dim = property(lambda self: self._m.z_dim)
+    theta_ws = property(lambda self: self._m.theta_ws)
+    beta_ws = property(lambda self: self._m.beta_ws)
+    guide_resolution = property(lambda self: self._m.guide_resolution)
+    texture_resolution = property(lambda self: self._m.texture_resolution)
+    codec = property(lambda self: self._m.codec)
+
+    def parameter_counts(self):
+        return tuple(self._m.parameter_counts())
+
+    # ---- latents ----
+    def map(self, z) -> np.ndarray:
+        """z (n, z_dim) -> w (n, w_dim) through the mapping network."""
+        return self._m.map(np.ascontiguousarray(z, np.float32))
+
+    def theta_avg(self) -> np.ndarray:
+        return self._m.theta_avg()
+
+    def beta_avg(self) -> np.ndarray:
+        return self._m.beta_avg()
+
+    def sample_theta(self, seed: int, truncation: float = 1.0) -> np.ndarray:
+        return self._m.sample_theta(int(seed), float(truncation))
+
+    def sample_beta(self, seed: int) -> np.ndarray:
+        return self._m.sample_beta(int(seed))
+
+    def sample(self, seed: int, truncation: float = 1.0, shared_draw: bool = False):
+        """(theta, beta) in W+; shared_draw=True is the official behaviour (one draw for both)."""
+        return self._m.sample(int(seed), float(truncation), bool(shared_draw))
+
+    def encode_beta(self, residual, mask) -> np.ndarray:
+        return self._m.encode_beta(np.ascontiguousarray(residual, np.float32), np.ascontiguousarray(mask, np.float32))
+
+    # ---- M ----
+    def generate(self, theta, beta, roots, filter: bool = True, min_length: float = 0.01,
+                 mask_threshold: float = 0.5):
+        """M(theta, beta, roots) -> PermOutput (strands, kept, guide_strands, texture, mask, report, timings)."""
+        out = self._m.generate(theta, beta, np.ascontiguousarray(roots, np.float32), bool(filter),
+                               float(min_length), float(mask_threshold))
+        self._timings = dict(out.timings)
+        return out
+
+    def backward(self, grad_points, grad_texture=None):
+        """(dL/dtheta, dL/dbeta) in W+ from dL/d points (K, 100, 3) of the last generate's kept strands."""
+        return self._m.backward(np.ascontiguousarray(grad_points, np.float32),
+                                None if grad_texture is None else np.ascontiguousarray(grad_texture, np.float32))
+
+    def last_timings(self) -> dict:
+        return dict(getattr(self, "_timings", {}))
+
+    def __repr__(self) -> str:
+        return f"perm.Model({self.name!r}, theta W+ {self.theta_ws}x{self.w_dim}, beta W+ {self.beta_ws}x{self.w_dim})"

@@ -1,0 +1,245 @@
+// Bindings for perm/model/perm.h: the assembled Perm model. Exposed as perm._perm.PermModel; the package's
+// perm.model.Model adds the default head and file conveniences. One call at a time per model (a mutex),
+// with the GIL released, so Blender's UI thread and worker threads can share a model safely.
+#include <cstring>
+#include <memory>
+#include <mutex>
+
+#include "bindings.h"
+#include "perm/codec.h"
+#include "perm/model/perm.h"
+#include "perm/scalp.h"
+
+namespace perm::py {
+namespace {
+
+using model::PermModel;
+using FArray = pyb::array_t<float, pyb::array::c_style | pyb::array::forcecast>;
+
+struct ModelHandle {
+  std::unique_ptr<PermModel> model;
+  std::shared_ptr<Head> head;
+  std::mutex mutex;
+};
+using HandlePtr = std::shared_ptr<ModelHandle>;
+
+nn::Tensor tensor_from(pyb::handle obj, const char* name) {
+  auto a = FArray::ensure(obj);
+  if (!a) throw pyb::type_error(std::string(name) + ": expected an array of numbers");
+  if (a.ndim() > 4) throw pyb::value_error(std::string(name) + ": at most 4 dimensions");
+  nn::Shape s(a.shape(), a.shape() + a.ndim());
+  nn::Tensor t(s);
+  if (t.numel()) std::memcpy(t.data(), a.data(), sizeof(float) * t.numel());
+  return t;
+}
+
+pyb::array_t<float> numpy_from(const nn::Tensor& t, int drop_leading = 0) {
+  std::vector<pyb::ssize_t> shape(t.shape().begin() + drop_leading, t.shape().end());
+  pyb::array_t<float> a(shape);
+  if (t.numel()) std::memcpy(a.mutable_data(), t.data(), sizeof(float) * t.numel());
+  return a;
+}
+
+// What generate() hands to Python: copies, so later calls on the model never change a result object.
+struct GenerateResult {
+  Strands strands, guide_strands;
+  std::vector<int32_t> kept;
+  nn::Tensor texture, guide_texture, mask;
+  model::FilterReport report;
+  std::map<std::string, double> timings;
+};
+
+HandlePtr make_handle(PermModel&& m, std::shared_ptr<Head> head) {
+  if (!head) throw pyb::value_error("head: a perm.Head is required (the guide roots are ray cast on it)");
+  auto h = std::make_shared<ModelHandle>();
+  h->model = std::make_unique<PermModel>(std::move(m));
+  h->head = std::move(head);
+  h->model->set_head(*h->head);
+  return h;
+}
+
+}  // namespace
+
+void bind_model(pyb::module_& m) {
+  pyb::class_<GenerateResult, std::shared_ptr<GenerateResult>>(m, "PermOutput",
+      "Result of PermModel.generate (copies; our frame, metres).")
+      .def_readonly("strands", &GenerateResult::strands, "perm.Strands: kept strands, 100 points each.")
+      .def_readonly("guide_strands", &GenerateResult::guide_strands, "perm.Strands: one strand per guide texel.")
+      .def_property_readonly("kept", [](const GenerateResult& r) { return pyb::array_t<int32_t>(pyb::ssize_t(r.kept.size()), r.kept.data()); },
+                             "int32 (K,): index into the roots of every strand in `strands`.")
+      .def_property_readonly("texture", [](const GenerateResult& r) { return numpy_from(r.texture, 1); },
+                             "float32 (64, R, R): the full coefficient texture.")
+      .def_property_readonly("guide_texture", [](const GenerateResult& r) { return numpy_from(r.guide_texture, 1); },
+                             "float32 (10, g, g): the guide coefficient texture.")
+      .def_property_readonly("mask", [](const GenerateResult& r) { return numpy_from(r.mask, 1); },
+                             "float32 (1, g, g): the guide (baldness) mask in (-0.001, 1.001).")
+      .def_property_readonly("report", [](const GenerateResult& r) {
+            pyb::dict d;
+            d["roots"] = r.report.roots;
+            d["kept"] = r.report.kept;
+            d["bald"] = r.report.bald;
+            d["short"] = r.report.short_strands;
+            return d;
+          }, "dict: roots, kept, bald, short (strand counts of the artefact filter).")
+      .def_readonly("timings", &GenerateResult::timings, "dict stage -> ms of the stages this call ran.");
+
+  pyb::class_<ModelHandle, HandlePtr>(m, "PermModel", R"doc(
+The Perm model M(theta, beta, R) (native). theta and beta are float32 W (w_dim,) or W+ (ws, w_dim) arrays;
+roots float32 (N, 3) in our frame (metres, +Z up, face -Y). Stages are cached: an unchanged theta skips G and
+F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Model for the conveniences.
+)doc")
+      .def_static("load", [](const std::string& path, std::shared_ptr<Head> head) {
+            std::unique_ptr<PermModel> mm;
+            {
+              pyb::gil_scoped_release rel;
+              mm = std::make_unique<PermModel>(PermModel::load(path));
+            }
+            return make_handle(std::move(*mm), std::move(head));
+          }, pyb::arg("path"), pyb::arg("head"), "Load a model file (ValueError naming the first defect).")
+      .def_static("random", [](const std::string& config, uint64_t seed, const StrandCodec& codec, std::shared_ptr<Head> head) {
+            std::unique_ptr<PermModel> mm;
+            {
+              pyb::gil_scoped_release rel;
+              mm = std::make_unique<PermModel>(model::config_by_name(config));
+              mm->init(seed, codec);
+            }
+            return make_handle(std::move(*mm), std::move(head));
+          }, pyb::arg("config"), pyb::arg("seed"), pyb::arg("codec"), pyb::arg("head"),
+          "Random weights in a named configuration ('paper', 'compact', 'tiny') with a 64-coefficient codec.")
+      .def("save", [](ModelHandle& h, const std::string& path, const std::map<std::string, std::string>& meta) {
+            pyb::gil_scoped_release rel;
+            std::lock_guard<std::mutex> lock(h.mutex);
+            h.model->save(path, meta);
+          }, pyb::arg("path"), pyb::arg("metadata") = std::map<std::string, std::string>{},
+          "Write the model file atomically; metadata (str -> str) is merged into __metadata__.")
+      .def("set_head", [](ModelHandle& h, std::shared_ptr<Head> head) {
+            if (!head) throw pyb::value_error("head: expected a perm.Head");
+            pyb::gil_scoped_release rel;
+            std::lock_guard<std::mutex> lock(h.mutex);
+            h.model->set_head(*head);
+            h.head = head;
+          }, pyb::arg("head"), "Ray cast the guide roots on another head.")
+      .def_property_readonly("config_json", [](ModelHandle& h) { return h.model->config().to_json(); })
+      .def_property_readonly("metadata", [](ModelHandle& h) { return h.model->metadata(); })
+      .def_property_readonly("name", [](ModelHandle& h) { return h.model->config().name; })
+      .def_property_readonly("w_dim", [](ModelHandle& h) { return h.model->config().guide.w_dim; })
+      .def_property_readonly("z_dim", [](ModelHandle& h) { return h.model->config().guide.z_dim; })
+      .def_property_readonly("theta_ws", [](ModelHandle& h) { return h.model->config().theta_ws(); })
+      .def_property_readonly("beta_ws", [](ModelHandle& h) { return h.model->config().beta_ws(); })
+      .def_property_readonly("guide_resolution", [](ModelHandle& h) { return h.model->config().guide_resolution(); })
+      .def_property_readonly("texture_resolution", [](ModelHandle& h) { return h.model->config().texture_resolution(); })
+      .def_property_readonly("guide_misses", [](ModelHandle& h) { return h.model->guide_misses(); })
+      .def_property_readonly("codec", [](ModelHandle& h) { return h.model->codec(); }, "The 64-coefficient codec (a copy).")
+      .def("parameter_counts", [](ModelHandle& h) { return h.model->parameter_counts(); },
+           "Trainable parameters of (G, F, D + E).")
+      .def("map", [](ModelHandle& h, pyb::handle z) {
+            nn::Tensor t = tensor_from(z, "z");
+            nn::Tensor out;
+            {
+              pyb::gil_scoped_release rel;
+              std::lock_guard<std::mutex> lock(h.mutex);
+              out = h.model->map(t);
+            }
+            return numpy_from(out);
+          }, pyb::arg("z"), "z float32 (n, z_dim) -> w (n, w_dim) through the mapping network (no truncation).")
+      .def("theta_avg", [](ModelHandle& h) { return numpy_from(h.model->theta_avg()); }, "W+ (theta_ws, w_dim).")
+      .def("beta_avg", [](ModelHandle& h) { return numpy_from(h.model->beta_avg()); }, "W+ (beta_ws, w_dim).")
+      .def("sample_theta", [](ModelHandle& h, uint64_t seed, float psi) {
+            nn::Tensor out;
+            {
+              pyb::gil_scoped_release rel;
+              std::lock_guard<std::mutex> lock(h.mutex);
+              out = h.model->sample_theta(seed, psi);
+            }
+            return numpy_from(out);
+          }, pyb::arg("seed"), pyb::arg("truncation") = 1.f, "theta in W+ from z ~ N(0, I) by seed, truncated.")
+      .def("sample_beta", [](ModelHandle& h, uint64_t seed) {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            return numpy_from(h.model->sample_beta(seed));
+          }, pyb::arg("seed"), "beta in W+ from w ~ N(0, I) by seed.")
+      .def("sample", [](ModelHandle& h, uint64_t seed, float psi, bool shared) {
+            std::pair<nn::Tensor, nn::Tensor> tb;
+            {
+              pyb::gil_scoped_release rel;
+              std::lock_guard<std::mutex> lock(h.mutex);
+              tb = h.model->sample(seed, psi, shared);
+            }
+            return pyb::make_tuple(numpy_from(tb.first), numpy_from(tb.second));
+          }, pyb::arg("seed"), pyb::arg("truncation") = 1.f, pyb::arg("shared_draw") = false,
+          "(theta, beta) in W+. shared_draw=True reproduces the official code: one numpy RandomState(seed).randn "
+          "vector used as z for theta and as w for beta.")
+      .def("encode_beta", [](ModelHandle& h, pyb::handle residual, pyb::handle mask) {
+            nn::Tensor r = tensor_from(residual, "residual"), mk = tensor_from(mask, "mask");
+            const int R = h.model->config().texture_resolution();
+            if (r.ndim() == 3) r = r.reshape({1, r.dim(0), r.dim(1), r.dim(2)});
+            if (mk.ndim() == 2) mk = mk.reshape({1, 1, mk.dim(0), mk.dim(1)});
+            if (mk.ndim() == 3) mk = mk.reshape({1, mk.dim(0), mk.dim(1), mk.dim(2)});
+            (void)R;
+            nn::Tensor out;
+            {
+              pyb::gil_scoped_release rel;
+              std::lock_guard<std::mutex> lock(h.mutex);
+              out = h.model->encode_beta(r, mk);
+            }
+            return numpy_from(out);
+          }, pyb::arg("residual"), pyb::arg("mask"),
+          "beta (W+) from a residual texture (54, R, R) and mask (R, R) through the VAE encoder (mean).")
+      .def("generate", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, pyb::handle roots, bool filter,
+                          float min_length, float mask_threshold) {
+            nn::Tensor th = tensor_from(theta, "theta"), be = tensor_from(beta, "beta");
+            auto r = as_float_array(roots, "roots", 3);
+            model::FilterOptions f;
+            f.enabled = filter;
+            f.min_length = min_length;
+            f.mask_threshold = mask_threshold;
+            auto res = std::make_shared<GenerateResult>();
+            {
+              pyb::gil_scoped_release rel;
+              std::lock_guard<std::mutex> lock(h.mutex);
+              const model::PermOutput& o = h.model->generate(th, be, r.data(), size_t(r.shape(0)), f);
+              res->strands = o.strands;
+              res->guide_strands = o.guide_strands;
+              res->kept = o.kept;
+              res->texture = o.texture.clone();
+              res->guide_texture = o.guide_texture.clone();
+              res->mask = o.mask.clone();
+              res->report = o.report;
+              res->timings = o.timings_ms;
+            }
+            return res;
+          }, pyb::arg("theta"), pyb::arg("beta"), pyb::arg("roots"), pyb::arg("filter") = true,
+          pyb::arg("min_length") = model::FilterOptions{}.min_length,
+          pyb::arg("mask_threshold") = model::FilterOptions{}.mask_threshold,
+          "M(theta, beta, roots) -> PermOutput. filter drops strands on bald texels (guide mask < mask_threshold) "
+          "and strands shorter than min_length metres.")
+      .def("backward", [](ModelHandle& h, pyb::handle grad_points, pyb::handle grad_texture) {
+            auto g = FArray::ensure(grad_points);
+            if (!g) throw pyb::type_error("grad_points: expected an array of numbers");
+            nn::Tensor gt;
+            if (!grad_texture.is_none()) {
+              gt = tensor_from(grad_texture, "grad_texture");
+              if (gt.ndim() == 3) gt = gt.reshape({1, gt.dim(0), gt.dim(1), gt.dim(2)});
+            }
+            const size_t want = h.model->last_output().kept.size() * kStrandSamples * 3;
+            if (size_t(g.size()) != want)
+              throw pyb::value_error("grad_points: expected " + std::to_string(want / 3) +
+                                     " x 3 values (the last output's kept strands x 100 points), got " +
+                                     std::to_string(g.size()));
+            std::pair<nn::Tensor, nn::Tensor> out;
+            {
+              pyb::gil_scoped_release rel;
+              std::lock_guard<std::mutex> lock(h.mutex);
+              out = h.model->backward(g.data(), gt);
+            }
+            return pyb::make_tuple(numpy_from(out.first), numpy_from(out.second));
+          }, pyb::arg("grad_points"), pyb::arg("grad_texture") = pyb::none(),
+          "Gradients through the last generate(): grad_points float32 (K, 100, 3) = dL/d strand points of the kept "
+          "strands, grad_texture optional (64, R, R) -> (dL/dtheta, dL/dbeta), both W+.");
+
+  m.def("legacy_randn", [](uint32_t seed, size_t n) {
+    auto v = model::legacy_randn(seed, n);
+    return to_numpy(std::move(v), {pyb::ssize_t(n)});
+  }, pyb::arg("seed"), pyb::arg("n"), "numpy's legacy RandomState(seed).randn(n), float64 (the official sampling).");
+}
+
+}  // namespace perm::py

@@ -1,0 +1,155 @@
+"""perm.Model from Python: load/save, sampling (numpy's legacy stream for the official mode), generate,
+caching, gradients against finite differences, GIL release, clear errors."""
+import os
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import perm
+
+
+@pytest.fixture(scope="module")
+def codec():
+    # A small codec from two groom styles is plenty for a random-weight model.
+    head = perm.default_head()
+    env = perm.GroomEnvironment(head)
+    pos, normals, _ = head.sample_roots(300, seed=2)
+    strands = [env.grow(perm.groom_sample_style(s), pos, normals, 100)[0] for s in (0, 1, 2)]
+    return perm.StrandCodec.fit(strands, 64, True)
+
+
+@pytest.fixture(scope="module")
+def model(codec):
+    return perm.Model.random("tiny", seed=3, codec=codec)
+
+
+@pytest.fixture(scope="module")
+def roots():
+    pos, _, _ = perm.default_head().sample_roots(200, seed=5)
+    return pos
+
+
+def test_shapes_and_config(model):
+    assert model.name == "tiny"
+    assert model.config["superres"]["resolution"] == model.texture_resolution == 32
+    theta, beta = model.sample(1, truncation=0.7)
+    assert theta.shape == (model.theta_ws, model.w_dim) and theta.dtype == np.float32
+    assert beta.shape == (model.beta_ws, model.w_dim)
+    assert model.theta_avg().shape == theta.shape and model.beta_avg().shape == beta.shape
+
+
+def test_shared_draw_reproduces_numpy_legacy_randn(model):
+    # The official code: theta = z = RandomState(seed).randn(z_dim), beta = the same vector as w.
+    z = np.random.RandomState(123).randn(model.z_dim)
+    np.testing.assert_array_equal(perm.legacy_randn(123, model.z_dim), z)
+    theta, beta = model.sample(123, shared_draw=True)
+    np.testing.assert_array_equal(beta, np.tile(z.astype(np.float32), (model.beta_ws, 1)))
+    np.testing.assert_allclose(theta[0], model.map(z[None].astype(np.float32))[0], rtol=0, atol=0)
+
+
+def test_generate_and_cache(model, roots):
+    theta, beta = model.sample(4)
+    out = model.generate(theta, beta, roots, filter=False)
+    assert out.strands.num_strands == 200 and out.strands.uniform_size == 100
+    pts = out.strands.points.reshape(200, 100, 3)
+    np.testing.assert_array_equal(pts[:, 0], roots)  # strands start at their roots
+    assert out.texture.shape == (64, 32, 32) and out.mask.shape == (1, 8, 8)
+    assert out.guide_strands.num_strands == 64
+    assert {"guide", "superres", "residual", "decode"} <= set(out.timings)
+    # beta only: G and F are reused, and the result equals a fresh model's.
+    beta2 = model.sample_beta(9)
+    out2 = model.generate(theta, beta2, roots, filter=False)
+    assert "guide" not in out2.timings and "residual" in out2.timings
+    fresh = perm.Model.random("tiny", seed=3, codec=model.codec)
+    np.testing.assert_array_equal(fresh.generate(theta, beta2, roots, filter=False).strands.points, out2.strands.points)
+    # The earlier result object is a copy: unchanged by later calls.
+    np.testing.assert_array_equal(out.strands.points.reshape(200, 100, 3)[:, 0], roots)
+    assert not np.array_equal(out.strands.points, out2.strands.points)
+
+
+def test_filter_report(model, roots):
+    theta, beta = model.sample(5)
+    out = model.generate(theta, beta, roots, mask_threshold=2.0)
+    assert out.report == {"roots": 200, "kept": 0, "bald": 200, "short": 0}
+    out = model.generate(theta, beta, roots, mask_threshold=-1.0, min_length=0.0)
+    assert out.report["kept"] == 200 and list(out.kept) == list(range(200))
+
+
+def test_gradients_match_finite_differences(model, roots):
+    theta, beta = model.sample(6)
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((200, 100, 3)).astype(np.float32)
+
+    def loss(t, b):
+        return float(np.sum(a.astype(np.float64) * model.generate(t, b, roots, filter=False).strands.points.reshape(200, 100, 3)))
+
+    loss(theta, beta)
+    gt, gb = model.backward(a)
+    assert gt.shape == theta.shape and gb.shape == beta.shape
+    eps = 1e-3
+    for which, x, g in (("theta", theta, gt), ("beta", beta, gb)):
+        for _ in range(3):
+            i = tuple(rng.integers(0, s) for s in x.shape)
+            xp, xm = x.copy(), x.copy()
+            xp[i] += eps
+            xm[i] -= eps
+            fd = (loss(xp, beta) - loss(xm, beta)) / (2 * eps) if which == "theta" else \
+                 (loss(theta, xp) - loss(theta, xm)) / (2 * eps)
+            assert g[i] == pytest.approx(fd, rel=0.05, abs=0.05), (which, i)
+    with pytest.raises(ValueError, match="grad_points"):
+        model.generate(theta, beta, roots, filter=False)
+        model.backward(a[:10])
+
+
+def test_save_load_roundtrip_and_bad_files(model, roots, tmp_path):
+    path = tmp_path / "m.safetensors"
+    model.save(path, {"licence": "test"})
+    back = perm.Model.load(str(path))
+    assert back.metadata["licence"] == "test" and back.config == model.config
+    theta, beta = model.sample(7)
+    np.testing.assert_array_equal(back.generate(theta, beta, roots).strands.points,
+                                  model.generate(theta, beta, roots).strands.points)
+    data = path.read_bytes()
+    bad = tmp_path / "cut.safetensors"
+    bad.write_bytes(data[: len(data) // 3])
+    with pytest.raises(ValueError):
+        perm.Model.load(str(bad))
+    with pytest.raises(FileNotFoundError):
+        perm.Model.load(str(tmp_path / "missing.safetensors"))
+
+
+def test_bad_latents_are_named(model, roots):
+    theta, beta = model.sample(8)
+    with pytest.raises(ValueError, match="theta"):
+        model.generate(theta[:2], beta, roots)
+    bad = beta.copy()
+    bad[0, 0] = np.nan
+    with pytest.raises(ValueError, match="beta"):
+        model.generate(theta, bad, roots)
+    with pytest.raises(ValueError, match="roots"):
+        model.generate(theta, beta, roots[:, :2])
+
+
+def test_generate_releases_the_gil(codec, roots):
+    # While one thread runs a long generate, another Python thread keeps running.
+    m = perm.Model.random("compact", seed=1, codec=codec)
+    theta, beta = m.sample(1)
+    ticks = []
+    stop = threading.Event()
+
+    def ticker():
+        while not stop.is_set():
+            ticks.append(time.perf_counter())
+            time.sleep(0.001)
+
+    t = threading.Thread(target=ticker)
+    t.start()
+    t0 = time.perf_counter()
+    m.generate(theta, beta, roots)
+    t1 = time.perf_counter()
+    stop.set()
+    t.join()
+    during = [x for x in ticks if t0 < x < t1]
+    assert len(during) >= 3, f"only {len(during)} ticks during a {1000 * (t1 - t0):.0f} ms generate"
