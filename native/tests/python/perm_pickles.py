@@ -410,7 +410,7 @@ def network_pickle(top: dict, protocol=4):
 
 
 def make_checkpoints(folder, guide=SMALL_GUIDE, superres=SMALL_SUPERRES, residual=SMALL_RESIDUAL,
-                     encoder=SMALL_ENCODER, seed=0, fmt="legacy", mutate=None):
+                     encoder=SMALL_ENCODER, seed=0, fmt="legacy", mutate=None, guide_training_set_kwargs=None):
     """Write the three pickles into `folder`; returns {prefix: (tensors in official names, parameter names)}.
 
     mutate(prefix, tensors, params) may edit a network's tensors before pickling (for failure tests).
@@ -461,8 +461,10 @@ def make_checkpoints(folder, guide=SMALL_GUIDE, superres=SMALL_SUPERRES, residua
     g_other = {n: v + np.float32(1) if v.dtype == np.float32 else v for n, v in g_t.items()}
     d_t = collections.OrderedDict([("b8.conv0.weight", rng.standard_normal((4, 11, 3, 3)).astype(np.float32)),
                                    ("b4.out.bias", np.zeros(1, np.float32))])
-    top = {"training_set_kwargs": easydict(class_name="training.dataset.ImageFolderDataset", path="data/neural-textures",
-                                           resolution=guide["img_resolution"], use_labels=False),
+    tsk = dict(class_name="training.dataset.ImageFolderDataset", path="data/neural-textures",
+               resolution=guide["img_resolution"], use_labels=False)
+    tsk.update(guide_training_set_kwargs or {})
+    top = {"training_set_kwargs": easydict(**tsk),
            "G": build_tree(g_other, g_p, classify_guide, empty=["decoder.net.1"]).to_pickle(fmt),
            "D": build_tree(d_t, set(d_t), classify_default).to_pickle(fmt),
            "G_ema": g_tree.to_pickle(fmt),

@@ -336,6 +336,13 @@ def test_classic_affine_is_detected(tmp_path):
     assert "guide.backbone.synthesis.b8.conv0.affine.weight" in read_st(tmp_path / "out.safetensors")[0]
 
 
+def test_scalp_map_from_the_pickle_when_it_has_one(tmp_path):
+    src = _make(tmp_path, guide_training_set_kwargs={"scalp_bounds": [0.2, 0.8, 0.4, 0.9], "centroid": [1.0, 2.0, -3.0]})
+    scalp = cv.convert(str(src), str(tmp_path / "out.safetensors"))["config"]["scalp"]
+    assert scalp["bounds"] == [0.2, 0.8, 0.4, 0.9]
+    np.testing.assert_allclose(scalp["centroid"], [0.01, 0.03, 0.02])  # (x, -z, y) / 100
+
+
 def test_paper_name_only_when_every_size_is_the_papers(tmp_path, monkeypatch):
     src = _make(tmp_path)
     small = {"guide": pp.SMALL_GUIDE, "superres": pp.SMALL_SUPERRES, "residual": pp.SMALL_RESIDUAL,
