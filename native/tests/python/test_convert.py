@@ -1,4 +1,4 @@
-"""The official-checkpoint converter (perm.convert, perm._perm_reader): pickles built here with the official
+"""The official-checkpoint converter (perm.convert, perm._pickle_reader): pickles built here with the official
 structure (perm_pickles.py), no torch. PERM_REFERENCE §2, §4, §4.8."""
 import hashlib
 import json
