@@ -78,6 +78,34 @@ StrandCodec read_codec(const TensorFile& f, const std::string& prefix, int k) {
 
 }  // namespace
 
+// A lower bound of the parameter count of a configuration (3x3 conv weights and the encoder FC only), cheap
+// to evaluate without building anything.
+double min_parameter_count(const PermConfig& c) {
+  auto synth = [](const StyleGanConfig& s) {
+    double n = 0;
+    for (int r = 4; r <= s.img_resolution; r *= 2) {
+      const double co = s.channels_at(r);
+      n += co * co * 9;
+      if (r > 4) n += double(s.channels_at(r / 2)) * co * 9;
+    }
+    return n;
+  };
+  const double b = c.superres.base_channels;
+  auto dc = [](double in, double mid, double out) { return 9 * (in * mid + mid * out); };
+  double unet = dc(11, b, b) + dc(b, 2 * b, 2 * b) + dc(2 * b, 4 * b, 4 * b) + dc(4 * b, 8 * b, 8 * b) +
+                dc(8 * b, 8 * b, 8 * b) + dc(16 * b, 8 * b, 4 * b) + dc(8 * b, 4 * b, 2 * b) + dc(4 * b, 2 * b, b) +
+                dc(2 * b, b, b);
+  double enc = 9.0 * c.encoder.in_channels * c.encoder.embed_channels;
+  double prev = c.encoder.embed_channels;
+  for (int ch : c.encoder.channels) {
+    enc += 9.0 * (prev * ch + double(ch) * ch);
+    prev = ch;
+  }
+  enc += 2.0 * c.encoder.w_dim * prev * c.encoder.pool * c.encoder.pool;
+  return synth(c.guide) + synth(c.residual) + unet + enc;
+}
+
+
 // ---- construction -------------------------------------------------------------------------------------------
 
 PermModel::PermModel(const PermConfig& cfg) : cfg_(cfg) {
@@ -183,6 +211,16 @@ void PermModel::load_file(const TensorFile& f) {
     throw std::invalid_argument(src + ": model frame '" + meta("frame") +
                                 "' (only 'blender' models load; convert with python3 -m perm.convert)");
   cfg_ = PermConfig::from_json(meta("config"), src + ": config");
+  // Refuse configurations the file cannot possibly hold before allocating them (a corrupt or hostile
+  // config could ask for gigabytes).
+  size_t f32_bytes = 0;
+  for (const auto& [name, t] : f.tensors)
+    if (t.dtype == DType::F32) f32_bytes += t.data.size();
+  const double need = double(min_parameter_count(cfg_)) * sizeof(float);
+  if (need > double(f32_bytes))
+    throw std::invalid_argument(src + ": configuration '" + cfg_.name + "' needs at least " +
+                                std::to_string(int64_t(need / 1e6)) + " MB of weights, the file holds " +
+                                std::to_string(f32_bytes / 1000000) + " MB");
   build();
 
   // Every tensor the configuration has, with its dtype and shape; anything else is an error.

@@ -91,6 +91,32 @@ TEST(ModelPerm, PaperConfigurationHasThePublishedParameterCounts) {
   EXPECT_EQ(c[2], 55061694);
   EXPECT_EQ(m.config().theta_ws(), 8);
   EXPECT_EQ(m.config().beta_ws(), 14);
+  // The loader's size check is a true lower bound (and not a trivial one).
+  const double lb = min_parameter_count(paper_config()), n = double(c[0] + c[1] + c[2]);
+  EXPECT_LE(lb, n);
+  EXPECT_GT(lb, 0.7 * n);
+  for (const auto& cfg : {compact_config(), tiny_config()}) {
+    PermModel small(cfg);
+    auto k = small.parameter_counts();
+    EXPECT_LE(min_parameter_count(cfg), double(k[0] + k[1] + k[2])) << cfg.name;
+  }
+}
+
+TEST(ModelPerm, AConfigurationTooBigForItsFileIsRefusedBeforeAllocating) {
+  PermModel m = tiny_model();
+  const std::string path = tmp_path("grow.safetensors");
+  m.save(path);
+  TensorFile f = read_safetensors(path);
+  auto j = nlohmann::json::parse(f.metadata["config"]);
+  j["residual"]["img_resolution"] = 4096;
+  j["superres"]["resolution"] = 4096;
+  j["residual"]["channel_max"] = 4096;
+  j["residual"]["channel_base"] = 1 << 24;
+  f.metadata["config"] = j.dump();
+  const auto bytes = serialize_safetensors(f);
+  const std::string e = error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "big.safetensors"); });
+  EXPECT_NE(e.find("needs at least"), std::string::npos) << e;
+  std::remove(path.c_str());
 }
 
 TEST(ModelPerm, CompactAndTinyScalpMapsAreOurHeads) {

@@ -64,6 +64,9 @@ PermConfig paper_config();
 PermConfig compact_config();
 // Very small (guide 8², texture 32², w_dim 32): tests and CI training runs.
 PermConfig tiny_config();
+// A lower bound of a configuration's parameter count (its 3x3 conv weights and the encoder FC), computed
+// without building anything: the loader refuses files too small for their configuration before allocating.
+double min_parameter_count(const PermConfig& c);
 // By name ("paper", "compact", "tiny"); std::invalid_argument otherwise.
 PermConfig config_by_name(const std::string& name);
 
