@@ -9,6 +9,7 @@ void register_io_commands(CLI::App& app);     // info, convert
 void register_codec_commands(CLI::App& app);  // codec fit | eval | info
 void register_scalp_commands(CLI::App& app);  // head, roots, scalp-mask
 void register_groom_commands(CLI::App& app);  // groom sample | dataset | stats | body
+void register_fit_commands(CLI::App& app);    // camera, orientation-map, render-conditions, fit-image
 void register_train_commands(CLI::App& app);  // texture fit | mirror | sheet, train codec | pool | hair-folder, eval-codec
 
 }  // namespace perm::cli

@@ -12,6 +12,7 @@ int main(int argc, char** argv) {
   perm::cli::register_codec_commands(app);
   perm::cli::register_scalp_commands(app);
   perm::cli::register_groom_commands(app);
+  perm::cli::register_fit_commands(app);
   perm::cli::register_train_commands(app);
   try {
     app.parse(argc, argv);

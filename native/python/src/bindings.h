@@ -20,6 +20,7 @@ void bind_io(pyb::module_& m);
 void bind_codec(pyb::module_& m);
 void bind_scalp(pyb::module_& m);
 void bind_groom(pyb::module_& m);
+void bind_fit(pyb::module_& m);
 void bind_train(pyb::module_& m);
 void bind_model(pyb::module_& m);
 

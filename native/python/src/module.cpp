@@ -9,6 +9,7 @@ PYBIND11_MODULE(_perm, m) {
   perm::py::bind_codec(m);
   perm::py::bind_scalp(m);
   perm::py::bind_groom(m);
+  perm::py::bind_fit(m);
   perm::py::bind_train(m);
   perm::py::bind_model(m);
 }
