@@ -81,6 +81,23 @@ def main():
     put("png", "truncated.png", good[:30])
     put("png", "huge_dims.png", png(0x7FFFFFFF, 0x7FFFFFFF, 0, 1, [[0]]))
 
+    # Model files: a random-weight `tiny` model (needs assets/head; PERM_ASSETS_DIR or the repository layout).
+    d = os.path.join(HERE, "corpus", "model")
+    os.makedirs(d, exist_ok=True)
+    path = os.path.join(d, "tiny.safetensors")
+    # A micro configuration (~10k parameters) keeps libFuzzer's executions fast.
+    import json
+    cfg = json.loads(perm.Model.random("tiny", seed=1).native.config_json)
+    cfg["name"] = "custom"
+    for net, res in (("guide", 4), ("residual", 16)):
+        cfg[net].update(z_dim=8, w_dim=8, img_resolution=res, channel_base=16, channel_max=4, decoder_hidden=4)
+    cfg["superres"].update(guide_resolution=4, resolution=16, base_channels=1)
+    cfg["encoder"].update(embed_channels=2, channels=[4], w_dim=8, se_reduction=2)
+    perm.Model.random(json.dumps(cfg), seed=1).save(path, {"licence": "generated test data"})
+    with open(path, "rb") as f:
+        data = f.read()
+    put("model", "tiny_cut.safetensors", data[: len(data) // 2])
+
 
 if __name__ == "__main__":
     main()

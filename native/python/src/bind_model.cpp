@@ -100,12 +100,15 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             std::unique_ptr<PermModel> mm;
             {
               pyb::gil_scoped_release rel;
-              mm = std::make_unique<PermModel>(model::config_by_name(config));
+              mm = std::make_unique<PermModel>(!config.empty() && config[0] == '{'
+                                                   ? model::PermConfig::from_json(config, "config")
+                                                   : model::config_by_name(config));
               mm->init(seed, codec);
             }
             return make_handle(std::move(*mm), std::move(head));
           }, pyb::arg("config"), pyb::arg("seed"), pyb::arg("codec"), pyb::arg("head"),
-          "Random weights in a named configuration ('paper', 'compact', 'tiny') with a 64-coefficient codec.")
+          "Random weights in a named configuration ('paper', 'compact', 'tiny') or a config JSON text, with a "
+          "64-coefficient codec.")
       .def("save", [](ModelHandle& h, const std::string& path, const std::map<std::string, std::string>& meta) {
             pyb::gil_scoped_release rel;
             std::lock_guard<std::mutex> lock(h.mutex);

@@ -1,5 +1,4 @@
 // StrandCodec: validation, precomputed spatial bases, batched encode/decode GEMMs, safetensors I/O.
-#include <omp.h>
 
 #include <Eigen/Dense>
 #include <algorithm>
