@@ -8,7 +8,6 @@ Directions: θ sliders move along the principal directions of W (PCA of mapped s
 by each direction's standard deviation, so slider value 1 = one σ. β's prior is N(0, I) in W (isotropic), so
 every orthonormal basis is principal; we use a fixed seeded one (σ = 1). Both are applied to every W+ row.
 """
-import glob
 import os
 
 import numpy as np
@@ -44,11 +43,12 @@ class ModelEntry:
 
 
 def default_model_path():
-    """The shipped model file, or '' (random compact weights) when none ships yet."""
-    for base in (os.path.join(native.HERE, "models"), os.path.join(native.REPO, "assets", "models")):
-        files = sorted(glob.glob(os.path.join(base, "*.safetensors")))
-        if files:
-            return files[0]
+    """The shipped model file (perm_compact.safetensors next to the add-on or in assets/models), or ''
+    (random compact weights) when none ships yet."""
+    for base in (os.path.join(native.HERE, "models"), os.path.join(native.REPO, "assets", "models"),
+                 os.environ.get("PERM_ASSETS_DIR") and os.path.join(os.environ["PERM_ASSETS_DIR"], "models")):
+        if base and os.path.isfile(os.path.join(base, "perm_compact.safetensors")):
+            return os.path.join(base, "perm_compact.safetensors")
     return ""
 
 
