@@ -90,6 +90,9 @@ void register_train_commands(CLI::App& app) {
     c->add_option("--iterations", o->fit.iterations, "Adam steps")->capture_default_str();
     c->add_option("--lr", o->fit.learning_rate, "Adam step (metres; the official 0.001 cm)")->capture_default_str();
     c->add_option("--mask-radius", o->fit.mask_radius, "mask radius in normalised uv")->capture_default_str();
+    c->add_option("--loss-scale", o->fit.loss_scale,
+                  "scale of the strands inside L_geo (0 = to centimetres, as the official fit; larger = more weight "
+                  "on position)")->capture_default_str();
     c->add_flag("--mirror", o->mirror, "fit the x-mirrored hairstyle instead");
     c->add_option("--sheet", o->sheet, "also write a contact sheet PNG (channels 0, 1, 2, 10 and the mask)");
     c->add_option("--head", o->head, "head directory")->capture_default_str();
