@@ -4,12 +4,15 @@
 #include <algorithm>
 #include <cstdio>
 #include <filesystem>
+#include <fstream>
+#include <nlohmann/json.hpp>
 #include <limits>
 #include <stdexcept>
 #include <string>
 
 #include "perm/codec.h"
 #include "perm/hair.h"
+#include "perm/safetensors.h"
 #include "perm/scalp.h"
 #include "perm/train/augment.h"
 
@@ -107,6 +110,28 @@ bool cached_matches(const std::string& path, const std::map<std::string, std::st
   }
 }
 
+// The JSON header of a safetensors file, without reading its tensors.
+nlohmann::json safetensors_header(const std::string& path) {
+  std::ifstream f(path, std::ios::binary);
+  if (!f) throw std::runtime_error(path + ": cannot open");
+  unsigned char len[8];
+  if (!f.read(reinterpret_cast<char*>(len), 8)) throw std::invalid_argument(path + ": truncated (no header length)");
+  uint64_t n = 0;
+  for (int i = 7; i >= 0; --i) n = (n << 8) | len[i];
+  const uintmax_t size = fs::file_size(path);
+  if (n == 0 || n > size - 8 || n > (uint64_t(100) << 20))
+    throw std::invalid_argument(path + ": header length " + std::to_string(n) + " does not fit the file");
+  std::string text(size_t(n), '\0');
+  if (!f.read(text.data(), std::streamsize(n))) throw std::invalid_argument(path + ": truncated header");
+  try {
+    nlohmann::json j = nlohmann::json::parse(text);
+    if (!j.is_object()) throw std::invalid_argument("");
+    return j;
+  } catch (const std::exception&) {
+    throw std::invalid_argument(path + ": header is not a JSON object");
+  }
+}
+
 std::string lower(std::string s) {
   for (char& c : s) c = char(std::tolower(static_cast<unsigned char>(c)));
   return s;
@@ -123,23 +148,14 @@ size_t build_texture_pool(const std::string& dir, const GroomTextureSource& sour
     const std::string path = (fs::path(dir) / ("texture_" + std::to_string(seed) + ".safetensors")).string();
     const groom::Style style = source.style(first + i);
     std::map<std::string, std::string> want{{"seed", std::to_string(seed)},
-                                            {"resolution", std::to_string(source.resolution())}};
-    bool have = false;
-    if (fs::exists(path)) {
-      try {
-        std::map<std::string, std::string> meta;
-        const GeometryTexture t = read_texture(path, &meta);
-        have = t.height == source.resolution() && meta["seed"] == want["seed"] &&
-               meta["resolution"] == want["resolution"];
-      } catch (const std::exception&) {
-        have = false;
-      }
-    }
-    if (!have) {
+                                            {"resolution", std::to_string(source.resolution())},
+                                            {"codec_id", codec_id(source.codec())}};
+    if (!cached_matches(path, want, source.codec().num_coeffs(), source.resolution())) {
       const GeometryTexture t = source.texture(style);
       write_texture(path, t,
                     {{"seed", want["seed"]},
                      {"resolution", want["resolution"]},
+                     {"codec_id", want["codec_id"]},
                      {"held_out", is_held_out_seed(seed) ? "1" : "0"},
                      {"style", groom::to_json(style)},
                      {"frame", "blender"},
@@ -158,6 +174,50 @@ std::vector<std::string> list_texture_files(const std::string& dir) {
     if (e.is_regular_file() && lower(e.path().extension().string()) == ".safetensors") out.push_back(e.path().string());
   std::sort(out.begin(), out.end());
   if (out.empty()) throw std::invalid_argument(dir + ": holds no .safetensors texture");
+  return out;
+}
+
+TextureDataset::TextureDataset(const std::string& dir, const StrandCodec& codec, const ScalpBounds& bounds,
+                               int resolution)
+    : files_(list_texture_files(dir)), codec_(&codec), bounds_(bounds), resolution_(resolution) {
+  check_training_codec(codec, 1, "TextureDataset");
+  const std::string id = codec_id(codec);
+  for (const std::string& f : files_) {  // headers only (the tensors are read on demand)
+    const nlohmann::json h = safetensors_header(f);
+    const auto& meta = h.contains("__metadata__") ? h["__metadata__"] : nlohmann::json::object();
+    if (!meta.is_object() || meta.value("format", "") != "perm-texture")
+      throw std::invalid_argument(f + ": not a Perm geometry texture (metadata 'format')");
+    if (!h.contains("texture") || !h["texture"].is_object() || !h["texture"].contains("shape") ||
+        !h["texture"]["shape"].is_array() || h["texture"]["shape"].size() != 3)
+      throw std::invalid_argument(f + ": missing tensor 'texture' [C, H, W]");
+    const auto& shape = h["texture"]["shape"];
+    if (!shape[0].is_number_integer() || shape[1] != resolution || shape[2] != resolution)
+      throw std::invalid_argument(f + ": texture must be [C, " + std::to_string(resolution) + ", " +
+                                  std::to_string(resolution) + "], got " + shape.dump());
+    if (shape[0].get<int64_t>() > codec.num_coeffs())
+      throw std::invalid_argument(f + ": " + shape[0].dump() + " channels but the codec has " +
+                                  std::to_string(codec.num_coeffs()));
+    const std::string cid = meta.value("codec_id", "");
+    if (!cid.empty() && cid != id)
+      throw std::invalid_argument(f + ": made with codec " + cid + ", not with this codec (" + id +
+                                  "); rebuild the pool or pass the codec it was made with");
+  }
+}
+
+GeometryTexture TextureDataset::get(size_t i, bool mirror) const {
+  GeometryTexture t = read_texture(files_.at(i));
+  return mirror ? mirror_texture(t, *codec_, bounds_) : t;
+}
+
+std::vector<size_t> TextureDataset::batch(uint64_t seed, uint64_t step, size_t batch_size) const {
+  std::vector<size_t> out(batch_size);
+  for (size_t j = 0; j < batch_size; ++j) {  // splitmix64 of (seed, step, j): independent of the thread count
+    uint64_t z = seed * 0x9E3779B97F4A7C15ull + step * 0xBF58476D1CE4E5B9ull + j * 0x94D049BB133111EBull + 1;
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    z ^= z >> 31;
+    out[j] = size_t(z % files_.size());
+  }
   return out;
 }
 

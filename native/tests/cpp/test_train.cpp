@@ -319,3 +319,27 @@ TEST_F(Train, ProgressLineAndContactSheet) {
   EXPECT_EQ(img.height, 2 * 32 + 3 * 2);
   EXPECT_THROW(train::texture_contact_sheet({t}, {99}, 32), std::invalid_argument);
 }
+
+TEST_F(Train, TextureDatasetChecksThePoolUpFrontAndMirrorsOnDemand) {
+  const fs::path dir = temp_dir("dataset");
+  const train::GroomTextureSource src(*head_, *codec_, 12);
+  train::build_texture_pool(dir.string(), src, 0, 3);
+  const train::TextureDataset ds(dir.string(), *codec_, head_->scalp_bounds(), 12);
+  ASSERT_EQ(ds.size(), 3u);
+  const GeometryTexture t = ds.get(1), m = ds.get(1, true);
+  EXPECT_EQ(m.mask, train::mirror_texture(t, *codec_, head_->scalp_bounds()).mask);
+  EXPECT_EQ(ds.batch(7, 3, 5), ds.batch(7, 3, 5));
+  EXPECT_NE(ds.batch(7, 3, 8), ds.batch(7, 4, 8));
+  for (size_t i : ds.batch(1, 2, 16)) EXPECT_LT(i, 3u);
+  EXPECT_NE(error_of([&] { train::TextureDataset(dir.string(), *codec_, head_->scalp_bounds(), 16); }).find("[C, 16, 16]"),
+            std::string::npos);
+  train::CodecTrainOptions o;
+  o.styles = 2, o.strands_per_style = 200, o.first_index = 50;
+  const StrandCodec other = train::train_codec(*head_, o);
+  EXPECT_NE(error_of([&] { train::TextureDataset(dir.string(), other, head_->scalp_bounds(), 12); }).find("not with this codec"),
+            std::string::npos);
+  // A pool made with another codec is rebuilt, not reused.
+  const train::GroomTextureSource src2(*head_, other, 12);
+  EXPECT_EQ(train::build_texture_pool(dir.string(), src2, 0, 3), 3u);
+  fs::remove_all(dir);
+}

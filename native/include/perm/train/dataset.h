@@ -12,6 +12,7 @@
 
 #include "perm/groom.h"
 #include "perm/io.h"
+#include "perm/scalp.h"
 #include "perm/texture.h"
 #include "perm/train/texture_fit.h"
 
@@ -49,6 +50,7 @@ class GroomTextureSource {
   GeometryTexture texture(uint64_t index) const;          // K x R x R, made with no fitting
   GeometryTexture texture(const groom::Style& style) const;
   int resolution() const { return texels_.resolution; }
+  const StrandCodec& codec() const { return *codec_; }
 
  private:
   const Head* head_;
@@ -62,12 +64,32 @@ class GroomTextureSource {
 using ItemCallback = std::function<void(size_t done, size_t total, const std::string& item)>;
 
 // Writes dir/texture_<seed>.safetensors for source indices [first, first + count) and returns how many
-// were made; files already there with the right seed, resolution and channel count are kept (resumable:
-// an interrupted run continues where it stopped; writes are atomic, so no half file survives).
+// were made; files already there with the right seed, resolution and codec are kept (resumable: an
+// interrupted run continues where it stopped; writes are atomic, so no half file survives).
 size_t build_texture_pool(const std::string& dir, const GroomTextureSource& source, uint64_t first, uint64_t count,
                           const ItemCallback& callback = nullptr);
 // The texture files of a pool or cache (sorted); throws std::invalid_argument if dir is missing or holds none.
 std::vector<std::string> list_texture_files(const std::string& dir);
+
+// The textures of a pool or cache for a trainer: every file's header is checked up front (channels,
+// resolution, and the codec id where the file records one), textures are read on demand, optionally
+// mirrored (augmentation). Indices are those of list_texture_files(dir).
+class TextureDataset {
+ public:
+  // channels/resolution: what the trainer needs (the codec must have >= channels coefficients).
+  TextureDataset(const std::string& dir, const StrandCodec& codec, const ScalpBounds& bounds, int resolution);
+  size_t size() const { return files_.size(); }
+  const std::string& file(size_t i) const { return files_.at(i); }
+  GeometryTexture get(size_t i, bool mirror = false) const;
+  // Deterministic batch of indices for a step: the same (seed, step) always gives the same items.
+  std::vector<size_t> batch(uint64_t seed, uint64_t step, size_t batch_size) const;
+
+ private:
+  std::vector<std::string> files_;
+  const StrandCodec* codec_;
+  ScalpBounds bounds_;
+  int resolution_;
+};
 
 // ---- textures from hair files ------------------------------------------------------------------------
 // Hair files (.data .hair .ply) directly in dir, sorted. Throws std::invalid_argument if dir is missing,
