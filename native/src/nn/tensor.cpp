@@ -1,6 +1,8 @@
 // Tensor storage, shape checks, Rng, initialisers.
 #include "perm/nn/tensor.h"
 
+#include <unistd.h>
+
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
@@ -38,11 +40,22 @@ int64_t checked_numel(const Shape& s) {
 }
 }  // namespace
 
-// Storage pool: large blocks freed by a Tensor are kept (up to kPoolCap bytes) and reused for the next
+// Storage pool: large blocks freed by a Tensor are kept (up to pool_cap() bytes) and reused for the next
 // Tensor of the same size. Without it every big activation is a fresh mmap whose first touch page-faults
 // (measured: ~half the time of a 128-channel 256x256 up-sampling conv went to page faults).
 namespace {
-constexpr size_t kPoolMin = size_t(1) << 20, kPoolCap = size_t(1) << 30;
+constexpr size_t kPoolMin = size_t(1) << 20;
+// Cap: a quarter of the physical memory, within [1, 8] GiB. A `paper` evaluation keeps ~1.5 GB of
+// activations alive for backward and the previous pass's caches are freed while the next one runs, so a
+// 1 GiB pool let most of them page-fault afresh on every evaluation.
+size_t pool_cap() {
+  static const size_t cap = [] {
+    const long pages = sysconf(_SC_PHYS_PAGES), page = sysconf(_SC_PAGESIZE);
+    const size_t phys = pages > 0 && page > 0 ? size_t(pages) * size_t(page) : (size_t(4) << 30);
+    return std::clamp(phys / 4, size_t(1) << 30, size_t(8) << 30);
+  }();
+  return cap;
+}
 struct Pool {
   std::mutex mu;
   std::unordered_multimap<size_t, float*> free_blocks;
@@ -75,7 +88,7 @@ void pool_free(float* q, size_t bytes) {
   if (bytes >= kPoolMin) {
     Pool& p = pool();
     std::lock_guard<std::mutex> lock(p.mu);
-    if (p.cached + bytes <= kPoolCap) {
+    if (p.cached + bytes <= pool_cap()) {
       p.free_blocks.emplace(bytes, q);
       p.cached += bytes;
       return;

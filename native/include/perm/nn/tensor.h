@@ -75,7 +75,8 @@ class Tensor {
   float* data_ = nullptr;
 };
 
-// Tensor storage of 1 MiB and more is recycled through a process-wide pool (at most 1 GiB kept) so
+// Tensor storage of 1 MiB and more is recycled through a process-wide pool (at most a quarter of
+// the physical memory, 1..8 GiB, kept) so
 // repeated forward/backward passes do not page-fault on fresh memory. This returns the cached blocks to
 // the system (e.g. after a fit, so Blender gets its memory back).
 void release_cached_memory();
