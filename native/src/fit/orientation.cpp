@@ -12,6 +12,8 @@
 #include <mutex>
 #include <stdexcept>
 
+#include "perm/memory.h"
+
 namespace perm::fit {
 namespace {
 
@@ -68,7 +70,9 @@ std::vector<float> responses(const std::vector<float>& grey, int W, int H, const
       spec.p[size_t(y) * Wp + x][1] = 0;
     }
   fftwf_execute(fwd);
-  std::vector<float> out(size_t(K) * W * H, 0.0f);
+  std::vector<float> out;  // 32 MB at 512^2: huge pages before the first touch (perm/memory.h)
+  reserve_huge(out, size_t(K) * W * H);
+  out.assign(size_t(K) * W * H, 0.0f);
   const int S = int(o.wavelengths.size());
   const float norm = 1.0f / float(n);
   // Scales one after the other, orientations in parallel: each orientation owns its slot, so the sum

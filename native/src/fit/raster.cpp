@@ -1,5 +1,6 @@
-// Soft strand rasteriser: forward by 16x16 tiles (segments binned in order, so sums are deterministic),
-// backward by segments (each reads the per-pixel sums of the forward pass and owns its own gradient).
+// Soft strand rasteriser, forward and backward by 16x16 tiles: segments binned in order, each tile row of
+// a segment processed as one fixed-width branch-free vector loop; the backward pass writes one gradient per
+// (tile, segment) entry and sums entries per segment in a fixed order, so results are deterministic.
 #include "perm/fit/raster.h"
 
 #include <algorithm>
@@ -7,12 +8,23 @@
 #include <stdexcept>
 #include <string>
 
+#include "perm/memory.h"
+
 namespace perm::fit {
 namespace {
 
 constexpr int kTile = 16;
 // Below this much work the threads cost more than they save (and on a loaded machine much more).
 constexpr size_t kParallelMin = 20000;
+
+// A vector of n copies of `value`, with huge pages advised before the first touch (perm/memory.h: fresh
+// pages cost more than this whole pass otherwise).
+template <typename T>
+void fresh(std::vector<T>& v, size_t n, T value) {
+  v.clear();
+  reserve_huge(v, n);
+  v.assign(n, value);
+}
 
 struct Projected {
   std::vector<float> uv;       // #P*2
@@ -42,9 +54,9 @@ void check(const Strands& s, const Camera& c, const RasterOptions& o) {
 Projected project_all(const Strands& s, const Camera& c) {
   const size_t n = s.num_points();
   Projected p;
-  p.uv.resize(2 * n);
-  p.depth.resize(n);
-  p.valid.resize(n);
+  fresh(p.uv, 2 * n, 0.0f);
+  fresh(p.depth, n, 0.0f);
+  fresh(p.valid, n, uint8_t(0));
 #pragma omp parallel for schedule(static) if (n > kParallelMin)
   for (long long i = 0; i < (long long)n; ++i)
     p.valid[i] = c.project(&s.points[3 * i], &p.uv[2 * i], &p.depth[i]) ? 1 : 0;
@@ -53,7 +65,7 @@ Projected project_all(const Strands& s, const Camera& c) {
 
 std::vector<Seg> make_segments(const Strands& s, const Projected& p, int w, int h, float radius) {
   std::vector<Seg> segs;
-  segs.reserve(s.num_points());
+  reserve_huge(segs, s.num_points());
   for (size_t i = 0; i < s.num_strands(); ++i) {
     for (int32_t k = s.offsets[i]; k + 1 < s.offsets[i + 1]; ++k) {
       if (!p.valid[k] || !p.valid[k + 1]) continue;
@@ -89,17 +101,47 @@ std::vector<Seg> make_segments(const Strands& s, const Projected& p, int w, int 
   return segs;
 }
 
-// Footprint at pixel centre (px, py): returns a (0 outside), t, and r = pixel - closest point.
-inline float footprint(const Seg& g, float px, float py, float inv_r2, float opacity, float& t, float& rx, float& ry,
-                       float& s) {
-  const float wx = px - g.x0, wy = py - g.y0;
-  t = (wx * g.dx + wy * g.dy) * g.inv_len2;
-  t = t < 0 ? 0 : (t > 1 ? 1 : t);
-  rx = wx - t * g.dx;
-  ry = wy - t * g.dy;
-  s = 1.0f - (rx * rx + ry * ry) * inv_r2;
-  if (s <= 0) return 0;
-  return opacity * s * s * s;
+// Columns [ja, jb] of row centre py that the footprint can touch: only segment points with |y - py| < R
+// matter, so clip t to that band first (conservative, exact for the bounding capsule).
+inline void row_span(const Seg& g, float py, float radius, int& ja, int& jb) {
+  float t0 = 0, t1 = 1;
+  if (std::fabs(g.dy) > 1e-6f) {
+    const float inv = 1.0f / g.dy;
+    float a = (py - radius - g.y0) * inv, b = (py + radius - g.y0) * inv;
+    if (a > b) std::swap(a, b);
+    t0 = std::max(0.0f, a);
+    t1 = std::min(1.0f, b);
+    if (t0 > t1) { ja = 1; jb = 0; return; }
+  }
+  const float xa = g.x0 + t0 * g.dx, xb = g.x0 + t1 * g.dx;
+  ja = std::max(int(g.px0), int(std::ceil(std::min(xa, xb) - radius - 0.5f)));
+  jb = std::min(int(g.px1), int(std::floor(std::max(xa, xb) + radius - 0.5f)));
+}
+
+// Segments binned into kTile x kTile tiles, in segment order: tile k holds list[start[k] .. start[k+1]).
+struct Bins {
+  int tw = 0, th = 0;
+  std::vector<int64_t> start;
+  std::vector<int32_t> list;
+};
+
+Bins bin_segments(const std::vector<Seg>& segs, int W, int H) {
+  Bins b;
+  b.tw = (W + kTile - 1) / kTile;
+  b.th = (H + kTile - 1) / kTile;
+  b.start.assign(size_t(b.tw) * b.th + 1, 0);
+  for (const Seg& g : segs)
+    for (int ty = g.py0 / kTile; ty <= g.py1 / kTile; ++ty)
+      for (int tx = g.px0 / kTile; tx <= g.px1 / kTile; ++tx) ++b.start[size_t(ty) * b.tw + tx + 1];
+  for (size_t i = 1; i < b.start.size(); ++i) b.start[i] += b.start[i - 1];
+  fresh(b.list, size_t(b.start.back()), int32_t(0));
+  std::vector<int64_t> fill(b.start.begin(), b.start.end() - 1);
+  for (size_t i = 0; i < segs.size(); ++i) {
+    const Seg& g = segs[i];
+    for (int ty = g.py0 / kTile; ty <= g.py1 / kTile; ++ty)
+      for (int tx = g.px0 / kTile; tx <= g.px1 / kTile; ++tx) b.list[size_t(fill[size_t(ty) * b.tw + tx]++)] = int32_t(i);
+  }
+  return b;
 }
 
 }  // namespace
@@ -111,22 +153,10 @@ RasterOutput rasterize(const Strands& strands, const Camera& camera, const Raste
   const Projected proj = project_all(strands, camera);
   const std::vector<Seg> segs = make_segments(strands, proj, W, H, opt.radius_px);
 
-  // Bin segments into tiles, in segment order.
-  const int tw = (W + kTile - 1) / kTile, th = (H + kTile - 1) / kTile;
-  std::vector<int64_t> start(size_t(tw) * th + 1, 0);
-  for (const Seg& g : segs)
-    for (int ty = g.py0 / kTile; ty <= g.py1 / kTile; ++ty)
-      for (int tx = g.px0 / kTile; tx <= g.px1 / kTile; ++tx) ++start[size_t(ty) * tw + tx + 1];
-  for (size_t i = 1; i < start.size(); ++i) start[i] += start[i - 1];
-  std::vector<int32_t> list(size_t(start.back()));
-  {
-    std::vector<int64_t> fill(start.begin(), start.end() - 1);
-    for (size_t i = 0; i < segs.size(); ++i) {
-      const Seg& g = segs[i];
-      for (int ty = g.py0 / kTile; ty <= g.py1 / kTile; ++ty)
-        for (int tx = g.px0 / kTile; tx <= g.px1 / kTile; ++tx) list[size_t(fill[size_t(ty) * tw + tx]++)] = int32_t(i);
-    }
-  }
+  const Bins bins = bin_segments(segs, W, H);
+  const int tw = bins.tw, th = bins.th;
+  const std::vector<int64_t>& start = bins.start;
+  const std::vector<int32_t>& list = bins.list;
 
   RasterOutput out;
   out.width = W;
@@ -149,23 +179,40 @@ RasterOutput rasterize(const Strands& strands, const Camera& camera, const Raste
     for (int i = 0; i < kTile * kTile; ++i) { T[i] = 1; S[i] = N0[i] = N1[i] = Z[i] = 0; F[i] = INFINITY; }
     for (int64_t e = start[tile]; e < start[tile + 1]; ++e) {
       const Seg& g = segs[size_t(list[size_t(e)])];
-      const int ja = std::max<int>(g.px0, x0), jb = std::min<int>(g.px1, x0 + kTile - 1);
       const int ia = std::max<int>(g.py0, y0), ib = std::min<int>(g.py1, y0 + kTile - 1);
       for (int i = ia; i <= ib; ++i) {
         const float py = float(i) + 0.5f;
-        for (int j = ja; j <= jb; ++j) {
-          float t, rx, ry, s;
-          const float a = footprint(g, float(j) + 0.5f, py, inv_r2, op, t, rx, ry, s);
-          if (a <= 0) continue;
-          const int l = (i - y0) * kTile + (j - x0);
-          const float z = g.z0 + t * g.dz;
-          T[l] *= 1.0f - a;
-          if (T[l] < 1e-30f) T[l] = 0;
-          S[l] += a;
-          N0[l] += a * g.c0;
-          N1[l] += a * g.c1;
-          Z[l] += a * z;
-          if (a >= half && z < F[l]) F[l] = z;
+        int ja, jb;
+        row_span(g, py, opt.radius_px, ja, jb);
+        if (jb < x0 || ja > x0 + kTile - 1 || ja > jb) continue;
+        float* Tr = T + (i - y0) * kTile;
+        float* Sr = S + (i - y0) * kTile;
+        float* N0r = N0 + (i - y0) * kTile;
+        float* N1r = N1 + (i - y0) * kTile;
+        float* Zr = Z + (i - y0) * kTile;
+        float* Fr = F + (i - y0) * kTile;
+        // Segment fields as locals (the vectoriser does not load struct members in the loop).
+        const float gdx = g.dx, gdy = g.dy, gil = g.inv_len2, gz0 = g.z0, gdz = g.dz, gc0 = g.c0, gc1 = g.c1;
+        const float wy = py - g.y0, wx0 = float(x0) + 0.5f - g.x0;
+        // The whole tile row, branch-free: a fixed trip count vectorises without epilogues, and pixels
+        // outside the footprint get a = 0 (no change).
+#pragma omp simd
+        for (int j = 0; j < kTile; ++j) {
+          const float wx = wx0 + float(j);
+          const float tu = (wx * gdx + wy * gdy) * gil;
+          const float t = tu < 0.0f ? 0.0f : (tu > 1.0f ? 1.0f : tu);
+          const float rx = wx - t * gdx, ry = wy - t * gdy;
+          const float q0 = 1.0f - (rx * rx + ry * ry) * inv_r2;
+          const float q = q0 > 0.0f ? q0 : 0.0f;
+          const float a = op * q * q * q;
+          const float z = gz0 + t * gdz;
+          const float Tn = Tr[j] * (1.0f - a);
+          Tr[j] = Tn < 1e-30f ? 0.0f : Tn;
+          Sr[j] += a;
+          N0r[j] += a * gc0;
+          N1r[j] += a * gc1;
+          Zr[j] += a * z;
+          Fr[j] = (a >= half && z < Fr[j]) ? z : Fr[j];
         }
       }
     }
@@ -206,75 +253,120 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
   const float inv_r2 = 1.0f / (opt.radius_px * opt.radius_px);
   const float op = opt.opacity;
 
-  // Per segment: d loss / d (u0, v0, u1, v1, z0, z1).
-  std::vector<float> sg(segs.size() * 6);
-#pragma omp parallel for schedule(dynamic, 256) if (segs.size() > kParallelMin / 4)
-  for (long long si = 0; si < (long long)segs.size(); ++si) {
-    const Seg& g = segs[size_t(si)];
-    double p0x = 0, p0y = 0, p1x = 0, p1y = 0, z0 = 0, z1 = 0, gc0 = 0, gc1 = 0;
-    for (int i = g.py0; i <= g.py1; ++i) {
-      const float py = float(i) + 0.5f;
-      for (int j = g.px0; j <= g.px1; ++j) {
-        float t, rx, ry, s;
-        const float a = footprint(g, float(j) + 0.5f, py, inv_r2, op, t, rx, ry, s);
-        if (a <= 0) continue;
-        const size_t p = size_t(i) * W + j;
-        const float inv = 1.0f / (fwd.weight[p] + opt.eps);
-        const float z = g.z0 + t * g.dz;
-        float da = 0, dz_pix = 0;
-        if (gA) da += grad.alpha[p] * (1.0f - fwd.alpha[p]) / (1.0f - a);
-        if (gO) {
-          const float go0 = grad.orientation[2 * p], go1 = grad.orientation[2 * p + 1];
-          da += (go0 * (g.c0 - fwd.orientation[2 * p]) + go1 * (g.c1 - fwd.orientation[2 * p + 1])) * inv;
-          gc0 += double(go0 * a * inv);
-          gc1 += double(go1 * a * inv);
-        }
-        if (gD) {
-          da += grad.depth[p] * (z - fwd.depth[p]) * inv;
-          dz_pix = grad.depth[p] * a * inv;
-        }
-        // a(r2): da/dr2 = -3 op s^2 / R^2; with t at the optimum (or clamped), dr2/dp0 = -2 (1-t) r,
-        // dr2/dp1 = -2 t r.
-        const float k = da * (-3.0f * op * s * s * inv_r2) * -2.0f;
-        p0x += double(k * (1 - t) * rx);
-        p0y += double(k * (1 - t) * ry);
-        p1x += double(k * t * rx);
-        p1y += double(k * t * ry);
-        z0 += double(dz_pix * (1 - t));
-        z1 += double(dz_pix * t);
-        if (dz_pix != 0 && t > 0 && t < 1) {
-          // Interior: z depends on the end points through t = (w . d) / |d|^2, w = pixel - p0.
-          const float wx = float(j) + 0.5f - g.x0, wy = py - g.y0;
-          const float q = dz_pix * g.dz * g.inv_len2;
-          const float ax = wx - 2 * t * g.dx, ay = wy - 2 * t * g.dy;  // (w - 2 t d)
-          p1x += double(q * ax);
-          p1y += double(q * ay);
-          p0x += double(q * (-g.dx - ax));
-          p0y += double(q * (-g.dy - ay));
+  const Bins bins = bin_segments(segs, W, H);
+  const size_t ne = bins.list.size();
+  // Per tile entry (segment e in its tile): d loss / d (u0, v0, u1, v1, z0, z1) and d loss / d (c0, c1).
+  std::vector<float> eg;
+  fresh(eg, 8 * ne, 0.0f);
+  constexpr int kT2 = kTile * kTile;
+#pragma omp parallel for schedule(dynamic, 1) if (segs.size() > kParallelMin / 4)
+  for (int tile = 0; tile < bins.tw * bins.th; ++tile) {
+    const int x0 = (tile % bins.tw) * kTile, y0 = (tile / bins.tw) * kTile;
+    // Tile-local per-pixel inputs (zero outside the image, so those pixels contribute nothing):
+    // A = dL/dalpha (1 - alpha), G0 G1 = dL/dorientation, O0 O1 = orientation, IV = 1 / (sum a + eps),
+    // GD = dL/ddepth, D = depth.
+    float A[kT2], G0[kT2], G1[kT2], O0[kT2], O1[kT2], IV[kT2], GD[kT2], D[kT2];
+    for (int l = 0; l < kT2; ++l) {
+      const int i = y0 + l / kTile, j = x0 + l % kTile;
+      A[l] = G0[l] = G1[l] = O0[l] = O1[l] = IV[l] = GD[l] = D[l] = 0;
+      if (i >= H || j >= W) continue;
+      const size_t p = size_t(i) * W + j;
+      A[l] = gA ? grad.alpha[p] * (1.0f - fwd.alpha[p]) : 0.0f;
+      G0[l] = gO ? grad.orientation[2 * p] : 0.0f;
+      G1[l] = gO ? grad.orientation[2 * p + 1] : 0.0f;
+      O0[l] = fwd.orientation[2 * p];
+      O1[l] = fwd.orientation[2 * p + 1];
+      IV[l] = 1.0f / (fwd.weight[p] + opt.eps);
+      GD[l] = gD ? grad.depth[p] : 0.0f;
+      D[l] = fwd.depth[p];
+    }
+    for (int64_t e = bins.start[tile]; e < bins.start[tile + 1]; ++e) {
+      const Seg& g = segs[size_t(bins.list[size_t(e)])];
+      const float gdx = g.dx, gdy = g.dy, gil = g.inv_len2, gz0 = g.z0, gdz = g.dz, gc0 = g.c0, gc1 = g.c1;
+      float p0x = 0, p0y = 0, p1x = 0, p1y = 0, z0 = 0, z1 = 0, sc0 = 0, sc1 = 0;
+      const int ia = std::max<int>(g.py0, y0), ib = std::min<int>(g.py1, y0 + kTile - 1);
+      for (int i = ia; i <= ib; ++i) {
+        const float py = float(i) + 0.5f;
+        int ja, jb;
+        row_span(g, py, opt.radius_px, ja, jb);
+        if (jb < x0 || ja > x0 + kTile - 1 || ja > jb) continue;
+        const int r = (i - y0) * kTile;
+        const float wy = py - g.y0, wx0 = float(x0) + 0.5f - g.x0;
+#pragma omp simd reduction(+ : p0x, p0y, p1x, p1y, z0, z1, sc0, sc1)
+        for (int j = 0; j < kTile; ++j) {
+          const int l = r + j;
+          const float wx = wx0 + float(j);
+          const float tu = (wx * gdx + wy * gdy) * gil;
+          const float t = tu < 0.0f ? 0.0f : (tu > 1.0f ? 1.0f : tu);
+          const float rx = wx - t * gdx, ry = wy - t * gdy;
+          const float s0 = 1.0f - (rx * rx + ry * ry) * inv_r2;
+          const float s = s0 > 0.0f ? s0 : 0.0f;
+          const float a = op * s * s * s;
+          const float inv = IV[l];
+          const float z = gz0 + t * gdz;
+          // d alpha / d a_i = prod_{j != i} (1 - a_j) = (1 - alpha) / (1 - a_i).
+          const float da = A[l] / (1.0f - a) + (G0[l] * (gc0 - O0[l]) + G1[l] * (gc1 - O1[l])) * inv +
+                           GD[l] * (z - D[l]) * inv;
+          sc0 += G0[l] * a * inv;
+          sc1 += G1[l] * a * inv;
+          const float dz_pix = GD[l] * a * inv;
+          // a(r2): da/dr2 = -3 op s^2 / R^2; with t at the optimum (or clamped), dr2/dp0 = -2 (1-t) r,
+          // dr2/dp1 = -2 t r.
+          const float k = da * (6.0f * op * s * s * inv_r2);
+          // Interior t: z depends on the end points through t = (w . d) / |d|^2, w = pixel - p0.
+          const float qz = (tu > 0.0f && tu < 1.0f) ? dz_pix * gdz * gil : 0.0f;
+          const float ax = wx - 2 * t * gdx, ay = wy - 2 * t * gdy;  // (w - 2 t d)
+          p0x += k * (1 - t) * rx + qz * (-gdx - ax);
+          p0y += k * (1 - t) * ry + qz * (-gdy - ay);
+          p1x += k * t * rx + qz * ax;
+          p1y += k * t * ry + qz * ay;
+          z0 += dz_pix * (1 - t);
+          z1 += dz_pix * t;
         }
       }
+      float* o = &eg[8 * size_t(e)];
+      o[0] = p0x; o[1] = p0y; o[2] = p1x; o[3] = p1y; o[4] = z0; o[5] = z1; o[6] = sc0; o[7] = sc1;
     }
+  }
+  // Entries -> segments, serially in entry order (deterministic).
+  std::vector<float> acc;
+  fresh(acc, 8 * segs.size(), 0.0f);
+  for (size_t e = 0; e < ne; ++e) {
+    float* d = &acc[8 * size_t(bins.list[e])];
+    const float* o = &eg[8 * e];
+    for (int k = 0; k < 8; ++k) d[k] += o[k];
+  }
+  std::vector<float> sg;
+  fresh(sg, segs.size() * 6, 0.0f);
+#pragma omp parallel for schedule(static) if (segs.size() > kParallelMin)
+  for (long long si = 0; si < (long long)segs.size(); ++si) {
+    const Seg& g = segs[size_t(si)];
+    const float* a8 = &acc[8 * size_t(si)];
+    double p0x = a8[0], p0y = a8[1], p1x = a8[2], p1y = a8[3];
+    const double gc0 = a8[6], gc1 = a8[7];
     if ((gc0 != 0 || gc1 != 0) && g.inv_len2 > 0) {
       // c = ((dx^2 - dy^2), 2 dx dy) / L2.
-      const double dx = g.dx, dy = g.dy, il4 = double(g.inv_len2) * g.inv_len2;
+      const double dx = g.dx, dy = g.dy, il4 = double(g.inv_len2) * g.inv_len2;  // float sums -> double here
       const double ddx = gc0 * 4 * dx * dy * dy * il4 + gc1 * 2 * dy * (dy * dy - dx * dx) * il4;
       const double ddy = -gc0 * 4 * dy * dx * dx * il4 + gc1 * 2 * dx * (dx * dx - dy * dy) * il4;
       p1x += ddx; p1y += ddy; p0x -= ddx; p0y -= ddy;
     }
     float* o = &sg[6 * size_t(si)];
-    o[0] = float(p0x); o[1] = float(p0y); o[2] = float(p1x); o[3] = float(p1y); o[4] = float(z0); o[5] = float(z1);
+    o[0] = float(p0x); o[1] = float(p0y); o[2] = float(p1x); o[3] = float(p1y); o[4] = a8[4]; o[5] = a8[5];
   }
 
   // Per point: sum the (at most two) segments it ends, in order, then chain through the projection.
   const size_t n = strands.num_points();
-  std::vector<float> guv(3 * n, 0.0f);  // (du, dv, dz) per point
+  std::vector<float> guv;  // (du, dv, dz) per point
+  fresh(guv, 3 * n, 0.0f);
   for (size_t si = 0; si < segs.size(); ++si) {
     const float* o = &sg[6 * si];
     const size_t k = size_t(segs[si].point);
     guv[3 * k] += o[0]; guv[3 * k + 1] += o[1]; guv[3 * k + 2] += o[4];
     guv[3 * k + 3] += o[2]; guv[3 * k + 4] += o[3]; guv[3 * k + 5] += o[5];
   }
-  grad_points.assign(3 * n, 0.0f);
+  if (grad_points.capacity() < 3 * n) fresh(grad_points, 3 * n, 0.0f);
+  else grad_points.assign(3 * n, 0.0f);
 #pragma omp parallel for schedule(static) if (n > kParallelMin)
   for (long long i = 0; i < (long long)n; ++i) {
     const float* g = &guv[3 * i];
