@@ -43,9 +43,40 @@ pyb::dict eval_to_dict(const train::CodecEval& e) {
   return d;
 }
 
+// A TextureDataset that owns its codec (the C++ class keeps a pointer).
+struct PyTextureDataset {
+  StrandCodec codec;
+  std::unique_ptr<train::TextureDataset> ds;
+};
+
 }  // namespace
 
 void bind_train(pyb::module_& m) {
+  pyb::class_<PyTextureDataset, std::shared_ptr<PyTextureDataset>>(m, "TextureDataset", R"doc(
+The textures of a pool or cache folder for a trainer. Every file's header is checked when it is made
+(resolution, channels, the codec it was made with); get(i, mirror) reads one texture as (coeffs (K, R, R),
+mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives deterministic indices.
+)doc")
+      .def(pyb::init([](const std::string& dir, const StrandCodec& codec, const Head& head, int resolution) {
+             auto d = std::make_shared<PyTextureDataset>();
+             d->codec = codec;
+             d->ds = std::make_unique<train::TextureDataset>(dir, d->codec, head.scalp_bounds(), resolution);
+             return d;
+           }),
+           pyb::arg("dir"), pyb::arg("codec"), pyb::arg("head"), pyb::arg("resolution") = 256)
+      .def("__len__", [](const PyTextureDataset& d) { return d.ds->size(); })
+      .def("file", [](const PyTextureDataset& d, size_t i) { return d.ds->file(i); }, pyb::arg("i"))
+      .def("get", [](const PyTextureDataset& d, size_t i, bool mirror) {
+             GeometryTexture t;
+             {
+               pyb::gil_scoped_release rel;
+               t = d.ds->get(i, mirror);
+             }
+             return texture_to_numpy(std::move(t));
+           }, pyb::arg("i"), pyb::arg("mirror") = false)
+      .def("batch", [](const PyTextureDataset& d, uint64_t seed, uint64_t step, size_t n) { return d.ds->batch(seed, step, n); },
+           pyb::arg("seed"), pyb::arg("step"), pyb::arg("batch_size"));
+
   m.attr("HELD_OUT_SEED_BASE") = train::kHeldOutSeedBase;
   m.def("training_seed", &train::training_seed, pyb::arg("index"), "Seed of training style `index` (< HELD_OUT_SEED_BASE).");
   m.def("held_out_seed", &train::held_out_seed, pyb::arg("index"), "Seed of held-out style `index` (never trained on).");

@@ -115,3 +115,16 @@ def test_cli_trains_evaluates_and_fits(perm_cli, tmp_path, groom):
                           str(tmp_path / "c.safetensors"), "--cache", str(tmp_path / "cache")],
                          capture_output=True, text=True)
     assert bad.returncode != 0 and "no such directory" in bad.stderr
+
+
+def test_texture_pool_and_dataset(tmp_path, head, codec):
+    assert perm.build_texture_pool(str(tmp_path), head, codec, 0, 2, resolution=12) == 2
+    assert perm.build_texture_pool(str(tmp_path), head, codec, 0, 2, resolution=12) == 0  # resumable
+    ds = perm.TextureDataset(str(tmp_path), codec, head, 12)
+    assert len(ds) == 2
+    coeffs, mask = ds.get(0)
+    mc, mm = ds.get(0, mirror=True)
+    assert coeffs.shape == (64, 12, 12) and np.array_equal(mm, mask[:, ::-1])
+    assert ds.batch(3, 10, 4) == ds.batch(3, 10, 4)
+    with pytest.raises(ValueError, match=r"\[C, 16, 16\]"):
+        perm.TextureDataset(str(tmp_path), codec, head, 16)
