@@ -255,9 +255,9 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
 
   const Bins bins = bin_segments(segs, W, H);
   const size_t ne = bins.list.size();
-  // Per tile entry (segment e in its tile): d loss / d (u0, v0, u1, v1, z0, z1) and d loss / d (c0, c1).
+  // Per tile entry (segment e in its tile): d loss / d (u0, v0, u1, v1, z0, z1).
   std::vector<float> eg;
-  fresh(eg, 8 * ne, 0.0f);
+  fresh(eg, 6 * ne, 0.0f);
   constexpr int kT2 = kTile * kTile;
 #pragma omp parallel for schedule(dynamic, 1) if (segs.size() > kParallelMin / 4)
   for (int tile = 0; tile < bins.tw * bins.th; ++tile) {
@@ -324,35 +324,24 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
           z1 += dz_pix * t;
         }
       }
-      float* o = &eg[8 * size_t(e)];
-      o[0] = p0x; o[1] = p0y; o[2] = p1x; o[3] = p1y; o[4] = z0; o[5] = z1; o[6] = sc0; o[7] = sc1;
+      if ((sc0 != 0 || sc1 != 0) && gil > 0) {
+        // Through the direction c = ((dx^2 - dy^2), 2 dx dy) / L2 of the segment.
+        const float il4 = gil * gil;
+        const float ddx = (sc0 * 4 * gdx * gdy * gdy + sc1 * 2 * gdy * (gdy * gdy - gdx * gdx)) * il4;
+        const float ddy = (-sc0 * 4 * gdy * gdx * gdx + sc1 * 2 * gdx * (gdx * gdx - gdy * gdy)) * il4;
+        p1x += ddx; p1y += ddy; p0x -= ddx; p0y -= ddy;
+      }
+      float* o = &eg[6 * size_t(e)];
+      o[0] = p0x; o[1] = p0y; o[2] = p1x; o[3] = p1y; o[4] = z0; o[5] = z1;
     }
   }
   // Entries -> segments, serially in entry order (deterministic).
-  std::vector<float> acc;
-  fresh(acc, 8 * segs.size(), 0.0f);
-  for (size_t e = 0; e < ne; ++e) {
-    float* d = &acc[8 * size_t(bins.list[e])];
-    const float* o = &eg[8 * e];
-    for (int k = 0; k < 8; ++k) d[k] += o[k];
-  }
   std::vector<float> sg;
-  fresh(sg, segs.size() * 6, 0.0f);
-#pragma omp parallel for schedule(static) if (segs.size() > kParallelMin)
-  for (long long si = 0; si < (long long)segs.size(); ++si) {
-    const Seg& g = segs[size_t(si)];
-    const float* a8 = &acc[8 * size_t(si)];
-    double p0x = a8[0], p0y = a8[1], p1x = a8[2], p1y = a8[3];
-    const double gc0 = a8[6], gc1 = a8[7];
-    if ((gc0 != 0 || gc1 != 0) && g.inv_len2 > 0) {
-      // c = ((dx^2 - dy^2), 2 dx dy) / L2.
-      const double dx = g.dx, dy = g.dy, il4 = double(g.inv_len2) * g.inv_len2;  // float sums -> double here
-      const double ddx = gc0 * 4 * dx * dy * dy * il4 + gc1 * 2 * dy * (dy * dy - dx * dx) * il4;
-      const double ddy = -gc0 * 4 * dy * dx * dx * il4 + gc1 * 2 * dx * (dx * dx - dy * dy) * il4;
-      p1x += ddx; p1y += ddy; p0x -= ddx; p0y -= ddy;
-    }
-    float* o = &sg[6 * size_t(si)];
-    o[0] = float(p0x); o[1] = float(p0y); o[2] = float(p1x); o[3] = float(p1y); o[4] = a8[4]; o[5] = a8[5];
+  fresh(sg, 6 * segs.size(), 0.0f);
+  for (size_t e = 0; e < ne; ++e) {
+    float* d = &sg[6 * size_t(bins.list[e])];
+    const float* o = &eg[6 * e];
+    for (int k = 0; k < 6; ++k) d[k] += o[k];
   }
 
   // Per point: sum the (at most two) segments it ends, in order, then chain through the projection.
