@@ -153,3 +153,32 @@ def test_generate_releases_the_gil(codec, roots):
     t.join()
     during = [x for x in ticks if t0 < x < t1]
     assert len(during) >= 3, f"only {len(during)} ticks during a {1000 * (t1 - t0):.0f} ms generate"
+
+
+def test_cli_random_info_generate(tmp_path, perm_cli, assets_dir):
+    import json
+    import subprocess
+    codec_path = os.path.join(assets_dir, "models", "codec.safetensors")
+    model_path = tmp_path / "tiny.safetensors"
+    run = lambda *a: subprocess.run([perm_cli, *map(str, a)], capture_output=True, text=True)
+    r = run("model", "random", "--config", "tiny", "--codec", codec_path, "--seed", 2, "--out", model_path)
+    assert r.returncode == 0, r.stderr
+    r = run("model", "info", model_path)
+    assert r.returncode == 0 and "configuration 'tiny'" in r.stdout
+    out, params = tmp_path / "h.data", tmp_path / "p.json"
+    r = run("generate", model_path, "--head", os.path.join(assets_dir, "head"), "--roots", 500, "--seed", 4,
+            "--truncation", 0.7, "--out", out, "--params", params, "--no-filter")
+    assert r.returncode == 0, r.stderr
+    hair = perm.read_hair(str(out))
+    assert hair.num_strands == 500 and hair.uniform_size == 100
+    p = json.loads(params.read_text())
+    # The CLI's parameters reproduce its hair through the Python API.
+    m = perm.Model.load(str(model_path))
+    theta = np.asarray(p["theta"], np.float32).reshape(p["theta_shape"])
+    beta = np.asarray(p["beta"], np.float32).reshape(p["beta_shape"])
+    np.testing.assert_array_equal(theta, m.sample_theta(4, 0.7))
+    pos, _, _ = perm.default_head().sample_roots(500, seed=0)
+    np.testing.assert_allclose(m.generate(theta, beta, pos, filter=False).strands.points, hair.points, atol=1e-6)
+    # Errors are one clear line, exit status 1.
+    r = run("generate", tmp_path / "missing.safetensors", "--head", os.path.join(assets_dir, "head"), "--out", out)
+    assert r.returncode == 1 and "perm: error:" in r.stderr

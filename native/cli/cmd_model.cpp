@@ -1,0 +1,147 @@
+// `perm model info | random` and `perm generate`: inspect model files, make random-weight ones (tests,
+// demos), and run M(θ, β, R) from the command line into a hair file (+ a JSON of the parameters).
+#include <cstdio>
+#include <fstream>
+#include <memory>
+#include <nlohmann/json.hpp>
+#include <stdexcept>
+#include <string>
+
+#include "commands.h"
+#include "perm/codec.h"
+#include "perm/io.h"
+#include "perm/model/perm.h"
+#include "perm/scalp.h"
+
+namespace perm::cli {
+namespace {
+
+using model::PermModel;
+
+void print_info(const std::string& path) {
+  PermModel m = PermModel::load(path);
+  const auto& c = m.config();
+  const auto n = m.parameter_counts();
+  std::printf("%s: Perm model, configuration '%s'\n", path.c_str(), c.name.c_str());
+  std::printf("  guide G: %d² x %d coeffs, theta W+ %d x %d, channels <= %d, %lld parameters\n", c.guide_resolution(),
+              kGuideCoeffs, c.theta_ws(), c.guide.w_dim, c.guide.channel_max, (long long)n[0]);
+  std::printf("  upsampler F: %d² -> %d², U-Net base %d, %lld parameters\n", c.guide_resolution(),
+              c.texture_resolution(), c.superres.base_channels, (long long)n[1]);
+  std::printf("  residual D + encoder E: %d² x %d coeffs, beta W+ %d x %d, %lld parameters\n", c.texture_resolution(),
+              kResidualCoeffs, c.beta_ws(), c.residual.w_dim, (long long)n[2]);
+  std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
+              c.centroid[1], c.centroid[2], c.bounds.u_min, c.bounds.u_max, c.bounds.v_min, c.bounds.v_max);
+  for (const char* key : {"frame", "units", "source", "licence", "metrics"}) {
+    auto it = m.metadata().find(key);
+    if (it != m.metadata().end()) std::printf("  %s: %s\n", key, it->second.c_str());
+  }
+}
+
+struct GenArgs {
+  std::string model, out, head_dir, roots_file, params_out, guides_out;
+  uint64_t seed = 0, theta_seed = 0, beta_seed = 0;
+  bool has_theta_seed = false, has_beta_seed = false, shared = false, no_filter = false;
+  float truncation = 1.f, min_length = model::FilterOptions{}.min_length;
+  size_t roots = 10000;
+};
+
+void generate(const GenArgs& a) {
+  PermModel m = PermModel::load(a.model);
+  const Head head = Head::load(a.head_dir);
+  m.set_head(head);
+  RootSet roots = a.roots_file.empty() ? head.sample_roots(a.roots, 0) : read_roots(a.roots_file);
+  if (roots.size() == 0) throw std::invalid_argument("no roots to grow hair from");
+  nn::Tensor theta, beta;
+  if (a.shared) {
+    if (a.has_theta_seed || a.has_beta_seed) throw std::invalid_argument("--shared-draw uses --seed only");
+    std::tie(theta, beta) = m.sample(a.seed, a.truncation, true);
+  } else {
+    theta = m.sample_theta(a.has_theta_seed ? a.theta_seed : a.seed, a.truncation);
+    beta = m.sample_beta(a.has_beta_seed ? a.beta_seed : a.seed);
+  }
+  model::FilterOptions f;
+  f.enabled = !a.no_filter;
+  f.min_length = a.min_length;
+  const model::PermOutput& o = m.generate(theta, beta, roots.positions.data(), roots.size(), f);
+  write_hair(a.out, o.strands);
+  if (!a.guides_out.empty()) write_hair(a.guides_out, o.guide_strands);
+  std::printf("%s: %zu strands x 100 points (%zu roots: %zu bald, %zu short dropped)\n", a.out.c_str(),
+              o.report.kept, o.report.roots, o.report.bald, o.report.short_strands);
+  std::printf("stages (ms):");
+  for (const auto& [k, v] : o.timings_ms) std::printf(" %s %.1f", k.c_str(), v);
+  std::printf("\n");
+  if (!a.params_out.empty()) {
+    nlohmann::json j;
+    j["model"] = a.model;
+    j["config"] = m.config().name;
+    j["seed"] = a.seed;
+    if (a.has_theta_seed) j["theta_seed"] = a.theta_seed;
+    if (a.has_beta_seed) j["beta_seed"] = a.beta_seed;
+    j["truncation"] = a.truncation;
+    j["shared_draw"] = a.shared;
+    j["theta"] = std::vector<float>(theta.begin(), theta.end());
+    j["theta_shape"] = {m.config().theta_ws(), m.config().guide.w_dim};
+    j["beta"] = std::vector<float>(beta.begin(), beta.end());
+    j["beta_shape"] = {m.config().beta_ws(), m.config().residual.w_dim};
+    j["frame"] = "blender";
+    std::ofstream out(a.params_out);
+    if (!out) throw std::runtime_error(a.params_out + ": cannot open for writing");
+    out << j.dump() << "\n";
+    if (!out) throw std::runtime_error(a.params_out + ": write failed");
+  }
+}
+
+}  // namespace
+
+void register_model_commands(CLI::App& app) {
+  auto* model = app.add_subcommand("model", "Perm model files: info, random");
+  model->require_subcommand(1);
+  {
+    auto* info = model->add_subcommand("info", "Describe a model file (configuration, sizes, metadata)");
+    auto path = std::make_shared<std::string>();
+    info->add_option("file", *path, "model file (.safetensors)")->required();
+    info->callback([path] { print_info(*path); });
+  }
+  {
+    auto* rnd = model->add_subcommand("random", "Write a model with random weights (tests and demos)");
+    struct R {
+      std::string config = "compact", codec, out;
+      uint64_t seed = 0;
+    };
+    auto r = std::make_shared<R>();
+    rnd->add_option("--config", r->config, "paper | compact | tiny")->capture_default_str();
+    rnd->add_option("--codec", r->codec, "64-coefficient codec file (perm codec fit)")->required();
+    rnd->add_option("--seed", r->seed, "initialisation seed")->capture_default_str();
+    rnd->add_option("--out", r->out, "output model file")->required();
+    rnd->callback([r] {
+      PermModel m(model::config_by_name(r->config));
+      m.init(r->seed, StrandCodec::load(r->codec));
+      m.save(r->out, {{"source", "random weights (perm model random, seed " + std::to_string(r->seed) + ")"},
+                      {"licence", "generated data, no restrictions"}});
+      std::printf("%s: random '%s' model written\n", r->out.c_str(), r->config.c_str());
+    });
+  }
+  {
+    auto* gen = app.add_subcommand("generate", "Run M(theta, beta, R) and write the hair");
+    auto a = std::make_shared<GenArgs>();
+    gen->add_option("model", a->model, "model file")->required();
+    gen->add_option("--out", a->out, "hair file (.data .hair .ply .obj)")->required();
+    gen->add_option("--seed", a->seed, "seed of theta and beta")->capture_default_str();
+    gen->add_option_function<uint64_t>("--theta-seed", [a](uint64_t s) { a->theta_seed = s; a->has_theta_seed = true; },
+                                       "seed of theta (default --seed)");
+    gen->add_option_function<uint64_t>("--beta-seed", [a](uint64_t s) { a->beta_seed = s; a->has_beta_seed = true; },
+                                       "seed of beta (default --seed)");
+    gen->add_option("--truncation", a->truncation, "truncation psi of theta")->capture_default_str();
+    gen->add_flag("--shared-draw", a->shared, "official sampling: one numpy draw for theta (z) and beta (w)");
+    gen->add_option("--roots", a->roots, "number of roots sampled on the scalp")->capture_default_str();
+    gen->add_option("--roots-file", a->roots_file, "root file (perm roots) instead of --roots");
+    gen->add_option("--head", a->head_dir, "head folder (assets/head)")->required();
+    gen->add_flag("--no-filter", a->no_filter, "keep strands on bald texels and short strands");
+    gen->add_option("--min-length", a->min_length, "drop strands shorter than this (metres)")->capture_default_str();
+    gen->add_option("--guides", a->guides_out, "also write the guide strands to this hair file");
+    gen->add_option("--params", a->params_out, "write theta, beta (W+) and the seeds as JSON");
+    gen->callback([a] { generate(*a); });
+  }
+}
+
+}  // namespace perm::cli
