@@ -1,10 +1,12 @@
-"""A screenshot of the Perm panel in a real Blender window (needs a display; Xvfb works):
+"""A screenshot of the Perm panel in a real Blender window (needs a display; Xvfb works). Two steps, so
+that Blender opens a file (no splash screen):
 
-    xvfb-run -s "-screen 0 1600x1000x24" blender --factory-startup -P addon/tools/screenshot_panel.py -- \
-        --out docs/images/addon_panel.png [--roots 10000]
+    blender -b --factory-startup -P addon/tools/screenshot_panel.py -- --make-scene /tmp/panel.blend [--roots N]
+    xvfb-run -s "-screen 0 1600x1000x24" blender --factory-startup /tmp/panel.blend \
+        -P addon/tools/screenshot_panel.py -- --out docs/images/addon_panel.png
 
-Adds Perm hair on our head, opens the sidebar's Perm tab, frames the head, waits for the window to draw,
-saves the screenshot and quits.
+The second opens the sidebar's Perm tab (4.x: Region.active_panel_category; 3.4 cannot select a tab from
+Python), frames the head, waits for the window to draw, saves the screenshot and quits.
 """
 import os
 import sys
@@ -22,14 +24,25 @@ out = os.path.abspath(argv[argv.index("--out") + 1]) if "--out" in argv else os.
 roots = int(argv[argv.index("--roots") + 1]) if "--roots" in argv else 10000
 
 
-def setup():
+def make_scene(path):
     import perm_hair
     perm_hair.register()
     from perm_hair import api
-    for o in list(bpy.data.objects):
-        bpy.data.objects.remove(o)
+    bpy.ops.wm.read_factory_settings(use_empty=True)
     obj = api.generate(seed_theta=11, seed_beta=3, roots=roots, points=32)
     api.set_params(obj, theta_sliders=[0.6, -0.4], beta_sliders=[0.8])
+    for o in bpy.context.view_layer.objects:
+        o.select_set(o is obj)
+    bpy.context.view_layer.objects.active = obj
+    bpy.ops.wm.save_as_mainfile(filepath=os.path.abspath(path))
+    print("scene:", path)
+
+
+def setup():
+    import perm_hair
+    perm_hair.register()
+    from perm_hair import hair
+    obj = next(o for o in bpy.data.objects if hair.is_perm_hair(o))
     for o in bpy.context.view_layer.objects:
         o.select_set(o is obj)
     bpy.context.view_layer.objects.active = obj
@@ -51,7 +64,7 @@ def setup():
                         region.active_panel_category = "Perm"
                     except (AttributeError, TypeError):
                         pass
-    return 2.0
+    return None
 
 
 def shoot():
@@ -72,5 +85,8 @@ class _nullctx:
         return False
 
 
-bpy.app.timers.register(setup, first_interval=1.0)
-bpy.app.timers.register(shoot, first_interval=6.0)
+if "--make-scene" in argv:
+    make_scene(argv[argv.index("--make-scene") + 1])
+else:
+    bpy.app.timers.register(setup, first_interval=1.0)
+    bpy.app.timers.register(shoot, first_interval=8.0)
