@@ -49,17 +49,32 @@ void add_w_at(Tensor& gws, int i, const Tensor& g) {
 Tensor to_rows(const Tensor& x) {
   const int64_t n = x.dim(0), c = x.dim(1), hw = x.dim(2) * x.dim(3);
   Tensor r({n * hw, c});
+  const float* xp = x.data();
+  float* rp = r.data();
+  // Blocks of 64 pixels: reads stay sequential per channel, writes stay within a few cache lines.
+  const int64_t blocks = (hw + 63) / 64;
+#pragma omp parallel for collapse(2) schedule(static) if (n * c * hw > 65536)
   for (int64_t b = 0; b < n; ++b)
-    for (int64_t ch = 0; ch < c; ++ch)
-      for (int64_t p = 0; p < hw; ++p) r[(b * hw + p) * c + ch] = x[(b * c + ch) * hw + p];
+    for (int64_t blk = 0; blk < blocks; ++blk) {
+      const int64_t p0 = blk * 64, p1 = std::min(hw, p0 + 64);
+      for (int64_t ch = 0; ch < c; ++ch)
+        for (int64_t p = p0; p < p1; ++p) rp[(b * hw + p) * c + ch] = xp[(b * c + ch) * hw + p];
+    }
   return r;
 }
 Tensor from_rows(const Tensor& r, int64_t n, int64_t h, int64_t w) {
   const int64_t c = r.dim(1), hw = h * w;
   Tensor x({n, c, h, w});
+  const float* rp = r.data();
+  float* xp = x.data();
+  const int64_t blocks = (hw + 63) / 64;
+#pragma omp parallel for collapse(2) schedule(static) if (n * c * hw > 65536)
   for (int64_t b = 0; b < n; ++b)
-    for (int64_t ch = 0; ch < c; ++ch)
-      for (int64_t p = 0; p < hw; ++p) x[(b * c + ch) * hw + p] = r[(b * hw + p) * c + ch];
+    for (int64_t blk = 0; blk < blocks; ++blk) {
+      const int64_t p0 = blk * 64, p1 = std::min(hw, p0 + 64);
+      for (int64_t ch = 0; ch < c; ++ch)
+        for (int64_t p = p0; p < p1; ++p) xp[(b * c + ch) * hw + p] = rp[(b * hw + p) * c + ch];
+    }
   return x;
 }
 
@@ -441,6 +456,7 @@ TextureOutput PCADecoderHead::forward(const Tensor& f) {
   logit_ = Tensor({n, 1, f.dim(2), f.dim(3)});
   for (int64_t b = 0; b < n; ++b) {
     const float* ob = o.data() + b * (c + 1) * hw;
+#pragma omp parallel for schedule(static) if (hw > 16384)
     for (int64_t p = 0; p < hw; ++p) {
       logit_[b * hw + p] = ob[p];
       out.mask[b * hw + p] = sigmoidf(ob[p]) * 1.002f - 0.001f;
@@ -526,6 +542,7 @@ void ResidualDecoder::init(Rng& rng) {
 TextureOutput ResidualDecoder::synthesize(const Tensor& ws) {
   TextureOutput o = decoder.forward(synthesis.forward(ws));
   const int64_t n = o.image.dim(0), c = o.image.dim(1), hw = o.image.dim(2) * o.image.dim(3);
+#pragma omp parallel for collapse(2) schedule(static) if (n * c * hw > 65536)
   for (int64_t b = 0; b < n; ++b)
     for (int64_t ch = 0; ch < c; ++ch) {
       float* p = o.image.data() + (b * c + ch) * hw;
