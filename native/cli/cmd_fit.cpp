@@ -95,20 +95,26 @@ void register_fit_commands(CLI::App& app) {
   }
   {
     auto* cmd = app.add_subcommand("render-conditions", "Render a hair file's mask, depth, lines and orientation PNGs");
-    struct Opts { std::string hair, camera, out, frame = "blender"; float radius = 1.5f; };
+    struct Opts { std::string hair, camera, out, frame = "blender", head = default_head_dir(); float radius = 1.5f;
+                  bool no_head = false; };
     auto o = std::make_shared<Opts>();
     cmd->add_option("HAIR", o->hair, "Hair file (.data .hair .ply .obj)")->required();
     cmd->add_option("--camera", o->camera, "Camera JSON")->required();
     cmd->add_option("--out", o->out, "Output directory (created)")->required();
     cmd->add_option("--frame", o->frame, "Frame of the hair file: blender, perm, usc")->capture_default_str();
     cmd->add_option("--radius", o->radius, "Strand footprint radius, pixels")->capture_default_str();
+    cmd->add_option("--head", o->head, "Head directory: hair behind the head is hidden")->capture_default_str();
+    cmd->add_flag("--no-head", o->no_head, "Render the hair alone (no occlusion by the head)");
     cmd->callback([o] {
       const fit::Camera cam = fit::read_camera(o->camera);
       Strands s = read_hair(o->hair);
+      std::vector<float> occ;
+      if (!o->no_head) occ = fit::occluder_depth(Head::load(o->head).bvh(), cam);
       convert_frame(s, frame_from_name(o->frame), Frame::Blender);
       std::filesystem::create_directories(o->out);
       fit::ConditionOptions co;
       co.raster.radius_px = o->radius;
+      if (!occ.empty()) co.raster.occluder = &occ;
       const fit::ConditionImages im = fit::render_conditions(s, cam, co);
       fit::write_conditions(o->out, im);
       size_t on = 0;
@@ -153,6 +159,8 @@ void register_fit_commands(CLI::App& app) {
       fo.lr = o->lr;
       fo.raster.radius_px = o->radius;
       fo.weights.orientation = o->orientation;
+      const std::vector<float> occ = fit::occluder_depth(head.bvh(), cam);  // the face hides hair behind it
+      fo.raster.occluder = &occ;
       const fit::PointFitResult r = fit::fit_points(init, cam, target, &head.sdf_grid(), fo,
           [](const fit::FitProgress& p) {
             if (p.iteration % 10 == 0 || p.iteration == p.iterations)

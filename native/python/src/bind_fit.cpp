@@ -237,12 +237,26 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
       }, pyb::arg("orientation"), pyb::arg("phi"), pyb::arg("confidence"), pyb::arg("mask"),
       "Confidence-weighted 1 - o . (cos 2phi, sin 2phi) inside the mask, and d loss / d orientation (H, W, 2).");
 
-  m.def("render_conditions", [](const Strands& s, const Camera& c, float radius_px, int line_max_strands) {
+  m.def("occluder_depth", [](const Head& head, const Camera& c) {
+        std::vector<float> d;
+        {
+          pyb::gil_scoped_release rel;
+          d = fit::occluder_depth(head.bvh(), c);
+        }
+        return to_numpy(std::move(d), {c.height, c.width});
+      }, pyb::arg("head"), pyb::arg("camera"), "Depth (H, W) m of the head seen through every pixel centre (inf = miss).");
+  m.def("render_conditions", [](const Strands& s, const Camera& c, float radius_px, int line_max_strands,
+                                std::shared_ptr<Head> head) {
         fit::ConditionImages im;
         {
           pyb::gil_scoped_release rel;
           fit::ConditionOptions o;
           o.raster.radius_px = radius_px;
+          std::vector<float> occ;
+          if (head) {
+            occ = fit::occluder_depth(head->bvh(), c);
+            o.raster.occluder = &occ;
+          }
           o.line_max_strands = line_max_strands;
           im = fit::render_conditions(s, c, o);
         }
@@ -254,8 +268,9 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
         d["depth_near"] = im.depth_near;
         d["depth_far"] = im.depth_far;
         return d;
-      }, pyb::arg("strands"), pyb::arg("camera"), pyb::arg("radius_px") = 1.5f, pyb::arg("line_max_strands") = 3000,
-      "Condition renders as uint8 arrays: mask (H, W), depth (H, W; near white), lines (H, W), orientation (H, W, 3).");
+      }, pyb::arg("strands"), pyb::arg("camera"), pyb::arg("radius_px") = 1.5f, pyb::arg("line_max_strands") = 1000,
+      pyb::arg("head") = nullptr,
+      "Condition renders (hair behind `head`, a perm.Head, hidden) as uint8 arrays: mask (H, W), depth (H, W; near white), lines (H, W), orientation (H, W, 3).");
 
   m.def("fit_points", [](const Strands& init, const Camera& c, pyb::handle mask, pyb::object image, int iterations,
                          float lr, float orientation_weight, float length_weight, float radius_px,

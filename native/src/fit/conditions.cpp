@@ -55,7 +55,7 @@ ConditionImages render_conditions(const Strands& strands, const Camera& camera, 
     for (size_t i = 0; i < C; i += step) sub.add_strand(strands.strand(i), strands.strand_size(i));
   RasterOptions thin = o.raster;
   thin.radius_px = o.line_radius_px;
-  thin.opacity = 0.9f;
+  thin.opacity = 0.6f;
   const RasterOutput l = rasterize(sub, camera, thin);
   out.lines = grey(W, H);
   for (int y = 0; y < H; ++y)

@@ -49,6 +49,8 @@ void check(const Strands& s, const Camera& c, const RasterOptions& o) {
   if (!(o.eps > 0 && o.eps < 1)) throw std::invalid_argument("rasterize: eps: expected a value in (0, 1)");
   for (float v : s.points)
     if (!std::isfinite(v)) throw std::invalid_argument("rasterize: strands: non-finite point coordinate");
+  if (o.occluder && o.occluder->size() != size_t(c.width) * c.height)
+    throw std::invalid_argument("rasterize: occluder: expected width*height depths");
 }
 
 Projected project_all(const Strands& s, const Camera& c) {
@@ -176,7 +178,11 @@ RasterOutput rasterize(const Strands& strands, const Camera& camera, const Raste
     const int x0 = tx * kTile, y0 = ty * kTile;
     float T[kTile * kTile], S[kTile * kTile], N0[kTile * kTile], N1[kTile * kTile], Z[kTile * kTile],
         F[kTile * kTile];
-    for (int i = 0; i < kTile * kTile; ++i) { T[i] = 1; S[i] = N0[i] = N1[i] = Z[i] = 0; F[i] = INFINITY; }
+    float OC[kTile * kTile];  // occluder depth (INFINITY = none)
+    for (int i = 0; i < kTile * kTile; ++i) { T[i] = 1; S[i] = N0[i] = N1[i] = Z[i] = 0; F[i] = OC[i] = INFINITY; }
+    if (opt.occluder)
+      for (int i = y0; i < std::min(H, y0 + kTile); ++i)
+        for (int j = x0; j < std::min(W, x0 + kTile); ++j) OC[(i - y0) * kTile + (j - x0)] = (*opt.occluder)[size_t(i) * W + j];
     for (int64_t e = start[tile]; e < start[tile + 1]; ++e) {
       const Seg& g = segs[size_t(list[size_t(e)])];
       const int ia = std::max<int>(g.py0, y0), ib = std::min<int>(g.py1, y0 + kTile - 1);
@@ -191,6 +197,7 @@ RasterOutput rasterize(const Strands& strands, const Camera& camera, const Raste
         float* N1r = N1 + (i - y0) * kTile;
         float* Zr = Z + (i - y0) * kTile;
         float* Fr = F + (i - y0) * kTile;
+        const float* OCr = OC + (i - y0) * kTile;
         // Segment fields as locals (the vectoriser does not load struct members in the loop).
         const float gdx = g.dx, gdy = g.dy, gil = g.inv_len2, gz0 = g.z0, gdz = g.dz, gc0 = g.c0, gc1 = g.c1;
         const float wy = py - g.y0, wx0 = float(x0) + 0.5f - g.x0;
@@ -204,8 +211,8 @@ RasterOutput rasterize(const Strands& strands, const Camera& camera, const Raste
           const float rx = wx - t * gdx, ry = wy - t * gdy;
           const float q0 = 1.0f - (rx * rx + ry * ry) * inv_r2;
           const float q = q0 > 0.0f ? q0 : 0.0f;
-          const float a = op * q * q * q;
           const float z = gz0 + t * gdz;
+          const float a = z < OCr[j] ? op * q * q * q : 0.0f;
           const float Tn = Tr[j] * (1.0f - a);
           Tr[j] = Tn < 1e-30f ? 0.0f : Tn;
           Sr[j] += a;
@@ -265,12 +272,14 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
     // Tile-local per-pixel inputs (zero outside the image, so those pixels contribute nothing):
     // A = dL/dalpha (1 - alpha), G0 G1 = dL/dorientation, O0 O1 = orientation, IV = 1 / (sum a + eps),
     // GD = dL/ddepth, D = depth.
-    float A[kT2], G0[kT2], G1[kT2], O0[kT2], O1[kT2], IV[kT2], GD[kT2], D[kT2];
+    float A[kT2], G0[kT2], G1[kT2], O0[kT2], O1[kT2], IV[kT2], GD[kT2], D[kT2], OC[kT2];
     for (int l = 0; l < kT2; ++l) {
       const int i = y0 + l / kTile, j = x0 + l % kTile;
       A[l] = G0[l] = G1[l] = O0[l] = O1[l] = IV[l] = GD[l] = D[l] = 0;
+      OC[l] = INFINITY;
       if (i >= H || j >= W) continue;
       const size_t p = size_t(i) * W + j;
+      if (opt.occluder) OC[l] = (*opt.occluder)[p];
       A[l] = gA ? grad.alpha[p] * (1.0f - fwd.alpha[p]) : 0.0f;
       G0[l] = gO ? grad.orientation[2 * p] : 0.0f;
       G1[l] = gO ? grad.orientation[2 * p + 1] : 0.0f;
@@ -300,10 +309,10 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
           const float t = tu < 0.0f ? 0.0f : (tu > 1.0f ? 1.0f : tu);
           const float rx = wx - t * gdx, ry = wy - t * gdy;
           const float s0 = 1.0f - (rx * rx + ry * ry) * inv_r2;
-          const float s = s0 > 0.0f ? s0 : 0.0f;
+          const float z = gz0 + t * gdz;
+          const float s = (s0 > 0.0f && z < OC[l]) ? s0 : 0.0f;  // hidden = outside the footprint
           const float a = op * s * s * s;
           const float inv = IV[l];
-          const float z = gz0 + t * gdz;
           // d alpha / d a_i = prod_{j != i} (1 - a_j) = (1 - alpha) / (1 - a_i).
           const float da = A[l] / (1.0f - a) + (G0[l] * (gc0 - O0[l]) + G1[l] * (gc1 - O1[l])) * inv +
                            GD[l] * (z - D[l]) * inv;
@@ -365,6 +374,26 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
     for (int k = 0; k < 3; ++k)  // depth = -(R_2 . X + t_2)
       grad_points[3 * i + k] = g[0] * J[k] + g[1] * J[3 + k] - g[2] * camera.R[6 + k];
   }
+}
+
+std::vector<float> occluder_depth(const MeshBVH& bvh, const Camera& c) {
+  c.validate("occluder_depth: camera");
+  const int W = c.width, H = c.height;
+  const size_t np = size_t(W) * H;
+  std::vector<float> depth(np, INFINITY);
+  float eye[3];
+  c.centre(eye);
+#pragma omp parallel for schedule(dynamic, 4)
+  for (int i = 0; i < H; ++i)
+    for (int j = 0; j < W; ++j) {
+      // Camera-frame direction of the pixel centre (depth 1), then to the world: d = R^T (x, y, -1).
+      const float x = (float(j) + 0.5f - c.cx) / c.fx, y = -(float(i) + 0.5f - c.cy) / c.fy;
+      float d[3];
+      for (int k = 0; k < 3; ++k) d[k] = c.R[k] * x + c.R[3 + k] * y - c.R[6 + k];
+      const RayHit h = bvh.raycast(eye, d);
+      if (h.hit()) depth[size_t(i) * W + j] = h.t;  // |d . forward| = 1, so t is the depth
+    }
+  return depth;
 }
 
 }  // namespace perm::fit

@@ -8,6 +8,7 @@
 #include <random>
 
 #include "perm/fit.h"
+#include "perm/scalp.h"
 
 namespace {
 
@@ -213,6 +214,45 @@ TEST(FitRaster, SingleSegmentCoverageAndOrientation) {
   dgl.add_strand(dseg, 2);
   const RasterOutput rd = rasterize(dgl, c, o);
   EXPECT_NEAR(rd.orientation[2 * (16 * 32 + 16) + 1], 1.0f, 1e-3);
+}
+
+TEST(FitRaster, OccluderHidesHairBehindIt) {
+  Camera c;
+  c.width = c.height = 32;
+  c.fx = c.fy = 100;
+  c.cx = c.cy = 16;
+  c.t[2] = -1;  // the segment sits at depth 1 m
+  perm::Strands h;
+  const float seg[6] = {-0.08f, 0.0f, 0.0f, 0.08f, 0.0f, 0.0f};
+  h.add_strand(seg, 2);
+  std::vector<float> occ(32 * 32, INFINITY);
+  for (int i = 0; i < 32; ++i)
+    for (int j = 0; j < 16; ++j) occ[size_t(i) * 32 + j] = 0.5f;  // left half: a wall in front of the hair
+  RasterOptions o;
+  o.occluder = &occ;
+  const RasterOutput r = rasterize(h, c, o);
+  EXPECT_EQ(r.alpha[15 * 32 + 10], 0.0f);
+  EXPECT_GT(r.alpha[15 * 32 + 20], 0.4f);
+  RasterGrad g;
+  g.alpha.assign(32 * 32, 1.0f);
+  std::vector<float> grad;
+  rasterize_backward(h, c, o, r, g, grad);
+  EXPECT_NE(grad[0] + grad[1] + grad[3] + grad[4], 0.0f);
+  std::vector<float> bad(10);
+  o.occluder = &bad;
+  EXPECT_THROW(rasterize(h, c, o), std::invalid_argument);
+}
+
+TEST(FitRaster, HeadOccluderDepthFromTheFront) {
+  const perm::Head head = perm::Head::load(std::string(PERM_ASSETS_DIR) + "/head");
+  const float eye[3] = {0, -0.6f, 0.0f}, target[3] = {0, 0, 0.0f}, up[3] = {0, 0, 1};
+  const Camera c = Camera::look_at(eye, target, up, 40, 48, 48);
+  const std::vector<float> d = occluder_depth(head.bvh(), c);
+  // The face (about 9-11 cm in front of the ear axis) is hit at the centre; the corners see nothing.
+  const float centre = d[24 * 48 + 24];
+  EXPECT_GT(centre, 0.6f - 0.13f);
+  EXPECT_LT(centre, 0.6f - 0.06f);
+  EXPECT_TRUE(std::isinf(d[0]));
 }
 
 TEST(FitRaster, DeterministicAcrossCalls) {

@@ -13,8 +13,9 @@ namespace perm::fit {
 
 struct ConditionOptions {
   RasterOptions raster{1.5f, 0.7f, 1e-4f};  // mask / depth / orientation footprint
-  float line_radius_px = 0.8f;             // thin strands for the line map
-  int line_max_strands = 3000;             // every k-th strand so lines stay legible (0 = all)
+  float line_radius_px = 0.7f;             // thin strands for the line map
+  int line_max_strands = 1000;             // every k-th strand so lines stay legible (0 = all)
+  // raster.occluder (e.g. occluder_depth(head.bvh(), camera)) hides hair behind the head in every map.
 };
 
 struct ConditionImages {

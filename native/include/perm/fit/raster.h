@@ -17,6 +17,7 @@
 #include <cstddef>
 #include <vector>
 
+#include "perm/bvh.h"
 #include "perm/fit/camera.h"
 #include "perm/strands.h"
 
@@ -26,7 +27,15 @@ struct RasterOptions {
   float radius_px = 1.5f;  // footprint support radius R, pixels
   float opacity = 0.7f;    // peak per-segment coverage in (0, 1); > 0.5 so one strand counts as covered
   float eps = 1e-4f;       // in the orientation / depth normalisation
+  // Optional occluder (e.g. the head, occluder_depth()): #H*W depths in metres (INFINITY = none). A
+  // segment's footprint is hidden at pixels where its depth is beyond the occluder's (a step: no gradient
+  // flows through visibility). Must outlive the call.
+  const std::vector<float>* occluder = nullptr;
 };
+
+// Depth (metres along the camera's -Z) of the first hit of the ray through every pixel centre against
+// the mesh's BVH, #H*W, INFINITY where the ray misses. OpenMP.
+std::vector<float> occluder_depth(const MeshBVH& bvh, const Camera& camera);
 
 struct RasterOutput {
   int width = 0, height = 0;
