@@ -133,14 +133,16 @@ void run(const std::string& name, int reps, size_t n_roots, const Head& head, co
   }
   // Cached updates (what a slider drag costs).
   std::vector<double> beta_only, theta_only;
+  nn::Tensor cur_theta = theta;
   for (int r = 0; r < reps; ++r) {
     nn::Tensor b2 = m.sample_beta(100 + r), t2 = m.sample_theta(200 + r, 0.7f);
     auto t0 = Clock::now();
-    m.generate(theta, b2, roots.positions.data(), roots.size());
+    m.generate(cur_theta, b2, roots.positions.data(), roots.size());  // θ unchanged: D + decode only
     beta_only.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
     t0 = Clock::now();
-    m.generate(t2, b2, roots.positions.data(), roots.size());
+    m.generate(t2, b2, roots.positions.data(), roots.size());  // β unchanged: G + F + decode
     theta_only.push_back(std::chrono::duration<double, std::milli>(Clock::now() - t0).count());
+    cur_theta = t2;
   }
   const double peak = peak_rss_mb();
 
