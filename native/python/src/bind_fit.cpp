@@ -303,6 +303,11 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
               pyb::object ret = progress(p.iteration, p.iterations, terms_dict(p.terms));
               return ret.is_none() || ret.cast<bool>();
             };
+          std::vector<float> occ;
+          if (head) {  // the head hides hair behind it, as in the photograph
+            occ = fit::occluder_depth(head->bvh(), c);
+            o.raster.occluder = &occ;
+          }
           r = fit::fit_points(init, c, t, head ? &head->sdf_grid() : nullptr, o, cb);
         }
         pyb::list hist;
@@ -313,7 +318,7 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
       pyb::arg("length_weight") = 1.0f, pyb::arg("radius_px") = 1.5f, pyb::arg("head") = nullptr,
       pyb::arg("progress") = pyb::none(),
       "Optimise strand points (roots fixed) against a hair mask (H, W) [and an image's orientation map; head: a"
-      " perm.Head for the penetration term; length_weight: inextensibility]."
+      " perm.Head that occludes hair behind it and adds the penetration term; length_weight: inextensibility]."
       " progress(iteration, iterations, terms) may return False to stop. Returns (strands, best terms, history,"
       " cancelled).");
 }
