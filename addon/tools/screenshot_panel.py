@@ -6,7 +6,7 @@ that Blender opens a file (no splash screen):
         -P addon/tools/screenshot_panel.py -- --out docs/images/addon_panel.png
 
 The second opens the sidebar's Perm tab (4.x: Region.active_panel_category; 3.4 cannot select a tab from
-Python), frames the head, waits for the window to draw, saves the screenshot and quits.
+Python, so there the panel is shown atop the Item tab), frames the head, waits for the window to draw, saves the screenshot and quits.
 """
 import os
 import sys
@@ -41,7 +41,13 @@ def make_scene(path):
 def setup():
     import perm_hair
     perm_hair.register()
-    from perm_hair import hair
+    from perm_hair import hair, ui
+    if "active_panel_category" not in bpy.types.Region.bl_rna.properties.keys():
+        # 3.4 cannot switch the sidebar to the Perm tab from Python: show the panel atop the open tab.
+        bpy.utils.unregister_class(ui.PERM_PT_hair)
+        ui.PERM_PT_hair.bl_category = "Item"
+        ui.PERM_PT_hair.bl_order = -1
+        bpy.utils.register_class(ui.PERM_PT_hair)
     obj = next(o for o in bpy.data.objects if hair.is_perm_hair(o))
     for o in bpy.context.view_layer.objects:
         o.select_set(o is obj)
