@@ -8,14 +8,16 @@ target_include_directories(perm_tests PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/cpp ${
 target_compile_definitions(perm_tests PRIVATE PERM_TEST_DATA_DIR="${CMAKE_CURRENT_SOURCE_DIR}/data"
                                               PERM_ASSETS_DIR="${PROJECT_SOURCE_DIR}/assets")
 target_compile_options(perm_tests PRIVATE ${PERM_WARNINGS} ${PERM_ARCH_FLAGS})
-gtest_discover_tests(perm_tests DISCOVERY_TIMEOUT 60 PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=2")
+# Passive OpenMP waits: ctest runs two tests at once on two cores, and spinning barriers of oversubscribed
+# threads made small-model tests 10-25x slower (measured on the fit tests).
+gtest_discover_tests(perm_tests DISCOVERY_TIMEOUT 60 PROPERTIES ENVIRONMENT "OMP_NUM_THREADS=2;OMP_WAIT_POLICY=PASSIVE")
 
 if(PERM_BUILD_PYTHON)
   # pytest for the Python module, with Debian's interpreter (the one the module is built for).
   add_test(NAME pytest
            COMMAND ${PERM_PYTHON_EXECUTABLE} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/python)
   set_tests_properties(pytest PROPERTIES
-    ENVIRONMENT "PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_CLI=${PROJECT_BINARY_DIR}/bin/perm;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets"
+    ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE;PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_CLI=${PROJECT_BINARY_DIR}/bin/perm;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets"
     # pytest exits 5 when it collects no test: that must fail, and it does (non-zero).
     TIMEOUT 1800)
 endif()
@@ -27,7 +29,7 @@ if(PERM_BLENDER AND PERM_BUILD_PYTHON)
            COMMAND ${PERM_BLENDER} -b --factory-startup --python-exit-code 1
                    -P ${PROJECT_SOURCE_DIR}/blender_tests/run.py --)
   set_tests_properties(blender_tests PROPERTIES
-    ENVIRONMENT "PERM_PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets"
+    ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE;PERM_PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets"
     TIMEOUT 900 LABELS blender)
 else()
   message(WARNING "blender not found: the headless-Blender tests are not registered")
