@@ -9,6 +9,8 @@
 
 #include "commands.h"
 #include "perm/codec.h"
+#include "perm/fit/fit3d.h"
+#include "perm/hair.h"
 #include "perm/io.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
@@ -91,6 +93,55 @@ void generate(const GenArgs& a) {
   }
 }
 
+struct Fit3DArgs {
+  std::string target, model, head_dir, params_out, hair_out, from_frame = "blender";
+  fit::Fit3DOptions opt;
+};
+
+void fit3d(const Fit3DArgs& a) {
+  PermModel m = PermModel::load(a.model);
+  const Head head = Head::load(a.head_dir);
+  m.set_head(head);
+  Strands t = read_hair(a.target);
+  const Frame src = frame_from_name(a.from_frame);
+  if (src != Frame::Blender) convert_frame(t, src, Frame::Blender);
+  SanitizeReport rep;
+  t = sanitize(t, 0.0f, &rep);
+  if (t.num_strands() == 0) throw std::invalid_argument(a.target + ": no usable strands (" + rep.summary() + ")");
+  t = resample(t, kStrandSamples);
+  std::printf("%s: %zu strands; fitting %d + %d steps\n", a.target.c_str(), t.num_strands(), a.opt.warmup_steps,
+              a.opt.steps);
+  const fit::Fit3DResult r = fit::fit_3d(m, head, t, a.opt, [](int step, int total, double loss) {
+    if (step % 10 == 0 || step == total) std::printf("  step %d/%d  loss %.4f\n", step, total, loss);
+    return true;
+  });
+  std::printf("position error %.2f mm -> %.2f mm, curvature error %.4f -> %.4f 1/mm (best step %d, %.1f s)\n",
+              1e3 * r.initial_position_error, 1e3 * r.position_error, 1e-3 * r.initial_curvature_error,
+              1e-3 * r.curvature_error, r.best_step, r.seconds);
+  nlohmann::json j;
+  j["model"] = a.model;
+  j["config"] = m.config().name;
+  j["target"] = a.target;
+  j["theta"] = std::vector<float>(r.theta.begin(), r.theta.end());
+  j["theta_shape"] = {m.config().theta_ws(), m.config().guide.w_dim};
+  j["beta"] = std::vector<float>(r.beta.begin(), r.beta.end());
+  j["beta_shape"] = {m.config().beta_ws(), m.config().residual.w_dim};
+  j["position_error_m"] = r.position_error;
+  j["curvature_error_per_m"] = r.curvature_error;
+  j["frame"] = "blender";
+  std::ofstream out(a.params_out);
+  if (!out) throw std::runtime_error(a.params_out + ": cannot open for writing");
+  out << j.dump() << "\n";
+  if (!a.hair_out.empty()) {
+    std::vector<float> roots(3 * t.num_strands());
+    for (size_t i = 0; i < t.num_strands(); ++i)
+      for (int k = 0; k < 3; ++k) roots[3 * i + k] = t.points[i * kStrandSamples * 3 + k];
+    model::FilterOptions off;
+    off.enabled = false;
+    write_hair(a.hair_out, m.generate(r.theta, r.beta, roots.data(), t.num_strands(), off).strands);
+  }
+}
+
 }  // namespace
 
 void register_model_commands(CLI::App& app) {
@@ -141,6 +192,23 @@ void register_model_commands(CLI::App& app) {
     gen->add_option("--guides", a->guides_out, "also write the guide strands to this hair file");
     gen->add_option("--params", a->params_out, "write theta, beta (W+) and the seeds as JSON");
     gen->callback([a] { generate(*a); });
+  }
+  {
+    auto* f = app.add_subcommand("fit3d", "Fit theta, beta of a model to a 3D hair file (3D parameterisation)");
+    auto a = std::make_shared<Fit3DArgs>();
+    f->add_option("target", a->target, "hair file (.data .hair .ply .obj), rooted on the head")->required();
+    f->add_option("--model", a->model, "model file")->required();
+    f->add_option("--head", a->head_dir, "head folder (assets/head)")->required();
+    f->add_option("--params", a->params_out, "output JSON: theta, beta (W+), errors")->required();
+    f->add_option("--out", a->hair_out, "also write the fitted hair");
+    f->add_option("--from-frame", a->from_frame, "frame of the target: blender | perm | usc")->capture_default_str();
+    f->add_option("--warmup", a->opt.warmup_steps, "theta-only steps")->capture_default_str();
+    f->add_option("--steps", a->opt.steps, "joint steps")->capture_default_str();
+    f->add_option("--lr", a->opt.learning_rate, "peak learning rate")->capture_default_str();
+    f->add_option("--roots-per-step", a->opt.roots_per_step, "random subset of roots per step (0 = all)")
+        ->capture_default_str();
+    f->add_option("--seed", a->opt.seed, "noise / subset seed")->capture_default_str();
+    f->callback([a] { fit3d(*a); });
   }
 }
 

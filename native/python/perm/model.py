@@ -154,6 +154,10 @@ class Model:
         return self._m.backward(np.ascontiguousarray(grad_points, np.float32),
                                 None if grad_texture is None else np.ascontiguousarray(grad_texture, np.float32))
 
+    def fit3d(self, target, progress=None, **options):
+        """Fit theta, beta (W+) to target strands (100 points each, rooted on the head). See PermModel.fit3d."""
+        return self._m.fit3d(target, progress=progress, **options)
+
     def last_timings(self) -> dict:
         return dict(getattr(self, "_timings", {}))
 

@@ -7,6 +7,7 @@
 
 #include "bindings.h"
 #include "perm/codec.h"
+#include "perm/fit/fit3d.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
 
@@ -237,7 +238,48 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             return pyb::make_tuple(numpy_from(out.first), numpy_from(out.second));
           }, pyb::arg("grad_points"), pyb::arg("grad_texture") = pyb::none(),
           "Gradients through the last generate(): grad_points float32 (K, 100, 3) = dL/d strand points of the kept "
-          "strands, grad_texture optional (64, R, R) -> (dL/dtheta, dL/dbeta), both W+.");
+          "strands, grad_texture optional (64, R, R) -> (dL/dtheta, dL/dbeta), both W+.")
+      .def("fit3d", [](ModelHandle& h, const Strands& target, int warmup, int steps, float lr, float noise,
+                       float texture_weight, size_t roots_per_step, bool encoder_init, uint64_t seed,
+                       pyb::object progress) {
+            fit::Fit3DOptions o;
+            o.warmup_steps = warmup;
+            o.steps = steps;
+            o.learning_rate = lr;
+            o.noise = noise;
+            o.texture_weight = texture_weight;
+            o.roots_per_step = roots_per_step;
+            o.init_beta_from_encoder = encoder_init;
+            o.seed = seed;
+            fit::Fit3DCallback cb;
+            if (!progress.is_none())
+              cb = [&progress](int step, int total, double loss) {
+                pyb::gil_scoped_acquire gil;
+                pyb::object r = progress(step, total, loss);
+                return r.is_none() || r.cast<bool>();  // return False to cancel
+              };
+            pyb::gil_scoped_release rel;
+            std::lock_guard<std::mutex> lock(h.mutex);
+            return fit::fit_3d(*h.model, *h.head, target, o, cb);
+          }, pyb::arg("target"), pyb::arg("warmup_steps") = fit::Fit3DOptions{}.warmup_steps,
+          pyb::arg("steps") = fit::Fit3DOptions{}.steps, pyb::arg("learning_rate") = fit::Fit3DOptions{}.learning_rate,
+          pyb::arg("noise") = fit::Fit3DOptions{}.noise, pyb::arg("texture_weight") = fit::Fit3DOptions{}.texture_weight,
+          pyb::arg("roots_per_step") = fit::Fit3DOptions{}.roots_per_step, pyb::arg("init_beta_from_encoder") = true,
+          pyb::arg("seed") = fit::Fit3DOptions{}.seed, pyb::arg("progress") = pyb::none(),
+          "Fit theta, beta (W+) to target strands (perm.Strands, 100 points each, rooted on the head; our frame). "
+          "progress(step, total, loss) may return False to cancel. Returns the best iterate (Fit3DResult).");
+
+  pyb::class_<fit::Fit3DResult>(m, "Fit3DResult", "Result of PermModel.fit3d (best iterate; errors in metres, 1/m).")
+      .def_property_readonly("theta", [](const fit::Fit3DResult& r) { return numpy_from(r.theta); })
+      .def_property_readonly("beta", [](const fit::Fit3DResult& r) { return numpy_from(r.beta); })
+      .def_readonly("best_step", &fit::Fit3DResult::best_step)
+      .def_readonly("best_loss", &fit::Fit3DResult::best_loss)
+      .def_readonly("position_error", &fit::Fit3DResult::position_error)
+      .def_readonly("curvature_error", &fit::Fit3DResult::curvature_error)
+      .def_readonly("initial_position_error", &fit::Fit3DResult::initial_position_error)
+      .def_readonly("initial_curvature_error", &fit::Fit3DResult::initial_curvature_error)
+      .def_readonly("seconds", &fit::Fit3DResult::seconds)
+      .def_readonly("cancelled", &fit::Fit3DResult::cancelled);
 
   m.def("legacy_randn", [](uint32_t seed, size_t n) {
     auto v = model::legacy_randn(seed, n);

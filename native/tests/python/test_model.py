@@ -182,3 +182,40 @@ def test_cli_random_info_generate(tmp_path, perm_cli, assets_dir):
     # Errors are one clear line, exit status 1.
     r = run("generate", tmp_path / "missing.safetensors", "--head", os.path.join(assets_dir, "head"), "--out", out)
     assert r.returncode == 1 and "perm: error:" in r.stderr
+
+
+def test_fit3d_from_python_with_progress_and_cancel(model):
+    pos, _, _ = perm.default_head().sample_roots(200, seed=8)
+    theta, beta = model.sample(30, truncation=0.8)
+    target = model.generate(theta, beta, pos, filter=False).strands
+    seen = []
+    r = model.fit3d(target, warmup_steps=5, steps=15, roots_per_step=100,
+                    progress=lambda step, total, loss: seen.append((step, total)) or True)
+    assert seen[-1] == (20, 20) and not r.cancelled
+    assert r.position_error < r.initial_position_error
+    out = model.generate(r.theta, r.beta, pos, filter=False).strands
+    assert np.mean(np.linalg.norm(out.points - target.points, axis=1)) == pytest.approx(r.position_error, rel=1e-5)
+    r2 = model.fit3d(target, progress=lambda step, total, loss: step < 3)
+    assert r2.cancelled
+    with pytest.raises(ValueError, match="100 points"):
+        model.fit3d(perm.Strands.from_array(np.zeros((3, 50, 3), np.float32)))
+
+
+def test_cli_fit3d(tmp_path, perm_cli, assets_dir):
+    import json
+    import subprocess
+    run = lambda *a: subprocess.run([perm_cli, *map(str, a)], capture_output=True, text=True)
+    head = os.path.join(assets_dir, "head")
+    model_path, target = tmp_path / "tiny.safetensors", tmp_path / "target.data"
+    assert run("model", "random", "--config", "tiny", "--codec", os.path.join(assets_dir, "models", "codec.safetensors"),
+               "--out", model_path).returncode == 0
+    assert run("generate", model_path, "--head", head, "--roots", 200, "--seed", 9, "--no-filter",
+               "--out", target).returncode == 0
+    r = run("fit3d", target, "--model", model_path, "--head", head, "--params", tmp_path / "fit.json",
+            "--out", tmp_path / "fit.data", "--warmup", 5, "--steps", 10)
+    assert r.returncode == 0, r.stderr
+    p = json.loads((tmp_path / "fit.json").read_text())
+    assert len(p["theta"]) == p["theta_shape"][0] * p["theta_shape"][1] and p["position_error_m"] > 0
+    assert perm.read_hair(str(tmp_path / "fit.data")).num_strands == 200
+    r = run("fit3d", tmp_path / "nope.data", "--model", model_path, "--head", head, "--params", tmp_path / "x.json")
+    assert r.returncode == 1 and "perm: error:" in r.stderr
