@@ -10,6 +10,10 @@
 
 #include "commands.h"
 #include "perm/fit.h"
+#include "perm/fit/image_fit_model.h"
+#include "perm/model/perm.h"
+#include <fstream>
+#include <nlohmann/json.hpp>
 #include "perm/io.h"
 #include "perm/scalp.h"
 
@@ -127,13 +131,19 @@ void register_fit_commands(CLI::App& app) {
   {
     auto* cmd = app.add_subcommand("fit-image",
                                    "Fit strands to an image + hair mask seen from a camera (points optimised directly)");
-    struct Opts { std::string image, mask, camera, init, out, overlay, head = default_head_dir(); int iterations = 150;
+    struct Opts { std::string image, mask, camera, init, out, overlay, head = default_head_dir(), model, params;
+                  int iterations = 150, warmup = 40; size_t roots = 4000;
                   float lr = 1e-3f, orientation = 0.1f, radius = 1.5f; };
     auto o = std::make_shared<Opts>();
     cmd->add_option("IMAGE", o->image, "Input PNG (its alpha is the hair mask unless --mask)")->required();
     cmd->add_option("--mask", o->mask, "Hair mask PNG (same size)");
     cmd->add_option("--camera", o->camera, "Camera JSON (perm camera)")->required();
-    cmd->add_option("--init", o->init, "Initial hair file (our frame), e.g. from perm groom sample")->required();
+    cmd->add_option("--model", o->model, "Perm model file: fit theta, beta (W+) instead of free points");
+    cmd->add_option("--roots", o->roots, "with --model: roots sampled on the scalp")->capture_default_str();
+    cmd->add_option("--warmup", o->warmup, "with --model: theta-only steps before --iterations joint ones")
+        ->capture_default_str();
+    cmd->add_option("--params", o->params, "with --model: write theta, beta (W+) as JSON");
+    cmd->add_option("--init", o->init, "Initial hair file (our frame), e.g. from perm groom sample (without --model)");
     cmd->add_option("--out", o->out, "Fitted hair file")->required();
     cmd->add_option("--overlay", o->overlay, "Overlay PNG of the fit over the input");
     cmd->add_option("--head", o->head, "Head directory (penetration term, view check)")->capture_default_str();
@@ -150,7 +160,14 @@ void register_fit_commands(CLI::App& app) {
       const Head head = Head::load(o->head);
       float lo[3], hi[3];
       head_box(head, lo, hi);
-      const Strands init = read_hair(o->init);
+      if (o->model.empty() == o->init.empty())
+        throw std::invalid_argument("fit-image: give exactly one of --model (fit theta, beta) and --init (free points)");
+      std::unique_ptr<model::PermModel> pm;
+      if (!o->model.empty()) {
+        pm = std::make_unique<model::PermModel>(model::PermModel::load(o->model));
+        pm->set_head(head);
+      }
+      const Strands init = o->init.empty() ? Strands{} : read_hair(o->init);
       fit::OrientationOptions oo;
       const fit::ImageTarget target = fit::make_target(img, o->mask.empty() ? nullptr : &mask, cam, lo, hi,
                                                        o->orientation > 0 ? &oo : nullptr, o->image, o->mask);
@@ -161,6 +178,44 @@ void register_fit_commands(CLI::App& app) {
       fo.weights.orientation = o->orientation;
       const std::vector<float> occ = fit::occluder_depth(head.bvh(), cam);  // the face hides hair behind it
       fo.raster.occluder = &occ;
+      if (pm) {
+        fit::LatentImageFitOptions lo;
+        lo.warmup_steps = o->warmup;
+        lo.steps = o->iterations;
+        lo.raster = fo.raster;
+        lo.weights = fo.weights;
+        const RootSet roots = head.sample_roots(o->roots, 0);
+        const fit::LatentImageFitResult r = fit::fit_image_latents(*pm, roots.positions, cam, target, &head.sdf_grid(), lo,
+            {}, {}, [](int step, int total, const fit::ImageLossTerms& t) {
+              if (step % 10 == 0 || step == total)
+                std::printf("step %4d/%d  loss %.5f  IoU %.4f  orient %.4f  penetration %.3g\n", step, total, t.total,
+                            t.iou, t.orientation, t.penetration);
+              std::fflush(stdout);
+              return true;
+            });
+        write_hair(o->out, r.strands);
+        if (!o->overlay.empty()) {
+          fit::RasterOutput ren;
+          fit::image_loss(r.strands, cam, target, fo.raster, fo.weights, nullptr, nullptr, nullptr, &ren);
+          write_png(o->overlay, fit::fit_overlay(target, ren));
+        }
+        if (!o->params.empty()) {
+          nlohmann::json j;
+          j["model"] = o->model;
+          j["theta"] = std::vector<float>(r.theta.begin(), r.theta.end());
+          j["theta_shape"] = {pm->config().theta_ws(), pm->config().guide.w_dim};
+          j["beta"] = std::vector<float>(r.beta.begin(), r.beta.end());
+          j["beta_shape"] = {pm->config().beta_ws(), pm->config().residual.w_dim};
+          j["iou"] = r.best.iou;
+          j["frame"] = "blender";
+          std::ofstream out(o->params);
+          if (!out) throw std::runtime_error(o->params + ": cannot open for writing");
+          out << j.dump() << "\n";
+        }
+        std::printf("wrote %s (IoU %.4f -> %.4f, best step %d, %.1f s)\n", o->out.c_str(), r.initial.iou, r.best.iou,
+                    r.best_step, r.seconds);
+        return;
+      }
       const fit::PointFitResult r = fit::fit_points(init, cam, target, &head.sdf_grid(), fo,
           [](const fit::FitProgress& p) {
             if (p.iteration % 10 == 0 || p.iteration == p.iterations)

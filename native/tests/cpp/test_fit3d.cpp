@@ -9,6 +9,8 @@
 
 #include "perm/codec.h"
 #include "perm/fit/fit3d.h"
+#include "perm/fit/image_fit_model.h"
+#include "perm/fit/raster.h"
 #include "perm/hair.h"
 #include "perm/scalp.h"
 
@@ -89,4 +91,42 @@ TEST(Fit3D, BadTargetsFailFirst) {
   fit::Fit3DOptions bad;
   bad.learning_rate = -1;
   EXPECT_THROW(fit::fit_3d(m, head(), Strands::uniform(2, 100), bad), std::invalid_argument);
+}
+
+// Image fit of the latents: the model's own render from other parameters is approached (mask loss falls,
+// IoU rises), and bad sizes fail first.
+TEST(FitImageLatents, ApproachesTheModelsOwnRender) {
+  model::PermModel m = tiny();
+  const RootSet roots = head().sample_roots(400, 6);
+  auto [theta, beta] = m.sample(12, 0.9f);
+  model::FilterOptions off;
+  off.enabled = false;
+  const Strands target_hair = m.generate(theta, beta, roots.positions.data(), roots.size(), off).strands;
+  // A random tiny model grows metre-scale strands: a camera far away sees them all.
+  const float eye[3] = {0.f, -25.f, 0.f}, at[3] = {0.f, 0.f, 0.f}, up[3] = {0.f, 0.f, 1.f};
+  const fit::Camera cam = fit::Camera::look_at(eye, at, up, 30.f, 96, 96);
+  fit::RasterOptions ro;
+  ro.radius_px = 1.5f;
+  const fit::RasterOutput ren = fit::rasterize(target_hair, cam, ro);
+  fit::ImageTarget tg;
+  tg.width = tg.height = 96;
+  tg.mask.resize(ren.alpha.size());
+  for (size_t i = 0; i < ren.alpha.size(); ++i) tg.mask[i] = ren.alpha[i] > 0.5f ? 1.f : 0.f;
+  fit::LatentImageFitOptions opt;
+  opt.warmup_steps = 10;
+  opt.steps = 30;
+  opt.filter = off;
+  opt.raster = ro;
+  opt.weights.orientation = 0;
+  opt.weights.penetration = 0;
+  opt.weight_decay = 0;
+  int calls = 0;
+  const auto r = fit::fit_image_latents(m, roots.positions, cam, tg, nullptr, opt, {}, {},
+                                        [&](int, int total, const fit::ImageLossTerms&) { ++calls; return total == 40; });
+  EXPECT_EQ(calls, 40);
+  EXPECT_LT(r.best.total, r.initial.total);
+  EXPECT_GT(r.best.iou, r.initial.iou) << "IoU " << r.initial.iou << " -> " << r.best.iou;
+  fit::ImageTarget bad = tg;
+  bad.width = 95;
+  EXPECT_THROW(fit::fit_image_latents(m, roots.positions, cam, bad, nullptr, opt), std::invalid_argument);
 }

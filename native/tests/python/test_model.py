@@ -219,3 +219,26 @@ def test_cli_fit3d(tmp_path, perm_cli, assets_dir):
     assert perm.read_hair(str(tmp_path / "fit.data")).num_strands == 200
     r = run("fit3d", tmp_path / "nope.data", "--model", model_path, "--head", head, "--params", tmp_path / "x.json")
     assert r.returncode == 1 and "perm: error:" in r.stderr
+
+
+def test_cli_fit_image_with_a_model(tmp_path, perm_cli, assets_dir):
+    import json
+    import subprocess
+    run = lambda *a: subprocess.run([perm_cli, *map(str, a)], capture_output=True, text=True, timeout=300)
+    model_path = tmp_path / "tiny.safetensors"
+    assert run("model", "random", "--config", "tiny", "--codec", os.path.join(assets_dir, "models", "codec.safetensors"),
+               "--out", model_path).returncode == 0
+    cam, hair, cond = tmp_path / "cam.json", tmp_path / "hair.ply", tmp_path / "cond"
+    assert run("camera", "--width", 64, "--height", 64, "--out", cam).returncode == 0
+    assert run("groom", "sample", "--seed", 3, "--family", "bob", "--roots", 500, "--points", 32, "--out", hair).returncode == 0
+    assert run("render-conditions", hair, "--camera", cam, "--out", cond).returncode == 0
+    r = run("fit-image", cond / "lines.png", "--mask", cond / "mask.png", "--camera", cam, "--model", model_path,
+            "--roots", 300, "--warmup", 2, "--iterations", 4, "--out", tmp_path / "fit.ply",
+            "--params", tmp_path / "fit.json", "--overlay", tmp_path / "overlay.png")
+    assert r.returncode == 0, r.stderr
+    p = json.loads((tmp_path / "fit.json").read_text())
+    assert len(p["beta"]) == p["beta_shape"][0] * p["beta_shape"][1] and 0 <= p["iou"] <= 1
+    assert (tmp_path / "overlay.png").stat().st_size > 100
+    r = run("fit-image", cond / "lines.png", "--mask", cond / "mask.png", "--camera", cam, "--model", model_path,
+            "--init", hair, "--out", tmp_path / "x.ply")
+    assert r.returncode == 1 and "exactly one of --model" in r.stderr

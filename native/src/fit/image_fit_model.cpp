@@ -1,0 +1,116 @@
+// fit_image_latents: image_loss gradients through M(θ, β, R) (see perm/fit/image_fit_model.h).
+#include "perm/fit/image_fit_model.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <stdexcept>
+
+namespace perm::fit {
+namespace {
+
+float lr_ramp(float t) {  // the official projector's schedule (PERM_REFERENCE §7.3)
+  float r = std::min(1.f, (1.f - t) / 0.25f);
+  r = 0.5f - 0.5f * std::cos(float(M_PI) * r);
+  return r * std::min(1.f, t / 0.05f);
+}
+
+struct Adam {
+  std::vector<float> m, v;
+  int t = 0;
+  explicit Adam(size_t n) : m(n, 0.f), v(n, 0.f) {}
+  void step(nn::Tensor& x, const nn::Tensor& g, float lr, float wd, const nn::Tensor& avg) {
+    ++t;
+    const float b1 = 0.9f, b2 = 0.999f, eps = 1e-8f;
+    const float c1 = 1.f - std::pow(b1, float(t)), c2 = 1.f - std::pow(b2, float(t));
+    for (int64_t i = 0; i < x.numel(); ++i) {
+      m[i] = b1 * m[i] + (1 - b1) * g[i];
+      v[i] = b2 * v[i] + (1 - b2) * g[i] * g[i];
+      x[i] -= lr * (m[i] / c1) / (std::sqrt(v[i] / c2) + eps) + lr * wd * (x[i] - avg[i]);
+    }
+  }
+};
+
+}  // namespace
+
+LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<float>& roots, const Camera& camera,
+                                       const ImageTarget& target, const SdfGrid* sdf,
+                                       const LatentImageFitOptions& opt, const nn::Tensor& theta0,
+                                       const nn::Tensor& beta0,
+                                       const std::function<bool(int, int, const ImageLossTerms&)>& progress,
+                                       const std::atomic<bool>* cancel) {
+  const auto t0 = std::chrono::steady_clock::now();
+  if (roots.empty() || roots.size() % 3) throw std::invalid_argument("fit_image_latents: roots must be #n*3, n >= 1");
+  if (opt.warmup_steps < 0 || opt.steps < 0 || opt.warmup_steps + opt.steps > 100000)
+    throw std::invalid_argument("fit_image_latents: steps must be in [0, 1e5]");
+  if (!(opt.learning_rate > 0) || !(opt.weight_decay >= 0))
+    throw std::invalid_argument("fit_image_latents: learning_rate must be > 0 and weight_decay >= 0");
+  if (target.width != camera.width || target.height != camera.height)
+    throw std::invalid_argument("fit_image_latents: the target and the camera differ in size");
+  const size_t n = roots.size() / 3;
+  const nn::Tensor t_avg = m.theta_avg(), b_avg = m.beta_avg();
+  nn::Tensor theta = theta0.empty() ? t_avg.clone() : m.theta_wplus(theta0);
+  nn::Tensor beta = beta0.empty() ? b_avg.clone() : m.beta_wplus(beta0);
+
+  LatentImageFitResult r;
+  auto eval = [&](const nn::Tensor& th, const nn::Tensor& be, nn::Tensor* gt, nn::Tensor* gb) {
+    const model::PermOutput& o = m.generate(th, be, roots.data(), n, opt.filter);
+    std::vector<float> grad;
+    const ImageLossTerms terms =
+        image_loss(o.strands, camera, target, opt.raster, opt.weights, sdf, nullptr, gt ? &grad : nullptr);
+    if (gt) {
+      if (o.strands.num_strands() == 0) {
+        *gt = nn::Tensor::zeros(th.shape());
+        *gb = nn::Tensor::zeros(be.shape());
+      } else {
+        std::tie(*gt, *gb) = m.backward(grad.data());
+      }
+    }
+    return terms;
+  };
+  r.initial = r.best = eval(theta, beta, nullptr, nullptr);
+  r.theta = theta.clone();
+  r.beta = beta.clone();
+  r.strands = m.last_output().strands;
+  Adam at(size_t(theta.numel())), ab(size_t(beta.numel()));
+  const int total = opt.warmup_steps + opt.steps;
+  for (int step = 1; step <= total; ++step) {
+    if (cancel && cancel->load()) {
+      r.cancelled = true;
+      break;
+    }
+    const bool warm = step <= opt.warmup_steps;
+    const int len = warm ? opt.warmup_steps : opt.steps, s = warm ? step : step - opt.warmup_steps;
+    const float lr = opt.learning_rate * lr_ramp(float(s - 1) / float(std::max(1, len - 1)));
+    nn::Tensor gt, gb;
+    const ImageLossTerms terms = eval(theta, beta, &gt, &gb);
+    r.history.push_back(terms);
+    if (terms.total < r.best.total) {  // the loss of the latents before this step's update
+      r.best = terms;
+      r.theta = theta.clone();
+      r.beta = beta.clone();
+      r.best_step = step - 1;
+      r.strands = m.last_output().strands;
+    }
+    at.step(theta, gt, lr, opt.weight_decay, t_avg);
+    if (!warm) ab.step(beta, gb, lr, opt.weight_decay, b_avg);
+    if (progress && !progress(step, total, terms)) {
+      r.cancelled = true;
+      break;
+    }
+  }
+  if (!r.cancelled) {  // the final update has not been evaluated yet
+    const ImageLossTerms last = eval(theta, beta, nullptr, nullptr);
+    if (last.total < r.best.total) {
+      r.best = last;
+      r.theta = theta.clone();
+      r.beta = beta.clone();
+      r.best_step = total;
+      r.strands = m.last_output().strands;
+    }
+  }
+  r.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+  return r;
+}
+
+}  // namespace perm::fit
