@@ -147,6 +147,22 @@ void PermModel::init(uint64_t seed, const StrandCodec& codec) {
   superres_->init(rng);
   residual_->init(rng);
   encoder_->init(rng);
+  // Start near the codec's mean strand: the coefficient outputs (G's and D's PCA heads, F's correction
+  // channels) are scaled down, so an untrained model grows plausible average hair instead of metre-long
+  // noise (with the networks' own initialisers the coefficients come out O(100) m), and training starts
+  // from a sane point. Mask logits and blend weights keep their initialisation.
+  constexpr float kOutputScale = 1e-3f;
+  auto scale_rows = [&](nn::Parameter& w, nn::Parameter* b, int64_t first, int64_t last) {
+    const int64_t cols = w.value.numel() / w.value.dim(0);
+    for (int64_t r = first; r < last; ++r) {
+      for (int64_t c = 0; c < cols; ++c) w.value[r * cols + c] *= kOutputScale;
+      if (b && b->value.numel()) b->value[r] *= kOutputScale;
+    }
+  };
+  scale_rows(guide_->decoder.fc2.weight, &guide_->decoder.fc2.bias, 1, guide_->decoder.fc2.weight.value.dim(0));
+  scale_rows(residual_->decoder.fc2.weight, &residual_->decoder.fc2.bias, 1, residual_->decoder.fc2.weight.value.dim(0));
+  auto& outc = superres_->backbone.outc;
+  scale_rows(outc.weight, &outc.bias, cfg_.superres.knn, outc.weight.value.dim(0));
   invalidate();
 }
 

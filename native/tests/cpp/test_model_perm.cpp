@@ -301,20 +301,25 @@ TEST(ModelPerm, FilteringDropsBaldAndShortStrandsAndReportsThem) {
   f.mask_threshold = -1.f;
   f.min_length = 0.f;
   const PermOutput& all = m.generate(t, b, roots.data(), 400, f);
-  std::vector<float> lengths;
+  std::vector<double> lengths;
   for (size_t i = 0; i < 400; ++i) {
     const float* p = all.strands.points.data() + i * kStrandSamples * 3;
-    float len = 0;
+    double len = 0;
     for (int q = 1; q < kStrandSamples; ++q)
-      len += std::hypot(p[3 * q] - p[3 * q - 3], p[3 * q + 1] - p[3 * q - 2], p[3 * q + 2] - p[3 * q - 1]);
+      len += std::hypot(double(p[3 * q]) - p[3 * q - 3], double(p[3 * q + 1]) - p[3 * q - 2],
+                        double(p[3 * q + 2]) - p[3 * q - 1]);
     lengths.push_back(len);
   }
-  std::vector<float> sorted = lengths;
+  std::vector<double> sorted = lengths;
   std::sort(sorted.begin(), sorted.end());
-  f.min_length = sorted[200];
+  // A threshold between two distinct lengths near the median (roots sharing a texel have equal lengths).
+  size_t k = 200;
+  while (k < 399 && sorted[k] - sorted[k - 1] < 1e-6) ++k;
+  ASSERT_GT(sorted[k] - sorted[k - 1], 1e-6);
+  f.min_length = float(0.5 * (sorted[k - 1] + sorted[k]));
   const PermOutput& longer = m.generate(t, b, roots.data(), 400, f);
-  EXPECT_EQ(longer.report.short_strands, 200u);
-  for (size_t j = 0; j < longer.kept.size(); ++j) EXPECT_GE(lengths[longer.kept[j]], sorted[200]);
+  EXPECT_EQ(longer.report.short_strands, k);
+  for (size_t j = 0; j < longer.kept.size(); ++j) EXPECT_GE(lengths[longer.kept[j]], f.min_length);
   EXPECT_EQ(longer.strands.points[0], roots[3 * longer.kept[0]]);
 }
 

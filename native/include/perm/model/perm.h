@@ -100,8 +100,9 @@ class PermModel {
   PermModel(PermModel&&) noexcept;
   PermModel& operator=(PermModel&&) noexcept;
 
-  // Random weights (the networks' own initialisers, deterministic in seed) and the given codec (K = 64; the
-  // guide networks use its first 10 rows).
+  // Random weights (the networks' own initialisers, deterministic in seed, with the coefficient outputs
+  // scaled by 1e-3 so an untrained model grows near-mean strands) and the given codec (K = 64; the guide
+  // networks use its first 10 rows).
   void init(uint64_t seed, const StrandCodec& codec);
   // Model file (safetensors, see save()). Validates metadata, configuration and every tensor (name, dtype,
   // shape) before changing anything; errors name the file and the first mismatch.
