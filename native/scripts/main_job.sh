@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The README's main job: install, build, then run the product end to end on our own head and data:
 # roots on the scalp, procedural grooms (the training data), every hair format, the freq-PCA codec fitted
-# and evaluated on held-out styles, geometry textures, and a Cycles render of the grooms.
+# and evaluated on held-out styles, geometry textures, a Cycles render of the grooms, then the default
+# Perm model: generation, 3D fitting of a held-out groom, and the Blender add-on's batch script.
 # Output goes to ${PERM_OUT:-out/main_job}; set PERM_RENDER=0 to skip the render.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -48,8 +49,37 @@ if [ "${PERM_RENDER:-1}" != 0 ] && command -v blender >/dev/null; then
     2>&1 | grep -E "rendered|wrote|Error" || true
 fi
 
+step "model: the default Perm model (assets/models/perm_compact.safetensors)"
+model="$root/assets/models/perm_compact.safetensors"
+if [ ! -f "$model" ]; then
+  model="$out/perm_compact_random.safetensors"
+  echo "NOTE: no trained model is shipped yet; using a random-weight compact model (near-mean strands)"
+  "$perm" model random --config compact --codec "$root/assets/models/codec.safetensors" --seed 0 --out "$model"
+fi
+"$perm" model info "$model"
+
+step "generate: M(theta, beta, R) at 10k roots, seeds 1-2 (truncation 0.7), and the official shared draw"
+for s in 1 2; do
+  "$perm" generate "$model" --head "$root/assets/head" --seed "$s" --truncation 0.7 --roots 10000 \
+    --out "$out/perm_seed$s.data" --guides "$out/perm_seed${s}_guides.data" --params "$out/perm_seed$s.json"
+done
+"$perm" generate "$model" --head "$root/assets/head" --seed 1 --shared-draw --out "$out/perm_shared1.data"
+
+step "fit3d: parameterise a held-out groom with the model (theta, beta in W+)"
+"$perm" fit3d "$out/held_out/style_1000.data" --model "$model" --head "$root/assets/head" \
+  --warmup 20 --steps 60 --params "$out/fit3d_style_1000.json" --out "$out/fit3d_style_1000.data" | tail -2
+
+if [ "${PERM_RENDER:-1}" != 0 ] && command -v blender >/dev/null; then
+  step "add-on batch: 4 hairstyles from the model in headless Blender (.blend, hair file, parameters, Cycles PNG)"
+  PERM_PYTHONPATH="$build/python" PERM_ASSETS_DIR="$root/assets" \
+    blender -b --factory-startup -P "$root/addon/perm_hair/batch.py" -- --seeds 0-3 --out "$out/addon" \
+    --render --roots 10000 --size 320 --samples 8 --model "$model" 2>&1 | grep -v "^Fra:" | tail -8 || true
+fi
+
 step "done"
 echo "outputs in $out:"
 echo "  roots_10k.txt, grooms/ (styles + .data/.hair/.ply/.obj), held_out/, codec.safetensors, textures/"
+echo "  model: $model; perm_seed{1,2}.data (+ guides, params), perm_shared1.data, fit3d_style_1000.{json,data}"
 [ -f "$out/grooms.png" ] && echo "  render: $out/grooms.png"
+ls "$out"/addon/*.png 2>/dev/null | sed 's/^/  add-on render: /' || true
 exit 0
