@@ -1,0 +1,139 @@
+// `perm train superres | vae | guide | all`: the network trainers (perm/train/trainers.h). Sub-commands of the
+// `train` command that cmd_train.cpp creates (fetched with get_subcommand; created here if absent).
+#include <cstdio>
+#include <filesystem>
+#include <memory>
+#include <stdexcept>
+#include <string>
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+#include "commands.h"
+#include "perm/codec.h"
+#include "perm/scalp.h"
+#include "perm/train/trainers.h"
+
+namespace perm::cli {
+namespace {
+
+namespace fs = std::filesystem;
+
+struct NetOpts {
+  std::string config = "compact", init, codec, out_dir, textures, head = std::string(PERM_SOURCE_DIR) + "/assets/head";
+  size_t pool = 64;
+  int threads = 0;
+  train::TrainerOptions t;
+};
+
+void add_common(CLI::App* c, NetOpts& o) {
+  c->add_option("--config", o.config, "configuration when starting fresh: compact | tiny | paper")->capture_default_str();
+  c->add_option("--init", o.init, "start from this model file instead of random weights");
+  c->add_option("--codec", o.codec, "codec for a fresh model (default: assets/models/codec.safetensors)");
+  c->add_option("--out", o.out_dir, "output directory: checkpoints, losses CSV, pool, perm_<config>.safetensors")->required();
+  c->add_option("--textures", o.textures, "train on the texture files of this folder instead of a groom pool");
+  c->add_option("--pool", o.pool, "groom styles in the pool (cached in OUT/pool)")->capture_default_str();
+  c->add_option("--steps", o.t.steps, "total steps (a rerun resumes from the newest checkpoint)")->capture_default_str();
+  c->add_option("--batch", o.t.batch, "items per step")->capture_default_str();
+  c->add_option("--lr", o.t.lr, "Adam learning rate")->capture_default_str();
+  c->add_option("--seed", o.t.seed, "seed of the data order and all draws")->capture_default_str();
+  c->add_option("--checkpoint-every", o.t.checkpoint_every, "steps between checkpoints")->capture_default_str();
+  c->add_option("--snapshot-every", o.t.snapshot_every, "steps between snapshot PNGs (0: none)")->capture_default_str();
+  c->add_option("--threads", o.threads, "OpenMP threads (0: default)")->capture_default_str();
+  c->add_option("--head", o.head, "head directory")->capture_default_str();
+}
+
+void run_one(const std::string& which, NetOpts& o) {
+  if (o.t.steps < 1) throw std::invalid_argument("--steps must be >= 1");
+  if (o.threads < 0) throw std::invalid_argument("--threads must be >= 0");
+#ifdef _OPENMP
+  if (o.threads > 0) omp_set_num_threads(o.threads);
+#endif
+  std::unique_ptr<model::PermModel> m;
+  if (!o.init.empty()) {
+    m = std::make_unique<model::PermModel>(model::PermModel::load(o.init));
+  } else {
+    std::string cp = o.codec.empty() ? std::string(PERM_SOURCE_DIR) + "/assets/models/codec.safetensors" : o.codec;
+    const StrandCodec codec = StrandCodec::load(cp);
+    train::check_training_codec(codec, kMaxCoeffs, cp);
+    model::PermConfig cfg = model::config_by_name(o.config);
+    m = std::make_unique<model::PermModel>(cfg);
+    m->init(o.t.seed, codec);
+  }
+  std::error_code ec;
+  fs::create_directories(o.out_dir, ec);
+  {
+    const std::string probe = o.out_dir + "/.perm-write-probe";
+    std::FILE* f = std::fopen(probe.c_str(), "wb");
+    if (!f) throw std::runtime_error(o.out_dir + ": cannot write here (missing directory or no permission?)");
+    std::fclose(f);
+    std::remove(probe.c_str());
+  }
+  const int R = m->config().texture_resolution();
+  train::TrainingPool pool = o.textures.empty() ? [&] {
+    const Head head = Head::load(o.head);
+    return train::groom_pool(o.out_dir + "/pool", head, m->codec(), R, o.pool);
+  }()
+                                                : train::TrainingPool::from_dir(o.textures, R);
+  if (o.init.empty()) train::init_for_training(*m, train::channel_stats(pool));
+  o.t.dir = o.out_dir + "/checkpoints";
+  train::TrainResult r = which == "superres" ? train::train_superres(*m, pool, o.t)
+                         : which == "vae"    ? train::train_vae(*m, pool, o.t)
+                                             : train::train_guide(*m, pool, o.t);
+  const std::string out = o.out_dir + "/perm_" + m->config().name + ".safetensors";
+  m->save(out, {{"source", "trained by perm train " + which}});
+  std::printf("%s: steps %llu..%llu, %.3f s/step; %s\n", which.c_str(), (unsigned long long)r.first_step,
+              (unsigned long long)r.last_step, r.seconds_per_step(), out.c_str());
+  for (size_t c = 0; c < r.loss_names.size() && !r.losses.empty(); ++c)
+    std::printf("  %-8s first %.5g  last %.5g\n", r.loss_names[c].c_str(), r.mean_first(r.loss_names[c], 10),
+                r.mean_last(r.loss_names[c], 10));
+}
+
+}  // namespace
+
+void register_train_net_commands(CLI::App& app) {
+  CLI::App* tr = nullptr;
+  try {
+    tr = app.get_subcommand("train");
+  } catch (const CLI::OptionNotFound&) {
+    tr = app.add_subcommand("train", "training");
+    tr->require_subcommand(1);
+  }
+  for (const char* which : {"superres", "vae", "guide"}) {
+    auto o = std::make_shared<NetOpts>();
+    const std::string w = which;
+    CLI::App* c = tr->add_subcommand(
+        which, w == "superres" ? "train F, the U-Net upsampler (L1 + L_geo + 0.1 |delta|^2)"
+               : w == "vae"    ? "train the residual VAE (10 L1 + L_geo + 1e-4 KL)"
+                               : "train G, the guide GAN (non-saturating, lazy R1, EMA)");
+    add_common(c, *o);
+    c->callback([o, w] { run_one(w, *o); });
+  }
+  auto o = std::make_shared<train::PipelineOptions>();
+  CLI::App* c = tr->add_subcommand("all", "the whole pipeline: codec -> F -> VAE -> G -> OUT/perm_<config>.safetensors");
+  c->add_option("--config", o->config, "compact | tiny | paper")->capture_default_str();
+  c->add_option("--out", o->out_dir, "output directory")->required();
+  c->add_option("--steps-guide", o->steps_guide, "G steps")->capture_default_str();
+  c->add_option("--steps-superres", o->steps_superres, "F steps")->capture_default_str();
+  c->add_option("--steps-vae", o->steps_vae, "VAE steps")->capture_default_str();
+  c->add_option("--pool", o->pool, "groom styles in the training pool")->capture_default_str();
+  c->add_option("--threads", o->threads, "OpenMP threads (0: default)")->capture_default_str();
+  c->add_option("--batch", o->batch, "items per step")->capture_default_str();
+  c->add_option("--seed", o->seed, "seed")->capture_default_str();
+  c->add_option("--codec", o->codec, "codec (default: assets/models/codec.safetensors, else fitted on the pool's styles)");
+  c->add_option("--head", o->head_dir, "head directory (default: assets/head)");
+  c->add_option("--checkpoint-every", o->checkpoint_every, "steps between checkpoints")->capture_default_str();
+  c->add_option("--snapshot-every", o->snapshot_every, "steps between snapshot PNGs (0: none)")->capture_default_str();
+  c->callback([o] {
+    const train::PipelineResult r = train::train_all(*o);
+    std::printf("model: %s (%.1f s)\n", r.model_path.c_str(), r.seconds);
+    for (const auto& t : r.results)
+      std::printf("  %-8s steps %llu..%llu  %.3f s/step  %s %.5g -> %.5g\n", t.trainer.c_str(),
+                  (unsigned long long)t.first_step, (unsigned long long)t.last_step, t.seconds_per_step(),
+                  t.loss_names[0].c_str(), t.losses.empty() ? 0.0 : t.mean_first(t.loss_names[0], 10),
+                  t.losses.empty() ? 0.0 : t.mean_last(t.loss_names[0], 10));
+  });
+}
+
+}  // namespace perm::cli

@@ -1,0 +1,185 @@
+// The network trainers of Perm (PERM_REFERENCE §4, §7.1, §8): F (U-Net upsampler, supervised), the residual
+// VAE (encoder E + decoder D) and G (guide StyleGAN2, non-saturating GAN with lazy R1), and the pipeline
+// `perm train all` (codec -> F -> VAE -> G -> model file).
+//
+// Data: 64 x R x R geometry textures of the model's texture resolution (R = config.texture_resolution()),
+// straight from the groom engine (no fitting) or any cache of textures; guide textures are channels 0..9 and
+// the mask nearest-downsampled to g x g (texel (floor(h'R/g), floor(w'R/g)), §5.7 end).
+// Units: the codec's (ours: metres). Every loss is computed on coefficients and strands scaled to centimetres
+// (unit_scale, 100 for metres), so the official weights (in cm) keep their balance.
+// Determinism: every random draw of step s comes from (seed, s), so a resumed run repeats an uninterrupted
+// one bit for bit (same machine and thread count).
+// Checkpoints (dir/<trainer>_<step>.safetensors, atomic): weights, buffers, Adam moments and step, EMA,
+// discriminator; losses go to dir/<trainer>_losses.csv (one row per step), snapshots to dir/<trainer>_<step>.png.
+#pragma once
+
+#include <cstddef>
+#include <cstdint>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "perm/model/perm.h"
+#include "perm/texture.h"
+#include "perm/train/dataset.h"
+
+namespace perm {
+class Head;
+class StrandCodec;
+}  // namespace perm
+
+namespace perm::train {
+
+// ---- data ------------------------------------------------------------------------------------------------
+
+// Training textures: 64 x R x R codes + R x R mask each, held in memory or read from files on demand.
+class TrainingPool {
+ public:
+  // Every texture must have 64 channels and resolution R x R (std::invalid_argument naming the index).
+  static TrainingPool from_textures(std::vector<GeometryTexture> textures);
+  // Texture files of dir (list_texture_files); every file's header is read and checked up front (64
+  // channels, R x R), naming the file in errors.
+  static TrainingPool from_dir(const std::string& dir, int resolution);
+  size_t size() const { return files_.empty() ? textures_.size() : files_.size(); }
+  int resolution() const { return resolution_; }
+  GeometryTexture get(size_t i) const;
+
+ private:
+  friend TrainingPool groom_pool(const std::string&, const Head&, const StrandCodec&, int, size_t,
+                                 const ItemCallback&);
+  std::vector<GeometryTexture> textures_;
+  std::vector<std::string> files_;
+  int resolution_ = 0;
+};
+
+// Groom-engine textures of `count` styles (training_seed(first + i), or held_out_seed with held_out), R x R.
+std::vector<GeometryTexture> groom_textures(const Head& head, const StrandCodec& codec, int resolution,
+                                            uint64_t first, size_t count, bool held_out = false);
+// A pool of training styles 0..count-1 cached in dir (build_texture_pool: resumable, reused by later runs).
+TrainingPool groom_pool(const std::string& dir, const Head& head, const StrandCodec& codec, int resolution,
+                        size_t count, const ItemCallback& callback = nullptr);
+
+// Per-channel mean and std (64 each) over all texels (hair and bald) of the pool's textures (at most
+// max_items, evenly spaced); std 0 -> 1. As the official coeff-stats (§3.5).
+struct ChannelStats {
+  std::vector<float> mean, std;
+};
+ChannelStats channel_stats(const TrainingPool& pool, size_t max_items = 256);
+
+// A batch of textures split as the networks want them (all NCHW float32): guide [B,10,g,g], guide_mask
+// [B,1,g,g] (0/1), low [B,10,R,R], residual [B,54,R,R], mask [B,1,R,R] (0/1).
+struct TextureBatch {
+  nn::Tensor guide, guide_mask, low, residual, mask;
+  std::vector<GeometryTexture> items;
+};
+TextureBatch make_batch(const TrainingPool& pool, const std::vector<size_t>& indices, int guide_resolution);
+// The deterministic item indices of step `step` (with replacement).
+std::vector<size_t> batch_indices(uint64_t seed, uint64_t step, size_t batch, size_t pool_size);
+
+// Data-dependent start for freshly initialised networks (call after PermModel::init, not on trained ones):
+// G's PCA head emits the pool's per-channel mean and std of channels 0..9 (its coefficient rows scaled by std,
+// biases = mean), and F's output convolution starts at the plain average of the 4 nearest guide texels
+// (blend weights 1/4, corrections ~0). Without it, in metres, both start tens of centimetres off and the GAN's
+// discriminator wins at once.
+void init_for_training(model::PermModel& model, const ChannelStats& stats);
+
+// ---- trainers ----------------------------------------------------------------------------------------------
+
+struct TrainerOptions {
+  uint64_t steps = 1000;            // total steps; a resumed run continues up to this
+  int batch = 4;                    // items per step (G: a multiple of 4, the minibatch-stddev group, or < 4)
+  float lr = 0.002f;                // Adam (β1 0, β2 0.99, ε 1e-8; §8)
+  uint64_t seed = 1;                // data order and every random draw
+  std::string dir;                  // checkpoints, CSV, snapshots; "" = none (no resume)
+  uint64_t checkpoint_every = 500;  // steps between checkpoints (a last one is always written); 0: end only
+  size_t keep_checkpoints = 2;
+  bool resume = true;               // continue from the newest checkpoint in dir
+  uint64_t snapshot_every = 0;      // steps between snapshot PNGs (0: none)
+  int geo_strands = 256;            // hair texels per item decoded for L_geo (drawn per step)
+  float unit_scale = 0.f;           // codec units -> the losses' units (0: centimetres from the codec's units)
+  bool progress = true;             // progress line on stderr
+  uint64_t stop_after = 0;          // stop after this many steps of this call (0: run to `steps`); tests
+};
+
+struct TrainResult {
+  std::string trainer;                      // "superres", "vae", "guide"
+  uint64_t first_step = 0, last_step = 0;   // this call ran steps first_step+1 .. last_step
+  std::vector<std::string> loss_names;      // columns of `losses` (and of the CSV)
+  std::vector<std::vector<double>> losses;  // one row per step of this call
+  double seconds = 0;                       // wall time of the steps of this call
+  double seconds_per_step() const { return last_step > first_step ? seconds / double(last_step - first_step) : 0; }
+  // Mean of column `name` over the first / last n rows of this call.
+  double mean_first(const std::string& name, size_t n) const;
+  double mean_last(const std::string& name, size_t n) const;
+};
+
+// F: loss = L1(pred, GT low) + L_geo(decode K=10 at sampled hair texels, pred vs GT) + 0.1·mean(δ²),
+// δ = the U-Net's 10 correction channels; GT guide texture + GT mask in; BN in training mode (left in
+// eval mode afterwards). Trains model.superres() only. Columns: loss, l1, geo, reg, pos_mm.
+TrainResult train_superres(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& options);
+
+// VAE: x = concat((residual - mean)/std, mask·2-1) -> E -> w (μ + ε·σ) -> D(w repeated) ->
+// loss = 10·(L1(pred, GT) on normalised coefficients + L1(mask)) + L_geo(decode K=64 of GT low + predicted
+// residual vs GT) + 1e-4·KL. mean/std (channel_stats of the pool, channels 10..63) go into D's mean/std
+// buffers first (a resumed run restores them). Encoder w_avg tracked. Columns: loss, l1, l1_mask, geo, kl, pos_mm.
+TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& options);
+
+struct GanOptions {
+  float d_lr = 0.001f;           // discriminator Adam lr (§8), before the lazy-regularisation ratio
+  // R1 weights on the texture and the mask inputs; < 0: §8's 5 and 1 at 32² scaled by (g/32)² (StyleGAN2's
+  // γ ∝ R² rule): 5 / 1 for compact (32²), 0.3125 / 0.0625 for tiny (8²).
+  float r1_gamma = -1.f, r1_gamma_mask = -1.f;
+  int r1_interval = 16;          // lazy R1 every 16 D steps (D's lr ·16/17, β^(16/17))
+  float r1_step = 1e-2f;         // finite-difference step: |h·v| = r1_step·|x| (RMS over the batch)
+  double ema_kimg = 1.25, ema_rampup = 0.05;  // G EMA half-life (kimg) and ramp-up (§8)
+  float w_avg_beta = 0.998f;     // mapping w_avg tracking
+};
+
+// G: non-saturating logistic GAN on (guide texture, mask) with lazy R1 (finite-difference estimate, see
+// r1_accumulate), G EMA; the EMA copy is written into model.guide() at the end (what goes into the model
+// file). D sees the guide channels normalised per channel (mean/std of the pool; D is training only).
+// Columns: loss_g, loss_d, r1, real, fake (mean logits).
+TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& options,
+                        const GanOptions& gan = {});
+
+// The guide discriminator of a configuration (D is not part of the model file): resolution and channels
+// of the guide generator.
+model::DiscriminatorConfig discriminator_config(const model::PermConfig& config);
+
+// R1 = Σ_n (γ_t/2 |∇_texture f|² + γ_m/2 |∇_mask f|²) / N with f = Σ_n D(texture, mask)_n, on real inputs
+// texture [N,10,g,g], mask [N,1,g,g]. r1_value computes it exactly (one backward; D's parameter gradients
+// are left unchanged). r1_accumulate adds weight·∇_θD R1 to D's parameter gradients without double backward:
+// with u = weight·(γ/N)·∇_x f (= weight·dR1/dv, per element) held fixed, weight·∇_θ R1 = ∇_θ (u·∇_x f)
+// ≈ (∇_θ f(x + h u) − ∇_θ f(x − h u)) / (2h), h = rel_step·|x|/|u| (two extra forward+backward passes).
+// Returns R1.
+double r1_value(model::GuideDiscriminator& D, const nn::Tensor& texture, const nn::Tensor& mask, float gamma_texture,
+                float gamma_mask);
+double r1_accumulate(model::GuideDiscriminator& D, const nn::Tensor& texture, const nn::Tensor& mask,
+                     float gamma_texture, float gamma_mask, float weight, float rel_step = 1e-2f);
+
+// ---- the pipeline ------------------------------------------------------------------------------------------
+
+struct PipelineOptions {
+  std::string config = "compact";   // "compact" | "tiny" | "paper"
+  std::string out_dir;              // writes perm_<config>.safetensors, pool/, checkpoints/, *_losses.csv
+  uint64_t steps_guide = 20000, steps_superres = 5000, steps_vae = 5000;
+  size_t pool = 256;                // training styles in the pool (cached in out_dir/pool)
+  int threads = 0;                  // OpenMP threads (0: default)
+  int batch = 4;
+  uint64_t seed = 1;
+  std::string codec;                // codec file; "" = assets/models/codec.safetensors if present, else fit one
+  std::string head_dir;             // "" = the source tree's assets/head
+  uint64_t checkpoint_every = 500;
+  uint64_t snapshot_every = 0;
+  bool progress = true;
+};
+struct PipelineResult {
+  std::string model_path;
+  std::vector<TrainResult> results;  // superres, vae, guide
+  double seconds = 0;
+};
+// Checks everything first (config, steps >= 1, pool >= 1, codec = 64 coefficients in our frame, out_dir
+// writable) and throws std::invalid_argument / std::runtime_error before any long work.
+PipelineResult train_all(const PipelineOptions& options);
+
+}  // namespace perm::train

@@ -1,0 +1,225 @@
+// G, the guide StyleGAN2 (PERM_REFERENCE §4.2, §4.3, §8 `raw-tex`): non-saturating logistic GAN on (guide
+// texture, mask), lazy R1 on the real inputs by a finite-difference estimate (no double backward), Adam
+// (β1 0, β2 0.99), G EMA, mapping w_avg tracking.
+#include <cmath>
+
+#include "perm/image.h"
+#include "perm/nn/loss.h"
+#include "trainer_detail.h"
+
+namespace perm::train {
+
+namespace {
+
+std::vector<nn::Tensor> save_grads(const std::vector<nn::NamedParameter>& ps) {
+  std::vector<nn::Tensor> g;
+  for (const auto& p : ps) g.push_back(p.param->grad.clone());
+  return g;
+}
+void restore_grads(const std::vector<nn::NamedParameter>& ps, const std::vector<nn::Tensor>& g) {
+  for (size_t i = 0; i < ps.size(); ++i) std::copy(g[i].begin(), g[i].end(), ps[i].param->grad.begin());
+}
+
+struct InputGrad {
+  nn::Tensor texture, mask;
+};
+// ∇_x Σ_n D(x)_n (adds to D's parameter gradients).
+InputGrad input_grad(model::GuideDiscriminator& D, const nn::Tensor& t, const nn::Tensor& m) {
+  nn::Tensor logits = D.forward(t, m);
+  auto [gt, gm] = D.backward(nn::Tensor::full(logits.shape(), 1.f));
+  return {gt.clone(), gm.clone()};  // own storage: the next pass through D may reuse its buffers
+}
+
+double penalty_of(const InputGrad& v, float gt, float gm, int64_t n) {
+  double a = 0, b = 0;
+  for (int64_t i = 0; i < v.texture.numel(); ++i) a += double(v.texture[i]) * v.texture[i];
+  for (int64_t i = 0; i < v.mask.numel(); ++i) b += double(v.mask[i]) * v.mask[i];
+  return (0.5 * gt * a + 0.5 * gm * b) / double(n);
+}
+
+// Per-channel normalisation of the guide channels for D (training only): (x - mean_c) / std_c.
+nn::Tensor normalise(const nn::Tensor& x, const std::vector<float>& mean, const std::vector<float>& inv_std) {
+  nn::Tensor y(x.shape());
+  const int64_t N = x.dim(0), C = x.dim(1), HW = x.dim(2) * x.dim(3);
+  for (int64_t n = 0; n < N; ++n)
+    for (int64_t c = 0; c < C; ++c)
+      for (int64_t i = 0; i < HW; ++i) y[(n * C + c) * HW + i] = (x[(n * C + c) * HW + i] - mean[c]) * inv_std[c];
+  return y;
+}
+void scale_channels(nn::Tensor& g, const std::vector<float>& inv_std) {
+  const int64_t N = g.dim(0), C = g.dim(1), HW = g.dim(2) * g.dim(3);
+  for (int64_t n = 0; n < N; ++n)
+    for (int64_t c = 0; c < C; ++c)
+      for (int64_t i = 0; i < HW; ++i) g[(n * C + c) * HW + i] *= inv_std[c];
+}
+
+}  // namespace
+
+double r1_value(model::GuideDiscriminator& D, const nn::Tensor& texture, const nn::Tensor& mask, float gamma_texture,
+                float gamma_mask) {
+  const auto ps = D.parameters();
+  const auto saved = save_grads(ps);
+  const InputGrad v = input_grad(D, texture, mask);
+  restore_grads(ps, saved);
+  return penalty_of(v, gamma_texture, gamma_mask, texture.dim(0));
+}
+
+double r1_accumulate(model::GuideDiscriminator& D, const nn::Tensor& texture, const nn::Tensor& mask,
+                     float gamma_texture, float gamma_mask, float weight, float rel_step) {
+  const auto ps = D.parameters();
+  const auto saved = save_grads(ps);
+  const InputGrad v = input_grad(D, texture, mask);
+  restore_grads(ps, saved);
+  const int64_t N = texture.dim(0);
+  const double r1 = penalty_of(v, gamma_texture, gamma_mask, N);
+  // u = weight · (γ/N) · v per element (= weight · d R1 / d v): weight·∇_θ R1 = ∇_θ (u·∇_x f)
+  // ≈ (∇_θ f(x + h u) − ∇_θ f(x − h u)) / (2h).
+  const float ct = weight * gamma_texture / float(N), cm = weight * gamma_mask / float(N);
+  double xx = 0, uu = 0;
+  for (int64_t i = 0; i < texture.numel(); ++i) {
+    xx += double(texture[i]) * texture[i];
+    uu += double(ct * v.texture[i]) * (ct * v.texture[i]);
+  }
+  for (int64_t i = 0; i < mask.numel(); ++i) {
+    xx += double(mask[i]) * mask[i];
+    uu += double(cm * v.mask[i]) * (cm * v.mask[i]);
+  }
+  if (!(uu > 0) || !std::isfinite(uu)) return r1;
+  // h·|u| = rel_step·|x| (|x| at least the RMS of unit-scale inputs).
+  const double xn = std::max(std::sqrt(xx), std::sqrt(double(texture.numel() + mask.numel())) * 1e-3);
+  const float h = float(rel_step * xn / std::sqrt(uu));
+  for (int sign : {+1, -1}) {
+    nn::Tensor t = texture.clone(), m = mask.clone();
+    for (int64_t i = 0; i < t.numel(); ++i) t[i] += float(sign) * h * ct * v.texture[i];
+    for (int64_t i = 0; i < m.numel(); ++i) m[i] += float(sign) * h * cm * v.mask[i];
+    nn::Tensor logits = D.forward(t, m);
+    D.backward(nn::Tensor::full(logits.shape(), float(sign) / (2.f * h)));
+  }
+  return r1;
+}
+
+TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& o,
+                        const GanOptions& gan) {
+  detail::check_options("guide", o, pool, model);
+  if (o.batch > 4 && o.batch % 4 != 0)
+    throw std::invalid_argument("train guide: batch " + std::to_string(o.batch) +
+                                " must be <= 4 or a multiple of 4 (the minibatch-stddev group)");
+  if (gan.r1_interval < 1) throw std::invalid_argument("train guide: r1_interval must be >= 1");
+  if (!(gan.d_lr > 0)) throw std::invalid_argument("train guide: d_lr must be > 0");
+  const model::PermConfig& cfg = model.config();
+  const int g = cfg.guide_resolution();
+  const float scale = float(g) / 32.f;
+  const float gt = gan.r1_gamma >= 0 ? gan.r1_gamma : 5.f * scale * scale;
+  const float gm = gan.r1_gamma_mask >= 0 ? gan.r1_gamma_mask : 1.f * scale * scale;
+
+  model::GuideGenerator& G = model.guide();
+  model::GuideGenerator G_ema(cfg.guide);
+  model::DiscriminatorConfig dcfg = discriminator_config(cfg);
+  dcfg.mbstd_group = std::min(4, o.batch);
+  model::GuideDiscriminator D(dcfg);
+  {
+    nn::Rng r = detail::step_rng(o.seed, 0, 99);
+    D.init(r);
+  }
+  std::vector<nn::NamedParameter> gp = G.parameters(), ep = G_ema.parameters(), dp = D.parameters();
+  std::vector<nn::NamedBuffer> gb = G.buffers(), eb = G_ema.buffers(), db = D.buffers();
+  nn::AdamOptions ga;
+  ga.lr = o.lr;
+  ga.beta1 = 0.f;
+  ga.beta2 = 0.99f;
+  nn::Adam g_adam(gp, ga);
+  const float ratio = float(gan.r1_interval) / float(gan.r1_interval + 1);  // lazy regularisation
+  nn::AdamOptions da;
+  da.lr = gan.d_lr * ratio;
+  da.beta1 = 0.f;
+  da.beta2 = std::pow(0.99f, ratio);
+  nn::Adam d_adam(dp, da);
+  nn::Ema ema(ep, gp, eb, gb);
+  ema.copy_from_source();
+
+  // D's input normalisation (pool statistics of the guide channels).
+  const ChannelStats st = channel_stats(pool);
+  std::vector<float> mean(st.mean.begin(), st.mean.begin() + kGuideCoeffs), inv(kGuideCoeffs);
+  for (int c = 0; c < kGuideCoeffs; ++c) inv[c] = 1.f / st.std[c];
+
+  detail::Run run("guide", o, {"loss_g", "loss_d", "r1", "real", "fake"});
+  Checkpoint ck;
+  std::string file;
+  uint64_t start = 0;
+  if (run.find_checkpoint(ck, file)) {
+    detail::load_state(ck, file, "G.", gp, gb, &g_adam);
+    detail::load_state(ck, file, "G_ema.", ep, eb, nullptr);
+    detail::load_state(ck, file, "D.", dp, db, &d_adam);
+    start = ck.step;
+  }
+  run.begin(start);
+  const int64_t B = o.batch, zd = cfg.guide.z_dim;
+  double last_r1 = 0;
+  for (uint64_t step = start + 1; step <= run.end(); ++step) {
+    TextureBatch b = make_batch(pool, batch_indices(o.seed, step, size_t(B), pool.size()), g);
+    nn::Rng rng = detail::step_rng(o.seed, step, 3);
+    nn::Tensor zg({B, zd}), zf({B, zd});
+    rng.fill_normal(zg);
+    rng.fill_normal(zf);
+
+    // G: softplus(-D(G(z))).
+    G.zero_grad();
+    model::TextureOutput fake = G.synthesize(G.map(zg));
+    G.mapping.update_w_avg(gan.w_avg_beta);
+    nn::Tensor lf = D.forward(normalise(fake.image, mean, inv), fake.mask);
+    nn::Loss lg = nn::softplus_loss(lf, -1.f);
+    auto [gtex, gmask] = D.backward(lg.grad);
+    scale_channels(gtex, inv);
+    G.map_backward(G.synthesize_backward(gtex, gmask));
+    g_adam.step();
+    ema.update(double(step * B), int(B), gan.ema_kimg, gan.ema_rampup);
+
+    // D: softplus(D(fake)) + softplus(-D(real)).
+    D.zero_grad();
+    model::TextureOutput f2 = G.synthesize(G.map(zf));
+    nn::Tensor lfake = D.forward(normalise(f2.image, mean, inv), f2.mask);
+    nn::Loss ldf = nn::softplus_loss(lfake, 1.f);
+    D.backward(ldf.grad);
+    const nn::Tensor real = normalise(b.guide, mean, inv);
+    nn::Tensor lreal = D.forward(real, b.guide_mask);
+    nn::Loss ldr = nn::softplus_loss(lreal, -1.f);
+    D.backward(ldr.grad);
+    d_adam.step();
+    // Lazy R1 every r1_interval steps, weighted by the interval.
+    if (step % uint64_t(gan.r1_interval) == 0) {
+      D.zero_grad();
+      last_r1 = r1_accumulate(D, real, b.guide_mask, gt, gm, float(gan.r1_interval), gan.r1_step);
+      d_adam.step();
+    }
+    const double loss_d = ldf.value + ldr.value;
+    if (!std::isfinite(lg.value) || !std::isfinite(loss_d))
+      throw std::runtime_error("train guide: the loss is not finite at step " + std::to_string(step) +
+                               " (lower the learning rates)");
+    run.record(step, {lg.value, loss_d, last_r1, lreal.sum() / double(B), lfake.sum() / double(B)},
+               double((step - start) * B));
+    if (run.snapshot_due(step)) {
+      nn::Rng zr(o.seed + 12345);
+      nn::Tensor z({4, zd});
+      zr.fill_normal(z);
+      model::TextureOutput smp = G_ema.synthesize(G_ema.map(z));
+      std::vector<GeometryTexture> ts;
+      for (int n = 0; n < 2 && n < B; ++n) ts.push_back(detail::to_texture(b.guide, b.guide_mask, n));
+      for (int n = 0; n < 4; ++n) ts.push_back(detail::to_texture(smp.image, smp.mask, n));
+      write_png(run.snapshot_path(step), texture_contact_sheet(ts, {0, 1, 2}, 64));
+    }
+    if (run.checkpoint_due(step)) {
+      Checkpoint c;
+      detail::save_state(c, "G.", gp, gb, &g_adam);
+      detail::save_state(c, "G_ema.", ep, eb, nullptr);
+      detail::save_state(c, "D.", dp, db, &d_adam);
+      run.write(step, std::move(c));
+    }
+  }
+  // The model file gets the EMA generator.
+  for (size_t i = 0; i < gp.size(); ++i) std::copy(ep[i].param->value.begin(), ep[i].param->value.end(), gp[i].param->value.begin());
+  for (size_t i = 0; i < gb.size(); ++i) std::copy(eb[i].buffer->begin(), eb[i].buffer->end(), gb[i].buffer->begin());
+  model.invalidate();
+  return run.finish();
+}
+
+}  // namespace perm::train

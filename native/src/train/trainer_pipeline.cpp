@@ -1,0 +1,130 @@
+// `perm train all`: codec -> groom pool -> F -> VAE -> G -> the model file, every stage resumable.
+#include <chrono>
+#include <cstdio>
+#include <filesystem>
+#include <nlohmann/json.hpp>
+#include <stdexcept>
+
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
+#include "perm/codec.h"
+#include "perm/scalp.h"
+#include "perm/train/codec_train.h"
+#include "trainer_detail.h"
+
+namespace perm::train {
+
+namespace fs = std::filesystem;
+
+static void probe_dir(const std::string& dir) {
+  std::error_code ec;
+  fs::create_directories(dir, ec);
+  if (ec || !fs::is_directory(dir))
+    throw std::runtime_error(dir + ": cannot create the output directory (" + (ec ? ec.message() : "not a directory") + ")");
+  const std::string probe = dir + "/.perm-write-probe";
+  std::FILE* f = std::fopen(probe.c_str(), "wb");
+  if (!f) throw std::runtime_error(dir + ": the output directory is not writable");
+  std::fclose(f);
+  std::remove(probe.c_str());
+}
+
+PipelineResult train_all(const PipelineOptions& o) {
+  // ---- every check before any long work ----
+  model::PermConfig cfg = model::config_by_name(o.config);
+  if (o.steps_guide < 1 || o.steps_superres < 1 || o.steps_vae < 1)
+    throw std::invalid_argument("train all: --steps-guide, --steps-superres and --steps-vae must be >= 1");
+  if (o.pool < 1) throw std::invalid_argument("train all: --pool must be >= 1");
+  if (o.batch < 1 || (o.batch > 4 && o.batch % 4 != 0))
+    throw std::invalid_argument("train all: --batch must be 1..4 or a multiple of 4");
+  if (o.threads < 0) throw std::invalid_argument("train all: --threads must be >= 0");
+  if (o.out_dir.empty()) throw std::invalid_argument("train all: --out is required");
+  const std::string head_dir = o.head_dir.empty() ? std::string(PERM_SOURCE_DIR) + "/assets/head" : o.head_dir;
+  std::string codec_path = o.codec;
+  const std::string shipped = std::string(PERM_SOURCE_DIR) + "/assets/models/codec.safetensors";
+  if (codec_path.empty() && fs::exists(shipped)) codec_path = shipped;
+  StrandCodec codec;
+  if (!codec_path.empty()) {
+    codec = StrandCodec::load(codec_path);
+    check_training_codec(codec, kMaxCoeffs, codec_path);
+    if (codec.num_coeffs() != kMaxCoeffs)
+      throw std::invalid_argument(codec_path + ": the codec has " + std::to_string(codec.num_coeffs()) +
+                                  " coefficients, a Perm model needs " + std::to_string(kMaxCoeffs));
+  }
+  probe_dir(o.out_dir);
+#ifdef _OPENMP
+  if (o.threads > 0) omp_set_num_threads(o.threads);
+#endif
+  const Head head = Head::load(head_dir);
+  cfg.centroid = {head.centroid()[0], head.centroid()[1], head.centroid()[2]};
+  cfg.bounds = head.scalp_bounds();
+  cfg.validate("train all: configuration " + o.config);
+
+  const auto t0 = std::chrono::steady_clock::now();
+  if (codec.num_coeffs() == 0) {
+    if (o.progress) std::fprintf(stderr, "codec: no codec given and none shipped; fitting one on %zu styles\n", o.pool);
+    CodecTrainOptions co;
+    co.styles = std::min<size_t>(o.pool, 128);
+    co.strands_per_style = 1000;
+    codec = train_codec(head, co);
+    codec.save(o.out_dir + "/codec.safetensors");
+    codec_path = o.out_dir + "/codec.safetensors";
+  }
+  const int R = cfg.texture_resolution();
+  if (o.progress) std::fprintf(stderr, "pool: %zu groom styles at %dx%d in %s/pool\n", o.pool, R, R, o.out_dir.c_str());
+  auto line = std::make_shared<ProgressLine>(o.pool, "styles");
+  TrainingPool pool = groom_pool(o.out_dir + "/pool", head, codec, R, o.pool,
+                                 o.progress ? ItemCallback([line](size_t done, size_t, const std::string&) {
+                                   line->print(done, {}, double(done));
+                                 })
+                                            : ItemCallback());
+  if (o.progress) std::fprintf(stderr, "\n");
+
+  model::PermModel model(cfg);
+  model.init(o.seed, codec);
+  init_for_training(model, channel_stats(pool));
+  TrainerOptions t;
+  t.batch = o.batch;
+  t.seed = o.seed;
+  t.dir = o.out_dir + "/checkpoints";
+  t.checkpoint_every = o.checkpoint_every;
+  t.snapshot_every = o.snapshot_every;
+  t.progress = o.progress;
+
+  PipelineResult res;
+  auto stage = [&](const char* name, uint64_t steps, auto&& fn) {
+    if (o.progress) std::fprintf(stderr, "%s: %llu steps\n", name, (unsigned long long)steps);
+    t.steps = steps;
+    res.results.push_back(fn());
+  };
+  stage("superres (F)", o.steps_superres, [&] { return train_superres(model, pool, t); });
+  stage("vae (E, D)", o.steps_vae, [&] { return train_vae(model, pool, t); });
+  stage("guide (G)", o.steps_guide, [&] { return train_guide(model, pool, t); });
+  res.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
+
+  nlohmann::json tr;
+  tr["steps"] = {{"superres", o.steps_superres}, {"vae", o.steps_vae}, {"guide", o.steps_guide}};
+  tr["batch"] = o.batch;
+  tr["pool_styles"] = o.pool;
+  tr["seed"] = o.seed;
+  tr["wall_time_s"] = res.seconds;
+  for (const auto& r : res.results) {
+    nlohmann::json j;
+    j["seconds_per_step_this_run"] = r.seconds_per_step();
+    if (!r.losses.empty())
+      for (size_t c = 0; c < r.loss_names.size(); ++c) j["final_" + r.loss_names[c]] = r.losses.back()[c];
+    tr[r.trainer] = j;
+  }
+  res.model_path = o.out_dir + "/perm_" + o.config + ".safetensors";
+  model.save(res.model_path,
+             {{"source", "trained by perm train"},
+              {"config_name", o.config},
+              {"training", tr.dump()},
+              {"codec", codec_path},
+              {"licence", "own data: procedural grooms of the Perm Hair groom engine on its generated head; "
+                          "no third-party hair data"}});
+  return res;
+}
+
+}  // namespace perm::train

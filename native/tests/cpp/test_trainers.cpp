@@ -1,0 +1,301 @@
+// Trainers of the networks (perm/train/trainers.h), on the tiny configuration and a small fixed pool of groom
+// textures: losses fall, resume repeats an uninterrupted run bit for bit, the R1 estimate matches a finite
+// difference of the penalty, bad inputs fail before any long work, the pipeline writes a loadable model.
+#include <gtest/gtest.h>
+
+#include <unistd.h>
+
+#include <chrono>
+#include <cmath>
+#include <cstring>
+#include <functional>
+#include <filesystem>
+#include <fstream>
+#include <memory>
+
+#include "perm/codec.h"
+#include "perm/model/perm.h"
+#include "perm/scalp.h"
+#include "perm/train/trainers.h"
+
+namespace fs = std::filesystem;
+using namespace perm;
+
+namespace {
+
+class Trainers : public ::testing::Test {
+ protected:
+  static void SetUpTestSuite() {
+    head_ = std::make_unique<Head>(Head::load(std::string(PERM_ASSETS_DIR) + "/head"));
+    codec_ = std::make_unique<StrandCodec>(StrandCodec::load(std::string(PERM_ASSETS_DIR) + "/models/codec.safetensors"));
+    pool_ = std::make_unique<train::TrainingPool>(
+        train::TrainingPool::from_textures(train::groom_textures(*head_, *codec_, 32, 0, 6)));
+  }
+  static void TearDownTestSuite() { head_.reset(), codec_.reset(), pool_.reset(); }
+  static std::unique_ptr<Head> head_;
+  static std::unique_ptr<StrandCodec> codec_;
+  static std::unique_ptr<train::TrainingPool> pool_;
+
+  static model::PermModel tiny_model(uint64_t seed = 3) {
+    model::PermModel m(model::tiny_config());
+    m.init(seed, *codec_);
+    train::init_for_training(m, train::channel_stats(*pool_));
+    return m;
+  }
+  static train::TrainerOptions options(uint64_t steps) {
+    train::TrainerOptions o;
+    o.steps = steps;
+    o.batch = 4;
+    o.progress = false;
+    o.geo_strands = 64;
+    return o;
+  }
+  fs::path temp_dir(const std::string& name) {
+    fs::path d = fs::temp_directory_path() / ("perm_trainers_" + name + "_" + std::to_string(::getpid()));
+    fs::remove_all(d);
+    fs::create_directories(d);
+    return d;
+  }
+};
+std::unique_ptr<Head> Trainers::head_;
+std::unique_ptr<StrandCodec> Trainers::codec_;
+std::unique_ptr<train::TrainingPool> Trainers::pool_;
+
+bool same_parameters(const std::vector<nn::NamedParameter>& a, const std::vector<nn::NamedParameter>& b,
+                     std::string* first_diff) {
+  if (a.size() != b.size()) return false;
+  for (size_t i = 0; i < a.size(); ++i)
+    if (a[i].param->value.numel() != b[i].param->value.numel() ||
+        std::memcmp(a[i].param->value.data(), b[i].param->value.data(), sizeof(float) * a[i].param->value.numel()) != 0) {
+      *first_diff = a[i].name;
+      return false;
+    }
+  return true;
+}
+
+TEST_F(Trainers, BatchSplitsTexturesAsTheNetworksWantThem) {
+  train::TextureBatch b = train::make_batch(*pool_, {1, 4}, 8);
+  ASSERT_EQ(b.guide.shape(), (nn::Shape{2, 10, 8, 8}));
+  ASSERT_EQ(b.residual.shape(), (nn::Shape{2, 54, 32, 32}));
+  const GeometryTexture t = pool_->get(4);
+  // Guide texel (h', w') = texel (4h', 4w') of channels 0..9 (nearest downsample 32 -> 8).
+  EXPECT_EQ(b.guide.at({1, 7, 3, 5}), t.at(7, 12, 20));
+  EXPECT_EQ(b.guide_mask.at({1, 0, 3, 5}), float(t.mask[12 * 32 + 20]));
+  EXPECT_EQ(b.residual.at({1, 3, 9, 17}), t.at(13, 9, 17));
+  EXPECT_EQ(b.low.at({1, 9, 31, 0}), t.at(9, 31, 0));
+  EXPECT_EQ(train::batch_indices(5, 7, 4, 6), train::batch_indices(5, 7, 4, 6));
+  EXPECT_NE(train::batch_indices(5, 7, 16, 6), train::batch_indices(5, 8, 16, 6));
+}
+
+// The supervised trainers on a 1-style pool (every batch holds the same item, so the loss curve shows the
+// optimisation alone, not which styles a batch drew).
+TEST_F(Trainers, SuperresLossFalls) {
+  model::PermModel m = tiny_model();
+  auto one = train::TrainingPool::from_textures({pool_->get(1)});
+  train::TrainResult r = train::train_superres(m, one, options(40));
+  ASSERT_EQ(r.losses.size(), 40u);
+  const double first = r.mean_first("loss", 5), last = r.mean_last("loss", 5);
+  EXPECT_LT(last, 0.9 * first) << "F's loss should fall on a fixed pool: first " << first << " last " << last;
+  EXPECT_LT(r.mean_last("pos_mm", 5), r.mean_first("pos_mm", 5));
+}
+
+TEST_F(Trainers, VaeLossFalls) {
+  model::PermModel m = tiny_model();
+  auto one = train::TrainingPool::from_textures({pool_->get(1)});
+  train::TrainResult r = train::train_vae(m, one, options(40));
+  const double first = r.mean_first("loss", 5), last = r.mean_last("loss", 5);
+  EXPECT_LT(last, 0.9 * first) << "the VAE's loss should fall: first " << first << " last " << last;
+  // The decoder's normalisation buffers hold the pool's statistics of channels 10..63.
+  const train::ChannelStats st = train::channel_stats(one);
+  EXPECT_FLOAT_EQ(m.residual().mean[0], st.mean[10]);
+  EXPECT_FLOAT_EQ(m.residual().std_dev[53], st.std[63]);
+}
+
+// Each GAN player against a (nearly) frozen opponent must lower its own loss: D alone learns to separate
+// real from fake, G alone learns to fool a fixed D. This pins the wiring of both gradients.
+TEST_F(Trainers, GuideEachPlayerLowersItsLossAgainstAFrozenOpponent) {
+  {
+    model::PermModel m = tiny_model();
+    train::TrainerOptions o = options(30);
+    o.lr = 1e-9f;  // G frozen
+    train::GanOptions g;
+    g.d_lr = 0.002f;
+    train::TrainResult r = train::train_guide(m, *pool_, o, g);
+    EXPECT_LT(r.mean_last("loss_d", 5), 0.8 * r.mean_first("loss_d", 5));
+    EXPECT_GT(r.mean_last("real", 5) - r.mean_last("fake", 5), r.mean_first("real", 5) - r.mean_first("fake", 5));
+    EXPECT_GT(r.mean_last("r1", 1), 0.0) << "R1 ran at step 16";
+  }
+  {
+    model::PermModel m = tiny_model();
+    std::vector<float> before(m.guide().decoder.fc2.weight.value.begin(), m.guide().decoder.fc2.weight.value.end());
+    train::TrainerOptions o = options(30);
+    train::GanOptions g;
+    g.d_lr = 1e-9f;  // D frozen
+    train::TrainResult r = train::train_guide(m, *pool_, o, g);
+    EXPECT_LT(r.mean_last("loss_g", 5), 0.8 * r.mean_first("loss_g", 5));
+    // The EMA generator went into the model.
+    double moved = 0;
+    for (size_t i = 0; i < before.size(); ++i) moved += std::abs(before[i] - m.guide().decoder.fc2.weight.value[i]);
+    EXPECT_GT(moved, 0.0);
+  }
+}
+
+template <class F>
+void check_resume(const std::string& name, F train, const fs::path& a, const fs::path& b,
+                  std::function<std::vector<nn::NamedParameter>(model::PermModel&)> params,
+                  std::function<model::PermModel()> make, train::TrainerOptions o) {
+  model::PermModel full = make();
+  o.dir = a.string();
+  train(full, o);
+  model::PermModel part = make();
+  o.dir = b.string();
+  o.stop_after = 3;
+  train::TrainResult r1 = train(part, o);
+  EXPECT_EQ(r1.last_step, 3u);
+  model::PermModel resumed = make();  // fresh weights: everything must come from the checkpoint
+  o.stop_after = 0;
+  train::TrainResult r2 = train(resumed, o);
+  EXPECT_EQ(r2.first_step, 3u) << name;
+  EXPECT_EQ(r2.last_step, o.steps) << name;
+  std::string diff;
+  EXPECT_TRUE(same_parameters(params(full), params(resumed), &diff)) << name << ": parameter " << diff << " differs";
+  // The CSV of the resumed run has one row per step, as the uninterrupted one.
+  auto rows = [](const fs::path& f) {
+    std::ifstream in(f);
+    std::string l;
+    int n = 0;
+    while (std::getline(in, l)) n += !l.empty();
+    return n;
+  };
+  EXPECT_EQ(rows(b / (name + "_losses.csv")), int(o.steps) + 1) << name;
+}
+
+TEST_F(Trainers, ResumeContinuesBitIdentically) {
+  train::TrainerOptions o = options(6);
+  o.checkpoint_every = 2;
+  auto make = [] { return tiny_model(11); };
+  check_resume(
+      "superres", [&](model::PermModel& m, const train::TrainerOptions& t) { return train::train_superres(m, *pool_, t); },
+      temp_dir("fa"), temp_dir("fb"), [](model::PermModel& m) { return m.superres().parameters(); }, make, o);
+  check_resume(
+      "vae", [&](model::PermModel& m, const train::TrainerOptions& t) { return train::train_vae(m, *pool_, t); },
+      temp_dir("va"), temp_dir("vb"),
+      [](model::PermModel& m) {
+        auto p = m.residual().parameters();
+        auto e = m.encoder().parameters();
+        p.insert(p.end(), e.begin(), e.end());
+        return p;
+      },
+      make, o);
+  o.steps = 5;  // an R1 step needs step 16: use interval 2 through options below
+  check_resume(
+      "guide",
+      [&](model::PermModel& m, const train::TrainerOptions& t) {
+        train::GanOptions g;
+        g.r1_interval = 2;
+        return train::train_guide(m, *pool_, t, g);
+      },
+      temp_dir("ga"), temp_dir("gb"), [](model::PermModel& m) { return m.guide().parameters(); }, make, o);
+}
+
+TEST_F(Trainers, R1EstimateMatchesFiniteDifferenceOfThePenalty) {
+  model::DiscriminatorConfig dc = train::discriminator_config(model::tiny_config());
+  model::GuideDiscriminator D(dc);
+  nn::Rng rng(5);
+  D.init(rng);
+  auto params = D.parameters();
+  train::TextureBatch b = train::make_batch(*pool_, {0, 1, 2, 3}, 8);
+  const nn::Tensor& mask = b.guide_mask;
+  nn::Tensor x({4, 10, 8, 8});
+  rng.fill_normal(x);
+  const float gt = 5.f, gm = 1.f;
+  // At D's initial weights the penalty is rough in θ (every lrelu kink that ∇_x D crosses makes it jump), so no
+  // finite difference of it converges there. The estimator's algebra is checked where the penalty is smooth:
+  // non-negative inputs, weights and positive biases keep every lrelu on its linear side (the minibatch-stddev
+  // stays nonlinear), as double backward would see the net between kinks.
+  for (auto& p : params) {
+    for (auto& v : p.param->value) v = std::abs(v);
+    if (p.name.find("bias") != std::string::npos) p.param->value.fill(2.f);
+  }
+  for (auto& v : x) v = std::abs(v);
+  D.zero_grad();
+  const double r1 = train::r1_accumulate(D, x, mask, gt, gm, 1.f, 1e-2f);
+  EXPECT_NEAR(r1, train::r1_value(D, x, mask, gt, gm), 1e-9 * std::abs(r1));
+  // Directional derivative of the penalty along a random parameter direction d, by central differences.
+  std::vector<nn::Tensor> d;
+  double est = 0;
+  for (auto& p : params) {
+    nn::Tensor t(p.param->value.shape());
+    rng.fill_normal(t);
+    d.push_back(t);
+    for (int64_t i = 0; i < t.numel(); ++i) est += double(t[i]) * p.param->grad[i];
+  }
+  const float eps = 3e-3f;
+  auto shift = [&](float a) {
+    for (size_t k = 0; k < params.size(); ++k) params[k].param->value.add_(d[k], a);
+  };
+  shift(eps);
+  const double rp = train::r1_value(D, x, mask, gt, gm);
+  shift(-2 * eps);
+  const double rm = train::r1_value(D, x, mask, gt, gm);
+  shift(eps);
+  const double fd = (rp - rm) / (2.0 * eps);
+  EXPECT_GT(std::abs(fd), 1e-6 * std::abs(r1));
+  EXPECT_NEAR(est, fd, 0.01 * std::abs(fd)) << "R1 gradient estimate " << est << " vs finite difference " << fd;
+  // weight scales the accumulated gradient; r1_value leaves D's gradients untouched.
+  std::vector<float> g1(params[0].param->grad.begin(), params[0].param->grad.end());
+  D.zero_grad();
+  train::r1_accumulate(D, x, mask, gt, gm, 16.f, 1e-2f);
+  train::r1_value(D, x, mask, gt, gm);
+  for (size_t i = 0; i < g1.size(); i += 7) EXPECT_NEAR(params[0].param->grad[i], 16.f * g1[i], 1e-3f * std::abs(16.f * g1[i]) + 1e-6f);
+}
+
+TEST_F(Trainers, BadInputsFailBeforeLongWork) {
+  model::PermModel m = tiny_model();
+  train::TrainerOptions o = options(0);
+  EXPECT_THROW(train::train_superres(m, *pool_, o), std::invalid_argument);
+  o.steps = 5;
+  // A pool of another resolution than the configuration's texture.
+  auto other = train::TrainingPool::from_textures(train::groom_textures(*head_, *codec_, 16, 0, 1));
+  try {
+    train::train_vae(m, other, o);
+    ADD_FAILURE() << "a 16² pool for a 32² model must be refused";
+  } catch (const std::invalid_argument& e) {
+    EXPECT_NE(std::string(e.what()).find("32"), std::string::npos) << e.what();
+  }
+  // Textures that are not 64-channel are refused when the pool is made.
+  GeometryTexture t = pool_->get(0);
+  t.channels = 10;
+  t.coeffs.resize(size_t(10) * 32 * 32);
+  EXPECT_THROW(train::TrainingPool::from_textures({t}), std::invalid_argument);
+
+  // The pipeline: a codec that does not match (10 coefficients), an unwritable output, zero steps.
+  const fs::path dir = temp_dir("bad");
+  const std::string small = (dir / "codec10.safetensors").string();
+  codec_->truncate(10).save(small);
+  train::PipelineOptions p;
+  p.config = "tiny";
+  p.out_dir = (dir / "out").string();
+  p.steps_guide = p.steps_superres = p.steps_vae = 2;
+  p.pool = 2;
+  p.progress = false;
+  auto t0 = std::chrono::steady_clock::now();
+  p.codec = small;
+  EXPECT_THROW(train::train_all(p), std::invalid_argument);
+  p.codec = "";
+  p.steps_vae = 0;
+  EXPECT_THROW(train::train_all(p), std::invalid_argument);
+  p.steps_vae = 2;
+  {
+    std::ofstream(dir / "a_file") << "x";
+  }
+  p.out_dir = (dir / "a_file" / "out").string();
+  EXPECT_THROW(train::train_all(p), std::runtime_error);
+  p.config = "huge";
+  EXPECT_THROW(train::train_all(p), std::invalid_argument);
+  EXPECT_LT(std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count(), 2.0)
+      << "bad inputs must fail before any long work";
+  EXPECT_FALSE(fs::exists(dir / "out" / "pool"));
+}
+
+}  // namespace

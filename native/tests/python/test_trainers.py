@@ -1,0 +1,95 @@
+"""CI check of the network trainers end to end: `perm train all --config tiny` with a few dozen steps of each
+trainer writes a model file that perm.Model loads and that generates strands; the supervised losses fall;
+bad inputs fail fast with a message naming the problem."""
+import csv
+import json
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+import perm
+
+STEPS = 30
+
+
+def read_losses(path):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert rows, f"{path}: no rows"
+    return rows
+
+
+@pytest.fixture(scope="module")
+def trained(perm_cli, tmp_path_factory):
+    out = tmp_path_factory.mktemp("train_all")
+    cmd = [perm_cli, "train", "all", "--config", "tiny", "--out", str(out), "--pool", "6",
+           "--steps-guide", str(STEPS), "--steps-superres", str(STEPS), "--steps-vae", str(STEPS),
+           "--threads", "2"]
+    t0 = time.time()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, f"perm train all failed:\n{r.stdout}\n{r.stderr}"
+    return out, r, time.time() - t0
+
+
+def test_train_all_tiny_writes_a_loadable_model_that_generates(trained):
+    out, r, _ = trained
+    path = out / "perm_tiny.safetensors"
+    assert path.is_file(), r.stdout
+    m = perm.Model.load(str(path))
+    assert m.name == "tiny"
+    meta = m.metadata
+    assert meta["source"] == "trained by perm train"
+    assert "own data" in meta["licence"]
+    training = json.loads(meta["training"])
+    assert training["steps"] == {"guide": STEPS, "superres": STEPS, "vae": STEPS}
+    theta, beta = m.sample(4, truncation=0.7)
+    roots, _, _ = perm.default_head().sample_roots(300, seed=1)
+    res = m.generate(theta, beta, roots, filter=False)
+    pts = np.asarray(res.strands.points)
+    assert pts.shape == (300 * 100, 3)
+    assert np.isfinite(pts).all()
+    # Strands leave the scalp: not all collapsed onto their roots.
+    assert np.abs(pts.reshape(300, 100, 3)[:, -1] - roots).max() > 1e-3
+
+
+def test_supervised_losses_fall_and_logs_are_complete(trained):
+    out, _, _ = trained
+    for name in ("superres", "vae", "guide"):
+        rows = read_losses(out / "checkpoints" / f"{name}_losses.csv")
+        assert [int(r["step"]) for r in rows] == list(range(1, STEPS + 1)), name
+    for name in ("superres", "vae"):
+        loss = np.array([float(r["loss"]) for r in read_losses(out / "checkpoints" / f"{name}_losses.csv")])
+        assert loss[-5:].mean() < loss[:5].mean(), f"{name}: loss did not fall ({loss[:5].mean()} -> {loss[-5:].mean()})"
+
+
+def test_rerun_resumes_from_the_checkpoints(perm_cli, trained):
+    out, _, _ = trained
+    before = (out / "perm_tiny.safetensors").stat().st_mtime_ns
+    cmd = [perm_cli, "train", "all", "--config", "tiny", "--out", str(out), "--pool", "6",
+           "--steps-guide", str(STEPS), "--steps-superres", str(STEPS), "--steps-vae", str(STEPS)]
+    t0 = time.time()
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    # Nothing left to train: every trainer starts and ends at its last checkpoint.
+    assert f"steps {STEPS}..{STEPS}" in r.stdout, r.stdout
+    assert (out / "perm_tiny.safetensors").stat().st_mtime_ns >= before
+
+
+def test_bad_inputs_fail_fast(perm_cli, tmp_path):
+    base = [perm_cli, "train", "all", "--config", "tiny", "--pool", "2"]
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    cases = [
+        (base + ["--out", str(tmp_path / "a"), "--steps-guide", "0"], "must be >= 1"),
+        (base + ["--out", str(blocker / "sub")], "cannot create"),
+        (base + ["--out", str(tmp_path / "b"), "--codec", str(tmp_path / "missing.safetensors")], "missing.safetensors"),
+        ([perm_cli, "train", "all", "--config", "huge", "--out", str(tmp_path / "c")], "huge"),
+    ]
+    for cmd, msg in cases:
+        t0 = time.time()
+        r = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+        assert r.returncode != 0, cmd
+        assert msg in r.stderr, f"{cmd}: {r.stderr}"
+        assert time.time() - t0 < 10, f"{cmd}: took {time.time() - t0:.1f} s to fail"
