@@ -11,6 +11,7 @@ void register_scalp_commands(CLI::App& app);  // head, roots, scalp-mask
 void register_groom_commands(CLI::App& app);  // groom sample | dataset | stats | body
 void register_fit_commands(CLI::App& app);    // camera, orientation-map, render-conditions, fit-image
 void register_train_commands(CLI::App& app);  // texture fit | mirror | sheet, train codec | pool | hair-folder, eval-codec
+void register_train_net_commands(CLI::App& app);  // train superres | vae | guide | all (after register_train_commands)
 
 void register_model_commands(CLI::App& app);  // model info | random, generate
 

@@ -14,6 +14,7 @@ int main(int argc, char** argv) {
   perm::cli::register_groom_commands(app);
   perm::cli::register_fit_commands(app);
   perm::cli::register_train_commands(app);
+  perm::cli::register_train_net_commands(app);
   perm::cli::register_model_commands(app);
   try {
     app.parse(argc, argv);
