@@ -24,7 +24,7 @@ def read_losses(path):
 @pytest.fixture(scope="module")
 def trained(perm_cli, tmp_path_factory):
     out = tmp_path_factory.mktemp("train_all")
-    cmd = [perm_cli, "train", "all", "--config", "tiny", "--out", str(out), "--pool", "6",
+    cmd = [perm_cli, "train", "all", "--config", "tiny", "--out", str(out), "--pool", "1",
            "--steps-guide", str(STEPS), "--steps-superres", str(STEPS), "--steps-vae", str(STEPS),
            "--threads", "2"]
     t0 = time.time()
@@ -67,7 +67,7 @@ def test_supervised_losses_fall_and_logs_are_complete(trained):
 def test_rerun_resumes_from_the_checkpoints(perm_cli, trained):
     out, _, _ = trained
     before = (out / "perm_tiny.safetensors").stat().st_mtime_ns
-    cmd = [perm_cli, "train", "all", "--config", "tiny", "--out", str(out), "--pool", "6",
+    cmd = [perm_cli, "train", "all", "--config", "tiny", "--out", str(out), "--pool", "1",
            "--steps-guide", str(STEPS), "--steps-superres", str(STEPS), "--steps-vae", str(STEPS)]
     t0 = time.time()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
@@ -93,3 +93,13 @@ def test_bad_inputs_fail_fast(perm_cli, tmp_path):
         assert r.returncode != 0, cmd
         assert msg in r.stderr, f"{cmd}: {r.stderr}"
         assert time.time() - t0 < 10, f"{cmd}: took {time.time() - t0:.1f} s to fail"
+
+
+def test_python_train_all_returns_losses_and_refuses_bad_inputs(tmp_path):
+    with pytest.raises(ValueError, match="must be >= 1"):
+        perm.train_all("tiny", str(tmp_path / "bad"), steps_vae=0)
+    r = perm.train_all("tiny", str(tmp_path / "ok"), steps_guide=4, steps_superres=4, steps_vae=4, pool=1)
+    assert [t["trainer"] for t in r["results"]] == ["superres", "vae", "guide"]
+    for t in r["results"]:
+        assert t["losses"].shape == (4, len(t["loss_names"])) and np.isfinite(t["losses"]).all()
+    assert perm.Model.load(r["model_path"]).name == "tiny"
