@@ -12,4 +12,5 @@ PYBIND11_MODULE(_perm, m) {
   perm::py::bind_fit(m);
   perm::py::bind_train(m);
   perm::py::bind_model(m);
+  perm::py::bind_trainers(m);
 }
