@@ -125,9 +125,13 @@ void register_train_net_commands(CLI::App& app) {
   c->add_option("--head", o->head_dir, "head directory (default: assets/head)");
   c->add_option("--checkpoint-every", o->checkpoint_every, "steps between checkpoints")->capture_default_str();
   c->add_option("--snapshot-every", o->snapshot_every, "steps between snapshot PNGs (0: none)")->capture_default_str();
+  c->add_option("--held-out", o->held_out, "held-out styles for the final F / VAE errors (0: none)")->capture_default_str();
   c->callback([o] {
     const train::PipelineResult r = train::train_all(*o);
     std::printf("model: %s (%.1f s)\n", r.model_path.c_str(), r.seconds);
+    if (o->held_out)
+      std::printf("held-out (%zu styles): F position error %.3f mm, VAE position error %.3f mm\n", o->held_out,
+                  1e3 * r.superres_held_out.position_error, 1e3 * r.vae_held_out.position_error);
     for (const auto& t : r.results)
       std::printf("  %-8s steps %llu..%llu  %.3f s/step  %s %.5g -> %.5g\n", t.trainer.c_str(),
                   (unsigned long long)t.first_step, (unsigned long long)t.last_step, t.seconds_per_step(),

@@ -101,6 +101,18 @@ PipelineResult train_all(const PipelineOptions& o) {
   stage("superres (F)", o.steps_superres, [&] { return train_superres(model, pool, t); });
   stage("vae (E, D)", o.steps_vae, [&] { return train_vae(model, pool, t); });
   stage("guide (G)", o.steps_guide, [&] { return train_guide(model, pool, t); });
+  nlohmann::json metrics;
+  if (o.held_out > 0) {
+    // Styles the pool never holds (held_out_seed), at the model's resolution.
+    const TrainingPool held = TrainingPool::from_textures(groom_textures(head, codec, R, 0, o.held_out, true));
+    res.superres_held_out = eval_superres(model, held);
+    res.vae_held_out = eval_vae(model, held);
+    metrics["held_out_styles"] = o.held_out;
+    metrics["superres_position_error_mm"] = 1e3 * res.superres_held_out.position_error;
+    metrics["vae_position_error_mm"] = 1e3 * res.vae_held_out.position_error;
+    metrics["superres_geo_loss"] = res.superres_held_out.loss.total();
+    metrics["vae_geo_loss"] = res.vae_held_out.loss.total();
+  }
   res.seconds = std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();
 
   nlohmann::json tr;
@@ -122,6 +134,7 @@ PipelineResult train_all(const PipelineOptions& o) {
               {"config_name", o.config},
               {"training", tr.dump()},
               {"codec", codec_path},
+              {"metrics", metrics.dump()},
               {"licence", "own data: procedural grooms of the Perm Hair groom engine on its generated head; "
                           "no third-party hair data"}});
   return res;

@@ -102,7 +102,7 @@ TEST_F(Trainers, SuperresLossFalls) {
 TEST_F(Trainers, VaeLossFalls) {
   model::PermModel m = tiny_model();
   auto one = train::TrainingPool::from_textures({pool_->get(1)});
-  train::TrainResult r = train::train_vae(m, one, options(40));
+  train::TrainResult r = train::train_vae(m, one, options(30));
   const double first = r.mean_first("loss", 5), last = r.mean_last("loss", 5);
   EXPECT_LT(last, 0.9 * first) << "the VAE's loss should fall: first " << first << " last " << last;
   // The decoder's normalisation buffers hold the pool's statistics of channels 10..63.

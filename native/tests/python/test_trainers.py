@@ -42,6 +42,9 @@ def test_train_all_tiny_writes_a_loadable_model_that_generates(trained):
     meta = m.metadata
     assert meta["source"] == "trained by perm train"
     assert "own data" in meta["licence"]
+    metrics = json.loads(meta["metrics"])
+    assert metrics["held_out_styles"] == 8
+    assert 0 < metrics["superres_position_error_mm"] < 1000 and 0 < metrics["vae_position_error_mm"] < 1000
     training = json.loads(meta["training"])
     assert training["steps"] == {"guide": STEPS, "superres": STEPS, "vae": STEPS}
     theta, beta = m.sample(4, truncation=0.7)

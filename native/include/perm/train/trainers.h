@@ -19,6 +19,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/hair.h"
 #include "perm/model/perm.h"
 #include "perm/texture.h"
 #include "perm/train/dataset.h"
@@ -157,6 +158,20 @@ double r1_value(model::GuideDiscriminator& D, const nn::Tensor& texture, const n
 double r1_accumulate(model::GuideDiscriminator& D, const nn::Tensor& texture, const nn::Tensor& mask,
                      float gamma_texture, float gamma_mask, float weight, float rel_step = 1e-2f);
 
+// ---- held-out evaluation -----------------------------------------------------------------------------------
+
+// Mean point distance (codec units) and L_geo (centimetre strands) over every hair texel of every item of
+// `pool` (use held-out styles: groom_textures(..., held_out = true)). F: GT guide + mask in, strands decoded
+// with K = 10 from its output vs from the GT low-rank channels. VAE: E(μ, no sampling) -> D, strands of GT low
+// + predicted residual (K = 64) vs the GT texture. Networks run in eval mode.
+struct HeldOutError {
+  double position_error = 0;  // codec units (metres for ours)
+  GeoLoss loss;
+  size_t items = 0, strands = 0;
+};
+HeldOutError eval_superres(model::PermModel& model, const TrainingPool& pool);
+HeldOutError eval_vae(model::PermModel& model, const TrainingPool& pool);
+
 // ---- the pipeline ------------------------------------------------------------------------------------------
 
 struct PipelineOptions {
@@ -171,11 +186,13 @@ struct PipelineOptions {
   std::string head_dir;             // "" = the source tree's assets/head
   uint64_t checkpoint_every = 500;
   uint64_t snapshot_every = 0;
+  size_t held_out = 8;              // held-out styles for the final F / VAE errors (0: none)
   bool progress = true;
 };
 struct PipelineResult {
   std::string model_path;
   std::vector<TrainResult> results;  // superres, vae, guide
+  HeldOutError superres_held_out, vae_held_out;  // on held-out styles (also in the model's "metrics")
   double seconds = 0;
 };
 // Checks everything first (config, steps >= 1, pool >= 1, codec = 64 coefficients in our frame, out_dir
