@@ -2,6 +2,7 @@
 // textures: losses fall, resume repeats an uninterrupted run bit for bit, the R1 estimate matches a finite
 // difference of the penalty, bad inputs fail before any long work, the pipeline writes a loadable model.
 #include <gtest/gtest.h>
+#include <omp.h>
 
 #include <unistd.h>
 
@@ -26,12 +27,21 @@ namespace {
 class Trainers : public ::testing::Test {
  protected:
   static void SetUpTestSuite() {
+    // The tiny networks run thousands of small parallel regions per step; on a loaded machine OpenMP's
+    // spinning threads cost 10x. One thread keeps the suite at a few seconds.
+    threads_ = omp_get_max_threads();
+    omp_set_num_threads(1);
     head_ = std::make_unique<Head>(Head::load(std::string(PERM_ASSETS_DIR) + "/head"));
     codec_ = std::make_unique<StrandCodec>(StrandCodec::load(std::string(PERM_ASSETS_DIR) + "/models/codec.safetensors"));
-    pool_ = std::make_unique<train::TrainingPool>(
-        train::TrainingPool::from_textures(train::groom_textures(*head_, *codec_, 32, 0, 6)));
+    // Cached on disk (resumable, atomic writes): ctest runs every test in its own process.
+    const fs::path dir = fs::temp_directory_path() / "perm_trainers_pool_tiny32";
+    pool_ = std::make_unique<train::TrainingPool>(train::groom_pool(dir.string(), *head_, *codec_, 32, 6));
   }
-  static void TearDownTestSuite() { head_.reset(), codec_.reset(), pool_.reset(); }
+  static void TearDownTestSuite() {
+    head_.reset(), codec_.reset(), pool_.reset();
+    omp_set_num_threads(threads_);
+  }
+  static int threads_;
   static std::unique_ptr<Head> head_;
   static std::unique_ptr<StrandCodec> codec_;
   static std::unique_ptr<train::TrainingPool> pool_;
@@ -57,6 +67,7 @@ class Trainers : public ::testing::Test {
     return d;
   }
 };
+int Trainers::threads_ = 1;
 std::unique_ptr<Head> Trainers::head_;
 std::unique_ptr<StrandCodec> Trainers::codec_;
 std::unique_ptr<train::TrainingPool> Trainers::pool_;
