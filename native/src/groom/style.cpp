@@ -335,8 +335,10 @@ Style style_from_json(const std::string& text) {
     LocalParams& L = s.local;
     float curl_type = float(L.curl_type);
     get(l, "local", "curl_type", curl_type);
+    // Range-check before the cast: a float outside int's range (or inf) is undefined behaviour to convert.
+    if (!(curl_type >= -1000.f && curl_type <= 1000.f) || curl_type != std::floor(curl_type))
+      throw std::invalid_argument("groom style JSON: local.curl_type must be a small integer (1..6)");
     L.curl_type = int(curl_type);
-    if (float(L.curl_type) != curl_type) throw std::invalid_argument("groom style JSON: local.curl_type must be an integer");
     get(l, "local", "curl_radius", L.curl_radius), get(l, "local", "curl_period", L.curl_period);
     get(l, "local", "curl_start", L.curl_start), get(l, "local", "curl_taper", L.curl_taper);
     get(l, "local", "wave_amplitude", L.wave_amplitude), get(l, "local", "wave_period", L.wave_period);
