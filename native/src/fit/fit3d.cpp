@@ -13,34 +13,15 @@
 #include "perm/hair.h"
 #include "perm/scalp.h"
 #include "perm/train/texture_fit.h"
+#include "fit_detail.h"
 
 namespace perm::fit {
 namespace {
 
 constexpr float kCm = 100.f;  // L_geo on centimetres, as the official code (position has units, the rest not)
 
-// The official projector's learning-rate ramp at t in [0, 1].
-float lr_ramp(float t) {
-  float r = std::min(1.f, (1.f - t) / 0.25f);
-  r = 0.5f - 0.5f * std::cos(float(M_PI) * r);
-  return r * std::min(1.f, t / 0.05f);
-}
-
-struct Adam {
-  std::vector<float> m, v;
-  int t = 0;
-  explicit Adam(size_t n) : m(n, 0.f), v(n, 0.f) {}
-  void step(nn::Tensor& x, const nn::Tensor& g, float lr) {
-    ++t;
-    const float b1 = 0.9f, b2 = 0.999f, eps = 1e-8f;
-    const float c1 = 1.f - std::pow(b1, float(t)), c2 = 1.f - std::pow(b2, float(t));
-    for (int64_t i = 0; i < x.numel(); ++i) {
-      m[i] = b1 * m[i] + (1 - b1) * g[i];
-      v[i] = b2 * v[i] + (1 - b2) * g[i] * g[i];
-      x[i] -= lr * (m[i] / c1) / (std::sqrt(v[i] / c2) + eps);
-    }
-  }
-};
+using detail::lr_ramp;
+using Adam = detail::LatentAdam;
 
 struct Target {
   const Strands* strands;

@@ -6,30 +6,13 @@
 #include <cmath>
 #include <stdexcept>
 
+#include "fit_detail.h"
+
 namespace perm::fit {
 namespace {
 
-float lr_ramp(float t) {  // the official projector's schedule (PERM_REFERENCE §7.3)
-  float r = std::min(1.f, (1.f - t) / 0.25f);
-  r = 0.5f - 0.5f * std::cos(float(M_PI) * r);
-  return r * std::min(1.f, t / 0.05f);
-}
-
-struct Adam {
-  std::vector<float> m, v;
-  int t = 0;
-  explicit Adam(size_t n) : m(n, 0.f), v(n, 0.f) {}
-  void step(nn::Tensor& x, const nn::Tensor& g, float lr, float wd, const nn::Tensor& avg) {
-    ++t;
-    const float b1 = 0.9f, b2 = 0.999f, eps = 1e-8f;
-    const float c1 = 1.f - std::pow(b1, float(t)), c2 = 1.f - std::pow(b2, float(t));
-    for (int64_t i = 0; i < x.numel(); ++i) {
-      m[i] = b1 * m[i] + (1 - b1) * g[i];
-      v[i] = b2 * v[i] + (1 - b2) * g[i] * g[i];
-      x[i] -= lr * (m[i] / c1) / (std::sqrt(v[i] / c2) + eps) + lr * wd * (x[i] - avg[i]);
-    }
-  }
-};
+using detail::lr_ramp;
+using Adam = detail::LatentAdam;
 
 }  // namespace
 
@@ -92,8 +75,8 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
       r.best_step = step - 1;
       r.strands = m.last_output().strands;
     }
-    at.step(theta, gt, lr, opt.weight_decay, t_avg);
-    if (!warm) ab.step(beta, gb, lr, opt.weight_decay, b_avg);
+    at.step(theta, gt, lr, opt.weight_decay, &t_avg);
+    if (!warm) ab.step(beta, gb, lr, opt.weight_decay, &b_avg);
     if (progress && !progress(step, total, terms)) {
       r.cancelled = true;
       break;

@@ -1,0 +1,39 @@
+// Private to fit/: the latent optimiser shared by the 3D and the image fits of θ, β.
+#pragma once
+
+#include <algorithm>
+#include <cmath>
+#include <vector>
+
+#include "perm/nn/tensor.h"
+
+namespace perm::fit::detail {
+
+// The official projector's learning-rate schedule at t in [0, 1] (PERM_REFERENCE §7.3): linear warm-up over
+// the first 5 %, cosine ramp-down over the last 25 %.
+inline float lr_ramp(float t) {
+  float r = std::min(1.f, (1.f - t) / 0.25f);
+  r = 0.5f - 0.5f * std::cos(float(M_PI) * r);
+  return r * std::min(1.f, t / 0.05f);
+}
+
+// Adam (0.9, 0.999, 1e-8) on one latent tensor, with optional decoupled weight decay toward `avg`
+// (x <- x - lr * wd * (x - avg)).
+struct LatentAdam {
+  std::vector<float> m, v;
+  int t = 0;
+  explicit LatentAdam(size_t n) : m(n, 0.f), v(n, 0.f) {}
+  void step(nn::Tensor& x, const nn::Tensor& g, float lr, float wd = 0.f, const nn::Tensor* avg = nullptr) {
+    ++t;
+    const float b1 = 0.9f, b2 = 0.999f, eps = 1e-8f;
+    const float c1 = 1.f - std::pow(b1, float(t)), c2 = 1.f - std::pow(b2, float(t));
+    for (int64_t i = 0; i < x.numel(); ++i) {
+      m[i] = b1 * m[i] + (1 - b1) * g[i];
+      v[i] = b2 * v[i] + (1 - b2) * g[i] * g[i];
+      const float xi = x[i];
+      x[i] = xi - lr * (m[i] / c1) / (std::sqrt(v[i] / c2) + eps) - (avg && wd > 0 ? lr * wd * (xi - (*avg)[i]) : 0.f);
+    }
+  }
+};
+
+}  // namespace perm::fit::detail
