@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "cli_latents.h"
 #include "commands.h"
 #include "perm/fit.h"
 #include "perm/fit/image_fit_model.h"
@@ -202,15 +203,8 @@ void register_fit_commands(CLI::App& app) {
         if (!o->params.empty()) {
           nlohmann::json j;
           j["model"] = o->model;
-          j["theta"] = std::vector<float>(r.theta.begin(), r.theta.end());
-          j["theta_shape"] = {pm->config().theta_ws(), pm->config().guide.w_dim};
-          j["beta"] = std::vector<float>(r.beta.begin(), r.beta.end());
-          j["beta_shape"] = {pm->config().beta_ws(), pm->config().residual.w_dim};
           j["iou"] = r.best.iou;
-          j["frame"] = "blender";
-          std::ofstream out(o->params);
-          if (!out) throw std::runtime_error(o->params + ": cannot open for writing");
-          out << j.dump() << "\n";
+          write_latents_json(o->params, *pm, r.theta, r.beta, j);
         }
         std::printf("wrote %s (IoU %.4f -> %.4f, best step %d, %.1f s)\n", o->out.c_str(), r.initial.iou, r.best.iou,
                     r.best_step, r.seconds);

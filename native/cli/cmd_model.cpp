@@ -7,6 +7,7 @@
 #include <stdexcept>
 #include <string>
 
+#include "cli_latents.h"
 #include "commands.h"
 #include "perm/codec.h"
 #include "perm/fit/fit3d.h"
@@ -75,21 +76,12 @@ void generate(const GenArgs& a) {
   if (!a.params_out.empty()) {
     nlohmann::json j;
     j["model"] = a.model;
-    j["config"] = m.config().name;
     j["seed"] = a.seed;
     if (a.has_theta_seed) j["theta_seed"] = a.theta_seed;
     if (a.has_beta_seed) j["beta_seed"] = a.beta_seed;
     j["truncation"] = a.truncation;
     j["shared_draw"] = a.shared;
-    j["theta"] = std::vector<float>(theta.begin(), theta.end());
-    j["theta_shape"] = {m.config().theta_ws(), m.config().guide.w_dim};
-    j["beta"] = std::vector<float>(beta.begin(), beta.end());
-    j["beta_shape"] = {m.config().beta_ws(), m.config().residual.w_dim};
-    j["frame"] = "blender";
-    std::ofstream out(a.params_out);
-    if (!out) throw std::runtime_error(a.params_out + ": cannot open for writing");
-    out << j.dump() << "\n";
-    if (!out) throw std::runtime_error(a.params_out + ": write failed");
+    write_latents_json(a.params_out, m, theta, beta, j);
   }
 }
 
@@ -120,18 +112,10 @@ void fit3d(const Fit3DArgs& a) {
               1e-3 * r.curvature_error, r.best_step, r.seconds);
   nlohmann::json j;
   j["model"] = a.model;
-  j["config"] = m.config().name;
   j["target"] = a.target;
-  j["theta"] = std::vector<float>(r.theta.begin(), r.theta.end());
-  j["theta_shape"] = {m.config().theta_ws(), m.config().guide.w_dim};
-  j["beta"] = std::vector<float>(r.beta.begin(), r.beta.end());
-  j["beta_shape"] = {m.config().beta_ws(), m.config().residual.w_dim};
   j["position_error_m"] = r.position_error;
   j["curvature_error_per_m"] = r.curvature_error;
-  j["frame"] = "blender";
-  std::ofstream out(a.params_out);
-  if (!out) throw std::runtime_error(a.params_out + ": cannot open for writing");
-  out << j.dump() << "\n";
+  write_latents_json(a.params_out, m, r.theta, r.beta, j);
   if (!a.hair_out.empty()) {
     std::vector<float> roots(3 * t.num_strands());
     for (size_t i = 0; i < t.num_strands(); ++i)
