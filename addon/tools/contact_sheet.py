@@ -1,0 +1,155 @@
+"""Contact sheets of Perm hairstyles rendered with Cycles (the pictures of docs/MODEL_CARD.md):
+
+    blender -b --factory-startup -P addon/tools/contact_sheet.py -- --kind random --out docs/images/samples.png \
+        [--model FILE] [--cell 256] [--samples 16] [--roots 10000] [--columns 6] [--first-seed 0]
+
+Kinds (each cell is one render of our head with its Perm hair, same camera and lights):
+  random    two rows of independent θ/β draws (seed s gives θ seed s, β seed 1000 + s): ψ = 0.7, then ψ = 1.0
+  interp    row 1: θ-only interpolation a -> b (β of a kept), row 2: β-only interpolation (θ of a kept)
+  transfer  per row: a target, the curliest of the first 32 samples (the β donor), the target with the
+            donor's β (θ kept: the same haircut with the donor's curls)
+The sheet is a PNG grid with thin gaps; --json writes which latents each cell shows.
+"""
+import json
+import os
+import sys
+import tempfile
+
+here = os.path.dirname(os.path.abspath(__file__))
+repo = os.path.dirname(os.path.dirname(here))
+for p in (os.environ.get("PERM_PYTHONPATH", os.path.join(repo, "build", "python")), os.path.join(repo, "addon")):
+    if p not in sys.path:
+        sys.path.insert(0, p)
+
+import bpy  # noqa: E402
+import numpy as np  # noqa: E402
+
+argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
+
+
+def arg(name, default, cast=str):
+    return cast(argv[argv.index(name) + 1]) if name in argv else default
+
+
+KIND = arg("--kind", "random")
+OUT = os.path.abspath(arg("--out", os.path.join(repo, "docs", "images", "perm_%s.png" % KIND)))
+MODEL = arg("--model", "")
+CELL = arg("--cell", 256, int)
+SAMPLES = arg("--samples", 16, int)
+ROOTS = arg("--roots", 10000, int)
+COLS = arg("--columns", 6, int)
+FIRST = arg("--first-seed", 0, int)
+GAP = 4
+if KIND not in ("random", "interp", "transfer"):
+    sys.exit("contact_sheet: --kind must be random, interp or transfer (got %r)" % KIND)
+if not (64 <= CELL <= 1024 and 1 <= SAMPLES <= 4096 and 1000 <= ROOTS <= 100000 and 2 <= COLS <= 12):
+    sys.exit("contact_sheet: --cell 64..1024, --samples 1..4096, --roots 1000..100000, --columns 2..12")
+
+import perm_hair  # noqa: E402
+from perm_hair import api, hair  # noqa: E402
+from perm_hair.core.model import get_model  # noqa: E402
+from perm_hair.core.params import HairParams  # noqa: E402
+
+
+def render_cell(theta, beta, path):
+    """One Cycles still of our head with the hair of (θ, β): float RGB [CELL, CELL, 3], top row first."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    perm_hair.register()
+    p = HairParams(model_path=MODEL, roots=ROOTS, points=32, radius=0.00012)
+    obj = hair.create(p, theta=theta, beta=beta)
+    skin = bpy.data.materials.new("skin")
+    skin.use_nodes = True
+    bsdf = skin.node_tree.nodes.get("Principled BSDF")
+    if bsdf is not None:
+        bsdf.inputs["Base Color"].default_value = (0.8, 0.6, 0.5, 1.0)
+    obj.parent.data.materials.append(skin)
+    api.render(path, samples=SAMPLES, size=CELL)
+    img = bpy.data.images.load(path)
+    px = np.empty(img.size[0] * img.size[1] * 4, np.float32)
+    img.pixels.foreach_get(px)
+    bpy.data.images.remove(img)
+    perm_hair.unregister()
+    return px.reshape(CELL, CELL, 4)[::-1, :, :3]  # Blender's pixel rows run bottom-up
+
+
+def save_sheet(cells, rows, cols, path):
+    H = rows * CELL + (rows + 1) * GAP
+    W = cols * CELL + (cols + 1) * GAP
+    sheet = np.ones((H, W, 4), np.float32)
+    for i, c in enumerate(cells):
+        if c is None:
+            continue
+        r, k = divmod(i, cols)
+        y, x = GAP + r * (CELL + GAP), GAP + k * (CELL + GAP)
+        sheet[y:y + CELL, x:x + CELL, :3] = c
+    img = bpy.data.images.new("sheet", W, H, alpha=False)
+    img.pixels.foreach_set(sheet[::-1].ravel())
+    img.filepath_raw = path
+    img.file_format = "PNG"
+    img.save()
+
+
+def curl_of(model, theta, beta, roots):
+    """Arc length / chord of the generated strands (1 = straight), the curl statistic used to pick a donor."""
+    out = model.generate(theta, beta, roots, filter=True)
+    pts = np.asarray(out.strands.points, np.float32).reshape(len(out.kept), -1, 3)
+    if len(pts) == 0:
+        return 1.0
+    arc = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(1)
+    chord = np.linalg.norm(pts[:, -1] - pts[:, 0], axis=1)
+    return float(np.mean(arc / np.maximum(chord, 1e-6)))
+
+
+def main():
+    perm_hair.register()
+    entry = get_model(MODEL)
+    m = entry.model
+    perm_hair.unregister()
+    lat = lambda s, psi: (np.asarray(m.sample_theta(s, truncation=psi), np.float32),  # noqa: E731
+                          np.asarray(m.sample_beta(1000 + s), np.float32))
+    jobs, info = [], []  # (theta, beta) per cell, None = empty
+    if KIND == "random":
+        rows = 2
+        for psi in (0.7, 1.0):
+            for k in range(COLS):
+                jobs.append(lat(FIRST + k, psi))
+                info.append({"theta_seed": FIRST + k, "beta_seed": 1000 + FIRST + k, "psi": psi})
+    elif KIND == "interp":
+        rows = 2
+        (ta, ba), (tb, bb) = lat(FIRST, 0.7), lat(FIRST + 1, 0.7)
+        for mode in ("theta", "beta"):
+            for k in range(COLS):
+                t = k / (COLS - 1)
+                th = (1 - t) * ta + t * tb if mode == "theta" else ta
+                be = (1 - t) * ba + t * bb if mode == "beta" else ba
+                jobs.append((th.astype(np.float32), be.astype(np.float32)))
+                info.append({"mode": mode, "t": t, "a": FIRST, "b": FIRST + 1, "psi": 0.7})
+    else:
+        rows = 3
+        from perm_hair.core import engine as core_engine
+        roots, _ = core_engine.sample_roots(2000, 0)
+        curls = [(curl_of(m, *lat(s, 0.7), roots), s) for s in range(FIRST, FIRST + 32)]
+        donor = max(curls)[1]
+        targets = [s for _, s in sorted(curls)[:rows]]  # the straightest samples show the transfer best
+        _, donor_beta = lat(donor, 0.7)
+        for s in targets:
+            th, be = lat(s, 0.7)
+            jobs += [(th, be), lat(donor, 0.7), (th, donor_beta)]
+            info += [{"role": "target", "seed": s}, {"role": "donor", "seed": donor, "curl": max(curls)[0]},
+                     {"role": "target theta + donor beta", "seed": s, "donor": donor}]
+    cols = 3 if KIND == "transfer" else COLS
+    cells = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i, (th, be) in enumerate(jobs):
+            cells.append(render_cell(th, be, os.path.join(tmp, "cell_%02d.png" % i)))
+            print("contact_sheet: %s cell %d/%d" % (KIND, i + 1, len(jobs)), flush=True)
+    os.makedirs(os.path.dirname(OUT), exist_ok=True)
+    save_sheet(cells, rows, cols, OUT)
+    if "--json" in argv:
+        with open(arg("--json", ""), "w") as f:
+            json.dump({"kind": KIND, "model": MODEL or "default", "rows": rows, "columns": cols, "cells": info}, f,
+                      indent=1)
+    print("contact_sheet: wrote %s (%d x %d cells of %d px)" % (OUT, rows, cols, CELL))
+
+
+main()
