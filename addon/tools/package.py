@@ -4,6 +4,8 @@
 
 Writes dist/perm_hair-<version>-legacy.zip (perm_hair/ with the native module copied to perm_hair/native/)
 and dist/perm_hair-<version>-extension.zip (manifest listing wheels/perm-<v>-<tag>-<tag>-linux_x86_64.whl).
+Both carry our head (assets/head -> perm_hair/assets/head) and the shipped default model
+(assets/models/perm_compact.safetensors -> perm_hair/models/), so an installed add-on needs no checkout.
 The wheel's tag comes from the compiled module's name (cpython-311 -> cp311): build the module once per
 Python you target and pass each folder with --native.
 """
@@ -17,6 +19,7 @@ import zipfile
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ADDON = os.path.join(os.path.dirname(HERE), "perm_hair")
+REPO = os.path.dirname(os.path.dirname(HERE))
 VERSION = "0.1.0"
 
 
@@ -27,6 +30,19 @@ def _addon_files():
             if not f.endswith(".pyc"):
                 full = os.path.join(root, f)
                 yield full, os.path.relpath(full, os.path.dirname(ADDON))
+
+
+def _asset_files():
+    """(path, arc under perm_hair/) of the head and the shipped model: where core/model.py looks first."""
+    head = os.path.join(REPO, "assets", "head")
+    if not os.path.isfile(os.path.join(head, "head.obj")):
+        raise SystemExit("package: %s/head.obj not found (the add-on needs our head)" % head)
+    for f in sorted(os.listdir(head)):
+        if os.path.isfile(os.path.join(head, f)):
+            yield os.path.join(head, f), "perm_hair/assets/head/" + f
+    model = os.path.join(REPO, "assets", "models", "perm_compact.safetensors")
+    if os.path.isfile(model):
+        yield model, "perm_hair/models/perm_compact.safetensors"
 
 
 def build_wheel(native_dir, out_dir):
@@ -65,7 +81,7 @@ def main():
     wheels = [build_wheel(d, a.out) for d in a.native]
     legacy = os.path.join(a.out, "perm_hair-%s-legacy.zip" % VERSION)
     with zipfile.ZipFile(legacy, "w", zipfile.ZIP_DEFLATED) as z:
-        for full, arc in _addon_files():
+        for full, arc in list(_addon_files()) + list(_asset_files()):
             z.write(full, arc)
         if a.native:
             for f in glob.glob(os.path.join(a.native[0], "perm", "*")):
@@ -73,7 +89,7 @@ def main():
                     z.write(f, "perm_hair/native/perm/" + os.path.basename(f))
     ext = os.path.join(a.out, "perm_hair-%s-extension.zip" % VERSION)
     with zipfile.ZipFile(ext, "w", zipfile.ZIP_DEFLATED) as z:
-        for full, arc in _addon_files():
+        for full, arc in list(_addon_files()) + list(_asset_files()):
             arc = arc[len("perm_hair/"):]
             if arc == "blender_manifest.toml":
                 text = open(full).read()
