@@ -1,0 +1,176 @@
+// `perm eval MODEL`: the evaluation of a whole Perm model on held-out groom styles (issue 5): the codec's
+// position/curvature error, F's upsampling error, the VAE's reconstruction error, sample quality of G
+// (precision/recall in a space of hairstyle descriptors, artefact rates), θ/β disentanglement on swapped
+// pairs and the full-M time — printed against the shipped-model targets.
+//
+// Frame: ours (metres, +Z up, face toward -Y); every result is in metres, 1/m and ms (the report prints
+// mm and 1/mm). Held-out styles are held_out_seed(0 .. held_out-1): never in a training pool.
+// Deterministic for fixed options (same machine), except the timings.
+#pragma once
+
+#include <Eigen/Core>
+#include <array>
+#include <cstddef>
+#include <cstdint>
+#include <functional>
+#include <limits>
+#include <map>
+#include <string>
+#include <vector>
+
+#include "perm/strands.h"
+#include "perm/train/codec_train.h"
+#include "perm/train/dataset.h"
+
+namespace perm {
+class Head;
+namespace model {
+class PermModel;
+}
+}  // namespace perm
+
+namespace perm::train {
+
+// ---- hairstyle descriptors --------------------------------------------------------------------------------
+
+// Statistics of one hairstyle (a set of strands): haircut (length, volume), curls, parting.
+struct StyleDescriptor {
+  double length_mean = 0, length_spread = 0;  // m: mean and standard deviation of strand arc length
+  double volume_offset = 0;   // m: mean over points of |p - c| - |root - c| (how far hair stands off the head)
+  double volume_extent = 0;   // m: diagonal of the bounding box of all points
+  double curvature_mean = 0;  // 1/m: mean inverse circumradius over interior points (PERM_REFERENCE §7.2)
+  double curl_ratio = 0;      // 1 - mean(chord / arc length): 0 for straight strands, toward 1 for coils
+  // Crown strands (root elevation above c >= 45°): direction from the root to the point at 1/10 of the
+  // strand. part_asymmetry = mean of its x component (side parts: != 0); part_spread = mean of its x component
+  // times the side of the root (sign of root x - c x): > 0 when hair falls away from the midline (a parting).
+  double part_asymmetry = 0, part_spread = 0;
+
+  static constexpr int kSize = 8;
+  std::array<double, kSize> values() const;             // in the order of names()
+  static const std::array<const char*, kSize>& names();  // "length_mean", ...
+};
+// strands: any point counts >= 2 (curvature needs >= 3); centre: 3 floats (our frame, m; the head's
+// centroid). No strands: all zeros.
+StyleDescriptor style_descriptor(const Strands& strands, const float centre[3]);
+
+// Descriptor indices of the haircut statistics (length, volume) and of the curl statistics.
+const std::vector<int>& haircut_descriptor_indices();  // length_mean, length_spread, volume_offset, volume_extent
+const std::vector<int>& curl_descriptor_indices();     // curvature_mean, curl_ratio
+
+// ---- precision and recall (Kynkäänniemi et al. 2019) ------------------------------------------------------
+
+struct PrecisionRecall {
+  double precision = 0, recall = 0;
+};
+// real #R by D, fake #F by D (R, F > k). The k-NN radius of a row is its distance to the k-th nearest other
+// row of its own set. precision = fraction of fake rows within the radius of at least one real row;
+// recall = fraction of real rows within the radius of at least one fake row (distances <= radius count).
+PrecisionRecall precision_recall(const Eigen::MatrixXd& real, const Eigen::MatrixXd& fake, int k = 3);
+// (x - mean) / std per column, mean and std of `reference` (#N by D, N >= 1; std 0 -> 1).
+Eigen::MatrixXd standardise(const Eigen::MatrixXd& x, const Eigen::MatrixXd& reference);
+// Descriptors as rows (#N by kSize).
+Eigen::MatrixXd descriptor_matrix(const std::vector<StyleDescriptor>& d);
+
+// ---- artefacts ---------------------------------------------------------------------------------------------
+
+struct ArtefactOptions {
+  float min_length = 0.01f;          // m: a strand outside bald areas shorter than this (the model filter's default)
+  float penetration_depth = 0.002f;  // m: a non-root point deeper inside the head (beyond the SDF grid's error)
+  // Flyaway explosions: longer than max_length, a point farther than max_extent from the root (m; eval sets
+  // both to 1.5x the held-out maxima), or a segment longer than segment_jump x the strand's mean segment
+  // and longer than min_jump (m).
+  float max_length = std::numeric_limits<float>::infinity();
+  float max_extent = std::numeric_limits<float>::infinity();
+  float segment_jump = 5.f;
+  float min_jump = 0.002f;
+};
+struct ArtefactCounts {
+  size_t strands = 0;                                       // strands looked at
+  size_t short_strands = 0, penetrating = 0, flyaway = 0;  // a strand may count in several
+  size_t any = 0;                                           // strands with at least one artefact
+  double rate() const { return strands ? double(any) / double(strands) : 0.0; }
+  ArtefactCounts& operator+=(const ArtefactCounts& o);
+};
+// strands: the non-bald strands (>= 2 points each). sdf(p) = signed distance (m, negative inside) to the
+// head; null: no penetration check. Strands with non-finite points count as flyaways.
+ArtefactCounts count_artefacts(const Strands& strands, const std::function<float(const float* p)>& sdf,
+                               const ArtefactOptions& options = {});
+
+// ---- the whole evaluation ---------------------------------------------------------------------------------
+
+struct EvalOptions {
+  size_t held_out = 32;          // held-out styles for every section (>= k + 1)
+  size_t samples = 64;           // samples of G per ψ (>= k + 1); consecutive samples make the β-swap pairs
+  size_t roots = 2000;           // roots per sample and per held-out style for the statistics (sections 4, 5)
+  size_t codec_strands = 2000;   // strands per held-out style for the codec errors
+  std::vector<int> codec_coeffs = {10, 64};
+  std::vector<float> psis = {1.f, 0.7f};  // truncation of the samples; disentanglement uses the first
+  int k = 3;                     // k-NN of precision/recall
+  size_t timing_roots = 10000;
+  int timing_runs = 5;           // full-M runs (every stage recomputed); the median is reported
+  uint64_t seed = 0;             // sample i: θ = sample_theta(seed + i, ψ), β = sample_beta(seed + i)
+  ArtefactOptions artefacts;     // max_length / max_extent: infinite = 1.5x the held-out maxima
+  // Progress: (section done, sections, name of the section just finished).
+  ItemCallback progress;
+};
+
+struct StrandErrors {
+  double position = 0, curvature = 0;  // m, 1/m: mean over strands
+  size_t strands = 0, styles = 0;
+};
+
+struct SampleQuality {
+  float psi = 1.f;
+  size_t samples = 0;
+  PrecisionRecall pr;
+  ArtefactCounts artefacts;       // over every non-bald strand of every sample
+  size_t bald = 0, roots = 0;     // roots dropped as bald / all roots, over all samples
+  StyleDescriptor mean;           // mean descriptor of the samples
+};
+
+struct Disentanglement {
+  size_t pairs = 0;               // (A, B) = samples (2j, 2j+1) at psis[0]; AB = M(θ_A, β_B)
+  double guide_distance = 0;      // m: max point distance between the guide strands of AA and AB
+  double haircut_change = 0;      // Σ|h(AB) - h(AA)| / Σ|h(BB) - h(AA)| (standardised haircut statistics)
+  double curl_moved = 0;          // Σ (c(AB) - c(AA))·(c(BB) - c(AA)) / Σ |c(BB) - c(AA)|² (1 = all the way)
+};
+
+struct ModelTiming {
+  size_t roots = 0;
+  std::vector<double> runs_ms;    // full M per run, every stage recomputed
+  double median_ms = 0;
+  std::map<std::string, double> stages_ms;  // stages of the median run
+};
+
+struct ModelEval {
+  std::string model;              // what was evaluated (the caller's name for it)
+  std::string config;
+  size_t held_out = 0;            // held-out styles
+  CodecEval codec;                // section 1 (the model's own codec)
+  StrandErrors superres, vae;     // sections 2, 3
+  ArtefactOptions artefact_limits;  // the limits used (max_length / max_extent from the held-out styles)
+  ArtefactCounts held_out_artefacts;  // the same counter on the held-out styles (the data's own rate)
+  StyleDescriptor held_out_mean;
+  std::vector<SampleQuality> samples;  // section 4, one per ψ
+  Disentanglement pairs;          // section 5
+  ModelTiming timing;             // section 6
+  double seconds = 0;             // wall time of the evaluation
+};
+
+// The shipped-model targets (issue 5).
+struct EvalTargets {
+  double codec64_mm = 0.5, superres_mm = 5, vae_mm = 5, precision = 0.6, recall = 0.6, artefacts = 0.02,
+         full_ms = 100;
+};
+
+// Checks the options (std::invalid_argument naming the option) — cheap, call before loading anything big.
+void check_eval_options(const EvalOptions& options);
+// Runs every section on `model` (its head set here from `head`). Checks options and the model's codec first.
+ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOptions& options = {});
+
+// The report as text (every section, each target with PASS/MISS and by how much) and as JSON (the same
+// numbers in SI units plus {"targets": {name: {value, target, pass}}}).
+std::string eval_report(const ModelEval& e, const EvalTargets& targets = {});
+std::string eval_json(const ModelEval& e, const EvalTargets& targets = {});
+
+}  // namespace perm::train

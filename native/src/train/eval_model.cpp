@@ -1,0 +1,694 @@
+// `perm eval MODEL` (perm/train/eval.h): descriptors, precision/recall, artefacts and the six sections.
+#include "perm/train/eval.h"
+
+#include <algorithm>
+#include <chrono>
+#include <cmath>
+#include <cstdio>
+#include <cstring>
+#include <nlohmann/json.hpp>
+#include <sstream>
+#include <stdexcept>
+
+#include "perm/groom.h"
+#include "perm/hair.h"
+#include "perm/model/perm.h"
+#include "perm/nn/ops.h"
+#include "perm/scalp.h"
+#include "perm/train/trainers.h"
+#include "trainer_detail.h"
+
+namespace perm::train {
+
+namespace {
+
+using Clock = std::chrono::steady_clock;
+double seconds_since(Clock::time_point t0) { return std::chrono::duration<double>(Clock::now() - t0).count(); }
+
+double dist3(const float* a, const float* b) {
+  const double x = double(a[0]) - b[0], y = double(a[1]) - b[1], z = double(a[2]) - b[2];
+  return std::sqrt(x * x + y * y + z * z);
+}
+
+}  // namespace
+
+// ---- descriptors -------------------------------------------------------------------------------------------
+
+std::array<double, StyleDescriptor::kSize> StyleDescriptor::values() const {
+  return {length_mean, length_spread, volume_offset, volume_extent, curvature_mean, curl_ratio, part_asymmetry,
+          part_spread};
+}
+
+const std::array<const char*, StyleDescriptor::kSize>& StyleDescriptor::names() {
+  static const std::array<const char*, kSize> n = {"length_mean",    "length_spread", "volume_offset",
+                                                   "volume_extent",  "curvature_mean", "curl_ratio",
+                                                   "part_asymmetry", "part_spread"};
+  return n;
+}
+
+const std::vector<int>& haircut_descriptor_indices() {
+  static const std::vector<int> i = {0, 1, 2, 3};
+  return i;
+}
+const std::vector<int>& curl_descriptor_indices() {
+  static const std::vector<int> i = {4, 5};
+  return i;
+}
+
+StyleDescriptor style_descriptor(const Strands& s, const float c[3]) {
+  StyleDescriptor d;
+  const size_t n = s.num_strands();
+  if (n == 0) return d;
+  // Serial double sums: the same bits whatever the thread count.
+  double len_sum = 0, len_sq = 0, vol_sum = 0, curv_sum = 0, chord_sum = 0, asym = 0, spread = 0;
+  size_t vol_n = 0, curv_n = 0, chord_n = 0, crown_n = 0;
+  float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
+  const double crown_sin = std::sin(M_PI / 4);  // root elevation >= 45° above the centre
+  for (size_t i = 0; i < n; ++i) {
+    const size_t m = s.strand_size(i);
+    const float* p = s.strand(i);
+    if (m == 0) continue;
+    double len = 0;
+    for (size_t q = 1; q < m; ++q) len += dist3(p + 3 * q, p + 3 * (q - 1));
+    len_sum += len;
+    len_sq += len * len;
+    const double r0 = dist3(p, c);
+    for (size_t q = 0; q < m; ++q) {
+      vol_sum += dist3(p + 3 * q, c) - r0;
+      for (int k = 0; k < 3; ++k) lo[k] = std::min(lo[k], p[3 * q + k]), hi[k] = std::max(hi[k], p[3 * q + k]);
+    }
+    vol_n += m;
+    for (size_t q = 1; q + 1 < m; ++q) curv_sum += curvature(p + 3 * (q - 1), p + 3 * q, p + 3 * (q + 1));
+    if (m >= 3) curv_n += m - 2;
+    if (len > 0) {
+      chord_sum += dist3(p + 3 * (m - 1), p) / len;
+      ++chord_n;
+    }
+    const double vx = double(p[0]) - c[0], vy = double(p[1]) - c[1], vz = double(p[2]) - c[2];
+    const double vr = std::sqrt(vx * vx + vy * vy + vz * vz);
+    if (m >= 2 && vr > 0 && vz >= crown_sin * vr) {
+      const size_t q = std::max<size_t>(1, m / 10);
+      const double dx = double(p[3 * q]) - p[0], dn = dist3(p + 3 * q, p);
+      if (dn > 0) {
+        asym += dx / dn;
+        spread += dx / dn * double((vx > 0) - (vx < 0));
+        ++crown_n;
+      }
+    }
+  }
+  const double nn = double(n);
+  d.length_mean = len_sum / nn;
+  d.length_spread = std::sqrt(std::max(0.0, len_sq / nn - d.length_mean * d.length_mean));
+  d.volume_offset = vol_n ? vol_sum / double(vol_n) : 0.0;
+  if (vol_n) {
+    const double ex = double(hi[0]) - lo[0], ey = double(hi[1]) - lo[1], ez = double(hi[2]) - lo[2];
+    d.volume_extent = std::sqrt(ex * ex + ey * ey + ez * ez);
+  }
+  d.curvature_mean = curv_n ? curv_sum / double(curv_n) : 0.0;
+  d.curl_ratio = chord_n ? 1.0 - chord_sum / double(chord_n) : 0.0;
+  if (crown_n) d.part_asymmetry = asym / double(crown_n), d.part_spread = spread / double(crown_n);
+  return d;
+}
+
+Eigen::MatrixXd descriptor_matrix(const std::vector<StyleDescriptor>& d) {
+  Eigen::MatrixXd m(Eigen::Index(d.size()), StyleDescriptor::kSize);
+  for (size_t i = 0; i < d.size(); ++i) {
+    const auto v = d[i].values();
+    for (int j = 0; j < StyleDescriptor::kSize; ++j) m(Eigen::Index(i), j) = v[size_t(j)];
+  }
+  return m;
+}
+
+// ---- precision / recall ------------------------------------------------------------------------------------
+
+namespace {
+
+void check_finite_rows(const Eigen::MatrixXd& x, const char* what) {
+  if (!x.allFinite()) throw std::invalid_argument(std::string("precision_recall: ") + what + " has non-finite values");
+}
+
+// Distance from every row of x to its k-th nearest other row of x.
+std::vector<double> knn_radii(const Eigen::MatrixXd& x, int k) {
+  const Eigen::Index n = x.rows();
+  std::vector<double> r(static_cast<size_t>(n));
+  std::vector<double> d;
+  for (Eigen::Index i = 0; i < n; ++i) {
+    d.clear();
+    for (Eigen::Index j = 0; j < n; ++j)
+      if (j != i) d.push_back((x.row(i) - x.row(j)).norm());
+    std::nth_element(d.begin(), d.begin() + (k - 1), d.end());
+    r[size_t(i)] = d[size_t(k - 1)];
+  }
+  return r;
+}
+
+// Fraction of rows of q inside at least one ball (centre row of x, radius r).
+double coverage(const Eigen::MatrixXd& q, const Eigen::MatrixXd& x, const std::vector<double>& r) {
+  size_t inside = 0;
+  for (Eigen::Index i = 0; i < q.rows(); ++i)
+    for (Eigen::Index j = 0; j < x.rows(); ++j)
+      if ((q.row(i) - x.row(j)).norm() <= r[size_t(j)]) {
+        ++inside;
+        break;
+      }
+  return q.rows() ? double(inside) / double(q.rows()) : 0.0;
+}
+
+}  // namespace
+
+PrecisionRecall precision_recall(const Eigen::MatrixXd& real, const Eigen::MatrixXd& fake, int k) {
+  if (k < 1) throw std::invalid_argument("precision_recall: k = " + std::to_string(k) + ", expected >= 1");
+  if (real.cols() != fake.cols())
+    throw std::invalid_argument("precision_recall: real has " + std::to_string(real.cols()) + " columns, fake " +
+                                std::to_string(fake.cols()));
+  if (real.rows() <= k || fake.rows() <= k)
+    throw std::invalid_argument("precision_recall: k = " + std::to_string(k) + " needs more than k rows in each set (real " +
+                                std::to_string(real.rows()) + ", fake " + std::to_string(fake.rows()) + ")");
+  check_finite_rows(real, "real");
+  check_finite_rows(fake, "fake");
+  PrecisionRecall pr;
+  pr.precision = coverage(fake, real, knn_radii(real, k));
+  pr.recall = coverage(real, fake, knn_radii(fake, k));
+  return pr;
+}
+
+Eigen::MatrixXd standardise(const Eigen::MatrixXd& x, const Eigen::MatrixXd& reference) {
+  if (reference.rows() < 1) throw std::invalid_argument("standardise: empty reference");
+  if (x.cols() != reference.cols())
+    throw std::invalid_argument("standardise: " + std::to_string(x.cols()) + " columns, reference has " +
+                                std::to_string(reference.cols()));
+  const Eigen::RowVectorXd mean = reference.colwise().mean();
+  Eigen::RowVectorXd sd = ((reference.rowwise() - mean).array().square().colwise().sum() / double(reference.rows()))
+                              .sqrt()
+                              .matrix();
+  for (Eigen::Index j = 0; j < sd.size(); ++j)
+    if (!(sd[j] > 0)) sd[j] = 1;
+  return ((x.rowwise() - mean).array().rowwise() / sd.array()).matrix();
+}
+
+// ---- artefacts -----------------------------------------------------------------------------------------------
+
+ArtefactCounts& ArtefactCounts::operator+=(const ArtefactCounts& o) {
+  strands += o.strands, short_strands += o.short_strands, penetrating += o.penetrating, flyaway += o.flyaway;
+  any += o.any;
+  return *this;
+}
+
+ArtefactCounts count_artefacts(const Strands& s, const std::function<float(const float*)>& sdf,
+                               const ArtefactOptions& o) {
+  const long long n = (long long)s.num_strands();
+  size_t n_short = 0, n_pen = 0, n_fly = 0, n_any = 0;
+#pragma omp parallel for schedule(dynamic, 64) reduction(+ : n_short, n_pen, n_fly, n_any)
+  for (long long i = 0; i < n; ++i) {
+    const size_t m = s.strand_size(size_t(i));
+    const float* p = s.strand(size_t(i));
+    bool finite = true;
+    for (size_t q = 0; q < 3 * m; ++q) finite = finite && std::isfinite(p[q]);
+    double len = 0, seg_max = 0, extent = 0;
+    bool pen = false;
+    if (finite) {
+      for (size_t q = 1; q < m; ++q) {
+        const double seg = dist3(p + 3 * q, p + 3 * (q - 1));
+        len += seg;
+        seg_max = std::max(seg_max, seg);
+        extent = std::max(extent, dist3(p + 3 * q, p));
+        if (sdf && !pen && sdf(p + 3 * q) < -o.penetration_depth) pen = true;
+      }
+    }
+    const bool is_short = finite && len < o.min_length;
+    const double seg_mean = m > 1 ? len / double(m - 1) : 0.0;
+    const bool fly = !finite || len > o.max_length || extent > o.max_extent ||
+                     (seg_max > o.min_jump && seg_max > o.segment_jump * seg_mean);
+    n_short += is_short, n_pen += pen, n_fly += fly, n_any += (is_short || pen || fly);
+  }
+  ArtefactCounts c;
+  c.strands = size_t(n), c.short_strands = n_short, c.penetrating = n_pen, c.flyaway = n_fly, c.any = n_any;
+  return c;
+}
+
+// ---- the evaluation ----------------------------------------------------------------------------------------
+
+void check_eval_options(const EvalOptions& o) {
+  if (o.k < 1) throw std::invalid_argument("--k: " + std::to_string(o.k) + ", expected >= 1");
+  const size_t need = size_t(o.k) + 1;
+  if (o.held_out < 1) throw std::invalid_argument("--held-out: 0 styles, expected >= 1");
+  if (o.held_out < need)
+    throw std::invalid_argument("--held-out: " + std::to_string(o.held_out) + " styles; precision/recall with k = " +
+                                std::to_string(o.k) + " needs at least " + std::to_string(need));
+  if (o.samples < need)
+    throw std::invalid_argument("--samples: " + std::to_string(o.samples) + "; precision/recall with k = " +
+                                std::to_string(o.k) + " needs at least " + std::to_string(need));
+  if (o.held_out > 100000 || o.samples > 100000)
+    throw std::invalid_argument("--held-out / --samples: at most 100000");
+  if (o.roots < 1 || o.roots > 1000000) throw std::invalid_argument("--roots: " + std::to_string(o.roots) + ", expected 1 .. 1e6");
+  if (o.codec_strands < 1 || o.codec_strands > 1000000)
+    throw std::invalid_argument("--codec-strands: " + std::to_string(o.codec_strands) + ", expected 1 .. 1e6");
+  if (o.timing_roots < 1 || o.timing_roots > 1000000)
+    throw std::invalid_argument("--timing-roots: " + std::to_string(o.timing_roots) + ", expected 1 .. 1e6");
+  if (o.timing_runs < 1 || o.timing_runs > 1000)
+    throw std::invalid_argument("--timing-runs: " + std::to_string(o.timing_runs) + ", expected 1 .. 1000");
+  if (o.codec_coeffs.empty()) throw std::invalid_argument("--coeffs: empty list");
+  for (int k : o.codec_coeffs)
+    if (k < 1 || k > kMaxCoeffs)
+      throw std::invalid_argument("--coeffs: " + std::to_string(k) + " outside [1, " + std::to_string(kMaxCoeffs) + "]");
+  if (o.psis.empty()) throw std::invalid_argument("--psi: empty list");
+  for (float p : o.psis)
+    if (!std::isfinite(p) || p < 0.f || p > 2.f)
+      throw std::invalid_argument("--psi: " + std::to_string(p) + " outside [0, 2]");
+  const ArtefactOptions& a = o.artefacts;
+  if (!(a.min_length >= 0) || !(a.penetration_depth >= 0) || !(a.max_length > 0) || !(a.max_extent > 0) ||
+      !(a.segment_jump > 1) || !(a.min_jump >= 0))
+    throw std::invalid_argument(
+        "artefact options: expected min_length >= 0, penetration_depth >= 0, max_length > 0, max_extent > 0, "
+        "segment_jump > 1, min_jump >= 0");
+}
+
+namespace {
+
+// Hair texels of a single-item batch.
+std::vector<int32_t> hair_texels(const GeometryTexture& t) {
+  std::vector<int32_t> out;
+  for (size_t i = 0; i < t.mask.size(); ++i)
+    if (t.mask[i]) out.push_back(int32_t(i));
+  return out;
+}
+
+// Strands decoded (zero roots: both errors ignore a common translation) from k channels of a [1,C,R,R]
+// tensor at the texels.
+Strands decode_at(const StrandCodec& codec, int k, const nn::Tensor& t, const std::vector<int32_t>& texels) {
+  const int64_t RR = int64_t(t.shape()[2]) * t.shape()[3];
+  std::vector<float> coeffs(texels.size() * size_t(k));
+  for (size_t j = 0; j < texels.size(); ++j)
+    for (int c = 0; c < k; ++c) coeffs[j * size_t(k) + size_t(c)] = t.data()[c * RR + texels[j]];
+  Strands s = Strands::uniform(texels.size(), kStrandSamples);
+  codec.decode_into(coeffs.data(), size_t(k), texels.size(), k, nullptr, s.points.data());
+  return s;
+}
+
+void add_errors(StrandErrors& e, const Strands& pred, const Strands& gt) {
+  const size_t n = pred.num_strands();
+  if (n == 0) return;
+  const double w = double(n), tot = double(e.strands) + w;
+  e.position = (e.position * double(e.strands) + position_error(pred, gt) * w) / tot;
+  e.curvature = (e.curvature * double(e.strands) + curvature_error(pred, gt) * w) / tot;
+  e.strands += n;
+  ++e.styles;
+}
+
+// Codec round trip at K = 64 (what the model can produce at best): the held-out reference for descriptors.
+Strands codec_round_trip(const StrandCodec& codec, const Strands& s) {
+  if (s.num_strands() == 0) return s;
+  const RowMatrixXf c = codec.encode(s);
+  RowMatrixXf roots(Eigen::Index(s.num_strands()), 3);
+  for (size_t j = 0; j < s.num_strands(); ++j)
+    for (int d = 0; d < 3; ++d) roots(Eigen::Index(j), d) = s.strand(j)[d];
+  return codec.decode(c, roots);
+}
+
+double max_guide_distance(const Strands& a, const Strands& b) {
+  if (a.points.size() != b.points.size()) return INFINITY;
+  double m = 0;
+  for (size_t q = 0; q < a.num_points(); ++q) m = std::max(m, dist3(a.points.data() + 3 * q, b.points.data() + 3 * q));
+  return m;
+}
+
+void strand_extent(const Strands& s, double* max_len, double* max_ext) {
+  for (size_t i = 0; i < s.num_strands(); ++i) {
+    const float* p = s.strand(i);
+    double len = 0;
+    for (size_t q = 1; q < s.strand_size(i); ++q) {
+      len += dist3(p + 3 * q, p + 3 * (q - 1));
+      *max_ext = std::max(*max_ext, dist3(p + 3 * q, p));
+    }
+    *max_len = std::max(*max_len, len);
+  }
+}
+
+StyleDescriptor mean_descriptor(const std::vector<StyleDescriptor>& d) {
+  StyleDescriptor m;
+  if (d.empty()) return m;
+  const Eigen::RowVectorXd v = descriptor_matrix(d).colwise().mean();
+  m.length_mean = v[0], m.length_spread = v[1], m.volume_offset = v[2], m.volume_extent = v[3];
+  m.curvature_mean = v[4], m.curl_ratio = v[5], m.part_asymmetry = v[6], m.part_spread = v[7];
+  return m;
+}
+
+}  // namespace
+
+ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOptions& o) {
+  check_eval_options(o);
+  check_training_codec(model.codec(), kMaxCoeffs, "model codec");
+  const auto t_start = Clock::now();
+  ModelEval e;
+  e.config = model.config().name;
+  e.held_out = o.held_out;
+  const size_t sections = 6;
+  size_t done = 0;
+  auto section_done = [&](const char* name) {
+    if (o.progress) o.progress(++done, sections, name);
+  };
+  model.set_head(head);
+  const float* centre = head.centroid();
+
+  // 1. The codec on held-out strands.
+  e.codec = eval_codec(model.codec(), head, o.codec_coeffs, o.held_out, o.codec_strands);
+  section_done("codec");
+
+  // 2, 3. F and the VAE on held-out textures at the model's resolution (one at a time: paper textures are
+  // 16 MB each).
+  {
+    const int R = model.config().texture_resolution(), g = model.config().guide_resolution();
+    GroomTextureSource src(head, model.codec(), R, /*held_out=*/true);
+    model.superres().set_training(false);
+    model.encoder().set_training(false);
+    model::ResidualDecoder& D = model.residual();
+    for (size_t i = 0; i < o.held_out; ++i) {
+      const TrainingPool pool = TrainingPool::from_textures({src.texture(i)});
+      const TextureBatch b = make_batch(pool, {0}, g);
+      const std::vector<int32_t> texels = hair_texels(b.items[0]);
+      if (texels.empty()) continue;
+      const nn::Tensor low = model.superres().forward(b.guide, b.guide_mask);
+      add_errors(e.superres, decode_at(model.guide_codec(), kGuideCoeffs, low, texels),
+                 decode_at(model.guide_codec(), kGuideCoeffs, b.low, texels));
+      const model::EncoderOutput enc = model.encoder().forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
+      const model::TextureOutput out = D.synthesize(detail::broadcast_ws(enc.mu, model.config().beta_ws()));
+      const nn::Tensor pred = nn::concat_channels(b.low, out.image), gt = nn::concat_channels(b.low, b.residual);
+      add_errors(e.vae, decode_at(model.codec(), kMaxCoeffs, pred, texels),
+                 decode_at(model.codec(), kMaxCoeffs, gt, texels));
+    }
+    model.invalidate();
+  }
+  section_done("superres");
+  section_done("vae");
+
+  // 4. Held-out styles: descriptors (through the codec, as the model's output is), limits, the data's own
+  // artefact rate.
+  const SdfGrid& grid = head.sdf_grid();
+  const std::function<float(const float*)> sdf = [&grid](const float* p) { return grid.sample(p); };
+  std::vector<StyleDescriptor> real;
+  {
+    const groom::Environment env = groom::head_environment(head);
+    double max_len = 0, max_ext = 0;
+    ArtefactOptions data_limits = o.artefacts;
+    data_limits.max_length = data_limits.max_extent = INFINITY;  // the data's own maxima: never beyond 1.5x
+    for (size_t i = 0; i < o.held_out; ++i) {
+      const Strands s = groom_strands(head, env, groom::sample_style(held_out_seed(i)), o.roots);
+      strand_extent(s, &max_len, &max_ext);
+      e.held_out_artefacts += count_artefacts(s, sdf, data_limits);
+      real.push_back(style_descriptor(codec_round_trip(model.codec(), s), centre));
+    }
+    e.artefact_limits = o.artefacts;
+    if (std::isinf(e.artefact_limits.max_length)) e.artefact_limits.max_length = float(1.5 * max_len);
+    if (std::isinf(e.artefact_limits.max_extent)) e.artefact_limits.max_extent = float(1.5 * max_ext);
+    e.held_out_mean = mean_descriptor(real);
+  }
+  const Eigen::MatrixXd real_m = descriptor_matrix(real);
+  const Eigen::MatrixXd real_std = standardise(real_m, real_m);
+
+  // 4, 5. Samples of G per ψ; pairs (2j, 2j+1) of the first ψ for the β swap.
+  const RootSet roots = head.sample_roots(o.roots, 0);
+  model::FilterOptions bald_only;  // artefacts: every non-bald strand, short ones included
+  bald_only.min_length = 0.f;
+  const model::FilterOptions user;  // descriptors: what a user gets (bald and short strands filtered)
+  std::vector<double> hair_num, hair_den, curl_num, curl_den;
+  double guide_max = 0;
+  for (size_t pi = 0; pi < o.psis.size(); ++pi) {
+    SampleQuality q;
+    q.psi = o.psis[pi];
+    std::vector<StyleDescriptor> fake;
+    nn::Tensor theta_prev;
+    Strands guides_prev;
+    StyleDescriptor desc_prev;
+    for (size_t i = 0; i < o.samples; ++i) {
+      const nn::Tensor theta = model.sample_theta(o.seed + i, q.psi), beta = model.sample_beta(o.seed + i);
+      const model::PermOutput& a = model.generate(theta, beta, roots.positions.data(), roots.size(), bald_only);
+      q.artefacts += count_artefacts(a.strands, sdf, e.artefact_limits);
+      q.bald += a.report.bald;
+      q.roots += a.report.roots;
+      const model::PermOutput& u = model.generate(theta, beta, roots.positions.data(), roots.size(), user);
+      fake.push_back(style_descriptor(u.strands, centre));
+      if (pi != 0) continue;
+      if (i % 2 == 0) {
+        theta_prev = theta;
+        guides_prev = u.guide_strands;
+        desc_prev = fake.back();
+        continue;
+      }
+      // AA = sample i-1, BB = sample i, AB = (θ of i-1, β of i), every stage recomputed.
+      model.invalidate();
+      const model::PermOutput& ab = model.generate(theta_prev, beta, roots.positions.data(), roots.size(), user);
+      guide_max = std::max(guide_max, max_guide_distance(guides_prev, ab.guide_strands));
+      const StyleDescriptor desc_ab = style_descriptor(ab.strands, centre);
+      const Eigen::MatrixXd three =
+          standardise(descriptor_matrix({desc_prev, desc_ab, fake.back()}), real_m);  // AA, AB, BB
+      double hn = 0, hd = 0, cn = 0, cd = 0;
+      for (int j : haircut_descriptor_indices()) {
+        hn += (three(1, j) - three(0, j)) * (three(1, j) - three(0, j));
+        hd += (three(2, j) - three(0, j)) * (three(2, j) - three(0, j));
+      }
+      for (int j : curl_descriptor_indices()) {
+        cn += (three(1, j) - three(0, j)) * (three(2, j) - three(0, j));
+        cd += (three(2, j) - three(0, j)) * (three(2, j) - three(0, j));
+      }
+      hair_num.push_back(std::sqrt(hn));
+      hair_den.push_back(std::sqrt(hd));
+      curl_num.push_back(cn);
+      curl_den.push_back(cd);
+    }
+    q.samples = o.samples;
+    q.pr = precision_recall(real_std, standardise(descriptor_matrix(fake), real_m), o.k);
+    q.mean = mean_descriptor(fake);
+    e.samples.push_back(q);
+  }
+  {
+    Disentanglement& d = e.pairs;
+    d.pairs = hair_num.size();
+    d.guide_distance = guide_max;
+    double hn = 0, hd = 0, cn = 0, cd = 0;
+    for (size_t j = 0; j < d.pairs; ++j) hn += hair_num[j], hd += hair_den[j], cn += curl_num[j], cd += curl_den[j];
+    d.haircut_change = hd > 0 ? hn / hd : 0.0;
+    d.curl_moved = cd > 0 ? cn / cd : 0.0;
+  }
+  section_done("samples");
+  section_done("pairs");
+
+  // 6. Full M at timing_roots: every stage recomputed each run.
+  {
+    const RootSet troots = head.sample_roots(o.timing_roots, 0);
+    const nn::Tensor theta = model.sample_theta(o.seed, 1.f), beta = model.sample_beta(o.seed);
+    std::vector<std::pair<double, std::map<std::string, double>>> runs;
+    for (int r = 0; r < o.timing_runs; ++r) {
+      model.invalidate();
+      const auto t0 = Clock::now();
+      const model::PermOutput& out = model.generate(theta, beta, troots.positions.data(), troots.size(), user);
+      runs.push_back({1e3 * seconds_since(t0), out.timings_ms});
+    }
+    e.timing.roots = troots.size();
+    for (const auto& r : runs) e.timing.runs_ms.push_back(r.first);
+    std::vector<size_t> order(runs.size());
+    for (size_t i = 0; i < order.size(); ++i) order[i] = i;
+    std::sort(order.begin(), order.end(), [&](size_t a, size_t b) { return runs[a].first < runs[b].first; });
+    const size_t mid = order[(order.size() - 1) / 2];
+    e.timing.median_ms = runs[mid].first;
+    e.timing.stages_ms = runs[mid].second;
+    model.invalidate();
+  }
+  section_done("timing");
+  e.seconds = seconds_since(t_start);
+  return e;
+}
+
+// ---- the report --------------------------------------------------------------------------------------------
+
+namespace {
+
+std::string fmt(const char* f, double v) {
+  char buf[64];
+  std::snprintf(buf, sizeof buf, f, v);
+  return buf;
+}
+
+// "PASS (0.05 mm under the target)" / "MISS by 0.05 mm (+10 %)"; values in the printed unit.
+std::string verdict(double value, double target, bool at_most, const std::string& unit, const char* f = "%.3g") {
+  const bool pass = at_most ? value <= target : value >= target;
+  const double gap = std::abs(value - target);
+  std::string s = std::string(pass ? "PASS" : "MISS") + (pass ? " (" : " by ") + fmt(f, gap) + unit;
+  if (pass) return s + (at_most ? " under)" : " over)");
+  if (target != 0) s += " (" + fmt("%+.0f", 100.0 * (value - target) / target) + " %)";
+  return s;
+}
+
+std::string pct(double v) { return fmt("%.2f", 100 * v) + " %"; }
+
+int codec64_index(const CodecEval& c) {
+  for (size_t j = 0; j < c.coeffs.size(); ++j)
+    if (c.coeffs[j] == kMaxCoeffs) return int(j);
+  return -1;
+}
+
+std::string descriptor_line(const char* what, const StyleDescriptor& d) {
+  return std::string(what) + fmt(" length %.1f", 100 * d.length_mean) + fmt(" ± %.1f cm", 100 * d.length_spread) +
+         fmt(", volume %.2f cm", 100 * d.volume_offset) + fmt(" / extent %.1f cm", 100 * d.volume_extent) +
+         fmt(", curvature %.4f 1/mm", 1e-3 * d.curvature_mean) + fmt(", curl %.3f", d.curl_ratio) +
+         fmt(", part %+.3f", d.part_asymmetry) + fmt(" / %+.3f", d.part_spread);
+}
+
+}  // namespace
+
+std::string eval_report(const ModelEval& e, const EvalTargets& t) {
+  std::ostringstream o;
+  int met = 0, total = 0;
+  auto count = [&](double value, double target, bool at_most) {
+    ++total;
+    met += at_most ? value <= target : value >= target;
+  };
+  o << "perm eval " << e.model << " (configuration " << e.config << "): " << e.held_out << " held-out styles, "
+    << fmt("%.1f s", e.seconds) << "\n";
+
+  o << "\n1. codec on held-out strands (" << e.codec.styles << " styles, " << e.codec.strands << " strands)\n";
+  o << "   coeffs  position mm  curvature 1/mm\n";
+  for (size_t j = 0; j < e.codec.coeffs.size(); ++j) {
+    o << fmt("   %6.0f", e.codec.coeffs[j]) << fmt("  %11.4f", 1e3 * e.codec.position_error[j])
+      << fmt("  %14.5f", 1e-3 * e.codec.curvature_error[j]);
+    if (e.codec.coeffs[j] == kMaxCoeffs) {
+      o << "   target <= " << t.codec64_mm << " mm: " << verdict(1e3 * e.codec.position_error[j], t.codec64_mm, true, " mm");
+      count(1e3 * e.codec.position_error[j], t.codec64_mm, true);
+    }
+    o << "\n";
+  }
+
+  o << "\n2. F upsampling (GT guide texture + mask in, low-rank texture out, K = 10 vs GT low-rank; "
+    << e.superres.styles << " styles, " << e.superres.strands << " strands)\n";
+  o << "   position " << fmt("%.3f mm", 1e3 * e.superres.position) << ", curvature "
+    << fmt("%.5f 1/mm", 1e-3 * e.superres.curvature) << "   target <= " << t.superres_mm
+    << " mm: " << verdict(1e3 * e.superres.position, t.superres_mm, true, " mm") << "\n";
+  count(1e3 * e.superres.position, t.superres_mm, true);
+
+  o << "\n3. VAE reconstruction (E -> D, GT low-rank + predicted residual vs GT, K = 64; " << e.vae.styles
+    << " styles, " << e.vae.strands << " strands)\n";
+  o << "   position " << fmt("%.3f mm", 1e3 * e.vae.position) << ", curvature " << fmt("%.5f 1/mm", 1e-3 * e.vae.curvature)
+    << "   target <= " << t.vae_mm << " mm: " << verdict(1e3 * e.vae.position, t.vae_mm, true, " mm") << "\n";
+  count(1e3 * e.vae.position, t.vae_mm, true);
+
+  const ArtefactOptions& L = e.artefact_limits;
+  o << "\n4. sample quality of G (precision/recall, k-NN radii, in " << StyleDescriptor::kSize
+    << " hairstyle statistics standardised by the held-out styles)\n";
+  o << "   " << descriptor_line("held-out:", e.held_out_mean) << "\n";
+  o << "   artefacts: short < " << fmt("%.1f cm", 100 * L.min_length) << " (non-bald), inside the head > "
+    << fmt("%.1f mm", 1e3 * L.penetration_depth) << ", flyaway: length > " << fmt("%.1f cm", 100 * L.max_length)
+    << " or extent > " << fmt("%.1f cm", 100 * L.max_extent) << " (1.5x held-out max) or a segment > "
+    << fmt("%.0fx", L.segment_jump) << " the mean\n";
+  const ArtefactCounts& h = e.held_out_artefacts;
+  o << "   held-out data itself: " << pct(h.rate()) << " of " << h.strands << " strands (short " << h.short_strands
+    << ", inside " << h.penetrating << ", flyaway " << h.flyaway << ")\n";
+  for (const SampleQuality& q : e.samples) {
+    o << fmt("   psi %.2f", q.psi) << " (" << q.samples << " samples): precision " << fmt("%.3f", q.pr.precision) << " "
+      << verdict(q.pr.precision, t.precision, false, "") << ", recall " << fmt("%.3f", q.pr.recall) << " "
+      << verdict(q.pr.recall, t.recall, false, "") << "\n";
+    o << "      artefacts " << pct(q.artefacts.rate()) << " of " << q.artefacts.strands << " strands (short "
+      << q.artefacts.short_strands << ", inside " << q.artefacts.penetrating << ", flyaway " << q.artefacts.flyaway
+      << ")  target <= " << pct(t.artefacts) << ": " << verdict(100 * q.artefacts.rate(), 100 * t.artefacts, true, " %")
+      << "; bald roots " << pct(q.roots ? double(q.bald) / double(q.roots) : 0.0) << "\n";
+    o << "      " << descriptor_line("samples:", q.mean) << "\n";
+    count(q.pr.precision, t.precision, false);
+    count(q.pr.recall, t.recall, false);
+    count(q.artefacts.rate(), t.artefacts, true);
+  }
+
+  const Disentanglement& d = e.pairs;
+  o << "\n5. disentanglement: beta swapped between " << d.pairs << " pairs of samples"
+    << (e.samples.empty() ? "" : fmt(" (psi %.2f)", e.samples[0].psi)) << "\n";
+  o << "   guide strands, max distance " << fmt("%.3g mm", 1e3 * d.guide_distance)
+    << " (theta only: expected exactly 0): " << (d.guide_distance == 0 ? "PASS" : "MISS") << "\n";
+  o << "   haircut statistics (length, volume) change " << fmt("%.3f", d.haircut_change)
+    << " of the between-sample difference (expected ~0)\n";
+  o << "   curl statistics moved " << fmt("%.3f", d.curl_moved) << " of the way to the beta donor (expected ~1)\n";
+  count(d.guide_distance, 0.0, true);
+
+  o << "\n6. full M at " << e.timing.roots << " roots, every stage recomputed: median "
+    << fmt("%.1f ms", e.timing.median_ms) << " of " << e.timing.runs_ms.size() << " runs (";
+  bool first = true;
+  for (const auto& [k, v] : e.timing.stages_ms) o << (first ? "" : ", ") << k << fmt(" %.1f", v), first = false;
+  o << ")   target <= " << t.full_ms << " ms: " << verdict(e.timing.median_ms, t.full_ms, true, " ms", "%.1f") << "\n";
+  count(e.timing.median_ms, t.full_ms, true);
+
+  o << "\n" << met << " of " << total << " targets met\n";
+  return o.str();
+}
+
+std::string eval_json(const ModelEval& e, const EvalTargets& t) {
+  using nlohmann::json;
+  auto desc = [](const StyleDescriptor& d) {
+    json j;
+    const auto v = d.values();
+    for (int i = 0; i < StyleDescriptor::kSize; ++i) j[StyleDescriptor::names()[size_t(i)]] = v[size_t(i)];
+    return j;
+  };
+  auto art = [](const ArtefactCounts& a) {
+    return json{{"strands", a.strands},         {"short", a.short_strands}, {"penetrating", a.penetrating},
+                {"flyaway", a.flyaway},         {"any", a.any},             {"rate", a.rate()}};
+  };
+  json j;
+  j["model"] = e.model;
+  j["config"] = e.config;
+  j["held_out_styles"] = e.held_out;
+  j["seconds"] = e.seconds;
+  json codec = json::array();
+  for (size_t i = 0; i < e.codec.coeffs.size(); ++i)
+    codec.push_back({{"coeffs", e.codec.coeffs[i]},
+                     {"position_error_m", e.codec.position_error[i]},
+                     {"curvature_error_per_m", e.codec.curvature_error[i]}});
+  j["codec"] = {{"styles", e.codec.styles}, {"strands", e.codec.strands}, {"errors", codec}};
+  auto errs = [](const StrandErrors& s) {
+    return json{{"position_error_m", s.position},
+                {"curvature_error_per_m", s.curvature},
+                {"strands", s.strands},
+                {"styles", s.styles}};
+  };
+  j["superres"] = errs(e.superres);
+  j["vae"] = errs(e.vae);
+  const ArtefactOptions& L = e.artefact_limits;
+  j["artefact_limits"] = {{"min_length_m", L.min_length}, {"penetration_depth_m", L.penetration_depth},
+                          {"max_length_m", L.max_length}, {"max_extent_m", L.max_extent},
+                          {"segment_jump", L.segment_jump}, {"min_jump_m", L.min_jump}};
+  j["held_out"] = {{"descriptor_mean", desc(e.held_out_mean)}, {"artefacts", art(e.held_out_artefacts)}};
+  json samples = json::array();
+  for (const SampleQuality& q : e.samples)
+    samples.push_back({{"psi", q.psi},
+                       {"samples", q.samples},
+                       {"precision", q.pr.precision},
+                       {"recall", q.pr.recall},
+                       {"artefacts", art(q.artefacts)},
+                       {"bald_roots", q.bald},
+                       {"roots", q.roots},
+                       {"descriptor_mean", desc(q.mean)}});
+  j["samples"] = samples;
+  j["disentanglement"] = {{"pairs", e.pairs.pairs},
+                          {"guide_distance_m", e.pairs.guide_distance},
+                          {"haircut_change", e.pairs.haircut_change},
+                          {"curl_moved", e.pairs.curl_moved}};
+  j["timing"] = {{"roots", e.timing.roots},
+                 {"runs_ms", e.timing.runs_ms},
+                 {"median_ms", e.timing.median_ms},
+                 {"stages_ms", e.timing.stages_ms}};
+  json tg;
+  auto target = [&](const std::string& name, double value, double goal, bool at_most) {
+    tg[name] = {{"value", value}, {"target", goal}, {"at_most", at_most}, {"pass", at_most ? value <= goal : value >= goal}};
+  };
+  const int c64 = codec64_index(e.codec);
+  if (c64 >= 0) target("codec64_position_mm", 1e3 * e.codec.position_error[size_t(c64)], t.codec64_mm, true);
+  target("superres_position_mm", 1e3 * e.superres.position, t.superres_mm, true);
+  target("vae_position_mm", 1e3 * e.vae.position, t.vae_mm, true);
+  for (const SampleQuality& q : e.samples) {
+    const std::string s = fmt("psi_%.2f", q.psi);
+    target("precision_" + s, q.pr.precision, t.precision, false);
+    target("recall_" + s, q.pr.recall, t.recall, false);
+    target("artefact_rate_" + s, q.artefacts.rate(), t.artefacts, true);
+  }
+  target("guide_distance_m", e.pairs.guide_distance, 0.0, true);
+  target("full_m_ms", e.timing.median_ms, t.full_ms, true);
+  j["targets"] = tg;
+  return j.dump(2);
+}
+
+}  // namespace perm::train

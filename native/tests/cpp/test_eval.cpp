@@ -1,0 +1,238 @@
+// perm/train/eval.h: hairstyle descriptors on synthetic hair, precision/recall on point sets with known
+// answers, the artefact counter on hand-made strands, and the whole evaluation on a random tiny model.
+#include <gtest/gtest.h>
+#include <omp.h>
+
+#include <cmath>
+#include <nlohmann/json.hpp>
+#include <string>
+#include <vector>
+
+#include "perm/codec.h"
+#include "perm/model/perm.h"
+#include "perm/scalp.h"
+#include "perm/train/eval.h"
+
+using namespace perm;
+using train::StyleDescriptor;
+
+namespace {
+
+const float kOrigin[3] = {0.f, 0.f, 0.f};
+
+// Roots on a ring of radius 0.09 at elevation `elev` (radians) around the origin.
+std::vector<std::array<float, 3>> ring_roots(int n, double elev) {
+  std::vector<std::array<float, 3>> r;
+  for (int i = 0; i < n; ++i) {
+    const double a = 2 * M_PI * (i + 0.5) / n;
+    r.push_back({float(0.09 * std::cos(elev) * std::cos(a)), float(0.09 * std::cos(elev) * std::sin(a)),
+                 float(0.09 * std::sin(elev))});
+  }
+  return r;
+}
+
+// Straight strands of `length` m hanging along `dir` (unit) from each root, 100 points.
+Strands straight(const std::vector<std::array<float, 3>>& roots, float length, std::array<float, 3> dir = {0, 0, -1}) {
+  Strands s;
+  std::vector<float> p(300);
+  for (const auto& r : roots) {
+    for (int q = 0; q < 100; ++q)
+      for (int d = 0; d < 3; ++d) p[size_t(3 * q + d)] = r[size_t(d)] + length * float(q) / 99.f * dir[size_t(d)];
+    s.add_strand(p.data(), 100);
+  }
+  return s;
+}
+
+// Helices (radius 5 mm, period 2 cm) hanging down from each root, 100 points over `length` of centreline.
+Strands helices(const std::vector<std::array<float, 3>>& roots, float length) {
+  Strands s;
+  std::vector<float> p(300);
+  for (const auto& r : roots) {
+    for (int q = 0; q < 100; ++q) {
+      const float t = length * float(q) / 99.f, a = 2.f * float(M_PI) * t / 0.02f;
+      p[size_t(3 * q)] = r[0] + 0.005f * (std::cos(a) - 1.f);
+      p[size_t(3 * q + 1)] = r[1] + 0.005f * std::sin(a);
+      p[size_t(3 * q + 2)] = r[2] - t;
+    }
+    s.add_strand(p.data(), 100);
+  }
+  return s;
+}
+
+TEST(Eval, DescriptorOfStraightStrandsHasNoCurlAndTheirLength) {
+  const Strands s = straight(ring_roots(40, 0.3), 0.2f);
+  const StyleDescriptor d = train::style_descriptor(s, kOrigin);
+  EXPECT_NEAR(d.length_mean, 0.2, 1e-5);
+  EXPECT_NEAR(d.length_spread, 0.0, 1e-5);
+  EXPECT_NEAR(d.curl_ratio, 0.0, 1e-6) << "straight strands: chord = arc length";
+  EXPECT_NEAR(d.curvature_mean, 0.0, 0.1) << "straight strands: no curvature (1/m; float rounding only)";
+  EXPECT_GT(d.volume_extent, 0.2) << "the hair spans at least its length";
+}
+
+TEST(Eval, DescriptorGrowsWithLengthAndCurls) {
+  const auto roots = ring_roots(40, 0.3);
+  const StyleDescriptor short_d = train::style_descriptor(straight(roots, 0.05f), kOrigin);
+  const StyleDescriptor long_d = train::style_descriptor(straight(roots, 0.25f), kOrigin);
+  EXPECT_GT(long_d.length_mean, short_d.length_mean + 0.15);
+  EXPECT_GT(long_d.volume_extent, short_d.volume_extent);
+  const StyleDescriptor curly = train::style_descriptor(helices(roots, 0.2f), kOrigin);
+  EXPECT_GT(curly.curl_ratio, 0.3) << "helices: arc length well above the chord";
+  EXPECT_GT(curly.curvature_mean, 100.0) << "a 5 mm helix has curvature ~ 1/(5 mm)·(1 + pitch term)";
+  // Length spread: half short, half long.
+  Strands mixed = straight(ring_roots(20, 0.3), 0.1f);
+  const Strands longer = straight(ring_roots(20, 0.3), 0.3f);
+  for (size_t i = 0; i < longer.num_strands(); ++i) mixed.add_strand(longer.strand(i), 100);
+  EXPECT_NEAR(train::style_descriptor(mixed, kOrigin).length_spread, 0.1, 1e-4);
+}
+
+TEST(Eval, DescriptorPartSeesSideAndCentreParts) {
+  const auto crown = ring_roots(40, 1.2);  // elevation ~69°: crown strands
+  // Everything combed toward +x: a side part.
+  const StyleDescriptor side = train::style_descriptor(straight(crown, 0.1f, {1, 0, 0}), kOrigin);
+  EXPECT_NEAR(side.part_asymmetry, 1.0, 1e-5);
+  // Each strand away from the midline (x = 0): a centre part, symmetric.
+  Strands centre;
+  for (const auto& r : crown) {
+    const Strands one = straight({r}, 0.1f, {r[0] > 0 ? 1.f : -1.f, 0, 0});
+    centre.add_strand(one.strand(0), 100);
+  }
+  const StyleDescriptor c = train::style_descriptor(centre, kOrigin);
+  EXPECT_NEAR(c.part_asymmetry, 0.0, 1e-5);
+  EXPECT_NEAR(c.part_spread, 1.0, 1e-5);
+  // Strands below 45° elevation are not crown strands.
+  EXPECT_EQ(train::style_descriptor(straight(ring_roots(10, 0.2), 0.1f, {1, 0, 0}), kOrigin).part_asymmetry, 0.0);
+  EXPECT_EQ(train::style_descriptor(Strands{}, kOrigin).length_mean, 0.0) << "no strands: zeros";
+}
+
+Eigen::MatrixXd grid_points(int n, double offset) {
+  Eigen::MatrixXd m(n, 2);
+  for (int i = 0; i < n; ++i) m(i, 0) = offset + i % 5, m(i, 1) = i / 5;
+  return m;
+}
+
+TEST(Eval, PrecisionRecallOnKnownSets) {
+  const Eigen::MatrixXd a = grid_points(25, 0);
+  auto same = train::precision_recall(a, a, 3);
+  EXPECT_EQ(same.precision, 1.0);
+  EXPECT_EQ(same.recall, 1.0);
+  auto far = train::precision_recall(a, grid_points(25, 1000), 3);
+  EXPECT_EQ(far.precision, 0.0);
+  EXPECT_EQ(far.recall, 0.0);
+  // A subset (the first row of the grid, 5 points): every sample is real -> precision 1; most of the real
+  // set is far from it -> recall < 1.
+  const Eigen::MatrixXd sub = a.topRows(5);
+  auto s = train::precision_recall(a, sub, 3);
+  EXPECT_EQ(s.precision, 1.0);
+  EXPECT_LT(s.recall, 0.9);
+  EXPECT_GT(s.recall, 0.0);
+  EXPECT_THROW(train::precision_recall(a, a.topRows(3), 3), std::invalid_argument) << "needs > k rows";
+  EXPECT_THROW(train::precision_recall(a, Eigen::MatrixXd::Zero(10, 3), 3), std::invalid_argument) << "columns differ";
+}
+
+TEST(Eval, StandardiseUsesTheReferenceStatistics) {
+  Eigen::MatrixXd ref(4, 2);
+  ref << 1, 5, 3, 5, 5, 5, 7, 5;  // column 1 constant: std 0 -> 1
+  const Eigen::MatrixXd z = train::standardise(ref, ref);
+  EXPECT_NEAR(z.col(0).mean(), 0.0, 1e-12);
+  EXPECT_NEAR(z.col(0).squaredNorm() / 4, 1.0, 1e-12);
+  EXPECT_NEAR(z.col(1).cwiseAbs().maxCoeff(), 0.0, 1e-12);
+}
+
+TEST(Eval, ArtefactCounterOnHandMadeStrands) {
+  // A sphere head of radius 9 cm; roots on it.
+  const auto sdf = [](const float* p) { return std::sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2]) - 0.09f; };
+  const std::vector<std::array<float, 3>> r = {{0.09f, 0.f, 0.f}};  // on the equator, +x side
+  const float out[3] = {1, 0, 0}, in[3] = {-1, 0, 0};
+  Strands s;
+  s.add_strand(straight(r, 0.10f, {0, 0, -1}).strand(0), 100);  // fine: tangent, hangs down outside
+  s.add_strand(straight(r, 0.10f, {in[0], in[1], in[2]}).strand(0), 100);  // grows into the head
+  s.add_strand(straight(r, 0.005f, {out[0], out[1], out[2]}).strand(0), 100);  // 5 mm: short
+  s.add_strand(straight(r, 0.90f, {out[0], out[1], out[2]}).strand(0), 100);   // 90 cm: flyaway
+  Strands jump = straight(r, 0.10f, {out[0], out[1], out[2]});
+  for (int q = 60; q < 100; ++q) jump.points[size_t(3 * q + 2)] += 0.05f;  // one 5 cm segment jump
+  s.add_strand(jump.strand(0), 100);
+  train::ArtefactOptions o;
+  o.max_length = 0.5f;
+  o.max_extent = 0.5f;
+  const train::ArtefactCounts c = train::count_artefacts(s, sdf, o);
+  EXPECT_EQ(c.strands, 5u);
+  EXPECT_EQ(c.penetrating, 1u);
+  EXPECT_EQ(c.short_strands, 1u);
+  EXPECT_EQ(c.flyaway, 2u) << "the 90 cm strand and the segment jump";
+  EXPECT_EQ(c.any, 4u);
+  EXPECT_DOUBLE_EQ(c.rate(), 0.8);
+  // The first strand hangs down from the sphere's equator: its points stay outside (|p| >= 9 cm).
+  const train::ArtefactCounts first = train::count_artefacts(straight(r, 0.1f), sdf, o);
+  EXPECT_EQ(first.any, 0u);
+  // Without an sdf no penetration check; NaN points count as flyaways.
+  Strands bad = straight(r, 0.1f);
+  bad.points[30] = NAN;
+  EXPECT_EQ(train::count_artefacts(bad, nullptr, o).flyaway, 1u);
+  EXPECT_EQ(train::count_artefacts(s, nullptr, o).penetrating, 0u);
+}
+
+TEST(Eval, OptionsAreCheckedBeforeAnyWork) {
+  train::EvalOptions o;
+  o.held_out = 0;
+  EXPECT_THROW(train::check_eval_options(o), std::invalid_argument);
+  o = {};
+  o.samples = 3;  // k = 3 needs 4
+  try {
+    train::check_eval_options(o);
+    FAIL() << "samples < k + 1 accepted";
+  } catch (const std::invalid_argument& e) {
+    EXPECT_NE(std::string(e.what()).find("--samples"), std::string::npos) << e.what();
+  }
+  o = {};
+  o.psis = {NAN};
+  EXPECT_THROW(train::check_eval_options(o), std::invalid_argument);
+  o = {};
+  o.roots = 0;
+  EXPECT_THROW(train::check_eval_options(o), std::invalid_argument);
+  o = {};
+  o.codec_coeffs = {65};
+  EXPECT_THROW(train::check_eval_options(o), std::invalid_argument);
+  EXPECT_NO_THROW(train::check_eval_options(train::EvalOptions{}));
+}
+
+TEST(Eval, WholeEvaluationOnARandomTinyModel) {
+  const int threads = omp_get_max_threads();
+  omp_set_num_threads(1);
+  const Head head = Head::load(std::string(PERM_ASSETS_DIR) + "/head");
+  const StrandCodec codec = StrandCodec::load(std::string(PERM_ASSETS_DIR) + "/models/codec.safetensors");
+  model::PermModel m(model::tiny_config());
+  m.init(5, codec);
+  train::EvalOptions o;
+  o.held_out = 4, o.samples = 6, o.roots = 150, o.codec_strands = 100, o.timing_roots = 300, o.timing_runs = 3;
+  std::vector<std::string> sections;
+  o.progress = [&](size_t, size_t, const std::string& name) { sections.push_back(name); };
+  const train::ModelEval e = train::evaluate_model(m, head, o);
+  omp_set_num_threads(threads);
+  EXPECT_EQ(sections.size(), 6u);
+  EXPECT_EQ(e.pairs.pairs, 3u);
+  EXPECT_EQ(e.pairs.guide_distance, 0.0) << "guide strands come from theta only: swapping beta must not move them";
+  ASSERT_EQ(e.codec.coeffs.size(), 2u);
+  EXPECT_LT(e.codec.position_error[1], e.codec.position_error[0]) << "64 coefficients beat 10";
+  EXPECT_GT(e.superres.strands, 0u);
+  EXPECT_GT(e.vae.strands, 0u);
+  EXPECT_TRUE(std::isfinite(e.superres.position) && std::isfinite(e.vae.curvature));
+  ASSERT_EQ(e.samples.size(), 2u);
+  for (const auto& q : e.samples) {
+    EXPECT_GE(q.pr.precision, 0.0);
+    EXPECT_LE(q.pr.recall, 1.0);
+    EXPECT_EQ(q.roots, 6u * 150u);
+  }
+  EXPECT_EQ(e.timing.runs_ms.size(), 3u);
+  EXPECT_GT(e.timing.median_ms, 0.0);
+  EXPECT_GT(e.artefact_limits.max_length, 0.0f);
+  EXPECT_LT(e.artefact_limits.max_length, 10.0f);
+  const std::string text = train::eval_report(e);
+  for (const char* s : {"1. codec", "2. F upsampling", "3. VAE", "4. sample quality", "5. disentanglement", "6. full M"})
+    EXPECT_NE(text.find(s), std::string::npos) << "report lacks '" << s << "':\n" << text;
+  const nlohmann::json j = nlohmann::json::parse(train::eval_json(e));
+  EXPECT_EQ(j["disentanglement"]["guide_distance_m"].get<double>(), 0.0);
+  EXPECT_TRUE(j["targets"]["full_m_ms"].contains("pass"));
+  EXPECT_EQ(j["samples"].size(), 2u);
+}
+
+}  // namespace
