@@ -1,0 +1,124 @@
+"""Image-fit round trip through Cycles (issue 7): a known groom rendered in headless Blender from a known camera
+(alpha = hair mask), fitted back by `perm fit-image`; and the astronaut inputs committed for the photograph fit.
+
+The round trip runs native/python/perm/tools/fit_roundtrip.py at CI size (224^2, 4 samples, 1500 strands,
+60 iterations; the full-size figures come from native/scripts/fit_figures.sh). Thresholds were set below what
+the fit reaches on this machine, with margin, and above what the start reaches (measured figures in
+docs/FIT.md, "Cycles round trip").
+"""
+import json
+import os
+import pathlib
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+REPO = pathlib.Path(__file__).resolve().parents[3]
+TOOLS = REPO / "native" / "python" / "perm" / "tools"
+sys.path.insert(0, str(TOOLS))
+
+import fit_roundtrip  # noqa: E402
+from pngio import read_png, write_png  # noqa: E402
+
+BLENDER = shutil.which("blender")
+
+
+@pytest.fixture(scope="module")
+def roundtrip(tmp_path_factory, perm_cli):
+    if BLENDER is None:
+        pytest.skip("blender not on PATH (the round trip renders its target with Cycles)")
+    out = tmp_path_factory.mktemp("roundtrip")
+    return fit_roundtrip.run(str(out), perm_cli, BLENDER, size=224, samples=4, strands=1500, iterations=60)
+
+
+def test_roundtrip_mask_iou_improves(roundtrip):
+    # Measured at this size (docs/FIT.md): 0.45 -> 0.86.
+    s, f = roundtrip["start"], roundtrip["fit"]
+    assert roundtrip["target_pixels"] > 1000, "the Cycles render shows hardly any hair"
+    assert s["iou"] < 0.55, f"the start already matches the target ({s['iou']:.3f}): the test proves nothing"
+    assert f["iou"] >= 0.75, f"fitted mask IoU {f['iou']:.3f}"
+    assert f["iou"] > s["iou"] + 0.2
+
+
+def test_roundtrip_orientation_improves(roundtrip):
+    # Measured: 50 -> 22 degrees against the known strands, 47 -> 13 against the image's Gabor map.
+    s, f = roundtrip["start"], roundtrip["fit"]
+    assert s["orient_gt_deg"] > 35.0 and s["orient_img_deg"] > 35.0
+    assert f["orient_gt_deg"] < 30.0 and f["orient_gt_deg"] < s["orient_gt_deg"] - 10.0
+    assert f["orient_img_deg"] < 20.0
+
+
+def test_roundtrip_3d_position_error(roundtrip):
+    # Measured: seen hair to the nearest fitted point 13.3 -> 10.9 mm; point-to-point 66.7 -> 66.5 mm (one view
+    # moves the points across the image, not in depth, and a silhouette may be covered by other strands).
+    s, f = roundtrip["start"], roundtrip["fit"]
+    assert np.isfinite(f["pos_mm"]) and np.isfinite(f["cover_mm"])
+    assert f["cover_mm"] < s["cover_mm"] - 1.0, f"{s['cover_mm']:.1f} -> {f['cover_mm']:.1f} mm"
+    assert f["pos_mm"] < s["pos_mm"] + 1.0, f"3D error grew: {s['pos_mm']:.1f} -> {f['pos_mm']:.1f} mm"
+
+
+def test_render_script_rejects_a_bad_camera(tmp_path):
+    if BLENDER is None:
+        pytest.skip("blender not on PATH")
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"width": 64, "height": 64, "fov_deg": 30}))  # not the explicit form
+    p = subprocess.run([BLENDER, "-b", "--factory-startup", "-noaudio", "-P", str(TOOLS / "render_fit_target.py"),
+                        "--", "--hair", str(tmp_path / "none.data"), "--camera", str(cam), "--head",
+                        str(REPO / "assets" / "head" / "head.obj"), "--out", str(tmp_path / "x.png")],
+                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=120)
+    assert p.returncode != 0
+    assert "cam.json" in p.stdout and '"fx"' in p.stdout
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_orientation_error_is_symmetric_and_in_degrees():
+    phi = np.array([[0.0, 0.5]])
+    a = np.stack([np.cos(2 * phi), np.sin(2 * phi)], axis=2)
+    b = np.stack([np.cos(2 * (phi + np.pi)), np.sin(2 * (phi + np.pi))], axis=2)  # the same lines, flipped
+    assert fit_roundtrip.orientation_error_deg(a, b, np.ones((1, 2))) == pytest.approx(0.0, abs=1e-4)
+    c = np.stack([np.cos(2 * (phi + 0.3)), np.sin(2 * (phi + 0.3))], axis=2)
+    assert fit_roundtrip.orientation_error_deg(a, c, np.ones((1, 2))) == pytest.approx(np.degrees(0.3), rel=1e-4)
+
+
+def test_astronaut_mask_is_reproduced_by_its_script(tmp_path):
+    """The committed mask is what astronaut_mask.py makes from the committed photograph."""
+    import astronaut_mask
+
+    d = REPO / "assets" / "test_images"
+    out = tmp_path / "mask.png"
+    astronaut_mask.main(["--image", str(d / "astronaut.png"), "--out", str(out)])
+    made, committed = read_png(str(out)), read_png(str(d / "astronaut_hair_mask.png"))
+    assert made.shape == committed.shape == (512, 512, 1)
+    assert np.array_equal(made, committed)
+    frac = (committed > 127).mean()
+    assert 0.02 < frac < 0.08, f"hair covers {frac:.3f} of the portrait"
+
+
+def test_astronaut_camera_sees_the_head(perm_cli, tmp_path):
+    """The committed camera is valid for the photograph (perm checks size and head in view before fitting)."""
+    d = REPO / "assets" / "test_images"
+    bad = tmp_path / "small.png"
+    write_png(str(bad), np.zeros((32, 32, 3), np.uint8))
+    init = tmp_path / "one.data"  # one valid strand: the failure must come from the sizes
+    init.write_bytes(np.array([1, 2], np.int32).tobytes() + np.array([0, 0, 0.1, 0, 0, 0.05], np.float32).tobytes())
+    p = subprocess.run([perm_cli, "fit-image", str(bad), "--mask", str(bad), "--camera", str(d / "astronaut_camera.json"),
+                        "--init", str(init), "--out", str(tmp_path / "o.data")],
+                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, timeout=120)
+    assert p.returncode != 0 and "512x512" in p.stdout and "32x32" in p.stdout, p.stdout
+    cam = json.loads((d / "astronaut_camera.json").read_text())
+    assert (cam["width"], cam["height"]) == (512, 512)
+
+
+def test_pngio_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    for shape in ((5, 7), (4, 3, 3), (6, 2, 4)):
+        a = rng.integers(0, 256, shape, dtype=np.uint8)
+        write_png(str(tmp_path / "a.png"), a)
+        b = read_png(str(tmp_path / "a.png"))
+        assert np.array_equal(b.reshape(a.shape), a)
+    (tmp_path / "bad.png").write_bytes(b"not a png")
+    with pytest.raises(ValueError, match="bad.png"):
+        read_png(str(tmp_path / "bad.png"))
