@@ -35,6 +35,8 @@ def register():
         add_menu.append(ui.menu_add)
     bpy.types.TOPBAR_MT_file_export.append(ui.menu_export)
     api.register_handlers()
+    from . import fit_ops
+    fit_ops.register()
     try:  # the preference path, when set earlier
         prefs = bpy.context.preferences.addons[ui.ADDON_ID].preferences
         if prefs.native_path:
@@ -49,6 +51,8 @@ def unregister():
     from . import api, props, ui
 
     api.unregister_handlers()
+    from . import fit_ops
+    fit_ops.unregister()
     bpy.types.TOPBAR_MT_file_export.remove(ui.menu_export)
     add_menu = getattr(bpy.types, "VIEW3D_MT_add", None)
     if add_menu is not None:

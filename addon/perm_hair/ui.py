@@ -4,7 +4,7 @@ import json
 import bpy
 from bpy.props import StringProperty
 
-from . import hair, scene
+from . import fit_ops, hair, scene
 from .core import native
 from .core.model import get_model
 
@@ -70,6 +70,7 @@ class PERM_PT_hair(bpy.types.Panel):
         if not hair.is_perm_hair(obj):
             layout.label(text="Select a Perm hair object, or:")
             layout.operator("perm.add_hair", icon="OUTLINER_OB_CURVES")
+            fit_ops.draw_panel(layout, context)
             return
         s = obj.perm_hair_settings
         if obj.get("perm_error"):
@@ -118,6 +119,7 @@ class PERM_PT_hair(bpy.types.Panel):
         row.operator("perm.interpolate").t = s.interp_t
         col.operator("perm.bake", icon="OUTLINER_DATA_CURVES")
         col.operator("perm.export", icon="EXPORT")
+        fit_ops.draw_panel(layout, context)
         rep = obj.get("perm_report")
         if rep:
             r = json.loads(rep)

@@ -158,6 +158,43 @@ class Model:
         """Fit theta, beta (W+) to target strands (100 points each, rooted on the head). See PermModel.fit3d."""
         return self._m.fit3d(target, progress=progress, **options)
 
+    def fit_image(self, roots, camera, image=None, mask=None, progress=None, cancel=None, **options) -> dict:
+        """Fit theta, beta (W+) to a single view: the hair `mask` and the orientation map of `image` seen by
+        `camera` (perm.Camera), strands grown at `roots` (N, 3) metres, our frame.
+
+        image: uint8 (H, W[, C]) (None: a grey image of the mask's size, mask term only); mask: (H, W) uint8,
+        bool or float in [0, 1] (None: the image's alpha). cancel: an object with is_set() (threading.Event)
+        polled every step. progress(step, total, terms) may return False to stop. options: sdf, occlude,
+        warmup_steps, steps, learning_rate, weight_decay, orientation_weight, mask_bce_weight,
+        penetration_weight, radius_px, opacity, theta0, beta0 (see PermModel.fit_image). Returns its dict."""
+        if mask is not None:
+            m = np.asarray(mask)
+            if m.dtype == bool:
+                m = m.astype(np.uint8) * 255
+            elif m.dtype.kind == "f":
+                if not np.isfinite(m).all():
+                    raise ValueError("mask: expected finite values in [0, 1]")
+                m = (np.clip(m, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+            mask = np.ascontiguousarray(m, np.uint8) if m.dtype != np.uint8 else np.ascontiguousarray(m)
+        if image is None:
+            if mask is None:
+                raise ValueError("fit_image: give an image (its alpha is the mask) or a mask")
+            image = np.full(mask.shape[:2], 128, np.uint8)
+            options.setdefault("orientation_weight", 0.0)  # a flat image has no orientations to match
+        image = np.ascontiguousarray(image)
+        if image.dtype != np.uint8:
+            raise TypeError("image: expected a uint8 array (H, W[, C]), got dtype %s" % image.dtype)
+        cb = progress
+        if cancel is not None:
+            def cb(step, total, terms):
+                if cancel.is_set():
+                    return False
+                return True if progress is None else progress(step, total, terms)
+        for k in ("theta0", "beta0"):
+            if options.get(k) is not None:
+                options[k] = np.ascontiguousarray(options[k], np.float32)
+        return self._m.fit_image(np.ascontiguousarray(roots, np.float32), camera, image, mask, progress=cb, **options)
+
     def last_timings(self) -> dict:
         return dict(getattr(self, "_timings", {}))
 

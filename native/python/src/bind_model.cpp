@@ -1,13 +1,17 @@
 // Bindings for perm/model/perm.h: the assembled Perm model. Exposed as perm._perm.PermModel; the package's
 // perm.model.Model adds the default head and file conveniences. One call at a time per model (a mutex),
 // with the GIL released, so Blender's UI thread and worker threads can share a model safely.
+#include <algorithm>
+#include <cmath>
 #include <cstring>
+#include <functional>
 #include <memory>
 #include <mutex>
 
 #include "bindings.h"
 #include "perm/codec.h"
 #include "perm/fit/fit3d.h"
+#include "perm/fit/image_fit_model.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
 
@@ -57,6 +61,31 @@ HandlePtr make_handle(PermModel&& m, std::shared_ptr<Head> head) {
   h->head = std::move(head);
   h->model->set_head(*h->head);
   return h;
+}
+
+
+// ---- fit_image helpers ----
+// uint8 (H, W) or (H, W, 1..4) numpy -> Image; `name` in the errors.
+Image image_of(pyb::handle obj, const char* name) {
+  if (!pyb::isinstance<pyb::array_t<uint8_t>>(obj))
+    throw pyb::type_error(std::string(name) + ": expected a uint8 array (H, W) or (H, W, 1..4)");
+  auto a = pyb::array_t<uint8_t, pyb::array::c_style | pyb::array::forcecast>::ensure(obj);
+  if (!a || (a.ndim() != 2 && a.ndim() != 3) || (a.ndim() == 3 && (a.shape(2) < 1 || a.shape(2) > 4)) ||
+      a.shape(0) < 1 || a.shape(1) < 1)
+    throw pyb::value_error(std::string(name) + ": expected a uint8 array (H, W) or (H, W, 1..4)");
+  Image img;
+  img.height = int(a.shape(0));
+  img.width = int(a.shape(1));
+  img.channels = a.ndim() == 3 ? int(a.shape(2)) : 1;
+  img.pixels.assign(a.data(), a.data() + a.size());
+  return img;
+}
+
+pyb::dict image_terms(const fit::ImageLossTerms& t) {
+  pyb::dict d;
+  d["total"] = t.total; d["mask_iou"] = t.mask_iou; d["mask_bce"] = t.mask_bce; d["orientation"] = t.orientation;
+  d["penetration"] = t.penetration; d["iou"] = t.iou;
+  return d;
 }
 
 }  // namespace
@@ -267,7 +296,93 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           pyb::arg("roots_per_step") = fit::Fit3DOptions{}.roots_per_step, pyb::arg("init_beta_from_encoder") = true,
           pyb::arg("seed") = fit::Fit3DOptions{}.seed, pyb::arg("progress") = pyb::none(),
           "Fit theta, beta (W+) to target strands (perm.Strands, 100 points each, rooted on the head; our frame). "
-          "progress(step, total, loss) may return False to cancel. Returns the best iterate (Fit3DResult).");
+          "progress(step, total, loss) may return False to cancel. Returns the best iterate (Fit3DResult).")
+      .def("fit_image", [](ModelHandle& h, pyb::handle roots, const fit::Camera& camera, pyb::handle image,
+                           pyb::object mask, bool sdf, bool occlude, int warmup, int steps, float lr, float wd,
+                           float orientation_w, float mask_bce_w, float penetration_w, float radius_px,
+                           float opacity, pyb::object theta0, pyb::object beta0, pyb::object progress) {
+            // Everything is read and checked here, before the long work (make_target: camera of the
+            // image's size, head in view, mask of the image's size, not empty, not the whole image).
+            auto r = as_float_array(roots, "roots", 3);
+            if (r.shape(0) < 1) throw pyb::value_error("roots: expected (N, 3) with N >= 1");
+            std::vector<float> rv(r.data(), r.data() + r.size());
+            for (float v : rv)
+              if (!std::isfinite(v)) throw pyb::value_error("roots: expected finite values (metres, our frame)");
+            const Image img = image_of(image, "image");
+            Image mk;
+            if (!mask.is_none()) mk = image_of(mask, "mask");
+            nn::Tensor th, be;
+            if (!theta0.is_none()) th = tensor_from(theta0, "theta0");
+            if (!beta0.is_none()) be = tensor_from(beta0, "beta0");
+            fit::LatentImageFitOptions o;
+            o.warmup_steps = warmup;
+            o.steps = steps;
+            o.learning_rate = lr;
+            o.weight_decay = wd;
+            o.raster.radius_px = radius_px;
+            o.raster.opacity = opacity;
+            o.weights.orientation = orientation_w;
+            o.weights.mask_bce = mask_bce_w;
+            o.weights.penetration = penetration_w;
+            std::function<bool(int, int, const fit::ImageLossTerms&)> cb;
+            if (!progress.is_none())
+              cb = [&progress](int step, int total, const fit::ImageLossTerms& t) {
+                pyb::gil_scoped_acquire gil;
+                pyb::object ret = progress(step, total, image_terms(t));
+                return ret.is_none() || ret.cast<bool>();  // return False to stop (cancel)
+              };
+            fit::LatentImageFitResult res;
+            {
+              pyb::gil_scoped_release rel;
+              std::lock_guard<std::mutex> lock(h.mutex);
+              const auto& v = h.head->mesh().vertices;
+              float lo[3] = {v[0], v[1], v[2]}, hi[3] = {v[0], v[1], v[2]};
+              for (size_t i = 0; i < v.size(); i += 3)
+                for (int k = 0; k < 3; ++k) { lo[k] = std::min(lo[k], v[i + k]); hi[k] = std::max(hi[k], v[i + k]); }
+              fit::OrientationOptions oo;
+              const fit::ImageTarget target = fit::make_target(img, mask.is_none() ? nullptr : &mk, camera, lo, hi,
+                                                               orientation_w > 0 ? &oo : nullptr, "image", "mask");
+              std::vector<float> occ;
+              if (occlude) {  // the face hides hair behind it, as in the photograph
+                occ = fit::occluder_depth(h.head->bvh(), camera);
+                o.raster.occluder = &occ;
+              }
+              res = fit::fit_image_latents(*h.model, rv, camera, target, sdf ? &h.head->sdf_grid() : nullptr, o, th,
+                                           be, cb);
+            }
+            pyb::dict d;
+            d["theta"] = numpy_from(res.theta);
+            d["beta"] = numpy_from(res.beta);
+            d["points"] = pyb::array_t<float>(std::vector<pyb::ssize_t>{pyb::ssize_t(res.strands.num_points()), 3},
+                                              res.strands.points.data());
+            d["offsets"] = pyb::array_t<int32_t>(pyb::ssize_t(res.strands.offsets.size()), res.strands.offsets.data());
+            d["strands"] = std::move(res.strands);
+            d["best"] = image_terms(res.best);
+            d["initial"] = image_terms(res.initial);
+            pyb::list hist;
+            for (const auto& t : res.history) hist.append(image_terms(t));
+            d["history"] = hist;
+            d["best_step"] = res.best_step;
+            d["cancelled"] = res.cancelled;
+            d["seconds"] = res.seconds;
+            return d;
+          }, pyb::arg("roots"), pyb::arg("camera"), pyb::arg("image"), pyb::arg("mask") = pyb::none(),
+          pyb::arg("sdf") = true, pyb::arg("occlude") = true,
+          pyb::arg("warmup_steps") = fit::LatentImageFitOptions{}.warmup_steps,
+          pyb::arg("steps") = fit::LatentImageFitOptions{}.steps,
+          pyb::arg("learning_rate") = fit::LatentImageFitOptions{}.learning_rate,
+          pyb::arg("weight_decay") = fit::LatentImageFitOptions{}.weight_decay,
+          pyb::arg("orientation_weight") = fit::ImageLossWeights{}.orientation,
+          pyb::arg("mask_bce_weight") = fit::ImageLossWeights{}.mask_bce,
+          pyb::arg("penetration_weight") = fit::ImageLossWeights{}.penetration,
+          pyb::arg("radius_px") = fit::RasterOptions{}.radius_px, pyb::arg("opacity") = fit::RasterOptions{}.opacity,
+          pyb::arg("theta0") = pyb::none(), pyb::arg("beta0") = pyb::none(), pyb::arg("progress") = pyb::none(),
+          "Fit theta, beta (W+) so that M(theta, beta, roots) seen by `camera` (perm.Camera) matches the hair mask "
+          "(uint8 (H, W[, C]); None = the image's alpha) and the orientation map of `image` (uint8 (H, W[, C])). "
+          "roots float32 (N, 3), metres, our frame. sdf: head penetration term; occlude: the head hides hair "
+          "behind it. theta0/beta0: start (None = theta_avg / beta_avg). progress(step, total, terms) may return "
+          "False to stop. Returns a dict: theta, beta (best iterate, W+), strands (perm.Strands), points (P, 3), "
+          "offsets (C+1,), best, initial (loss terms), history, best_step, cancelled, seconds.");
 
   pyb::class_<fit::Fit3DResult>(m, "Fit3DResult", "Result of PermModel.fit3d (best iterate; errors in metres, 1/m).")
       .def_property_readonly("theta", [](const fit::Fit3DResult& r) { return numpy_from(r.theta); })

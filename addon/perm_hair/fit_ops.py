@@ -1,0 +1,499 @@
+"""Fit operators, condition renders and parameter files (bpy layer; the work is in core/fitting.py).
+
+* Fit to Curves (perm.fit_curves): the active Curves object (any groom on our head) -> a NEW Perm hair object
+  with the fitted θ, β on the target's roots.
+* Fit to Image (perm.fit_image): the scene camera + an image + a mask (its alpha or a separate file) -> the
+  active Perm hair object's θ, β.
+* Render Conditions (perm.render_conditions): mask / depth / lines / orientation PNGs of the active Perm hair
+  seen by the scene camera.
+* Perm parameters (.json ours / .npz official): File > Import / Export on the active Perm hair object.
+
+The fits are modal: the native fit runs in a worker thread (it releases the GIL; the worker never touches
+bpy), a timer shows its progress in the status bar, Esc cancels. `synchronous=True` (and any run in
+background mode) runs the same job inline. Every input is checked before the long work; on cancel or error
+the scene is left as it was (results are applied only after a successful fit) and the operator reports.
+"""
+import json
+import os
+
+import bpy
+import numpy as np
+from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
+
+from . import curves, hair, scene
+from .core import fitting, native
+from .core import engine as core_engine
+from .core.model import get_model
+from .core.params import ROOTS_MAX, ROOTS_MIN
+
+ERRORS = (ValueError, RuntimeError, OSError, KeyError, TypeError)
+_jobs = []  # the running modal fits (one per operator instance)
+
+
+def _active_hair(context):
+    obj = context.active_object
+    return obj if hair.is_perm_hair(obj) else None
+
+
+def _matrix(m):
+    return np.array([list(row) for row in m], np.float64)
+
+
+def _head_object(context, obj=None):
+    """Our head: the object's surface when it is our head, else the first one in the scene (None: none)."""
+    surf = getattr(getattr(obj, "data", None), "surface", None)
+    if surf is not None and scene.is_our_head(surf):
+        return surf
+    return next((o for o in context.scene.objects if scene.is_our_head(o)), None)
+
+
+def load_image(path, what):
+    """uint8 (H, W, 4) RGBA, top row first, decoded by Blender (PNG, JPEG, ...); the temporary image
+    datablock is removed again. ValueError naming `what` and the file when it is missing or does not decode."""
+    if not path:
+        raise ValueError("%s: no file given" % what)
+    path = bpy.path.abspath(path)
+    if not os.path.isfile(path):
+        raise ValueError("%s: %s: file not found" % (what, path))
+    try:
+        img = bpy.data.images.load(path, check_existing=False)
+    except RuntimeError as err:
+        raise ValueError("%s: %s: the image does not decode (%s)" % (what, path, str(err).strip())) from None
+    try:
+        n = len(img.pixels)  # loads the buffer (the size is 0 x 0 until then, and stays so if it fails)
+        w, h = (int(x) for x in img.size)
+        if n == 0 or w <= 0 or h <= 0 or n != w * h * img.channels:
+            raise ValueError("%s: %s: the image does not decode" % (what, path))
+        px = np.empty(w * h * img.channels, np.float32)
+        img.pixels.foreach_get(px)
+        px = px.reshape(h, w, img.channels)[::-1]  # Blender stores the bottom row first
+        if img.channels == 3:
+            px = np.concatenate([px, np.ones((h, w, 1), np.float32)], 2)
+        elif img.channels == 1:
+            px = np.repeat(px, 4, 2)
+            px[..., 3] = 1.0
+        return np.ascontiguousarray(np.clip(px * 255.0 + 0.5, 0, 255).astype(np.uint8))
+    finally:
+        bpy.data.images.remove(img)
+
+
+def scene_camera(context, relative_to, width=None, height=None):
+    """perm.Camera of the scene camera in `relative_to`'s object space (the hair's = the head's frame).
+    width/height: pixels (default: the scene's render size)."""
+    sc = context.scene
+    cam = sc.camera
+    if cam is None or cam.type != "CAMERA":
+        raise ValueError("no scene camera: add a camera and make it the active camera")
+    if cam.data.type != "PERSP":
+        raise ValueError("camera %r: expected a perspective camera, got %s" % (cam.name, cam.data.type))
+    r = sc.render
+    if width is None:
+        width = max(1, int(r.resolution_x * r.resolution_percentage / 100))
+        height = max(1, int(r.resolution_y * r.resolution_percentage / 100))
+    M = _matrix(relative_to.matrix_world.inverted() @ cam.matrix_world) if relative_to is not None \
+        else _matrix(cam.matrix_world)
+    d = cam.data
+    return fitting.camera_from_pose(M, width, height, d.lens, d.sensor_width, d.sensor_height, d.sensor_fit,
+                                    d.shift_x, d.shift_y)
+
+
+class _FitModal:
+    """Shared modal machinery: subclasses implement prepare(context) -> (work, apply, label)."""
+    synchronous: BoolProperty(name="Synchronous", default=False, options={"SKIP_SAVE"},
+                              description="Run without the modal loop (headless scripts, tests)")
+    cancel_after: IntProperty(name="Cancel after", default=0, min=0, options={"HIDDEN", "SKIP_SAVE"},
+                              description="Tests: cancel after this many steps, as Esc would (0 = never)")
+
+    def execute(self, context):
+        if native.load() is None:
+            self.report({"ERROR"}, native.status())
+            return {"CANCELLED"}
+        try:
+            work, self._apply, self._label = self.prepare(context)
+        except ERRORS as err:
+            self.report({"ERROR"}, "%s: %s" % (self.bl_label, err))
+            return {"CANCELLED"}
+        self._job = fitting.FitJob(work, cancel_after=self.cancel_after)
+        if self.synchronous or bpy.app.background or context.window is None:
+            self._job.run_sync()
+            return self._finish(context)
+        self._job.start()
+        _jobs.append(self._job)
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.2, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 100)
+        self._status(context, "%s: starting (Esc cancels)" % self._label)
+        return {"RUNNING_MODAL"}
+
+    def _status(self, context, text):
+        ws = getattr(context, "workspace", None)
+        if ws is not None:
+            ws.status_text_set(text)
+
+    def modal(self, context, event):
+        job = self._job
+        if event.type == "ESC" and event.value == "PRESS":
+            job.cancel()
+        if event.type != "TIMER" and not job.done:
+            return {"PASS_THROUGH"}
+        context.window_manager.progress_update(int(100 * job.fraction))
+        self._status(context, "%s: %s (Esc cancels)%s" % (self._label, job.text or "starting",
+                                                           "  cancelling..." if job.cancel_event.is_set() else ""))
+        if not job.done:
+            return {"PASS_THROUGH"}
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        self._status(context, None)
+        if job in _jobs:
+            _jobs.remove(job)
+        return self._finish(context)
+
+    def cancel(self, context):  # Blender ends the operator (file load, quit): stop the worker too
+        self._job.cancel()
+        self._job.join(5.0)
+
+    def _finish(self, context):
+        job = self._job
+        if job.error is not None:
+            self.report({"ERROR"}, "%s: %s" % (self._label, job.error))
+            return {"CANCELLED"}
+        if job.cancelled:
+            self.report({"WARNING"}, "%s: cancelled; nothing was changed" % self._label)
+            return {"CANCELLED"}
+        try:
+            message = self._apply(context, job.result)
+        except ERRORS as err:
+            self.report({"ERROR"}, "%s: %s" % (self._label, err))
+            return {"CANCELLED"}
+        self.report({"INFO"}, "%s: %s" % (self._label, message))
+        return {"FINISHED"}
+
+
+def _store_latents(obj, theta, beta, roots=None):
+    """Give a Perm hair object new latents (and roots) and regenerate it; on failure everything is put back."""
+    keys = ("perm_params", "perm_theta", "perm_beta", "perm_roots", "perm_roots_key", "perm_shapes")
+    saved = {k: obj[k] for k in keys if k in obj}
+    try:
+        if roots is not None:
+            roots = np.ascontiguousarray(roots, np.float32).reshape(-1, 3)
+            params = hair.get_params(obj)
+            if not ROOTS_MIN <= len(roots) <= ROOTS_MAX:
+                raise ValueError("%d roots: a Perm hair object holds %d..%d" % (len(roots), ROOTS_MIN, ROOTS_MAX))
+            params.roots = len(roots)
+            obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
+            obj["perm_roots"] = roots.ravel().tolist()
+            obj["perm_roots_key"] = [params.roots, params.root_seed]
+            from . import props
+            props.params_to_props(obj, params)
+        res = hair.regenerate(obj, theta=theta, beta=beta)
+        if roots is not None and not res.rebuilt and obj.data.surface is not None:
+            curves.set_surface_uv(obj, scene.root_uvs(obj.data.surface, roots))  # same count, new places
+        return res
+    except Exception:
+        for k, v in saved.items():
+            obj[k] = v
+        try:
+            hair.regenerate(obj)
+        except ERRORS:
+            pass
+        raise
+
+
+class PERM_OT_fit_curves(_FitModal, bpy.types.Operator):
+    """Fit Perm parameters to the active Curves object (a groom on our head): a new Perm hair object"""
+    bl_idname = "perm.fit_curves"
+    bl_label = "Fit to Curves"
+    bl_options = {"REGISTER", "UNDO"}
+
+    target: StringProperty(name="Target", default="", description="Curves object (empty = the active one)")
+    model_path: StringProperty(name="Model", subtype="FILE_PATH", default="",
+                               description="Model file (empty = the target's, when it is Perm hair, else the default)")
+    warmup_steps: IntProperty(name="Warm-up steps", min=0, max=100000, default=20)
+    steps: IntProperty(name="Steps", min=0, max=100000, default=80)
+    roots_per_step: IntProperty(name="Roots per step", min=0, default=2000, description="0 = all")
+    learning_rate: FloatProperty(name="Learning rate", min=1e-6, max=10.0, default=0.1)
+    points: IntProperty(name="Points", min=4, max=100, default=32, description="Points per strand of the new hair")
+
+    @classmethod
+    def poll(cls, context):
+        return context.active_object is not None and context.active_object.type == "CURVES"
+
+    def prepare(self, context):
+        tgt = bpy.data.objects.get(self.target) if self.target else context.active_object
+        if tgt is None or tgt.type != "CURVES":
+            raise ValueError("select a Curves object to fit (the target)")
+        if len(tgt.data.curves) == 0:
+            raise ValueError("the Curves object %r has no strands" % tgt.name)
+        head_obj = _head_object(context, tgt)
+        to_head = _matrix(head_obj.matrix_world.inverted() @ tgt.matrix_world) if head_obj is not None \
+            else _matrix(tgt.matrix_world)
+        pts = curves.get_positions(tgt).astype(np.float64)
+        pts = (pts @ to_head[:3, :3].T + to_head[:3, 3]).astype(np.float32)
+        sizes = curves.get_sizes(tgt)
+        model_path = bpy.path.abspath(self.model_path) if self.model_path else (
+            hair.get_params(tgt).model_path if hair.is_perm_hair(tgt) else "")
+        entry = get_model(model_path)
+        head = core_engine.get_head()
+        target, roots, rep = fitting.curves_target(pts, sizes, head)
+        n = len(roots)
+        opts = dict(warmup_steps=self.warmup_steps, steps=self.steps, roots_per_step=self.roots_per_step,
+                    learning_rate=self.learning_rate)
+        model = entry.model
+        label = "Fit to Curves (%d strands)" % n
+
+        def work(progress, cancel):
+            return fitting.fit_curves(model, target, progress, cancel, **opts)
+
+        def apply(context, r):
+            from .core.params import HairParams
+            p = HairParams(model_path=model_path, points=self.points,
+                           roots=min(max(n, ROOTS_MIN), ROOTS_MAX)).validate()
+            obj = hair.create(p, surface=head_obj, name=tgt.name + " fit", theta=r["theta"], beta=r["beta"])
+            if ROOTS_MIN <= n <= ROOTS_MAX:
+                _store_latents(obj, r["theta"], r["beta"], roots)  # the target's own roots
+            rr = {k: v for k, v in r.items() if k not in ("theta", "beta")}
+            rr.update(target=tgt.name, **rep)
+            obj["perm_fit"] = json.dumps(rr)
+            for o in context.view_layer.objects:
+                o.select_set(False)
+            obj.select_set(True)
+            context.view_layer.objects.active = obj
+            return fitting.curves_report(r)
+
+        return work, apply, label
+
+
+class PERM_OT_fit_image(_FitModal, bpy.types.Operator):
+    """Fit the active Perm hair's θ, β to an image and hair mask seen by the scene camera"""
+    bl_idname = "perm.fit_image"
+    bl_label = "Fit to Image"
+    bl_options = {"REGISTER", "UNDO"}
+
+    image_path: StringProperty(name="Image", subtype="FILE_PATH", default="")
+    mask_path: StringProperty(name="Mask", subtype="FILE_PATH", default="",
+                              description="Hair mask image (empty = the image's alpha)")
+    warmup_steps: IntProperty(name="Warm-up steps", min=0, max=100000, default=20)
+    steps: IntProperty(name="Steps", min=0, max=100000, default=60)
+    learning_rate: FloatProperty(name="Learning rate", min=1e-6, max=10.0, default=0.05)
+    orientation_weight: FloatProperty(name="Orientation weight", min=0.0, max=100.0, default=0.1)
+
+    @classmethod
+    def poll(cls, context):
+        return _active_hair(context) is not None
+
+    def invoke(self, context, event):
+        if not self.image_path:
+            context.window_manager.fileselect_add(self)
+            return {"RUNNING_MODAL"}
+        return self.execute(context)
+
+    def prepare(self, context):
+        obj = _active_hair(context)
+        if obj is None:
+            raise ValueError("select a Perm hair object")
+        image = load_image(self.image_path, "image")
+        mask = load_image(self.mask_path, "mask") if self.mask_path else None
+        hair_mask = fitting.mask_from(image, mask)  # size, empty, alpha: before any long work
+        H, W = hair_mask.shape
+        cam = scene_camera(context, obj, W, H)
+        head = core_engine.get_head()
+        fitting.check_camera_sees_head(cam, head)
+        params = hair.get_params(obj)
+        model = get_model(params.model_path).model
+        theta, beta, roots = hair.get_latents(obj)
+        rgb = np.ascontiguousarray(image[..., :3])
+        opts = dict(warmup_steps=self.warmup_steps, steps=self.steps, learning_rate=self.learning_rate,
+                    orientation_weight=self.orientation_weight, theta0=theta, beta0=beta)
+        name = obj.name
+
+        def work(progress, cancel):
+            return fitting.fit_image(model, roots, cam, rgb, hair_mask, progress, cancel, **opts)
+
+        def apply(context, r):
+            o = bpy.data.objects.get(name)
+            if o is None or not hair.is_perm_hair(o):
+                raise ValueError("the Perm hair object %r is gone" % name)
+            _store_latents(o, r["theta"], r["beta"])
+            o["perm_fit"] = json.dumps({"image": bpy.path.abspath(self.image_path), "best": r["best"],
+                                        "initial": r["initial"], "best_step": r["best_step"],
+                                        "seconds": r["seconds"]})
+            return fitting.image_report(r)
+
+        return work, apply, "Fit to Image"
+
+
+class PERM_OT_render_conditions(bpy.types.Operator):
+    """Mask, depth, line and orientation PNGs of the active Perm hair seen by the scene camera"""
+    bl_idname = "perm.render_conditions"
+    bl_label = "Render Conditions"
+
+    directory: StringProperty(name="Folder", subtype="DIR_PATH", default="")
+    radius_px: FloatProperty(name="Strand radius (px)", min=0.3, max=20.0, default=1.5)
+
+    @classmethod
+    def poll(cls, context):
+        return _active_hair(context) is not None
+
+    def invoke(self, context, event):
+        if not self.directory:
+            context.window_manager.fileselect_add(self)
+            return {"RUNNING_MODAL"}
+        return self.execute(context)
+
+    def execute(self, context):
+        if native.load() is None:
+            self.report({"ERROR"}, native.status())
+            return {"CANCELLED"}
+        try:
+            obj = _active_hair(context)
+            if obj is None:
+                raise ValueError("select a Perm hair object")
+            if not self.directory:
+                raise ValueError("no output folder given")
+            cam = scene_camera(context, obj)
+            head = core_engine.get_head()
+            fitting.check_camera_sees_head(cam, head)
+            from . import api
+            images = fitting.render_conditions(api.strands_of(obj), cam, head=head, radius_px=self.radius_px)
+            paths = fitting.write_conditions(bpy.path.abspath(self.directory), images)
+        except ERRORS as err:
+            self.report({"ERROR"}, "Render Conditions: %s" % err)
+            return {"CANCELLED"}
+        self.report({"INFO"}, "Render Conditions: wrote %s (%dx%d)" % (", ".join(os.path.basename(p) for p in paths),
+                                                                        cam.width, cam.height))
+        return {"FINISHED"}
+
+
+def _perm_params():
+    perm = native.load()
+    if perm is None:
+        raise RuntimeError(native.status())
+    import importlib
+    try:  # perm/params.py, the pure-Python part of the package beside the native module
+        return importlib.import_module(perm.__name__ + ".params")
+    except ImportError as err:
+        raise RuntimeError("this build of the perm module has no parameter files (perm.params: %s)" % err) from None
+
+
+class PERM_OT_import_params(bpy.types.Operator):
+    """Set the active Perm hair's θ, β (and roots, when the file has them) from a parameter file"""
+    bl_idname = "perm.import_params"
+    bl_label = "Import Perm Parameters"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH")
+    filter_glob: StringProperty(default="*.json;*.npz", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        return _active_hair(context) is not None
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        obj = _active_hair(context)
+        try:
+            if obj is None:
+                raise ValueError("select a Perm hair object")
+            pp = _perm_params()
+            model = get_model(hair.get_params(obj).model_path).model
+            path = bpy.path.abspath(self.filepath)
+            p = pp.load(path, model)
+            theta, beta = pp.wplus(p, model)
+            roots = p.roots
+            note = p.note
+            if roots is not None and not ROOTS_MIN <= len(roots) <= ROOTS_MAX:
+                note = "the file's %d roots are outside %d..%d; the object's roots are kept" % (
+                    len(roots), ROOTS_MIN, ROOTS_MAX)
+                roots = None
+            _store_latents(obj, theta, beta, roots)
+        except ERRORS as err:
+            self.report({"ERROR"}, "Import Perm Parameters: %s" % err)
+            return {"CANCELLED"}
+        self.report({"INFO"}, "Perm parameters from %s%s" % (os.path.basename(path), (" (%s)" % note) if note else ""))
+        return {"FINISHED"}
+
+
+class PERM_OT_export_params(bpy.types.Operator):
+    """Write the active Perm hair's θ, β, roots, seeds and model identity (.json ours, .npz official)"""
+    bl_idname = "perm.export_params"
+    bl_label = "Export Perm Parameters"
+
+    filepath: StringProperty(subtype="FILE_PATH")
+    filter_glob: StringProperty(default="*.json;*.npz", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        return _active_hair(context) is not None
+
+    def invoke(self, context, event):
+        if not self.filepath:
+            self.filepath = bpy.path.ensure_ext(_active_hair(context).name, ".json")
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def execute(self, context):
+        obj = _active_hair(context)
+        try:
+            if obj is None:
+                raise ValueError("select a Perm hair object")
+            pp = _perm_params()
+            params = hair.get_params(obj)
+            model = get_model(params.model_path).model
+            theta, beta, roots = hair.get_latents(obj)
+            p = pp.from_model(model, theta, beta, roots, model_path=params.model_path,
+                              theta_seed=params.seed_theta, beta_seed=params.seed_beta, root_seed=params.root_seed,
+                              truncation=params.truncation)
+            p.extra["blender_object"] = obj.name
+            path = pp.save(bpy.path.abspath(self.filepath), p, model)
+        except ERRORS as err:
+            self.report({"ERROR"}, "Export Perm Parameters: %s" % err)
+            return {"CANCELLED"}
+        self.report({"INFO"}, "Perm parameters written to %s" % path)
+        return {"FINISHED"}
+
+
+def draw_panel(layout, context):
+    """The fit buttons in the Perm panel."""
+    col = layout.column(align=True)
+    obj = context.active_object
+    if obj is not None and obj.type == "CURVES":
+        col.operator("perm.fit_curves", icon="OUTLINER_DATA_CURVES")
+    if hair.is_perm_hair(obj):
+        col.operator("perm.fit_image", icon="IMAGE_DATA")
+        col.operator("perm.render_conditions", icon="RENDER_STILL")
+        row = col.row(align=True)
+        row.operator("perm.import_params", text="Import Params", icon="IMPORT")
+        row.operator("perm.export_params", text="Export Params", icon="EXPORT")
+
+
+def menu_import(self, context):
+    self.layout.operator("perm.import_params", text="Perm parameters (.json/.npz)")
+
+
+def menu_export(self, context):
+    self.layout.operator("perm.export_params", text="Perm parameters (.json/.npz)")
+
+
+CLASSES = (PERM_OT_fit_curves, PERM_OT_fit_image, PERM_OT_render_conditions, PERM_OT_import_params,
+           PERM_OT_export_params)
+
+
+def register():
+    for cls in CLASSES:
+        bpy.utils.register_class(cls)
+    bpy.types.TOPBAR_MT_file_import.append(menu_import)
+    bpy.types.TOPBAR_MT_file_export.append(menu_export)
+
+
+def unregister():
+    for job in list(_jobs):
+        job.cancel()
+    bpy.types.TOPBAR_MT_file_export.remove(menu_export)
+    bpy.types.TOPBAR_MT_file_import.remove(menu_import)
+    for cls in reversed(CLASSES):
+        bpy.utils.unregister_class(cls)
