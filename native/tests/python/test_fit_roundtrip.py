@@ -7,7 +7,6 @@ the fit reaches on this machine, with margin, and above what the start reaches (
 docs/FIT.md, "Cycles round trip").
 """
 import json
-import os
 import pathlib
 import shutil
 import subprocess

@@ -9,6 +9,7 @@
 3. camera: `perm camera` (front-right view of our head), written as JSON;
 4. Cycles: render_fit_target.py in `blender -b` (RGBA PNG, alpha = the hair not hidden by the head);
 5. fit: `perm fit-image target.png --camera cam.json --init start.data` (Adam on the points, roots fixed);
+   with --model M instead: target = `perm generate M --seed S`, start = θ_avg, β_avg, fit = fit-image --model;
 6. report, for the start and the fit:
    - iou: hard mask IoU of the hair (perm.render_conditions with the head hiding hair behind it, > 0.5)
      against the Cycles alpha (> 0.5);
@@ -87,6 +88,30 @@ def nearest_distance(a, b, chunk=256):
     return out
 
 
+def match_by_root(a, b):
+    """Corresponding points of two Strands: strands with the same root (to 1 um) and point count.
+    Returns (index into a's points, index into b's points, fraction of b's strands matched), or (None, None, 0)."""
+    def strands_of(s):
+        pts = np.asarray(s.points).reshape(-1, 3)
+        off = np.asarray(s.offsets)
+        return pts, off
+    pa, oa = strands_of(a)
+    pb, ob = strands_of(b)
+    key = lambda r: tuple(np.round(r * 1e6).astype(np.int64))  # noqa: E731
+    where = {key(pb[ob[j]]): j for j in range(len(ob) - 1)}
+    ia, ib, n = [], [], 0
+    for i in range(len(oa) - 1):
+        j = where.get(key(pa[oa[i]]))
+        if j is None or oa[i + 1] - oa[i] != ob[j + 1] - ob[j]:
+            continue
+        ia.append(np.arange(oa[i], oa[i + 1]))
+        ib.append(np.arange(ob[j], ob[j + 1]))
+        n += 1
+    if n == 0:
+        return None, None, 0.0
+    return np.concatenate(ia), np.concatenate(ib), n / max(1, len(ob) - 1)
+
+
 def metrics(perm, strands, gt, cam, head, target_mask, gt_orient, img_orient, img_conf, visible=None):
     """Metrics of `strands` against the target; see the module docstring."""
     ren = perm.render_conditions(strands, cam, head=head)
@@ -98,11 +123,13 @@ def metrics(perm, strands, gt, cam, head, target_mask, gt_orient, img_orient, im
     orient_img = orientation_error_deg(o, img_orient, t * img_conf)
     p = np.asarray(strands.points).reshape(-1, 3)
     q = np.asarray(gt.points).reshape(-1, 3)
-    if p.shape != q.shape:
+    pm, qm, matched = match_by_root(strands, gt)
+    if pm is None:
         return {"iou": iou, "orient_gt_deg": orient_gt, "orient_img_deg": orient_img, "pos_mm": float("nan"),
-                "pos_visible_mm": float("nan")}
-    e = np.linalg.norm(p - q, axis=1)
-    vis = float(1e3 * e[visible].mean()) if visible is not None and visible.any() else float("nan")
+                "pos_visible_mm": float("nan"), "cover_mm": float("nan"), "matched": 0.0}
+    e = np.linalg.norm(p[pm] - q[qm], axis=1)
+    vq = visible[qm] if visible is not None else None
+    vis = float(1e3 * e[vq].mean()) if vq is not None and vq.any() else float("nan")
     # Coverage: how far the seen known hair is from the nearest fitted hair (no correspondence; fixed subsets).
     rng = np.random.default_rng(0)
     seen = q[visible] if visible is not None and visible.any() else q
@@ -110,7 +137,7 @@ def metrics(perm, strands, gt, cam, head, target_mask, gt_orient, img_orient, im
     b = p[rng.choice(len(p), min(20000, len(p)), replace=False)].astype(np.float64)
     cover = float(1e3 * nearest_distance(a, b).mean())
     return {"iou": iou, "orient_gt_deg": orient_gt, "orient_img_deg": orient_img, "pos_mm": float(1e3 * e.mean()),
-            "pos_visible_mm": vis, "cover_mm": cover}
+            "pos_visible_mm": vis, "cover_mm": cover, "matched": matched}
 
 
 def evaluate(out):
@@ -141,18 +168,24 @@ def evaluate(out):
 
 
 def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iterations=60, lr=0.002,
-        target=("long_straight", 3), start=("layered", 11), radius_m=0.0008, threads=2):
-    """The whole round trip in folder `out`; returns a dict of metrics (start, fit), timings and paths."""
-    import perm  # the build's module (PYTHONPATH=build/python)
-
+        target=("long_straight", 3), start=("layered", 11), radius_m=0.0008, threads=2, model=None,
+        model_seed=1, warmup=20):
+    """The whole round trip in folder `out`; returns a dict of metrics (start, fit), timings and paths.
+    model (a model file): the target is `perm generate model --seed model_seed` (truncation 0.7) at `strands`
+    roots, the start its averages θ_avg, β_avg, and the fit `perm fit-image --model` (warmup + iterations
+    steps, its own learning rate); strands then correspond by root (the bald filter may drop some)."""
     os.makedirs(out, exist_ok=True)
     log = []
     head_dir = os.path.join(_REPO, "assets", "head")
     f = lambda name: os.path.join(out, name)  # noqa: E731
-    _run([cli, "roots", "--count", str(strands), "--seed", "0", "--out", f("roots.txt")], log)
-    for name, (family, seed) in (("target.data", target), ("start.data", start)):
-        _run([cli, "groom", "sample", "--seed", str(seed), "--family", family, "--roots-file", f("roots.txt"),
-              "--points", "50", "--head", head_dir, "-o", f(name)], log)
+    if model is None:
+        _run([cli, "roots", "--count", str(strands), "--seed", "0", "--out", f("roots.txt")], log)
+        for name, (family, seed) in (("target.data", target), ("start.data", start)):
+            _run([cli, "groom", "sample", "--seed", str(seed), "--family", family, "--roots-file", f("roots.txt"),
+                  "--points", "50", "--head", head_dir, "-o", f(name)], log)
+    else:  # fit-image --model and generate both draw their roots as head.sample_roots(strands, 0)
+        _run([cli, "generate", model, "--head", head_dir, "--seed", str(model_seed), "--truncation", "0.7",
+              "--roots", str(strands), "--out", f("target.data")], log)
     _run([cli, "camera", "--eye", "0.25", "-0.75", "0.05", "--target", "0", "0", "-0.03", "--fov", "32",
           "--width", str(size), "--height", str(size), "--out", f("camera.json")], log)
     t0 = time.time()
@@ -163,14 +196,22 @@ def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iteratio
     if not os.path.exists(f("target.png")):
         raise RuntimeError(f"Blender wrote no {f('target.png')}:\n{log[-1][1][-3000:]}")
     t0 = time.time()
-    _run([cli, "fit-image", f("target.png"), "--camera", f("camera.json"), "--init", f("start.data"),
-          "--iterations", str(iterations), "--lr", str(lr), "--head", head_dir, "--out", f("fit.data"),
-          "--overlay", f("overlay.png")], log)
+    if model is None:
+        _run([cli, "fit-image", f("target.png"), "--camera", f("camera.json"), "--init", f("start.data"),
+              "--iterations", str(iterations), "--lr", str(lr), "--head", head_dir, "--out", f("fit.data"),
+              "--overlay", f("overlay.png")], log)
+    else:
+        common = [cli, "fit-image", f("target.png"), "--camera", f("camera.json"), "--model", model, "--roots",
+                  str(strands), "--head", head_dir]
+        _run(common + ["--warmup", "0", "--iterations", "0", "--out", f("start.data")], log)  # θ_avg, β_avg
+        _run(common + ["--warmup", str(warmup), "--iterations", str(iterations), "--out", f("fit.data"),
+                       "--overlay", f("overlay.png"), "--params", f("fit.json")], log)
     fit_s = time.time() - t0
 
     res = evaluate(out)
     res.update({"render_s": render_s, "fit_s": fit_s, "size": size, "samples": samples, "strands": strands,
-                "iterations": iterations, "lr": lr, "target": list(target), "start_style": list(start)})
+                "iterations": iterations, "lr": lr, "model": model,
+                "target": [model, model_seed] if model else list(target), "start_style": "averages" if model else list(start)})
     with open(f("roundtrip.json"), "w") as fh:
         json.dump(res, fh, indent=1)
     return res
@@ -185,9 +226,13 @@ def main(argv=None):
     ap.add_argument("--samples", type=int, default=8)
     ap.add_argument("--strands", type=int, default=2000)
     ap.add_argument("--iterations", type=int, default=150)
-    ap.add_argument("--lr", type=float, default=0.002)
+    ap.add_argument("--lr", type=float, default=0.002, help="point fit: Adam step, metres")
+    ap.add_argument("--model", default=None, help="fit a model's own output through theta, beta instead")
+    ap.add_argument("--model-seed", type=int, default=1)
+    ap.add_argument("--warmup", type=int, default=20, help="with --model: theta-only steps")
     a = ap.parse_args(argv)
-    r = run(a.out, a.cli, a.blender, a.size, a.samples, a.strands, a.iterations, a.lr)
+    r = run(a.out, a.cli, a.blender, a.size, a.samples, a.strands, a.iterations, a.lr, model=a.model,
+            model_seed=a.model_seed, warmup=a.warmup)
     print("| | mask IoU | orientation error vs known strands (deg) | vs image Gabor map (deg) | 3D position error, "
           "all points (mm) | seen points (mm) | seen hair to nearest fitted point (mm) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
