@@ -25,6 +25,7 @@ struct NetOpts {
   size_t pool = 64;
   int threads = 0;
   train::TrainerOptions t;
+  train::GanOptions gan;
 };
 
 void add_common(CLI::App* c, NetOpts& o) {
@@ -80,7 +81,7 @@ void run_one(const std::string& which, NetOpts& o) {
   o.t.dir = o.out_dir + "/checkpoints";
   train::TrainResult r = which == "superres" ? train::train_superres(*m, pool, o.t)
                          : which == "vae"    ? train::train_vae(*m, pool, o.t)
-                                             : train::train_guide(*m, pool, o.t);
+                                             : train::train_guide(*m, pool, o.t, o.gan);
   const std::string out = o.out_dir + "/perm_" + m->config().name + ".safetensors";
   m->save(out, {{"source", "trained by perm train " + which}});
   std::printf("%s: steps %llu..%llu, %.3f s/step; %s\n", which.c_str(), (unsigned long long)r.first_step,
@@ -108,6 +109,13 @@ void register_train_net_commands(CLI::App& app) {
                : w == "vae"    ? "train the residual VAE (10 L1 + L_geo + 1e-4 KL)"
                                : "train G, the guide GAN (non-saturating, lazy R1, EMA)");
     add_common(c, *o);
+    if (w == "guide") {
+      c->add_option("--blur-sigma", o->gan.blur_sigma, "D-input blur sigma at the start, texels at 32^2 (0: off)")
+          ->capture_default_str();
+      c->add_option("--blur-kimg", o->gan.blur_kimg, "thousand images over which the D-input blur fades to 0")
+          ->capture_default_str();
+      c->add_option("--d-lr", o->gan.d_lr, "discriminator learning rate")->capture_default_str();
+    }
     c->callback([o, w] { run_one(w, *o); });
   }
   auto o = std::make_shared<train::PipelineOptions>();

@@ -1,7 +1,11 @@
 // G, the guide StyleGAN2 (PERM_REFERENCE §4.2, §4.3, §8 `raw-tex`): non-saturating logistic GAN on (guide
 // texture, mask), lazy R1 on the real inputs by a finite-difference estimate (no double backward), Adam
 // (β1 0, β2 0.99), G EMA, mapping w_avg tracking.
+#include <algorithm>
 #include <cmath>
+#include <stdexcept>
+#include <utility>
+#include <vector>
 
 #include "perm/image.h"
 #include "perm/nn/loss.h"
@@ -54,6 +58,41 @@ void scale_channels(nn::Tensor& g, const std::vector<float>& inv_std) {
 }
 
 }  // namespace
+
+float d_blur_sigma(const GanOptions& gan, double kimg, int g) {
+  if (!(gan.blur_sigma > 0) || !(gan.blur_kimg > 0) || kimg >= gan.blur_kimg) return 0.f;
+  return float(gan.blur_sigma * (1.0 - kimg / gan.blur_kimg) * double(g) / 32.0);
+}
+
+void gaussian_blur(nn::Tensor& x, float sigma) {
+  if (!(sigma > 0)) return;
+  if (x.ndim() != 4) throw std::invalid_argument("gaussian_blur: expected [N, C, H, W]");
+  const int64_t H = x.dim(2), W = x.dim(3), planes = x.dim(0) * x.dim(1);
+  const int r = std::min<int>(int(std::ceil(3.f * sigma)), int(std::max(H, W)));
+  std::vector<float> k(2 * r + 1);
+  double sum = 0;
+  for (int i = -r; i <= r; ++i) sum += k[i + r] = std::exp(-0.5f * float(i * i) / (sigma * sigma));
+  for (float& v : k) v = float(v / sum);
+#pragma omp parallel for schedule(static)
+  for (int64_t p = 0; p < planes; ++p) {
+    float* a = x.data() + p * H * W;
+    std::vector<float> tmp(size_t(H * W), 0.f);
+    for (int64_t y = 0; y < H; ++y)  // rows
+      for (int64_t c = 0; c < W; ++c) {
+        float acc = 0;
+        for (int i = -r; i <= r; ++i)
+          if (c + i >= 0 && c + i < W) acc += k[i + r] * a[y * W + c + i];
+        tmp[y * W + c] = acc;
+      }
+    for (int64_t y = 0; y < H; ++y)  // columns
+      for (int64_t c = 0; c < W; ++c) {
+        float acc = 0;
+        for (int i = -r; i <= r; ++i)
+          if (y + i >= 0 && y + i < H) acc += k[i + r] * tmp[(y + i) * W + c];
+        a[y * W + c] = acc;
+      }
+  }
+}
 
 double r1_value(model::GuideDiscriminator& D, const nn::Tensor& texture, const nn::Tensor& mask, float gamma_texture,
                 float gamma_mask) {
@@ -155,7 +194,17 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
   run.begin(start);
   const int64_t B = o.batch, zd = cfg.guide.z_dim;
   double last_r1 = 0;
+  if (!(gan.blur_sigma >= 0) || !(gan.blur_kimg >= 0))
+    throw std::invalid_argument("train guide: blur_sigma and blur_kimg must be >= 0");
   for (uint64_t step = start + 1; step <= run.end(); ++step) {
+    const float sigma = d_blur_sigma(gan, double((step - 1) * B) / 1000.0, g);
+    // D's view of a texture: normalised channels and the mask, blurred (the blur is linear and self-adjoint).
+    auto d_view = [&](const model::TextureOutput& t) {
+      std::pair<nn::Tensor, nn::Tensor> v{normalise(t.image, mean, inv), t.mask.clone()};
+      gaussian_blur(v.first, sigma);
+      gaussian_blur(v.second, sigma);
+      return v;
+    };
     TextureBatch b = make_batch(pool, batch_indices(o.seed, step, size_t(B), pool.size()), g);
     nn::Rng rng = detail::step_rng(o.seed, step, 3);
     nn::Tensor zg({B, zd}), zf({B, zd});
@@ -166,9 +215,13 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
     G.zero_grad();
     model::TextureOutput fake = G.synthesize(G.map(zg));
     G.mapping.update_w_avg(gan.w_avg_beta);
-    nn::Tensor lf = D.forward(normalise(fake.image, mean, inv), fake.mask);
+    auto [fv_t, fv_m] = d_view(fake);
+    nn::Tensor lf = D.forward(fv_t, fv_m);
     nn::Loss lg = nn::softplus_loss(lf, -1.f);
-    auto [gtex, gmask] = D.backward(lg.grad);
+    auto [gtex_d, gmask_d] = D.backward(lg.grad);
+    nn::Tensor gtex = gtex_d.clone(), gmask = gmask_d.clone();
+    gaussian_blur(gtex, sigma);
+    gaussian_blur(gmask, sigma);
     scale_channels(gtex, inv);
     G.map_backward(G.synthesize_backward(gtex, gmask));
     g_adam.step();
@@ -177,18 +230,22 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
     // D: softplus(D(fake)) + softplus(-D(real)).
     D.zero_grad();
     model::TextureOutput f2 = G.synthesize(G.map(zf));
-    nn::Tensor lfake = D.forward(normalise(f2.image, mean, inv), f2.mask);
+    auto [f2_t, f2_m] = d_view(f2);
+    nn::Tensor lfake = D.forward(f2_t, f2_m);
     nn::Loss ldf = nn::softplus_loss(lfake, 1.f);
     D.backward(ldf.grad);
-    const nn::Tensor real = normalise(b.guide, mean, inv);
-    nn::Tensor lreal = D.forward(real, b.guide_mask);
+    nn::Tensor real = normalise(b.guide, mean, inv), real_mask = b.guide_mask.clone();
+    gaussian_blur(real, sigma);
+    gaussian_blur(real_mask, sigma);
+    nn::Tensor lreal = D.forward(real, real_mask);
     nn::Loss ldr = nn::softplus_loss(lreal, -1.f);
     D.backward(ldr.grad);
     d_adam.step();
     // Lazy R1 every r1_interval steps, weighted by the interval.
     if (step % uint64_t(gan.r1_interval) == 0) {
       D.zero_grad();
-      last_r1 = r1_accumulate(D, real, b.guide_mask, gt, gm, float(gan.r1_interval), gan.r1_step);
+      // R1 at D's actual (blurred) real inputs.
+      last_r1 = r1_accumulate(D, real, real_mask, gt, gm, float(gan.r1_interval), gan.r1_step);
       d_adam.step();
     }
     const double loss_d = ldf.value + ldr.value;

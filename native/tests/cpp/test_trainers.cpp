@@ -310,3 +310,34 @@ TEST_F(Trainers, BadInputsFailBeforeLongWork) {
 }
 
 }  // namespace
+
+// The D-input blur (§8) must be its own adjoint (the trainer carries D's input gradients back through the
+// same call), keep a constant image constant away from the border, and fade linearly to 0.
+TEST(TrainersBlur, GaussianBlurIsSelfAdjointNormalisedAndFades) {
+  nn::Rng rng(3);
+  nn::Tensor x({2, 3, 9, 7}), y({2, 3, 9, 7});
+  rng.fill_normal(x);
+  rng.fill_normal(y);
+  nn::Tensor bx = x.clone(), by = y.clone();
+  train::gaussian_blur(bx, 1.7f);
+  train::gaussian_blur(by, 1.7f);
+  double a = 0, b = 0, moved = 0;
+  for (int64_t i = 0; i < x.numel(); ++i) {
+    a += double(bx[i]) * y[i];
+    b += double(x[i]) * by[i];
+    moved += std::abs(bx[i] - x[i]);
+  }
+  EXPECT_NEAR(a, b, 1e-4 * (std::abs(a) + 1));
+  EXPECT_GT(moved, 0.1 * x.numel()) << "the blur changed nothing";
+  nn::Tensor c = nn::Tensor::full({1, 1, 32, 32}, 2.f);
+  train::gaussian_blur(c, 1.f);  // radius 3: texels >= 3 from the border see only ones
+  EXPECT_NEAR(c.at({0, 0, 16, 16}), 2.f, 1e-5);
+  EXPECT_LT(c.at({0, 0, 0, 0}), 2.f) << "zero padding darkens the corner";
+  train::GanOptions g;  // §8: 10 -> 0 over 25 kimg, scaled to the guide resolution
+  EXPECT_FLOAT_EQ(train::d_blur_sigma(g, 0.0, 32), 10.f);
+  EXPECT_FLOAT_EQ(train::d_blur_sigma(g, 12.5, 32), 5.f);
+  EXPECT_FLOAT_EQ(train::d_blur_sigma(g, 12.5, 8), 1.25f);
+  EXPECT_EQ(train::d_blur_sigma(g, 25.0, 32), 0.f);
+  g.blur_sigma = 0;
+  EXPECT_EQ(train::d_blur_sigma(g, 0.0, 32), 0.f);
+}

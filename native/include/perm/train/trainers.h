@@ -134,7 +134,18 @@ struct GanOptions {
   float r1_step = 1e-2f;         // finite-difference step: |h·v| = r1_step·|x| (RMS over the batch)
   double ema_kimg = 1.25, ema_rampup = 0.05;  // G EMA half-life (kimg) and ramp-up (§8)
   float w_avg_beta = 0.998f;     // mapping w_avg tracking
+  // D-input blur (§8): both real and fake inputs of D are blurred by a Gaussian whose σ (texels at 32²,
+  // scaled by g/32) fades linearly from blur_sigma to 0 over blur_kimg thousand images; keeps D from winning
+  // at once on fine detail while G still produces noise. blur_sigma 0: off.
+  float blur_sigma = 10.f;
+  double blur_kimg = 25.0;
 };
+
+// σ of the D-input blur after `kimg` thousand training images for guides of resolution g (0 when faded).
+float d_blur_sigma(const GanOptions& gan, double kimg, int g);
+// In-place separable Gaussian blur of x [N, C, H, W] (zero padding, radius ceil(3σ), weights summing to 1).
+// Self-adjoint, so the same call carries D's input gradients back to G. σ <= 0: no-op.
+void gaussian_blur(nn::Tensor& x, float sigma);
 
 // G: non-saturating logistic GAN on (guide texture, mask) with lazy R1 (finite-difference estimate, see
 // r1_accumulate), G EMA; the EMA copy is written into model.guide() at the end (what goes into the model
