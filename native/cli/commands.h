@@ -14,5 +14,6 @@ void register_train_commands(CLI::App& app);  // texture fit | mirror | sheet, t
 void register_train_net_commands(CLI::App& app);  // train superres | vae | guide | all (after register_train_commands)
 
 void register_model_commands(CLI::App& app);  // model info | random, generate
+void register_eval_commands(CLI::App& app);   // eval MODEL
 
 }  // namespace perm::cli

@@ -16,6 +16,7 @@ int main(int argc, char** argv) {
   perm::cli::register_train_commands(app);
   perm::cli::register_train_net_commands(app);
   perm::cli::register_model_commands(app);
+  perm::cli::register_eval_commands(app);
   try {
     app.parse(argc, argv);
   } catch (const CLI::ParseError& e) {
