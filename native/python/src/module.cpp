@@ -13,4 +13,5 @@ PYBIND11_MODULE(_perm, m) {
   perm::py::bind_train(m);
   perm::py::bind_model(m);
   perm::py::bind_trainers(m);
+  perm::py::bind_eval(m);
 }
