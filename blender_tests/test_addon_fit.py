@@ -132,8 +132,8 @@ def test_fit_to_image_raises_iou_from_the_start(addon, tiny_model, tmp_dir):
     _activate(obj)
     th0, be0, r0 = _latents(obj)
     n_objects = len(bpy.data.objects)
-    assert bpy.ops.perm.fit_image(image_path=mask, mask_path=mask, synchronous=True, warmup_steps=5,
-                                  steps=15) == {"FINISHED"}
+    assert bpy.ops.perm.fit_image(image_path=mask, mask_path=mask, synchronous=True, warmup_steps=7,
+                                  steps=2, penetration=False) == {"FINISHED"}
     fit = json.loads(obj["perm_fit"])
     assert fit["best"]["total"] < fit["initial"]["total"], fit
     assert fit["best"]["iou"] >= fit["initial"]["iou"], fit
@@ -150,7 +150,7 @@ def test_fit_to_image_cancel_and_worker_thread_leave_the_scene_unchanged(addon, 
     _activate(obj)
     state = _state()
     assert bpy.ops.perm.fit_image(image_path=mask, mask_path=mask, synchronous=True, steps=50,
-                                  cancel_after=1) == {"CANCELLED"}
+                                  penetration=False, cancel_after=1) == {"CANCELLED"}
     assert _state() == state
     # The modal path's worker: the native fit in a thread (GIL released), Esc = cancel().
     from perm_hair import fit_ops
@@ -162,7 +162,7 @@ def test_fit_to_image_cancel_and_worker_thread_leave_the_scene_unchanged(addon, 
     seen = []
     job = fitting.FitJob(lambda progress, cancel: fitting.fit_image(
         m, roots, cam, img[..., :3].copy(), fitting.mask_from(img, img), lambda f, t: (seen.append(f), progress(f, t)),
-        cancel, warmup_steps=20, steps=200))
+        cancel, warmup_steps=20, steps=200, sdf=False))
     job.start()
     while not seen and not job.done:
         job.join(0.01)

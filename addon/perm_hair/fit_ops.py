@@ -278,6 +278,8 @@ class PERM_OT_fit_image(_FitModal, bpy.types.Operator):
     steps: IntProperty(name="Steps", min=0, max=100000, default=60)
     learning_rate: FloatProperty(name="Learning rate", min=1e-6, max=10.0, default=0.05)
     orientation_weight: FloatProperty(name="Orientation weight", min=0.0, max=100.0, default=0.1)
+    penetration: BoolProperty(name="Head penetration term", default=True,
+                              description="Keep strands out of the head (builds the head's SDF grid on first use)")
 
     @classmethod
     def poll(cls, context):
@@ -305,7 +307,7 @@ class PERM_OT_fit_image(_FitModal, bpy.types.Operator):
         theta, beta, roots = hair.get_latents(obj)
         rgb = np.ascontiguousarray(image[..., :3])
         opts = dict(warmup_steps=self.warmup_steps, steps=self.steps, learning_rate=self.learning_rate,
-                    orientation_weight=self.orientation_weight, theta0=theta, beta0=beta)
+                    orientation_weight=self.orientation_weight, sdf=self.penetration, theta0=theta, beta0=beta)
         name = obj.name
 
         def work(progress, cancel):

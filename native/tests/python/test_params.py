@@ -187,8 +187,10 @@ def view(model, roots):
 def test_fit_image_lowers_the_loss_and_reports(model, roots, view):
     cam, cond = view
     calls = []
-    r = model.fit_image(roots, cam, None, cond["mask"], warmup_steps=3, steps=6, learning_rate=0.05,
-                        progress=lambda s, n, t: calls.append((s, n, t["total"])))
+    # sdf=False: the head's SDF grid is built on first use (half a minute on a loaded machine).
+    # Mostly theta-only steps: a joint step also runs D's backward (seconds on a loaded machine).
+    r = model.fit_image(roots, cam, None, cond["mask"], warmup_steps=7, steps=2, learning_rate=0.05,
+                        sdf=False, progress=lambda s, n, t: calls.append((s, n, t["total"])))
     assert [c[0] for c in calls] == list(range(1, 10)) and all(c[1] == 9 for c in calls)
     assert r["best"]["total"] <= r["initial"]["total"] and not r["cancelled"]
     assert r["best"]["total"] < r["initial"]["total"], "nine Adam steps should lower the image loss"
@@ -202,11 +204,12 @@ def test_fit_image_lowers_the_loss_and_reports(model, roots, view):
 
 def test_fit_image_progress_false_and_cancel_event_stop_early(model, roots, view):
     cam, cond = view
-    r = model.fit_image(roots, cam, None, cond["mask"], warmup_steps=5, steps=20, progress=lambda s, n, t: s < 2)
+    r = model.fit_image(roots, cam, None, cond["mask"], warmup_steps=5, steps=20, sdf=False,
+                        progress=lambda s, n, t: s < 2)
     assert r["cancelled"] and len(r["history"]) == 2
     ev = threading.Event()
     ev.set()
-    r2 = model.fit_image(roots, cam, None, cond["mask"], warmup_steps=5, steps=20, cancel=ev)
+    r2 = model.fit_image(roots, cam, None, cond["mask"], warmup_steps=5, steps=20, sdf=False, cancel=ev)
     assert r2["cancelled"] and len(r2["history"]) == 1
 
 
@@ -222,7 +225,7 @@ def test_fit_image_checks_inputs_before_long_work(model, roots, view):
     with pytest.raises(ValueError, match="looks away|outside"):
         model.fit_image(roots, away, None, m, steps=1000)
     with pytest.raises(ValueError, match="theta"):
-        model.fit_image(roots, cam, None, m, steps=1, theta0=np.zeros((3, 5), np.float32))
+        model.fit_image(roots, cam, None, m, steps=1, sdf=False, theta0=np.zeros((3, 5), np.float32))
     with pytest.raises(TypeError, match="image"):
         model.fit_image(roots, cam, np.zeros((96, 96), np.float32), m, steps=1)
     with pytest.raises(ValueError, match="roots"):
