@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The model card's pictures: Cycles contact sheets of a Perm model (random samples at psi 0.7 and 1.0,
+# theta-only / beta-only interpolation, curl transfer) into docs/images/, plus `perm eval` as JSON beside
+# the model.
+#
+#   bash native/scripts/model_sheets.sh [MODEL] [--quick]
+#
+# MODEL defaults to assets/models/perm_compact.safetensors. --quick makes small sheets (for a look while
+# training). Takes ~10 min on 2 idle cores at full size.
+set -euo pipefail
+here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
+root="$(cd "$here/../.." && pwd)"
+model="${1:-$root/assets/models/perm_compact.safetensors}"
+[ -f "$model" ] || { echo "model_sheets: $model: no such model file" >&2; exit 1; }
+cell=320; samples=16; roots=30000; cols=6
+if [ "${2:-}" = "--quick" ]; then cell=160; samples=8; roots=6000; cols=4; fi
+out="${PERM_SHEETS_OUT:-$root/docs/images}"
+mkdir -p "$out"
+for kind in random interp transfer; do
+  blender -b --factory-startup -P "$root/addon/tools/contact_sheet.py" -- --kind "$kind" --model "$model" \
+    --out "$out/perm_$kind.png" --json "$out/perm_$kind.json" --cell "$cell" --samples "$samples" \
+    --roots "$roots" --columns "$cols" 2>&1 | grep -E "^contact_sheet: wrote|Error" || true
+done
+"${PERM_CLI:-$root/build/bin/perm}" eval "$model" --json "${model%.safetensors}_eval.json"
