@@ -289,16 +289,20 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   // A clump cannot pull a strand sideways by more than a third of its length.
   V clump_offset = tangential(clump_centre - f.p, f.n);
   if (length(clump_offset) > 0.3f * L) clump_offset = clump_offset * (0.3f * L / length(clump_offset));
+  // Curl and wave phases are shared by the strands of a cell (jittered less the stronger the clump): real
+  // curls and waves are coherent between neighbours, and a geometry texture of per-strand random phases would
+  // be incoherent noise that no texture model can learn (the VAE learnt only its mean, issue 5).
   const float clump_phase = cell_rng.uniform(0, 2 * kPi);
-  const float own_phase = rng.uniform(0, 2 * kPi);
-  const float phase = l.clump > 0.3f ? clump_phase : own_phase;
+  const float cell_wave_phase = cell_rng.uniform(0, 2 * kPi);
+  const float jitter = 0.6f * std::max(0.0f, 1.0f - l.clump);  // radians
+  const float phase = clump_phase + jitter * (2 * rng.uniform01() - 1);
   // Short hair cannot carry a curl, wave or frizz larger than itself: amplitudes fade in with length.
   const float radius = l.curl_radius * (1.0f + 0.2f * (2 * rng.uniform01() - 1)) *
                        std::min(1.0f, curl_len / std::max(1e-4f, l.curl_period));
   const float wave_amp = l.wave_amplitude * std::min(1.0f, curl_len / l.wave_period);
   const float frizz = l.frizz * std::min(1.0f, L / 0.1f);
   const float period_c = l.curl_period;  // centreline length per turn (coil above keeps the arc length)
-  const float wave_phase = rng.uniform(0, 2 * kPi);
+  const float wave_phase = cell_wave_phase + jitter * (2 * rng.uniform01() - 1);
   const bool flyaway = rng.uniform01() < l.flyaway_fraction;
   const V fly_dir = normalized(V(rng.normal(), rng.normal(), rng.normal()) + out_dir * 1.5f, out_dir);
   V frizz_dir[3];
