@@ -125,23 +125,27 @@ def test_fit_to_curves_rejects_a_groom_away_from_the_head_and_cancel_leaves_no_o
     assert _state() == state
 
 
-@pytest.mark.xfail(reason="open: from the hair object's own start (seed 3, psi 0.7) the tiny random model's fit "
-                          "finds no lower loss in 18 steps (best step 0); from theta_avg it does (test_params.py)",
-                   strict=False)
-def test_fit_to_image_raises_iou_from_the_start(addon, tiny_model, tmp_dir):
+SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "models",
+                       "perm_compact.safetensors")
+
+
+def test_fit_to_image_raises_iou_from_the_start(addon, tmp_dir):
+    """Fit to Image moves the hair toward another hairstyle's mask. On the shipped (trained) model: a random
+    model's hairstyles all hang as near-mean strands, so no latent moves its silhouette measurably."""
+    assert os.path.isfile(SHIPPED), "the shipped default model %s is missing" % SHIPPED
     _camera()
-    mask = _target_mask(tiny_model, tmp_dir)
-    obj = _hair(tiny_model)
+    mask = _target_mask(SHIPPED, tmp_dir)
+    obj = _hair(SHIPPED)
     _activate(obj)
     th0, be0, r0 = _latents(obj)
     n_objects = len(bpy.data.objects)
-    assert bpy.ops.perm.fit_image(image_path=mask, mask_path=mask, synchronous=True, warmup_steps=15,
-                                  steps=3, learning_rate=0.1, orientation_weight=0.0,
+    assert bpy.ops.perm.fit_image(image_path=mask, mask_path=mask, synchronous=True,
+                                  warmup_steps=12, steps=4, learning_rate=0.1, orientation_weight=0.0,
                                   penetration=False) == {"FINISHED"}
     fit = json.loads(obj["perm_fit"])
+    assert fit["initial"]["iou"] < 0.95, "the start must differ from the target: %s" % fit
     assert fit["best"]["total"] < fit["initial"]["total"], fit
-    assert fit["best"]["iou"] >= fit["initial"]["iou"], fit
-    assert fit["initial"]["iou"] < 0.999, "the start must differ from the target"
+    assert fit["best"]["iou"] > fit["initial"]["iou"] + 0.01, fit
     th, be, r = _latents(obj)
     assert not np.array_equal(th, th0) and np.array_equal(r, r0)
     assert len(bpy.data.objects) == n_objects
