@@ -277,6 +277,16 @@ def test_missing_native_module_gives_one_clear_message(tmp_dir):
     assert out.returncode == 0, out.stderr
     assert "MODULE None" in out.stdout
     assert "cpython-39" in out.stdout and "rebuild" in out.stdout and "Traceback" not in out.stdout + out.stderr
+    # A build for this very Python that still fails to load (here: not a library) must say why, not blame the ABI.
+    tag = "cpython-%d%d" % sys.version_info[:2] if exe == sys.executable else None
+    if tag is None:
+        tag = subprocess.run([exe, "-c", "import sys; print('cpython-%d%d' % sys.version_info[:2])"],
+                             capture_output=True, text=True, timeout=60).stdout.strip()
+    (fake / "_perm.cpython-39-x86_64-linux-gnu.so").unlink()
+    (fake / ("_perm.%s-x86_64-linux-gnu.so" % tag)).write_bytes(b"not a library")
+    out = subprocess.run([exe, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert "MODULE None" in out.stdout and "could not be loaded" in out.stdout, out.stdout + out.stderr
+    assert "rebuild it with this Python" not in out.stdout, out.stdout
     env["PERM_PYTHONPATH"] = str(tmp_dir / "nothing")
     out = subprocess.run([exe, "-c", code], capture_output=True, text=True, env=env, timeout=60)
     assert "MODULE None" in out.stdout and "not found" in out.stdout, out.stdout + out.stderr

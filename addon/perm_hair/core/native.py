@@ -41,7 +41,9 @@ def candidate_paths():
 def _explain(path, err):
     """One sentence for a failed import of perm found under `path`."""
     sos = glob.glob(os.path.join(path, "perm", "_perm*.so")) + glob.glob(os.path.join(path, "perm", "_perm*.pyd"))
-    tags = sorted({os.path.basename(s).split(".")[1] for s in sos if s.count(".") >= 2})
+    # '_perm.cpython-313-x86_64-linux-gnu.so' -> 'cpython-313'; only a different Python is an ABI mismatch.
+    tags = sorted({"-".join(os.path.basename(s).split(".")[1].split("-")[:2]) for s in sos
+                   if os.path.basename(s).count(".") >= 2})
     if sos and _abi_tag() not in tags:
         return ("The Perm native module in %s is built for %s, but this Blender runs Python %d.%d (%s): "
                 "rebuild it with this Python (see docs/ADDON.md)." % (path, ", ".join(tags) or "another Python",
