@@ -14,7 +14,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 CHILD = r"""
 import sys, addon_utils, bpy
-zip_path, expect_model = sys.argv[sys.argv.index("--") + 1:]
+zip_path = sys.argv[sys.argv.index("--") + 1]
 bpy.ops.preferences.addon_install(filepath=zip_path)
 mod = addon_utils.enable("perm_hair", default_set=True)
 assert mod is not None, "perm_hair did not enable"
@@ -55,7 +55,7 @@ def test_legacy_zip_installs_and_grows_hair_without_the_checkout(tmp_path):
     child = tmp_path / "child.py"
     child.write_text(CHILD)
     r = subprocess.run([bpy.app.binary_path, "-b", "--factory-startup", "--python-exit-code", "1", "-P", str(child),
-                        "--", str(zips[0]), "1" if shipped else "0"], env=env, capture_output=True, text=True,
+                        "--", str(zips[0])], env=env, capture_output=True, text=True,
                        timeout=600, cwd=str(tmp_path))
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-3000:]
