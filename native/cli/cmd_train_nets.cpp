@@ -72,8 +72,8 @@ void run_one(const std::string& which, NetOpts& o) {
     std::remove(probe.c_str());
   }
   const int R = m->config().texture_resolution();
+  const Head head = Head::load(o.head);
   train::TrainingPool pool = o.textures.empty() ? [&] {
-    const Head head = Head::load(o.head);
     return train::groom_pool(o.out_dir + "/pool", head, m->codec(), R, o.pool);
   }()
                                                 : train::TrainingPool::from_dir(o.textures, R);
@@ -81,7 +81,7 @@ void run_one(const std::string& which, NetOpts& o) {
   o.t.dir = o.out_dir + "/checkpoints";
   train::TrainResult r = which == "superres" ? train::train_superres(*m, pool, o.t)
                          : which == "vae"    ? train::train_vae(*m, pool, o.t)
-                                             : train::train_guide(*m, pool, o.t, o.gan);
+                                             : train::train_guide(*m, pool, o.t, o.gan, &head);
   const std::string out = o.out_dir + "/perm_" + m->config().name + ".safetensors";
   m->save(out, {{"source", "trained by perm train " + which}});
   std::printf("%s: steps %llu..%llu, %.3f s/step; %s\n", which.c_str(), (unsigned long long)r.first_step,
@@ -89,6 +89,14 @@ void run_one(const std::string& which, NetOpts& o) {
   for (size_t c = 0; c < r.loss_names.size() && !r.losses.empty(); ++c)
     std::printf("  %-8s first %.5g  last %.5g\n", r.loss_names[c].c_str(), r.mean_first(r.loss_names[c], 10),
                 r.mean_last(r.loss_names[c], 10));
+}
+
+void add_penetration(CLI::App* c, train::GanOptions& gan) {
+  c->add_option("--penetration-weight", gan.penetration_weight,
+                "weight of G's head-penetration term on its guide strands (0: off)")
+      ->capture_default_str();
+  c->add_option("--penetration-margin", gan.penetration_margin, "clearance above the head, metres")
+      ->capture_default_str();
 }
 
 }  // namespace
@@ -115,6 +123,7 @@ void register_train_net_commands(CLI::App& app) {
       c->add_option("--blur-kimg", o->gan.blur_kimg, "thousand images over which the D-input blur fades to 0")
           ->capture_default_str();
       c->add_option("--d-lr", o->gan.d_lr, "discriminator learning rate")->capture_default_str();
+      add_penetration(c, o->gan);
     }
     c->callback([o, w] { run_one(w, *o); });
   }
@@ -134,6 +143,7 @@ void register_train_net_commands(CLI::App& app) {
   c->add_option("--checkpoint-every", o->checkpoint_every, "steps between checkpoints")->capture_default_str();
   c->add_option("--snapshot-every", o->snapshot_every, "steps between snapshot PNGs (0: none)")->capture_default_str();
   c->add_option("--held-out", o->held_out, "held-out styles for the final F / VAE errors (0: none)")->capture_default_str();
+  add_penetration(c, o->gan);
   c->callback([o] {
     const train::PipelineResult r = train::train_all(*o);
     std::printf("model: %s (%.1f s)\n", r.model_path.c_str(), r.seconds);

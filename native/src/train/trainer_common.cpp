@@ -312,7 +312,16 @@ void Run::begin(uint64_t start) {
     csv_ << "step";
     for (const auto& n : result_.loss_names) csv_ << "," << n;
     csv_ << ",seconds\n";
-    for (const auto& l : keep) csv_ << l << "\n";
+    // Rows logged before a loss column was added get empty fields for it (before the last, "seconds").
+    const size_t fields = result_.loss_names.size() + 2;
+    for (auto& l : keep) {
+      const size_t have = size_t(std::count(l.begin(), l.end(), ',')) + 1;
+      if (have < fields) {
+        const size_t last = l.rfind(',');
+        if (last != std::string::npos) l.insert(last, std::string(fields - have, ','));
+      }
+      csv_ << l << "\n";
+    }
     csv_.flush();
   }
   if (opt_.progress) line_ = std::make_unique<ProgressLine>(end_ - start_, "items");

@@ -7,6 +7,9 @@
 #include <utility>
 #include <vector>
 
+#include "perm/bvh.h"
+#include "perm/codec.h"
+#include "perm/head.h"
 #include "perm/image.h"
 #include "perm/nn/loss.h"
 #include "trainer_detail.h"
@@ -137,8 +140,58 @@ double r1_accumulate(model::GuideDiscriminator& D, const nn::Tensor& texture, co
   return r1;
 }
 
+double guide_penetration(const nn::Tensor& texture, const nn::Tensor& mask, const StrandCodec& gc,
+                         const std::vector<float>& roots, const SdfGrid& sdf, float weight, float margin,
+                         nn::Tensor& grad_texture) {
+  if (texture.ndim() != 4 || texture.shape()[1] != kGuideCoeffs || mask.ndim() != 4 || mask.shape()[1] != 1 ||
+      mask.shape()[0] != texture.shape()[0] || mask.shape()[2] != texture.shape()[2] ||
+      mask.shape()[3] != texture.shape()[3] || grad_texture.shape() != texture.shape())
+    throw std::invalid_argument("guide_penetration: expected texture [B,10,g,g], mask [B,1,g,g], grad like texture");
+  const int64_t B = texture.shape()[0];
+  const size_t n = size_t(texture.shape()[2] * texture.shape()[3]);
+  if (roots.size() != 3 * n) throw std::invalid_argument("guide_penetration: roots are not #g^2*3 (call set_head)");
+  if (gc.num_coeffs() < kGuideCoeffs) throw std::invalid_argument("guide_penetration: codec has < 10 coefficients");
+  if (weight == 0) return 0;
+  const RowMatrixXf& D = gc.decode_basis();  // K × 297: root-relative points 1..99
+  constexpr double kInvL2 = 1.0 / (0.01 * 0.01);  // (1 cm)^-2
+  const double norm = weight * kInvL2 / (double(B) * double(n) * double(kStrandSamples - 1));
+  double L = 0;
+  std::vector<float> coeffs(n * kGuideCoeffs), pts(n * 3 * kStrandSamples);
+  for (int64_t b = 0; b < B; ++b) {
+    const float* t = texture.data() + b * kGuideCoeffs * int64_t(n);
+    const float* m = mask.data() + b * int64_t(n);
+    float* gt = grad_texture.data() + b * kGuideCoeffs * int64_t(n);
+    for (int c = 0; c < kGuideCoeffs; ++c)
+      for (size_t i = 0; i < n; ++i) coeffs[i * kGuideCoeffs + c] = t[c * n + i];
+    gc.decode_into(coeffs.data(), kGuideCoeffs, n, kGuideCoeffs, roots.data(), pts.data());
+    for (size_t i = 0; i < n; ++i) {
+      const float w = std::clamp(m[i], 0.f, 1.f);
+      if (w <= 0) continue;
+      float dc[kGuideCoeffs] = {};
+      bool any = false;
+      for (int q = 1; q < kStrandSamples; ++q) {
+        float g3[3];
+        const float d = sdf.sample(&pts[(i * kStrandSamples + q) * 3], g3);
+        const float e = margin - d;
+        if (e <= 0) continue;
+        any = true;
+        L += double(w) * e * e;
+        // d(w e²)/dp = −2 w e ∇sdf; p = root + d0 + Σ_k c_k D_k.
+        const float s = float(-2.0 * w * e * norm);
+        for (int k = 0; k < kGuideCoeffs; ++k) {
+          const float* Dk = D.row(k).data() + 3 * (q - 1);
+          dc[k] += s * (g3[0] * Dk[0] + g3[1] * Dk[1] + g3[2] * Dk[2]);
+        }
+      }
+      if (any)
+        for (int k = 0; k < kGuideCoeffs; ++k) gt[k * n + i] += dc[k];
+    }
+  }
+  return L * norm;
+}
+
 TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& o,
-                        const GanOptions& gan) {
+                        const GanOptions& gan, const Head* head) {
   detail::check_options("guide", o, pool, model);
   if (o.batch > 4 && o.batch % 4 != 0)
     throw std::invalid_argument("train guide: batch " + std::to_string(o.batch) +
@@ -181,7 +234,15 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
   std::vector<float> mean(st.mean.begin(), st.mean.begin() + kGuideCoeffs), inv(kGuideCoeffs);
   for (int c = 0; c < kGuideCoeffs; ++c) inv[c] = 1.f / st.std[c];
 
-  detail::Run run("guide", o, {"loss_g", "loss_d", "r1", "real", "fake"});
+  if (!(gan.penetration_weight >= 0) || !(gan.penetration_margin >= 0))
+    throw std::invalid_argument("train guide: penetration_weight and penetration_margin must be >= 0");
+  const SdfGrid* sdf = nullptr;
+  if (head && gan.penetration_weight > 0) {
+    model.set_head(*head);
+    sdf = &head->sdf_grid();
+  }
+
+  detail::Run run("guide", o, {"loss_g", "loss_d", "r1", "real", "fake", "pen"});
   Checkpoint ck;
   std::string file;
   uint64_t start = 0;
@@ -223,6 +284,10 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
     gaussian_blur(gtex, sigma);
     gaussian_blur(gmask, sigma);
     scale_channels(gtex, inv);
+    double pen = 0;
+    if (sdf)
+      pen = guide_penetration(fake.image, fake.mask, model.guide_codec(), model.guide_roots(), *sdf,
+                              gan.penetration_weight, gan.penetration_margin, gtex);
     G.map_backward(G.synthesize_backward(gtex, gmask));
     g_adam.step();
     ema.update(double(step * B), int(B), gan.ema_kimg, gan.ema_rampup);
@@ -252,7 +317,7 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
     if (!std::isfinite(lg.value) || !std::isfinite(loss_d))
       throw std::runtime_error("train guide: the loss is not finite at step " + std::to_string(step) +
                                " (lower the learning rates)");
-    run.record(step, {lg.value, loss_d, last_r1, lreal.sum() / double(B), lfake.sum() / double(B)},
+    run.record(step, {lg.value, loss_d, last_r1, lreal.sum() / double(B), lfake.sum() / double(B), pen},
                double((step - start) * B));
     if (run.snapshot_due(step)) {
       nn::Rng zr(o.seed + 12345);

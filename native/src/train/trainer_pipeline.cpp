@@ -100,7 +100,9 @@ PipelineResult train_all(const PipelineOptions& o) {
   };
   stage("superres (F)", o.steps_superres, [&] { return train_superres(model, pool, t); });
   stage("vae (E, D)", o.steps_vae, [&] { return train_vae(model, pool, t); });
-  stage("guide (G)", o.steps_guide, [&] { return train_guide(model, pool, t); });
+  stage("guide (G)", o.steps_guide, [&] {
+    return train_guide(model, pool, t, o.gan, o.gan.penetration_weight > 0 ? &head : nullptr);
+  });
   nlohmann::json metrics;
   if (o.held_out > 0) {
     // Styles the pool never holds (held_out_seed), at the model's resolution.

@@ -122,6 +122,22 @@ TEST_F(Trainers, VaeLossFalls) {
   EXPECT_FLOAT_EQ(m.residual().std_dev[53], st.std[63]);
 }
 
+// With the head, G's trainer sets the guide roots and logs the penetration term of its guides; without, 0.
+TEST_F(Trainers, GuideLogsTheHeadPenetrationTermWithAHead) {
+  model::PermModel m = tiny_model();
+  train::TrainerOptions o = options(2);
+  train::GanOptions g;
+  train::TrainResult with = train::train_guide(m, *pool_, o, g, head_.get());
+  ASSERT_EQ(with.loss_names.back(), "pen");
+  EXPECT_EQ(m.guide_roots().size(), size_t(3 * 8 * 8));
+  for (const auto& row : with.losses) EXPECT_TRUE(std::isfinite(row.back()) && row.back() >= 0);
+  model::PermModel m2 = tiny_model();
+  train::TrainResult without = train::train_guide(m2, *pool_, o, g);
+  for (const auto& row : without.losses) EXPECT_EQ(row.back(), 0.0);
+  g.penetration_weight = -1;
+  EXPECT_THROW(train::train_guide(m2, *pool_, o, g, head_.get()), std::invalid_argument);
+}
+
 // Each GAN player against a (nearly) frozen opponent must lower its own loss: D alone learns to separate
 // real from fake, G alone learns to fool a fixed D. This pins the wiring of both gradients.
 TEST_F(Trainers, GuideEachPlayerLowersItsLossAgainstAFrozenOpponent) {
@@ -340,4 +356,69 @@ TEST(TrainersBlur, GaussianBlurIsSelfAdjointNormalisedAndFades) {
   EXPECT_EQ(train::d_blur_sigma(g, 25.0, 32), 0.f);
   g.blur_sigma = 0;
   EXPECT_EQ(train::d_blur_sigma(g, 0.0, 32), 0.f);
+}
+
+// G's head-penetration term: a sphere as the head (exact SDF on a grid), guide strands from the shipped
+// codec rooted on it. The term must be > 0 only for masked-in strands that dip inside, its gradient must
+// match finite differences, and descending it must pull the strands out.
+TEST(TrainersPenetration, GuidePenetrationGradientAndDescent) {
+  const StrandCodec codec = StrandCodec::load(std::string(PERM_ASSETS_DIR) + "/models/codec.safetensors");
+  const float R = 0.09f;
+  SdfGrid sdf;
+  sdf.cell = 0.005f;
+  sdf.nx = sdf.ny = sdf.nz = 121;  // [-0.3, 0.3]^3
+  for (float& o : sdf.origin) o = -0.3f;
+  sdf.values.resize(size_t(sdf.nx) * sdf.ny * sdf.nz);
+  for (int k = 0; k < sdf.nz; ++k)
+    for (int j = 0; j < sdf.ny; ++j)
+      for (int i = 0; i < sdf.nx; ++i) {
+        const float x = -0.3f + 0.005f * i, y = -0.3f + 0.005f * j, z = -0.3f + 0.005f * k;
+        sdf.values[(size_t(k) * sdf.ny + j) * sdf.nx + i] = std::sqrt(x * x + y * y + z * z) - R;
+      }
+  const int g = 4, n = g * g;
+  std::vector<float> roots(3 * n);
+  for (int i = 0; i < n; ++i) {  // on the upper half of the sphere, all around
+    const double a = 2 * M_PI * i / n, e = 0.2 + 1.2 * (i % 4) / 3.0;
+    roots[3 * i] = float(R * std::cos(e) * std::cos(a));
+    roots[3 * i + 1] = float(R * std::cos(e) * std::sin(a));
+    roots[3 * i + 2] = float(R * std::sin(e));
+  }
+  nn::Tensor tex({2, 10, g, g}), mask = nn::Tensor::full({2, 1, g, g}, 1.f);
+  nn::Rng rng(7);
+  rng.fill_normal(tex);
+  for (int64_t i = 0; i < tex.numel(); ++i) tex[i] *= 0.05f;
+  for (int i = 0; i < n; ++i) mask[n + i] = 0.f;  // item 1 is bald: no term, no gradient
+  const float w = 10.f, margin = 0.002f;
+  auto loss = [&](const nn::Tensor& t) {
+    nn::Tensor gr = nn::Tensor::zeros(t.shape());
+    return train::guide_penetration(t, mask, codec, roots, sdf, w, margin, gr);
+  };
+  nn::Tensor grad = nn::Tensor::zeros(tex.shape());
+  const double L = train::guide_penetration(tex, mask, codec, roots, sdf, w, margin, grad);
+  ASSERT_GT(L, 0) << "no strand of the test dips into the sphere";
+  double gnorm = 0;
+  for (int64_t i = 0; i < tex.numel(); ++i) {
+    if (i >= 10 * n) EXPECT_EQ(grad[i], 0.f) << "a bald texel got a gradient";
+    gnorm += double(grad[i]) * grad[i];
+  }
+  ASSERT_GT(gnorm, 0);
+  // Directional finite difference along the gradient (trilinear SDF: piecewise smooth, so a small step).
+  const double h = 1e-4 / std::sqrt(gnorm);
+  nn::Tensor tp = tex.clone(), tm = tex.clone();
+  for (int64_t i = 0; i < tex.numel(); ++i) tp[i] += float(h * grad[i]), tm[i] -= float(h * grad[i]);
+  const double fd = (loss(tp) - loss(tm)) / (2 * h), an = gnorm;
+  EXPECT_NEAR(fd, an, 0.05 * an);
+  // Gradient descent on the coefficients pulls the strands out.
+  nn::Tensor t = tex.clone();
+  for (int it = 0; it < 200; ++it) {
+    nn::Tensor gr = nn::Tensor::zeros(t.shape());
+    train::guide_penetration(t, mask, codec, roots, sdf, w, margin, gr);
+    for (int64_t i = 0; i < t.numel(); ++i) t[i] -= 1e-3f * gr[i];
+  }
+  EXPECT_LT(loss(t), 0.1 * L);
+  // Bad shapes are refused.
+  nn::Tensor wrong({2, 9, g, g});
+  EXPECT_THROW(train::guide_penetration(wrong, mask, codec, roots, sdf, w, margin, grad), std::invalid_argument);
+  std::vector<float> few(3);
+  EXPECT_THROW(train::guide_penetration(tex, mask, codec, few, sdf, w, margin, grad), std::invalid_argument);
 }

@@ -118,6 +118,8 @@ class PermModel {
   // generate(); a ray that misses the head leaves its guide strand at the centroid (reported by guide_misses()).
   void set_head(const Head& head);
   size_t guide_misses() const { return guide_misses_; }
+  // #g²*3 guide roots (our frame) after set_head(); empty before.
+  const std::vector<float>& guide_roots() const { return guide_roots_; }
 
   const PermConfig& config() const { return cfg_; }
   const std::map<std::string, std::string>& metadata() const { return metadata_; }

@@ -27,6 +27,7 @@
 namespace perm {
 class Head;
 class StrandCodec;
+struct SdfGrid;
 }  // namespace perm
 
 namespace perm::train {
@@ -139,6 +140,11 @@ struct GanOptions {
   // at once on fine detail while G still produces noise. blur_sigma 0: off.
   float blur_sigma = 10.f;
   double blur_kimg = 25.0;
+  // Head penetration of G's guide strands (ours, not in §8): penetration_weight · Σ_texels w · mean over the
+  // 99 non-root points of max(0, margin − sdf)² / (1 cm)², averaged over the batch's texels, w = the texel's
+  // mask clamped to [0, 1] (held constant). Active only when train_guide gets a head; 0: off.
+  float penetration_weight = 10.f;
+  float penetration_margin = 0.002f;  // metres
 };
 
 // σ of the D-input blur after `kimg` thousand training images for guides of resolution g (0 when faded).
@@ -150,9 +156,17 @@ void gaussian_blur(nn::Tensor& x, float sigma);
 // G: non-saturating logistic GAN on (guide texture, mask) with lazy R1 (finite-difference estimate, see
 // r1_accumulate), G EMA; the EMA copy is written into model.guide() at the end (what goes into the model
 // file). D sees the guide channels normalised per channel (mean/std of the pool; D is training only).
-// Columns: loss_g, loss_d, r1, real, fake (mean logits).
+// Columns: loss_g, loss_d, r1, real, fake (mean logits), pen (the penetration term, 0 without a head).
+// head (optional): sets the model's guide roots and turns the penetration term on (gan.penetration_weight).
 TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& options,
-                        const GanOptions& gan = {});
+                        const GanOptions& gan = {}, const Head* head = nullptr);
+
+// The penetration term of GanOptions for one batch of G outputs: texture [B,10,g,g] (raw coefficients), mask
+// [B,1,g,g]; roots #g²*3 (PermModel::guide_roots()), guide codec K >= 10. Adds weight · dL/dtexture to
+// grad_texture (same shape) and returns weight · L.
+double guide_penetration(const nn::Tensor& texture, const nn::Tensor& mask, const StrandCodec& guide_codec,
+                         const std::vector<float>& roots, const SdfGrid& sdf, float weight, float margin,
+                         nn::Tensor& grad_texture);
 
 // The guide discriminator of a configuration (D is not part of the model file): resolution and channels
 // of the guide generator.
@@ -199,6 +213,7 @@ struct PipelineOptions {
   uint64_t snapshot_every = 0;
   size_t held_out = 8;              // held-out styles for the final F / VAE errors (0: none)
   bool progress = true;
+  GanOptions gan;                   // G's options (the head penetration term is on when its weight > 0)
 };
 struct PipelineResult {
   std::string model_path;
