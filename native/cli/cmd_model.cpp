@@ -1,5 +1,6 @@
 // `perm model info | random` and `perm generate`: inspect model files, make random-weight ones (tests,
 // demos), and run M(θ, β, R) from the command line into a hair file (+ a JSON of the parameters).
+#include <filesystem>
 #include <cstdio>
 #include <fstream>
 #include <memory>
@@ -20,6 +21,7 @@ namespace perm::cli {
 namespace {
 
 using model::PermModel;
+namespace fs = std::filesystem;
 
 void print_info(const std::string& path) {
   PermModel m = PermModel::load(path);
@@ -129,7 +131,7 @@ void fit3d(const Fit3DArgs& a) {
 }  // namespace
 
 void register_model_commands(CLI::App& app) {
-  auto* model = app.add_subcommand("model", "Perm model files: info, random");
+  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert");
   model->require_subcommand(1);
   {
     auto* info = model->add_subcommand("info", "Describe a model file (configuration, sizes, metadata)");
@@ -154,6 +156,31 @@ void register_model_commands(CLI::App& app) {
       m.save(r->out, {{"source", "random weights (perm model random, seed " + std::to_string(r->seed) + ")"},
                       {"licence", "generated data, no restrictions"}});
       std::printf("%s: random '%s' model written\n", r->out.c_str(), r->config.c_str());
+    });
+  }
+  {
+    auto* cv = model->add_subcommand("convert", "Rewrite a model file with its weights stored as F16 or F32");
+    struct C {
+      std::string in, out, weights = "f16";
+      bool force = false;
+    };
+    auto c = std::make_shared<C>();
+    cv->add_option("in", c->in, "model file")->required()->check(CLI::ExistingFile);
+    cv->add_option("out", c->out, "new model file")->required();
+    cv->add_option("--weights", c->weights, "f16 (half the size) | f32")->capture_default_str();
+    cv->add_flag("--force", c->force, "replace OUT if it exists");
+    cv->callback([c] {
+      const DType d = c->weights == "f16" ? DType::F16 : c->weights == "f32" ? DType::F32 : DType::U8;
+      if (d == DType::U8) throw std::invalid_argument("--weights: expected f16 or f32, got '" + c->weights + "'");
+      std::error_code ec;
+      if (fs::exists(c->out) && fs::equivalent(c->in, c->out, ec))
+        throw std::invalid_argument(c->out + ": OUT is the input file; write to a new file");
+      if (fs::exists(c->out) && !c->force)
+        throw std::invalid_argument(c->out + ": exists (pass --force to replace it)");
+      const PermModel m = PermModel::load(c->in);
+      m.save(c->out, {}, d);
+      std::printf("%s: weights as %s, %.1f MiB (from %.1f MiB)\n", c->out.c_str(), dtype_name(d),
+                  double(fs::file_size(c->out)) / (1 << 20), double(fs::file_size(c->in)) / (1 << 20));
     });
   }
   {

@@ -173,14 +173,15 @@ std::array<int64_t, 3> PermModel::parameter_counts() {
 
 // ---- model files --------------------------------------------------------------------------------------------
 
-void PermModel::save(const std::string& path, const std::map<std::string, std::string>& metadata) const {
+void PermModel::save(const std::string& path, const std::map<std::string, std::string>& metadata,
+                     DType weights) const {
   if (codec_.num_coeffs() == 0) throw std::logic_error("PermModel::save: the model has no weights (init or load it)");
   auto* self = const_cast<PermModel*>(this);  // parameters() hands out mutable pointers; nothing is written
   TensorFile f;
-  add_weights(f, self->guide_->parameters(), self->guide_->buffers(), "guide.");
-  add_weights(f, self->superres_->parameters(), self->superres_->buffers(), "superres.");
-  add_weights(f, self->residual_->parameters(), self->residual_->buffers(), "residual.");
-  add_weights(f, self->encoder_->parameters("encoder."), self->encoder_->buffers("encoder."), "residual.");
+  add_weights(f, self->guide_->parameters(), self->guide_->buffers(), "guide.", weights);
+  add_weights(f, self->superres_->parameters(), self->superres_->buffers(), "superres.", weights);
+  add_weights(f, self->residual_->parameters(), self->residual_->buffers(), "residual.", weights);
+  add_weights(f, self->encoder_->parameters("encoder."), self->encoder_->buffers("encoder."), "residual.", weights);
   f.tensors["superres.knn_index"] = perm::Tensor::from<int64_t>(superres_->knn_index(), {int64_t(superres_->knn_index().size())});
   add_codec(f, "guide.", guide_codec_);
   add_codec(f, "superres.", superres_codec_);
@@ -194,6 +195,7 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
   f.metadata["frame"] = "blender";
   f.metadata["units"] = "m";
   f.metadata["config"] = cfg_.to_json();
+  f.metadata["weights_dtype"] = dtype_name(weights);
   write_safetensors(path, f);
 }
 
@@ -229,25 +231,28 @@ void PermModel::load_file(const TensorFile& f) {
   cfg_ = PermConfig::from_json(meta("config"), src + ": config");
   // Refuse configurations the file cannot possibly hold before allocating them (a corrupt or hostile
   // config could ask for gigabytes).
-  size_t f32_bytes = 0;
+  size_t float_values = 0;  // F32 or F16 (weights may be stored as half floats)
   for (const auto& [name, t] : f.tensors)
-    if (t.dtype == DType::F32) f32_bytes += t.data.size();
+    if (t.dtype == DType::F32 || t.dtype == DType::F16) float_values += t.data.size() / dtype_size(t.dtype);
   const double need = double(min_parameter_count(cfg_)) * sizeof(float);
-  if (need > double(f32_bytes))
+  const double f32_bytes = double(float_values) * sizeof(float);
+  if (need > f32_bytes)
     throw std::invalid_argument(src + ": configuration '" + cfg_.name + "' needs at least " +
                                 std::to_string(int64_t(need / 1e6)) + " MB of weights, the file holds " +
-                                std::to_string(f32_bytes / 1000000) + " MB");
+                                std::to_string(int64_t(f32_bytes / 1e6)) + " MB (as F32)");
   build();
 
   // Every tensor the configuration has, with its dtype and shape; anything else is an error.
   struct Want {
     DType dtype;
     std::vector<int64_t> shape;
+    bool half_ok = false;  // network parameters may be stored as F16 (save(..., DType::F16))
   };
   std::map<std::string, Want> want;
   auto expect_net = [&](const std::vector<nn::NamedParameter>& ps, const std::vector<nn::NamedBuffer>& bs,
                         const std::string& prefix) {
-    for (const auto& p : ps) want[prefix + p.name] = {DType::F32, {p.param->value.shape().begin(), p.param->value.shape().end()}};
+    for (const auto& p : ps)
+      want[prefix + p.name] = {DType::F32, {p.param->value.shape().begin(), p.param->value.shape().end()}, true};
     for (const auto& b : bs) want[prefix + b.name] = {DType::F32, {b.buffer->shape().begin(), b.buffer->shape().end()}};
   };
   expect_net(guide_->parameters(), guide_->buffers(), "guide.");
@@ -263,7 +268,8 @@ void PermModel::load_file(const TensorFile& f) {
   for (const auto& [name, w] : want) {
     if (!f.has(name))
       throw std::invalid_argument(src + ": missing tensor '" + name + "' (configuration '" + cfg_.name + "')");
-    f.expect(name, w.dtype, w.shape);
+    const bool half = w.half_ok && f.at(name).dtype == DType::F16;
+    f.expect(name, half ? DType::F16 : w.dtype, w.shape);
   }
   for (const auto& [name, t] : f.tensors)
     if (!want.count(name))
@@ -281,11 +287,20 @@ void PermModel::load_file(const TensorFile& f) {
   // Non-finite weights would only surface as NaN hair much later: reject them here.
   for (const auto& [name, w] : want) {
     const perm::Tensor& t = f.at(name);
-    if (t.dtype != DType::F32) continue;
-    const float* p = reinterpret_cast<const float*>(t.data.data());
-    for (size_t i = 0; i < t.numel(); ++i)
-      if (!std::isfinite(p[i]))
+    for (size_t i = 0; i < t.numel(); ++i) {
+      bool finite = true;
+      if (t.dtype == DType::F32) {
+        float v;
+        std::memcpy(&v, t.data.data() + 4 * i, 4);
+        finite = std::isfinite(v);
+      } else if (t.dtype == DType::F16) {
+        uint16_t h;
+        std::memcpy(&h, t.data.data() + 2 * i, 2);
+        finite = (h & 0x7c00u) != 0x7c00u;
+      }
+      if (!finite)
         throw std::invalid_argument(src + ": tensor '" + name + "' has a non-finite value at " + std::to_string(i));
+    }
   }
   const float* std_dev = residual_->std_dev.data();
   for (int64_t i = 0; i < residual_->std_dev.numel(); ++i)

@@ -3,6 +3,8 @@
 // gradients of the whole M against central differences, latent sampling incl. numpy's legacy stream.
 #include <gtest/gtest.h>
 
+#include <filesystem>
+
 #include <cmath>
 #include <cstdio>
 #include <fstream>
@@ -383,6 +385,33 @@ TEST(ModelPerm, SaveLoadRoundTripIsExact) {
   const auto roots = test_roots(150);
   EXPECT_EQ(back.generate(t, b, roots.data(), 150).strands.points, m.generate(t, b, roots.data(), 150).strands.points);
   std::remove(path.c_str());
+}
+
+// A model saved with F16 weights is about half the file and generates nearly the same hair.
+TEST(ModelPerm, F16WeightsHalveTheFileAndKeepTheHair) {
+  PermModel m = tiny_model(6);
+  const std::string p32 = tmp_path("w32.safetensors"), p16 = tmp_path("w16.safetensors");
+  m.save(p32);
+  m.save(p16, {}, DType::F16);
+  PermModel h = PermModel::load(p16);
+  h.set_head(head());
+  EXPECT_EQ(h.metadata().at("weights_dtype"), "F16");
+  EXPECT_LT(std::filesystem::file_size(p16), 0.7 * std::filesystem::file_size(p32));
+  auto [t, b] = m.sample(4);
+  const auto roots = test_roots(150);
+  const Strands a = m.generate(t, b, roots.data(), 150, {.enabled = false}).strands;
+  const Strands c = h.generate(t, b, roots.data(), 150, {.enabled = false}).strands;
+  ASSERT_EQ(a.points.size(), c.points.size());
+  double worst = 0, mean = 0;
+  for (size_t i = 0; i < a.points.size(); ++i) {
+    worst = std::max(worst, double(std::abs(a.points[i] - c.points[i])));
+    mean += std::abs(a.points[i] - c.points[i]);
+  }
+  mean /= double(a.points.size());
+  EXPECT_GT(worst, 0.0) << "F16 storage changed nothing: were the weights written as F32?";
+  EXPECT_LT(mean, 1e-4);  // metres: < 0.1 mm on average
+  std::remove(p32.c_str());
+  std::remove(p16.c_str());
 }
 
 TEST(ModelPerm, BadModelFilesFailWithTheFirstMismatchNamed) {

@@ -2,6 +2,7 @@
 // is written.
 #include <gtest/gtest.h>
 
+#include <cmath>
 #include <cstring>
 
 #include "perm/model/stylegan.h"
@@ -91,4 +92,54 @@ TEST(ModelWeights, MismatchesAreNamedAndNothingIsWritten) {
   TensorFile twice;
   add_weights(twice, a.parameters(), a.buffers(), "G.");
   EXPECT_THROW(add_weights(twice, a.parameters(), a.buffers(), "G."), std::invalid_argument);
+}
+
+// binary16: exact for representable values (every one of the 65536 bit patterns round-trips), nearest-even
+// rounding in between, overflow to inf, subnormals, NaN kept.
+TEST(ModelWeights, HalfFloatConversionIsIeee) {
+  for (uint32_t h = 0; h < 65536; ++h) {
+    const float f = half_to_float(uint16_t(h));
+    if (std::isnan(f)) {
+      EXPECT_TRUE(std::isnan(half_to_float(float_to_half(f)))) << h;
+      continue;
+    }
+    ASSERT_EQ(float_to_half(f), uint16_t(h)) << "bit pattern " << h << " value " << f;
+  }
+  EXPECT_EQ(half_to_float(0x3c00), 1.f);
+  EXPECT_EQ(half_to_float(0x7bff), 65504.f);
+  EXPECT_EQ(half_to_float(0x0001), std::ldexp(1.f, -24));
+  EXPECT_EQ(float_to_half(1.f + std::ldexp(1.f, -11)), 0x3c00);        // halfway: to even (down)
+  EXPECT_EQ(float_to_half(1.f + 3 * std::ldexp(1.f, -11)), 0x3c02);    // halfway: to even (up)
+  EXPECT_EQ(float_to_half(1.f + std::ldexp(1.3f, -11)), 0x3c01);       // above halfway: up
+  EXPECT_EQ(float_to_half(65520.f), 0x7c00);                            // rounds past the largest: inf
+  EXPECT_EQ(float_to_half(-1e9f), 0xfc00);
+  EXPECT_EQ(float_to_half(std::ldexp(1.f, -26)), 0x0000);               // below half the smallest subnormal
+  EXPECT_EQ(float_to_half(std::ldexp(3.f, -26)), 0x0001);
+  // Relative error of a normal value is at most 2^-11.
+  nn::Rng r(5);
+  for (int i = 0; i < 10000; ++i) {
+    const float x = float(r.normal()) * 3.f;
+    if (std::abs(x) < 1e-4f) continue;
+    EXPECT_LE(std::abs(half_to_float(float_to_half(x)) - x), std::ldexp(std::abs(x), -11) * 1.0001f) << x;
+  }
+}
+
+TEST(ModelWeights, F16ParametersLoadWidenedAndBuffersStayExact) {
+  GuideGenerator a(small_config()), b(small_config());
+  nn::Rng ra(1), rb(2);
+  a.init(ra);
+  b.init(rb);
+  a.mapping.w_avg.fill(0.1f);  // not representable in F16: must stay exact as a buffer
+  TensorFile f;
+  add_weights(f, a.parameters(), a.buffers(), "G.", DType::F16);
+  for (const auto& p : a.parameters()) EXPECT_EQ(f.tensors.at("G." + p.name).dtype, DType::F16) << p.name;
+  for (const auto& q : a.buffers()) EXPECT_EQ(f.tensors.at("G." + q.name).dtype, DType::F32) << q.name;
+  load_weights(round_trip(f), b.parameters(), b.buffers(), "G.");
+  EXPECT_EQ(b.mapping.w_avg[0], 0.1f);
+  const auto pa = a.parameters(), pb = b.parameters();
+  for (size_t i = 0; i < pa.size(); ++i)
+    for (int64_t k = 0; k < pa[i].param->value.numel(); ++k)
+      ASSERT_EQ(pb[i].param->value[k], half_to_float(float_to_half(pa[i].param->value[k]))) << pa[i].name;
+  TensorFile bad;
+  EXPECT_THROW(add_weights(bad, a.parameters(), a.buffers(), "", DType::BF16), std::invalid_argument);
 }

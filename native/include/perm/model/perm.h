@@ -24,6 +24,7 @@
 #include "perm/model/encoder.h"
 #include "perm/model/stylegan.h"
 #include "perm/model/unet.h"
+#include "perm/safetensors.h"
 #include "perm/scalp.h"
 #include "perm/strands.h"
 
@@ -111,8 +112,10 @@ class PermModel {
   // Tensors "guide.*", "superres.*" (incl. I64 "superres.knn_index"), "residual.*" (decoder, encoder, mean,
   // std) and each network's codec "<net>.strand_codec.{mean_shape,blend_shapes}"; __metadata__ {"format":
   // "perm-model", "version": "1", "config", "frame": "blender", "units": "m", "licence", "source", "metrics"}
-  // + `metadata` (overrides). Atomic write.
-  void save(const std::string& path, const std::map<std::string, std::string>& metadata = {}) const;
+  // + `metadata` (overrides). Atomic write. weights = F16 stores the networks' parameters as half floats (half
+  // the file; buffers, codecs and the KNN index stay exact); load() widens them back to F32.
+  void save(const std::string& path, const std::map<std::string, std::string>& metadata = {},
+            DType weights = DType::F32) const;
 
   // Guide roots: the guide texels ray cast on `head` from the model's centroid (§5.5). Required before
   // generate(); a ray that misses the head leaves its guide strand at the centroid (reported by guide_misses()).
