@@ -6,7 +6,8 @@
 # RUN_DIR is the --out of `perm train superres|vae|guide` (run separately, e.g. in parallel on one pool) or of
 # `perm train all`. The newest checkpoint of each trainer fixes its step count; `perm train all` with those
 # counts then restores every stage (0 steps left), measures the held-out F / VAE errors and writes the model
-# with its training metadata. The model, the loss CSVs and their SVG curves go to assets/models/.
+# with its training metadata. The model (weights stored as F16 unless PERM_WEIGHTS=f32: half the file, hair
+# within ~0.1 mm), the loss CSVs and their SVG curves go to assets/models/.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
@@ -29,7 +30,8 @@ echo "ship_model: F $sf steps, VAE $sv steps, G $sg steps, pool $pool styles"
   --steps-superres "$sf" --steps-vae "$sv" --steps-guide "$sg" --held-out "${PERM_HELD_OUT:-16}"
 dst="$root/assets/models"
 mkdir -p "$dst/training"
-cp "$run/perm_$config.safetensors" "$dst/perm_$config.safetensors"
+"$perm" model convert "$run/perm_$config.safetensors" "$dst/perm_$config.safetensors" --force \
+  --weights "${PERM_WEIGHTS:-f16}"
 for t in superres vae guide; do cp "$ck/${t}_losses.csv" "$dst/training/${t}_losses.csv"; done
 python3 "$here/plot_losses.py" "$dst"/training/*_losses.csv --out "$dst/training" --smooth 50
 "$perm" model info "$dst/perm_$config.safetensors"
