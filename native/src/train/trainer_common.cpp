@@ -483,3 +483,54 @@ nn::Tensor sum_ws(const nn::Tensor& g) {
 
 }  // namespace detail
 }  // namespace perm::train
+
+namespace perm::train {
+
+LossLogSummary summarise_loss_log(const std::string& path, size_t tail) {
+  std::ifstream in(path);
+  if (!in) throw std::runtime_error(path + ": cannot open the loss log");
+  auto split = [](const std::string& line) {
+    std::vector<std::string> f;
+    size_t a = 0;
+    for (;;) {
+      const size_t b = line.find(',', a);
+      f.push_back(line.substr(a, b == std::string::npos ? std::string::npos : b - a));
+      if (b == std::string::npos) break;
+      a = b + 1;
+    }
+    return f;
+  };
+  std::string line;
+  if (!std::getline(in, line)) throw std::runtime_error(path + ": empty loss log");
+  const std::vector<std::string> head = split(line);
+  if (head.size() < 2 || head.front() != "step" || head.back() != "seconds")
+    throw std::runtime_error(path + ": not a loss log (expected a header 'step,...,seconds')");
+  std::vector<std::vector<std::string>> rows;
+  LossLogSummary s;
+  double prev = -1;
+  while (std::getline(in, line)) {
+    if (line.empty()) continue;
+    std::vector<std::string> f = split(line);
+    if (f.size() != head.size())
+      throw std::runtime_error(path + ": row " + std::to_string(rows.size() + 1) + " has " + std::to_string(f.size()) +
+                               " fields, the header " + std::to_string(head.size()));
+    const double secs = std::strtod(f.back().c_str(), nullptr);
+    if (prev >= 0 && secs < prev) s.seconds += prev;  // a resumed run restarted the clock
+    prev = secs;
+    s.last_step = std::strtoull(f.front().c_str(), nullptr, 10);
+    rows.push_back(std::move(f));
+  }
+  if (prev >= 0) s.seconds += prev;
+  s.rows = rows.size();
+  const size_t first = rows.size() > tail ? rows.size() - tail : 0;
+  for (size_t c = 1; c + 1 < head.size(); ++c) {
+    double sum = 0;
+    size_t n = 0;
+    for (size_t r = first; r < rows.size(); ++r)
+      if (!rows[r][c].empty()) sum += std::strtod(rows[r][c].c_str(), nullptr), ++n;
+    if (n) s.final_mean[head[c]] = sum / double(n);
+  }
+  return s;
+}
+
+}  // namespace perm::train

@@ -126,8 +126,11 @@ PipelineResult train_all(const PipelineOptions& o) {
   for (const auto& r : res.results) {
     nlohmann::json j;
     j["seconds_per_step_this_run"] = r.seconds_per_step();
-    if (!r.losses.empty())
-      for (size_t c = 0; c < r.loss_names.size(); ++c) j["final_" + r.loss_names[c]] = r.losses.back()[c];
+    // The whole history from the loss log (a model assembled from finished checkpoints runs 0 steps here).
+    const LossLogSummary log = summarise_loss_log(t.dir + "/" + r.trainer + "_losses.csv");
+    j["logged_steps"] = log.rows;
+    j["training_seconds"] = log.seconds;
+    for (const auto& [name, v] : log.final_mean) j["final_" + name] = v;  // mean of the last 100 steps
     tr[r.trainer] = j;
   }
   res.model_path = o.out_dir + "/perm_" + o.config + ".safetensors";

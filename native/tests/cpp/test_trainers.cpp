@@ -422,3 +422,31 @@ TEST(TrainersPenetration, GuidePenetrationGradientAndDescent) {
   std::vector<float> few(3);
   EXPECT_THROW(train::guide_penetration(tex, mask, codec, few, sdf, w, margin, grad), std::invalid_argument);
 }
+
+// The loss-log summary: wall time summed over resumed runs, means over the tail, empty fields (a column
+// added later) skipped, malformed logs refused.
+TEST(TrainersLossLog, SummarySumsResumedRunsAndAveragesTheTail) {
+  const fs::path p = fs::temp_directory_path() / ("perm_losslog_" + std::to_string(::getpid()) + ".csv");
+  {
+    std::ofstream f(p);
+    f << "step,loss,pen,seconds\n1,4,,1.0\n2,3,,2.0\n3,2,0.5,0.5\n4,1,1.5,1.5\n";
+  }
+  const train::LossLogSummary s = train::summarise_loss_log(p.string(), 2);
+  EXPECT_EQ(s.last_step, 4u);
+  EXPECT_EQ(s.rows, 4u);
+  EXPECT_DOUBLE_EQ(s.seconds, 2.0 + 1.5);
+  EXPECT_DOUBLE_EQ(s.final_mean.at("loss"), 1.5);
+  EXPECT_DOUBLE_EQ(s.final_mean.at("pen"), 1.0);
+  {
+    std::ofstream f(p);
+    f << "step,loss,seconds\n1,4\n";
+  }
+  EXPECT_THROW(train::summarise_loss_log(p.string()), std::runtime_error);
+  {
+    std::ofstream f(p);
+    f << "hello\n";
+  }
+  EXPECT_THROW(train::summarise_loss_log(p.string()), std::runtime_error);
+  fs::remove(p);
+  EXPECT_THROW(train::summarise_loss_log(p.string()), std::runtime_error);
+}

@@ -78,6 +78,13 @@ def test_rerun_resumes_from_the_checkpoints(perm_cli, trained):
     # Nothing left to train: every trainer starts and ends at its last checkpoint.
     assert f"steps {STEPS}..{STEPS}" in r.stdout, r.stdout
     assert (out / "perm_tiny.safetensors").stat().st_mtime_ns >= before
+    # The re-assembled model still carries the whole training history (from the loss logs).
+    training = json.loads(perm.Model.load(str(out / "perm_tiny.safetensors")).metadata["training"])
+    for name in ("superres", "vae", "guide"):
+        assert training[name]["logged_steps"] == STEPS, training[name]
+        assert training[name]["training_seconds"] > 0, training[name]
+        assert np.isfinite(training[name]["final_" + ("loss_g" if name == "guide" else "loss")]), training[name]
+    assert "final_pen" in training["guide"], training["guide"]
 
 
 def test_bad_inputs_fail_fast(perm_cli, tmp_path):
