@@ -5,6 +5,7 @@
 #include <atomic>
 #include <memory>
 
+#include "bind_fit_common.h"
 #include "bindings.h"
 #include "perm/fit.h"
 #include "perm/scalp.h"
@@ -31,18 +32,6 @@ std::array<float, 3> vec3(pyb::handle obj, const char* name) {
   return {a.data()[0], a.data()[1], a.data()[2]};
 }
 
-Image image_from_numpy(pyb::handle obj, const char* name) {
-  auto a = pyb::array_t<uint8_t, pyb::array::c_style | pyb::array::forcecast>::ensure(obj);
-  if (!a || (a.ndim() != 2 && a.ndim() != 3) || (a.ndim() == 3 && (a.shape(2) < 1 || a.shape(2) > 4)))
-    throw pyb::value_error(std::string(name) + ": expected a uint8 array (H, W) or (H, W, 1..4)");
-  Image img;
-  img.height = int(a.shape(0));
-  img.width = int(a.shape(1));
-  img.channels = a.ndim() == 3 ? int(a.shape(2)) : 1;
-  img.pixels.assign(a.data(), a.data() + a.size());
-  return img;
-}
-
 pyb::array_t<uint8_t> image_to_numpy(Image&& img) {
   std::vector<pyb::ssize_t> shape = {img.height, img.width};
   if (img.channels > 1) shape.push_back(img.channels);
@@ -67,12 +56,6 @@ pyb::dict raster_dict(fit::RasterOutput&& r) {
   return d;
 }
 
-pyb::dict terms_dict(const fit::ImageLossTerms& t) {
-  pyb::dict d;
-  d["total"] = t.total; d["mask_iou"] = t.mask_iou; d["mask_bce"] = t.mask_bce; d["orientation"] = t.orientation;
-  d["penetration"] = t.penetration; d["length"] = t.length; d["iou"] = t.iou;
-  return d;
-}
 
 }  // namespace
 

@@ -8,6 +8,7 @@
 #include <memory>
 #include <mutex>
 
+#include "bind_fit_common.h"
 #include "bindings.h"
 #include "perm/codec.h"
 #include "perm/fit/fit3d.h"
@@ -63,30 +64,6 @@ HandlePtr make_handle(PermModel&& m, std::shared_ptr<Head> head) {
   return h;
 }
 
-
-// ---- fit_image helpers ----
-// uint8 (H, W) or (H, W, 1..4) numpy -> Image; `name` in the errors.
-Image image_of(pyb::handle obj, const char* name) {
-  if (!pyb::isinstance<pyb::array_t<uint8_t>>(obj))
-    throw pyb::type_error(std::string(name) + ": expected a uint8 array (H, W) or (H, W, 1..4)");
-  auto a = pyb::array_t<uint8_t, pyb::array::c_style | pyb::array::forcecast>::ensure(obj);
-  if (!a || (a.ndim() != 2 && a.ndim() != 3) || (a.ndim() == 3 && (a.shape(2) < 1 || a.shape(2) > 4)) ||
-      a.shape(0) < 1 || a.shape(1) < 1)
-    throw pyb::value_error(std::string(name) + ": expected a uint8 array (H, W) or (H, W, 1..4)");
-  Image img;
-  img.height = int(a.shape(0));
-  img.width = int(a.shape(1));
-  img.channels = a.ndim() == 3 ? int(a.shape(2)) : 1;
-  img.pixels.assign(a.data(), a.data() + a.size());
-  return img;
-}
-
-pyb::dict image_terms(const fit::ImageLossTerms& t) {
-  pyb::dict d;
-  d["total"] = t.total; d["mask_iou"] = t.mask_iou; d["mask_bce"] = t.mask_bce; d["orientation"] = t.orientation;
-  d["penetration"] = t.penetration; d["iou"] = t.iou;
-  return d;
-}
 
 }  // namespace
 
@@ -308,9 +285,9 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             std::vector<float> rv(r.data(), r.data() + r.size());
             for (float v : rv)
               if (!std::isfinite(v)) throw pyb::value_error("roots: expected finite values (metres, our frame)");
-            const Image img = image_of(image, "image");
+            const Image img = image_from_numpy(image, "image");
             Image mk;
-            if (!mask.is_none()) mk = image_of(mask, "mask");
+            if (!mask.is_none()) mk = image_from_numpy(mask, "mask");
             nn::Tensor th, be;
             if (!theta0.is_none()) th = tensor_from(theta0, "theta0");
             if (!beta0.is_none()) be = tensor_from(beta0, "beta0");
@@ -328,7 +305,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             if (!progress.is_none())
               cb = [&progress](int step, int total, const fit::ImageLossTerms& t) {
                 pyb::gil_scoped_acquire gil;
-                pyb::object ret = progress(step, total, image_terms(t));
+                pyb::object ret = progress(step, total, terms_dict(t));
                 return ret.is_none() || ret.cast<bool>();  // return False to stop (cancel)
               };
             fit::LatentImageFitResult res;
@@ -357,10 +334,10 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
                                               res.strands.points.data());
             d["offsets"] = pyb::array_t<int32_t>(pyb::ssize_t(res.strands.offsets.size()), res.strands.offsets.data());
             d["strands"] = std::move(res.strands);
-            d["best"] = image_terms(res.best);
-            d["initial"] = image_terms(res.initial);
+            d["best"] = terms_dict(res.best);
+            d["initial"] = terms_dict(res.initial);
             pyb::list hist;
-            for (const auto& t : res.history) hist.append(image_terms(t));
+            for (const auto& t : res.history) hist.append(terms_dict(t));
             d["history"] = hist;
             d["best_step"] = res.best_step;
             d["cancelled"] = res.cancelled;
