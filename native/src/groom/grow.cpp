@@ -17,6 +17,21 @@ using namespace detail;
 namespace {
 
 constexpr float kPi = 3.14159265358979f;
+
+// A smooth random phase field over the scalp (radians), fixed by `seed`: a constant plus three plane waves
+// of 6-15 cm wavelength in random directions, each of amplitude 0.25-0.75 pi. Neighbouring roots get nearly
+// the same phase; across the head it drifts by a few radians.
+float phase_field(uint64_t seed, V p) {
+  Rng r(seed);
+  float ph = r.uniform(0, 2 * kPi);
+  for (int i = 0; i < 3; ++i) {
+    const V k = normalized(V(r.normal(), r.normal(), r.normal()), V(1, 0, 0)) * (2 * kPi / r.uniform(0.06f, 0.15f));
+    const float a = r.uniform(0.25f, 0.75f) * kPi, b = r.uniform(0, 2 * kPi);
+    ph += a * std::sin(dot(k, p) + b);
+  }
+  return ph;
+}
+
 const V kUp{0, 0, 1};
 const V kBack{0, 1, 0};  // the face looks toward -Y, so +Y points to the back of the head
 
@@ -160,7 +175,11 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   const GlobalParams& g = style.global;
   const LocalParams& l = style.local;
   Rng rng(hash_point(&f.p.x, style.seed));
-  float L = region_length(g, f) * (1.0f + l.length_jitter * (2 * rng.uniform01() - 1));
+  // Length jitter: mostly a smooth field (neighbours are cut alike) and 15 % per strand. Strands are resampled
+  // to 100 points along their length, so independent per-strand lengths would shift every curl's phase
+  // along the strand and make the residual texture noise (see the curl phases below).
+  const float smooth_jitter = std::sin(phase_field(style.seed ^ 0x1e96u, f.p));
+  float L = region_length(g, f) * (1.0f + l.length_jitter * (0.85f * smooth_jitter + 0.15f * (2 * rng.uniform01() - 1)));
   L = std::max(L, 0.002f);
   const V out_dir = normalized(f.p - V(env.centre), f.n);
 
@@ -289,12 +308,13 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   // A clump cannot pull a strand sideways by more than a third of its length.
   V clump_offset = tangential(clump_centre - f.p, f.n);
   if (length(clump_offset) > 0.3f * L) clump_offset = clump_offset * (0.3f * L / length(clump_offset));
-  // Curl and wave phases are shared by the strands of a cell (jittered less the stronger the clump): real
-  // curls and waves are coherent between neighbours, and a geometry texture of per-strand random phases would
-  // be incoherent noise that no texture model can learn (the VAE learnt only its mean, issue 5).
-  const float clump_phase = cell_rng.uniform(0, 2 * kPi);
-  const float cell_wave_phase = cell_rng.uniform(0, 2 * kPi);
-  const float jitter = 0.6f * std::max(0.0f, 1.0f - l.clump);  // radians
+  // Curl and wave phases vary smoothly over the scalp (a random field per style, see phase_field), with a
+  // small offset per clump cell and per strand (jittered less the stronger the clump): real curls and waves
+  // are coherent between neighbours, and a geometry texture of per-strand (or per-cell) random phases is
+  // noise that an L1-trained texture model can only average away: the VAE learnt only its mean (issue 5).
+  const float clump_phase = phase_field(style.seed ^ 0x5eedc0u, f.p) + cell_rng.uniform(-0.4f, 0.4f);
+  const float cell_wave_phase = phase_field(style.seed ^ 0x3a7eu, f.p) + cell_rng.uniform(-0.4f, 0.4f);
+  const float jitter = 0.4f * std::max(0.0f, 1.0f - l.clump);  // radians
   const float phase = clump_phase + jitter * (2 * rng.uniform01() - 1);
   // Short hair cannot carry a curl, wave or frizz larger than itself: amplitudes fade in with length.
   const float radius = l.curl_radius * (1.0f + 0.2f * (2 * rng.uniform01() - 1)) *

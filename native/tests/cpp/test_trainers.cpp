@@ -15,6 +15,7 @@
 #include <memory>
 
 #include "perm/codec.h"
+#include "perm/groom.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
 #include "perm/train/trainers.h"
@@ -136,6 +137,37 @@ TEST_F(Trainers, GuideLogsTheHeadPenetrationTermWithAHead) {
   for (const auto& row : without.losses) EXPECT_EQ(row.back(), 0.0);
   g.penetration_weight = -1;
   EXPECT_THROW(train::train_guide(m2, *pool_, o, g, head_.get()), std::invalid_argument);
+}
+
+// The residual (curl) part of a curly groom's texture must be coherent between neighbouring texels, or no
+// texture model can learn more than its mean (issue 5: per-strand random curl phases made it noise).
+TEST_F(Trainers, CurlyTexturesAreCoherentBetweenNeighbours) {
+  const train::GroomTextureSource src(*head_, *codec_, 64);
+  groom::Style st = src.style(0);
+  st.local.curl_type = 3;
+  st.local.curl_radius = 0.012f;
+  st.local.curl_period = 0.04f;
+  st.local.clump = 0.2f;
+  st.local.length_jitter = 0.15f;  // strands of one cut still differ in length
+  st.global.length_top = st.global.length_front = st.global.length_side = st.global.length_back = 0.3f;
+  st.global.bald_crown = 0, st.global.recede = 0, st.global.undercut_height = -1.f;
+  const GeometryTexture t = src.texture(st);
+  // Mean |Δ| of the residual channels 10..63 between horizontal neighbours vs between texels 16 apart.
+  auto diff = [&](int step) {
+    double sum = 0;
+    size_t n = 0;
+    for (int r = 0; r < t.height; ++r)
+      for (int c = 0; c + step < t.width; ++c) {
+        if (!t.mask[size_t(r) * t.width + c] || !t.mask[size_t(r) * t.width + c + step]) continue;
+        for (int k = 10; k < t.channels; ++k) sum += std::abs(t.at(k, r, c) - t.at(k, r, c + step));
+        ++n;
+      }
+    return n ? sum / double(n) : 0.0;
+  };
+  const double near = diff(1), far = diff(16);
+  ASSERT_GT(far, 0.0) << "no hair texels";
+  EXPECT_LT(near, 0.5 * far) << "neighbouring texels' curls are as unrelated as distant ones (near " << near
+                              << ", far " << far << ")";
 }
 
 // Each GAN player against a (nearly) frozen opponent must lower its own loss: D alone learns to separate
