@@ -6,7 +6,7 @@
 #   bash native/scripts/model_sheets.sh [MODEL] [--quick]
 #
 # MODEL defaults to assets/models/perm_compact.safetensors. --quick makes small sheets (for a look while
-# training). Takes ~10 min on 2 idle cores at full size.
+# training). Takes ~10 min on 2 idle cores at full size. PERM_SKIP_EVAL=1: no `perm eval` at the end.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
@@ -21,4 +21,5 @@ for kind in random interp transfer; do
     --out "$out/perm_$kind.png" --json "$out/perm_$kind.json" --cell "$cell" --samples "$samples" \
     --roots "$roots" --columns "$cols" 2>&1 | grep -E "^contact_sheet: wrote|Error" || true
 done
-"${PERM_CLI:-$root/build/bin/perm}" eval "$model" --json "${model%.safetensors}_eval.json"
+# The eval's timing row wants an idle machine: PERM_SKIP_EVAL=1 leaves it to a separate run.
+[ -n "${PERM_SKIP_EVAL:-}" ] || "${PERM_CLI:-$root/build/bin/perm}" eval "$model" --json "${model%.safetensors}_eval.json"
