@@ -140,7 +140,7 @@ def test_fit_to_image_raises_iou_from_the_start(addon, tmp_dir):
     th0, be0, r0 = _latents(obj)
     n_objects = len(bpy.data.objects)
     assert bpy.ops.perm.fit_image(image_path=mask, mask_path=mask, synchronous=True,
-                                  warmup_steps=12, steps=4, learning_rate=0.1, orientation_weight=0.0,
+                                  warmup_steps=12, steps=4, learning_rate=0.03, orientation_weight=0.0,
                                   penetration=False) == {"FINISHED"}
     fit = json.loads(obj["perm_fit"])
     assert fit["initial"]["iou"] < 0.95, "the start must differ from the target: %s" % fit

@@ -31,17 +31,21 @@ def read_csv(path):
             raise ValueError("%s:%d: %d fields, the header has %d" % (path, i, len(r), len(rows[0])))
         steps.append(int(r[0]))
         for j, n in enumerate(names, 1):
-            cols[n].append(float(r[j]))
+            cols[n].append(float(r[j]) if r[j] != "" else float("nan"))  # empty: a column added later
     return steps, cols
 
 
 def running_mean(v, k):
-    out, acc = [], 0.0
+    """Mean of the finite values among the last k (NaN where there are none)."""
+    out, acc, n = [], 0.0, 0
     for i, x in enumerate(v):
-        acc += x
-        if i >= k:
+        if math.isfinite(x):
+            acc += x
+            n += 1
+        if i >= k and math.isfinite(v[i - k]):
             acc -= v[i - k]
-        out.append(acc / min(i + 1, k))
+            n -= 1
+        out.append(acc / n if n else float("nan"))
     return out
 
 
