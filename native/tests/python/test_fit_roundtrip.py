@@ -59,6 +59,32 @@ def test_roundtrip_3d_position_error(roundtrip):
     assert f["pos_mm"] < s["pos_mm"] + 1.0, f"3D error grew: {s['pos_mm']:.1f} -> {f['pos_mm']:.1f} mm"
 
 
+SHIPPED = REPO / "assets" / "models" / "perm_compact.safetensors"
+
+
+@pytest.fixture(scope="module")
+def model_roundtrip(tmp_path_factory, perm_cli):
+    """The same round trip through the shipped model: target `perm generate --seed 1 --truncation 0.7`, start
+    θ_avg, β_avg, fit `perm fit-image --model` (20 θ-only + 60 joint steps)."""
+    if BLENDER is None:
+        pytest.skip("blender not on PATH (the round trip renders its target with Cycles)")
+    assert SHIPPED.is_file(), f"the shipped model {SHIPPED} is missing"
+    out = tmp_path_factory.mktemp("roundtrip_model")
+    return fit_roundtrip.run(str(out), perm_cli, BLENDER, size=224, samples=4, strands=2000, iterations=60,
+                             model=str(SHIPPED), model_seed=1, warmup=20)
+
+
+def test_model_roundtrip_recovers_mask_and_depth(model_roundtrip):
+    # Measured on the second shipped model (docs/FIT.md): IoU 0.539 -> 0.709, point-to-point 72.6 -> 59.1 mm
+    # (the model's prior moves the unseen hair too, unlike the point fit).
+    s, f = model_roundtrip["start"], model_roundtrip["fit"]
+    assert model_roundtrip["target_pixels"] > 1000, "the Cycles render shows hardly any hair"
+    assert s["iou"] < 0.65, f"the averages already match the target ({s['iou']:.3f}): the test proves nothing"
+    assert f["iou"] >= 0.62 and f["iou"] > s["iou"] + 0.08, f"mask IoU {s['iou']:.3f} -> {f['iou']:.3f}"
+    assert np.isfinite(f["pos_mm"]) and f["pos_mm"] < s["pos_mm"] - 5.0, \
+        f"3D error {s['pos_mm']:.1f} -> {f['pos_mm']:.1f} mm"
+
+
 def test_render_script_rejects_a_bad_camera(tmp_path):
     if BLENDER is None:
         pytest.skip("blender not on PATH")
