@@ -430,7 +430,9 @@ TEST(TrainersPenetration, GuidePenetrationGradientAndDescent) {
   ASSERT_GT(L, 0) << "no strand of the test dips into the sphere";
   double gnorm = 0;
   for (int64_t i = 0; i < tex.numel(); ++i) {
-    if (i >= 10 * n) EXPECT_EQ(grad[i], 0.f) << "a bald texel got a gradient";
+    if (i >= 10 * n) {
+      EXPECT_EQ(grad[i], 0.f) << "a bald texel got a gradient";
+    }
     gnorm += double(grad[i]) * grad[i];
   }
   ASSERT_GT(gnorm, 0);
