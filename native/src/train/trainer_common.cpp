@@ -482,9 +482,6 @@ nn::Tensor sum_ws(const nn::Tensor& g) {
 }
 
 }  // namespace detail
-}  // namespace perm::train
-
-namespace perm::train {
 
 LossLogSummary summarise_loss_log(const std::string& path, size_t tail) {
   std::ifstream in(path);

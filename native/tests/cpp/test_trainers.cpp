@@ -132,6 +132,8 @@ TEST_F(Trainers, GuideLogsTheHeadPenetrationTermWithAHead) {
   ASSERT_EQ(with.loss_names.back(), "pen");
   EXPECT_EQ(m.guide_roots().size(), size_t(3 * 8 * 8));
   for (const auto& row : with.losses) EXPECT_TRUE(std::isfinite(row.back()) && row.back() >= 0);
+  // The untrained model's near-mean guides hang through the face and neck: the term must see that.
+  EXPECT_GT(with.losses.front().back(), 0.0) << "the penetration term was never computed";
   model::PermModel m2 = tiny_model();
   train::TrainResult without = train::train_guide(m2, *pool_, o, g);
   for (const auto& row : without.losses) EXPECT_EQ(row.back(), 0.0);

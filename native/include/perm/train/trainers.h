@@ -185,10 +185,6 @@ double r1_accumulate(model::GuideDiscriminator& D, const nn::Tensor& texture, co
 
 // ---- held-out evaluation -----------------------------------------------------------------------------------
 
-// Mean point distance (codec units) and L_geo (centimetre strands) over every hair texel of every item of
-// `pool` (use held-out styles: groom_textures(..., held_out = true)). F: GT guide + mask in, strands decoded
-// with K = 10 from its output vs from the GT low-rank channels. VAE: E(μ, no sampling) -> D, strands of GT low
-// + predicted residual (K = 64) vs the GT texture. Networks run in eval mode.
 // Summary of a trainer's loss log (<dir>/<trainer>_losses.csv, every step of every resumed run): the
 // last step, the wall seconds summed over the runs (the "seconds" column restarts at each resume), and each
 // loss column's mean over the last `tail` logged steps (empty fields skipped). Throws std::runtime_error if
@@ -201,6 +197,10 @@ struct LossLogSummary {
 };
 LossLogSummary summarise_loss_log(const std::string& path, size_t tail = 100);
 
+// Mean point distance (codec units) and L_geo (centimetre strands) over every hair texel of every item of
+// `pool` (use held-out styles: groom_textures(..., held_out = true)). F: GT guide + mask in, strands decoded
+// with K = 10 from its output vs from the GT low-rank channels. VAE: E(μ, no sampling) -> D, strands of GT low
+// + predicted residual (K = 64) vs the GT texture. Networks run in eval mode.
 struct HeldOutError {
   double position_error = 0;  // codec units (metres for ours)
   GeoLoss loss;
