@@ -93,35 +93,44 @@ float region_length(const GlobalParams& g, const RootFrame& f) {
 // Unit comb direction in the tangent plane at the root.
 V comb_direction(const GlobalParams& g, const RootFrame& f) {
   const V down = normalized(tangential(V(0, 0, -1), f.n), normalized(tangential(kBack, f.n)));
-  // Natural fall: away from the crown, then down.
-  V away = normalized(tangential(f.dir - crown_direction(), f.n), down);
-  V d = normalized(away * 0.6f + down * 0.4f, down);
-  // Hair off the front of the head is swept to the sides, clear of the face, unless it is a fringe.
+  // Natural fall: away from a source point on the forehead, below the hairline (polar 0.95 rad; the hairline
+  // is at 0.74-0.86), bending down low on the back and sides. The source, the only singular point of this
+  // field, is off the scalp. (It used to be the crown: hair radiated from a point on the scalp, and the
+  // texture models, which are smooth, averaged the opposite directions around it into a tuft of upright
+  // strands, issue 5.) `down` is singular at the top of the head, so its weight is zero there.
+  const V source = V(0, -std::sin(0.95f), std::cos(0.95f));
+  V away = normalized(tangential(f.dir - source, f.n), down);
+  const float w_down = 0.4f * (1 - smoothstep(0.55f, 0.85f, f.elev));
+  V d = normalized(away + down * w_down, down);
+  // Hair off the front of the head is swept to the sides, clear of the face, unless it is a fringe. The side
+  // changes smoothly across a 3 cm band at the midline (a hard switch would be a reversal, see above).
   {
     const float front = smoothstep(0.15f, 0.7f, std::cos(f.az)) * (1 - g.fringe);
-    const V aside = normalized(tangential(V(f.p.x >= 0 ? 1.0f : -1.0f, 0.6f, 0.15f), f.n), down);
+    const float side = std::clamp(f.p.x / 0.015f, -1.0f, 1.0f);
+    const V aside = normalized(tangential(V(side, 0.6f, 0.15f), f.n), down);
     d = normalized(d * (1 - 0.85f * front) + aside * (0.85f * front), down);
   }
   if (g.parting != Parting::none) {
     const float off = g.parting == Parting::left ? g.parting_offset : g.parting == Parting::right ? -g.parting_offset : 0.0f;
-    const float side = f.p.x >= off ? 1.0f : -1.0f;  // world x of the root vs the part line
-    const V across = normalized(tangential(V(side, 0, 0), f.n), down);
+    // Away from the part line on each side; within 1.2 cm of the line the hair turns to run back along it,
+    // so the field stays continuous (a hard switch across the line is a reversal, which the texture models
+    // average into a ridge of upright strands).
+    const float side = std::clamp((f.p.x - off) / 0.012f, -1.0f, 1.0f);  // world x of the root vs the part line
+    const V across = normalized(tangential(V(side, 1 - std::fabs(side), 0), f.n), down);
     const float top = smoothstep(0.2f, 0.6f, f.elev) * smoothstep(-0.2f, 0.3f, std::cos(f.az) + 0.5f);
     d = normalized(d * (1 - top) + (across * 0.8f + down * 0.2f) * top, down);
   }
-  if (g.comb_back > 0) {
-    const V back = normalized(tangential(kBack - V(0, 0, 0.3f), f.n), down);
-    d = normalized(d * (1 - g.comb_back) + back * g.comb_back, down);
-  }
+  if (g.comb_back > 0) d = normalized(d * (1 - g.comb_back) + away * g.comb_back, down);
   if (g.fringe > 0) {
     const float front = smoothstep(0.3f, 0.8f, std::cos(f.az)) * smoothstep(0.1f, 0.5f, f.elev);
     const V fwd = normalized(tangential(V(0, -1, -0.6f), f.n), down);
     d = normalized(d * (1 - g.fringe * front) + fwd * (g.fringe * front), down);
   }
   if (g.whorl > 0) {
+    // A twist of the fall around the crown: at most atan(0.6) = 31 degrees, so it never reverses it.
     const float ang = std::acos(std::clamp(dot(f.dir, crown_direction()), -1.0f, 1.0f));
     const float w = g.whorl * std::exp(-ang / 0.35f);
-    d = normalized(d + normalized(cross(f.n, away)) * w, down);
+    d = normalized(d + normalized(cross(f.n, d)) * w, down);
   }
   return d;
 }
@@ -175,11 +184,11 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   const GlobalParams& g = style.global;
   const LocalParams& l = style.local;
   Rng rng(hash_point(&f.p.x, style.seed));
-  // Length jitter: mostly a smooth field (neighbours are cut alike) and 15 % per strand. Strands are resampled
+  // Length jitter: mostly a smooth field (neighbours are cut alike) and 5 % per strand. Strands are resampled
   // to 100 points along their length, so independent per-strand lengths would shift every curl's phase
   // along the strand and make the residual texture noise (see the curl phases below).
   const float smooth_jitter = std::sin(phase_field(style.seed ^ 0x1e96u, f.p));
-  float L = region_length(g, f) * (1.0f + l.length_jitter * (0.85f * smooth_jitter + 0.15f * (2 * rng.uniform01() - 1)));
+  float L = region_length(g, f) * (1.0f + l.length_jitter * (0.95f * smooth_jitter + 0.05f * (2 * rng.uniform01() - 1)));
   L = std::max(L, 0.002f);
   const V out_dir = normalized(f.p - V(env.centre), f.n);
 
@@ -312,12 +321,12 @@ void grow_one(const Style& style, const Environment& env, const RootFrame& f, co
   // small offset per clump cell and per strand (jittered less the stronger the clump): real curls and waves
   // are coherent between neighbours, and a geometry texture of per-strand (or per-cell) random phases is
   // noise that an L1-trained texture model can only average away: the VAE learnt only its mean (issue 5).
-  const float clump_phase = phase_field(style.seed ^ 0x5eedc0u, f.p) + cell_rng.uniform(-0.4f, 0.4f);
-  const float cell_wave_phase = phase_field(style.seed ^ 0x3a7eu, f.p) + cell_rng.uniform(-0.4f, 0.4f);
-  const float jitter = 0.4f * std::max(0.0f, 1.0f - l.clump);  // radians
+  const float clump_phase = phase_field(style.seed ^ 0x5eedc0u, f.p) + cell_rng.uniform(-0.2f, 0.2f);
+  const float cell_wave_phase = phase_field(style.seed ^ 0x3a7eu, f.p) + cell_rng.uniform(-0.2f, 0.2f);
+  const float jitter = 0.2f * std::max(0.0f, 1.0f - l.clump);  // radians
   const float phase = clump_phase + jitter * (2 * rng.uniform01() - 1);
   // Short hair cannot carry a curl, wave or frizz larger than itself: amplitudes fade in with length.
-  const float radius = l.curl_radius * (1.0f + 0.2f * (2 * rng.uniform01() - 1)) *
+  const float radius = l.curl_radius * (1.0f + 0.1f * (2 * rng.uniform01() - 1)) *
                        std::min(1.0f, curl_len / std::max(1e-4f, l.curl_period));
   const float wave_amp = l.wave_amplitude * std::min(1.0f, curl_len / l.wave_period);
   const float frizz = l.frizz * std::min(1.0f, L / 0.1f);

@@ -22,8 +22,9 @@ RootSet sphere_roots(size_t n, float radius, unsigned seed = 7) {
     float d[3] = {g(rng), g(rng), g(rng)};
     const float l = std::sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]);
     for (float& v : d) v /= l;
-    // Scalp: above the ears, not the face (the face looks toward -Y).
-    if (d[2] < 0.05f || (d[1] < -0.6f && d[2] < 0.45f)) continue;
+    // Scalp: above the ears, not the face (the face looks toward -Y): the front hairline at a polar angle of
+    // about 0.75 rad, as on our head (the natural fall's source point sits on the forehead below it).
+    if (d[2] < 0.05f || (d[1] < -0.45f && d[2] < 0.73f)) continue;
     for (int k = 0; k < 3; ++k) r.positions.push_back(radius * d[k]), r.normals.push_back(d[k]);
   }
   return r;
@@ -100,10 +101,10 @@ TEST(Groom, StraightHairHasNearZeroCurvatureVarianceAndCurlsRaiseCurvature) {
     by_type.push_back(groom_stats(st, hair, env));
     RecordProperty("curvature_mean_type_" + std::to_string(type), std::to_string(by_type.back().curvature_mean));
   }
-  // Type I: only the bends of combing and gravity (where hair leaves the head it turns down over a few
-  // centimetres: curvature std well under 20 1/m). Curls are helices of centimetre radius: mean
-  // curvature far above, rising with the type.
-  EXPECT_LT(by_type[0].curvature_std, 20.0) << "type I";
+  // Type I: only the bends of combing and gravity (hair from the top runs back over the head, following its
+  // curvature, 1/r = 10 1/m here, before it turns down: curvature std under 28 1/m). Curls are helices of
+  // centimetre radius: mean curvature far above, rising with the type.
+  EXPECT_LT(by_type[0].curvature_std, 28.0) << "type I";
   EXPECT_LT(by_type[0].curvature_std, 0.35 * by_type[2].curvature_mean) << "type I spread vs type III curls";
   EXPECT_LT(by_type[0].curvature_mean, 10.0) << "type I";
   EXPECT_GT(by_type[2].curvature_mean, 4 * by_type[0].curvature_mean) << "type III vs I";
