@@ -112,6 +112,54 @@ TEST(Groom, StraightHairHasNearZeroCurvatureVarianceAndCurlsRaiseCurvature) {
   EXPECT_GT(by_type[4].curvature_mean, by_type[3].curvature_mean) << "type V vs IV";
 }
 
+// Smooth texture models average neighbouring strands. Where the comb direction reverses between neighbours
+// (a source point of the fall on the scalp, a hard switch at a part line) the average of opposite strands is
+// an upright one: the crown tuft of issue 5. The fall's only singular point is off the scalp and part lines
+// change side over a band, so neighbouring roots (< 8 mm apart) never point in opposite directions. Fringes
+// are left out: a fringe combed forward over a fall combed back must turn somewhere.
+TEST(Groom, NeighbouringStrandsNeverPointInOppositeDirections) {
+  const Environment env = sphere_environment();
+  const RootSet roots = sphere_roots(2500, env.radius);
+  const size_t n = roots.size();
+  int styles = 0;
+  for (uint64_t seed = 0; seed < 40 && styles < 12; ++seed) {
+    Style s = sample_style(seed);
+    if (s.global.fringe > 0) continue;
+    ++styles;
+    std::vector<uint8_t> hair;
+    const Strands st = grow(s, env, roots, {}, &hair);
+    // Initial direction in the tangent plane: 3 points (a few mm) along the strand.
+    std::vector<float> dir(3 * n, 0.f);
+    for (size_t i = 0; i < n; ++i) {
+      const float* p = st.strand(i);
+      const float* nn = &roots.normals[3 * i];
+      float d[3], dn = 0, l = 0;
+      for (int k = 0; k < 3; ++k) d[k] = p[9 + k] - p[k], dn += d[k] * nn[k];
+      for (int k = 0; k < 3; ++k) d[k] -= dn * nn[k], l += d[k] * d[k];
+      l = std::sqrt(l);
+      if (l > 1e-6f)
+        for (int k = 0; k < 3; ++k) dir[3 * i + k] = d[k] / l;
+    }
+    size_t pairs = 0, reversed = 0;
+    for (size_t i = 0; i < n; ++i)
+      for (size_t j = i + 1; j < n; ++j) {
+        if (!hair[i] || !hair[j]) continue;
+        float d2 = 0, dot = 0;
+        for (int k = 0; k < 3; ++k) {
+          const float e = roots.positions[3 * i + k] - roots.positions[3 * j + k];
+          d2 += e * e, dot += dir[3 * i + k] * dir[3 * j + k];
+        }
+        if (d2 > 0.008f * 0.008f) continue;
+        ++pairs, reversed += dot < -0.3f;
+      }
+    ASSERT_GT(pairs, 1000u) << "seed " << seed;
+    EXPECT_LT(double(reversed), 5e-4 * double(pairs))
+        << "seed " << seed << " (" << family_name(s.family) << "): " << reversed << " of " << pairs
+        << " neighbouring pairs point in opposite directions";
+  }
+  EXPECT_GE(styles, 8);
+}
+
 TEST(Groom, LeftPartingCombsAwayFromAPartOnTheLeft) {
   const Environment env = sphere_environment();
   const RootSet roots = sphere_roots(2000, env.radius);
