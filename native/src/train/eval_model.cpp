@@ -190,15 +190,16 @@ Eigen::MatrixXd standardise(const Eigen::MatrixXd& x, const Eigen::MatrixXd& ref
 
 ArtefactCounts& ArtefactCounts::operator+=(const ArtefactCounts& o) {
   strands += o.strands, short_strands += o.short_strands, penetrating += o.penetrating, flyaway += o.flyaway;
-  any += o.any;
+  any += o.any, upright += o.upright;
   return *this;
 }
 
 ArtefactCounts count_artefacts(const Strands& s, const std::function<float(const float*)>& sdf,
                                const ArtefactOptions& o) {
   const long long n = (long long)s.num_strands();
-  size_t n_short = 0, n_pen = 0, n_fly = 0, n_any = 0;
-#pragma omp parallel for schedule(dynamic, 64) reduction(+ : n_short, n_pen, n_fly, n_any)
+  size_t n_short = 0, n_pen = 0, n_fly = 0, n_any = 0, n_up = 0;
+  const double up_sin = std::sin(double(o.upright_angle));
+#pragma omp parallel for schedule(dynamic, 64) reduction(+ : n_short, n_pen, n_fly, n_any, n_up)
   for (long long i = 0; i < n; ++i) {
     const size_t m = s.strand_size(size_t(i));
     const float* p = s.strand(size_t(i));
@@ -220,9 +221,15 @@ ArtefactCounts count_artefacts(const Strands& s, const std::function<float(const
     const bool fly = !finite || len > o.max_length || extent > o.max_extent ||
                      (seg_max > o.min_jump && seg_max > o.segment_jump * seg_mean);
     n_short += is_short, n_pen += pen, n_fly += fly, n_any += (is_short || pen || fly);
+    if (finite && m > 1 && len > o.upright_min_length) {
+      const float* tip = p + 3 * (m - 1);
+      const double chord = dist3(tip, p);
+      n_up += chord > 0 && double(tip[2] - p[2]) > up_sin * chord;
+    }
   }
   ArtefactCounts c;
   c.strands = size_t(n), c.short_strands = n_short, c.penetrating = n_pen, c.flyaway = n_fly, c.any = n_any;
+  c.upright = n_up;
   return c;
 }
 
@@ -580,7 +587,7 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
     << fmt("%.0fx", L.segment_jump) << " the mean\n";
   const ArtefactCounts& h = e.held_out_artefacts;
   o << "   held-out data itself: " << pct(h.rate()) << " of " << h.strands << " strands (short " << h.short_strands
-    << ", inside " << h.penetrating << ", flyaway " << h.flyaway << ")\n";
+    << ", inside " << h.penetrating << ", flyaway " << h.flyaway << "); upright " << pct(h.upright_rate()) << "\n";
   for (const SampleQuality& q : e.samples) {
     o << fmt("   psi %.2f", q.psi) << " (" << q.samples << " samples): precision " << fmt("%.3f", q.pr.precision) << " "
       << verdict(q.pr.precision, t.precision, false, "") << ", recall " << fmt("%.3f", q.pr.recall) << " "
@@ -589,6 +596,9 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
       << q.artefacts.short_strands << ", inside " << q.artefacts.penetrating << ", flyaway " << q.artefacts.flyaway
       << ")  target <= " << pct(t.artefacts) << ": " << verdict(100 * q.artefacts.rate(), 100 * t.artefacts, true, " %")
       << "; bald roots " << pct(q.roots ? double(q.bald) / double(q.roots) : 0.0) << "\n";
+    o << "      upright strands (chord > " << fmt("%.0f", L.upright_angle * 180.0 / M_PI) << " deg above horizontal, > "
+      << fmt("%.0f cm", 100 * L.upright_min_length) << "; not artefacts, compare the data's) "
+      << pct(q.artefacts.upright_rate()) << "\n";
     o << "      " << descriptor_line("samples:", q.mean) << "\n";
     count(q.pr.precision, t.precision, false);
     count(q.pr.recall, t.recall, false);
@@ -626,7 +636,8 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
   };
   auto art = [](const ArtefactCounts& a) {
     return json{{"strands", a.strands},         {"short", a.short_strands}, {"penetrating", a.penetrating},
-                {"flyaway", a.flyaway},         {"any", a.any},             {"rate", a.rate()}};
+                {"flyaway", a.flyaway},         {"any", a.any},             {"rate", a.rate()},
+                {"upright", a.upright},         {"upright_rate", a.upright_rate()}};
   };
   json j;
   j["model"] = e.model;
@@ -650,7 +661,8 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
   const ArtefactOptions& L = e.artefact_limits;
   j["artefact_limits"] = {{"min_length_m", L.min_length}, {"penetration_depth_m", L.penetration_depth},
                           {"max_length_m", L.max_length}, {"max_extent_m", L.max_extent},
-                          {"segment_jump", L.segment_jump}, {"min_jump_m", L.min_jump}};
+                          {"segment_jump", L.segment_jump}, {"min_jump_m", L.min_jump},
+                          {"upright_angle_rad", L.upright_angle}, {"upright_min_length_m", L.upright_min_length}};
   j["held_out"] = {{"descriptor_mean", desc(e.held_out_mean)}, {"artefacts", art(e.held_out_artefacts)}};
   json samples = json::array();
   for (const SampleQuality& q : e.samples)

@@ -169,6 +169,19 @@ TEST(Eval, ArtefactCounterOnHandMadeStrands) {
   bad.points[30] = NAN;
   EXPECT_EQ(train::count_artefacts(bad, nullptr, o).flyaway, 1u);
   EXPECT_EQ(train::count_artefacts(s, nullptr, o).penetrating, 0u);
+  EXPECT_EQ(c.upright, 0u) << "none of these rises 45 degrees";
+  // Upright strands are counted beside the artefacts: a 10 cm strand straight up from the top of the head, one
+  // 60 degrees up, one 30 degrees up (not upright) and a 2 cm one straight up (too short to matter).
+  const std::vector<std::array<float, 3>> top = {{0.f, 0.f, 0.09f}};
+  Strands up;
+  up.add_strand(straight(top, 0.10f, {0, 0, 1}).strand(0), 100);
+  up.add_strand(straight(top, 0.10f, {0.5f, 0, 0.8660254f}).strand(0), 100);
+  up.add_strand(straight(top, 0.10f, {0.8660254f, 0, 0.5f}).strand(0), 100);
+  up.add_strand(straight(top, 0.02f, {0, 0, 1}).strand(0), 100);
+  const train::ArtefactCounts u = train::count_artefacts(up, sdf, o);
+  EXPECT_EQ(u.upright, 2u);
+  EXPECT_EQ(u.any, 0u) << "upright strands are not artefacts";
+  EXPECT_DOUBLE_EQ(u.upright_rate(), 0.5);
 }
 
 TEST(Eval, OptionsAreCheckedBeforeAnyWork) {

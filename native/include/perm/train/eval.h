@@ -83,11 +83,18 @@ struct ArtefactOptions {
   float max_extent = std::numeric_limits<float>::infinity();
   float segment_jump = 5.f;
   float min_jump = 0.002f;
+  // Upright strands (the crown tuft of issue 5): the chord root -> tip rises more than upright_angle above the
+  // horizontal (world +Z is up) on a strand longer than upright_min_length (m). Reported beside the
+  // artefacts, not counted in `any`: some real styles (afros, spikes) have them; compare with the data's rate.
+  float upright_angle = 0.7853982f;  // radians (45 degrees)
+  float upright_min_length = 0.03f;
 };
 struct ArtefactCounts {
   size_t strands = 0;                                       // strands looked at
   size_t short_strands = 0, penetrating = 0, flyaway = 0;  // a strand may count in several
   size_t any = 0;                                           // strands with at least one artefact
+  size_t upright = 0;                                       // upright strands (not part of `any`)
+  double upright_rate() const { return strands ? double(upright) / double(strands) : 0.0; }
   double rate() const { return strands ? double(any) / double(strands) : 0.0; }
   ArtefactCounts& operator+=(const ArtefactCounts& o);
 };
