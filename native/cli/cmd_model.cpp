@@ -117,6 +117,11 @@ void fit3d(const Fit3DArgs& a) {
   j["target"] = a.target;
   j["position_error_m"] = r.position_error;
   j["curvature_error_per_m"] = r.curvature_error;
+  j["best_step"] = r.best_step;
+  j["options"] = {{"warmup_steps", a.opt.warmup_steps}, {"steps", a.opt.steps},
+                  {"learning_rate", a.opt.learning_rate}, {"noise", a.opt.noise},
+                  {"texture_weight", a.opt.texture_weight}, {"roots_per_step", a.opt.roots_per_step},
+                  {"seed", a.opt.seed}};
   write_latents_json(a.params_out, m, r.theta, r.beta, j);
   if (!a.hair_out.empty()) {
     std::vector<float> roots(3 * t.num_strands());
@@ -218,6 +223,11 @@ void register_model_commands(CLI::App& app) {
     f->add_option("--lr", a->opt.learning_rate, "peak learning rate")->capture_default_str();
     f->add_option("--roots-per-step", a->opt.roots_per_step, "random subset of roots per step (0 = all)")
         ->capture_default_str();
+    f->add_option("--noise", a->opt.noise,
+                  "latent noise std at the start, fading out by 3/4 of each phase (0: none; a model's own samples "
+                  "are recovered best without it, docs/FIT.md)")
+        ->capture_default_str();
+    f->add_option("--texture-weight", a->opt.texture_weight, "weight of the texture L1 (0: off)")->capture_default_str();
     f->add_option("--seed", a->opt.seed, "noise / subset seed")->capture_default_str();
     f->callback([a] { fit3d(*a); });
   }

@@ -212,10 +212,14 @@ def test_cli_fit3d(tmp_path, perm_cli, assets_dir):
     assert run("generate", model_path, "--head", head, "--roots", 200, "--seed", 9, "--no-filter",
                "--out", target).returncode == 0
     r = run("fit3d", target, "--model", model_path, "--head", head, "--params", tmp_path / "fit.json",
-            "--out", tmp_path / "fit.data", "--warmup", 5, "--steps", 10)
+            "--out", tmp_path / "fit.data", "--warmup", 5, "--steps", 10, "--noise", 0, "--texture-weight", 0.5)
     assert r.returncode == 0, r.stderr
     p = json.loads((tmp_path / "fit.json").read_text())
     assert len(p["theta"]) == p["theta_shape"][0] * p["theta_shape"][1] and p["position_error_m"] > 0
+    assert p["options"]["noise"] == 0 and p["options"]["texture_weight"] == 0.5 and p["options"]["steps"] == 10
+    assert 0 <= p["best_step"] <= 15
+    r = run("fit3d", target, "--model", model_path, "--head", head, "--params", tmp_path / "bad.json", "--noise", -1)
+    assert r.returncode == 1 and "noise" in r.stderr and not (tmp_path / "bad.json").exists()
     assert perm.read_hair(str(tmp_path / "fit.data")).num_strands == 200
     r = run("fit3d", tmp_path / "nope.data", "--model", model_path, "--head", head, "--params", tmp_path / "x.json")
     assert r.returncode == 1 and "perm: error:" in r.stderr
