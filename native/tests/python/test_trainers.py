@@ -3,6 +3,8 @@ trainer writes a model file that perm.Model loads and that generates strands; th
 bad inputs fail fast with a message naming the problem."""
 import csv
 import json
+import os
+import pathlib
 import subprocess
 import time
 
@@ -12,6 +14,7 @@ import pytest
 import perm
 
 STEPS = 30
+SCRIPTS = pathlib.Path(__file__).resolve().parents[2] / "scripts"
 
 
 def read_losses(path):
@@ -85,6 +88,28 @@ def test_rerun_resumes_from_the_checkpoints(perm_cli, trained):
         assert training[name]["training_seconds"] > 0, training[name]
         assert np.isfinite(training[name]["final_" + ("loss_g" if name == "guide" else "loss")]), training[name]
     assert "final_pen" in training["guide"], training["guide"]
+
+
+def test_probe_script_assembles_and_evaluates_one_guide_checkpoint(perm_cli, trained, tmp_path):
+    out, _, _ = trained
+    model_before = (out / "perm_tiny.safetensors").stat().st_mtime_ns
+    env = dict(os.environ, PERM_CLI=perm_cli, PERM_PROBE_HELD_OUT="4", PERM_PROBE_SAMPLES="4")
+    probe = tmp_path / "probe"
+    r = subprocess.run(["bash", str(SCRIPTS / "probe_model.sh"), str(out), str(STEPS), str(probe), "tiny"],
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"G {STEPS}, F {STEPS}, VAE {STEPS} steps" in r.stdout, r.stdout
+    report = json.loads((probe / "eval.json").read_text())
+    assert report["config"] == "tiny" and report["held_out_styles"] == 4
+    assert "upright_rate" in report["samples"][0]["artefacts"]
+    training = json.loads(perm.Model.load(str(probe / "perm_tiny.safetensors")).metadata["training"])
+    assert training["steps"]["guide"] == STEPS and training["guide"]["logged_steps"] == STEPS
+    # The run itself is left as it was.
+    assert (out / "perm_tiny.safetensors").stat().st_mtime_ns == model_before
+    # A step without a checkpoint is named.
+    r = subprocess.run(["bash", str(SCRIPTS / "probe_model.sh"), str(out), "7", str(tmp_path / "p7"), "tiny"],
+                       env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "no guide_00000007.safetensors" in r.stderr, r.stderr
 
 
 def test_bad_inputs_fail_fast(perm_cli, tmp_path):
