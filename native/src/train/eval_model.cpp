@@ -264,10 +264,11 @@ void check_eval_options(const EvalOptions& o) {
       throw std::invalid_argument("--psi: " + std::to_string(p) + " outside [0, 2]");
   const ArtefactOptions& a = o.artefacts;
   if (!(a.min_length >= 0) || !(a.penetration_depth >= 0) || !(a.max_length > 0) || !(a.max_extent > 0) ||
-      !(a.segment_jump > 1) || !(a.min_jump >= 0))
+      !(a.segment_jump > 1) || !(a.min_jump >= 0) || !(a.upright_angle >= 0 && a.upright_angle < 1.5708f) ||
+      !(a.upright_min_length >= 0))
     throw std::invalid_argument(
         "artefact options: expected min_length >= 0, penetration_depth >= 0, max_length > 0, max_extent > 0, "
-        "segment_jump > 1, min_jump >= 0");
+        "segment_jump > 1, min_jump >= 0, upright_angle in [0, pi/2), upright_min_length >= 0");
 }
 
 namespace {

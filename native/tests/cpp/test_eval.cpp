@@ -205,6 +205,12 @@ TEST(Eval, OptionsAreCheckedBeforeAnyWork) {
   o = {};
   o.codec_coeffs = {65};
   EXPECT_THROW(train::check_eval_options(o), std::invalid_argument);
+  o = {};
+  o.artefacts.upright_angle = 2.f;  // beyond vertical: nothing could be upright
+  EXPECT_THROW(train::check_eval_options(o), std::invalid_argument);
+  o = {};
+  o.artefacts.upright_min_length = NAN;
+  EXPECT_THROW(train::check_eval_options(o), std::invalid_argument);
   EXPECT_NO_THROW(train::check_eval_options(train::EvalOptions{}));
 }
 
