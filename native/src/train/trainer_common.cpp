@@ -193,6 +193,14 @@ void init_for_training(model::PermModel& model, const ChannelStats& st) {
     for (int i = 0; i < out.in_channels; ++i) out.weight.value[o * out.in_channels + i] *= 0.01f;
     out.bias.value[o] = o < knn ? 1.f / float(knn) : 0.f;
   }
+  // The residual decoder starts at the channel means (coefficients = 0·std + mean; mask 0.5): its PCA head's
+  // output layer is zero. From torch's init the head emits ~±2 std of noise per texel, the first steps shrink
+  // every path to remove it, and the decoder settles on the per-channel median with β cut off (measured on 4
+  // textures with fixed distinct β: the output spread between items fell from 2.0 to 5e-4 std in 160 steps,
+  // L1 stuck at the median's 0.45; from zero it fell to 0.35 with a spread of 0.3 and still learning).
+  nn::FullyConnected& rfc = model.residual().decoder.fc2;
+  rfc.weight.value.zero();
+  rfc.bias.value.zero();
   model.invalidate();
 }
 

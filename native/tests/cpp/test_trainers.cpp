@@ -123,6 +123,48 @@ TEST_F(Trainers, VaeLossFalls) {
   EXPECT_FLOAT_EQ(m.residual().std_dev[53], st.std[63]);
 }
 
+// The decoder must keep β's information: trained on 4 distinct styles, the textures it decodes from their
+// encodings differ from each other about as the styles do. From torch's random head init it collapsed to one
+// β-independent texture (the channel medians); init_for_training starts it at the means instead.
+TEST_F(Trainers, VaeDecodesDistinctStylesDistinctly) {
+  model::PermModel m = tiny_model();
+  std::vector<GeometryTexture> four;
+  for (size_t i = 0; i < 4; ++i) four.push_back(pool_->get(i));
+  auto pool4 = train::TrainingPool::from_textures(four);
+  // After init_for_training the decoder emits the channel means for any β.
+  {
+    nn::Tensor ws({2, m.config().beta_ws(), m.config().residual.w_dim});
+    nn::Rng rng(5);
+    rng.fill_normal(ws);
+    model::TextureOutput out = m.residual().synthesize(ws);
+    EXPECT_FLOAT_EQ(out.image.at({1, 7, 3, 4}), m.residual().mean[7]);
+  }
+  train::TrainerOptions o = options(60);
+  o.lr = 0.005f;
+  train::train_vae(m, pool4, o);
+  train::TextureBatch b = train::make_batch(pool4, {0, 1, 2, 3}, m.config().guide_resolution());
+  model::ResidualDecoder& D = m.residual();
+  model::EncoderOutput enc = m.encoder().forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
+  nn::Tensor ws({4, m.config().beta_ws(), m.config().residual.w_dim});
+  for (int64_t n = 0; n < 4; ++n)
+    for (int k = 0; k < m.config().beta_ws(); ++k)
+      for (int j = 0; j < m.config().residual.w_dim; ++j) ws.at({n, k, j}) = enc.mu.at({n, j});
+  model::TextureOutput out = D.synthesize(ws);
+  // Mean |item a - item b| over pairs, channels and texels, in std units, for the decoded and the true textures.
+  auto spread = [&](const nn::Tensor& t) {
+    const int64_t C = t.dim(1), RR = t.dim(2) * t.dim(3);
+    double s = 0;
+    for (int64_t a = 0; a < 4; ++a)
+      for (int64_t bb = a + 1; bb < 4; ++bb)
+        for (int64_t c = 0; c < C; ++c)
+          for (int64_t i = 0; i < RR; ++i)
+            s += std::fabs(t[(a * C + c) * RR + i] - t[(bb * C + c) * RR + i]) / D.std_dev[c];
+    return s / (6.0 * C * RR);
+  };
+  const double decoded = spread(out.image), truth = spread(b.residual);
+  EXPECT_GT(decoded, 0.2 * truth) << "decoded spread " << decoded << " vs the styles' " << truth;
+}
+
 // With the head, G's trainer sets the guide roots and logs the penetration term of its guides; without, 0.
 TEST_F(Trainers, GuideLogsTheHeadPenetrationTermWithAHead) {
   model::PermModel m = tiny_model();

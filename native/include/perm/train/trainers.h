@@ -82,7 +82,8 @@ std::vector<size_t> batch_indices(uint64_t seed, uint64_t step, size_t batch, si
 // G's PCA head emits the pool's per-channel mean and std of channels 0..9 (its coefficient rows scaled by std,
 // biases = mean), and F's output convolution starts at the plain average of the 4 nearest guide texels
 // (blend weights 1/4, corrections ~0). Without it, in metres, both start tens of centimetres off and the GAN's
-// discriminator wins at once.
+// discriminator wins at once. The residual decoder's PCA head starts at zero output (the channel means):
+// from random output it collapses to a β-independent texture (see trainer_common.cpp).
 void init_for_training(model::PermModel& model, const ChannelStats& stats);
 
 // ---- trainers ----------------------------------------------------------------------------------------------
