@@ -149,13 +149,15 @@ size_t build_texture_pool(const std::string& dir, const GroomTextureSource& sour
     const groom::Style style = source.style(first + i);
     std::map<std::string, std::string> want{{"seed", std::to_string(seed)},
                                             {"resolution", std::to_string(source.resolution())},
-                                            {"codec_id", codec_id(source.codec())}};
+                                            {"codec_id", codec_id(source.codec())},
+                                            {"groom_engine", std::to_string(groom::kEngineVersion)}};
     if (!cached_matches(path, want, source.codec().num_coeffs(), source.resolution())) {
       const GeometryTexture t = source.texture(style);
       write_texture(path, t,
                     {{"seed", want["seed"]},
                      {"resolution", want["resolution"]},
                      {"codec_id", want["codec_id"]},
+                     {"groom_engine", want["groom_engine"]},
                      {"held_out", is_held_out_seed(seed) ? "1" : "0"},
                      {"style", groom::to_json(style)},
                      {"frame", "blender"},

@@ -273,6 +273,19 @@ void check_eval_options(const EvalOptions& o) {
 
 namespace {
 
+// The groom engine of the model's training pool (the "training" metadata's "groom_engine"), -1 if absent.
+int model_groom_engine(const model::PermModel& model) {
+  auto it = model.metadata().find("training");
+  if (it == model.metadata().end()) return -1;
+  try {
+    const nlohmann::json t = nlohmann::json::parse(it->second);
+    if (t.is_object() && t.contains("groom_engine") && t["groom_engine"].is_number_integer())
+      return t["groom_engine"].get<int>();
+  } catch (const std::exception&) {
+  }
+  return -1;
+}
+
 // Hair texels of a single-item batch.
 std::vector<int32_t> hair_texels(const GeometryTexture& t) {
   std::vector<int32_t> out;
@@ -350,6 +363,8 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   ModelEval e;
   e.config = model.config().name;
   e.held_out = o.held_out;
+  e.groom_engine = groom::kEngineVersion;
+  e.model_groom_engine = model_groom_engine(model);
   const size_t sections = 6;
   size_t done = 0;
   auto section_done = [&](const char* name) {
@@ -552,6 +567,10 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
   };
   o << "perm eval " << e.model << " (configuration " << e.config << "): " << e.held_out << " held-out styles, "
     << fmt("%.1f s", e.seconds) << "\n";
+  o << "   held-out styles grown by groom engine v" << e.groom_engine << "; the model's training pool: "
+    << (e.model_groom_engine < 0 ? std::string("not recorded") : "v" + std::to_string(e.model_groom_engine)) << "\n";
+  if (e.model_groom_engine != e.groom_engine)
+    o << "   NOTE: the engines differ, so precision / recall compare the model with data it was not trained on\n";
 
   o << "\n1. codec on held-out strands (" << e.codec.styles << " styles, " << e.codec.strands << " strands)\n";
   o << "   coeffs  position mm  curvature 1/mm\n";
@@ -644,6 +663,8 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
   j["model"] = e.model;
   j["config"] = e.config;
   j["held_out_styles"] = e.held_out;
+  j["groom_engine"] = e.groom_engine;
+  j["model_groom_engine"] = e.model_groom_engine;
   j["seconds"] = e.seconds;
   json codec = json::array();
   for (size_t i = 0; i < e.codec.coeffs.size(); ++i)

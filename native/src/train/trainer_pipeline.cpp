@@ -10,6 +10,7 @@
 #endif
 
 #include "perm/codec.h"
+#include "perm/groom.h"
 #include "perm/scalp.h"
 #include "perm/train/codec_train.h"
 #include "trainer_detail.h"
@@ -121,6 +122,7 @@ PipelineResult train_all(const PipelineOptions& o) {
   tr["steps"] = {{"superres", o.steps_superres}, {"vae", o.steps_vae}, {"guide", o.steps_guide}};
   tr["batch"] = o.batch;
   tr["pool_styles"] = o.pool;
+  tr["groom_engine"] = groom::kEngineVersion;  // the pool's (cached textures of another version are rebuilt)
   tr["seed"] = o.seed;
   tr["wall_time_s"] = res.seconds;
   for (const auto& r : res.results) {

@@ -9,6 +9,7 @@
 #include <vector>
 
 #include "perm/codec.h"
+#include "perm/groom.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
 #include "perm/train/eval.h"
@@ -252,6 +253,19 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   EXPECT_EQ(j["disentanglement"]["guide_distance_m"].get<double>(), 0.0);
   EXPECT_TRUE(j["targets"]["full_m_ms"].contains("pass"));
   EXPECT_EQ(j["samples"].size(), 2u);
+  // Which groom engine grew the held-out styles, and which one the model's pool came from (not recorded
+  // for this untrained model; `perm train all` writes it into the "training" metadata).
+  EXPECT_EQ(j["groom_engine"].get<int>(), groom::kEngineVersion);
+  EXPECT_EQ(j["model_groom_engine"].get<int>(), -1);
+  EXPECT_NE(text.find("the engines differ"), std::string::npos) << text;
+  m.set_metadata({{"training", nlohmann::json{{"groom_engine", groom::kEngineVersion}}.dump()}});
+  train::EvalOptions quick = o;
+  quick.samples = 4, quick.timing_runs = 1;
+  omp_set_num_threads(1);
+  const train::ModelEval e2 = train::evaluate_model(m, head, quick);
+  omp_set_num_threads(threads);
+  EXPECT_EQ(e2.model_groom_engine, groom::kEngineVersion);
+  EXPECT_EQ(train::eval_report(e2).find("the engines differ"), std::string::npos);
 }
 
 }  // namespace

@@ -258,6 +258,19 @@ TEST_F(Train, TexturePoolIsResumable) {
   std::map<std::string, std::string> meta;
   read_texture((dir / "texture_2.safetensors").string(), &meta);
   EXPECT_EQ(meta["seed"], "2");
+  EXPECT_EQ(meta["groom_engine"], std::to_string(groom::kEngineVersion));
+  // A texture grown by another version of the groom engine (or one that does not say) is rebuilt.
+  const std::string p0 = (dir / "texture_0.safetensors").string();
+  meta.clear();
+  const GeometryTexture t0 = read_texture(p0, &meta);
+  meta["groom_engine"] = std::to_string(groom::kEngineVersion - 1);
+  write_texture(p0, t0, meta);
+  meta.erase("groom_engine");
+  write_texture((dir / "texture_2.safetensors").string(), t0, meta);
+  EXPECT_EQ(train::build_texture_pool(dir.string(), src, 0, 3), 2u);
+  meta.clear();
+  read_texture(p0, &meta);
+  EXPECT_EQ(meta["groom_engine"], std::to_string(groom::kEngineVersion));
   fs::remove_all(dir);
 }
 

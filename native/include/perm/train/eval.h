@@ -162,6 +162,9 @@ struct ModelEval {
   Disentanglement pairs;          // section 5
   ModelTiming timing;             // section 6
   double seconds = 0;             // wall time of the evaluation
+  // Groom-engine versions (groom::kEngineVersion): the one regrowing the held-out styles now, and the one
+  // the model's training pool came from ("training" metadata; -1 when the model does not say).
+  int groom_engine = 0, model_groom_engine = -1;
 };
 
 // The shipped-model targets (issue 5).
