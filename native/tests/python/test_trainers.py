@@ -50,6 +50,7 @@ def test_train_all_tiny_writes_a_loadable_model_that_generates(trained):
     assert 0 < metrics["superres_position_error_mm"] < 1000 and 0 < metrics["vae_position_error_mm"] < 1000
     training = json.loads(meta["training"])
     assert training["steps"] == {"guide": STEPS, "superres": STEPS, "vae": STEPS}
+    assert isinstance(training["groom_engine"], int) and training["groom_engine"] >= 1, training
     theta, beta = m.sample(4, truncation=0.7)
     roots, _, _ = perm.default_head().sample_roots(300, seed=1)
     res = m.generate(theta, beta, roots, filter=False)
