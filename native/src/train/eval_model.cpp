@@ -385,6 +385,10 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
     model.superres().set_training(false);
     model.encoder().set_training(false);
     model::ResidualDecoder& D = model.residual();
+    // Previous style's residual textures (GT, through E, from a random β) and mask, for the β spread.
+    nn::Tensor prev_gt, prev_enc, prev_smp, prev_mask;
+    double sd = 0, se = 0, ss = 0;
+    int64_t nspread = 0;
     for (size_t i = 0; i < o.held_out; ++i) {
       const TrainingPool pool = TrainingPool::from_textures({src.texture(i)});
       const TextureBatch b = make_batch(pool, {0}, g);
@@ -398,7 +402,29 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       const nn::Tensor pred = nn::concat_channels(b.low, out.image), gt = nn::concat_channels(b.low, b.residual);
       add_errors(e.vae, decode_at(model.codec(), kMaxCoeffs, pred, texels),
                  decode_at(model.codec(), kMaxCoeffs, gt, texels));
+      const model::TextureOutput smp = D.synthesize(model.sample_beta(o.seed + i).reshape(
+          {1, model.config().beta_ws(), model.config().residual.w_dim}));
+      if (prev_mask.numel() == b.mask.numel()) {
+        const int64_t RR = b.mask.numel();
+        for (int c = 0; c < kResidualCoeffs; ++c) {
+          const double inv = 1.0 / D.std_dev[c];
+          for (int64_t t = 0; t < RR; ++t) {
+            if (b.mask[t] < 0.5f || prev_mask[t] < 0.5f) continue;
+            const int64_t k = int64_t(c) * RR + t;
+            sd += std::fabs(b.residual[k] - prev_gt[k]) * inv;
+            se += std::fabs(out.image[k] - prev_enc[k]) * inv;
+            ss += std::fabs(smp.image[k] - prev_smp[k]) * inv;
+            ++nspread;
+          }
+        }
+        ++e.beta_spread.pairs;
+      }
+      prev_gt = b.residual.clone(), prev_enc = out.image.clone(), prev_smp = smp.image.clone();
+      prev_mask = b.mask.clone();
     }
+    if (nspread > 0)
+      e.beta_spread.data = sd / double(nspread), e.beta_spread.encoded = se / double(nspread),
+      e.beta_spread.sampled = ss / double(nspread);
     model.invalidate();
   }
   section_done("superres");
@@ -569,7 +595,10 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
     << fmt("%.1f s", e.seconds) << "\n";
   o << "   held-out styles grown by groom engine v" << e.groom_engine << "; the model's training pool: "
     << (e.model_groom_engine < 0 ? std::string("not recorded") : "v" + std::to_string(e.model_groom_engine)) << "\n";
-  if (e.model_groom_engine != e.groom_engine)
+  if (e.model_groom_engine < 0)
+    o << "   NOTE: the model does not record its pool's engine; if the engines differ, precision / recall compare "
+         "it with data it was not trained on\n";
+  else if (e.model_groom_engine != e.groom_engine)
     o << "   NOTE: the engines differ, so precision / recall compare the model with data it was not trained on\n";
 
   o << "\n1. codec on held-out strands (" << e.codec.styles << " styles, " << e.codec.strands << " strands)\n";
@@ -596,6 +625,9 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
   o << "   position " << fmt("%.3f mm", 1e3 * e.vae.position) << ", curvature " << fmt("%.5f 1/mm", 1e-3 * e.vae.curvature)
     << "   target <= " << t.vae_mm << " mm: " << verdict(1e3 * e.vae.position, t.vae_mm, true, " mm") << "\n";
   count(1e3 * e.vae.position, t.vae_mm, true);
+  o << "   beta's effect: consecutive styles' residual textures differ by " << fmt("%.3f", e.beta_spread.data)
+    << " std; decoded through E by " << fmt("%.3f", e.beta_spread.encoded) << ", from random beta by "
+    << fmt("%.3f", e.beta_spread.sampled) << " (" << e.beta_spread.pairs << " pairs; 0 = beta ignored)\n";
 
   const ArtefactOptions& L = e.artefact_limits;
   o << "\n4. sample quality of G (precision/recall, k-NN radii, in " << StyleDescriptor::kSize
@@ -680,6 +712,10 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
   };
   j["superres"] = errs(e.superres);
   j["vae"] = errs(e.vae);
+  j["beta_spread"] = {{"data", e.beta_spread.data},
+                      {"encoded", e.beta_spread.encoded},
+                      {"sampled", e.beta_spread.sampled},
+                      {"pairs", e.beta_spread.pairs}};
   const ArtefactOptions& L = e.artefact_limits;
   j["artefact_limits"] = {{"min_length_m", L.min_length}, {"penetration_depth_m", L.penetration_depth},
                           {"max_length_m", L.max_length}, {"max_extent_m", L.max_extent},

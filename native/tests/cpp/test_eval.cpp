@@ -257,7 +257,7 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   // for this untrained model; `perm train all` writes it into the "training" metadata).
   EXPECT_EQ(j["groom_engine"].get<int>(), groom::kEngineVersion);
   EXPECT_EQ(j["model_groom_engine"].get<int>(), -1);
-  EXPECT_NE(text.find("the engines differ"), std::string::npos) << text;
+  EXPECT_NE(text.find("does not record its pool's engine"), std::string::npos) << text;
   m.set_metadata({{"training", nlohmann::json{{"groom_engine", groom::kEngineVersion}}.dump()}});
   train::EvalOptions quick = o;
   quick.samples = 4, quick.timing_runs = 1;
@@ -265,7 +265,25 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   const train::ModelEval e2 = train::evaluate_model(m, head, quick);
   omp_set_num_threads(threads);
   EXPECT_EQ(e2.model_groom_engine, groom::kEngineVersion);
-  EXPECT_EQ(train::eval_report(e2).find("the engines differ"), std::string::npos);
+  // β spread: the random decoder responds to β; one started at the channel means (init_for_training) does
+  // not, whatever β, while the styles themselves differ.
+  EXPECT_EQ(e.beta_spread.pairs, 3u);
+  EXPECT_GT(e.beta_spread.data, 0.0);  // raw codec units here: a random model's std buffer is 1
+  EXPECT_GT(e.beta_spread.sampled, 0.0);
+  EXPECT_TRUE(j.contains("beta_spread"));
+  m.residual().decoder.fc2.weight.value.zero();
+  m.residual().decoder.fc2.bias.value.zero();
+  m.invalidate();
+  omp_set_num_threads(1);
+  const train::ModelEval e3 = train::evaluate_model(m, head, quick);
+  omp_set_num_threads(threads);
+  EXPECT_EQ(e3.beta_spread.encoded, 0.0);
+  EXPECT_EQ(e3.beta_spread.sampled, 0.0);
+  EXPECT_NEAR(e3.beta_spread.data, e.beta_spread.data, 1e-9) << "the held-out styles are the same";
+  EXPECT_EQ(train::eval_report(e2).find("NOTE"), std::string::npos);
+  train::ModelEval e4 = e2;
+  e4.model_groom_engine = groom::kEngineVersion + 1;
+  EXPECT_NE(train::eval_report(e4).find("the engines differ"), std::string::npos);
 }
 
 }  // namespace

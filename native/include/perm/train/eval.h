@@ -126,6 +126,15 @@ struct StrandErrors {
   size_t strands = 0, styles = 0;
 };
 
+// How much β changes the decoded residual texture: mean |texture(i) − texture(i+1)| of consecutive held-out
+// styles over their common hair texels and channels 10..63, in units of the model's per-channel std, for the
+// styles themselves (data), their reconstructions through E (β = μ) and decodings of random β ~ N(0, I)
+// (sample_beta). A decoder that ignores β scores 0 in the last two; a good one approaches `data`.
+struct BetaSpread {
+  double data = 0, encoded = 0, sampled = 0;
+  size_t pairs = 0;
+};
+
 struct SampleQuality {
   float psi = 1.f;
   size_t samples = 0;
@@ -155,6 +164,7 @@ struct ModelEval {
   size_t held_out = 0;            // held-out styles
   CodecEval codec;                // section 1 (the model's own codec)
   StrandErrors superres, vae;     // sections 2, 3
+  BetaSpread beta_spread;         // section 3
   ArtefactOptions artefact_limits;  // the limits used (max_length / max_extent from the held-out styles)
   ArtefactCounts held_out_artefacts;  // the same counter on the held-out styles (the data's own rate)
   StyleDescriptor held_out_mean;
