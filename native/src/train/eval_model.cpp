@@ -404,7 +404,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
                  decode_at(model.codec(), kMaxCoeffs, gt, texels));
       const model::TextureOutput smp = D.synthesize(model.sample_beta(o.seed + i).reshape(
           {1, model.config().beta_ws(), model.config().residual.w_dim}));
-      if (prev_mask.numel() == b.mask.numel()) {
+      if (prev_mask.numel() > 0) {  // every held-out texture has the model's resolution
         const int64_t RR = b.mask.numel();
         for (int c = 0; c < kResidualCoeffs; ++c) {
           const double inv = 1.0 / D.std_dev[c];
@@ -419,12 +419,16 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
         }
         ++e.beta_spread.pairs;
       }
-      prev_gt = b.residual.clone(), prev_enc = out.image.clone(), prev_smp = smp.image.clone();
+      prev_gt = b.residual.clone();
+      prev_enc = out.image.clone();
+      prev_smp = smp.image.clone();
       prev_mask = b.mask.clone();
     }
-    if (nspread > 0)
-      e.beta_spread.data = sd / double(nspread), e.beta_spread.encoded = se / double(nspread),
+    if (nspread > 0) {
+      e.beta_spread.data = sd / double(nspread);
+      e.beta_spread.encoded = se / double(nspread);
       e.beta_spread.sampled = ss / double(nspread);
+    }
     model.invalidate();
   }
   section_done("superres");
