@@ -125,6 +125,11 @@ void register_train_net_commands(CLI::App& app) {
       c->add_option("--d-lr", o->gan.d_lr, "discriminator learning rate")->capture_default_str();
       add_penetration(c, o->gan);
     }
+    if (w == "vae")
+      c->add_option("--curvature-weight", o->t.curvature_weight,
+                    "weight of L_geo's curvature term (1 as published; higher asks the decoder for curls "
+                    "even before it can place their phase)")
+          ->capture_default_str();
     c->callback([o, w] { run_one(w, *o); });
   }
   auto o = std::make_shared<train::PipelineOptions>();
@@ -134,6 +139,8 @@ void register_train_net_commands(CLI::App& app) {
   c->add_option("--steps-guide", o->steps_guide, "G steps")->capture_default_str();
   c->add_option("--steps-superres", o->steps_superres, "F steps")->capture_default_str();
   c->add_option("--steps-vae", o->steps_vae, "VAE steps")->capture_default_str();
+  c->add_option("--vae-curvature-weight", o->vae_curvature_weight, "weight of the VAE's L_geo curvature term")
+      ->capture_default_str();
   c->add_option("--pool", o->pool, "groom styles in the training pool")->capture_default_str();
   c->add_option("--threads", o->threads, "OpenMP threads (0: default)")->capture_default_str();
   c->add_option("--batch", o->batch, "items per step")->capture_default_str();

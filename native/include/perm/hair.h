@@ -55,11 +55,17 @@ constexpr double kCurvatureEps = 1e-13;
 float curvature(const float* p0, const float* p1, const float* p2, double eps = kCurvatureEps);
 
 // L_geo of §7.1 between two strand sets of equal uniform size, with gradients w.r.t. `pred` if
-// grad_pred is non-null (#P*3, overwritten).
+// grad_pred is non-null (#P*3, overwritten). The returned terms are unweighted; `weights` scale each term's
+// gradient (§7.1 uses 1:1:1 everywhere), and GeoLoss::total(weights) is the matching weighted value.
+struct GeoWeights {
+  double pos = 1, rot = 1, cur = 1;
+};
 struct GeoLoss {
   double pos = 0, rot = 0, cur = 0;
   double total() const { return pos + rot + cur; }
+  double total(const GeoWeights& w) const { return w.pos * pos + w.rot * rot + w.cur * cur; }
 };
-GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred = nullptr);
+GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred = nullptr,
+                 const GeoWeights& weights = {});
 
 }  // namespace perm

@@ -199,11 +199,13 @@ double curvature_error(const Strands& a, const Strands& b) {
   return sum / double(c * (n - 2));
 }
 
-GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred) {
+GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred, const GeoWeights& weights) {
   const size_t n = require_same_uniform(pred, target, 3, "geo_loss");
   const size_t c = pred.num_strands();
   const double inv_pos = 1.0 / double(c * n * 3), inv_rot = 1.0 / double(c * (n - 1)),
                inv_cur = 1.0 / double(c * (n - 2));
+  // Gradient scales of the three terms (the values below stay unweighted).
+  const double gw_pos = weights.pos * inv_pos, gw_rot = weights.rot * inv_rot, gw_cur = weights.cur * inv_cur;
   double pos = 0, rot = 0, cur = 0;
 #pragma omp parallel for reduction(+ : pos, rot, cur) schedule(static)
   for (long long ii = 0; ii < (long long)c; ++ii) {
@@ -216,7 +218,7 @@ GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred) {
     for (size_t k = 0; k < 3 * n; ++k) {
       const double d = double(p[k]) - double(t[k]);
       pos += std::fabs(d);
-      if (g) g[k] = float((d > 0 ? 1.0 : d < 0 ? -1.0 : 0.0) * inv_pos);
+      if (g) g[k] = float((d > 0 ? 1.0 : d < 0 ? -1.0 : 0.0) * gw_pos);
     }
     // Unit segment directions (F.normalize with eps 1e-12).
     for (size_t k = 0; k + 1 < n; ++k) {
@@ -225,7 +227,7 @@ GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred) {
       dp[k] = mul(vp, 1.0 / lp[k]);
       dt[k] = mul(vt, 1.0 / std::max(norm(vt), 1e-12));
       rot += 1.0 - dot(dp[k], dt[k]);
-      gd[k] = add(gd[k], mul(dt[k], -inv_rot));
+      gd[k] = add(gd[k], mul(dt[k], -gw_rot));
     }
     // Curvature term: |b_pred - b_target| with b = |d[k+1] x d[k]|.
     for (size_t k = 0; k + 2 < n; ++k) {
@@ -234,7 +236,7 @@ GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred) {
       const double diff = bp - bt;
       cur += std::fabs(diff);
       if (g && bp > 0 && diff != 0) {
-        const V3 gc = mul(cp, (diff > 0 ? inv_cur : -inv_cur) / bp);  // dL/dc
+        const V3 gc = mul(cp, (diff > 0 ? gw_cur : -gw_cur) / bp);  // dL/dc
         // c = a x b with a = d[k+1], b = d[k]: dL/da = b x gc, dL/db = gc x a.
         gd[k + 1] = add(gd[k + 1], cross(dp[k], gc));
         gd[k] = add(gd[k], cross(gc, dp[k + 1]));

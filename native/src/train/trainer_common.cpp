@@ -411,7 +411,8 @@ std::vector<std::vector<int32_t>> sample_hair_texels(const TextureBatch& batch, 
 }
 
 GeoTerm geo_term(const StrandCodec& codec, int k, const nn::Tensor& pred, const nn::Tensor& target,
-                 const std::vector<std::vector<int32_t>>& texels, float scale, float weight, nn::Tensor* grad_pred) {
+                 const std::vector<std::vector<int32_t>>& texels, float scale, float weight, nn::Tensor* grad_pred,
+                 const GeoWeights& terms) {
   const int64_t B = pred.dim(0), RR = pred.dim(2) * pred.dim(3);
   size_t n = 0;
   for (const auto& t : texels) n += t.size();
@@ -443,7 +444,7 @@ GeoTerm geo_term(const StrandCodec& codec, int k, const nn::Tensor& pred, const 
   for (auto& v : sp.points) v *= scale;
   for (auto& v : st.points) v *= scale;
   std::vector<float> g(grad_pred ? sp.points.size() : 0);
-  out.loss = geo_loss(sp, st, grad_pred ? g.data() : nullptr);
+  out.loss = geo_loss(sp, st, grad_pred ? g.data() : nullptr, terms);
   if (grad_pred) {
     // d/dc = scale · weight · (d L / d points[1..99]) · Dᵀ (rows 0..k-1 of the decode basis).
     using Map = Eigen::Map<const RowMatrixXf, 0, Eigen::OuterStride<>>;

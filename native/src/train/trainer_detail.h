@@ -76,7 +76,8 @@ struct GeoTerm {
   double pos_error = 0;  // codec units
 };
 GeoTerm geo_term(const StrandCodec& codec, int k, const nn::Tensor& pred, const nn::Tensor& target,
-                 const std::vector<std::vector<int32_t>>& texels, float scale, float weight, nn::Tensor* grad_pred);
+                 const std::vector<std::vector<int32_t>>& texels, float scale, float weight, nn::Tensor* grad_pred,
+                 const GeoWeights& terms = {});
 
 // nn::Tensor <-> GeometryTexture for snapshots: item n of [N,C,H,W] (+ mask [N,1,H,W], thresholded at 0.5).
 GeometryTexture to_texture(const nn::Tensor& coeffs, const nn::Tensor& mask, int n);

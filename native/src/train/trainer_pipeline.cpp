@@ -1,4 +1,5 @@
 // `perm train all`: codec -> groom pool -> F -> VAE -> G -> the model file, every stage resumable.
+#include <cmath>
 #include <chrono>
 #include <cstdio>
 #include <filesystem>
@@ -40,6 +41,8 @@ PipelineResult train_all(const PipelineOptions& o) {
   if (o.batch < 1 || (o.batch > 4 && o.batch % 4 != 0))
     throw std::invalid_argument("train all: --batch must be 1..4 or a multiple of 4");
   if (o.threads < 0) throw std::invalid_argument("train all: --threads must be >= 0");
+  if (!(o.vae_curvature_weight >= 0) || !std::isfinite(o.vae_curvature_weight))
+    throw std::invalid_argument("train all: --vae-curvature-weight must be a finite number >= 0");
   if (o.out_dir.empty()) throw std::invalid_argument("train all: --out is required");
   const std::string head_dir = o.head_dir.empty() ? std::string(PERM_SOURCE_DIR) + "/assets/head" : o.head_dir;
   std::string codec_path = o.codec;
@@ -100,7 +103,11 @@ PipelineResult train_all(const PipelineOptions& o) {
     res.results.push_back(fn());
   };
   stage("superres (F)", o.steps_superres, [&] { return train_superres(model, pool, t); });
-  stage("vae (E, D)", o.steps_vae, [&] { return train_vae(model, pool, t); });
+  stage("vae (E, D)", o.steps_vae, [&] {
+    TrainerOptions tv = t;
+    tv.curvature_weight = o.vae_curvature_weight;
+    return train_vae(model, pool, tv);
+  });
   stage("guide (G)", o.steps_guide, [&] {
     return train_guide(model, pool, t, o.gan, o.gan.penetration_weight > 0 ? &head : nullptr);
   });
@@ -121,6 +128,7 @@ PipelineResult train_all(const PipelineOptions& o) {
   nlohmann::json tr;
   tr["steps"] = {{"superres", o.steps_superres}, {"vae", o.steps_vae}, {"guide", o.steps_guide}};
   tr["batch"] = o.batch;
+  tr["vae_curvature_weight"] = o.vae_curvature_weight;
   tr["pool_styles"] = o.pool;
   tr["groom_engine"] = groom::kEngineVersion;  // the pool's (cached textures of another version are rebuilt)
   tr["seed"] = o.seed;

@@ -1,5 +1,6 @@
 // The residual VAE (PERM_REFERENCE §4.5, §8 `res-tex`): encoder E + residual decoder D on the normalised
-// residual channels 10..63; loss = 10·(L1 + L1 mask) + L_geo (K = 64, GT low + predicted residual) + 1e-4·KL.
+// residual channels 10..63; loss = 10·(L1 + L1 mask) + L_geo (K = 64, GT low + predicted residual; the
+// curvature term × curvature_weight, 1 in §8) + 1e-4·KL.
 #include <cmath>
 
 #include "perm/image.h"
@@ -28,7 +29,12 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
   ao.beta2 = 0.99f;
   nn::Adam adam(all, ao);
 
-  detail::Run run("vae", o, {"loss", "l1", "l1_mask", "geo", "kl", "pos_mm"});
+  if (!(o.curvature_weight >= 0) || !std::isfinite(o.curvature_weight))
+    throw std::invalid_argument("train vae: curvature_weight must be a finite number >= 0");
+  GeoWeights geo_w;
+  geo_w.cur = o.curvature_weight;
+  // "geo" is L_geo unweighted (§7.1), "cur" its curvature term; "loss" has the weighted sum.
+  detail::Run run("vae", o, {"loss", "l1", "l1_mask", "geo", "kl", "pos_mm", "cur"});
   Checkpoint ck;
   std::string file;
   uint64_t start = 0;
@@ -86,7 +92,7 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
     // L_geo on the full 64-channel strands: GT low + predicted residual vs GT.
     nn::Tensor full_pred = nn::concat_channels(b.low, out.image), full_gt = nn::concat_channels(b.low, b.residual);
     nn::Tensor gfull = nn::Tensor::zeros(full_pred.shape());
-    detail::GeoTerm geo = detail::geo_term(codec, kMaxCoeffs, full_pred, full_gt, texels, s, 1.f, &gfull);
+    detail::GeoTerm geo = detail::geo_term(codec, kMaxCoeffs, full_pred, full_gt, texels, s, 1.f, &gfull, geo_w);
     gimg.add_(nn::slice_channels(gfull, kResidualBegin, kMaxCoeffs));
     model::KlDivergence kl = model::kl_divergence(enc.mu, enc.logvar);
 
@@ -95,11 +101,11 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
     adam.step();
     E.update_w_avg(enc.mu);
 
-    const double total = 10.0 * (l1.value + l1m.value) + geo.loss.total() + 1e-4 * kl.value;
+    const double total = 10.0 * (l1.value + l1m.value) + geo.loss.total(geo_w) + 1e-4 * kl.value;
     if (!std::isfinite(total))
       throw std::runtime_error("train vae: the loss is not finite at step " + std::to_string(step) +
                                " (lower the learning rate)");
-    run.record(step, {total, l1.value, l1m.value, geo.loss.total(), kl.value, 1e3 * geo.pos_error},
+    run.record(step, {total, l1.value, l1m.value, geo.loss.total(), kl.value, 1e3 * geo.pos_error, geo.loss.cur},
                double((step - start) * o.batch));
     if (run.snapshot_due(step)) {
       std::vector<GeometryTexture> ts;

@@ -129,3 +129,46 @@ TEST(Hair, GeoLossGradientMatchesFiniteDifferences) {
   }
   EXPECT_NEAR(geo_loss(target, target).total(), 0.0, 1e-12);
 }
+
+TEST(Hair, GeoLossWeightsScaleEachTermsGradient) {
+  Strands target = helix(2, 8, 0.02f, 0.004f, 5);
+  Strands pred = helix(2, 8, 0.025f, 0.003f, 9);
+  GeoWeights w;
+  w.pos = 0.5, w.rot = 2, w.cur = 30;
+  std::vector<float> g(pred.points.size());
+  const GeoLoss l = geo_loss(pred, target, g.data(), w);
+  // The terms themselves stay unweighted; total(w) weighs them.
+  const GeoLoss plain = geo_loss(pred, target);
+  EXPECT_DOUBLE_EQ(l.cur, plain.cur);
+  EXPECT_NEAR(l.total(w), 0.5 * plain.pos + 2 * plain.rot + 30 * plain.cur, 1e-12);
+  const double eps = 1e-5;
+  for (size_t k = 0; k < pred.points.size(); ++k) {
+    Strands pp = pred, pm = pred;
+    pp.points[k] += float(eps);
+    pm.points[k] -= float(eps);
+    const double fd = (geo_loss(pp, target).total(w) - geo_loss(pm, target).total(w)) / (2 * eps);
+    EXPECT_NEAR(g[k], fd, 3e-2 + 2e-2 * std::fabs(fd)) << "coordinate " << k;
+  }
+}
+
+// Why the VAE's curvature term can be weighted up: two noise-free helices that differ only in the phase of
+// their curl have (almost) no curvature difference, though their points are far apart.
+TEST(Hair, GeoLossCurvatureTermIgnoresTheCurlsPhase) {
+  const size_t n = 100;
+  const float r = 0.01f, h = 0.002f;
+  Strands a, b;
+  std::vector<float> p(3 * n), q(3 * n);
+  for (size_t k = 0; k < n; ++k) {
+    const float t = 0.3f * float(k);
+    p[3 * k] = r * std::cos(t), p[3 * k + 1] = r * std::sin(t), p[3 * k + 2] = -h * float(k);
+    q[3 * k] = r * std::cos(t + 2.f), q[3 * k + 1] = r * std::sin(t + 2.f), q[3 * k + 2] = -h * float(k);
+  }
+  a.add_strand(p.data(), n);
+  b.add_strand(q.data(), n);
+  Strands straight = Strands::uniform(1, n);
+  for (size_t k = 0; k < n; ++k) straight.points[3 * k + 2] = -h * float(k);
+  const GeoLoss phase = geo_loss(a, b), none = geo_loss(straight, b);
+  EXPECT_GT(phase.pos, 0.005);               // ~1.7 r apart on average
+  EXPECT_LT(phase.cur, 1e-3 * none.cur);     // a curl of the wrong phase matches the curvature
+  EXPECT_GT(none.cur, 0.1);                  // no curl at all does not
+}

@@ -165,6 +165,26 @@ TEST_F(Trainers, VaeDecodesDistinctStylesDistinctly) {
   EXPECT_GT(decoded, 0.2 * truth) << "decoded spread " << decoded << " vs the styles' " << truth;
 }
 
+// curvature_weight scales L_geo's curvature term in the VAE's loss (the logged "geo" stays the unweighted
+// §7.1 sum, "cur" its curvature term), and a weight that is negative or not finite is refused.
+TEST_F(Trainers, VaeCurvatureWeightEntersTheLoss) {
+  model::PermModel m = tiny_model();
+  train::TrainerOptions o = options(3);
+  o.curvature_weight = 25.f;
+  train::TrainResult r = train::train_vae(m, *pool_, o);
+  const std::vector<std::string> want = {"loss", "l1", "l1_mask", "geo", "kl", "pos_mm", "cur"};
+  ASSERT_EQ(r.loss_names, want);
+  for (const auto& row : r.losses) {
+    EXPECT_GT(row[6], 0.0);
+    const double published = 10 * (row[1] + row[2]) + row[3] + 1e-4 * row[4];
+    EXPECT_NEAR(row[0] - published, 24.0 * row[6], 1e-4 * row[0]);
+  }
+  for (float bad : {-1.f, std::nanf(""), INFINITY}) {
+    o.curvature_weight = bad;
+    EXPECT_THROW(train::train_vae(m, *pool_, o), std::invalid_argument) << bad;
+  }
+}
+
 // With the head, G's trainer sets the guide roots and logs the penetration term of its guides; without, 0.
 TEST_F(Trainers, GuideLogsTheHeadPenetrationTermWithAHead) {
   model::PermModel m = tiny_model();

@@ -99,6 +99,10 @@ struct TrainerOptions {
   bool resume = true;               // continue from the newest checkpoint in dir
   uint64_t snapshot_every = 0;      // steps between snapshot PNGs (0: none)
   int geo_strands = 256;            // hair texels per item decoded for L_geo (drawn per step)
+  // VAE only: weight of L_geo's curvature term (§7.1: 1). The curvature |d[k+1] x d[k]| of a helical curl
+  // does not depend on its phase, unlike the L1 on coefficients, which a decoder that cannot yet place the
+  // phase of a curl minimises by emitting none (see docs/TRAINING_NETS.md, "Session 7").
+  float curvature_weight = 1.f;
   float unit_scale = 0.f;           // codec units -> the losses' units (0: centimetres from the codec's units)
   bool progress = true;             // progress line on stderr
   uint64_t stop_after = 0;          // stop after this many steps of this call (0: run to `steps`); tests
@@ -123,7 +127,7 @@ TrainResult train_superres(model::PermModel& model, const TrainingPool& pool, co
 
 // VAE: x = concat((residual - mean)/std, mask·2-1) -> E -> w (μ + ε·σ) -> D(w repeated) ->
 // loss = 10·(L1(pred, GT) on normalised coefficients + L1(mask)) + L_geo(decode K=64 of GT low + predicted
-// residual vs GT) + 1e-4·KL. mean/std (channel_stats of the pool, channels 10..63) go into D's mean/std
+// residual vs GT; its curvature term × options.curvature_weight) + 1e-4·KL. mean/std (channel_stats of the pool, channels 10..63) go into D's mean/std
 // buffers first (a resumed run restores them). Encoder w_avg tracked. Columns: loss, l1, l1_mask, geo, kl, pos_mm.
 TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& options);
 
@@ -227,6 +231,7 @@ struct PipelineOptions {
   size_t held_out = 8;              // held-out styles for the final F / VAE errors (0: none)
   bool progress = true;
   GanOptions gan;                   // G's options (the head penetration term is on when its weight > 0)
+  float vae_curvature_weight = 1.f; // TrainerOptions::curvature_weight of the VAE stage
 };
 struct PipelineResult {
   std::string model_path;
