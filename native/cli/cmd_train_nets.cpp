@@ -139,6 +139,9 @@ void register_train_net_commands(CLI::App& app) {
   c->add_option("--steps-guide", o->steps_guide, "G steps")->capture_default_str();
   c->add_option("--steps-superres", o->steps_superres, "F steps")->capture_default_str();
   c->add_option("--steps-vae", o->steps_vae, "VAE steps")->capture_default_str();
+  c->add_option("--beta-prior-styles", o->beta_prior_styles,
+                 "styles the beta prior is fitted on after the VAE (0: none; samples then draw beta ~ N(0, I))")
+      ->capture_default_str();
   c->add_option("--vae-curvature-weight", o->vae_curvature_weight, "weight of the VAE's L_geo curvature term")
       ->capture_default_str();
   c->add_option("--pool", o->pool, "groom styles in the training pool")->capture_default_str();

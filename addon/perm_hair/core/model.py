@@ -5,8 +5,10 @@
 module has no ``Model`` yet, a FakeModel with the same interface stands in (``is_fake``).
 
 Directions: θ sliders move along the principal directions of W (PCA of mapped samples z ~ N(0, I)), scaled
-by each direction's standard deviation, so slider value 1 = one σ. β's prior is N(0, I) in W (isotropic), so
-every orthonormal basis is principal; we use a fixed seeded one (σ = 1). Both are applied to every W+ row.
+by each direction's standard deviation, so slider value 1 = one σ. β: a model with a β prior (our trained
+models: a Gaussian fitted to the encoder's posterior) gives its principal axes and their σ, largest first; one
+without (the official checkpoints: β ~ N(0, I), isotropic) gives a fixed seeded orthonormal basis, σ = 1.
+Both are applied to every W+ row.
 """
 import os
 
@@ -29,7 +31,7 @@ class ModelEntry:
         self.key = key
         self.is_fake = is_fake
         self.theta_dirs, self.theta_sigma, self.theta_var = theta_directions(model)
-        self.beta_dirs, self.beta_sigma = beta_directions(model)
+        self.beta_dirs, self.beta_sigma, self.beta_var = beta_directions(model)
 
     @property
     def name(self):
@@ -39,7 +41,9 @@ class ModelEntry:
         return ["PC%d (%.0f%%)" % (i + 1, 100 * v) for i, v in enumerate(self.theta_var)]
 
     def beta_names(self):
-        return ["Curl %d" % (i + 1) for i in range(len(self.beta_sigma))]
+        if self.beta_var is None:
+            return ["Curl %d" % (i + 1) for i in range(len(self.beta_sigma))]
+        return ["Curl %d (%.0f%%)" % (i + 1, 100 * v) for i, v in enumerate(self.beta_var)]
 
 
 def default_model_path():
@@ -109,7 +113,20 @@ def theta_directions(model, count=MAX_DIRECTIONS, samples=PCA_SAMPLES, seed=1234
 
 
 def beta_directions(model, count=MAX_DIRECTIONS, seed=54321):
-    """(dirs [k, w_dim] orthonormal, sigma [k] = 1): a fixed basis of β's isotropic prior."""
+    """(dirs [k, w_dim] orthonormal, sigma [k], variance ratio [k] or None).
+
+    With a β prior: its principal axes (rows of axes / their norms), σ = the norms, and each axis' share of
+    the prior's variance. Without: a fixed basis of the isotropic N(0, I), σ = 1, no ratios."""
+    prior = model.beta_prior() if hasattr(model, "beta_prior") else None
+    if prior is not None:
+        axes = np.asarray(prior[1], np.float64)
+        norms = np.linalg.norm(axes, axis=1)
+        total = float((norms ** 2).sum())
+        keep = np.flatnonzero(norms > 1e-6 * max(norms.max(), 1e-30))[:count]
+        if len(keep) and total > 0:
+            dirs = axes[keep] / norms[keep, None]
+            return (dirs.astype(np.float32), norms[keep].astype(np.float32),
+                    (norms[keep] ** 2 / total).astype(np.float32))
     a = np.random.default_rng(seed).standard_normal((model.w_dim, count))
     q, _ = np.linalg.qr(a)
-    return q.T.astype(np.float32), np.ones(count, np.float32)
+    return q.T.astype(np.float32), np.ones(count, np.float32), None

@@ -133,6 +133,12 @@ class Model:
     def sample_beta(self, seed: int) -> np.ndarray:
         return self._m.sample_beta(int(seed))
 
+    def beta_prior(self):
+        """None (β ~ N(0, I), as published), or (mean (w_dim,), axes (k, w_dim)) of the model's β prior: a
+        Gaussian fitted to the encoder's aggregate posterior after training; sample_beta draws
+        mean + z[:k] @ axes. Rows of axes are principal directions scaled by their standard deviation."""
+        return self._m.beta_prior()
+
     def sample(self, seed: int, truncation: float = 1.0, shared_draw: bool = False):
         """(theta, beta) in W+; shared_draw=True is the official behaviour (one draw for both)."""
         return self._m.sample(int(seed), float(truncation), bool(shared_draw))

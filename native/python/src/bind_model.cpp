@@ -166,7 +166,20 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
       .def("sample_beta", [](ModelHandle& h, uint64_t seed) {
             std::lock_guard<std::mutex> lock(h.mutex);
             return numpy_from(h.model->sample_beta(seed));
-          }, pyb::arg("seed"), "beta in W+ from w ~ N(0, I) by seed.")
+          }, pyb::arg("seed"), "beta in W+ by seed: w ~ N(0, I), or the model's beta prior when it has one.")
+      .def("beta_prior", [](ModelHandle& h) -> pyb::object {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            if (!h.model->has_beta_prior()) return pyb::none();
+            const int64_t wd = h.model->config().residual.w_dim, k = h.model->beta_prior_components();
+            const auto& m = h.model->beta_prior_mean();
+            const auto& a = h.model->beta_prior_axes();
+            pyb::array_t<float> mean(std::vector<pyb::ssize_t>{pyb::ssize_t(wd)});
+            pyb::array_t<float> axes(std::vector<pyb::ssize_t>{pyb::ssize_t(k), pyb::ssize_t(wd)});
+            std::copy(m.begin(), m.end(), mean.mutable_data());
+            std::copy(a.begin(), a.end(), axes.mutable_data());
+            return pyb::make_tuple(mean, axes);
+          }, "None, or (mean (w_dim,), axes (k, w_dim)): the Gaussian sample_beta draws from, w = mean + z[:k] @ axes "
+             "(rows: principal axes scaled by their standard deviation, largest first).")
       .def("sample", [](ModelHandle& h, uint64_t seed, float psi, bool shared) {
             std::pair<nn::Tensor, nn::Tensor> tb;
             {

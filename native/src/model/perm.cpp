@@ -183,6 +183,11 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
   add_weights(f, self->residual_->parameters(), self->residual_->buffers(), "residual.", weights);
   add_weights(f, self->encoder_->parameters("encoder."), self->encoder_->buffers("encoder."), "residual.", weights);
   f.tensors["superres.knn_index"] = perm::Tensor::from<int64_t>(superres_->knn_index(), {int64_t(superres_->knn_index().size())});
+  if (has_beta_prior()) {
+    const int64_t wd = cfg_.residual.w_dim;
+    f.tensors["residual.beta_prior.mean"] = perm::Tensor::from<float>(beta_prior_mean_, {wd});
+    f.tensors["residual.beta_prior.axes"] = perm::Tensor::from<float>(beta_prior_axes_, {beta_prior_components(), wd});
+  }
   add_codec(f, "guide.", guide_codec_);
   add_codec(f, "superres.", superres_codec_);
   add_codec(f, "residual.", codec_);
@@ -271,8 +276,22 @@ void PermModel::load_file(const TensorFile& f) {
     const bool half = w.half_ok && f.at(name).dtype == DType::F16;
     f.expect(name, half ? DType::F16 : w.dtype, w.shape);
   }
+  // The optional β prior: both tensors or neither, F32, mean [w_dim], axes [k, w_dim].
+  const bool prior_mean = f.has("residual.beta_prior.mean"), prior_axes = f.has("residual.beta_prior.axes");
+  if (prior_mean != prior_axes)
+    throw std::invalid_argument(src + ": the beta prior needs both 'residual.beta_prior.mean' and "
+                                "'residual.beta_prior.axes' (the file has only one)");
+  if (prior_mean) {
+    const int64_t wd = cfg_.residual.w_dim;
+    f.expect("residual.beta_prior.mean", DType::F32, {wd});
+    const perm::Tensor& ax = f.at("residual.beta_prior.axes");
+    if (ax.shape.size() != 2 || ax.shape[1] != wd || ax.shape[0] < 1 || ax.shape[0] > wd)
+      throw std::invalid_argument(src + ": 'residual.beta_prior.axes' must be [k, " + std::to_string(wd) +
+                                  "] with 1 <= k <= " + std::to_string(wd));
+    f.expect("residual.beta_prior.axes", DType::F32, ax.shape);
+  }
   for (const auto& [name, t] : f.tensors)
-    if (!want.count(name))
+    if (!want.count(name) && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes")
       throw std::invalid_argument(src + ": unexpected tensor '" + name + "' (not part of configuration '" +
                                   cfg_.name + "')");
 
@@ -305,6 +324,16 @@ void PermModel::load_file(const TensorFile& f) {
   const float* std_dev = residual_->std_dev.data();
   for (int64_t i = 0; i < residual_->std_dev.numel(); ++i)
     if (!(std_dev[i] > 0)) throw std::invalid_argument(src + ": residual.std must be positive");
+  if (prior_mean) {
+    try {
+      set_beta_prior(f.at("residual.beta_prior.mean").as<float>("residual.beta_prior.mean"),
+                     f.at("residual.beta_prior.axes").as<float>("residual.beta_prior.axes"));
+    } catch (const std::invalid_argument& e) {
+      throw std::invalid_argument(src + ": " + e.what());
+    }
+  } else {
+    set_beta_prior({}, {});
+  }
   metadata_ = f.metadata;
   invalidate();
 }
@@ -386,9 +415,46 @@ nn::Tensor PermModel::sample_theta(uint64_t seed, float psi) {
 
 nn::Tensor PermModel::sample_beta(uint64_t seed) {
   nn::Rng rng(splitmix(seed ^ kBetaStream));
-  nn::Tensor w({cfg_.residual.w_dim});
+  const int64_t wd = cfg_.residual.w_dim;
+  nn::Tensor w({wd});
   rng.fill_normal(w);
+  if (has_beta_prior()) {
+    // w = mean + Σ_i z_i axes_i with z = the first k values of the same draw.
+    const int k = beta_prior_components();
+    std::vector<double> acc(beta_prior_mean_.begin(), beta_prior_mean_.end());
+    for (int i = 0; i < k; ++i) {
+      const double zi = w[i];
+      const float* a = beta_prior_axes_.data() + size_t(i) * size_t(wd);
+      for (int64_t j = 0; j < wd; ++j) acc[size_t(j)] += zi * a[j];
+    }
+    for (int64_t j = 0; j < wd; ++j) w[j] = float(acc[size_t(j)]);
+  }
   return to_wplus(w, cfg_.beta_ws(), cfg_.residual.w_dim, "sample_beta");
+}
+
+int PermModel::beta_prior_components() const {
+  return beta_prior_mean_.empty() ? 0 : int(beta_prior_axes_.size() / beta_prior_mean_.size());
+}
+
+void PermModel::set_beta_prior(const std::vector<float>& mean, const std::vector<float>& axes) {
+  const size_t wd = size_t(cfg_.residual.w_dim);
+  if (mean.empty() && axes.empty()) {
+    beta_prior_mean_.clear();
+    beta_prior_axes_.clear();
+    return;
+  }
+  if (mean.size() != wd)
+    throw std::invalid_argument("beta prior: mean has " + std::to_string(mean.size()) + " values, expected w_dim = " +
+                                std::to_string(wd));
+  if (axes.empty() || axes.size() % wd != 0 || axes.size() / wd > wd)
+    throw std::invalid_argument("beta prior: axes must be [k, " + std::to_string(wd) + "] with 1 <= k <= " +
+                                std::to_string(wd) + " (got " + std::to_string(axes.size()) + " values)");
+  for (float v : mean)
+    if (!std::isfinite(v)) throw std::invalid_argument("beta prior: mean has a non-finite value");
+  for (float v : axes)
+    if (!std::isfinite(v)) throw std::invalid_argument("beta prior: axes have a non-finite value");
+  beta_prior_mean_ = mean;
+  beta_prior_axes_ = axes;
 }
 
 std::pair<nn::Tensor, nn::Tensor> PermModel::sample(uint64_t seed, float psi, bool shared_draw) {

@@ -428,6 +428,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       e.beta_spread.data = sd / double(nspread);
       e.beta_spread.encoded = se / double(nspread);
       e.beta_spread.sampled = ss / double(nspread);
+      e.beta_spread.prior_components = model.beta_prior_components();
     }
     model.invalidate();
   }
@@ -630,7 +631,8 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
     << "   target <= " << t.vae_mm << " mm: " << verdict(1e3 * e.vae.position, t.vae_mm, true, " mm") << "\n";
   count(1e3 * e.vae.position, t.vae_mm, true);
   o << "   beta's effect: consecutive styles' residual textures differ by " << fmt("%.3f", e.beta_spread.data)
-    << " std; decoded through E by " << fmt("%.3f", e.beta_spread.encoded) << ", from random beta by "
+    << " std; decoded through E by " << fmt("%.3f", e.beta_spread.encoded) << ", from random beta ("
+    << (e.beta_spread.prior_components > 0 ? "the model's beta prior" : "N(0, I)") << ") by "
     << fmt("%.3f", e.beta_spread.sampled) << " (" << e.beta_spread.pairs << " pairs; 0 = beta ignored)\n";
 
   const ArtefactOptions& L = e.artefact_limits;
@@ -719,7 +721,8 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
   j["beta_spread"] = {{"data", e.beta_spread.data},
                       {"encoded", e.beta_spread.encoded},
                       {"sampled", e.beta_spread.sampled},
-                      {"pairs", e.beta_spread.pairs}};
+                      {"pairs", e.beta_spread.pairs},
+                      {"prior_components", e.beta_spread.prior_components}};
   const ArtefactOptions& L = e.artefact_limits;
   j["artefact_limits"] = {{"min_length_m", L.min_length}, {"penetration_depth_m", L.penetration_depth},
                           {"max_length_m", L.max_length}, {"max_extent_m", L.max_extent},

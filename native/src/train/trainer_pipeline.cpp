@@ -108,6 +108,19 @@ PipelineResult train_all(const PipelineOptions& o) {
     tv.curvature_weight = o.vae_curvature_weight;
     return train_vae(model, pool, tv);
   });
+  nlohmann::json prior;
+  if (o.beta_prior_styles > 0) {
+    if (o.progress) std::fprintf(stderr, "beta prior: encoding %zu styles\n", std::min(o.beta_prior_styles, pool.size()));
+    const BetaPriorFit fit = fit_beta_prior(model, pool, o.beta_prior_styles);
+    model.set_beta_prior(fit.mean, fit.axes);
+    double acc = 0;
+    size_t k90 = 0;
+    while (k90 < fit.variances.size() && acc < 0.9 * fit.total_variance) acc += fit.variances[k90++];
+    prior = {{"styles", fit.styles},
+             {"total_variance", fit.total_variance},
+             {"posterior_variance", fit.posterior_variance},
+             {"components_for_90_percent", k90}};
+  }
   stage("guide (G)", o.steps_guide, [&] {
     return train_guide(model, pool, t, o.gan, o.gan.penetration_weight > 0 ? &head : nullptr);
   });
@@ -129,6 +142,7 @@ PipelineResult train_all(const PipelineOptions& o) {
   tr["steps"] = {{"superres", o.steps_superres}, {"vae", o.steps_vae}, {"guide", o.steps_guide}};
   tr["batch"] = o.batch;
   tr["vae_curvature_weight"] = o.vae_curvature_weight;
+  if (!prior.is_null()) tr["beta_prior"] = prior;
   tr["pool_styles"] = o.pool;
   tr["groom_engine"] = groom::kEngineVersion;  // the pool's (cached textures of another version are rebuilt)
   tr["seed"] = o.seed;

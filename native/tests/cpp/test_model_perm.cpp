@@ -503,3 +503,84 @@ TEST(ModelPerm, EncodeBetaGivesWPlusOfTheMean) {
   for (int i = 0; i < 32; ++i) EXPECT_EQ(b.at({0, i}), b.at({m.config().beta_ws() - 1, i}));
   EXPECT_THROW(m.encode_beta(res, nn::Tensor::full({1, 1, R, R + 1}, 1.f)), std::invalid_argument);
 }
+
+// The β prior: sample_beta(seed) = mean + Σ_i z_i axes_i with z the draw N(0, I) sampling would use without
+// it; saved, reloaded and validated; removing it gives N(0, I) again.
+TEST(ModelPerm, BetaPriorShapesSampledBetaAndRoundTrips) {
+  PermModel m = tiny_model(6);
+  const int wd = m.config().residual.w_dim, k = 3;
+  ASSERT_FALSE(m.has_beta_prior());
+  const nn::Tensor z = m.sample_beta(11);  // [beta_ws, wd], every row the same draw
+  std::vector<float> mean(static_cast<size_t>(wd)), axes(static_cast<size_t>(k * wd));
+  for (int j = 0; j < wd; ++j) mean[size_t(j)] = 0.1f * float(j % 5) - 0.2f;
+  for (size_t i = 0; i < axes.size(); ++i) axes[i] = 0.01f * float(int(i * 7919 % 201) - 100);
+  m.set_beta_prior(mean, axes);
+  ASSERT_EQ(m.beta_prior_components(), k);
+  const nn::Tensor b = m.sample_beta(11);
+  ASSERT_EQ(b.shape(), z.shape());
+  for (int r = 0; r < m.config().beta_ws(); ++r)
+    for (int j = 0; j < wd; ++j) {
+      double want = mean[size_t(j)];
+      for (int i = 0; i < k; ++i) want += double(z.at({0, i})) * axes[size_t(i) * wd + j];
+      ASSERT_NEAR(b.at({r, j}), want, 1e-5) << "ws " << r << " dim " << j;
+    }
+  const std::string path = tmp_path("prior.safetensors");
+  m.save(path, {}, DType::F16);  // the prior stays F32 beside half-float weights
+  const TensorFile f = read_safetensors(path);
+  EXPECT_EQ(f.at("residual.beta_prior.axes").dtype, DType::F32);
+  EXPECT_EQ(f.at("residual.beta_prior.axes").shape, (std::vector<int64_t>{k, wd}));
+  PermModel back = PermModel::load(path);
+  EXPECT_EQ(back.beta_prior_mean(), mean);
+  EXPECT_EQ(back.beta_prior_axes(), axes);
+  EXPECT_EQ(back.sample_beta(11).max_abs_diff(b), 0.f);
+  // The official draw (shared_draw) does not use it.
+  EXPECT_EQ(back.sample(5, 1.f, true).second.max_abs_diff(m.sample(5, 1.f, true).second), 0.f);
+  m.set_beta_prior({}, {});
+  EXPECT_FALSE(m.has_beta_prior());
+  EXPECT_EQ(m.sample_beta(11).max_abs_diff(z), 0.f);
+  m.save(path);
+  EXPECT_FALSE(read_safetensors(path).has("residual.beta_prior.mean"));
+  std::remove(path.c_str());
+  // Bad priors are refused with what is wrong.
+  EXPECT_NE(error_of([&] { m.set_beta_prior(std::vector<float>(size_t(wd) - 1), axes); }).find("mean has"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { m.set_beta_prior(mean, std::vector<float>(size_t(wd) + 1)); }).find("axes must be"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { m.set_beta_prior(mean, std::vector<float>(size_t(wd + 1) * wd)); }).find("axes must be"),
+            std::string::npos);
+  std::vector<float> nan_axes = axes;
+  nan_axes[4] = std::nanf("");
+  EXPECT_NE(error_of([&] { m.set_beta_prior(mean, nan_axes); }).find("non-finite"), std::string::npos);
+  EXPECT_FALSE(m.has_beta_prior());  // a refused prior changes nothing
+}
+
+TEST(ModelPerm, BadBetaPriorTensorsInAFileAreNamed) {
+  PermModel m = tiny_model(6);
+  const int wd = m.config().residual.w_dim;
+  m.set_beta_prior(std::vector<float>(size_t(wd), 0.f), std::vector<float>(size_t(2) * wd, 0.5f));
+  const std::string path = tmp_path("badprior.safetensors");
+  m.save(path);
+  const TensorFile good = read_safetensors(path);
+  std::remove(path.c_str());
+  auto load_of = [&](TensorFile f) {
+    const auto bytes = serialize_safetensors(f);
+    return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); });
+  };
+  {
+    TensorFile f = good;
+    f.tensors.erase("residual.beta_prior.axes");
+    EXPECT_NE(load_of(f).find("needs both"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    f.tensors["residual.beta_prior.axes"] = perm::Tensor::from<float>(std::vector<float>(size_t(2) * (wd - 1)), {2, wd - 1});
+    EXPECT_NE(load_of(f).find("'residual.beta_prior.axes' must be"), std::string::npos);
+  }
+  {
+    TensorFile f = good;
+    std::vector<float> mean(size_t(wd), 0.f);
+    mean[3] = INFINITY;
+    f.tensors["residual.beta_prior.mean"] = perm::Tensor::from<float>(mean, {wd});
+    EXPECT_NE(load_of(f).find("non-finite"), std::string::npos);
+  }
+}

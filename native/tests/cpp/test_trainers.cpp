@@ -1,6 +1,7 @@
 // Trainers of the networks (perm/train/trainers.h), on the tiny configuration and a small fixed pool of groom
 // textures: losses fall, resume repeats an uninterrupted run bit for bit, the R1 estimate matches a finite
 // difference of the penalty, bad inputs fail before any long work, the pipeline writes a loadable model.
+#include <Eigen/Dense>
 #include <gtest/gtest.h>
 #include <omp.h>
 
@@ -183,6 +184,61 @@ TEST_F(Trainers, VaeCurvatureWeightEntersTheLoss) {
     o.curvature_weight = bad;
     EXPECT_THROW(train::train_vae(m, *pool_, o), std::invalid_argument) << bad;
   }
+}
+
+// fit_beta_prior: the Gaussian of the encoder's aggregate posterior (mean μ; Cov(μ) + diag(mean σ²) = AᵀA,
+// its axes by decreasing variance), and sample_beta then draws from it.
+TEST_F(Trainers, BetaPriorIsTheAggregatePosteriorAndSamplingFollowsIt) {
+  model::PermModel m = tiny_model();
+  train::train_vae(m, *pool_, options(3));  // any encoder will do; a briefly trained one has BN statistics
+  const int wd = m.config().residual.w_dim;
+  const size_t n = pool_->size();
+  const train::BetaPriorFit fit = train::fit_beta_prior(m, *pool_);
+  ASSERT_EQ(fit.styles, n);
+  ASSERT_EQ(fit.mean.size(), size_t(wd));
+  ASSERT_EQ(fit.axes.size(), size_t(wd) * wd);
+  // The same posterior, computed here item by item.
+  Eigen::MatrixXd mu(Eigen::Index(n), wd);
+  Eigen::VectorXd var = Eigen::VectorXd::Zero(wd);
+  m.encoder().set_training(false);
+  for (size_t i = 0; i < n; ++i) {
+    train::TextureBatch b = train::make_batch(*pool_, {i}, m.config().guide_resolution());
+    model::ResidualDecoder& D = m.residual();
+    const model::EncoderOutput e = m.encoder().forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
+    for (int j = 0; j < wd; ++j) {
+      mu(Eigen::Index(i), j) = e.mu.at({0, j});
+      var[j] += std::exp(double(e.logvar.at({0, j}))) / double(n);
+    }
+  }
+  const Eigen::RowVectorXd mean = mu.colwise().mean();
+  Eigen::MatrixXd cov = (mu.rowwise() - mean).transpose() * (mu.rowwise() - mean) / double(n - 1);
+  cov.diagonal() += var;
+  Eigen::MatrixXd A(wd, wd);
+  for (int i = 0; i < wd; ++i)
+    for (int j = 0; j < wd; ++j) A(i, j) = fit.axes[size_t(i) * wd + j];
+  for (int j = 0; j < wd; ++j) EXPECT_NEAR(fit.mean[size_t(j)], mean[j], 1e-4 * (1 + std::fabs(mean[j])));
+  EXPECT_LT((A.transpose() * A - cov).norm(), 1e-3 * cov.norm());
+  for (size_t i = 1; i < fit.variances.size(); ++i) EXPECT_GE(fit.variances[i - 1], fit.variances[i]);
+  EXPECT_NEAR(fit.total_variance, cov.trace(), 1e-6 * cov.trace());
+  EXPECT_NEAR(fit.posterior_variance, var.sum(), 1e-6 * var.sum());
+  // Sampled β follow it: the empirical mean of 4 000 draws is within a few standard errors on every axis.
+  m.set_beta_prior(fit.mean, fit.axes);
+  const int draws = 4000;
+  Eigen::MatrixXd w(draws, wd);
+  for (int s = 0; s < draws; ++s) {
+    const nn::Tensor b = m.sample_beta(uint64_t(s));
+    for (int j = 0; j < wd; ++j) w(s, j) = b.at({0, j});
+  }
+  const Eigen::RowVectorXd wm = w.colwise().mean();
+  for (int j = 0; j < wd; ++j)
+    EXPECT_NEAR(wm[j], mean[j], 5 * std::sqrt(cov(j, j) / draws) + 1e-6) << "dim " << j;
+  const Eigen::MatrixXd wc = (w.rowwise() - wm).transpose() * (w.rowwise() - wm) / double(draws - 1);
+  EXPECT_LT((wc - cov).norm(), 0.15 * cov.norm());
+  EXPECT_THROW(train::fit_beta_prior(m, *pool_, 0), std::invalid_argument);
+  // One style: its own posterior, N(μ, diag σ²).
+  const train::BetaPriorFit one = train::fit_beta_prior(m, *pool_, 1);
+  EXPECT_EQ(one.styles, 1u);
+  EXPECT_NEAR(one.total_variance, one.posterior_variance, 1e-6 * one.posterior_variance);
 }
 
 // With the head, G's trainer sets the guide roots and logs the penetration term of its guides; without, 0.

@@ -51,6 +51,16 @@ def test_train_all_tiny_writes_a_loadable_model_that_generates(trained):
     training = json.loads(meta["training"])
     assert training["steps"] == {"guide": STEPS, "superres": STEPS, "vae": STEPS}
     assert isinstance(training["groom_engine"], int) and training["groom_engine"] >= 1, training
+    # The β prior is fitted after the VAE (one pool style: its own posterior), and sampling draws from it.
+    assert training["beta_prior"]["styles"] == 1, training
+    prior = m.beta_prior()
+    assert prior is not None
+    mean, axes = prior
+    assert mean.shape == (m.w_dim,) and axes.shape == (m.w_dim, m.w_dim)
+    # β = mean + z @ axes with z ~ N(0, I): the coordinates of 400 sampled β are standard normal.
+    betas = np.stack([np.asarray(m.sample_beta(s))[0] for s in range(400)])
+    z = np.linalg.solve(axes.T.astype(np.float64), (betas - mean).T).T
+    assert abs(z.mean()) < 0.05 and abs(z.std() - 1) < 0.05, (z.mean(), z.std())
     theta, beta = m.sample(4, truncation=0.7)
     roots, _, _ = perm.default_head().sample_roots(300, seed=1)
     res = m.generate(theta, beta, roots, filter=False)

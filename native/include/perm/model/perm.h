@@ -138,8 +138,22 @@ class PermModel {
   nn::Tensor beta_avg() const;
   // θ by seed: z ~ N(0, I) (our Rng, stream "theta") -> mapping -> truncation psi on ws [0, cutoff).
   nn::Tensor sample_theta(uint64_t seed, float psi = 1.f);
-  // β by seed: w ~ N(0, I) (stream "beta"), repeated to [beta_ws, w_dim].
+  // β by seed: w ~ N(0, I) (stream "beta"), repeated to [beta_ws, w_dim]. With a β prior (below), the same
+  // draw z gives w = mean + Σ_i z_i · axes_i instead.
   nn::Tensor sample_beta(uint64_t seed);
+  // The β prior (ours, not in the paper): a Gaussian fitted to the encoder's aggregate posterior over the
+  // training styles (fit_beta_prior, perm/train/trainers.h), because with KL weight 1e-4 that posterior is a
+  // low-dimensional cloud far from N(0, I): N(0, I) draws put most of their energy where the decoder does not
+  // look, and decode to nearly one curl. mean [w_dim]; axes [k, w_dim] (1 <= k <= w_dim), row i = √λ_i · v_i,
+  // the principal axes by decreasing variance. Stored in the model file as "residual.beta_prior.{mean,axes}"
+  // (F32) when set; files without them (the official checkpoints) sample N(0, I) exactly as published.
+  // sample(seed, psi, shared_draw = true) bypasses it (the official draw).
+  bool has_beta_prior() const { return !beta_prior_mean_.empty(); }
+  const std::vector<float>& beta_prior_mean() const { return beta_prior_mean_; }
+  const std::vector<float>& beta_prior_axes() const { return beta_prior_axes_; }  // row-major [k, w_dim]
+  int beta_prior_components() const;
+  // Validates sizes and finiteness (std::invalid_argument). Empty mean and axes: remove the prior.
+  void set_beta_prior(const std::vector<float>& mean, const std::vector<float>& axes);
   // Both; shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as
   // z for θ and as w for β.
   std::pair<nn::Tensor, nn::Tensor> sample(uint64_t seed, float psi = 1.f, bool shared_draw = false);
@@ -188,6 +202,7 @@ class PermModel {
   StrandCodec codec_, guide_codec_, superres_codec_;  // each network's own copy (K = 64, 10, 10)
   std::vector<float> guide_roots_;  // #g²*3
   size_t guide_misses_ = 0;
+  std::vector<float> beta_prior_mean_, beta_prior_axes_;  // [w_dim], [k, w_dim]; empty: N(0, I)
 
   // caches
   nn::Tensor theta_, beta_;        // W+ inputs of the cached stages

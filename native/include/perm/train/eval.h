@@ -128,11 +128,13 @@ struct StrandErrors {
 
 // How much β changes the decoded residual texture: mean |texture(i) − texture(i+1)| of consecutive held-out
 // styles over their common hair texels and channels 10..63, in units of the model's per-channel std, for the
-// styles themselves (data), their reconstructions through E (β = μ) and decodings of random β ~ N(0, I)
-// (sample_beta). A decoder that ignores β scores 0 in the last two; a good one approaches `data`.
+// styles themselves (data), their reconstructions through E (β = μ) and decodings of random β (sample_beta:
+// N(0, I), or the model's β prior when it has one). A decoder that ignores β scores 0 in the last two; a good
+// one approaches `data`.
 struct BetaSpread {
   double data = 0, encoded = 0, sampled = 0;
   size_t pairs = 0;
+  int prior_components = 0;  // the model's β prior (PermModel::beta_prior_components); 0: N(0, I)
 };
 
 struct SampleQuality {

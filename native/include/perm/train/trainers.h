@@ -86,6 +86,19 @@ std::vector<size_t> batch_indices(uint64_t seed, uint64_t step, size_t batch, si
 // from random output it collapses to a β-independent texture (see trainer_common.cpp).
 void init_for_training(model::PermModel& model, const ChannelStats& stats);
 
+// The β prior of a trained VAE (PermModel::set_beta_prior): encodes max_items pool textures (evenly spaced;
+// all when the pool is smaller) through E and fits a Gaussian to the aggregate posterior: mean = mean μ,
+// covariance = Cov(μ) (0 for one style) + diag(mean σ²). axes = all w_dim principal axes, row i = √λ_i · v_i by
+// decreasing λ. max_items >= 1 (std::invalid_argument).
+struct BetaPriorFit {
+  std::vector<float> mean, axes;  // [w_dim], [w_dim, w_dim]
+  std::vector<double> variances;  // λ_i, decreasing
+  double total_variance = 0;      // Σ λ_i (N(0, I): w_dim)
+  double posterior_variance = 0;  // the part of it that is mean σ² (the encoder's own noise)
+  size_t styles = 0;
+};
+BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items = 1024);
+
 // ---- trainers ----------------------------------------------------------------------------------------------
 
 struct TrainerOptions {
@@ -232,6 +245,7 @@ struct PipelineOptions {
   bool progress = true;
   GanOptions gan;                   // G's options (the head penetration term is on when its weight > 0)
   float vae_curvature_weight = 1.f; // TrainerOptions::curvature_weight of the VAE stage
+  size_t beta_prior_styles = 1024;  // styles the β prior is fitted on after the VAE (fit_beta_prior); 0: none
 };
 struct PipelineResult {
   std::string model_path;
