@@ -58,6 +58,13 @@ def test_theta_directions_are_principal_directions_of_w():
     assert v0 > np.var(w @ rnd.T, axis=0).max()
     b = entry.beta_dirs
     np.testing.assert_allclose(b @ b.T, np.eye(len(b)), atol=1e-5)
+    prior = entry.model.beta_prior() if hasattr(entry.model, "beta_prior") else None
+    if prior is not None:
+        # β's "Curl" directions are the prior's principal axes: sampled β vary along b_0 by sigma_0.
+        assert (np.diff(entry.beta_sigma) <= 1e-6).all() and entry.beta_var.sum() <= 1.0 + 1e-6
+        betas = np.stack([np.asarray(entry.model.sample_beta(s), np.float64)[0] for s in range(1500)])
+        assert np.var(betas @ b[0]) == pytest.approx(float(entry.beta_sigma[0]) ** 2, rel=0.15)
+        assert entry.beta_names()[0].startswith("Curl 1 (")
 
 
 def test_latents_follow_the_sliders():
@@ -69,7 +76,8 @@ def test_latents_follow_the_sliders():
     np.testing.assert_allclose(t - base, np.tile(2.0 * entry.theta_sigma[1] * entry.theta_dirs[1], (len(t), 1)),
                                atol=1e-5)
     b = params.beta_latent(entry, p)
-    np.testing.assert_allclose(b - entry.model.sample_beta(4), np.tile(-entry.beta_dirs[0], (len(b), 1)), atol=1e-5)
+    np.testing.assert_allclose(b - entry.model.sample_beta(4),
+                               np.tile(-entry.beta_sigma[0] * entry.beta_dirs[0], (len(b), 1)), atol=1e-4)
 
 
 def test_interpolation_and_transfer_math():

@@ -464,13 +464,13 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   model::FilterOptions bald_only;  // artefacts: every non-bald strand, short ones included
   bald_only.min_length = 0.f;
   const model::FilterOptions user;  // descriptors: what a user gets (bald and short strands filtered)
-  std::vector<double> hair_num, hair_den, curl_num, curl_den;
+  std::vector<double> hair_num, hair_den, curl_num, curl_den, beta_num, beta_den;
   double guide_max = 0;
   for (size_t pi = 0; pi < o.psis.size(); ++pi) {
     SampleQuality q;
     q.psi = o.psis[pi];
     std::vector<StyleDescriptor> fake;
-    nn::Tensor theta_prev;
+    nn::Tensor theta_prev, beta_prev;
     Strands guides_prev;
     StyleDescriptor desc_prev;
     for (size_t i = 0; i < o.samples; ++i) {
@@ -484,6 +484,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       if (pi != 0) continue;
       if (i % 2 == 0) {
         theta_prev = theta;
+        beta_prev = beta;
         guides_prev = u.guide_strands;
         desc_prev = fake.back();
         continue;
@@ -493,9 +494,12 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       const model::PermOutput& ab = model.generate(theta_prev, beta, roots.positions.data(), roots.size(), user);
       guide_max = std::max(guide_max, max_guide_distance(guides_prev, ab.guide_strands));
       const StyleDescriptor desc_ab = style_descriptor(ab.strands, centre);
+      // BA = (θ of i, β of i-1): what B's haircut looks like with A's curls.
+      const StyleDescriptor desc_ba =
+          style_descriptor(model.generate(theta, beta_prev, roots.positions.data(), roots.size(), user).strands, centre);
       const Eigen::MatrixXd three =
-          standardise(descriptor_matrix({desc_prev, desc_ab, fake.back()}), real_m);  // AA, AB, BB
-      double hn = 0, hd = 0, cn = 0, cd = 0;
+          standardise(descriptor_matrix({desc_prev, desc_ab, fake.back(), desc_ba}), real_m);  // AA, AB, BB, BA
+      double hn = 0, hd = 0, cn = 0, cd = 0, bn = 0, bd = 0;
       for (int j : haircut_descriptor_indices()) {
         hn += (three(1, j) - three(0, j)) * (three(1, j) - three(0, j));
         hd += (three(2, j) - three(0, j)) * (three(2, j) - three(0, j));
@@ -503,11 +507,15 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       for (int j : curl_descriptor_indices()) {
         cn += (three(1, j) - three(0, j)) * (three(2, j) - three(0, j));
         cd += (three(2, j) - three(0, j)) * (three(2, j) - three(0, j));
+        bn += (three(1, j) - three(0, j)) * (three(2, j) - three(3, j));
+        bd += (three(2, j) - three(3, j)) * (three(2, j) - three(3, j));
       }
       hair_num.push_back(std::sqrt(hn));
       hair_den.push_back(std::sqrt(hd));
       curl_num.push_back(cn);
       curl_den.push_back(cd);
+      beta_num.push_back(bn);
+      beta_den.push_back(bd);
     }
     q.samples = o.samples;
     q.pr = precision_recall(real_std, standardise(descriptor_matrix(fake), real_m), o.k);
@@ -518,10 +526,15 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
     Disentanglement& d = e.pairs;
     d.pairs = hair_num.size();
     d.guide_distance = guide_max;
-    double hn = 0, hd = 0, cn = 0, cd = 0;
-    for (size_t j = 0; j < d.pairs; ++j) hn += hair_num[j], hd += hair_den[j], cn += curl_num[j], cd += curl_den[j];
+    double hn = 0, hd = 0, cn = 0, cd = 0, bn = 0, bd = 0;
+    for (size_t j = 0; j < d.pairs; ++j) {
+      hn += hair_num[j], hd += hair_den[j], cn += curl_num[j], cd += curl_den[j];
+      bn += beta_num[j], bd += beta_den[j];
+    }
     d.haircut_change = hd > 0 ? hn / hd : 0.0;
     d.curl_moved = cd > 0 ? cn / cd : 0.0;
+    d.curl_moved_beta = bd > 0 ? bn / bd : 0.0;
+    d.beta_curl_share = cd > 0 ? bd / cd : 0.0;
   }
   section_done("samples");
   section_done("pairs");
@@ -671,6 +684,9 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
   o << "   haircut statistics (length, volume) change " << fmt("%.3f", d.haircut_change)
     << " of the between-sample difference (expected ~0)\n";
   o << "   curl statistics moved " << fmt("%.3f", d.curl_moved) << " of the way to the beta donor (expected ~1)\n";
+  o << "   ... and " << fmt("%.3f", d.curl_moved_beta) << " of the way its beta takes it (donor with its own theta vs "
+    << "with the target's beta; 1 = beta's effect does not depend on theta); beta makes "
+    << fmt("%.0f %%", 100 * d.beta_curl_share) << " of the donor's difference\n";
   count(d.guide_distance, 0.0, true);
 
   o << "\n6. full M at " << e.timing.roots << " roots, every stage recomputed: median "
@@ -743,7 +759,9 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
   j["disentanglement"] = {{"pairs", e.pairs.pairs},
                           {"guide_distance_m", e.pairs.guide_distance},
                           {"haircut_change", e.pairs.haircut_change},
-                          {"curl_moved", e.pairs.curl_moved}};
+                          {"curl_moved", e.pairs.curl_moved},
+                          {"curl_moved_beta", e.pairs.curl_moved_beta},
+                          {"beta_curl_share", e.pairs.beta_curl_share}};
   j["timing"] = {{"roots", e.timing.roots},
                  {"runs_ms", e.timing.runs_ms},
                  {"median_ms", e.timing.median_ms},

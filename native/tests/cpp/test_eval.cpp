@@ -280,6 +280,12 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   EXPECT_EQ(e3.beta_spread.encoded, 0.0);
   EXPECT_EQ(e3.beta_spread.sampled, 0.0);
   EXPECT_NEAR(e3.beta_spread.data, e.beta_spread.data, 1e-9) << "the held-out styles are the same";
+  // With β ignored, the donor's β makes none of its difference and swapping it moves nothing.
+  EXPECT_EQ(e3.pairs.beta_curl_share, 0.0);
+  EXPECT_EQ(e3.pairs.curl_moved_beta, 0.0);
+  EXPECT_EQ(e3.pairs.curl_moved, 0.0);
+  EXPECT_GT(e.pairs.beta_curl_share, 0.0) << "the random decoder's β changes the curls";
+  EXPECT_TRUE(j["disentanglement"].contains("curl_moved_beta"));
   EXPECT_EQ(train::eval_report(e2).find("NOTE"), std::string::npos);
   train::ModelEval e4 = e2;
   e4.model_groom_engine = groom::kEngineVersion + 1;

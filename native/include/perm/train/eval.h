@@ -151,6 +151,12 @@ struct Disentanglement {
   double guide_distance = 0;      // m: max point distance between the guide strands of AA and AB
   double haircut_change = 0;      // Σ|h(AB) - h(AA)| / Σ|h(BB) - h(AA)| (standardised haircut statistics)
   double curl_moved = 0;          // Σ (c(AB) - c(AA))·(c(BB) - c(AA)) / Σ |c(BB) - c(AA)|² (1 = all the way)
+  // The same toward the part of the donor's curl that its β makes (BA = M(θ_B, β_A)): Σ (c(AB) - c(AA))·
+  // (c(BB) - c(BA)) / Σ |c(BB) - c(BA)|². 1 = β's effect on the curl statistics is the same whichever θ it
+  // meets. curl_moved cannot reach 1 where θ (length, waves of the guides) also moves those statistics:
+  // beta_curl_share = Σ |c(BB) - c(BA)|² / Σ |c(BB) - c(AA)|² says how much of the donor's difference is β's.
+  double curl_moved_beta = 0;
+  double beta_curl_share = 0;
 };
 
 struct ModelTiming {
