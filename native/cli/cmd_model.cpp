@@ -34,6 +34,10 @@ void print_info(const std::string& path) {
               c.texture_resolution(), c.superres.base_channels, (long long)n[1]);
   std::printf("  residual D + encoder E: %d² x %d coeffs, beta W+ %d x %d, %lld parameters\n", c.texture_resolution(),
               kResidualCoeffs, c.beta_ws(), c.residual.w_dim, (long long)n[2]);
+  if (m.has_beta_prior())
+    std::printf("  beta prior: %d principal axes (random beta are drawn from it)\n", m.beta_prior_components());
+  else
+    std::printf("  beta prior: none (random beta ~ N(0, I), as published)\n");
   std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
               c.centroid[1], c.centroid[2], c.bounds.u_min, c.bounds.u_max, c.bounds.v_min, c.bounds.v_max);
   for (const char* key : {"frame", "units", "source", "licence", "metrics"}) {

@@ -75,8 +75,9 @@ def model_roundtrip(tmp_path_factory, perm_cli):
 
 
 def test_model_roundtrip_recovers_mask_and_depth(model_roundtrip):
-    # Measured (docs/FIT.md): third shipped model IoU 0.231 -> 0.727, point-to-point 120.3 -> 25.5 mm; second
-    # 0.539 -> 0.709, 72.6 -> 59.1 mm (the model's prior moves the unseen hair too, unlike the point fit).
+    # Measured (docs/FIT.md): fourth shipped model IoU 0.232 -> 0.741, point-to-point 120.4 -> 35.3 mm; third
+    # 0.231 -> 0.727, 120.3 -> 25.5 mm; second 0.539 -> 0.709, 72.6 -> 59.1 mm (the model's prior moves the
+    # unseen hair too, unlike the point fit).
     s, f = model_roundtrip["start"], model_roundtrip["fit"]
     assert model_roundtrip["target_pixels"] > 1000, "the Cycles render shows hardly any hair"
     assert s["iou"] < 0.65, f"the averages already match the target ({s['iou']:.3f}): the test proves nothing"

@@ -165,6 +165,7 @@ def test_cli_random_info_generate(tmp_path, perm_cli, assets_dir):
     assert r.returncode == 0, r.stderr
     r = run("model", "info", model_path)
     assert r.returncode == 0 and "configuration 'tiny'" in r.stdout
+    assert "beta prior: none" in r.stdout  # a random model has none
     out, params = tmp_path / "h.data", tmp_path / "p.json"
     r = run("generate", model_path, "--head", os.path.join(assets_dir, "head"), "--roots", 500, "--seed", 4,
             "--truncation", 0.7, "--out", out, "--params", params, "--no-filter")

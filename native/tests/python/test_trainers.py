@@ -36,7 +36,7 @@ def trained(perm_cli, tmp_path_factory):
     return out, r, time.time() - t0
 
 
-def test_train_all_tiny_writes_a_loadable_model_that_generates(trained):
+def test_train_all_tiny_writes_a_loadable_model_that_generates(trained, perm_cli):
     out, r, _ = trained
     path = out / "perm_tiny.safetensors"
     assert path.is_file(), r.stdout
@@ -61,6 +61,8 @@ def test_train_all_tiny_writes_a_loadable_model_that_generates(trained):
     betas = np.stack([np.asarray(m.sample_beta(s))[0] for s in range(400)])
     z = np.linalg.solve(axes.T.astype(np.float64), (betas - mean).T).T
     assert abs(z.mean()) < 0.05 and abs(z.std() - 1) < 0.05, (z.mean(), z.std())
+    info = subprocess.run([perm_cli, "model", "info", str(path)], capture_output=True, text=True)
+    assert f"beta prior: {m.w_dim} principal axes" in info.stdout, info.stdout
     theta, beta = m.sample(4, truncation=0.7)
     roots, _, _ = perm.default_head().sample_roots(300, seed=1)
     res = m.generate(theta, beta, roots, filter=False)
