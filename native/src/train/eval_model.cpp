@@ -464,7 +464,9 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   model::FilterOptions bald_only;  // artefacts: every non-bald strand, short ones included
   bald_only.min_length = 0.f;
   const model::FilterOptions user;  // descriptors: what a user gets (bald and short strands filtered)
-  std::vector<double> hair_num, hair_den, curl_num, curl_den, beta_num, beta_den;
+  // Sums over the pairs of the disentanglement ratios' numerators and denominators (see Disentanglement).
+  double hair_num = 0, hair_den = 0, curl_num = 0, curl_den = 0, beta_num = 0, beta_den = 0;
+  size_t pairs = 0;
   double guide_max = 0;
   for (size_t pi = 0; pi < o.psis.size(); ++pi) {
     SampleQuality q;
@@ -497,25 +499,26 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       // BA = (θ of i, β of i-1): what B's haircut looks like with A's curls.
       const StyleDescriptor desc_ba =
           style_descriptor(model.generate(theta, beta_prev, roots.positions.data(), roots.size(), user).strands, centre);
-      const Eigen::MatrixXd three =
+      const Eigen::MatrixXd rows =
           standardise(descriptor_matrix({desc_prev, desc_ab, fake.back(), desc_ba}), real_m);  // AA, AB, BB, BA
       double hn = 0, hd = 0, cn = 0, cd = 0, bn = 0, bd = 0;
       for (int j : haircut_descriptor_indices()) {
-        hn += (three(1, j) - three(0, j)) * (three(1, j) - three(0, j));
-        hd += (three(2, j) - three(0, j)) * (three(2, j) - three(0, j));
+        hn += (rows(1, j) - rows(0, j)) * (rows(1, j) - rows(0, j));
+        hd += (rows(2, j) - rows(0, j)) * (rows(2, j) - rows(0, j));
       }
       for (int j : curl_descriptor_indices()) {
-        cn += (three(1, j) - three(0, j)) * (three(2, j) - three(0, j));
-        cd += (three(2, j) - three(0, j)) * (three(2, j) - three(0, j));
-        bn += (three(1, j) - three(0, j)) * (three(2, j) - three(3, j));
-        bd += (three(2, j) - three(3, j)) * (three(2, j) - three(3, j));
+        cn += (rows(1, j) - rows(0, j)) * (rows(2, j) - rows(0, j));
+        cd += (rows(2, j) - rows(0, j)) * (rows(2, j) - rows(0, j));
+        bn += (rows(1, j) - rows(0, j)) * (rows(2, j) - rows(3, j));
+        bd += (rows(2, j) - rows(3, j)) * (rows(2, j) - rows(3, j));
       }
-      hair_num.push_back(std::sqrt(hn));
-      hair_den.push_back(std::sqrt(hd));
-      curl_num.push_back(cn);
-      curl_den.push_back(cd);
-      beta_num.push_back(bn);
-      beta_den.push_back(bd);
+      hair_num += std::sqrt(hn);
+      hair_den += std::sqrt(hd);
+      curl_num += cn;
+      curl_den += cd;
+      beta_num += bn;
+      beta_den += bd;
+      ++pairs;
     }
     q.samples = o.samples;
     q.pr = precision_recall(real_std, standardise(descriptor_matrix(fake), real_m), o.k);
@@ -524,17 +527,12 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   }
   {
     Disentanglement& d = e.pairs;
-    d.pairs = hair_num.size();
+    d.pairs = pairs;
     d.guide_distance = guide_max;
-    double hn = 0, hd = 0, cn = 0, cd = 0, bn = 0, bd = 0;
-    for (size_t j = 0; j < d.pairs; ++j) {
-      hn += hair_num[j], hd += hair_den[j], cn += curl_num[j], cd += curl_den[j];
-      bn += beta_num[j], bd += beta_den[j];
-    }
-    d.haircut_change = hd > 0 ? hn / hd : 0.0;
-    d.curl_moved = cd > 0 ? cn / cd : 0.0;
-    d.curl_moved_beta = bd > 0 ? bn / bd : 0.0;
-    d.beta_curl_share = cd > 0 ? bd / cd : 0.0;
+    d.haircut_change = hair_den > 0 ? hair_num / hair_den : 0.0;
+    d.curl_moved = curl_den > 0 ? curl_num / curl_den : 0.0;
+    d.curl_moved_beta = beta_den > 0 ? beta_num / beta_den : 0.0;
+    d.beta_curl_share = curl_den > 0 ? beta_den / curl_den : 0.0;
   }
   section_done("samples");
   section_done("pairs");
