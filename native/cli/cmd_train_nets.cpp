@@ -130,6 +130,11 @@ void register_train_net_commands(CLI::App& app) {
                     "weight of L_geo's curvature term (1 as published; higher asks the decoder for curls "
                     "even before it can place their phase)")
           ->capture_default_str();
+    if (w == "vae")
+      c->add_option("--spectral-weight", o->t.spectral_weight,
+                    "weight of our phase-free spectral term of L_geo (0 as published; asks for a curl's period "
+                    "and amplitude whatever its phase)")
+          ->capture_default_str();
     c->callback([o, w] { run_one(w, *o); });
   }
   auto o = std::make_shared<train::PipelineOptions>();
@@ -143,6 +148,8 @@ void register_train_net_commands(CLI::App& app) {
                  "styles the beta prior is fitted on after the VAE (0: none; samples then draw beta ~ N(0, I))")
       ->capture_default_str();
   c->add_option("--vae-curvature-weight", o->vae_curvature_weight, "weight of the VAE's L_geo curvature term")
+      ->capture_default_str();
+  c->add_option("--vae-spectral-weight", o->vae_spectral_weight, "weight of the VAE's spectral term (0: as published)")
       ->capture_default_str();
   c->add_option("--pool", o->pool, "groom styles in the training pool")->capture_default_str();
   c->add_option("--threads", o->threads, "OpenMP threads (0: default)")->capture_default_str();

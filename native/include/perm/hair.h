@@ -57,13 +57,20 @@ float curvature(const float* p0, const float* p1, const float* p2, double eps = 
 // L_geo of §7.1 between two strand sets of equal uniform size, with gradients w.r.t. `pred` if
 // grad_pred is non-null (#P*3, overwritten). The returned terms are unweighted; `weights` scale each term's
 // gradient (§7.1 uses 1:1:1 everywhere), and GeoLoss::total(weights) is the matching weighted value.
+//
+// `spec` is ours, not §7.1's (weight 0 by default, and then not computed): a spectral-magnitude term that
+// does not depend on the phase of a curl. Per strand and axis, the m = n-1 segment vectors minus their mean,
+// Hann-windowed, are Fourier transformed (frequencies 1 .. m/2, divided by m); spec is the mean over strands,
+// axes and frequencies of | |S_pred(f)| - |S_target(f)| |. A helix and the same helix shifted in phase have
+// (nearly) the same |S| at every frequency, a straight strand does not: a decoder that cannot yet place a
+// curl's phase is still asked for its period and amplitude (docs/TRAINING_NETS.md, "Session 8").
 struct GeoWeights {
-  double pos = 1, rot = 1, cur = 1;
+  double pos = 1, rot = 1, cur = 1, spec = 0;
 };
 struct GeoLoss {
-  double pos = 0, rot = 0, cur = 0;
-  double total() const { return pos + rot + cur; }
-  double total(const GeoWeights& w) const { return w.pos * pos + w.rot * rot + w.cur * cur; }
+  double pos = 0, rot = 0, cur = 0, spec = 0;
+  double total() const { return pos + rot + cur; }  // §7.1's three terms
+  double total(const GeoWeights& w) const { return w.pos * pos + w.rot * rot + w.cur * cur + w.spec * spec; }
 };
 GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred = nullptr,
                  const GeoWeights& weights = {});

@@ -199,6 +199,49 @@ double curvature_error(const Strands& a, const Strands& b) {
   return sum / double(c * (n - 2));
 }
 
+namespace {
+
+// Hann-windowed DFT of centred segment vectors (see GeoLoss::spec): tables for m segments, frequencies
+// 1..m/2. cos_[f-1][k], sin_[f-1][k] already carry the window and the 1/m.
+struct SpectralTables {
+  size_t m = 0, F = 0;
+  std::vector<double> cw, sw;
+  explicit SpectralTables(size_t segments) : m(segments), F(segments / 2), cw(F * m), sw(F * m) {
+    const double two_pi = 6.283185307179586;
+    for (size_t f = 1; f <= F; ++f)
+      for (size_t k = 0; k < m; ++k) {
+        const double w = 0.5 - 0.5 * std::cos(two_pi * (double(k) + 0.5) / double(m));
+        const double th = two_pi * double(f) * double(k) / double(m);
+        cw[(f - 1) * m + k] = w * std::cos(th) / double(m);
+        sw[(f - 1) * m + k] = w * std::sin(th) / double(m);
+      }
+  }
+};
+
+// |S(f)| per axis and frequency of one strand's points p (n points): out[(f-1)*3 + a], plus the real and
+// imaginary parts (for the gradient).
+void segment_spectrum(const SpectralTables& T, const float* p, std::vector<double>& u, double* re, double* im,
+                      double* mag) {
+  const size_t m = T.m;
+  u.assign(3 * m, 0.0);
+  double mean[3] = {0, 0, 0};
+  for (size_t k = 0; k < m; ++k)
+    for (int a = 0; a < 3; ++a) {
+      u[3 * k + a] = double(p[3 * k + 3 + a]) - double(p[3 * k + a]);
+      mean[a] += u[3 * k + a];
+    }
+  for (size_t k = 0; k < m; ++k)
+    for (int a = 0; a < 3; ++a) u[3 * k + a] -= mean[a] / double(m);
+  for (size_t f = 0; f < T.F; ++f)
+    for (int a = 0; a < 3; ++a) {
+      double r = 0, i = 0;
+      for (size_t k = 0; k < m; ++k) r += u[3 * k + a] * T.cw[f * m + k], i -= u[3 * k + a] * T.sw[f * m + k];
+      re[3 * f + a] = r, im[3 * f + a] = i, mag[3 * f + a] = std::sqrt(r * r + i * i);
+    }
+}
+
+}  // namespace
+
 GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred, const GeoWeights& weights) {
   const size_t n = require_same_uniform(pred, target, 3, "geo_loss");
   const size_t c = pred.num_strands();
@@ -206,8 +249,11 @@ GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred, c
                inv_cur = 1.0 / double(c * (n - 2));
   // Gradient scales of the three terms (the values below stay unweighted).
   const double gw_pos = weights.pos * inv_pos, gw_rot = weights.rot * inv_rot, gw_cur = weights.cur * inv_cur;
-  double pos = 0, rot = 0, cur = 0;
-#pragma omp parallel for reduction(+ : pos, rot, cur) schedule(static)
+  const bool with_spec = weights.spec != 0 && n >= 5;
+  const SpectralTables spec_t(with_spec ? n - 1 : 0);
+  const double inv_spec = with_spec ? 1.0 / double(c * 3 * spec_t.F) : 0.0, gw_spec = weights.spec * inv_spec;
+  double pos = 0, rot = 0, cur = 0, spec = 0;
+#pragma omp parallel for reduction(+ : pos, rot, cur, spec) schedule(static)
   for (long long ii = 0; ii < (long long)c; ++ii) {
     const size_t i = size_t(ii);
     const float* p = pred.strand(i);
@@ -242,6 +288,38 @@ GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred, c
         gd[k] = add(gd[k], cross(gc, dp[k + 1]));
       }
     }
+    if (with_spec) {
+      const size_t m = spec_t.m, F = spec_t.F;
+      std::vector<double> u, re_p(3 * F), im_p(3 * F), mag_p(3 * F), re_t(3 * F), im_t(3 * F), mag_t(3 * F);
+      segment_spectrum(spec_t, t, u, re_t.data(), im_t.data(), mag_t.data());
+      segment_spectrum(spec_t, p, u, re_p.data(), im_p.data(), mag_p.data());
+      std::vector<double> gu(g ? 3 * m : 0, 0.0);
+      for (size_t f = 0; f < F; ++f)
+        for (int a = 0; a < 3; ++a) {
+          const size_t j = 3 * f + a;
+          const double diff = mag_p[j] - mag_t[j];
+          spec += std::fabs(diff);
+          if (!g || diff == 0 || mag_p[j] <= 0) continue;
+          // d|S|/du_k = (Re S · cw_k - Im S · sw_k) / |S|  (S = Σ u_k (cw_k - i sw_k)).
+          const double sr = (diff > 0 ? gw_spec : -gw_spec) / mag_p[j];
+          for (size_t k = 0; k < m; ++k)
+            gu[3 * k + a] += sr * (re_p[j] * spec_t.cw[f * m + k] - im_p[j] * spec_t.sw[f * m + k]);
+        }
+      if (g) {
+        // Through the mean removal (a projection) and v_k = p[k+1] - p[k].
+        // Point j gets gv[j-1] - gv[j], written once per point: the form with two in-place updates of g per
+        // segment gave wrong gradients with GCC 12 at -O3 (right at -O2), which
+        // Hair.GeoLossSpectralTermGradientMatchesFiniteDifferences caught.
+        double gm[3] = {0, 0, 0};
+        for (size_t k = 0; k < m; ++k)
+          for (int a = 0; a < 3; ++a) gm[a] += gu[3 * k + a] / double(m);
+        for (size_t j = 0; j <= m; ++j)
+          for (int a = 0; a < 3; ++a) {
+            const double before = j > 0 ? gu[3 * (j - 1) + a] - gm[a] : 0.0, after = j < m ? gu[3 * j + a] - gm[a] : 0.0;
+            g[3 * j + a] += float(before - after);
+          }
+      }
+    }
     if (g) {
       // Through normalisation: dd/dv = (I - d d^T)/|v|; v_k = p[k+1] - p[k].
       for (size_t k = 0; k + 1 < n; ++k) {
@@ -255,6 +333,7 @@ GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred, c
   l.pos = pos * inv_pos;
   l.rot = rot * inv_rot;
   l.cur = cur * inv_cur;
+  l.spec = spec * inv_spec;
   return l;
 }
 

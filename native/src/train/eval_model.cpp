@@ -400,8 +400,18 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       const model::EncoderOutput enc = model.encoder().forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
       const model::TextureOutput out = D.synthesize(detail::broadcast_ws(enc.mu, model.config().beta_ws()));
       const nn::Tensor pred = nn::concat_channels(b.low, out.image), gt = nn::concat_channels(b.low, b.residual);
-      add_errors(e.vae, decode_at(model.codec(), kMaxCoeffs, pred, texels),
-                 decode_at(model.codec(), kMaxCoeffs, gt, texels));
+      const Strands vae_pred = decode_at(model.codec(), kMaxCoeffs, pred, texels),
+                    vae_gt = decode_at(model.codec(), kMaxCoeffs, gt, texels);
+      add_errors(e.vae, vae_pred, vae_gt);
+      {
+        // Zero roots: the curl statistics do not depend on where a strand grows.
+        const StyleDescriptor dg = style_descriptor(vae_gt, centre), dp = style_descriptor(vae_pred, centre);
+        VaeCurls& vc = e.vae_curls;
+        ++vc.styles;
+        vc.curl_ratio_gt += dg.curl_ratio, vc.curl_ratio_e += dp.curl_ratio;
+        vc.curvature_gt += dg.curvature_mean, vc.curvature_e += dp.curvature_mean;
+        if (dg.curl_ratio >= VaeCurls::kCurlyThreshold) ++vc.curly, vc.curly_gt += dg.curl_ratio, vc.curly_e += dp.curl_ratio;
+      }
       const model::TextureOutput smp = D.synthesize(model.sample_beta(o.seed + i).reshape(
           {1, model.config().beta_ws(), model.config().residual.w_dim}));
       if (prev_mask.numel() > 0) {  // every held-out texture has the model's resolution
@@ -423,6 +433,11 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       prev_enc = out.image.clone();
       prev_smp = smp.image.clone();
       prev_mask = b.mask.clone();
+    }
+    if (VaeCurls& vc = e.vae_curls; vc.styles > 0) {
+      const double n = double(vc.styles);
+      vc.curl_ratio_gt /= n, vc.curl_ratio_e /= n, vc.curvature_gt /= n, vc.curvature_e /= n;
+      if (vc.curly > 0) vc.curly_gt /= double(vc.curly), vc.curly_e /= double(vc.curly);
     }
     if (nspread > 0) {
       e.beta_spread.data = sd / double(nspread);
@@ -455,6 +470,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
     if (std::isinf(e.artefact_limits.max_length)) e.artefact_limits.max_length = float(1.5 * max_len);
     if (std::isinf(e.artefact_limits.max_extent)) e.artefact_limits.max_extent = float(1.5 * max_ext);
     e.held_out_mean = mean_descriptor(real);
+    e.held_out_descriptors = real;
   }
   const Eigen::MatrixXd real_m = descriptor_matrix(real);
   const Eigen::MatrixXd real_std = standardise(real_m, real_m);
@@ -523,6 +539,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
     q.samples = o.samples;
     q.pr = precision_recall(real_std, standardise(descriptor_matrix(fake), real_m), o.k);
     q.mean = mean_descriptor(fake);
+    q.descriptors = std::move(fake);
     e.samples.push_back(q);
   }
   {
@@ -645,6 +662,16 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
     << " std; decoded through E by " << fmt("%.3f", e.beta_spread.encoded) << ", from random beta ("
     << (e.beta_spread.prior_components > 0 ? "the model's beta prior" : "N(0, I)") << ") by "
     << fmt("%.3f", e.beta_spread.sampled) << " (" << e.beta_spread.pairs << " pairs; 0 = beta ignored)\n";
+  {
+    const VaeCurls& vc = e.vae_curls;
+    o << "   curls kept: curl ratio " << fmt("%.3f", vc.curl_ratio_gt) << " GT, " << fmt("%.3f", vc.curl_ratio_e)
+      << " through E; curvature " << fmt("%.4f", 1e-3 * vc.curvature_gt) << " / " << fmt("%.4f", 1e-3 * vc.curvature_e)
+      << " 1/mm";
+    if (vc.curly > 0)
+      o << "; the " << vc.curly << " curly styles (GT curl ratio >= " << fmt("%.1f", VaeCurls::kCurlyThreshold)
+        << "): " << fmt("%.3f", vc.curly_gt) << " GT, " << fmt("%.3f", vc.curly_e) << " through E";
+    o << "\n";
+  }
 
   const ArtefactOptions& L = e.artefact_limits;
   o << "\n4. sample quality of G (precision/recall, k-NN radii, in " << StyleDescriptor::kSize
@@ -706,6 +733,16 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
     for (int i = 0; i < StyleDescriptor::kSize; ++i) j[StyleDescriptor::names()[size_t(i)]] = v[size_t(i)];
     return j;
   };
+  // Per-style rows: {"names": [...], "rows": [[...], ...]} (SI units), compact enough to keep in the file.
+  auto rows = [](const std::vector<StyleDescriptor>& ds) {
+    json r = json::array();
+    for (const StyleDescriptor& d : ds) {
+      const auto v = d.values();
+      r.push_back(std::vector<double>(v.begin(), v.end()));
+    }
+    const auto& n = StyleDescriptor::names();
+    return json{{"names", std::vector<std::string>(n.begin(), n.end())}, {"rows", r}};
+  };
   auto art = [](const ArtefactCounts& a) {
     return json{{"strands", a.strands},         {"short", a.short_strands}, {"penetrating", a.penetrating},
                 {"flyaway", a.flyaway},         {"any", a.any},             {"rate", a.rate()},
@@ -737,12 +774,23 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
                       {"sampled", e.beta_spread.sampled},
                       {"pairs", e.beta_spread.pairs},
                       {"prior_components", e.beta_spread.prior_components}};
+  j["vae_curls"] = {{"styles", e.vae_curls.styles},
+                    {"curly", e.vae_curls.curly},
+                    {"curly_threshold", VaeCurls::kCurlyThreshold},
+                    {"curl_ratio_gt", e.vae_curls.curl_ratio_gt},
+                    {"curl_ratio_e", e.vae_curls.curl_ratio_e},
+                    {"curly_curl_ratio_gt", e.vae_curls.curly_gt},
+                    {"curly_curl_ratio_e", e.vae_curls.curly_e},
+                    {"curvature_gt_per_m", e.vae_curls.curvature_gt},
+                    {"curvature_e_per_m", e.vae_curls.curvature_e}};
   const ArtefactOptions& L = e.artefact_limits;
   j["artefact_limits"] = {{"min_length_m", L.min_length}, {"penetration_depth_m", L.penetration_depth},
                           {"max_length_m", L.max_length}, {"max_extent_m", L.max_extent},
                           {"segment_jump", L.segment_jump}, {"min_jump_m", L.min_jump},
                           {"upright_angle_rad", L.upright_angle}, {"upright_min_length_m", L.upright_min_length}};
-  j["held_out"] = {{"descriptor_mean", desc(e.held_out_mean)}, {"artefacts", art(e.held_out_artefacts)}};
+  j["held_out"] = {{"descriptor_mean", desc(e.held_out_mean)},
+                   {"descriptors", rows(e.held_out_descriptors)},
+                   {"artefacts", art(e.held_out_artefacts)}};
   json samples = json::array();
   for (const SampleQuality& q : e.samples)
     samples.push_back({{"psi", q.psi},
@@ -752,7 +800,8 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
                        {"artefacts", art(q.artefacts)},
                        {"bald_roots", q.bald},
                        {"roots", q.roots},
-                       {"descriptor_mean", desc(q.mean)}});
+                       {"descriptor_mean", desc(q.mean)},
+                       {"descriptors", rows(q.descriptors)}});
   j["samples"] = samples;
   j["disentanglement"] = {{"pairs", e.pairs.pairs},
                           {"guide_distance_m", e.pairs.guide_distance},

@@ -41,6 +41,8 @@ PipelineResult train_all(const PipelineOptions& o) {
   if (o.batch < 1 || (o.batch > 4 && o.batch % 4 != 0))
     throw std::invalid_argument("train all: --batch must be 1..4 or a multiple of 4");
   if (o.threads < 0) throw std::invalid_argument("train all: --threads must be >= 0");
+  if (!(o.vae_spectral_weight >= 0) || !std::isfinite(o.vae_spectral_weight))
+    throw std::invalid_argument("train all: vae_spectral_weight must be a finite number >= 0");
   if (!(o.vae_curvature_weight >= 0) || !std::isfinite(o.vae_curvature_weight))
     throw std::invalid_argument("train all: --vae-curvature-weight must be a finite number >= 0");
   if (o.out_dir.empty()) throw std::invalid_argument("train all: --out is required");
@@ -106,6 +108,7 @@ PipelineResult train_all(const PipelineOptions& o) {
   stage("vae (E, D)", o.steps_vae, [&] {
     TrainerOptions tv = t;
     tv.curvature_weight = o.vae_curvature_weight;
+    tv.spectral_weight = o.vae_spectral_weight;
     return train_vae(model, pool, tv);
   });
   nlohmann::json prior;
@@ -142,6 +145,7 @@ PipelineResult train_all(const PipelineOptions& o) {
   tr["steps"] = {{"superres", o.steps_superres}, {"vae", o.steps_vae}, {"guide", o.steps_guide}};
   tr["batch"] = o.batch;
   tr["vae_curvature_weight"] = o.vae_curvature_weight;
+  tr["vae_spectral_weight"] = o.vae_spectral_weight;
   if (!prior.is_null()) tr["beta_prior"] = prior;
   tr["pool_styles"] = o.pool;
   tr["groom_engine"] = groom::kEngineVersion;  // the pool's (cached textures of another version are rebuilt)

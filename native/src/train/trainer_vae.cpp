@@ -1,6 +1,6 @@
 // The residual VAE (PERM_REFERENCE §4.5, §8 `res-tex`): encoder E + residual decoder D on the normalised
 // residual channels 10..63; loss = 10·(L1 + L1 mask) + L_geo (K = 64, GT low + predicted residual; the
-// curvature term × curvature_weight, 1 in §8) + 1e-4·KL.
+// curvature term × curvature_weight, 1 in §8; plus spectral_weight × our spectral term, 0 in §8) + 1e-4·KL.
 #include <cmath>
 
 #include "perm/image.h"
@@ -31,10 +31,14 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
 
   if (!(o.curvature_weight >= 0) || !std::isfinite(o.curvature_weight))
     throw std::invalid_argument("train vae: curvature_weight must be a finite number >= 0");
+  if (!(o.spectral_weight >= 0) || !std::isfinite(o.spectral_weight))
+    throw std::invalid_argument("train vae: spectral_weight must be a finite number >= 0");
   GeoWeights geo_w;
   geo_w.cur = o.curvature_weight;
-  // "geo" is L_geo unweighted (§7.1), "cur" its curvature term; "loss" has the weighted sum.
-  detail::Run run("vae", o, {"loss", "l1", "l1_mask", "geo", "kl", "pos_mm", "cur"});
+  geo_w.spec = o.spectral_weight;
+  // "geo" is L_geo unweighted (§7.1), "cur" its curvature term, "spec" the spectral term (0 when its weight
+  // is 0: not computed); "loss" has the weighted sum.
+  detail::Run run("vae", o, {"loss", "l1", "l1_mask", "geo", "kl", "pos_mm", "cur", "spec"});
   Checkpoint ck;
   std::string file;
   uint64_t start = 0;
@@ -105,7 +109,8 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
     if (!std::isfinite(total))
       throw std::runtime_error("train vae: the loss is not finite at step " + std::to_string(step) +
                                " (lower the learning rate)");
-    run.record(step, {total, l1.value, l1m.value, geo.loss.total(), kl.value, 1e3 * geo.pos_error, geo.loss.cur},
+    run.record(step, {total, l1.value, l1m.value, geo.loss.total(), kl.value, 1e3 * geo.pos_error, geo.loss.cur,
+                      geo.loss.spec},
                double((step - start) * o.batch));
     if (run.snapshot_due(step)) {
       std::vector<GeometryTexture> ts;

@@ -12,6 +12,7 @@
 #include "perm/groom.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
+#include "perm/train/dataset.h"
 #include "perm/train/eval.h"
 
 using namespace perm;
@@ -286,6 +287,44 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   EXPECT_EQ(e3.pairs.curl_moved, 0.0);
   EXPECT_GT(e.pairs.beta_curl_share, 0.0) << "the random decoder's β changes the curls";
   EXPECT_TRUE(j["disentanglement"].contains("curl_moved_beta"));
+  // Per-style descriptors in the JSON: one row per held-out style / sample, averaging to the means reported.
+  {
+    const auto& rows = j["held_out"]["descriptors"]["rows"];
+    ASSERT_EQ(rows.size(), o.held_out);
+    ASSERT_EQ(j["samples"][0]["descriptors"]["rows"].size(), o.samples);
+    ASSERT_EQ(j["held_out"]["descriptors"]["names"].size(), size_t(train::StyleDescriptor::kSize));
+    double len = 0;
+    for (const auto& r : rows) len += r[0].get<double>() / double(rows.size());
+    EXPECT_NEAR(len, e.held_out_mean.length_mean, 1e-12);
+    EXPECT_EQ(e.samples[0].descriptors.size(), o.samples);
+  }
+  // Curls kept through the VAE: the GT side is the held-out textures' own curl statistics, computed here
+  // directly; the zeroed decoder's side is the same whatever the style's curls (its residual is constant).
+  {
+    const train::VaeCurls& vc = e.vae_curls;
+    ASSERT_EQ(vc.styles, o.held_out);
+    const int R = m.config().texture_resolution();
+    train::GroomTextureSource src(head, m.codec(), R, /*held_out=*/true);
+    double curl = 0;
+    for (size_t i = 0; i < o.held_out; ++i) {
+      const GeometryTexture t = src.texture(i);
+      std::vector<float> c;
+      size_t n = 0;
+      for (size_t q = 0; q < t.mask.size(); ++q)
+        if (t.mask[q]) {
+          for (int k = 0; k < kMaxCoeffs; ++k) c.push_back(t.coeffs[size_t(k) * t.mask.size() + q]);
+          ++n;
+        }
+      Strands s = Strands::uniform(n, kStrandSamples);
+      m.codec().decode_into(c.data(), kMaxCoeffs, n, kMaxCoeffs, nullptr, s.points.data());
+      curl += train::style_descriptor(s, head.centroid()).curl_ratio / double(o.held_out);
+    }
+    EXPECT_NEAR(vc.curl_ratio_gt, curl, 1e-9);
+    EXPECT_NEAR(e3.vae_curls.curl_ratio_gt, vc.curl_ratio_gt, 1e-12) << "the same held-out styles";
+    EXPECT_LE(vc.curly, vc.styles);
+    EXPECT_TRUE(j.contains("vae_curls"));
+    EXPECT_NE(text.find("curls kept"), std::string::npos);
+  }
   EXPECT_EQ(train::eval_report(e2).find("NOTE"), std::string::npos);
   train::ModelEval e4 = e2;
   e4.model_groom_engine = groom::kEngineVersion + 1;

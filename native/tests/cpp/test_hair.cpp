@@ -151,6 +151,77 @@ TEST(Hair, GeoLossWeightsScaleEachTermsGradient) {
   }
 }
 
+// The spectral term (ours, weight 0 by default): its gradient is the derivative of its value, it enters
+// total(w) but not §7.1's total(), and it is not computed at weight 0.
+TEST(Hair, GeoLossSpectralTermGradientMatchesFiniteDifferences) {
+  Strands target = helix(2, 12, 0.02f, 0.004f, 5);
+  Strands pred = helix(2, 12, 0.025f, 0.003f, 9, 0.004f);
+  // |S| is a cone at S = 0 (no derivative there): jitter z too, so that no axis has an all-zero spectrum.
+  std::mt19937 rng(3);
+  std::uniform_real_distribution<float> jitter(-0.002f, 0.002f);
+  for (size_t k = 2; k < pred.points.size(); k += 3) pred.points[k] += jitter(rng), target.points[k] += jitter(rng);
+  GeoWeights w;
+  w.spec = 40;
+  std::vector<float> g(pred.points.size());
+  const GeoLoss l = geo_loss(pred, target, g.data(), w);
+  EXPECT_GT(l.spec, 0.0);
+  EXPECT_DOUBLE_EQ(l.total(), l.pos + l.rot + l.cur);
+  EXPECT_NEAR(l.total(w), l.pos + l.rot + l.cur + 40 * l.spec, 1e-12);
+  EXPECT_EQ(geo_loss(pred, target).spec, 0.0);  // weight 0: not computed
+  const double eps = 1e-5;
+  double worst = 0;
+  for (size_t k = 0; k < pred.points.size(); ++k) {
+    Strands pp = pred, pm = pred;
+    pp.points[k] += float(eps);
+    pm.points[k] -= float(eps);
+    const double fd = (geo_loss(pp, target, nullptr, w).total(w) - geo_loss(pm, target, nullptr, w).total(w)) / (2 * eps);
+    EXPECT_NEAR(g[k], fd, 3e-2 + 2e-2 * std::fabs(fd)) << "coordinate " << k;
+    worst = std::max(worst, std::fabs(fd));
+  }
+  EXPECT_GT(worst, 0.1);  // the check had something to compare
+  // The spectral part alone, too (position/direction terms off).
+  GeoWeights only;
+  only.pos = only.rot = only.cur = 0;
+  only.spec = 1;
+  std::fill(g.begin(), g.end(), 0.f);
+  geo_loss(pred, target, g.data(), only);
+  for (size_t k = 0; k < pred.points.size(); ++k) {
+    Strands pp = pred, pm = pred;
+    pp.points[k] += float(eps);
+    pm.points[k] -= float(eps);
+    const double fd =
+        (geo_loss(pp, target, nullptr, only).spec - geo_loss(pm, target, nullptr, only).spec) / (2 * eps);
+    EXPECT_NEAR(g[k], fd, 1e-3 + 2e-2 * std::fabs(fd)) << "coordinate " << k;
+  }
+}
+
+// What the spectral term is for: a curl of the wrong phase matches the spectrum (the L1 of the points does
+// not), no curl, or a curl of another period, does not.
+TEST(Hair, GeoLossSpectralTermIgnoresTheCurlsPhase) {
+  const size_t n = 100;
+  const float r = 0.01f, h = 0.002f;
+  auto curl = [&](float phase, float freq) {
+    Strands s;
+    std::vector<float> p(3 * n);
+    for (size_t k = 0; k < n; ++k) {
+      const float t = freq * float(k) + phase;
+      p[3 * k] = r * std::cos(t), p[3 * k + 1] = r * std::sin(t), p[3 * k + 2] = -h * float(k);
+    }
+    s.add_strand(p.data(), n);
+    return s;
+  };
+  Strands straight = Strands::uniform(1, n);
+  for (size_t k = 0; k < n; ++k) straight.points[3 * k + 2] = -h * float(k);
+  GeoWeights w;
+  w.spec = 1;
+  const Strands b = curl(0.f, 0.6f);
+  const GeoLoss phase = geo_loss(curl(2.f, 0.6f), b, nullptr, w), none = geo_loss(straight, b, nullptr, w),
+                period = geo_loss(curl(2.f, 0.9f), b, nullptr, w);
+  EXPECT_GT(phase.pos, 0.005);             // the points are far apart
+  EXPECT_LT(phase.spec, 0.05 * none.spec);  // but the spectra agree
+  EXPECT_GT(period.spec, 0.5 * none.spec);  // another period is (nearly) as wrong as none
+}
+
 // Why the VAE's curvature term can be weighted up: two noise-free helices that differ only in the phase of
 // their curl have (almost) no curvature difference, though their points are far apart.
 TEST(Hair, GeoLossCurvatureTermIgnoresTheCurlsPhase) {

@@ -173,15 +173,36 @@ TEST_F(Trainers, VaeCurvatureWeightEntersTheLoss) {
   train::TrainerOptions o = options(3);
   o.curvature_weight = 25.f;
   train::TrainResult r = train::train_vae(m, *pool_, o);
-  const std::vector<std::string> want = {"loss", "l1", "l1_mask", "geo", "kl", "pos_mm", "cur"};
+  const std::vector<std::string> want = {"loss", "l1", "l1_mask", "geo", "kl", "pos_mm", "cur", "spec"};
   ASSERT_EQ(r.loss_names, want);
   for (const auto& row : r.losses) {
     EXPECT_GT(row[6], 0.0);
+    EXPECT_EQ(row[7], 0.0);  // spectral weight 0: not computed
     const double published = 10 * (row[1] + row[2]) + row[3] + 1e-4 * row[4];
     EXPECT_NEAR(row[0] - published, 24.0 * row[6], 1e-4 * row[0]);
   }
   for (float bad : {-1.f, std::nanf(""), INFINITY}) {
     o.curvature_weight = bad;
+    EXPECT_THROW(train::train_vae(m, *pool_, o), std::invalid_argument) << bad;
+  }
+}
+
+// The spectral term (ours): logged as "spec", in the loss times spectral_weight, on top of the published loss;
+// bad weights are refused.
+TEST_F(Trainers, VaeSpectralWeightEntersTheLoss) {
+  model::PermModel m = tiny_model();
+  train::TrainerOptions o = options(3);
+  o.spectral_weight = 40.f;
+  train::TrainResult r = train::train_vae(m, *pool_, o);
+  ASSERT_EQ(r.loss_names.size(), 8u);
+  ASSERT_EQ(r.loss_names[7], "spec");
+  for (const auto& row : r.losses) {
+    EXPECT_GT(row[7], 0.0);
+    const double published = 10 * (row[1] + row[2]) + row[3] + 1e-4 * row[4];
+    EXPECT_NEAR(row[0] - published, 40.0 * row[7], 1e-4 * row[0]);
+  }
+  for (float bad : {-1.f, std::nanf(""), INFINITY}) {
+    o.spectral_weight = bad;
     EXPECT_THROW(train::train_vae(m, *pool_, o), std::invalid_argument) << bad;
   }
 }

@@ -137,6 +137,17 @@ struct BetaSpread {
   int prior_components = 0;  // the model's β prior (PermModel::beta_prior_components); 0: N(0, I)
 };
 
+// Whether the VAE keeps the curls (section 3): the curl statistics of the held-out textures decoded as
+// they are (GT) and through E -> D (β = μ), both with the GT low-rank channels. A VAE that turns ringlets
+// into wavy hair keeps the curvature but loses the curl ratio (the chord shortening of a coherent helix).
+struct VaeCurls {
+  static constexpr double kCurlyThreshold = 0.3;  // GT curl ratio from which a style counts as curly
+  size_t styles = 0, curly = 0;
+  double curl_ratio_gt = 0, curl_ratio_e = 0;     // mean over the styles
+  double curly_gt = 0, curly_e = 0;               // mean over the curly styles (0 when none)
+  double curvature_gt = 0, curvature_e = 0;       // 1/m, mean over the styles
+};
+
 struct SampleQuality {
   float psi = 1.f;
   size_t samples = 0;
@@ -144,6 +155,7 @@ struct SampleQuality {
   ArtefactCounts artefacts;       // over every non-bald strand of every sample
   size_t bald = 0, roots = 0;     // roots dropped as bald / all roots, over all samples
   StyleDescriptor mean;           // mean descriptor of the samples
+  std::vector<StyleDescriptor> descriptors;  // one per sample, in sample order (what precision/recall saw)
 };
 
 struct Disentanglement {
@@ -173,9 +185,11 @@ struct ModelEval {
   CodecEval codec;                // section 1 (the model's own codec)
   StrandErrors superres, vae;     // sections 2, 3
   BetaSpread beta_spread;         // section 3
+  VaeCurls vae_curls;             // section 3
   ArtefactOptions artefact_limits;  // the limits used (max_length / max_extent from the held-out styles)
   ArtefactCounts held_out_artefacts;  // the same counter on the held-out styles (the data's own rate)
   StyleDescriptor held_out_mean;
+  std::vector<StyleDescriptor> held_out_descriptors;  // one per held-out style (through the codec)
   std::vector<SampleQuality> samples;  // section 4, one per ψ
   Disentanglement pairs;          // section 5
   ModelTiming timing;             // section 6

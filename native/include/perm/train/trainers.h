@@ -116,6 +116,10 @@ struct TrainerOptions {
   // does not depend on its phase, unlike the L1 on coefficients, which a decoder that cannot yet place the
   // phase of a curl minimises by emitting none (see docs/TRAINING_NETS.md, "Session 7").
   float curvature_weight = 1.f;
+  // VAE only: weight of the spectral-magnitude term (GeoLoss::spec, ours; 0 = §8 as published). Like the
+  // curvature term it ignores a curl's phase, but it asks for the curl's period and amplitude, not just for
+  // bends (docs/TRAINING_NETS.md, "Session 8").
+  float spectral_weight = 0.f;
   float unit_scale = 0.f;           // codec units -> the losses' units (0: centimetres from the codec's units)
   bool progress = true;             // progress line on stderr
   uint64_t stop_after = 0;          // stop after this many steps of this call (0: run to `steps`); tests
@@ -245,6 +249,7 @@ struct PipelineOptions {
   bool progress = true;
   GanOptions gan;                   // G's options (the head penetration term is on when its weight > 0)
   float vae_curvature_weight = 1.f; // TrainerOptions::curvature_weight of the VAE stage
+  float vae_spectral_weight = 0.f;  // TrainerOptions::spectral_weight of the VAE stage
   size_t beta_prior_styles = 1024;  // styles the β prior is fitted on after the VAE (fit_beta_prior); 0: none
 };
 struct PipelineResult {
