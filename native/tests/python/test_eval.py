@@ -100,3 +100,42 @@ def test_python_eval_model(tiny_model):
     assert len(d["samples"]) == 1
     with pytest.raises(ValueError, match="--held-out"):
         perm.eval_model(str(tiny_model), held_out=0)
+
+
+def _eval_descriptors_module():
+    import importlib.util
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[2] / "scripts" / "eval_descriptors.py"
+    spec = importlib.util.spec_from_file_location("eval_descriptors", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_json_keeps_per_style_descriptors_and_the_script_recomputes_the_report(cli_run):
+    """held_out / samples carry one descriptor row per style; native/scripts/eval_descriptors.py, which
+    standardises and applies the k-NN rule in numpy, gets the report's precision and recall back."""
+    r, out = cli_run
+    assert r.returncode == 0, r.stderr
+    j = json.loads(out.read_text())
+    names = j["held_out"]["descriptors"]["names"]
+    assert "curl_ratio" in names and "volume_extent" in names
+    assert len(j["held_out"]["descriptors"]["rows"]) == 4
+    for s in j["samples"]:
+        assert len(s["descriptors"]["rows"]) == 4 and all(len(row) == len(names) for row in s["descriptors"]["rows"])
+    res = _eval_descriptors_module().analyse(j, k=3)
+    for q, s in zip(res["psi"], j["samples"]):
+        assert q["precision"] == pytest.approx(s["precision"]) and q["recall"] == pytest.approx(s["recall"])
+        assert set(q["without"]) == set(names)
+    # Section 3's curls-kept figures are in the JSON too.
+    vc = j["vae_curls"]
+    assert vc["styles"] == 4 and 0 <= vc["curly"] <= 4 and vc["curl_ratio_gt"] >= 0
+
+
+def test_eval_descriptors_script_refuses_a_report_without_rows(tmp_path):
+    old = tmp_path / "old.json"
+    old.write_text(json.dumps({"held_out": {"descriptor_mean": {}}, "samples": []}))
+    mod = _eval_descriptors_module()
+    assert mod.main([str(old)]) == 1
+    with pytest.raises(ValueError, match="per-style descriptors"):
+        mod.analyse(json.loads(old.read_text()))

@@ -1,0 +1,97 @@
+#!/usr/bin/env python3
+"""Where precision / recall are lost: per-dimension figures from a `perm eval --json` report.
+
+    python3 native/scripts/eval_descriptors.py EVAL.json [--k 3]
+
+`perm eval` keeps every held-out style's and every sample's hairstyle descriptor (held_out.descriptors,
+samples[i].descriptors). This script standardises them as the eval does (by the held-out mean and sd) and
+prints, per ψ:
+  - the samples' mean as a z-score of the held-out distribution and their sd as a share of its sd, per
+    dimension (a share well below 1 is a dimension the samples collapse in);
+  - precision / recall recomputed from the rows (the same k-NN rule as the eval; they must equal the report's);
+  - precision / recall with each dimension left out (the dimension whose removal raises recall most is the
+    one that costs it most).
+"""
+import argparse
+import json
+import sys
+
+import numpy as np
+
+
+def knn_radii(x, k):
+    d = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
+    d.sort(axis=1)
+    return d[:, k]  # column 0 is the point itself
+
+
+def coverage(q, x, r):
+    d = np.linalg.norm(q[:, None, :] - x[None, :, :], axis=2)
+    return float((d <= r[None, :]).any(axis=1).mean())
+
+
+def precision_recall(real, fake, k):
+    """Kynkäänniemi et al. 2019 on standardised rows, as perm eval computes it."""
+    return coverage(fake, real, knn_radii(real, k)), coverage(real, fake, knn_radii(fake, k))
+
+
+def analyse(report, k=3):
+    """{"names", "held_out_mean", "held_out_sd", "psi": [{psi, precision, recall, z, sd_share, without}]}."""
+    try:
+        held = report["held_out"]["descriptors"]
+        names = list(held["names"])
+        real = np.asarray(held["rows"], dtype=float)
+    except (KeyError, TypeError) as e:
+        raise ValueError("the report has no per-style descriptors (held_out.descriptors); "
+                         "it predates them: rerun perm eval --json") from e
+    if real.ndim != 2 or real.shape[1] != len(names) or real.shape[0] <= k:
+        raise ValueError("held_out.descriptors: %s rows for %d names, need more than k = %d"
+                         % (real.shape, len(names), k))
+    mean, sd = real.mean(axis=0), real.std(axis=0)
+    sd[~(sd > 0)] = 1.0
+    real_s = (real - mean) / sd
+    out = {"names": names, "held_out_mean": mean.tolist(), "held_out_sd": sd.tolist(), "psi": []}
+    for s in report["samples"]:
+        fake = np.asarray(s["descriptors"]["rows"], dtype=float)
+        if fake.ndim != 2 or fake.shape[1] != len(names) or fake.shape[0] <= k:
+            raise ValueError("samples (psi %s): %s descriptor rows" % (s.get("psi"), fake.shape))
+        fake_s = (fake - mean) / sd
+        p, r = precision_recall(real_s, fake_s, k)
+        without = {}
+        for j, n in enumerate(names):
+            keep = [i for i in range(len(names)) if i != j]
+            without[n] = precision_recall(real_s[:, keep], fake_s[:, keep], k)
+        out["psi"].append({"psi": s["psi"], "precision": p, "recall": r, "z": fake_s.mean(axis=0).tolist(),
+                           "sd_share": fake_s.std(axis=0).tolist(), "without": without})
+    return out
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("report", help="perm eval --json output")
+    ap.add_argument("--k", type=int, default=3, help="k of the k-NN radii (perm eval's --k)")
+    a = ap.parse_args(argv)
+    try:
+        with open(a.report) as f:
+            report = json.load(f)
+        res = analyse(report, a.k)
+    except (OSError, ValueError) as e:
+        print("eval_descriptors: %s" % e, file=sys.stderr)
+        return 1
+    names = res["names"]
+    w = max(len(n) for n in names)
+    print("held-out: %d styles" % len(report["held_out"]["descriptors"]["rows"]))
+    for q in res["psi"]:
+        print("\npsi %.2f: precision %.3f, recall %.3f (recomputed from the rows)" % (q["psi"], q["precision"],
+                                                                                   q["recall"]))
+        print("  %-*s  %9s  %9s  %8s  %s" % (w, "dimension", "held mean", "held sd", "sample z", "sample sd share"
+                                             "   P / R without it"))
+        for j, n in enumerate(names):
+            pw, rw = q["without"][n]
+            print("  %-*s  %9.4g  %9.4g  %+8.2f  %8.2f          %.3f / %.3f" % (
+                w, n, res["held_out_mean"][j], res["held_out_sd"][j], q["z"][j], q["sd_share"][j], pw, rw))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
