@@ -125,6 +125,10 @@ void register_train_net_commands(CLI::App& app) {
       c->add_option("--d-lr", o->gan.d_lr, "discriminator learning rate")->capture_default_str();
       add_penetration(c, o->gan);
     }
+    if (w != "guide")
+      c->add_option("--adam-beta1", o->t.adam_beta1,
+                    "Adam beta1 (0 as published; 0.9 averages the steps of small batches)")
+          ->capture_default_str();
     if (w == "vae")
       c->add_option("--curvature-weight", o->t.curvature_weight,
                     "weight of L_geo's curvature term (1 as published; higher asks the decoder for curls "

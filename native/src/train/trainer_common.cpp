@@ -272,6 +272,7 @@ void check_options(const std::string& trainer, const TrainerOptions& o, const Tr
   if (o.steps < 1) throw std::invalid_argument(w + "steps must be >= 1 (got 0)");
   if (o.batch < 1 || o.batch > 256) throw std::invalid_argument(w + "batch must be in [1, 256]");
   if (!(o.lr > 0) || !std::isfinite(o.lr)) throw std::invalid_argument(w + "lr must be > 0");
+  if (!(o.adam_beta1 >= 0 && o.adam_beta1 < 1)) throw std::invalid_argument(w + "adam_beta1 must be in [0, 1)");
   if (o.geo_strands < 1) throw std::invalid_argument(w + "geo_strands must be >= 1");
   if (pool.size() == 0) throw std::invalid_argument(w + "the training pool is empty");
   if (model.codec().num_coeffs() != kMaxCoeffs)

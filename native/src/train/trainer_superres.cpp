@@ -21,7 +21,7 @@ TrainResult train_superres(model::PermModel& model, const TrainingPool& pool, co
   std::vector<nn::NamedBuffer> buffers = F.buffers();
   nn::AdamOptions ao;
   ao.lr = o.lr;
-  ao.beta1 = 0.f;
+  ao.beta1 = o.adam_beta1;
   ao.beta2 = 0.99f;
   nn::Adam adam(params, ao);
 

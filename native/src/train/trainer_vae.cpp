@@ -25,7 +25,7 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
   all.insert(all.end(), ep.begin(), ep.end());
   nn::AdamOptions ao;
   ao.lr = o.lr;
-  ao.beta1 = 0.f;
+  ao.beta1 = o.adam_beta1;
   ao.beta2 = 0.99f;
   nn::Adam adam(all, ao);
 

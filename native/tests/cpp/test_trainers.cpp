@@ -207,6 +207,25 @@ TEST_F(Trainers, VaeSpectralWeightEntersTheLoss) {
   }
 }
 
+// Adam β1 (ours for F and the VAE; 0 = §8): with bias correction the first step is the same whatever β1, the
+// following ones are not; values outside [0, 1) are refused before any work.
+TEST_F(Trainers, AdamBeta1ChangesTheStepsAfterTheFirst) {
+  model::PermModel a = tiny_model(), b = tiny_model();
+  train::TrainerOptions o = options(3);
+  const train::TrainResult ra = train::train_vae(a, *pool_, o);
+  o.adam_beta1 = 0.9f;
+  const train::TrainResult rb = train::train_vae(b, *pool_, o);
+  ASSERT_EQ(ra.losses.size(), 3u);
+  ASSERT_EQ(rb.losses.size(), 3u);
+  EXPECT_DOUBLE_EQ(ra.losses[0][0], rb.losses[0][0]);  // same weights, same batch
+  EXPECT_NE(ra.losses[2][0], rb.losses[2][0]);
+  for (float bad : {-0.1f, 1.f, std::nanf("")}) {
+    o.adam_beta1 = bad;
+    EXPECT_THROW(train::train_vae(b, *pool_, o), std::invalid_argument) << bad;
+    EXPECT_THROW(train::train_superres(b, *pool_, o), std::invalid_argument) << bad;
+  }
+}
+
 // fit_beta_prior: the Gaussian of the encoder's aggregate posterior (mean μ; Cov(μ) + diag(mean σ²) = AᵀA,
 // its axes by decreasing variance), and sample_beta then draws from it.
 TEST_F(Trainers, BetaPriorIsTheAggregatePosteriorAndSamplingFollowsIt) {

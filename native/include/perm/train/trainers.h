@@ -105,6 +105,9 @@ struct TrainerOptions {
   uint64_t steps = 1000;            // total steps; a resumed run continues up to this
   int batch = 4;                    // items per step (G: a multiple of 4, the minibatch-stddev group, or < 4)
   float lr = 0.002f;                // Adam (β1 0, β2 0.99, ε 1e-8; §8)
+  // Adam β1 of F and the VAE (§8: 0, as StyleGAN2's). Ours: at batch 4 a style is curly or straight, and the
+  // step follows that one batch; β1 0.9 averages over ~10 (G keeps 0: GAN updates want no momentum).
+  float adam_beta1 = 0.f;
   uint64_t seed = 1;                // data order and every random draw
   std::string dir;                  // checkpoints, CSV, snapshots; "" = none (no resume)
   uint64_t checkpoint_every = 500;  // steps between checkpoints (a last one is always written); 0: end only
