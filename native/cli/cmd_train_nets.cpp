@@ -135,6 +135,10 @@ void register_train_net_commands(CLI::App& app) {
                     "even before it can place their phase)")
           ->capture_default_str();
     if (w == "vae")
+      c->add_option("--l1-weight", o->t.coeff_l1_weight,
+                    "weight of the L1 on the normalised residual coefficients (10 as published)")
+          ->capture_default_str();
+    if (w == "vae")
       c->add_option("--spectral-weight", o->t.spectral_weight,
                     "weight of our phase-free spectral term of L_geo (0 as published; asks for a curl's period "
                     "and amplitude whatever its phase)")
@@ -154,6 +158,8 @@ void register_train_net_commands(CLI::App& app) {
   c->add_option("--vae-curvature-weight", o->vae_curvature_weight, "weight of the VAE's L_geo curvature term")
       ->capture_default_str();
   c->add_option("--vae-spectral-weight", o->vae_spectral_weight, "weight of the VAE's spectral term (0: as published)")
+      ->capture_default_str();
+  c->add_option("--vae-l1-weight", o->vae_coeff_l1_weight, "weight of the VAE's coefficient L1 (10: as published)")
       ->capture_default_str();
   c->add_option("--pool", o->pool, "groom styles in the training pool")->capture_default_str();
   c->add_option("--threads", o->threads, "OpenMP threads (0: default)")->capture_default_str();

@@ -41,6 +41,8 @@ PipelineResult train_all(const PipelineOptions& o) {
   if (o.batch < 1 || (o.batch > 4 && o.batch % 4 != 0))
     throw std::invalid_argument("train all: --batch must be 1..4 or a multiple of 4");
   if (o.threads < 0) throw std::invalid_argument("train all: --threads must be >= 0");
+  if (!(o.vae_coeff_l1_weight >= 0) || !std::isfinite(o.vae_coeff_l1_weight))
+    throw std::invalid_argument("train all: vae_coeff_l1_weight must be a finite number >= 0");
   if (!(o.vae_spectral_weight >= 0) || !std::isfinite(o.vae_spectral_weight))
     throw std::invalid_argument("train all: vae_spectral_weight must be a finite number >= 0");
   if (!(o.vae_curvature_weight >= 0) || !std::isfinite(o.vae_curvature_weight))
@@ -109,6 +111,7 @@ PipelineResult train_all(const PipelineOptions& o) {
     TrainerOptions tv = t;
     tv.curvature_weight = o.vae_curvature_weight;
     tv.spectral_weight = o.vae_spectral_weight;
+    tv.coeff_l1_weight = o.vae_coeff_l1_weight;
     return train_vae(model, pool, tv);
   });
   nlohmann::json prior;
@@ -146,6 +149,7 @@ PipelineResult train_all(const PipelineOptions& o) {
   tr["batch"] = o.batch;
   tr["vae_curvature_weight"] = o.vae_curvature_weight;
   tr["vae_spectral_weight"] = o.vae_spectral_weight;
+  tr["vae_l1_weight"] = o.vae_coeff_l1_weight;
   if (!prior.is_null()) tr["beta_prior"] = prior;
   tr["pool_styles"] = o.pool;
   tr["groom_engine"] = groom::kEngineVersion;  // the pool's (cached textures of another version are rebuilt)

@@ -1,5 +1,5 @@
 // The residual VAE (PERM_REFERENCE §4.5, §8 `res-tex`): encoder E + residual decoder D on the normalised
-// residual channels 10..63; loss = 10·(L1 + L1 mask) + L_geo (K = 64, GT low + predicted residual; the
+// residual channels 10..63; loss = 10·(L1 + L1 mask) (the coefficients' 10 is coeff_l1_weight) + L_geo (K = 64, GT low + predicted residual; the
 // curvature term × curvature_weight, 1 in §8; plus spectral_weight × our spectral term, 0 in §8) + 1e-4·KL.
 #include <cmath>
 
@@ -31,6 +31,8 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
 
   if (!(o.curvature_weight >= 0) || !std::isfinite(o.curvature_weight))
     throw std::invalid_argument("train vae: curvature_weight must be a finite number >= 0");
+  if (!(o.coeff_l1_weight >= 0) || !std::isfinite(o.coeff_l1_weight))
+    throw std::invalid_argument("train vae: coeff_l1_weight must be a finite number >= 0");
   if (!(o.spectral_weight >= 0) || !std::isfinite(o.spectral_weight))
     throw std::invalid_argument("train vae: spectral_weight must be a finite number >= 0");
   GeoWeights geo_w;
@@ -88,7 +90,7 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
     nn::Tensor gimg(out.image.shape());
     for (int64_t n = 0; n < B; ++n)
       for (int c = 0; c < kResidualCoeffs; ++c) {
-        const float f = 10.f / D.std_dev[c];
+        const float f = o.coeff_l1_weight / D.std_dev[c];
         const int64_t o0 = (n * kResidualCoeffs + c) * RR;
         for (int64_t i = 0; i < RR; ++i) gimg[o0 + i] = f * l1.grad[o0 + i];
       }
@@ -105,7 +107,7 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
     adam.step();
     E.update_w_avg(enc.mu);
 
-    const double total = 10.0 * (l1.value + l1m.value) + geo.loss.total(geo_w) + 1e-4 * kl.value;
+    const double total = double(o.coeff_l1_weight) * l1.value + 10.0 * l1m.value + geo.loss.total(geo_w) + 1e-4 * kl.value;
     if (!std::isfinite(total))
       throw std::runtime_error("train vae: the loss is not finite at step " + std::to_string(step) +
                                " (lower the learning rate)");

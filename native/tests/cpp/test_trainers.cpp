@@ -205,6 +205,16 @@ TEST_F(Trainers, VaeSpectralWeightEntersTheLoss) {
     o.spectral_weight = bad;
     EXPECT_THROW(train::train_vae(m, *pool_, o), std::invalid_argument) << bad;
   }
+  // The coefficients' L1 weight (10 in §8) scales that term of the loss alone.
+  model::PermModel m2 = tiny_model();
+  train::TrainerOptions o2 = options(3);
+  o2.coeff_l1_weight = 2.f;
+  const train::TrainResult r2 = train::train_vae(m2, *pool_, o2);
+  for (const auto& row : r2.losses) EXPECT_NEAR(row[0], 2 * row[1] + 10 * row[2] + row[3] + 1e-4 * row[4], 1e-4 * row[0]);
+  for (float bad : {-1.f, std::nanf(""), INFINITY}) {
+    o2.coeff_l1_weight = bad;
+    EXPECT_THROW(train::train_vae(m2, *pool_, o2), std::invalid_argument) << bad;
+  }
 }
 
 // Adam β1 (ours for F and the VAE; 0 = §8): with bias correction the first step is the same whatever β1, the

@@ -123,6 +123,10 @@ struct TrainerOptions {
   // curvature term it ignores a curl's phase, but it asks for the curl's period and amplitude, not just for
   // bends (docs/TRAINING_NETS.md, "Session 8").
   float spectral_weight = 0.f;
+  // VAE only: weight of the L1 on the normalised residual coefficients (§8: 10; the mask's L1 keeps 10). The L1
+  // is what a curl of unpredictable phase loses to (its best answer is no curl); lower it to let the
+  // phase-free terms lead.
+  float coeff_l1_weight = 10.f;
   float unit_scale = 0.f;           // codec units -> the losses' units (0: centimetres from the codec's units)
   bool progress = true;             // progress line on stderr
   uint64_t stop_after = 0;          // stop after this many steps of this call (0: run to `steps`); tests
@@ -253,6 +257,7 @@ struct PipelineOptions {
   GanOptions gan;                   // G's options (the head penetration term is on when its weight > 0)
   float vae_curvature_weight = 1.f; // TrainerOptions::curvature_weight of the VAE stage
   float vae_spectral_weight = 0.f;  // TrainerOptions::spectral_weight of the VAE stage
+  float vae_coeff_l1_weight = 10.f; // TrainerOptions::coeff_l1_weight of the VAE stage
   size_t beta_prior_styles = 1024;  // styles the β prior is fitted on after the VAE (fit_beta_prior); 0: none
 };
 struct PipelineResult {
