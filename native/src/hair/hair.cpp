@@ -202,7 +202,7 @@ double curvature_error(const Strands& a, const Strands& b) {
 namespace {
 
 // Hann-windowed DFT of centred segment vectors (see GeoLoss::spec): tables for m segments, frequencies
-// 1..m/2. cos_[f-1][k], sin_[f-1][k] already carry the window and the 1/m.
+// 1..m/2. cw[(f-1)*m + k], sw[(f-1)*m + k] = window_k · cos / sin(2π f k / m) / m.
 struct SpectralTables {
   size_t m = 0, F = 0;
   std::vector<double> cw, sw;

@@ -1,6 +1,7 @@
 // The residual VAE (PERM_REFERENCE §4.5, §8 `res-tex`): encoder E + residual decoder D on the normalised
-// residual channels 10..63; loss = 10·(L1 + L1 mask) (the coefficients' 10 is coeff_l1_weight) + L_geo (K = 64, GT low + predicted residual; the
-// curvature term × curvature_weight, 1 in §8; plus spectral_weight × our spectral term, 0 in §8) + 1e-4·KL.
+// residual channels 10..63; loss = 10·(L1 + L1 mask) + L_geo (K = 64, GT low + predicted residual) + 1e-4·KL.
+// Ours, each defaulting to §8: coeff_l1_weight (the coefficients' 10), curvature_weight (L_geo's curvature term,
+// 1) and spectral_weight (our phase-free spectral term, 0).
 #include <cmath>
 
 #include "perm/image.h"
