@@ -228,7 +228,9 @@ TEST_F(Trainers, AdamBeta1ChangesTheStepsAfterTheFirst) {
   ASSERT_EQ(ra.losses.size(), 3u);
   ASSERT_EQ(rb.losses.size(), 3u);
   EXPECT_DOUBLE_EQ(ra.losses[0][0], rb.losses[0][0]);  // same weights, same batch
-  EXPECT_NE(ra.losses[2][0], rb.losses[2][0]);
+  // Step 2's loss is taken after one update: the same update whatever β1 (bias-corrected first moment).
+  EXPECT_NEAR(ra.losses[1][0], rb.losses[1][0], 1e-5 * std::fabs(ra.losses[1][0]));
+  EXPECT_GT(std::fabs(ra.losses[2][0] - rb.losses[2][0]), 1e-4 * std::fabs(ra.losses[2][0]));
   for (float bad : {-0.1f, 1.f, std::nanf("")}) {
     o.adam_beta1 = bad;
     EXPECT_THROW(train::train_vae(b, *pool_, o), std::invalid_argument) << bad;
