@@ -129,20 +129,19 @@ void register_train_net_commands(CLI::App& app) {
       c->add_option("--adam-beta1", o->t.adam_beta1,
                     "Adam beta1 (0 as published; 0.9 averages the steps of small batches)")
           ->capture_default_str();
-    if (w == "vae")
+    if (w == "vae") {
       c->add_option("--curvature-weight", o->t.curvature_weight,
                     "weight of L_geo's curvature term (1 as published; higher asks the decoder for curls "
                     "even before it can place their phase)")
           ->capture_default_str();
-    if (w == "vae")
       c->add_option("--l1-weight", o->t.coeff_l1_weight,
                     "weight of the L1 on the normalised residual coefficients (10 as published)")
           ->capture_default_str();
-    if (w == "vae")
       c->add_option("--spectral-weight", o->t.spectral_weight,
                     "weight of our phase-free spectral term of L_geo (0 as published; asks for a curl's period "
                     "and amplitude whatever its phase)")
           ->capture_default_str();
+    }
     c->callback([o, w] { run_one(w, *o); });
   }
   auto o = std::make_shared<train::PipelineOptions>();

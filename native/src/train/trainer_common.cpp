@@ -266,6 +266,10 @@ void load_state(const Checkpoint& ck, const std::string& file, const std::string
   }
 }
 
+void require_weight(const std::string& what, float value) {
+  if (!(value >= 0) || !std::isfinite(value)) throw std::invalid_argument(what + " must be a finite number >= 0");
+}
+
 void check_options(const std::string& trainer, const TrainerOptions& o, const TrainingPool& pool,
                    const model::PermModel& model) {
   const std::string w = "train " + trainer + ": ";

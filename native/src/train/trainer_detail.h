@@ -60,6 +60,9 @@ class Run {
   std::chrono::steady_clock::time_point t0_;
 };
 
+// A loss weight from outside: finite and >= 0, else std::invalid_argument("<what> must be a finite number >= 0").
+void require_weight(const std::string& what, float value);
+
 // Validation shared by the trainers (names the trainer and field).
 void check_options(const std::string& trainer, const TrainerOptions& options, const TrainingPool& pool,
                    const model::PermModel& model);

@@ -41,12 +41,9 @@ PipelineResult train_all(const PipelineOptions& o) {
   if (o.batch < 1 || (o.batch > 4 && o.batch % 4 != 0))
     throw std::invalid_argument("train all: --batch must be 1..4 or a multiple of 4");
   if (o.threads < 0) throw std::invalid_argument("train all: --threads must be >= 0");
-  if (!(o.vae_coeff_l1_weight >= 0) || !std::isfinite(o.vae_coeff_l1_weight))
-    throw std::invalid_argument("train all: vae_coeff_l1_weight must be a finite number >= 0");
-  if (!(o.vae_spectral_weight >= 0) || !std::isfinite(o.vae_spectral_weight))
-    throw std::invalid_argument("train all: vae_spectral_weight must be a finite number >= 0");
-  if (!(o.vae_curvature_weight >= 0) || !std::isfinite(o.vae_curvature_weight))
-    throw std::invalid_argument("train all: --vae-curvature-weight must be a finite number >= 0");
+  detail::require_weight("train all: --vae-l1-weight", o.vae_coeff_l1_weight);
+  detail::require_weight("train all: --vae-spectral-weight", o.vae_spectral_weight);
+  detail::require_weight("train all: --vae-curvature-weight", o.vae_curvature_weight);
   if (o.out_dir.empty()) throw std::invalid_argument("train all: --out is required");
   const std::string head_dir = o.head_dir.empty() ? std::string(PERM_SOURCE_DIR) + "/assets/head" : o.head_dir;
   std::string codec_path = o.codec;

@@ -30,12 +30,9 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
   ao.beta2 = 0.99f;
   nn::Adam adam(all, ao);
 
-  if (!(o.curvature_weight >= 0) || !std::isfinite(o.curvature_weight))
-    throw std::invalid_argument("train vae: curvature_weight must be a finite number >= 0");
-  if (!(o.coeff_l1_weight >= 0) || !std::isfinite(o.coeff_l1_weight))
-    throw std::invalid_argument("train vae: coeff_l1_weight must be a finite number >= 0");
-  if (!(o.spectral_weight >= 0) || !std::isfinite(o.spectral_weight))
-    throw std::invalid_argument("train vae: spectral_weight must be a finite number >= 0");
+  detail::require_weight("train vae: curvature_weight", o.curvature_weight);
+  detail::require_weight("train vae: coeff_l1_weight", o.coeff_l1_weight);
+  detail::require_weight("train vae: spectral_weight", o.spectral_weight);
   GeoWeights geo_w;
   geo_w.cur = o.curvature_weight;
   geo_w.spec = o.spectral_weight;

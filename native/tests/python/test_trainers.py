@@ -134,8 +134,8 @@ def test_bad_inputs_fail_fast(perm_cli, tmp_path):
         (base + ["--out", str(blocker / "sub")], "cannot create"),
         (base + ["--out", str(tmp_path / "b"), "--codec", str(tmp_path / "missing.safetensors")], "missing.safetensors"),
         ([perm_cli, "train", "all", "--config", "huge", "--out", str(tmp_path / "c")], "huge"),
-        (base + ["--out", str(tmp_path / "d"), "--vae-spectral-weight", "-1"], "vae_spectral_weight"),
-        (base + ["--out", str(tmp_path / "e"), "--vae-l1-weight", "-1"], "vae_coeff_l1_weight"),
+        (base + ["--out", str(tmp_path / "d"), "--vae-spectral-weight", "-1"], "--vae-spectral-weight"),
+        (base + ["--out", str(tmp_path / "e"), "--vae-l1-weight", "-1"], "--vae-l1-weight"),
     ]
     for cmd, msg in cases:
         t0 = time.time()
