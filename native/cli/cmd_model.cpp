@@ -8,6 +8,10 @@
 #include <stdexcept>
 #include <string>
 
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
 #include "cli_latents.h"
 #include "commands.h"
 #include "perm/codec.h"
@@ -15,7 +19,9 @@
 #include "perm/hair.h"
 #include "perm/io.h"
 #include "perm/model/perm.h"
+#include "perm/safetensors.h"
 #include "perm/scalp.h"
+#include "perm/train/trainers.h"
 
 namespace perm::cli {
 namespace {
@@ -34,7 +40,10 @@ void print_info(const std::string& path) {
               c.texture_resolution(), c.superres.base_channels, (long long)n[1]);
   std::printf("  residual D + encoder E: %d² x %d coeffs, beta W+ %d x %d, %lld parameters\n", c.texture_resolution(),
               kResidualCoeffs, c.beta_ws(), c.residual.w_dim, (long long)n[2]);
-  if (m.has_beta_prior())
+  if (m.has_beta_prior() && m.beta_prior_mixture_size() > 1)
+    std::printf("  beta prior: a mixture of %d Gaussians, %d principal axes each (random beta are drawn from it)\n",
+                m.beta_prior_mixture_size(), m.beta_prior_components());
+  else if (m.has_beta_prior())
     std::printf("  beta prior: %d principal axes (random beta are drawn from it)\n", m.beta_prior_components());
   else
     std::printf("  beta prior: none (random beta ~ N(0, I), as published)\n");
@@ -140,7 +149,7 @@ void fit3d(const Fit3DArgs& a) {
 }  // namespace
 
 void register_model_commands(CLI::App& app) {
-  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert");
+  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert, fit-beta-prior");
   model->require_subcommand(1);
   {
     auto* info = model->add_subcommand("info", "Describe a model file (configuration, sizes, metadata)");
@@ -165,6 +174,75 @@ void register_model_commands(CLI::App& app) {
       m.save(r->out, {{"source", "random weights (perm model random, seed " + std::to_string(r->seed) + ")"},
                       {"licence", "generated data, no restrictions"}});
       std::printf("%s: random '%s' model written\n", r->out.c_str(), r->config.c_str());
+    });
+  }
+  {
+    auto* fp = model->add_subcommand("fit-beta-prior",
+                                     "Refit a trained model's beta prior on training styles (nothing else changes)");
+    struct P {
+      std::string in, out, pool_dir, textures, weights = "same", head = std::string(PERM_SOURCE_DIR) + "/assets/head";
+      size_t pool = 1024, styles = 1024;
+      int components = 1, threads = 0;
+      bool force = false;
+    };
+    auto p = std::make_shared<P>();
+    fp->add_option("in", p->in, "trained model file")->required()->check(CLI::ExistingFile);
+    fp->add_option("out", p->out, "new model file")->required();
+    fp->add_option("--pool-dir", p->pool_dir, "groom pool cache (as perm train's OUT/pool; built there if missing)");
+    fp->add_option("--pool", p->pool, "groom styles in that pool")->capture_default_str();
+    fp->add_option("--textures", p->textures, "fit on the texture files of this folder instead of a groom pool");
+    fp->add_option("--styles", p->styles, "styles encoded (evenly spaced over the pool)")->capture_default_str();
+    fp->add_option("--components", p->components,
+                   "Gaussians (1: one; K > 1: a mixture over k-means clusters of the encoded styles)")
+        ->capture_default_str();
+    fp->add_option("--weights", p->weights, "same (as the input) | f16 | f32")->capture_default_str();
+    fp->add_option("--threads", p->threads, "OpenMP threads (0: default)")->capture_default_str();
+    fp->add_option("--head", p->head, "head directory (for a groom pool)")->capture_default_str();
+    fp->add_flag("--force", p->force, "replace OUT if it exists");
+    fp->callback([p] {
+      // Every check before the encoding.
+      if (p->pool_dir.empty() == p->textures.empty())
+        throw std::invalid_argument("fit-beta-prior: give exactly one of --pool-dir and --textures");
+      if (p->styles < 1) throw std::invalid_argument("fit-beta-prior: --styles must be >= 1");
+      if (p->pool < 1) throw std::invalid_argument("fit-beta-prior: --pool must be >= 1");
+      if (p->components < 1 || p->components > model::kMaxBetaPriorMixture)
+        throw std::invalid_argument("fit-beta-prior: --components must be in [1, " +
+                                    std::to_string(model::kMaxBetaPriorMixture) + "]");
+      if (p->threads < 0) throw std::invalid_argument("fit-beta-prior: --threads must be >= 0");
+      std::error_code ec;
+      if (fs::exists(p->out) && fs::equivalent(p->in, p->out, ec))
+        throw std::invalid_argument(p->out + ": OUT is the input file; write to a new file");
+      if (fs::exists(p->out) && !p->force) throw std::invalid_argument(p->out + ": exists (pass --force to replace it)");
+      DType d = p->weights == "f16" ? DType::F16 : p->weights == "f32" ? DType::F32 : DType::U8;
+      if (d == DType::U8 && p->weights != "same")
+        throw std::invalid_argument("--weights: expected same, f16 or f32, got '" + p->weights + "'");
+      if (d == DType::U8) {
+        const TensorFile f = read_safetensors(p->in);
+        d = DType::F32;
+        for (const auto& [name, t] : f.tensors)
+          if (t.dtype == DType::F16) d = DType::F16;
+      }
+#ifdef _OPENMP
+      if (p->threads > 0) omp_set_num_threads(p->threads);
+#endif
+      PermModel m = PermModel::load(p->in);
+      const int R = m.config().texture_resolution();
+      const train::TrainingPool pool =
+          p->textures.empty() ? train::groom_pool(p->pool_dir, Head::load(p->head), m.codec(), R, p->pool)
+                              : train::TrainingPool::from_dir(p->textures, R);
+      const nlohmann::json prior =
+          nlohmann::json::parse(train::refit_beta_prior(m, pool, p->styles, p->components));
+      auto meta = m.metadata();
+      nlohmann::json tr = nlohmann::json::object();
+      if (meta.count("training")) {
+        tr = nlohmann::json::parse(meta["training"], nullptr, false);
+        if (!tr.is_object()) tr = nlohmann::json::object();
+      }
+      tr["beta_prior"] = prior;
+      meta["training"] = tr.dump();
+      m.save(p->out, meta, d);
+      std::printf("%s: beta prior refitted on %zu styles, %d Gaussian(s)\n", p->out.c_str(),
+                  prior["styles"].get<size_t>(), m.beta_prior_mixture_size());
     });
   }
   {

@@ -2,7 +2,9 @@
 // `train` command that cmd_train.cpp creates (fetched with get_subcommand; created here if absent).
 #include <cstdio>
 #include <filesystem>
+#include <map>
 #include <memory>
+#include <nlohmann/json.hpp>
 #include <stdexcept>
 #include <string>
 
@@ -24,6 +26,8 @@ struct NetOpts {
   std::string config = "compact", init, codec, out_dir, textures, head = std::string(PERM_SOURCE_DIR) + "/assets/head";
   size_t pool = 64;
   int threads = 0;
+  size_t beta_prior_styles = 1024;  // vae: refit the β prior after training (0: none)
+  int beta_prior_components = 1;
   train::TrainerOptions t;
   train::GanOptions gan;
 };
@@ -48,6 +52,9 @@ void add_common(CLI::App* c, NetOpts& o) {
 void run_one(const std::string& which, NetOpts& o) {
   if (o.t.steps < 1) throw std::invalid_argument("--steps must be >= 1");
   if (o.threads < 0) throw std::invalid_argument("--threads must be >= 0");
+  if (o.beta_prior_components < 1 || o.beta_prior_components > model::kMaxBetaPriorMixture)
+    throw std::invalid_argument("--beta-prior-components must be in [1, " +
+                                std::to_string(model::kMaxBetaPriorMixture) + "]");
 #ifdef _OPENMP
   if (o.threads > 0) omp_set_num_threads(o.threads);
 #endif
@@ -82,8 +89,44 @@ void run_one(const std::string& which, NetOpts& o) {
   train::TrainResult r = which == "superres" ? train::train_superres(*m, pool, o.t)
                          : which == "vae"    ? train::train_vae(*m, pool, o.t)
                                              : train::train_guide(*m, pool, o.t, o.gan, &head);
+  nlohmann::json prior;
+  if (which == "vae") {
+    // E changed, so a prior fitted to its old posterior (an --init model's) no longer fits.
+    if (o.beta_prior_styles > 0)
+      prior = nlohmann::json::parse(train::refit_beta_prior(*m, pool, o.beta_prior_styles, o.beta_prior_components));
+    else
+      m->set_beta_prior({}, {});
+  }
+  std::map<std::string, std::string> meta{{"source", "trained by perm train " + which}};
+  if (!o.init.empty()) {
+    // Fine-tuned from a trained model: keep its training record and add this run to it.
+    nlohmann::json tr = nlohmann::json::object();
+    const auto it = m->metadata().find("training");
+    if (it != m->metadata().end()) {
+      tr = nlohmann::json::parse(it->second, nullptr, false);
+      if (!tr.is_object()) tr = nlohmann::json::object();
+    }
+    nlohmann::json run{{"trainer", which},
+                       {"init", fs::path(o.init).filename().string()},
+                       {"steps", r.last_step},
+                       {"lr", o.t.lr},
+                       {"seconds_per_step", r.seconds_per_step()}};
+    if (which == "vae") {
+      run["curvature_weight"] = o.t.curvature_weight;
+      run["spectral_weight"] = o.t.spectral_weight;
+      run["l1_weight"] = o.t.coeff_l1_weight;
+      tr.erase("beta_prior");
+      if (!prior.is_null()) tr["beta_prior"] = prior;
+    }
+    tr["finetune"].push_back(run);
+    meta["training"] = tr.dump();
+    const auto src = m->metadata().find("source");
+    meta["source"] = (src != m->metadata().end() ? src->second + "; " : std::string()) + "fine-tuned by perm train " + which;
+  } else if (!prior.is_null()) {
+    meta["training"] = nlohmann::json{{"beta_prior", prior}}.dump();
+  }
   const std::string out = o.out_dir + "/perm_" + m->config().name + ".safetensors";
-  m->save(out, {{"source", "trained by perm train " + which}});
+  m->save(out, meta);
   std::printf("%s: steps %llu..%llu, %.3f s/step; %s\n", which.c_str(), (unsigned long long)r.first_step,
               (unsigned long long)r.last_step, r.seconds_per_step(), out.c_str());
   for (size_t c = 0; c < r.loss_names.size() && !r.losses.empty(); ++c)
@@ -137,6 +180,12 @@ void register_train_net_commands(CLI::App& app) {
       c->add_option("--l1-weight", o->t.coeff_l1_weight,
                     "weight of the L1 on the normalised residual coefficients (10 as published)")
           ->capture_default_str();
+      c->add_option("--beta-prior-styles", o->beta_prior_styles,
+                    "pool styles the beta prior is refitted on after training (0: none; random beta then ~ N(0, I))")
+          ->capture_default_str();
+      c->add_option("--beta-prior-components", o->beta_prior_components,
+                    "Gaussians in that prior (1: one; K > 1: a mixture over k-means clusters of the encoded styles)")
+          ->capture_default_str();
       c->add_option("--spectral-weight", o->t.spectral_weight,
                     "weight of our phase-free spectral term of L_geo (0 as published; asks for a curl's period "
                     "and amplitude whatever its phase)")
@@ -153,6 +202,10 @@ void register_train_net_commands(CLI::App& app) {
   c->add_option("--steps-vae", o->steps_vae, "VAE steps")->capture_default_str();
   c->add_option("--beta-prior-styles", o->beta_prior_styles,
                  "styles the beta prior is fitted on after the VAE (0: none; samples then draw beta ~ N(0, I))")
+      ->capture_default_str();
+  c->add_option("--beta-prior-components", o->beta_prior_components,
+                 "Gaussians in the beta prior (1: one Gaussian; K > 1: a mixture over k-means clusters of the "
+                 "encoded styles)")
       ->capture_default_str();
   c->add_option("--vae-curvature-weight", o->vae_curvature_weight, "weight of the VAE's L_geo curvature term")
       ->capture_default_str();

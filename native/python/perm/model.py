@@ -136,8 +136,14 @@ class Model:
     def beta_prior(self):
         """None (β ~ N(0, I), as published), or (mean (w_dim,), axes (k, w_dim)) of the model's β prior: a
         Gaussian fitted to the encoder's aggregate posterior after training; sample_beta draws
-        mean + z[:k] @ axes. Rows of axes are principal directions scaled by their standard deviation."""
+        mean + z[:k] @ axes. Rows of axes are principal directions scaled by their standard deviation.
+        A mixture prior (perm model fit-beta-prior --components K) gives (means (K, w_dim), axes (K, k, w_dim));
+        sample_beta picks Gaussian c with probability beta_prior_weights()[c]."""
         return self._m.beta_prior()
+
+    def beta_prior_weights(self):
+        """None without a β prior, else the weights (K,) of its Gaussians (array([1.]) for one Gaussian)."""
+        return self._m.beta_prior_weights()
 
     def sample(self, seed: int, truncation: float = 1.0, shared_draw: bool = False):
         """(theta, beta) in W+; shared_draw=True is the official behaviour (one draw for both)."""

@@ -170,16 +170,27 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
       .def("beta_prior", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->has_beta_prior()) return pyb::none();
-            const int64_t wd = h.model->config().residual.w_dim, k = h.model->beta_prior_components();
+            const pyb::ssize_t wd = h.model->config().residual.w_dim, k = h.model->beta_prior_components(),
+                               K = h.model->beta_prior_mixture_size();
             const auto& m = h.model->beta_prior_mean();
             const auto& a = h.model->beta_prior_axes();
-            pyb::array_t<float> mean(std::vector<pyb::ssize_t>{pyb::ssize_t(wd)});
-            pyb::array_t<float> axes(std::vector<pyb::ssize_t>{pyb::ssize_t(k), pyb::ssize_t(wd)});
+            // One Gaussian: (wd,), (k, wd); a mixture: (K, wd), (K, k, wd).
+            pyb::array_t<float> mean(K == 1 ? std::vector<pyb::ssize_t>{wd} : std::vector<pyb::ssize_t>{K, wd});
+            pyb::array_t<float> axes(K == 1 ? std::vector<pyb::ssize_t>{k, wd} : std::vector<pyb::ssize_t>{K, k, wd});
             std::copy(m.begin(), m.end(), mean.mutable_data());
             std::copy(a.begin(), a.end(), axes.mutable_data());
             return pyb::make_tuple(mean, axes);
           }, "None, or (mean (w_dim,), axes (k, w_dim)): the Gaussian sample_beta draws from, w = mean + z[:k] @ axes "
-             "(rows: principal axes scaled by their standard deviation, largest first).")
+             "(rows: principal axes scaled by their standard deviation, largest first). A mixture prior: "
+             "(means (K, w_dim), axes (K, k, w_dim)), with beta_prior_weights().")
+      .def("beta_prior_weights", [](ModelHandle& h) -> pyb::object {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            if (!h.model->has_beta_prior()) return pyb::none();
+            const auto& w = h.model->beta_prior_weights();
+            pyb::array_t<float> out(std::vector<pyb::ssize_t>{pyb::ssize_t(w.size())});
+            std::copy(w.begin(), w.end(), out.mutable_data());
+            return std::move(out);
+          }, "None, or the weights (K,) of the prior's Gaussians (K = 1: one Gaussian), summing to 1.")
       .def("sample", [](ModelHandle& h, uint64_t seed, float psi, bool shared) {
             std::pair<nn::Tensor, nn::Tensor> tb;
             {

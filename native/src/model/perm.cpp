@@ -185,8 +185,15 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
   f.tensors["superres.knn_index"] = perm::Tensor::from<int64_t>(superres_->knn_index(), {int64_t(superres_->knn_index().size())});
   if (has_beta_prior()) {
     const int64_t wd = cfg_.residual.w_dim;
-    f.tensors["residual.beta_prior.mean"] = perm::Tensor::from<float>(beta_prior_mean_, {wd});
-    f.tensors["residual.beta_prior.axes"] = perm::Tensor::from<float>(beta_prior_axes_, {beta_prior_components(), wd});
+    const int64_t K = beta_prior_mixture_size(), k = beta_prior_components();
+    if (K == 1) {
+      f.tensors["residual.beta_prior.mean"] = perm::Tensor::from<float>(beta_prior_mean_, {wd});
+      f.tensors["residual.beta_prior.axes"] = perm::Tensor::from<float>(beta_prior_axes_, {k, wd});
+    } else {
+      f.tensors["residual.beta_prior.mean"] = perm::Tensor::from<float>(beta_prior_mean_, {K, wd});
+      f.tensors["residual.beta_prior.axes"] = perm::Tensor::from<float>(beta_prior_axes_, {K, k, wd});
+      f.tensors["residual.beta_prior.weights"] = perm::Tensor::from<float>(beta_prior_weights_, {K});
+    }
   }
   add_codec(f, "guide.", guide_codec_);
   add_codec(f, "superres.", superres_codec_);
@@ -276,22 +283,46 @@ void PermModel::load_file(const TensorFile& f) {
     const bool half = w.half_ok && f.at(name).dtype == DType::F16;
     f.expect(name, half ? DType::F16 : w.dtype, w.shape);
   }
-  // The optional β prior: both tensors or neither, F32, mean [w_dim], axes [k, w_dim].
+  // The optional β prior: mean and axes or neither, F32. One Gaussian: mean [w_dim], axes [k, w_dim]; a
+  // mixture: mean [K, w_dim], axes [K, k, w_dim], weights [K].
   const bool prior_mean = f.has("residual.beta_prior.mean"), prior_axes = f.has("residual.beta_prior.axes");
+  const bool prior_weights = f.has("residual.beta_prior.weights");
   if (prior_mean != prior_axes)
     throw std::invalid_argument(src + ": the beta prior needs both 'residual.beta_prior.mean' and "
                                 "'residual.beta_prior.axes' (the file has only one)");
+  if (prior_weights && !prior_mean)
+    throw std::invalid_argument(src + ": 'residual.beta_prior.weights' without the prior's mean and axes");
   if (prior_mean) {
     const int64_t wd = cfg_.residual.w_dim;
-    f.expect("residual.beta_prior.mean", DType::F32, {wd});
+    const std::string w = std::to_string(wd);
+    const perm::Tensor& mt = f.at("residual.beta_prior.mean");
     const perm::Tensor& ax = f.at("residual.beta_prior.axes");
-    if (ax.shape.size() != 2 || ax.shape[1] != wd || ax.shape[0] < 1 || ax.shape[0] > wd)
-      throw std::invalid_argument(src + ": 'residual.beta_prior.axes' must be [k, " + std::to_string(wd) +
-                                  "] with 1 <= k <= " + std::to_string(wd));
+    if (mt.shape.size() == 2) {
+      const int64_t K = mt.shape[0];
+      if (K < 2 || K > kMaxBetaPriorMixture || mt.shape[1] != wd)
+        throw std::invalid_argument(src + ": 'residual.beta_prior.mean' must be [" + w + "] or [K, " + w +
+                                    "] with 2 <= K <= " + std::to_string(kMaxBetaPriorMixture));
+      if (!prior_weights)
+        throw std::invalid_argument(src + ": a mixture beta prior (mean [K, " + w +
+                                    "]) needs 'residual.beta_prior.weights' [K]");
+      f.expect("residual.beta_prior.mean", DType::F32, mt.shape);
+      f.expect("residual.beta_prior.weights", DType::F32, {K});
+      if (ax.shape.size() != 3 || ax.shape[0] != K || ax.shape[2] != wd || ax.shape[1] < 1 || ax.shape[1] > wd)
+        throw std::invalid_argument(src + ": 'residual.beta_prior.axes' must be [" + std::to_string(K) + ", k, " + w +
+                                    "] with 1 <= k <= " + w + " (the mean is [K, w_dim])");
+    } else {
+      f.expect("residual.beta_prior.mean", DType::F32, {wd});
+      if (prior_weights)
+        throw std::invalid_argument(src + ": 'residual.beta_prior.weights' belongs to a mixture prior, whose mean is "
+                                    "[K, " + w + "]; this mean is [" + w + "]");
+      if (ax.shape.size() != 2 || ax.shape[1] != wd || ax.shape[0] < 1 || ax.shape[0] > wd)
+        throw std::invalid_argument(src + ": 'residual.beta_prior.axes' must be [k, " + w + "] with 1 <= k <= " + w);
+    }
     f.expect("residual.beta_prior.axes", DType::F32, ax.shape);
   }
   for (const auto& [name, t] : f.tensors)
-    if (!want.count(name) && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes")
+    if (!want.count(name) && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes" &&
+        name != "residual.beta_prior.weights")
       throw std::invalid_argument(src + ": unexpected tensor '" + name + "' (not part of configuration '" +
                                   cfg_.name + "')");
 
@@ -326,8 +357,10 @@ void PermModel::load_file(const TensorFile& f) {
     if (!(std_dev[i] > 0)) throw std::invalid_argument(src + ": residual.std must be positive");
   if (prior_mean) {
     try {
-      set_beta_prior(f.at("residual.beta_prior.mean").as<float>("residual.beta_prior.mean"),
-                     f.at("residual.beta_prior.axes").as<float>("residual.beta_prior.axes"));
+      set_beta_prior_mixture(prior_weights ? f.at("residual.beta_prior.weights").as<float>("residual.beta_prior.weights")
+                                           : std::vector<float>{1.f},
+                             f.at("residual.beta_prior.mean").as<float>("residual.beta_prior.mean"),
+                             f.at("residual.beta_prior.axes").as<float>("residual.beta_prior.axes"));
     } catch (const std::invalid_argument& e) {
       throw std::invalid_argument(src + ": " + e.what());
     }
@@ -419,12 +452,27 @@ nn::Tensor PermModel::sample_beta(uint64_t seed) {
   nn::Tensor w({wd});
   rng.fill_normal(w);
   if (has_beta_prior()) {
-    // w = mean + Σ_i z_i axes_i with z = the first k values of the same draw.
+    // w = mean_c + Σ_i z_i axes_c,i with z = the first k values of the same draw; the component c of a mixture
+    // from the next value of the stream (one Gaussian draws nothing more, as before mixtures existed).
     const int k = beta_prior_components();
-    std::vector<double> acc(beta_prior_mean_.begin(), beta_prior_mean_.end());
+    size_t c = 0;
+    if (beta_prior_weights_.size() > 1) {
+      const double u = rng.uniform();
+      double cum = 0;
+      c = beta_prior_weights_.size() - 1;
+      for (size_t i = 0; i + 1 < beta_prior_weights_.size(); ++i) {
+        cum += beta_prior_weights_[i];
+        if (u < cum) {
+          c = i;
+          break;
+        }
+      }
+    }
+    const float* mean = beta_prior_mean_.data() + c * size_t(wd);
+    std::vector<double> acc(mean, mean + wd);
     for (int i = 0; i < k; ++i) {
       const double zi = w[i];
-      const float* a = beta_prior_axes_.data() + size_t(i) * size_t(wd);
+      const float* a = beta_prior_axes_.data() + (c * size_t(k) + size_t(i)) * size_t(wd);
       for (int64_t j = 0; j < wd; ++j) acc[size_t(j)] += zi * a[j];
     }
     for (int64_t j = 0; j < wd; ++j) w[j] = float(acc[size_t(j)]);
@@ -437,24 +485,43 @@ int PermModel::beta_prior_components() const {
 }
 
 void PermModel::set_beta_prior(const std::vector<float>& mean, const std::vector<float>& axes) {
+  set_beta_prior_mixture(mean.empty() && axes.empty() ? std::vector<float>{} : std::vector<float>{1.f}, mean, axes);
+}
+
+void PermModel::set_beta_prior_mixture(const std::vector<float>& weights, const std::vector<float>& means,
+                                       const std::vector<float>& axes) {
   const size_t wd = size_t(cfg_.residual.w_dim);
-  if (mean.empty() && axes.empty()) {
+  if (weights.empty() && means.empty() && axes.empty()) {
     beta_prior_mean_.clear();
     beta_prior_axes_.clear();
+    beta_prior_weights_.clear();
     return;
   }
-  if (mean.size() != wd)
-    throw std::invalid_argument("beta prior: mean has " + std::to_string(mean.size()) + " values, expected w_dim = " +
-                                std::to_string(wd));
-  if (axes.empty() || axes.size() % wd != 0 || axes.size() / wd > wd)
-    throw std::invalid_argument("beta prior: axes must be [k, " + std::to_string(wd) + "] with 1 <= k <= " +
-                                std::to_string(wd) + " (got " + std::to_string(axes.size()) + " values)");
-  for (float v : mean)
+  const size_t K = weights.size();
+  const std::string w = std::to_string(wd);
+  if (K < 1 || K > size_t(kMaxBetaPriorMixture))
+    throw std::invalid_argument("beta prior: weights must hold one value per component, 1 to " +
+                                std::to_string(kMaxBetaPriorMixture) + " (got " + std::to_string(K) + ")");
+  double sum = 0;
+  for (float v : weights) {
+    if (!(std::isfinite(v) && v > 0)) throw std::invalid_argument("beta prior: every component weight must be finite and > 0");
+    sum += v;
+  }
+  if (means.size() != K * wd)
+    throw std::invalid_argument("beta prior: mean has " + std::to_string(means.size()) + " values, expected " +
+                                (K == 1 ? "w_dim = " + w : std::to_string(K) + " x w_dim = " + std::to_string(K * wd)));
+  if (axes.empty() || axes.size() % (K * wd) != 0 || axes.size() / (K * wd) > wd)
+    throw std::invalid_argument("beta prior: axes must be [" + (K == 1 ? std::string() : std::to_string(K) + ", ") +
+                                "k, " + w + "] with 1 <= k <= " + w + " (got " + std::to_string(axes.size()) +
+                                " values)");
+  for (float v : means)
     if (!std::isfinite(v)) throw std::invalid_argument("beta prior: mean has a non-finite value");
   for (float v : axes)
     if (!std::isfinite(v)) throw std::invalid_argument("beta prior: axes have a non-finite value");
-  beta_prior_mean_ = mean;
+  beta_prior_mean_ = means;
   beta_prior_axes_ = axes;
+  beta_prior_weights_.resize(K);
+  for (size_t c = 0; c < K; ++c) beta_prior_weights_[c] = float(double(weights[c]) / sum);
 }
 
 std::pair<nn::Tensor, nn::Tensor> PermModel::sample(uint64_t seed, float psi, bool shared_draw) {

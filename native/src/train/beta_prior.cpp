@@ -1,17 +1,100 @@
-// The β prior (PermModel::set_beta_prior): a Gaussian fitted to the trained encoder's aggregate posterior.
+// The β prior (PermModel::set_beta_prior_mixture): a Gaussian, or a mixture of K Gaussians, fitted to the
+// trained encoder's aggregate posterior.
 #include <Eigen/Dense>
 #include <algorithm>
 #include <cmath>
+#include <limits>
+#include <nlohmann/json.hpp>
 #include <stdexcept>
 
 #include "perm/model/encoder.h"
+#include "perm/nn/tensor.h"
 #include "perm/train/trainers.h"
 
 namespace perm::train {
+namespace {
 
-BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items) {
+// Covariance rows √λ_i · v_i by decreasing λ (all wd of them) into axes[offset ...]; returns the λ.
+std::vector<double> principal_axes(const Eigen::MatrixXd& cov, std::vector<float>& axes, size_t offset) {
+  const int wd = int(cov.rows());
+  Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> es(cov);
+  if (es.info() != Eigen::Success) throw std::runtime_error("beta prior: the eigen decomposition failed");
+  std::vector<double> lambdas;
+  // Eigen sorts eigenvalues ascending: row i of axes is the i-th largest.
+  for (int i = 0; i < wd; ++i) {
+    const int c = wd - 1 - i;
+    const double lambda = std::max(0.0, es.eigenvalues()[c]);
+    lambdas.push_back(lambda);
+    const double s = std::sqrt(lambda);
+    for (int j = 0; j < wd; ++j) axes[offset + size_t(i) * wd + j] = float(s * es.eigenvectors()(j, c));
+  }
+  return lambdas;
+}
+
+// Lloyd's k-means with k-means++ seeding (our Rng, fixed seed: the fit is deterministic) on the rows of x.
+// Returns each row's cluster; clusters that end empty are dropped (labels renumbered 0 .. K'-1).
+std::vector<int> kmeans(const Eigen::MatrixXd& x, int k) {
+  const Eigen::Index n = x.rows();
+  nn::Rng rng(0x6b6d65616e73ull);
+  Eigen::MatrixXd c(k, x.cols());
+  c.row(0) = x.row(Eigen::Index(rng.next_u64() % uint64_t(n)));
+  Eigen::VectorXd d2 = (x.rowwise() - c.row(0)).rowwise().squaredNorm();
+  for (int j = 1; j < k; ++j) {
+    // Next centre with probability ∝ squared distance to the nearest chosen one (any row if all are 0).
+    const double total = d2.sum();
+    Eigen::Index pick = n - 1;
+    if (total > 0) {
+      double u = double(rng.uniform()) * total;
+      for (Eigen::Index i = 0; i < n; ++i) {
+        u -= d2[i];
+        if (u < 0) {
+          pick = i;
+          break;
+        }
+      }
+    } else {
+      pick = Eigen::Index(rng.next_u64() % uint64_t(n));
+    }
+    c.row(j) = x.row(pick);
+    d2 = d2.cwiseMin((x.rowwise() - c.row(j)).rowwise().squaredNorm());
+  }
+  std::vector<int> label(size_t(n), -1);
+  for (int iter = 0; iter < 200; ++iter) {
+    bool changed = false;
+    for (Eigen::Index i = 0; i < n; ++i) {
+      int best = 0;
+      double bd = std::numeric_limits<double>::infinity();
+      for (int j = 0; j < k; ++j) {
+        const double d = (x.row(i) - c.row(j)).squaredNorm();
+        if (d < bd) bd = d, best = j;
+      }
+      if (label[size_t(i)] != best) label[size_t(i)] = best, changed = true;
+    }
+    if (!changed) break;
+    Eigen::MatrixXd sum = Eigen::MatrixXd::Zero(k, x.cols());
+    std::vector<int> count(size_t(k), 0);
+    for (Eigen::Index i = 0; i < n; ++i) sum.row(label[size_t(i)]) += x.row(i), ++count[size_t(label[size_t(i)])];
+    for (int j = 0; j < k; ++j)
+      if (count[size_t(j)] > 0) c.row(j) = sum.row(j) / double(count[size_t(j)]);
+  }
+  std::vector<int> renumber(size_t(k), -1);
+  int next = 0;
+  for (int& l : label) {
+    if (renumber[size_t(l)] < 0) renumber[size_t(l)] = next++;
+    l = renumber[size_t(l)];
+  }
+  return label;
+}
+
+}  // namespace
+
+BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components) {
   if (pool.size() == 0) throw std::invalid_argument("beta prior: the pool is empty");
   if (max_items < 1) throw std::invalid_argument("beta prior: needs at least 1 style");
+  if (components < 1 || components > model::kMaxBetaPriorMixture)
+    throw std::invalid_argument("beta prior: components must be in [1, " +
+                                std::to_string(model::kMaxBetaPriorMixture) + "] (got " +
+                                std::to_string(components) + ")");
   const model::PermConfig& cfg = model.config();
   const int wd = cfg.residual.w_dim, g = cfg.guide_resolution();
   const size_t n = std::min(max_items, pool.size());
@@ -19,8 +102,7 @@ BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, s
   model::ResidualDecoder& D = model.residual();
   E.set_training(false);  // running BatchNorm statistics, as encode_beta uses them
   // μ and σ² of every style (evenly spaced pool items), in batches.
-  Eigen::MatrixXd mu(Eigen::Index(n), wd);
-  Eigen::VectorXd var_sum = Eigen::VectorXd::Zero(wd);
+  Eigen::MatrixXd mu(Eigen::Index(n), wd), var(Eigen::Index(n), wd);
   const size_t batch = 8;
   for (size_t s = 0; s < n; s += batch) {
     std::vector<size_t> idx;
@@ -30,33 +112,71 @@ BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, s
     for (size_t k = 0; k < idx.size(); ++k)
       for (int j = 0; j < wd; ++j) {
         mu(Eigen::Index(s + k), j) = enc.mu.at({int64_t(k), j});
-        var_sum[j] += std::exp(double(enc.logvar.at({int64_t(k), j})));
+        var(Eigen::Index(s + k), j) = std::exp(double(enc.logvar.at({int64_t(k), j})));
       }
   }
-  // Aggregate posterior (a mixture of N(μ_n, diag σ_n²)): mean = mean μ, covariance = Cov(μ) + diag(mean σ²).
-  const Eigen::RowVectorXd mean = mu.colwise().mean();
-  const Eigen::MatrixXd x = mu.rowwise() - mean;
-  // One style: only its own posterior noise (no spread of μ to estimate).
-  Eigen::MatrixXd cov = n > 1 ? Eigen::MatrixXd(x.transpose() * x / double(n - 1)) : Eigen::MatrixXd::Zero(wd, wd);
-  cov.diagonal() += var_sum / double(n);
-  Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> es(cov);
-  if (es.info() != Eigen::Success) throw std::runtime_error("beta prior: the eigen decomposition failed");
+  // The aggregate posterior (a mixture of N(μ_n, diag σ_n²)) as one Gaussian: mean = mean μ, covariance =
+  // Cov(μ) + diag(mean σ²). Its λ are the fit's summary whatever the number of components.
+  auto gaussian = [&](const std::vector<Eigen::Index>& rows, Eigen::RowVectorXd& mean) {
+    const Eigen::Index m = Eigen::Index(rows.size());
+    Eigen::MatrixXd x(m, wd), v(m, wd);
+    for (Eigen::Index i = 0; i < m; ++i) x.row(i) = mu.row(rows[size_t(i)]), v.row(i) = var.row(rows[size_t(i)]);
+    mean = x.colwise().mean();
+    const Eigen::MatrixXd xc = x.rowwise() - mean;
+    // One style: only its own posterior noise (no spread of μ to estimate).
+    Eigen::MatrixXd cov = m > 1 ? Eigen::MatrixXd(xc.transpose() * xc / double(m - 1)) : Eigen::MatrixXd::Zero(wd, wd);
+    cov.diagonal() += v.colwise().mean().transpose();
+    return cov;
+  };
+  std::vector<Eigen::Index> all(n);
+  for (size_t i = 0; i < n; ++i) all[i] = Eigen::Index(i);
   BetaPriorFit fit;
   fit.styles = n;
-  fit.mean.assign(mean.data(), mean.data() + wd);
-  fit.axes.resize(size_t(wd) * wd);
-  // Eigen sorts eigenvalues ascending: row i of axes is the i-th largest, √λ · v.
-  for (int i = 0; i < wd; ++i) {
-    const int c = wd - 1 - i;
-    const double lambda = std::max(0.0, es.eigenvalues()[c]);
-    fit.variances.push_back(lambda);
-    const double s = std::sqrt(lambda);
-    for (int j = 0; j < wd; ++j) fit.axes[size_t(i) * wd + j] = float(s * es.eigenvectors()(j, c));
+  Eigen::RowVectorXd mean;
+  const Eigen::MatrixXd cov = gaussian(all, mean);
+  if (components == 1) {
+    fit.mean.assign(mean.data(), mean.data() + wd);
+    fit.axes.resize(size_t(wd) * wd);
+    fit.variances = principal_axes(cov, fit.axes, 0);
+    fit.weights = {1.f};
+  } else {
+    Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> es(cov);
+    if (es.info() != Eigen::Success) throw std::runtime_error("beta prior: the eigen decomposition failed");
+    for (int i = wd - 1; i >= 0; --i) fit.variances.push_back(std::max(0.0, es.eigenvalues()[i]));
+    // K clusters of μ (at most one per style); each component is that cluster's Gaussian as above.
+    const std::vector<int> label = kmeans(mu, int(std::min<size_t>(size_t(components), n)));
+    const int K = 1 + *std::max_element(label.begin(), label.end());
+    fit.axes.resize(size_t(K) * wd * wd);
+    for (int c = 0; c < K; ++c) {
+      std::vector<Eigen::Index> rows;
+      for (size_t i = 0; i < n; ++i)
+        if (label[i] == c) rows.push_back(Eigen::Index(i));
+      Eigen::RowVectorXd mc;
+      const Eigen::MatrixXd cc = gaussian(rows, mc);
+      fit.mean.insert(fit.mean.end(), mc.data(), mc.data() + wd);
+      principal_axes(cc, fit.axes, size_t(c) * wd * wd);
+      fit.weights.push_back(float(double(rows.size()) / double(n)));
+    }
   }
+  fit.components = int(fit.weights.size());
   fit.total_variance = 0;
   for (double v : fit.variances) fit.total_variance += v;
-  fit.posterior_variance = var_sum.sum() / double(n);
+  fit.posterior_variance = var.colwise().mean().sum();
   return fit;
+}
+
+std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components) {
+  const BetaPriorFit fit = fit_beta_prior(model, pool, max_items, components);
+  model.set_beta_prior_mixture(fit.weights, fit.mean, fit.axes);
+  double acc = 0;
+  size_t k90 = 0;
+  while (k90 < fit.variances.size() && acc < 0.9 * fit.total_variance) acc += fit.variances[k90++];
+  return nlohmann::json{{"styles", fit.styles},
+                        {"total_variance", fit.total_variance},
+                        {"posterior_variance", fit.posterior_variance},
+                        {"components_for_90_percent", k90},
+                        {"mixture_components", fit.components}}
+      .dump();
 }
 
 }  // namespace perm::train

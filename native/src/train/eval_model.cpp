@@ -444,6 +444,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       e.beta_spread.encoded = se / double(nspread);
       e.beta_spread.sampled = ss / double(nspread);
       e.beta_spread.prior_components = model.beta_prior_components();
+      e.beta_spread.prior_mixture = model.beta_prior_mixture_size();
     }
     model.invalidate();
   }
@@ -660,7 +661,10 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
   count(1e3 * e.vae.position, t.vae_mm, true);
   o << "   beta's effect: consecutive styles' residual textures differ by " << fmt("%.3f", e.beta_spread.data)
     << " std; decoded through E by " << fmt("%.3f", e.beta_spread.encoded) << ", from random beta ("
-    << (e.beta_spread.prior_components > 0 ? "the model's beta prior" : "N(0, I)") << ") by "
+    << (e.beta_spread.prior_mixture > 1   ? "the model's beta prior, " + std::to_string(e.beta_spread.prior_mixture) + " Gaussians"
+        : e.beta_spread.prior_components > 0 ? std::string("the model's beta prior")
+                                              : std::string("N(0, I)"))
+    << ") by "
     << fmt("%.3f", e.beta_spread.sampled) << " (" << e.beta_spread.pairs << " pairs; 0 = beta ignored)\n";
   {
     const VaeCurls& vc = e.vae_curls;
@@ -773,7 +777,8 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
                       {"encoded", e.beta_spread.encoded},
                       {"sampled", e.beta_spread.sampled},
                       {"pairs", e.beta_spread.pairs},
-                      {"prior_components", e.beta_spread.prior_components}};
+                      {"prior_components", e.beta_spread.prior_components},
+                      {"prior_mixture", e.beta_spread.prior_mixture}};
   j["vae_curls"] = {{"styles", e.vae_curls.styles},
                     {"curly", e.vae_curls.curly},
                     {"curly_threshold", VaeCurls::kCurlyThreshold},

@@ -44,6 +44,9 @@ PipelineResult train_all(const PipelineOptions& o) {
   detail::require_weight("train all: --vae-l1-weight", o.vae_coeff_l1_weight);
   detail::require_weight("train all: --vae-spectral-weight", o.vae_spectral_weight);
   detail::require_weight("train all: --vae-curvature-weight", o.vae_curvature_weight);
+  if (o.beta_prior_components < 1 || o.beta_prior_components > model::kMaxBetaPriorMixture)
+    throw std::invalid_argument("train all: --beta-prior-components must be in [1, " +
+                                std::to_string(model::kMaxBetaPriorMixture) + "]");
   if (o.out_dir.empty()) throw std::invalid_argument("train all: --out is required");
   const std::string head_dir = o.head_dir.empty() ? std::string(PERM_SOURCE_DIR) + "/assets/head" : o.head_dir;
   std::string codec_path = o.codec;
@@ -114,15 +117,7 @@ PipelineResult train_all(const PipelineOptions& o) {
   nlohmann::json prior;
   if (o.beta_prior_styles > 0) {
     if (o.progress) std::fprintf(stderr, "beta prior: encoding %zu styles\n", std::min(o.beta_prior_styles, pool.size()));
-    const BetaPriorFit fit = fit_beta_prior(model, pool, o.beta_prior_styles);
-    model.set_beta_prior(fit.mean, fit.axes);
-    double acc = 0;
-    size_t k90 = 0;
-    while (k90 < fit.variances.size() && acc < 0.9 * fit.total_variance) acc += fit.variances[k90++];
-    prior = {{"styles", fit.styles},
-             {"total_variance", fit.total_variance},
-             {"posterior_variance", fit.posterior_variance},
-             {"components_for_90_percent", k90}};
+    prior = nlohmann::json::parse(refit_beta_prior(model, pool, o.beta_prior_styles, o.beta_prior_components));
   }
   stage("guide (G)", o.steps_guide, [&] {
     return train_guide(model, pool, t, o.gan, o.gan.penetration_weight > 0 ? &head : nullptr);

@@ -554,6 +554,101 @@ TEST(ModelPerm, BetaPriorShapesSampledBetaAndRoundTrips) {
   EXPECT_FALSE(m.has_beta_prior());  // a refused prior changes nothing
 }
 
+// A mixture β prior: sample_beta(seed) picks Gaussian c by the weights from the stream's next value after the
+// draw z, then w = mean_c + Σ_i z_i axes_c,i; the draw frequencies follow the weights; saved, reloaded, refused
+// when malformed; K = 1 is the one-Gaussian prior (same file layout and draws).
+TEST(ModelPerm, MixtureBetaPriorPicksComponentsByWeightAndRoundTrips) {
+  PermModel m = tiny_model(6);
+  const int wd = m.config().residual.w_dim, k = 2, K = 3;
+  const nn::Tensor z = m.sample_beta(7);
+  std::vector<float> means(size_t(K) * wd), axes(size_t(K) * k * wd);
+  // Components far apart (means 0, 100, 200 on every dimension) with small axes: a draw names its component.
+  for (int c = 0; c < K; ++c)
+    for (int j = 0; j < wd; ++j) means[size_t(c) * wd + j] = 100.f * float(c);
+  for (size_t i = 0; i < axes.size(); ++i) axes[i] = 0.01f * float(int(i * 7919 % 201) - 100);
+  m.set_beta_prior_mixture({2.f, 1.f, 1.f}, means, axes);  // normalised to 0.5, 0.25, 0.25
+  ASSERT_EQ(m.beta_prior_mixture_size(), K);
+  ASSERT_EQ(m.beta_prior_components(), k);
+  EXPECT_FLOAT_EQ(m.beta_prior_weights()[0], 0.5f);
+  EXPECT_FLOAT_EQ(m.beta_prior_weights()[2], 0.25f);
+  std::vector<int> count(size_t(K), 0);
+  for (uint64_t seed = 0; seed < 2000; ++seed) {
+    const nn::Tensor b = m.sample_beta(seed);
+    const int c = int(std::lround(b.at({0, 0}) / 100.f));
+    ASSERT_GE(c, 0);
+    ASSERT_LT(c, K);
+    ++count[size_t(c)];
+    if (seed == 7) {
+      // The draw z is the one without a prior; the axes are those of the picked component.
+      for (int j = 0; j < wd; ++j) {
+        double want = means[size_t(c) * wd + j];
+        for (int i = 0; i < k; ++i) want += double(z.at({0, i})) * axes[(size_t(c) * k + i) * wd + j];
+        ASSERT_NEAR(b.at({1, j}), want, 1e-4) << "dim " << j;
+      }
+    }
+  }
+  // Binomial standard deviations: sqrt(2000 · 0.25 · 0.75) = 19.4, sqrt(2000 · 0.5 · 0.5) = 22.4.
+  EXPECT_NEAR(count[0], 1000, 5 * 22.4);
+  EXPECT_NEAR(count[1], 500, 5 * 19.4);
+  EXPECT_NEAR(count[2], 500, 5 * 19.4);
+  const std::string path = tmp_path("mixture.safetensors");
+  m.save(path, {}, DType::F16);
+  const TensorFile f = read_safetensors(path);
+  EXPECT_EQ(f.at("residual.beta_prior.mean").shape, (std::vector<int64_t>{K, wd}));
+  EXPECT_EQ(f.at("residual.beta_prior.axes").shape, (std::vector<int64_t>{K, k, wd}));
+  EXPECT_EQ(f.at("residual.beta_prior.weights").shape, (std::vector<int64_t>{K}));
+  PermModel back = PermModel::load(path);
+  EXPECT_EQ(back.beta_prior_weights(), m.beta_prior_weights());
+  EXPECT_EQ(back.beta_prior_mean(), means);
+  EXPECT_EQ(back.beta_prior_axes(), axes);
+  for (uint64_t seed : {0ull, 5ull, 99ull}) EXPECT_EQ(back.sample_beta(seed).max_abs_diff(m.sample_beta(seed)), 0.f);
+  // Malformed files are named.
+  auto load_of = [&](TensorFile g) {
+    const auto bytes = serialize_safetensors(g);
+    return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); });
+  };
+  {
+    TensorFile g = f;
+    g.tensors.erase("residual.beta_prior.weights");
+    EXPECT_NE(load_of(g).find("needs 'residual.beta_prior.weights'"), std::string::npos) << load_of(g);
+  }
+  {
+    TensorFile g = f;
+    g.tensors["residual.beta_prior.axes"] = perm::Tensor::from<float>(std::vector<float>(size_t(k) * wd), {k, wd});
+    EXPECT_NE(load_of(g).find("'residual.beta_prior.axes' must be [3, k, "), std::string::npos) << load_of(g);
+  }
+  {
+    TensorFile g = f;
+    g.tensors["residual.beta_prior.weights"] = perm::Tensor::from<float>(std::vector<float>{0.5f, -1.f, 0.5f}, {K});
+    EXPECT_NE(load_of(g).find("weight must be finite and > 0"), std::string::npos) << load_of(g);
+  }
+  {
+    TensorFile g = f;
+    g.tensors["residual.beta_prior.mean"] = perm::Tensor::from<float>(std::vector<float>(size_t(wd)), {wd});
+    EXPECT_NE(load_of(g).find("belongs to a mixture prior"), std::string::npos) << load_of(g);
+  }
+  std::remove(path.c_str());
+  // Bad mixtures are refused and change nothing.
+  EXPECT_NE(error_of([&] { m.set_beta_prior_mixture({1.f, 1.f}, means, axes); }).find("mean has"), std::string::npos);
+  EXPECT_NE(error_of([&] { m.set_beta_prior_mixture({1.f, 0.f, 1.f}, means, axes); }).find("> 0"), std::string::npos);
+  EXPECT_NE(error_of([&] {
+              m.set_beta_prior_mixture({1.f, 1.f, 1.f}, means, std::vector<float>(size_t(K) * wd + 1));
+            }).find("axes must be [3, k, "),
+            std::string::npos);
+  EXPECT_EQ(m.beta_prior_mixture_size(), K);
+  // K = 1 through the mixture setter is the one-Gaussian prior: the same draws and file layout.
+  PermModel one = tiny_model(6), mix1 = tiny_model(6);
+  const std::vector<float> m0(means.begin(), means.begin() + wd), a0(axes.begin(), axes.begin() + size_t(k) * wd);
+  one.set_beta_prior(m0, a0);
+  mix1.set_beta_prior_mixture({3.f}, m0, a0);
+  EXPECT_EQ(mix1.beta_prior_weights(), std::vector<float>{1.f});
+  for (uint64_t seed : {1ull, 2ull}) EXPECT_EQ(one.sample_beta(seed).max_abs_diff(mix1.sample_beta(seed)), 0.f);
+  mix1.save(path);
+  EXPECT_FALSE(read_safetensors(path).has("residual.beta_prior.weights"));
+  EXPECT_EQ(read_safetensors(path).at("residual.beta_prior.mean").shape, (std::vector<int64_t>{wd}));
+  std::remove(path.c_str());
+}
+
 TEST(ModelPerm, BadBetaPriorTensorsInAFileAreNamed) {
   PermModel m = tiny_model(6);
   const int wd = m.config().residual.w_dim;

@@ -293,6 +293,77 @@ TEST_F(Trainers, BetaPriorIsTheAggregatePosteriorAndSamplingFollowsIt) {
   EXPECT_NEAR(one.total_variance, one.posterior_variance, 1e-6 * one.posterior_variance);
 }
 
+// fit_beta_prior with K components: k-means clusters of the posterior means, each component its cluster's
+// Gaussian (Cov(μ) + diag(mean σ²); one style: diag σ²), weight = its share; every style is nearest its own
+// component's mean (Lloyd's fixed point). As many components as styles: each style's own posterior.
+TEST_F(Trainers, MixtureBetaPriorIsTheClustersOfTheAggregatePosterior) {
+  model::PermModel m = tiny_model();
+  train::train_vae(m, *pool_, options(3));
+  const int wd = m.config().residual.w_dim;
+  const size_t n = pool_->size();
+  Eigen::MatrixXd mu(Eigen::Index(n), wd), var(Eigen::Index(n), wd);
+  m.encoder().set_training(false);
+  for (size_t i = 0; i < n; ++i) {
+    train::TextureBatch b = train::make_batch(*pool_, {i}, m.config().guide_resolution());
+    model::ResidualDecoder& D = m.residual();
+    const model::EncoderOutput e = m.encoder().forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
+    for (int j = 0; j < wd; ++j) mu(Eigen::Index(i), j) = e.mu.at({0, j}), var(Eigen::Index(i), j) = std::exp(double(e.logvar.at({0, j})));
+  }
+  auto check = [&](const train::BetaPriorFit& fit, int K) {
+    ASSERT_EQ(fit.components, K);
+    ASSERT_EQ(fit.weights.size(), size_t(K));
+    ASSERT_EQ(fit.mean.size(), size_t(K) * wd);
+    ASSERT_EQ(fit.axes.size(), size_t(K) * wd * wd);
+    // Each style's nearest component mean.
+    std::vector<int> label(n);
+    for (size_t i = 0; i < n; ++i) {
+      double best = 1e300;
+      for (int c = 0; c < K; ++c) {
+        double d = 0;
+        for (int j = 0; j < wd; ++j) d += std::pow(mu(Eigen::Index(i), j) - fit.mean[size_t(c) * wd + j], 2);
+        if (d < best) best = d, label[i] = c;
+      }
+    }
+    double wsum = 0;
+    for (int c = 0; c < K; ++c) {
+      std::vector<size_t> rows;
+      for (size_t i = 0; i < n; ++i)
+        if (label[i] == c) rows.push_back(i);
+      ASSERT_FALSE(rows.empty()) << "component " << c << " is nearest to no style";
+      EXPECT_NEAR(fit.weights[size_t(c)], double(rows.size()) / double(n), 1e-6);
+      wsum += fit.weights[size_t(c)];
+      const Eigen::Index nk = Eigen::Index(rows.size());
+      Eigen::MatrixXd x(nk, wd);
+      Eigen::VectorXd v = Eigen::VectorXd::Zero(wd);
+      for (Eigen::Index r = 0; r < nk; ++r) x.row(r) = mu.row(Eigen::Index(rows[size_t(r)])), v += var.row(Eigen::Index(rows[size_t(r)])).transpose() / double(nk);
+      const Eigen::RowVectorXd mean = x.colwise().mean();
+      Eigen::MatrixXd cov = nk > 1 ? Eigen::MatrixXd((x.rowwise() - mean).transpose() * (x.rowwise() - mean) / double(nk - 1))
+                                   : Eigen::MatrixXd::Zero(wd, wd);
+      cov.diagonal() += v;
+      Eigen::MatrixXd A(wd, wd);
+      for (int i = 0; i < wd; ++i)
+        for (int j = 0; j < wd; ++j) A(i, j) = fit.axes[(size_t(c) * wd + i) * wd + j];
+      for (int j = 0; j < wd; ++j) EXPECT_NEAR(fit.mean[size_t(c) * wd + j], mean[j], 1e-4 * (1 + std::fabs(mean[j])));
+      EXPECT_LT((A.transpose() * A - cov).norm(), 1e-3 * cov.norm()) << "component " << c;
+    }
+    EXPECT_NEAR(wsum, 1.0, 1e-6);
+  };
+  const train::BetaPriorFit two = train::fit_beta_prior(m, *pool_, n, 2);
+  check(two, 2);
+  const train::BetaPriorFit each = train::fit_beta_prior(m, *pool_, n, int(n));
+  check(each, int(n));
+  // More components than styles: one per style.
+  EXPECT_EQ(train::fit_beta_prior(m, *pool_, n, int(n) + 5).components, int(n));
+  // The one-Gaussian summary does not depend on K.
+  const train::BetaPriorFit one = train::fit_beta_prior(m, *pool_, n, 1);
+  EXPECT_NEAR(two.total_variance, one.total_variance, 1e-9 * one.total_variance);
+  EXPECT_THROW(train::fit_beta_prior(m, *pool_, n, 0), std::invalid_argument);
+  EXPECT_THROW(train::fit_beta_prior(m, *pool_, n, model::kMaxBetaPriorMixture + 1), std::invalid_argument);
+  // The model takes the fit as it is.
+  m.set_beta_prior_mixture(two.weights, two.mean, two.axes);
+  EXPECT_EQ(m.beta_prior_mixture_size(), 2);
+}
+
 // With the head, G's trainer sets the guide roots and logs the penetration term of its guides; without, 0.
 TEST_F(Trainers, GuideLogsTheHeadPenetrationTermWithAHead) {
   model::PermModel m = tiny_model();

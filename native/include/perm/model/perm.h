@@ -93,6 +93,9 @@ struct PermOutput {
   std::map<std::string, double> timings_ms;  // stage -> milliseconds of this call ("guide", "superres", ...)
 };
 
+// Most components of a mixture β prior (PermModel::set_beta_prior_mixture).
+inline constexpr int kMaxBetaPriorMixture = 256;
+
 class PermModel {
  public:
   // Zero weights, identity codecs are not valid: call init() (random) or load().
@@ -148,12 +151,24 @@ class PermModel {
   // the principal axes by decreasing variance. Stored in the model file as "residual.beta_prior.{mean,axes}"
   // (F32) when set; files without them (the official checkpoints) sample N(0, I) exactly as published.
   // sample(seed, psi, shared_draw = true) bypasses it (the official draw).
+  //
+  // A mixture prior (set_beta_prior_mixture; ours too, after the ex-post Gaussian mixtures of Ghosh et al. 2020):
+  // K Gaussians of that form with weights, because the aggregate posterior is clustered (curly and straight
+  // styles apart) and one Gaussian puts mass between the clusters. sample_beta picks component c with
+  // probability weight_c from one more value of the same stream, then w = mean_c + Σ_i z_i axes_c,i. Stored as
+  // mean [K, w_dim], axes [K, k, w_dim] and "residual.beta_prior.weights" [K] (2 <= K <= kMaxBetaPriorMixture).
   bool has_beta_prior() const { return !beta_prior_mean_.empty(); }
-  const std::vector<float>& beta_prior_mean() const { return beta_prior_mean_; }
-  const std::vector<float>& beta_prior_axes() const { return beta_prior_axes_; }  // row-major [k, w_dim]
-  int beta_prior_components() const;
+  const std::vector<float>& beta_prior_mean() const { return beta_prior_mean_; }  // row-major [K, w_dim]
+  const std::vector<float>& beta_prior_axes() const { return beta_prior_axes_; }  // row-major [K, k, w_dim]
+  const std::vector<float>& beta_prior_weights() const { return beta_prior_weights_; }  // [K], sum 1
+  int beta_prior_components() const;  // k: the axes of each component (0 without a prior)
+  int beta_prior_mixture_size() const { return int(beta_prior_weights_.size()); }  // K (0 without a prior)
   // Validates sizes and finiteness (std::invalid_argument). Empty mean and axes: remove the prior.
   void set_beta_prior(const std::vector<float>& mean, const std::vector<float>& axes);
+  // weights [K] (finite, > 0; normalised to sum 1), means [K, w_dim], axes [K, k, w_dim]. K = 1 is
+  // set_beta_prior. All three empty: remove the prior. A refused prior changes nothing.
+  void set_beta_prior_mixture(const std::vector<float>& weights, const std::vector<float>& means,
+                              const std::vector<float>& axes);
   // Both; shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as
   // z for θ and as w for β.
   std::pair<nn::Tensor, nn::Tensor> sample(uint64_t seed, float psi = 1.f, bool shared_draw = false);
@@ -202,7 +217,7 @@ class PermModel {
   StrandCodec codec_, guide_codec_, superres_codec_;  // each network's own copy (K = 64, 10, 10)
   std::vector<float> guide_roots_;  // #g²*3
   size_t guide_misses_ = 0;
-  std::vector<float> beta_prior_mean_, beta_prior_axes_;  // [w_dim], [k, w_dim]; empty: N(0, I)
+  std::vector<float> beta_prior_mean_, beta_prior_axes_, beta_prior_weights_;  // [K, w_dim], [K, k, w_dim], [K]; empty: N(0, I)
 
   // caches
   nn::Tensor theta_, beta_;        // W+ inputs of the cached stages

@@ -135,6 +135,7 @@ struct BetaSpread {
   double data = 0, encoded = 0, sampled = 0;
   size_t pairs = 0;
   int prior_components = 0;  // the model's β prior (PermModel::beta_prior_components); 0: N(0, I)
+  int prior_mixture = 0;     // its Gaussians (PermModel::beta_prior_mixture_size); 0: N(0, I)
 };
 
 // Whether the VAE keeps the curls (section 3): the curl statistics of the held-out textures decoded as

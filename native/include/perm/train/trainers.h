@@ -86,18 +86,28 @@ std::vector<size_t> batch_indices(uint64_t seed, uint64_t step, size_t batch, si
 // from random output it collapses to a β-independent texture (see trainer_common.cpp).
 void init_for_training(model::PermModel& model, const ChannelStats& stats);
 
-// The β prior of a trained VAE (PermModel::set_beta_prior): encodes max_items pool textures (evenly spaced;
-// all when the pool is smaller) through E and fits a Gaussian to the aggregate posterior: mean = mean μ,
-// covariance = Cov(μ) (0 for one style) + diag(mean σ²). axes = all w_dim principal axes, row i = √λ_i · v_i by
-// decreasing λ. max_items >= 1 (std::invalid_argument).
+// The β prior of a trained VAE (PermModel::set_beta_prior_mixture): encodes max_items pool textures (evenly
+// spaced; all when the pool is smaller) through E and fits the aggregate posterior. components = 1: one
+// Gaussian, mean = mean μ, covariance = Cov(μ) (0 for one style) + diag(mean σ²). components = K > 1: k-means
+// (k-means++ seeding, fixed seed) of the μ into at most K clusters (empty ones dropped, at most one per style),
+// each component that Gaussian of its own styles, weight = its share of the styles. axes = all w_dim principal
+// axes of each component, row i = √λ_i · v_i by decreasing λ. max_items >= 1 and 1 <= components <=
+// kMaxBetaPriorMixture (std::invalid_argument).
 struct BetaPriorFit {
-  std::vector<float> mean, axes;  // [w_dim], [w_dim, w_dim]
-  std::vector<double> variances;  // λ_i, decreasing
+  std::vector<float> mean, axes;  // [K, w_dim], [K, w_dim, w_dim]
+  std::vector<float> weights;     // [K], sum 1
+  int components = 0;             // K
+  std::vector<double> variances;  // λ_i of the one-Gaussian fit, decreasing (whatever K)
   double total_variance = 0;      // Σ λ_i (N(0, I): w_dim)
   double posterior_variance = 0;  // the part of it that is mean σ² (the encoder's own noise)
   size_t styles = 0;
 };
-BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items = 1024);
+BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items = 1024,
+                            int components = 1);
+// fit_beta_prior, then set on the model (replacing any prior it had). Returns the fit's summary for the model's
+// training metadata, as JSON text: styles, total_variance, posterior_variance, components_for_90_percent (of
+// the one-Gaussian λ), mixture_components.
+std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components);
 
 // ---- trainers ----------------------------------------------------------------------------------------------
 
@@ -259,6 +269,7 @@ struct PipelineOptions {
   float vae_spectral_weight = 0.f;  // TrainerOptions::spectral_weight of the VAE stage
   float vae_coeff_l1_weight = 10.f; // TrainerOptions::coeff_l1_weight of the VAE stage
   size_t beta_prior_styles = 1024;  // styles the β prior is fitted on after the VAE (fit_beta_prior); 0: none
+  int beta_prior_components = 1;    // its mixture components (fit_beta_prior)
 };
 struct PipelineResult {
   std::string model_path;
