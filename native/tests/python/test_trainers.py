@@ -153,3 +153,82 @@ def test_python_train_all_returns_losses_and_refuses_bad_inputs(tmp_path):
     for t in r["results"]:
         assert t["losses"].shape == (4, len(t["loss_names"])) and np.isfinite(t["losses"]).all()
     assert perm.Model.load(r["model_path"]).name == "tiny"
+
+
+def test_fit_beta_prior_refits_only_the_prior_and_refuses_bad_inputs(perm_cli, trained, tmp_path):
+    out, _, _ = trained
+    src = out / "perm_tiny.safetensors"
+    before = src.stat().st_mtime_ns
+    dst = tmp_path / "mix.safetensors"
+    pool = tmp_path / "pool"
+    r = subprocess.run([perm_cli, "model", "fit-beta-prior", str(src), str(dst), "--pool-dir", str(pool),
+                        "--pool", "3", "--components", "2", "--threads", "2"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert src.stat().st_mtime_ns == before  # the input is left as it was
+    a, b = perm.Model.load(str(src)), perm.Model.load(str(dst))
+    means, axes = b.beta_prior()
+    w = b.beta_prior_weights()
+    assert means.shape == (2, b.w_dim) and axes.shape == (2, b.w_dim, b.w_dim), (means.shape, axes.shape)
+    assert w.shape == (2,) and abs(float(w.sum()) - 1) < 1e-6 and (w > 0).all(), w
+    # 3 styles in 2 clusters: the weights are 1/3 and 2/3.
+    assert sorted(np.round(w * 3).astype(int).tolist()) == [1, 2], w
+    training = json.loads(b.metadata["training"])
+    assert training["beta_prior"]["styles"] == 3 and training["beta_prior"]["mixture_components"] == 2, training
+    assert training["steps"] == json.loads(a.metadata["training"])["steps"]  # the rest of the record is kept
+    info = subprocess.run([perm_cli, "model", "info", str(dst)], capture_output=True, text=True)
+    assert "a mixture of 2 Gaussians" in info.stdout, info.stdout
+    # Only β sampling changed: the same θ grows the same guides; a random β lies near one of the two means.
+    theta = a.sample_theta(3)
+    roots, _, _ = perm.default_head().sample_roots(50, seed=2)
+    ga = np.asarray(a.generate(theta, a.beta_prior()[0], roots, filter=False).guide_strands.points)
+    gb = np.asarray(b.generate(theta, a.beta_prior()[0], roots, filter=False).guide_strands.points)
+    assert np.array_equal(ga, gb)
+    beta = np.asarray(b.sample_beta(5))[0]
+    spread = float(np.sqrt(np.einsum("kij->k", axes ** 2).max()))
+    assert min(np.linalg.norm(beta - m) for m in means) < 5 * spread
+    cases = [
+        (["--pool-dir", str(pool), "--pool", "3"], "exists"),                      # OUT exists, no --force
+        ([], "exactly one of --pool-dir and --textures"),
+        (["--pool-dir", str(pool), "--textures", str(pool), "--force"], "exactly one of"),
+        (["--pool-dir", str(pool), "--components", "0", "--force"], "--components must be in [1, 256]"),
+        (["--pool-dir", str(pool), "--weights", "f8", "--force"], "--weights"),
+    ]
+    stamp = dst.stat().st_mtime_ns
+    for extra, msg in cases:
+        r = subprocess.run([perm_cli, "model", "fit-beta-prior", str(src), str(dst)] + extra,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode != 0 and msg in r.stderr, (extra, r.stderr)
+    r = subprocess.run([perm_cli, "model", "fit-beta-prior", str(src), str(src), "--pool-dir", str(pool)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "OUT is the input file" in r.stderr, r.stderr
+    assert dst.stat().st_mtime_ns == stamp and src.stat().st_mtime_ns == before  # nothing was overwritten
+
+
+def test_train_vae_from_a_model_keeps_its_record_and_refits_the_prior(perm_cli, trained, tmp_path):
+    out, _, _ = trained
+    src = out / "perm_tiny.safetensors"
+    run = tmp_path / "ft"
+    r = subprocess.run([perm_cli, "train", "vae", "--init", str(src), "--out", str(run), "--pool", "1", "--steps", "3",
+                        "--threads", "2", "--spectral-weight", "100", "--beta-prior-components", "1"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    a, b = perm.Model.load(str(src)), perm.Model.load(str(run / "perm_tiny.safetensors"))
+    ta, tb = json.loads(a.metadata["training"]), json.loads(b.metadata["training"])
+    assert tb["steps"] == ta["steps"] and tb["guide"] == ta["guide"], tb
+    ft = tb["finetune"]
+    assert len(ft) == 1 and ft[0]["trainer"] == "vae" and ft[0]["steps"] == 3 and ft[0]["init"] == src.name, ft
+    assert ft[0]["spectral_weight"] == 100 and ft[0]["l1_weight"] == 10, ft
+    assert "fine-tuned by perm train vae" in b.metadata["source"], b.metadata["source"]
+    # The prior was refitted to the new encoder (one pool style: its own posterior), not copied.
+    assert tb["beta_prior"]["styles"] == 1
+    assert not np.array_equal(a.beta_prior()[0], b.beta_prior()[0])
+    # G and F are the init model's.
+    theta = a.sample_theta(1)
+    roots, _, _ = perm.default_head().sample_roots(30, seed=4)
+    ga = np.asarray(a.generate(theta, a.beta_prior()[0], roots, filter=False).guide_strands.points)
+    gb = np.asarray(b.generate(theta, a.beta_prior()[0], roots, filter=False).guide_strands.points)
+    assert np.array_equal(ga, gb)
+    r = subprocess.run([perm_cli, "train", "vae", "--init", str(src), "--out", str(tmp_path / "bad"), "--pool", "1",
+                        "--steps", "3", "--beta-prior-components", "0"], capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 and "--beta-prior-components must be in [1, 256]" in r.stderr, r.stderr
