@@ -97,3 +97,30 @@ def test_interpolation_and_transfer_math():
     np.testing.assert_array_equal(be, b[1])
     with pytest.raises(ValueError, match="different models"):
         edits.transfer_curls(a[0], a[1], b[1][:2])
+
+
+def test_beta_directions_of_a_mixture_prior_are_its_overall_principal_axes():
+    """A mixture β prior (perm model fit-beta-prior --components K): the Curl sliders follow the principal axes
+    of its overall covariance (within the components plus between their means), so sampled β vary along
+    Curl 1 by its σ."""
+    import perm
+    from perm_hair.core import model
+    m = perm.Model.random("tiny", seed=3)
+    wd = m.w_dim
+    rng = np.random.default_rng(5)
+    # Two components: their means 8 apart along e_0 (the largest spread), small random axes.
+    means = np.zeros((2, wd), np.float32)
+    means[1, 0] = 8.0
+    axes = (0.3 * rng.standard_normal((2, 4, wd))).astype(np.float32)
+    m.set_beta_prior(means, axes, np.array([1.0, 1.0], np.float32))
+    d, sigma, var = model.beta_directions(m, count=4)
+    np.testing.assert_allclose(d @ d.T, np.eye(4), atol=1e-5)
+    assert abs(d[0, 0]) > 0.99, d[0, :4]  # the axis between the two means
+    betas = np.stack([np.asarray(m.sample_beta(s), np.float64)[0] for s in range(1500)])
+    assert np.var(betas @ d[0]) == pytest.approx(float(sigma[0]) ** 2, rel=0.15)
+    assert np.var(betas @ d[1]) == pytest.approx(float(sigma[1]) ** 2, rel=0.15)
+    assert (np.diff(sigma) <= 1e-6).all() and var.sum() <= 1.0 + 1e-6
+    m.set_beta_prior(None)
+    assert m.beta_prior() is None
+    with pytest.raises(ValueError, match="needs weights"):
+        m.set_beta_prior(means, axes)

@@ -6,8 +6,8 @@ module has no ``Model`` yet, a FakeModel with the same interface stands in (``is
 
 Directions: θ sliders move along the principal directions of W (PCA of mapped samples z ~ N(0, I)), scaled
 by each direction's standard deviation, so slider value 1 = one σ. β: a model with a β prior (our trained
-models: a Gaussian fitted to the encoder's posterior) gives its principal axes and their σ, largest first; one
-without (the official checkpoints: β ~ N(0, I), isotropic) gives a fixed seeded orthonormal basis, σ = 1.
+models: a Gaussian fitted to the encoder's posterior) gives its principal axes and their σ, largest first (a
+mixture prior: those of its overall covariance); one without (the official checkpoints: β ~ N(0, I), isotropic) gives a fixed seeded orthonormal basis, σ = 1.
 Both are applied to every W+ row.
 """
 import os
@@ -118,6 +118,18 @@ def beta_directions(model, count=MAX_DIRECTIONS, seed=54321):
     With a β prior: its principal axes (rows of axes / their norms), σ = the norms, and each axis' share of
     the prior's variance. Without: a fixed basis of the isotropic N(0, I), σ = 1, no ratios."""
     prior = model.beta_prior() if hasattr(model, "beta_prior") else None
+    if prior is not None and np.ndim(prior[0]) == 2:
+        # A mixture prior (means (K, w), axes (K, k, w)): the principal axes of its overall covariance,
+        # sum_c weight_c (A_c^T A_c + (mean_c - mean)(mean_c - mean)^T), scaled by their standard deviation.
+        means = np.asarray(prior[0], np.float64)
+        weights = np.asarray(model.beta_prior_weights(), np.float64)
+        centred = means - weights @ means
+        stacked = (np.sqrt(weights)[:, None, None] * np.asarray(prior[1], np.float64)).reshape(-1, means.shape[1])
+        cov = stacked.T @ stacked
+        cov += (centred * weights[:, None]).T @ centred
+        lam, vec = np.linalg.eigh(cov)
+        order = np.argsort(lam)[::-1]
+        prior = (None, (np.sqrt(np.maximum(lam[order], 0.0))[:, None] * vec[:, order].T))
     if prior is not None:
         axes = np.asarray(prior[1], np.float64)
         norms = np.linalg.norm(axes, axis=1)

@@ -141,6 +141,11 @@ class Model:
         sample_beta picks Gaussian c with probability beta_prior_weights()[c]."""
         return self._m.beta_prior()
 
+    def set_beta_prior(self, mean, axes=None, weights=None):
+        """Replace the β prior (in memory; save() keeps it): mean (w_dim,) and axes (k, w_dim), or a mixture of
+        K Gaussians: means (K, w_dim), axes (K, k, w_dim), weights (K,) (> 0, normalised). mean=None removes it."""
+        self._m.set_beta_prior(mean, axes, weights)
+
     def beta_prior_weights(self):
         """None without a β prior, else the weights (K,) of its Gaussians (array([1.]) for one Gaussian)."""
         return self._m.beta_prior_weights()

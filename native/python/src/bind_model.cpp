@@ -183,6 +183,35 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           }, "None, or (mean (w_dim,), axes (k, w_dim)): the Gaussian sample_beta draws from, w = mean + z[:k] @ axes "
              "(rows: principal axes scaled by their standard deviation, largest first). A mixture prior: "
              "(means (K, w_dim), axes (K, k, w_dim)), with beta_prior_weights().")
+      .def("set_beta_prior", [](ModelHandle& h, pyb::object mean, pyb::object axes, pyb::object weights) {
+            std::vector<float> m, a, w;
+            auto flat = [](pyb::object o, const char* what, std::vector<float>& out, int ndim_a, int ndim_b) {
+              FArray arr = FArray::ensure(o);
+              if (!arr) throw std::invalid_argument(std::string("set_beta_prior: ") + what + " must be a float array");
+              if (arr.ndim() != ndim_a && arr.ndim() != ndim_b)
+                throw std::invalid_argument(std::string("set_beta_prior: ") + what + " has " + std::to_string(arr.ndim()) +
+                                            " dimensions");
+              out.assign(arr.data(), arr.data() + arr.size());
+              return int(arr.ndim());
+            };
+            if (!mean.is_none()) {
+              const int nd = flat(mean, "mean", m, 1, 2);
+              if (axes.is_none()) throw std::invalid_argument("set_beta_prior: axes are required with a mean");
+              flat(axes, "axes", a, nd + 1, nd + 1);
+              if (nd == 2 && weights.is_none())
+                throw std::invalid_argument("set_beta_prior: a mixture (mean (K, w_dim)) needs weights (K,)");
+              if (nd == 1 && !weights.is_none())
+                throw std::invalid_argument("set_beta_prior: weights belong to a mixture, whose mean is (K, w_dim)");
+              if (nd == 2) flat(weights, "weights", w, 1, 1);
+              else w = {1.f};
+              if (nd == 2 && m.size() != w.size() * size_t(h.model->config().residual.w_dim))
+                throw std::invalid_argument("set_beta_prior: mean must be (K, w_dim) with K = len(weights)");
+            }
+            std::lock_guard<std::mutex> lock(h.mutex);
+            h.model->set_beta_prior_mixture(w, m, a);
+          }, pyb::arg("mean"), pyb::arg("axes") = pyb::none(), pyb::arg("weights") = pyb::none(),
+          "Set the beta prior: mean (w_dim,) + axes (k, w_dim), or a mixture: means (K, w_dim), axes (K, k, w_dim), "
+          "weights (K,). mean=None removes it (beta ~ N(0, I)). Validated; a refused prior changes nothing.")
       .def("beta_prior_weights", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->has_beta_prior()) return pyb::none();
