@@ -74,6 +74,9 @@ void register_eval_commands(CLI::App& app) {
   c->add_option("--psi", a->opt.psis, "truncations of the samples (comma-separated; the first makes the pairs)")
       ->delimiter(',')
       ->capture_default_str();
+  c->add_option("--pr-set", a->opt.pr_set,
+                "samples per precision/recall set: --samples 192 gives the mean and sd of 3 sets of 64 (0: one set)")
+      ->capture_default_str();
   c->add_option("--k", a->opt.k, "k of the k-NN precision/recall")->capture_default_str();
   c->add_option("--seed", a->opt.seed, "first sample seed")->capture_default_str();
   c->add_option("--timing-roots", a->opt.timing_roots, "roots of the full-M timing")->capture_default_str();

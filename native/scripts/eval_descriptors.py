@@ -56,11 +56,18 @@ def analyse(report, k=3):
         if fake.ndim != 2 or fake.shape[1] != len(names) or fake.shape[0] <= k:
             raise ValueError("samples (psi %s): %s descriptor rows" % (s.get("psi"), fake.shape))
         fake_s = (fake - mean) / sd
-        p, r = precision_recall(real_s, fake_s, k)
+        # The report scores sets of pr_set consecutive samples and averages them (older reports: one set).
+        per = int(s.get("pr_set") or len(fake_s))
+        sets = [fake_s[i:i + per] for i in range(0, len(fake_s) - per + 1, per)]
+
+        def mean_pr(cols):
+            prs = [precision_recall(real_s[:, cols], f[:, cols], k) for f in sets]
+            return tuple(float(np.mean([x[i] for x in prs])) for i in range(2))
+
+        p, r = mean_pr(list(range(len(names))))
         without = {}
         for j, n in enumerate(names):
-            keep = [i for i in range(len(names)) if i != j]
-            without[n] = precision_recall(real_s[:, keep], fake_s[:, keep], k)
+            without[n] = mean_pr([i for i in range(len(names)) if i != j])
         out["psi"].append({"psi": s["psi"], "precision": p, "recall": r, "z": fake_s.mean(axis=0).tolist(),
                            "sd_share": fake_s.std(axis=0).tolist(), "without": without})
     return out

@@ -156,6 +156,19 @@ double coverage(const Eigen::MatrixXd& q, const Eigen::MatrixXd& x, const std::v
 
 }  // namespace
 
+namespace {
+double sd_of(const std::vector<PrecisionRecall>& sets, double PrecisionRecall::*field) {
+  if (sets.size() < 2) return 0.0;
+  double m = 0, v = 0;
+  for (const PrecisionRecall& p : sets) m += p.*field / double(sets.size());
+  for (const PrecisionRecall& p : sets) v += (p.*field - m) * (p.*field - m);
+  return std::sqrt(v / double(sets.size() - 1));
+}
+}  // namespace
+
+double SampleQuality::precision_sd() const { return sd_of(pr_sets, &PrecisionRecall::precision); }
+double SampleQuality::recall_sd() const { return sd_of(pr_sets, &PrecisionRecall::recall); }
+
 PrecisionRecall precision_recall(const Eigen::MatrixXd& real, const Eigen::MatrixXd& fake, int k) {
   if (k < 1) throw std::invalid_argument("precision_recall: k = " + std::to_string(k) + ", expected >= 1");
   if (real.cols() != fake.cols())
@@ -244,6 +257,9 @@ void check_eval_options(const EvalOptions& o) {
                                 std::to_string(o.k) + " needs at least " + std::to_string(need));
   if (o.samples < need)
     throw std::invalid_argument("--samples: " + std::to_string(o.samples) + "; precision/recall with k = " +
+                                std::to_string(o.k) + " needs at least " + std::to_string(need));
+  if (o.pr_set != 0 && o.pr_set < need)
+    throw std::invalid_argument("--pr-set: " + std::to_string(o.pr_set) + " samples; precision/recall with k = " +
                                 std::to_string(o.k) + " needs at least " + std::to_string(need));
   if (o.held_out > 100000 || o.samples > 100000)
     throw std::invalid_argument("--held-out / --samples: at most 100000");
@@ -538,7 +554,17 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       ++pairs;
     }
     q.samples = o.samples;
-    q.pr = precision_recall(real_std, standardise(descriptor_matrix(fake), real_m), o.k);
+    {
+      const Eigen::MatrixXd fake_std = standardise(descriptor_matrix(fake), real_m);
+      const Eigen::Index per = o.pr_set == 0 || o.pr_set >= o.samples ? fake_std.rows() : Eigen::Index(o.pr_set);
+      q.pr_set = size_t(per);
+      for (Eigen::Index s = 0; s + per <= fake_std.rows(); s += per)
+        q.pr_sets.push_back(precision_recall(real_std, fake_std.middleRows(s, per), o.k));
+      for (const PrecisionRecall& p : q.pr_sets) {
+        q.pr.precision += p.precision / double(q.pr_sets.size());
+        q.pr.recall += p.recall / double(q.pr_sets.size());
+      }
+    }
     q.mean = mean_descriptor(fake);
     q.descriptors = std::move(fake);
     e.samples.push_back(q);
@@ -692,6 +718,9 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
     o << fmt("   psi %.2f", q.psi) << " (" << q.samples << " samples): precision " << fmt("%.3f", q.pr.precision) << " "
       << verdict(q.pr.precision, t.precision, false, "") << ", recall " << fmt("%.3f", q.pr.recall) << " "
       << verdict(q.pr.recall, t.recall, false, "") << "\n";
+    if (q.pr_sets.size() > 1)
+      o << "      mean of " << q.pr_sets.size() << " sets of " << q.pr_set << " samples; sd over the sets: precision "
+        << fmt("%.3f", q.precision_sd()) << ", recall " << fmt("%.3f", q.recall_sd()) << "\n";
     o << "      artefacts " << pct(q.artefacts.rate()) << " of " << q.artefacts.strands << " strands (short "
       << q.artefacts.short_strands << ", inside " << q.artefacts.penetrating << ", flyaway " << q.artefacts.flyaway
       << ")  target <= " << pct(t.artefacts) << ": " << verdict(100 * q.artefacts.rate(), 100 * t.artefacts, true, " %")
@@ -802,6 +831,14 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
                        {"samples", q.samples},
                        {"precision", q.pr.precision},
                        {"recall", q.pr.recall},
+                       {"pr_set", q.pr_set},
+                       {"precision_sd", q.precision_sd()},
+                       {"recall_sd", q.recall_sd()},
+                       {"pr_sets", [&] {
+                          json a = json::array();
+                          for (const PrecisionRecall& p : q.pr_sets) a.push_back({p.precision, p.recall});
+                          return a;
+                        }()},
                        {"artefacts", art(q.artefacts)},
                        {"bald_roots", q.bald},
                        {"roots", q.roots},

@@ -4,6 +4,7 @@ import json
 import subprocess
 import time
 
+import numpy as np
 import pytest
 
 import perm
@@ -139,3 +140,36 @@ def test_eval_descriptors_script_refuses_a_report_without_rows(tmp_path):
     assert mod.main([str(old)]) == 1
     with pytest.raises(ValueError, match="per-style descriptors"):
         mod.analyse(json.loads(old.read_text()))
+
+
+def test_precision_recall_over_sets_of_samples(perm_cli, tiny_model, tmp_path):
+    """--pr-set splits the samples into consecutive sets scored separately: the report gives each set's
+    precision / recall (recomputed here in numpy from the rows), their mean and their sd."""
+    small = [a for a in SMALL]
+    i = small.index("--samples")
+    small[i + 1] = "12"
+    out = tmp_path / "sets.json"
+    r = subprocess.run([perm_cli, "eval", str(tiny_model), *small, "--pr-set", "4", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "mean of 3 sets of 4 samples" in r.stdout, r.stdout
+    j = json.loads(out.read_text())
+    mod = _eval_descriptors_module()
+    held = np.asarray(j["held_out"]["descriptors"]["rows"], float)
+    mean, sd = held.mean(0), held.std(0)
+    sd[~(sd > 0)] = 1.0
+    for s in j["samples"]:
+        assert s["pr_set"] == 4 and len(s["pr_sets"]) == 3
+        rows = (np.asarray(s["descriptors"]["rows"], float) - mean) / sd
+        for n, (p, rc) in enumerate(s["pr_sets"]):
+            want = mod.precision_recall((held - mean) / sd, rows[4 * n:4 * n + 4], 3)
+            assert (p, rc) == pytest.approx(want), (n, (p, rc), want)
+        ps, rs = np.array(s["pr_sets"]).T
+        assert s["precision"] == pytest.approx(ps.mean()) and s["recall"] == pytest.approx(rs.mean())
+        assert s["recall_sd"] == pytest.approx(rs.std(ddof=1)) and s["precision_sd"] == pytest.approx(ps.std(ddof=1))
+    res = mod.analyse(j, k=3)
+    for q, s in zip(res["psi"], j["samples"]):
+        assert q["precision"] == pytest.approx(s["precision"]) and q["recall"] == pytest.approx(s["recall"])
+    r = subprocess.run([perm_cli, "eval", str(tiny_model), *SMALL, "--pr-set", "2"], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode != 0 and "--pr-set" in r.stderr, r.stderr

@@ -108,6 +108,12 @@ ArtefactCounts count_artefacts(const Strands& strands, const std::function<float
 struct EvalOptions {
   size_t held_out = 32;          // held-out styles for every section (>= k + 1)
   size_t samples = 64;           // samples of G per ψ (>= k + 1); consecutive samples make the β-swap pairs
+  // Samples per precision/recall set (>= k + 1; 0 or >= samples: all in one). samples / pr_set consecutive
+  // sets are scored
+  // separately against the held-out styles and the report gives their mean and spread: a set of 64 against 32
+  // styles moves recall by ±0.05 from one seed to the next. Samples past the last whole set count only in
+  // the artefacts, the descriptors and the pairs.
+  size_t pr_set = 64;
   size_t roots = 2000;           // roots per sample and per held-out style for the statistics (sections 4, 5)
   size_t codec_strands = 2000;   // strands per held-out style for the codec errors
   std::vector<int> codec_coeffs = {10, 64};
@@ -152,7 +158,10 @@ struct VaeCurls {
 struct SampleQuality {
   float psi = 1.f;
   size_t samples = 0;
-  PrecisionRecall pr;
+  PrecisionRecall pr;             // the mean over pr_sets
+  std::vector<PrecisionRecall> pr_sets;  // one per set of pr_set consecutive samples
+  size_t pr_set = 0;              // samples per set
+  double precision_sd() const, recall_sd() const;  // over pr_sets (0 for one set)
   ArtefactCounts artefacts;       // over every non-bald strand of every sample
   size_t bald = 0, roots = 0;     // roots dropped as bald / all roots, over all samples
   StyleDescriptor mean;           // mean descriptor of the samples
