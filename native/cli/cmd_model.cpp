@@ -183,6 +183,7 @@ void register_model_commands(CLI::App& app) {
       std::string in, out, pool_dir, textures, weights = "same", head = std::string(PERM_SOURCE_DIR) + "/assets/head";
       size_t pool = 1024, styles = 1024;
       int components = 1, threads = 0;
+      double posterior_noise = 1.0;
       bool force = false;
     };
     auto p = std::make_shared<P>();
@@ -194,6 +195,10 @@ void register_model_commands(CLI::App& app) {
     fp->add_option("--styles", p->styles, "styles encoded (evenly spaced over the pool)")->capture_default_str();
     fp->add_option("--components", p->components,
                    "Gaussians (1: one; K > 1: a mixture over k-means clusters of the encoded styles)")
+        ->capture_default_str();
+    fp->add_option("--posterior-noise", p->posterior_noise,
+                   "share of the encoder's own sigma^2 added to each Gaussian (1: the aggregate posterior; 0: the "
+                   "spread of the encoded mu alone)")
         ->capture_default_str();
     fp->add_option("--weights", p->weights, "same (as the input) | f16 | f32")->capture_default_str();
     fp->add_option("--threads", p->threads, "OpenMP threads (0: default)")->capture_default_str();
@@ -209,6 +214,8 @@ void register_model_commands(CLI::App& app) {
         throw std::invalid_argument("fit-beta-prior: --components must be in [1, " +
                                     std::to_string(model::kMaxBetaPriorMixture) + "]");
       if (p->threads < 0) throw std::invalid_argument("fit-beta-prior: --threads must be >= 0");
+      if (!(p->posterior_noise >= 0 && p->posterior_noise <= 1))
+        throw std::invalid_argument("fit-beta-prior: --posterior-noise must be in [0, 1]");
       std::error_code ec;
       if (fs::exists(p->out) && fs::equivalent(p->in, p->out, ec))
         throw std::invalid_argument(p->out + ": OUT is the input file; write to a new file");
@@ -231,7 +238,7 @@ void register_model_commands(CLI::App& app) {
           p->textures.empty() ? train::groom_pool(p->pool_dir, Head::load(p->head), m.codec(), R, p->pool)
                               : train::TrainingPool::from_dir(p->textures, R);
       const nlohmann::json prior =
-          nlohmann::json::parse(train::refit_beta_prior(m, pool, p->styles, p->components));
+          nlohmann::json::parse(train::refit_beta_prior(m, pool, p->styles, p->components, p->posterior_noise));
       auto meta = m.metadata();
       nlohmann::json tr = nlohmann::json::object();
       if (meta.count("training")) {

@@ -88,9 +88,12 @@ std::vector<int> kmeans(const Eigen::MatrixXd& x, int k) {
 
 }  // namespace
 
-BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components) {
+BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components,
+                            double posterior_noise) {
   if (pool.size() == 0) throw std::invalid_argument("beta prior: the pool is empty");
   if (max_items < 1) throw std::invalid_argument("beta prior: needs at least 1 style");
+  if (!(posterior_noise >= 0 && posterior_noise <= 1))
+    throw std::invalid_argument("beta prior: posterior_noise must be in [0, 1] (got " + std::to_string(posterior_noise) + ")");
   if (components < 1 || components > model::kMaxBetaPriorMixture)
     throw std::invalid_argument("beta prior: components must be in [1, " +
                                 std::to_string(model::kMaxBetaPriorMixture) + "] (got " +
@@ -125,7 +128,7 @@ BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, s
     const Eigen::MatrixXd xc = x.rowwise() - mean;
     // One style: only its own posterior noise (no spread of μ to estimate).
     Eigen::MatrixXd cov = m > 1 ? Eigen::MatrixXd(xc.transpose() * xc / double(m - 1)) : Eigen::MatrixXd::Zero(wd, wd);
-    cov.diagonal() += v.colwise().mean().transpose();
+    cov.diagonal() += posterior_noise * v.colwise().mean().transpose();
     return cov;
   };
   std::vector<Eigen::Index> all(n);
@@ -161,12 +164,13 @@ BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, s
   fit.components = int(fit.weights.size());
   fit.total_variance = 0;
   for (double v : fit.variances) fit.total_variance += v;
-  fit.posterior_variance = var.colwise().mean().sum();
+  fit.posterior_variance = posterior_noise * var.colwise().mean().sum();
   return fit;
 }
 
-std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components) {
-  const BetaPriorFit fit = fit_beta_prior(model, pool, max_items, components);
+std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components,
+                             double posterior_noise) {
+  const BetaPriorFit fit = fit_beta_prior(model, pool, max_items, components, posterior_noise);
   model.set_beta_prior_mixture(fit.weights, fit.mean, fit.axes);
   double acc = 0;
   size_t k90 = 0;
@@ -175,7 +179,8 @@ std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, 
                         {"total_variance", fit.total_variance},
                         {"posterior_variance", fit.posterior_variance},
                         {"components_for_90_percent", k90},
-                        {"mixture_components", fit.components}}
+                        {"mixture_components", fit.components},
+                        {"posterior_noise", posterior_noise}}
       .dump();
 }
 

@@ -359,6 +359,20 @@ TEST_F(Trainers, MixtureBetaPriorIsTheClustersOfTheAggregatePosterior) {
   EXPECT_NEAR(two.total_variance, one.total_variance, 1e-9 * one.total_variance);
   EXPECT_THROW(train::fit_beta_prior(m, *pool_, n, 0), std::invalid_argument);
   EXPECT_THROW(train::fit_beta_prior(m, *pool_, n, model::kMaxBetaPriorMixture + 1), std::invalid_argument);
+  // posterior_noise scales the diag(mean σ²) part: 0 leaves the spread of the μ alone.
+  const train::BetaPriorFit bare = train::fit_beta_prior(m, *pool_, n, 1, 0.0);
+  {
+    const Eigen::RowVectorXd mean = mu.colwise().mean();
+    const Eigen::MatrixXd cov = (mu.rowwise() - mean).transpose() * (mu.rowwise() - mean) / double(n - 1);
+    Eigen::MatrixXd A(wd, wd);
+    for (int i = 0; i < wd; ++i)
+      for (int j = 0; j < wd; ++j) A(i, j) = bare.axes[size_t(i) * wd + j];
+    EXPECT_LT((A.transpose() * A - cov).norm(), 1e-3 * cov.norm());
+    EXPECT_NEAR(bare.total_variance + var.colwise().mean().sum(), one.total_variance, 1e-6 * one.total_variance);
+    EXPECT_EQ(bare.posterior_variance, 0.0);
+  }
+  EXPECT_THROW(train::fit_beta_prior(m, *pool_, n, 1, -0.5), std::invalid_argument);
+  EXPECT_THROW(train::fit_beta_prior(m, *pool_, n, 1, 1.5), std::invalid_argument);
   // The model takes the fit as it is.
   m.set_beta_prior_mixture(two.weights, two.mean, two.axes);
   EXPECT_EQ(m.beta_prior_mixture_size(), 2);

@@ -193,6 +193,7 @@ def test_fit_beta_prior_refits_only_the_prior_and_refuses_bad_inputs(perm_cli, t
         (["--pool-dir", str(pool), "--textures", str(pool), "--force"], "exactly one of"),
         (["--pool-dir", str(pool), "--components", "0", "--force"], "--components must be in [1, 256]"),
         (["--pool-dir", str(pool), "--weights", "f8", "--force"], "--weights"),
+        (["--pool-dir", str(pool), "--posterior-noise", "2", "--force"], "--posterior-noise must be in [0, 1]"),
     ]
     stamp = dst.stat().st_mtime_ns
     for extra, msg in cases:

@@ -92,7 +92,8 @@ void init_for_training(model::PermModel& model, const ChannelStats& stats);
 // (k-means++ seeding, fixed seed) of the μ into at most K clusters (empty ones dropped, at most one per style),
 // each component that Gaussian of its own styles, weight = its share of the styles. axes = all w_dim principal
 // axes of each component, row i = √λ_i · v_i by decreasing λ. max_items >= 1 and 1 <= components <=
-// kMaxBetaPriorMixture (std::invalid_argument).
+// kMaxBetaPriorMixture (std::invalid_argument). posterior_noise in [0, 1] scales the diag(mean σ²) part (0: the
+// spread of the μ alone, as for a deterministic autoencoder's codes; 1: the aggregate posterior).
 struct BetaPriorFit {
   std::vector<float> mean, axes;  // [K, w_dim], [K, w_dim, w_dim]
   std::vector<float> weights;     // [K], sum 1
@@ -103,11 +104,12 @@ struct BetaPriorFit {
   size_t styles = 0;
 };
 BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items = 1024,
-                            int components = 1);
+                            int components = 1, double posterior_noise = 1.0);
 // fit_beta_prior, then set on the model (replacing any prior it had). Returns the fit's summary for the model's
 // training metadata, as JSON text: styles, total_variance, posterior_variance, components_for_90_percent (of
 // the one-Gaussian λ), mixture_components.
-std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components);
+std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components,
+                             double posterior_noise = 1.0);
 
 // ---- trainers ----------------------------------------------------------------------------------------------
 
