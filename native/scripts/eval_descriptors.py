@@ -9,6 +9,7 @@ prints, per ψ:
   - the samples' mean as a z-score of the held-out distribution and their sd as a share of its sd, per
     dimension (a share well below 1 is a dimension the samples collapse in);
   - precision / recall recomputed from the rows (the same k-NN rule as the eval; they must equal the report's);
+  - the samples' curvature by curl-ratio band against the held-out styles' (kinky curls vs frizz);
   - precision / recall with each dimension left out (the dimension whose removal raises recall most is the
     one that costs it most).
 """
@@ -73,6 +74,31 @@ def analyse(report, k=3):
     return out
 
 
+CURL_BANDS = [(0.0, 0.08), (0.08, 0.2), (0.2, 0.35), (0.35, 1.01)]
+
+
+def curl_bands(report):
+    """Curvature by curl-ratio band: [{band, held_out: (count, mean curvature), psi: [(psi, count, mean)]}].
+
+    Straight samples with the data's curvature but curly ones far above it are kinky curls, not frizz."""
+    held = report["held_out"]["descriptors"]
+    names = list(held["names"])
+    if "curl_ratio" not in names or "curvature_mean" not in names:
+        raise ValueError("the report's descriptors have no curl_ratio / curvature_mean")
+    ci, vi = names.index("curl_ratio"), names.index("curvature_mean")
+
+    def band(rows, lo, hi):
+        rows = np.asarray(rows, dtype=float)
+        sel = (rows[:, ci] >= lo) & (rows[:, ci] < hi)
+        return int(sel.sum()), float(rows[sel, vi].mean()) if sel.any() else float("nan")
+
+    out = []
+    for lo, hi in CURL_BANDS:
+        out.append({"band": (lo, hi), "held_out": band(held["rows"], lo, hi),
+                    "psi": [(s["psi"],) + band(s["descriptors"]["rows"], lo, hi) for s in report["samples"]]})
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("report", help="perm eval --json output")
@@ -97,6 +123,13 @@ def main(argv=None):
             pw, rw = q["without"][n]
             print("  %-*s  %9.4g  %9.4g  %+8.2f  %8.2f          %.3f / %.3f" % (
                 w, n, res["held_out_mean"][j], res["held_out_sd"][j], q["z"][j], q["sd_share"][j], pw, rw))
+    print("\ncurvature (1/m) by curl-ratio band: styles and their mean curvature")
+    print("  %-12s  %-14s  %s" % ("curl ratio", "held-out", "   ".join("psi %.2f" % q["psi"] for q in res["psi"])))
+    for b in curl_bands(report):
+        lo, hi = b["band"]
+        cells = ["%3d: %5.0f" % (c, m) for _, c, m in b["psi"]]
+        print("  [%.2f, %.2f)  %3d: %5.0f     %s" % (lo, min(hi, 1.0), b["held_out"][0], b["held_out"][1],
+                                                    "   ".join(cells)))
     return 0
 
 

@@ -173,3 +173,25 @@ def test_precision_recall_over_sets_of_samples(perm_cli, tiny_model, tmp_path):
     r = subprocess.run([perm_cli, "eval", str(tiny_model), *SMALL, "--pr-set", "2"], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode != 0 and "--pr-set" in r.stderr, r.stderr
+
+
+def test_eval_descriptors_curvature_by_curl_band(cli_run):
+    """The curl-ratio bands cover every style once, and each band's mean curvature is that of its rows."""
+    r, out = cli_run
+    assert r.returncode == 0, r.stderr
+    j = json.loads(out.read_text())
+    names = j["held_out"]["descriptors"]["names"]
+    ci, vi = names.index("curl_ratio"), names.index("curvature_mean")
+    bands = _eval_descriptors_module().curl_bands(j)
+    held = np.asarray(j["held_out"]["descriptors"]["rows"], float)
+    assert sum(b["held_out"][0] for b in bands) == len(held)
+    for b in bands:
+        lo, hi = b["band"]
+        sel = (held[:, ci] >= lo) & (held[:, ci] < hi)
+        if sel.any():
+            assert b["held_out"][1] == pytest.approx(held[sel, vi].mean())
+        for (psi, count, _), s in zip(b["psi"], j["samples"]):
+            rows = np.asarray(s["descriptors"]["rows"], float)
+            assert psi == s["psi"] and count == int(((rows[:, ci] >= lo) & (rows[:, ci] < hi)).sum())
+    for s in j["samples"]:
+        assert sum(b["psi"][j["samples"].index(s)][1] for b in bands) == len(s["descriptors"]["rows"])

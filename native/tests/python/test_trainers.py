@@ -233,3 +233,25 @@ def test_train_vae_from_a_model_keeps_its_record_and_refits_the_prior(perm_cli, 
     r = subprocess.run([perm_cli, "train", "vae", "--init", str(src), "--out", str(tmp_path / "bad"), "--pool", "1",
                         "--steps", "3", "--beta-prior-components", "0"], capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "--beta-prior-components must be in [1, 256]" in r.stderr, r.stderr
+
+
+def test_probe_vae_script_assembles_the_init_model_with_one_vae_checkpoint(perm_cli, trained, tmp_path):
+    out, _, _ = trained
+    src = out / "perm_tiny.safetensors"
+    before = src.stat().st_mtime_ns
+    env = dict(os.environ, PERM_CLI=perm_cli, PERM_PROBE_HELD_OUT="4", PERM_PROBE_SAMPLES="4")
+    probe = tmp_path / "pv"
+    r = subprocess.run(["bash", str(SCRIPTS / "probe_vae.sh"), str(out), str(STEPS), str(src), str(probe)],
+                       env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"VAE {STEPS} steps on perm_tiny.safetensors's G and F" in r.stdout, r.stdout
+    report = json.loads((probe / "eval.json").read_text())
+    assert report["config"] == "tiny" and report["held_out_styles"] == 4
+    m = perm.Model.load(str(probe / "perm_tiny.safetensors"))
+    tr = json.loads(m.metadata["training"])
+    assert tr["finetune"][0]["steps"] == STEPS and tr["beta_prior"]["mixture_components"] == 1, tr
+    assert (probe / "descriptors.txt").read_text().count("curl-ratio band") == 1
+    assert src.stat().st_mtime_ns == before  # the run is left as it was
+    r = subprocess.run(["bash", str(SCRIPTS / "probe_vae.sh"), str(out), "7", str(src), str(tmp_path / "p7")],
+                       env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "no vae_00000007.safetensors" in r.stderr, r.stderr
