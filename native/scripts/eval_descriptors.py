@@ -78,19 +78,24 @@ CURL_BANDS = [(0.0, 0.08), (0.08, 0.2), (0.2, 0.35), (0.35, 1.01)]
 
 
 def curl_bands(report):
-    """Curvature by curl-ratio band: [{band, held_out: (count, mean curvature), psi: [(psi, count, mean)]}].
+    """Curvature and length by curl-ratio band:
+    [{band, held_out: (count, mean curvature, mean length), psi: [(psi, count, mean curvature, mean length)]}].
 
-    Straight samples with the data's curvature but curly ones far above it are kinky curls, not frizz."""
+    Straight samples with the data's curvature but curly ones far above it are kinky curls, not frizz. The
+    residual adds its curls per point index, so a β's curls on a shorter haircut than its own come out tighter
+    (curvature ~ 1/length² at the same amplitude): compare the curly bands' lengths."""
     held = report["held_out"]["descriptors"]
     names = list(held["names"])
-    if "curl_ratio" not in names or "curvature_mean" not in names:
-        raise ValueError("the report's descriptors have no curl_ratio / curvature_mean")
-    ci, vi = names.index("curl_ratio"), names.index("curvature_mean")
+    if not {"curl_ratio", "curvature_mean", "length_mean"} <= set(names):
+        raise ValueError("the report's descriptors have no curl_ratio / curvature_mean / length_mean")
+    ci, vi, li = names.index("curl_ratio"), names.index("curvature_mean"), names.index("length_mean")
 
     def band(rows, lo, hi):
         rows = np.asarray(rows, dtype=float)
         sel = (rows[:, ci] >= lo) & (rows[:, ci] < hi)
-        return int(sel.sum()), float(rows[sel, vi].mean()) if sel.any() else float("nan")
+        if not sel.any():
+            return 0, float("nan"), float("nan")
+        return int(sel.sum()), float(rows[sel, vi].mean()), float(rows[sel, li].mean())
 
     out = []
     for lo, hi in CURL_BANDS:
@@ -123,13 +128,14 @@ def main(argv=None):
             pw, rw = q["without"][n]
             print("  %-*s  %9.4g  %9.4g  %+8.2f  %8.2f          %.3f / %.3f" % (
                 w, n, res["held_out_mean"][j], res["held_out_sd"][j], q["z"][j], q["sd_share"][j], pw, rw))
-    print("\ncurvature (1/m) by curl-ratio band: styles and their mean curvature")
-    print("  %-12s  %-14s  %s" % ("curl ratio", "held-out", "   ".join("psi %.2f" % q["psi"] for q in res["psi"])))
+    print("\nby curl-ratio band: styles, mean curvature (1/m), mean length (cm)")
+    print("  %-12s  %-19s  %s" % ("curl ratio", "held-out", "".join("%-21s" % ("psi %.2f" % q["psi"])
+                                                                   for q in res["psi"])))
     for b in curl_bands(report):
         lo, hi = b["band"]
-        cells = ["%3d: %5.0f" % (c, m) for _, c, m in b["psi"]]
-        print("  [%.2f, %.2f)  %3d: %5.0f     %s" % (lo, min(hi, 1.0), b["held_out"][0], b["held_out"][1],
-                                                    "   ".join(cells)))
+        cells = ["%3d: %5.0f %5.1f cm" % (c, m, 100 * ln) for _, c, m, ln in b["psi"]]
+        n, m, ln = b["held_out"]
+        print("  [%.2f, %.2f)  %3d: %5.0f %5.1f cm   %s" % (lo, min(hi, 1.0), n, m, 100 * ln, "   ".join(cells)))
     return 0
 
 

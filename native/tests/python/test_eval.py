@@ -176,7 +176,7 @@ def test_precision_recall_over_sets_of_samples(perm_cli, tiny_model, tmp_path):
 
 
 def test_eval_descriptors_curvature_by_curl_band(cli_run):
-    """The curl-ratio bands cover every style once, and each band's mean curvature is that of its rows."""
+    """The curl-ratio bands cover every style once; each band's mean curvature and length are its rows'."""
     r, out = cli_run
     assert r.returncode == 0, r.stderr
     j = json.loads(out.read_text())
@@ -190,7 +190,10 @@ def test_eval_descriptors_curvature_by_curl_band(cli_run):
         sel = (held[:, ci] >= lo) & (held[:, ci] < hi)
         if sel.any():
             assert b["held_out"][1] == pytest.approx(held[sel, vi].mean())
-        for (psi, count, _), s in zip(b["psi"], j["samples"]):
+        li = names.index("length_mean")
+        if sel.any():
+            assert b["held_out"][2] == pytest.approx(held[sel, li].mean())
+        for (psi, count, _, _), s in zip(b["psi"], j["samples"]):
             rows = np.asarray(s["descriptors"]["rows"], float)
             assert psi == s["psi"] and count == int(((rows[:, ci] >= lo) & (rows[:, ci] < hi)).sum())
     for s in j["samples"]:
