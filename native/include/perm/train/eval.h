@@ -108,11 +108,10 @@ ArtefactCounts count_artefacts(const Strands& strands, const std::function<float
 struct EvalOptions {
   size_t held_out = 32;          // held-out styles for every section (>= k + 1)
   size_t samples = 64;           // samples of G per ψ (>= k + 1); consecutive samples make the β-swap pairs
-  // Samples per precision/recall set (>= k + 1; 0 or >= samples: all in one). samples / pr_set consecutive
-  // sets are scored
-  // separately against the held-out styles and the report gives their mean and spread: a set of 64 against 32
-  // styles moves recall by ±0.05 from one seed to the next. Samples past the last whole set count only in
-  // the artefacts, the descriptors and the pairs.
+  // Samples per precision/recall set (>= k + 1; 0 or >= samples: all in one). samples / pr_set consecutive sets
+  // are scored separately against the held-out styles and the report gives their mean and spread: a set of 64
+  // against 32 styles moves recall by ±0.05 from one seed to the next. Samples past the last whole set count
+  // only in the artefacts, the descriptors and the pairs.
   size_t pr_set = 64;
   size_t roots = 2000;           // roots per sample and per held-out style for the statistics (sections 4, 5)
   size_t codec_strands = 2000;   // strands per held-out style for the codec errors
