@@ -223,16 +223,21 @@ void register_model_commands(CLI::App& app) {
       DType d = p->weights == "f16" ? DType::F16 : p->weights == "f32" ? DType::F32 : DType::U8;
       if (d == DType::U8 && p->weights != "same")
         throw std::invalid_argument("--weights: expected same, f16 or f32, got '" + p->weights + "'");
-      if (d == DType::U8) {
-        const TensorFile f = read_safetensors(p->in);
-        d = DType::F32;
-        for (const auto& [name, t] : f.tensors)
-          if (t.dtype == DType::F16) d = DType::F16;
-      }
 #ifdef _OPENMP
       if (p->threads > 0) omp_set_num_threads(p->threads);
 #endif
       PermModel m = PermModel::load(p->in);
+      if (d == DType::U8) {
+        // "same": the dtype our save() records; a file without the entry is read once more to look.
+        const auto it = m.metadata().find("weights_dtype");
+        if (it != m.metadata().end() && (it->second == "F16" || it->second == "F32")) {
+          d = it->second == "F16" ? DType::F16 : DType::F32;
+        } else {
+          d = DType::F32;
+          for (const auto& [name, t] : read_safetensors(p->in).tensors)
+            if (t.dtype == DType::F16) d = DType::F16;
+        }
+      }
       const int R = m.config().texture_resolution();
       const train::TrainingPool pool =
           p->textures.empty() ? train::groom_pool(p->pool_dir, Head::load(p->head), m.codec(), R, p->pool)

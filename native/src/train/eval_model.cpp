@@ -154,9 +154,6 @@ double coverage(const Eigen::MatrixXd& q, const Eigen::MatrixXd& x, const std::v
   return q.rows() ? double(inside) / double(q.rows()) : 0.0;
 }
 
-}  // namespace
-
-namespace {
 double sd_of(const std::vector<PrecisionRecall>& sets, double PrecisionRecall::*field) {
   if (sets.size() < 2) return 0.0;
   double m = 0, v = 0;
@@ -164,6 +161,7 @@ double sd_of(const std::vector<PrecisionRecall>& sets, double PrecisionRecall::*
   for (const PrecisionRecall& p : sets) v += (p.*field - m) * (p.*field - m);
   return std::sqrt(v / double(sets.size() - 1));
 }
+
 }  // namespace
 
 double SampleQuality::precision_sd() const { return sd_of(pr_sets, &PrecisionRecall::precision); }

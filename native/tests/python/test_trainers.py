@@ -176,6 +176,16 @@ def test_fit_beta_prior_refits_only_the_prior_and_refuses_bad_inputs(perm_cli, t
     training = json.loads(b.metadata["training"])
     assert training["beta_prior"]["styles"] == 3 and training["beta_prior"]["mixture_components"] == 2, training
     assert training["steps"] == json.loads(a.metadata["training"])["steps"]  # the rest of the record is kept
+    # --weights same (the default) keeps the input's weight dtype, F32 here and F16 from a converted file.
+    assert b.metadata["weights_dtype"] == a.metadata["weights_dtype"] == "F32"
+    half = tmp_path / "half.safetensors"
+    r = subprocess.run([perm_cli, "model", "convert", str(src), str(half), "--weights", "f16"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([perm_cli, "model", "fit-beta-prior", str(half), str(tmp_path / "half_mix.safetensors"),
+                        "--pool-dir", str(pool), "--pool", "3"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert perm.Model.load(str(tmp_path / "half_mix.safetensors")).metadata["weights_dtype"] == "F16"
     info = subprocess.run([perm_cli, "model", "info", str(dst)], capture_output=True, text=True)
     assert "a mixture of 2 Gaussians" in info.stdout, info.stdout
     # Only β sampling changed: the same θ grows the same guides; a random β lies near one of the two means.
