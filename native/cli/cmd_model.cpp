@@ -2,6 +2,7 @@
 // demos), and run M(θ, β, R) from the command line into a hair file (+ a JSON of the parameters).
 #include <filesystem>
 #include <cstdio>
+#include <cmath>
 #include <fstream>
 #include <memory>
 #include <nlohmann/json.hpp>
@@ -47,6 +48,11 @@ void print_info(const std::string& path) {
     std::printf("  beta prior: %d principal axes (random beta are drawn from it)\n", m.beta_prior_components());
   else
     std::printf("  beta prior: none (random beta ~ N(0, I), as published)\n");
+  if (m.has_theta_prior())
+    std::printf("  theta prior: a Gaussian in %s, %d principal axes (random theta are drawn from it)\n",
+                m.theta_prior_in_wplus() ? "W+" : "W", m.theta_prior_components());
+  else
+    std::printf("  theta prior: none (random theta through the mapping network, as published)\n");
   std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
               c.centroid[1], c.centroid[2], c.bounds.u_min, c.bounds.u_max, c.bounds.v_min, c.bounds.v_max);
   for (const char* key : {"frame", "units", "source", "licence", "metrics"}) {
@@ -146,10 +152,93 @@ void fit3d(const Fit3DArgs& a) {
   }
 }
 
+// Arguments shared by `perm model fit-beta-prior | fit-theta-prior`.
+struct PriorArgs {
+  std::string in, out, pool_dir, textures, weights = "same", head = std::string(PERM_SOURCE_DIR) + "/assets/head";
+  size_t pool = 1024, styles = 1024;
+  int components = 1, threads = 0;
+  double posterior_noise = 1.0;
+  train::ThetaPriorOptions theta;
+  bool force = false, remove = false;
+};
+
+void add_prior_options(CLI::App* c, PriorArgs& p, const std::string& styles_help) {
+  c->add_option("in", p.in, "trained model file")->required()->check(CLI::ExistingFile);
+  c->add_option("out", p.out, "new model file")->required();
+  c->add_option("--pool-dir", p.pool_dir, "groom pool cache (as perm train's OUT/pool; built there if missing)");
+  c->add_option("--pool", p.pool, "groom styles in that pool")->capture_default_str();
+  c->add_option("--textures", p.textures, "fit on the texture files of this folder instead of a groom pool");
+  c->add_option("--styles", p.styles, styles_help)->capture_default_str();
+  c->add_option("--weights", p.weights, "same (as the input) | f16 | f32")->capture_default_str();
+  c->add_option("--threads", p.threads, "OpenMP threads (0: default)")->capture_default_str();
+  c->add_option("--head", p.head, "head directory (for a groom pool)")->capture_default_str();
+  c->add_flag("--force", p.force, "replace OUT if it exists");
+}
+
+// The checks every prior command makes before any work; `needs_pool`: exactly one of --pool-dir / --textures.
+void check_prior_args(const std::string& cmd, const PriorArgs& p, bool needs_pool = true) {
+  if (needs_pool && p.pool_dir.empty() == p.textures.empty())
+    throw std::invalid_argument(cmd + ": give exactly one of --pool-dir and --textures");
+  if (p.styles < 1) throw std::invalid_argument(cmd + ": --styles must be >= 1");
+  if (p.pool < 1) throw std::invalid_argument(cmd + ": --pool must be >= 1");
+  if (p.threads < 0) throw std::invalid_argument(cmd + ": --threads must be >= 0");
+  std::error_code ec;
+  if (fs::exists(p.out) && fs::equivalent(p.in, p.out, ec))
+    throw std::invalid_argument(p.out + ": OUT is the input file; write to a new file");
+  if (fs::exists(p.out) && !p.force) throw std::invalid_argument(p.out + ": exists (pass --force to replace it)");
+  if (p.weights != "same" && p.weights != "f16" && p.weights != "f32")
+    throw std::invalid_argument("--weights: expected same, f16 or f32, got '" + p.weights + "'");
+}
+
+// The model, its training pool and the output dtype of a prior command; save() writes OUT with the prior's
+// summary under the model's "training" metadata.
+struct PriorJob {
+  explicit PriorJob(const PriorArgs& a, bool with_pool = true) : args(a), model(load(a)) {
+    dtype = a.weights == "f16" ? DType::F16 : DType::F32;
+    if (a.weights == "same") {
+      // The dtype our save() records; a file without the entry is read once more to look.
+      const auto it = model.metadata().find("weights_dtype");
+      if (it != model.metadata().end() && (it->second == "F16" || it->second == "F32")) {
+        dtype = it->second == "F16" ? DType::F16 : DType::F32;
+      } else {
+        for (const auto& [name, t] : read_safetensors(a.in).tensors)
+          if (t.dtype == DType::F16) dtype = DType::F16;
+      }
+    }
+    if (!with_pool) return;
+    const int R = model.config().texture_resolution();
+    pool = a.textures.empty() ? train::groom_pool(a.pool_dir, Head::load(a.head), model.codec(), R, a.pool)
+                              : train::TrainingPool::from_dir(a.textures, R);
+  }
+  // entry = null removes the key.
+  void save(const std::string& key, const nlohmann::json& entry) {
+    auto meta = model.metadata();
+    nlohmann::json tr = nlohmann::json::object();
+    if (meta.count("training")) {
+      tr = nlohmann::json::parse(meta["training"], nullptr, false);
+      if (!tr.is_object()) tr = nlohmann::json::object();
+    }
+    if (entry.is_null()) tr.erase(key);
+    else tr[key] = entry;
+    meta["training"] = tr.dump();
+    model.save(args.out, meta, dtype);
+  }
+  static PermModel load(const PriorArgs& a) {
+#ifdef _OPENMP
+    if (a.threads > 0) omp_set_num_threads(a.threads);
+#endif
+    return PermModel::load(a.in);
+  }
+  const PriorArgs& args;
+  PermModel model;
+  train::TrainingPool pool;
+  DType dtype = DType::F32;
+};
+
 }  // namespace
 
 void register_model_commands(CLI::App& app) {
-  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert, fit-beta-prior");
+  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert, fit-beta-prior, fit-theta-prior");
   model->require_subcommand(1);
   {
     auto* info = model->add_subcommand("info", "Describe a model file (configuration, sizes, metadata)");
@@ -179,20 +268,8 @@ void register_model_commands(CLI::App& app) {
   {
     auto* fp = model->add_subcommand("fit-beta-prior",
                                      "Refit a trained model's beta prior on training styles (nothing else changes)");
-    struct P {
-      std::string in, out, pool_dir, textures, weights = "same", head = std::string(PERM_SOURCE_DIR) + "/assets/head";
-      size_t pool = 1024, styles = 1024;
-      int components = 1, threads = 0;
-      double posterior_noise = 1.0;
-      bool force = false;
-    };
-    auto p = std::make_shared<P>();
-    fp->add_option("in", p->in, "trained model file")->required()->check(CLI::ExistingFile);
-    fp->add_option("out", p->out, "new model file")->required();
-    fp->add_option("--pool-dir", p->pool_dir, "groom pool cache (as perm train's OUT/pool; built there if missing)");
-    fp->add_option("--pool", p->pool, "groom styles in that pool")->capture_default_str();
-    fp->add_option("--textures", p->textures, "fit on the texture files of this folder instead of a groom pool");
-    fp->add_option("--styles", p->styles, "styles encoded (evenly spaced over the pool)")->capture_default_str();
+    auto p = std::make_shared<PriorArgs>();
+    add_prior_options(fp, *p, "styles encoded (evenly spaced over the pool)");
     fp->add_option("--components", p->components,
                    "Gaussians (1: one; K > 1: a mixture over k-means clusters of the encoded styles)")
         ->capture_default_str();
@@ -200,61 +277,58 @@ void register_model_commands(CLI::App& app) {
                    "share of the encoder's own sigma^2 added to each Gaussian (1: the aggregate posterior; 0: the "
                    "spread of the encoded mu alone)")
         ->capture_default_str();
-    fp->add_option("--weights", p->weights, "same (as the input) | f16 | f32")->capture_default_str();
-    fp->add_option("--threads", p->threads, "OpenMP threads (0: default)")->capture_default_str();
-    fp->add_option("--head", p->head, "head directory (for a groom pool)")->capture_default_str();
-    fp->add_flag("--force", p->force, "replace OUT if it exists");
     fp->callback([p] {
       // Every check before the encoding.
-      if (p->pool_dir.empty() == p->textures.empty())
-        throw std::invalid_argument("fit-beta-prior: give exactly one of --pool-dir and --textures");
-      if (p->styles < 1) throw std::invalid_argument("fit-beta-prior: --styles must be >= 1");
-      if (p->pool < 1) throw std::invalid_argument("fit-beta-prior: --pool must be >= 1");
+      check_prior_args("fit-beta-prior", *p);
       if (p->components < 1 || p->components > model::kMaxBetaPriorMixture)
         throw std::invalid_argument("fit-beta-prior: --components must be in [1, " +
                                     std::to_string(model::kMaxBetaPriorMixture) + "]");
-      if (p->threads < 0) throw std::invalid_argument("fit-beta-prior: --threads must be >= 0");
       if (!(p->posterior_noise >= 0 && p->posterior_noise <= 1))
         throw std::invalid_argument("fit-beta-prior: --posterior-noise must be in [0, 1]");
-      std::error_code ec;
-      if (fs::exists(p->out) && fs::equivalent(p->in, p->out, ec))
-        throw std::invalid_argument(p->out + ": OUT is the input file; write to a new file");
-      if (fs::exists(p->out) && !p->force) throw std::invalid_argument(p->out + ": exists (pass --force to replace it)");
-      DType d = p->weights == "f16" ? DType::F16 : p->weights == "f32" ? DType::F32 : DType::U8;
-      if (d == DType::U8 && p->weights != "same")
-        throw std::invalid_argument("--weights: expected same, f16 or f32, got '" + p->weights + "'");
-#ifdef _OPENMP
-      if (p->threads > 0) omp_set_num_threads(p->threads);
-#endif
-      PermModel m = PermModel::load(p->in);
-      if (d == DType::U8) {
-        // "same": the dtype our save() records; a file without the entry is read once more to look.
-        const auto it = m.metadata().find("weights_dtype");
-        if (it != m.metadata().end() && (it->second == "F16" || it->second == "F32")) {
-          d = it->second == "F16" ? DType::F16 : DType::F32;
-        } else {
-          d = DType::F32;
-          for (const auto& [name, t] : read_safetensors(p->in).tensors)
-            if (t.dtype == DType::F16) d = DType::F16;
-        }
-      }
-      const int R = m.config().texture_resolution();
-      const train::TrainingPool pool =
-          p->textures.empty() ? train::groom_pool(p->pool_dir, Head::load(p->head), m.codec(), R, p->pool)
-                              : train::TrainingPool::from_dir(p->textures, R);
-      const nlohmann::json prior =
-          nlohmann::json::parse(train::refit_beta_prior(m, pool, p->styles, p->components, p->posterior_noise));
-      auto meta = m.metadata();
-      nlohmann::json tr = nlohmann::json::object();
-      if (meta.count("training")) {
-        tr = nlohmann::json::parse(meta["training"], nullptr, false);
-        if (!tr.is_object()) tr = nlohmann::json::object();
-      }
-      tr["beta_prior"] = prior;
-      meta["training"] = tr.dump();
-      m.save(p->out, meta, d);
+      PriorJob job(*p);
+      const nlohmann::json prior = nlohmann::json::parse(
+          train::refit_beta_prior(job.model, job.pool, p->styles, p->components, p->posterior_noise));
+      job.save("beta_prior", prior);
       std::printf("%s: beta prior refitted on %zu styles, %d Gaussian(s)\n", p->out.c_str(),
-                  prior["styles"].get<size_t>(), m.beta_prior_mixture_size());
+                  prior["styles"].get<size_t>(), job.model.beta_prior_mixture_size());
+    });
+  }
+  {
+    auto* ft = model->add_subcommand("fit-theta-prior",
+                                     "Fit a trained model's theta prior: invert training styles' guides into theta "
+                                     "and fit a Gaussian to them (nothing else changes)");
+    auto p = std::make_shared<PriorArgs>();
+    p->styles = 256;
+    add_prior_options(ft, *p, "styles inverted (evenly spaced over the pool)");
+    ft->add_option("--steps", p->theta.steps, "Adam steps per inversion")->capture_default_str();
+    ft->add_option("--lr", p->theta.lr, "Adam learning rate of the inversions")->capture_default_str();
+    ft->add_option("--batch", p->theta.batch, "styles inverted at once")->capture_default_str();
+    ft->add_option("--mask-weight", p->theta.mask_weight, "weight of the mask's L1 beside the coefficients'")
+        ->capture_default_str();
+    ft->add_flag("--w", p->theta.tied, "invert in W (one w for every layer) instead of W+");
+    ft->add_flag("--remove", p->remove, "remove the model's theta prior instead (theta through the mapping again)");
+    ft->callback([p] {
+      check_prior_args("fit-theta-prior", *p, !p->remove);
+      if (p->styles < 2) throw std::invalid_argument("fit-theta-prior: --styles must be >= 2");
+      if (p->theta.steps < 1) throw std::invalid_argument("fit-theta-prior: --steps must be >= 1");
+      if (p->theta.batch < 1) throw std::invalid_argument("fit-theta-prior: --batch must be >= 1");
+      if (!(p->theta.lr > 0 && std::isfinite(p->theta.lr)))
+        throw std::invalid_argument("fit-theta-prior: --lr must be a finite number > 0");
+      if (!(p->theta.mask_weight >= 0 && std::isfinite(p->theta.mask_weight)))
+        throw std::invalid_argument("fit-theta-prior: --mask-weight must be a finite number >= 0");
+      p->theta.styles = p->styles;
+      PriorJob job(*p, !p->remove);
+      if (p->remove) {
+        job.model.set_theta_prior({}, {});
+        job.save("theta_prior", nullptr);
+        std::printf("%s: theta prior removed\n", p->out.c_str());
+        return;
+      }
+      const nlohmann::json prior = nlohmann::json::parse(train::refit_theta_prior(job.model, job.pool, p->theta));
+      job.save("theta_prior", prior);
+      std::printf("%s: theta prior fitted on %zu styles (%s), %zu axes; guide error %.2f -> %.2f mm\n", p->out.c_str(),
+                  prior["styles"].get<size_t>(), p->theta.tied ? "W" : "W+", prior["axes"].get<size_t>(),
+                  1000 * prior["guide_error_start"].get<double>(), 1000 * prior["guide_error"].get<double>());
     });
   }
   {

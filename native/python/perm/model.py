@@ -150,6 +150,18 @@ class Model:
         """None without a β prior, else the weights (K,) of its Gaussians (array([1.]) for one Gaussian)."""
         return self._m.beta_prior_weights()
 
+    def theta_prior(self):
+        """None (θ through the mapping network, as published), or (mean, axes) of the model's θ prior: a
+        Gaussian fitted to inversions of training styles' guides (perm model fit-theta-prior); sample_theta
+        draws mean + truncation * z[:k] @ axes. In W: mean (w_dim,), axes (k, w_dim); in W+: mean
+        (theta_ws, w_dim), axes (k, theta_ws, w_dim). Rows of axes are principal directions scaled by their
+        standard deviation, largest first."""
+        return self._m.theta_prior()
+
+    def set_theta_prior(self, mean, axes=None):
+        """Replace the θ prior (in memory; save() keeps it); mean=None removes it. Shapes as theta_prior()."""
+        self._m.set_theta_prior(mean, axes)
+
     def sample(self, seed: int, truncation: float = 1.0, shared_draw: bool = False):
         """(theta, beta) in W+; shared_draw=True is the official behaviour (one draw for both)."""
         return self._m.sample(int(seed), float(truncation), bool(shared_draw))

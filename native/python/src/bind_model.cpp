@@ -162,7 +162,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
               out = h.model->sample_theta(seed, psi);
             }
             return numpy_from(out);
-          }, pyb::arg("seed"), pyb::arg("truncation") = 1.f, "theta in W+ from z ~ N(0, I) by seed, truncated.")
+          }, pyb::arg("seed"), pyb::arg("truncation") = 1.f, "theta in W+ by seed: z ~ N(0, I) through the mapping, truncated; or from the model's theta prior when it has one.")
       .def("sample_beta", [](ModelHandle& h, uint64_t seed) {
             std::lock_guard<std::mutex> lock(h.mutex);
             return numpy_from(h.model->sample_beta(seed));
@@ -220,6 +220,46 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             std::copy(w.begin(), w.end(), out.mutable_data());
             return std::move(out);
           }, "None, or the weights (K,) of the prior's Gaussians (K = 1: one Gaussian), summing to 1.")
+      .def("theta_prior", [](ModelHandle& h) -> pyb::object {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            if (!h.model->has_theta_prior()) return pyb::none();
+            const pyb::ssize_t wd = h.model->config().guide.w_dim, k = h.model->theta_prior_components(),
+                               nws = h.model->config().theta_ws();
+            const bool wplus = h.model->theta_prior_in_wplus();
+            const auto& m = h.model->theta_prior_mean();
+            const auto& a = h.model->theta_prior_axes();
+            pyb::array_t<float> mean(wplus ? std::vector<pyb::ssize_t>{nws, wd} : std::vector<pyb::ssize_t>{wd});
+            pyb::array_t<float> axes(wplus ? std::vector<pyb::ssize_t>{k, nws, wd} : std::vector<pyb::ssize_t>{k, wd});
+            std::copy(m.begin(), m.end(), mean.mutable_data());
+            std::copy(a.begin(), a.end(), axes.mutable_data());
+            return pyb::make_tuple(mean, axes);
+          }, "None, or (mean, axes): the Gaussian sample_theta draws from instead of the mapping, theta = mean + "
+             "truncation * z[:k] @ axes; mean (w_dim,) with axes (k, w_dim) in W, or (theta_ws, w_dim) with "
+             "(k, theta_ws, w_dim) in W+ (rows: principal axes scaled by their standard deviation, largest first).")
+      .def("set_theta_prior", [](ModelHandle& h, pyb::object mean, pyb::object axes) {
+            std::vector<float> m, a;
+            if (!mean.is_none()) {
+              FArray mm = FArray::ensure(mean), aa = FArray::ensure(axes);
+              if (!mm || !aa) throw std::invalid_argument("set_theta_prior: mean and axes must be float arrays");
+              if ((mm.ndim() != 1 && mm.ndim() != 2) || aa.ndim() != mm.ndim() + 1)
+                throw std::invalid_argument("set_theta_prior: mean must be (w_dim,) with axes (k, w_dim), or "
+                                            "(theta_ws, w_dim) with axes (k, theta_ws, w_dim)");
+              for (pyb::ssize_t d = 0; d < mm.ndim(); ++d)
+                if (aa.shape(d + 1) != mm.shape(d))
+                  throw std::invalid_argument("set_theta_prior: axes must be (k,) + mean.shape");
+              if (mm.ndim() == 2 && mm.shape(0) != h.model->config().theta_ws())
+                throw std::invalid_argument("set_theta_prior: a W+ mean must be (theta_ws, w_dim) = (" +
+                                            std::to_string(h.model->config().theta_ws()) + ", w_dim)");
+              m.assign(mm.data(), mm.data() + mm.size());
+              a.assign(aa.data(), aa.data() + aa.size());
+            } else if (!axes.is_none()) {
+              throw std::invalid_argument("set_theta_prior: axes without a mean");
+            }
+            std::lock_guard<std::mutex> lock(h.mutex);
+            h.model->set_theta_prior(m, a);
+          }, pyb::arg("mean"), pyb::arg("axes") = pyb::none(),
+          "Set the theta prior (see theta_prior()); mean=None removes it (theta through the mapping, as published). "
+          "Validated; a refused prior changes nothing.")
       .def("sample", [](ModelHandle& h, uint64_t seed, float psi, bool shared) {
             std::pair<nn::Tensor, nn::Tensor> tb;
             {

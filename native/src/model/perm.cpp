@@ -195,6 +195,14 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
       f.tensors["residual.beta_prior.weights"] = perm::Tensor::from<float>(beta_prior_weights_, {K});
     }
   }
+  if (has_theta_prior()) {
+    const int64_t wd = cfg_.guide.w_dim, k = theta_prior_components();
+    const nn::Shape ms = theta_prior_in_wplus() ? nn::Shape{cfg_.theta_ws(), wd} : nn::Shape{wd};
+    nn::Shape as = ms;
+    as.insert(as.begin(), k);
+    f.tensors["guide.theta_prior.mean"] = perm::Tensor::from<float>(theta_prior_mean_, ms);
+    f.tensors["guide.theta_prior.axes"] = perm::Tensor::from<float>(theta_prior_axes_, as);
+  }
   add_codec(f, "guide.", guide_codec_);
   add_codec(f, "superres.", superres_codec_);
   add_codec(f, "residual.", codec_);
@@ -320,9 +328,31 @@ void PermModel::load_file(const TensorFile& f) {
     }
     f.expect("residual.beta_prior.axes", DType::F32, ax.shape);
   }
+  // The optional θ prior: mean [w_dim] with axes [k, w_dim], or mean [theta_ws, w_dim] with axes
+  // [k, theta_ws, w_dim]; 1 <= k <= z_dim; F32.
+  const bool theta_mean = f.has("guide.theta_prior.mean"), theta_axes = f.has("guide.theta_prior.axes");
+  if (theta_mean != theta_axes)
+    throw std::invalid_argument(src + ": the theta prior needs both 'guide.theta_prior.mean' and "
+                                "'guide.theta_prior.axes' (the file has only one)");
+  if (theta_mean) {
+    const int64_t wd = cfg_.guide.w_dim, nws = cfg_.theta_ws(), zd = cfg_.guide.z_dim;
+    const perm::Tensor& mt = f.at("guide.theta_prior.mean");
+    const perm::Tensor& ax = f.at("guide.theta_prior.axes");
+    const std::string w = std::to_string(wd), l = std::to_string(nws);
+    const bool wplus = mt.shape.size() == 2;
+    if (!(mt.shape == std::vector<int64_t>{wd} || mt.shape == std::vector<int64_t>{nws, wd}))
+      throw std::invalid_argument(src + ": 'guide.theta_prior.mean' must be [" + w + "] or [" + l + ", " + w + "]");
+    f.expect("guide.theta_prior.mean", DType::F32, mt.shape);
+    std::vector<int64_t> rest(mt.shape);
+    if (ax.shape.size() != rest.size() + 1 || !std::equal(rest.begin(), rest.end(), ax.shape.begin() + 1) ||
+        ax.shape[0] < 1 || ax.shape[0] > zd)
+      throw std::invalid_argument(src + ": 'guide.theta_prior.axes' must be [k, " + (wplus ? l + ", " : "") + w +
+                                  "] with 1 <= k <= " + std::to_string(zd));
+    f.expect("guide.theta_prior.axes", DType::F32, ax.shape);
+  }
   for (const auto& [name, t] : f.tensors)
     if (!want.count(name) && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes" &&
-        name != "residual.beta_prior.weights")
+        name != "residual.beta_prior.weights" && name != "guide.theta_prior.mean" && name != "guide.theta_prior.axes")
       throw std::invalid_argument(src + ": unexpected tensor '" + name + "' (not part of configuration '" +
                                   cfg_.name + "')");
 
@@ -366,6 +396,16 @@ void PermModel::load_file(const TensorFile& f) {
     }
   } else {
     set_beta_prior({}, {});
+  }
+  if (theta_mean) {
+    try {
+      set_theta_prior(f.at("guide.theta_prior.mean").as<float>("guide.theta_prior.mean"),
+                      f.at("guide.theta_prior.axes").as<float>("guide.theta_prior.axes"));
+    } catch (const std::invalid_argument& e) {
+      throw std::invalid_argument(src + ": " + e.what());
+    }
+  } else {
+    set_theta_prior({}, {});
   }
   metadata_ = f.metadata;
   invalidate();
@@ -443,7 +483,57 @@ nn::Tensor PermModel::sample_theta(uint64_t seed, float psi) {
   nn::Rng rng(splitmix(seed ^ kThetaStream));
   nn::Tensor z({1, cfg_.guide.z_dim});
   rng.fill_normal(z);
-  return guide_->map(z, psi, cfg_.truncation_cutoff).reshape({cfg_.theta_ws(), cfg_.guide.w_dim}).clone();
+  if (!has_theta_prior())
+    return guide_->map(z, psi, cfg_.truncation_cutoff).reshape({cfg_.theta_ws(), cfg_.guide.w_dim}).clone();
+  // θ = mean + ψ·Σ_i z_i axes_i on the truncated ws (mean + Σ elsewhere), with the same draw z.
+  const int64_t wd = cfg_.guide.w_dim, nws = cfg_.theta_ws();
+  const size_t d = theta_prior_mean_.size();
+  const int k = theta_prior_components();
+  std::vector<double> dev(d, 0.0);
+  for (int i = 0; i < k; ++i) {
+    const double zi = z[i];
+    const float* a = theta_prior_axes_.data() + size_t(i) * d;
+    for (size_t j = 0; j < d; ++j) dev[j] += zi * a[j];
+  }
+  const int64_t cutoff = cfg_.truncation_cutoff < 0 ? nws : std::min<int64_t>(nws, cfg_.truncation_cutoff);
+  nn::Tensor theta({nws, wd});
+  for (int64_t l = 0; l < nws; ++l) {
+    const size_t off = theta_prior_in_wplus() ? size_t(l * wd) : 0;
+    const double s = l < cutoff ? double(psi) : 1.0;
+    for (int64_t j = 0; j < wd; ++j)
+      theta[l * wd + j] = float(double(theta_prior_mean_[off + size_t(j)]) + s * dev[off + size_t(j)]);
+  }
+  return theta;
+}
+
+int PermModel::theta_prior_components() const {
+  return theta_prior_mean_.empty() ? 0 : int(theta_prior_axes_.size() / theta_prior_mean_.size());
+}
+
+bool PermModel::theta_prior_in_wplus() const {
+  return theta_prior_mean_.size() == size_t(cfg_.theta_ws()) * size_t(cfg_.guide.w_dim) && cfg_.theta_ws() > 1;
+}
+
+void PermModel::set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes) {
+  if (mean.empty() && axes.empty()) {
+    theta_prior_mean_.clear();
+    theta_prior_axes_.clear();
+    return;
+  }
+  const size_t wd = size_t(cfg_.guide.w_dim), nws = size_t(cfg_.theta_ws()), zd = size_t(cfg_.guide.z_dim);
+  const std::string w = std::to_string(wd);
+  if (mean.size() != wd && mean.size() != nws * wd)
+    throw std::invalid_argument("theta prior: mean has " + std::to_string(mean.size()) + " values, expected w_dim = " +
+                                w + " (W) or theta_ws x w_dim = " + std::to_string(nws * wd) + " (W+)");
+  if (axes.empty() || axes.size() % mean.size() != 0 || axes.size() / mean.size() > zd)
+    throw std::invalid_argument("theta prior: axes must be [k, " + std::to_string(mean.size()) + "] with 1 <= k <= z_dim = " +
+                                std::to_string(zd) + " (got " + std::to_string(axes.size()) + " values)");
+  for (float v : mean)
+    if (!std::isfinite(v)) throw std::invalid_argument("theta prior: mean has a non-finite value");
+  for (float v : axes)
+    if (!std::isfinite(v)) throw std::invalid_argument("theta prior: axes have a non-finite value");
+  theta_prior_mean_ = mean;
+  theta_prior_axes_ = axes;
 }
 
 nn::Tensor PermModel::sample_beta(uint64_t seed) {

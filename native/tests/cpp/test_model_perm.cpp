@@ -557,6 +557,95 @@ TEST(ModelPerm, BetaPriorShapesSampledBetaAndRoundTrips) {
 // A mixture β prior: sample_beta(seed) picks Gaussian c by the weights from the stream's next value after the
 // draw z, then w = mean_c + Σ_i z_i axes_c,i; the draw frequencies follow the weights; saved, reloaded, refused
 // when malformed; K = 1 is the one-Gaussian prior (same file layout and draws).
+TEST(ModelPerm, ThetaPriorReplacesTheMappingAndRoundTrips) {
+  PermModel m = tiny_model(6);
+  const int64_t wd = m.config().guide.w_dim, nws = m.config().theta_ws(), D = nws * wd;
+  ASSERT_GT(nws, 1);
+  const nn::Tensor mapped = m.sample_theta(7, 0.8f);
+  // W+: mean 5 + layer; axes along flattened dimensions 0 and D - 1 (so each draw's z can be read back).
+  std::vector<float> mean(static_cast<size_t>(D)), axes(static_cast<size_t>(2 * D), 0.f);
+  for (int64_t l = 0; l < nws; ++l)
+    for (int64_t j = 0; j < wd; ++j) mean[size_t(l * wd + j)] = 5.f + float(l);
+  axes[0] = 2.f, axes[size_t(2 * D - 1)] = 3.f;
+  m.set_theta_prior(mean, axes);
+  ASSERT_TRUE(m.has_theta_prior());
+  EXPECT_TRUE(m.theta_prior_in_wplus());
+  EXPECT_EQ(m.theta_prior_components(), 2);
+  double s0 = 0, s00 = 0, s1 = 0, s11 = 0;
+  const int n = 2000;
+  for (uint64_t seed = 0; seed < uint64_t(n); ++seed) {
+    const nn::Tensor t = m.sample_theta(seed), h = m.sample_theta(seed, 0.5f);
+    ASSERT_EQ(t.shape(), (nn::Shape{nws, wd}));
+    const double z0 = (t[0] - mean[0]) / 2.0, z1 = (t[D - 1] - mean[size_t(D - 1)]) / 3.0;
+    s0 += z0, s00 += z0 * z0, s1 += z1, s11 += z1 * z1;
+    // Off the axes, θ is the mean; ψ scales the deviation from it.
+    ASSERT_EQ(t[1], mean[1]);
+    ASSERT_EQ(t[D - 2], mean[size_t(D - 2)]);
+    ASSERT_NEAR(h[0] - mean[0], 0.5 * (t[0] - mean[0]), 1e-5);
+    ASSERT_NEAR(h[D - 1] - mean[size_t(D - 1)], 0.5 * (t[D - 1] - mean[size_t(D - 1)]), 1e-5);
+  }
+  // The draws are N(0, 1): mean within 5 standard errors, variance within 10 %.
+  EXPECT_NEAR(s0 / n, 0, 5 / std::sqrt(double(n)));
+  EXPECT_NEAR(s1 / n, 0, 5 / std::sqrt(double(n)));
+  EXPECT_NEAR(s00 / n, 1, 0.1);
+  EXPECT_NEAR(s11 / n, 1, 0.1);
+
+  const std::string path = tmp_path("theta_prior.safetensors");
+  m.save(path, {}, DType::F16);
+  const TensorFile f = read_safetensors(path);
+  EXPECT_EQ(f.at("guide.theta_prior.mean").shape, (std::vector<int64_t>{nws, wd}));
+  EXPECT_EQ(f.at("guide.theta_prior.axes").shape, (std::vector<int64_t>{2, nws, wd}));
+  EXPECT_EQ(f.at("guide.theta_prior.axes").dtype, DType::F32);
+  PermModel back = PermModel::load(path);
+  EXPECT_EQ(back.theta_prior_mean(), mean);
+  EXPECT_EQ(back.theta_prior_axes(), axes);
+  for (uint64_t seed : {0ull, 5ull, 99ull}) EXPECT_EQ(back.sample_theta(seed, 0.7f).max_abs_diff(m.sample_theta(seed, 0.7f)), 0.f);
+
+  // W: one mean for every layer.
+  std::vector<float> wmean(size_t(wd), 1.f), waxes(size_t(wd), 0.f);
+  waxes[3] = 1.f;
+  m.set_theta_prior(wmean, waxes);
+  EXPECT_FALSE(m.theta_prior_in_wplus());
+  const nn::Tensor t = m.sample_theta(3);
+  for (int64_t l = 0; l < nws; ++l) {
+    ASSERT_EQ(t[l * wd + 3], t[3]);
+    ASSERT_EQ(t[l * wd + 4], 1.f);
+  }
+  // Refused priors change nothing; removing one brings the mapping back, draw for draw.
+  EXPECT_THROW(m.set_theta_prior(std::vector<float>(size_t(wd) + 1), waxes), std::invalid_argument);
+  EXPECT_THROW(m.set_theta_prior(wmean, std::vector<float>(size_t(wd) * size_t(m.config().guide.z_dim + 1))),
+               std::invalid_argument);
+  std::vector<float> nan_axes = waxes;
+  nan_axes[0] = std::nanf("");
+  EXPECT_THROW(m.set_theta_prior(wmean, nan_axes), std::invalid_argument);
+  EXPECT_EQ(m.theta_prior_mean(), wmean);
+  m.set_theta_prior({}, {});
+  EXPECT_FALSE(m.has_theta_prior());
+  EXPECT_EQ(m.sample_theta(7, 0.8f).max_abs_diff(mapped), 0.f);
+
+  // Malformed files are named.
+  auto load_of = [&](TensorFile g) {
+    const auto bytes = serialize_safetensors(g);
+    return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); });
+  };
+  {
+    TensorFile g = f;
+    g.tensors.erase("guide.theta_prior.axes");
+    EXPECT_NE(load_of(g).find("needs both 'guide.theta_prior.mean'"), std::string::npos) << load_of(g);
+  }
+  {
+    TensorFile g = f;
+    g.tensors["guide.theta_prior.axes"] = perm::Tensor::from<float>(std::vector<float>(size_t(2 * wd)), {2, wd});
+    EXPECT_NE(load_of(g).find("'guide.theta_prior.axes' must be [k, "), std::string::npos) << load_of(g);
+  }
+  {
+    TensorFile g = f;
+    g.tensors["guide.theta_prior.mean"] = perm::Tensor::from<float>(std::vector<float>(size_t(wd + 1)), {wd + 1});
+    EXPECT_NE(load_of(g).find("'guide.theta_prior.mean' must be ["), std::string::npos) << load_of(g);
+  }
+  std::remove(path.c_str());
+}
+
 TEST(ModelPerm, MixtureBetaPriorPicksComponentsByWeightAndRoundTrips) {
   PermModel m = tiny_model(6);
   const int wd = m.config().residual.w_dim, k = 2, K = 3;

@@ -741,3 +741,75 @@ TEST(TrainersLossLog, SummarySumsResumedRunsAndAveragesTheTail) {
   fs::remove(p);
   EXPECT_THROW(train::summarise_loss_log(p.string()), std::runtime_error);
 }
+
+// Textures whose guides are G's own output for θ_i (nearest-upsampled to R, so make_batch's downsampling gives
+// them back; residual channels 0): inverting them must recover those guides, and leave G as it was.
+TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
+  model::PermModel m = tiny_model();
+  const model::PermConfig& cfg = m.config();
+  const int g = cfg.guide_resolution(), R = cfg.texture_resolution(), nws = cfg.theta_ws(), wd = cfg.guide.w_dim;
+  std::vector<GeometryTexture> tex;
+  for (uint64_t seed = 0; seed < 4; ++seed) {
+    const nn::Tensor theta = m.sample_theta(100 + seed).reshape({1, nws, wd});
+    const model::TextureOutput out = m.guide().synthesize(theta);
+    GeometryTexture t;
+    t.channels = kMaxCoeffs, t.height = t.width = R;
+    t.coeffs.assign(size_t(kMaxCoeffs) * R * R, 0.f);
+    t.mask.assign(size_t(R) * R, 0);
+    for (int r = 0; r < R; ++r)
+      for (int c = 0; c < R; ++c) {
+        const int64_t src = int64_t(r * g / R) * g + c * g / R;
+        for (int k = 0; k < kGuideCoeffs; ++k) t.coeffs[(size_t(k) * R + r) * R + c] = out.image[k * g * g + src];
+        t.mask[size_t(r) * R + c] = out.mask[src] > 0.5f;
+      }
+    tex.push_back(std::move(t));
+  }
+  const train::TrainingPool pool = train::TrainingPool::from_textures(tex);
+  std::vector<std::vector<float>> before;
+  for (const auto& p : m.guide().parameters()) before.emplace_back(p.param->value.data(), p.param->value.data() + p.param->value.numel());
+
+  train::ThetaPriorOptions o;
+  o.styles = 4, o.batch = 2, o.steps = 150;
+  const train::ThetaPriorFit fit = train::fit_theta_prior(m, pool, o);
+  EXPECT_EQ(fit.styles, 4u);
+  EXPECT_GT(fit.guide_error_start, 0);
+  EXPECT_LT(fit.guide_error, 0.3 * fit.guide_error_start) << fit.guide_error_start << " -> " << fit.guide_error;
+  size_t i = 0;
+  for (const auto& p : m.guide().parameters())
+    EXPECT_EQ(0, std::memcmp(before[i++].data(), p.param->value.data(), 4 * size_t(p.param->value.numel())))
+        << p.name << " changed";
+  // W+: one mean per layer, at most styles - 1 axes, λ decreasing and summing to the total.
+  ASSERT_EQ(fit.mean.size(), size_t(nws) * wd);
+  ASSERT_GE(fit.variances.size(), 1u);
+  ASSERT_LE(fit.variances.size(), 3u);
+  ASSERT_EQ(fit.axes.size(), fit.variances.size() * fit.mean.size());
+  double total = 0;
+  for (size_t a = 0; a < fit.variances.size(); ++a) {
+    if (a) EXPECT_LE(fit.variances[a], fit.variances[a - 1]);
+    double norm2 = 0;
+    for (size_t j = 0; j < fit.mean.size(); ++j) norm2 += double(fit.axes[a * fit.mean.size() + j]) * fit.axes[a * fit.mean.size() + j];
+    EXPECT_NEAR(norm2, fit.variances[a], 1e-3 * fit.variances[a]);
+    total += fit.variances[a];
+  }
+  EXPECT_NEAR(total, fit.total_variance, 1e-9 * total);
+
+  // Tied (W): one w per style, so the prior lives in W and its samples repeat one w over the layers.
+  o.tied = true;
+  const train::ThetaPriorFit w = train::fit_theta_prior(m, pool, o);
+  ASSERT_EQ(w.mean.size(), size_t(wd));
+  EXPECT_LT(w.guide_error, w.guide_error_start);
+  m.set_theta_prior(w.mean, w.axes);
+  EXPECT_FALSE(m.theta_prior_in_wplus());
+  const nn::Tensor s = m.sample_theta(7);
+  for (int l = 1; l < nws; ++l)
+    for (int j = 0; j < wd; ++j) ASSERT_EQ(s[l * wd + j], s[j]);
+
+  // Bad options fail before any work.
+  train::ThetaPriorOptions bad;
+  bad.styles = 1;
+  EXPECT_THROW(train::fit_theta_prior(m, pool, bad), std::invalid_argument);
+  bad = {}, bad.steps = 0;
+  EXPECT_THROW(train::fit_theta_prior(m, pool, bad), std::invalid_argument);
+  bad = {}, bad.lr = -1;
+  EXPECT_THROW(train::fit_theta_prior(m, pool, bad), std::invalid_argument);
+}

@@ -139,7 +139,8 @@ class PermModel {
   // θ_avg = w_avg repeated [theta_ws, w_dim]; β_avg = encoder w_avg repeated [beta_ws, w_dim].
   nn::Tensor theta_avg() const;
   nn::Tensor beta_avg() const;
-  // θ by seed: z ~ N(0, I) (our Rng, stream "theta") -> mapping -> truncation psi on ws [0, cutoff).
+  // θ by seed: z ~ N(0, I) (our Rng, stream "theta") -> mapping -> truncation psi on ws [0, cutoff). With a θ
+  // prior (below), the same z gives θ = mean + ψ·Σ_i z_i axes_i instead.
   nn::Tensor sample_theta(uint64_t seed, float psi = 1.f);
   // β by seed: w ~ N(0, I) (stream "beta"), repeated to [beta_ws, w_dim]. With a β prior (below), the same
   // draw z gives w = mean + Σ_i z_i · axes_i instead.
@@ -169,6 +170,20 @@ class PermModel {
   // set_beta_prior. All three empty: remove the prior. A refused prior changes nothing.
   void set_beta_prior_mixture(const std::vector<float>& weights, const std::vector<float>& means,
                               const std::vector<float>& axes);
+  // The θ prior (ours, not in the paper): a Gaussian in W (mean [w_dim], axes [k, w_dim]) or W+ (mean
+  // [theta_ws, w_dim], axes [k, theta_ws, w_dim]) fitted to inversions of training styles' guides
+  // (fit_theta_prior, perm/train/trainers.h), for models whose mapping network covers only part of the
+  // haircuts its synthesis network can make. With it, sample_theta's draw z gives θ = mean + ψ·Σ_i z_i axes_i
+  // (ψ on ws [0, truncation_cutoff), 1 elsewhere) instead of mapping(z); 1 <= k <= z_dim. Stored as
+  // "guide.theta_prior.{mean,axes}" (F32); files without them sample through the mapping exactly as published.
+  bool has_theta_prior() const { return !theta_prior_mean_.empty(); }
+  const std::vector<float>& theta_prior_mean() const { return theta_prior_mean_; }  // [w_dim] or [theta_ws*w_dim]
+  const std::vector<float>& theta_prior_axes() const { return theta_prior_axes_; }  // [k, mean size]
+  int theta_prior_components() const;  // k (0 without a prior)
+  bool theta_prior_in_wplus() const;   // its mean holds one w per layer (false: one w for all; no prior: false)
+  // Validates sizes and finiteness (std::invalid_argument); a refused prior changes nothing. Both empty: remove.
+  void set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes);
+
   // Both; shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as
   // z for θ and as w for β.
   std::pair<nn::Tensor, nn::Tensor> sample(uint64_t seed, float psi = 1.f, bool shared_draw = false);
@@ -218,6 +233,7 @@ class PermModel {
   std::vector<float> guide_roots_;  // #g²*3
   size_t guide_misses_ = 0;
   std::vector<float> beta_prior_mean_, beta_prior_axes_, beta_prior_weights_;  // [K, w_dim], [K, k, w_dim], [K]; empty: N(0, I)
+  std::vector<float> theta_prior_mean_, theta_prior_axes_;  // [w_dim] or [theta_ws*w_dim], [k, that]; empty: mapping
 
   // caches
   nn::Tensor theta_, beta_;        // W+ inputs of the cached stages

@@ -111,6 +111,34 @@ BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, s
 std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components,
                              double posterior_noise = 1.0);
 
+// The θ prior of a trained G (PermModel::set_theta_prior): inverts `styles` pool styles (evenly spaced; all
+// when the pool is smaller) into θ, each by `steps` Adam steps (lr, β 0.9 / 0.999) from θ_avg on the L1 of
+// G's guide coefficients (normalised by the pool's channel std) over the style's hair texels, plus
+// mask_weight × the L1 of G's mask against the style's guide mask; G's weights do not change. tied: one w
+// repeated over the ws (W, the mapping's output space); else every ws free (W+). Then one Gaussian: mean =
+// mean θ, axes = the principal axes √λ_i v_i of their covariance by decreasing λ (at most min(styles - 1,
+// z_dim), λ > 1e-9 λ_max). guide_error_start / guide_error: mean guide-strand point distance (codec units) of
+// θ_avg and of the inversions against the styles' guides.
+struct ThetaPriorOptions {
+  size_t styles = 256;
+  int steps = 150;
+  float lr = 0.05f;
+  int batch = 8;
+  float mask_weight = 1.f;
+  bool tied = false;
+};
+struct ThetaPriorFit {
+  std::vector<float> mean, axes;  // [D], [k, D] with D = w_dim (tied) or theta_ws * w_dim
+  std::vector<double> variances;  // λ_i, decreasing
+  double total_variance = 0;
+  double guide_error_start = 0, guide_error = 0;
+  size_t styles = 0;
+};
+ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {});
+// fit_theta_prior, then set on the model (replacing any θ prior). Returns its summary as JSON text: styles,
+// steps, lr, tied, axes, total_variance, components_for_90_percent, guide_error_start, guide_error.
+std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {});
+
 // ---- trainers ----------------------------------------------------------------------------------------------
 
 struct TrainerOptions {

@@ -1,0 +1,156 @@
+// The θ prior (PermModel::set_theta_prior): a Gaussian in G's W+ space fitted to inversions of training
+// styles. The inversion optimises θ (W+) so that G's guide texture and mask match a style's ground-truth guides
+// (the batch layout the GAN trains on); G's weights stay as they are.
+#include <Eigen/Dense>
+#include <algorithm>
+#include <cmath>
+#include <nlohmann/json.hpp>
+#include <stdexcept>
+
+#include "perm/nn/optim.h"
+#include "perm/nn/tensor.h"
+#include "perm/train/trainers.h"
+#include "trainer_detail.h"
+
+namespace perm::train {
+
+ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& o) {
+  if (pool.size() == 0) throw std::invalid_argument("theta prior: the pool is empty");
+  if (o.styles < 2) throw std::invalid_argument("theta prior: needs at least 2 styles (got " + std::to_string(o.styles) + ")");
+  if (o.steps < 1) throw std::invalid_argument("theta prior: steps must be >= 1");
+  if (o.batch < 1) throw std::invalid_argument("theta prior: batch must be >= 1");
+  if (!(o.lr > 0 && std::isfinite(o.lr))) throw std::invalid_argument("theta prior: lr must be a finite number > 0");
+  detail::require_weight("theta prior: mask_weight", o.mask_weight);
+  const model::PermConfig& cfg = model.config();
+  const int g = cfg.guide_resolution(), nws = cfg.theta_ws(), wd = cfg.guide.w_dim;
+  const int pws = o.tied ? 1 : nws;  // ws optimised per style: one w repeated (W), or all of W+
+  const int64_t D = int64_t(pws) * wd;
+  const size_t n = std::min(o.styles, pool.size());
+  model::GuideGenerator& G = model.guide();
+
+  // Per-channel scale of the guide coefficients, so every channel counts alike in the L1 (as D sees them).
+  const ChannelStats st = channel_stats(pool);
+  std::vector<float> inv(kGuideCoeffs);
+  for (int c = 0; c < kGuideCoeffs; ++c) inv[size_t(c)] = st.std[size_t(c)] > 0 ? 1.f / st.std[size_t(c)] : 1.f;
+  const nn::Tensor avg = model.theta_avg();  // [nws, wd]
+
+  Eigen::MatrixXd theta(Eigen::Index(n), D);
+  double err_start = 0, err_end = 0, texels_total = 0;
+  // Guide-strand position error (codec units) of G(θ) against the style's guides, over its hair texels.
+  auto guide_error = [&](const model::TextureOutput& out, const TextureBatch& b) {
+    std::vector<std::vector<int32_t>> texels(size_t(b.guide.shape()[0]));
+    double count = 0;
+    for (int64_t k = 0; k < b.guide.shape()[0]; ++k)
+      for (int32_t t = 0; t < g * g; ++t)
+        if (b.guide_mask.data()[k * g * g + t] > 0.5f) texels[size_t(k)].push_back(t), ++count;
+    const detail::GeoTerm term = detail::geo_term(model.guide_codec(), kGuideCoeffs, out.image, b.guide, texels, 1.f,
+                                                  0.f, nullptr);
+    return std::pair<double, double>{term.pos_error * count, count};
+  };
+  for (size_t s = 0; s < n; s += size_t(o.batch)) {
+    std::vector<size_t> idx;
+    for (size_t i = s; i < std::min(n, s + size_t(o.batch)); ++i) idx.push_back(i * pool.size() / n);
+    const TextureBatch b = make_batch(pool, idx, g);
+    const int64_t B = int64_t(idx.size());
+    nn::Parameter ws({B, pws, wd});
+    for (int64_t k = 0; k < B; ++k) std::copy(avg.data(), avg.data() + D, ws.value.data() + k * D);
+    // W+ input of G: ws itself, or its one w repeated over the nws layers.
+    auto wplus = [&] {
+      if (!o.tied) return ws.value.clone();
+      nn::Tensor x({B, nws, wd});
+      for (int64_t k = 0; k < B; ++k)
+        for (int l = 0; l < nws; ++l) std::copy(ws.value.data() + k * wd, ws.value.data() + (k + 1) * wd, x.data() + (k * nws + l) * wd);
+      return x;
+    };
+    nn::AdamOptions ao;
+    ao.lr = o.lr;
+    ao.beta1 = 0.9f;
+    ao.beta2 = 0.999f;
+    nn::Adam adam(std::vector<nn::Parameter*>{&ws}, ao);
+    const int64_t plane = int64_t(g) * g;
+    for (int step = 0; step <= o.steps; ++step) {
+      model::TextureOutput out = G.synthesize(wplus());
+      if (step == 0 || step == o.steps) {
+        const auto [e, c] = guide_error(out, b);
+        (step == 0 ? err_start : err_end) += e;
+        if (step == 0) texels_total += c;
+      }
+      if (step == o.steps) break;
+      // L1 of the normalised coefficients over the style's hair texels + mask_weight · L1 of the mask.
+      nn::Tensor gi(out.image.shape()), gm(out.mask.shape());
+      for (int64_t k = 0; k < B; ++k) {
+        double hair = 0;
+        for (int64_t t = 0; t < plane; ++t) hair += b.guide_mask.data()[k * plane + t] > 0.5f;
+        const float wt = float(1.0 / std::max(1.0, hair * kGuideCoeffs));
+        for (int c = 0; c < kGuideCoeffs; ++c)
+          for (int64_t t = 0; t < plane; ++t) {
+            const int64_t i = (k * kGuideCoeffs + c) * plane + t;
+            const float d = out.image.data()[i] - b.guide.data()[i];
+            gi.data()[i] = b.guide_mask.data()[k * plane + t] > 0.5f ? wt * inv[size_t(c)] * float((d > 0) - (d < 0)) : 0.f;
+          }
+        for (int64_t t = 0; t < plane; ++t) {
+          const float d = out.mask.data()[k * plane + t] - b.guide_mask.data()[k * plane + t];
+          gm.data()[k * plane + t] = o.mask_weight / float(plane) * float((d > 0) - (d < 0));
+        }
+      }
+      ws.zero_grad();
+      nn::Tensor gw = G.synthesize_backward(gi, gm);
+      if (!o.tied) {
+        std::copy(gw.data(), gw.data() + gw.numel(), ws.grad.data());
+      } else {
+        for (int64_t k = 0; k < B; ++k)
+          for (int l = 0; l < nws; ++l)
+            for (int j = 0; j < wd; ++j) ws.grad.data()[k * wd + j] += gw.data()[(k * nws + l) * wd + j];
+      }
+      adam.step();
+    }
+    for (int64_t k = 0; k < B; ++k)
+      for (int64_t j = 0; j < D; ++j) theta(Eigen::Index(s + size_t(k)), Eigen::Index(j)) = ws.value.data()[k * D + j];
+  }
+  G.zero_grad();  // the inversion's backward passes accumulated parameter gradients; G is not trained here
+
+  ThetaPriorFit fit;
+  fit.styles = n;
+  fit.guide_error_start = err_start / std::max(1.0, texels_total);
+  fit.guide_error = err_end / std::max(1.0, texels_total);
+  const Eigen::RowVectorXd mean = theta.colwise().mean();
+  const Eigen::MatrixXd xc = theta.rowwise() - mean;
+  // Principal axes from the n x n Gram matrix (n << D): Cov = Xcᵀ Xc / (n-1); for Gram eigenpair (σ², u),
+  // √λ · v = Xcᵀ u / √(n-1). At most n - 1 axes (and z_dim, the draws sample_theta has), λ > 1e-9 λ_max.
+  Eigen::SelfAdjointEigenSolver<Eigen::MatrixXd> es(xc * xc.transpose());
+  if (es.info() != Eigen::Success) throw std::runtime_error("theta prior: the eigen decomposition failed");
+  const double scale = 1.0 / std::sqrt(double(n - 1));
+  const double top = std::max(0.0, es.eigenvalues()[Eigen::Index(n) - 1]);
+  fit.mean.assign(mean.data(), mean.data() + D);
+  for (Eigen::Index c = Eigen::Index(n) - 1; c >= 0; --c) {
+    const double sigma2 = es.eigenvalues()[c];
+    if (!(sigma2 > 1e-9 * top) || int(fit.variances.size()) >= std::min<int>(int(n) - 1, cfg.guide.z_dim)) break;
+    fit.variances.push_back(sigma2 * scale * scale);
+    const Eigen::VectorXd axis = xc.transpose() * es.eigenvectors().col(c) * scale;
+    for (int64_t j = 0; j < D; ++j) fit.axes.push_back(float(axis[Eigen::Index(j)]));
+  }
+  if (fit.variances.empty()) throw std::invalid_argument("theta prior: the inverted styles are all the same");
+  fit.total_variance = 0;
+  for (double v : fit.variances) fit.total_variance += v;
+  return fit;
+}
+
+std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options) {
+  const ThetaPriorFit fit = fit_theta_prior(model, pool, options);
+  model.set_theta_prior(fit.mean, fit.axes);
+  double acc = 0;
+  size_t k90 = 0;
+  while (k90 < fit.variances.size() && acc < 0.9 * fit.total_variance) acc += fit.variances[k90++];
+  return nlohmann::json{{"styles", fit.styles},
+                        {"steps", options.steps},
+                        {"lr", options.lr},
+                        {"tied", options.tied},
+                        {"axes", fit.variances.size()},
+                        {"total_variance", fit.total_variance},
+                        {"components_for_90_percent", k90},
+                        {"guide_error_start", fit.guide_error_start},
+                        {"guide_error", fit.guide_error}}
+      .dump();
+}
+
+}  // namespace perm::train
