@@ -216,6 +216,76 @@ def test_fit_beta_prior_refits_only_the_prior_and_refuses_bad_inputs(perm_cli, t
     assert dst.stat().st_mtime_ns == stamp and src.stat().st_mtime_ns == before  # nothing was overwritten
 
 
+def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, trained, tmp_path):
+    out, _, _ = trained
+    src = out / "perm_tiny.safetensors"
+    before = src.stat().st_mtime_ns
+    dst = tmp_path / "theta.safetensors"
+    pool = tmp_path / "pool"
+    r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(src), str(dst), "--pool-dir", str(pool),
+                        "--pool", "4", "--styles", "4", "--steps", "40", "--threads", "2"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert src.stat().st_mtime_ns == before
+    a, b = perm.Model.load(str(src)), perm.Model.load(str(dst))
+    assert a.theta_prior() is None
+    mean, axes = b.theta_prior()
+    assert mean.shape == (b.theta_ws, b.w_dim) and axes.shape[1:] == (b.theta_ws, b.w_dim), (mean.shape, axes.shape)
+    assert 1 <= axes.shape[0] <= 3  # 4 styles: at most 3 axes
+    rec = json.loads(b.metadata["training"])["theta_prior"]
+    assert rec["styles"] == 4 and rec["steps"] == 40 and rec["tied"] is False, rec
+    assert rec["guide_error"] < rec["guide_error_start"], rec  # the inversions moved toward the styles' guides
+    assert json.loads(b.metadata["training"])["steps"] == json.loads(a.metadata["training"])["steps"]
+    # θ = mean + ψ·z[:k] @ axes: every sample lies in the axes' span around the mean, ψ scales its offset.
+    k = axes.shape[0]
+    basis = axes.reshape(k, -1).T
+    for seed in (0, 1, 2):
+        t1 = np.asarray(b.sample_theta(seed)) - mean
+        t5 = np.asarray(b.sample_theta(seed, truncation=0.5)) - mean
+        coef, *_ = np.linalg.lstsq(basis, t1.ravel(), rcond=None)
+        assert np.abs(basis @ coef - t1.ravel()).max() < 1e-4 * (1 + np.abs(t1).max())
+        np.testing.assert_allclose(t5, 0.5 * t1, atol=1e-5)
+    # G, F and the VAE are untouched: the same (θ, β) grows the same hair.
+    theta, beta = a.sample_theta(3), a.sample_beta(3)
+    roots, _, _ = perm.default_head().sample_roots(50, seed=2)
+    pa = np.asarray(a.generate(theta, beta, roots, filter=False).strands.points)
+    pb = np.asarray(b.generate(theta, beta, roots, filter=False).strands.points)
+    assert np.array_equal(pa, pb)
+    info = subprocess.run([perm_cli, "model", "info", str(dst)], capture_output=True, text=True)
+    assert "theta prior: a Gaussian in W+" in info.stdout, info.stdout
+    # In Python: remove it (θ through the mapping again) and set one in W.
+    b.set_theta_prior(None)
+    np.testing.assert_array_equal(b.sample_theta(3), a.sample_theta(3))
+    b.set_theta_prior(mean[0], axes[:, 0])
+    assert b.theta_prior()[0].shape == (b.w_dim,)
+    with pytest.raises(ValueError, match="set_theta_prior: mean must be"):
+        b.set_theta_prior(mean, axes[:, 0])
+    with pytest.raises(ValueError, match="non-finite"):
+        b.set_theta_prior(mean[0], np.full_like(axes[:, 0], np.nan))
+    assert b.theta_prior()[0].shape == (b.w_dim,)  # a refused prior changes nothing
+    # --remove writes the model without it.
+    gone = tmp_path / "gone.safetensors"
+    r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(dst), str(gone), "--remove"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert perm.Model.load(str(gone)).theta_prior() is None
+    assert "theta_prior" not in json.loads(perm.Model.load(str(gone)).metadata["training"])
+    cases = [
+        (["--pool-dir", str(pool), "--pool", "4"], "exists"),
+        ([], "exactly one of --pool-dir and --textures"),
+        (["--pool-dir", str(pool), "--styles", "1", "--force"], "--styles must be >= 2"),
+        (["--pool-dir", str(pool), "--steps", "0", "--force"], "--steps must be >= 1"),
+        (["--pool-dir", str(pool), "--lr", "-1", "--force"], "--lr must be"),
+        (["--pool-dir", str(pool), "--weights", "f8", "--force"], "--weights"),
+    ]
+    stamp = dst.stat().st_mtime_ns
+    for extra, msg in cases:
+        r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(src), str(dst)] + extra,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode != 0 and msg in r.stderr, (extra, r.stderr)
+    assert dst.stat().st_mtime_ns == stamp and src.stat().st_mtime_ns == before
+
+
 def test_train_vae_from_a_model_keeps_its_record_and_refits_the_prior(perm_cli, trained, tmp_path):
     out, _, _ = trained
     src = out / "perm_tiny.safetensors"
