@@ -99,6 +99,35 @@ def test_interpolation_and_transfer_math():
         edits.transfer_curls(a[0], a[1], b[1][:2])
 
 
+def test_theta_sliders_of_a_theta_prior_follow_its_axes_in_w_plus():
+    """A θ prior in W+ (perm model fit-theta-prior): the Haircut sliders are its principal axes, one offset per
+    layer, so sampled θ vary along slider 1 by its σ and a slider moves θ along its axis."""
+    import perm
+    from perm_hair.core import model, params
+    m = perm.Model.random("tiny", seed=3)
+    nws, wd = m.theta_ws, m.w_dim
+    rng = np.random.default_rng(7)
+    # Orthogonal axes of decreasing length in the flattened W+ space.
+    q, _ = np.linalg.qr(rng.standard_normal((nws * wd, 3)))
+    axes = (q.T * np.array([3.0, 2.0, 1.0])[:, None]).reshape(3, nws, wd).astype(np.float32)
+    mean = (0.1 * rng.standard_normal((nws, wd))).astype(np.float32)
+    m.set_theta_prior(mean, axes)
+    d, sigma, var = model.theta_directions(m)
+    assert d.shape == (3, nws * wd)
+    np.testing.assert_allclose(d @ d.T, np.eye(3), atol=1e-5)
+    np.testing.assert_allclose(sigma, [3.0, 2.0, 1.0], rtol=1e-5)
+    np.testing.assert_allclose(var, np.array([9.0, 4.0, 1.0]) / 14.0, rtol=1e-5)
+    thetas = np.stack([np.asarray(m.sample_theta(s), np.float64).ravel() for s in range(1500)])
+    assert np.var(thetas @ d[0]) == pytest.approx(9.0, rel=0.15)
+    entry = model.ModelEntry(m, "theta-prior-test", False)
+    p = params.HairParams(seed_theta=3, theta_sliders=[0.0, 1.5])
+    t = params.theta_latent(entry, p)
+    np.testing.assert_allclose(t - m.sample_theta(3, truncation=p.truncation), (1.5 * 2.0 * d[1]).reshape(nws, wd),
+                               atol=1e-4)
+    m.set_theta_prior(None)
+    assert model.theta_directions(m, count=4)[0].shape == (4, wd)  # back to W = mapping(z)
+
+
 def test_beta_directions_of_a_mixture_prior_are_its_overall_principal_axes():
     """A mixture β prior (perm model fit-beta-prior --components K): the Curl sliders follow the principal axes
     of its overall covariance (within the components plus between their means), so sampled β vary along

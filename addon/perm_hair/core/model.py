@@ -98,8 +98,28 @@ def forget_models():
     _models.clear()
 
 
+def _prior_directions(axes, count):
+    """(dirs, sigma, variance ratio) of a Gaussian prior's axes (k, D) (rows √λ·v), or None if all vanish."""
+    axes = np.asarray(axes, np.float64).reshape(len(axes), -1)
+    norms = np.linalg.norm(axes, axis=1)
+    total = float((norms ** 2).sum())
+    keep = np.flatnonzero(norms > 1e-6 * max(norms.max(), 1e-30))[:count]
+    if not len(keep) or total <= 0:
+        return None
+    dirs = axes[keep] / norms[keep, None]
+    return (dirs.astype(np.float32), norms[keep].astype(np.float32), (norms[keep] ** 2 / total).astype(np.float32))
+
+
 def theta_directions(model, count=MAX_DIRECTIONS, samples=PCA_SAMPLES, seed=12345):
-    """(dirs [k, w_dim] orthonormal, sigma [k], variance ratio [k]) of W = mapping(z), z ~ N(0, I)."""
+    """(dirs [k, D] orthonormal, sigma [k], variance ratio [k]) of θ's distribution.
+
+    With a θ prior: its principal axes (D = w_dim in W, theta_ws * w_dim in W+, flattened). Without: the
+    principal directions of W = mapping(z), z ~ N(0, I) (D = w_dim, the same offset on every layer)."""
+    prior = model.theta_prior() if hasattr(model, "theta_prior") else None
+    if prior is not None:
+        found = _prior_directions(prior[1], count)
+        if found is not None:
+            return found
     z_dim = getattr(model, "z_dim", model.w_dim)
     z = np.random.default_rng(seed).standard_normal((samples, z_dim)).astype(np.float32)
     w = np.asarray(model.map(z), np.float64)
@@ -131,14 +151,9 @@ def beta_directions(model, count=MAX_DIRECTIONS, seed=54321):
         order = np.argsort(lam)[::-1]
         prior = (None, (np.sqrt(np.maximum(lam[order], 0.0))[:, None] * vec[:, order].T))
     if prior is not None:
-        axes = np.asarray(prior[1], np.float64)
-        norms = np.linalg.norm(axes, axis=1)
-        total = float((norms ** 2).sum())
-        keep = np.flatnonzero(norms > 1e-6 * max(norms.max(), 1e-30))[:count]
-        if len(keep) and total > 0:
-            dirs = axes[keep] / norms[keep, None]
-            return (dirs.astype(np.float32), norms[keep].astype(np.float32),
-                    (norms[keep] ** 2 / total).astype(np.float32))
+        found = _prior_directions(prior[1], count)
+        if found is not None:
+            return found
     a = np.random.default_rng(seed).standard_normal((model.w_dim, count))
     q, _ = np.linalg.qr(a)
     return q.T.astype(np.float32), np.ones(count, np.float32), None

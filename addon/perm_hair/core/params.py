@@ -75,13 +75,14 @@ def _offset(dirs, sigma, sliders):
     a = np.zeros(len(dirs), np.float32)
     s = np.asarray(sliders, np.float32)[: len(dirs)]
     a[: len(s)] = s
-    return (a * sigma) @ dirs  # [w_dim]
+    return (a * sigma) @ dirs  # [D]: w_dim (one offset for every layer) or theta_ws * w_dim (W+)
 
 
 def theta_latent(entry, p):
     """W+ θ [theta_ws, w_dim] float32 for the parameters p on the model entry."""
     base = np.asarray(entry.model.sample_theta(int(p.seed_theta), truncation=float(p.truncation)), np.float32)
-    return (base + _offset(entry.theta_dirs, entry.theta_sigma, p.theta_sliders)[None]).astype(np.float32)
+    off = _offset(entry.theta_dirs, entry.theta_sigma, p.theta_sliders).reshape(-1, base.shape[-1])
+    return (base + off).astype(np.float32)
 
 
 def beta_latent(entry, p):
