@@ -306,6 +306,11 @@ void register_model_commands(CLI::App& app) {
     ft->add_option("--mask-weight", p->theta.mask_weight, "weight of the mask's L1 beside the coefficients'")
         ->capture_default_str();
     ft->add_flag("--w", p->theta.tied, "invert in W (one w for every layer) instead of W+");
+    ft->add_option("--penetration-weight", p->theta.penetration_weight,
+                   "weight of G's head penetration term in the inversions (0: off)")
+        ->capture_default_str();
+    ft->add_option("--penetration-margin", p->theta.penetration_margin, "clearance above the head, metres")
+        ->capture_default_str();
     ft->add_flag("--remove", p->remove, "remove the model's theta prior instead (theta through the mapping again)");
     ft->callback([p] {
       check_prior_args("fit-theta-prior", *p, !p->remove);
@@ -316,6 +321,10 @@ void register_model_commands(CLI::App& app) {
         throw std::invalid_argument("fit-theta-prior: --lr must be a finite number > 0");
       if (!(p->theta.mask_weight >= 0 && std::isfinite(p->theta.mask_weight)))
         throw std::invalid_argument("fit-theta-prior: --mask-weight must be a finite number >= 0");
+      if (!(p->theta.penetration_weight >= 0 && std::isfinite(p->theta.penetration_weight)))
+        throw std::invalid_argument("fit-theta-prior: --penetration-weight must be a finite number >= 0");
+      if (!(p->theta.penetration_margin >= 0 && std::isfinite(p->theta.penetration_margin)))
+        throw std::invalid_argument("fit-theta-prior: --penetration-margin must be a finite number >= 0");
       p->theta.styles = p->styles;
       PriorJob job(*p, !p->remove);
       if (p->remove) {
@@ -324,11 +333,14 @@ void register_model_commands(CLI::App& app) {
         std::printf("%s: theta prior removed\n", p->out.c_str());
         return;
       }
-      const nlohmann::json prior = nlohmann::json::parse(train::refit_theta_prior(job.model, job.pool, p->theta));
+      const Head head = Head::load(p->head);
+      const nlohmann::json prior =
+          nlohmann::json::parse(train::refit_theta_prior(job.model, job.pool, p->theta, &head));
       job.save("theta_prior", prior);
-      std::printf("%s: theta prior fitted on %zu styles (%s), %zu axes; guide error %.2f -> %.2f mm\n", p->out.c_str(),
-                  prior["styles"].get<size_t>(), p->theta.tied ? "W" : "W+", prior["axes"].get<size_t>(),
-                  1000 * prior["guide_error_start"].get<double>(), 1000 * prior["guide_error"].get<double>());
+      std::printf("%s: theta prior fitted on %zu styles (%s), %zu axes; guide error %.2f -> %.2f mm, penetration "
+                  "term %.4f\n", p->out.c_str(), prior["styles"].get<size_t>(), p->theta.tied ? "W" : "W+",
+                  prior["axes"].get<size_t>(), 1000 * prior["guide_error_start"].get<double>(),
+                  1000 * prior["guide_error"].get<double>(), prior["penetration"].get<double>());
     });
   }
   {

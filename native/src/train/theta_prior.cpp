@@ -14,13 +14,21 @@
 
 namespace perm::train {
 
-ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& o) {
+ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& o,
+                              const Head* head) {
   if (pool.size() == 0) throw std::invalid_argument("theta prior: the pool is empty");
   if (o.styles < 2) throw std::invalid_argument("theta prior: needs at least 2 styles (got " + std::to_string(o.styles) + ")");
   if (o.steps < 1) throw std::invalid_argument("theta prior: steps must be >= 1");
   if (o.batch < 1) throw std::invalid_argument("theta prior: batch must be >= 1");
   if (!(o.lr > 0 && std::isfinite(o.lr))) throw std::invalid_argument("theta prior: lr must be a finite number > 0");
   detail::require_weight("theta prior: mask_weight", o.mask_weight);
+  detail::require_weight("theta prior: penetration_weight", o.penetration_weight);
+  detail::require_weight("theta prior: penetration_margin", o.penetration_margin);
+  const SdfGrid* sdf = nullptr;
+  if (head && o.penetration_weight > 0) {
+    model.set_head(*head);
+    sdf = &head->sdf_grid();
+  }
   const model::PermConfig& cfg = model.config();
   const int g = cfg.guide_resolution(), nws = cfg.theta_ws(), wd = cfg.guide.w_dim;
   const int pws = o.tied ? 1 : nws;  // ws optimised per style: one w repeated (W), or all of W+
@@ -35,7 +43,7 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   const nn::Tensor avg = model.theta_avg();  // [nws, wd]
 
   Eigen::MatrixXd theta(Eigen::Index(n), D);
-  double err_start = 0, err_end = 0, texels_total = 0;
+  double err_start = 0, err_end = 0, texels_total = 0, pen_sum = 0, pen_batches = 0;
   // Guide-strand position error (codec units) of G(θ) against the style's guides, over its hair texels.
   auto guide_error = [&](const model::TextureOutput& out, const TextureBatch& b) {
     std::vector<std::vector<int32_t>> texels(size_t(b.guide.shape()[0]));
@@ -93,6 +101,11 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
           gm.data()[k * plane + t] = o.mask_weight / float(plane) * float((d > 0) - (d < 0));
         }
       }
+      if (sdf) {
+        const double pen = guide_penetration(out.image, out.mask, model.guide_codec(), model.guide_roots(), *sdf,
+                                             o.penetration_weight, o.penetration_margin, gi);
+        if (step == o.steps - 1) pen_sum += pen, ++pen_batches;
+      }
       ws.zero_grad();
       nn::Tensor gw = G.synthesize_backward(gi, gm);
       if (!o.tied) {
@@ -113,6 +126,7 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   fit.styles = n;
   fit.guide_error_start = err_start / std::max(1.0, texels_total);
   fit.guide_error = err_end / std::max(1.0, texels_total);
+  fit.penetration = pen_batches > 0 ? pen_sum / pen_batches : 0.0;
   const Eigen::RowVectorXd mean = theta.colwise().mean();
   const Eigen::MatrixXd xc = theta.rowwise() - mean;
   // Principal axes from the n x n Gram matrix (n << D): Cov = Xcᵀ Xc / (n-1); for Gram eigenpair (σ², u),
@@ -135,8 +149,9 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   return fit;
 }
 
-std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options) {
-  const ThetaPriorFit fit = fit_theta_prior(model, pool, options);
+std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options,
+                              const Head* head) {
+  const ThetaPriorFit fit = fit_theta_prior(model, pool, options, head);
   model.set_theta_prior(fit.mean, fit.axes);
   double acc = 0;
   size_t k90 = 0;
@@ -149,7 +164,9 @@ std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool,
                         {"total_variance", fit.total_variance},
                         {"components_for_90_percent", k90},
                         {"guide_error_start", fit.guide_error_start},
-                        {"guide_error", fit.guide_error}}
+                        {"guide_error", fit.guide_error},
+                        {"penetration_weight", head ? options.penetration_weight : 0.f},
+                        {"penetration", fit.penetration}}
       .dump();
 }
 

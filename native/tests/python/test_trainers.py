@@ -235,6 +235,7 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
     rec = json.loads(b.metadata["training"])["theta_prior"]
     assert rec["styles"] == 4 and rec["steps"] == 40 and rec["tied"] is False, rec
     assert rec["guide_error"] < rec["guide_error_start"], rec  # the inversions moved toward the styles' guides
+    assert rec["penetration_weight"] == 10 and rec["penetration"] >= 0, rec  # the head's penetration term is on
     assert json.loads(b.metadata["training"])["steps"] == json.loads(a.metadata["training"])["steps"]
     # θ = mean + ψ·z[:k] @ axes: every sample lies in the axes' span around the mean, ψ scales its offset.
     k = axes.shape[0]
@@ -276,6 +277,7 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
         (["--pool-dir", str(pool), "--styles", "1", "--force"], "--styles must be >= 2"),
         (["--pool-dir", str(pool), "--steps", "0", "--force"], "--steps must be >= 1"),
         (["--pool-dir", str(pool), "--lr", "-1", "--force"], "--lr must be"),
+        (["--pool-dir", str(pool), "--penetration-weight", "-1", "--force"], "--penetration-weight must be"),
         (["--pool-dir", str(pool), "--weights", "f8", "--force"], "--weights"),
     ]
     stamp = dst.stat().st_mtime_ns

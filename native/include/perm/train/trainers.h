@@ -118,7 +118,9 @@ std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, 
 // repeated over the ws (W, the mapping's output space); else every ws free (W+). Then one Gaussian: mean =
 // mean θ, axes = the principal axes √λ_i v_i of their covariance by decreasing λ (at most min(styles - 1,
 // z_dim), λ > 1e-9 λ_max). guide_error_start / guide_error: mean guide-strand point distance (codec units) of
-// θ_avg and of the inversions against the styles' guides.
+// θ_avg and of the inversions against the styles' guides. With a head, the loss also has G's head penetration
+// term (guide_penetration, GanOptions' weight and margin; weight 0: off), as the GAN trains with it: without
+// it, inversions 15 mm off their guides put hair inside the head.
 struct ThetaPriorOptions {
   size_t styles = 256;
   int steps = 150;
@@ -126,18 +128,25 @@ struct ThetaPriorOptions {
   int batch = 8;
   float mask_weight = 1.f;
   bool tied = false;
+  float penetration_weight = 10.f;
+  float penetration_margin = 0.002f;  // metres
 };
 struct ThetaPriorFit {
   std::vector<float> mean, axes;  // [D], [k, D] with D = w_dim (tied) or theta_ws * w_dim
   std::vector<double> variances;  // λ_i, decreasing
   double total_variance = 0;
   double guide_error_start = 0, guide_error = 0;
+  double penetration = 0;  // the penetration term at the inversions (mean over batches; 0 without a head)
   size_t styles = 0;
 };
-ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {});
+// head (optional): sets the model's guide roots and turns the penetration term on.
+ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {},
+                              const Head* head = nullptr);
 // fit_theta_prior, then set on the model (replacing any θ prior). Returns its summary as JSON text: styles,
-// steps, lr, tied, axes, total_variance, components_for_90_percent, guide_error_start, guide_error.
-std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {});
+// steps, lr, tied, axes, total_variance, components_for_90_percent, guide_error_start, guide_error,
+// penetration_weight, penetration.
+std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {},
+                              const Head* head = nullptr);
 
 // ---- trainers ----------------------------------------------------------------------------------------------
 
