@@ -28,6 +28,7 @@ struct NetOpts {
   int threads = 0;
   size_t beta_prior_styles = 1024;  // vae: refit the β prior after training (0: none)
   int beta_prior_components = 1;
+  size_t theta_prior_styles = 0;  // guide: fit the θ prior after training (0: none)
   train::TrainerOptions t;
   train::GanOptions gan;
 };
@@ -89,7 +90,17 @@ void run_one(const std::string& which, NetOpts& o) {
   train::TrainResult r = which == "superres" ? train::train_superres(*m, pool, o.t)
                          : which == "vae"    ? train::train_vae(*m, pool, o.t)
                                              : train::train_guide(*m, pool, o.t, o.gan, &head);
-  nlohmann::json prior;
+  nlohmann::json prior, theta_prior;
+  if (which == "guide") {
+    // G changed, so an --init model's θ prior (inversions through the old G) no longer fits.
+    if (o.theta_prior_styles > 0) {
+      train::ThetaPriorOptions tp;
+      tp.styles = o.theta_prior_styles;
+      theta_prior = nlohmann::json::parse(train::refit_theta_prior(*m, pool, tp, &head));
+    } else {
+      m->set_theta_prior({}, {});
+    }
+  }
   if (which == "vae") {
     // E changed, so a prior fitted to its old posterior (an --init model's) no longer fits.
     if (o.beta_prior_styles > 0)
@@ -118,12 +129,18 @@ void run_one(const std::string& which, NetOpts& o) {
       tr.erase("beta_prior");
       if (!prior.is_null()) tr["beta_prior"] = prior;
     }
+    if (which == "guide") {
+      tr.erase("theta_prior");
+      if (!theta_prior.is_null()) tr["theta_prior"] = theta_prior;
+    }
     tr["finetune"].push_back(run);
     meta["training"] = tr.dump();
     const auto src = m->metadata().find("source");
     meta["source"] = (src != m->metadata().end() ? src->second + "; " : std::string()) + "fine-tuned by perm train " + which;
   } else if (!prior.is_null()) {
     meta["training"] = nlohmann::json{{"beta_prior", prior}}.dump();
+  } else if (!theta_prior.is_null()) {
+    meta["training"] = nlohmann::json{{"theta_prior", theta_prior}}.dump();
   }
   const std::string out = o.out_dir + "/perm_" + m->config().name + ".safetensors";
   m->save(out, meta);
@@ -167,6 +184,10 @@ void register_train_net_commands(CLI::App& app) {
           ->capture_default_str();
       c->add_option("--d-lr", o->gan.d_lr, "discriminator learning rate")->capture_default_str();
       add_penetration(c, o->gan);
+      c->add_option("--theta-prior-styles", o->theta_prior_styles,
+                    "pool styles inverted for a theta prior after training (0: none; random theta then come "
+                    "through the mapping, as published)")
+          ->capture_default_str();
     }
     if (w != "guide")
       c->add_option("--adam-beta1", o->t.adam_beta1,
@@ -206,6 +227,9 @@ void register_train_net_commands(CLI::App& app) {
   c->add_option("--beta-prior-components", o->beta_prior_components,
                  "Gaussians in the beta prior (1: one Gaussian; K > 1: a mixture over k-means clusters of the "
                  "encoded styles)")
+      ->capture_default_str();
+  c->add_option("--theta-prior-styles", o->theta_prior_styles,
+                 "styles inverted for a theta prior after G (0: none; random theta through the mapping, as published)")
       ->capture_default_str();
   c->add_option("--vae-curvature-weight", o->vae_curvature_weight, "weight of the VAE's L_geo curvature term")
       ->capture_default_str();

@@ -34,6 +34,7 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   const int pws = o.tied ? 1 : nws;  // ws optimised per style: one w repeated (W), or all of W+
   const int64_t D = int64_t(pws) * wd;
   const size_t n = std::min(o.styles, pool.size());
+  if (n < 2) throw std::invalid_argument("theta prior: needs at least 2 styles; the pool has " + std::to_string(pool.size()));
   model::GuideGenerator& G = model.guide();
 
   // Per-channel scale of the guide coefficients, so every channel counts alike in the L1 (as D sees them).

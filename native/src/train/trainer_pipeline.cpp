@@ -122,6 +122,13 @@ PipelineResult train_all(const PipelineOptions& o) {
   stage("guide (G)", o.steps_guide, [&] {
     return train_guide(model, pool, t, o.gan, o.gan.penetration_weight > 0 ? &head : nullptr);
   });
+  nlohmann::json theta_prior;
+  if (o.theta_prior_styles > 0) {
+    if (o.progress) std::fprintf(stderr, "theta prior: inverting %zu styles\n", std::min(o.theta_prior_styles, pool.size()));
+    ThetaPriorOptions tp;
+    tp.styles = o.theta_prior_styles;
+    theta_prior = nlohmann::json::parse(refit_theta_prior(model, pool, tp, &head));
+  }
   nlohmann::json metrics;
   if (o.held_out > 0) {
     // Styles the pool never holds (held_out_seed), at the model's resolution.
@@ -143,6 +150,7 @@ PipelineResult train_all(const PipelineOptions& o) {
   tr["vae_spectral_weight"] = o.vae_spectral_weight;
   tr["vae_l1_weight"] = o.vae_coeff_l1_weight;
   if (!prior.is_null()) tr["beta_prior"] = prior;
+  if (!theta_prior.is_null()) tr["theta_prior"] = theta_prior;
   tr["pool_styles"] = o.pool;
   tr["groom_engine"] = groom::kEngineVersion;  // the pool's (cached textures of another version are rebuilt)
   tr["seed"] = o.seed;

@@ -288,6 +288,32 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
     assert dst.stat().st_mtime_ns == stamp and src.stat().st_mtime_ns == before
 
 
+def test_train_guide_refits_or_drops_the_theta_prior(perm_cli, trained, tmp_path):
+    """G changes in `perm train guide --init`, so the init model's θ prior is refitted (--theta-prior-styles N) or
+    dropped (the default 0): a prior of inversions through the old G would sample the wrong haircuts."""
+    out, _, _ = trained
+    src = out / "perm_tiny.safetensors"
+    with_prior = tmp_path / "with.safetensors"
+    r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(src), str(with_prior), "--pool-dir",
+                        str(tmp_path / "pool"), "--pool", "3", "--styles", "3", "--steps", "5"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    base = ["train", "guide", "--init", str(with_prior), "--pool", "3", "--steps", "2", "--threads", "2"]
+    r = subprocess.run([perm_cli] + base + ["--out", str(tmp_path / "refit"), "--theta-prior-styles", "3"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    m = perm.Model.load(str(tmp_path / "refit" / "perm_tiny.safetensors"))
+    assert m.theta_prior() is not None
+    tr = json.loads(m.metadata["training"])
+    assert tr["theta_prior"]["styles"] == 3 and tr["theta_prior"]["steps"] == 150, tr["theta_prior"]
+    assert tr["finetune"][-1]["trainer"] == "guide"
+    r = subprocess.run([perm_cli] + base + ["--out", str(tmp_path / "drop")], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    m = perm.Model.load(str(tmp_path / "drop" / "perm_tiny.safetensors"))
+    assert m.theta_prior() is None and "theta_prior" not in json.loads(m.metadata["training"])
+
+
 def test_train_vae_from_a_model_keeps_its_record_and_refits_the_prior(perm_cli, trained, tmp_path):
     out, _, _ = trained
     src = out / "perm_tiny.safetensors"

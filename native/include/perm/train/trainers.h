@@ -309,6 +309,9 @@ struct PipelineOptions {
   float vae_coeff_l1_weight = 10.f; // TrainerOptions::coeff_l1_weight of the VAE stage
   size_t beta_prior_styles = 1024;  // styles the β prior is fitted on after the VAE (fit_beta_prior); 0: none
   int beta_prior_components = 1;    // its mixture components (fit_beta_prior)
+  // Styles the θ prior is fitted on after G (fit_theta_prior with the head; ours); 0: none, θ through the
+  // mapping as published.
+  size_t theta_prior_styles = 0;
 };
 struct PipelineResult {
   std::string model_path;
