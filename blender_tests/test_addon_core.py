@@ -124,6 +124,16 @@ def test_theta_sliders_of_a_theta_prior_follow_its_axes_in_w_plus():
     t = params.theta_latent(entry, p)
     np.testing.assert_allclose(t - m.sample_theta(3, truncation=p.truncation), (1.5 * 2.0 * d[1]).reshape(nws, wd),
                                atol=1e-4)
+    # A prior in Z: the sliders are W's principal directions of mapping(z) with z from the prior.
+    zmean = np.zeros(m.z_dim, np.float32)
+    zaxes = np.zeros((2, m.z_dim), np.float32)
+    zaxes[0, 0], zaxes[1, 1] = 4.0, 0.5
+    m.set_theta_prior(zmean, zaxes, space="z")
+    dz, sz, _ = model.theta_directions(m, count=4)
+    assert dz.shape == (4, wd)
+    ws = np.asarray(m.map(np.asarray([zmean + u @ zaxes for u in rng.standard_normal((800, 2))], np.float32)),
+                    np.float64)
+    assert np.var((ws - ws.mean(0)) @ dz[0]) == pytest.approx(float(sz[0]) ** 2, rel=0.2)
     m.set_theta_prior(None)
     assert model.theta_directions(m, count=4)[0].shape == (4, wd)  # back to W = mapping(z)
 

@@ -50,7 +50,7 @@ void print_info(const std::string& path) {
     std::printf("  beta prior: none (random beta ~ N(0, I), as published)\n");
   if (m.has_theta_prior())
     std::printf("  theta prior: a Gaussian in %s, %d principal axes (random theta are drawn from it)\n",
-                m.theta_prior_in_wplus() ? "W+" : "W", m.theta_prior_components());
+                m.theta_prior_in_z() ? "Z" : m.theta_prior_in_wplus() ? "W+" : "W", m.theta_prior_components());
   else
     std::printf("  theta prior: none (random theta through the mapping network, as published)\n");
   std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
@@ -159,6 +159,7 @@ struct PriorArgs {
   int components = 1, threads = 0;
   double posterior_noise = 1.0;
   train::ThetaPriorOptions theta;
+  std::string space = "w+";
   bool force = false, remove = false;
 };
 
@@ -305,7 +306,10 @@ void register_model_commands(CLI::App& app) {
     ft->add_option("--batch", p->theta.batch, "styles inverted at once")->capture_default_str();
     ft->add_option("--mask-weight", p->theta.mask_weight, "weight of the mask's L1 beside the coefficients'")
         ->capture_default_str();
-    ft->add_flag("--w", p->theta.tied, "invert in W (one w for every layer) instead of W+");
+    ft->add_option("--space", p->space,
+                   "where the styles are inverted and the Gaussian lives: w+ (every layer's w), w (one w for all "
+                   "layers) or z (through the mapping network; samples stay mapping outputs)")
+        ->capture_default_str();
     ft->add_option("--penetration-weight", p->theta.penetration_weight,
                    "weight of G's head penetration term in the inversions (0: off)")
         ->capture_default_str();
@@ -325,6 +329,11 @@ void register_model_commands(CLI::App& app) {
         throw std::invalid_argument("fit-theta-prior: --penetration-weight must be a finite number >= 0");
       if (!(p->theta.penetration_margin >= 0 && std::isfinite(p->theta.penetration_margin)))
         throw std::invalid_argument("fit-theta-prior: --penetration-margin must be a finite number >= 0");
+      if (p->space != "w+" && p->space != "w" && p->space != "z")
+        throw std::invalid_argument("fit-theta-prior: --space must be w+, w or z (got '" + p->space + "')");
+      p->theta.space = p->space == "z" ? train::ThetaPriorSpace::Z
+                       : p->space == "w" ? train::ThetaPriorSpace::W
+                                         : train::ThetaPriorSpace::WPlus;
       p->theta.styles = p->styles;
       PriorJob job(*p, !p->remove);
       if (p->remove) {
@@ -338,7 +347,7 @@ void register_model_commands(CLI::App& app) {
           nlohmann::json::parse(train::refit_theta_prior(job.model, job.pool, p->theta, &head));
       job.save("theta_prior", prior);
       std::printf("%s: theta prior fitted on %zu styles (%s), %zu axes; guide error %.2f -> %.2f mm, penetration "
-                  "term %.4f\n", p->out.c_str(), prior["styles"].get<size_t>(), p->theta.tied ? "W" : "W+",
+                  "term %.4f\n", p->out.c_str(), prior["styles"].get<size_t>(), p->space.c_str(),
                   prior["axes"].get<size_t>(), 1000 * prior["guide_error_start"].get<double>(),
                   1000 * prior["guide_error"].get<double>(), prior["penetration"].get<double>());
     });

@@ -113,15 +113,21 @@ def _prior_directions(axes, count):
 def theta_directions(model, count=MAX_DIRECTIONS, samples=PCA_SAMPLES, seed=12345):
     """(dirs [k, D] orthonormal, sigma [k], variance ratio [k]) of θ's distribution.
 
-    With a θ prior: its principal axes (D = w_dim in W, theta_ws * w_dim in W+, flattened). Without: the
-    principal directions of W = mapping(z), z ~ N(0, I) (D = w_dim, the same offset on every layer)."""
+    With a θ prior in W or W+: its principal axes (D = w_dim in W, theta_ws * w_dim in W+, flattened).
+    Otherwise the principal directions of W = mapping(z) (D = w_dim, the same offset on every layer), with
+    z ~ N(0, I), or z from the θ prior when it lives in Z."""
     prior = model.theta_prior() if hasattr(model, "theta_prior") else None
-    if prior is not None:
+    in_z = prior is not None and model.theta_prior_space() == "z"
+    if prior is not None and not in_z:
         found = _prior_directions(prior[1], count)
         if found is not None:
             return found
     z_dim = getattr(model, "z_dim", model.w_dim)
-    z = np.random.default_rng(seed).standard_normal((samples, z_dim)).astype(np.float32)
+    z = np.random.default_rng(seed).standard_normal((samples, z_dim))
+    if in_z:
+        mean, axes = (np.asarray(a, np.float64) for a in prior)
+        z = mean + z[:, : len(axes)] @ axes
+    z = z.astype(np.float32)
     w = np.asarray(model.map(z), np.float64)
     w -= w.mean(0)
     # SVD of the centred samples: rows of vt are the principal directions, s**2/(n-1) their variances.

@@ -154,13 +154,19 @@ class Model:
         """None (θ through the mapping network, as published), or (mean, axes) of the model's θ prior: a
         Gaussian fitted to inversions of training styles' guides (perm model fit-theta-prior); sample_theta
         draws mean + truncation * z[:k] @ axes. In W: mean (w_dim,), axes (k, w_dim); in W+: mean
-        (theta_ws, w_dim), axes (k, theta_ws, w_dim). Rows of axes are principal directions scaled by their
+        (theta_ws, w_dim), axes (k, theta_ws, w_dim); in Z (theta_prior_space() 'z'): mean (z_dim,), axes
+        (k, z_dim), θ = mapping(mean + z[:k] @ axes), truncated as published. Rows of axes are principal directions scaled by their
         standard deviation, largest first."""
         return self._m.theta_prior()
 
-    def set_theta_prior(self, mean, axes=None):
-        """Replace the θ prior (in memory; save() keeps it); mean=None removes it. Shapes as theta_prior()."""
-        self._m.set_theta_prior(mean, axes)
+    def theta_prior_space(self):
+        """None without a θ prior, else 'w', 'w+' or 'z' (a Gaussian of z fed through the mapping network)."""
+        return self._m.theta_prior_space()
+
+    def set_theta_prior(self, mean, axes=None, space="w"):
+        """Replace the θ prior (in memory; save() keeps it); mean=None removes it. Shapes as theta_prior();
+        space 'w' (W or W+ by the mean's shape) or 'z'."""
+        self._m.set_theta_prior(mean, axes, space)
 
     def sample(self, seed: int, truncation: float = 1.0, shared_draw: bool = False):
         """(theta, beta) in W+; shared_draw=True is the official behaviour (one draw for both)."""

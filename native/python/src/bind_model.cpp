@@ -223,8 +223,8 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
       .def("theta_prior", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->has_theta_prior()) return pyb::none();
-            const pyb::ssize_t wd = h.model->config().guide.w_dim, k = h.model->theta_prior_components(),
-                               nws = h.model->config().theta_ws();
+            const pyb::ssize_t wd = h.model->theta_prior_in_z() ? h.model->config().guide.z_dim : h.model->config().guide.w_dim,
+                               k = h.model->theta_prior_components(), nws = h.model->config().theta_ws();
             const bool wplus = h.model->theta_prior_in_wplus();
             const auto& m = h.model->theta_prior_mean();
             const auto& a = h.model->theta_prior_axes();
@@ -235,8 +235,15 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             return pyb::make_tuple(mean, axes);
           }, "None, or (mean, axes): the Gaussian sample_theta draws from instead of the mapping, theta = mean + "
              "truncation * z[:k] @ axes; mean (w_dim,) with axes (k, w_dim) in W, or (theta_ws, w_dim) with "
-             "(k, theta_ws, w_dim) in W+ (rows: principal axes scaled by their standard deviation, largest first).")
-      .def("set_theta_prior", [](ModelHandle& h, pyb::object mean, pyb::object axes) {
+             "(k, theta_ws, w_dim) in W+; in Z (theta_prior_space() 'z'): mean (z_dim,), axes (k, z_dim) and "
+             "theta = mapping(mean + z[:k] @ axes) truncated as published (rows: principal axes scaled by their "
+             "standard deviation, largest first).")
+      .def("theta_prior_space", [](ModelHandle& h) -> pyb::object {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            if (!h.model->has_theta_prior()) return pyb::none();
+            return pyb::str(h.model->theta_prior_in_z() ? "z" : h.model->theta_prior_in_wplus() ? "w+" : "w");
+          }, "None, or where the theta prior lives: 'w', 'w+' or 'z'.")
+      .def("set_theta_prior", [](ModelHandle& h, pyb::object mean, pyb::object axes, const std::string& space) {
             std::vector<float> m, a;
             if (!mean.is_none()) {
               FArray mm = FArray::ensure(mean), aa = FArray::ensure(axes);
@@ -255,9 +262,11 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             } else if (!axes.is_none()) {
               throw std::invalid_argument("set_theta_prior: axes without a mean");
             }
+            if (space != "w" && space != "z")
+              throw std::invalid_argument("set_theta_prior: space must be 'w' (W or W+, by the mean's shape) or 'z'");
             std::lock_guard<std::mutex> lock(h.mutex);
-            h.model->set_theta_prior(m, a);
-          }, pyb::arg("mean"), pyb::arg("axes") = pyb::none(),
+            h.model->set_theta_prior(m, a, space == "z");
+          }, pyb::arg("mean"), pyb::arg("axes") = pyb::none(), pyb::arg("space") = "w",
           "Set the theta prior (see theta_prior()); mean=None removes it (theta through the mapping, as published). "
           "Validated; a refused prior changes nothing.")
       .def("sample", [](ModelHandle& h, uint64_t seed, float psi, bool shared) {

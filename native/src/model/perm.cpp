@@ -197,11 +197,13 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
   }
   if (has_theta_prior()) {
     const int64_t wd = cfg_.guide.w_dim, k = theta_prior_components();
-    const nn::Shape ms = theta_prior_in_wplus() ? nn::Shape{cfg_.theta_ws(), wd} : nn::Shape{wd};
+    const int64_t width = theta_prior_z_ ? int64_t(cfg_.guide.z_dim) : wd;
+    const nn::Shape ms = theta_prior_in_wplus() ? nn::Shape{cfg_.theta_ws(), wd} : nn::Shape{width};
     nn::Shape as = ms;
     as.insert(as.begin(), k);
-    f.tensors["guide.theta_prior.mean"] = perm::Tensor::from<float>(theta_prior_mean_, ms);
-    f.tensors["guide.theta_prior.axes"] = perm::Tensor::from<float>(theta_prior_axes_, as);
+    const std::string pre = theta_prior_z_ ? "guide.theta_prior.z_" : "guide.theta_prior.";
+    f.tensors[pre + "mean"] = perm::Tensor::from<float>(theta_prior_mean_, ms);
+    f.tensors[pre + "axes"] = perm::Tensor::from<float>(theta_prior_axes_, as);
   }
   add_codec(f, "guide.", guide_codec_);
   add_codec(f, "superres.", superres_codec_);
@@ -330,6 +332,21 @@ void PermModel::load_file(const TensorFile& f) {
   }
   // The optional θ prior: mean [w_dim] with axes [k, w_dim], or mean [theta_ws, w_dim] with axes
   // [k, theta_ws, w_dim]; 1 <= k <= z_dim; F32.
+  const bool theta_z = f.has("guide.theta_prior.z_mean") || f.has("guide.theta_prior.z_axes");
+  if (theta_z && (f.has("guide.theta_prior.mean") || f.has("guide.theta_prior.axes")))
+    throw std::invalid_argument(src + ": two theta priors (in W and in Z); a model has at most one");
+  if (theta_z && f.has("guide.theta_prior.z_mean") != f.has("guide.theta_prior.z_axes"))
+    throw std::invalid_argument(src + ": the theta prior needs both 'guide.theta_prior.z_mean' and "
+                                "'guide.theta_prior.z_axes' (the file has only one)");
+  if (theta_z) {
+    const int64_t zd = cfg_.guide.z_dim;
+    const std::string zs = std::to_string(zd);
+    f.expect("guide.theta_prior.z_mean", DType::F32, {zd});
+    const perm::Tensor& ax = f.at("guide.theta_prior.z_axes");
+    if (ax.shape.size() != 2 || ax.shape[1] != zd || ax.shape[0] < 1 || ax.shape[0] > zd)
+      throw std::invalid_argument(src + ": 'guide.theta_prior.z_axes' must be [k, " + zs + "] with 1 <= k <= " + zs);
+    f.expect("guide.theta_prior.z_axes", DType::F32, ax.shape);
+  }
   const bool theta_mean = f.has("guide.theta_prior.mean"), theta_axes = f.has("guide.theta_prior.axes");
   if (theta_mean != theta_axes)
     throw std::invalid_argument(src + ": the theta prior needs both 'guide.theta_prior.mean' and "
@@ -352,7 +369,8 @@ void PermModel::load_file(const TensorFile& f) {
   }
   for (const auto& [name, t] : f.tensors)
     if (!want.count(name) && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes" &&
-        name != "residual.beta_prior.weights" && name != "guide.theta_prior.mean" && name != "guide.theta_prior.axes")
+        name != "residual.beta_prior.weights" && name != "guide.theta_prior.mean" && name != "guide.theta_prior.axes" &&
+        name != "guide.theta_prior.z_mean" && name != "guide.theta_prior.z_axes")
       throw std::invalid_argument(src + ": unexpected tensor '" + name + "' (not part of configuration '" +
                                   cfg_.name + "')");
 
@@ -397,10 +415,10 @@ void PermModel::load_file(const TensorFile& f) {
   } else {
     set_beta_prior({}, {});
   }
-  if (theta_mean) {
+  if (theta_mean || theta_z) {
+    const std::string pre = theta_z ? "guide.theta_prior.z_" : "guide.theta_prior.";
     try {
-      set_theta_prior(f.at("guide.theta_prior.mean").as<float>("guide.theta_prior.mean"),
-                      f.at("guide.theta_prior.axes").as<float>("guide.theta_prior.axes"));
+      set_theta_prior(f.at(pre + "mean").as<float>(pre + "mean"), f.at(pre + "axes").as<float>(pre + "axes"), theta_z);
     } catch (const std::invalid_argument& e) {
       throw std::invalid_argument(src + ": " + e.what());
     }
@@ -485,6 +503,17 @@ nn::Tensor PermModel::sample_theta(uint64_t seed, float psi) {
   rng.fill_normal(z);
   if (!has_theta_prior())
     return guide_->map(z, psi, cfg_.truncation_cutoff).reshape({cfg_.theta_ws(), cfg_.guide.w_dim}).clone();
+  if (theta_prior_z_) {
+    // z' = mean + Σ_i z_i axes_i, then the mapping and its truncation as published.
+    const int k = theta_prior_components();
+    const size_t zd = theta_prior_mean_.size();
+    std::vector<double> acc(theta_prior_mean_.begin(), theta_prior_mean_.end());
+    for (int i = 0; i < k; ++i)
+      for (size_t j = 0; j < zd; ++j) acc[j] += double(z[i]) * theta_prior_axes_[size_t(i) * zd + j];
+    nn::Tensor zp({1, int64_t(zd)});
+    for (size_t j = 0; j < zd; ++j) zp[int64_t(j)] = float(acc[j]);
+    return guide_->map(zp, psi, cfg_.truncation_cutoff).reshape({cfg_.theta_ws(), cfg_.guide.w_dim}).clone();
+  }
   // θ = mean + ψ·Σ_i z_i axes_i on the truncated ws (mean + Σ elsewhere), with the same draw z.
   const int64_t wd = cfg_.guide.w_dim, nws = cfg_.theta_ws();
   const size_t d = theta_prior_mean_.size();
@@ -511,18 +540,23 @@ int PermModel::theta_prior_components() const {
 }
 
 bool PermModel::theta_prior_in_wplus() const {
-  return theta_prior_mean_.size() == size_t(cfg_.theta_ws()) * size_t(cfg_.guide.w_dim) && cfg_.theta_ws() > 1;
+  return !theta_prior_z_ && theta_prior_mean_.size() == size_t(cfg_.theta_ws()) * size_t(cfg_.guide.w_dim) &&
+         cfg_.theta_ws() > 1;
 }
 
-void PermModel::set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes) {
+void PermModel::set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes, bool in_z) {
   if (mean.empty() && axes.empty()) {
     theta_prior_mean_.clear();
     theta_prior_axes_.clear();
+    theta_prior_z_ = false;
     return;
   }
   const size_t wd = size_t(cfg_.guide.w_dim), nws = size_t(cfg_.theta_ws()), zd = size_t(cfg_.guide.z_dim);
   const std::string w = std::to_string(wd);
-  if (mean.size() != wd && mean.size() != nws * wd)
+  if (in_z && mean.size() != zd)
+    throw std::invalid_argument("theta prior: a prior in Z needs a mean of z_dim = " + std::to_string(zd) +
+                                " values (got " + std::to_string(mean.size()) + ")");
+  if (!in_z && mean.size() != wd && mean.size() != nws * wd)
     throw std::invalid_argument("theta prior: mean has " + std::to_string(mean.size()) + " values, expected w_dim = " +
                                 w + " (W) or theta_ws x w_dim = " + std::to_string(nws * wd) + " (W+)");
   if (axes.empty() || axes.size() % mean.size() != 0 || axes.size() / mean.size() > zd)
@@ -534,6 +568,7 @@ void PermModel::set_theta_prior(const std::vector<float>& mean, const std::vecto
     if (!std::isfinite(v)) throw std::invalid_argument("theta prior: axes have a non-finite value");
   theta_prior_mean_ = mean;
   theta_prior_axes_ = axes;
+  theta_prior_z_ = in_z;
 }
 
 nn::Tensor PermModel::sample_beta(uint64_t seed) {

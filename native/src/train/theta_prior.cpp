@@ -31,8 +31,11 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   }
   const model::PermConfig& cfg = model.config();
   const int g = cfg.guide_resolution(), nws = cfg.theta_ws(), wd = cfg.guide.w_dim;
-  const int pws = o.tied ? 1 : nws;  // ws optimised per style: one w repeated (W), or all of W+
-  const int64_t D = int64_t(pws) * wd;
+  const bool in_z = o.space == ThetaPriorSpace::Z;
+  // Optimised per style: one w repeated (W), all of W+, or z through the mapping (Z).
+  const int pws = o.space == ThetaPriorSpace::WPlus ? nws : 1;
+  const int width = in_z ? cfg.guide.z_dim : wd;
+  const int64_t D = int64_t(pws) * width;
   const size_t n = std::min(o.styles, pool.size());
   if (n < 2) throw std::invalid_argument("theta prior: needs at least 2 styles; the pool has " + std::to_string(pool.size()));
   model::GuideGenerator& G = model.guide();
@@ -61,11 +64,22 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
     for (size_t i = s; i < std::min(n, s + size_t(o.batch)); ++i) idx.push_back(i * pool.size() / n);
     const TextureBatch b = make_batch(pool, idx, g);
     const int64_t B = int64_t(idx.size());
-    nn::Parameter ws({B, pws, wd});
-    for (int64_t k = 0; k < B; ++k) std::copy(avg.data(), avg.data() + D, ws.value.data() + k * D);
-    // W+ input of G: ws itself, or its one w repeated over the nws layers.
+    nn::Parameter ws({B, pws, width});
+    if (in_z) {
+      // z starts at a fixed N(0, I) draw per style (z = 0 is the mapping's singular point: it normalises z).
+      for (int64_t k = 0; k < B; ++k) {
+        nn::Rng rng(0x7a696e76ull + s + size_t(k));
+        nn::Tensor z({width});
+        rng.fill_normal(z);
+        std::copy(z.data(), z.data() + width, ws.value.data() + k * width);
+      }
+    } else {
+      for (int64_t k = 0; k < B; ++k) std::copy(avg.data(), avg.data() + D, ws.value.data() + k * D);
+    }
+    // W+ input of G: ws itself, its one w repeated over the nws layers, or mapping(z).
     auto wplus = [&] {
-      if (!o.tied) return ws.value.clone();
+      if (in_z) return G.map(ws.value.reshape({B, width}));
+      if (pws == nws) return ws.value.clone();
       nn::Tensor x({B, nws, wd});
       for (int64_t k = 0; k < B; ++k)
         for (int l = 0; l < nws; ++l) std::copy(ws.value.data() + k * wd, ws.value.data() + (k + 1) * wd, x.data() + (k * nws + l) * wd);
@@ -109,7 +123,10 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
       }
       ws.zero_grad();
       nn::Tensor gw = G.synthesize_backward(gi, gm);
-      if (!o.tied) {
+      if (in_z) {
+        const nn::Tensor gz = G.map_backward(gw);
+        std::copy(gz.data(), gz.data() + gz.numel(), ws.grad.data());
+      } else if (pws == nws) {
         std::copy(gw.data(), gw.data() + gw.numel(), ws.grad.data());
       } else {
         for (int64_t k = 0; k < B; ++k)
@@ -144,6 +161,7 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
     const Eigen::VectorXd axis = xc.transpose() * es.eigenvectors().col(c) * scale;
     for (int64_t j = 0; j < D; ++j) fit.axes.push_back(float(axis[Eigen::Index(j)]));
   }
+  fit.in_z = in_z;
   if (fit.variances.empty()) throw std::invalid_argument("theta prior: the inverted styles are all the same");
   fit.total_variance = 0;
   for (double v : fit.variances) fit.total_variance += v;
@@ -153,14 +171,14 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
 std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options,
                               const Head* head) {
   const ThetaPriorFit fit = fit_theta_prior(model, pool, options, head);
-  model.set_theta_prior(fit.mean, fit.axes);
+  model.set_theta_prior(fit.mean, fit.axes, options.space == ThetaPriorSpace::Z);
   double acc = 0;
   size_t k90 = 0;
   while (k90 < fit.variances.size() && acc < 0.9 * fit.total_variance) acc += fit.variances[k90++];
   return nlohmann::json{{"styles", fit.styles},
                         {"steps", options.steps},
                         {"lr", options.lr},
-                        {"tied", options.tied},
+                        {"space", options.space == ThetaPriorSpace::Z ? "z" : options.space == ThetaPriorSpace::W ? "w" : "w+"},
                         {"axes", fit.variances.size()},
                         {"total_variance", fit.total_variance},
                         {"components_for_90_percent", k90},

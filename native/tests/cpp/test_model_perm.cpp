@@ -623,6 +623,38 @@ TEST(ModelPerm, ThetaPriorReplacesTheMappingAndRoundTrips) {
   EXPECT_FALSE(m.has_theta_prior());
   EXPECT_EQ(m.sample_theta(7, 0.8f).max_abs_diff(mapped), 0.f);
 
+  // Z: z' = mean + Σ u_i axes_i goes through the mapping (truncation as published) and round-trips.
+  {
+    const int64_t zd = m.config().guide.z_dim;
+    std::vector<float> zmean(static_cast<size_t>(zd), 0.5f), zaxes(static_cast<size_t>(zd), 0.f);
+    zaxes[0] = 1.f;
+    EXPECT_THROW(m.set_theta_prior(std::vector<float>(size_t(zd) + 1), zaxes, true), std::invalid_argument);
+    m.set_theta_prior(zmean, zaxes, true);
+    EXPECT_TRUE(m.theta_prior_in_z());
+    const nn::Tensor t = m.sample_theta(11, 0.6f);
+    // ψ = 0 truncates every mapping output to w_avg.
+    EXPECT_LT(m.sample_theta(11, 0.f).max_abs_diff(m.theta_avg()), 1e-5f);
+    const std::string zpath = tmp_path("theta_prior_z.safetensors");
+    m.save(zpath);
+    const TensorFile zf = read_safetensors(zpath);
+    EXPECT_EQ(zf.at("guide.theta_prior.z_mean").shape, (std::vector<int64_t>{zd}));
+    EXPECT_FALSE(zf.has("guide.theta_prior.mean"));
+    PermModel zb = PermModel::load(zpath);
+    EXPECT_TRUE(zb.theta_prior_in_z());
+    EXPECT_EQ(zb.sample_theta(11, 0.6f).max_abs_diff(t), 0.f);
+    // The θ is a mapping output: every layer holds the same truncated w (cutoff -1: all layers).
+    for (int64_t l = 1; l < nws; ++l)
+      for (int64_t j = 0; j < wd; ++j) ASSERT_EQ(t[l * wd + j], t[j]);
+    std::remove(zpath.c_str());
+    TensorFile both = zf;
+    both.tensors["guide.theta_prior.mean"] = f.at("guide.theta_prior.mean");
+    both.tensors["guide.theta_prior.axes"] = f.at("guide.theta_prior.axes");
+    const auto bytes = serialize_safetensors(both);
+    EXPECT_NE(error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); }).find("two theta priors"),
+              std::string::npos);
+    m.set_theta_prior({}, {});
+  }
+
   // Malformed files are named.
   auto load_of = [&](TensorFile g) {
     const auto bytes = serialize_safetensors(g);

@@ -793,8 +793,8 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   }
   EXPECT_NEAR(total, fit.total_variance, 1e-9 * total);
 
-  // Tied (W): one w per style, so the prior lives in W and its samples repeat one w over the layers.
-  o.tied = true;
+  // W: one w per style, so the prior lives in W and its samples repeat one w over the layers.
+  o.space = train::ThetaPriorSpace::W;
   const train::ThetaPriorFit w = train::fit_theta_prior(m, pool, o);
   ASSERT_EQ(w.mean.size(), size_t(wd));
   EXPECT_LT(w.guide_error, w.guide_error_start);
@@ -804,6 +804,15 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   for (int l = 1; l < nws; ++l)
     for (int j = 0; j < wd; ++j) ASSERT_EQ(s[l * wd + j], s[j]);
 
+  // Z: z through the mapping, so every sample is a mapping output (truncated as published).
+  o.space = train::ThetaPriorSpace::Z;
+  const train::ThetaPriorFit z = train::fit_theta_prior(m, pool, o);
+  ASSERT_TRUE(z.in_z);
+  ASSERT_EQ(z.mean.size(), size_t(cfg.guide.z_dim));
+  EXPECT_LT(z.guide_error, z.guide_error_start);
+  m.set_theta_prior(z.mean, z.axes, true);
+  EXPECT_TRUE(m.theta_prior_in_z());
+  EXPECT_FALSE(m.theta_prior_in_wplus());
   // Bad options fail before any work.
   train::ThetaPriorOptions bad;
   bad.styles = 1;

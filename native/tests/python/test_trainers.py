@@ -233,7 +233,8 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
     assert mean.shape == (b.theta_ws, b.w_dim) and axes.shape[1:] == (b.theta_ws, b.w_dim), (mean.shape, axes.shape)
     assert 1 <= axes.shape[0] <= 3  # 4 styles: at most 3 axes
     rec = json.loads(b.metadata["training"])["theta_prior"]
-    assert rec["styles"] == 4 and rec["steps"] == 40 and rec["tied"] is False, rec
+    assert rec["styles"] == 4 and rec["steps"] == 40 and rec["space"] == "w+", rec
+    assert b.theta_prior_space() == "w+"
     assert rec["guide_error"] < rec["guide_error_start"], rec  # the inversions moved toward the styles' guides
     assert rec["penetration_weight"] == 10 and rec["penetration"] >= 0, rec  # the head's penetration term is on
     assert json.loads(b.metadata["training"])["steps"] == json.loads(a.metadata["training"])["steps"]
@@ -264,6 +265,17 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
     with pytest.raises(ValueError, match="non-finite"):
         b.set_theta_prior(mean[0], np.full_like(axes[:, 0], np.nan))
     assert b.theta_prior()[0].shape == (b.w_dim,)  # a refused prior changes nothing
+    # In Z (--space z) every sample is a mapping output, truncated toward w_avg as published.
+    zf = tmp_path / "z.safetensors"
+    r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(src), str(zf), "--pool-dir", str(pool),
+                        "--pool", "4", "--styles", "4", "--steps", "10", "--space", "z"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    zm = perm.Model.load(str(zf))
+    assert zm.theta_prior_space() == "z" and zm.theta_prior()[0].shape == (zm.z_dim,)
+    t = np.asarray(zm.sample_theta(4))
+    assert np.allclose(t, t[0]) and t.shape == (zm.theta_ws, zm.w_dim)  # one mapping output on every layer
+    np.testing.assert_allclose(np.asarray(zm.sample_theta(4, truncation=0.0)), zm.theta_avg(), atol=1e-5)
     # --remove writes the model without it.
     gone = tmp_path / "gone.safetensors"
     r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(dst), str(gone), "--remove"],
@@ -278,6 +290,7 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
         (["--pool-dir", str(pool), "--steps", "0", "--force"], "--steps must be >= 1"),
         (["--pool-dir", str(pool), "--lr", "-1", "--force"], "--lr must be"),
         (["--pool-dir", str(pool), "--penetration-weight", "-1", "--force"], "--penetration-weight must be"),
+        (["--pool-dir", str(pool), "--space", "q", "--force"], "--space must be w+, w or z"),
         (["--pool-dir", str(pool), "--weights", "f8", "--force"], "--weights"),
     ]
     stamp = dst.stat().st_mtime_ns

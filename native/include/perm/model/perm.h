@@ -170,19 +170,22 @@ class PermModel {
   // set_beta_prior. All three empty: remove the prior. A refused prior changes nothing.
   void set_beta_prior_mixture(const std::vector<float>& weights, const std::vector<float>& means,
                               const std::vector<float>& axes);
-  // The θ prior (ours, not in the paper): a Gaussian in W (mean [w_dim], axes [k, w_dim]) or W+ (mean
-  // [theta_ws, w_dim], axes [k, theta_ws, w_dim]) fitted to inversions of training styles' guides
-  // (fit_theta_prior, perm/train/trainers.h), for models whose mapping network covers only part of the
-  // haircuts its synthesis network can make. With it, sample_theta's draw z gives θ = mean + ψ·Σ_i z_i axes_i
-  // (ψ on ws [0, truncation_cutoff), 1 elsewhere) instead of mapping(z); 1 <= k <= z_dim. Stored as
-  // "guide.theta_prior.{mean,axes}" (F32); files without them sample through the mapping exactly as published.
+  // The θ prior (ours, not in the paper): a Gaussian in W (mean [w_dim], axes [k, w_dim]), W+ (mean
+  // [theta_ws, w_dim], axes [k, theta_ws, w_dim]) or Z (mean [z_dim], axes [k, z_dim]; in_z) fitted to
+  // inversions of training styles' guides (fit_theta_prior, perm/train/trainers.h), for models whose mapping
+  // network covers only part of the haircuts its synthesis network can make. With it, sample_theta's draw u
+  // gives θ = mean + ψ·Σ_i u_i axes_i (ψ on ws [0, truncation_cutoff), 1 elsewhere) in W / W+, or θ =
+  // mapping(mean + Σ_i u_i axes_i) truncated by ψ as published in Z; 1 <= k <= z_dim. Stored as
+  // "guide.theta_prior.{mean,axes}" (W, W+) or "guide.theta_prior.{z_mean,z_axes}" (Z), F32; files without
+  // them sample through the mapping exactly as published.
   bool has_theta_prior() const { return !theta_prior_mean_.empty(); }
   const std::vector<float>& theta_prior_mean() const { return theta_prior_mean_; }  // [w_dim] or [theta_ws*w_dim]
   const std::vector<float>& theta_prior_axes() const { return theta_prior_axes_; }  // [k, mean size]
   int theta_prior_components() const;  // k (0 without a prior)
-  bool theta_prior_in_wplus() const;   // its mean holds one w per layer (false: one w for all; no prior: false)
+  bool theta_prior_in_wplus() const;   // its mean holds one w per layer (false: one w for all, or Z; no prior: false)
+  bool theta_prior_in_z() const { return has_theta_prior() && theta_prior_z_; }
   // Validates sizes and finiteness (std::invalid_argument); a refused prior changes nothing. Both empty: remove.
-  void set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes);
+  void set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes, bool in_z = false);
 
   // Both; shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as
   // z for θ and as w for β.
@@ -233,7 +236,8 @@ class PermModel {
   std::vector<float> guide_roots_;  // #g²*3
   size_t guide_misses_ = 0;
   std::vector<float> beta_prior_mean_, beta_prior_axes_, beta_prior_weights_;  // [K, w_dim], [K, k, w_dim], [K]; empty: N(0, I)
-  std::vector<float> theta_prior_mean_, theta_prior_axes_;  // [w_dim] or [theta_ws*w_dim], [k, that]; empty: mapping
+  std::vector<float> theta_prior_mean_, theta_prior_axes_;  // [w_dim], [theta_ws*w_dim] or [z_dim]; [k, that]; empty: mapping
+  bool theta_prior_z_ = false;
 
   // caches
   nn::Tensor theta_, beta_;        // W+ inputs of the cached stages

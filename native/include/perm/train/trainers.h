@@ -114,25 +114,29 @@ std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, 
 // The θ prior of a trained G (PermModel::set_theta_prior): inverts `styles` pool styles (evenly spaced; all
 // when the pool is smaller) into θ, each by `steps` Adam steps (lr, β 0.9 / 0.999) from θ_avg on the L1 of
 // G's guide coefficients (normalised by the pool's channel std) over the style's hair texels, plus
-// mask_weight × the L1 of G's mask against the style's guide mask; G's weights do not change. tied: one w
-// repeated over the ws (W, the mapping's output space); else every ws free (W+). Then one Gaussian: mean =
+// mask_weight × the L1 of G's mask against the style's guide mask; G's weights do not change. space: W+ (every
+// ws free, from θ_avg), W (one w repeated over the ws, from w_avg) or Z (z through the mapping network, from a
+// fixed N(0, I) draw per style; its samples are the mapping's outputs, as the GAN trained G on). Then one
+// Gaussian: mean =
 // mean θ, axes = the principal axes √λ_i v_i of their covariance by decreasing λ (at most min(styles - 1,
 // z_dim), λ > 1e-9 λ_max). guide_error_start / guide_error: mean guide-strand point distance (codec units) of
 // θ_avg and of the inversions against the styles' guides. With a head, the loss also has G's head penetration
 // term (guide_penetration, GanOptions' weight and margin; weight 0: off), as the GAN trains with it: without
 // it, inversions 15 mm off their guides put hair inside the head.
+enum class ThetaPriorSpace { WPlus, W, Z };
 struct ThetaPriorOptions {
   size_t styles = 256;
   int steps = 150;
   float lr = 0.05f;
   int batch = 8;
   float mask_weight = 1.f;
-  bool tied = false;
+  ThetaPriorSpace space = ThetaPriorSpace::WPlus;
   float penetration_weight = 10.f;
   float penetration_margin = 0.002f;  // metres
 };
 struct ThetaPriorFit {
-  std::vector<float> mean, axes;  // [D], [k, D] with D = w_dim (tied) or theta_ws * w_dim
+  std::vector<float> mean, axes;  // [D], [k, D] with D = w_dim (W), theta_ws * w_dim (W+) or z_dim (Z)
+  bool in_z = false;
   std::vector<double> variances;  // λ_i, decreasing
   double total_variance = 0;
   double guide_error_start = 0, guide_error = 0;
@@ -143,7 +147,7 @@ struct ThetaPriorFit {
 ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {},
                               const Head* head = nullptr);
 // fit_theta_prior, then set on the model (replacing any θ prior). Returns its summary as JSON text: styles,
-// steps, lr, tied, axes, total_variance, components_for_90_percent, guide_error_start, guide_error,
+// steps, lr, space ("w+" | "w" | "z"), axes, total_variance, components_for_90_percent, guide_error_start, guide_error,
 // penetration_weight, penetration.
 std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {},
                               const Head* head = nullptr);
