@@ -10,6 +10,7 @@
 #include "perm/model/encoder.h"
 #include "perm/nn/tensor.h"
 #include "perm/train/trainers.h"
+#include "trainer_detail.h"
 
 namespace perm::train {
 namespace {
@@ -172,9 +173,7 @@ std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, 
                              double posterior_noise) {
   const BetaPriorFit fit = fit_beta_prior(model, pool, max_items, components, posterior_noise);
   model.set_beta_prior_mixture(fit.weights, fit.mean, fit.axes);
-  double acc = 0;
-  size_t k90 = 0;
-  while (k90 < fit.variances.size() && acc < 0.9 * fit.total_variance) acc += fit.variances[k90++];
+  const size_t k90 = detail::components_for_share(fit.variances, fit.total_variance, 0.9);
   return nlohmann::json{{"styles", fit.styles},
                         {"total_variance", fit.total_variance},
                         {"posterior_variance", fit.posterior_variance},

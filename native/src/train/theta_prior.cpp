@@ -172,9 +172,7 @@ std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool,
                               const Head* head) {
   const ThetaPriorFit fit = fit_theta_prior(model, pool, options, head);
   model.set_theta_prior(fit.mean, fit.axes, options.space == ThetaPriorSpace::Z);
-  double acc = 0;
-  size_t k90 = 0;
-  while (k90 < fit.variances.size() && acc < 0.9 * fit.total_variance) acc += fit.variances[k90++];
+  const size_t k90 = detail::components_for_share(fit.variances, fit.total_variance, 0.9);
   return nlohmann::json{{"styles", fit.styles},
                         {"steps", options.steps},
                         {"lr", options.lr},

@@ -266,6 +266,13 @@ void load_state(const Checkpoint& ck, const std::string& file, const std::string
   }
 }
 
+size_t components_for_share(const std::vector<double>& lambdas, double total, double share) {
+  double acc = 0;
+  size_t k = 0;
+  while (k < lambdas.size() && acc < share * total) acc += lambdas[k++];
+  return k;
+}
+
 void require_weight(const std::string& what, float value) {
   if (!(value >= 0) || !std::isfinite(value)) throw std::invalid_argument(what + " must be a finite number >= 0");
 }

@@ -60,6 +60,9 @@ class Run {
   std::chrono::steady_clock::time_point t0_;
 };
 
+// The fewest leading λ (sorted decreasing) whose sum reaches `share` of `total` (a prior's summary figure).
+size_t components_for_share(const std::vector<double>& lambdas, double total, double share);
+
 // A loss weight from outside: finite and >= 0, else std::invalid_argument("<what> must be a finite number >= 0").
 void require_weight(const std::string& what, float value);
 

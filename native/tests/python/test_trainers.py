@@ -24,6 +24,16 @@ def read_losses(path):
     return rows
 
 
+def assert_refused(perm_cli, command, src, dst, cases):
+    """Each (extra args, message) of `perm model COMMAND SRC DST` fails naming the problem; nothing is written."""
+    stamps = (src.stat().st_mtime_ns, dst.stat().st_mtime_ns)
+    for extra, msg in cases:
+        r = subprocess.run([perm_cli, "model", command, str(src), str(dst)] + extra,
+                           capture_output=True, text=True, timeout=60)
+        assert r.returncode != 0 and msg in r.stderr, (extra, r.stderr)
+    assert (src.stat().st_mtime_ns, dst.stat().st_mtime_ns) == stamps  # nothing was overwritten
+
+
 @pytest.fixture(scope="module")
 def trained(perm_cli, tmp_path_factory):
     out = tmp_path_factory.mktemp("train_all")
@@ -206,10 +216,7 @@ def test_fit_beta_prior_refits_only_the_prior_and_refuses_bad_inputs(perm_cli, t
         (["--pool-dir", str(pool), "--posterior-noise", "2", "--force"], "--posterior-noise must be in [0, 1]"),
     ]
     stamp = dst.stat().st_mtime_ns
-    for extra, msg in cases:
-        r = subprocess.run([perm_cli, "model", "fit-beta-prior", str(src), str(dst)] + extra,
-                           capture_output=True, text=True, timeout=60)
-        assert r.returncode != 0 and msg in r.stderr, (extra, r.stderr)
+    assert_refused(perm_cli, "fit-beta-prior", src, dst, cases)
     r = subprocess.run([perm_cli, "model", "fit-beta-prior", str(src), str(src), "--pool-dir", str(pool)],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode != 0 and "OUT is the input file" in r.stderr, r.stderr
@@ -293,12 +300,8 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
         (["--pool-dir", str(pool), "--space", "q", "--force"], "--space must be w+, w or z"),
         (["--pool-dir", str(pool), "--weights", "f8", "--force"], "--weights"),
     ]
-    stamp = dst.stat().st_mtime_ns
-    for extra, msg in cases:
-        r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(src), str(dst)] + extra,
-                           capture_output=True, text=True, timeout=60)
-        assert r.returncode != 0 and msg in r.stderr, (extra, r.stderr)
-    assert dst.stat().st_mtime_ns == stamp and src.stat().st_mtime_ns == before
+    assert_refused(perm_cli, "fit-theta-prior", src, dst, cases)
+    assert src.stat().st_mtime_ns == before
 
 
 def test_train_guide_refits_or_drops_the_theta_prior(perm_cli, trained, tmp_path):
