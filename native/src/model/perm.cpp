@@ -330,8 +330,8 @@ void PermModel::load_file(const TensorFile& f) {
     }
     f.expect("residual.beta_prior.axes", DType::F32, ax.shape);
   }
-  // The optional θ prior: mean [w_dim] with axes [k, w_dim], or mean [theta_ws, w_dim] with axes
-  // [k, theta_ws, w_dim]; 1 <= k <= z_dim; F32.
+  // The optional θ prior, F32, 1 <= k <= z_dim: in W mean [w_dim] with axes [k, w_dim], in W+ mean
+  // [theta_ws, w_dim] with axes [k, theta_ws, w_dim], in Z z_mean [z_dim] with z_axes [k, z_dim]; at most one.
   const bool theta_z = f.has("guide.theta_prior.z_mean") || f.has("guide.theta_prior.z_axes");
   if (theta_z && (f.has("guide.theta_prior.mean") || f.has("guide.theta_prior.axes")))
     throw std::invalid_argument(src + ": two theta priors (in W and in Z); a model has at most one");
