@@ -80,10 +80,7 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
     auto wplus = [&] {
       if (in_z) return G.map(ws.value.reshape({B, width}));
       if (pws == nws) return ws.value.clone();
-      nn::Tensor x({B, nws, wd});
-      for (int64_t k = 0; k < B; ++k)
-        for (int l = 0; l < nws; ++l) std::copy(ws.value.data() + k * wd, ws.value.data() + (k + 1) * wd, x.data() + (k * nws + l) * wd);
-      return x;
+      return detail::broadcast_ws(ws.value.reshape({B, wd}), nws);
     };
     nn::AdamOptions ao;
     ao.lr = o.lr;
@@ -129,9 +126,8 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
       } else if (pws == nws) {
         std::copy(gw.data(), gw.data() + gw.numel(), ws.grad.data());
       } else {
-        for (int64_t k = 0; k < B; ++k)
-          for (int l = 0; l < nws; ++l)
-            for (int j = 0; j < wd; ++j) ws.grad.data()[k * wd + j] += gw.data()[(k * nws + l) * wd + j];
+        const nn::Tensor g1 = detail::sum_ws(gw);  // [B, wd]: the one w's gradient
+        std::copy(g1.data(), g1.data() + g1.numel(), ws.grad.data());
       }
       adam.step();
     }
