@@ -1,6 +1,6 @@
-// The θ prior (PermModel::set_theta_prior): a Gaussian in G's W+ space fitted to inversions of training
-// styles. The inversion optimises θ (W+) so that G's guide texture and mask match a style's ground-truth guides
-// (the batch layout the GAN trains on); G's weights stay as they are.
+// The θ prior (PermModel::set_theta_prior): a Gaussian in G's W+, W or Z space fitted to inversions of
+// training styles. Each inversion optimises θ (or z through the mapping) so that G's guide texture and mask
+// match a style's ground-truth guides (the batch layout the GAN trains on); G's weights stay as they are.
 #include <Eigen/Dense>
 #include <algorithm>
 #include <cmath>
@@ -48,22 +48,23 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
 
   Eigen::MatrixXd theta(Eigen::Index(n), D);
   double err_start = 0, err_end = 0, texels_total = 0, pen_sum = 0, pen_batches = 0;
-  // Guide-strand position error (codec units) of G(θ) against the style's guides, over its hair texels.
-  auto guide_error = [&](const model::TextureOutput& out, const TextureBatch& b) {
-    std::vector<std::vector<int32_t>> texels(size_t(b.guide.shape()[0]));
-    double count = 0;
-    for (int64_t k = 0; k < b.guide.shape()[0]; ++k)
-      for (int32_t t = 0; t < g * g; ++t)
-        if (b.guide_mask.data()[k * g * g + t] > 0.5f) texels[size_t(k)].push_back(t), ++count;
-    const detail::GeoTerm term = detail::geo_term(model.guide_codec(), kGuideCoeffs, out.image, b.guide, texels, 1.f,
-                                                  0.f, nullptr);
-    return std::pair<double, double>{term.pos_error * count, count};
-  };
   for (size_t s = 0; s < n; s += size_t(o.batch)) {
     std::vector<size_t> idx;
     for (size_t i = s; i < std::min(n, s + size_t(o.batch)); ++i) idx.push_back(i * pool.size() / n);
     const TextureBatch b = make_batch(pool, idx, g);
     const int64_t B = int64_t(idx.size());
+    // Each style's hair texels (guide mask >= 0.5), for the loss and the guide error.
+    std::vector<std::vector<int32_t>> texels(static_cast<size_t>(B));
+    double hair_texels = 0;
+    for (int64_t k = 0; k < B; ++k)
+      for (int32_t t = 0; t < g * g; ++t)
+        if (b.guide_mask.data()[k * g * g + t] > 0.5f) texels[size_t(k)].push_back(t), ++hair_texels;
+    // Σ over the batch's hair texels of the guide-strand position error (codec units) of G(θ).
+    auto guide_error = [&](const model::TextureOutput& out) {
+      return hair_texels * detail::geo_term(model.guide_codec(), kGuideCoeffs, out.image, b.guide, texels, 1.f, 0.f,
+                                            nullptr)
+                               .pos_error;
+    };
     nn::Parameter ws({B, pws, width});
     if (in_z) {
       // z starts at a fixed N(0, I) draw per style (z = 0 is the mapping's singular point: it normalises z).
@@ -90,18 +91,13 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
     const int64_t plane = int64_t(g) * g;
     for (int step = 0; step <= o.steps; ++step) {
       model::TextureOutput out = G.synthesize(wplus());
-      if (step == 0 || step == o.steps) {
-        const auto [e, c] = guide_error(out, b);
-        (step == 0 ? err_start : err_end) += e;
-        if (step == 0) texels_total += c;
-      }
+      if (step == 0 || step == o.steps) (step == 0 ? err_start : err_end) += guide_error(out);
+      if (step == 0) texels_total += hair_texels;
       if (step == o.steps) break;
       // L1 of the normalised coefficients over the style's hair texels + mask_weight · L1 of the mask.
       nn::Tensor gi(out.image.shape()), gm(out.mask.shape());
       for (int64_t k = 0; k < B; ++k) {
-        double hair = 0;
-        for (int64_t t = 0; t < plane; ++t) hair += b.guide_mask.data()[k * plane + t] > 0.5f;
-        const float wt = float(1.0 / std::max(1.0, hair * kGuideCoeffs));
+        const float wt = float(1.0 / std::max(1.0, double(texels[size_t(k)].size()) * kGuideCoeffs));
         for (int c = 0; c < kGuideCoeffs; ++c)
           for (int64_t t = 0; t < plane; ++t) {
             const int64_t i = (k * kGuideCoeffs + c) * plane + t;
