@@ -168,6 +168,25 @@ class Model:
         space 'w' (W or W+ by the mean's shape) or 'z'."""
         self._m.set_theta_prior(mean, axes, space)
 
+    def theta_rejection(self):
+        """None (every draw kept, as published), or the model's rule for θ draws whose guides enter the head:
+        {'max_share', 'margin', 'max_tries'}. sample_theta redraws (same stream, so a seed still names one θ)
+        while more than max_share of the hair guides have a point deeper than margin (m) inside the head; after
+        max_tries draws it keeps the least penetrating one."""
+        return self._m.theta_rejection()
+
+    def set_theta_rejection(self, max_share, margin: float = 0.002, max_tries: int = 32):
+        """Set the rule of theta_rejection() (in memory; save() keeps it); max_share=None removes it."""
+        self._m.set_theta_rejection(None if max_share is None else float(max_share), float(margin), int(max_tries))
+
+    def guide_penetration_share(self, theta, margin: float = 0.002) -> float:
+        """Share of θ's hair guides (mask >= 0.5) with a point deeper than margin (m) inside the model's head."""
+        return self._m.guide_penetration_share(np.ascontiguousarray(theta, np.float32), float(margin))
+
+    def last_theta_draws(self) -> int:
+        """Draws the last sample_theta made (1 without a rejection rule)."""
+        return self._m.last_theta_draws()
+
     def sample(self, seed: int, truncation: float = 1.0, shared_draw: bool = False):
         """(theta, beta) in W+; shared_draw=True is the official behaviour (one draw for both)."""
         return self._m.sample(int(seed), float(truncation), bool(shared_draw))

@@ -238,6 +238,40 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
              "(k, theta_ws, w_dim) in W+; in Z (theta_prior_space() 'z'): mean (z_dim,), axes (k, z_dim) and "
              "theta = mapping(mean + z[:k] @ axes) truncated as published (rows: principal axes scaled by their "
              "standard deviation, largest first).")
+      .def("theta_rejection", [](ModelHandle& h) -> pyb::object {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            if (!h.model->has_theta_rejection()) return pyb::none();
+            const auto& r = h.model->theta_rejection();
+            pyb::dict d;
+            d["max_share"] = r.max_share;
+            d["margin"] = r.margin;
+            d["max_tries"] = r.max_tries;
+            return std::move(d);
+          }, "None, or the rule by which sample_theta redraws theta: {'max_share', 'margin', 'max_tries'}. A draw is "
+             "redrawn (same stream) while more than max_share of its hair guides have a point deeper than margin "
+             "(m) inside the head; after max_tries draws the least penetrating is kept.")
+      .def("set_theta_rejection", [](ModelHandle& h, pyb::object max_share, float margin, int max_tries) {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            if (max_share.is_none()) return h.model->set_theta_rejection(nullptr);
+            model::PermModel::ThetaRejection r;
+            r.max_share = max_share.cast<float>();
+            r.margin = margin;
+            r.max_tries = max_tries;
+            h.model->set_theta_rejection(&r);
+          }, pyb::arg("max_share"), pyb::arg("margin") = 0.002f, pyb::arg("max_tries") = 32,
+          "Reject theta draws whose guides enter the head (see theta_rejection()); max_share=None removes the rule. "
+          "Validated (ValueError); a refused rule changes nothing.")
+      .def("guide_penetration_share", [](ModelHandle& h, pyb::handle theta, float margin) {
+            nn::Tensor t = tensor_from(theta, "theta");
+            pyb::gil_scoped_release rel;
+            std::lock_guard<std::mutex> lock(h.mutex);
+            return h.model->guide_penetration_share(t, margin);
+          }, pyb::arg("theta"), pyb::arg("margin") = 0.002f,
+          "Share of theta's hair guides (mask >= 0.5) with a point deeper than margin (m) inside the head.")
+      .def("last_theta_draws", [](ModelHandle& h) {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            return h.model->last_theta_draws();
+          }, "Draws the last sample_theta made (1 without a rejection rule).")
       .def("theta_prior_space", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->has_theta_prior()) return pyb::none();

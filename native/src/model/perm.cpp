@@ -8,6 +8,7 @@
 #include <set>
 #include <stdexcept>
 
+#include "perm/bvh.h"
 #include "perm/model/weights.h"
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
@@ -205,6 +206,9 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
     f.tensors[pre + "mean"] = perm::Tensor::from<float>(theta_prior_mean_, ms);
     f.tensors[pre + "axes"] = perm::Tensor::from<float>(theta_prior_axes_, as);
   }
+  if (theta_rejection_on_)
+    f.tensors["guide.theta_rejection"] = perm::Tensor::from<float>(
+        {theta_rejection_.max_share, theta_rejection_.margin, float(theta_rejection_.max_tries)}, {3});
   add_codec(f, "guide.", guide_codec_);
   add_codec(f, "superres.", superres_codec_);
   add_codec(f, "residual.", codec_);
@@ -367,8 +371,23 @@ void PermModel::load_file(const TensorFile& f) {
                                   "] with 1 <= k <= " + std::to_string(zd));
     f.expect("guide.theta_prior.axes", DType::F32, ax.shape);
   }
+  // The optional θ rejection rule, F32 [3] = {max_share, margin, max_tries}; checked by set_theta_rejection.
+  const bool theta_rej = f.has("guide.theta_rejection");
+  ThetaRejection rej;
+  if (theta_rej) {
+    f.expect("guide.theta_rejection", DType::F32, {3});
+    const std::vector<float> v = f.at("guide.theta_rejection").as<float>("guide.theta_rejection");
+    if (!(v[2] >= 1 && v[2] <= 1000 && v[2] == std::floor(v[2])))
+      throw std::invalid_argument(src + ": 'guide.theta_rejection' max_tries must be a whole number in [1, 1000]");
+    rej = ThetaRejection{v[0], v[1], int(v[2])};
+    try {
+      PermModel::validate_theta_rejection(rej);
+    } catch (const std::invalid_argument& e) {
+      throw std::invalid_argument(src + ": " + e.what());
+    }
+  }
   for (const auto& [name, t] : f.tensors)
-    if (!want.count(name) && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes" &&
+    if (!want.count(name) && name != "guide.theta_rejection" && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes" &&
         name != "residual.beta_prior.weights" && name != "guide.theta_prior.mean" && name != "guide.theta_prior.axes" &&
         name != "guide.theta_prior.z_mean" && name != "guide.theta_prior.z_axes")
       throw std::invalid_argument(src + ": unexpected tensor '" + name + "' (not part of configuration '" +
@@ -425,6 +444,7 @@ void PermModel::load_file(const TensorFile& f) {
   } else {
     set_theta_prior({}, {});
   }
+  set_theta_rejection(theta_rej ? &rej : nullptr);
   metadata_ = f.metadata;
   invalidate();
 }
@@ -458,6 +478,7 @@ void PermModel::set_head(const Head& head) {
     if (!hit.hit()) ++misses;
   }
   guide_misses_ = misses;
+  head_sdf_ = std::make_shared<const SdfGrid>(head.sdf_grid());
   if (have_theta_) compute_guide_strands();
 }
 
@@ -499,6 +520,72 @@ nn::Tensor PermModel::beta_avg() const {
 nn::Tensor PermModel::sample_theta(uint64_t seed, float psi) {
   if (!std::isfinite(psi)) throw std::invalid_argument("sample_theta: truncation psi must be finite");
   nn::Rng rng(splitmix(seed ^ kThetaStream));
+  nn::Tensor theta = draw_theta(rng, psi);
+  last_theta_draws_ = 1;
+  if (!theta_rejection_on_) return theta;
+  if (!head_sdf_ || guide_roots_.empty())
+    throw std::logic_error("sample_theta: this model rejects theta draws whose guides enter the head; call set_head() first");
+  // Later draws continue the same stream, so a seed still names one θ (for a given head).
+  double best = guide_penetration_share(theta, theta_rejection_.margin);
+  for (int t = 1; t < theta_rejection_.max_tries && best > double(theta_rejection_.max_share); ++t) {
+    nn::Tensor next = draw_theta(rng, psi);
+    last_theta_draws_ = t + 1;
+    const double share = guide_penetration_share(next, theta_rejection_.margin);
+    if (share < best) best = share, theta = std::move(next);
+  }
+  return theta;
+}
+
+double PermModel::guide_penetration_share(const nn::Tensor& theta, float margin) {
+  if (!head_sdf_ || guide_roots_.empty()) throw std::logic_error("guide_penetration_share: call set_head() first");
+  if (!(margin >= 0) || !std::isfinite(margin)) throw std::invalid_argument("guide_penetration_share: margin must be >= 0");
+  const nn::Tensor th = theta_wplus(theta);
+  const TextureOutput gt = guide_->synthesize(th.reshape({1, cfg_.theta_ws(), cfg_.guide.w_dim}));
+  have_theta_ = false;  // G's activations now belong to this θ: generate() must rerun it before backward()
+  const int g = cfg_.guide_resolution();
+  const size_t n = size_t(g) * g;
+  std::vector<float> coeffs(n * kGuideCoeffs), pts(n * 3 * kStrandSamples);
+  const float* t = gt.image.data();
+  for (int c = 0; c < kGuideCoeffs; ++c)
+    for (size_t i = 0; i < n; ++i) coeffs[i * kGuideCoeffs + c] = t[c * n + i];
+  guide_codec_.decode_into(coeffs.data(), kGuideCoeffs, n, kGuideCoeffs, guide_roots_.data(), pts.data());
+  const float* mask = gt.mask.data();
+  size_t hair = 0, inside = 0;
+  for (size_t i = 0; i < n; ++i) {
+    if (mask[i] < 0.5f) continue;
+    ++hair;
+    const float* p = pts.data() + i * 3 * kStrandSamples;
+    for (int q = 1; q < kStrandSamples; ++q)
+      if (head_sdf_->sample(p + 3 * q) < -margin) {
+        ++inside;
+        break;
+      }
+  }
+  return hair ? double(inside) / double(hair) : 0.0;
+}
+
+void PermModel::validate_theta_rejection(const ThetaRejection& r) {
+  if (!(r.max_share >= 0 && r.max_share < 1))
+    throw std::invalid_argument("theta rejection: max_share must be in [0, 1) (got " + std::to_string(r.max_share) + ")");
+  if (!(r.margin >= 0 && r.margin <= 0.05f))
+    throw std::invalid_argument("theta rejection: margin must be in [0, 0.05] m (got " + std::to_string(r.margin) + ")");
+  if (r.max_tries < 1 || r.max_tries > 1000)
+    throw std::invalid_argument("theta rejection: max_tries must be in [1, 1000] (got " + std::to_string(r.max_tries) + ")");
+}
+
+void PermModel::set_theta_rejection(const ThetaRejection* rule) {
+  if (!rule) {
+    theta_rejection_on_ = false;
+    theta_rejection_ = ThetaRejection{};
+    return;
+  }
+  validate_theta_rejection(*rule);
+  theta_rejection_ = *rule;
+  theta_rejection_on_ = true;
+}
+
+// One θ from the next z_dim values of rng: the mapping (truncated), or the θ prior.
+nn::Tensor PermModel::draw_theta(nn::Rng& rng, float psi) {
   nn::Tensor z({1, cfg_.guide.z_dim});
   rng.fill_normal(z);
   if (!has_theta_prior())

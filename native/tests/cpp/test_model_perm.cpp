@@ -5,6 +5,8 @@
 
 #include <filesystem>
 
+#include <algorithm>
+
 #include <cmath>
 #include <cstdio>
 #include <fstream>
@@ -674,6 +676,111 @@ TEST(ModelPerm, ThetaPriorReplacesTheMappingAndRoundTrips) {
     TensorFile g = f;
     g.tensors["guide.theta_prior.mean"] = perm::Tensor::from<float>(std::vector<float>(size_t(wd + 1)), {wd + 1});
     EXPECT_NE(load_of(g).find("'guide.theta_prior.mean' must be ["), std::string::npos) << load_of(g);
+  }
+  std::remove(path.c_str());
+}
+
+TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
+  PermModel m = tiny_model(6);
+  const int g = m.config().guide_resolution();
+  const size_t n = size_t(g) * g;
+  const float margin = 0.002f;
+  // The share, recomputed from generate()'s guide strands and mask with the head's own SDF grid.
+  const std::vector<float> roots = test_roots(50);
+  auto share_of = [&](const nn::Tensor& theta) {
+    const PermOutput& out = m.generate(theta, m.beta_avg(), roots.data(), roots.size() / 3);
+    size_t hair = 0, inside = 0;
+    for (size_t i = 0; i < n; ++i) {
+      if (out.mask.data()[i] < 0.5f) continue;
+      ++hair;
+      for (int q = 1; q < kStrandSamples; ++q)
+        if (head().sdf_grid().sample(out.guide_strands.points.data() + (i * kStrandSamples + q) * 3) < -margin) {
+          ++inside;
+          break;
+        }
+    }
+    return hair ? double(inside) / double(hair) : 0.0;
+  };
+  // A W+ prior wide enough that G's guides (and so their penetration) change from draw to draw.
+  const int64_t wd = m.config().guide.w_dim, nws = m.config().theta_ws(), D = nws * wd;
+  std::vector<float> mean(static_cast<size_t>(D), 0.f), axes(static_cast<size_t>(8 * D));
+  nn::Rng rng(3);
+  for (float& a : axes) a = 40.f * rng.normal();
+  m.set_theta_prior(mean, axes);
+  std::vector<double> first(24);
+  std::vector<nn::Tensor> unrejected(first.size());
+  for (size_t s = 0; s < first.size(); ++s) {
+    unrejected[s] = m.sample_theta(s);
+    EXPECT_EQ(m.last_theta_draws(), 1);
+    first[s] = m.guide_penetration_share(unrejected[s], margin);
+    ASSERT_NEAR(first[s], share_of(unrejected[s]), 1e-12) << "seed " << s;
+  }
+  std::vector<double> sorted = first;
+  std::sort(sorted.begin(), sorted.end());
+  ASSERT_LT(sorted.front(), sorted.back()) << "the test prior's draws all penetrate alike";
+  PermModel::ThetaRejection rule;
+  rule.max_share = float(sorted[sorted.size() / 2]);
+  rule.margin = margin;
+  rule.max_tries = 6;
+  m.set_theta_rejection(&rule);
+  ASSERT_TRUE(m.has_theta_rejection());
+  int redrawn = 0;
+  for (size_t s = 0; s < first.size(); ++s) {
+    const nn::Tensor t = m.sample_theta(s);
+    const int draws = m.last_theta_draws();
+    const double share = m.guide_penetration_share(t, margin);
+    if (first[s] <= rule.max_share) {  // a draw that passes is the unrejected draw
+      EXPECT_EQ(draws, 1);
+      EXPECT_EQ(t.max_abs_diff(unrejected[s]), 0.f);
+      continue;
+    }
+    ++redrawn;
+    EXPECT_GT(draws, 1);
+    EXPECT_LE(draws, rule.max_tries);
+    EXPECT_LT(share, first[s]);
+    if (draws < rule.max_tries) EXPECT_LE(share, rule.max_share);  // stopped early: it passed
+    EXPECT_EQ(m.sample_theta(s).max_abs_diff(t), 0.f);              // a seed still names one θ
+  }
+  EXPECT_GT(redrawn, 0);
+  // ψ applies to every draw (truncation 0 with the W+ prior: every draw is the mean, kept at once or never).
+  EXPECT_EQ(m.sample_theta(0, 0.f).max_abs_diff(nn::Tensor::from({nws, wd}, mean)), 0.f);
+
+  // File round trip; files without the tensor never reject.
+  const std::string path = tmp_path("theta_rejection.safetensors");
+  m.save(path);
+  const TensorFile f = read_safetensors(path);
+  EXPECT_EQ(f.at("guide.theta_rejection").shape, (std::vector<int64_t>{3}));
+  PermModel back = PermModel::load(path);
+  ASSERT_TRUE(back.has_theta_rejection());
+  EXPECT_EQ(back.theta_rejection().max_share, rule.max_share);
+  EXPECT_EQ(back.theta_rejection().max_tries, rule.max_tries);
+  EXPECT_THROW(back.sample_theta(1), std::logic_error);  // no head yet: it cannot judge a draw
+  back.set_head(head());
+  for (uint64_t s : {1ull, 4ull, 9ull}) EXPECT_EQ(back.sample_theta(s).max_abs_diff(m.sample_theta(s)), 0.f);
+
+  // Refused rules change nothing; removal restores the unrejected draws.
+  for (PermModel::ThetaRejection bad : {PermModel::ThetaRejection{1.f, margin, 4}, PermModel::ThetaRejection{-0.1f, margin, 4},
+                                        PermModel::ThetaRejection{0.1f, 0.2f, 4}, PermModel::ThetaRejection{0.1f, margin, 0},
+                                        PermModel::ThetaRejection{std::nanf(""), margin, 4}})
+    EXPECT_THROW(m.set_theta_rejection(&bad), std::invalid_argument);
+  EXPECT_EQ(m.theta_rejection().max_tries, rule.max_tries);
+  m.set_theta_rejection(nullptr);
+  EXPECT_FALSE(m.has_theta_rejection());
+  for (size_t s = 0; s < first.size(); ++s) EXPECT_EQ(m.sample_theta(s).max_abs_diff(unrejected[s]), 0.f);
+
+  // Malformed rules in files are named.
+  auto load_of = [&](TensorFile h) {
+    const auto bytes = serialize_safetensors(h);
+    return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); });
+  };
+  {
+    TensorFile h = f;
+    h.tensors["guide.theta_rejection"] = perm::Tensor::from<float>({0.5f, margin, 2.5f}, {3});
+    EXPECT_NE(load_of(h).find("max_tries must be a whole number"), std::string::npos) << load_of(h);
+    h.tensors["guide.theta_rejection"] = perm::Tensor::from<float>({1.5f, margin, 2.f}, {3});
+    EXPECT_NE(load_of(h).find("max_share must be in [0, 1)"), std::string::npos) << load_of(h);
+    h.tensors["guide.theta_rejection"] = perm::Tensor::from<float>({0.5f, margin}, {2});
+    EXPECT_NE(load_of(h).find("guide.theta_rejection"), std::string::npos) << load_of(h);
   }
   std::remove(path.c_str());
 }

@@ -30,6 +30,7 @@
 
 namespace perm {
 class Head;
+struct SdfGrid;
 struct TensorFile;
 }
 
@@ -187,6 +188,29 @@ class PermModel {
   // Validates sizes and finiteness (std::invalid_argument); a refused prior changes nothing. Both empty: remove.
   void set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes, bool in_z = false);
 
+  // Rejection of θ draws whose guides enter the head (ours, not in the paper): sample_theta redraws from the
+  // same stream while more than max_share of the hair guides (mask >= 0.5) have a non-root point deeper than
+  // margin (m) inside the head given to set_head (its SDF grid); after max_tries draws it returns the draw with
+  // the smallest share. The first draw is the unrejected one, so a draw that passes is unchanged. It applies
+  // to every source of θ (the mapping and a θ prior), because a Gaussian θ prior mixes codes G never saw and
+  // some of them grow hair through the scalp. Stored as "guide.theta_rejection" F32 [3] = {max_share, margin,
+  // max_tries}; files without it (the official checkpoints) never reject.
+  struct ThetaRejection {
+    float max_share = 0.02f;  // in [0, 1)
+    float margin = 0.002f;    // m, in [0, 0.05]
+    int max_tries = 32;       // in [1, 1000]
+  };
+  bool has_theta_rejection() const { return theta_rejection_on_; }
+  const ThetaRejection& theta_rejection() const { return theta_rejection_; }
+  // Validates the ranges above (std::invalid_argument; a refused rule changes nothing). nullptr: remove.
+  void set_theta_rejection(const ThetaRejection* rule);
+  static void validate_theta_rejection(const ThetaRejection& rule);
+  // The share of θ's hair guides (W or W+) with a point deeper than margin inside the head (0 without hair
+  // guides). Needs set_head(). Runs G (and leaves generate()'s cache to rerun it).
+  double guide_penetration_share(const nn::Tensor& theta, float margin = 0.002f);
+  // Draws the last sample_theta made (1 without rejection).
+  int last_theta_draws() const { return last_theta_draws_; }
+
   // Both; shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as
   // z for θ and as w for β.
   std::pair<nn::Tensor, nn::Tensor> sample(uint64_t seed, float psi = 1.f, bool shared_draw = false);
@@ -238,6 +262,11 @@ class PermModel {
   std::vector<float> beta_prior_mean_, beta_prior_axes_, beta_prior_weights_;  // [K, w_dim], [K, k, w_dim], [K]; empty: N(0, I)
   std::vector<float> theta_prior_mean_, theta_prior_axes_;  // [w_dim], [theta_ws*w_dim] or [z_dim]; [k, that]; empty: mapping
   bool theta_prior_z_ = false;
+  ThetaRejection theta_rejection_;
+  bool theta_rejection_on_ = false;
+  int last_theta_draws_ = 0;
+  std::shared_ptr<const SdfGrid> head_sdf_;  // the set_head head's SDF grid (theta rejection)
+  nn::Tensor draw_theta(nn::Rng& rng, float psi);
 
   // caches
   nn::Tensor theta_, beta_;        // W+ inputs of the cached stages
