@@ -53,6 +53,10 @@ void print_info(const std::string& path) {
                 m.theta_prior_in_z() ? "Z" : m.theta_prior_in_wplus() ? "W+" : "W", m.theta_prior_components());
   else
     std::printf("  theta prior: none (random theta through the mapping network, as published)\n");
+  if (m.has_theta_rejection())
+    std::printf("  theta rejection: random theta are redrawn while more than %.1f %% of hair guides are %.1f mm "
+                "inside the head (at most %d draws)\n", 100 * m.theta_rejection().max_share,
+                1000 * m.theta_rejection().margin, m.theta_rejection().max_tries);
   std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
               c.centroid[1], c.centroid[2], c.bounds.u_min, c.bounds.u_max, c.bounds.v_min, c.bounds.v_max);
   for (const char* key : {"frame", "units", "source", "licence", "metrics"}) {
@@ -163,17 +167,22 @@ struct PriorArgs {
   bool force = false, remove = false;
 };
 
-void add_prior_options(CLI::App* c, PriorArgs& p, const std::string& styles_help) {
+// IN OUT and what every command that rewrites a model file takes.
+void add_model_rewrite_options(CLI::App* c, PriorArgs& p) {
   c->add_option("in", p.in, "trained model file")->required()->check(CLI::ExistingFile);
   c->add_option("out", p.out, "new model file")->required();
+  c->add_option("--weights", p.weights, "same (as the input) | f16 | f32")->capture_default_str();
+  c->add_option("--threads", p.threads, "OpenMP threads (0: default)")->capture_default_str();
+  c->add_option("--head", p.head, "head directory")->capture_default_str();
+  c->add_flag("--force", p.force, "replace OUT if it exists");
+}
+
+void add_prior_options(CLI::App* c, PriorArgs& p, const std::string& styles_help) {
+  add_model_rewrite_options(c, p);
   c->add_option("--pool-dir", p.pool_dir, "groom pool cache (as perm train's OUT/pool; built there if missing)");
   c->add_option("--pool", p.pool, "groom styles in that pool")->capture_default_str();
   c->add_option("--textures", p.textures, "fit on the texture files of this folder instead of a groom pool");
   c->add_option("--styles", p.styles, styles_help)->capture_default_str();
-  c->add_option("--weights", p.weights, "same (as the input) | f16 | f32")->capture_default_str();
-  c->add_option("--threads", p.threads, "OpenMP threads (0: default)")->capture_default_str();
-  c->add_option("--head", p.head, "head directory (for a groom pool)")->capture_default_str();
-  c->add_flag("--force", p.force, "replace OUT if it exists");
 }
 
 // The checks every prior command makes before any work; `needs_pool`: exactly one of --pool-dir / --textures.
@@ -239,7 +248,7 @@ struct PriorJob {
 }  // namespace
 
 void register_model_commands(CLI::App& app) {
-  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert, fit-beta-prior, fit-theta-prior");
+  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert, fit-beta-prior, fit-theta-prior, set-theta-rejection");
   model->require_subcommand(1);
   {
     auto* info = model->add_subcommand("info", "Describe a model file (configuration, sizes, metadata)");
@@ -350,6 +359,62 @@ void register_model_commands(CLI::App& app) {
                   "term %.4f\n", p->out.c_str(), prior["styles"].get<size_t>(), p->space.c_str(),
                   prior["axes"].get<size_t>(), 1000 * prior["guide_error_start"].get<double>(),
                   1000 * prior["guide_error"].get<double>(), prior["penetration"].get<double>());
+    });
+  }
+  {
+    auto* rj = model->add_subcommand("set-theta-rejection",
+                                     "Make random theta redraw while too many hair guides enter the head (nothing "
+                                     "else changes)");
+    auto p = std::make_shared<PriorArgs>();
+    auto rule = std::make_shared<PermModel::ThetaRejection>();
+    auto probe = std::make_shared<int>(64);
+    add_model_rewrite_options(rj, *p);
+    rj->add_option("--max-share", rule->max_share, "largest share of hair guides allowed inside the head")
+        ->capture_default_str();
+    rj->add_option("--margin", rule->margin, "depth inside the head that counts, metres")->capture_default_str();
+    rj->add_option("--max-tries", rule->max_tries, "draws per seed before the least penetrating is kept")
+        ->capture_default_str();
+    rj->add_option("--probe", *probe, "seeds drawn (psi 1) to report the pass rate and the draws per seed")
+        ->capture_default_str();
+    rj->add_flag("--remove", p->remove, "remove the rule instead (every draw kept, as published)");
+    rj->callback([p, rule, probe] {
+      check_prior_args("set-theta-rejection", *p, false);
+      if (*probe < 0 || *probe > 100000) throw std::invalid_argument("set-theta-rejection: --probe must be in [0, 100000]");
+      if (!p->remove) PermModel::validate_theta_rejection(*rule);
+      PriorJob job(*p, false);
+      if (p->remove) {
+        job.model.set_theta_rejection(nullptr);
+        job.save("theta_rejection", nullptr);
+        std::printf("%s: theta rejection removed\n", p->out.c_str());
+        return;
+      }
+      job.model.set_head(Head::load(p->head));
+      // The unrejected draws' shares say how often the rule redraws (first draws) and what it costs.
+      size_t pass = 0, draws = 0;
+      double share_sum = 0;
+      for (int s = 0; s < *probe; ++s) {
+        job.model.set_theta_rejection(nullptr);
+        const double first = job.model.guide_penetration_share(job.model.sample_theta(uint64_t(s)), rule->margin);
+        pass += first <= rule->max_share;
+        job.model.set_theta_rejection(rule.get());
+        share_sum += job.model.guide_penetration_share(job.model.sample_theta(uint64_t(s)), rule->margin);
+        draws += size_t(job.model.last_theta_draws());
+      }
+      job.model.set_theta_rejection(rule.get());
+      const double n = std::max(1, *probe);
+      nlohmann::json entry{{"max_share", rule->max_share}, {"margin", rule->margin}, {"max_tries", rule->max_tries},
+                           {"probe_seeds", *probe}};
+      if (*probe > 0) {
+        entry["first_draw_pass_rate"] = double(pass) / n;
+        entry["mean_draws"] = double(draws) / n;
+        entry["mean_share_after"] = share_sum / n;
+      }
+      job.save("theta_rejection", entry);
+      std::printf("%s: theta draws with more than %.1f %% of hair guides %.1f mm inside the head are redrawn (at most "
+                  "%d draws)\n", p->out.c_str(), 100 * rule->max_share, 1000 * rule->margin, rule->max_tries);
+      if (*probe > 0)
+        std::printf("  %d seeds at psi 1: %.0f %% of first draws pass, %.2f draws per seed, guides inside after: "
+                    "%.2f %%\n", *probe, 100.0 * double(pass) / n, double(draws) / n, 100 * share_sum / n);
     });
   }
   {
