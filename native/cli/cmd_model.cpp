@@ -48,7 +48,11 @@ void print_info(const std::string& path) {
     std::printf("  beta prior: %d principal axes (random beta are drawn from it)\n", m.beta_prior_components());
   else
     std::printf("  beta prior: none (random beta ~ N(0, I), as published)\n");
-  if (m.has_theta_prior())
+  if (m.has_theta_prior_centres())
+    std::printf("  theta prior: %d kernels in %s (inverted styles), %d principal axes x %.2f around each (random theta "
+                "are drawn from it)\n", m.theta_prior_kernels(), m.theta_prior_in_z() ? "Z" : m.theta_prior_in_wplus() ? "W+" : "W",
+                m.theta_prior_components(), m.theta_prior_bandwidth());
+  else if (m.has_theta_prior())
     std::printf("  theta prior: a Gaussian in %s, %d principal axes (random theta are drawn from it)\n",
                 m.theta_prior_in_z() ? "Z" : m.theta_prior_in_wplus() ? "W+" : "W", m.theta_prior_components());
   else
@@ -324,6 +328,10 @@ void register_model_commands(CLI::App& app) {
         ->capture_default_str();
     ft->add_option("--penetration-margin", p->theta.penetration_margin, "clearance above the head, metres")
         ->capture_default_str();
+    ft->add_option("--bandwidth", p->theta.kernel_bandwidth,
+                   "> 0: a kernel prior, the inverted styles as centres with the Gaussian's axes times this around "
+                   "each; 0: one Gaussian")
+        ->capture_default_str();
     ft->add_flag("--remove", p->remove, "remove the model's theta prior instead (theta through the mapping again)");
     ft->callback([p] {
       check_prior_args("fit-theta-prior", *p, !p->remove);
@@ -338,6 +346,8 @@ void register_model_commands(CLI::App& app) {
         throw std::invalid_argument("fit-theta-prior: --penetration-weight must be a finite number >= 0");
       if (!(p->theta.penetration_margin >= 0 && std::isfinite(p->theta.penetration_margin)))
         throw std::invalid_argument("fit-theta-prior: --penetration-margin must be a finite number >= 0");
+      if (!(p->theta.kernel_bandwidth >= 0 && std::isfinite(p->theta.kernel_bandwidth)))
+        throw std::invalid_argument("fit-theta-prior: --bandwidth must be a finite number >= 0");
       if (p->space != "w+" && p->space != "w" && p->space != "z")
         throw std::invalid_argument("fit-theta-prior: --space must be w+, w or z (got '" + p->space + "')");
       p->theta.space = p->space == "z" ? train::ThetaPriorSpace::Z

@@ -163,10 +163,17 @@ class Model:
         """None without a θ prior, else 'w', 'w+' or 'z' (a Gaussian of z fed through the mapping network)."""
         return self._m.theta_prior_space()
 
-    def set_theta_prior(self, mean, axes=None, space="w"):
+    def set_theta_prior(self, mean, axes=None, space="w", centres=None, bandwidth: float = 1.0):
         """Replace the θ prior (in memory; save() keeps it); mean=None removes it. Shapes as theta_prior();
-        space 'w' (W or W+ by the mean's shape) or 'z'."""
-        self._m.set_theta_prior(mean, axes, space)
+        space 'w' (W or W+ by the mean's shape) or 'z'. centres (K,) + mean.shape with bandwidth h > 0 make it
+        a kernel prior (theta_prior_centres())."""
+        self._m.set_theta_prior(mean, axes, space, centres, float(bandwidth))
+
+    def theta_prior_centres(self):
+        """None (one Gaussian or no θ prior), or (centres (K,) + mean.shape, bandwidth h) of a kernel θ prior
+        (perm model fit-theta-prior --bandwidth): sample_theta picks a centre uniformly, then draws
+        mean + truncation * (centre - mean + h * z[:k] @ axes) (in Z: mapping(centre + h * z[:k] @ axes))."""
+        return self._m.theta_prior_centres()
 
     def theta_rejection(self):
         """None (every draw kept, as published), or the model's rule for θ draws whose guides enter the head:

@@ -272,13 +272,27 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             std::lock_guard<std::mutex> lock(h.mutex);
             return h.model->last_theta_draws();
           }, "Draws the last sample_theta made (1 without a rejection rule).")
+      .def("theta_prior_centres", [](ModelHandle& h) -> pyb::object {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            if (!h.model->has_theta_prior_centres()) return pyb::none();
+            const auto& c = h.model->theta_prior_centres();
+            const pyb::ssize_t K = h.model->theta_prior_kernels();
+            const bool z = h.model->theta_prior_in_z(), wplus = h.model->theta_prior_in_wplus();
+            const pyb::ssize_t wd = z ? h.model->config().guide.z_dim : h.model->config().guide.w_dim;
+            pyb::array_t<float> out(wplus ? std::vector<pyb::ssize_t>{K, h.model->config().theta_ws(), wd}
+                                          : std::vector<pyb::ssize_t>{K, wd});
+            std::copy(c.begin(), c.end(), out.mutable_data());
+            return pyb::make_tuple(out, h.model->theta_prior_bandwidth());
+          }, "None, or (centres (K,) + mean.shape, bandwidth h) of a kernel theta prior: sample_theta picks a centre "
+             "uniformly and draws mean + truncation * (centre - mean + h * z[:k] @ axes).")
       .def("theta_prior_space", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->has_theta_prior()) return pyb::none();
             return pyb::str(h.model->theta_prior_in_z() ? "z" : h.model->theta_prior_in_wplus() ? "w+" : "w");
           }, "None, or where the theta prior lives: 'w', 'w+' or 'z'.")
-      .def("set_theta_prior", [](ModelHandle& h, pyb::object mean, pyb::object axes, const std::string& space) {
-            std::vector<float> m, a;
+      .def("set_theta_prior", [](ModelHandle& h, pyb::object mean, pyb::object axes, const std::string& space,
+                                 pyb::object centres, float bandwidth) {
+            std::vector<float> m, a, c;
             if (!mean.is_none()) {
               FArray mm = FArray::ensure(mean), aa = FArray::ensure(axes);
               if (!mm || !aa) throw std::invalid_argument("set_theta_prior: mean and axes must be float arrays");
@@ -293,14 +307,24 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
                                             std::to_string(h.model->config().theta_ws()) + ", w_dim)");
               m.assign(mm.data(), mm.data() + mm.size());
               a.assign(aa.data(), aa.data() + aa.size());
-            } else if (!axes.is_none()) {
-              throw std::invalid_argument("set_theta_prior: axes without a mean");
+              if (!centres.is_none()) {
+                FArray cc = FArray::ensure(centres);
+                if (!cc || cc.ndim() != mm.ndim() + 1)
+                  throw std::invalid_argument("set_theta_prior: centres must be a float array (K,) + mean.shape");
+                for (pyb::ssize_t d = 0; d < mm.ndim(); ++d)
+                  if (cc.shape(d + 1) != mm.shape(d))
+                    throw std::invalid_argument("set_theta_prior: centres must be (K,) + mean.shape");
+                c.assign(cc.data(), cc.data() + cc.size());
+              }
+            } else if (!axes.is_none() || !centres.is_none()) {
+              throw std::invalid_argument("set_theta_prior: axes or centres without a mean");
             }
             if (space != "w" && space != "z")
               throw std::invalid_argument("set_theta_prior: space must be 'w' (W or W+, by the mean's shape) or 'z'");
             std::lock_guard<std::mutex> lock(h.mutex);
-            h.model->set_theta_prior(m, a, space == "z");
+            h.model->set_theta_prior(m, a, space == "z", c, bandwidth);
           }, pyb::arg("mean"), pyb::arg("axes") = pyb::none(), pyb::arg("space") = "w",
+          pyb::arg("centres") = pyb::none(), pyb::arg("bandwidth") = 1.f,
           "Set the theta prior (see theta_prior()); mean=None removes it (theta through the mapping, as published). "
           "Validated; a refused prior changes nothing.")
       .def("sample", [](ModelHandle& h, uint64_t seed, float psi, bool shared) {

@@ -205,6 +205,12 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
     const std::string pre = theta_prior_z_ ? "guide.theta_prior.z_" : "guide.theta_prior.";
     f.tensors[pre + "mean"] = perm::Tensor::from<float>(theta_prior_mean_, ms);
     f.tensors[pre + "axes"] = perm::Tensor::from<float>(theta_prior_axes_, as);
+    if (has_theta_prior_centres()) {
+      nn::Shape cs = ms;
+      cs.insert(cs.begin(), theta_prior_kernels());
+      f.tensors[pre + "centres"] = perm::Tensor::from<float>(theta_prior_centres_, cs);
+      f.tensors["guide.theta_prior.bandwidth"] = perm::Tensor::from<float>({theta_prior_bandwidth_}, {1});
+    }
   }
   if (theta_rejection_on_)
     f.tensors["guide.theta_rejection"] = perm::Tensor::from<float>(
@@ -371,6 +377,26 @@ void PermModel::load_file(const TensorFile& f) {
                                   "] with 1 <= k <= " + std::to_string(zd));
     f.expect("guide.theta_prior.axes", DType::F32, ax.shape);
   }
+  // A kernel θ prior's centres [K, mean shape] and bandwidth [1], both or neither (values: set_theta_prior).
+  const std::string centres_name = theta_z ? "guide.theta_prior.z_centres" : "guide.theta_prior.centres";
+  const std::string other_centres = theta_z ? "guide.theta_prior.centres" : "guide.theta_prior.z_centres";
+  if (f.has(other_centres))
+    throw std::invalid_argument(src + ": '" + other_centres + "' does not belong to " +
+                                (theta_z ? "a theta prior in Z" : theta_mean ? "a theta prior in W" : "a model without a theta prior"));
+  const bool theta_centres = f.has(centres_name);
+  if (theta_centres != f.has("guide.theta_prior.bandwidth"))
+    throw std::invalid_argument(src + ": a kernel theta prior needs both '" + centres_name +
+                                "' and 'guide.theta_prior.bandwidth' (the file has only one)");
+  if (theta_centres && !(theta_mean || theta_z))
+    throw std::invalid_argument(src + ": '" + centres_name + "' without a theta prior (mean and axes)");
+  if (theta_centres) {
+    const std::vector<int64_t>& ms = f.at(theta_z ? "guide.theta_prior.z_mean" : "guide.theta_prior.mean").shape;
+    const perm::Tensor& ct = f.at(centres_name);
+    if (ct.shape.size() != ms.size() + 1 || !std::equal(ms.begin(), ms.end(), ct.shape.begin() + 1))
+      throw std::invalid_argument(src + ": '" + centres_name + "' must be [K] + the mean's shape");
+    f.expect(centres_name, DType::F32, ct.shape);
+    f.expect("guide.theta_prior.bandwidth", DType::F32, {1});
+  }
   // The optional θ rejection rule, F32 [3] = {max_share, margin, max_tries}; checked by set_theta_rejection.
   const bool theta_rej = f.has("guide.theta_rejection");
   ThetaRejection rej;
@@ -387,7 +413,8 @@ void PermModel::load_file(const TensorFile& f) {
     }
   }
   for (const auto& [name, t] : f.tensors)
-    if (!want.count(name) && name != "guide.theta_rejection" && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes" &&
+    if (!want.count(name) && name != "guide.theta_rejection" && name != "guide.theta_prior.centres" &&
+        name != "guide.theta_prior.z_centres" && name != "guide.theta_prior.bandwidth" && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes" &&
         name != "residual.beta_prior.weights" && name != "guide.theta_prior.mean" && name != "guide.theta_prior.axes" &&
         name != "guide.theta_prior.z_mean" && name != "guide.theta_prior.z_axes")
       throw std::invalid_argument(src + ": unexpected tensor '" + name + "' (not part of configuration '" +
@@ -437,7 +464,9 @@ void PermModel::load_file(const TensorFile& f) {
   if (theta_mean || theta_z) {
     const std::string pre = theta_z ? "guide.theta_prior.z_" : "guide.theta_prior.";
     try {
-      set_theta_prior(f.at(pre + "mean").as<float>(pre + "mean"), f.at(pre + "axes").as<float>(pre + "axes"), theta_z);
+      set_theta_prior(f.at(pre + "mean").as<float>(pre + "mean"), f.at(pre + "axes").as<float>(pre + "axes"), theta_z,
+                      theta_centres ? f.at(centres_name).as<float>(centres_name) : std::vector<float>{},
+                      theta_centres ? f.at("guide.theta_prior.bandwidth").as<float>("guide.theta_prior.bandwidth")[0] : 1.f);
     } catch (const std::invalid_argument& e) {
       throw std::invalid_argument(src + ": " + e.what());
     }
@@ -584,42 +613,52 @@ void PermModel::set_theta_rejection(const ThetaRejection* rule) {
   theta_rejection_on_ = true;
 }
 
-// One θ from the next z_dim values of rng: the mapping (truncated), or the θ prior.
+// One θ from the next z_dim values of rng (+ one for a kernel prior's centre): the mapping (truncated), or the
+// θ prior.
 nn::Tensor PermModel::draw_theta(nn::Rng& rng, float psi) {
   nn::Tensor z({1, cfg_.guide.z_dim});
   rng.fill_normal(z);
   if (!has_theta_prior())
     return guide_->map(z, psi, cfg_.truncation_cutoff).reshape({cfg_.theta_ws(), cfg_.guide.w_dim}).clone();
-  if (theta_prior_z_) {
-    // z' = mean + Σ_i z_i axes_i, then the mapping and its truncation as published.
-    const int k = theta_prior_components();
-    const size_t zd = theta_prior_mean_.size();
-    std::vector<double> acc(theta_prior_mean_.begin(), theta_prior_mean_.end());
-    for (int i = 0; i < k; ++i)
-      for (size_t j = 0; j < zd; ++j) acc[j] += double(z[i]) * theta_prior_axes_[size_t(i) * zd + j];
-    nn::Tensor zp({1, int64_t(zd)});
-    for (size_t j = 0; j < zd; ++j) zp[int64_t(j)] = float(acc[j]);
-    return guide_->map(zp, psi, cfg_.truncation_cutoff).reshape({cfg_.theta_ws(), cfg_.guide.w_dim}).clone();
-  }
-  // θ = mean + ψ·Σ_i z_i axes_i on the truncated ws (mean + Σ elsewhere), with the same draw z.
-  const int64_t wd = cfg_.guide.w_dim, nws = cfg_.theta_ws();
   const size_t d = theta_prior_mean_.size();
   const int k = theta_prior_components();
-  std::vector<double> dev(d, 0.0);
-  for (int i = 0; i < k; ++i) {
-    const double zi = z[i];
-    const float* a = theta_prior_axes_.data() + size_t(i) * d;
-    for (size_t j = 0; j < d; ++j) dev[j] += zi * a[j];
+  // Centre: the mean (one Gaussian) or a uniformly picked kernel centre, whose spread is h times the axes.
+  const float* centre = theta_prior_mean_.data();
+  double h = 1.0;
+  if (has_theta_prior_centres()) {
+    const size_t K = size_t(theta_prior_kernels());
+    centre = theta_prior_centres_.data() + std::min(K - 1, size_t(double(rng.uniform()) * double(K))) * d;
+    h = theta_prior_bandwidth_;
   }
+  std::vector<double> acc(centre, centre + d);  // centre + h·Σ_i z_i axes_i
+  for (int i = 0; i < k; ++i) {
+    const double zi = h * z[i];
+    const float* a = theta_prior_axes_.data() + size_t(i) * d;
+    for (size_t j = 0; j < d; ++j) acc[j] += zi * a[j];
+  }
+  if (theta_prior_z_) {
+    // z' = that, then the mapping and its truncation as published.
+    nn::Tensor zp({1, int64_t(d)});
+    for (size_t j = 0; j < d; ++j) zp[int64_t(j)] = float(acc[j]);
+    return guide_->map(zp, psi, cfg_.truncation_cutoff).reshape({cfg_.theta_ws(), cfg_.guide.w_dim}).clone();
+  }
+  // θ = mean + ψ·(that − mean) on the truncated ws (that elsewhere), with the same draw z.
+  const int64_t wd = cfg_.guide.w_dim, nws = cfg_.theta_ws();
   const int64_t cutoff = cfg_.truncation_cutoff < 0 ? nws : std::min<int64_t>(nws, cfg_.truncation_cutoff);
   nn::Tensor theta({nws, wd});
   for (int64_t l = 0; l < nws; ++l) {
     const size_t off = theta_prior_in_wplus() ? size_t(l * wd) : 0;
     const double s = l < cutoff ? double(psi) : 1.0;
-    for (int64_t j = 0; j < wd; ++j)
-      theta[l * wd + j] = float(double(theta_prior_mean_[off + size_t(j)]) + s * dev[off + size_t(j)]);
+    for (int64_t j = 0; j < wd; ++j) {
+      const double m = theta_prior_mean_[off + size_t(j)];
+      theta[l * wd + j] = float(m + s * (acc[off + size_t(j)] - m));
+    }
   }
   return theta;
+}
+
+int PermModel::theta_prior_kernels() const {
+  return theta_prior_mean_.empty() ? 0 : int(theta_prior_centres_.size() / theta_prior_mean_.size());
 }
 
 int PermModel::theta_prior_components() const {
@@ -631,10 +670,14 @@ bool PermModel::theta_prior_in_wplus() const {
          cfg_.theta_ws() > 1;
 }
 
-void PermModel::set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes, bool in_z) {
+void PermModel::set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes, bool in_z,
+                                const std::vector<float>& centres, float bandwidth) {
   if (mean.empty() && axes.empty()) {
+    if (!centres.empty()) throw std::invalid_argument("theta prior: centres need a mean and axes");
     theta_prior_mean_.clear();
     theta_prior_axes_.clear();
+    theta_prior_centres_.clear();
+    theta_prior_bandwidth_ = 1.f;
     theta_prior_z_ = false;
     return;
   }
@@ -653,8 +696,22 @@ void PermModel::set_theta_prior(const std::vector<float>& mean, const std::vecto
     if (!std::isfinite(v)) throw std::invalid_argument("theta prior: mean has a non-finite value");
   for (float v : axes)
     if (!std::isfinite(v)) throw std::invalid_argument("theta prior: axes have a non-finite value");
+  if (!centres.empty()) {
+    const size_t K = centres.size() / mean.size();
+    if (centres.size() % mean.size() != 0 || K < 2 || K > size_t(kMaxThetaPriorCentres))
+      throw std::invalid_argument("theta prior: centres must be [K, " + std::to_string(mean.size()) + "] with 2 <= K <= " +
+                                  std::to_string(kMaxThetaPriorCentres) + " (got " + std::to_string(centres.size()) +
+                                  " values)");
+    for (float v : centres)
+      if (!std::isfinite(v)) throw std::invalid_argument("theta prior: centres have a non-finite value");
+    if (!(bandwidth > 0 && std::isfinite(bandwidth)))
+      throw std::invalid_argument("theta prior: the kernel bandwidth must be a finite number > 0 (got " +
+                                  std::to_string(bandwidth) + ")");
+  }
   theta_prior_mean_ = mean;
   theta_prior_axes_ = axes;
+  theta_prior_centres_ = centres;
+  theta_prior_bandwidth_ = centres.empty() ? 1.f : bandwidth;
   theta_prior_z_ = in_z;
 }
 

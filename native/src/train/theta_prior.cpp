@@ -21,6 +21,8 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   if (o.steps < 1) throw std::invalid_argument("theta prior: steps must be >= 1");
   if (o.batch < 1) throw std::invalid_argument("theta prior: batch must be >= 1");
   if (!(o.lr > 0 && std::isfinite(o.lr))) throw std::invalid_argument("theta prior: lr must be a finite number > 0");
+  if (!(o.kernel_bandwidth >= 0 && std::isfinite(o.kernel_bandwidth)))
+    throw std::invalid_argument("theta prior: the kernel bandwidth must be a finite number >= 0");
   detail::require_weight("theta prior: mask_weight", o.mask_weight);
   detail::require_weight("theta prior: penetration_weight", o.penetration_weight);
   detail::require_weight("theta prior: penetration_margin", o.penetration_margin);
@@ -146,6 +148,9 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   const double scale = 1.0 / std::sqrt(double(n - 1));
   const double top = std::max(0.0, es.eigenvalues()[Eigen::Index(n) - 1]);
   fit.mean.assign(mean.data(), mean.data() + D);
+  fit.inversions.resize(size_t(n) * size_t(D));
+  for (size_t i = 0; i < n; ++i)
+    for (int64_t j = 0; j < D; ++j) fit.inversions[i * size_t(D) + size_t(j)] = float(theta(Eigen::Index(i), Eigen::Index(j)));
   for (Eigen::Index c = Eigen::Index(n) - 1; c >= 0; --c) {
     const double sigma2 = es.eigenvalues()[c];
     if (!(sigma2 > 1e-9 * top) || int(fit.variances.size()) >= std::min<int>(int(n) - 1, cfg.guide.z_dim)) break;
@@ -163,7 +168,9 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
 std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options,
                               const Head* head) {
   const ThetaPriorFit fit = fit_theta_prior(model, pool, options, head);
-  model.set_theta_prior(fit.mean, fit.axes, options.space == ThetaPriorSpace::Z);
+  const bool kernel = options.kernel_bandwidth > 0;
+  model.set_theta_prior(fit.mean, fit.axes, options.space == ThetaPriorSpace::Z,
+                        kernel ? fit.inversions : std::vector<float>{}, kernel ? options.kernel_bandwidth : 1.f);
   const size_t k90 = detail::components_for_share(fit.variances, fit.total_variance, 0.9);
   return nlohmann::json{{"styles", fit.styles},
                         {"steps", options.steps},
@@ -175,7 +182,8 @@ std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool,
                         {"guide_error_start", fit.guide_error_start},
                         {"guide_error", fit.guide_error},
                         {"penetration_weight", head ? options.penetration_weight : 0.f},
-                        {"penetration", fit.penetration}}
+                        {"penetration", fit.penetration},
+                        {"kernel_bandwidth", kernel ? options.kernel_bandwidth : 0.f}}
       .dump();
 }
 

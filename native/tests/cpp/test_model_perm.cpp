@@ -680,6 +680,104 @@ TEST(ModelPerm, ThetaPriorReplacesTheMappingAndRoundTrips) {
   std::remove(path.c_str());
 }
 
+TEST(ModelPerm, KernelThetaPriorDrawsAroundItsCentresAndRoundTrips) {
+  PermModel m = tiny_model(6);
+  const int64_t wd = m.config().guide.w_dim, nws = m.config().theta_ws();
+  const int K = 3;
+  // W: centres 100 apart on every dimension, one axis (dimension 0, sd 2) shrunk by h = 0.25.
+  std::vector<float> mean(size_t(wd), 100.f), axes(size_t(wd), 0.f), centres(size_t(K) * size_t(wd));
+  axes[0] = 2.f;
+  for (int c = 0; c < K; ++c)
+    for (int64_t j = 0; j < wd; ++j) centres[size_t(c) * size_t(wd) + size_t(j)] = 100.f * float(c);
+  const float h = 0.25f;
+  m.set_theta_prior(mean, axes, false, centres, h);
+  ASSERT_TRUE(m.has_theta_prior_centres());
+  EXPECT_EQ(m.theta_prior_kernels(), K);
+  EXPECT_EQ(m.theta_prior_bandwidth(), h);
+  std::vector<int> count(size_t(K), 0);
+  double s0 = 0, s00 = 0;
+  const int n = 3000;
+  for (uint64_t seed = 0; seed < uint64_t(n); ++seed) {
+    const nn::Tensor t = m.sample_theta(seed), half = m.sample_theta(seed, 0.5f);
+    const int c = int(std::lround(t[1] / 100.f));  // off the axis, θ is its centre
+    ASSERT_GE(c, 0);
+    ASSERT_LT(c, K);
+    ++count[size_t(c)];
+    ASSERT_EQ(t[1], 100.f * float(c));
+    const double u = (t[0] - 100.0 * c) / (h * 2.0);
+    s0 += u, s00 += u * u;
+    for (int64_t l = 0; l < nws; ++l) ASSERT_EQ(t[l * wd], t[0]);
+    // ψ pulls the whole draw (centre included) toward the mean.
+    ASSERT_NEAR(half[1] - 100.f, 0.5f * (t[1] - 100.f), 1e-4);
+    ASSERT_NEAR(half[0] - 100.f, 0.5f * (t[0] - 100.f), 1e-4);
+  }
+  for (int c = 0; c < K; ++c) EXPECT_NEAR(count[size_t(c)] / double(n), 1.0 / K, 0.04) << "centre " << c;
+  EXPECT_NEAR(s0 / n, 0, 5 / std::sqrt(double(n)));
+  EXPECT_NEAR(s00 / n, 1, 0.1);
+
+  const std::string path = tmp_path("theta_kernels.safetensors");
+  m.save(path);
+  const TensorFile f = read_safetensors(path);
+  EXPECT_EQ(f.at("guide.theta_prior.centres").shape, (std::vector<int64_t>{K, wd}));
+  EXPECT_EQ(f.at("guide.theta_prior.bandwidth").shape, (std::vector<int64_t>{1}));
+  PermModel back = PermModel::load(path);
+  EXPECT_EQ(back.theta_prior_centres(), centres);
+  EXPECT_EQ(back.theta_prior_bandwidth(), h);
+  for (uint64_t seed : {0ull, 7ull, 42ull}) EXPECT_EQ(back.sample_theta(seed, 0.8f).max_abs_diff(m.sample_theta(seed, 0.8f)), 0.f);
+
+  // Refused kernels change nothing.
+  EXPECT_THROW(m.set_theta_prior(mean, axes, false, std::vector<float>(size_t(wd)), h), std::invalid_argument);  // K = 1
+  EXPECT_THROW(m.set_theta_prior(mean, axes, false, std::vector<float>(size_t(wd) * 2 + 1), h), std::invalid_argument);
+  EXPECT_THROW(m.set_theta_prior(mean, axes, false, centres, 0.f), std::invalid_argument);
+  std::vector<float> nan_centres = centres;
+  nan_centres[5] = std::nanf("");
+  EXPECT_THROW(m.set_theta_prior(mean, axes, false, nan_centres, h), std::invalid_argument);
+  EXPECT_EQ(m.theta_prior_centres(), centres);
+  // Setting a plain Gaussian drops the centres.
+  m.set_theta_prior(mean, axes);
+  EXPECT_FALSE(m.has_theta_prior_centres());
+  EXPECT_EQ(m.theta_prior_bandwidth(), 1.f);
+
+  // Z: z' = centre + h Σ u axes through the mapping; round trip under the Z names.
+  {
+    const int64_t zd = m.config().guide.z_dim;
+    std::vector<float> zmean(size_t(zd), 0.f), zaxes(size_t(zd), 0.f), zc(size_t(2 * zd), 0.f);
+    zaxes[0] = 1.f;
+    for (int64_t j = 0; j < zd; ++j) zc[size_t(zd + j)] = 1.f;
+    m.set_theta_prior(zmean, zaxes, true, zc, 0.5f);
+    const nn::Tensor t = m.sample_theta(3, 0.7f);
+    const std::string zpath = tmp_path("theta_kernels_z.safetensors");
+    m.save(zpath);
+    const TensorFile zf = read_safetensors(zpath);
+    EXPECT_TRUE(zf.has("guide.theta_prior.z_centres"));
+    EXPECT_FALSE(zf.has("guide.theta_prior.centres"));
+    EXPECT_EQ(PermModel::load(zpath).sample_theta(3, 0.7f).max_abs_diff(t), 0.f);
+    std::remove(zpath.c_str());
+  }
+
+  // Malformed files are named.
+  auto load_of = [&](TensorFile g) {
+    const auto bytes = serialize_safetensors(g);
+    return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); });
+  };
+  {
+    TensorFile g = f;
+    g.tensors.erase("guide.theta_prior.bandwidth");
+    EXPECT_NE(load_of(g).find("needs both 'guide.theta_prior.centres'"), std::string::npos) << load_of(g);
+    g = f;
+    g.tensors["guide.theta_prior.centres"] = perm::Tensor::from<float>(std::vector<float>(size_t(2 * wd + 2)), {2, wd + 1});
+    EXPECT_NE(load_of(g).find("must be [K] + the mean's shape"), std::string::npos) << load_of(g);
+    g = f;
+    g.tensors["guide.theta_prior.bandwidth"] = perm::Tensor::from<float>({-1.f}, {1});
+    EXPECT_NE(load_of(g).find("bandwidth must be a finite number > 0"), std::string::npos) << load_of(g);
+    g = f;
+    g.tensors.erase("guide.theta_prior.mean");
+    g.tensors.erase("guide.theta_prior.axes");
+    EXPECT_NE(load_of(g).find("without a theta prior"), std::string::npos) << load_of(g);
+  }
+  std::remove(path.c_str());
+}
+
 TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
   PermModel m = tiny_model(6);
   const int g = m.config().guide_resolution();

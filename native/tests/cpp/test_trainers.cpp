@@ -14,6 +14,7 @@
 #include <filesystem>
 #include <fstream>
 #include <memory>
+#include <nlohmann/json.hpp>
 
 #include "perm/codec.h"
 #include "perm/groom.h"
@@ -792,6 +793,13 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
     total += fit.variances[a];
   }
   EXPECT_NEAR(total, fit.total_variance, 1e-9 * total);
+  // The inversions are kept (a kernel prior's centres), and their mean is the Gaussian's.
+  ASSERT_EQ(fit.inversions.size(), 4 * fit.mean.size());
+  for (size_t j = 0; j < fit.mean.size(); j += 97) {
+    double sum = 0;
+    for (size_t r = 0; r < 4; ++r) sum += fit.inversions[r * fit.mean.size() + j];
+    EXPECT_NEAR(sum / 4, fit.mean[j], 1e-4 * (1 + std::abs(fit.mean[j])));
+  }
 
   // W: one w per style, so the prior lives in W and its samples repeat one w over the layers.
   o.space = train::ThetaPriorSpace::W;
@@ -813,9 +821,18 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   m.set_theta_prior(z.mean, z.axes, true);
   EXPECT_TRUE(m.theta_prior_in_z());
   EXPECT_FALSE(m.theta_prior_in_wplus());
+  // A kernel prior (refit with a bandwidth): the inverted styles are its centres.
+  o.space = train::ThetaPriorSpace::W, o.steps = 20, o.kernel_bandwidth = 0.3f;
+  const auto summary = nlohmann::json::parse(train::refit_theta_prior(m, pool, o));
+  EXPECT_FLOAT_EQ(summary["kernel_bandwidth"].get<float>(), 0.3f);
+  EXPECT_FALSE(m.theta_prior_in_z());
+  EXPECT_EQ(m.theta_prior_kernels(), 4);
+  EXPECT_FLOAT_EQ(m.theta_prior_bandwidth(), 0.3f);
   // Bad options fail before any work.
   train::ThetaPriorOptions bad;
-  bad.styles = 1;
+  bad.kernel_bandwidth = -1;
+  EXPECT_THROW(train::fit_theta_prior(m, pool, bad), std::invalid_argument);
+  bad = {}, bad.styles = 1;
   EXPECT_THROW(train::fit_theta_prior(m, pool, bad), std::invalid_argument);
   bad = {}, bad.steps = 0;
   EXPECT_THROW(train::fit_theta_prior(m, pool, bad), std::invalid_argument);

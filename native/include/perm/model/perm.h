@@ -96,6 +96,8 @@ struct PermOutput {
 
 // Most components of a mixture β prior (PermModel::set_beta_prior_mixture).
 inline constexpr int kMaxBetaPriorMixture = 256;
+// Most centres of a kernel θ prior (PermModel::set_theta_prior).
+inline constexpr int kMaxThetaPriorCentres = 4096;
 
 class PermModel {
  public:
@@ -185,8 +187,21 @@ class PermModel {
   int theta_prior_components() const;  // k (0 without a prior)
   bool theta_prior_in_wplus() const;   // its mean holds one w per layer (false: one w for all, or Z; no prior: false)
   bool theta_prior_in_z() const { return has_theta_prior() && theta_prior_z_; }
+  //
+  // A kernel θ prior (ours too): the Gaussian's axes shrunk by a bandwidth h around K centres (the inverted
+  // styles themselves), because one Gaussian over the inversions mixes codes G never saw together and many of
+  // its draws put hair through the head. sample_theta picks centre c uniformly from one more value of the same
+  // stream and draws mean + ψ·(centre_c − mean + h·Σ_i u_i axes_i) (W / W+), or mapping(centre_c + h·Σ_i u_i
+  // axes_i) (Z). Stored as "guide.theta_prior.centres" [K, mean shape] ("guide.theta_prior.z_centres" in Z)
+  // and "guide.theta_prior.bandwidth" [1].
+  bool has_theta_prior_centres() const { return !theta_prior_centres_.empty(); }
+  const std::vector<float>& theta_prior_centres() const { return theta_prior_centres_; }  // [K, mean size]
+  int theta_prior_kernels() const;  // K (0 without centres)
+  float theta_prior_bandwidth() const { return theta_prior_bandwidth_; }  // h (1 without centres)
   // Validates sizes and finiteness (std::invalid_argument); a refused prior changes nothing. Both empty: remove.
-  void set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes, bool in_z = false);
+  // centres: empty (one Gaussian) or [K, mean size] with 2 <= K <= kMaxThetaPriorCentres, bandwidth > 0.
+  void set_theta_prior(const std::vector<float>& mean, const std::vector<float>& axes, bool in_z = false,
+                       const std::vector<float>& centres = {}, float bandwidth = 1.f);
 
   // Rejection of θ draws whose guides enter the head (ours, not in the paper): sample_theta redraws from the
   // same stream while more than max_share of the hair guides (mask >= 0.5) have a non-root point deeper than
@@ -261,6 +276,8 @@ class PermModel {
   size_t guide_misses_ = 0;
   std::vector<float> beta_prior_mean_, beta_prior_axes_, beta_prior_weights_;  // [K, w_dim], [K, k, w_dim], [K]; empty: N(0, I)
   std::vector<float> theta_prior_mean_, theta_prior_axes_;  // [w_dim], [theta_ws*w_dim] or [z_dim]; [k, that]; empty: mapping
+  std::vector<float> theta_prior_centres_;  // [K, mean size]; empty: one Gaussian
+  float theta_prior_bandwidth_ = 1.f;
   bool theta_prior_z_ = false;
   ThetaRejection theta_rejection_;
   bool theta_rejection_on_ = false;

@@ -133,9 +133,13 @@ struct ThetaPriorOptions {
   ThetaPriorSpace space = ThetaPriorSpace::WPlus;
   float penetration_weight = 10.f;
   float penetration_margin = 0.002f;  // metres
+  // > 0: a kernel prior (PermModel::set_theta_prior): the inversions are its centres, the Gaussian's axes
+  // times this its spread around each. 0: one Gaussian.
+  float kernel_bandwidth = 0.f;
 };
 struct ThetaPriorFit {
   std::vector<float> mean, axes;  // [D], [k, D] with D = w_dim (W), theta_ws * w_dim (W+) or z_dim (Z)
+  std::vector<float> inversions;  // [styles, D]: every inverted style (a kernel prior's centres)
   bool in_z = false;
   std::vector<double> variances;  // λ_i, decreasing
   double total_variance = 0;
