@@ -379,3 +379,73 @@ def test_probe_vae_script_assembles_the_init_model_with_one_vae_checkpoint(perm_
     r = subprocess.run(["bash", str(SCRIPTS / "probe_vae.sh"), str(out), "7", str(src), str(tmp_path / "p7")],
                        env=env, capture_output=True, text=True, timeout=60)
     assert r.returncode == 1 and "no vae_00000007.safetensors" in r.stderr, r.stderr
+
+
+def test_kernel_theta_prior_and_theta_rejection_from_the_cli(perm_cli, trained, tmp_path):
+    out, _, _ = trained
+    src = out / "perm_tiny.safetensors"
+    pool = tmp_path / "pool"
+    kern = tmp_path / "kernel.safetensors"
+    r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(src), str(kern), "--pool-dir", str(pool),
+                        "--pool", "4", "--styles", "4", "--steps", "10", "--space", "w", "--bandwidth", "0.5"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    m = perm.Model.load(str(kern))
+    mean, axes = m.theta_prior()
+    centres, h = m.theta_prior_centres()
+    assert centres.shape == (4, m.w_dim) and h == pytest.approx(0.5)
+    np.testing.assert_allclose(centres.mean(0), mean, atol=1e-4)  # the inverted styles, whose mean is the Gaussian's
+    assert json.loads(m.metadata["training"])["theta_prior"]["kernel_bandwidth"] == pytest.approx(0.5)
+    # θ = mean + ψ·(centre_c − mean + h·z[:k] @ axes): one centre plus a vector in the axes' span.
+    basis = axes.T
+    for seed in range(4):
+        t1 = np.asarray(m.sample_theta(seed))[0]
+        t5 = np.asarray(m.sample_theta(seed, truncation=0.5))[0]
+        np.testing.assert_allclose(t5 - mean, 0.5 * (t1 - mean), atol=1e-4)
+        resid = [np.abs(basis @ np.linalg.lstsq(basis, t1 - c, rcond=None)[0] - (t1 - c)).max() for c in centres]
+        assert min(resid) < 1e-4 * (1 + np.abs(t1).max()), resid
+    info = subprocess.run([perm_cli, "model", "info", str(kern)], capture_output=True, text=True)
+    assert "theta prior: 4 kernels in W" in info.stdout, info.stdout
+
+    # The rejection rule: recorded with its probe; a kept draw passes or used every try; a first draw that
+    # passes is unchanged.
+    rej = tmp_path / "rejecting.safetensors"
+    r = subprocess.run([perm_cli, "model", "set-theta-rejection", str(kern), str(rej), "--max-share", "0.3",
+                        "--max-tries", "5", "--probe", "8"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "of first draws pass" in r.stdout, r.stdout
+    b = perm.Model.load(str(rej))
+    assert b.theta_rejection() == {"max_share": pytest.approx(0.3), "margin": pytest.approx(0.002), "max_tries": 5}
+    rec = json.loads(b.metadata["training"])["theta_rejection"]
+    assert 0 <= rec["first_draw_pass_rate"] <= 1 and 1 <= rec["mean_draws"] <= 5, rec
+    np.testing.assert_array_equal(b.theta_prior_centres()[0], centres)  # nothing else changed
+    for seed in range(8):
+        first = m.sample_theta(seed)
+        t = b.sample_theta(seed)
+        draws = b.last_theta_draws()
+        share = b.guide_penetration_share(t)
+        assert 1 <= draws <= 5
+        assert share <= 0.3 + 1e-6 or draws == 5, (seed, share, draws)
+        if m.guide_penetration_share(first) <= 0.3:
+            assert draws == 1 and np.array_equal(t, first)
+    info = subprocess.run([perm_cli, "model", "info", str(rej)], capture_output=True, text=True)
+    assert "theta rejection: random theta are redrawn" in info.stdout, info.stdout
+    gone = tmp_path / "gone.safetensors"
+    r = subprocess.run([perm_cli, "model", "set-theta-rejection", str(rej), str(gone), "--remove"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert perm.Model.load(str(gone)).theta_rejection() is None
+    assert "theta_rejection" not in json.loads(perm.Model.load(str(gone)).metadata["training"])
+    with pytest.raises(ValueError, match="max_share must be in"):
+        b.set_theta_rejection(1.5)
+    assert b.theta_rejection()["max_tries"] == 5  # a refused rule changes nothing
+    assert_refused(perm_cli, "set-theta-rejection", kern, rej, [
+        ([], "exists"),
+        (["--max-share", "1.5", "--force"], "max_share must be in [0, 1)"),
+        (["--max-tries", "0", "--force"], "max_tries must be in [1, 1000]"),
+        (["--margin", "0.5", "--force"], "margin must be in [0, 0.05]"),
+        (["--probe", "-1", "--force"], "--probe must be in"),
+    ])
+    assert_refused(perm_cli, "fit-theta-prior", src, kern, [
+        (["--pool-dir", str(pool), "--bandwidth", "-1", "--force"], "--bandwidth must be"),
+    ])
