@@ -370,6 +370,34 @@ StyleDescriptor mean_descriptor(const std::vector<StyleDescriptor>& d) {
 
 }  // namespace
 
+namespace {
+
+// printf of one number.
+std::string fmt(const char* f, double v) {
+  char buf[64];
+  std::snprintf(buf, sizeof buf, f, v);
+  return buf;
+}
+
+// sample_theta's source of θ and rule, in words (the report's section 4 header).
+std::string theta_sampling_text(const model::PermModel& m) {
+  std::string s;
+  const char* space = m.theta_prior_in_z() ? "Z" : m.theta_prior_in_wplus() ? "W+" : "W";
+  if (m.has_theta_prior_centres())
+    s = "theta prior, " + std::to_string(m.theta_prior_kernels()) + " kernels in " + space + " (bandwidth " +
+        fmt("%.2f", m.theta_prior_bandwidth()) + ", " + std::to_string(m.theta_prior_components()) + " axes)";
+  else if (m.has_theta_prior())
+    s = std::string("theta prior, a Gaussian in ") + space + " (" + std::to_string(m.theta_prior_components()) + " axes)";
+  else
+    s = "the mapping network (as published)";
+  if (m.has_theta_rejection())
+    s += "; redrawn while > " + fmt("%.1f", 100 * m.theta_rejection().max_share) + " % of hair guides are " +
+         fmt("%.1f", 1000 * m.theta_rejection().margin) + " mm inside the head (at most " +
+         std::to_string(m.theta_rejection().max_tries) + " draws)";
+  return s;
+}
+}  // namespace
+
 ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOptions& o) {
   check_eval_options(o);
   check_training_codec(model.codec(), kMaxCoeffs, "model codec");
@@ -386,6 +414,8 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   };
   model.set_head(head);
   const float* centre = head.centroid();
+  e.theta_sampling = theta_sampling_text(model);
+  e.theta_rejection = model.has_theta_rejection();
 
   // 1. The codec on held-out strands.
   e.codec = eval_codec(model.codec(), head, o.codec_coeffs, o.held_out, o.codec_strands);
@@ -508,6 +538,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
     StyleDescriptor desc_prev;
     for (size_t i = 0; i < o.samples; ++i) {
       const nn::Tensor theta = model.sample_theta(o.seed + i, q.psi), beta = model.sample_beta(o.seed + i);
+      q.theta_draws += size_t(model.last_theta_draws());
       const model::PermOutput& a = model.generate(theta, beta, roots.positions.data(), roots.size(), bald_only);
       q.artefacts += count_artefacts(a.strands, sdf, e.artefact_limits);
       q.bald += a.report.bald;
@@ -609,12 +640,6 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
 
 namespace {
 
-std::string fmt(const char* f, double v) {
-  char buf[64];
-  std::snprintf(buf, sizeof buf, f, v);
-  return buf;
-}
-
 // "PASS (0.05 mm under the target)" / "MISS by 0.05 mm (+10 %)"; values in the printed unit.
 std::string verdict(double value, double target, bool at_most, const std::string& unit, const char* f = "%.3g") {
   const bool pass = at_most ? value <= target : value >= target;
@@ -709,6 +734,7 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
     << fmt("%.1f mm", 1e3 * L.penetration_depth) << ", flyaway: length > " << fmt("%.1f cm", 100 * L.max_length)
     << " or extent > " << fmt("%.1f cm", 100 * L.max_extent) << " (1.5x held-out max) or a segment > "
     << fmt("%.0fx", L.segment_jump) << " the mean\n";
+  o << "   theta: " << e.theta_sampling << "\n";
   const ArtefactCounts& h = e.held_out_artefacts;
   o << "   held-out data itself: " << pct(h.rate()) << " of " << h.strands << " strands (short " << h.short_strands
     << ", inside " << h.penetrating << ", flyaway " << h.flyaway << "); upright " << pct(h.upright_rate()) << "\n";
@@ -723,6 +749,9 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
       << q.artefacts.short_strands << ", inside " << q.artefacts.penetrating << ", flyaway " << q.artefacts.flyaway
       << ")  target <= " << pct(t.artefacts) << ": " << verdict(100 * q.artefacts.rate(), 100 * t.artefacts, true, " %")
       << "; bald roots " << pct(q.roots ? double(q.bald) / double(q.roots) : 0.0) << "\n";
+    if (e.theta_rejection)
+      o << "      theta draws per sample (rejection): "
+        << fmt("%.2f", q.samples ? double(q.theta_draws) / double(q.samples) : 0.0) << "\n";
     o << "      upright strands (chord > " << fmt("%.0f", L.upright_angle * 180.0 / M_PI) << " deg above horizontal, > "
       << fmt("%.0f cm", 100 * L.upright_min_length) << "; not artefacts, compare the data's) "
       << pct(q.artefacts.upright_rate()) << "\n";
@@ -839,10 +868,12 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
                         }()},
                        {"artefacts", art(q.artefacts)},
                        {"bald_roots", q.bald},
+                       {"theta_draws", q.theta_draws},
                        {"roots", q.roots},
                        {"descriptor_mean", desc(q.mean)},
                        {"descriptors", rows(q.descriptors)}});
   j["samples"] = samples;
+  j["theta_sampling"] = e.theta_sampling;
   j["disentanglement"] = {{"pairs", e.pairs.pairs},
                           {"guide_distance_m", e.pairs.guide_distance},
                           {"haircut_change", e.pairs.haircut_change},

@@ -55,6 +55,8 @@ def test_cli_writes_valid_json_with_every_target(cli_run):
         assert 0.0 <= s["precision"] <= 1.0 and 0.0 <= s["recall"] <= 1.0
         assert s["roots"] == 4 * 150
     assert j["disentanglement"]["pairs"] == 2
+    assert j["theta_sampling"] == "the mapping network (as published)"
+    assert all(s["theta_draws"] == s["samples"] for s in j["samples"])  # no rejection: one draw each
     assert j["disentanglement"]["guide_distance_m"] == 0.0, "beta must not move the guide strands"
     t = j["targets"]
     for name in ["codec64_position_mm", "superres_position_mm", "vae_position_mm", "precision_psi_1.00",
@@ -198,3 +200,25 @@ def test_eval_descriptors_curvature_by_curl_band(cli_run):
             assert psi == s["psi"] and count == int(((rows[:, ci] >= lo) & (rows[:, ci] < hi)).sum())
     for s in j["samples"]:
         assert sum(b["psi"][j["samples"].index(s)][1] for b in bands) == len(s["descriptors"]["rows"])
+
+
+def test_eval_reports_the_theta_rejection_and_its_draws(perm_cli, tiny_model, tmp_path):
+    m = perm.Model.load(str(tiny_model))
+    m.set_theta_rejection(0.0, max_tries=3)  # every draw with a guide inside the head is redrawn
+    path = tmp_path / "rejecting.safetensors"
+    m.save(str(path))
+    draws = []
+    for seed in range(4):
+        m.sample_theta(seed)
+        draws.append(m.last_theta_draws())
+    out = tmp_path / "eval.json"
+    r = subprocess.run([perm_cli, "eval", str(path), *SMALL, "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "theta draws per sample (rejection)" in r.stdout, r.stdout
+    j = json.loads(out.read_text())
+    assert "redrawn while > 0.0 % of hair guides are 2.0 mm inside the head (at most 3 draws)" in j["theta_sampling"]
+    s = j["samples"][0]
+    assert s["samples"] <= s["theta_draws"] <= 3 * s["samples"]
+    # The eval's samples are the model's: seeds 0.. at psi 1, so the same draws as sample_theta made here.
+    assert s["theta_draws"] == sum(draws)

@@ -163,6 +163,7 @@ struct SampleQuality {
   double precision_sd() const, recall_sd() const;  // over pr_sets (0 for one set)
   ArtefactCounts artefacts;       // over every non-bald strand of every sample
   size_t bald = 0, roots = 0;     // roots dropped as bald / all roots, over all samples
+  size_t theta_draws = 0;         // θ draws sample_theta made (= samples without a θ rejection rule)
   StyleDescriptor mean;           // mean descriptor of the samples
   std::vector<StyleDescriptor> descriptors;  // one per sample, in sample order (what precision/recall saw)
 };
@@ -200,6 +201,8 @@ struct ModelEval {
   StyleDescriptor held_out_mean;
   std::vector<StyleDescriptor> held_out_descriptors;  // one per held-out style (through the codec)
   std::vector<SampleQuality> samples;  // section 4, one per ψ
+  std::string theta_sampling;     // how sample_theta draws θ (mapping, θ prior, rejection rule), in words
+  bool theta_rejection = false;   // the model redraws θ whose guides enter the head
   Disentanglement pairs;          // section 5
   ModelTiming timing;             // section 6
   double seconds = 0;             // wall time of the evaluation
