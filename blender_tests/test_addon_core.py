@@ -47,10 +47,26 @@ def test_theta_directions_are_principal_directions_of_w():
     d, sigma, var = entry.theta_dirs, entry.theta_sigma, entry.theta_var
     np.testing.assert_allclose(d @ d.T, np.eye(len(d)), atol=1e-4)
     assert (np.diff(sigma) <= 1e-6).all() and var.sum() <= 1.0 + 1e-6
-    # Fresh samples of W: their variance along d_0 beats any other direction we try, and matches sigma_0.
-    z = np.random.default_rng(99).standard_normal((2048, getattr(entry.model, "z_dim", entry.model.w_dim)))
-    w = np.asarray(entry.model.map(z.astype(np.float32)), np.float64)
-    w -= w.mean(0)
+    prior = entry.model.theta_prior() if hasattr(entry.model, "theta_prior") else None
+    if prior is not None and entry.model.theta_prior_space() != "z":
+        # The model draws θ from a θ prior in W (the shipped one: kernels at inverted training styles), so the
+        # sliders follow its spread: the centres' principal directions (a kernel prior's axes are exactly
+        # those), or fresh draws along the Gaussian's axes.
+        a = np.asarray(prior[1], np.float64).reshape(len(prior[1]), -1)
+        np.testing.assert_allclose(abs(d[0] @ a[0]) / np.linalg.norm(a[0]), 1.0, atol=1e-4)
+        kernels = entry.model.theta_prior_centres()
+        if kernels is not None:
+            w = np.asarray(kernels[0], np.float64).reshape(len(kernels[0]), -1)
+            w -= w.mean(0)
+            w *= np.sqrt(len(w) / (len(w) - 1.0))  # the axes are the sample covariance's (n - 1)
+        else:
+            w = np.random.default_rng(99).standard_normal((2048, len(a))) @ a
+    else:
+        # Fresh samples of W through the mapping.
+        z = np.random.default_rng(99).standard_normal((2048, getattr(entry.model, "z_dim", entry.model.w_dim)))
+        w = np.asarray(entry.model.map(z.astype(np.float32)), np.float64)
+        w -= w.mean(0)
+    # Their variance along d_0 beats any other direction we try, and matches sigma_0.
     v0 = np.var(w @ d[0])
     assert v0 == pytest.approx(sigma[0] ** 2, rel=0.15)
     rnd = np.random.default_rng(1).standard_normal((20, w.shape[1]))
