@@ -122,11 +122,13 @@ void run(const std::string& name, int reps, size_t n_roots, const Head& head, co
 
   std::map<std::string, std::vector<double>> ms;
   std::vector<double> total;
+  bool concurrent = false;
   for (int r = 0; r <= reps; ++r) {  // run 0 warms the memory pool up and is not counted
     m.invalidate();
     auto t0 = Clock::now();
     const PermOutput& o = m.generate(theta, beta, roots.positions.data(), roots.size());
     const double t = std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
+    concurrent = o.branches_concurrent;
     if (r == 0) continue;
     total.push_back(t);
     for (const auto& [k, v] : o.timings_ms) ms[k].push_back(v);
@@ -167,6 +169,8 @@ void run(const std::string& name, int reps, size_t n_roots, const Head& head, co
   const double tt = median(total);
   std::printf("%-14s %10.1f %10.2f %10.1f %7.0f%%   (%zu roots)\n", "full M", tt, f_total / 1e9,
               f_total / 1e9 / (tt / 1e3), 100 * f_total / 1e9 / (tt / 1e3) / rate, n_roots);
+  if (concurrent)
+    std::printf("%-14s (G→F ran beside D, one thread each: the guide and superres rows overlap residual)\n", "");
   std::printf("%-14s %10.1f   (cached θ: D + decode)\n", "beta update", median(beta_only));
   std::printf("%-14s %10.1f   (cached β: G + F + decode)\n", "theta update", median(theta_only));
   std::printf("memory: peak RSS %.0f MB (weights + buffers %.0f MB, evaluation %.0f MB more)\n", peak,

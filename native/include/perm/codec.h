@@ -85,6 +85,9 @@ class StrandCodec {
   // The kernel behind both: coeffs is #C rows of `k` values, row i at coeffs + i*ld (ld >= k); out rows
   // are 300 floats (100 points); roots (#C by 3) may be null (zero roots).
   void decode_into(const float* coeffs, size_t ld, size_t count, int k, const float* roots, float* out) const;
+  // decode_into for coefficients stored channel-major, as network textures hold them: planes[c * count + i]
+  // is coefficient c of item i, c < k (a [k,g,g] texture gives its g² texels in row-major order).
+  void decode_planes_into(const float* planes, size_t count, int k, const float* roots, float* out) const;
 
   // safetensors: mean_shape F32 [1,50,6], blend_shapes F32 [K,50,6], variance_ratio F64 [K] and
   // __metadata__ {"format":"perm-codec","version":"1","frame","units","num_strands_fitted"}.

@@ -12,8 +12,10 @@
 // nearest texel = round(u_hat ).
 #pragma once
 
+#include <atomic>
 #include <cstdint>
 #include <memory>
+#include <mutex>
 #include <string>
 #include <vector>
 
@@ -61,6 +63,22 @@ struct HeadMeasurements {  // metres (areas m^2)
   std::string to_string() const;
 };
 
+// A head's signed-distance grid (Head::sdf_grid), built on its first lookup (thread-safe) and shared by every
+// copy of the head and by whoever keeps the handle (PermModel's θ rejection): holding one costs nothing until
+// a lookup needs the grid (~1 s to build for our head).
+class SdfGridOnDemand {
+ public:
+  explicit SdfGridOnDemand(std::shared_ptr<const MeshBVH> bvh) : bvh_(std::move(bvh)) {}
+  const SdfGrid& grid() const;
+  bool built() const;  // has a lookup built it yet?
+
+ private:
+  std::shared_ptr<const MeshBVH> bvh_;
+  mutable std::once_flag once_;
+  mutable std::atomic<bool> built_{false};
+  mutable SdfGrid grid_;
+};
+
 class Head {
  public:
   // Generates the head mesh (perm/head.h), marks the scalp faces, computes centroid and scalp bounds.
@@ -84,7 +102,9 @@ class Head {
   const MeshBVH& bvh() const { return *bvh_; }
   // Signed-distance grid over the head's bounding box + 2 cm, 4 mm cells (trilinear error < 1 mm within
   // 1 cm of the surface; see the tests). Built on first use, thread-safe.
-  const SdfGrid& sdf_grid() const;
+  const SdfGrid& sdf_grid() const { return sdf_->grid(); }
+  // The same grid as a handle that outlives this Head object and builds nothing until used.
+  std::shared_ptr<const SdfGridOnDemand> sdf_grid_on_demand() const { return sdf_; }
   double scalp_area() const;  // m^2
   HeadMeasurements measure() const;
 
@@ -113,8 +133,7 @@ class Head {
   ScalpBounds bounds_;
   std::vector<float> normals_;
   std::shared_ptr<MeshBVH> bvh_;
-  struct Lazy;
-  std::shared_ptr<Lazy> lazy_;
+  std::shared_ptr<SdfGridOnDemand> sdf_;
   void finish(bool compute_bounds);
 };
 

@@ -146,6 +146,16 @@ RowMatrixXf StrandCodec::encode(const Strands& strands) const {
   return out;
 }
 
+void StrandCodec::decode_planes_into(const float* planes, size_t count, int k, const float* roots, float* out) const {
+  if (k < 0 || k > num_coeffs_)
+    throw std::invalid_argument("StrandCodec::decode: " + std::to_string(k) + " coefficients per strand, the codec has " +
+                                std::to_string(num_coeffs_));
+  std::vector<float> rows(count * size_t(k));
+  for (int c = 0; c < k; ++c)
+    for (size_t i = 0; i < count; ++i) rows[i * k + c] = planes[c * count + i];
+  decode_into(rows.data(), size_t(k), count, k, roots, out);
+}
+
 void StrandCodec::decode_into(const float* coeffs, size_t ld, size_t count, int k, const float* roots,
                               float* out) const {
   if (num_coeffs_ == 0) throw std::logic_error("StrandCodec::decode: empty codec (fit or load one first)");

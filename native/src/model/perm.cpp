@@ -5,8 +5,11 @@
 #include <chrono>
 #include <cmath>
 #include <cstring>
+#include <exception>
 #include <set>
 #include <stdexcept>
+
+#include <omp.h>
 
 #include "perm/bvh.h"
 #include "perm/model/weights.h"
@@ -20,6 +23,10 @@ using Clock = std::chrono::steady_clock;
 double ms_since(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
 }
+
+// Run G→F and D side by side, one thread each? Only with 2–3 threads outside any parallel region: with 4 or
+// more, each network gets every thread in turn (nesting is off by default, so sections would idle the rest).
+bool concurrent_branches() { return !omp_in_parallel() && omp_get_max_threads() >= 2 && omp_get_max_threads() <= 3; }
 
 uint64_t splitmix(uint64_t x) {
   x += 0x9E3779B97F4A7C15ull;
@@ -507,7 +514,7 @@ void PermModel::set_head(const Head& head) {
     if (!hit.hit()) ++misses;
   }
   guide_misses_ = misses;
-  head_sdf_ = std::make_shared<const SdfGrid>(head.sdf_grid());
+  head_sdf_ = head.sdf_grid_on_demand();  // built by the first rejection lookup, not here
   if (have_theta_) compute_guide_strands();
 }
 
@@ -515,14 +522,9 @@ void PermModel::compute_guide_strands() {
   const int g = cfg_.guide_resolution();
   const size_t n = size_t(g) * g;
   if (guide_roots_.size() != 3 * n) return;
-  // guide texture [1,10,g,g] channel-major -> rows of 10 coefficients per texel.
-  std::vector<float> coeffs(n * kGuideCoeffs);
-  const float* t = out_.guide_texture.data();
-  for (int c = 0; c < kGuideCoeffs; ++c)
-    for (size_t i = 0; i < n; ++i) coeffs[i * kGuideCoeffs + c] = t[c * n + i];
   out_.guide_strands = Strands::uniform(n, kStrandSamples);
-  guide_codec_.decode_into(coeffs.data(), kGuideCoeffs, n, kGuideCoeffs, guide_roots_.data(),
-                           out_.guide_strands.points.data());
+  guide_codec_.decode_planes_into(out_.guide_texture.data(), n, kGuideCoeffs, guide_roots_.data(),
+                                  out_.guide_strands.points.data());
 }
 
 // ---- latents ------------------------------------------------------------------------------------------------
@@ -573,11 +575,9 @@ double PermModel::guide_penetration_share(const nn::Tensor& theta, float margin)
   have_theta_ = false;  // G's activations now belong to this θ: generate() must rerun it before backward()
   const int g = cfg_.guide_resolution();
   const size_t n = size_t(g) * g;
-  std::vector<float> coeffs(n * kGuideCoeffs), pts(n * 3 * kStrandSamples);
-  const float* t = gt.image.data();
-  for (int c = 0; c < kGuideCoeffs; ++c)
-    for (size_t i = 0; i < n; ++i) coeffs[i * kGuideCoeffs + c] = t[c * n + i];
-  guide_codec_.decode_into(coeffs.data(), kGuideCoeffs, n, kGuideCoeffs, guide_roots_.data(), pts.data());
+  std::vector<float> pts(n * 3 * kStrandSamples);
+  guide_codec_.decode_planes_into(gt.image.data(), n, kGuideCoeffs, guide_roots_.data(), pts.data());
+  const SdfGrid& sdf = head_sdf_->grid();
   const float* mask = gt.mask.data();
   size_t hair = 0, inside = 0;
   for (size_t i = 0; i < n; ++i) {
@@ -585,7 +585,7 @@ double PermModel::guide_penetration_share(const nn::Tensor& theta, float margin)
     ++hair;
     const float* p = pts.data() + i * 3 * kStrandSamples;
     for (int q = 1; q < kStrandSamples; ++q)
-      if (head_sdf_->sample(p + 3 * q) < -margin) {
+      if (sdf.sample(p + 3 * q) < -margin) {
         ++inside;
         break;
       }
@@ -836,31 +836,82 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     if (!std::isfinite(roots[i])) throw std::invalid_argument("generate: root " + std::to_string(i / 3) + " is not finite");
   nn::Tensor th = theta_wplus(theta), be = beta_wplus(beta);
   out_.timings_ms.clear();
+  out_.branches_concurrent = false;
   const int R = cfg_.texture_resolution();
   const int64_t RR = int64_t(R) * R;
 
   bool changed = false;
-  if (!have_theta_ || !same_bits(th, theta_)) {
+  const bool run_theta = !have_theta_ || !same_bits(th, theta_), run_beta = !have_beta_ || !same_bits(be, beta_);
+  double ms_guide = 0, ms_superres = 0, ms_residual = 0;
+  TextureOutput gt;
+  // θ's branch (G then F) and β's (D) are independent until the decode.
+  auto theta_branch = [&] {
     auto t0 = Clock::now();
-    TextureOutput gt = guide_->synthesize(th.reshape({1, cfg_.theta_ws(), cfg_.guide.w_dim}));
-    out_.guide_texture = gt.image;
-    out_.mask = gt.mask;
-    out_.timings_ms["guide"] = ms_since(t0);
+    gt = guide_->synthesize(th.reshape({1, cfg_.theta_ws(), cfg_.guide.w_dim}));
+    ms_guide = ms_since(t0);
     t0 = Clock::now();
     low_ = superres_->forward(gt.image, gt.mask);
-    out_.timings_ms["superres"] = ms_since(t0);
+    ms_superres = ms_since(t0);
+  };
+  auto beta_branch = [&] {
+    auto t0 = Clock::now();
+    high_ = residual_->synthesize(be.reshape({1, cfg_.beta_ws(), cfg_.residual.w_dim})).image;
+    ms_residual = ms_since(t0);
+  };
+  const bool concurrent = run_theta && run_beta && concurrent_branches();
+  if (concurrent) {
+    // Two or three threads: one branch each, their layers serial inside. The compact networks' narrow
+    // layers split poorly over threads, and the kernels give the same floats for any thread count.
+    std::exception_ptr err[2];
+#pragma omp parallel sections num_threads(2)
+    {
+#pragma omp section
+      {
+        omp_set_num_threads(1);  // this thread's nested regions only, should nesting be enabled
+        try {
+          theta_branch();
+        } catch (...) {
+          err[0] = std::current_exception();
+        }
+      }
+#pragma omp section
+      {
+        omp_set_num_threads(1);
+        try {
+          beta_branch();
+        } catch (...) {
+          err[1] = std::current_exception();
+        }
+      }
+    }
+    // A failed branch leaves this model's caches invalid rather than half-updated.
+    if (err[0] || err[1]) have_theta_ = have_beta_ = false;
+    for (auto& e : err)
+      if (e) std::rethrow_exception(e);
+  }
+  auto commit_theta = [&] {
+    out_.guide_texture = gt.image;
+    out_.mask = gt.mask;
+    out_.timings_ms["guide"] = ms_guide;
+    out_.timings_ms["superres"] = ms_superres;
     theta_ = th;
     have_theta_ = true;
     compute_guide_strands();
     changed = true;
-  }
-  if (!have_beta_ || !same_bits(be, beta_)) {
-    auto t0 = Clock::now();
-    high_ = residual_->synthesize(be.reshape({1, cfg_.beta_ws(), cfg_.residual.w_dim})).image;
-    out_.timings_ms["residual"] = ms_since(t0);
+  };
+  auto commit_beta = [&] {
+    out_.timings_ms["residual"] = ms_residual;
     beta_ = be;
     have_beta_ = true;
     changed = true;
+  };
+  if (concurrent) {
+    out_.branches_concurrent = true;
+    commit_theta();
+    commit_beta();
+  } else {
+    if (run_theta) theta_branch(), commit_theta();
+    if (run_beta) beta_branch(), commit_beta();
   }
   if (!have_roots_ || roots_.size() != 3 * n || (n && std::memcmp(roots_.data(), roots, sizeof(float) * 3 * n) != 0)) {
     auto t0 = Clock::now();

@@ -1,6 +1,8 @@
 // Layers (layers.h).
 #include "perm/nn/layers.h"
 
+#include <Eigen/Core>
+#include <algorithm>
 #include <cmath>
 #include <stdexcept>
 
@@ -40,11 +42,26 @@ Act parse_act(const std::string& n) {
                               "' (expected linear, relu, lrelu, sigmoid or softplus)");
 }
 
+// softplus(v) = max(v, 0) + log1p(exp(-|v|)), on Eigen's vectorised exp and log1p: the PCA decoder head runs it
+// on every texel × hidden unit, where libm's scalar log1p(exp(v)) took ~10 % of the full M. Same within 2 ulp.
+static void softplus(const float* x, float* y, int64_t n, float gain) {
+  using Arr = Eigen::Array<float, Eigen::Dynamic, 1>;
+  Eigen::Map<const Arr> v(x, n);
+  Eigen::Map<Arr>(y, n) = (v.max(0.f) + (-v.abs()).exp().log1p()) * gain;
+}
+
 Tensor activate(const Tensor& x, Act a, float gain, float slope) {
   Tensor y(x.shape());
   const int64_t n = x.numel();
   const float* xp = x.data();
   float* yp = y.data();
+  if (a == Act::Softplus) {
+    constexpr int64_t kChunk = 8192;  // fixed chunks: the same floats for any thread count
+    const int64_t chunks = (n + kChunk - 1) / kChunk;
+#pragma omp parallel for schedule(static) if (n > 65536)
+    for (int64_t c = 0; c < chunks; ++c) softplus(xp + c * kChunk, yp + c * kChunk, std::min(kChunk, n - c * kChunk), gain);
+    return y;
+  }
 #pragma omp parallel for schedule(static) if (n > 65536)
   for (int64_t i = 0; i < n; ++i) {
     float v = xp[i], r;

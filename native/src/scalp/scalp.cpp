@@ -101,11 +101,6 @@ bool in_scalp_region(const float p[3]) {
 
 // ---------------------------------------------------------------------------------------------------
 
-struct Head::Lazy {
-  std::once_flag once;
-  SdfGrid grid;
-};
-
 namespace {
 
 void face_centroid(const Mesh& m, size_t f, float out[3]) {
@@ -142,7 +137,7 @@ struct Rng {
 void Head::finish(bool compute_bounds) {
   mesh_.validate("head mesh");
   bvh_ = std::make_shared<MeshBVH>(mesh_);
-  lazy_ = std::make_shared<Lazy>();
+  sdf_ = std::make_shared<SdfGridOnDemand>(bvh_);
   const size_t nv = mesh_.num_vertices(), nf = mesh_.num_faces();
   normals_.assign(nv * 3, 0.0f);
   for (size_t f = 0; f < nf; ++f) {
@@ -247,16 +242,19 @@ Mesh Head::scalp_mesh() const {
   return out;
 }
 
-const SdfGrid& Head::sdf_grid() const {
-  std::call_once(lazy_->once, [this] {
+const SdfGrid& SdfGridOnDemand::grid() const {
+  std::call_once(once_, [this] {
     const float* lo = bvh_->bounds_min();
     const float* hi = bvh_->bounds_max();
     const float m = 0.02f;
     const float glo[3] = {lo[0] - m, lo[1] - m, lo[2] - m}, ghi[3] = {hi[0] + m, hi[1] + m, hi[2] + m};
-    lazy_->grid = SdfGrid::build(*bvh_, glo, ghi, 0.004f);
+    grid_ = SdfGrid::build(*bvh_, glo, ghi, 0.004f);
+    built_ = true;
   });
-  return lazy_->grid;
+  return grid_;
 }
+
+bool SdfGridOnDemand::built() const { return built_; }
 
 double Head::scalp_area() const {
   double a = 0;

@@ -156,14 +156,12 @@ double guide_penetration(const nn::Tensor& texture, const nn::Tensor& mask, cons
   constexpr double kInvL2 = 1.0 / (0.01 * 0.01);  // (1 cm)^-2
   const double norm = weight * kInvL2 / (double(B) * double(n) * double(kStrandSamples - 1));
   double L = 0;
-  std::vector<float> coeffs(n * kGuideCoeffs), pts(n * 3 * kStrandSamples);
+  std::vector<float> pts(n * 3 * kStrandSamples);
   for (int64_t b = 0; b < B; ++b) {
     const float* t = texture.data() + b * kGuideCoeffs * int64_t(n);
     const float* m = mask.data() + b * int64_t(n);
     float* gt = grad_texture.data() + b * kGuideCoeffs * int64_t(n);
-    for (int c = 0; c < kGuideCoeffs; ++c)
-      for (size_t i = 0; i < n; ++i) coeffs[i * kGuideCoeffs + c] = t[c * n + i];
-    gc.decode_into(coeffs.data(), kGuideCoeffs, n, kGuideCoeffs, roots.data(), pts.data());
+    gc.decode_planes_into(t, n, kGuideCoeffs, roots.data(), pts.data());
     for (size_t i = 0; i < n; ++i) {
       const float w = std::clamp(m[i], 0.f, 1.f);
       if (w <= 0) continue;

@@ -12,6 +12,7 @@
 #include <fstream>
 #include <memory>
 #include <nlohmann/json.hpp>
+#include <omp.h>
 #include <string>
 #include <vector>
 
@@ -215,6 +216,53 @@ TEST(ModelPerm, CachedStagesGiveTheUncachedResult) {
   EXPECT_EQ(b.generate(t2, b2, r1.data(), 200).strands.points, theta_only);
   b.invalidate();
   EXPECT_EQ(b.generate(t2, b2, r2.data(), 250).strands.points, roots_only);
+}
+
+TEST(ModelPerm, BranchesSideBySideGiveTheSequentialResult) {
+  // With 2–3 threads generate() runs G→F and D concurrently, one thread each; with 1 or >= 4 it runs them in
+  // turn over every thread. Every output must be the same floats.
+  PermModel m = tiny_model(5);
+  auto [theta, beta] = m.sample(11);
+  auto [theta2, beta2] = m.sample(12);
+  const auto roots = test_roots(400);
+  const int keep = omp_get_max_threads();
+  struct Run {
+    PermOutput out;
+    bool concurrent;
+  };
+  auto run = [&](int threads, const nn::Tensor& t, const nn::Tensor& b) {
+    omp_set_num_threads(threads);
+    m.invalidate();
+    PermOutput o = m.generate(t, b, roots.data(), 400);
+    omp_set_num_threads(keep);
+    return Run{o, o.branches_concurrent};
+  };
+  const Run one = run(1, theta, beta), two = run(2, theta, beta), three = run(3, theta, beta), four = run(4, theta, beta);
+  EXPECT_FALSE(one.concurrent);
+  EXPECT_TRUE(two.concurrent);
+  EXPECT_TRUE(three.concurrent);
+  EXPECT_FALSE(four.concurrent);
+  for (const Run* r : {&two, &three, &four}) {
+    EXPECT_EQ(r->out.strands.points, one.out.strands.points);
+    EXPECT_EQ(r->out.guide_strands.points, one.out.guide_strands.points);
+    EXPECT_EQ(r->out.texture.max_abs_diff(one.out.texture), 0.f);
+    EXPECT_EQ(r->out.mask.max_abs_diff(one.out.mask), 0.f);
+    EXPECT_EQ(r->out.kept, one.out.kept);
+    EXPECT_EQ(r->out.timings_ms.count("guide") + r->out.timings_ms.count("superres") + r->out.timings_ms.count("residual"), 3u);
+  }
+  // Only one latent changed: no side by side, and the caches still give the uncached result.
+  omp_set_num_threads(2);
+  m.invalidate();
+  m.generate(theta, beta, roots.data(), 400);
+  const PermOutput& beta_only = m.generate(theta, beta2, roots.data(), 400);
+  EXPECT_FALSE(beta_only.branches_concurrent);
+  const std::vector<float> cached = beta_only.strands.points;
+  const PermOutput& theta_step = m.generate(theta2, beta2, roots.data(), 400);
+  EXPECT_FALSE(theta_step.branches_concurrent);
+  const std::vector<float> theta_only = theta_step.strands.points;
+  omp_set_num_threads(keep);
+  EXPECT_EQ(run(1, theta, beta2).out.strands.points, cached);
+  EXPECT_EQ(run(1, theta2, beta2).out.strands.points, theta_only);
 }
 
 TEST(ModelPerm, DeterministicAndSeedsDiffer) {
@@ -881,6 +929,32 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
     EXPECT_NE(load_of(h).find("guide.theta_rejection"), std::string::npos) << load_of(h);
   }
   std::remove(path.c_str());
+}
+
+// set_head keeps a handle on the head's SDF grid and builds nothing: a model without a rejection rule never
+// pays for the grid, and one with a rule builds it at its first lookup, even after the Head object is gone.
+TEST(ModelPerm, SetHeadLeavesTheSdfGridUnbuiltUntilARejectionLookup) {
+  PermModel m = tiny_model(2);
+  auto fresh = std::make_unique<Head>(Head::load(std::string(PERM_ASSETS_DIR) + "/head"));
+  std::shared_ptr<const SdfGridOnDemand> grid = fresh->sdf_grid_on_demand();
+  m.set_head(*fresh);
+  EXPECT_FALSE(grid->built()) << "set_head built the SDF grid";
+  const auto roots = test_roots(100);
+  m.generate(m.sample_theta(1), m.sample_beta(1), roots.data(), 100);
+  EXPECT_FALSE(grid->built()) << "sampling without a rejection rule built the SDF grid";
+  fresh.reset();  // the model's handle keeps what it needs
+  PermModel::ThetaRejection rule;
+  rule.max_share = 0.5f;
+  m.set_theta_rejection(&rule);
+  const double share = m.guide_penetration_share(m.theta_avg(), 0.002f);
+  EXPECT_TRUE(grid->built());
+  // The grid it built is the head's own.
+  const SdfGrid& g = grid->grid(), &ref = head().sdf_grid();
+  EXPECT_EQ(g.nx, ref.nx);
+  EXPECT_EQ(g.values, ref.values);
+  EXPECT_GE(share, 0.0);
+  EXPECT_LE(share, 1.0);
+  EXPECT_NO_THROW(m.sample_theta(3));
 }
 
 TEST(ModelPerm, MixtureBetaPriorPicksComponentsByWeightAndRoundTrips) {

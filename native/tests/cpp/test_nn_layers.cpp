@@ -241,6 +241,16 @@ TEST(NnLayers, ActivationsValuesAndGradients) {
   Tensor sp = activate(x, Act::Softplus, 1.f);
   EXPECT_FLOAT_EQ(sp[0], 25.f);
   EXPECT_NEAR(sp[2], std::log1p(std::exp(x[2])), 1e-5);
+  // The vectorised softplus against a double reference over a wide range, in chunks spread over threads.
+  Tensor wide = randn({200003}, rng, 12.f);
+  wide[5] = 0.f, wide[6] = -88.f, wide[7] = 88.f, wide[8] = 1e-8f;
+  Tensor spw = activate(wide, Act::Softplus, 2.f);
+  double worst = 0;
+  for (int64_t i = 0; i < wide.numel(); ++i) {
+    const double v = wide[i], ref = 2 * (std::max(v, 0.0) + std::log1p(std::exp(-std::abs(v))));
+    worst = std::max(worst, std::abs(spw[i] - ref) / std::max(std::abs(ref), 1e-30));
+  }
+  EXPECT_LT(worst, 4e-7) << "softplus relative error";
   Tensor sg = activate(Tensor::from({2}, {0.f, -100.f}), Act::Sigmoid, 1.f);
   EXPECT_FLOAT_EQ(sg[0], 0.5f);
   EXPECT_GE(sg[1], 0.f);

@@ -31,6 +31,7 @@
 namespace perm {
 class Head;
 struct SdfGrid;
+class SdfGridOnDemand;
 struct TensorFile;
 }
 
@@ -92,6 +93,9 @@ struct PermOutput {
   nn::Tensor mask;                  // [1,1,g,g] guide mask in (-0.001, 1.001)
   FilterReport report;
   std::map<std::string, double> timings_ms;  // stage -> milliseconds of this call ("guide", "superres", ...)
+  // This call ran θ's networks (G, F) and β's (D) side by side, one thread each (2–3 OpenMP threads and both
+  // latents changed); "guide" + "superres" then overlap "residual" in time. The floats are the same either way.
+  bool branches_concurrent = false;
 };
 
 // Most components of a mixture β prior (PermModel::set_beta_prior_mixture).
@@ -282,7 +286,7 @@ class PermModel {
   ThetaRejection theta_rejection_;
   bool theta_rejection_on_ = false;
   int last_theta_draws_ = 0;
-  std::shared_ptr<const SdfGrid> head_sdf_;  // the set_head head's SDF grid (theta rejection)
+  std::shared_ptr<const SdfGridOnDemand> head_sdf_;  // the set_head head's SDF grid (θ rejection; built on first use)
   nn::Tensor draw_theta(nn::Rng& rng, float psi);
 
   // caches
