@@ -419,11 +419,14 @@ void PermModel::load_file(const TensorFile& f) {
       throw std::invalid_argument(src + ": " + e.what());
     }
   }
+  // Tensors a model file may hold beyond the configuration's weights (each checked above where present).
+  static const std::set<std::string> kOptional = {
+      "guide.theta_prior.mean",    "guide.theta_prior.axes",      "guide.theta_prior.z_mean",
+      "guide.theta_prior.z_axes",  "guide.theta_prior.centres",   "guide.theta_prior.z_centres",
+      "guide.theta_prior.bandwidth", "guide.theta_rejection",     "residual.beta_prior.mean",
+      "residual.beta_prior.axes",  "residual.beta_prior.weights"};
   for (const auto& [name, t] : f.tensors)
-    if (!want.count(name) && name != "guide.theta_rejection" && name != "guide.theta_prior.centres" &&
-        name != "guide.theta_prior.z_centres" && name != "guide.theta_prior.bandwidth" && name != "residual.beta_prior.mean" && name != "residual.beta_prior.axes" &&
-        name != "residual.beta_prior.weights" && name != "guide.theta_prior.mean" && name != "guide.theta_prior.axes" &&
-        name != "guide.theta_prior.z_mean" && name != "guide.theta_prior.z_axes")
+    if (!want.count(name) && !kOptional.count(name))
       throw std::invalid_argument(src + ": unexpected tensor '" + name + "' (not part of configuration '" +
                                   cfg_.name + "')");
 
