@@ -59,8 +59,9 @@ void print_info(const std::string& path) {
     std::printf("  theta prior: none (random theta through the mapping network, as published)\n");
   if (m.has_theta_rejection())
     std::printf("  theta rejection: random theta are redrawn while more than %.1f %% of hair guides are %.1f mm "
-                "inside the head (at most %d draws)\n", 100 * m.theta_rejection().max_share,
-                1000 * m.theta_rejection().margin, m.theta_rejection().max_tries);
+                "inside the head (at most %d draws, %d around one kernel centre, its bandwidth x %.2f per redraw)\n",
+                100 * m.theta_rejection().max_share, 1000 * m.theta_rejection().margin, m.theta_rejection().max_tries,
+                m.theta_rejection().centre_tries, m.theta_rejection().shrink);
   std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
               c.centroid[1], c.centroid[2], c.bounds.u_min, c.bounds.u_max, c.bounds.v_min, c.bounds.v_max);
   for (const char* key : {"frame", "units", "source", "licence", "metrics"}) {
@@ -384,6 +385,11 @@ void register_model_commands(CLI::App& app) {
     rj->add_option("--margin", rule->margin, "depth inside the head that counts, metres")->capture_default_str();
     rj->add_option("--max-tries", rule->max_tries, "draws per seed before the least penetrating is kept")
         ->capture_default_str();
+    rj->add_option("--centre-tries", rule->centre_tries,
+                   "kernel theta priors: draws around one centre before a new one (1: a new centre every redraw)")
+        ->capture_default_str();
+    rj->add_option("--shrink", rule->shrink, "kernel theta priors: bandwidth factor per redraw around the same centre")
+        ->capture_default_str();
     rj->add_option("--probe", *probe, "seeds drawn (psi 1) to report the pass rate and the draws per seed")
         ->capture_default_str();
     rj->add_flag("--remove", p->remove, "remove the rule instead (every draw kept, as published)");
@@ -413,7 +419,7 @@ void register_model_commands(CLI::App& app) {
       job.model.set_theta_rejection(rule.get());
       const double n = std::max(1, *probe);
       nlohmann::json entry{{"max_share", rule->max_share}, {"margin", rule->margin}, {"max_tries", rule->max_tries},
-                           {"probe_seeds", *probe}};
+                           {"centre_tries", rule->centre_tries}, {"shrink", rule->shrink}, {"probe_seeds", *probe}};
       if (*probe > 0) {
         entry["first_draw_pass_rate"] = double(pass) / n;
         entry["mean_draws"] = double(draws) / n;
@@ -421,7 +427,8 @@ void register_model_commands(CLI::App& app) {
       }
       job.save("theta_rejection", entry);
       std::printf("%s: theta draws with more than %.1f %% of hair guides %.1f mm inside the head are redrawn (at most "
-                  "%d draws)\n", p->out.c_str(), 100 * rule->max_share, 1000 * rule->margin, rule->max_tries);
+                  "%d draws, %d around one kernel centre)\n", p->out.c_str(), 100 * rule->max_share, 1000 * rule->margin,
+                  rule->max_tries, rule->centre_tries);
       if (*probe > 0)
         std::printf("  %d seeds at psi 1: %.0f %% of first draws pass, %.2f draws per seed, guides inside after: "
                     "%.2f %%\n", *probe, 100.0 * double(pass) / n, double(draws) / n, 100 * share_sum / n);

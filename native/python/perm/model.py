@@ -177,14 +177,18 @@ class Model:
 
     def theta_rejection(self):
         """None (every draw kept, as published), or the model's rule for θ draws whose guides enter the head:
-        {'max_share', 'margin', 'max_tries'}. sample_theta redraws (same stream, so a seed still names one θ)
-        while more than max_share of the hair guides have a point deeper than margin (m) inside the head; after
-        max_tries draws it keeps the least penetrating one."""
+        {'max_share', 'margin', 'max_tries', 'centre_tries', 'shrink'}. sample_theta redraws (same stream, so a
+        seed still names one θ) while more than max_share of the hair guides have a point deeper than margin (m)
+        inside the head; after max_tries draws it keeps the least penetrating one. With a kernel θ prior,
+        centre_tries draws in all stay around one centre, the bandwidth times shrink**j on the j-th redraw there,
+        before a new centre is picked (1: a new centre every redraw)."""
         return self._m.theta_rejection()
 
-    def set_theta_rejection(self, max_share, margin: float = 0.002, max_tries: int = 32):
+    def set_theta_rejection(self, max_share, margin: float = 0.002, max_tries: int = 32, centre_tries: int = 1,
+                            shrink: float = 1.0):
         """Set the rule of theta_rejection() (in memory; save() keeps it); max_share=None removes it."""
-        self._m.set_theta_rejection(None if max_share is None else float(max_share), float(margin), int(max_tries))
+        self._m.set_theta_rejection(None if max_share is None else float(max_share), float(margin), int(max_tries),
+                                    int(centre_tries), float(shrink))
 
     def guide_penetration_share(self, theta, margin: float = 0.002) -> float:
         """Share of θ's hair guides (mask >= 0.5) with a point deeper than margin (m) inside the model's head."""

@@ -246,19 +246,27 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             d["max_share"] = r.max_share;
             d["margin"] = r.margin;
             d["max_tries"] = r.max_tries;
+            d["centre_tries"] = r.centre_tries;
+            d["shrink"] = r.shrink;
             return std::move(d);
-          }, "None, or the rule by which sample_theta redraws theta: {'max_share', 'margin', 'max_tries'}. A draw is "
-             "redrawn (same stream) while more than max_share of its hair guides have a point deeper than margin "
-             "(m) inside the head; after max_tries draws the least penetrating is kept.")
-      .def("set_theta_rejection", [](ModelHandle& h, pyb::object max_share, float margin, int max_tries) {
+          }, "None, or the rule by which sample_theta redraws theta: {'max_share', 'margin', 'max_tries', "
+             "'centre_tries', 'shrink'}. A draw is redrawn (same stream) while more than max_share of its hair guides "
+             "have a point deeper than margin (m) inside the head; after max_tries draws the least penetrating is "
+             "kept. With a kernel theta prior, centre_tries draws stay around one centre (bandwidth x shrink per "
+             "redraw) before a new centre is picked.")
+      .def("set_theta_rejection", [](ModelHandle& h, pyb::object max_share, float margin, int max_tries,
+                                     int centre_tries, float shrink) {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (max_share.is_none()) return h.model->set_theta_rejection(nullptr);
             model::PermModel::ThetaRejection r;
             r.max_share = max_share.cast<float>();
             r.margin = margin;
             r.max_tries = max_tries;
+            r.centre_tries = centre_tries;
+            r.shrink = shrink;
             h.model->set_theta_rejection(&r);
           }, pyb::arg("max_share"), pyb::arg("margin") = 0.002f, pyb::arg("max_tries") = 32,
+          pyb::arg("centre_tries") = 1, pyb::arg("shrink") = 1.f,
           "Reject theta draws whose guides enter the head (see theta_rejection()); max_share=None removes the rule. "
           "Validated (ValueError); a refused rule changes nothing.")
       .def("guide_penetration_share", [](ModelHandle& h, pyb::handle theta, float margin) {

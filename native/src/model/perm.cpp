@@ -9,7 +9,9 @@
 #include <set>
 #include <stdexcept>
 
+#ifdef _OPENMP  // the fuzzers build without OpenMP
 #include <omp.h>
+#endif
 
 #include "perm/bvh.h"
 #include "perm/model/weights.h"
@@ -26,7 +28,13 @@ double ms_since(Clock::time_point t0) {
 
 // Run G→F and D side by side, one thread each? Only with 2–3 threads outside any parallel region: with 4 or
 // more, each network gets every thread in turn (nesting is off by default, so sections would idle the rest).
-bool concurrent_branches() { return !omp_in_parallel() && omp_get_max_threads() >= 2 && omp_get_max_threads() <= 3; }
+bool concurrent_branches() {
+#ifdef _OPENMP
+  return !omp_in_parallel() && omp_get_max_threads() >= 2 && omp_get_max_threads() <= 3;
+#else
+  return false;
+#endif
+}
 
 uint64_t splitmix(uint64_t x) {
   x += 0x9E3779B97F4A7C15ull;
@@ -221,7 +229,9 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
   }
   if (theta_rejection_on_)
     f.tensors["guide.theta_rejection"] = perm::Tensor::from<float>(
-        {theta_rejection_.max_share, theta_rejection_.margin, float(theta_rejection_.max_tries)}, {3});
+        {theta_rejection_.max_share, theta_rejection_.margin, float(theta_rejection_.max_tries),
+         float(theta_rejection_.centre_tries), theta_rejection_.shrink},
+        {5});
   add_codec(f, "guide.", guide_codec_);
   add_codec(f, "superres.", superres_codec_);
   add_codec(f, "residual.", codec_);
@@ -404,15 +414,21 @@ void PermModel::load_file(const TensorFile& f) {
     f.expect(centres_name, DType::F32, ct.shape);
     f.expect("guide.theta_prior.bandwidth", DType::F32, {1});
   }
-  // The optional θ rejection rule, F32 [3] = {max_share, margin, max_tries}; checked by set_theta_rejection.
+  // The optional θ rejection rule, F32 [5] = {max_share, margin, max_tries, centre_tries, shrink} or the
+  // session-11 [3] without the last two; checked by set_theta_rejection.
   const bool theta_rej = f.has("guide.theta_rejection");
   ThetaRejection rej;
   if (theta_rej) {
-    f.expect("guide.theta_rejection", DType::F32, {3});
+    const auto& shape = f.at("guide.theta_rejection").shape;
+    f.expect("guide.theta_rejection", DType::F32, {shape.size() == 1 && shape[0] == 3 ? 3 : 5});
     const std::vector<float> v = f.at("guide.theta_rejection").as<float>("guide.theta_rejection");
-    if (!(v[2] >= 1 && v[2] <= 1000 && v[2] == std::floor(v[2])))
-      throw std::invalid_argument(src + ": 'guide.theta_rejection' max_tries must be a whole number in [1, 1000]");
-    rej = ThetaRejection{v[0], v[1], int(v[2])};
+    auto whole = [&](float x, const char* what) {
+      if (!(x >= 1 && x <= 1000 && x == std::floor(x)))
+        throw std::invalid_argument(src + ": 'guide.theta_rejection' " + what + " must be a whole number in [1, 1000]");
+      return int(x);
+    };
+    rej = ThetaRejection{v[0], v[1], whole(v[2], "max_tries")};
+    if (v.size() == 5) rej.centre_tries = whole(v[3], "centre_tries"), rej.shrink = v[4];
     try {
       PermModel::validate_theta_rejection(rej);
     } catch (const std::invalid_argument& e) {
@@ -554,15 +570,20 @@ nn::Tensor PermModel::beta_avg() const {
 nn::Tensor PermModel::sample_theta(uint64_t seed, float psi) {
   if (!std::isfinite(psi)) throw std::invalid_argument("sample_theta: truncation psi must be finite");
   nn::Rng rng(splitmix(seed ^ kThetaStream));
-  nn::Tensor theta = draw_theta(rng, psi);
+  int centre = -1;  // kernel priors: the centre of the last draw
+  nn::Tensor theta = draw_theta(rng, psi, &centre);
   last_theta_draws_ = 1;
   if (!theta_rejection_on_) return theta;
   if (!head_sdf_ || guide_roots_.empty())
     throw std::logic_error("sample_theta: this model rejects theta draws whose guides enter the head; call set_head() first");
-  // Later draws continue the same stream, so a seed still names one θ (for a given head).
+  // Later draws continue the same stream, so a seed still names one θ (for a given head). Draw t keeps the
+  // centre for j = t mod centre_tries > 0, at bandwidth × shrink^j.
+  const int per_centre = theta_rejection_.centre_tries;
   double best = guide_penetration_share(theta, theta_rejection_.margin);
   for (int t = 1; t < theta_rejection_.max_tries && best > double(theta_rejection_.max_share); ++t) {
-    nn::Tensor next = draw_theta(rng, psi);
+    const int j = t % per_centre;
+    if (j == 0) centre = -1;
+    nn::Tensor next = draw_theta(rng, psi, &centre, std::pow(double(theta_rejection_.shrink), j));
     last_theta_draws_ = t + 1;
     const double share = guide_penetration_share(next, theta_rejection_.margin);
     if (share < best) best = share, theta = std::move(next);
@@ -603,6 +624,11 @@ void PermModel::validate_theta_rejection(const ThetaRejection& r) {
     throw std::invalid_argument("theta rejection: margin must be in [0, 0.05] m (got " + std::to_string(r.margin) + ")");
   if (r.max_tries < 1 || r.max_tries > 1000)
     throw std::invalid_argument("theta rejection: max_tries must be in [1, 1000] (got " + std::to_string(r.max_tries) + ")");
+  if (r.centre_tries < 1 || r.centre_tries > r.max_tries)
+    throw std::invalid_argument("theta rejection: centre_tries must be in [1, max_tries = " + std::to_string(r.max_tries) +
+                                "] (got " + std::to_string(r.centre_tries) + ")");
+  if (!(r.shrink > 0 && r.shrink <= 1))
+    throw std::invalid_argument("theta rejection: shrink must be in (0, 1] (got " + std::to_string(r.shrink) + ")");
 }
 
 void PermModel::set_theta_rejection(const ThetaRejection* rule) {
@@ -618,7 +644,7 @@ void PermModel::set_theta_rejection(const ThetaRejection* rule) {
 
 // One θ from the next z_dim values of rng (+ one for a kernel prior's centre): the mapping (truncated), or the
 // θ prior.
-nn::Tensor PermModel::draw_theta(nn::Rng& rng, float psi) {
+nn::Tensor PermModel::draw_theta(nn::Rng& rng, float psi, int* centre_io, double h_scale) {
   nn::Tensor z({1, cfg_.guide.z_dim});
   rng.fill_normal(z);
   if (!has_theta_prior())
@@ -630,8 +656,11 @@ nn::Tensor PermModel::draw_theta(nn::Rng& rng, float psi) {
   double h = 1.0;
   if (has_theta_prior_centres()) {
     const size_t K = size_t(theta_prior_kernels());
-    centre = theta_prior_centres_.data() + std::min(K - 1, size_t(double(rng.uniform()) * double(K))) * d;
-    h = theta_prior_bandwidth_;
+    size_t ci = std::min(K - 1, size_t(double(rng.uniform()) * double(K)));
+    if (centre_io && *centre_io >= 0 && size_t(*centre_io) < K) ci = size_t(*centre_io);
+    if (centre_io) *centre_io = int(ci);
+    centre = theta_prior_centres_.data() + ci * d;
+    h = theta_prior_bandwidth_ * h_scale;
   }
   std::vector<double> acc(centre, centre + d);  // centre + h·Σ_i z_i axes_i
   for (int i = 0; i < k; ++i) {
@@ -870,7 +899,9 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     {
 #pragma omp section
       {
+#ifdef _OPENMP
         omp_set_num_threads(1);  // this thread's nested regions only, should nesting be enabled
+#endif
         try {
           theta_branch();
         } catch (...) {
@@ -879,7 +910,9 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
       }
 #pragma omp section
       {
+#ifdef _OPENMP
         omp_set_num_threads(1);
+#endif
         try {
           beta_branch();
         } catch (...) {

@@ -895,11 +895,21 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
   const std::string path = tmp_path("theta_rejection.safetensors");
   m.save(path);
   const TensorFile f = read_safetensors(path);
-  EXPECT_EQ(f.at("guide.theta_rejection").shape, (std::vector<int64_t>{3}));
+  EXPECT_EQ(f.at("guide.theta_rejection").shape, (std::vector<int64_t>{5}));
   PermModel back = PermModel::load(path);
   ASSERT_TRUE(back.has_theta_rejection());
   EXPECT_EQ(back.theta_rejection().max_share, rule.max_share);
   EXPECT_EQ(back.theta_rejection().max_tries, rule.max_tries);
+  EXPECT_EQ(back.theta_rejection().centre_tries, 1);
+  EXPECT_EQ(back.theta_rejection().shrink, 1.f);
+  {  // a session-11 file: [3], no centre fields
+    TensorFile old = f;
+    old.tensors["guide.theta_rejection"] = perm::Tensor::from<float>({rule.max_share, margin, 6.f}, {3});
+    const auto bytes = serialize_safetensors(old);
+    PermModel o = PermModel::load_memory(bytes.data(), bytes.size(), "old.safetensors");
+    EXPECT_EQ(o.theta_rejection().max_tries, 6);
+    EXPECT_EQ(o.theta_rejection().centre_tries, 1);
+  }
   EXPECT_THROW(back.sample_theta(1), std::logic_error);  // no head yet: it cannot judge a draw
   back.set_head(head());
   for (uint64_t s : {1ull, 4ull, 9ull}) EXPECT_EQ(back.sample_theta(s).max_abs_diff(m.sample_theta(s)), 0.f);
@@ -907,7 +917,11 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
   // Refused rules change nothing; removal restores the unrejected draws.
   for (PermModel::ThetaRejection bad : {PermModel::ThetaRejection{1.f, margin, 4}, PermModel::ThetaRejection{-0.1f, margin, 4},
                                         PermModel::ThetaRejection{0.1f, 0.2f, 4}, PermModel::ThetaRejection{0.1f, margin, 0},
-                                        PermModel::ThetaRejection{std::nanf(""), margin, 4}})
+                                        PermModel::ThetaRejection{std::nanf(""), margin, 4},
+                                        PermModel::ThetaRejection{0.1f, margin, 4, 5, 1.f},
+                                        PermModel::ThetaRejection{0.1f, margin, 4, 0, 1.f},
+                                        PermModel::ThetaRejection{0.1f, margin, 4, 2, 0.f},
+                                        PermModel::ThetaRejection{0.1f, margin, 4, 2, 1.5f}})
     EXPECT_THROW(m.set_theta_rejection(&bad), std::invalid_argument);
   EXPECT_EQ(m.theta_rejection().max_tries, rule.max_tries);
   m.set_theta_rejection(nullptr);
@@ -927,8 +941,70 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
     EXPECT_NE(load_of(h).find("max_share must be in [0, 1)"), std::string::npos) << load_of(h);
     h.tensors["guide.theta_rejection"] = perm::Tensor::from<float>({0.5f, margin}, {2});
     EXPECT_NE(load_of(h).find("guide.theta_rejection"), std::string::npos) << load_of(h);
+    h.tensors["guide.theta_rejection"] = perm::Tensor::from<float>({0.5f, margin, 4.f, 1.5f, 1.f}, {5});
+    EXPECT_NE(load_of(h).find("centre_tries must be a whole number"), std::string::npos) << load_of(h);
+    h.tensors["guide.theta_rejection"] = perm::Tensor::from<float>({0.5f, margin, 4.f, 2.f, 0.f}, {5});
+    EXPECT_NE(load_of(h).find("shrink must be in (0, 1]"), std::string::npos) << load_of(h);
   }
   std::remove(path.c_str());
+}
+
+// With a kernel θ prior, centre_tries > 1 keeps the redraws around the first draw's centre (so rejection
+// cannot shift the samples toward the centres that pass most often), at bandwidth × shrink^j.
+TEST(ModelPerm, ThetaRejectionCanRedrawAroundTheFirstDrawsCentre) {
+  PermModel m = tiny_model(6);
+  const int64_t wd = m.config().guide.w_dim;
+  const int K = 3;
+  // Centres 100 apart on every W dimension; one axis (dimension 0, sd 500 after the bandwidth 0.25).
+  std::vector<float> mean(size_t(wd), 100.f), axes(size_t(wd), 0.f), centres(size_t(K) * size_t(wd));
+  axes[0] = 2000.f;  // wide: the offset moves the guides, not only the centre
+  for (int c = 0; c < K; ++c)
+    for (int64_t j = 0; j < wd; ++j) centres[size_t(c) * size_t(wd) + size_t(j)] = 100.f * float(c);
+  m.set_theta_prior(mean, axes, false, centres, 0.25f);
+  auto centre_of = [](const nn::Tensor& t) { return int(std::lround(t[1] / 100.f)); };
+  const float margin = 0.002f;
+  const int seeds = 40;
+  std::vector<nn::Tensor> first(seeds);
+  for (int s = 0; s < seeds; ++s) first[size_t(s)] = m.sample_theta(uint64_t(s));
+  // max_share 0: every draw with any guide inside the head is redrawn.
+  auto run = [&](int centre_tries, float shrink, int max_tries, int& redrawn, int& moved) {
+    PermModel::ThetaRejection rule{0.f, margin, max_tries, centre_tries, shrink};
+    m.set_theta_rejection(&rule);
+    redrawn = moved = 0;
+    std::vector<nn::Tensor> out;
+    for (int s = 0; s < seeds; ++s) {
+      out.push_back(m.sample_theta(uint64_t(s)));
+      redrawn += m.last_theta_draws() > 1;
+      moved += centre_of(out.back()) != centre_of(first[size_t(s)]);
+    }
+    m.set_theta_rejection(nullptr);
+    return out;
+  };
+  int redrawn = 0, moved = 0;
+  run(1, 1.f, 6, redrawn, moved);  // a new centre on every redraw: redrawn seeds wander to other centres
+  ASSERT_GT(redrawn, 10) << "too few draws were rejected for the test to say anything";
+  EXPECT_GT(moved, 0);
+  run(6, 1.f, 6, redrawn, moved);  // all six draws around the first centre
+  EXPECT_GT(redrawn, 10);
+  EXPECT_EQ(moved, 0);
+  // A shrink of 1e-3 puts the second draw near its centre (sd 0.5 along the axis instead of 500). For the seeds
+  // whose first draw penetrates more than that centre, a rule passing the centre keeps the second draw.
+  double centre_share[K];
+  for (int c = 0; c < K; ++c) centre_share[c] = m.guide_penetration_share(nn::Tensor::full({wd}, 100.f * float(c)), margin);
+  int checked = 0;
+  for (int s = 0; s < seeds; ++s) {
+    const int c = centre_of(first[size_t(s)]);
+    const double share0 = m.guide_penetration_share(first[size_t(s)], margin);
+    if (!(share0 > centre_share[c] + 0.05)) continue;
+    PermModel::ThetaRejection rule{float(centre_share[c] + 0.02), margin, 2, 2, 1e-3f};
+    m.set_theta_rejection(&rule);
+    const nn::Tensor t = m.sample_theta(uint64_t(s));
+    m.set_theta_rejection(nullptr);
+    ++checked;
+    EXPECT_EQ(centre_of(t), c) << "seed " << s;
+    EXPECT_LT(std::fabs(t[0] - 100.f * float(c)), 2.5f) << "seed " << s;  // 5 sd of the shrunk spread
+  }
+  EXPECT_GT(checked, 0) << "no seed's first draw penetrated more than its centre";
 }
 
 // set_head keeps a handle on the head's SDF grid and builds nothing: a model without a rejection rule never

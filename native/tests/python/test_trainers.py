@@ -411,13 +411,16 @@ def test_kernel_theta_prior_and_theta_rejection_from_the_cli(perm_cli, trained, 
     # passes is unchanged.
     rej = tmp_path / "rejecting.safetensors"
     r = subprocess.run([perm_cli, "model", "set-theta-rejection", str(kern), str(rej), "--max-share", "0.3",
-                        "--max-tries", "5", "--probe", "8"], capture_output=True, text=True, timeout=120)
+                        "--max-tries", "5", "--centre-tries", "3", "--shrink", "0.5", "--probe", "8"],
+                       capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout + r.stderr
     assert "of first draws pass" in r.stdout, r.stdout
     b = perm.Model.load(str(rej))
-    assert b.theta_rejection() == {"max_share": pytest.approx(0.3), "margin": pytest.approx(0.002), "max_tries": 5}
+    assert b.theta_rejection() == {"max_share": pytest.approx(0.3), "margin": pytest.approx(0.002), "max_tries": 5,
+                                   "centre_tries": 3, "shrink": pytest.approx(0.5)}
     rec = json.loads(b.metadata["training"])["theta_rejection"]
     assert 0 <= rec["first_draw_pass_rate"] <= 1 and 1 <= rec["mean_draws"] <= 5, rec
+    assert rec["centre_tries"] == 3 and rec["shrink"] == pytest.approx(0.5), rec
     np.testing.assert_array_equal(b.theta_prior_centres()[0], centres)  # nothing else changed
     for seed in range(8):
         first = m.sample_theta(seed)
@@ -430,6 +433,7 @@ def test_kernel_theta_prior_and_theta_rejection_from_the_cli(perm_cli, trained, 
             assert draws == 1 and np.array_equal(t, first)
     info = subprocess.run([perm_cli, "model", "info", str(rej)], capture_output=True, text=True)
     assert "theta rejection: random theta are redrawn" in info.stdout, info.stdout
+    assert "3 around one kernel centre, its bandwidth x 0.50" in info.stdout, info.stdout
     gone = tmp_path / "gone.safetensors"
     r = subprocess.run([perm_cli, "model", "set-theta-rejection", str(rej), str(gone), "--remove"],
                        capture_output=True, text=True, timeout=60)
@@ -444,6 +448,8 @@ def test_kernel_theta_prior_and_theta_rejection_from_the_cli(perm_cli, trained, 
         (["--max-share", "1.5", "--force"], "max_share must be in [0, 1)"),
         (["--max-tries", "0", "--force"], "max_tries must be in [1, 1000]"),
         (["--margin", "0.5", "--force"], "margin must be in [0, 0.05]"),
+        (["--max-tries", "4", "--centre-tries", "5", "--force"], "centre_tries must be in [1, max_tries = 4]"),
+        (["--shrink", "0", "--force"], "shrink must be in (0, 1]"),
         (["--probe", "-1", "--force"], "--probe must be in"),
     ])
     assert_refused(perm_cli, "fit-theta-prior", src, kern, [

@@ -212,12 +212,20 @@ class PermModel {
   // margin (m) inside the head given to set_head (its SDF grid); after max_tries draws it returns the draw with
   // the smallest share. The first draw is the unrejected one, so a draw that passes is unchanged. It applies
   // to every source of θ (the mapping and a θ prior), because a Gaussian θ prior mixes codes G never saw and
-  // some of them grow hair through the scalp. Stored as "guide.theta_rejection" F32 [3] = {max_share, margin,
-  // max_tries}; files without it (the official checkpoints) never reject.
+  // some of them grow hair through the scalp. Stored as "guide.theta_rejection" F32 [5] = {max_share, margin,
+  // max_tries, centre_tries, shrink} ([3] without the last two: 1, 1); files without it (the official
+  // checkpoints) never reject.
+  //
+  // With a kernel θ prior a redraw can keep the last centre: `centre_tries` draws in all around one centre, the
+  // bandwidth times shrink^j on its j-th redraw, then a new centre. A new centre on every redraw (centre_tries 1)
+  // favours the centres whose draws pass most often, which are short haircuts (long hair lies on the scalp);
+  // staying keeps every centre's share of the samples. Without a kernel prior the two fields do nothing.
   struct ThetaRejection {
     float max_share = 0.02f;  // in [0, 1)
     float margin = 0.002f;    // m, in [0, 0.05]
     int max_tries = 32;       // in [1, 1000]
+    int centre_tries = 1;     // in [1, max_tries]
+    float shrink = 1.f;       // in (0, 1]
   };
   bool has_theta_rejection() const { return theta_rejection_on_; }
   const ThetaRejection& theta_rejection() const { return theta_rejection_; }
@@ -287,7 +295,9 @@ class PermModel {
   bool theta_rejection_on_ = false;
   int last_theta_draws_ = 0;
   std::shared_ptr<const SdfGridOnDemand> head_sdf_;  // the set_head head's SDF grid (θ rejection; built on first use)
-  nn::Tensor draw_theta(nn::Rng& rng, float psi);
+  // One θ from rng; *centre (kernel priors): in, a centre to keep (-1: draw one); out, the centre used.
+  // h_scale multiplies the kernel bandwidth. The stream advances alike either way.
+  nn::Tensor draw_theta(nn::Rng& rng, float psi, int* centre = nullptr, double h_scale = 1.0);
 
   // caches
   nn::Tensor theta_, beta_;        // W+ inputs of the cached stages
