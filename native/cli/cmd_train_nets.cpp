@@ -22,13 +22,19 @@ namespace {
 
 namespace fs = std::filesystem;
 
+// --theta-*: how random θ of the trained G are drawn (train::ThetaSampling). Parsed by finish_theta_sampling.
+struct ThetaArgs {
+  std::string space = "w+";
+  float share = -1;
+};
 struct NetOpts {
   std::string config = "compact", init, codec, out_dir, textures, head = std::string(PERM_SOURCE_DIR) + "/assets/head";
   size_t pool = 64;
   int threads = 0;
   size_t beta_prior_styles = 1024;  // vae: refit the β prior after training (0: none)
   int beta_prior_components = 1;
-  size_t theta_prior_styles = 0;  // guide: fit the θ prior after training (0: none)
+  train::ThetaSampling theta;  // guide: the θ prior fitted after training and the rejection rule
+  ThetaArgs theta_args;
   train::TrainerOptions t;
   train::GanOptions gan;
 };
@@ -50,8 +56,45 @@ void add_common(CLI::App* c, NetOpts& o) {
   c->add_option("--head", o.head, "head directory")->capture_default_str();
 }
 
+void add_theta_sampling(CLI::App* c, train::ThetaSampling& s, ThetaArgs& a) {
+  c->add_option("--theta-prior-styles", s.prior.styles,
+                "pool styles inverted for a theta prior after G (0: none; random theta through the mapping, as "
+                "published)")
+      ->capture_default_str();
+  c->add_option("--theta-prior-space", a.space, "w+ | w | z: where the styles are inverted and the prior lives")
+      ->capture_default_str();
+  c->add_option("--theta-prior-steps", s.prior.steps, "Adam steps per inversion")->capture_default_str();
+  c->add_option("--theta-prior-penetration-weight", s.prior.penetration_weight,
+                "weight of the head penetration term in the inversions (0: off)")
+      ->capture_default_str();
+  c->add_option("--theta-prior-bandwidth", s.prior.kernel_bandwidth,
+                "> 0: a kernel prior (the inversions as centres, the axes times this around each); 0: one Gaussian")
+      ->capture_default_str();
+  c->add_option("--theta-rejection-share", a.share,
+                "redraw random theta while more than this share of hair guides enter the head (< 0: no rule)")
+      ->capture_default_str();
+  c->add_option("--theta-rejection-max-tries", s.rejection.max_tries, "draws per seed at most")->capture_default_str();
+  c->add_option("--theta-rejection-centre-tries", s.rejection.centre_tries,
+                "kernel priors: draws around one centre before a new one")
+      ->capture_default_str();
+  c->add_option("--theta-rejection-shrink", s.rejection.shrink,
+                "kernel priors: bandwidth factor per redraw around the same centre")
+      ->capture_default_str();
+}
+void finish_theta_sampling(train::ThetaSampling& s, const ThetaArgs& a) {
+  if (a.space != "w+" && a.space != "w" && a.space != "z")
+    throw std::invalid_argument("--theta-prior-space must be w+, w or z (got '" + a.space + "')");
+  s.prior.space = a.space == "z" ? train::ThetaPriorSpace::Z
+                  : a.space == "w" ? train::ThetaPriorSpace::W
+                                   : train::ThetaPriorSpace::WPlus;
+  s.reject = a.share >= 0;
+  if (s.reject) s.rejection.max_share = a.share;
+  train::validate_theta_sampling(s);
+}
+
 void run_one(const std::string& which, NetOpts& o) {
   if (o.t.steps < 1) throw std::invalid_argument("--steps must be >= 1");
+  if (which == "guide") finish_theta_sampling(o.theta, o.theta_args);
   if (o.threads < 0) throw std::invalid_argument("--threads must be >= 0");
   if (o.beta_prior_components < 1 || o.beta_prior_components > model::kMaxBetaPriorMixture)
     throw std::invalid_argument("--beta-prior-components must be in [1, " +
@@ -90,16 +133,12 @@ void run_one(const std::string& which, NetOpts& o) {
   train::TrainResult r = which == "superres" ? train::train_superres(*m, pool, o.t)
                          : which == "vae"    ? train::train_vae(*m, pool, o.t)
                                              : train::train_guide(*m, pool, o.t, o.gan, &head);
-  nlohmann::json prior, theta_prior;
+  nlohmann::json prior, theta_prior, theta_rejection;
   if (which == "guide") {
-    // G changed, so an --init model's θ prior (inversions through the old G) no longer fits.
-    if (o.theta_prior_styles > 0) {
-      train::ThetaPriorOptions tp;
-      tp.styles = o.theta_prior_styles;
-      theta_prior = nlohmann::json::parse(train::refit_theta_prior(*m, pool, tp, &head));
-    } else {
-      m->set_theta_prior({}, {});
-    }
+    // G changed, so an --init model's θ prior (inversions through the old G) no longer fits: refitted or removed.
+    const nlohmann::json s = nlohmann::json::parse(train::apply_theta_sampling(*m, pool, o.theta, head));
+    theta_prior = s["theta_prior"];
+    theta_rejection = s["theta_rejection"];
   }
   if (which == "vae") {
     // E changed, so a prior fitted to its old posterior (an --init model's) no longer fits.
@@ -131,7 +170,9 @@ void run_one(const std::string& which, NetOpts& o) {
     }
     if (which == "guide") {
       tr.erase("theta_prior");
+      tr.erase("theta_rejection");
       if (!theta_prior.is_null()) tr["theta_prior"] = theta_prior;
+      if (!theta_rejection.is_null()) tr["theta_rejection"] = theta_rejection;
     }
     tr["finetune"].push_back(run);
     meta["training"] = tr.dump();
@@ -139,8 +180,11 @@ void run_one(const std::string& which, NetOpts& o) {
     meta["source"] = (src != m->metadata().end() ? src->second + "; " : std::string()) + "fine-tuned by perm train " + which;
   } else if (!prior.is_null()) {
     meta["training"] = nlohmann::json{{"beta_prior", prior}}.dump();
-  } else if (!theta_prior.is_null()) {
-    meta["training"] = nlohmann::json{{"theta_prior", theta_prior}}.dump();
+  } else if (!theta_prior.is_null() || !theta_rejection.is_null()) {
+    nlohmann::json tr = nlohmann::json::object();
+    if (!theta_prior.is_null()) tr["theta_prior"] = theta_prior;
+    if (!theta_rejection.is_null()) tr["theta_rejection"] = theta_rejection;
+    meta["training"] = tr.dump();
   }
   const std::string out = o.out_dir + "/perm_" + m->config().name + ".safetensors";
   m->save(out, meta);
@@ -184,10 +228,7 @@ void register_train_net_commands(CLI::App& app) {
           ->capture_default_str();
       c->add_option("--d-lr", o->gan.d_lr, "discriminator learning rate")->capture_default_str();
       add_penetration(c, o->gan);
-      c->add_option("--theta-prior-styles", o->theta_prior_styles,
-                    "pool styles inverted for a theta prior after training (0: none; random theta then come "
-                    "through the mapping, as published)")
-          ->capture_default_str();
+      add_theta_sampling(c, o->theta, o->theta_args);
     }
     if (w != "guide")
       c->add_option("--adam-beta1", o->t.adam_beta1,
@@ -228,9 +269,8 @@ void register_train_net_commands(CLI::App& app) {
                  "Gaussians in the beta prior (1: one Gaussian; K > 1: a mixture over k-means clusters of the "
                  "encoded styles)")
       ->capture_default_str();
-  c->add_option("--theta-prior-styles", o->theta_prior_styles,
-                 "styles inverted for a theta prior after G (0: none; random theta through the mapping, as published)")
-      ->capture_default_str();
+  auto theta_args = std::make_shared<ThetaArgs>();
+  add_theta_sampling(c, o->theta_sampling, *theta_args);
   c->add_option("--vae-curvature-weight", o->vae_curvature_weight, "weight of the VAE's L_geo curvature term")
       ->capture_default_str();
   c->add_option("--vae-spectral-weight", o->vae_spectral_weight, "weight of the VAE's spectral term (0: as published)")
@@ -247,7 +287,8 @@ void register_train_net_commands(CLI::App& app) {
   c->add_option("--snapshot-every", o->snapshot_every, "steps between snapshot PNGs (0: none)")->capture_default_str();
   c->add_option("--held-out", o->held_out, "held-out styles for the final F / VAE errors (0: none)")->capture_default_str();
   add_penetration(c, o->gan);
-  c->callback([o] {
+  c->callback([o, theta_args] {
+    finish_theta_sampling(o->theta_sampling, *theta_args);
     const train::PipelineResult r = train::train_all(*o);
     std::printf("model: %s (%.1f s)\n", r.model_path.c_str(), r.seconds);
     if (o->held_out)

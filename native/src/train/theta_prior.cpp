@@ -187,4 +187,41 @@ std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool,
       .dump();
 }
 
+void validate_theta_sampling(const ThetaSampling& s) {
+  const ThetaPriorOptions& p = s.prior;
+  auto bad = [](const std::string& what) { throw std::invalid_argument("theta sampling: " + what); };
+  if (p.styles == 1) bad("a theta prior needs >= 2 styles (0: none)");
+  if (p.styles > 0) {
+    if (p.steps < 1) bad("theta prior steps must be >= 1");
+    if (p.batch < 1) bad("theta prior batch must be >= 1");
+    if (!(p.lr > 0 && std::isfinite(p.lr))) bad("theta prior lr must be a finite number > 0");
+    if (!(p.penetration_weight >= 0 && std::isfinite(p.penetration_weight)))
+      bad("theta prior penetration weight must be a finite number >= 0");
+    if (!(p.kernel_bandwidth >= 0 && std::isfinite(p.kernel_bandwidth)))
+      bad("theta prior bandwidth must be a finite number >= 0");
+  }
+  if (s.reject) model::PermModel::validate_theta_rejection(s.rejection);
+}
+
+std::string apply_theta_sampling(model::PermModel& model, const TrainingPool& pool, const ThetaSampling& s,
+                                 const Head& head) {
+  validate_theta_sampling(s);
+  nlohmann::json out{{"theta_prior", nullptr}, {"theta_rejection", nullptr}};
+  if (s.prior.styles > 0)
+    out["theta_prior"] = nlohmann::json::parse(refit_theta_prior(model, pool, s.prior, &head));
+  else
+    model.set_theta_prior({}, {});
+  if (s.reject) {
+    model.set_theta_rejection(&s.rejection);
+    const auto& r = s.rejection;
+    out["theta_rejection"] = {{"max_share", r.max_share}, {"margin", r.margin}, {"max_tries", r.max_tries},
+                              {"centre_tries", r.centre_tries}, {"shrink", r.shrink}};
+  } else if (model.has_theta_rejection()) {
+    const auto& r = model.theta_rejection();
+    out["theta_rejection"] = {{"max_share", r.max_share}, {"margin", r.margin}, {"max_tries", r.max_tries},
+                              {"centre_tries", r.centre_tries}, {"shrink", r.shrink}};
+  }
+  return out.dump();
+}
+
 }  // namespace perm::train

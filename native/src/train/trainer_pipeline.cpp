@@ -48,6 +48,11 @@ PipelineResult train_all(const PipelineOptions& o) {
     throw std::invalid_argument("train all: --beta-prior-components must be in [1, " +
                                 std::to_string(model::kMaxBetaPriorMixture) + "]");
   if (o.out_dir.empty()) throw std::invalid_argument("train all: --out is required");
+  try {
+    validate_theta_sampling(o.theta_sampling);
+  } catch (const std::invalid_argument& e) {
+    throw std::invalid_argument(std::string("train all: ") + e.what());
+  }
   const std::string head_dir = o.head_dir.empty() ? std::string(PERM_SOURCE_DIR) + "/assets/head" : o.head_dir;
   std::string codec_path = o.codec;
   const std::string shipped = std::string(PERM_SOURCE_DIR) + "/assets/models/codec.safetensors";
@@ -122,13 +127,9 @@ PipelineResult train_all(const PipelineOptions& o) {
   stage("guide (G)", o.steps_guide, [&] {
     return train_guide(model, pool, t, o.gan, o.gan.penetration_weight > 0 ? &head : nullptr);
   });
-  nlohmann::json theta_prior;
-  if (o.theta_prior_styles > 0) {
-    if (o.progress) std::fprintf(stderr, "theta prior: inverting %zu styles\n", std::min(o.theta_prior_styles, pool.size()));
-    ThetaPriorOptions tp;
-    tp.styles = o.theta_prior_styles;
-    theta_prior = nlohmann::json::parse(refit_theta_prior(model, pool, tp, &head));
-  }
+  if (o.progress && o.theta_sampling.prior.styles > 0)
+    std::fprintf(stderr, "theta prior: inverting %zu styles\n", std::min(o.theta_sampling.prior.styles, pool.size()));
+  const nlohmann::json sampling = nlohmann::json::parse(apply_theta_sampling(model, pool, o.theta_sampling, head));
   nlohmann::json metrics;
   if (o.held_out > 0) {
     // Styles the pool never holds (held_out_seed), at the model's resolution.
@@ -150,7 +151,8 @@ PipelineResult train_all(const PipelineOptions& o) {
   tr["vae_spectral_weight"] = o.vae_spectral_weight;
   tr["vae_l1_weight"] = o.vae_coeff_l1_weight;
   if (!prior.is_null()) tr["beta_prior"] = prior;
-  if (!theta_prior.is_null()) tr["theta_prior"] = theta_prior;
+  if (!sampling["theta_prior"].is_null()) tr["theta_prior"] = sampling["theta_prior"];
+  if (!sampling["theta_rejection"].is_null()) tr["theta_rejection"] = sampling["theta_rejection"];
   tr["pool_styles"] = o.pool;
   tr["groom_engine"] = groom::kEngineVersion;  // the pool's (cached textures of another version are rebuilt)
   tr["seed"] = o.seed;

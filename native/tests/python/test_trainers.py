@@ -146,6 +146,11 @@ def test_bad_inputs_fail_fast(perm_cli, tmp_path):
         ([perm_cli, "train", "all", "--config", "huge", "--out", str(tmp_path / "c")], "huge"),
         (base + ["--out", str(tmp_path / "d"), "--vae-spectral-weight", "-1"], "--vae-spectral-weight"),
         (base + ["--out", str(tmp_path / "e"), "--vae-l1-weight", "-1"], "--vae-l1-weight"),
+        (base + ["--out", str(tmp_path / "f"), "--theta-prior-space", "q"], "--theta-prior-space must be"),
+        (base + ["--out", str(tmp_path / "g"), "--theta-prior-styles", "4", "--theta-prior-bandwidth", "-1"],
+         "bandwidth must be"),
+        (base + ["--out", str(tmp_path / "h"), "--theta-rejection-share", "0.1", "--theta-rejection-shrink", "2"],
+         "shrink must be in (0, 1]"),
     ]
     for cmd, msg in cases:
         t0 = time.time()
@@ -323,6 +328,33 @@ def test_train_guide_refits_or_drops_the_theta_prior(perm_cli, trained, tmp_path
     tr = json.loads(m.metadata["training"])
     assert tr["theta_prior"]["styles"] == 3 and tr["theta_prior"]["steps"] == 150, tr["theta_prior"]
     assert tr["finetune"][-1]["trainer"] == "guide"
+    assert m.theta_rejection() is None and "theta_rejection" not in tr
+    # The whole sampling recipe from the trainer's options: a kernel prior in W and the rejection rule.
+    r = subprocess.run([perm_cli] + base + ["--out", str(tmp_path / "recipe"), "--theta-prior-styles", "3",
+                        "--theta-prior-space", "w", "--theta-prior-steps", "4", "--theta-prior-bandwidth", "0.5",
+                        "--theta-prior-penetration-weight", "100", "--theta-rejection-share", "0.3",
+                        "--theta-rejection-centre-tries", "2", "--theta-rejection-shrink", "0.7"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    m = perm.Model.load(str(tmp_path / "recipe" / "perm_tiny.safetensors"))
+    centres, h = m.theta_prior_centres()
+    assert centres.shape == (3, m.w_dim) and h == pytest.approx(0.5)
+    assert m.theta_rejection() == {"max_share": pytest.approx(0.3), "margin": pytest.approx(0.002), "max_tries": 32,
+                                   "centre_tries": 2, "shrink": pytest.approx(0.7)}
+    tr = json.loads(m.metadata["training"])
+    assert tr["theta_prior"]["space"] == "w" and tr["theta_prior"]["steps"] == 4, tr["theta_prior"]
+    assert tr["theta_prior"]["penetration_weight"] == pytest.approx(100)
+    assert tr["theta_rejection"]["centre_tries"] == 2, tr
+    # Bad recipes are refused before any training.
+    for extra, msg in [(["--theta-prior-space", "q"], "--theta-prior-space must be w+, w or z"),
+                       (["--theta-prior-styles", "1"], "needs >= 2 styles"),
+                       (["--theta-rejection-share", "1.5"], "max_share must be in [0, 1)"),
+                       (["--theta-rejection-share", "0.1", "--theta-rejection-centre-tries", "40"], "centre_tries")]:
+        bad = tmp_path / ("bad" + str(len(msg)))
+        r = subprocess.run([perm_cli] + base + ["--out", str(bad)] + extra, capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode != 0 and msg in r.stderr, (extra, r.stderr)
+        assert not (bad / "perm_tiny.safetensors").exists()
     r = subprocess.run([perm_cli] + base + ["--out", str(tmp_path / "drop")], capture_output=True, text=True,
                        timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr

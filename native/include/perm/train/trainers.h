@@ -156,6 +156,21 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
 std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {},
                               const Head* head = nullptr);
 
+// How random θ of a freshly trained G are drawn (ours; `perm train guide|all --theta-*`): the θ prior fitted
+// after G (prior.styles 0: none, θ through the mapping as published) and the rejection rule (reject: set it).
+struct ThetaSampling {
+  ThetaPriorOptions prior{0};
+  bool reject = false;
+  model::PermModel::ThetaRejection rejection;
+};
+// Throws std::invalid_argument naming the bad field (call before any long work).
+void validate_theta_sampling(const ThetaSampling& s);
+// Refits the θ prior on the pool (or removes it: G changed, old inversions no longer fit) and sets the rule
+// when reject (a model's earlier rule is kept otherwise). Returns {"theta_prior": summary | null,
+// "theta_rejection": {max_share, margin, max_tries, centre_tries, shrink} | null} as JSON text.
+std::string apply_theta_sampling(model::PermModel& model, const TrainingPool& pool, const ThetaSampling& s,
+                                 const Head& head);
+
 // ---- trainers ----------------------------------------------------------------------------------------------
 
 struct TrainerOptions {
@@ -317,9 +332,9 @@ struct PipelineOptions {
   float vae_coeff_l1_weight = 10.f; // TrainerOptions::coeff_l1_weight of the VAE stage
   size_t beta_prior_styles = 1024;  // styles the β prior is fitted on after the VAE (fit_beta_prior); 0: none
   int beta_prior_components = 1;    // its mixture components (fit_beta_prior)
-  // Styles the θ prior is fitted on after G (fit_theta_prior with the head; ours); 0: none, θ through the
-  // mapping as published.
-  size_t theta_prior_styles = 0;
+  // The θ prior fitted after G and the rejection rule (ours); by default none, θ through the mapping as
+  // published.
+  ThetaSampling theta_sampling;
 };
 struct PipelineResult {
   std::string model_path;
