@@ -211,12 +211,8 @@ std::string apply_theta_sampling(model::PermModel& model, const TrainingPool& po
     out["theta_prior"] = nlohmann::json::parse(refit_theta_prior(model, pool, s.prior, &head));
   else
     model.set_theta_prior({}, {});
-  if (s.reject) {
-    model.set_theta_rejection(&s.rejection);
-    const auto& r = s.rejection;
-    out["theta_rejection"] = {{"max_share", r.max_share}, {"margin", r.margin}, {"max_tries", r.max_tries},
-                              {"centre_tries", r.centre_tries}, {"shrink", r.shrink}};
-  } else if (model.has_theta_rejection()) {
+  if (s.reject) model.set_theta_rejection(&s.rejection);
+  if (model.has_theta_rejection()) {  // the new rule, or the one the model had
     const auto& r = model.theta_rejection();
     out["theta_rejection"] = {{"max_share", r.max_share}, {"margin", r.margin}, {"max_tries", r.max_tries},
                               {"centre_tries", r.centre_tries}, {"shrink", r.shrink}};
