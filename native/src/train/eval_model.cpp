@@ -390,14 +390,15 @@ std::string theta_sampling_text(const model::PermModel& m) {
     s = std::string("theta prior, a Gaussian in ") + space + " (" + std::to_string(m.theta_prior_components()) + " axes)";
   else
     s = "the mapping network (as published)";
-  if (m.has_theta_rejection())
-    s += "; redrawn while > " + fmt("%.1f", 100 * m.theta_rejection().max_share) + " % of hair guides are " +
-         fmt("%.1f", 1000 * m.theta_rejection().margin) + " mm inside the head (at most " +
-         std::to_string(m.theta_rejection().max_tries) + " draws";
-  if (m.has_theta_rejection() && m.theta_rejection().centre_tries > 1)
-    s += ", " + std::to_string(m.theta_rejection().centre_tries) + " around one centre, bandwidth x " +
-         fmt("%.2f", m.theta_rejection().shrink) + " per redraw";
-  if (m.has_theta_rejection()) s += ")";
+  if (m.has_theta_rejection()) {
+    const auto& r = m.theta_rejection();
+    s += "; redrawn while > " + fmt("%.1f", 100 * r.max_share) + " % of hair guides are " +
+         fmt("%.1f", 1000 * r.margin) + " mm inside the head (at most " + std::to_string(r.max_tries) + " draws";
+    if (r.centre_tries > 1)
+      s += ", " + std::to_string(r.centre_tries) + " around one centre, bandwidth x " + fmt("%.2f", r.shrink) +
+           " per redraw";
+    s += ")";
+  }
   return s;
 }
 }  // namespace

@@ -226,29 +226,26 @@ TEST(ModelPerm, BranchesSideBySideGiveTheSequentialResult) {
   auto [theta2, beta2] = m.sample(12);
   const auto roots = test_roots(400);
   const int keep = omp_get_max_threads();
-  struct Run {
-    PermOutput out;
-    bool concurrent;
-  };
   auto run = [&](int threads, const nn::Tensor& t, const nn::Tensor& b) {
     omp_set_num_threads(threads);
     m.invalidate();
     PermOutput o = m.generate(t, b, roots.data(), 400);
     omp_set_num_threads(keep);
-    return Run{o, o.branches_concurrent};
+    return o;
   };
-  const Run one = run(1, theta, beta), two = run(2, theta, beta), three = run(3, theta, beta), four = run(4, theta, beta);
-  EXPECT_FALSE(one.concurrent);
-  EXPECT_TRUE(two.concurrent);
-  EXPECT_TRUE(three.concurrent);
-  EXPECT_FALSE(four.concurrent);
-  for (const Run* r : {&two, &three, &four}) {
-    EXPECT_EQ(r->out.strands.points, one.out.strands.points);
-    EXPECT_EQ(r->out.guide_strands.points, one.out.guide_strands.points);
-    EXPECT_EQ(r->out.texture.max_abs_diff(one.out.texture), 0.f);
-    EXPECT_EQ(r->out.mask.max_abs_diff(one.out.mask), 0.f);
-    EXPECT_EQ(r->out.kept, one.out.kept);
-    EXPECT_EQ(r->out.timings_ms.count("guide") + r->out.timings_ms.count("superres") + r->out.timings_ms.count("residual"), 3u);
+  const PermOutput one = run(1, theta, beta), two = run(2, theta, beta), three = run(3, theta, beta),
+                   four = run(4, theta, beta);
+  EXPECT_FALSE(one.branches_concurrent);
+  EXPECT_TRUE(two.branches_concurrent);
+  EXPECT_TRUE(three.branches_concurrent);
+  EXPECT_FALSE(four.branches_concurrent);
+  for (const PermOutput* r : {&two, &three, &four}) {
+    EXPECT_EQ(r->strands.points, one.strands.points);
+    EXPECT_EQ(r->guide_strands.points, one.guide_strands.points);
+    EXPECT_EQ(r->texture.max_abs_diff(one.texture), 0.f);
+    EXPECT_EQ(r->mask.max_abs_diff(one.mask), 0.f);
+    EXPECT_EQ(r->kept, one.kept);
+    EXPECT_EQ(r->timings_ms.count("guide") + r->timings_ms.count("superres") + r->timings_ms.count("residual"), 3u);
   }
   // Only one latent changed: no side by side, and the caches still give the uncached result.
   omp_set_num_threads(2);
@@ -261,8 +258,8 @@ TEST(ModelPerm, BranchesSideBySideGiveTheSequentialResult) {
   EXPECT_FALSE(theta_step.branches_concurrent);
   const std::vector<float> theta_only = theta_step.strands.points;
   omp_set_num_threads(keep);
-  EXPECT_EQ(run(1, theta, beta2).out.strands.points, cached);
-  EXPECT_EQ(run(1, theta2, beta2).out.strands.points, theta_only);
+  EXPECT_EQ(run(1, theta, beta2).strands.points, cached);
+  EXPECT_EQ(run(1, theta2, beta2).strands.points, theta_only);
 }
 
 TEST(ModelPerm, DeterministicAndSeedsDiffer) {
@@ -971,14 +968,12 @@ TEST(ModelPerm, ThetaRejectionCanRedrawAroundTheFirstDrawsCentre) {
     PermModel::ThetaRejection rule{0.f, margin, max_tries, centre_tries, shrink};
     m.set_theta_rejection(&rule);
     redrawn = moved = 0;
-    std::vector<nn::Tensor> out;
     for (int s = 0; s < seeds; ++s) {
-      out.push_back(m.sample_theta(uint64_t(s)));
+      const nn::Tensor t = m.sample_theta(uint64_t(s));
       redrawn += m.last_theta_draws() > 1;
-      moved += centre_of(out.back()) != centre_of(first[size_t(s)]);
+      moved += centre_of(t) != centre_of(first[size_t(s)]);
     }
     m.set_theta_rejection(nullptr);
-    return out;
   };
   int redrawn = 0, moved = 0;
   run(1, 1.f, 6, redrawn, moved);  // a new centre on every redraw: redrawn seeds wander to other centres
