@@ -318,6 +318,10 @@ void register_model_commands(CLI::App& app) {
     ft->add_option("--steps", p->theta.steps, "Adam steps per inversion")->capture_default_str();
     ft->add_option("--lr", p->theta.lr, "Adam learning rate of the inversions")->capture_default_str();
     ft->add_option("--batch", p->theta.batch, "styles inverted at once")->capture_default_str();
+    ft->add_option("--starts", p->theta.starts,
+                   "candidate starts per inversion: the default one and starts - 1 mapping draws; each style "
+                   "starts at the one whose guides match it best")
+        ->capture_default_str();
     ft->add_option("--mask-weight", p->theta.mask_weight, "weight of the mask's L1 beside the coefficients'")
         ->capture_default_str();
     ft->add_option("--space", p->space,
@@ -339,6 +343,7 @@ void register_model_commands(CLI::App& app) {
       if (p->styles < 2) throw std::invalid_argument("fit-theta-prior: --styles must be >= 2");
       if (p->theta.steps < 1) throw std::invalid_argument("fit-theta-prior: --steps must be >= 1");
       if (p->theta.batch < 1) throw std::invalid_argument("fit-theta-prior: --batch must be >= 1");
+      if (p->theta.starts < 1) throw std::invalid_argument("fit-theta-prior: --starts must be >= 1");
       if (!(p->theta.lr > 0 && std::isfinite(p->theta.lr)))
         throw std::invalid_argument("fit-theta-prior: --lr must be a finite number > 0");
       if (!(p->theta.mask_weight >= 0 && std::isfinite(p->theta.mask_weight)))

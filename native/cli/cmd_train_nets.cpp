@@ -64,6 +64,9 @@ void add_theta_sampling(CLI::App* c, train::ThetaSampling& s, ThetaArgs& a) {
   c->add_option("--theta-prior-space", a.space, "w+ | w | z: where the styles are inverted and the prior lives")
       ->capture_default_str();
   c->add_option("--theta-prior-steps", s.prior.steps, "Adam steps per inversion")->capture_default_str();
+  c->add_option("--theta-prior-starts", s.prior.starts,
+                "candidate starts per inversion (the default one and starts - 1 mapping draws)")
+      ->capture_default_str();
   c->add_option("--theta-prior-penetration-weight", s.prior.penetration_weight,
                 "weight of the head penetration term in the inversions (0: off)")
       ->capture_default_str();

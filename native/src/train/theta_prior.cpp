@@ -14,12 +14,28 @@
 
 namespace perm::train {
 
+ThetaStartCandidates theta_start_candidates(model::PermModel& model, int count) {
+  if (count < 0) throw std::invalid_argument("theta start candidates: count must be >= 0");
+  const int zd = model.config().guide.z_dim;
+  ThetaStartCandidates out;
+  out.z = nn::Tensor({count, zd});
+  for (int c = 0; c < count; ++c) {
+    nn::Rng rng(0x73746172ull + uint64_t(c));
+    nn::Tensor zc({zd});
+    rng.fill_normal(zc);
+    std::copy(zc.data(), zc.data() + zd, out.z.data() + int64_t(c) * zd);
+  }
+  out.ws = count > 0 ? model.guide().map(out.z) : nn::Tensor({0, model.config().theta_ws(), model.config().guide.w_dim});
+  return out;
+}
+
 ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& o,
                               const Head* head) {
   if (pool.size() == 0) throw std::invalid_argument("theta prior: the pool is empty");
   if (o.styles < 2) throw std::invalid_argument("theta prior: needs at least 2 styles (got " + std::to_string(o.styles) + ")");
   if (o.steps < 1) throw std::invalid_argument("theta prior: steps must be >= 1");
   if (o.batch < 1) throw std::invalid_argument("theta prior: batch must be >= 1");
+  if (o.starts < 1) throw std::invalid_argument("theta prior: starts must be >= 1");
   if (!(o.lr > 0 && std::isfinite(o.lr))) throw std::invalid_argument("theta prior: lr must be a finite number > 0");
   if (!(o.kernel_bandwidth >= 0 && std::isfinite(o.kernel_bandwidth)))
     throw std::invalid_argument("theta prior: the kernel bandwidth must be a finite number >= 0");
@@ -48,8 +64,42 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   for (int c = 0; c < kGuideCoeffs; ++c) inv[size_t(c)] = st.std[size_t(c)] > 0 ? 1.f / st.std[size_t(c)] : 1.f;
   const nn::Tensor avg = model.theta_avg();  // [nws, wd]
 
+  const int64_t plane = int64_t(g) * g;
+  // The inversion loss of style k of batch b for one G output (image: its [10, g, g] plane, mask: its [g, g]):
+  // mean L1 of the normalised guide coefficients over the style's hair texels + mask_weight · mean mask L1.
+  auto style_loss = [&](const TextureBatch& b, const std::vector<int32_t>& texels, int64_t k, const float* image,
+                        const float* mask) {
+    double l1 = 0, lm = 0;
+    for (int c = 0; c < kGuideCoeffs; ++c)
+      for (int32_t t : texels) l1 += inv[size_t(c)] * std::abs(image[c * plane + t] - b.guide.data()[(k * kGuideCoeffs + c) * plane + t]);
+    for (int64_t t = 0; t < plane; ++t) lm += std::abs(mask[t] - b.guide_mask.data()[k * plane + t]);
+    return l1 / std::max(1.0, double(texels.size()) * kGuideCoeffs) + o.mask_weight * lm / double(plane);
+  };
+
+  // The shared candidate starts (ThetaPriorOptions::starts): mapping draws from a fixed seed, their parameters
+  // in the optimised space ([S, D]) and G's outputs for them, computed once.
+  const int S = o.starts - 1;
+  std::vector<float> cand_param(size_t(S) * size_t(D)), cand_image, cand_mask;
+  if (S > 0) {
+    const ThetaStartCandidates cand = theta_start_candidates(model, S);
+    for (int c = 0; c < S; ++c) {
+      const float* src = in_z ? cand.z.data() + int64_t(c) * width : cand.ws.data() + int64_t(c) * nws * wd;
+      std::copy(src, src + D, cand_param.data() + size_t(c) * size_t(D));  // W: layer 0's w (all alike)
+    }
+    for (int c0 = 0; c0 < S; c0 += o.batch) {
+      const int cb = std::min(o.batch, S - c0);
+      nn::Tensor wp({cb, nws, wd});
+      std::copy(cand.ws.data() + int64_t(c0) * nws * wd, cand.ws.data() + int64_t(c0 + cb) * nws * wd, wp.data());
+      const model::TextureOutput out = G.synthesize(wp);
+      cand_image.insert(cand_image.end(), out.image.data(), out.image.data() + out.image.numel());
+      cand_mask.insert(cand_mask.end(), out.mask.data(), out.mask.data() + out.mask.numel());
+    }
+  }
+
   Eigen::MatrixXd theta(Eigen::Index(n), D);
   double err_start = 0, err_end = 0, texels_total = 0, pen_sum = 0, pen_batches = 0;
+  double loss_default = 0, loss_chosen = 0;
+  size_t other_starts = 0;
   for (size_t s = 0; s < n; s += size_t(o.batch)) {
     std::vector<size_t> idx;
     for (size_t i = s; i < std::min(n, s + size_t(o.batch)); ++i) idx.push_back(i * pool.size() / n);
@@ -85,12 +135,32 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
       if (pws == nws) return ws.value.clone();
       return detail::broadcast_ws(ws.value.reshape({B, wd}), nws);
     };
+    if (S > 0) {
+      // Each style starts at the lowest-loss candidate: its default start or one of the shared draws.
+      const model::TextureOutput out0 = G.synthesize(wplus());
+      for (int64_t k = 0; k < B; ++k) {
+        const auto& tx = texels[size_t(k)];
+        const double l0 = style_loss(b, tx, k, out0.image.data() + k * kGuideCoeffs * plane, out0.mask.data() + k * plane);
+        double best = l0;
+        int pick = -1;
+        for (int c = 0; c < S; ++c) {
+          const double l = style_loss(b, tx, k, cand_image.data() + int64_t(c) * kGuideCoeffs * plane,
+                                      cand_mask.data() + int64_t(c) * plane);
+          if (l < best) best = l, pick = c;
+        }
+        loss_default += l0, loss_chosen += best;
+        if (pick >= 0) {
+          std::copy(cand_param.data() + size_t(pick) * size_t(D), cand_param.data() + size_t(pick + 1) * size_t(D),
+                    ws.value.data() + k * D);
+          ++other_starts;
+        }
+      }
+    }
     nn::AdamOptions ao;
     ao.lr = o.lr;
     ao.beta1 = 0.9f;
     ao.beta2 = 0.999f;
     nn::Adam adam(std::vector<nn::Parameter*>{&ws}, ao);
-    const int64_t plane = int64_t(g) * g;
     for (int step = 0; step <= o.steps; ++step) {
       model::TextureOutput out = G.synthesize(wplus());
       if (step == 0 || step == o.steps) (step == 0 ? err_start : err_end) += guide_error(out);
@@ -139,6 +209,9 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   fit.guide_error_start = err_start / std::max(1.0, texels_total);
   fit.guide_error = err_end / std::max(1.0, texels_total);
   fit.penetration = pen_batches > 0 ? pen_sum / pen_batches : 0.0;
+  fit.start_loss_default = S > 0 ? loss_default / double(n) : 0.0;
+  fit.start_loss = S > 0 ? loss_chosen / double(n) : 0.0;
+  fit.other_starts = other_starts;
   const Eigen::RowVectorXd mean = theta.colwise().mean();
   const Eigen::MatrixXd xc = theta.rowwise() - mean;
   // Principal axes from the n x n Gram matrix (n << D): Cov = Xcᵀ Xc / (n-1); for Gram eigenpair (σ², u),
@@ -175,6 +248,8 @@ std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   return nlohmann::json{{"styles", fit.styles},
                         {"steps", options.steps},
                         {"lr", options.lr},
+                        {"starts", options.starts},
+                        {"styles_at_other_starts", fit.other_starts},
                         {"space", options.space == ThetaPriorSpace::Z ? "z" : options.space == ThetaPriorSpace::W ? "w" : "w+"},
                         {"axes", fit.variances.size()},
                         {"total_variance", fit.total_variance},
@@ -194,6 +269,7 @@ void validate_theta_sampling(const ThetaSampling& s) {
   if (p.styles > 0) {
     if (p.steps < 1) bad("theta prior steps must be >= 1");
     if (p.batch < 1) bad("theta prior batch must be >= 1");
+    if (p.starts < 1) bad("theta prior starts must be >= 1");
     if (!(p.lr > 0 && std::isfinite(p.lr))) bad("theta prior lr must be a finite number > 0");
     if (!(p.penetration_weight >= 0 && std::isfinite(p.penetration_weight)))
       bad("theta prior penetration weight must be a finite number >= 0");

@@ -745,28 +745,33 @@ TEST(TrainersLossLog, SummarySumsResumedRunsAndAveragesTheTail) {
   EXPECT_THROW(train::summarise_loss_log(p.string()), std::runtime_error);
 }
 
+// A texture whose guides are G's output for theta ([1, theta_ws, w_dim]), nearest-upsampled to R so that
+// make_batch's downsampling gives them back; residual channels 0.
+static GeometryTexture guide_texture_of(model::PermModel& m, const nn::Tensor& theta) {
+  const model::PermConfig& cfg = m.config();
+  const int g = cfg.guide_resolution(), R = cfg.texture_resolution();
+  const model::TextureOutput out = m.guide().synthesize(theta);
+  GeometryTexture t;
+  t.channels = kMaxCoeffs, t.height = t.width = R;
+  t.coeffs.assign(size_t(kMaxCoeffs) * R * R, 0.f);
+  t.mask.assign(size_t(R) * R, 0);
+  for (int r = 0; r < R; ++r)
+    for (int c = 0; c < R; ++c) {
+      const int64_t src = int64_t(r * g / R) * g + c * g / R;
+      for (int k = 0; k < kGuideCoeffs; ++k) t.coeffs[(size_t(k) * R + r) * R + c] = out.image[k * g * g + src];
+      t.mask[size_t(r) * R + c] = out.mask[src] > 0.5f;
+    }
+  return t;
+}
+
 // Textures whose guides are G's own output for θ_i (nearest-upsampled to R, so make_batch's downsampling gives
 // them back; residual channels 0): inverting them must recover those guides, and leave G as it was.
 TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   model::PermModel m = tiny_model();
   const model::PermConfig& cfg = m.config();
-  const int g = cfg.guide_resolution(), R = cfg.texture_resolution(), nws = cfg.theta_ws(), wd = cfg.guide.w_dim;
+  const int nws = cfg.theta_ws(), wd = cfg.guide.w_dim;
   std::vector<GeometryTexture> tex;
-  for (uint64_t seed = 0; seed < 4; ++seed) {
-    const nn::Tensor theta = m.sample_theta(100 + seed).reshape({1, nws, wd});
-    const model::TextureOutput out = m.guide().synthesize(theta);
-    GeometryTexture t;
-    t.channels = kMaxCoeffs, t.height = t.width = R;
-    t.coeffs.assign(size_t(kMaxCoeffs) * R * R, 0.f);
-    t.mask.assign(size_t(R) * R, 0);
-    for (int r = 0; r < R; ++r)
-      for (int c = 0; c < R; ++c) {
-        const int64_t src = int64_t(r * g / R) * g + c * g / R;
-        for (int k = 0; k < kGuideCoeffs; ++k) t.coeffs[(size_t(k) * R + r) * R + c] = out.image[k * g * g + src];
-        t.mask[size_t(r) * R + c] = out.mask[src] > 0.5f;
-      }
-    tex.push_back(std::move(t));
-  }
+  for (uint64_t seed = 0; seed < 4; ++seed) tex.push_back(guide_texture_of(m, m.sample_theta(100 + seed).reshape({1, nws, wd})));
   const train::TrainingPool pool = train::TrainingPool::from_textures(tex);
   std::vector<std::vector<float>> before;
   for (const auto& p : m.guide().parameters()) before.emplace_back(p.param->value.data(), p.param->value.data() + p.param->value.numel());
@@ -840,4 +845,48 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   EXPECT_THROW(train::fit_theta_prior(m, pool, bad), std::invalid_argument);
   bad = {}, bad.lr = -1;
   EXPECT_THROW(train::fit_theta_prior(m, pool, bad), std::invalid_argument);
+}
+
+// Multi-start inversions: styles that are G's outputs for two of the shared candidate draws must start at
+// those draws (their guides exactly, not w_avg's), and the chosen start's loss is never above the default's.
+TEST_F(Trainers, ThetaPriorInversionsStartAtTheBestCandidate) {
+  model::PermModel m = tiny_model();
+  const int nws = m.config().theta_ws(), wd = m.config().guide.w_dim;
+  const train::ThetaStartCandidates cand = train::theta_start_candidates(m, 8);
+  ASSERT_EQ(cand.z.shape(), (nn::Shape{8, m.config().guide.z_dim}));
+  ASSERT_EQ(cand.ws.shape(), (nn::Shape{8, nws, wd}));
+  // A fixed seed per index: a longer list starts with the same draws.
+  const train::ThetaStartCandidates more = train::theta_start_candidates(m, 12);
+  ASSERT_EQ(0, std::memcmp(cand.z.data(), more.z.data(), 4 * size_t(cand.z.numel())));
+  std::vector<GeometryTexture> tex;
+  for (int c : {2, 5}) {
+    nn::Tensor theta({1, nws, wd});
+    std::copy(cand.ws.data() + int64_t(c) * nws * wd, cand.ws.data() + int64_t(c + 1) * nws * wd, theta.data());
+    tex.push_back(guide_texture_of(m, theta));
+  }
+  const train::TrainingPool pool = train::TrainingPool::from_textures(tex);
+  train::ThetaPriorOptions o;
+  o.styles = 2, o.batch = 2, o.steps = 1, o.space = train::ThetaPriorSpace::W;
+  const train::ThetaPriorFit one = train::fit_theta_prior(m, pool, o);
+  EXPECT_EQ(one.other_starts, 0u);
+  EXPECT_GT(one.guide_error_start, 0);
+  o.starts = 8;
+  const train::ThetaPriorFit best = train::fit_theta_prior(m, pool, o);
+  EXPECT_EQ(best.other_starts, 2u);
+  EXPECT_LT(best.start_loss, 0.5 * best.start_loss_default);
+  EXPECT_LT(best.guide_error_start, 1e-3 * one.guide_error_start) << one.guide_error_start << " vs " << best.guide_error_start;
+  // In W+ the same, and in Z the candidates are the draws' z (Z starts at a per-style draw otherwise).
+  o.space = train::ThetaPriorSpace::WPlus;
+  EXPECT_LT(train::fit_theta_prior(m, pool, o).guide_error_start, 1e-3 * one.guide_error_start);
+  o.space = train::ThetaPriorSpace::Z;
+  const train::ThetaPriorFit z = train::fit_theta_prior(m, pool, o);
+  EXPECT_EQ(z.other_starts, 2u);
+  EXPECT_LT(z.guide_error_start, 1e-3 * one.guide_error_start);
+  // Fewer candidates than the matching draw's index: never worse than the default start.
+  o.space = train::ThetaPriorSpace::W, o.starts = 2;
+  const train::ThetaPriorFit few = train::fit_theta_prior(m, pool, o);
+  EXPECT_LE(few.start_loss, few.start_loss_default);
+  o.starts = 0;
+  EXPECT_THROW(train::fit_theta_prior(m, pool, o), std::invalid_argument);
+  EXPECT_THROW(train::theta_start_candidates(m, -1), std::invalid_argument);
 }

@@ -280,10 +280,13 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
     # In Z (--space z) every sample is a mapping output, truncated toward w_avg as published.
     zf = tmp_path / "z.safetensors"
     r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(src), str(zf), "--pool-dir", str(pool),
-                        "--pool", "4", "--styles", "4", "--steps", "10", "--space", "z"],
+                        "--pool", "4", "--styles", "4", "--steps", "10", "--space", "z", "--starts", "6"],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     zm = perm.Model.load(str(zf))
+    zrec = json.loads(zm.metadata["training"])["theta_prior"]
+    assert zrec["starts"] == 6 and 0 <= zrec["styles_at_other_starts"] <= 4, zrec
+    assert rec["starts"] == 1 and rec["styles_at_other_starts"] == 0, rec
     assert zm.theta_prior_space() == "z" and zm.theta_prior()[0].shape == (zm.z_dim,)
     t = np.asarray(zm.sample_theta(4))
     assert np.allclose(t, t[0]) and t.shape == (zm.theta_ws, zm.w_dim)  # one mapping output on every layer
@@ -302,6 +305,7 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
         (["--pool-dir", str(pool), "--steps", "0", "--force"], "--steps must be >= 1"),
         (["--pool-dir", str(pool), "--lr", "-1", "--force"], "--lr must be"),
         (["--pool-dir", str(pool), "--penetration-weight", "-1", "--force"], "--penetration-weight must be"),
+        (["--pool-dir", str(pool), "--starts", "0", "--force"], "--starts must be >= 1"),
         (["--pool-dir", str(pool), "--space", "q", "--force"], "--space must be w+, w or z"),
         (["--pool-dir", str(pool), "--weights", "f8", "--force"], "--weights"),
     ]
@@ -332,6 +336,7 @@ def test_train_guide_refits_or_drops_the_theta_prior(perm_cli, trained, tmp_path
     # The whole sampling recipe from the trainer's options: a kernel prior in W and the rejection rule.
     r = subprocess.run([perm_cli] + base + ["--out", str(tmp_path / "recipe"), "--theta-prior-styles", "3",
                         "--theta-prior-space", "w", "--theta-prior-steps", "4", "--theta-prior-bandwidth", "0.5",
+                        "--theta-prior-starts", "5",
                         "--theta-prior-penetration-weight", "100", "--theta-rejection-share", "0.3",
                         "--theta-rejection-centre-tries", "2", "--theta-rejection-shrink", "0.7"],
                        capture_output=True, text=True, timeout=300)
@@ -343,11 +348,13 @@ def test_train_guide_refits_or_drops_the_theta_prior(perm_cli, trained, tmp_path
                                    "centre_tries": 2, "shrink": pytest.approx(0.7)}
     tr = json.loads(m.metadata["training"])
     assert tr["theta_prior"]["space"] == "w" and tr["theta_prior"]["steps"] == 4, tr["theta_prior"]
+    assert tr["theta_prior"]["starts"] == 5, tr["theta_prior"]
     assert tr["theta_prior"]["penetration_weight"] == pytest.approx(100)
     assert tr["theta_rejection"]["centre_tries"] == 2, tr
     # Bad recipes are refused before any training.
     for extra, msg in [(["--theta-prior-space", "q"], "--theta-prior-space must be w+, w or z"),
                        (["--theta-prior-styles", "1"], "needs >= 2 styles"),
+                       (["--theta-prior-styles", "3", "--theta-prior-starts", "0"], "starts must be >= 1"),
                        (["--theta-rejection-share", "1.5"], "max_share must be in [0, 1)"),
                        (["--theta-rejection-share", "0.1", "--theta-rejection-centre-tries", "40"], "centre_tries")]:
         bad = tmp_path / ("bad" + str(len(msg)))

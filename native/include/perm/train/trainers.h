@@ -136,6 +136,11 @@ struct ThetaPriorOptions {
   // > 0: a kernel prior (PermModel::set_theta_prior): the inversions are its centres, the Gaussian's axes
   // times this its spread around each. 0: one Gaussian.
   float kernel_bandwidth = 0.f;
+  // Candidate starts per inversion: the default start (W / W+: the mapping's w_avg; Z: a per-style N(0, I)
+  // draw) and starts - 1 mapping draws shared by all styles (a fixed seed). Each style starts at the one whose
+  // G output has the lowest inversion loss (L1 of the guides + mask_weight · mask L1, no penetration): Adam
+  // from w_avg stays in its basin, and long haircuts came out short from there. 1: the default start only.
+  int starts = 1;
 };
 struct ThetaPriorFit {
   std::vector<float> mean, axes;  // [D], [k, D] with D = w_dim (W), theta_ws * w_dim (W+) or z_dim (Z)
@@ -145,8 +150,18 @@ struct ThetaPriorFit {
   double total_variance = 0;
   double guide_error_start = 0, guide_error = 0;
   double penetration = 0;  // the penetration term at the inversions (mean over batches; 0 without a head)
+  // The inversion loss (no penetration term) at the default start and at the chosen start, mean over styles,
+  // and how many styles took another start than the default.
+  double start_loss_default = 0, start_loss = 0;
+  size_t other_starts = 0;
   size_t styles = 0;
 };
+// The shared candidate starts of the inversions (ThetaPriorOptions::starts - 1 of them): z_c ~ N(0, I) from a
+// fixed seed per index c, and their mapping outputs (ψ 1). z: [count, z_dim]; ws: [count, theta_ws, w_dim].
+struct ThetaStartCandidates {
+  nn::Tensor z, ws;
+};
+ThetaStartCandidates theta_start_candidates(model::PermModel& model, int count);
 // head (optional): sets the model's guide roots and turns the penetration term on.
 ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool, const ThetaPriorOptions& options = {},
                               const Head* head = nullptr);
