@@ -423,8 +423,8 @@ void register_model_commands(CLI::App& app) {
       }
       job.model.set_theta_rejection(rule.get());
       const double n = std::max(1, *probe);
-      nlohmann::json entry{{"max_share", rule->max_share}, {"margin", rule->margin}, {"max_tries", rule->max_tries},
-                           {"centre_tries", rule->centre_tries}, {"shrink", rule->shrink}, {"probe_seeds", *probe}};
+      nlohmann::json entry = nlohmann::json::parse(train::theta_rejection_record(*rule));
+      entry["probe_seeds"] = *probe;
       if (*probe > 0) {
         entry["first_draw_pass_rate"] = double(pass) / n;
         entry["mean_draws"] = double(draws) / n;

@@ -288,12 +288,15 @@ std::string apply_theta_sampling(model::PermModel& model, const TrainingPool& po
   else
     model.set_theta_prior({}, {});
   if (s.reject) model.set_theta_rejection(&s.rejection);
-  if (model.has_theta_rejection()) {  // the new rule, or the one the model had
-    const auto& r = model.theta_rejection();
-    out["theta_rejection"] = {{"max_share", r.max_share}, {"margin", r.margin}, {"max_tries", r.max_tries},
-                              {"centre_tries", r.centre_tries}, {"shrink", r.shrink}};
-  }
+  if (model.has_theta_rejection())  // the new rule, or the one the model had
+    out["theta_rejection"] = nlohmann::json::parse(theta_rejection_record(model.theta_rejection()));
   return out.dump();
+}
+
+std::string theta_rejection_record(const model::PermModel::ThetaRejection& r) {
+  return nlohmann::json{{"max_share", r.max_share}, {"margin", r.margin}, {"max_tries", r.max_tries},
+                        {"centre_tries", r.centre_tries}, {"shrink", r.shrink}}
+      .dump();
 }
 
 }  // namespace perm::train

@@ -185,6 +185,8 @@ void validate_theta_sampling(const ThetaSampling& s);
 // "theta_rejection": {max_share, margin, max_tries, centre_tries, shrink} | null} as JSON text.
 std::string apply_theta_sampling(model::PermModel& model, const TrainingPool& pool, const ThetaSampling& s,
                                  const Head& head);
+// The rule's record in a model's training metadata: {max_share, margin, max_tries, centre_tries, shrink}.
+std::string theta_rejection_record(const model::PermModel::ThetaRejection& rule);
 
 // ---- trainers ----------------------------------------------------------------------------------------------
 
