@@ -26,9 +26,14 @@ def knn_radii(x, k):
     return d[:, k]  # column 0 is the point itself
 
 
-def coverage(q, x, r):
+def covered(q, x, r):
+    """Per row of q: whether it lies in some x's k-NN ball (radius r)."""
     d = np.linalg.norm(q[:, None, :] - x[None, :, :], axis=2)
-    return float((d <= r[None, :]).any(axis=1).mean())
+    return (d <= r[None, :]).any(axis=1)
+
+
+def coverage(q, x, r):
+    return float(covered(q, x, r).mean())
 
 
 def precision_recall(real, fake, k):
@@ -37,7 +42,9 @@ def precision_recall(real, fake, k):
 
 
 def analyse(report, k=3):
-    """{"names", "held_out_mean", "held_out_sd", "psi": [{psi, precision, recall, z, sd_share, without}]}."""
+    """{"names", "held_out_mean", "held_out_sd", "psi": [{psi, precision, recall, z, sd_share, without, covered}]}.
+
+    covered: per held-out style, the share of sample sets that cover it (recall is their mean)."""
     try:
         held = report["held_out"]["descriptors"]
         names = list(held["names"])
@@ -66,11 +73,14 @@ def analyse(report, k=3):
             return tuple(float(np.mean([x[i] for x in prs])) for i in range(2))
 
         p, r = mean_pr(list(range(len(names))))
+        # Per held-out style: the share of sample sets whose k-NN balls cover it (their mean is the recall).
+        hit = np.mean([covered(real_s, f, knn_radii(f, k)) for f in sets], axis=0)
         without = {}
         for j, n in enumerate(names):
             without[n] = mean_pr([i for i in range(len(names)) if i != j])
         out["psi"].append({"psi": s["psi"], "precision": p, "recall": r, "z": fake_s.mean(axis=0).tolist(),
-                           "sd_share": fake_s.std(axis=0).tolist(), "without": without})
+                           "sd_share": fake_s.std(axis=0).tolist(), "without": without,
+                           "covered": hit.tolist()})
     return out
 
 
@@ -136,6 +146,15 @@ def main(argv=None):
         cells = ["%3d: %5.0f %5.1f cm" % (c, m, 100 * ln) for _, c, m, ln in b["psi"]]
         n, m, ln = b["held_out"]
         print("  [%.2f, %.2f)  %3d: %5.0f %5.1f cm   %s" % (lo, min(hi, 1.0), n, m, 100 * ln, "   ".join(cells)))
+    # Which held-out styles recall misses: those covered per band (a band the samples never reach caps recall).
+    curl = np.asarray(report["held_out"]["descriptors"]["rows"], dtype=float)[:, names.index("curl_ratio")] \
+        if "curl_ratio" in names else None
+    if curl is not None:
+        print("\nheld-out styles covered (recall's share) by curl-ratio band")
+        for lo, hi in CURL_BANDS:
+            sel = (curl >= lo) & (curl < hi)
+            cells = ["psi %.2f: %4.1f" % (q["psi"], float(np.asarray(q["covered"])[sel].sum())) for q in res["psi"]]
+            print("  [%.2f, %.2f)  %3d held out   %s" % (lo, min(hi, 1.0), int(sel.sum()), "   ".join(cells)))
     return 0
 
 

@@ -130,6 +130,7 @@ def test_json_keeps_per_style_descriptors_and_the_script_recomputes_the_report(c
     for q, s in zip(res["psi"], j["samples"]):
         assert q["precision"] == pytest.approx(s["precision"]) and q["recall"] == pytest.approx(s["recall"])
         assert set(q["without"]) == set(names)
+        assert len(q["covered"]) == 4 and np.mean(q["covered"]) == pytest.approx(s["recall"])
     # Section 3's curls-kept figures are in the JSON too.
     vc = j["vae_curls"]
     assert vc["styles"] == 4 and 0 <= vc["curly"] <= 4 and vc["curl_ratio_gt"] >= 0
