@@ -343,7 +343,8 @@ void register_model_commands(CLI::App& app) {
       if (p->styles < 2) throw std::invalid_argument("fit-theta-prior: --styles must be >= 2");
       if (p->theta.steps < 1) throw std::invalid_argument("fit-theta-prior: --steps must be >= 1");
       if (p->theta.batch < 1) throw std::invalid_argument("fit-theta-prior: --batch must be >= 1");
-      if (p->theta.starts < 1) throw std::invalid_argument("fit-theta-prior: --starts must be >= 1");
+      if (p->theta.starts < 1 || p->theta.starts > train::kMaxThetaStarts)
+        throw std::invalid_argument("fit-theta-prior: --starts must be in [1, " + std::to_string(train::kMaxThetaStarts) + "]");
       if (!(p->theta.lr > 0 && std::isfinite(p->theta.lr)))
         throw std::invalid_argument("fit-theta-prior: --lr must be a finite number > 0");
       if (!(p->theta.mask_weight >= 0 && std::isfinite(p->theta.mask_weight)))

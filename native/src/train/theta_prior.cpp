@@ -35,7 +35,8 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   if (o.styles < 2) throw std::invalid_argument("theta prior: needs at least 2 styles (got " + std::to_string(o.styles) + ")");
   if (o.steps < 1) throw std::invalid_argument("theta prior: steps must be >= 1");
   if (o.batch < 1) throw std::invalid_argument("theta prior: batch must be >= 1");
-  if (o.starts < 1) throw std::invalid_argument("theta prior: starts must be >= 1");
+  if (o.starts < 1 || o.starts > kMaxThetaStarts)
+    throw std::invalid_argument("theta prior: starts must be in [1, " + std::to_string(kMaxThetaStarts) + "] (got " + std::to_string(o.starts) + ")");
   if (!(o.lr > 0 && std::isfinite(o.lr))) throw std::invalid_argument("theta prior: lr must be a finite number > 0");
   if (!(o.kernel_bandwidth >= 0 && std::isfinite(o.kernel_bandwidth)))
     throw std::invalid_argument("theta prior: the kernel bandwidth must be a finite number >= 0");
@@ -269,7 +270,7 @@ void validate_theta_sampling(const ThetaSampling& s) {
   if (p.styles > 0) {
     if (p.steps < 1) bad("theta prior steps must be >= 1");
     if (p.batch < 1) bad("theta prior batch must be >= 1");
-    if (p.starts < 1) bad("theta prior starts must be >= 1");
+    if (p.starts < 1 || p.starts > kMaxThetaStarts) bad("theta prior starts must be in [1, " + std::to_string(kMaxThetaStarts) + "]");
     if (!(p.lr > 0 && std::isfinite(p.lr))) bad("theta prior lr must be a finite number > 0");
     if (!(p.penetration_weight >= 0 && std::isfinite(p.penetration_weight)))
       bad("theta prior penetration weight must be a finite number >= 0");

@@ -888,5 +888,7 @@ TEST_F(Trainers, ThetaPriorInversionsStartAtTheBestCandidate) {
   EXPECT_LE(few.start_loss, few.start_loss_default);
   o.starts = 0;
   EXPECT_THROW(train::fit_theta_prior(m, pool, o), std::invalid_argument);
+  o.starts = train::kMaxThetaStarts + 1;
+  EXPECT_THROW(train::fit_theta_prior(m, pool, o), std::invalid_argument);
   EXPECT_THROW(train::theta_start_candidates(m, -1), std::invalid_argument);
 }

@@ -305,7 +305,8 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
         (["--pool-dir", str(pool), "--steps", "0", "--force"], "--steps must be >= 1"),
         (["--pool-dir", str(pool), "--lr", "-1", "--force"], "--lr must be"),
         (["--pool-dir", str(pool), "--penetration-weight", "-1", "--force"], "--penetration-weight must be"),
-        (["--pool-dir", str(pool), "--starts", "0", "--force"], "--starts must be >= 1"),
+        (["--pool-dir", str(pool), "--starts", "0", "--force"], "--starts must be in [1, 4096]"),
+        (["--pool-dir", str(pool), "--starts", "5000", "--force"], "--starts must be in [1, 4096]"),
         (["--pool-dir", str(pool), "--space", "q", "--force"], "--space must be w+, w or z"),
         (["--pool-dir", str(pool), "--weights", "f8", "--force"], "--weights"),
     ]
@@ -354,7 +355,7 @@ def test_train_guide_refits_or_drops_the_theta_prior(perm_cli, trained, tmp_path
     # Bad recipes are refused before any training.
     for extra, msg in [(["--theta-prior-space", "q"], "--theta-prior-space must be w+, w or z"),
                        (["--theta-prior-styles", "1"], "needs >= 2 styles"),
-                       (["--theta-prior-styles", "3", "--theta-prior-starts", "0"], "starts must be >= 1"),
+                       (["--theta-prior-styles", "3", "--theta-prior-starts", "0"], "starts must be in [1, 4096]"),
                        (["--theta-rejection-share", "1.5"], "max_share must be in [0, 1)"),
                        (["--theta-rejection-share", "0.1", "--theta-rejection-centre-tries", "40"], "centre_tries")]:
         bad = tmp_path / ("bad" + str(len(msg)))

@@ -124,6 +124,8 @@ std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, 
 // term (guide_penetration, GanOptions' weight and margin; weight 0: off), as the GAN trains with it: without
 // it, inversions 15 mm off their guides put hair inside the head.
 enum class ThetaPriorSpace { WPlus, W, Z };
+// Candidate starts are kept with their G outputs (~40 KB each for the compact G): a bound on the memory.
+constexpr int kMaxThetaStarts = 4096;
 struct ThetaPriorOptions {
   size_t styles = 256;
   int steps = 150;
@@ -140,7 +142,7 @@ struct ThetaPriorOptions {
   // draw) and starts - 1 mapping draws shared by all styles (a fixed seed). Each style starts at the one whose
   // G output has the lowest inversion loss (L1 of the guides + mask_weight · mask L1, no penetration): Adam
   // from w_avg stays in its basin, and long haircuts came out short from there. 1: the default start only.
-  int starts = 1;
+  int starts = 1;  // in [1, kMaxThetaStarts]
 };
 struct ThetaPriorFit {
   std::vector<float> mean, axes;  // [D], [k, D] with D = w_dim (W), theta_ws * w_dim (W+) or z_dim (Z)
