@@ -150,7 +150,7 @@ def main(argv=None):
     curl = np.asarray(report["held_out"]["descriptors"]["rows"], dtype=float)[:, names.index("curl_ratio")] \
         if "curl_ratio" in names else None
     if curl is not None:
-        print("\nheld-out styles covered (recall's share) by curl-ratio band")
+        print("\nheld-out styles covered, by curl ratio (recall is the mean share covered)")
         for lo, hi in CURL_BANDS:
             sel = (curl >= lo) & (curl < hi)
             cells = ["psi %.2f: %4.1f" % (q["psi"], float(np.asarray(q["covered"])[sel].sum())) for q in res["psi"]]

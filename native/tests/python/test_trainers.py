@@ -414,7 +414,8 @@ def test_probe_vae_script_assembles_the_init_model_with_one_vae_checkpoint(perm_
     m = perm.Model.load(str(probe / "perm_tiny.safetensors"))
     tr = json.loads(m.metadata["training"])
     assert tr["finetune"][0]["steps"] == STEPS and tr["beta_prior"]["mixture_components"] == 1, tr
-    assert (probe / "descriptors.txt").read_text().count("curl-ratio band") == 1
+    text = (probe / "descriptors.txt").read_text()
+    assert text.count("curl-ratio band") == 1 and text.count("held-out styles covered, by curl ratio") == 1, text
     assert src.stat().st_mtime_ns == before  # the run is left as it was
     r = subprocess.run(["bash", str(SCRIPTS / "probe_vae.sh"), str(out), "7", str(src), str(tmp_path / "p7")],
                        env=env, capture_output=True, text=True, timeout=60)
