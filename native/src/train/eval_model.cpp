@@ -60,7 +60,7 @@ StyleDescriptor style_descriptor(const Strands& s, const float c[3]) {
   const size_t n = s.num_strands();
   if (n == 0) return d;
   // Serial double sums: the same bits whatever the thread count.
-  double len_sum = 0, len_sq = 0, vol_sum = 0, curv_sum = 0, chord_sum = 0, asym = 0, spread = 0;
+  double len_sum = 0, len_sq = 0, vol_sum = 0, curv_sum = 0, chord_sum = 0, reach_sum = 0, asym = 0, spread = 0;
   size_t vol_n = 0, curv_n = 0, chord_n = 0, crown_n = 0;
   float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
   const double crown_sin = std::sin(M_PI / 4);  // root elevation >= 45° above the centre
@@ -72,6 +72,7 @@ StyleDescriptor style_descriptor(const Strands& s, const float c[3]) {
     for (size_t q = 1; q < m; ++q) len += dist3(p + 3 * q, p + 3 * (q - 1));
     len_sum += len;
     len_sq += len * len;
+    reach_sum += dist3(p + 3 * (m - 1), p);
     const double r0 = dist3(p, c);
     for (size_t q = 0; q < m; ++q) {
       vol_sum += dist3(p + 3 * q, c) - r0;
@@ -99,6 +100,7 @@ StyleDescriptor style_descriptor(const Strands& s, const float c[3]) {
   const double nn = double(n);
   d.length_mean = len_sum / nn;
   d.length_spread = std::sqrt(std::max(0.0, len_sq / nn - d.length_mean * d.length_mean));
+  d.chord_mean = reach_sum / nn;
   d.volume_offset = vol_n ? vol_sum / double(vol_n) : 0.0;
   if (vol_n) {
     const double ex = double(hi[0]) - lo[0], ey = double(hi[1]) - lo[1], ez = double(hi[2]) - lo[2];
@@ -365,6 +367,7 @@ StyleDescriptor mean_descriptor(const std::vector<StyleDescriptor>& d) {
   const Eigen::RowVectorXd v = descriptor_matrix(d).colwise().mean();
   m.length_mean = v[0], m.length_spread = v[1], m.volume_offset = v[2], m.volume_extent = v[3];
   m.curvature_mean = v[4], m.curl_ratio = v[5], m.part_asymmetry = v[6], m.part_spread = v[7];
+  for (const StyleDescriptor& x : d) m.chord_mean += x.chord_mean / double(d.size());
   return m;
 }
 
@@ -665,6 +668,7 @@ int codec64_index(const CodecEval& c) {
 
 std::string descriptor_line(const char* what, const StyleDescriptor& d) {
   return std::string(what) + fmt(" length %.1f", 100 * d.length_mean) + fmt(" ± %.1f cm", 100 * d.length_spread) +
+         fmt(" (root to tip %.1f cm)", 100 * d.chord_mean) +
          fmt(", volume %.2f cm", 100 * d.volume_offset) + fmt(" / extent %.1f cm", 100 * d.volume_extent) +
          fmt(", curvature %.4f 1/mm", 1e-3 * d.curvature_mean) + fmt(", curl %.3f", d.curl_ratio) +
          fmt(", part %+.3f", d.part_asymmetry) + fmt(" / %+.3f", d.part_spread);
@@ -796,6 +800,7 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
     json j;
     const auto v = d.values();
     for (int i = 0; i < StyleDescriptor::kSize; ++i) j[StyleDescriptor::names()[size_t(i)]] = v[size_t(i)];
+    j["chord_mean"] = d.chord_mean;  // reported, not scored
     return j;
   };
   // Per-style rows: {"names": [...], "rows": [[...], ...]} (SI units), compact enough to keep in the file.

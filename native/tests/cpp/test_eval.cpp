@@ -65,6 +65,7 @@ TEST(Eval, DescriptorOfStraightStrandsHasNoCurlAndTheirLength) {
   const Strands s = straight(ring_roots(40, 0.3), 0.2f);
   const StyleDescriptor d = train::style_descriptor(s, kOrigin);
   EXPECT_NEAR(d.length_mean, 0.2, 1e-5);
+  EXPECT_NEAR(d.chord_mean, 0.2, 1e-5) << "straight strands reach as far as they are long";
   EXPECT_NEAR(d.length_spread, 0.0, 1e-5);
   EXPECT_NEAR(d.curl_ratio, 0.0, 1e-6) << "straight strands: chord = arc length";
   EXPECT_NEAR(d.curvature_mean, 0.0, 0.1) << "straight strands: no curvature (1/m; float rounding only)";
@@ -79,6 +80,9 @@ TEST(Eval, DescriptorGrowsWithLengthAndCurls) {
   EXPECT_GT(long_d.volume_extent, short_d.volume_extent);
   const StyleDescriptor curly = train::style_descriptor(helices(roots, 0.2f), kOrigin);
   EXPECT_GT(curly.curl_ratio, 0.3) << "helices: arc length well above the chord";
+  // The chord is what the curl ratio compares with: mean chord / arc length = 1 - curl ratio (equal lengths).
+  EXPECT_NEAR(curly.chord_mean / curly.length_mean, 1.0 - curly.curl_ratio, 1e-4);
+  EXPECT_LT(curly.chord_mean, 0.7 * curly.length_mean);
   EXPECT_GT(curly.curvature_mean, 100.0) << "a 5 mm helix has curvature ~ 1/(5 mm)·(1 + pitch term)";
   // Length spread: half short, half long.
   Strands mixed = straight(ring_roots(20, 0.3), 0.1f);

@@ -131,6 +131,10 @@ def test_json_keeps_per_style_descriptors_and_the_script_recomputes_the_report(c
         assert q["precision"] == pytest.approx(s["precision"]) and q["recall"] == pytest.approx(s["recall"])
         assert set(q["without"]) == set(names)
         assert len(q["covered"]) == 4 and np.mean(q["covered"]) == pytest.approx(s["recall"])
+    # The mean root-to-tip distance is reported beside the arc length (not scored: names has 8 entries).
+    for mean in [j["held_out"]["descriptor_mean"]] + [s["descriptor_mean"] for s in j["samples"]]:
+        assert 0 < mean["chord_mean"] <= mean["length_mean"] + 1e-9, mean
+    assert "chord_mean" not in names and "root to tip" in r.stdout
     # Section 3's curls-kept figures are in the JSON too.
     vc = j["vae_curls"]
     assert vc["styles"] == 4 and 0 <= vc["curly"] <= 4 and vc["curl_ratio_gt"] >= 0

@@ -44,6 +44,10 @@ struct StyleDescriptor {
   // strand. part_asymmetry = mean of its x component (side parts: != 0); part_spread = mean of its x component
   // times the side of the root (sign of root x - c x): > 0 when hair falls away from the midline (a parting).
   double part_asymmetry = 0, part_spread = 0;
+  // m: mean root-to-tip distance. Reported beside length_mean but not one of the scored values(): a curly
+  // strand's arc length is about twice its chord, so hair that lost its curls reads "short" by arc length
+  // while reaching as far (docs/TRAINING_NETS.md, "Session 13").
+  double chord_mean = 0;
 
   static constexpr int kSize = 8;
   std::array<double, kSize> values() const;             // in the order of names()
