@@ -36,6 +36,15 @@ int channel_block(int cin) { return std::clamp(cin / 8, 1, 32); }
 
 bool is_pointwise(const ConvGeom& g) { return g.k == 1 && g.stride == 1 && g.pad == 0; }
 
+// The calling thread's column buffer, at least n floats (~2 MB: see pixel_chunk), kept between calls. Every
+// user writes all of it before reading it (im2col writes the padding zeros; the backward GEMM overwrites), so
+// it is never cleared: a fresh zeroed vector per call cost ~4 % of the compact full M in memset.
+float* column_scratch(size_t n) {
+  thread_local std::vector<float> buf;
+  if (buf.size() < n) buf.resize(n);
+  return buf.data();
+}
+
 // Visit, for channel c, kernel tap (ky,kx) and output pixels [p0,p1), the runs of output pixels of one
 // output row: fn(dst_offset, iy_valid, src_row, j_lo, j_hi, run, ix0) where output pixel j of the run
 // reads input column ix0 + j*stride (valid for j in [j_lo,j_hi)).
@@ -135,7 +144,7 @@ void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, flo
   CMap W(wm, g.cout, K, Eigen::OuterStride<>(K));
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
-    std::vector<float> col(pw ? 0 : size_t(K * chunk));
+    float* col = pw ? nullptr : column_scratch(size_t(K * chunk));
 #pragma omp for schedule(static)
     for (int64_t t = 0; t < tiles; ++t) {
       int64_t b = t / nchunks, p0 = (t % nchunks) * chunk, p1 = std::min(P, p0 + chunk), L = p1 - p0;
@@ -145,8 +154,8 @@ void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, flo
         CMap X(xb + p0, K, L, Eigen::OuterStride<>(P));
         Y.noalias() = W * X;
       } else {
-        im2col(g, xb, 0, g.cin, p0, p1, col.data());
-        CMap C(col.data(), K, L, Eigen::OuterStride<>(L));
+        im2col(g, xb, 0, g.cin, p0, p1, col);
+        CMap C(col, K, L, Eigen::OuterStride<>(L));
         Y.noalias() = W * C;
       }
     }
@@ -161,7 +170,7 @@ void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* 
   const bool pw = is_pointwise(g);
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
-    std::vector<float> col(pw ? 0 : size_t(cb * kk * chunk));
+    float* col = pw ? nullptr : column_scratch(size_t(cb * kk * chunk));
 #pragma omp for schedule(static)
     for (int64_t t = 0; t < tiles; ++t) {
       int64_t b = t / nblocks;
@@ -177,9 +186,9 @@ void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* 
           MMap X(gxb + c0 * P + p0, rows, L, Eigen::OuterStride<>(P));
           X.noalias() = Wt.transpose() * G;
         } else {
-          MMap C(col.data(), rows, L, Eigen::OuterStride<>(L));
+          MMap C(col, rows, L, Eigen::OuterStride<>(L));
           C.noalias() = Wt.transpose() * G;
-          col2im(g, col.data(), c0, c1, p0, p1, gxb);
+          col2im(g, col, c0, c1, p0, p1, gxb);
         }
       }
     }
@@ -194,7 +203,7 @@ void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float*
   const bool pw = is_pointwise(g);
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
-    std::vector<float> col(pw ? 0 : size_t(cb * kk * chunk));
+    float* col = pw ? nullptr : column_scratch(size_t(cb * kk * chunk));
 #pragma omp for schedule(static)
     for (int64_t t = 0; t < nblocks; ++t) {
       int c0 = int(t * cb), c1 = std::min(g.cin, c0 + cb);
@@ -209,8 +218,8 @@ void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float*
             CMap X(xb + c0 * P + p0, rows, L, Eigen::OuterStride<>(P));
             GW.noalias() += G * X.transpose();
           } else {
-            im2col(g, xb, c0, c1, p0, p1, col.data());
-            CMap C(col.data(), rows, L, Eigen::OuterStride<>(L));
+            im2col(g, xb, c0, c1, p0, p1, col);
+            CMap C(col, rows, L, Eigen::OuterStride<>(L));
             GW.noalias() += G * C.transpose();
           }
         }
