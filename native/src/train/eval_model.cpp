@@ -60,7 +60,7 @@ StyleDescriptor style_descriptor(const Strands& s, const float c[3]) {
   const size_t n = s.num_strands();
   if (n == 0) return d;
   // Serial double sums: the same bits whatever the thread count.
-  double len_sum = 0, len_sq = 0, vol_sum = 0, curv_sum = 0, chord_sum = 0, reach_sum = 0, asym = 0, spread = 0;
+  double len_sum = 0, len_sq = 0, vol_sum = 0, curv_sum = 0, chord_ratio_sum = 0, chord_sum = 0, asym = 0, spread = 0;
   size_t vol_n = 0, curv_n = 0, chord_n = 0, crown_n = 0;
   float lo[3] = {INFINITY, INFINITY, INFINITY}, hi[3] = {-INFINITY, -INFINITY, -INFINITY};
   const double crown_sin = std::sin(M_PI / 4);  // root elevation >= 45° above the centre
@@ -72,7 +72,7 @@ StyleDescriptor style_descriptor(const Strands& s, const float c[3]) {
     for (size_t q = 1; q < m; ++q) len += dist3(p + 3 * q, p + 3 * (q - 1));
     len_sum += len;
     len_sq += len * len;
-    reach_sum += dist3(p + 3 * (m - 1), p);
+    chord_sum += dist3(p + 3 * (m - 1), p);
     const double r0 = dist3(p, c);
     for (size_t q = 0; q < m; ++q) {
       vol_sum += dist3(p + 3 * q, c) - r0;
@@ -82,7 +82,7 @@ StyleDescriptor style_descriptor(const Strands& s, const float c[3]) {
     for (size_t q = 1; q + 1 < m; ++q) curv_sum += curvature(p + 3 * (q - 1), p + 3 * q, p + 3 * (q + 1));
     if (m >= 3) curv_n += m - 2;
     if (len > 0) {
-      chord_sum += dist3(p + 3 * (m - 1), p) / len;
+      chord_ratio_sum += dist3(p + 3 * (m - 1), p) / len;
       ++chord_n;
     }
     const double vx = double(p[0]) - c[0], vy = double(p[1]) - c[1], vz = double(p[2]) - c[2];
@@ -100,14 +100,14 @@ StyleDescriptor style_descriptor(const Strands& s, const float c[3]) {
   const double nn = double(n);
   d.length_mean = len_sum / nn;
   d.length_spread = std::sqrt(std::max(0.0, len_sq / nn - d.length_mean * d.length_mean));
-  d.chord_mean = reach_sum / nn;
+  d.chord_mean = chord_sum / nn;
   d.volume_offset = vol_n ? vol_sum / double(vol_n) : 0.0;
   if (vol_n) {
     const double ex = double(hi[0]) - lo[0], ey = double(hi[1]) - lo[1], ez = double(hi[2]) - lo[2];
     d.volume_extent = std::sqrt(ex * ex + ey * ey + ez * ez);
   }
   d.curvature_mean = curv_n ? curv_sum / double(curv_n) : 0.0;
-  d.curl_ratio = chord_n ? 1.0 - chord_sum / double(chord_n) : 0.0;
+  d.curl_ratio = chord_n ? 1.0 - chord_ratio_sum / double(chord_n) : 0.0;
   if (crown_n) d.part_asymmetry = asym / double(crown_n), d.part_spread = spread / double(crown_n);
   return d;
 }

@@ -140,8 +140,9 @@ struct ThetaPriorOptions {
   float kernel_bandwidth = 0.f;
   // Candidate starts per inversion: the default start (W / W+: the mapping's w_avg; Z: a per-style N(0, I)
   // draw) and starts - 1 mapping draws shared by all styles (a fixed seed). Each style starts at the one whose
-  // G output has the lowest inversion loss (L1 of the guides + mask_weight · mask L1, no penetration): Adam
-  // from w_avg stays in its basin, and long haircuts came out short from there. 1: the default start only.
+  // G output has the lowest inversion loss (L1 of the guides + mask_weight · mask L1, no penetration), so
+  // that Adam need not climb out of w_avg's basin. 1: the default start only (docs/TRAINING_NETS.md
+  // "Session 13": 256 starts end 0.8 mm closer and sample no better).
   int starts = 1;  // in [1, kMaxThetaStarts]
 };
 struct ThetaPriorFit {
