@@ -62,6 +62,11 @@ void print_info(const std::string& path) {
                 "inside the head (at most %d draws, %d around one kernel centre, its bandwidth x %.2f per redraw)\n",
                 100 * m.theta_rejection().max_share, 1000 * m.theta_rejection().margin, m.theta_rejection().max_tries,
                 m.theta_rejection().centre_tries, m.theta_rejection().shrink);
+  if (m.has_beta_rejection())
+    std::printf("  beta rejection: random beta are redrawn for their theta while more than %.1f %% of the hair "
+                "strands at the guide roots are shorter than %.1f cm, %.1f mm inside the head or flung out (at most %d "
+                "draws)\n", 100 * m.beta_rejection().max_share, 100 * m.beta_rejection().min_length,
+                1000 * m.beta_rejection().margin, m.beta_rejection().max_tries);
   std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
               c.centroid[1], c.centroid[2], c.bounds.u_min, c.bounds.u_max, c.bounds.v_min, c.bounds.v_max);
   for (const char* key : {"frame", "units", "source", "licence", "metrics"}) {
@@ -253,7 +258,7 @@ struct PriorJob {
 }  // namespace
 
 void register_model_commands(CLI::App& app) {
-  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert, fit-beta-prior, fit-theta-prior, set-theta-rejection");
+  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert, fit-beta-prior, fit-theta-prior, set-theta-rejection, set-beta-rejection");
   model->require_subcommand(1);
   {
     auto* info = model->add_subcommand("info", "Describe a model file (configuration, sizes, metadata)");
@@ -438,6 +443,69 @@ void register_model_commands(CLI::App& app) {
       if (*probe > 0)
         std::printf("  %d seeds at psi 1: %.0f %% of first draws pass, %.2f draws per seed, guides inside after: "
                     "%.2f %%\n", *probe, 100.0 * double(pass) / n, double(draws) / n, 100 * share_sum / n);
+    });
+  }
+  {
+    auto* rj = model->add_subcommand("set-beta-rejection",
+                                     "Make random beta redraw while too much of the haircut's hair is spoilt: short, "
+                                     "inside the head or flung out (nothing else changes)");
+    auto p = std::make_shared<PriorArgs>();
+    auto rule = std::make_shared<PermModel::BetaRejection>();
+    auto probe = std::make_shared<int>(64);
+    add_model_rewrite_options(rj, *p);
+    rj->add_option("--max-share", rule->max_share, "largest share of hair strands (at the guide roots) with an artefact")
+        ->capture_default_str();
+    rj->add_option("--margin", rule->margin, "depth inside the head that counts, metres")->capture_default_str();
+    rj->add_option("--min-length", rule->min_length, "strands shorter than this count, metres")->capture_default_str();
+    rj->add_option("--max-tries", rule->max_tries, "draws per seed before the least spoilt is kept")
+        ->capture_default_str();
+    rj->add_option("--probe", *probe, "seeds drawn (theta and beta of each, psi 1) to report the pass rate and draws")
+        ->capture_default_str();
+    rj->add_flag("--remove", p->remove, "remove the rule instead (every draw kept, as published)");
+    rj->callback([p, rule, probe] {
+      check_prior_args("set-beta-rejection", *p, false);
+      if (*probe < 0 || *probe > 100000) throw std::invalid_argument("set-beta-rejection: --probe must be in [0, 100000]");
+      if (!p->remove) PermModel::validate_beta_rejection(*rule);
+      PriorJob job(*p, false);
+      if (p->remove) {
+        job.model.set_beta_rejection(nullptr);
+        job.save("beta_rejection", nullptr);
+        std::printf("%s: beta rejection removed\n", p->out.c_str());
+        return;
+      }
+      job.model.set_head(Head::load(p->head));
+      // The unrejected draws' shares say how often the rule redraws (first draws) and what it costs.
+      size_t pass = 0, draws = 0;
+      double first_sum = 0, share_sum = 0;
+      for (int s = 0; s < *probe; ++s) {
+        const nn::Tensor theta = job.model.sample_theta(uint64_t(s));
+        const double first = job.model.hair_artefact_share(theta, job.model.sample_beta(uint64_t(s)), *rule);
+        pass += first <= rule->max_share;
+        first_sum += first;
+        job.model.set_beta_rejection(rule.get());
+        share_sum += job.model.hair_artefact_share(theta, job.model.sample_beta(uint64_t(s), theta), *rule);
+        draws += size_t(job.model.last_beta_draws());
+        job.model.set_beta_rejection(nullptr);
+      }
+      job.model.set_beta_rejection(rule.get());
+      const double n = std::max(1, *probe);
+      nlohmann::json entry = {{"max_share", rule->max_share}, {"margin_m", rule->margin},
+                              {"min_length_m", rule->min_length}, {"max_tries", rule->max_tries},
+                              {"probe_seeds", *probe}};
+      if (*probe > 0) {
+        entry["first_draw_pass_rate"] = double(pass) / n;
+        entry["mean_draws"] = double(draws) / n;
+        entry["mean_share_first"] = first_sum / n;
+        entry["mean_share_after"] = share_sum / n;
+      }
+      job.save("beta_rejection", entry);
+      std::printf("%s: beta draws with more than %.1f %% of the hair strands spoilt (shorter than %.1f cm, %.1f mm "
+                  "inside the head or flung out) are redrawn (at most %d draws)\n", p->out.c_str(),
+                  100 * rule->max_share, 100 * rule->min_length, 1000 * rule->margin, rule->max_tries);
+      if (*probe > 0)
+        std::printf("  %d seeds at psi 1: %.0f %% of first draws pass, %.2f draws per seed, spoilt strands %.2f %% -> "
+                    "%.2f %%\n", *probe, 100.0 * double(pass) / n, double(draws) / n, 100 * first_sum / n,
+                    100 * share_sum / n);
     });
   }
   {

@@ -130,8 +130,34 @@ class Model:
     def sample_theta(self, seed: int, truncation: float = 1.0) -> np.ndarray:
         return self._m.sample_theta(int(seed), float(truncation))
 
-    def sample_beta(self, seed: int) -> np.ndarray:
-        return self._m.sample_beta(int(seed))
+    def sample_beta(self, seed: int, theta=None) -> np.ndarray:
+        """β in W+ by seed. With theta and a β rejection rule (beta_rejection()), the seed's draw is redrawn
+        (same stream) while it spoils theta's haircut; without either, β depends on the seed alone."""
+        if theta is None:
+            return self._m.sample_beta(int(seed))
+        return self._m.sample_beta(int(seed), np.ascontiguousarray(theta, np.float32))
+
+    def beta_rejection(self):
+        """None (every draw kept, as published), or the model's rule for β draws that spoil a haircut:
+        {'max_share', 'margin', 'min_length', 'max_tries'}. sample_beta(seed, theta) redraws while more than
+        max_share of the hair strands of M(theta, beta) at the guide roots are shorter than min_length (m), reach
+        deeper than margin (m) inside the head or jump (a segment > 5x the strand's mean and 2 mm); after
+        max_tries draws it keeps the least spoilt one."""
+        return self._m.beta_rejection()
+
+    def set_beta_rejection(self, max_share, margin: float = 0.002, min_length: float = 0.01, max_tries: int = 8):
+        """Set the rule of beta_rejection() (in memory; save() keeps it); max_share=None removes it."""
+        self._m.set_beta_rejection(None if max_share is None else float(max_share), float(margin), float(min_length),
+                                   int(max_tries))
+
+    def hair_artefact_share(self, theta, beta, margin: float = 0.002, min_length: float = 0.01) -> float:
+        """Share of the hair strands of M(theta, beta) at the guide roots that beta_rejection() counts as spoilt."""
+        return self._m.hair_artefact_share(np.ascontiguousarray(theta, np.float32),
+                                           np.ascontiguousarray(beta, np.float32), float(margin), float(min_length))
+
+    def last_beta_draws(self) -> int:
+        """Draws the last sample_beta made (1 without a rejection rule)."""
+        return self._m.last_beta_draws()
 
     def beta_prior(self):
         """None (β ~ N(0, I), as published), or (mean (w_dim,), axes (k, w_dim)) of the model's β prior: a

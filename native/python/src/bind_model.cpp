@@ -163,10 +163,64 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             }
             return numpy_from(out);
           }, pyb::arg("seed"), pyb::arg("truncation") = 1.f, "theta in W+ by seed: z ~ N(0, I) through the mapping, truncated; or from the model's theta prior when it has one.")
-      .def("sample_beta", [](ModelHandle& h, uint64_t seed) {
+      .def("sample_beta", [](ModelHandle& h, uint64_t seed, pyb::object theta) {
+            if (theta.is_none()) {
+              std::lock_guard<std::mutex> lock(h.mutex);
+              return numpy_from(h.model->sample_beta(seed));
+            }
+            nn::Tensor t = tensor_from(theta, "theta"), out;
+            {
+              pyb::gil_scoped_release rel;
+              std::lock_guard<std::mutex> lock(h.mutex);
+              out = h.model->sample_beta(seed, t);
+            }
+            return numpy_from(out);
+          }, pyb::arg("seed"), pyb::arg("theta") = pyb::none(),
+          "beta in W+ by seed: w ~ N(0, I), or the model's beta prior when it has one. With theta and a beta "
+          "rejection rule (beta_rejection()), redrawn while it spoils theta's haircut.")
+      .def("beta_rejection", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
-            return numpy_from(h.model->sample_beta(seed));
-          }, pyb::arg("seed"), "beta in W+ by seed: w ~ N(0, I), or the model's beta prior when it has one.")
+            if (!h.model->has_beta_rejection()) return pyb::none();
+            const auto& r = h.model->beta_rejection();
+            pyb::dict d;
+            d["max_share"] = r.max_share;
+            d["margin"] = r.margin;
+            d["min_length"] = r.min_length;
+            d["max_tries"] = r.max_tries;
+            return std::move(d);
+          }, "None, or the rule by which sample_beta(seed, theta) redraws beta: {'max_share', 'margin', "
+             "'min_length', 'max_tries'}. A draw is redrawn (same stream) while more than max_share of the hair "
+             "strands of M(theta, beta) at the guide roots are shorter than min_length (m), have a point deeper "
+             "than margin (m) inside the head or a segment jump; after max_tries draws the least spoilt is kept.")
+      .def("set_beta_rejection", [](ModelHandle& h, pyb::object max_share, float margin, float min_length,
+                                    int max_tries) {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            if (max_share.is_none()) return h.model->set_beta_rejection(nullptr);
+            model::PermModel::BetaRejection r;
+            r.max_share = max_share.cast<float>();
+            r.margin = margin;
+            r.min_length = min_length;
+            r.max_tries = max_tries;
+            h.model->set_beta_rejection(&r);
+          }, pyb::arg("max_share"), pyb::arg("margin") = 0.002f, pyb::arg("min_length") = 0.01f,
+          pyb::arg("max_tries") = 8,
+          "Reject beta draws that spoil the haircut (see beta_rejection()); max_share=None removes the rule. "
+          "Validated (ValueError); a refused rule changes nothing.")
+      .def("hair_artefact_share", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, float margin,
+                                     float min_length) {
+            nn::Tensor t = tensor_from(theta, "theta"), b = tensor_from(beta, "beta");
+            model::PermModel::BetaRejection r;
+            r.margin = margin;
+            r.min_length = min_length;
+            pyb::gil_scoped_release rel;
+            std::lock_guard<std::mutex> lock(h.mutex);
+            return h.model->hair_artefact_share(t, b, r);
+          }, pyb::arg("theta"), pyb::arg("beta"), pyb::arg("margin") = 0.002f, pyb::arg("min_length") = 0.01f,
+          "Share of the hair strands of M(theta, beta) at the guide roots that are short, inside the head or flung out.")
+      .def("last_beta_draws", [](ModelHandle& h) {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            return h.model->last_beta_draws();
+          }, "Draws the last sample_beta made (1 without a rejection rule).")
       .def("beta_prior", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->has_beta_prior()) return pyb::none();

@@ -232,6 +232,10 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
         {theta_rejection_.max_share, theta_rejection_.margin, float(theta_rejection_.max_tries),
          float(theta_rejection_.centre_tries), theta_rejection_.shrink},
         {5});
+  if (beta_rejection_on_)
+    f.tensors["residual.beta_rejection"] = perm::Tensor::from<float>(
+        {beta_rejection_.max_share, beta_rejection_.margin, beta_rejection_.min_length, float(beta_rejection_.max_tries)},
+        {4});
   add_codec(f, "guide.", guide_codec_);
   add_codec(f, "superres.", superres_codec_);
   add_codec(f, "residual.", codec_);
@@ -435,12 +439,27 @@ void PermModel::load_file(const TensorFile& f) {
       throw std::invalid_argument(src + ": " + e.what());
     }
   }
+  // The optional β rejection rule, F32 [4] = {max_share, margin, min_length, max_tries}.
+  const bool beta_rej = f.has("residual.beta_rejection");
+  BetaRejection brej;
+  if (beta_rej) {
+    f.expect("residual.beta_rejection", DType::F32, {4});
+    const std::vector<float> v = f.at("residual.beta_rejection").as<float>("residual.beta_rejection");
+    if (!(v[3] >= 1 && v[3] <= 1000 && v[3] == std::floor(v[3])))
+      throw std::invalid_argument(src + ": 'residual.beta_rejection' max_tries must be a whole number in [1, 1000]");
+    brej = BetaRejection{v[0], v[1], v[2], int(v[3])};
+    try {
+      PermModel::validate_beta_rejection(brej);
+    } catch (const std::invalid_argument& e) {
+      throw std::invalid_argument(src + ": " + e.what());
+    }
+  }
   // Tensors a model file may hold beyond the configuration's weights (each checked above where present).
   static const std::set<std::string> kOptional = {
       "guide.theta_prior.mean",    "guide.theta_prior.axes",      "guide.theta_prior.z_mean",
       "guide.theta_prior.z_axes",  "guide.theta_prior.centres",   "guide.theta_prior.z_centres",
       "guide.theta_prior.bandwidth", "guide.theta_rejection",     "residual.beta_prior.mean",
-      "residual.beta_prior.axes",  "residual.beta_prior.weights"};
+      "residual.beta_prior.axes",  "residual.beta_prior.weights", "residual.beta_rejection"};
   for (const auto& [name, t] : f.tensors)
     if (!want.count(name) && !kOptional.count(name))
       throw std::invalid_argument(src + ": unexpected tensor '" + name + "' (not part of configuration '" +
@@ -500,6 +519,7 @@ void PermModel::load_file(const TensorFile& f) {
     set_theta_prior({}, {});
   }
   set_theta_rejection(theta_rej ? &rej : nullptr);
+  set_beta_rejection(beta_rej ? &brej : nullptr);
   metadata_ = f.metadata;
   invalidate();
 }
@@ -533,6 +553,11 @@ void PermModel::set_head(const Head& head) {
     if (!hit.hit()) ++misses;
   }
   guide_misses_ = misses;
+  rule_roots_.clear();
+  for (size_t i = 0; i < n; ++i)
+    if (guide_roots_[3 * i] != cfg_.centroid[0] || guide_roots_[3 * i + 1] != cfg_.centroid[1] ||
+        guide_roots_[3 * i + 2] != cfg_.centroid[2])
+      rule_roots_.insert(rule_roots_.end(), guide_roots_.begin() + 3 * i, guide_roots_.begin() + 3 * i + 3);
   head_sdf_ = head.sdf_grid_on_demand();  // built by the first rejection lookup, not here
   if (have_theta_) compute_guide_strands();
 }
@@ -749,6 +774,79 @@ void PermModel::set_theta_prior(const std::vector<float>& mean, const std::vecto
 
 nn::Tensor PermModel::sample_beta(uint64_t seed) {
   nn::Rng rng(splitmix(seed ^ kBetaStream));
+  last_beta_draws_ = 1;
+  return draw_beta(rng);
+}
+
+nn::Tensor PermModel::sample_beta(uint64_t seed, const nn::Tensor& theta) {
+  nn::Rng rng(splitmix(seed ^ kBetaStream));
+  nn::Tensor beta = draw_beta(rng);
+  last_beta_draws_ = 1;
+  if (!beta_rejection_on_) return beta;
+  if (!head_sdf_ || rule_roots_.empty())
+    throw std::logic_error("sample_beta: this model rejects beta draws that spoil the haircut; call set_head() first");
+  // Later draws continue the same stream, so a seed still names one β (for a given θ and head).
+  double best = hair_artefact_share(theta, beta, beta_rejection_);
+  for (int t = 1; t < beta_rejection_.max_tries && best > double(beta_rejection_.max_share); ++t) {
+    nn::Tensor next = draw_beta(rng);
+    last_beta_draws_ = t + 1;
+    const double share = hair_artefact_share(theta, next, beta_rejection_);
+    if (share < best) best = share, beta = std::move(next);
+  }
+  return beta;
+}
+
+double PermModel::hair_artefact_share(const nn::Tensor& theta, const nn::Tensor& beta, const BetaRejection& rule) {
+  if (!head_sdf_ || rule_roots_.empty()) throw std::logic_error("hair_artefact_share: call set_head() first");
+  validate_beta_rejection(rule);
+  FilterOptions bald_only;  // every strand with hair, short ones included: they are what is counted
+  bald_only.min_length = 0.f;
+  const PermOutput& o = generate(theta, beta, rule_roots_.data(), rule_roots_.size() / 3, bald_only);
+  const SdfGrid& sdf = head_sdf_->grid();
+  const Strands& st = o.strands;
+  size_t bad = 0;
+  for (size_t i = 0; i < st.num_strands(); ++i) {
+    const float* p = st.strand(i);
+    const size_t n = st.strand_size(i);
+    double length = 0, longest = 0;
+    bool inside = false;
+    for (size_t q = 1; q < n; ++q) {
+      const float dx = p[3 * q] - p[3 * q - 3], dy = p[3 * q + 1] - p[3 * q - 2], dz = p[3 * q + 2] - p[3 * q - 1];
+      const double seg = std::sqrt(double(dx) * dx + double(dy) * dy + double(dz) * dz);
+      length += seg;
+      longest = std::max(longest, seg);
+      if (!inside && sdf.sample(p + 3 * q) < -rule.margin) inside = true;
+    }
+    const bool jump = n > 1 && longest > 5.0 * length / double(n - 1) && longest > 0.002;
+    const bool finite = std::isfinite(length);
+    if (!finite || inside || jump || length < double(rule.min_length)) ++bad;
+  }
+  return st.num_strands() ? double(bad) / double(st.num_strands()) : 0.0;
+}
+
+void PermModel::validate_beta_rejection(const BetaRejection& r) {
+  if (!(r.max_share >= 0 && r.max_share < 1))
+    throw std::invalid_argument("beta rejection: max_share must be in [0, 1) (got " + std::to_string(r.max_share) + ")");
+  if (!(r.margin >= 0 && r.margin <= 0.05f))
+    throw std::invalid_argument("beta rejection: margin must be in [0, 0.05] m (got " + std::to_string(r.margin) + ")");
+  if (!(r.min_length >= 0 && r.min_length <= 0.5f))
+    throw std::invalid_argument("beta rejection: min_length must be in [0, 0.5] m (got " + std::to_string(r.min_length) + ")");
+  if (r.max_tries < 1 || r.max_tries > 1000)
+    throw std::invalid_argument("beta rejection: max_tries must be in [1, 1000] (got " + std::to_string(r.max_tries) + ")");
+}
+
+void PermModel::set_beta_rejection(const BetaRejection* rule) {
+  if (!rule) {
+    beta_rejection_on_ = false;
+    beta_rejection_ = BetaRejection{};
+    return;
+  }
+  validate_beta_rejection(*rule);
+  beta_rejection_ = *rule;
+  beta_rejection_on_ = true;
+}
+
+nn::Tensor PermModel::draw_beta(nn::Rng& rng) {
   const int64_t wd = cfg_.residual.w_dim;
   nn::Tensor w({wd});
   rng.fill_normal(w);
@@ -826,7 +924,11 @@ void PermModel::set_beta_prior_mixture(const std::vector<float>& weights, const 
 }
 
 std::pair<nn::Tensor, nn::Tensor> PermModel::sample(uint64_t seed, float psi, bool shared_draw) {
-  if (!shared_draw) return {sample_theta(seed, psi), sample_beta(seed)};
+  if (!shared_draw) {
+    nn::Tensor theta = sample_theta(seed, psi);
+    nn::Tensor beta = sample_beta(seed, theta);
+    return {std::move(theta), std::move(beta)};
+  }
   if (seed > 0xffffffffull) throw std::invalid_argument("sample: shared_draw seeds must be in [0, 2^32) (numpy)");
   if (cfg_.guide.z_dim != cfg_.residual.w_dim)
     throw std::invalid_argument("sample: shared_draw needs z_dim == the residual w_dim");

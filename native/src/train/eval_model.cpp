@@ -404,6 +404,25 @@ std::string theta_sampling_text(const model::PermModel& m) {
   }
   return s;
 }
+
+// sample_beta's source of β and rule, in words (the report's section 4 header).
+std::string beta_sampling_text(const model::PermModel& m) {
+  std::string s;
+  if (m.beta_prior_mixture_size() > 1)
+    s = "beta prior, a mixture of " + std::to_string(m.beta_prior_mixture_size()) + " Gaussians (" +
+        std::to_string(m.beta_prior_components()) + " axes each)";
+  else if (m.has_beta_prior())
+    s = "beta prior, a Gaussian (" + std::to_string(m.beta_prior_components()) + " axes)";
+  else
+    s = "N(0, I) (as published)";
+  if (m.has_beta_rejection()) {
+    const auto& r = m.beta_rejection();
+    s += "; redrawn while > " + fmt("%.1f", 100 * r.max_share) + " % of the hair at the guide roots is shorter than " +
+         fmt("%.1f", 100 * r.min_length) + " cm, " + fmt("%.1f", 1000 * r.margin) +
+         " mm inside the head or flung out (at most " + std::to_string(r.max_tries) + " draws)";
+  }
+  return s;
+}
 }  // namespace
 
 ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOptions& o) {
@@ -424,6 +443,8 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   const float* centre = head.centroid();
   e.theta_sampling = theta_sampling_text(model);
   e.theta_rejection = model.has_theta_rejection();
+  e.beta_sampling = beta_sampling_text(model);
+  e.beta_rejection = model.has_beta_rejection();
 
   // 1. The codec on held-out strands.
   e.codec = eval_codec(model.codec(), head, o.codec_coeffs, o.held_out, o.codec_strands);
@@ -545,10 +566,14 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
     Strands guides_prev;
     StyleDescriptor desc_prev;
     for (size_t i = 0; i < o.samples; ++i) {
-      const nn::Tensor theta = model.sample_theta(o.seed + i, q.psi), beta = model.sample_beta(o.seed + i);
+      const nn::Tensor theta = model.sample_theta(o.seed + i, q.psi);
       q.theta_draws += size_t(model.last_theta_draws());
+      const nn::Tensor beta = model.sample_beta(o.seed + i, theta);
+      q.beta_draws += size_t(model.last_beta_draws());
       const model::PermOutput& a = model.generate(theta, beta, roots.positions.data(), roots.size(), bald_only);
-      q.artefacts += count_artefacts(a.strands, sdf, e.artefact_limits);
+      const ArtefactCounts sample_artefacts = count_artefacts(a.strands, sdf, e.artefact_limits);
+      q.artefacts += sample_artefacts;
+      q.sample_artefact_rates.push_back(sample_artefacts.rate());
       q.bald += a.report.bald;
       q.roots += a.report.roots;
       const model::PermOutput& u = model.generate(theta, beta, roots.positions.data(), roots.size(), user);
@@ -744,6 +769,7 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
     << " or extent > " << fmt("%.1f cm", 100 * L.max_extent) << " (1.5x held-out max) or a segment > "
     << fmt("%.0fx", L.segment_jump) << " the mean\n";
   o << "   theta: " << e.theta_sampling << "\n";
+  o << "   beta: " << e.beta_sampling << "\n";
   const ArtefactCounts& h = e.held_out_artefacts;
   o << "   held-out data itself: " << pct(h.rate()) << " of " << h.strands << " strands (short " << h.short_strands
     << ", inside " << h.penetrating << ", flyaway " << h.flyaway << "); upright " << pct(h.upright_rate()) << "\n";
@@ -761,6 +787,9 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
     if (e.theta_rejection)
       o << "      theta draws per sample (rejection): "
         << fmt("%.2f", q.samples ? double(q.theta_draws) / double(q.samples) : 0.0) << "\n";
+    if (e.beta_rejection)
+      o << "      beta draws per sample (rejection): "
+        << fmt("%.2f", q.samples ? double(q.beta_draws) / double(q.samples) : 0.0) << "\n";
     o << "      upright strands (chord > " << fmt("%.0f", L.upright_angle * 180.0 / M_PI) << " deg above horizontal, > "
       << fmt("%.0f cm", 100 * L.upright_min_length) << "; not artefacts, compare the data's) "
       << pct(q.artefacts.upright_rate()) << "\n";
@@ -877,13 +906,16 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
                           return a;
                         }()},
                        {"artefacts", art(q.artefacts)},
+                       {"sample_artefact_rates", q.sample_artefact_rates},
                        {"bald_roots", q.bald},
                        {"theta_draws", q.theta_draws},
+                       {"beta_draws", q.beta_draws},
                        {"roots", q.roots},
                        {"descriptor_mean", desc(q.mean)},
                        {"descriptors", rows(q.descriptors)}});
   j["samples"] = samples;
   j["theta_sampling"] = e.theta_sampling;
+  j["beta_sampling"] = e.beta_sampling;
   j["disentanglement"] = {{"pairs", e.pairs.pairs},
                           {"guide_distance_m", e.pairs.guide_distance},
                           {"haircut_change", e.pairs.haircut_change},

@@ -3,6 +3,7 @@
 #include <gtest/gtest.h>
 #include <omp.h>
 
+#include <algorithm>
 #include <cmath>
 #include <nlohmann/json.hpp>
 #include <string>
@@ -246,6 +247,14 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
     EXPECT_GE(q.pr.precision, 0.0);
     EXPECT_LE(q.pr.recall, 1.0);
     EXPECT_EQ(q.roots, 6u * 150u);
+    EXPECT_EQ(q.beta_draws, 6u) << "no beta rejection rule: one draw per sample";
+    // One artefact share per sample; the pooled rate is a strand-weighted mean of them, so it lies between.
+    ASSERT_EQ(q.sample_artefact_rates.size(), 6u);
+    const auto [lo, hi] = std::minmax_element(q.sample_artefact_rates.begin(), q.sample_artefact_rates.end());
+    EXPECT_GE(*lo, 0.0);
+    EXPECT_LE(*hi, 1.0);
+    EXPECT_LE(*lo, q.artefacts.rate() + 1e-12);
+    EXPECT_GE(*hi, q.artefacts.rate() - 1e-12);
   }
   EXPECT_EQ(e.timing.runs_ms.size(), 3u);
   EXPECT_GT(e.timing.median_ms, 0.0);
@@ -258,6 +267,10 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   EXPECT_EQ(j["disentanglement"]["guide_distance_m"].get<double>(), 0.0);
   EXPECT_TRUE(j["targets"]["full_m_ms"].contains("pass"));
   EXPECT_EQ(j["samples"].size(), 2u);
+  EXPECT_FALSE(e.beta_rejection);
+  EXPECT_NE(j["beta_sampling"].get<std::string>().find("N(0, I)"), std::string::npos) << j["beta_sampling"];
+  EXPECT_NE(text.find("beta: N(0, I)"), std::string::npos) << text;
+  EXPECT_EQ(j["samples"][0]["sample_artefact_rates"].get<std::vector<double>>(), e.samples[0].sample_artefact_rates);
   // Which groom engine grew the held-out styles, and which one the model's pool came from (not recorded
   // for this untrained model; `perm train all` writes it into the "training" metadata).
   EXPECT_EQ(j["groom_engine"].get<int>(), groom::kEngineVersion);

@@ -6,6 +6,8 @@
 #include <filesystem>
 
 #include <algorithm>
+#include <array>
+#include <numeric>
 
 #include <cmath>
 #include <cstdio>
@@ -942,6 +944,141 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
     EXPECT_NE(load_of(h).find("centre_tries must be a whole number"), std::string::npos) << load_of(h);
     h.tensors["guide.theta_rejection"] = perm::Tensor::from<float>({0.5f, margin, 4.f, 2.f, 0.f}, {5});
     EXPECT_NE(load_of(h).find("shrink must be in (0, 1]"), std::string::npos) << load_of(h);
+  }
+  std::remove(path.c_str());
+}
+
+// sample_beta(seed, θ) redraws β from the same stream while too many strands of M(θ, β) at the guide roots
+// are short, inside the head or jump; a draw that passes is sample_beta(seed); the rule round-trips.
+TEST(ModelPerm, BetaRejectionRedrawsBetaThatSpoilsTheHaircutAndRoundTrips) {
+  PermModel m = tiny_model(6);
+  PermModel::BetaRejection limits;
+  // The share, recomputed from generate()'s strands at the guide roots that hit the head.
+  const std::array<float, 3> c = m.config().centroid;
+  std::vector<float> roots;
+  for (size_t i = 0; i < m.guide_roots().size() / 3; ++i) {
+    const float* r = m.guide_roots().data() + 3 * i;
+    if (r[0] != c[0] || r[1] != c[1] || r[2] != c[2]) roots.insert(roots.end(), r, r + 3);
+  }
+  ASSERT_GT(roots.size(), 30u);
+  // A θ whose mask has hair at most of those roots (the random G's masks vary with the seed).
+  nn::Tensor theta;
+  size_t most = 0;
+  for (uint64_t s = 0; s < 16; ++s) {
+    const nn::Tensor t = m.sample_theta(s);
+    const size_t hair = m.generate(t, m.beta_avg(), roots.data(), roots.size() / 3).strands.num_strands();
+    if (hair > most) most = hair, theta = t;
+  }
+  ASSERT_GE(most, 5u);
+  auto share_of = [&](const nn::Tensor& beta) {
+    FilterOptions bald_only;
+    bald_only.min_length = 0.f;
+    const Strands& st = m.generate(theta, beta, roots.data(), roots.size() / 3, bald_only).strands;
+    size_t bad = 0;
+    for (size_t i = 0; i < st.num_strands(); ++i) {
+      const float* p = st.strand(i);
+      const size_t n = st.strand_size(i);
+      std::vector<double> seg;
+      bool inside = false;
+      for (size_t q = 1; q < n; ++q) {
+        seg.push_back(std::hypot(p[3 * q] - p[3 * q - 3], p[3 * q + 1] - p[3 * q - 2], p[3 * q + 2] - p[3 * q - 1]));
+        inside = inside || head().sdf_grid().sample(p + 3 * q) < -limits.margin;
+      }
+      const double len = std::accumulate(seg.begin(), seg.end(), 0.0);
+      const double longest = seg.empty() ? 0.0 : *std::max_element(seg.begin(), seg.end());
+      bad += inside || len < limits.min_length || (longest > 5 * len / double(seg.size()) && longest > 0.002);
+    }
+    return st.num_strands() ? double(bad) / double(st.num_strands()) : 0.0;
+  };
+  // A β prior wide enough that the residual (and so the spoilt strands) changes from draw to draw.
+  const int64_t wd = m.config().residual.w_dim;
+  std::vector<float> mean(size_t(wd), 0.f), axes(size_t(8 * wd));
+  nn::Rng rng(5);
+  for (float& a : axes) a = 3.f * rng.normal();
+  m.set_beta_prior(mean, axes);
+  std::vector<double> first(24);
+  std::vector<nn::Tensor> unrejected(first.size());
+  for (size_t s = 0; s < first.size(); ++s) {
+    unrejected[s] = m.sample_beta(s);
+    first[s] = m.hair_artefact_share(theta, unrejected[s], limits);
+    ASSERT_NEAR(first[s], share_of(unrejected[s]), 1e-12) << "seed " << s;
+    EXPECT_EQ(m.sample_beta(s, theta).max_abs_diff(unrejected[s]), 0.f) << "no rule: beta is the seed's alone";
+  }
+  std::vector<double> sorted = first;
+  std::sort(sorted.begin(), sorted.end());
+  ASSERT_LT(sorted.front(), sorted.back()) << "the test prior's draws all spoil alike";
+  PermModel::BetaRejection rule;
+  rule.max_share = float(sorted[sorted.size() / 2]);
+  rule.max_tries = 6;
+  m.set_beta_rejection(&rule);
+  ASSERT_TRUE(m.has_beta_rejection());
+  int redrawn = 0;
+  for (size_t s = 0; s < first.size(); ++s) {
+    const nn::Tensor b = m.sample_beta(s, theta);
+    const int draws = m.last_beta_draws();
+    const double share = m.hair_artefact_share(theta, b, rule);
+    EXPECT_EQ(m.sample_beta(s).max_abs_diff(unrejected[s]), 0.f) << "sample_beta(seed) never rejects";
+    if (first[s] <= rule.max_share) {  // a draw that passes is the unrejected draw
+      EXPECT_EQ(draws, 1);
+      EXPECT_EQ(b.max_abs_diff(unrejected[s]), 0.f);
+      continue;
+    }
+    ++redrawn;
+    EXPECT_GT(draws, 1);
+    EXPECT_LE(draws, rule.max_tries);
+    EXPECT_LT(share, first[s]);
+    if (draws < rule.max_tries) EXPECT_LE(share, rule.max_share);  // stopped early: it passed
+    EXPECT_EQ(m.sample_beta(s, theta).max_abs_diff(b), 0.f);         // a seed still names one β for θ
+  }
+  EXPECT_GT(redrawn, 0);
+  // sample() draws β for its own θ.
+  {
+    const auto [t, b] = m.sample(5, 1.f);
+    EXPECT_EQ(b.max_abs_diff(m.sample_beta(5, m.sample_theta(5))), 0.f);
+  }
+
+  // File round trip; files without the tensor never reject.
+  const std::string path = tmp_path("beta_rejection.safetensors");
+  m.save(path);
+  const TensorFile f = read_safetensors(path);
+  EXPECT_EQ(f.at("residual.beta_rejection").shape, (std::vector<int64_t>{4}));
+  PermModel back = PermModel::load(path);
+  ASSERT_TRUE(back.has_beta_rejection());
+  EXPECT_EQ(back.beta_rejection().max_share, rule.max_share);
+  EXPECT_EQ(back.beta_rejection().margin, rule.margin);
+  EXPECT_EQ(back.beta_rejection().min_length, rule.min_length);
+  EXPECT_EQ(back.beta_rejection().max_tries, rule.max_tries);
+  EXPECT_THROW(back.sample_beta(1, theta), std::logic_error);  // no head yet: it cannot judge a draw
+  back.set_head(head());
+  for (uint64_t s : {1ull, 4ull, 9ull}) EXPECT_EQ(back.sample_beta(s, theta).max_abs_diff(m.sample_beta(s, theta)), 0.f);
+
+  // Refused rules change nothing; removal restores the unrejected draws.
+  for (PermModel::BetaRejection bad : {PermModel::BetaRejection{1.f, 0.002f, 0.01f, 4},
+                                       PermModel::BetaRejection{-0.1f, 0.002f, 0.01f, 4},
+                                       PermModel::BetaRejection{0.1f, 0.2f, 0.01f, 4},
+                                       PermModel::BetaRejection{0.1f, 0.002f, 0.6f, 4},
+                                       PermModel::BetaRejection{0.1f, 0.002f, -0.01f, 4},
+                                       PermModel::BetaRejection{0.1f, 0.002f, 0.01f, 0},
+                                       PermModel::BetaRejection{std::nanf(""), 0.002f, 0.01f, 4}})
+    EXPECT_THROW(m.set_beta_rejection(&bad), std::invalid_argument);
+  EXPECT_EQ(m.beta_rejection().max_tries, rule.max_tries);
+  m.set_beta_rejection(nullptr);
+  EXPECT_FALSE(m.has_beta_rejection());
+  for (size_t s = 0; s < first.size(); ++s) EXPECT_EQ(m.sample_beta(s, theta).max_abs_diff(unrejected[s]), 0.f);
+
+  // Malformed rules in files are named.
+  auto load_of = [&](TensorFile h) {
+    const auto bytes = serialize_safetensors(h);
+    return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); });
+  };
+  {
+    TensorFile h = f;
+    h.tensors["residual.beta_rejection"] = perm::Tensor::from<float>({0.5f, 0.002f, 0.01f, 2.5f}, {4});
+    EXPECT_NE(load_of(h).find("max_tries must be a whole number"), std::string::npos) << load_of(h);
+    h.tensors["residual.beta_rejection"] = perm::Tensor::from<float>({1.5f, 0.002f, 0.01f, 2.f}, {4});
+    EXPECT_NE(load_of(h).find("max_share must be in [0, 1)"), std::string::npos) << load_of(h);
+    h.tensors["residual.beta_rejection"] = perm::Tensor::from<float>({0.5f, 0.002f, 2.f}, {3});
+    EXPECT_NE(load_of(h).find("residual.beta_rejection"), std::string::npos) << load_of(h);
   }
   std::remove(path.c_str());
 }

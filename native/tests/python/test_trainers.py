@@ -422,6 +422,59 @@ def test_probe_vae_script_assembles_the_init_model_with_one_vae_checkpoint(perm_
     assert r.returncode == 1 and "no vae_00000007.safetensors" in r.stderr, r.stderr
 
 
+def test_beta_rejection_from_the_cli_and_python(perm_cli, trained, tmp_path):
+    out, _, _ = trained
+    src = out / "perm_tiny.safetensors"
+    m = perm.Model.load(str(src))
+    rej = tmp_path / "beta_rejecting.safetensors"
+    r = subprocess.run([perm_cli, "model", "set-beta-rejection", str(src), str(rej), "--max-share", "0.2",
+                        "--max-tries", "4", "--min-length", "0.02", "--probe", "6"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "of first draws pass" in r.stdout, r.stdout
+    b = perm.Model.load(str(rej))
+    assert b.beta_rejection() == {"max_share": pytest.approx(0.2), "margin": pytest.approx(0.002),
+                                  "min_length": pytest.approx(0.02), "max_tries": 4}
+    rec = json.loads(b.metadata["training"])["beta_rejection"]
+    assert 0 <= rec["first_draw_pass_rate"] <= 1 and 1 <= rec["mean_draws"] <= 4, rec
+    assert rec["mean_share_after"] <= rec["mean_share_first"] + 1e-12, rec
+    for seed in range(6):
+        theta = b.sample_theta(seed)
+        first = b.sample_beta(seed)  # without θ: the seed's draw alone, never redrawn
+        np.testing.assert_array_equal(first, m.sample_beta(seed))
+        beta = b.sample_beta(seed, theta)
+        draws = b.last_beta_draws()
+        share = b.hair_artefact_share(theta, beta, min_length=0.02)
+        assert 1 <= draws <= 4
+        assert share <= 0.2 + 1e-6 or draws == 4, (seed, share, draws)
+        if b.hair_artefact_share(theta, first, min_length=0.02) <= 0.2:
+            assert draws == 1 and np.array_equal(beta, first)
+        t2, b2 = b.sample(seed)
+        np.testing.assert_array_equal(t2, theta)
+        np.testing.assert_array_equal(b2, beta)  # sample() draws β for its own θ
+    info = subprocess.run([perm_cli, "model", "info", str(rej)], capture_output=True, text=True)
+    assert "beta rejection: random beta are redrawn for their theta" in info.stdout, info.stdout
+    gone = tmp_path / "beta_gone.safetensors"
+    r = subprocess.run([perm_cli, "model", "set-beta-rejection", str(rej), str(gone), "--remove"],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert perm.Model.load(str(gone)).beta_rejection() is None
+    assert "beta_rejection" not in json.loads(perm.Model.load(str(gone)).metadata["training"])
+    with pytest.raises(ValueError, match="min_length must be in"):
+        b.set_beta_rejection(0.1, min_length=1.0)
+    assert b.beta_rejection()["max_tries"] == 4  # a refused rule changes nothing
+    b.set_beta_rejection(None)
+    assert b.beta_rejection() is None
+    assert_refused(perm_cli, "set-beta-rejection", src, rej, [
+        ([], "exists"),
+        (["--max-share", "1.5", "--force"], "max_share must be in [0, 1)"),
+        (["--max-tries", "0", "--force"], "max_tries must be in [1, 1000]"),
+        (["--margin", "0.5", "--force"], "margin must be in [0, 0.05]"),
+        (["--min-length", "-0.1", "--force"], "min_length must be in [0, 0.5]"),
+        (["--probe", "-1", "--force"], "--probe must be in"),
+    ])
+
+
 def test_kernel_theta_prior_and_theta_rejection_from_the_cli(perm_cli, trained, tmp_path):
     out, _, _ = trained
     src = out / "perm_tiny.safetensors"

@@ -238,6 +238,38 @@ class PermModel {
   // Draws the last sample_theta made (1 without rejection).
   int last_theta_draws() const { return last_theta_draws_; }
 
+  // Rejection of β draws that spoil a haircut (ours, not in the paper). θ and β are drawn independently, and
+  // D never sees the haircut, so a β's curls put on a shorter or flatter haircut than its own can coil into
+  // the head, collapse strands or fling them out (docs/TRAINING_NETS.md, "Session 9"). A mixture β prior
+  // makes β matter (curl transfer moves the curls) but a tenth of its samples then carry most of the
+  // artefacts (session 14). sample_beta(seed, θ) redraws β from the same stream while more than max_share of
+  // the hair strands of M(θ, β) at the rule's roots (the guide roots on the head; mask >= 0.5) have an
+  // artefact: shorter than min_length (m), a non-root point deeper than margin (m) inside the head given to
+  // set_head, or a segment longer than 5x the strand's mean segment and 2 mm (perm eval's flyaway jump).
+  // After max_tries draws it returns the draw with the smallest share. The first draw is sample_beta(seed), so
+  // a draw that passes is unchanged and a seed still names one β for a given θ and head. Stored as
+  // "residual.beta_rejection" F32 [4] = {max_share, margin, min_length, max_tries}; files without it (the
+  // official checkpoints) never reject, and sample_beta(seed) never does.
+  struct BetaRejection {
+    float max_share = 0.03f;    // in [0, 1)
+    float margin = 0.002f;      // m, in [0, 0.05]
+    float min_length = 0.01f;   // m, in [0, 0.5]
+    int max_tries = 8;          // in [1, 1000]
+  };
+  bool has_beta_rejection() const { return beta_rejection_on_; }
+  const BetaRejection& beta_rejection() const { return beta_rejection_; }
+  // Validates the ranges above (std::invalid_argument; a refused rule changes nothing). nullptr: remove.
+  void set_beta_rejection(const BetaRejection* rule);
+  static void validate_beta_rejection(const BetaRejection& rule);
+  // β by seed for the haircut θ: sample_beta(seed) without a β rejection rule, else the rule above. Needs
+  // set_head() when the model has the rule. Runs M at the rule's roots: generate()'s last output is then that.
+  nn::Tensor sample_beta(uint64_t seed, const nn::Tensor& theta);
+  // The share of the hair strands of M(θ, β) at the rule's roots with an artefact by `rule`'s limits (its
+  // max_share and max_tries are not used). Needs set_head().
+  double hair_artefact_share(const nn::Tensor& theta, const nn::Tensor& beta, const BetaRejection& rule);
+  // Draws the last sample_beta(seed, θ) made (1 without rejection; sample_beta(seed) sets 1).
+  int last_beta_draws() const { return last_beta_draws_; }
+
   // Both; shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as
   // z for θ and as w for β.
   std::pair<nn::Tensor, nn::Tensor> sample(uint64_t seed, float psi = 1.f, bool shared_draw = false);
@@ -294,6 +326,11 @@ class PermModel {
   ThetaRejection theta_rejection_;
   bool theta_rejection_on_ = false;
   int last_theta_draws_ = 0;
+  BetaRejection beta_rejection_;
+  bool beta_rejection_on_ = false;
+  int last_beta_draws_ = 0;
+  std::vector<float> rule_roots_;  // #*3: the guide roots that hit the head (hair_artefact_share's roots)
+  nn::Tensor draw_beta(nn::Rng& rng);  // one β from the next values of rng: N(0, I) or the β prior
   std::shared_ptr<const SdfGridOnDemand> head_sdf_;  // the set_head head's SDF grid (θ rejection; built on first use)
   // One θ from rng; *centre (kernel priors): in, a centre to keep (-1: draw one); out, the centre used.
   // h_scale multiplies the kernel bandwidth. The stream advances alike either way.

@@ -166,8 +166,12 @@ struct SampleQuality {
   size_t pr_set = 0;              // samples per set
   double precision_sd() const, recall_sd() const;  // over pr_sets (0 for one set)
   ArtefactCounts artefacts;       // over every non-bald strand of every sample
+  // Each sample's share of strands with an artefact (ArtefactCounts::rate), in sample order: whether a few
+  // samples carry most of them (a redraw rule's case) or every sample has some.
+  std::vector<double> sample_artefact_rates;
   size_t bald = 0, roots = 0;     // roots dropped as bald / all roots, over all samples
   size_t theta_draws = 0;         // θ draws sample_theta made (= samples without a θ rejection rule)
+  size_t beta_draws = 0;          // β draws sample_beta(seed, θ) made (= samples without a β rejection rule)
   StyleDescriptor mean;           // mean descriptor of the samples
   std::vector<StyleDescriptor> descriptors;  // one per sample, in sample order (what precision/recall saw)
 };
@@ -207,6 +211,8 @@ struct ModelEval {
   std::vector<SampleQuality> samples;  // section 4, one per ψ
   std::string theta_sampling;     // how sample_theta draws θ (mapping, θ prior, rejection rule), in words
   bool theta_rejection = false;   // the model redraws θ whose guides enter the head
+  std::string beta_sampling;      // how sample_beta draws β (N(0, I), β prior, rejection rule), in words
+  bool beta_rejection = false;    // the model redraws β that spoil the haircut
   Disentanglement pairs;          // section 5
   ModelTiming timing;             // section 6
   double seconds = 0;             // wall time of the evaluation
