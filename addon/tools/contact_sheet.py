@@ -105,8 +105,11 @@ def main():
     entry = get_model(MODEL)
     m = entry.model
     perm_hair.unregister()
-    lat = lambda s, psi: (np.asarray(m.sample_theta(s, truncation=psi), np.float32),  # noqa: E731
-                          np.asarray(m.sample_beta(1000 + s), np.float32))
+    def lat(s, psi):
+        """(θ, β) of sample s: β seed 1000 + s, drawn for that θ (the model's β rejection rule, if any)."""
+        theta = np.asarray(m.sample_theta(s, truncation=psi), np.float32)
+        return theta, np.asarray(m.sample_beta(1000 + s, theta), np.float32)
+
     jobs, info = [], []  # (theta, beta) per cell, None = empty
     if KIND == "random":
         rows = 2

@@ -53,7 +53,7 @@ class FakeModel:
         w = self._avg + np.float32(truncation) * (w - self._avg)
         return np.tile(w, (self.theta_ws, 1)).astype(np.float32)
 
-    def sample_beta(self, seed):
+    def sample_beta(self, seed, theta=None):  # theta: the real model's rejection rule; none here
         w = np.random.default_rng(int(seed) + 1000003).normal(size=self.w_dim).astype(np.float32)
         return np.tile(w, (self.beta_ws, 1))
 
