@@ -474,7 +474,9 @@ void register_model_commands(CLI::App& app) {
         return;
       }
       job.model.set_head(Head::load(p->head));
-      // The unrejected draws' shares say how often the rule redraws (first draws) and what it costs.
+      job.model.set_beta_rejection(rule.get());
+      // The unrejected draws' shares (sample_beta(seed) never redraws) say how often the rule redraws and what
+      // it costs.
       size_t pass = 0, draws = 0;
       double first_sum = 0, share_sum = 0;
       for (int s = 0; s < *probe; ++s) {
@@ -482,12 +484,9 @@ void register_model_commands(CLI::App& app) {
         const double first = job.model.hair_artefact_share(theta, job.model.sample_beta(uint64_t(s)), *rule);
         pass += first <= rule->max_share;
         first_sum += first;
-        job.model.set_beta_rejection(rule.get());
         share_sum += job.model.hair_artefact_share(theta, job.model.sample_beta(uint64_t(s), theta), *rule);
         draws += size_t(job.model.last_beta_draws());
-        job.model.set_beta_rejection(nullptr);
       }
-      job.model.set_beta_rejection(rule.get());
       const double n = std::max(1, *probe);
       nlohmann::json entry = {{"max_share", rule->max_share}, {"margin_m", rule->margin},
                               {"min_length_m", rule->min_length}, {"max_tries", rule->max_tries},

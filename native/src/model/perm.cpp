@@ -540,6 +540,7 @@ void PermModel::set_head(const Head& head) {
     }
   unrescale_uv(uv_hat.data(), n, cfg_.bounds, uv.data());
   guide_roots_.assign(3 * n, 0.f);
+  rule_roots_.clear();
   size_t misses = 0;
   for (size_t i = 0; i < n; ++i) {
     float d[3];
@@ -550,14 +551,12 @@ void PermModel::set_head(const Head& head) {
       hit = head.bvh().raycast(cfg_.centroid.data(), d);
     }
     for (int k = 0; k < 3; ++k) guide_roots_[3 * i + k] = cfg_.centroid[k] + (hit.hit() ? hit.t * d[k] : 0.f);
-    if (!hit.hit()) ++misses;
+    if (!hit.hit())
+      ++misses;
+    else
+      rule_roots_.insert(rule_roots_.end(), guide_roots_.begin() + 3 * i, guide_roots_.begin() + 3 * i + 3);
   }
   guide_misses_ = misses;
-  rule_roots_.clear();
-  for (size_t i = 0; i < n; ++i)
-    if (guide_roots_[3 * i] != cfg_.centroid[0] || guide_roots_[3 * i + 1] != cfg_.centroid[1] ||
-        guide_roots_[3 * i + 2] != cfg_.centroid[2])
-      rule_roots_.insert(rule_roots_.end(), guide_roots_.begin() + 3 * i, guide_roots_.begin() + 3 * i + 3);
   head_sdf_ = head.sdf_grid_on_demand();  // built by the first rejection lookup, not here
   if (have_theta_) compute_guide_strands();
 }

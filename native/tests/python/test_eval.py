@@ -227,3 +227,26 @@ def test_eval_reports_the_theta_rejection_and_its_draws(perm_cli, tiny_model, tm
     assert s["samples"] <= s["theta_draws"] <= 3 * s["samples"]
     # The eval's samples are the model's: seeds 0.. at psi 1, so the same draws as sample_theta made here.
     assert s["theta_draws"] == sum(draws)
+
+
+def test_eval_draws_beta_for_each_samples_theta_under_a_beta_rejection(perm_cli, tiny_model, tmp_path):
+    m = perm.Model.load(str(tiny_model))
+    m.set_beta_rejection(0.0, max_tries=3)  # every draw with a spoilt strand is redrawn
+    path = tmp_path / "beta_rejecting.safetensors"
+    m.save(str(path))
+    draws = []
+    for seed in range(4):
+        m.sample_beta(seed, m.sample_theta(seed))
+        draws.append(m.last_beta_draws())
+    out = tmp_path / "eval.json"
+    r = subprocess.run([perm_cli, "eval", str(path), *SMALL, "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "beta draws per sample (rejection)" in r.stdout, r.stdout
+    j = json.loads(out.read_text())
+    assert "redrawn while > 0.0 % of the hair at the guide roots" in j["beta_sampling"], j["beta_sampling"]
+    s = j["samples"][0]
+    assert s["samples"] <= s["beta_draws"] <= 3 * s["samples"]
+    # The eval's samples are the model's: seeds 0.. at psi 1, each β drawn for its own θ.
+    assert s["beta_draws"] == sum(draws)
+    assert len(s["sample_artefact_rates"]) == s["samples"]
