@@ -24,6 +24,7 @@ def test_batch_writes_blend_hair_params_and_render(addon, tmp_dir, capsys):
             assert (stem.parent / (stem.name + ext)).stat().st_size > 0, ext
         info = json.loads((stem.parent / (stem.name + ".json")).read_text())
         assert info["seed"] == seed and info["params"]["seed_theta"] == seed and info["params"]["roots"] == 1000
+        assert info["params"]["beta_rule"] is True
         s = perm.read_hair(str(stem) + ".ply")
         assert s.num_strands == 1000 and s.num_points == 8000
         pts.append(np.asarray(s.points))
@@ -40,6 +41,8 @@ def test_batch_rejects_bad_arguments(addon, tmp_dir, capsys):
     assert "backwards" in capsys.readouterr().err
     assert batch.main(["--seeds", "x", "--out", str(tmp_dir)]) == 2
     assert batch.parse_seeds("1,3-5") == [1, 3, 4, 5]
+    assert batch.parse_args(["--seeds", "1", "--out", "x"]).beta_rule is True
+    assert batch.parse_args(["--seeds", "1", "--out", "x", "--no-beta-rule"]).beta_rule is False
 
 
 def test_cycles_render_of_perm_hair_has_hair_where_the_hair_is(addon, tmp_dir):

@@ -30,7 +30,8 @@ def test_params_validation_names_the_field():
     HairParams().validate()
     for field, value in (("roots", 10), ("roots", 200000), ("points", 1), ("truncation", float("inf")),
                          ("seed_theta", -1), ("seed_beta", 1.5), ("radius", 0.0), ("smooth_k", 65),
-                         ("theta_sliders", [float("nan")]), ("beta_sliders", [0.0] * 17)):
+                         ("theta_sliders", [float("nan")]), ("beta_sliders", [0.0] * 17), ("beta_rule", "yes"),
+                         ("show_guides", 1)):
         p = HairParams()
         setattr(p, field, value)
         with pytest.raises(ValueError, match="parameter " + field):
@@ -92,8 +93,45 @@ def test_latents_follow_the_sliders():
     np.testing.assert_allclose(t - base, np.tile(2.0 * entry.theta_sigma[1] * entry.theta_dirs[1], (len(t), 1)),
                                atol=1e-5)
     b = params.beta_latent(entry, p)
-    np.testing.assert_allclose(b - entry.model.sample_beta(4),
-                               np.tile(-entry.beta_sigma[0] * entry.beta_dirs[0], (len(b), 1)), atol=1e-4)
+    base = entry.model.sample_beta(4, entry.model.sample_theta(3, truncation=1.0))  # the β rule's draw
+    np.testing.assert_allclose(b - base, np.tile(-entry.beta_sigma[0] * entry.beta_dirs[0], (len(b), 1)), atol=1e-4)
+
+
+def test_beta_is_drawn_for_the_seeds_haircut_under_the_models_rule():
+    """With the shipped model's β rejection rule, β = sample_beta(seed_β, θ of seed_θ at ψ 1): a draw that
+    spoils that haircut is redrawn (fewer spoilt strands), a passing one is the seed's own draw; ψ and the θ
+    sliders never move β; beta_rule off gives the seed's draw alone."""
+    from perm_hair.core import model, params
+    entry = model.get_model("")
+    m = entry.model
+    rule = entry.beta_rule
+    assert rule is not None and rule["max_tries"] > 1, "the shipped model has a β rejection rule"
+    theta1 = np.asarray(m.sample_theta(3, truncation=1.0), np.float32)
+    redrawn = passed = None
+    for seed in range(60):
+        p = params.HairParams(seed_theta=3, seed_beta=seed)
+        b = params.beta_latent(entry, p)
+        own = np.asarray(m.sample_beta(seed), np.float32)
+        if not np.array_equal(b, own) and redrawn is None:
+            redrawn = (seed, b, own)
+        elif np.array_equal(b, own) and passed is None:
+            passed = seed
+        if redrawn is not None and passed is not None:
+            break
+    assert redrawn is not None and passed is not None, "60 seeds: expected both a passing and a redrawn β"
+    seed, b, own = redrawn
+    np.testing.assert_array_equal(b, m.sample_beta(seed, theta1))
+    assert entry.beta_base(seed, 3)[1] == m.last_beta_draws() > 1
+    assert m.hair_artefact_share(theta1, own) > rule["max_share"]
+    assert m.hair_artefact_share(theta1, b) < m.hair_artefact_share(theta1, own)
+    # ψ and the θ sliders never redraw β; Seed θ may; the rule off: the seed's draw alone.
+    p = params.HairParams(seed_theta=3, seed_beta=seed, truncation=0.4, theta_sliders=[2.0, -1.0])
+    np.testing.assert_array_equal(params.beta_latent(entry, p), b)
+    p.beta_rule = False
+    np.testing.assert_array_equal(params.beta_latent(entry, p), own)
+    p = params.HairParams(seed_theta=11, seed_beta=seed)
+    np.testing.assert_array_equal(params.beta_latent(entry, p),
+                                  m.sample_beta(seed, m.sample_theta(11, truncation=1.0)))
 
 
 def test_interpolation_and_transfer_math():

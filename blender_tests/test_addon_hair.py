@@ -113,7 +113,8 @@ def test_slider_changes_geometry_as_the_core_predicts(hair_obj):
     entry = model.get_model(p.model_path)
     theta = entry.model.sample_theta(p.seed_theta, truncation=p.truncation) + \
         (1.5 * entry.theta_sigma[0] * entry.theta_dirs[0] - 1.0 * entry.theta_sigma[2] * entry.theta_dirs[2])
-    beta = entry.model.sample_beta(p.seed_beta)
+    beta = entry.model.sample_beta(p.seed_beta, entry.model.sample_theta(p.seed_theta, truncation=1.0))
+    np.testing.assert_array_equal(hair.get_latents(hair_obj)[1], beta)
     np.testing.assert_allclose(hair.get_latents(hair_obj)[0], theta, atol=1e-5)
     roots = hair.get_latents(hair_obj)[2]
     out = entry.model.generate(theta.astype(np.float32), beta, roots, filter=True)
@@ -172,6 +173,32 @@ def test_transfer_curls_keeps_the_guide_strands(addon):
     g0 = m.generate(ta, ba, roots).guide_strands.points
     g1 = m.generate(t2, b2, roots).guide_strands.points
     np.testing.assert_array_equal(np.asarray(g0), np.asarray(g1))
+
+
+def test_a_new_haircut_redraws_the_seeds_own_curls_but_keeps_transferred_ones(addon):
+    """Under the β rule, Seed θ picks the haircut β is drawn for: a new Seed θ redraws β from Seed β for it
+    (stored, and shown by the panel's properties); curls that came from elsewhere (transfer) are kept."""
+    from perm_hair import api, hair
+    from perm_hair.core import model
+    m = model.get_model("").model
+    a = api.generate(seed_theta=1, seed_beta=2, roots=ROOTS, points=POINTS, name="A")
+    assert a.perm_hair_settings.beta_rule and a["perm_beta_own"] == 1
+    seed_t = next(s for s in range(20, 80) if not np.array_equal(
+        m.sample_beta(2, m.sample_theta(s, truncation=1.0)), m.sample_beta(2)))  # a haircut that redraws β 2
+    api.set_params(a, seed_theta=seed_t)
+    np.testing.assert_array_equal(hair.get_latents(a)[1], m.sample_beta(2, m.sample_theta(seed_t, truncation=1.0)))
+    api.set_params(a, beta_rule=False)
+    np.testing.assert_array_equal(hair.get_latents(a)[1], m.sample_beta(2))
+    assert a.perm_hair_settings.beta_rule is False and hair.get_params(a).beta_rule is False
+    api.set_params(a, beta_rule=True)
+    b = api.generate(seed_theta=5, seed_beta=9, roots=ROOTS, points=POINTS, name="B")
+    api.transfer_curls(a, b)
+    assert a["perm_beta_own"] == 0
+    api.set_params(a, seed_theta=1)
+    np.testing.assert_array_equal(hair.get_latents(a)[1], hair.get_latents(b)[1])
+    api.set_params(a, seed_beta=7)  # a new Seed β: the seeds' own curls again
+    assert a["perm_beta_own"] == 1
+    np.testing.assert_array_equal(hair.get_latents(a)[1], m.sample_beta(7, m.sample_theta(1, truncation=1.0)))
 
 
 def test_interpolate_ends_and_modes(addon):

@@ -3,8 +3,10 @@ a Cycles PNG, with one progress line per style and a summary.
 
     blender -b -P addon/perm_hair/batch.py -- --seeds 0-99 --out DIR [--render] [--roots N]
         [--points P] [--format ply|data|hair] [--model FILE] [--samples S] [--size PX] [--truncation PSI]
+        [--no-beta-rule]
 
-Seeds: 'A-B' (inclusive) or a comma list ('1,5,9'); seed s gives θ seed s and β seed s. Exit status 0 when
+Seeds: 'A-B' (inclusive) or a comma list ('1,5,9'); seed s gives θ seed s and β seed s, β drawn for θ seed s's
+haircut under the model's β rejection rule (as the add-on does; --no-beta-rule: β seed s alone). Exit status 0 when
 every style was written, 1 when some failed (each failure is named), 2 for bad arguments.
 """
 import argparse
@@ -45,6 +47,8 @@ def parse_args(argv):
     ap.add_argument("--samples", type=int, default=16)
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--truncation", type=float, default=0.7)
+    ap.add_argument("--no-beta-rule", dest="beta_rule", action="store_false",
+                    help="draw β from its seed alone, without the model's β rejection rule")
     a = ap.parse_args(argv)
     a.seed_list = parse_seeds(a.seeds)
     return a
@@ -72,7 +76,7 @@ def main(argv):
         try:
             bpy.ops.wm.read_factory_settings(use_empty=True)
             obj = api.generate(seed_theta=seed, seed_beta=seed, roots=args.roots, points=args.points,
-                               model_path=args.model, truncation=args.truncation)
+                               model_path=args.model, truncation=args.truncation, beta_rule=args.beta_rule)
             api.export(obj, stem + "." + args.format)
             info = {"seed": seed, "params": hair.get_params(obj).to_dict(),
                     "report": json.loads(obj["perm_report"]), "hair_file": os.path.basename(stem + "." + args.format),

@@ -21,6 +21,10 @@ from .core.params import HairParams, theta_latent, beta_latent
 
 THETA_KEYS = {"seed_theta", "truncation", "theta_sliders", "model_path"}
 BETA_KEYS = {"seed_beta", "beta_sliders", "model_path"}
+# Under a β rule, β is drawn for Seed θ's haircut (core/params.py), so these redraw it too, but only while the
+# stored β is the seeds' own ("perm_beta_own"): transferred, interpolated or fitted curls are kept. ψ and the θ
+# sliders never redraw it.
+BETA_RULE_KEYS = {"seed_theta", "beta_rule"}
 TOPOLOGY_KEYS = {"roots", "root_seed", "points"}
 
 _engines = {}
@@ -95,6 +99,7 @@ def regenerate(obj, changed=None, subset=None, theta=None, beta=None):
     params = get_params(obj)
     entry = get_model(params.model_path)
     th, be, roots = get_latents(obj)
+    own = bool(obj.get("perm_beta_own", 0))  # files from before the flag: keep their β
     changed = set(changed or ())
     key = [int(k) for k in obj.get("perm_roots_key", (0, 0))]
     eng = _engine(obj)
@@ -103,14 +108,15 @@ def regenerate(obj, changed=None, subset=None, theta=None, beta=None):
         key = [params.roots, params.root_seed]
     if changed & THETA_KEYS:
         th = theta_latent(entry, params)
-    if changed & BETA_KEYS:
-        be = beta_latent(entry, params)
+    if changed & BETA_KEYS or (own and changed & BETA_RULE_KEYS):
+        be, own = beta_latent(entry, params), True
     if theta is not None:
         th = np.asarray(theta, np.float32)
     if beta is not None:
-        be = np.asarray(beta, np.float32)
+        be, own = np.asarray(beta, np.float32), False
     if th.shape != (entry.model.theta_ws, entry.model.w_dim) or be.shape != (entry.model.beta_ws, entry.model.w_dim):
         th, be = theta_latent(entry, params), beta_latent(entry, params)  # the model file changed size
+        own = True
     eng.set_roots(roots)
     result = eng.generate(params, theta=th, beta=be, subset=subset, guides=params.show_guides and subset is None)
     if subset is not None:
@@ -121,6 +127,7 @@ def regenerate(obj, changed=None, subset=None, theta=None, beta=None):
         result.rebuilt = False
     else:
         _store(obj, params, th, be, roots, key)
+        obj["perm_beta_own"] = int(own)
         result.rebuilt = _write_geometry(obj, result, params, _surface(obj))
         _update_guides(obj, result, params)
         obj["perm_report"] = json.dumps(result.report)
@@ -173,6 +180,7 @@ def create(params=None, surface=None, name="Perm Hair", collection=None, theta=N
     curves.attach(obj, surface, scene.UV_MAP, scene.root_uvs(surface, roots))
     curves.set_material(obj, curves.hair_material())
     _store(obj, params, th, be, roots, (params.roots, params.root_seed))
+    obj["perm_beta_own"] = int(beta is None)
     obj["perm_report"] = json.dumps(result.report)
     _update_guides(obj, result, params)
     from . import props  # the property group mirrors the parameters (absent when the add-on is not registered)

@@ -42,6 +42,11 @@ class PermHairSettings(bpy.types.PropertyGroup):
     radius: FloatProperty(name="Radius", min=1e-6, max=0.01, default=0.0001, precision=5, unit="LENGTH",
                           update=_changed("radius"))
     show_guides: BoolProperty(name="Show guide strands", default=False, update=_changed("show_guides"))
+    beta_rule: BoolProperty(name="Keep curls out of the head", default=True,
+                            description="Draw β for the haircut of Seed θ: redraw curls that would put strands "
+                                        "inside the head, make them too short or fling them out (the model's "
+                                        "β rejection rule). Off: β depends on Seed β alone",
+                            update=_changed("beta_rule"))
     preview_fraction: FloatProperty(name="Preview fraction", min=0.01, max=1.0, default=0.25,
                                     description="Share of strands refreshed while dragging",
                                     update=_changed("preview_fraction"))
@@ -51,7 +56,7 @@ class PermHairSettings(bpy.types.PropertyGroup):
 
 
 FIELDS = ("model_path", "seed_theta", "seed_beta", "truncation", "roots", "root_seed", "points", "radius",
-          "show_guides", "preview_fraction", "smooth_k")
+          "show_guides", "preview_fraction", "smooth_k", "beta_rule")
 
 
 def props_to_params(settings):

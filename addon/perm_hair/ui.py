@@ -90,6 +90,16 @@ class PERM_PT_hair(bpy.types.Panel):
         row = col.row(align=True)
         row.prop(s, "seed_beta")
         row.operator("perm.random", text="", icon="FILE_REFRESH").which = "BETA"
+        if entry.beta_rule is not None:
+            col.prop(s, "beta_rule")
+            params = hair.get_params(obj)
+            if params.beta_rule and obj.get("perm_beta_own", 0):
+                try:
+                    draws = entry.beta_base(params.seed_beta, params.seed_theta)[1]  # cached by the last update
+                except (ValueError, RuntimeError) as err:
+                    draws, _ = 1, _message(layout, str(err))
+                if draws > 1:
+                    col.label(text="Curls redrawn for this haircut (%d draws)" % draws, icon="INFO")
         col.prop(s, "truncation")
         box = layout.box()
         box.label(text="Haircut θ (principal directions of W)")

@@ -32,6 +32,31 @@ class ModelEntry:
         self.is_fake = is_fake
         self.theta_dirs, self.theta_sigma, self.theta_var = theta_directions(model)
         self.beta_dirs, self.beta_sigma, self.beta_var = beta_directions(model)
+        self._beta_bases = {}  # (seed_β, seed_θ or None) -> (β [beta_ws, w_dim] float32, draws)
+
+    @property
+    def beta_rule(self):
+        """The model's β rejection rule (dict), or None (official checkpoints, the stand-in model)."""
+        get = getattr(self.model, "beta_rejection", None)
+        return get() if get is not None else None
+
+    def beta_base(self, seed_beta, seed_theta=None):
+        """(β, draws): the seed's β before the sliders. With seed_theta and a β rule, β is drawn for the haircut
+        of θ seed seed_theta at ψ 1 (sample_beta(seed_β, θ): redrawn from the same stream while it spoils that
+        haircut), so ψ and the θ sliders never redraw it; otherwise from the seed alone (draws 1). Cached: each
+        redraw costs a D forward and a decode (~30 ms)."""
+        key = (int(seed_beta), None if seed_theta is None or self.beta_rule is None else int(seed_theta))
+        if key not in self._beta_bases:
+            if key[1] is None:
+                base, draws = self.model.sample_beta(key[0]), 1
+            else:
+                theta = np.asarray(self.model.sample_theta(key[1], truncation=1.0), np.float32)
+                base = self.model.sample_beta(key[0], theta)
+                draws = int(self.model.last_beta_draws())
+            if len(self._beta_bases) >= 256:
+                self._beta_bases.pop(next(iter(self._beta_bases)))
+            self._beta_bases[key] = (np.asarray(base, np.float32), draws)
+        return self._beta_bases[key]
 
     @property
     def name(self):

@@ -1,7 +1,9 @@
 """The parameters of one Perm hair object and how they become latents (bpy-free).
 
 θ = T(seed_θ, ψ) + Σ_i a_i σ_i d_i   (W+ [theta_ws, w_dim]; T = model.sample_theta, d_i the PCA directions)
-β = B(seed_β)    + Σ_j b_j σ_j e_j   (W+ [beta_ws, w_dim])
+β = B(seed_β | seed_θ) + Σ_j b_j σ_j e_j   (W+ [beta_ws, w_dim])
+B: the seed's β draw; with beta_rule and a model with a β rejection rule, drawn for the haircut of seed_θ at
+ψ 1 (redrawn while it spoils that haircut: ModelEntry.beta_base), so ψ and the θ sliders never move the curls.
 Slider values a_i, b_j are in units of σ. Every field is validated (ValueError naming the field).
 """
 from dataclasses import dataclass, field, asdict
@@ -27,6 +29,7 @@ class HairParams:
     points: int = 32               # points per strand written to Blender (model strands have 100)
     radius: float = 0.0001         # root radius, metres
     show_guides: bool = False
+    beta_rule: bool = True         # draw β for seed_θ's haircut under the model's β rejection rule
     preview_fraction: float = 0.25  # share of strands updated while a slider is being dragged
     smooth_k: int = 64             # strand coefficients kept (64 = no smoothing; fewer = smoother)
 
@@ -52,6 +55,9 @@ class HairParams:
             a = np.asarray(getattr(self, name), np.float64)
             if a.ndim != 1 or len(a) > MAX_DIRECTIONS or not np.isfinite(a).all() or (np.abs(a) > 10).any():
                 raise ValueError("parameter %s: expected up to %d finite values in -10..10" % (name, MAX_DIRECTIONS))
+        for name in ("show_guides", "beta_rule"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise ValueError("parameter %s: expected true or false, got %r" % (name, getattr(self, name)))
         if not isinstance(self.model_path, str):
             raise ValueError("parameter model_path: expected a string")
         return self
@@ -87,5 +93,5 @@ def theta_latent(entry, p):
 
 def beta_latent(entry, p):
     """W+ β [beta_ws, w_dim] float32."""
-    base = np.asarray(entry.model.sample_beta(int(p.seed_beta)), np.float32)
+    base = entry.beta_base(p.seed_beta, p.seed_theta if p.beta_rule else None)[0]
     return (base + _offset(entry.beta_dirs, entry.beta_sigma, p.beta_sliders)[None]).astype(np.float32)
