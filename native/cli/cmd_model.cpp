@@ -30,6 +30,18 @@ namespace {
 using model::PermModel;
 namespace fs = std::filesystem;
 
+// What a β rule counts as spoilt, in words: "shorter than 1.0 cm, 2.0 mm inside the head[, kinked ...] or flung out".
+std::string beta_rule_text(const PermModel::BetaRejection& r) {
+  char buf[256];
+  std::snprintf(buf, sizeof buf, "shorter than %.1f cm, %.1f mm inside the head", 100 * r.min_length, 1000 * r.margin);
+  std::string s = buf;
+  if (r.max_curvature > 0) {
+    std::snprintf(buf, sizeof buf, ", kinked (mean curvature above %.0f 1/m)", r.max_curvature);
+    s += buf;
+  }
+  return s + " or flung out";
+}
+
 void print_info(const std::string& path) {
   PermModel m = PermModel::load(path);
   const auto& c = m.config();
@@ -64,9 +76,8 @@ void print_info(const std::string& path) {
                 m.theta_rejection().centre_tries, m.theta_rejection().shrink);
   if (m.has_beta_rejection())
     std::printf("  beta rejection: random beta are redrawn for their theta while more than %.1f %% of the hair "
-                "strands at the guide roots are shorter than %.1f cm, %.1f mm inside the head or flung out (at most %d "
-                "draws)\n", 100 * m.beta_rejection().max_share, 100 * m.beta_rejection().min_length,
-                1000 * m.beta_rejection().margin, m.beta_rejection().max_tries);
+                "strands at the guide roots are %s (at most %d draws)\n", 100 * m.beta_rejection().max_share,
+                beta_rule_text(m.beta_rejection()).c_str(), m.beta_rejection().max_tries);
   std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
               c.centroid[1], c.centroid[2], c.bounds.u_min, c.bounds.u_max, c.bounds.v_min, c.bounds.v_max);
   for (const char* key : {"frame", "units", "source", "licence", "metrics"}) {
@@ -459,6 +470,9 @@ void register_model_commands(CLI::App& app) {
     rj->add_option("--min-length", rule->min_length, "strands shorter than this count, metres")->capture_default_str();
     rj->add_option("--max-tries", rule->max_tries, "draws per seed before the least spoilt is kept")
         ->capture_default_str();
+    rj->add_option("--max-curvature", rule->max_curvature,
+                   "strands whose mean curvature is above this count as kinked, 1/m (0: kinks do not count)")
+        ->capture_default_str();
     rj->add_option("--probe", *probe, "seeds drawn (theta and beta of each, psi 1) to report the pass rate and draws")
         ->capture_default_str();
     rj->add_flag("--remove", p->remove, "remove the rule instead (every draw kept, as published)");
@@ -490,7 +504,7 @@ void register_model_commands(CLI::App& app) {
       const double n = std::max(1, *probe);
       nlohmann::json entry = {{"max_share", rule->max_share}, {"margin_m", rule->margin},
                               {"min_length_m", rule->min_length}, {"max_tries", rule->max_tries},
-                              {"probe_seeds", *probe}};
+                              {"max_curvature_per_m", rule->max_curvature}, {"probe_seeds", *probe}};
       if (*probe > 0) {
         entry["first_draw_pass_rate"] = double(pass) / n;
         entry["mean_draws"] = double(draws) / n;
@@ -498,9 +512,8 @@ void register_model_commands(CLI::App& app) {
         entry["mean_share_after"] = share_sum / n;
       }
       job.save("beta_rejection", entry);
-      std::printf("%s: beta draws with more than %.1f %% of the hair strands spoilt (shorter than %.1f cm, %.1f mm "
-                  "inside the head or flung out) are redrawn (at most %d draws)\n", p->out.c_str(),
-                  100 * rule->max_share, 100 * rule->min_length, 1000 * rule->margin, rule->max_tries);
+      std::printf("%s: beta draws with more than %.1f %% of the hair strands spoilt (%s) are redrawn (at most %d "
+                  "draws)\n", p->out.c_str(), 100 * rule->max_share, beta_rule_text(*rule).c_str(), rule->max_tries);
       if (*probe > 0)
         std::printf("  %d seeds at psi 1: %.0f %% of first draws pass, %.2f draws per seed, spoilt strands %.2f %% -> "
                     "%.2f %%\n", *probe, 100.0 * double(pass) / n, double(draws) / n, 100 * first_sum / n,

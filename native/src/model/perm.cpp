@@ -14,6 +14,7 @@
 #endif
 
 #include "perm/bvh.h"
+#include "perm/hair.h"
 #include "perm/model/weights.h"
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
@@ -232,10 +233,13 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
         {theta_rejection_.max_share, theta_rejection_.margin, float(theta_rejection_.max_tries),
          float(theta_rejection_.centre_tries), theta_rejection_.shrink},
         {5});
-  if (beta_rejection_on_)
-    f.tensors["residual.beta_rejection"] = perm::Tensor::from<float>(
-        {beta_rejection_.max_share, beta_rejection_.margin, beta_rejection_.min_length, float(beta_rejection_.max_tries)},
-        {4});
+  if (beta_rejection_on_) {
+    std::vector<float> v = {beta_rejection_.max_share, beta_rejection_.margin, beta_rejection_.min_length,
+                            float(beta_rejection_.max_tries)};
+    if (beta_rejection_.max_curvature > 0) v.push_back(beta_rejection_.max_curvature);
+    const int64_t n = int64_t(v.size());
+    f.tensors["residual.beta_rejection"] = perm::Tensor::from<float>(std::move(v), {n});
+  }
   add_codec(f, "guide.", guide_codec_);
   add_codec(f, "superres.", superres_codec_);
   add_codec(f, "residual.", codec_);
@@ -439,15 +443,17 @@ void PermModel::load_file(const TensorFile& f) {
       throw std::invalid_argument(src + ": " + e.what());
     }
   }
-  // The optional β rejection rule, F32 [4] = {max_share, margin, min_length, max_tries}.
+  // The optional β rejection rule, F32 [4] = {max_share, margin, min_length, max_tries} or [5] (+ max_curvature).
   const bool beta_rej = f.has("residual.beta_rejection");
   BetaRejection brej;
   if (beta_rej) {
-    f.expect("residual.beta_rejection", DType::F32, {4});
-    const std::vector<float> v = f.at("residual.beta_rejection").as<float>("residual.beta_rejection");
+    const auto& t = f.at("residual.beta_rejection");
+    f.expect("residual.beta_rejection", DType::F32,
+             {t.shape.size() == 1 && t.shape[0] == 5 ? int64_t(5) : int64_t(4)});
+    const std::vector<float> v = t.as<float>("residual.beta_rejection");
     if (!(v[3] >= 1 && v[3] <= 1000 && v[3] == std::floor(v[3])))
       throw std::invalid_argument(src + ": 'residual.beta_rejection' max_tries must be a whole number in [1, 1000]");
-    brej = BetaRejection{v[0], v[1], v[2], int(v[3])};
+    brej = BetaRejection{v[0], v[1], v[2], int(v[3]), v.size() == 5 ? v[4] : 0.f};
     try {
       PermModel::validate_beta_rejection(brej);
     } catch (const std::invalid_argument& e) {
@@ -807,8 +813,11 @@ double PermModel::hair_artefact_share(const nn::Tensor& theta, const nn::Tensor&
   for (size_t i = 0; i < st.num_strands(); ++i) {
     const float* p = st.strand(i);
     const size_t n = st.strand_size(i);
-    double length = 0, longest = 0;
+    double length = 0, longest = 0, curv = 0;
     bool inside = false;
+    if (rule.max_curvature > 0)
+      for (size_t q = 1; q + 1 < n; ++q) curv += curvature(p + 3 * (q - 1), p + 3 * q, p + 3 * (q + 1));
+    const bool kinked = rule.max_curvature > 0 && n >= 3 && curv / double(n - 2) > double(rule.max_curvature);
     for (size_t q = 1; q < n; ++q) {
       const float dx = p[3 * q] - p[3 * q - 3], dy = p[3 * q + 1] - p[3 * q - 2], dz = p[3 * q + 2] - p[3 * q - 1];
       const double seg = std::sqrt(double(dx) * dx + double(dy) * dy + double(dz) * dz);
@@ -818,7 +827,7 @@ double PermModel::hair_artefact_share(const nn::Tensor& theta, const nn::Tensor&
     }
     const bool jump = n > 1 && longest > 5.0 * length / double(n - 1) && longest > 0.002;
     const bool finite = std::isfinite(length);
-    if (!finite || inside || jump || length < double(rule.min_length)) ++bad;
+    if (!finite || inside || jump || kinked || length < double(rule.min_length)) ++bad;
   }
   return st.num_strands() ? double(bad) / double(st.num_strands()) : 0.0;
 }
@@ -832,6 +841,9 @@ void PermModel::validate_beta_rejection(const BetaRejection& r) {
     throw std::invalid_argument("beta rejection: min_length must be in [0, 0.5] m (got " + std::to_string(r.min_length) + ")");
   if (r.max_tries < 1 || r.max_tries > 1000)
     throw std::invalid_argument("beta rejection: max_tries must be in [1, 1000] (got " + std::to_string(r.max_tries) + ")");
+  if (!(r.max_curvature >= 0 && r.max_curvature <= 1e5f))
+    throw std::invalid_argument("beta rejection: max_curvature must be in [0, 1e5] 1/m (got " +
+                                std::to_string(r.max_curvature) + ")");
 }
 
 void PermModel::set_beta_rejection(const BetaRejection* rule) {

@@ -19,6 +19,7 @@
 #include <vector>
 
 #include "perm/codec.h"
+#include "perm/hair.h"
 #include "perm/model/perm.h"
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
@@ -1080,6 +1081,109 @@ TEST(ModelPerm, BetaRejectionRedrawsBetaThatSpoilsTheHaircutAndRoundTrips) {
     h.tensors["residual.beta_rejection"] = perm::Tensor::from<float>({0.5f, 0.002f, 2.f}, {3});
     EXPECT_NE(load_of(h).find("residual.beta_rejection"), std::string::npos) << load_of(h);
   }
+  std::remove(path.c_str());
+}
+
+// max_curvature > 0 also counts kinked strands (mean curvature over the interior points above it, 1/m): the
+// share rises by exactly those strands, the rule redraws on them, and the limit round-trips as F32 [5].
+TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
+  PermModel m = tiny_model(6);
+  std::vector<float> roots;
+  const std::array<float, 3> c = m.config().centroid;
+  for (size_t i = 0; i < m.guide_roots().size() / 3; ++i) {
+    const float* r = m.guide_roots().data() + 3 * i;
+    if (r[0] != c[0] || r[1] != c[1] || r[2] != c[2]) roots.insert(roots.end(), r, r + 3);
+  }
+  nn::Tensor theta;
+  size_t most = 0;
+  for (uint64_t s = 0; s < 16; ++s) {
+    const nn::Tensor t = m.sample_theta(s);
+    const size_t hair = m.generate(t, m.beta_avg(), roots.data(), roots.size() / 3).strands.num_strands();
+    if (hair > most) most = hair, theta = t;
+  }
+  ASSERT_GE(most, 5u);
+  const int64_t wd = m.config().residual.w_dim;
+  std::vector<float> mean(size_t(wd), 0.f), axes(size_t(8 * wd));
+  nn::Rng rng(5);
+  for (float& a : axes) a = 3.f * rng.normal();
+  m.set_beta_prior(mean, axes);
+  // The random tiny model's hair is mostly short and inside the head: judge kinks (and jumps) alone.
+  PermModel::BetaRejection none;
+  none.min_length = 0.f;
+  none.margin = 0.05f;
+  // The share without kinks; curv gets each strand's mean curvature (1/m).
+  auto strands_of = [&](const nn::Tensor& beta, std::vector<double>& curv) {
+    const double base = m.hair_artefact_share(theta, beta, none);  // runs M at the rule's roots
+    FilterOptions bald_only;
+    bald_only.min_length = 0.f;
+    const Strands& st = m.generate(theta, beta, roots.data(), roots.size() / 3, bald_only).strands;
+    curv.assign(st.num_strands(), 0.0);
+    for (size_t i = 0; i < st.num_strands(); ++i) {
+      const float* p = st.strand(i);
+      const size_t n = st.strand_size(i);
+      double sum = 0;
+      for (size_t q = 1; q + 1 < n; ++q) sum += perm::curvature(p + 3 * (q - 1), p + 3 * q, p + 3 * (q + 1));
+      curv[i] = n >= 3 ? sum / double(n - 2) : 0.0;
+    }
+    return base;
+  };
+  const nn::Tensor beta = m.sample_beta(3);
+  std::vector<double> curv;
+  const double base = strands_of(beta, curv);
+  ASSERT_GT(curv.size(), 4u);
+  std::vector<double> sorted = curv;
+  std::sort(sorted.begin(), sorted.end());
+  PermModel::BetaRejection kink = none;
+  kink.max_curvature = float(sorted[sorted.size() / 2]);  // about half the strands are "kinked"
+  const size_t above = size_t(std::count_if(curv.begin(), curv.end(), [&](double k) { return k > kink.max_curvature; }));
+  ASSERT_GT(above, 0u);
+  const double with = m.hair_artefact_share(theta, beta, kink);
+  EXPECT_GE(with, double(above) / double(curv.size()) - 1e-12);  // every kinked strand counts
+  EXPECT_LE(with, base + double(above) / double(curv.size()) + 1e-12);
+  EXPECT_GT(with, base);
+  kink.max_curvature = float(sorted.back()) + 1.f;  // above every strand: nothing more counts
+  EXPECT_EQ(m.hair_artefact_share(theta, beta, kink), base);
+
+  // The rule redraws a draw spoilt by kinks alone.
+  PermModel::BetaRejection rule = none;
+  rule.max_share = float(base + 0.5 * double(above) / double(curv.size()));
+  rule.max_curvature = float(sorted[sorted.size() / 2]);
+  rule.max_tries = 4;
+  m.set_beta_rejection(&rule);
+  ASSERT_GT(m.hair_artefact_share(theta, beta, rule), rule.max_share);
+  const nn::Tensor b = m.sample_beta(3, theta);
+  EXPECT_GT(m.last_beta_draws(), 1);
+  EXPECT_LT(m.hair_artefact_share(theta, b, rule), m.hair_artefact_share(theta, beta, rule));
+
+  // F32 [5] with the limit, [4] without it; both load.
+  const std::string path = tmp_path("beta_kink.safetensors");
+  m.save(path);
+  TensorFile f = read_safetensors(path);
+  EXPECT_EQ(f.at("residual.beta_rejection").shape, (std::vector<int64_t>{5}));
+  PermModel back = PermModel::load(path);
+  EXPECT_EQ(back.beta_rejection().max_curvature, rule.max_curvature);
+  back.set_head(head());
+  EXPECT_EQ(back.sample_beta(3, theta).max_abs_diff(b), 0.f);
+  rule.max_curvature = 0.f;
+  m.set_beta_rejection(&rule);
+  m.save(path);
+  EXPECT_EQ(read_safetensors(path).at("residual.beta_rejection").shape, (std::vector<int64_t>{4}));
+  EXPECT_EQ(PermModel::load(path).beta_rejection().max_curvature, 0.f);
+  // Bad limits are refused (nothing changes) and named in files.
+  for (float bad : {-1.f, 2e5f, std::nanf("")}) {
+    PermModel::BetaRejection r;
+    r.max_curvature = bad;
+    EXPECT_THROW(m.set_beta_rejection(&r), std::invalid_argument) << bad;
+  }
+  EXPECT_EQ(m.beta_rejection().max_share, rule.max_share);
+  auto load_of = [&](TensorFile h) {
+    const auto bytes = serialize_safetensors(h);
+    return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); });
+  };
+  f.tensors["residual.beta_rejection"] = perm::Tensor::from<float>({0.5f, 0.002f, 0.01f, 2.f, -5.f}, {5});
+  EXPECT_NE(load_of(f).find("max_curvature must be in [0, 1e5]"), std::string::npos) << load_of(f);
+  f.tensors["residual.beta_rejection"] = perm::Tensor::from<float>({0.5f, 0.002f, 0.01f, 2.f, 1.f, 1.f}, {6});
+  EXPECT_NE(load_of(f).find("residual.beta_rejection"), std::string::npos) << load_of(f);
   std::remove(path.c_str());
 }
 

@@ -434,7 +434,7 @@ def test_beta_rejection_from_the_cli_and_python(perm_cli, trained, tmp_path):
     assert "of first draws pass" in r.stdout, r.stdout
     b = perm.Model.load(str(rej))
     assert b.beta_rejection() == {"max_share": pytest.approx(0.2), "margin": pytest.approx(0.002),
-                                  "min_length": pytest.approx(0.02), "max_tries": 4}
+                                  "min_length": pytest.approx(0.02), "max_tries": 4, "max_curvature": 0.0}
     rec = json.loads(b.metadata["training"])["beta_rejection"]
     assert 0 <= rec["first_draw_pass_rate"] <= 1 and 1 <= rec["mean_draws"] <= 4, rec
     assert rec["mean_share_after"] <= rec["mean_share_first"] + 1e-12, rec
@@ -454,6 +454,23 @@ def test_beta_rejection_from_the_cli_and_python(perm_cli, trained, tmp_path):
         np.testing.assert_array_equal(b2, beta)  # sample() draws β for its own θ
     info = subprocess.run([perm_cli, "model", "info", str(rej)], capture_output=True, text=True)
     assert "beta rejection: random beta are redrawn for their theta" in info.stdout, info.stdout
+    assert "kinked" not in info.stdout, info.stdout
+    # --max-curvature: kinked strands count too (more spoilt than without), stored and printed.
+    kink = tmp_path / "beta_kink.safetensors"
+    r = subprocess.run([perm_cli, "model", "set-beta-rejection", str(src), str(kink), "--max-share", "0.2",
+                        "--max-tries", "4", "--max-curvature", "150", "--probe", "0"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and "kinked (mean curvature above 150 1/m)" in r.stdout, r.stdout + r.stderr
+    k = perm.Model.load(str(kink))
+    assert k.beta_rejection()["max_curvature"] == pytest.approx(150.0)
+    assert json.loads(k.metadata["training"])["beta_rejection"]["max_curvature_per_m"] == pytest.approx(150.0)
+    info = subprocess.run([perm_cli, "model", "info", str(kink)], capture_output=True, text=True)
+    assert "kinked (mean curvature above 150 1/m)" in info.stdout, info.stdout
+    theta, beta = k.sample_theta(2), k.sample_beta(2)
+    plain = k.hair_artefact_share(theta, beta, margin=0.05, min_length=0.0)
+    assert plain < 1.0  # some strands are neither inside the head nor flung out ...
+    assert k.hair_artefact_share(theta, beta, margin=0.05, min_length=0.0, max_curvature=1e-3) == 1.0  # ... all bend
+    assert k.hair_artefact_share(theta, beta, margin=0.05, min_length=0.0, max_curvature=1e5) == plain
     gone = tmp_path / "beta_gone.safetensors"
     r = subprocess.run([perm_cli, "model", "set-beta-rejection", str(rej), str(gone), "--remove"],
                        capture_output=True, text=True, timeout=60)
@@ -472,6 +489,7 @@ def test_beta_rejection_from_the_cli_and_python(perm_cli, trained, tmp_path):
         (["--margin", "0.5", "--force"], "margin must be in [0, 0.05]"),
         (["--min-length", "-0.1", "--force"], "min_length must be in [0, 0.5]"),
         (["--probe", "-1", "--force"], "--probe must be in"),
+        (["--max-curvature", "-5", "--force"], "max_curvature must be in [0, 1e5]"),
     ])
 
 

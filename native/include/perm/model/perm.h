@@ -245,16 +245,19 @@ class PermModel {
   // artefacts (session 14). sample_beta(seed, θ) redraws β from the same stream while more than max_share of
   // the hair strands of M(θ, β) at the rule's roots (the guide roots on the head; mask >= 0.5) have an
   // artefact: shorter than min_length (m), a non-root point deeper than margin (m) inside the head given to
-  // set_head, or a segment longer than 5x the strand's mean segment and 2 mm (perm eval's flyaway jump).
+  // set_head, a segment longer than 5x the strand's mean segment and 2 mm (perm eval's flyaway jump), or, when
+  // max_curvature > 0, kinked: a mean curvature (perm::curvature over the interior points, 1/m) above it.
   // After max_tries draws it returns the draw with the smallest share. The first draw is sample_beta(seed), so
   // a draw that passes is unchanged and a seed still names one β for a given θ and head. Stored as
-  // "residual.beta_rejection" F32 [4] = {max_share, margin, min_length, max_tries}; files without it (the
-  // official checkpoints) never reject, and sample_beta(seed) never does.
+  // "residual.beta_rejection" F32 [4] = {max_share, margin, min_length, max_tries}, or [5] with max_curvature
+  // (written only when it is > 0, so that session 14's readers still load files without it); files without
+  // the tensor (the official checkpoints) never reject, and sample_beta(seed) never does.
   struct BetaRejection {
     float max_share = 0.03f;    // in [0, 1)
     float margin = 0.002f;      // m, in [0, 0.05]
     float min_length = 0.01f;   // m, in [0, 0.5]
     int max_tries = 8;          // in [1, 1000]
+    float max_curvature = 0.f;  // 1/m, in [0, 1e5]; 0: kinks do not count
   };
   bool has_beta_rejection() const { return beta_rejection_on_; }
   const BetaRejection& beta_rejection() const { return beta_rejection_; }
