@@ -36,7 +36,11 @@ std::string beta_rule_text(const PermModel::BetaRejection& r) {
   std::snprintf(buf, sizeof buf, "shorter than %.1f cm, %.1f mm inside the head", 100 * r.min_length, 1000 * r.margin);
   std::string s = buf;
   if (r.max_curvature > 0) {
-    std::snprintf(buf, sizeof buf, ", kinked (mean curvature above %.0f 1/m)", r.max_curvature);
+    if (r.kink_min_reach > 0)
+      std::snprintf(buf, sizeof buf, ", kinked (mean curvature above %.0f 1/m, reaching %.1f cm or more)",
+                    r.max_curvature, 100 * r.kink_min_reach);
+    else
+      std::snprintf(buf, sizeof buf, ", kinked (mean curvature above %.0f 1/m)", r.max_curvature);
     s += buf;
   }
   return s + " or flung out";
@@ -473,6 +477,9 @@ void register_model_commands(CLI::App& app) {
     rj->add_option("--max-curvature", rule->max_curvature,
                    "strands whose mean curvature is above this count as kinked, 1/m (0: kinks do not count)")
         ->capture_default_str();
+    rj->add_option("--kink-min-reach", rule->kink_min_reach,
+                   "kinks count only on strands whose tip is this far from the root, metres (0: all)")
+        ->capture_default_str();
     rj->add_option("--probe", *probe, "seeds drawn (theta and beta of each, psi 1) to report the pass rate and draws")
         ->capture_default_str();
     rj->add_flag("--remove", p->remove, "remove the rule instead (every draw kept, as published)");
@@ -504,7 +511,8 @@ void register_model_commands(CLI::App& app) {
       const double n = std::max(1, *probe);
       nlohmann::json entry = {{"max_share", rule->max_share}, {"margin_m", rule->margin},
                               {"min_length_m", rule->min_length}, {"max_tries", rule->max_tries},
-                              {"max_curvature_per_m", rule->max_curvature}, {"probe_seeds", *probe}};
+                              {"max_curvature_per_m", rule->max_curvature}, {"kink_min_reach_m", rule->kink_min_reach},
+                              {"probe_seeds", *probe}};
       if (*probe > 0) {
         entry["first_draw_pass_rate"] = double(pass) / n;
         entry["mean_draws"] = double(draws) / n;

@@ -139,25 +139,25 @@ class Model:
 
     def beta_rejection(self):
         """None (every draw kept, as published), or the model's rule for β draws that spoil a haircut:
-        {'max_share', 'margin', 'min_length', 'max_tries', 'max_curvature'}. sample_beta(seed, theta) redraws while
-        more than max_share of the hair strands of M(theta, beta) at the guide roots are shorter than min_length
+        {'max_share', 'margin', 'min_length', 'max_tries', 'max_curvature', 'kink_min_reach'}.
+        sample_beta(seed, theta) redraws while more than max_share of the hair strands of M(theta, beta) at the guide roots are shorter than min_length
         (m), reach deeper than margin (m) inside the head, jump (a segment > 5x the strand's mean and 2 mm) or,
-        when max_curvature > 0, are kinked (mean curvature above it, 1/m); after max_tries draws it keeps the
-        least spoilt one."""
+        when max_curvature > 0, are kinked (mean curvature above it, 1/m, on a strand whose tip is at least
+        kink_min_reach m from its root); after max_tries draws it keeps the least spoilt one."""
         return self._m.beta_rejection()
 
     def set_beta_rejection(self, max_share, margin: float = 0.002, min_length: float = 0.01, max_tries: int = 8,
-                           max_curvature: float = 0.0):
+                           max_curvature: float = 0.0, kink_min_reach: float = 0.0):
         """Set the rule of beta_rejection() (in memory; save() keeps it); max_share=None removes it."""
         self._m.set_beta_rejection(None if max_share is None else float(max_share), float(margin), float(min_length),
-                                   int(max_tries), float(max_curvature))
+                                   int(max_tries), float(max_curvature), float(kink_min_reach))
 
     def hair_artefact_share(self, theta, beta, margin: float = 0.002, min_length: float = 0.01,
-                            max_curvature: float = 0.0) -> float:
+                            max_curvature: float = 0.0, kink_min_reach: float = 0.0) -> float:
         """Share of the hair strands of M(theta, beta) at the guide roots that beta_rejection() counts as spoilt."""
         return self._m.hair_artefact_share(np.ascontiguousarray(theta, np.float32),
                                            np.ascontiguousarray(beta, np.float32), float(margin), float(min_length),
-                                           float(max_curvature))
+                                           float(max_curvature), float(kink_min_reach))
 
     def last_beta_draws(self) -> int:
         """Draws the last sample_beta made (1 without a rejection rule)."""

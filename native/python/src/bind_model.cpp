@@ -188,14 +188,16 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             d["min_length"] = r.min_length;
             d["max_tries"] = r.max_tries;
             d["max_curvature"] = r.max_curvature;
+            d["kink_min_reach"] = r.kink_min_reach;
             return std::move(d);
           }, "None, or the rule by which sample_beta(seed, theta) redraws beta: {'max_share', 'margin', "
-             "'min_length', 'max_tries', 'max_curvature'}. A draw is redrawn (same stream) while more than max_share "
+             "'min_length', 'max_tries', 'max_curvature', 'kink_min_reach'}. A draw is redrawn (same stream) while more than max_share "
              "of the hair strands of M(theta, beta) at the guide roots are shorter than min_length (m), have a point "
              "deeper than margin (m) inside the head, a segment jump or (max_curvature > 0) a mean curvature above "
-             "max_curvature (1/m); after max_tries draws the least spoilt is kept.")
+             "max_curvature (1/m) on a strand whose tip is kink_min_reach (m) or more from its root; after max_tries "
+             "draws the least spoilt is kept.")
       .def("set_beta_rejection", [](ModelHandle& h, pyb::object max_share, float margin, float min_length,
-                                    int max_tries, float max_curvature) {
+                                    int max_tries, float max_curvature, float kink_min_reach) {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (max_share.is_none()) return h.model->set_beta_rejection(nullptr);
             model::PermModel::BetaRejection r;
@@ -204,23 +206,25 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             r.min_length = min_length;
             r.max_tries = max_tries;
             r.max_curvature = max_curvature;
+            r.kink_min_reach = kink_min_reach;
             h.model->set_beta_rejection(&r);
           }, pyb::arg("max_share"), pyb::arg("margin") = 0.002f, pyb::arg("min_length") = 0.01f,
-          pyb::arg("max_tries") = 8, pyb::arg("max_curvature") = 0.f,
+          pyb::arg("max_tries") = 8, pyb::arg("max_curvature") = 0.f, pyb::arg("kink_min_reach") = 0.f,
           "Reject beta draws that spoil the haircut (see beta_rejection()); max_share=None removes the rule. "
           "Validated (ValueError); a refused rule changes nothing.")
       .def("hair_artefact_share", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, float margin,
-                                     float min_length, float max_curvature) {
+                                     float min_length, float max_curvature, float kink_min_reach) {
             nn::Tensor t = tensor_from(theta, "theta"), b = tensor_from(beta, "beta");
             model::PermModel::BetaRejection r;
             r.margin = margin;
             r.min_length = min_length;
             r.max_curvature = max_curvature;
+            r.kink_min_reach = kink_min_reach;
             pyb::gil_scoped_release rel;
             std::lock_guard<std::mutex> lock(h.mutex);
             return h.model->hair_artefact_share(t, b, r);
           }, pyb::arg("theta"), pyb::arg("beta"), pyb::arg("margin") = 0.002f, pyb::arg("min_length") = 0.01f,
-          pyb::arg("max_curvature") = 0.f,
+          pyb::arg("max_curvature") = 0.f, pyb::arg("kink_min_reach") = 0.f,
           "Share of the hair strands of M(theta, beta) at the guide roots that are short, inside the head, flung "
           "out or (max_curvature > 0, 1/m) kinked.")
       .def("last_beta_draws", [](ModelHandle& h) {

@@ -236,7 +236,8 @@ void PermModel::save(const std::string& path, const std::map<std::string, std::s
   if (beta_rejection_on_) {
     std::vector<float> v = {beta_rejection_.max_share, beta_rejection_.margin, beta_rejection_.min_length,
                             float(beta_rejection_.max_tries)};
-    if (beta_rejection_.max_curvature > 0) v.push_back(beta_rejection_.max_curvature);
+    if (beta_rejection_.max_curvature > 0 || beta_rejection_.kink_min_reach > 0) v.push_back(beta_rejection_.max_curvature);
+    if (beta_rejection_.kink_min_reach > 0) v.push_back(beta_rejection_.kink_min_reach);
     const int64_t n = int64_t(v.size());
     f.tensors["residual.beta_rejection"] = perm::Tensor::from<float>(std::move(v), {n});
   }
@@ -443,17 +444,18 @@ void PermModel::load_file(const TensorFile& f) {
       throw std::invalid_argument(src + ": " + e.what());
     }
   }
-  // The optional β rejection rule, F32 [4] = {max_share, margin, min_length, max_tries} or [5] (+ max_curvature).
+  // The optional β rejection rule, F32 [4] = {max_share, margin, min_length, max_tries}, [5] (+ max_curvature)
+  // or [6] (+ kink_min_reach).
   const bool beta_rej = f.has("residual.beta_rejection");
   BetaRejection brej;
   if (beta_rej) {
     const auto& t = f.at("residual.beta_rejection");
-    f.expect("residual.beta_rejection", DType::F32,
-             {t.shape.size() == 1 && t.shape[0] == 5 ? int64_t(5) : int64_t(4)});
+    const bool longer = t.shape.size() == 1 && (t.shape[0] == 5 || t.shape[0] == 6);
+    f.expect("residual.beta_rejection", DType::F32, {longer ? t.shape[0] : int64_t(4)});
     const std::vector<float> v = t.as<float>("residual.beta_rejection");
     if (!(v[3] >= 1 && v[3] <= 1000 && v[3] == std::floor(v[3])))
       throw std::invalid_argument(src + ": 'residual.beta_rejection' max_tries must be a whole number in [1, 1000]");
-    brej = BetaRejection{v[0], v[1], v[2], int(v[3]), v.size() == 5 ? v[4] : 0.f};
+    brej = BetaRejection{v[0], v[1], v[2], int(v[3]), v.size() >= 5 ? v[4] : 0.f, v.size() >= 6 ? v[5] : 0.f};
     try {
       PermModel::validate_beta_rejection(brej);
     } catch (const std::invalid_argument& e) {
@@ -801,6 +803,13 @@ nn::Tensor PermModel::sample_beta(uint64_t seed, const nn::Tensor& theta) {
   return beta;
 }
 
+namespace {
+double reach(const float* a, const float* b) {  // m: root to tip
+  const double dx = double(b[0]) - a[0], dy = double(b[1]) - a[1], dz = double(b[2]) - a[2];
+  return std::sqrt(dx * dx + dy * dy + dz * dz);
+}
+}  // namespace
+
 double PermModel::hair_artefact_share(const nn::Tensor& theta, const nn::Tensor& beta, const BetaRejection& rule) {
   if (!head_sdf_ || rule_roots_.empty()) throw std::logic_error("hair_artefact_share: call set_head() first");
   validate_beta_rejection(rule);
@@ -817,7 +826,8 @@ double PermModel::hair_artefact_share(const nn::Tensor& theta, const nn::Tensor&
     bool inside = false;
     if (rule.max_curvature > 0)
       for (size_t q = 1; q + 1 < n; ++q) curv += curvature(p + 3 * (q - 1), p + 3 * q, p + 3 * (q + 1));
-    const bool kinked = rule.max_curvature > 0 && n >= 3 && curv / double(n - 2) > double(rule.max_curvature);
+    const bool kinked = rule.max_curvature > 0 && n >= 3 && curv / double(n - 2) > double(rule.max_curvature) &&
+                        (rule.kink_min_reach <= 0 || reach(p, p + 3 * (n - 1)) >= double(rule.kink_min_reach));
     for (size_t q = 1; q < n; ++q) {
       const float dx = p[3 * q] - p[3 * q - 3], dy = p[3 * q + 1] - p[3 * q - 2], dz = p[3 * q + 2] - p[3 * q - 1];
       const double seg = std::sqrt(double(dx) * dx + double(dy) * dy + double(dz) * dz);
@@ -841,6 +851,9 @@ void PermModel::validate_beta_rejection(const BetaRejection& r) {
     throw std::invalid_argument("beta rejection: min_length must be in [0, 0.5] m (got " + std::to_string(r.min_length) + ")");
   if (r.max_tries < 1 || r.max_tries > 1000)
     throw std::invalid_argument("beta rejection: max_tries must be in [1, 1000] (got " + std::to_string(r.max_tries) + ")");
+  if (!(r.kink_min_reach >= 0 && r.kink_min_reach <= 0.5f))
+    throw std::invalid_argument("beta rejection: kink_min_reach must be in [0, 0.5] m (got " +
+                                std::to_string(r.kink_min_reach) + ")");
   if (!(r.max_curvature >= 0 && r.max_curvature <= 1e5f))
     throw std::invalid_argument("beta rejection: max_curvature must be in [0, 1e5] 1/m (got " +
                                 std::to_string(r.max_curvature) + ")");

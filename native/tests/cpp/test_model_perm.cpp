@@ -1143,6 +1143,31 @@ TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
   EXPECT_GT(with, base);
   kink.max_curvature = float(sorted.back()) + 1.f;  // above every strand: nothing more counts
   EXPECT_EQ(m.hair_artefact_share(theta, beta, kink), base);
+  // kink_min_reach: kinks count only on strands whose tip is that far from the root.
+  {
+    FilterOptions bald_only;
+    bald_only.min_length = 0.f;
+    const Strands& st = m.generate(theta, beta, roots.data(), roots.size() / 3, bald_only).strands;
+    std::vector<double> reach(st.num_strands());
+    for (size_t i = 0; i < st.num_strands(); ++i) {
+      const float* p = st.strand(i);
+      const float* q = p + 3 * (st.strand_size(i) - 1);
+      reach[i] = std::hypot(double(q[0]) - p[0], double(q[1]) - p[1], double(q[2]) - p[2]);
+    }
+    PermModel::BetaRejection r = none;
+    r.max_curvature = 1e-3f;  // every strand bends more than this
+    r.kink_min_reach = float(*std::max_element(reach.begin(), reach.end())) + 0.01f;
+    EXPECT_EQ(m.hair_artefact_share(theta, beta, r), base) << "no strand reaches that far";
+    std::vector<double> rs = reach;
+    std::sort(rs.begin(), rs.end());
+    r.kink_min_reach = float(rs[rs.size() / 2]);
+    const size_t far = size_t(std::count_if(reach.begin(), reach.end(), [&](double x) { return x >= r.kink_min_reach; }));
+    const double gated = m.hair_artefact_share(theta, beta, r);
+    EXPECT_GE(gated, double(far) / double(reach.size()) - 1e-12);
+    EXPECT_LT(gated, 1.0);
+    r.kink_min_reach = 0.f;
+    EXPECT_EQ(m.hair_artefact_share(theta, beta, r), 1.0);
+  }
 
   // The rule redraws a draw spoilt by kinks alone.
   PermModel::BetaRejection rule = none;
@@ -1169,11 +1194,21 @@ TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
   m.save(path);
   EXPECT_EQ(read_safetensors(path).at("residual.beta_rejection").shape, (std::vector<int64_t>{4}));
   EXPECT_EQ(PermModel::load(path).beta_rejection().max_curvature, 0.f);
+  rule.max_curvature = 500.f;
+  rule.kink_min_reach = 0.02f;
+  m.set_beta_rejection(&rule);
+  m.save(path);
+  EXPECT_EQ(read_safetensors(path).at("residual.beta_rejection").shape, (std::vector<int64_t>{6}));
+  EXPECT_EQ(PermModel::load(path).beta_rejection().kink_min_reach, 0.02f);
+  EXPECT_EQ(PermModel::load(path).beta_rejection().max_curvature, 500.f);
   // Bad limits are refused (nothing changes) and named in files.
   for (float bad : {-1.f, 2e5f, std::nanf("")}) {
     PermModel::BetaRejection r;
     r.max_curvature = bad;
     EXPECT_THROW(m.set_beta_rejection(&r), std::invalid_argument) << bad;
+    r.max_curvature = 0.f;
+    r.kink_min_reach = bad < 0 ? bad : (bad > 1 ? 0.6f : bad);
+    EXPECT_THROW(m.set_beta_rejection(&r), std::invalid_argument) << "reach " << r.kink_min_reach;
   }
   EXPECT_EQ(m.beta_rejection().max_share, rule.max_share);
   auto load_of = [&](TensorFile h) {
@@ -1183,6 +1218,8 @@ TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
   f.tensors["residual.beta_rejection"] = perm::Tensor::from<float>({0.5f, 0.002f, 0.01f, 2.f, -5.f}, {5});
   EXPECT_NE(load_of(f).find("max_curvature must be in [0, 1e5]"), std::string::npos) << load_of(f);
   f.tensors["residual.beta_rejection"] = perm::Tensor::from<float>({0.5f, 0.002f, 0.01f, 2.f, 1.f, 1.f}, {6});
+  EXPECT_NE(load_of(f).find("kink_min_reach must be in [0, 0.5]"), std::string::npos) << load_of(f);
+  f.tensors["residual.beta_rejection"] = perm::Tensor::from<float>({0.5f, 0.002f, 0.01f, 2.f, 1.f, 0.1f, 1.f}, {7});
   EXPECT_NE(load_of(f).find("residual.beta_rejection"), std::string::npos) << load_of(f);
   std::remove(path.c_str());
 }

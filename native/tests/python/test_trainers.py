@@ -434,7 +434,8 @@ def test_beta_rejection_from_the_cli_and_python(perm_cli, trained, tmp_path):
     assert "of first draws pass" in r.stdout, r.stdout
     b = perm.Model.load(str(rej))
     assert b.beta_rejection() == {"max_share": pytest.approx(0.2), "margin": pytest.approx(0.002),
-                                  "min_length": pytest.approx(0.02), "max_tries": 4, "max_curvature": 0.0}
+                                  "min_length": pytest.approx(0.02), "max_tries": 4, "max_curvature": 0.0,
+                                  "kink_min_reach": 0.0}
     rec = json.loads(b.metadata["training"])["beta_rejection"]
     assert 0 <= rec["first_draw_pass_rate"] <= 1 and 1 <= rec["mean_draws"] <= 4, rec
     assert rec["mean_share_after"] <= rec["mean_share_first"] + 1e-12, rec
@@ -458,19 +459,23 @@ def test_beta_rejection_from_the_cli_and_python(perm_cli, trained, tmp_path):
     # --max-curvature: kinked strands count too (more spoilt than without), stored and printed.
     kink = tmp_path / "beta_kink.safetensors"
     r = subprocess.run([perm_cli, "model", "set-beta-rejection", str(src), str(kink), "--max-share", "0.2",
-                        "--max-tries", "4", "--max-curvature", "150", "--probe", "0"],
+                        "--max-tries", "4", "--max-curvature", "150", "--kink-min-reach", "0.02", "--probe", "0"],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and "kinked (mean curvature above 150 1/m)" in r.stdout, r.stdout + r.stderr
+    assert r.returncode == 0 and "kinked (mean curvature above 150 1/m, reaching 2.0 cm or more)" in r.stdout, \
+        r.stdout + r.stderr
     k = perm.Model.load(str(kink))
     assert k.beta_rejection()["max_curvature"] == pytest.approx(150.0)
+    assert k.beta_rejection()["kink_min_reach"] == pytest.approx(0.02)
     assert json.loads(k.metadata["training"])["beta_rejection"]["max_curvature_per_m"] == pytest.approx(150.0)
     info = subprocess.run([perm_cli, "model", "info", str(kink)], capture_output=True, text=True)
-    assert "kinked (mean curvature above 150 1/m)" in info.stdout, info.stdout
+    assert "kinked (mean curvature above 150 1/m, reaching 2.0 cm or more)" in info.stdout, info.stdout
     theta, beta = k.sample_theta(2), k.sample_beta(2)
     plain = k.hair_artefact_share(theta, beta, margin=0.05, min_length=0.0)
     assert plain < 1.0  # some strands are neither inside the head nor flung out ...
     assert k.hair_artefact_share(theta, beta, margin=0.05, min_length=0.0, max_curvature=1e-3) == 1.0  # ... all bend
     assert k.hair_artefact_share(theta, beta, margin=0.05, min_length=0.0, max_curvature=1e5) == plain
+    assert k.hair_artefact_share(theta, beta, margin=0.05, min_length=0.0, max_curvature=1e-3,
+                                 kink_min_reach=0.5) == plain  # no strand reaches 50 cm
     gone = tmp_path / "beta_gone.safetensors"
     r = subprocess.run([perm_cli, "model", "set-beta-rejection", str(rej), str(gone), "--remove"],
                        capture_output=True, text=True, timeout=60)
@@ -490,6 +495,7 @@ def test_beta_rejection_from_the_cli_and_python(perm_cli, trained, tmp_path):
         (["--min-length", "-0.1", "--force"], "min_length must be in [0, 0.5]"),
         (["--probe", "-1", "--force"], "--probe must be in"),
         (["--max-curvature", "-5", "--force"], "max_curvature must be in [0, 1e5]"),
+        (["--kink-min-reach", "0.7", "--force"], "kink_min_reach must be in [0, 0.5]"),
     ])
 
 

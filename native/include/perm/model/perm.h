@@ -246,11 +246,14 @@ class PermModel {
   // the hair strands of M(θ, β) at the rule's roots (the guide roots on the head; mask >= 0.5) have an
   // artefact: shorter than min_length (m), a non-root point deeper than margin (m) inside the head given to
   // set_head, a segment longer than 5x the strand's mean segment and 2 mm (perm eval's flyaway jump), or, when
-  // max_curvature > 0, kinked: a mean curvature (perm::curvature over the interior points, 1/m) above it.
+  // max_curvature > 0, kinked: a mean curvature (perm::curvature over the interior points, 1/m) above it, on
+  // a strand whose tip is at least kink_min_reach (m) from its root (0: every strand). The reach spares buzz
+  // cuts, whose only alternative to tight curls is strands under min_length.
   // After max_tries draws it returns the draw with the smallest share. The first draw is sample_beta(seed), so
   // a draw that passes is unchanged and a seed still names one β for a given θ and head. Stored as
-  // "residual.beta_rejection" F32 [4] = {max_share, margin, min_length, max_tries}, or [5] with max_curvature
-  // (written only when it is > 0, so that session 14's readers still load files without it); files without
+  // "residual.beta_rejection" F32 [4] = {max_share, margin, min_length, max_tries}, [5] with max_curvature,
+  // [6] with kink_min_reach (each written only when set, so that session 14's readers still load files
+  // without them); files without
   // the tensor (the official checkpoints) never reject, and sample_beta(seed) never does.
   struct BetaRejection {
     float max_share = 0.03f;    // in [0, 1)
@@ -258,6 +261,7 @@ class PermModel {
     float min_length = 0.01f;   // m, in [0, 0.5]
     int max_tries = 8;          // in [1, 1000]
     float max_curvature = 0.f;  // 1/m, in [0, 1e5]; 0: kinks do not count
+    float kink_min_reach = 0.f; // m, in [0, 0.5]: kinks count on strands reaching this far (root to tip)
   };
   bool has_beta_rejection() const { return beta_rejection_on_; }
   const BetaRejection& beta_rejection() const { return beta_rejection_; }
