@@ -44,8 +44,8 @@ class PermHairSettings(bpy.types.PropertyGroup):
     show_guides: BoolProperty(name="Show guide strands", default=False, update=_changed("show_guides"))
     beta_rule: BoolProperty(name="Keep curls out of the head", default=True,
                             description="Draw β for the haircut of Seed θ: redraw curls that would put strands "
-                                        "inside the head, make them too short or fling them out (the model's "
-                                        "β rejection rule). Off: β depends on Seed β alone",
+                                        "inside the head, make them too short, kink them or fling them out "
+                                        "(the model's β rejection rule). Off: β depends on Seed β alone",
                             update=_changed("beta_rule"))
     preview_fraction: FloatProperty(name="Preview fraction", min=0.01, max=1.0, default=0.25,
                                     description="Share of strands refreshed while dragging",
