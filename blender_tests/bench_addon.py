@@ -3,7 +3,7 @@
     PERM_PYTHONPATH=build/python blender -b --factory-startup -P blender_tests/bench_addon.py [-- --repeat 5]
 
 1. β-slider update at 10k strands, end to end (set_params -> model -> positions in Blender), target <= 100 ms
-2. θ-slider update at 10k strands, target <= 200 ms
+2. θ-slider update at 10k strands, target <= 200 ms (and, no target, a new Seed θ: θ and β rule draws)
 3. creating 100k strands x 100 points: the Curves writer alone, and Add Perm Hair end to end
    (target <= 2 s on 4.3, <= 6 s on 3.4)
 Medians over --repeat runs after one warm-up; the model's stage timings are printed beside them.
@@ -62,6 +62,11 @@ def main():
         print("bench: %-48s %8.1f ms (target <= %d ms)   model %.1f ms, post %.1f ms, stages %s" % (
             label, ms, target, r.ms["model"], r.ms["post"],
             {k: round(v, 1) for k, v in (r.timings or {}).items()}))
+    # A new Seed θ: θ's rejection draws, then (the β rule) β redrawn for that haircut; uncached seeds.
+    seeds = iter(range(1000, 1000 + 10 * (repeat + 2)))
+    ms, _ = median_ms(lambda: api.set_params(obj, seed_theta=next(seeds)), repeat)
+    print("bench: %-48s %8.1f ms (no target; beta rule %s)" % (
+        "new Seed theta, 10k strands x 32 points", ms, "on" if entry.beta_rule else "off"))
     rng = np.random.default_rng(0)
     n, P = 100000, 100
     pts = (rng.normal(size=(n * P, 3)) * 0.1).astype(np.float32)

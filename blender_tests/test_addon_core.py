@@ -122,8 +122,9 @@ def test_beta_is_drawn_for_the_seeds_haircut_under_the_models_rule():
     seed, b, own = redrawn
     np.testing.assert_array_equal(b, m.sample_beta(seed, theta1))
     assert entry.beta_base(seed, 3)[1] == m.last_beta_draws() > 1
-    assert m.hair_artefact_share(theta1, own) > rule["max_share"]
-    assert m.hair_artefact_share(theta1, b) < m.hair_artefact_share(theta1, own)
+    limits = {k: rule[k] for k in ("margin", "min_length", "max_curvature", "kink_min_reach")}
+    assert m.hair_artefact_share(theta1, own, **limits) > rule["max_share"]
+    assert m.hair_artefact_share(theta1, b, **limits) < m.hair_artefact_share(theta1, own, **limits)
     # ψ and the θ sliders never redraw β; Seed θ may; the rule off: the seed's draw alone.
     p = params.HairParams(seed_theta=3, seed_beta=seed, truncation=0.4, theta_sliders=[2.0, -1.0])
     np.testing.assert_array_equal(params.beta_latent(entry, p), b)
