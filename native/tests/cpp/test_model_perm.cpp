@@ -949,27 +949,33 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
   std::remove(path.c_str());
 }
 
+// The β rule's roots as the tests recompute them (the guide roots that hit the head: not at the centroid),
+// and the θ among 16 draws whose mask has hair at most of them (the random G's masks vary with the seed).
+static void rule_roots_and_theta(PermModel& m, std::vector<float>& roots, nn::Tensor& theta, size_t& most) {
+  const std::array<float, 3> c = m.config().centroid;
+  for (size_t i = 0; i < m.guide_roots().size() / 3; ++i) {
+    const float* r = m.guide_roots().data() + 3 * i;
+    if (r[0] != c[0] || r[1] != c[1] || r[2] != c[2]) roots.insert(roots.end(), r, r + 3);
+  }
+  most = 0;
+  for (uint64_t s = 0; s < 16; ++s) {
+    const nn::Tensor t = m.sample_theta(s);
+    const size_t hair = m.generate(t, m.beta_avg(), roots.data(), roots.size() / 3).strands.num_strands();
+    if (hair > most) most = hair, theta = t;
+  }
+}
+
 // sample_beta(seed, θ) redraws β from the same stream while too many strands of M(θ, β) at the guide roots
 // are short, inside the head or jump; a draw that passes is sample_beta(seed); the rule round-trips.
 TEST(ModelPerm, BetaRejectionRedrawsBetaThatSpoilsTheHaircutAndRoundTrips) {
   PermModel m = tiny_model(6);
   PermModel::BetaRejection limits;
   // The share, recomputed from generate()'s strands at the guide roots that hit the head.
-  const std::array<float, 3> c = m.config().centroid;
   std::vector<float> roots;
-  for (size_t i = 0; i < m.guide_roots().size() / 3; ++i) {
-    const float* r = m.guide_roots().data() + 3 * i;
-    if (r[0] != c[0] || r[1] != c[1] || r[2] != c[2]) roots.insert(roots.end(), r, r + 3);
-  }
-  ASSERT_GT(roots.size(), 30u);
-  // A θ whose mask has hair at most of those roots (the random G's masks vary with the seed).
   nn::Tensor theta;
   size_t most = 0;
-  for (uint64_t s = 0; s < 16; ++s) {
-    const nn::Tensor t = m.sample_theta(s);
-    const size_t hair = m.generate(t, m.beta_avg(), roots.data(), roots.size() / 3).strands.num_strands();
-    if (hair > most) most = hair, theta = t;
-  }
+  rule_roots_and_theta(m, roots, theta, most);
+  ASSERT_GT(roots.size(), 30u);
   ASSERT_GE(most, 5u);
   auto share_of = [&](const nn::Tensor& beta) {
     FilterOptions bald_only;
@@ -1085,22 +1091,14 @@ TEST(ModelPerm, BetaRejectionRedrawsBetaThatSpoilsTheHaircutAndRoundTrips) {
 }
 
 // max_curvature > 0 also counts kinked strands (mean curvature over the interior points above it, 1/m): the
-// share rises by exactly those strands, the rule redraws on them, and the limit round-trips as F32 [5].
+// share rises by exactly those strands, the rule redraws on them, the reach gate spares strands that stay
+// near the root, and the limits round-trip as F32 [5] / [6].
 TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
   PermModel m = tiny_model(6);
   std::vector<float> roots;
-  const std::array<float, 3> c = m.config().centroid;
-  for (size_t i = 0; i < m.guide_roots().size() / 3; ++i) {
-    const float* r = m.guide_roots().data() + 3 * i;
-    if (r[0] != c[0] || r[1] != c[1] || r[2] != c[2]) roots.insert(roots.end(), r, r + 3);
-  }
   nn::Tensor theta;
   size_t most = 0;
-  for (uint64_t s = 0; s < 16; ++s) {
-    const nn::Tensor t = m.sample_theta(s);
-    const size_t hair = m.generate(t, m.beta_avg(), roots.data(), roots.size() / 3).strands.num_strands();
-    if (hair > most) most = hair, theta = t;
-  }
+  rule_roots_and_theta(m, roots, theta, most);
   ASSERT_GE(most, 5u);
   const int64_t wd = m.config().residual.w_dim;
   std::vector<float> mean(size_t(wd), 0.f), axes(size_t(8 * wd));
