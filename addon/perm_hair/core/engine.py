@@ -78,7 +78,8 @@ class HairEngine:
         """(θ, β) W+ float32 for the parameters (cached on seeds, ψ and sliders)."""
         entry = entry or get_model(p.model_path)
         tk = (entry.key, p.seed_theta, p.truncation, tuple(p.theta_sliders))
-        bk = (entry.key, p.seed_beta, tuple(p.beta_sliders), bool(p.beta_rule) and p.seed_theta)
+        # Under the β rule β depends on seed θ too (core/params.py); (False, None) when it does not.
+        bk = (entry.key, p.seed_beta, tuple(p.beta_sliders), bool(p.beta_rule), p.seed_theta if p.beta_rule else None)
         if self._lat_key.get("t") != tk:
             self._lat["t"], self._lat_key["t"] = theta_latent(entry, p), tk
         if self._lat_key.get("b") != bk:
