@@ -77,7 +77,8 @@ class PERM_PT_hair(bpy.types.Panel):
             _message(layout, obj["perm_error"])
         layout.prop(s, "model_path")
         try:
-            entry = get_model(hair.get_params(obj).model_path)
+            params = hair.get_params(obj)
+            entry = get_model(params.model_path)
         except (ValueError, RuntimeError, OSError) as err:
             _message(layout, str(err))
             return
@@ -92,12 +93,12 @@ class PERM_PT_hair(bpy.types.Panel):
         row.operator("perm.random", text="", icon="FILE_REFRESH").which = "BETA"
         if entry.beta_rule is not None:
             col.prop(s, "beta_rule")
-            params = hair.get_params(obj)
             if params.beta_rule and obj.get("perm_beta_own", 0):
                 try:
                     draws = entry.beta_base(params.seed_beta, params.seed_theta)[1]  # cached by the last update
                 except (ValueError, RuntimeError) as err:
-                    draws, _ = 1, _message(layout, str(err))
+                    _message(layout, str(err))
+                    draws = 1
                 if draws > 1:
                     col.label(text="Curls redrawn for this haircut (%d draws)" % draws, icon="INFO")
         col.prop(s, "truncation")

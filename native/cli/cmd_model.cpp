@@ -30,22 +30,6 @@ namespace {
 using model::PermModel;
 namespace fs = std::filesystem;
 
-// What a β rule counts as spoilt, in words: "shorter than 1.0 cm, 2.0 mm inside the head[, kinked ...] or flung out".
-std::string beta_rule_text(const PermModel::BetaRejection& r) {
-  char buf[256];
-  std::snprintf(buf, sizeof buf, "shorter than %.1f cm, %.1f mm inside the head", 100 * r.min_length, 1000 * r.margin);
-  std::string s = buf;
-  if (r.max_curvature > 0) {
-    if (r.kink_min_reach > 0)
-      std::snprintf(buf, sizeof buf, ", kinked (mean curvature above %.0f 1/m, reaching %.1f cm or more)",
-                    r.max_curvature, 100 * r.kink_min_reach);
-    else
-      std::snprintf(buf, sizeof buf, ", kinked (mean curvature above %.0f 1/m)", r.max_curvature);
-    s += buf;
-  }
-  return s + " or flung out";
-}
-
 void print_info(const std::string& path) {
   PermModel m = PermModel::load(path);
   const auto& c = m.config();
@@ -81,7 +65,7 @@ void print_info(const std::string& path) {
   if (m.has_beta_rejection())
     std::printf("  beta rejection: random beta are redrawn for their theta while more than %.1f %% of the hair "
                 "strands at the guide roots are %s (at most %d draws)\n", 100 * m.beta_rejection().max_share,
-                beta_rule_text(m.beta_rejection()).c_str(), m.beta_rejection().max_tries);
+                PermModel::describe_spoilt(m.beta_rejection()).c_str(), m.beta_rejection().max_tries);
   std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
               c.centroid[1], c.centroid[2], c.bounds.u_min, c.bounds.u_max, c.bounds.v_min, c.bounds.v_max);
   for (const char* key : {"frame", "units", "source", "licence", "metrics"}) {
@@ -521,7 +505,7 @@ void register_model_commands(CLI::App& app) {
       }
       job.save("beta_rejection", entry);
       std::printf("%s: beta draws with more than %.1f %% of the hair strands spoilt (%s) are redrawn (at most %d "
-                  "draws)\n", p->out.c_str(), 100 * rule->max_share, beta_rule_text(*rule).c_str(), rule->max_tries);
+                  "draws)\n", p->out.c_str(), 100 * rule->max_share, PermModel::describe_spoilt(*rule).c_str(), rule->max_tries);
       if (*probe > 0)
         std::printf("  %d seeds at psi 1: %.0f %% of first draws pass, %.2f draws per seed, spoilt strands %.2f %% -> "
                     "%.2f %%\n", *probe, 100.0 * double(pass) / n, double(draws) / n, 100 * first_sum / n,

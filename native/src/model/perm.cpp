@@ -4,6 +4,7 @@
 #include <Eigen/Core>
 #include <chrono>
 #include <cmath>
+#include <cstdio>
 #include <cstring>
 #include <exception>
 #include <set>
@@ -857,6 +858,22 @@ void PermModel::validate_beta_rejection(const BetaRejection& r) {
   if (!(r.max_curvature >= 0 && r.max_curvature <= 1e5f))
     throw std::invalid_argument("beta rejection: max_curvature must be in [0, 1e5] 1/m (got " +
                                 std::to_string(r.max_curvature) + ")");
+}
+
+std::string PermModel::describe_spoilt(const BetaRejection& r) {
+  char buf[160];
+  std::snprintf(buf, sizeof buf, "shorter than %.1f cm, %.1f mm inside the head", 100 * r.min_length, 1000 * r.margin);
+  std::string s = buf;
+  if (r.max_curvature > 0) {
+    std::snprintf(buf, sizeof buf, ", kinked (mean curvature above %.0f 1/m", r.max_curvature);
+    s += buf;
+    if (r.kink_min_reach > 0) {
+      std::snprintf(buf, sizeof buf, ", reaching %.1f cm or more", 100 * r.kink_min_reach);
+      s += buf;
+    }
+    s += ")";
+  }
+  return s + " or flung out";
 }
 
 void PermModel::set_beta_rejection(const BetaRejection* rule) {

@@ -417,12 +417,8 @@ std::string beta_sampling_text(const model::PermModel& m) {
     s = "N(0, I) (as published)";
   if (m.has_beta_rejection()) {
     const auto& r = m.beta_rejection();
-    s += "; redrawn while > " + fmt("%.1f", 100 * r.max_share) + " % of the hair at the guide roots is shorter than " +
-         fmt("%.1f", 100 * r.min_length) + " cm, " + fmt("%.1f", 1000 * r.margin) + " mm inside the head" +
-         (r.max_curvature > 0 ? ", kinked (mean curvature above " + fmt("%.0f", r.max_curvature) + " 1/m" +
-                                    (r.kink_min_reach > 0 ? ", reaching " + fmt("%.1f", 100 * r.kink_min_reach) + " cm" : "") + ")"
-                              : "") +
-         " or flung out (at most " + std::to_string(r.max_tries) + " draws)";
+    s += "; redrawn while > " + fmt("%.1f", 100 * r.max_share) + " % of the hair at the guide roots is " +
+         model::PermModel::describe_spoilt(r) + " (at most " + std::to_string(r.max_tries) + " draws)";
   }
   return s;
 }

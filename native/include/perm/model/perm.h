@@ -268,6 +268,10 @@ class PermModel {
   // Validates the ranges above (std::invalid_argument; a refused rule changes nothing). nullptr: remove.
   void set_beta_rejection(const BetaRejection* rule);
   static void validate_beta_rejection(const BetaRejection& rule);
+  // What `rule` counts as spoilt, in words (perm model info, set-beta-rejection and perm eval):
+  // "shorter than 1.0 cm, 2.0 mm inside the head[, kinked (mean curvature above K 1/m[, reaching R cm or
+  // more])] or flung out".
+  static std::string describe_spoilt(const BetaRejection& rule);
   // β by seed for the haircut θ: sample_beta(seed) without a β rejection rule, else the rule above. Needs
   // set_head() when the model has the rule. Runs M at the rule's roots: generate()'s last output is then that.
   nn::Tensor sample_beta(uint64_t seed, const nn::Tensor& theta);
