@@ -3,7 +3,6 @@
 // configuration, the GFLOP/s achieved beside this machine's measured GEMM rate, and the peak memory.
 // Run: build/bin/perm_bench_model [--config paper|compact|tiny|all] [--reps 3] [--roots 10000]
 // Anchor (issue 4): the official PyTorch code takes ~7.3 s for one full M at 10k roots on these 2 cores.
-#include <Eigen/Core>
 #include <algorithm>
 #include <chrono>
 #include <cmath>
@@ -14,9 +13,11 @@
 #include <string>
 #include <vector>
 
+#include "bench_gemm.h"
 #include "perm/codec.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
+#include "perm/system.h"
 
 using namespace perm;
 using namespace perm::model;
@@ -24,20 +25,7 @@ using Clock = std::chrono::steady_clock;
 
 namespace {
 
-double gemm_rate() {  // best-of-5 GFLOP/s of a 1024³ float GEMM (Eigen, all threads)
-  using M = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
-  M a = M::Random(1024, 1024), b = M::Random(1024, 1024), c(1024, 1024);
-  c.noalias() = a * b;
-  double best = 1e30;
-  for (int r = 0; r < 5; ++r) {
-    auto t0 = Clock::now();
-    c.noalias() = a * b;
-    best = std::min(best, std::chrono::duration<double>(Clock::now() - t0).count());
-  }
-  volatile float sink = c(0, 0);
-  (void)sink;
-  return 2.0 * 1024 * 1024 * 1024 / best / 1e9;
-}
+double gemm_rate() { return bench::gemm_gflops(1024, 1024, 1024); }  // best of 5, all threads
 
 double peak_rss_mb() {
   std::ifstream in("/proc/self/status");
@@ -201,7 +189,8 @@ int main(int argc, char** argv) {
   const Head head = Head::load(std::string(PERM_ASSETS_DIR) + "/head");
   const StrandCodec codec = bench_codec();
   const double rate = gemm_rate();
-  std::printf("machine GEMM rate (1024³ float, Eigen, all threads): %.1f GFLOP/s\n", rate);
+  std::printf("machine GEMM rate (1024³ float, %s kernels, all threads): %.1f GFLOP/s\n",
+              system_info().kernel_isa.c_str(), rate);
   for (const std::string name : {"compact", "paper", "tiny"})
     if (which == "all" ? name != "tiny" : which == name) run(name, reps, roots, head, codec, rate);
   return 0;

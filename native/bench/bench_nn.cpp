@@ -1,10 +1,11 @@
-// nn benchmarks: the machine's Eigen float GEMM rate, and conv2d / modulated conv / up-sampling conv
+// nn benchmarks: the machine's float GEMM rate (the library's dispatched kernel), and conv2d / modulated conv / up-sampling conv
 // throughput as GFLOP/s counters with their share of the GEMM rate (counter pct_gemm).
 // Run: build/bin/perm_bench_nn [--benchmark_filter=Conv]   (OMP_NUM_THREADS picks the thread count)
 #include <benchmark/benchmark.h>
 
-#include <Eigen/Core>
 #include <chrono>
+
+#include "bench_gemm.h"
 
 #include "perm/nn/layers.h"
 
@@ -13,21 +14,7 @@ using Clock = std::chrono::steady_clock;
 
 namespace {
 
-using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
-
-// Best-of-5 GFLOP/s of an m x k times k x n Eigen GEMM (Eigen's own OpenMP threads).
-double gemm_gflops(int m, int k, int n) {
-  RowMat a = RowMat::Random(m, k), b = RowMat::Random(k, n), c(m, n);
-  c.noalias() = a * b;  // warm-up
-  double best = 1e30;
-  for (int r = 0; r < 5; ++r) {
-    auto t0 = Clock::now();
-    c.noalias() = a * b;
-    best = std::min(best, std::chrono::duration<double>(Clock::now() - t0).count());
-  }
-  benchmark::DoNotOptimize(c.data());
-  return 2.0 * m * k * n / best / 1e9;
-}
+using perm::bench::gemm_gflops;
 
 double reference_gemm_rate() {
   static double rate = gemm_gflops(1024, 1024, 1024);
@@ -51,16 +38,16 @@ void run_timed(benchmark::State& state, double flops, Fn&& fn) {
   state.counters["gemm_1024_GFLOPs"] = rate;
 }
 
-void BM_EigenGemm(benchmark::State& state) {
+void BM_Gemm(benchmark::State& state) {
   int m = int(state.range(0)), k = int(state.range(1)), n = int(state.range(2));
-  RowMat a = RowMat::Random(m, k), b = RowMat::Random(k, n), c(m, n);
+  std::vector<float> a(size_t(m) * k, 0.5f), b(size_t(k) * n, 0.25f), c(size_t(m) * n);
   run_timed(state, 2.0 * m * k * n, [&] {
-    c.noalias() = a * b;
+    perm::cpu::parallel_sgemm(false, false, m, n, k, 1.f, a.data(), k, b.data(), n, c.data(), n, false);
     benchmark::DoNotOptimize(c.data());
   });
 }
 // 1024^3; the GEMMs of a 3x3 conv 512->512 at 32x32 and 128->128 at 256x256 (a 4096-pixel tile).
-BENCHMARK(BM_EigenGemm)->Args({1024, 1024, 1024})->Args({512, 4608, 1024})->Args({128, 1152, 4096})
+BENCHMARK(BM_Gemm)->Args({1024, 1024, 1024})->Args({512, 4608, 1024})->Args({128, 1152, 4096})
     ->Unit(benchmark::kMillisecond)->UseRealTime();
 
 void BM_Conv2d3x3(benchmark::State& state) {

@@ -9,6 +9,7 @@
 #include "perm/hair.h"
 #include "perm/io.h"
 #include "perm/safetensors.h"
+#include "perm/system.h"
 
 namespace perm::cli {
 namespace {
@@ -135,9 +136,18 @@ void print_tensor_file_info(const std::string& path) {
 
 void register_io_commands(CLI::App& app) {
   auto file = std::make_shared<std::string>();
-  CLI::App* info = app.add_subcommand("info", "Statistics of a hair file (.data .hair .ply .obj) or root set (.txt)");
-  info->add_option("file", *file, "hair file, root set (.txt) or model file")->required();
-  info->callback([file] {
+  auto system = std::make_shared<bool>(false);
+  CLI::App* info = app.add_subcommand(
+      "info", "Statistics of a hair file (.data .hair .ply .obj) or root set (.txt); --system: this build and CPU");
+  info->add_option("file", *file, "hair file, root set (.txt) or model file");
+  info->add_flag("--system", *system, "print the kernel set in use, the build and the CPU's features instead");
+  info->callback([file, system] {
+    if (*system) {
+      if (!file->empty()) throw std::invalid_argument("info: give a file or --system, not both");
+      std::fputs(describe_system(system_info()).c_str(), stdout);
+      return;
+    }
+    if (file->empty()) throw std::invalid_argument("info: a file is required (or --system)");
     const std::string ext = lower_extension(*file);
     if (ext == "txt") return print_roots_info(*file);
     if (ext == "safetensors") return print_tensor_file_info(*file);

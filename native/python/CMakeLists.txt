@@ -7,6 +7,10 @@ file(GLOB PERM_PY_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/src/*.cp
 pybind11_add_module(_perm ${PERM_PY_SOURCES})
 target_link_libraries(_perm PRIVATE perm)
 target_compile_options(_perm PRIVATE ${PERM_WARNINGS} ${PERM_ARCH_FLAGS})
+if(CMAKE_CXX_COMPILER_ID STREQUAL "GNU")
+  # pybind11 links with plain -flto, whose LTRANS then runs serially with a warning: use the jobserver.
+  target_link_options(_perm PRIVATE -flto=auto)
+endif()
 set(PERM_PY_OUT ${PROJECT_BINARY_DIR}/python/perm)
 set_target_properties(_perm PROPERTIES LIBRARY_OUTPUT_DIRECTORY ${PERM_PY_OUT})
 file(GLOB PERM_PY_FILES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/perm/*.py)

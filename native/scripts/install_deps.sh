@@ -1,16 +1,24 @@
 #!/usr/bin/env bash
-# Installs the Debian 12 packages Perm Hair builds and tests with. Idempotent: when everything is already
-# installed it does nothing (no apt-get update), so repeated runs are fast. Needs root for the install.
+# Installs the Debian 12 packages Perm Hair builds with (library, CLI, Python module, Blender for the add-on);
+# with --tests also what the tests need (GoogleTest, Google Benchmark, clang for the fuzzers, pytest, qemu-user
+# for the older-CPU runs). Idempotent: when everything is already installed it does nothing (no apt-get
+# update), so repeated runs are fast. Needs root for the install.
+#
+#   bash native/scripts/install_deps.sh [--tests]
 set -euo pipefail
 
 PACKAGES=(
   build-essential cmake ninja-build pkg-config git
   libeigen3-dev libfftw3-dev libpng-dev nlohmann-json3-dev libcli11-dev
-  libgtest-dev libbenchmark-dev
-  clang libclang-rt-14-dev
-  python3 python3-dev python3-numpy python3-pytest pybind11-dev python3-pybind11
+  python3 python3-dev python3-numpy pybind11-dev python3-pybind11
   blender
 )
+if [ "${1:-}" = "--tests" ]; then
+  PACKAGES+=(libgtest-dev libbenchmark-dev clang libclang-rt-14-dev python3-pytest qemu-user binutils)
+elif [ -n "${1:-}" ]; then
+  echo "install_deps: unknown option '$1' (expected --tests or nothing)" >&2
+  exit 2
+fi
 
 missing=()
 for p in "${PACKAGES[@]}"; do

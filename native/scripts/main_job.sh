@@ -10,7 +10,7 @@ root="$(cd "$here/../.." && pwd)"
 build="${PERM_BUILD_DIR:-$root/build}"
 out="${PERM_OUT:-$root/out/main_job}"
 bash "$here/install_deps.sh"
-bash "$here/build.sh"
+bash "$here/build.sh" --lean
 perm="$build/bin/perm"
 mkdir -p "$out"
 step() { printf '\n== %s\n' "$*"; }

@@ -6,7 +6,7 @@ set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 root="$(cd "$here/../.." && pwd)"
 build="${PERM_BUILD_DIR:-$root/build}"
-bash "$here/install_deps.sh"
+bash "$here/install_deps.sh" --tests
 bash "$here/install_blender43.sh" || echo "test: the Blender 4.3 chroot could not be set up (see above); blender43_tests not registered"
 bash "$here/build.sh"
 cd "$build"

@@ -22,6 +22,16 @@ if(PERM_BUILD_PYTHON)
     TIMEOUT 1800)
 endif()
 
+# The smoke path on older CPUs (qemu-user: Haswell without AVX-512, Nehalem without AVX): the module must pick
+# their kernel sets, run, and give the native run's hair.
+if(PERM_BUILD_PYTHON AND PERM_X86_64)
+  add_test(NAME portable_qemu
+           COMMAND ${PERM_PYTHON_EXECUTABLE} -m pytest -q -p no:cacheprovider ${CMAKE_CURRENT_SOURCE_DIR}/portable)
+  set_tests_properties(portable_qemu PROPERTIES
+    ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE;PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets;PERM_CLI=${PROJECT_BINARY_DIR}/bin/perm"
+    TIMEOUT 1800)
+endif()
+
 # Tests inside headless Blender (blender_tests/, pytest in Blender's Python), when Blender is installed.
 find_program(PERM_BLENDER blender)
 if(PERM_BLENDER AND PERM_BUILD_PYTHON)

@@ -58,10 +58,12 @@ if(EXISTS ${SRC}/model/perm.cpp)
   find_package(PkgConfig REQUIRED)
   pkg_check_modules(FFTW3F REQUIRED IMPORTED_TARGET fftw3f)
   find_package(Eigen3 3.3 REQUIRED NO_MODULE)
+  # The kernels (src/cpu) at the compiler's default flags: one set is enough for reading files.
   file(GLOB PERM_FUZZ_MODEL_SOURCES ${SRC}/nn/*.cpp ${SRC}/model/*.cpp ${SRC}/codec/*.cpp ${SRC}/scalp/*.cpp
-       ${SRC}/hair/*.cpp ${SRC}/io/*.cpp)
+       ${SRC}/hair/*.cpp ${SRC}/io/*.cpp ${SRC}/cpu/dispatch.cpp ${SRC}/cpu/kernels_generic.cpp)
   add_library(perm_fuzz_model STATIC ${PERM_FUZZ_MODEL_SOURCES})
   target_include_directories(perm_fuzz_model PUBLIC ${PERM_ROOT}/native/include ${SRC})
+  target_compile_definitions(perm_fuzz_model PRIVATE PERM_VERSION="fuzz" PERM_KERNELS_GENERIC_ONLY=1)
   target_compile_options(perm_fuzz_model PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link -Wno-unknown-pragmas)
   target_link_options(perm_fuzz_model PUBLIC ${SAN})
   target_link_libraries(perm_fuzz_model PUBLIC Eigen3::Eigen PkgConfig::FFTW3F PNG::PNG nlohmann_json::nlohmann_json)

@@ -74,7 +74,8 @@ class SdfGridOnDemand {
 
  private:
   std::shared_ptr<const MeshBVH> bvh_;
-  mutable std::once_flag once_;
+  // A mutex and a flag rather than std::call_once, whose pthread_once would raise the module's glibc need to 2.34.
+  mutable std::mutex mutex_;
   mutable std::atomic<bool> built_{false};
   mutable SdfGrid grid_;
 };

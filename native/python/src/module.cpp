@@ -1,5 +1,6 @@
 // The pybind11 module `perm._perm`. Each area binds itself in bind_<area>.cpp.
 #include "bindings.h"
+#include "perm/system.h"
 
 PYBIND11_MODULE(_perm, m) {
   m.doc() = "Native core of Perm Hair: strands, hair files, freq-PCA codec, head and scalp, groom engine.";
@@ -14,4 +15,27 @@ PYBIND11_MODULE(_perm, m) {
   perm::py::bind_model(m);
   perm::py::bind_trainers(m);
   perm::py::bind_eval(m);
+
+  m.def(
+      "system_info",
+      [] {
+        const perm::SystemInfo s = perm::system_info();
+        pybind11::dict d;
+        d["kernel_isa"] = s.kernel_isa;
+        d["kernel_isas"] = s.kernel_isas;
+        d["build_arch"] = s.build_arch;
+        d["compiler"] = s.compiler;
+        d["cpu_vendor"] = s.cpu_vendor;
+        d["cpu_features"] = s.cpu_features;
+        d["max_threads"] = s.max_threads;
+        d["text"] = perm::describe_system(s);
+        return d;
+      },
+      "This build and the CPU: {'kernel_isa': the kernel set in use ('x86-64-v4' AVX-512, 'x86-64-v3' AVX2+FMA, "
+      "'x86-64-v2' SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or "
+      "'native' (-march=native: runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', "
+      "'max_threads', 'text': all of it as `perm info --system` prints it}.");
+  m.def("set_kernel_isa", &perm::set_kernel_isa, pybind11::arg("isa"),
+        "Use the kernel set named (one of system_info()['kernel_isas']) from now on; ValueError names the sets "
+        "this CPU can run. For comparisons and benchmarks; the environment variable PERM_ISA does it at start-up.");
 }

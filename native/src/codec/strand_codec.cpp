@@ -5,6 +5,7 @@
 #include <cmath>
 #include <stdexcept>
 
+#include "../cpu/kernels.h"
 #include "perm/codec.h"
 #include "perm/safetensors.h"
 
@@ -110,12 +111,14 @@ void StrandCodec::encode_relative(const float* rel, size_t count, float* out) co
   if (num_coeffs_ == 0) throw std::logic_error("StrandCodec::encode: empty codec (fit or load one first)");
   const int K = num_coeffs_;
   const long nblocks = long((count + kCodecBlock - 1) / kCodecBlock);
+  const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel for schedule(static)
   for (long b = 0; b < nblocks; ++b) {
     const size_t i0 = size_t(b) * kCodecBlock, n = std::min(kCodecBlock, count - i0);
-    Eigen::Map<const RowMatrixXf> X(rel + i0 * kSpatialSize, Eigen::Index(n), kSpatialSize);
+    // C [n, K] = X [n, 297] * E^T + e0, E [K, 297]
+    sgemm(false, true, int64_t(n), K, kSpatialSize, 1.f, rel + i0 * kSpatialSize, kSpatialSize, E_.data(),
+          kSpatialSize, out + i0 * size_t(K), K, false);
     Eigen::Map<RowMatrixXf> C(out + i0 * size_t(K), Eigen::Index(n), K);
-    C.noalias() = X * E_.transpose();
     C.rowwise() += e0_.transpose();
   }
 }
@@ -127,6 +130,7 @@ RowMatrixXf StrandCodec::encode(const Strands& strands) const {
   const int K = num_coeffs_;
   RowMatrixXf out(Eigen::Index(C), K);
   const long nblocks = long((C + kCodecBlock - 1) / kCodecBlock);
+  const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel
   {
     RowMatrixXf X(Eigen::Index(kCodecBlock), kSpatialSize);  // root-relative points of one block
@@ -139,7 +143,8 @@ RowMatrixXf StrandCodec::encode(const Strands& strands) const {
         for (int j = 0; j < kFreqLength; ++j)
           for (int a = 0; a < 3; ++a) x[3 * j + a] = p[3 * (j + 1) + a] - p[a];
       }
-      out.middleRows(Eigen::Index(i0), Eigen::Index(n)).noalias() = X.topRows(Eigen::Index(n)) * E_.transpose();
+      sgemm(false, true, int64_t(n), K, kSpatialSize, 1.f, X.data(), kSpatialSize, E_.data(), kSpatialSize,
+            out.row(Eigen::Index(i0)).data(), K, false);
       out.middleRows(Eigen::Index(i0), Eigen::Index(n)).rowwise() += e0_.transpose();
     }
   }
@@ -164,21 +169,15 @@ void StrandCodec::decode_into(const float* coeffs, size_t ld, size_t count, int 
                                 std::to_string(num_coeffs_));
   if (ld < size_t(k)) throw std::invalid_argument("StrandCodec::decode: row stride smaller than the coefficient count");
   const long nblocks = long((count + kCodecBlock - 1) / kCodecBlock);
-  const auto Dk = D_.topRows(k);
+  const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel for schedule(static)
   for (long b = 0; b < nblocks; ++b) {
     const size_t i0 = size_t(b) * kCodecBlock, n = std::min(kCodecBlock, count - i0);
     float* o = out + i0 * (3 * kStrandSamples);
-    // Points 1..99 of each strand: the GEMM writes straight into the output rows (stride 300).
-    Eigen::Map<RowMatrixXf, 0, Eigen::OuterStride<>> P(o + 3, Eigen::Index(n), kSpatialSize,
-                                                       Eigen::OuterStride<>(3 * kStrandSamples));
-    if (k > 0) {
-      Eigen::Map<const RowMatrixXf, 0, Eigen::OuterStride<>> Cb(coeffs + i0 * ld, Eigen::Index(n), k,
-                                                                Eigen::OuterStride<>(Eigen::Index(ld)));
-      P.noalias() = Cb * Dk;
-    } else {
-      P.setZero();
-    }
+    // Points 1..99 of each strand: the GEMM writes straight into the output rows (stride 300):
+    // P [n, 297] = coefficients [n, k] (stride ld) * D_k [k, 297] (k = 0 writes zeros).
+    sgemm(false, false, int64_t(n), kSpatialSize, k, 1.f, coeffs + i0 * ld, int64_t(ld), D_.data(), kSpatialSize,
+          o + 3, 3 * kStrandSamples, false);
     for (size_t i = 0; i < n; ++i) {
       float* s = o + i * (3 * kStrandSamples);
       const float r0 = roots ? roots[3 * (i0 + i)] : 0.0f;

@@ -18,12 +18,26 @@ namespace io_detail {
 FileBuffer::FileBuffer(const std::string& path) {
   const int fd = ::open(path.c_str(), O_RDONLY | O_CLOEXEC);
   if (fd < 0) throw std::runtime_error(path + ": cannot open for reading (" + std::strerror(errno) + ")");
+  bool regular = false;
+  size_t n = 0;
+#if defined(__linux__) && defined(STATX_TYPE)
+  // statx (glibc 2.28) rather than fstat, whose symbol version would raise the module's glibc need to 2.33.
+  struct statx stx;
+  if (::statx(fd, "", AT_EMPTY_PATH, STATX_TYPE | STATX_SIZE, &stx) == 0) {
+    regular = S_ISREG(stx.stx_mode);
+    n = size_t(stx.stx_size);
+  }
+#else
   struct stat st;
-  if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+  if (::fstat(fd, &st) == 0) {
+    regular = S_ISREG(st.st_mode);
+    n = size_t(st.st_size);
+  }
+#endif
+  if (!regular) {
     ::close(fd);
     throw std::runtime_error(path + ": not a regular file");
   }
-  const size_t n = size_t(st.st_size);
   if (n >= kHugeThreshold) {
     void* m = ::mmap(nullptr, n, PROT_READ | PROT_WRITE, MAP_PRIVATE | MAP_ANONYMOUS, -1, 0);
     if (m != MAP_FAILED) {

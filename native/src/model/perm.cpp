@@ -16,6 +16,7 @@
 
 #include "perm/bvh.h"
 #include "perm/hair.h"
+#include "../cpu/parallel_gemm.h"
 #include "perm/model/weights.h"
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
@@ -1192,15 +1193,17 @@ std::pair<nn::Tensor, nn::Tensor> PermModel::backward(const float* grad_points, 
   if (k && !grad_points) throw std::invalid_argument("backward: grad_points is null");
 
   // d rel / d c: rel(297) = d0 + c·D (D: 64×297) -> dL/dc = D · g_rel, for all kept strands at once.
-  using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
-  Eigen::Map<const RowMat> gp(grad_points, Eigen::Index(k), kStrandSamples * 3);
-  RowMat gc = gp.rightCols(kSpatialSize) * codec_.decode_basis().transpose();  // [k, 64]
+  // gc [k, K] = g_rel [k, 297] (points 1..99, row stride 300) * D^T, D [K, 297] (K = 64: checked at load)
+  const int K = int(codec_.decode_basis().rows());
+  std::vector<float> gc_rows(k * size_t(K));
+  cpu::parallel_sgemm(false, true, int64_t(k), K, kSpatialSize, 1.f, grad_points + 3, kStrandSamples * 3,
+                      codec_.decode_basis().data(), kSpatialSize, gc_rows.data(), K, false);
 
   nn::Tensor gtex = grad_texture.empty() ? nn::Tensor::zeros({1, kMaxCoeffs, R, R}) : grad_texture.clone();
   float* g = gtex.data();
   for (size_t j = 0; j < k; ++j) {  // serial scatter: several roots may share a texel
     const int32_t t = texels_[out_.kept[j]];
-    for (int c = 0; c < kMaxCoeffs; ++c) g[c * RR + t] += gc(Eigen::Index(j), c);
+    for (int c = 0; c < K; ++c) g[c * RR + t] += gc_rows[j * size_t(K) + c];
   }
   nn::Tensor g_low({1, kGuideCoeffs, R, R}), g_high({1, kResidualCoeffs, R, R});
   std::memcpy(g_low.data(), g, sizeof(float) * kGuideCoeffs * RR);

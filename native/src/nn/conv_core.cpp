@@ -1,19 +1,16 @@
 // im2col + GEMM convolution kernels (see conv_core.h for the determinism contract).
 #include "conv_core.h"
 
-#include <Eigen/Core>
 #include <algorithm>
 #include <stdexcept>
 #include <string>
 #include <vector>
 
+#include "../cpu/kernels.h"
+
 namespace perm::nn::detail {
 
 namespace {
-
-using RowMat = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
-using CMap = Eigen::Map<const RowMat, Eigen::Unaligned, Eigen::OuterStride<>>;
-using MMap = Eigen::Map<RowMat, Eigen::Unaligned, Eigen::OuterStride<>>;
 
 inline int64_t ceil_div(int64_t a, int64_t b) { return a >= 0 ? (a + b - 1) / b : -((-a) / b); }
 
@@ -141,7 +138,7 @@ void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, flo
   const int64_t K = g.K(), P = g.P(), chunk = pixel_chunk(K, P);
   const int64_t nchunks = (P + chunk - 1) / chunk, tiles = int64_t(n) * nchunks;
   const bool pw = is_pointwise(g);
-  CMap W(wm, g.cout, K, Eigen::OuterStride<>(K));
+  const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
     float* col = pw ? nullptr : column_scratch(size_t(K * chunk));
@@ -149,14 +146,12 @@ void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, flo
     for (int64_t t = 0; t < tiles; ++t) {
       int64_t b = t / nchunks, p0 = (t % nchunks) * chunk, p1 = std::min(P, p0 + chunk), L = p1 - p0;
       const float* xb = x + b * g.cin * g.in_plane();
-      MMap Y(y + b * g.cout * P + p0, g.cout, L, Eigen::OuterStride<>(P));
-      if (pw) {
-        CMap X(xb + p0, K, L, Eigen::OuterStride<>(P));
-        Y.noalias() = W * X;
-      } else {
+      float* yb = y + b * g.cout * P + p0;  // Y [cout, L], row stride P
+      if (pw) {  // Y = W [cout, K] * X [K, L] (stride P)
+        sgemm(false, false, g.cout, L, K, 1.f, wm, K, xb + p0, P, yb, P, false);
+      } else {  // Y = W * columns [K, L]
         im2col(g, xb, 0, g.cin, p0, p1, col);
-        CMap C(col, K, L, Eigen::OuterStride<>(L));
-        Y.noalias() = W * C;
+        sgemm(false, false, g.cout, L, K, 1.f, wm, K, col, L, yb, P, false);
       }
     }
   }
@@ -168,6 +163,7 @@ void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* 
   const int64_t nblocks = (g.cin + cb - 1) / cb, tiles = int64_t(n) * nblocks;
   const int64_t chunk = pixel_chunk(cb * kk, P);
   const bool pw = is_pointwise(g);
+  const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
     float* col = pw ? nullptr : column_scratch(size_t(cb * kk * chunk));
@@ -178,16 +174,14 @@ void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* 
       int64_t rows = (c1 - c0) * kk;
       float* gxb = gx + b * g.cin * g.in_plane();
       std::fill(gxb + c0 * g.in_plane(), gxb + c1 * g.in_plane(), 0.f);
-      CMap Wt(wm + c0 * kk, g.cout, rows, Eigen::OuterStride<>(K));  // columns of this channel block
+      const float* wt = wm + c0 * kk;  // Wt [cout, rows] (stride K): the columns of this channel block
       for (int64_t p0 = 0; p0 < P; p0 += chunk) {
         int64_t p1 = std::min(P, p0 + chunk), L = p1 - p0;
-        CMap G(gy + b * g.cout * P + p0, g.cout, L, Eigen::OuterStride<>(P));
-        if (pw) {
-          MMap X(gxb + c0 * P + p0, rows, L, Eigen::OuterStride<>(P));
-          X.noalias() = Wt.transpose() * G;
-        } else {
-          MMap C(col, rows, L, Eigen::OuterStride<>(L));
-          C.noalias() = Wt.transpose() * G;
+        const float* gb = gy + b * g.cout * P + p0;  // G [cout, L], stride P
+        if (pw) {  // X [rows, L] (stride P) = Wt^T * G
+          sgemm(true, false, rows, L, g.cout, 1.f, wt, K, gb, P, gxb + c0 * P + p0, P, false);
+        } else {  // columns [rows, L] = Wt^T * G, then scattered back
+          sgemm(true, false, rows, L, g.cout, 1.f, wt, K, gb, P, col, L, false);
           col2im(g, col, c0, c1, p0, p1, gxb);
         }
       }
@@ -201,6 +195,7 @@ void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float*
   const int64_t nblocks = (g.cin + cb - 1) / cb;
   const int64_t chunk = pixel_chunk(cb * kk, P);
   const bool pw = is_pointwise(g);
+  const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
     float* col = pw ? nullptr : column_scratch(size_t(cb * kk * chunk));
@@ -208,19 +203,17 @@ void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float*
     for (int64_t t = 0; t < nblocks; ++t) {
       int c0 = int(t * cb), c1 = std::min(g.cin, c0 + cb);
       int64_t rows = (c1 - c0) * kk;
-      MMap GW(gwm + c0 * kk, g.cout, rows, Eigen::OuterStride<>(K));
+      float* gw = gwm + c0 * kk;  // GW [cout, rows] (stride K)
       for (int b = 0; b < n; ++b) {
         const float* xb = x + int64_t(b) * g.cin * g.in_plane();
         for (int64_t p0 = 0; p0 < P; p0 += chunk) {
           int64_t p1 = std::min(P, p0 + chunk), L = p1 - p0;
-          CMap G(gy + int64_t(b) * g.cout * P + p0, g.cout, L, Eigen::OuterStride<>(P));
-          if (pw) {
-            CMap X(xb + c0 * P + p0, rows, L, Eigen::OuterStride<>(P));
-            GW.noalias() += G * X.transpose();
-          } else {
+          const float* gb = gy + int64_t(b) * g.cout * P + p0;  // G [cout, L], stride P
+          if (pw) {  // GW += G * X^T, X [rows, L] (stride P)
+            sgemm(false, true, g.cout, rows, L, 1.f, gb, P, xb + c0 * P + p0, P, gw, K, true);
+          } else {  // GW += G * columns^T
             im2col(g, xb, c0, c1, p0, p1, col);
-            CMap C(col, rows, L, Eigen::OuterStride<>(L));
-            GW.noalias() += G * C.transpose();
+            sgemm(false, true, g.cout, rows, L, 1.f, gb, P, col, L, gw, K, true);
           }
         }
       }

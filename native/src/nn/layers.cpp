@@ -1,20 +1,17 @@
 // Layers (layers.h).
 #include "perm/nn/layers.h"
 
-#include <Eigen/Core>
 #include <algorithm>
 #include <cmath>
 #include <stdexcept>
 
 #include "conv_core.h"
-#include "gemm.h"
+#include "../cpu/parallel_gemm.h"
 #include "perm/nn/init.h"
 
 namespace perm::nn {
 
-using detail::cmap;
-using detail::mmap;
-using detail::par_gemm;
+using cpu::parallel_sgemm;
 
 namespace {
 void add_param(std::vector<NamedParameter>& out, const std::string& prefix, const char* name, Parameter& p) {
@@ -42,20 +39,15 @@ Act parse_act(const std::string& n) {
                               "' (expected linear, relu, lrelu, sigmoid or softplus)");
 }
 
-// softplus(v) = max(v, 0) + log1p(exp(-|v|)), on Eigen's vectorised exp and log1p: the PCA decoder head runs it
-// on every texel × hidden unit, where libm's scalar log1p(exp(v)) took ~10 % of the full M. Same within 2 ulp.
-static void softplus(const float* x, float* y, int64_t n, float gain) {
-  using Arr = Eigen::Array<float, Eigen::Dynamic, 1>;
-  Eigen::Map<const Arr> v(x, n);
-  Eigen::Map<Arr>(y, n) = (v.max(0.f) + (-v.abs()).exp().log1p()) * gain;
-}
-
 Tensor activate(const Tensor& x, Act a, float gain, float slope) {
   Tensor y(x.shape());
   const int64_t n = x.numel();
   const float* xp = x.data();
   float* yp = y.data();
   if (a == Act::Softplus) {
+    // The PCA decoder head runs softplus on every texel × hidden unit, where libm's scalar log1p(exp(v)) took
+    // ~10 % of the full M: the dispatched kernel runs Eigen's vectorised exp and log1p (same within 2 ulp).
+    const auto softplus = cpu::kernels().softplus;
     constexpr int64_t kChunk = 8192;  // fixed chunks: the same floats for any thread count
     const int64_t chunks = (n + kChunk - 1) / kChunk;
 #pragma omp parallel for schedule(static) if (n > 65536)
@@ -132,8 +124,9 @@ Tensor FullyConnected::forward(const Tensor& x) {
   const int64_t n = x.dim(0);
   const float wg = lr_mul / std::sqrt(float(in_features));
   Tensor y({n, out_features});
-  par_gemm(cmap(x.data(), n, in_features), cmap(weight.value.data(), out_features, in_features).transpose() * wg,
-           mmap(y.data(), n, out_features), false);
+  // y [n, out] = x [n, in] * W^T * wg, W [out, in]
+  parallel_sgemm(false, true, n, out_features, in_features, wg, x.data(), in_features, weight.value.data(),
+                 in_features, y.data(), out_features, false);
   if (has_bias_)
     for (int64_t i = 0; i < n; ++i)
       for (int o = 0; o < out_features; ++o) y[i * out_features + o] += bias.value[o] * lr_mul;
@@ -148,10 +141,11 @@ Tensor FullyConnected::backward(const Tensor& gy) {
   const int64_t n = x_.dim(0);
   const float wg = lr_mul / std::sqrt(float(in_features));
   Tensor gx({n, in_features});
-  par_gemm(cmap(g.data(), n, out_features), cmap(weight.value.data(), out_features, in_features) * wg,
-           mmap(gx.data(), n, in_features), false);
-  par_gemm(cmap(g.data(), n, out_features).transpose() * wg, cmap(x_.data(), n, in_features),
-           mmap(weight.grad.data(), out_features, in_features), true);
+  // gx [n, in] = g [n, out] * W * wg;  gW [out, in] += g^T * x * wg
+  parallel_sgemm(false, false, n, in_features, out_features, wg, g.data(), out_features, weight.value.data(),
+                 in_features, gx.data(), in_features, false);
+  parallel_sgemm(true, false, out_features, in_features, n, wg, g.data(), out_features, x_.data(), in_features,
+                 weight.grad.data(), in_features, true);
   if (has_bias_)
     for (int o = 0; o < out_features; ++o) {
       double s = 0;

@@ -884,7 +884,9 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
     EXPECT_GT(draws, 1);
     EXPECT_LE(draws, rule.max_tries);
     EXPECT_LT(share, first[s]);
-    if (draws < rule.max_tries) EXPECT_LE(share, rule.max_share);  // stopped early: it passed
+    if (draws < rule.max_tries) {
+      EXPECT_LE(share, rule.max_share);  // stopped early: it passed
+    }
     EXPECT_EQ(m.sample_theta(s).max_abs_diff(t), 0.f);              // a seed still names one θ
   }
   EXPECT_GT(redrawn, 0);
@@ -1034,7 +1036,9 @@ TEST(ModelPerm, BetaRejectionRedrawsBetaThatSpoilsTheHaircutAndRoundTrips) {
     EXPECT_GT(draws, 1);
     EXPECT_LE(draws, rule.max_tries);
     EXPECT_LT(share, first[s]);
-    if (draws < rule.max_tries) EXPECT_LE(share, rule.max_share);  // stopped early: it passed
+    if (draws < rule.max_tries) {
+      EXPECT_LE(share, rule.max_share);  // stopped early: it passed
+    }
     EXPECT_EQ(m.sample_beta(s, theta).max_abs_diff(b), 0.f);         // a seed still names one β for θ
   }
   EXPECT_GT(redrawn, 0);
@@ -1171,11 +1175,13 @@ TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
   PermModel::BetaRejection rule = none;
   rule.max_share = float(base + 0.5 * double(above) / double(curv.size()));
   rule.max_curvature = float(sorted[sorted.size() / 2]);
-  rule.max_tries = 4;
+  rule.max_tries = 16;  // enough draws that one passes (shares of a handful of strands come in coarse steps)
   m.set_beta_rejection(&rule);
   ASSERT_GT(m.hair_artefact_share(theta, beta, rule), rule.max_share);
   const nn::Tensor b = m.sample_beta(3, theta);
   EXPECT_GT(m.last_beta_draws(), 1);
+  EXPECT_LT(m.last_beta_draws(), rule.max_tries) << "no draw passed the rule";
+  EXPECT_LE(m.hair_artefact_share(theta, b, rule), rule.max_share);
   EXPECT_LT(m.hair_artefact_share(theta, b, rule), m.hair_artefact_share(theta, beta, rule));
 
   // F32 [5] with the limit, [4] without it; both load.

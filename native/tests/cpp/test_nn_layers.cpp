@@ -311,7 +311,9 @@ TEST(NnBatchNorm, EvalUsesRunningStats) {
 }
 
 TEST(NnLayers, SqueezeExcitationAndPoolModules) {
-  Rng rng(30);
+  // A seed whose pre-ReLU values all sit well away from the kink, so central differences of 1e-3 stay on one
+  // side of it with every kernel set's rounding (seed 30 had one at 6e-5).
+  Rng rng(31);
   SqueezeExcitation se(8, 4);
   se.init_kaiming_uniform(rng);
   Tensor x = randn({2, 8, 3, 3}, rng);
@@ -321,8 +323,7 @@ TEST(NnLayers, SqueezeExcitationAndPoolModules) {
   Tensor g1 = se.fc1.weight.grad.clone(), g2 = se.fc2.weight.grad.clone();
   auto f = [&] { return se.forward(x); };
   check_grad(f, x, gx, gy, "SE d/dx", 1e-3);
-  // one pre-ReLU value sits at 6e-5 for this seed: a step of 1e-4 stays on one side of the kink
-  check_grad(f, se.fc1.weight.value, g1, gy, "SE d/dfc1", 1e-4, 3e-2);
+  check_grad(f, se.fc1.weight.value, g1, gy, "SE d/dfc1", 1e-3);
   check_grad(f, se.fc2.weight.value, g2, gy, "SE d/dfc2", 1e-3);
   auto names = se.parameters("res.se.");
   ASSERT_EQ(names.size(), 2u);

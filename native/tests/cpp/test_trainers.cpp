@@ -793,7 +793,9 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   ASSERT_EQ(fit.axes.size(), fit.variances.size() * fit.mean.size());
   double total = 0;
   for (size_t a = 0; a < fit.variances.size(); ++a) {
-    if (a) EXPECT_LE(fit.variances[a], fit.variances[a - 1]);
+    if (a) {
+      EXPECT_LE(fit.variances[a], fit.variances[a - 1]);
+    }
     double norm2 = 0;
     for (size_t j = 0; j < fit.mean.size(); ++j) norm2 += double(fit.axes[a * fit.mean.size() + j]) * fit.axes[a * fit.mean.size() + j];
     EXPECT_NEAR(norm2, fit.variances[a], 1e-3 * fit.variances[a]);

@@ -1,0 +1,4 @@
+// The kernels built for x86-64-v4 (compiled with -march=x86-64-v4; see kernels_impl.inc).
+#define PERM_KERNEL_NS x86_64_v4
+#define PERM_KERNEL_ISA_NAME "x86-64-v4"
+#include "kernels_impl.inc"

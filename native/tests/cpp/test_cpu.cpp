@@ -1,0 +1,148 @@
+// The per-instruction-set kernels (src/cpu): every set this CPU can run against naive references, the choice
+// of set, and the layers that run on them giving the same results on every set.
+#include <gtest/gtest.h>
+
+#include <algorithm>
+#include <cmath>
+#include <cstdlib>
+#include <random>
+#include <stdexcept>
+#include <string>
+#include <vector>
+
+#include "cpu/kernels.h"
+#include "perm/nn/layers.h"
+#include "perm/system.h"
+#include "test_nn_util.h"
+
+namespace {
+
+// Restores the kernel set in use when a test that switches sets ends (pass or fail).
+struct KernelSetGuard {
+  std::string saved = perm::system_info().kernel_isa;
+  ~KernelSetGuard() { perm::set_kernel_isa(saved); }
+};
+
+std::vector<float> random_vector(size_t n, unsigned seed) {
+  std::mt19937 gen(seed);
+  std::uniform_real_distribution<float> u(-1.f, 1.f);
+  std::vector<float> v(n);
+  for (float& x : v) x = u(gen);
+  return v;
+}
+
+// op(A)[i, k] and op(B)[k, j] of the layout of perm::cpu::SgemmFn.
+double a_at(const std::vector<float>& A, bool ta, int64_t lda, int64_t i, int64_t k) {
+  return ta ? A[size_t(k * lda + i)] : A[size_t(i * lda + k)];
+}
+double b_at(const std::vector<float>& B, bool tb, int64_t ldb, int64_t k, int64_t j) {
+  return tb ? B[size_t(j * ldb + k)] : B[size_t(k * ldb + j)];
+}
+
+}  // namespace
+
+TEST(CpuKernels, TheSetInUseIsTheBestThisCpuCanRunAndIsReported) {
+  const perm::SystemInfo s = perm::system_info();
+  ASSERT_FALSE(s.kernel_isas.empty());
+  if (!std::getenv("PERM_ISA")) EXPECT_EQ(s.kernel_isa, s.kernel_isas.front());
+  const std::string text = perm::describe_system(s);
+  EXPECT_NE(text.find("kernels: " + s.kernel_isa), std::string::npos) << text;
+  EXPECT_EQ(s.build_arch, "portable") << "the tests must run the portable build (PERM_NATIVE_ARCH is off by default)";
+#if defined(__x86_64__)
+  EXPECT_EQ(s.kernel_isas.back(), "x86-64-v2");
+  const bool avx512 = std::find(s.cpu_features.begin(), s.cpu_features.end(), "avx512f") != s.cpu_features.end();
+  const bool avx2 = std::find(s.cpu_features.begin(), s.cpu_features.end(), "avx2") != s.cpu_features.end();
+  const bool has_v4 = std::find(s.kernel_isas.begin(), s.kernel_isas.end(), "x86-64-v4") != s.kernel_isas.end();
+  const bool has_v3 = std::find(s.kernel_isas.begin(), s.kernel_isas.end(), "x86-64-v3") != s.kernel_isas.end();
+  if (has_v4) EXPECT_TRUE(avx512);
+  if (has_v3) EXPECT_TRUE(avx2);
+#endif
+}
+
+TEST(CpuKernels, ASetTheCpuCannotRunIsRefusedNamingTheOnesItCan) {
+  KernelSetGuard guard;
+  try {
+    perm::set_kernel_isa("x86-64-v9");
+    FAIL() << "an unknown kernel set was accepted";
+  } catch (const std::invalid_argument& e) {
+    const std::string m = e.what();
+    EXPECT_NE(m.find("x86-64-v9"), std::string::npos) << m;
+    for (const std::string& isa : perm::system_info().kernel_isas) EXPECT_NE(m.find(isa), std::string::npos) << m;
+  }
+  EXPECT_EQ(perm::system_info().kernel_isa, guard.saved) << "a refused set must leave the set in use alone";
+}
+
+TEST(CpuKernels, EverySetsGemmMatchesANaiveProductInAllLayouts) {
+  KernelSetGuard guard;
+  // Odd sizes and padded leading dimensions, to reach every edge path of the blocked kernels.
+  const int64_t M = 37, N = 53, K = 29, pad = 3;
+  for (const std::string& isa : perm::system_info().kernel_isas) {
+    perm::set_kernel_isa(isa);
+    const perm::cpu::KernelTable& kt = perm::cpu::kernels();
+    ASSERT_EQ(std::string(kt.isa), isa);
+    for (int layout = 0; layout < 8; ++layout) {
+      const bool ta = layout & 1, tb = layout & 2, acc = layout & 4;
+      const int64_t lda = (ta ? M : K) + pad, ldb = (tb ? K : N) + pad, ldc = N + pad;
+      const auto A = random_vector(size_t((ta ? K : M) * lda), 1 + layout);
+      const auto B = random_vector(size_t((tb ? N : K) * ldb), 11 + layout);
+      auto C = random_vector(size_t(M * ldc), 21 + layout);
+      const auto C0 = C;
+      const float alpha = 0.75f;
+      kt.sgemm(ta, tb, M, N, K, alpha, A.data(), lda, B.data(), ldb, C.data(), ldc, acc);
+      for (int64_t i = 0; i < M; ++i)
+        for (int64_t j = 0; j < ldc; ++j) {
+          if (j >= N) {  // padding of C is never written
+            ASSERT_EQ(C[size_t(i * ldc + j)], C0[size_t(i * ldc + j)]) << isa << " wrote C's padding";
+            continue;
+          }
+          double ref = acc ? C0[size_t(i * ldc + j)] : 0.0;
+          for (int64_t k = 0; k < K; ++k) ref += alpha * a_at(A, ta, lda, i, k) * b_at(B, tb, ldb, k, j);
+          ASSERT_NEAR(C[size_t(i * ldc + j)], ref, 1e-5 * K) << isa << " layout ta=" << ta << " tb=" << tb
+                                                              << " acc=" << acc << " at (" << i << ", " << j << ")";
+        }
+    }
+    // K = 0: C = 0, or C unchanged when accumulating.
+    std::vector<float> C(4, 5.f);
+    kt.sgemm(false, false, 2, 2, 0, 1.f, nullptr, 1, nullptr, 2, C.data(), 2, true);
+    EXPECT_EQ(C[3], 5.f) << isa;
+    kt.sgemm(false, false, 2, 2, 0, 1.f, nullptr, 1, nullptr, 2, C.data(), 2, false);
+    EXPECT_EQ(C[3], 0.f) << isa;
+  }
+}
+
+TEST(CpuKernels, EverySetsSoftplusMatchesLibm) {
+  KernelSetGuard guard;
+  std::vector<float> x(1003);
+  for (size_t i = 0; i < x.size(); ++i) x[i] = -40.f + 80.f * float(i) / float(x.size() - 1);
+  for (const std::string& isa : perm::system_info().kernel_isas) {
+    perm::set_kernel_isa(isa);
+    std::vector<float> y(x.size());
+    perm::cpu::kernels().softplus(x.data(), y.data(), int64_t(x.size()), 2.f);
+    for (size_t i = 0; i < x.size(); ++i) {
+      const double ref = 2.0 * (x[i] > 0 ? x[i] + std::log1p(std::exp(-double(x[i]))) : std::log1p(std::exp(double(x[i]))));
+      ASSERT_NEAR(y[i], ref, 4e-7 * std::max(1.0, std::fabs(ref))) << isa << " at x = " << x[i];
+    }
+  }
+}
+
+// A layer gives the same result on every kernel set (within float rounding: the sets sum in other orders),
+// and bit-identical results again when the first set is chosen back (the choice is the only state).
+TEST(CpuKernels, AConvolutionAgreesAcrossKernelSets) {
+  KernelSetGuard guard;
+  nn_test::Rng rng(5);
+  perm::nn::Conv2d conv(6, 10, 3);
+  conv.init_normal(rng);
+  const nn_test::Tensor x = nn_test::randn({2, 6, 17, 19}, rng);
+  const auto isas = perm::system_info().kernel_isas;
+  perm::set_kernel_isa(isas.front());
+  const nn_test::Tensor ref = conv.forward(x).clone();
+  for (const std::string& isa : isas) {
+    perm::set_kernel_isa(isa);
+    const nn_test::Tensor y = conv.forward(x);
+    ASSERT_EQ(y.numel(), ref.numel());
+    for (int64_t i = 0; i < y.numel(); ++i) ASSERT_NEAR(y[i], ref[i], 1e-5f) << isa << " at " << i;
+  }
+  perm::set_kernel_isa(isas.front());
+  const nn_test::Tensor again = conv.forward(x);
+  for (int64_t i = 0; i < again.numel(); ++i) ASSERT_EQ(again[i], ref[i]) << "the same set gave other bits at " << i;
+}
