@@ -220,15 +220,15 @@ def test_beta_directions_of_a_mixture_prior_are_its_overall_principal_axes():
         m.set_beta_prior(means, axes)
 
 
-def test_engine_latents_follow_the_beta_rule_switch_at_seed_theta_zero():
-    """HairEngine's latent cache keys the β rule apart from seed θ (seed θ 0 with the rule on is not 'off')."""
-    from perm_hair.core import engine, model, params
+def test_seed_curls_follow_the_beta_rule_switch_at_seed_theta_zero():
+    """The seed's curls key the β rule apart from seed θ (seed θ 0 with the rule on is not 'off')."""
+    from perm_hair.core import model, params
     entry = model.get_model("")
     m = entry.model
     theta0 = np.asarray(m.sample_theta(0, truncation=1.0), np.float32)
     seed = next(s for s in range(80) if not np.array_equal(m.sample_beta(s, theta0), m.sample_beta(s)))
-    eng = engine.HairEngine()
-    on = eng.generate(params.HairParams(seed_theta=0, seed_beta=seed, roots=1000, points=8))
-    np.testing.assert_array_equal(on.beta, m.sample_beta(seed, theta0))
-    off = eng.generate(params.HairParams(seed_theta=0, seed_beta=seed, roots=1000, points=8, beta_rule=False))
-    np.testing.assert_array_equal(off.beta, m.sample_beta(seed))
+    on = params.beta_base(entry, params.HairParams(seed_theta=0, seed_beta=seed))
+    np.testing.assert_array_equal(on, m.sample_beta(seed, theta0))
+    off = params.beta_base(entry, params.HairParams(seed_theta=0, seed_beta=seed, beta_rule=False))
+    np.testing.assert_array_equal(off, m.sample_beta(seed))
+    np.testing.assert_array_equal(params.beta_base(entry, params.HairParams(seed_theta=0, seed_beta=seed)), on)

@@ -126,8 +126,18 @@ def test_slider_changes_geometry_as_the_core_predicts(hair_obj):
     np.testing.assert_allclose(hair.get_latents(hair_obj)[0], theta, atol=1e-5)
 
 
-def test_live_updates_debounce_and_keep_topology(hair_obj):
-    from perm_hair import hair, live
+@pytest.fixture()
+def interactive_updates(addon):
+    """Property changes go through the debouncing timer, as in a Blender window (not at once, as in -b)."""
+    from perm_hair import live
+    old = live.set_immediate(False)
+    yield live
+    live.flush()
+    live.set_immediate(old)
+
+
+def test_live_updates_debounce_and_keep_topology(hair_obj, interactive_updates):
+    live = interactive_updates
     curves_data = hair_obj.data
     before = _pos(hair_obj).copy()
     hair_obj.perm_hair_settings.beta_sliders[0] = 1.0  # a property callback: schedules only
@@ -140,6 +150,26 @@ def test_live_updates_debounce_and_keep_topology(hair_obj):
     live.flush()
     assert len(hair_obj.data.points) == ROOTS * (POINTS + 4)
     assert hair_obj.data.surface is not None and "surface_uv_coordinate" in hair_obj.data.attributes
+
+
+def test_a_pending_update_survives_renaming_the_object(hair_obj, interactive_updates):
+    live = interactive_updates
+    before = _pos(hair_obj).copy()
+    hair_obj.perm_hair_settings.beta_sliders[0] = 1.5
+    hair_obj.name = "Renamed hair"
+    assert "Renamed hair" in live.pending()
+    live.flush()
+    assert np.abs(_pos(hair_obj) - before).max() > 1e-5, "the update waiting for the old name was lost"
+
+
+def test_in_background_mode_a_property_change_takes_effect_at_once(hair_obj):
+    from perm_hair import hair, live
+    assert bpy.app.background
+    before = _pos(hair_obj).copy()
+    hair_obj.perm_hair_settings.beta_sliders[1] = 1.0
+    assert not live.pending(), "a headless script must not need a flush"
+    assert hair.get_params(hair_obj).beta_sliders[1] == pytest.approx(1.0)
+    assert np.abs(_pos(hair_obj) - before).max() > 1e-5
 
 
 def test_preview_updates_only_the_preview_strands(hair_obj):
@@ -182,7 +212,7 @@ def test_a_new_haircut_redraws_the_seeds_own_curls_but_keeps_transferred_ones(ad
     from perm_hair.core import model
     m = model.get_model("").model
     a = api.generate(seed_theta=1, seed_beta=2, roots=ROOTS, points=POINTS, name="A")
-    assert a.perm_hair_settings.beta_rule and a["perm_beta_own"] == 1
+    assert a.perm_hair_settings.beta_rule and a["perm_beta_origin"] == "seed"
     seed_t = next(s for s in range(20, 80) if not np.array_equal(
         m.sample_beta(2, m.sample_theta(s, truncation=1.0)), m.sample_beta(2)))  # a haircut that redraws β 2
     api.set_params(a, seed_theta=seed_t)
@@ -193,11 +223,11 @@ def test_a_new_haircut_redraws_the_seeds_own_curls_but_keeps_transferred_ones(ad
     api.set_params(a, beta_rule=True)
     b = api.generate(seed_theta=5, seed_beta=9, roots=ROOTS, points=POINTS, name="B")
     api.transfer_curls(a, b)
-    assert a["perm_beta_own"] == 0
+    assert a["perm_beta_origin"] == "transfer"
     api.set_params(a, seed_theta=1)
     np.testing.assert_array_equal(hair.get_latents(a)[1], hair.get_latents(b)[1])
     api.set_params(a, seed_beta=7)  # a new Seed β: the seeds' own curls again
-    assert a["perm_beta_own"] == 1
+    assert a["perm_beta_origin"] == "seed"
     np.testing.assert_array_equal(hair.get_latents(a)[1], m.sample_beta(7, m.sample_theta(1, truncation=1.0)))
 
 

@@ -5,7 +5,7 @@
     api.randomize(hair, theta=True, beta=False, seed=7)
     api.transfer_curls(hair, other)                                # hair takes other's β (curls)
     mid = api.interpolate(hair, other, 0.5, mode="both")           # a new object between the two
-    api.export(hair, "/tmp/hair.ply")                              # .data .hair .ply (native), .abc (4.2+)
+    api.export(hair, "/tmp/hair.ply")                              # .data .hair .ply .obj (native), .abc (4.2+)
     api.render("/tmp/hair.png", samples=16, size=512)             # Cycles CPU still of the scene
 
 Objects are bpy.types.Object; all positions are metres in the head's object space (Blender frame).
@@ -54,6 +54,14 @@ def set_params(obj, **changes):
     return res
 
 
+def flush():
+    """Apply the property changes still waiting for the panel's timer (interactive sessions). In background mode
+    (``blender -b``) a property change takes effect at once and there is nothing to flush. Returns {object name:
+    Result}."""
+    from . import live
+    return live.flush()
+
+
 def randomize(obj, theta=True, beta=True, seed=None):
     """New seeds for θ and/or β (seed None: drawn from numpy's global generator)."""
     rng = np.random.default_rng(seed)
@@ -72,8 +80,8 @@ def transfer_curls(target, source):
             raise ValueError("transfer_curls: the %s %r is not a Perm hair object" % (what, getattr(o, "name", o)))
     tt, tb, _ = hair.get_latents(target)
     _, sb, _ = hair.get_latents(source)
-    th, be = edits.transfer_curls(tt, tb, sb)
-    return hair.regenerate(target, theta=th, beta=be)
+    _, be = edits.transfer_curls(tt, tb, sb)
+    return hair.regenerate(target, beta=be, origin="transfer")  # the curls become the base; θ and its sliders stay
 
 
 def interpolate(a, b, t, mode="both", name=None):
@@ -86,7 +94,7 @@ def interpolate(a, b, t, mode="both", name=None):
     th, be = edits.interpolate((ta, ba), (tb, bb), t, mode)
     surface = a.data.surface
     obj = hair.create(hair.get_params(a), surface=surface, name=name or "%s x %s" % (a.name, b.name),
-                      theta=th, beta=be)
+                      theta=th, beta=be, origin="interpolation")
     return obj
 
 
@@ -124,7 +132,7 @@ def _interp_frame(scene_, depsgraph=None):
         th, be = edits.interpolate((A[:n].reshape(s[0], s[1]), A[n:].reshape(s[2], s[3])),
                                    (B[:n].reshape(s[0], s[1]), B[n:].reshape(s[2], s[3])), t,
                                    obj["perm_interp_mode"])
-        hair.regenerate(obj, theta=th, beta=be)
+        hair.regenerate(obj, theta=th, beta=be, origin="interpolation")
 
 
 def strands_of(obj):
@@ -137,9 +145,10 @@ def strands_of(obj):
 
 
 def export(obj, path):
-    """Write the hair: .data / .hair / .ply with perm's writers, .abc with Blender's exporter (4.2+)."""
+    """Write the hair: .data / .hair / .ply / .obj (polylines) with perm's writers, .abc with Blender's exporter
+    (4.2+)."""
     ext = os.path.splitext(path)[1].lower()
-    if ext in (".data", ".hair", ".ply"):
+    if ext in (".data", ".hair", ".ply", ".obj"):
         native.load().write_hair(path, strands_of(obj))
         return path
     if ext == ".abc":
@@ -152,7 +161,7 @@ def export(obj, path):
             o.select_set(o is obj)
         bpy.ops.wm.alembic_export(filepath=path, selected=True)
         return path
-    raise ValueError("export: %s: unknown extension %r (expected .data, .hair, .ply or .abc)" % (path, ext))
+    raise ValueError("export: %s: unknown extension %r (expected .data, .hair, .ply, .obj or .abc)" % (path, ext))
 
 
 def _look_at(obj, target):
@@ -162,7 +171,8 @@ def _look_at(obj, target):
 
 
 def render(path, samples=16, size=512, camera=None, background=(0.05, 0.05, 0.06)):
-    """A Cycles CPU still of the scene, from the front-left of our head unless the scene has a camera."""
+    """A Cycles CPU still of the scene, from the front-left of our head unless the scene has a camera (or one is
+    given); a scene without lights gets three area lights around the head."""
     sc = bpy.context.scene
     if camera is None and sc.camera is None:
         cam = bpy.data.objects.new("Perm Camera", bpy.data.cameras.new("Perm Camera"))
@@ -171,6 +181,10 @@ def render(path, samples=16, size=512, camera=None, background=(0.05, 0.05, 0.06
         sc.collection.objects.link(cam)
         _look_at(cam, (0.0, 0.0, 0.0))
         sc.camera = cam
+    elif camera is not None:
+        sc.camera = camera
+    # Three area lights around our head, unless the scene is lit already (the user's own rig is kept).
+    if not any(o.type == "LIGHT" for o in sc.objects):
         for loc, power in (((-1.0, -1.2, 1.2), 120.0), ((1.2, -0.6, 0.6), 50.0), ((0.3, 1.2, 1.0), 80.0)):
             light = bpy.data.objects.new("Perm Light", bpy.data.lights.new("Perm Light", "AREA"))
             light.data.energy = power
@@ -178,8 +192,6 @@ def render(path, samples=16, size=512, camera=None, background=(0.05, 0.05, 0.06
             light.location = loc
             _look_at(light, (0.0, 0.0, 0.0))
             sc.collection.objects.link(light)
-    elif camera is not None:
-        sc.camera = camera
     sc.render.engine = "CYCLES"
     sc.cycles.device = "CPU"
     sc.cycles.samples = int(samples)

@@ -171,9 +171,11 @@ class _FitModal:
         return {"FINISHED"}
 
 
-def _store_latents(obj, theta, beta, roots=None):
-    """Give a Perm hair object new latents (and roots) and regenerate it; on failure everything is put back."""
-    keys = ("perm_params", "perm_theta", "perm_beta", "perm_roots", "perm_roots_key", "perm_shapes")
+def _store_latents(obj, theta, beta, roots=None, origin="fit"):
+    """Give a Perm hair object new base latents (origin: "fit" or "import"; the sliders go to 0) and roots, and
+    regenerate it; on failure everything is put back."""
+    keys = ("perm_params", "perm_theta", "perm_beta", "perm_roots", "perm_roots_key", "perm_shapes",
+            "perm_theta_base", "perm_beta_base", "perm_theta_origin", "perm_beta_origin")
     saved = {k: obj[k] for k in keys if k in obj}
     try:
         if roots is not None:
@@ -187,7 +189,7 @@ def _store_latents(obj, theta, beta, roots=None):
             obj["perm_roots_key"] = [params.roots, params.root_seed]
             from . import props
             props.params_to_props(obj, params)
-        res = hair.regenerate(obj, theta=theta, beta=beta)
+        res = hair.regenerate(obj, theta=theta, beta=beta, origin=origin)
         if roots is not None and not res.rebuilt and obj.data.surface is not None:
             curves.set_surface_uv(obj, scene.root_uvs(obj.data.surface, roots))  # same count, new places
         return res
@@ -412,7 +414,7 @@ class PERM_OT_import_params(bpy.types.Operator):
                 note = "the file's %d roots are outside %d..%d; the object's roots are kept" % (
                     len(roots), ROOTS_MIN, ROOTS_MAX)
                 roots = None
-            _store_latents(obj, theta, beta, roots)
+            _store_latents(obj, theta, beta, roots, origin="import")
         except ERRORS as err:
             self.report({"ERROR"}, "Import Perm Parameters: %s" % err)
             return {"CANCELLED"}

@@ -1,11 +1,16 @@
 """Perm hair objects (bpy layer): create, update in place, store and restore latents, edits.
 
 State on the object (ID properties, saved in the .blend, covered by undo):
-  perm_params   JSON of core.params.HairParams      perm_theta / perm_beta  flat float32 W+ latents
+  perm_params   JSON of core.params.HairParams      perm_theta / perm_beta  flat float32 W+ latents in use
+  perm_theta_base / perm_beta_base  flat float32 W+ base latents; perm_theta_origin / perm_beta_origin what set
+                them: "seed", "fit", "transfer", "interpolation", "import" or "stored" (a file from before bases)
   perm_shapes   [theta_ws, w_dim, beta_ws, w_dim]   perm_roots flat float32 root positions (N*3), metres
   perm_roots_key [count, seed] the roots were sampled with; perm_hair = 1 marks a Perm hair object
+  perm_note     what the last update replaced ("" when nothing), shown in the panel
 The latents are the truth: generation always uses the stored θ, β and roots, so reopening a file restores the
-identical hair. θ-parameters (seed θ, ψ, θ sliders) rewrite θ; β-parameters rewrite β; the rest keep both.
+identical hair. θ = θ_base + θ sliders, β = β_base + β sliders (core/params.py). Only a new seed (or a new model)
+replaces a base that a fit, transfer, interpolation or import set, and says so in perm_note; ψ redraws a seed's
+haircut and leaves any other base alone; Reset puts the sliders to 0, back to the base.
 """
 import json
 import time
@@ -17,15 +22,16 @@ from . import curves, scene
 from .core import engine as core_engine
 from .core import native
 from .core.model import get_model, head_dir
-from .core.params import HairParams, theta_latent, beta_latent
+from .core.params import HairParams, beta_base, theta_base, with_beta_sliders, with_theta_sliders
 
-THETA_KEYS = {"seed_theta", "truncation", "theta_sliders", "model_path"}
-BETA_KEYS = {"seed_beta", "beta_sliders", "model_path"}
-# Under a β rule, β is drawn for Seed θ's haircut (core/params.py), so these redraw it too, but only while the
-# stored β is the seeds' own ("perm_beta_own"): transferred, interpolated or fitted curls are kept. ψ and the θ
-# sliders never redraw it.
+SEED = "seed"
+ORIGINS = ("seed", "fit", "transfer", "interpolation", "import", "stored")
+# Under a β rule, β is drawn for Seed θ's haircut (core/params.py), so these redraw a seed's curls too;
+# transferred, interpolated or fitted curls are kept. ψ and the θ sliders never redraw β.
 BETA_RULE_KEYS = {"seed_theta", "beta_rule"}
 TOPOLOGY_KEYS = {"roots", "root_seed", "points"}
+_WHAT = {"fit": "fitted", "transfer": "transferred", "interpolation": "interpolated", "import": "imported",
+         "stored": "stored"}
 
 _engines = {}
 
@@ -61,15 +67,46 @@ def get_latents(obj):
     return theta, beta, roots
 
 
-def _store(obj, params, theta, beta, roots, roots_key):
+def _flat(a):
+    # Lists of Python floats become double ID-property arrays: float32 values round-trip exactly.
+    return np.asarray(a, np.float32).ravel().tolist()
+
+
+def get_bases(obj):
+    """(θ_base, β_base, θ origin, β origin) stored on the object, or None for a file from before bases."""
+    if "perm_theta_base" not in obj or "perm_beta_base" not in obj:
+        return None
+    s = [int(x) for x in obj["perm_shapes"]]
+    return (_floats(obj, "perm_theta_base").reshape(s[0], s[1]), _floats(obj, "perm_beta_base").reshape(s[2], s[3]),
+            str(obj.get("perm_theta_origin", "stored")), str(obj.get("perm_beta_origin", "stored")))
+
+
+def _legacy_bases(obj, entry, params, theta, beta):
+    """Bases of a file from before they were stored: the latents less their slider offsets; a seed's own when
+    they are what its seed gives (so ψ still redraws it), else "stored" (kept until a new seed)."""
+    tb = theta - (with_theta_sliders(entry, np.zeros_like(theta), params))
+    bb = beta - (with_beta_sliders(entry, np.zeros_like(beta), params))
+    to = SEED if np.allclose(tb, theta_base(entry, params), atol=1e-5) else "stored"
+    own = bool(obj.get("perm_beta_own", 1))
+    bo = SEED if own and np.allclose(bb, beta_base(entry, params), atol=1e-5) else "stored"
+    return tb.astype(np.float32), bb.astype(np.float32), to, bo
+
+
+def _store(obj, params, theta, beta, roots, roots_key, bases):
     obj["perm_hair"] = 1
     obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
     obj["perm_shapes"] = [int(theta.shape[0]), int(theta.shape[1]), int(beta.shape[0]), int(beta.shape[1])]
-    # Lists of Python floats become double ID-property arrays: float32 values round-trip exactly.
-    obj["perm_theta"] = np.asarray(theta, np.float32).ravel().tolist()
-    obj["perm_beta"] = np.asarray(beta, np.float32).ravel().tolist()
-    obj["perm_roots"] = np.asarray(roots, np.float32).ravel().tolist()
+    obj["perm_theta"] = _flat(theta)
+    obj["perm_beta"] = _flat(beta)
+    tb, bb, to, bo = bases
+    obj["perm_theta_base"] = _flat(tb)
+    obj["perm_beta_base"] = _flat(bb)
+    obj["perm_theta_origin"] = to
+    obj["perm_beta_origin"] = bo
+    obj["perm_roots"] = _flat(roots)
     obj["perm_roots_key"] = [int(roots_key[0]), int(roots_key[1])]
+    if "perm_beta_own" in obj:
+        del obj["perm_beta_own"]  # replaced by perm_beta_origin
 
 
 def _write_geometry(obj, result, params, surface):
@@ -91,34 +128,67 @@ def _surface(obj):
     return s if s is not None and s.type == "MESH" else None
 
 
-def regenerate(obj, changed=None, subset=None, theta=None, beta=None):
+def _latents_for(obj, entry, params, changed, theta=None, beta=None, origin=None):
+    """(θ, β, bases, note, params) after the changes: see the module docstring. theta / beta: new bases set
+    by an edit (origin names it), with the sliders of that latent put back to 0."""
+    changed = set(changed)
+    th, be, _ = get_latents(obj)
+    bases = get_bases(obj)
+    shapes_ok = th.shape == (entry.model.theta_ws, entry.model.w_dim) and be.shape == (entry.model.beta_ws,
+                                                                                      entry.model.w_dim)
+    if bases is None and shapes_ok and "model_path" not in changed:
+        bases = _legacy_bases(obj, entry, params, th, be)
+    notes = []
+    if bases is None or not shapes_ok or "model_path" in changed:
+        if bases is not None and (bases[2] != SEED or bases[3] != SEED):
+            notes.append("a new model: the haircut and curls are its seeds' own again")
+        bases = (theta_base(entry, params), beta_base(entry, params), SEED, SEED)
+    tb, bb, to, bo = bases
+    if "seed_theta" in changed:
+        if to != SEED:
+            notes.append("Seed θ replaced the %s haircut" % _WHAT.get(to, to))
+        tb, to = theta_base(entry, params), SEED
+    elif "truncation" in changed and to == SEED:
+        tb = theta_base(entry, params)
+    if "seed_beta" in changed:
+        if bo != SEED:
+            notes.append("Seed β replaced the %s curls" % _WHAT.get(bo, bo))
+        bb, bo = beta_base(entry, params), SEED
+    elif bo == SEED and changed & BETA_RULE_KEYS:
+        bb = beta_base(entry, params)
+    if theta is not None:
+        tb, to = np.asarray(theta, np.float32), origin
+        params.theta_sliders = [0.0] * len(params.theta_sliders)
+    if beta is not None:
+        bb, bo = np.asarray(beta, np.float32), origin
+        params.beta_sliders = [0.0] * len(params.beta_sliders)
+    th = with_theta_sliders(entry, tb, params)
+    be = with_beta_sliders(entry, bb, params)
+    return th, be, (tb, bb, to, bo), "; ".join(notes), params
+
+
+def regenerate(obj, changed=None, subset=None, theta=None, beta=None, origin="stored"):
     """Regenerate the hair of `obj` from its stored state; changed = parameter names that changed since the
-    last generate (None: nothing changed, just rebuild from the stored latents). subset: preview strands.
-    Returns the core Result (ms timings in result.ms, result.rebuilt)."""
+    last generate (None: nothing changed, just rebuild from the stored latents). subset: preview strands
+    (nothing is stored). theta / beta: new base latents from an edit (origin: "fit", "transfer",
+    "interpolation", "import"); their sliders go back to 0. Returns the core Result (ms timings in result.ms,
+    result.rebuilt, result.note: what the update replaced, "" when nothing)."""
+    if origin not in ORIGINS:
+        raise ValueError("regenerate: origin must be one of %s, got %r" % (", ".join(ORIGINS), origin))
     t0 = time.perf_counter()
     params = get_params(obj)
     entry = get_model(params.model_path)
-    th, be, roots = get_latents(obj)
-    own = bool(obj.get("perm_beta_own", 0))  # files from before the flag: keep their β
     changed = set(changed or ())
+    _, _, roots = get_latents(obj)
     key = [int(k) for k in obj.get("perm_roots_key", (0, 0))]
     eng = _engine(obj)
     if changed & {"roots", "root_seed"} or key != [params.roots, params.root_seed]:
         roots, _ = core_engine.sample_roots(params.roots, params.root_seed)
         key = [params.roots, params.root_seed]
-    if changed & THETA_KEYS:
-        th = theta_latent(entry, params)
-    if changed & BETA_KEYS or (own and changed & BETA_RULE_KEYS):
-        be, own = beta_latent(entry, params), True
-    if theta is not None:
-        th = np.asarray(theta, np.float32)
-    if beta is not None:
-        be, own = np.asarray(beta, np.float32), False
-    if th.shape != (entry.model.theta_ws, entry.model.w_dim) or be.shape != (entry.model.beta_ws, entry.model.w_dim):
-        th, be = theta_latent(entry, params), beta_latent(entry, params)  # the model file changed size
-        own = True
+    th, be, bases, note, params = _latents_for(obj, entry, params, changed, theta, beta, origin)
     eng.set_roots(roots)
     result = eng.generate(params, theta=th, beta=be, subset=subset, guides=params.show_guides and subset is None)
+    result.note = note
     if subset is not None:
         P = int(params.points)
         pos = curves.get_positions(obj).reshape(-1, P, 3)
@@ -126,11 +196,14 @@ def regenerate(obj, changed=None, subset=None, theta=None, beta=None):
         curves.set_positions(obj, pos.reshape(-1, 3))
         result.rebuilt = False
     else:
-        _store(obj, params, th, be, roots, key)
-        obj["perm_beta_own"] = int(own)
+        _store(obj, params, th, be, roots, key, bases)
+        obj["perm_note"] = note
         result.rebuilt = _write_geometry(obj, result, params, _surface(obj))
         _update_guides(obj, result, params)
         obj["perm_report"] = json.dumps(result.report)
+        if theta is not None or beta is not None:
+            from . import props  # the edit zeroed sliders: mirror them
+            props.params_to_props(obj, params)
     obj.data.update_tag()
     result.ms["total"] = 1000 * (time.perf_counter() - t0)
     return result
@@ -156,8 +229,10 @@ def _update_guides(obj, result, params):
         curves.set_positions(g, result.guides)
 
 
-def create(params=None, surface=None, name="Perm Hair", collection=None, theta=None, beta=None):
-    """A new Perm hair object attached to `surface` (our head; imported when None). Raises on bad input."""
+def create(params=None, surface=None, name="Perm Hair", collection=None, theta=None, beta=None,
+           origin="interpolation"):
+    """A new Perm hair object attached to `surface` (our head; imported when None). theta / beta: its base
+    latents (origin names what made them), else its seeds'. Raises on bad input."""
     if native.load() is None:
         raise RuntimeError(native.status())
     params = (params or HairParams()).validate()
@@ -168,8 +243,15 @@ def create(params=None, surface=None, name="Perm Hair", collection=None, theta=N
     elif not scene.is_our_head(surface):
         raise ValueError("Perm hair grows on our head only: %r is not it (add one with Add Perm Hair)" % surface.name)
     roots, _ = core_engine.sample_roots(params.roots, params.root_seed)
-    th = theta_latent(entry, params) if theta is None else np.asarray(theta, np.float32)
-    be = beta_latent(entry, params) if beta is None else np.asarray(beta, np.float32)
+    # Latents given (an interpolation) become the new object's bases, with its sliders at 0.
+    if theta is not None:
+        params.theta_sliders = [0.0] * len(params.theta_sliders)
+    if beta is not None:
+        params.beta_sliders = [0.0] * len(params.beta_sliders)
+    bases = (theta_base(entry, params) if theta is None else np.asarray(theta, np.float32),
+             beta_base(entry, params) if beta is None else np.asarray(beta, np.float32),
+             SEED if theta is None else origin, SEED if beta is None else origin)
+    th, be = with_theta_sliders(entry, bases[0], params), with_beta_sliders(entry, bases[1], params)
     eng = core_engine.HairEngine()
     eng.set_roots(roots)
     result = eng.generate(params, theta=th, beta=be, guides=params.show_guides)
@@ -179,8 +261,8 @@ def create(params=None, surface=None, name="Perm Hair", collection=None, theta=N
     curves.set_curve_type(obj, "CATMULL_ROM")
     curves.attach(obj, surface, scene.UV_MAP, scene.root_uvs(surface, roots))
     curves.set_material(obj, curves.hair_material())
-    _store(obj, params, th, be, roots, (params.roots, params.root_seed))
-    obj["perm_beta_own"] = int(beta is None)
+    _store(obj, params, th, be, roots, (params.roots, params.root_seed), bases)
+    obj["perm_note"] = ""
     obj["perm_report"] = json.dumps(result.report)
     _update_guides(obj, result, params)
     from . import props  # the property group mirrors the parameters (absent when the add-on is not registered)

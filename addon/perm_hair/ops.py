@@ -24,16 +24,20 @@ class _HairOp:
         return _active_hair(context) is not None
 
     def _regen(self, obj, changed):
+        """Apply the panel's settings (changed: the fields to treat as changed; None: those that differ from the
+        stored ones). Reports what the update replaced (a fitted haircut, transferred curls)."""
         old = obj["perm_params"]
         try:
             params = props.props_to_params(obj.perm_hair_settings)
-            hair.set_params(obj, params, changed)
+            res = hair.set_params(obj, params, changed)
             obj["perm_error"] = ""
         except ERRORS as err:
             obj["perm_params"] = old
             obj["perm_error"] = str(err)
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
+        if res.note:
+            self.report({"INFO"}, "Perm Hair: %s" % res.note)
         return {"FINISHED"}
 
 
@@ -77,12 +81,13 @@ class PERM_OT_update(_HairOp, bpy.types.Operator):
 
     def execute(self, context):
         obj = _active_hair(context)
-        live._pending.pop(obj.name, None)
-        return self._regen(obj, {"model_path", "seed_theta", "seed_beta", "theta_sliders", "beta_sliders"})
+        live.cancel(obj)
+        # The panel's values against the stored ones: an unchanged panel regenerates the stored latents as they are.
+        return self._regen(obj, None)
 
 
 class PERM_OT_random(_HairOp, bpy.types.Operator):
-    """New random seed for the haircut (θ) or the curls (β)"""
+    """New random seed for the haircut (θ) or the curls (β): replaces a fitted, transferred or imported one"""
     bl_idname = "perm.random"
     bl_label = "Random"
     bl_options = {"REGISTER", "UNDO"}
@@ -106,7 +111,7 @@ class PERM_OT_random(_HairOp, bpy.types.Operator):
 
 
 class PERM_OT_reset(_HairOp, bpy.types.Operator):
-    """Sliders back to 0 (the seeds' own hair)"""
+    """Sliders back to 0: the hair as its seed, fit, transfer or import made it"""
     bl_idname = "perm.reset"
     bl_label = "Reset"
     bl_options = {"REGISTER", "UNDO"}
@@ -189,11 +194,11 @@ class PERM_OT_bake(_HairOp, bpy.types.Operator):
 
 
 class PERM_OT_export(_HairOp, bpy.types.Operator):
-    """Export the hair as .data / .hair / .ply (native writers), or .abc with Blender's Alembic exporter"""
+    """Export the hair as .data / .hair / .ply / .obj (native writers), or .abc with Blender's Alembic exporter"""
     bl_idname = "perm.export"
     bl_label = "Export Perm Hair"
     filepath: StringProperty(subtype="FILE_PATH")
-    filter_glob: StringProperty(default="*.data;*.hair;*.ply;*.abc", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.data;*.hair;*.ply;*.obj;*.abc", options={"HIDDEN"})
 
     def invoke(self, context, event):
         if not self.filepath:

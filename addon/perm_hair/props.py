@@ -34,11 +34,13 @@ class PermHairSettings(bpy.types.PropertyGroup):
                                        soft_max=3, default=[0.0] * MAX_DIRECTIONS, update=_changed("theta_sliders"))
     beta_sliders: FloatVectorProperty(name="β directions", size=MAX_DIRECTIONS, min=-10, max=10, soft_min=-3,
                                       soft_max=3, default=[0.0] * MAX_DIRECTIONS, update=_changed("beta_sliders"))
-    roots: IntProperty(name="Density", min=ROOTS_MIN, max=ROOTS_MAX, default=10000,
-                       description="Strands on the scalp", update=_changed("roots"))
+    # Density and points have soft limits only: a value typed beyond them is refused with a message naming the
+    # range (HairParams.validate) instead of being clamped in silence.
+    roots: IntProperty(name="Density", min=1, soft_min=ROOTS_MIN, soft_max=ROOTS_MAX, default=10000,
+                       description="Strands on the scalp (%d..%d)" % (ROOTS_MIN, ROOTS_MAX), update=_changed("roots"))
     root_seed: IntProperty(name="Root seed", min=0, default=0, update=_changed("root_seed"))
-    points: IntProperty(name="Points", min=POINTS_MIN, max=POINTS_MAX, default=32,
-                        description="Points per strand", update=_changed("points"))
+    points: IntProperty(name="Points", min=1, soft_min=POINTS_MIN, soft_max=POINTS_MAX, default=32,
+                        description="Points per strand (%d..%d)" % (POINTS_MIN, POINTS_MAX), update=_changed("points"))
     radius: FloatProperty(name="Radius", min=1e-6, max=0.01, default=0.0001, precision=5, unit="LENGTH",
                           update=_changed("radius"))
     show_guides: BoolProperty(name="Show guide strands", default=False, update=_changed("show_guides"))
@@ -81,11 +83,37 @@ def params_to_props(obj, params):
         _muted[0] -= 1
 
 
+def sync_all():
+    """Mirror every Perm hair object's stored parameters into its panel properties: a .blend written without
+    the add-on registered (batch.py) or before the add-on was enabled has none, and the panel must not show
+    defaults (then write them back over the stored seeds at the next slider change)."""
+    from . import hair
+    for obj in bpy.data.objects:
+        if hair.is_perm_hair(obj) and "perm_params" in obj:
+            try:
+                params_to_props(obj, hair.get_params(obj))
+            except ValueError as err:  # a damaged parameter block: say so on the object, change nothing
+                obj["perm_error"] = "stored parameters: %s" % err
+
+
+@bpy.app.handlers.persistent
+def _on_load(_dummy=None):
+    sync_all()
+
+
 def register():
     bpy.utils.register_class(PermHairSettings)
     bpy.types.Object.perm_hair_settings = PointerProperty(type=PermHairSettings)
+    if _on_load not in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.append(_on_load)
+    try:
+        sync_all()  # the file open when the add-on is enabled
+    except AttributeError:  # bpy.data is restricted while Blender registers add-ons at start-up: just after
+        bpy.app.timers.register(lambda: sync_all() and None, first_interval=0.0)
 
 
 def unregister():
+    if _on_load in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_on_load)
     del bpy.types.Object.perm_hair_settings
     bpy.utils.unregister_class(PermHairSettings)

@@ -9,6 +9,10 @@ from .core import native
 from .core.model import get_model
 
 ADDON_ID = __package__  # 'perm_hair' (legacy add-on) or 'bl_ext.<repo>.perm_hair' (4.2+ extension)
+SLIDER_SOFT = 3.0  # σ: the sliders' soft range; beyond it the panel warns
+# What set the base latents the sliders are offsets from (hair.ORIGINS).
+_ORIGIN_LABEL = {"seed": "from its seed", "fit": "fitted", "transfer": "transferred", "interpolation": "interpolated",
+                 "import": "imported", "stored": "as stored"}
 
 
 def _prefs_update(self, context):
@@ -91,9 +95,11 @@ class PERM_PT_hair(bpy.types.Panel):
         row = col.row(align=True)
         row.prop(s, "seed_beta")
         row.operator("perm.random", text="", icon="FILE_REFRESH").which = "BETA"
+        bases = hair.get_bases(obj)
+        t_origin, b_origin = (bases[2], bases[3]) if bases else ("stored", "stored")
         if entry.beta_rule is not None:
             col.prop(s, "beta_rule")
-            if params.beta_rule and obj.get("perm_beta_own", 0):
+            if params.beta_rule and b_origin == hair.SEED:
                 try:
                     draws = entry.beta_base(params.seed_beta, params.seed_theta)[1]  # cached by the last update
                 except (ValueError, RuntimeError) as err:
@@ -101,17 +107,25 @@ class PERM_PT_hair(bpy.types.Panel):
                     draws = 1
                 if draws > 1:
                     col.label(text="Curls redrawn for this haircut (%d draws)" % draws, icon="INFO")
-        col.prop(s, "truncation")
+        row = col.row()
+        row.active = t_origin == hair.SEED  # ψ truncates a seed's haircut; a fitted one is kept as it is
+        row.prop(s, "truncation")
+        if obj.get("perm_note"):
+            layout.label(text=obj["perm_note"], icon="INFO")
         box = layout.box()
-        box.label(text="Haircut θ (principal directions of W)")
+        box.label(text="Haircut θ: %s" % _ORIGIN_LABEL.get(t_origin, t_origin))
         c = box.column(align=True)
         for i, name in enumerate(entry.theta_names()):
             c.prop(s, "theta_sliders", index=i, text=name, slider=True)
         box = layout.box()
-        box.label(text="Curls β")
+        box.label(text="Curls β: %s" % _ORIGIN_LABEL.get(b_origin, b_origin))
         c = box.column(align=True)
         for i, name in enumerate(entry.beta_names()):
             c.prop(s, "beta_sliders", index=i, text=name, slider=True)
+        far = [x for x in list(s.theta_sliders) + list(s.beta_sliders) if abs(x) > SLIDER_SOFT]
+        if far:
+            layout.label(text="Sliders beyond ±%g σ leave the model's data: the hair may distort" % SLIDER_SOFT,
+                         icon="ERROR")
         col = layout.column(align=True)
         col.prop(s, "roots")
         col.prop(s, "points")
@@ -143,7 +157,7 @@ def menu_add(self, context):
 
 
 def menu_export(self, context):
-    self.layout.operator("perm.export", text="Perm Hair (.data/.hair/.ply/.abc)")
+    self.layout.operator("perm.export", text="Perm Hair (.data/.hair/.ply/.obj/.abc)")
 
 
 CLASSES = (PermHairPreferences, PERM_PT_hair)

@@ -4,6 +4,7 @@ A HairEngine serves one hair object. Its output has a fixed topology for given (
 gets a strand of `points` points, strands the model drops (bald, short) collapse onto their root, so a θ or
 β change only rewrites positions. Caches: latents by parameters, roots by (count, seed), and the model's own
 per-stage caches (θ unchanged -> G, F reused; β unchanged -> D reused; roots unchanged -> texel lookup).
+Latents come from the caller (hair.py: the object's bases plus its sliders).
 Shapes: roots [N, 3] float32 metres (Blender frame, the head's object space); positions [N * points, 3].
 """
 import time
@@ -13,7 +14,7 @@ import numpy as np
 from . import native
 from .model import get_model, head_dir
 from .edits import smooth
-from .params import HairParams, theta_latent, beta_latent
+from .params import HairParams
 
 _heads = {}
 
@@ -52,8 +53,6 @@ class HairEngine:
         self._roots_key = None
         self.roots = None
         self.normals = None
-        self._lat_key = {}
-        self._lat = {}
         self.last = None
 
     def set_roots(self, roots):
@@ -74,20 +73,9 @@ class HairEngine:
             self._roots_key = key
         return self.roots
 
-    def latents(self, p, entry=None):
-        """(θ, β) W+ float32 for the parameters (cached on seeds, ψ and sliders)."""
-        entry = entry or get_model(p.model_path)
-        tk = (entry.key, p.seed_theta, p.truncation, tuple(p.theta_sliders))
-        # Under the β rule β depends on seed θ too (core/params.py); (False, None) when it does not.
-        bk = (entry.key, p.seed_beta, tuple(p.beta_sliders), bool(p.beta_rule), p.seed_theta if p.beta_rule else None)
-        if self._lat_key.get("t") != tk:
-            self._lat["t"], self._lat_key["t"] = theta_latent(entry, p), tk
-        if self._lat_key.get("b") != bk:
-            self._lat["b"], self._lat_key["b"] = beta_latent(entry, p), bk
-        return self._lat["t"], self._lat["b"]
-
-    def generate(self, p, theta=None, beta=None, subset=None, guides=False):
-        """Result for parameters p; theta/beta override the parameter latents (edits, restored files).
+    def generate(self, p, theta, beta, subset=None, guides=False):
+        """Result for parameters p (points, smoothing, the model) and the latents θ [theta_ws, w_dim], β
+        [beta_ws, w_dim] (hair.py derives them from the object's bases and sliders).
 
         subset: indices into the roots (preview while dragging); positions then cover only those strands.
         """
@@ -95,10 +83,6 @@ class HairEngine:
         entry = get_model(p.model_path)
         t0 = time.perf_counter()
         roots = self.ensure_roots(p)
-        if theta is None or beta is None:
-            lt, lb = self.latents(p, entry)
-            theta = lt if theta is None else theta
-            beta = lb if beta is None else beta
         use = roots if subset is None else roots[subset]
         out = entry.model.generate(np.asarray(theta, np.float32), np.asarray(beta, np.float32), use, filter=True)
         t1 = time.perf_counter()

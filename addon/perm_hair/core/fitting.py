@@ -35,23 +35,23 @@ def curves_target(points, sizes, head, snap_max=ROOT_SNAP_MAX):
     pts = np.ascontiguousarray(points, np.float32).reshape(-1, 3)
     sizes = np.asarray(sizes, np.int64).ravel()
     if len(sizes) == 0 or sizes.sum() != len(pts):
-        raise ValueError("Fit to Curves: the curves object has no strands (or its sizes do not match its points)")
+        raise ValueError("the curves object has no strands (or its sizes do not match its points)")
     if not np.isfinite(pts).all():
-        raise ValueError("Fit to Curves: the curves have non-finite points")
+        raise ValueError("the curves have non-finite points")
     offsets = np.concatenate([[0], np.cumsum(sizes)])
     seg = np.linalg.norm(np.diff(pts, axis=0), axis=1) if len(pts) > 1 else np.zeros(0)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     lengths = cum[offsets[1:] - 1] - cum[offsets[:-1]]
     keep = (sizes >= 2) & (lengths >= MIN_STRAND_LENGTH)
     if not keep.any():
-        raise ValueError("Fit to Curves: no strand is longer than %.0f mm" % (1000 * MIN_STRAND_LENGTH))
+        raise ValueError("no strand is longer than %.0f mm" % (1000 * MIN_STRAND_LENGTH))
     roots = pts[offsets[:-1]]
     q, dist, face = head.closest_point(np.ascontiguousarray(roots))
     on_scalp = (np.asarray(dist) <= snap_max) & (np.asarray(face) < head.num_scalp_faces)
     usable = keep & on_scalp
     if usable.sum() == 0 or on_scalp[keep].mean() < 0.5:
         med = float(np.median(np.asarray(dist)[keep]))
-        raise ValueError("Fit to Curves: the strands' roots are not on our head's scalp (median %.1f mm away, "
+        raise ValueError("the strands' roots are not on our head's scalp (median %.1f mm away, "
                          "%d of %d within %.0f mm): put the groom on the Perm head" % (
                              1000 * med, int(usable.sum()), int(keep.sum()), 1000 * snap_max))
     idx = np.nonzero(usable)[0]

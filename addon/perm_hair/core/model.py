@@ -86,8 +86,9 @@ def head_dir():
               os.path.join(native.HERE, "assets", "head"), os.path.join(native.REPO, "assets", "head")):
         if d and os.path.isfile(os.path.join(d, "head.obj")):
             return d
-    raise RuntimeError("Perm Hair: our head (assets/head/head.obj) was not found next to the add-on or in "
-                       "PERM_ASSETS_DIR")
+    raise RuntimeError("Perm Hair: our head (assets/head/head.obj) was not found in the add-on's folder: install "
+                       "the add-on from the zip that addon/tools/package.py builds (it carries the head and the "
+                       "model), or point PERM_ASSETS_DIR at a checkout's assets/ folder")
 
 
 def has_native_model():

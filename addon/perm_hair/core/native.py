@@ -96,8 +96,9 @@ def load(force=False):
     if first_error is not None and first_error[0] is not None:
         _state["message"] = _explain(*first_error)
     else:
-        _state["message"] = ("The Perm native module (perm) was not found. Looked in: %s. Build it "
-                             "(bash native/scripts/build.sh) or set the folder in the add-on preferences."
+        _state["message"] = ("The Perm native module (perm) was not found. Looked in: %s. Install the add-on from "
+                             "the zip that addon/tools/package.py builds (it carries the module), or build it "
+                             "(bash native/scripts/build.sh --lean) and set its folder in the add-on preferences."
                              % ", ".join(candidate_paths()))
     return None
 

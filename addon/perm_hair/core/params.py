@@ -1,7 +1,10 @@
 """The parameters of one Perm hair object and how they become latents (bpy-free).
 
-θ = T(seed_θ, ψ) + Σ_i a_i σ_i d_i   (W+ [theta_ws, w_dim]; T = model.sample_theta, d_i the PCA directions)
-β = B(seed_β | seed_θ) + Σ_j b_j σ_j e_j   (W+ [beta_ws, w_dim])
+θ = θ_base + Σ_i a_i σ_i d_i   (W+ [theta_ws, w_dim]; d_i the PCA directions of W)
+β = β_base + Σ_j b_j σ_j e_j   (W+ [beta_ws, w_dim])
+The bases are what last set the hair: a seed (θ_base = T(seed_θ, ψ), T = model.sample_theta; β_base =
+B(seed_β | seed_θ)), a fit, a curl transfer, an interpolation or an imported file. Sliders are offsets from
+them, so they never throw a fitted haircut away.
 B: the seed's β draw; with beta_rule and a model with a β rejection rule, drawn for the haircut of seed_θ at
 ψ 1 (redrawn while it spoils that haircut: ModelEntry.beta_base), so ψ and the θ sliders never move the curls.
 Slider values a_i, b_j are in units of σ. Every field is validated (ValueError naming the field).
@@ -40,8 +43,11 @@ class HairParams:
                 raise ValueError("parameter %s: expected a number, got %r" % (name, v))
             if integer and int(v) != v:
                 raise ValueError("parameter %s: expected an integer, got %r" % (name, v))
-            if not lo <= v <= hi:
-                raise ValueError("parameter %s: expected %s..%s, got %r" % (name, lo, hi, v))
+            # Blender's float properties hold float32: compare as float32, so a property set to its own limit
+            # (radius 1e-6 holds 9.99999997e-07) is accepted.
+            ok = lo <= v <= hi if integer else np.float32(lo) <= np.float32(v) <= np.float32(hi)
+            if not ok:
+                raise ValueError("parameter %s: expected %s..%s, got %s" % (name, lo, hi, _show(v)))
         num("seed_theta", 0, 2 ** 31 - 1, True)
         num("seed_beta", 0, 2 ** 31 - 1, True)
         num("root_seed", 0, 2 ** 31 - 1, True)
@@ -77,6 +83,13 @@ class HairParams:
         return cls(**known).validate()
 
 
+def _show(v):
+    """A value as the user typed it: float32 noise trimmed (1e-06, not 9.999999974752427e-07)."""
+    if isinstance(v, (float, np.floating)):
+        return "%.7g" % float(v)
+    return str(v)
+
+
 def _offset(dirs, sigma, sliders):
     a = np.zeros(len(dirs), np.float32)
     s = np.asarray(sliders, np.float32)[: len(dirs)]
@@ -84,14 +97,34 @@ def _offset(dirs, sigma, sliders):
     return (a * sigma) @ dirs  # [D]: w_dim (one offset for every layer) or theta_ws * w_dim (W+)
 
 
-def theta_latent(entry, p):
-    """W+ θ [theta_ws, w_dim] float32 for the parameters p on the model entry."""
-    base = np.asarray(entry.model.sample_theta(int(p.seed_theta), truncation=float(p.truncation)), np.float32)
+def theta_base(entry, p):
+    """The seed's haircut: W+ θ [theta_ws, w_dim] float32 = T(seed_θ, ψ), without the sliders."""
+    return np.asarray(entry.model.sample_theta(int(p.seed_theta), truncation=float(p.truncation)), np.float32)
+
+
+def beta_base(entry, p):
+    """The seed's curls: W+ β [beta_ws, w_dim] float32 = B(seed_β | seed_θ), without the sliders."""
+    return np.asarray(entry.beta_base(p.seed_beta, p.seed_theta if p.beta_rule else None)[0], np.float32)
+
+
+def with_theta_sliders(entry, base, p):
+    """base θ + Σ a_i σ_i d_i: the sliders are offsets from the object's base haircut (whatever set it)."""
+    base = np.asarray(base, np.float32)
     off = _offset(entry.theta_dirs, entry.theta_sigma, p.theta_sliders).reshape(-1, base.shape[-1])
     return (base + off).astype(np.float32)
 
 
-def beta_latent(entry, p):
-    """W+ β [beta_ws, w_dim] float32."""
-    base = entry.beta_base(p.seed_beta, p.seed_theta if p.beta_rule else None)[0]
+def with_beta_sliders(entry, base, p):
+    """base β + Σ b_j σ_j e_j (one offset for every W+ layer)."""
+    base = np.asarray(base, np.float32)
     return (base + _offset(entry.beta_dirs, entry.beta_sigma, p.beta_sliders)[None]).astype(np.float32)
+
+
+def theta_latent(entry, p):
+    """W+ θ [theta_ws, w_dim] float32 of a seed-made hair: its seed's haircut plus the sliders."""
+    return with_theta_sliders(entry, theta_base(entry, p), p)
+
+
+def beta_latent(entry, p):
+    """W+ β [beta_ws, w_dim] float32 of a seed-made hair: its seed's curls plus the sliders."""
+    return with_beta_sliders(entry, beta_base(entry, p), p)
