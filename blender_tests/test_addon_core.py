@@ -232,3 +232,11 @@ def test_seed_curls_follow_the_beta_rule_switch_at_seed_theta_zero():
     off = params.beta_base(entry, params.HairParams(seed_theta=0, seed_beta=seed, beta_rule=False))
     np.testing.assert_array_equal(off, m.sample_beta(seed))
     np.testing.assert_array_equal(params.beta_base(entry, params.HairParams(seed_theta=0, seed_beta=seed)), on)
+
+def test_preferences_name_the_kernel_set_this_cpu_runs(addon):
+    import perm
+    from perm_hair import ui
+    line = ui.system_line(perm)
+    info = perm.system_info()
+    assert line.startswith("Kernels: %s (" % info["kernel_isa"]) and "portable build" in line, line
+    assert info["kernel_isa"] in info["kernel_isas"]

@@ -35,9 +35,24 @@ class PermHairPreferences(bpy.types.AddonPreferences):
             for line in _wrap(msg):
                 box.label(text=line, icon="ERROR" if line is _wrap(msg)[0] else "BLANK1")
         else:
-            layout.label(text="Perm native module %s loaded from %s" % (
-                native.load().__version__, native.load().__file__), icon="CHECKMARK")
+            perm = native.load()
+            layout.label(text="Perm native module %s loaded from %s" % (perm.__version__, perm.__file__),
+                         icon="CHECKMARK")
+            layout.label(text=system_line(perm), icon="MEMORY")
         layout.prop(self, "native_path")
+
+
+_ISA_WORDS = {"x86-64-v4": "AVX-512", "x86-64-v3": "AVX2+FMA", "x86-64-v2": "SSE4.2", "generic": "generic"}
+
+
+def system_line(perm):
+    """'Kernels: x86-64-v3 (AVX2+FMA), portable build, 8 threads': what the module runs on this CPU."""
+    info = getattr(perm, "system_info", None)
+    if info is None:
+        return "Kernels: unknown (a module from before run-time kernel selection)"
+    s = info()
+    return "Kernels: %s (%s), %s build, %d threads" % (s["kernel_isa"], _ISA_WORDS.get(s["kernel_isa"], "?"),
+                                                         s["build_arch"], s["max_threads"])
 
 
 def _wrap(text, width=70):
