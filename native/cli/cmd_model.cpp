@@ -41,31 +41,31 @@ void print_info(const std::string& path) {
               c.texture_resolution(), c.superres.base_channels, (long long)n[1]);
   std::printf("  residual D + encoder E: %d² x %d coeffs, beta W+ %d x %d, %lld parameters\n", c.texture_resolution(),
               kResidualCoeffs, c.beta_ws(), c.residual.w_dim, (long long)n[2]);
-  if (m.has_beta_prior() && m.beta_prior_mixture_size() > 1)
+  if (m.priors().has_beta_prior() && m.priors().beta_prior_mixture_size() > 1)
     std::printf("  beta prior: a mixture of %d Gaussians, %d principal axes each (random beta are drawn from it)\n",
-                m.beta_prior_mixture_size(), m.beta_prior_components());
-  else if (m.has_beta_prior())
-    std::printf("  beta prior: %d principal axes (random beta are drawn from it)\n", m.beta_prior_components());
+                m.priors().beta_prior_mixture_size(), m.priors().beta_prior_components());
+  else if (m.priors().has_beta_prior())
+    std::printf("  beta prior: %d principal axes (random beta are drawn from it)\n", m.priors().beta_prior_components());
   else
     std::printf("  beta prior: none (random beta ~ N(0, I), as published)\n");
-  if (m.has_theta_prior_centres())
+  if (m.priors().has_theta_prior_centres())
     std::printf("  theta prior: %d kernels in %s (inverted styles), %d principal axes x %.2f around each (random theta "
-                "are drawn from it)\n", m.theta_prior_kernels(), m.theta_prior_in_z() ? "Z" : m.theta_prior_in_wplus() ? "W+" : "W",
-                m.theta_prior_components(), m.theta_prior_bandwidth());
-  else if (m.has_theta_prior())
+                "are drawn from it)\n", m.priors().theta_prior_kernels(), m.priors().theta_prior_in_z() ? "Z" : m.priors().theta_prior_in_wplus() ? "W+" : "W",
+                m.priors().theta_prior_components(), m.priors().theta_prior_bandwidth());
+  else if (m.priors().has_theta_prior())
     std::printf("  theta prior: a Gaussian in %s, %d principal axes (random theta are drawn from it)\n",
-                m.theta_prior_in_z() ? "Z" : m.theta_prior_in_wplus() ? "W+" : "W", m.theta_prior_components());
+                m.priors().theta_prior_in_z() ? "Z" : m.priors().theta_prior_in_wplus() ? "W+" : "W", m.priors().theta_prior_components());
   else
     std::printf("  theta prior: none (random theta through the mapping network, as published)\n");
-  if (m.has_theta_rejection())
+  if (m.priors().has_theta_rejection())
     std::printf("  theta rejection: random theta are redrawn while more than %.1f %% of hair guides are %.1f mm "
                 "inside the head (at most %d draws, %d around one kernel centre, its bandwidth x %.2f per redraw)\n",
-                100 * m.theta_rejection().max_share, 1000 * m.theta_rejection().margin, m.theta_rejection().max_tries,
-                m.theta_rejection().centre_tries, m.theta_rejection().shrink);
-  if (m.has_beta_rejection())
+                100 * m.priors().theta_rejection().max_share, 1000 * m.priors().theta_rejection().margin, m.priors().theta_rejection().max_tries,
+                m.priors().theta_rejection().centre_tries, m.priors().theta_rejection().shrink);
+  if (m.priors().has_beta_rejection())
     std::printf("  beta rejection: random beta are redrawn for their theta while more than %.1f %% of the hair "
-                "strands at the guide roots are %s (at most %d draws)\n", 100 * m.beta_rejection().max_share,
-                PermModel::describe_spoilt(m.beta_rejection()).c_str(), m.beta_rejection().max_tries);
+                "strands at the guide roots are %s (at most %d draws)\n", 100 * m.priors().beta_rejection().max_share,
+                m.priors().beta_rejection().describe_spoilt().c_str(), m.priors().beta_rejection().max_tries);
   std::printf("  scalp map: centroid (%.5f, %.5f, %.5f) m, bounds u [%.4f, %.4f] v [%.4f, %.4f]\n", c.centroid[0],
               c.centroid[1], c.centroid[2], c.bounds.u_min, c.bounds.u_max, c.bounds.v_min, c.bounds.v_max);
   for (const char* key : {"frame", "units", "source", "licence", "metrics"}) {
@@ -309,7 +309,7 @@ void register_model_commands(CLI::App& app) {
           train::refit_beta_prior(job.model, job.pool, p->styles, p->components, p->posterior_noise));
       job.save("beta_prior", prior);
       std::printf("%s: beta prior refitted on %zu styles, %d Gaussian(s)\n", p->out.c_str(),
-                  prior["styles"].get<size_t>(), job.model.beta_prior_mixture_size());
+                  prior["styles"].get<size_t>(), job.model.priors().beta_prior_mixture_size());
     });
   }
   {
@@ -367,7 +367,7 @@ void register_model_commands(CLI::App& app) {
       p->theta.styles = p->styles;
       PriorJob job(*p, !p->remove);
       if (p->remove) {
-        job.model.set_theta_prior({}, {});
+        job.model.priors().set_theta_prior({}, {});
         job.save("theta_prior", nullptr);
         std::printf("%s: theta prior removed\n", p->out.c_str());
         return;
@@ -387,7 +387,7 @@ void register_model_commands(CLI::App& app) {
                                      "Make random theta redraw while too many hair guides enter the head (nothing "
                                      "else changes)");
     auto p = std::make_shared<PriorArgs>();
-    auto rule = std::make_shared<PermModel::ThetaRejection>();
+    auto rule = std::make_shared<model::ThetaRejection>();
     auto probe = std::make_shared<int>(64);
     add_model_rewrite_options(rj, *p);
     rj->add_option("--max-share", rule->max_share, "largest share of hair guides allowed inside the head")
@@ -406,10 +406,10 @@ void register_model_commands(CLI::App& app) {
     rj->callback([p, rule, probe] {
       check_prior_args("set-theta-rejection", *p, false);
       if (*probe < 0 || *probe > 100000) throw std::invalid_argument("set-theta-rejection: --probe must be in [0, 100000]");
-      if (!p->remove) PermModel::validate_theta_rejection(*rule);
+      if (!p->remove) rule->validate();
       PriorJob job(*p, false);
       if (p->remove) {
-        job.model.set_theta_rejection(nullptr);
+        job.model.priors().set_theta_rejection(nullptr);
         job.save("theta_rejection", nullptr);
         std::printf("%s: theta rejection removed\n", p->out.c_str());
         return;
@@ -419,14 +419,14 @@ void register_model_commands(CLI::App& app) {
       size_t pass = 0, draws = 0;
       double share_sum = 0;
       for (int s = 0; s < *probe; ++s) {
-        job.model.set_theta_rejection(nullptr);
+        job.model.priors().set_theta_rejection(nullptr);
         const double first = job.model.guide_penetration_share(job.model.sample_theta(uint64_t(s)), rule->margin);
         pass += first <= rule->max_share;
-        job.model.set_theta_rejection(rule.get());
+        job.model.priors().set_theta_rejection(rule.get());
         share_sum += job.model.guide_penetration_share(job.model.sample_theta(uint64_t(s)), rule->margin);
         draws += size_t(job.model.last_theta_draws());
       }
-      job.model.set_theta_rejection(rule.get());
+      job.model.priors().set_theta_rejection(rule.get());
       const double n = std::max(1, *probe);
       nlohmann::json entry = nlohmann::json::parse(train::theta_rejection_record(*rule));
       entry["probe_seeds"] = *probe;
@@ -449,7 +449,7 @@ void register_model_commands(CLI::App& app) {
                                      "Make random beta redraw while too much of the haircut's hair is spoilt: short, "
                                      "inside the head or flung out (nothing else changes)");
     auto p = std::make_shared<PriorArgs>();
-    auto rule = std::make_shared<PermModel::BetaRejection>();
+    auto rule = std::make_shared<model::BetaRejection>();
     auto probe = std::make_shared<int>(64);
     add_model_rewrite_options(rj, *p);
     rj->add_option("--max-share", rule->max_share, "largest share of hair strands (at the guide roots) with an artefact")
@@ -470,16 +470,16 @@ void register_model_commands(CLI::App& app) {
     rj->callback([p, rule, probe] {
       check_prior_args("set-beta-rejection", *p, false);
       if (*probe < 0 || *probe > 100000) throw std::invalid_argument("set-beta-rejection: --probe must be in [0, 100000]");
-      if (!p->remove) PermModel::validate_beta_rejection(*rule);
+      if (!p->remove) rule->validate();
       PriorJob job(*p, false);
       if (p->remove) {
-        job.model.set_beta_rejection(nullptr);
+        job.model.priors().set_beta_rejection(nullptr);
         job.save("beta_rejection", nullptr);
         std::printf("%s: beta rejection removed\n", p->out.c_str());
         return;
       }
       job.model.set_head(Head::load(p->head));
-      job.model.set_beta_rejection(rule.get());
+      job.model.priors().set_beta_rejection(rule.get());
       // The unrejected draws' shares (sample_beta(seed) never redraws) say how often the rule redraws and what
       // it costs.
       size_t pass = 0, draws = 0;
@@ -505,7 +505,7 @@ void register_model_commands(CLI::App& app) {
       }
       job.save("beta_rejection", entry);
       std::printf("%s: beta draws with more than %.1f %% of the hair strands spoilt (%s) are redrawn (at most %d "
-                  "draws)\n", p->out.c_str(), 100 * rule->max_share, PermModel::describe_spoilt(*rule).c_str(), rule->max_tries);
+                  "draws)\n", p->out.c_str(), 100 * rule->max_share, rule->describe_spoilt().c_str(), rule->max_tries);
       if (*probe > 0)
         std::printf("  %d seeds at psi 1: %.0f %% of first draws pass, %.2f draws per seed, spoilt strands %.2f %% -> "
                     "%.2f %%\n", *probe, 100.0 * double(pass) / n, double(draws) / n, 100 * first_sum / n,

@@ -148,7 +148,7 @@ void run_one(const std::string& which, NetOpts& o) {
     if (o.beta_prior_styles > 0)
       prior = nlohmann::json::parse(train::refit_beta_prior(*m, pool, o.beta_prior_styles, o.beta_prior_components));
     else
-      m->set_beta_prior({}, {});
+      m->priors().set_beta_prior({}, {});
   }
   std::map<std::string, std::string> meta{{"source", "trained by perm train " + which}};
   if (!o.init.empty()) {

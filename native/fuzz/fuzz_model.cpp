@@ -7,6 +7,7 @@
 #include <unistd.h>
 
 #include "perm/model/perm.h"
+#include "perm/model/perm_networks.h"
 #include "perm/safetensors.h"
 
 extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
@@ -23,7 +24,7 @@ extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
   m->save(path);
   auto again = perm::model::PermModel::load(path);
   std::remove(path);
-  if (again.config().to_json() != m->config().to_json() || again.superres().knn_index() != m->superres().knn_index()) {
+  if (again.config().to_json() != m->config().to_json() || perm::model::PermNetworks::superres(again).knn_index() != perm::model::PermNetworks::superres(*m).knn_index()) {
     std::fprintf(stderr, "fuzz invariant failed: save -> load changed the model\n");
     std::abort();
   }

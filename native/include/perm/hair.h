@@ -7,6 +7,8 @@
 #pragma once
 
 #include <cstddef>
+#include <functional>
+#include <limits>
 #include <string>
 
 #include "perm/strands.h"
@@ -53,6 +55,31 @@ double curvature_error(const Strands& a, const Strands& b);
 // amount in m^3 (our frame), so metric values agree with the paper's after unit conversion.
 constexpr double kCurvatureEps = 1e-13;
 float curvature(const float* p0, const float* p1, const float* p2, double eps = kCurvatureEps);
+
+// What makes a strand an artefact: one definition for perm eval's artefact counts and the models' β rule.
+// Lengths in metres, curvature in 1/m.
+struct SpoiltLimits {
+  float min_length = 0.01f;          // shorter is too short
+  float penetration_depth = 0.002f;  // a non-root point deeper inside the head (when a signed distance is given)
+  // Flung out: longer than max_length, a point farther than max_extent from the root, or a segment longer than
+  // segment_jump x the strand's mean segment and longer than min_jump.
+  float max_length = std::numeric_limits<float>::infinity();
+  float max_extent = std::numeric_limits<float>::infinity();
+  float segment_jump = 5.f;
+  float min_jump = 0.002f;
+  // Kinked: a mean curvature (curvature() over the interior points) above max_curvature (0: never), on a strand
+  // whose tip is at least kink_min_reach from its root (0: every strand).
+  float max_curvature = 0.f;
+  float kink_min_reach = 0.f;
+};
+struct StrandFaults {
+  bool nonfinite = false, too_short = false, inside = false, flung = false, kinked = false;
+  bool any() const { return nonfinite || too_short || inside || flung || kinked; }
+};
+// The faults of one strand of n points p [n*3] (non-finite coordinates count as flung out too). sdf: signed
+// distance (m, negative inside the head) or empty (no penetration test).
+StrandFaults strand_faults(const float* p, size_t n, const SpoiltLimits& limits,
+                           const std::function<float(const float*)>& sdf = {});
 
 // L_geo of §7.1 between two strand sets of equal uniform size, with gradients w.r.t. `pred` if
 // grad_pred is non-null (#P*3, overwritten). The returned terms are unweighted; `weights` scale each term's

@@ -180,8 +180,8 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           "rejection rule (beta_rejection()), redrawn while it spoils theta's haircut.")
       .def("beta_rejection", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
-            if (!h.model->has_beta_rejection()) return pyb::none();
-            const auto& r = h.model->beta_rejection();
+            if (!h.model->priors().has_beta_rejection()) return pyb::none();
+            const auto& r = h.model->priors().beta_rejection();
             pyb::dict d;
             d["max_share"] = r.max_share;
             d["margin"] = r.margin;
@@ -199,15 +199,15 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
       .def("set_beta_rejection", [](ModelHandle& h, pyb::object max_share, float margin, float min_length,
                                     int max_tries, float max_curvature, float kink_min_reach) {
             std::lock_guard<std::mutex> lock(h.mutex);
-            if (max_share.is_none()) return h.model->set_beta_rejection(nullptr);
-            model::PermModel::BetaRejection r;
+            if (max_share.is_none()) return h.model->priors().set_beta_rejection(nullptr);
+            model::BetaRejection r;
             r.max_share = max_share.cast<float>();
             r.margin = margin;
             r.min_length = min_length;
             r.max_tries = max_tries;
             r.max_curvature = max_curvature;
             r.kink_min_reach = kink_min_reach;
-            h.model->set_beta_rejection(&r);
+            h.model->priors().set_beta_rejection(&r);
           }, pyb::arg("max_share"), pyb::arg("margin") = 0.002f, pyb::arg("min_length") = 0.01f,
           pyb::arg("max_tries") = 8, pyb::arg("max_curvature") = 0.f, pyb::arg("kink_min_reach") = 0.f,
           "Reject beta draws that spoil the haircut (see beta_rejection()); max_share=None removes the rule. "
@@ -215,7 +215,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
       .def("hair_artefact_share", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, float margin,
                                      float min_length, float max_curvature, float kink_min_reach) {
             nn::Tensor t = tensor_from(theta, "theta"), b = tensor_from(beta, "beta");
-            model::PermModel::BetaRejection r;
+            model::BetaRejection r;
             r.margin = margin;
             r.min_length = min_length;
             r.max_curvature = max_curvature;
@@ -233,11 +233,11 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           }, "Draws the last sample_beta made (1 without a rejection rule).")
       .def("beta_prior", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
-            if (!h.model->has_beta_prior()) return pyb::none();
-            const pyb::ssize_t wd = h.model->config().residual.w_dim, k = h.model->beta_prior_components(),
-                               K = h.model->beta_prior_mixture_size();
-            const auto& m = h.model->beta_prior_mean();
-            const auto& a = h.model->beta_prior_axes();
+            if (!h.model->priors().has_beta_prior()) return pyb::none();
+            const pyb::ssize_t wd = h.model->config().residual.w_dim, k = h.model->priors().beta_prior_components(),
+                               K = h.model->priors().beta_prior_mixture_size();
+            const auto& m = h.model->priors().beta_prior_mean();
+            const auto& a = h.model->priors().beta_prior_axes();
             // One Gaussian: (wd,), (k, wd); a mixture: (K, wd), (K, k, wd).
             pyb::array_t<float> mean(K == 1 ? std::vector<pyb::ssize_t>{wd} : std::vector<pyb::ssize_t>{K, wd});
             pyb::array_t<float> axes(K == 1 ? std::vector<pyb::ssize_t>{k, wd} : std::vector<pyb::ssize_t>{K, k, wd});
@@ -272,26 +272,26 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
                 throw std::invalid_argument("set_beta_prior: mean must be (K, w_dim) with K = len(weights)");
             }
             std::lock_guard<std::mutex> lock(h.mutex);
-            h.model->set_beta_prior_mixture(w, m, a);
+            h.model->priors().set_beta_prior_mixture(w, m, a);
           }, pyb::arg("mean"), pyb::arg("axes") = pyb::none(), pyb::arg("weights") = pyb::none(),
           "Set the beta prior: mean (w_dim,) + axes (k, w_dim), or a mixture: means (K, w_dim), axes (K, k, w_dim), "
           "weights (K,). mean=None removes it (beta ~ N(0, I)). Validated; a refused prior changes nothing.")
       .def("beta_prior_weights", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
-            if (!h.model->has_beta_prior()) return pyb::none();
-            const auto& w = h.model->beta_prior_weights();
+            if (!h.model->priors().has_beta_prior()) return pyb::none();
+            const auto& w = h.model->priors().beta_prior_weights();
             pyb::array_t<float> out(std::vector<pyb::ssize_t>{pyb::ssize_t(w.size())});
             std::copy(w.begin(), w.end(), out.mutable_data());
             return std::move(out);
           }, "None, or the weights (K,) of the prior's Gaussians (K = 1: one Gaussian), summing to 1.")
       .def("theta_prior", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
-            if (!h.model->has_theta_prior()) return pyb::none();
-            const pyb::ssize_t wd = h.model->theta_prior_in_z() ? h.model->config().guide.z_dim : h.model->config().guide.w_dim,
-                               k = h.model->theta_prior_components(), nws = h.model->config().theta_ws();
-            const bool wplus = h.model->theta_prior_in_wplus();
-            const auto& m = h.model->theta_prior_mean();
-            const auto& a = h.model->theta_prior_axes();
+            if (!h.model->priors().has_theta_prior()) return pyb::none();
+            const pyb::ssize_t wd = h.model->priors().theta_prior_in_z() ? h.model->config().guide.z_dim : h.model->config().guide.w_dim,
+                               k = h.model->priors().theta_prior_components(), nws = h.model->config().theta_ws();
+            const bool wplus = h.model->priors().theta_prior_in_wplus();
+            const auto& m = h.model->priors().theta_prior_mean();
+            const auto& a = h.model->priors().theta_prior_axes();
             pyb::array_t<float> mean(wplus ? std::vector<pyb::ssize_t>{nws, wd} : std::vector<pyb::ssize_t>{wd});
             pyb::array_t<float> axes(wplus ? std::vector<pyb::ssize_t>{k, nws, wd} : std::vector<pyb::ssize_t>{k, wd});
             std::copy(m.begin(), m.end(), mean.mutable_data());
@@ -304,8 +304,8 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
              "standard deviation, largest first).")
       .def("theta_rejection", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
-            if (!h.model->has_theta_rejection()) return pyb::none();
-            const auto& r = h.model->theta_rejection();
+            if (!h.model->priors().has_theta_rejection()) return pyb::none();
+            const auto& r = h.model->priors().theta_rejection();
             pyb::dict d;
             d["max_share"] = r.max_share;
             d["margin"] = r.margin;
@@ -321,14 +321,14 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
       .def("set_theta_rejection", [](ModelHandle& h, pyb::object max_share, float margin, int max_tries,
                                      int centre_tries, float shrink) {
             std::lock_guard<std::mutex> lock(h.mutex);
-            if (max_share.is_none()) return h.model->set_theta_rejection(nullptr);
-            model::PermModel::ThetaRejection r;
+            if (max_share.is_none()) return h.model->priors().set_theta_rejection(nullptr);
+            model::ThetaRejection r;
             r.max_share = max_share.cast<float>();
             r.margin = margin;
             r.max_tries = max_tries;
             r.centre_tries = centre_tries;
             r.shrink = shrink;
-            h.model->set_theta_rejection(&r);
+            h.model->priors().set_theta_rejection(&r);
           }, pyb::arg("max_share"), pyb::arg("margin") = 0.002f, pyb::arg("max_tries") = 32,
           pyb::arg("centre_tries") = 1, pyb::arg("shrink") = 1.f,
           "Reject theta draws whose guides enter the head (see theta_rejection()); max_share=None removes the rule. "
@@ -346,21 +346,21 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           }, "Draws the last sample_theta made (1 without a rejection rule).")
       .def("theta_prior_centres", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
-            if (!h.model->has_theta_prior_centres()) return pyb::none();
-            const auto& c = h.model->theta_prior_centres();
-            const pyb::ssize_t K = h.model->theta_prior_kernels();
-            const bool z = h.model->theta_prior_in_z(), wplus = h.model->theta_prior_in_wplus();
+            if (!h.model->priors().has_theta_prior_centres()) return pyb::none();
+            const auto& c = h.model->priors().theta_prior_centres();
+            const pyb::ssize_t K = h.model->priors().theta_prior_kernels();
+            const bool z = h.model->priors().theta_prior_in_z(), wplus = h.model->priors().theta_prior_in_wplus();
             const pyb::ssize_t wd = z ? h.model->config().guide.z_dim : h.model->config().guide.w_dim;
             pyb::array_t<float> out(wplus ? std::vector<pyb::ssize_t>{K, h.model->config().theta_ws(), wd}
                                           : std::vector<pyb::ssize_t>{K, wd});
             std::copy(c.begin(), c.end(), out.mutable_data());
-            return pyb::make_tuple(out, h.model->theta_prior_bandwidth());
+            return pyb::make_tuple(out, h.model->priors().theta_prior_bandwidth());
           }, "None, or (centres (K,) + mean.shape, bandwidth h) of a kernel theta prior: sample_theta picks a centre "
              "uniformly and draws mean + truncation * (centre - mean + h * z[:k] @ axes).")
       .def("theta_prior_space", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
-            if (!h.model->has_theta_prior()) return pyb::none();
-            return pyb::str(h.model->theta_prior_in_z() ? "z" : h.model->theta_prior_in_wplus() ? "w+" : "w");
+            if (!h.model->priors().has_theta_prior()) return pyb::none();
+            return pyb::str(h.model->priors().theta_prior_in_z() ? "z" : h.model->priors().theta_prior_in_wplus() ? "w+" : "w");
           }, "None, or where the theta prior lives: 'w', 'w+' or 'z'.")
       .def("set_theta_prior", [](ModelHandle& h, pyb::object mean, pyb::object axes, const std::string& space,
                                  pyb::object centres, float bandwidth) {
@@ -394,7 +394,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             if (space != "w" && space != "z")
               throw std::invalid_argument("set_theta_prior: space must be 'w' (W or W+, by the mean's shape) or 'z'");
             std::lock_guard<std::mutex> lock(h.mutex);
-            h.model->set_theta_prior(m, a, space == "z", c, bandwidth);
+            h.model->priors().set_theta_prior(m, a, space == "z", c, bandwidth);
           }, pyb::arg("mean"), pyb::arg("axes") = pyb::none(), pyb::arg("space") = "w",
           pyb::arg("centres") = pyb::none(), pyb::arg("bandwidth") = 1.f,
           "Set the theta prior (see theta_prior()); mean=None removes it (theta through the mapping, as published). "

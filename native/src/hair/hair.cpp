@@ -184,6 +184,41 @@ float curvature(const float* p0, const float* p1, const float* p2, double eps) {
   return float(2.0 * norm(cross(a, b)) / (norm(a) * norm(b) * norm(sub(a, b)) + eps));
 }
 
+StrandFaults strand_faults(const float* p, size_t n, const SpoiltLimits& o,
+                           const std::function<float(const float*)>& sdf) {
+  StrandFaults f;
+  for (size_t q = 0; q < 3 * n; ++q)
+    if (!std::isfinite(p[q])) {
+      f.nonfinite = f.flung = true;
+      return f;
+    }
+  double length = 0, longest = 0, extent = 0;
+  for (size_t q = 1; q < n; ++q) {
+    const float dx = p[3 * q] - p[3 * q - 3], dy = p[3 * q + 1] - p[3 * q - 2], dz = p[3 * q + 2] - p[3 * q - 1];
+    const double seg = std::sqrt(double(dx) * dx + double(dy) * dy + double(dz) * dz);
+    length += seg;
+    longest = std::max(longest, seg);
+    if (o.max_extent < std::numeric_limits<float>::infinity()) {
+      const float ex = p[3 * q] - p[0], ey = p[3 * q + 1] - p[1], ez = p[3 * q + 2] - p[2];
+      extent = std::max(extent, std::sqrt(double(ex) * ex + double(ey) * ey + double(ez) * ez));
+    }
+    if (sdf && !f.inside && sdf(p + 3 * q) < -o.penetration_depth) f.inside = true;
+  }
+  f.too_short = length < double(o.min_length);
+  const double seg_mean = n > 1 ? length / double(n - 1) : 0.0;
+  f.flung = length > double(o.max_length) || extent > double(o.max_extent) ||
+            (n > 1 && longest > double(o.segment_jump) * seg_mean && longest > double(o.min_jump));
+  if (o.max_curvature > 0 && n >= 3) {
+    double curv = 0;
+    for (size_t q = 1; q + 1 < n; ++q) curv += curvature(p + 3 * (q - 1), p + 3 * q, p + 3 * (q + 1));
+    const float* tip = p + 3 * (n - 1);
+    const double rx = double(tip[0]) - p[0], ry = double(tip[1]) - p[1], rz = double(tip[2]) - p[2];
+    f.kinked = curv / double(n - 2) > double(o.max_curvature) &&
+               (o.kink_min_reach <= 0 || std::sqrt(rx * rx + ry * ry + rz * rz) >= double(o.kink_min_reach));
+  }
+  return f;
+}
+
 double curvature_error(const Strands& a, const Strands& b) {
   const size_t n = require_same_uniform(a, b, 3, "curvature_error");
   const size_t c = a.num_strands();

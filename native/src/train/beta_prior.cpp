@@ -7,6 +7,7 @@
 #include <nlohmann/json.hpp>
 #include <stdexcept>
 
+#include "perm/model/perm_networks.h"
 #include "perm/model/encoder.h"
 #include "perm/nn/tensor.h"
 #include "perm/train/trainers.h"
@@ -102,8 +103,8 @@ BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, s
   const model::PermConfig& cfg = model.config();
   const int wd = cfg.residual.w_dim, g = cfg.guide_resolution();
   const size_t n = std::min(max_items, pool.size());
-  model::Encoder& E = model.encoder();
-  model::ResidualDecoder& D = model.residual();
+  model::Encoder& E = model::PermNetworks::encoder(model);
+  model::ResidualDecoder& D = model::PermNetworks::residual(model);
   E.set_training(false);  // running BatchNorm statistics, as encode_beta uses them
   // μ and σ² of every style (evenly spaced pool items), in batches.
   Eigen::MatrixXd mu(Eigen::Index(n), wd), var(Eigen::Index(n), wd);
@@ -172,7 +173,7 @@ BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, s
 std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components,
                              double posterior_noise) {
   const BetaPriorFit fit = fit_beta_prior(model, pool, max_items, components, posterior_noise);
-  model.set_beta_prior_mixture(fit.weights, fit.mean, fit.axes);
+  model.priors().set_beta_prior_mixture(fit.weights, fit.mean, fit.axes);
   const size_t k90 = detail::components_for_share(fit.variances, fit.total_variance, 0.9);
   return nlohmann::json{{"styles", fit.styles},
                         {"total_variance", fit.total_variance},

@@ -13,6 +13,7 @@
 #include "perm/groom.h"
 #include "perm/hair.h"
 #include "perm/model/perm.h"
+#include "perm/model/perm_networks.h"
 #include "perm/nn/ops.h"
 #include "perm/scalp.h"
 #include "perm/train/trainers.h"
@@ -28,6 +29,12 @@ double seconds_since(Clock::time_point t0) { return std::chrono::duration<double
 double dist3(const float* a, const float* b) {
   const double x = double(a[0]) - b[0], y = double(a[1]) - b[1], z = double(a[2]) - b[2];
   return std::sqrt(x * x + y * y + z * z);
+}
+
+double polyline_length(const float* p, size_t m) {
+  double len = 0;
+  for (size_t q = 1; q < m; ++q) len += dist3(p + 3 * q, p + 3 * (q - 1));
+  return len;
 }
 
 }  // namespace
@@ -68,8 +75,7 @@ StyleDescriptor style_descriptor(const Strands& s, const float c[3]) {
     const size_t m = s.strand_size(i);
     const float* p = s.strand(i);
     if (m == 0) continue;
-    double len = 0;
-    for (size_t q = 1; q < m; ++q) len += dist3(p + 3 * q, p + 3 * (q - 1));
+    const double len = polyline_length(p, m);
     len_sum += len;
     len_sq += len * len;
     chord_sum += dist3(p + 3 * (m - 1), p);
@@ -216,25 +222,9 @@ ArtefactCounts count_artefacts(const Strands& s, const std::function<float(const
   for (long long i = 0; i < n; ++i) {
     const size_t m = s.strand_size(size_t(i));
     const float* p = s.strand(size_t(i));
-    bool finite = true;
-    for (size_t q = 0; q < 3 * m; ++q) finite = finite && std::isfinite(p[q]);
-    double len = 0, seg_max = 0, extent = 0;
-    bool pen = false;
-    if (finite) {
-      for (size_t q = 1; q < m; ++q) {
-        const double seg = dist3(p + 3 * q, p + 3 * (q - 1));
-        len += seg;
-        seg_max = std::max(seg_max, seg);
-        extent = std::max(extent, dist3(p + 3 * q, p));
-        if (sdf && !pen && sdf(p + 3 * q) < -o.penetration_depth) pen = true;
-      }
-    }
-    const bool is_short = finite && len < o.min_length;
-    const double seg_mean = m > 1 ? len / double(m - 1) : 0.0;
-    const bool fly = !finite || len > o.max_length || extent > o.max_extent ||
-                     (seg_max > o.min_jump && seg_max > o.segment_jump * seg_mean);
-    n_short += is_short, n_pen += pen, n_fly += fly, n_any += (is_short || pen || fly);
-    if (finite && m > 1 && len > o.upright_min_length) {
+    const StrandFaults f = strand_faults(p, m, o, sdf);
+    n_short += f.too_short, n_pen += f.inside, n_fly += f.flung, n_any += f.any();
+    if (!f.nonfinite && m > 1 && polyline_length(p, m) > o.upright_min_length) {
       const float* tip = p + 3 * (m - 1);
       const double chord = dist3(tip, p);
       n_up += chord > 0 && double(tip[2] - p[2]) > up_sin * chord;
@@ -385,16 +375,16 @@ std::string fmt(const char* f, double v) {
 // sample_theta's source of θ and rule, in words (the report's section 4 header).
 std::string theta_sampling_text(const model::PermModel& m) {
   std::string s;
-  const char* space = m.theta_prior_in_z() ? "Z" : m.theta_prior_in_wplus() ? "W+" : "W";
-  if (m.has_theta_prior_centres())
-    s = "theta prior, " + std::to_string(m.theta_prior_kernels()) + " kernels in " + space + " (bandwidth " +
-        fmt("%.2f", m.theta_prior_bandwidth()) + ", " + std::to_string(m.theta_prior_components()) + " axes)";
-  else if (m.has_theta_prior())
-    s = std::string("theta prior, a Gaussian in ") + space + " (" + std::to_string(m.theta_prior_components()) + " axes)";
+  const char* space = m.priors().theta_prior_in_z() ? "Z" : m.priors().theta_prior_in_wplus() ? "W+" : "W";
+  if (m.priors().has_theta_prior_centres())
+    s = "theta prior, " + std::to_string(m.priors().theta_prior_kernels()) + " kernels in " + space + " (bandwidth " +
+        fmt("%.2f", m.priors().theta_prior_bandwidth()) + ", " + std::to_string(m.priors().theta_prior_components()) + " axes)";
+  else if (m.priors().has_theta_prior())
+    s = std::string("theta prior, a Gaussian in ") + space + " (" + std::to_string(m.priors().theta_prior_components()) + " axes)";
   else
     s = "the mapping network (as published)";
-  if (m.has_theta_rejection()) {
-    const auto& r = m.theta_rejection();
+  if (m.priors().has_theta_rejection()) {
+    const auto& r = m.priors().theta_rejection();
     s += "; redrawn while > " + fmt("%.1f", 100 * r.max_share) + " % of hair guides are " +
          fmt("%.1f", 1000 * r.margin) + " mm inside the head (at most " + std::to_string(r.max_tries) + " draws";
     if (r.centre_tries > 1)
@@ -408,17 +398,17 @@ std::string theta_sampling_text(const model::PermModel& m) {
 // sample_beta's source of β and rule, in words (the report's section 4 header).
 std::string beta_sampling_text(const model::PermModel& m) {
   std::string s;
-  if (m.beta_prior_mixture_size() > 1)
-    s = "beta prior, a mixture of " + std::to_string(m.beta_prior_mixture_size()) + " Gaussians (" +
-        std::to_string(m.beta_prior_components()) + " axes each)";
-  else if (m.has_beta_prior())
-    s = "beta prior, a Gaussian (" + std::to_string(m.beta_prior_components()) + " axes)";
+  if (m.priors().beta_prior_mixture_size() > 1)
+    s = "beta prior, a mixture of " + std::to_string(m.priors().beta_prior_mixture_size()) + " Gaussians (" +
+        std::to_string(m.priors().beta_prior_components()) + " axes each)";
+  else if (m.priors().has_beta_prior())
+    s = "beta prior, a Gaussian (" + std::to_string(m.priors().beta_prior_components()) + " axes)";
   else
     s = "N(0, I) (as published)";
-  if (m.has_beta_rejection()) {
-    const auto& r = m.beta_rejection();
+  if (m.priors().has_beta_rejection()) {
+    const auto& r = m.priors().beta_rejection();
     s += "; redrawn while > " + fmt("%.1f", 100 * r.max_share) + " % of the hair at the guide roots is " +
-         model::PermModel::describe_spoilt(r) + " (at most " + std::to_string(r.max_tries) + " draws)";
+         r.describe_spoilt() + " (at most " + std::to_string(r.max_tries) + " draws)";
   }
   return s;
 }
@@ -441,9 +431,9 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   model.set_head(head);
   const float* centre = head.centroid();
   e.theta_sampling = theta_sampling_text(model);
-  e.theta_rejection = model.has_theta_rejection();
+  e.theta_rejection = model.priors().has_theta_rejection();
   e.beta_sampling = beta_sampling_text(model);
-  e.beta_rejection = model.has_beta_rejection();
+  e.beta_rejection = model.priors().has_beta_rejection();
 
   // 1. The codec on held-out strands.
   e.codec = eval_codec(model.codec(), head, o.codec_coeffs, o.held_out, o.codec_strands);
@@ -454,9 +444,9 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   {
     const int R = model.config().texture_resolution(), g = model.config().guide_resolution();
     GroomTextureSource src(head, model.codec(), R, /*held_out=*/true);
-    model.superres().set_training(false);
-    model.encoder().set_training(false);
-    model::ResidualDecoder& D = model.residual();
+    model::PermNetworks::superres(model).set_training(false);
+    model::PermNetworks::encoder(model).set_training(false);
+    model::ResidualDecoder& D = model::PermNetworks::residual(model);
     // Previous style's residual textures (GT, through E, from a random β) and mask, for the β spread.
     nn::Tensor prev_gt, prev_enc, prev_smp, prev_mask;
     double sd = 0, se = 0, ss = 0;
@@ -466,10 +456,10 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       const TextureBatch b = make_batch(pool, {0}, g);
       const std::vector<int32_t> texels = hair_texels(b.items[0]);
       if (texels.empty()) continue;
-      const nn::Tensor low = model.superres().forward(b.guide, b.guide_mask);
+      const nn::Tensor low = model::PermNetworks::superres(model).forward(b.guide, b.guide_mask);
       add_errors(e.superres, decode_at(model.guide_codec(), kGuideCoeffs, low, texels),
                  decode_at(model.guide_codec(), kGuideCoeffs, b.low, texels));
-      const model::EncoderOutput enc = model.encoder().forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
+      const model::EncoderOutput enc = model::PermNetworks::encoder(model).forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
       const model::TextureOutput out = D.synthesize(detail::broadcast_ws(enc.mu, model.config().beta_ws()));
       const nn::Tensor pred = nn::concat_channels(b.low, out.image), gt = nn::concat_channels(b.low, b.residual);
       const Strands vae_pred = decode_at(model.codec(), kMaxCoeffs, pred, texels),
@@ -515,8 +505,8 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       e.beta_spread.data = sd / double(nspread);
       e.beta_spread.encoded = se / double(nspread);
       e.beta_spread.sampled = ss / double(nspread);
-      e.beta_spread.prior_components = model.beta_prior_components();
-      e.beta_spread.prior_mixture = model.beta_prior_mixture_size();
+      e.beta_spread.prior_components = model.priors().beta_prior_components();
+      e.beta_spread.prior_mixture = model.priors().beta_prior_mixture_size();
     }
     model.invalidate();
   }

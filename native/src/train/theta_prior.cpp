@@ -7,6 +7,7 @@
 #include <nlohmann/json.hpp>
 #include <stdexcept>
 
+#include "perm/model/perm_networks.h"
 #include "perm/nn/optim.h"
 #include "perm/nn/tensor.h"
 #include "perm/train/trainers.h"
@@ -25,7 +26,7 @@ ThetaStartCandidates theta_start_candidates(model::PermModel& model, int count) 
     rng.fill_normal(zc);
     std::copy(zc.data(), zc.data() + zd, out.z.data() + int64_t(c) * zd);
   }
-  out.ws = count > 0 ? model.guide().map(out.z) : nn::Tensor({0, model.config().theta_ws(), model.config().guide.w_dim});
+  out.ws = count > 0 ? model::PermNetworks::guide(model).map(out.z) : nn::Tensor({0, model.config().theta_ws(), model.config().guide.w_dim});
   return out;
 }
 
@@ -57,7 +58,7 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
   const int64_t D = int64_t(pws) * width;
   const size_t n = std::min(o.styles, pool.size());
   if (n < 2) throw std::invalid_argument("theta prior: needs at least 2 styles; the pool has " + std::to_string(pool.size()));
-  model::GuideGenerator& G = model.guide();
+  model::GuideGenerator& G = model::PermNetworks::guide(model);
 
   // Per-channel scale of the guide coefficients, so every channel counts alike in the L1 (as D sees them).
   const ChannelStats st = channel_stats(pool);
@@ -243,7 +244,7 @@ std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool,
                               const Head* head) {
   const ThetaPriorFit fit = fit_theta_prior(model, pool, options, head);
   const bool kernel = options.kernel_bandwidth > 0;
-  model.set_theta_prior(fit.mean, fit.axes, options.space == ThetaPriorSpace::Z,
+  model.priors().set_theta_prior(fit.mean, fit.axes, options.space == ThetaPriorSpace::Z,
                         kernel ? fit.inversions : std::vector<float>{}, kernel ? options.kernel_bandwidth : 1.f);
   const size_t k90 = detail::components_for_share(fit.variances, fit.total_variance, 0.9);
   return nlohmann::json{{"styles", fit.styles},
@@ -277,7 +278,7 @@ void validate_theta_sampling(const ThetaSampling& s) {
     if (!(p.kernel_bandwidth >= 0 && std::isfinite(p.kernel_bandwidth)))
       bad("theta prior bandwidth must be a finite number >= 0");
   }
-  if (s.reject) model::PermModel::validate_theta_rejection(s.rejection);
+  if (s.reject) s.rejection.validate();
 }
 
 std::string apply_theta_sampling(model::PermModel& model, const TrainingPool& pool, const ThetaSampling& s,
@@ -287,14 +288,14 @@ std::string apply_theta_sampling(model::PermModel& model, const TrainingPool& po
   if (s.prior.styles > 0)
     out["theta_prior"] = nlohmann::json::parse(refit_theta_prior(model, pool, s.prior, &head));
   else
-    model.set_theta_prior({}, {});
-  if (s.reject) model.set_theta_rejection(&s.rejection);
-  if (model.has_theta_rejection())  // the new rule, or the one the model had
-    out["theta_rejection"] = nlohmann::json::parse(theta_rejection_record(model.theta_rejection()));
+    model.priors().set_theta_prior({}, {});
+  if (s.reject) model.priors().set_theta_rejection(&s.rejection);
+  if (model.priors().has_theta_rejection())  // the new rule, or the one the model had
+    out["theta_rejection"] = nlohmann::json::parse(theta_rejection_record(model.priors().theta_rejection()));
   return out.dump();
 }
 
-std::string theta_rejection_record(const model::PermModel::ThetaRejection& r) {
+std::string theta_rejection_record(const model::ThetaRejection& r) {
   return nlohmann::json{{"max_share", r.max_share}, {"margin", r.margin}, {"max_tries", r.max_tries},
                         {"centre_tries", r.centre_tries}, {"shrink", r.shrink}}
       .dump();

@@ -8,6 +8,7 @@
 #include <sstream>
 #include <stdexcept>
 
+#include "perm/model/perm_networks.h"
 #include "perm/codec.h"
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
@@ -182,12 +183,12 @@ model::DiscriminatorConfig discriminator_config(const model::PermConfig& config)
 void init_for_training(model::PermModel& model, const ChannelStats& st) {
   if (st.mean.size() != size_t(kMaxCoeffs) || st.std.size() != size_t(kMaxCoeffs))
     throw std::invalid_argument("init_for_training: channel statistics must have 64 entries");
-  nn::FullyConnected& fc = model.guide().decoder.fc2;  // [C+1, hidden]: row 0 mask logit, rows 1..C coefficients
+  nn::FullyConnected& fc = model::PermNetworks::guide(model).decoder.fc2;  // [C+1, hidden]: row 0 mask logit, rows 1..C coefficients
   for (int c = 0; c < kGuideCoeffs; ++c) {
     for (int j = 0; j < fc.in_features; ++j) fc.weight.value[(c + 1) * fc.in_features + j] *= st.std[c];
     fc.bias.value[c + 1] = st.mean[c] / fc.lr_mul;
   }
-  nn::Conv2d& out = model.superres().backbone.outc;  // [knn + 10, Cin, 1, 1]
+  nn::Conv2d& out = model::PermNetworks::superres(model).backbone.outc;  // [knn + 10, Cin, 1, 1]
   const int knn = model.config().superres.knn;
   for (int o = 0; o < out.out_channels; ++o) {
     for (int i = 0; i < out.in_channels; ++i) out.weight.value[o * out.in_channels + i] *= 0.01f;
@@ -198,7 +199,7 @@ void init_for_training(model::PermModel& model, const ChannelStats& st) {
   // every path to remove it, and the decoder settles on the per-channel median with β cut off (measured on 4
   // textures with fixed distinct β: the output spread between items fell from 2.0 to 5e-4 std in 160 steps,
   // L1 stuck at the median's 0.45; from zero it fell to 0.35 with a spread of 0.3 and still learning).
-  nn::FullyConnected& rfc = model.residual().decoder.fc2;
+  nn::FullyConnected& rfc = model::PermNetworks::residual(model).decoder.fc2;
   rfc.weight.value.zero();
   rfc.bias.value.zero();
   model.invalidate();

@@ -1,4 +1,5 @@
 // Held-out errors of F and the VAE (position error in codec units, L_geo on centimetre strands).
+#include "perm/model/perm_networks.h"
 #include "perm/nn/ops.h"
 #include "trainer_detail.h"
 
@@ -31,11 +32,11 @@ HeldOutError eval_superres(model::PermModel& model, const TrainingPool& pool) {
   HeldOutError e;
   TrainerOptions o;
   const float s = detail::unit_scale(o, model.codec());
-  model.superres().set_training(false);
+  model::PermNetworks::superres(model).set_training(false);
   for (size_t i = 0; i < pool.size(); ++i) {
     TextureBatch b = make_batch(pool, {i}, model.config().guide_resolution());
     const auto texels = all_hair_texels(b);
-    nn::Tensor pred = model.superres().forward(b.guide, b.guide_mask);
+    nn::Tensor pred = model::PermNetworks::superres(model).forward(b.guide, b.guide_mask);
     accumulate(e, detail::geo_term(model.guide_codec(), kGuideCoeffs, pred, b.low, texels, s, 1.f, nullptr),
                texels[0].size());
   }
@@ -47,8 +48,8 @@ HeldOutError eval_vae(model::PermModel& model, const TrainingPool& pool) {
   HeldOutError e;
   TrainerOptions o;
   const float s = detail::unit_scale(o, model.codec());
-  model::ResidualDecoder& D = model.residual();
-  model::Encoder& E = model.encoder();
+  model::ResidualDecoder& D = model::PermNetworks::residual(model);
+  model::Encoder& E = model::PermNetworks::encoder(model);
   E.set_training(false);
   for (size_t i = 0; i < pool.size(); ++i) {
     TextureBatch b = make_batch(pool, {i}, model.config().guide_resolution());

@@ -7,6 +7,7 @@
 #include <utility>
 #include <vector>
 
+#include "perm/model/perm_networks.h"
 #include "perm/bvh.h"
 #include "perm/codec.h"
 #include "perm/head.h"
@@ -202,7 +203,7 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
   const float gt = gan.r1_gamma >= 0 ? gan.r1_gamma : 5.f * scale * scale;
   const float gm = gan.r1_gamma_mask >= 0 ? gan.r1_gamma_mask : 1.f * scale * scale;
 
-  model::GuideGenerator& G = model.guide();
+  model::GuideGenerator& G = model::PermNetworks::guide(model);
   model::GuideGenerator G_ema(cfg.guide);
   model::DiscriminatorConfig dcfg = discriminator_config(cfg);
   dcfg.mbstd_group = std::min(4, o.batch);

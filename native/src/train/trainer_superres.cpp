@@ -2,6 +2,7 @@
 // low-rank texture out; loss = L1 + L_geo (K = 10) + 0.1·mean(δ²), all in centimetres.
 #include <cmath>
 
+#include "perm/model/perm_networks.h"
 #include "perm/image.h"
 #include "perm/nn/loss.h"
 #include "perm/nn/ops.h"
@@ -12,7 +13,7 @@ namespace perm::train {
 TrainResult train_superres(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& o) {
   detail::check_options("superres", o, pool, model);
   const model::PermConfig& cfg = model.config();
-  model::Upsampler& F = model.superres();
+  model::Upsampler& F = model::PermNetworks::superres(model);
   const int g = cfg.guide_resolution(), k = cfg.superres.knn;
   const float s = detail::unit_scale(o, model.codec());
   const StrandCodec& codec = model.guide_codec();

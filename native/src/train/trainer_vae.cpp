@@ -4,6 +4,7 @@
 // 1) and spectral_weight (our phase-free spectral term, 0).
 #include <cmath>
 
+#include "perm/model/perm_networks.h"
 #include "perm/image.h"
 #include "perm/nn/loss.h"
 #include "perm/nn/ops.h"
@@ -14,8 +15,8 @@ namespace perm::train {
 TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& o) {
   detail::check_options("vae", o, pool, model);
   const model::PermConfig& cfg = model.config();
-  model::ResidualDecoder& D = model.residual();
-  model::Encoder& E = model.encoder();
+  model::ResidualDecoder& D = model::PermNetworks::residual(model);
+  model::Encoder& E = model::PermNetworks::encoder(model);
   const int g = cfg.guide_resolution(), ws = cfg.beta_ws(), wd = cfg.residual.w_dim;
   const float s = detail::unit_scale(o, model.codec());
   const StrandCodec& codec = model.codec();

@@ -120,7 +120,9 @@ TEST(Codec, FittedBasisIsOrthonormalAndSortedByVariance) {
   double total = 0;
   for (int k = 0; k < 64; ++k) {
     total += v[size_t(k)];
-    if (k > 0) EXPECT_LE(v[size_t(k)], v[size_t(k - 1)]) << k;
+    if (k > 0) {
+      EXPECT_LE(v[size_t(k)], v[size_t(k - 1)]) << k;
+    }
   }
   EXPECT_GT(v[0], 0.0);
   EXPECT_LE(total, 1.0 + 1e-9);

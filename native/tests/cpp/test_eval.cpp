@@ -12,6 +12,7 @@
 #include "perm/codec.h"
 #include "perm/groom.h"
 #include "perm/model/perm.h"
+#include "perm/model/perm_networks.h"
 #include "perm/scalp.h"
 #include "perm/train/dataset.h"
 #include "perm/train/eval.h"
@@ -289,8 +290,8 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   EXPECT_GT(e.beta_spread.data, 0.0);  // raw codec units here: a random model's std buffer is 1
   EXPECT_GT(e.beta_spread.sampled, 0.0);
   EXPECT_TRUE(j.contains("beta_spread"));
-  m.residual().decoder.fc2.weight.value.zero();
-  m.residual().decoder.fc2.bias.value.zero();
+  model::PermNetworks::residual(m).decoder.fc2.weight.value.zero();
+  model::PermNetworks::residual(m).decoder.fc2.bias.value.zero();
   m.invalidate();
   omp_set_num_threads(1);
   const train::ModelEval e3 = train::evaluate_model(m, head, quick);

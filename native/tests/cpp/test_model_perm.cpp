@@ -21,6 +21,7 @@
 #include "perm/codec.h"
 #include "perm/hair.h"
 #include "perm/model/perm.h"
+#include "perm/model/perm_networks.h"
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
 #include "perm/texture.h"
@@ -170,9 +171,9 @@ TEST(ModelPerm, GenerateMatchesAStraightforwardAssembly) {
 
   const PermConfig& cfg = m.config();
   const int R = cfg.texture_resolution();
-  auto gt = m.guide().synthesize(theta.reshape({1, cfg.theta_ws(), cfg.guide.w_dim}));
-  nn::Tensor low = m.superres().forward(gt.image, gt.mask);
-  nn::Tensor high = m.residual().synthesize(beta.reshape({1, cfg.beta_ws(), cfg.residual.w_dim})).image;
+  auto gt = model::PermNetworks::guide(m).synthesize(theta.reshape({1, cfg.theta_ws(), cfg.guide.w_dim}));
+  nn::Tensor low = model::PermNetworks::superres(m).forward(gt.image, gt.mask);
+  nn::Tensor high = model::PermNetworks::residual(m).synthesize(beta.reshape({1, cfg.beta_ws(), cfg.residual.w_dim})).image;
   // Our head's scalp map = the tiny config's, so the texture module's nearest_texels must agree.
   const auto texel = nearest_texels(head(), roots.data(), 300, R);
   float worst = 0;
@@ -344,7 +345,7 @@ TEST(ModelPerm, FilteringDropsBaldAndShortStrandsAndReportsThem) {
   size_t expect_bald = 0;
   for (size_t i = 0; i < 400; ++i) {
     const int64_t tex = m.root_texels()[i];
-    const int64_t gi = m.superres().knn_index()[size_t(tex) * m.config().superres.knn];
+    const int64_t gi = model::PermNetworks::superres(m).knn_index()[size_t(tex) * m.config().superres.knn];
     expect_bald += half.mask[gi] < 0.5f;
   }
   EXPECT_EQ(half.report.bald, expect_bald);
@@ -428,7 +429,7 @@ TEST(ModelPerm, SaveLoadRoundTripIsExact) {
   EXPECT_EQ(back.config().to_json(), m.config().to_json());
   EXPECT_EQ(back.metadata().at("licence"), "test");
   EXPECT_EQ(back.metadata().at("format"), "perm-model");
-  EXPECT_EQ(back.superres().knn_index(), m.superres().knn_index());
+  EXPECT_EQ(model::PermNetworks::superres(back).knn_index(), model::PermNetworks::superres(m).knn_index());
   auto [t, b] = m.sample(4);
   auto [t2, b2] = back.sample(4);
   EXPECT_EQ(t.max_abs_diff(t2), 0.f);
@@ -559,13 +560,13 @@ TEST(ModelPerm, EncodeBetaGivesWPlusOfTheMean) {
 TEST(ModelPerm, BetaPriorShapesSampledBetaAndRoundTrips) {
   PermModel m = tiny_model(6);
   const int wd = m.config().residual.w_dim, k = 3;
-  ASSERT_FALSE(m.has_beta_prior());
+  ASSERT_FALSE(m.priors().has_beta_prior());
   const nn::Tensor z = m.sample_beta(11);  // [beta_ws, wd], every row the same draw
   std::vector<float> mean(static_cast<size_t>(wd)), axes(static_cast<size_t>(k * wd));
   for (int j = 0; j < wd; ++j) mean[size_t(j)] = 0.1f * float(j % 5) - 0.2f;
   for (size_t i = 0; i < axes.size(); ++i) axes[i] = 0.01f * float(int(i * 7919 % 201) - 100);
-  m.set_beta_prior(mean, axes);
-  ASSERT_EQ(m.beta_prior_components(), k);
+  m.priors().set_beta_prior(mean, axes);
+  ASSERT_EQ(m.priors().beta_prior_components(), k);
   const nn::Tensor b = m.sample_beta(11);
   ASSERT_EQ(b.shape(), z.shape());
   for (int r = 0; r < m.config().beta_ws(); ++r)
@@ -580,28 +581,28 @@ TEST(ModelPerm, BetaPriorShapesSampledBetaAndRoundTrips) {
   EXPECT_EQ(f.at("residual.beta_prior.axes").dtype, DType::F32);
   EXPECT_EQ(f.at("residual.beta_prior.axes").shape, (std::vector<int64_t>{k, wd}));
   PermModel back = PermModel::load(path);
-  EXPECT_EQ(back.beta_prior_mean(), mean);
-  EXPECT_EQ(back.beta_prior_axes(), axes);
+  EXPECT_EQ(back.priors().beta_prior_mean(), mean);
+  EXPECT_EQ(back.priors().beta_prior_axes(), axes);
   EXPECT_EQ(back.sample_beta(11).max_abs_diff(b), 0.f);
   // The official draw (shared_draw) does not use it.
   EXPECT_EQ(back.sample(5, 1.f, true).second.max_abs_diff(m.sample(5, 1.f, true).second), 0.f);
-  m.set_beta_prior({}, {});
-  EXPECT_FALSE(m.has_beta_prior());
+  m.priors().set_beta_prior({}, {});
+  EXPECT_FALSE(m.priors().has_beta_prior());
   EXPECT_EQ(m.sample_beta(11).max_abs_diff(z), 0.f);
   m.save(path);
   EXPECT_FALSE(read_safetensors(path).has("residual.beta_prior.mean"));
   std::remove(path.c_str());
   // Bad priors are refused with what is wrong.
-  EXPECT_NE(error_of([&] { m.set_beta_prior(std::vector<float>(size_t(wd) - 1), axes); }).find("mean has"),
+  EXPECT_NE(error_of([&] { m.priors().set_beta_prior(std::vector<float>(size_t(wd) - 1), axes); }).find("mean has"),
             std::string::npos);
-  EXPECT_NE(error_of([&] { m.set_beta_prior(mean, std::vector<float>(size_t(wd) + 1)); }).find("axes must be"),
+  EXPECT_NE(error_of([&] { m.priors().set_beta_prior(mean, std::vector<float>(size_t(wd) + 1)); }).find("axes must be"),
             std::string::npos);
-  EXPECT_NE(error_of([&] { m.set_beta_prior(mean, std::vector<float>(size_t(wd + 1) * wd)); }).find("axes must be"),
+  EXPECT_NE(error_of([&] { m.priors().set_beta_prior(mean, std::vector<float>(size_t(wd + 1) * wd)); }).find("axes must be"),
             std::string::npos);
   std::vector<float> nan_axes = axes;
   nan_axes[4] = std::nanf("");
-  EXPECT_NE(error_of([&] { m.set_beta_prior(mean, nan_axes); }).find("non-finite"), std::string::npos);
-  EXPECT_FALSE(m.has_beta_prior());  // a refused prior changes nothing
+  EXPECT_NE(error_of([&] { m.priors().set_beta_prior(mean, nan_axes); }).find("non-finite"), std::string::npos);
+  EXPECT_FALSE(m.priors().has_beta_prior());  // a refused prior changes nothing
 }
 
 // A mixture β prior: sample_beta(seed) picks Gaussian c by the weights from the stream's next value after the
@@ -617,10 +618,10 @@ TEST(ModelPerm, ThetaPriorReplacesTheMappingAndRoundTrips) {
   for (int64_t l = 0; l < nws; ++l)
     for (int64_t j = 0; j < wd; ++j) mean[size_t(l * wd + j)] = 5.f + float(l);
   axes[0] = 2.f, axes[size_t(2 * D - 1)] = 3.f;
-  m.set_theta_prior(mean, axes);
-  ASSERT_TRUE(m.has_theta_prior());
-  EXPECT_TRUE(m.theta_prior_in_wplus());
-  EXPECT_EQ(m.theta_prior_components(), 2);
+  m.priors().set_theta_prior(mean, axes);
+  ASSERT_TRUE(m.priors().has_theta_prior());
+  EXPECT_TRUE(m.priors().theta_prior_in_wplus());
+  EXPECT_EQ(m.priors().theta_prior_components(), 2);
   double s0 = 0, s00 = 0, s1 = 0, s11 = 0;
   const int n = 2000;
   for (uint64_t seed = 0; seed < uint64_t(n); ++seed) {
@@ -647,30 +648,30 @@ TEST(ModelPerm, ThetaPriorReplacesTheMappingAndRoundTrips) {
   EXPECT_EQ(f.at("guide.theta_prior.axes").shape, (std::vector<int64_t>{2, nws, wd}));
   EXPECT_EQ(f.at("guide.theta_prior.axes").dtype, DType::F32);
   PermModel back = PermModel::load(path);
-  EXPECT_EQ(back.theta_prior_mean(), mean);
-  EXPECT_EQ(back.theta_prior_axes(), axes);
+  EXPECT_EQ(back.priors().theta_prior_mean(), mean);
+  EXPECT_EQ(back.priors().theta_prior_axes(), axes);
   for (uint64_t seed : {0ull, 5ull, 99ull}) EXPECT_EQ(back.sample_theta(seed, 0.7f).max_abs_diff(m.sample_theta(seed, 0.7f)), 0.f);
 
   // W: one mean for every layer.
   std::vector<float> wmean(size_t(wd), 1.f), waxes(size_t(wd), 0.f);
   waxes[3] = 1.f;
-  m.set_theta_prior(wmean, waxes);
-  EXPECT_FALSE(m.theta_prior_in_wplus());
+  m.priors().set_theta_prior(wmean, waxes);
+  EXPECT_FALSE(m.priors().theta_prior_in_wplus());
   const nn::Tensor t = m.sample_theta(3);
   for (int64_t l = 0; l < nws; ++l) {
     ASSERT_EQ(t[l * wd + 3], t[3]);
     ASSERT_EQ(t[l * wd + 4], 1.f);
   }
   // Refused priors change nothing; removing one brings the mapping back, draw for draw.
-  EXPECT_THROW(m.set_theta_prior(std::vector<float>(size_t(wd) + 1), waxes), std::invalid_argument);
-  EXPECT_THROW(m.set_theta_prior(wmean, std::vector<float>(size_t(wd) * size_t(m.config().guide.z_dim + 1))),
+  EXPECT_THROW(m.priors().set_theta_prior(std::vector<float>(size_t(wd) + 1), waxes), std::invalid_argument);
+  EXPECT_THROW(m.priors().set_theta_prior(wmean, std::vector<float>(size_t(wd) * size_t(m.config().guide.z_dim + 1))),
                std::invalid_argument);
   std::vector<float> nan_axes = waxes;
   nan_axes[0] = std::nanf("");
-  EXPECT_THROW(m.set_theta_prior(wmean, nan_axes), std::invalid_argument);
-  EXPECT_EQ(m.theta_prior_mean(), wmean);
-  m.set_theta_prior({}, {});
-  EXPECT_FALSE(m.has_theta_prior());
+  EXPECT_THROW(m.priors().set_theta_prior(wmean, nan_axes), std::invalid_argument);
+  EXPECT_EQ(m.priors().theta_prior_mean(), wmean);
+  m.priors().set_theta_prior({}, {});
+  EXPECT_FALSE(m.priors().has_theta_prior());
   EXPECT_EQ(m.sample_theta(7, 0.8f).max_abs_diff(mapped), 0.f);
 
   // Z: z' = mean + Σ u_i axes_i goes through the mapping (truncation as published) and round-trips.
@@ -678,9 +679,9 @@ TEST(ModelPerm, ThetaPriorReplacesTheMappingAndRoundTrips) {
     const int64_t zd = m.config().guide.z_dim;
     std::vector<float> zmean(static_cast<size_t>(zd), 0.5f), zaxes(static_cast<size_t>(zd), 0.f);
     zaxes[0] = 1.f;
-    EXPECT_THROW(m.set_theta_prior(std::vector<float>(size_t(zd) + 1), zaxes, true), std::invalid_argument);
-    m.set_theta_prior(zmean, zaxes, true);
-    EXPECT_TRUE(m.theta_prior_in_z());
+    EXPECT_THROW(m.priors().set_theta_prior(std::vector<float>(size_t(zd) + 1), zaxes, true), std::invalid_argument);
+    m.priors().set_theta_prior(zmean, zaxes, true);
+    EXPECT_TRUE(m.priors().theta_prior_in_z());
     const nn::Tensor t = m.sample_theta(11, 0.6f);
     // ψ = 0 truncates every mapping output to w_avg.
     EXPECT_LT(m.sample_theta(11, 0.f).max_abs_diff(m.theta_avg()), 1e-5f);
@@ -690,7 +691,7 @@ TEST(ModelPerm, ThetaPriorReplacesTheMappingAndRoundTrips) {
     EXPECT_EQ(zf.at("guide.theta_prior.z_mean").shape, (std::vector<int64_t>{zd}));
     EXPECT_FALSE(zf.has("guide.theta_prior.mean"));
     PermModel zb = PermModel::load(zpath);
-    EXPECT_TRUE(zb.theta_prior_in_z());
+    EXPECT_TRUE(zb.priors().theta_prior_in_z());
     EXPECT_EQ(zb.sample_theta(11, 0.6f).max_abs_diff(t), 0.f);
     // The θ is a mapping output: every layer holds the same truncated w (cutoff -1: all layers).
     for (int64_t l = 1; l < nws; ++l)
@@ -702,7 +703,7 @@ TEST(ModelPerm, ThetaPriorReplacesTheMappingAndRoundTrips) {
     const auto bytes = serialize_safetensors(both);
     EXPECT_NE(error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); }).find("two theta priors"),
               std::string::npos);
-    m.set_theta_prior({}, {});
+    m.priors().set_theta_prior({}, {});
   }
 
   // Malformed files are named.
@@ -738,10 +739,10 @@ TEST(ModelPerm, KernelThetaPriorDrawsAroundItsCentresAndRoundTrips) {
   for (int c = 0; c < K; ++c)
     for (int64_t j = 0; j < wd; ++j) centres[size_t(c) * size_t(wd) + size_t(j)] = 100.f * float(c);
   const float h = 0.25f;
-  m.set_theta_prior(mean, axes, false, centres, h);
-  ASSERT_TRUE(m.has_theta_prior_centres());
-  EXPECT_EQ(m.theta_prior_kernels(), K);
-  EXPECT_EQ(m.theta_prior_bandwidth(), h);
+  m.priors().set_theta_prior(mean, axes, false, centres, h);
+  ASSERT_TRUE(m.priors().has_theta_prior_centres());
+  EXPECT_EQ(m.priors().theta_prior_kernels(), K);
+  EXPECT_EQ(m.priors().theta_prior_bandwidth(), h);
   std::vector<int> count(size_t(K), 0);
   double s0 = 0, s00 = 0;
   const int n = 3000;
@@ -769,22 +770,22 @@ TEST(ModelPerm, KernelThetaPriorDrawsAroundItsCentresAndRoundTrips) {
   EXPECT_EQ(f.at("guide.theta_prior.centres").shape, (std::vector<int64_t>{K, wd}));
   EXPECT_EQ(f.at("guide.theta_prior.bandwidth").shape, (std::vector<int64_t>{1}));
   PermModel back = PermModel::load(path);
-  EXPECT_EQ(back.theta_prior_centres(), centres);
-  EXPECT_EQ(back.theta_prior_bandwidth(), h);
+  EXPECT_EQ(back.priors().theta_prior_centres(), centres);
+  EXPECT_EQ(back.priors().theta_prior_bandwidth(), h);
   for (uint64_t seed : {0ull, 7ull, 42ull}) EXPECT_EQ(back.sample_theta(seed, 0.8f).max_abs_diff(m.sample_theta(seed, 0.8f)), 0.f);
 
   // Refused kernels change nothing.
-  EXPECT_THROW(m.set_theta_prior(mean, axes, false, std::vector<float>(size_t(wd)), h), std::invalid_argument);  // K = 1
-  EXPECT_THROW(m.set_theta_prior(mean, axes, false, std::vector<float>(size_t(wd) * 2 + 1), h), std::invalid_argument);
-  EXPECT_THROW(m.set_theta_prior(mean, axes, false, centres, 0.f), std::invalid_argument);
+  EXPECT_THROW(m.priors().set_theta_prior(mean, axes, false, std::vector<float>(size_t(wd)), h), std::invalid_argument);  // K = 1
+  EXPECT_THROW(m.priors().set_theta_prior(mean, axes, false, std::vector<float>(size_t(wd) * 2 + 1), h), std::invalid_argument);
+  EXPECT_THROW(m.priors().set_theta_prior(mean, axes, false, centres, 0.f), std::invalid_argument);
   std::vector<float> nan_centres = centres;
   nan_centres[5] = std::nanf("");
-  EXPECT_THROW(m.set_theta_prior(mean, axes, false, nan_centres, h), std::invalid_argument);
-  EXPECT_EQ(m.theta_prior_centres(), centres);
+  EXPECT_THROW(m.priors().set_theta_prior(mean, axes, false, nan_centres, h), std::invalid_argument);
+  EXPECT_EQ(m.priors().theta_prior_centres(), centres);
   // Setting a plain Gaussian drops the centres.
-  m.set_theta_prior(mean, axes);
-  EXPECT_FALSE(m.has_theta_prior_centres());
-  EXPECT_EQ(m.theta_prior_bandwidth(), 1.f);
+  m.priors().set_theta_prior(mean, axes);
+  EXPECT_FALSE(m.priors().has_theta_prior_centres());
+  EXPECT_EQ(m.priors().theta_prior_bandwidth(), 1.f);
 
   // Z: z' = centre + h Σ u axes through the mapping; round trip under the Z names.
   {
@@ -792,7 +793,7 @@ TEST(ModelPerm, KernelThetaPriorDrawsAroundItsCentresAndRoundTrips) {
     std::vector<float> zmean(size_t(zd), 0.f), zaxes(size_t(zd), 0.f), zc(size_t(2 * zd), 0.f);
     zaxes[0] = 1.f;
     for (int64_t j = 0; j < zd; ++j) zc[size_t(zd + j)] = 1.f;
-    m.set_theta_prior(zmean, zaxes, true, zc, 0.5f);
+    m.priors().set_theta_prior(zmean, zaxes, true, zc, 0.5f);
     const nn::Tensor t = m.sample_theta(3, 0.7f);
     const std::string zpath = tmp_path("theta_kernels_z.safetensors");
     m.save(zpath);
@@ -852,7 +853,7 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
   std::vector<float> mean(static_cast<size_t>(D), 0.f), axes(static_cast<size_t>(8 * D));
   nn::Rng rng(3);
   for (float& a : axes) a = 40.f * rng.normal();
-  m.set_theta_prior(mean, axes);
+  m.priors().set_theta_prior(mean, axes);
   std::vector<double> first(24);
   std::vector<nn::Tensor> unrejected(first.size());
   for (size_t s = 0; s < first.size(); ++s) {
@@ -864,12 +865,12 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
   std::vector<double> sorted = first;
   std::sort(sorted.begin(), sorted.end());
   ASSERT_LT(sorted.front(), sorted.back()) << "the test prior's draws all penetrate alike";
-  PermModel::ThetaRejection rule;
+  model::ThetaRejection rule;
   rule.max_share = float(sorted[sorted.size() / 2]);
   rule.margin = margin;
   rule.max_tries = 6;
-  m.set_theta_rejection(&rule);
-  ASSERT_TRUE(m.has_theta_rejection());
+  m.priors().set_theta_rejection(&rule);
+  ASSERT_TRUE(m.priors().has_theta_rejection());
   int redrawn = 0;
   for (size_t s = 0; s < first.size(); ++s) {
     const nn::Tensor t = m.sample_theta(s);
@@ -899,35 +900,35 @@ TEST(ModelPerm, ThetaRejectionRedrawsPenetratingGuidesAndRoundTrips) {
   const TensorFile f = read_safetensors(path);
   EXPECT_EQ(f.at("guide.theta_rejection").shape, (std::vector<int64_t>{5}));
   PermModel back = PermModel::load(path);
-  ASSERT_TRUE(back.has_theta_rejection());
-  EXPECT_EQ(back.theta_rejection().max_share, rule.max_share);
-  EXPECT_EQ(back.theta_rejection().max_tries, rule.max_tries);
-  EXPECT_EQ(back.theta_rejection().centre_tries, 1);
-  EXPECT_EQ(back.theta_rejection().shrink, 1.f);
+  ASSERT_TRUE(back.priors().has_theta_rejection());
+  EXPECT_EQ(back.priors().theta_rejection().max_share, rule.max_share);
+  EXPECT_EQ(back.priors().theta_rejection().max_tries, rule.max_tries);
+  EXPECT_EQ(back.priors().theta_rejection().centre_tries, 1);
+  EXPECT_EQ(back.priors().theta_rejection().shrink, 1.f);
   {  // a session-11 file: [3], no centre fields
     TensorFile old = f;
     old.tensors["guide.theta_rejection"] = perm::Tensor::from<float>({rule.max_share, margin, 6.f}, {3});
     const auto bytes = serialize_safetensors(old);
     PermModel o = PermModel::load_memory(bytes.data(), bytes.size(), "old.safetensors");
-    EXPECT_EQ(o.theta_rejection().max_tries, 6);
-    EXPECT_EQ(o.theta_rejection().centre_tries, 1);
+    EXPECT_EQ(o.priors().theta_rejection().max_tries, 6);
+    EXPECT_EQ(o.priors().theta_rejection().centre_tries, 1);
   }
   EXPECT_THROW(back.sample_theta(1), std::logic_error);  // no head yet: it cannot judge a draw
   back.set_head(head());
   for (uint64_t s : {1ull, 4ull, 9ull}) EXPECT_EQ(back.sample_theta(s).max_abs_diff(m.sample_theta(s)), 0.f);
 
   // Refused rules change nothing; removal restores the unrejected draws.
-  for (PermModel::ThetaRejection bad : {PermModel::ThetaRejection{1.f, margin, 4}, PermModel::ThetaRejection{-0.1f, margin, 4},
-                                        PermModel::ThetaRejection{0.1f, 0.2f, 4}, PermModel::ThetaRejection{0.1f, margin, 0},
-                                        PermModel::ThetaRejection{std::nanf(""), margin, 4},
-                                        PermModel::ThetaRejection{0.1f, margin, 4, 5, 1.f},
-                                        PermModel::ThetaRejection{0.1f, margin, 4, 0, 1.f},
-                                        PermModel::ThetaRejection{0.1f, margin, 4, 2, 0.f},
-                                        PermModel::ThetaRejection{0.1f, margin, 4, 2, 1.5f}})
-    EXPECT_THROW(m.set_theta_rejection(&bad), std::invalid_argument);
-  EXPECT_EQ(m.theta_rejection().max_tries, rule.max_tries);
-  m.set_theta_rejection(nullptr);
-  EXPECT_FALSE(m.has_theta_rejection());
+  for (model::ThetaRejection bad : {model::ThetaRejection{1.f, margin, 4}, model::ThetaRejection{-0.1f, margin, 4},
+                                        model::ThetaRejection{0.1f, 0.2f, 4}, model::ThetaRejection{0.1f, margin, 0},
+                                        model::ThetaRejection{std::nanf(""), margin, 4},
+                                        model::ThetaRejection{0.1f, margin, 4, 5, 1.f},
+                                        model::ThetaRejection{0.1f, margin, 4, 0, 1.f},
+                                        model::ThetaRejection{0.1f, margin, 4, 2, 0.f},
+                                        model::ThetaRejection{0.1f, margin, 4, 2, 1.5f}})
+    EXPECT_THROW(m.priors().set_theta_rejection(&bad), std::invalid_argument);
+  EXPECT_EQ(m.priors().theta_rejection().max_tries, rule.max_tries);
+  m.priors().set_theta_rejection(nullptr);
+  EXPECT_FALSE(m.priors().has_theta_rejection());
   for (size_t s = 0; s < first.size(); ++s) EXPECT_EQ(m.sample_theta(s).max_abs_diff(unrejected[s]), 0.f);
 
   // Malformed rules in files are named.
@@ -971,7 +972,7 @@ static void rule_roots_and_theta(PermModel& m, std::vector<float>& roots, nn::Te
 // are short, inside the head or jump; a draw that passes is sample_beta(seed); the rule round-trips.
 TEST(ModelPerm, BetaRejectionRedrawsBetaThatSpoilsTheHaircutAndRoundTrips) {
   PermModel m = tiny_model(6);
-  PermModel::BetaRejection limits;
+  model::BetaRejection limits;
   // The share, recomputed from generate()'s strands at the guide roots that hit the head.
   std::vector<float> roots;
   nn::Tensor theta;
@@ -1004,7 +1005,7 @@ TEST(ModelPerm, BetaRejectionRedrawsBetaThatSpoilsTheHaircutAndRoundTrips) {
   std::vector<float> mean(size_t(wd), 0.f), axes(size_t(8 * wd));
   nn::Rng rng(5);
   for (float& a : axes) a = 3.f * rng.normal();
-  m.set_beta_prior(mean, axes);
+  m.priors().set_beta_prior(mean, axes);
   std::vector<double> first(24);
   std::vector<nn::Tensor> unrejected(first.size());
   for (size_t s = 0; s < first.size(); ++s) {
@@ -1016,11 +1017,11 @@ TEST(ModelPerm, BetaRejectionRedrawsBetaThatSpoilsTheHaircutAndRoundTrips) {
   std::vector<double> sorted = first;
   std::sort(sorted.begin(), sorted.end());
   ASSERT_LT(sorted.front(), sorted.back()) << "the test prior's draws all spoil alike";
-  PermModel::BetaRejection rule;
+  model::BetaRejection rule;
   rule.max_share = float(sorted[sorted.size() / 2]);
   rule.max_tries = 6;
-  m.set_beta_rejection(&rule);
-  ASSERT_TRUE(m.has_beta_rejection());
+  m.priors().set_beta_rejection(&rule);
+  ASSERT_TRUE(m.priors().has_beta_rejection());
   int redrawn = 0;
   for (size_t s = 0; s < first.size(); ++s) {
     const nn::Tensor b = m.sample_beta(s, theta);
@@ -1054,27 +1055,27 @@ TEST(ModelPerm, BetaRejectionRedrawsBetaThatSpoilsTheHaircutAndRoundTrips) {
   const TensorFile f = read_safetensors(path);
   EXPECT_EQ(f.at("residual.beta_rejection").shape, (std::vector<int64_t>{4}));
   PermModel back = PermModel::load(path);
-  ASSERT_TRUE(back.has_beta_rejection());
-  EXPECT_EQ(back.beta_rejection().max_share, rule.max_share);
-  EXPECT_EQ(back.beta_rejection().margin, rule.margin);
-  EXPECT_EQ(back.beta_rejection().min_length, rule.min_length);
-  EXPECT_EQ(back.beta_rejection().max_tries, rule.max_tries);
+  ASSERT_TRUE(back.priors().has_beta_rejection());
+  EXPECT_EQ(back.priors().beta_rejection().max_share, rule.max_share);
+  EXPECT_EQ(back.priors().beta_rejection().margin, rule.margin);
+  EXPECT_EQ(back.priors().beta_rejection().min_length, rule.min_length);
+  EXPECT_EQ(back.priors().beta_rejection().max_tries, rule.max_tries);
   EXPECT_THROW(back.sample_beta(1, theta), std::logic_error);  // no head yet: it cannot judge a draw
   back.set_head(head());
   for (uint64_t s : {1ull, 4ull, 9ull}) EXPECT_EQ(back.sample_beta(s, theta).max_abs_diff(m.sample_beta(s, theta)), 0.f);
 
   // Refused rules change nothing; removal restores the unrejected draws.
-  for (PermModel::BetaRejection bad : {PermModel::BetaRejection{1.f, 0.002f, 0.01f, 4},
-                                       PermModel::BetaRejection{-0.1f, 0.002f, 0.01f, 4},
-                                       PermModel::BetaRejection{0.1f, 0.2f, 0.01f, 4},
-                                       PermModel::BetaRejection{0.1f, 0.002f, 0.6f, 4},
-                                       PermModel::BetaRejection{0.1f, 0.002f, -0.01f, 4},
-                                       PermModel::BetaRejection{0.1f, 0.002f, 0.01f, 0},
-                                       PermModel::BetaRejection{std::nanf(""), 0.002f, 0.01f, 4}})
-    EXPECT_THROW(m.set_beta_rejection(&bad), std::invalid_argument);
-  EXPECT_EQ(m.beta_rejection().max_tries, rule.max_tries);
-  m.set_beta_rejection(nullptr);
-  EXPECT_FALSE(m.has_beta_rejection());
+  for (model::BetaRejection bad : {model::BetaRejection{1.f, 0.002f, 0.01f, 4},
+                                       model::BetaRejection{-0.1f, 0.002f, 0.01f, 4},
+                                       model::BetaRejection{0.1f, 0.2f, 0.01f, 4},
+                                       model::BetaRejection{0.1f, 0.002f, 0.6f, 4},
+                                       model::BetaRejection{0.1f, 0.002f, -0.01f, 4},
+                                       model::BetaRejection{0.1f, 0.002f, 0.01f, 0},
+                                       model::BetaRejection{std::nanf(""), 0.002f, 0.01f, 4}})
+    EXPECT_THROW(m.priors().set_beta_rejection(&bad), std::invalid_argument);
+  EXPECT_EQ(m.priors().beta_rejection().max_tries, rule.max_tries);
+  m.priors().set_beta_rejection(nullptr);
+  EXPECT_FALSE(m.priors().has_beta_rejection());
   for (size_t s = 0; s < first.size(); ++s) EXPECT_EQ(m.sample_beta(s, theta).max_abs_diff(unrejected[s]), 0.f);
 
   // Malformed rules in files are named.
@@ -1108,9 +1109,9 @@ TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
   std::vector<float> mean(size_t(wd), 0.f), axes(size_t(8 * wd));
   nn::Rng rng(5);
   for (float& a : axes) a = 3.f * rng.normal();
-  m.set_beta_prior(mean, axes);
+  m.priors().set_beta_prior(mean, axes);
   // The random tiny model's hair is mostly short and inside the head: judge kinks (and jumps) alone.
-  PermModel::BetaRejection none;
+  model::BetaRejection none;
   none.min_length = 0.f;
   none.margin = 0.05f;
   // The share without kinks; curv gets each strand's mean curvature (1/m).
@@ -1135,7 +1136,7 @@ TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
   ASSERT_GT(curv.size(), 4u);
   std::vector<double> sorted = curv;
   std::sort(sorted.begin(), sorted.end());
-  PermModel::BetaRejection kink = none;
+  model::BetaRejection kink = none;
   kink.max_curvature = float(sorted[sorted.size() / 2]);  // about half the strands are "kinked"
   const size_t above = size_t(std::count_if(curv.begin(), curv.end(), [&](double k) { return k > kink.max_curvature; }));
   ASSERT_GT(above, 0u);
@@ -1156,7 +1157,7 @@ TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
       const float* q = p + 3 * (st.strand_size(i) - 1);
       reach[i] = std::hypot(double(q[0]) - p[0], double(q[1]) - p[1], double(q[2]) - p[2]);
     }
-    PermModel::BetaRejection r = none;
+    model::BetaRejection r = none;
     r.max_curvature = 1e-3f;  // every strand bends more than this
     r.kink_min_reach = float(*std::max_element(reach.begin(), reach.end())) + 0.01f;
     EXPECT_EQ(m.hair_artefact_share(theta, beta, r), base) << "no strand reaches that far";
@@ -1172,11 +1173,11 @@ TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
   }
 
   // The rule redraws a draw spoilt by kinks alone.
-  PermModel::BetaRejection rule = none;
+  model::BetaRejection rule = none;
   rule.max_share = float(base + 0.5 * double(above) / double(curv.size()));
   rule.max_curvature = float(sorted[sorted.size() / 2]);
   rule.max_tries = 16;  // enough draws that one passes (shares of a handful of strands come in coarse steps)
-  m.set_beta_rejection(&rule);
+  m.priors().set_beta_rejection(&rule);
   ASSERT_GT(m.hair_artefact_share(theta, beta, rule), rule.max_share);
   const nn::Tensor b = m.sample_beta(3, theta);
   EXPECT_GT(m.last_beta_draws(), 1);
@@ -1190,31 +1191,31 @@ TEST(ModelPerm, BetaRejectionCountsKinkedStrandsWhenAskedAndStoresTheLimit) {
   TensorFile f = read_safetensors(path);
   EXPECT_EQ(f.at("residual.beta_rejection").shape, (std::vector<int64_t>{5}));
   PermModel back = PermModel::load(path);
-  EXPECT_EQ(back.beta_rejection().max_curvature, rule.max_curvature);
+  EXPECT_EQ(back.priors().beta_rejection().max_curvature, rule.max_curvature);
   back.set_head(head());
   EXPECT_EQ(back.sample_beta(3, theta).max_abs_diff(b), 0.f);
   rule.max_curvature = 0.f;
-  m.set_beta_rejection(&rule);
+  m.priors().set_beta_rejection(&rule);
   m.save(path);
   EXPECT_EQ(read_safetensors(path).at("residual.beta_rejection").shape, (std::vector<int64_t>{4}));
-  EXPECT_EQ(PermModel::load(path).beta_rejection().max_curvature, 0.f);
+  EXPECT_EQ(PermModel::load(path).priors().beta_rejection().max_curvature, 0.f);
   rule.max_curvature = 500.f;
   rule.kink_min_reach = 0.02f;
-  m.set_beta_rejection(&rule);
+  m.priors().set_beta_rejection(&rule);
   m.save(path);
   EXPECT_EQ(read_safetensors(path).at("residual.beta_rejection").shape, (std::vector<int64_t>{6}));
-  EXPECT_EQ(PermModel::load(path).beta_rejection().kink_min_reach, 0.02f);
-  EXPECT_EQ(PermModel::load(path).beta_rejection().max_curvature, 500.f);
+  EXPECT_EQ(PermModel::load(path).priors().beta_rejection().kink_min_reach, 0.02f);
+  EXPECT_EQ(PermModel::load(path).priors().beta_rejection().max_curvature, 500.f);
   // Bad limits are refused (nothing changes) and named in files.
   for (float bad : {-1.f, 2e5f, std::nanf("")}) {
-    PermModel::BetaRejection r;
+    model::BetaRejection r;
     r.max_curvature = bad;
-    EXPECT_THROW(m.set_beta_rejection(&r), std::invalid_argument) << bad;
+    EXPECT_THROW(m.priors().set_beta_rejection(&r), std::invalid_argument) << bad;
     r.max_curvature = 0.f;
     r.kink_min_reach = bad < 0 ? bad : (bad > 1 ? 0.6f : bad);
-    EXPECT_THROW(m.set_beta_rejection(&r), std::invalid_argument) << "reach " << r.kink_min_reach;
+    EXPECT_THROW(m.priors().set_beta_rejection(&r), std::invalid_argument) << "reach " << r.kink_min_reach;
   }
-  EXPECT_EQ(m.beta_rejection().max_share, rule.max_share);
+  EXPECT_EQ(m.priors().beta_rejection().max_share, rule.max_share);
   auto load_of = [&](TensorFile h) {
     const auto bytes = serialize_safetensors(h);
     return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); });
@@ -1239,7 +1240,7 @@ TEST(ModelPerm, ThetaRejectionCanRedrawAroundTheFirstDrawsCentre) {
   axes[0] = 2000.f;  // wide: the offset moves the guides, not only the centre
   for (int c = 0; c < K; ++c)
     for (int64_t j = 0; j < wd; ++j) centres[size_t(c) * size_t(wd) + size_t(j)] = 100.f * float(c);
-  m.set_theta_prior(mean, axes, false, centres, 0.25f);
+  m.priors().set_theta_prior(mean, axes, false, centres, 0.25f);
   auto centre_of = [](const nn::Tensor& t) { return int(std::lround(t[1] / 100.f)); };
   const float margin = 0.002f;
   const int seeds = 40;
@@ -1247,15 +1248,15 @@ TEST(ModelPerm, ThetaRejectionCanRedrawAroundTheFirstDrawsCentre) {
   for (int s = 0; s < seeds; ++s) first[size_t(s)] = m.sample_theta(uint64_t(s));
   // max_share 0: every draw with any guide inside the head is redrawn.
   auto run = [&](int centre_tries, float shrink, int max_tries, int& redrawn, int& moved) {
-    PermModel::ThetaRejection rule{0.f, margin, max_tries, centre_tries, shrink};
-    m.set_theta_rejection(&rule);
+    model::ThetaRejection rule{0.f, margin, max_tries, centre_tries, shrink};
+    m.priors().set_theta_rejection(&rule);
     redrawn = moved = 0;
     for (int s = 0; s < seeds; ++s) {
       const nn::Tensor t = m.sample_theta(uint64_t(s));
       redrawn += m.last_theta_draws() > 1;
       moved += centre_of(t) != centre_of(first[size_t(s)]);
     }
-    m.set_theta_rejection(nullptr);
+    m.priors().set_theta_rejection(nullptr);
   };
   int redrawn = 0, moved = 0;
   run(1, 1.f, 6, redrawn, moved);  // a new centre on every redraw: redrawn seeds wander to other centres
@@ -1273,10 +1274,10 @@ TEST(ModelPerm, ThetaRejectionCanRedrawAroundTheFirstDrawsCentre) {
     const int c = centre_of(first[size_t(s)]);
     const double share0 = m.guide_penetration_share(first[size_t(s)], margin);
     if (!(share0 > centre_share[c] + 0.05)) continue;
-    PermModel::ThetaRejection rule{float(centre_share[c] + 0.02), margin, 2, 2, 1e-3f};
-    m.set_theta_rejection(&rule);
+    model::ThetaRejection rule{float(centre_share[c] + 0.02), margin, 2, 2, 1e-3f};
+    m.priors().set_theta_rejection(&rule);
     const nn::Tensor t = m.sample_theta(uint64_t(s));
-    m.set_theta_rejection(nullptr);
+    m.priors().set_theta_rejection(nullptr);
     ++checked;
     EXPECT_EQ(centre_of(t), c) << "seed " << s;
     EXPECT_LT(std::fabs(t[0] - 100.f * float(c)), 2.5f) << "seed " << s;  // 5 sd of the shrunk spread
@@ -1296,9 +1297,9 @@ TEST(ModelPerm, SetHeadLeavesTheSdfGridUnbuiltUntilARejectionLookup) {
   m.generate(m.sample_theta(1), m.sample_beta(1), roots.data(), 100);
   EXPECT_FALSE(grid->built()) << "sampling without a rejection rule built the SDF grid";
   fresh.reset();  // the model's handle keeps what it needs
-  PermModel::ThetaRejection rule;
+  model::ThetaRejection rule;
   rule.max_share = 0.5f;
-  m.set_theta_rejection(&rule);
+  m.priors().set_theta_rejection(&rule);
   const double share = m.guide_penetration_share(m.theta_avg(), 0.002f);
   EXPECT_TRUE(grid->built());
   // The grid it built is the head's own.
@@ -1319,11 +1320,11 @@ TEST(ModelPerm, MixtureBetaPriorPicksComponentsByWeightAndRoundTrips) {
   for (int c = 0; c < K; ++c)
     for (int j = 0; j < wd; ++j) means[size_t(c) * wd + j] = 100.f * float(c);
   for (size_t i = 0; i < axes.size(); ++i) axes[i] = 0.01f * float(int(i * 7919 % 201) - 100);
-  m.set_beta_prior_mixture({2.f, 1.f, 1.f}, means, axes);  // normalised to 0.5, 0.25, 0.25
-  ASSERT_EQ(m.beta_prior_mixture_size(), K);
-  ASSERT_EQ(m.beta_prior_components(), k);
-  EXPECT_FLOAT_EQ(m.beta_prior_weights()[0], 0.5f);
-  EXPECT_FLOAT_EQ(m.beta_prior_weights()[2], 0.25f);
+  m.priors().set_beta_prior_mixture({2.f, 1.f, 1.f}, means, axes);  // normalised to 0.5, 0.25, 0.25
+  ASSERT_EQ(m.priors().beta_prior_mixture_size(), K);
+  ASSERT_EQ(m.priors().beta_prior_components(), k);
+  EXPECT_FLOAT_EQ(m.priors().beta_prior_weights()[0], 0.5f);
+  EXPECT_FLOAT_EQ(m.priors().beta_prior_weights()[2], 0.25f);
   std::vector<int> count(size_t(K), 0);
   for (uint64_t seed = 0; seed < 2000; ++seed) {
     const nn::Tensor b = m.sample_beta(seed);
@@ -1351,9 +1352,9 @@ TEST(ModelPerm, MixtureBetaPriorPicksComponentsByWeightAndRoundTrips) {
   EXPECT_EQ(f.at("residual.beta_prior.axes").shape, (std::vector<int64_t>{K, k, wd}));
   EXPECT_EQ(f.at("residual.beta_prior.weights").shape, (std::vector<int64_t>{K}));
   PermModel back = PermModel::load(path);
-  EXPECT_EQ(back.beta_prior_weights(), m.beta_prior_weights());
-  EXPECT_EQ(back.beta_prior_mean(), means);
-  EXPECT_EQ(back.beta_prior_axes(), axes);
+  EXPECT_EQ(back.priors().beta_prior_weights(), m.priors().beta_prior_weights());
+  EXPECT_EQ(back.priors().beta_prior_mean(), means);
+  EXPECT_EQ(back.priors().beta_prior_axes(), axes);
   for (uint64_t seed : {0ull, 5ull, 99ull}) EXPECT_EQ(back.sample_beta(seed).max_abs_diff(m.sample_beta(seed)), 0.f);
   // Malformed files are named.
   auto load_of = [&](TensorFile g) {
@@ -1382,19 +1383,19 @@ TEST(ModelPerm, MixtureBetaPriorPicksComponentsByWeightAndRoundTrips) {
   }
   std::remove(path.c_str());
   // Bad mixtures are refused and change nothing.
-  EXPECT_NE(error_of([&] { m.set_beta_prior_mixture({1.f, 1.f}, means, axes); }).find("mean has"), std::string::npos);
-  EXPECT_NE(error_of([&] { m.set_beta_prior_mixture({1.f, 0.f, 1.f}, means, axes); }).find("> 0"), std::string::npos);
+  EXPECT_NE(error_of([&] { m.priors().set_beta_prior_mixture({1.f, 1.f}, means, axes); }).find("mean has"), std::string::npos);
+  EXPECT_NE(error_of([&] { m.priors().set_beta_prior_mixture({1.f, 0.f, 1.f}, means, axes); }).find("> 0"), std::string::npos);
   EXPECT_NE(error_of([&] {
-              m.set_beta_prior_mixture({1.f, 1.f, 1.f}, means, std::vector<float>(size_t(K) * wd + 1));
+              m.priors().set_beta_prior_mixture({1.f, 1.f, 1.f}, means, std::vector<float>(size_t(K) * wd + 1));
             }).find("axes must be [3, k, "),
             std::string::npos);
-  EXPECT_EQ(m.beta_prior_mixture_size(), K);
+  EXPECT_EQ(m.priors().beta_prior_mixture_size(), K);
   // K = 1 through the mixture setter is the one-Gaussian prior: the same draws and file layout.
   PermModel one = tiny_model(6), mix1 = tiny_model(6);
   const std::vector<float> m0(means.begin(), means.begin() + wd), a0(axes.begin(), axes.begin() + size_t(k) * wd);
-  one.set_beta_prior(m0, a0);
-  mix1.set_beta_prior_mixture({3.f}, m0, a0);
-  EXPECT_EQ(mix1.beta_prior_weights(), std::vector<float>{1.f});
+  one.priors().set_beta_prior(m0, a0);
+  mix1.priors().set_beta_prior_mixture({3.f}, m0, a0);
+  EXPECT_EQ(mix1.priors().beta_prior_weights(), std::vector<float>{1.f});
   for (uint64_t seed : {1ull, 2ull}) EXPECT_EQ(one.sample_beta(seed).max_abs_diff(mix1.sample_beta(seed)), 0.f);
   mix1.save(path);
   EXPECT_FALSE(read_safetensors(path).has("residual.beta_prior.weights"));
@@ -1405,7 +1406,7 @@ TEST(ModelPerm, MixtureBetaPriorPicksComponentsByWeightAndRoundTrips) {
 TEST(ModelPerm, BadBetaPriorTensorsInAFileAreNamed) {
   PermModel m = tiny_model(6);
   const int wd = m.config().residual.w_dim;
-  m.set_beta_prior(std::vector<float>(size_t(wd), 0.f), std::vector<float>(size_t(2) * wd, 0.5f));
+  m.priors().set_beta_prior(std::vector<float>(size_t(wd), 0.f), std::vector<float>(size_t(2) * wd, 0.5f));
   const std::string path = tmp_path("badprior.safetensors");
   m.save(path);
   const TensorFile good = read_safetensors(path);

@@ -219,7 +219,7 @@ TextureOutput naive_head(const PCADecoderHead& h, const Tensor& f) {
 }
 
 // A tiny config: b4 (6 ch), b8 (6 ch), b16 (4 ch), 3 feature channels.
-StyleGanConfig tiny_config(int res = 16, AffineKind kind = AffineKind::StyleSplit) {
+StyleGanConfig tiny_stylegan_config(int res = 16, AffineKind kind = AffineKind::StyleSplit) {
   StyleGanConfig c;
   c.z_dim = 4;
   c.w_dim = 5;
@@ -326,7 +326,7 @@ TEST(ModelSGPaper, ResidualDecoderParameterCountsAndNames) {
 }
 
 TEST(ModelSGPaper, ClassicAffineNamesAndSizes) {
-  StyleGanConfig c = tiny_config(8, AffineKind::Classic);
+  StyleGanConfig c = tiny_stylegan_config(8, AffineKind::Classic);
   GuideGenerator g(c);
   auto m = param_shapes(g);
   expect_entry(m, "backbone.synthesis.b4.conv1.affine.weight", {6, 5});
@@ -338,13 +338,13 @@ TEST(ModelSGPaper, ClassicAffineNamesAndSizes) {
 }
 
 TEST(ModelSGPaper, ConfigValidation) {
-  StyleGanConfig c = tiny_config();
+  StyleGanConfig c = tiny_stylegan_config();
   c.img_resolution = 24;
   EXPECT_THROW(GuideGenerator{c}, std::invalid_argument);
-  c = tiny_config();
+  c = tiny_stylegan_config();
   c.channel_base = 0;
   EXPECT_THROW(ResidualDecoder{c}, std::invalid_argument);
-  c = tiny_config();
+  c = tiny_stylegan_config();
   c.img_channels = -1;
   try {
     GuideGenerator g(c);
@@ -352,7 +352,7 @@ TEST(ModelSGPaper, ConfigValidation) {
   } catch (const std::invalid_argument& e) {
     EXPECT_NE(std::string(e.what()).find("img_channels"), std::string::npos) << e.what();
   }
-  GuideGenerator g(tiny_config());
+  GuideGenerator g(tiny_stylegan_config());
   EXPECT_THROW(g.synthesize(Tensor::zeros({1, 5, 5})), std::invalid_argument);  // needs 6 ws
   EXPECT_THROW(g.map(Tensor::zeros({1, 5})), std::invalid_argument);            // z_dim 4
 }
@@ -361,7 +361,7 @@ TEST(ModelSGPaper, ConfigValidation) {
 
 TEST(ModelSGSynthesis, MatchesNaiveReference) {
   for (AffineKind kind : {AffineKind::StyleSplit, AffineKind::Classic}) {
-    StyleGanConfig c = tiny_config(16, kind);
+    StyleGanConfig c = tiny_stylegan_config(16, kind);
     GuideGenerator g(c);
     Rng rng(3);
     g.init(rng);
@@ -460,7 +460,7 @@ void check_grad_steps(const std::function<Tensor()>& fwd, Tensor& t, const Tenso
 }
 
 void check_generator_gradients(AffineKind kind) {
-  GuideGenerator g(tiny_config(8, kind));
+  GuideGenerator g(tiny_stylegan_config(8, kind));
   Rng rng(5);
   g.init(rng);
   randomise_all(g, rng);
@@ -505,7 +505,7 @@ TEST(ModelSGGrad, SynthesisAndHeadStyleSplit) { check_generator_gradients(Affine
 TEST(ModelSGGrad, SynthesisAndHeadClassic) { check_generator_gradients(AffineKind::Classic); }
 
 TEST(ModelSGGrad, ResidualDecoderDenormalisation) {
-  StyleGanConfig c = tiny_config(8);
+  StyleGanConfig c = tiny_stylegan_config(8);
   c.mapping_layers = 0;
   ResidualDecoder d(c);
   Rng rng(8);
@@ -585,7 +585,7 @@ TEST(ModelSGMapping, UpdateWAvgIsLerpOfBatchMean) {
 
 TEST(ModelSGDeterminism, SameSeedSameBits) {
   auto run = [](uint64_t seed, std::vector<float>& params, std::vector<float>& out) {
-    GuideGenerator g(tiny_config(16));
+    GuideGenerator g(tiny_stylegan_config(16));
     Rng rng(seed);
     g.init(rng);
     for (auto& p : g.parameters()) params.insert(params.end(), p.param->value.begin(), p.param->value.end());

@@ -19,6 +19,7 @@
 #include "perm/codec.h"
 #include "perm/groom.h"
 #include "perm/model/perm.h"
+#include "perm/model/perm_networks.h"
 #include "perm/scalp.h"
 #include "perm/train/trainers.h"
 
@@ -121,8 +122,8 @@ TEST_F(Trainers, VaeLossFalls) {
   EXPECT_LT(last, 0.9 * first) << "the VAE's loss should fall: first " << first << " last " << last;
   // The decoder's normalisation buffers hold the pool's statistics of channels 10..63.
   const train::ChannelStats st = train::channel_stats(one);
-  EXPECT_FLOAT_EQ(m.residual().mean[0], st.mean[10]);
-  EXPECT_FLOAT_EQ(m.residual().std_dev[53], st.std[63]);
+  EXPECT_FLOAT_EQ(model::PermNetworks::residual(m).mean[0], st.mean[10]);
+  EXPECT_FLOAT_EQ(model::PermNetworks::residual(m).std_dev[53], st.std[63]);
 }
 
 // The decoder must keep β's information: trained on 4 distinct styles, the textures it decodes from their
@@ -138,15 +139,15 @@ TEST_F(Trainers, VaeDecodesDistinctStylesDistinctly) {
     nn::Tensor ws({2, m.config().beta_ws(), m.config().residual.w_dim});
     nn::Rng rng(5);
     rng.fill_normal(ws);
-    model::TextureOutput out = m.residual().synthesize(ws);
-    EXPECT_FLOAT_EQ(out.image.at({1, 7, 3, 4}), m.residual().mean[7]);
+    model::TextureOutput out = model::PermNetworks::residual(m).synthesize(ws);
+    EXPECT_FLOAT_EQ(out.image.at({1, 7, 3, 4}), model::PermNetworks::residual(m).mean[7]);
   }
   train::TrainerOptions o = options(60);
   o.lr = 0.005f;
   train::train_vae(m, pool4, o);
   train::TextureBatch b = train::make_batch(pool4, {0, 1, 2, 3}, m.config().guide_resolution());
-  model::ResidualDecoder& D = m.residual();
-  model::EncoderOutput enc = m.encoder().forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
+  model::ResidualDecoder& D = model::PermNetworks::residual(m);
+  model::EncoderOutput enc = model::PermNetworks::encoder(m).forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
   nn::Tensor ws({4, m.config().beta_ws(), m.config().residual.w_dim});
   for (int64_t n = 0; n < 4; ++n)
     for (int k = 0; k < m.config().beta_ws(); ++k)
@@ -255,11 +256,11 @@ TEST_F(Trainers, BetaPriorIsTheAggregatePosteriorAndSamplingFollowsIt) {
   // The same posterior, computed here item by item.
   Eigen::MatrixXd mu(Eigen::Index(n), wd);
   Eigen::VectorXd var = Eigen::VectorXd::Zero(wd);
-  m.encoder().set_training(false);
+  model::PermNetworks::encoder(m).set_training(false);
   for (size_t i = 0; i < n; ++i) {
     train::TextureBatch b = train::make_batch(*pool_, {i}, m.config().guide_resolution());
-    model::ResidualDecoder& D = m.residual();
-    const model::EncoderOutput e = m.encoder().forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
+    model::ResidualDecoder& D = model::PermNetworks::residual(m);
+    const model::EncoderOutput e = model::PermNetworks::encoder(m).forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
     for (int j = 0; j < wd; ++j) {
       mu(Eigen::Index(i), j) = e.mu.at({0, j});
       var[j] += std::exp(double(e.logvar.at({0, j}))) / double(n);
@@ -277,7 +278,7 @@ TEST_F(Trainers, BetaPriorIsTheAggregatePosteriorAndSamplingFollowsIt) {
   EXPECT_NEAR(fit.total_variance, cov.trace(), 1e-6 * cov.trace());
   EXPECT_NEAR(fit.posterior_variance, var.sum(), 1e-6 * var.sum());
   // Sampled β follow it: the empirical mean of 4 000 draws is within a few standard errors on every axis.
-  m.set_beta_prior(fit.mean, fit.axes);
+  m.priors().set_beta_prior(fit.mean, fit.axes);
   const int draws = 4000;
   Eigen::MatrixXd w(draws, wd);
   for (int s = 0; s < draws; ++s) {
@@ -305,11 +306,11 @@ TEST_F(Trainers, MixtureBetaPriorIsTheClustersOfTheAggregatePosterior) {
   const int wd = m.config().residual.w_dim;
   const size_t n = pool_->size();
   Eigen::MatrixXd mu(Eigen::Index(n), wd), var(Eigen::Index(n), wd);
-  m.encoder().set_training(false);
+  model::PermNetworks::encoder(m).set_training(false);
   for (size_t i = 0; i < n; ++i) {
     train::TextureBatch b = train::make_batch(*pool_, {i}, m.config().guide_resolution());
-    model::ResidualDecoder& D = m.residual();
-    const model::EncoderOutput e = m.encoder().forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
+    model::ResidualDecoder& D = model::PermNetworks::residual(m);
+    const model::EncoderOutput e = model::PermNetworks::encoder(m).forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
     for (int j = 0; j < wd; ++j) mu(Eigen::Index(i), j) = e.mu.at({0, j}), var(Eigen::Index(i), j) = std::exp(double(e.logvar.at({0, j})));
   }
   auto check = [&](const train::BetaPriorFit& fit, int K) {
@@ -377,8 +378,8 @@ TEST_F(Trainers, MixtureBetaPriorIsTheClustersOfTheAggregatePosterior) {
   EXPECT_THROW(train::fit_beta_prior(m, *pool_, n, 1, -0.5), std::invalid_argument);
   EXPECT_THROW(train::fit_beta_prior(m, *pool_, n, 1, 1.5), std::invalid_argument);
   // The model takes the fit as it is.
-  m.set_beta_prior_mixture(two.weights, two.mean, two.axes);
-  EXPECT_EQ(m.beta_prior_mixture_size(), 2);
+  m.priors().set_beta_prior_mixture(two.weights, two.mean, two.axes);
+  EXPECT_EQ(m.priors().beta_prior_mixture_size(), 2);
 }
 
 // With the head, G's trainer sets the guide roots and logs the penetration term of its guides; without, 0.
@@ -446,7 +447,7 @@ TEST_F(Trainers, GuideEachPlayerLowersItsLossAgainstAFrozenOpponent) {
   }
   {
     model::PermModel m = tiny_model();
-    std::vector<float> before(m.guide().decoder.fc2.weight.value.begin(), m.guide().decoder.fc2.weight.value.end());
+    std::vector<float> before(model::PermNetworks::guide(m).decoder.fc2.weight.value.begin(), model::PermNetworks::guide(m).decoder.fc2.weight.value.end());
     train::TrainerOptions o = options(30);
     train::GanOptions g;
     g.d_lr = 1e-9f;  // D frozen
@@ -454,7 +455,7 @@ TEST_F(Trainers, GuideEachPlayerLowersItsLossAgainstAFrozenOpponent) {
     EXPECT_LT(r.mean_last("loss_g", 5), 0.8 * r.mean_first("loss_g", 5));
     // The EMA generator went into the model.
     double moved = 0;
-    for (size_t i = 0; i < before.size(); ++i) moved += std::abs(before[i] - m.guide().decoder.fc2.weight.value[i]);
+    for (size_t i = 0; i < before.size(); ++i) moved += std::abs(before[i] - model::PermNetworks::guide(m).decoder.fc2.weight.value[i]);
     EXPECT_GT(moved, 0.0);
   }
 }
@@ -495,13 +496,13 @@ TEST_F(Trainers, ResumeContinuesBitIdentically) {
   auto make = [] { return tiny_model(11); };
   check_resume(
       "superres", [&](model::PermModel& m, const train::TrainerOptions& t) { return train::train_superres(m, *pool_, t); },
-      temp_dir("fa"), temp_dir("fb"), [](model::PermModel& m) { return m.superres().parameters(); }, make, o);
+      temp_dir("fa"), temp_dir("fb"), [](model::PermModel& m) { return model::PermNetworks::superres(m).parameters(); }, make, o);
   check_resume(
       "vae", [&](model::PermModel& m, const train::TrainerOptions& t) { return train::train_vae(m, *pool_, t); },
       temp_dir("va"), temp_dir("vb"),
       [](model::PermModel& m) {
-        auto p = m.residual().parameters();
-        auto e = m.encoder().parameters();
+        auto p = model::PermNetworks::residual(m).parameters();
+        auto e = model::PermNetworks::encoder(m).parameters();
         p.insert(p.end(), e.begin(), e.end());
         return p;
       },
@@ -514,7 +515,7 @@ TEST_F(Trainers, ResumeContinuesBitIdentically) {
         g.r1_interval = 2;
         return train::train_guide(m, *pool_, t, g);
       },
-      temp_dir("ga"), temp_dir("gb"), [](model::PermModel& m) { return m.guide().parameters(); }, make, o);
+      temp_dir("ga"), temp_dir("gb"), [](model::PermModel& m) { return model::PermNetworks::guide(m).parameters(); }, make, o);
 }
 
 TEST_F(Trainers, R1EstimateMatchesFiniteDifferenceOfThePenalty) {
@@ -750,7 +751,7 @@ TEST(TrainersLossLog, SummarySumsResumedRunsAndAveragesTheTail) {
 static GeometryTexture guide_texture_of(model::PermModel& m, const nn::Tensor& theta) {
   const model::PermConfig& cfg = m.config();
   const int g = cfg.guide_resolution(), R = cfg.texture_resolution();
-  const model::TextureOutput out = m.guide().synthesize(theta);
+  const model::TextureOutput out = model::PermNetworks::guide(m).synthesize(theta);
   GeometryTexture t;
   t.channels = kMaxCoeffs, t.height = t.width = R;
   t.coeffs.assign(size_t(kMaxCoeffs) * R * R, 0.f);
@@ -774,7 +775,7 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   for (uint64_t seed = 0; seed < 4; ++seed) tex.push_back(guide_texture_of(m, m.sample_theta(100 + seed).reshape({1, nws, wd})));
   const train::TrainingPool pool = train::TrainingPool::from_textures(tex);
   std::vector<std::vector<float>> before;
-  for (const auto& p : m.guide().parameters()) before.emplace_back(p.param->value.data(), p.param->value.data() + p.param->value.numel());
+  for (const auto& p : model::PermNetworks::guide(m).parameters()) before.emplace_back(p.param->value.data(), p.param->value.data() + p.param->value.numel());
 
   train::ThetaPriorOptions o;
   o.styles = 4, o.batch = 2, o.steps = 150;
@@ -783,7 +784,7 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   EXPECT_GT(fit.guide_error_start, 0);
   EXPECT_LT(fit.guide_error, 0.3 * fit.guide_error_start) << fit.guide_error_start << " -> " << fit.guide_error;
   size_t i = 0;
-  for (const auto& p : m.guide().parameters())
+  for (const auto& p : model::PermNetworks::guide(m).parameters())
     EXPECT_EQ(0, std::memcmp(before[i++].data(), p.param->value.data(), 4 * size_t(p.param->value.numel())))
         << p.name << " changed";
   // W+: one mean per layer, at most styles - 1 axes, λ decreasing and summing to the total.
@@ -815,8 +816,8 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   const train::ThetaPriorFit w = train::fit_theta_prior(m, pool, o);
   ASSERT_EQ(w.mean.size(), size_t(wd));
   EXPECT_LT(w.guide_error, w.guide_error_start);
-  m.set_theta_prior(w.mean, w.axes);
-  EXPECT_FALSE(m.theta_prior_in_wplus());
+  m.priors().set_theta_prior(w.mean, w.axes);
+  EXPECT_FALSE(m.priors().theta_prior_in_wplus());
   const nn::Tensor s = m.sample_theta(7);
   for (int l = 1; l < nws; ++l)
     for (int j = 0; j < wd; ++j) ASSERT_EQ(s[l * wd + j], s[j]);
@@ -827,16 +828,16 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   ASSERT_TRUE(z.in_z);
   ASSERT_EQ(z.mean.size(), size_t(cfg.guide.z_dim));
   EXPECT_LT(z.guide_error, z.guide_error_start);
-  m.set_theta_prior(z.mean, z.axes, true);
-  EXPECT_TRUE(m.theta_prior_in_z());
-  EXPECT_FALSE(m.theta_prior_in_wplus());
+  m.priors().set_theta_prior(z.mean, z.axes, true);
+  EXPECT_TRUE(m.priors().theta_prior_in_z());
+  EXPECT_FALSE(m.priors().theta_prior_in_wplus());
   // A kernel prior (refit with a bandwidth): the inverted styles are its centres.
   o.space = train::ThetaPriorSpace::W, o.steps = 20, o.kernel_bandwidth = 0.3f;
   const auto summary = nlohmann::json::parse(train::refit_theta_prior(m, pool, o));
   EXPECT_FLOAT_EQ(summary["kernel_bandwidth"].get<float>(), 0.3f);
-  EXPECT_FALSE(m.theta_prior_in_z());
-  EXPECT_EQ(m.theta_prior_kernels(), 4);
-  EXPECT_FLOAT_EQ(m.theta_prior_bandwidth(), 0.3f);
+  EXPECT_FALSE(m.priors().theta_prior_in_z());
+  EXPECT_EQ(m.priors().theta_prior_kernels(), 4);
+  EXPECT_FLOAT_EQ(m.priors().theta_prior_bandwidth(), 0.3f);
   // Bad options fail before any work.
   train::ThetaPriorOptions bad;
   bad.kernel_bandwidth = -1;

@@ -11,19 +11,10 @@
 #include <string>
 #include <vector>
 
+#include "perm/model/configs.h"
 #include "perm/nn/layers.h"
 
 namespace perm::model {
-
-struct EncoderConfig {
-  int in_channels = 55;                        // 54 normalised residual channels + 1 mask channel
-  int embed_channels = 64;
-  std::vector<int> channels = {128, 256, 512, 512};  // one stride-2 Bottleneck_IR_SE per entry
-  int pool = 4;                                // adaptive average pool to pool × pool
-  int w_dim = 512;                             // FC out = 2 w_dim (μ, logvar)
-  int se_reduction = 16;
-  float fc_lr_mul = 0.01f;
-};
 
 // Every second pixel (torch MaxPool2d(kernel 1, stride 2)): [N,C,H,W] -> [N,C,ceil(H/2),ceil(W/2)].
 class Subsample2 : public nn::Module {

@@ -14,41 +14,13 @@
 #include <utility>
 #include <vector>
 
+#include "perm/model/configs.h"
 #include "perm/nn/layers.h"
 
 namespace perm::model {
 
 using nn::Parameter;
 using nn::Tensor;
-
-// The affine w -> style of every SynthesisLayer / ToRGBLayer. StyleSplit (what the Perm code uses):
-// FC(w_dim -> 3C, bias_init 1), style = m1*m2 + m3 ("affine.proj.weight/bias"). Classic StyleGAN2:
-// FC(w_dim -> C, bias_init 1) ("affine.weight/bias"). Checkpoint key names tell which one (§4.8).
-enum class AffineKind { StyleSplit, Classic };
-
-// All sizes of a StyleGAN2 texture generator. Channels at resolution r: C(r) = min(channel_base/r,
-// channel_max). num_ws = 2 log2(R) - 2 (8 at 32², 14 at 256²).
-struct StyleGanConfig {
-  int z_dim = 512;             // latent z (mapping input); unused without mapping
-  int w_dim = 512;             // intermediate latent w
-  int mapping_layers = 4;      // FC layers of the mapping network (0: no mapping network)
-  float mapping_lr_mul = 0.01f;
-  int img_resolution = 32;     // R, a power of two >= 4
-  int img_channels = 10;       // synthesis output (feature) channels = PCA head input channels
-  int channel_base = 32768;
-  int channel_max = 512;
-  AffineKind affine = AffineKind::StyleSplit;
-  int decoder_hidden = 64;     // PCA decoder hidden width
-
-  int channels_at(int res) const;  // C(res)
-  int num_ws() const;
-  // Throws std::invalid_argument naming `what` and the offending field.
-  void validate(const std::string& what = "StyleGanConfig") const;
-};
-// RawNeuralTexture of stylegan2-raw-texture.pkl: 32² × 10, mapping 4 × 512, StyleSplit.
-StyleGanConfig paper_guide_config();
-// ResNeuralTexture decoder of vae-res-texture.pkl: 256² × 54, no mapping (mapping_layers 0), StyleSplit.
-StyleGanConfig paper_residual_config();
 
 // Sum of numel over the parameters (the "trainable parameter count").
 int64_t count_parameters(const std::vector<nn::NamedParameter>& params);

@@ -13,6 +13,7 @@
 #include <utility>
 #include <vector>
 
+#include "perm/model/configs.h"
 #include "perm/nn/layers.h"
 
 namespace perm::model {
@@ -104,14 +105,6 @@ class UNet : public nn::Module {
 // are broken by the guide index alone; the official checkpoint's order came from float32 topk and may
 // differ at ties — load it from the checkpoint for the paper model. Returns [r·r·k] (int64, row-major).
 std::vector<int64_t> build_knn_index(int guide_resolution, int resolution, int k = 4);
-
-struct UpsamplerConfig {
-  int guide_channels = 10;     // K low-rank coefficients of the guide texture
-  int guide_resolution = 32;
-  int resolution = 256;
-  int knn = 4;                 // blend weights per texel; the U-Net outputs knn + guide_channels channels
-  int base_channels = 64;
-};
 
 // NeuralTextureSuperRes (hybrid). guide [N,C,g,g], mask [N,1,g,g] (in [0,1]) -> coefficients [N,C,r,r].
 class Upsampler {

@@ -18,6 +18,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/hair.h"
 #include "perm/strands.h"
 #include "perm/train/codec_train.h"
 #include "perm/train/dataset.h"
@@ -77,16 +78,9 @@ Eigen::MatrixXd descriptor_matrix(const std::vector<StyleDescriptor>& d);
 
 // ---- artefacts ---------------------------------------------------------------------------------------------
 
-struct ArtefactOptions {
-  float min_length = 0.01f;          // m: a strand outside bald areas shorter than this (the model filter's default)
-  float penetration_depth = 0.002f;  // m: a non-root point deeper inside the head (beyond the SDF grid's error)
-  // Flyaway explosions: longer than max_length, a point farther than max_extent from the root (m; eval sets
-  // both to 1.5x the held-out maxima), or a segment longer than segment_jump x the strand's mean segment
-  // and longer than min_jump (m).
-  float max_length = std::numeric_limits<float>::infinity();
-  float max_extent = std::numeric_limits<float>::infinity();
-  float segment_jump = 5.f;
-  float min_jump = 0.002f;
+// The strand limits of perm/hair.h (SpoiltLimits: too short, inside the head, flung out; eval sets max_length and
+// max_extent to 1.5x the held-out maxima) and what is reported beside them.
+struct ArtefactOptions : SpoiltLimits {
   // Upright strands (the crown tuft of issue 5): the chord root -> tip rises more than upright_angle above the
   // horizontal (world +Z is up) on a strand longer than upright_min_length (m). Reported beside the
   // artefacts, not counted in `any`: some real styles (afros, spikes) have them; compare with the data's rate.

@@ -21,6 +21,7 @@
 
 #include "perm/hair.h"
 #include "perm/model/perm.h"
+#include "perm/model/perm_networks.h"
 #include "perm/texture.h"
 #include "perm/train/dataset.h"
 
@@ -179,7 +180,7 @@ std::string refit_theta_prior(model::PermModel& model, const TrainingPool& pool,
 struct ThetaSampling {
   ThetaPriorOptions prior{0};
   bool reject = false;
-  model::PermModel::ThetaRejection rejection;
+  model::ThetaRejection rejection;
 };
 // Throws std::invalid_argument naming the bad field (call before any long work).
 void validate_theta_sampling(const ThetaSampling& s);
@@ -189,7 +190,7 @@ void validate_theta_sampling(const ThetaSampling& s);
 std::string apply_theta_sampling(model::PermModel& model, const TrainingPool& pool, const ThetaSampling& s,
                                  const Head& head);
 // The rule's record in a model's training metadata: {max_share, margin, max_tries, centre_tries, shrink}.
-std::string theta_rejection_record(const model::PermModel::ThetaRejection& rule);
+std::string theta_rejection_record(const model::ThetaRejection& rule);
 
 // ---- trainers ----------------------------------------------------------------------------------------------
 
@@ -238,7 +239,7 @@ struct TrainResult {
 
 // F: loss = L1(pred, GT low) + L_geo(decode K=10 at sampled hair texels, pred vs GT) + 0.1·mean(δ²),
 // δ = the U-Net's 10 correction channels; GT guide texture + GT mask in; BN in training mode (left in
-// eval mode afterwards). Trains model.superres() only. Columns: loss, l1, geo, reg, pos_mm.
+// eval mode afterwards). Trains model::PermNetworks::superres(model) only. Columns: loss, l1, geo, reg, pos_mm.
 TrainResult train_superres(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& options);
 
 // VAE: x = concat((residual - mean)/std, mask·2-1) -> E -> w (μ + ε·σ) -> D(w repeated) ->
@@ -275,7 +276,7 @@ float d_blur_sigma(const GanOptions& gan, double kimg, int g);
 void gaussian_blur(nn::Tensor& x, float sigma);
 
 // G: non-saturating logistic GAN on (guide texture, mask) with lazy R1 (finite-difference estimate, see
-// r1_accumulate), G EMA; the EMA copy is written into model.guide() at the end (what goes into the model
+// r1_accumulate), G EMA; the EMA copy is written into model::PermNetworks::guide(model) at the end (what goes into the model
 // file). D sees the guide channels normalised per channel (mean/std of the pool; D is training only).
 // Columns: loss_g, loss_d, r1, real, fake (mean logits), pen (the penetration term, 0 without a head).
 // head (optional): sets the model's guide roots and turns the penetration term on (gan.penetration_weight).
