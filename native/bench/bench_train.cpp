@@ -9,7 +9,7 @@
 #include "perm/hair.h"
 #include "perm/scalp.h"
 #include "perm/train/codec_train.h"
-#include "perm/train/texture_fit.h"
+#include "perm/texture_fit.h"
 
 namespace {
 
@@ -52,11 +52,11 @@ BENCHMARK(BM_DecodeInto)->Unit(benchmark::kMillisecond);
 // One 256x256 fit of a 10k-strand groom with state.range(0) Adam steps.
 void BM_FitTexture(benchmark::State& state) {
   Fixture& f = fixture();
-  perm::train::TextureFitOptions o;
+  perm::TextureFitOptions o;
   o.iterations = int(state.range(0));
   double before = 0, after = 0;
   for (auto _ : state) {
-    const perm::train::TextureFit fit = perm::train::fit_texture(f.strands, f.head, f.codec, o);
+    const perm::TextureFit fit = perm::fit_texture(f.strands, f.head, f.codec, o);
     before = fit.position_error_initial, after = fit.position_error_final;
   }
   state.counters["pos_err_before_mm"] = 1e3 * before;

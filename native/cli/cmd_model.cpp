@@ -538,6 +538,34 @@ void register_model_commands(CLI::App& app) {
     });
   }
   {
+    auto* sg = model->add_subcommand("set-guide", "Put G's weights from a guide checkpoint (perm train guide) into a "
+                                                  "model; F, the VAE, the priors and the rules stay");
+    struct S {
+      std::string in, checkpoint, out, weights = "f16";
+      bool force = false;
+    };
+    auto c = std::make_shared<S>();
+    sg->add_option("in", c->in, "model file")->required()->check(CLI::ExistingFile);
+    sg->add_option("checkpoint", c->checkpoint, "guide_<step>.safetensors of a train guide run")->required()
+        ->check(CLI::ExistingFile);
+    sg->add_option("out", c->out, "new model file")->required();
+    sg->add_option("--weights", c->weights, "f16 | f32")->capture_default_str();
+    sg->add_flag("--force", c->force, "replace OUT if it exists");
+    sg->callback([c] {
+      const DType d = c->weights == "f16" ? DType::F16 : c->weights == "f32" ? DType::F32 : DType::U8;
+      if (d == DType::U8) throw std::invalid_argument("--weights: expected f16 or f32, got '" + c->weights + "'");
+      std::error_code ec;
+      if (fs::exists(c->out) && fs::equivalent(c->in, c->out, ec))
+        throw std::invalid_argument(c->out + ": OUT is the input file; write to a new file");
+      if (fs::exists(c->out) && !c->force) throw std::invalid_argument(c->out + ": exists (pass --force to replace it)");
+      PermModel m = PermModel::load(c->in);
+      const uint64_t step = train::load_guide_checkpoint(m, c->checkpoint);
+      m.save(c->out, {}, d);
+      std::printf("%s: G from %s (step %llu), the rest from %s\n", c->out.c_str(), c->checkpoint.c_str(),
+                  (unsigned long long)step, c->in.c_str());
+    });
+  }
+  {
     auto* gen = app.add_subcommand("generate", "Run M(theta, beta, R) and write the hair");
     auto a = std::make_shared<GenArgs>();
     gen->add_option("model", a->model, "model file")->required();

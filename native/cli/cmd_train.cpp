@@ -17,7 +17,7 @@
 #include "perm/train/codec_train.h"
 #include "perm/train/dataset.h"
 #include "perm/train/progress.h"
-#include "perm/train/texture_fit.h"
+#include "perm/texture_fit.h"
 
 namespace perm::cli {
 namespace {
@@ -77,7 +77,7 @@ void register_train_commands(CLI::App& app) {
   {
     struct Opts {
       std::string hair, codec, out, from_frame = "blender", head = default_head_dir(), sheet;
-      train::TextureFitOptions fit;
+      TextureFitOptions fit;
       bool mirror = false;
     };
     auto o = std::make_shared<Opts>();
@@ -107,7 +107,7 @@ void register_train_commands(CLI::App& app) {
       std::printf("%s: %zu strands%s%s\n", o->hair.c_str(), s.num_strands(), rep.dropped() ? ", " : "",
                   rep.dropped() ? rep.summary().c_str() : "");
       auto line = std::make_shared<train::ProgressLine>(uint64_t(o->fit.iterations), "steps");
-      const train::TextureFit fit = train::fit_texture(s, head, codec, o->fit, [line](int step, const GeoLoss& l) {
+      const TextureFit fit = fit_texture(s, head, codec, o->fit, [line](int step, const GeoLoss& l) {
         line->print(uint64_t(step), {{"L_geo", l.total()}, {"pos_mm", 1e3 * l.pos}}, double(step));
         return true;
       });

@@ -3,7 +3,7 @@
 #   1. held-out 3D parameterisation: N held-out groom-engine styles (held_out_seed(i) = 1e9 + i, never in
 #      training) fitted by `perm fit3d` on the compact model; mean position / curvature error and seconds per
 #      fit beside the paper's 16.6 mm / 0.769 (issue 7's figures; the curvature unit is not certain, see FIT.md);
-#   2. the Cycles round trip (native/python/perm/tools/fit_roundtrip.py) at 384^2;
+#   2. the Cycles round trip (native/scripts/fit_tools/fit_roundtrip.py) at 384^2;
 #   3. the astronaut photograph (assets/test_images): perm fit-image --model, and the point fit from a bob.
 # Usage: native/scripts/fit_figures.sh [OUT=out/fit_figures]; env PERM_BUILD_DIR (default build), PERM_MODEL
 # (default assets/models/perm_compact.safetensors, else a random compact model), N (held-out styles, default 4),
@@ -16,7 +16,7 @@ build="${PERM_BUILD_DIR:-$root/build}"
 out="${1:-$root/out/fit_figures}"
 perm="$build/bin/perm"
 py=/usr/bin/python3
-tools="$root/native/python/perm/tools"
+tools="$root/native/scripts/fit_tools"
 N="${N:-4}"; STEPS="${STEPS:-180}"; WARMUP="${WARMUP:-60}"; ROOTS="${ROOTS:-10000}"; SKIP="${SKIP:-}"
 export OMP_WAIT_POLICY=PASSIVE
 mkdir -p "$out"

@@ -35,6 +35,8 @@ Strands resample(const Strands& in, size_t n = 100);
 
 // Total polyline length of strand i.
 float strand_length(const Strands& s, size_t i);
+// Polyline length of n points p [n*3] (float differences, summed in double): the one every filter uses.
+double polyline_length(const float* p, size_t n);
 
 struct StrandStats {
   size_t strands = 0, points = 0;

@@ -16,6 +16,7 @@ namespace perm {
 
 class Head;
 class StrandCodec;
+struct ScalpBounds;
 
 struct GeometryTexture {
   int channels = 0, height = 0, width = 0;
@@ -44,5 +45,8 @@ GeometryTexture read_texture(const std::string& path, std::map<std::string, std:
 // Nearest texel (row, col) of every root for a texture of `resolution` (§5.6): roots #N*3 (our frame) ->
 // texel index row*R + col, #N.
 std::vector<int32_t> nearest_texels(const Head& head, const float* roots, size_t n, int resolution);
+// The same for any scalp map: centroid [3] (our frame) and bounds (a model's configuration).
+std::vector<int32_t> nearest_texels(const float* centroid, const ScalpBounds& bounds, const float* roots, size_t n,
+                                    int resolution);
 
 }  // namespace perm

@@ -421,20 +421,28 @@ def _check(net, spec):
 
 # ---- the frame conversion --------------------------------------------------------------------------------
 
+def _official_to_ours():
+    """(R (3, 3) float64, scale) of the official frame (cm, +Y up, face +Z) -> ours (m, +Z up, face -Y)."""
+    from . import _perm
+    R, scale = _perm.frame_transform("perm", "blender")
+    return np.asarray(R, np.float64), float(scale)
+
+
 def rotate_features(f):
     """Official -> our axes on codec features [..., 50, 6] (Re x,y,z | Im x,y,z): (x, y, z) -> (x, -z, y)."""
+    R, _ = _official_to_ours()
+    f = np.asarray(f)
     out = np.empty_like(f)
     for base in (0, 3):
-        out[..., base + 0] = f[..., base + 0]
-        out[..., base + 1] = -f[..., base + 2]
-        out[..., base + 2] = f[..., base + 1]
+        out[..., base:base + 3] = (f[..., base:base + 3].astype(np.float64) @ R.T).astype(f.dtype)
     return out
 
 
 def official_to_ours_point(p):
     """Official point (cm, +Y up, face +Z) -> ours (m, +Z up, face -Y)."""
-    x, y, z = (float(v) for v in p)
-    return [round(x / 100.0, 12) + 0.0, round(-z / 100.0, 12) + 0.0, round(y / 100.0, 12) + 0.0]  # no -0.0
+    R, scale = _official_to_ours()
+    q = (R @ np.asarray([float(v) for v in p], np.float64)) * scale
+    return [round(float(v), 12) + 0.0 for v in q]  # + 0.0: no -0.0
 
 
 def _f32(a):

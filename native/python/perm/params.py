@@ -30,6 +30,8 @@ import zipfile
 
 import numpy as np
 
+from . import _perm
+
 __all__ = ["Params", "load", "save", "load_json", "save_json", "import_official", "export_official",
            "validate", "wplus", "official_from_ours", "ours_from_official", "model_identity", "from_model"]
 
@@ -63,16 +65,21 @@ class Params:
 
 
 # ---- frames ----
+def _transform(points, src, dst) -> np.ndarray:
+    """(N, 3) points from frame src to dst with perm's frame transform (the one definition of the frames)."""
+    R, scale = _perm.frame_transform(src, dst)
+    p = np.asarray(points, np.float64).reshape(-1, 3)
+    return ((p @ np.asarray(R, np.float64).T) * scale).astype(np.float32)
+
+
 def official_from_ours(points) -> np.ndarray:
     """(N, 3) metres, our frame -> (N, 3) cm, official frame: (100 x, 100 z, -100 y). float32."""
-    p = np.asarray(points, np.float64).reshape(-1, 3)
-    return (100.0 * np.stack([p[:, 0], p[:, 2], -p[:, 1]], 1)).astype(np.float32)
+    return _transform(points, "blender", "perm")
 
 
 def ours_from_official(points) -> np.ndarray:
     """(N, 3) cm, official frame -> (N, 3) metres, our frame: (x_o, -z_o, y_o) / 100. float32."""
-    p = np.asarray(points, np.float64).reshape(-1, 3)
-    return (np.stack([p[:, 0], -p[:, 2], p[:, 1]], 1) / 100.0).astype(np.float32)
+    return _transform(points, "perm", "blender")
 
 
 # ---- model identity ----

@@ -10,7 +10,7 @@
 #include "perm/train/codec_train.h"
 #include "perm/train/dataset.h"
 #include "perm/train/progress.h"
-#include "perm/train/texture_fit.h"
+#include "perm/texture_fit.h"
 
 namespace perm::py {
 namespace {
@@ -90,13 +90,13 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
       "fit_texture",
       [](const Strands& strands, const Head& head, const StrandCodec& codec, int resolution, int iterations,
          float learning_rate, float mask_radius) {
-        train::TextureFitOptions o;
+        TextureFitOptions o;
         o.resolution = resolution, o.iterations = iterations, o.learning_rate = learning_rate;
         o.mask_radius = mask_radius;
-        train::TextureFit f;
+        TextureFit f;
         {
           pyb::gil_scoped_release rel;
-          f = train::fit_texture(strands, head, codec, o);
+          f = fit_texture(strands, head, codec, o);
         }
         pyb::dict d;
         const auto n = pyb::ssize_t(f.root_texels.size());

@@ -12,7 +12,7 @@
 #include "perm/codec.h"
 #include "perm/hair.h"
 #include "perm/scalp.h"
-#include "perm/train/texture_fit.h"
+#include "perm/texture_fit.h"
 #include "fit_detail.h"
 
 namespace perm::fit {
@@ -20,6 +20,7 @@ namespace {
 
 constexpr float kCm = 100.f;  // L_geo on centimetres, as the official code (position has units, the rest not)
 
+using detail::fit_phase;
 using detail::lr_ramp;
 using Adam = detail::LatentAdam;
 
@@ -101,10 +102,10 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
     std::memcpy(tg.roots.data() + 3 * i, target.points.data() + i * kStrandSamples * 3, sizeof(float) * 3);
   const int R = m.config().texture_resolution();
   {
-    train::TextureFitOptions to;
+    TextureFitOptions to;
     to.resolution = R;
     to.iterations = 0;  // nearest-root codes: the L1 target and the encoder's input
-    train::TextureFit tf = train::fit_texture(target, head, m.codec(), to);
+    TextureFit tf = fit_texture(target, head, m.codec(), to);
     tg.texture = nn::Tensor({1, kMaxCoeffs, R, R});
     std::memcpy(tg.texture.data(), tf.texture.coeffs.data(), sizeof(float) * tg.texture.numel());
     tg.mask = tf.texture.mask;
@@ -143,9 +144,7 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
       r.cancelled = true;
       break;
     }
-    const bool warm = step <= opt.warmup_steps;
-    const int len = warm ? opt.warmup_steps : opt.steps, s = warm ? step : step - opt.warmup_steps;
-    const float t = float(s - 1) / float(std::max(1, len - 1));
+    const auto [warm, t] = fit_phase(step, opt.warmup_steps, opt.steps);
     const float lr = opt.learning_rate * lr_ramp(t);
     const float sigma = opt.noise * std::pow(std::max(0.f, 1.f - t / 0.75f), 2.f);
     nn::Tensor th = theta.clone(), be = beta.clone();

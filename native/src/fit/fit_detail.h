@@ -17,6 +17,18 @@ inline float lr_ramp(float t) {
   return r * std::min(1.f, t / 0.05f);
 }
 
+// Where step (1-based) of a fit with `warmup` θ-only steps, then `steps` steps on θ and β, stands: its phase
+// and t in [0, 1] within that phase (the learning-rate ramp and the noise restart for each phase).
+struct FitPhase {
+  bool warm;  // the θ-only warm-up
+  float t;
+};
+inline FitPhase fit_phase(int step, int warmup, int steps) {
+  const bool warm = step <= warmup;
+  const int len = warm ? warmup : steps, s = warm ? step : step - warmup;
+  return {warm, float(s - 1) / float(std::max(1, len - 1))};
+}
+
 // Adam (0.9, 0.999, 1e-8) on one latent tensor, with optional decoupled weight decay toward `avg`
 // (x <- x - lr * wd * (x - avg)).
 struct LatentAdam {

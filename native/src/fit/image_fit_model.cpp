@@ -11,6 +11,7 @@
 namespace perm::fit {
 namespace {
 
+using detail::fit_phase;
 using detail::lr_ramp;
 using Adam = detail::LatentAdam;
 
@@ -62,9 +63,8 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
       r.cancelled = true;
       break;
     }
-    const bool warm = step <= opt.warmup_steps;
-    const int len = warm ? opt.warmup_steps : opt.steps, s = warm ? step : step - opt.warmup_steps;
-    const float lr = opt.learning_rate * lr_ramp(float(s - 1) / float(std::max(1, len - 1)));
+    const auto [warm, t] = fit_phase(step, opt.warmup_steps, opt.steps);
+    const float lr = opt.learning_rate * lr_ramp(t);
     nn::Tensor gt, gb;
     const ImageLossTerms terms = eval(theta, beta, &gt, &gb);
     r.history.push_back(terms);

@@ -45,12 +45,16 @@ std::string SanitizeReport::summary() const {
   return o.str();
 }
 
-float strand_length(const Strands& s, size_t i) {
-  const float* p = s.strand(i);
+double polyline_length(const float* p, size_t n) {
   double len = 0;
-  for (size_t k = 1; k < s.strand_size(i); ++k) len += norm(sub(load(p + 3 * k), load(p + 3 * (k - 1))));
-  return float(len);
+  for (size_t q = 1; q < n; ++q) {
+    const float dx = p[3 * q] - p[3 * q - 3], dy = p[3 * q + 1] - p[3 * q - 2], dz = p[3 * q + 2] - p[3 * q - 1];
+    len += std::sqrt(double(dx) * dx + double(dy) * dy + double(dz) * dz);
+  }
+  return len;
 }
+
+float strand_length(const Strands& s, size_t i) { return float(polyline_length(s.strand(i), s.strand_size(i))); }
 
 Strands sanitize(const Strands& in, float min_length, SanitizeReport* report) {
   in.validate("sanitize input");
@@ -194,8 +198,7 @@ StrandFaults strand_faults(const float* p, size_t n, const SpoiltLimits& o,
     }
   double length = 0, longest = 0, extent = 0;
   for (size_t q = 1; q < n; ++q) {
-    const float dx = p[3 * q] - p[3 * q - 3], dy = p[3 * q + 1] - p[3 * q - 2], dz = p[3 * q + 2] - p[3 * q - 1];
-    const double seg = std::sqrt(double(dx) * dx + double(dy) * dy + double(dz) * dz);
+    const double seg = polyline_length(p + 3 * (q - 1), 2);
     length += seg;
     longest = std::max(longest, seg);
     if (o.max_extent < std::numeric_limits<float>::infinity()) {

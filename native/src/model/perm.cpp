@@ -20,6 +20,7 @@
 #include "perm/model/stylegan.h"
 #include "perm/model/unet.h"
 #include "perm/scalp.h"
+#include "perm/texture.h"
 
 namespace perm::model {
 namespace {
@@ -222,22 +223,12 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
   if (!have_roots_ || roots_.size() != 3 * n || (n && std::memcmp(roots_.data(), roots, sizeof(float) * 3 * n) != 0)) {
     auto t0 = Clock::now();
     roots_.assign(roots, roots + 3 * n);
-    std::vector<float> uvw(3 * n), uv(2 * n), uv_hat(2 * n);
-    cartesian_to_spherical(roots, n, cfg_.centroid.data(), uvw.data());
-    for (size_t i = 0; i < n; ++i) {
-      uv[2 * i] = uvw[3 * i];
-      uv[2 * i + 1] = uvw[3 * i + 1];
-    }
-    rescale_uv(uv.data(), n, cfg_.bounds, uv_hat.data());
-    texels_.resize(n);
+    texels_ = nearest_texels(cfg_.centroid.data(), cfg_.bounds, roots, n, R);
     guide_texel_of_root_.resize(n);
     const auto& knn = superres_->knn_index();
     const int k = cfg_.superres.knn;
-    for (size_t i = 0; i < n; ++i) {
-      const int col = uv_to_texel(uv_hat[2 * i], R), row = uv_to_texel(uv_hat[2 * i + 1], R);
-      texels_[i] = row * R + col;
+    for (size_t i = 0; i < n; ++i)
       guide_texel_of_root_[i] = int32_t(knn[size_t(texels_[i]) * k]);  // nearest guide texel (sorted knn)
-    }
     have_roots_ = true;
     out_.timings_ms["roots"] = ms_since(t0);
     changed = true;
@@ -278,13 +269,7 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
   if (filter.enabled && filter.min_length > 0) {
 #pragma omp parallel for schedule(static) if (m > 4096)
     for (long long j = 0; j < (long long)m; ++j) {
-      const float* p = s.points.data() + j * kStrandSamples * 3;
-      double len = 0;
-      for (int q = 1; q < kStrandSamples; ++q) {
-        const float dx = p[3 * q] - p[3 * q - 3], dy = p[3 * q + 1] - p[3 * q - 2], dz = p[3 * q + 2] - p[3 * q - 1];
-        len += std::sqrt(double(dx) * dx + double(dy) * dy + double(dz) * dz);
-      }
-      keep[j] = len >= filter.min_length;
+      keep[j] = polyline_length(s.points.data() + j * kStrandSamples * 3, kStrandSamples) >= filter.min_length;
     }
   }
   out_.kept.clear();

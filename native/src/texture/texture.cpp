@@ -87,11 +87,16 @@ GeometryTexture read_texture(const std::string& path, std::map<std::string, std:
 }
 
 std::vector<int32_t> nearest_texels(const Head& head, const float* roots, size_t n, int resolution) {
+  return nearest_texels(head.centroid(), head.scalp_bounds(), roots, n, resolution);
+}
+
+std::vector<int32_t> nearest_texels(const float* centroid, const ScalpBounds& bounds, const float* roots, size_t n,
+                                    int resolution) {
   if (resolution < 2) throw std::invalid_argument("nearest_texels: resolution must be >= 2");
   std::vector<float> uvw(3 * n), uv(2 * n), uv_hat(2 * n);
-  cartesian_to_spherical(roots, n, head.centroid(), uvw.data());
+  cartesian_to_spherical(roots, n, centroid, uvw.data());
   for (size_t i = 0; i < n; ++i) uv[2 * i] = uvw[3 * i], uv[2 * i + 1] = uvw[3 * i + 1];
-  rescale_uv(uv.data(), n, head.scalp_bounds(), uv_hat.data());
+  rescale_uv(uv.data(), n, bounds, uv_hat.data());
   std::vector<int32_t> out(n);
   for (size_t i = 0; i < n; ++i)
     out[i] = uv_to_texel(uv_hat[2 * i + 1], resolution) * resolution + uv_to_texel(uv_hat[2 * i], resolution);

@@ -343,4 +343,12 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
   return run.finish();
 }
 
+uint64_t load_guide_checkpoint(model::PermModel& model, const std::string& checkpoint) {
+  model::GuideGenerator& G = model::PermNetworks::guide(model);
+  const Checkpoint ck = read_checkpoint(checkpoint);
+  detail::load_state(ck, checkpoint, "G_ema.", G.parameters(), G.buffers(), nullptr);
+  model.invalidate();
+  return ck.step;
+}
+
 }  // namespace perm::train

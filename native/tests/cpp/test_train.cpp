@@ -18,7 +18,7 @@
 #include "perm/train/codec_train.h"
 #include "perm/train/dataset.h"
 #include "perm/train/progress.h"
-#include "perm/train/texture_fit.h"
+#include "perm/texture_fit.h"
 
 namespace fs = std::filesystem;
 using namespace perm;
@@ -66,7 +66,7 @@ TEST_F(Train, NearestRootPerTexelMatchesBruteForce) {
   for (float& x : uv) x = U(rng);
   const int R = 40;
   const float radius = 0.03f;
-  const std::vector<int32_t> got = train::nearest_root_per_texel(uv.data(), 300, R, radius);
+  const std::vector<int32_t> got = nearest_root_per_texel(uv.data(), 300, R, radius);
   for (int p = 0; p < R * R; ++p) {
     const float u = texel_to_uv(p % R, R), v = texel_to_uv(p / R, R);
     float best = radius * radius;
@@ -82,11 +82,11 @@ TEST_F(Train, NearestRootPerTexelMatchesBruteForce) {
 TEST_F(Train, TextureFitLowersThePositionError) {
   const groom::Environment env = groom::head_environment(*head_);
   const Strands s = train::groom_strands(*head_, env, groom::sample_style(train::held_out_seed(3)), 1500);
-  train::TextureFitOptions o;
+  TextureFitOptions o;
   o.resolution = 32;  // coarse: many strands share a texel, so the initial codes are a poor compromise
   o.iterations = 40;
   int calls = 0;
-  const train::TextureFit f = train::fit_texture(s, *head_, *codec_, o, [&](int, const GeoLoss&) { return ++calls > 0; });
+  const TextureFit f = fit_texture(s, *head_, *codec_, o, [&](int, const GeoLoss&) { return ++calls > 0; });
   EXPECT_EQ(calls, 40);
   EXPECT_LT(f.loss_final.total(), f.loss_initial.total());
   EXPECT_LT(f.position_error_final, f.position_error_initial)
@@ -113,10 +113,10 @@ TEST_F(Train, TextureFitRecoversAKnownTexture) {
     for (int d = 0; d < 3; ++d) pos(Eigen::Index(j), d) = texels.roots.positions[3 * size_t(used[j]) + d];
   }
   const Strands strands = codec_->decode(codes, pos);
-  train::TextureFitOptions o;
+  TextureFitOptions o;
   o.resolution = R;
   o.iterations = 50;
-  const train::TextureFit f = train::fit_texture(strands, *head_, *codec_, o);
+  const TextureFit f = fit_texture(strands, *head_, *codec_, o);
   EXPECT_LT(f.position_error_final, 1e-4) << "metres";
   EXPECT_EQ(f.texture.mask, known.mask);
   EXPECT_EQ(f.refined_texels, used.size());
@@ -128,13 +128,13 @@ TEST_F(Train, TextureFitRecoversAKnownTexture) {
 
 TEST_F(Train, TextureFitRejectsBadInput) {
   Strands s;
-  EXPECT_NE(error_of([&] { train::fit_texture(s, *head_, *codec_); }).find("no strands"), std::string::npos);
+  EXPECT_NE(error_of([&] { fit_texture(s, *head_, *codec_); }).find("no strands"), std::string::npos);
   const float pts[9] = {0, 0, 0.1f, 0, 0, 0.2f, 0, 0, 0.3f};
   s.add_strand(pts, 3);
-  EXPECT_NE(error_of([&] { train::fit_texture(s, *head_, *codec_); }).find("100 points"), std::string::npos);
-  train::TextureFitOptions o;
+  EXPECT_NE(error_of([&] { fit_texture(s, *head_, *codec_); }).find("100 points"), std::string::npos);
+  TextureFitOptions o;
   o.resolution = 1;
-  EXPECT_NE(error_of([&] { train::fit_texture(s, *head_, *codec_, o); }).find("resolution"), std::string::npos);
+  EXPECT_NE(error_of([&] { fit_texture(s, *head_, *codec_, o); }).find("resolution"), std::string::npos);
 }
 
 TEST_F(Train, MirrorTwiceIsTheIdentity) {

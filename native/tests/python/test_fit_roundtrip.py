@@ -1,7 +1,7 @@
 """Image-fit round trip through Cycles (issue 7): a known groom rendered in headless Blender from a known camera
 (alpha = hair mask), fitted back by `perm fit-image`; and the astronaut inputs committed for the photograph fit.
 
-The round trip runs native/python/perm/tools/fit_roundtrip.py at CI size (224^2, 4 samples, 1500 strands,
+The round trip runs native/scripts/fit_tools/fit_roundtrip.py at CI size (224^2, 4 samples, 1500 strands,
 60 iterations; the full-size figures come from native/scripts/fit_figures.sh). Thresholds were set below what
 the fit reaches on this machine, with margin, and above what the start reaches (measured figures in
 docs/FIT.md, "Cycles round trip").
@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 REPO = pathlib.Path(__file__).resolve().parents[3]
-TOOLS = REPO / "native" / "python" / "perm" / "tools"
+TOOLS = REPO / "native" / "scripts" / "fit_tools"
 sys.path.insert(0, str(TOOLS))
 
 import fit_roundtrip  # noqa: E402

@@ -14,7 +14,7 @@
 #include "perm/io.h"
 #include "perm/scalp.h"
 #include "perm/texture.h"
-#include "perm/train/texture_fit.h"
+#include "perm/texture_fit.h"
 
 namespace perm {
 class Head;

@@ -283,6 +283,11 @@ void gaussian_blur(nn::Tensor& x, float sigma);
 TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const TrainerOptions& options,
                         const GanOptions& gan = {}, const Head* head = nullptr);
 
+// G's EMA weights of a guide checkpoint (OUT/checkpoints/guide_<step>.safetensors of train_guide) into the
+// model, whose configuration must match (errors name the file and the tensor); the rest of the model, its
+// priors and rules included, stays. Returns the checkpoint's step.
+uint64_t load_guide_checkpoint(model::PermModel& model, const std::string& checkpoint);
+
 // The penetration term of GanOptions for one batch of G outputs: texture [B,10,g,g] (raw coefficients), mask
 // [B,1,g,g]; roots #g²*3 (PermModel::guide_roots()), guide codec K >= 10. Adds weight · dL/dtexture to
 // grad_texture (same shape) and returns weight · L.

@@ -1,6 +1,6 @@
 """Image-fit round trip through Cycles: a known groom rendered in headless Blender, fitted back by `perm fit-image`.
 
-    PYTHONPATH=build/python /usr/bin/python3 native/python/perm/tools/fit_roundtrip.py --out DIR \
+    PYTHONPATH=build/python /usr/bin/python3 native/scripts/fit_tools/fit_roundtrip.py --out DIR \
         [--cli build/bin/perm] [--size 384] [--samples 8] [--strands 2000] [--iterations 150] [--lr 0.002]
 
 1. roots: `perm roots` (one root set shared by the target and the start, so strands correspond one to one);
@@ -35,7 +35,7 @@ import time
 import numpy as np
 
 _HERE = os.path.dirname(os.path.abspath(__file__))
-_REPO = os.path.normpath(os.path.join(_HERE, "..", "..", "..", ".."))
+_REPO = os.path.normpath(os.path.join(_HERE, "..", "..", ".."))
 sys.path.insert(0, _HERE)
 from pngio import read_png  # noqa: E402
 

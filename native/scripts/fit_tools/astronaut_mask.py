@@ -1,6 +1,6 @@
 """Hair mask of scikit-image's astronaut.png (512x512, public domain, NASA): a scripted polygon + colour rule.
 
-    /usr/bin/python3 native/python/perm/tools/astronaut_mask.py [--image assets/test_images/astronaut.png]
+    /usr/bin/python3 native/scripts/fit_tools/astronaut_mask.py [--image assets/test_images/astronaut.png]
         [--out assets/test_images/astronaut_hair_mask.png] [--preview preview.png]
 
 Rule (pixel coordinates: x right, y down): inside the outer hair polygon, outside the face polygon, and
@@ -19,7 +19,7 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from pngio import read_png, write_png  # noqa: E402
 
-_REPO = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "..", ".."))
+_REPO = os.path.normpath(os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", ".."))
 
 # (x, y) vertices, pixels, in order around the region.
 OUTER = [(148, 88), (152, 58), (166, 32), (198, 14), (240, 11), (280, 22), (300, 48), (306, 88), (302, 122),

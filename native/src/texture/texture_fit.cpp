@@ -1,5 +1,5 @@
 // Texture fitting from strands (PERM_REFERENCE §5.7): nearest root per texel, encode, Adam on L_geo.
-#include "perm/train/texture_fit.h"
+#include "perm/texture_fit.h"
 
 #include <Eigen/Core>
 #include <algorithm>
@@ -12,7 +12,7 @@
 #include "perm/codec.h"
 #include "perm/scalp.h"
 
-namespace perm::train {
+namespace perm {
 
 std::vector<int32_t> nearest_root_per_texel(const float* uv, size_t n, int R, float radius, std::vector<float>* dist2) {
   if (R < 2 || R > 4096) throw std::invalid_argument("nearest_root_per_texel: resolution must be in [2, 4096]");
@@ -191,4 +191,4 @@ TextureFit fit_texture(const Strands& strands, const Head& head, const StrandCod
   return fit;
 }
 
-}  // namespace perm::train
+}  // namespace perm

@@ -1,6 +1,6 @@
 """Cycles render of a hair file seen by a perm camera file: the target image of the image-fit round trip.
 
-    blender -b --factory-startup -P native/python/perm/tools/render_fit_target.py -- \
+    blender -b --factory-startup -P native/scripts/fit_tools/render_fit_target.py -- \
         --hair HAIR.data --camera cam.json --head assets/head/head.obj --out target.png \
         [--samples 8] [--radius 0.0004] [--melanin 0.5] [--threads 2]
 
@@ -26,7 +26,7 @@ import mathutils
 import numpy as np
 
 _here = os.path.dirname(os.path.abspath(__file__))
-_repo = os.path.normpath(os.path.join(_here, "..", "..", "..", ".."))
+_repo = os.path.normpath(os.path.join(_here, "..", "..", ".."))
 sys.path.insert(0, os.path.join(_repo, "addon"))
 sys.path.insert(0, os.path.join(_repo, "native", "scripts"))
 from perm_hair.curves import hair_material, make_curves  # noqa: E402

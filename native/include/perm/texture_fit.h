@@ -20,11 +20,9 @@
 #include "perm/texture.h"
 
 namespace perm {
+
 class Head;
 class StrandCodec;
-}  // namespace perm
-
-namespace perm::train {
 
 struct TextureFitOptions {
   int resolution = 256;        // R: the texture is K x R x R
@@ -65,4 +63,4 @@ TextureFit fit_texture(const Strands& strands, const Head& head, const StrandCod
 std::vector<int32_t> nearest_root_per_texel(const float* roots_uv_hat, size_t n, int resolution, float radius,
                                             std::vector<float>* dist2 = nullptr);
 
-}  // namespace perm::train
+}  // namespace perm
