@@ -42,8 +42,8 @@ def main():
     from perm_hair.core import model
     bpy.ops.wm.read_factory_settings(use_empty=True)
     entry = model.get_model("")
-    print("bench: Blender %s, model %s%s, threads %s" % (bpy.app.version_string, entry.name,
-          " (stand-in)" if entry.is_fake else "", os.environ.get("OMP_NUM_THREADS", "default")))
+    print("bench: Blender %s, model %s, threads %s" % (bpy.app.version_string, entry.name,
+          os.environ.get("OMP_NUM_THREADS", "default")))
     obj = api.generate(roots=10000, points=32)
     state = {"b": 0.0, "t": 0.0}
 

@@ -101,8 +101,6 @@ class PERM_PT_hair(bpy.types.Panel):
         except (ValueError, RuntimeError, OSError) as err:
             _message(layout, str(err))
             return
-        if entry.is_fake:
-            layout.label(text="Stand-in model (perm.Model not built yet)", icon="INFO")
         col = layout.column(align=True)
         row = col.row(align=True)
         row.prop(s, "seed_theta")

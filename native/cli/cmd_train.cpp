@@ -60,12 +60,8 @@ void print_codec_eval(const train::CodecEval& ev) {
     std::printf("%8d  %18.4f  %22.5f\n", ev.coeffs[j], 1e3 * ev.position_error[j], 1e-3 * ev.curvature_error[j]);
 }
 
-train::ItemCallback progress_callback(std::shared_ptr<train::ProgressLine> line, const char* what) {
-  return [line, what](size_t done, size_t total, const std::string&) {
-    (void)total;
-    line->print(done, {}, double(done));
-    (void)what;
-  };
+train::ItemCallback progress_callback(std::shared_ptr<train::ProgressLine> line) {
+  return [line](size_t done, size_t, const std::string&) { line->print(done, {}, double(done)); };
 }
 
 }  // namespace
@@ -197,7 +193,7 @@ void register_train_commands(CLI::App& app) {
       probe_writable(o->out);
       const Head head = Head::load(o->head);
       auto line = std::make_shared<train::ProgressLine>(o->t.styles, "styles");
-      const StrandCodec codec = train::train_codec(head, o->t, progress_callback(line, "styles"));
+      const StrandCodec codec = train::train_codec(head, o->t, progress_callback(line));
       codec.save(o->out);
       std::printf("fitted %d coefficients on %llu strands (%zu styles%s); wrote %s\n", codec.num_coeffs(),
                   (unsigned long long)codec.info().num_strands_fitted, o->t.styles,
@@ -229,7 +225,7 @@ void register_train_commands(CLI::App& app) {
       const Head head = Head::load(o->head);
       const train::GroomTextureSource src(head, codec, o->resolution, o->held_out);
       auto line = std::make_shared<train::ProgressLine>(o->count, "textures");
-      const size_t made = train::build_texture_pool(o->out, src, o->first, o->count, progress_callback(line, "textures"));
+      const size_t made = train::build_texture_pool(o->out, src, o->first, o->count, progress_callback(line));
       std::printf("%s: %zu textures made, %llu already there\n", o->out.c_str(), made,
                   (unsigned long long)(o->count - made));
     });

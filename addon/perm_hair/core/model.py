@@ -1,8 +1,7 @@
 """Models and their slider directions (bpy-free).
 
 ``get_model(path)`` loads (and caches) a Perm model file; an empty path means the shipped default
-(``assets/models/*.safetensors`` when there is one, else ``perm.Model.random("compact")``). While the native
-module has no ``Model`` yet, a FakeModel with the same interface stands in (``is_fake``).
+(``assets/models/*.safetensors`` when there is one, else ``perm.Model.random("compact")``).
 
 Directions: θ sliders move along the principal directions of W (PCA of mapped samples z ~ N(0, I)), scaled
 by each direction's standard deviation, so slider value 1 = one σ. β: a model with a β prior (our trained
@@ -15,7 +14,6 @@ import os
 import numpy as np
 
 from . import native
-from .fake_model import FakeModel
 
 MAX_DIRECTIONS = 16
 PCA_SAMPLES = 2048
@@ -26,19 +24,17 @@ _models = {}  # key -> ModelEntry
 class ModelEntry:
     """A loaded model plus what the add-on derives from it once (directions)."""
 
-    def __init__(self, model, key, is_fake):
+    def __init__(self, model, key):
         self.model = model
         self.key = key
-        self.is_fake = is_fake
         self.theta_dirs, self.theta_sigma, self.theta_var = theta_directions(model)
         self.beta_dirs, self.beta_sigma, self.beta_var = beta_directions(model)
         self._beta_bases = {}  # (seed_β, seed_θ or None) -> (β [beta_ws, w_dim] float32, draws)
 
     @property
     def beta_rule(self):
-        """The model's β rejection rule (dict), or None (official checkpoints, the stand-in model)."""
-        get = getattr(self.model, "beta_rejection", None)
-        return get() if get is not None else None
+        """The model's β rejection rule (dict), or None (official checkpoints)."""
+        return self.model.beta_rejection()
 
     def beta_base(self, seed_beta, seed_theta=None):
         """(β, draws): the seed's β before the sliders. With seed_theta and a β rule, β is drawn for the haircut
@@ -91,11 +87,6 @@ def head_dir():
                        "model), or point PERM_ASSETS_DIR at a checkout's assets/ folder")
 
 
-def has_native_model():
-    perm = native.load()
-    return perm is not None and hasattr(perm, "Model")
-
-
 def get_model(path=""):
     """ModelEntry for a model file ('' = default). Raises RuntimeError/ValueError naming the file."""
     perm = native.load()
@@ -108,14 +99,10 @@ def get_model(path=""):
     if path:
         if not os.path.isfile(path):
             raise RuntimeError("%s: model file not found" % path)
-        if not has_native_model():
-            raise RuntimeError("%s: this build of the perm module cannot load model files (no perm.Model)" % path)
-        model, fake = perm.Model.load(path, head_dir=head_dir()), False
-    elif has_native_model():
-        model, fake = perm.Model.random(config="compact", seed=0, head_dir=head_dir()), False
+        model = perm.Model.load(path, head_dir=head_dir())
     else:
-        model, fake = FakeModel(0, "fake-compact"), True
-    entry = ModelEntry(model, key, fake)
+        model = perm.Model.random(config="compact", seed=0, head_dir=head_dir())
+    entry = ModelEntry(model, key)
     _models[key] = entry
     return entry
 

@@ -18,8 +18,8 @@ _state = {"module": None, "message": "not loaded yet", "extra": None, "tried": F
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # addon/perm_hair
 REPO = os.path.dirname(os.path.dirname(HERE))  # the checkout root when run from addon/perm_hair
 
-# What the add-on needs from perm (the Model arrives with the model area; see core/model.py for the fallback).
-REQUIRED = ("Strands", "Head", "write_hair", "resample")
+# What the add-on needs from perm: a module without these is reported as unusable.
+REQUIRED = ("Strands", "Head", "Model", "write_hair", "resample", "system_info")
 
 
 def _abi_tag():

@@ -202,7 +202,6 @@ SystemInfo system_info() {
   s.kernel_isa = cpu::kernels().isa;
   for (const cpu::KernelTable* t : cpu::runnable()) s.kernel_isas.push_back(t->isa);
   s.build_arch = PERM_BUILD_ARCH_NAME;
-  (void)kBuildMarker;
 #if defined(__clang__)
   s.compiler = "Clang " __clang_version__;
 #elif defined(__GNUC__)

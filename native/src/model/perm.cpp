@@ -143,7 +143,6 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
   const int R = cfg_.texture_resolution();
   const int64_t RR = int64_t(R) * R;
 
-  bool changed = false;
   const bool run_theta = !have_theta_ || !same_bits(th, theta_), run_beta = !have_beta_ || !same_bits(be, beta_);
   double ms_guide = 0, ms_superres = 0, ms_residual = 0;
   TextureOutput gt;
@@ -204,13 +203,11 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     theta_ = th;
     have_theta_ = true;
     compute_guide_strands();
-    changed = true;
   };
   auto commit_beta = [&] {
     out_.timings_ms["residual"] = ms_residual;
     beta_ = be;
     have_beta_ = true;
-    changed = true;
   };
   if (concurrent) {
     out_.branches_concurrent = true;
@@ -231,9 +228,8 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
       guide_texel_of_root_[i] = int32_t(knn[size_t(texels_[i]) * k]);  // nearest guide texel (sorted knn)
     have_roots_ = true;
     out_.timings_ms["roots"] = ms_since(t0);
-    changed = true;
   }
-  (void)changed;  // the decode below always reruns: it is cheap and filter options may differ
+  // The decode below always reruns: it is cheap and filter options may differ.
 
   auto t0 = Clock::now();
   // Full texture [1,64,R,R] = [low | high].

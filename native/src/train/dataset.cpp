@@ -252,8 +252,7 @@ size_t fit_hair_folder(const std::string& dir, const std::string& cache_dir, con
   const std::vector<std::string> files = list_hair_files(dir);
   std::vector<uintmax_t> sizes;
   for (const std::string& f : files) {  // every file must read before the first (long) fit
-    const Strands s = load_training_strands(f, o.frame);
-    (void)s;
+    load_training_strands(f, o.frame);    // throws naming the file; the strands are read again to fit
     sizes.push_back(fs::file_size(f));
   }
   ensure_writable_dir(cache_dir);

@@ -14,7 +14,7 @@ TrainResult train_superres(model::PermModel& model, const TrainingPool& pool, co
   detail::check_options("superres", o, pool, model);
   const model::PermConfig& cfg = model.config();
   model::Upsampler& F = model::PermNetworks::superres(model);
-  const int g = cfg.guide_resolution(), k = cfg.superres.knn;
+  const int g = cfg.guide_resolution();
   const float s = detail::unit_scale(o, model.codec());
   const StrandCodec& codec = model.guide_codec();
 
@@ -83,7 +83,6 @@ TrainResult train_superres(model::PermModel& model, const TrainingPool& pool, co
     }
   }
   F.set_training(false);
-  (void)k;
   model.invalidate();
   return run.finish();
 }
