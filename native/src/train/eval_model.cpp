@@ -37,6 +37,33 @@ double polyline_length(const float* p, size_t m) {
   return len;
 }
 
+// The hair guides of an output (guide mask >= 0.5): the guide strands a haircut is made of.
+Strands hair_guides(const model::PermOutput& o) {
+  Strands out;
+  const float* mask = o.mask.data();
+  for (size_t i = 0; i < o.guide_strands.num_strands(); ++i)
+    if (mask[i] >= 0.5f) out.add_strand(o.guide_strands.strand(i), o.guide_strands.strand_size(i));
+  return out;
+}
+
+// The last output's kept strands decoded from their first 10 coefficients only (F's upsampled guides, no
+// residual): where the full model's shape comes from before D adds its curls.
+Strands without_residual(const model::PermModel& model, const RootSet& roots) {
+  const model::PermOutput& o = model.last_output();
+  const int R = model.config().texture_resolution();
+  const int64_t RR = int64_t(R) * R;
+  const size_t m = o.kept.size();
+  std::vector<float> coeffs(m * kGuideCoeffs), croots(3 * m);
+  for (size_t j = 0; j < m; ++j) {
+    const int32_t t = model.root_texels()[size_t(o.kept[j])];
+    for (int c = 0; c < kGuideCoeffs; ++c) coeffs[j * kGuideCoeffs + size_t(c)] = o.texture.data()[c * RR + t];
+    for (int d = 0; d < 3; ++d) croots[3 * j + size_t(d)] = roots.positions[3 * size_t(o.kept[j]) + size_t(d)];
+  }
+  Strands s = Strands::uniform(m, kStrandSamples);
+  model.codec().decode_into(coeffs.data(), kGuideCoeffs, m, kGuideCoeffs, croots.data(), s.points.data());
+  return s;
+}
+
 }  // namespace
 
 // ---- descriptors -------------------------------------------------------------------------------------------
@@ -518,6 +545,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   const SdfGrid& grid = head.sdf_grid();
   const std::function<float(const float*)> sdf = [&grid](const float* p) { return grid.sample(p); };
   std::vector<StyleDescriptor> real;
+  StrandMeasures data_strands, data_other_strands;  // the realism rows' data and the second set for their floor
   {
     const groom::Environment env = groom::head_environment(head);
     double max_len = 0, max_ext = 0;
@@ -528,7 +556,11 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       strand_extent(s, &max_len, &max_ext);
       e.held_out_artefacts += count_artefacts(s, sdf, data_limits);
       real.push_back(style_descriptor(codec_round_trip(model.codec(), s), centre));
+      data_strands.add(s, &grid);
+      data_other_strands.add(groom_strands(head, env, groom::sample_style(held_out_seed(o.held_out + i)), o.roots),
+                             &grid);
     }
+    e.realism_data_strands = data_strands.size();
     e.artefact_limits = o.artefacts;
     if (std::isinf(e.artefact_limits.max_length)) e.artefact_limits.max_length = float(1.5 * max_len);
     if (std::isinf(e.artefact_limits.max_extent)) e.artefact_limits.max_extent = float(1.5 * max_ext);
@@ -551,6 +583,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
     SampleQuality q;
     q.psi = o.psis[pi];
     std::vector<StyleDescriptor> fake;
+    StrandMeasures guide_strands, low_strands, full_strands;  // realism by stage
     nn::Tensor theta_prev, beta_prev;
     Strands guides_prev;
     StyleDescriptor desc_prev;
@@ -567,6 +600,9 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       q.roots += a.report.roots;
       const model::PermOutput& u = model.generate(theta, beta, roots.positions.data(), roots.size(), user);
       fake.push_back(style_descriptor(u.strands, centre));
+      full_strands.add(u.strands, &grid);
+      guide_strands.add(hair_guides(u), &grid);
+      low_strands.add(without_residual(model, roots), &grid);
       if (pi != 0) continue;
       if (i % 2 == 0) {
         theta_prev = theta;
@@ -618,6 +654,9 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
     }
     q.mean = mean_descriptor(fake);
     q.descriptors = std::move(fake);
+    q.realism = {compare_strands("guides", guide_strands, data_strands, data_other_strands),
+                 compare_strands("guides upsampled (no residual)", low_strands, data_strands, data_other_strands),
+                 compare_strands("full model", full_strands, data_strands, data_other_strands)};
     e.samples.push_back(q);
   }
   {
@@ -689,6 +728,23 @@ std::string descriptor_line(const char* what, const StyleDescriptor& d) {
 }
 
 }  // namespace
+
+// The realism targets of a full-model stage: the largest ratio of normalised W1 to its floor over the measures,
+// and the median curvature over the data's.
+struct RealismVerdict {
+  double worst_ratio = 0;
+  std::string worst_measure;
+  double curvature_ratio = 0;
+};
+RealismVerdict realism_verdict(const RealismStage& st) {
+  RealismVerdict v;
+  for (const RealismRow& r : st.rows) {
+    const double ratio = r.floor_norm > 0 ? r.w1_norm / r.floor_norm : INFINITY;
+    if (std::isfinite(r.w1_norm) && ratio > v.worst_ratio) v.worst_ratio = ratio, v.worst_measure = r.measure;
+    if (r.measure == "curvature" && r.data_median > 0) v.curvature_ratio = r.model_median / r.data_median;
+  }
+  return v;
+}
 
 std::string eval_report(const ModelEval& e, const EvalTargets& t) {
   std::ostringstream o;
@@ -786,6 +842,33 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
     count(q.pr.precision, t.precision, false);
     count(q.pr.recall, t.recall, false);
     count(q.artefacts.rate(), t.artefacts, true);
+  }
+
+  o << "\n4b. per-strand realism against the held-out styles (" << e.realism_data_strands
+    << " strands; W1 / the data's inter-quartile range; floor: another set of as many held-out styles)\n";
+  for (const SampleQuality& q : e.samples) {
+    for (const RealismStage& st : q.realism) {
+      o << fmt("   psi %.2f, ", q.psi) << st.stage << " (" << st.strands << " strands)\n";
+      o << "      measure        model median   data median   W1/spread   floor\n";
+      for (const RealismRow& r : st.rows) {
+        const bool angle = r.measure == "root_tilt", per_m = r.measure == "curvature", metres = r.measure == "length" ||
+                           r.measure == "wavelength";
+        auto show = [&](double v) {
+          return angle ? fmt("%9.1f deg", v * 180.0 / M_PI) : per_m ? fmt("%9.1f 1/m", v) : metres ? fmt("%9.1f cm", 100 * v)
+                                                                                                  : fmt("%13.3f", v);
+        };
+        o << "      " << r.measure << std::string(size_t(std::max(1, 15 - int(r.measure.size()))), ' ') << show(r.model_median)
+          << "  " << show(r.data_median) << fmt("   %9.3f", r.w1_norm) << fmt("  %6.3f", r.floor_norm) << "\n";
+      }
+    }
+    if (!q.realism.empty()) {
+      const RealismVerdict v = realism_verdict(q.realism.back());
+      o << "      full model: worst W1 " << fmt("%.2f", v.worst_ratio) << "x its floor (" << v.worst_measure
+        << ")   target <= " << fmt("%.2gx", t.realism_floor_factor) << ": "
+        << (v.worst_ratio <= t.realism_floor_factor ? "PASS" : "MISS") << "; median curvature "
+        << fmt("%.2f", v.curvature_ratio) << "x the data's   target <= " << fmt("%.2fx", t.realism_curvature_ratio)
+        << ": " << (v.curvature_ratio <= t.realism_curvature_ratio ? "PASS" : "MISS") << " (reported, not counted below)\n";
+    }
   }
 
   const Disentanglement& d = e.pairs;
@@ -901,8 +984,21 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
                        {"beta_draws", q.beta_draws},
                        {"roots", q.roots},
                        {"descriptor_mean", desc(q.mean)},
-                       {"descriptors", rows(q.descriptors)}});
+                       {"descriptors", rows(q.descriptors)},
+                       {"realism", [&] {
+                          json a = json::array();
+                          for (const RealismStage& st : q.realism) {
+                            json r = json::array();
+                            for (const RealismRow& row : st.rows)
+                              r.push_back({{"measure", row.measure}, {"model_median", row.model_median},
+                                           {"data_median", row.data_median}, {"w1_norm", row.w1_norm},
+                                           {"floor_norm", row.floor_norm}});
+                            a.push_back({{"stage", st.stage}, {"strands", st.strands}, {"rows", r}});
+                          }
+                          return a;
+                        }()}});
   j["samples"] = samples;
+  j["realism_data_strands"] = e.realism_data_strands;
   j["theta_sampling"] = e.theta_sampling;
   j["beta_sampling"] = e.beta_sampling;
   j["disentanglement"] = {{"pairs", e.pairs.pairs},
@@ -928,6 +1024,11 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
     target("precision_" + s, q.pr.precision, t.precision, false);
     target("recall_" + s, q.pr.recall, t.recall, false);
     target("artefact_rate_" + s, q.artefacts.rate(), t.artefacts, true);
+    if (!q.realism.empty()) {
+      const RealismVerdict v = realism_verdict(q.realism.back());
+      target("realism_w1_over_floor_" + s, v.worst_ratio, t.realism_floor_factor, true);
+      target("realism_curvature_ratio_" + s, v.curvature_ratio, t.realism_curvature_ratio, true);
+    }
   }
   target("guide_distance_m", e.pairs.guide_distance, 0.0, true);
   target("full_m_ms", e.timing.median_ms, t.full_ms, true);

@@ -20,6 +20,7 @@
 
 #include "perm/hair.h"
 #include "perm/strands.h"
+#include "perm/train/realism.h"
 #include "perm/train/codec_train.h"
 #include "perm/train/dataset.h"
 
@@ -168,6 +169,9 @@ struct SampleQuality {
   size_t beta_draws = 0;          // β draws sample_beta(seed, θ) made (= samples without a β rejection rule)
   StyleDescriptor mean;           // mean descriptor of the samples
   std::vector<StyleDescriptor> descriptors;  // one per sample, in sample order (what precision/recall saw)
+  // Per-strand realism against the held-out styles (perm/train/realism.h), by stage: the guide strands (hair
+  // guides), F's upsampled guides with no residual (coefficients 10..63 zero), the full model (what a user gets).
+  std::vector<RealismStage> realism;
 };
 
 struct Disentanglement {
@@ -202,6 +206,7 @@ struct ModelEval {
   ArtefactCounts held_out_artefacts;  // the same counter on the held-out styles (the data's own rate)
   StyleDescriptor held_out_mean;
   std::vector<StyleDescriptor> held_out_descriptors;  // one per held-out style (through the codec)
+  size_t realism_data_strands = 0;  // held-out strands the realism rows compare with (another as many: the floor)
   std::vector<SampleQuality> samples;  // section 4, one per ψ
   std::string theta_sampling;     // how sample_theta draws θ (mapping, θ prior, rejection rule), in words
   bool theta_rejection = false;   // the model redraws θ whose guides enter the head
@@ -219,6 +224,10 @@ struct ModelEval {
 struct EvalTargets {
   double codec64_mm = 0.5, superres_mm = 5, vae_mm = 5, precision = 0.6, recall = 0.6, artefacts = 0.02,
          full_ms = 100;
+  // Realism (issue 25; reported beside the others, not counted in them): every measure's normalised W1 of the
+  // full model within realism_floor_factor x its floor, and the median curvature within realism_curvature_ratio
+  // of the held-out styles'.
+  double realism_floor_factor = 2, realism_curvature_ratio = 1.25;
 };
 
 // Checks the options (std::invalid_argument naming the option) — cheap, call before loading anything big.
