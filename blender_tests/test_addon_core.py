@@ -174,7 +174,7 @@ def test_theta_sliders_of_a_theta_prior_follow_its_axes_in_w_plus():
     np.testing.assert_allclose(var, np.array([9.0, 4.0, 1.0]) / 14.0, rtol=1e-5)
     thetas = np.stack([np.asarray(m.sample_theta(s), np.float64).ravel() for s in range(1500)])
     assert np.var(thetas @ d[0]) == pytest.approx(9.0, rel=0.15)
-    entry = model.ModelEntry(m, "theta-prior-test", False)
+    entry = model.ModelEntry(m, "theta-prior-test")
     p = params.HairParams(seed_theta=3, theta_sliders=[0.0, 1.5])
     t = params.theta_latent(entry, p)
     np.testing.assert_allclose(t - m.sample_theta(3, truncation=p.truncation), (1.5 * 2.0 * d[1]).reshape(nws, wd),

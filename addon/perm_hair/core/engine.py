@@ -13,7 +13,6 @@ import numpy as np
 
 from . import native
 from .model import get_model, head_dir
-from .edits import smooth
 from .params import HairParams
 
 _heads = {}
@@ -45,7 +44,7 @@ def resample_uniform(strands, points):
 
 
 class Result:
-    """positions [N*points, 3] float32, sizes [N] int, kept [K] int32, guides [G*points, 3], report, ms."""
+    """positions [N*points, 3] float32, sizes [N] int, guides [G*points, 3] or None, report, ms, timings."""
 
 
 class HairEngine:
@@ -83,30 +82,24 @@ class HairEngine:
         entry = get_model(p.model_path)
         t0 = time.perf_counter()
         roots = self.ensure_roots(p)
-        use = roots if subset is None else roots[subset]
-        out = entry.model.generate(np.asarray(theta, np.float32), np.asarray(beta, np.float32), use, filter=True)
-        t1 = time.perf_counter()
+        use = roots if subset is None else np.ascontiguousarray(roots[subset])
         n, P = len(use), int(p.points)
-        pts = np.empty((n, P, 3), np.float32)
-        pts[:] = use[:, None, :]  # dropped strands collapse onto their roots
-        kept = np.asarray(out.kept, np.int64)
-        if len(kept):
-            strands = out.strands
-            if int(p.smooth_k) < 64:
-                codec = getattr(entry.model, "codec", None)
-                sm = smooth(np.asarray(strands.points, np.float32).reshape(len(kept), -1, 3), p.smooth_k, codec)
-                strands = native.load().Strands.from_array(sm)
-            pts[kept] = resample_uniform(strands, P)
+        theta, beta = np.asarray(theta, np.float32), np.asarray(beta, np.float32)
+        # One native call: the model's cached stages, the resampling to P points and the smoothing in C++, one
+        # strand per root (dropped strands collapsed onto their roots), straight into a fresh float32 buffer.
+        pts, report = entry.model.generate_points(theta, beta, use, P, filter=True, coeffs=int(p.smooth_k))
+        t1 = time.perf_counter()
         r = Result()
         r.positions = pts.reshape(-1, 3)
         r.sizes = np.full(n, P, np.int32)
-        r.kept = kept
         r.subset = subset
-        r.report = dict(out.report)
-        r.guides = resample_uniform(out.guide_strands, P).reshape(-1, 3) if guides else None
-        r.theta, r.beta = np.asarray(theta, np.float32), np.asarray(beta, np.float32)
+        r.report = report
+        r.guides = None
+        if guides:  # the guide strands of the same (cached) evaluation
+            r.guides = resample_uniform(entry.model.generate(theta, beta, use).guide_strands, P).reshape(-1, 3)
+        r.theta, r.beta = theta, beta
         r.ms = {"model": 1000 * (t1 - t0), "post": 1000 * (time.perf_counter() - t1)}
-        r.timings = entry.model.last_timings() if hasattr(entry.model, "last_timings") else {}
+        r.timings = entry.model.last_timings()
         self.last = r
         return r
 

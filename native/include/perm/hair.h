@@ -32,6 +32,9 @@ Strands sanitize(const Strands& in, float min_length = 0.0f, SanitizeReport* rep
 // Arc-length resampling of every strand to exactly n points (n >= 2), root kept as point 0 and tip as
 // point n-1. Input strands must have >= 2 points and positive length (see sanitize()); throws otherwise.
 Strands resample(const Strands& in, size_t n = 100);
+// One polyline of m >= 2 points p [m*3] resampled by arc length to n >= 2 points q [n*3] (root and tip exact).
+// false (q untouched) when its length is zero or not finite.
+bool resample_polyline(const float* p, size_t m, size_t n, float* q);
 
 // Total polyline length of strand i.
 float strand_length(const Strands& s, size_t i);

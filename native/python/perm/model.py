@@ -244,6 +244,17 @@ class Model:
         self._timings = dict(out.timings)
         return out
 
+    def generate_points(self, theta, beta, roots, points: int, out=None, filter: bool = True,
+                        min_length: float = 0.01, mask_threshold: float = 0.5, coeffs: int = 64):
+        """The narrow call (what the add-on uses): (points float32 (N, points, 3), report, timings) with one strand
+        per root in root order, dropped strands collapsed onto their roots, kept strands resampled to `points`
+        and smoothed to their first `coeffs` coefficients. out: an array to write into instead of a new one."""
+        pts, report, timings = self._m.generate_points(theta, beta, np.ascontiguousarray(roots, np.float32),
+                                                       int(points), out, bool(filter), float(min_length),
+                                                       float(mask_threshold), int(coeffs))
+        self._timings = dict(timings)
+        return pts, dict(report)
+
     def backward(self, grad_points, grad_texture=None):
         """(dL/dtheta, dL/dbeta) in W+ from dL/d points (K, 100, 3) of the last generate's kept strands."""
         return self._m.backward(np.ascontiguousarray(grad_points, np.float32),

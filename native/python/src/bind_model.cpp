@@ -454,6 +454,55 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           pyb::arg("mask_threshold") = model::FilterOptions{}.mask_threshold,
           "M(theta, beta, roots) -> PermOutput. filter drops strands on bald texels (guide mask < mask_threshold) "
           "and strands shorter than min_length metres.")
+      .def("generate_points", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, pyb::handle roots, int points,
+                                 pyb::object out, bool filter, float min_length, float mask_threshold, int coeffs) {
+            nn::Tensor th = tensor_from(theta, "theta"), be = tensor_from(beta, "beta");
+            auto r = as_float_array(roots, "roots", 3);
+            const size_t n = size_t(r.shape(0));
+            if (points < 2 || points > 1000)
+              throw pyb::value_error("generate_points: points per strand must be in [2, 1000], got " +
+                                     std::to_string(points));
+            pyb::array_t<float> buf;
+            if (out.is_none()) {
+              buf = pyb::array_t<float>({pyb::ssize_t(n), pyb::ssize_t(points), pyb::ssize_t(3)});
+            } else {
+              // The caller's buffer, written in place: float32, C-contiguous, writeable, n * points * 3 values.
+              if (!pyb::isinstance<pyb::array_t<float>>(out))
+                throw pyb::type_error("generate_points: out must be a float32 numpy array");
+              buf = out.cast<pyb::array_t<float>>();
+              const bool c_contig = (buf.flags() & pyb::array::c_style) != 0;
+              if (!c_contig || !buf.writeable() || size_t(buf.size()) != n * size_t(points) * 3)
+                throw pyb::value_error("generate_points: out must be a writeable C-contiguous float32 array of " +
+                                       std::to_string(n * size_t(points) * 3) + " values (" + std::to_string(n) +
+                                       " roots x " + std::to_string(points) + " points x 3), got " +
+                                       std::to_string(buf.size()));
+            }
+            model::FilterOptions f;
+            f.enabled = filter;
+            f.min_length = min_length;
+            f.mask_threshold = mask_threshold;
+            float* dst = buf.mutable_data();
+            model::FilterReport rep;
+            std::map<std::string, double> timings;
+            {
+              pyb::gil_scoped_release rel;
+              std::lock_guard<std::mutex> lock(h.mutex);
+              rep = h.model->generate_points(th, be, r.data(), n, points, dst, f, coeffs);
+              timings = h.model->last_output().timings_ms;
+            }
+            pyb::dict d;
+            d["roots"] = rep.roots;
+            d["kept"] = rep.kept;
+            d["bald"] = rep.bald;
+            d["short"] = rep.short_strands;
+            return pyb::make_tuple(buf, d, timings);
+          }, pyb::arg("theta"), pyb::arg("beta"), pyb::arg("roots"), pyb::arg("points"), pyb::arg("out") = pyb::none(),
+          pyb::arg("filter") = true, pyb::arg("min_length") = model::FilterOptions{}.min_length,
+          pyb::arg("mask_threshold") = model::FilterOptions{}.mask_threshold, pyb::arg("coeffs") = kMaxCoeffs,
+          "The narrow call for front ends: (points float32 (N, points, 3), report, timings). One strand per root in "
+          "root order; strands the filter drops collapse onto their root; kept strands are arc-length resampled "
+          "to `points` points, smoothed to their first `coeffs` coefficients when coeffs < 64. out: a float32 "
+          "C-contiguous array of N * points * 3 values to write into (no allocation), returned as given.")
       .def("backward", [](ModelHandle& h, pyb::handle grad_points, pyb::handle grad_texture) {
             auto g = FArray::ensure(grad_points);
             if (!g) throw pyb::type_error("grad_points: expected an array of numbers");

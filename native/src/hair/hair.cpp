@@ -86,6 +86,28 @@ Strands sanitize(const Strands& in, float min_length, SanitizeReport* report) {
   return out;
 }
 
+bool resample_polyline(const float* p, size_t m, size_t n, float* q) {
+  // Cumulative arc length in double: long strands with many tiny segments lose precision in float.
+  std::vector<double> cum(m, 0.0);
+  for (size_t k = 1; k < m; ++k) cum[k] = cum[k - 1] + norm(sub(load(p + 3 * k), load(p + 3 * (k - 1))));
+  const double total = cum[m - 1];
+  if (!(total > 0) || !std::isfinite(total)) return false;
+  size_t seg = 0;
+  for (size_t j = 0; j < n; ++j) {
+    const double t = total * double(j) / double(n - 1);
+    while (seg + 2 < m && cum[seg + 1] < t) ++seg;
+    const double span = cum[seg + 1] - cum[seg];
+    const double a = span > 0 ? std::clamp((t - cum[seg]) / span, 0.0, 1.0) : 0.0;
+    for (int d = 0; d < 3; ++d) q[3 * j + d] = float(p[3 * seg + d] + a * (p[3 * (seg + 1) + d] - p[3 * seg + d]));
+  }
+  // Exact root and tip (no interpolation rounding at the ends).
+  for (int d = 0; d < 3; ++d) {
+    q[d] = p[d];
+    q[3 * (n - 1) + d] = p[3 * (m - 1) + d];
+  }
+  return true;
+}
+
 Strands resample(const Strands& in, size_t n) {
   if (n < 2) throw std::invalid_argument("resample: need at least 2 points per strand, got " + std::to_string(n));
   in.validate("resample input");
@@ -96,34 +118,14 @@ Strands resample(const Strands& in, size_t n) {
   for (long long ii = 0; ii < (long long)c; ++ii) {
     const size_t i = size_t(ii);
     const size_t m = in.strand_size(i);
-    const float* p = in.strand(i);
-    float* q = out.strand(i);
     if (m < 2) {
 #pragma omp critical
       error = "resample: strand " + std::to_string(i) + " has " + std::to_string(m) + " points (need >= 2)";
       continue;
     }
-    // Cumulative arc length in double: long strands with many tiny segments lose precision in float.
-    std::vector<double> cum(m, 0.0);
-    for (size_t k = 1; k < m; ++k) cum[k] = cum[k - 1] + norm(sub(load(p + 3 * k), load(p + 3 * (k - 1))));
-    const double total = cum[m - 1];
-    if (!(total > 0) || !std::isfinite(total)) {
+    if (!resample_polyline(in.strand(i), m, n, out.strand(i))) {
 #pragma omp critical
       error = "resample: strand " + std::to_string(i) + " has zero or non-finite length (sanitize first)";
-      continue;
-    }
-    size_t seg = 0;
-    for (size_t j = 0; j < n; ++j) {
-      const double t = total * double(j) / double(n - 1);
-      while (seg + 2 < m && cum[seg + 1] < t) ++seg;
-      const double span = cum[seg + 1] - cum[seg];
-      const double a = span > 0 ? std::clamp((t - cum[seg]) / span, 0.0, 1.0) : 0.0;
-      for (int d = 0; d < 3; ++d) q[3 * j + d] = float(p[3 * seg + d] + a * (p[3 * (seg + 1) + d] - p[3 * seg + d]));
-    }
-    // Exact root and tip (no interpolation rounding at the ends).
-    for (int d = 0; d < 3; ++d) {
-      q[d] = p[d];
-      q[3 * (n - 1) + d] = p[3 * (m - 1) + d];
     }
   }
   if (!error.empty()) throw std::invalid_argument(error);

@@ -291,6 +291,49 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
   return out_;
 }
 
+FilterReport PermModel::generate_points(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
+                                       int points, float* out, const FilterOptions& filter, int coeffs) {
+  if (points < 2 || points > 1000)
+    throw std::invalid_argument("generate_points: points per strand must be in [2, 1000], got " + std::to_string(points));
+  if (coeffs < 1 || coeffs > kMaxCoeffs)
+    throw std::invalid_argument("generate_points: coeffs must be in [1, 64], got " + std::to_string(coeffs));
+  if (n && !out) throw std::invalid_argument("generate_points: out is null");
+  const PermOutput& o = generate(theta, beta, roots, n, filter);
+  const size_t m = o.kept.size(), S = kStrandSamples;
+  const float* src = o.strands.points.data();
+  std::vector<float> smoothed;
+  if (coeffs < kMaxCoeffs && m) {  // decode the kept strands again from their first `coeffs` coefficients
+    const int R = cfg_.texture_resolution();
+    const int64_t RR = int64_t(R) * R;
+    std::vector<float> c(m * size_t(coeffs)), r(3 * m);
+    for (size_t j = 0; j < m; ++j) {
+      const int32_t t = texels_[size_t(o.kept[j])];
+      for (int k = 0; k < coeffs; ++k) c[j * size_t(coeffs) + size_t(k)] = o.texture.data()[k * RR + t];
+      for (int d = 0; d < 3; ++d) r[3 * j + size_t(d)] = roots[3 * size_t(o.kept[j]) + size_t(d)];
+    }
+    smoothed.resize(m * S * 3);
+    codec_.decode_into(c.data(), size_t(coeffs), m, coeffs, r.data(), smoothed.data());
+    src = smoothed.data();
+  }
+  std::vector<int32_t> strand_of(n, -1);  // root -> its kept strand
+  for (size_t j = 0; j < m; ++j) strand_of[size_t(o.kept[j])] = int32_t(j);
+  const size_t P = size_t(points);
+#pragma omp parallel for schedule(static) if (n > 4096)
+  for (long long ii = 0; ii < (long long)n; ++ii) {
+    const size_t i = size_t(ii);
+    float* q = out + i * P * 3;
+    const int32_t j = strand_of[i];
+    const float* p = j >= 0 ? src + size_t(j) * S * 3 : nullptr;
+    if (p && P == S) {
+      std::memcpy(q, p, sizeof(float) * S * 3);
+    } else if (!p || !resample_polyline(p, S, P, q)) {  // dropped (or of zero length): onto its root
+      for (size_t k = 0; k < P; ++k)
+        for (int d = 0; d < 3; ++d) q[3 * k + size_t(d)] = roots[3 * i + size_t(d)];
+    }
+  }
+  return o.report;
+}
+
 std::pair<nn::Tensor, nn::Tensor> PermModel::backward(const float* grad_points, const nn::Tensor& grad_texture) {
   if (!have_theta_ || !have_beta_ || !have_roots_) throw std::logic_error("PermModel::backward: call generate() first");
   const int R = cfg_.texture_resolution();

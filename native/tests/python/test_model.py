@@ -247,3 +247,47 @@ def test_cli_fit_image_with_a_model(tmp_path, perm_cli, assets_dir):
     r = run("fit-image", cond / "lines.png", "--mask", cond / "mask.png", "--camera", cam, "--model", model_path,
             "--init", hair, "--out", tmp_path / "x.ply")
     assert r.returncode == 1 and "exactly one of --model" in r.stderr
+
+
+def _numpy_resample(strand, n):
+    """Arc-length resampling of one polyline (P, 3) to n points, in float64 (an independent reference)."""
+    p = np.asarray(strand, np.float64)
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    t = np.linspace(0.0, cum[-1], n)
+    return np.stack([np.interp(t, cum, p[:, d]) for d in range(3)], 1)
+
+
+def test_generate_points_is_one_strand_per_root_resampled_and_written_in_place():
+    shipped = perm.Model.load(perm.default_model_path())
+    head = perm.default_head()
+    r = np.ascontiguousarray(head.sample_roots(1500, 3)[0], np.float32)
+    theta, beta = shipped.sample(seed=4, truncation=1.0)
+    full = shipped.generate(theta, beta, r)
+    kept = np.asarray(full.kept)
+    strands = np.asarray(full.strands.points, np.float32).reshape(len(kept), 100, 3)
+    P = 24
+    pts, report = shipped.generate_points(theta, beta, r, P)
+    assert pts.shape == (len(r), P, 3) and pts.dtype == np.float32
+    assert report["kept"] == len(kept) and report["roots"] == len(r)
+    dropped = np.setdiff1d(np.arange(len(r)), kept)
+    assert len(dropped) > 0, "this seed must drop some strands (bald or short) to test the collapse"
+    np.testing.assert_array_equal(pts[dropped], np.repeat(r[dropped][:, None], P, 1))
+    for j in range(0, len(kept), 97):
+        np.testing.assert_allclose(pts[kept[j]], _numpy_resample(strands[j], P), atol=2e-6)
+    # 100 points: the decoded strands themselves; an out buffer is written in place and returned.
+    buf = np.empty((len(r) * 100, 3), np.float32)
+    same, _ = shipped.generate_points(theta, beta, r, 100, out=buf)
+    assert same is buf or np.shares_memory(same, buf)
+    np.testing.assert_array_equal(buf.reshape(len(r), 100, 3)[kept], strands)
+    # Smoothing: the kept strands from their first k coefficients (the codec's encode of them, truncated).
+    smooth, _ = shipped.generate_points(theta, beta, r, 100, coeffs=6)
+    c = np.asarray(shipped.codec.encode(full.strands), np.float32)[:, :6]
+    ref = np.asarray(shipped.codec.decode(np.ascontiguousarray(c), np.ascontiguousarray(strands[:, 0])).points)
+    np.testing.assert_allclose(smooth[kept], ref.reshape(len(kept), 100, 3), atol=2e-5)
+    with pytest.raises(ValueError, match="values"):
+        shipped.generate_points(theta, beta, r, P, out=np.empty((10, 3), np.float32))
+    with pytest.raises(TypeError, match="float32"):
+        shipped.generate_points(theta, beta, r, P, out=np.empty((len(r) * P, 3), np.float64))
+    with pytest.raises(ValueError, match="points per strand"):
+        shipped.generate_points(theta, beta, r, 1)

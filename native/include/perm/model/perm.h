@@ -151,6 +151,13 @@ class PermModel {
   const PermOutput& generate(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
                              const FilterOptions& filter = {});
   const PermOutput& last_output() const { return out_; }
+  // The narrow call for front ends: M(θ, β, R) as #n*points*3 floats written into `out`, one strand per root
+  // in root order (a fixed topology: strands the filter drops collapse onto their root), every kept strand
+  // arc-length resampled from 100 to `points` points (2..1000; 100: as decoded). coeffs < 64 smooths: the
+  // kept strands are decoded from their first `coeffs` coefficients. The same caches as generate(), whose
+  // last_output() it leaves behind. Returns the filter report.
+  FilterReport generate_points(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
+                               int points, float* out, const FilterOptions& filter = {}, int coeffs = kMaxCoeffs);
   // Texel (row*R + col) of every root of the last generate(), #n.
   const std::vector<int32_t>& root_texels() const { return texels_; }
   // Gradients through the last generate(): grad_points = d loss / d strand points, one row of 100*3 floats
