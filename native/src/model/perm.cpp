@@ -251,7 +251,12 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     cand.push_back(int32_t(i));
   }
   const size_t m = cand.size();
-  std::vector<float> coeffs(m * kMaxCoeffs), croots(3 * m);
+  // Scratch and output buffers keep their capacity from call to call: a slider drag reuses the same pages
+  // (fresh pages cost a page fault each; every value below is written before it is read).
+  coeffs_.resize(m * kMaxCoeffs);
+  croots_.resize(3 * m);
+  float* coeffs = coeffs_.data();
+  float* croots = croots_.data();
   const float* tex = out_.texture.data();
 #pragma omp parallel for schedule(static) if (m > 4096)
   for (long long j = 0; j < (long long)m; ++j) {
@@ -259,8 +264,11 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     for (int c = 0; c < kMaxCoeffs; ++c) coeffs[j * kMaxCoeffs + c] = tex[c * RR + t];
     for (int d = 0; d < 3; ++d) croots[3 * j + d] = roots[3 * size_t(i) + d];
   }
-  Strands s = Strands::uniform(m, kStrandSamples);
-  codec_.decode_into(coeffs.data(), kMaxCoeffs, m, kMaxCoeffs, croots.data(), s.points.data());
+  Strands& s = out_.strands;
+  s.points.resize(m * kStrandSamples * 3);
+  s.offsets.resize(m + 1);
+  for (size_t i = 0; i <= m; ++i) s.offsets[i] = int32_t(i * kStrandSamples);
+  codec_.decode_into(coeffs, kMaxCoeffs, m, kMaxCoeffs, croots, s.points.data());
   std::vector<uint8_t> keep(m, 1);
   if (filter.enabled && filter.min_length > 0) {
 #pragma omp parallel for schedule(static) if (m > 4096)
@@ -285,7 +293,6 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     s.points.resize(w * kStrandSamples * 3);
     s.offsets.resize(w + 1);
   }
-  out_.strands = std::move(s);
   out_.report.kept = w;
   out_.timings_ms["decode"] = ms_since(t0);
   return out_;

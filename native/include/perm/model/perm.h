@@ -199,6 +199,7 @@ class PermModel {
   bool have_theta_ = false, have_beta_ = false, have_roots_ = false;
   nn::Tensor low_, high_;          // [1,10,R,R], [1,54,R,R]
   std::vector<int32_t> texels_, guide_texel_of_root_;
+  std::vector<float> coeffs_, croots_;  // the decode's gathered coefficients and roots (scratch)
   PermOutput out_;
 };
 
