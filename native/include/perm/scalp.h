@@ -68,12 +68,15 @@ struct HeadMeasurements {  // metres (areas m^2)
 // a lookup needs the grid (~1 s to build for our head).
 class SdfGridOnDemand {
  public:
-  explicit SdfGridOnDemand(std::shared_ptr<const MeshBVH> bvh) : bvh_(std::move(bvh)) {}
+  // cell: grid spacing, margin: how far beyond the mesh's box the grid reaches (the mesh's units; our head's: m).
+  explicit SdfGridOnDemand(std::shared_ptr<const MeshBVH> bvh, float cell = 0.004f, float margin = 0.02f)
+      : bvh_(std::move(bvh)), cell_(cell), margin_(margin) {}
   const SdfGrid& grid() const;
   bool built() const;  // has a lookup built it yet?
 
  private:
   std::shared_ptr<const MeshBVH> bvh_;
+  float cell_, margin_;
   // A mutex and a flag rather than std::call_once, whose pthread_once would raise the module's glibc need to 2.34.
   mutable std::mutex mutex_;
   mutable std::atomic<bool> built_{false};

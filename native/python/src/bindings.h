@@ -25,6 +25,7 @@ void bind_train(pyb::module_& m);
 void bind_model(pyb::module_& m);
 void bind_trainers(pyb::module_& m);
 void bind_eval(pyb::module_& m);
+void bind_register(pyb::module_& m);
 
 // A numpy view of `data` (shape `shape`) that keeps `owner` alive. No copy.
 template <typename T>

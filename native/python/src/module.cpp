@@ -15,6 +15,7 @@ PYBIND11_MODULE(_perm, m) {
   perm::py::bind_model(m);
   perm::py::bind_trainers(m);
   perm::py::bind_eval(m);
+  perm::py::bind_register(m);
 
   m.def(
       "system_info",

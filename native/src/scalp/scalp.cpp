@@ -248,9 +248,9 @@ const SdfGrid& SdfGridOnDemand::grid() const {
   if (!built_.load(std::memory_order_relaxed)) {
     const float* lo = bvh_->bounds_min();
     const float* hi = bvh_->bounds_max();
-    const float m = 0.02f;
+    const float m = margin_;
     const float glo[3] = {lo[0] - m, lo[1] - m, lo[2] - m}, ghi[3] = {hi[0] + m, hi[1] + m, hi[2] + m};
-    grid_ = SdfGrid::build(*bvh_, glo, ghi, 0.004f);
+    grid_ = SdfGrid::build(*bvh_, glo, ghi, cell_);
     built_.store(true, std::memory_order_release);
   }
   return grid_;

@@ -1,0 +1,120 @@
+// Hair on any head: our template head (perm/scalp.h, the space every model lives in) registered onto a user's
+// triangle mesh, in the user's own frame and units.
+//
+//   user mesh --fit--> similarity (rotation, scale, translation) + a smooth displacement field of the template
+//   roots on the user's scalp --template_roots--> the same faces and barycentrics on the undeformed template
+//   template strands (M(θ, β, R) at those roots) --carry_strands--> the user's frame, roots exactly on the user's
+//   mesh, pushed out of the user's head with their segment lengths kept
+//
+// Registration: candidate orientations (the mesh's up axis +Z or +Y, four facings about it) each aligned by a
+// similarity ICP (closest points both ways, trimmed, Umeyama), the best kept; then a non-rigid fit of a deformation
+// graph on the template (Gaussian-blended node offsets, a smoothness term between neighbouring nodes, stiff to
+// soft), sampled on a regular grid. A full-body mesh (much taller than wide) is cut to its top 14 % first. The
+// user's scalp: the user faces whose closest point on the deformed template lies on its scalp, near and facing
+// the same way. Units: metres of the template; the user's own units for everything in the user frame.
+#pragma once
+
+#include <cstdint>
+#include <functional>
+#include <memory>
+#include <string>
+#include <vector>
+
+#include "perm/mesh.h"
+#include "perm/roots.h"
+
+namespace perm {
+
+class Head;
+class MeshBVH;
+struct SdfGrid;
+
+struct HeadFitOptions {
+  std::string units = "auto";       // "auto" | "m" | "cm" | "mm": the mesh's length unit (auto: from its size)
+  std::string up = "auto";          // "auto" | "z" | "y": the mesh's up axis (auto: both tried, the better fit kept)
+  std::vector<uint8_t> skin_faces;  // #F: 1 = may be the head's skin (a vertex group / face selection); empty: all
+  int rigid_iterations = 30;        // similarity ICP steps on the best orientation
+  int nonrigid_iterations = 8;      // deformation-graph steps (stiff to soft)
+  int nodes = 250;                  // deformation-graph nodes on the template
+  // Called between stages with a stage name and its share done (0..1); false cancels (std::runtime_error).
+  std::function<bool(const std::string& stage, double done)> progress;
+};
+
+// x_user = scale * R * x + t: the template frame (metres, +Z up, face -Y) to the user's.
+struct Similarity {
+  double R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+  double scale = 1;
+  double t[3] = {0, 0, 0};
+  void apply(const float* in, size_t n, float* out) const;          // template -> user
+  void apply_inverse(const float* in, size_t n, float* out) const;  // user -> template
+};
+
+// A displacement field in the template frame on a regular grid, trilinear; points outside it take the value at
+// the nearest grid point (a constant extension far from the head).
+struct DisplacementGrid {
+  float origin[3] = {0, 0, 0};
+  float cell = 0.01f;
+  int nx = 0, ny = 0, nz = 0;
+  std::vector<float> d;  // #nx*ny*nz*3, x fastest
+  void displace(const float* in, size_t n, float* out) const;  // out = in + d(in) (in may equal out)
+};
+
+struct HeadRegistration {
+  Similarity to_user;
+  DisplacementGrid field;   // the template's shape -> the user's, in the template frame
+  std::string units, up;    // detected or given: "m" / "cm" / "mm" (or "scaled" when auto found no unit), "z" / "y"
+  bool body = false;        // the mesh was a full body, cut to its head
+  double residual_median = 0, residual_p95 = 0;  // user units: deformed template scalp vertices to the user mesh
+  // Template points to the user's frame: to_user(p + field(p)).
+  void to_user_frame(const float* in, size_t n, float* out) const;
+  // One line: units, up, scale, residuals.
+  std::string describe() const;
+};
+
+class UserHead {
+ public:
+  UserHead();
+  ~UserHead();
+  UserHead(UserHead&&) noexcept;
+  UserHead& operator=(UserHead&&) noexcept;
+  UserHead(const UserHead&);
+
+  // Registers the template onto `mesh` (any frame, units, topology). std::invalid_argument names what is wrong
+  // with a mesh that cannot be a head (too few faces, non-finite, flat, no scalp found).
+  static UserHead fit(const Mesh& mesh, const Head& templ, const HeadFitOptions& options = {});
+  // A head directory as save() writes it: mesh.obj (the user's mesh as given) and registration.safetensors.
+  static UserHead load(const std::string& dir, const Head& templ);
+  void save(const std::string& dir) const;
+  // Whether dir holds a user head (registration.safetensors) rather than our own head.
+  static bool is_user_head_dir(const std::string& dir);
+
+  const Mesh& mesh() const { return mesh_; }
+  const std::vector<uint8_t>& scalp_faces() const { return scalp_; }  // #F: 1 = scalp
+  size_t num_scalp_faces() const;
+  double scalp_area() const;  // user units squared
+  const HeadRegistration& registration() const { return reg_; }
+  const MeshBVH& bvh() const;       // of the user's mesh, user frame
+  const SdfGrid& sdf_grid() const;  // of the user's mesh, built on first use (thread-safe)
+
+  // Roots over the user's scalp, uniform by area, deterministic in seed; normals interpolated. User frame.
+  RootSet sample_roots(size_t count, uint64_t seed = 0) const;
+  // The template-frame points of roots on the user's mesh #n*3: the same face and barycentrics on the template.
+  std::vector<float> template_roots(const float* roots, size_t n) const;
+  // Template strands, #strands*points*3 grown at template_roots(roots), in place to the user's frame: every point
+  // through to_user_frame, each strand shifted so its root is exactly roots[i], then pushed out of the user's head
+  // (follow the leader: a point inside is moved out along the distance gradient, the next segment keeps its length).
+  void carry_strands(float* pts, size_t strands, size_t points, const float* roots) const;
+
+ private:
+  Mesh mesh_;
+  std::vector<uint8_t> scalp_;
+  HeadRegistration reg_;
+  std::vector<float> deformed_template_;  // template vertices + field, template frame
+  std::shared_ptr<const Mesh> templ_mesh_;
+  struct Cache;
+  std::shared_ptr<Cache> cache_;  // BVHs and the SDF grid (rebuilt from the above)
+  void finish(const Head& templ);  // the deformed template, the BVHs, the SDF handle, the scalp index
+  void index_scalp();
+};
+
+}  // namespace perm

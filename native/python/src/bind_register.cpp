@@ -1,0 +1,117 @@
+// perm.UserHead: our template head registered onto any head mesh (perm/register.h).
+#include "bindings.h"
+#include "perm/register.h"
+#include "perm/scalp.h"
+
+namespace perm::py {
+
+namespace {
+
+pyb::dict registration_dict(const HeadRegistration& r) {
+  pyb::dict d;
+  d["units"] = r.units;
+  d["up"] = r.up;
+  d["body"] = r.body;
+  d["scale"] = r.to_user.scale;
+  d["rotation"] = std::vector<double>(r.to_user.R, r.to_user.R + 9);
+  d["translation"] = std::vector<double>(r.to_user.t, r.to_user.t + 3);
+  d["residual_median"] = r.residual_median;
+  d["residual_p95"] = r.residual_p95;
+  d["text"] = r.describe();
+  return d;
+}
+
+}  // namespace
+
+void bind_register(pyb::module_& m) {
+  pyb::class_<UserHead, std::shared_ptr<UserHead>>(m, "UserHead", R"doc(
+A user's head mesh with our template head registered onto it (any frame, units and topology): roots on its
+scalp, where they sit on our head, and strands carried from our head onto it. Points are float32 (N, 3) in the
+mesh's own frame and units.
+)doc")
+      .def_static(
+          "fit",
+          [](pyb::handle vertices, pyb::handle faces, std::shared_ptr<Head> templ, const std::string& units,
+             const std::string& up, pyb::object skin_faces, pyb::object progress) {
+            auto v = as_float_array(vertices, "vertices", 3);
+            auto f = pyb::array_t<int32_t, pyb::array::c_style | pyb::array::forcecast>::ensure(faces);
+            if (!f || f.ndim() != 2 || f.shape(1) != 3) throw pyb::value_error("faces: expected an int array (F, 3)");
+            Mesh mesh;
+            mesh.vertices.assign(v.data(), v.data() + v.size());
+            mesh.faces.assign(f.data(), f.data() + f.size());
+            HeadFitOptions o;
+            o.units = units;
+            o.up = up;
+            if (!skin_faces.is_none()) {
+              auto s = pyb::array_t<uint8_t, pyb::array::c_style | pyb::array::forcecast>::ensure(skin_faces);
+              if (!s || s.ndim() != 1) throw pyb::value_error("skin_faces: expected a bool/uint8 array (F,)");
+              o.skin_faces.assign(s.data(), s.data() + s.size());
+            }
+            if (!progress.is_none())
+              o.progress = [progress](const std::string& stage, double done) {
+                pyb::gil_scoped_acquire gil;
+                pyb::object r = progress(stage, done);
+                return r.is_none() || r.cast<bool>();
+              };
+            std::shared_ptr<UserHead> h;
+            {
+              pyb::gil_scoped_release rel;
+              h = std::make_shared<UserHead>(UserHead::fit(mesh, *templ, o));
+            }
+            return h;
+          },
+          pyb::arg("vertices"), pyb::arg("faces"), pyb::arg("template"), pyb::arg("units") = "auto",
+          pyb::arg("up") = "auto", pyb::arg("skin_faces") = pyb::none(), pyb::arg("progress") = pyb::none(),
+          "Register our head (template) onto a mesh: vertices float32 (V, 3), faces int (F, 3); units auto|m|cm|mm, "
+          "up auto|z|y; skin_faces (F,) limits it to the faces that may be skin (a vertex group); progress(stage, "
+          "done) may return False to cancel. ValueError names what is wrong with a mesh that cannot be a head.")
+      .def_static("load", [](const std::string& dir, std::shared_ptr<Head> templ) {
+            pyb::gil_scoped_release rel;
+            return std::make_shared<UserHead>(UserHead::load(dir, *templ));
+          }, pyb::arg("dir"), pyb::arg("template"), "A user-head directory written by save().")
+      .def("save", &UserHead::save, pyb::arg("dir"), pyb::call_guard<pyb::gil_scoped_release>(),
+           "Write mesh.obj (the mesh as given) and registration.safetensors into dir.")
+      .def_static("is_user_head_dir", &UserHead::is_user_head_dir, pyb::arg("dir"))
+      .def_property_readonly("registration", [](const UserHead& h) { return registration_dict(h.registration()); },
+                             "dict: units, up, body, scale, rotation (9), translation (3), residual_median, residual_p95, text")
+      .def_property_readonly("scalp_faces", [](const UserHead& h) {
+            std::vector<uint8_t> s = h.scalp_faces();
+            const pyb::ssize_t n = pyb::ssize_t(s.size());
+            return to_numpy(std::move(s), {n});
+          }, "uint8 (F,): 1 on the faces hair grows from")
+      .def_property_readonly("scalp_area", &UserHead::scalp_area, "in the mesh's units squared")
+      .def("sample_roots", [](const UserHead& h, size_t count, uint64_t seed) {
+            RootSet r;
+            {
+              pyb::gil_scoped_release rel;
+              r = h.sample_roots(count, seed);
+            }
+            const pyb::ssize_t n = pyb::ssize_t(r.size());
+            return pyb::make_tuple(to_numpy(std::move(r.positions), {n, 3}), to_numpy(std::move(r.normals), {n, 3}));
+          }, pyb::arg("count"), pyb::arg("seed") = 0, "(positions (N, 3), normals (N, 3)) on the user's scalp.")
+      .def("template_roots", [](const UserHead& h, pyb::handle roots) {
+            auto r = as_float_array(roots, "roots", 3);
+            std::vector<float> out;
+            {
+              pyb::gil_scoped_release rel;
+              out = h.template_roots(r.data(), size_t(r.shape(0)));
+            }
+            return to_numpy(std::move(out), {r.shape(0), 3});
+          }, pyb::arg("roots"), "Where roots on the user's mesh sit on our head (template frame, metres).")
+      .def("carry_strands", [](const UserHead& h, pyb::array_t<float, pyb::array::c_style> points, pyb::handle roots) {
+            auto r = as_float_array(roots, "roots", 3);
+            if (points.ndim() != 3 || points.shape(2) != 3 || points.shape(0) != r.shape(0))
+              throw pyb::value_error("carry_strands: points must be float32 (N, P, 3) with N = the roots' count");
+            if (!points.writeable()) throw pyb::value_error("carry_strands: points must be writeable");
+            float* p = points.mutable_data();
+            {
+              pyb::gil_scoped_release rel;
+              h.carry_strands(p, size_t(points.shape(0)), size_t(points.shape(1)), r.data());
+            }
+            return points;
+          }, pyb::arg("points"), pyb::arg("roots"),
+          "In place: template strands (N, P, 3) grown at template_roots(roots) to the user's frame, their roots "
+          "exactly at roots, pushed out of the user's head.");
+}
+
+}  // namespace perm::py

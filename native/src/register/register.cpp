@@ -1,0 +1,336 @@
+// Registration of our template head onto a user's mesh (perm/register.h): orientation candidates, similarity
+// ICP, a deformation graph, the displacement grid, the user's scalp.
+#include "perm/register.h"
+
+#include <Eigen/Dense>
+#include <algorithm>
+#include <cmath>
+#include <cstdio>
+#include <limits>
+#include <numeric>
+#include <stdexcept>
+#include <string>
+
+#include "perm/bvh.h"
+#include "perm/scalp.h"
+#include "register_detail.h"
+
+namespace perm {
+
+using register_detail::Vec3;
+
+// ---- Similarity, DisplacementGrid, HeadRegistration ---------------------------------------------------------
+
+void Similarity::apply(const float* in, size_t n, float* out) const {
+  for (size_t i = 0; i < n; ++i) {
+    const double x = in[3 * i], y = in[3 * i + 1], z = in[3 * i + 2];
+    for (int r = 0; r < 3; ++r) out[3 * i + r] = float(scale * (R[3 * r] * x + R[3 * r + 1] * y + R[3 * r + 2] * z) + t[r]);
+  }
+}
+
+void Similarity::apply_inverse(const float* in, size_t n, float* out) const {
+  for (size_t i = 0; i < n; ++i) {
+    const double x = (in[3 * i] - t[0]) / scale, y = (in[3 * i + 1] - t[1]) / scale, z = (in[3 * i + 2] - t[2]) / scale;
+    for (int c = 0; c < 3; ++c) out[3 * i + c] = float(R[c] * x + R[3 + c] * y + R[6 + c] * z);  // R^T
+  }
+}
+
+void DisplacementGrid::displace(const float* in, size_t n, float* out) const {
+  if (nx < 2 || ny < 2 || nz < 2) {
+    if (out != in) std::copy(in, in + 3 * n, out);
+    return;
+  }
+  const int dims[3] = {nx, ny, nz};
+#pragma omp parallel for schedule(static) if (n > 20000)
+  for (long long ii = 0; ii < (long long)n; ++ii) {
+    const size_t i = size_t(ii);
+    int c0[3];
+    float f[3];
+    for (int k = 0; k < 3; ++k) {
+      float u = (in[3 * i + size_t(k)] - origin[k]) / cell;
+      u = std::clamp(u, 0.f, float(dims[k] - 1));
+      c0[k] = std::min(int(u), dims[k] - 2);
+      f[k] = u - float(c0[k]);
+    }
+    float acc[3] = {0, 0, 0};
+    for (int dz = 0; dz < 2; ++dz)
+      for (int dy = 0; dy < 2; ++dy)
+        for (int dx = 0; dx < 2; ++dx) {
+          const float w = (dx ? f[0] : 1 - f[0]) * (dy ? f[1] : 1 - f[1]) * (dz ? f[2] : 1 - f[2]);
+          const size_t g = (size_t(c0[2] + dz) * size_t(ny) + size_t(c0[1] + dy)) * size_t(nx) + size_t(c0[0] + dx);
+          for (int k = 0; k < 3; ++k) acc[k] += w * d[3 * g + size_t(k)];
+        }
+    for (int k = 0; k < 3; ++k) out[3 * i + size_t(k)] = in[3 * i + size_t(k)] + acc[k];
+  }
+}
+
+void HeadRegistration::to_user_frame(const float* in, size_t n, float* out) const {
+  field.displace(in, n, out);
+  to_user.apply(out, n, out);
+}
+
+std::string HeadRegistration::describe() const {
+  char buf[320];
+  std::snprintf(buf, sizeof buf,
+                "units %s, up +%s%s, scale %.4g (template metres -> mesh units), residual median %.3g / p95 %.3g "
+                "(mesh units, scalp)",
+                units.c_str(), up.c_str(), body ? " (a full body: its head was used)" : "", to_user.scale,
+                residual_median, residual_p95);
+  return buf;
+}
+
+// ---- the fit --------------------------------------------------------------------------------------------------
+
+namespace {
+
+using namespace register_detail;
+
+void report(const HeadFitOptions& o, const char* stage, double done) {
+  if (o.progress && !o.progress(stage, done)) throw std::runtime_error("head fit: cancelled");
+}
+
+// Umeyama (1991): the similarity dst ~ s R src + t minimising the squared error over the pairs.
+Similarity umeyama(const std::vector<Vec3>& src, const std::vector<Vec3>& dst) {
+  const size_t n = src.size();
+  Eigen::Vector3d ms = Eigen::Vector3d::Zero(), md = Eigen::Vector3d::Zero();
+  for (size_t i = 0; i < n; ++i) {
+    ms += Eigen::Vector3d(src[i].x, src[i].y, src[i].z);
+    md += Eigen::Vector3d(dst[i].x, dst[i].y, dst[i].z);
+  }
+  ms /= double(n);
+  md /= double(n);
+  Eigen::Matrix3d S = Eigen::Matrix3d::Zero();
+  double var = 0;
+  for (size_t i = 0; i < n; ++i) {
+    const Eigen::Vector3d a = Eigen::Vector3d(src[i].x, src[i].y, src[i].z) - ms;
+    const Eigen::Vector3d b = Eigen::Vector3d(dst[i].x, dst[i].y, dst[i].z) - md;
+    S += b * a.transpose();
+    var += a.squaredNorm();
+  }
+  S /= double(n);
+  var /= double(n);
+  Eigen::JacobiSVD<Eigen::Matrix3d> svd(S, Eigen::ComputeFullU | Eigen::ComputeFullV);
+  Eigen::Matrix3d D = Eigen::Matrix3d::Identity();
+  if (svd.matrixU().determinant() * svd.matrixV().determinant() < 0) D(2, 2) = -1;
+  const Eigen::Matrix3d R = svd.matrixU() * D * svd.matrixV().transpose();
+  const double s = var > 0 ? (svd.singularValues().asDiagonal() * D).trace() / var : 1.0;
+  const Eigen::Vector3d t = md - s * R * ms;
+  Similarity out;
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) out.R[3 * r + c] = R(r, c);
+  out.scale = s;
+  for (int k = 0; k < 3; ++k) out.t[k] = t[k];
+  return out;
+}
+
+Vec3 apply(const Similarity& T, const Vec3& p) {
+  float a[3] = {p.x, p.y, p.z}, b[3];
+  T.apply(a, 1, b);
+  return {b[0], b[1], b[2]};
+}
+Vec3 apply_inverse(const Similarity& T, const Vec3& p) {
+  float a[3] = {p.x, p.y, p.z}, b[3];
+  T.apply_inverse(a, 1, b);
+  return {b[0], b[1], b[2]};
+}
+
+double median_in_place(std::vector<double>& v) {
+  if (v.empty()) return 0;
+  std::nth_element(v.begin(), v.begin() + long(v.size() / 2), v.end());
+  return v[v.size() / 2];
+}
+
+// One similarity ICP step: closest points both ways, pairs farther than 2.5x the median dropped. Returns the
+// trimmed mean distance in template units.
+double icp_step(Similarity& T, const std::vector<Vec3>& tpl, const MeshBVH& tpl_bvh, const std::vector<Vec3>& usr,
+                const MeshBVH& usr_bvh, bool update) {
+  std::vector<Vec3> src, dst;
+  std::vector<double> dist;
+  src.reserve(tpl.size() + usr.size());
+  dst.reserve(tpl.size() + usr.size());
+  dist.reserve(tpl.size() + usr.size());
+  for (const Vec3& p : tpl) {  // template -> user
+    const Vec3 q = apply(T, p);
+    const float a[3] = {q.x, q.y, q.z};
+    const ClosestPoint c = usr_bvh.closest_point(a);
+    src.push_back(p);
+    dst.push_back({c.point[0], c.point[1], c.point[2]});
+    dist.push_back(c.distance / T.scale);
+  }
+  for (const Vec3& u : usr) {  // user -> template
+    const Vec3 q = apply_inverse(T, u);
+    const float a[3] = {q.x, q.y, q.z};
+    const ClosestPoint c = tpl_bvh.closest_point(a);
+    src.push_back({c.point[0], c.point[1], c.point[2]});
+    dst.push_back(u);
+    dist.push_back(c.distance);
+  }
+  std::vector<double> sorted = dist;
+  const double cut = 2.5 * std::max(median_in_place(sorted), 1e-6);
+  std::vector<Vec3> s2, d2;
+  double sum = 0;
+  for (size_t i = 0; i < dist.size(); ++i)
+    if (dist[i] <= cut) s2.push_back(src[i]), d2.push_back(dst[i]), sum += dist[i];
+  if (s2.size() < 16) return std::numeric_limits<double>::infinity();
+  if (update) T = umeyama(s2, d2);
+  return sum / double(s2.size());
+}
+
+// The rotation (user -> template axes) of a candidate: the mesh's up axis to +Z, then `quarter` quarter turns
+// about +Z.
+Eigen::Matrix3d candidate_rotation(char up, int quarter) {
+  Eigen::Matrix3d U;
+  if (up == 'y')
+    U << 1, 0, 0, 0, 0, -1, 0, 1, 0;  // (x, y, z) -> (x, -z, y): +Y up, face +Z -> +Z up, face -Y
+  else
+    U.setIdentity();
+  const double a = M_PI / 2 * quarter;
+  Eigen::Matrix3d Z;
+  Z << std::cos(a), -std::sin(a), 0, std::sin(a), std::cos(a), 0, 0, 0, 1;
+  return Z * U;
+}
+
+}  // namespace
+
+UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions& o) {
+  mesh.validate("head mesh");
+  const size_t F = mesh.num_faces();
+  if (F < 64) throw std::invalid_argument("head mesh: " + std::to_string(F) + " triangles cannot be a head (at least 64)");
+  if (F > 5000000)
+    throw std::invalid_argument("head mesh: " + std::to_string(F) + " triangles (at most 5,000,000: decimate it first)");
+  for (float v : mesh.vertices)
+    if (!std::isfinite(v)) throw std::invalid_argument("head mesh: a vertex coordinate is not finite");
+  if (!o.skin_faces.empty() && o.skin_faces.size() != F)
+    throw std::invalid_argument("head fit: skin_faces has " + std::to_string(o.skin_faces.size()) + " entries, the mesh " +
+                                std::to_string(F) + " faces");
+  if (o.units != "auto" && o.units != "m" && o.units != "cm" && o.units != "mm")
+    throw std::invalid_argument("head fit: units must be auto, m, cm or mm (got '" + o.units + "')");
+  if (o.up != "auto" && o.up != "z" && o.up != "y")
+    throw std::invalid_argument("head fit: up must be auto, z or y (got '" + o.up + "')");
+  report(o, "preparing", 0);
+
+  // Candidate skin faces and their area.
+  std::vector<uint8_t> skin(F, 1);
+  if (!o.skin_faces.empty()) skin = o.skin_faces;
+  double area = 0;
+  for (size_t f = 0; f < F; ++f)
+    if (skin[f]) area += triangle_area(mesh, f);
+  if (!(area > 0)) throw std::invalid_argument("head mesh: the skin faces have no area");
+
+  const Mesh& tm = templ.mesh();
+  const double t_diag = bbox_diagonal(tm.vertices);
+  // Template samples for the ICP: every k-th vertex.
+  std::vector<Vec3> tpl_pts;
+  for (size_t v = 0; v < tm.num_vertices(); v += std::max<size_t>(1, tm.num_vertices() / 2500))
+    tpl_pts.push_back({tm.vertices[3 * v], tm.vertices[3 * v + 1], tm.vertices[3 * v + 2]});
+
+  HeadRegistration best_reg;
+  double best = std::numeric_limits<double>::infinity();
+  std::vector<uint8_t> best_region;
+  const std::vector<char> ups = o.up == "auto" ? std::vector<char>{'z', 'y'} : std::vector<char>{o.up[0]};
+  int tried = 0;
+  for (char up : ups) {
+    // The mesh's up axis in its own coordinates, and whether it is a full body (much taller than wide).
+    const int up_axis = up == 'y' ? 1 : 2;
+    float lo[3], hi[3];
+    face_bbox(mesh, skin, lo, hi);
+    const double height = hi[up_axis] - lo[up_axis];
+    double width = 0;
+    for (int k = 0; k < 3; ++k)
+      if (k != up_axis) width = std::max(width, double(hi[k] - lo[k]));
+    std::vector<uint8_t> region = skin;
+    const bool body = width > 0 && height > 2.2 * width;
+    if (body)  // the head: the top 14 % of the body
+      for (size_t f = 0; f < F; ++f)
+        if (region[f] && face_centroid(mesh, f)[up_axis] < hi[up_axis] - 0.14 * height) region[f] = 0;
+    Mesh sub = submesh(mesh, region);
+    if (sub.num_faces() < 32) continue;
+    const MeshBVH usr_bvh(sub);
+    const std::vector<Vec3> usr_pts = sample_surface(sub, 2500, 7);
+    float slo[3], shi[3];
+    face_bbox(sub, std::vector<uint8_t>(sub.num_faces(), 1), slo, shi);
+    const double u_diag = std::sqrt(double(shi[0] - slo[0]) * (shi[0] - slo[0]) + double(shi[1] - slo[1]) * (shi[1] - slo[1]) +
+                                    double(shi[2] - slo[2]) * (shi[2] - slo[2]));
+    if (!(u_diag > 0)) continue;
+    const double s0 = u_diag / t_diag;  // template metres -> mesh units (the ICP refines it)
+    for (int quarter = 0; quarter < 4; ++quarter) {
+      report(o, "orientation", double(tried++) / double(4 * ups.size()));
+      // user = s R^T (template) + t, with R the candidate's user -> template rotation.
+      const Eigen::Matrix3d Rc = candidate_rotation(up, quarter).transpose();
+      Similarity T;
+      for (int r = 0; r < 3; ++r)
+        for (int c = 0; c < 3; ++c) T.R[3 * r + c] = Rc(r, c);
+      T.scale = s0;
+      float tlo[3], thi[3];
+      face_bbox(tm, std::vector<uint8_t>(tm.num_faces(), 1), tlo, thi);
+      const Vec3 tc{0.5f * (tlo[0] + thi[0]), 0.5f * (tlo[1] + thi[1]), 0.5f * (tlo[2] + thi[2])};
+      const Vec3 mc = apply(T, tc);
+      T.t[0] = 0.5 * (slo[0] + shi[0]) - mc.x, T.t[1] = 0.5 * (slo[1] + shi[1]) - mc.y, T.t[2] = 0.5 * (slo[2] + shi[2]) - mc.z;
+      double err = 0;
+      for (int it = 0; it < 12; ++it) err = icp_step(T, tpl_pts, templ.bvh(), usr_pts, usr_bvh, true);
+      err = icp_step(T, tpl_pts, templ.bvh(), usr_pts, usr_bvh, false);
+      if (err < best) {
+        best = err;
+        best_reg = HeadRegistration{};
+        best_reg.to_user = T;
+        best_reg.up = std::string(1, up);
+        best_reg.body = body;
+        best_region = region;
+      }
+    }
+  }
+  if (best_region.empty() || !std::isfinite(best))
+    throw std::invalid_argument("head mesh: no orientation of our head fits it (is it a head?)");
+
+  // Refine the best orientation.
+  Mesh sub = submesh(mesh, best_region);
+  const MeshBVH usr_bvh(sub);
+  const std::vector<Vec3> usr_pts = sample_surface(sub, 4000, 11);
+  HeadRegistration reg = best_reg;
+  for (int it = 0; it < o.rigid_iterations; ++it) {
+    report(o, "rigid", double(it) / std::max(1, o.rigid_iterations));
+    icp_step(reg.to_user, tpl_pts, templ.bvh(), usr_pts, usr_bvh, true);
+  }
+  const double s = reg.to_user.scale;
+  if (o.units != "auto") {
+    reg.units = o.units;
+  } else {
+    // Our head is an average adult's: a scale near 1, 100 or 1000 names the mesh's unit.
+    reg.units = "scaled";
+    for (const auto& [u, f] : {std::pair<const char*, double>{"m", 1.0}, {"cm", 100.0}, {"mm", 1000.0}})
+      if (s > 0.6 * f && s < 1.6 * f) reg.units = u;
+  }
+
+  // The deformation graph (template frame): nodes by farthest-point sampling of the template's vertices.
+  report(o, "non-rigid", 0);
+  reg.field = fit_displacement(tm, templ.vertex_normals(), reg.to_user, sub, usr_bvh, o, [&](double d) {
+    report(o, "non-rigid", d);
+  });
+
+  UserHead h;
+  h.mesh_ = mesh;
+  h.reg_ = reg;
+  h.templ_mesh_ = std::make_shared<Mesh>(tm);
+  h.finish(templ);
+  // The user's scalp: faces whose closest point on the deformed template is on its scalp, near it and facing
+  // the same way.
+  report(o, "scalp", 0);
+  h.scalp_ = transfer_scalp(mesh, best_region, h.reg_.to_user, h.deformed_template_, tm, templ.num_scalp_faces());
+  h.index_scalp();
+  if (h.num_scalp_faces() == 0) throw std::invalid_argument("head mesh: no part of it lies where our head's scalp does");
+  // Residual: the deformed template's scalp vertices to the user's mesh (user units).
+  std::vector<double> res;
+  for (size_t f = 0; f < templ.num_scalp_faces(); f += 3) {
+    const int32_t v = tm.faces[3 * f];
+    float p[3];
+    h.reg_.to_user_frame(&tm.vertices[3 * size_t(v)], 1, p);
+    res.push_back(usr_bvh.closest_point(p).distance);
+  }
+  std::sort(res.begin(), res.end());
+  h.reg_.residual_median = res.empty() ? 0 : res[res.size() / 2];
+  h.reg_.residual_p95 = res.empty() ? 0 : res[size_t(0.95 * double(res.size() - 1))];
+  report(o, "done", 1);
+  return h;
+}
+
+}  // namespace perm
