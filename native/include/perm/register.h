@@ -6,7 +6,7 @@
 //   template strands (M(θ, β, R) at those roots) --carry_strands--> the user's frame, roots exactly on the user's
 //   mesh, pushed out of the user's head with their segment lengths kept
 //
-// Registration: candidate orientations (the mesh's up axis +Z or +Y, four facings about it) each aligned by a
+// Registration: candidate orientations (the mesh's up axis +Z or +Y, twelve facings about it) each aligned by a
 // similarity ICP (closest points both ways, trimmed, Umeyama), the best kept; then a non-rigid fit of a deformation
 // graph on the template (Gaussian-blended node offsets, a smoothness term between neighbouring nodes, stiff to
 // soft), sampled on a regular grid. A full-body mesh (much taller than wide) is cut to its top 14 % first. The
@@ -65,6 +65,10 @@ struct HeadRegistration {
   std::string units, up;    // detected or given: "m" / "cm" / "mm" (or "scaled" when auto found no unit), "z" / "y"
   bool body = false;        // the mesh was a full body, cut to its head
   double residual_median = 0, residual_p95 = 0;  // user units: deformed template scalp vertices to the user mesh
+  double rigid_residual = 0;  // template metres: the trimmed mean distance of the best similarity (before the field)
+  // Degrees: the mean angle between our scalp's normals (after the similarity) and the user's surface normals at
+  // the closest points. Small on any rounded head (a sphere too); large where the mesh is flat-faced (a box).
+  double normal_deviation = 0;
   // Template points to the user's frame: to_user(p + field(p)).
   void to_user_frame(const float* in, size_t n, float* out) const;
   // One line: units, up, scale, residuals.

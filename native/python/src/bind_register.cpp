@@ -17,6 +17,7 @@ pyb::dict registration_dict(const HeadRegistration& r) {
   d["translation"] = std::vector<double>(r.to_user.t, r.to_user.t + 3);
   d["residual_median"] = r.residual_median;
   d["residual_p95"] = r.residual_p95;
+  d["rigid_residual"] = r.rigid_residual;
   d["text"] = r.describe();
   return d;
 }

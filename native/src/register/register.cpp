@@ -73,9 +73,9 @@ std::string HeadRegistration::describe() const {
   char buf[320];
   std::snprintf(buf, sizeof buf,
                 "units %s, up +%s%s, scale %.4g (template metres -> mesh units), residual median %.3g / p95 %.3g "
-                "(mesh units, scalp)",
+                "(mesh units, scalp), rigid %.1f mm, normals %.1f deg",
                 units.c_str(), up.c_str(), body ? " (a full body: its head was used)" : "", to_user.scale,
-                residual_median, residual_p95);
+                residual_median, residual_p95, 1000 * rigid_residual, normal_deviation);
   return buf;
 }
 
@@ -168,23 +168,26 @@ double icp_step(Similarity& T, const std::vector<Vec3>& tpl, const MeshBVH& tpl_
   std::vector<double> sorted = dist;
   const double cut = 2.5 * std::max(median_in_place(sorted), 1e-6);
   std::vector<Vec3> s2, d2;
-  double sum = 0;
   for (size_t i = 0; i < dist.size(); ++i)
-    if (dist[i] <= cut) s2.push_back(src[i]), d2.push_back(dst[i]), sum += dist[i];
+    if (dist[i] <= cut) s2.push_back(src[i]), d2.push_back(dst[i]);
   if (s2.size() < 16) return std::numeric_limits<double>::infinity();
   if (update) T = umeyama(s2, d2);
-  return sum / double(s2.size());
+  // The score: the mean of the closest 90 % (a fixed share, so that candidates compare fairly).
+  std::sort(sorted.begin(), sorted.end());
+  const size_t keep = std::max<size_t>(1, sorted.size() * 9 / 10);
+  return std::accumulate(sorted.begin(), sorted.begin() + long(keep), 0.0) / double(keep);
 }
 
-// The rotation (user -> template axes) of a candidate: the mesh's up axis to +Z, then `quarter` quarter turns
-// about +Z.
-Eigen::Matrix3d candidate_rotation(char up, int quarter) {
+// The rotation (user -> template axes) of a candidate: the mesh's up axis to +Z, then a turn of `step` x 30
+// degrees about +Z (a head is round enough that ICP from a start 45 degrees off can settle in the wrong turn).
+constexpr int kTurns = 12;
+Eigen::Matrix3d candidate_rotation(char up, int step) {
   Eigen::Matrix3d U;
   if (up == 'y')
     U << 1, 0, 0, 0, 0, -1, 0, 1, 0;  // (x, y, z) -> (x, -z, y): +Y up, face +Z -> +Z up, face -Y
   else
     U.setIdentity();
-  const double a = M_PI / 2 * quarter;
+  const double a = 2 * M_PI / kTurns * step;
   Eigen::Matrix3d Z;
   Z << std::cos(a), -std::sin(a), 0, std::sin(a), std::cos(a), 0, 0, 0, 1;
   return Z * U;
@@ -253,8 +256,8 @@ UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions
                                     double(shi[2] - slo[2]) * (shi[2] - slo[2]));
     if (!(u_diag > 0)) continue;
     const double s0 = u_diag / t_diag;  // template metres -> mesh units (the ICP refines it)
-    for (int quarter = 0; quarter < 4; ++quarter) {
-      report(o, "orientation", double(tried++) / double(4 * ups.size()));
+    for (int quarter = 0; quarter < kTurns; ++quarter) {
+      report(o, "orientation", double(tried++) / double(kTurns * ups.size()));
       // user = s R^T (template) + t, with R the candidate's user -> template rotation.
       const Eigen::Matrix3d Rc = candidate_rotation(up, quarter).transpose();
       Similarity T;
@@ -267,7 +270,7 @@ UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions
       const Vec3 mc = apply(T, tc);
       T.t[0] = 0.5 * (slo[0] + shi[0]) - mc.x, T.t[1] = 0.5 * (slo[1] + shi[1]) - mc.y, T.t[2] = 0.5 * (slo[2] + shi[2]) - mc.z;
       double err = 0;
-      for (int it = 0; it < 12; ++it) err = icp_step(T, tpl_pts, templ.bvh(), usr_pts, usr_bvh, true);
+      for (int it = 0; it < 8; ++it) err = icp_step(T, tpl_pts, templ.bvh(), usr_pts, usr_bvh, true);
       err = icp_step(T, tpl_pts, templ.bvh(), usr_pts, usr_bvh, false);
       if (err < best) {
         best = err;
@@ -290,6 +293,28 @@ UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions
   for (int it = 0; it < o.rigid_iterations; ++it) {
     report(o, "rigid", double(it) / std::max(1, o.rigid_iterations));
     icp_step(reg.to_user, tpl_pts, templ.bvh(), usr_pts, usr_bvh, true);
+  }
+  reg.rigid_residual = icp_step(reg.to_user, tpl_pts, templ.bvh(), usr_pts, usr_bvh, false);
+  {
+    double sum = 0;
+    size_t count = 0;
+    const std::vector<float>& tn = templ.vertex_normals();
+    for (size_t f = 0; f < templ.num_scalp_faces(); f += 2) {
+      const size_t v = size_t(tm.faces[3 * f]);
+      float q[3];
+      reg.to_user.apply(&tm.vertices[3 * v], 1, q);
+      const ClosestPoint c = usr_bvh.closest_point(q);
+      if (c.face < 0) continue;
+      float un[3];
+      triangle_normal(sub, size_t(c.face), un);
+      double dot = 0;
+      for (int r = 0; r < 3; ++r)
+        dot += (reg.to_user.R[3 * r] * tn[3 * v] + reg.to_user.R[3 * r + 1] * tn[3 * v + 1] +
+                reg.to_user.R[3 * r + 2] * tn[3 * v + 2]) * un[r];
+      sum += std::acos(std::clamp(dot, -1.0, 1.0)) * 180.0 / M_PI;
+      ++count;
+    }
+    reg.normal_deviation = count ? sum / double(count) : 180.0;
   }
   const double s = reg.to_user.scale;
   if (o.units != "auto") {
@@ -329,6 +354,19 @@ UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions
   std::sort(res.begin(), res.end());
   h.reg_.residual_median = res.empty() ? 0 : res[res.size() / 2];
   h.reg_.residual_p95 = res.empty() ? 0 : res[size_t(0.95 * double(res.size() - 1))];
+  // Plausibility: a head matches ours to well within a centimetre over its scalp, and has a scalp of a head's size.
+  const double fit_cm = 100 * h.reg_.residual_p95 / s, scalp_ratio = h.scalp_area() / (s * s) / templ.scalp_area();
+  if (h.reg_.normal_deviation > 25)
+    throw std::invalid_argument("head mesh: it does not look like a head: its surface turns unlike a head's (" +
+                                std::to_string(int(h.reg_.normal_deviation)) +
+                                " degrees from our scalp's normals on average; a head, even a round cartoon one, "
+                                "stays under 25)");
+  if (fit_cm > 1.5)
+    throw std::invalid_argument("head mesh: it does not look like a head: our head's scalp fits it only to " +
+                                std::to_string(fit_cm).substr(0, 4) + " cm (95th percentile; a head fits to < 1.5 cm)");
+  if (scalp_ratio < 0.4)
+    throw std::invalid_argument("head mesh: only " + std::to_string(int(100 * scalp_ratio)) +
+                                " % of a scalp found on it (is it a whole head, and is the skin selection right?)");
   report(o, "done", 1);
   return h;
 }

@@ -180,6 +180,11 @@ void UserHead::carry_strands(float* pts, size_t strands, size_t points, const fl
       const float nl = std::sqrt(nseg[0] * nseg[0] + nseg[1] * nseg[1] + nseg[2] * nseg[2]);
       if (nl > 0)
         for (int k = 0; k < 3; ++k) cur[k] = prev[k] + nseg[k] * (len / nl);
+      // Keeping the length can tip it back in where the strand runs into the head: then out again, longer.
+      const float d2 = sdf.sample(cur, g);
+      const float g2 = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
+      if (d2 < margin && g2 > 0)
+        for (int k = 0; k < 3; ++k) cur[k] += (margin - d2) * g[k] / g2;
       // The rest of the strand moves with this point, so the shape beyond it is kept.
       const float moved[3] = {cur[0] - (prev[0] + seg[0]), cur[1] - (prev[1] + seg[1]), cur[2] - (prev[2] + seg[2])};
       for (size_t r = q + 1; r < points; ++r)
