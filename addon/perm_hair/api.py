@@ -33,8 +33,9 @@ def _params(**kw):
 
 def generate(surface=None, name="Perm Hair", **params):
     """A new Perm hair object (HairParams fields as keywords: seed_theta, seed_beta, truncation, roots,
-    points, radius, theta_sliders, beta_sliders, model_path, smooth_k...). surface: our head object, or None
-    to import it (reused when the scene already has one)."""
+    points, radius, theta_sliders, beta_sliders, model_path, smooth_k...). surface: a head mesh object (ours, or
+    any head or character mesh: registered onto ours and cached), or None for our head (imported, or reused
+    when the scene already has one)."""
     p = _params(**params)
     if surface is None:
         surface = next((o for o in bpy.context.scene.objects if scene.is_our_head(o)), None)

@@ -41,9 +41,12 @@ def is_perm_hair(obj):
 
 
 def _engine(obj):
+    """The object's engine, on the head its surface is (ours, or a registered user mesh)."""
     key = obj.get("perm_uid") or obj.name
     if key not in _engines:
-        _engines[key] = core_engine.HairEngine()
+        surface = _surface(obj)
+        _engines[key] = core_engine.HairEngine(scene.head_of(surface) if surface is not None and scene.is_head(surface)
+                                               else None)
     return _engines[key]
 
 
@@ -183,7 +186,7 @@ def regenerate(obj, changed=None, subset=None, theta=None, beta=None, origin="st
     key = [int(k) for k in obj.get("perm_roots_key", (0, 0))]
     eng = _engine(obj)
     if changed & {"roots", "root_seed"} or key != [params.roots, params.root_seed]:
-        roots, _ = core_engine.sample_roots(params.roots, params.root_seed)
+        roots, _ = core_engine.sample_roots(params.roots, params.root_seed, head=eng.head)
         key = [params.roots, params.root_seed]
     th, be, bases, note, params = _latents_for(obj, entry, params, changed, theta, beta, origin)
     eng.set_roots(roots)
@@ -231,8 +234,9 @@ def _update_guides(obj, result, params):
 
 def create(params=None, surface=None, name="Perm Hair", collection=None, theta=None, beta=None,
            origin="interpolation"):
-    """A new Perm hair object attached to `surface` (our head; imported when None). theta / beta: its base
-    latents (origin names what made them), else its seeds'. Raises on bad input."""
+    """A new Perm hair object attached to `surface`: our head (imported when None) or any head mesh (registered
+    onto ours, core.heads). theta / beta: its base latents (origin names what made them), else its seeds'.
+    Raises ValueError / RuntimeError on bad input (a mesh that is no head says why)."""
     if native.load() is None:
         raise RuntimeError(native.status())
     params = (params or HairParams()).validate()
@@ -240,9 +244,9 @@ def create(params=None, surface=None, name="Perm Hair", collection=None, theta=N
     collection = collection or bpy.context.scene.collection
     if surface is None:
         surface = scene.import_head(head_dir(), collection)
-    elif not scene.is_our_head(surface):
-        raise ValueError("Perm hair grows on our head only: %r is not it (add one with Add Perm Hair)" % surface.name)
-    roots, _ = core_engine.sample_roots(params.roots, params.root_seed)
+    # Our head, or any mesh: registered (once, cached) so the model's hair lands on it.
+    head = scene.head_of(surface) if scene.is_our_head(surface) else scene.make_head(surface)
+    roots, _ = core_engine.sample_roots(params.roots, params.root_seed, head=head)
     # Latents given (an interpolation) become the new object's bases, with its sliders at 0.
     if theta is not None:
         params.theta_sliders = [0.0] * len(params.theta_sliders)
@@ -252,7 +256,7 @@ def create(params=None, surface=None, name="Perm Hair", collection=None, theta=N
              beta_base(entry, params) if beta is None else np.asarray(beta, np.float32),
              SEED if theta is None else origin, SEED if beta is None else origin)
     th, be = with_theta_sliders(entry, bases[0], params), with_beta_sliders(entry, bases[1], params)
-    eng = core_engine.HairEngine()
+    eng = core_engine.HairEngine(head)
     eng.set_roots(roots)
     result = eng.generate(params, theta=th, beta=be, guides=params.show_guides)
     obj = curves.make_curves(name, result.positions, result.sizes, radius=params.radius, collection=collection)

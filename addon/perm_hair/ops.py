@@ -42,7 +42,7 @@ class _HairOp:
 
 
 class PERM_OT_add_hair(bpy.types.Operator):
-    """Add Perm hair on our head (the selected head, or a new one from assets/head)"""
+    """Add Perm hair on the selected mesh (any head or character: our head is registered onto it), or on our head"""
     bl_idname = "perm.add_hair"
     bl_label = "Perm Hair"
     bl_options = {"REGISTER", "UNDO"}
@@ -58,7 +58,8 @@ class PERM_OT_add_hair(bpy.types.Operator):
             self.report({"ERROR"}, native.status())
             return {"CANCELLED"}
         sel = context.active_object
-        surface = sel if scene.is_our_head(sel) else None
+        # The selected mesh, whatever it is (our head, a user's head or character); nothing selected: ours.
+        surface = sel if sel is not None and sel.type == "MESH" else None
         try:
             obj = api.generate(seed_theta=self.seed_theta, seed_beta=self.seed_beta, roots=self.roots,
                                points=self.points, model_path=bpy.path.abspath(self.model_path) if self.model_path else "",
@@ -66,6 +67,8 @@ class PERM_OT_add_hair(bpy.types.Operator):
         except ERRORS as err:
             self.report({"ERROR"}, str(err))
             return {"CANCELLED"}
+        if surface is not None and not scene.is_our_head(surface):
+            self.report({"INFO"}, "Perm Hair on %s: %s" % (surface.name, scene.head_of(surface).text))
         for o in context.view_layer.objects:
             o.select_set(False)
         obj.select_set(True)

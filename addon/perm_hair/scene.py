@@ -1,9 +1,15 @@
-"""Our head in the scene and where roots sit on it (bpy layer).
+"""The heads in the scene and where roots sit on them (bpy layer): ours, or any mesh the user selects.
 
 The head comes from ``assets/head/head.obj`` (Blender frame already: no axis conversion). Its uv is the
 rescaled spherical scalp uv, injective on the scalp faces only (faces 0..scalp_triangle_count-1), so we add a
 UV map ``perm_scalp`` where the non-scalp faces are moved to u + 2: there the scalp's uv is unique, as
 "Deform Curves on Surface" needs. Objects we add carry ``obj["perm_head"] = 1``.
+
+Any other mesh becomes a head through core.heads.register (our head registered onto it, cached by a hash of
+the mesh): its triangles in object space, the faces of a vertex group "Head" as the skin to fit (optional, for
+characters), and of a vertex group "Scalp" as where hair grows (optional, else the scalp found). It gets a
+``perm_scalp`` UV map too: every vertex's uv is our scalp's uv at the place it maps to on our head (injective
+over the scalp), faces off the scalp moved to u + 2; ``obj["perm_head_key"]`` names its registration.
 """
 import json
 import os
@@ -16,6 +22,105 @@ UV_MAP = "perm_scalp"
 
 def is_our_head(obj):
     return obj is not None and obj.type == "MESH" and bool(obj.get("perm_head", 0)) and UV_MAP in obj.data.uv_layers
+
+
+def is_head(obj):
+    """Our head, or a mesh registered as a head (it has a registration key and the scalp UV map)."""
+    return is_our_head(obj) or (obj is not None and obj.type == "MESH" and bool(obj.get("perm_head_key")) and
+                                UV_MAP in obj.data.uv_layers)
+
+
+def head_of(obj):
+    """The core.heads head of a surface object (ours when it is our head). A registration missing from the cache
+    (a file from another machine) is made again from the mesh."""
+    from .core import heads
+    if is_our_head(obj):
+        return heads.ours()
+    try:
+        return heads.get(obj.get("perm_head_key"))
+    except KeyError:
+        return make_head(obj)
+
+
+def _triangles(obj):
+    """(vertices (V, 3) float32 object space, triangles (T, 3) int32, their polygons (T,) int32)."""
+    mesh = obj.data
+    mesh.calc_loop_triangles()
+    nt = len(mesh.loop_triangles)
+    tri = np.empty(nt * 3, np.int32)
+    poly = np.empty(nt, np.int32)
+    mesh.loop_triangles.foreach_get("vertices", tri)
+    mesh.loop_triangles.foreach_get("polygon_index", poly)
+    co = np.empty(len(mesh.vertices) * 3, np.float32)
+    mesh.vertices.foreach_get("co", co)
+    return co.reshape(-1, 3), tri.reshape(-1, 3), poly
+
+
+def _group_triangles(obj, name, tri):
+    """(T,) uint8: triangles whose three vertices are in vertex group `name` with weight >= 0.5; None without it."""
+    group = obj.vertex_groups.get(name)
+    if group is None:
+        return None
+    inside = np.zeros(len(obj.data.vertices), bool)
+    for v in obj.data.vertices:
+        for g in v.groups:
+            if g.group == group.index and g.weight >= 0.5:
+                inside[v.index] = True
+    return inside[tri].all(1).astype(np.uint8)
+
+
+def make_head(obj, progress=None):
+    """Register our head onto the mesh object `obj` (cached) and give it the perm_scalp UV map. Returns the
+    core.heads head; ValueError / RuntimeError say what is wrong (no head, an empty Scalp group)."""
+    from .core import heads
+    if obj is None or obj.type != "MESH":
+        raise ValueError("Perm hair grows on a mesh: %r is not one" % getattr(obj, "name", obj))
+    co, tri, poly = _triangles(obj)
+    if len(tri) == 0:
+        raise ValueError("%s: the mesh has no faces" % obj.name)
+    skin = _group_triangles(obj, "Head", tri)
+    scalp = _group_triangles(obj, "Scalp", tri)
+    if scalp is not None and not scalp.any():
+        raise ValueError("%s: the vertex group 'Scalp' holds no whole face (weights >= 0.5)" % obj.name)
+    h = heads.register(co, tri, skin_faces=skin, scalp_faces=scalp, progress=progress)
+    if obj.get("perm_head_key") != h.key or UV_MAP not in obj.data.uv_layers:
+        _add_scalp_uv(obj, h, co, tri, poly)
+        obj["perm_head_key"] = h.key
+    return h
+
+
+def _add_scalp_uv(obj, h, co, tri, poly):
+    perm = native_module()
+    templ = heads_template()
+    uvw = templ.cartesian_to_spherical(h.user.template_roots(co))
+    uv = perm.rescale_uv(np.ascontiguousarray(uvw[:, :2]), templ.scalp_bounds)
+    scalp_tri = np.asarray(h.user.scalp_faces, bool)
+    mesh = obj.data
+    scalp_poly = np.zeros(len(mesh.polygons), bool)
+    scalp_poly[poly[scalp_tri]] = True
+    loop_v = np.empty(len(mesh.loops), np.int32)
+    mesh.loops.foreach_get("vertex_index", loop_v)
+    starts = np.empty(len(mesh.polygons), np.int32)
+    totals = np.empty(len(mesh.polygons), np.int32)
+    mesh.polygons.foreach_get("loop_start", starts)
+    mesh.polygons.foreach_get("loop_total", totals)
+    loop_uv = uv[loop_v].copy()
+    off = np.zeros(len(mesh.loops), bool)
+    for i in np.flatnonzero(~scalp_poly):
+        off[starts[i]:starts[i] + totals[i]] = True
+    loop_uv[off, 0] += 2.0
+    layer = mesh.uv_layers.get(UV_MAP) or mesh.uv_layers.new(name=UV_MAP)
+    layer.data.foreach_set("uv", loop_uv.astype(np.float32).ravel())
+
+
+def native_module():
+    from .core import native
+    return native.load()
+
+
+def heads_template():
+    from .core import heads
+    return heads.ours().head
 
 
 def import_head(head_dir, collection=None, name="Perm Head"):

@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/assets.h"
 #include "commands.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
@@ -17,7 +18,7 @@ namespace perm::cli {
 namespace {
 
 struct EvalArgs {
-  std::string model, json, head = std::string(PERM_SOURCE_DIR) + "/assets/head";
+  std::string model, json, head = perm::default_head_dir();
   train::EvalOptions opt;
   bool quiet = false;
 };

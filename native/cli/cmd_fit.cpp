@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/assets.h"
 #include "cli_latents.h"
 #include "commands.h"
 #include "perm/fit.h"
@@ -21,7 +22,6 @@
 namespace perm::cli {
 namespace {
 
-std::string default_head_dir() { return std::string(PERM_SOURCE_DIR) + "/assets/head"; }
 
 std::vector<float> parse_floats(const std::string& s, const char* what) {
   std::vector<float> v;

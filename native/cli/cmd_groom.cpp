@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/assets.h"
 #include "commands.h"
 #include "perm/codec.h"
 #include "perm/groom.h"
@@ -24,7 +25,6 @@
 namespace perm::cli {
 namespace {
 
-std::string default_head_dir() { return std::string(PERM_SOURCE_DIR) + "/assets/head"; }
 
 double seconds_since(std::chrono::steady_clock::time_point t0) {
   return std::chrono::duration<double>(std::chrono::steady_clock::now() - t0).count();

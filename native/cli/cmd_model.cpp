@@ -13,6 +13,7 @@
 #include <omp.h>
 #endif
 
+#include "perm/assets.h"
 #include "cli_latents.h"
 #include "commands.h"
 #include "perm/codec.h"
@@ -20,6 +21,7 @@
 #include "perm/hair.h"
 #include "perm/io.h"
 #include "perm/model/perm.h"
+#include "perm/register.h"
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
 #include "perm/train/trainers.h"
@@ -75,7 +77,7 @@ void print_info(const std::string& path) {
 }
 
 struct GenArgs {
-  std::string model, out, head_dir, roots_file, params_out, guides_out;
+  std::string model, out, head_dir, roots_file, params_out, guides_out, template_dir;
   uint64_t seed = 0, theta_seed = 0, beta_seed = 0;
   bool has_theta_seed = false, has_beta_seed = false, shared = false, no_filter = false;
   float truncation = 1.f, min_length = model::FilterOptions{}.min_length;
@@ -84,10 +86,22 @@ struct GenArgs {
 
 void generate(const GenArgs& a) {
   PermModel m = PermModel::load(a.model);
-  const Head head = Head::load(a.head_dir);
+  // --head: our head, or a user head directory (perm head fit): then the model grows on our head (the template)
+  // at the places of the user's roots and the hair is carried onto the user's mesh.
+  const bool user_head = UserHead::is_user_head_dir(a.head_dir);
+  const Head head = Head::load(user_head ? a.template_dir : a.head_dir);
+  std::unique_ptr<UserHead> user;
+  if (user_head) user = std::make_unique<UserHead>(UserHead::load(a.head_dir, head));
   m.set_head(head);
-  RootSet roots = a.roots_file.empty() ? head.sample_roots(a.roots, 0) : read_roots(a.roots_file);
+  RootSet roots = !a.roots_file.empty() ? read_roots(a.roots_file)
+                  : user                ? user->sample_roots(a.roots, 0)
+                                        : head.sample_roots(a.roots, 0);
   if (roots.size() == 0) throw std::invalid_argument("no roots to grow hair from");
+  RootSet user_roots;
+  if (user) {
+    user_roots = roots;
+    roots.positions = user->template_roots(user_roots.positions.data(), user_roots.size());
+  }
   nn::Tensor theta, beta;
   if (a.shared) {
     if (a.has_theta_seed || a.has_beta_seed) throw std::invalid_argument("--shared-draw uses --seed only");
@@ -100,8 +114,20 @@ void generate(const GenArgs& a) {
   f.enabled = !a.no_filter;
   f.min_length = a.min_length;
   const model::PermOutput& o = m.generate(theta, beta, roots.positions.data(), roots.size(), f);
-  write_hair(a.out, o.strands);
-  if (!a.guides_out.empty()) write_hair(a.guides_out, o.guide_strands);
+  if (user) {
+    Strands hair = o.strands, guides = o.guide_strands;
+    std::vector<float> kept_roots;
+    for (int32_t i : o.kept)
+      kept_roots.insert(kept_roots.end(), user_roots.positions.begin() + 3 * i, user_roots.positions.begin() + 3 * i + 3);
+    user->carry_strands(hair.points.data(), hair.num_strands(), kStrandSamples, kept_roots.data());
+    user->registration().to_user_frame(guides.points.data(), guides.num_points(), guides.points.data());
+    write_hair(a.out, hair);
+    if (!a.guides_out.empty()) write_hair(a.guides_out, guides);
+    std::printf("on the user head %s (%s)\n", a.head_dir.c_str(), user->registration().describe().c_str());
+  } else {
+    write_hair(a.out, o.strands);
+    if (!a.guides_out.empty()) write_hair(a.guides_out, o.guide_strands);
+  }
   std::printf("%s: %zu strands x 100 points (%zu roots: %zu bald, %zu short dropped)\n", a.out.c_str(),
               o.report.kept, o.report.roots, o.report.bald, o.report.short_strands);
   std::printf("stages (ms):");
@@ -167,7 +193,7 @@ void fit3d(const Fit3DArgs& a) {
 
 // Arguments shared by `perm model fit-beta-prior | fit-theta-prior`.
 struct PriorArgs {
-  std::string in, out, pool_dir, textures, weights = "same", head = std::string(PERM_SOURCE_DIR) + "/assets/head";
+  std::string in, out, pool_dir, textures, weights = "same", head = perm::default_head_dir();
   size_t pool = 1024, styles = 1024;
   int components = 1, threads = 0;
   double posterior_noise = 1.0;
@@ -579,7 +605,10 @@ void register_model_commands(CLI::App& app) {
     gen->add_flag("--shared-draw", a->shared, "official sampling: one numpy draw for theta (z) and beta (w)");
     gen->add_option("--roots", a->roots, "number of roots sampled on the scalp")->capture_default_str();
     gen->add_option("--roots-file", a->roots_file, "root file (perm roots) instead of --roots");
-    gen->add_option("--head", a->head_dir, "head folder (assets/head)")->required();
+    gen->add_option("--head", a->head_dir, "head folder: ours (assets/head) or a user head (perm head fit)")->required();
+    a->template_dir = default_head_dir();
+    gen->add_option("--template", a->template_dir, "our head, the model's template (for a user head)")
+        ->capture_default_str();
     gen->add_flag("--no-filter", a->no_filter, "keep strands on bald texels and short strands");
     gen->add_option("--min-length", a->min_length, "drop strands shorter than this (metres)")->capture_default_str();
     gen->add_option("--guides", a->guides_out, "also write the guide strands to this hair file");

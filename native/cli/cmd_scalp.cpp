@@ -8,15 +8,16 @@
 #include <string>
 #include <vector>
 
+#include "perm/assets.h"
 #include "commands.h"
 #include "perm/io.h"
+#include "perm/register.h"
 #include "perm/scalp.h"
 
 namespace perm::cli {
 namespace {
 
 
-std::string default_head_dir() { return std::string(PERM_SOURCE_DIR) + "/assets/head"; }
 
 }  // namespace
 
@@ -27,7 +28,56 @@ void register_scalp_commands(CLI::App& app) {
     auto cell = std::make_shared<float>(HeadParams{}.cell);
     cmd->add_option("--out-dir", *out_dir, "Output directory (created if missing)")->capture_default_str();
     cmd->add_option("--cell", *cell, "Polygonisation grid spacing, metres")->capture_default_str();
-    cmd->callback([out_dir, cell] {
+    // perm head fit MESH: our head registered onto any head mesh (a user head directory).
+    struct FitOpts {
+      std::string mesh, out_dir, units = "auto", up = "auto", faces, templ = default_head_dir();
+    };
+    auto fo = std::make_shared<FitOpts>();
+    auto* fit = cmd->add_subcommand("fit", "Register our head onto any head mesh (OBJ; any units, up axis, topology) "
+                                           "and write a user head directory that every --head option takes");
+    fit->add_option("mesh", fo->mesh, "head or character mesh (.obj)")->required()->check(CLI::ExistingFile);
+    fit->add_option("--out-dir", fo->out_dir, "user head directory to write (mesh.obj + registration.safetensors)")
+        ->required();
+    fit->add_option("--units", fo->units, "auto | m | cm | mm")->capture_default_str();
+    fit->add_option("--up", fo->up, "auto | z | y: the mesh's up axis")->capture_default_str();
+    fit->add_option("--faces", fo->faces, "text file of the face indices (0-based, one per line) that may be the head's "
+                                          "skin, e.g. a vertex group's faces");
+    fit->add_option("--template", fo->templ, "our head (the model's template)")->capture_default_str();
+    fit->callback([fo] {
+      const Mesh mesh = read_mesh_obj(fo->mesh);
+      const Head templ = Head::load(fo->templ);
+      HeadFitOptions o;
+      o.units = fo->units;
+      o.up = fo->up;
+      if (!fo->faces.empty()) {
+        std::ifstream in(fo->faces);
+        if (!in) throw std::invalid_argument(fo->faces + ": cannot open");
+        o.skin_faces.assign(mesh.num_faces(), 0);
+        long long f;
+        size_t line = 0;
+        while (in >> f) {
+          ++line;
+          if (f < 0 || size_t(f) >= mesh.num_faces())
+            throw std::invalid_argument(fo->faces + ": entry " + std::to_string(line) + " is face " + std::to_string(f) +
+                                        ", the mesh has " + std::to_string(mesh.num_faces()));
+          o.skin_faces[size_t(f)] = 1;
+        }
+        if (!in.eof()) throw std::invalid_argument(fo->faces + ": entry " + std::to_string(line + 1) + " is not a face index");
+      }
+      std::string last;
+      o.progress = [&last](const std::string& stage, double) {
+        if (stage != last) std::printf("  %s\n", stage.c_str()), std::fflush(stdout), last = stage;
+        return true;
+      };
+      const UserHead h = UserHead::fit(mesh, templ, o);
+      h.save(fo->out_dir);
+      std::printf("%s: %zu vertices, %zu triangles, %zu scalp triangles (%.4g mesh units^2)\n", fo->mesh.c_str(),
+                  mesh.num_vertices(), mesh.num_faces(), h.num_scalp_faces(), h.scalp_area());
+      std::printf("registration: %s\n", h.registration().describe().c_str());
+      std::printf("wrote %s/{mesh.obj,registration.safetensors}\n", fo->out_dir.c_str());
+    });
+    cmd->callback([out_dir, cell, cmd] {
+      if (cmd->got_subcommand("fit")) return;
       std::filesystem::create_directories(*out_dir);
       HeadParams p;
       p.cell = *cell;

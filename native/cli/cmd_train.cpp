@@ -7,6 +7,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/assets.h"
 #include "commands.h"
 #include "perm/codec.h"
 #include "perm/image.h"
@@ -22,7 +23,6 @@
 namespace perm::cli {
 namespace {
 
-std::string default_head_dir() { return std::string(PERM_SOURCE_DIR) + "/assets/head"; }
 
 std::vector<int> parse_int_list(const std::string& list, const std::string& option, int lo, int hi) {
   std::vector<int> out;

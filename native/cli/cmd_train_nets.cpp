@@ -12,6 +12,7 @@
 #include <omp.h>
 #endif
 
+#include "perm/assets.h"
 #include "commands.h"
 #include "perm/codec.h"
 #include "perm/scalp.h"
@@ -28,7 +29,7 @@ struct ThetaArgs {
   float share = -1;
 };
 struct NetOpts {
-  std::string config = "compact", init, codec, out_dir, textures, head = std::string(PERM_SOURCE_DIR) + "/assets/head";
+  std::string config = "compact", init, codec, out_dir, textures, head = perm::default_head_dir();
   size_t pool = 64;
   int threads = 0;
   size_t beta_prior_styles = 1024;  // vae: refit the β prior after training (0: none)
@@ -109,7 +110,7 @@ void run_one(const std::string& which, NetOpts& o) {
   if (!o.init.empty()) {
     m = std::make_unique<model::PermModel>(model::PermModel::load(o.init));
   } else {
-    std::string cp = o.codec.empty() ? std::string(PERM_SOURCE_DIR) + "/assets/models/codec.safetensors" : o.codec;
+    std::string cp = o.codec.empty() ? perm::default_codec_path() : o.codec;
     const StrandCodec codec = StrandCodec::load(cp);
     train::check_training_codec(codec, kMaxCoeffs, cp);
     model::PermConfig cfg = model::config_by_name(o.config);

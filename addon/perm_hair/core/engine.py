@@ -11,25 +11,19 @@ import time
 
 import numpy as np
 
-from . import native
-from .model import get_model, head_dir
+from . import heads, native
+from .model import get_model
 from .params import HairParams
 
-_heads = {}
-
-
 def get_head():
-    perm = native.load()
-    d = head_dir()
-    if d not in _heads:
-        _heads[d] = perm.Head.load(d)
-    return _heads[d]
+    """Our head (perm.Head), the model's template."""
+    return heads.ours().head
 
 
-def sample_roots(count, seed):
-    """(positions [N, 3], normals [N, 3]) float32 on our scalp, deterministic in (count, seed)."""
-    pos, nrm = get_head().sample_roots(int(count), int(seed))[:2]
-    return np.ascontiguousarray(pos, np.float32), np.ascontiguousarray(nrm, np.float32)
+def sample_roots(count, seed, head=None):
+    """(positions [N, 3], normals [N, 3]) float32 on the scalp of `head` (a core.heads head; None: ours),
+    deterministic in (count, seed)."""
+    return (head or heads.ours()).sample_roots(int(count), int(seed))
 
 
 def resample_uniform(strands, points):
@@ -48,7 +42,8 @@ class Result:
 
 
 class HairEngine:
-    def __init__(self):
+    def __init__(self, head=None):
+        self.head = head or heads.ours()  # where the hair grows (core.heads)
         self._roots_key = None
         self.roots = None
         self.normals = None
@@ -68,7 +63,7 @@ class HairEngine:
     def ensure_roots(self, p):
         key = (int(p.roots), int(p.root_seed))
         if self._roots_key is None or (self._roots_key[0] != "explicit" and self._roots_key != key):
-            self.roots, self.normals = sample_roots(*key)
+            self.roots, self.normals = sample_roots(*key, head=self.head)
             self._roots_key = key
         return self.roots
 
@@ -87,7 +82,10 @@ class HairEngine:
         theta, beta = np.asarray(theta, np.float32), np.asarray(beta, np.float32)
         # One native call: the model's cached stages, the resampling to P points and the smoothing in C++, one
         # strand per root (dropped strands collapsed onto their roots), straight into a fresh float32 buffer.
-        pts, report = entry.model.generate_points(theta, beta, use, P, filter=True, coeffs=int(p.smooth_k))
+        # On a user's head: evaluated on ours where its roots map to, then carried onto it.
+        pts, report = entry.model.generate_points(theta, beta, self.head.to_template(use), P, filter=True,
+                                                  coeffs=int(p.smooth_k))
+        self.head.carry(pts, use)
         t1 = time.perf_counter()
         r = Result()
         r.positions = pts.reshape(-1, 3)
@@ -95,8 +93,9 @@ class HairEngine:
         r.subset = subset
         r.report = report
         r.guides = None
-        if guides:  # the guide strands of the same (cached) evaluation
-            r.guides = resample_uniform(entry.model.generate(theta, beta, use).guide_strands, P).reshape(-1, 3)
+        if guides:  # the guide strands of the same (cached) evaluation, in the head's frame
+            g = resample_uniform(entry.model.generate(theta, beta, self.head.to_template(use)).guide_strands, P)
+            r.guides = self.head.to_head_frame(np.ascontiguousarray(g, np.float32).reshape(-1, 3))
         r.theta, r.beta = theta, beta
         r.ms = {"model": 1000 * (t1 - t0), "post": 1000 * (time.perf_counter() - t1)}
         r.timings = entry.model.last_timings()

@@ -94,6 +94,9 @@ class UserHead {
 
   const Mesh& mesh() const { return mesh_; }
   const std::vector<uint8_t>& scalp_faces() const { return scalp_; }  // #F: 1 = scalp
+  // Where hair grows, as the user paints it (a "Scalp" vertex group) instead of the transferred scalp: #F, non-zero
+  // = scalp; at least one face.
+  void set_scalp_faces(const std::vector<uint8_t>& scalp);
   size_t num_scalp_faces() const;
   double scalp_area() const;  // user units squared
   const HeadRegistration& registration() const { return reg_; }
@@ -108,6 +111,10 @@ class UserHead {
   // through to_user_frame, each strand shifted so its root is exactly roots[i], then pushed out of the user's head
   // (follow the leader: a point inside is moved out along the distance gradient, the next segment keeps its length).
   void carry_strands(float* pts, size_t strands, size_t points, const float* roots) const;
+  // The other way, for grooms made on the user's head: strands #strands*points*3 (user frame) in place to the
+  // template frame, through the similarity's inverse and the field's (fixed-point iterations), each root exactly at
+  // template_roots() of its root.
+  void pull_strands(float* pts, size_t strands, size_t points) const;
 
  private:
   Mesh mesh_;

@@ -255,6 +255,15 @@ class Model:
         self._timings = dict(timings)
         return pts, dict(report)
 
+    def generate_points_on(self, head, theta, beta, roots, points: int, **options):
+        """generate_points on a user's head (perm.UserHead): roots (N, 3) on its mesh, in its frame and units; the
+        model grows the hair on our head where those roots map to, and it is carried onto the user's mesh (roots
+        exact, pushed out of the head). Returns (points (N, points, 3) in the user's frame, report)."""
+        roots = np.ascontiguousarray(roots, np.float32)
+        pts, report = self.generate_points(theta, beta, head.template_roots(roots), points, **options)
+        head.carry_strands(pts, roots)
+        return pts, report
+
     def backward(self, grad_points, grad_texture=None):
         """(dL/dtheta, dL/dbeta) in W+ from dL/d points (K, 100, 3) of the last generate's kept strands."""
         return self._m.backward(np.ascontiguousarray(grad_points, np.float32),

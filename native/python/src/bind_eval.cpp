@@ -1,5 +1,6 @@
 // Bindings for perm/train/eval.h: `perm eval MODEL` from Python. The evaluation releases the GIL; the result
 // is the JSON of eval_json as a dict plus the printed report under "report".
+#include "perm/assets.h"
 #include "bindings.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
@@ -21,7 +22,7 @@ void bind_eval(pyb::module_& m) {
           pyb::gil_scoped_release release;
           train::check_eval_options(o);  // before loading anything
           model::PermModel model = model::PermModel::load(model_path);
-          const Head head = Head::load(head_dir.empty() ? std::string(PERM_SOURCE_DIR) + "/assets/head" : head_dir);
+          const Head head = Head::load(head_dir.empty() ? perm::default_head_dir() : head_dir);
           train::ModelEval e = train::evaluate_model(model, head, o);
           e.model = model_path;
           report = train::eval_report(e);

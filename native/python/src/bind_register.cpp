@@ -80,6 +80,22 @@ mesh's own frame and units.
             const pyb::ssize_t n = pyb::ssize_t(s.size());
             return to_numpy(std::move(s), {n});
           }, "uint8 (F,): 1 on the faces hair grows from")
+      .def("set_scalp_faces", [](UserHead& h, pyb::handle scalp) {
+            auto s = pyb::array_t<uint8_t, pyb::array::c_style | pyb::array::forcecast>::ensure(scalp);
+            if (!s || s.ndim() != 1) throw pyb::value_error("set_scalp_faces: expected a bool/uint8 array (F,)");
+            h.set_scalp_faces(std::vector<uint8_t>(s.data(), s.data() + s.size()));
+          }, pyb::arg("scalp"), "Where hair grows, as painted (F,), instead of the transferred scalp.")
+      .def("pull_strands", [](const UserHead& h, pyb::array_t<float, pyb::array::c_style> points) {
+            if (points.ndim() != 3 || points.shape(2) != 3) throw pyb::value_error("pull_strands: points must be (N, P, 3)");
+            if (!points.writeable()) throw pyb::value_error("pull_strands: points must be writeable");
+            float* p = points.mutable_data();
+            {
+              pyb::gil_scoped_release rel;
+              h.pull_strands(p, size_t(points.shape(0)), size_t(points.shape(1)));
+            }
+            return points;
+          }, pyb::arg("points"),
+          "In place: strands (N, P, 3) grown on the user's head to our head's frame (roots at template_roots).")
       .def_property_readonly("scalp_area", &UserHead::scalp_area, "in the mesh's units squared")
       .def("sample_roots", [](const UserHead& h, size_t count, uint64_t seed) {
             RootSet r;
@@ -99,6 +115,12 @@ mesh's own frame and units.
             }
             return to_numpy(std::move(out), {r.shape(0), 3});
           }, pyb::arg("roots"), "Where roots on the user's mesh sit on our head (template frame, metres).")
+      .def("to_user_frame", [](const UserHead& h, pyb::handle points) {
+            auto r = as_float_array(points, "points", 3);
+            std::vector<float> out(size_t(r.size()));
+            h.registration().to_user_frame(r.data(), size_t(r.shape(0)), out.data());
+            return to_numpy(std::move(out), {r.shape(0), 3});
+          }, pyb::arg("points"), "Template-frame points (N, 3) to the mesh's frame (the similarity and the field).")
       .def("carry_strands", [](const UserHead& h, pyb::array_t<float, pyb::array::c_style> points, pyb::handle roots) {
             auto r = as_float_array(roots, "roots", 3);
             if (points.ndim() != 3 || points.shape(2) != 3 || points.shape(0) != r.shape(0))

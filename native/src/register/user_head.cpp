@@ -193,6 +193,41 @@ void UserHead::carry_strands(float* pts, size_t strands, size_t points, const fl
   }
 }
 
+void UserHead::set_scalp_faces(const std::vector<uint8_t>& scalp) {
+  if (scalp.size() != mesh_.num_faces())
+    throw std::invalid_argument("set_scalp_faces: " + std::to_string(scalp.size()) + " entries for " +
+                                std::to_string(mesh_.num_faces()) + " faces");
+  size_t n = 0;
+  for (uint8_t v : scalp) n += v != 0;
+  if (n == 0) throw std::invalid_argument("set_scalp_faces: no face is marked as scalp");
+  scalp_.assign(scalp.size(), 0);
+  for (size_t f = 0; f < scalp.size(); ++f) scalp_[f] = scalp[f] != 0;
+  index_scalp();
+}
+
+void UserHead::pull_strands(float* pts, size_t strands, size_t points) const {
+  if (strands == 0 || points == 0) return;
+  std::vector<float> roots(3 * strands);
+  for (size_t i = 0; i < strands; ++i) std::copy(pts + 3 * i * points, pts + 3 * i * points + 3, roots.begin() + long(3 * i));
+  const std::vector<float> troots = template_roots(roots.data(), strands);
+  const size_t n = strands * points;
+  std::vector<float> y(3 * n), x(3 * n), fx(3 * n);
+  reg_.to_user.apply_inverse(pts, n, y.data());  // y = x + D(x): solve for x
+  x = y;
+  for (int it = 0; it < 8; ++it) {
+    reg_.field.displace(x.data(), n, fx.data());
+    for (size_t i = 0; i < 3 * n; ++i) x[i] -= fx[i] - y[i];
+  }
+  for (size_t s = 0; s < strands; ++s) {
+    float* p = x.data() + 3 * s * points;
+    float shift[3];
+    for (int k = 0; k < 3; ++k) shift[k] = troots[3 * s + size_t(k)] - p[k];
+    for (size_t q = 0; q < points; ++q)
+      for (int k = 0; k < 3; ++k) p[3 * q + size_t(k)] += shift[k];
+  }
+  std::copy(x.begin(), x.end(), pts);
+}
+
 // ---- the directory ----------------------------------------------------------------------------------------------
 
 bool UserHead::is_user_head_dir(const std::string& dir) { return fs::is_regular_file(fs::path(dir) / kRegistrationFile); }
@@ -215,6 +250,8 @@ void UserHead::save(const std::string& dir) const {
   j["body"] = reg_.body;
   j["residual_median"] = reg_.residual_median;
   j["residual_p95"] = reg_.residual_p95;
+  j["rigid_residual"] = reg_.rigid_residual;
+  j["normal_deviation"] = reg_.normal_deviation;
   j["template_vertices"] = templ_mesh_ ? templ_mesh_->num_vertices() : 0;
   f.metadata = {{"format", kFormat}, {"version", "1"}, {"registration", j.dump()}};
   write_safetensors((fs::path(dir) / kRegistrationFile).string(), f);
@@ -253,6 +290,8 @@ UserHead UserHead::load(const std::string& dir, const Head& templ) {
     h.reg_.body = j.value("body", false);
     h.reg_.residual_median = j.value("residual_median", 0.0);
     h.reg_.residual_p95 = j.value("residual_p95", 0.0);
+    h.reg_.rigid_residual = j.value("rigid_residual", 0.0);
+    h.reg_.normal_deviation = j.value("normal_deviation", 0.0);
     if (j.value("template_vertices", size_t(0)) != templ.mesh().num_vertices())
       throw std::invalid_argument("registered to another template head (" +
                                   std::to_string(j.value("template_vertices", size_t(0))) + " vertices, ours has " +

@@ -10,6 +10,7 @@
 #include <omp.h>
 #endif
 
+#include "perm/assets.h"
 #include "perm/codec.h"
 #include "perm/groom.h"
 #include "perm/scalp.h"
@@ -53,9 +54,9 @@ PipelineResult train_all(const PipelineOptions& o) {
   } catch (const std::invalid_argument& e) {
     throw std::invalid_argument(std::string("train all: ") + e.what());
   }
-  const std::string head_dir = o.head_dir.empty() ? std::string(PERM_SOURCE_DIR) + "/assets/head" : o.head_dir;
+  const std::string head_dir = o.head_dir.empty() ? perm::default_head_dir() : o.head_dir;
   std::string codec_path = o.codec;
-  const std::string shipped = std::string(PERM_SOURCE_DIR) + "/assets/models/codec.safetensors";
+  const std::string shipped = perm::default_codec_path();
   if (codec_path.empty() && fs::exists(shipped)) codec_path = shipped;
   StrandCodec codec;
   if (!codec_path.empty()) {

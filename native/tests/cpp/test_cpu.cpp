@@ -44,7 +44,9 @@ double b_at(const std::vector<float>& B, bool tb, int64_t ldb, int64_t k, int64_
 TEST(CpuKernels, TheSetInUseIsTheBestThisCpuCanRunAndIsReported) {
   const perm::SystemInfo s = perm::system_info();
   ASSERT_FALSE(s.kernel_isas.empty());
-  if (!std::getenv("PERM_ISA")) EXPECT_EQ(s.kernel_isa, s.kernel_isas.front());
+  if (!std::getenv("PERM_ISA")) {
+    EXPECT_EQ(s.kernel_isa, s.kernel_isas.front());
+  }
   const std::string text = perm::describe_system(s);
   EXPECT_NE(text.find("kernels: " + s.kernel_isa), std::string::npos) << text;
   EXPECT_EQ(s.build_arch, "portable") << "the tests must run the portable build (PERM_NATIVE_ARCH is off by default)";
@@ -54,8 +56,8 @@ TEST(CpuKernels, TheSetInUseIsTheBestThisCpuCanRunAndIsReported) {
   const bool avx2 = std::find(s.cpu_features.begin(), s.cpu_features.end(), "avx2") != s.cpu_features.end();
   const bool has_v4 = std::find(s.kernel_isas.begin(), s.kernel_isas.end(), "x86-64-v4") != s.kernel_isas.end();
   const bool has_v3 = std::find(s.kernel_isas.begin(), s.kernel_isas.end(), "x86-64-v3") != s.kernel_isas.end();
-  if (has_v4) EXPECT_TRUE(avx512);
-  if (has_v3) EXPECT_TRUE(avx2);
+  EXPECT_TRUE(!has_v4 || avx512) << "the AVX-512 set offered on a CPU without AVX-512";
+  EXPECT_TRUE(!has_v3 || avx2) << "the AVX2 set offered on a CPU without AVX2";
 #endif
 }
 

@@ -1,0 +1,107 @@
+"""Add Perm Hair on any selected mesh: our head registered onto it, the hair attached to it and on its skin."""
+import os
+
+import bpy
+import numpy as np
+import pytest
+
+ROOTS = 1500
+POINTS = 12
+
+
+def _mesh_object(name, vertices, faces):
+    me = bpy.data.meshes.new(name)
+    me.from_pydata(np.asarray(vertices, np.float64).tolist(), [], np.asarray(faces, np.int64).tolist())
+    me.update()
+    obj = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(obj)
+    return obj
+
+
+def _our_head_arrays():
+    import perm
+    h = perm.default_head()
+    return np.asarray(h.vertices, np.float64).reshape(-1, 3), np.asarray(h.faces, np.int64).reshape(-1, 3)
+
+
+@pytest.fixture()
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    from perm_hair.core import heads
+    heads._heads.clear()
+    yield tmp_path / "cache"
+    heads._heads.clear()
+
+
+def _select_only(obj):
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    obj.select_set(True)
+    bpy.context.view_layer.objects.active = obj
+
+
+def test_add_perm_hair_on_a_scaled_turned_head_attaches_to_it_and_sits_on_its_skin(addon, cache):
+    from perm_hair import curves, scene
+    V, F = _our_head_arrays()
+    a = np.radians(25.0)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    user = _mesh_object("Customer", (V * [1.1, 1.0, 0.95]) @ R.T * 1.15 + [0.3, 0.0, 0.2], F)
+    _select_only(user)
+    assert bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS) == {"FINISHED"}
+    hair = bpy.context.view_layer.objects.active
+    assert hair.type == "CURVES" and hair.data.surface == user and hair.parent == user
+    assert scene.UV_MAP in user.data.uv_layers and user.get("perm_head_key")
+    assert len([o for o in bpy.data.objects if o.type == "MESH"]) == 1, "our head must not be imported"
+    pts = curves.get_positions(hair).reshape(ROOTS, POINTS, 3)
+    # Roots on the user's mesh, hair outside it, in its object space (Blender's own BVH of the mesh).
+    from mathutils.bvhtree import BVHTree
+    co = np.array([v.co[:] for v in user.data.vertices])
+    bvh = BVHTree.FromPolygons(co.tolist(), [list(p.vertices) for p in user.data.polygons], all_triangles=True)
+    root_dist = np.array([bvh.find_nearest(p.tolist())[3] for p in pts[:, 0]])
+    assert root_dist.max() < 1e-3 * 1.15, "roots off the user's mesh by %.3g" % root_dist.max()
+    inside = 0
+    for p in pts[:, 1:].reshape(-1, 3)[::7]:
+        loc, normal, _, dist = bvh.find_nearest(p.tolist())
+        if dist > 1e-4 and np.dot(np.asarray(p) - np.asarray(loc), np.asarray(normal)) < -2e-3:
+            inside += 1
+    assert inside <= 0.005 * len(pts[:, 1:].reshape(-1, 3)[::7]), "%d hair points inside the head" % inside
+    # The registration is cached: a second hair on the same mesh does not fit it again.
+    from perm_hair.core import heads
+    heads._heads.clear()
+    assert os.path.isdir(os.path.join(str(cache), "perm_hair", "heads", user["perm_head_key"]))
+    _select_only(user)
+    assert bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS) == {"FINISHED"}
+    # A slider on a user head moves the hair and keeps the roots where they are.
+    from perm_hair import api
+    hair2 = bpy.context.view_layer.objects.active
+    before = curves.get_positions(hair2).reshape(ROOTS, POINTS, 3).copy()
+    api.set_params(hair2, beta_sliders=[1.5])
+    after = curves.get_positions(hair2).reshape(ROOTS, POINTS, 3)
+    assert np.abs(after - before).max() > 1e-4
+    np.testing.assert_allclose(after[:, 0], before[:, 0], atol=1e-6)
+
+
+def test_a_scalp_vertex_group_says_where_hair_grows(addon, cache):
+    from perm_hair import curves
+    V, F = _our_head_arrays()
+    user = _mesh_object("Painted", V * 1.05, F)
+    group = user.vertex_groups.new(name="Scalp")
+    top = [i for i, v in enumerate(V) if v[2] > 0.09]  # a crown patch only
+    group.add(top, 1.0, "REPLACE")
+    _select_only(user)
+    assert bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS) == {"FINISHED"}
+    hair = bpy.context.view_layer.objects.active
+    roots = curves.get_positions(hair).reshape(ROOTS, POINTS, 3)[:, 0]
+    assert roots[:, 2].min() > 0.09 * 1.05 - 0.01, "roots outside the painted Scalp group"
+
+
+def test_a_mesh_that_is_no_head_is_refused_with_a_report(addon, cache):
+    bpy.ops.mesh.primitive_cube_add(size=0.2)
+    cube = bpy.context.view_layer.objects.active
+    bpy.ops.object.mode_set(mode="EDIT")
+    bpy.ops.mesh.subdivide(number_cuts=8)
+    bpy.ops.object.mode_set(mode="OBJECT")
+    _select_only(cube)
+    with pytest.raises(RuntimeError, match="does not look like a head"):
+        bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS)
+    assert not [o for o in bpy.data.objects if o.type == "CURVES"], "a failed add must leave no hair behind"
