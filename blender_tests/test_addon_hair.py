@@ -101,9 +101,16 @@ def test_save_reopen_restores_identical_latents_and_points(hair_obj, tmp_dir):
     np.testing.assert_array_equal(_pos(obj), pts)
 
 
+def _arc_resample(p, n):
+    """Arc-length resampling of one polyline (P, 3) to n points (an independent numpy reference)."""
+    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(p, axis=0), axis=1))])
+    t = np.linspace(0.0, cum[-1], n)
+    return np.stack([np.interp(t, cum, p[:, d]) for d in range(3)], 1)
+
+
 def test_slider_changes_geometry_as_the_core_predicts(hair_obj):
     from perm_hair import api, hair
-    from perm_hair.core import engine, model, params as P
+    from perm_hair.core import model
     before = _pos(hair_obj).copy()
     api.set_params(hair_obj, theta_sliders=[1.5, 0.0, -1.0])
     after = _pos(hair_obj)
@@ -119,7 +126,8 @@ def test_slider_changes_geometry_as_the_core_predicts(hair_obj):
     roots = hair.get_latents(hair_obj)[2]
     out = entry.model.generate(theta.astype(np.float32), beta, roots, filter=True)
     pred = np.repeat(roots, POINTS, 0).reshape(-1, POINTS, 3)
-    pred[np.asarray(out.kept)] = engine.resample_uniform(out.strands, POINTS)
+    strands = np.asarray(out.strands.points, np.float64).reshape(-1, 100, 3)
+    pred[np.asarray(out.kept)] = [_arc_resample(st, POINTS) for st in strands]  # numpy, not the add-on's code
     np.testing.assert_allclose(after.reshape(-1, POINTS, 3), pred, atol=2e-5)
     # A β slider leaves θ alone.
     api.set_params(hair_obj, beta_sliders=[2.0])

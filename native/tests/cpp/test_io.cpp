@@ -10,6 +10,7 @@
 #include <random>
 #include <string>
 
+#include "test_util.h"
 #include "perm/io.h"
 
 namespace {
@@ -49,17 +50,7 @@ bool bit_equal(const perm::Strands& a, const perm::Strands& b) {
          std::memcmp(a.points.data(), b.points.data(), a.points.size() * sizeof(float)) == 0;
 }
 
-// The message of the exception `f` throws (fails the test if it does not throw).
-template <typename F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const std::exception& e) {
-    return e.what();
-  }
-  ADD_FAILURE() << "expected an exception";
-  return "";
-}
+using perm_test::error_of;
 
 std::vector<uint8_t> le32(std::initializer_list<int32_t> v) {
   std::vector<uint8_t> b;

@@ -85,18 +85,25 @@ TEST(MeshObj, HostileInputsFailWithFileLineAndField) {
   EXPECT_THROW(perm::read_mesh_obj("/nonexistent/dir/x.obj"), std::runtime_error);
 }
 
-TEST(MeshObj, RandomBytesNeverCrash) {
+TEST(MeshObj, RandomBytesEitherParseToAValidMeshOrAreRefusedByName) {
   std::mt19937 rng(7);
   const std::string alphabet = "vtnf/-+0123456789.e \n#";
+  size_t parsed = 0, refused = 0;
   for (int i = 0; i < 3000; ++i) {
     std::string s(size_t(rng() % 200), ' ');
     for (char& c : s) c = alphabet[rng() % alphabet.size()];
     try {
-      const perm::Mesh m = perm::parse_mesh_obj(s);
-      m.validate();
-    } catch (const std::invalid_argument&) {
+      const perm::Mesh m = perm::parse_mesh_obj(s, "random.obj");
+      EXPECT_NO_THROW(m.validate()) << "the parser returned a mesh that does not validate: " << s;
+      ++parsed;
+    } catch (const std::invalid_argument& e) {
+      EXPECT_NE(std::string(e.what()).find("random.obj"), std::string::npos) << "an error without the file name: "
+                                                                           << e.what();
+      ++refused;
     }
   }
+  EXPECT_GT(refused, 0u) << "random text never refused: the parser checks nothing";
+  EXPECT_GT(parsed, 0u) << "random text never parsed (empty and comment-only files are meshes without faces)";
 }
 
 TEST(Png, RoundTripAllChannelCounts) {

@@ -9,6 +9,7 @@
 #include <memory>
 #include <random>
 
+#include "test_util.h"
 #include "perm/codec.h"
 #include "perm/groom.h"
 #include "perm/hair.h"
@@ -47,15 +48,7 @@ class Train : public ::testing::Test {
 std::unique_ptr<Head> Train::head_;
 std::unique_ptr<StrandCodec> Train::codec_;
 
-template <typename F>
-std::string error_of(F&& f) {
-  try {
-    f();
-  } catch (const std::exception& e) {
-    return e.what();
-  }
-  return "<no exception>";
-}
+using perm_test::error_of;
 
 }  // namespace
 

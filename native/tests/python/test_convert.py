@@ -456,9 +456,7 @@ def test_native_safetensors_reader_reads_the_model_file(converted):
 
 
 def test_converted_small_model_loads_and_generates(converted, assets_dir):
-    loader = getattr(perm, "PermModel", None) or getattr(perm, "Model", None)
-    if loader is None or not hasattr(loader, "load"):
-        pytest.skip("the native model loader (perm.PermModel.load) is not in this build yet")
+    loader = perm.PermModel  # the native loader: (path, head)
     head = perm.Head.load(str(assets_dir / "head"))
     model = loader.load(converted["blender"]["path"], head)
     assert model.metadata["source"] == converted["blender"]["meta"]["source"]
