@@ -8,6 +8,7 @@
 #include <stdexcept>
 #include <string>
 
+#include "../cpu/target_clones.h"
 #include "perm/memory.h"
 
 namespace perm::fit {
@@ -148,32 +149,16 @@ Bins bin_segments(const std::vector<Seg>& segs, int W, int H) {
 
 }  // namespace
 
-RasterOutput rasterize(const Strands& strands, const Camera& camera, const RasterOptions& opt) {
-  check(strands, camera, opt);
-  const int W = camera.width, H = camera.height;
-  if (W > 32767 || H > 32767) throw std::invalid_argument("rasterize: camera: image too large");
-  const Projected proj = project_all(strands, camera);
-  const std::vector<Seg> segs = make_segments(strands, proj, W, H, opt.radius_px);
+namespace {
 
-  const Bins bins = bin_segments(segs, W, H);
-  const int tw = bins.tw, th = bins.th;
+// One tile of the forward pass (compiled for the baseline, AVX2 and AVX-512, picked at run time: its fixed-width
+// tile-row loops are what vectorise).
+PERM_TARGET_CLONES
+void forward_tile(int tile, const Bins& bins, const std::vector<Seg>& segs, const RasterOptions& opt, int W, int H,
+                  float inv_r2, float op, float half, RasterOutput& out) {
+  const int tw = bins.tw;
   const std::vector<int64_t>& start = bins.start;
   const std::vector<int32_t>& list = bins.list;
-
-  RasterOutput out;
-  out.width = W;
-  out.height = H;
-  const size_t np = size_t(W) * H;
-  out.alpha.assign(np, 0);
-  out.orientation.assign(2 * np, 0);
-  out.depth.assign(np, 0);
-  out.depth_front.assign(np, 0);
-  out.weight.assign(np, 0);
-  const float inv_r2 = 1.0f / (opt.radius_px * opt.radius_px);
-  const float op = opt.opacity, half = 0.5f * opt.opacity;
-
-#pragma omp parallel for schedule(dynamic, 1) if (segs.size() > kParallelMin / 4)
-  for (int tile = 0; tile < tw * th; ++tile) {
     const int tx = tile % tw, ty = tile / tw;
     const int x0 = tx * kTile, y0 = ty * kTile;
     float T[kTile * kTile], S[kTile * kTile], N0[kTile * kTile], N1[kTile * kTile], Z[kTile * kTile],
@@ -236,38 +221,13 @@ RasterOutput rasterize(const Strands& strands, const Camera& camera, const Raste
         out.depth_front[p] = std::isfinite(F[l]) ? F[l] : 0.0f;
       }
   }
-  return out;
-}
 
-void rasterize_backward(const Strands& strands, const Camera& camera, const RasterOptions& opt,
-                        const RasterOutput& fwd, const RasterGrad& grad, std::vector<float>& grad_points) {
-  check(strands, camera, opt);
-  const int W = camera.width, H = camera.height;
-  const size_t np = size_t(W) * H;
-  if (fwd.width != W || fwd.height != H || fwd.alpha.size() != np || fwd.weight.size() != np ||
-      fwd.orientation.size() != 2 * np || fwd.depth.size() != np)
-    throw std::invalid_argument("rasterize_backward: forward output does not match the camera's image size");
-  if (!grad.alpha.empty() && grad.alpha.size() != np)
-    throw std::invalid_argument("rasterize_backward: grad.alpha: expected H*W values");
-  if (!grad.orientation.empty() && grad.orientation.size() != 2 * np)
-    throw std::invalid_argument("rasterize_backward: grad.orientation: expected H*W*2 values");
-  if (!grad.depth.empty() && grad.depth.size() != np)
-    throw std::invalid_argument("rasterize_backward: grad.depth: expected H*W values");
-  const bool gA = !grad.alpha.empty(), gO = !grad.orientation.empty(), gD = !grad.depth.empty();
-
-  const Projected proj = project_all(strands, camera);
-  const std::vector<Seg> segs = make_segments(strands, proj, W, H, opt.radius_px);
-  const float inv_r2 = 1.0f / (opt.radius_px * opt.radius_px);
-  const float op = opt.opacity;
-
-  const Bins bins = bin_segments(segs, W, H);
-  const size_t ne = bins.list.size();
-  // Per tile entry (segment e in its tile): d loss / d (u0, v0, u1, v1, z0, z1).
-  std::vector<float> eg;
-  fresh(eg, 6 * ne, 0.0f);
+// One tile of the backward pass: the gradients of its (tile, segment) entries into eg (6 floats each).
+PERM_TARGET_CLONES
+void backward_tile(int tile, const Bins& bins, const std::vector<Seg>& segs, const RasterOptions& opt,
+                   const RasterOutput& fwd, const RasterGrad& grad, bool gA, bool gO, bool gD, int W, int H,
+                   float inv_r2, float op, float* egp) {
   constexpr int kT2 = kTile * kTile;
-#pragma omp parallel for schedule(dynamic, 1) if (segs.size() > kParallelMin / 4)
-  for (int tile = 0; tile < bins.tw * bins.th; ++tile) {
     const int x0 = (tile % bins.tw) * kTile, y0 = (tile / bins.tw) * kTile;
     // Tile-local per-pixel inputs (zero outside the image, so those pixels contribute nothing):
     // A = dL/dalpha (1 - alpha), G0 G1 = dL/dorientation, O0 O1 = orientation, IV = 1 / (sum a + eps),
@@ -340,10 +300,69 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
         const float ddy = (-sc0 * 4 * gdy * gdx * gdx + sc1 * 2 * gdx * (gdx * gdx - gdy * gdy)) * il4;
         p1x += ddx; p1y += ddy; p0x -= ddx; p0y -= ddy;
       }
-      float* o = &eg[6 * size_t(e)];
+      float* o = egp + 6 * size_t(e);
       o[0] = p0x; o[1] = p0y; o[2] = p1x; o[3] = p1y; o[4] = z0; o[5] = z1;
     }
   }
+
+}  // namespace
+
+RasterOutput rasterize(const Strands& strands, const Camera& camera, const RasterOptions& opt) {
+  check(strands, camera, opt);
+  const int W = camera.width, H = camera.height;
+  if (W > 32767 || H > 32767) throw std::invalid_argument("rasterize: camera: image too large");
+  const Projected proj = project_all(strands, camera);
+  const std::vector<Seg> segs = make_segments(strands, proj, W, H, opt.radius_px);
+
+  const Bins bins = bin_segments(segs, W, H);
+  const int tw = bins.tw, th = bins.th;
+
+  RasterOutput out;
+  out.width = W;
+  out.height = H;
+  const size_t np = size_t(W) * H;
+  out.alpha.assign(np, 0);
+  out.orientation.assign(2 * np, 0);
+  out.depth.assign(np, 0);
+  out.depth_front.assign(np, 0);
+  out.weight.assign(np, 0);
+  const float inv_r2 = 1.0f / (opt.radius_px * opt.radius_px);
+  const float op = opt.opacity, half = 0.5f * opt.opacity;
+
+#pragma omp parallel for schedule(dynamic, 1) if (segs.size() > kParallelMin / 4)
+  for (int tile = 0; tile < tw * th; ++tile) forward_tile(tile, bins, segs, opt, W, H, inv_r2, op, half, out);
+  return out;
+}
+
+void rasterize_backward(const Strands& strands, const Camera& camera, const RasterOptions& opt,
+                        const RasterOutput& fwd, const RasterGrad& grad, std::vector<float>& grad_points) {
+  check(strands, camera, opt);
+  const int W = camera.width, H = camera.height;
+  const size_t np = size_t(W) * H;
+  if (fwd.width != W || fwd.height != H || fwd.alpha.size() != np || fwd.weight.size() != np ||
+      fwd.orientation.size() != 2 * np || fwd.depth.size() != np)
+    throw std::invalid_argument("rasterize_backward: forward output does not match the camera's image size");
+  if (!grad.alpha.empty() && grad.alpha.size() != np)
+    throw std::invalid_argument("rasterize_backward: grad.alpha: expected H*W values");
+  if (!grad.orientation.empty() && grad.orientation.size() != 2 * np)
+    throw std::invalid_argument("rasterize_backward: grad.orientation: expected H*W*2 values");
+  if (!grad.depth.empty() && grad.depth.size() != np)
+    throw std::invalid_argument("rasterize_backward: grad.depth: expected H*W values");
+  const bool gA = !grad.alpha.empty(), gO = !grad.orientation.empty(), gD = !grad.depth.empty();
+
+  const Projected proj = project_all(strands, camera);
+  const std::vector<Seg> segs = make_segments(strands, proj, W, H, opt.radius_px);
+  const float inv_r2 = 1.0f / (opt.radius_px * opt.radius_px);
+  const float op = opt.opacity;
+
+  const Bins bins = bin_segments(segs, W, H);
+  const size_t ne = bins.list.size();
+  // Per tile entry (segment e in its tile): d loss / d (u0, v0, u1, v1, z0, z1).
+  std::vector<float> eg;
+  fresh(eg, 6 * ne, 0.0f);
+#pragma omp parallel for schedule(dynamic, 1) if (segs.size() > kParallelMin / 4)
+  for (int tile = 0; tile < bins.tw * bins.th; ++tile)
+    backward_tile(tile, bins, segs, opt, fwd, grad, gA, gO, gD, W, H, inv_r2, op, eg.data());
   // Entries -> segments, serially in entry order (deterministic).
   std::vector<float> sg;
   fresh(sg, 6 * segs.size(), 0.0f);
