@@ -146,13 +146,18 @@ void generate(const GenArgs& a) {
 }
 
 struct Fit3DArgs {
-  std::string target, model, head_dir, params_out, hair_out, from_frame = "blender";
+  std::string target, model, head_dir, params_out, hair_out, from_frame = "blender", template_dir = default_head_dir();
   fit::Fit3DOptions opt;
 };
 
 void fit3d(const Fit3DArgs& a) {
   PermModel m = PermModel::load(a.model);
-  const Head head = Head::load(a.head_dir);
+  // --head: our head, or a user head (perm head fit): the groom, made on the user's head, is pulled onto ours,
+  // fitted there, and the fitted hair is carried back and judged in the user's frame.
+  const bool user_head = UserHead::is_user_head_dir(a.head_dir);
+  const Head head = Head::load(user_head ? a.template_dir : a.head_dir);
+  std::unique_ptr<UserHead> user;
+  if (user_head) user = std::make_unique<UserHead>(UserHead::load(a.head_dir, head));
   m.set_head(head);
   Strands t = read_hair(a.target);
   const Frame src = frame_from_name(a.from_frame);
@@ -161,6 +166,8 @@ void fit3d(const Fit3DArgs& a) {
   t = sanitize(t, 0.0f, &rep);
   if (t.num_strands() == 0) throw std::invalid_argument(a.target + ": no usable strands (" + rep.summary() + ")");
   t = resample(t, kStrandSamples);
+  const Strands user_target = t;  // the user's frame (== t on our head)
+  if (user) user->pull_strands(t.points.data(), t.num_strands(), kStrandSamples);
   std::printf("%s: %zu strands; fitting %d + %d steps\n", a.target.c_str(), t.num_strands(), a.opt.warmup_steps,
               a.opt.steps);
   const fit::Fit3DResult r = fit::fit_3d(m, head, t, a.opt, [](int step, int total, double loss) {
@@ -181,13 +188,22 @@ void fit3d(const Fit3DArgs& a) {
                   {"texture_weight", a.opt.texture_weight}, {"roots_per_step", a.opt.roots_per_step},
                   {"seed", a.opt.seed}};
   write_latents_json(a.params_out, m, r.theta, r.beta, j);
-  if (!a.hair_out.empty()) {
+  if (!a.hair_out.empty() || user) {
     std::vector<float> roots(3 * t.num_strands());
     for (size_t i = 0; i < t.num_strands(); ++i)
       for (int k = 0; k < 3; ++k) roots[3 * i + k] = t.points[i * kStrandSamples * 3 + k];
     model::FilterOptions off;
     off.enabled = false;
-    write_hair(a.hair_out, m.generate(r.theta, r.beta, roots.data(), t.num_strands(), off).strands);
+    Strands fitted = m.generate(r.theta, r.beta, roots.data(), t.num_strands(), off).strands;
+    if (user) {
+      std::vector<float> user_roots(3 * t.num_strands());
+      for (size_t i = 0; i < t.num_strands(); ++i)
+        for (int k = 0; k < 3; ++k) user_roots[3 * i + k] = user_target.points[i * kStrandSamples * 3 + k];
+      user->carry_strands(fitted.points.data(), fitted.num_strands(), kStrandSamples, user_roots.data());
+      std::printf("on the user head: position error %.4g, curvature error %.4g (the mesh's units)\n",
+                  position_error(fitted, user_target), curvature_error(fitted, user_target));
+    }
+    if (!a.hair_out.empty()) write_hair(a.hair_out, fitted);
   }
 }
 
@@ -620,7 +636,9 @@ void register_model_commands(CLI::App& app) {
     auto a = std::make_shared<Fit3DArgs>();
     f->add_option("target", a->target, "hair file (.data .hair .ply .obj), rooted on the head")->required();
     f->add_option("--model", a->model, "model file")->required();
-    f->add_option("--head", a->head_dir, "head folder (assets/head)")->required();
+    f->add_option("--head", a->head_dir, "head folder: ours (assets/head) or a user head (perm head fit)")->required();
+    f->add_option("--template", a->template_dir, "our head, the model's template (for a user head)")
+        ->capture_default_str();
     f->add_option("--params", a->params_out, "output JSON: theta, beta (W+), errors")->required();
     f->add_option("--out", a->hair_out, "also write the fitted hair");
     f->add_option("--from-frame", a->from_frame, "frame of the target: blender | perm | usc")->capture_default_str();

@@ -33,7 +33,7 @@ struct HeadFitOptions {
   std::string units = "auto";       // "auto" | "m" | "cm" | "mm": the mesh's length unit (auto: from its size)
   std::string up = "auto";          // "auto" | "z" | "y": the mesh's up axis (auto: both tried, the better fit kept)
   std::vector<uint8_t> skin_faces;  // #F: 1 = may be the head's skin (a vertex group / face selection); empty: all
-  int rigid_iterations = 30;        // similarity ICP steps on the best orientation
+  int rigid_iterations = 40;        // point-to-plane steps on the best orientation (it stops once settled)
   int nonrigid_iterations = 8;      // deformation-graph steps (stiff to soft)
   int nodes = 250;                  // deformation-graph nodes on the template
   // Called between stages with a stage name and its share done (0..1); false cancels (std::runtime_error).

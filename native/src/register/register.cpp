@@ -178,6 +178,61 @@ double icp_step(Similarity& T, const std::vector<Vec3>& tpl, const MeshBVH& tpl_
   return std::accumulate(sorted.begin(), sorted.begin() + long(keep), 0.0) / double(keep);
 }
 
+// One point-to-plane step (linearised: a small rotation and scale about the pairs' centre, a translation): template
+// points to their closest points on the user's mesh, distances along the user's face normals. It settles a round
+// head's turn about its vertical in a few steps, where point-to-point ICP slides there for a hundred.
+void plane_step(Similarity& T, const std::vector<Vec3>& tpl, const MeshBVH& usr_bvh, const Mesh& sub) {
+  std::vector<Eigen::Vector3d> xs, qs, ns;
+  std::vector<double> dist;
+  for (const Vec3& p : tpl) {
+    const Vec3 x = apply(T, p);
+    const float a[3] = {x.x, x.y, x.z};
+    const ClosestPoint c = usr_bvh.closest_point(a);
+    if (c.face < 0) continue;
+    float n[3];
+    triangle_normal(sub, size_t(c.face), n);
+    xs.emplace_back(x.x, x.y, x.z);
+    qs.emplace_back(c.point[0], c.point[1], c.point[2]);
+    ns.emplace_back(n[0], n[1], n[2]);
+    dist.push_back(c.distance);
+  }
+  std::vector<double> sorted = dist;
+  const double cut = 2.5 * std::max(median_in_place(sorted), 1e-9);
+  Eigen::Vector3d c0 = Eigen::Vector3d::Zero();
+  size_t m = 0;
+  for (size_t i = 0; i < xs.size(); ++i)
+    if (dist[i] <= cut) c0 += xs[i], ++m;
+  if (m < 16) return;
+  c0 /= double(m);
+  Eigen::Matrix<double, 7, 7> A = Eigen::Matrix<double, 7, 7>::Zero();
+  Eigen::Matrix<double, 7, 1> b = Eigen::Matrix<double, 7, 1>::Zero();
+  for (size_t i = 0; i < xs.size(); ++i) {
+    if (dist[i] > cut) continue;
+    const Eigen::Vector3d d = xs[i] - c0;
+    Eigen::Matrix<double, 7, 1> J;
+    J << d.cross(ns[i]), ns[i], d.dot(ns[i]);
+    const double r = (xs[i] - qs[i]).dot(ns[i]);
+    A += J * J.transpose();
+    b -= J * r;
+  }
+  const Eigen::Matrix<double, 7, 1> delta = (A + 1e-9 * Eigen::Matrix<double, 7, 7>::Identity()).ldlt().solve(b);
+  const Eigen::Vector3d w = delta.head<3>(), tau = delta.segment<3>(3);
+  const double sigma = delta[6], angle = w.norm();
+  const Eigen::Matrix3d Rw =
+      angle > 0 ? Eigen::AngleAxisd(angle, w / angle).toRotationMatrix() : Eigen::Matrix3d::Identity();
+  Eigen::Matrix3d R;
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) R(r, c) = T.R[3 * r + c];
+  const Eigen::Vector3d t(T.t[0], T.t[1], T.t[2]);
+  // x' = c0 + (1 + sigma) Rw (x - c0) + tau, x = s R p + t.
+  const Eigen::Matrix3d R2 = Rw * R;
+  const Eigen::Vector3d t2 = c0 + (1 + sigma) * Rw * (t - c0) + tau;
+  for (int r = 0; r < 3; ++r)
+    for (int c = 0; c < 3; ++c) T.R[3 * r + c] = R2(r, c);
+  T.scale *= 1 + sigma;
+  for (int k = 0; k < 3; ++k) T.t[k] = t2[k];
+}
+
 // The rotation (user -> template axes) of a candidate: the mesh's up axis to +Z, then a turn of `step` x 30
 // degrees about +Z (a head is round enough that ICP from a start 45 degrees off can settle in the wrong turn).
 constexpr int kTurns = 12;
@@ -290,9 +345,14 @@ UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions
   const MeshBVH usr_bvh(sub);
   const std::vector<Vec3> usr_pts = sample_surface(sub, 4000, 11);
   HeadRegistration reg = best_reg;
+  // Point-to-point ICP slides slowly along a round head's turn about its vertical: point-to-plane steps settle it.
   for (int it = 0; it < o.rigid_iterations; ++it) {
     report(o, "rigid", double(it) / std::max(1, o.rigid_iterations));
-    icp_step(reg.to_user, tpl_pts, templ.bvh(), usr_pts, usr_bvh, true);
+    const Similarity before = reg.to_user;
+    plane_step(reg.to_user, tpl_pts, usr_bvh, sub);
+    double change = std::fabs(reg.to_user.scale / before.scale - 1);
+    for (int k = 0; k < 9; ++k) change = std::max(change, std::fabs(reg.to_user.R[k] - before.R[k]));
+    if (change < 1e-6) break;
   }
   reg.rigid_residual = icp_step(reg.to_user, tpl_pts, templ.bvh(), usr_pts, usr_bvh, false);
   {
