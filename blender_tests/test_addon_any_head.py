@@ -1,4 +1,5 @@
 """Add Perm Hair on any selected mesh: our head registered onto it, the hair attached to it and on its skin."""
+import json
 import os
 
 import bpy
@@ -105,3 +106,60 @@ def test_a_mesh_that_is_no_head_is_refused_with_a_report(addon, cache):
     with pytest.raises(RuntimeError, match="does not look like a head"):
         bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS)
     assert not [o for o in bpy.data.objects if o.type == "CURVES"], "a failed add must leave no hair behind"
+
+
+def test_fit_to_curves_on_a_user_head_fits_there_and_grows_on_that_head(addon, cache, tmp_path):
+    """A groom attached to a user's head (its Surface) is pulled onto ours, fitted, and the new hair grows on
+    the user's head from the groom's own roots."""
+    import perm
+    from perm_hair import api, curves, hair
+    tiny = str(tmp_path / "tiny.safetensors")
+    perm.Model.random("tiny", seed=3).save(tiny)
+    V, F = _our_head_arrays()
+    a = np.radians(-30.0)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    user = _mesh_object("Client", (V * [1.05, 0.95, 1.0]) @ R.T * 1.2 + [0.0, 0.4, 0.1], F)
+    n = 15000  # the tiny random model leaves ~10% of its roots bald; a fit keeps its target's roots from 1000 on
+    src = api.generate(seed_theta=5, seed_beta=4, roots=n, points=POINTS, model_path=tiny, truncation=1.0,
+                       theta_sliders=[2.0, -2.0], surface=user)
+    assert src.data.surface == user
+    groom = hair.bake(src)
+    groom_pts = curves.get_positions(groom).reshape(n, POINTS, 3)
+    length = np.linalg.norm(np.diff(groom_pts, axis=1), axis=2).sum(1) / 1.2  # metres of our head
+    groom_roots = groom_pts[:, 0].copy()
+    assert (length > 0.003).sum() >= 1000
+    _select_only(groom)
+    before = set(bpy.data.objects)
+    assert bpy.ops.perm.fit_curves(synchronous=True, model_path=tiny, warmup_steps=5, steps=15,
+                                   roots_per_step=500, points=POINTS) == {"FINISHED"}
+    new = [o for o in bpy.data.objects if o not in before]
+    assert len(new) == 1 and hair.is_perm_hair(new[0])
+    fit = new[0]
+    assert fit.data.surface == user, "the fitted hair must grow on the groom's head"
+    assert not [o for o in bpy.data.objects if o.get("perm_head")], "our head must not be imported"
+    info = json.loads(fit["perm_fit"])
+    # Used: the strands not bald (fit targets are 2 mm long or more; lengths change a little through the field).
+    # (a root on the scalp's border may map onto a face just off our scalp: such strands are left out)
+    assert info["strands"] == n and info["off_scalp"] <= 0.002 * n, info
+    assert (length > 0.003).sum() - info["off_scalp"] <= info["used"] <= (length > 0.001).sum(), info
+    assert info["head"] == "Client" and info["position_error"] < info["initial_position_error"], info
+    roots = curves.get_positions(fit).reshape(-1, POINTS, 3)[:, 0]
+    assert len(roots) == info["used"]
+    nearest = np.array([np.linalg.norm(groom_roots - r, axis=1).min() for r in roots])
+    assert nearest.max() < 1e-4, "the fitted hair must grow from the groom's own roots on the user's head"
+
+
+def test_fit_to_curves_on_a_user_head_refuses_a_groom_off_its_scalp(addon, cache, tmp_path):
+    import perm
+    from perm_hair import api, hair
+    tiny = str(tmp_path / "tiny.safetensors")
+    perm.Model.random("tiny", seed=3).save(tiny)
+    V, F = _our_head_arrays()
+    user = _mesh_object("Client", V * 1.1, F)
+    groom = hair.bake(api.generate(roots=ROOTS, points=POINTS, model_path=tiny, surface=user))
+    groom.location = (0.0, 0.0, 0.6)  # 0.6 m above the head it says it grows on
+    _select_only(groom)
+    n = len(bpy.data.objects)
+    with pytest.raises(RuntimeError, match="not on the scalp of 'Client'"):
+        bpy.ops.perm.fit_curves(synchronous=True, model_path=tiny, steps=5)
+    assert len(bpy.data.objects) == n

@@ -1,7 +1,7 @@
 """Fit operators, condition renders and parameter files (bpy layer; the work is in core/fitting.py).
 
-* Fit to Curves (perm.fit_curves): the active Curves object (any groom on our head) -> a NEW Perm hair object
-  with the fitted θ, β on the target's roots.
+* Fit to Curves (perm.fit_curves): the active Curves object (a groom on our head, or one attached to a user's
+  head as its Surface) -> a NEW Perm hair object with the fitted θ, β on the target's roots, on the same head.
 * Fit to Image (perm.fit_image): the scene camera + an image + a mask (its alpha or a separate file) -> the
   active Perm hair object's θ, β.
 * Render Conditions (perm.render_conditions): mask / depth / lines / orientation PNGs of the active Perm hair
@@ -204,7 +204,7 @@ def _store_latents(obj, theta, beta, roots=None, origin="fit"):
 
 
 class PERM_OT_fit_curves(_FitModal, bpy.types.Operator):
-    """Fit Perm parameters to the active Curves object (a groom on our head): a new Perm hair object"""
+    """Fit Perm parameters to the active Curves object (a groom on a head): a new Perm hair object on that head"""
     bl_idname = "perm.fit_curves"
     bl_label = "Fit to Curves"
     bl_options = {"REGISTER", "UNDO"}
@@ -228,22 +228,39 @@ class PERM_OT_fit_curves(_FitModal, bpy.types.Operator):
             raise ValueError("select a Curves object to fit (the target)")
         if len(tgt.data.curves) == 0:
             raise ValueError("the Curves object %r has no strands" % tgt.name)
-        head_obj = _head_object(context, tgt)
-        to_head = _matrix(head_obj.matrix_world.inverted() @ tgt.matrix_world) if head_obj is not None \
-            else _matrix(tgt.matrix_world)
         pts = curves.get_positions(tgt).astype(np.float64)
-        pts = (pts @ to_head[:3, :3].T + to_head[:3, 3]).astype(np.float32)
         sizes = curves.get_sizes(tgt)
+        surf = tgt.data.surface
+        user_head = surf if scene.is_head(surf) and not scene.is_our_head(surf) else None
+        if user_head is not None:
+            # A groom on a user's head (its Surface): pulled onto our head, fitted there; the new hair grows on
+            # the user's head from the groom's own roots.
+            head_obj = user_head
+            to_head = _matrix(head_obj.matrix_world.inverted() @ tgt.matrix_world)
+            pts = (pts @ to_head[:3, :3].T + to_head[:3, 3]).astype(np.float32)
+            pulled, psizes, user_roots, first = fitting.pull_to_template(
+                pts, sizes, scene.head_of(head_obj).user, name=repr(head_obj.name))
+            t = fitting.curves_target(pulled, psizes, core_engine.get_head())
+            roots = np.ascontiguousarray(user_roots[t.index], np.float32)
+            t.report["strands"] = int(len(sizes))
+            t.report["off_scalp"] += int(len(sizes) - len(first))
+            t.index = first[t.index]
+        else:
+            head_obj = _head_object(context, tgt)
+            to_head = _matrix(head_obj.matrix_world.inverted() @ tgt.matrix_world) if head_obj is not None \
+                else _matrix(tgt.matrix_world)
+            pts = (pts @ to_head[:3, :3].T + to_head[:3, 3]).astype(np.float32)
+            t = fitting.curves_target(pts, sizes, core_engine.get_head())
+            roots = t.roots
         model_path = bpy.path.abspath(self.model_path) if self.model_path else (
             hair.get_params(tgt).model_path if hair.is_perm_hair(tgt) else "")
         entry = get_model(model_path)
-        head = core_engine.get_head()
-        target, roots, rep = fitting.curves_target(pts, sizes, head)
         n = len(roots)
         opts = dict(warmup_steps=self.warmup_steps, steps=self.steps, roots_per_step=self.roots_per_step,
                     learning_rate=self.learning_rate)
         model = entry.model
         label = "Fit to Curves (%d strands)" % n
+        target, rep = t.strands, dict(t.report, head="ours" if user_head is None else user_head.name)
 
         def work(progress, cancel):
             return fitting.fit_curves(model, target, progress, cancel, **opts)

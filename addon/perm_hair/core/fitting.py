@@ -24,13 +24,20 @@ MIN_STRAND_LENGTH = 0.002   # m: shorter strands (e.g. bald strands collapsed on
 
 
 # ---- Fit to Curves ----
+class CurvesTarget:
+    """What fit3d fits: strands (perm.Strands, 100 points each, our head's frame), roots [K, 3] float32 (theirs
+    on our scalp), index [K] (the Curves' strands they came from), report (counts for the user)."""
+
+    def __init__(self, strands, roots, index, report):
+        self.strands, self.roots, self.index, self.report = strands, roots, index, report
+
+
 def curves_target(points, sizes, head, snap_max=ROOT_SNAP_MAX):
     """Target strands for fit3d from Curves data: drop degenerate strands, snap roots onto our scalp
     (the whole strand moves with its root), resample to 100 points.
 
-    points [P, 3] float32, sizes [C] int (head object space, metres). Returns (perm.Strands with 100 points
-    each, roots [K, 3] float32, report dict). Raises ValueError when no strand is usable or the roots are not
-    on our head."""
+    points [P, 3] float32, sizes [C] int (our head's object space, metres). Returns a CurvesTarget. Raises
+    ValueError when no strand is usable or the roots are not on our head."""
     perm = native.load()
     pts = np.ascontiguousarray(points, np.float32).reshape(-1, 3)
     sizes = np.asarray(sizes, np.int64).ravel()
@@ -52,7 +59,8 @@ def curves_target(points, sizes, head, snap_max=ROOT_SNAP_MAX):
     if usable.sum() == 0 or on_scalp[keep].mean() < 0.5:
         med = float(np.median(np.asarray(dist)[keep]))
         raise ValueError("the strands' roots are not on our head's scalp (median %.1f mm away, "
-                         "%d of %d within %.0f mm): put the groom on the Perm head" % (
+                         "%d of %d within %.0f mm): put the groom on the Perm head, or make its Surface the head it "
+                         "grows on" % (
                              1000 * med, int(usable.sum()), int(keep.sum()), 1000 * snap_max))
     idx = np.nonzero(usable)[0]
     shift = (np.asarray(q, np.float32) - roots)  # snap: move every strand by its root's offset
@@ -67,7 +75,45 @@ def curves_target(points, sizes, head, snap_max=ROOT_SNAP_MAX):
     report = {"strands": int(len(sizes)), "used": int(len(idx)), "short": int((~keep).sum()),
               "off_scalp": int((keep & ~on_scalp).sum()),
               "max_snap_mm": float(1000 * np.asarray(dist)[idx].max()) if len(idx) else 0.0}
-    return s, np.ascontiguousarray(np.asarray(q, np.float32)[idx]), report
+    return CurvesTarget(s, np.ascontiguousarray(np.asarray(q, np.float32)[idx]), idx, report)
+
+
+def pull_to_template(points, sizes, user_head, name="the head", snap_max=ROOT_SNAP_MAX):
+    """A groom grown on a user's head (points [P, 3] float32 + sizes [C], the head mesh's object space and
+    units) pulled onto our head (perm.UserHead.pull_strands): (points [C' * 100, 3] in our head's frame, sizes
+    [C'] all 100, user_roots [C', 3], index [C'] into the curves). Left out: strands of fewer than two points and
+    those whose root is off the user's mesh (farther than snap_max, in metres of our head); curves_target then
+    drops the short ones and those off the scalp. ValueError when most roots are off the mesh."""
+    perm = native.load()
+    pts = np.ascontiguousarray(points, np.float32).reshape(-1, 3)
+    sizes = np.asarray(sizes, np.int64).ravel()
+    if len(sizes) == 0 or sizes.sum() != len(pts):
+        raise ValueError("the curves object has no strands (or its sizes do not match its points)")
+    if not np.isfinite(pts).all():
+        raise ValueError("the curves have non-finite points")
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    two = sizes >= 2
+    if not two.any():
+        raise ValueError("no strand has two points")
+    # Roots on the mesh here; whether on its scalp is judged on our head (curves_target: a root off the scalp
+    # maps off ours, and a root on a scalp border has a non-scalp face as its closest one on either head).
+    _, dist, _ = user_head.closest_point(np.ascontiguousarray(pts[offsets[:-1]]))
+    scale = float(user_head.registration["scale"])  # user units per metre of our head
+    near = np.asarray(dist) <= snap_max * scale
+    if near[two].mean() < 0.5:
+        raise ValueError("the strands' roots are not on the scalp of %s (median %.3g of its units away, %d of %d "
+                         "on it): the groom must grow on the head it is attached to" % (
+                             name, float(np.median(np.asarray(dist)[two])), int((near & two).sum()),
+                             int(two.sum())))
+    index = np.flatnonzero(two & near)
+    parts = [pts[offsets[i]:offsets[i + 1]] for i in index]
+    sz = sizes[index].astype(np.int32)
+    s = perm.resample(perm.Strands(np.ascontiguousarray(np.concatenate(parts), np.float32),
+                                   np.concatenate([[0], np.cumsum(sz)]).astype(np.int32)), MODEL_POINTS)
+    grid = np.array(np.asarray(s.points, np.float32).reshape(len(index), MODEL_POINTS, 3))
+    user_roots = grid[:, 0].copy()
+    user_head.pull_strands(grid)
+    return grid.reshape(-1, 3), np.full(len(index), MODEL_POINTS, np.int64), user_roots, index
 
 
 def fit_curves(model, target, progress=None, cancel=None, **options):

@@ -97,6 +97,10 @@ mesh's own frame and units.
           }, pyb::arg("points"),
           "In place: strands (N, P, 3) grown on the user's head to our head's frame (roots at template_roots).")
       .def_property_readonly("scalp_area", &UserHead::scalp_area, "in the mesh's units squared")
+      .def("closest_point", [](const UserHead& h, pyb::handle points) { return closest_points(h.bvh(), points); },
+           pyb::arg("points"),
+           "On the user's mesh (its frame): (N,3) -> (closest points (N,3), distances (N,), faces (N,) int32; "
+           "scalp_faces[face] says whether it is scalp).")
       .def("sample_roots", [](const UserHead& h, size_t count, uint64_t seed) {
             RootSet r;
             {

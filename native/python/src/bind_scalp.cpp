@@ -22,6 +22,25 @@ pyb::array_t<float> copy_floats(const std::vector<float>& v, std::vector<pyb::ss
 
 }  // namespace
 
+pyb::tuple closest_points(const MeshBVH& bvh, pyb::handle points) {
+  FArr p = as_float_array(points, "points", 3);
+  const size_t n = size_t(p.shape(0));
+  std::vector<float> q(n * 3), dist(n);
+  std::vector<int32_t> face(n);
+  {
+    pyb::gil_scoped_release rel;
+#pragma omp parallel for schedule(dynamic, 256)
+    for (long long i = 0; i < (long long)n; ++i) {
+      const ClosestPoint c = bvh.closest_point(p.data() + 3 * i);
+      for (int k = 0; k < 3; ++k) q[3 * i + k] = c.point[k];
+      dist[i] = c.distance;
+      face[i] = c.face;
+    }
+  }
+  return pyb::make_tuple(to_numpy(std::move(q), {pyb::ssize_t(n), 3}), to_numpy(std::move(dist), {pyb::ssize_t(n)}),
+                         to_numpy(std::move(face), {pyb::ssize_t(n)}));
+}
+
 void bind_scalp(pyb::module_& m) {
   m.def("cartesian_to_spherical",
         [](pyb::handle points, pyb::handle centroid) {
@@ -159,23 +178,7 @@ void bind_scalp(pyb::module_& m) {
             return pyb::make_tuple(to_numpy(std::move(t), {pyb::ssize_t(n)}), to_numpy(std::move(face), {pyb::ssize_t(n)})); },
           pyb::arg("origins"), pyb::arg("dirs"),
           "Closest hits: origins, dirs (N,3) -> (t (N,) float32 in units of |dir|, inf = miss; face (N,) int32, -1 = miss).")
-      .def("closest_point", [](const Head& h, pyb::handle points) {
-            FArr p = as_float_array(points, "points", 3);
-            const size_t n = size_t(p.shape(0));
-            std::vector<float> q(n * 3), dist(n);
-            std::vector<int32_t> face(n);
-            {
-              pyb::gil_scoped_release rel;
-#pragma omp parallel for schedule(dynamic, 256)
-              for (long long i = 0; i < (long long)n; ++i) {
-                const ClosestPoint c = h.bvh().closest_point(p.data() + 3 * i);
-                for (int k = 0; k < 3; ++k) q[3 * i + k] = c.point[k];
-                dist[i] = c.distance;
-                face[i] = c.face;
-              }
-            }
-            return pyb::make_tuple(to_numpy(std::move(q), {pyb::ssize_t(n), 3}), to_numpy(std::move(dist), {pyb::ssize_t(n)}),
-                                   to_numpy(std::move(face), {pyb::ssize_t(n)})); },
+      .def("closest_point", [](const Head& h, pyb::handle points) { return closest_points(h.bvh(), points); },
           pyb::arg("points"), "(N,3) -> (closest points (N,3), distances (N,), faces (N,) int32).")
       .def("signed_distance", [](const Head& h, pyb::handle points, bool exact) {
             FArr p = as_float_array(points, "points", 3);

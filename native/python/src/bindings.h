@@ -12,6 +12,10 @@
 
 #include "perm/strands.h"
 
+namespace perm {
+class MeshBVH;
+}
+
 namespace perm::py {
 namespace pyb = pybind11;
 
@@ -51,5 +55,8 @@ inline pyb::array_t<float, pyb::array::c_style | pyb::array::forcecast> as_float
                            std::to_string(a.ndim()));
   return a;
 }
+
+// (closest points (N, 3), distances (N,), faces (N,) int32) of points (N, 3) on a mesh; releases the GIL.
+pyb::tuple closest_points(const MeshBVH& bvh, pyb::handle points);
 
 }  // namespace perm::py
