@@ -163,3 +163,89 @@ def test_fit_to_curves_on_a_user_head_refuses_a_groom_off_its_scalp(addon, cache
     with pytest.raises(RuntimeError, match="not on the scalp of 'Client'"):
         bpy.ops.perm.fit_curves(synchronous=True, model_path=tiny, steps=5)
     assert len(bpy.data.objects) == n
+
+
+SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "assets", "models",
+                       "perm_compact.safetensors")
+
+
+def _similar_head(scale=1.2, degrees=-30.0, shift=(0.1, 0.4, 0.1)):
+    """Our head turned, scaled and moved: (the mesh object, the 4x4 of the transform)."""
+    V, F = _our_head_arrays()
+    a = np.radians(degrees)
+    U = np.eye(4)
+    U[:3, :3] = scale * np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    U[:3, 3] = shift
+    return _mesh_object("Client", V @ U[:3, :3].T + U[:3, 3], F), U
+
+
+def _camera_at(matrix, size=(96, 96)):
+    """A 50 mm camera at `matrix` (4x4) times the pose in front of our head (looking along +Y at the face)."""
+    from mathutils import Matrix
+    cam = bpy.data.objects.new("Fit Camera", bpy.data.cameras.new("Fit Camera"))
+    bpy.context.scene.collection.objects.link(cam)
+    front = Matrix.Translation((0.0, -0.75, 0.05)) @ Matrix.Rotation(np.pi / 2, 4, "X")
+    cam.matrix_world = Matrix(np.asarray(matrix).tolist()) @ front
+    sc = bpy.context.scene
+    sc.camera = cam
+    sc.render.resolution_x, sc.render.resolution_y = size
+    sc.render.resolution_percentage = 100
+    return cam
+
+
+def _mask(obj, directory):
+    from perm_hair import fit_ops
+    _select_only(obj)
+    assert bpy.ops.perm.render_conditions(directory=str(directory)) == {"FINISHED"}
+    return fit_ops.load_image(os.path.join(str(directory), "mask.png"), "mask")[..., 0] > 127
+
+
+def _iou(a, b):
+    return (a & b).sum() / max((a | b).sum(), 1)
+
+
+def test_render_conditions_on_a_user_head_see_what_the_camera_sees_on_ours(addon, cache, tmp_path):
+    """The same hairstyle on our head and on a turned, scaled copy of it, each seen by the camera moved with the
+    head, gives the same mask: the camera, hair and occluder are in the user head's frame."""
+    from perm_hair import api
+    user, U = _similar_head()
+    args = dict(seed_theta=7, seed_beta=2, roots=4000, points=POINTS, model_path=SHIPPED)
+    on_user = api.generate(surface=user, **args)
+    on_ours = api.generate(**args)
+    cam = _camera_at(U)
+    m_user = _mask(on_user, tmp_path / "user")
+    from mathutils import Matrix
+    cam.matrix_world = Matrix.Translation((0.0, -0.75, 0.05)) @ Matrix.Rotation(np.pi / 2, 4, "X")
+    m_ours = _mask(on_ours, tmp_path / "ours")
+    assert m_user.sum() > 200 and m_ours.sum() > 200
+    assert _iou(m_user, m_ours) > 0.93, "IoU %.3f" % _iou(m_user, m_ours)
+    # A camera looking away from the user's head is refused.
+    cam.matrix_world = Matrix(np.asarray(U).tolist()) @ Matrix.Translation((0.0, -0.75, 0.05)) @ \
+        Matrix.Rotation(-np.pi / 2, 4, "X")
+    with pytest.raises(RuntimeError, match="looks away|outside"):
+        _mask(on_user, tmp_path / "away")
+
+
+def test_fit_to_image_on_a_user_head_raises_iou_and_keeps_the_roots(addon, cache, tmp_path):
+    from perm_hair import api, hair
+    user, U = _similar_head()
+    _camera_at(U)
+    other = api.generate(surface=user, seed_theta=11, seed_beta=12, truncation=1.0, theta_sliders=[2.5, -2.5, 2.0],
+                         roots=1000, points=POINTS, model_path=SHIPPED)
+    target = _mask(other, tmp_path / "target")
+    bpy.data.objects.remove(other)
+    mask_png = os.path.join(str(tmp_path / "target"), "mask.png")
+    obj = api.generate(surface=user, seed_theta=3, seed_beta=4, roots=1000, points=POINTS, model_path=SHIPPED)
+    th0, _, r0 = hair.get_latents(obj)
+    _select_only(obj)
+    assert bpy.ops.perm.fit_image(image_path=mask_png, mask_path=mask_png, synchronous=True, warmup_steps=12,
+                                  steps=4, learning_rate=0.03, orientation_weight=0.0,
+                                  penetration=False) == {"FINISHED"}
+    fit = json.loads(obj["perm_fit"])
+    assert fit["initial"]["iou"] < 0.95 and fit["best"]["iou"] > fit["initial"]["iou"] + 0.01, fit
+    th, _, r = hair.get_latents(obj)
+    assert not np.array_equal(th, th0) and np.array_equal(r, r0) and obj.data.surface == user
+    # The fitted hair, rendered on the user's head, is nearer the target than where it started.
+    # (fitted on ours through the similarity: on a copy of our head that is what the user's camera sees)
+    after = _iou(_mask(obj, tmp_path / "after"), target)
+    assert after > fit["initial"]["iou"] + 0.8 * (fit["best"]["iou"] - fit["initial"]["iou"]), (after, fit)

@@ -3,7 +3,7 @@
 * Fit to Curves (perm.fit_curves): the active Curves object (a groom on our head, or one attached to a user's
   head as its Surface) -> a NEW Perm hair object with the fitted θ, β on the target's roots, on the same head.
 * Fit to Image (perm.fit_image): the scene camera + an image + a mask (its alpha or a separate file) -> the
-  active Perm hair object's θ, β.
+  active Perm hair object's θ, β (on a user's head: fitted on ours, the camera through the registration).
 * Render Conditions (perm.render_conditions): mask / depth / lines / orientation PNGs of the active Perm hair
   seen by the scene camera.
 * Perm parameters (.json ours / .npz official): File > Import / Export on the active Perm hair object.
@@ -77,9 +77,23 @@ def load_image(path, what):
         bpy.data.images.remove(img)
 
 
-def scene_camera(context, relative_to, width=None, height=None):
-    """perm.Camera of the scene camera in `relative_to`'s object space (the hair's = the head's frame).
-    width/height: pixels (default: the scene's render size)."""
+def _user_head(obj):
+    """(the surface object, its core.heads head) when the hair grows on a user's head, else (None, None)."""
+    surf = getattr(getattr(obj, "data", None), "surface", None)
+    if scene.is_head(surf) and not scene.is_our_head(surf):
+        return surf, scene.head_of(surf)
+    return None, None
+
+
+def _bounds(obj):
+    """(8, 3) float32: the object's bounding box corners in its object space."""
+    return np.array([c[:] for c in obj.bound_box], np.float32)
+
+
+def scene_camera(context, relative_to, width=None, height=None, frame=None):
+    """perm.Camera of the scene camera in `relative_to`'s object space (the hair's = the head's frame), then
+    through `frame` (4x4, e.g. a user head's frame to ours) when given. width/height: pixels (default: the
+    scene's render size)."""
     sc = context.scene
     cam = sc.camera
     if cam is None or cam.type != "CAMERA":
@@ -92,6 +106,8 @@ def scene_camera(context, relative_to, width=None, height=None):
         height = max(1, int(r.resolution_y * r.resolution_percentage / 100))
     M = _matrix(relative_to.matrix_world.inverted() @ cam.matrix_world) if relative_to is not None \
         else _matrix(cam.matrix_world)
+    if frame is not None:
+        M = np.asarray(frame, np.float64) @ M
     d = cam.data
     return fitting.camera_from_pose(M, width, height, d.lens, d.sensor_width, d.sensor_height, d.sensor_fit,
                                     d.shift_x, d.shift_y)
@@ -318,12 +334,18 @@ class PERM_OT_fit_image(_FitModal, bpy.types.Operator):
         mask = load_image(self.mask_path, "mask") if self.mask_path else None
         hair_mask = fitting.mask_from(image, mask)  # size, empty, alpha: before any long work
         H, W = hair_mask.shape
-        cam = scene_camera(context, obj, W, H)
-        head = core_engine.get_head()
-        fitting.check_camera_sees_head(cam, head)
+        surf, user = _user_head(obj)
+        theta, beta, roots = hair.get_latents(obj)
+        if user is not None:
+            # On a user's head: fitted on ours (where its roots map to), the camera moved by the registration's
+            # similarity; what the image sees of the smooth field (a few mm) is left out.
+            cam = scene_camera(context, surf, W, H, frame=fitting.template_from_user(user.user.registration))
+            roots = user.to_template(roots)
+        else:
+            cam = scene_camera(context, obj, W, H)
+        fitting.check_camera_sees_head(cam, core_engine.get_head())
         params = hair.get_params(obj)
         model = get_model(params.model_path).model
-        theta, beta, roots = hair.get_latents(obj)
         rgb = np.ascontiguousarray(image[..., :3])
         opts = dict(warmup_steps=self.warmup_steps, steps=self.steps, learning_rate=self.learning_rate,
                     orientation_weight=self.orientation_weight, sdf=self.penetration, theta0=theta, beta0=beta)
@@ -373,9 +395,15 @@ class PERM_OT_render_conditions(bpy.types.Operator):
                 raise ValueError("select a Perm hair object")
             if not self.directory:
                 raise ValueError("no output folder given")
-            cam = scene_camera(context, obj)
-            head = core_engine.get_head()
-            fitting.check_camera_sees_head(cam, head)
+            surf, user = _user_head(obj)
+            if user is not None:  # the hair and the user's mesh (the occluder) in the mesh's frame
+                cam = scene_camera(context, surf)
+                fitting.check_camera_sees_head(cam, _bounds(surf))
+                head = user.user
+            else:
+                cam = scene_camera(context, obj)
+                head = core_engine.get_head()
+                fitting.check_camera_sees_head(cam, head)
             from . import api
             images = fitting.render_conditions(api.strands_of(obj), cam, head=head, radius_px=self.radius_px)
             paths = fitting.write_conditions(bpy.path.abspath(self.directory), images)

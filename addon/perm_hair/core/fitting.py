@@ -180,9 +180,23 @@ def camera_from_pose(cam_to_head, width, height, lens_mm, sensor_width_mm, senso
 
 
 def check_camera_sees_head(camera, head):
-    """Raise ValueError if the camera looks away from our head or the head is outside the image."""
-    v = np.asarray(head.vertices, np.float32).reshape(-1, 3)
+    """Raise ValueError if the camera looks away from the head or the head is outside the image. head: a
+    perm.Head, or the head's points (N, 3) (e.g. its bounding box) in the camera's frame."""
+    v = np.asarray(getattr(head, "vertices", head), np.float32).reshape(-1, 3)
     camera.check_in_view(v.min(0), v.max(0))
+
+
+def template_from_user(registration):
+    """4x4 float64: a user head's frame -> our head's, the inverse of the registration's similarity
+    (x_user = scale * R x_ours + t). A camera moved by it sees the same image (a uniform scale about nothing
+    changes a perspective view); the registration's smooth field is what it leaves out."""
+    s = float(registration["scale"])
+    R = np.asarray(registration["rotation"], np.float64).reshape(3, 3)
+    t = np.asarray(registration["translation"], np.float64)
+    M = np.eye(4)
+    M[:3, :3] = R.T / s
+    M[:3, 3] = -R.T @ t / s
+    return M
 
 
 # ---- Fit to Image ----

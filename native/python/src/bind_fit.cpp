@@ -8,6 +8,7 @@
 #include "bind_fit_common.h"
 #include "bindings.h"
 #include "perm/fit.h"
+#include "perm/register.h"
 #include "perm/scalp.h"
 
 namespace perm::py {
@@ -229,15 +230,22 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
         return to_numpy(std::move(d), {c.height, c.width});
       }, pyb::arg("head"), pyb::arg("camera"), "Depth (H, W) m of the head seen through every pixel centre (inf = miss).");
   m.def("render_conditions", [](const Strands& s, const Camera& c, float radius_px, int line_max_strands,
-                                std::shared_ptr<Head> head) {
+                                pyb::object head) {
+        // The occluder: our head (perm.Head) or a user's (perm.UserHead, its mesh in its own frame).
+        const MeshBVH* occluder = nullptr;
+        if (!head.is_none()) {
+          if (pyb::isinstance<Head>(head)) occluder = &head.cast<const Head&>().bvh();
+          else if (pyb::isinstance<UserHead>(head)) occluder = &head.cast<const UserHead&>().bvh();
+          else throw pyb::type_error("render_conditions: head must be a perm.Head, a perm.UserHead or None");
+        }
         fit::ConditionImages im;
         {
           pyb::gil_scoped_release rel;
           fit::ConditionOptions o;
           o.raster.radius_px = radius_px;
           std::vector<float> occ;
-          if (head) {
-            occ = fit::occluder_depth(head->bvh(), c);
+          if (occluder) {
+            occ = fit::occluder_depth(*occluder, c);
             o.raster.occluder = &occ;
           }
           o.line_max_strands = line_max_strands;
@@ -252,8 +260,8 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
         d["depth_far"] = im.depth_far;
         return d;
       }, pyb::arg("strands"), pyb::arg("camera"), pyb::arg("radius_px") = 1.5f, pyb::arg("line_max_strands") = 1000,
-      pyb::arg("head") = nullptr,
-      "Condition renders (hair behind `head`, a perm.Head, hidden) as uint8 arrays: mask (H, W), depth (H, W; near white), lines (H, W), orientation (H, W, 3).");
+      pyb::arg("head") = pyb::none(),
+      "Condition renders (hair behind `head`, a perm.Head or perm.UserHead in the camera's frame, hidden) as uint8 arrays: mask (H, W), depth (H, W; near white), lines (H, W), orientation (H, W, 3).");
 
   m.def("fit_points", [](const Strands& init, const Camera& c, pyb::handle mask, pyb::object image, int iterations,
                          float lr, float orientation_weight, float length_weight, float radius_px,

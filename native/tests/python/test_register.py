@@ -96,3 +96,26 @@ def test_cli_head_fit_then_generate_and_fit3d_on_the_user_head(our_head, tmp_pat
                          text=True, timeout=60)
     assert out.returncode != 0 and "cannot be a head" in out.stderr
     assert not (tmp_path / "nope").exists(), "a refused mesh must not leave a directory behind"
+
+
+def test_render_conditions_hide_hair_behind_a_user_head_in_its_frame(our_head):
+    """perm.render_conditions takes a perm.UserHead as the occluder: hair behind the user's mesh (its frame and
+    units) is hidden exactly as behind our head in ours."""
+    V, F = _head_arrays(our_head)
+    uh = perm.UserHead.fit(V * 100.0, F, our_head)  # our head in centimetres
+    model = perm.Model.load(perm.default_model_path())
+    roots, _ = uh.sample_roots(3000, 4)
+    theta, beta = model.sample(seed=4, truncation=0.7)
+    pts, _ = model.generate_points_on(uh, theta, beta, roots, 24)
+    offsets = np.arange(0, 3000 * 24 + 1, 24, dtype=np.int32)
+    on_user = perm.Strands(np.ascontiguousarray(pts.reshape(-1, 3)), offsets)
+    ours = perm.Strands(np.ascontiguousarray(pts.reshape(-1, 3) / 100.0), offsets)
+    cam_cm = perm.Camera.look_at([0.0, -75.0, 5.0], [0.0, 0.0, 5.0], [0, 0, 1], 32.0, 96, 96)
+    cam_m = perm.Camera.look_at([0.0, -0.75, 0.05], [0.0, 0.0, 0.05], [0, 0, 1], 32.0, 96, 96)
+    hidden = perm.render_conditions(on_user, cam_cm, head=uh)["mask"] > 127
+    bare = perm.render_conditions(on_user, cam_cm)["mask"] > 127
+    reference = perm.render_conditions(ours, cam_m, head=our_head)["mask"] > 127
+    assert bare.sum() > hidden.sum() + 30, "the user head must hide the hair behind it"
+    assert (hidden & reference).sum() / (hidden | reference).sum() > 0.97
+    with pytest.raises(TypeError, match="perm.Head, a perm.UserHead or None"):
+        perm.render_conditions(on_user, cam_cm, head="head")
