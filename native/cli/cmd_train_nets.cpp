@@ -231,6 +231,9 @@ void register_train_net_commands(CLI::App& app) {
       c->add_option("--blur-kimg", o->gan.blur_kimg, "thousand images over which the D-input blur fades to 0")
           ->capture_default_str();
       c->add_option("--d-lr", o->gan.d_lr, "discriminator learning rate")->capture_default_str();
+      c->add_option("--d-warmup-steps", o->gan.d_warmup_steps,
+                    "first steps in which only D learns (G kept): a fine-tune of a trained G (--init) with a fresh D")
+          ->capture_default_str();
       add_penetration(c, o->gan);
       add_theta_sampling(c, o->theta, o->theta_args);
     }

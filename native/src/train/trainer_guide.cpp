@@ -271,25 +271,28 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
     rng.fill_normal(zg);
     rng.fill_normal(zf);
 
-    // G: softplus(-D(G(z))).
+    // G: softplus(-D(G(z))); during D's warm-up only its value (G, the EMA and w_avg stay).
+    const bool g_learns = step > gan.d_warmup_steps;
     G.zero_grad();
     model::TextureOutput fake = G.synthesize(G.map(zg));
-    G.mapping.update_w_avg(gan.w_avg_beta);
+    if (g_learns) G.mapping.update_w_avg(gan.w_avg_beta);
     auto [fv_t, fv_m] = d_view(fake);
     nn::Tensor lf = D.forward(fv_t, fv_m);
     nn::Loss lg = nn::softplus_loss(lf, -1.f);
-    auto [gtex_d, gmask_d] = D.backward(lg.grad);
-    nn::Tensor gtex = gtex_d.clone(), gmask = gmask_d.clone();
-    gaussian_blur(gtex, sigma);
-    gaussian_blur(gmask, sigma);
-    scale_channels(gtex, inv);
     double pen = 0;
-    if (sdf)
-      pen = guide_penetration(fake.image, fake.mask, model.guide_codec(), model.guide_roots(), *sdf,
-                              gan.penetration_weight, gan.penetration_margin, gtex);
-    G.map_backward(G.synthesize_backward(gtex, gmask));
-    g_adam.step();
-    ema.update(double(step * B), int(B), gan.ema_kimg, gan.ema_rampup);
+    if (g_learns) {
+      auto [gtex_d, gmask_d] = D.backward(lg.grad);
+      nn::Tensor gtex = gtex_d.clone(), gmask = gmask_d.clone();
+      gaussian_blur(gtex, sigma);
+      gaussian_blur(gmask, sigma);
+      scale_channels(gtex, inv);
+      if (sdf)
+        pen = guide_penetration(fake.image, fake.mask, model.guide_codec(), model.guide_roots(), *sdf,
+                                gan.penetration_weight, gan.penetration_margin, gtex);
+      G.map_backward(G.synthesize_backward(gtex, gmask));
+      g_adam.step();
+      ema.update(double(step * B), int(B), gan.ema_kimg, gan.ema_rampup);
+    }
 
     // D: softplus(D(fake)) + softplus(-D(real)).
     D.zero_grad();

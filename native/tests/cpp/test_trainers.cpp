@@ -460,6 +460,29 @@ TEST_F(Trainers, GuideEachPlayerLowersItsLossAgainstAFrozenOpponent) {
   }
 }
 
+// D's warm-up: for its first d_warmup_steps only D learns (G, its EMA, w_avg exactly as they were, so the model
+// file written at the end is the G it started from), and from there G learns again.
+TEST_F(Trainers, GuideDWarmupKeepsGAndTrainsD) {
+  auto weights = [](model::PermModel& m) {
+    std::vector<float> w;
+    for (const auto& p : model::PermNetworks::guide(m).parameters()) w.insert(w.end(), p.param->value.begin(), p.param->value.end());
+    return w;
+  };
+  model::PermModel m = tiny_model();
+  const std::vector<float> start = weights(m);
+  train::TrainerOptions o = options(30);
+  train::GanOptions g;
+  g.d_lr = 0.002f;
+  g.d_warmup_steps = 30;
+  train::TrainResult r = train::train_guide(m, *pool_, o, g);
+  EXPECT_EQ(weights(m), start) << "G moved during D's warm-up";
+  EXPECT_LT(r.mean_last("loss_d", 5), 0.8 * r.mean_first("loss_d", 5)) << "D did not learn during its warm-up";
+  model::PermModel m2 = tiny_model();
+  g.d_warmup_steps = 10;
+  train::train_guide(m2, *pool_, o, g);
+  EXPECT_NE(weights(m2), start) << "G did not learn after the warm-up";
+}
+
 template <class F>
 void check_resume(const std::string& name, F train, const fs::path& a, const fs::path& b,
                   std::function<std::vector<nn::NamedParameter>(model::PermModel&)> params,

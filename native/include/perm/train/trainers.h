@@ -267,6 +267,10 @@ struct GanOptions {
   // mask clamped to [0, 1] (held constant). Active only when train_guide gets a head; 0: off.
   float penetration_weight = 10.f;
   float penetration_margin = 0.002f;  // metres
+  // Steps (counted from step 1, so a resumed run past them trains both) during which only D learns: G, its EMA
+  // and w_avg stay as they are. For a fine-tune of a trained G (--init), whose discriminator is not in the model
+  // file: a fresh D first learns what the trained G makes, instead of pushing G with a random D's gradients.
+  uint64_t d_warmup_steps = 0;
 };
 
 // σ of the D-input blur after `kimg` thousand training images for guides of resolution g (0 when faded).
