@@ -249,3 +249,30 @@ def test_fit_to_image_on_a_user_head_raises_iou_and_keeps_the_roots(addon, cache
     # (fitted on ours through the similarity: on a copy of our head that is what the user's camera sees)
     after = _iou(_mask(obj, tmp_path / "after"), target)
     assert after > fit["initial"]["iou"] + 0.8 * (fit["best"]["iou"] - fit["initial"]["iou"]), (after, fit)
+
+
+def test_registering_a_mesh_runs_in_a_worker_and_a_cancel_leaves_the_mesh_as_it_was(addon, cache):
+    """Add Perm Hair on a mesh seen for the first time registers it as a background job (progress, Esc): a
+    cancel adds nothing and leaves the mesh untouched; a registration done in a worker thread is then found in the
+    cache and the add is immediate."""
+    from perm_hair import scene
+    from perm_hair.core import fitting
+    V, F = _our_head_arrays()
+    user = _mesh_object("Fresh", V * 0.9, F)
+    inputs = scene.HeadInputs(user)
+    assert inputs.cached() is None
+    _select_only(user)
+    assert bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS, cancel_after=1) == {"CANCELLED"}
+    assert not [o for o in bpy.data.objects if o.type == "CURVES"]
+    assert scene.UV_MAP not in user.data.uv_layers and "perm_head_key" not in user
+    assert not os.path.isdir(os.path.join(str(cache), "perm_hair", "heads")) or \
+        not os.listdir(os.path.join(str(cache), "perm_hair", "heads"))
+    stages = []
+    job = fitting.FitJob(lambda progress, cancel: inputs.register(
+        lambda stage, done: (stages.append(stage), progress(done, stage), not cancel.is_set())[-1])).start()
+    assert job.join(120.0) and job.error is None, job.error
+    assert "orientation" in stages and inputs.cached() is not None
+    _select_only(user)
+    assert bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS) == {"FINISHED"}
+    assert bpy.context.view_layer.objects.active.data.surface == user
+    assert user["perm_head_key"] == job.result.key

@@ -22,12 +22,11 @@ from bpy.props import BoolProperty, FloatProperty, IntProperty, StringProperty
 
 from . import curves, hair, scene
 from .core import fitting, native
+from .modal import BackgroundJob, ERRORS, jobs as _jobs
 from .core import engine as core_engine
 from .core.model import get_model
 from .core.params import ROOTS_MAX, ROOTS_MIN
 
-ERRORS = (ValueError, RuntimeError, OSError, KeyError, TypeError)
-_jobs = []  # the running modal fits (one per operator instance)
 
 
 def _active_hair(context):
@@ -113,80 +112,6 @@ def scene_camera(context, relative_to, width=None, height=None, frame=None):
                                     d.shift_x, d.shift_y)
 
 
-class _FitModal:
-    """Shared modal machinery: subclasses implement prepare(context) -> (work, apply, label)."""
-    synchronous: BoolProperty(name="Synchronous", default=False, options={"SKIP_SAVE"},
-                              description="Run without the modal loop (headless scripts, tests)")
-    cancel_after: IntProperty(name="Cancel after", default=0, min=0, options={"HIDDEN", "SKIP_SAVE"},
-                              description="Tests: cancel after this many steps, as Esc would (0 = never)")
-
-    def execute(self, context):
-        if native.load() is None:
-            self.report({"ERROR"}, native.status())
-            return {"CANCELLED"}
-        try:
-            work, self._apply, self._label = self.prepare(context)
-        except ERRORS as err:
-            self.report({"ERROR"}, "%s: %s" % (self.bl_label, err))
-            return {"CANCELLED"}
-        self._job = fitting.FitJob(work, cancel_after=self.cancel_after)
-        if self.synchronous or bpy.app.background or context.window is None:
-            self._job.run_sync()
-            return self._finish(context)
-        self._job.start()
-        _jobs.append(self._job)
-        wm = context.window_manager
-        self._timer = wm.event_timer_add(0.2, window=context.window)
-        wm.modal_handler_add(self)
-        wm.progress_begin(0, 100)
-        self._status(context, "%s: starting (Esc cancels)" % self._label)
-        return {"RUNNING_MODAL"}
-
-    def _status(self, context, text):
-        ws = getattr(context, "workspace", None)
-        if ws is not None:
-            ws.status_text_set(text)
-
-    def modal(self, context, event):
-        job = self._job
-        if event.type == "ESC" and event.value == "PRESS":
-            job.cancel()
-        if event.type != "TIMER" and not job.done:
-            return {"PASS_THROUGH"}
-        context.window_manager.progress_update(int(100 * job.fraction))
-        self._status(context, "%s: %s (Esc cancels)%s" % (self._label, job.text or "starting",
-                                                           "  cancelling..." if job.cancel_event.is_set() else ""))
-        if not job.done:
-            return {"PASS_THROUGH"}
-        wm = context.window_manager
-        wm.event_timer_remove(self._timer)
-        wm.progress_end()
-        self._status(context, None)
-        if job in _jobs:
-            _jobs.remove(job)
-        return self._finish(context)
-
-    def cancel(self, context):  # Blender ends the operator (file load, quit): stop the worker too
-        self._job.cancel()
-        self._job.join(5.0)
-
-    def _finish(self, context):
-        job = self._job
-        if job.error is not None:
-            self.report({"ERROR"}, "%s: %s" % (self._label, job.error))
-            return {"CANCELLED"}
-        if job.cancelled:
-            self.report({"WARNING"}, "%s: cancelled; nothing was changed" % self._label)
-            return {"CANCELLED"}
-        try:
-            message = self._apply(context, job.result)
-        except ERRORS as err:
-            self.report({"ERROR"}, "%s: %s" % (self._label, err))
-            return {"CANCELLED"}
-        self.report({"INFO"}, "%s: %s" % (self._label, message))
-        return {"FINISHED"}
-
-
 def _store_latents(obj, theta, beta, roots=None, origin="fit"):
     """Give a Perm hair object new base latents (origin: "fit" or "import"; the sliders go to 0) and roots, and
     regenerate it; on failure everything is put back."""
@@ -219,7 +144,7 @@ def _store_latents(obj, theta, beta, roots=None, origin="fit"):
         raise
 
 
-class PERM_OT_fit_curves(_FitModal, bpy.types.Operator):
+class PERM_OT_fit_curves(BackgroundJob, bpy.types.Operator):
     """Fit Perm parameters to the active Curves object (a groom on a head): a new Perm hair object on that head"""
     bl_idname = "perm.fit_curves"
     bl_label = "Fit to Curves"
@@ -300,7 +225,7 @@ class PERM_OT_fit_curves(_FitModal, bpy.types.Operator):
         return work, apply, label
 
 
-class PERM_OT_fit_image(_FitModal, bpy.types.Operator):
+class PERM_OT_fit_image(BackgroundJob, bpy.types.Operator):
     """Fit the active Perm hair's θ, β to an image and hair mask seen by the scene camera"""
     bl_idname = "perm.fit_image"
     bl_label = "Fit to Image"

@@ -8,6 +8,7 @@ from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, St
 
 from . import api, hair, live, props, scene
 from .core import native
+from .modal import BackgroundJob
 from .core.model import MAX_DIRECTIONS
 
 ERRORS = (ValueError, RuntimeError, OSError, KeyError)
@@ -41,7 +42,7 @@ class _HairOp:
         return {"FINISHED"}
 
 
-class PERM_OT_add_hair(bpy.types.Operator):
+class PERM_OT_add_hair(BackgroundJob, bpy.types.Operator):
     """Add Perm hair on the selected mesh (any head or character: our head is registered onto it), or on our head"""
     bl_idname = "perm.add_hair"
     bl_label = "Perm Hair"
@@ -53,27 +54,38 @@ class PERM_OT_add_hair(bpy.types.Operator):
     points: IntProperty(name="Points", min=4, max=100, default=32)
     model_path: StringProperty(name="Model", subtype="FILE_PATH", default="")
 
-    def execute(self, context):
-        if native.load() is None:
-            self.report({"ERROR"}, native.status())
-            return {"CANCELLED"}
+    def prepare(self, context):
         sel = context.active_object
         # The selected mesh, whatever it is (our head, a user's head or character); nothing selected: ours.
         surface = sel if sel is not None and sel.type == "MESH" else None
-        try:
-            obj = api.generate(seed_theta=self.seed_theta, seed_beta=self.seed_beta, roots=self.roots,
-                               points=self.points, model_path=bpy.path.abspath(self.model_path) if self.model_path else "",
-                               surface=surface)
-        except ERRORS as err:
-            self.report({"ERROR"}, str(err))
-            return {"CANCELLED"}
+        name = surface.name if surface is not None else None
+        model_path = bpy.path.abspath(self.model_path) if self.model_path else ""
+        work, inputs = None, None
         if surface is not None and not scene.is_our_head(surface):
-            self.report({"INFO"}, "Perm Hair on %s: %s" % (surface.name, scene.head_of(surface).text))
-        for o in context.view_layer.objects:
-            o.select_set(False)
-        obj.select_set(True)
-        context.view_layer.objects.active = obj
-        return {"FINISHED"}
+            inputs = scene.HeadInputs(surface)  # read on the main thread; a mesh seen before needs no fit
+            if inputs.cached() is None:
+                def work(progress, cancel):  # the registration (seconds for a large mesh): in the worker
+                    return inputs.register(lambda stage, done: (progress(done, "registering our head onto %s: %s"
+                                                                         % (inputs.name, stage)),
+                                                                not cancel.is_set())[1])
+
+        def apply(context, registered):
+            surf = bpy.data.objects.get(name) if name is not None else None
+            if name is not None and surf is None:
+                raise ValueError("the mesh %r is gone" % name)
+            if inputs is not None:
+                scene.attach_head(surf, registered or inputs.register(), inputs)
+            obj = api.generate(seed_theta=self.seed_theta, seed_beta=self.seed_beta, roots=self.roots,
+                               points=self.points, model_path=model_path, surface=surf)
+            for o in context.view_layer.objects:
+                o.select_set(False)
+            obj.select_set(True)
+            context.view_layer.objects.active = obj
+            if surf is not None and not scene.is_our_head(surf):
+                return "on %s: %s" % (surf.name, scene.head_of(surf).text)
+            return "%d strands" % self.roots
+
+        return work, apply, "Perm Hair"
 
 
 class PERM_OT_update(_HairOp, bpy.types.Operator):

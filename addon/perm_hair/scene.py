@@ -69,24 +69,46 @@ def _group_triangles(obj, name, tri):
     return inside[tri].all(1).astype(np.uint8)
 
 
+class HeadInputs:
+    """What registering a mesh object needs, read on the main thread: vertices (V, 3) float32 object space,
+    triangles (T, 3) int32, their polygons (T,), skin / scalp triangle masks (T,) uint8 or None."""
+
+    def __init__(self, obj):
+        if obj is None or obj.type != "MESH":
+            raise ValueError("Perm hair grows on a mesh: %r is not one" % getattr(obj, "name", obj))
+        self.name = obj.name
+        self.co, self.tri, self.poly = _triangles(obj)
+        if len(self.tri) == 0:
+            raise ValueError("%s: the mesh has no faces" % obj.name)
+        self.skin = _group_triangles(obj, "Head", self.tri)
+        self.scalp = _group_triangles(obj, "Scalp", self.tri)
+        if self.scalp is not None and not self.scalp.any():
+            raise ValueError("%s: the vertex group 'Scalp' holds no whole face (weights >= 0.5)" % obj.name)
+
+    def cached(self):
+        """The core.heads head when this mesh was registered before (memory or disk), else None."""
+        from .core import heads
+        return heads.find(self.co, self.tri, skin_faces=self.skin, scalp_faces=self.scalp)
+
+    def register(self, progress=None):
+        """Fit (or load) the registration: bpy-free, safe in a worker thread. progress(stage, done) -> bool."""
+        from .core import heads
+        return heads.register(self.co, self.tri, skin_faces=self.skin, scalp_faces=self.scalp, progress=progress)
+
+
+def attach_head(obj, h, inputs):
+    """Give the mesh object its perm_scalp UV map and registration key (main thread, after register())."""
+    if obj.get("perm_head_key") != h.key or UV_MAP not in obj.data.uv_layers:
+        _add_scalp_uv(obj, h, inputs.co, inputs.tri, inputs.poly)
+        obj["perm_head_key"] = h.key
+    return h
+
+
 def make_head(obj, progress=None):
     """Register our head onto the mesh object `obj` (cached) and give it the perm_scalp UV map. Returns the
     core.heads head; ValueError / RuntimeError say what is wrong (no head, an empty Scalp group)."""
-    from .core import heads
-    if obj is None or obj.type != "MESH":
-        raise ValueError("Perm hair grows on a mesh: %r is not one" % getattr(obj, "name", obj))
-    co, tri, poly = _triangles(obj)
-    if len(tri) == 0:
-        raise ValueError("%s: the mesh has no faces" % obj.name)
-    skin = _group_triangles(obj, "Head", tri)
-    scalp = _group_triangles(obj, "Scalp", tri)
-    if scalp is not None and not scalp.any():
-        raise ValueError("%s: the vertex group 'Scalp' holds no whole face (weights >= 0.5)" % obj.name)
-    h = heads.register(co, tri, skin_faces=skin, scalp_faces=scalp, progress=progress)
-    if obj.get("perm_head_key") != h.key or UV_MAP not in obj.data.uv_layers:
-        _add_scalp_uv(obj, h, co, tri, poly)
-        obj["perm_head_key"] = h.key
-    return h
+    inputs = HeadInputs(obj)
+    return attach_head(obj, inputs.register(progress), inputs)
 
 
 def _add_scalp_uv(obj, h, co, tri, poly):

@@ -109,18 +109,31 @@ def get(key):
     return h
 
 
-def register(vertices, faces, skin_faces=None, scalp_faces=None, progress=None):
-    """The RegisteredHead of a mesh (vertices (V, 3), triangles (F, 3), object space): from the cache when this
-    exact mesh was registered before, else fitted now and cached. skin_faces (F,): the faces that may be the
-    head's skin; scalp_faces (F,): where hair grows, overriding the scalp found (cached as its own key).
-    ValueError names what is wrong."""
-    perm = native.load()
+def _keys(vertices, faces, skin_faces, scalp_faces):
     vertices = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
     faces = np.ascontiguousarray(faces, np.int32).reshape(-1, 3)
     skin = None if skin_faces is None else np.ascontiguousarray(skin_faces, np.uint8)
     base = mesh_key(vertices, faces, b"" if skin is None else skin.tobytes())
     scalp = None if scalp_faces is None else np.ascontiguousarray(scalp_faces, np.uint8)
     key = base if scalp is None else base + "-" + hashlib.sha256(scalp.tobytes()).hexdigest()[:8]
+    return vertices, faces, skin, scalp, base, key
+
+
+def find(vertices, faces, skin_faces=None, scalp_faces=None):
+    """The head of this mesh when it was registered before (memory or the disk cache), else None: no fitting."""
+    try:
+        return get(_keys(vertices, faces, skin_faces, scalp_faces)[-1])
+    except KeyError:
+        return None
+
+
+def register(vertices, faces, skin_faces=None, scalp_faces=None, progress=None):
+    """The RegisteredHead of a mesh (vertices (V, 3), triangles (F, 3), object space): from the cache when this
+    exact mesh was registered before, else fitted now and cached. skin_faces (F,): the faces that may be the
+    head's skin; scalp_faces (F,): where hair grows, overriding the scalp found (cached as its own key).
+    ValueError names what is wrong."""
+    perm = native.load()
+    vertices, faces, skin, scalp, base, key = _keys(vertices, faces, skin_faces, scalp_faces)
     try:
         return get(key)
     except KeyError:
