@@ -276,3 +276,62 @@ def test_registering_a_mesh_runs_in_a_worker_and_a_cancel_leaves_the_mesh_as_it_
     assert bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS) == {"FINISHED"}
     assert bpy.context.view_layer.objects.active.data.surface == user
     assert user["perm_head_key"] == job.result.key
+
+
+def _inside_share(obj, pts):
+    """Share of the points (N, 3), object space, more than 2 mm inside the mesh object (Blender's BVH)."""
+    from mathutils.bvhtree import BVHTree
+    co = np.array([v.co[:] for v in obj.data.vertices])
+    bvh = BVHTree.FromPolygons(co.tolist(), [list(p.vertices) for p in obj.data.polygons])
+    inside = 0
+    for p in pts:
+        loc, normal, _, dist = bvh.find_nearest(p.tolist())
+        if dist > 1e-4 and np.dot(np.asarray(p) - np.asarray(loc), np.asarray(normal)) < -2e-3:
+            inside += 1
+    return inside / max(len(pts), 1), bvh
+
+
+def test_suzanne_gets_hair_on_top_of_her_head_with_the_scene_up(addon, cache):
+    """Blender's monkey, a stress case (no human head): registered with the scene's up (+Z) and front (-Y), hair
+    on its crown, roots on the mesh, the hair outside it."""
+    from perm_hair import curves
+    bpy.ops.mesh.primitive_monkey_add(size=0.25)
+    monkey = bpy.context.view_layer.objects.active
+    mod = monkey.modifiers.new("smooth", "SUBSURF")
+    mod.levels = 2
+    bpy.ops.object.modifier_apply(modifier="smooth")
+    _select_only(monkey)
+    assert bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS) == {"FINISHED"}
+    hair = bpy.context.view_layer.objects.active
+    assert hair.data.surface == monkey
+    from perm_hair import scene
+    reg = scene.head_of(monkey).user.registration
+    assert reg["up"] == "z", reg["text"]
+    pts = curves.get_positions(hair).reshape(ROOTS, POINTS, 3)
+    share, bvh = _inside_share(monkey, pts[:, 1:].reshape(-1, 3)[::5])
+    assert share <= 0.005, "%.2f %% of the hair inside the monkey" % (100 * share)
+    assert max(bvh.find_nearest(r.tolist())[3] for r in pts[:, 0]) < 1e-3
+    # On the crown: roots above the eyes, none on the face (Suzanne looks along -Y).
+    roots = pts[:, 0]
+    # Suzanne spans y -0.10 (face) .. 0.10, z -0.12 .. 0.12, x +-0.17 (ears). The hair: on her crown and back,
+    # as much on her left as on her right (she faces -Y: the scene's front, the registration's facing hint).
+    assert np.median(roots[:, 2]) > 0.04 and (roots[:, 1] < -0.08).mean() < 0.02
+    assert abs(np.median(roots[:, 0])) < 0.02, "the hair sits to one side: %.3f" % np.median(roots[:, 0])
+
+
+def test_the_scene_up_is_the_registration_up_hint_for_a_turned_y_up_mesh(addon, cache):
+    """A Y-up mesh (as some importers leave it) under a 90-degree object rotation: the scene's up in its object
+    space is +Y, so the registration is told Y-up; the same data unrotated is left to the automatic choice."""
+    from perm_hair import scene
+    V, F = _our_head_arrays()
+    yup = np.stack([V[:, 0], V[:, 2], -V[:, 1]], 1)  # (x, y, z) -> (x, z, -y): +Z up becomes +Y up
+    user = _mesh_object("Imported", yup, F)
+    user.rotation_euler = (np.pi / 2, 0.0, 0.0)
+    bpy.context.view_layer.update()
+    assert scene.up_axis(user) == "y"
+    _select_only(user)
+    assert bpy.ops.perm.add_hair(roots=ROOTS, points=POINTS) == {"FINISHED"}
+    assert scene.head_of(user).user.registration["up"] == "y"
+    user.rotation_euler = (np.pi / 4, 0.0, 0.0)
+    bpy.context.view_layer.update()
+    assert scene.up_axis(user) == "auto"

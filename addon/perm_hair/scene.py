@@ -15,6 +15,7 @@ import json
 import os
 
 import bpy
+from mathutils import Vector
 import numpy as np
 
 UV_MAP = "perm_scalp"
@@ -69,6 +70,33 @@ def _group_triangles(obj, name, tri):
     return inside[tri].all(1).astype(np.uint8)
 
 
+def _scene_direction(obj, world):
+    """A world direction in the object's space, unit length (None when the object's transform is degenerate)."""
+    d = np.array((obj.matrix_world.to_3x3().inverted_safe() @ Vector(world))[:], np.float64)
+    n = np.linalg.norm(d)
+    return d / n if n > 0 else None
+
+
+def up_axis(obj):
+    """The scene's up (+Z world) in the object's space, as the registration's up hint: "z" or "y" when it is
+    that axis (within 25 degrees; an imported Y-up mesh under a 90-degree object rotation gives "y"), else
+    "auto" (the registration tries both)."""
+    up = _scene_direction(obj, (0.0, 0.0, 1.0))
+    if up is not None and up[2] > 0.9:
+        return "z"
+    if up is not None and up[1] > 0.9:
+        return "y"
+    return "auto"
+
+
+def facing(obj):
+    """Blender's front (characters look along -Y world, the front view) in the object's space: the registration
+    prefers it among orientations that fit nearly as well (a head's shape alone can mislead it: Suzanne's ears
+    fit our head's front and back)."""
+    d = _scene_direction(obj, (0.0, -1.0, 0.0))
+    return None if d is None else d.astype(np.float32)
+
+
 class HeadInputs:
     """What registering a mesh object needs, read on the main thread: vertices (V, 3) float32 object space,
     triangles (T, 3) int32, their polygons (T,), skin / scalp triangle masks (T,) uint8 or None."""
@@ -80,6 +108,8 @@ class HeadInputs:
         self.co, self.tri, self.poly = _triangles(obj)
         if len(self.tri) == 0:
             raise ValueError("%s: the mesh has no faces" % obj.name)
+        self.up = up_axis(obj)
+        self.facing = facing(obj)
         self.skin = _group_triangles(obj, "Head", self.tri)
         self.scalp = _group_triangles(obj, "Scalp", self.tri)
         if self.scalp is not None and not self.scalp.any():
@@ -88,12 +118,14 @@ class HeadInputs:
     def cached(self):
         """The core.heads head when this mesh was registered before (memory or disk), else None."""
         from .core import heads
-        return heads.find(self.co, self.tri, skin_faces=self.skin, scalp_faces=self.scalp)
+        return heads.find(self.co, self.tri, skin_faces=self.skin, scalp_faces=self.scalp, up=self.up,
+                          facing=self.facing)
 
     def register(self, progress=None):
         """Fit (or load) the registration: bpy-free, safe in a worker thread. progress(stage, done) -> bool."""
         from .core import heads
-        return heads.register(self.co, self.tri, skin_faces=self.skin, scalp_faces=self.scalp, progress=progress)
+        return heads.register(self.co, self.tri, skin_faces=self.skin, scalp_faces=self.scalp, progress=progress,
+                              up=self.up, facing=self.facing)
 
 
 def attach_head(obj, h, inputs):

@@ -30,7 +30,7 @@ void register_scalp_commands(CLI::App& app) {
     cmd->add_option("--cell", *cell, "Polygonisation grid spacing, metres")->capture_default_str();
     // perm head fit MESH: our head registered onto any head mesh (a user head directory).
     struct FitOpts {
-      std::string mesh, out_dir, units = "auto", up = "auto", faces, templ = default_head_dir();
+      std::string mesh, out_dir, units = "auto", up = "auto", facing = "none", faces, templ = default_head_dir();
     };
     auto fo = std::make_shared<FitOpts>();
     auto* fit = cmd->add_subcommand("fit", "Register our head onto any head mesh (OBJ; any units, up axis, topology) "
@@ -40,6 +40,9 @@ void register_scalp_commands(CLI::App& app) {
         ->required();
     fit->add_option("--units", fo->units, "auto | m | cm | mm")->capture_default_str();
     fit->add_option("--up", fo->up, "auto | z | y: the mesh's up axis")->capture_default_str();
+    fit->add_option("--facing", fo->facing, "none | +x | -x | +y | -y | +z | -z: where the face looks, preferred "
+                                            "among orientations that fit nearly as well (Blender's front: -y)")
+        ->capture_default_str();
     fit->add_option("--faces", fo->faces, "text file of the face indices (0-based, one per line) that may be the head's "
                                           "skin, e.g. a vertex group's faces");
     fit->add_option("--template", fo->templ, "our head (the model's template)")->capture_default_str();
@@ -49,6 +52,12 @@ void register_scalp_commands(CLI::App& app) {
       HeadFitOptions o;
       o.units = fo->units;
       o.up = fo->up;
+      if (fo->facing != "none") {
+        const std::string& f = fo->facing;
+        if (f.size() != 2 || (f[0] != '+' && f[0] != '-') || f[1] < 'x' || f[1] > 'z')
+          throw std::invalid_argument("--facing: expected none, +x, -x, +y, -y, +z or -z (got '" + f + "')");
+        o.facing[f[1] - 'x'] = f[0] == '+' ? 1.f : -1.f;
+      }
       if (!fo->faces.empty()) {
         std::ifstream in(fo->faces);
         if (!in) throw std::invalid_argument(fo->faces + ": cannot open");

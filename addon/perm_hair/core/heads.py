@@ -109,31 +109,35 @@ def get(key):
     return h
 
 
-def _keys(vertices, faces, skin_faces, scalp_faces):
+def _keys(vertices, faces, skin_faces, scalp_faces, up="auto", facing=None):
     vertices = np.ascontiguousarray(vertices, np.float32).reshape(-1, 3)
     faces = np.ascontiguousarray(faces, np.int32).reshape(-1, 3)
     skin = None if skin_faces is None else np.ascontiguousarray(skin_faces, np.uint8)
-    base = mesh_key(vertices, faces, b"" if skin is None else skin.tobytes())
+    extra = (b"" if skin is None else skin.tobytes()) + (b"" if up == "auto" else b"up=" + up.encode()) + \
+        (b"" if facing is None else b"facing=" + np.asarray(facing, np.float32).tobytes())
+    base = mesh_key(vertices, faces, extra)
     scalp = None if scalp_faces is None else np.ascontiguousarray(scalp_faces, np.uint8)
     key = base if scalp is None else base + "-" + hashlib.sha256(scalp.tobytes()).hexdigest()[:8]
     return vertices, faces, skin, scalp, base, key
 
 
-def find(vertices, faces, skin_faces=None, scalp_faces=None):
+def find(vertices, faces, skin_faces=None, scalp_faces=None, up="auto", facing=None):
     """The head of this mesh when it was registered before (memory or the disk cache), else None: no fitting."""
     try:
-        return get(_keys(vertices, faces, skin_faces, scalp_faces)[-1])
+        return get(_keys(vertices, faces, skin_faces, scalp_faces, up, facing)[-1])
     except KeyError:
         return None
 
 
-def register(vertices, faces, skin_faces=None, scalp_faces=None, progress=None):
+def register(vertices, faces, skin_faces=None, scalp_faces=None, progress=None, up="auto", facing=None):
     """The RegisteredHead of a mesh (vertices (V, 3), triangles (F, 3), object space): from the cache when this
     exact mesh was registered before, else fitted now and cached. skin_faces (F,): the faces that may be the
-    head's skin; scalp_faces (F,): where hair grows, overriding the scalp found (cached as its own key).
+    head's skin; scalp_faces (F,): where hair grows, overriding the scalp found (cached as its own key); up:
+    "z" | "y" (the mesh's up axis, e.g. the scene's up in its object space) or "auto" (both tried); facing (3,):
+    where the face looks in the mesh's frame (preferred among orientations that fit nearly as well) or None.
     ValueError names what is wrong."""
     perm = native.load()
-    vertices, faces, skin, scalp, base, key = _keys(vertices, faces, skin_faces, scalp_faces)
+    vertices, faces, skin, scalp, base, key = _keys(vertices, faces, skin_faces, scalp_faces, up, facing)
     try:
         return get(key)
     except KeyError:
@@ -142,7 +146,8 @@ def register(vertices, faces, skin_faces=None, scalp_faces=None, progress=None):
     if perm.UserHead.is_user_head_dir(base_dir):
         user = perm.UserHead.load(base_dir, ours().head)
     else:
-        user = perm.UserHead.fit(vertices, faces, ours().head, skin_faces=skin, progress=progress)
+        user = perm.UserHead.fit(vertices, faces, ours().head, up=up, skin_faces=skin, facing=facing,
+                                 progress=progress)
         _save(user, base_dir)
     if scalp is not None:
         user.set_scalp_faces(scalp)

@@ -33,6 +33,9 @@ struct HeadFitOptions {
   std::string units = "auto";       // "auto" | "m" | "cm" | "mm": the mesh's length unit (auto: from its size)
   std::string up = "auto";          // "auto" | "z" | "y": the mesh's up axis (auto: both tried, the better fit kept)
   std::vector<uint8_t> skin_faces;  // #F: 1 = may be the head's skin (a vertex group / face selection); empty: all
+  // Where the face looks, in the mesh's frame (e.g. Blender's front, -Y); zero: no hint. Among the orientations
+  // that fit nearly as well as the best (1.5x its error), one that faces this way (within 30 degrees) is chosen.
+  float facing[3] = {0, 0, 0};
   int rigid_iterations = 40;        // point-to-plane steps on the best orientation (it stops once settled)
   int nonrigid_iterations = 8;      // deformation-graph steps (stiff to soft)
   int nodes = 250;                  // deformation-graph nodes on the template

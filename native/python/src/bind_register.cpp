@@ -1,4 +1,6 @@
 // perm.UserHead: our template head registered onto any head mesh (perm/register.h).
+#include <cmath>
+
 #include "bindings.h"
 #include "perm/register.h"
 #include "perm/scalp.h"
@@ -33,7 +35,7 @@ mesh's own frame and units.
       .def_static(
           "fit",
           [](pyb::handle vertices, pyb::handle faces, std::shared_ptr<Head> templ, const std::string& units,
-             const std::string& up, pyb::object skin_faces, pyb::object progress) {
+             const std::string& up, pyb::object skin_faces, pyb::object facing, pyb::object progress) {
             auto v = as_float_array(vertices, "vertices", 3);
             auto f = pyb::array_t<int32_t, pyb::array::c_style | pyb::array::forcecast>::ensure(faces);
             if (!f || f.ndim() != 2 || f.shape(1) != 3) throw pyb::value_error("faces: expected an int array (F, 3)");
@@ -43,6 +45,12 @@ mesh's own frame and units.
             HeadFitOptions o;
             o.units = units;
             o.up = up;
+            if (!facing.is_none()) {
+              auto d = as_float_array(facing, "facing");
+              if (d.size() != 3 || !std::isfinite(d.data()[0]) || !std::isfinite(d.data()[1]) || !std::isfinite(d.data()[2]))
+                throw pyb::value_error("facing: expected 3 finite numbers (a direction in the mesh's frame)");
+              for (int k = 0; k < 3; ++k) o.facing[k] = d.data()[k];
+            }
             if (!skin_faces.is_none()) {
               auto s = pyb::array_t<uint8_t, pyb::array::c_style | pyb::array::forcecast>::ensure(skin_faces);
               if (!s || s.ndim() != 1) throw pyb::value_error("skin_faces: expected a bool/uint8 array (F,)");
@@ -62,9 +70,11 @@ mesh's own frame and units.
             return h;
           },
           pyb::arg("vertices"), pyb::arg("faces"), pyb::arg("template"), pyb::arg("units") = "auto",
-          pyb::arg("up") = "auto", pyb::arg("skin_faces") = pyb::none(), pyb::arg("progress") = pyb::none(),
+          pyb::arg("up") = "auto", pyb::arg("skin_faces") = pyb::none(), pyb::arg("facing") = pyb::none(),
+          pyb::arg("progress") = pyb::none(),
           "Register our head (template) onto a mesh: vertices float32 (V, 3), faces int (F, 3); units auto|m|cm|mm, "
-          "up auto|z|y; skin_faces (F,) limits it to the faces that may be skin (a vertex group); progress(stage, "
+          "up auto|z|y; skin_faces (F,) limits it to the faces that may be skin (a vertex group); facing (3,): where "
+          "the face looks, preferred among orientations that fit nearly as well; progress(stage, "
           "done) may return False to cancel. ValueError names what is wrong with a mesh that cannot be a head.")
       .def_static("load", [](const std::string& dir, std::shared_ptr<Head> templ) {
             pyb::gil_scoped_release rel;

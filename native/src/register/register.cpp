@@ -236,6 +236,27 @@ void plane_step(Similarity& T, const std::vector<Vec3>& tpl, const MeshBVH& usr_
 // The rotation (user -> template axes) of a candidate: the mesh's up axis to +Z, then a turn of `step` x 30
 // degrees about +Z (a head is round enough that ICP from a start 45 degrees off can settle in the wrong turn).
 constexpr int kTurns = 12;
+// A head is upright within this much (degrees) of its up axis: a candidate the ICP tipped further (a round shape
+// rolls the template over: Suzanne's ears pulled it 45 degrees) is not kept.
+constexpr double kMaxTilt = 35.0;
+// With a facing hint (HeadFitOptions::facing): candidates facing within kFacingCone degrees of it are preferred
+// while their fit error is within kFacingSlack times the best candidate's.
+constexpr double kFacingCone = 30.0;
+constexpr double kFacingSlack = 1.5;
+
+// Degrees between our head's up (+Z in the template frame) carried into the user's frame and its up axis.
+double tilt_degrees(const Similarity& T, int up_axis) {
+  return std::acos(std::clamp(T.R[3 * up_axis + 2], -1.0, 1.0)) * 180.0 / M_PI;
+}
+
+// Whether our face (-Y in the template frame: -(column 1 of R) in the user's) looks within kFacingCone of the
+// hint; true without a hint (all zero).
+bool faces_hint(const Similarity& T, const float* facing) {
+  const double n = std::sqrt(double(facing[0]) * facing[0] + double(facing[1]) * facing[1] + double(facing[2]) * facing[2]);
+  if (!(n > 0)) return true;
+  const double cosine = -(T.R[1] * facing[0] + T.R[4] * facing[1] + T.R[7] * facing[2]) / n;
+  return cosine >= std::cos(kFacingCone * M_PI / 180.0);
+}
 Eigen::Matrix3d candidate_rotation(char up, int step) {
   Eigen::Matrix3d U;
   if (up == 'y')
@@ -282,9 +303,17 @@ UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions
   for (size_t v = 0; v < tm.num_vertices(); v += std::max<size_t>(1, tm.num_vertices() / 2500))
     tpl_pts.push_back({tm.vertices[3 * v], tm.vertices[3 * v + 1], tm.vertices[3 * v + 2]});
 
-  HeadRegistration best_reg;
-  double best = std::numeric_limits<double>::infinity();
-  std::vector<uint8_t> best_region;
+  // Every upright candidate after its ICP: the best fit wins, or with a facing hint the best of those that face
+  // it among the fits within kFacingSlack of the best (a shape alone can mistake a wide head's ears for its face).
+  struct Candidate {
+    Similarity T;
+    double err;
+    char up;
+    bool body;
+    size_t region;
+  };
+  std::vector<Candidate> candidates;
+  std::vector<std::vector<uint8_t>> regions;
   const std::vector<char> ups = o.up == "auto" ? std::vector<char>{'z', 'y'} : std::vector<char>{o.up[0]};
   int tried = 0;
   for (char up : ups) {
@@ -303,6 +332,7 @@ UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions
         if (region[f] && face_centroid(mesh, f)[up_axis] < hi[up_axis] - 0.14 * height) region[f] = 0;
     Mesh sub = submesh(mesh, region);
     if (sub.num_faces() < 32) continue;
+    regions.push_back(region);
     const MeshBVH usr_bvh(sub);
     const std::vector<Vec3> usr_pts = sample_surface(sub, 2500, 7);
     float slo[3], shi[3];
@@ -327,18 +357,28 @@ UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions
       double err = 0;
       for (int it = 0; it < 8; ++it) err = icp_step(T, tpl_pts, templ.bvh(), usr_pts, usr_bvh, true);
       err = icp_step(T, tpl_pts, templ.bvh(), usr_pts, usr_bvh, false);
-      if (err < best) {
-        best = err;
-        best_reg = HeadRegistration{};
-        best_reg.to_user = T;
-        best_reg.up = std::string(1, up);
-        best_reg.body = body;
-        best_region = region;
-      }
+      if (std::isfinite(err) && tilt_degrees(T, up_axis) <= kMaxTilt)
+        candidates.push_back({T, err, up, body, regions.size() - 1});
     }
   }
-  if (best_region.empty() || !std::isfinite(best))
-    throw std::invalid_argument("head mesh: no orientation of our head fits it (is it a head?)");
+  if (candidates.empty())
+    throw std::invalid_argument("head mesh: no upright orientation of our head fits it (is it a head, with +Z or +Y up?)");
+  const Candidate* pick = &candidates[0];
+  for (const Candidate& c : candidates)
+    if (c.err < pick->err) pick = &c;
+  if (o.facing[0] != 0 || o.facing[1] != 0 || o.facing[2] != 0) {
+    const double best_err = pick->err;
+    const Candidate* facing = nullptr;
+    for (const Candidate& c : candidates)
+      if (faces_hint(c.T, o.facing) && c.err <= kFacingSlack * best_err && (!facing || c.err < facing->err)) facing = &c;
+    if (facing) pick = facing;
+  }
+  const bool keep_facing = faces_hint(pick->T, o.facing);  // (no hint: always true)
+  HeadRegistration best_reg;
+  best_reg.to_user = pick->T;
+  best_reg.up = std::string(1, pick->up);
+  best_reg.body = pick->body;
+  const std::vector<uint8_t>& best_region = regions[pick->region];
 
   // Refine the best orientation.
   Mesh sub = submesh(mesh, best_region);
@@ -346,10 +386,15 @@ UserHead UserHead::fit(const Mesh& mesh, const Head& templ, const HeadFitOptions
   const std::vector<Vec3> usr_pts = sample_surface(sub, 4000, 11);
   HeadRegistration reg = best_reg;
   // Point-to-point ICP slides slowly along a round head's turn about its vertical: point-to-plane steps settle it.
+  const int best_up_axis = best_reg.up == "y" ? 1 : 2;
   for (int it = 0; it < o.rigid_iterations; ++it) {
     report(o, "rigid", double(it) / std::max(1, o.rigid_iterations));
     const Similarity before = reg.to_user;
     plane_step(reg.to_user, tpl_pts, usr_bvh, sub);
+    if (tilt_degrees(reg.to_user, best_up_axis) > kMaxTilt || (keep_facing && !faces_hint(reg.to_user, o.facing))) {
+      reg.to_user = before;  // rolling over or turning away from the hint: keep the last pose that did neither
+      break;
+    }
     double change = std::fabs(reg.to_user.scale / before.scale - 1);
     for (int k = 0; k < 9; ++k) change = std::max(change, std::fabs(reg.to_user.R[k] - before.R[k]));
     if (change < 1e-6) break;

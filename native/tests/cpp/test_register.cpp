@@ -97,6 +97,25 @@ TEST(Register, AScaledRotatedCopyInCentimetresGivesTheTransformedHair) {
   for (size_t i = 0; i < roots.size(); ++i) EXPECT_LT(dist(&strands[3 * i * P], &roots.positions[3 * i]), 1e-5);
 }
 
+// The facing hint only chooses among orientations that fit nearly as well: a wrong one (+X for a head that looks
+// along -Y turned by 30 degrees) leaves a real head's registration as exact as the right one.
+TEST(Register, AFacingHintNeverSpoilsAHead) {
+  const double t[3] = {5, -2, 10};
+  const Mesh user = transformed(templ().mesh(), 120.0, 30.0, t);
+  for (const float hint_x : {1.f, 0.5f}) {
+    perm::HeadFitOptions o;
+    o.facing[0] = hint_x;                                    // +X: wrong
+    if (hint_x != 1.f) o.facing[0] = float(std::sin(M_PI / 6)), o.facing[1] = float(-std::cos(M_PI / 6));  // right
+    const UserHead h = UserHead::fit(user, templ(), o);
+    const perm::Similarity& T = h.registration().to_user;
+    EXPECT_NEAR(T.scale, 120.0, 1.2);
+    // Rz(30) maps our front (0, -1, 0) to (sin 30, -cos 30, 0).
+    const double face[3] = {T.R[1] * -1, T.R[4] * -1, T.R[7] * -1};
+    EXPECT_GT(face[0] * std::sin(M_PI / 6) - face[1] * std::cos(M_PI / 6), std::cos(M_PI / 180)) << h.registration().describe();
+    EXPECT_LT(h.registration().residual_median, 0.05) << h.registration().describe();
+  }
+}
+
 TEST(Register, AYUpCopyInMillimetresIsFoundAsSuch) {
   const double t[3] = {0, 0, 0};
   const UserHead h = UserHead::fit(transformed(templ().mesh(), 1000.0, 0.0, t, true), templ());
