@@ -6,6 +6,8 @@
 2. θ-slider update at 10k strands, target <= 200 ms (and, no target, a new Seed θ: θ and β rule draws)
 3. creating 100k strands x 100 points: the Curves writer alone, and Add Perm Hair end to end
    (target <= 2 s on 4.3, <= 6 s on 3.4)
+4. a user's head (issue 24): registering a 50k-triangle head (target <= 10 s on 2 cores), the generation
+   overhead on it at 10k roots over our head's (target <= 30 ms), the beta slider there (within 10 % of ours)
 Medians over --repeat runs after one warm-up; the model's stage timings are printed beside them.
 """
 import os
@@ -31,6 +33,73 @@ def median_ms(fn, repeat):
         fn()
         times.append(1000 * (time.perf_counter() - t0))
     return statistics.median(times), times
+
+
+def bench_user_head(ours, ours_beta_step, repeat):
+    """Section 4: a turned, widened copy of our head at ~50k triangles (subdivided, then decimated), registered
+    into an empty cache."""
+    import tempfile
+    import perm
+    from perm_hair import api
+    from perm_hair.core import heads
+    os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="perm_bench_cache_")
+    heads._heads.clear()
+    h = perm.default_head()
+    V = np.asarray(h.vertices, np.float64).reshape(-1, 3)
+    F = np.asarray(h.faces, np.int64).reshape(-1, 3)
+    a = np.radians(20.0)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    me = bpy.data.meshes.new("Bench Head")
+    me.from_pydata(((V * [1.08, 1.0, 1.0]) @ R.T).tolist(), [], F.tolist())
+    user = bpy.data.objects.new("Bench Head", me)
+    bpy.context.scene.collection.objects.link(user)
+    bpy.context.view_layer.objects.active = user
+    sub = user.modifiers.new("sub", "SUBSURF")
+    sub.subdivision_type, sub.levels = "SIMPLE", 1
+    bpy.ops.object.modifier_apply(modifier="sub")
+    me.calc_loop_triangles()
+    dec = user.modifiers.new("dec", "DECIMATE")
+    dec.ratio = min(1.0, 50000 / max(len(me.loop_triangles), 1))
+    bpy.ops.object.modifier_apply(modifier="dec")
+    me.calc_loop_triangles()
+    t0 = time.perf_counter()
+    hair = api.generate(roots=10000, points=32, surface=user)
+    t_reg_and_add = 1000 * (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    api.generate(roots=10000, points=32, surface=user)  # registered: from the memory cache
+    t_add = 1000 * (time.perf_counter() - t0)
+    print("bench: %-48s %8.1f ms (target <= 10000 ms)   %d triangles (add hair again: %.0f ms)" % (
+        "register a 50k-triangle user head", t_reg_and_add - t_add, len(me.loop_triangles), t_add))
+    state = {"b": 0.0}
+
+    def user_beta_step():
+        state["b"] += 0.1
+        return api.set_params(hair, beta_sliders=[state["b"]])
+
+    ms_user, _ = median_ms(user_beta_step, repeat)
+    ms_ours, _ = median_ms(ours_beta_step, repeat)
+    r = user_beta_step()
+    # The engine's generate on each head with the same latents and a new beta each call (full residual stage):
+    # the difference is the user head's mapping of the roots and carrying of the strands.
+    from perm_hair import hair as hair_mod
+    from perm_hair.core import engine
+    params = hair_mod.get_params(hair)
+    theta, beta, _ = hair_mod.get_latents(hair)
+    engines = {"user": engine.HairEngine(heads.get(user["perm_head_key"])), "ours": engine.HairEngine(heads.ours())}
+    times = {"user": [], "ours": []}
+    for i in range(2 * repeat + 2):
+        for j, (k, eng) in enumerate(engines.items()):
+            b = beta + np.float32(0.01 * (2 * i + j + 1))  # never a cached residual
+            t0 = time.perf_counter()
+            eng.generate(params, theta, b)
+            if i >= 2:
+                times[k].append(1000 * (time.perf_counter() - t0))
+    gen_user, gen_ours = statistics.median(times["user"]), statistics.median(times["ours"])
+    print("bench: %-48s %8.1f ms (target <= 30 ms)   generate %.1f vs %.1f ms" % (
+        "generation overhead on a user head, 10k roots", gen_user - gen_ours, gen_user, gen_ours))
+    print("bench: %-48s %8.1f ms (ours %.1f ms: %+.0f %%, target <= +10 %%)   model %.1f ms, post %.1f ms" % (
+        "beta-slider update on a user head, 10k x 32", ms_user, ms_ours, 100 * (ms_user / ms_ours - 1),
+        r.ms["model"], r.ms["post"]))
 
 
 def main():
@@ -67,6 +136,7 @@ def main():
     ms, _ = median_ms(lambda: api.set_params(obj, seed_theta=next(seeds)), repeat)
     print("bench: %-48s %8.1f ms (no target; beta rule %s)" % (
         "new Seed theta, 10k strands x 32 points", ms, "on" if entry.beta_rule else "off"))
+    bench_user_head(obj, beta_step, repeat)
     rng = np.random.default_rng(0)
     n, P = 100000, 100
     pts = (rng.normal(size=(n * P, 3)) * 0.1).astype(np.float32)

@@ -60,6 +60,7 @@ struct DisplacementGrid {
   int nx = 0, ny = 0, nz = 0;
   std::vector<float> d;  // #nx*ny*nz*3, x fastest
   void displace(const float* in, size_t n, float* out) const;  // out = in + d(in) (in may equal out)
+  void displace_one(const float in[3], float out[3]) const;    // one point; the grid has at least 2 per axis
 };
 
 struct HeadRegistration {

@@ -35,38 +35,50 @@ void Similarity::apply_inverse(const float* in, size_t n, float* out) const {
   }
 }
 
+void DisplacementGrid::displace_one(const float* in, float* out) const {
+  const int dims[3] = {nx, ny, nz};
+  int c0[3];
+  float f[3];
+  for (int k = 0; k < 3; ++k) {
+    float u = (in[k] - origin[k]) / cell;
+    u = std::clamp(u, 0.f, float(dims[k] - 1));
+    c0[k] = std::min(int(u), dims[k] - 2);
+    f[k] = u - float(c0[k]);
+  }
+  float acc[3] = {0, 0, 0};
+  for (int dz = 0; dz < 2; ++dz)
+    for (int dy = 0; dy < 2; ++dy)
+      for (int dx = 0; dx < 2; ++dx) {
+        const float w = (dx ? f[0] : 1 - f[0]) * (dy ? f[1] : 1 - f[1]) * (dz ? f[2] : 1 - f[2]);
+        const size_t g = (size_t(c0[2] + dz) * size_t(ny) + size_t(c0[1] + dy)) * size_t(nx) + size_t(c0[0] + dx);
+        for (int k = 0; k < 3; ++k) acc[k] += w * d[3 * g + size_t(k)];
+      }
+  for (int k = 0; k < 3; ++k) out[k] = in[k] + acc[k];
+}
+
 void DisplacementGrid::displace(const float* in, size_t n, float* out) const {
   if (nx < 2 || ny < 2 || nz < 2) {
     if (out != in) std::copy(in, in + 3 * n, out);
     return;
   }
-  const int dims[3] = {nx, ny, nz};
 #pragma omp parallel for schedule(static) if (n > 20000)
-  for (long long ii = 0; ii < (long long)n; ++ii) {
-    const size_t i = size_t(ii);
-    int c0[3];
-    float f[3];
-    for (int k = 0; k < 3; ++k) {
-      float u = (in[3 * i + size_t(k)] - origin[k]) / cell;
-      u = std::clamp(u, 0.f, float(dims[k] - 1));
-      c0[k] = std::min(int(u), dims[k] - 2);
-      f[k] = u - float(c0[k]);
-    }
-    float acc[3] = {0, 0, 0};
-    for (int dz = 0; dz < 2; ++dz)
-      for (int dy = 0; dy < 2; ++dy)
-        for (int dx = 0; dx < 2; ++dx) {
-          const float w = (dx ? f[0] : 1 - f[0]) * (dy ? f[1] : 1 - f[1]) * (dz ? f[2] : 1 - f[2]);
-          const size_t g = (size_t(c0[2] + dz) * size_t(ny) + size_t(c0[1] + dy)) * size_t(nx) + size_t(c0[0] + dx);
-          for (int k = 0; k < 3; ++k) acc[k] += w * d[3 * g + size_t(k)];
-        }
-    for (int k = 0; k < 3; ++k) out[3 * i + size_t(k)] = in[3 * i + size_t(k)] + acc[k];
-  }
+  for (long long i = 0; i < (long long)n; ++i) displace_one(in + 3 * size_t(i), out + 3 * size_t(i));
 }
 
 void HeadRegistration::to_user_frame(const float* in, size_t n, float* out) const {
-  field.displace(in, n, out);
-  to_user.apply(out, n, out);
+  // One pass (the field, then the similarity per point), parallel for many points; s·R in float (the points are).
+  const bool field_on = field.nx >= 2 && field.ny >= 2 && field.nz >= 2;
+  float A[9], t[3];
+  for (int k = 0; k < 9; ++k) A[k] = float(to_user.scale * to_user.R[k]);
+  for (int k = 0; k < 3; ++k) t[k] = float(to_user.t[k]);
+#pragma omp parallel for schedule(static) if (n > 20000)
+  for (long long i = 0; i < (long long)n; ++i) {
+    float q[3];
+    if (field_on) field.displace_one(in + 3 * size_t(i), q);
+    else std::copy(in + 3 * size_t(i), in + 3 * size_t(i) + 3, q);
+    float* o = out + 3 * size_t(i);
+    for (int r = 0; r < 3; ++r) o[r] = A[3 * r] * q[0] + A[3 * r + 1] * q[1] + A[3 * r + 2] * q[2] + t[r];
+  }
 }
 
 std::string HeadRegistration::describe() const {

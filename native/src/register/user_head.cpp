@@ -171,8 +171,8 @@ void UserHead::carry_strands(float* pts, size_t strands, size_t points, const fl
       float seg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
       const float len = std::sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2]);
       float g[3];
+      if (sdf.sample(cur, nullptr) >= margin) continue;  // most points: no gradient needed
       const float d = sdf.sample(cur, g);
-      if (d >= margin) continue;
       const float gl = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
       if (!(gl > 0)) continue;
       for (int k = 0; k < 3; ++k) cur[k] += (margin - d) * g[k] / gl;
