@@ -88,6 +88,43 @@ class PERM_OT_add_hair(BackgroundJob, bpy.types.Operator):
         return work, apply, "Perm Hair"
 
 
+class PERM_OT_measure_semantic(BackgroundJob, bpy.types.Operator):
+    """Find the semantic sliders (Length, Volume, Fringe, Parting side, Curl amount, Curl size) of the active hair's
+    model on its own samples (about 20 s; cached per model file)"""
+    bl_idname = "perm.measure_semantic"
+    bl_label = "Measure Semantic Sliders"
+
+    samples: IntProperty(name="Samples", min=24, max=2000, default=96)
+    leak_samples: IntProperty(name="Leakage samples", min=4, max=500, default=24)
+
+    @classmethod
+    def poll(cls, context):
+        return _active_hair(context) is not None
+
+    def prepare(self, context):
+        from .core import semantic
+        from .core.model import get_model
+        obj = _active_hair(context)
+        if obj is None:
+            raise ValueError("select a Perm hair object")
+        entry = get_model(hair.get_params(obj).model_path)
+        found = semantic.cached(entry)
+        opts = dict(samples=self.samples, leak_samples=min(self.leak_samples, self.samples))
+
+        def work(progress, cancel):
+            return semantic.measure(entry, progress=lambda f, t: (progress(f, t), not cancel.is_set())[1], **opts)
+
+        def apply(context, sliders):
+            sliders = found if sliders is None else sliders
+            if found is None:
+                semantic.store(entry, sliders, **opts)
+            for area in getattr(context.screen, "areas", ()):
+                area.tag_redraw()
+            return "; ".join("%s %+.2g%s" % (s.name, s.per_step, s.unit) for s in sliders)
+
+        return (None if found is not None else work), apply, "Semantic sliders"
+
+
 class PERM_OT_update(_HairOp, bpy.types.Operator):
     """Regenerate the hair from the panel's settings now"""
     bl_idname = "perm.update"
@@ -231,5 +268,5 @@ class PERM_OT_export(_HairOp, bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (PERM_OT_add_hair, PERM_OT_update, PERM_OT_random, PERM_OT_reset, PERM_OT_transfer_curls,
+CLASSES = (PERM_OT_add_hair, PERM_OT_measure_semantic, PERM_OT_update, PERM_OT_random, PERM_OT_reset, PERM_OT_transfer_curls,
            PERM_OT_interpolate, PERM_OT_bake, PERM_OT_export)

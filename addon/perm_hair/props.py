@@ -22,6 +22,42 @@ def _changed(name):
     return update
 
 
+def semantic_of(settings):
+    """The semantic sliders (core.semantic) of the hair's model when measured (shipped or cached), else None.
+    Never measures: that is an operator's background job, not a property callback."""
+    from . import hair
+    from .core import semantic
+    from .core.model import get_model
+    try:
+        return semantic.cached(get_model(hair.get_params(settings.id_data).model_path))
+    except (ValueError, RuntimeError, OSError, KeyError):
+        return None
+
+
+def _semantic(index):
+    """get/set of semantic slider `index`: a view on the principal sliders (u · sliders), no storage of its own."""
+    def get(self):
+        sl = semantic_of(self)
+        if sl is None or index >= len(sl):
+            return 0.0
+        return sl[index].value(self.theta_sliders if sl[index].latent == "theta" else self.beta_sliders)
+
+    def set(self, value):
+        sl = semantic_of(self)
+        if sl is None or index >= len(sl):
+            return
+        name = "theta_sliders" if sl[index].latent == "theta" else "beta_sliders"
+        setattr(self, name, sl[index].set_value(getattr(self, name), value))  # its update schedules the hair
+    return get, set
+
+
+def _semantic_prop(index, name):
+    get, set_ = _semantic(index)
+    return FloatProperty(name=name, soft_min=-3.0, soft_max=3.0, min=-10.0, max=10.0, get=get, set=set_,
+                         description="%s: a direction of the principal sliders found on the model's own samples "
+                                     "(one step = one σ-unit; Measure Semantic Sliders for other models)" % name)
+
+
 class PermHairSettings(bpy.types.PropertyGroup):
     model_path: StringProperty(name="Model", subtype="FILE_PATH", default="",
                                description="Perm model file (.safetensors); empty = the shipped default",
@@ -55,6 +91,13 @@ class PermHairSettings(bpy.types.PropertyGroup):
     smooth_k: IntProperty(name="Smooth k", min=1, max=64, default=64,
                           description="Strand coefficients kept (64 = off; fewer = smoother)", update=_changed("smooth_k"))
     interp_t: FloatProperty(name="t", min=0.0, max=1.0, default=0.5)
+    # core.semantic.SLIDERS, in order.
+    semantic_0: _semantic_prop(0, "Length")
+    semantic_1: _semantic_prop(1, "Volume")
+    semantic_2: _semantic_prop(2, "Fringe")
+    semantic_3: _semantic_prop(3, "Parting side")
+    semantic_4: _semantic_prop(4, "Curl amount")
+    semantic_5: _semantic_prop(5, "Curl size")
 
 
 FIELDS = ("model_path", "seed_theta", "seed_beta", "truncation", "roots", "root_seed", "points", "radius",

@@ -4,7 +4,7 @@ import json
 import bpy
 from bpy.props import StringProperty
 
-from . import fit_ops, hair, scene
+from . import fit_ops, hair, props, scene
 from .core import native
 from .core.model import get_model
 
@@ -125,6 +125,15 @@ class PERM_PT_hair(bpy.types.Panel):
         row.prop(s, "truncation")
         if obj.get("perm_note"):
             layout.label(text=obj["perm_note"], icon="INFO")
+        sem = props.semantic_of(s)
+        box = layout.box()
+        if sem is None:
+            box.operator("perm.measure_semantic", icon="DRIVER_DISTANCE")
+        else:
+            box.label(text="Semantic sliders")
+            c = box.column(align=True)
+            for i, sl in enumerate(sem):
+                c.prop(s, "semantic_%d" % i, text=sl.label(), slider=True)
         box = layout.box()
         box.label(text="Haircut θ: %s" % _ORIGIN_LABEL.get(t_origin, t_origin))
         c = box.column(align=True)

@@ -50,6 +50,9 @@ def _asset_files():
     model = os.path.join(REPO, "assets", "models", "perm_compact.safetensors")
     if os.path.isfile(model):
         yield model, "perm_hair/models/perm_compact.safetensors"
+        semantic = os.path.join(REPO, "assets", "models", "perm_compact.semantic.json")
+        if os.path.isfile(semantic):  # its semantic sliders, measured (addon/tools/measure_semantic.py)
+            yield semantic, "perm_hair/models/perm_compact.semantic.json"
 
 
 def native_module(native_dir):
