@@ -242,3 +242,52 @@ def test_parameter_files_round_trip_on_objects(addon, tiny_model, tmp_dir):
     with pytest.raises(RuntimeError, match="beta: missing"):
         bpy.ops.perm.import_params(filepath=bad)
     assert _state() == state
+
+
+ASTRONAUT_CAMERA = os.path.join(os.path.dirname(SHIPPED), "..", "test_images", "astronaut_camera.json")
+
+
+def test_import_camera_places_the_files_camera_relative_to_the_head(addon, tiny_model, tmp_dir):
+    """perm.import_camera: the camera a fit sees from the new Blender camera is the file's, in the head's frame,
+    wherever the head is; a bad file is a report naming it and adds nothing."""
+    from perm_hair import fit_ops
+    obj = _hair(tiny_model)
+    head = obj.data.surface
+    head.location = (0.4, -0.2, 1.1)
+    head.rotation_euler = (0.0, 0.0, 0.6)
+    bpy.context.view_layer.update()
+    _activate(obj)
+    assert bpy.ops.perm.import_camera(filepath=ASTRONAUT_CAMERA) == {"FINISHED"}
+    want = perm.Camera.load(ASTRONAUT_CAMERA)
+    sc = bpy.context.scene
+    assert sc.camera is not None and sc.camera.name.startswith("astronaut_camera")
+    assert (sc.render.resolution_x, sc.render.resolution_y) == (want.width, want.height)
+    got = fit_ops.scene_camera(bpy.context, head)
+    np.testing.assert_allclose(np.asarray(got.R), np.asarray(want.R), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(got.t), np.asarray(want.t), atol=1e-5)
+    assert got.fx == pytest.approx(want.fx, rel=1e-5) and got.cx == pytest.approx(want.cx, abs=1e-3)
+    assert got.cy == pytest.approx(want.cy, abs=1e-3)
+    n = len(bpy.data.objects)
+    bad = os.path.join(tmp_dir, "bad_camera.json")
+    with open(bad, "w") as f:
+        json.dump({"width": 64, "height": 64, "fx": -3, "fy": 10, "cx": 32, "cy": 32,
+                   "location": [0, -1, 0], "look_at": [0, 0, 0]}, f)
+    with pytest.raises(RuntimeError, match="bad_camera.json.*fx"):
+        bpy.ops.perm.import_camera(filepath=bad)
+    assert len(bpy.data.objects) == n
+
+
+def test_a_headless_fit_prints_progress_and_stops_at_its_time_limit(addon, tiny_model, capfd):
+    from perm_hair import hair
+    baked = hair.bake(_hair(tiny_model))
+    _activate(baked)
+    state = _state()
+    import time
+    t0 = time.monotonic()
+    assert bpy.ops.perm.fit_curves(synchronous=True, model_path=tiny_model, warmup_steps=0, steps=100000,
+                                   roots_per_step=200, time_limit=2.0) == {"CANCELLED"}
+    assert time.monotonic() - t0 < 60
+    out = capfd.readouterr().out
+    assert "time limit of 2 s reached" in out and "time limit reached; nothing was changed" in out, out[-2000:]
+    assert [l for l in out.splitlines() if l.startswith("Fit to Curves") and "%" in l and "step" in l], out[-2000:]
+    assert _state() == state

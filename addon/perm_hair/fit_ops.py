@@ -292,6 +292,85 @@ class PERM_OT_fit_image(BackgroundJob, bpy.types.Operator):
         return work, apply, "Fit to Image"
 
 
+def camera_pose(camera):
+    """(4x4 camera object -> head object space, lens_mm, shift_x, shift_y) of a perm.Camera for a Blender camera
+    with a 36 mm sensor (fit AUTO) at the camera's resolution. ValueError for non-square pixels."""
+    R = np.asarray(camera.R, np.float64).reshape(3, 3)
+    t = np.asarray(camera.t, np.float64).reshape(3)
+    M = np.eye(4)
+    M[:3, :3] = R.T
+    M[:3, 3] = -R.T @ t
+    W, H = int(camera.width), int(camera.height)
+    side = max(W, H)
+    if abs(camera.fx - camera.fy) > 1e-4 * max(abs(camera.fx), 1.0):
+        raise ValueError("the camera has non-square pixels (fx %.6g, fy %.6g): a Blender camera cannot show that"
+                         % (camera.fx, camera.fy))
+    lens = float(camera.fx) * 36.0 / side
+    return M, lens, (W / 2.0 - float(camera.cx)) / side, (float(camera.cy) - H / 2.0) / side
+
+
+class PERM_OT_import_camera(bpy.types.Operator):
+    """Add the camera of a camera file (the JSON perm fit-image --camera reads) as a Blender camera placed
+    relative to the head (the active hair's, the selected one, or ours), made the scene camera"""
+    bl_idname = "perm.import_camera"
+    bl_label = "Import Perm Camera"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filepath: StringProperty(subtype="FILE_PATH")
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+    set_scene_camera: BoolProperty(name="Make it the scene camera", default=True)
+    set_resolution: BoolProperty(name="Set the render size", default=True,
+                                 description="The scene's render resolution from the camera file (100 %)")
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _head(self, context):
+        obj = context.active_object
+        surf = getattr(getattr(obj, "data", None), "surface", None) if obj is not None and obj.type == "CURVES" else None
+        for cand in (surf, obj):
+            if scene.is_head(cand):
+                return cand
+        return _head_object(context)
+
+    def execute(self, context):
+        if native.load() is None:
+            self.report({"ERROR"}, native.status())
+            return {"CANCELLED"}
+        try:
+            path = bpy.path.abspath(self.filepath)
+            if not os.path.isfile(path):
+                raise ValueError("%s: file not found" % path)
+            cam = native.load().Camera.load(path)  # ValueError naming the file and the field
+            M, lens, shift_x, shift_y = camera_pose(cam)
+            head = self._head(context)
+            from mathutils import Matrix
+            world = (head.matrix_world if head is not None else Matrix.Identity(4)) @ Matrix(M.tolist())
+            name = os.path.splitext(os.path.basename(path))[0]
+            data = bpy.data.cameras.new(name)
+            data.type = "PERSP"
+            data.sensor_fit = "AUTO"
+            data.sensor_width = 36.0
+            data.lens = lens
+            data.shift_x, data.shift_y = shift_x, shift_y
+            data.clip_start = max(float(cam.near), 1e-4)
+            obj = bpy.data.objects.new(name, data)
+            context.scene.collection.objects.link(obj)
+            obj.matrix_world = world
+            if self.set_scene_camera:
+                context.scene.camera = obj
+            if self.set_resolution:
+                r = context.scene.render
+                r.resolution_x, r.resolution_y, r.resolution_percentage = int(cam.width), int(cam.height), 100
+        except ERRORS as err:
+            self.report({"ERROR"}, "Import Perm Camera: %s" % err)
+            return {"CANCELLED"}
+        self.report({"INFO"}, "Import Perm Camera: %s (%dx%d, %.1f mm) relative to %s" % (
+            obj.name, cam.width, cam.height, lens, head.name if head is not None else "the world origin"))
+        return {"FINISHED"}
+
+
 class PERM_OT_render_conditions(bpy.types.Operator):
     """Mask, depth, line and orientation PNGs of the active Perm hair seen by the scene camera"""
     bl_idname = "perm.render_conditions"
@@ -437,6 +516,7 @@ def draw_panel(layout, context):
     obj = context.active_object
     if obj is not None and obj.type == "CURVES":
         col.operator("perm.fit_curves", icon="OUTLINER_DATA_CURVES")
+    col.operator("perm.import_camera", icon="CAMERA_DATA")
     if hair.is_perm_hair(obj):
         col.operator("perm.fit_image", icon="IMAGE_DATA")
         col.operator("perm.render_conditions", icon="RENDER_STILL")
@@ -447,14 +527,15 @@ def draw_panel(layout, context):
 
 def menu_import(self, context):
     self.layout.operator("perm.import_params", text="Perm parameters (.json/.npz)")
+    self.layout.operator("perm.import_camera", text="Perm camera (.json)")
 
 
 def menu_export(self, context):
     self.layout.operator("perm.export_params", text="Perm parameters (.json/.npz)")
 
 
-CLASSES = (PERM_OT_fit_curves, PERM_OT_fit_image, PERM_OT_render_conditions, PERM_OT_import_params,
-           PERM_OT_export_params)
+CLASSES = (PERM_OT_fit_curves, PERM_OT_fit_image, PERM_OT_render_conditions, PERM_OT_import_camera,
+           PERM_OT_import_params, PERM_OT_export_params)
 
 
 def register():

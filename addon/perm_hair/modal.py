@@ -1,12 +1,16 @@
 """Long work without freezing Blender (bpy layer): a worker thread for the native call, a modal timer for its
 progress in the status bar, Esc to cancel (core/fitting.py's FitJob does the threading, bpy-free).
 
-`synchronous=True` (and any run in background mode or without a window) runs the same job inline. Every input is
-checked in prepare() before the long work; results are applied only after it succeeded, so on cancel or error
+`synchronous=True` (and any run in background mode or without a window) waits for the same job: progress lines on
+stdout in background mode, `time_limit` seconds and Ctrl-C stop it as Esc would. Every input is checked in
+prepare() before the long work; results are applied only after it succeeded, so on cancel or error
 the scene is left as it was and the operator reports.
 """
+import sys
+import time
+
 import bpy
-from bpy.props import BoolProperty, IntProperty
+from bpy.props import BoolProperty, FloatProperty, IntProperty
 
 from .core import fitting, native
 
@@ -22,6 +26,9 @@ class BackgroundJob:
                               description="Run without the modal loop (headless scripts, tests)")
     cancel_after: IntProperty(name="Cancel after", default=0, min=0, options={"HIDDEN", "SKIP_SAVE"},
                               description="Tests: cancel after this many steps, as Esc would (0 = never)")
+    time_limit: FloatProperty(name="Time limit", default=0.0, min=0.0, unit="TIME_ABSOLUTE", options={"SKIP_SAVE"},
+                              description="Stop after this many seconds, as Esc would (0: none); headless "
+                                          "scripts stop with Ctrl-C too")
 
     def execute(self, context):
         if native.load() is None:
@@ -34,8 +41,11 @@ class BackgroundJob:
             return {"CANCELLED"}
         quick = work is None  # nothing long to do (e.g. a head registered before): apply at once
         self._job = fitting.FitJob(work or (lambda progress, cancel: None), cancel_after=self.cancel_after)
-        if quick or self.synchronous or bpy.app.background or context.window is None:
+        if quick:
             self._job.run_sync()
+            return self._finish(context)
+        if self.synchronous or bpy.app.background or context.window is None:
+            self._run_blocking()
             return self._finish(context)
         self._job.start()
         jobs.append(self._job)
@@ -46,6 +56,31 @@ class BackgroundJob:
         self._status(context, "%s: starting (Esc cancels)" % self._label)
         return {"RUNNING_MODAL"}
 
+    def _run_blocking(self):
+        """The job in its worker while this (main) thread waits: progress lines on stdout in background mode
+        (every 10 % or 5 s), the time limit, and Ctrl-C (KeyboardInterrupt while waiting) cancel it."""
+        job = self._job.start()
+        t0, shown, last = time.monotonic(), -1, 0.0
+        verbose = bpy.app.background
+        while not job.done:
+            try:
+                job.join(0.1)
+            except KeyboardInterrupt:
+                job.cancel()
+                print("%s: interrupted; stopping" % self._label)
+            now = time.monotonic()
+            if self.time_limit > 0 and now - t0 > self.time_limit and not job.cancel_event.is_set():
+                job.cancel()
+                print("%s: time limit of %g s reached; stopping" % (self._label, self.time_limit))
+            tenth = int(10 * job.fraction)
+            if verbose and job.text and (tenth > shown or now - last >= 5.0):
+                print("%s: %3d %%  %s  (%.0f s)" % (self._label, int(100 * job.fraction), job.text, now - t0))
+                sys.stdout.flush()
+                shown, last = tenth, now
+        job.join()
+        if job.cancelled and self.time_limit > 0 and time.monotonic() - t0 > self.time_limit:
+            self._timed_out = True
+
     def _status(self, context, text):
         ws = getattr(context, "workspace", None)
         if ws is not None:
@@ -55,6 +90,10 @@ class BackgroundJob:
         job = self._job
         if event.type == "ESC" and event.value == "PRESS":
             job.cancel()
+        if self.time_limit > 0 and job.started is not None and time.monotonic() - job.started > self.time_limit \
+                and not job.cancel_event.is_set():
+            job.cancel()
+            self._timed_out = True
         if event.type != "TIMER" and not job.done:
             return {"PASS_THROUGH"}
         context.window_manager.progress_update(int(100 * job.fraction))
@@ -77,7 +116,8 @@ class BackgroundJob:
     def _finish(self, context):
         job = self._job
         if job.cancelled:  # (a native call stopped by its progress callback raises: a cancel, not an error)
-            self.report({"WARNING"}, "%s: cancelled; nothing was changed" % self._label)
+            why = "time limit reached" if getattr(self, "_timed_out", False) else "cancelled"
+            self.report({"WARNING"}, "%s: %s; nothing was changed" % (self._label, why))
             return {"CANCELLED"}
         if job.error is not None:
             self.report({"ERROR"}, "%s: %s" % (self._label, job.error))
