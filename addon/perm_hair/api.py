@@ -35,11 +35,17 @@ def generate(surface=None, name="Perm Hair", **params):
     """A new Perm hair object (HairParams fields as keywords: seed_theta, seed_beta, truncation, roots,
     points, radius, theta_sliders, beta_sliders, model_path, smooth_k...). surface: a head mesh object (ours, or
     any head or character mesh: registered onto ours and cached), or None for our head (imported, or reused
-    when the scene already has one)."""
+    when the scene already has one). The new hair becomes the selected, active object."""
     p = _params(**params)
     if surface is None:
         surface = next((o for o in bpy.context.scene.objects if scene.is_our_head(o)), None)
-    return hair.create(p, surface=surface, name=name)
+    obj = hair.create(p, surface=surface, name=name)
+    layer = bpy.context.view_layer  # the new hair is the active object, as after Add Perm Hair (operators on it)
+    for o in layer.objects:
+        o.select_set(False)
+    obj.select_set(True)
+    layer.objects.active = obj
+    return obj
 
 
 def set_params(obj, **changes):
