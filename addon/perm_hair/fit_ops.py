@@ -112,13 +112,23 @@ def scene_camera(context, relative_to, width=None, height=None, frame=None):
                                     d.shift_x, d.shift_y)
 
 
-def _store_latents(obj, theta, beta, roots=None, origin="fit"):
-    """Give a Perm hair object new base latents (origin: "fit" or "import"; the sliders go to 0) and roots, and
-    regenerate it; on failure everything is put back."""
+def _store_latents(obj, theta, beta, roots=None, origin="fit", settings=None):
+    """Give a Perm hair object new base latents (origin: "fit", "import" or "preset"; the sliders go to 0),
+    roots and HairParams fields (`settings`), and regenerate it; on failure everything is put back."""
     keys = ("perm_params", "perm_theta", "perm_beta", "perm_roots", "perm_roots_key", "perm_shapes",
             "perm_theta_base", "perm_beta_base", "perm_theta_origin", "perm_beta_origin")
     saved = {k: obj[k] for k in keys if k in obj}
     try:
+        if settings:
+            params = hair.get_params(obj)
+            for k, v in settings.items():
+                if not hasattr(params, k):
+                    raise ValueError("unknown setting %r" % k)
+                setattr(params, k, v)
+            params.validate()
+            obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
+            from . import props
+            props.params_to_props(obj, params)
         if roots is not None:
             roots = np.ascontiguousarray(roots, np.float32).reshape(-1, 3)
             params = hair.get_params(obj)
@@ -420,14 +430,88 @@ class PERM_OT_render_conditions(bpy.types.Operator):
 
 
 def _perm_params():
-    perm = native.load()
-    if perm is None:
-        raise RuntimeError(native.status())
-    import importlib
-    try:  # perm/params.py, the pure-Python part of the package beside the native module
-        return importlib.import_module(perm.__name__ + ".params")
-    except ImportError as err:
-        raise RuntimeError("this build of the perm module has no parameter files (perm.params: %s)" % err) from None
+    return native.load_submodule("params")
+
+
+def _preset_items(self, context):
+    from .core import presets
+    items = [(name, name + ("" if shipped else " (yours)"), path) for name, path, shipped in presets.list_presets()]
+    _preset_items.cache = items or [("", "(no presets)", "")]  # Blender needs the strings kept alive
+    return _preset_items.cache
+
+
+class PERM_OT_preset_apply(bpy.types.Operator):
+    """Give the active Perm hair a preset's haircut and curls (its base latents) and look (points, radius,
+    smoothing); its roots stay"""
+    bl_idname = "perm.preset_apply"
+    bl_label = "Apply Preset"
+    bl_options = {"REGISTER", "UNDO"}
+
+    preset: bpy.props.EnumProperty(name="Preset", items=_preset_items)
+    density: BoolProperty(name="Density too", default=False, description="Also the preset's strand count")
+
+    @classmethod
+    def poll(cls, context):
+        return _active_hair(context) is not None
+
+    def execute(self, context):
+        from .core import presets
+        obj = _active_hair(context)
+        try:
+            if obj is None:
+                raise ValueError("select a Perm hair object")
+            if not self.preset:
+                raise ValueError("no preset chosen (Save Preset makes one)")
+            path, _ = presets.find(self.preset)
+            params = hair.get_params(obj)
+            model = get_model(params.model_path).model
+            theta, beta, settings, note = presets.load(path, model, params.model_path)
+            look = {k: settings[k] for k in presets.LOOK if k in settings}
+            if self.density and "roots" in settings:
+                look["roots"] = settings["roots"]
+            _store_latents(obj, theta, beta, origin="preset", settings=look)
+            obj["perm_note"] = note
+        except ERRORS + (FileExistsError,) as err:
+            self.report({"ERROR"}, "Apply Preset: %s" % err)
+            return {"CANCELLED"}
+        self.report({"WARNING"} if note else {"INFO"}, "Preset %r applied%s" % (self.preset, (": " + note) if note else ""))
+        return {"FINISHED"}
+
+
+class PERM_OT_preset_save(bpy.types.Operator):
+    """Save the active Perm hair's haircut, curls and look as a named preset (in your presets folder)"""
+    bl_idname = "perm.preset_save"
+    bl_label = "Save Preset"
+
+    name: StringProperty(name="Name", default="")
+    overwrite: BoolProperty(name="Overwrite", default=False, description="Replace your preset of that name")
+
+    @classmethod
+    def poll(cls, context):
+        return _active_hair(context) is not None
+
+    def invoke(self, context, event):
+        if not self.name:
+            self.name = _active_hair(context).name
+        return context.window_manager.invoke_props_dialog(self)
+
+    def execute(self, context):
+        from .core import presets
+        obj = _active_hair(context)
+        try:
+            if obj is None:
+                raise ValueError("select a Perm hair object")
+            params = hair.get_params(obj)
+            model = get_model(params.model_path).model
+            theta, beta, _ = hair.get_latents(obj)
+            settings = {k: getattr(params, k) for k in presets.LOOK + ("roots",)}
+            path = presets.save(self.name, model, theta, beta, settings, model_path=params.model_path,
+                                overwrite=self.overwrite)
+        except ERRORS + (FileExistsError,) as err:
+            self.report({"ERROR"}, "Save Preset: %s" % err)
+            return {"CANCELLED"}
+        self.report({"INFO"}, "Preset %r saved to %s" % (self.name.strip(), path))
+        return {"FINISHED"}
 
 
 class PERM_OT_import_params(bpy.types.Operator):
@@ -521,6 +605,9 @@ def draw_panel(layout, context):
         col.operator("perm.fit_image", icon="IMAGE_DATA")
         col.operator("perm.render_conditions", icon="RENDER_STILL")
         row = col.row(align=True)
+        row.operator_menu_enum("perm.preset_apply", "preset", text="Apply Preset", icon="PRESET")
+        row.operator("perm.preset_save", text="", icon="ADD")
+        row = col.row(align=True)
         row.operator("perm.import_params", text="Import Params", icon="IMPORT")
         row.operator("perm.export_params", text="Export Params", icon="EXPORT")
 
@@ -535,7 +622,7 @@ def menu_export(self, context):
 
 
 CLASSES = (PERM_OT_fit_curves, PERM_OT_fit_image, PERM_OT_render_conditions, PERM_OT_import_camera,
-           PERM_OT_import_params, PERM_OT_export_params)
+           PERM_OT_preset_apply, PERM_OT_preset_save, PERM_OT_import_params, PERM_OT_export_params)
 
 
 def register():

@@ -25,7 +25,7 @@ from .core.model import get_model, head_dir
 from .core.params import HairParams, beta_base, theta_base, with_beta_sliders, with_theta_sliders
 
 SEED = "seed"
-ORIGINS = ("seed", "fit", "transfer", "interpolation", "import", "stored")
+ORIGINS = ("seed", "fit", "transfer", "interpolation", "import", "preset", "stored")
 # Under a β rule, β is drawn for Seed θ's haircut (core/params.py), so these redraw a seed's curls too;
 # transferred, interpolated or fitted curls are kept. ψ and the θ sliders never redraw β.
 BETA_RULE_KEYS = {"seed_theta", "beta_rule"}

@@ -12,7 +12,7 @@ ADDON_ID = __package__  # 'perm_hair' (legacy add-on) or 'bl_ext.<repo>.perm_hai
 SLIDER_SOFT = 3.0  # σ: the sliders' soft range; beyond it the panel warns
 # What set the base latents the sliders are offsets from (hair.ORIGINS).
 _ORIGIN_LABEL = {"seed": "from its seed", "fit": "fitted", "transfer": "transferred", "interpolation": "interpolated",
-                 "import": "imported", "stored": "as stored"}
+                 "import": "imported", "preset": "from a preset", "stored": "as stored"}
 
 
 def _prefs_update(self, context):

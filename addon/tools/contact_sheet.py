@@ -8,6 +8,8 @@ Kinds (each cell is one render of our head with its Perm hair, same camera and l
   interp    row 1: θ-only interpolation a -> b (β of a kept), row 2: β-only interpolation (θ of a kept)
   transfer  per row: a target, the curliest of the first 32 samples (the β donor), the target with the
             donor's β (θ kept: the same haircut with the donor's curls)
+  heads     one hairstyle (θ seed --first-seed at ψ 0.7) on six heads: ours, ours scaled 1.2 and turned, a child's
+            (smaller, rounder), a wide one, ours remeshed (voxel remesh: other topology), Blender's Suzanne
 The sheet is a PNG grid with thin gaps; --json writes which latents each cell shows.
 """
 import json
@@ -40,8 +42,8 @@ ROOTS = arg("--roots", 10000, int)
 COLS = arg("--columns", 6, int)
 FIRST = arg("--first-seed", 0, int)
 GAP = 4
-if KIND not in ("random", "interp", "transfer"):
-    sys.exit("contact_sheet: --kind must be random, interp or transfer (got %r)" % KIND)
+if KIND not in ("random", "interp", "transfer", "heads"):
+    sys.exit("contact_sheet: --kind must be random, interp, transfer or heads (got %r)" % KIND)
 if not (64 <= CELL <= 1024 and 1 <= SAMPLES <= 4096 and 1000 <= ROOTS <= 100000 and 2 <= COLS <= 12):
     sys.exit("contact_sheet: --cell 64..1024, --samples 1..4096, --roots 1000..100000, --columns 2..12")
 
@@ -51,12 +53,56 @@ from perm_hair.core.model import get_model  # noqa: E402
 from perm_hair.core.params import HairParams  # noqa: E402
 
 
-def render_cell(theta, beta, path):
-    """One Cycles still of our head with the hair of (θ, β): float RGB [CELL, CELL, 3], top row first."""
+HEADS = ("ours", "scaled", "child", "wide", "remeshed", "suzanne")
+
+
+def make_head(kind):
+    """A head mesh object for the heads sheet (None: ours, imported by hair.create), centred where ours is."""
+    import perm
+    if kind == "ours":
+        return None
+    if kind == "suzanne":
+        bpy.ops.mesh.primitive_monkey_add(size=0.25)
+        obj = bpy.context.view_layer.objects.active
+        mod = obj.modifiers.new("smooth", "SUBSURF")
+        mod.levels = 2
+        bpy.ops.object.modifier_apply(modifier="smooth")
+        for poly in obj.data.polygons:
+            poly.use_smooth = True
+        return obj
+    h = perm.default_head()
+    V = np.asarray(h.vertices, np.float64).reshape(-1, 3)
+    F = np.asarray(h.faces, np.int64).reshape(-1, 3)
+    c = 0.5 * (V.min(0) + V.max(0))
+    if kind == "scaled":
+        a = np.radians(-20.0)
+        R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        V = c + ((V - c) @ R.T) * 1.2
+    elif kind == "child":
+        V = c + (V - c) * [0.86, 0.84, 0.78]
+    elif kind == "wide":
+        V = c + (V - c) * [1.22, 1.0, 0.96]
+    me = bpy.data.meshes.new(kind)
+    me.from_pydata(V.tolist(), [], F.tolist())
+    obj = bpy.data.objects.new(kind.capitalize() + " head", me)
+    bpy.context.scene.collection.objects.link(obj)
+    if kind == "remeshed":
+        bpy.context.view_layer.objects.active = obj
+        mod = obj.modifiers.new("remesh", "REMESH")
+        mod.mode, mod.voxel_size = "VOXEL", 0.004
+        bpy.ops.object.modifier_apply(modifier="remesh")
+    for poly in obj.data.polygons:
+        poly.use_smooth = True
+    return obj
+
+
+def render_cell(theta, beta, path, head_kind="ours"):
+    """One Cycles still of a head with the hair of (θ, β): float RGB [CELL, CELL, 3], top row first."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     perm_hair.register()
     p = HairParams(model_path=MODEL, roots=ROOTS, points=32, radius=0.00012)
-    obj = hair.create(p, theta=theta, beta=beta)
+    surface = make_head(head_kind)
+    obj = hair.create(p, surface=surface, theta=theta, beta=beta)
     skin = bpy.data.materials.new("skin")
     skin.use_nodes = True
     bsdf = skin.node_tree.nodes.get("Principled BSDF")
@@ -127,6 +173,12 @@ def main():
                 be = (1 - t) * ba + t * bb if mode == "beta" else ba
                 jobs.append((th.astype(np.float32), be.astype(np.float32)))
                 info.append({"mode": mode, "t": t, "a": FIRST, "b": FIRST + 1, "psi": 0.7})
+    elif KIND == "heads":
+        rows = 1
+        th, be = lat(FIRST, 0.7)
+        for kind in HEADS:
+            jobs.append((th, be, kind))
+            info.append({"head": kind, "theta_seed": FIRST, "beta_seed": 1000 + FIRST, "psi": 0.7})
     else:
         rows = 3
         from perm_hair.core import engine as core_engine
@@ -140,11 +192,11 @@ def main():
             jobs += [(th, be), lat(donor, 0.7), (th, donor_beta)]
             info += [{"role": "target", "seed": s}, {"role": "donor", "seed": donor, "curl": max(curls)[0]},
                      {"role": "target theta + donor beta", "seed": s, "donor": donor}]
-    cols = 3 if KIND == "transfer" else COLS
+    cols = 3 if KIND == "transfer" else len(HEADS) if KIND == "heads" else COLS
     cells = []
     with tempfile.TemporaryDirectory() as tmp:
-        for i, (th, be) in enumerate(jobs):
-            cells.append(render_cell(th, be, os.path.join(tmp, "cell_%02d.png" % i)))
+        for i, job in enumerate(jobs):
+            cells.append(render_cell(*job[:2], os.path.join(tmp, "cell_%02d.png" % i), *job[2:]))
             print("contact_sheet: %s cell %d/%d" % (KIND, i + 1, len(jobs)), flush=True)
     os.makedirs(os.path.dirname(OUT), exist_ok=True)
     save_sheet(cells, rows, cols, OUT)

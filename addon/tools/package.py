@@ -53,6 +53,11 @@ def _asset_files():
         semantic = os.path.join(REPO, "assets", "models", "perm_compact.semantic.json")
         if os.path.isfile(semantic):  # its semantic sliders, measured (addon/tools/measure_semantic.py)
             yield semantic, "perm_hair/models/perm_compact.semantic.json"
+    presets = os.path.join(REPO, "assets", "presets")  # the preset library (addon/tools/make_presets.py)
+    if os.path.isdir(presets):
+        for f in sorted(os.listdir(presets)):
+            if f.endswith(".json"):
+                yield os.path.join(presets, f), "perm_hair/presets/" + f
 
 
 def native_module(native_dir):

@@ -103,6 +103,19 @@ def load(force=False):
     return None
 
 
+def load_submodule(name):
+    """A pure-Python part of the perm package beside the native module (e.g. "params"); RuntimeError saying why
+    when the module did not load or this build lacks it."""
+    perm = load()
+    if perm is None:
+        raise RuntimeError(status())
+    import importlib
+    try:
+        return importlib.import_module(perm.__name__ + "." + name)
+    except ImportError as err:
+        raise RuntimeError("this build of the perm module has no perm.%s (%s)" % (name, err)) from None
+
+
 def status():
     """'' when perm is loaded, else one sentence saying why not."""
     load()
