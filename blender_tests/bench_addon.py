@@ -6,6 +6,8 @@
 2. θ-slider update at 10k strands, target <= 200 ms (and, no target, a new Seed θ: θ and β rule draws)
 3. creating 100k strands x 100 points: the Curves writer alone, and Add Perm Hair end to end
    (target <= 2 s on 4.3, <= 6 s on 3.4)
+5. keyframed interpolation playback at 10k strands (frame_set per frame, theta / beta / both moving), target
+   >= 10 frames/s, and the depsgraph update after a hair write with Deform Curves on Surface on and off
 4. a user's head (issue 24): registering a 50k-triangle head (target <= 10 s on 2 cores), the generation
    overhead on it at 10k roots over our head's (target <= 30 ms), the beta slider there (within 10 % of ours)
 Medians over --repeat runs after one warm-up; the model's stage timings are printed beside them.
@@ -102,6 +104,36 @@ def bench_user_head(ours, ours_beta_step, repeat):
         r.ms["model"], r.ms["post"]))
 
 
+def bench_playback(repeat):
+    from perm_hair import api, curves
+    a = api.generate(seed_theta=1, seed_beta=2, roots=10000, points=32, name="play a")
+    b = api.generate(seed_theta=5, seed_beta=7, roots=10000, points=32, name="play b")
+    sc = bpy.context.scene
+    for mode in ("theta", "beta", "both"):
+        m = api.interpolate_keyframed(a, b, 24, mode=mode)
+        times = []
+        for f in range(sc.frame_start, sc.frame_start + 25):
+            t0 = time.perf_counter()
+            sc.frame_set(f)
+            times.append(1000 * (time.perf_counter() - t0))
+        ms = statistics.median(times)
+        print("bench: %-48s %8.1f ms (%.1f frames/s, target >= 10)" % (
+            "interpolation playback (%s), 10k x 32" % mode, ms, 1000 / ms))
+        if mode == "both":
+            for on in (True, False):
+                curves.set_follow(m, on)
+                bpy.context.view_layer.update()
+                times = []
+                for _ in range(max(3, repeat)):
+                    curves.set_positions(m, curves.get_positions(m))
+                    t0 = time.perf_counter()
+                    bpy.context.view_layer.update()
+                    times.append(1000 * (time.perf_counter() - t0))
+                print("bench: %-48s %8.1f ms (no target)" % (
+                    "depsgraph update, Deform Curves on Surface %s" % ("on" if on else "off"), statistics.median(times)))
+        bpy.data.objects.remove(m)
+
+
 def main():
     argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
     repeat = int(argv[argv.index("--repeat") + 1]) if "--repeat" in argv else 5
@@ -137,6 +169,7 @@ def main():
     print("bench: %-48s %8.1f ms (no target; beta rule %s)" % (
         "new Seed theta, 10k strands x 32 points", ms, "on" if entry.beta_rule else "off"))
     bench_user_head(obj, beta_step, repeat)
+    bench_playback(repeat)
     rng = np.random.default_rng(0)
     n, P = 100000, 100
     pts = (rng.normal(size=(n * P, 3)) * 0.1).astype(np.float32)

@@ -63,6 +63,8 @@ def test_roots_sit_on_the_scalp_and_follow_it(hair_obj):
     world = roots @ mw[:3, :3].T + mw[:3, 3]
     np.testing.assert_allclose(world - roots, np.tile([0.1, -0.2, 0.05], (len(roots), 1)), atol=1e-6)
     # Deforming the scalp (a shape key: rest position stays) moves the roots with it (Deform Curves on Surface).
+    # A head that cannot deform skips that modifier (0.3 s per evaluation); one with shape keys turns it on.
+    assert not curves.follows(hair_obj) and not curves.surface_deforms(head)
     head.shape_key_add(name="Basis")
     key = head.shape_key_add(name="swell")
     co = np.empty(len(head.data.vertices) * 3, np.float32)
@@ -75,6 +77,7 @@ def test_roots_sit_on_the_scalp_and_follow_it(hair_obj):
     ev = curves.evaluated_positions(hair_obj)[::POINTS]
     expected = roots[:, 2] + 0.03 + 0.2 * roots[:, 0]
     np.testing.assert_allclose(ev[:, 2], expected, atol=2e-4)
+    assert curves.follows(hair_obj)
 
 
 def test_save_reopen_restores_identical_latents_and_points(hair_obj, tmp_dir):

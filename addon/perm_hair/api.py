@@ -221,14 +221,49 @@ def save_blend(path):
     return path
 
 
+def follow_surfaces(turn_off=False):
+    """Hair on a head that deforms (an armature, shape keys added later) follows it: its Deform Curves on
+    Surface modifier is switched on. turn_off: also off where the head cannot deform (the same geometry,
+    ~0.3 s less per evaluation; files saved before the switch existed)."""
+    for obj in bpy.data.objects:
+        if obj.type != "CURVES" or not hair.is_perm_hair(obj) or curves.deform_modifier(obj) is None:
+            continue
+        deforms = curves.surface_deforms(obj.data.surface)
+        if deforms and not curves.follows(obj):
+            curves.set_follow(obj, True)
+        elif turn_off and not deforms and curves.follows(obj):
+            curves.set_follow(obj, False)
+
+
+@bpy.app.handlers.persistent
+def _follow_persistent(scene_=None, depsgraph=None):
+    try:
+        follow_surfaces()
+    except (ReferenceError, AttributeError):  # objects being removed mid-update
+        pass
+
+
+@bpy.app.handlers.persistent
+def _follow_on_load(_dummy=None):
+    follow_surfaces(turn_off=True)
+
+
 def register_handlers():
     if _interp_frame_persistent not in bpy.app.handlers.frame_change_post:
         bpy.app.handlers.frame_change_post.append(_interp_frame_persistent)
+    if _follow_persistent not in bpy.app.handlers.depsgraph_update_pre:
+        bpy.app.handlers.depsgraph_update_pre.append(_follow_persistent)
+    if _follow_on_load not in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.append(_follow_on_load)
 
 
 def unregister_handlers():
     if _interp_frame_persistent in bpy.app.handlers.frame_change_post:
         bpy.app.handlers.frame_change_post.remove(_interp_frame_persistent)
+    if _follow_persistent in bpy.app.handlers.depsgraph_update_pre:
+        bpy.app.handlers.depsgraph_update_pre.remove(_follow_persistent)
+    if _follow_on_load in bpy.app.handlers.load_post:
+        bpy.app.handlers.load_post.remove(_follow_on_load)
 
 
 @bpy.app.handlers.persistent

@@ -220,6 +220,44 @@ def attach(obj, surface, uv_map, uv):
     surface.add_rest_position_attribute = True
     mod = obj.modifiers.get("Surface Deform") or obj.modifiers.new("Surface Deform", "NODES")
     mod.node_group = deform_on_surface_group()
+    set_follow(obj, surface_deforms(surface))
+    return mod
+
+
+# Modifiers that move a mesh's vertices (Deform Curves on Surface has work to do only then).
+DEFORMERS = {"ARMATURE", "LATTICE", "MESH_DEFORM", "SURFACE_DEFORM", "CAST", "CURVE", "DISPLACE", "HOOK",
+             "LAPLACIANDEFORM", "SIMPLE_DEFORM", "SMOOTH", "CORRECTIVE_SMOOTH", "LAPLACIANSMOOTH", "WARP", "WAVE",
+             "SHRINKWRAP", "NODES", "MESH_CACHE", "MESH_SEQUENCE_CACHE", "SOFT_BODY", "CLOTH"}
+
+
+def surface_deforms(surface):
+    """Whether the mesh can deform (shape keys, a deforming modifier, an armature parent): then the hair's
+    Deform Curves on Surface modifier must run. It costs ~0.3 s per evaluation at 10k strands in Blender 3.4
+    whatever the surface does, so it is off on a head that cannot move."""
+    if surface is None or surface.type != "MESH":
+        return False
+    if surface.data.shape_keys is not None:
+        return True
+    if surface.parent is not None and surface.parent_type in ("ARMATURE", "LATTICE"):
+        return True
+    return any(m.type in DEFORMERS for m in surface.modifiers)
+
+
+def deform_modifier(obj):
+    mod = obj.modifiers.get("Surface Deform")
+    return mod if mod is not None and mod.type == "NODES" else None
+
+
+def follows(obj):
+    mod = deform_modifier(obj)
+    return bool(mod is not None and mod.show_viewport)
+
+
+def set_follow(obj, on):
+    """Run (or skip) the hair's Deform Curves on Surface modifier, in the viewport and in renders."""
+    mod = deform_modifier(obj)
+    if mod is not None and (mod.show_viewport != bool(on) or mod.show_render != bool(on)):
+        mod.show_viewport = mod.show_render = bool(on)
     return mod
 
 

@@ -155,6 +155,10 @@ class PERM_PT_hair(bpy.types.Panel):
         col.prop(s, "smooth_k")
         col.prop(s, "preview_fraction")
         col.prop(s, "show_guides")
+        from . import curves
+        if curves.deform_modifier(obj) is not None:
+            col.label(text="Follows the head's deformation" if curves.follows(obj) else
+                      "Head cannot deform: surface deform off (faster)", icon="MOD_ARMATURE")
         row = layout.row(align=True)
         row.operator("perm.reset")
         row.operator("perm.update")
