@@ -56,8 +56,9 @@ class PERM_OT_add_hair(BackgroundJob, bpy.types.Operator):
 
     def prepare(self, context):
         sel = context.active_object
-        # The selected mesh, whatever it is (our head, a user's head or character); nothing selected: ours.
-        surface = sel if sel is not None and sel.type == "MESH" else None
+        # The selected mesh, whatever it is (our head, a user's head or character); nothing selected (an active
+        # object that is not selected does not count, as in Blender's own operators): ours.
+        surface = sel if sel is not None and sel.type == "MESH" and sel.select_get() else None
         name = surface.name if surface is not None else None
         model_path = bpy.path.abspath(self.model_path) if self.model_path else ""
         work, inputs = None, None
@@ -65,9 +66,13 @@ class PERM_OT_add_hair(BackgroundJob, bpy.types.Operator):
             inputs = scene.HeadInputs(surface)  # read on the main thread; a mesh seen before needs no fit
             if inputs.cached() is None:
                 def work(progress, cancel):  # the registration (seconds for a large mesh): in the worker
-                    return inputs.register(lambda stage, done: (progress(done, "registering our head onto %s: %s"
-                                                                         % (inputs.name, stage)),
-                                                                not cancel.is_set())[1])
+                    try:
+                        return inputs.register(lambda stage, done: (
+                            progress(done, "registering our head onto %s: %s" % (inputs.name, stage)),
+                            not cancel.is_set())[1])
+                    except ValueError as err:  # no head: say how to get hair on ours instead
+                        raise ValueError("%s (select a head mesh, or deselect everything to add hair on our "
+                                         "head)" % err) from None
 
         def apply(context, registered):
             surf = bpy.data.objects.get(name) if name is not None else None

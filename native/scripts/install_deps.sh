@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Installs the Debian 12 packages Perm Hair builds with (library, CLI, Python module, Blender for the add-on);
 # with --tests also what the tests need (GoogleTest, Google Benchmark, clang for the fuzzers, pytest, qemu-user
-# for the older-CPU runs). Idempotent: when everything is already installed it does nothing (no apt-get
+# for the older-CPU runs, a virtual X display for the windowed Blender test). Idempotent: when everything is already installed it does nothing (no apt-get
 # update), so repeated runs are fast. Needs root for the install.
 #
 #   bash native/scripts/install_deps.sh [--tests]
@@ -14,7 +14,7 @@ PACKAGES=(
   blender
 )
 if [ "${1:-}" = "--tests" ]; then
-  PACKAGES+=(libgtest-dev libbenchmark-dev clang libclang-rt-14-dev python3-pytest qemu-user binutils)
+  PACKAGES+=(libgtest-dev libbenchmark-dev clang libclang-rt-14-dev python3-pytest qemu-user binutils xvfb xauth)
 elif [ -n "${1:-}" ]; then
   echo "install_deps: unknown option '$1' (expected --tests or nothing)" >&2
   exit 2

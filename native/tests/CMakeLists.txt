@@ -41,6 +41,18 @@ if(PERM_BLENDER AND PERM_BUILD_PYTHON)
   set_tests_properties(blender_tests PROPERTIES
     ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE;PERM_PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets"
     TIMEOUT 900 LABELS blender)
+  # Undo in a real window (a virtual X display): Ctrl-Z after a slider, Add Perm Hair, Transfer Curls, a fit.
+  find_program(PERM_XVFB_RUN xvfb-run)
+  if(PERM_XVFB_RUN)
+    add_test(NAME blender_window_undo
+             COMMAND ${PERM_XVFB_RUN} -a -s "-screen 0 1280x1024x24" ${PERM_BLENDER} --factory-startup
+                     -P ${PROJECT_SOURCE_DIR}/blender_tests/window/undo_in_a_window.py)
+    set_tests_properties(blender_window_undo PROPERTIES
+      ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE;PERM_PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets"
+      TIMEOUT 600 LABELS blender)
+  else()
+    message(WARNING "xvfb-run not found (install_deps.sh --tests installs it): the windowed undo test is not registered")
+  endif()
 else()
   message(WARNING "blender not found: the headless-Blender tests are not registered")
 endif()
