@@ -27,7 +27,7 @@ namespace perm::groom {
 // The engine's output version: bump it with any change that alters what a style grows into for a given
 // seed. Cached pool textures carry it ("groom_engine") and are rebuilt when it differs; `perm train all`
 // records it in the model's training metadata and `perm eval` compares it with the engine that regrows the
-// held-out styles (a model's precision / recall moves with the engine). 1: session 5's reversal-free fall.
+// held-out styles (a model's precision / recall moves with the engine). 1: the reversal-free fall (docs/history/LOG.md).
 constexpr int kEngineVersion = 1;
 
 enum class Parting : int { none = 0, left = 1, right = 2, centre = 3 };

@@ -95,7 +95,7 @@ StrandFaults strand_faults(const float* p, size_t n, const SpoiltLimits& limits,
 // Hann-windowed, are Fourier transformed (frequencies 1 .. m/2, divided by m); spec is the mean over strands,
 // axes and frequencies of | |S_pred(f)| - |S_target(f)| |. A helix and the same helix shifted in phase have
 // (nearly) the same |S| at every frequency, a straight strand does not: a decoder that cannot yet place a
-// curl's phase is still asked for its period and amplitude (docs/TRAINING_NETS.md, "Session 8").
+// curl's phase is still asked for its period and amplitude (docs/history/LOG.md).
 struct GeoWeights {
   double pos = 1, rot = 1, cur = 1, spec = 0;
 };

@@ -232,7 +232,7 @@ PermConfig compact_config() {
   c.encoder.channels = {64, 128, 256, 256};
   // The paper's encoder FC learns at lr_mul 0.01 over 450k steps; in our few thousand it would stay at its
   // random init, and so would log σ (σ ~0.7 against a μ spread of ~0.3: the decoder learns to average).
-  // At 1 the posterior narrows within hundreds of steps (σ 0.86 -> 0.45 by step 500, session 6).
+  // At 1 the posterior narrows within hundreds of steps (σ 0.86 -> 0.45 by step 500; docs/history/LOG.md).
   c.encoder.fc_lr_mul = 1.f;
   our_head_scalp(c);
   return c;

@@ -48,7 +48,7 @@ struct StyleDescriptor {
   double part_asymmetry = 0, part_spread = 0;
   // m: mean root-to-tip distance. Reported beside length_mean but not one of the scored values(): a curly
   // strand's arc length is about twice its chord, so hair that lost its curls reads "short" by arc length
-  // while reaching as far (docs/TRAINING_NETS.md, "Session 13").
+  // while reaching as far (docs/history/LOG.md).
   double chord_mean = 0;
 
   static constexpr int kSize = 8;

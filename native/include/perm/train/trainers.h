@@ -143,7 +143,7 @@ struct ThetaPriorOptions {
   // draw) and starts - 1 mapping draws shared by all styles (a fixed seed). Each style starts at the one whose
   // G output has the lowest inversion loss (L1 of the guides + mask_weight · mask L1, no penetration), so
   // that Adam need not climb out of w_avg's basin. 1: the default start only (docs/TRAINING_NETS.md
-  // "Session 13": 256 starts end 0.8 mm closer and sample no better).
+  // docs/history/LOG.md: 256 starts end 0.8 mm closer and sample no better).
   int starts = 1;  // in [1, kMaxThetaStarts]
 };
 struct ThetaPriorFit {
@@ -210,11 +210,11 @@ struct TrainerOptions {
   int geo_strands = 256;            // hair texels per item decoded for L_geo (drawn per step)
   // VAE only: weight of L_geo's curvature term (§7.1: 1). The curvature |d[k+1] x d[k]| of a helical curl
   // does not depend on its phase, unlike the L1 on coefficients, which a decoder that cannot yet place the
-  // phase of a curl minimises by emitting none (see docs/TRAINING_NETS.md, "Session 7").
+  // phase of a curl minimises by emitting none (docs/history/LOG.md).
   float curvature_weight = 1.f;
   // VAE only: weight of the spectral-magnitude term (GeoLoss::spec, ours; 0 = §8 as published). Like the
   // curvature term it ignores a curl's phase, but it asks for the curl's period and amplitude, not just for
-  // bends (docs/TRAINING_NETS.md, "Session 8").
+  // bends (docs/history/LOG.md).
   float spectral_weight = 0.f;
   // VAE only: weight of the L1 on the normalised residual coefficients (§8: 10; the mask's L1 keeps 10). The L1
   // is what a curl of unpredictable phase loses to (its best answer is no curl); lower it to let the
