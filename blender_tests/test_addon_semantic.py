@@ -1,5 +1,5 @@
-"""Semantic sliders: descriptors on closed-form strands, the shipped model's sliders moving what they name, the
-measure operator on another model (cached, cancellable)."""
+"""Semantic sliders in Blender: the shipped model's sliders moving what they name, the measure operator on another
+model (cached, cancellable). The descriptors are tested in plain Python (addon/tests)."""
 import json
 import os
 
@@ -9,51 +9,6 @@ import pytest
 
 ROOTS = 1500
 POINTS = 32
-
-
-def _box():
-    from perm_hair.core import heads, semantic
-    return semantic.FaceBox(heads.template())
-
-
-def _strands(kind, n=200, P=64, length=0.3, radius=0.01, period=0.04):
-    """Strands hanging from roots on a ring over the head's crown: straight, or helices of a radius and period."""
-    from perm_hair.core import heads
-    box = _box()
-    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    roots = box.centre + np.stack([0.06 * np.cos(a), 0.06 * np.sin(a), np.full(n, 0.11)], 1)
-    s = np.linspace(0, 1, P)
-    pts = np.repeat(roots[:, None], P, 1).copy()
-    if kind == "straight":
-        pts[..., 2] -= length * s
-    else:  # a helix about the vertical through the root: arc length = turns * sqrt((2 pi r)^2 + period^2)
-        turns = length / np.hypot(2 * np.pi * radius, period)
-        t = 2 * np.pi * turns * s
-        pts[..., 0] += radius * (np.cos(t) - 1)
-        pts[..., 1] += radius * np.sin(t)
-        pts[..., 2] -= period * turns * s
-    del heads
-    return pts
-
-
-def test_descriptors_read_length_curl_and_curl_size_off_closed_form_strands(addon):
-    from perm_hair.core import semantic
-    box = _box()
-    straight = semantic.descriptors(_strands("straight"), box)
-    assert straight["length"] == pytest.approx(0.3, rel=1e-6)
-    assert straight["curl"] == pytest.approx(0.0, abs=1e-9) and straight["curl_size"] == pytest.approx(1.0)
-    assert straight["parting"] == pytest.approx(0.0, abs=1e-9)  # straight down: no sideways fall
-    coil = semantic.descriptors(_strands("helix", radius=0.01, period=0.04), box)
-    # A helix of radius r, pitch p has curvature r / (r^2 + (p / 2 pi)^2): radius of curvature 1.16 cm here.
-    expect = (0.01 ** 2 + (0.04 / (2 * np.pi)) ** 2) / 0.01
-    assert coil["curl_size"] == pytest.approx(expect, rel=0.03)
-    assert coil["length"] == pytest.approx(0.3, rel=0.01) and 0.3 < coil["curl"] < 1.0
-    wide = semantic.descriptors(_strands("helix", radius=0.02, period=0.04), box)
-    assert wide["curl_size"] > coil["curl_size"] and wide["volume"] > coil["volume"]
-    # Side-swept crown strands: to +x -> parting > 0.
-    swept = _strands("straight")
-    swept[:, 1:, 0] += 0.05 * np.linspace(0, 1, swept.shape[1] - 1)
-    assert semantic.descriptors(swept, box)["parting"] > 0.1
 
 
 def _mean_length(obj):

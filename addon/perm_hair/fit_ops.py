@@ -112,48 +112,6 @@ def scene_camera(context, relative_to, width=None, height=None, frame=None):
                                     d.shift_x, d.shift_y)
 
 
-def _store_latents(obj, theta, beta, roots=None, origin="fit", settings=None):
-    """Give a Perm hair object new base latents (origin: "fit", "import" or "preset"; the sliders go to 0),
-    roots and HairParams fields (`settings`), and regenerate it; on failure everything is put back."""
-    keys = ("perm_params", "perm_theta", "perm_beta", "perm_roots", "perm_roots_key", "perm_shapes",
-            "perm_theta_base", "perm_beta_base", "perm_theta_origin", "perm_beta_origin")
-    saved = {k: obj[k] for k in keys if k in obj}
-    try:
-        if settings:
-            params = hair.get_params(obj)
-            for k, v in settings.items():
-                if not hasattr(params, k):
-                    raise ValueError("unknown setting %r" % k)
-                setattr(params, k, v)
-            params.validate()
-            obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
-            from . import props
-            props.params_to_props(obj, params)
-        if roots is not None:
-            roots = np.ascontiguousarray(roots, np.float32).reshape(-1, 3)
-            params = hair.get_params(obj)
-            if not ROOTS_MIN <= len(roots) <= ROOTS_MAX:
-                raise ValueError("%d roots: a Perm hair object holds %d..%d" % (len(roots), ROOTS_MIN, ROOTS_MAX))
-            params.roots = len(roots)
-            obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
-            obj["perm_roots"] = roots.ravel().tolist()
-            obj["perm_roots_key"] = [params.roots, params.root_seed]
-            from . import props
-            props.params_to_props(obj, params)
-        res = hair.regenerate(obj, theta=theta, beta=beta, origin=origin)
-        if roots is not None and not res.rebuilt and obj.data.surface is not None:
-            curves.set_surface_uv(obj, scene.root_uvs(obj.data.surface, roots))  # same count, new places
-        return res
-    except Exception:
-        for k, v in saved.items():
-            obj[k] = v
-        try:
-            hair.regenerate(obj)
-        except ERRORS:
-            pass
-        raise
-
-
 class PERM_OT_fit_curves(BackgroundJob, bpy.types.Operator):
     """Fit Perm parameters to the active Curves object (a groom on a head): a new Perm hair object on that head"""
     bl_idname = "perm.fit_curves"
@@ -222,7 +180,7 @@ class PERM_OT_fit_curves(BackgroundJob, bpy.types.Operator):
                            roots=min(max(n, ROOTS_MIN), ROOTS_MAX)).validate()
             obj = hair.create(p, surface=head_obj, name=tgt.name + " fit", theta=r["theta"], beta=r["beta"])
             if ROOTS_MIN <= n <= ROOTS_MAX:
-                _store_latents(obj, r["theta"], r["beta"], roots)  # the target's own roots
+                hair.set_bases(obj, r["theta"], r["beta"], roots)  # the target's own roots
             rr = {k: v for k, v in r.items() if k not in ("theta", "beta")}
             rr.update(target=tgt.name, **rep)
             obj["perm_fit"] = json.dumps(rr)
@@ -293,7 +251,7 @@ class PERM_OT_fit_image(BackgroundJob, bpy.types.Operator):
             o = bpy.data.objects.get(name)
             if o is None or not hair.is_perm_hair(o):
                 raise ValueError("the Perm hair object %r is gone" % name)
-            _store_latents(o, r["theta"], r["beta"])
+            hair.set_bases(o, r["theta"], r["beta"])
             o["perm_fit"] = json.dumps({"image": bpy.path.abspath(self.image_path), "best": r["best"],
                                         "initial": r["initial"], "best_step": r["best_step"],
                                         "seconds": r["seconds"]})
@@ -469,7 +427,7 @@ class PERM_OT_preset_apply(bpy.types.Operator):
             look = {k: settings[k] for k in presets.LOOK if k in settings}
             if self.density and "roots" in settings:
                 look["roots"] = settings["roots"]
-            _store_latents(obj, theta, beta, origin="preset", settings=look)
+            hair.set_bases(obj, theta, beta, origin="preset", settings=look)
             obj["perm_note"] = note
         except ERRORS + (FileExistsError,) as err:
             self.report({"ERROR"}, "Apply Preset: %s" % err)
@@ -547,7 +505,7 @@ class PERM_OT_import_params(bpy.types.Operator):
                 note = "the file's %d roots are outside %d..%d; the object's roots are kept" % (
                     len(roots), ROOTS_MIN, ROOTS_MAX)
                 roots = None
-            _store_latents(obj, theta, beta, roots, origin="import")
+            hair.set_bases(obj, theta, beta, roots, origin="import")
         except ERRORS as err:
             self.report({"ERROR"}, "Import Perm Parameters: %s" % err)
             return {"CANCELLED"}

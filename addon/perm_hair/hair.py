@@ -22,7 +22,8 @@ from . import curves, scene
 from .core import engine as core_engine
 from .core import native
 from .core.model import get_model, head_dir
-from .core.params import HairParams, beta_base, theta_base, with_beta_sliders, with_theta_sliders
+from .core.params import (HairParams, ROOTS_MAX, ROOTS_MIN, beta_base, theta_base, with_beta_sliders,
+                          with_theta_sliders)
 
 SEED = "seed"
 ORIGINS = ("seed", "fit", "transfer", "interpolation", "import", "preset", "stored")
@@ -205,8 +206,7 @@ def regenerate(obj, changed=None, subset=None, theta=None, beta=None, origin="st
         _update_guides(obj, result, params)
         obj["perm_report"] = json.dumps(result.report)
         if theta is not None or beta is not None:
-            from . import props  # the edit zeroed sliders: mirror them
-            props.params_to_props(obj, params)
+            _notify(obj, params)  # the edit zeroed sliders: the panel mirrors them
     obj.data.update_tag()
     result.ms["total"] = 1000 * (time.perf_counter() - t0)
     return result
@@ -269,8 +269,7 @@ def create(params=None, surface=None, name="Perm Hair", collection=None, theta=N
     obj["perm_note"] = ""
     obj["perm_report"] = json.dumps(result.report)
     _update_guides(obj, result, params)
-    from . import props  # the property group mirrors the parameters (absent when the add-on is not registered)
-    props.params_to_props(obj, params)
+    _notify(obj, params)  # the property group mirrors the parameters (when the add-on is registered)
     return obj
 
 
@@ -299,3 +298,66 @@ def bake(obj, name=None):
         del new[k]
     (obj.users_collection[0] if obj.users_collection else bpy.context.scene.collection).objects.link(new)
     return new
+
+
+# ---- the one writer of an object's Perm state, and who hears of it ----
+ERRORS = (ValueError, RuntimeError, OSError, KeyError, TypeError)
+_listeners = []  # fn(obj, params) called after stored parameters change (props mirrors them into the panel)
+
+
+def on_params_stored(fn, add=True):
+    """Register (add=False: remove) a listener for stored-parameter changes; the layer above (props) listens,
+    so this module never imports it."""
+    if add and fn not in _listeners:
+        _listeners.append(fn)
+    elif not add and fn in _listeners:
+        _listeners.remove(fn)
+
+
+def _notify(obj, params):
+    for fn in list(_listeners):
+        fn(obj, params)
+
+
+def set_bases(obj, theta, beta, roots=None, origin="fit", settings=None):
+    """Give a Perm hair object new base latents (origin: "fit", "import" or "preset"; the sliders go to 0),
+    roots and HairParams fields (`settings`), and regenerate it; on failure everything is put back."""
+    keys = ("perm_params", "perm_theta", "perm_beta", "perm_roots", "perm_roots_key", "perm_shapes",
+            "perm_theta_base", "perm_beta_base", "perm_theta_origin", "perm_beta_origin")
+    saved = {k: obj[k] for k in keys if k in obj}
+    try:
+        if settings:
+            params = get_params(obj)
+            for k, v in settings.items():
+                if not hasattr(params, k):
+                    raise ValueError("unknown setting %r" % k)
+                setattr(params, k, v)
+            params.validate()
+            obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
+            _notify(obj, params)
+        if roots is not None:
+            roots = np.ascontiguousarray(roots, np.float32).reshape(-1, 3)
+            params = get_params(obj)
+            if not ROOTS_MIN <= len(roots) <= ROOTS_MAX:
+                raise ValueError("%d roots: a Perm hair object holds %d..%d" % (len(roots), ROOTS_MIN, ROOTS_MAX))
+            params.roots = len(roots)
+            obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
+            obj["perm_roots"] = roots.ravel().tolist()
+            obj["perm_roots_key"] = [params.roots, params.root_seed]
+            _notify(obj, params)
+        res = regenerate(obj, theta=theta, beta=beta, origin=origin)
+        if roots is not None and not res.rebuilt and obj.data.surface is not None:
+            curves.set_surface_uv(obj, scene.root_uvs(obj.data.surface, roots))  # same count, new places
+        return res
+    except Exception:
+        for k in keys:  # put back what was there, drop what this call added
+            if k in saved:
+                obj[k] = saved[k]
+            elif k in obj:
+                del obj[k]
+        try:
+            _notify(obj, get_params(obj))
+            regenerate(obj)
+        except ERRORS:
+            pass
+        raise

@@ -18,6 +18,12 @@ _pending = {}  # perm_uid -> set of changed parameter names
 _debounce = Debouncer()
 TOPOLOGY = {"roots", "root_seed", "points", "model_path"}
 _mode = {"immediate": None}  # None: immediate in background mode only; True / False: forced (tests)
+_source = {"params": None}  # fn(obj) -> HairParams from the panel; props registers it (live never imports props)
+
+
+def set_params_source(fn):
+    """The layer above (props) says where the panel's parameters come from: fn(obj) -> HairParams."""
+    _source["params"] = fn
 
 
 def set_immediate(value):
@@ -67,10 +73,12 @@ def cancel(obj):
 
 
 def _apply(obj, changed, preview):
-    from . import hair, props
+    from . import hair
     old = json.loads(obj["perm_params"])
     try:
-        params = props.props_to_params(obj.perm_hair_settings)
+        if _source["params"] is None:
+            raise RuntimeError("the Perm Hair panel is not registered")
+        params = _source["params"](obj)
         obj["perm_params"] = json.dumps(params.to_dict(), sort_keys=True)
         if preview:
             subset = preview_subset(params.roots, params.preview_fraction)

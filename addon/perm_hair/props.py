@@ -144,9 +144,21 @@ def _on_load(_dummy=None):
     sync_all()
 
 
+def _mirror(obj, params):
+    if hasattr(obj, "perm_hair_settings"):
+        params_to_props(obj, params)
+
+
+def _panel_params(obj):
+    return props_to_params(obj.perm_hair_settings)
+
+
 def register():
+    from . import hair, live
     bpy.utils.register_class(PermHairSettings)
     bpy.types.Object.perm_hair_settings = PointerProperty(type=PermHairSettings)
+    hair.on_params_stored(_mirror)
+    live.set_params_source(_panel_params)
     if _on_load not in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.append(_on_load)
     try:
@@ -156,6 +168,9 @@ def register():
 
 
 def unregister():
+    from . import hair, live
+    hair.on_params_stored(_mirror, add=False)
+    live.set_params_source(None)
     if _on_load in bpy.app.handlers.load_post:
         bpy.app.handlers.load_post.remove(_on_load)
     del bpy.types.Object.perm_hair_settings

@@ -7,6 +7,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/file.h"
 #include "perm/model/perm.h"
 
 namespace perm::cli {
@@ -20,10 +21,7 @@ inline void write_latents_json(const std::string& path, const model::PermModel& 
   extra["beta"] = std::vector<float>(beta.begin(), beta.end());
   extra["beta_shape"] = {m.config().beta_ws(), m.config().residual.w_dim};
   extra["frame"] = "blender";
-  std::ofstream out(path);
-  if (!out) throw std::runtime_error(path + ": cannot open for writing");
-  out << extra.dump() << "\n";
-  if (!out) throw std::runtime_error(path + ": write failed");
+  write_file_atomic(path, extra.dump() + "\n");
 }
 
 }  // namespace perm::cli

@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "commands.h"
+#include "perm/file.h"
 #include "perm/codec.h"
 #include "perm/hair.h"
 #include "perm/io.h"
@@ -67,13 +68,7 @@ void run_fit(const FitArgs& a) {
   const Frame dst = frame_from_name(a.frame);
   const Frame src = a.from_frame.empty() ? dst : frame_from_name(a.from_frame);
   if (a.coeffs < 1 || a.coeffs > kMaxCoeffs) throw std::invalid_argument("--coeffs must be in [1, 64]");
-  {  // fail before a long fit, not after it, if the output cannot be written
-    const std::string probe = a.out + ".tmp-perm";
-    std::FILE* f = std::fopen(probe.c_str(), "wb");
-    if (!f) throw std::runtime_error(a.out + ": cannot write here (missing directory or no permission?)");
-    std::fclose(f);
-    std::remove(probe.c_str());
-  }
+  check_writable(a.out);  // fail before a long fit, not after it, if the output cannot be written
   CodecFitter fitter;
   for (const std::string& path : a.files) {  // one file in memory at a time
     SanitizeReport rep;

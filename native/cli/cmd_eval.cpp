@@ -8,6 +8,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/file.h"
 #include "perm/assets.h"
 #include "commands.h"
 #include "perm/model/perm.h"
@@ -24,25 +25,14 @@ struct EvalArgs {
 };
 
 void write_text(const std::string& path, const std::string& text) {
-  const std::string tmp = path + ".tmp";
-  {
-    std::ofstream f(tmp, std::ios::binary);
-    if (!f) throw std::runtime_error("--json " + path + ": cannot write here (missing directory or no permission?)");
-    f << text << "\n";
-    if (!f) throw std::runtime_error("--json " + path + ": write failed");
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) throw std::runtime_error("--json " + path + ": cannot rename " + tmp);
+  write_file_atomic(path, text + "\n");
 }
 
 void run_eval(EvalArgs& a) {
   // Cheap checks first: options, the output, then the files.
   train::check_eval_options(a.opt);
   if (!a.json.empty()) {
-    const std::string probe = a.json + ".tmp-perm-probe";
-    std::FILE* f = std::fopen(probe.c_str(), "wb");
-    if (!f) throw std::runtime_error("--json " + a.json + ": cannot write here (missing directory or no permission?)");
-    std::fclose(f);
-    std::remove(probe.c_str());
+    check_writable(a.json);
   }
   model::PermModel m = model::PermModel::load(a.model);
   const Head head = Head::load(a.head);

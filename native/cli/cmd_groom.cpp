@@ -12,6 +12,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/file.h"
 #include "perm/assets.h"
 #include "commands.h"
 #include "perm/codec.h"
@@ -56,9 +57,7 @@ groom::Style pick_style(uint64_t seed, const std::string& family) {
 }
 
 void write_text(const std::string& path, const std::string& text) {
-  std::ofstream f(path);
-  if (!f) throw std::runtime_error("cannot write " + path);
-  f << text << "\n";
+  write_file_atomic(path, text + "\n");
 }
 
 std::string format_stats(const groom::GroomStats& s) {

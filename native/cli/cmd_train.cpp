@@ -7,6 +7,7 @@
 #include <string>
 #include <vector>
 
+#include "perm/file.h"
 #include "perm/assets.h"
 #include "commands.h"
 #include "perm/codec.h"
@@ -46,11 +47,7 @@ std::vector<int> parse_int_list(const std::string& list, const std::string& opti
 }
 
 void probe_writable(const std::string& path) {
-  const std::string probe = path + ".tmp-perm-probe";
-  std::FILE* f = std::fopen(probe.c_str(), "wb");
-  if (!f) throw std::runtime_error(path + ": cannot write here (missing directory or no permission?)");
-  std::fclose(f);
-  std::remove(probe.c_str());
+  check_writable(path);
 }
 
 void print_codec_eval(const train::CodecEval& ev) {

@@ -12,6 +12,7 @@
 #include <omp.h>
 #endif
 
+#include "perm/file.h"
 #include "perm/assets.h"
 #include "commands.h"
 #include "perm/codec.h"
@@ -119,13 +120,7 @@ void run_one(const std::string& which, NetOpts& o) {
   }
   std::error_code ec;
   fs::create_directories(o.out_dir, ec);
-  {
-    const std::string probe = o.out_dir + "/.perm-write-probe";
-    std::FILE* f = std::fopen(probe.c_str(), "wb");
-    if (!f) throw std::runtime_error(o.out_dir + ": cannot write here (missing directory or no permission?)");
-    std::fclose(f);
-    std::remove(probe.c_str());
-  }
+  check_writable_dir(o.out_dir);
   const int R = m->config().texture_resolution();
   const Head head = Head::load(o.head);
   train::TrainingPool pool = o.textures.empty() ? [&] {
@@ -169,6 +164,7 @@ void run_one(const std::string& which, NetOpts& o) {
       run["curvature_weight"] = o.t.curvature_weight;
       run["spectral_weight"] = o.t.spectral_weight;
       run["l1_weight"] = o.t.coeff_l1_weight;
+      run["kl_weight"] = o.t.kl_weight;
       tr.erase("beta_prior");
       if (!prior.is_null()) tr["beta_prior"] = prior;
     }
@@ -254,6 +250,10 @@ void register_train_net_commands(CLI::App& app) {
           ->capture_default_str();
       c->add_option("--beta-prior-components", o->beta_prior_components,
                     "Gaussians in that prior (1: one; K > 1: a mixture over k-means clusters of the encoded styles)")
+          ->capture_default_str();
+      c->add_option("--kl-weight", o->t.kl_weight,
+                    "weight of the KL term (1e-4 as published; higher keeps random beta where the decoder was "
+                    "trained)")
           ->capture_default_str();
       c->add_option("--spectral-weight", o->t.spectral_weight,
                     "weight of our phase-free spectral term of L_geo (0 as published; asks for a curl's period "

@@ -32,6 +32,15 @@ if(PERM_BUILD_PYTHON AND PERM_X86_64)
     TIMEOUT 1800)
 endif()
 
+# The add-on's bpy-free core (addon/perm_hair/core) in plain Python, outside Blender.
+if(PERM_BUILD_PYTHON)
+  add_test(NAME addon_core_pytest
+           COMMAND ${PERM_PYTHON_EXECUTABLE} -m pytest -q -p no:cacheprovider ${PROJECT_SOURCE_DIR}/addon/tests)
+  set_tests_properties(addon_core_pytest PROPERTIES
+    ENVIRONMENT "OMP_WAIT_POLICY=PASSIVE;PERM_PYTHONPATH=${PROJECT_BINARY_DIR}/python;PERM_ASSETS_DIR=${PROJECT_SOURCE_DIR}/assets"
+    TIMEOUT 600)
+endif()
+
 # Tests inside headless Blender (blender_tests/, pytest in Blender's Python), when Blender is installed.
 find_program(PERM_BLENDER blender)
 if(PERM_BLENDER AND PERM_BUILD_PYTHON)

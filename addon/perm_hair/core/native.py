@@ -19,7 +19,7 @@ HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # addon/perm
 REPO = os.path.dirname(os.path.dirname(HERE))  # the checkout root when run from addon/perm_hair
 
 # What the add-on needs from perm: a module without these is reported as unusable.
-REQUIRED = ("Strands", "Head", "Model", "write_hair", "resample", "system_info")
+REQUIRED = ("Strands", "Head", "Model", "write_hair", "resample", "system_info", "write_file_atomic")
 
 
 def _abi_tag():

@@ -287,11 +287,12 @@ def store(entry, sliders, path=None, **settings):
     path = path or os.path.join(cache_dir(), key + ".json")
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
-        tmp = path + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(to_json(entry, sliders, **settings), f, indent=1)
-        os.replace(tmp, path)
-    except OSError as err:
+        from . import native
+        perm = native.load()
+        if perm is None:
+            raise OSError(native.status())
+        perm.write_text_atomic(path, json.dumps(to_json(entry, sliders, **settings), indent=1))
+    except (OSError, RuntimeError) as err:
         print("Perm Hair: could not cache the semantic sliders in %s: %s" % (path, err))
     return path
 

@@ -14,6 +14,12 @@ endif()
 set(SRC ${PERM_ROOT}/native/src)
 set(SAN -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer)
 
+# The atomic file writer (perm/file.h), used by every library below that writes.
+add_library(perm_fuzz_file STATIC ${SRC}/io/file.cpp)
+target_include_directories(perm_fuzz_file PUBLIC ${PERM_ROOT}/native/include)
+target_compile_options(perm_fuzz_file PUBLIC ${SAN})
+target_link_options(perm_fuzz_file PUBLIC ${SAN})
+
 # Library code: instrumented for coverage (fuzzer-no-link) and sanitizers.
 set(PERM_FUZZ_LIB_SOURCES
   ${SRC}/hair/strands.cpp ${SRC}/hair/memory.cpp
@@ -23,6 +29,7 @@ add_library(perm_fuzz_io STATIC ${PERM_FUZZ_LIB_SOURCES})
 target_include_directories(perm_fuzz_io PUBLIC ${PERM_ROOT}/native/include ${SRC})
 target_compile_options(perm_fuzz_io PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
 target_link_options(perm_fuzz_io PUBLIC ${SAN})
+target_link_libraries(perm_fuzz_io PUBLIC perm_fuzz_file)
 
 set(PERM_FUZZ_TARGETS data hair ply obj roots safetensors style)
 
@@ -32,6 +39,7 @@ add_library(perm_fuzz_st STATIC ${SRC}/io/safetensors.cpp ${SRC}/groom/style.cpp
 target_include_directories(perm_fuzz_st PUBLIC ${PERM_ROOT}/native/include ${SRC})
 target_compile_options(perm_fuzz_st PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
 target_link_options(perm_fuzz_st PUBLIC ${SAN})
+target_link_libraries(perm_fuzz_st PUBLIC perm_fuzz_file)
 target_link_libraries(perm_fuzz_st PUBLIC nlohmann_json::nlohmann_json)
 
 # Readers owned by the scalp area: fuzzed once their sources exist.
@@ -40,6 +48,7 @@ if(EXISTS ${SRC}/scalp/mesh_obj.cpp)
   target_include_directories(perm_fuzz_mesh PUBLIC ${PERM_ROOT}/native/include ${SRC})
   target_compile_options(perm_fuzz_mesh PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
   target_link_options(perm_fuzz_mesh PUBLIC ${SAN})
+  target_link_libraries(perm_fuzz_mesh PUBLIC perm_fuzz_file)
   list(APPEND PERM_FUZZ_TARGETS mesh_obj)
 endif()
 if(EXISTS ${SRC}/io/image_png.cpp)
@@ -48,6 +57,7 @@ if(EXISTS ${SRC}/io/image_png.cpp)
   target_include_directories(perm_fuzz_png PUBLIC ${PERM_ROOT}/native/include ${SRC})
   target_compile_options(perm_fuzz_png PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
   target_link_options(perm_fuzz_png PUBLIC ${SAN})
+  target_link_libraries(perm_fuzz_png PUBLIC perm_fuzz_file)
   target_link_libraries(perm_fuzz_png PUBLIC PNG::PNG)
   list(APPEND PERM_FUZZ_TARGETS png)
 endif()

@@ -292,15 +292,11 @@ def save_json(path: str, p: Params, model=None) -> str:
         d["model_id"] = dict(p.model_id)
     if p.note:
         d["note"] = p.note
-    tmp = path + ".tmp"
     try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            # float32 values printed from float64 round-trip exactly (repr is the shortest exact form).
-            json.dump(d, f)
-            f.write("\n")
-        os.replace(tmp, path)
-    except OSError as err:
-        raise ValueError("%s: cannot write (%s)" % (path, err.strerror or err)) from None
+        # float32 values printed from float64 round-trip exactly (repr is the shortest exact form).
+        _perm.write_text_atomic(path, json.dumps(d) + "\n")
+    except RuntimeError as err:
+        raise ValueError(str(err)) from None  # names the path and the cause
     return path
 
 

@@ -24,7 +24,7 @@ void bind_hair(pyb::module_& m) {
   pyb::class_<Strands>(m, "Strands", R"doc(
 Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C+1,); strand i is
 ``points[offsets[i]:offsets[i+1]]``. ``points`` and ``offsets`` are zero-copy views into this object
-(writable; they keep it alive). Units and frame are the producer's (ours: metres, +Z up, face -Y).
+(they keep it alive); ``points`` is writable, ``offsets`` read-only (the native code trusts them). Units and frame are the producer's (ours: metres, +Z up, face -Y).
 )doc")
       .def(pyb::init<>())
       .def(pyb::init(&strands_from_numpy), pyb::arg("points"), pyb::arg("offsets"),
@@ -51,9 +51,12 @@ Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C
           "offsets",
           [](pyb::object self) {
             auto& s = self.cast<Strands&>();
-            return view<int32_t>(s.offsets.data(), {pyb::ssize_t(s.offsets.size())}, self);
+            // Read-only: every native function trusts validated offsets (a wrong one would read out of bounds).
+            auto a = view<int32_t>(s.offsets.data(), {pyb::ssize_t(s.offsets.size())}, self);
+            a.attr("setflags")(pyb::arg("write") = false);
+            return a;
           },
-          "int32 (C+1,) view of the strand offsets (no copy).")
+          "int32 (C+1,) read-only view of the strand offsets (no copy): make new Strands to change the topology.")
       .def_property_readonly("num_strands", &Strands::num_strands)
       .def_property_readonly("num_points", &Strands::num_points)
       .def_property_readonly("uniform_size", &Strands::uniform_size,

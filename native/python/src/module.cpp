@@ -1,5 +1,6 @@
 // The pybind11 module `perm._perm`. Each area binds itself in bind_<area>.cpp.
 #include "bindings.h"
+#include "perm/file.h"
 #include "perm/system.h"
 
 PYBIND11_MODULE(_perm, m) {
@@ -36,6 +37,26 @@ PYBIND11_MODULE(_perm, m) {
       "'x86-64-v2' SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or "
       "'native' (-march=native: runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', "
       "'max_threads', 'text': all of it as `perm info --system` prints it}.");
+  m.def(
+      "write_file_atomic",
+      [](const std::string& path, const pybind11::bytes& data) {
+        char* ptr = nullptr;
+        Py_ssize_t size = 0;
+        if (PyBytes_AsStringAndSize(data.ptr(), &ptr, &size) != 0) throw pybind11::error_already_set();
+        pybind11::gil_scoped_release release;  // the bytes object stays alive: `data` holds a reference
+        perm::write_file_atomic(path, ptr, size_t(size));
+      },
+      pybind11::arg("path"), pybind11::arg("data"),
+      "Write bytes to path so that the old file survives any failure: a new file under an unpredictable name "
+      "(O_EXCL) in path's folder, fsync, rename over path; a symlink at path is replaced, not followed; the mode "
+      "of the file replaced is kept. RuntimeError names path and the cause (disk full, file size limit, ...).");
+  m.def(
+      "write_text_atomic",
+      [](const std::string& path, const std::string& text) {
+        pybind11::gil_scoped_release release;
+        perm::write_file_atomic(path, text);
+      },
+      pybind11::arg("path"), pybind11::arg("text"), "write_file_atomic for a str (written as UTF-8).");
   m.def("set_kernel_isa", &perm::set_kernel_isa, pybind11::arg("isa"),
         "Use the kernel set named (one of system_info()['kernel_isas']) from now on; ValueError names the sets "
         "this CPU can run. For comparisons and benchmarks; the environment variable PERM_ISA does it at start-up.");

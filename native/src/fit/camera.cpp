@@ -1,5 +1,6 @@
 // Pinhole camera: projection with Jacobians, Blender conventions, JSON files, view check.
 #include "perm/fit/camera.h"
+#include "perm/file.h"
 
 #include <cmath>
 #include <fstream>
@@ -298,10 +299,7 @@ Camera read_camera(const std::string& path) {
 
 void write_camera(const std::string& path, const Camera& camera) {
   camera.validate(path);
-  std::ofstream f(path, std::ios::binary);
-  if (!f) throw std::runtime_error(path + ": cannot write camera file");
-  f << camera_to_json(camera);
-  if (!f) throw std::runtime_error(path + ": write failed");
+  write_file_atomic(path, camera_to_json(camera));
 }
 
 void check_in_view(const Camera& camera, const float lo[3], const float hi[3], const std::string& what) {

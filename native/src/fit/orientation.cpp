@@ -1,6 +1,7 @@
 // Gabor orientation map by FFT: one forward transform of the padded image, one inverse per filter
 // (filters built directly in the frequency domain), OpenMP over filters.
 #include "perm/fit/orientation.h"
+#include "perm/file.h"
 
 #include <fftw3.h>
 
@@ -299,17 +300,16 @@ void write_orientation_npy(const std::string& path, const OrientationMap& map) {
                        std::to_string(map.width) + ", 2), }";
   while ((10 + header.size() + 1) % 64 != 0) header += ' ';
   header += '\n';
-  std::ofstream f(path, std::ios::binary);
-  if (!f) throw std::runtime_error(path + ": cannot write");
+  AtomicFile f(path);
   f.write("\x93NUMPY\x01\x00", 8);
   const uint16_t len = uint16_t(header.size());
   const char lb[2] = {char(len & 0xff), char(len >> 8)};
   f.write(lb, 2);
-  f.write(header.data(), std::streamsize(header.size()));
+  f.write(header);
   std::vector<float> data(2 * map.phi.size());
   for (size_t p = 0; p < map.phi.size(); ++p) { data[2 * p] = map.phi[p]; data[2 * p + 1] = map.confidence[p]; }
-  f.write(reinterpret_cast<const char*>(data.data()), std::streamsize(data.size() * sizeof(float)));
-  if (!f) throw std::runtime_error(path + ": write failed");
+  f.write(data.data(), data.size() * sizeof(float));
+  f.commit();
 }
 
 }  // namespace perm::fit

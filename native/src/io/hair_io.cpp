@@ -11,6 +11,7 @@
 #include <unistd.h>
 
 #include "io/io_detail.h"
+#include "perm/file.h"
 
 namespace perm {
 namespace io_detail {
@@ -73,22 +74,7 @@ FileBuffer::~FileBuffer() {
 
 
 void write_file_atomic(const std::string& path, const uint8_t* data, size_t size) {
-  const std::string tmp = path + ".tmp-" + std::to_string(::getpid());
-  {
-    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
-    if (!f) throw std::runtime_error(path + ": cannot open for writing");
-    f.write(reinterpret_cast<const char*>(data), std::streamsize(size));
-    f.flush();
-    if (!f) {
-      f.close();
-      std::remove(tmp.c_str());
-      throw std::runtime_error(path + ": write error (disk full?)");
-    }
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    std::remove(tmp.c_str());
-    throw std::runtime_error(path + ": cannot rename the temporary file into place");
-  }
+  perm::write_file_atomic(path, data, size);
 }
 
 void append_point_lines(std::vector<uint8_t>& out, const float* xyz, size_t count, const char* prefix,

@@ -12,6 +12,7 @@
 #include <iterator>
 #include <stdexcept>
 
+#include "perm/file.h"
 #include "perm/image.h"
 
 namespace perm {
@@ -23,7 +24,7 @@ constexpr size_t kMaxPixels = size_t(1) << 26;      // 64 Mpx in all
 struct PngContext {
   const uint8_t* data = nullptr;  // input bytes (decode)
   size_t size = 0, pos = 0;
-  FILE* file = nullptr;  // output (encode)
+  std::vector<uint8_t>* out = nullptr;  // output bytes (encode)
   char error[256] = {0};
 };
 
@@ -33,6 +34,11 @@ void on_error(png_structp png, png_const_charp msg) {
   png_longjmp(png, 1);
 }
 void on_warning(png_structp, png_const_charp) {}
+void on_write(png_structp png, png_bytep data, png_size_t length) {
+  auto* ctx = static_cast<PngContext*>(png_get_io_ptr(png));
+  ctx->out->insert(ctx->out->end(), data, data + length);
+}
+void on_flush(png_structp) {}
 
 void on_read(png_structp png, png_bytep out, png_size_t n) {
   auto* ctx = static_cast<PngContext*>(png_get_io_ptr(png));
@@ -106,7 +112,7 @@ bool encode_into(PngContext* ctx, const Image* image, std::vector<png_bytep>* ro
   }
   static const int kColor[5] = {0, PNG_COLOR_TYPE_GRAY, PNG_COLOR_TYPE_GRAY_ALPHA, PNG_COLOR_TYPE_RGB,
                                 PNG_COLOR_TYPE_RGB_ALPHA};
-  png_init_io(png, ctx->file);
+  png_set_write_fn(png, ctx, on_write, on_flush);
   png_set_IHDR(png, info, png_uint_32(image->width), png_uint_32(image->height), 8, kColor[image->channels],
                PNG_INTERLACE_NONE, PNG_COMPRESSION_TYPE_DEFAULT, PNG_FILTER_TYPE_DEFAULT);
   png_write_info(png, info);
@@ -150,15 +156,11 @@ void write_png(const std::string& path, const Image& image) {
                                 " bytes, expected width*height*channels = " + std::to_string(row * image.height));
   std::vector<png_bytep> rows(image.height);
   for (int y = 0; y < image.height; ++y) rows[y] = const_cast<png_bytep>(image.pixels.data() + y * row);
-  FILE* f = std::fopen(path.c_str(), "wb");
-  if (!f) throw std::runtime_error(path + ": cannot open PNG file for writing");
+  std::vector<uint8_t> bytes;
   PngContext ctx;
-  ctx.file = f;
-  const bool ok = encode_into(&ctx, &image, &rows);
-  const bool io_ok = std::fflush(f) == 0 && !std::ferror(f);
-  std::fclose(f);
-  if (!ok) throw std::runtime_error(path + ": PNG encoding failed: " + ctx.error);
-  if (!io_ok) throw std::runtime_error(path + ": write error");
+  ctx.out = &bytes;
+  if (!encode_into(&ctx, &image, &rows)) throw std::runtime_error(path + ": PNG encoding failed: " + ctx.error);
+  write_file_atomic(path, bytes.data(), bytes.size());  // encoded in memory: a failure never truncates the file
 }
 
 }  // namespace perm

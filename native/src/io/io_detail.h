@@ -115,7 +115,7 @@ class FileBuffer {
 using perm::advise_huge;
 using perm::reserve_huge;
 using perm::kHugeThreshold;
-// Write to path + ".tmp-<pid>" then rename over path.
+// perm::write_file_atomic (perm/file.h) for the readers' own byte buffers.
 void write_file_atomic(const std::string& path, const uint8_t* data, size_t size);
 
 // Shortest text that parses back to the same float (std::to_chars), appended to out.

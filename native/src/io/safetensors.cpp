@@ -1,4 +1,5 @@
 #include "perm/safetensors.h"
+#include "perm/file.h"
 
 #include <algorithm>
 #include <cstdio>
@@ -293,21 +294,7 @@ std::vector<uint8_t> serialize_safetensors(const TensorFile& file) {
 
 void write_safetensors(const std::string& path, const TensorFile& file) {
   const std::vector<uint8_t> bytes = serialize_safetensors(file);
-  const std::string tmp = path + ".tmp-perm";
-  {
-    std::FILE* f = std::fopen(tmp.c_str(), "wb");
-    if (!f) throw std::runtime_error(path + ": cannot open temporary file '" + tmp + "' for writing");
-    const bool ok = std::fwrite(bytes.data(), 1, bytes.size(), f) == bytes.size();
-    const bool closed = std::fclose(f) == 0;
-    if (!ok || !closed) {
-      std::remove(tmp.c_str());
-      throw std::runtime_error(path + ": write error (disk full?); existing file left untouched");
-    }
-  }
-  if (std::rename(tmp.c_str(), path.c_str()) != 0) {
-    std::remove(tmp.c_str());
-    throw std::runtime_error(path + ": cannot rename the temporary file into place");
-  }
+  write_file_atomic(path, bytes.data(), bytes.size());
 }
 
 }  // namespace perm

@@ -12,6 +12,7 @@
 #include <stdexcept>
 #include <string_view>
 
+#include "perm/file.h"
 #include "perm/mesh.h"
 
 namespace perm {
@@ -177,14 +178,13 @@ Mesh read_mesh_obj(const std::string& path) {
 
 void write_mesh_obj(const std::string& path, const Mesh& mesh, const std::string& comment) {
   mesh.validate(path);
-  FILE* f = std::fopen(path.c_str(), "wb");
-  if (!f) throw std::runtime_error(path + ": cannot open OBJ file for writing");
+  AtomicFile f(path);
   std::string buf;
   buf.reserve(1 << 20);
   char line[128];
   auto flush = [&](bool force) {
     if (force || buf.size() > (1u << 20)) {
-      std::fwrite(buf.data(), 1, buf.size(), f);
+      f.write(buf);
       buf.clear();
     }
   };
@@ -219,9 +219,7 @@ void write_mesh_obj(const std::string& path, const Mesh& mesh, const std::string
     flush(false);
   }
   flush(true);
-  const bool ok = std::fflush(f) == 0 && !std::ferror(f);
-  std::fclose(f);
-  if (!ok) throw std::runtime_error(path + ": write error");
+  f.commit();
 }
 
 }  // namespace perm

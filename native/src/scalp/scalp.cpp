@@ -1,5 +1,6 @@
 // Head, spherical scalp map, scalp region, roots and mask (perm/scalp.h).
 #include "perm/scalp.h"
+#include "perm/file.h"
 #include "perm/io.h"
 
 #include <algorithm>
@@ -546,10 +547,7 @@ void Head::save(const std::string& dir) const {
   j["area_cm2"] = m.area * 1e4;
   j["sdf_grid"] = {{"cell_m", 0.004}, {"margin_m", 0.02}, {"bounds", "mesh bounding box + margin"}};
   j["roots_10k"] = {{"count", 10000}, {"seed", 0}, {"sampling", "uniform by area"}};
-  std::ofstream out(dir + "/head.json");
-  if (!out) throw std::runtime_error(dir + "/head.json: cannot open for writing");
-  out << j.dump(2) << "\n";
-  if (!out) throw std::runtime_error(dir + "/head.json: write error");
+  write_file_atomic(dir + "/head.json", j.dump(2) + "\n");
 }
 
 Head Head::load(const std::string& dir) {

@@ -1,4 +1,5 @@
 // Training data: seeds, disentanglement pairs, groom textures (on the fly and pooled), hair folders.
+#include "perm/file.h"
 #include "perm/train/dataset.h"
 
 #include <algorithm>
@@ -86,11 +87,7 @@ void ensure_writable_dir(const std::string& dir) {
   std::error_code ec;
   fs::create_directories(dir, ec);
   if (!fs::is_directory(dir)) throw std::runtime_error(dir + ": cannot create the output directory");
-  const std::string probe = (fs::path(dir) / ".perm-write-probe").string();
-  std::FILE* f = std::fopen(probe.c_str(), "wb");
-  if (!f) throw std::runtime_error(dir + ": cannot write here (no permission?)");
-  std::fclose(f);
-  std::remove(probe.c_str());
+  check_writable_dir(dir);
 }
 
 // A cached texture is reusable if it reads and its metadata matches all of `want`.

@@ -1,5 +1,6 @@
 // Progress line, checkpoints (atomic, resumable) and texture contact sheets shared by the trainers.
 #include "perm/train/progress.h"
+#include "perm/file.h"
 
 #include <unistd.h>
 
@@ -65,23 +66,7 @@ void ProgressLine::print(uint64_t step, const std::vector<std::pair<std::string,
 }
 
 void write_text_atomic(const std::string& path, const std::string& text) {
-  const std::string tmp = path + ".tmp-" + std::to_string(::getpid());
-  {
-    std::ofstream f(tmp, std::ios::binary | std::ios::trunc);
-    if (!f) throw std::runtime_error(path + ": cannot write (missing directory or no permission?)");
-    f << text;
-    f.flush();
-    if (!f) {
-      std::remove(tmp.c_str());
-      throw std::runtime_error(path + ": write failed (disk full?)");
-    }
-  }
-  std::error_code ec;
-  fs::rename(tmp, path, ec);
-  if (ec) {
-    std::remove(tmp.c_str());
-    throw std::runtime_error(path + ": cannot replace (" + ec.message() + ")");
-  }
+  write_file_atomic(path, text);
 }
 
 void write_checkpoint(const std::string& path, const Checkpoint& c) {

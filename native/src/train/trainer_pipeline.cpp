@@ -10,6 +10,7 @@
 #include <omp.h>
 #endif
 
+#include "perm/file.h"
 #include "perm/assets.h"
 #include "perm/codec.h"
 #include "perm/groom.h"
@@ -26,11 +27,7 @@ static void probe_dir(const std::string& dir) {
   fs::create_directories(dir, ec);
   if (ec || !fs::is_directory(dir))
     throw std::runtime_error(dir + ": cannot create the output directory (" + (ec ? ec.message() : "not a directory") + ")");
-  const std::string probe = dir + "/.perm-write-probe";
-  std::FILE* f = std::fopen(probe.c_str(), "wb");
-  if (!f) throw std::runtime_error(dir + ": the output directory is not writable");
-  std::fclose(f);
-  std::remove(probe.c_str());
+  check_writable_dir(dir);
 }
 
 PipelineResult train_all(const PipelineOptions& o) {

@@ -1,7 +1,7 @@
 // The residual VAE (PERM_REFERENCE §4.5, §8 `res-tex`): encoder E + residual decoder D on the normalised
 // residual channels 10..63; loss = 10·(L1 + L1 mask) + L_geo (K = 64, GT low + predicted residual) + 1e-4·KL.
 // Ours, each defaulting to §8: coeff_l1_weight (the coefficients' 10), curvature_weight (L_geo's curvature term,
-// 1) and spectral_weight (our phase-free spectral term, 0).
+// 1), spectral_weight (our phase-free spectral term, 0) and kl_weight (the KL's 1e-4).
 #include <cmath>
 
 #include "perm/model/perm_networks.h"
@@ -34,6 +34,7 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
   detail::require_weight("train vae: curvature_weight", o.curvature_weight);
   detail::require_weight("train vae: coeff_l1_weight", o.coeff_l1_weight);
   detail::require_weight("train vae: spectral_weight", o.spectral_weight);
+  detail::require_weight("train vae: kl_weight", o.kl_weight);
   GeoWeights geo_w;
   geo_w.cur = o.curvature_weight;
   geo_w.spec = o.spectral_weight;
@@ -102,11 +103,11 @@ TrainResult train_vae(model::PermModel& model, const TrainingPool& pool, const T
     model::KlDivergence kl = model::kl_divergence(enc.mu, enc.logvar);
 
     nn::Tensor gw = detail::sum_ws(D.synthesize_backward(gimg, gmask));
-    E.backward(gw, kl.grad_mu.clone().mul_(1e-4f), kl.grad_logvar.clone().mul_(1e-4f));
+    E.backward(gw, kl.grad_mu.clone().mul_(o.kl_weight), kl.grad_logvar.clone().mul_(o.kl_weight));
     adam.step();
     E.update_w_avg(enc.mu);
 
-    const double total = double(o.coeff_l1_weight) * l1.value + 10.0 * l1m.value + geo.loss.total(geo_w) + 1e-4 * kl.value;
+    const double total = double(o.coeff_l1_weight) * l1.value + 10.0 * l1m.value + geo.loss.total(geo_w) + double(o.kl_weight) * kl.value;
     if (!std::isfinite(total))
       throw std::runtime_error("train vae: the loss is not finite at step " + std::to_string(step) +
                                " (lower the learning rate)");

@@ -3,6 +3,7 @@
 
 #include <cstdio>
 #include <cstring>
+#include <filesystem>
 #include <fstream>
 #include <random>
 #include <string>
@@ -171,8 +172,9 @@ TEST(Safetensors, FailedWriteLeavesExistingFileIntact) {
   EXPECT_THROW(write_safetensors(path, bad), std::invalid_argument);
   const TensorFile still = read_safetensors(path);
   EXPECT_EQ(still.tensors.size(), sample_file().tensors.size());
-  std::ifstream tmp(path + ".tmp-perm");
-  EXPECT_FALSE(tmp.good()) << "temporary file left behind";
+  for (const auto& e : std::filesystem::directory_iterator(::testing::TempDir()))
+    EXPECT_EQ(e.path().filename().string().rfind(".keep.safetensors.", 0), std::string::npos)
+        << "temporary file left behind: " << e.path();
   EXPECT_THROW(write_safetensors(::testing::TempDir() + "no/such/dir/x.safetensors", sample_file()),
                std::runtime_error);
   EXPECT_THROW(read_safetensors(::testing::TempDir() + "does_not_exist.safetensors"), std::runtime_error);

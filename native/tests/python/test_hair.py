@@ -30,6 +30,21 @@ def test_points_and_offsets_are_zero_copy_views():
     assert pts[0, 0] == 42.0
 
 
+def test_python_cannot_break_the_offsets_invariant():
+    """offsets is read-only: the native code trusts validated offsets, and a value written from Python used to
+    crash strand_lengths, as_array and the losses (issue 30, class 1)."""
+    s = perm.Strands(np.zeros((4, 3), np.float32), np.array([0, 4]))
+    off = s.offsets
+    assert not off.flags.writeable
+    with pytest.raises(ValueError, match="read-only"):
+        off[1] = 2 ** 30
+    with pytest.raises(ValueError):
+        off.setflags(write=True)  # numpy refuses: the view does not own its memory
+    with pytest.raises(ValueError):
+        np.asarray(s.offsets)[1] = 3
+    assert list(s.offsets) == [0, 4] and perm.strand_lengths(s)[0] == 0.0
+
+
 def test_constructor_validates_offsets():
     with pytest.raises(ValueError, match="offsets"):
         perm.Strands(np.zeros((4, 3), np.float32), np.array([0, 3, 2, 4]))

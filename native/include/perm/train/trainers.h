@@ -220,6 +220,9 @@ struct TrainerOptions {
   // is what a curl of unpredictable phase loses to (its best answer is no curl); lower it to let the
   // phase-free terms lead.
   float coeff_l1_weight = 10.f;
+  // VAE only: weight of the KL term (§8: 1e-4). Higher pulls the posterior toward N(0, I), so that β drawn
+  // from the prior land where the decoder was trained (random-β hair is frizzy when they do not).
+  float kl_weight = 1e-4f;
   float unit_scale = 0.f;           // codec units -> the losses' units (0: centimetres from the codec's units)
   bool progress = true;             // progress line on stderr
   uint64_t stop_after = 0;          // stop after this many steps of this call (0: run to `steps`); tests
