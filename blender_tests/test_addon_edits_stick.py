@@ -42,11 +42,11 @@ def pair(addon):
 
 
 def test_a_theta_slider_nudges_a_fitted_haircut_instead_of_restoring_the_seeds(pair):
-    from perm_hair import api, fit_ops, hair
+    from perm_hair import api, hair
     a, b = pair
     fitted, _, _ = hair.get_latents(b)            # stands for a fit's result: another haircut
     _, beta_a, _ = hair.get_latents(a)
-    fit_ops._store_latents(a, fitted, beta_a)     # what Fit to Curves / Fit to Image apply
+    hair.set_bases(a, fitted, beta_a)             # what Fit to Curves / Fit to Image apply
     assert a["perm_theta_origin"] == "fit"
     at_fit = _pos(a)
     api.set_params(a, theta_sliders=[0.05])

@@ -91,11 +91,16 @@ Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C
       "sanitize",
       [](const Strands& s, float min_length) {
         SanitizeReport r;
-        Strands out = sanitize(s, min_length, &r);
-        return std::make_pair(std::move(out), r);
+        Strands out;
+        {
+          pyb::gil_scoped_release rel;
+          out = sanitize(s, min_length, &r);
+        }
+        return named("Sanitized", "strands report", std::move(out), r);
       },
-      pyb::arg("strands"), pyb::arg("min_length") = 0.0f, pyb::call_guard<pyb::gil_scoped_release>(),
-      "Drop strands with < 2 points, NaN/inf, or length <= min_length. Returns (strands, report).");
+      pyb::arg("strands"), pyb::arg("min_length") = 0.0f,
+      "Drop strands with < 2 points, NaN/inf, or length <= min_length. Returns Sanitized(strands, report), a "
+      "named tuple.");
   m.def("resample", &resample, pyb::arg("strands"), pyb::arg("n") = 100,
         pyb::call_guard<pyb::gil_scoped_release>(), "Arc-length resampling of every strand to n points.");
   m.def("strand_lengths", [](const Strands& s) {

@@ -109,8 +109,8 @@ mesh's own frame and units.
       .def_property_readonly("scalp_area", &UserHead::scalp_area, "in the mesh's units squared")
       .def("closest_point", [](const UserHead& h, pyb::handle points) { return closest_points(h.bvh(), points); },
            pyb::arg("points"),
-           "On the user's mesh (its frame): (N,3) -> (closest points (N,3), distances (N,), faces (N,) int32; "
-           "scalp_faces[face] says whether it is scalp).")
+           "On the user's mesh (its frame): (N,3) -> ClosestPoints(points (N,3), distances (N,), faces (N,) int32; "
+           "scalp_faces[face] says whether it is scalp), a named tuple.")
       .def("sample_roots", [](const UserHead& h, size_t count, uint64_t seed) {
             RootSet r;
             {
@@ -118,8 +118,10 @@ mesh's own frame and units.
               r = h.sample_roots(count, seed);
             }
             const pyb::ssize_t n = pyb::ssize_t(r.size());
-            return pyb::make_tuple(to_numpy(std::move(r.positions), {n, 3}), to_numpy(std::move(r.normals), {n, 3}));
-          }, pyb::arg("count"), pyb::arg("seed") = 0, "(positions (N, 3), normals (N, 3)) on the user's scalp.")
+            return named("UserRootSample", "positions normals", to_numpy(std::move(r.positions), {n, 3}),
+                         to_numpy(std::move(r.normals), {n, 3}));
+          }, pyb::arg("count"), pyb::arg("seed") = 0,
+          "UserRootSample(positions (N, 3), normals (N, 3)) on the user's scalp (a named tuple).")
       .def("template_roots", [](const UserHead& h, pyb::handle roots) {
             auto r = as_float_array(roots, "roots", 3);
             std::vector<float> out;

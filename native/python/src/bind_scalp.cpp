@@ -22,7 +22,7 @@ pyb::array_t<float> copy_floats(const std::vector<float>& v, std::vector<pyb::ss
 
 }  // namespace
 
-pyb::tuple closest_points(const MeshBVH& bvh, pyb::handle points) {
+pyb::object closest_points(const MeshBVH& bvh, pyb::handle points) {
   FArr p = as_float_array(points, "points", 3);
   const size_t n = size_t(p.shape(0));
   std::vector<float> q(n * 3), dist(n);
@@ -37,8 +37,8 @@ pyb::tuple closest_points(const MeshBVH& bvh, pyb::handle points) {
       face[i] = c.face;
     }
   }
-  return pyb::make_tuple(to_numpy(std::move(q), {pyb::ssize_t(n), 3}), to_numpy(std::move(dist), {pyb::ssize_t(n)}),
-                         to_numpy(std::move(face), {pyb::ssize_t(n)}));
+  return named("ClosestPoints", "points distances faces", to_numpy(std::move(q), {pyb::ssize_t(n), 3}),
+               to_numpy(std::move(dist), {pyb::ssize_t(n)}), to_numpy(std::move(face), {pyb::ssize_t(n)}));
 }
 
 void bind_scalp(pyb::module_& m) {
@@ -197,8 +197,9 @@ void bind_scalp(pyb::module_& m) {
             const size_t n = size_t(p.shape(0));
             std::vector<float> out(n), g(n * 3);
             { pyb::gil_scoped_release rel; h.sdf_grid().sample(p.data(), n, out.data(), g.data()); }
-            return pyb::make_tuple(to_numpy(std::move(out), {pyb::ssize_t(n)}), to_numpy(std::move(g), {pyb::ssize_t(n), 3})); },
-          pyb::arg("points"), "Grid signed distance (N,) and its trilinear gradient (N,3).")
+            return named("SdfSample", "distances gradients", to_numpy(std::move(out), {pyb::ssize_t(n)}),
+                         to_numpy(std::move(g), {pyb::ssize_t(n), 3})); },
+          pyb::arg("points"), "SdfSample(distances (N,) grid signed distance, gradients (N,3) its trilinear gradient).")
       .def("sample_roots", [](const Head& h, size_t count, uint64_t seed, bool poisson, pyb::object mask) {
             Image img;
             const Image* mp = nullptr;
@@ -213,9 +214,11 @@ void bind_scalp(pyb::module_& m) {
             float spacing = 0;
             { pyb::gil_scoped_release rel; r = h.sample_roots(count, seed, poisson, mp, &spacing); }
             const pyb::ssize_t n = pyb::ssize_t(r.size());
-            return pyb::make_tuple(to_numpy(std::move(r.positions), {n, 3}), to_numpy(std::move(r.normals), {n, 3}), spacing); },
+            return named("RootSample", "positions normals spacing", to_numpy(std::move(r.positions), {n, 3}),
+                         to_numpy(std::move(r.normals), {n, 3}), spacing); },
           pyb::arg("count"), pyb::arg("seed") = 0, pyb::arg("poisson") = false, pyb::arg("mask") = pyb::none(),
-          "Roots on the scalp: (positions (N,3) metres, unit normals (N,3), minimum spacing metres (Poisson) or 0).")
+          "Roots on the scalp: RootSample(positions (N,3) metres, normals (N,3) unit, spacing: minimum spacing in "
+          "metres (Poisson) or 0); a named tuple, so `pos, normals, _ = head.sample_roots(n)` works too.")
       .def("scalp_mask", [](const Head& h, int size) {
             Image img;
             { pyb::gil_scoped_release rel; img = h.scalp_mask(size); }

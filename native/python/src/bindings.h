@@ -56,7 +56,15 @@ inline pyb::array_t<float, pyb::array::c_style | pyb::array::forcecast> as_float
   return a;
 }
 
-// (closest points (N, 3), distances (N,), faces (N,) int32) of points (N, 3) on a mesh; releases the GIL.
-pyb::tuple closest_points(const MeshBVH& bvh, pyb::handle points);
+// A named result: an instance of perm.<type_name>, a collections.namedtuple with `fields` (space-separated),
+// so `r.positions` reads as well as `positions, normals = r`. The type is made once per name (with the GIL held).
+pyb::object named(const char* type_name, const char* fields, pyb::tuple values);
+template <typename... Args>
+pyb::object named(const char* type_name, const char* fields, Args&&... values) {
+  return named(type_name, fields, pyb::make_tuple(std::forward<Args>(values)...));
+}
+
+// ClosestPoints(points (N, 3), distances (N,), faces (N,) int32) of points (N, 3) on a mesh; releases the GIL.
+pyb::object closest_points(const MeshBVH& bvh, pyb::handle points);
 
 }  // namespace perm::py

@@ -1,7 +1,26 @@
 // The pybind11 module `perm._perm`. Each area binds itself in bind_<area>.cpp.
 #include "bindings.h"
+
+#include <map>
+#include <string>
 #include "perm/file.h"
 #include "perm/system.h"
+
+namespace perm::py {
+
+pyb::object named(const char* type_name, const char* fields, pyb::tuple values) {
+  // One namedtuple type per name, kept for the life of the interpreter (types are never freed anyway).
+  static std::map<std::string, pyb::object>* types = new std::map<std::string, pyb::object>();
+  auto it = types->find(type_name);
+  if (it == types->end()) {
+    pyb::object t = pyb::module_::import("collections").attr("namedtuple")(type_name, fields);
+    t.attr("__module__") = "perm";
+    it = types->emplace(type_name, t).first;
+  }
+  return it->second(*values);
+}
+
+}  // namespace perm::py
 
 PYBIND11_MODULE(_perm, m) {
   m.doc() = "Native core of Perm Hair: strands, hair files, freq-PCA codec, head and scalp, groom engine.";

@@ -1,0 +1,56 @@
+"""The Python API's shape (issue 29 item 9): submodules that mirror the C++ areas, named results."""
+import importlib
+
+import numpy as np
+import pytest
+
+import perm
+from perm import _areas, _perm
+
+
+def test_every_native_name_is_in_exactly_one_area():
+    public = {n for n in dir(_perm) if not n.startswith("_")}
+    placed = {}
+    for area, names in _areas.AREAS.items():
+        for native in names.values():
+            placed.setdefault(native, []).append(area)
+    twice = {n: a for n, a in placed.items() if len(a) > 1}
+    assert not twice, "in several areas: %s" % twice
+    missing = sorted(public - set(placed) - _areas.TOP_LEVEL)
+    assert not missing, "native names with no area in perm/_areas.py: %s" % missing
+    stale = sorted(set(placed) - public)
+    assert not stale, "perm/_areas.py names what perm._perm does not have: %s" % stale
+
+
+@pytest.mark.parametrize("area", sorted(_areas.AREAS))
+def test_a_submodule_holds_the_same_objects_as_the_flat_names(area):
+    mod = importlib.import_module("perm." + area)
+    assert sorted(mod.__all__) == sorted(_areas.AREAS[area])
+    for public, native in _areas.AREAS[area].items():
+        assert getattr(mod, public) is getattr(perm, native), (area, public)
+
+
+def test_sample_roots_returns_named_fields(assets_dir):
+    head = perm.scalp.Head.load(str(assets_dir / "head"))
+    r = head.sample_roots(50, seed=3)
+    assert type(r).__name__ == "RootSample" and r._fields == ("positions", "normals", "spacing")
+    pos, normals, spacing = r  # still a tuple
+    assert pos is r.positions and r.positions.shape == (50, 3) and spacing == r.spacing == 0
+    np.testing.assert_allclose(np.linalg.norm(r.normals, axis=1), 1, atol=1e-5)
+    # the roots lie on the head: the closest points of the roots are the roots themselves
+    cp = head.closest_point(r.positions)
+    assert cp._fields == ("points", "distances", "faces")
+    assert float(np.max(cp.distances)) < 1e-5 and cp.faces.dtype == np.int32
+    sdf = head.sdf_gradient(r.positions + 0.05 * r.normals)
+    assert sdf._fields == ("distances", "gradients")
+    assert np.all(sdf.distances > 0.02)  # 5 cm out along the normal is outside
+
+
+def test_sanitize_returns_named_fields():
+    pts = np.zeros((6, 3), np.float32)
+    pts[1, 2] = 0.1
+    pts[3, 2] = np.nan
+    s = perm.Strands(pts, np.array([0, 2, 4, 6]))
+    r = perm.hair.sanitize(s)
+    assert r._fields == ("strands", "report")
+    assert len(r.strands) == 1 and r.report.dropped_non_finite == 1 and r.report.dropped_zero_length == 1
