@@ -7,6 +7,52 @@
 
 namespace perm::io_detail {
 
+Strands chain_segments(const float* xyz, size_t nv, const std::vector<std::pair<int32_t, int32_t>>& edges,
+                       const std::vector<int32_t>& singles, const std::string& name, int base) {
+  std::vector<int32_t> next(nv, -1), prev(nv, -1);
+  for (const auto& [a, b] : edges) {
+    if (next[size_t(a)] >= 0 && next[size_t(a)] != b)
+      fail(name, "vertex " + std::to_string(a + base) + " has two outgoing segments (to " +
+                     std::to_string(next[size_t(a)] + base) + " and " + std::to_string(b + base) +
+                     "); strands cannot branch");
+    if (prev[size_t(b)] >= 0 && prev[size_t(b)] != a)
+      fail(name, "vertex " + std::to_string(b + base) + " has two incoming segments (from " +
+                     std::to_string(prev[size_t(b)] + base) + " and " + std::to_string(a + base) +
+                     "); strands cannot merge");
+    next[size_t(a)] = b;
+    prev[size_t(b)] = a;
+  }
+  for (int32_t v : singles)
+    if (next[size_t(v)] >= 0 || prev[size_t(v)] >= 0)
+      fail(name, "vertex " + std::to_string(v + base) + " is a single-point line but also part of a segment");
+
+  // Strand roots in vertex order: vertices with an outgoing segment and no incoming one, or single lines.
+  std::vector<char> is_single(nv, 0);
+  for (int32_t v : singles) is_single[size_t(v)] = 1;
+  Strands s;
+  reserve_huge(s.points, 3 * (edges.size() + singles.size() + 1));
+  std::vector<char> visited(nv, 0);
+  for (size_t v = 0; v < nv; ++v) {
+    if (is_single[v]) {
+      is_single[v] = 0;  // a repeated single line gives one strand
+      s.add_strand(xyz + 3 * v, 1);
+      continue;
+    }
+    if (prev[v] >= 0 || next[v] < 0) continue;
+    for (int32_t u = int32_t(v); u >= 0; u = next[size_t(u)]) {
+      s.points.insert(s.points.end(), xyz + 3 * size_t(u), xyz + 3 * size_t(u) + 3);
+      visited[size_t(u)] = 1;
+    }
+    s.offsets.push_back(int32_t(s.points.size() / 3));
+  }
+  // A vertex on a segment that no root reached lies on a closed loop.
+  for (size_t v = 0; v < nv; ++v)
+    if (next[v] >= 0 && !visited[v])
+      fail(name, "segments through vertex " + std::to_string(v + base) +
+                     " form a closed loop; strands must be open polylines");
+  return s;
+}
+
 Strands parse_obj_polylines(const uint8_t* data, size_t size, const std::string& name) {
   std::string_view text(reinterpret_cast<const char*>(data), size);
   LineReader lines(text);
@@ -66,47 +112,7 @@ Strands parse_obj_polylines(const uint8_t* data, size_t size, const std::string&
     // vn, vt, o, g, s, usemtl, mtllib, ...: ignored.
   }
 
-  const size_t nv = xyz.size() / 3;
-  std::vector<int32_t> next(nv, -1), prev(nv, -1);
-  for (const auto& [a, b] : edges) {
-    if (next[size_t(a)] >= 0 && next[size_t(a)] != b)
-      fail(name, "vertex " + std::to_string(a + 1) + " has two outgoing segments (to " +
-                     std::to_string(next[size_t(a)] + 1) + " and " + std::to_string(b + 1) + "); strands cannot branch");
-    if (prev[size_t(b)] >= 0 && prev[size_t(b)] != a)
-      fail(name, "vertex " + std::to_string(b + 1) + " has two incoming segments (from " +
-                     std::to_string(prev[size_t(b)] + 1) + " and " + std::to_string(a + 1) + "); strands cannot merge");
-    next[size_t(a)] = b;
-    prev[size_t(b)] = a;
-  }
-  for (int32_t v : singles)
-    if (next[size_t(v)] >= 0 || prev[size_t(v)] >= 0)
-      fail(name, "vertex " + std::to_string(v + 1) + " is a single-point line but also part of a segment");
-
-  // Strand roots in vertex order: vertices with an outgoing segment and no incoming one, or single lines.
-  std::vector<char> is_single(nv, 0);
-  for (int32_t v : singles) is_single[size_t(v)] = 1;
-  Strands s;
-  reserve_huge(s.points, 3 * (edges.size() + singles.size() + 1));
-  std::vector<char> visited(nv, 0);
-  for (size_t v = 0; v < nv; ++v) {
-    if (is_single[v]) {
-      is_single[v] = 0;  // a repeated single line gives one strand
-      s.add_strand(xyz.data() + 3 * v, 1);
-      continue;
-    }
-    if (prev[v] >= 0 || next[v] < 0) continue;
-    for (int32_t u = int32_t(v); u >= 0; u = next[size_t(u)]) {
-      s.points.insert(s.points.end(), xyz.data() + 3 * size_t(u), xyz.data() + 3 * size_t(u) + 3);
-      visited[size_t(u)] = 1;
-    }
-    s.offsets.push_back(int32_t(s.points.size() / 3));
-  }
-  // A vertex on a segment that no root reached lies on a closed loop.
-  for (size_t v = 0; v < nv; ++v)
-    if (next[v] >= 0 && !visited[v])
-      fail(name, "segments through vertex " + std::to_string(v + 1) +
-                     " form a closed loop; strands must be open polylines");
-  return s;
+  return chain_segments(xyz.data(), xyz.size() / 3, edges, singles, name, 1);
 }
 
 std::vector<uint8_t> encode_obj_polylines(const Strands& s, const WriteOptions& options) {

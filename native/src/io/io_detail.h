@@ -11,6 +11,7 @@
 #include <stdexcept>
 #include <string>
 #include <string_view>
+#include <utility>
 #include <vector>
 
 #include "perm/io.h"
@@ -205,6 +206,12 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name);
 std::vector<uint8_t> encode_ply(const Strands& s, const WriteOptions& options);
 Strands parse_obj_polylines(const uint8_t* data, size_t size, const std::string& name);
 std::vector<uint8_t> encode_obj_polylines(const Strands& s, const WriteOptions& options);
+
+// Directed segments a -> b (0-based vertex indices into xyz, #nv*3) chained head to tail into strands, in the
+// order of each strand's first vertex; `singles` are 1-point strands. Branches, merges and closed loops are
+// refused, naming vertices by number from `base` (OBJ 1, PLY 0).
+Strands chain_segments(const float* xyz, size_t nv, const std::vector<std::pair<int32_t, int32_t>>& edges,
+                       const std::vector<int32_t>& singles, const std::string& name, int base);
 
 // Throws naming the writer when a point is NaN/inf (text formats refuse to write what they cannot read).
 void require_finite_points(const Strands& s, const char* writer);
