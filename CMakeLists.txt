@@ -38,6 +38,7 @@ if(PERM_STATIC_FFTW)
   endif()
 endif()
 find_package(PNG REQUIRED)
+find_package(ZLIB REQUIRED)  # .npz members (inflate, crc32)
 
 # The interpreter the module is built for: Debian's /usr/bin/python3 (3.11), the same one Debian's Blender
 # 3.4.1 embeds. The pyenv python3 on PATH is a different build and must not be picked up.

@@ -43,7 +43,7 @@ endif()
 target_include_directories(perm PUBLIC ${CMAKE_CURRENT_SOURCE_DIR}/include
                                 PRIVATE ${CMAKE_CURRENT_SOURCE_DIR}/src)
 target_link_libraries(perm PUBLIC Eigen3::Eigen OpenMP::OpenMP_CXX ${PERM_FFTW_TARGET} ${CMAKE_DL_LIBS}
-                                  nlohmann_json::nlohmann_json PNG::PNG)
+                                  nlohmann_json::nlohmann_json PNG::PNG ZLIB::ZLIB)
 target_compile_options(perm PRIVATE ${PERM_WARNINGS} ${PERM_ARCH_FLAGS})
 target_compile_definitions(perm PUBLIC PERM_VERSION="${PROJECT_VERSION}")
 if(PERM_NATIVE_ARCH)

@@ -9,7 +9,7 @@ set -euo pipefail
 
 PACKAGES=(
   build-essential cmake ninja-build pkg-config git
-  libeigen3-dev libfftw3-dev libpng-dev nlohmann-json3-dev libcli11-dev
+  libeigen3-dev libfftw3-dev libpng-dev zlib1g-dev nlohmann-json3-dev libcli11-dev
   python3 python3-dev python3-numpy pybind11-dev python3-pybind11
   blender
 )

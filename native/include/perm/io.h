@@ -13,12 +13,27 @@
 //          binary_little_endian and binary_big_endian; the strand element may be called strand, strands,
 //          curve, curves, hair or polyline and carry a count (vertex_count, num_vertices, count, nverts,
 //          num_points, points) or `segments` (= points - 1), or a list of vertex indices (vertex_indices or
-//          vertex_index); without a strand element a per-vertex strand_id / curve_id / hair_id groups
-//          consecutive vertices.
+//          vertex_index); the count may be of any integer type and is also found as nsegs / num_segments
+//          (segments, hairutil / CT2Hair). Without a strand element: an `edge` element of vertex1 vertex2
+//          pairs (chained head to tail like .obj segments; vertices on no edge are dropped), else a per-vertex
+//          strand_id / curve_id / hair_id grouping consecutive vertices, else ReadOptions::points_per_strand.
+//          Other vertex properties (colours, normals, lists) are skipped whatever their type.
 //   .obj   polylines: `v x y z` and `l i j ...` (1-based or negative indices). Pair lines (PERM §3.2) and long
 //          chains are both accepted; segments are chained head to tail into strands, in the order of each
 //          strand's first vertex. We write one `l` chain per strand, or pairs with WriteOptions::obj_pairs.
 //          OBJ cannot hold 0-point strands (writing one throws).
+//   .bin   CT2Hair: int32 #C, then per strand int32 n + n*7 float32 (x y z and four more values), little-endian.
+//          We keep x y z and drop the other four; we write them as zeros.
+//   .npy   a float32 (or float64, converted) C-order array of shape (#C, P, 3): #C strands of P points each.
+//          NPY versions 1-3 are read; we write version 1, '<f4'. Ragged strands cannot be written (throws).
+//   .npz   a ZIP of .npy members: we read "strands.npy", else the only (N, P, 3) member, stored or deflated;
+//          we write one stored member "strands.npy".
+//   .usda  USD text layer (.usd too, when it is text): every `def BasisCurves` prim, in file order; its
+//          curveVertexCounts and points (first time sample when there is no default), widths when per point.
+//          The layer's metersPerUnit and upAxis (USD's fallbacks 0.01 and "Y" when not authored) are undone:
+//          points come back in metres, +Z up (Y-up (x, y, z) -> (x, -z, y)). Prim transforms are not applied.
+//          We write `metersPerUnit = 1`, `upAxis = "Z"`, one linear BasisCurves "hair" prim; every strand
+//          needs >= 2 points (USD linear curves), and HairAttributes::thickness becomes per-vertex widths.
 // Text formats are written with the shortest round-trip float text, so every writer -> reader pair gives
 // bit-equal floats. Text readers reject NaN/inf coordinates; binary readers keep them (see sanitize()).
 //
@@ -34,6 +49,7 @@
 
 #include <cstddef>
 #include <cstdint>
+#include <functional>
 #include <string>
 #include <vector>
 
@@ -42,11 +58,11 @@
 
 namespace perm {
 
-enum class HairFormat { Data, Hair, Ply, Obj };
+enum class HairFormat { Data, Hair, Ply, Obj, Bin, Npy, Npz, Usda };
 
 // Format from the (case-insensitive) extension of `path`; throws std::invalid_argument for any other.
 HairFormat hair_format_from_path(const std::string& path);
-const char* hair_format_name(HairFormat f);  // "data", "hair", "ply", "obj"
+const char* hair_format_name(HairFormat f);  // "data", "hair", "ply", "obj", "bin", "npy", "npz", "usda"
 
 // Cem Yuksel .hair extras. Per-point arrays are empty when the file does not carry them.
 struct HairAttributes {
@@ -61,19 +77,39 @@ struct HairAttributes {
   std::vector<float> colors;                     // #P*3 RGB, or empty
 };
 
+struct ReadOptions {
+  // .ply with only a vertex element (no strand, edge or strand_id): every run of this many consecutive
+  // vertices is one strand. 0: such a file is refused (`perm convert/info --points-per-strand N`). Ignored
+  // when the file says where its strands start.
+  int points_per_strand = 0;
+};
+
+// What a reader learnt about the file besides the strands (for `perm info`).
+struct ReadInfo {
+  std::string dialect;            // how the file said where strands start, e.g. "binary_little_endian, strand
+                                  // element with segment counts (nsegs)"; the .npz member read; "" if nothing to say
+  double meters_per_unit = 1.0;   // .usda: the layer's metersPerUnit; points were multiplied by it
+  bool meters_per_unit_authored = false;
+  std::string up_axis = "Z";      // .usda: the layer's upAxis ("Y": points were rotated to +Z up)
+  bool up_axis_authored = false;
+};
+
 struct WriteOptions {
   bool ascii = false;       // .ply: ascii instead of binary_little_endian
   bool obj_pairs = false;   // .obj: one `l i j` line per segment (PERM §3.2) instead of one chain per strand
-  const HairAttributes* attributes = nullptr;  // .hair: defaults and per-point arrays to write (sizes checked)
-  std::string comment;      // .ply / .obj comment line; .hair info when attributes is null
+  const HairAttributes* attributes = nullptr;  // .hair: defaults and per-point arrays to write (sizes checked);
+                                               // .usda: thickness (#P) becomes per-vertex widths
+  std::string comment;      // .ply / .obj / .usda comment line; .hair info when attributes is null
 };
 
-// Read a hair file, format by extension. `attributes` (optional) receives the .hair extras (for other
-// formats it is reset to defaults). Points keep the file's units and frame.
-Strands read_hair(const std::string& path, HairAttributes* attributes = nullptr);
+// Read a hair file, format by extension. `attributes` (optional) receives the .hair extras (.usda: widths as
+// thickness; for other formats it is reset to defaults); `info` (optional) what else the reader found out.
+// Points keep the file's units and frame, except .usda (metres, +Z up: see above).
+Strands read_hair(const std::string& path, HairAttributes* attributes = nullptr, const ReadOptions& options = {},
+                  ReadInfo* info = nullptr);
 // The same from bytes in memory (fuzzers, network); `name` is used in error messages.
 Strands parse_hair(const uint8_t* data, size_t size, HairFormat format, const std::string& name = "<memory>",
-                   HairAttributes* attributes = nullptr);
+                   HairAttributes* attributes = nullptr, const ReadOptions& options = {}, ReadInfo* info = nullptr);
 
 // Write `strands` (validated first) in the format of the extension; writes to a temporary file beside `path`
 // and renames it, so a failed write never leaves a half file in place of the user's.
@@ -81,9 +117,15 @@ void write_hair(const std::string& path, const Strands& strands, const WriteOpti
 std::vector<uint8_t> encode_hair(const Strands& strands, HairFormat format, const WriteOptions& options = {});
 
 // Perm root files (PERM_REFERENCE §3.3): line 1 N, then 2N lines "x y z" alternating position and normal.
-// Normals are normalised on read; a zero or non-finite normal is an error naming its root.
-RootSet read_roots(const std::string& path);
-RootSet parse_roots(const std::string& text, const std::string& name = "<memory>");
+// Normals are normalised on read. A zero or non-finite normal (0 0 0, nan, inf) is left (0, 0, 0) and its
+// root index appended to `bad_normals` (when given): the file is still read. Non-finite positions are errors.
+RootSet read_roots(const std::string& path, std::vector<size_t>* bad_normals = nullptr);
+RootSet parse_roots(const std::string& text, const std::string& name = "<memory>",
+                    std::vector<size_t>* bad_normals = nullptr);
+// Give the roots `bad` (from read_roots) a normal: fallback(position xyz, normal xyz out), e.g. the scalp's
+// normal at that point; the result is normalised (a zero result stays zero). io knows no head: the caller does.
+void fill_root_normals(RootSet& roots, const std::vector<size_t>& bad,
+                       const std::function<void(const float* position, float* normal)>& fallback);
 // Needs one normal per root (unit or not, non-zero). Full float precision (round-trips bit-exactly).
 void write_roots(const std::string& path, const RootSet& roots);
 std::string format_roots(const RootSet& roots);

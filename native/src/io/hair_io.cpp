@@ -139,8 +139,13 @@ HairFormat hair_format_from_path(const std::string& path) {
   if (ext == "hair") return HairFormat::Hair;
   if (ext == "ply") return HairFormat::Ply;
   if (ext == "obj") return HairFormat::Obj;
+  if (ext == "bin") return HairFormat::Bin;
+  if (ext == "npy") return HairFormat::Npy;
+  if (ext == "npz") return HairFormat::Npz;
+  // .usd may hold text or crate; .usdc is crate, which the reader names (only text USD is read).
+  if (ext == "usda" || ext == "usd" || ext == "usdc") return HairFormat::Usda;
   throw std::invalid_argument(path + ": unknown hair file extension '" + ext +
-                              "' (expected .data, .hair, .ply or .obj)");
+                              "' (expected .data, .hair, .ply, .obj, .bin, .npy, .npz or .usda)");
 }
 
 const char* hair_format_name(HairFormat f) {
@@ -149,28 +154,43 @@ const char* hair_format_name(HairFormat f) {
     case HairFormat::Hair: return "hair";
     case HairFormat::Ply: return "ply";
     case HairFormat::Obj: return "obj";
+    case HairFormat::Bin: return "bin";
+    case HairFormat::Npy: return "npy";
+    case HairFormat::Npz: return "npz";
+    case HairFormat::Usda: return "usda";
   }
   return "?";
 }
 
 Strands parse_hair(const uint8_t* data, size_t size, HairFormat format, const std::string& name,
-                   HairAttributes* attributes) {
+                   HairAttributes* attributes, const ReadOptions& options, ReadInfo* info) {
   if (attributes) *attributes = HairAttributes{};
+  if (info) *info = ReadInfo{};
   if (size && !data) throw std::invalid_argument(name + ": null buffer");
+  if (options.points_per_strand < 0)
+    throw std::invalid_argument(name + ": points_per_strand must be >= 0, got " +
+                                std::to_string(options.points_per_strand));
   Strands s;
   switch (format) {
     case HairFormat::Data: s = parse_data(data, size, name); break;
     case HairFormat::Hair: s = parse_cy_hair(data, size, name, attributes); break;
-    case HairFormat::Ply: s = parse_ply(data, size, name); break;
+    case HairFormat::Ply: s = parse_ply(data, size, name, options, info); break;
     case HairFormat::Obj: s = parse_obj_polylines(data, size, name); break;
+    case HairFormat::Bin:
+      s = parse_ct2hair_bin(data, size, name);
+      if (info) info->dialect = "CT2Hair, 7 floats per point: x y z kept, the other 4 dropped";
+      break;
+    case HairFormat::Npy: s = parse_npy(data, size, name, options, info); break;
+    case HairFormat::Npz: s = parse_npz(data, size, name, options, info); break;
+    case HairFormat::Usda: s = parse_usda(data, size, name, attributes, info); break;
   }
   return s;
 }
 
-Strands read_hair(const std::string& path, HairAttributes* attributes) {
+Strands read_hair(const std::string& path, HairAttributes* attributes, const ReadOptions& options, ReadInfo* info) {
   const HairFormat f = hair_format_from_path(path);
   const FileBuffer bytes(path);
-  return parse_hair(bytes.data(), bytes.size(), f, path, attributes);
+  return parse_hair(bytes.data(), bytes.size(), f, path, attributes, options, info);
 }
 
 std::vector<uint8_t> encode_hair(const Strands& strands, HairFormat format, const WriteOptions& options) {
@@ -180,12 +200,21 @@ std::vector<uint8_t> encode_hair(const Strands& strands, HairFormat format, cons
     case HairFormat::Hair: return encode_cy_hair(strands, options);
     case HairFormat::Ply: return encode_ply(strands, options);
     case HairFormat::Obj: return encode_obj_polylines(strands, options);
+    case HairFormat::Bin: return encode_ct2hair_bin(strands);
+    case HairFormat::Npy: return encode_npy(strands);
+    case HairFormat::Npz: return encode_npz(strands);
+    case HairFormat::Usda: return encode_usda(strands, options);
   }
   return {};
 }
 
 void write_hair(const std::string& path, const Strands& strands, const WriteOptions& options) {
   const HairFormat f = hair_format_from_path(path);
+  const size_t dot = path.find_last_of('.');
+  std::string ext = path.substr(dot + 1);
+  std::transform(ext.begin(), ext.end(), ext.begin(), [](unsigned char c) { return char(std::tolower(c)); });
+  if (ext == "usdc")
+    throw std::invalid_argument(path + ": we write text USD only; name the file .usda (or .usd)");
   std::vector<uint8_t> bytes;
   try {
     bytes = encode_hair(strands, f, options);

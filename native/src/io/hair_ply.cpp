@@ -1,5 +1,6 @@
-// Hair `.ply`: a vertex element (x y z) plus a strand element giving the point count of each strand (or a
-// list of vertex indices), or a per-vertex strand id. ASCII, binary little- and big-endian on read.
+// Hair `.ply`: a vertex element (x y z) plus a strand element giving the point or segment count of each strand
+// (or a list of vertex indices), else an edge element of vertex pairs, else a per-vertex strand id, else a fixed
+// number of points per strand given by the caller. ASCII, binary little- and big-endian on read.
 #include <algorithm>
 #include <limits>
 
@@ -36,7 +37,7 @@ size_t type_size(Type t) {
 bool is_integer(Type t) { return t != Type::Float32 && t != Type::Float64; }
 
 // What the reader does with a property.
-enum class Role { Skip, X, Y, Z, StrandId, Count, Segments, Indices };
+enum class Role { Skip, X, Y, Z, StrandId, Count, Segments, Indices, EdgeFrom, EdgeTo };
 
 struct Property {
   std::string name;
@@ -50,7 +51,7 @@ struct Element {
   std::string name;
   uint64_t count = 0;
   std::vector<Property> props;
-  bool is_vertex = false, is_strand = false;
+  bool is_vertex = false, is_strand = false, is_edge = false;
 };
 
 bool is_strand_element(std::string_view n) {
@@ -60,6 +61,9 @@ bool is_strand_element(std::string_view n) {
 bool is_count_name(std::string_view n) {
   return n == "vertex_count" || n == "num_vertices" || n == "count" || n == "nverts" || n == "num_points" ||
          n == "points" || n == "point_count" || n == "size";
+}
+bool is_segments_name(std::string_view n) {
+  return n == "segments" || n == "segment_count" || n == "nsegs" || n == "num_segments";  // nsegs: hairutil, CT2Hair
 }
 bool is_strand_id_name(std::string_view n) { return n == "strand_id" || n == "curve_id" || n == "hair_id"; }
 
@@ -159,7 +163,8 @@ int64_t as_count(double v, double lo, double hi, const std::string& name, const 
 
 }  // namespace
 
-Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
+Strands parse_ply(const uint8_t* data, size_t size, const std::string& name, const ReadOptions& options,
+                  ReadInfo* info) {
   std::string_view text(reinterpret_cast<const char*>(data), size);
   if (text.substr(0, 3) != "ply" || (size > 3 && data[3] != '\n' && data[3] != '\r'))
     fail(name, "bad magic (expected \"ply\" on the first line); not a PLY file");
@@ -198,6 +203,7 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
       e.count = uint64_t(c);
       e.is_vertex = e.name == "vertex" || e.name == "vertices";
       e.is_strand = is_strand_element(e.name);
+      e.is_edge = e.name == "edge" || e.name == "edges";
       elements.push_back(std::move(e));
     } else if (key == "property") {
       if (elements.empty()) fail(name, where + ": property before any element");
@@ -224,6 +230,7 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
   // Roles: which properties we read.
   const Element* vertex = nullptr;
   const Element* strand = nullptr;
+  const Element* edge = nullptr;
   for (Element& e : elements) {
     if (e.count > 0 && e.props.empty())
       fail(name, "element " + quote(e.name) + " has " + std::to_string(e.count) + " rows but no properties");
@@ -243,13 +250,24 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
       for (Property& p : e.props) {
         if (p.is_list && (p.name == "vertex_indices" || p.name == "vertex_index")) p.role = Role::Indices;
         else if (!p.is_list && is_count_name(p.name)) p.role = Role::Count;
-        else if (!p.is_list && (p.name == "segments" || p.name == "segment_count")) p.role = Role::Segments;
+        else if (!p.is_list && is_segments_name(p.name)) p.role = Role::Segments;
       }
       int roles = 0;
       for (const Property& p : e.props) roles += p.role != Role::Skip;
       if (roles != 1)
         fail(name, "element " + quote(e.name) + " must have exactly one of a point count (vertex_count...), "
-                   "segments, or a vertex_indices list; found " + std::to_string(roles));
+                   "segments (nsegs...), or a vertex_indices list; found " + std::to_string(roles));
+    } else if (e.is_edge) {
+      if (edge) fail(name, "two edge elements");
+      edge = &e;
+      for (Property& p : e.props) {
+        if (p.is_list) continue;
+        if (p.name == "vertex1" || p.name == "v1") p.role = Role::EdgeFrom;
+        else if (p.name == "vertex2" || p.name == "v2") p.role = Role::EdgeTo;
+      }
+      for (const Role want : {Role::EdgeFrom, Role::EdgeTo})
+        if (std::count_if(e.props.begin(), e.props.end(), [&](const Property& p) { return p.role == want; }) != 1)
+          fail(name, "element " + quote(e.name) + " must have one scalar vertex1 and one scalar vertex2 property");
     }
   }
   if (!vertex) fail(name, "no vertex element");
@@ -260,11 +278,23 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
   }
   const bool has_id =
       std::any_of(vertex->props.begin(), vertex->props.end(), [](const Property& p) { return p.role == Role::StrandId; });
-  if (!strand && !has_id)
-    fail(name, "no strand element (strand/curve with vertex_count, segments or vertex_indices) and no per-vertex "
-               "strand_id: cannot tell where strands start");
   if (vertex->count > uint64_t(std::numeric_limits<int32_t>::max()))
     fail(name, "vertex count " + std::to_string(vertex->count) + " exceeds 2^31-1");
+  // A strand element without rows says nothing when there are vertices: look for the other ways.
+  if (strand && strand->count == 0 && vertex->count > 0) strand = nullptr;
+  // Where strands start, in order of preference: the strand element, edges, per-vertex ids, the caller's count.
+  const bool use_edges = !strand && edge;
+  const bool use_ids = !strand && !edge && has_id;
+  const bool use_fixed = !strand && !edge && !has_id;
+  if (use_fixed) {
+    if (options.points_per_strand <= 0)
+      fail(name, "no strand element (strand/curve with vertex_count, nsegs or vertex_indices), no edge element and "
+                 "no per-vertex strand_id: cannot tell where strands start (give the points per strand, "
+                 "--points-per-strand N)");
+    if (vertex->count % uint64_t(options.points_per_strand) != 0)
+      fail(name, std::to_string(vertex->count) + " vertices are not a whole number of strands of " +
+                     std::to_string(options.points_per_strand) + " points (points_per_strand)");
+  }
 
   // Body.
   const size_t body = lines.offset();
@@ -273,6 +303,7 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
   std::vector<double> ids;
   std::vector<int64_t> counts;                     // per strand, points
   std::vector<int32_t> index_starts{0}, indices;   // per-strand vertex lists
+  std::vector<std::pair<int32_t, int32_t>> edges;  // edge element: vertex1 -> vertex2
   for (const Element& e : elements) {
     const size_t row = min_row_bytes(e, enc);
     if (e.count > 0 && e.count > src.remaining() / row)
@@ -283,12 +314,14 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
     if (&e == vertex) {
       reserve_huge(xyz, 3 * n);
       xyz.resize(3 * n);
-      if (has_id) ids.resize(n);
+      if (use_ids) ids.resize(n);
     } else if (&e == strand) {
       bool lists = false;
       for (const Property& p : e.props) lists |= p.role == Role::Indices;
       if (lists) index_starts.reserve(n + 1);
       else counts.resize(n);
+    } else if (&e == edge && use_edges) {
+      edges.resize(n);
     }
     // Fast path: binary vertices that are exactly float x, y, z (what we write).
     if (&e == vertex && src.binary() && e.props.size() == 3 && !has_id &&
@@ -341,7 +374,15 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
             xyz[3 * i + size_t(p.role == Role::X ? 0 : p.role == Role::Y ? 1 : 2)] = f;
             break;
           }
-          case Role::StrandId: ids[i] = v; break;
+          case Role::StrandId:
+            if (use_ids) ids[i] = v;
+            break;
+          case Role::EdgeFrom: case Role::EdgeTo:
+            if (use_edges) {
+              const int32_t idx = int32_t(as_count(v, 0, double(vertex->count) - 1, name, field_name));
+              (p.role == Role::EdgeFrom ? edges[i].first : edges[i].second) = idx;
+            }
+            break;
           case Role::Count:
             counts[i] = as_count(v, 0, double(vertex->count), name, field_name);
             break;
@@ -358,6 +399,21 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
 
   Strands s;
   const size_t nv = size_t(vertex->count);
+  auto say = [&](const std::string& how) {
+    if (info)
+      info->dialect = std::string(enc == Encoding::Ascii ? "ascii" : enc == Encoding::BinaryLE ? "binary_little_endian"
+                                                                                                 : "binary_big_endian") +
+                      ", " + how;
+  };
+  if (strand) {
+    const Property* role = nullptr;
+    for (const Property& p : strand->props)
+      if (p.role != Role::Skip) role = &p;
+    say(strand->name + " element with " +
+        (role->role == Role::Indices ? "vertex index lists" : role->role == Role::Count ? "point counts"
+                                                                                         : "segment counts") +
+        " (" + role->name + ")" + (edge ? ", edge element not used" : ""));
+  }
   if (strand && !counts.empty()) {
     int64_t total = 0;
     s.offsets.assign(counts.size() + 1, 0);
@@ -378,18 +434,30 @@ Strands parse_ply(const uint8_t* data, size_t size, const std::string& name) {
     for (size_t k = 0; k < indices.size(); ++k)
       std::copy_n(xyz.data() + 3 * size_t(indices[k]), 3, s.points.data() + 3 * k);
   } else if (strand) {
-    // A strand element with zero rows: no strands (vertices, if any, belong to none).
-    if (nv != 0 && !has_id)
-      fail(name, strand->name + " element has 0 rows but there are " + std::to_string(nv) + " vertices");
-    if (nv == 0) return s;
-  }
-  if (s.num_strands() == 0 && nv > 0) {
+    // A strand element with zero rows and no vertices: no strands.
+  } else if (use_edges) {
+    say(edge->name + " element (vertex1 -> vertex2, chained into strands)");
+    for (size_t i = 0; i < edges.size(); ++i)
+      if (edges[i].first == edges[i].second)
+        fail(name, edge->name + " " + std::to_string(i) + " joins vertex " + std::to_string(edges[i].first) +
+                       " to itself");
+    s = chain_segments(xyz.data(), nv, edges, {}, name, 0);
+    if (s.num_points() < nv && info)
+      info->dialect += "; " + std::to_string(nv - s.num_points()) + " vertices on no edge dropped";
+  } else if (use_ids) {
+    say("per-vertex strand id (runs of equal ids)");
     // Per-vertex ids: runs of equal consecutive ids are strands.
     s.points = std::move(xyz);
     s.offsets.assign(1, 0);
     for (size_t i = 1; i < nv; ++i)
       if (ids[i] != ids[i - 1]) s.offsets.push_back(int32_t(i));
-    s.offsets.push_back(int32_t(nv));
+    if (nv > 0) s.offsets.push_back(int32_t(nv));
+  } else {
+    say("vertices only, " + std::to_string(options.points_per_strand) + " points per strand (points_per_strand)");
+    const size_t pps = size_t(options.points_per_strand);
+    s.points = std::move(xyz);
+    s.offsets.resize(nv / pps + 1);
+    for (size_t i = 0; i < s.offsets.size(); ++i) s.offsets[i] = int32_t(i * pps);
   }
   return s;
 }

@@ -202,10 +202,22 @@ Strands parse_data(const uint8_t* data, size_t size, const std::string& name);
 std::vector<uint8_t> encode_data(const Strands& s);
 Strands parse_cy_hair(const uint8_t* data, size_t size, const std::string& name, HairAttributes* attributes);
 std::vector<uint8_t> encode_cy_hair(const Strands& s, const WriteOptions& options);
-Strands parse_ply(const uint8_t* data, size_t size, const std::string& name);
+Strands parse_ply(const uint8_t* data, size_t size, const std::string& name, const ReadOptions& options,
+                  ReadInfo* info);
 std::vector<uint8_t> encode_ply(const Strands& s, const WriteOptions& options);
 Strands parse_obj_polylines(const uint8_t* data, size_t size, const std::string& name);
 std::vector<uint8_t> encode_obj_polylines(const Strands& s, const WriteOptions& options);
+Strands parse_ct2hair_bin(const uint8_t* data, size_t size, const std::string& name);
+std::vector<uint8_t> encode_ct2hair_bin(const Strands& s);
+Strands parse_npy(const uint8_t* data, size_t size, const std::string& name, const ReadOptions& options,
+                  ReadInfo* info);
+std::vector<uint8_t> encode_npy(const Strands& s);
+Strands parse_npz(const uint8_t* data, size_t size, const std::string& name, const ReadOptions& options,
+                  ReadInfo* info);
+std::vector<uint8_t> encode_npz(const Strands& s);
+Strands parse_usda(const uint8_t* data, size_t size, const std::string& name, HairAttributes* attributes,
+                   ReadInfo* info);
+std::vector<uint8_t> encode_usda(const Strands& s, const WriteOptions& options);
 
 // Directed segments a -> b (0-based vertex indices into xyz, #nv*3) chained head to tail into strands, in the
 // order of each strand's first vertex; `singles` are 1-point strands. Branches, merges and closed loops are

@@ -1,4 +1,6 @@
 // Perm root files (PERM_REFERENCE §3.3): N, then 2N lines alternating position and normal.
+#include <algorithm>
+#include <functional>
 #include <limits>
 
 #include "io/io_detail.h"
@@ -7,7 +9,8 @@ namespace perm {
 
 using namespace io_detail;
 
-RootSet parse_roots(const std::string& text, const std::string& name) {
+RootSet parse_roots(const std::string& text, const std::string& name, std::vector<size_t>* bad_normals) {
+  if (bad_normals) bad_normals->clear();
   LineReader lines(text);
   std::string_view line;
   auto next_nonblank = [&](std::string_view& l) {
@@ -43,7 +46,8 @@ RootSet parse_roots(const std::string& text, const std::string& name) {
       pos = 0;
       for (int k = 0; k < 3; ++k) {
         const std::string_view tok = next_token(line, pos);
-        if (!parse_float(tok, dst[k]) || !std::isfinite(dst[k]))
+        // A normal may be nan or inf (reported below); a position must be finite.
+        if (!parse_float(tok, dst[k]) || (which == 0 && !std::isfinite(dst[k])))
           fail(name, "line " + std::to_string(lines.line_no()) + ": root " + std::to_string(i) + " " + field + " " +
                          "xyz"[k] + ": expected a finite number, got " + (tok.empty() ? "nothing" : quote(tok)));
       }
@@ -53,9 +57,11 @@ RootSet parse_roots(const std::string& text, const std::string& name) {
     }
     float* nrm = r.normals.data() + 3 * i;
     const double len = std::sqrt(double(nrm[0]) * nrm[0] + double(nrm[1]) * nrm[1] + double(nrm[2]) * nrm[2]);
-    if (!(len > 0) || !std::isfinite(len))
-      fail(name, "line " + std::to_string(lines.line_no()) + ": root " + std::to_string(i) +
-                     " normal is zero; cannot normalise it");
+    if (!(len > 0) || !std::isfinite(len)) {
+      std::fill(nrm, nrm + 3, 0.0f);
+      if (bad_normals) bad_normals->push_back(i);
+      continue;
+    }
     for (int k = 0; k < 3; ++k) nrm[k] = float(nrm[k] / len);
   }
   if (next_nonblank(line))
@@ -63,9 +69,24 @@ RootSet parse_roots(const std::string& text, const std::string& name) {
   return r;
 }
 
-RootSet read_roots(const std::string& path) {
+RootSet read_roots(const std::string& path, std::vector<size_t>* bad_normals) {
   const FileBuffer bytes(path);
-  return parse_roots(std::string(reinterpret_cast<const char*>(bytes.data()), bytes.size()), path);
+  return parse_roots(std::string(reinterpret_cast<const char*>(bytes.data()), bytes.size()), path, bad_normals);
+}
+
+void fill_root_normals(RootSet& roots, const std::vector<size_t>& bad,
+                       const std::function<void(const float* position, float* normal)>& fallback) {
+  if (roots.normals.size() != roots.positions.size()) roots.normals.resize(roots.positions.size(), 0.0f);
+  for (size_t i : bad) {
+    if (i >= roots.size())
+      throw std::invalid_argument("fill_root_normals: root " + std::to_string(i) + " of " +
+                                  std::to_string(roots.size()));
+    float n[3] = {0, 0, 0};
+    fallback(roots.positions.data() + 3 * i, n);
+    const double len = std::sqrt(double(n[0]) * n[0] + double(n[1]) * n[1] + double(n[2]) * n[2]);
+    float* dst = roots.normals.data() + 3 * i;
+    for (int k = 0; k < 3; ++k) dst[k] = len > 0 && std::isfinite(len) ? float(n[k] / len) : 0.0f;
+  }
 }
 
 std::string format_roots(const RootSet& roots) {
