@@ -13,6 +13,7 @@
 #include <vector>
 
 #include "perm/assets.h"
+#include "cli_roots.h"
 #include "commands.h"
 #include "perm/codec.h"
 #include "perm/groom.h"
@@ -107,7 +108,8 @@ void register_groom_commands(CLI::App& app) {
       const auto t0 = std::chrono::steady_clock::now();
       const Head head = Head::load(o->head);
       const groom::Environment env = groom::head_environment(head);
-      const RootSet roots = o->roots_file.empty() ? head.sample_roots(o->roots, o->seed) : read_roots(o->roots_file);
+      const RootSet roots = o->roots_file.empty() ? head.sample_roots(o->roots, o->seed)
+                                                  : read_roots_reporting(o->roots_file, &head.mesh());
       groom::GrowOptions opt;
       opt.points = o->points;
       std::vector<uint8_t> has_hair;

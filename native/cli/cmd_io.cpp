@@ -5,6 +5,7 @@
 #include <memory>
 #include <string>
 
+#include "cli_roots.h"
 #include "commands.h"
 #include "perm/hair.h"
 #include "perm/io.h"
@@ -22,9 +23,82 @@ std::string lower_extension(const std::string& path) {
   return e;
 }
 
-void print_roots_info(const std::string& path) {
-  const RootSet r = read_roots(path);
+// Metres per unit of --units (m, cm, mm).
+double units_scale(const std::string& units) {
+  if (units == "m") return 1.0;
+  if (units == "cm") return 0.01;
+  if (units == "mm") return 0.001;
+  throw std::invalid_argument("--units " + units + ": expected m, cm or mm");
+}
+
+// What `perm info` and `perm convert` read: the strands, their extras and what the reader found out, with --units
+// applied (points then in metres).
+struct ReadHair {
+  Strands strands;
+  HairAttributes attributes;
+  ReadInfo info;
+  HairFormat format = HairFormat::Data;
+  bool metres = false;  // points are in metres (the file said so, or --units)
+};
+
+ReadHair read_hair_for_cli(const std::string& path, int points_per_strand, const std::string& units) {
+  ReadHair h;
+  h.format = hair_format_from_path(path);
+  ReadOptions o;
+  o.points_per_strand = points_per_strand;
+  h.strands = read_hair(path, &h.attributes, o, &h.info);
+  h.metres = h.format == HairFormat::Usda;
+  if (units.empty()) return h;
+  double scale = units_scale(units);
+  if (h.format == HairFormat::Usda) {
+    if (h.info.meters_per_unit_authored)
+    {
+      char mpu[32];
+      std::snprintf(mpu, sizeof(mpu), "%g", h.info.meters_per_unit);
+      throw std::invalid_argument(path + ": the file says its units (metersPerUnit = " + mpu +
+                                  "); --units is for files that do not");
+    }
+    scale /= h.info.meters_per_unit;  // undo the fallback the reader applied
+  }
+  if (scale != 1.0) {
+    for (float& v : h.strands.points) v = float(double(v) * scale);
+    for (float& v : h.attributes.thickness) v = float(double(v) * scale);
+  }
+  h.metres = true;
+  return h;
+}
+
+// "units: ..." and "up axis: ..." lines: what was assumed.
+void print_assumptions(const ReadHair& h, const std::string& units) {
+  if (!h.info.dialect.empty()) std::printf("read as: %s\n", h.info.dialect.c_str());
+  if (h.format == HairFormat::Usda) {
+    if (!units.empty())
+      std::printf("units: %s (--units; metersPerUnit not authored), scaled to metres\n", units.c_str());
+    else
+      std::printf("units: metersPerUnit = %g (%s), scaled to metres\n", h.info.meters_per_unit,
+                  h.info.meters_per_unit_authored ? "authored" : "not authored: USD's fallback");
+    std::printf("up axis: %s (%s)%s\n", h.info.up_axis.c_str(),
+                h.info.up_axis_authored ? "authored" : "not authored: USD's fallback",
+                h.info.up_axis == "Y" ? ", rotated to +Z up: (x, y, z) -> (x, -z, y)" : ", kept (+Z up)");
+  } else {
+    if (!units.empty())
+      std::printf("units: %s (--units), scaled to metres\n", units.c_str());
+    else
+      std::printf("units: as in the file (the .%s format does not say; --units m|cm|mm to state them)\n",
+                  hair_format_name(h.format));
+    std::printf("up axis: as in the file (the format does not say; perm convert --from-frame/--to-frame turn it)\n");
+  }
+}
+
+void print_roots_info(const std::string& path, const std::string& head_dir) {
+  std::unique_ptr<Mesh> head;
+  if (!head_dir.empty()) head = std::make_unique<Mesh>(head_dir_mesh(head_dir));
+  size_t bad = 0;
+  const RootSet r = read_roots_reporting(path, head.get(), &bad);
   std::printf("%s: Perm root set, %zu roots\n", path.c_str(), r.size());
+  if (bad)
+    std::printf("%zu roots with a zero or non-finite normal (%s)\n", bad,
+                head ? ("recomputed from " + head_dir).c_str() : "left (0, 0, 0); --head DIR recomputes them");
   if (r.size() == 0) return;
   float lo[3] = {r.positions[0], r.positions[1], r.positions[2]}, hi[3] = {lo[0], lo[1], lo[2]};
   for (size_t i = 0; i < r.size(); ++i)
@@ -35,13 +109,16 @@ void print_roots_info(const std::string& path) {
   std::printf("bbox min (%g, %g, %g) max (%g, %g, %g)\n", lo[0], lo[1], lo[2], hi[0], hi[1], hi[2]);
 }
 
-void print_hair_info(const std::string& path) {
-  HairAttributes a;
-  const Strands s = read_hair(path, &a);
-  const HairFormat f = hair_format_from_path(path);
+void print_hair_info(const std::string& path, int points_per_strand, const std::string& units) {
+  const ReadHair h = read_hair_for_cli(path, points_per_strand, units);
+  const HairAttributes& a = h.attributes;
+  const Strands& s = h.strands;
+  const HairFormat f = h.format;
   std::printf("%s: hair file, format .%s\n", path.c_str(), hair_format_name(f));
+  print_assumptions(h, units);
   const StrandStats st = strand_stats(s);
-  std::printf("%s\n", st.to_string("file units").c_str());
+  std::printf("%s\n", st.to_string(h.metres ? "m" : "file units").c_str());
+  if (f == HairFormat::Usda && !a.thickness.empty()) std::printf(".usda: widths per point (thickness)\n");
   if (f == HairFormat::Hair) {
     std::printf(".hair: segments array %s, default segments %u, thickness %s (default %g), transparency %s "
                 "(default %g), colour %s (default %g %g %g)\n",
@@ -55,7 +132,8 @@ void print_hair_info(const std::string& path) {
 struct ConvertArgs {
   std::string in, out;
   size_t resample = 0;
-  std::string from_frame, to_frame;
+  std::string from_frame, to_frame, units, head;
+  int points_per_strand = 0;
   bool sanitize = false, ascii = false, obj_pairs = false;
   float min_length = 0.0f;
 };
@@ -72,22 +150,42 @@ void run_convert(const ConvertArgs& c) {
   if (ein == "txt" || eout == "txt") {
     if (ein != eout) throw std::invalid_argument("convert: root files (.txt) convert only to .txt");
     if (c.resample || c.sanitize) throw std::invalid_argument("convert: --resample/--sanitize apply to hair files");
-    RootSet r = read_roots(c.in);
+    if (!c.units.empty() || c.points_per_strand)
+      throw std::invalid_argument("convert: --units/--points-per-strand apply to hair files");
+    std::unique_ptr<Mesh> head;
+    if (!c.head.empty()) head = std::make_unique<Mesh>(head_dir_mesh(c.head));
+    RootSet r = read_roots_reporting(c.in, head.get());
     std::printf("read %s: %zu roots\n", c.in.c_str(), r.size());
     if (reframe) {
       convert_frame(r, src, dst);
       std::printf("frame %s -> %s\n", frame_name(src), frame_name(dst));
     }
+    for (size_t i = 0; i < r.size(); ++i)
+      if (r.normals[3 * i] == 0 && r.normals[3 * i + 1] == 0 && r.normals[3 * i + 2] == 0)
+        throw std::invalid_argument("convert: root " + std::to_string(i) + " of " + c.in +
+                                    " has no normal and a root file needs one (--head DIR recomputes it)");
     write_roots(c.out, r);
     std::printf("wrote %s: %zu roots\n", c.out.c_str(), r.size());
     return;
   }
 
+  if (!c.head.empty()) throw std::invalid_argument("convert: --head applies to root files (.txt)");
   const HairFormat fout = hair_format_from_path(c.out);  // fail on a bad extension before any work
-  HairAttributes attrs;
-  Strands s = read_hair(c.in, &attrs);
+  const HairFormat fin = hair_format_from_path(c.in);
+  if (fin == HairFormat::Usda && reframe && src != Frame::Blender)
+    throw std::invalid_argument("convert: " + c.in + " is read in metres, +Z up (USD says its units and up axis); "
+                                "--from-frame " + c.from_frame + " does not apply");
+  if (!c.units.empty() && reframe && src == Frame::Perm)
+    throw std::invalid_argument("convert: --units and --from-frame perm both state the input's units (perm is cm); "
+                                "give one");
+  ReadHair h = read_hair_for_cli(c.in, c.points_per_strand, c.units);
+  HairAttributes& attrs = h.attributes;
+  Strands& s = h.strands;
   std::printf("read %s: %zu strands, %zu points\n", c.in.c_str(), s.num_strands(), s.num_points());
-  bool keep_attributes = hair_format_from_path(c.in) == HairFormat::Hair && fout == HairFormat::Hair;
+  print_assumptions(h, c.units);
+  // Per-point extras carry over between the formats that hold them (.hair all of them, .usda widths).
+  const bool holds = fout == HairFormat::Hair || fout == HairFormat::Usda;
+  bool keep_attributes = holds && (fin == HairFormat::Hair || (fin == HairFormat::Usda && !attrs.thickness.empty()));
   if (c.sanitize) {
     SanitizeReport rep;
     s = sanitize(s, c.min_length, &rep);
@@ -137,11 +235,21 @@ void print_tensor_file_info(const std::string& path) {
 void register_io_commands(CLI::App& app) {
   auto file = std::make_shared<std::string>();
   auto system = std::make_shared<bool>(false);
+  auto info_units = std::make_shared<std::string>();
+  auto info_head = std::make_shared<std::string>();
+  auto info_pps = std::make_shared<int>(0);
   CLI::App* info = app.add_subcommand(
-      "info", "Statistics of a hair file (.data .hair .ply .obj) or root set (.txt); --system: this build and CPU");
+      "info", "Statistics of a hair file (.data .hair .ply .obj .bin .npy .npz .usda) or root set (.txt), and what "
+              "was assumed reading it; --system: this build and CPU");
   info->add_option("file", *file, "hair file, root set (.txt) or model file");
   info->add_flag("--system", *system, "print the kernel set in use, the build and the CPU's features instead");
-  info->callback([file, system] {
+  info->add_option("--points-per-strand", *info_pps,
+                   "a .ply with only vertices, or an (M, 3) .npy: every N consecutive points are one strand")
+      ->check(CLI::Range(1, 1 << 24));
+  info->add_option("--units", *info_units, "the file's length unit (m, cm, mm): statistics in metres")
+      ->check(CLI::IsMember({"m", "cm", "mm"}));
+  info->add_option("--head", *info_head, "root set: head directory whose surface gives zero / NaN normals");
+  info->callback([file, system, info_units, info_head, info_pps] {
     if (*system) {
       if (!file->empty()) throw std::invalid_argument("info: give a file or --system, not both");
       std::fputs(describe_system(system_info()).c_str(), stdout);
@@ -149,15 +257,17 @@ void register_io_commands(CLI::App& app) {
     }
     if (file->empty()) throw std::invalid_argument("info: a file is required (or --system)");
     const std::string ext = lower_extension(*file);
-    if (ext == "txt") return print_roots_info(*file);
+    if (ext == "txt") return print_roots_info(*file, *info_head);
+    if (!info_head->empty()) throw std::invalid_argument("info: --head applies to root sets (.txt)");
     if (ext == "safetensors") return print_tensor_file_info(*file);
-    print_hair_info(*file);
+    print_hair_info(*file, *info_pps, *info_units);
   });
 
   auto c = std::make_shared<ConvertArgs>();
   CLI::App* conv = app.add_subcommand(
       "convert", "Convert between hair formats (by extension), optionally sanitize, resample and change frame");
-  conv->add_option("input", c->in, "input hair file (.data .hair .ply .obj) or root set (.txt)")->required();
+  conv->add_option("input", c->in, "input hair file (.data .hair .ply .obj .bin .npy .npz .usda) or root set (.txt)")
+      ->required();
   conv->add_option("output", c->out, "output file; format from its extension")->required();
   conv->add_option("--resample", c->resample, "arc-length resample every strand to N points (needs --sanitize "
                                               "if the file has 0/1-point or zero-length strands)")
@@ -168,6 +278,12 @@ void register_io_commands(CLI::App& app) {
   conv->add_option("--min-length", c->min_length, "with --sanitize: minimum strand length (file units)");
   conv->add_flag("--ascii", c->ascii, ".ply: write ascii instead of binary_little_endian");
   conv->add_flag("--obj-pairs", c->obj_pairs, ".obj: one 'l i j' line per segment (Perm style)");
+  conv->add_option("--points-per-strand", c->points_per_strand,
+                   "a .ply with only vertices, or an (M, 3) .npy: every N consecutive points are one strand")
+      ->check(CLI::Range(1, 1 << 24));
+  conv->add_option("--units", c->units, "the input's length unit (m, cm, mm): points are scaled to metres")
+      ->check(CLI::IsMember({"m", "cm", "mm"}));
+  conv->add_option("--head", c->head, "root sets: head directory whose surface gives zero / NaN normals");
   conv->callback([c] { run_convert(*c); });
 }
 

@@ -15,6 +15,7 @@
 
 #include "perm/assets.h"
 #include "cli_latents.h"
+#include "cli_roots.h"
 #include "commands.h"
 #include "perm/codec.h"
 #include "perm/fit/fit3d.h"
@@ -93,7 +94,7 @@ void generate(const GenArgs& a) {
   std::unique_ptr<UserHead> user;
   if (user_head) user = std::make_unique<UserHead>(UserHead::load(a.head_dir, head));
   m.set_head(head);
-  RootSet roots = !a.roots_file.empty() ? read_roots(a.roots_file)
+  RootSet roots = !a.roots_file.empty() ? read_roots_reporting(a.roots_file, user ? &user->mesh() : &head.mesh())
                   : user                ? user->sample_roots(a.roots, 0)
                                         : head.sample_roots(a.roots, 0);
   if (roots.size() == 0) throw std::invalid_argument("no roots to grow hair from");
