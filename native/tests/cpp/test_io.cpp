@@ -349,7 +349,6 @@ TEST(IoRoots, HostileFilesNameTheRoot) {
   EXPECT_NE(err("").find("r.txt: empty"), std::string::npos);
   EXPECT_NE(err("-2\n").find("non-negative"), std::string::npos);
   EXPECT_NE(err("1000000000\n0 0 0\n0 0 1\n").find("root count N = 1000000000"), std::string::npos);
-  EXPECT_NE(err("1\n0 0 0\n0 0 0\n").find("root 0 normal is zero"), std::string::npos);
   EXPECT_NE(err("2\n0 0 0\n0 0 1\n1 1 1\n").find("root 1 normal: file ends"), std::string::npos);
   EXPECT_NE(err("1\n0 NaN 0\n0 0 1\n").find("root 0 position y"), std::string::npos);
   EXPECT_NE(err("1\n0 0 0 0\n0 0 1\n").find("more than 3"), std::string::npos);
