@@ -31,7 +31,28 @@ HairFormat format_from_name(const std::string& f) {
   if (n == "hair") return HairFormat::Hair;
   if (n == "ply") return HairFormat::Ply;
   if (n == "obj") return HairFormat::Obj;
-  throw pyb::value_error("unknown hair format '" + f + "' (expected data, hair, ply or obj)");
+  if (n == "bin") return HairFormat::Bin;
+  if (n == "npy") return HairFormat::Npy;
+  if (n == "npz") return HairFormat::Npz;
+  if (n == "usda" || n == "usd") return HairFormat::Usda;
+  throw pyb::value_error("unknown hair format '" + f + "' (expected data, hair, ply, obj, bin, npy, npz or usda)");
+}
+
+ReadOptions read_options(int points_per_strand) {
+  if (points_per_strand < 0) throw pyb::value_error("points_per_strand must be >= 0");
+  ReadOptions o;
+  o.points_per_strand = points_per_strand;
+  return o;
+}
+
+pyb::dict info_dict(const ReadInfo& i) {
+  pyb::dict d;
+  d["dialect"] = i.dialect;
+  d["meters_per_unit"] = i.meters_per_unit;
+  d["meters_per_unit_authored"] = i.meters_per_unit_authored;
+  d["up_axis"] = i.up_axis;
+  d["up_axis_authored"] = i.up_axis_authored;
+  return d;
 }
 
 WriteOptions write_options(bool ascii, bool obj_pairs, const HairAttributes* attributes, const std::string& comment) {
@@ -95,29 +116,40 @@ array copies it; sizes are checked when writing.
 
   m.def(
       "read_hair",
-      [](const std::string& path, bool attributes) -> pyb::object {
+      [](const std::string& path, bool attributes, int points_per_strand, bool info) -> pyb::object {
         HairAttributes a;
+        ReadInfo ri;
         Strands s;
+        const ReadOptions o = read_options(points_per_strand);
         {
           pyb::gil_scoped_release release;
-          s = read_hair(path, &a);
+          s = read_hair(path, &a, o, &ri);
         }
+        if (attributes && info) return pyb::make_tuple(std::move(s), std::move(a), info_dict(ri));
         if (attributes) return pyb::make_tuple(std::move(s), std::move(a));
+        if (info) return pyb::make_tuple(std::move(s), info_dict(ri));
         return pyb::cast(std::move(s));
       },
-      pyb::arg("path"), pyb::arg("attributes") = false, R"doc(
-Read a hair file; the format comes from the extension (.data .hair .ply .obj). Points keep the file's units
-and frame (see convert_frame). Returns Strands, or (Strands, HairAttributes) with ``attributes=True``.
-Raises RuntimeError naming the file and field for a corrupt file.
+      pyb::arg("path"), pyb::arg("attributes") = false, pyb::arg("points_per_strand") = 0, pyb::arg("info") = false,
+      R"doc(
+Read a hair file; the format comes from the extension (.data .hair .ply .obj .bin .npy .npz .usda, see
+docs/FORMATS.md). Points keep the file's units and frame (see convert_frame), except .usda: metres, +Z up.
+``points_per_strand``: a .ply with only vertices, or an (M, 3) .npy, is cut into strands of that many points.
+Returns Strands; with ``attributes=True`` also HairAttributes (.hair extras, .usda widths as thickness); with
+``info=True`` also a dict: dialect (str, how the file said where strands start), meters_per_unit (float),
+meters_per_unit_authored (bool), up_axis ('Y' or 'Z'), up_axis_authored (bool). Order: (strands, attributes,
+info). Raises RuntimeError naming the file and field for a corrupt file.
 )doc");
   m.def(
       "read_hair_info",
-      [](const std::string& path) {
+      [](const std::string& path, int points_per_strand) {
         HairAttributes a;
+        ReadInfo ri;
         Strands s;
+        const ReadOptions o = read_options(points_per_strand);
         {
           pyb::gil_scoped_release release;
-          s = read_hair(path, &a);
+          s = read_hair(path, &a, o, &ri);
         }
         size_t lo = 0, hi = 0;
         for (size_t i = 0; i < s.num_strands(); ++i) {
@@ -131,10 +163,12 @@ Raises RuntimeError naming the file and field for a corrupt file.
         d["min_points"] = lo;
         d["max_points"] = hi;
         d["attributes"] = std::move(a);
+        for (auto kv : info_dict(ri)) d[kv.first] = kv.second;
         return d;
       },
-      pyb::arg("path"),
-      "Summary of a hair file: dict with format, strands, points, min_points, max_points, attributes.");
+      pyb::arg("path"), pyb::arg("points_per_strand") = 0,
+      "Summary of a hair file: dict with format, strands, points, min_points, max_points, attributes, and what\n"
+      "the reader found out (dialect, meters_per_unit(_authored), up_axis(_authored); see read_hair).");
   m.def(
       "write_hair",
       [](const std::string& path, const Strands& s, bool ascii, bool obj_pairs, const HairAttributes* attributes,
@@ -150,14 +184,16 @@ exactly in every format. Written to a temporary file and renamed, so a failure l
 )doc");
   m.def(
       "parse_hair",
-      [](pyb::bytes data, const std::string& format, const std::string& name) {
+      [](pyb::bytes data, const std::string& format, const std::string& name, int points_per_strand) {
         std::string_view v = data;
         const HairFormat f = format_from_name(format);
+        const ReadOptions o = read_options(points_per_strand);
         pyb::gil_scoped_release release;
-        return parse_hair(reinterpret_cast<const uint8_t*>(v.data()), v.size(), f, name);
+        return parse_hair(reinterpret_cast<const uint8_t*>(v.data()), v.size(), f, name, nullptr, o);
       },
-      pyb::arg("data"), pyb::arg("format"), pyb::arg("name") = "<memory>",
-      "Strands from the bytes of a hair file of `format` ('data', 'hair', 'ply', 'obj').");
+      pyb::arg("data"), pyb::arg("format"), pyb::arg("name") = "<memory>", pyb::arg("points_per_strand") = 0,
+      "Strands from the bytes of a hair file of `format` ('data', 'hair', 'ply', 'obj', 'bin', 'npy', 'npz', "
+      "'usda').");
   m.def(
       "encode_hair",
       [](const Strands& s, const std::string& format, bool ascii, bool obj_pairs, const HairAttributes* attributes,
@@ -174,18 +210,26 @@ exactly in every format. Written to a temporary file and renamed, so a failure l
 
   m.def(
       "read_roots",
-      [](const std::string& path) {
+      [](const std::string& path, bool bad_normals) {
         RootSet r;
+        std::vector<size_t> bad;
         {
           pyb::gil_scoped_release release;
-          r = read_roots(path);
+          r = read_roots(path, &bad);
         }
         const pyb::ssize_t n = pyb::ssize_t(r.size());
-        return pyb::make_tuple(to_numpy(std::move(r.positions), {n, 3}), to_numpy(std::move(r.normals), {n, 3}));
+        pyb::array_t<float> pos = to_numpy(std::move(r.positions), {n, 3});
+        pyb::array_t<float> nrm = to_numpy(std::move(r.normals), {n, 3});
+        if (!bad_normals) return pyb::make_tuple(pos, nrm);
+        pyb::array_t<int64_t> b(pyb::ssize_t(bad.size()));
+        std::copy(bad.begin(), bad.end(), b.mutable_data());
+        return pyb::make_tuple(pos, nrm, b);
       },
-      pyb::arg("path"), R"doc(
+      pyb::arg("path"), pyb::arg("bad_normals") = false, R"doc(
 Read a Perm root file (line 1: N, then 2N lines alternating position and normal). Returns
 (positions float32 (N, 3), normals float32 (N, 3) unit length), in the file's frame (official files: perm, cm).
+A zero or non-finite normal does not refuse the file: it is (0, 0, 0); with ``bad_normals=True`` a third
+item, int64 (B,), lists those roots.
 )doc");
   m.def(
       "write_roots",

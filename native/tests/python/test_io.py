@@ -155,9 +155,10 @@ def test_roots_round_trip_and_normalise(tmp_path):
     perm.write_roots(out, pos, nrm)
     p2, n2 = perm.read_roots(out)
     assert np.array_equal(p2, pos) and np.array_equal(n2, nrm)
-    path.write_text("1\n0 0 0\n0 0 0\n")
-    with pytest.raises(RuntimeError, match="root 0 normal is zero"):
-        perm.read_roots(str(path))
+    # A zero or NaN normal no longer refuses the file: it is (0, 0, 0) and listed.
+    path.write_text("2\n0 0 0\n0 0 0\n1 1 1\nnan 0 1\n")
+    pos, nrm, bad = perm.read_roots(str(path), bad_normals=True)
+    assert bad.tolist() == [0, 1] and not nrm.any()
     path.write_text("5\n0 0 0\n0 0 1\n")
     with pytest.raises(RuntimeError, match="root count N = 5"):
         perm.read_roots(str(path))
@@ -205,3 +206,139 @@ def test_cli_info_and_convert(tmp_path):
     roots.write_text("1\n0 10 0\n0 1 0\n")
     out = subprocess.run([CLI, "info", str(roots)], capture_output=True, text=True, check=True).stdout
     assert "1 roots" in out
+
+
+# ---- the formats other tools write (issue 31): files made here with numpy / struct / zipfile ------------------
+
+
+def test_npy_and_npz_written_by_numpy_are_read_bit_exactly(tmp_path):
+    rng = np.random.default_rng(8)
+    a = rng.standard_normal((6, 9, 3)).astype(np.float32)
+    np.save(tmp_path / "a.npy", a)
+    np.save(tmp_path / "a64.npy", a.astype(np.float64))
+    np.save(tmp_path / "be.npy", a.astype(">f4"))
+    np.savez(tmp_path / "a.npz", strands=a, other=np.zeros(4))
+    np.savez_compressed(tmp_path / "c.npz", hair=a, roots=np.zeros((6, 3), np.float32))
+    for name in ("a.npy", "a64.npy", "be.npy", "a.npz", "c.npz"):
+        s = perm.read_hair(str(tmp_path / name))
+        assert_bit_equal(s, a.reshape(-1, 3), np.arange(7) * 9)
+    s, info = perm.read_hair(str(tmp_path / "c.npz"), info=True)
+    assert "hair.npy (deflated)" in info["dialect"]
+    np.save(tmp_path / "flat.npy", a.reshape(-1, 3))
+    with pytest.raises(RuntimeError, match="points-per-strand"):
+        perm.read_hair(str(tmp_path / "flat.npy"))
+    assert perm.read_hair(str(tmp_path / "flat.npy"), points_per_strand=9) == perm.read_hair(str(tmp_path / "a.npy"))
+
+
+def test_npy_and_npz_written_by_perm_are_read_by_numpy(tmp_path):
+    a = (np.arange(4 * 5 * 3, dtype=np.float32).reshape(4, 5, 3) * np.float32(0.37))
+    s = perm.Strands.from_array(a)
+    perm.write_hair(str(tmp_path / "p.npy"), s)
+    perm.write_hair(str(tmp_path / "p.npz"), s)
+    got = np.load(tmp_path / "p.npy")
+    assert got.dtype == np.dtype("<f4") and np.array_equal(got, a)
+    with np.load(tmp_path / "p.npz") as z:
+        assert list(z.keys()) == ["strands"] and np.array_equal(z["strands"], a)
+    ragged, _, _ = ragged_strands(1)
+    with pytest.raises(ValueError, match="same P for every strand"):
+        perm.write_hair(str(tmp_path / "r.npy"), ragged)
+
+
+def test_ct2hair_bin_and_hairutil_ply_built_with_struct(tmp_path):
+    rng = np.random.default_rng(9)
+    strands = [rng.standard_normal((n, 3)).astype(np.float32) for n in (5, 2, 12)]
+    with open(tmp_path / "c.bin", "wb") as f:
+        f.write(struct.pack("<i", len(strands)))
+        for p in strands:
+            f.write(struct.pack("<i", len(p)))
+            f.write(np.concatenate([p, np.full((len(p), 4), 7, np.float32)], 1).astype("<f4").tobytes())
+    pts = np.concatenate(strands)
+    offsets = np.array([0, 5, 7, 19])
+    assert_bit_equal(perm.read_hair(str(tmp_path / "c.bin")), pts, offsets)
+    # hairutil / CT2Hair PLY: x y z red green blue, a strand element of ushort nsegs, an edge element.
+    edges = [(i, i + 1) for s, e in zip(offsets[:-1], offsets[1:]) for i in range(s, e - 1)]
+    head = ("ply\nformat binary_big_endian 1.0\nelement vertex %d\nproperty float x\nproperty float y\n"
+            "property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement strand 3\n"
+            "property ushort nsegs\nelement edge %d\nproperty int vertex1\nproperty int vertex2\nend_header\n"
+            % (len(pts), len(edges))).encode()
+    body = b"".join(struct.pack(">3f3B", *p, 9, 9, 9) for p in pts.tolist())
+    body += struct.pack(">3H", 4, 1, 11) + b"".join(struct.pack(">2i", *e) for e in edges)
+    (tmp_path / "hu.ply").write_bytes(head + body)
+    s, info = perm.read_hair(str(tmp_path / "hu.ply"), info=True)
+    assert_bit_equal(s, pts, offsets)
+    assert "nsegs" in info["dialect"] and "binary_big_endian" in info["dialect"]
+    # The same without the strand element: the edges say where strands start.
+    no_strands = head.replace(b"element strand 3\nproperty ushort nsegs\n", b"")
+    body = b"".join(struct.pack(">3f3B", *p, 9, 9, 9) for p in pts.tolist()) + b"".join(
+        struct.pack(">2i", *e) for e in reversed(edges))
+    (tmp_path / "e.ply").write_bytes(no_strands + body)
+    assert_bit_equal(perm.read_hair(str(tmp_path / "e.ply")), pts, offsets)
+    # Vertices only: points_per_strand.
+    v = ("ply\nformat ascii 1.0\nelement vertex 6\nproperty float x\nproperty float y\nproperty float z\n"
+         "end_header\n" + "".join("%d 0 0\n" % i for i in range(6)))
+    assert [int(n) for n in np.diff(perm.parse_hair(v.encode(), "ply", points_per_strand=3).offsets)] == [3, 3]
+
+
+def test_usda_units_up_axis_and_widths(tmp_path):
+    text = """#usda 1.0
+(
+    metersPerUnit = 0.01
+    upAxis = "Y"
+)
+
+def Xform "groom"
+{
+    def BasisCurves "hair"
+    {
+        uniform token type = "cubic"
+        uniform token basis = "bspline"
+        int[] curveVertexCounts = [3]
+        point3f[] points = [(0, 10, 0), (0, 12, 1), (0, 14, 2)]
+        float[] widths = [0.1, 0.1, 0.05] (
+            interpolation = "vertex"
+        )
+    }
+}
+"""
+    (tmp_path / "h.usda").write_text(text)
+    s, a, info = perm.read_hair(str(tmp_path / "h.usda"), attributes=True, info=True)
+    assert info["meters_per_unit"] == 0.01 and info["meters_per_unit_authored"] and info["up_axis"] == "Y"
+    # cm, Y up -> m, Z up: (x, y, z) -> (x, -z, y) / 100
+    assert np.allclose(s.points, [[0, 0, 0.10], [0, -0.01, 0.12], [0, -0.02, 0.14]], atol=0, rtol=1e-6)
+    assert np.allclose(a.thickness, [0.001, 0.001, 0.0005], rtol=1e-6)
+    d = perm.read_hair_info(str(tmp_path / "h.usda"))
+    assert d["format"] == "usda" and d["up_axis"] == "Y" and d["strands"] == 1
+    # What we write we read back, bit-exactly, widths included.
+    perm.write_hair(str(tmp_path / "w.usda"), s, attributes=a)
+    w = (tmp_path / "w.usda").read_text()
+    assert "metersPerUnit = 1" in w and 'upAxis = "Z"' in w
+    s2, a2 = perm.read_hair(str(tmp_path / "w.usda"), attributes=True)
+    assert s2 == s and np.array_equal(a2.thickness, a.thickness)
+    (tmp_path / "b.usd").write_bytes(b"PXR-USDC" + bytes(64))
+    with pytest.raises(RuntimeError, match="only text USD is read"):
+        perm.read_hair(str(tmp_path / "b.usd"))
+
+
+@pytest.mark.skipif(not CLI or not os.path.exists(CLI), reason="PERM_CLI not set")
+def test_cli_says_what_it_assumed(tmp_path):
+    ply = tmp_path / "v.ply"
+    ply.write_text("ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+                   "end_header\n0 0 0\n0 0 10\n5 0 0\n5 0 10\n")
+    bad = subprocess.run([CLI, "info", str(ply)], capture_output=True, text=True)
+    assert bad.returncode != 0 and "--points-per-strand" in bad.stderr
+    out = subprocess.run([CLI, "info", str(ply), "--points-per-strand", "2", "--units", "mm"], capture_output=True,
+                         text=True, check=True).stdout
+    assert "read as: ascii, vertices only, 2 points per strand" in out
+    assert "units: mm (--units), scaled to metres" in out and "up axis: as in the file" in out
+    dst = tmp_path / "v.usda"
+    subprocess.run([CLI, "convert", str(ply), str(dst), "--points-per-strand", "2", "--units", "mm"], check=True,
+                   capture_output=True)
+    s = perm.read_hair(str(dst))
+    assert np.array_equal(s.points[1], np.float32([0, 0, 0.01]))
+    out = subprocess.run([CLI, "info", str(dst)], capture_output=True, text=True, check=True).stdout
+    assert "metersPerUnit = 1 (authored)" in out and "up axis: Z (authored)" in out
+    roots = tmp_path / "r.txt"
+    roots.write_text("2\n0 0 0\n0 0 1\n1 1 1\n0 0 0\n")
+    r = subprocess.run([CLI, "info", str(roots)], capture_output=True, text=True, check=True)
+    assert "root 1 (line 5): normal is zero or not finite" in r.stderr
+    assert "1 roots with a zero or non-finite normal" in r.stdout
