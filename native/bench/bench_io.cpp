@@ -83,5 +83,13 @@ BENCHMARK_CAPTURE(BM_Write, ply_ascii, "ply", true)->Unit(benchmark::kMillisecon
 BENCHMARK_CAPTURE(BM_Read, ply_ascii, "ply", true)->Unit(benchmark::kMillisecond)->Iterations(1);
 BENCHMARK_CAPTURE(BM_Write, obj, "obj", false)->Unit(benchmark::kMillisecond)->Iterations(1);
 BENCHMARK_CAPTURE(BM_Read, obj, "obj", false)->Unit(benchmark::kMillisecond)->Iterations(1);
+BENCHMARK_CAPTURE(BM_Write, bin, "bin", false)->Unit(benchmark::kMillisecond)->MinTime(1.0);
+BENCHMARK_CAPTURE(BM_Read, bin, "bin", false)->Unit(benchmark::kMillisecond)->MinTime(1.0);
+BENCHMARK_CAPTURE(BM_Write, npy, "npy", false)->Unit(benchmark::kMillisecond)->MinTime(1.0);
+BENCHMARK_CAPTURE(BM_Read, npy, "npy", false)->Unit(benchmark::kMillisecond)->MinTime(1.0);
+BENCHMARK_CAPTURE(BM_Write, npz, "npz", false)->Unit(benchmark::kMillisecond)->MinTime(1.0);
+BENCHMARK_CAPTURE(BM_Read, npz, "npz", false)->Unit(benchmark::kMillisecond)->MinTime(1.0);
+BENCHMARK_CAPTURE(BM_Write, usda, "usda", false)->Unit(benchmark::kMillisecond)->Iterations(1);
+BENCHMARK_CAPTURE(BM_Read, usda, "usda", false)->Unit(benchmark::kMillisecond)->Iterations(1);
 
 BENCHMARK_MAIN();
