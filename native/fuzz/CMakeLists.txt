@@ -14,7 +14,7 @@ set(PERM_FUZZ_TIME 8 CACHE STRING "seconds each fuzz test runs")
 set(PERM_FUZZ_BIN ${CMAKE_CURRENT_BINARY_DIR}/standalone)
 set(PERM_SRC ${PROJECT_SOURCE_DIR}/native/src)
 
-set(PERM_FUZZ_TARGETS data hair ply obj roots safetensors style)
+set(PERM_FUZZ_TARGETS data hair ply obj bin npy npz usda roots safetensors style)
 if(EXISTS ${PERM_SRC}/scalp/mesh_obj.cpp)
   list(APPEND PERM_FUZZ_TARGETS mesh_obj)
 endif()

@@ -58,6 +58,57 @@ def main():
         b"ply\nformat binary_big_endian 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
         b"property float z\nelement strand 1\nproperty ushort segments\nend_header\n"
         + struct.pack(">6f", 0, 0, 0, 1, 2, 3) + struct.pack(">H", 1))
+    # The formats other tools write (issue 31).
+    for fmt in ("bin", "npy", "npz", "usda"):
+        src = u if fmt in ("npy", "npz") else s
+        if fmt == "usda":
+            src = perm.Strands(np.arange(15, dtype=np.float32).reshape(5, 3) * np.float32(0.1), np.array([0, 2, 5]))
+        good = perm.encode_hair(src, fmt)
+        put(fmt, "good." + fmt, good)
+        put(fmt, "empty." + fmt, perm.encode_hair(perm.Strands(), fmt))
+        put(fmt, "truncated." + fmt, good[: len(good) * 2 // 3])
+    put("bin", "huge_count.bin", struct.pack("<iii", 1, 0x7FFFFFF0, 0))
+    arr = np.linspace(-1, 1, 2 * 3 * 3).reshape(2, 3, 3)
+    def npy(descr, shape, data, version=1):
+        h = "{'descr': '%s', 'fortran_order': False, 'shape': %s, }" % (descr, shape)
+        pre = 10 if version == 1 else 12
+        h += " " * ((64 - (pre + len(h) + 1) % 64) % 64) + "\n"
+        size = struct.pack("<H", len(h)) if version == 1 else struct.pack("<I", len(h))
+        return b"\x93NUMPY" + bytes([version, 0]) + size + h.encode() + data
+    put("npy", "f8_v2.npy", npy("<f8", "(2, 3, 3)", arr.astype("<f8").tobytes(), 2))
+    put("npy", "be_v3.npy", npy(">f4", "(2, 3, 3)", arr.astype(">f4").tobytes(), 3))
+    put("npy", "huge_shape.npy", npy("<f4", "(100000, 100000, 3)", b"\0" * 16))
+    import io
+    import zipfile
+    for name, comp in (("stored.npz", zipfile.ZIP_STORED), ("deflated.npz", zipfile.ZIP_DEFLATED)):
+        b = io.BytesIO()
+        with zipfile.ZipFile(b, "w", comp) as z:
+            z.writestr("hair.npy", npy("<f4", "(2, 3, 3)", arr.astype("<f4").tobytes()))
+            z.writestr("roots.npy", npy("<f4", "(2, 3)", arr[:, 0].astype("<f4").tobytes()))
+        put("npz", name, b.getvalue())
+    put("usda", "blender.usda",
+        '#usda 1.0\n(\n    doc = "Blender v4.2.0"\n    metersPerUnit = 1\n    upAxis = "Z"\n)\n\n'
+        'def Xform "root"\n{\n    def BasisCurves "Curves" (\n        prepend apiSchemas = ["MaterialBindingAPI"]\n'
+        '    )\n    {\n        uniform token basis = "catmullRom"\n        int[] curveVertexCounts = [3, 2]\n'
+        '        point3f[] points = [(0, 0, 0), (0, 0, 0.1), (0, 0.05, 0.2), (1, 1, 1), (1.5, 1, 1)]\n'
+        '        uniform token type = "cubic"\n        float[] widths = [0.001, 0.001, 0.0005, 0.002, 0.001] (\n'
+        '            interpolation = "vertex"\n        )\n        uniform token wrap = "pinned"\n'
+        '        rel material:binding = </root/_materials/Hair>\n    }\n}\n')
+    put("usda", "yup_samples.usda",
+        '#usda 1.0\ndef BasisCurves "c"\n{\n    uniform token type = "cubic"\n    uniform token basis = "bezier"\n'
+        '    int[] curveVertexCounts = [4]\n    point3d[] points.timeSamples = {\n'
+        '        2: [(0, 0, 0), (1, 1, 1), (2, 2, 2), (3, 3, 3)],\n        1: None,\n    }\n}\n')
+    put("usda", "crate.usdc", b"PXR-USDC" + b"\0" * 80)
+    put("ply", "hairutil.ply",
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+        b"property float z\nproperty uchar red\nproperty uchar green\nproperty uchar blue\nelement strand 1\n"
+        b"property ushort nsegs\nelement edge 2\nproperty int vertex1\nproperty int vertex2\nend_header\n"
+        + b"".join(struct.pack("<3f3B", i, 0, 0, 1, 2, 3) for i in range(3)) + struct.pack("<H", 2)
+        + struct.pack("<4i", 0, 1, 1, 2))
+    put("ply", "edges_ascii.ply",
+        "ply\nformat ascii 1.0\nelement vertex 4\nproperty float x\nproperty float y\nproperty float z\n"
+        "element edge 2\nproperty int vertex1\nproperty int vertex2\nend_header\n0 0 0\n1 0 0\n2 0 0\n3 0 0\n"
+        "2 3\n0 1\n")
     put("obj", "negative.obj", "v 0 0 0\nv 1 0 0\nl -2 -1\nv 2 2 2\nv 3 3 3\nv 4 4 4\nl -3 -2 -1\nl 6\n")
     put("obj", "loop.obj", "v 0 0 0\nv 1 0 0\nv 1 1 0\nl 1 2 3 1\n")
     put("obj", "branch.obj", "v 0 0 0\nv 1 0 0\nv 1 1 0\nl 1 2\nl 1 3\n")

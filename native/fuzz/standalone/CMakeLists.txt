@@ -18,13 +18,16 @@ set(SAN -fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-f
 set(PERM_FUZZ_LIB_SOURCES
   ${SRC}/hair/strands.cpp ${SRC}/hair/memory.cpp
   ${SRC}/io/hair_io.cpp ${SRC}/io/hair_data.cpp ${SRC}/io/hair_cy.cpp ${SRC}/io/hair_ply.cpp
-  ${SRC}/io/hair_obj.cpp ${SRC}/io/roots_txt.cpp ${SRC}/io/frame.cpp)
+  ${SRC}/io/hair_obj.cpp ${SRC}/io/hair_bin.cpp ${SRC}/io/hair_npy.cpp ${SRC}/io/hair_usd.cpp ${SRC}/io/roots_txt.cpp
+  ${SRC}/io/frame.cpp)
+find_package(ZLIB REQUIRED)
 add_library(perm_fuzz_io STATIC ${PERM_FUZZ_LIB_SOURCES})
 target_include_directories(perm_fuzz_io PUBLIC ${PERM_ROOT}/native/include ${SRC})
 target_compile_options(perm_fuzz_io PUBLIC ${SAN} PRIVATE -fsanitize=fuzzer-no-link)
 target_link_options(perm_fuzz_io PUBLIC ${SAN})
+target_link_libraries(perm_fuzz_io PUBLIC ZLIB::ZLIB)
 
-set(PERM_FUZZ_TARGETS data hair ply obj roots safetensors style)
+set(PERM_FUZZ_TARGETS data hair ply obj bin npy npz usda roots safetensors style)
 
 # Model/codec container and groom style readers.
 find_package(nlohmann_json 3 REQUIRED)

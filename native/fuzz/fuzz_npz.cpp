@@ -1,0 +1,7 @@
+// libFuzzer target: the .npz (zip of .npy) hair reader (perm::parse_hair with HairFormat::Npz).
+#include "fuzz_common.h"
+
+extern "C" int LLVMFuzzerTestOneInput(const uint8_t* data, size_t size) {
+  perm_fuzz::fuzz_hair_format(data, size, perm::HairFormat::Npz);
+  return 0;
+}
