@@ -286,9 +286,32 @@ std::vector<ZipMember> zip_members(const uint8_t* data, size_t size, const std::
   return out;
 }
 
+// CRC-32 of n bytes, in parallel chunks joined with crc32_combine (one thread reads ~1 GB/s).
+uint32_t crc32_of(const uint8_t* p, size_t n) {
+  constexpr size_t kChunk = size_t(8) << 20;
+  const size_t chunks = (n + kChunk - 1) / kChunk;
+  std::vector<uLong> part(chunks);
+  #pragma omp parallel for schedule(static) if (chunks > 1)
+  for (long long c = 0; c < (long long)chunks; ++c) {
+    const size_t b = size_t(c) * kChunk;
+    part[size_t(c)] = crc32(crc32(0L, Z_NULL, 0), p + b, uInt(std::min(kChunk, n - b)));
+  }
+  uLong crc = crc32(0L, Z_NULL, 0);
+  for (size_t c = 0; c < chunks; ++c)
+    crc = crc32_combine(crc, part[c], z_off_t(std::min(kChunk, n - c * kChunk)));
+  return uint32_t(crc);
+}
+
+// A member's bytes: in the archive itself when stored, else inflated into `owned`.
+struct MemberBytes {
+  const uint8_t* data = nullptr;
+  size_t size = 0;
+  std::vector<uint8_t> owned;
+};
+
 // The first `limit` bytes (all when limit is 0) of a member, inflated and, when whole, CRC-checked.
-std::vector<uint8_t> zip_extract(const uint8_t* data, size_t size, const ZipMember& m, const std::string& name,
-                                 size_t limit = 0) {
+MemberBytes zip_extract(const uint8_t* data, size_t size, const ZipMember& m, const std::string& name,
+                        size_t limit = 0) {
   const std::string who = name + " member " + quote(m.name);
   if (m.flags & 1) fail(who, "is encrypted");
   if (size < 30 || m.local_offset > size - 30 || load<uint32_t>(data + m.local_offset) != 0x04034b50u)
@@ -300,10 +323,12 @@ std::vector<uint8_t> zip_extract(const uint8_t* data, size_t size, const ZipMemb
   const uint8_t* src = data + start;
   const bool whole = limit == 0 || limit >= m.uncompressed;
   const size_t want = whole ? size_t(m.uncompressed) : limit;
-  std::vector<uint8_t> out;
+  MemberBytes r;
+  std::vector<uint8_t>& out = r.owned;
   if (m.method == 0) {
     if (m.compressed != m.uncompressed) fail(who, "is stored but its two sizes differ");
-    out.assign(src, src + want);
+    r.data = src;
+    r.size = want;
   } else if (m.method == 8) {
     // Deflate expands at most ~1032:1: a larger claim is a lie, caught before we allocate.
     if (m.uncompressed > 1032 * m.compressed + 1024)
@@ -330,21 +355,18 @@ std::vector<uint8_t> zip_extract(const uint8_t* data, size_t size, const ZipMemb
       produced += chunk_out - z.avail_out;
       if (rc == Z_BUF_ERROR && in_left > 0 && produced < want) rc = Z_OK;
     }
+    const std::string msg = z.msg ? z.msg : "error";
     inflateEnd(&z);
-    if (rc != Z_OK && rc != Z_STREAM_END)
-      fail(who, std::string("corrupt deflate data (zlib: ") + (z.msg ? z.msg : "error") + ")");
+    if (rc != Z_OK && rc != Z_STREAM_END) fail(who, "corrupt deflate data (zlib: " + msg + ")");
     if (produced != want || (whole && rc != Z_STREAM_END))
       fail(who, "inflates to " + std::to_string(produced) + " bytes, not the " + std::to_string(want) + " it claims");
+    r.data = out.data();
+    r.size = out.size();
   } else {
     fail(who, "uses compression method " + std::to_string(m.method) + "; only stored (0) and deflated (8) are read");
   }
-  if (whole) {
-    uLong crc = crc32(0L, Z_NULL, 0);
-    for (size_t off = 0; off < out.size(); off += size_t(1) << 30)
-      crc = crc32(crc, out.data() + off, uInt(std::min<size_t>(out.size() - off, size_t(1) << 30)));
-    if (uint32_t(crc) != m.crc) fail(who, "CRC mismatch (corrupt archive)");
-  }
-  return out;
+  if (whole && crc32_of(r.data, r.size) != m.crc) fail(who, "CRC mismatch (corrupt archive)");
+  return r;
 }
 
 void put16(std::vector<uint8_t>& o, uint32_t v) { append_le(o, uint16_t(v)); }
@@ -363,9 +385,9 @@ Strands parse_npz(const uint8_t* data, size_t size, const std::string& name, con
     std::vector<const ZipMember*> fits;
     for (const ZipMember& m : members) {
       if (m.name.size() < 4 || m.name.compare(m.name.size() - 4, 4, ".npy") != 0) continue;
-      const std::vector<uint8_t> head = zip_extract(data, size, m, name, 4096);
+      const MemberBytes head = zip_extract(data, size, m, name, 4096);
       try {
-        const NpyHeader h = parse_npy_header(head.data(), head.size(), name);
+        const NpyHeader h = parse_npy_header(head.data, head.size, name);
         uint64_t c = 0, p = 0;
         npy_strand_shape(h, name, options, c, p);
         fits.push_back(&m);
@@ -379,18 +401,16 @@ Strands parse_npz(const uint8_t* data, size_t size, const std::string& name, con
                      (all.empty() ? "none" : all) + "); name the strands member strands.npy");
     pick = fits[0];
   }
-  const std::vector<uint8_t> bytes = zip_extract(data, size, *pick, name);
+  const MemberBytes bytes = zip_extract(data, size, *pick, name);
   if (info) info->dialect = "member " + pick->name + (pick->method == 8 ? " (deflated), " : " (stored), ");
-  return parse_npy(bytes.data(), bytes.size(), name + ":" + pick->name, options, info);
+  return parse_npy(bytes.data, bytes.size, name + ":" + pick->name, options, info);
 }
 
 std::vector<uint8_t> encode_npz(const Strands& s) {
   const std::vector<uint8_t> npy = encode_npy(s);
   if (npy.size() >= 0xFFFFFFFFu) throw std::invalid_argument(".npz writer: more than 4 GiB; write .npy instead");
   const std::string member = "strands.npy";
-  uLong crc = crc32(0L, Z_NULL, 0);
-  for (size_t off = 0; off < npy.size(); off += size_t(1) << 30)
-    crc = crc32(crc, npy.data() + off, uInt(std::min<size_t>(npy.size() - off, size_t(1) << 30)));
+  const uint32_t crc = crc32_of(npy.data(), npy.size());
   std::vector<uint8_t> o;
   reserve_huge(o, npy.size() + 200);
   // Local header (version 2.0, no flags, stored, 1980-01-01 00:00 so the bytes do not depend on the clock).
@@ -400,7 +420,7 @@ std::vector<uint8_t> encode_npz(const Strands& s) {
     put16(o, 0);
     put16(o, 0);
     put16(o, 0x21);
-    put32(o, uint32_t(crc));
+    put32(o, crc);
     put32(o, uint32_t(npy.size()));
     put32(o, uint32_t(npy.size()));
     put16(o, uint32_t(member.size()));
