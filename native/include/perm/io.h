@@ -24,12 +24,15 @@
 //          OBJ cannot hold 0-point strands (writing one throws).
 //   .bin   CT2Hair: int32 #C, then per strand int32 n + n*7 float32 (x y z and four more values), little-endian.
 //          We keep x y z and drop the other four; we write them as zeros.
-//   .npy   a float32 (or float64, converted) C-order array of shape (#C, P, 3): #C strands of P points each.
-//          NPY versions 1-3 are read; we write version 1, '<f4'. Ragged strands cannot be written (throws).
+//   .npy   a float32 (or float64, converted) C-order array of shape (#C, P, 3): #C strands of P points each, or
+//          (#P, 3) with ReadOptions::points_per_strand. NPY versions 1-3, either byte order, are read; we write
+//          version 1, '<f4' (what numpy.save writes). Ragged strands cannot be written (throws).
 //   .npz   a ZIP of .npy members: we read "strands.npy", else the only (N, P, 3) member, stored or deflated;
 //          we write one stored member "strands.npy".
-//   .usda  USD text layer (.usd too, when it is text): every `def BasisCurves` prim, in file order; its
-//          curveVertexCounts and points (first time sample when there is no default), widths when per point.
+//   .usda  USD text layer (.usd too, when it is text; crate .usd / .usdc are refused by name): every
+//          `def BasisCurves` prim, in file order; its curveVertexCounts and points (the earliest time sample when
+//          there is no default), widths when per point. Cubic bezier curves keep their anchors (every 3rd point);
+//          bspline / catmullRom control points are the strand's points.
 //          The layer's metersPerUnit and upAxis (USD's fallbacks 0.01 and "Y" when not authored) are undone:
 //          points come back in metres, +Z up (Y-up (x, y, z) -> (x, -z, y)). Prim transforms are not applied.
 //          We write `metersPerUnit = 1`, `upAxis = "Z"`, one linear BasisCurves "hair" prim; every strand
@@ -78,9 +81,9 @@ struct HairAttributes {
 };
 
 struct ReadOptions {
-  // .ply with only a vertex element (no strand, edge or strand_id): every run of this many consecutive
-  // vertices is one strand. 0: such a file is refused (`perm convert/info --points-per-strand N`). Ignored
-  // when the file says where its strands start.
+  // .ply with only a vertex element (no strand, edge or strand_id), or an (#P, 3) .npy: every run of this many
+  // consecutive points is one strand. 0: such a file is refused (`perm convert/info --points-per-strand N`).
+  // Ignored when the file says where its strands start.
   int points_per_strand = 0;
 };
 
