@@ -34,6 +34,7 @@ def register():
     if add_menu is not None:
         add_menu.append(ui.menu_add)
     bpy.types.TOPBAR_MT_file_export.append(ui.menu_export)
+    bpy.types.TOPBAR_MT_file_import.append(ui.menu_import)
     api.register_handlers()
     from . import fit_ops
     fit_ops.register()
@@ -54,6 +55,7 @@ def unregister():
     from . import fit_ops
     fit_ops.unregister()
     bpy.types.TOPBAR_MT_file_export.remove(ui.menu_export)
+    bpy.types.TOPBAR_MT_file_import.remove(ui.menu_import)
     add_menu = getattr(bpy.types, "VIEW3D_MT_add", None)
     if add_menu is not None:
         add_menu.remove(ui.menu_add)

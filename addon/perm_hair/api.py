@@ -5,7 +5,8 @@
     api.randomize(hair, theta=True, beta=False, seed=7)
     api.transfer_curls(hair, other)                                # hair takes other's β (curls)
     mid = api.interpolate(hair, other, 0.5, mode="both")           # a new object between the two
-    api.export(hair, "/tmp/hair.ply")                              # .data .hair .ply .obj (native), .abc (4.2+)
+    api.export(hair, "/tmp/hair.ply")        # .data .hair .ply .obj .bin .npy .npz .usda (native), .abc (4.2+)
+    obj, note = api.import_hair("groom.usda", surface=head)        # any of those: a Curves object on the head
     api.render("/tmp/hair.png", samples=16, size=512)             # Cycles CPU still of the scene
 
 Objects are bpy.types.Object; all positions are metres in the head's object space (Blender frame).
@@ -151,12 +152,127 @@ def strands_of(obj):
     return perm.Strands(np.ascontiguousarray(pts), offsets)
 
 
-def export(obj, path):
-    """Write the hair: .data / .hair / .ply / .obj (polylines) with perm's writers, .abc with Blender's exporter
-    (4.2+)."""
+# Hair files perm reads and writes (docs/FORMATS.md); .usd is read when it is a text layer.
+HAIR_EXTENSIONS = (".data", ".hair", ".ply", ".obj", ".bin", ".npy", ".npz", ".usda")
+IMPORT_EXTENSIONS = HAIR_EXTENSIONS + (".usd",)
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+ON_SURFACE = 0.005  # m: roots this close to a mesh (median) are on it, and the hair is attached
+
+
+def _module():
+    perm = native.load()
+    if perm is None:
+        raise RuntimeError(native.status())
+    return perm
+
+
+def import_hair(path, surface=None, name=None, units="auto", frame="blender", points_per_strand=0,
+                radius=0.0004, collection=None):
+    """A hair Curves object of the strands in a hair file (any of IMPORT_EXTENSIONS). Returns (obj, note).
+
+    units: "auto" (the file's own where it says them, .usda; else metres), or "m" / "cm" / "mm" for files that
+    do not say. frame: the file's frame ("blender": +Z up, face -Y; "perm": the official Y-up; "usc").
+    points_per_strand: for vertex-only .ply and (M, 3) .npy. Strands with < 2 points or NaN are dropped (the note
+    says how many). `surface` (a mesh object, e.g. the head): when the roots lie on it (median distance within
+    5 mm), the hair is attached to it (parented, Deform Curves on Surface, UVs in its "perm_scalp" map); else it
+    is placed in world space and the note says why. Nothing in the scene changes when the file is refused."""
+    perm = _module()
     ext = os.path.splitext(path)[1].lower()
-    if ext in (".data", ".hair", ".ply", ".obj"):
-        native.load().write_hair(path, strands_of(obj))
+    if ext not in IMPORT_EXTENSIONS:
+        raise ValueError("import: %s: unknown extension %r (expected %s)" % (path, ext, ", ".join(IMPORT_EXTENSIONS)))
+    if units not in ("auto",) + tuple(UNITS):
+        raise ValueError("import: units %r (expected auto, m, cm or mm)" % (units,))
+    if units != "auto" and frame == "perm":
+        raise ValueError("import: the perm frame is in centimetres already: leave units on auto")
+    if not os.path.isfile(path):
+        raise ValueError("import: %s: no such file" % path)
+    strands, info = perm.read_hair(path, points_per_strand=int(points_per_strand), info=True)
+    notes = []
+    if units != "auto":
+        if info.get("meters_per_unit_authored"):
+            raise ValueError("import: %s says its units (metersPerUnit %g): leave units on auto"
+                             % (path, info["meters_per_unit"]))
+        if UNITS[units] != 1.0:
+            s = strands.copy()
+            s.points[:] *= UNITS[units]
+            strands = s
+    if frame != "blender":
+        strands = perm.convert_frame(strands, frame, "blender")
+    # Drop strands Curves cannot hold or draw (< 2 points, NaN / inf); zero-length ones (a model's "no hair"
+    # texels collapsed on their roots) are kept, so that a round trip keeps the strand count.
+    pts = np.asarray(strands.points, np.float32)
+    sizes = np.diff(np.asarray(strands.offsets, np.int64))
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    bad_point = ~np.isfinite(pts).all(axis=1)
+    bad = sizes < 2
+    if len(pts):
+        nonempty = sizes > 0
+        bad[nonempty] |= np.add.reduceat(bad_point, starts[nonempty]) > 0
+    if bad.any():
+        notes.append("%d of %d strands dropped (%d with < 2 points, %d with NaN / inf)" % (
+            int(bad.sum()), len(sizes), int((sizes < 2).sum()), int(bad.sum() - (sizes < 2).sum())))
+        keep = np.repeat(~bad, sizes)
+        pts, sizes = pts[keep], sizes[~bad]
+    if len(sizes) == 0:
+        raise ValueError("import: %s: no strand with 2 or more finite points" % path)
+    pts = np.array(pts, np.float32)  # world space (the file's frame, converted); a copy we own
+    starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+    roots = pts[starts]
+    attach_to = None
+    if surface is not None:
+        if surface.type != "MESH":
+            notes.append("not attached: %r is a %s, not a mesh" % (surface.name, surface.type))
+        elif scene.UV_MAP not in surface.data.uv_layers:
+            notes.append("not attached: %r has no %r UV map (Add Perm Hair on it first)" % (surface.name, scene.UV_MAP))
+        else:
+            inv = np.array(surface.matrix_world.inverted(), np.float64)
+            local = (roots @ inv[:3, :3].T + inv[:3, 3]).astype(np.float32)
+            probe = local[np.linspace(0, len(local) - 1, min(len(local), 2000)).astype(np.int64)]
+            med = float(np.median(_distances_to(surface, probe)))
+            if med <= ON_SURFACE:
+                attach_to = surface
+                pts = (pts @ inv[:3, :3].T + inv[:3, 3]).astype(np.float32)
+                roots = local
+            else:
+                notes.append("not attached: the roots are %.1f mm from %r (median; attached within %.0f mm): "
+                             "check units and frame" % (1e3 * med, surface.name, 1e3 * ON_SURFACE))
+    obj = curves.make_curves(name or os.path.splitext(os.path.basename(path))[0], pts, sizes, radius, collection)
+    try:
+        if attach_to is not None:
+            curves.attach(obj, attach_to, scene.UV_MAP, scene.root_uvs(attach_to, roots))
+            notes.append("attached to %r" % attach_to.name)
+        curves.set_material(obj, curves.hair_material())
+        obj["perm_source"] = os.path.abspath(path)
+        obj["perm_source_info"] = "%s, %s%s" % (info.get("dialect") or ext[1:],
+                                                 "units %s" % units if units != "auto" else "metres",
+                                                 ", frame %s" % frame if frame != "blender" else "")
+    except Exception:
+        data = obj.data
+        bpy.data.objects.remove(obj)
+        if data is not None and data.users == 0:
+            (bpy.data.hair_curves if hasattr(bpy.data, "hair_curves") else bpy.data.curves).remove(data)
+        raise
+    return obj, "; ".join(notes)
+
+
+def _distances_to(surface, points):
+    """Distance (N,) of points (surface object space) to the surface mesh (mathutils BVH)."""
+    from mathutils.bvhtree import BVHTree
+    deps = bpy.context.evaluated_depsgraph_get()
+    bvh = BVHTree.FromObject(surface, deps)
+    out = np.empty(len(points), np.float64)
+    for i, p in enumerate(points.tolist()):
+        hit = bvh.find_nearest(p)
+        out[i] = hit[3] if hit[0] is not None else np.inf
+    return out
+
+
+def export(obj, path):
+    """Write the hair: .data / .hair / .ply / .obj / .bin / .npy / .npz / .usda with perm's writers (atomic:
+    the file there survives a failed write), .abc with Blender's exporter (4.2+)."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext in HAIR_EXTENSIONS:
+        _module().write_hair(path, strands_of(obj))
         return path
     if ext == ".abc":
         if bpy.app.version < (4, 2, 0) or not hasattr(bpy.ops.wm, "alembic_export"):
@@ -168,7 +284,7 @@ def export(obj, path):
             o.select_set(o is obj)
         bpy.ops.wm.alembic_export(filepath=path, selected=True)
         return path
-    raise ValueError("export: %s: unknown extension %r (expected .data, .hair, .ply, .obj or .abc)" % (path, ext))
+    raise ValueError("export: %s: unknown extension %r (expected %s or .abc)" % (path, ext, ", ".join(HAIR_EXTENSIONS)))
 
 
 def _look_at(obj, target):

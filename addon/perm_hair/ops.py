@@ -250,12 +250,64 @@ class PERM_OT_bake(_HairOp, bpy.types.Operator):
         return {"FINISHED"}
 
 
+class PERM_OT_import_hair(bpy.types.Operator):
+    """Import a hair file (.data .hair .ply .obj .bin .npy .npz .usda/.usd) as a Curves object, attached to the
+    selected head when its roots lie on it"""
+    bl_idname = "perm.import_hair"
+    bl_label = "Import Hair"
+    bl_options = {"REGISTER", "UNDO"}
+    filepath: StringProperty(subtype="FILE_PATH")
+    filter_glob: StringProperty(default=";".join("*" + e for e in api.IMPORT_EXTENSIONS), options={"HIDDEN"})
+    units: EnumProperty(name="Units", items=[("auto", "Auto", "The file's own units where it says them (.usda), "
+                                              "else metres"), ("m", "Metres", ""), ("cm", "Centimetres", ""),
+                                             ("mm", "Millimetres", "")], default="auto")
+    frame: EnumProperty(name="Frame", items=[("blender", "Blender (+Z up)", "Ours and Blender's: +Z up, face -Y"),
+                                             ("perm", "Perm (+Y up)", "The official Perm / USC-HairSalon frame"),
+                                             ("usc", "USC", "USC-HairSalon's files")], default="blender")
+    points_per_strand: IntProperty(name="Points per Strand", default=0, min=0, max=100000,
+                                   description="For files of loose vertices (.ply with no strands, (M, 3) .npy): "
+                                               "cut every this many points (0: the file must say)")
+    attach: BoolProperty(name="Attach to Head", default=True,
+                         description="Attach to the active mesh (or the Perm head) when the roots lie on it")
+
+    def invoke(self, context, event):
+        context.window_manager.fileselect_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _surface(self, context):
+        if not self.attach:
+            return None
+        obj = context.active_object
+        if obj is not None and obj.type == "MESH" and obj.select_get():
+            return obj
+        return next((o for o in context.scene.objects if scene.is_our_head(o)), None)
+
+    def execute(self, context):
+        try:
+            obj, note = api.import_hair(bpy.path.abspath(self.filepath), surface=self._surface(context),
+                                        units=self.units, frame=self.frame,
+                                        points_per_strand=self.points_per_strand)
+        except ERRORS as err:
+            self.report({"ERROR"}, "Import Hair: %s" % err)
+            return {"CANCELLED"}
+        for o in context.view_layer.objects:
+            o.select_set(False)
+        obj.select_set(True)
+        context.view_layer.objects.active = obj
+        n = len(obj.data.curves) if hasattr(obj.data, "curves") else 0
+        self.report({"INFO"}, "Import Hair: %d strands from %s%s" % (n, os.path.basename(self.filepath),
+                                                                     "; " + note if note else ""))
+        return {"FINISHED"}
+
+
 class PERM_OT_export(_HairOp, bpy.types.Operator):
-    """Export the hair as .data / .hair / .ply / .obj (native writers), or .abc with Blender's Alembic exporter"""
+    """Export the hair as .data / .hair / .ply / .obj / .bin / .npy / .npz / .usda (native writers), or .abc with
+    Blender's Alembic exporter"""
     bl_idname = "perm.export"
     bl_label = "Export Perm Hair"
     filepath: StringProperty(subtype="FILE_PATH")
-    filter_glob: StringProperty(default="*.data;*.hair;*.ply;*.obj;*.abc", options={"HIDDEN"})
+    filter_glob: StringProperty(default=";".join("*" + e for e in api.HAIR_EXTENSIONS + (".abc",)),
+                                options={"HIDDEN"})
 
     def invoke(self, context, event):
         if not self.filepath:
@@ -274,4 +326,4 @@ class PERM_OT_export(_HairOp, bpy.types.Operator):
 
 
 CLASSES = (PERM_OT_add_hair, PERM_OT_measure_semantic, PERM_OT_update, PERM_OT_random, PERM_OT_reset, PERM_OT_transfer_curls,
-           PERM_OT_interpolate, PERM_OT_bake, PERM_OT_export)
+           PERM_OT_interpolate, PERM_OT_bake, PERM_OT_import_hair, PERM_OT_export)

@@ -183,7 +183,11 @@ def menu_add(self, context):
 
 
 def menu_export(self, context):
-    self.layout.operator("perm.export", text="Perm Hair (.data/.hair/.ply/.obj/.abc)")
+    self.layout.operator("perm.export", text="Perm Hair (.ply/.usda/.obj/.data/.hair/.bin/.npy/.npz/.abc)")
+
+
+def menu_import(self, context):
+    self.layout.operator("perm.import_hair", text="Hair Strands (.ply/.usda/.obj/.data/.hair/.bin/.npy/.npz)")
 
 
 CLASSES = (PermHairPreferences, PERM_PT_hair)

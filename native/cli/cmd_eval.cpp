@@ -32,7 +32,11 @@ void run_eval(EvalArgs& a) {
   // Cheap checks first: options, the output, then the files.
   train::check_eval_options(a.opt);
   if (!a.json.empty()) {
-    check_writable(a.json);
+    try {
+      check_writable(a.json);
+    } catch (const std::exception& e) {
+      throw std::runtime_error(std::string("--json ") + e.what());
+    }
   }
   model::PermModel m = model::PermModel::load(a.model);
   const Head head = Head::load(a.head);
