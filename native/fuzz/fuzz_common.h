@@ -24,11 +24,12 @@ inline bool bit_equal(const perm::Strands& a, const perm::Strands& b) {
 }
 
 // Parse `data` as `format`; if accepted, the strands must be valid and re-encode to the same strands.
-inline void fuzz_hair_format(const uint8_t* data, size_t size, perm::HairFormat format) {
+inline void fuzz_hair_format(const uint8_t* data, size_t size, perm::HairFormat format,
+                             const perm::ReadOptions& options = {}) {
   perm::HairAttributes attrs;
   perm::Strands s;
   try {
-    s = perm::parse_hair(data, size, format, "fuzz", &attrs);
+    s = perm::parse_hair(data, size, format, "fuzz", &attrs, options);
   } catch (const std::runtime_error&) {
     return;
   } catch (const std::invalid_argument&) {

@@ -26,7 +26,7 @@
 //          We keep x y z and drop the other four; we write them as zeros.
 //   .npy   a float32 (or float64, converted) C-order array of shape (#C, P, 3): #C strands of P points each, or
 //          (#P, 3) with ReadOptions::points_per_strand. NPY versions 1-3, either byte order, are read; we write
-//          version 1, '<f4' (what numpy.save writes). Ragged strands cannot be written (throws).
+//          version 1, '<f4' (what numpy.save writes). Ragged or 0-point strands cannot be written (throws).
 //   .npz   a ZIP of .npy members: we read "strands.npy", else the only (N, P, 3) member, stored or deflated;
 //          we write one stored member "strands.npy".
 //   .usda  USD text layer (.usd too, when it is text; crate .usd / .usdc are refused by name): every

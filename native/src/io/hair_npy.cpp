@@ -146,6 +146,9 @@ void npy_strand_shape(const NpyHeader& h, const std::string& name, const ReadOpt
   } else {
     fail(name, "array of shape (" + shape + "); expected (N, P, 3): N strands of P points");
   }
+  // Strands of no points take no bytes: nothing would bound their count by the file's size.
+  if (points == 0 && strands > 0)
+    fail(name, "array of shape (" + shape + ") holds " + std::to_string(strands) + " strands of no points");
   if (points != 0 && strands > uint64_t(std::numeric_limits<int32_t>::max()) / points)
     fail(name, "array of shape (" + shape + "): more than 2^31-1 points");
   if (strands > uint64_t(std::numeric_limits<int32_t>::max()) - 1)
@@ -194,6 +197,8 @@ Strands parse_npy(const uint8_t* data, size_t size, const std::string& name, con
 std::vector<uint8_t> encode_npy(const Strands& s) {
   const size_t c = s.num_strands();
   const size_t p = c ? s.strand_size(0) : 0;
+  if (c && p == 0)
+    throw std::invalid_argument(".npy writer: strands of 0 points cannot be an (N, P, 3) array (sanitize first)");
   for (size_t i = 1; i < c; ++i)
     if (s.strand_size(i) != p)
       throw std::invalid_argument(".npy writer: strand " + std::to_string(i) + " has " +

@@ -285,10 +285,12 @@ TEST(IoFormats, LosslessFormatsRoundTripBitExactly) {
   EXPECT_TRUE(bit_equal(decode(encode(r2, HairFormat::Usda), HairFormat::Usda), r2));
   for (HairFormat f : {HairFormat::Bin, HairFormat::Npy, HairFormat::Npz, HairFormat::Usda})
     EXPECT_EQ(decode(encode(perm::Strands(), f), f).num_strands(), 0u) << perm::hair_format_name(f) << " empty";
-  // N strands of 0 points are an (N, 0, 3) array.
+  // Strands of 0 points are not an array (and an (N, 0, 3) header is refused: no bytes would bound N).
   perm::Strands zeros;
   zeros.offsets = {0, 0, 0, 0};
-  EXPECT_TRUE(bit_equal(decode(encode(zeros, HairFormat::Npy), HairFormat::Npy), zeros));
+  EXPECT_TRUE(has(error_of([&] { encode(zeros, HairFormat::Npy); }), "strands of 0 points"));
+  EXPECT_TRUE(has(error_of([] { decode(npy_file(npy_dict("<f4", "(2000000000, 0, 3)"), {}), HairFormat::Npy); }),
+                  "holds 2000000000 strands of no points"));
 }
 
 TEST(IoFormats, EveryReaderReadsWhatEveryWriterWrote) {
