@@ -692,35 +692,49 @@ def _failure(style: Style, err) -> dict:
 
 
 def run_local(todo: list, job: dict, workers: int, retries: int, on_record, on_failure):
-    """todo on a pool of `workers` spawned processes. A worker process that dies breaks the pool: the pool is
-    rebuilt and the unfinished styles run again (each at most retries + 1 times)."""
+    """todo on a pool of `workers` spawned processes, one style in flight per process. A process that dies breaks
+    the pool: it is rebuilt and the styles that were in flight run again (each at most retries + 1 times)."""
+    import collections
     import concurrent.futures as cf
     import multiprocessing
     ctx = multiprocessing.get_context("spawn")  # no fork of a process holding OpenMP threads
     attempts = {s.name: 0 for s in todo}
-    pending = list(todo)
+    pending = collections.deque(todo)
+
+    def again_or_fail(s, err):
+        if attempts[s.name] <= retries:
+            pending.appendleft(s)
+        else:
+            on_failure(_failure(s, err))
+
     while pending:
         pool = cf.ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx)
+        inflight = {}
         try:
-            futures = {}
-            for s in pending:
-                attempts[s.name] += 1
-                futures[pool.submit(run_style, s, job)] = s
-            pending = []
-            for fut in cf.as_completed(futures):
-                s = futures[fut]
-                try:
-                    rec = fut.result()
-                except Exception as err:  # noqa: BLE001 - a style's failure is reported, the batch goes on
-                    if isinstance(err, cf.process.BrokenProcessPool):
-                        err = RuntimeError("its worker process died (%s)" % err)
-                    if attempts[s.name] <= retries:
-                        pending.append(s)
+            while pending or inflight:
+                while pending and len(inflight) < workers:
+                    s = pending.popleft()
+                    attempts[s.name] += 1
+                    inflight[pool.submit(run_style, s, job)] = s
+                finished, _ = cf.wait(inflight, return_when=cf.FIRST_COMPLETED)
+                broken = False
+                for fut in finished:
+                    s = inflight.pop(fut)
+                    try:
+                        rec = fut.result()
+                    except cf.process.BrokenProcessPool as err:
+                        broken = True
+                        again_or_fail(s, RuntimeError("its worker process died (%s)" % err))
+                    except Exception as err:  # noqa: BLE001 - a style's failure is reported, the batch goes on
+                        again_or_fail(s, err)
                     else:
-                        on_failure(_failure(s, err))
-                    continue
-                rec["attempts"] = attempts[s.name]
-                on_record(rec)
+                        rec["attempts"] = attempts[s.name]
+                        on_record(rec)
+                if broken:  # every style still in flight went down with the pool
+                    for s in inflight.values():
+                        again_or_fail(s, RuntimeError("a worker process of the pool died"))
+                    inflight.clear()
+                    break
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
             raise

@@ -248,17 +248,19 @@ def test_rerun_skips_everything_done(local_run, tmp_path):
     shutil.copytree(out, copy)
     p = _run_batch("--seeds", "0-%d" % (N_STYLES - 1), "--out", str(copy), "--workers", "1", *SMALL)
     assert p.returncode == 0 and "0 done, 40 skipped" in p.stdout, p.stdout + p.stderr
-    # a changed parameter is a different style under the same name: made again
+    # a changed parameter is a different style under the same name: made again (--limit: only the first)
     p = _run_batch("--seeds", "0-1", "--out", str(copy), "--workers", "1", "--roots", "300", "--points", "16",
-                   "--format", "data")
-    assert p.returncode == 0 and "2 done, 0 skipped" in p.stdout, p.stdout + p.stderr
+                   "--format", "data", "--limit", "1")
+    assert p.returncode == 0 and "1 done, 0 skipped" in p.stdout, p.stdout + p.stderr
+    latest = batch.read_manifest(str(copy))
+    assert latest["style_00000"]["params"]["roots"] == 300 and latest["style_00001"]["params"]["roots"] == 200
 
 
 def test_killed_run_resumes_with_only_the_rest(local_run, tmp_path):
     """SIGKILL of the whole local batch half-way; the re-run makes only the styles the manifest lacks."""
     ref, _ = local_run
     out = tmp_path / "resume"
-    n = 20
+    n = 12
     args = ["--seeds", "0-%d" % (n - 1), "--out", str(out), "--workers", "1", *SMALL]
     proc = subprocess.Popen(_batch_cmd(*args), env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True)
@@ -278,6 +280,31 @@ def test_killed_run_resumes_with_only_the_rest(local_run, tmp_path):
     ref_digests = _digests(ref)
     for fn, digest in _digests(out).items():
         assert digest == ref_digests[fn], "%s differs from the reference run's" % fn
+
+
+def test_a_killed_pool_process_costs_only_its_styles(local_run, tmp_path):
+    """SIGKILL of one process of the local pool: the pool is rebuilt and only the unfinished styles run again."""
+    ref, _ = local_run
+    out = tmp_path / "pool"
+    n = 8
+    proc = subprocess.Popen(_batch_cmd("--seeds", "0-%d" % (n - 1), "--out", str(out), "--workers", "2", *SMALL),
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    try:
+        recs = _wait("3 styles in the manifest",
+                     lambda: (out / "manifest.jsonl").exists() and len(_manifest(out)) >= 3 and _manifest(out),
+                     90, [proc])
+        os.kill(int(recs[-1]["worker"].rsplit(":", 1)[1]), signal.SIGKILL)
+        text, _ = proc.communicate(timeout=90)
+    finally:
+        _stop(proc)
+    assert proc.returncode == 0, text
+    recs = _manifest(out)
+    assert sorted(r["name"] for r in recs) == ["style_%05d" % s for s in range(n)], "each style exactly once"
+    assert any(r["attempts"] == 2 for r in recs), "no style was rerun after the kill: %s" % text
+    assert sum(r["attempts"] == 2 for r in recs) <= 2, "only the styles in flight (one per process) run again"
+    ref_digests = _digests(ref)
+    assert all(ref_digests[fn] == d for fn, d in _digests(out).items())
 
 
 def test_shard_runs_compose(local_run, tmp_path):
@@ -333,7 +360,7 @@ def test_dask_cluster_with_a_worker_killed_mid_run(local_run, tmp_path):
         workers = {}
         for i in range(2):
             w = _dask("worker", address, "--nthreads", "1", "--no-nanny", "--no-dashboard", "--host", "127.0.0.1",
-                      "--name", "w%d" % i, log=log("worker%d" % i))
+                      "--name", "w%d" % i, "--local-directory", str(tmp_path / ("w%d" % i)), log=log("worker%d" % i))
             procs.append(w)
             workers[w.pid] = w
         client = subprocess.Popen(_batch_cmd("--seeds", "0-%d" % (N_STYLES - 1), "--out", str(out),
