@@ -23,7 +23,8 @@ Spec (JSON; paths relative to the spec's folder; every key optional except out a
     points       points per strand, 4..100 (32)                             beta_rule   true (as the add-on)
     format       "ply" | "data" | "hair" | "obj" (ply)
     outputs      any of "hair", "params", "blend", "render" (["hair", "params"])
-    render       {"samples": 16, "size": 512}        blender   {"executable": "blender", "timeout_s": 900}
+    render       {"samples": 16, "size": 512}
+    blender      {"executable": "blender", "timeout_s": 900, "threads": 0 (Cycles threads; 0: all cores)}
     model        model file ('' : the shipped one)   head      head folder ('' : assets/head)
     kernels      "auto" or a kernel set (perm.system_info()['kernel_isas']) every worker uses
 Exit status: 0 when every style is done, 1 when any failed (each is named), 2 for a bad spec or arguments,
@@ -93,6 +94,7 @@ class Spec:
     render_size: int = 512
     blender: str = "blender"
     blender_timeout_s: float = 900.0
+    blender_threads: int = 0  # Cycles threads (Blender's -t; 0: all cores)
     model: str = ""           # absolute path; '' = the shipped model
     head: str = ""            # absolute folder; '' = assets/head
     kernels: str = "auto"
@@ -148,13 +150,16 @@ class Spec:
         blender = d.get("blender", {})
         if isinstance(blender, str):
             blender = {"executable": blender}
-        if not isinstance(blender, dict) or set(blender) - {"executable", "timeout_s"}:
-            raise SpecError("spec: blender: expected {\"executable\": PATH, \"timeout_s\": S}, got %r" % (blender,))
+        if not isinstance(blender, dict) or set(blender) - {"executable", "timeout_s", "threads"}:
+            raise SpecError("spec: blender: expected {\"executable\": PATH, \"timeout_s\": S, \"threads\": N}, "
+                            "got %r" % (blender,))
         if "executable" in blender:
             exe = blender["executable"]
             fields["blender"] = path("blender.executable", exe) if os.sep in str(exe) else str(exe)
         if "timeout_s" in blender:
             fields["blender_timeout_s"] = _number("blender.timeout_s", blender["timeout_s"], 1.0, 1e6)
+        if "threads" in blender:
+            fields["blender_threads"] = _integer("blender.threads", blender["threads"], 0, 1024)
         for key in ("model", "head"):
             if key in d:
                 fields[key] = path(key, d[key])
@@ -458,6 +463,22 @@ _worker_lock = threading.Lock()
 _worker_cache: dict = {}
 
 
+def _undo_malloc_trim():
+    """Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also fixes glibc's mmap threshold at
+    128 KiB: every large temporary of the model is then a fresh mmap, and a style took 1.8x as long here. Keep
+    buffers up to 64 MiB on the heap again (the memory still goes back to the OS above 64 MiB free)."""
+    if not os.environ.get("MALLOC_TRIM_THRESHOLD_") or not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        libc.mallopt(m_mmap_threshold, 64 << 20)
+        libc.mallopt(m_trim_threshold, 64 << 20)
+    except (OSError, AttributeError):
+        pass
+
+
 def _worker_state(job):
     """(model, head, roots cache, load seconds): loaded once per worker process and (model, head, kernels)."""
     import perm
@@ -466,6 +487,7 @@ def _worker_state(job):
         state = _worker_cache.get(key)
         if state is None:
             t0 = time.perf_counter()
+            _undo_malloc_trim()
             if job["kernels"] != "auto":
                 perm.set_kernel_isa(job["kernels"])
             head_dir = job["head"] or None
@@ -563,7 +585,8 @@ def _blender_outputs(style: Style, job: dict, hair) -> dict:
     out = job["out"]
     tmp = tempfile.mkdtemp(prefix=".%s.blender-" % style.name, dir=out)
     try:
-        cmd = [job["blender"], "-b", "--factory-startup", "--python-exit-code", "1", "-P", job["addon_batch"], "--",
+        cmd = [job["blender"], "-b", "--factory-startup", "--python-exit-code", "1", "-t", str(job["blender_threads"]),
+               "-P", job["addon_batch"], "--",
                "--seeds", str(style.seed), "--out", tmp, "--roots", str(style.roots), "--points", str(style.points),
                "--format", job["format"], "--truncation", repr(style.truncation), "--model", job["model"]]
         if "render" in job["outputs"]:
@@ -819,7 +842,8 @@ def _job(spec: Spec) -> dict:
     return {"out": spec.out, "model": os.path.abspath(model), "model_sha256": sha256_file(model),
             "head": spec.head, "format": spec.format, "outputs": list(spec.outputs), "kernels": spec.kernels,
             "render_samples": spec.render_samples, "render_size": spec.render_size, "blender": spec.blender,
-            "blender_timeout_s": spec.blender_timeout_s, "addon_batch": addon_batch}
+            "blender_timeout_s": spec.blender_timeout_s, "blender_threads": spec.blender_threads,
+            "addon_batch": addon_batch}
 
 
 def run(spec: Spec, scheduler: str = "", workers: int = 0, retries: int = 2, shard_of=None, limit: int = 0,
