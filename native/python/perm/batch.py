@@ -493,7 +493,9 @@ def _worker_state(job):
             head_dir = job["head"] or None
             model = perm.Model.load(job["model"], head_dir=head_dir)
             model.sample_theta(0, truncation=1.0)  # the first draw builds the model's lazy state (~3 s): here, once
+            from perm import params as perm_params
             state = {"model": model, "head": perm.default_head(head_dir), "roots": {},
+                     "model_id": perm_params.model_identity(model, job["model"]),  # hashes the file: once
                      "load_s": time.perf_counter() - t0, "lock": threading.Lock()}
             _worker_cache[key] = state
             return state, state["load_s"]
@@ -552,9 +554,9 @@ def run_style(style: Style, job: dict) -> dict:
         files["hair"] = {"file": os.path.basename(path), "sha256": hashlib.sha256(data).hexdigest(),
                          "bytes": len(data)}
     if "params" in job["outputs"]:
-        p = perm_params.from_model(model, theta, beta, model_path=job["model"], theta_seed=style.seed,
-                                   beta_seed=style.beta_seed, root_seed=style.root_seed,
-                                   truncation=style.truncation)
+        p = perm_params.Params(theta=theta, beta=beta, config=str(model.name), model=job["model"],
+                               model_id=dict(state["model_id"]), theta_seed=style.seed, beta_seed=style.beta_seed,
+                               root_seed=style.root_seed, truncation=style.truncation)
         p.extra.update(style=style.name, roots_count=style.roots, points=style.points, beta_rule=style.beta_rule,
                        report={k: (v if isinstance(v, (int, float, str, bool)) else str(v))
                                for k, v in dict(report).items()})
