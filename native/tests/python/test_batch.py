@@ -338,7 +338,10 @@ def _dask(*args, log):
 
 
 def test_dask_cluster_with_a_worker_killed_mid_run(local_run, tmp_path):
-    pytest.importorskip("distributed")
+    try:
+        import distributed  # noqa: F401
+    except ImportError:
+        pytest.fail("Dask is missing: install python3-distributed (bash native/scripts/install_deps.sh --tests)")
     ref, _ = local_run
     out = tmp_path / "dask"
     sched_file = tmp_path / "scheduler.json"
