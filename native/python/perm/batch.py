@@ -431,11 +431,19 @@ def read_manifest(out_dir: str) -> dict:
 
 
 class Manifest:
-    """Appends one JSON line per finished style, flushed and synced (one writer per file: the client)."""
+    """Appends one JSON line per finished style, flushed and synced. One writer per file (the client), held by
+    an exclusive lock: a second run on the same folder and shard is refused instead of making the same styles."""
 
     def __init__(self, path):
+        import fcntl
         self.path = path
         self._f = open(path, "a", encoding="utf-8")
+        try:
+            fcntl.flock(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._f.close()
+            raise SpecError("%s is being written by another perm batch run (wait for it, or give this one another "
+                            "--out or --shard)" % path) from None
 
     def append(self, record: dict):
         self._f.write(json.dumps(record, sort_keys=True) + "\n")
@@ -861,17 +869,20 @@ def run(spec: Spec, scheduler: str = "", workers: int = 0, retries: int = 2, sha
         if not os.path.isfile(job["addon_batch"]):
             raise SpecError("blend/render outputs need the add-on's batch script (addon/perm_hair/batch.py beside "
                             "assets/), not found at %r" % job["addon_batch"])
-    records = read_manifest(spec.out)
+    manifest = Manifest(os.path.join(spec.out, manifest_name(shard_of)))  # locked before it is read
+    try:
+        records = read_manifest(spec.out)
+        write_atomic(os.path.join(spec.out, "spec.json"),
+                     (json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n").encode())
+    except BaseException:
+        manifest.close()
+        raise
     todo = [s for s in styles if not is_done(records.get(s.name), s, job)]
     skipped = len(styles) - len(todo)
     if limit:
         todo = todo[:limit]
-    write_atomic(os.path.join(spec.out, "spec.json"),
-                 (json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n").encode())
-    manifest = Manifest(os.path.join(spec.out, manifest_name(shard_of)))
     summary = {"total": len(styles), "done": 0, "skipped": skipped, "failed": [], "retried": [],
-               "manifest": manifest.path, "workers": set(),
-               "kernel_isas": set()}
+               "manifest": manifest.path, "workers": set(), "kernel_isas": set()}
     progress = Progress(skipped + len(todo), skipped, progress_stream)
     where = ("shard %d/%d, " % shard_of) if shard_of else ""
     log("batch: %s%d styles, %d already done, %d to make -> %s" % (where, len(styles), skipped, len(todo), spec.out))

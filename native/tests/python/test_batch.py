@@ -205,6 +205,16 @@ def test_manifest_ignores_a_torn_last_line(tmp_path):
     assert list(batch.read_manifest(str(tmp_path))) == ["style_00001"]
 
 
+def test_a_second_run_on_the_same_manifest_is_refused(tmp_path):
+    first = batch.Manifest(str(tmp_path / "manifest.jsonl"))
+    try:
+        with pytest.raises(batch.SpecError, match="being written by another perm batch run"):
+            batch.Manifest(str(tmp_path / "manifest.jsonl"))
+    finally:
+        first.close()
+    batch.Manifest(str(tmp_path / "manifest.jsonl")).close()  # free again once the first run ends
+
+
 # ---- runs ----
 def test_local_run_writes_every_style_once(local_run):
     out, p = local_run
