@@ -330,6 +330,15 @@ def test_shard_runs_compose(local_run, tmp_path):
     assert all(ref_digests[fn] == d for fn, d in _digests(out).items())
 
 
+def test_kernels_pins_the_kernel_set_of_every_worker(tmp_path):
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps({"out": "o", "seeds": [5], "roots": 200, "points": 16, "kernels": "x86-64-v2"}))
+    p = _run_batch(str(spec), "--workers", "1")
+    assert p.returncode == 0, p.stdout + p.stderr
+    (rec,) = _manifest(tmp_path / "o")
+    assert rec["kernel_isa"] == "x86-64-v2", rec
+
+
 def test_a_failing_style_is_named_and_the_exit_status_is_1(tmp_path):
     """A spec that names a model file the workers cannot read: every style fails with the reason, exit 1."""
     bad = tmp_path / "bad.safetensors"
