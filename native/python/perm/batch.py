@@ -23,7 +23,8 @@ Spec (JSON; paths relative to the spec's folder; every key optional except out a
     points       points per strand, 4..100 (32)                             beta_rule   true (as the add-on)
     format       "ply" | "data" | "hair" | "obj" (ply)
     outputs      any of "hair", "params", "blend", "render" (["hair", "params"])
-    render       {"samples": 16, "size": 512}        blender   {"executable": "blender", "timeout_s": 900}
+    render       {"samples": 16, "size": 512}
+    blender      {"executable": "blender", "timeout_s": 900, "threads": 0 (Cycles threads; 0: all cores)}
     model        model file ('' : the shipped one)   head      head folder ('' : assets/head)
     kernels      "auto" or a kernel set (perm.system_info()['kernel_isas']) every worker uses
 Exit status: 0 when every style is done, 1 when any failed (each is named), 2 for a bad spec or arguments,
@@ -93,6 +94,7 @@ class Spec:
     render_size: int = 512
     blender: str = "blender"
     blender_timeout_s: float = 900.0
+    blender_threads: int = 0  # Cycles threads (Blender's -t; 0: all cores)
     model: str = ""           # absolute path; '' = the shipped model
     head: str = ""            # absolute folder; '' = assets/head
     kernels: str = "auto"
@@ -148,13 +150,16 @@ class Spec:
         blender = d.get("blender", {})
         if isinstance(blender, str):
             blender = {"executable": blender}
-        if not isinstance(blender, dict) or set(blender) - {"executable", "timeout_s"}:
-            raise SpecError("spec: blender: expected {\"executable\": PATH, \"timeout_s\": S}, got %r" % (blender,))
+        if not isinstance(blender, dict) or set(blender) - {"executable", "timeout_s", "threads"}:
+            raise SpecError("spec: blender: expected {\"executable\": PATH, \"timeout_s\": S, \"threads\": N}, "
+                            "got %r" % (blender,))
         if "executable" in blender:
             exe = blender["executable"]
             fields["blender"] = path("blender.executable", exe) if os.sep in str(exe) else str(exe)
         if "timeout_s" in blender:
             fields["blender_timeout_s"] = _number("blender.timeout_s", blender["timeout_s"], 1.0, 1e6)
+        if "threads" in blender:
+            fields["blender_threads"] = _integer("blender.threads", blender["threads"], 0, 1024)
         for key in ("model", "head"):
             if key in d:
                 fields[key] = path(key, d[key])
@@ -426,11 +431,19 @@ def read_manifest(out_dir: str) -> dict:
 
 
 class Manifest:
-    """Appends one JSON line per finished style, flushed and synced (one writer per file: the client)."""
+    """Appends one JSON line per finished style, flushed and synced. One writer per file (the client), held by
+    an exclusive lock: a second run on the same folder and shard is refused instead of making the same styles."""
 
     def __init__(self, path):
+        import fcntl
         self.path = path
         self._f = open(path, "a", encoding="utf-8")
+        try:
+            fcntl.flock(self._f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._f.close()
+            raise SpecError("%s is being written by another perm batch run (wait for it, or give this one another "
+                            "--out or --shard)" % path) from None
 
     def append(self, record: dict):
         self._f.write(json.dumps(record, sort_keys=True) + "\n")
@@ -458,6 +471,22 @@ _worker_lock = threading.Lock()
 _worker_cache: dict = {}
 
 
+def _undo_malloc_trim():
+    """Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which also fixes glibc's mmap threshold at
+    128 KiB: every large temporary of the model is then a fresh mmap, and a style took 1.8x as long here. Keep
+    buffers up to 64 MiB on the heap again (the memory still goes back to the OS above 64 MiB free)."""
+    if not os.environ.get("MALLOC_TRIM_THRESHOLD_") or not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        libc = ctypes.CDLL("libc.so.6")
+        m_trim_threshold, m_mmap_threshold = -1, -3
+        libc.mallopt(m_mmap_threshold, 64 << 20)
+        libc.mallopt(m_trim_threshold, 64 << 20)
+    except (OSError, AttributeError):
+        pass
+
+
 def _worker_state(job):
     """(model, head, roots cache, load seconds): loaded once per worker process and (model, head, kernels)."""
     import perm
@@ -466,12 +495,15 @@ def _worker_state(job):
         state = _worker_cache.get(key)
         if state is None:
             t0 = time.perf_counter()
+            _undo_malloc_trim()
             if job["kernels"] != "auto":
                 perm.set_kernel_isa(job["kernels"])
             head_dir = job["head"] or None
             model = perm.Model.load(job["model"], head_dir=head_dir)
             model.sample_theta(0, truncation=1.0)  # the first draw builds the model's lazy state (~3 s): here, once
+            from perm import params as perm_params
             state = {"model": model, "head": perm.default_head(head_dir), "roots": {},
+                     "model_id": perm_params.model_identity(model, job["model"]),  # hashes the file: once
                      "load_s": time.perf_counter() - t0, "lock": threading.Lock()}
             _worker_cache[key] = state
             return state, state["load_s"]
@@ -530,9 +562,9 @@ def run_style(style: Style, job: dict) -> dict:
         files["hair"] = {"file": os.path.basename(path), "sha256": hashlib.sha256(data).hexdigest(),
                          "bytes": len(data)}
     if "params" in job["outputs"]:
-        p = perm_params.from_model(model, theta, beta, model_path=job["model"], theta_seed=style.seed,
-                                   beta_seed=style.beta_seed, root_seed=style.root_seed,
-                                   truncation=style.truncation)
+        p = perm_params.Params(theta=theta, beta=beta, config=str(model.name), model=job["model"],
+                               model_id=dict(state["model_id"]), theta_seed=style.seed, beta_seed=style.beta_seed,
+                               root_seed=style.root_seed, truncation=style.truncation)
         p.extra.update(style=style.name, roots_count=style.roots, points=style.points, beta_rule=style.beta_rule,
                        report={k: (v if isinstance(v, (int, float, str, bool)) else str(v))
                                for k, v in dict(report).items()})
@@ -563,7 +595,8 @@ def _blender_outputs(style: Style, job: dict, hair) -> dict:
     out = job["out"]
     tmp = tempfile.mkdtemp(prefix=".%s.blender-" % style.name, dir=out)
     try:
-        cmd = [job["blender"], "-b", "--factory-startup", "--python-exit-code", "1", "-P", job["addon_batch"], "--",
+        cmd = [job["blender"], "-b", "--factory-startup", "--python-exit-code", "1", "-t", str(job["blender_threads"]),
+               "-P", job["addon_batch"], "--",
                "--seeds", str(style.seed), "--out", tmp, "--roots", str(style.roots), "--points", str(style.points),
                "--format", job["format"], "--truncation", repr(style.truncation), "--model", job["model"]]
         if "render" in job["outputs"]:
@@ -692,35 +725,49 @@ def _failure(style: Style, err) -> dict:
 
 
 def run_local(todo: list, job: dict, workers: int, retries: int, on_record, on_failure):
-    """todo on a pool of `workers` spawned processes. A worker process that dies breaks the pool: the pool is
-    rebuilt and the unfinished styles run again (each at most retries + 1 times)."""
+    """todo on a pool of `workers` spawned processes, one style in flight per process. A process that dies breaks
+    the pool: it is rebuilt and the styles that were in flight run again (each at most retries + 1 times)."""
+    import collections
     import concurrent.futures as cf
     import multiprocessing
     ctx = multiprocessing.get_context("spawn")  # no fork of a process holding OpenMP threads
     attempts = {s.name: 0 for s in todo}
-    pending = list(todo)
+    pending = collections.deque(todo)
+
+    def again_or_fail(s, err):
+        if attempts[s.name] <= retries:
+            pending.appendleft(s)
+        else:
+            on_failure(_failure(s, err))
+
     while pending:
         pool = cf.ProcessPoolExecutor(max_workers=max(1, min(workers, len(pending))), mp_context=ctx)
+        inflight = {}
         try:
-            futures = {}
-            for s in pending:
-                attempts[s.name] += 1
-                futures[pool.submit(run_style, s, job)] = s
-            pending = []
-            for fut in cf.as_completed(futures):
-                s = futures[fut]
-                try:
-                    rec = fut.result()
-                except Exception as err:  # noqa: BLE001 - a style's failure is reported, the batch goes on
-                    if isinstance(err, cf.process.BrokenProcessPool):
-                        err = RuntimeError("its worker process died (%s)" % err)
-                    if attempts[s.name] <= retries:
-                        pending.append(s)
+            while pending or inflight:
+                while pending and len(inflight) < workers:
+                    s = pending.popleft()
+                    attempts[s.name] += 1
+                    inflight[pool.submit(run_style, s, job)] = s
+                finished, _ = cf.wait(inflight, return_when=cf.FIRST_COMPLETED)
+                broken = False
+                for fut in finished:
+                    s = inflight.pop(fut)
+                    try:
+                        rec = fut.result()
+                    except cf.process.BrokenProcessPool as err:
+                        broken = True
+                        again_or_fail(s, RuntimeError("its worker process died (%s)" % err))
+                    except Exception as err:  # noqa: BLE001 - a style's failure is reported, the batch goes on
+                        again_or_fail(s, err)
                     else:
-                        on_failure(_failure(s, err))
-                    continue
-                rec["attempts"] = attempts[s.name]
-                on_record(rec)
+                        rec["attempts"] = attempts[s.name]
+                        on_record(rec)
+                if broken:  # every style still in flight went down with the pool
+                    for s in inflight.values():
+                        again_or_fail(s, RuntimeError("a worker process of the pool died"))
+                    inflight.clear()
+                    break
         except BaseException:
             pool.shutdown(wait=False, cancel_futures=True)
             raise
@@ -805,7 +852,8 @@ def _job(spec: Spec) -> dict:
     return {"out": spec.out, "model": os.path.abspath(model), "model_sha256": sha256_file(model),
             "head": spec.head, "format": spec.format, "outputs": list(spec.outputs), "kernels": spec.kernels,
             "render_samples": spec.render_samples, "render_size": spec.render_size, "blender": spec.blender,
-            "blender_timeout_s": spec.blender_timeout_s, "addon_batch": addon_batch}
+            "blender_timeout_s": spec.blender_timeout_s, "blender_threads": spec.blender_threads,
+            "addon_batch": addon_batch}
 
 
 def run(spec: Spec, scheduler: str = "", workers: int = 0, retries: int = 2, shard_of=None, limit: int = 0,
@@ -821,17 +869,20 @@ def run(spec: Spec, scheduler: str = "", workers: int = 0, retries: int = 2, sha
         if not os.path.isfile(job["addon_batch"]):
             raise SpecError("blend/render outputs need the add-on's batch script (addon/perm_hair/batch.py beside "
                             "assets/), not found at %r" % job["addon_batch"])
-    records = read_manifest(spec.out)
+    manifest = Manifest(os.path.join(spec.out, manifest_name(shard_of)))  # locked before it is read
+    try:
+        records = read_manifest(spec.out)
+        write_atomic(os.path.join(spec.out, "spec.json"),
+                     (json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n").encode())
+    except BaseException:
+        manifest.close()
+        raise
     todo = [s for s in styles if not is_done(records.get(s.name), s, job)]
     skipped = len(styles) - len(todo)
     if limit:
         todo = todo[:limit]
-    write_atomic(os.path.join(spec.out, "spec.json"),
-                 (json.dumps(spec.to_dict(), indent=1, sort_keys=True) + "\n").encode())
-    manifest = Manifest(os.path.join(spec.out, manifest_name(shard_of)))
     summary = {"total": len(styles), "done": 0, "skipped": skipped, "failed": [], "retried": [],
-               "manifest": manifest.path, "workers": set(),
-               "kernel_isas": set()}
+               "manifest": manifest.path, "workers": set(), "kernel_isas": set()}
     progress = Progress(skipped + len(todo), skipped, progress_stream)
     where = ("shard %d/%d, " % shard_of) if shard_of else ""
     log("batch: %s%d styles, %d already done, %d to make -> %s" % (where, len(styles), skipped, len(todo), spec.out))
