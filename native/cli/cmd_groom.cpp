@@ -97,9 +97,7 @@ void register_groom_commands(CLI::App& app) {
     c->callback([o] {
       groom::Style style;
       if (!o->style_json.empty()) {
-        std::ifstream f(o->style_json);
-        if (!f) throw std::runtime_error("cannot read " + o->style_json);
-        style = groom::style_from_json(std::string(std::istreambuf_iterator<char>(f), {}));
+        style = groom::style_from_json(read_file(o->style_json, size_t(1) << 20, "style JSON"));
       } else {
         style = pick_style(o->seed, o->family);
       }

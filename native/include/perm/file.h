@@ -41,6 +41,11 @@ class AtomicFile {
   int fd_ = -1;
 };
 
+// The whole content of `path`, at most `max_bytes` long. Refuses, naming `what` and the path, before reading
+// or allocating anything: a directory, anything but a regular file (a FIFO would block, /dev/zero never ends),
+// a file larger than max_bytes. Opened non-blocking, so a FIFO never hangs the caller.
+std::string read_file(const std::string& path, size_t max_bytes, const std::string& what);
+
 // Throws std::runtime_error unless `path` can be written: its directory exists and is writable, and `path`
 // is not a directory. Commands call it before long work so that a bad --out fails at once, not after it.
 void check_writable(const std::string& path);

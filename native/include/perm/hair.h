@@ -31,6 +31,8 @@ Strands sanitize(const Strands& in, float min_length = 0.0f, SanitizeReport* rep
 
 // Arc-length resampling of every strand to exactly n points (n >= 2), root kept as point 0 and tip as
 // point n-1. Input strands must have >= 2 points and positive length (see sanitize()); throws otherwise.
+// n <= kMaxResamplePoints (a strand of 0.5 m at 0.05 mm spacing), and c * n < 2^31.
+constexpr size_t kMaxResamplePoints = 10000;
 Strands resample(const Strands& in, size_t n = 100);
 // One polyline of m >= 2 points p [m*3] resampled by arc length to n >= 2 points q [n*3] (root and tip exact).
 // false (q untouched) when its length is zero or not finite.

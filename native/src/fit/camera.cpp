@@ -15,10 +15,12 @@ namespace {
 
 constexpr float kPi = 3.14159265358979f;
 
+// As images (perm/image.h's PNG reader): at most 8192 per side and 40 Mpx in all; a render or fit at more runs
+// out of memory in the conditions and the rasteriser's buffers.
 void check_size(int w, int h, const std::string& what) {
-  if (w < 1 || w > 16384 || h < 1 || h > 16384)
+  if (w < 1 || w > 8192 || h < 1 || h > 8192 || int64_t(w) * h > 40000000)
     throw std::invalid_argument(what + ": image size " + std::to_string(w) + "x" + std::to_string(h) +
-                                ": expected width and height in [1, 16384]");
+                                ": expected width and height in [1, 8192] and at most 40 Mpx in all");
 }
 
 void normalize(float v[3]) {
@@ -290,11 +292,7 @@ std::string camera_to_json(const Camera& c) {
 }
 
 Camera read_camera(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) throw std::runtime_error(path + ": cannot open camera file");
-  std::stringstream ss;
-  ss << f.rdbuf();
-  return camera_from_json(ss.str(), path);
+  return camera_from_json(read_file(path, size_t(1) << 20, "camera file"), path);
 }
 
 void write_camera(const std::string& path, const Camera& camera) {

@@ -1,5 +1,6 @@
 // Image targets, the combined image loss and the point-fitting loop.
 #include "perm/fit/image_fit.h"
+#include "perm/file.h"
 
 #include <algorithm>
 #include <cmath>
@@ -11,18 +12,15 @@
 namespace perm::fit {
 
 Image read_image(const std::string& path) {
-  std::ifstream f(path, std::ios::binary);
-  if (!f) throw std::runtime_error(path + ": cannot open image");
-  unsigned char magic[8] = {0};
-  f.read(reinterpret_cast<char*>(magic), 8);
-  const std::streamsize got = f.gcount();
+  const std::string bytes = read_file(path, size_t(512) << 20, "image");
+  const auto* magic = reinterpret_cast<const unsigned char*>(bytes.data());
+  const size_t got = bytes.size();
   if (got >= 3 && magic[0] == 0xFF && magic[1] == 0xD8 && magic[2] == 0xFF)
     throw std::runtime_error(path + ": JPEG images are not supported by this build; convert it to PNG "
                              "(e.g. `convert in.jpg out.png`)");
   if (got < 8 || !(magic[0] == 0x89 && magic[1] == 'P' && magic[2] == 'N' && magic[3] == 'G'))
     throw std::runtime_error(path + ": not a PNG image (expected the PNG signature)");
-  f.close();
-  return read_png(path);
+  return decode_png(magic, got, path);
 }
 
 std::vector<float> hair_mask(const Image& image, const Image* mask, const std::string& iname,

@@ -2,6 +2,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <limits>
 #include <sstream>
 #include <stdexcept>
@@ -110,8 +111,14 @@ bool resample_polyline(const float* p, size_t m, size_t n, float* q) {
 
 Strands resample(const Strands& in, size_t n) {
   if (n < 2) throw std::invalid_argument("resample: need at least 2 points per strand, got " + std::to_string(n));
+  if (n > kMaxResamplePoints)
+    throw std::invalid_argument("resample: " + std::to_string(n) + " points per strand; at most " +
+                                std::to_string(kMaxResamplePoints));
   in.validate("resample input");
   const size_t c = in.num_strands();
+  if (c > 0 && n > size_t(INT32_MAX) / c)  // Strands offsets are int32
+    throw std::invalid_argument("resample: " + std::to_string(c) + " strands x " + std::to_string(n) +
+                                " points is more than 2^31 - 1 points");
   Strands out = Strands::uniform(c, n);
   std::string error;
 #pragma omp parallel for schedule(dynamic, 256)

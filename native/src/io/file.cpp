@@ -2,6 +2,7 @@
 #include "perm/file.h"
 
 #include <cerrno>
+#include <cstdint>
 #include <cstring>
 #include <stdexcept>
 #include <string>
@@ -120,6 +121,42 @@ void write_file_atomic(const std::string& path, const void* data, size_t size) {
   AtomicFile f(path);
   f.write(data, size);
   f.commit();
+}
+
+std::string read_file(const std::string& path, size_t max_bytes, const std::string& what) {
+  const int fd = ::open(path.c_str(), O_RDONLY | O_NONBLOCK | O_CLOEXEC);
+  if (fd < 0) {
+    const int err = errno;
+    throw std::runtime_error(path + ": cannot open the " + what + " (" + std::strerror(err) + ")");
+  }
+  struct stat st {};
+  if (::fstat(fd, &st) != 0 || !S_ISREG(st.st_mode)) {
+    const bool dir = S_ISDIR(st.st_mode);
+    ::close(fd);
+    throw std::runtime_error(path + ": the " + what + " is " +
+                             (dir ? "a directory" : "not a regular file (a pipe, device or socket)"));
+  }
+  if (uint64_t(st.st_size) > max_bytes) {
+    ::close(fd);
+    throw std::runtime_error(path + ": the " + what + " is " + std::to_string(st.st_size) + " bytes; at most " +
+                             std::to_string(max_bytes) + " are read");
+  }
+  std::string out(size_t(st.st_size), '\0');
+  size_t got = 0;
+  while (got < out.size()) {
+    const ssize_t n = ::read(fd, &out[got], out.size() - got);
+    if (n < 0 && errno == EINTR) continue;
+    if (n < 0) {
+      const int err = errno;
+      ::close(fd);
+      throw std::runtime_error(path + ": read error in the " + what + " (" + std::strerror(err) + ")");
+    }
+    if (n == 0) break;  // the file shrank while we read
+    got += size_t(n);
+  }
+  ::close(fd);
+  out.resize(got);
+  return out;
 }
 
 void check_writable(const std::string& path) {

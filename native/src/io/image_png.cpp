@@ -19,7 +19,8 @@ namespace perm {
 namespace {
 
 constexpr png_uint_32 kMaxSide = 1u << 15;          // 32768 px per side
-constexpr size_t kMaxPixels = size_t(1) << 26;      // 64 Mpx in all
+constexpr size_t kMaxPixels = 40000000;             // 40 Mpx in all (an 8K photo is 33): past it, fits and
+                                                     // renders at that size run out of memory
 
 struct PngContext {
   const uint8_t* data = nullptr;  // input bytes (decode)
@@ -70,7 +71,11 @@ bool decode_into(PngContext* ctx, Image* image, std::vector<png_bytep>* row_ptrs
   png_read_info(png, info);
   const png_uint_32 w = png_get_image_width(png, info), h = png_get_image_height(png, info);
   const int color = png_get_color_type(png, info), depth = png_get_bit_depth(png, info);
-  if (size_t(w) * size_t(h) > kMaxPixels) png_error(png, "image too large");
+  if (size_t(w) * size_t(h) > kMaxPixels) {
+    std::snprintf(ctx->error, sizeof ctx->error, "%ux%u pixels: more than the 40 Mpx this reader takes (scale it down)",
+                  unsigned(w), unsigned(h));
+    png_longjmp(png, 1);
+  }
   // Normalise to 8-bit grey / grey+alpha / RGB / RGBA.
   if (color == PNG_COLOR_TYPE_PALETTE) png_set_palette_to_rgb(png);
   if (color == PNG_COLOR_TYPE_GRAY && depth < 8) png_set_expand_gray_1_2_4_to_8(png);
@@ -137,10 +142,8 @@ Image decode_png(const uint8_t* data, size_t size, const std::string& name) {
 }
 
 Image read_png(const std::string& path) {
-  std::ifstream in(path, std::ios::binary);
-  if (!in) throw std::runtime_error(path + ": cannot open PNG file for reading");
-  std::vector<uint8_t> bytes((std::istreambuf_iterator<char>(in)), std::istreambuf_iterator<char>());
-  return decode_png(bytes.data(), bytes.size(), path);
+  const std::string bytes = read_file(path, size_t(512) << 20, "PNG file");
+  return decode_png(reinterpret_cast<const uint8_t*>(bytes.data()), bytes.size(), path);
 }
 
 void write_png(const std::string& path, const Image& image) {

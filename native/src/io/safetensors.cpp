@@ -253,15 +253,9 @@ TensorFile parse_safetensors(const uint8_t* bytes, size_t size, const std::strin
 }
 
 TensorFile read_safetensors(const std::string& path) {
-  std::ifstream in(path, std::ios::binary | std::ios::ate);
-  if (!in) throw std::runtime_error(path + ": cannot open for reading");
-  const std::streamoff end = in.tellg();
-  if (end < 0) throw std::runtime_error(path + ": cannot determine the file size");
-  std::vector<uint8_t> bytes(static_cast<size_t>(end));
-  in.seekg(0);
-  if (!bytes.empty() && !in.read(reinterpret_cast<char*>(bytes.data()), std::streamsize(bytes.size())))
-    throw std::runtime_error(path + ": read error");
-  return parse_safetensors(bytes.data(), bytes.size(), path);
+  // A regular file only (a directory used to reach tellg and bad_alloc); 64 GiB is past any model we know.
+  const std::string bytes = read_file(path, size_t(64) << 30, "safetensors file");
+  return parse_safetensors(reinterpret_cast<const uint8_t*>(bytes.data()), bytes.size(), path);
 }
 
 std::vector<uint8_t> serialize_safetensors(const TensorFile& file) {

@@ -50,8 +50,19 @@ nn::Tensor PermModel::beta_avg() const {
   return to_wplus(encoder_->w_avg, cfg_.beta_ws(), cfg_.residual.w_dim, "beta_avg");
 }
 
+namespace {
+// StyleGAN's truncation: psi 1 samples the prior, 0 its mean; past +-2 the latents leave everything the
+// networks were trained on and the hair is noise, so such values are input errors, not styles.
+constexpr float kMaxTruncation = 2.0f;
+void check_psi(const char* what, float psi) {
+  if (!std::isfinite(psi) || std::fabs(psi) > kMaxTruncation)
+    throw std::invalid_argument(std::string(what) + ": truncation psi must be in [-2, 2], got " +
+                                std::to_string(psi));
+}
+}  // namespace
+
 nn::Tensor PermModel::sample_theta(uint64_t seed, float psi) {
-  if (!std::isfinite(psi)) throw std::invalid_argument("sample_theta: truncation psi must be finite");
+  check_psi("sample_theta", psi);
   nn::Rng rng(splitmix(seed ^ kThetaStream));
   int centre = -1;  // kernel priors: the centre of the last draw
   nn::Tensor theta = draw_theta(rng, psi, &centre);
@@ -176,7 +187,7 @@ std::pair<nn::Tensor, nn::Tensor> PermModel::sample(uint64_t seed, float psi, bo
   if (seed > 0xffffffffull) throw std::invalid_argument("sample: shared_draw seeds must be in [0, 2^32) (numpy)");
   if (cfg_.guide.z_dim != cfg_.residual.w_dim)
     throw std::invalid_argument("sample: shared_draw needs z_dim == the residual w_dim");
-  if (!std::isfinite(psi)) throw std::invalid_argument("sample: truncation psi must be finite");
+  check_psi("sample", psi);
   const std::vector<double> r = legacy_randn(uint32_t(seed), size_t(cfg_.guide.z_dim));
   nn::Tensor z({1, cfg_.guide.z_dim});
   for (size_t i = 0; i < r.size(); ++i) z[int64_t(i)] = float(r[i]);

@@ -1,7 +1,7 @@
 // Head, spherical scalp map, scalp region, roots and mask (perm/scalp.h).
 #include "perm/scalp.h"
-#include "perm/file.h"
 #include "perm/io.h"
+#include "perm/file.h"
 
 #include <algorithm>
 #include <cmath>
@@ -552,11 +552,10 @@ void Head::save(const std::string& dir) const {
 
 Head Head::load(const std::string& dir) {
   const std::string jpath = dir + "/head.json";
-  std::ifstream in(jpath);
-  if (!in) throw std::runtime_error(jpath + ": cannot open");
+  const std::string text = read_file(jpath, size_t(16) << 20, "head description");
   nlohmann::json j;
   try {
-    in >> j;
+    j = nlohmann::json::parse(text);
   } catch (const std::exception& e) {
     throw std::runtime_error(jpath + ": invalid JSON: " + e.what());
   }

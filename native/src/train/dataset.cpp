@@ -1,6 +1,6 @@
 // Training data: seeds, disentanglement pairs, groom textures (on the fly and pooled), hair folders.
-#include "perm/file.h"
 #include "perm/train/dataset.h"
+#include "perm/file.h"
 
 #include <algorithm>
 #include <cstdio>

@@ -1,0 +1,83 @@
+"""Inputs that are not files, never end or claim huge sizes are refused up front (issue 30, classes 2 and 3):
+a clear error naming the file and what was wrong, quickly, without allocating what the input claims."""
+import os
+import struct
+import subprocess
+import threading
+import zlib
+
+import pytest
+
+import perm
+
+
+def _run(cmd, timeout=60):
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout,
+                          env=dict(os.environ, OMP_NUM_THREADS="1"))
+
+
+def _png_header_only(path, w, h):
+    """A PNG whose header says w x h, with one tiny IDAT: the size check comes before any pixel is decoded."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xffffffff)
+    data = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)) +
+            chunk(b"IDAT", zlib.compress(b"\x00" * 16)) + chunk(b"IEND", b""))
+    with open(path, "wb") as f:
+        f.write(data)
+
+
+def test_a_directory_named_like_a_model_is_refused(tmp_path):
+    d = tmp_path / "x.safetensors"
+    d.mkdir()
+    with pytest.raises(RuntimeError, match="is a directory"):
+        perm.read_safetensors(str(d))
+
+
+def test_a_fifo_or_dev_zero_as_camera_or_style_fails_at_once(tmp_path, perm_cli, assets_dir):
+    fifo = tmp_path / "cam.json"
+    os.mkfifo(fifo)
+    hair = tmp_path / "h.ply"
+    r = _run([perm_cli, "groom", "sample", "--seed", "1", "--out", str(hair)])
+    assert r.returncode == 0, r.stderr
+    # nobody ever writes to the FIFO: a blocking open would hang here until the timeout
+    r = _run([perm_cli, "render-conditions", str(hair), "--camera", str(fifo), "--no-head", "--out",
+              str(tmp_path / "out")], timeout=30)
+    assert r.returncode != 0 and "not a regular file" in r.stderr, r.stderr
+    r = _run([perm_cli, "render-conditions", str(hair), "--camera", "/dev/zero", "--no-head", "--out",
+              str(tmp_path / "out")], timeout=30)
+    assert r.returncode != 0 and "/dev/zero" in r.stderr and "not a regular file" in r.stderr, r.stderr
+    r = _run([perm_cli, "groom", "sample", "--style", "/dev/zero", "--out", str(tmp_path / "g.ply")], timeout=30)
+    assert r.returncode != 0 and "not a regular file" in r.stderr, r.stderr
+
+
+def test_a_big_json_is_refused_by_its_size(tmp_path, perm_cli):
+    big = tmp_path / "style.json"
+    with open(big, "wb") as f:
+        f.truncate(8 << 20)  # a sparse 8 MiB file: no style is that big
+    r = _run([perm_cli, "groom", "sample", "--style", str(big), "--out", str(tmp_path / "g.ply")])
+    assert r.returncode != 0 and "8388608 bytes" in r.stderr, r.stderr
+
+
+def test_a_png_that_claims_64_megapixels_is_refused_before_decoding(tmp_path, perm_cli):
+    png = tmp_path / "huge.png"
+    _png_header_only(str(png), 8000, 8000)
+    assert png.stat().st_size < 200
+    r = _run([perm_cli, "orientation-map", str(png), "--out", str(tmp_path / "o.png")], timeout=30)
+    assert r.returncode != 0 and "8000x8000" in r.stderr and "40 Mpx" in r.stderr, r.stderr
+
+
+def test_reading_a_fifo_from_python_does_not_block(tmp_path):
+    fifo = tmp_path / "hair.safetensors"
+    os.mkfifo(fifo)
+    result = {}
+
+    def read():
+        try:
+            perm.read_safetensors(str(fifo))
+        except RuntimeError as e:
+            result["error"] = str(e)
+    t = threading.Thread(target=read, daemon=True)
+    t.start()
+    t.join(20)
+    assert not t.is_alive(), "read_safetensors blocked on a FIFO"
+    assert "not a regular file" in result.get("error", ""), result
