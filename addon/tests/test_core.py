@@ -313,3 +313,27 @@ def test_the_add_on_layers_import_one_way():
         assert mod in rank, "perm_hair/%s.py has no layer in LAYERS" % mod
         upward += ["%s -> %s" % (mod, d) for d in _package_imports(f) if rank.get(d, -1) > rank[mod]]
     assert upward == [], upward
+
+
+def test_parameter_parsing_fuzzed_raises_only_value_errors():
+    """HairParams.from_dict on random field values (what a crafted .blend or JSON holds): it accepts them or
+    raises ValueError naming the field, never TypeError / OverflowError (the panel catches ValueError)."""
+    import random
+    from perm_hair.core.params import HairParams
+    rng = random.Random(7)
+    fields = list(HairParams.__dataclass_fields__)
+    weird = [None, "x", "", [], [1, 2], {"a": 1}, b"\x00", True, 10 ** 400, -10 ** 400, float("nan"),
+             float("inf"), -1, 0, 1e308, -1e-308, 2 ** 63, [float("nan")] * 3, ["a"], [[1]], [10 ** 400]]
+    for _ in range(3000):
+        d = HairParams().to_dict()
+        for k in rng.sample(fields, rng.randint(1, 3)):
+            d[k] = rng.choice(weird)
+        try:
+            HairParams.from_dict(d)
+        except ValueError:
+            pass
+    for bad in ([], "roots", 3, None):
+        with pytest.raises(ValueError, match="JSON object"):
+            HairParams.from_dict(bad)
+    with pytest.raises(ValueError, match="parameter roots: expected 1000..100000, got a 401-digit number"):
+        HairParams.from_dict({"roots": 10 ** 400})

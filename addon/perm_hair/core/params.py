@@ -11,6 +11,7 @@ Slider values a_i, b_j are in units of σ. Every field is validated (ValueError 
 """
 from dataclasses import dataclass, field, asdict
 
+import math
 import numpy as np
 
 from .model import MAX_DIRECTIONS
@@ -39,13 +40,22 @@ class HairParams:
     def validate(self):
         def num(name, lo, hi, integer=False):
             v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not np.isfinite(v):
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+                raise ValueError("parameter %s: expected a number, got %r" % (name, v))
+            try:
+                finite = math.isfinite(float(v))
+            except OverflowError:  # a Python int past float's range (a crafted .blend or JSON)
+                raise ValueError("parameter %s: expected %s..%s, got a %d-digit number"
+                                 % (name, lo, hi, len(str(abs(int(v)))))) from None
+            if not finite:
                 raise ValueError("parameter %s: expected a number, got %r" % (name, v))
             if integer and int(v) != v:
                 raise ValueError("parameter %s: expected an integer, got %r" % (name, v))
             # Blender's float properties hold float32: compare as float32, so a property set to its own limit
             # (radius 1e-6 holds 9.99999997e-07) is accepted.
-            ok = lo <= v <= hi if integer else np.float32(lo) <= np.float32(v) <= np.float32(hi)
+            # (a value past float32's range is out of every range here, and must not reach the cast)
+            ok = lo <= v <= hi if integer else (abs(float(v)) <= float(np.finfo(np.float32).max) and
+                                                np.float32(lo) <= np.float32(v) <= np.float32(hi))
             if not ok:
                 raise ValueError("parameter %s: expected %s..%s, got %s" % (name, lo, hi, _show(v)))
         num("seed_theta", 0, 2 ** 31 - 1, True)
@@ -58,7 +68,10 @@ class HairParams:
         num("preview_fraction", 0.01, 1.0)
         num("smooth_k", 1, 64, True)
         for name in ("theta_sliders", "beta_sliders"):
-            a = np.asarray(getattr(self, name), np.float64)
+            try:
+                a = np.asarray(getattr(self, name), np.float64)
+            except (TypeError, ValueError, OverflowError):  # strings, nested lists, ints past float's range
+                a = np.full(1, np.nan)
             if a.ndim != 1 or len(a) > MAX_DIRECTIONS or not np.isfinite(a).all() or (np.abs(a) > 10).any():
                 raise ValueError("parameter %s: expected up to %d finite values in -10..10" % (name, MAX_DIRECTIONS))
         for name in ("show_guides", "beta_rule"):
@@ -76,6 +89,8 @@ class HairParams:
 
     @classmethod
     def from_dict(cls, d):
+        if not isinstance(d, dict):
+            raise ValueError("parameters: expected a JSON object of fields, got %s" % type(d).__name__)
         known = {k: v for k, v in dict(d).items() if k in cls.__dataclass_fields__}
         unknown = set(dict(d)) - set(known)
         if unknown:
