@@ -1,4 +1,5 @@
 // `perm info FILE` and `perm convert IN OUT`: statistics and format/frame conversion of hair and root files.
+#include <cmath>
 #include <algorithm>
 #include <cctype>
 #include <cstdio>
@@ -116,7 +117,19 @@ void print_hair_info(const std::string& path, int points_per_strand, const std::
   const HairFormat f = h.format;
   std::printf("%s: hair file, format .%s\n", path.c_str(), hair_format_name(f));
   print_assumptions(h, units);
-  const StrandStats st = strand_stats(s);
+  // Statistics over NaN / inf read "length min inf, mean nan": measure the finite strands and name the others.
+  size_t non_finite = 0, first_bad = 0;
+  for (size_t i = 0; i < s.num_strands(); ++i) {
+    const float* p = s.strand(i);
+    bool ok = true;
+    for (size_t j = 0; j < 3 * s.strand_size(i) && ok; ++j) ok = std::isfinite(p[j]);
+    if (!ok && non_finite++ == 0) first_bad = i;
+  }
+  if (non_finite) {
+    std::printf("warning: %zu strands have NaN or infinite points (the first: strand %zu); the statistics below "
+                "are of the strands perm convert --sanitize keeps\n", non_finite, first_bad);
+  }
+  const StrandStats st = strand_stats(non_finite ? sanitize(s) : s);
   std::printf("%s\n", st.to_string(h.metres ? "m" : "file units").c_str());
   if (f == HairFormat::Usda && !a.thickness.empty()) std::printf(".usda: widths per point (thickness)\n");
   if (f == HairFormat::Hair) {

@@ -81,3 +81,17 @@ def test_reading_a_fifo_from_python_does_not_block(tmp_path):
     t.join(20)
     assert not t.is_alive(), "read_safetensors blocked on a FIFO"
     assert "not a regular file" in result.get("error", ""), result
+
+
+def test_info_on_nan_points_names_them_and_measures_the_rest(tmp_path, perm_cli):
+    import numpy as np
+    a = np.zeros((10, 5, 3), np.float32)
+    a[:, :, 2] = np.linspace(0, 0.2, 5)  # 20 cm straight strands
+    a[3, 2, 0] = np.nan
+    a[7, 4, 1] = np.inf
+    p = tmp_path / "nan.npy"
+    np.save(p, a)
+    r = _run([perm_cli, "info", str(p)])
+    assert r.returncode == 0, r.stderr
+    assert "2 strands have NaN or infinite points (the first: strand 3)" in r.stdout, r.stdout
+    assert "nan" not in r.stdout.split("warning")[-1].split("\n", 1)[1].lower(), r.stdout
