@@ -1,6 +1,8 @@
 // safetensors: round trip of every dtype, the byte layout, hostile files, atomic writes.
 #include <gtest/gtest.h>
 
+#include <algorithm>
+#include <cstddef>
 #include <cstdio>
 #include <cstring>
 #include <filesystem>
@@ -19,11 +21,12 @@ std::string temp_path(const std::string& name) {
 }
 
 std::vector<uint8_t> with_header(const std::string& header, const std::vector<uint8_t>& data) {
-  std::vector<uint8_t> out(8);
+  // Sized once and filled in place (growing an 8-byte vector by insert trips GCC 12's -Warray-bounds).
+  std::vector<uint8_t> out(8 + header.size() + data.size());
   const uint64_t n = header.size();
   std::memcpy(out.data(), &n, 8);
-  out.insert(out.end(), header.begin(), header.end());
-  out.insert(out.end(), data.begin(), data.end());
+  std::copy(header.begin(), header.end(), out.begin() + 8);
+  std::copy(data.begin(), data.end(), out.begin() + 8 + std::ptrdiff_t(header.size()));
   return out;
 }
 
