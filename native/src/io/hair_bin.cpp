@@ -11,44 +11,7 @@ constexpr size_t kPointBytes = 4 * kFloatsPerPoint;
 }  // namespace
 
 Strands parse_ct2hair_bin(const uint8_t* data, size_t size, const std::string& name) {
-  ByteReader r(data, size, name);
-  const int32_t count = r.read<int32_t>("header field num_strands");
-  if (count < 0) fail(name, "num_strands is negative (" + std::to_string(count) + ")");
-  if (size_t(count) > r.remaining() / 4)
-    fail(name, "num_strands claims " + std::to_string(count) + " strands but only " + std::to_string(r.remaining()) +
-                   " bytes remain (4 bytes per strand at least)");
-  // Pass 1: point counts, each checked against the bytes left; nothing is allocated from a count not yet checked.
-  Strands s;
-  s.offsets.resize(size_t(count) + 1);
-  std::vector<const uint8_t*> starts(static_cast<size_t>(count));
-  size_t total = 0;
-  for (int32_t i = 0; i < count; ++i) {
-    auto field = [i] { return "strand " + std::to_string(i); };
-    if (r.remaining() < 4)
-      fail(name, field() + " point count needs 4 bytes but only " + std::to_string(r.remaining()) + " remain");
-    const int32_t n = load<int32_t>(r.take(4, "strand point count"));
-    if (n < 0) fail(name, field() + " has a negative point count (" + std::to_string(n) + ")");
-    if (size_t(n) > r.remaining() / kPointBytes)
-      fail(name, field() + " claims " + std::to_string(n) + " points (" + std::to_string(kPointBytes * size_t(n)) +
-                     " bytes at 7 floats per point) but only " + std::to_string(r.remaining()) + " bytes remain");
-    starts[size_t(i)] = r.take(kPointBytes * size_t(n), "strand points");
-    total += size_t(n);
-    if (total > size_t(std::numeric_limits<int32_t>::max())) fail(name, field() + ": more than 2^31-1 points in total");
-    s.offsets[size_t(i) + 1] = int32_t(total);
-  }
-  if (r.remaining() != 0)
-    fail(name, std::to_string(r.remaining()) + " unexpected bytes after the last strand (" + std::to_string(count) +
-                   " strands of 7 floats per point); not a CT2Hair .bin file?");
-  // Pass 2: x y z of every point.
-  reserve_huge(s.points, 3 * total);
-  s.points.resize(3 * total);
-  #pragma omp parallel for schedule(static) if (total > (1u << 16))
-  for (int32_t i = 0; i < count; ++i) {
-    const size_t n = s.strand_size(size_t(i));
-    float* dst = s.strand(size_t(i));
-    for (size_t k = 0; k < n; ++k) load_floats_le(dst + 3 * k, starts[size_t(i)] + kPointBytes * k, 3);
-  }
-  return s;
+  return parse_counted_strands(data, size, name, kFloatsPerPoint, "CT2Hair .bin");
 }
 
 std::vector<uint8_t> encode_ct2hair_bin(const Strands& s) {

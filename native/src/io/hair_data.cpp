@@ -1,11 +1,17 @@
-// USC-HairSalon / Perm `.data` strands (PERM_REFERENCE §3.1): int32 #C, then per strand int32 n + n*3 float32.
+// USC-HairSalon / Perm `.data` strands (PERM_REFERENCE §3.1): int32 #C, then per strand int32 n + n*3 float32;
+// the counted-strand parser here also reads CT2Hair .bin (7 floats per point).
 #include <limits>
 
 #include "io/io_detail.h"
 
 namespace perm::io_detail {
 
-Strands parse_data(const uint8_t* data, size_t size, const std::string& name) {
+Strands parse_counted_strands(const uint8_t* data, size_t size, const std::string& name, size_t floats_per_point,
+                              const std::string& kind) {
+  const size_t point_bytes = 4 * floats_per_point;
+  const std::string floats = std::to_string(floats_per_point) + " floats per point";
+  const std::string at_floats = floats_per_point == 3 ? "" : " at " + floats;  // said only where not x y z
+  const std::string of_floats = floats_per_point == 3 ? "" : " of " + floats;
   ByteReader r(data, size, name);
   const int32_t count = r.read<int32_t>("header field num_strands");
   if (count < 0) fail(name, "num_strands is negative (" + std::to_string(count) + ")");
@@ -13,7 +19,7 @@ Strands parse_data(const uint8_t* data, size_t size, const std::string& name) {
   if (size_t(count) > r.remaining() / 4)
     fail(name, "num_strands claims " + std::to_string(count) + " strands but only " +
                    std::to_string(r.remaining()) + " bytes remain (4 bytes per strand at least)");
-  // Pass 1: point counts, each checked against the bytes left.
+  // Pass 1: point counts, each checked against the bytes left; nothing is allocated from a count not yet checked.
   Strands s;
   s.offsets.resize(size_t(count) + 1);
   s.offsets[0] = 0;
@@ -25,10 +31,10 @@ Strands parse_data(const uint8_t* data, size_t size, const std::string& name) {
       fail(name, field() + " point count needs 4 bytes but only " + std::to_string(r.remaining()) + " remain");
     const int32_t n = load<int32_t>(r.take(4, "strand point count"));
     if (n < 0) fail(name, field() + " has a negative point count (" + std::to_string(n) + ")");
-    if (size_t(n) > r.remaining() / 12)
-      fail(name, field() + " claims " + std::to_string(n) + " points (" + std::to_string(12ull * size_t(n)) +
-                     " bytes) but only " + std::to_string(r.remaining()) + " bytes remain");
-    starts[size_t(i)] = r.take(12 * size_t(n), "strand points");
+    if (size_t(n) > r.remaining() / point_bytes)
+      fail(name, field() + " claims " + std::to_string(n) + " points (" + std::to_string(point_bytes * size_t(n)) +
+                     " bytes" + at_floats + ") but only " + std::to_string(r.remaining()) + " bytes remain");
+    starts[size_t(i)] = r.take(point_bytes * size_t(n), "strand points");
     total += size_t(n);
     if (total > size_t(std::numeric_limits<int32_t>::max()))
       fail(name, field() + ": more than 2^31-1 points in total");
@@ -36,15 +42,25 @@ Strands parse_data(const uint8_t* data, size_t size, const std::string& name) {
   }
   if (r.remaining() != 0)
     fail(name, std::to_string(r.remaining()) + " unexpected bytes after the last strand (" + std::to_string(count) +
-                   " strands); not a .data file?");
-  // Pass 2: copy the coordinates.
+                   " strands" + of_floats + "); not a " + kind + " file?");
+  // Pass 2: x y z of every point (all of each point's floats when there are three).
   reserve_huge(s.points, 3 * total);
   s.points.resize(3 * total);
+  #pragma omp parallel for schedule(static) if (total > (1u << 16))
   for (int32_t i = 0; i < count; ++i) {
-    const size_t n = size_t(s.offsets[size_t(i) + 1] - s.offsets[size_t(i)]);
-    load_floats_le(s.points.data() + 3 * size_t(s.offsets[size_t(i)]), starts[size_t(i)], 3 * n);
+    const size_t n = s.strand_size(size_t(i));
+    float* dst = s.strand(size_t(i));
+    if (floats_per_point == 3) {
+      load_floats_le(dst, starts[size_t(i)], 3 * n);
+    } else {
+      for (size_t k = 0; k < n; ++k) load_floats_le(dst + 3 * k, starts[size_t(i)] + point_bytes * k, 3);
+    }
   }
   return s;
+}
+
+Strands parse_data(const uint8_t* data, size_t size, const std::string& name) {
+  return parse_counted_strands(data, size, name, 3, ".data");
 }
 
 std::vector<uint8_t> encode_data(const Strands& s) {

@@ -11,7 +11,6 @@
 #include <unistd.h>
 
 #include "io/io_detail.h"
-#include "perm/file.h"
 
 namespace perm {
 namespace io_detail {
@@ -73,31 +72,33 @@ FileBuffer::~FileBuffer() {
 }
 
 
-void write_file_atomic(const std::string& path, const uint8_t* data, size_t size) {
-  perm::write_file_atomic(path, data, size);
-}
-
-void append_point_lines(std::vector<uint8_t>& out, const float* xyz, size_t count, const char* prefix,
-                        size_t reserve_extra) {
+std::vector<std::string> format_points(const float* xyz, size_t count, const PointText& f) {
   constexpr size_t kChunk = 65536;  // points per chunk
   const size_t chunks = (count + kChunk - 1) / kChunk;
   std::vector<std::string> text(chunks);
-  const std::string pre(prefix);
+  const std::string first(f.first), before(f.before), sep(f.sep), after(f.after);
+  const size_t estimate = before.size() + 2 * sep.size() + after.size() + 36;  // 3 floats of <= 12 characters
   #pragma omp parallel for schedule(dynamic, 1) if (chunks > 1)
   for (long long c = 0; c < (long long)chunks; ++c) {
     const size_t b = size_t(c) * kChunk, e = std::min(count, b + kChunk);
     std::string& t = text[size_t(c)];
-    t.reserve((e - b) * (pre.size() + 40));
+    t.reserve((e - b) * estimate);
     for (size_t i = b; i < e; ++i) {
-      t += pre;
+      t += i == 0 ? first : before;
       append_float(t, xyz[3 * i]);
-      t += ' ';
+      t += sep;
       append_float(t, xyz[3 * i + 1]);
-      t += ' ';
+      t += sep;
       append_float(t, xyz[3 * i + 2]);
-      t += '\n';
+      t += after;
     }
   }
+  return text;
+}
+
+void append_point_lines(std::vector<uint8_t>& out, const float* xyz, size_t count, const char* prefix,
+                        size_t reserve_extra) {
+  const std::vector<std::string> text = format_points(xyz, count, {prefix, prefix, " ", "\n"});
   size_t total = out.size() + reserve_extra;
   for (const std::string& t : text) total += t.size();
   reserve_huge(out, total);

@@ -458,26 +458,9 @@ Strands parse_usda(const uint8_t* data, size_t size, const std::string& name, Ha
 
 namespace {
 
-// "(x, y, z), " per point, formatted in parallel chunks joined in order.
+// "(x, y, z)" per point, joined by ", " (format_points).
 void append_tuples(std::string& out, const float* xyz, size_t count) {
-  constexpr size_t kChunk = 65536;
-  const size_t chunks = (count + kChunk - 1) / kChunk;
-  std::vector<std::string> text(chunks);
-  #pragma omp parallel for schedule(dynamic, 1) if (chunks > 1)
-  for (long long c = 0; c < (long long)chunks; ++c) {
-    const size_t b = size_t(c) * kChunk, e = std::min(count, b + kChunk);
-    std::string& t = text[size_t(c)];
-    t.reserve((e - b) * 44);
-    for (size_t i = b; i < e; ++i) {
-      t += i ? ", (" : "(";
-      append_float(t, xyz[3 * i]);
-      t += ", ";
-      append_float(t, xyz[3 * i + 1]);
-      t += ", ";
-      append_float(t, xyz[3 * i + 2]);
-      t += ')';
-    }
-  }
+  const std::vector<std::string> text = format_points(xyz, count, {"(", ", (", ", ", ")"});
   size_t total = out.size();
   for (const std::string& t : text) total += t.size();
   out.reserve(total + 64);

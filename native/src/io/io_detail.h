@@ -14,6 +14,7 @@
 #include <utility>
 #include <vector>
 
+#include "perm/file.h"
 #include "perm/io.h"
 
 namespace perm::io_detail {
@@ -116,8 +117,6 @@ class FileBuffer {
 using perm::advise_huge;
 using perm::reserve_huge;
 using perm::kHugeThreshold;
-// perm::write_file_atomic (perm/file.h) for the readers' own byte buffers.
-void write_file_atomic(const std::string& path, const uint8_t* data, size_t size);
 
 // Shortest text that parses back to the same float (std::to_chars), appended to out.
 inline void append_float(std::string& out, float v) {
@@ -131,8 +130,18 @@ inline void append_int(std::string& out, long long v) {
   out.append(buf, r.ptr);
 }
 
-// Append one line "<prefix>x y z\n" per point (shortest round-trip floats) to out; chunks are formatted in
-// parallel (OpenMP) and joined in order, so the bytes do not depend on the thread count.
+// Points as text, shortest round-trip floats: point i is `first` (i == 0) or `before`, then x `sep` y `sep` z,
+// then `after`. Formatted in chunks in parallel (OpenMP) and returned in order, so the bytes do not depend on
+// the thread count.
+struct PointText {
+  const char* first;
+  const char* before;
+  const char* sep;
+  const char* after;
+};
+std::vector<std::string> format_points(const float* xyz, size_t count, const PointText& format);
+
+// Append one line "<prefix>x y z\n" per point to out (format_points).
 // `reserve_extra`: bytes the caller appends afterwards (reserved now, to avoid a regrowth copy).
 void append_point_lines(std::vector<uint8_t>& out, const float* xyz, size_t count, const char* prefix,
                         size_t reserve_extra = 0);
@@ -196,6 +205,11 @@ inline std::string quote(std::string_view tok) {
   if (tok.size() > 40) s += "...";
   return "'" + s + "'";
 }
+
+// The layout .data and CT2Hair .bin share (hair_data.cpp): int32 #C, then per strand int32 n + n * floats_per_point
+// float32, little-endian; x y z are each point's first three floats. `kind` names the format in errors.
+Strands parse_counted_strands(const uint8_t* data, size_t size, const std::string& name, size_t floats_per_point,
+                              const std::string& kind);
 
 // Format-specific parsers and encoders (hair_<format>.cpp).
 Strands parse_data(const uint8_t* data, size_t size, const std::string& name);
