@@ -159,13 +159,6 @@ UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 ON_SURFACE = 0.005  # m: roots this close to a mesh (median) are on it, and the hair is attached
 
 
-def _module():
-    perm = native.load()
-    if perm is None:
-        raise RuntimeError(native.status())
-    return perm
-
-
 def import_hair(path, surface=None, name=None, units="auto", frame="blender", points_per_strand=0,
                 radius=0.0004, collection=None):
     """A hair Curves object of the strands in a hair file (any of IMPORT_EXTENSIONS). Returns (obj, note).
@@ -176,7 +169,7 @@ def import_hair(path, surface=None, name=None, units="auto", frame="blender", po
     says how many). `surface` (a mesh object, e.g. the head): when the roots lie on it (median distance within
     5 mm), the hair is attached to it (parented, Deform Curves on Surface, UVs in its "perm_scalp" map); else it
     is placed in world space and the note says why. Nothing in the scene changes when the file is refused."""
-    perm = _module()
+    perm = native.require()
     ext = os.path.splitext(path)[1].lower()
     if ext not in IMPORT_EXTENSIONS:
         raise ValueError("import: %s: unknown extension %r (expected %s)" % (path, ext, ", ".join(IMPORT_EXTENSIONS)))
@@ -215,7 +208,6 @@ def import_hair(path, surface=None, name=None, units="auto", frame="blender", po
         pts, sizes = pts[keep], sizes[~bad]
     if len(sizes) == 0:
         raise ValueError("import: %s: no strand with 2 or more finite points" % path)
-    pts = np.array(pts, np.float32)  # world space (the file's frame, converted); a copy we own
     starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
     roots = pts[starts]
     attach_to = None
@@ -272,7 +264,7 @@ def export(obj, path):
     the file there survives a failed write), .abc with Blender's exporter (4.2+)."""
     ext = os.path.splitext(path)[1].lower()
     if ext in HAIR_EXTENSIONS:
-        _module().write_hair(path, strands_of(obj))
+        native.require().write_hair(path, strands_of(obj))
         return path
     if ext == ".abc":
         if bpy.app.version < (4, 2, 0) or not hasattr(bpy.ops.wm, "alembic_export"):

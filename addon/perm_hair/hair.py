@@ -19,6 +19,7 @@ import bpy
 import numpy as np
 
 from . import curves, scene
+from .modal import ERRORS
 from .core import engine as core_engine
 from .core import native
 from .core.model import get_model, head_dir
@@ -237,8 +238,7 @@ def create(params=None, surface=None, name="Perm Hair", collection=None, theta=N
     """A new Perm hair object attached to `surface`: our head (imported when None) or any head mesh (registered
     onto ours, core.heads). theta / beta: its base latents (origin names what made them), else its seeds'.
     Raises ValueError / RuntimeError on bad input (a mesh that is no head says why)."""
-    if native.load() is None:
-        raise RuntimeError(native.status())
+    native.require()
     params = (params or HairParams()).validate()
     entry = get_model(params.model_path)
     collection = collection or bpy.context.scene.collection
@@ -301,7 +301,6 @@ def bake(obj, name=None):
 
 
 # ---- the one writer of an object's Perm state, and who hears of it ----
-ERRORS = (ValueError, RuntimeError, OSError, KeyError, TypeError)
 _listeners = []  # fn(obj, params) called after stored parameters change (props mirrors them into the panel)
 
 

@@ -294,8 +294,8 @@ class PERM_OT_import_hair(bpy.types.Operator):
             o.select_set(False)
         obj.select_set(True)
         context.view_layer.objects.active = obj
-        n = len(obj.data.curves) if hasattr(obj.data, "curves") else 0
-        self.report({"INFO"}, "Import Hair: %d strands from %s%s" % (n, os.path.basename(self.filepath),
+        self.report({"INFO"}, "Import Hair: %d strands from %s%s" % (len(obj.data.curves),
+                                                                     os.path.basename(self.filepath),
                                                                      "; " + note if note else ""))
         return {"FINISHED"}
 

@@ -46,10 +46,6 @@ std::vector<int> parse_int_list(const std::string& list, const std::string& opti
   return out;
 }
 
-void probe_writable(const std::string& path) {
-  check_writable(path);
-}
-
 void print_codec_eval(const train::CodecEval& ev) {
   std::printf("held-out: %zu styles, %zu strands\n", ev.styles, ev.strands);
   std::printf("%8s  %18s  %22s\n", "coeffs", "position error mm", "curvature error 1/mm");
@@ -92,7 +88,7 @@ void register_train_commands(CLI::App& app) {
     c->callback([o] {
       const StrandCodec codec = StrandCodec::load(o->codec);
       train::check_training_codec(codec, 1, o->codec);
-      probe_writable(o->out);
+      check_writable(o->out);
       const Head head = Head::load(o->head);
       SanitizeReport rep;
       Strands s = train::load_training_strands(o->hair, frame_from_name(o->from_frame), &rep);
@@ -187,7 +183,7 @@ void register_train_commands(CLI::App& app) {
     c->add_option("--head", o->head, "head directory")->capture_default_str();
     c->callback([o] {
       o->t.mirror = !o->no_mirror;
-      probe_writable(o->out);
+      check_writable(o->out);
       const Head head = Head::load(o->head);
       auto line = std::make_shared<train::ProgressLine>(o->t.styles, "styles");
       const StrandCodec codec = train::train_codec(head, o->t, progress_callback(line));

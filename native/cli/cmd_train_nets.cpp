@@ -118,9 +118,7 @@ void run_one(const std::string& which, NetOpts& o) {
     m = std::make_unique<model::PermModel>(cfg);
     m->init(o.t.seed, codec);
   }
-  std::error_code ec;
-  fs::create_directories(o.out_dir, ec);
-  check_writable_dir(o.out_dir);
+  make_writable_dir(o.out_dir);
   const int R = m->config().texture_resolution();
   const Head head = Head::load(o.head);
   train::TrainingPool pool = o.textures.empty() ? [&] {

@@ -18,8 +18,7 @@ void refuse_negative_unsigned(CLI::App* app) {
         if (i == s.size() || !std::isdigit(static_cast<unsigned char>(s[i])))
           return "'" + s + "' is not a non-negative integer";
         errno = 0;
-        char* end = nullptr;
-        (void)std::strtoull(s.c_str(), &end, 10);  // only the range is checked here; CLI11 converts
+        (void)std::strtoull(s.c_str(), nullptr, 10);  // only the range is checked here; CLI11 converts
         if (errno == ERANGE) return "'" + s + "' is larger than 2^64 - 1";
         return std::string();
       },

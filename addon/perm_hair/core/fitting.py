@@ -289,10 +289,7 @@ def write_png(path, image):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xffffffff)
     data = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0)) +
             chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
-    perm = native.load()
-    if perm is None:
-        raise RuntimeError(native.status())
-    perm.write_file_atomic(path, data)  # the file there survives a failed write
+    native.require().write_file_atomic(path, data)  # the file there survives a failed write
     return path
 
 

@@ -89,9 +89,7 @@ def head_dir():
 
 def get_model(path=""):
     """ModelEntry for a model file ('' = default). Raises RuntimeError/ValueError naming the file."""
-    perm = native.load()
-    if perm is None:
-        raise RuntimeError(native.status())
+    perm = native.require()
     path = path or default_model_path()
     key = os.path.abspath(path) if path else "<random compact>"
     if key in _models:

@@ -126,6 +126,14 @@ def available():
     return load() is not None
 
 
+def require():
+    """The perm module, or RuntimeError saying why it did not load (status())."""
+    perm = load()
+    if perm is None:
+        raise RuntimeError(status())
+    return perm
+
+
 def reset_for_tests(module=None, message="not loaded yet"):
     """Forget the loaded module (tests simulate a missing one with module=None)."""
     _state.update(module=module, message=message, tried=module is None and message != "not loaded yet")

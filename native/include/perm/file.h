@@ -49,7 +49,8 @@ std::string read_file(const std::string& path, size_t max_bytes, const std::stri
 // Throws std::runtime_error unless `path` can be written: its directory exists and is writable, and `path`
 // is not a directory. Commands call it before long work so that a bad --out fails at once, not after it.
 void check_writable(const std::string& path);
-// The same for an output directory: it exists, is a directory and is writable (nothing is created in it).
-void check_writable_dir(const std::string& dir);
+// An output directory: created with its parents when missing, then checked to be a writable directory (no file
+// is created in it). Throws std::runtime_error naming `dir` and why.
+void make_writable_dir(const std::string& dir);
 
 }  // namespace perm

@@ -4,6 +4,7 @@
 #include <cerrno>
 #include <cstdint>
 #include <cstring>
+#include <filesystem>
 #include <stdexcept>
 #include <string>
 #include <vector>
@@ -168,9 +169,12 @@ void check_writable(const std::string& path) {
   if (::access(dir.c_str(), W_OK) != 0) fail(path, "its folder '" + dir + "' is not writable", errno);
 }
 
-void check_writable_dir(const std::string& dir) {
+void make_writable_dir(const std::string& dir) {
+  std::error_code ec;
+  std::filesystem::create_directories(dir, ec);
   struct stat st {};
-  if (::stat(dir.c_str(), &st) != 0 || !S_ISDIR(st.st_mode)) fail(dir, "is not a directory", 0);
+  if (::stat(dir.c_str(), &st) != 0 || !S_ISDIR(st.st_mode))
+    fail(dir, "cannot create the output directory" + (ec ? " (" + ec.message() + ")" : std::string(" (not a directory)")), 0);
   if (::access(dir.c_str(), W_OK | X_OK) != 0) fail(dir, "the output directory is not writable", errno);
 }
 

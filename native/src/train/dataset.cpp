@@ -83,13 +83,6 @@ GeometryTexture GroomTextureSource::texture(uint64_t index) const { return textu
 
 namespace {
 
-void ensure_writable_dir(const std::string& dir) {
-  std::error_code ec;
-  fs::create_directories(dir, ec);
-  if (!fs::is_directory(dir)) throw std::runtime_error(dir + ": cannot create the output directory");
-  check_writable_dir(dir);
-}
-
 // A cached texture is reusable if it reads and its metadata matches all of `want`.
 bool cached_matches(const std::string& path, const std::map<std::string, std::string>& want, int channels, int res) {
   if (!fs::exists(path)) return false;
@@ -138,7 +131,7 @@ std::string lower(std::string s) {
 
 size_t build_texture_pool(const std::string& dir, const GroomTextureSource& source, uint64_t first, uint64_t count,
                           const ItemCallback& callback) {
-  ensure_writable_dir(dir);
+  make_writable_dir(dir);
   size_t made = 0;
   for (uint64_t i = 0; i < count; ++i) {
     const uint64_t seed = source.seed(first + i);
@@ -252,7 +245,7 @@ size_t fit_hair_folder(const std::string& dir, const std::string& cache_dir, con
     load_training_strands(f, o.frame);    // throws naming the file; the strands are read again to fit
     sizes.push_back(fs::file_size(f));
   }
-  ensure_writable_dir(cache_dir);
+  make_writable_dir(cache_dir);
   const std::string id = codec_id(codec);
   size_t fitted = 0, done = 0;
   const size_t total = files.size() * (o.mirror ? 2 : 1);

@@ -1,14 +1,10 @@
 // Progress line, checkpoints (atomic, resumable) and texture contact sheets shared by the trainers.
 #include "perm/train/progress.h"
-#include "perm/file.h"
-
-#include <unistd.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
 #include <filesystem>
-#include <fstream>
 #include <limits>
 #include <stdexcept>
 
@@ -63,10 +59,6 @@ void ProgressLine::print(uint64_t step, const std::vector<std::pair<std::string,
   printed_ = true;
   std::fprintf(stderr, "\r%s   %s", format(step, losses, items_done).c_str(), last ? "\n" : "");
   std::fflush(stderr);
-}
-
-void write_text_atomic(const std::string& path, const std::string& text) {
-  write_file_atomic(path, text);
 }
 
 void write_checkpoint(const std::string& path, const Checkpoint& c) {

@@ -22,14 +22,6 @@ namespace perm::train {
 
 namespace fs = std::filesystem;
 
-static void probe_dir(const std::string& dir) {
-  std::error_code ec;
-  fs::create_directories(dir, ec);
-  if (ec || !fs::is_directory(dir))
-    throw std::runtime_error(dir + ": cannot create the output directory (" + (ec ? ec.message() : "not a directory") + ")");
-  check_writable_dir(dir);
-}
-
 PipelineResult train_all(const PipelineOptions& o) {
   // ---- every check before any long work ----
   model::PermConfig cfg = model::config_by_name(o.config);
@@ -63,7 +55,7 @@ PipelineResult train_all(const PipelineOptions& o) {
       throw std::invalid_argument(codec_path + ": the codec has " + std::to_string(codec.num_coeffs()) +
                                   " coefficients, a Perm model needs " + std::to_string(kMaxCoeffs));
   }
-  probe_dir(o.out_dir);
+  make_writable_dir(o.out_dir);
 #ifdef _OPENMP
   if (o.threads > 0) omp_set_num_threads(o.threads);
 #endif

@@ -11,6 +11,7 @@ import os
 import resource
 import signal
 import subprocess
+import sys
 
 import pytest
 
@@ -113,7 +114,7 @@ def test_python_writers_keep_the_old_file(tmp_path):
             "        errors += 1\n"
             "        assert sys.argv[1] in str(e), e\n"
             "print(errors)\n" % (LIMIT, LIMIT))
-    r = subprocess.run([os.sys.executable, "-c", code, str(target)], capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code, str(target)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "3"
     assert target.read_bytes() == PRECIOUS

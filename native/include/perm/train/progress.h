@@ -50,8 +50,6 @@ std::string checkpoint_path(const std::string& dir, const std::string& prefix, u
 std::string latest_checkpoint(const std::string& dir, const std::string& prefix);
 // Deletes all but the newest `keep` checkpoints of prefix in dir.
 void prune_checkpoints(const std::string& dir, const std::string& prefix, size_t keep);
-// Text file written atomically (temporary file + rename); throws std::runtime_error naming the path.
-void write_text_atomic(const std::string& path, const std::string& text);
 
 // A contact sheet: one row per texture, one tile per channel (grey, min-max normalised over the hair
 // texels of that texture and channel; bald texels dark blue) plus a tile of the mask. Tiles are
