@@ -64,7 +64,7 @@ def positions(name):
 
 
 def steps():
-    from perm_hair import hair
+    from perm_hair import hair, live
     with ctx():
         bpy.ops.object.select_all(action="SELECT")
         bpy.ops.object.delete()
@@ -84,11 +84,19 @@ def steps():
     # A slider change (the panel pushes an undo step for a property edit), then Ctrl-Z.
     before = positions(a)
     bpy.data.objects[a].perm_hair_settings.beta_sliders[0] = 2.0
-    yield 1.0  # the live timer applies it
+    # the live timer applies it (preview, then the full update once the edits settle); on a loaded machine the
+    # window's event loop can take seconds to get there, so wait for the full update rather than a fixed time
+    for _ in range(240):
+        yield 0.25
+        if not live.pending() and np.abs(positions(a) - before).max() > 1e-4:
+            break
     check(np.abs(positions(a) - before).max() > 1e-4, "the slider moved the hair")
     push("beta slider")
     undo()
-    yield 1.0
+    for _ in range(240):
+        yield 0.25
+        if not live.pending():
+            break
     obj = bpy.data.objects[a]
     check(obj.perm_hair_settings.beta_sliders[0] == 0.0, "Ctrl-Z puts the slider back")
     check(np.abs(positions(a) - before).max() < 1e-6, "Ctrl-Z puts the hair back")
