@@ -59,6 +59,11 @@ _TORCH_DTYPES = {
 }
 
 
+MAX_EXPANDED_ELEMENTS = 1 << 22  # an overlapping (stride-0) tensor view is materialised up to this size
+MAX_PLAIN_DEPTH = 64  # nesting of the kwargs _init_kwargs walks
+MAX_PLAIN_NODES = 1 << 20  # values visited there (a list reused 40 levels deep is a 2^40-node tree)
+
+
 class PickleFormatError(ValueError):
     """A network pickle (or a torch blob inside it) is truncated, corrupt or not what was expected."""
 
@@ -254,6 +259,12 @@ class _Reader:
         if last >= arr.shape[0]:
             raise self.error(f"_rebuild_tensor_v2: tensor of size {size}, stride {stride}, offset {offset} reaches "
                              f"element {last} of a storage of {arr.shape[0]} elements")
+        if numel > max(arr.shape[0], MAX_EXPANDED_ELEMENTS):
+            # more elements than the storage holds: a stride-0 / overlapping view, materialised only while small
+            # (a 236-byte pickle could otherwise ask for 8 GiB)
+            raise self.error(f"_rebuild_tensor_v2: tensor of size {size} (stride {stride}) views {numel} elements "
+                             f"of a storage of {arr.shape[0]}; overlapping views above {MAX_EXPANDED_ELEMENTS} "
+                             "elements are not expanded")
         contiguous = all(s == e for s, e in zip(stride, _contiguous_strides(size)))
         if contiguous:
             out = arr[offset:offset + numel].reshape(size)
@@ -620,14 +631,35 @@ def init_kwargs(module) -> dict:
     return _plain(kw) if isinstance(kw, dict) else {}
 
 
-def _plain(value):
+def _plain(value, seen=None, count=None, depth=0):
+    """value with Stubs / EasyDicts as plain dicts. A container met again is converted once (seen: id -> result,
+    so shared sublists stay shared, not walked as a tree); depth and the values visited are bounded."""
+    if seen is None:
+        seen, count = {}, [0]
+    count[0] += 1
+    if depth > MAX_PLAIN_DEPTH or count[0] > MAX_PLAIN_NODES:
+        raise PickleFormatError(f"_init_kwargs nested deeper than {MAX_PLAIN_DEPTH} levels or with more than "
+                                f"{MAX_PLAIN_NODES} values")
+    if not isinstance(value, (dict, list, tuple)):
+        return value
+    key = id(value)
+    if key in seen:
+        return seen[key]
     if isinstance(value, Stub):
-        d = {str(k): _plain(v) for k, v in value.items()}
+        d = {}
+        seen[key] = d
+        for k, v in value.items():
+            d[str(k)] = _plain(v, seen, count, depth + 1)
         for k, v in value.state.items():
-            d.setdefault(str(k), _plain(v))
+            if str(k) not in d:
+                d[str(k)] = _plain(v, seen, count, depth + 1)
         return d
     if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return type(value)(_plain(v) for v in value)
-    return value
+        d = {}
+        seen[key] = d
+        for k, v in value.items():
+            d[str(k)] = _plain(v, seen, count, depth + 1)
+        return d
+    out = type(value)(_plain(v, seen, count, depth + 1) for v in value)
+    seen[key] = out
+    return out

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import io
 import json
 import os
 import zipfile
@@ -306,6 +307,56 @@ RANDOM_SAMPLE_NOTE = ("official random-sample layout: theta is a Z vector and be
                       "scalp)")
 
 
+NPZ_MAX_MEMBERS = 16
+NPZ_MAX_BYTES = 256 << 20  # per array; theta/beta are a few kB, roots of 1M strands 12 MB
+
+
+def _read_npz(path: str) -> dict:
+    """{name: array} of an official .npz, each member's declared shape checked against its stored size (and
+    NPZ_MAX_BYTES) before numpy allocates it: a 600-byte archive can declare 2^40 elements."""
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = [i for i in zf.infolist() if not i.is_dir()]
+            if len(infos) > NPZ_MAX_MEMBERS:
+                raise ValueError("%s: %d members, at most %d expected (theta, beta, roots)" % (path, len(infos), NPZ_MAX_MEMBERS))
+            out = {}
+            for info in infos:
+                name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                if info.file_size > NPZ_MAX_BYTES + 4096:
+                    raise ValueError("%s: %s: %d bytes uncompressed, more than the %d MB limit" % (
+                        path, name, info.file_size, NPZ_MAX_BYTES >> 20))
+                with zf.open(info) as f:
+                    try:
+                        version = np.lib.format.read_magic(f)
+                        if version == (1, 0):
+                            shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+                        elif version == (2, 0):
+                            shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+                        else:
+                            raise ValueError("npy format version %s" % (version,))
+                    except ValueError as err:
+                        raise ValueError("%s: %s: not a .npy array (%s)" % (path, name, err)) from None
+                    if dtype.hasobject:
+                        raise ValueError("%s: %s: object arrays are not read (allow_pickle is off)" % (path, name))
+                    count = 1
+                    for d in shape:
+                        count *= int(d)
+                    need = count * dtype.itemsize
+                    have = info.file_size - f.tell()
+                    if need > NPZ_MAX_BYTES or need > have:
+                        raise ValueError("%s: %s: declares shape %s of %s (%d bytes) but holds %d bytes%s" % (
+                            path, name, list(shape), dtype, need, have,
+                            " (limit %d MB)" % (NPZ_MAX_BYTES >> 20) if need > NPZ_MAX_BYTES else ""))
+                    data = f.read(need)
+                    if len(data) != need:
+                        raise ValueError("%s: %s: truncated (%d of %d bytes)" % (path, name, len(data), need))
+                    a = np.frombuffer(data, dtype=dtype, count=count)
+                    out[name] = a.reshape(shape, order="F" if fortran else "C")
+            return out
+    except (OSError, zipfile.BadZipFile, EOFError, RuntimeError, NotImplementedError) as err:
+        raise ValueError("%s: not a readable .npz (%s)" % (path, err)) from None
+
+
 def import_official(path: str, model=None) -> Params:
     """Read an official parameter .npz: theta [8, 512] + beta [14, 512] (W+) + roots [N, 3] cm (official
     frame, converted to ours), or the random-sample layout theta [512] (Z) + beta [512] (W) without roots.
@@ -314,11 +365,7 @@ def import_official(path: str, model=None) -> Params:
         raise ValueError("%s: file not found" % path)
     if not zipfile.is_zipfile(path):
         raise ValueError("%s: not an .npz file (expected a numpy zip archive with theta, beta[, roots])" % path)
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: np.asarray(z[k]) for k in z.files}
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as err:
-        raise ValueError("%s: not a readable .npz (%s)" % (path, err)) from None
+    arrays = _read_npz(path)
     for key in ("theta", "beta"):
         if key not in arrays:
             raise ValueError("%s: %s: missing (keys: %s)" % (path, key, ", ".join(sorted(arrays)) or "none"))
@@ -366,12 +413,12 @@ def export_official(path: str, p: Params, model=None) -> str:
         out["roots"] = official_from_ours(p.roots)
     if not path.endswith(".npz"):
         raise ValueError("%s: expected a .npz path for the official layout" % path)
-    tmp = path[:-4] + ".tmp.npz"
+    buf = io.BytesIO()
+    np.savez(buf, **out)
     try:
-        np.savez(tmp, **out)
-        os.replace(tmp, path)
-    except OSError as err:
-        raise ValueError("%s: cannot write (%s)" % (path, err.strerror or err)) from None
+        _perm.write_file_atomic(path, buf.getvalue())
+    except (OSError, RuntimeError) as err:
+        raise ValueError("%s: cannot write (%s)" % (path, getattr(err, "strerror", None) or err)) from None
     return path
 
 

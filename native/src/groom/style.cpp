@@ -307,16 +307,30 @@ Style style_from_json(const std::string& text) {
       throw std::invalid_argument(std::string("groom style JSON: ") + section + "." + key + " must be a number");
     out = obj[key].get<float>();
   };
+  auto bad = [](const std::string& field, const std::string& expected, const nlohmann::json& v) {
+    return std::invalid_argument("groom style JSON: " + field + " must be " + expected + ", got " +
+                                 (v.is_string() ? "\"" + v.get<std::string>().substr(0, 40) + "\"" : v.dump().substr(0, 40)));
+  };
+  auto string_field = [&](const nlohmann::json& obj, const std::string& field, const char* key) {
+    if (!obj[key].is_string()) throw bad(field, "a string", obj[key]);
+    return obj[key].get<std::string>();
+  };
+  if (!j.is_object()) throw bad("the top level", "an object {seed, family, global, local}", j);
   try {
-    if (j.contains("seed")) s.seed = j["seed"].get<uint64_t>();
-    if (j.contains("family")) s.family = family_from_name(j["family"].get<std::string>());
+    if (j.contains("seed")) {
+      if (!j["seed"].is_number_unsigned()) throw bad("seed", "an integer >= 0", j["seed"]);
+      s.seed = j["seed"].get<uint64_t>();
+    }
+    if (j.contains("family")) s.family = family_from_name(string_field(j, "family", "family"));
+    for (const char* section : {"global", "local"})
+      if (j.contains(section) && !j[section].is_object()) throw bad(section, "an object", j[section]);
     const auto g = j.value("global", nlohmann::json::object());
     const auto l = j.value("local", nlohmann::json::object());
     GlobalParams& G = s.global;
     get(g, "global", "length_top", G.length_top), get(g, "global", "length_front", G.length_front);
     get(g, "global", "length_side", G.length_side), get(g, "global", "length_back", G.length_back);
     if (g.contains("parting")) {
-      const std::string p = g["parting"].get<std::string>();
+      const std::string p = string_field(g, "global.parting", "parting");
       if (p == "none") G.parting = Parting::none;
       else if (p == "left") G.parting = Parting::left;
       else if (p == "right") G.parting = Parting::right;

@@ -225,7 +225,8 @@ TensorFile parse_safetensors(const uint8_t* bytes, size_t size, const std::strin
     if (n > std::numeric_limits<uint64_t>::max() / esz || n * esz != off[1] - off[0])
       throw tfail("shape " + shape_str(t.shape) + " of " + dtype_name(t.dtype) + " needs " +
                   std::to_string(n * esz) + " bytes but data_offsets span " + std::to_string(off[1] - off[0]));
-    t.data.assign(data + off[0], data + off[1]);
+    // The bytes are copied only after the tiling check below: 2 000 entries aliasing one 1 MB range used to
+    // copy 2 GB before the overlap was found.
     spans.push_back({off[0], off[1], name});
     file.tensors.emplace(name, std::move(t));
   }
@@ -249,6 +250,7 @@ TensorFile parse_safetensors(const uint8_t* bytes, size_t size, const std::strin
   if (cursor != data_size)
     throw fail("data section has " + std::to_string(data_size) + " bytes but tensors cover only " +
                std::to_string(cursor));
+  for (const Span& s : spans) file.tensors.at(s.name).data.assign(data + s.begin, data + s.end);
   return file;
 }
 

@@ -5,6 +5,8 @@
 #include <cmath>
 #include <random>
 
+#include <nlohmann/json.hpp>
+
 #include "perm/groom.h"
 #include "perm/hair.h"
 
@@ -232,4 +234,35 @@ TEST(Groom, StyleJsonRoundTrip) {
   }
   EXPECT_THROW(style_from_json("{\"global\": {\"lift\": \"high\"}}"), std::invalid_argument);
   EXPECT_THROW(style_from_json("{not json"), std::invalid_argument);
+}
+
+// Every field of a style file that has the wrong type is named in the error (not a bare json type_error).
+TEST(Groom, StyleJsonErrorsNameTheField) {
+  const nlohmann::json base = nlohmann::json::parse(to_json(sample_style(3)));
+  std::vector<std::pair<std::string, std::string>> fields;  // (section or "", key)
+  for (auto it = base.begin(); it != base.end(); ++it) {
+    if (it.value().is_object())
+      for (auto f = it.value().begin(); f != it.value().end(); ++f) fields.push_back({it.key(), f.key()});
+    else
+      fields.push_back({"", it.key()});
+  }
+  ASSERT_GT(fields.size(), 20u);
+  for (const auto& [section, key] : fields)
+    for (const nlohmann::json& wrong : {nlohmann::json("x"), nlohmann::json(nullptr), nlohmann::json::array({1, 2}),
+                                        nlohmann::json(-1.5)}) {
+      nlohmann::json j = base;
+      (section.empty() ? j[key] : j[section][key]) = wrong;
+      try {
+        style_from_json(j.dump());
+      } catch (const std::invalid_argument& e) {
+        const std::string msg = e.what();
+        EXPECT_NE(msg.find(key), std::string::npos) << section << "." << key << " = " << wrong.dump() << ": " << msg;
+        EXPECT_EQ(msg.find("json.exception"), std::string::npos) << msg;
+        continue;
+      }
+      // accepted: only a number in range for a numeric field can be (-1.5 for cut heights and the like)
+      EXPECT_TRUE(wrong.is_number()) << section << "." << key << " accepted " << wrong.dump();
+    }
+  EXPECT_THROW(style_from_json("[1, 2]"), std::invalid_argument);
+  EXPECT_THROW(style_from_json("{\"global\": 3}"), std::invalid_argument);
 }

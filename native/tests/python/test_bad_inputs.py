@@ -95,3 +95,20 @@ def test_info_on_nan_points_names_them_and_measures_the_rest(tmp_path, perm_cli)
     assert r.returncode == 0, r.stderr
     assert "2 strands have NaN or infinite points (the first: strand 3)" in r.stdout, r.stdout
     assert "nan" not in r.stdout.split("warning")[-1].split("\n", 1)[1].lower(), r.stdout
+
+
+def test_aliased_safetensors_entries_are_refused_before_their_bytes_are_copied(tmp_path, perm_cli):
+    # 2 000 entries over one 1 MiB range: the overlap is found from the header alone. Under a 1 GiB address
+    # space limit the reader must fail with the overlap (copying first needed 2 GB and ended in bad_alloc).
+    import json
+    import resource
+    n = 1 << 20
+    hdr = json.dumps({"t%04d" % i: {"dtype": "U8", "shape": [n], "data_offsets": [0, n]} for i in range(2000)}).encode()
+    path = tmp_path / "alias.safetensors"
+    path.write_bytes(struct.pack("<Q", len(hdr)) + hdr + b"\0" * n)
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (1 << 30, 1 << 30))
+    r = subprocess.run([perm_cli, "info", str(path)], capture_output=True, text=True, timeout=60, preexec_fn=limit,
+                       env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode != 0 and "overlaps tensor" in r.stderr and "alias.safetensors" in r.stderr, r.stderr

@@ -470,3 +470,38 @@ def test_converted_small_model_loads_and_generates(converted, assets_dir):
     assert np.isfinite(out.strands.points).all() and np.isfinite(out.texture).all()
     with pytest.raises(ValueError, match="frame 'perm'"):  # the debugging frame is not a loadable model
         loader.load(converted["perm"]["path"], head)
+
+
+# ---- sizes and shapes the pickle declares (issue 30, classes 2 and 3) ----
+def test_a_stride_0_view_is_refused_before_it_is_expanded():
+    storage = pr.Storage(np.dtype("<f4"), 4, "0", "cpu")
+    storage.array = np.arange(4, dtype=np.float32)
+    reader = pr._Reader("tiny.pkl")
+    # a legitimate non-contiguous view (a transpose) still reads, and small expansions too
+    t = reader.rebuild_tensor_v2(storage, 0, (2, 2), (1, 2))
+    np.testing.assert_array_equal(t, [[0, 2], [1, 3]])
+    np.testing.assert_array_equal(reader.rebuild_tensor_v2(storage, 0, (3, 4), (0, 1)), np.tile(np.arange(4), (3, 1)))
+    # 2^31 elements viewed out of 4 (8 GiB once materialised): refused with the file named, nothing allocated
+    with pytest.raises(pr.PickleFormatError, match=r"tiny.pkl: .*views 2147483648 elements of a storage of 4"):
+        reader.rebuild_tensor_v2(storage, 0, (1 << 31,), (0,))
+
+
+def test_kwargs_reusing_one_list_deeply_are_read_once_not_as_a_tree():
+    inner = [1.0, "x"]
+    for _ in range(40):  # 2^40 leaves as a tree, 41 distinct lists
+        inner = [inner, inner]
+    data = pickle.dumps({"layers": inner}, protocol=2)
+    assert len(data) < 2000
+    loaded = pr.load_pickle_bytes(data, "kw.pkl")
+    plain = pr._plain(loaded)
+    node, levels = plain["layers"], 0
+    while isinstance(node, list) and len(node) == 2 and isinstance(node[0], list):
+        assert node[0] is node[1], "a shared sublist stays one object"
+        node, levels = node[0], levels + 1
+    assert levels == 40 and node == [1.0, "x"]
+    # nesting past the bound is an error naming it, not a recursion error
+    deep = []
+    for _ in range(pr.MAX_PLAIN_DEPTH + 5):
+        deep = [deep]
+    with pytest.raises(pr.PickleFormatError, match="nested deeper than"):
+        pr._plain({"a": deep})

@@ -2,6 +2,7 @@
 and PermModel.fit_image (single-view fit of theta, beta from Python: improves the mask, progress, cancel,
 errors before long work). Tiny random model: fast."""
 import json
+import os
 import threading
 
 import numpy as np
@@ -230,3 +231,44 @@ def test_fit_image_checks_inputs_before_long_work(model, roots, view):
         model.fit_image(roots, cam, np.zeros((96, 96), np.float32), m, steps=1)
     with pytest.raises(ValueError, match="roots"):
         model.fit_image(np.full((3, 3), np.nan, np.float32), cam, None, m, steps=1)
+
+
+def _npz_with_header(path, shape, descr="<f4", payload=64):
+    import struct
+    import zipfile
+    hd = "{'descr': '%s', 'fortran_order': False, 'shape': %s, }" % (descr, repr(tuple(shape)))
+    hd = hd + " " * (118 - len(hd)) + "\n"
+    npy = b"\x93NUMPY\x01\x00" + struct.pack("<H", len(hd)) + hd.encode() + b"\0" * payload
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("theta.npy", npy)
+        z.writestr("beta.npy", npy)
+
+
+def test_official_npz_sizes_are_checked_before_allocating(tmp_path):
+    # a 600-byte archive declaring 2^40 floats: a ValueError naming the array, not numpy's MemoryError
+    big = str(tmp_path / "big.npz")
+    _npz_with_header(big, (1 << 40,))
+    with pytest.raises(ValueError, match=r"big.npz: theta: declares shape \[1099511627776\] .* but holds 64 bytes"):
+        pp.import_official(big)
+    # a declared shape larger than the stored bytes (truncated member) is named too
+    short = str(tmp_path / "short.npz")
+    _npz_with_header(short, (8, 512))
+    with pytest.raises(ValueError, match=r"short.npz: theta: declares shape \[8, 512\]"):
+        pp.import_official(short)
+    # object arrays are never unpickled
+    obj = str(tmp_path / "obj.npz")
+    _npz_with_header(obj, (2,), descr="|O")
+    with pytest.raises(ValueError, match="object arrays"):
+        pp.import_official(obj)
+
+
+def test_official_export_never_follows_a_symlink_or_leaves_a_temp(tmp_path, model, sample):
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    out = tmp_path / "p.npz"
+    os.symlink(victim, str(tmp_path / "p.tmp.npz"))  # the old predictable temp name
+    pp.export_official(str(out), sample)
+    assert victim.read_text() == "precious"
+    assert sorted(os.listdir(tmp_path)) == ["p.npz", "p.tmp.npz", "victim.txt"]
+    back = pp.import_official(str(out))
+    np.testing.assert_array_equal(back.theta, sample.theta)
