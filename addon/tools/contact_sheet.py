@@ -202,7 +202,8 @@ def main():
     save_sheet(cells, rows, cols, OUT)
     if "--json" in argv:
         with open(arg("--json", ""), "w") as f:
-            json.dump({"kind": KIND, "model": MODEL or "default", "rows": rows, "columns": cols, "cells": info}, f,
+            json.dump({"kind": KIND, "model": os.path.basename(MODEL) if MODEL else "default",  # no machine path in docs
+                        "rows": rows, "columns": cols, "cells": info}, f,
                       indent=1)
     print("contact_sheet: wrote %s (%d x %d cells of %d px)" % (OUT, rows, cols, CELL))
 

@@ -44,7 +44,12 @@ double min_parameter_count(const PermConfig& c) {
       const double co = s.channels_at(r);
       n += co * co * 9;
       if (r > 4) n += double(s.channels_at(r / 2)) * co * 9;
+      n += double(s.w_dim) * co * 2;  // the style affines of the block's convolutions (and its toRGB)
     }
+    // The mapping network: z_dim -> w_dim, then w_dim -> w_dim (a z_dim = w_dim = 65 536 config asked for
+    // 17 GB here and was killed for memory before this term).
+    if (s.mapping_layers > 0)
+      n += double(s.z_dim) * s.w_dim + double(s.mapping_layers - 1) * s.w_dim * s.w_dim;
     return n;
   };
   const double b = c.superres.base_channels;

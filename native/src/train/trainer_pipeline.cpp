@@ -162,7 +162,8 @@ PipelineResult train_all(const PipelineOptions& o) {
              {{"source", "trained by perm train"},
               {"config_name", o.config},
               {"training", tr.dump()},
-              {"codec", codec_path},
+              // the codec's file name only: a path of the training machine means nothing on the users'
+              {"codec", std::filesystem::path(codec_path).filename().string()},
               {"metrics", metrics.dump()},
               {"licence", "own data: procedural grooms of the Perm Hair groom engine on its generated head; "
                           "no third-party hair data"}});
