@@ -112,3 +112,24 @@ def test_aliased_safetensors_entries_are_refused_before_their_bytes_are_copied(t
     r = subprocess.run([perm_cli, "info", str(path)], capture_output=True, text=True, timeout=60, preexec_fn=limit,
                        env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode != 0 and "overlaps tensor" in r.stderr and "alias.safetensors" in r.stderr, r.stderr
+
+
+def test_a_config_asking_for_gigabytes_is_refused_before_building(tmp_path, perm_cli, assets_dir):
+    # the shipped weights with a config whose mapping network would be 65 536 x 65 536 (17 GB per layer):
+    # refused from the sizes alone, well inside a 2 GiB address space (it used to be killed for memory)
+    import json
+    import resource
+    tensors, meta = perm.read_safetensors(os.path.join(assets_dir, "models", "perm_compact.safetensors"))
+    cfg = json.loads(meta["config"])
+    cfg["guide"]["z_dim"] = cfg["guide"]["w_dim"] = 65536
+    meta["config"] = json.dumps(cfg)
+    path = tmp_path / "huge.safetensors"
+    perm.write_safetensors(str(path), tensors, meta)
+
+    def limit():
+        resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))
+    r = subprocess.run([perm_cli, "generate", str(path), "--head", os.path.join(assets_dir, "head"), "--roots", "10",
+                        "--out", str(tmp_path / "g.data")], capture_output=True, text=True, timeout=120,
+                       preexec_fn=limit, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert r.returncode != 0 and "needs at least" in r.stderr and "huge.safetensors" in r.stderr, r.stderr
+    assert not (tmp_path / "g.data").exists()
