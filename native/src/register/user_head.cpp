@@ -32,7 +32,42 @@ struct UserHead::Cache {
   std::vector<double> scalp_cdf;                // cumulative area over the scalp faces
   std::vector<int32_t> scalp_index;             // the scalp faces
   std::vector<float> vertex_normals;            // #V*3 of the user's mesh (area weighted)
+  // The smallest of each SDF grid cell's 8 corner values, (nx-1)(ny-1)(nz-1), built on the first carry: a
+  // lower bound of the trilinear distance anywhere in the cell, so one lookup clears most strand points.
+  std::once_flag cell_min_once;
+  std::vector<float> cell_min;
 };
+
+namespace {
+// Lower bound of g.sample(p) from the cell-minimum table; -inf outside the grid (and for NaN), where the caller
+// samples exactly.
+inline float sdf_lower_bound(const SdfGrid& g, const std::vector<float>& cell_min, const float* p) {
+  const int dims[3] = {g.nx, g.ny, g.nz};
+  int i[3];
+  for (int k = 0; k < 3; ++k) {
+    const float s = (p[k] - g.origin[k]) / g.cell;
+    if (!(s >= 0.f && s <= float(dims[k] - 1))) return -INFINITY;
+    i[k] = std::min(int(s), dims[k] - 2);
+  }
+  return cell_min[(size_t(i[2]) * size_t(g.ny - 1) + size_t(i[1])) * size_t(g.nx - 1) + size_t(i[0])];
+}
+
+std::vector<float> cell_minima(const SdfGrid& g) {
+  if (g.nx < 2 || g.ny < 2 || g.nz < 2) return {};
+  const size_t cx = size_t(g.nx - 1), cy = size_t(g.ny - 1), cz = size_t(g.nz - 1);
+  std::vector<float> out(cx * cy * cz);
+  auto at = [&](size_t x, size_t y, size_t z) { return g.values[(z * size_t(g.ny) + y) * size_t(g.nx) + x]; };
+#pragma omp parallel for schedule(static)
+  for (long long z = 0; z < (long long)cz; ++z)
+    for (size_t y = 0; y < cy; ++y)
+      for (size_t x = 0; x < cx; ++x) {
+        float m = at(x, y, size_t(z));
+        for (int c = 1; c < 8; ++c) m = std::min(m, at(x + (c & 1), y + ((c >> 1) & 1), size_t(z) + (c >> 2)));
+        out[(size_t(z) * cy + y) * cx + x] = m;
+      }
+  return out;
+}
+}  // namespace
 
 UserHead::UserHead() = default;
 UserHead::~UserHead() = default;
@@ -156,7 +191,12 @@ void UserHead::carry_strands(float* pts, size_t strands, size_t points, const fl
   if (strands == 0 || points == 0) return;
   reg_.to_user_frame(pts, strands * points, pts);
   const SdfGrid& sdf = sdf_grid();
+  Cache& c = *cache_;
+  std::call_once(c.cell_min_once, [&] { c.cell_min = cell_minima(sdf); });
+  const std::vector<float>& cell_min = c.cell_min;
+  const bool bound = !cell_min.empty();
   const float margin = float(0.0005 * reg_.to_user.scale);  // 0.5 mm above the skin
+  const float slack = 1e-4f * sdf.cell;  // float rounding of the trilinear sample below its corners' minimum
 #pragma omp parallel for schedule(static) if (strands > 512)
   for (long long ii = 0; ii < (long long)strands; ++ii) {
     float* p = pts + size_t(ii) * points * 3;
@@ -171,7 +211,9 @@ void UserHead::carry_strands(float* pts, size_t strands, size_t points, const fl
       float seg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
       const float len = std::sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2]);
       float g[3];
-      if (sdf.sample(cur, nullptr) >= margin) continue;  // most points: no gradient needed
+      // Most points: clear of the skin by the cell's smallest corner value (one lookup), else by the sample.
+      if (bound && sdf_lower_bound(sdf, cell_min, cur) >= margin + slack) continue;
+      if (sdf.sample(cur, nullptr) >= margin) continue;
       const float d = sdf.sample(cur, g);
       const float gl = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
       if (!(gl > 0)) continue;
