@@ -67,6 +67,14 @@ class MeshBVH {
   std::vector<float> edge_normals_;    // #F*9: pseudo-normal of edge (v0v1), (v1v2), (v2v0)
   std::vector<float> vertex_normals_;  // #V*3 angle-weighted
   int32_t build(int32_t begin, int32_t end, std::vector<float>& centroids);
+
+  friend struct SdfGrid;
+  // Closest-point search that only accepts a triangle strictly closer than sqrt(best_d2): on return
+  // best_d2, best_face (and best_point when non-null) describe the closest triangle, unchanged if none is
+  // closer. closest_point and SdfGrid::build share it, so both give the same bits.
+  void closest_search(const float p[3], float& best_d2, int32_t& best_face, float* best_point) const;
+  // +distance or -distance by the pseudo-normal of the feature of face f closest to p.
+  float signed_by_face(const float p[3], int32_t f, float distance) const;
 };
 
 // Signed distance sampled on a regular grid, trilinear lookup. Value at grid point (i,j,k) =
@@ -77,8 +85,24 @@ struct SdfGrid {
   int nx = 0, ny = 0, nz = 0;
   std::vector<float> values;  // #nx*ny*nz
 
-  // Samples the BVH's exact signed distance at every grid point covering [lo, hi] (OpenMP).
-  static SdfGrid build(const MeshBVH& bvh, const float lo[3], const float hi[3], float cell);
+  // Signed distance at every grid point covering [lo, hi] (OpenMP; the same values on any thread count):
+  //  1. seeds: each triangle against the grid points within one cell of it, so a point closer than a cell
+  //     to the mesh holds its exact closest triangle;
+  //  2. an exact Euclidean distance transform of the seed points gives every point its nearest seed;
+  //  3. a point that may be closer than exact_band_cells * cell to the mesh (its nearest seed is closer
+  //     than that + sqrt(3)/2 cells) is searched in the BVH from that seed's triangle: exact there, the
+  //     same value as build_exact (up to ties between triangles at the same distance);
+  //  4. farther points keep the distance to their seed's triangle, lowered by chamfer sweeps
+  //     (d(x) <= d(n) + |x - n|): never below the exact distance, 1-Lipschitz between neighbouring
+  //     points, within a few tenths of a cell of the exact distance on our head (docs/MODEL.md);
+  //  5. the sign is MeshBVH::signed_distance's: the pseudo-normal of the closest feature found.
+  // Falls back to build_exact when no triangle comes within a cell of any grid point. Throws
+  // std::invalid_argument for a non-positive cell, empty or non-finite bounds, more than 2048 points along
+  // an axis or a negative / non-finite exact_band_cells.
+  static SdfGrid build(const MeshBVH& bvh, const float lo[3], const float hi[3], float cell,
+                       float exact_band_cells = 5.0f);
+  // The reference: MeshBVH::signed_distance at every grid point (slower: a full search per point).
+  static SdfGrid build_exact(const MeshBVH& bvh, const float lo[3], const float hi[3], float cell);
   // Trilinear value at p; points outside the grid are clamped to it and the distance to the grid box is
   // added (so the value stays a conservative "outside" estimate). grad (3 floats) = the trilinear
   // gradient if non-null.

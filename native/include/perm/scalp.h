@@ -65,7 +65,7 @@ struct HeadMeasurements {  // metres (areas m^2)
 
 // A head's signed-distance grid (Head::sdf_grid), built on its first lookup (thread-safe) and shared by every
 // copy of the head and by whoever keeps the handle (PermModel's θ rejection): holding one costs nothing until
-// a lookup needs the grid (~1 s to build for our head).
+// a lookup needs the grid (SdfGrid::build; build times in docs/MODEL.md).
 class SdfGridOnDemand {
  public:
   // cell: grid spacing, margin: how far beyond the mesh's box the grid reaches (the mesh's units; our head's: m).

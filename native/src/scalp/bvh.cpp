@@ -251,13 +251,10 @@ void MeshBVH::raycast(const float* origins, const float* dirs, size_t n, RayHit*
   for (long long i = 0; i < (long long)n; ++i) hits[i] = raycast(origins + 3 * i, dirs + 3 * i);
 }
 
-ClosestPoint MeshBVH::closest_point(const float p[3], float max_distance) const {
-  ClosestPoint best;
-  const float bound = max_distance < 1e18f ? max_distance * max_distance : INFINITY;
-  float best_d2 = bound;
+void MeshBVH::closest_search(const float p[3], float& best_d2, int32_t& best_face, float* best_point) const {
   int32_t stack[64];
   int sp = 0;
-  if (nodes_.empty()) return best;
+  if (nodes_.empty()) return;
   stack[sp++] = 0;
   while (sp > 0) {
     const Node& n = nodes_[stack[--sp]];
@@ -274,8 +271,8 @@ ClosestPoint MeshBVH::closest_point(const float p[3], float max_distance) const 
         const float d2 = dot(d, d);
         if (d2 < best_d2) {
           best_d2 = d2;
-          best.face = f;
-          best.point[0] = q[0]; best.point[1] = q[1]; best.point[2] = q[2];
+          best_face = f;
+          if (best_point) { best_point[0] = q[0]; best_point[1] = q[1]; best_point[2] = q[2]; }
         }
       }
       continue;
@@ -286,28 +283,38 @@ ClosestPoint MeshBVH::closest_point(const float p[3], float max_distance) const 
     if (dl <= dr) { stack[sp++] = right; stack[sp++] = left; }
     else { stack[sp++] = left; stack[sp++] = right; }
   }
+}
+
+ClosestPoint MeshBVH::closest_point(const float p[3], float max_distance) const {
+  ClosestPoint best;
+  const float bound = max_distance < 1e18f ? max_distance * max_distance : INFINITY;
+  float best_d2 = bound;
+  closest_search(p, best_d2, best.face, best.point);
   if (best.face < 0 && bound != INFINITY) return closest_point(p);
   best.distance = std::sqrt(best_d2);
   return best;
 }
 
-float MeshBVH::signed_distance(const float p[3], float max_distance) const {
-  const ClosestPoint cp = closest_point(p, max_distance);
-  if (cp.face < 0) return INFINITY;
-  const int32_t f = cp.face;
-  const int32_t* t = &faces_[3 * f];
+float MeshBVH::signed_by_face(const float p[3], int32_t f, float distance) const {
+  const int32_t* t = &faces_[3 * size_t(f)];
   float q[3];
   int region;
   closest_on_triangle(p, &vertices_[3 * t[0]], &vertices_[3 * t[1]], &vertices_[3 * t[2]], q, &region);
   const float* n = nullptr;
   switch (region) {
-    case 0: n = &face_normals_[3 * f]; break;
+    case 0: n = &face_normals_[3 * size_t(f)]; break;
     case 1: case 2: case 3: n = &vertex_normals_[3 * t[region - 1]]; break;
-    default: n = &edge_normals_[9 * f + 3 * (region - 4)]; break;
+    default: n = &edge_normals_[9 * size_t(f) + 3 * (region - 4)]; break;
   }
   float d[3];
   sub(p, q, d);
-  return dot(d, n) < 0 ? -cp.distance : cp.distance;
+  return dot(d, n) < 0 ? -distance : distance;
+}
+
+float MeshBVH::signed_distance(const float p[3], float max_distance) const {
+  const ClosestPoint cp = closest_point(p, max_distance);
+  if (cp.face < 0) return INFINITY;
+  return signed_by_face(p, cp.face, cp.distance);
 }
 
 void MeshBVH::signed_distance(const float* points, size_t n, float* out) const {
@@ -315,13 +322,17 @@ void MeshBVH::signed_distance(const float* points, size_t n, float* out) const {
   for (long long i = 0; i < (long long)n; ++i) out[i] = signed_distance(points + 3 * i);
 }
 
-SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3], float cell) {
+namespace {
+
+// The grid of spacing `cell` whose points cover [lo, hi] (origin lo), values zero.
+SdfGrid empty_grid(const float lo[3], const float hi[3], float cell) {
   if (!(cell > 0) || !std::isfinite(cell)) throw std::invalid_argument("SdfGrid: cell must be positive");
   SdfGrid g;
   g.cell = cell;
   int dims[3];
   for (int k = 0; k < 3; ++k) {
-    if (!(hi[k] > lo[k])) throw std::invalid_argument("SdfGrid: empty bounds");
+    if (!(hi[k] > lo[k]) || !std::isfinite(lo[k]) || !std::isfinite(hi[k]))
+      throw std::invalid_argument("SdfGrid: empty or non-finite bounds");
     const double n = std::ceil((double(hi[k]) - lo[k]) / cell) + 1;
     if (n > 2048) throw std::invalid_argument("SdfGrid: more than 2048 samples along an axis");
     dims[k] = int(n);
@@ -329,6 +340,63 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
   }
   g.nx = dims[0]; g.ny = dims[1]; g.nz = dims[2];
   g.values.resize(size_t(g.nx) * g.ny * g.nz);
+  return g;
+}
+
+// Grid indices [a, b] of the points with origin + cell * i in [x0, x1], clamped to [0, n-1]; empty when a > b.
+inline void index_range(float x0, float x1, float origin, float cell, int n, int& a, int& b) {
+  const double lo = std::ceil((double(x0) - origin) / cell), hi = std::floor((double(x1) - origin) / cell);
+  a = lo < 0 ? 0 : lo > n ? n : int(lo);
+  b = hi < -1 ? -1 : hi > n - 1 ? n - 1 : int(hi);
+}
+
+// Squared distance from p to triangle f (the same arithmetic as MeshBVH::closest_search, so equal bits).
+inline float triangle_dist2(const float* p, const float* V, const int32_t* F, int32_t f) {
+  const int32_t* t = F + 3 * size_t(f);
+  float q[3], d[3];
+  int region;
+  closest_on_triangle(p, V + 3 * size_t(t[0]), V + 3 * size_t(t[1]), V + 3 * size_t(t[2]), q, &region);
+  sub(p, q, d);
+  return dot(d, d);
+}
+
+// One line of the squared Euclidean distance transform (the lower envelope of parabolas, Felzenszwalb &
+// Huttenlocher 2012): out[q] = min_p (q - p)^2 + f[p] and out_face[q] = face[p] of that p (the lowest p on
+// ties); f may be +inf (no seed on that line yet). v, z: scratch of n and n + 1.
+void distance_transform_1d(const float* f, const int32_t* face, int n, int* v, double* z, float* out,
+                           int32_t* out_face) {
+  int k = -1;
+  for (int q = 0; q < n; ++q) {
+    if (!(f[q] < INFINITY)) continue;
+    double s = -INFINITY;
+    while (k >= 0) {
+      const int p = v[k];
+      s = ((double(f[q]) + double(q) * q) - (double(f[p]) + double(p) * p)) / (2.0 * (q - p));
+      if (s > z[k]) break;
+      --k;
+    }
+    ++k;
+    v[k] = q;
+    z[k] = k == 0 ? -INFINITY : s;
+  }
+  if (k < 0) {
+    for (int q = 0; q < n; ++q) { out[q] = INFINITY; out_face[q] = -1; }
+    return;
+  }
+  z[k + 1] = INFINITY;
+  int j = 0;
+  for (int q = 0; q < n; ++q) {
+    while (z[j + 1] < q) ++j;
+    const int p = v[j];
+    out[q] = float((q - p) * (q - p)) + f[p];
+    out_face[q] = face[p];
+  }
+}
+
+}  // namespace
+
+SdfGrid SdfGrid::build_exact(const MeshBVH& bvh, const float lo[3], const float hi[3], float cell) {
+  SdfGrid g = empty_grid(lo, hi, cell);
 #pragma omp parallel for schedule(dynamic, 1)
   for (int k = 0; k < g.nz; ++k)
     for (int j = 0; j < g.ny; ++j) {
@@ -339,6 +407,179 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
         g.values[(size_t(k) * g.ny + j) * g.nx + i] = prev = v;
       }
     }
+  return g;
+}
+
+SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3], float cell, float exact_band_cells) {
+  if (!(exact_band_cells >= 0) || !std::isfinite(exact_band_cells))
+    throw std::invalid_argument("SdfGrid: exact_band_cells must be finite and >= 0");
+  SdfGrid g = empty_grid(lo, hi, cell);
+  const int nx = g.nx, ny = g.ny, nz = g.nz;
+  const size_t N = g.values.size();
+  const float* V = bvh.vertices_.data();
+  const int32_t* F = bvh.faces_.data();
+  const size_t nf = bvh.num_faces();
+  const float* o = g.origin;
+
+  // 1. Seeds. A triangle within one cell r of a point lies in its box grown by r (1.001 r against rounding)
+  // and within r of its plane; testing every such pair leaves each point within r of the mesh with its
+  // exact closest triangle. Triangles are binned by the z slices they reach, so a thread owns its slices;
+  // a slice lists its triangles in face order and ties keep the lowest face (deterministic).
+  const float r = cell, r2 = r * r, grow = r * 1.001f;
+  std::vector<uint32_t> slice_start(size_t(nz) + 1, 0);
+  std::vector<int32_t> slice_faces;
+  {
+    std::vector<int> k0(nf), k1(nf);
+    for (size_t f = 0; f < nf; ++f) {
+      float zl = INFINITY, zh = -INFINITY;
+      for (int c = 0; c < 3; ++c) {
+        const float z = V[3 * size_t(F[3 * f + c]) + 2];
+        zl = std::min(zl, z);
+        zh = std::max(zh, z);
+      }
+      index_range(zl - grow, zh + grow, o[2], cell, nz, k0[f], k1[f]);
+      for (int k = k0[f]; k <= k1[f]; ++k) ++slice_start[size_t(k) + 1];
+    }
+    for (int k = 0; k < nz; ++k) slice_start[size_t(k) + 1] += slice_start[size_t(k)];
+    slice_faces.resize(slice_start[size_t(nz)]);
+    std::vector<uint32_t> fill(slice_start.begin(), slice_start.end() - 1);
+    for (size_t f = 0; f < nf; ++f)
+      for (int k = k0[f]; k <= k1[f]; ++k) slice_faces[fill[size_t(k)]++] = int32_t(f);
+  }
+  std::vector<float> d2(N, INFINITY);
+  std::vector<int32_t> face(N, -1);  // closest triangle known, -1 none yet
+#pragma omp parallel for schedule(dynamic, 1)
+  for (int k = 0; k < nz; ++k) {
+    const float z = o[2] + cell * k;
+    for (uint32_t s = slice_start[size_t(k)]; s < slice_start[size_t(k) + 1]; ++s) {
+      const int32_t f = slice_faces[s];
+      const int32_t* t = F + 3 * size_t(f);
+      const float *a = V + 3 * size_t(t[0]), *b = V + 3 * size_t(t[1]), *c = V + 3 * size_t(t[2]);
+      const float* n = &bvh.face_normals_[3 * size_t(f)];  // unit, or zero for a degenerate triangle
+      int i0, i1, j0, j1;
+      index_range(std::min({a[0], b[0], c[0]}) - grow, std::max({a[0], b[0], c[0]}) + grow, o[0], cell, nx, i0, i1);
+      index_range(std::min({a[1], b[1], c[1]}) - grow, std::max({a[1], b[1], c[1]}) + grow, o[1], cell, ny, j0, j1);
+      for (int j = j0; j <= j1; ++j)
+        for (int i = i0; i <= i1; ++i) {
+          const float p[3] = {o[0] + cell * i, o[1] + cell * j, z};
+          float ap[3];
+          sub(p, a, ap);
+          if (std::fabs(dot(ap, n)) > grow) continue;
+          const float dd = triangle_dist2(p, V, F, f);
+          const size_t id = (size_t(k) * ny + j) * nx + i;
+          if (dd <= r2 && dd < d2[id]) { d2[id] = dd; face[id] = f; }
+        }
+    }
+  }
+
+  // 2. The nearest seed point of every point: an exact Euclidean distance transform over the grid (three
+  // separable passes), carrying the seed's triangle; e2 = squared distance to that seed, in cells
+  // (integers, exact in float). A seed's nearest seed is itself, so seeds keep their triangle.
+  bool any_seed = false;
+  for (size_t id = 0; id < N && !any_seed; ++id) any_seed = face[id] >= 0;
+  if (!any_seed) return build_exact(bvh, lo, hi, cell);
+  std::vector<float> e2(N);
+  for (size_t id = 0; id < N; ++id) e2[id] = face[id] >= 0 ? 0.0f : INFINITY;
+  {
+    const int dims[3] = {nx, ny, nz};
+    const size_t strides[3] = {1, size_t(nx), size_t(nx) * ny};
+    for (int axis = 0; axis < 3; ++axis) {
+      const int n = dims[axis];
+      const size_t stride = strides[axis];
+      const int a1 = axis == 0 ? 1 : 0, a2 = axis == 2 ? 1 : 2;  // the other two axes
+      const long long lines = (long long)dims[a1] * dims[a2];
+#pragma omp parallel
+      {
+        const size_t len = size_t(n);
+        std::vector<float> f(len), out(len);
+        std::vector<int32_t> ff(len), out_f(len);
+        std::vector<int> v(len);
+        std::vector<double> z(len + 1);
+#pragma omp for schedule(static)
+        for (long long line = 0; line < lines; ++line) {
+          const size_t base = size_t(line % dims[a1]) * strides[a1] + size_t(line / dims[a1]) * strides[a2];
+          for (int q = 0; q < n; ++q) { f[size_t(q)] = e2[base + q * stride]; ff[size_t(q)] = face[base + q * stride]; }
+          distance_transform_1d(f.data(), ff.data(), n, v.data(), z.data(), out.data(), out_f.data());
+          for (int q = 0; q < n; ++q) { e2[base + q * stride] = out[size_t(q)]; face[base + q * stride] = out_f[size_t(q)]; }
+        }
+      }
+    }
+  }
+
+  // 3. Distances. Every surface point y has a seed within sqrt(3)/2 cells (the grid point nearest to y is
+  // closer than a cell to the mesh), so a point whose nearest seed is e cells away lies at least
+  // e - sqrt(3)/2 cells from the mesh. Points where that bound is below the band are searched in the BVH
+  // for anything closer than their seed's triangle (exact: the same closest triangle and the same float
+  // distance as MeshBVH::signed_distance); the others keep the distance to their seed's triangle (a real
+  // triangle: never below the exact distance, at most sqrt(3)/2 + 1 cells above it).
+  auto grid_point = [&](size_t id, float* p) {
+    p[0] = o[0] + cell * int(id % size_t(nx));
+    p[1] = o[1] + cell * int((id / size_t(nx)) % size_t(ny));
+    p[2] = o[2] + cell * int(id / (size_t(nx) * ny));
+  };
+  const float search_below = exact_band_cells + 0.8661f;  // in cells, with a margin against rounding
+  std::vector<uint8_t> exact(N, 0);
+#pragma omp parallel for schedule(dynamic, 256)
+  for (long long id = 0; id < (long long)N; ++id) {
+    const size_t c = size_t(id);
+    if (d2[c] <= r2) { exact[c] = 1; continue; }  // a seed
+    float p[3];
+    grid_point(c, p);
+    d2[c] = triangle_dist2(p, V, F, face[c]);
+    if (std::sqrt(e2[c]) < search_below) {
+      bvh.closest_search(p, d2[c], face[c], nullptr);
+      exact[c] = 1;
+    }
+  }
+
+  // 4. Beyond the band the seed's triangle may be a neighbour of the closest one. d(x) <= d(n) + |x - n|
+  // for any n, so chamfer sweeps (the 26-neighbourhood, forward then backward in raster order, until
+  // nothing changes) lower those values toward the exact distance without ever passing below it, and leave
+  // them 1-Lipschitz between neighbouring points. Sequential (each sweep reads its own updates).
+  std::vector<float>& mag = g.values;
+  for (size_t id = 0; id < N; ++id) mag[id] = std::sqrt(d2[id]);
+  {
+    struct Step { int di, dj, dk; float w; };
+    Step back[13];  // the neighbours before a point in raster order
+    int ns = 0;
+    for (int dk = -1; dk <= 0; ++dk)
+      for (int dj = -1; dj <= 1; ++dj)
+        for (int di = -1; di <= 1; ++di) {
+          if (dk == 0 && (dj > 0 || (dj == 0 && di >= 0))) continue;
+          back[ns++] = {di, dj, dk, cell * std::sqrt(float(di * di + dj * dj + dk * dk))};
+        }
+    bool changed = true;
+    for (int sweep = 0; changed && sweep < 16; sweep += 2) {
+      changed = false;
+      for (int dir = 1; dir >= -1; dir -= 2)  // forward, then backward with the steps mirrored
+        for (int kk = 0; kk < nz; ++kk) {
+          const int k = dir > 0 ? kk : nz - 1 - kk;
+          for (int jj = 0; jj < ny; ++jj) {
+            const int j = dir > 0 ? jj : ny - 1 - jj;
+            for (int ii = 0; ii < nx; ++ii) {
+              const int i = dir > 0 ? ii : nx - 1 - ii;
+              const size_t id = (size_t(k) * ny + j) * nx + i;
+              if (exact[id]) continue;
+              float best = mag[id];
+              for (const Step& s : back) {
+                const int a = i + dir * s.di, b = j + dir * s.dj, c = k + dir * s.dk;
+                if (a < 0 || a >= nx || b < 0 || b >= ny || c < 0 || c >= nz) continue;
+                best = std::min(best, mag[(size_t(c) * ny + b) * nx + a] + s.w);
+              }
+              if (best < mag[id]) { mag[id] = best; changed = true; }
+            }
+          }
+        }
+    }
+  }
+
+  // 5. The sign of the closest feature's pseudo-normal, as MeshBVH::signed_distance.
+#pragma omp parallel for schedule(static)
+  for (long long id = 0; id < (long long)N; ++id) {
+    float p[3];
+    grid_point(size_t(id), p);
+    mag[size_t(id)] = bvh.signed_by_face(p, face[size_t(id)], mag[size_t(id)]);
+  }
   return g;
 }
 
