@@ -517,7 +517,19 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
     p[1] = o[1] + cell * int((id / size_t(nx)) % size_t(ny));
     p[2] = o[2] + cell * int(id / (size_t(nx) * ny));
   };
+  // That holds for the mesh inside the grid's box; where the mesh reaches past a side of the box, points
+  // within the band of that side are searched too (the mesh beyond it has no seeds).
   const float search_below = exact_band_cells + 0.8661f;  // in cells, with a margin against rounding
+  int side_lo[3], side_hi[3];  // points with index < side_lo[k] or > side_hi[k] along axis k are searched
+  {
+    const int dims[3] = {nx, ny, nz};
+    const int reach = int(std::ceil(exact_band_cells)) + 1;
+    for (int k = 0; k < 3; ++k) {
+      const float top = o[k] + cell * float(dims[k] - 1);
+      side_lo[k] = bvh.bounds_min()[k] < o[k] ? reach : 0;
+      side_hi[k] = bvh.bounds_max()[k] > top ? dims[k] - 1 - reach : dims[k];
+    }
+  }
   std::vector<uint8_t> exact(N, 0);
 #pragma omp parallel for schedule(dynamic, 256)
   for (long long id = 0; id < (long long)N; ++id) {
@@ -526,7 +538,10 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
     float p[3];
     grid_point(c, p);
     d2[c] = triangle_dist2(p, V, F, face[c]);
-    if (std::sqrt(e2[c]) < search_below) {
+    const int ijk[3] = {int(c % size_t(nx)), int((c / size_t(nx)) % size_t(ny)), int(c / (size_t(nx) * ny))};
+    bool near_open_side = false;
+    for (int k = 0; k < 3; ++k) near_open_side = near_open_side || ijk[k] < side_lo[k] || ijk[k] > side_hi[k];
+    if (near_open_side || std::sqrt(e2[c]) < search_below) {
       bvh.closest_search(p, d2[c], face[c], nullptr);
       exact[c] = 1;
     }

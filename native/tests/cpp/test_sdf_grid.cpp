@@ -184,6 +184,22 @@ TEST(SdfGrid, BandWidthIsHonoured) {
   EXPECT_LE(c8.near_max_err, 1e-6);
 }
 
+// A grid whose bottom is 5 mm above the flat cap closing the neck (the mesh goes on below it): the points of
+// its bottom layer inside the neck are 5 mm from triangles with no seed in the grid, and must still be exact.
+TEST(SdfGrid, GridCuttingThroughTheMeshIsExactNearTheCut) {
+  const perm::MeshBVH& bvh = head().bvh();
+  const float cell = 0.004f;
+  float lo[3], hi[3];
+  grid_bounds(bvh, 0.02f, lo, hi);
+  lo[2] = -0.16f;  // the neck cap is at z = -0.165
+  const perm::SdfGrid fast = perm::SdfGrid::build(bvh, lo, hi, cell);
+  const perm::SdfGrid exact = perm::SdfGrid::build_exact(bvh, lo, hi, cell);
+  const Comparison c = compare(fast, exact, 5 * cell);
+  EXPECT_LE(c.near_max_err, 1e-6);
+  EXPECT_EQ(c.near_sign_diff, 0u);
+  EXPECT_GE(c.min_over, -1e-6);
+}
+
 // A grid that no triangle comes within a cell of (the whole grid far from the mesh) has no seeds: the build
 // falls back to the exact one.
 TEST(SdfGrid, GridAwayFromTheMeshFallsBackToExact) {
