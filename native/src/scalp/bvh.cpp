@@ -550,7 +550,9 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
   // 4. Beyond the band the seed's triangle may be a neighbour of the closest one. d(x) <= d(n) + |x - n|
   // for any n, so chamfer sweeps (the 26-neighbourhood, forward then backward in raster order, until
   // nothing changes) lower those values toward the exact distance without ever passing below it, and leave
-  // them 1-Lipschitz between neighbouring points. Sequential (each sweep reads its own updates).
+  // them 1-Lipschitz between neighbouring points. A lowered point takes the triangle of the neighbour that
+  // lowered it for its sign (on open meshes that agrees with the exact sign more often than the seed's).
+  // Sequential (each sweep reads its own updates).
   std::vector<float>& mag = g.values;
   for (size_t id = 0; id < N; ++id) mag[id] = std::sqrt(d2[id]);
   {
@@ -576,12 +578,14 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
               const size_t id = (size_t(k) * ny + j) * nx + i;
               if (exact[id]) continue;
               float best = mag[id];
+              int32_t best_face = face[id];
               for (const Step& s : back) {
                 const int a = i + dir * s.di, b = j + dir * s.dj, c = k + dir * s.dk;
                 if (a < 0 || a >= nx || b < 0 || b >= ny || c < 0 || c >= nz) continue;
-                best = std::min(best, mag[(size_t(c) * ny + b) * nx + a] + s.w);
+                const size_t nb = (size_t(c) * ny + b) * nx + a;
+                if (mag[nb] + s.w < best) { best = mag[nb] + s.w; best_face = face[nb]; }
               }
-              if (best < mag[id]) { mag[id] = best; changed = true; }
+              if (best < mag[id]) { mag[id] = best; face[id] = best_face; changed = true; }
             }
           }
         }
