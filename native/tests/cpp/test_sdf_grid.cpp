@@ -143,7 +143,7 @@ TEST(SdfGrid, BuildMatchesTheExactGridOnAnOpenMultiShellMesh) {
   print("open multi-shell mesh (cm)", c, 10.0f);
   EXPECT_LE(c.near_max_err, 1e-4) << "the band must be exact (1 um in cm)";
   EXPECT_LE(c.near_sign_diff, c.near / 10000);
-  EXPECT_LE(c.far_sign_diff, c.far / 100);
+  EXPECT_LE(c.far_sign_diff, c.far / 1000);
   EXPECT_GE(c.min_over, -1e-4);
   EXPECT_LE(c.far_max_over, 0.5 * cell);
   EXPECT_LE(c.lipschitz, 1.0 + 1e-4);
