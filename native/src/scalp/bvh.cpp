@@ -426,7 +426,7 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
   // exact closest triangle. Triangles are binned by the z slices they reach, so a thread owns its slices;
   // a slice lists its triangles in face order and ties keep the lowest face (deterministic).
   const float r = cell, r2 = r * r, grow = r * 1.001f;
-  std::vector<uint32_t> slice_start(size_t(nz) + 1, 0);
+  std::vector<size_t> slice_start(size_t(nz) + 1, 0);
   std::vector<int32_t> slice_faces;
   {
     std::vector<int> k0(nf), k1(nf);
@@ -442,7 +442,7 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
     }
     for (int k = 0; k < nz; ++k) slice_start[size_t(k) + 1] += slice_start[size_t(k)];
     slice_faces.resize(slice_start[size_t(nz)]);
-    std::vector<uint32_t> fill(slice_start.begin(), slice_start.end() - 1);
+    std::vector<size_t> fill(slice_start.begin(), slice_start.end() - 1);
     for (size_t f = 0; f < nf; ++f)
       for (int k = k0[f]; k <= k1[f]; ++k) slice_faces[fill[size_t(k)]++] = int32_t(f);
   }
@@ -451,7 +451,7 @@ SdfGrid SdfGrid::build(const MeshBVH& bvh, const float lo[3], const float hi[3],
 #pragma omp parallel for schedule(dynamic, 1)
   for (int k = 0; k < nz; ++k) {
     const float z = o[2] + cell * k;
-    for (uint32_t s = slice_start[size_t(k)]; s < slice_start[size_t(k) + 1]; ++s) {
+    for (size_t s = slice_start[size_t(k)]; s < slice_start[size_t(k) + 1]; ++s) {
       const int32_t f = slice_faces[s];
       const int32_t* t = F + 3 * size_t(f);
       const float *a = V + 3 * size_t(t[0]), *b = V + 3 * size_t(t[1]), *c = V + 3 * size_t(t[2]);
