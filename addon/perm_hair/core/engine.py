@@ -81,8 +81,9 @@ class HairEngine:
         n, P = len(use), int(p.points)
         theta, beta = np.asarray(theta, np.float32), np.asarray(beta, np.float32)
         # One native call: the model's cached stages, the resampling to P points and the smoothing in C++, one
-        # strand per root (dropped strands collapsed onto their roots), straight into a fresh float32 buffer.
-        # On a user's head: evaluated on ours where its roots map to, then carried onto it.
+        # strand per root (dropped strands collapsed onto their roots), straight into a float32 array of this
+        # result's own (no copy; its buffer comes from the model's pool of dropped arrays, so a slider drag
+        # faults no fresh pages). On a user's head: evaluated on ours where its roots map to, then carried.
         pts, report = entry.model.generate_points(theta, beta, self.head.to_template(use), P, filter=True,
                                                   coeffs=int(p.smooth_k))
         self.head.carry(pts, use)
@@ -94,7 +95,7 @@ class HairEngine:
         r.report = report
         r.guides = None
         if guides:  # the guide strands of the same (cached) evaluation, in the head's frame
-            g = resample_uniform(entry.model.generate(theta, beta, self.head.to_template(use)).guide_strands, P)
+            g = resample_uniform(entry.model.guide_strands(), P)  # of the call above: no second decode
             r.guides = self.head.to_head_frame(np.ascontiguousarray(g, np.float32).reshape(-1, 3))
         r.theta, r.beta = theta, beta
         r.ms = {"model": 1000 * (t1 - t0), "post": 1000 * (time.perf_counter() - t1)}

@@ -238,7 +238,11 @@ class Model:
     # ---- M ----
     def generate(self, theta, beta, roots, filter: bool = True, min_length: float = 0.01,
                  mask_threshold: float = 0.5):
-        """M(theta, beta, roots) -> PermOutput (strands, kept, guide_strands, texture, mask, report, timings)."""
+        """M(theta, beta, roots) -> PermOutput (strands, kept, guide_strands, texture, mask, report, timings).
+
+        The output's strands belong to it (moved out of the model, no copy): later calls never change them, and
+        their buffer is reused by a later call only once the output and every view of its arrays are gone.
+        timings (ms): the stages this call ran, "output" and "total" (the whole native call)."""
         out = self._m.generate(theta, beta, np.ascontiguousarray(roots, np.float32), bool(filter),
                                float(min_length), float(mask_threshold))
         self._timings = dict(out.timings)
@@ -248,12 +252,23 @@ class Model:
                         min_length: float = 0.01, mask_threshold: float = 0.5, coeffs: int = 64):
         """The narrow call (what the add-on uses): (points float32 (N, points, 3), report, timings) with one strand
         per root in root order, dropped strands collapsed onto their roots, kept strands resampled to `points`
-        and smoothed to their first `coeffs` coefficients. out: an array to write into instead of a new one."""
+        and smoothed to their first `coeffs` coefficients. Without out: a new array of the caller's own (over a
+        buffer the model reuses once the array is dropped, so repeated calls fault no fresh pages). out: a
+        writeable C-contiguous float32 array (N, points, 3) or (N * points, 3) to write into instead (the caller
+        then decides when it is overwritten); ValueError says what does not fit."""
         pts, report, timings = self._m.generate_points(theta, beta, np.ascontiguousarray(roots, np.float32),
                                                        int(points), out, bool(filter), float(min_length),
                                                        float(mask_threshold), int(coeffs))
         self._timings = dict(timings)
         return pts, dict(report)
+
+    def guide_strands(self):
+        """perm.Strands (a copy): the guide strands of the last generate / generate_points call's theta."""
+        return self._m.guide_strands()
+
+    def release_buffers(self) -> None:
+        """Free the output buffers the model keeps for reuse (at most two of each kind)."""
+        self._m.release_buffers()
 
     def generate_points_on(self, head, theta, beta, roots, points: int, **options):
         """generate_points on a user's head (perm.UserHead): roots (N, 3) on its mesh, in its frame and units; the

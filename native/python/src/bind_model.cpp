@@ -2,6 +2,7 @@
 // perm.model.Model adds the default head and file conveniences. One call at a time per model (a mutex),
 // with the GIL released, so Blender's UI thread and worker threads can share a model safely.
 #include <algorithm>
+#include <chrono>
 #include <cmath>
 #include <cstring>
 #include <functional>
@@ -22,10 +23,76 @@ namespace {
 using model::PermModel;
 using FArray = pyb::array_t<float, pyb::array::c_style | pyb::array::forcecast>;
 
+using Clock = std::chrono::steady_clock;
+double ms_since(Clock::time_point t0) { return std::chrono::duration<double, std::milli>(Clock::now() - t0).count(); }
+
+// Output buffers that no result holds any more, kept for the model's next calls: a result handed to Python
+// owns its buffer until Python drops it, and then the buffer comes back here instead of being freed, so the
+// next call writes into warm pages (fresh pages cost a page fault each, ~1 s per 100 MB on the dev VMs;
+// glibc maps every buffer over 32 MB afresh). At most kKeep of each kind, so memory stays bounded: at 100k
+// strands x 100 points one buffer is 120 MB.
+struct OutputPool {
+  static constexpr size_t kKeep = 2;
+  std::mutex mutex;
+  std::vector<Strands> strands;             // generate()'s strands
+  std::vector<std::vector<float>> arrays;   // generate_points()' default arrays
+
+  template <class T, class Cap>
+  static T take_from(std::vector<T>& from, size_t want, Cap cap) {
+    // The smallest buffer that holds `want` floats, else the largest (growing it faults fewer fresh pages).
+    std::ptrdiff_t fit = -1, largest = -1;
+    for (size_t i = 0; i < from.size(); ++i) {
+      const size_t c = cap(from[i]);
+      if (c >= want && (fit < 0 || c < cap(from[size_t(fit)]))) fit = std::ptrdiff_t(i);
+      if (largest < 0 || c > cap(from[size_t(largest)])) largest = std::ptrdiff_t(i);
+    }
+    const std::ptrdiff_t pick = fit >= 0 ? fit : largest;
+    if (pick < 0) return T{};
+    T t = std::move(from[size_t(pick)]);
+    from.erase(from.begin() + pick);
+    return t;
+  }
+  template <class T>
+  static void give_to(std::vector<T>& to, T&& t) {
+    if (to.size() >= kKeep) to.erase(to.begin());  // the oldest goes
+    to.push_back(std::move(t));
+  }
+  Strands take_strands(size_t want) {
+    std::lock_guard<std::mutex> lock(mutex);
+    return take_from(strands, want, [](const Strands& x) { return x.points.capacity(); });
+  }
+  std::vector<float> take_array(size_t want) {
+    std::lock_guard<std::mutex> lock(mutex);
+    return take_from(arrays, want, [](const std::vector<float>& x) { return x.capacity(); });
+  }
+  void give(Strands&& s) noexcept {
+    if (s.points.capacity() == 0) return;
+    try {
+      std::lock_guard<std::mutex> lock(mutex);
+      give_to(strands, std::move(s));
+    } catch (...) {  // a buffer that cannot be kept is freed
+    }
+  }
+  void give(std::vector<float>&& a) noexcept {
+    if (a.capacity() == 0) return;
+    try {
+      std::lock_guard<std::mutex> lock(mutex);
+      give_to(arrays, std::move(a));
+    } catch (...) {
+    }
+  }
+  void clear() {
+    std::lock_guard<std::mutex> lock(mutex);
+    strands.clear();
+    arrays.clear();
+  }
+};
+
 struct ModelHandle {
   std::unique_ptr<PermModel> model;
   std::shared_ptr<Head> head;
   std::mutex mutex;
+  std::shared_ptr<OutputPool> pool = std::make_shared<OutputPool>();
 };
 using HandlePtr = std::shared_ptr<ModelHandle>;
 
@@ -46,13 +113,32 @@ pyb::array_t<float> numpy_from(const nn::Tensor& t, int drop_leading = 0) {
   return a;
 }
 
-// What generate() hands to Python: copies, so later calls on the model never change a result object.
+// What generate() hands to Python. `strands` are moved out of the model (no copy) and belong to this result
+// alone: later calls on the model never change them. When Python drops the result (and every view of its
+// strands), its buffer goes back to the model's pool for reuse. The rest are copies (small).
 struct GenerateResult {
   Strands strands, guide_strands;
   std::vector<int32_t> kept;
   nn::Tensor texture, guide_texture, mask;
   model::FilterReport report;
   std::map<std::string, double> timings;
+  bool branches_concurrent = false;
+  std::weak_ptr<OutputPool> pool;  // weak: a result may outlive its model
+  GenerateResult() = default;
+  GenerateResult(const GenerateResult&) = delete;
+  GenerateResult& operator=(const GenerateResult&) = delete;
+  ~GenerateResult() {
+    if (auto p = pool.lock()) p->give(std::move(strands));
+  }
+};
+
+// generate_points()' default array: a pooled buffer whose owner goes with the numpy array (its capsule).
+struct PooledArray {
+  std::vector<float> data;
+  std::weak_ptr<OutputPool> pool;
+  ~PooledArray() {
+    if (auto p = pool.lock()) p->give(std::move(data));
+  }
 };
 
 HandlePtr make_handle(PermModel&& m, std::shared_ptr<Head> head) {
@@ -69,7 +155,8 @@ HandlePtr make_handle(PermModel&& m, std::shared_ptr<Head> head) {
 
 void bind_model(pyb::module_& m) {
   pyb::class_<GenerateResult, std::shared_ptr<GenerateResult>>(m, "PermOutput",
-      "Result of PermModel.generate (copies; our frame, metres).")
+      "Result of PermModel.generate (its own strands, moved out of the model, and copies of the rest; our "
+      "frame, metres). Later calls never change it; it may outlive the model.")
       .def_readonly("strands", &GenerateResult::strands, "perm.Strands: kept strands, 100 points each.")
       .def_readonly("guide_strands", &GenerateResult::guide_strands, "perm.Strands: one strand per guide texel.")
       .def_property_readonly("kept", [](const GenerateResult& r) { return pyb::array_t<int32_t>(pyb::ssize_t(r.kept.size()), r.kept.data()); },
@@ -88,7 +175,11 @@ void bind_model(pyb::module_& m) {
             d["short"] = r.report.short_strands;
             return d;
           }, "dict: roots, kept, bald, short (strand counts of the artefact filter).")
-      .def_readonly("timings", &GenerateResult::timings, "dict stage -> ms of the stages this call ran.");
+      .def_readonly("timings", &GenerateResult::timings,
+                    "dict stage -> ms: the stages this call ran ('guide', 'superres', 'residual', 'roots', "
+                    "'decode'), 'output' (handing the result over) and 'total' (the whole native call).")
+      .def_readonly("branches_concurrent", &GenerateResult::branches_concurrent,
+                    "True when G -> F and D ran side by side (one thread each): their timings overlap in time.");
 
   pyb::class_<ModelHandle, HandlePtr>(m, "PermModel", R"doc(
 The Perm model M(theta, beta, R) (native). theta and beta are float32 W (w_dim,) or W+ (ws, w_dim) arrays;
@@ -428,6 +519,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           "beta (W+) from a residual texture (54, R, R) and mask (R, R) through the VAE encoder (mean).")
       .def("generate", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, pyb::handle roots, bool filter,
                           float min_length, float mask_threshold) {
+            const auto t_entry = Clock::now();
             nn::Tensor th = tensor_from(theta, "theta"), be = tensor_from(beta, "beta");
             auto r = as_float_array(roots, "roots", 3);
             model::FilterOptions f;
@@ -435,11 +527,16 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             f.min_length = min_length;
             f.mask_threshold = mask_threshold;
             auto res = std::make_shared<GenerateResult>();
+            res->pool = h.pool;
+            const size_t n = size_t(r.shape(0));
             {
               pyb::gil_scoped_release rel;
               std::lock_guard<std::mutex> lock(h.mutex);
-              const model::PermOutput& o = h.model->generate(th, be, r.data(), size_t(r.shape(0)), f);
-              res->strands = o.strands;
+              // A buffer of an earlier result nobody holds any more: the decode below writes into its pages.
+              h.model->reuse_strands(h.pool->take_strands(n * kStrandSamples * 3));
+              const model::PermOutput& o = h.model->generate(th, be, r.data(), n, f);
+              const auto t_out = Clock::now();
+              res->strands = h.model->take_strands();  // moved, not copied: this result owns them now
               res->guide_strands = o.guide_strands;
               res->kept = o.kept;
               res->texture = o.texture.clone();
@@ -447,62 +544,113 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
               res->mask = o.mask.clone();
               res->report = o.report;
               res->timings = o.timings_ms;
+              res->branches_concurrent = o.branches_concurrent;
+              res->timings["output"] = ms_since(t_out);
             }
+            res->timings["total"] = ms_since(t_entry);
             return res;
           }, pyb::arg("theta"), pyb::arg("beta"), pyb::arg("roots"), pyb::arg("filter") = true,
           pyb::arg("min_length") = model::FilterOptions{}.min_length,
           pyb::arg("mask_threshold") = model::FilterOptions{}.mask_threshold,
           "M(theta, beta, roots) -> PermOutput. filter drops strands on bald texels (guide mask < mask_threshold) "
-          "and strands shorter than min_length metres.")
+          "and strands shorter than min_length metres. The result's strands are its own (no copy is made, and "
+          "later calls never change them); once the result and every view of its arrays are dropped, the "
+          "buffer is reused by a later call. timings: ms of the stages this call ran, 'output' (handing the "
+          "result over) and 'total' (the whole call, from entry to exit of the binding).")
       .def("generate_points", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, pyb::handle roots, int points,
                                  pyb::object out, bool filter, float min_length, float mask_threshold, int coeffs) {
+            const auto t_entry = Clock::now();
             nn::Tensor th = tensor_from(theta, "theta"), be = tensor_from(beta, "beta");
             auto r = as_float_array(roots, "roots", 3);
             const size_t n = size_t(r.shape(0));
             if (points < 2 || points > 1000)
               throw pyb::value_error("generate_points: points per strand must be in [2, 1000], got " +
                                      std::to_string(points));
-            pyb::array_t<float> buf;
+            const size_t want = n * size_t(points) * 3;
+            const std::string expect = "(" + std::to_string(n) + ", " + std::to_string(points) + ", 3)";
+            pyb::object result;
+            float* dst = nullptr;
             if (out.is_none()) {
-              buf = pyb::array_t<float>({pyb::ssize_t(n), pyb::ssize_t(points), pyb::ssize_t(3)});
+              // A fresh array for this caller alone, over a pooled buffer (warm pages) that returns to the pool
+              // when the array and all its views are dropped.
+              auto holder = std::make_unique<PooledArray>();
+              holder->pool = h.pool;
+              holder->data = h.pool->take_array(want);
+              holder->data.resize(want);
+              dst = holder->data.data();
+              PooledArray* raw = holder.release();
+              pyb::capsule owner(raw, [](void* p) { delete static_cast<PooledArray*>(p); });
+              result = pyb::array_t<float>({pyb::ssize_t(n), pyb::ssize_t(points), pyb::ssize_t(3)}, dst, owner);
             } else {
-              // The caller's buffer, written in place: float32, C-contiguous, writeable, n * points * 3 values.
-              if (!pyb::isinstance<pyb::array_t<float>>(out))
-                throw pyb::type_error("generate_points: out must be a float32 numpy array");
-              buf = out.cast<pyb::array_t<float>>();
-              const bool c_contig = (buf.flags() & pyb::array::c_style) != 0;
-              if (!c_contig || !buf.writeable() || size_t(buf.size()) != n * size_t(points) * 3)
-                throw pyb::value_error("generate_points: out must be a writeable C-contiguous float32 array of " +
-                                       std::to_string(n * size_t(points) * 3) + " values (" + std::to_string(n) +
-                                       " roots x " + std::to_string(points) + " points x 3), got " +
-                                       std::to_string(buf.size()));
+              // The caller's buffer, written in place: float32, C-contiguous, writeable, (N, points, 3) or
+              // (N * points, 3).
+              if (!pyb::isinstance<pyb::array>(out))
+                throw pyb::value_error("generate_points: out must be a numpy array, got " +
+                                       std::string(pyb::str(out.get_type().attr("__name__"))));
+              auto a = out.cast<pyb::array>();
+              if (!a.dtype().is(pyb::dtype::of<float>()))
+                throw pyb::value_error("generate_points: out must have dtype float32, got " +
+                                       std::string(pyb::str(a.dtype())));
+              std::string shape = "(";
+              for (pyb::ssize_t d = 0; d < a.ndim(); ++d) shape += (d ? ", " : "") + std::to_string(a.shape(d));
+              shape += a.ndim() == 1 ? ",)" : ")";
+              const bool full = a.ndim() == 3 && size_t(a.shape(0)) == n && a.shape(1) == points && a.shape(2) == 3;
+              const bool flat = a.ndim() == 2 && size_t(a.shape(0)) == n * size_t(points) && a.shape(1) == 3;
+              if (!full && !flat)
+                throw pyb::value_error("generate_points: out must have shape " + expect + " (or (" +
+                                       std::to_string(n * size_t(points)) + ", 3)) for " + std::to_string(n) +
+                                       " roots x " + std::to_string(points) + " points, got " + shape);
+              if (!(a.flags() & pyb::array::c_style))
+                throw pyb::value_error("generate_points: out must be C-contiguous (got a strided view; use "
+                                       "numpy.ascontiguousarray or a fresh numpy.empty)");
+              if (!a.writeable()) throw pyb::value_error("generate_points: out is read-only (not writeable)");
+              dst = static_cast<float*>(a.mutable_data());
+              result = a;
             }
             model::FilterOptions f;
             f.enabled = filter;
             f.min_length = min_length;
             f.mask_threshold = mask_threshold;
-            float* dst = buf.mutable_data();
             model::FilterReport rep;
             std::map<std::string, double> timings;
+            const double ms_buffer = ms_since(t_entry);  // inputs and the output buffer
             {
               pyb::gil_scoped_release rel;
               std::lock_guard<std::mutex> lock(h.mutex);
               rep = h.model->generate_points(th, be, r.data(), n, points, dst, f, coeffs);
               timings = h.model->last_output().timings_ms;
             }
+            const auto t_out = Clock::now();
             pyb::dict d;
             d["roots"] = rep.roots;
             d["kept"] = rep.kept;
             d["bald"] = rep.bald;
             d["short"] = rep.short_strands;
-            return pyb::make_tuple(buf, d, timings);
+            timings["output"] = ms_buffer + ms_since(t_out);
+            timings["total"] = ms_since(t_entry);
+            return pyb::make_tuple(result, d, timings);
           }, pyb::arg("theta"), pyb::arg("beta"), pyb::arg("roots"), pyb::arg("points"), pyb::arg("out") = pyb::none(),
           pyb::arg("filter") = true, pyb::arg("min_length") = model::FilterOptions{}.min_length,
           pyb::arg("mask_threshold") = model::FilterOptions{}.mask_threshold, pyb::arg("coeffs") = kMaxCoeffs,
           "The narrow call for front ends: (points float32 (N, points, 3), report, timings). One strand per root in "
           "root order; strands the filter drops collapse onto their root; kept strands are arc-length resampled "
-          "to `points` points, smoothed to their first `coeffs` coefficients when coeffs < 64. out: a float32 "
-          "C-contiguous array of N * points * 3 values to write into (no allocation), returned as given.")
+          "to `points` points, smoothed to their first `coeffs` coefficients when coeffs < 64. Without out: a "
+          "new array that belongs to the caller (later calls never write into it; its buffer is reused once it "
+          "is dropped). out: a writeable C-contiguous float32 array of shape (N, points, 3) or (N * points, 3) "
+          "written in place and returned as given (ValueError naming what does not fit). timings: the model's "
+          "stages, 'points' (smoothing, resampling), 'output' (inputs and the output buffer) and 'total'.")
+      .def("guide_strands", [](ModelHandle& h) {
+            Strands g;
+            {
+              pyb::gil_scoped_release rel;  // a call in flight may hold the model (and want the GIL back)
+              std::lock_guard<std::mutex> lock(h.mutex);
+              g = h.model->last_output().guide_strands;
+            }
+            return g;
+          }, "perm.Strands (a copy): the guide strands of the last generate / generate_points call's theta.")
+      .def("release_buffers", [](ModelHandle& h) { h.pool->clear(); },
+           "Free the output buffers kept for reuse (they are kept for the next calls otherwise; at most two "
+           "of each kind, 120 MB each at 100k strands x 100 points).")
       .def("backward", [](ModelHandle& h, pyb::handle grad_points, pyb::handle grad_texture) {
             auto g = FArray::ensure(grad_points);
             if (!g) throw pyb::type_error("grad_points: expected an array of numbers");

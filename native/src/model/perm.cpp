@@ -2,6 +2,7 @@
 // on the head, M(θ, β, R) with its per-stage caches, and the gradients through it.
 #include "perm/model/perm.h"
 
+#include <algorithm>
 #include <chrono>
 #include <cmath>
 #include <cstring>
@@ -265,6 +266,10 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     for (int d = 0; d < 3; ++d) croots[3 * j + d] = roots[3 * size_t(i) + d];
   }
   Strands& s = out_.strands;
+  if (spare_strands_.points.capacity() > s.points.capacity()) {  // storage handed back by take_strands()
+    s = std::move(spare_strands_);
+    spare_strands_ = Strands{};
+  }
   s.points.resize(m * kStrandSamples * 3);
   s.offsets.resize(m + 1);
   for (size_t i = 0; i <= m; ++i) s.offsets[i] = int32_t(i * kStrandSamples);
@@ -298,6 +303,17 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
   return out_;
 }
 
+Strands PermModel::take_strands() {
+  Strands s = std::move(out_.strands);
+  out_.strands = Strands{};
+  return s;
+}
+
+void PermModel::reuse_strands(Strands storage) {
+  if (storage.points.capacity() > std::max(spare_strands_.points.capacity(), out_.strands.points.capacity()))
+    spare_strands_ = std::move(storage);
+}
+
 FilterReport PermModel::generate_points(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
                                        int points, float* out, const FilterOptions& filter, int coeffs) {
   if (points < 2 || points > 1000)
@@ -306,23 +322,28 @@ FilterReport PermModel::generate_points(const nn::Tensor& theta, const nn::Tenso
     throw std::invalid_argument("generate_points: coeffs must be in [1, 64], got " + std::to_string(coeffs));
   if (n && !out) throw std::invalid_argument("generate_points: out is null");
   const PermOutput& o = generate(theta, beta, roots, n, filter);
+  const auto t0 = Clock::now();
   const size_t m = o.kept.size(), S = kStrandSamples;
   const float* src = o.strands.points.data();
-  std::vector<float> smoothed;
+  // Scratch kept from call to call (warm pages), every value written before it is read.
   if (coeffs < kMaxCoeffs && m) {  // decode the kept strands again from their first `coeffs` coefficients
     const int R = cfg_.texture_resolution();
     const int64_t RR = int64_t(R) * R;
-    std::vector<float> c(m * size_t(coeffs)), r(3 * m);
+    smooth_coeffs_.resize(m * size_t(coeffs));
+    smooth_roots_.resize(3 * m);
+    float* c = smooth_coeffs_.data();
+    float* r = smooth_roots_.data();
     for (size_t j = 0; j < m; ++j) {
       const int32_t t = texels_[size_t(o.kept[j])];
       for (int k = 0; k < coeffs; ++k) c[j * size_t(coeffs) + size_t(k)] = o.texture.data()[k * RR + t];
       for (int d = 0; d < 3; ++d) r[3 * j + size_t(d)] = roots[3 * size_t(o.kept[j]) + size_t(d)];
     }
-    smoothed.resize(m * S * 3);
-    codec_.decode_into(c.data(), size_t(coeffs), m, coeffs, r.data(), smoothed.data());
-    src = smoothed.data();
+    smoothed_.resize(m * S * 3);
+    codec_.decode_into(c, size_t(coeffs), m, coeffs, r, smoothed_.data());
+    src = smoothed_.data();
   }
-  std::vector<int32_t> strand_of(n, -1);  // root -> its kept strand
+  std::vector<int32_t>& strand_of = strand_of_;  // root -> its kept strand
+  strand_of.assign(n, -1);
   for (size_t j = 0; j < m; ++j) strand_of[size_t(o.kept[j])] = int32_t(j);
   const size_t P = size_t(points);
 #pragma omp parallel for schedule(static) if (n > 4096)
@@ -338,6 +359,7 @@ FilterReport PermModel::generate_points(const nn::Tensor& theta, const nn::Tenso
         for (int d = 0; d < 3; ++d) q[3 * k + size_t(d)] = roots[3 * i + size_t(d)];
     }
   }
+  out_.timings_ms["points"] = ms_since(t0);  // smoothing, resampling and the copy into `out`
   return o.report;
 }
 

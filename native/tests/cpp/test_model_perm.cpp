@@ -215,6 +215,47 @@ TEST(ModelPerm, CachedStagesGiveTheUncachedResult) {
   EXPECT_EQ(b.generate(t2, b2, r2.data(), 250).strands.points, roots_only);
 }
 
+TEST(ModelPerm, TakenStrandsAreTheOutputsAndReusedStorageGivesTheSameStrands) {
+  // take_strands() moves the strands out (front ends hand them over without a copy); reuse_strands() gives
+  // the model a used buffer to decode the next call into. The floats must be those of a fresh model.
+  PermModel a = tiny_model(), b = tiny_model();
+  auto [t1, b1] = a.sample(1);
+  auto [t2, b2] = a.sample(2);
+  const auto r1 = test_roots(300, 1);
+  const std::vector<float> want1 = b.generate(t1, b1, r1.data(), 300).strands.points;
+  const std::vector<float> want2 = b.generate(t1, b2, r1.data(), 300).strands.points;
+  const std::vector<int32_t> kept2 = b.last_output().kept;
+  ASSERT_NE(want1, want2);
+
+  a.generate(t1, b1, r1.data(), 300);
+  Strands first = a.take_strands();
+  EXPECT_EQ(first.points, want1);
+  EXPECT_EQ(first.num_strands(), a.last_output().kept.size());
+  EXPECT_TRUE(a.last_output().strands.points.empty());  // moved out, not copied
+  EXPECT_FALSE(a.last_output().kept.empty());           // the rest of the output stays
+  const float* storage = first.points.data();
+  a.reuse_strands(std::move(first));
+  const PermOutput& o = a.generate(t1, b2, r1.data(), 300);
+  EXPECT_EQ(o.strands.points, want2);
+  EXPECT_EQ(o.kept, kept2);
+  EXPECT_EQ(o.strands.points.data(), storage);  // decoded into the given buffer's pages
+  // backward() needs only what stays: the same gradients with or without the strands taken.
+  std::vector<float> g(o.strands.points.size(), 0.01f);
+  const auto with = a.backward(g.data());
+  (void)a.take_strands();
+  const auto without = a.backward(g.data());
+  EXPECT_EQ(std::vector<float>(with.first.begin(), with.first.end()),
+            std::vector<float>(without.first.begin(), without.first.end()));
+  // A smaller buffer than the model's own is not taken in place of it.
+  a.generate(t1, b1, r1.data(), 300);
+  const float* own = a.last_output().strands.points.data();
+  Strands small = Strands::uniform(1, kStrandSamples);
+  a.reuse_strands(std::move(small));
+  a.generate(t1, b2, r1.data(), 300);
+  EXPECT_EQ(a.last_output().strands.points.data(), own);
+  EXPECT_EQ(a.last_output().strands.points, want2);
+}
+
 TEST(ModelPerm, BranchesSideBySideGiveTheSequentialResult) {
   // With 2–3 threads generate() runs G→F and D concurrently, one thread each; with 1 or >= 4 it runs them in
   // turn over every thread. Every output must be the same floats.

@@ -69,6 +69,112 @@ def test_generate_and_cache(model, roots):
     assert not np.array_equal(out.strands.points, out2.strands.points)
 
 
+def test_generate_hands_over_its_strands_without_a_copy_and_they_stay_valid(codec, roots):
+    # The output owns its strands (moved out of the model); their buffer is reused only once nothing holds
+    # it. Every result must equal a fresh model's, stay unchanged by later calls and outlive the model.
+    m = perm.Model.random("tiny", seed=3, codec=codec)
+    fresh = perm.Model.random("tiny", seed=3, codec=codec)
+    theta = m.sample(4)[0]
+    betas = [m.sample_beta(s) for s in (9, 10, 11, 12)]
+    held, copies = [], []
+    for b in betas:  # keeps every result: no buffer can come back to the pool
+        out = m.generate(theta, b, roots, filter=False)
+        held.append(out)
+        copies.append(np.array(out.strands.points))
+    for b, c in zip(betas, copies):
+        np.testing.assert_array_equal(fresh.generate(theta, b, roots, filter=False).strands.points, c)
+    for out, c in zip(held, copies):
+        np.testing.assert_array_equal(out.strands.points, c)
+    # Dropped results lend their buffers to later calls, which give the same floats.
+    view = held[0].strands.points  # a view keeps its result (and buffer) alive
+    del held[1:], out
+    for b, c in zip(betas * 2, copies * 2):
+        np.testing.assert_array_equal(m.generate(theta, b, roots, filter=False).strands.points, c)
+    np.testing.assert_array_equal(view, copies[0])
+    # After the model is gone, its outputs and their views are intact.
+    last = m.generate(theta, betas[2], roots, filter=False)
+    pts = last.strands.points
+    del m
+    import gc
+    gc.collect()
+    np.testing.assert_array_equal(view, copies[0])
+    np.testing.assert_array_equal(pts, copies[2])
+    np.testing.assert_array_equal(last.strands.points, copies[2])
+    assert len(last.kept) == len(roots)
+
+
+def test_generate_points_arrays_belong_to_the_caller_and_buffers_are_reused(model, roots):
+    theta, beta = model.sample(6)
+    beta2 = model.sample_beta(7)
+    a1, _ = model.generate_points(theta, beta, roots, 100, filter=False)
+    c1 = a1.copy()
+    ref = model.generate(theta, beta, roots, filter=False).strands.points.reshape(len(roots), 100, 3)
+    np.testing.assert_array_equal(a1, ref)  # the same strands as generate (100 points: as decoded)
+    a2, _ = model.generate_points(theta, beta2, roots, 100, filter=False)
+    a3, _ = model.generate_points(theta, beta, roots, 100, filter=False)
+    np.testing.assert_array_equal(a1, c1)  # later calls never wrote into a live array
+    np.testing.assert_array_equal(a3, c1)
+    assert not np.array_equal(a2, c1)
+    assert not (np.shares_memory(a1, a2) or np.shares_memory(a1, a3) or np.shares_memory(a2, a3))
+    # A dropped array's buffer is the next call's: the same address, no fresh pages.
+    addr = a2.__array_interface__["data"][0]
+    c2 = a2.copy()
+    del a2
+    a4, _ = model.generate_points(theta, beta2, roots, 100, filter=False)
+    assert a4.__array_interface__["data"][0] == addr
+    np.testing.assert_array_equal(a4, c2)
+    model.release_buffers()
+    # guide_strands(): those of the last call's theta, as generate returns them.
+    np.testing.assert_array_equal(model.guide_strands().points,
+                                  model.generate(theta, beta, roots).guide_strands.points)
+
+
+def test_generate_points_out_is_validated_naming_the_problem(model, roots):
+    theta, beta = model.sample(6)
+    n, P = len(roots), 8
+    good, _ = model.generate_points(theta, beta, roots, P, filter=False)
+    for out in (np.empty((n, P, 3), np.float32), np.empty((n * P, 3), np.float32)):
+        same, _ = model.generate_points(theta, beta, roots, P, out=out, filter=False)
+        assert same is out
+        np.testing.assert_array_equal(out.reshape(n, P, 3), good)
+    bad = [
+        (np.empty((n, P, 3), np.float64), "dtype float32"),
+        (np.empty((n, P, 3), np.int32), "dtype float32"),
+        (np.empty((n, P + 1, 3), np.float32), r"shape \(%d, %d, 3\)" % (n, P)),
+        (np.empty((n * P * 3,), np.float32), "shape"),
+        (np.empty((n, P, 6), np.float32)[:, :, ::2], "C-contiguous"),
+        (np.empty((P, n, 3), np.float32).transpose(1, 0, 2), "C-contiguous"),
+        ([[0.0, 0.0, 0.0]] * (n * P), "numpy array"),
+    ]
+    ro = np.empty((n, P, 3), np.float32)
+    ro.flags.writeable = False
+    bad.append((ro, "read-only"))
+    for out, match in bad:
+        with pytest.raises(ValueError, match=match):
+            model.generate_points(theta, beta, roots, P, out=out, filter=False)
+
+
+def test_timings_cover_the_whole_call(model, roots):
+    theta, beta = model.sample(8)
+    beta2 = model.sample_beta(3)
+    def busy(t, concurrent):
+        # The stages' time inside the call; G -> F and D side by side (2-3 threads) overlap in time.
+        nets = t.get("guide", 0) + t.get("superres", 0)
+        nets = max(nets, t.get("residual", 0)) if concurrent else nets + t.get("residual", 0)
+        return nets + sum(v for k, v in t.items() if k not in ("guide", "superres", "residual", "total"))
+
+    for b in (beta, beta2, beta2):  # every stage, then D only, then the decode only
+        out = model.generate(theta, b, roots)
+        t = out.timings
+        assert {"decode", "output", "total"} <= set(t)
+        assert t["total"] >= busy(t, out.branches_concurrent) > 0
+        assert model.last_timings() == dict(t)
+        model.generate_points(theta, b, roots, 16)
+        t = model.last_timings()
+        assert {"decode", "points", "output", "total"} <= set(t)
+        assert t["total"] >= busy(t, "guide" in t and "residual" in t and perm.system_info()["max_threads"] in (2, 3))
+
+
 def test_filter_report(model, roots):
     theta, beta = model.sample(5)
     out = model.generate(theta, beta, roots, mask_threshold=2.0)
@@ -285,9 +391,27 @@ def test_generate_points_is_one_strand_per_root_resampled_and_written_in_place()
     c = np.asarray(shipped.codec.encode(full.strands), np.float32)[:, :6]
     ref = np.asarray(shipped.codec.decode(np.ascontiguousarray(c), np.ascontiguousarray(strands[:, 0])).points)
     np.testing.assert_allclose(smooth[kept], ref.reshape(len(kept), 100, 3), atol=2e-5)
-    with pytest.raises(ValueError, match="values"):
+    with pytest.raises(ValueError, match="shape"):
         shipped.generate_points(theta, beta, r, P, out=np.empty((10, 3), np.float32))
-    with pytest.raises(TypeError, match="float32"):
+    with pytest.raises(ValueError, match="float32"):
         shipped.generate_points(theta, beta, r, P, out=np.empty((len(r) * P, 3), np.float64))
     with pytest.raises(ValueError, match="points per strand"):
         shipped.generate_points(theta, beta, r, 1)
+
+
+def test_openmp_waits_passively_in_the_cli_and_the_package_unless_the_user_chose(perm_cli):
+    # libgomp reads OMP_WAIT_POLICY once, when it loads: the CLI restarts itself with it set, the package sets
+    # it before loading the extension. The spin count libgomp reports is the proof (0 = passive).
+    import subprocess
+    import sys
+    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+    out = subprocess.run([perm_cli, "info", "--system"], env=env, capture_output=True, text=True, check=True).stdout
+    assert "openmp waits: passive (spin count 0)" in out, out
+    active = subprocess.run([perm_cli, "info", "--system"], env=dict(env, OMP_WAIT_POLICY="ACTIVE"),
+                            capture_output=True, text=True, check=True).stdout
+    assert "openmp waits: spin" in active, active
+    code = "import perm; i = perm.system_info(); print(i['omp_spin_count'], i['usable_cpus'])"
+    spins, cpus = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                 check=True).stdout.split()
+    assert int(spins) == 0
+    assert 1 <= int(cpus) <= len(os.sched_getaffinity(0))

@@ -151,6 +151,14 @@ class PermModel {
   const PermOutput& generate(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
                              const FilterOptions& filter = {});
   const PermOutput& last_output() const { return out_; }
+  // Moves the last output's strands out without a copy (front ends hand them to their caller):
+  // last_output().strands is empty afterwards; kept, report, textures and timings stay, so backward() still
+  // works.
+  Strands take_strands();
+  // `storage` (e.g. the strands of an earlier result nobody holds any more) becomes the buffer the next
+  // generate() decodes into when it holds more than the one the model has: its pages are reused instead of
+  // fresh ones (a page fault each, ~1 s per 100 MB on the dev VMs). Its contents are overwritten.
+  void reuse_strands(Strands storage);
   // The narrow call for front ends: M(θ, β, R) as #n*points*3 floats written into `out`, one strand per root
   // in root order (a fixed topology: strands the filter drops collapse onto their root), every kept strand
   // arc-length resampled from 100 to `points` points (2..1000; 100: as decoded). coeffs < 64 smooths: the
@@ -200,6 +208,9 @@ class PermModel {
   nn::Tensor low_, high_;          // [1,10,R,R], [1,54,R,R]
   std::vector<int32_t> texels_, guide_texel_of_root_;
   std::vector<float> coeffs_, croots_;  // the decode's gathered coefficients and roots (scratch)
+  Strands spare_strands_;               // reuse_strands()' storage for the next decode
+  std::vector<float> smooth_coeffs_, smooth_roots_, smoothed_;  // generate_points()' smoothing (scratch)
+  std::vector<int32_t> strand_of_;                              // generate_points(): root -> kept strand
   PermOutput out_;
 };
 
