@@ -51,8 +51,16 @@ def system_line(perm):
     if info is None:
         return "Kernels: unknown (a module from before run-time kernel selection)"
     s = info()
-    return "Kernels: %s (%s), %s build, %d threads" % (s["kernel_isa"], _ISA_WORDS.get(s["kernel_isa"], "?"),
-                                                         s["build_arch"], s["max_threads"])
+    line = "Kernels: %s (%s), %s build, %d threads" % (s["kernel_isa"], _ISA_WORDS.get(s["kernel_isa"], "?"),
+                                                        s["build_arch"], s["max_threads"])
+    # Blender loads libgomp before any add-on: its wait policy is the environment Blender started with. Idle
+    # threads that spin take the CPU from the others on a busy machine (5-20x slower sliders).
+    spins = s.get("omp_spin_count", -1)
+    if spins > 0:
+        line += "; idle threads spin (start Blender with OMP_WAIT_POLICY=PASSIVE)"
+    elif spins == 0:
+        line += ", passive waits"
+    return line
 
 
 def _wrap(text, width=70):

@@ -10,6 +10,7 @@
 #include <random>
 
 #include "perm/codec.h"
+#include "bench_main.h"
 
 using namespace perm;
 
@@ -138,4 +139,4 @@ BENCHMARK(BM_WriteBound)->Unit(benchmark::kMillisecond)->UseRealTime()->MinTime(
 
 }  // namespace
 
-BENCHMARK_MAIN();
+PERM_BENCHMARK_MAIN()

@@ -20,6 +20,7 @@
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
 #include "perm/train/dataset.h"
+#include "bench_main.h"
 
 namespace {
 
@@ -175,4 +176,4 @@ BENCHMARK(BM_OrientationMap)->Arg(512)->Unit(benchmark::kMillisecond)->UseRealTi
 BENCHMARK(BM_ImageLossWithGradient)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_Fit3DCompact10k)->Iterations(1)->Unit(benchmark::kSecond)->UseRealTime();
 BENCHMARK(BM_ImageFitModel512)->Iterations(1)->Unit(benchmark::kSecond)->UseRealTime();
-BENCHMARK_MAIN();
+PERM_BENCHMARK_MAIN()

@@ -11,6 +11,7 @@
 #include "perm/groom.h"
 #include "perm/scalp.h"
 #include "perm/texture.h"
+#include "bench_main.h"
 
 using namespace perm;
 
@@ -67,4 +68,4 @@ BENCHMARK(BM_Texture256)->Unit(benchmark::kMillisecond)->Iterations(kStyles)->Us
 
 }  // namespace
 
-BENCHMARK_MAIN();
+PERM_BENCHMARK_MAIN()

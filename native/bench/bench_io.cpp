@@ -11,6 +11,7 @@
 #include <string>
 
 #include "perm/io.h"
+#include "bench_main.h"
 
 namespace {
 
@@ -92,4 +93,4 @@ BENCHMARK_CAPTURE(BM_Read, npz, "npz", false)->Unit(benchmark::kMillisecond)->Mi
 BENCHMARK_CAPTURE(BM_Write, usda, "usda", false)->Unit(benchmark::kMillisecond)->Iterations(1);
 BENCHMARK_CAPTURE(BM_Read, usda, "usda", false)->Unit(benchmark::kMillisecond)->Iterations(1);
 
-BENCHMARK_MAIN();
+PERM_BENCHMARK_MAIN()

@@ -173,6 +173,7 @@ void run(const std::string& name, int reps, size_t n_roots, const Head& head, co
 }  // namespace
 
 int main(int argc, char** argv) {
+  perm::exec_with_omp_defaults(argv);  // passive OpenMP waits unless OMP_WAIT_POLICY is set (perm/system.h)
   std::string which = "all";
   int reps = 3;
   size_t roots = 10000;

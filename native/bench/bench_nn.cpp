@@ -8,6 +8,7 @@
 #include "bench_gemm.h"
 
 #include "perm/nn/layers.h"
+#include "bench_main.h"
 
 using namespace perm::nn;
 using Clock = std::chrono::steady_clock;
@@ -98,4 +99,4 @@ BENCHMARK(BM_ModulatedConv)->Args({512, 32, 1, 0})->Args({512, 16, 2, 0})->Args(
 
 }  // namespace
 
-BENCHMARK_MAIN();
+PERM_BENCHMARK_MAIN()

@@ -5,6 +5,7 @@
 #include <random>
 
 #include "perm/scalp.h"
+#include "bench_main.h"
 
 namespace {
 
@@ -87,4 +88,4 @@ BENCHMARK(BM_UvToPoints)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_ClosestPoint)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_SignedDistanceExact)->Unit(benchmark::kMillisecond)->UseRealTime();
 BENCHMARK(BM_SdfGridLookup)->Unit(benchmark::kMillisecond)->UseRealTime();
-BENCHMARK_MAIN();
+PERM_BENCHMARK_MAIN()

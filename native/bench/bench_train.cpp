@@ -10,6 +10,7 @@
 #include "perm/scalp.h"
 #include "perm/train/codec_train.h"
 #include "perm/texture_fit.h"
+#include "bench_main.h"
 
 namespace {
 
@@ -76,4 +77,4 @@ BENCHMARK(BM_TrainCodec)->Unit(benchmark::kMillisecond)->Iterations(1);
 
 }  // namespace
 
-BENCHMARK_MAIN();
+PERM_BENCHMARK_MAIN()

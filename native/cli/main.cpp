@@ -6,6 +6,7 @@
 #include <exception>
 
 #include "commands.h"
+#include "perm/system.h"
 
 namespace {
 // CLI11 reads "-1" into an unsigned option as 2^64 - 1, and a number past 2^64 saturates to it: every unsigned
@@ -31,6 +32,8 @@ void refuse_negative_unsigned(CLI::App* app) {
 }  // namespace
 
 int main(int argc, char** argv) {
+  // Passive OpenMP waits unless the user chose (starts the program again when it sets them; perm/system.h).
+  perm::exec_with_omp_defaults(argv);
   CLI::App app{"perm: parametric 3D hair (Perm, He et al. ICLR 2025) on the CPU", "perm"};
   app.require_subcommand(1);
   app.set_version_flag("--version", std::string("perm ") + PERM_VERSION);

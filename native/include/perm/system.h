@@ -16,6 +16,8 @@ struct SystemInfo {
   std::string cpu_vendor;               // e.g. "AuthenticAMD" (empty off x86)
   std::vector<std::string> cpu_features;  // of sse4.2 avx avx2 fma avx512f avx512bw avx512cd avx512dq avx512vl
   int max_threads = 1;                  // OpenMP threads a parallel region would use
+  int usable_cpus = 1;                  // CPUs this process may use (usable_cpus())
+  long long omp_spin_count = -1;        // omp_spin_count(): 0 = passive waits, -1 = unknown
 };
 
 SystemInfo system_info();
@@ -24,6 +26,25 @@ SystemInfo system_info();
 // throws std::invalid_argument naming the sets this CPU can run. Not thread-safe: call it between
 // computations. The environment variable PERM_ISA does the same at start-up.
 void set_kernel_isa(const std::string& isa);
+
+// ---- OpenMP in our processes (cpu/omp_env.cpp) ----
+// CPUs in this process's affinity mask (sched_getaffinity), capped by its cgroup v2 CPU quota (cpu.max,
+// rounded up); at least 1. libgomp's default thread count is the affinity mask alone.
+int usable_cpus();
+int affinity_cpus();
+// cgroup v2 cpu.max text ("<quota> <period>" in µs, or "max <period>") -> CPUs (quota / period rounded up);
+// 0 for no limit or text that is not that.
+int cpus_from_cgroup_max(const std::string& text);
+// How many times an idle OpenMP thread spins before it sleeps, as libgomp parsed its environment at load
+// (GOMP_SPINCOUNT): 0 with OMP_WAIT_POLICY=PASSIVE, 300 000 by default (~3 ms), 3e10 with ACTIVE; -1 when it
+// cannot be told (another OpenMP runtime, no OpenMP).
+long long omp_spin_count();
+// For executables, first thing in main(): when OMP_WAIT_POLICY is unset, sets it to PASSIVE (and
+// OMP_NUM_THREADS to usable_cpus() when that is below the affinity mask and it is unset) and starts the
+// program again (execv of /proc/self/exe, same arguments), because libgomp reads these once, before main().
+// Returns when nothing needed changing, or when the exec failed (libgomp's defaults then, same results).
+// An explicit OMP_WAIT_POLICY (any value) is left alone.
+void exec_with_omp_defaults(char** argv);
 
 // One line per field, as `perm info --system` prints it.
 std::string describe_system(const SystemInfo& info);

@@ -11,6 +11,28 @@ import os as _os
 # the extension loads, so it must be set before the import below (an explicit setting wins).
 _os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
+
+def _quota_cpus():
+    """CPUs of this process's cgroup v2 quota (cpu.max, rounded up), 0 without one (as perm.usable_cpus)."""
+    try:
+        with open("/proc/self/cgroup") as f:
+            path = next((ln[3:].strip() for ln in f if ln.startswith("0::")), None)
+        if path is None:
+            return 0
+        with open("/sys/fs/cgroup" + path + "/cpu.max") as f:
+            quota, period = f.read().split()[:2]
+        return 0 if quota == "max" else max(1, -(-int(quota) // int(period)))
+    except (OSError, ValueError, StopIteration, ZeroDivisionError):
+        return 0
+
+
+# libgomp starts one thread per CPU of the affinity mask, not fewer for a container's CPU quota: more threads
+# than CPUs, each preempted in turn at every barrier. Read at load, like the wait policy.
+if "OMP_NUM_THREADS" not in _os.environ and hasattr(_os, "sched_getaffinity"):
+    _q = _quota_cpus()
+    if 0 < _q < len(_os.sched_getaffinity(0)):
+        _os.environ["OMP_NUM_THREADS"] = str(_q)
+
 from ._perm import *  # noqa: F401,F403,E402
 from ._perm import __version__  # noqa: F401
 from .model import Model, assets_dir, default_head, default_codec, default_model_path  # noqa: F401,E402

@@ -49,13 +49,16 @@ PYBIND11_MODULE(_perm, m) {
         d["cpu_vendor"] = s.cpu_vendor;
         d["cpu_features"] = s.cpu_features;
         d["max_threads"] = s.max_threads;
+        d["usable_cpus"] = s.usable_cpus;
+        d["omp_spin_count"] = s.omp_spin_count;
         d["text"] = perm::describe_system(s);
         return d;
       },
       "This build and the CPU: {'kernel_isa': the kernel set in use ('x86-64-v4' AVX-512, 'x86-64-v3' AVX2+FMA, "
       "'x86-64-v2' SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or "
       "'native' (-march=native: runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', "
-      "'max_threads', 'text': all of it as `perm info --system` prints it}.");
+      "'max_threads', 'usable_cpus' (the affinity mask capped by a cgroup CPU quota), 'omp_spin_count' (libgomp's "
+      "spins before an idle thread sleeps: 0 = passive waits, -1 = unknown), 'text': all of it as `perm info --system` prints it}.");
   m.def(
       "write_file_atomic",
       [](const std::string& path, const pybind11::bytes& data) {

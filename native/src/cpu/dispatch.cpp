@@ -220,6 +220,8 @@ SystemInfo system_info() {
 #ifdef _OPENMP
   s.max_threads = omp_get_max_threads();
 #endif
+  s.usable_cpus = usable_cpus();
+  s.omp_spin_count = omp_spin_count();
   return s;
 }
 
@@ -237,7 +239,13 @@ std::string describe_system(const SystemInfo& s) {
   o += "kernels: " + s.kernel_isa + " (this CPU can run: " + join(s.kernel_isas) + ")\n";
   o += "build: " + s.build_arch + ", " + s.compiler + ", perm " PERM_VERSION "\n";
   o += "cpu: " + (s.cpu_vendor.empty() ? std::string("-") : s.cpu_vendor) + ", " + join(s.cpu_features) + "\n";
-  o += "threads: " + std::to_string(s.max_threads) + "\n";
+  o += "threads: " + std::to_string(s.max_threads) + " (usable CPUs: " + std::to_string(s.usable_cpus) + ")\n";
+  o += "openmp waits: " +
+       std::string(s.omp_spin_count == 0  ? "passive (spin count 0)"
+                   : s.omp_spin_count < 0 ? "unknown"
+                                          : "spin " + std::to_string(s.omp_spin_count) +
+                                                " times before sleeping (set OMP_WAIT_POLICY=PASSIVE before start)") +
+       "\n";
   return o;
 }
 

@@ -148,3 +148,30 @@ TEST(CpuKernels, AConvolutionAgreesAcrossKernelSets) {
   const nn_test::Tensor again = conv.forward(x);
   for (int64_t i = 0; i < again.numel(); ++i) ASSERT_EQ(again[i], ref[i]) << "the same set gave other bits at " << i;
 }
+
+TEST(CpuThreads, CgroupQuotaTextGivesCpusRoundedUpAndNoLimitOtherwise) {
+  EXPECT_EQ(perm::cpus_from_cgroup_max("max 100000"), 0);
+  EXPECT_EQ(perm::cpus_from_cgroup_max("200000 100000\n"), 2);
+  EXPECT_EQ(perm::cpus_from_cgroup_max("150000 100000"), 2);  // 1.5 CPUs of quota: 2 threads
+  EXPECT_EQ(perm::cpus_from_cgroup_max("50000 100000"), 1);
+  EXPECT_EQ(perm::cpus_from_cgroup_max(""), 0);
+  EXPECT_EQ(perm::cpus_from_cgroup_max("12x 100000"), 0);
+  EXPECT_EQ(perm::cpus_from_cgroup_max("100000 0"), 0);
+  EXPECT_EQ(perm::cpus_from_cgroup_max("-5 100000"), 0);
+  const int n = perm::usable_cpus();
+  EXPECT_GE(n, 1);
+  EXPECT_LE(n, perm::affinity_cpus());
+}
+
+TEST(CpuThreads, TheSpinCountIsTheOneTheEnvironmentAskedFor) {
+  // ctest runs this executable with OMP_WAIT_POLICY=PASSIVE: libgomp must then spin 0 times. Run by hand
+  // without it, libgomp's default is 300 000.
+  const char* policy = std::getenv("OMP_WAIT_POLICY");
+  const long long spins = perm::omp_spin_count();
+  if (spins < 0) GTEST_SKIP() << "not libgomp: the spin count cannot be read";
+  if (policy && (std::string(policy) == "PASSIVE" || std::string(policy) == "passive"))
+    EXPECT_EQ(spins, 0);
+  else if (!policy && !std::getenv("GOMP_SPINCOUNT"))
+    EXPECT_GT(spins, 0);
+  EXPECT_EQ(perm::system_info().omp_spin_count, spins);
+}
