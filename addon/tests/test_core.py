@@ -337,3 +337,24 @@ def test_parameter_parsing_fuzzed_raises_only_value_errors():
             HairParams.from_dict(bad)
     with pytest.raises(ValueError, match="parameter roots: expected 1000..100000, got a 401-digit number"):
         HairParams.from_dict({"roots": 10 ** 400})
+
+
+def test_engine_results_are_their_own_arrays_and_guides_come_from_the_same_call():
+    # The engine's positions come straight from the model's pooled arrays (no copy): a later update must never
+    # write into an earlier result, and the guides are those of the same evaluation (no second decode).
+    from perm_hair.core import engine, model, params
+    entry = model.get_model("")
+    p = params.HairParams(seed_theta=3, seed_beta=4, roots=2000, points=16, show_guides=True).validate()
+    eng = engine.HairEngine()
+    th = params.theta_latent(entry, p)
+    b1, b2 = params.beta_latent(entry, p), entry.model.sample_beta(9)
+    r1 = eng.generate(p, th, b1, guides=True)
+    c1 = r1.positions.copy()
+    r2 = eng.generate(p, th, b2, guides=True)
+    np.testing.assert_array_equal(r1.positions, c1)
+    assert not np.shares_memory(r1.positions, r2.positions)
+    assert not np.array_equal(r1.positions, r2.positions)
+    ref = entry.model.generate(th, b2, eng.head.to_template(eng.roots))
+    want = engine.resample_uniform(ref.guide_strands, p.points).reshape(-1, 3)
+    np.testing.assert_allclose(r2.guides, eng.head.to_head_frame(np.ascontiguousarray(want)), atol=1e-6)
+    assert r2.timings["total"] >= r2.timings["decode"]

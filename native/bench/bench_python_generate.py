@@ -8,7 +8,9 @@ the minor page faults per call (pages reused from call to call show as ~0).
 two patterns: "decode" (the same latents every call: the cached networks, then the decode of every strand)
 and "beta" (β changes every call: D runs too, a Curl-slider drag). generate keeps each result until the next
 call returns (as `out = model.generate(...)` in a loop does); generate_points writes a fresh array per call.
---copy-strands adds the old binding's cost for comparison: a deep copy of the strands into fresh pages.
+--copy-strands adds a numpy copy of the strands (numpy's allocator faults far fewer pages than the old
+binding's vector copy did). --cli PERM also times one-shot `perm generate` processes (wall ms, the child's
+page faults), with passive waits and with libgomp's default spinning.
 Prints one line per case; the figures go into docs/MODEL.md ("Speed").
 """
 import argparse
@@ -61,6 +63,23 @@ def _case(model, roots, reps, pattern, call, points, copy_strands):
             statistics.median(output), statistics.median(faults))
 
 
+def _cli_case(cli, model_path, n, reps, env):
+    """One-shot `perm generate` runs: wall ms and the child's minor page faults, medians of reps."""
+    import subprocess
+    import tempfile
+    ms, faults = [], []
+    with tempfile.TemporaryDirectory() as d:
+        for i in range(reps):
+            f0 = resource.getrusage(resource.RUSAGE_CHILDREN).ru_minflt
+            t0 = time.perf_counter()
+            subprocess.run([cli, "generate", model_path, "--out", os.path.join(d, "h.data"), "--roots", str(n),
+                            "--seed", str(4 + i % 2), "--head", os.path.join(perm.assets_dir(), "head")],
+                           env=env, check=True, stdout=subprocess.DEVNULL)
+            ms.append(1000 * (time.perf_counter() - t0))
+            faults.append(resource.getrusage(resource.RUSAGE_CHILDREN).ru_minflt - f0)
+    return statistics.median(ms), min(ms), max(ms), statistics.median(faults)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", default=perm.default_model_path())
@@ -71,6 +90,10 @@ def main(argv=None):
     ap.add_argument("--patterns", default="decode,beta")
     ap.add_argument("--points", type=int, default=100, help="points per strand of generate_points")
     ap.add_argument("--copy-strands", action="store_true", help="add a deep copy of generate's strands")
+    ap.add_argument("--cli", help="also time one-shot `CLI generate` runs (the perm executable)")
+    ap.add_argument("--cli-wait", default="passive,spin",
+                    help="the CLI's waits: passive (OMP_WAIT_POLICY unset: the CLI sets it), spin (GOMP_SPINCOUNT "
+                         "300000: libgomp's default spinning, as before the CLI set it)")
     a = ap.parse_args(argv)
     if not a.model or not os.path.isfile(a.model):
         ap.error("--model: no model file (%r)" % a.model)
@@ -83,7 +106,7 @@ def main(argv=None):
         ap.error("--roots and --load take comma-separated integers")
     if any(n < 1 for n in sizes) or any(n < 0 for n in loads):
         ap.error("--roots must be positive and --load non-negative")
-    calls = a.calls.split(",")
+    calls = [c for c in a.calls.split(",") if c and c != "none"]  # "none": the CLI runs only
     patterns = a.patterns.split(",")
     if set(calls) - {"generate", "generate_points"} or set(patterns) - {"decode", "beta"}:
         ap.error("--calls: generate, generate_points; --patterns: decode, beta")
@@ -91,7 +114,7 @@ def main(argv=None):
     model = perm.Model.load(a.model)
     head = perm.default_head()
     print("perm %s, %s kernels, %d threads, OpenMP spin count %d, load average %s" % (
-        perm.__version__, info["kernel_isa"], info["max_threads"], info["omp_spin_count"],
+        perm.__version__, info["kernel_isa"], info["max_threads"], info.get("omp_spin_count", -1),
         " ".join("%.2f" % x for x in os.getloadavg())))
     print("%-6s %-15s %-7s %7s | %8s %8s %8s | %8s %8s %8s | %9s" % (
         "load", "call", "pattern", "roots", "median", "min", "max", "total", "stages", "output", "minflt"))
@@ -110,7 +133,16 @@ def main(argv=None):
                         results[(load, call, pattern, n)] = r
                         print("%-6s %-15s %-7s %7d | %8.1f %8.1f %8.1f | %8.1f %8.1f %8.1f | %9.0f" % (
                             "busy%d" % load if load else "quiet", call, pattern, n, *r), flush=True)
-                model.release_buffers()
+                getattr(model, "release_buffers", lambda: None)()  # (absent from builds before the pool)
+                for wait in (a.cli_wait.split(",") if a.cli else []):
+                    env = {k: v for k, v in os.environ.items() if k not in ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT")}
+                    if wait == "spin":  # libgomp's default spin count; a set policy keeps the CLI as it is
+                        env.update(OMP_WAIT_POLICY="PASSIVE", GOMP_SPINCOUNT="300000")
+                    r = _cli_case(a.cli, a.model, n, a.reps, env)
+                    results[(load, "cli-" + wait, "oneshot", n)] = r
+                    print("%-6s %-15s %-7s %7d | %8.1f %8.1f %8.1f | %8s %8s %8s | %9.0f" % (
+                        "busy%d" % load if load else "quiet", "cli-" + wait, "oneshot", n, *r[:3], "-", "-", "-",
+                        r[3]), flush=True)
         finally:
             for p in busy:
                 p.terminate()
