@@ -533,7 +533,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
               pyb::gil_scoped_release rel;
               std::lock_guard<std::mutex> lock(h.mutex);
               // A buffer of an earlier result nobody holds any more: the decode below writes into its pages.
-              h.model->reuse_strands(h.pool->take_strands(n * kStrandSamples * 3));
+              h.pool->give(h.model->reuse_strands(h.pool->take_strands(n * kStrandSamples * 3)));
               const model::PermOutput& o = h.model->generate(th, be, r.data(), n, f);
               const auto t_out = Clock::now();
               res->strands = h.model->take_strands();  // moved, not copied: this result owns them now
@@ -617,6 +617,8 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             {
               pyb::gil_scoped_release rel;
               std::lock_guard<std::mutex> lock(h.mutex);
+              // After a generate() took the model's strands, decode into a dropped result's buffer, not fresh pages.
+              h.pool->give(h.model->reuse_strands(h.pool->take_strands(n * kStrandSamples * 3)));
               rep = h.model->generate_points(th, be, r.data(), n, points, dst, f, coeffs);
               timings = h.model->last_output().timings_ms;
             }

@@ -309,9 +309,10 @@ Strands PermModel::take_strands() {
   return s;
 }
 
-void PermModel::reuse_strands(Strands storage) {
+Strands PermModel::reuse_strands(Strands storage) {
   if (storage.points.capacity() > std::max(spare_strands_.points.capacity(), out_.strands.points.capacity()))
-    spare_strands_ = std::move(storage);
+    std::swap(spare_strands_, storage);
+  return storage;
 }
 
 FilterReport PermModel::generate_points(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,

@@ -234,7 +234,7 @@ TEST(ModelPerm, TakenStrandsAreTheOutputsAndReusedStorageGivesTheSameStrands) {
   EXPECT_TRUE(a.last_output().strands.points.empty());  // moved out, not copied
   EXPECT_FALSE(a.last_output().kept.empty());           // the rest of the output stays
   const float* storage = first.points.data();
-  a.reuse_strands(std::move(first));
+  EXPECT_EQ(a.reuse_strands(std::move(first)).points.capacity(), 0u);  // kept: nothing comes back
   const PermOutput& o = a.generate(t1, b2, r1.data(), 300);
   EXPECT_EQ(o.strands.points, want2);
   EXPECT_EQ(o.kept, kept2);
@@ -250,7 +250,8 @@ TEST(ModelPerm, TakenStrandsAreTheOutputsAndReusedStorageGivesTheSameStrands) {
   a.generate(t1, b1, r1.data(), 300);
   const float* own = a.last_output().strands.points.data();
   Strands small = Strands::uniform(1, kStrandSamples);
-  a.reuse_strands(std::move(small));
+  const float* small_data = small.points.data();
+  EXPECT_EQ(a.reuse_strands(std::move(small)).points.data(), small_data);  // handed back, not kept
   a.generate(t1, b2, r1.data(), 300);
   EXPECT_EQ(a.last_output().strands.points.data(), own);
   EXPECT_EQ(a.last_output().strands.points, want2);

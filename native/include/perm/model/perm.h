@@ -157,8 +157,9 @@ class PermModel {
   Strands take_strands();
   // `storage` (e.g. the strands of an earlier result nobody holds any more) becomes the buffer the next
   // generate() decodes into when it holds more than the one the model has: its pages are reused instead of
-  // fresh ones (a page fault each, ~1 s per 100 MB on the dev VMs). Its contents are overwritten.
-  void reuse_strands(Strands storage);
+  // fresh ones (a page fault each, ~1 s per 100 MB on the dev VMs). Its contents are overwritten. Returns the
+  // buffer not kept (`storage` itself, or the smaller one it replaces), for the caller to keep or free.
+  Strands reuse_strands(Strands storage);
   // The narrow call for front ends: M(θ, β, R) as #n*points*3 floats written into `out`, one strand per root
   // in root order (a fixed topology: strands the filter drops collapse onto their root), every kept strand
   // arc-length resampled from 100 to `points` points (2..1000; 100: as decoded). coeffs < 64 smooths: the
