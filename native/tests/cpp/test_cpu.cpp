@@ -169,9 +169,10 @@ TEST(CpuThreads, TheSpinCountIsTheOneTheEnvironmentAskedFor) {
   const char* policy = std::getenv("OMP_WAIT_POLICY");
   const long long spins = perm::omp_spin_count();
   if (spins < 0) GTEST_SKIP() << "not libgomp: the spin count cannot be read";
-  if (policy && (std::string(policy) == "PASSIVE" || std::string(policy) == "passive"))
+  if (policy && (std::string(policy) == "PASSIVE" || std::string(policy) == "passive")) {
     EXPECT_EQ(spins, 0);
-  else if (!policy && !std::getenv("GOMP_SPINCOUNT"))
+  } else if (!policy && !std::getenv("GOMP_SPINCOUNT")) {
     EXPECT_GT(spins, 0);
+  }
   EXPECT_EQ(perm::system_info().omp_spin_count, spins);
 }
