@@ -14,6 +14,7 @@
 #include "perm/codec.h"
 #include "perm/fit/fit3d.h"
 #include "perm/fit/image_fit_model.h"
+#include "perm/memory.h"
 #include "perm/model/perm.h"
 #include "perm/scalp.h"
 
@@ -576,6 +577,10 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
               auto holder = std::make_unique<PooledArray>();
               holder->pool = h.pool;
               holder->data = h.pool->take_array(want);
+              if (holder->data.capacity() < want) {  // huge pages, advised before the first touch
+                holder->data.clear();
+                reserve_huge(holder->data, want);
+              }
               holder->data.resize(want);
               dst = holder->data.data();
               PooledArray* raw = holder.release();

@@ -16,6 +16,7 @@
 #include "../cpu/parallel_gemm.h"
 #include "model_detail.h"
 #include "perm/bvh.h"
+#include "perm/memory.h"
 #include "perm/hair.h"
 #include "perm/model/encoder.h"
 #include "perm/model/stylegan.h"
@@ -27,6 +28,15 @@ namespace perm::model {
 namespace {
 
 using Clock = std::chrono::steady_clock;
+// Room for n values in v, on huge pages advised before the first touch when v must grow (a first or larger
+// call: 100k strands fault 120 MB of points, ~500x fewer faults on huge pages). The old values are stale
+// (every value is written before it is read), so they are dropped rather than copied.
+void grow_huge(std::vector<float>& v, size_t n) {
+  if (v.capacity() >= n) return;
+  v.clear();
+  reserve_huge(v, n);
+}
+
 double ms_since(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
 }
@@ -254,6 +264,7 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
   const size_t m = cand.size();
   // Scratch and output buffers keep their capacity from call to call: a slider drag reuses the same pages
   // (fresh pages cost a page fault each; every value below is written before it is read).
+  grow_huge(coeffs_, m * kMaxCoeffs);
   coeffs_.resize(m * kMaxCoeffs);
   croots_.resize(3 * m);
   float* coeffs = coeffs_.data();
@@ -270,6 +281,7 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     s = std::move(spare_strands_);
     spare_strands_ = Strands{};
   }
+  grow_huge(s.points, m * kStrandSamples * 3);
   s.points.resize(m * kStrandSamples * 3);
   s.offsets.resize(m + 1);
   for (size_t i = 0; i <= m; ++i) s.offsets[i] = int32_t(i * kStrandSamples);
@@ -339,6 +351,7 @@ FilterReport PermModel::generate_points(const nn::Tensor& theta, const nn::Tenso
       for (int k = 0; k < coeffs; ++k) c[j * size_t(coeffs) + size_t(k)] = o.texture.data()[k * RR + t];
       for (int d = 0; d < 3; ++d) r[3 * j + size_t(d)] = roots[3 * size_t(o.kept[j]) + size_t(d)];
     }
+    grow_huge(smoothed_, m * S * 3);
     smoothed_.resize(m * S * 3);
     codec_.decode_into(c, size_t(coeffs), m, coeffs, r, smoothed_.data());
     src = smoothed_.data();
