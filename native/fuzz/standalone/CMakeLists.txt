@@ -72,7 +72,7 @@ if(EXISTS ${SRC}/model/perm.cpp)
   find_package(Eigen3 3.3 REQUIRED NO_MODULE)
   # The kernels (src/cpu) at the compiler's default flags: one set is enough for reading files.
   file(GLOB PERM_FUZZ_MODEL_SOURCES CONFIGURE_DEPENDS ${SRC}/nn/*.cpp ${SRC}/model/*.cpp ${SRC}/codec/*.cpp ${SRC}/scalp/*.cpp
-       ${SRC}/hair/*.cpp ${SRC}/io/*.cpp ${SRC}/texture/*.cpp ${SRC}/cpu/dispatch.cpp ${SRC}/cpu/kernels_generic.cpp)
+       ${SRC}/hair/*.cpp ${SRC}/io/*.cpp ${SRC}/texture/*.cpp ${SRC}/cpu/dispatch.cpp ${SRC}/cpu/omp_env.cpp ${SRC}/cpu/kernels_generic.cpp)
   add_library(perm_fuzz_model STATIC ${PERM_FUZZ_MODEL_SOURCES})
   target_include_directories(perm_fuzz_model PUBLIC ${PERM_ROOT}/native/include ${SRC})
   target_compile_definitions(perm_fuzz_model PRIVATE PERM_VERSION="fuzz" PERM_KERNELS_GENERIC_ONLY=1)
