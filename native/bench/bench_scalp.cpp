@@ -13,6 +13,7 @@
 #include <utility>
 
 #include "perm/scalp.h"
+#include "bench_main.h"
 
 namespace {
 
@@ -173,6 +174,7 @@ BENCHMARK_TEMPLATE(BM_SdfGridBuild, false)->Arg(0)->Arg(1)->Unit(benchmark::kMil
 BENCHMARK_TEMPLATE(BM_SdfGridBuild, true)->Arg(0)->Arg(1)->Unit(benchmark::kMillisecond)->UseRealTime();
 
 int main(int argc, char** argv) {
+  perm::exec_with_omp_defaults(argv);  // passive OpenMP waits unless OMP_WAIT_POLICY is set (perm/system.h)
   for (int i = 1; i < argc; ++i) {
     if (std::strcmp(argv[i], "--sdf-first-use") == 0) return sdf_first_use(false);
     if (std::strcmp(argv[i], "--sdf-first-use=exact") == 0) return sdf_first_use(true);
