@@ -94,6 +94,7 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
     throw std::invalid_argument("fit_3d: steps must be in [0, 1e6]");
   if (!(opt.learning_rate > 0) || !std::isfinite(opt.learning_rate) || !(opt.noise >= 0) || !(opt.texture_weight >= 0))
     throw std::invalid_argument("fit_3d: learning_rate must be > 0, noise and texture_weight >= 0");
+  const model::PermGradScope grad(m);  // every step is generate() + backward(): keep the activations
 
   Target tg;
   tg.strands = &target;

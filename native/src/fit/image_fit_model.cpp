@@ -32,6 +32,7 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
   if (target.width != camera.width || target.height != camera.height)
     throw std::invalid_argument("fit_image_latents: the target and the camera differ in size");
   const size_t n = roots.size() / 3;
+  const model::PermGradScope grad(m);  // every step is generate() + backward(): keep the activations
   const nn::Tensor t_avg = m.theta_avg(), b_avg = m.beta_avg();
   nn::Tensor theta = theta0.empty() ? t_avg.clone() : m.theta_wplus(theta0);
   nn::Tensor beta = beta0.empty() ? b_avg.clone() : m.beta_wplus(beta0);

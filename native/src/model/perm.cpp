@@ -19,6 +19,7 @@
 #include "perm/model/encoder.h"
 #include "perm/model/stylegan.h"
 #include "perm/model/unet.h"
+#include "perm/nn/module.h"
 #include "perm/scalp.h"
 #include "perm/texture.h"
 
@@ -147,7 +148,9 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
   double ms_guide = 0, ms_superres = 0, ms_residual = 0;
   TextureOutput gt;
   // θ's branch (G then F) and β's (D) are independent until the decode.
+  // Grad mode is per thread: each branch sets it where it runs (a concurrent branch runs on a worker thread).
   auto theta_branch = [&] {
+    nn::GradMode grad(grad_enabled_);
     auto t0 = Clock::now();
     gt = guide_->synthesize(th.reshape({1, cfg_.theta_ws(), cfg_.guide.w_dim}));
     ms_guide = ms_since(t0);
@@ -156,6 +159,7 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     ms_superres = ms_since(t0);
   };
   auto beta_branch = [&] {
+    nn::GradMode grad(grad_enabled_);
     auto t0 = Clock::now();
     high_ = residual_->synthesize(be.reshape({1, cfg_.beta_ws(), cfg_.residual.w_dim})).image;
     ms_residual = ms_since(t0);
@@ -202,12 +206,14 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
     out_.timings_ms["superres"] = ms_superres;
     theta_ = th;
     have_theta_ = true;
+    theta_saved_ = grad_enabled_;
     compute_guide_strands();
   };
   auto commit_beta = [&] {
     out_.timings_ms["residual"] = ms_residual;
     beta_ = be;
     have_beta_ = true;
+    beta_saved_ = grad_enabled_;
   };
   if (concurrent) {
     out_.branches_concurrent = true;
@@ -348,6 +354,20 @@ std::pair<nn::Tensor, nn::Tensor> PermModel::backward(const float* grad_points, 
   if (!grad_texture.empty()) grad_texture.expect_shape({1, kMaxCoeffs, R, R}, "backward: grad_texture");
   const size_t k = out_.kept.size();
   if (k && !grad_points) throw std::invalid_argument("backward: grad_points is null");
+  {
+    // Stages the last generate() ran for inference kept no activations: rerun them in grad mode on the cached
+    // inputs. The kernels are deterministic, so the activations (and low_, high_) are the bits generate() used.
+    nn::GradMode grad(true);
+    if (!theta_saved_) {
+      const TextureOutput gt = guide_->synthesize(theta_.reshape({1, cfg_.theta_ws(), cfg_.guide.w_dim}));
+      superres_->forward(gt.image, gt.mask);
+      theta_saved_ = true;
+    }
+    if (!beta_saved_) {
+      residual_->synthesize(beta_.reshape({1, cfg_.beta_ws(), cfg_.residual.w_dim}));
+      beta_saved_ = true;
+    }
+  }
 
   // d rel / d c: rel(297) = d0 + c·D (D: 64×297) -> dL/dc = D · g_rel, for all kept strands at once.
   // gc [k, K] = g_rel [k, 297] (points 1..99, row stride 300) * D^T, D [K, 297] (K = 64: checked at load)

@@ -90,7 +90,10 @@ double PermModel::guide_penetration_share(const nn::Tensor& theta, float margin)
   if (!head_sdf_ || guide_roots_.empty()) throw std::logic_error("guide_penetration_share: call set_head() first");
   if (!(margin >= 0) || !std::isfinite(margin)) throw std::invalid_argument("guide_penetration_share: margin must be >= 0");
   const nn::Tensor th = theta_wplus(theta);
-  const TextureOutput gt = guide_->synthesize(th.reshape({1, cfg_.theta_ws(), cfg_.guide.w_dim}));
+  const TextureOutput gt = [&] {
+    nn::NoGrad inference;  // a judgement, never differentiated
+    return guide_->synthesize(th.reshape({1, cfg_.theta_ws(), cfg_.guide.w_dim}));
+  }();
   have_theta_ = false;  // G's activations now belong to this θ: generate() must rerun it before backward()
   const int g = cfg_.guide_resolution();
   const size_t n = size_t(g) * g;
@@ -209,6 +212,7 @@ nn::Tensor PermModel::encode_beta(const nn::Tensor& residual, const nn::Tensor& 
   check_finite(residual, "encode_beta: residual texture");
   check_finite(mask, "encode_beta: mask");
   nn::Tensor x = encoder_input(residual, mask, residual_->mean, residual_->std_dev);
+  nn::NoGrad inference;  // β is read off, never differentiated here
   EncoderOutput o = encoder_->forward(x);  // empty eps: w = μ
   return to_wplus(o.mu.reshape({cfg_.residual.w_dim}), cfg_.beta_ws(), cfg_.residual.w_dim, "beta");
 }

@@ -148,7 +148,7 @@ void Affine::init(Rng& rng) { fc.init(rng); }
 Tensor Affine::forward(const Tensor& w) {
   Tensor m = fc.forward(w);
   if (kind == AffineKind::Classic) return m;
-  m_ = m;
+  m_ = nn::saved(m);
   const int64_t n = m.dim(0), c = channels;
   Tensor s({n, c});
   for (int64_t b = 0; b < n; ++b)
@@ -161,6 +161,7 @@ Tensor Affine::forward(const Tensor& w) {
 
 Tensor Affine::backward(const Tensor& gs) {
   if (kind == AffineKind::Classic) return fc.backward(gs);
+  nn::expect_saved(m_, "Affine");
   const int64_t n = m_.dim(0), c = channels;
   gs.expect_shape({n, c}, "Affine grad_styles");
   Tensor gm({n, 3 * c});
@@ -291,8 +292,9 @@ std::pair<Tensor, Tensor> SynthesisBlock::backward(const Tensor& gx_out, const T
   gws[num_conv() - 1] = gw1;
   if (!conv0) {
     const int64_t cs = const_.value.numel();
+    Tensor& gc = const_.grad_buffer();
     for (int64_t b = 0; b < n_; ++b)
-      for (int64_t i = 0; i < cs; ++i) const_.grad[i] += gx1[b * cs + i];
+      for (int64_t i = 0; i < cs; ++i) gc[i] += gx1[b * cs + i];
     return {Tensor(), Tensor()};
   }
   auto [gx0, gw0] = conv0->backward(gx1);
@@ -449,16 +451,19 @@ void PCADecoderHead::init(Rng& rng) {
 TextureOutput PCADecoderHead::forward(const Tensor& f) {
   f.expect_shape({-1, channels, -1, -1}, "PCADecoderHead features");
   shape_ = f.shape();
-  h_ = fc0.forward(to_rows(f));
-  Tensor o = from_rows(fc2.forward(nn::activate(h_, Act::Softplus, 1.f)), f.dim(0), f.dim(2), f.dim(3));
+  Tensor h = fc0.forward(to_rows(f));
+  h_ = nn::saved(h);
+  Tensor o = from_rows(fc2.forward(nn::activate(h, Act::Softplus, 1.f)), f.dim(0), f.dim(2), f.dim(3));
+  h = Tensor();  // inference: back to the pool
   const int64_t n = f.dim(0), hw = f.dim(2) * f.dim(3), c = channels;
   TextureOutput out{Tensor({n, c, f.dim(2), f.dim(3)}), Tensor({n, 1, f.dim(2), f.dim(3)})};
-  logit_ = Tensor({n, 1, f.dim(2), f.dim(3)});
+  logit_ = nn::grad_enabled() ? Tensor({n, 1, f.dim(2), f.dim(3)}) : Tensor();
+  float* logit = logit_.empty() ? nullptr : logit_.data();
   for (int64_t b = 0; b < n; ++b) {
     const float* ob = o.data() + b * (c + 1) * hw;
 #pragma omp parallel for schedule(static) if (hw > 16384)
     for (int64_t p = 0; p < hw; ++p) {
-      logit_[b * hw + p] = ob[p];
+      if (logit) logit[b * hw + p] = ob[p];
       out.mask[b * hw + p] = sigmoidf(ob[p]) * 1.002f - 0.001f;
     }
     std::copy(ob + hw, ob + (c + 1) * hw, out.image.data() + b * c * hw);
@@ -468,6 +473,7 @@ TextureOutput PCADecoderHead::forward(const Tensor& f) {
 
 Tensor PCADecoderHead::backward(const Tensor& gimage, const Tensor& gmask) {
   if (shape_.empty()) throw std::runtime_error("PCADecoderHead::backward: call forward first");
+  nn::expect_saved(h_, "PCADecoderHead");
   const int64_t n = shape_[0], h = shape_[2], w = shape_[3], hw = h * w, c = channels;
   if (!gimage.empty()) gimage.expect_shape({n, c, h, w}, "PCADecoderHead grad_image");
   if (!gmask.empty()) gmask.expect_shape({n, 1, h, w}, "PCADecoderHead grad_mask");

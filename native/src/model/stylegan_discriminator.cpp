@@ -40,11 +40,13 @@ Tensor Conv2dLayer::forward(const Tensor& x, float gain) {
   gain_ = nn::default_gain(act) * gain;
   Tensor t = x;
   if (down == 2) t = nn::upfirdn2d(x, resample_filter, 1, conv.kernel == 1 ? 2 : 1, down_pad(conv.kernel), 1.f);
-  z_ = conv.forward(t);
-  return nn::activate(z_, act, gain_);
+  Tensor z = conv.forward(t);
+  z_ = nn::saved(z);
+  return nn::activate(z, act, gain_);
 }
 
 Tensor Conv2dLayer::backward(const Tensor& gy) {
+  nn::expect_saved(z_, "Conv2dLayer");
   Tensor g = conv.backward(nn::activate_backward(gy, z_, act, gain_));
   if (down == 2)
     g = nn::upfirdn2d_backward(g, x_shape_, resample_filter, 1, conv.kernel == 1 ? 2 : 1, down_pad(conv.kernel), 1.f);

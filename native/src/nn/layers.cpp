@@ -96,10 +96,13 @@ Tensor activate_backward(const Tensor& gy, const Tensor& x, Act a, float gain, f
 Activation::Activation(Act a, float gain, float slope)
     : act_(a), gain_(gain < 0 ? default_gain(a) : gain), slope_(slope) {}
 Tensor Activation::forward(const Tensor& x) {
-  x_ = x;
+  x_ = saved(x);
   return activate(x, act_, gain_, slope_);
 }
-Tensor Activation::backward(const Tensor& gy) { return activate_backward(gy, x_, act_, gain_, slope_); }
+Tensor Activation::backward(const Tensor& gy) {
+  expect_saved(x_, "Activation");
+  return activate_backward(gy, x_, act_, gain_, slope_);
+}
 
 // ---- fully connected -------------------------------------------------------------------------------------
 FullyConnected::FullyConnected(int in, int out, Act act, float lr_mul_, float bias_init, bool bias_, float gain)
@@ -120,7 +123,7 @@ void FullyConnected::init(Rng& rng) {
 
 Tensor FullyConnected::forward(const Tensor& x) {
   x.expect_shape({-1, in_features}, "FullyConnected input");
-  x_ = x;
+  x_ = saved(x);
   const int64_t n = x.dim(0);
   const float wg = lr_mul / std::sqrt(float(in_features));
   Tensor y({n, out_features});
@@ -130,12 +133,13 @@ Tensor FullyConnected::forward(const Tensor& x) {
   if (has_bias_)
     for (int64_t i = 0; i < n; ++i)
       for (int o = 0; o < out_features; ++o) y[i * out_features + o] += bias.value[o] * lr_mul;
-  pre_ = y;
+  pre_ = saved(y);
   if (act_ == Act::Linear && gain_ == 1.f) return y;
   return activate(y, act_, gain_);
 }
 
 Tensor FullyConnected::backward(const Tensor& gy) {
+  expect_saved(x_, "FullyConnected");
   gy.expect_shape({x_.dim(0), out_features}, "FullyConnected grad_out");
   Tensor g = (act_ == Act::Linear && gain_ == 1.f) ? gy : activate_backward(gy, pre_, act_, gain_);
   const int64_t n = x_.dim(0);
@@ -145,13 +149,15 @@ Tensor FullyConnected::backward(const Tensor& gy) {
   parallel_sgemm(false, false, n, in_features, out_features, wg, g.data(), out_features, weight.value.data(),
                  in_features, gx.data(), in_features, false);
   parallel_sgemm(true, false, out_features, in_features, n, wg, g.data(), out_features, x_.data(), in_features,
-                 weight.grad.data(), in_features, true);
-  if (has_bias_)
+                 weight.grad_buffer().data(), in_features, true);
+  if (has_bias_) {
+    Tensor& gb = bias.grad_buffer();
     for (int o = 0; o < out_features; ++o) {
       double s = 0;
       for (int64_t i = 0; i < n; ++i) s += g[i * out_features + o];
-      bias.grad[o] += float(s) * lr_mul;
+      gb[o] += float(s) * lr_mul;
     }
+  }
   return gx;
 }
 
@@ -184,20 +190,21 @@ void Conv2d::init_normal(Rng& rng) {
 }
 
 Tensor Conv2d::forward(const Tensor& x) {
-  x_ = x;
-  if (weight_gain == 1.f) {
-    w_eff_ = weight.value;
-  } else {
-    w_eff_ = weight.value.clone();
-    w_eff_.mul_(weight_gain);
+  x_ = saved(x);
+  Tensor w_eff = weight.value;
+  if (weight_gain != 1.f) {
+    w_eff = weight.value.clone();
+    w_eff.mul_(weight_gain);
   }
-  return conv2d(x, w_eff_, has_bias_ ? bias.value : Tensor(), stride, pad);
+  w_eff_ = saved(w_eff);
+  return conv2d(x, w_eff, has_bias_ ? bias.value : Tensor(), stride, pad);
 }
 
 Tensor Conv2d::backward(const Tensor& gy) {
+  expect_saved(x_, "Conv2d");
   Tensor gw = Tensor::zeros(weight.value.shape());
-  Tensor gx = conv2d_backward(gy, x_, w_eff_, stride, pad, &gw, has_bias_ ? &bias.grad : nullptr);
-  weight.grad.add_(gw, weight_gain);
+  Tensor gx = conv2d_backward(gy, x_, w_eff_, stride, pad, &gw, has_bias_ ? &bias.grad_buffer() : nullptr);
+  weight.grad_buffer().add_(gw, weight_gain);
   return gx;
 }
 
@@ -229,52 +236,62 @@ Tensor ModulatedConv2d::forward(const Tensor& x, const Tensor& styles) {
   x.expect_shape({-1, in_channels, -1, -1}, "ModulatedConv2d input");
   const int64_t n = x.dim(0), hw = x.dim(2) * x.dim(3), kk = int64_t(kernel) * kernel;
   styles.expect_shape({n, in_channels}, "ModulatedConv2d styles");
-  x_ = x;
-  s_ = styles;
+  x_ = saved(x);
+  s_ = saved(styles);
   Tensor wg = weight.value.clone();
   wg.mul_(weight_gain);
   // u = x * s (input-channel modulation)
-  u_ = Tensor(x.shape());
+  Tensor u(x.shape());
 #pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
   for (int64_t pl = 0; pl < n * in_channels; ++pl) {
     float s = styles[pl];
-    for (int64_t i = 0; i < hw; ++i) u_[pl * hw + i] = x[pl * hw + i] * s;
+    for (int64_t i = 0; i < hw; ++i) u[pl * hw + i] = x[pl * hw + i] * s;
   }
+  Tensor z;
   if (up == 1) {
-    z_ = conv2d(u_, wg, Tensor(), 1, kernel / 2);
+    z = conv2d(u, wg, Tensor(), 1, kernel / 2);
   } else {
-    Tensor t = conv_transpose2d(u_, wg, 2);
-    z_ = upfirdn2d(t, fir_, 1, 1, {1, 1, 1, 1}, 4.f);
+    Tensor t = conv_transpose2d(u, wg, 2);
+    z = upfirdn2d(t, fir_, 1, 1, {1, 1, 1, 1}, 4.f);
   }
-  if (!demodulate) return z_;
+  u_ = saved(u);
+  u = Tensor();  // inference: its storage goes back to the pool before y is allocated
+  z_ = saved(z);
+  if (!demodulate) {
+    w2_ = d_ = Tensor();
+    return z;
+  }
   // d[n,o] = (sum_i W2[o,i] s[n,i]^2 + 1e-8)^(-1/2), W2[o,i] = sum_k wg[o,i,k]^2
-  w2_ = Tensor({out_channels, in_channels});
+  Tensor w2({out_channels, in_channels});
   for (int64_t oi = 0; oi < int64_t(out_channels) * in_channels; ++oi) {
     double s = 0;
     for (int64_t t = 0; t < kk; ++t) s += double(wg[oi * kk + t]) * wg[oi * kk + t];
-    w2_[oi] = float(s);
+    w2[oi] = float(s);
   }
-  d_ = Tensor({n, out_channels});
+  Tensor d({n, out_channels});
   for (int64_t b = 0; b < n; ++b)
     for (int o = 0; o < out_channels; ++o) {
       double s = 0;
       for (int i = 0; i < in_channels; ++i) {
         double st = styles[b * in_channels + i];
-        s += w2_[int64_t(o) * in_channels + i] * st * st;
+        s += w2[int64_t(o) * in_channels + i] * st * st;
       }
-      d_[b * out_channels + o] = float(1.0 / std::sqrt(s + 1e-8));
+      d[b * out_channels + o] = float(1.0 / std::sqrt(s + 1e-8));
     }
-  Tensor y(z_.shape());
-  const int64_t ohw = z_.dim(2) * z_.dim(3);
-#pragma omp parallel for schedule(static) if (detail::worth_threads(z_.numel()))
+  w2_ = saved(w2);
+  d_ = saved(d);
+  Tensor y(z.shape());
+  const int64_t ohw = z.dim(2) * z.dim(3);
+#pragma omp parallel for schedule(static) if (detail::worth_threads(z.numel()))
   for (int64_t pl = 0; pl < n * out_channels; ++pl) {
-    float d = d_[pl];
-    for (int64_t i = 0; i < ohw; ++i) y[pl * ohw + i] = z_[pl * ohw + i] * d;
+    float dv = d[pl];
+    for (int64_t i = 0; i < ohw; ++i) y[pl * ohw + i] = z[pl * ohw + i] * dv;
   }
   return y;
 }
 
 std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
+  expect_saved(z_, "ModulatedConv2d");
   gy.expect_shape(z_.shape(), "ModulatedConv2d grad_out");
   const int64_t n = x_.dim(0), hw = x_.dim(2) * x_.dim(3), ohw = z_.dim(2) * z_.dim(3);
   const int64_t kk = int64_t(kernel) * kernel;
@@ -340,7 +357,7 @@ std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
       for (int64_t t = 0; t < kk; ++t) gwg[oi * kk + t] += float(acc * wg[oi * kk + t]);
     }
   }
-  weight.grad.add_(gwg, weight_gain);
+  weight.grad_buffer().add_(gwg, weight_gain);
   return {gx, gs};
 }
 
@@ -364,7 +381,7 @@ Tensor NoiseConst::backward(const Tensor& gy) {
   double acc = 0;
   for (int64_t pl = 0; pl < np; ++pl)
     for (int64_t i = 0; i < hw; ++i) acc += double(gy[pl * hw + i]) * noise_const[i];
-  noise_strength.grad[0] += float(acc);
+  noise_strength.grad_buffer()[0] += float(acc);
   return gy;
 }
 void NoiseConst::collect_parameters(const std::string& prefix, std::vector<NamedParameter>& out) {
@@ -389,22 +406,25 @@ BiasAct::BiasAct(int channels, Act act, float gain, float lr_mul)
 }
 Tensor BiasAct::forward(const Tensor& x) {
   const int64_t c = bias.value.numel(), inner = inner_size(x, c, "BiasAct input"), np = x.dim(0) * c;
-  pre_ = Tensor(x.shape());
+  Tensor pre(x.shape());
 #pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
   for (int64_t pl = 0; pl < np; ++pl) {
     float b = bias.value[pl % c] * lr_mul_;
-    for (int64_t i = 0; i < inner; ++i) pre_[pl * inner + i] = x[pl * inner + i] + b;
+    for (int64_t i = 0; i < inner; ++i) pre[pl * inner + i] = x[pl * inner + i] + b;
   }
-  return activate(pre_, act_, gain_);
+  pre_ = saved(pre);
+  return activate(pre, act_, gain_);
 }
 Tensor BiasAct::backward(const Tensor& gy) {
+  expect_saved(pre_, "BiasAct");
   Tensor g = activate_backward(gy, pre_, act_, gain_);
   const int64_t c = bias.value.numel(), inner = g.numel() / (g.dim(0) * c);
+  Tensor& gb = bias.grad_buffer();
   for (int64_t ch = 0; ch < c; ++ch) {
     double s = 0;
     for (int64_t b = 0; b < g.dim(0); ++b)
       for (int64_t i = 0; i < inner; ++i) s += g[(b * c + ch) * inner + i];
-    bias.grad[ch] += float(s) * lr_mul_;
+    gb[ch] += float(s) * lr_mul_;
   }
   return g;
 }
@@ -418,7 +438,7 @@ PReLU::PReLU(int channels) : weight({std::max(channels, 0)}) {
 }
 Tensor PReLU::forward(const Tensor& x) {
   const int64_t c = weight.value.numel(), inner = inner_size(x, c, "PReLU input"), np = x.dim(0) * c;
-  x_ = x;
+  x_ = saved(x);
   Tensor y(x.shape());
   for (int64_t pl = 0; pl < np; ++pl) {
     float a = weight.value[pl % c];
@@ -430,6 +450,7 @@ Tensor PReLU::forward(const Tensor& x) {
   return y;
 }
 Tensor PReLU::backward(const Tensor& gy) {
+  expect_saved(x_, "PReLU");
   const int64_t c = weight.value.numel(), inner = x_.numel() / (x_.dim(0) * c), np = x_.dim(0) * c;
   gy.expect_shape(x_.shape(), "PReLU grad_out");
   Tensor gx(x_.shape());
@@ -442,7 +463,8 @@ Tensor PReLU::backward(const Tensor& gy) {
       if (v <= 0) ga[size_t(pl % c)] += double(g) * v;
     }
   }
-  for (int64_t ch = 0; ch < c; ++ch) weight.grad[ch] += float(ga[size_t(ch)]);
+  Tensor& gw = weight.grad_buffer();
+  for (int64_t ch = 0; ch < c; ++ch) gw[ch] += float(ga[size_t(ch)]);
   return gx;
 }
 void PReLU::collect_parameters(const std::string& prefix, std::vector<NamedParameter>& out) {
@@ -463,8 +485,7 @@ Tensor BatchNorm2d::forward(const Tensor& x) {
   x.expect_shape({-1, c, -1, -1}, "BatchNorm2d input");
   const int64_t n = x.dim(0), hw = x.dim(2) * x.dim(3), cnt = n * hw;
   cached_training_ = training_;
-  inv_std_ = Tensor({c});
-  Tensor mean({c});
+  Tensor inv_std({c}), mean({c});
   if (training_) {
     if (cnt < 2)
       throw std::invalid_argument("BatchNorm2d: training needs more than one value per channel, got input " +
@@ -482,7 +503,7 @@ Tensor BatchNorm2d::forward(const Tensor& x) {
         }
       double var = s2 / double(cnt);
       mean[ch] = float(mu);
-      inv_std_[ch] = float(1.0 / std::sqrt(var + eps_));
+      inv_std[ch] = float(1.0 / std::sqrt(var + eps_));
       running_mean[ch] = float((1.0 - momentum_) * running_mean[ch] + momentum_ * mu);
       running_var[ch] = float((1.0 - momentum_) * running_var[ch] + momentum_ * s2 / double(cnt - 1));
     }
@@ -490,18 +511,21 @@ Tensor BatchNorm2d::forward(const Tensor& x) {
   } else {
     for (int64_t ch = 0; ch < c; ++ch) {
       mean[ch] = running_mean[ch];
-      inv_std_[ch] = float(1.0 / std::sqrt(double(running_var[ch]) + eps_));
+      inv_std[ch] = float(1.0 / std::sqrt(double(running_var[ch]) + eps_));
     }
   }
-  xhat_ = Tensor(x.shape());
+  const bool keep = grad_enabled();
+  inv_std_ = saved(inv_std);
+  xhat_ = keep ? Tensor(x.shape()) : Tensor();
+  float* xhat = keep ? xhat_.data() : nullptr;
   Tensor y(x.shape());
 #pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
   for (int64_t pl = 0; pl < n * c; ++pl) {
     int64_t ch = pl % c;
-    float mu = mean[ch], is = inv_std_[ch], g = weight.value[ch], b = bias.value[ch];
+    float mu = mean[ch], is = inv_std[ch], g = weight.value[ch], b = bias.value[ch];
     for (int64_t i = 0; i < hw; ++i) {
       float h = (x[pl * hw + i] - mu) * is;
-      xhat_[pl * hw + i] = h;
+      if (xhat) xhat[pl * hw + i] = h;
       y[pl * hw + i] = h * g + b;
     }
   }
@@ -509,7 +533,10 @@ Tensor BatchNorm2d::forward(const Tensor& x) {
 }
 
 Tensor BatchNorm2d::backward(const Tensor& gy) {
+  expect_saved(xhat_, "BatchNorm2d");
   gy.expect_shape(xhat_.shape(), "BatchNorm2d grad_out");
+  Tensor& gw = weight.grad_buffer();
+  Tensor& gb = bias.grad_buffer();
   const int64_t c = weight.value.numel(), n = gy.dim(0), hw = gy.dim(2) * gy.dim(3), cnt = n * hw;
   Tensor gx(gy.shape());
 #pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel()))
@@ -521,8 +548,8 @@ Tensor BatchNorm2d::backward(const Tensor& gy) {
         sg += gy[j];
         sgx += double(gy[j]) * xhat_[j];
       }
-    weight.grad[ch] += float(sgx);
-    bias.grad[ch] += float(sg);
+    gw[ch] += float(sgx);
+    gb[ch] += float(sg);
     float k = weight.value[ch] * inv_std_[ch];
     for (int64_t b = 0; b < n; ++b)
       for (int64_t i = 0; i < hw; ++i) {
@@ -548,6 +575,10 @@ void BatchNorm2d::collect_buffers(const std::string& prefix, std::vector<NamedBu
 // ---- pools, SE, resampling, shape modules -----------------------------------------------------------------
 Tensor MaxPool2d::forward(const Tensor& x) {
   x_shape_ = x.shape();
+  if (!grad_enabled()) {
+    std::vector<int64_t>().swap(argmax_);  // inference: no argmax kept (8 bytes per output)
+    return max_pool2d(x, k_, nullptr);
+  }
   return max_pool2d(x, k_, &argmax_);
 }
 Tensor MaxPool2d::backward(const Tensor& gy) { return max_pool2d_backward(gy, x_shape_, argmax_); }
@@ -575,18 +606,21 @@ void SqueezeExcitation::init_kaiming_uniform(Rng& rng) {
 }
 Tensor SqueezeExcitation::forward(const Tensor& x) {
   x.expect_shape({-1, fc1.in_channels, -1, -1}, "SqueezeExcitation input");
-  x_ = x;
+  x_ = saved(x);
   Tensor pooled = adaptive_avg_pool2d(x, 1, 1);
-  h_ = fc1.forward(pooled);
-  Tensor e = fc2.forward(activate(h_, Act::ReLU, 1.f));
-  s_ = activate(e, Act::Sigmoid, 1.f);
+  Tensor h = fc1.forward(pooled);
+  Tensor e = fc2.forward(activate(h, Act::ReLU, 1.f));
+  Tensor s = activate(e, Act::Sigmoid, 1.f);
+  h_ = saved(h);
+  s_ = saved(s);
   Tensor y(x.shape());
   const int64_t hw = x.dim(2) * x.dim(3);
   for (int64_t pl = 0; pl < x.dim(0) * x.dim(1); ++pl)
-    for (int64_t i = 0; i < hw; ++i) y[pl * hw + i] = x[pl * hw + i] * s_[pl];
+    for (int64_t i = 0; i < hw; ++i) y[pl * hw + i] = x[pl * hw + i] * s[pl];
   return y;
 }
 Tensor SqueezeExcitation::backward(const Tensor& gy) {
+  expect_saved(x_, "SqueezeExcitation");
   gy.expect_shape(x_.shape(), "SqueezeExcitation grad_out");
   const int64_t hw = x_.dim(2) * x_.dim(3), np = x_.dim(0) * x_.dim(1);
   Tensor ge(s_.shape());
@@ -635,15 +669,21 @@ Tensor Reshape::forward(const Tensor& x) {
 Tensor Reshape::backward(const Tensor& gy) { return gy.reshape(x_shape_); }
 
 Tensor Normalize2ndMoment::forward(const Tensor& x) {
-  x_ = x;
+  x_ = saved(x);
   return normalize_2nd_moment(x);
 }
-Tensor Normalize2ndMoment::backward(const Tensor& gy) { return normalize_2nd_moment_backward(gy, x_); }
+Tensor Normalize2ndMoment::backward(const Tensor& gy) {
+  expect_saved(x_, "Normalize2ndMoment");
+  return normalize_2nd_moment_backward(gy, x_);
+}
 
 Tensor MinibatchStd::forward(const Tensor& x) {
-  x_ = x;
+  x_ = saved(x);
   return minibatch_stddev(x, group_);
 }
-Tensor MinibatchStd::backward(const Tensor& gy) { return minibatch_stddev_backward(gy, x_, group_); }
+Tensor MinibatchStd::backward(const Tensor& gy) {
+  expect_saved(x_, "MinibatchStd");
+  return minibatch_stddev_backward(gy, x_, group_);
+}
 
 }  // namespace perm::nn

@@ -5,6 +5,18 @@
 
 namespace perm::nn {
 
+namespace {
+thread_local bool g_grad_enabled = true;
+}  // namespace
+
+bool grad_enabled() { return g_grad_enabled; }
+void set_grad_enabled(bool on) { g_grad_enabled = on; }
+
+void expect_saved(const Tensor& t, const char* who) {
+  if (t.ndim() == 0 && t.numel() == 0)  // a default (never assigned) tensor; saved tensors have a shape
+    throw std::logic_error(std::string(who) + ": backward without a forward in grad mode");
+}
+
 std::vector<NamedParameter> Module::parameters(const std::string& prefix) {
   std::vector<NamedParameter> out;
   collect_parameters(prefix, out);

@@ -13,9 +13,10 @@ Adam::Adam(std::vector<Parameter*> params, AdamOptions opt) : params_(std::move(
     throw std::invalid_argument("Adam: options out of range (lr >= 0, betas in [0,1), eps > 0, weight_decay >= 0)");
   for (Parameter* p : params_) {
     if (!p) throw std::invalid_argument("Adam: null parameter");
-    if (!p->grad.same_shape(p->value))
+    if (!p->grad.empty() && !p->has_grad())
       throw std::invalid_argument("Adam: parameter '" + p->name + "' has grad " + shape_str(p->grad.shape()) +
                                   " for value " + shape_str(p->value.shape()));
+    p->grad_buffer();  // training starts: the gradient storage step() reads (zeros if none yet)
     m_.push_back(Tensor::zeros(p->value.shape()));
     v_.push_back(Tensor::zeros(p->value.shape()));
   }

@@ -21,7 +21,7 @@ namespace {
 
 std::vector<nn::Tensor> save_grads(const std::vector<nn::NamedParameter>& ps) {
   std::vector<nn::Tensor> g;
-  for (const auto& p : ps) g.push_back(p.param->grad.clone());
+  for (const auto& p : ps) g.push_back(p.param->grad_buffer().clone());  // zeros when none yet
   return g;
 }
 void restore_grads(const std::vector<nn::NamedParameter>& ps, const std::vector<nn::Tensor>& g) {

@@ -11,7 +11,9 @@
 // Caching (what slider drags rely on): generate() keeps the inputs of the last call and reruns a stage only
 // when its inputs changed bit for bit — θ: G, F; β: D; roots: the texel lookup; any: the decode.
 // Gradients: backward() after generate() gives d loss / d θ and d loss / d β (both W+) from d loss / d strand
-// points (and optionally d loss / d texture), through the same cached forward.
+// points (and optionally d loss / d texture), through the same cached forward. Memory: by default generate()
+// runs its networks without grad mode (nn::NoGrad), keeping the stage outputs it caches but no activation
+// for backward and no parameter gradient; set_grad_enabled(true) (the fits, through PermGradScope) keeps them.
 // Not thread-safe: one call at a time per PermModel (the Python wrapper holds a lock).
 #pragma once
 
@@ -163,7 +165,13 @@ class PermModel {
   // Gradients through the last generate(): grad_points = d loss / d strand points, one row of 100*3 floats
   // per strand of the last output (kept strands only; the roots are constants); grad_texture (optional, may be
   // empty) = d loss / d texture [1,64,R,R]. Returns {d loss / d θ, d loss / d β}, both W+.
+  // A stage that the last generate() ran without grad mode is first rerun in grad mode on its cached inputs
+  // (the same bits), so backward() is always correct; with set_grad_enabled(true) nothing is rerun.
   std::pair<nn::Tensor, nn::Tensor> backward(const float* grad_points, const nn::Tensor& grad_texture = {});
+  // Whether generate() keeps what backward() needs (default off: inference keeps no activations; a stage
+  // cached without them is rerun by backward()). Turn it on around a loop of generate() + backward().
+  void set_grad_enabled(bool on) { grad_enabled_ = on; }
+  bool grad_enabled() const { return grad_enabled_; }
   // Drop all cached stages (e.g. after editing weights).
   void invalidate();
 
@@ -197,10 +205,24 @@ class PermModel {
   nn::Tensor theta_, beta_;        // W+ inputs of the cached stages
   std::vector<float> roots_;
   bool have_theta_ = false, have_beta_ = false, have_roots_ = false;
+  bool grad_enabled_ = false;
+  bool theta_saved_ = false, beta_saved_ = false;  // the cached θ / β stage ran in grad mode (backward-ready)
   nn::Tensor low_, high_;          // [1,10,R,R], [1,54,R,R]
   std::vector<int32_t> texels_, guide_texel_of_root_;
   std::vector<float> coeffs_, croots_;  // the decode's gathered coefficients and roots (scratch)
   PermOutput out_;
+};
+
+// set_grad_enabled(on) for a scope (a fit's loop of generate() + backward()), then the previous setting.
+class PermGradScope {
+ public:
+  explicit PermGradScope(PermModel& m, bool on = true) : m_(m), prev_(m.grad_enabled()) { m.set_grad_enabled(on); }
+  ~PermGradScope() { m_.set_grad_enabled(prev_); }
+  PermGradScope(const PermGradScope&) = delete;
+  PermGradScope& operator=(const PermGradScope&) = delete;
+ private:
+  PermModel& m_;
+  bool prev_;
 };
 
 // numpy's legacy np.random.RandomState(seed).randn(n) (MT19937 + the polar Gaussian), float64, bit-exact:

@@ -1,7 +1,9 @@
 // Module: the composition interface of the neural engine (no autograd tape; explicit modules).
 //
-// forward(x) computes the output and caches what backward needs (in training and in eval mode; a
-// forward that will not be differentiated still caches, which only costs memory). backward(gy) takes the
+// forward(x) computes the output and caches what backward needs while grad mode is on (the default, in
+// training and in eval mode alike); with grad mode off (NoGrad, a thread-local switch like torch.no_grad) it
+// keeps nothing for backward and drops what an earlier forward kept, so inference holds no saved activations,
+// and a backward after such a forward throws. The outputs are the same bits either way. backward(gy) takes the
 // gradient of the loss w.r.t. the last forward's output, returns the gradient w.r.t. its input, and ADDS
 // the parameter gradients to Parameter::grad (zero them with zero_grad() before a step). One forward
 // per backward: a module used twice in a graph needs two instances (or run backward between).
@@ -16,6 +18,30 @@
 #include "perm/nn/tensor.h"
 
 namespace perm::nn {
+
+// Grad mode of the calling thread (on by default). OpenMP worker threads have their own: set it inside a
+// parallel section that runs forwards (the model's concurrent branches do).
+bool grad_enabled();
+void set_grad_enabled(bool on);
+// Sets grad mode for a scope and restores the previous one.
+class GradMode {
+ public:
+  explicit GradMode(bool on) : prev_(grad_enabled()) { set_grad_enabled(on); }
+  ~GradMode() { set_grad_enabled(prev_); }
+  GradMode(const GradMode&) = delete;
+  GradMode& operator=(const GradMode&) = delete;
+ private:
+  bool prev_;
+};
+// Inference scope: forwards keep nothing for backward.
+class NoGrad : public GradMode {
+ public:
+  NoGrad() : GradMode(false) {}
+};
+// A forward's saved tensor: `t` in grad mode, else empty (so nothing stays referenced).
+inline Tensor saved(const Tensor& t) { return grad_enabled() ? t : Tensor(); }
+// Throws std::logic_error("<who>: backward without a forward in grad mode") unless `t` was saved.
+void expect_saved(const Tensor& t, const char* who);
 
 struct NamedParameter {
   std::string name;  // dotted, e.g. "b8.conv0.weight"

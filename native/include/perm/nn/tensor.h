@@ -83,13 +83,22 @@ void release_cached_memory();
 
 // A trainable tensor: `value` and the gradient `grad` (same shape, accumulated by backward; zero it with
 // zero_grad). `name` is set by Module::parameters (dotted, like a PyTorch state-dict key).
+// The gradient is allocated on first use (a backward, zero_grad(), an optimiser): until then `grad` is empty,
+// so a model that only runs inference (loaded, or initialised at random) holds no gradient storage.
 struct Parameter {
   Tensor value;
-  Tensor grad;
+  Tensor grad;  // empty until grad_buffer() / zero_grad(); then value's shape
   std::string name;
   Parameter() = default;
-  explicit Parameter(const Shape& s) : value(Tensor::zeros(s)), grad(Tensor::zeros(s)) {}
-  void zero_grad() { grad.zero(); }
+  explicit Parameter(const Shape& s) : value(Tensor::zeros(s)) {}
+  bool has_grad() const { return grad.numel() == value.numel() && grad.same_shape(value); }
+  // `grad`, allocated as zeros first if it is not there yet (what backward adds into).
+  Tensor& grad_buffer() {
+    if (!has_grad()) grad = Tensor::zeros(value.shape());
+    return grad;
+  }
+  void zero_grad() { grad_buffer().zero(); }
+  void free_grad() { grad = Tensor(); }  // back to no gradient storage
 };
 
 // Deterministic random numbers (xoshiro256** seeded by splitmix64; Gaussian by Box-Muller): the same seed
