@@ -11,6 +11,7 @@
 
 #include <cmath>
 #include <cstdio>
+#include <cstring>
 #include <fstream>
 #include <memory>
 #include <nlohmann/json.hpp>
@@ -1425,4 +1426,72 @@ TEST(ModelPerm, BadBetaPriorTensorsInAFileAreNamed) {
     f.tensors["residual.beta_prior.mean"] = perm::Tensor::from<float>(mean, {wd});
     EXPECT_NE(load_of(f).find("non-finite"), std::string::npos);
   }
+}
+
+// ---- inference memory ---------------------------------------------------------------------------------------
+
+TEST(ModelPerm, InferenceAllocatesNoGradientsAndBackwardMatchesAGradModeRun) {
+  const std::string path = tmp_path("nograd.safetensors");
+  tiny_model(21).save(path);
+  PermModel m = PermModel::load(path);
+  m.set_head(head());
+  EXPECT_FALSE(m.grad_enabled());
+  auto params = [&] {
+    std::vector<nn::NamedParameter> ps = PermNetworks::guide(m).parameters();
+    for (const auto& more : {PermNetworks::superres(m).parameters(), PermNetworks::residual(m).parameters(),
+                             PermNetworks::encoder(m).parameters()})
+      ps.insert(ps.end(), more.begin(), more.end());
+    return ps;
+  };
+  auto any_grad = [&] {
+    for (const auto& p : params())
+      if (!p.param->grad.empty()) return true;
+    return false;
+  };
+  EXPECT_FALSE(any_grad()) << "a loaded model holds gradient storage";
+  auto [theta, beta] = m.sample(4);
+  const auto roots = test_roots(300);
+  FilterOptions off;
+  off.enabled = false;
+  const int keep = omp_get_max_threads();
+  omp_set_num_threads(2);  // G→F and D side by side: D's forward runs on a worker thread
+  const PermOutput inference = m.generate(theta, beta, roots.data(), 300, off);
+  omp_set_num_threads(keep);
+  EXPECT_TRUE(inference.branches_concurrent);
+  EXPECT_FALSE(any_grad()) << "generate allocated gradient storage";
+  // Nothing was kept for backward, on either thread.
+  const int64_t R = m.config().texture_resolution();
+  EXPECT_THROW(PermNetworks::residual(m).synthesize_backward(nn::Tensor::zeros({1, kResidualCoeffs, R, R}), {}),
+               std::logic_error);
+  EXPECT_THROW(PermNetworks::superres(m).backward(nn::Tensor::zeros({1, kGuideCoeffs, R, R})), std::logic_error);
+  nn::Rng rng(9);
+  nn::Tensor a({int64_t(inference.strands.points.size())});
+  rng.fill_normal(a);
+  // backward() after an inference generate reruns the stages in grad mode ...
+  m.generate(theta, beta, roots.data(), 300, off);
+  auto [gt0, gb0] = m.backward(a.data());
+  // ... and gives the bits of a generate that kept its activations.
+  PermModel g = PermModel::load(path);
+  g.set_head(head());
+  PermOutput kept;
+  std::pair<nn::Tensor, nn::Tensor> grads;
+  {
+    PermGradScope scope(g);
+    EXPECT_TRUE(g.grad_enabled());
+    omp_set_num_threads(2);
+    kept = g.generate(theta, beta, roots.data(), 300, off);
+    omp_set_num_threads(keep);
+    grads = g.backward(a.data());
+  }
+  EXPECT_FALSE(g.grad_enabled()) << "PermGradScope did not restore the setting";
+  EXPECT_EQ(kept.strands.points, inference.strands.points);
+  EXPECT_EQ(kept.guide_strands.points, inference.guide_strands.points);
+  EXPECT_EQ(kept.texture.max_abs_diff(inference.texture), 0.f);
+  EXPECT_EQ(kept.mask.max_abs_diff(inference.mask), 0.f);
+  ASSERT_TRUE(grads.first.same_shape(gt0));
+  ASSERT_TRUE(grads.second.same_shape(gb0));
+  EXPECT_EQ(std::memcmp(grads.first.data(), gt0.data(), sizeof(float) * size_t(gt0.numel())), 0);
+  EXPECT_EQ(std::memcmp(grads.second.data(), gb0.data(), sizeof(float) * size_t(gb0.numel())), 0);
+  EXPECT_GT(std::fabs(gt0.sum()) + std::fabs(gb0.sum()), 0.0);
+  std::remove(path.c_str());
 }

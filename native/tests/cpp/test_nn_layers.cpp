@@ -5,6 +5,7 @@
 #include <cmath>
 #include <cstring>
 #include <stdexcept>
+#include <thread>
 
 #include "perm/nn/layers.h"
 #include "perm/nn/loss.h"
@@ -418,4 +419,95 @@ TEST(NnLoss, ValuesAndGradients) {
     check_grad([&] { return scalar(softplus_loss(logits, sign).value); }, logits, g.grad, one, "softplus loss", 1e-3);
   }
   EXPECT_THROW(l1_loss(p, Tensor::zeros({5, 3})), std::invalid_argument);
+}
+
+// ---- grad mode and lazy gradients --------------------------------------------------------------------------
+
+namespace {
+bool same_bits(const Tensor& a, const Tensor& b) {
+  return a.same_shape(b) && std::memcmp(a.data(), b.data(), sizeof(float) * size_t(a.numel())) == 0;
+}
+}  // namespace
+
+TEST(NnGradMode, ParametersHaveNoGradientStorageUntilFirstUse) {
+  Rng rng(3);
+  FullyConnected fc(5, 4, Act::LReLU);
+  fc.init(rng);
+  EXPECT_FALSE(fc.weight.has_grad());
+  EXPECT_TRUE(fc.weight.grad.empty());
+  Tensor x = randn({3, 5}, rng);
+  fc.forward(x);
+  EXPECT_TRUE(fc.weight.grad.empty()) << "a forward allocated gradient storage";
+  fc.backward(randn({3, 4}, rng));
+  ASSERT_TRUE(fc.weight.has_grad());
+  ASSERT_TRUE(fc.bias.has_grad());
+  EXPECT_GT(std::fabs(fc.weight.grad.sum()), 0.0);
+  fc.weight.free_grad();
+  EXPECT_FALSE(fc.weight.has_grad());
+  fc.zero_grad();  // allocates zeros
+  ASSERT_TRUE(fc.weight.has_grad());
+  EXPECT_EQ(fc.weight.grad.sum(), 0.0);
+  Parameter scalar(Shape{});  // a 0-d parameter (noise_strength) has 1 element, its grad too once used
+  EXPECT_FALSE(scalar.has_grad());
+  EXPECT_EQ(scalar.grad_buffer().numel(), 1);
+}
+
+TEST(NnGradMode, NoGradGivesTheSameBitsKeepsNothingAndBackwardThrows) {
+  Rng rng(11);
+  Conv2d conv(3, 4, 3, 1, -1, true, 0.5f);
+  conv.init_normal(rng);
+  ModulatedConv2d mod(4, 5, 3, true, 2);
+  mod.init(rng);
+  BatchNorm2d bn(5);
+  bn.set_training(false);
+  SqueezeExcitation se(5, 2);
+  se.init_kaiming_uniform(rng);
+  MaxPool2d pool(2);
+  BiasAct act(5, Act::LReLU);
+  const Tensor x = randn({2, 3, 6, 6}, rng), s = randn({2, 4}, rng);
+  auto run = [&] {
+    Tensor h = conv.forward(x);
+    h = mod.forward(h, s);
+    h = act.forward(bn.forward(h));
+    return pool.forward(se.forward(h));
+  };
+  EXPECT_TRUE(grad_enabled());
+  const Tensor with_grad = run();
+  Tensor without;
+  {
+    NoGrad inference;
+    EXPECT_FALSE(grad_enabled());
+    without = run();
+  }
+  EXPECT_TRUE(grad_enabled()) << "NoGrad did not restore grad mode";
+  EXPECT_TRUE(same_bits(with_grad, without));
+  const Tensor gy = randn(without.shape(), rng);
+  // The NoGrad forward dropped what the first forward kept: every backward refuses.
+  EXPECT_THROW(se.backward(gy.reshape({2, 5, 12, 12})), std::logic_error);
+  EXPECT_THROW(act.backward(randn({2, 5, 12, 12}, rng)), std::logic_error);
+  EXPECT_THROW(bn.backward(randn({2, 5, 12, 12}, rng)), std::logic_error);
+  EXPECT_THROW(mod.backward(randn({2, 5, 12, 12}, rng)), std::logic_error);
+  EXPECT_THROW(conv.backward(randn({2, 4, 6, 6}, rng)), std::logic_error);
+  EXPECT_FALSE(conv.weight.has_grad());
+  // Back in grad mode the same chain differentiates as before.
+  run();
+  Tensor g = se.backward(pool.backward(gy));
+  g = mod.backward(bn.backward(act.backward(g))).first;
+  EXPECT_TRUE(conv.backward(g).same_shape(x));
+  EXPECT_TRUE(conv.weight.has_grad() && mod.weight.has_grad() && bn.weight.has_grad());
+}
+
+TEST(NnGradMode, GradModeIsPerThread) {
+  NoGrad inference;
+  bool other = false;
+#pragma omp parallel num_threads(2)
+  {
+#pragma omp master
+    other = grad_enabled();  // the calling thread: off
+  }
+  EXPECT_FALSE(other);
+  bool fresh = false;
+  std::thread t([&] { fresh = grad_enabled(); });
+  t.join();
+  EXPECT_TRUE(fresh) << "a new thread starts in grad mode";
 }

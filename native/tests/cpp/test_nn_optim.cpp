@@ -38,7 +38,7 @@ TEST(NnAdam, WeightDecayCoupledAndDecoupled) {
   for (bool decoupled : {false, true}) {
     Parameter p({1});
     p.value[0] = 2.f;
-    p.grad[0] = 0.5f;
+    p.grad_buffer()[0] = 0.5f;  // no gradient storage until first use
     AdamOptions o;
     o.lr = 0.01f, o.beta1 = 0.f, o.beta2 = 0.99f, o.weight_decay = 0.1f, o.decoupled = decoupled;
     Adam adam({&p}, o);
