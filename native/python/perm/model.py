@@ -264,6 +264,17 @@ class Model:
         head.carry_strands(pts, roots)
         return pts, report
 
+    @property
+    def grad_enabled(self) -> bool:
+        """Whether generate keeps what backward needs (default False: inference keeps no activations and holds no
+        gradient storage; backward then reruns the cached stages first, the same result, slower). Set True for a
+        loop of generate + backward."""
+        return self._m.grad_enabled
+
+    @grad_enabled.setter
+    def grad_enabled(self, on: bool):
+        self._m.grad_enabled = bool(on)
+
     def backward(self, grad_points, grad_texture=None):
         """(dL/dtheta, dL/dbeta) in W+ from dL/d points (K, 100, 3) of the last generate's kept strands."""
         return self._m.backward(np.ascontiguousarray(grad_points, np.float32),

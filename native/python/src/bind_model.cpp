@@ -129,6 +129,14 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             h.model->set_head(*head);
             h.head = head;
           }, pyb::arg("head"), "Ray cast the guide roots on another head.")
+      .def_property(
+          "grad_enabled", [](ModelHandle& h) { return h.model->grad_enabled(); },
+          [](ModelHandle& h, bool on) {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            h.model->set_grad_enabled(on);
+          },
+          "Whether generate() keeps what backward() needs (default False: inference keeps no activations, and "
+          "backward() first reruns the cached stages). Set True around a loop of generate() + backward().")
       .def_property_readonly("config_json", [](ModelHandle& h) { return h.model->config().to_json(); })
       .def_property_readonly("metadata", [](ModelHandle& h) { return h.model->metadata(); })
       .def_property_readonly("name", [](ModelHandle& h) { return h.model->config().name; })

@@ -103,6 +103,25 @@ def test_gradients_match_finite_differences(model, roots):
         model.backward(a[:10])
 
 
+def test_grad_enabled_keeps_the_bits_and_the_gradients(model, roots):
+    theta, beta = model.sample(8)
+    a = np.random.default_rng(1).standard_normal((200, 100, 3)).astype(np.float32)
+    assert model.grad_enabled is False  # inference by default
+    off = model.generate(theta, beta, roots, filter=False).strands.points.copy()
+    g_off = model.backward(a)  # reruns the stages the generate ran for inference
+    model.grad_enabled = True
+    try:
+        t2, b2 = model.sample(9)
+        model.generate(t2, b2, roots, filter=False)  # other latents in between: both stages rerun in grad mode
+        on = model.generate(theta, beta, roots, filter=False).strands.points.copy()
+        g_on = model.backward(a)
+    finally:
+        model.grad_enabled = False
+    assert np.array_equal(on, off)
+    for x, y in zip(g_on, g_off):
+        assert np.array_equal(x, y)
+
+
 def test_save_load_roundtrip_and_bad_files(model, roots, tmp_path):
     path = tmp_path / "m.safetensors"
     model.save(path, {"licence": "test"})
