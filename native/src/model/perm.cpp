@@ -386,6 +386,8 @@ std::pair<nn::Tensor, nn::Tensor> PermModel::backward(const float* grad_points, 
   std::memcpy(g_low.data(), g, sizeof(float) * kGuideCoeffs * RR);
   std::memcpy(g_high.data(), g + kGuideCoeffs * RR, sizeof(float) * kResidualCoeffs * RR);
 
+  // d loss / d latents only: the networks' own parameter gradients are neither computed nor allocated.
+  nn::NoParamGrads latents_only;
   nn::Tensor g_mask;
   nn::Tensor g_guide = superres_->backward(g_low, &g_mask);
   nn::Tensor g_theta = guide_->synthesize_backward(g_guide, g_mask);

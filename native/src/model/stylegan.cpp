@@ -291,6 +291,7 @@ std::pair<Tensor, Tensor> SynthesisBlock::backward(const Tensor& gx_out, const T
   auto [gx1, gw1] = conv1.backward(gx);
   gws[num_conv() - 1] = gw1;
   if (!conv0) {
+    if (!nn::param_grads_enabled()) return {Tensor(), Tensor()};
     const int64_t cs = const_.value.numel();
     Tensor& gc = const_.grad_buffer();
     for (int64_t b = 0; b < n_; ++b)

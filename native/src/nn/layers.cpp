@@ -148,6 +148,7 @@ Tensor FullyConnected::backward(const Tensor& gy) {
   // gx [n, in] = g [n, out] * W * wg;  gW [out, in] += g^T * x * wg
   parallel_sgemm(false, false, n, in_features, out_features, wg, g.data(), out_features, weight.value.data(),
                  in_features, gx.data(), in_features, false);
+  if (!param_grads_enabled()) return gx;
   parallel_sgemm(true, false, out_features, in_features, n, wg, g.data(), out_features, x_.data(), in_features,
                  weight.grad_buffer().data(), in_features, true);
   if (has_bias_) {
@@ -202,6 +203,7 @@ Tensor Conv2d::forward(const Tensor& x) {
 
 Tensor Conv2d::backward(const Tensor& gy) {
   expect_saved(x_, "Conv2d");
+  if (!param_grads_enabled()) return conv2d_backward(gy, x_, w_eff_, stride, pad, nullptr, nullptr);
   Tensor gw = Tensor::zeros(weight.value.shape());
   Tensor gx = conv2d_backward(gy, x_, w_eff_, stride, pad, &gw, has_bias_ ? &bias.grad_buffer() : nullptr);
   weight.grad_buffer().add_(gw, weight_gain);
@@ -312,14 +314,15 @@ std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
       gd[pl] = float(s);
     }
   }
-  Tensor gwg = Tensor::zeros(weight.value.shape());
+  const bool pgrads = param_grads_enabled();
+  Tensor gwg = pgrads ? Tensor::zeros(weight.value.shape()) : Tensor();
   Tensor gu;
   if (up == 1) {
-    gu = conv2d_backward(gz, u_, wg, 1, kernel / 2, &gwg, nullptr);
+    gu = conv2d_backward(gz, u_, wg, 1, kernel / 2, pgrads ? &gwg : nullptr, nullptr);
   } else {
     Shape ts{n, out_channels, 2 * x_.dim(2) + 1, 2 * x_.dim(3) + 1};
     Tensor gt = upfirdn2d_backward(gz, ts, fir_, 1, 1, {1, 1, 1, 1}, 4.f);
-    gu = conv_transpose2d_backward(gt, u_, wg, 2, &gwg);
+    gu = conv_transpose2d_backward(gt, u_, wg, 2, pgrads ? &gwg : nullptr);
   }
   Tensor gx(x_.shape()), gs({n, in_channels});
 #pragma omp parallel for schedule(static) if (detail::worth_threads(x_.numel()))
@@ -346,6 +349,7 @@ std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
           acc += double(q[b * out_channels + o]) * w2_[int64_t(o) * in_channels + i];
         gs[b * in_channels + i] += float(acc * s_[b * in_channels + i]);
       }
+    if (!pgrads) return {gx, gs};
 #pragma omp parallel for schedule(static) if (detail::worth_threads(weight.value.numel() * n))
     for (int64_t oi = 0; oi < int64_t(out_channels) * in_channels; ++oi) {
       int64_t o = oi / in_channels, i = oi % in_channels;
@@ -357,7 +361,7 @@ std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
       for (int64_t t = 0; t < kk; ++t) gwg[oi * kk + t] += float(acc * wg[oi * kk + t]);
     }
   }
-  weight.grad_buffer().add_(gwg, weight_gain);
+  if (pgrads) weight.grad_buffer().add_(gwg, weight_gain);
   return {gx, gs};
 }
 
@@ -377,6 +381,7 @@ Tensor NoiseConst::forward(const Tensor& x) {
   return y;
 }
 Tensor NoiseConst::backward(const Tensor& gy) {
+  if (!param_grads_enabled()) return gy;
   const int64_t hw = noise_const.numel(), np = gy.numel() / hw;
   double acc = 0;
   for (int64_t pl = 0; pl < np; ++pl)
@@ -418,6 +423,7 @@ Tensor BiasAct::forward(const Tensor& x) {
 Tensor BiasAct::backward(const Tensor& gy) {
   expect_saved(pre_, "BiasAct");
   Tensor g = activate_backward(gy, pre_, act_, gain_);
+  if (!param_grads_enabled()) return g;
   const int64_t c = bias.value.numel(), inner = g.numel() / (g.dim(0) * c);
   Tensor& gb = bias.grad_buffer();
   for (int64_t ch = 0; ch < c; ++ch) {
@@ -463,8 +469,10 @@ Tensor PReLU::backward(const Tensor& gy) {
       if (v <= 0) ga[size_t(pl % c)] += double(g) * v;
     }
   }
-  Tensor& gw = weight.grad_buffer();
-  for (int64_t ch = 0; ch < c; ++ch) gw[ch] += float(ga[size_t(ch)]);
+  if (param_grads_enabled()) {
+    Tensor& gw = weight.grad_buffer();
+    for (int64_t ch = 0; ch < c; ++ch) gw[ch] += float(ga[size_t(ch)]);
+  }
   return gx;
 }
 void PReLU::collect_parameters(const std::string& prefix, std::vector<NamedParameter>& out) {
@@ -535,8 +543,9 @@ Tensor BatchNorm2d::forward(const Tensor& x) {
 Tensor BatchNorm2d::backward(const Tensor& gy) {
   expect_saved(xhat_, "BatchNorm2d");
   gy.expect_shape(xhat_.shape(), "BatchNorm2d grad_out");
-  Tensor& gw = weight.grad_buffer();
-  Tensor& gb = bias.grad_buffer();
+  const bool pgrads = param_grads_enabled();
+  float* gw = pgrads ? weight.grad_buffer().data() : nullptr;
+  float* gb = pgrads ? bias.grad_buffer().data() : nullptr;
   const int64_t c = weight.value.numel(), n = gy.dim(0), hw = gy.dim(2) * gy.dim(3), cnt = n * hw;
   Tensor gx(gy.shape());
 #pragma omp parallel for schedule(static) if (detail::worth_threads(gy.numel()))
@@ -548,8 +557,10 @@ Tensor BatchNorm2d::backward(const Tensor& gy) {
         sg += gy[j];
         sgx += double(gy[j]) * xhat_[j];
       }
-    gw[ch] += float(sgx);
-    gb[ch] += float(sg);
+    if (pgrads) {
+      gw[ch] += float(sgx);
+      gb[ch] += float(sg);
+    }
     float k = weight.value[ch] * inv_std_[ch];
     for (int64_t b = 0; b < n; ++b)
       for (int64_t i = 0; i < hw; ++i) {

@@ -7,10 +7,13 @@ namespace perm::nn {
 
 namespace {
 thread_local bool g_grad_enabled = true;
+thread_local bool g_param_grads = true;
 }  // namespace
 
 bool grad_enabled() { return g_grad_enabled; }
 void set_grad_enabled(bool on) { g_grad_enabled = on; }
+bool param_grads_enabled() { return g_param_grads; }
+void set_param_grads_enabled(bool on) { g_param_grads = on; }
 
 void expect_saved(const Tensor& t, const char* who) {
   if (t.ndim() == 0 && t.numel() == 0)  // a default (never assigned) tensor; saved tensors have a shape

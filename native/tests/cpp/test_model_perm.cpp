@@ -1470,6 +1470,7 @@ TEST(ModelPerm, InferenceAllocatesNoGradientsAndBackwardMatchesAGradModeRun) {
   // backward() after an inference generate reruns the stages in grad mode ...
   m.generate(theta, beta, roots.data(), 300, off);
   auto [gt0, gb0] = m.backward(a.data());
+  EXPECT_FALSE(any_grad()) << "backward (d loss / d latents) allocated parameter gradients";
   // ... and gives the bits of a generate that kept its activations.
   PermModel g = PermModel::load(path);
   g.set_head(head());

@@ -511,3 +511,41 @@ TEST(NnGradMode, GradModeIsPerThread) {
   t.join();
   EXPECT_TRUE(fresh) << "a new thread starts in grad mode";
 }
+
+TEST(NnGradMode, NoParamGradsGivesTheSameInputGradientsAndTouchesNoParameter) {
+  Rng rng(13);
+  Conv2d conv(3, 4, 3, 1, -1, true, 0.5f);
+  conv.init_normal(rng);
+  ModulatedConv2d mod(4, 5, 3, true, 2);
+  mod.init(rng);
+  BatchNorm2d bn(5);
+  BiasAct act(5, Act::LReLU);
+  NoiseConst noise(12, 12);
+  noise.init(rng);
+  noise.noise_strength.value[0] = 0.3f;
+  PReLU prelu(5);
+  FullyConnected fc(5 * 12 * 12, 3, Act::LReLU);
+  fc.init(rng);
+  const Tensor x = randn({2, 3, 6, 6}, rng), s = randn({2, 4}, rng), gy = randn({2, 3}, rng);
+  auto run = [&] {  // forward then backward: {gx, gstyles}
+    Tensor h = mod.forward(conv.forward(x), s);
+    h = prelu.forward(act.forward(noise.forward(bn.forward(h))));
+    fc.forward(h.reshape({2, -1}));
+    Tensor g = prelu.backward(fc.backward(gy).reshape({2, 5, 12, 12}));
+    auto [gh, gs] = mod.backward(bn.backward(noise.backward(act.backward(g))));
+    return std::make_pair(conv.backward(gh), gs);
+  };
+  std::pair<Tensor, Tensor> without;
+  {
+    NoParamGrads latents_only;
+    without = run();
+  }
+  EXPECT_TRUE(param_grads_enabled());
+  for (Parameter* p : {&conv.weight, &conv.bias, &mod.weight, &bn.weight, &bn.bias, &act.bias,
+                       &noise.noise_strength, &prelu.weight, &fc.weight, &fc.bias})
+    EXPECT_FALSE(p->has_grad()) << "NoParamGrads allocated a gradient";
+  const auto with = run();
+  EXPECT_TRUE(same_bits(with.first, without.first));
+  EXPECT_TRUE(same_bits(with.second, without.second));
+  EXPECT_TRUE(conv.weight.has_grad() && mod.weight.has_grad() && fc.weight.has_grad() && noise.noise_strength.has_grad());
+}

@@ -166,7 +166,8 @@ class PermModel {
   // per strand of the last output (kept strands only; the roots are constants); grad_texture (optional, may be
   // empty) = d loss / d texture [1,64,R,R]. Returns {d loss / d θ, d loss / d β}, both W+.
   // A stage that the last generate() ran without grad mode is first rerun in grad mode on its cached inputs
-  // (the same bits), so backward() is always correct; with set_grad_enabled(true) nothing is rerun.
+  // (the same bits), so backward() is always correct; with set_grad_enabled(true) nothing is rerun. The
+  // networks' parameter gradients are not computed (nn::NoParamGrads): Parameter::grad stays as it was.
   std::pair<nn::Tensor, nn::Tensor> backward(const float* grad_points, const nn::Tensor& grad_texture = {});
   // Whether generate() keeps what backward() needs (default off: inference keeps no activations; a stage
   // cached without them is rerun by backward()). Turn it on around a loop of generate() + backward().

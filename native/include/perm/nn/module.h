@@ -38,6 +38,20 @@ class NoGrad : public GradMode {
  public:
   NoGrad() : GradMode(false) {}
 };
+// Parameter gradients of the calling thread's backwards (on by default). Off (NoParamGrads): a backward
+// returns the same input gradients, bit for bit, but neither computes nor allocates Parameter::grad (a latent
+// fit differentiates w.r.t. its inputs only: the weight-gradient GEMMs and ~a copy of the weights are saved).
+bool param_grads_enabled();
+void set_param_grads_enabled(bool on);
+class NoParamGrads {
+ public:
+  NoParamGrads() : prev_(param_grads_enabled()) { set_param_grads_enabled(false); }
+  ~NoParamGrads() { set_param_grads_enabled(prev_); }
+  NoParamGrads(const NoParamGrads&) = delete;
+  NoParamGrads& operator=(const NoParamGrads&) = delete;
+ private:
+  bool prev_;
+};
 // A forward's saved tensor: `t` in grad mode, else empty (so nothing stays referenced).
 inline Tensor saved(const Tensor& t) { return grad_enabled() ? t : Tensor(); }
 // Throws std::logic_error("<who>: backward without a forward in grad mode") unless `t` was saved.
