@@ -189,6 +189,7 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
         if (step == o.steps - 1) pen_sum += pen, ++pen_batches;
       }
       ws.zero_grad();
+      nn::NoParamGrads latents_only;  // d loss / d ws only: G is not trained here
       nn::Tensor gw = G.synthesize_backward(gi, gm);
       if (in_z) {
         const nn::Tensor gz = G.map_backward(gw);
@@ -204,7 +205,10 @@ ThetaPriorFit fit_theta_prior(model::PermModel& model, const TrainingPool& pool,
     for (int64_t k = 0; k < B; ++k)
       for (int64_t j = 0; j < D; ++j) theta(Eigen::Index(s + size_t(k)), Eigen::Index(j)) = ws.value.data()[k * D + j];
   }
-  G.zero_grad();  // the inversion's backward passes accumulated parameter gradients; G is not trained here
+  // The inversion computed no parameter gradient (NoParamGrads); any G held from before are cleared as they
+  // used to be, and none is allocated.
+  for (auto& p : G.parameters())
+    if (p.param->has_grad()) p.param->zero_grad();
 
   ThetaPriorFit fit;
   fit.styles = n;
