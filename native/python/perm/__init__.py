@@ -36,3 +36,7 @@ if "OMP_NUM_THREADS" not in _os.environ and hasattr(_os, "sched_getaffinity"):
 from ._perm import *  # noqa: F401,F403,E402
 from ._perm import __version__  # noqa: F401
 from .model import Model, assets_dir, default_head, default_codec, default_model_path  # noqa: F401,E402
+
+# One public model class: perm.Model. The native class it wraps stays reachable as perm._perm.PermModel (and
+# Model.native) for code that needs the bare binding.
+del PermModel  # noqa: F821

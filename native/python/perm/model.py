@@ -296,7 +296,7 @@ class Model:
                                 None if grad_texture is None else np.ascontiguousarray(grad_texture, np.float32))
 
     def fit3d(self, target, progress=None, **options):
-        """Fit theta, beta (W+) to target strands (100 points each, rooted on the head). See PermModel.fit3d."""
+        """Fit theta, beta (W+) to target strands (100 points each, rooted on the head). See perm._perm.PermModel.fit3d for the options."""
         return self._m.fit3d(target, progress=progress, **options)
 
     def fit_image(self, roots, camera, image=None, mask=None, progress=None, cancel=None, **options) -> dict:
@@ -307,7 +307,7 @@ class Model:
         bool or float in [0, 1] (None: the image's alpha). cancel: an object with is_set() (threading.Event)
         polled every step. progress(step, total, terms) may return False to stop. options: sdf, occlude,
         warmup_steps, steps, learning_rate, weight_decay, orientation_weight, mask_bce_weight,
-        penetration_weight, radius_px, opacity, theta0, beta0 (see PermModel.fit_image). Returns its dict."""
+        penetration_weight, radius_px, opacity, theta0, beta0 (see perm._perm.PermModel.fit_image). Returns its dict."""
         if mask is not None:
             m = np.asarray(mask)
             if m.dtype == bool:

@@ -102,7 +102,7 @@ def model_identity(model, path: str | None = None) -> dict:
 
 
 def from_model(model, theta, beta, roots=None, model_path: str = "", **fields) -> Params:
-    """Params for latents of `model` (perm.Model or PermModel), stamped with its identity."""
+    """Params for latents of `model` (perm.Model or the bare perm._perm.PermModel), stamped with its identity."""
     native = getattr(model, "native", model)
     p = Params(theta=np.asarray(theta, np.float32), beta=np.asarray(beta, np.float32),
                roots=None if roots is None else np.asarray(roots, np.float32).reshape(-1, 3),

@@ -54,3 +54,11 @@ def test_sanitize_returns_named_fields():
     r = perm.hair.sanitize(s)
     assert r._fields == ("strands", "report")
     assert len(r.strands) == 1 and r.report.dropped_non_finite == 1 and r.report.dropped_zero_length == 1
+
+
+def test_one_public_model_class():
+    # perm.Model is the model; the bare binding it wraps is not a second public class
+    assert not hasattr(perm, "PermModel")
+    classes = [n for n in dir(perm) if not n.startswith("_") and isinstance(getattr(perm, n), type) and "Model" in n]
+    assert classes == ["Model"], classes
+    assert isinstance(perm.Model.random("tiny", seed=1).native, perm._perm.PermModel)

@@ -456,9 +456,8 @@ def test_native_safetensors_reader_reads_the_model_file(converted):
 
 
 def test_converted_small_model_loads_and_generates(converted, assets_dir):
-    loader = perm.PermModel  # the native loader: (path, head)
     head = perm.Head.load(str(assets_dir / "head"))
-    model = loader.load(converted["blender"]["path"], head)
+    model = perm.Model.load(converted["blender"]["path"], str(assets_dir / "head"))
     assert model.metadata["source"] == converted["blender"]["meta"]["source"]
     assert list(model.parameter_counts()) == [converted["blender"]["report"]["parameters"][k]
                                               for k in ("guide", "superres", "residual")]
@@ -469,7 +468,7 @@ def test_converted_small_model_loads_and_generates(converted, assets_dir):
     assert out.strands.num_strands == 50 and out.strands.num_points == 50 * 100
     assert np.isfinite(out.strands.points).all() and np.isfinite(out.texture).all()
     with pytest.raises(ValueError, match="frame 'perm'"):  # the debugging frame is not a loadable model
-        loader.load(converted["perm"]["path"], head)
+        perm.Model.load(converted["perm"]["path"], str(assets_dir / "head"))
 
 
 # ---- sizes and shapes the pickle declares (issue 30, classes 2 and 3) ----

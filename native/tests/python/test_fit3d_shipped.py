@@ -20,7 +20,7 @@ SHIPPED = pathlib.Path(__file__).resolve().parents[3] / "assets" / "models" / "p
 def test_shipped_model_recovers_its_own_sample_below_one_millimetre():
     assert SHIPPED.is_file(), f"the shipped model {SHIPPED} is missing"
     head = perm.default_head()
-    model = perm.PermModel.load(str(SHIPPED), head)
+    model = perm.Model.load(str(SHIPPED))
     roots, _, _ = head.sample_roots(4000, 11)
     theta, beta = model.sample(7, 0.7)
     target = model.generate(theta, beta, np.asarray(roots)).strands.copy()

@@ -1,5 +1,5 @@
 """perm.params (our .json and the official .npz parameter files: round trips, frame conversion, bad files)
-and PermModel.fit_image (single-view fit of theta, beta from Python: improves the mask, progress, cancel,
+and perm.Model.fit_image (single-view fit of theta, beta from Python: improves the mask, progress, cancel,
 errors before long work). Tiny random model: fast."""
 import json
 import os
@@ -173,7 +173,7 @@ def test_bad_npz_files_name_the_key(tmp_path, model):
         pp.load(str(tmp_path / "x.txt"))
 
 
-# ---- PermModel.fit_image ----
+# ---- perm.Model.fit_image ----
 @pytest.fixture(scope="module")
 def view(model, roots):
     """A camera on the front of the head and a target mask: the hair of other latents seen by it."""
