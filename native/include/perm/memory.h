@@ -21,4 +21,13 @@ void reserve_huge(std::vector<T>& v, size_t n) {
   advise_huge(v.data(), n * sizeof(T));
 }
 
+// Room for n elements in v, on huge pages advised before the first touch when v must grow. The old values are
+// dropped rather than copied: for scratch and output buffers whose every value is written before it is read.
+template <typename T>
+void grow_huge(std::vector<T>& v, size_t n) {
+  if (v.capacity() >= n) return;
+  v.clear();
+  reserve_huge(v, n);
+}
+
 }  // namespace perm

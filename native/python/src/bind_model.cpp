@@ -585,10 +585,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
               auto holder = std::make_unique<PooledArray>();
               holder->pool = h.pool;
               holder->data = h.pool->take_array(want);
-              if (holder->data.capacity() < want) {  // huge pages, advised before the first touch
-                holder->data.clear();
-                reserve_huge(holder->data, want);
-              }
+              grow_huge(holder->data, want);  // huge pages, advised before the first touch
               holder->data.resize(want);
               dst = holder->data.data();
               PooledArray* raw = holder.release();

@@ -29,15 +29,6 @@ namespace perm::model {
 namespace {
 
 using Clock = std::chrono::steady_clock;
-// Room for n values in v, on huge pages advised before the first touch when v must grow (a first or larger
-// call: 100k strands fault 120 MB of points, ~500x fewer faults on huge pages). The old values are stale
-// (every value is written before it is read), so they are dropped rather than copied.
-void grow_huge(std::vector<float>& v, size_t n) {
-  if (v.capacity() >= n) return;
-  v.clear();
-  reserve_huge(v, n);
-}
-
 double ms_since(Clock::time_point t0) {
   return std::chrono::duration<double, std::milli>(Clock::now() - t0).count();
 }
