@@ -2,6 +2,10 @@
 // differences, batch-norm statistics, parameter names, losses.
 #include <gtest/gtest.h>
 
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
 #include <cmath>
 #include <cstring>
 #include <stdexcept>
@@ -499,13 +503,23 @@ TEST(NnGradMode, NoGradGivesTheSameBitsKeepsNothingAndBackwardThrows) {
 
 TEST(NnGradMode, GradModeIsPerThread) {
   NoGrad inference;
-  bool other = false;
+  bool mode[2] = {true, false};  // per OpenMP thread number
+  int team = 1;
 #pragma omp parallel num_threads(2)
   {
+#ifdef _OPENMP
+    const int t = omp_get_thread_num();
 #pragma omp master
-    other = grad_enabled();  // the calling thread: off
+    team = omp_get_num_threads();
+#else
+    const int t = 0;
+#endif
+    mode[t] = grad_enabled();
   }
-  EXPECT_FALSE(other);
+  EXPECT_FALSE(mode[0]) << "the calling thread is in NoGrad";
+  if (team > 1) {
+    EXPECT_TRUE(mode[1]) << "an OpenMP worker took the caller's grad mode (module.h: it has its own)";
+  }
   bool fresh = false;
   std::thread t([&] { fresh = grad_enabled(); });
   t.join();
