@@ -74,7 +74,8 @@ struct HeadRegistration {
   // the closest points. Small on any rounded head (a sphere too); large where the mesh is flat-faced (a box).
   double normal_deviation = 0;
   // Template points to the user's frame: to_user(p + field(p)).
-  void to_user_frame(const float* in, size_t n, float* out) const;
+  void to_user_frame(const float* in, size_t n, float* out) const;         // parallel for many points
+  void to_user_frame_serial(const float* in, size_t n, float* out) const;  // the same on the calling thread
   // One line: units, up, scale, residuals.
   std::string describe() const;
 };

@@ -6,6 +6,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <cstring>
 #include <limits>
 #include <numeric>
 #include <stdexcept>
@@ -35,25 +36,60 @@ void Similarity::apply_inverse(const float* in, size_t n, float* out) const {
   }
 }
 
-void DisplacementGrid::displace_one(const float* in, float* out) const {
-  const int dims[3] = {nx, ny, nz};
-  int c0[3];
+namespace {
+// Four floats, of which the first three are a point or a displacement (GCC / Clang vector extensions: SSE on
+// x86-64, NEON on arm64, scalar code elsewhere).
+typedef float F4 __attribute__((vector_size(16)));
+
+inline F4 load4(const float* p) {
+  F4 v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+
+// The grid's numbers in locals, so a loop that writes floats need not reload them (the stores might alias them).
+struct FieldView {
+  float origin[3], inv, hi[3];
+  int last[3];  // the last cell's index per axis
+  size_t row, slab;
+  const float* d;
+  explicit FieldView(const DisplacementGrid& g)
+      : origin{g.origin[0], g.origin[1], g.origin[2]},
+        inv(1.f / g.cell),  // a point on a cell face may land in either cell: both give its value
+        hi{float(g.nx - 1), float(g.ny - 1), float(g.nz - 1)},
+        last{g.nx - 2, g.ny - 2, g.nz - 2},
+        row(size_t(g.nx)),
+        slab(size_t(g.nx) * size_t(g.ny)),
+        d(g.d.data()) {}
+};
+
+// The trilinear displacement at `in` (template frame, lanes 0-2; lane 3 is junk): seven lerps, along x on the
+// cell's four rows, then y, then z. A row's two corners are 6 contiguous floats, read as [0, 4) and [2, 6) (the
+// second shifted down one lane), so nothing past the grid's last float is read.
+inline F4 field_at(const FieldView& g, const float* in) {
+  size_t c0[3];
   float f[3];
   for (int k = 0; k < 3; ++k) {
-    float u = (in[k] - origin[k]) / cell;
-    u = std::clamp(u, 0.f, float(dims[k] - 1));
-    c0[k] = std::min(int(u), dims[k] - 2);
-    f[k] = u - float(c0[k]);
+    const float u = std::clamp((in[k] - g.origin[k]) * g.inv, 0.f, g.hi[k]);
+    const int c = std::min(int(u), g.last[k]);
+    c0[k] = size_t(c);
+    f[k] = u - float(c);
   }
-  float acc[3] = {0, 0, 0};
-  for (int dz = 0; dz < 2; ++dz)
-    for (int dy = 0; dy < 2; ++dy)
-      for (int dx = 0; dx < 2; ++dx) {
-        const float w = (dx ? f[0] : 1 - f[0]) * (dy ? f[1] : 1 - f[1]) * (dz ? f[2] : 1 - f[2]);
-        const size_t g = (size_t(c0[2] + dz) * size_t(ny) + size_t(c0[1] + dy)) * size_t(nx) + size_t(c0[0] + dx);
-        for (int k = 0; k < 3; ++k) acc[k] += w * d[3 * g + size_t(k)];
-      }
-  for (int k = 0; k < 3; ++k) out[k] = in[k] + acc[k];
+  const float* b = g.d + 3 * (c0[2] * g.slab + c0[1] * g.row + c0[0]);
+  auto lerp_x = [&](const float* r) {
+    const F4 a = load4(r), c = __builtin_shufflevector(load4(r + 2), load4(r + 2), 1, 2, 3, 3);
+    return a + f[0] * (c - a);
+  };
+  const F4 x00 = lerp_x(b), x10 = lerp_x(b + 3 * g.row), x01 = lerp_x(b + 3 * g.slab),
+           x11 = lerp_x(b + 3 * (g.slab + g.row));
+  const F4 y0 = x00 + f[1] * (x10 - x00), y1 = x01 + f[1] * (x11 - x01);
+  return y0 + f[2] * (y1 - y0);
+}
+}  // namespace
+
+void DisplacementGrid::displace_one(const float* in, float* out) const {
+  const F4 v = field_at(FieldView(*this), in);
+  for (int k = 0; k < 3; ++k) out[k] = in[k] + v[k];
 }
 
 void DisplacementGrid::displace(const float* in, size_t n, float* out) const {
@@ -61,23 +97,44 @@ void DisplacementGrid::displace(const float* in, size_t n, float* out) const {
     if (out != in) std::copy(in, in + 3 * n, out);
     return;
   }
+  const FieldView view(*this);
 #pragma omp parallel for schedule(static) if (n > 20000)
-  for (long long i = 0; i < (long long)n; ++i) displace_one(in + 3 * size_t(i), out + 3 * size_t(i));
+  for (long long i = 0; i < (long long)n; ++i) {
+    const float* p = in + 3 * size_t(i);
+    const F4 v = field_at(view, p);
+    float* o = out + 3 * size_t(i);
+    const float x = p[0] + v[0], y = p[1] + v[1], z = p[2] + v[2];
+    o[0] = x, o[1] = y, o[2] = z;
+  }
+}
+
+void HeadRegistration::to_user_frame_serial(const float* in, size_t n, float* out) const {
+  // The field, then the similarity, per point; s·R in float (the points are), by columns.
+  const bool field_on = field.nx >= 2 && field.ny >= 2 && field.nz >= 2;
+  const FieldView view(field);
+  F4 col[3], t;
+  for (int c = 0; c < 3; ++c)
+    for (int r = 0; r < 3; ++r) col[c][r] = float(to_user.scale * to_user.R[3 * r + c]);
+  for (int c = 0; c < 3; ++c) col[c][3] = 0.f;
+  for (int r = 0; r < 3; ++r) t[r] = float(to_user.t[r]);
+  t[3] = 0.f;
+  for (size_t i = 0; i < n; ++i) {
+    const float* p = in + 3 * i;
+    const F4 d = field_on ? field_at(view, p) : F4{0.f, 0.f, 0.f, 0.f};
+    const float q0 = p[0] + d[0], q1 = p[1] + d[1], q2 = p[2] + d[2];
+    const F4 o = col[0] * q0 + col[1] * q1 + col[2] * q2 + t;
+    float* w = out + 3 * i;
+    w[0] = o[0], w[1] = o[1], w[2] = o[2];
+  }
 }
 
 void HeadRegistration::to_user_frame(const float* in, size_t n, float* out) const {
-  // One pass (the field, then the similarity per point), parallel for many points; s·R in float (the points are).
-  const bool field_on = field.nx >= 2 && field.ny >= 2 && field.nz >= 2;
-  float A[9], t[3];
-  for (int k = 0; k < 9; ++k) A[k] = float(to_user.scale * to_user.R[k]);
-  for (int k = 0; k < 3; ++k) t[k] = float(to_user.t[k]);
+  constexpr size_t chunk = 4096;  // points per task: parallel for many points
+  const long long chunks = (long long)((n + chunk - 1) / chunk);
 #pragma omp parallel for schedule(static) if (n > 20000)
-  for (long long i = 0; i < (long long)n; ++i) {
-    float q[3];
-    if (field_on) field.displace_one(in + 3 * size_t(i), q);
-    else std::copy(in + 3 * size_t(i), in + 3 * size_t(i) + 3, q);
-    float* o = out + 3 * size_t(i);
-    for (int r = 0; r < 3; ++r) o[r] = A[3 * r] * q[0] + A[3 * r + 1] * q[1] + A[3 * r + 2] * q[2] + t[r];
+  for (long long c = 0; c < chunks; ++c) {
+    const size_t i = size_t(c) * chunk;
+    to_user_frame_serial(in + 3 * i, std::min(chunk, n - i), out + 3 * i);
   }
 }
 

@@ -39,18 +39,32 @@ struct UserHead::Cache {
 };
 
 namespace {
-// Lower bound of g.sample(p) from the cell-minimum table; -inf outside the grid (and for NaN), where the caller
-// samples exactly.
-inline float sdf_lower_bound(const SdfGrid& g, const std::vector<float>& cell_min, const float* p) {
-  const int dims[3] = {g.nx, g.ny, g.nz};
-  int i[3];
-  for (int k = 0; k < 3; ++k) {
-    const float s = (p[k] - g.origin[k]) / g.cell;
-    if (!(s >= 0.f && s <= float(dims[k] - 1))) return -INFINITY;
-    i[k] = std::min(int(s), dims[k] - 2);
+// Lower bounds of g.sample(p) from the cell-minimum table (-inf outside the grid and for NaN, where the caller
+// samples exactly). The grid's numbers are copied into the bound, so the loop writing strand points (floats that
+// might alias them) need not reload them.
+struct SdfBound {
+  float origin[3], inv, hi[3];
+  int last[3];
+  size_t cx, cxy;
+  const float* cell_min;
+  SdfBound(const SdfGrid& g, const std::vector<float>& table)
+      : origin{g.origin[0], g.origin[1], g.origin[2]},
+        inv(1.f / g.cell),  // a point on a cell face may land in either cell: both bound it
+        hi{float(g.nx - 1), float(g.ny - 1), float(g.nz - 1)},
+        last{g.nx - 2, g.ny - 2, g.nz - 2},
+        cx(size_t(std::max(g.nx - 1, 0))),
+        cxy(size_t(std::max(g.nx - 1, 0)) * size_t(std::max(g.ny - 1, 0))),
+        cell_min(table.empty() ? nullptr : table.data()) {}
+  float operator()(const float* p) const {
+    size_t i[3];
+    for (int k = 0; k < 3; ++k) {
+      const float s = (p[k] - origin[k]) * inv;
+      if (!(s >= 0.f && s <= hi[k])) return -INFINITY;
+      i[k] = size_t(std::min(int(s), last[k]));
+    }
+    return cell_min[i[2] * cxy + i[1] * cx + i[0]];
   }
-  return cell_min[(size_t(i[2]) * size_t(g.ny - 1) + size_t(i[1])) * size_t(g.nx - 1) + size_t(i[0])];
-}
+};
 
 std::vector<float> cell_minima(const SdfGrid& g) {
   if (g.nx < 2 || g.ny < 2 || g.nz < 2) return {};
@@ -189,17 +203,17 @@ std::vector<float> UserHead::template_roots(const float* roots, size_t n) const 
 
 void UserHead::carry_strands(float* pts, size_t strands, size_t points, const float* roots) const {
   if (strands == 0 || points == 0) return;
-  reg_.to_user_frame(pts, strands * points, pts);
   const SdfGrid& sdf = sdf_grid();
   Cache& c = *cache_;
   std::call_once(c.cell_min_once, [&] { c.cell_min = cell_minima(sdf); });
-  const std::vector<float>& cell_min = c.cell_min;
-  const bool bound = !cell_min.empty();
+  const SdfBound lower_bound(sdf, c.cell_min);
+  const bool bound = lower_bound.cell_min != nullptr;
   const float margin = float(0.0005 * reg_.to_user.scale);  // 0.5 mm above the skin
   const float slack = 1e-4f * sdf.cell;  // float rounding of the trilinear sample below its corners' minimum
 #pragma omp parallel for schedule(static) if (strands > 512)
   for (long long ii = 0; ii < (long long)strands; ++ii) {
     float* p = pts + size_t(ii) * points * 3;
+    reg_.to_user_frame_serial(p, points, p);  // per strand, so the pass below finds its points in cache
     float shift[3];
     for (int k = 0; k < 3; ++k) shift[k] = roots[3 * size_t(ii) + size_t(k)] - p[k];
     for (size_t q = 0; q < points; ++q)
@@ -208,13 +222,13 @@ void UserHead::carry_strands(float* pts, size_t strands, size_t points, const fl
     for (size_t q = 1; q < points; ++q) {
       float* cur = p + 3 * q;
       const float* prev = cur - 3;
-      float seg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
-      const float len = std::sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2]);
-      float g[3];
       // Most points: clear of the skin by the cell's smallest corner value (one lookup), else by the sample.
-      if (bound && sdf_lower_bound(sdf, cell_min, cur) >= margin + slack) continue;
-      if (sdf.sample(cur, nullptr) >= margin) continue;
+      if (bound && lower_bound(cur) >= margin + slack) continue;
+      if (sdf.sample(cur, nullptr) >= margin) continue;  // without the gradient: most of these are clear too
+      float g[3];
       const float d = sdf.sample(cur, g);
+      const float seg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
+      const float len = std::sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2]);
       const float gl = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
       if (!(gl > 0)) continue;
       for (int k = 0; k < 3; ++k) cur[k] += (margin - d) * g[k] / gl;
