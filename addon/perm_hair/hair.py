@@ -60,7 +60,7 @@ def _floats(obj, key):
 
 
 def get_params(obj):
-    return HairParams.from_dict(json.loads(obj["perm_params"]))
+    return HairParams.from_json(obj["perm_params"])
 
 
 def get_latents(obj):

@@ -339,6 +339,107 @@ def test_parameter_parsing_fuzzed_raises_only_value_errors():
         HairParams.from_dict({"roots": 10 ** 400})
 
 
+def _fuzzing():
+    """native/tests/python/fuzzing.py: the seeded mutator and the bounded, memory-limited harness."""
+    import os
+    import sys
+    here = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..", "native", "tests", "python")
+    if here not in sys.path:
+        sys.path.insert(0, here)
+    import fuzzing
+    return fuzzing
+
+
+def test_stored_parameter_text_fuzzed_raises_only_value_errors(tmp_path):
+    """HairParams.from_json (what a hair object's perm_params holds) on mutated JSON text: byte flips, huge
+    integers, deep nests, structural edits. It accepts the text or raises ValueError with a message, never
+    RecursionError / OverflowError / TypeError, within the case time and memory limits."""
+    import json
+    from perm_hair.core.params import HairParams
+    fz = _fuzzing()
+    seeds = [json.dumps(HairParams().to_dict(), sort_keys=True).encode(),
+             json.dumps(HairParams(seed_theta=5, truncation=1.2, roots=2000, show_guides=True,
+                                   theta_sliders=[0.5, -1.0]).to_dict()).encode()]
+    assert HairParams.from_json(seeds[1]).truncation == 1.2  # the seeds are valid
+    result = fz.run(HairParams.from_json, lambda rng: fz.json_mutant(rng, seeds), (ValueError,), str(tmp_path),
+                    prefix="parameter", seed=21)
+    assert result["cases"] >= 200 and not result["failures"], fz.report(result)
+    with pytest.raises(ValueError, match="parameters: not a JSON object of fields"):
+        HairParams.from_json("[" * 100000)
+
+
+class _FakeEntry:
+    """What semantic.cached reads of a model entry: its key (a name: no file) and its direction counts."""
+    key = "fuzz-model"
+    theta_dirs = np.zeros((3, 4))
+    beta_dirs = np.zeros((2, 4))
+
+
+def test_semantic_slider_cache_fuzzed(tmp_path, monkeypatch):
+    """The semantic sliders' cache file (the user's cache folder) mutated: _parse raises only ValueError, and
+    cached() never raises (a bad cache is ignored, and measured again)."""
+    import json
+    from perm_hair.core import semantic
+    fz = _fuzzing()
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    entry = _FakeEntry()
+    sliders = [semantic.SemanticSlider("Length", "theta", "length", "cm", [1.0, 0.0, 0.0], 3.1,
+                                       {k: 0.1 for k in semantic.DESCRIPTORS}),
+               semantic.SemanticSlider("Curl amount", "beta", "curl", "", [0.6, 0.8], 0.2, {"curl": 1.0})]
+    seed = json.dumps(semantic.to_json(entry, sliders, samples=8)).encode()
+    assert [s.name for s in semantic._parse(json.loads(seed), entry)] == ["Length", "Curl amount"]
+    path = tmp_path / "cache" / "perm_hair" / "semantic" / (semantic.model_key(entry) + ".json")
+    path.parent.mkdir(parents=True)
+
+    def parse(data):
+        semantic._parse(json.loads(data), entry)
+
+    def not_json_is_skipped(rng):  # _parse only sees what json.loads accepts
+        while True:
+            data = fz.json_mutant(rng, [seed])
+            try:
+                json.loads(data)
+                return data
+            except (ValueError, RecursionError):
+                pass
+
+    result = fz.run(parse, not_json_is_skipped, (ValueError,), str(tmp_path / "parse"), prefix="semantic slider",
+                    seed=22)
+    assert result["cases"] >= 200 and not result["failures"], fz.report(result)
+
+    def cached(data):
+        path.write_bytes(data)
+        semantic._cache.clear()
+        got = semantic.cached(entry)
+        assert got is None or all(isinstance(s, semantic.SemanticSlider) for s in got)
+
+    result = fz.run(cached, lambda rng: fz.json_mutant(rng, [seed]), (), str(tmp_path / "cached"), seed=23)
+    assert result["cases"] >= 200 and not result["failures"], fz.report(result)
+
+
+def test_preset_listing_fuzzed_skips_bad_files(tmp_path, monkeypatch):
+    """A mutated preset file in the user's preset folder: list_presets skips it or lists it by a string
+    name, and never raises (the panel lists presets on every redraw)."""
+    import json
+    from perm_hair.core import presets
+    fz = _fuzzing()
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))
+    folder = tmp_path / "config" / "perm_hair" / "presets"
+    folder.mkdir(parents=True)
+    good = {"format": "perm-params", "version": 1, "frame": "blender", "theta": [0.0] * 4, "theta_shape": [2, 2],
+            "beta": [0.0] * 4, "beta_shape": [2, 2], "preset": {"name": "Bob", "settings": {"roots": 2000}}}
+    (folder / "a.json").write_text(json.dumps(dict(good, preset={"name": "Alpha"})))
+    seeds = [json.dumps(good).encode()]
+
+    def target(data):
+        (folder / "b.json").write_bytes(data)
+        listed = presets.list_presets()
+        assert all(isinstance(n, str) for n, _, _ in listed) and "Alpha" in [n for n, _, _ in listed]
+
+    result = fz.run(target, lambda rng: fz.json_mutant(rng, seeds), (), str(tmp_path / "cases"), seed=24)
+    assert result["cases"] >= 200 and not result["failures"], fz.report(result)
+
+
 def test_engine_results_are_their_own_arrays_and_guides_come_from_the_same_call():
     # The engine's positions come straight from the model's pooled arrays (no copy): a later update must never
     # write into an earlier result, and the guides are those of the same evaluation (no second decode).

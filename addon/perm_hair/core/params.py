@@ -11,6 +11,7 @@ Slider values a_i, b_j are in units of σ. Every field is validated (ValueError 
 """
 from dataclasses import dataclass, field, asdict
 
+import json
 import math
 import numpy as np
 
@@ -96,6 +97,17 @@ class HairParams:
         if unknown:
             raise ValueError("parameters: unknown field(s) %s" % ", ".join(sorted(unknown)))
         return cls(**known).validate()
+
+    @classmethod
+    def from_json(cls, text):
+        """from_dict of a JSON text (what a hair object stores); ValueError for text that is no JSON object."""
+        try:
+            d = json.loads(text)
+        except (TypeError, ValueError, RecursionError) as err:
+            # ValueError: JSONDecodeError, bad UTF-8 bytes, an integer past 4300 digits; RecursionError: arrays
+            # nested thousands deep; TypeError: not a str or bytes
+            raise ValueError("parameters: not a JSON object of fields (%s)" % err) from None
+        return cls.from_dict(d)
 
 
 def _show(v):

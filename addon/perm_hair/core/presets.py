@@ -63,7 +63,9 @@ def list_presets():
             try:
                 with open(path, encoding="utf-8") as fh:
                     name = json.load(fh)["preset"]["name"]
-            except (OSError, ValueError, KeyError, TypeError):
+                if not isinstance(name, str):  # a list would break the set below, a number the sorting
+                    raise TypeError("preset.name is a %s" % type(name).__name__)
+            except (OSError, ValueError, KeyError, TypeError, RecursionError):  # RecursionError: nested too deep
                 print("Perm Hair: %s is not a preset; skipped" % path)
                 continue
             if name not in seen:

@@ -77,7 +77,32 @@ class SemanticSlider:
 
     @classmethod
     def from_dict(cls, d):
-        return cls(d["name"], d["latent"], d["descriptor"], d["unit"], d["u"], d["per_step"], d["leakage"])
+        """The slider of a to_dict() record (a cache file). ValueError naming the field for anything else."""
+        if not isinstance(d, dict):
+            raise ValueError("semantic slider: expected an object, got %s" % type(d).__name__)
+        for key in ("name", "latent", "descriptor", "unit", "u", "per_step", "leakage"):
+            if key not in d:
+                raise ValueError("semantic slider: missing %r" % key)
+        for key in ("name", "latent", "descriptor", "unit"):
+            if not isinstance(d[key], str):
+                raise ValueError("semantic slider: %s: expected a string, got %s" % (key, type(d[key]).__name__))
+        name = d["name"]
+
+        def number(v, what):
+            # float() of a Python int past float's range raises OverflowError: check the type and size first
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or (isinstance(v, int) and abs(v) > 1e300):
+                raise ValueError("semantic slider %r: %s: expected a number" % (name, what))
+            if not np.isfinite(float(v)):
+                raise ValueError("semantic slider %r: %s: expected a finite number" % (name, what))
+            return float(v)
+        u = d["u"]
+        if not isinstance(u, list) or not u:
+            raise ValueError("semantic slider %r: u: expected a list of numbers" % name)
+        u = [number(x, "u") for x in u]
+        if not isinstance(d["leakage"], dict):
+            raise ValueError("semantic slider %r: leakage: expected an object" % name)
+        leakage = {str(k): number(v, "leakage") for k, v in d["leakage"].items()}
+        return cls(name, d["latent"], d["descriptor"], d["unit"], u, number(d["per_step"], "per_step"), leakage)
 
 
 class FaceBox:
@@ -233,8 +258,12 @@ def _shipped_path(entry):
 
 
 def _parse(d, entry):
+    if not isinstance(d, dict):
+        raise ValueError("semantic sliders: expected a JSON object, got %s" % type(d).__name__)
     if d.get("version") != VERSION:
         raise ValueError("semantic sliders: version %r, expected %d" % (d.get("version"), VERSION))
+    if not isinstance(d.get("sliders"), list):
+        raise ValueError("semantic sliders: 'sliders': expected a list")
     sliders = [SemanticSlider.from_dict(s) for s in d["sliders"]]
     k = {"theta": len(entry.theta_dirs), "beta": len(entry.beta_dirs)}
     for s in sliders:
@@ -254,11 +283,11 @@ def cached(entry):
             try:
                 with open(path) as f:
                     d = json.load(f)
-                if d.get("model_sha256") and d["model_sha256"] != _file_sha(entry.key):
+                if isinstance(d, dict) and d.get("model_sha256") and d["model_sha256"] != _file_sha(entry.key):
                     continue  # written for another model file of that name
                 _cache[key] = _parse(d, entry)
                 return _cache[key]
-            except (OSError, ValueError, KeyError, TypeError) as err:
+            except (OSError, ValueError, KeyError, TypeError, RecursionError) as err:  # RecursionError: deep JSON
                 print("Perm Hair: ignoring semantic sliders in %s: %s" % (path, err))
     return None
 

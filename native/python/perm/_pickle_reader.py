@@ -516,8 +516,12 @@ def _load_stream(f, source: str):
     reader = _Reader(source)
     try:
         return _RestrictedUnpickler(f, reader).load()
-    except PickleFormatError:
-        raise
+    except PickleFormatError as e:
+        # The stand-ins called by REDUCE (_codecs.encode, copyreg, _reconstruct_persistent_obj) do not know the
+        # file: name it here, once.
+        if str(e).startswith(source + ": "):
+            raise
+        raise reader.error(str(e)) from None
     except RecursionError:
         raise reader.error("pickle nests too deeply") from None
     except Exception as e:  # EOFError, UnpicklingError, struct.error, TypeError from a malformed REDUCE, ...

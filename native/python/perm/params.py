@@ -28,6 +28,7 @@ import io
 import json
 import os
 import zipfile
+import zlib
 
 import numpy as np
 
@@ -191,7 +192,7 @@ def _shaped(d, key, path, ndim=None):
     shape_key = key + "_shape"
     try:
         a = np.asarray(d[key], np.float64)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer past float64's range
         raise ValueError("%s: %s: expected a list of numbers" % (path, key)) from None
     if a.dtype == object or a.ndim != 1:
         raise ValueError("%s: %s: expected a flat list of numbers" % (path, key))
@@ -216,7 +217,9 @@ def load_json(path: str, model=None) -> Params:
             d = json.load(f)
     except OSError as err:
         raise ValueError("%s: cannot read (%s)" % (path, err.strerror or err)) from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+    except (ValueError, RecursionError) as err:
+        # JSONDecodeError and UnicodeDecodeError are ValueErrors, as is an integer past Python's 4300 digits;
+        # RecursionError: arrays nested thousands deep
         raise ValueError("%s: not a JSON parameter file (%s)" % (path, err)) from None
     if not isinstance(d, dict):
         raise ValueError("%s: expected a JSON object" % path)
@@ -253,6 +256,8 @@ def load_json(path: str, model=None) -> Params:
     psi = d.get("truncation", d.get("psi"))
     if psi is not None and (isinstance(psi, bool) or not isinstance(psi, (int, float))):
         raise ValueError("%s: truncation: expected a number, got %r" % (path, psi))
+    if isinstance(psi, int) and abs(psi) > 2:  # also keeps a 400-digit integer away from float()
+        raise ValueError("%s: truncation: expected psi in 0..2, got an integer of %d digits" % (path, len(str(abs(psi)))))
     model_path = d.get("model", "")
     if not isinstance(model_path, str):
         raise ValueError("%s: model: expected the model file's path (a string), got %r" % (path, model_path))
@@ -316,7 +321,8 @@ def _read_npz(path: str) -> dict:
     NPZ_MAX_BYTES) before numpy allocates it: a 600-byte archive can declare 2^40 elements."""
     try:
         with zipfile.ZipFile(path) as zf:
-            infos = [i for i in zf.infolist() if not i.is_dir()]
+            # (ZipInfo.is_dir indexes the name: a member with an empty name would raise IndexError)
+            infos = [i for i in zf.infolist() if not i.filename.endswith("/")]
             if len(infos) > NPZ_MAX_MEMBERS:
                 raise ValueError("%s: %d members, at most %d expected (theta, beta, roots)" % (path, len(infos), NPZ_MAX_MEMBERS))
             out = {}
@@ -353,7 +359,8 @@ def _read_npz(path: str) -> dict:
                     a = np.frombuffer(data, dtype=dtype, count=count)
                     out[name] = a.reshape(shape, order="F" if fortran else "C")
             return out
-    except (OSError, zipfile.BadZipFile, EOFError, RuntimeError, NotImplementedError) as err:
+    except (OSError, zipfile.BadZipFile, zlib.error, EOFError, RuntimeError, NotImplementedError) as err:
+        # zlib.error: a deflated member's data is corrupt (zipfile lets it through unwrapped)
         raise ValueError("%s: not a readable .npz (%s)" % (path, err)) from None
 
 

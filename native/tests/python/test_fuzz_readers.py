@@ -1,0 +1,202 @@
+"""The Python-side readers fuzzed in plain Python (issue 30): the official-checkpoint pickle reader and
+converter, the official parameter .npz reader, our parameter .json reader and the groom style JSON reader.
+
+Each test mutates valid seeds (fuzzing.py: bit flips, truncations, huge integers, deep nests, splices,
+structural JSON edits) for a bounded time in a forked child limited in address space, and holds the reader
+to its documented contract: it returns, or raises ValueError (its documented subclasses included) whose
+message names the file. Any other exception, a case over its time limit or the child dying is a failure,
+with the input saved for replay. Budget: fuzzing.budget_seconds() per reader (3 s here, 20 s when CI=true).
+"""
+import glob
+import os
+import random
+
+import numpy as np
+import pytest
+
+import perm
+from perm import _pickle_reader as pr
+from perm import convert as cv
+from perm import groom
+from perm import params as pp
+
+import fuzzing
+import perm_pickles as pk
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+CORPUS = os.path.join(HERE, "..", "..", "fuzz", "corpus")
+
+
+def _check(result):
+    assert result["cases"] >= 200 or result["failures"], fuzzing.report(result)
+    assert not result["failures"], fuzzing.report(result)
+
+
+# ---- the official checkpoints: pickle reader + converter ---------------------------------------------------
+
+FILES = ("stylegan2-raw-texture.pkl", "unet-superres.pkl", "vae-res-texture.pkl")
+
+
+@pytest.fixture(scope="module")
+def checkpoints(tmp_path_factory):
+    src = tmp_path_factory.mktemp("ckpt")
+    pk.make_checkpoints(str(src))
+    return {name: (src / name).read_bytes() for name in FILES}
+
+
+def test_pickle_reader_fuzzed(checkpoints, tmp_path):
+    # Seeds: the superres pickle (the smallest whole network), plus small tensor pickles in both storage
+    # layouts, so that mutants reach the storage and view checks quickly.
+    seeds = [checkpoints[FILES[1]],
+             pk.dumps([pk.tensor(np.arange(12, dtype=np.float32).reshape(3, 4)),
+                       pk.tensor(np.arange(6, dtype=np.int64), fmt="zip")]),
+             pk.dumps({"G": pk.tensor(np.ones((2, 2), np.float16), param=True), "kw": pk.easydict(z_dim=512)},
+                      protocol=2)]
+
+    def target(data):
+        obj = pr.load_pickle_bytes(data, "fuzz.pkl")
+        if isinstance(obj, dict):
+            for v in obj.values():
+                if pr.module_state(v) is not None:
+                    pr.state_dict(v, "fuzz.pkl")
+                    pr.init_kwargs(v)
+
+    result = fuzzing.run(target, lambda rng: fuzzing.mutate(rng, rng.choice(seeds), seeds), (ValueError,),
+                         str(tmp_path), prefix="fuzz.pkl: ", seed=11)
+    _check(result)
+
+
+def test_converter_fuzzed_one_checkpoint_at_a_time(checkpoints, tmp_path):
+    # One of the three pickles mutated, the other two intact: what perm.convert reads, end to end, with the
+    # model file written to a scratch path. Errors must name the mutated file (or, for a cross-file
+    # mismatch, one of the three).
+    src = tmp_path / "src"
+    src.mkdir()
+    for name, data in checkpoints.items():
+        (src / name).write_bytes(data)
+    order = []
+
+    def make(rng):
+        k = rng.randrange(3)
+        order.append(k)
+        return bytes([k]) + fuzzing.mutate(rng, checkpoints[FILES[k]])
+
+    def target(data):
+        k, body = data[0], data[1:]
+        for i, name in enumerate(FILES):
+            (src / name).write_bytes(body if i == k else checkpoints[name])
+        try:
+            cv.convert(str(src), str(tmp_path / "out.safetensors"), force=True)
+        except ValueError as e:
+            if not str(e).startswith(tuple(str(src / name) for name in FILES)):
+                raise AssertionError("error does not name a checkpoint: %s" % e) from None
+            raise
+
+    result = fuzzing.run(target, make, (ValueError,), str(tmp_path / "cases"), seed=12, cases_min=60,
+                         case_seconds=10.0)
+    _check_min(result, 60)
+
+
+def _check_min(result, n):
+    assert result["cases"] >= n or result["failures"], fuzzing.report(result)
+    assert not result["failures"], fuzzing.report(result)
+
+
+# ---- parameter files: the official .npz and our .json ------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def param_seeds(tmp_path_factory):
+    d = tmp_path_factory.mktemp("params")
+    rng = np.random.default_rng(3)
+    wplus = pp.Params(theta=rng.standard_normal((8, 16)).astype(np.float32),
+                      beta=rng.standard_normal((14, 16)).astype(np.float32),
+                      roots=(rng.standard_normal((5, 3)) * 0.05).astype(np.float32), theta_seed=4, truncation=0.7)
+    sample = pp.Params(theta=rng.standard_normal(16).astype(np.float32), beta=rng.standard_normal(16).astype(np.float32),
+                       theta_space="z", beta_space="w")
+    out = {"npz": [], "json": []}
+    for i, p in enumerate((wplus, sample)):
+        pp.export_official(str(d / ("%d.npz" % i)), p)
+        out["npz"].append((d / ("%d.npz" % i)).read_bytes())
+        pp.save_json(str(d / ("%d.json" % i)), p)
+        out["json"].append((d / ("%d.json" % i)).read_bytes())
+    # np.savez_compressed too: the reader streams deflated members
+    import io
+    b = io.BytesIO()
+    np.savez_compressed(b, theta=wplus.theta, beta=wplus.beta, roots=pp.official_from_ours(wplus.roots))
+    out["npz"].append(b.getvalue())
+    return out
+
+
+def test_official_npz_reader_fuzzed(param_seeds, tmp_path):
+    path = str(tmp_path / "fuzz.npz")
+    seeds = param_seeds["npz"]
+
+    def target(data):
+        with open(path, "wb") as f:
+            f.write(data)
+        pp.load(path)
+
+    result = fuzzing.run(target, lambda rng: fuzzing.mutate(rng, rng.choice(seeds), seeds), (ValueError,),
+                         str(tmp_path / "cases"), prefix=path, seed=13)
+    _check(result)
+
+
+def test_parameter_json_reader_fuzzed(param_seeds, tmp_path):
+    path = str(tmp_path / "fuzz.json")
+    seeds = param_seeds["json"]
+
+    def target(data):
+        with open(path, "wb") as f:
+            f.write(data)
+        pp.load_json(path)
+
+    result = fuzzing.run(target, lambda rng: fuzzing.json_mutant(rng, seeds), (ValueError,),
+                         str(tmp_path / "cases"), prefix=path, seed=14)
+    _check(result)
+
+
+# ---- groom styles ------------------------------------------------------------------------------------------
+
+def test_style_json_reader_fuzzed(tmp_path):
+    seeds = [open(p, "rb").read() for p in sorted(glob.glob(os.path.join(CORPUS, "style", "*.json")))]
+    seeds.append(groom.validate_style(seeds[-1].decode()).encode())
+    assert len(seeds) >= 3
+
+    def target(data):
+        groom.validate_style(data.decode("utf-8", "replace"))
+
+    result = fuzzing.run(target, lambda rng: fuzzing.json_mutant(rng, seeds), (ValueError,),
+                         str(tmp_path / "cases"), seed=15)
+    _check(result)
+
+
+# ---- the harness itself ------------------------------------------------------------------------------------
+
+def test_the_harness_reports_wrong_exceptions_hangs_and_memory_blowups(tmp_path):
+    # A fuzz test must be able to fail: a reader that raises TypeError, one that loops, and one that allocates
+    # what a header declares are each caught, with the input saved.
+    def wrong_type(data):
+        if len(data) % 2:
+            raise TypeError("odd")
+
+    def hangs(data):
+        while True:
+            pass
+
+    def allocates(data):
+        bytearray(4 << 30)  # what a declared size of 4 GiB would do
+
+    for target, why in ((wrong_type, "raised TypeError"), (hangs, "ran past"), (allocates, "raised MemoryError")):
+        r = fuzzing.run(target, lambda rng: bytes(rng.randrange(256) for _ in range(rng.randint(1, 9))),
+                        (ValueError,), str(tmp_path), seed=1, cases_min=5, seconds=0.5, case_seconds=0.5)
+        assert r["failures"] and r["failures"][0]["why"].startswith(why), fuzzing.report(r)
+        assert os.path.isfile(r["failures"][0]["input"])
+    # A ValueError without the input's name breaks the contract when a prefix is asked for.
+    def anonymous(data):
+        raise ValueError("bad")
+    r = fuzzing.run(anonymous, lambda rng: b"x", (ValueError,), str(tmp_path), prefix="f.npz", seed=2, cases_min=3,
+                    seconds=0.1)
+    assert r["failures"] and "without naming the input" in r["failures"][0]["why"]
+    # The mutants depend only on the seed.
+    a, b = random.Random(5), random.Random(5)
+    assert [fuzzing.mutate(a, b"abc123") for _ in range(50)] == [fuzzing.mutate(b, b"abc123") for _ in range(50)]
