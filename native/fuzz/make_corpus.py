@@ -3,6 +3,7 @@
 Run with the built module on the path:  PYTHONPATH=<build>/python /usr/bin/python3 native/fuzz/make_corpus.py
 Seeds for mesh_obj and png are hand-written / built with zlib, independent of perm.
 """
+import json
 import os
 import struct
 import zlib
@@ -131,6 +132,10 @@ def main():
     good = png(3, 1, 2, 3, [[9] * 9])
     put("png", "truncated.png", good[:30])
     put("png", "huge_dims.png", png(0x7FFFFFFF, 0x7FFFFFFF, 0, 1, [[0]]))
+    # At the reader's limits: 32768 px a side (libpng's user limit), 40 Mpx in all (refused before decoding).
+    put("png", "side_past_limit.png", png(32769, 1, 0, 1, [[0] * 32769]))
+    put("png", "pixels_past_limit.png", png(8000, 6000, 0, 1, [[0]]))
+    put("png", "pixels_at_limit.png", png(8000, 5000, 0, 1, [[0]]))  # accepted size, truncated image data
 
     # Model files: a random-weight `tiny` model (needs assets/head; PERM_ASSETS_DIR or the repository layout).
     d = os.path.join(HERE, "corpus", "model")
@@ -148,6 +153,90 @@ def main():
     with open(path, "rb") as f:
         data = f.read()
     put("model", "tiny_cut.safetensors", data[: len(data) // 2])
+    size_limit_seeds(data)
+
+
+def safetensors(header, data=b"", header_len=None):
+    """A safetensors file from a header dict (or raw header bytes) and its data section."""
+    h = header if isinstance(header, bytes) else json.dumps(header, separators=(",", ":")).encode()
+    return struct.pack("<Q", len(h) if header_len is None else header_len) + h + data
+
+
+def zip_with_sizes(members, method, claim=None):
+    """A zip of (name, bytes) members; claim: an uncompressed size written into every header instead of the
+    real one (a declared size the data cannot back)."""
+    import io
+    import zipfile
+    b = io.BytesIO()
+    with zipfile.ZipFile(b, "w", method) as z:
+        for name, body in members:  # a fixed date: the same bytes on every run
+            z.writestr(zipfile.ZipInfo(name, date_time=(1980, 1, 1, 0, 0, 0)), body, compress_type=method)
+    out = bytearray(b.getvalue())
+    if claim is not None:
+        for sig, field in ((b"PK\x03\x04", 22), (b"PK\x01\x02", 24)):  # local / central uncompressed size
+            at = out.find(sig)
+            while at >= 0:
+                out[at + field:at + field + 4] = struct.pack("<I", claim)
+                at = out.find(sig, at + 4)
+    return bytes(out)
+
+
+def size_limit_seeds(model_bytes):
+    """Inputs at and past the size limits the readers enforce (issue 30): each declares far more than it holds,
+    or sits at the boundary of a limit, so the fuzzers start next to the checks instead of finding them."""
+    import zipfile
+    f32 = struct.pack("<4f", 1, 2, 3, 4)
+    # safetensors: aliased and overlapping ranges (copied only after the tiling check), holes, huge shapes
+    # and offsets, a header length past the limit.
+    t = lambda b, e, shape, dtype="F32": {"dtype": dtype, "shape": shape, "data_offsets": [b, e]}  # noqa: E731
+    put("safetensors", "aliased.safetensors", safetensors({"a": t(0, 16, [4]), "b": t(0, 16, [2, 2])}, f32))
+    put("safetensors", "many_aliases.safetensors",
+        safetensors({"t%03d" % i: t(0, 1024, [256]) for i in range(64)}, b"\0" * 1024))
+    put("safetensors", "overlap.safetensors", safetensors({"a": t(0, 12, [3]), "b": t(4, 16, [3])}, f32))
+    put("safetensors", "hole.safetensors", safetensors({"a": t(0, 4, [1]), "b": t(8, 16, [2])}, f32))
+    put("safetensors", "huge_shape.safetensors", safetensors({"a": t(0, 16, [1 << 62, 4])}, f32))
+    put("safetensors", "shape_overflow.safetensors", safetensors({"a": t(0, 16, [1 << 32, 1 << 32, 1 << 32])}, f32))
+    put("safetensors", "huge_offsets.safetensors", safetensors({"a": t(0, (1 << 63) + 16, [4])}, f32))
+    put("safetensors", "huge_header_len.safetensors", safetensors({"a": t(0, 16, [4])}, f32, header_len=1 << 62))
+    put("safetensors", "negative_shape.safetensors", safetensors({"a": t(0, 16, [-4])}, f32))
+    put("safetensors", "metadata.safetensors",
+        safetensors({"__metadata__": {"k": "v" * 64}, "x": t(0, 16, [2, 2]), "i": t(16, 24, [1], "I64")},
+                    f32 + struct.pack("<q", -1)))
+    # model files: configurations that ask for more than any file can hold, checked before anything is built.
+    # Metadata only (no weights): the configuration is what is being refused.
+    n = struct.unpack("<Q", model_bytes[:8])[0]
+    meta = json.loads(model_bytes[8:8 + n])["__metadata__"]
+    base = json.loads(meta["config"])
+
+    def model_with(name, edit):
+        cfg = json.loads(json.dumps(base))
+        edit(cfg)
+        put("model", name, safetensors({"__metadata__": dict(meta, config=json.dumps(cfg))}))
+    model_with("huge_z_dim.safetensors", lambda c: c["guide"].update(z_dim=1 << 40))
+    model_with("z_dim_at_limit.safetensors", lambda c: c["guide"].update(z_dim=65536))  # valid, but gigabytes
+    model_with("z_dim_past_limit.safetensors", lambda c: c["guide"].update(z_dim=65537))
+    model_with("huge_channels.safetensors", lambda c: c["guide"].update(channel_base=1 << 26, channel_max=65536,
+                                                                         img_resolution=4096))
+    model_with("huge_superres.safetensors", lambda c: c["superres"].update(resolution=1 << 20, knn=1 << 20))
+    model_with("huge_encoder.safetensors", lambda c: c["encoder"].update(channels=[65536] * 64))
+    # npy / npz: huge declared shapes, strands of no points (no bytes to bound their count), a deflated member
+    # that claims more than deflate can expand, and a legitimate 2.4 MB array of zeros (deflated to ~3 kB; the
+    # ctest fuzz_malloc_limit_is_enforced runs it under a 1 MB allocation limit).
+    def npy(shape, body=b""):
+        h = "{'descr': '<f4', 'fortran_order': False, 'shape': %s, }" % (shape,)
+        h += " " * ((64 - (10 + len(h) + 1) % 64) % 64) + "\n"
+        return b"\x93NUMPY\x01\x00" + struct.pack("<H", len(h)) + h.encode() + body
+    put("npy", "zero_points.npy", npy((1000000000, 0, 3)))
+    put("npy", "points_overflow.npy", npy((1 << 40, 1 << 40, 3), b"\0" * 12))
+    put("npz", "huge_shape.npz", zip_with_sizes([("strands.npy", npy((100000, 100000, 3), b"\0" * 16))],
+                                                zipfile.ZIP_STORED))
+    put("npz", "zero_points.npz", zip_with_sizes([("strands.npy", npy((1000000000, 0, 3)))], zipfile.ZIP_STORED))
+    put("npz", "inflate_claim.npz", zip_with_sizes([("strands.npy", npy((2, 3, 3), b"\0" * 72))],
+                                                   zipfile.ZIP_DEFLATED, claim=0xFFFFFFF0))
+    put("npz", "zeros_2mb.npz", zip_with_sizes([("strands.npy", npy((2000, 100, 3), b"\0" * 2400000))],
+                                               zipfile.ZIP_DEFLATED))
+    put("npz", "many_members.npz", zip_with_sizes([("m%02d.npy" % i, npy((1, 2, 3), b"\0" * 24)) for i in range(40)],
+                                                  zipfile.ZIP_DEFLATED))
 
 
 if __name__ == "__main__":
