@@ -415,6 +415,14 @@ def test_semantic_slider_cache_fuzzed(tmp_path, monkeypatch):
 
     result = fz.run(cached, lambda rng: fz.json_mutant(rng, [seed]), (), str(tmp_path / "cached"), seed=23)
     assert result["cases"] >= 200 and not result["failures"], fz.report(result)
+    # what the fuzzing found: a 400-digit per_step (OverflowError), a missing field (KeyError), a string as u
+    rec = json.loads(seed)["sliders"][0]
+    for edit, msg in (({"per_step": 10 ** 400}, "per_step: expected a number"), ({"u": "abc"}, "u: expected a list"),
+                      ({"name": None}, "name: expected a string")):
+        with pytest.raises(ValueError, match=msg):
+            semantic.SemanticSlider.from_dict(dict(rec, **edit))
+    with pytest.raises(ValueError, match="missing 'leakage'"):
+        semantic.SemanticSlider.from_dict({k: v for k, v in rec.items() if k != "leakage"})
 
 
 def test_preset_listing_fuzzed_skips_bad_files(tmp_path, monkeypatch):
@@ -436,8 +444,14 @@ def test_preset_listing_fuzzed_skips_bad_files(tmp_path, monkeypatch):
         listed = presets.list_presets()
         assert all(isinstance(n, str) for n, _, _ in listed) and "Alpha" in [n for n, _, _ in listed]
 
-    result = fz.run(target, lambda rng: fz.json_mutant(rng, seeds), (), str(tmp_path / "cases"), seed=24)
-    assert result["cases"] >= 200 and not result["failures"], fz.report(result)
+    # (each case lists the shipped presets too, ~30 ms: fewer cases than the other targets)
+    result = fz.run(target, lambda rng: fz.json_mutant(rng, seeds), (), str(tmp_path / "cases"), seed=24,
+                    cases_min=60)
+    assert result["cases"] >= 60 and not result["failures"], fz.report(result)
+    # what the fuzzing found: a name that is a list (unhashable) or a number (unsortable among strings)
+    for name in ([1], 7, {"a": 1}):
+        (folder / "b.json").write_text(json.dumps(dict(good, preset={"name": name})))
+        assert [n for n, _, _ in presets.list_presets() if not isinstance(n, str)] == []
 
 
 def test_engine_results_are_their_own_arrays_and_guides_come_from_the_same_call():

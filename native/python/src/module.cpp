@@ -1,7 +1,9 @@
 // The pybind11 module `perm._perm`. Each area binds itself in bind_<area>.cpp.
 #include "bindings.h"
 
+#include <cstring>
 #include <map>
+#include <stdexcept>
 #include <string>
 #include "perm/file.h"
 #include "perm/system.h"
@@ -20,11 +22,56 @@ pyb::object named(const char* type_name, const char* fields, pyb::tuple values) 
   return it->second(*values);
 }
 
+namespace {
+
+// Raise `type` with `what` as its message, decoded as UTF-8 with bad bytes written as \xNN.
+void set_error(PyObject* type, const char* what) {
+  PyObject* msg = PyUnicode_DecodeUTF8(what, Py_ssize_t(std::strlen(what)), "backslashreplace");
+  if (!msg) {
+    PyErr_Clear();
+    PyErr_SetString(type, "(error message could not be decoded)");
+    return;
+  }
+  PyErr_SetObject(type, msg);
+  Py_DECREF(msg);
+}
+
+// pybind11's default translation sets the message with PyErr_SetString, which leaves the Python exception
+// without any message (a bare ValueError()) when what() is not valid UTF-8, and readers' messages quote bytes of
+// the file they refuse (a parser's "last read: '...'", a bad token). Same exception types as pybind11's
+// defaults for the standard exceptions; everything else is left to them.
+void translate_standard_exceptions(std::exception_ptr p) {
+  try {
+    if (p) std::rethrow_exception(p);
+  } catch (const pyb::builtin_exception&) {  // pybind11's own (value_error, ...): already Python exceptions
+    throw;
+  } catch (const pyb::error_already_set&) {
+    throw;
+  } catch (const std::invalid_argument& e) {
+    set_error(PyExc_ValueError, e.what());
+  } catch (const std::domain_error& e) {
+    set_error(PyExc_ValueError, e.what());
+  } catch (const std::length_error& e) {
+    set_error(PyExc_ValueError, e.what());
+  } catch (const std::out_of_range& e) {
+    set_error(PyExc_IndexError, e.what());
+  } catch (const std::range_error& e) {
+    set_error(PyExc_ValueError, e.what());
+  } catch (const std::overflow_error& e) {
+    set_error(PyExc_OverflowError, e.what());
+  } catch (const std::runtime_error& e) {
+    set_error(PyExc_RuntimeError, e.what());
+  }
+}
+
+}  // namespace
+
 }  // namespace perm::py
 
 PYBIND11_MODULE(_perm, m) {
   m.doc() = "Native core of Perm Hair: strands, hair files, freq-PCA codec, head and scalp, groom engine.";
   m.attr("__version__") = PERM_VERSION;
+  pybind11::register_exception_translator(perm::py::translate_standard_exceptions);
   perm::py::bind_hair(m);
   perm::py::bind_io(m);
   perm::py::bind_codec(m);

@@ -200,10 +200,22 @@ inline std::string_view next_token(std::string_view line, size_t& pos) {
   return line.substr(b, pos - b);
 }
 
+// A token from the file for an error message: its first 40 bytes, quoted, with every byte outside printable
+// ASCII written as \xNN (a message must stay readable text whatever the file holds).
 inline std::string quote(std::string_view tok) {
-  std::string s(tok.substr(0, 40));
-  if (tok.size() > 40) s += "...";
-  return "'" + s + "'";
+  static const char* hex = "0123456789abcdef";
+  std::string s = "'";
+  for (const char c : tok.substr(0, 40)) {
+    const unsigned char u = static_cast<unsigned char>(c);
+    if (u >= 0x20 && u < 0x7f) {
+      s += c;
+    } else {
+      s += "\\x";
+      s += hex[u >> 4];
+      s += hex[u & 15];
+    }
+  }
+  return s + (tok.size() > 40 ? "...'" : "'");
 }
 
 // The layout .data and CT2Hair .bin share (hair_data.cpp): int32 #C, then per strand int32 n + n * floats_per_point

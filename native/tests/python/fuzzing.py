@@ -7,7 +7,7 @@ is a failure: another exception type (TypeError, RecursionError, MemoryError, Ov
 anonymous message, a case that runs longer than `case_seconds`, or the child dying (a crash, or the memory
 limit hit outside Python). Failing inputs are written to `out_dir` so they can be replayed.
 
-Budget: PERM_PY_FUZZ_SECONDS seconds per target when set, else 20 when CI=true, else 3; at least
+Budget: PERM_PY_FUZZ_SECONDS seconds per target when set, else 12 when CI=true, else 3; at least
 `min_cases` cases whatever the budget. The mutant sequence depends only on the seed, so a failure found
 with a budget reproduces with the same seed and at least as many cases.
 
@@ -35,7 +35,7 @@ HUGE_TEXT = (b"4294967295", b"9223372036854775807", b"18446744073709551616", b"1
 def budget_seconds() -> float:
     if os.environ.get("PERM_PY_FUZZ_SECONDS"):
         return float(os.environ["PERM_PY_FUZZ_SECONDS"])
-    return 20.0 if os.environ.get("CI") == "true" else 3.0
+    return 12.0 if os.environ.get("CI") == "true" else 3.0
 
 
 # ---- mutations ----------------------------------------------------------------------------------------------

@@ -5,7 +5,7 @@ Each test mutates valid seeds (fuzzing.py: bit flips, truncations, huge integers
 structural JSON edits) for a bounded time in a forked child limited in address space, and holds the reader
 to its documented contract: it returns, or raises ValueError (its documented subclasses included) whose
 message names the file. Any other exception, a case over its time limit or the child dying is a failure,
-with the input saved for replay. Budget: fuzzing.budget_seconds() per reader (3 s here, 20 s when CI=true).
+with the input saved for replay. Budget: fuzzing.budget_seconds() per reader (3 s here, 12 s when CI=true).
 """
 import glob
 import os
@@ -200,3 +200,73 @@ def test_the_harness_reports_wrong_exceptions_hangs_and_memory_blowups(tmp_path)
     # The mutants depend only on the seed.
     a, b = random.Random(5), random.Random(5)
     assert [fuzzing.mutate(a, b"abc123") for _ in range(50)] == [fuzzing.mutate(b, b"abc123") for _ in range(50)]
+
+
+# ---- what the fuzzing found, kept as plain regression tests ------------------------------------------------
+
+def test_pickle_stand_in_errors_name_the_file():
+    # _codecs.encode with a foreign encoding is refused by a module-level stand-in that does not know the file
+    data = pk.dumps(pk.Reduced(pk.GlobalRef("_codecs", "encode"), ("abc", "rot13")), protocol=2)
+    with pytest.raises(pr.PickleFormatError, match=r"^x\.pkl: _codecs\.encode with str/'rot13' is not allowed"):
+        pr.load_pickle_bytes(data, "x.pkl")
+
+
+def _zip(members, method=None):
+    import io
+    import zipfile
+    b = io.BytesIO()
+    with zipfile.ZipFile(b, "w", method or zipfile.ZIP_STORED) as z:
+        for name, body in members:
+            z.writestr(name, body)
+    return b.getvalue()
+
+
+def _stored_zip_with_an_empty_name(body):
+    """One stored member named "" (zipfile refuses to write that name, but reads it)."""
+    import struct
+    import zlib
+    crc, n = zlib.crc32(body), len(body)
+    local = struct.pack("<IHHHHHIIIHH", 0x04034B50, 20, 0, 0, 0, 0, crc, n, n, 0, 0) + body
+    central = struct.pack("<IHHHHHHIIIHHHHHII", 0x02014B50, 20, 20, 0, 0, 0, 0, crc, n, n, 0, 0, 0, 0, 0, 0, 0)
+    return local + central + struct.pack("<IHHHHIIH", 0x06054B50, 0, 0, 1, 1, len(central), len(local), 0)
+
+
+def test_npz_with_an_empty_member_name_or_corrupt_deflate_data_is_a_value_error(tmp_path):
+    import io
+    import zipfile
+    b = io.BytesIO()
+    np.save(b, np.zeros((8, 512), np.float32))
+    good = b.getvalue()
+    path = tmp_path / "p.npz"
+    path.write_bytes(_stored_zip_with_an_empty_name(good))
+    with pytest.raises(ValueError, match="^%s: " % path):
+        pp.load(str(path))
+    raw = bytearray(_zip([("theta.npy", good), ("beta.npy", good)], zipfile.ZIP_DEFLATED))
+    at = raw.find(b"theta.npy") + len("theta.npy") + 4  # inside the first member's deflate stream
+    raw[at:at + 8] = b"\xff" * 8
+    path.write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="^%s: " % path):
+        pp.load(str(path))
+
+
+def test_parameter_json_with_huge_or_deeply_nested_values_is_a_value_error(tmp_path):
+    path = tmp_path / "p.json"
+    base = '{"frame": "blender", "theta": [%s, 0], "theta_shape": [1, 2], "beta": [0, 0], "beta_shape": [1, 2]%s}'
+    for theta, extra, msg in (("1" + "0" * 400, "", "theta: expected a list of numbers"),
+                              ("0", ', "truncation": 1' + "0" * 400, "truncation: expected psi in 0..2"),
+                              ("0", ', "note": ' + "[" * 100000, "not a JSON parameter file")):
+        path.write_text(base % (theta, extra))
+        with pytest.raises(ValueError, match="^%s: %s" % (path, msg)):
+            pp.load_json(str(path))
+
+
+def test_native_errors_quoting_bytes_that_are_not_utf8_keep_their_message(tmp_path):
+    # pybind11 used to raise a bare ValueError() / RuntimeError() when what() was not valid UTF-8: the JSON
+    # parser quotes a partial UTF-8 sequence, the hair readers a token of the file.
+    with pytest.raises(ValueError, match=r"groom style JSON: .*parse error") as err:
+        groom.validate_style('{"a":\u00e9}')
+    assert str(err.value)
+    bad = tmp_path / "bad.obj"
+    bad.write_bytes(b"v 0 0 \xff\xfe\nl 1 1\n")
+    with pytest.raises(RuntimeError, match=r"bad\.obj.*\\xff\\xfe"):
+        perm.read_hair(str(bad))
