@@ -310,6 +310,12 @@ def load_spec(path: str, overrides: dict | None = None) -> Spec:
         except json.JSONDecodeError as err:
             raise SpecError("spec: %s: not valid JSON (line %d column %d: %s)" % (path, err.lineno, err.colno,
                                                                                  err.msg)) from None
+        except UnicodeDecodeError as err:
+            raise SpecError("spec: %s: not UTF-8 text (byte %d)" % (path, err.start)) from None
+        except RecursionError:
+            raise SpecError("spec: %s: nested too deeply to be a spec" % path) from None
+        except OSError as err:
+            raise SpecError("spec: %s: cannot be read (%s)" % (path, err.strerror or err)) from None
         if not isinstance(d, dict):
             raise SpecError("spec: %s: expected a JSON object at the top" % path)
         base = os.path.dirname(os.path.abspath(path))
@@ -412,20 +418,21 @@ def manifest_name(shard_of=None) -> str:
 
 def read_manifest(out_dir: str) -> dict:
     """{style name: its latest record} from every manifest*.jsonl in out_dir. A torn last line (a run killed while
-    writing it) is ignored: that style is simply not done."""
+    writing it), or any line that is not a JSON object with a string "name", is ignored: that style is simply not
+    done."""
     records = {}
     if not os.path.isdir(out_dir):
         return records
     for fn in sorted(os.listdir(out_dir)):
         if not (fn.startswith("manifest") and fn.endswith(".jsonl")):
             continue
-        with open(os.path.join(out_dir, fn), encoding="utf-8") as f:
+        with open(os.path.join(out_dir, fn), "rb") as f:
             for line in f:
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
+                try:  # not UTF-8, not JSON, nested past the parser's depth: not a record
+                    rec = json.loads(line.decode("utf-8"))
+                except (UnicodeDecodeError, ValueError, RecursionError):
                     continue
-                if isinstance(rec, dict) and "name" in rec:
+                if isinstance(rec, dict) and isinstance(rec.get("name"), str):
                     records[rec["name"]] = rec
     return records
 

@@ -8,6 +8,7 @@ message names the file. Any other exception, a case over its time limit or the c
 with the input saved for replay. Budget: fuzzing.budget_seconds() per reader (3 s here, 12 s when CI=true).
 """
 import glob
+import json
 import os
 import random
 
@@ -167,6 +168,62 @@ def test_style_json_reader_fuzzed(tmp_path):
 
     result = fuzzing.run(target, lambda rng: fuzzing.json_mutant(rng, seeds), (ValueError,),
                          str(tmp_path / "cases"), seed=15)
+    _check(result)
+
+
+# ---- batch: the spec file and the manifest a resumed run reads ----------------------------------------------
+
+BATCH_SPECS = (
+    {"out": "run1", "seeds": "0-2,7", "grid": {"truncation": [0.5, 1.0]}},
+    {"out": "o", "seeds": [5], "roots": 200, "points": 16, "kernels": "x86-64-v2", "format": "data",
+     "outputs": "hair,params", "render": {"samples": 16, "size": 256}, "blender": {"timeout_s": 60, "threads": 2}},
+)
+
+
+def test_batch_spec_reader_fuzzed(tmp_path):
+    from perm import batch
+    path = str(tmp_path / "fuzz_spec.json")
+    seeds = [json.dumps(d).encode() for d in BATCH_SPECS]
+
+    def target(data):
+        with open(path, "wb") as f:
+            f.write(data)
+        batch.load_spec(path)
+
+    # Every refusal is a SpecError whose message starts "spec:" (the batch CLI prints it as it is).
+    result = fuzzing.run(target, lambda rng: fuzzing.json_mutant(rng, seeds), (batch.SpecError,),
+                         str(tmp_path / "cases"), prefix="spec:", seed=16)
+    _check(result)
+
+
+def test_batch_spec_that_is_not_utf8_or_nested_too_deeply_is_a_spec_error(tmp_path):
+    from perm import batch
+    path = tmp_path / "s.json"
+    for body, msg in ((b'{"out": "\xff", "seeds": [1]}', "not UTF-8 text"), (b"[" * 100000, "nested too deeply")):
+        path.write_bytes(body)
+        with pytest.raises(batch.SpecError, match="^spec: %s: %s" % (path, msg)):
+            batch.load_spec(str(path))
+    with pytest.raises(batch.SpecError, match="^spec: %s: cannot be read" % tmp_path):
+        batch.load_spec(str(tmp_path))  # a directory
+
+
+def test_batch_manifest_reader_fuzzed(tmp_path):
+    # A resumed run reads what a killed or foreign writer left: any line that is not a record is skipped,
+    # nothing raises.
+    from perm import batch
+    out = tmp_path / "run"
+    out.mkdir()
+    good = [json.dumps({"name": "style_%04d" % i, "seed": i, "files": {"hair": "style_%04d.data" % i}})
+            for i in range(3)]
+    seeds = ["\n".join(good).encode() + b"\n", (good[0] + "\n" + good[1][:17]).encode()]
+
+    def target(data):
+        (out / "manifest.jsonl").write_bytes(data)
+        records = batch.read_manifest(str(out))
+        assert isinstance(records, dict) and all(isinstance(k, str) for k in records)
+
+    result = fuzzing.run(target, lambda rng: fuzzing.mutate(rng, fuzzing.json_mutant(rng, seeds), seeds), (),
+                         str(tmp_path / "cases"), seed=17)
     _check(result)
 
 
