@@ -4,6 +4,7 @@
 #include <cstdio>
 #include <cstdlib>
 #include <exception>
+#include <string>
 
 #include "commands.h"
 #include "perm/system.h"
@@ -29,6 +30,33 @@ void refuse_negative_unsigned(CLI::App* app) {
   }
   for (CLI::App* sub : app->get_subcommands({})) refuse_negative_unsigned(sub);
 }
+
+// An error message for the terminal: valid UTF-8 (a path or a style name in any script) kept, every other byte
+// (a parser quoting part of a multi-byte sequence, or binary from a file) as \xNN, so one bad byte cannot turn the
+// rest of the line into mojibake or reach a log that expects text.
+std::string printable_utf8(const char* what) {
+  static const char* hex = "0123456789abcdef";
+  std::string out;
+  const auto* s = reinterpret_cast<const unsigned char*>(what);
+  for (size_t i = 0; s[i];) {
+    const unsigned char c = s[i];
+    size_t n = c < 0x80 ? 1 : (c >> 5) == 6 ? 2 : (c >> 4) == 14 ? 3 : (c >> 3) == 30 ? 4 : 0;
+    for (size_t k = 1; k < n; ++k)
+      if ((s[i + k] >> 6) != 2) n = 0;  // a NUL ends the check too: it is not a continuation byte
+    if (n == 2 && c < 0xc2) n = 0;  // overlong
+    if (n == 1 && (c < 0x20 && c != '\t')) n = 0;  // control characters
+    if (n == 0) {
+      out += "\\x";
+      out += hex[c >> 4];
+      out += hex[c & 15];
+      ++i;
+    } else {
+      out.append(reinterpret_cast<const char*>(s + i), n);
+      i += n;
+    }
+  }
+  return out;
+}
 }  // namespace
 
 int main(int argc, char** argv) {
@@ -52,7 +80,7 @@ int main(int argc, char** argv) {
   } catch (const CLI::ParseError& e) {
     return app.exit(e);
   } catch (const std::exception& e) {
-    std::fprintf(stderr, "perm: error: %s\n", e.what());
+    std::fprintf(stderr, "perm: error: %s\n", printable_utf8(e.what()).c_str());
     return 1;
   }
   return 0;

@@ -59,3 +59,19 @@ def test_bad_numbers_are_refused_by_name(tmp_path, perm_cli, assets_dir, hair_fi
             elif "18446744073709551615" in text:
                 problems.append("%s = %s: wrapped to 2^64 - 1: %s" % (word, v, text.strip()[-200:]))
     assert not problems, "\n".join(problems)
+
+
+def test_error_lines_are_utf8_with_bad_bytes_escaped(tmp_path, perm_cli):
+    # The JSON parser quotes the partial UTF-8 sequence it stopped at; a file name in another script stays as it is.
+    style = tmp_path / "bad_style.json"
+    style.write_bytes(b'{"a":\xc3}')
+    r = subprocess.run([perm_cli, "groom", "sample", "--style", str(style), "--out", str(tmp_path / "o.data")],
+                       capture_output=True)
+    assert r.returncode == 1
+    line = r.stderr.decode("utf-8")  # raises if a raw byte got through
+    assert line.startswith("perm: error: groom style JSON") and "\\xc3" in line, line
+    missing = tmp_path / "\u00e9t\u00e9.json"
+    r = subprocess.run([perm_cli, "groom", "sample", "--style", str(missing), "--out", str(tmp_path / "o.data")],
+                       capture_output=True)
+    assert r.returncode == 1 and str(missing) in r.stderr.decode("utf-8"), r.stderr
+    assert not (tmp_path / "o.data").exists()
