@@ -19,3 +19,17 @@ add_custom_target(perm_python_package ALL
   COMMAND ${CMAKE_COMMAND} -E copy_if_different ${PERM_PY_FILES} ${PERM_PY_OUT}
   DEPENDS ${PERM_PY_FILES})
 add_dependencies(_perm perm_python_package)
+
+# The docstrings (src/docstrings.inl, committed) are generated from the headers' doc comments by
+# tools/gen_docstrings.py. The build only checks that the copy is current, and fails naming the command that
+# regenerates it: a header comment edited without it never reaches the module unnoticed.
+file(GLOB_RECURSE PERM_DOC_HEADERS CONFIGURE_DEPENDS ${PROJECT_SOURCE_DIR}/native/include/perm/*.h)
+add_custom_command(OUTPUT ${CMAKE_CURRENT_BINARY_DIR}/docstrings.checked
+  COMMAND ${PERM_PYTHON_EXECUTABLE} ${CMAKE_CURRENT_SOURCE_DIR}/tools/gen_docstrings.py --check
+  COMMAND ${CMAKE_COMMAND} -E touch ${CMAKE_CURRENT_BINARY_DIR}/docstrings.checked
+  DEPENDS ${PERM_DOC_HEADERS} ${PERM_PY_SOURCES} ${CMAKE_CURRENT_SOURCE_DIR}/src/docstrings.inl
+          ${CMAKE_CURRENT_SOURCE_DIR}/tools/gen_docstrings.py
+  COMMENT "Checking native/python/src/docstrings.inl against the headers' doc comments"
+  VERBATIM)
+add_custom_target(perm_docstrings DEPENDS ${CMAKE_CURRENT_BINARY_DIR}/docstrings.checked)
+add_dependencies(_perm perm_docstrings)

@@ -88,6 +88,8 @@ struct Style {
 void validate(const Style& style);
 
 // The prior: a random style by seed (family drawn too), or within a family.
+//
+// Python groom.sample_style: A style from the prior, as JSON text.
 Style sample_style(uint64_t seed);
 Style sample_style(uint64_t seed, Family family);
 // Local parameters typical of a curl type, drawn by seed (the prior uses it; pairs use it to re-curl).
@@ -95,7 +97,10 @@ LocalParams sample_local(uint64_t seed, int curl_type);
 
 // Pairs for disentanglement tests: the same haircut (global parameters and per-strand seed) with the
 // curls of another curl type, and the same curls on another haircut.
+//
+// Python groom.with_other_curls: The same haircut with other curls (another curl type).
 Style with_other_curls(const Style& style, uint64_t seed);
+// The same curls on another haircut.
 Style with_other_haircut(const Style& style, uint64_t seed);
 
 // Style <-> JSON text (saved beside dataset files).
@@ -115,16 +120,31 @@ struct BodyProxy {
 // it returns the height above its top instead (a lower bound on the distance, still > 2 cm).
 float body_proxy_sdf(const BodyProxy& body, const float* p, float* grad);
 // A closed triangle mesh of the proxy (for renders).
+//
+// Python groom.body_proxy_mesh: The neck/shoulder proxy as (vertices float32 (V, 3), faces int32 (F, 3)).
 Mesh body_proxy_mesh(const BodyProxy& body, int segments = 32);
 
 // What the hair grows around. sdf(p, grad) returns the signed distance (m, negative inside) to the head
 // and body and writes its unit gradient. centre is the pivot of the comb field and length map (the
 // spherical map's centroid on our head); radius the head's mean scalp radius (m).
+//
+// Python groom.Environment: What hair grows around: our head's signed-distance grid plus the neck/shoulder proxy
+// (metres, our frame). GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an analytic test
+// head.
 struct Environment {
   std::function<float(const float* p, float* grad)> sdf;
   float centre[3] = {0, 0, 0};
   float radius = 0.09f;
   BodyProxy body;
+  // Bound in Python only (native/python/src), documented here:
+  // Python Environment.grow: Grow a style at roots (N, 3) [normals (N, 3)]: returns (Strands with N strands of
+  // `points` points, has_hair uint8 (N,)); bald roots get 1 mm stubs.
+  // Python Environment.texture: Geometry texture of a style: (coeffs float32 (K, R, R), mask uint8 (R, R)); no
+  // fitting.
+  // Python Environment.stats: Statistics (metres, 1/m): lengths, curvature, penetration rate (> 1 mm inside), bald
+  // fraction.
+  // Python Environment.signed_distance: Signed distance (m, negative inside) of points (N, 3) to head and body.
+
 };
 
 // An environment for tests and a fallback: a sphere head of `radius` at the origin plus the body proxy,
@@ -158,5 +178,11 @@ struct GroomStats {
   double bald_fraction = 0;                    // fraction of roots without hair
 };
 GroomStats groom_stats(const Strands& strands, const std::vector<uint8_t>& has_hair, const Environment& env);
+
+
+// Bound in Python only (native/python/src), documented here:
+// Python groom.families: Names of the style families of the groom prior.
+// Python groom.validate_style: Parse and validate a style (ValueError naming the bad field); returns it normalised.
+// Python groom.with_curl_type: The same haircut with local parameters typical of curl type 1..6 (I..VI).
 
 }  // namespace perm::groom

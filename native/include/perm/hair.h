@@ -27,12 +27,16 @@ struct SanitizeReport {
 
 // Drop strands with < 2 points, non-finite coordinates, or total length <= min_length. Never silent:
 // the report says how many of each kind went.
+//
+// Python perm.sanitize: Drop strands with < 2 points, NaN/inf, or length <= min_length. Returns Sanitized(strands,
+// report), a named tuple.
 Strands sanitize(const Strands& in, float min_length = 0.0f, SanitizeReport* report = nullptr);
 
 // Arc-length resampling of every strand to exactly n points (n >= 2), root kept as point 0 and tip as
 // point n-1. Input strands must have >= 2 points and positive length (see sanitize()); throws otherwise.
 // n <= kMaxResamplePoints (a strand of 0.5 m at 0.05 mm spacing), and c * n < 2^31.
 constexpr size_t kMaxResamplePoints = 10000;
+// Arc-length resampling of every strand to n points.
 Strands resample(const Strands& in, size_t n = 100);
 // One polyline of m >= 2 points p [m*3] resampled by arc length to n >= 2 points q [n*3] (root and tip exact).
 // false (q untouched) when its length is zero or not finite.
@@ -54,7 +58,10 @@ struct StrandStats {
 StrandStats strand_stats(const Strands& s);
 
 // PERM_REFERENCE §7.2. Both strand sets must have the same uniform point count (>= 3 for curvature).
+//
+// Python perm.position_error: Mean point distance (PERM_REFERENCE §7.2).
 double position_error(const Strands& a, const Strands& b);
+// Mean |kappa_a - kappa_b| over interior triples (§7.2).
 double curvature_error(const Strands& a, const Strands& b);
 
 // Inverse circumradius of the triple (p0, p1, p2) as §7.2 defines it (a = p0 - p2, b = p1 - p2):
@@ -106,7 +113,12 @@ struct GeoLoss {
   double total() const { return pos + rot + cur; }  // §7.1's three terms
   double total(const GeoWeights& w) const { return w.pos * pos + w.rot * rot + w.cur * cur + w.spec * spec; }
 };
+// L_geo (§7.1) as a dict pos/rot/cur/total plus grad (P, 3) w.r.t. pred.
 GeoLoss geo_loss(const Strands& pred, const Strands& target, float* grad_pred = nullptr,
                  const GeoWeights& weights = {});
+
+
+// Bound in Python only (native/python/src), documented here:
+// Python perm.strand_lengths: Polyline length of every strand, float32 (C,).
 
 }  // namespace perm

@@ -79,6 +79,9 @@ struct HeadRegistration {
   std::string describe() const;
 };
 
+// A user's head mesh with our template head registered onto it (any frame, units and topology): roots on its scalp,
+// where they sit on our head, and strands carried from our head onto it. Points are float32 (N, 3) in the mesh's own
+// frame and units.
 class UserHead {
  public:
   UserHead();
@@ -89,35 +92,59 @@ class UserHead {
 
   // Registers the template onto `mesh` (any frame, units, topology). std::invalid_argument names what is wrong
   // with a mesh that cannot be a head (too few faces, non-finite, flat, no scalp found).
+  //
+  // Python UserHead.fit: Register our head (template) onto a mesh: vertices float32 (V, 3), faces int (F, 3); units
+  // auto|m|cm|mm, up auto|z|y; skin_faces (F,) limits it to the faces that may be skin (a vertex group); facing (3,):
+  // where the face looks, preferred among orientations that fit nearly as well; progress(stage, done) may return False
+  // to cancel. ValueError names what is wrong with a mesh that cannot be a head.
   static UserHead fit(const Mesh& mesh, const Head& templ, const HeadFitOptions& options = {});
   // A head directory as save() writes it: mesh.obj (the user's mesh as given) and registration.safetensors.
+  //
+  // Python UserHead.load: A user-head directory written by save().
   static UserHead load(const std::string& dir, const Head& templ);
+  // Write mesh.obj (the mesh as given) and registration.safetensors into dir.
   void save(const std::string& dir) const;
   // Whether dir holds a user head (registration.safetensors) rather than our own head.
   static bool is_user_head_dir(const std::string& dir);
 
   const Mesh& mesh() const { return mesh_; }
+  // Python UserHead.scalp_faces: uint8 (F,): 1 on the faces hair grows from
   const std::vector<uint8_t>& scalp_faces() const { return scalp_; }  // #F: 1 = scalp
   // Where hair grows, as the user paints it (a "Scalp" vertex group) instead of the transferred scalp: #F, non-zero
   // = scalp; at least one face.
+  //
+  // Python UserHead.set_scalp_faces: Where hair grows, as painted (F,), instead of the transferred scalp.
   void set_scalp_faces(const std::vector<uint8_t>& scalp);
   size_t num_scalp_faces() const;
+  // Python UserHead.scalp_area: in the mesh's units squared
   double scalp_area() const;  // user units squared
+  // dict: units, up, body, scale, rotation (9), translation (3), residual_median, residual_p95, text
   const HeadRegistration& registration() const { return reg_; }
   const MeshBVH& bvh() const;       // of the user's mesh, user frame
   const SdfGrid& sdf_grid() const;  // of the user's mesh, built on first use (thread-safe)
 
   // Roots over the user's scalp, uniform by area, deterministic in seed; normals interpolated. User frame.
+  //
+  // Python UserHead.sample_roots: UserRootSample(positions (N, 3), normals (N, 3)) on the user's scalp (a named
+  // tuple).
   RootSet sample_roots(size_t count, uint64_t seed = 0) const;
   // The template-frame points of roots on the user's mesh #n*3: the same face and barycentrics on the template.
+  //
+  // Python UserHead.template_roots: Where roots on the user's mesh sit on our head (template frame, metres).
   std::vector<float> template_roots(const float* roots, size_t n) const;
   // Template strands, #strands*points*3 grown at template_roots(roots), in place to the user's frame: every point
   // through to_user_frame, each strand shifted so its root is exactly roots[i], then pushed out of the user's head
   // (follow the leader: a point inside is moved out along the distance gradient, the next segment keeps its length).
+  //
+  // Python UserHead.carry_strands: In place: template strands (N, P, 3) grown at template_roots(roots) to the user's
+  // frame, their roots exactly at roots, pushed out of the user's head.
   void carry_strands(float* pts, size_t strands, size_t points, const float* roots) const;
   // The other way, for grooms made on the user's head: strands #strands*points*3 (user frame) in place to the
   // template frame, through the similarity's inverse and the field's (fixed-point iterations), each root exactly at
   // template_roots() of its root.
+  //
+  // Python UserHead.pull_strands: In place: strands (N, P, 3) grown on the user's head to our head's frame (roots at
+  // template_roots).
   void pull_strands(float* pts, size_t strands, size_t points) const;
 
  private:
@@ -130,6 +157,11 @@ class UserHead {
   std::shared_ptr<Cache> cache_;  // BVHs and the SDF grid (rebuilt from the above)
   void finish(const Head& templ);  // the deformed template, the BVHs, the SDF handle, the scalp index
   void index_scalp();
+  // Bound in Python only (native/python/src), documented here:
+  // Python UserHead.closest_point: On the user's mesh (its frame): (N,3) -> ClosestPoints(points (N,3), distances
+  // (N,), faces (N,) int32; scalp_faces[face] says whether it is scalp), a named tuple.
+  // Python UserHead.to_user_frame: Template-frame points (N, 3) to the mesh's frame (the similarity and the field).
+
 };
 
 }  // namespace perm

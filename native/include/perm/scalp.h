@@ -33,18 +33,30 @@ struct ScalpBounds {
 };
 
 // §5.2: xyz #N*3 (our frame) -> uvw #N*3 (u, v in [0,1], w metres). centroid: 3 floats.
+//
+// Python perm.cartesian_to_spherical: PERM_REFERENCE §5.2 in our frame: points (N,3) float32 metres -> (u, v, w)
+// (N,3); u, v in [0,1], w metres.
 void cartesian_to_spherical(const float* xyz, size_t n, const float centroid[3], float* uvw);
 // §5.3, exact inverse of the above: uvw #N*3 -> xyz #N*3.
+//
+// Python perm.spherical_to_cartesian: §5.3 exact inverse: (u, v, w) (N,3) -> points (N,3) metres.
 void spherical_to_cartesian(const float* uvw, size_t n, const float centroid[3], float* xyz);
 // Unit direction (our frame) of spherical (u, v), §5.3: a = cot(pi u), b = cot(pi v), h = 2/(a^2+b^2+1),
 // p_o = (h a, h - 1, h b). u, v must lie in (0, 1).
 void spherical_direction(float u, float v, float dir[3]);
 
 // uv #N*2 -> uv_hat #N*2 (clamped to [0,1]) and back (also clamped to [0,1], as the official code does).
+//
+// Python perm.rescale_uv: Spherical uv (N,2) -> normalised scalp uv (N,2), clamped to [0,1]; bounds = [u_min, u_max,
+// v_min, v_max].
 void rescale_uv(const float* uv, size_t n, const ScalpBounds& b, float* uv_hat);
+// Inverse of rescale_uv (also clamped to [0,1]).
 void unrescale_uv(const float* uv_hat, size_t n, const ScalpBounds& b, float* uv);
 // Texel conventions of an R-texel-wide axis (R >= 2): centre of texel j, and the nearest texel of x in [0,1].
+//
+// Python perm.texel_to_uv: Centre of texel j: j / (size-1).
 inline float texel_to_uv(int j, int r) { return float(j) / float(r - 1); }
+// Nearest texel of normalised coordinate x in [0,1] on a size-wide axis: round(x (size-1)).
 int uv_to_texel(float x, int r);
 
 // The hairline of our generated head: true if surface point p (our frame, metres) lies in the hair-bearing
@@ -83,14 +95,21 @@ class SdfGridOnDemand {
   mutable SdfGrid grid_;
 };
 
+// Our generated head (metres, +Z up, face toward -Y, origin between the tragions) with its scalp.
 class Head {
  public:
   // Generates the head mesh (perm/head.h), marks the scalp faces, computes centroid and scalp bounds.
+  //
+  // Python Head.generate: Generate the head (deterministic).
   static Head generate(const HeadParams& params = {});
   // Loads dir/head.obj and dir/head.json (as written by save()). Errors name the file and the field.
+  //
+  // Python Head.load: Load head.obj + head.json from a directory written by `perm head` (assets/head).
   static Head load(const std::string& dir);
   // Writes head.obj, scalp.obj, scalp_mask.png, head.json and roots_10k.txt (perm::write_roots) into dir
   // (must exist).
+  //
+  // Python Head.save: Write head.obj, scalp.obj, scalp_mask.png, head.json, roots_10k.txt into an existing directory.
   void save(const std::string& dir) const;
 
   // Whole head, watertight; faces [0, num_scalp_faces()) are the scalp. uvs = rescaled spherical uv
@@ -100,8 +119,11 @@ class Head {
   bool is_scalp_face(int32_t f) const { return f >= 0 && size_t(f) < num_scalp_faces_; }
   // Scalp submesh with its own compact vertices and the rescaled scalp uvs (in (0,1), non-overlapping).
   Mesh scalp_mesh() const;
+  // centre of the spherical map, metres
   const float* centroid() const { return centroid_; }
+  // [u_min, u_max, v_min, v_max]
   const ScalpBounds& scalp_bounds() const { return bounds_; }
+  // Python Head.vertex_normals: (V,3) unit
   const std::vector<float>& vertex_normals() const { return normals_; }  // #V*3 unit, area weighted
   const MeshBVH& bvh() const { return *bvh_; }
   // Signed-distance grid over the head's bounding box + 2 cm, 4 mm cells (trilinear error < 1 mm within
@@ -109,7 +131,9 @@ class Head {
   const SdfGrid& sdf_grid() const { return sdf_->grid(); }
   // The same grid as a handle that outlives this Head object and builds nothing until used.
   std::shared_ptr<const SdfGridOnDemand> sdf_grid_on_demand() const { return sdf_; }
+  // Python Head.scalp_area: m^2
   double scalp_area() const;  // m^2
+  // Anthropometric measurements in metres (areas m^2, volume m^3).
   HeadMeasurements measure() const;
 
   // §5.3 two-component path: spherical uv #N*2 (not rescaled) -> first hit of the ray from the centroid,
@@ -120,15 +144,34 @@ class Head {
   // Roots over the scalp faces: count in [1, 1e6]. Uniform by area, or Poisson-disk (blue noise, minimum
   // spacing returned in *spacing, metres). mask (optional, 1 channel, any size): keep only roots whose
   // rescaled uv falls on a texel > 127. Deterministic for a given seed. Normals: interpolated vertex normals.
+  //
+  // Python Head.sample_roots: Roots on the scalp: RootSample(positions (N,3) metres, normals (N,3) unit, spacing:
+  // minimum spacing in metres (Poisson) or 0); a named tuple, so `pos, normals, _ = head.sample_roots(n)` works too.
   RootSet sample_roots(size_t count, uint64_t seed = 0, bool poisson = false, const Image* mask = nullptr,
                        float* spacing = nullptr) const;
 
   // size x size grey image (0/255): white where the texel's uv maps (ray cast) onto the scalp; made exactly
   // left/right symmetric by OR-ing with its mirror (column j <-> size-1-j). size in [2, 4096].
+  //
+  // Python Head.scalp_mask: (size, size) uint8 0/255; rows = v_hat, columns = u_hat.
   Image scalp_mask(int size = 256) const;
 
 
   HeadParams params;
+
+  // Bound in Python only (native/python/src), documented here:
+  // Python Head.vertices: (V,3) float32 metres
+  // Python Head.faces: (F,3) int32, counter-clockwise from outside; rows [0, num_scalp_faces) are the scalp
+  // Python Head.cartesian_to_spherical: (N,3) metres -> (u, v, w) (N,3) around this head's centroid.
+  // Python Head.spherical_to_cartesian: (N,3) uvw -> exact points; (N,2) uv -> first hit of the ray from the
+  // centroid. Returns (points (N,3), hit (N,) bool); misses are NaN rows with hit False.
+  // Python Head.raycast: Closest hits: origins, dirs (N,3) -> (t (N,) float32 in units of |dir|, inf = miss; face
+  // (N,) int32, -1 = miss).
+  // Python Head.closest_point: (N,3) -> (closest points (N,3), distances (N,), faces (N,) int32).
+  // Python Head.signed_distance: (N,3) metres -> (N,) signed distance (negative inside). exact=False uses the 4 mm
+  // SDF grid (trilinear).
+  // Python Head.sdf_gradient: SdfSample(distances (N,) grid signed distance, gradients (N,3) its trilinear
+  // gradient).
 
  private:
   Mesh mesh_;

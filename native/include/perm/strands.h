@@ -13,8 +13,15 @@
 
 namespace perm {
 
+// Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C+1,); strand i is
+// ``points[offsets[i]:offsets[i+1]]``. ``points`` and ``offsets`` are zero-copy views into this object (they keep it
+// alive); ``points`` is writable, ``offsets`` read-only (the native code trusts them). Units and frame are the
+// producer's (ours: metres, +Z up, face -Y).
 struct Strands {
+  // Python Strands.points: float32 (P, 3) view of the positions (no copy).
   std::vector<float> points;        // #P*3 positions
+  // Python Strands.offsets: int32 (C+1,) read-only view of the strand offsets (no copy): make new Strands to change
+  // the topology.
   std::vector<int32_t> offsets{0};  // #C+1, offsets[0] == 0, non-decreasing, back() == #P
 
   size_t num_strands() const { return offsets.empty() ? 0 : offsets.size() - 1; }
@@ -25,6 +32,8 @@ struct Strands {
 
   // Every strand has exactly n points (the common case after resampling); n = 0 if there are no strands
   // or the counts differ.
+  //
+  // Python Strands.uniform_size: Points per strand if all strands have the same count, else 0.
   size_t uniform_size() const;
 
   // Append one strand of n points (xyz interleaved).
@@ -37,6 +46,11 @@ struct Strands {
   void validate(const std::string& what = "strands") const;
 
   bool operator==(const Strands& o) const { return points == o.points && offsets == o.offsets; }
+  // Bound in Python only (native/python/src), documented here:
+  // Python Strands.init: Copy from points (P, 3) and offsets (C+1,); validated.
+  // Python Strands.from_array: Strands of equal length from an array (C, N, 3).
+  // Python Strands.as_array: float32 (C, N, 3) view (no copy); needs a uniform point count.
+
 };
 
 }  // namespace perm

@@ -20,11 +20,20 @@ struct SystemInfo {
   long long omp_spin_count = -1;        // omp_spin_count(): 0 = passive waits, -1 = unknown
 };
 
+// This build and the CPU: {'kernel_isa': the kernel set in use ('x86-64-v4' AVX-512, 'x86-64-v3' AVX2+FMA, 'x86-64-v2'
+// SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or 'native' (-march=native:
+// runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', 'max_threads', 'usable_cpus' (the
+// affinity mask capped by a cgroup CPU quota), 'omp_spin_count' (libgomp's spins before an idle thread sleeps: 0 =
+// passive waits, -1 = unknown), 'text': all of it as `perm info --system` prints it}.
 SystemInfo system_info();
 
 // Use the kernel set named (one of SystemInfo::kernel_isas) from now on, for comparisons and benchmarks;
 // throws std::invalid_argument naming the sets this CPU can run. Not thread-safe: call it between
 // computations. The environment variable PERM_ISA does the same at start-up.
+//
+// Python perm.set_kernel_isa: Use the kernel set named (one of system_info()['kernel_isas']) from now on; ValueError
+// names the sets this CPU can run. For comparisons and benchmarks; the environment variable PERM_ISA does it at
+// start-up.
 void set_kernel_isa(const std::string& isa);
 
 // ---- OpenMP in our processes (cpu/omp_env.cpp) ----
@@ -48,5 +57,9 @@ void exec_with_omp_defaults(char** argv);
 
 // One line per field, as `perm info --system` prints it.
 std::string describe_system(const SystemInfo& info);
+
+
+// Bound in Python only (native/python/src), documented here:
+// Python perm.write_text_atomic: write_file_atomic for a str (written as UTF-8).
 
 }  // namespace perm

@@ -38,8 +38,11 @@ TexelRoots texel_roots(const Head& head, int resolution);
 // Geometry texture files (safetensors): `texture` F32 [C, H, W], `mask` U8 [1, H, W], and
 // __metadata__ {"format": "perm-texture", "version": "1", ...extra}. Reading validates names, dtypes,
 // shapes and mask values (0/1) and names the file in every error. Writing is atomic.
+//
+// Python perm.write_texture: Write a geometry texture file (safetensors).
 void write_texture(const std::string& path, const GeometryTexture& texture,
                    const std::map<std::string, std::string>& metadata = {});
+// Read a geometry texture file: (coeffs (C, H, W), mask (H, W), metadata dict).
 GeometryTexture read_texture(const std::string& path, std::map<std::string, std::string>* metadata = nullptr);
 
 // Nearest texel (row, col) of every root for a texture of `resolution` (§5.6): roots #N*3 (our frame) ->

@@ -118,7 +118,6 @@ class Model:
 
     # ---- latents ----
     def map(self, z) -> np.ndarray:
-        """z (n, z_dim) -> w (n, w_dim) through the mapping network."""
         return self._m.map(np.ascontiguousarray(z, np.float32))
 
     def theta_avg(self) -> np.ndarray:
@@ -131,105 +130,63 @@ class Model:
         return self._m.sample_theta(int(seed), float(truncation))
 
     def sample_beta(self, seed: int, theta=None) -> np.ndarray:
-        """β in W+ by seed. With theta and a β rejection rule (beta_rejection()), the seed's draw is redrawn
-        (same stream) while it spoils theta's haircut; without either, β depends on the seed alone."""
         if theta is None:
             return self._m.sample_beta(int(seed))
         return self._m.sample_beta(int(seed), np.ascontiguousarray(theta, np.float32))
 
     def beta_rejection(self):
-        """None (every draw kept, as published), or the model's rule for β draws that spoil a haircut:
-        {'max_share', 'margin', 'min_length', 'max_tries', 'max_curvature', 'kink_min_reach'}.
-        sample_beta(seed, theta) redraws while more than max_share of the hair strands of M(theta, beta) at the guide roots are shorter than min_length
-        (m), reach deeper than margin (m) inside the head, jump (a segment > 5x the strand's mean and 2 mm) or,
-        when max_curvature > 0, are kinked (mean curvature above it, 1/m, on a strand whose tip is at least
-        kink_min_reach m from its root); after max_tries draws it keeps the least spoilt one."""
         return self._m.beta_rejection()
 
     def set_beta_rejection(self, max_share, margin: float = 0.002, min_length: float = 0.01, max_tries: int = 8,
                            max_curvature: float = 0.0, kink_min_reach: float = 0.0):
-        """Set the rule of beta_rejection() (in memory; save() keeps it); max_share=None removes it."""
         self._m.set_beta_rejection(None if max_share is None else float(max_share), float(margin), float(min_length),
                                    int(max_tries), float(max_curvature), float(kink_min_reach))
 
     def hair_artefact_share(self, theta, beta, margin: float = 0.002, min_length: float = 0.01,
                             max_curvature: float = 0.0, kink_min_reach: float = 0.0) -> float:
-        """Share of the hair strands of M(theta, beta) at the guide roots that beta_rejection() counts as spoilt."""
         return self._m.hair_artefact_share(np.ascontiguousarray(theta, np.float32),
                                            np.ascontiguousarray(beta, np.float32), float(margin), float(min_length),
                                            float(max_curvature), float(kink_min_reach))
 
     def last_beta_draws(self) -> int:
-        """Draws the last sample_beta made (1 without a rejection rule)."""
         return self._m.last_beta_draws()
 
     def beta_prior(self):
-        """None (β ~ N(0, I), as published), or (mean (w_dim,), axes (k, w_dim)) of the model's β prior: a
-        Gaussian fitted to the encoder's aggregate posterior after training; sample_beta draws
-        mean + z[:k] @ axes. Rows of axes are principal directions scaled by their standard deviation.
-        A mixture prior (perm model fit-beta-prior --components K) gives (means (K, w_dim), axes (K, k, w_dim));
-        sample_beta picks Gaussian c with probability beta_prior_weights()[c]."""
         return self._m.beta_prior()
 
     def set_beta_prior(self, mean, axes=None, weights=None):
-        """Replace the β prior (in memory; save() keeps it): mean (w_dim,) and axes (k, w_dim), or a mixture of
-        K Gaussians: means (K, w_dim), axes (K, k, w_dim), weights (K,) (> 0, normalised). mean=None removes it."""
         self._m.set_beta_prior(mean, axes, weights)
 
     def beta_prior_weights(self):
-        """None without a β prior, else the weights (K,) of its Gaussians (array([1.]) for one Gaussian)."""
         return self._m.beta_prior_weights()
 
     def theta_prior(self):
-        """None (θ through the mapping network, as published), or (mean, axes) of the model's θ prior: a
-        Gaussian fitted to inversions of training styles' guides (perm model fit-theta-prior); sample_theta
-        draws mean + truncation * z[:k] @ axes. In W: mean (w_dim,), axes (k, w_dim); in W+: mean
-        (theta_ws, w_dim), axes (k, theta_ws, w_dim); in Z (theta_prior_space() 'z'): mean (z_dim,), axes
-        (k, z_dim), θ = mapping(mean + z[:k] @ axes), truncated as published. Rows of axes are principal directions scaled by their
-        standard deviation, largest first."""
         return self._m.theta_prior()
 
     def theta_prior_space(self):
-        """None without a θ prior, else 'w', 'w+' or 'z' (a Gaussian of z fed through the mapping network)."""
         return self._m.theta_prior_space()
 
     def set_theta_prior(self, mean, axes=None, space="w", centres=None, bandwidth: float = 1.0):
-        """Replace the θ prior (in memory; save() keeps it); mean=None removes it. Shapes as theta_prior();
-        space 'w' (W or W+ by the mean's shape) or 'z'. centres (K,) + mean.shape with bandwidth h > 0 make it
-        a kernel prior (theta_prior_centres())."""
         self._m.set_theta_prior(mean, axes, space, centres, float(bandwidth))
 
     def theta_prior_centres(self):
-        """None (one Gaussian or no θ prior), or (centres (K,) + mean.shape, bandwidth h) of a kernel θ prior
-        (perm model fit-theta-prior --bandwidth): sample_theta picks a centre uniformly, then draws
-        mean + truncation * (centre - mean + h * z[:k] @ axes) (in Z: mapping(centre + h * z[:k] @ axes))."""
         return self._m.theta_prior_centres()
 
     def theta_rejection(self):
-        """None (every draw kept, as published), or the model's rule for θ draws whose guides enter the head:
-        {'max_share', 'margin', 'max_tries', 'centre_tries', 'shrink'}. sample_theta redraws (same stream, so a
-        seed still names one θ) while more than max_share of the hair guides have a point deeper than margin (m)
-        inside the head; after max_tries draws it keeps the least penetrating one. With a kernel θ prior,
-        centre_tries draws in all stay around one centre, the bandwidth times shrink**j on the j-th redraw there,
-        before a new centre is picked (1: a new centre every redraw)."""
         return self._m.theta_rejection()
 
     def set_theta_rejection(self, max_share, margin: float = 0.002, max_tries: int = 32, centre_tries: int = 1,
                             shrink: float = 1.0):
-        """Set the rule of theta_rejection() (in memory; save() keeps it); max_share=None removes it."""
         self._m.set_theta_rejection(None if max_share is None else float(max_share), float(margin), int(max_tries),
                                     int(centre_tries), float(shrink))
 
     def guide_penetration_share(self, theta, margin: float = 0.002) -> float:
-        """Share of θ's hair guides (mask >= 0.5) with a point deeper than margin (m) inside the model's head."""
         return self._m.guide_penetration_share(np.ascontiguousarray(theta, np.float32), float(margin))
 
     def last_theta_draws(self) -> int:
-        """Draws the last sample_theta made (1 without a rejection rule)."""
         return self._m.last_theta_draws()
 
     def sample(self, seed: int, truncation: float = 1.0, shared_draw: bool = False):
-        """(theta, beta) in W+; shared_draw=True is the official behaviour (one draw for both)."""
         return self._m.sample(int(seed), float(truncation), bool(shared_draw))
 
     def encode_beta(self, residual, mask) -> np.ndarray:
@@ -238,11 +195,6 @@ class Model:
     # ---- M ----
     def generate(self, theta, beta, roots, filter: bool = True, min_length: float = 0.01,
                  mask_threshold: float = 0.5):
-        """M(theta, beta, roots) -> PermOutput (strands, kept, guide_strands, texture, mask, report, timings).
-
-        The output's strands belong to it (moved out of the model, no copy): later calls never change them, and
-        their buffer is reused by a later call only once the output and every view of its arrays are gone.
-        timings (ms): the stages this call ran, "output" and "total" (the whole native call)."""
         out = self._m.generate(theta, beta, np.ascontiguousarray(roots, np.float32), bool(filter),
                                float(min_length), float(mask_threshold))
         self._timings = dict(out.timings)
@@ -250,7 +202,8 @@ class Model:
 
     def generate_points(self, theta, beta, roots, points: int, out=None, filter: bool = True,
                         min_length: float = 0.01, mask_threshold: float = 0.5, coeffs: int = 64):
-        """The narrow call (what the add-on uses): (points float32 (N, points, 3), report, timings) with one strand
+        """The narrow call (what the add-on uses): (points float32 (N, points, 3), report dict; the timings go to
+        last_timings()) with one strand
         per root in root order, dropped strands collapsed onto their roots, kept strands resampled to `points`
         and smoothed to their first `coeffs` coefficients. Without out: a new array of the caller's own (over a
         buffer the model reuses once the array is dropped, so repeated calls fault no fresh pages). out: a
@@ -263,11 +216,9 @@ class Model:
         return pts, dict(report)
 
     def guide_strands(self):
-        """perm.Strands (a copy): the guide strands of the last generate / generate_points call's theta."""
         return self._m.guide_strands()
 
     def release_buffers(self) -> None:
-        """Free the output buffers the model keeps for reuse (at most two of each kind)."""
         self._m.release_buffers()
 
     def generate_points_on(self, head, theta, beta, roots, points: int, **options):
@@ -281,9 +232,6 @@ class Model:
 
     @property
     def grad_enabled(self) -> bool:
-        """Whether generate keeps what backward needs (default False: inference keeps no activations and holds no
-        gradient storage; backward then reruns the cached stages first, the same result, slower). Set True for a
-        loop of generate + backward."""
         return self._m.grad_enabled
 
     @grad_enabled.setter
@@ -291,12 +239,10 @@ class Model:
         self._m.grad_enabled = bool(on)
 
     def backward(self, grad_points, grad_texture=None):
-        """(dL/dtheta, dL/dbeta) in W+ from dL/d points (K, 100, 3) of the last generate's kept strands."""
         return self._m.backward(np.ascontiguousarray(grad_points, np.float32),
                                 None if grad_texture is None else np.ascontiguousarray(grad_texture, np.float32))
 
     def fit3d(self, target, progress=None, **options):
-        """Fit theta, beta (W+) to target strands (100 points each, rooted on the head). See perm._perm.PermModel.fit3d for the options."""
         return self._m.fit3d(target, progress=progress, **options)
 
     def fit_image(self, roots, camera, image=None, mask=None, progress=None, cancel=None, **options) -> dict:
@@ -341,3 +287,27 @@ class Model:
 
     def __repr__(self) -> str:
         return f"perm.Model({self.name!r}, theta W+ {self.theta_ws}x{self.w_dim}, beta W+ {self.beta_ws}x{self.w_dim})"
+
+
+def _native_doc(name: str) -> str:
+    """The docstring of PermModel.<name> without pybind11's signature line: its text is the doc comment of the
+    C++ header (native/include/perm/model/perm.h, through src/docstrings.inl), written once there."""
+    doc = getattr(_perm.PermModel, name).__doc__ or ""
+    if doc.startswith(name + "("):  # "name(self: ..., ...) -> ...\n\n<text>"
+        doc = doc.split("\n\n", 1)[1] if "\n\n" in doc else ""
+    return doc.strip()
+
+
+# Model's methods that only pass their arguments on (as float32 arrays) show the native method's docstring.
+for _name in ("map", "sample_beta", "beta_rejection", "set_beta_rejection", "hair_artefact_share", "last_beta_draws",
+              "beta_prior", "set_beta_prior", "beta_prior_weights", "theta_prior", "theta_prior_space",
+              "set_theta_prior", "theta_prior_centres", "theta_rejection", "set_theta_rejection",
+              "guide_penetration_share", "last_theta_draws", "sample", "guide_strands", "release_buffers",
+              "grad_enabled", "backward", "fit3d", "generate", "theta_avg", "beta_avg", "sample_theta",
+              "encode_beta", "parameter_counts", "save"):
+    _attr = Model.__dict__[_name]
+    if isinstance(_attr, property):
+        setattr(Model, _name, property(_attr.fget, _attr.fset, _attr.fdel, _native_doc(_name)))
+    else:
+        _attr.__doc__ = _native_doc(_name)
+del _name, _attr

@@ -116,16 +116,10 @@ void bind_codec(pyb::module_& m) {
         return out;
       },
       pyb::arg("relative"),
-      "Orthonormal rfft (n=99) of root-relative points (C, 99, 3) float32 -> features (C, 50, 6) float32\n"
-      "(columns Re x,y,z | Im x,y,z), PERM_REFERENCE §2.2.");
+      PERM_DOC(perm, strand_features));
 
-  pyb::class_<StrandCodec>(m, "StrandCodec", R"doc(
-The freq-PCA strand codec of Perm (PERM_REFERENCE §2): strands of 100 points (root first) <-> K <= 64
-coefficients. mean_shape (1, 50, 6) and blend_shapes (K, 50, 6) float32 live in the orthonormal rfft
-domain of the 99 root-relative points; coefficients 0..9 are the guide part, 10..63 the residual.
-Coefficients and positions share the strands' unit (ours: metres, Blender frame).
-)doc")
-      .def(pyb::init<>(), "An empty codec (fit or load one).")
+  pyb::class_<StrandCodec>(m, "StrandCodec", PERM_DOC(perm, StrandCodec))
+      .def(pyb::init<>(), PERM_DOC(StrandCodec, empty))
       .def(pyb::init([](pyb::handle mean, pyb::handle blend, pyb::object ratio, std::string frame, std::string units) {
              auto mean_a = FloatArray::ensure(mean);
              auto b = FloatArray::ensure(blend);
@@ -147,8 +141,7 @@ Coefficients and positions share the strands' unit (ours: metres, Blender frame)
            }),
            pyb::arg("mean_shape"), pyb::arg("blend_shapes"), pyb::arg("variance_ratio") = pyb::none(),
            pyb::arg("frame") = "blender", pyb::arg("units") = "m",
-           "A codec from its arrays: mean_shape (1, 50, 6), blend_shapes (K, 50, 6) with orthonormal rows\n"
-           "(checked to 1e-4), variance_ratio (K,) or None.")
+           PERM_DOC(StrandCodec, StrandCodec))
       .def_static(
           "fit",
           [](pyb::object data, int num_coeffs, bool resample_strands, std::string frame, std::string units) {
@@ -172,22 +165,20 @@ Coefficients and positions share the strands' unit (ours: metres, Blender frame)
           },
           pyb::arg("strands"), pyb::arg("num_coeffs") = kMaxCoeffs, pyb::arg("resample") = false,
           pyb::arg("frame") = "blender", pyb::arg("units") = "m",
-          "Fit the PCA basis (streaming, float64 moments) to perm.Strands / arrays (C, 100, 3), or an iterable\n"
-          "of them (each batch is added and released). resample=True sanitizes and resamples each batch to\n"
-          "100 points first; otherwise strands must already have 100 points. Deterministic.")
+          PERM_DOC(StrandCodec, fit))
       .def_property_readonly("num_coeffs", &StrandCodec::num_coeffs)
       .def_property_readonly("frame", [](const StrandCodec& c) { return c.info().frame; })
       .def_property_readonly("units", [](const StrandCodec& c) { return c.info().units; })
       .def_property_readonly("num_strands_fitted", [](const StrandCodec& c) { return c.info().num_strands_fitted; })
       .def_property_readonly(
           "mean_shape", [](const StrandCodec& c) { return copy_shaped(c.mean_shape(), {1, kFreqBins, kFeatureCols}); },
-          "float32 (1, 50, 6) copy of the mean feature.")
+          PERM_DOC(StrandCodec, mean_shape))
       .def_property_readonly(
           "blend_shapes",
           [](const StrandCodec& c) {
             return copy_shaped(c.blend_shapes(), {pyb::ssize_t(c.num_coeffs()), kFreqBins, kFeatureCols});
           },
-          "float32 (K, 50, 6) copy of the orthonormal basis.")
+          PERM_DOC(StrandCodec, blend_shapes))
       .def_property_readonly(
           "variance_ratio",
           [](const StrandCodec& c) {
@@ -195,21 +186,21 @@ Coefficients and positions share the strands' unit (ours: metres, Blender frame)
             std::copy(c.variance_ratio().begin(), c.variance_ratio().end(), a.mutable_data());
             return a;
           },
-          "float64 (K,) explained variance / total variance of each component.")
+          PERM_DOC(StrandCodec, variance_ratio))
       .def_property_readonly(
           "decode_basis",
           [](const StrandCodec& c) {
             RowMatrixXf d = c.decode_basis();
             return matrix_to_numpy(std::move(d), {pyb::ssize_t(c.num_coeffs()), kFreqLength, 3});
           },
-          "float32 (K, 99, 3): irfft of each blend shape (decode = decode_offset + c @ decode_basis).")
+          PERM_DOC(StrandCodec, decode_basis))
       .def_property_readonly(
           "decode_offset",
           [](const StrandCodec& c) {
             RowMatrixXf d = c.decode_offset().transpose();
             return matrix_to_numpy(std::move(d), {kFreqLength, 3});
           },
-          "float32 (99, 3): irfft of the mean shape.")
+          PERM_DOC(StrandCodec, decode_offset))
       .def(
           "encode",
           [](const StrandCodec& c, pyb::handle strands) {
@@ -223,7 +214,7 @@ Coefficients and positions share the strands' unit (ours: metres, Blender frame)
             return matrix_to_numpy(std::move(out), {C, K});
           },
           pyb::arg("strands"),
-          "Coefficients (C, K) float32 of perm.Strands / an array (C, 100, 3); every strand needs 100 points.")
+          PERM_DOC(StrandCodec, encode))
       .def(
           "decode",
           [](const StrandCodec& c, pyb::handle coeffs, pyb::handle roots) {
@@ -233,8 +224,7 @@ Coefficients and positions share the strands' unit (ours: metres, Blender frame)
             return c.decode(as_matrix(ca), as_matrix(ra));
           },
           pyb::arg("coeffs"), pyb::arg("roots"),
-          "perm.Strands of 100 points from coefficients (C, k) float32 (k <= K; missing ones are zero) and\n"
-          "roots (C, 3) (world positions, the strands' unit).")
+          PERM_DOC(StrandCodec, decode))
       .def(
           "decode_relative",
           [](const StrandCodec& c, pyb::handle coeffs) {
@@ -247,13 +237,13 @@ Coefficients and positions share the strands' unit (ours: metres, Blender frame)
             }
             return to_numpy(std::move(out), {C, kStrandSamples, 3});
           },
-          pyb::arg("coeffs"), "Root-relative strands (C, 100, 3) float32 (point 0 = 0) from coefficients (C, k).")
+          pyb::arg("coeffs"), PERM_DOC(StrandCodec, decode_relative))
       .def("truncate", &StrandCodec::truncate, pyb::arg("k"),
-           "A codec with the first k blend shapes (hair smoothing: coefficients >= k dropped).")
+           PERM_DOC(StrandCodec, truncate))
       .def("save", &StrandCodec::save, pyb::arg("path"), pyb::call_guard<pyb::gil_scoped_release>(),
-           "Write as safetensors (atomically).")
+           PERM_DOC(StrandCodec, save))
       .def_static("load", &StrandCodec::load, pyb::arg("path"), pyb::call_guard<pyb::gil_scoped_release>(),
-                  "Read a codec safetensors file; names, dtypes, shapes and orthonormality are checked.")
+                  PERM_DOC(StrandCodec, load))
       .def("__repr__", [](const StrandCodec& c) {
         return "<perm.StrandCodec K=" + std::to_string(c.num_coeffs()) + " frame=" + c.info().frame +
                " units=" + c.info().units + " fitted on " + std::to_string(c.info().num_strands_fitted) +
@@ -280,8 +270,7 @@ Coefficients and positions share the strands' unit (ours: metres, Blender frame)
         return pyb::make_tuple(tensors, meta);
       },
       pyb::arg("path"),
-      "Read a safetensors file -> (dict name -> numpy array, metadata dict str -> str). BF16 tensors come back\n"
-      "as their raw uint16 bits. Every defect raises ValueError naming the file and tensor.");
+      PERM_DOC(perm, read_safetensors));
 
   m.def(
       "write_safetensors",
@@ -313,8 +302,7 @@ Coefficients and positions share the strands' unit (ours: metres, Blender frame)
         write_safetensors(path, f);
       },
       pyb::arg("path"), pyb::arg("tensors"), pyb::arg("metadata") = pyb::none(),
-      "Write a dict name -> numpy array (bool, u/int 8-64, float16/32/64) and an optional metadata dict\n"
-      "str -> str as safetensors, atomically (temporary file + rename).");
+      PERM_DOC(perm, write_safetensors));
 }
 
 }  // namespace perm::py

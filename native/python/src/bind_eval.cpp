@@ -35,10 +35,7 @@ void bind_eval(pyb::module_& m) {
       pyb::arg("model_path"), pyb::arg("held_out") = 32, pyb::arg("samples") = 64, pyb::arg("roots") = 2000,
       pyb::arg("codec_strands") = 2000, pyb::arg("psis") = std::vector<float>{1.f, 0.7f}, pyb::arg("k") = 3,
       pyb::arg("seed") = 0, pyb::arg("timing_roots") = 10000, pyb::arg("timing_runs") = 5, pyb::arg("head_dir") = "",
-      "Evaluate a Perm model file on held-out groom styles (as `perm eval`): codec, F, VAE, precision/recall and\n"
-      "artefacts of samples per psi, beta-swap disentanglement, full-M time. Returns the JSON report as a dict\n"
-      "(SI units; 'targets': {name: {value, target, at_most, pass}}) plus 'report' (the printed text).\n"
-      "ValueError on bad options or files, before any long work.");
+      PERM_DOC(perm, eval_model));
 }
 
 }  // namespace perm::py

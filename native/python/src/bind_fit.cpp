@@ -61,11 +61,7 @@ pyb::dict raster_dict(fit::RasterOutput&& r) {
 }  // namespace
 
 void bind_fit(pyb::module_& m) {
-  pyb::class_<Camera>(m, "Camera", R"doc(
-Pinhole camera (perm/fit/camera.h). Camera frame = Blender's camera object: +X right, +Y up, looking along
--Z. Pixels: origin at the top-left corner, u right, v down, pixel (i, j) centred at (j + 0.5, i + 0.5):
-u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to-camera, t (3,) metres.
-)doc")
+  pyb::class_<Camera>(m, "Camera", PERM_DOC(fit, Camera))
       .def(pyb::init<>())
       .def_static("look_at", [](pyb::handle eye, pyb::handle target, pyb::handle up, float fov_deg, int width,
                                 int height) {
@@ -73,17 +69,17 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
             return Camera::look_at(e.data(), t.data(), u.data(), fov_deg, width, height);
           }, pyb::arg("eye"), pyb::arg("target"), pyb::arg("up") = std::vector<float>{0, 0, 1},
           pyb::arg("fov_deg") = 30.0f, pyb::arg("width") = 512, pyb::arg("height") = 512,
-          "Camera at eye (m) looking at target; fov across the larger image side.")
+          PERM_DOC(Camera, look_at))
       .def_static("from_blender", [](pyb::handle location, pyb::handle rotation_euler, float lens_mm, float sensor_mm,
                                      int width, int height) {
             const auto l = vec3(location, "location"), r = vec3(rotation_euler, "rotation_euler");
             return Camera::from_blender(l.data(), r.data(), lens_mm, sensor_mm, width, height);
           }, pyb::arg("location"), pyb::arg("rotation_euler"), pyb::arg("lens_mm") = 50.0f,
           pyb::arg("sensor_mm") = 36.0f, pyb::arg("width") = 512, pyb::arg("height") = 512,
-          "Blender camera object: location (m), XYZ Euler (rad), lens / sensor width (mm, sensor fit AUTO).")
+          PERM_DOC(Camera, from_blender))
       .def_static("from_json", [](const std::string& text) { return fit::camera_from_json(text, "<json>"); },
-                  pyb::arg("text"), "Camera from JSON text (the camera file format, see docs/FIT.md).")
-      .def_static("load", &fit::read_camera, pyb::arg("path"), "Read a camera JSON file.")
+                  pyb::arg("text"), PERM_DOC(Camera, from_json))
+      .def_static("load", &fit::read_camera, pyb::arg("path"), PERM_DOC(Camera, load))
       .def("to_json", &fit::camera_to_json)
       .def("save", [](const Camera& c, const std::string& path) { fit::write_camera(path, c); }, pyb::arg("path"))
       .def_readwrite("width", &Camera::width)
@@ -98,10 +94,10 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
                       FArr a = as_float_array(r, "R");
                       if (a.size() != 9) throw pyb::value_error("R: expected a 3x3 matrix");
                       std::copy(a.data(), a.data() + 9, c.R);
-                    }, "(3, 3) world-to-camera rotation")
+                    }, PERM_DOC(Camera, R))
       .def_property("t", [](const Camera& c) { return std::vector<float>(c.t, c.t + 3); },
                     [](Camera& c, pyb::handle t) { const auto v = vec3(t, "t"); std::copy(v.begin(), v.end(), c.t); },
-                    "(3,) world-to-camera translation, m")
+                    PERM_DOC(Camera, t))
       .def_property_readonly("centre", [](const Camera& c) { float o[3]; c.centre(o); return std::vector<float>(o, o + 3); })
       .def_property_readonly("forward", [](const Camera& c) { float o[3]; c.forward(o); return std::vector<float>(o, o + 3); })
       .def("validate", &Camera::validate, pyb::arg("what") = "camera")
@@ -121,11 +117,11 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
             return pyb::make_tuple(to_numpy(std::move(uv), {pyb::ssize_t(n), 2}), to_numpy(std::move(depth), {pyb::ssize_t(n)}), valid,
                                    to_numpy(std::move(J), {pyb::ssize_t(n), 2, 3}));
           }, pyb::arg("points"), pyb::arg("jacobian") = false,
-          "points (N, 3) m -> (uv (N, 2) px, depth (N,) m, valid (N,) bool[, J (N, 2, 3) d(u,v)/dX]); NaN where not valid.")
+          PERM_DOC(Camera, project))
       .def("check_in_view", [](const Camera& c, pyb::handle lo, pyb::handle hi) {
             const auto a = vec3(lo, "lo"), b = vec3(hi, "hi");
             fit::check_in_view(c, a.data(), b.data());
-          }, pyb::arg("lo"), pyb::arg("hi"), "Raise ValueError if the box [lo, hi] is behind the camera or out of the image.")
+          }, pyb::arg("lo"), pyb::arg("hi"), PERM_DOC(Camera, check_in_view))
       .def("__repr__", [](const Camera& c) {
         return "<perm.Camera " + std::to_string(c.width) + "x" + std::to_string(c.height) + " fx " + std::to_string(c.fx) + ">";
       });
@@ -154,8 +150,7 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
         return pyb::make_tuple(to_numpy(std::move(map.phi), {H, W}), to_numpy(std::move(map.confidence), {H, W}));
       }, pyb::arg("image"), pyb::arg("orientations") = 32, pyb::arg("wavelengths") = std::vector<float>{4, 8, 16},
       pyb::arg("iterations") = 1,
-      "Gabor orientation map of an image ((H, W) float, or uint8 (H, W[, C]) scaled to [0, 1]). Returns (phi (H, W)"
-      " radians in [0, pi), pixel coordinates with v down; confidence (H, W) in [0, 1]).");
+      PERM_DOC(fit, orientation_map));
   m.def("orientation_image", [](pyb::handle phi, pyb::handle confidence) {
         FArr p = as_float_array(phi, "phi");
         if (p.ndim() != 2) throw pyb::value_error("phi: expected (H, W)");
@@ -165,7 +160,7 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
         map.phi.assign(p.data(), p.data() + p.size());
         map.confidence = image_vector(confidence, "confidence", map.height, map.width, 1);
         return image_to_numpy(fit::orientation_image(map));
-      }, pyb::arg("phi"), pyb::arg("confidence"), "Colour view (H, W, 3) uint8: hue = 2 phi, value = confidence.");
+      }, pyb::arg("phi"), pyb::arg("confidence"), PERM_DOC(fit, orientation_image));
 
   m.def("rasterize", [](const Strands& s, const Camera& c, float radius_px, float opacity) {
         fit::RasterOutput r;
@@ -175,8 +170,7 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
         }
         return raster_dict(std::move(r));
       }, pyb::arg("strands"), pyb::arg("camera"), pyb::arg("radius_px") = 1.5f, pyb::arg("opacity") = 0.7f,
-      "Soft strand rasteriser (perm/fit/raster.h). Returns a dict: alpha (H, W), orientation (H, W, 2) = weighted"
-      " (cos 2phi, sin 2phi), depth (H, W) m, depth_front (H, W) m, weight (H, W).");
+      PERM_DOC(fit, rasterize));
   m.def("rasterize_backward", [](const Strands& s, const Camera& c, pyb::object grad_alpha, pyb::object grad_orientation,
                                  pyb::object grad_depth, float radius_px, float opacity) {
         const int H = c.height, W = c.width;
@@ -195,20 +189,20 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
       }, pyb::arg("strands"), pyb::arg("camera"), pyb::arg("grad_alpha") = pyb::none(),
       pyb::arg("grad_orientation") = pyb::none(), pyb::arg("grad_depth") = pyb::none(), pyb::arg("radius_px") = 1.5f,
       pyb::arg("opacity") = 0.7f,
-      "d loss / d points (P, 3) from d loss / d alpha (H, W), orientation (H, W, 2), depth (H, W) (None = 0).");
+      PERM_DOC(fit, rasterize_backward));
 
   m.def("mask_iou_loss", [](pyb::handle alpha, pyb::handle target) {
         FArr a = as_float_array(alpha, "alpha"), t = as_float_array(target, "target");
         std::vector<float> av(a.data(), a.data() + a.size()), tv(t.data(), t.data() + t.size()), g;
         const float L = fit::mask_iou_loss(av, tv, &g);
         return pyb::make_tuple(L, to_numpy(std::move(g), std::vector<pyb::ssize_t>(a.shape(), a.shape() + a.ndim())));
-      }, pyb::arg("alpha"), pyb::arg("target"), "Soft IoU loss and its gradient (same shape as alpha).");
+      }, pyb::arg("alpha"), pyb::arg("target"), PERM_DOC(fit, mask_iou_loss));
   m.def("mask_bce_loss", [](pyb::handle alpha, pyb::handle target) {
         FArr a = as_float_array(alpha, "alpha"), t = as_float_array(target, "target");
         std::vector<float> av(a.data(), a.data() + a.size()), tv(t.data(), t.data() + t.size()), g;
         const float L = fit::mask_bce_loss(av, tv, &g);
         return pyb::make_tuple(L, to_numpy(std::move(g), std::vector<pyb::ssize_t>(a.shape(), a.shape() + a.ndim())));
-      }, pyb::arg("alpha"), pyb::arg("target"), "Mean binary cross-entropy and its gradient.");
+      }, pyb::arg("alpha"), pyb::arg("target"), PERM_DOC(fit, mask_bce_loss));
   m.def("orientation_loss", [](pyb::handle orientation, pyb::handle phi, pyb::handle confidence, pyb::handle mask) {
         FArr p = as_float_array(phi, "phi");
         if (p.ndim() != 2) throw pyb::value_error("phi: expected (H, W)");
@@ -219,7 +213,7 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
                                               image_vector(mask, "mask", H, W, 1), &g);
         return pyb::make_tuple(L, to_numpy(std::move(g), {H, W, 2}));
       }, pyb::arg("orientation"), pyb::arg("phi"), pyb::arg("confidence"), pyb::arg("mask"),
-      "Confidence-weighted 1 - o . (cos 2phi, sin 2phi) inside the mask, and d loss / d orientation (H, W, 2).");
+      PERM_DOC(fit, orientation_loss));
 
   m.def("occluder_depth", [](const Head& head, const Camera& c) {
         std::vector<float> d;
@@ -228,7 +222,7 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
           d = fit::occluder_depth(head.bvh(), c);
         }
         return to_numpy(std::move(d), {c.height, c.width});
-      }, pyb::arg("head"), pyb::arg("camera"), "Depth (H, W) m of the head seen through every pixel centre (inf = miss).");
+      }, pyb::arg("head"), pyb::arg("camera"), PERM_DOC(fit, occluder_depth));
   m.def("render_conditions", [](const Strands& s, const Camera& c, float radius_px, int line_max_strands,
                                 pyb::object head) {
         // The occluder: our head (perm.Head) or a user's (perm.UserHead, its mesh in its own frame).
@@ -261,7 +255,7 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
         return d;
       }, pyb::arg("strands"), pyb::arg("camera"), pyb::arg("radius_px") = 1.5f, pyb::arg("line_max_strands") = 1000,
       pyb::arg("head") = pyb::none(),
-      "Condition renders (hair behind `head`, a perm.Head or perm.UserHead in the camera's frame, hidden) as uint8 arrays: mask (H, W), depth (H, W; near white), lines (H, W), orientation (H, W, 3).");
+      PERM_DOC(fit, render_conditions));
 
   m.def("fit_points", [](const Strands& init, const Camera& c, pyb::handle mask, pyb::object image, int iterations,
                          float lr, float orientation_weight, float length_weight, float radius_px,
@@ -308,10 +302,7 @@ u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to
       pyb::arg("iterations") = 150, pyb::arg("lr") = 1e-3f, pyb::arg("orientation_weight") = 0.0f,
       pyb::arg("length_weight") = 1.0f, pyb::arg("radius_px") = 1.5f, pyb::arg("head") = nullptr,
       pyb::arg("progress") = pyb::none(),
-      "Optimise strand points (roots fixed) against a hair mask (H, W) [and an image's orientation map; head: a"
-      " perm.Head that occludes hair behind it and adds the penetration term; length_weight: inextensibility]."
-      " progress(iteration, iterations, terms) may return False to stop. Returns (strands, best terms, history,"
-      " cancelled).");
+      PERM_DOC(fit, fit_points));
 }
 
 }  // namespace perm::py

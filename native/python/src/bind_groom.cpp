@@ -44,19 +44,19 @@ void bind_groom(pyb::module_& m) {
     std::vector<std::string> names;
     for (int i = 0; i < int(groom::Family::count); ++i) names.push_back(groom::family_name(groom::Family(i)));
     return names;
-  }, "Names of the style families of the groom prior.");
+  }, PERM_DOC(groom, families));
   m.def(
       "groom_sample_style",
       [](uint64_t seed, const std::string& family) {
         return groom::to_json(family.empty() ? groom::sample_style(seed)
                                              : groom::sample_style(seed, groom::family_from_name(family)));
       },
-      pyb::arg("seed"), pyb::arg("family") = "", "A style from the prior, as JSON text.");
+      pyb::arg("seed"), pyb::arg("family") = "", PERM_DOC(groom, sample_style));
   m.def("groom_validate_style", [](const std::string& j) { return groom::to_json(groom::style_from_json(j)); },
-        pyb::arg("style_json"), "Parse and validate a style (ValueError naming the bad field); returns it normalised.");
+        pyb::arg("style_json"), PERM_DOC(groom, validate_style));
   m.def("groom_with_other_curls",
         [](const std::string& j, uint64_t seed) { return groom::to_json(groom::with_other_curls(groom::style_from_json(j), seed)); },
-        pyb::arg("style_json"), pyb::arg("seed"), "The same haircut with other curls (another curl type).");
+        pyb::arg("style_json"), pyb::arg("seed"), PERM_DOC(groom, with_other_curls));
   m.def("groom_with_curl_type",
         [](const std::string& j, int curl_type, uint64_t seed) {
           groom::Style s = groom::style_from_json(j);
@@ -64,15 +64,12 @@ void bind_groom(pyb::module_& m) {
           return groom::to_json(s);
         },
         pyb::arg("style_json"), pyb::arg("curl_type"), pyb::arg("seed") = 0,
-        "The same haircut with local parameters typical of curl type 1..6 (I..VI).");
+        PERM_DOC(groom, with_curl_type));
   m.def("groom_with_other_haircut",
         [](const std::string& j, uint64_t seed) { return groom::to_json(groom::with_other_haircut(groom::style_from_json(j), seed)); },
-        pyb::arg("style_json"), pyb::arg("seed"), "The same curls on another haircut.");
+        pyb::arg("style_json"), pyb::arg("seed"), PERM_DOC(groom, with_other_haircut));
 
-  pyb::class_<GroomEnv, std::shared_ptr<GroomEnv>>(m, "GroomEnvironment", R"doc(
-What hair grows around: our head's signed-distance grid plus the neck/shoulder proxy (metres, our frame).
-GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an analytic test head.
-)doc")
+  pyb::class_<GroomEnv, std::shared_ptr<GroomEnv>>(m, "GroomEnvironment", PERM_DOC(groom, Environment))
       .def(pyb::init([](std::shared_ptr<Head> head) {
              if (!head) throw pyb::value_error("GroomEnvironment: head is None");
              auto e = std::make_shared<GroomEnv>();
@@ -108,8 +105,7 @@ GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an a
             return std::make_pair(std::move(s), to_numpy(std::move(hair), {n}));
           },
           pyb::arg("style_json"), pyb::arg("roots"), pyb::arg("normals") = pyb::none(), pyb::arg("points") = 100,
-          "Grow a style at roots (N, 3) [normals (N, 3)]: returns (Strands with N strands of `points` points, "
-          "has_hair uint8 (N,)); bald roots get 1 mm stubs.")
+          PERM_DOC(Environment, grow))
       .def(
           "texture",
           [](GroomEnv& e, const std::string& style_json, const StrandCodec& codec, int resolution) {
@@ -123,7 +119,7 @@ GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an a
             return std::make_pair(to_numpy(std::move(t.coeffs), {C, H, W}), to_numpy(std::move(t.mask), {H, W}));
           },
           pyb::arg("style_json"), pyb::arg("codec"), pyb::arg("resolution") = 256,
-          "Geometry texture of a style: (coeffs float32 (K, R, R), mask uint8 (R, R)); no fitting.")
+          PERM_DOC(Environment, texture))
       .def(
           "stats",
           [](GroomEnv& e, const Strands& s, pyb::array_t<uint8_t, pyb::array::c_style | pyb::array::forcecast> hair) {
@@ -136,7 +132,7 @@ GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an a
             return d;
           },
           pyb::arg("strands"), pyb::arg("has_hair"),
-          "Statistics (metres, 1/m): lengths, curvature, penetration rate (> 1 mm inside), bald fraction.")
+          PERM_DOC(Environment, stats))
       .def(
           "signed_distance",
           [](GroomEnv& e, pyb::handle pts) {
@@ -145,7 +141,7 @@ GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an a
             for (size_t i = 0; i < out.size(); ++i) out[i] = e.env.sdf(p.data() + 3 * i, nullptr);
             return to_numpy(std::move(out), {p.shape(0)});
           },
-          pyb::arg("points"), "Signed distance (m, negative inside) of points (N, 3) to head and body.");
+          pyb::arg("points"), PERM_DOC(Environment, signed_distance));
 
   m.def("body_proxy_mesh", [] {
     const Mesh mesh = groom::body_proxy_mesh(groom::BodyProxy{});
@@ -153,7 +149,7 @@ GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an a
     auto f = mesh.faces;
     const auto nv = pyb::ssize_t(mesh.num_vertices()), nf = pyb::ssize_t(mesh.num_faces());
     return std::make_pair(to_numpy(std::move(v), {nv, 3}), to_numpy(std::move(f), {nf, 3}));
-  }, "The neck/shoulder proxy as (vertices float32 (V, 3), faces int32 (F, 3)).");
+  }, PERM_DOC(groom, body_proxy_mesh));
 
   m.def("write_texture", [](const std::string& path, pyb::handle coeffs, pyb::handle mask) {
     auto c = pyb::array_t<float, pyb::array::c_style | pyb::array::forcecast>::ensure(coeffs);
@@ -166,13 +162,13 @@ GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an a
     t.coeffs.assign(c.data(), c.data() + c.size());
     t.mask.assign(k.data(), k.data() + k.size());
     write_texture(path, t);
-  }, pyb::arg("path"), pyb::arg("coeffs"), pyb::arg("mask"), "Write a geometry texture file (safetensors).");
+  }, pyb::arg("path"), pyb::arg("coeffs"), pyb::arg("mask"), PERM_DOC(perm, write_texture));
   m.def("read_texture", [](const std::string& path) {
     std::map<std::string, std::string> meta;
     GeometryTexture t = read_texture(path, &meta);
     const pyb::ssize_t C = t.channels, H = t.height, W = t.width;
     return pyb::make_tuple(to_numpy(std::move(t.coeffs), {C, H, W}), to_numpy(std::move(t.mask), {H, W}), meta);
-  }, pyb::arg("path"), "Read a geometry texture file: (coeffs (C, H, W), mask (H, W), metadata dict).");
+  }, pyb::arg("path"), PERM_DOC(perm, read_texture));
 }
 
 }  // namespace perm::py

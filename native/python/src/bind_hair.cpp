@@ -21,14 +21,10 @@ static Strands strands_from_numpy(pyb::handle points_obj, pyb::handle offsets_ob
 }
 
 void bind_hair(pyb::module_& m) {
-  pyb::class_<Strands>(m, "Strands", R"doc(
-Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C+1,); strand i is
-``points[offsets[i]:offsets[i+1]]``. ``points`` and ``offsets`` are zero-copy views into this object
-(they keep it alive); ``points`` is writable, ``offsets`` read-only (the native code trusts them). Units and frame are the producer's (ours: metres, +Z up, face -Y).
-)doc")
+  pyb::class_<Strands>(m, "Strands", PERM_DOC(perm, Strands))
       .def(pyb::init<>())
       .def(pyb::init(&strands_from_numpy), pyb::arg("points"), pyb::arg("offsets"),
-           "Copy from points (P, 3) and offsets (C+1,); validated.")
+           PERM_DOC(Strands, init))
       .def_static(
           "from_array",
           [](pyb::handle arr) {
@@ -39,14 +35,14 @@ Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C
             std::copy(a.data(), a.data() + a.size(), s.points.begin());
             return s;
           },
-          pyb::arg("array"), "Strands of equal length from an array (C, N, 3).")
+          pyb::arg("array"), PERM_DOC(Strands, from_array))
       .def_property_readonly(
           "points",
           [](pyb::object self) {
             auto& s = self.cast<Strands&>();
             return view<float>(s.points.data(), {pyb::ssize_t(s.num_points()), 3}, self);
           },
-          "float32 (P, 3) view of the positions (no copy).")
+          PERM_DOC(Strands, points))
       .def_property_readonly(
           "offsets",
           [](pyb::object self) {
@@ -56,11 +52,11 @@ Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C
             a.attr("setflags")(pyb::arg("write") = false);
             return a;
           },
-          "int32 (C+1,) read-only view of the strand offsets (no copy): make new Strands to change the topology.")
+          PERM_DOC(Strands, offsets))
       .def_property_readonly("num_strands", &Strands::num_strands)
       .def_property_readonly("num_points", &Strands::num_points)
       .def_property_readonly("uniform_size", &Strands::uniform_size,
-                             "Points per strand if all strands have the same count, else 0.")
+                             PERM_DOC(Strands, uniform_size))
       .def(
           "as_array",
           [](pyb::object self) {
@@ -69,7 +65,7 @@ Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C
             if (n == 0) throw pyb::value_error("as_array: strands have different point counts; resample first");
             return view<float>(s.points.data(), {pyb::ssize_t(s.num_strands()), pyb::ssize_t(n), 3}, self);
           },
-          "float32 (C, N, 3) view (no copy); needs a uniform point count.")
+          PERM_DOC(Strands, as_array))
       .def("validate", &Strands::validate, pyb::arg("what") = "strands")
       .def("__len__", &Strands::num_strands)
       .def("__eq__", &Strands::operator==)
@@ -99,15 +95,14 @@ Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C
         return named("Sanitized", "strands report", std::move(out), r);
       },
       pyb::arg("strands"), pyb::arg("min_length") = 0.0f,
-      "Drop strands with < 2 points, NaN/inf, or length <= min_length. Returns Sanitized(strands, report), a "
-      "named tuple.");
+      PERM_DOC(perm, sanitize));
   m.def("resample", &resample, pyb::arg("strands"), pyb::arg("n") = 100,
-        pyb::call_guard<pyb::gil_scoped_release>(), "Arc-length resampling of every strand to n points.");
+        pyb::call_guard<pyb::gil_scoped_release>(), PERM_DOC(perm, resample));
   m.def("strand_lengths", [](const Strands& s) {
     std::vector<float> l(s.num_strands());
     for (size_t i = 0; i < l.size(); ++i) l[i] = strand_length(s, i);
     return to_numpy(std::move(l), {pyb::ssize_t(s.num_strands())});
-  }, "Polyline length of every strand, float32 (C,).");
+  }, PERM_DOC(perm, strand_lengths));
   pyb::class_<StrandStats>(m, "StrandStats")
       .def_readonly("strands", &StrandStats::strands)
       .def_readonly("points", &StrandStats::points)
@@ -120,9 +115,9 @@ Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C
       .def("__repr__", [](const StrandStats& s) { return s.to_string(); });
   m.def("strand_stats", &strand_stats, pyb::arg("strands"));
   m.def("position_error", &position_error, pyb::arg("a"), pyb::arg("b"),
-        pyb::call_guard<pyb::gil_scoped_release>(), "Mean point distance (PERM_REFERENCE §7.2).");
+        pyb::call_guard<pyb::gil_scoped_release>(), PERM_DOC(perm, position_error));
   m.def("curvature_error", &curvature_error, pyb::arg("a"), pyb::arg("b"),
-        pyb::call_guard<pyb::gil_scoped_release>(), "Mean |kappa_a - kappa_b| over interior triples (§7.2).");
+        pyb::call_guard<pyb::gil_scoped_release>(), PERM_DOC(perm, curvature_error));
   m.def(
       "geo_loss",
       [](const Strands& pred, const Strands& target) {
@@ -141,7 +136,7 @@ Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C
         return d;
       },
       pyb::arg("pred"), pyb::arg("target"),
-      "L_geo (§7.1) as a dict pos/rot/cur/total plus grad (P, 3) w.r.t. pred.");
+      PERM_DOC(perm, geo_loss));
 }
 
 }  // namespace perm::py

@@ -67,11 +67,7 @@ WriteOptions write_options(bool ascii, bool obj_pairs, const HairAttributes* att
 }  // namespace
 
 void bind_io(pyb::module_& m) {
-  pyb::class_<HairAttributes>(m, "HairAttributes", R"doc(
-Extras of a Cem Yuksel ``.hair`` file: defaults and optional per-point arrays (float32; ``thickness`` and
-``transparency`` (P,), ``colors`` (P, 3) RGB in [0, 1]; empty arrays when the file has none). Assigning an
-array copies it; sizes are checked when writing.
-)doc")
+  pyb::class_<HairAttributes>(m, "HairAttributes", PERM_DOC(perm, HairAttributes))
       .def(pyb::init<>())
       .def_readwrite("default_segments", &HairAttributes::default_segments)
       .def_readwrite("default_thickness", &HairAttributes::default_thickness)
@@ -82,8 +78,8 @@ array copies it; sizes are checked when writing.
             return pyb::make_tuple(a.default_color[0], a.default_color[1], a.default_color[2]);
           },
           [](HairAttributes& a, std::array<float, 3> c) { std::copy(c.begin(), c.end(), a.default_color); },
-          "(r, g, b) floats")
-      .def_readwrite("info", &HairAttributes::info, "free text, at most 88 bytes in the file")
+          PERM_DOC(HairAttributes, default_color))
+      .def_readwrite("info", &HairAttributes::info, PERM_DOC(HairAttributes, info))
       .def_readonly("has_segments_array", &HairAttributes::has_segments_array)
       .def_property(
           "thickness", [](const HairAttributes& a) { return copy_to_numpy(a.thickness, {pyb::ssize_t(a.thickness.size())}); },
@@ -91,7 +87,7 @@ array copies it; sizes are checked when writing.
             auto arr = as_float_array(v, "thickness");
             a.thickness.assign(arr.data(), arr.data() + arr.size());
           },
-          "float32 (P,) per-point thickness, or empty")
+          PERM_DOC(HairAttributes, thickness))
       .def_property(
           "transparency",
           [](const HairAttributes& a) { return copy_to_numpy(a.transparency, {pyb::ssize_t(a.transparency.size())}); },
@@ -99,7 +95,7 @@ array copies it; sizes are checked when writing.
             auto arr = as_float_array(v, "transparency");
             a.transparency.assign(arr.data(), arr.data() + arr.size());
           },
-          "float32 (P,) per-point transparency, or empty")
+          PERM_DOC(HairAttributes, transparency))
       .def_property(
           "colors", [](const HairAttributes& a) { return copy_to_numpy(a.colors, {pyb::ssize_t(a.colors.size() / 3), 3}); },
           [](HairAttributes& a, pyb::handle v) {
@@ -107,9 +103,9 @@ array copies it; sizes are checked when writing.
             if (arr.size() % 3) throw pyb::value_error("colors: expected shape (P, 3)");
             a.colors.assign(arr.data(), arr.data() + arr.size());
           },
-          "float32 (P, 3) per-point RGB, or empty")
+          PERM_DOC(HairAttributes, colors))
       .def("__repr__", [](const HairAttributes& a) {
-        return "<perm.HairAttributes thickness " + std::to_string(a.thickness.size()) + ", transparency " +
+        return "<perm.io.HairAttributes thickness " + std::to_string(a.thickness.size()) + ", transparency " +
                std::to_string(a.transparency.size()) + ", colors " + std::to_string(a.colors.size() / 3) +
                " per-point values>";
       });
@@ -131,15 +127,7 @@ array copies it; sizes are checked when writing.
         return pyb::cast(std::move(s));
       },
       pyb::arg("path"), pyb::arg("attributes") = false, pyb::arg("points_per_strand") = 0, pyb::arg("info") = false,
-      R"doc(
-Read a hair file; the format comes from the extension (.data .hair .ply .obj .bin .npy .npz .usda, see
-docs/FORMATS.md). Points keep the file's units and frame (see convert_frame), except .usda: metres, +Z up.
-``points_per_strand``: a .ply with only vertices, or an (M, 3) .npy, is cut into strands of that many points.
-Returns Strands; with ``attributes=True`` also HairAttributes (.hair extras, .usda widths as thickness); with
-``info=True`` also a dict: dialect (str, how the file said where strands start), meters_per_unit (float),
-meters_per_unit_authored (bool), up_axis ('Y' or 'Z'), up_axis_authored (bool). Order: (strands, attributes,
-info). Raises RuntimeError naming the file and field for a corrupt file.
-)doc");
+      PERM_DOC(perm, read_hair));
   m.def(
       "read_hair_info",
       [](const std::string& path, int points_per_strand) {
@@ -167,8 +155,7 @@ info). Raises RuntimeError naming the file and field for a corrupt file.
         return d;
       },
       pyb::arg("path"), pyb::arg("points_per_strand") = 0,
-      "Summary of a hair file: dict with format, strands, points, min_points, max_points, attributes, and what\n"
-      "the reader found out (dialect, meters_per_unit(_authored), up_axis(_authored); see read_hair).");
+      PERM_DOC(perm, read_hair_info));
   m.def(
       "write_hair",
       [](const std::string& path, const Strands& s, bool ascii, bool obj_pairs, const HairAttributes* attributes,
@@ -177,11 +164,7 @@ info). Raises RuntimeError naming the file and field for a corrupt file.
       },
       pyb::arg("path"), pyb::arg("strands"), pyb::arg("ascii") = false, pyb::arg("obj_pairs") = false,
       pyb::arg("attributes") = nullptr, pyb::arg("comment") = "", pyb::call_guard<pyb::gil_scoped_release>(),
-      R"doc(
-Write strands in the format of the extension. ``ascii``: .ply as text; ``obj_pairs``: .obj with one
-``l i j`` per segment (official Perm style); ``attributes``: HairAttributes for .hair. Floats round-trip
-exactly in every format. Written to a temporary file and renamed, so a failure leaves the old file intact.
-)doc");
+      PERM_DOC(perm, write_hair));
   m.def(
       "parse_hair",
       [](pyb::bytes data, const std::string& format, const std::string& name, int points_per_strand) {
@@ -192,8 +175,7 @@ exactly in every format. Written to a temporary file and renamed, so a failure l
         return parse_hair(reinterpret_cast<const uint8_t*>(v.data()), v.size(), f, name, nullptr, o);
       },
       pyb::arg("data"), pyb::arg("format"), pyb::arg("name") = "<memory>", pyb::arg("points_per_strand") = 0,
-      "Strands from the bytes of a hair file of `format` ('data', 'hair', 'ply', 'obj', 'bin', 'npy', 'npz', "
-      "'usda').");
+      PERM_DOC(perm, parse_hair));
   m.def(
       "encode_hair",
       [](const Strands& s, const std::string& format, bool ascii, bool obj_pairs, const HairAttributes* attributes,
@@ -206,7 +188,7 @@ exactly in every format. Written to a temporary file and renamed, so a failure l
         return pyb::bytes(reinterpret_cast<const char*>(b.data()), b.size());
       },
       pyb::arg("strands"), pyb::arg("format"), pyb::arg("ascii") = false, pyb::arg("obj_pairs") = false,
-      pyb::arg("attributes") = nullptr, pyb::arg("comment") = "", "The bytes write_hair would write, as bytes.");
+      pyb::arg("attributes") = nullptr, pyb::arg("comment") = "", PERM_DOC(perm, encode_hair));
 
   m.def(
       "read_roots",
@@ -225,12 +207,7 @@ exactly in every format. Written to a temporary file and renamed, so a failure l
         std::copy(bad.begin(), bad.end(), b.mutable_data());
         return pyb::make_tuple(pos, nrm, b);
       },
-      pyb::arg("path"), pyb::arg("bad_normals") = false, R"doc(
-Read a Perm root file (line 1: N, then 2N lines alternating position and normal). Returns
-(positions float32 (N, 3), normals float32 (N, 3) unit length), in the file's frame (official files: perm, cm).
-A zero or non-finite normal does not refuse the file: it is (0, 0, 0); with ``bad_normals=True`` a third
-item, int64 (B,), lists those roots.
-)doc");
+      pyb::arg("path"), pyb::arg("bad_normals") = false, PERM_DOC(perm, read_roots));
   m.def(
       "write_roots",
       [](const std::string& path, pyb::handle positions, pyb::handle normals) {
@@ -242,7 +219,7 @@ item, int64 (B,), lists those roots.
         write_roots(path, r);
       },
       pyb::arg("path"), pyb::arg("positions"), pyb::arg("normals"),
-      "Write a Perm root file from positions (N, 3) and non-zero normals (N, 3); floats round-trip exactly.");
+      PERM_DOC(perm, write_roots));
 
   m.def(
       "frame_transform",
@@ -251,10 +228,7 @@ item, int64 (B,), lists those roots.
         std::vector<float> R(t.rotation, t.rotation + 9);
         return pyb::make_tuple(to_numpy(std::move(R), {3, 3}), t.scale);
       },
-      pyb::arg("src"), pyb::arg("dst"), R"doc(
-(R float32 (3, 3), scale) with p_dst = scale * R @ p_src. Frames: 'blender' (ours: m, +Z up, face -Y),
-'perm' (official: cm, +Y up, face +Z), 'usc' (m, +Y up, face +Z).
-)doc");
+      pyb::arg("src"), pyb::arg("dst"), PERM_DOC(perm, frame_transform));
   m.def(
       "convert_frame",
       [](pyb::object obj, const std::string& src, const std::string& dst, bool directions) -> pyb::object {
@@ -278,10 +252,7 @@ item, int64 (B,), lists those roots.
         }
         return to_numpy(std::move(v), std::move(shape));
       },
-      pyb::arg("strands_or_array"), pyb::arg("src"), pyb::arg("dst"), pyb::arg("directions") = false, R"doc(
-A converted copy of Strands or of a float array (..., 3) from frame `src` to `dst` ('blender', 'perm', 'usc').
-``directions=True`` rotates without scaling (normals, tangents). The input is not modified.
-)doc");
+      pyb::arg("strands_or_array"), pyb::arg("src"), pyb::arg("dst"), pyb::arg("directions") = false, PERM_DOC(perm, convert_frame));
 }
 
 }  // namespace perm::py

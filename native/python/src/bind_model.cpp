@@ -156,18 +156,17 @@ HandlePtr make_handle(PermModel&& m, std::shared_ptr<Head> head) {
 
 void bind_model(pyb::module_& m) {
   pyb::class_<GenerateResult, std::shared_ptr<GenerateResult>>(m, "PermOutput",
-      "Result of PermModel.generate (its own strands, moved out of the model, and copies of the rest; our "
-      "frame, metres). Later calls never change it; it may outlive the model.")
-      .def_readonly("strands", &GenerateResult::strands, "perm.Strands: kept strands, 100 points each.")
-      .def_readonly("guide_strands", &GenerateResult::guide_strands, "perm.Strands: one strand per guide texel.")
+      PERM_DOC(model, PermOutput))
+      .def_readonly("strands", &GenerateResult::strands, PERM_DOC(PermOutput, strands))
+      .def_readonly("guide_strands", &GenerateResult::guide_strands, PERM_DOC(PermOutput, guide_strands))
       .def_property_readonly("kept", [](const GenerateResult& r) { return pyb::array_t<int32_t>(pyb::ssize_t(r.kept.size()), r.kept.data()); },
-                             "int32 (K,): index into the roots of every strand in `strands`.")
+                             PERM_DOC(PermOutput, kept))
       .def_property_readonly("texture", [](const GenerateResult& r) { return numpy_from(r.texture, 1); },
-                             "float32 (64, R, R): the full coefficient texture.")
+                             PERM_DOC(PermOutput, texture))
       .def_property_readonly("guide_texture", [](const GenerateResult& r) { return numpy_from(r.guide_texture, 1); },
-                             "float32 (10, g, g): the guide coefficient texture.")
+                             PERM_DOC(PermOutput, guide_texture))
       .def_property_readonly("mask", [](const GenerateResult& r) { return numpy_from(r.mask, 1); },
-                             "float32 (1, g, g): the guide (baldness) mask in (-0.001, 1.001).")
+                             PERM_DOC(PermOutput, mask))
       .def_property_readonly("report", [](const GenerateResult& r) {
             pyb::dict d;
             d["roots"] = r.report.roots;
@@ -175,18 +174,13 @@ void bind_model(pyb::module_& m) {
             d["bald"] = r.report.bald;
             d["short"] = r.report.short_strands;
             return d;
-          }, "dict: roots, kept, bald, short (strand counts of the artefact filter).")
+          }, PERM_DOC(PermOutput, report))
       .def_readonly("timings", &GenerateResult::timings,
-                    "dict stage -> ms: the stages this call ran ('guide', 'superres', 'residual', 'roots', "
-                    "'decode'), 'output' (handing the result over) and 'total' (the whole native call).")
+                    PERM_DOC(PermOutput, timings))
       .def_readonly("branches_concurrent", &GenerateResult::branches_concurrent,
-                    "True when G -> F and D ran side by side (one thread each): their timings overlap in time.");
+                    PERM_DOC(PermOutput, branches_concurrent));
 
-  pyb::class_<ModelHandle, HandlePtr>(m, "PermModel", R"doc(
-The Perm model M(theta, beta, R) (native). theta and beta are float32 W (w_dim,) or W+ (ws, w_dim) arrays;
-roots float32 (N, 3) in our frame (metres, +Z up, face -Y). Stages are cached: an unchanged theta skips G and
-F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Model for the conveniences.
-)doc")
+  pyb::class_<ModelHandle, HandlePtr>(m, "PermModel", PERM_DOC(model, PermModel))
       .def_static("load", [](const std::string& path, std::shared_ptr<Head> head) {
             std::unique_ptr<PermModel> mm;
             {
@@ -194,7 +188,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
               mm = std::make_unique<PermModel>(PermModel::load(path));
             }
             return make_handle(std::move(*mm), std::move(head));
-          }, pyb::arg("path"), pyb::arg("head"), "Load a model file (ValueError naming the first defect).")
+          }, pyb::arg("path"), pyb::arg("head"), PERM_DOC(PermModel, load))
       .def_static("random", [](const std::string& config, uint64_t seed, const StrandCodec& codec, std::shared_ptr<Head> head) {
             std::unique_ptr<PermModel> mm;
             {
@@ -206,29 +200,27 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             }
             return make_handle(std::move(*mm), std::move(head));
           }, pyb::arg("config"), pyb::arg("seed"), pyb::arg("codec"), pyb::arg("head"),
-          "Random weights in a named configuration ('paper', 'compact', 'tiny') or a config JSON text, with a "
-          "64-coefficient codec.")
+          PERM_DOC(PermModel, random))
       .def("save", [](ModelHandle& h, const std::string& path, const std::map<std::string, std::string>& meta) {
             pyb::gil_scoped_release rel;
             std::lock_guard<std::mutex> lock(h.mutex);
             h.model->save(path, meta);
           }, pyb::arg("path"), pyb::arg("metadata") = std::map<std::string, std::string>{},
-          "Write the model file atomically; metadata (str -> str) is merged into __metadata__.")
+          PERM_DOC(PermModel, save))
       .def("set_head", [](ModelHandle& h, std::shared_ptr<Head> head) {
             if (!head) throw pyb::value_error("head: expected a perm.Head");
             pyb::gil_scoped_release rel;
             std::lock_guard<std::mutex> lock(h.mutex);
             h.model->set_head(*head);
             h.head = head;
-          }, pyb::arg("head"), "Ray cast the guide roots on another head.")
+          }, pyb::arg("head"), PERM_DOC(PermModel, set_head))
       .def_property(
           "grad_enabled", [](ModelHandle& h) { return h.model->grad_enabled(); },
           [](ModelHandle& h, bool on) {
             std::lock_guard<std::mutex> lock(h.mutex);
             h.model->set_grad_enabled(on);
           },
-          "Whether generate() keeps what backward() needs (default False: inference keeps no activations, and "
-          "backward() first reruns the cached stages). Set True around a loop of generate() + backward().")
+          PERM_DOC(PermModel, grad_enabled))
       .def_property_readonly("config_json", [](ModelHandle& h) { return h.model->config().to_json(); })
       .def_property_readonly("metadata", [](ModelHandle& h) { return h.model->metadata(); })
       .def_property_readonly("name", [](ModelHandle& h) { return h.model->config().name; })
@@ -239,9 +231,9 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
       .def_property_readonly("guide_resolution", [](ModelHandle& h) { return h.model->config().guide_resolution(); })
       .def_property_readonly("texture_resolution", [](ModelHandle& h) { return h.model->config().texture_resolution(); })
       .def_property_readonly("guide_misses", [](ModelHandle& h) { return h.model->guide_misses(); })
-      .def_property_readonly("codec", [](ModelHandle& h) { return h.model->codec(); }, "The 64-coefficient codec (a copy).")
+      .def_property_readonly("codec", [](ModelHandle& h) { return h.model->codec(); }, PERM_DOC(PermModel, codec))
       .def("parameter_counts", [](ModelHandle& h) { return h.model->parameter_counts(); },
-           "Trainable parameters of (G, F, D + E).")
+           PERM_DOC(PermModel, parameter_counts))
       .def("map", [](ModelHandle& h, pyb::handle z) {
             nn::Tensor t = tensor_from(z, "z");
             nn::Tensor out;
@@ -251,9 +243,9 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
               out = h.model->map(t);
             }
             return numpy_from(out);
-          }, pyb::arg("z"), "z float32 (n, z_dim) -> w (n, w_dim) through the mapping network (no truncation).")
-      .def("theta_avg", [](ModelHandle& h) { return numpy_from(h.model->theta_avg()); }, "W+ (theta_ws, w_dim).")
-      .def("beta_avg", [](ModelHandle& h) { return numpy_from(h.model->beta_avg()); }, "W+ (beta_ws, w_dim).")
+          }, pyb::arg("z"), PERM_DOC(PermModel, map))
+      .def("theta_avg", [](ModelHandle& h) { return numpy_from(h.model->theta_avg()); }, PERM_DOC(PermModel, theta_avg))
+      .def("beta_avg", [](ModelHandle& h) { return numpy_from(h.model->beta_avg()); }, PERM_DOC(PermModel, beta_avg))
       .def("sample_theta", [](ModelHandle& h, uint64_t seed, float psi) {
             nn::Tensor out;
             {
@@ -262,7 +254,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
               out = h.model->sample_theta(seed, psi);
             }
             return numpy_from(out);
-          }, pyb::arg("seed"), pyb::arg("truncation") = 1.f, "theta in W+ by seed: z ~ N(0, I) through the mapping, truncated; or from the model's theta prior when it has one.")
+          }, pyb::arg("seed"), pyb::arg("truncation") = 1.f, PERM_DOC(PermModel, sample_theta))
       .def("sample_beta", [](ModelHandle& h, uint64_t seed, pyb::object theta) {
             if (theta.is_none()) {
               std::lock_guard<std::mutex> lock(h.mutex);
@@ -276,8 +268,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             }
             return numpy_from(out);
           }, pyb::arg("seed"), pyb::arg("theta") = pyb::none(),
-          "beta in W+ by seed: w ~ N(0, I), or the model's beta prior when it has one. With theta and a beta "
-          "rejection rule (beta_rejection()), redrawn while it spoils theta's haircut.")
+          PERM_DOC(PermModel, sample_beta))
       .def("beta_rejection", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->priors().has_beta_rejection()) return pyb::none();
@@ -290,12 +281,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             d["max_curvature"] = r.max_curvature;
             d["kink_min_reach"] = r.kink_min_reach;
             return std::move(d);
-          }, "None, or the rule by which sample_beta(seed, theta) redraws beta: {'max_share', 'margin', "
-             "'min_length', 'max_tries', 'max_curvature', 'kink_min_reach'}. A draw is redrawn (same stream) while more than max_share "
-             "of the hair strands of M(theta, beta) at the guide roots are shorter than min_length (m), have a point "
-             "deeper than margin (m) inside the head, a segment jump or (max_curvature > 0) a mean curvature above "
-             "max_curvature (1/m) on a strand whose tip is kink_min_reach (m) or more from its root; after max_tries "
-             "draws the least spoilt is kept.")
+          }, PERM_DOC(PermModel, beta_rejection))
       .def("set_beta_rejection", [](ModelHandle& h, pyb::object max_share, float margin, float min_length,
                                     int max_tries, float max_curvature, float kink_min_reach) {
             std::lock_guard<std::mutex> lock(h.mutex);
@@ -310,8 +296,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             h.model->priors().set_beta_rejection(&r);
           }, pyb::arg("max_share"), pyb::arg("margin") = 0.002f, pyb::arg("min_length") = 0.01f,
           pyb::arg("max_tries") = 8, pyb::arg("max_curvature") = 0.f, pyb::arg("kink_min_reach") = 0.f,
-          "Reject beta draws that spoil the haircut (see beta_rejection()); max_share=None removes the rule. "
-          "Validated (ValueError); a refused rule changes nothing.")
+          PERM_DOC(PermModel, set_beta_rejection))
       .def("hair_artefact_share", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, float margin,
                                      float min_length, float max_curvature, float kink_min_reach) {
             nn::Tensor t = tensor_from(theta, "theta"), b = tensor_from(beta, "beta");
@@ -325,12 +310,11 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             return h.model->hair_artefact_share(t, b, r);
           }, pyb::arg("theta"), pyb::arg("beta"), pyb::arg("margin") = 0.002f, pyb::arg("min_length") = 0.01f,
           pyb::arg("max_curvature") = 0.f, pyb::arg("kink_min_reach") = 0.f,
-          "Share of the hair strands of M(theta, beta) at the guide roots that are short, inside the head, flung "
-          "out or (max_curvature > 0, 1/m) kinked.")
+          PERM_DOC(PermModel, hair_artefact_share))
       .def("last_beta_draws", [](ModelHandle& h) {
             std::lock_guard<std::mutex> lock(h.mutex);
             return h.model->last_beta_draws();
-          }, "Draws the last sample_beta made (1 without a rejection rule).")
+          }, PERM_DOC(PermModel, last_beta_draws))
       .def("beta_prior", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->priors().has_beta_prior()) return pyb::none();
@@ -344,9 +328,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             std::copy(m.begin(), m.end(), mean.mutable_data());
             std::copy(a.begin(), a.end(), axes.mutable_data());
             return pyb::make_tuple(mean, axes);
-          }, "None, or (mean (w_dim,), axes (k, w_dim)): the Gaussian sample_beta draws from, w = mean + z[:k] @ axes "
-             "(rows: principal axes scaled by their standard deviation, largest first). A mixture prior: "
-             "(means (K, w_dim), axes (K, k, w_dim)), with beta_prior_weights().")
+          }, PERM_DOC(PermModel, beta_prior))
       .def("set_beta_prior", [](ModelHandle& h, pyb::object mean, pyb::object axes, pyb::object weights) {
             std::vector<float> m, a, w;
             auto flat = [](pyb::object o, const char* what, std::vector<float>& out, int ndim_a, int ndim_b) {
@@ -374,8 +356,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             std::lock_guard<std::mutex> lock(h.mutex);
             h.model->priors().set_beta_prior_mixture(w, m, a);
           }, pyb::arg("mean"), pyb::arg("axes") = pyb::none(), pyb::arg("weights") = pyb::none(),
-          "Set the beta prior: mean (w_dim,) + axes (k, w_dim), or a mixture: means (K, w_dim), axes (K, k, w_dim), "
-          "weights (K,). mean=None removes it (beta ~ N(0, I)). Validated; a refused prior changes nothing.")
+          PERM_DOC(PermModel, set_beta_prior))
       .def("beta_prior_weights", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->priors().has_beta_prior()) return pyb::none();
@@ -383,7 +364,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             pyb::array_t<float> out(std::vector<pyb::ssize_t>{pyb::ssize_t(w.size())});
             std::copy(w.begin(), w.end(), out.mutable_data());
             return std::move(out);
-          }, "None, or the weights (K,) of the prior's Gaussians (K = 1: one Gaussian), summing to 1.")
+          }, PERM_DOC(PermModel, beta_prior_weights))
       .def("theta_prior", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->priors().has_theta_prior()) return pyb::none();
@@ -397,11 +378,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             std::copy(m.begin(), m.end(), mean.mutable_data());
             std::copy(a.begin(), a.end(), axes.mutable_data());
             return pyb::make_tuple(mean, axes);
-          }, "None, or (mean, axes): the Gaussian sample_theta draws from instead of the mapping, theta = mean + "
-             "truncation * z[:k] @ axes; mean (w_dim,) with axes (k, w_dim) in W, or (theta_ws, w_dim) with "
-             "(k, theta_ws, w_dim) in W+; in Z (theta_prior_space() 'z'): mean (z_dim,), axes (k, z_dim) and "
-             "theta = mapping(mean + z[:k] @ axes) truncated as published (rows: principal axes scaled by their "
-             "standard deviation, largest first).")
+          }, PERM_DOC(PermModel, theta_prior))
       .def("theta_rejection", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->priors().has_theta_rejection()) return pyb::none();
@@ -413,11 +390,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             d["centre_tries"] = r.centre_tries;
             d["shrink"] = r.shrink;
             return std::move(d);
-          }, "None, or the rule by which sample_theta redraws theta: {'max_share', 'margin', 'max_tries', "
-             "'centre_tries', 'shrink'}. A draw is redrawn (same stream) while more than max_share of its hair guides "
-             "have a point deeper than margin (m) inside the head; after max_tries draws the least penetrating is "
-             "kept. With a kernel theta prior, centre_tries draws stay around one centre (bandwidth x shrink per "
-             "redraw) before a new centre is picked.")
+          }, PERM_DOC(PermModel, theta_rejection))
       .def("set_theta_rejection", [](ModelHandle& h, pyb::object max_share, float margin, int max_tries,
                                      int centre_tries, float shrink) {
             std::lock_guard<std::mutex> lock(h.mutex);
@@ -431,19 +404,18 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             h.model->priors().set_theta_rejection(&r);
           }, pyb::arg("max_share"), pyb::arg("margin") = 0.002f, pyb::arg("max_tries") = 32,
           pyb::arg("centre_tries") = 1, pyb::arg("shrink") = 1.f,
-          "Reject theta draws whose guides enter the head (see theta_rejection()); max_share=None removes the rule. "
-          "Validated (ValueError); a refused rule changes nothing.")
+          PERM_DOC(PermModel, set_theta_rejection))
       .def("guide_penetration_share", [](ModelHandle& h, pyb::handle theta, float margin) {
             nn::Tensor t = tensor_from(theta, "theta");
             pyb::gil_scoped_release rel;
             std::lock_guard<std::mutex> lock(h.mutex);
             return h.model->guide_penetration_share(t, margin);
           }, pyb::arg("theta"), pyb::arg("margin") = 0.002f,
-          "Share of theta's hair guides (mask >= 0.5) with a point deeper than margin (m) inside the head.")
+          PERM_DOC(PermModel, guide_penetration_share))
       .def("last_theta_draws", [](ModelHandle& h) {
             std::lock_guard<std::mutex> lock(h.mutex);
             return h.model->last_theta_draws();
-          }, "Draws the last sample_theta made (1 without a rejection rule).")
+          }, PERM_DOC(PermModel, last_theta_draws))
       .def("theta_prior_centres", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->priors().has_theta_prior_centres()) return pyb::none();
@@ -455,13 +427,12 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
                                           : std::vector<pyb::ssize_t>{K, wd});
             std::copy(c.begin(), c.end(), out.mutable_data());
             return pyb::make_tuple(out, h.model->priors().theta_prior_bandwidth());
-          }, "None, or (centres (K,) + mean.shape, bandwidth h) of a kernel theta prior: sample_theta picks a centre "
-             "uniformly and draws mean + truncation * (centre - mean + h * z[:k] @ axes).")
+          }, PERM_DOC(PermModel, theta_prior_centres))
       .def("theta_prior_space", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->priors().has_theta_prior()) return pyb::none();
             return pyb::str(h.model->priors().theta_prior_in_z() ? "z" : h.model->priors().theta_prior_in_wplus() ? "w+" : "w");
-          }, "None, or where the theta prior lives: 'w', 'w+' or 'z'.")
+          }, PERM_DOC(PermModel, theta_prior_space))
       .def("set_theta_prior", [](ModelHandle& h, pyb::object mean, pyb::object axes, const std::string& space,
                                  pyb::object centres, float bandwidth) {
             std::vector<float> m, a, c;
@@ -497,8 +468,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             h.model->priors().set_theta_prior(m, a, space == "z", c, bandwidth);
           }, pyb::arg("mean"), pyb::arg("axes") = pyb::none(), pyb::arg("space") = "w",
           pyb::arg("centres") = pyb::none(), pyb::arg("bandwidth") = 1.f,
-          "Set the theta prior (see theta_prior()); mean=None removes it (theta through the mapping, as published). "
-          "Validated; a refused prior changes nothing.")
+          PERM_DOC(PermModel, set_theta_prior))
       .def("sample", [](ModelHandle& h, uint64_t seed, float psi, bool shared) {
             std::pair<nn::Tensor, nn::Tensor> tb;
             {
@@ -508,8 +478,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             }
             return pyb::make_tuple(numpy_from(tb.first), numpy_from(tb.second));
           }, pyb::arg("seed"), pyb::arg("truncation") = 1.f, pyb::arg("shared_draw") = false,
-          "(theta, beta) in W+. shared_draw=True reproduces the official code: one numpy RandomState(seed).randn "
-          "vector used as z for theta and as w for beta.")
+          PERM_DOC(PermModel, sample))
       .def("encode_beta", [](ModelHandle& h, pyb::handle residual, pyb::handle mask) {
             nn::Tensor r = tensor_from(residual, "residual"), mk = tensor_from(mask, "mask");
             const int R = h.model->config().texture_resolution();
@@ -525,7 +494,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             }
             return numpy_from(out);
           }, pyb::arg("residual"), pyb::arg("mask"),
-          "beta (W+) from a residual texture (54, R, R) and mask (R, R) through the VAE encoder (mean).")
+          PERM_DOC(PermModel, encode_beta))
       .def("generate", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, pyb::handle roots, bool filter,
                           float min_length, float mask_threshold) {
             const auto t_entry = Clock::now();
@@ -561,11 +530,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           }, pyb::arg("theta"), pyb::arg("beta"), pyb::arg("roots"), pyb::arg("filter") = true,
           pyb::arg("min_length") = model::FilterOptions{}.min_length,
           pyb::arg("mask_threshold") = model::FilterOptions{}.mask_threshold,
-          "M(theta, beta, roots) -> PermOutput. filter drops strands on bald texels (guide mask < mask_threshold) "
-          "and strands shorter than min_length metres. The result's strands are its own (no copy is made, and "
-          "later calls never change them); once the result and every view of its arrays are dropped, the "
-          "buffer is reused by a later call. timings: ms of the stages this call ran, 'output' (handing the "
-          "result over) and 'total' (the whole call, from entry to exit of the binding).")
+          PERM_DOC(PermModel, generate))
       .def("generate_points", [](ModelHandle& h, pyb::handle theta, pyb::handle beta, pyb::handle roots, int points,
                                  pyb::object out, bool filter, float min_length, float mask_threshold, int coeffs) {
             const auto t_entry = Clock::now();
@@ -644,13 +609,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           }, pyb::arg("theta"), pyb::arg("beta"), pyb::arg("roots"), pyb::arg("points"), pyb::arg("out") = pyb::none(),
           pyb::arg("filter") = true, pyb::arg("min_length") = model::FilterOptions{}.min_length,
           pyb::arg("mask_threshold") = model::FilterOptions{}.mask_threshold, pyb::arg("coeffs") = kMaxCoeffs,
-          "The narrow call for front ends: (points float32 (N, points, 3), report, timings). One strand per root in "
-          "root order; strands the filter drops collapse onto their root; kept strands are arc-length resampled "
-          "to `points` points, smoothed to their first `coeffs` coefficients when coeffs < 64. Without out: a "
-          "new array that belongs to the caller (later calls never write into it; its buffer is reused once it "
-          "is dropped). out: a writeable C-contiguous float32 array of shape (N, points, 3) or (N * points, 3) "
-          "written in place and returned as given (ValueError naming what does not fit). timings: the model's "
-          "stages, 'points' (smoothing, resampling), 'output' (inputs and the output buffer) and 'total'.")
+          PERM_DOC(PermModel, generate_points))
       .def("guide_strands", [](ModelHandle& h) {
             Strands g;
             {
@@ -659,10 +618,9 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
               g = h.model->last_output().guide_strands;
             }
             return g;
-          }, "perm.Strands (a copy): the guide strands of the last generate / generate_points call's theta.")
+          }, PERM_DOC(PermModel, guide_strands))
       .def("release_buffers", [](ModelHandle& h) { h.pool->clear(); },
-           "Free the output buffers kept for reuse (they are kept for the next calls otherwise; at most two "
-           "of each kind, 120 MB each at 100k strands x 100 points).")
+           PERM_DOC(PermModel, release_buffers))
       .def("backward", [](ModelHandle& h, pyb::handle grad_points, pyb::handle grad_texture) {
             auto g = FArray::ensure(grad_points);
             if (!g) throw pyb::type_error("grad_points: expected an array of numbers");
@@ -684,8 +642,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
             }
             return pyb::make_tuple(numpy_from(out.first), numpy_from(out.second));
           }, pyb::arg("grad_points"), pyb::arg("grad_texture") = pyb::none(),
-          "Gradients through the last generate(): grad_points float32 (K, 100, 3) = dL/d strand points of the kept "
-          "strands, grad_texture optional (64, R, R) -> (dL/dtheta, dL/dbeta), both W+.")
+          PERM_DOC(PermModel, backward))
       .def("fit3d", [](ModelHandle& h, const Strands& target, int warmup, int steps, float lr, float noise,
                        float texture_weight, size_t roots_per_step, bool encoder_init, uint64_t seed,
                        pyb::object progress) {
@@ -713,8 +670,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           pyb::arg("noise") = fit::Fit3DOptions{}.noise, pyb::arg("texture_weight") = fit::Fit3DOptions{}.texture_weight,
           pyb::arg("roots_per_step") = fit::Fit3DOptions{}.roots_per_step, pyb::arg("init_beta_from_encoder") = true,
           pyb::arg("seed") = fit::Fit3DOptions{}.seed, pyb::arg("progress") = pyb::none(),
-          "Fit theta, beta (W+) to target strands (perm.Strands, 100 points each, rooted on the head; our frame). "
-          "progress(step, total, loss) may return False to cancel. Returns the best iterate (Fit3DResult).")
+          PERM_DOC(PermModel, fit3d))
       .def("fit_image", [](ModelHandle& h, pyb::handle roots, const fit::Camera& camera, pyb::handle image,
                            pyb::object mask, bool sdf, bool occlude, int warmup, int steps, float lr, float wd,
                            float orientation_w, float mask_bce_w, float penetration_w, float radius_px,
@@ -795,14 +751,9 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
           pyb::arg("penetration_weight") = fit::ImageLossWeights{}.penetration,
           pyb::arg("radius_px") = fit::RasterOptions{}.radius_px, pyb::arg("opacity") = fit::RasterOptions{}.opacity,
           pyb::arg("theta0") = pyb::none(), pyb::arg("beta0") = pyb::none(), pyb::arg("progress") = pyb::none(),
-          "Fit theta, beta (W+) so that M(theta, beta, roots) seen by `camera` (perm.Camera) matches the hair mask "
-          "(uint8 (H, W[, C]); None = the image's alpha) and the orientation map of `image` (uint8 (H, W[, C])). "
-          "roots float32 (N, 3), metres, our frame. sdf: head penetration term; occlude: the head hides hair "
-          "behind it. theta0/beta0: start (None = theta_avg / beta_avg). progress(step, total, terms) may return "
-          "False to stop. Returns a dict: theta, beta (best iterate, W+), strands (perm.Strands), points (P, 3), "
-          "offsets (C+1,), best, initial (loss terms), history, best_step, cancelled, seconds.");
+          PERM_DOC(PermModel, fit_image));
 
-  pyb::class_<fit::Fit3DResult>(m, "Fit3DResult", "Result of PermModel.fit3d (best iterate; errors in metres, 1/m).")
+  pyb::class_<fit::Fit3DResult>(m, "Fit3DResult", PERM_DOC(fit, Fit3DResult))
       .def_property_readonly("theta", [](const fit::Fit3DResult& r) { return numpy_from(r.theta); })
       .def_property_readonly("beta", [](const fit::Fit3DResult& r) { return numpy_from(r.beta); })
       .def_readonly("best_step", &fit::Fit3DResult::best_step)
@@ -817,7 +768,7 @@ F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Mo
   m.def("legacy_randn", [](uint32_t seed, size_t n) {
     auto v = model::legacy_randn(seed, n);
     return to_numpy(std::move(v), {pyb::ssize_t(n)});
-  }, pyb::arg("seed"), pyb::arg("n"), "numpy's legacy RandomState(seed).randn(n), float64 (the official sampling).");
+  }, pyb::arg("seed"), pyb::arg("n"), PERM_DOC(model, legacy_randn));
 }
 
 }  // namespace perm::py

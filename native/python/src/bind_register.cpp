@@ -27,11 +27,7 @@ pyb::dict registration_dict(const HeadRegistration& r) {
 }  // namespace
 
 void bind_register(pyb::module_& m) {
-  pyb::class_<UserHead, std::shared_ptr<UserHead>>(m, "UserHead", R"doc(
-A user's head mesh with our template head registered onto it (any frame, units and topology): roots on its
-scalp, where they sit on our head, and strands carried from our head onto it. Points are float32 (N, 3) in the
-mesh's own frame and units.
-)doc")
+  pyb::class_<UserHead, std::shared_ptr<UserHead>>(m, "UserHead", PERM_DOC(perm, UserHead))
       .def_static(
           "fit",
           [](pyb::handle vertices, pyb::handle faces, std::shared_ptr<Head> templ, const std::string& units,
@@ -72,29 +68,26 @@ mesh's own frame and units.
           pyb::arg("vertices"), pyb::arg("faces"), pyb::arg("template"), pyb::arg("units") = "auto",
           pyb::arg("up") = "auto", pyb::arg("skin_faces") = pyb::none(), pyb::arg("facing") = pyb::none(),
           pyb::arg("progress") = pyb::none(),
-          "Register our head (template) onto a mesh: vertices float32 (V, 3), faces int (F, 3); units auto|m|cm|mm, "
-          "up auto|z|y; skin_faces (F,) limits it to the faces that may be skin (a vertex group); facing (3,): where "
-          "the face looks, preferred among orientations that fit nearly as well; progress(stage, "
-          "done) may return False to cancel. ValueError names what is wrong with a mesh that cannot be a head.")
+          PERM_DOC(UserHead, fit))
       .def_static("load", [](const std::string& dir, std::shared_ptr<Head> templ) {
             pyb::gil_scoped_release rel;
             return std::make_shared<UserHead>(UserHead::load(dir, *templ));
-          }, pyb::arg("dir"), pyb::arg("template"), "A user-head directory written by save().")
+          }, pyb::arg("dir"), pyb::arg("template"), PERM_DOC(UserHead, load))
       .def("save", &UserHead::save, pyb::arg("dir"), pyb::call_guard<pyb::gil_scoped_release>(),
-           "Write mesh.obj (the mesh as given) and registration.safetensors into dir.")
+           PERM_DOC(UserHead, save))
       .def_static("is_user_head_dir", &UserHead::is_user_head_dir, pyb::arg("dir"))
       .def_property_readonly("registration", [](const UserHead& h) { return registration_dict(h.registration()); },
-                             "dict: units, up, body, scale, rotation (9), translation (3), residual_median, residual_p95, text")
+                             PERM_DOC(UserHead, registration))
       .def_property_readonly("scalp_faces", [](const UserHead& h) {
             std::vector<uint8_t> s = h.scalp_faces();
             const pyb::ssize_t n = pyb::ssize_t(s.size());
             return to_numpy(std::move(s), {n});
-          }, "uint8 (F,): 1 on the faces hair grows from")
+          }, PERM_DOC(UserHead, scalp_faces))
       .def("set_scalp_faces", [](UserHead& h, pyb::handle scalp) {
             auto s = pyb::array_t<uint8_t, pyb::array::c_style | pyb::array::forcecast>::ensure(scalp);
             if (!s || s.ndim() != 1) throw pyb::value_error("set_scalp_faces: expected a bool/uint8 array (F,)");
             h.set_scalp_faces(std::vector<uint8_t>(s.data(), s.data() + s.size()));
-          }, pyb::arg("scalp"), "Where hair grows, as painted (F,), instead of the transferred scalp.")
+          }, pyb::arg("scalp"), PERM_DOC(UserHead, set_scalp_faces))
       .def("pull_strands", [](const UserHead& h, pyb::array_t<float, pyb::array::c_style> points) {
             if (points.ndim() != 3 || points.shape(2) != 3) throw pyb::value_error("pull_strands: points must be (N, P, 3)");
             if (!points.writeable()) throw pyb::value_error("pull_strands: points must be writeable");
@@ -105,12 +98,11 @@ mesh's own frame and units.
             }
             return points;
           }, pyb::arg("points"),
-          "In place: strands (N, P, 3) grown on the user's head to our head's frame (roots at template_roots).")
-      .def_property_readonly("scalp_area", &UserHead::scalp_area, "in the mesh's units squared")
+          PERM_DOC(UserHead, pull_strands))
+      .def_property_readonly("scalp_area", &UserHead::scalp_area, PERM_DOC(UserHead, scalp_area))
       .def("closest_point", [](const UserHead& h, pyb::handle points) { return closest_points(h.bvh(), points); },
            pyb::arg("points"),
-           "On the user's mesh (its frame): (N,3) -> ClosestPoints(points (N,3), distances (N,), faces (N,) int32; "
-           "scalp_faces[face] says whether it is scalp), a named tuple.")
+           PERM_DOC(UserHead, closest_point))
       .def("sample_roots", [](const UserHead& h, size_t count, uint64_t seed) {
             RootSet r;
             {
@@ -121,7 +113,7 @@ mesh's own frame and units.
             return named("UserRootSample", "positions normals", to_numpy(std::move(r.positions), {n, 3}),
                          to_numpy(std::move(r.normals), {n, 3}));
           }, pyb::arg("count"), pyb::arg("seed") = 0,
-          "UserRootSample(positions (N, 3), normals (N, 3)) on the user's scalp (a named tuple).")
+          PERM_DOC(UserHead, sample_roots))
       .def("template_roots", [](const UserHead& h, pyb::handle roots) {
             auto r = as_float_array(roots, "roots", 3);
             std::vector<float> out;
@@ -130,13 +122,13 @@ mesh's own frame and units.
               out = h.template_roots(r.data(), size_t(r.shape(0)));
             }
             return to_numpy(std::move(out), {r.shape(0), 3});
-          }, pyb::arg("roots"), "Where roots on the user's mesh sit on our head (template frame, metres).")
+          }, pyb::arg("roots"), PERM_DOC(UserHead, template_roots))
       .def("to_user_frame", [](const UserHead& h, pyb::handle points) {
             auto r = as_float_array(points, "points", 3);
             std::vector<float> out(size_t(r.size()));
             h.registration().to_user_frame(r.data(), size_t(r.shape(0)), out.data());
             return to_numpy(std::move(out), {r.shape(0), 3});
-          }, pyb::arg("points"), "Template-frame points (N, 3) to the mesh's frame (the similarity and the field).")
+          }, pyb::arg("points"), PERM_DOC(UserHead, to_user_frame))
       .def("carry_strands", [](const UserHead& h, pyb::array_t<float, pyb::array::c_style> points, pyb::handle roots) {
             auto r = as_float_array(roots, "roots", 3);
             if (points.ndim() != 3 || points.shape(2) != 3 || points.shape(0) != r.shape(0))
@@ -149,8 +141,7 @@ mesh's own frame and units.
             }
             return points;
           }, pyb::arg("points"), pyb::arg("roots"),
-          "In place: template strands (N, P, 3) grown at template_roots(roots) to the user's frame, their roots "
-          "exactly at roots, pushed out of the user's head.");
+          PERM_DOC(UserHead, carry_strands));
 }
 
 }  // namespace perm::py

@@ -55,7 +55,7 @@ void bind_scalp(pyb::module_& m) {
           return to_numpy(std::move(out), {pyb::ssize_t(n), 3});
         },
         pyb::arg("points"), pyb::arg("centroid"),
-        "PERM_REFERENCE §5.2 in our frame: points (N,3) float32 metres -> (u, v, w) (N,3); u, v in [0,1], w metres.");
+        PERM_DOC(perm, cartesian_to_spherical));
   m.def("spherical_to_cartesian",
         [](pyb::handle uvw, pyb::handle centroid) {
           FArr a = as_float_array(uvw, "uvw", 3);
@@ -68,7 +68,7 @@ void bind_scalp(pyb::module_& m) {
           }
           return to_numpy(std::move(out), {pyb::ssize_t(n), 3});
         },
-        pyb::arg("uvw"), pyb::arg("centroid"), "§5.3 exact inverse: (u, v, w) (N,3) -> points (N,3) metres.");
+        pyb::arg("uvw"), pyb::arg("centroid"), PERM_DOC(perm, spherical_to_cartesian));
   auto bounds_of = [](pyb::handle b) {
     FArr a = as_float_array(b, "bounds");
     if (a.size() != 4) throw pyb::value_error("bounds: expected [u_min, u_max, v_min, v_max]");
@@ -85,7 +85,7 @@ void bind_scalp(pyb::module_& m) {
           return to_numpy(std::move(out), {a.shape(0), 2});
         },
         pyb::arg("uv"), pyb::arg("bounds"),
-        "Spherical uv (N,2) -> normalised scalp uv (N,2), clamped to [0,1]; bounds = [u_min, u_max, v_min, v_max].");
+        PERM_DOC(perm, rescale_uv));
   m.def("unrescale_uv",
         [bounds_of](pyb::handle uv, pyb::handle bounds) {
           FArr a = as_float_array(uv, "uv_hat", 2);
@@ -94,14 +94,14 @@ void bind_scalp(pyb::module_& m) {
           unrescale_uv(a.data(), size_t(a.shape(0)), b, out.data());
           return to_numpy(std::move(out), {a.shape(0), 2});
         },
-        pyb::arg("uv_hat"), pyb::arg("bounds"), "Inverse of rescale_uv (also clamped to [0,1]).");
+        pyb::arg("uv_hat"), pyb::arg("bounds"), PERM_DOC(perm, unrescale_uv));
   m.def("uv_to_texel", &uv_to_texel, pyb::arg("x"), pyb::arg("size"),
-        "Nearest texel of normalised coordinate x in [0,1] on a size-wide axis: round(x (size-1)).");
-  m.def("texel_to_uv", &texel_to_uv, pyb::arg("j"), pyb::arg("size"), "Centre of texel j: j / (size-1).");
+        PERM_DOC(perm, uv_to_texel));
+  m.def("texel_to_uv", &texel_to_uv, pyb::arg("j"), pyb::arg("size"), PERM_DOC(perm, texel_to_uv));
   m.attr("OFFICIAL_SCALP_BOUNDS") = std::vector<float>{0.1870f, 0.8018f, 0.4011f, 0.8047f};
 
   pyb::class_<Head, std::shared_ptr<Head>>(m, "Head",
-      "Our generated head (metres, +Z up, face toward -Y, origin between the tragions) with its scalp.")
+      PERM_DOC(perm, Head))
       .def_static("generate", [](float cell, size_t target_triangles) {
             HeadParams p;
             p.cell = cell;
@@ -109,28 +109,28 @@ void bind_scalp(pyb::module_& m) {
             pyb::gil_scoped_release rel;
             return std::make_shared<Head>(Head::generate(p));
           }, pyb::arg("cell") = HeadParams{}.cell, pyb::arg("target_triangles") = HeadParams{}.target_triangles,
-          "Generate the head (deterministic).")
+          PERM_DOC(Head, generate))
       .def_static("load", [](const std::string& dir) {
             pyb::gil_scoped_release rel;
             return std::make_shared<Head>(Head::load(dir));
-          }, pyb::arg("dir"), "Load head.obj + head.json from a directory written by `perm head` (assets/head).")
+          }, pyb::arg("dir"), PERM_DOC(Head, load))
       .def("save", &Head::save, pyb::arg("dir"), pyb::call_guard<pyb::gil_scoped_release>(),
-           "Write head.obj, scalp.obj, scalp_mask.png, head.json, roots_10k.txt into an existing directory.")
+           PERM_DOC(Head, save))
       .def_property_readonly("vertices", [](const Head& h) {
             return copy_floats(h.mesh().vertices, {pyb::ssize_t(h.mesh().num_vertices()), 3}); },
-          "(V,3) float32 metres")
+          PERM_DOC(Head, vertices))
       .def_property_readonly("faces", [](const Head& h) {
             return to_numpy(std::vector<int32_t>(h.mesh().faces), {pyb::ssize_t(h.mesh().num_faces()), 3}); },
-          "(F,3) int32, counter-clockwise from outside; rows [0, num_scalp_faces) are the scalp")
+          PERM_DOC(Head, faces))
       .def_property_readonly("vertex_normals", [](const Head& h) {
-            return copy_floats(h.vertex_normals(), {pyb::ssize_t(h.mesh().num_vertices()), 3}); }, "(V,3) unit")
+            return copy_floats(h.vertex_normals(), {pyb::ssize_t(h.mesh().num_vertices()), 3}); }, PERM_DOC(Head, vertex_normals))
       .def_property_readonly("num_scalp_faces", &Head::num_scalp_faces)
       .def_property_readonly("centroid", [](const Head& h) {
-            return std::vector<float>(h.centroid(), h.centroid() + 3); }, "centre of the spherical map, metres")
+            return std::vector<float>(h.centroid(), h.centroid() + 3); }, PERM_DOC(Head, centroid))
       .def_property_readonly("scalp_bounds", [](const Head& h) {
             const ScalpBounds& b = h.scalp_bounds();
-            return std::vector<float>{b.u_min, b.u_max, b.v_min, b.v_max}; }, "[u_min, u_max, v_min, v_max]")
-      .def_property_readonly("scalp_area", &Head::scalp_area, "m^2")
+            return std::vector<float>{b.u_min, b.u_max, b.v_min, b.v_max}; }, PERM_DOC(Head, scalp_bounds))
+      .def_property_readonly("scalp_area", &Head::scalp_area, PERM_DOC(Head, scalp_area))
       .def("measure", [](const Head& h) {
             const HeadMeasurements m = h.measure();
             pyb::dict d;
@@ -138,14 +138,14 @@ void bind_scalp(pyb::module_& m) {
             d["face_width"] = m.face_width; d["ear_to_ear"] = m.ear_to_ear;
             d["neck_circumference"] = m.neck_circumference; d["volume"] = m.volume; d["area"] = m.area;
             d["scalp_area"] = m.scalp_area;
-            return d; }, "Anthropometric measurements in metres (areas m^2, volume m^3).")
+            return d; }, PERM_DOC(Head, measure))
       .def("cartesian_to_spherical", [](const Head& h, pyb::handle points) {
             FArr p = as_float_array(points, "points", 3);
             const size_t n = size_t(p.shape(0));
             std::vector<float> out(n * 3);
             { pyb::gil_scoped_release rel; cartesian_to_spherical(p.data(), n, h.centroid(), out.data()); }
             return to_numpy(std::move(out), {pyb::ssize_t(n), 3}); }, pyb::arg("points"),
-          "(N,3) metres -> (u, v, w) (N,3) around this head's centroid.")
+          PERM_DOC(Head, cartesian_to_spherical))
       .def("spherical_to_cartesian", [](const Head& h, pyb::handle uv) {
             FArr a = as_float_array(uv, "uv");
             if (a.ndim() != 2 || (a.shape(1) != 2 && a.shape(1) != 3))
@@ -161,8 +161,7 @@ void bind_scalp(pyb::module_& m) {
             return pyb::make_tuple(to_numpy(std::move(out), {pyb::ssize_t(n), 3}),
                                    to_numpy(std::move(hit), {pyb::ssize_t(n)}).attr("astype")("bool")); },
           pyb::arg("uv"),
-          "(N,3) uvw -> exact points; (N,2) uv -> first hit of the ray from the centroid. Returns (points (N,3),"
-          " hit (N,) bool); misses are NaN rows with hit False.")
+          PERM_DOC(Head, spherical_to_cartesian))
       .def("raycast", [](const Head& h, pyb::handle origins, pyb::handle dirs) {
             FArr o = as_float_array(origins, "origins", 3), d = as_float_array(dirs, "dirs", 3);
             if (o.shape(0) != d.shape(0)) throw pyb::value_error("origins and dirs: different lengths");
@@ -177,9 +176,9 @@ void bind_scalp(pyb::module_& m) {
             for (size_t i = 0; i < n; ++i) { t[i] = hits[i].hit() ? hits[i].t : INFINITY; face[i] = hits[i].face; }
             return pyb::make_tuple(to_numpy(std::move(t), {pyb::ssize_t(n)}), to_numpy(std::move(face), {pyb::ssize_t(n)})); },
           pyb::arg("origins"), pyb::arg("dirs"),
-          "Closest hits: origins, dirs (N,3) -> (t (N,) float32 in units of |dir|, inf = miss; face (N,) int32, -1 = miss).")
+          PERM_DOC(Head, raycast))
       .def("closest_point", [](const Head& h, pyb::handle points) { return closest_points(h.bvh(), points); },
-          pyb::arg("points"), "(N,3) -> (closest points (N,3), distances (N,), faces (N,) int32).")
+          pyb::arg("points"), PERM_DOC(Head, closest_point))
       .def("signed_distance", [](const Head& h, pyb::handle points, bool exact) {
             FArr p = as_float_array(points, "points", 3);
             const size_t n = size_t(p.shape(0));
@@ -191,7 +190,7 @@ void bind_scalp(pyb::module_& m) {
             }
             return to_numpy(std::move(out), {pyb::ssize_t(n)}); },
           pyb::arg("points"), pyb::arg("exact") = true,
-          "(N,3) metres -> (N,) signed distance (negative inside). exact=False uses the 4 mm SDF grid (trilinear).")
+          PERM_DOC(Head, signed_distance))
       .def("sdf_gradient", [](const Head& h, pyb::handle points) {
             FArr p = as_float_array(points, "points", 3);
             const size_t n = size_t(p.shape(0));
@@ -199,7 +198,7 @@ void bind_scalp(pyb::module_& m) {
             { pyb::gil_scoped_release rel; h.sdf_grid().sample(p.data(), n, out.data(), g.data()); }
             return named("SdfSample", "distances gradients", to_numpy(std::move(out), {pyb::ssize_t(n)}),
                          to_numpy(std::move(g), {pyb::ssize_t(n), 3})); },
-          pyb::arg("points"), "SdfSample(distances (N,) grid signed distance, gradients (N,3) its trilinear gradient).")
+          pyb::arg("points"), PERM_DOC(Head, sdf_gradient))
       .def("sample_roots", [](const Head& h, size_t count, uint64_t seed, bool poisson, pyb::object mask) {
             Image img;
             const Image* mp = nullptr;
@@ -217,13 +216,12 @@ void bind_scalp(pyb::module_& m) {
             return named("RootSample", "positions normals spacing", to_numpy(std::move(r.positions), {n, 3}),
                          to_numpy(std::move(r.normals), {n, 3}), spacing); },
           pyb::arg("count"), pyb::arg("seed") = 0, pyb::arg("poisson") = false, pyb::arg("mask") = pyb::none(),
-          "Roots on the scalp: RootSample(positions (N,3) metres, normals (N,3) unit, spacing: minimum spacing in "
-          "metres (Poisson) or 0); a named tuple, so `pos, normals, _ = head.sample_roots(n)` works too.")
+          PERM_DOC(Head, sample_roots))
       .def("scalp_mask", [](const Head& h, int size) {
             Image img;
             { pyb::gil_scoped_release rel; img = h.scalp_mask(size); }
             return to_numpy(std::move(img.pixels), {size, size}); },
-          pyb::arg("size") = 256, "(size, size) uint8 0/255; rows = v_hat, columns = u_hat.");
+          pyb::arg("size") = 256, PERM_DOC(Head, scalp_mask));
 }
 
 }  // namespace perm::py

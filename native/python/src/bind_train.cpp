@@ -52,11 +52,7 @@ struct PyTextureDataset {
 }  // namespace
 
 void bind_train(pyb::module_& m) {
-  pyb::class_<PyTextureDataset, std::shared_ptr<PyTextureDataset>>(m, "TextureDataset", R"doc(
-The textures of a pool or cache folder for a trainer. Every file's header is checked when it is made
-(resolution, channels, the codec it was made with); get(i, mirror) reads one texture as (coeffs (K, R, R),
-mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives deterministic indices.
-)doc")
+  pyb::class_<PyTextureDataset, std::shared_ptr<PyTextureDataset>>(m, "TextureDataset", PERM_DOC(train, TextureDataset))
       .def(pyb::init([](const std::string& dir, const StrandCodec& codec, const Head& head, int resolution) {
              auto d = std::make_shared<PyTextureDataset>();
              d->codec = codec;
@@ -78,13 +74,13 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
            pyb::arg("seed"), pyb::arg("step"), pyb::arg("batch_size"));
 
   m.attr("HELD_OUT_SEED_BASE") = train::kHeldOutSeedBase;
-  m.def("training_seed", &train::training_seed, pyb::arg("index"), "Seed of training style `index` (< HELD_OUT_SEED_BASE).");
-  m.def("held_out_seed", &train::held_out_seed, pyb::arg("index"), "Seed of held-out style `index` (never trained on).");
+  m.def("training_seed", &train::training_seed, pyb::arg("index"), PERM_DOC(train, training_seed));
+  m.def("held_out_seed", &train::held_out_seed, pyb::arg("index"), PERM_DOC(train, held_out_seed));
   m.def("is_held_out_seed", &train::is_held_out_seed, pyb::arg("seed"));
   m.def("groom_pair", [](uint64_t seed) {
     const train::GroomPair p = train::groom_pair(seed);
     return pyb::make_tuple(groom::to_json(p.base), groom::to_json(p.other_curls), groom::to_json(p.other_haircut));
-  }, pyb::arg("seed"), "Disentanglement pair: (style, same haircut other curls, same curls other haircut) as JSON.");
+  }, pyb::arg("seed"), PERM_DOC(train, groom_pair));
 
   m.def(
       "fit_texture",
@@ -115,11 +111,9 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
       },
       pyb::arg("strands"), pyb::arg("head"), pyb::arg("codec"), pyb::arg("resolution") = 256,
       pyb::arg("iterations") = 500, pyb::arg("learning_rate") = 1e-5f, pyb::arg("mask_radius") = 0.01f,
-      "Fit a geometry texture to strands of 100 points (our frame, metres): nearest root per texel within "
-      "mask_radius (normalised uv), then Adam on L_geo. Returns a dict: coeffs (K, R, R), mask (R, R), "
-      "roots_uvw (N, 3), root_texels (N,), refined_texels, position_error_initial/final (m), loss_initial/final.");
+      PERM_DOC(perm, fit_texture));
 
-  m.def("mirror_strands", &train::mirror_strands, pyb::arg("strands"), "Strands mirrored through x = 0.");
+  m.def("mirror_strands", &train::mirror_strands, pyb::arg("strands"), PERM_DOC(train, mirror_strands));
   m.def(
       "mirror_texture",
       [](pyb::handle coeffs, pyb::handle mask, const StrandCodec& codec, const Head& head) {
@@ -132,7 +126,7 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
         return texture_to_numpy(std::move(out));
       },
       pyb::arg("coeffs"), pyb::arg("mask"), pyb::arg("codec"), pyb::arg("head"),
-      "Mirror a texture (K, R, R) + mask (R, R) through x = 0: u -> 1 - u, codes of the mirrored strands.");
+      PERM_DOC(train, mirror_texture));
 
   m.def(
       "train_codec",
@@ -145,7 +139,7 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
       },
       pyb::arg("head"), pyb::arg("styles") = 512, pyb::arg("strands_per_style") = 2000, pyb::arg("first_index") = 0,
       pyb::arg("mirror") = true, pyb::arg("coeffs") = 64,
-      "Fit the freq-PCA codec on the strands of training styles first_index.. (closed form, deterministic).");
+      PERM_DOC(train, train_codec));
   m.def(
       "eval_codec",
       [](const StrandCodec& codec, const Head& head, std::vector<int> coeffs, size_t styles, size_t strands) {
@@ -158,10 +152,10 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
       },
       pyb::arg("codec"), pyb::arg("head"), pyb::arg("coeffs") = std::vector<int>{10, 64}, pyb::arg("styles") = 32,
       pyb::arg("strands_per_style") = 2000,
-      "Codec error on held-out styles: dict of coeffs, position_error (m), curvature_error (1/m), styles, strands.");
+      PERM_DOC(train, eval_codec));
 
   m.def("list_hair_files", &train::list_hair_files, pyb::arg("dir"),
-        "Hair files (.data .hair .ply) in dir, sorted; ValueError if there are none.");
+        PERM_DOC(train, list_hair_files));
   m.def(
       "load_training_strands",
       [](const std::string& path, const std::string& frame) {
@@ -169,9 +163,9 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
         return train::load_training_strands(path, frame_from_name(frame));
       },
       pyb::arg("path"), pyb::arg("frame") = "blender",
-      "A hair file converted to our frame, sanitized and resampled to 100 points.");
+      PERM_DOC(train, load_training_strands));
   m.def("check_training_codec", &train::check_training_codec, pyb::arg("codec"), pyb::arg("min_coeffs") = 64,
-        pyb::arg("what") = "codec", "ValueError unless the codec is in our frame (metres) with >= min_coeffs.");
+        pyb::arg("what") = "codec", PERM_DOC(train, check_training_codec));
   m.def(
       "fit_hair_folder",
       [](const std::string& dir, const std::string& cache, const Head& head, const StrandCodec& codec,
@@ -184,7 +178,7 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
       },
       pyb::arg("dir"), pyb::arg("cache_dir"), pyb::arg("head"), pyb::arg("codec"), pyb::arg("frame") = "blender",
       pyb::arg("mirror") = false, pyb::arg("iterations") = 500, pyb::arg("resolution") = 256,
-      "Fit and cache the texture of every hair file in dir (all files are checked first). Returns how many were fitted.");
+      PERM_DOC(train, fit_hair_folder));
   m.def(
       "build_texture_pool",
       [](const std::string& dir, const Head& head, const StrandCodec& codec, uint64_t first, uint64_t count,
@@ -195,7 +189,7 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
       },
       pyb::arg("dir"), pyb::arg("head"), pyb::arg("codec"), pyb::arg("first") = 0, pyb::arg("count") = 16,
       pyb::arg("resolution") = 256, pyb::arg("held_out") = false,
-      "Write dir/texture_<seed>.safetensors for styles first..first+count-1 (existing ones kept). Returns how many were made.");
+      PERM_DOC(train, build_texture_pool));
   m.def("list_texture_files", &train::list_texture_files, pyb::arg("dir"));
 
   m.def(
@@ -212,7 +206,7 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
         return to_numpy(std::move(img.pixels), {H, W, 3});
       },
       pyb::arg("textures"), pyb::arg("channels") = std::vector<int>{0, 1, 2}, pyb::arg("tile") = 128,
-      "RGB uint8 (H, W, 3) sheet: one row per (coeffs, mask) texture, one tile per channel plus the mask.");
+      PERM_DOC(train, texture_contact_sheet));
 
   m.def(
       "write_checkpoint",
@@ -228,7 +222,7 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
         train::write_checkpoint(path, c);
       },
       pyb::arg("path"), pyb::arg("step"), pyb::arg("tensors"), pyb::arg("state_json") = "{}",
-      "Write a checkpoint atomically: float32 tensors by name, the step and a JSON state text.");
+      PERM_DOC(train, write_checkpoint));
   m.def(
       "read_checkpoint",
       [](const std::string& path) {
@@ -241,9 +235,9 @@ mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives dete
         }
         return pyb::make_tuple(c.step, d, c.state_json);
       },
-      pyb::arg("path"), "(step, {name: float32 array}, state_json) of a checkpoint.");
+      pyb::arg("path"), PERM_DOC(train, read_checkpoint));
   m.def("latest_checkpoint", &train::latest_checkpoint, pyb::arg("dir"), pyb::arg("prefix"),
-        "Newest dir/<prefix>_<step>.safetensors, or '' if none.");
+        PERM_DOC(train, latest_checkpoint));
   m.def("checkpoint_path", &train::checkpoint_path, pyb::arg("dir"), pyb::arg("prefix"), pyb::arg("step"));
 }
 

@@ -45,10 +45,7 @@ void bind_trainers(pyb::module_& m) {
       pyb::arg("threads") = 0, pyb::arg("batch") = 4, pyb::arg("seed") = 1, pyb::arg("codec") = "",
       pyb::arg("head_dir") = "", pyb::arg("checkpoint_every") = 500, pyb::arg("snapshot_every") = 0,
       pyb::arg("progress") = false,
-      "Train a Perm model on groom-engine textures: codec -> F -> VAE -> G -> out_dir/perm_<config>.safetensors.\n"
-      "Resumes from out_dir/checkpoints. Returns {model_path, seconds, results: [{trainer, first_step, last_step,\n"
-      "loss_names, losses float64 (steps, columns), seconds}]}. ValueError/RuntimeError on bad inputs, before\n"
-      "any long work.");
+      PERM_DOC(train, train_all));
 }
 
 }  // namespace perm::py

@@ -10,6 +10,7 @@
 #include <string>
 #include <vector>
 
+#include "docstrings.inl"  // PERM_DOC: the docstrings, generated from the headers' doc comments
 #include "perm/strands.h"
 
 namespace perm {

@@ -54,11 +54,7 @@ PYBIND11_MODULE(_perm, m) {
         d["text"] = perm::describe_system(s);
         return d;
       },
-      "This build and the CPU: {'kernel_isa': the kernel set in use ('x86-64-v4' AVX-512, 'x86-64-v3' AVX2+FMA, "
-      "'x86-64-v2' SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or "
-      "'native' (-march=native: runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', "
-      "'max_threads', 'usable_cpus' (the affinity mask capped by a cgroup CPU quota), 'omp_spin_count' (libgomp's "
-      "spins before an idle thread sleeps: 0 = passive waits, -1 = unknown), 'text': all of it as `perm info --system` prints it}.");
+      PERM_DOC(perm, system_info));
   m.def(
       "write_file_atomic",
       [](const std::string& path, const pybind11::bytes& data) {
@@ -69,17 +65,14 @@ PYBIND11_MODULE(_perm, m) {
         perm::write_file_atomic(path, ptr, size_t(size));
       },
       pybind11::arg("path"), pybind11::arg("data"),
-      "Write bytes to path so that the old file survives any failure: a new file under an unpredictable name "
-      "(O_EXCL) in path's folder, fsync, rename over path; a symlink at path is replaced, not followed; the mode "
-      "of the file replaced is kept. RuntimeError names path and the cause (disk full, file size limit, ...).");
+      PERM_DOC(perm, write_file_atomic));
   m.def(
       "write_text_atomic",
       [](const std::string& path, const std::string& text) {
         pybind11::gil_scoped_release release;
         perm::write_file_atomic(path, text);
       },
-      pybind11::arg("path"), pybind11::arg("text"), "write_file_atomic for a str (written as UTF-8).");
+      pybind11::arg("path"), pybind11::arg("text"), PERM_DOC(perm, write_text_atomic));
   m.def("set_kernel_isa", &perm::set_kernel_isa, pybind11::arg("isa"),
-        "Use the kernel set named (one of system_info()['kernel_isas']) from now on; ValueError names the sets "
-        "this CPU can run. For comparisons and benchmarks; the environment variable PERM_ISA does it at start-up.");
+        PERM_DOC(perm, set_kernel_isa));
 }

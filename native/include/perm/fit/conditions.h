@@ -26,6 +26,8 @@ struct ConditionImages {
   float depth_near = 0, depth_far = 0;  // metres, the range mapped to 255..1
 };
 
+// Condition renders (hair behind `head`, a perm.Head or perm.UserHead in the camera's frame, hidden) as uint8 arrays:
+// mask (H, W), depth (H, W; near white), lines (H, W), orientation (H, W, 3).
 ConditionImages render_conditions(const Strands& strands, const Camera& camera, const ConditionOptions& options = {});
 // Writes mask.png, depth.png, lines.png, orientation.png into the existing directory `dir`.
 void write_conditions(const std::string& dir, const ConditionImages& images);

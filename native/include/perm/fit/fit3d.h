@@ -30,6 +30,7 @@ struct Fit3DOptions {
   uint64_t seed = 303;         // noise and root subsets (the official default seed)
 };
 
+// Result of PermModel.fit3d (best iterate; errors in metres, 1/m).
 struct Fit3DResult {
   nn::Tensor theta, beta;      // best iterate, W+ [theta_ws, w_dim], [beta_ws, w_dim]
   int best_step = 0;           // 0 = the initialisation

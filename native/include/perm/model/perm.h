@@ -51,18 +51,34 @@ struct FilterReport {
   size_t roots = 0, kept = 0, bald = 0, short_strands = 0;
 };
 
+// Result of PermModel.generate (its own strands, moved out of the model, and copies of the rest; our frame, metres).
+// Later calls never change it; it may outlive the model.
 struct PermOutput {
+  // Python PermOutput.strands: perm.Strands: kept strands, 100 points each.
   Strands strands;                  // kept strands, 100 points each, our frame
+  // Python PermOutput.kept: int32 (K,): index into the roots of every strand in `strands`.
   std::vector<int32_t> kept;        // index into the roots of every strand in `strands`
+  // Python PermOutput.guide_strands: perm.Strands: one strand per guide texel.
   Strands guide_strands;            // guide_resolution² strands at the guide roots (K = 10 decode)
+  // Python PermOutput.texture: float32 (64, R, R): the full coefficient texture.
   nn::Tensor texture;               // [1,64,R,R] full coefficient texture
+  // Python PermOutput.guide_texture: float32 (10, g, g): the guide coefficient texture.
   nn::Tensor guide_texture;         // [1,10,g,g]
+  // Python PermOutput.mask: float32 (1, g, g): the guide (baldness) mask in (-0.001, 1.001).
   nn::Tensor mask;                  // [1,1,g,g] guide mask in (-0.001, 1.001)
+  // dict: roots, kept, bald, short (strand counts of the artefact filter).
   FilterReport report;
   std::map<std::string, double> timings_ms;  // stage -> milliseconds of this call ("guide", "superres", ...)
   // This call ran θ's networks (G, F) and β's (D) side by side, one thread each (2–3 OpenMP threads and both
   // latents changed); "guide" + "superres" then overlap "residual" in time. The floats are the same either way.
+  //
+  // Python PermOutput.branches_concurrent: True when G -> F and D ran side by side (one thread each): their timings
+  // overlap in time.
   bool branches_concurrent = false;
+  // Bound in Python only (native/python/src), documented here:
+  // Python PermOutput.timings: dict stage -> ms: the stages this call ran ('guide', 'superres', 'residual', 'roots',
+  // 'decode'), 'output' (handing the result over) and 'total' (the whole native call).
+
 };
 
 class GuideGenerator;
@@ -70,6 +86,9 @@ class Upsampler;
 class ResidualDecoder;
 class Encoder;
 
+// The Perm model M(theta, beta, R) (native). theta and beta are float32 W (w_dim,) or W+ (ws, w_dim) arrays; roots
+// float32 (N, 3) in our frame (metres, +Z up, face -Y). Stages are cached: an unchanged theta skips G and F, an
+// unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Model for the conveniences.
 class PermModel {
  public:
   // Zero weights, identity codecs are not valid: call init() (random) or load().
@@ -85,6 +104,8 @@ class PermModel {
   void init(uint64_t seed, const StrandCodec& codec);
   // Model file (safetensors, see save()). Validates metadata, configuration and every tensor (name, dtype,
   // shape) before changing anything; errors name the file and the first mismatch.
+  //
+  // Python PermModel.load: Load a model file (ValueError naming the first defect).
   static PermModel load(const std::string& path);
   static PermModel load_memory(const uint8_t* bytes, size_t size, const std::string& source);
   // Tensors "guide.*", "superres.*" (incl. I64 "superres.knn_index"), "residual.*" (decoder, encoder, mean,
@@ -93,19 +114,26 @@ class PermModel {
   // "blender", "units": "m", "licence", "source", "metrics"} + `metadata` (overrides). Atomic write. weights =
   // F16 stores the networks' parameters as half floats (half the file; buffers, codecs and the KNN index stay
   // exact); load() widens them back to F32.
+  //
+  // Python PermModel.save: Write the model file atomically; metadata (str -> str) is merged into __metadata__.
   void save(const std::string& path, const std::map<std::string, std::string>& metadata = {},
             DType weights = DType::F32) const;
 
   const PermConfig& config() const { return cfg_; }
   const std::map<std::string, std::string>& metadata() const { return metadata_; }
   void set_metadata(const std::map<std::string, std::string>& m) { metadata_ = m; }
+  // Python PermModel.codec: The 64-coefficient codec (a copy).
   const StrandCodec& codec() const { return codec_; }         // K = 64 (the residual network's copy)
   const StrandCodec& guide_codec() const { return guide_codec_; }  // K = 10
   // Σ trainable parameters of G, F, D+E.
+  //
+  // Python PermModel.parameter_counts: Trainable parameters of (G, F, D + E).
   std::array<int64_t, 3> parameter_counts() const;
 
   // Guide roots: the guide texels ray cast on `head` from the model's centroid (§5.5). Required before
   // generate(); a ray that misses the head leaves its guide strand at the centroid (reported by guide_misses()).
+  //
+  // Python PermModel.set_head: Ray cast the guide roots on another head.
   void set_head(const Head& head);
   size_t guide_misses() const { return guide_misses_; }
   // #g²*3 guide roots (our frame) after set_head(); empty before.
@@ -116,40 +144,72 @@ class PermModel {
   const LatentPriors& priors() const { return priors_; }
   LatentPriors& priors() { return priors_; }
   // z [n, z_dim] -> w [n, w_dim] (no truncation).
+  //
+  // Python PermModel.map: z float32 (n, z_dim) -> w (n, w_dim) through the mapping network (no truncation).
   nn::Tensor map(const nn::Tensor& z);
   // θ_avg = w_avg repeated [theta_ws, w_dim]; β_avg = encoder w_avg repeated [beta_ws, w_dim].
+  //
+  // Python PermModel.theta_avg: W+ (theta_ws, w_dim).
   nn::Tensor theta_avg() const;
+  // W+ (beta_ws, w_dim).
   nn::Tensor beta_avg() const;
   // θ by seed: z ~ N(0, I) (our Rng, stream "theta") -> mapping -> truncation psi on ws [0, cutoff), or the θ
   // prior's point for the same z; redrawn from the same stream under the θ rejection rule (needs set_head()).
+  //
+  // Python PermModel.sample_theta: theta in W+ by seed: z ~ N(0, I) through the mapping, truncated; or from the
+  // model's theta prior when it has one.
   nn::Tensor sample_theta(uint64_t seed, float psi = 1.f);
   // β by seed: w ~ N(0, I) (stream "beta"), or the β prior's point for the same draw, repeated to [beta_ws,
   // w_dim]; never redrawn.
+  //
+  // Python PermModel.sample_beta: beta in W+ by seed: w ~ N(0, I), or the model's beta prior when it has one. With
+  // theta and a beta rejection rule (beta_rejection()), redrawn while it spoils theta's haircut.
   nn::Tensor sample_beta(uint64_t seed);
   // β by seed for the haircut θ: sample_beta(seed) without a β rejection rule, else redrawn under it. Needs
   // set_head() when the model has the rule. Runs M at the rule's roots: generate()'s last output is then that.
   nn::Tensor sample_beta(uint64_t seed, const nn::Tensor& theta);
   // Draws the last sample_theta / sample_beta made (1 without rejection).
+  //
+  // Python PermModel.last_theta_draws: Draws the last sample_theta made (1 without a rejection rule).
   int last_theta_draws() const { return last_theta_draws_; }
+  // Draws the last sample_beta made (1 without a rejection rule).
   int last_beta_draws() const { return last_beta_draws_; }
   // The share of θ's hair guides (W or W+) with a point deeper than margin inside the head (0 without hair
   // guides): what the θ rule judges. Needs set_head(). Runs G (and leaves generate()'s cache to rerun it).
+  //
+  // Python PermModel.guide_penetration_share: Share of theta's hair guides (mask >= 0.5) with a point deeper than
+  // margin (m) inside the head.
   double guide_penetration_share(const nn::Tensor& theta, float margin = 0.002f);
   // The share of the hair strands of M(θ, β) at the rule's roots (the guide roots that hit the head) that are
   // spoilt by `rule`'s limits (its max_share and max_tries are not used): what the β rule judges. Needs set_head().
+  //
+  // Python PermModel.hair_artefact_share: Share of the hair strands of M(theta, beta) at the guide roots that are
+  // short, inside the head, flung out or (max_curvature > 0, 1/m) kinked.
   double hair_artefact_share(const nn::Tensor& theta, const nn::Tensor& beta, const BetaRejection& rule);
   // Both; shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as
   // z for θ and as w for β (the priors are bypassed).
+  //
+  // Python PermModel.sample: (theta, beta) in W+. shared_draw=True reproduces the official code: one numpy
+  // RandomState(seed).randn vector used as z for theta and as w for beta.
   std::pair<nn::Tensor, nn::Tensor> sample(uint64_t seed, float psi = 1.f, bool shared_draw = false);
   // θ given as W [w_dim] or W+ [theta_ws, w_dim] -> W+ (copy); same for β. Validates shape and finiteness.
   nn::Tensor theta_wplus(const nn::Tensor& theta) const;
   nn::Tensor beta_wplus(const nn::Tensor& beta) const;
   // β from a residual texture through the encoder (μ, no sampling): residual [1,54,R,R] (coefficients),
   // mask [1,1,R,R] in [0,1] -> [beta_ws, w_dim].
+  //
+  // Python PermModel.encode_beta: beta (W+) from a residual texture (54, R, R) and mask (R, R) through the VAE encoder
+  // (mean).
   nn::Tensor encode_beta(const nn::Tensor& residual, const nn::Tensor& mask);
 
   // ---- M(θ, β, R) (perm.cpp) ----
   // theta, beta: W or W+ (see above). roots #n*3 (our frame). Cached per stage (see the file comment).
+  //
+  // Python PermModel.generate: M(theta, beta, roots) -> PermOutput. filter drops strands on bald texels (guide mask <
+  // mask_threshold) and strands shorter than min_length metres. The result's strands are its own (no copy is made, and
+  // later calls never change them); once the result and every view of its arrays are dropped, the buffer is reused by
+  // a later call. timings: ms of the stages this call ran, 'output' (handing the result over) and 'total' (the whole
+  // call, from entry to exit of the binding).
   const PermOutput& generate(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
                              const FilterOptions& filter = {});
   const PermOutput& last_output() const { return out_; }
@@ -167,6 +227,14 @@ class PermModel {
   // arc-length resampled from 100 to `points` points (2..1000; 100: as decoded). coeffs < 64 smooths: the
   // kept strands are decoded from their first `coeffs` coefficients. The same caches as generate(), whose
   // last_output() it leaves behind. Returns the filter report.
+  //
+  // Python PermModel.generate_points: The narrow call for front ends: (points float32 (N, points, 3), report,
+  // timings). One strand per root in root order; strands the filter drops collapse onto their root; kept strands are
+  // arc-length resampled to `points` points, smoothed to their first `coeffs` coefficients when coeffs < 64. Without
+  // out: a new array that belongs to the caller (later calls never write into it; its buffer is reused once it is
+  // dropped). out: a writeable C-contiguous float32 array of shape (N, points, 3) or (N * points, 3) written in place
+  // and returned as given (ValueError naming what does not fit). timings: the model's stages, 'points' (smoothing,
+  // resampling), 'output' (inputs and the output buffer) and 'total'.
   FilterReport generate_points(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
                                int points, float* out, const FilterOptions& filter = {}, int coeffs = kMaxCoeffs);
   // Texel (row*R + col) of every root of the last generate(), #n.
@@ -177,13 +245,68 @@ class PermModel {
   // A stage that the last generate() ran without grad mode is first rerun in grad mode on its cached inputs
   // (the same bits), so backward() is always correct; with set_grad_enabled(true) nothing is rerun. The
   // networks' parameter gradients are not computed (nn::NoParamGrads): Parameter::grad stays as it was.
+  //
+  // Python PermModel.backward: Gradients through the last generate(): grad_points float32 (K, 100, 3) = dL/d strand
+  // points of the kept strands, grad_texture optional (64, R, R) -> (dL/dtheta, dL/dbeta), both W+.
   std::pair<nn::Tensor, nn::Tensor> backward(const float* grad_points, const nn::Tensor& grad_texture = {});
   // Whether generate() keeps what backward() needs (default off: inference keeps no activations; a stage
   // cached without them is rerun by backward()). Turn it on around a loop of generate() + backward().
   void set_grad_enabled(bool on) { grad_enabled_ = on; }
+  // Whether generate() keeps what backward() needs (default False: inference keeps no activations, and backward()
+  // first reruns the cached stages). Set True around a loop of generate() + backward().
   bool grad_enabled() const { return grad_enabled_; }
   // Drop all cached stages (e.g. after editing weights).
   void invalidate();
+
+  // Bound in Python only (native/python/src), documented here:
+  // Python PermModel.random: Random weights in a named configuration ('paper', 'compact', 'tiny') or a config JSON
+  // text, with a 64-coefficient codec.
+  // Python PermModel.beta_rejection: None, or the rule by which sample_beta(seed, theta) redraws beta: {'max_share',
+  // 'margin', 'min_length', 'max_tries', 'max_curvature', 'kink_min_reach'}. A draw is redrawn (same stream) while
+  // more than max_share of the hair strands of M(theta, beta) at the guide roots are shorter than min_length (m),
+  // have a point deeper than margin (m) inside the head, a segment jump or (max_curvature > 0) a mean curvature
+  // above max_curvature (1/m) on a strand whose tip is kink_min_reach (m) or more from its root; after max_tries
+  // draws the least spoilt is kept.
+  // Python PermModel.set_beta_rejection: Reject beta draws that spoil the haircut (see beta_rejection());
+  // max_share=None removes the rule. Validated (ValueError); a refused rule changes nothing.
+  // Python PermModel.beta_prior: None, or (mean (w_dim,), axes (k, w_dim)): the Gaussian sample_beta draws from, w =
+  // mean + z[:k] @ axes (rows: principal axes scaled by their standard deviation, largest first). A mixture prior:
+  // (means (K, w_dim), axes (K, k, w_dim)), with beta_prior_weights().
+  // Python PermModel.set_beta_prior: Set the beta prior: mean (w_dim,) + axes (k, w_dim), or a mixture: means (K,
+  // w_dim), axes (K, k, w_dim), weights (K,). mean=None removes it (beta ~ N(0, I)). Validated; a refused prior
+  // changes nothing.
+  // Python PermModel.beta_prior_weights: None, or the weights (K,) of the prior's Gaussians (K = 1: one Gaussian),
+  // summing to 1.
+  // Python PermModel.theta_prior: None, or (mean, axes): the Gaussian sample_theta draws from instead of the
+  // mapping, theta = mean + truncation * z[:k] @ axes; mean (w_dim,) with axes (k, w_dim) in W, or (theta_ws, w_dim)
+  // with (k, theta_ws, w_dim) in W+; in Z (theta_prior_space() 'z'): mean (z_dim,), axes (k, z_dim) and theta =
+  // mapping(mean + z[:k] @ axes) truncated as published (rows: principal axes scaled by their standard deviation,
+  // largest first).
+  // Python PermModel.theta_rejection: None, or the rule by which sample_theta redraws theta: {'max_share', 'margin',
+  // 'max_tries', 'centre_tries', 'shrink'}. A draw is redrawn (same stream) while more than max_share of its hair
+  // guides have a point deeper than margin (m) inside the head; after max_tries draws the least penetrating is kept.
+  // With a kernel theta prior, centre_tries draws stay around one centre (bandwidth x shrink per redraw) before a
+  // new centre is picked.
+  // Python PermModel.set_theta_rejection: Reject theta draws whose guides enter the head (see theta_rejection());
+  // max_share=None removes the rule. Validated (ValueError); a refused rule changes nothing.
+  // Python PermModel.theta_prior_centres: None, or (centres (K,) + mean.shape, bandwidth h) of a kernel theta prior:
+  // sample_theta picks a centre uniformly and draws mean + truncation * (centre - mean + h * z[:k] @ axes).
+  // Python PermModel.theta_prior_space: None, or where the theta prior lives: 'w', 'w+' or 'z'.
+  // Python PermModel.set_theta_prior: Set the theta prior (see theta_prior()); mean=None removes it (theta through
+  // the mapping, as published). Validated; a refused prior changes nothing.
+  // Python PermModel.guide_strands: perm.Strands (a copy): the guide strands of the last generate / generate_points
+  // call's theta.
+  // Python PermModel.release_buffers: Free the output buffers kept for reuse (they are kept for the next calls
+  // otherwise; at most two of each kind, 120 MB each at 100k strands x 100 points).
+  // Python PermModel.fit3d: Fit theta, beta (W+) to target strands (perm.Strands, 100 points each, rooted on the
+  // head; our frame). progress(step, total, loss) may return False to cancel. Returns the best iterate
+  // (Fit3DResult).
+  // Python PermModel.fit_image: Fit theta, beta (W+) so that M(theta, beta, roots) seen by `camera` (perm.Camera)
+  // matches the hair mask (uint8 (H, W[, C]); None = the image's alpha) and the orientation map of `image` (uint8
+  // (H, W[, C])). roots float32 (N, 3), metres, our frame. sdf: head penetration term; occlude: the head hides hair
+  // behind it. theta0/beta0: start (None = theta_avg / beta_avg). progress(step, total, terms) may return False to
+  // stop. Returns a dict: theta, beta (best iterate, W+), strands (perm.Strands), points (P, 3), offsets (C+1,),
+  // best, initial (loss terms), history, best_step, cancelled, seconds.
 
  private:
   friend struct PermNetworks;  // the networks themselves, for training and tests (perm/model/perm_networks.h)
@@ -240,6 +363,8 @@ class PermGradScope {
 
 // numpy's legacy np.random.RandomState(seed).randn(n) (MT19937 + the polar Gaussian), float64, bit-exact:
 // the official sampling draws (§9.1).
+//
+// Python model.legacy_randn: numpy's legacy RandomState(seed).randn(n), float64 (the official sampling).
 std::vector<double> legacy_randn(uint32_t seed, size_t n);
 
 }  // namespace perm::model

@@ -26,6 +26,9 @@ struct CodecTrainOptions {
 };
 
 // Deterministic: same options, same codec bits (whatever the thread count). callback(done, total, name).
+//
+// Python train.train_codec: Fit the freq-PCA codec on the strands of training styles first_index.. (closed form,
+// deterministic).
 StrandCodec train_codec(const Head& head, const CodecTrainOptions& options = {}, const ItemCallback& callback = nullptr);
 
 struct CodecEval {
@@ -36,6 +39,9 @@ struct CodecEval {
 };
 
 // Held-out styles held_out_seed(0 .. styles-1), strands_per_style roots each (bald roots dropped).
+//
+// Python train.eval_codec: Codec error on held-out styles: dict of coeffs, position_error (m), curvature_error (1/m),
+// styles, strands.
 CodecEval eval_codec(const StrandCodec& codec, const Head& head, const std::vector<int>& coeffs = {10, 64},
                      size_t styles = 32, size_t strands_per_style = 2000, const ItemCallback& callback = nullptr);
 

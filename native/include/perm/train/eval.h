@@ -240,4 +240,11 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
 std::string eval_report(const ModelEval& e, const EvalTargets& targets = {});
 std::string eval_json(const ModelEval& e, const EvalTargets& targets = {});
 
+
+// Bound in Python only (native/python/src), documented here:
+// Python perm.eval_model: Evaluate a Perm model file on held-out groom styles (as `perm eval`): codec, F, VAE,
+// precision/recall and artefacts of samples per psi, beta-swap disentanglement, full-M time. Returns the JSON report
+// as a dict (SI units; 'targets': {name: {value, target, at_most, pass}}) plus 'report' (the printed text). ValueError
+// on bad options or files, before any long work.
+
 }  // namespace perm::train

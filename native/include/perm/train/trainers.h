@@ -377,6 +377,11 @@ struct PipelineResult {
 };
 // Checks everything first (config, steps >= 1, pool >= 1, codec = 64 coefficients in our frame, out_dir
 // writable) and throws std::invalid_argument / std::runtime_error before any long work.
+//
+// Python train.train_all: Train a Perm model on groom-engine textures: codec -> F -> VAE -> G ->
+// out_dir/perm_<config>.safetensors. Resumes from out_dir/checkpoints. Returns {model_path, seconds, results:
+// [{trainer, first_step, last_step, loss_names, losses float64 (steps, columns), seconds}]}. ValueError/RuntimeError
+// on bad inputs, before any long work.
 PipelineResult train_all(const PipelineOptions& options);
 
 }  // namespace perm::train
