@@ -25,7 +25,7 @@ def test_batch_writes_blend_hair_params_and_render(addon, tmp_dir, capsys):
         info = json.loads((stem.parent / (stem.name + ".json")).read_text())
         assert info["seed"] == seed and info["params"]["seed_theta"] == seed and info["params"]["roots"] == 1000
         assert info["params"]["beta_rule"] is True
-        s = perm.read_hair(str(stem) + ".ply")
+        s = perm.io.read_hair(str(stem) + ".ply")
         assert s.num_strands == 1000 and s.num_points == 8000
         pts.append(np.asarray(s.points))
     assert np.abs(pts[0] - pts[1]).max() > 1e-4, "different seeds, different hair"

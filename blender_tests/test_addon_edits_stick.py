@@ -171,7 +171,7 @@ def test_obj_export_writes_polylines_perm_reads_back(addon, tmp_path):
     obj = api.generate(roots=ROOTS, points=POINTS)
     path = str(tmp_path / "hair.obj")
     api.export(obj, path)
-    back = perm.read_hair(path)
+    back = perm.io.read_hair(path)
     assert back.num_strands == ROOTS
     np.testing.assert_allclose(np.asarray(back.points).reshape(-1, 3), _pos(obj), atol=1e-5)
 

@@ -295,7 +295,7 @@ def test_export_native_formats_round_trip(hair_obj, tmp_dir):
     for ext in ("ply", "data", "hair"):
         path = str(tmp_dir / ("h." + ext))
         assert api.export(hair_obj, path) == path
-        s = perm.read_hair(path)
+        s = perm.io.read_hair(path)
         assert s.num_strands == ROOTS
         np.testing.assert_array_equal(np.asarray(s.points), _pos(hair_obj))
     if bpy.app.version < (4, 2, 0) or not hasattr(bpy.ops.wm, "alembic_export"):

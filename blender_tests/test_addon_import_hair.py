@@ -45,10 +45,10 @@ def test_a_file_in_centimetres_and_y_up_lands_on_the_head_with_units_and_frame(h
     from perm_hair import api
     head = hair_obj.data.surface
     s = api.strands_of(hair_obj)
-    other = perm.convert_frame(s, "blender", "usc")  # Y-up, metres
+    other = perm.io.convert_frame(s, "blender", "usc")  # Y-up, metres
     other.points[:] *= 100.0  # centimetres
     path = str(tmp_dir / "cm_yup.ply")
-    perm.write_hair(path, other)
+    perm.io.write_hair(path, other)
     far, note = api.import_hair(path, surface=head)  # taken as metres, +Z up: far off the head
     assert far.parent is None and "not attached" in note and "units and frame" in note
     obj, note = api.import_hair(path, surface=head, units="cm", frame="usc")
@@ -60,7 +60,7 @@ def test_usda_units_are_the_files_own(hair_obj, tmp_dir):
     """A USD layer in centimetres, Y-up (as Maya and Houdini write), imported on auto: metres, +Z up."""
     from perm_hair import api
     s = api.strands_of(hair_obj)
-    p = np.asarray(perm.convert_frame(s, "blender", "perm").points)  # the perm frame: Y-up (x, z, -y), cm
+    p = np.asarray(perm.io.convert_frame(s, "blender", "perm").points)  # the perm frame: Y-up (x, z, -y), cm
     counts = np.diff(np.asarray(s.offsets))
     text = ['#usda 1.0', '(', '    metersPerUnit = 0.01', '    upAxis = "Y"', ')', '',
             'def Xform "groom"', '{', '    def BasisCurves "strands"', '    {',

@@ -13,9 +13,9 @@ from perm_hair import curves
 @pytest.fixture(scope="module")
 def groom(assets_dir):
     head = perm.Head.load(str(assets_dir / "head"))
-    env = perm.GroomEnvironment(head)
+    env = perm.groom.GroomEnvironment(head)
     positions, normals = head.sample_roots(400, 2)[:2]
-    strands, has_hair = env.grow(perm.groom_sample_style(4, "layered"), positions, normals, points=32)
+    strands, has_hair = env.grow(perm.groom.sample_style(4, "layered"), positions, normals, points=32)
     return head, strands
 
 

@@ -179,7 +179,7 @@ def import_hair(path, surface=None, name=None, units="auto", frame="blender", po
         raise ValueError("import: the perm frame is in centimetres already: leave units on auto")
     if not os.path.isfile(path):
         raise ValueError("import: %s: no such file" % path)
-    strands, info = perm.read_hair(path, points_per_strand=int(points_per_strand), info=True)
+    strands, info = perm.io.read_hair(path, points_per_strand=int(points_per_strand), info=True)
     notes = []
     if units != "auto":
         if info.get("meters_per_unit_authored"):
@@ -190,7 +190,7 @@ def import_hair(path, surface=None, name=None, units="auto", frame="blender", po
             s.points[:] *= UNITS[units]
             strands = s
     if frame != "blender":
-        strands = perm.convert_frame(strands, frame, "blender")
+        strands = perm.io.convert_frame(strands, frame, "blender")
     # Drop strands Curves cannot hold or draw (< 2 points, NaN / inf); zero-length ones (a model's "no hair"
     # texels collapsed on their roots) are kept, so that a round trip keeps the strand count.
     pts = np.asarray(strands.points, np.float32)
@@ -264,7 +264,7 @@ def export(obj, path):
     the file there survives a failed write), .abc with Blender's exporter (4.2+)."""
     ext = os.path.splitext(path)[1].lower()
     if ext in HAIR_EXTENSIONS:
-        native.require().write_hair(path, strands_of(obj))
+        native.require().io.write_hair(path, strands_of(obj))
         return path
     if ext == ".abc":
         if bpy.app.version < (4, 2, 0) or not hasattr(bpy.ops.wm, "alembic_export"):

@@ -85,7 +85,7 @@ def main(argv):
                 api.render(stem + ".png", samples=args.samples, size=args.size)
                 info["render"] = os.path.basename(stem + ".png")
             api.save_blend(stem + ".blend")
-            native.load().write_text_atomic(stem + ".json", json.dumps(info, indent=1, sort_keys=True))
+            native.load().io.write_text_atomic(stem + ".json", json.dumps(info, indent=1, sort_keys=True))
             done += 1
             print("batch: [%d/%d] seed %d: %d strands, %.1f s -> %s.*" % (
                 i + 1, len(args.seed_list), seed, info["report"].get("kept", 0), time.perf_counter() - t0, stem),

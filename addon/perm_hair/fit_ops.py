@@ -4,7 +4,7 @@
   head as its Surface) -> a NEW Perm hair object with the fitted θ, β on the target's roots, on the same head.
 * Fit to Image (perm.fit_image): the scene camera + an image + a mask (its alpha or a separate file) -> the
   active Perm hair object's θ, β (on a user's head: fitted on ours, the camera through the registration).
-* Render Conditions (perm.render_conditions): mask / depth / lines / orientation PNGs of the active Perm hair
+* Render Conditions (perm.fit.render_conditions): mask / depth / lines / orientation PNGs of the active Perm hair
   seen by the scene camera.
 * Perm parameters (.json ours / .npz official): File > Import / Export on the active Perm hair object.
 

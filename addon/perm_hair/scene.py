@@ -147,7 +147,7 @@ def _add_scalp_uv(obj, h, co, tri, poly):
     perm = native_module()
     templ = heads_template()
     uvw = templ.cartesian_to_spherical(h.user.template_roots(co))
-    uv = perm.rescale_uv(np.ascontiguousarray(uvw[:, :2]), templ.scalp_bounds)
+    uv = perm.scalp.rescale_uv(np.ascontiguousarray(uvw[:, :2]), templ.scalp_bounds)
     scalp_tri = np.asarray(h.user.scalp_faces, bool)
     mesh = obj.data
     scalp_poly = np.zeros(len(mesh.polygons), bool)

@@ -41,13 +41,13 @@ def smooth(strands_array, k, codec=None):
     """Strands [C, 100, 3] float32 with coefficients >= k dropped; k in 1..64. Roots stay where they are."""
     perm = native.load()
     a = np.ascontiguousarray(strands_array, np.float32)
-    if a.ndim != 3 or a.shape[1] != perm.STRAND_SAMPLES or a.shape[2] != 3:
-        raise ValueError("smooth: expected strands of shape (C, %d, 3)" % perm.STRAND_SAMPLES)
+    if a.ndim != 3 or a.shape[1] != perm.hair.STRAND_SAMPLES or a.shape[2] != 3:
+        raise ValueError("smooth: expected strands of shape (C, %d, 3)" % perm.hair.STRAND_SAMPLES)
     k = int(k)
-    if not 1 <= k <= perm.MAX_COEFFS:
-        raise ValueError("smooth: k must be in 1..%d, got %d" % (perm.MAX_COEFFS, k))
+    if not 1 <= k <= perm.codec.MAX_COEFFS:
+        raise ValueError("smooth: k must be in 1..%d, got %d" % (perm.codec.MAX_COEFFS, k))
     if codec is None:
-        codec = perm.StrandCodec.fit(a, num_coeffs=min(perm.MAX_COEFFS, max(k, len(a) - 1)))
+        codec = perm.StrandCodec.fit(a, num_coeffs=min(perm.codec.MAX_COEFFS, max(k, len(a) - 1)))
     if k >= codec.num_coeffs:
         return a.copy()
     coeffs = np.asarray(codec.encode(a), np.float32)[:, :k]

@@ -34,7 +34,7 @@ def resample_uniform(strands, points):
         return np.zeros((0, points, 3), np.float32)
     if strands.uniform_size == points:
         return np.asarray(strands.points, np.float32).reshape(n, points, 3)
-    return np.asarray(perm.resample(strands, points).points, np.float32).reshape(n, points, 3)
+    return np.asarray(perm.hair.resample(strands, points).points, np.float32).reshape(n, points, 3)
 
 
 class Result:

@@ -71,7 +71,7 @@ def curves_target(points, sizes, head, snap_max=ROOT_SNAP_MAX):
     sz = sizes[idx].astype(np.int32)
     s = perm.Strands(np.ascontiguousarray(np.concatenate(parts), np.float32),
                      np.concatenate([[0], np.cumsum(sz)]).astype(np.int32))
-    s = perm.resample(s, MODEL_POINTS)
+    s = perm.hair.resample(s, MODEL_POINTS)
     report = {"strands": int(len(sizes)), "used": int(len(idx)), "short": int((~keep).sum()),
               "off_scalp": int((keep & ~on_scalp).sum()),
               "max_snap_mm": float(1000 * np.asarray(dist)[idx].max()) if len(idx) else 0.0}
@@ -108,7 +108,7 @@ def pull_to_template(points, sizes, user_head, name="the head", snap_max=ROOT_SN
     index = np.flatnonzero(two & near)
     parts = [pts[offsets[i]:offsets[i + 1]] for i in index]
     sz = sizes[index].astype(np.int32)
-    s = perm.resample(perm.Strands(np.ascontiguousarray(np.concatenate(parts), np.float32),
+    s = perm.hair.resample(perm.Strands(np.ascontiguousarray(np.concatenate(parts), np.float32),
                                    np.concatenate([[0], np.cumsum(sz)]).astype(np.int32)), MODEL_POINTS)
     grid = np.array(np.asarray(s.points, np.float32).reshape(len(index), MODEL_POINTS, 3))
     user_roots = grid[:, 0].copy()
@@ -257,9 +257,9 @@ CONDITION_NAMES = ("mask", "depth", "lines", "orientation")
 
 
 def render_conditions(strands, camera, head=None, radius_px=1.5):
-    """dict name -> uint8 image (H, W[, 3]) for mask, depth, lines, orientation (perm.render_conditions)."""
+    """dict name -> uint8 image (H, W[, 3]) for mask, depth, lines, orientation (perm.fit.render_conditions)."""
     perm = native.load()
-    d = perm.render_conditions(strands, camera, radius_px=float(radius_px), head=head)
+    d = perm.fit.render_conditions(strands, camera, radius_px=float(radius_px), head=head)
     return {k: np.asarray(d[k]) for k in CONDITION_NAMES}
 
 
@@ -289,7 +289,7 @@ def write_png(path, image):
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xffffffff)
     data = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, colour, 0, 0, 0)) +
             chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
-    native.require().write_file_atomic(path, data)  # the file there survives a failed write
+    native.require().io.write_file_atomic(path, data)  # the file there survives a failed write
     return path
 
 

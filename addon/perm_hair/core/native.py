@@ -18,8 +18,17 @@ _state = {"module": None, "message": "not loaded yet", "extra": None, "tried": F
 HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # addon/perm_hair
 REPO = os.path.dirname(os.path.dirname(HERE))  # the checkout root when run from addon/perm_hair
 
-# What the add-on needs from perm: a module without these is reported as unusable.
-REQUIRED = ("Strands", "Head", "Model", "write_hair", "resample", "system_info", "write_file_atomic")
+# What the add-on needs from perm (dotted: a name in an area submodule): a module without these is reported as
+# unusable.
+REQUIRED = ("Strands", "Head", "Model", "io.write_hair", "hair.resample", "system_info", "io.write_file_atomic")
+
+
+def _has(mod, dotted):
+    for part in dotted.split("."):
+        if not hasattr(mod, part):
+            return False
+        mod = getattr(mod, part)
+    return True
 
 
 def _abi_tag():
@@ -80,7 +89,7 @@ def load(force=False):
                 if sys.modules[name] is None:
                     del sys.modules[name]
             mod = importlib.import_module("perm")
-            missing = [n for n in REQUIRED if not hasattr(mod, n)]
+            missing = [n for n in REQUIRED if not _has(mod, n)]
             if missing:
                 raise ImportError("it lacks %s" % ", ".join(missing))
             _state["module"] = mod

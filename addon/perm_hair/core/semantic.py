@@ -288,7 +288,7 @@ def store(entry, sliders, path=None, **settings):
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         from . import native
-        native.require().write_text_atomic(path, json.dumps(to_json(entry, sliders, **settings), indent=1))
+        native.require().io.write_text_atomic(path, json.dumps(to_json(entry, sliders, **settings), indent=1))
     except (OSError, RuntimeError) as err:
         print("Perm Hair: could not cache the semantic sliders in %s: %s" % (path, err))
     return path

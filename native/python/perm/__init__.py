@@ -1,8 +1,19 @@
 """Perm Hair: the native Perm hair model (He et al., ICLR 2025) on the CPU.
 
-Everything heavy lives in the C++ extension ``perm._perm``; this package re-exports it and adds small
+Everything heavy lives in the C++ extension ``perm._perm``; this package arranges it and adds small
 Python conveniences. Arrays are float32 and C-contiguous; frames and units are stated per function
 (ours: metres, +Z up, face toward -Y).
+
+What the top level holds (the rule; tests/python/test_api.py checks it):
+  * the model: perm.Model (its result type perm.PermOutput) and the shipped assets it starts from:
+    perm.assets_dir, perm.default_head, perm.default_codec, perm.default_model_path;
+  * the data types every area takes or returns: perm.Strands, perm.Head, perm.UserHead, perm.StrandCodec,
+    perm.Camera (the same objects as in their areas: perm.hair.Strands is perm.Strands);
+  * the build and CPU queries perm.system_info and perm.set_kernel_isa, and perm.__version__;
+  * one submodule per C++ area (native/src/<area>), holding everything else: perm.hair, perm.io, perm.codec,
+    perm.scalp, perm.groom, perm.fit, perm.train (perm/_areas.py lists their names), plus the pure-Python
+    perm.model, perm.params, perm.convert and perm.batch (imported on use).
+A new binding goes into its area only; a name joins the top level only by this rule.
 """
 import os as _os
 
@@ -33,10 +44,14 @@ if "OMP_NUM_THREADS" not in _os.environ and hasattr(_os, "sched_getaffinity"):
     if 0 < _q < len(_os.sched_getaffinity(0)):
         _os.environ["OMP_NUM_THREADS"] = str(_q)
 
-from ._perm import *  # noqa: F401,F403,E402
-from ._perm import __version__  # noqa: F401
-from .model import Model, assets_dir, default_head, default_codec, default_model_path  # noqa: F401,E402
-
+from . import _perm  # noqa: E402
+from ._perm import __version__, PermOutput, system_info, set_kernel_isa  # noqa: F401,E402
+from ._perm import Strands, Head, UserHead, StrandCodec, Camera  # noqa: F401,E402
+from . import hair, io, codec, scalp, groom, fit, train  # noqa: F401,E402
 # One public model class: perm.Model. The native class it wraps stays reachable as perm._perm.PermModel (and
 # Model.native) for code that needs the bare binding.
-del PermModel  # noqa: F821
+from .model import Model, assets_dir, default_head, default_codec, default_model_path  # noqa: F401,E402
+
+__all__ = ["Model", "PermOutput", "assets_dir", "default_head", "default_codec", "default_model_path",
+           "Strands", "Head", "UserHead", "StrandCodec", "Camera", "system_info", "set_kernel_isa",
+           "hair", "io", "codec", "scalp", "groom", "fit", "train", "model"]

@@ -1,6 +1,7 @@
 """Which native names belong to which area (the C++ library's areas, native/src/<area>): the submodules
 perm.hair, perm.io, perm.codec, perm.scalp, perm.groom, perm.fit and perm.train re-export them under these
-names. The flat names (perm.groom_families, ...) stay as aliases of the same objects.
+names, which drop the area's prefix where the native name has one (perm.groom.families is
+perm._perm.groom_families). The top level of perm holds only the few names its docstring lists.
 
 AREAS[area] = {public name in perm.<area>: name in perm._perm}. A test checks that every public name of
 perm._perm is in exactly one area, so a new binding must be placed here.
@@ -58,7 +59,7 @@ AREAS = {
 }
 
 # Names of perm._perm that are no area's: the model (perm.Model wraps PermModel; PermOutput is its result)
-# and the build / CPU queries.
+# and the build / CPU queries, all at the top level of perm (PermModel only as perm._perm.PermModel).
 TOP_LEVEL = {"PermModel", "PermOutput", "system_info", "set_kernel_isa"}
 
 

@@ -556,7 +556,7 @@ def run_style(style: Style, job: dict) -> dict:
     timings["latents_s"] = round(t1 - t0, 4)
     timings["generate_s"] = round(t2 - t1, 4)
     if "hair" in job["outputs"]:
-        data = perm.encode_hair(perm.Strands.from_array(np.ascontiguousarray(pts, np.float32)), job["format"])
+        data = perm.io.encode_hair(perm.Strands.from_array(np.ascontiguousarray(pts, np.float32)), job["format"])
         path = stem + "." + job["format"]
         write_atomic(path, data)
         files["hair"] = {"file": os.path.basename(path), "sha256": hashlib.sha256(data).hexdigest(),

@@ -1,6 +1,6 @@
 """perm.codec: The frequency-domain PCA strand codec (native/src/codec).
 
-The same objects as the flat names of perm (see perm/_areas.py for the mapping)."""
+Its names and the native ones they stand for: perm/_areas.py."""
 from ._areas import export as _export
 
 _export("codec", globals())

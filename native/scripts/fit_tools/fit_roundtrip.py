@@ -11,7 +11,7 @@
 5. fit: `perm fit-image target.png --camera cam.json --init start.data` (Adam on the points, roots fixed);
    with --model M instead: target = `perm generate M --seed S`, start = θ_avg, β_avg, fit = fit-image --model;
 6. report, for the start and the fit:
-   - iou: hard mask IoU of the hair (perm.render_conditions with the head hiding hair behind it, > 0.5)
+   - iou: hard mask IoU of the hair (perm.fit.render_conditions with the head hiding hair behind it, > 0.5)
      against the Cycles alpha (> 0.5);
    - orient_gt_deg: mean angle (degrees, 180-degree symmetric) between the rendered 2D strand direction and
      that of the known strands, over pixels of the target mask covered by both renders;
@@ -114,11 +114,11 @@ def match_by_root(a, b):
 
 def metrics(perm, strands, gt, cam, head, target_mask, gt_orient, img_orient, img_conf, visible=None):
     """Metrics of `strands` against the target; see the module docstring."""
-    ren = perm.render_conditions(strands, cam, head=head)
+    ren = perm.fit.render_conditions(strands, cam, head=head)
     m = ren["mask"] > 127
     t = target_mask > 0.5
     iou = float((m & t).sum() / max(1, (m | t).sum()))
-    o = perm.rasterize(strands, cam)["orientation"]
+    o = perm.fit.rasterize(strands, cam)["orientation"]
     orient_gt = orientation_error_deg(o, gt_orient, t.astype(np.float64))
     orient_img = orientation_error_deg(o, img_orient, t * img_conf)
     p = np.asarray(strands.points).reshape(-1, 3)
@@ -151,17 +151,17 @@ def evaluate(out):
     if rgba.shape[2] != 4:
         raise RuntimeError(f"{f('target.png')}: expected RGBA (film_transparent), got {rgba.shape[2]} channels")
     target_mask = rgba[..., 3].astype(np.float32) / 255.0
-    gt = perm.read_hair(f("target.data"))
-    gt_orient = perm.rasterize(gt, cam)["orientation"]
-    phi, conf = perm.orientation_map(np.ascontiguousarray(rgba[..., :3]))  # as perm fit-image computes it
+    gt = perm.io.read_hair(f("target.data"))
+    gt_orient = perm.fit.rasterize(gt, cam)["orientation"]
+    phi, conf = perm.fit.orientation_map(np.ascontiguousarray(rgba[..., :3]))  # as perm fit-image computes it
     img_orient = np.stack([np.cos(2 * phi), np.sin(2 * phi)], axis=2)
     with open(f("camera.json")) as fh:
-        occ = np.asarray(perm.occluder_depth(head, cam))
+        occ = np.asarray(perm.fit.occluder_depth(head, cam))
         visible = visible_points(np.asarray(gt.points, np.float64).reshape(-1, 3), json.load(fh), occ)
     args = (gt, cam, head, target_mask, gt_orient, img_orient, conf, visible)
     return {
-        "start": metrics(perm, perm.read_hair(f("start.data")), *args),
-        "fit": metrics(perm, perm.read_hair(f("fit.data")), *args),
+        "start": metrics(perm, perm.io.read_hair(f("start.data")), *args),
+        "fit": metrics(perm, perm.io.read_hair(f("fit.data")), *args),
         "target_pixels": int((target_mask > 0.5).sum()),
         "visible_points": float(visible.mean()),
     }

@@ -29,7 +29,7 @@ def main(out_dir):
     decoded = model.codec.decode(model.codec.encode(strands), np.ascontiguousarray(points[strands.offsets[:-1]]))
     np.save(os.path.join(out_dir, "points.npy"), points)
     np.save(os.path.join(out_dir, "decoded.npy"), np.array(decoded.points, dtype=np.float32, copy=True))
-    perm.write_hair(os.path.join(out_dir, "hair.data"), strands)
+    perm.io.write_hair(os.path.join(out_dir, "hair.data"), strands)
     with open(os.path.join(out_dir, "info.json"), "w") as f:
         json.dump({k: v for k, v in info.items() if k != "text"}, f)
     print(info["text"].rstrip())

@@ -23,11 +23,44 @@ def test_every_native_name_is_in_exactly_one_area():
 
 
 @pytest.mark.parametrize("area", sorted(_areas.AREAS))
-def test_a_submodule_holds_the_same_objects_as_the_flat_names(area):
+def test_a_submodule_holds_its_areas_native_objects(area):
     mod = importlib.import_module("perm." + area)
+    assert getattr(perm, area) is mod  # imported with perm
     assert sorted(mod.__all__) == sorted(_areas.AREAS[area])
     for public, native in _areas.AREAS[area].items():
-        assert getattr(mod, public) is getattr(perm, native), (area, public)
+        assert getattr(mod, public) is getattr(_perm, native), (area, public)
+
+
+# The top level of perm, as its docstring states the rule: the model and its assets, the core data types,
+# the build queries and the submodules. Anything else public there is a leftover flat alias or a new name
+# that belongs in an area.
+TOP_LEVEL = {
+    "Model", "PermOutput", "assets_dir", "default_head", "default_codec", "default_model_path",
+    "Strands", "Head", "UserHead", "StrandCodec", "Camera", "system_info", "set_kernel_isa",
+    "hair", "io", "codec", "scalp", "groom", "fit", "train", "model",
+}
+LAZY_SUBMODULES = {"params", "convert", "batch"}  # pure Python, present once something imported them
+
+
+def test_the_top_level_holds_only_the_intended_names():
+    public = {n for n in dir(perm) if not n.startswith("_")} - LAZY_SUBMODULES
+    assert public == TOP_LEVEL, ("unexpected: %s; missing: %s" % (sorted(public - TOP_LEVEL), sorted(TOP_LEVEL - public)))
+    assert sorted(perm.__all__) == sorted(TOP_LEVEL)
+    for n in TOP_LEVEL:  # every intended name is stated in the package docstring
+        assert "perm." + n in perm.__doc__, n
+
+
+def test_core_types_are_the_areas_objects():
+    assert perm.Strands is perm.hair.Strands and perm.Head is perm.scalp.Head and perm.Camera is perm.fit.Camera
+    assert perm.UserHead is perm.scalp.UserHead and perm.StrandCodec is perm.codec.StrandCodec
+
+
+@pytest.mark.parametrize("flat", ["read_hair", "groom_sample_style", "rasterize", "strand_lengths", "MAX_COEFFS",
+                                  "train_all", "PermModel", "write_file_atomic"])
+def test_flat_aliases_are_gone(flat):
+    assert hasattr(_perm, flat)
+    with pytest.raises(AttributeError):
+        getattr(perm, flat)
 
 
 def test_sample_roots_returns_named_fields(assets_dir):

@@ -98,7 +98,7 @@ def test_a_failed_write_keeps_the_old_file(tmp_path, perm_cli, inputs, name, out
 
 
 def test_python_writers_keep_the_old_file(tmp_path):
-    """perm.write_hair, the params writer and write_file_atomic from Python, under the same limit."""
+    """perm.io.write_hair, the params writer and write_file_atomic from Python, under the same limit."""
     target = tmp_path / "h.ply"
     target.write_bytes(PRECIOUS)
     code = ("import numpy as np, perm, resource, signal, sys\n"
@@ -106,8 +106,8 @@ def test_python_writers_keep_the_old_file(tmp_path):
             "resource.setrlimit(resource.RLIMIT_FSIZE, (%d, %d))\n"
             "s = perm.Strands(np.zeros((4000, 3), np.float32), np.arange(0, 4001, 40, dtype=np.int64))\n"
             "errors = 0\n"
-            "for f in (lambda: perm.write_hair(sys.argv[1], s), lambda: perm.write_file_atomic(sys.argv[1], b'x' * 5000),\n"
-            "          lambda: perm.write_text_atomic(sys.argv[1], 'y' * 5000)):\n"
+            "for f in (lambda: perm.io.write_hair(sys.argv[1], s), lambda: perm.io.write_file_atomic(sys.argv[1], b'x' * 5000),\n"
+            "          lambda: perm.io.write_text_atomic(sys.argv[1], 'y' * 5000)):\n"
             "    try:\n"
             "        f()\n"
             "    except (RuntimeError, OSError, ValueError) as e:\n"
@@ -125,20 +125,20 @@ def test_write_file_atomic_keeps_the_mode_and_replaces_a_symlink(tmp_path):
     target = tmp_path / "t.bin"
     target.write_bytes(b"old")
     os.chmod(target, 0o640)
-    perm.write_file_atomic(str(target), b"new bytes")
+    perm.io.write_file_atomic(str(target), b"new bytes")
     assert target.read_bytes() == b"new bytes"
     assert (os.stat(target).st_mode & 0o777) == 0o640
     victim = tmp_path / "victim"
     victim.write_bytes(PRECIOUS)
     link = tmp_path / "link.txt"
     os.symlink(victim, link)
-    perm.write_text_atomic(str(link), "through the link?")
+    perm.io.write_text_atomic(str(link), "through the link?")
     assert victim.read_bytes() == PRECIOUS  # the link itself was replaced, its target never written
     assert not os.path.islink(link) and link.read_text() == "through the link?"
     with pytest.raises(RuntimeError, match="is a directory"):
-        perm.write_file_atomic(str(tmp_path), b"x")
+        perm.io.write_file_atomic(str(tmp_path), b"x")
     with pytest.raises(RuntimeError, match="no_such_dir"):
-        perm.write_file_atomic(str(tmp_path / "no_such_dir" / "x"), b"x")
+        perm.io.write_file_atomic(str(tmp_path / "no_such_dir" / "x"), b"x")
 
 
 def test_planted_temporary_names_are_never_followed(tmp_path, perm_cli, inputs):

@@ -30,7 +30,7 @@ def test_a_directory_named_like_a_model_is_refused(tmp_path):
     d = tmp_path / "x.safetensors"
     d.mkdir()
     with pytest.raises(RuntimeError, match="is a directory"):
-        perm.read_safetensors(str(d))
+        perm.io.read_safetensors(str(d))
 
 
 def test_a_fifo_or_dev_zero_as_camera_or_style_fails_at_once(tmp_path, perm_cli, assets_dir):
@@ -73,7 +73,7 @@ def test_reading_a_fifo_from_python_does_not_block(tmp_path):
 
     def read():
         try:
-            perm.read_safetensors(str(fifo))
+            perm.io.read_safetensors(str(fifo))
         except RuntimeError as e:
             result["error"] = str(e)
     t = threading.Thread(target=read, daemon=True)
@@ -119,12 +119,12 @@ def test_a_config_asking_for_gigabytes_is_refused_before_building(tmp_path, perm
     # refused from the sizes alone, well inside a 2 GiB address space (it used to be killed for memory)
     import json
     import resource
-    tensors, meta = perm.read_safetensors(os.path.join(assets_dir, "models", "perm_compact.safetensors"))
+    tensors, meta = perm.io.read_safetensors(os.path.join(assets_dir, "models", "perm_compact.safetensors"))
     cfg = json.loads(meta["config"])
     cfg["guide"]["z_dim"] = cfg["guide"]["w_dim"] = 65536
     meta["config"] = json.dumps(cfg)
     path = tmp_path / "huge.safetensors"
-    perm.write_safetensors(str(path), tensors, meta)
+    perm.io.write_safetensors(str(path), tensors, meta)
 
     def limit():
         resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))

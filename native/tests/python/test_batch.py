@@ -247,7 +247,7 @@ def test_hair_matches_the_python_api(local_run):
     theta, beta = batch.latents(model, style)
     roots = head.sample_roots(200, 0)[0]
     pts, _ = model.generate_points(theta, beta, roots, 16, filter=True)
-    got = perm.read_hair(str(out / "style_00017.data"))
+    got = perm.io.read_hair(str(out / "style_00017.data"))
     assert np.array_equal(np.asarray(got.points).reshape(200, 16, 3), pts)
 
 

@@ -85,7 +85,7 @@ def codec(hair):
 
 def test_strand_features_match_numpy_rfft(hair):
     rel = hair[:20, 1:] - hair[:20, :1]
-    got = perm.strand_features(rel)
+    got = perm.hair.features(rel)
     assert got.shape == (20, 50, 6) and got.dtype == np.float32
     np.testing.assert_allclose(got, ref_features(hair[:20]), atol=2e-6)
     assert np.all(got[:, 0, 3:] == 0.0), "Im X_0 must be exactly zero"
@@ -235,25 +235,25 @@ def test_save_load_and_file_layout(codec, tmp_path):
 def test_load_rejects_bad_codecs(codec, tmp_path):
     good = str(tmp_path / "good.safetensors")
     codec.save(good)
-    tensors, meta = perm.read_safetensors(good)
+    tensors, meta = perm.io.read_safetensors(good)
     bad = str(tmp_path / "bad.safetensors")
 
     t = dict(tensors)
     t["blend_shapes"] = t["blend_shapes"] * 1.01
-    perm.write_safetensors(bad, t, meta)
+    perm.io.write_safetensors(bad, t, meta)
     with pytest.raises(ValueError, match="orthonormal"):
         perm.StrandCodec.load(bad)
     t = dict(tensors)
     t["mean_shape"] = t["mean_shape"].reshape(50, 6)
-    perm.write_safetensors(bad, t, meta)
+    perm.io.write_safetensors(bad, t, meta)
     with pytest.raises(ValueError, match="mean_shape.*shape"):
         perm.StrandCodec.load(bad)
     t = dict(tensors)
     t["variance_ratio"] = t["variance_ratio"].astype(np.float32)
-    perm.write_safetensors(bad, t, meta)
+    perm.io.write_safetensors(bad, t, meta)
     with pytest.raises(ValueError, match="variance_ratio.*F32"):
         perm.StrandCodec.load(bad)
-    perm.write_safetensors(bad, tensors, {"format": "other"})
+    perm.io.write_safetensors(bad, tensors, {"format": "other"})
     with pytest.raises(ValueError, match="bad.safetensors"):
         perm.StrandCodec.load(bad)
 
@@ -274,8 +274,8 @@ def test_safetensors_round_trip_dtypes(tmp_path):
         "strided": np.arange(12, dtype=np.float32).reshape(3, 4)[:, ::2],
     }
     meta = {"config": json.dumps({"k": 64}), "licence": "MIT"}
-    perm.write_safetensors(path, tensors, meta)
-    got, got_meta = perm.read_safetensors(path)
+    perm.io.write_safetensors(path, tensors, meta)
+    got, got_meta = perm.io.read_safetensors(path)
     assert got_meta == meta
     assert set(got) == set(tensors)
     for k, v in tensors.items():
@@ -292,11 +292,11 @@ def test_safetensors_round_trip_dtypes(tmp_path):
         assert header[k]["shape"] == list(tensors[k].shape)
     assert header["__metadata__"] == meta
     with pytest.raises(TypeError):
-        perm.write_safetensors(path, {"c": np.zeros(2, np.complex64)})
+        perm.io.write_safetensors(path, {"c": np.zeros(2, np.complex64)})
     with pytest.raises(TypeError):
-        perm.write_safetensors(path, {"a": np.zeros(2)}, {"k": 3})
+        perm.io.write_safetensors(path, {"a": np.zeros(2)}, {"k": 3})
     # The failed writes above left the earlier file intact.
-    assert set(perm.read_safetensors(path)[0]) == set(tensors)
+    assert set(perm.io.read_safetensors(path)[0]) == set(tensors)
 
 
 def _file(tmp_path, header_obj, data=b"", length=None):
@@ -335,7 +335,7 @@ def test_safetensors_hostile_files(tmp_path, case, needle):
     else:
         path = _file(tmp_path, {"a": dict(t4, dtype="Q7")}, b"\0" * 4)
     with pytest.raises(ValueError, match=needle) as e:
-        perm.read_safetensors(path)
+        perm.io.read_safetensors(path)
     assert "hostile.safetensors" in str(e.value)
 
 

@@ -446,9 +446,9 @@ def test_reader_never_imports_or_runs_what_the_pickle_names(tmp_path):
 # ---- the native side -----------------------------------------------------------------------------------
 
 def test_native_safetensors_reader_reads_the_model_file(converted):
-    if not hasattr(perm, "read_safetensors"):
-        pytest.skip("perm.read_safetensors is not in this build")
-    tensors, meta = perm.read_safetensors(converted["blender"]["path"])
+    if not hasattr(perm.io, "read_safetensors"):
+        pytest.skip("perm.io.read_safetensors is not in this build")
+    tensors, meta = perm.io.read_safetensors(converted["blender"]["path"])
     mine = converted["blender"]["tensors"]
     assert set(tensors) == set(mine) and meta == converted["blender"]["meta"]
     assert tensors["superres.knn_index"].dtype == np.int64

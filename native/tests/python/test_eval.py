@@ -1,5 +1,5 @@
 """`perm eval MODEL` on a random tiny model: every section is printed, the JSON is valid and holds every
-target, the beta swap keeps the guide strands, bad inputs fail fast naming the problem; perm.eval_model."""
+target, the beta swap keeps the guide strands, bad inputs fail fast naming the problem; perm.train.eval_model."""
 import json
 import subprocess
 import time
@@ -96,13 +96,13 @@ def test_bad_files_fail_fast(perm_cli, tiny_model, tmp_path):
 
 
 def test_python_eval_model(tiny_model):
-    d = perm.eval_model(str(tiny_model), held_out=4, samples=4, roots=100, codec_strands=50, psis=[1.0],
+    d = perm.train.eval_model(str(tiny_model), held_out=4, samples=4, roots=100, codec_strands=50, psis=[1.0],
                         timing_roots=200, timing_runs=1)
     assert "6. full M" in d["report"]
     assert d["disentanglement"]["guide_distance_m"] == 0.0
     assert len(d["samples"]) == 1
     with pytest.raises(ValueError, match="--held-out"):
-        perm.eval_model(str(tiny_model), held_out=0)
+        perm.train.eval_model(str(tiny_model), held_out=0)
 
 
 def _eval_descriptors_module():

@@ -64,15 +64,15 @@ def test_orientation_map_on_stripes_and_noise():
     for deg in (10.0, 65.0, 140.0):
         th = np.radians(deg)
         img = 0.5 + 0.5 * np.cos(2 * np.pi * (-np.sin(th) * x + np.cos(th) * y) / 6.0)
-        phi, conf = perm.orientation_map(img.astype(np.float32), wavelengths=[4, 8])
+        phi, conf = perm.fit.orientation_map(img.astype(np.float32), wavelengths=[4, 8])
         d = np.abs(phi[12:-12, 12:-12] - th) % np.pi
         err = np.degrees(np.minimum(d, np.pi - d))
         assert np.median(err) < 1.5, (deg, np.median(err))
         assert conf[12:-12, 12:-12].mean() > 0.5
     noise = np.random.default_rng(0).integers(0, 256, (h, w), dtype=np.uint8)
-    _, cn = perm.orientation_map(noise, wavelengths=[4, 8])
+    _, cn = perm.fit.orientation_map(noise, wavelengths=[4, 8])
     assert cn.mean() < 0.6 * conf.mean()
-    view = perm.orientation_image(phi, conf)
+    view = perm.fit.orientation_image(phi, conf)
     assert view.shape == (h, w, 3) and view.dtype == np.uint8
 
 
@@ -84,10 +84,10 @@ def test_rasterizer_gradient_matches_finite_differences():
     wo = rng.uniform(-1, 1, (40, 40, 2)).astype(np.float32)
 
     def loss(strands):
-        r = perm.rasterize(strands, cam, radius_px=2.0)
+        r = perm.fit.rasterize(strands, cam, radius_px=2.0)
         return float((wa * r["alpha"]).sum(dtype=np.float64) + (wo * r["orientation"]).sum(dtype=np.float64))
 
-    g = perm.rasterize_backward(s, cam, grad_alpha=wa, grad_orientation=wo, radius_px=2.0)
+    g = perm.fit.rasterize_backward(s, cam, grad_alpha=wa, grad_orientation=wo, radius_px=2.0)
     assert g.shape == (s.num_points, 3)
     direction = rng.uniform(-1, 1, g.shape).astype(np.float32)
     direction[::6] = 0  # the roots are behind the cap from this side or not; keep the check general
@@ -104,12 +104,12 @@ def test_rasterizer_gradient_matches_finite_differences():
 def test_mask_losses_and_render_conditions():
     cam = front_camera(64)
     s = cap_groom()
-    r = perm.rasterize(s, cam)
+    r = perm.fit.rasterize(s, cam)
     assert r["alpha"].shape == (64, 64) and r["orientation"].shape == (64, 64, 2)
     target = (r["alpha"] > 0.5).astype(np.float32)
-    loss, grad = perm.mask_iou_loss(r["alpha"], target)
+    loss, grad = perm.fit.mask_iou_loss(r["alpha"], target)
     assert 0 <= loss < 0.5 and grad.shape == (64, 64)
-    cond = perm.render_conditions(s, cam)
+    cond = perm.fit.render_conditions(s, cam)
     for key in ("mask", "depth", "lines"):
         assert cond[key].shape == (64, 64) and cond[key].dtype == np.uint8
         assert (cond[key] > 127).sum() > 50, key
@@ -120,15 +120,15 @@ def test_mask_losses_and_render_conditions():
 def test_fit_points_recovers_mask_and_can_cancel():
     cam = front_camera(64, fov=40)
     truth = cap_groom(count=120, points=10, length=0.14, swing=0.7)
-    target = (perm.rasterize(truth, cam)["alpha"] > 0.5).astype(np.float32)
+    target = (perm.fit.rasterize(truth, cam)["alpha"] > 0.5).astype(np.float32)
     init = cap_groom(count=120, points=10, length=0.08, swing=0.1)
     seen = []
-    fitted, best, history, cancelled = perm.fit_points(init, cam, target, iterations=80, lr=2e-3,
+    fitted, best, history, cancelled = perm.fit.fit_points(init, cam, target, iterations=80, lr=2e-3,
                                                        length_weight=0.05, progress=lambda i, n, t: seen.append(t["iou"]))
     assert not cancelled and len(history) == 81 and len(seen) == 81
     assert history[0]["iou"] < 0.75 and best["iou"] >= 0.9, (history[0]["iou"], best["iou"])
     assert np.array_equal(fitted.points[::10], init.points[::10]), "roots stay fixed"
-    _, _, history, cancelled = perm.fit_points(init, cam, target, iterations=80, progress=lambda i, n, t: i < 2)
+    _, _, history, cancelled = perm.fit.fit_points(init, cam, target, iterations=80, progress=lambda i, n, t: i < 2)
     assert cancelled and len(history) == 3
 
 

@@ -14,7 +14,7 @@ def head(assets_dir):
 
 @pytest.fixture(scope="module")
 def env(head):
-    return perm.GroomEnvironment(head)
+    return perm.groom.GroomEnvironment(head)
 
 
 @pytest.fixture(scope="module")
@@ -25,7 +25,7 @@ def roots(head):
 
 def test_prior_styles_grow_on_the_head_without_penetration(env, roots):
     for seed in range(6):
-        style = perm.groom_sample_style(seed)
+        style = perm.groom.sample_style(seed)
         strands, has_hair = env.grow(style, *roots)
         assert strands.num_strands == len(roots[0]) and strands.uniform_size == 100
         arr = strands.as_array()
@@ -41,65 +41,65 @@ def test_large_curls_stay_out_of_the_ears_and_face(env, roots):
     # Type III curls (the largest radius) around the ears were the hardest case for the 0.1 % bound.
     worst = 0.0
     for seed in range(12):
-        style = perm.groom_with_curl_type(perm.groom_sample_style(seed, "centre_part"), 3, seed)
+        style = perm.groom.with_curl_type(perm.groom.sample_style(seed, "centre_part"), 3, seed)
         strands, has_hair = env.grow(style, *roots)
         worst = max(worst, env.stats(strands, has_hair)["penetration_rate"])
     assert worst <= 0.001, f"{worst * 100:.3f} % of points more than 1 mm inside"
 
 
 def test_same_seed_same_strands_and_style_json_round_trips(env, roots):
-    style = perm.groom_sample_style(21, "bob")
+    style = perm.groom.sample_style(21, "bob")
     a, _ = env.grow(style, *roots)
-    b, _ = env.grow(perm.groom_validate_style(style), *roots)
+    b, _ = env.grow(perm.groom.validate_style(style), *roots)
     assert a == b
     assert json.loads(style)["family"] == "bob"
 
 
 def test_pairs_keep_one_half_of_the_style(roots):
-    style = json.loads(perm.groom_sample_style(5))
-    curls = json.loads(perm.groom_with_other_curls(json.dumps(style), 99))
-    cut = json.loads(perm.groom_with_other_haircut(json.dumps(style), 99))
+    style = json.loads(perm.groom.sample_style(5))
+    curls = json.loads(perm.groom.with_other_curls(json.dumps(style), 99))
+    cut = json.loads(perm.groom.with_other_haircut(json.dumps(style), 99))
     assert curls["global"] == style["global"] and curls["local"]["curl_type"] != style["local"]["curl_type"]
     assert cut["local"] == style["local"] and cut["family"] != style["family"]
 
 
 def test_bad_styles_are_rejected_naming_the_field():
-    style = json.loads(perm.groom_sample_style(1))
+    style = json.loads(perm.groom.sample_style(1))
     style["global"]["length_top"] = -0.2
     with pytest.raises(ValueError, match="length_top"):
-        perm.groom_validate_style(json.dumps(style))
-    style = json.loads(perm.groom_sample_style(1))
+        perm.groom.validate_style(json.dumps(style))
+    style = json.loads(perm.groom.sample_style(1))
     style["local"]["curl_type"] = 9
     with pytest.raises(ValueError, match="curl_type"):
-        perm.groom_validate_style(json.dumps(style))
+        perm.groom.validate_style(json.dumps(style))
     with pytest.raises(ValueError, match="family"):
-        perm.groom_sample_style(1, "mullet")
+        perm.groom.sample_style(1, "mullet")
 
 
 def test_texture_of_a_style_decodes_to_the_grown_strands(env, head, tmp_path):
     # A codec fitted on groom strands, then the style's 64-channel texture: decoding the texel at a
     # texel's own root gives back the strand grown there (up to the codec's reconstruction error).
     pos, nrm = head.sample_roots(4000, 8)[:2]
-    fit_strands = [env.grow(perm.groom_sample_style(s), pos, nrm)[0] for s in range(8)]
+    fit_strands = [env.grow(perm.groom.sample_style(s), pos, nrm)[0] for s in range(8)]
     codec = perm.StrandCodec.fit(fit_strands, num_coeffs=64)
-    style = perm.groom_sample_style(2)
+    style = perm.groom.sample_style(2)
     coeffs, mask = env.texture(style, codec, resolution=32)
     assert coeffs.shape == (64, 32, 32) and mask.shape == (32, 32)
     assert 0.2 < mask.mean() < 0.95
     # Recompute the roots of hair texels independently: texel centre -> spherical uv -> ray cast.
     rows, cols = np.nonzero(mask)
     uv_hat = np.stack([cols / 31.0, rows / 31.0], 1).astype(np.float32)
-    uv = perm.unrescale_uv(uv_hat, head.scalp_bounds)
+    uv = perm.scalp.unrescale_uv(uv_hat, head.scalp_bounds)
     texel_roots, hit = head.spherical_to_cartesian(uv)
     assert hit.all()
     grown, _ = env.grow(style, texel_roots)
     decoded = codec.decode(np.ascontiguousarray(coeffs[:, rows, cols].T), texel_roots)
-    err = perm.position_error(decoded, grown)
+    err = perm.hair.position_error(decoded, grown)
     print(f"texture vs grown: {err * 1e3:.3f} mm")
     assert err < 0.004, f"texture decodes {err * 1e3:.2f} mm away from the grown strands"
     path = tmp_path / "t.safetensors"
-    perm.write_texture(str(path), coeffs, mask)
-    c2, m2, meta = perm.read_texture(str(path))
+    perm.io.write_texture(str(path), coeffs, mask)
+    c2, m2, meta = perm.io.read_texture(str(path))
     np.testing.assert_array_equal(c2, coeffs)
     np.testing.assert_array_equal(m2, mask)
     assert meta["format"] == "perm-texture"
@@ -121,7 +121,7 @@ def test_cli_dataset_writes_styles_textures_and_grooms(perm_cli, tmp_path):
     assert names == sorted(f"style_5{s}.{e}" for s in ("", "_curls", "_haircut") for e in ("json", "safetensors"))
     info = run("info", str(tmp_path / "t" / "style_5.safetensors"))
     assert info.returncode == 0 and "perm-texture" in info.stdout and "[64, 32, 32]" in info.stdout, info.stdout
-    coeffs, mask, meta = perm.read_texture(str(tmp_path / "t" / "style_5.safetensors"))
+    coeffs, mask, meta = perm.io.read_texture(str(tmp_path / "t" / "style_5.safetensors"))
     assert json.loads(meta["style"])["seed"] == 5
     # A bad seed range and a missing codec fail before any work, with a message.
     r = run("groom", "dataset", "--seeds", "9-3", "--out", str(tmp_path / "x"))

@@ -42,7 +42,7 @@ def test_python_cannot_break_the_offsets_invariant():
         off.setflags(write=True)  # numpy refuses: the view does not own its memory
     with pytest.raises(ValueError):
         np.asarray(s.offsets)[1] = 3
-    assert list(s.offsets) == [0, 4] and perm.strand_lengths(s)[0] == 0.0
+    assert list(s.offsets) == [0, 4] and perm.hair.lengths(s)[0] == 0.0
 
 
 def test_constructor_validates_offsets():
@@ -64,8 +64,8 @@ def test_metrics_match_numpy_reference():
     sa, sb = perm.Strands.from_array(a), perm.Strands.from_array(b)
     pos_ref = np.linalg.norm(a - b, axis=-1).mean()
     cur_ref = np.abs(curvature_ref(a) - curvature_ref(b)).mean()
-    assert perm.position_error(sa, sb) == pytest.approx(pos_ref, rel=1e-5)
-    assert perm.curvature_error(sa, sb) == pytest.approx(cur_ref, rel=1e-3)
+    assert perm.hair.position_error(sa, sb) == pytest.approx(pos_ref, rel=1e-5)
+    assert perm.hair.curvature_error(sa, sb) == pytest.approx(cur_ref, rel=1e-3)
 
 
 def test_geo_loss_matches_numpy_reference():
@@ -78,7 +78,7 @@ def test_geo_loss_matches_numpy_reference():
     ba = np.linalg.norm(np.cross(ua[:, 1:], ua[:, :-1]), axis=-1)
     bb = np.linalg.norm(np.cross(ub[:, 1:], ub[:, :-1]), axis=-1)
     cur = np.abs(ba - bb).mean()
-    got = perm.geo_loss(perm.Strands.from_array(a), perm.Strands.from_array(b))
+    got = perm.hair.geo_loss(perm.Strands.from_array(a), perm.Strands.from_array(b))
     assert got["pos"] == pytest.approx(pos, rel=1e-5)
     assert got["rot"] == pytest.approx(rot, rel=1e-3)
     assert got["cur"] == pytest.approx(cur, rel=1e-3)
@@ -88,12 +88,12 @@ def test_geo_loss_matches_numpy_reference():
 def test_resample_and_sanitize_report():
     arr = wavy(3, 17)
     s = perm.Strands.from_array(arr)
-    r = perm.resample(s, 100)
+    r = perm.hair.resample(s, 100)
     assert r.uniform_size == 100
     np.testing.assert_array_equal(r.as_array()[:, 0], arr[:, 0])
     np.testing.assert_array_equal(r.as_array()[:, -1], arr[:, -1])
     pts = np.concatenate([arr.reshape(-1, 3), np.full((1, 3), np.nan, np.float32), np.zeros((2, 3), np.float32)])
     bad = perm.Strands(pts, np.array([0, 17, 34, 51, 52, 54]))
-    clean, report = perm.sanitize(bad)
+    clean, report = perm.hair.sanitize(bad)
     assert clean.num_strands == 3
     assert report.dropped_too_few_points == 1 and report.dropped_zero_length == 1

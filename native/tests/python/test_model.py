@@ -14,9 +14,9 @@ import perm
 def codec():
     # A small codec from two groom styles is plenty for a random-weight model.
     head = perm.default_head()
-    env = perm.GroomEnvironment(head)
+    env = perm.groom.GroomEnvironment(head)
     pos, normals, _ = head.sample_roots(300, seed=2)
-    strands = [env.grow(perm.groom_sample_style(s), pos, normals, 100)[0] for s in (0, 1, 2)]
+    strands = [env.grow(perm.groom.sample_style(s), pos, normals, 100)[0] for s in (0, 1, 2)]
     return perm.StrandCodec.fit(strands, 64, True)
 
 
@@ -43,7 +43,7 @@ def test_shapes_and_config(model):
 def test_shared_draw_reproduces_numpy_legacy_randn(model):
     # The official code: theta = z = RandomState(seed).randn(z_dim), beta = the same vector as w.
     z = np.random.RandomState(123).randn(model.z_dim)
-    np.testing.assert_array_equal(perm.legacy_randn(123, model.z_dim), z)
+    np.testing.assert_array_equal(perm.train.legacy_randn(123, model.z_dim), z)
     theta, beta = model.sample(123, shared_draw=True)
     np.testing.assert_array_equal(beta, np.tile(z.astype(np.float32), (model.beta_ws, 1)))
     np.testing.assert_allclose(theta[0], model.map(z[None].astype(np.float32))[0], rtol=0, atol=0)
@@ -295,7 +295,7 @@ def test_cli_random_info_generate(tmp_path, perm_cli, assets_dir):
     r = run("generate", model_path, "--head", os.path.join(assets_dir, "head"), "--roots", 500, "--seed", 4,
             "--truncation", 0.7, "--out", out, "--params", params, "--no-filter")
     assert r.returncode == 0, r.stderr
-    hair = perm.read_hair(str(out))
+    hair = perm.io.read_hair(str(out))
     assert hair.num_strands == 500 and hair.uniform_size == 100
     p = json.loads(params.read_text())
     # The CLI's parameters reproduce its hair through the Python API.
@@ -346,7 +346,7 @@ def test_cli_fit3d(tmp_path, perm_cli, assets_dir):
     assert 0 <= p["best_step"] <= 15
     r = run("fit3d", target, "--model", model_path, "--head", head, "--params", tmp_path / "bad.json", "--noise", -1)
     assert r.returncode == 1 and "noise" in r.stderr and not (tmp_path / "bad.json").exists()
-    assert perm.read_hair(str(tmp_path / "fit.data")).num_strands == 200
+    assert perm.io.read_hair(str(tmp_path / "fit.data")).num_strands == 200
     r = run("fit3d", tmp_path / "nope.data", "--model", model_path, "--head", head, "--params", tmp_path / "x.json")
     assert r.returncode == 1 and "perm: error:" in r.stderr
 

@@ -180,7 +180,7 @@ def view(model, roots):
     cam = perm.Camera.look_at([0.0, -0.75, 0.05], [0.0, 0.0, 0.05], [0, 0, 1], 32.0, 96, 96)
     theta, beta = model.sample(11, truncation=1.0)
     out = model.generate(theta, beta, roots)
-    cond = perm.render_conditions(out.strands, cam, radius_px=1.5, head=perm.default_head())
+    cond = perm.fit.render_conditions(out.strands, cam, radius_px=1.5, head=perm.default_head())
     assert (cond["mask"] > 127).sum() > 50
     return cam, cond
 

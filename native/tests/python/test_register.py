@@ -82,7 +82,7 @@ def test_cli_head_fit_then_generate_and_fit3d_on_the_user_head(our_head, tmp_pat
     out = subprocess.run([perm_cli, "generate", model, "--head", str(tmp_path / "hd"), "--seed", "4", "--roots", "2000",
                           "--out", str(hair)], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    s = perm.read_hair(str(hair))
+    s = perm.io.read_hair(str(hair))
     pts = np.asarray(s.points).reshape(-1, 3)
     assert pts[:, 1].min() < -10, "Y-up, centimetres: the hair hangs down along -y by tens of units"
     out = subprocess.run([perm_cli, "fit3d", str(hair), "--model", model, "--head", str(tmp_path / "hd"), "--params",
@@ -99,7 +99,7 @@ def test_cli_head_fit_then_generate_and_fit3d_on_the_user_head(our_head, tmp_pat
 
 
 def test_render_conditions_hide_hair_behind_a_user_head_in_its_frame(our_head):
-    """perm.render_conditions takes a perm.UserHead as the occluder: hair behind the user's mesh (its frame and
+    """perm.fit.render_conditions takes a perm.UserHead as the occluder: hair behind the user's mesh (its frame and
     units) is hidden exactly as behind our head in ours."""
     V, F = _head_arrays(our_head)
     uh = perm.UserHead.fit(V * 100.0, F, our_head)  # our head in centimetres
@@ -112,10 +112,10 @@ def test_render_conditions_hide_hair_behind_a_user_head_in_its_frame(our_head):
     ours = perm.Strands(np.ascontiguousarray(pts.reshape(-1, 3) / 100.0), offsets)
     cam_cm = perm.Camera.look_at([0.0, -75.0, 5.0], [0.0, 0.0, 5.0], [0, 0, 1], 32.0, 96, 96)
     cam_m = perm.Camera.look_at([0.0, -0.75, 0.05], [0.0, 0.0, 0.05], [0, 0, 1], 32.0, 96, 96)
-    hidden = perm.render_conditions(on_user, cam_cm, head=uh)["mask"] > 127
-    bare = perm.render_conditions(on_user, cam_cm)["mask"] > 127
-    reference = perm.render_conditions(ours, cam_m, head=our_head)["mask"] > 127
+    hidden = perm.fit.render_conditions(on_user, cam_cm, head=uh)["mask"] > 127
+    bare = perm.fit.render_conditions(on_user, cam_cm)["mask"] > 127
+    reference = perm.fit.render_conditions(ours, cam_m, head=our_head)["mask"] > 127
     assert bare.sum() > hidden.sum() + 30, "the user head must hide the hair behind it"
     assert (hidden & reference).sum() / (hidden | reference).sum() > 0.97
     with pytest.raises(TypeError, match="perm.Head, a perm.UserHead or None"):
-        perm.render_conditions(on_user, cam_cm, head="head")
+        perm.fit.render_conditions(on_user, cam_cm, head="head")

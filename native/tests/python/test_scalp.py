@@ -41,21 +41,21 @@ def test_spherical_map_matches_numpy_reference(head):
     rng = np.random.default_rng(0)
     c = np.array(head.centroid, np.float32)
     x = (c + rng.uniform(-0.1, 0.1, (2000, 3)) * [1, 1, 0.5] + [0, 0, 0.06]).astype(np.float32)
-    uvw = perm.cartesian_to_spherical(x, c)
+    uvw = perm.scalp.cartesian_to_spherical(x, c)
     assert uvw.shape == (2000, 3) and uvw.dtype == np.float32
     np.testing.assert_allclose(uvw, ref_cartesian_to_spherical(x, c), atol=2e-6)
-    back = perm.spherical_to_cartesian(uvw, c)
+    back = perm.scalp.spherical_to_cartesian(uvw, c)
     np.testing.assert_allclose(back, ref_spherical_to_cartesian(uvw.astype(np.float64), c), atol=2e-6)
     np.testing.assert_allclose(back, x, atol=3e-6)
 
 
 def test_rescale_and_texels():
-    b = perm.OFFICIAL_SCALP_BOUNDS
+    b = perm.scalp.OFFICIAL_SCALP_BOUNDS
     uv = np.array([[0.1870, 0.4011], [0.8018, 0.8047], [0.0, 1.0]], np.float32)
-    np.testing.assert_allclose(perm.rescale_uv(uv, b), [[0, 0], [1, 1], [0, 1]], atol=1e-6)
-    np.testing.assert_allclose(perm.unrescale_uv(np.array([[0.5, 0.5]], np.float32), b),
+    np.testing.assert_allclose(perm.scalp.rescale_uv(uv, b), [[0, 0], [1, 1], [0, 1]], atol=1e-6)
+    np.testing.assert_allclose(perm.scalp.unrescale_uv(np.array([[0.5, 0.5]], np.float32), b),
                                [[0.1870 + 0.5 * 0.6148, 0.4011 + 0.5 * 0.4036]], atol=1e-6)
-    assert perm.uv_to_texel(0.398571, 256) == 102 and perm.texel_to_uv(255, 256) == 1.0
+    assert perm.scalp.uv_to_texel(0.398571, 256) == 102 and perm.scalp.texel_to_uv(255, 256) == 1.0
 
 
 def test_uv_ray_cast_round_trip_and_misses(head):

@@ -162,8 +162,8 @@ def test_bad_inputs_fail_fast(perm_cli, tmp_path):
 
 def test_python_train_all_returns_losses_and_refuses_bad_inputs(tmp_path):
     with pytest.raises(ValueError, match="must be >= 1"):
-        perm.train_all("tiny", str(tmp_path / "bad"), steps_vae=0)
-    r = perm.train_all("tiny", str(tmp_path / "ok"), steps_guide=4, steps_superres=4, steps_vae=4, pool=1)
+        perm.train.train_all("tiny", str(tmp_path / "bad"), steps_vae=0)
+    r = perm.train.train_all("tiny", str(tmp_path / "ok"), steps_guide=4, steps_superres=4, steps_vae=4, pool=1)
     assert [t["trainer"] for t in r["results"]] == ["superres", "vae", "guide"]
     for t in r["results"]:
         assert t["losses"].shape == (4, len(t["loss_names"])) and np.isfinite(t["losses"]).all()
