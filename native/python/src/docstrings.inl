@@ -6,387 +6,387 @@
 
 namespace perm::py::doc {
 
-// native/include/perm/fit/camera.h:30
+// native/include/perm/fit/camera.h
 inline constexpr const char Camera__R[] = R"doc((3, 3) world-to-camera rotation)doc";
-// native/include/perm/fit/camera.h:65
+// native/include/perm/fit/camera.h
 inline constexpr const char Camera__check_in_view[] = R"doc(Raise ValueError if the box [lo, hi] is behind the camera or out of the image.)doc";
-// native/include/perm/fit/camera.h:43
+// native/include/perm/fit/camera.h
 inline constexpr const char Camera__from_blender[] = R"doc(Blender camera object: location (m), XYZ Euler (rad), lens / sensor width (mm, sensor fit AUTO).)doc";
-// native/include/perm/fit/camera.h:65
+// native/include/perm/fit/camera.h
 inline constexpr const char Camera__from_json[] = R"doc(Camera from JSON text (the camera file format, see docs/FIT.md).)doc";
-// native/include/perm/fit/camera.h:65
+// native/include/perm/fit/camera.h
 inline constexpr const char Camera__load[] = R"doc(Read a camera JSON file.)doc";
-// native/include/perm/fit/camera.h:36
+// native/include/perm/fit/camera.h
 inline constexpr const char Camera__look_at[] = R"doc(Camera at eye (m) looking at target; fov across the larger image side.)doc";
-// native/include/perm/fit/camera.h:55
+// native/include/perm/fit/camera.h
 inline constexpr const char Camera__project[] = R"doc(points (N, 3) m -> (uv (N, 2) px, depth (N,) m, valid (N,) bool[, J (N, 2, 3) d(u,v)/dX]); NaN where not valid.)doc";
-// native/include/perm/fit/camera.h:32
+// native/include/perm/fit/camera.h
 inline constexpr const char Camera__t[] = R"doc((3,) world-to-camera translation, m)doc";
-// native/include/perm/groom.h:139
+// native/include/perm/groom.h
 inline constexpr const char Environment__grow[] = R"doc(Grow a style at roots (N, 3) [normals (N, 3)]: returns (Strands with N strands of `points` points, has_hair uint8 (N,)); bald roots get 1 mm stubs.)doc";
-// native/include/perm/groom.h:139
+// native/include/perm/groom.h
 inline constexpr const char Environment__signed_distance[] = R"doc(Signed distance (m, negative inside) of points (N, 3) to head and body.)doc";
-// native/include/perm/groom.h:139
+// native/include/perm/groom.h
 inline constexpr const char Environment__stats[] = R"doc(Statistics (metres, 1/m): lengths, curvature, penetration rate (> 1 mm inside), bald fraction.)doc";
-// native/include/perm/groom.h:139
+// native/include/perm/groom.h
 inline constexpr const char Environment__texture[] = R"doc(Geometry texture of a style: (coeffs float32 (K, R, R), mask uint8 (R, R)); no fitting.)doc";
-// native/include/perm/io.h:88
+// native/include/perm/io.h
 inline constexpr const char HairAttributes__colors[] = R"doc(float32 (P, 3) per-point RGB, or empty)doc";
-// native/include/perm/io.h:79
+// native/include/perm/io.h
 inline constexpr const char HairAttributes__default_color[] = R"doc((r, g, b) floats)doc";
-// native/include/perm/io.h:81
+// native/include/perm/io.h
 inline constexpr const char HairAttributes__info[] = R"doc(free text, at most 88 bytes in the file)doc";
-// native/include/perm/io.h:84
+// native/include/perm/io.h
 inline constexpr const char HairAttributes__thickness[] = R"doc(float32 (P,) per-point thickness, or empty)doc";
-// native/include/perm/io.h:86
+// native/include/perm/io.h
 inline constexpr const char HairAttributes__transparency[] = R"doc(float32 (P,) per-point transparency, or empty)doc";
-// native/include/perm/scalp.h:162
+// native/include/perm/scalp.h
 inline constexpr const char Head__cartesian_to_spherical[] = R"doc((N,3) metres -> (u, v, w) (N,3) around this head's centroid.)doc";
-// native/include/perm/scalp.h:122
+// native/include/perm/scalp.h
 inline constexpr const char Head__centroid[] = R"doc(centre of the spherical map, metres)doc";
-// native/include/perm/scalp.h:162
+// native/include/perm/scalp.h
 inline constexpr const char Head__closest_point[] = R"doc((N,3) -> (closest points (N,3), distances (N,), faces (N,) int32).)doc";
-// native/include/perm/scalp.h:162
+// native/include/perm/scalp.h
 inline constexpr const char Head__faces[] = R"doc((F,3) int32, counter-clockwise from outside; rows [0, num_scalp_faces) are the scalp)doc";
-// native/include/perm/scalp.h:101
+// native/include/perm/scalp.h
 inline constexpr const char Head__generate[] = R"doc(Generate the head (deterministic).)doc";
-// native/include/perm/scalp.h:105
+// native/include/perm/scalp.h
 inline constexpr const char Head__load[] = R"doc(Load head.obj + head.json from a directory written by `perm head` (assets/head).)doc";
-// native/include/perm/scalp.h:136
+// native/include/perm/scalp.h
 inline constexpr const char Head__measure[] = R"doc(Anthropometric measurements in metres (areas m^2, volume m^3).)doc";
-// native/include/perm/scalp.h:162
+// native/include/perm/scalp.h
 inline constexpr const char Head__raycast[] = R"doc(Closest hits: origins, dirs (N,3) -> (t (N,) float32 in units of |dir|, inf = miss; face (N,) int32, -1 = miss).)doc";
-// native/include/perm/scalp.h:144
+// native/include/perm/scalp.h
 inline constexpr const char Head__sample_roots[] = R"doc(Roots on the scalp: RootSample(positions (N,3) metres, normals (N,3) unit, spacing: minimum spacing in metres (Poisson) or 0); a named tuple, so `pos, normals, _ = head.sample_roots(n)` works too.)doc";
-// native/include/perm/scalp.h:109
+// native/include/perm/scalp.h
 inline constexpr const char Head__save[] = R"doc(Write head.obj, scalp.obj, scalp_mask.png, head.json, roots_10k.txt into an existing directory.)doc";
-// native/include/perm/scalp.h:134
+// native/include/perm/scalp.h
 inline constexpr const char Head__scalp_area[] = R"doc(m^2)doc";
-// native/include/perm/scalp.h:124
+// native/include/perm/scalp.h
 inline constexpr const char Head__scalp_bounds[] = R"doc([u_min, u_max, v_min, v_max])doc";
-// native/include/perm/scalp.h:153
+// native/include/perm/scalp.h
 inline constexpr const char Head__scalp_mask[] = R"doc((size, size) uint8 0/255; rows = v_hat, columns = u_hat.)doc";
-// native/include/perm/scalp.h:162
+// native/include/perm/scalp.h
 inline constexpr const char Head__sdf_gradient[] = R"doc(SdfSample(distances (N,) grid signed distance, gradients (N,3) its trilinear gradient).)doc";
-// native/include/perm/scalp.h:162
+// native/include/perm/scalp.h
 inline constexpr const char Head__signed_distance[] = R"doc((N,3) metres -> (N,) signed distance (negative inside). exact=False uses the 4 mm SDF grid (trilinear).)doc";
-// native/include/perm/scalp.h:162
+// native/include/perm/scalp.h
 inline constexpr const char Head__spherical_to_cartesian[] = R"doc((N,3) uvw -> exact points; (N,2) uv -> first hit of the ray from the centroid. Returns (points (N,3), hit (N,) bool); misses are NaN rows with hit False.)doc";
-// native/include/perm/scalp.h:126
+// native/include/perm/scalp.h
 inline constexpr const char Head__vertex_normals[] = R"doc((V,3) unit)doc";
-// native/include/perm/scalp.h:162
+// native/include/perm/scalp.h
 inline constexpr const char Head__vertices[] = R"doc((V,3) float32 metres)doc";
-// native/include/perm/model/perm.h:242
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__backward[] = R"doc(Gradients through the last generate(): grad_points float32 (K, 100, 3) = dL/d strand points of the kept strands, grad_texture optional (64, R, R) -> (dL/dtheta, dL/dbeta), both W+.)doc";
-// native/include/perm/model/perm.h:154
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__beta_avg[] = R"doc(W+ (beta_ws, w_dim).)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__beta_prior[] = R"doc(None, or (mean (w_dim,), axes (k, w_dim)): the Gaussian sample_beta draws from, w = mean + z[:k] @ axes (rows: principal axes scaled by their standard deviation, largest first). A mixture prior: (means (K, w_dim), axes (K, k, w_dim)), with beta_prior_weights().)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__beta_prior_weights[] = R"doc(None, or the weights (K,) of the prior's Gaussians (K = 1: one Gaussian), summing to 1.)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__beta_rejection[] = R"doc(None, or the rule by which sample_beta(seed, theta) redraws beta: {'max_share', 'margin', 'min_length', 'max_tries', 'max_curvature', 'kink_min_reach'}. A draw is redrawn (same stream) while more than max_share of the hair strands of M(theta, beta) at the guide roots are shorter than min_length (m), have a point deeper than margin (m) inside the head, a segment jump or (max_curvature > 0) a mean curvature above max_curvature (1/m) on a strand whose tip is kink_min_reach (m) or more from its root; after max_tries draws the least spoilt is kept.)doc";
-// native/include/perm/model/perm.h:125
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__codec[] = R"doc(The 64-coefficient codec (a copy).)doc";
-// native/include/perm/model/perm.h:198
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__encode_beta[] = R"doc(beta (W+) from a residual texture (54, R, R) and mask (R, R) through the VAE encoder (mean).)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__fit3d[] = R"doc(Fit theta, beta (W+) to target strands (perm.Strands, 100 points each, rooted on the head; our frame). progress(step, total, loss) may return False to cancel. Returns the best iterate (Fit3DResult).)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__fit_image[] = R"doc(Fit theta, beta (W+) so that M(theta, beta, roots) seen by `camera` (perm.Camera) matches the hair mask (uint8 (H, W[, C]); None = the image's alpha) and the orientation map of `image` (uint8 (H, W[, C])). roots float32 (N, 3), metres, our frame. sdf: head penetration term; occlude: the head hides hair behind it. theta0/beta0: start (None = theta_avg / beta_avg). progress(step, total, terms) may return False to stop. Returns a dict: theta, beta (best iterate, W+), strands (perm.Strands), points (P, 3), offsets (C+1,), best, initial (loss terms), history, best_step, cancelled, seconds.)doc";
-// native/include/perm/model/perm.h:205
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__generate[] = R"doc(M(theta, beta, roots) -> PermOutput. filter drops strands on bald texels (guide mask < mask_threshold) and strands shorter than min_length metres. The result's strands are its own (no copy is made, and later calls never change them); once the result and every view of its arrays are dropped, the buffer is reused by a later call. timings: ms of the stages this call ran, 'output' (handing the result over) and 'total' (the whole call, from entry to exit of the binding).)doc";
-// native/include/perm/model/perm.h:225
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__generate_points[] = R"doc(The narrow call for front ends: (points float32 (N, points, 3), report, timings). One strand per root in root order; strands the filter drops collapse onto their root; kept strands are arc-length resampled to `points` points, smoothed to their first `coeffs` coefficients when coeffs < 64. Without out: a new array that belongs to the caller (later calls never write into it; its buffer is reused once it is dropped). out: a writeable C-contiguous float32 array of shape (N, points, 3) or (N * points, 3) written in place and returned as given (ValueError naming what does not fit). timings: the model's stages, 'points' (smoothing, resampling), 'output' (inputs and the output buffer) and 'total'.)doc";
-// native/include/perm/model/perm.h:255
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__grad_enabled[] = R"doc(Whether generate() keeps what backward() needs (default False: inference keeps no activations, and backward() first reruns the cached stages). Set True around a loop of generate() + backward().)doc";
-// native/include/perm/model/perm.h:177
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__guide_penetration_share[] = R"doc(Share of theta's hair guides (mask >= 0.5) with a point deeper than margin (m) inside the head.)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__guide_strands[] = R"doc(perm.Strands (a copy): the guide strands of the last generate / generate_points call's theta.)doc";
-// native/include/perm/model/perm.h:183
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__hair_artefact_share[] = R"doc(Share of the hair strands of M(theta, beta) at the guide roots that are short, inside the head, flung out or (max_curvature > 0, 1/m) kinked.)doc";
-// native/include/perm/model/perm.h:175
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__last_beta_draws[] = R"doc(Draws the last sample_beta made (1 without a rejection rule).)doc";
-// native/include/perm/model/perm.h:171
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__last_theta_draws[] = R"doc(Draws the last sample_theta made (1 without a rejection rule).)doc";
-// native/include/perm/model/perm.h:105
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__load[] = R"doc(Load a model file (ValueError naming the first defect).)doc";
-// native/include/perm/model/perm.h:146
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__map[] = R"doc(z float32 (n, z_dim) -> w (n, w_dim) through the mapping network (no truncation).)doc";
-// native/include/perm/model/perm.h:128
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__parameter_counts[] = R"doc(Trainable parameters of (G, F, D + E).)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__random[] = R"doc(Random weights in a named configuration ('paper', 'compact', 'tiny') or a config JSON text, with a 64-coefficient codec.)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__release_buffers[] = R"doc(Free the output buffers kept for reuse (they are kept for the next calls otherwise; at most two of each kind, 120 MB each at 100k strands x 100 points).)doc";
-// native/include/perm/model/perm.h:189
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__sample[] = R"doc((theta, beta) in W+. shared_draw=True reproduces the official code: one numpy RandomState(seed).randn vector used as z for theta and as w for beta.)doc";
-// native/include/perm/model/perm.h:162
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__sample_beta[] = R"doc(beta in W+ by seed: w ~ N(0, I), or the model's beta prior when it has one. With theta and a beta rejection rule (beta_rejection()), redrawn while it spoils theta's haircut.)doc";
-// native/include/perm/model/perm.h:156
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__sample_theta[] = R"doc(theta in W+ by seed: z ~ N(0, I) through the mapping, truncated; or from the model's theta prior when it has one.)doc";
-// native/include/perm/model/perm.h:111
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__save[] = R"doc(Write the model file atomically; metadata (str -> str) is merged into __metadata__.)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_beta_prior[] = R"doc(Set the beta prior: mean (w_dim,) + axes (k, w_dim), or a mixture: means (K, w_dim), axes (K, k, w_dim), weights (K,). mean=None removes it (beta ~ N(0, I)). Validated; a refused prior changes nothing.)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_beta_rejection[] = R"doc(Reject beta draws that spoil the haircut (see beta_rejection()); max_share=None removes the rule. Validated (ValueError); a refused rule changes nothing.)doc";
-// native/include/perm/model/perm.h:133
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_head[] = R"doc(Ray cast the guide roots on another head.)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_theta_prior[] = R"doc(Set the theta prior (see theta_prior()); mean=None removes it (theta through the mapping, as published). Validated; a refused prior changes nothing.)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_theta_rejection[] = R"doc(Reject theta draws whose guides enter the head (see theta_rejection()); max_share=None removes the rule. Validated (ValueError); a refused rule changes nothing.)doc";
-// native/include/perm/model/perm.h:150
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__theta_avg[] = R"doc(W+ (theta_ws, w_dim).)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__theta_prior[] = R"doc(None, or (mean, axes): the Gaussian sample_theta draws from instead of the mapping, theta = mean + truncation * z[:k] @ axes; mean (w_dim,) with axes (k, w_dim) in W, or (theta_ws, w_dim) with (k, theta_ws, w_dim) in W+; in Z (theta_prior_space() 'z'): mean (z_dim,), axes (k, z_dim) and theta = mapping(mean + z[:k] @ axes) truncated as published (rows: principal axes scaled by their standard deviation, largest first).)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__theta_prior_centres[] = R"doc(None, or (centres (K,) + mean.shape, bandwidth h) of a kernel theta prior: sample_theta picks a centre uniformly and draws mean + truncation * (centre - mean + h * z[:k] @ axes).)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__theta_prior_space[] = R"doc(None, or where the theta prior lives: 'w', 'w+' or 'z'.)doc";
-// native/include/perm/model/perm.h:261
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__theta_rejection[] = R"doc(None, or the rule by which sample_theta redraws theta: {'max_share', 'margin', 'max_tries', 'centre_tries', 'shrink'}. A draw is redrawn (same stream) while more than max_share of its hair guides have a point deeper than margin (m) inside the head; after max_tries draws the least penetrating is kept. With a kernel theta prior, centre_tries draws stay around one centre (bandwidth x shrink per redraw) before a new centre is picked.)doc";
-// native/include/perm/model/perm.h:72
+// native/include/perm/model/perm.h
 inline constexpr const char PermOutput__branches_concurrent[] = R"doc(True when G -> F and D ran side by side (one thread each): their timings overlap in time.)doc";
-// native/include/perm/model/perm.h:61
+// native/include/perm/model/perm.h
 inline constexpr const char PermOutput__guide_strands[] = R"doc(perm.Strands: one strand per guide texel.)doc";
-// native/include/perm/model/perm.h:65
+// native/include/perm/model/perm.h
 inline constexpr const char PermOutput__guide_texture[] = R"doc(float32 (10, g, g): the guide coefficient texture.)doc";
-// native/include/perm/model/perm.h:59
+// native/include/perm/model/perm.h
 inline constexpr const char PermOutput__kept[] = R"doc(int32 (K,): index into the roots of every strand in `strands`.)doc";
-// native/include/perm/model/perm.h:67
+// native/include/perm/model/perm.h
 inline constexpr const char PermOutput__mask[] = R"doc(float32 (1, g, g): the guide (baldness) mask in (-0.001, 1.001).)doc";
-// native/include/perm/model/perm.h:69
+// native/include/perm/model/perm.h
 inline constexpr const char PermOutput__report[] = R"doc(dict: roots, kept, bald, short (strand counts of the artefact filter).)doc";
-// native/include/perm/model/perm.h:57
+// native/include/perm/model/perm.h
 inline constexpr const char PermOutput__strands[] = R"doc(perm.Strands: kept strands, 100 points each.)doc";
-// native/include/perm/model/perm.h:63
+// native/include/perm/model/perm.h
 inline constexpr const char PermOutput__texture[] = R"doc(float32 (64, R, R): the full coefficient texture.)doc";
-// native/include/perm/model/perm.h:78
+// native/include/perm/model/perm.h
 inline constexpr const char PermOutput__timings[] = R"doc(dict stage -> ms: the stages this call ran ('guide', 'superres', 'residual', 'roots', 'decode'), 'output' (handing the result over) and 'total' (the whole native call).)doc";
-// native/include/perm/codec.h:61
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__StrandCodec[] = R"doc(A codec from its arrays: mean_shape (1, 50, 6), blend_shapes (K, 50, 6) with orthonormal rows (checked to 1e-4), variance_ratio (K,) or None.)doc";
-// native/include/perm/codec.h:73
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__blend_shapes[] = R"doc(float32 (K, 50, 6) copy of the orthonormal basis.)doc";
-// native/include/perm/codec.h:103
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__decode[] = R"doc(perm.Strands of 100 points from coefficients (C, k) float32 (k <= K; missing ones are zero) and roots (C, 3) (world positions, the strands' unit).)doc";
-// native/include/perm/codec.h:78
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__decode_basis[] = R"doc(float32 (K, 99, 3): irfft of each blend shape (decode = decode_offset + c @ decode_basis).)doc";
-// native/include/perm/codec.h:84
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__decode_offset[] = R"doc(float32 (99, 3): irfft of the mean shape.)doc";
-// native/include/perm/codec.h:109
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__decode_relative[] = R"doc(Root-relative strands (C, 100, 3) float32 (point 0 = 0) from coefficients (C, k).)doc";
-// native/include/perm/codec.h:59
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__empty[] = R"doc(An empty codec (fit or load one).)doc";
-// native/include/perm/codec.h:94
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__encode[] = R"doc(Coefficients (C, K) float32 of perm.Strands / an array (C, 100, 3); every strand needs 100 points.)doc";
-// native/include/perm/codec.h:129
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__fit[] = R"doc(Fit the PCA basis (streaming, float64 moments) to perm.Strands / arrays (C, 100, 3), or an iterable of them (each batch is added and released). resample=True sanitizes and resamples each batch to 100 points first; otherwise strands must already have 100 points. Deterministic.)doc";
-// native/include/perm/codec.h:126
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__load[] = R"doc(Read a codec safetensors file; names, dtypes, shapes and orthonormality are checked.)doc";
-// native/include/perm/codec.h:71
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__mean_shape[] = R"doc(float32 (1, 50, 6) copy of the mean feature.)doc";
-// native/include/perm/codec.h:121
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__save[] = R"doc(Write as safetensors (atomically).)doc";
-// native/include/perm/codec.h:89
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__truncate[] = R"doc(A codec with the first k blend shapes (hair smoothing: coefficients >= k dropped).)doc";
-// native/include/perm/codec.h:75
+// native/include/perm/codec.h
 inline constexpr const char StrandCodec__variance_ratio[] = R"doc(float64 (K,) explained variance / total variance of each component.)doc";
-// native/include/perm/strands.h:49
+// native/include/perm/strands.h
 inline constexpr const char Strands__as_array[] = R"doc(float32 (C, N, 3) view (no copy); needs a uniform point count.)doc";
-// native/include/perm/strands.h:49
+// native/include/perm/strands.h
 inline constexpr const char Strands__from_array[] = R"doc(Strands of equal length from an array (C, N, 3).)doc";
-// native/include/perm/strands.h:49
+// native/include/perm/strands.h
 inline constexpr const char Strands__init[] = R"doc(Copy from points (P, 3) and offsets (C+1,); validated.)doc";
-// native/include/perm/strands.h:23
+// native/include/perm/strands.h
 inline constexpr const char Strands__offsets[] = R"doc(int32 (C+1,) read-only view of the strand offsets (no copy): make new Strands to change the topology.)doc";
-// native/include/perm/strands.h:21
+// native/include/perm/strands.h
 inline constexpr const char Strands__points[] = R"doc(float32 (P, 3) view of the positions (no copy).)doc";
-// native/include/perm/strands.h:33
+// native/include/perm/strands.h
 inline constexpr const char Strands__uniform_size[] = R"doc(Points per strand if all strands have the same count, else 0.)doc";
-// native/include/perm/register.h:135
+// native/include/perm/register.h
 inline constexpr const char UserHead__carry_strands[] = R"doc(In place: template strands (N, P, 3) grown at template_roots(roots) to the user's frame, their roots exactly at roots, pushed out of the user's head.)doc";
-// native/include/perm/register.h:160
+// native/include/perm/register.h
 inline constexpr const char UserHead__closest_point[] = R"doc(On the user's mesh (its frame): (N,3) -> ClosestPoints(points (N,3), distances (N,), faces (N,) int32; scalp_faces[face] says whether it is scalp), a named tuple.)doc";
-// native/include/perm/register.h:93
+// native/include/perm/register.h
 inline constexpr const char UserHead__fit[] = R"doc(Register our head (template) onto a mesh: vertices float32 (V, 3), faces int (F, 3); units auto|m|cm|mm, up auto|z|y; skin_faces (F,) limits it to the faces that may be skin (a vertex group); facing (3,): where the face looks, preferred among orientations that fit nearly as well; progress(stage, done) may return False to cancel. ValueError names what is wrong with a mesh that cannot be a head.)doc";
-// native/include/perm/register.h:101
+// native/include/perm/register.h
 inline constexpr const char UserHead__load[] = R"doc(A user-head directory written by save().)doc";
-// native/include/perm/register.h:142
+// native/include/perm/register.h
 inline constexpr const char UserHead__pull_strands[] = R"doc(In place: strands (N, P, 3) grown on the user's head to our head's frame (roots at template_roots).)doc";
-// native/include/perm/register.h:121
+// native/include/perm/register.h
 inline constexpr const char UserHead__registration[] = R"doc(dict: units, up, body, scale, rotation (9), translation (3), residual_median, residual_p95, text)doc";
-// native/include/perm/register.h:126
+// native/include/perm/register.h
 inline constexpr const char UserHead__sample_roots[] = R"doc(UserRootSample(positions (N, 3), normals (N, 3)) on the user's scalp (a named tuple).)doc";
-// native/include/perm/register.h:105
+// native/include/perm/register.h
 inline constexpr const char UserHead__save[] = R"doc(Write mesh.obj (the mesh as given) and registration.safetensors into dir.)doc";
-// native/include/perm/register.h:119
+// native/include/perm/register.h
 inline constexpr const char UserHead__scalp_area[] = R"doc(in the mesh's units squared)doc";
-// native/include/perm/register.h:111
+// native/include/perm/register.h
 inline constexpr const char UserHead__scalp_faces[] = R"doc(uint8 (F,): 1 on the faces hair grows from)doc";
-// native/include/perm/register.h:113
+// native/include/perm/register.h
 inline constexpr const char UserHead__set_scalp_faces[] = R"doc(Where hair grows, as painted (F,), instead of the transferred scalp.)doc";
-// native/include/perm/register.h:131
+// native/include/perm/register.h
 inline constexpr const char UserHead__template_roots[] = R"doc(Where roots on the user's mesh sit on our head (template frame, metres).)doc";
-// native/include/perm/register.h:160
+// native/include/perm/register.h
 inline constexpr const char UserHead__to_user_frame[] = R"doc(Template-frame points (N, 3) to the mesh's frame (the similarity and the field).)doc";
-// native/include/perm/fit/camera.h:24
+// native/include/perm/fit/camera.h
 inline constexpr const char fit__Camera[] = R"doc(Pinhole camera (perm/fit/camera.h). Camera frame = Blender's camera object: +X right, +Y up, looking along -Z. Pixels: origin at the top-left corner, u right, v down, pixel (i, j) centred at (j + 0.5, i + 0.5): u = cx + fx x_c / d, v = cy - fy y_c / d, d = -z_c (depth, m). R (3, 3) world-to-camera, t (3,) metres.)doc";
-// native/include/perm/fit/fit3d.h:33
+// native/include/perm/fit/fit3d.h
 inline constexpr const char fit__Fit3DResult[] = R"doc(Result of PermModel.fit3d (best iterate; errors in metres, 1/m).)doc";
-// native/include/perm/fit/image_fit.h:84
+// native/include/perm/fit/image_fit.h
 inline constexpr const char fit__fit_points[] = R"doc(Optimise strand points (roots fixed) against a hair mask (H, W) [and an image's orientation map; head: a perm.Head that occludes hair behind it and adds the penetration term; length_weight: inextensibility]. progress(iteration, iterations, terms) may return False to stop. Returns (strands, best terms, history, cancelled).)doc";
-// native/include/perm/fit/losses.h:19
+// native/include/perm/fit/losses.h
 inline constexpr const char fit__mask_bce_loss[] = R"doc(Mean binary cross-entropy and its gradient.)doc";
-// native/include/perm/fit/losses.h:13
+// native/include/perm/fit/losses.h
 inline constexpr const char fit__mask_iou_loss[] = R"doc(Soft IoU loss and its gradient (same shape as alpha).)doc";
-// native/include/perm/fit/raster.h:36
+// native/include/perm/fit/raster.h
 inline constexpr const char fit__occluder_depth[] = R"doc(Depth (H, W) m of the head seen through every pixel centre (inf = miss).)doc";
-// native/include/perm/fit/orientation.h:48
+// native/include/perm/fit/orientation.h
 inline constexpr const char fit__orientation_image[] = R"doc(Colour view (H, W, 3) uint8: hue = 2 phi, value = confidence.)doc";
-// native/include/perm/fit/losses.h:24
+// native/include/perm/fit/losses.h
 inline constexpr const char fit__orientation_loss[] = R"doc(Confidence-weighted 1 - o . (cos 2phi, sin 2phi) inside the mask, and d loss / d orientation (H, W, 2).)doc";
-// native/include/perm/fit/orientation.h:38
+// native/include/perm/fit/orientation.h
 inline constexpr const char fit__orientation_map[] = R"doc(Gabor orientation map of an image ((H, W) float, or uint8 (H, W[, C]) scaled to [0, 1]). Returns (phi (H, W) radians in [0, pi), pixel coordinates with v down; confidence (H, W) in [0, 1]).)doc";
-// native/include/perm/fit/raster.h:58
+// native/include/perm/fit/raster.h
 inline constexpr const char fit__rasterize[] = R"doc(Soft strand rasteriser (perm/fit/raster.h). Returns a dict: alpha (H, W), orientation (H, W, 2) = weighted (cos 2phi, sin 2phi), depth (H, W) m, depth_front (H, W) m, weight (H, W).)doc";
-// native/include/perm/fit/raster.h:65
+// native/include/perm/fit/raster.h
 inline constexpr const char fit__rasterize_backward[] = R"doc(d loss / d points (P, 3) from d loss / d alpha (H, W), orientation (H, W, 2), depth (H, W) (None = 0).)doc";
-// native/include/perm/fit/conditions.h:29
+// native/include/perm/fit/conditions.h
 inline constexpr const char fit__render_conditions[] = R"doc(Condition renders (hair behind `head`, a perm.Head or perm.UserHead in the camera's frame, hidden) as uint8 arrays: mask (H, W), depth (H, W; near white), lines (H, W), orientation (H, W, 3).)doc";
-// native/include/perm/groom.h:127
+// native/include/perm/groom.h
 inline constexpr const char groom__Environment[] = R"doc(What hair grows around: our head's signed-distance grid plus the neck/shoulder proxy (metres, our frame). GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an analytic test head.)doc";
-// native/include/perm/groom.h:122
+// native/include/perm/groom.h
 inline constexpr const char groom__body_proxy_mesh[] = R"doc(The neck/shoulder proxy as (vertices float32 (V, 3), faces int32 (F, 3)).)doc";
-// native/include/perm/groom.h:183
+// native/include/perm/groom.h
 inline constexpr const char groom__families[] = R"doc(Names of the style families of the groom prior.)doc";
-// native/include/perm/groom.h:90
+// native/include/perm/groom.h
 inline constexpr const char groom__sample_style[] = R"doc(A style from the prior, as JSON text.)doc";
-// native/include/perm/groom.h:183
+// native/include/perm/groom.h
 inline constexpr const char groom__validate_style[] = R"doc(Parse and validate a style (ValueError naming the bad field); returns it normalised.)doc";
-// native/include/perm/groom.h:183
+// native/include/perm/groom.h
 inline constexpr const char groom__with_curl_type[] = R"doc(The same haircut with local parameters typical of curl type 1..6 (I..VI).)doc";
-// native/include/perm/groom.h:98
+// native/include/perm/groom.h
 inline constexpr const char groom__with_other_curls[] = R"doc(The same haircut with other curls (another curl type).)doc";
-// native/include/perm/groom.h:103
+// native/include/perm/groom.h
 inline constexpr const char groom__with_other_haircut[] = R"doc(The same curls on another haircut.)doc";
-// native/include/perm/model/perm.h:89
+// native/include/perm/model/perm.h
 inline constexpr const char model__PermModel[] = R"doc(The Perm model M(theta, beta, R) (native). theta and beta are float32 W (w_dim,) or W+ (ws, w_dim) arrays; roots float32 (N, 3) in our frame (metres, +Z up, face -Y). Stages are cached: an unchanged theta skips G and F, an unchanged beta skips D, unchanged roots skip the texel lookup. Use perm.Model for the conveniences.)doc";
-// native/include/perm/model/perm.h:54
+// native/include/perm/model/perm.h
 inline constexpr const char model__PermOutput[] = R"doc(Result of PermModel.generate (its own strands, moved out of the model, and copies of the rest; our frame, metres). Later calls never change it; it may outlive the model.)doc";
-// native/include/perm/model/perm.h:364
+// native/include/perm/model/perm.h
 inline constexpr const char model__legacy_randn[] = R"doc(numpy's legacy RandomState(seed).randn(n), float64 (the official sampling).)doc";
-// native/include/perm/io.h:70
+// native/include/perm/io.h
 inline constexpr const char perm__HairAttributes[] = R"doc(Extras of a Cem Yuksel ``.hair`` file: defaults and optional per-point arrays (float32; ``thickness`` and ``transparency`` (P,), ``colors`` (P, 3) RGB in [0, 1]; empty arrays when the file has none). Assigning an array copies it; sizes are checked when writing.)doc";
-// native/include/perm/scalp.h:98
+// native/include/perm/scalp.h
 inline constexpr const char perm__Head[] = R"doc(Our generated head (metres, +Z up, face toward -Y, origin between the tragions) with its scalp.)doc";
-// native/include/perm/codec.h:53
+// native/include/perm/codec.h
 inline constexpr const char perm__StrandCodec[] = R"doc(The freq-PCA strand codec of Perm (PERM_REFERENCE §2): strands of 100 points (root first) <-> K <= 64 coefficients. mean_shape (1, 50, 6) and blend_shapes (K, 50, 6) float32 live in the orthonormal rfft domain of the 99 root-relative points; coefficients 0..9 are the guide part, 10..63 the residual. Coefficients and positions share the strands' unit (ours: metres, Blender frame).)doc";
-// native/include/perm/strands.h:16
+// native/include/perm/strands.h
 inline constexpr const char perm__Strands[] = R"doc(Hair strands as flat buffers: ``points`` float32 (P, 3) and ``offsets`` int32 (C+1,); strand i is ``points[offsets[i]:offsets[i+1]]``. ``points`` and ``offsets`` are zero-copy views into this object (they keep it alive); ``points`` is writable, ``offsets`` read-only (the native code trusts them). Units and frame are the producer's (ours: metres, +Z up, face -Y).)doc";
-// native/include/perm/register.h:82
+// native/include/perm/register.h
 inline constexpr const char perm__UserHead[] = R"doc(A user's head mesh with our template head registered onto it (any frame, units and topology): roots on its scalp, where they sit on our head, and strands carried from our head onto it. Points are float32 (N, 3) in the mesh's own frame and units.)doc";
-// native/include/perm/scalp.h:35
+// native/include/perm/scalp.h
 inline constexpr const char perm__cartesian_to_spherical[] = R"doc(PERM_REFERENCE §5.2 in our frame: points (N,3) float32 metres -> (u, v, w) (N,3); u, v in [0,1], w metres.)doc";
-// native/include/perm/io.h:183
+// native/include/perm/io.h
 inline constexpr const char perm__convert_frame[] = R"doc(A converted copy of Strands or of a float array (..., 3) from frame `src` to `dst` ('blender', 'perm', 'usc'). ``directions=True`` rotates without scaling (normals, tangents). The input is not modified.)doc";
-// native/include/perm/hair.h:64
+// native/include/perm/hair.h
 inline constexpr const char perm__curvature_error[] = R"doc(Mean |kappa_a - kappa_b| over interior triples (§7.2).)doc";
-// native/include/perm/io.h:144
+// native/include/perm/io.h
 inline constexpr const char perm__encode_hair[] = R"doc(The bytes write_hair would write, as bytes.)doc";
-// native/include/perm/train/eval.h:244
+// native/include/perm/train/eval.h
 inline constexpr const char perm__eval_model[] = R"doc(Evaluate a Perm model file on held-out groom styles (as `perm eval`): codec, F, VAE, precision/recall and artefacts of samples per psi, beta-swap disentanglement, full-M time. Returns the JSON report as a dict (SI units; 'targets': {name: {value, target, at_most, pass}}) plus 'report' (the printed text). ValueError on bad options or files, before any long work.)doc";
-// native/include/perm/texture_fit.h:55
+// native/include/perm/texture_fit.h
 inline constexpr const char perm__fit_texture[] = R"doc(Fit a geometry texture to strands of 100 points (our frame, metres): nearest root per texel within mask_radius (normalised uv), then Adam on L_geo. Returns a dict: coeffs (K, R, R), mask (R, R), roots_uvw (N, 3), root_texels (N,), refined_texels, position_error_initial/final (m), loss_initial/final.)doc";
-// native/include/perm/io.h:179
+// native/include/perm/io.h
 inline constexpr const char perm__frame_transform[] = R"doc((R float32 (3, 3), scale) with p_dst = scale * R @ p_src. Frames: 'blender' (ours: m, +Z up, face -Y), 'perm' (official: cm, +Y up, face +Z), 'usc' (m, +Y up, face +Z).)doc";
-// native/include/perm/hair.h:116
+// native/include/perm/hair.h
 inline constexpr const char perm__geo_loss[] = R"doc(L_geo (§7.1) as a dict pos/rot/cur/total plus grad (P, 3) w.r.t. pred.)doc";
-// native/include/perm/io.h:130
+// native/include/perm/io.h
 inline constexpr const char perm__parse_hair[] = R"doc(Strands from the bytes of a hair file of `format` ('data', 'hair', 'ply', 'obj', 'bin', 'npy', 'npz', 'usda').)doc";
-// native/include/perm/hair.h:60
+// native/include/perm/hair.h
 inline constexpr const char perm__position_error[] = R"doc(Mean point distance (PERM_REFERENCE §7.2).)doc";
-// native/include/perm/io.h:117
+// native/include/perm/io.h
 inline constexpr const char perm__read_hair[] = R"doc(Read a hair file; the format comes from the extension (.data .hair .ply .obj .bin .npy .npz .usda, see docs/FORMATS.md). Points keep the file's units and frame (see convert_frame), except .usda: metres, +Z up. ``points_per_strand``: a .ply with only vertices, or an (M, 3) .npy, is cut into strands of that many points. Returns Strands; with ``attributes=True`` also HairAttributes (.hair extras, .usda widths as thickness); with ``info=True`` also a dict: dialect (str, how the file said where strands start), meters_per_unit (float), meters_per_unit_authored (bool), up_axis ('Y' or 'Z'), up_axis_authored (bool). Order: (strands, attributes, info). Raises RuntimeError naming the file and field for a corrupt file.)doc";
-// native/include/perm/io.h:193
+// native/include/perm/io.h
 inline constexpr const char perm__read_hair_info[] = R"doc(Summary of a hair file: dict with format, strands, points, min_points, max_points, attributes, and what the reader found out (dialect, meters_per_unit(_authored), up_axis(_authored); see read_hair).)doc";
-// native/include/perm/io.h:147
+// native/include/perm/io.h
 inline constexpr const char perm__read_roots[] = R"doc(Read a Perm root file (line 1: N, then 2N lines alternating position and normal). Returns (positions float32 (N, 3), normals float32 (N, 3) unit length), in the file's frame (official files: perm, cm). A zero or non-finite normal does not refuse the file: it is (0, 0, 0); with ``bad_normals=True`` a third item, int64 (B,), lists those roots.)doc";
-// native/include/perm/safetensors.h:64
+// native/include/perm/safetensors.h
 inline constexpr const char perm__read_safetensors[] = R"doc(Read a safetensors file -> (dict name -> numpy array, metadata dict str -> str). BF16 tensors come back as their raw uint16 bits. Every defect raises ValueError naming the file and tensor.)doc";
-// native/include/perm/texture.h:45
+// native/include/perm/texture.h
 inline constexpr const char perm__read_texture[] = R"doc(Read a geometry texture file: (coeffs (C, H, W), mask (H, W), metadata dict).)doc";
-// native/include/perm/hair.h:39
+// native/include/perm/hair.h
 inline constexpr const char perm__resample[] = R"doc(Arc-length resampling of every strand to n points.)doc";
-// native/include/perm/scalp.h:48
+// native/include/perm/scalp.h
 inline constexpr const char perm__rescale_uv[] = R"doc(Spherical uv (N,2) -> normalised scalp uv (N,2), clamped to [0,1]; bounds = [u_min, u_max, v_min, v_max].)doc";
-// native/include/perm/hair.h:28
+// native/include/perm/hair.h
 inline constexpr const char perm__sanitize[] = R"doc(Drop strands with < 2 points, NaN/inf, or length <= min_length. Returns Sanitized(strands, report), a named tuple.)doc";
-// native/include/perm/system.h:30
+// native/include/perm/system.h
 inline constexpr const char perm__set_kernel_isa[] = R"doc(Use the kernel set named (one of system_info()['kernel_isas']) from now on; ValueError names the sets this CPU can run. For comparisons and benchmarks; the environment variable PERM_ISA does it at start-up.)doc";
-// native/include/perm/scalp.h:40
+// native/include/perm/scalp.h
 inline constexpr const char perm__spherical_to_cartesian[] = R"doc(§5.3 exact inverse: (u, v, w) (N,3) -> points (N,3) metres.)doc";
-// native/include/perm/codec.h:37
+// native/include/perm/codec.h
 inline constexpr const char perm__strand_features[] = R"doc(Orthonormal rfft (n=99) of root-relative points (C, 99, 3) float32 -> features (C, 50, 6) float32 (columns Re x,y,z | Im x,y,z), PERM_REFERENCE §2.2.)doc";
-// native/include/perm/hair.h:121
+// native/include/perm/hair.h
 inline constexpr const char perm__strand_lengths[] = R"doc(Polyline length of every strand, float32 (C,).)doc";
-// native/include/perm/system.h:23
+// native/include/perm/system.h
 inline constexpr const char perm__system_info[] = R"doc(This build and the CPU: {'kernel_isa': the kernel set in use ('x86-64-v4' AVX-512, 'x86-64-v3' AVX2+FMA, 'x86-64-v2' SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or 'native' (-march=native: runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', 'max_threads', 'usable_cpus' (the affinity mask capped by a cgroup CPU quota), 'omp_spin_count' (libgomp's spins before an idle thread sleeps: 0 = passive waits, -1 = unknown), 'text': all of it as `perm info --system` prints it}.)doc";
-// native/include/perm/scalp.h:55
+// native/include/perm/scalp.h
 inline constexpr const char perm__texel_to_uv[] = R"doc(Centre of texel j: j / (size-1).)doc";
-// native/include/perm/scalp.h:53
+// native/include/perm/scalp.h
 inline constexpr const char perm__unrescale_uv[] = R"doc(Inverse of rescale_uv (also clamped to [0,1]).)doc";
-// native/include/perm/scalp.h:59
+// native/include/perm/scalp.h
 inline constexpr const char perm__uv_to_texel[] = R"doc(Nearest texel of normalised coordinate x in [0,1] on a size-wide axis: round(x (size-1)).)doc";
-// native/include/perm/file.h:16
+// native/include/perm/file.h
 inline constexpr const char perm__write_file_atomic[] = R"doc(Write bytes to path so that the old file survives any failure: a new file under an unpredictable name (O_EXCL) in path's folder, fsync, rename over path; a symlink at path is replaced, not followed; the mode of the file replaced is kept. RuntimeError names path and the cause (disk full, file size limit, ...).)doc";
-// native/include/perm/io.h:137
+// native/include/perm/io.h
 inline constexpr const char perm__write_hair[] = R"doc(Write strands in the format of the extension. ``ascii``: .ply as text; ``obj_pairs``: .obj with one ``l i j`` per segment (official Perm style); ``attributes``: HairAttributes for .hair. Floats round-trip exactly in every format. Written to a temporary file and renamed, so a failure leaves the old file intact.)doc";
-// native/include/perm/io.h:162
+// native/include/perm/io.h
 inline constexpr const char perm__write_roots[] = R"doc(Write a Perm root file from positions (N, 3) and non-zero normals (N, 3); floats round-trip exactly.)doc";
-// native/include/perm/safetensors.h:72
+// native/include/perm/safetensors.h
 inline constexpr const char perm__write_safetensors[] = R"doc(Write a dict name -> numpy array (bool, u/int 8-64, float16/32/64) and an optional metadata dict str -> str as safetensors, atomically (temporary file + rename).)doc";
-// native/include/perm/system.h:62
+// native/include/perm/system.h
 inline constexpr const char perm__write_text_atomic[] = R"doc(write_file_atomic for a str (written as UTF-8).)doc";
-// native/include/perm/texture.h:38
+// native/include/perm/texture.h
 inline constexpr const char perm__write_texture[] = R"doc(Write a geometry texture file (safetensors).)doc";
-// native/include/perm/train/dataset.h:80
+// native/include/perm/train/dataset.h
 inline constexpr const char train__TextureDataset[] = R"doc(The textures of a pool or cache folder for a trainer. Every file's header is checked when it is made (resolution, channels, the codec it was made with); get(i, mirror) reads one texture as (coeffs (K, R, R), mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives deterministic indices.)doc";
-// native/include/perm/train/dataset.h:69
+// native/include/perm/train/dataset.h
 inline constexpr const char train__build_texture_pool[] = R"doc(Write dir/texture_<seed>.safetensors for styles first..first+count-1 (existing ones kept). Returns how many were made.)doc";
-// native/include/perm/train/dataset.h:118
+// native/include/perm/train/dataset.h
 inline constexpr const char train__check_training_codec[] = R"doc(ValueError unless the codec is in our frame (metres) with >= min_coeffs.)doc";
-// native/include/perm/train/codec_train.h:41
+// native/include/perm/train/codec_train.h
 inline constexpr const char train__eval_codec[] = R"doc(Codec error on held-out styles: dict of coeffs, position_error (m), curvature_error (1/m), styles, strands.)doc";
-// native/include/perm/train/dataset.h:130
+// native/include/perm/train/dataset.h
 inline constexpr const char train__fit_hair_folder[] = R"doc(Fit and cache the texture of every hair file in dir (all files are checked first). Returns how many were fitted.)doc";
-// native/include/perm/train/dataset.h:41
+// native/include/perm/train/dataset.h
 inline constexpr const char train__groom_pair[] = R"doc(Disentanglement pair: (style, same haircut other curls, same curls other haircut) as JSON.)doc";
-// native/include/perm/train/dataset.h:31
+// native/include/perm/train/dataset.h
 inline constexpr const char train__held_out_seed[] = R"doc(Seed of held-out style `index` (never trained on).)doc";
-// native/include/perm/train/progress.h:55
+// native/include/perm/train/progress.h
 inline constexpr const char train__latest_checkpoint[] = R"doc(Newest dir/<prefix>_<step>.safetensors, or '' if none.)doc";
-// native/include/perm/train/dataset.h:104
+// native/include/perm/train/dataset.h
 inline constexpr const char train__list_hair_files[] = R"doc(Hair files (.data .hair .ply) in dir, sorted; ValueError if there are none.)doc";
-// native/include/perm/train/dataset.h:111
+// native/include/perm/train/dataset.h
 inline constexpr const char train__load_training_strands[] = R"doc(A hair file converted to our frame, sanitized and resampled to 100 points.)doc";
-// native/include/perm/train/augment.h:24
+// native/include/perm/train/augment.h
 inline constexpr const char train__mirror_strands[] = R"doc(Strands mirrored through x = 0.)doc";
-// native/include/perm/train/augment.h:29
+// native/include/perm/train/augment.h
 inline constexpr const char train__mirror_texture[] = R"doc(Mirror a texture (K, R, R) + mask (R, R) through x = 0: u -> 1 - u, codes of the mirrored strands.)doc";
-// native/include/perm/train/progress.h:49
+// native/include/perm/train/progress.h
 inline constexpr const char train__read_checkpoint[] = R"doc((step, {name: float32 array}, state_json) of a checkpoint.)doc";
-// native/include/perm/train/progress.h:60
+// native/include/perm/train/progress.h
 inline constexpr const char train__texture_contact_sheet[] = R"doc(RGB uint8 (H, W, 3) sheet: one row per (coeffs, mask) texture, one tile per channel plus the mask.)doc";
-// native/include/perm/train/trainers.h:378
+// native/include/perm/train/trainers.h
 inline constexpr const char train__train_all[] = R"doc(Train a Perm model on groom-engine textures: codec -> F -> VAE -> G -> out_dir/perm_<config>.safetensors. Resumes from out_dir/checkpoints. Returns {model_path, seconds, results: [{trainer, first_step, last_step, loss_names, losses float64 (steps, columns), seconds}]}. ValueError/RuntimeError on bad inputs, before any long work.)doc";
-// native/include/perm/train/codec_train.h:28
+// native/include/perm/train/codec_train.h
 inline constexpr const char train__train_codec[] = R"doc(Fit the freq-PCA codec on the strands of training styles first_index.. (closed form, deterministic).)doc";
-// native/include/perm/train/dataset.h:29
+// native/include/perm/train/dataset.h
 inline constexpr const char train__training_seed[] = R"doc(Seed of training style `index` (< HELD_OUT_SEED_BASE).)doc";
-// native/include/perm/train/progress.h:44
+// native/include/perm/train/progress.h
 inline constexpr const char train__write_checkpoint[] = R"doc(Write a checkpoint atomically: float32 tensors by name, the step and a JSON state text.)doc";
 
 }  // namespace perm::py::doc

@@ -261,7 +261,7 @@ def render(docs, keys):
         text, where = chosen[key]
         if ')doc"' in text:
             raise DocError(f"{where}: the comment contains ')doc\"'")
-        out.append(f"// {where}")
+        out.append(f"// {where.rsplit(':', 1)[0]}")  # no line number: a header edit above it must not make this file stale
         out.append(f'inline constexpr const char {key[0]}__{key[1]}[] = R"doc({text})doc";')
     out += ["", "}  // namespace perm::py::doc", ""]
     return "\n".join(out)
