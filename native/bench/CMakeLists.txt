@@ -1,6 +1,7 @@
 # Benchmarks: one executable per bench_<name>.cpp, run on demand (`perm_bench_<name>`), never in CI timings.
 find_package(benchmark REQUIRED)
 file(GLOB PERM_BENCH_SOURCES CONFIGURE_DEPENDS ${CMAKE_CURRENT_SOURCE_DIR}/bench_*.cpp)
+list(REMOVE_ITEM PERM_BENCH_SOURCES ${CMAKE_CURRENT_SOURCE_DIR}/bench_onednn.cpp)  # optional, below
 foreach(src ${PERM_BENCH_SOURCES})
   get_filename_component(name ${src} NAME_WE)
   string(REPLACE "bench_" "perm_bench_" target ${name})
@@ -11,3 +12,21 @@ foreach(src ${PERM_BENCH_SOURCES})
   target_compile_options(${target} PRIVATE ${PERM_WARNINGS} ${PERM_ARCH_FLAGS})
   set_target_properties(${target} PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)
 endforeach()
+
+# perm_bench_onednn: our conv kernels against oneDNN on the paper layers (issue 28). Built only where oneDNN is
+# installed (Debian: libdnnl-dev); nothing else links it, and the product build never needs it.
+option(PERM_BENCH_ONEDNN "Build perm_bench_onednn when oneDNN (dnnl) is found" ON)
+if(PERM_BENCH_ONEDNN)
+  find_package(dnnl CONFIG QUIET)
+  if(dnnl_FOUND)
+    find_package(OpenMP REQUIRED COMPONENTS CXX)
+    add_executable(perm_bench_onednn ${CMAKE_CURRENT_SOURCE_DIR}/bench_onednn.cpp)
+    target_link_libraries(perm_bench_onednn PRIVATE perm DNNL::dnnl OpenMP::OpenMP_CXX)
+    target_include_directories(perm_bench_onednn PRIVATE ${PROJECT_SOURCE_DIR}/native/src)
+    target_compile_options(perm_bench_onednn PRIVATE ${PERM_WARNINGS} ${PERM_ARCH_FLAGS})
+    set_target_properties(perm_bench_onednn PROPERTIES RUNTIME_OUTPUT_DIRECTORY ${PROJECT_BINARY_DIR}/bin)
+    message(STATUS "oneDNN ${dnnl_VERSION} found: building perm_bench_onednn")
+  else()
+    message(STATUS "oneDNN not found: perm_bench_onednn not built (apt-get install libdnnl-dev)")
+  endif()
+endif()
