@@ -156,6 +156,29 @@ void demod_coeffs(const float* w, const float* s, int cout, int cin, int kk, flo
   }
 }
 
+// The GEMMs of our conv_forward on its own tiling (pixel_chunk mirrors native/src/nn/conv_core.cpp), on a
+// prepared column buffer: the conv without its im2col, through our kernel or oneDNN's dnnl_sgemm (which runs
+// serially inside our parallel region). Only for up = 1 layers (the transposed conv tiles differently).
+int64_t pixel_chunk(int64_t K, int64_t P) {
+  int64_t c = (int64_t(1) << 19) / std::max<int64_t>(K, 1);
+  c = std::max<int64_t>(128, c / 64 * 64);
+  int64_t chunks = (P + c - 1) / c;
+  if (chunks < 4) chunks = 4;
+  if (chunks % 2) ++chunks;
+  c = std::min(c, std::max<int64_t>(64, (P + chunks - 1) / chunks + 63) / 64 * 64);
+  return std::min(c, P);
+}
+void tile_gemms(int64_t cout, int64_t K, int64_t P, const float* w, const float* col, float* y, bool dnnl_kernel) {
+  const int64_t chunk = pixel_chunk(K, P), tiles = (P + chunk - 1) / chunk;
+  const auto sgemm = cpu::kernels().sgemm;
+#pragma omp parallel for schedule(static) if (P * K * cout / 8 >= (int64_t(1) << 15))
+  for (int64_t t = 0; t < tiles; ++t) {
+    const int64_t p0 = t * chunk, L = std::min(P, p0 + chunk) - p0;
+    if (dnnl_kernel) dnnl_sgemm('N', 'N', cout, L, K, 1.f, w, K, col, L, 0.f, y + p0, P);
+    else sgemm(false, false, cout, L, K, 1.f, w, K, col, L, y + p0, P, false);
+  }
+}
+
 // ---- oneDNN layer -------------------------------------------------------------------------------------------
 struct DnnlLayer {
   dnnl::engine eng;
@@ -356,7 +379,7 @@ void run_interleaved(std::vector<Impl>& impls, int rounds, double sample_ms) {
 }
 
 struct Row {
-  double flops;
+  double flops, create32 = 0, create16 = 0;
   std::map<std::string, double> med, mn;
 };
 
@@ -401,6 +424,7 @@ int main(int argc, char** argv) {
               ver->minor, ver->patch, ver->cpu_runtime == DNNL_RUNTIME_OMP ? "OpenMP" : "other runtime",
               cpu::kernels().isa);
   const std::vector<Layer> layers = paper_layers();
+  std::map<std::string, std::vector<float>> first_bits;
 
   for (int nt : threads) {
     omp_set_num_threads(nt);
@@ -445,11 +469,26 @@ int main(int argc, char** argv) {
       const Tensor fir = nn::fir_filter_1331();
       // reference (ours) output
       Tensor y_ours = L.modulated ? mc.forward(x, s) : nn::conv2d(x, w, Tensor(), 1, L.k / 2);
-      DnnlLayer d32(eng, L, false, w.data()), d16(eng, L, true, w.data());
+      auto tc0 = Clock::now();
+      DnnlLayer d32(eng, L, false, w.data());
+      auto tc1 = Clock::now();
+      DnnlLayer d16(eng, L, true, w.data());
+      const double create32 = std::chrono::duration<double, std::milli>(tc1 - tc0).count(),
+                   create16 = std::chrono::duration<double, std::milli>(Clock::now() - tc1).count();
       const float* yd = d32.run(x.data(), s.data(), w.data());
       const double e32 = rel_err(yd, y_ours.data(), size_t(L.cout) * ohw);
       const float* yb = d16.run(x.data(), s.data(), w.data());
       const double e16 = rel_err(yb, y_ours.data(), size_t(L.cout) * ohw);
+      // bits at this thread count against the first one's
+      bool same_ours = true, same_dnnl = true;
+      {
+        const size_t ny = size_t(L.cout) * ohw;
+        auto& ro = first_bits[L.name + "/ours"];
+        auto& rd = first_bits[L.name + "/dnnl"];
+        if (ro.empty()) ro.assign(y_ours.data(), y_ours.data() + ny), rd.assign(yd, yd + ny);
+        same_ours = !std::memcmp(ro.data(), y_ours.data(), ny * 4);
+        same_dnnl = !std::memcmp(rd.data(), yd, ny * 4);
+      }
       // GEMM operands of the layer's size
       int64_t M, K, N;
       L.gemm_dims(M, K, N);
@@ -483,6 +522,15 @@ int main(int argc, char** argv) {
                        }});
       impls.push_back({"gemm-dnnl", [&] { m32.run(); }});
       impls.push_back({"gemm-bf16", [&] { m16.run(); }});
+      // our conv's own tile GEMMs (no im2col), our kernel against dnnl_sgemm
+      const int64_t TK = int64_t(L.cin) * L.k * L.k, TP = int64_t(L.res) * L.res;
+      std::vector<float> tw, tcol, ty;
+      if (L.up == 1) {
+        tw.resize(size_t(L.cout * TK)), tcol.resize(size_t(TK * TP)), ty.resize(size_t(L.cout * TP));
+        fill(tw.data(), tw.size(), 31), fill(tcol.data(), tcol.size(), 32);
+        impls.push_back({"tiles", [&] { tile_gemms(L.cout, TK, TP, tw.data(), tcol.data(), ty.data(), false); }});
+        impls.push_back({"tiles-dnnl", [&] { tile_gemms(L.cout, TK, TP, tw.data(), tcol.data(), ty.data(), true); }});
+      }
       run_interleaved(impls, rounds, sample_ms);
       Row row;
       row.flops = L.flops();
@@ -491,6 +539,8 @@ int main(int argc, char** argv) {
         row.mn[im.name] = *std::min_element(im.ms.begin(), im.ms.end());
       }
       if (!L.modulated) row.med["ours-core"] = row.med["ours"], row.mn["ours-core"] = row.mn["ours"];
+      row.create32 = create32, row.create16 = create16;
+      const bool tiles = L.up == 1;
       const double gfl = row.flops / 1e9, gemm_fl = 2.0 * M * K * N / 1e9;
       auto cell = [&](const char* k) {
         char b[32];
@@ -503,8 +553,16 @@ int main(int argc, char** argv) {
                   cell("dnnl-core").c_str(), cell("bf16").c_str(), gemm_fl / (row.mn["gemm"] / 1e3),
                   gemm_fl / (row.mn["gemm-dnnl"] / 1e3), gemm_fl / (row.mn["gemm-bf16"] / 1e3), pct("ours"),
                   pct("dnnl"), pct("bf16"), e32, e16);
-      std::printf("%-34s   oneDNN fp32: %s%s | bf16: %s\n", "", d32.impl.c_str(),
-                  d32.post_op_demod || !L.demod ? "" : " (demod as a loop)", d16.impl.c_str());
+      std::printf("%-34s   oneDNN fp32: %s%s | bf16: %s | created in %.1f / %.1f ms\n", "", d32.impl.c_str(),
+                  d32.post_op_demod || !L.demod ? "" : " (demod as a loop)", d16.impl.c_str(), create32, create16);
+      if (tiles)
+        std::printf("%-34s   our conv's tile GEMMs: ours %.2f [%.2f] ms, dnnl_sgemm %.2f [%.2f] ms (%.2fx)", "",
+                    row.med["tiles"], row.mn["tiles"], row.med["tiles-dnnl"], row.mn["tiles-dnnl"],
+                    row.med["tiles"] / row.med["tiles-dnnl"]);
+      else
+        std::printf("%-34s  ", "");
+      std::printf("  bits as at %d thread%s: ours %s, oneDNN %s\n", threads[0], threads[0] > 1 ? "s" : "",
+                  same_ours ? "same" : "DIFFER", same_dnnl ? "same" : "DIFFER");
       std::fflush(stdout);
       rows[L.name] = row;
     }
@@ -516,12 +574,15 @@ int main(int argc, char** argv) {
     const char* cols[] = {"ours", "ours-core", "dnnl", "dnnl-core", "bf16", "gemm", "gemm-dnnl", "gemm-bf16"};
     for (int n = 0; n < 3; ++n) {
       if (!want[n]) continue;
-      double fl = 0;
+      double fl = 0, c32 = 0, c16 = 0, tl = 0, tld = 0;
       std::map<std::string, double> t;
       for (const Layer& L : layers) {
         if (!L.count[n] || !rows.count(L.name)) continue;
-        fl += L.count[n] * rows[L.name].flops;
-        for (const char* c : cols) t[c] += L.count[n] * rows[L.name].med[c];
+        Row& r = rows[L.name];
+        fl += L.count[n] * r.flops;
+        for (const char* c : cols) t[c] += L.count[n] * r.med[c];
+        c32 += r.create32, c16 += r.create16;
+        if (L.up == 1) tl += L.count[n] * r.med["tiles"], tld += L.count[n] * r.med["tiles-dnnl"];
       }
       if (fl == 0) continue;
       std::printf("%-4s %7.2f |", net_name[n], fl / 1e9);
@@ -531,6 +592,8 @@ int main(int argc, char** argv) {
       }
       std::printf(" | %8.1f %8.1f %8.1f | %.2fx %.2fx\n", t["gemm"], t["gemm-dnnl"], t["gemm-bf16"],
                   t["ours"] / t["dnnl"], t["ours"] / t["bf16"]);
+      std::printf("     up = 1 layers' tile GEMMs: ours %.1f ms, dnnl_sgemm %.1f ms (%.2fx); oneDNN primitive creation "
+                  "(first, with JIT) fp32 %.0f ms, bf16 %.0f ms\n", tl, tld, tl / std::max(tld, 1e-9), c32, c16);
     }
   }
   return 0;
