@@ -326,4 +326,4 @@ def test_native_errors_quoting_bytes_that_are_not_utf8_keep_their_message(tmp_pa
     bad = tmp_path / "bad.obj"
     bad.write_bytes(b"v 0 0 \xff\xfe\nl 1 1\n")
     with pytest.raises(RuntimeError, match=r"bad\.obj.*\\xff\\xfe"):
-        perm.read_hair(str(bad))
+        perm.io.read_hair(str(bad))
