@@ -37,7 +37,7 @@ def median_ms(fn, repeat):
     return statistics.median(times), times
 
 
-def bench_user_head(ours, ours_beta_step, repeat):
+def bench_user_head(repeat):
     """Section 4: a turned, widened copy of our head at ~50k triangles (subdivided, then decimated), registered
     into an empty cache."""
     import tempfile
@@ -72,15 +72,25 @@ def bench_user_head(ours, ours_beta_step, repeat):
     t_add = 1000 * (time.perf_counter() - t0)
     print("bench: %-48s %8.1f ms (target <= 10000 ms)   %d triangles (add hair again: %.0f ms)" % (
         "register a 50k-triangle user head", t_reg_and_add - t_add, len(me.loop_triangles), t_add))
+    # The same hairstyle (default seeds, no slider moved) on our head, so the two differ only by the head; the
+    # steps alternate, so both see the same machine.
+    ref = api.generate(roots=10000, points=32, name="ours, same style")
     state = {"b": 0.0}
 
-    def user_beta_step():
+    def beta_step_on(obj):
         state["b"] += 0.1
-        return api.set_params(hair, beta_sliders=[state["b"]])
+        return api.set_params(obj, beta_sliders=[state["b"]])
 
-    ms_user, _ = median_ms(user_beta_step, repeat)
-    ms_ours, _ = median_ms(ours_beta_step, repeat)
-    r = user_beta_step()
+    steps = {"user": [], "ours": []}
+    for i in range(2 * repeat + 2):
+        for k, obj in (("user", hair), ("ours", ref))[::1 if i % 2 else -1]:
+            t0 = time.perf_counter()
+            beta_step_on(obj)
+            if i >= 2:
+                steps[k].append(1000 * (time.perf_counter() - t0))
+    ms_user, ms_ours = statistics.median(steps["user"]), statistics.median(steps["ours"])
+    r = beta_step_on(hair)
+    bpy.data.objects.remove(ref)
     # The engine's generate on each head with the same latents and a new beta each call (full residual stage):
     # the difference is the user head's mapping of the roots and carrying of the strands.
     from perm_hair import hair as hair_mod
@@ -168,7 +178,7 @@ def main():
     ms, _ = median_ms(lambda: api.set_params(obj, seed_theta=next(seeds)), repeat)
     print("bench: %-48s %8.1f ms (no target; beta rule %s)" % (
         "new Seed theta, 10k strands x 32 points", ms, "on" if entry.beta_rule else "off"))
-    bench_user_head(obj, beta_step, repeat)
+    bench_user_head(repeat)
     bench_playback(repeat)
     rng = np.random.default_rng(0)
     n, P = 100000, 100
