@@ -47,38 +47,45 @@ inline F4 load4(const float* p) {
   return v;
 }
 
+typedef int I4 __attribute__((vector_size(16)));
+
+inline F4 point4(const float* p) { return F4{p[0], p[1], p[2], 0.f}; }  // the last point of an array
+inline F4 point4_fast(const float* p) { return load4(p); }               // reads p[3] too (the next point)
+
 // The grid's numbers in locals, so a loop that writes floats need not reload them (the stores might alias them).
 struct FieldView {
-  float origin[3], inv, hi[3];
-  int last[3];  // the last cell's index per axis
+  F4 origin, hi;  // lane 3 unused
+  I4 last;        // the last cell's index per axis
+  float inv;
   size_t row, slab;
   const float* d;
   explicit FieldView(const DisplacementGrid& g)
-      : origin{g.origin[0], g.origin[1], g.origin[2]},
+      : origin{g.origin[0], g.origin[1], g.origin[2], 0.f},
+        hi{float(g.nx - 1), float(g.ny - 1), float(g.nz - 1), 0.f},
+        last{g.nx - 2, g.ny - 2, g.nz - 2, 0},
         inv(1.f / g.cell),  // a point on a cell face may land in either cell: both give its value
-        hi{float(g.nx - 1), float(g.ny - 1), float(g.nz - 1)},
-        last{g.nx - 2, g.ny - 2, g.nz - 2},
         row(size_t(g.nx)),
         slab(size_t(g.nx) * size_t(g.ny)),
         d(g.d.data()) {}
 };
 
-// The trilinear displacement at `in` (template frame, lanes 0-2; lane 3 is junk): seven lerps, along x on the
-// cell's four rows, then y, then z. A row's two corners are 6 contiguous floats, read as [0, 4) and [2, 6) (the
-// second shifted down one lane), so nothing past the grid's last float is read.
-inline F4 field_at(const FieldView& g, const float* in) {
-  size_t c0[3];
-  float f[3];
-  for (int k = 0; k < 3; ++k) {
-    const float u = std::clamp((in[k] - g.origin[k]) * g.inv, 0.f, g.hi[k]);
-    const int c = std::min(int(u), g.last[k]);
-    c0[k] = size_t(c);
-    f[k] = u - float(c);
-  }
-  const float* b = g.d + 3 * (c0[2] * g.slab + c0[1] * g.row + c0[0]);
+// The trilinear displacement at p (template frame, lanes 0-2; lane 3 of p and of the result is junk): the cell
+// and the fractions of all three axes at once, then seven lerps, along x on the cell's four rows, then y, then z.
+// Points outside the grid take its border's values; a NaN coordinate reads as the grid's first plane. A row's two
+// corners are 6 contiguous floats, read as [0, 4) and [2, 6) (the second shifted down one lane), so nothing past
+// the grid's last float is read.
+inline F4 field_at(const FieldView& g, F4 p) {
+  F4 u = (p - g.origin) * g.inv;
+  u = u >= 0.f ? u : F4{0.f, 0.f, 0.f, 0.f};  // also NaN -> 0
+  u = u <= g.hi ? u : g.hi;
+  I4 c = __builtin_convertvector(u, I4);
+  c = c <= g.last ? c : g.last;
+  const F4 f = u - __builtin_convertvector(c, F4);
+  const float* b = g.d + 3 * (size_t(c[2]) * g.slab + size_t(c[1]) * g.row + size_t(c[0]));
+  const float fx = f[0];
   auto lerp_x = [&](const float* r) {
-    const F4 a = load4(r), c = __builtin_shufflevector(load4(r + 2), load4(r + 2), 1, 2, 3, 3);
-    return a + f[0] * (c - a);
+    const F4 a = load4(r), e = __builtin_shufflevector(load4(r + 2), load4(r + 2), 1, 2, 3, 3);
+    return a + fx * (e - a);
   };
   const F4 x00 = lerp_x(b), x10 = lerp_x(b + 3 * g.row), x01 = lerp_x(b + 3 * g.slab),
            x11 = lerp_x(b + 3 * (g.slab + g.row));
@@ -88,7 +95,7 @@ inline F4 field_at(const FieldView& g, const float* in) {
 }  // namespace
 
 void DisplacementGrid::displace_one(const float* in, float* out) const {
-  const F4 v = field_at(FieldView(*this), in);
+  const F4 v = field_at(FieldView(*this), point4(in));
   for (int k = 0; k < 3; ++k) out[k] = in[k] + v[k];
 }
 
@@ -98,13 +105,20 @@ void DisplacementGrid::displace(const float* in, size_t n, float* out) const {
     return;
   }
   const FieldView view(*this);
+  // In chunks, each reading only its own points (the 4-wide load of a point reads the next one's x: the last point
+  // of a chunk is read as three floats, so no thread reads what another writes when out == in).
+  constexpr size_t chunk = 4096;
+  const long long chunks = (long long)((n + chunk - 1) / chunk);
 #pragma omp parallel for schedule(static) if (n > 20000)
-  for (long long i = 0; i < (long long)n; ++i) {
-    const float* p = in + 3 * size_t(i);
-    const F4 v = field_at(view, p);
-    float* o = out + 3 * size_t(i);
-    const float x = p[0] + v[0], y = p[1] + v[1], z = p[2] + v[2];
-    o[0] = x, o[1] = y, o[2] = z;
+  for (long long c = 0; c < chunks; ++c) {
+    const size_t i0 = size_t(c) * chunk, i1 = std::min(n, i0 + chunk);
+    for (size_t i = i0; i < i1; ++i) {
+      const float* p = in + 3 * i;
+      const F4 v = field_at(view, i + 1 < i1 ? point4_fast(p) : point4(p));
+      float* o = out + 3 * i;
+      const float x = p[0] + v[0], y = p[1] + v[1], z = p[2] + v[2];
+      o[0] = x, o[1] = y, o[2] = z;
+    }
   }
 }
 
@@ -120,7 +134,7 @@ void HeadRegistration::to_user_frame_serial(const float* in, size_t n, float* ou
   t[3] = 0.f;
   for (size_t i = 0; i < n; ++i) {
     const float* p = in + 3 * i;
-    const F4 d = field_on ? field_at(view, p) : F4{0.f, 0.f, 0.f, 0.f};
+    const F4 d = field_on ? field_at(view, i + 1 < n ? point4_fast(p) : point4(p)) : F4{0.f, 0.f, 0.f, 0.f};
     const float q0 = p[0] + d[0], q1 = p[1] + d[1], q2 = p[2] + d[2];
     const F4 o = col[0] * q0 + col[1] * q1 + col[2] * q2 + t;
     float* w = out + 3 * i;
