@@ -229,6 +229,9 @@ def _grid(g):
     return tuple(out)
 
 
+MAX_SEEDS = 1_000_000  # styles in one spec
+
+
 def parse_seeds(value) -> list:
     """'A-B' (inclusive), '1,5,9', '0-9,20-29' or a list of integers -> the seeds, in order, each once."""
     if isinstance(value, list):
@@ -244,6 +247,11 @@ def parse_seeds(value) -> list:
                     a, b = (int(x) for x in part.split("-", 1))
                     if b < a:
                         raise SpecError("spec: seeds: range %s runs backwards" % part)
+                    if a < 0 or b > 2 ** 31 - 1:
+                        raise SpecError("spec: seeds: expected integers in 0..2147483647, got %r" % (value,))
+                    if len(seeds) + (b - a + 1) > MAX_SEEDS:  # checked before the list is made
+                        raise SpecError("spec: seeds: more than %d styles in one spec (split it into shards)"
+                                        % MAX_SEEDS)
                     seeds.extend(range(a, b + 1))
                 else:
                     seeds.append(int(part))
@@ -253,6 +261,8 @@ def parse_seeds(value) -> list:
                 raise SpecError("spec: seeds: expected A-B or a comma list of integers, got %r" % (value,)) from None
     else:
         raise SpecError("spec: seeds: expected 'A-B', '1,5,9' or a list of integers, got %r" % (value,))
+    if len(seeds) > MAX_SEEDS:
+        raise SpecError("spec: seeds: more than %d styles in one spec (split it into shards)" % MAX_SEEDS)
     if min(seeds) < 0 or max(seeds) > 2 ** 31 - 1:
         raise SpecError("spec: seeds: expected integers in 0..2147483647, got %r" % (value,))
     seen = set()

@@ -205,6 +205,13 @@ def test_batch_spec_that_is_not_utf8_or_nested_too_deeply_is_a_spec_error(tmp_pa
             batch.load_spec(str(path))
     with pytest.raises(batch.SpecError, match="^spec: %s: cannot be read" % tmp_path):
         batch.load_spec(str(tmp_path))  # a directory
+    # Found by the fuzzing: a huge range was expanded before its bounds were checked (MemoryError, OverflowError).
+    for seeds, msg in (("0-99999999999", "expected integers in 0..2147483647"),
+                       ("0-" + "9" * 30, "expected integers in 0..2147483647"),
+                       ("0-2000000", "more than 1000000 styles")):
+        path.write_text(json.dumps({"out": "o", "seeds": seeds}))
+        with pytest.raises(batch.SpecError, match="^spec: seeds: %s" % msg):
+            batch.load_spec(str(path))
 
 
 def test_batch_manifest_reader_fuzzed(tmp_path):
