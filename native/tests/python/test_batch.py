@@ -384,6 +384,9 @@ def test_dask_cluster_with_a_worker_killed_mid_run(local_run, tmp_path):
                       "--name", "w%d" % i, "--local-directory", str(tmp_path / ("w%d" % i)), log=log("worker%d" % i))
             procs.append(w)
             workers[w.pid] = w
+        # The client reports the workers it finds at start: let both register first (a loaded machine is slow to).
+        _wait("both workers registered",
+              lambda: all("Registered to" in (tmp_path / ("worker%d.log" % i)).read_text() for i in range(2)), 60, procs)
         client = subprocess.Popen(_batch_cmd("--seeds", "0-%d" % (N_STYLES - 1), "--out", str(out),
                                              "--scheduler", address, *SMALL),
                                   env=_env(), stdout=log("client"), stderr=subprocess.STDOUT, text=True,
