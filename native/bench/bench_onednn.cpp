@@ -37,6 +37,7 @@
 
 #include "cpu/kernels.h"
 #include "cpu/parallel_gemm.h"
+#include "nn/conv_core.h"
 #include "perm/nn/layers.h"
 #include "perm/nn/module.h"
 #include "perm/nn/ops.h"
@@ -156,20 +157,11 @@ void demod_coeffs(const float* w, const float* s, int cout, int cin, int kk, flo
   }
 }
 
-// The GEMMs of our conv_forward on its own tiling (pixel_chunk mirrors native/src/nn/conv_core.cpp), on a
+// The GEMMs of our conv_forward on its own tiling (nn::detail::pixel_chunk), on a
 // prepared column buffer: the conv without its im2col, through our kernel or oneDNN's dnnl_sgemm (which runs
 // serially inside our parallel region). Only for up = 1 layers (the transposed conv tiles differently).
-int64_t pixel_chunk(int64_t K, int64_t P) {
-  int64_t c = (int64_t(1) << 19) / std::max<int64_t>(K, 1);
-  c = std::max<int64_t>(128, c / 64 * 64);
-  int64_t chunks = (P + c - 1) / c;
-  if (chunks < 4) chunks = 4;
-  if (chunks % 2) ++chunks;
-  c = std::min(c, std::max<int64_t>(64, (P + chunks - 1) / chunks + 63) / 64 * 64);
-  return std::min(c, P);
-}
 void tile_gemms(int64_t cout, int64_t K, int64_t P, const float* w, const float* col, float* y, bool dnnl_kernel) {
-  const int64_t chunk = pixel_chunk(K, P), tiles = (P + chunk - 1) / chunk;
+  const int64_t chunk = nn::detail::pixel_chunk(K, P), tiles = (P + chunk - 1) / chunk;
   const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel for schedule(static) if (P * K * cout / 8 >= (int64_t(1) << 15))
   for (int64_t t = 0; t < tiles; ++t) {

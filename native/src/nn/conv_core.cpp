@@ -14,19 +14,6 @@ namespace {
 
 inline int64_t ceil_div(int64_t a, int64_t b) { return a >= 0 ? (a + b - 1) / b : -((-a) / b); }
 
-// Pixel chunk of a tile: keeps a K x chunk column buffer around 2 MB (cache-friendly) but >= 128 wide
-// so the GEMM stays efficient. Small images (one sample: the compact networks' 8²-64² layers) are cut into
-// an even number of >= 64-wide chunks, at least 4, so two threads share them evenly. The chunking depends on
-// the geometry only, never on the thread count (the floats must not either).
-int64_t pixel_chunk(int64_t K, int64_t P) {
-  int64_t c = (int64_t(1) << 19) / std::max<int64_t>(K, 1);
-  c = std::max<int64_t>(128, c / 64 * 64);
-  int64_t chunks = (P + c - 1) / c;
-  if (chunks < 4) chunks = 4;
-  if (chunks % 2) ++chunks;
-  c = std::min(c, std::max<int64_t>(64, (P + chunks - 1) / chunks + 63) / 64 * 64);
-  return std::min(c, P);
-}
 
 // Input-channel block for the backward kernels (parallel over channel blocks).
 int channel_block(int cin) { return std::clamp(cin / 8, 1, 32); }
@@ -116,6 +103,20 @@ void col2im(const ConvGeom& g, const float* col, int c0, int c1, int64_t p0, int
 }
 
 }  // namespace
+
+// Pixel chunk of a tile: keeps a K x chunk column buffer around 2 MB (cache-friendly) but >= 128 wide
+// so the GEMM stays efficient. Small images (one sample: the compact networks' 8²-64² layers) are cut into
+// an even number of >= 64-wide chunks, at least 4, so two threads share them evenly. The chunking depends on
+// the geometry only, never on the thread count (the floats must not either).
+int64_t pixel_chunk(int64_t K, int64_t P) {
+  int64_t c = (int64_t(1) << 19) / std::max<int64_t>(K, 1);
+  c = std::max<int64_t>(128, c / 64 * 64);
+  int64_t chunks = (P + c - 1) / c;
+  if (chunks < 4) chunks = 4;
+  if (chunks % 2) ++chunks;
+  c = std::min(c, std::max<int64_t>(64, (P + chunks - 1) / chunks + 63) / 64 * 64);
+  return std::min(c, P);
+}
 
 ConvGeom ConvGeom::make(int cin, int h, int w, int cout, int k, int stride, int pad) {
   if (cin <= 0 || cout <= 0 || h <= 0 || w <= 0 || k <= 0 || stride <= 0 || pad < 0)

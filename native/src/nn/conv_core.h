@@ -11,6 +11,9 @@ namespace perm::nn::detail {
 // saves, especially on a loaded machine: run serially. Depends only on shapes, so results do not change.
 inline bool worth_threads(int64_t work) { return work >= (int64_t(1) << 15); }
 
+// Pixels per tile of the convolutions' GEMMs for a K-deep column buffer over P pixels (geometry only).
+int64_t pixel_chunk(int64_t K, int64_t P);
+
 // A convolution from an image [Cin,H,W] to [Cout,Ho,Wo] with a k x k kernel, stride, zero padding.
 struct ConvGeom {
   int cin = 0, h = 0, w = 0;
