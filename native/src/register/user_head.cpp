@@ -1,6 +1,7 @@
 // UserHead (perm/register.h): the registered user's head, its directory, roots, and strands carried onto it.
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <filesystem>
 #include <mutex>
 #include <nlohmann/json.hpp>
@@ -11,6 +12,7 @@
 #include "perm/register.h"
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
+#include "../cpu/target_clones.h"
 #include "register_detail.h"
 
 namespace fs = std::filesystem;
@@ -39,32 +41,53 @@ struct UserHead::Cache {
 };
 
 namespace {
-// Lower bounds of g.sample(p) from the cell-minimum table (-inf outside the grid and for NaN, where the caller
-// samples exactly). The grid's numbers are copied into the bound, so the loop writing strand points (floats that
-// might alias them) need not reload them.
+// Lower bounds of g.sample(p) from the cell-minimum table (-inf for NaN, where the caller samples exactly), in
+// 4-wide vector-extension code like the displacement field's (lane 3 is held inside the box and ignored). A point
+// outside the grid is bounded as SdfGrid::sample values it: its clamped cell's minimum plus its distance to the
+// grid's box (the hair below the head is mostly there). The grid's numbers are copied into the bound, so the loop
+// writing strand points (floats that might alias them) need not reload them.
+typedef float F4 __attribute__((vector_size(16)));
+typedef int I4 __attribute__((vector_size(16)));
+
 struct SdfBound {
-  float origin[3], inv, hi[3];
-  int last[3];
+  F4 origin, top, inv, hi;
+  I4 last;
   size_t cx, cxy;
   const float* cell_min;
   SdfBound(const SdfGrid& g, const std::vector<float>& table)
-      : origin{g.origin[0], g.origin[1], g.origin[2]},
-        inv(1.f / g.cell),  // a point on a cell face may land in either cell: both bound it
-        hi{float(g.nx - 1), float(g.ny - 1), float(g.nz - 1)},
-        last{g.nx - 2, g.ny - 2, g.nz - 2},
+      : origin{g.origin[0], g.origin[1], g.origin[2], -INFINITY},
+        top{g.origin[0] + g.cell * float(g.nx - 1), g.origin[1] + g.cell * float(g.ny - 1),
+            g.origin[2] + g.cell * float(g.nz - 1), INFINITY},  // as SdfGrid::sample clamps
+        inv{1.f / g.cell, 1.f / g.cell, 1.f / g.cell, 0.f},  // a point on a cell face may land in either cell
+        hi{float(g.nx - 1), float(g.ny - 1), float(g.nz - 1), 0.f},
+        last{g.nx - 2, g.ny - 2, g.nz - 2, 0},
         cx(size_t(std::max(g.nx - 1, 0))),
         cxy(size_t(std::max(g.nx - 1, 0)) * size_t(std::max(g.ny - 1, 0))),
         cell_min(table.empty() ? nullptr : table.data()) {}
-  float operator()(const float* p) const {
-    size_t i[3];
-    for (int k = 0; k < 3; ++k) {
-      const float s = (p[k] - origin[k]) * inv;
-      if (!(s >= 0.f && s <= hi[k])) return -INFINITY;
-      i[k] = size_t(std::min(int(s), last[k]));
-    }
-    return cell_min[i[2] * cxy + i[1] * cx + i[0]];
+  // p: a point (lanes 0-2; lane 3 anything).
+  float operator()(F4 p) const {
+    const I4 nan = p != p;
+    if (nan[0] | nan[1] | nan[2]) return -INFINITY;
+    const F4 zero{0.f, 0.f, 0.f, 0.f};
+    const F4 below = p < origin ? origin - p : zero, above = p > top ? p - top : zero;
+    F4 x = p < origin ? origin : p;
+    x = x > top ? top : x;
+    F4 s = (x - origin) * inv;
+    s = s <= hi ? s : hi;  // also lane 3's NaN -> 0
+    I4 c = __builtin_convertvector(s, I4);
+    c = c <= last ? c : last;
+    const float m = cell_min[size_t(c[2]) * cxy + size_t(c[1]) * cx + size_t(c[0])];
+    const F4 o = below + above;  // one of the two is 0 per axis
+    const float outside2 = o[0] * o[0] + o[1] * o[1] + o[2] * o[2];
+    return outside2 > 0 ? m + std::sqrt(outside2) : m;
   }
 };
+
+inline F4 load4(const float* p) {
+  F4 v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
 
 std::vector<float> cell_minima(const SdfGrid& g) {
   if (g.nx < 2 || g.ny < 2 || g.nz < 2) return {};
@@ -201,52 +224,62 @@ std::vector<float> UserHead::template_roots(const float* roots, size_t n) const 
   return out;
 }
 
+namespace {
+// One strand of carry_strands (p: points x 3, template frame in, user frame out): into the user's frame, onto its
+// root, out of the head. Compiled for AVX2+FMA and AVX-512 too, like the field it samples (register.cpp).
+PERM_TARGET_CLONES
+void carry_one(const HeadRegistration& reg, const SdfGrid& sdf, const SdfBound& lower_bound, float margin, float slack,
+               float* p, size_t points, const float* root) {
+  const bool bound = lower_bound.cell_min != nullptr;
+  reg.to_user_frame_serial(p, points, p);  // per strand, so the pass below finds its points in cache
+  float shift[3];
+  for (int k = 0; k < 3; ++k) shift[k] = root[k] - p[k];
+  for (size_t q = 0; q < points; ++q)
+    for (int k = 0; k < 3; ++k) p[3 * q + size_t(k)] += shift[k];
+  // Follow the leader: each point out of the head, then back to its segment's length from the previous one.
+  for (size_t q = 1; q < points; ++q) {
+    float* cur = p + 3 * q;
+    const float* prev = cur - 3;
+    // Most points: clear of the skin by the cell's smallest corner value (one lookup), else by the sample. The
+    // last point is read as three floats (a 4-wide load would read past the strand).
+    const F4 cur4 = q + 1 < points ? load4(cur) : F4{cur[0], cur[1], cur[2], 0.f};
+    if (bound && lower_bound(cur4) >= margin + slack) continue;
+    if (sdf.sample(cur, nullptr) >= margin) continue;  // without the gradient: most of these are clear too
+    float g[3];
+    const float d = sdf.sample(cur, g);
+    const float seg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
+    const float len = std::sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2]);
+    const float gl = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
+    if (!(gl > 0)) continue;
+    for (int k = 0; k < 3; ++k) cur[k] += (margin - d) * g[k] / gl;
+    float nseg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
+    const float nl = std::sqrt(nseg[0] * nseg[0] + nseg[1] * nseg[1] + nseg[2] * nseg[2]);
+    if (nl > 0)
+      for (int k = 0; k < 3; ++k) cur[k] = prev[k] + nseg[k] * (len / nl);
+    // Keeping the length can tip it back in where the strand runs into the head: then out again, longer.
+    const float d2 = sdf.sample(cur, g);
+    const float g2 = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
+    if (d2 < margin && g2 > 0)
+      for (int k = 0; k < 3; ++k) cur[k] += (margin - d2) * g[k] / g2;
+    // The rest of the strand moves with this point, so the shape beyond it is kept.
+    const float moved[3] = {cur[0] - (prev[0] + seg[0]), cur[1] - (prev[1] + seg[1]), cur[2] - (prev[2] + seg[2])};
+    for (size_t r = q + 1; r < points; ++r)
+      for (int k = 0; k < 3; ++k) p[3 * r + size_t(k)] += moved[k];
+  }
+}
+}  // namespace
+
 void UserHead::carry_strands(float* pts, size_t strands, size_t points, const float* roots) const {
   if (strands == 0 || points == 0) return;
   const SdfGrid& sdf = sdf_grid();
   Cache& c = *cache_;
   std::call_once(c.cell_min_once, [&] { c.cell_min = cell_minima(sdf); });
   const SdfBound lower_bound(sdf, c.cell_min);
-  const bool bound = lower_bound.cell_min != nullptr;
   const float margin = float(0.0005 * reg_.to_user.scale);  // 0.5 mm above the skin
   const float slack = 1e-4f * sdf.cell;  // float rounding of the trilinear sample below its corners' minimum
 #pragma omp parallel for schedule(static) if (strands > 512)
-  for (long long ii = 0; ii < (long long)strands; ++ii) {
-    float* p = pts + size_t(ii) * points * 3;
-    reg_.to_user_frame_serial(p, points, p);  // per strand, so the pass below finds its points in cache
-    float shift[3];
-    for (int k = 0; k < 3; ++k) shift[k] = roots[3 * size_t(ii) + size_t(k)] - p[k];
-    for (size_t q = 0; q < points; ++q)
-      for (int k = 0; k < 3; ++k) p[3 * q + size_t(k)] += shift[k];
-    // Follow the leader: each point out of the head, then back to its segment's length from the previous one.
-    for (size_t q = 1; q < points; ++q) {
-      float* cur = p + 3 * q;
-      const float* prev = cur - 3;
-      // Most points: clear of the skin by the cell's smallest corner value (one lookup), else by the sample.
-      if (bound && lower_bound(cur) >= margin + slack) continue;
-      if (sdf.sample(cur, nullptr) >= margin) continue;  // without the gradient: most of these are clear too
-      float g[3];
-      const float d = sdf.sample(cur, g);
-      const float seg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
-      const float len = std::sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2]);
-      const float gl = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
-      if (!(gl > 0)) continue;
-      for (int k = 0; k < 3; ++k) cur[k] += (margin - d) * g[k] / gl;
-      float nseg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
-      const float nl = std::sqrt(nseg[0] * nseg[0] + nseg[1] * nseg[1] + nseg[2] * nseg[2]);
-      if (nl > 0)
-        for (int k = 0; k < 3; ++k) cur[k] = prev[k] + nseg[k] * (len / nl);
-      // Keeping the length can tip it back in where the strand runs into the head: then out again, longer.
-      const float d2 = sdf.sample(cur, g);
-      const float g2 = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
-      if (d2 < margin && g2 > 0)
-        for (int k = 0; k < 3; ++k) cur[k] += (margin - d2) * g[k] / g2;
-      // The rest of the strand moves with this point, so the shape beyond it is kept.
-      const float moved[3] = {cur[0] - (prev[0] + seg[0]), cur[1] - (prev[1] + seg[1]), cur[2] - (prev[2] + seg[2])};
-      for (size_t r = q + 1; r < points; ++r)
-        for (int k = 0; k < 3; ++k) p[3 * r + size_t(k)] += moved[k];
-    }
-  }
+  for (long long ii = 0; ii < (long long)strands; ++ii)
+    carry_one(reg_, sdf, lower_bound, margin, slack, pts + size_t(ii) * points * 3, points, roots + 3 * size_t(ii));
 }
 
 void UserHead::set_scalp_faces(const std::vector<uint8_t>& scalp) {
