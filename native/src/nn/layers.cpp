@@ -216,6 +216,19 @@ void Conv2d::collect_parameters(const std::string& prefix, std::vector<NamedPara
 }
 
 // ---- modulated conv ----------------------------------------------------------------------------------------
+namespace {
+// weight * gain in one pass into a pooled tensor (the same floats as clone() then mul_()).
+Tensor scaled_weight(const Tensor& w, float gain) {
+  Tensor out(w.shape());
+  const float* src = w.data();
+  float* dst = out.data();
+  const int64_t n = w.numel();
+#pragma omp parallel for schedule(static) if (detail::worth_threads(n))
+  for (int64_t i = 0; i < n; ++i) dst[i] = src[i] * gain;
+  return out;
+}
+}  // namespace
+
 ModulatedConv2d::ModulatedConv2d(int in, int out, int k, bool demod, int up_, float weight_gain_)
     : in_channels(in), out_channels(out), kernel(k), up(up_), demodulate(demod), weight_gain(weight_gain_) {
   check_positive(in, "ModulatedConv2d in_channels");
@@ -240,8 +253,7 @@ Tensor ModulatedConv2d::forward(const Tensor& x, const Tensor& styles) {
   styles.expect_shape({n, in_channels}, "ModulatedConv2d styles");
   x_ = saved(x);
   s_ = saved(styles);
-  Tensor wg = weight.value.clone();
-  wg.mul_(weight_gain);
+  const Tensor wg = scaled_weight(weight.value, weight_gain);
   // u = x * s (input-channel modulation)
   Tensor u(x.shape());
 #pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
@@ -265,12 +277,14 @@ Tensor ModulatedConv2d::forward(const Tensor& x, const Tensor& styles) {
   }
   // d[n,o] = (sum_i W2[o,i] s[n,i]^2 + 1e-8)^(-1/2), W2[o,i] = sum_k wg[o,i,k]^2
   Tensor w2({out_channels, in_channels});
+#pragma omp parallel for schedule(static) if (detail::worth_threads(wg.numel()))
   for (int64_t oi = 0; oi < int64_t(out_channels) * in_channels; ++oi) {
     double s = 0;
     for (int64_t t = 0; t < kk; ++t) s += double(wg[oi * kk + t]) * wg[oi * kk + t];
     w2[oi] = float(s);
   }
   Tensor d({n, out_channels});
+#pragma omp parallel for collapse(2) schedule(static) if (detail::worth_threads(n * out_channels * in_channels))
   for (int64_t b = 0; b < n; ++b)
     for (int o = 0; o < out_channels; ++o) {
       double s = 0;
@@ -282,7 +296,8 @@ Tensor ModulatedConv2d::forward(const Tensor& x, const Tensor& styles) {
     }
   w2_ = saved(w2);
   d_ = saved(d);
-  Tensor y(z.shape());
+  // Inference keeps no z for backward: scale it in place instead of a second image-sized tensor.
+  Tensor y = grad_enabled() ? Tensor(z.shape()) : z;
   const int64_t ohw = z.dim(2) * z.dim(3);
 #pragma omp parallel for schedule(static) if (detail::worth_threads(z.numel()))
   for (int64_t pl = 0; pl < n * out_channels; ++pl) {
@@ -297,8 +312,7 @@ std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
   gy.expect_shape(z_.shape(), "ModulatedConv2d grad_out");
   const int64_t n = x_.dim(0), hw = x_.dim(2) * x_.dim(3), ohw = z_.dim(2) * z_.dim(3);
   const int64_t kk = int64_t(kernel) * kernel;
-  Tensor wg = weight.value.clone();
-  wg.mul_(weight_gain);
+  const Tensor wg = scaled_weight(weight.value, weight_gain);
   Tensor gz = gy, gd;
   if (demodulate) {
     gz = Tensor(gy.shape());
