@@ -217,14 +217,23 @@ void Conv2d::collect_parameters(const std::string& prefix, std::vector<NamedPara
 
 // ---- modulated conv ----------------------------------------------------------------------------------------
 namespace {
-// weight * gain in one pass into a pooled tensor (the same floats as clone() then mul_()).
-Tensor scaled_weight(const Tensor& w, float gain) {
+// weight * gain in one pass into a pooled tensor (the same floats as clone() then mul_()), by rows of kk taps
+// ([Cout*Cin, kk]); with w2, also each row's sum of squares W2[o,i] = sum_k wg[o,i,k]^2 (in double) in that pass.
+Tensor scaled_weight(const Tensor& w, float gain, int64_t kk, Tensor* w2) {
   Tensor out(w.shape());
   const float* src = w.data();
   float* dst = out.data();
-  const int64_t n = w.numel();
-#pragma omp parallel for schedule(static) if (detail::worth_threads(n))
-  for (int64_t i = 0; i < n; ++i) dst[i] = src[i] * gain;
+  float* sq = w2 ? w2->data() : nullptr;
+  const int64_t rows = w.numel() / kk;
+#pragma omp parallel for schedule(static) if (detail::worth_threads(w.numel()))
+  for (int64_t r = 0; r < rows; ++r) {
+    double s = 0;
+    for (int64_t t = r * kk; t < (r + 1) * kk; ++t) {
+      dst[t] = src[t] * gain;
+      s += double(dst[t]) * dst[t];
+    }
+    if (sq) sq[r] = float(s);
+  }
   return out;
 }
 }  // namespace
@@ -253,7 +262,8 @@ Tensor ModulatedConv2d::forward(const Tensor& x, const Tensor& styles) {
   styles.expect_shape({n, in_channels}, "ModulatedConv2d styles");
   x_ = saved(x);
   s_ = saved(styles);
-  const Tensor wg = scaled_weight(weight.value, weight_gain);
+  Tensor w2 = demodulate ? Tensor({out_channels, in_channels}) : Tensor();
+  const Tensor wg = scaled_weight(weight.value, weight_gain, kk, demodulate ? &w2 : nullptr);
   // u = x * s (input-channel modulation)
   Tensor u(x.shape());
 #pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
@@ -275,14 +285,7 @@ Tensor ModulatedConv2d::forward(const Tensor& x, const Tensor& styles) {
     w2_ = d_ = Tensor();
     return z;
   }
-  // d[n,o] = (sum_i W2[o,i] s[n,i]^2 + 1e-8)^(-1/2), W2[o,i] = sum_k wg[o,i,k]^2
-  Tensor w2({out_channels, in_channels});
-#pragma omp parallel for schedule(static) if (detail::worth_threads(wg.numel()))
-  for (int64_t oi = 0; oi < int64_t(out_channels) * in_channels; ++oi) {
-    double s = 0;
-    for (int64_t t = 0; t < kk; ++t) s += double(wg[oi * kk + t]) * wg[oi * kk + t];
-    w2[oi] = float(s);
-  }
+  // d[n,o] = (sum_i W2[o,i] s[n,i]^2 + 1e-8)^(-1/2), W2 from scaled_weight above
   Tensor d({n, out_channels});
 #pragma omp parallel for collapse(2) schedule(static) if (detail::worth_threads(n * out_channels * in_channels))
   for (int64_t b = 0; b < n; ++b)
@@ -312,7 +315,7 @@ std::pair<Tensor, Tensor> ModulatedConv2d::backward(const Tensor& gy) {
   gy.expect_shape(z_.shape(), "ModulatedConv2d grad_out");
   const int64_t n = x_.dim(0), hw = x_.dim(2) * x_.dim(3), ohw = z_.dim(2) * z_.dim(3);
   const int64_t kk = int64_t(kernel) * kernel;
-  const Tensor wg = scaled_weight(weight.value, weight_gain);
+  const Tensor wg = scaled_weight(weight.value, weight_gain, kk, nullptr);
   Tensor gz = gy, gd;
   if (demodulate) {
     gz = Tensor(gy.shape());
