@@ -18,7 +18,11 @@ Inside a block, paragraphs (ended by an empty `//` line or by the next tag) may 
     Python: ...           only for Python readers (numpy dtypes, keyword arguments, returned tuples)
     Python Scope.name: ...  the docstring of a bound name that has no C++ declaration of its own (a
                           property or a wrapper written in the binding), kept next to what it wraps
-Untagged paragraphs are for both. In the docstring, a paragraph's lines are joined with spaces, except that a
+Untagged paragraphs are for both. A contract is worded once: a `Python Scope.name:` paragraph that names the
+key of the very declaration it documents is an error (file:line and the key), since the untagged text (with
+`C++:` / `Python:` paragraphs for what only one reader needs) is that docstring already; the one exception is
+the overload case above, where the key is documented on more than one declaration and the paragraph picks
+the text the binding shows. In the docstring, a paragraph's lines are joined with spaces, except that a
 line indented further (a formula, a list) keeps its own line; paragraphs are separated by an empty line.
 """
 import argparse
@@ -135,10 +139,11 @@ def docstring(paras):
     return "\n\n".join(join_paragraph(p[3]) for p in paras if p[0] != "C++" and p[1] is None and p[3])
 
 
-def parse_header(path, docs, decls=None):
+def parse_header(path, docs, decls=None, self_named=None):
     """Add {(scope, name): [(text, 'file:line', explicit)]} for every documented declaration of the header at
     path; with decls, also {(scope, name): [(path, line)]} for every declaration and
-    {('}', class): [(path, line of its closing brace)]}."""
+    {('}', class): [(path, line of its closing brace)]}; with self_named, also [('file:line', key)] for every
+    `Python Scope.name:` paragraph whose key is that of the declaration its block documents."""
     rel = os.path.relpath(path, os.path.dirname(NATIVE))
     with open(path, encoding="utf-8") as f:
         lines = f.read().split("\n")
@@ -209,6 +214,9 @@ def parse_header(path, docs, decls=None):
             name = declared_name(re.split(r"[;{]", decl, 1)[0])
             if name and decl_scope:
                 add((decl_scope, name), docstring(pending[0]), f"{rel}:{pending[1]}")
+                if self_named is not None:
+                    self_named += [(f"{rel}:{pending[1]}", (decl_scope, name)) for p in pending[0]
+                                   if p[1] is not None and (p[1], p[2]) == (decl_scope, name)]
             pending, decl = None, ""
         elif pending is None and not decl and fresh and trailing and trailing.strip() and re.search(r"[;{]", code):
             name = declared_name(re.split(r"[;{]", code, 1)[0])
@@ -230,12 +238,23 @@ def used_keys():
 
 def collect():
     """{(scope, name): [(text, 'file:line', explicit)]} of every documented declaration of the headers."""
-    docs = {}
+    docs, self_named = {}, []
     for root, _dirs, files in os.walk(INCLUDE):
         for fn in sorted(files):
             if fn.endswith(".h"):
-                parse_header(os.path.join(root, fn), docs)
+                parse_header(os.path.join(root, fn), docs, self_named=self_named)
+    check_self_named(docs, self_named)
     return docs
+
+
+def check_self_named(docs, self_named):
+    """A `Python Scope.name:` paragraph naming its own declaration's key restates the untagged text: an error,
+    unless the key is documented on more than one declaration (overloads) and the paragraph picks the one."""
+    bad = [f"{where}: `Python {key[0]}.{key[1]}:` names the declaration it documents: merge it into the "
+           f"untagged text (for both readers; `Python:` / `C++:` paragraphs for what only one needs)"
+           for where, key in self_named if sum(1 for d in docs.get(key, []) if not d[2]) < 2]
+    if bad:
+        raise DocError("\n".join(bad))
 
 
 def render(docs, keys):

@@ -54,26 +54,32 @@ struct FilterReport {
 // Result of PermModel.generate (its own strands, moved out of the model, and copies of the rest; our frame, metres).
 // Later calls never change it; it may outlive the model.
 struct PermOutput {
-  // Python PermOutput.strands: perm.Strands: kept strands, 100 points each.
-  Strands strands;                  // kept strands, 100 points each, our frame
-  // Python PermOutput.kept: int32 (K,): index into the roots of every strand in `strands`.
-  std::vector<int32_t> kept;        // index into the roots of every strand in `strands`
-  // Python PermOutput.guide_strands: perm.Strands: one strand per guide texel.
-  Strands guide_strands;            // guide_resolution² strands at the guide roots (K = 10 decode)
-  // Python PermOutput.texture: float32 (64, R, R): the full coefficient texture.
-  nn::Tensor texture;               // [1,64,R,R] full coefficient texture
-  // Python PermOutput.guide_texture: float32 (10, g, g): the guide coefficient texture.
-  nn::Tensor guide_texture;         // [1,10,g,g]
-  // Python PermOutput.mask: float32 (1, g, g): the guide (baldness) mask in (-0.001, 1.001).
-  nn::Tensor mask;                  // [1,1,g,g] guide mask in (-0.001, 1.001)
+  // The kept strands, 100 points each, our frame.
+  // Python: a perm.Strands.
+  Strands strands;
+  // Index into the roots of every strand in `strands`.
+  // Python: int32 (K,).
+  std::vector<int32_t> kept;
+  // One strand per guide texel: guide_resolution² strands at the guide roots (K = 10 decode).
+  // Python: a perm.Strands.
+  Strands guide_strands;
+  // The full coefficient texture.
+  // C++: [1,64,R,R].
+  // Python: float32 (64, R, R).
+  nn::Tensor texture;
+  // The guide coefficient texture.
+  // C++: [1,10,g,g].
+  // Python: float32 (10, g, g).
+  nn::Tensor guide_texture;
+  // The guide (baldness) mask, in (-0.001, 1.001).
+  // C++: [1,1,g,g].
+  // Python: float32 (1, g, g).
+  nn::Tensor mask;
   // dict: roots, kept, bald, short (strand counts of the artefact filter).
   FilterReport report;
   std::map<std::string, double> timings_ms;  // stage -> milliseconds of this call ("guide", "superres", ...)
-  // This call ran θ's networks (G, F) and β's (D) side by side, one thread each (2–3 OpenMP threads and both
-  // latents changed); "guide" + "superres" then overlap "residual" in time. The floats are the same either way.
-  //
-  // Python PermOutput.branches_concurrent: True when G -> F and D ran side by side (one thread each): their timings
-  // overlap in time.
+  // True when this call ran θ's networks (G -> F) and β's (D) side by side, one thread each (2–3 OpenMP threads and
+  // both latents changed); "guide" + "superres" then overlap "residual" in time. The floats are the same either way.
   bool branches_concurrent = false;
   // Bound in Python only (native/python/src), documented here:
   // Python PermOutput.timings: dict stage -> ms: the stages this call ran ('guide', 'superres', 'residual', 'roots',
@@ -102,38 +108,32 @@ class PermModel {
   // scaled by 1e-3 so an untrained model grows near-mean strands) and the given codec (K = 64; the guide
   // networks use its first 10 rows).
   void init(uint64_t seed, const StrandCodec& codec);
-  // Model file (safetensors, see save()). Validates metadata, configuration and every tensor (name, dtype,
-  // shape) before changing anything; errors name the file and the first mismatch.
-  //
-  // Python PermModel.load: Load a model file (ValueError naming the first defect).
+  // Loads a model file (safetensors, see save()). Validates metadata, configuration and every tensor (name, dtype,
+  // shape) before changing anything; errors name the file and the first mismatch (ValueError in Python).
   static PermModel load(const std::string& path);
   static PermModel load_memory(const uint8_t* bytes, size_t size, const std::string& source);
-  // Tensors "guide.*", "superres.*" (incl. I64 "superres.knn_index"), "residual.*" (decoder, encoder, mean,
-  // std), each network's codec "<net>.strand_codec.{mean_shape,blend_shapes}" and the priors' and rules'
-  // (perm/model/latent_priors.h); __metadata__ {"format": "perm-model", "version": "1", "config", "frame":
-  // "blender", "units": "m", "licence", "source", "metrics"} + `metadata` (overrides). Atomic write. weights =
-  // F16 stores the networks' parameters as half floats (half the file; buffers, codecs and the KNN index stay
-  // exact); load() widens them back to F32.
-  //
-  // Python PermModel.save: Write the model file atomically; metadata (str -> str) is merged into __metadata__.
+  // Writes the model file atomically: tensors "guide.*", "superres.*" (incl. I64 "superres.knn_index"),
+  // "residual.*" (decoder, encoder, mean, std), each network's codec "<net>.strand_codec.{mean_shape,blend_shapes}"
+  // and the priors' and rules' (perm/model/latent_priors.h); __metadata__ {"format": "perm-model", "version": "1",
+  // "config", "frame": "blender", "units": "m", "licence", "source", "metrics"}, into which `metadata` (str -> str)
+  // is merged (it overrides). weights = F16 stores the networks' parameters as half floats (half the file; buffers,
+  // codecs and the KNN index stay exact); load() widens them back to F32.
   void save(const std::string& path, const std::map<std::string, std::string>& metadata = {},
             DType weights = DType::F32) const;
 
   const PermConfig& config() const { return cfg_; }
   const std::map<std::string, std::string>& metadata() const { return metadata_; }
   void set_metadata(const std::map<std::string, std::string>& m) { metadata_ = m; }
-  // Python PermModel.codec: The 64-coefficient codec (a copy).
-  const StrandCodec& codec() const { return codec_; }         // K = 64 (the residual network's copy)
+  // The 64-coefficient codec (K = 64): the residual network's copy.
+  // Python: returned as a copy.
+  const StrandCodec& codec() const { return codec_; }
   const StrandCodec& guide_codec() const { return guide_codec_; }  // K = 10
-  // Σ trainable parameters of G, F, D+E.
-  //
-  // Python PermModel.parameter_counts: Trainable parameters of (G, F, D + E).
+  // Trainable parameters of (G, F, D + E).
   std::array<int64_t, 3> parameter_counts() const;
 
-  // Guide roots: the guide texels ray cast on `head` from the model's centroid (§5.5). Required before
-  // generate(); a ray that misses the head leaves its guide strand at the centroid (reported by guide_misses()).
-  //
-  // Python PermModel.set_head: Ray cast the guide roots on another head.
+  // Guide roots: ray casts the guide texels on `head` (the model's or another) from the model's centroid (§5.5).
+  // Required before generate(); a ray that misses the head leaves its guide strand at the centroid (reported by
+  // guide_misses()).
   void set_head(const Head& head);
   size_t guide_misses() const { return guide_misses_; }
   // #g²*3 guide roots (our frame) after set_head(); empty before.
@@ -143,21 +143,15 @@ class PermModel {
   // The priors the latents are drawn from and the rules that redraw them (none: as published).
   const LatentPriors& priors() const { return priors_; }
   LatentPriors& priors() { return priors_; }
-  // z [n, z_dim] -> w [n, w_dim] (no truncation).
-  //
-  // Python PermModel.map: z float32 (n, z_dim) -> w (n, w_dim) through the mapping network (no truncation).
+  // z (n, z_dim) -> w (n, w_dim), float32, through the mapping network (no truncation).
   nn::Tensor map(const nn::Tensor& z);
-  // θ_avg = w_avg repeated [theta_ws, w_dim]; β_avg = encoder w_avg repeated [beta_ws, w_dim].
-  //
-  // Python PermModel.theta_avg: W+ (theta_ws, w_dim).
+  // θ_avg: W+ (theta_ws, w_dim), w_avg repeated; β_avg = the encoder's w_avg repeated (beta_ws, w_dim).
   nn::Tensor theta_avg() const;
   // W+ (beta_ws, w_dim).
   nn::Tensor beta_avg() const;
-  // θ by seed: z ~ N(0, I) (our Rng, stream "theta") -> mapping -> truncation psi on ws [0, cutoff), or the θ
-  // prior's point for the same z; redrawn from the same stream under the θ rejection rule (needs set_head()).
-  //
-  // Python PermModel.sample_theta: theta in W+ by seed: z ~ N(0, I) through the mapping, truncated; or from the
-  // model's theta prior when it has one.
+  // θ in W+ by seed: z ~ N(0, I) (our Rng, stream "theta") through the mapping, truncation psi on ws [0, cutoff);
+  // or the model's θ prior's point for the same z when it has one. Redrawn from the same stream under the θ
+  // rejection rule (needs set_head()).
   nn::Tensor sample_theta(uint64_t seed, float psi = 1.f);
   // β by seed: w ~ N(0, I) (stream "beta"), or the β prior's point for the same draw, repeated to [beta_ws,
   // w_dim]; never redrawn.
@@ -168,48 +162,38 @@ class PermModel {
   // β by seed for the haircut θ: sample_beta(seed) without a β rejection rule, else redrawn under it. Needs
   // set_head() when the model has the rule. Runs M at the rule's roots: generate()'s last output is then that.
   nn::Tensor sample_beta(uint64_t seed, const nn::Tensor& theta);
-  // Draws the last sample_theta / sample_beta made (1 without rejection).
-  //
-  // Python PermModel.last_theta_draws: Draws the last sample_theta made (1 without a rejection rule).
+  // Draws the last sample_theta made (1 without a rejection rule).
   int last_theta_draws() const { return last_theta_draws_; }
   // Draws the last sample_beta made (1 without a rejection rule).
   int last_beta_draws() const { return last_beta_draws_; }
-  // The share of θ's hair guides (W or W+) with a point deeper than margin inside the head (0 without hair
-  // guides): what the θ rule judges. Needs set_head(). Runs G (and leaves generate()'s cache to rerun it).
-  //
-  // Python PermModel.guide_penetration_share: Share of theta's hair guides (mask >= 0.5) with a point deeper than
-  // margin (m) inside the head.
+  // The share of θ's hair guides (W or W+; mask >= 0.5) with a point deeper than margin (m) inside the head (0
+  // without hair guides): what the θ rule judges. Needs set_head(). Runs G (and leaves generate()'s cache to rerun it).
   double guide_penetration_share(const nn::Tensor& theta, float margin = 0.002f);
-  // The share of the hair strands of M(θ, β) at the rule's roots (the guide roots that hit the head) that are
-  // spoilt by `rule`'s limits (its max_share and max_tries are not used): what the β rule judges. Needs set_head().
-  //
-  // Python PermModel.hair_artefact_share: Share of the hair strands of M(theta, beta) at the guide roots that are
-  // short, inside the head, flung out or (max_curvature > 0, 1/m) kinked.
+  // The share of the hair strands of M(θ, β) at the rule's roots (the guide roots that hit the head) that are spoilt
+  // by `rule`'s limits: short, inside the head, flung out or (max_curvature > 0, 1/m) kinked (its max_share and
+  // max_tries are not used): what the β rule judges. Needs set_head().
   double hair_artefact_share(const nn::Tensor& theta, const nn::Tensor& beta, const BetaRejection& rule);
-  // Both; shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as
-  // z for θ and as w for β (the priors are bypassed).
-  //
-  // Python PermModel.sample: (theta, beta) in W+. shared_draw=True reproduces the official code: one numpy
-  // RandomState(seed).randn vector used as z for theta and as w for beta.
+  // (θ, β), both W+. shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector
+  // used as z for θ and as w for β (the priors are bypassed).
   std::pair<nn::Tensor, nn::Tensor> sample(uint64_t seed, float psi = 1.f, bool shared_draw = false);
   // θ given as W [w_dim] or W+ [theta_ws, w_dim] -> W+ (copy); same for β. Validates shape and finiteness.
   nn::Tensor theta_wplus(const nn::Tensor& theta) const;
   nn::Tensor beta_wplus(const nn::Tensor& beta) const;
-  // β from a residual texture through the encoder (μ, no sampling): residual [1,54,R,R] (coefficients),
-  // mask [1,1,R,R] in [0,1] -> [beta_ws, w_dim].
-  //
-  // Python PermModel.encode_beta: beta (W+) from a residual texture (54, R, R) and mask (R, R) through the VAE encoder
-  // (mean).
+  // β (W+) from a residual texture (54 coefficients) and its mask in [0,1] through the VAE encoder (its mean μ, no
+  // sampling).
+  // C++: residual [1,54,R,R], mask [1,1,R,R] -> [beta_ws, w_dim].
+  // Python: residual float32 (54, R, R), mask (R, R) -> (beta_ws, w_dim).
   nn::Tensor encode_beta(const nn::Tensor& residual, const nn::Tensor& mask);
 
   // ---- M(θ, β, R) (perm.cpp) ----
-  // theta, beta: W or W+ (see above). roots #n*3 (our frame). Cached per stage (see the file comment).
-  //
-  // Python PermModel.generate: M(theta, beta, roots) -> PermOutput. filter drops strands on bald texels (guide mask <
-  // mask_threshold) and strands shorter than min_length metres. The result's strands are its own (no copy is made, and
-  // later calls never change them); once the result and every view of its arrays are dropped, the buffer is reused by
-  // a later call. timings: ms of the stages this call ran, 'output' (handing the result over) and 'total' (the whole
-  // call, from entry to exit of the binding).
+
+  // M(θ, β, roots) -> PermOutput. theta, beta: W or W+ (see above); roots in our frame. filter drops strands on bald
+  // texels (guide mask < mask_threshold) and strands shorter than min_length metres. Cached per stage (see the file
+  // comment).
+  // C++: roots #n*3 floats; returns last_output(), which the next call overwrites.
+  // Python: roots float32 (N, 3). The result's strands are its own (no copy is made, and later calls never change
+  // them); once the result and every view of its arrays are dropped, the buffer is reused by a later call. timings: ms of the stages this call ran, 'output' (handing the
+  // result over) and 'total' (the whole call, from entry to exit of the binding).
   const PermOutput& generate(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
                              const FilterOptions& filter = {});
   const PermOutput& last_output() const { return out_; }
@@ -222,32 +206,28 @@ class PermModel {
   // fresh ones (a page fault each, ~1 s per 100 MB on the dev VMs). Its contents are overwritten. Returns the
   // buffer not kept (`storage` itself, or the smaller one it replaces), for the caller to keep or free.
   Strands reuse_strands(Strands storage);
-  // The narrow call for front ends: M(θ, β, R) as #n*points*3 floats written into `out`, one strand per root
-  // in root order (a fixed topology: strands the filter drops collapse onto their root), every kept strand
-  // arc-length resampled from 100 to `points` points (2..1000; 100: as decoded). coeffs < 64 smooths: the
-  // kept strands are decoded from their first `coeffs` coefficients. The same caches as generate(), whose
-  // last_output() it leaves behind. Returns the filter report.
-  //
-  // Python PermModel.generate_points: The narrow call for front ends: (points float32 (N, points, 3), report,
-  // timings). One strand per root in root order; strands the filter drops collapse onto their root; kept strands are
-  // arc-length resampled to `points` points, smoothed to their first `coeffs` coefficients when coeffs < 64. Without
-  // out: a new array that belongs to the caller (later calls never write into it; its buffer is reused once it is
-  // dropped). out: a writeable C-contiguous float32 array of shape (N, points, 3) or (N * points, 3) written in place
-  // and returned as given (ValueError naming what does not fit). timings: the model's stages, 'points' (smoothing,
-  // resampling), 'output' (inputs and the output buffer) and 'total'.
+  // The narrow call for front ends: M(θ, β, R), one strand per root in root order (a fixed topology: strands the
+  // filter drops collapse onto their root), every kept strand arc-length resampled from 100 to `points` points
+  // (2..1000; 100: as decoded). coeffs < 64 smooths: the kept strands are decoded from their first `coeffs`
+  // coefficients. The same caches as generate(), whose last_output() it leaves behind.
+  // C++: writes #n*points*3 floats into `out`; returns the filter report.
+  // Python: returns (points float32 (N, points, 3), report, timings). Without out: a new array that belongs to the
+  // caller (later calls never write into it; its buffer is reused once it is dropped). out: a writeable C-contiguous
+  // float32 array of shape (N, points, 3) or (N * points, 3) written in place and returned as given (ValueError
+  // naming what does not fit). timings: the model's stages, 'points' (smoothing, resampling), 'output' (inputs and
+  // the output buffer) and 'total'.
   FilterReport generate_points(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
                                int points, float* out, const FilterOptions& filter = {}, int coeffs = kMaxCoeffs);
   // Texel (row*R + col) of every root of the last generate(), #n.
   const std::vector<int32_t>& root_texels() const { return texels_; }
-  // Gradients through the last generate(): grad_points = d loss / d strand points, one row of 100*3 floats
-  // per strand of the last output (kept strands only; the roots are constants); grad_texture (optional, may be
-  // empty) = d loss / d texture [1,64,R,R]. Returns {d loss / d θ, d loss / d β}, both W+.
-  // A stage that the last generate() ran without grad mode is first rerun in grad mode on its cached inputs
-  // (the same bits), so backward() is always correct; with set_grad_enabled(true) nothing is rerun. The
-  // networks' parameter gradients are not computed (nn::NoParamGrads): Parameter::grad stays as it was.
-  //
-  // Python PermModel.backward: Gradients through the last generate(): grad_points float32 (K, 100, 3) = dL/d strand
-  // points of the kept strands, grad_texture optional (64, R, R) -> (dL/dtheta, dL/dbeta), both W+.
+  // Gradients through the last generate(): grad_points = d loss / d strand points of the kept strands of the last
+  // output (the roots are constants); grad_texture (optional, may be empty) = d loss / d texture. Returns
+  // (d loss / d θ, d loss / d β), both W+. A stage that the last generate() ran without grad mode is first rerun in
+  // grad mode on its cached inputs (the same bits), so backward() is always correct; with set_grad_enabled(true)
+  // nothing is rerun. The networks' parameter gradients are not computed (nn::NoParamGrads): Parameter::grad stays
+  // as it was.
+  // C++: grad_points: one row of 100*3 floats per kept strand; grad_texture [1,64,R,R].
+  // Python: grad_points float32 (K, 100, 3); grad_texture (64, R, R).
   std::pair<nn::Tensor, nn::Tensor> backward(const float* grad_points, const nn::Tensor& grad_texture = {});
   // Whether generate() keeps what backward() needs (default off: inference keeps no activations; a stage
   // cached without them is rerun by backward()). Turn it on around a loop of generate() + backward().
@@ -361,10 +341,8 @@ class PermGradScope {
   bool prev_;
 };
 
-// numpy's legacy np.random.RandomState(seed).randn(n) (MT19937 + the polar Gaussian), float64, bit-exact:
-// the official sampling draws (§9.1).
-//
-// Python model.legacy_randn: numpy's legacy RandomState(seed).randn(n), float64 (the official sampling).
+// numpy's legacy np.random.RandomState(seed).randn(n) (MT19937 + the polar Gaussian), float64, bit-exact: the
+// official sampling draws (§9.1).
 std::vector<double> legacy_randn(uint32_t seed, size_t n);
 
 }  // namespace perm::model
