@@ -192,8 +192,9 @@ class PermModel {
   // comment).
   // C++: roots #n*3 floats; returns last_output(), which the next call overwrites.
   // Python: roots float32 (N, 3). The result's strands are its own (no copy is made, and later calls never change
-  // them); once the result and every view of its arrays are dropped, the buffer is reused by a later call. timings: ms of the stages this call ran, 'output' (handing the
-  // result over) and 'total' (the whole call, from entry to exit of the binding).
+  // them); once the result and every view of its arrays are dropped, the buffer is reused by a later call.
+  // timings: ms of the stages this call ran, 'output' (handing the result over) and 'total' (the whole call, from
+  // entry to exit of the binding).
   const PermOutput& generate(const nn::Tensor& theta, const nn::Tensor& beta, const float* roots, size_t n,
                              const FilterOptions& filter = {});
   const PermOutput& last_output() const { return out_; }
