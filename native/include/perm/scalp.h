@@ -32,29 +32,26 @@ struct ScalpBounds {
   float u_min = 0.1870f, u_max = 0.8018f, v_min = 0.4011f, v_max = 0.8047f;
 };
 
-// §5.2: xyz #N*3 (our frame) -> uvw #N*3 (u, v in [0,1], w metres). centroid: 3 floats.
-//
-// Python perm.cartesian_to_spherical: PERM_REFERENCE §5.2 in our frame: points (N,3) float32 metres -> (u, v, w)
-// (N,3); u, v in [0,1], w metres.
+// §5.2 in our frame: points xyz (metres) -> (u, v, w), u, v in [0,1], w metres. centroid: 3 floats.
+// C++: xyz #N*3 -> uvw #N*3.
+// Python: points (N,3) float32 -> (N,3).
 void cartesian_to_spherical(const float* xyz, size_t n, const float centroid[3], float* uvw);
-// §5.3, exact inverse of the above: uvw #N*3 -> xyz #N*3.
-//
-// Python perm.spherical_to_cartesian: §5.3 exact inverse: (u, v, w) (N,3) -> points (N,3) metres.
+// §5.3, exact inverse of the above: (u, v, w) -> points xyz (metres).
+// C++: uvw #N*3 -> xyz #N*3.
+// Python: (N,3) float32 -> (N,3).
 void spherical_to_cartesian(const float* uvw, size_t n, const float centroid[3], float* xyz);
 // Unit direction (our frame) of spherical (u, v), §5.3: a = cot(pi u), b = cot(pi v), h = 2/(a^2+b^2+1),
 // p_o = (h a, h - 1, h b). u, v must lie in (0, 1).
 void spherical_direction(float u, float v, float dir[3]);
 
-// uv #N*2 -> uv_hat #N*2 (clamped to [0,1]) and back (also clamped to [0,1], as the official code does).
-//
-// Python perm.rescale_uv: Spherical uv (N,2) -> normalised scalp uv (N,2), clamped to [0,1]; bounds = [u_min, u_max,
-// v_min, v_max].
+// Spherical uv -> normalised scalp uv_hat by the scalp bounds, clamped to [0,1] (as the official code does).
+// C++: uv #N*2 -> uv_hat #N*2.
+// Python: uv (N,2) float32 -> uv_hat (N,2); bounds = [u_min, u_max, v_min, v_max].
 void rescale_uv(const float* uv, size_t n, const ScalpBounds& b, float* uv_hat);
 // Inverse of rescale_uv (also clamped to [0,1]).
 void unrescale_uv(const float* uv_hat, size_t n, const ScalpBounds& b, float* uv);
-// Texel conventions of an R-texel-wide axis (R >= 2): centre of texel j, and the nearest texel of x in [0,1].
-//
-// Python perm.texel_to_uv: Centre of texel j: j / (size-1).
+// Texel conventions of a size-wide axis (size = r >= 2): centre of texel j, j / (size-1), and (uv_to_texel) the
+// nearest texel of x in [0,1].
 inline float texel_to_uv(int j, int r) { return float(j) / float(r - 1); }
 // Nearest texel of normalised coordinate x in [0,1] on a size-wide axis: round(x (size-1)).
 int uv_to_texel(float x, int r);
@@ -98,18 +95,14 @@ class SdfGridOnDemand {
 // Our generated head (metres, +Z up, face toward -Y, origin between the tragions) with its scalp.
 class Head {
  public:
-  // Generates the head mesh (perm/head.h), marks the scalp faces, computes centroid and scalp bounds.
-  //
-  // Python Head.generate: Generate the head (deterministic).
+  // Generates our head mesh (perm/head.h; deterministic), marks its scalp faces and computes its centroid and
+  // scalp bounds.
   static Head generate(const HeadParams& params = {});
-  // Loads dir/head.obj and dir/head.json (as written by save()). Errors name the file and the field.
-  //
-  // Python Head.load: Load head.obj + head.json from a directory written by `perm head` (assets/head).
+  // Loads dir/head.obj and dir/head.json, as written by save() (`perm head` writes assets/head). Errors name the
+  // file and the field.
   static Head load(const std::string& dir);
-  // Writes head.obj, scalp.obj, scalp_mask.png, head.json and roots_10k.txt (perm::write_roots) into dir
-  // (must exist).
-  //
-  // Python Head.save: Write head.obj, scalp.obj, scalp_mask.png, head.json, roots_10k.txt into an existing directory.
+  // Writes head.obj, scalp.obj, scalp_mask.png, head.json and roots_10k.txt (perm::write_roots) into dir (must
+  // exist).
   void save(const std::string& dir) const;
 
   // Whole head, watertight; faces [0, num_scalp_faces()) are the scalp. uvs = rescaled spherical uv
@@ -123,16 +116,18 @@ class Head {
   const float* centroid() const { return centroid_; }
   // [u_min, u_max, v_min, v_max]
   const ScalpBounds& scalp_bounds() const { return bounds_; }
-  // Python Head.vertex_normals: (V,3) unit
-  const std::vector<float>& vertex_normals() const { return normals_; }  // #V*3 unit, area weighted
+  // Unit vertex normals, area weighted.
+  // C++: #V*3.
+  // Python: (V,3).
+  const std::vector<float>& vertex_normals() const { return normals_; }
   const MeshBVH& bvh() const { return *bvh_; }
   // Signed-distance grid over the head's bounding box + 2 cm, 4 mm cells (trilinear error < 1 mm within
   // 1 cm of the surface; see the tests). Built on first use, thread-safe.
   const SdfGrid& sdf_grid() const { return sdf_->grid(); }
   // The same grid as a handle that outlives this Head object and builds nothing until used.
   std::shared_ptr<const SdfGridOnDemand> sdf_grid_on_demand() const { return sdf_; }
-  // Python Head.scalp_area: m^2
-  double scalp_area() const;  // m^2
+  // Scalp area, m^2.
+  double scalp_area() const;
   // Anthropometric measurements in metres (areas m^2, volume m^3).
   HeadMeasurements measure() const;
 
@@ -141,19 +136,18 @@ class Head {
   // Returns the number of misses. OpenMP.
   size_t uv_to_points(const float* uv, size_t n, float* xyz, uint8_t* hit, int32_t* face = nullptr) const;
 
-  // Roots over the scalp faces: count in [1, 1e6]. Uniform by area, or Poisson-disk (blue noise, minimum
-  // spacing returned in *spacing, metres). mask (optional, 1 channel, any size): keep only roots whose
-  // rescaled uv falls on a texel > 127. Deterministic for a given seed. Normals: interpolated vertex normals.
-  //
-  // Python Head.sample_roots: Roots on the scalp: RootSample(positions (N,3) metres, normals (N,3) unit, spacing:
-  // minimum spacing in metres (Poisson) or 0); a named tuple, so `pos, normals, _ = head.sample_roots(n)` works too.
+  // Roots over the scalp faces: count in [1, 1e6]. Uniform by area, or Poisson-disk (blue noise; its minimum
+  // spacing is returned, metres). mask (optional, 1 channel, any size): keep only roots whose rescaled uv falls on a
+  // texel > 127. Deterministic for a given seed. Normals: interpolated vertex normals (unit).
+  // C++: the spacing goes to *spacing when given.
+  // Python: RootSample(positions (N,3) metres, normals (N,3) unit, spacing: minimum spacing in metres (Poisson) or
+  // 0); a named tuple, so `pos, normals, _ = head.sample_roots(n)` works too.
   RootSet sample_roots(size_t count, uint64_t seed = 0, bool poisson = false, const Image* mask = nullptr,
                        float* spacing = nullptr) const;
 
   // size x size grey image (0/255): white where the texel's uv maps (ray cast) onto the scalp; made exactly
   // left/right symmetric by OR-ing with its mirror (column j <-> size-1-j). size in [2, 4096].
-  //
-  // Python Head.scalp_mask: (size, size) uint8 0/255; rows = v_hat, columns = u_hat.
+  // Python: (size, size) uint8; rows = v_hat, columns = u_hat.
   Image scalp_mask(int size = 256) const;
 
 
