@@ -34,11 +34,11 @@ constexpr int kResidualCoeffs = kMaxCoeffs - kGuideCoeffs;  // 54
 // Row-major float matrix: coefficient matrices (#C by K), roots (#C by 3).
 using RowMatrixXf = Eigen::Matrix<float, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
 
-// Orthonormal rfft of root-relative points: rel 99×3 (xyz interleaved) -> feature 300 ([50,6] layout).
-// Thread-safe (FFTW plans are created once, under a mutex).
-//
-// Python perm.strand_features: Orthonormal rfft (n=99) of root-relative points (C, 99, 3) float32 -> features (C, 50,
-// 6) float32 (columns Re x,y,z | Im x,y,z), PERM_REFERENCE §2.2.
+// Orthonormal rfft (n = 99) of root-relative points (xyz) -> features [50,6] (columns Re x,y,z | Im x,y,z),
+// PERM_REFERENCE §2.2.
+// C++: one strand: rel 99×3 floats (xyz interleaved) -> feature 300 floats. Thread-safe (FFTW plans are created
+// once, under a mutex).
+// Python: points (C, 99, 3) float32 -> features (C, 50, 6) float32.
 void strand_features(const float* rel, float* feature);
 // Inverse: feature 300 -> rel 99×3 (Im of the DC bin is ignored, as any c2r FFT does). Thread-safe.
 void strand_from_features(const float* feature, float* rel);
@@ -58,58 +58,53 @@ class StrandCodec {
  public:
   // Python StrandCodec.empty: An empty codec (fit or load one).
   StrandCodec() = default;  // empty (num_coeffs() == 0); decode/encode throw
-  // mean_shape: 300 floats ([1,50,6] flattened); blend_shapes: K*300 floats ([K,50,6]), rows orthonormal
-  // to `tol` (max |B Bᵀ - I|); variance_ratio: K values (empty = unknown, stored as zeros). Throws
-  // std::invalid_argument naming the offending part.
-  //
-  // Python StrandCodec.StrandCodec: A codec from its arrays: mean_shape (1, 50, 6), blend_shapes (K, 50, 6) with
-  // orthonormal rows (checked to 1e-4), variance_ratio (K,) or None.
+  // A codec from its arrays: mean_shape [1,50,6], blend_shapes [K,50,6] with rows orthonormal to `tol` (max
+  // |B Bᵀ - I|, 1e-4 by default), variance_ratio K values (empty = unknown, stored as zeros). Throws
+  // std::invalid_argument (ValueError in Python) naming the offending part.
+  // C++: mean_shape 300 floats, blend_shapes K*300 floats (flattened).
+  // Python: float32 arrays (1, 50, 6) and (K, 50, 6); variance_ratio (K,) or None.
   StrandCodec(std::vector<float> mean_shape, std::vector<float> blend_shapes, std::vector<double> variance_ratio,
               CodecInfo info = {}, double tol = 1e-4);
 
   int num_coeffs() const { return num_coeffs_; }
-  // Python StrandCodec.mean_shape: float32 (1, 50, 6) copy of the mean feature.
-  const std::vector<float>& mean_shape() const { return mean_; }       // 300
-  // Python StrandCodec.blend_shapes: float32 (K, 50, 6) copy of the orthonormal basis.
-  const std::vector<float>& blend_shapes() const { return basis_; }    // K*300
-  // Python StrandCodec.variance_ratio: float64 (K,) explained variance / total variance of each component.
-  const std::vector<double>& variance_ratio() const { return variance_ratio_; }  // K
+  // The mean feature [1,50,6].
+  // C++: 300 floats.
+  // Python: a float32 (1, 50, 6) copy.
+  const std::vector<float>& mean_shape() const { return mean_; }
+  // The orthonormal basis [K,50,6].
+  // C++: K*300 floats.
+  // Python: a float32 (K, 50, 6) copy.
+  const std::vector<float>& blend_shapes() const { return basis_; }
+  // Explained variance / total variance of each of the K components.
+  // Python: float64 (K,).
+  const std::vector<double>& variance_ratio() const { return variance_ratio_; }
   const CodecInfo& info() const { return info_; }
-  // Spatial bases: decode_basis() is K×297 (row k = irfft(B_k)), decode_offset() 297 (irfft(mean));
-  // encode_basis() is K×297 (E = B·F), encode_offset() K (-B·mean).
-  //
-  // Python StrandCodec.decode_basis: float32 (K, 99, 3): irfft of each blend shape (decode = decode_offset + c @
-  // decode_basis).
+  // Spatial bases: decode_basis() is K×297, K × (99, 3) (row k = irfft(B_k)), decode_offset() 297 (irfft(mean)), so
+  // decode = decode_offset + c @ decode_basis; encode_basis() is K×297 (E = B·F), encode_offset() K (-B·mean).
+  // Python: float32 (K, 99, 3).
   const RowMatrixXf& decode_basis() const { return D_; }
   // float32 (99, 3): irfft of the mean shape.
   const Eigen::VectorXf& decode_offset() const { return d0_; }
   const RowMatrixXf& encode_basis() const { return E_; }
   const Eigen::VectorXf& encode_offset() const { return e0_; }
 
-  // A codec with only the first k blend shapes (1 <= k <= num_coeffs()): hair smoothing.
-  //
-  // Python StrandCodec.truncate: A codec with the first k blend shapes (hair smoothing: coefficients >= k dropped).
+  // A codec with only the first k blend shapes (1 <= k <= num_coeffs()): hair smoothing (coefficients >= k dropped).
   StrandCodec truncate(int k) const;
 
-  // Coefficients of every strand: #C by K. Strands must all have 100 points (else std::invalid_argument
-  // telling to resample).
-  //
-  // Python StrandCodec.encode: Coefficients (C, K) float32 of perm.Strands / an array (C, 100, 3); every strand needs
-  // 100 points.
+  // Coefficients (C, K) of every strand. Strands must all have 100 points (else std::invalid_argument, ValueError in
+  // Python, telling to resample).
+  // Python: float32, of perm.Strands or of an array (C, 100, 3).
   RowMatrixXf encode(const Strands& strands) const;
   // Same from root-relative points: rel is #C × 99 × 3 floats (the root dropped); out #C by K.
   void encode_relative(const float* rel, size_t count, float* out) const;
 
-  // Strands of 100 points from coefficients (#C by k, k <= K; coefficients k.. are taken as zero) and
-  // roots (#C by 3, world positions).
-  //
-  // Python StrandCodec.decode: perm.Strands of 100 points from coefficients (C, k) float32 (k <= K; missing ones are
-  // zero) and roots (C, 3) (world positions, the strands' unit).
+  // Strands of 100 points from coefficients (C, k), k <= K (coefficients k.. are taken as zero) and roots (C, 3)
+  // (world positions, the strands' unit).
+  // Python: coefficients float32.
   Strands decode(const Eigen::Ref<const RowMatrixXf>& coeffs, const Eigen::Ref<const RowMatrixXf>& roots) const;
-  // Root-relative strands: out is #C × 100 × 3 floats (point 0 = zero root).
-  //
-  // Python StrandCodec.decode_relative: Root-relative strands (C, 100, 3) float32 (point 0 = 0) from coefficients (C,
-  // k).
+  // Root-relative strands (C, 100, 3) (point 0 = zero root) from coefficients (C, k).
+  // C++: out is #C × 100 × 3 floats.
+  // Python: returns float32 (C, 100, 3).
   void decode_relative(const Eigen::Ref<const RowMatrixXf>& coeffs, float* out) const;
   // The kernel behind both: coeffs is #C rows of `k` values, row i at coeffs + i*ld (ld >= k); out rows
   // are 300 floats (100 points); roots (#C by 3) may be null (zero roots).
@@ -118,10 +113,8 @@ class StrandCodec {
   // is coefficient c of item i, c < k (a [k,g,g] texture gives its g² texels in row-major order).
   void decode_planes_into(const float* planes, size_t count, int k, const float* roots, float* out) const;
 
-  // safetensors: mean_shape F32 [1,50,6], blend_shapes F32 [K,50,6], variance_ratio F64 [K] and
-  // __metadata__ {"format":"perm-codec","version":"1","frame","units","num_strands_fitted"}.
-  //
-  // Python StrandCodec.save: Write as safetensors (atomically).
+  // Writes the codec as safetensors, atomically: mean_shape F32 [1,50,6], blend_shapes F32 [K,50,6], variance_ratio
+  // F64 [K] and __metadata__ {"format":"perm-codec","version":"1","frame","units","num_strands_fitted"}.
   void save(const std::string& path) const;
   // Read a codec safetensors file; names, dtypes, shapes and orthonormality are checked.
   static StrandCodec load(const std::string& path);

@@ -67,26 +67,28 @@ enum class HairFormat { Data, Hair, Ply, Obj, Bin, Npy, Npz, Usda };
 HairFormat hair_format_from_path(const std::string& path);
 const char* hair_format_name(HairFormat f);  // "data", "hair", "ply", "obj", "bin", "npy", "npz", "usda"
 
-// Cem Yuksel .hair extras. Per-point arrays are empty when the file does not carry them.
-//
-// Python perm.HairAttributes: Extras of a Cem Yuksel ``.hair`` file: defaults and optional per-point arrays (float32;
-// ``thickness`` and ``transparency`` (P,), ``colors`` (P, 3) RGB in [0, 1]; empty arrays when the file has none).
-// Assigning an array copies it; sizes are checked when writing.
+// Extras of a Cem Yuksel .hair file: defaults and optional per-point arrays (thickness and transparency #P,
+// colors #P*3 RGB in [0, 1]), empty when the file does not carry them.
+// Python: the arrays are float32, (P,) and (P, 3); assigning an array copies it; sizes are checked when writing.
 struct HairAttributes {
   uint32_t default_segments = 0;                 // segments per strand when there is no segments array
   float default_thickness = 1.0f;                // when there is no thickness array
   float default_transparency = 0.0f;             // when there is no transparency array
-  // Python HairAttributes.default_color: (r, g, b) floats
-  float default_color[3] = {1.0f, 1.0f, 1.0f};   // RGB in [0, 1] when there is no colour array
-  // Python HairAttributes.info: free text, at most 88 bytes in the file
-  std::string info;                              // free text, at most 88 bytes (NULs stripped on read)
+  // RGB in [0, 1] when there is no colour array.
+  // Python: (r, g, b) floats.
+  float default_color[3] = {1.0f, 1.0f, 1.0f};
+  // Free text, at most 88 bytes in the file (NULs stripped on read).
+  std::string info;
   bool has_segments_array = false;               // read: the file had a segments array (write ignores it)
-  // Python HairAttributes.thickness: float32 (P,) per-point thickness, or empty
-  std::vector<float> thickness;                  // #P, or empty
-  // Python HairAttributes.transparency: float32 (P,) per-point transparency, or empty
-  std::vector<float> transparency;               // #P, or empty
-  // Python HairAttributes.colors: float32 (P, 3) per-point RGB, or empty
-  std::vector<float> colors;                     // #P*3 RGB, or empty
+  // Per-point thickness, #P, or empty.
+  // Python: float32 (P,).
+  std::vector<float> thickness;
+  // Per-point transparency, #P, or empty.
+  // Python: float32 (P,).
+  std::vector<float> transparency;
+  // Per-point RGB, #P*3, or empty.
+  // Python: float32 (P, 3).
+  std::vector<float> colors;
 };
 
 struct ReadOptions {
@@ -114,44 +116,38 @@ struct WriteOptions {
   std::string comment;      // .ply / .obj / .usda comment line; .hair info when attributes is null
 };
 
-// Read a hair file, format by extension. `attributes` (optional) receives the .hair extras (.usda: widths as
-// thickness; for other formats it is reset to defaults); `info` (optional) what else the reader found out.
-// Points keep the file's units and frame, except .usda (metres, +Z up: see above).
-//
-// Python perm.read_hair: Read a hair file; the format comes from the extension (.data .hair .ply .obj .bin .npy .npz
-// .usda, see docs/FORMATS.md). Points keep the file's units and frame (see convert_frame), except .usda: metres, +Z
-// up. ``points_per_strand``: a .ply with only vertices, or an (M, 3) .npy, is cut into strands of that many points.
-// Returns Strands; with ``attributes=True`` also HairAttributes (.hair extras, .usda widths as thickness); with
-// ``info=True`` also a dict: dialect (str, how the file said where strands start), meters_per_unit (float),
-// meters_per_unit_authored (bool), up_axis ('Y' or 'Z'), up_axis_authored (bool). Order: (strands, attributes, info).
-// Raises RuntimeError naming the file and field for a corrupt file.
+// Reads a hair file; the format comes from the extension (.data .hair .ply .obj .bin .npy .npz .usda, see
+// docs/FORMATS.md). Points keep the file's units and frame (see convert_frame), except .usda: metres, +Z up.
+// `attributes` receives the .hair extras (.usda: widths as thickness; for other formats it is reset to defaults);
+// `info` what else the reader found out: dialect (how the file said where strands start), meters_per_unit,
+// meters_per_unit_authored, up_axis ('Y' or 'Z'), up_axis_authored. points_per_strand: a .ply with only vertices,
+// or an (M, 3) .npy, is cut into strands of that many points. A corrupt file is an error naming the file and field.
+// C++: `attributes` and `info` are optional pointers (null: not wanted).
+// Python: returns Strands; with ``attributes=True`` also HairAttributes; with ``info=True`` also a dict (dialect
+// str, meters_per_unit float, the *_authored bool, up_axis str). Order: (strands, attributes, info). A corrupt file
+// raises RuntimeError.
 Strands read_hair(const std::string& path, HairAttributes* attributes = nullptr, const ReadOptions& options = {},
                   ReadInfo* info = nullptr);
-// The same from bytes in memory (fuzzers, network); `name` is used in error messages.
-//
-// Python perm.parse_hair: Strands from the bytes of a hair file of `format` ('data', 'hair', 'ply', 'obj', 'bin',
-// 'npy', 'npz', 'usda').
+// The same from the bytes of a hair file in memory (fuzzers, network), of `format` ('data', 'hair', 'ply', 'obj',
+// 'bin', 'npy', 'npz', 'usda'); `name` is used in error messages.
 Strands parse_hair(const uint8_t* data, size_t size, HairFormat format, const std::string& name = "<memory>",
                    HairAttributes* attributes = nullptr, const ReadOptions& options = {}, ReadInfo* info = nullptr);
 
-// Write `strands` (validated first) in the format of the extension; writes to a temporary file beside `path`
-// and renames it, so a failed write never leaves a half file in place of the user's.
-//
-// Python perm.write_hair: Write strands in the format of the extension. ``ascii``: .ply as text; ``obj_pairs``: .obj
-// with one ``l i j`` per segment (official Perm style); ``attributes``: HairAttributes for .hair. Floats round-trip
-// exactly in every format. Written to a temporary file and renamed, so a failure leaves the old file intact.
+// Writes `strands` (validated first) in the format of the extension. ascii: .ply as text; obj_pairs: .obj with
+// one ``l i j`` per segment (official Perm style); attributes: HairAttributes for .hair. Floats round-trip exactly
+// in every format. Written to a temporary file beside `path` and renamed, so a failed write never leaves a half
+// file in place of the user's (the old file stays intact).
 void write_hair(const std::string& path, const Strands& strands, const WriteOptions& options = {});
 // The bytes write_hair would write, as bytes.
 std::vector<uint8_t> encode_hair(const Strands& strands, HairFormat format, const WriteOptions& options = {});
 
-// Perm root files (PERM_REFERENCE §3.3): line 1 N, then 2N lines "x y z" alternating position and normal.
-// Normals are normalised on read. A zero or non-finite normal (0 0 0, nan, inf) is left (0, 0, 0) and its
-// root index appended to `bad_normals` (when given): the file is still read. Non-finite positions are errors.
-//
-// Python perm.read_roots: Read a Perm root file (line 1: N, then 2N lines alternating position and normal). Returns
-// (positions float32 (N, 3), normals float32 (N, 3) unit length), in the file's frame (official files: perm, cm). A
-// zero or non-finite normal does not refuse the file: it is (0, 0, 0); with ``bad_normals=True`` a third item, int64
-// (B,), lists those roots.
+// Reads a Perm root file (PERM_REFERENCE §3.3): line 1 N, then 2N lines "x y z" alternating position and normal,
+// in the file's frame (official files: perm, cm). Normals are normalised on read. A zero or non-finite normal (0 0
+// 0, nan, inf) does not refuse the file: it is left (0, 0, 0) and its root index listed in bad_normals. Non-finite
+// positions are errors.
+// C++: bad_normals (optional) receives the indices.
+// Python: returns (positions float32 (N, 3), normals float32 (N, 3) unit length); with ``bad_normals=True`` a
+// third item, int64 (B,), lists those roots.
 RootSet read_roots(const std::string& path, std::vector<size_t>* bad_normals = nullptr);
 RootSet parse_roots(const std::string& text, const std::string& name = "<memory>",
                     std::vector<size_t>* bad_normals = nullptr);
@@ -159,10 +155,8 @@ RootSet parse_roots(const std::string& text, const std::string& name = "<memory>
 // normal at that point; the result is normalised (a zero result stays zero). io knows no head: the caller does.
 void fill_root_normals(RootSet& roots, const std::vector<size_t>& bad,
                        const std::function<void(const float* position, float* normal)>& fallback);
-// Needs one normal per root (unit or not, non-zero). Full float precision (round-trips bit-exactly).
-//
-// Python perm.write_roots: Write a Perm root file from positions (N, 3) and non-zero normals (N, 3); floats round-trip
-// exactly.
+// Writes a Perm root file from positions (N, 3) and normals (N, 3): one normal per root (unit or not, non-zero).
+// Full float precision (round-trips bit-exactly).
 void write_roots(const std::string& path, const RootSet& roots);
 std::string format_roots(const RootSet& roots);
 
@@ -180,11 +174,10 @@ struct FrameTransform {
 // (official: cm, +Y up, face +Z), 'usc' (m, +Y up, face +Z).
 FrameTransform frame_transform(Frame src, Frame dst);
 
-// In place. Points are rotated and scaled; normals (RootSet) only rotated.
-//
-// Python perm.convert_frame: A converted copy of Strands or of a float array (..., 3) from frame `src` to `dst`
-// ('blender', 'perm', 'usc'). ``directions=True`` rotates without scaling (normals, tangents). The input is not
-// modified.
+// Converts from frame `src` to `dst` ('blender', 'perm', 'usc'): points are rotated and scaled; directions
+// (normals, tangents: directions = true, and a RootSet's normals) only rotated.
+// C++: in place; xyz is #count*3 floats.
+// Python: a converted copy of Strands or of a float array (..., 3); the input is not modified.
 void convert_frame(float* xyz, size_t count, Frame src, Frame dst, bool directions = false);  // count points
 void convert_frame(Strands& strands, Frame src, Frame dst);
 void convert_frame(RootSet& roots, Frame src, Frame dst);
