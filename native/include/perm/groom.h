@@ -88,17 +88,14 @@ struct Style {
 void validate(const Style& style);
 
 // The prior: a random style by seed (family drawn too), or within a family.
-//
-// Python groom.sample_style: A style from the prior, as JSON text.
+// Python: returns the style as JSON text.
 Style sample_style(uint64_t seed);
 Style sample_style(uint64_t seed, Family family);
 // Local parameters typical of a curl type, drawn by seed (the prior uses it; pairs use it to re-curl).
 LocalParams sample_local(uint64_t seed, int curl_type);
 
-// Pairs for disentanglement tests: the same haircut (global parameters and per-strand seed) with the
-// curls of another curl type, and the same curls on another haircut.
-//
-// Python groom.with_other_curls: The same haircut with other curls (another curl type).
+// Pairs for disentanglement tests: the same haircut (global parameters and per-strand seed) with the curls of
+// another curl type, and the same curls on another haircut.
 Style with_other_curls(const Style& style, uint64_t seed);
 // The same curls on another haircut.
 Style with_other_haircut(const Style& style, uint64_t seed);
@@ -119,18 +116,16 @@ struct BodyProxy {
 // Signed distance (m) to the proxy; grad (3 floats, unit) if non-null. More than 2 cm above the proxy
 // it returns the height above its top instead (a lower bound on the distance, still > 2 cm).
 float body_proxy_sdf(const BodyProxy& body, const float* p, float* grad);
-// A closed triangle mesh of the proxy (for renders).
-//
-// Python groom.body_proxy_mesh: The neck/shoulder proxy as (vertices float32 (V, 3), faces int32 (F, 3)).
+// The neck/shoulder proxy as a closed triangle mesh (for renders).
+// Python: (vertices float32 (V, 3), faces int32 (F, 3)).
 Mesh body_proxy_mesh(const BodyProxy& body, int segments = 32);
 
-// What the hair grows around. sdf(p, grad) returns the signed distance (m, negative inside) to the head
-// and body and writes its unit gradient. centre is the pivot of the comb field and length map (the
-// spherical map's centroid on our head); radius the head's mean scalp radius (m).
-//
-// Python groom.Environment: What hair grows around: our head's signed-distance grid plus the neck/shoulder proxy
-// (metres, our frame). GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an analytic test
-// head.
+// What the hair grows around: our head's signed-distance grid plus the neck/shoulder proxy (metres, our frame).
+// centre is the pivot of the comb field and length map (the spherical map's centroid on our head); radius the
+// head's mean scalp radius (m).
+// C++: sdf(p, grad) returns the signed distance (m, negative inside) to the head and body and writes its unit
+// gradient.
+// Python: GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an analytic test head.
 struct Environment {
   std::function<float(const float* p, float* grad)> sdf;
   float centre[3] = {0, 0, 0};

@@ -25,11 +25,9 @@ struct SanitizeReport {
   std::string summary() const;
 };
 
-// Drop strands with < 2 points, non-finite coordinates, or total length <= min_length. Never silent:
+// Drops strands with < 2 points, non-finite coordinates (NaN/inf), or total length <= min_length. Never silent:
 // the report says how many of each kind went.
-//
-// Python perm.sanitize: Drop strands with < 2 points, NaN/inf, or length <= min_length. Returns Sanitized(strands,
-// report), a named tuple.
+// Python: returns Sanitized(strands, report), a named tuple.
 Strands sanitize(const Strands& in, float min_length = 0.0f, SanitizeReport* report = nullptr);
 
 // Arc-length resampling of every strand to exactly n points (n >= 2), root kept as point 0 and tip as
@@ -57,9 +55,8 @@ struct StrandStats {
 };
 StrandStats strand_stats(const Strands& s);
 
-// PERM_REFERENCE §7.2. Both strand sets must have the same uniform point count (>= 3 for curvature).
-//
-// Python perm.position_error: Mean point distance (PERM_REFERENCE §7.2).
+// Mean point distance, PERM_REFERENCE §7.2. Both strand sets must have the same uniform point count (>= 3 for
+// curvature).
 double position_error(const Strands& a, const Strands& b);
 // Mean |kappa_a - kappa_b| over interior triples (§7.2).
 double curvature_error(const Strands& a, const Strands& b);

@@ -91,17 +91,14 @@ class UserHead {
   UserHead& operator=(UserHead&&) noexcept;
   UserHead(const UserHead&);
 
-  // Registers the template onto `mesh` (any frame, units, topology). std::invalid_argument names what is wrong
-  // with a mesh that cannot be a head (too few faces, non-finite, flat, no scalp found).
-  //
-  // Python UserHead.fit: Register our head (template) onto a mesh: vertices float32 (V, 3), faces int (F, 3); units
-  // auto|m|cm|mm, up auto|z|y; skin_faces (F,) limits it to the faces that may be skin (a vertex group); facing (3,):
-  // where the face looks, preferred among orientations that fit nearly as well; progress(stage, done) may return False
-  // to cancel. ValueError names what is wrong with a mesh that cannot be a head.
+  // Registers our head (the template) onto `mesh` (any frame, units, topology). The error (std::invalid_argument,
+  // ValueError in Python) names what is wrong with a mesh that cannot be a head (too few faces, non-finite, flat, no
+  // scalp found).
+  // Python: vertices float32 (V, 3), faces int (F, 3); units auto|m|cm|mm, up auto|z|y; skin_faces (F,) limits it
+  // to the faces that may be skin (a vertex group); facing (3,): where the face looks, preferred among orientations
+  // that fit nearly as well; progress(stage, done) may return False to cancel.
   static UserHead fit(const Mesh& mesh, const Head& templ, const HeadFitOptions& options = {});
-  // A head directory as save() writes it: mesh.obj (the user's mesh as given) and registration.safetensors.
-  //
-  // Python UserHead.load: A user-head directory written by save().
+  // A user-head directory as save() writes it: mesh.obj (the user's mesh as given) and registration.safetensors.
   static UserHead load(const std::string& dir, const Head& templ);
   // Write mesh.obj (the mesh as given) and registration.safetensors into dir.
   void save(const std::string& dir) const;
@@ -109,43 +106,40 @@ class UserHead {
   static bool is_user_head_dir(const std::string& dir);
 
   const Mesh& mesh() const { return mesh_; }
-  // Python UserHead.scalp_faces: uint8 (F,): 1 on the faces hair grows from
-  const std::vector<uint8_t>& scalp_faces() const { return scalp_; }  // #F: 1 = scalp
-  // Where hair grows, as the user paints it (a "Scalp" vertex group) instead of the transferred scalp: #F, non-zero
-  // = scalp; at least one face.
-  //
-  // Python UserHead.set_scalp_faces: Where hair grows, as painted (F,), instead of the transferred scalp.
+  // 1 on the faces hair grows from (the scalp).
+  // Python: uint8 (F,).
+  const std::vector<uint8_t>& scalp_faces() const { return scalp_; }
+  // Where hair grows, as the user paints it (a "Scalp" vertex group) instead of the transferred scalp: one value per
+  // face, non-zero = scalp; at least one face.
+  // Python: (F,).
   void set_scalp_faces(const std::vector<uint8_t>& scalp);
   size_t num_scalp_faces() const;
-  // Python UserHead.scalp_area: in the mesh's units squared
-  double scalp_area() const;  // user units squared
+  // Scalp area in the mesh's (user) units squared.
+  double scalp_area() const;
   // dict: units, up, body, scale, rotation (9), translation (3), residual_median, residual_p95, text
   const HeadRegistration& registration() const { return reg_; }
   const MeshBVH& bvh() const;       // of the user's mesh, user frame
   const SdfGrid& sdf_grid() const;  // of the user's mesh, built on first use (thread-safe)
 
   // Roots over the user's scalp, uniform by area, deterministic in seed; normals interpolated. User frame.
-  //
-  // Python UserHead.sample_roots: UserRootSample(positions (N, 3), normals (N, 3)) on the user's scalp (a named
-  // tuple).
+  // Python: UserRootSample(positions (N, 3), normals (N, 3)), a named tuple.
   RootSet sample_roots(size_t count, uint64_t seed = 0) const;
-  // The template-frame points of roots on the user's mesh #n*3: the same face and barycentrics on the template.
-  //
-  // Python UserHead.template_roots: Where roots on the user's mesh sit on our head (template frame, metres).
+  // Where roots on the user's mesh sit on our head (template frame, metres): the same face and barycentrics on the
+  // template.
+  // C++: roots and the result are #n*3 floats.
+  // Python: (N, 3).
   std::vector<float> template_roots(const float* roots, size_t n) const;
-  // Template strands, #strands*points*3 grown at template_roots(roots), in place to the user's frame: every point
-  // through to_user_frame, each strand shifted so its root is exactly roots[i], then pushed out of the user's head
-  // (follow the leader: a point inside is moved out along the distance gradient, the next segment keeps its length).
-  //
-  // Python UserHead.carry_strands: In place: template strands (N, P, 3) grown at template_roots(roots) to the user's
-  // frame, their roots exactly at roots, pushed out of the user's head.
+  // In place: template strands grown at template_roots(roots), to the user's frame: every point through
+  // to_user_frame, each strand shifted so its root is exactly roots[i], then pushed out of the user's head (follow
+  // the leader: a point inside is moved out along the distance gradient, the next segment keeps its length).
+  // C++: pts is #strands*points*3 floats.
+  // Python: strands (N, P, 3) float32.
   void carry_strands(float* pts, size_t strands, size_t points, const float* roots) const;
-  // The other way, for grooms made on the user's head: strands #strands*points*3 (user frame) in place to the
-  // template frame, through the similarity's inverse and the field's (fixed-point iterations), each root exactly at
+  // The other way, for grooms made on the user's head: strands (user frame) in place to the template frame (our
+  // head's), through the similarity's inverse and the field's (fixed-point iterations), each root exactly at
   // template_roots() of its root.
-  //
-  // Python UserHead.pull_strands: In place: strands (N, P, 3) grown on the user's head to our head's frame (roots at
-  // template_roots).
+  // C++: pts is #strands*points*3 floats.
+  // Python: strands (N, P, 3) float32.
   void pull_strands(float* pts, size_t strands, size_t points) const;
 
  private:

@@ -18,11 +18,13 @@ namespace perm {
 // alive); ``points`` is writable, ``offsets`` read-only (the native code trusts them). Units and frame are the
 // producer's (ours: metres, +Z up, face -Y).
 struct Strands {
-  // Python Strands.points: float32 (P, 3) view of the positions (no copy).
-  std::vector<float> points;        // #P*3 positions
-  // Python Strands.offsets: int32 (C+1,) read-only view of the strand offsets (no copy): make new Strands to change
-  // the topology.
-  std::vector<int32_t> offsets{0};  // #C+1, offsets[0] == 0, non-decreasing, back() == #P
+  // Positions.
+  // C++: #P*3 floats.
+  // Python: a float32 (P, 3) view (no copy).
+  std::vector<float> points;
+  // Strand offsets: #C+1, offsets[0] == 0, non-decreasing, back() == #P.
+  // Python: an int32 (C+1,) read-only view (no copy): make new Strands to change the topology.
+  std::vector<int32_t> offsets{0};
 
   size_t num_strands() const { return offsets.empty() ? 0 : offsets.size() - 1; }
   size_t num_points() const { return points.size() / 3; }
@@ -30,10 +32,8 @@ struct Strands {
   const float* strand(size_t i) const { return points.data() + 3 * size_t(offsets[i]); }
   float* strand(size_t i) { return points.data() + 3 * size_t(offsets[i]); }
 
-  // Every strand has exactly n points (the common case after resampling); n = 0 if there are no strands
-  // or the counts differ.
-  //
-  // Python Strands.uniform_size: Points per strand if all strands have the same count, else 0.
+  // Points per strand when every strand has exactly that many (the common case after resampling); 0 if there are
+  // no strands or the counts differ.
   size_t uniform_size() const;
 
   // Append one strand of n points (xyz interleaved).

@@ -27,24 +27,22 @@ namespace perm::fit {
 struct Camera {
   int width = 0, height = 0;              // pixels
   float fx = 0, fy = 0, cx = 0, cy = 0;   // pixels
-  // Python Camera.R: (3, 3) world-to-camera rotation
-  float R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};  // world-to-camera rotation, row-major
-  // Python Camera.t: (3,) world-to-camera translation, m
-  float t[3] = {0, 0, 0};                 // world-to-camera translation, metres
+  // World-to-camera rotation.
+  // C++: row-major 3x3.
+  // Python: (3, 3).
+  float R[9] = {1, 0, 0, 0, 1, 0, 0, 0, 1};
+  // World-to-camera translation, metres.
+  // Python: (3,).
+  float t[3] = {0, 0, 0};
   float near = 1e-3f;                     // metres: points with depth below this are not projected
 
-  // Camera at `eye` looking at `target` (metres, our frame) with `up` roughly up in the image;
-  // fov_deg = full field of view across the larger image side. Throws std::invalid_argument for
-  // eye == target, up parallel to the view direction, fov outside (0, 179) or a size outside [1, 16384].
-  //
-  // Python Camera.look_at: Camera at eye (m) looking at target; fov across the larger image side.
+  // Camera at `eye` looking at `target` (metres, our frame) with `up` roughly up in the image; fov_deg = full field
+  // of view across the larger image side. Throws std::invalid_argument (ValueError in Python) for eye == target, up
+  // parallel to the view direction, fov outside (0, 179) or a size outside [1, 16384].
   static Camera look_at(const float eye[3], const float target[3], const float up[3], float fov_deg, int width,
                         int height);
-  // Blender camera object: location (m), rotation_euler XYZ (radians), lens and sensor width (mm, sensor
-  // fit AUTO), render resolution. Same conventions as Blender's own renders of that camera.
-  //
-  // Python Camera.from_blender: Blender camera object: location (m), XYZ Euler (rad), lens / sensor width (mm, sensor
-  // fit AUTO).
+  // Blender camera object: location (m), rotation_euler XYZ (radians), lens and sensor width (mm, sensor fit AUTO),
+  // render resolution. Same conventions as Blender's own renders of that camera.
   static Camera from_blender(const float location[3], const float rotation_euler[3], float lens_mm, float sensor_mm,
                              int width, int height);
 
@@ -52,11 +50,10 @@ struct Camera {
   void centre(float out[3]) const;
   // Unit viewing direction in the world (the camera's -Z axis).
   void forward(float out[3]) const;
-  // Project one world point: returns false (outputs untouched) if its depth is below `near`.
-  // uv: pixel coordinates; depth (optional): metres; J (optional, 2x3 row-major): d(u, v) / dX.
-  //
-  // Python Camera.project: points (N, 3) m -> (uv (N, 2) px, depth (N,) m, valid (N,) bool[, J (N, 2, 3) d(u,v)/dX]);
-  // NaN where not valid.
+  // Projects world points (m): uv pixel coordinates, depth (metres) and J = d(u, v) / dX (2x3); a point whose depth
+  // is below `near` is not valid.
+  // C++: one point; returns false (outputs untouched) when not valid; depth and J (row-major) are optional.
+  // Python: points (N, 3) -> (uv (N, 2), depth (N,), valid (N,) bool[, J (N, 2, 3)]); NaN where not valid.
   bool project(const float X[3], float uv[2], float* depth = nullptr, float J[6] = nullptr) const;
 
   // Throws std::invalid_argument naming `what` and the field if sizes, focal lengths, centre or rotation

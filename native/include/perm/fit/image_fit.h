@@ -81,13 +81,12 @@ struct PointFitResult {
   bool cancelled = false;
 };
 
-// Adam on the points (roots fixed if asked). progress (optional) is called after every iteration and may
-// return false to stop; cancel (optional) is polled every iteration. Returns the best iterate so far in
-// either case.
-//
-// Python fit.fit_points: Optimise strand points (roots fixed) against a hair mask (H, W) [and an image's orientation
-// map; head: a perm.Head that occludes hair behind it and adds the penetration term; length_weight: inextensibility].
-// progress(iteration, iterations, terms) may return False to stop. Returns (strands, best terms, history, cancelled).
+// Adam on the strand points (roots fixed if asked) against a hair mask (H, W) [and an image's orientation map;
+// the head's SDF occludes hair behind it and adds the penetration term; length_weight: inextensibility].
+// progress (optional) is called after every iteration and may return false to stop; cancel (optional) is polled
+// every iteration. Returns the best iterate so far in either case.
+// Python: head is a perm.Head; progress(iteration, iterations, terms); returns (strands, best terms, history,
+// cancelled).
 PointFitResult fit_points(const Strands& init, const Camera& camera, const ImageTarget& target,
                           const SdfGrid* sdf, const PointFitOptions& options,
                           const std::function<bool(const FitProgress&)>& progress = {},

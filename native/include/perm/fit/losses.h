@@ -10,25 +10,25 @@
 
 namespace perm::fit {
 
-// Soft IoU: 1 - sum(alpha m) / (sum(alpha) + sum(m) - sum(alpha m) + eps). alpha, target #H*W in [0, 1].
-//
-// Python fit.mask_iou_loss: Soft IoU loss and its gradient (same shape as alpha).
+// Soft IoU loss: 1 - sum(alpha m) / (sum(alpha) + sum(m) - sum(alpha m) + eps), alpha, target (H, W) in [0, 1],
+// and its gradient (the shape of alpha).
+// C++: alpha, target #H*W; grad (optional) receives the gradient.
+// Python: returns (loss, gradient).
 float mask_iou_loss(const std::vector<float>& alpha, const std::vector<float>& target, std::vector<float>* grad,
                     float eps = 1e-6f);
 
-// Mean binary cross-entropy over pixels, alpha clamped to [1e-6, 1 - 1e-6] (zero gradient where clamped).
-//
-// Python fit.mask_bce_loss: Mean binary cross-entropy and its gradient.
+// Mean binary cross-entropy over pixels and its gradient, alpha clamped to [1e-6, 1 - 1e-6] (zero gradient where
+// clamped).
+// Python: returns (loss, gradient).
 float mask_bce_loss(const std::vector<float>& alpha, const std::vector<float>& target, std::vector<float>* grad);
 
 // Confidence-weighted orientation loss inside the target mask:
 //   L = sum_p w_p (1 - o_p . (cos 2phi_p, sin 2phi_p)) / (sum_p w_p + eps),   w_p = confidence_p * mask_p,
-// o = the rendered orientation (#H*W*2, RasterOutput::orientation, |o| <= 1), phi = the target orientation
-// (#H*W radians, perm/fit/orientation.h). With |o| = 1 this is 1 - cos 2(phi_rendered - phi); mixed or
-// missing rendered directions (|o| < 1) cost more. grad (optional) is d L / d o (#H*W*2).
-//
-// Python fit.orientation_loss: Confidence-weighted 1 - o . (cos 2phi, sin 2phi) inside the mask, and d loss / d
-// orientation (H, W, 2).
+// o = the rendered orientation ((H, W, 2), RasterOutput::orientation, |o| <= 1), phi = the target orientation
+// ((H, W) radians, perm/fit/orientation.h). With |o| = 1 this is 1 - cos 2(phi_rendered - phi); mixed or
+// missing rendered directions (|o| < 1) cost more. Also d L / d o (H, W, 2).
+// C++: the arrays are flat (#H*W, #H*W*2); grad (optional) receives d L / d o.
+// Python: returns (loss, d loss / d orientation).
 float orientation_loss(const std::vector<float>& orientation, const std::vector<float>& target_phi,
                        const std::vector<float>& confidence, const std::vector<float>& mask, std::vector<float>* grad,
                        float eps = 1e-6f);

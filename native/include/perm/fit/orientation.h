@@ -35,20 +35,20 @@ struct OrientationMap {
   std::vector<float> confidence;  // #H*W in [0, 1]
 };
 
-// grey: #H*W intensities (any scale; a PNG as [0, 1]). Throws std::invalid_argument for bad sizes/options.
-//
-// Python fit.orientation_map: Gabor orientation map of an image ((H, W) float, or uint8 (H, W[, C]) scaled to [0, 1]).
-// Returns (phi (H, W) radians in [0, pi), pixel coordinates with v down; confidence (H, W) in [0, 1]).
+// Gabor orientation map of a grey image (any scale; a PNG as [0, 1]): phi (H, W) radians in [0, pi), pixel
+// coordinates with v down, and confidence (H, W) in [0, 1]. Throws std::invalid_argument (ValueError in Python)
+// for bad sizes/options.
+// C++: grey is #H*W intensities.
+// Python: an image (H, W) float, or uint8 (H, W[, C]) scaled to [0, 1]; returns (phi, confidence).
 OrientationMap orientation_map(const std::vector<float>& grey, int width, int height,
                                const OrientationOptions& options = {});
 
 // Luminance (Rec. 709) of an 8-bit image in [0, 1], #H*W; alpha is ignored.
 std::vector<float> grey_of(const Image& image);
 
-// Colour view: hue = 2 phi (so opposite directions share a colour), value = confidence (x mask if given,
-// #H*W in [0, 1]); RGB.
-//
-// Python fit.orientation_image: Colour view (H, W, 3) uint8: hue = 2 phi, value = confidence.
+// Colour view (H, W, 3) RGB: hue = 2 phi (so opposite directions share a colour), value = confidence (x mask if
+// given, (H, W) in [0, 1]).
+// Python: uint8.
 Image orientation_image(const OrientationMap& map, const std::vector<float>* mask = nullptr);
 // Same colouring for rendered (cos 2phi, sin 2phi) vectors (#H*W*2), value = |vector| x alpha.
 Image orientation_image(const std::vector<float>& vectors, const std::vector<float>& alpha, int width, int height);

@@ -33,10 +33,8 @@ struct RasterOptions {
   const std::vector<float>* occluder = nullptr;
 };
 
-// Depth (metres along the camera's -Z) of the first hit of the ray through every pixel centre against
-// the mesh's BVH, #H*W, INFINITY where the ray misses. OpenMP.
-//
-// Python fit.occluder_depth: Depth (H, W) m of the head seen through every pixel centre (inf = miss).
+// Depth (metres along the camera's -Z) of the head seen through every pixel centre (the first hit of the ray
+// against the mesh's BVH), (H, W), INFINITY where the ray misses. OpenMP.
 std::vector<float> occluder_depth(const MeshBVH& bvh, const Camera& camera);
 
 struct RasterOutput {
@@ -55,18 +53,16 @@ struct RasterGrad {
   std::vector<float> depth;        // #H*W
 };
 
-// Forward. strands: world points (metres, our frame). Throws std::invalid_argument for invalid strands,
-// camera or options.
-//
-// Python fit.rasterize: Soft strand rasteriser (perm/fit/raster.h). Returns a dict: alpha (H, W), orientation (H, W,
-// 2) = weighted (cos 2phi, sin 2phi), depth (H, W) m, depth_front (H, W) m, weight (H, W).
+// Soft strand rasteriser, forward: alpha (H, W), orientation (H, W, 2) = weighted (cos 2phi, sin 2phi), depth
+// (H, W) m, depth_front (H, W) m, weight (H, W). strands: world points (metres, our frame). Throws
+// std::invalid_argument (ValueError in Python) for invalid strands, camera or options.
+// Python: returns a dict of those arrays.
 RasterOutput rasterize(const Strands& strands, const Camera& camera, const RasterOptions& options = {});
 
-// Backward: d loss / d strand points (#P*3, written to grad_points, resized) from the output gradients,
-// given the forward output of the same strands, camera and options.
-//
-// Python fit.rasterize_backward: d loss / d points (P, 3) from d loss / d alpha (H, W), orientation (H, W, 2), depth
-// (H, W) (None = 0).
+// Backward: d loss / d strand points (P, 3) from the output gradients d loss / d alpha (H, W), orientation (H, W,
+// 2), depth (H, W), given the forward output of the same strands, camera and options.
+// C++: written to grad_points (#P*3, resized).
+// Python: a gradient given as None is 0.
 void rasterize_backward(const Strands& strands, const Camera& camera, const RasterOptions& options,
                         const RasterOutput& forward, const RasterGrad& grad, std::vector<float>& grad_points);
 
