@@ -13,12 +13,10 @@
 
 namespace perm {
 
-// Write `size` bytes at `data` to `path` atomically (see above). Throws std::runtime_error naming `path` and
-// the cause; the target is untouched then.
-//
-// Python perm.write_file_atomic: Write bytes to path so that the old file survives any failure: a new file under an
-// unpredictable name (O_EXCL) in path's folder, fsync, rename over path; a symlink at path is replaced, not followed;
-// the mode of the file replaced is kept. RuntimeError names path and the cause (disk full, file size limit, ...).
+// Writes `size` bytes at `data` to `path` so that the old file survives any failure (see above): a new file under
+// an unpredictable name (O_EXCL) in path's folder, fsync, rename over path; a symlink at path is replaced, not
+// followed; the mode of the file replaced is kept. Throws std::runtime_error (RuntimeError in Python) naming `path`
+// and the cause (disk full, file size limit, ...); the target is untouched then.
 void write_file_atomic(const std::string& path, const void* data, size_t size);
 inline void write_file_atomic(const std::string& path, const std::string& content) {
   write_file_atomic(path, content.data(), content.size());

@@ -35,11 +35,9 @@ struct TexelRoots {
 };
 TexelRoots texel_roots(const Head& head, int resolution);
 
-// Geometry texture files (safetensors): `texture` F32 [C, H, W], `mask` U8 [1, H, W], and
-// __metadata__ {"format": "perm-texture", "version": "1", ...extra}. Reading validates names, dtypes,
-// shapes and mask values (0/1) and names the file in every error. Writing is atomic.
-//
-// Python perm.write_texture: Write a geometry texture file (safetensors).
+// Geometry texture files (safetensors): `texture` F32 [C, H, W], `mask` U8 [1, H, W], and __metadata__
+// {"format": "perm-texture", "version": "1", ...extra}. Reading validates names, dtypes, shapes and mask values
+// (0/1) and names the file in every error. Writing (this function) is atomic.
 void write_texture(const std::string& path, const GeometryTexture& texture,
                    const std::map<std::string, std::string>& metadata = {});
 // Read a geometry texture file: (coeffs (C, H, W), mask (H, W), metadata dict).

@@ -52,12 +52,12 @@ struct TextureFit {
 // Called after each Adam step with (step 1..iterations, L_geo); return false to stop early (cancel).
 using FitCallback = std::function<bool(int step, const GeoLoss& loss)>;
 
-// strands: #N strands of exactly 100 points (resample first), N >= 1, finite, in the codec's frame.
-// Throws std::invalid_argument naming the problem (empty, wrong point count, bad options, empty codec).
-//
-// Python perm.fit_texture: Fit a geometry texture to strands of 100 points (our frame, metres): nearest root per texel
-// within mask_radius (normalised uv), then Adam on L_geo. Returns a dict: coeffs (K, R, R), mask (R, R), roots_uvw (N,
-// 3), root_texels (N,), refined_texels, position_error_initial/final (m), loss_initial/final.
+// Fits a geometry texture to strands: nearest root per texel within mask_radius (normalised uv), then Adam on
+// L_geo. strands: N >= 1 strands of exactly 100 points (resample first), finite, in the codec's frame (ours,
+// metres). Throws std::invalid_argument (ValueError in Python) naming the problem (empty, wrong point count, bad
+// options, empty codec).
+// Python: returns a dict: coeffs (K, R, R), mask (R, R), roots_uvw (N, 3), root_texels (N,), refined_texels,
+// position_error_initial/final (m), loss_initial/final.
 TextureFit fit_texture(const Strands& strands, const Head& head, const StrandCodec& codec,
                        const TextureFitOptions& options = {}, const FitCallback& callback = nullptr);
 

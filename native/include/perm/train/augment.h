@@ -26,11 +26,9 @@ Strands mirror_strands(const Strands& strands);
 // In place on #N*3 points or directions.
 void mirror_points(float* xyz, size_t n);
 
-// texture: K x R x R with K <= codec.num_coeffs() (coefficients 0..K-1); bald output texels get the code
-// of the all-zero strand (codec.encode_offset()). bounds: the scalp bounds the texture was made with.
-//
-// Python train.mirror_texture: Mirror a texture (K, R, R) + mask (R, R) through x = 0: u -> 1 - u, codes of the
-// mirrored strands.
+// Mirrors a texture (K, R, R) + mask (R, R) through x = 0 (u -> 1 - u), with the codes of the mirrored strands: K
+// <= codec.num_coeffs() (coefficients 0..K-1); bald output texels get the code of the all-zero strand
+// (codec.encode_offset()). bounds: the scalp bounds the texture was made with.
 GeometryTexture mirror_texture(const GeometryTexture& texture, const StrandCodec& codec, const ScalpBounds& bounds);
 
 }  // namespace perm::train

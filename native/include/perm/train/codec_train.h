@@ -25,10 +25,8 @@ struct CodecTrainOptions {
   int coeffs = kMaxCoeffs;
 };
 
-// Deterministic: same options, same codec bits (whatever the thread count). callback(done, total, name).
-//
-// Python train.train_codec: Fit the freq-PCA codec on the strands of training styles first_index.. (closed form,
-// deterministic).
+// Fits the freq-PCA codec on the strands of training styles first_index.. (closed form). Deterministic: same
+// options, same codec bits (whatever the thread count). callback(done, total, name).
 StrandCodec train_codec(const Head& head, const CodecTrainOptions& options = {}, const ItemCallback& callback = nullptr);
 
 struct CodecEval {
@@ -38,10 +36,9 @@ struct CodecEval {
   size_t styles = 0, strands = 0;       // held-out styles and strands evaluated
 };
 
-// Held-out styles held_out_seed(0 .. styles-1), strands_per_style roots each (bald roots dropped).
-//
-// Python train.eval_codec: Codec error on held-out styles: dict of coeffs, position_error (m), curvature_error (1/m),
-// styles, strands.
+// Codec error on held-out styles held_out_seed(0 .. styles-1), strands_per_style roots each (bald roots dropped):
+// per coeffs, position_error (m) and curvature_error (1/m), with the styles and strands counted.
+// Python: returns a dict of coeffs, position_error, curvature_error, styles, strands.
 CodecEval eval_codec(const StrandCodec& codec, const Head& head, const std::vector<int>& coeffs = {10, 64},
                      size_t styles = 32, size_t strands_per_style = 2000, const ItemCallback& callback = nullptr);
 

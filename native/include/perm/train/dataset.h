@@ -26,10 +26,11 @@ namespace perm::train {
 // ---- seeds: training and held-out styles never meet ----------------------------------------------------
 // Training style i has seed i (i < kHeldOutSeedBase); held-out style i has seed kHeldOutSeedBase + i.
 constexpr uint64_t kHeldOutSeedBase = 1000000000ull;
-// Python train.training_seed: Seed of training style `index` (< HELD_OUT_SEED_BASE).
-uint64_t training_seed(uint64_t index);  // throws std::out_of_range for index >= kHeldOutSeedBase
-// Python train.held_out_seed: Seed of held-out style `index` (never trained on).
-uint64_t held_out_seed(uint64_t index);  // throws std::out_of_range past 2^63
+// Seed of training style `index`; throws std::out_of_range (IndexError in Python) for index >= kHeldOutSeedBase
+// (HELD_OUT_SEED_BASE in Python).
+uint64_t training_seed(uint64_t index);
+// Seed of held-out style `index` (never trained on); throws std::out_of_range past 2^63.
+uint64_t held_out_seed(uint64_t index);
 bool is_held_out_seed(uint64_t seed);
 
 // ---- disentanglement pairs ---------------------------------------------------------------------------
@@ -66,24 +67,19 @@ class GroomTextureSource {
 // Progress of a long loop: (done, total, name of the item just finished).
 using ItemCallback = std::function<void(size_t done, size_t total, const std::string& item)>;
 
-// Writes dir/texture_<seed>.safetensors for source indices [first, first + count) and returns how many
-// were made; files already there with the right seed, resolution and codec are kept (resumable: an
-// interrupted run continues where it stopped; writes are atomic, so no half file survives).
-//
-// Python train.build_texture_pool: Write dir/texture_<seed>.safetensors for styles first..first+count-1 (existing ones
-// kept). Returns how many were made.
+// Writes dir/texture_<seed>.safetensors for source indices [first, first + count) and returns how many were made;
+// files already there with the right seed, resolution and codec are kept (resumable: an interrupted run continues
+// where it stopped; writes are atomic, so no half file survives).
 size_t build_texture_pool(const std::string& dir, const GroomTextureSource& source, uint64_t first, uint64_t count,
                           const ItemCallback& callback = nullptr);
 // The texture files of a pool or cache (sorted); throws std::invalid_argument if dir is missing or holds none.
 std::vector<std::string> list_texture_files(const std::string& dir);
 
-// The textures of a pool or cache for a trainer: every file's header is checked up front (channels,
-// resolution, and the codec id where the file records one), textures are read on demand, optionally
-// mirrored (augmentation). Indices are those of list_texture_files(dir).
-//
-// Python train.TextureDataset: The textures of a pool or cache folder for a trainer. Every file's header is checked
-// when it is made (resolution, channels, the codec it was made with); get(i, mirror) reads one texture as (coeffs (K,
-// R, R), mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives deterministic indices.
+// The textures of a pool or cache folder for a trainer: every file's header is checked up front (channels,
+// resolution, and the codec id where the file records one), textures are read on demand, optionally mirrored
+// through x = 0 (augmentation). Indices are those of list_texture_files(dir).
+// Python: get(i, mirror) reads one texture as (coeffs (K, R, R), mask (R, R)); batch(seed, step, n) gives
+// deterministic indices.
 class TextureDataset {
  public:
   // channels/resolution: what the trainer needs (the codec must have >= channels coefficients).
@@ -102,23 +98,19 @@ class TextureDataset {
 };
 
 // ---- textures from hair files ------------------------------------------------------------------------
-// Hair files (.data .hair .ply) directly in dir, sorted. Throws std::invalid_argument if dir is missing,
-// not a directory or holds no hair file (naming the extensions looked for).
-//
-// Python train.list_hair_files: Hair files (.data .hair .ply) in dir, sorted; ValueError if there are none.
+
+// Hair files (.data .hair .ply) directly in dir, sorted. Throws std::invalid_argument (ValueError in Python) if
+// dir is missing, not a directory or holds no hair file (naming the extensions looked for).
 std::vector<std::string> list_hair_files(const std::string& dir);
 
-// A hair file as training strands: read, converted from `frame` to ours, sanitized (drops strands with
-// < 2 points, non-finite points or zero length), resampled to 100 points. Throws naming the file if
-// nothing usable remains.
-//
-// Python train.load_training_strands: A hair file converted to our frame, sanitized and resampled to 100 points.
+// A hair file as training strands: read, converted from `frame` to ours, sanitized (drops strands with < 2
+// points, non-finite points or zero length), resampled to 100 points. Throws naming the file if nothing usable
+// remains.
 Strands load_training_strands(const std::string& path, Frame frame = Frame::Blender, SanitizeReport* report = nullptr);
 
-// The codec can make training textures on our head: in the Blender frame, metres, with at least
-// `min_coeffs` coefficients. Throws std::invalid_argument naming `what` and the mismatch.
-//
-// Python train.check_training_codec: ValueError unless the codec is in our frame (metres) with >= min_coeffs.
+// Checks that the codec can make training textures on our head: in the Blender frame (ours), metres, with at
+// least `min_coeffs` coefficients. Throws std::invalid_argument (ValueError in Python) naming `what` and the
+// mismatch.
 void check_training_codec(const StrandCodec& codec, int min_coeffs, const std::string& what = "codec");
 
 struct HairFolderOptions {
@@ -127,13 +119,10 @@ struct HairFolderOptions {
   TextureFitOptions fit;
 };
 
-// Fits a texture to every hair file of `dir` into cache_dir/<stem>.safetensors (metadata: source file,
-// size, codec id, position errors before/after). First every file is read and checked (so a bad file fails
-// before any fitting), then fitting runs; cached files whose source size, codec id and resolution match are
-// kept. Returns the number of textures fitted now.
-//
-// Python train.fit_hair_folder: Fit and cache the texture of every hair file in dir (all files are checked first).
-// Returns how many were fitted.
+// Fits a texture to every hair file of `dir` into cache_dir/<stem>.safetensors (metadata: source file, size, codec
+// id, position errors before/after). First every file is read and checked (so a bad file fails before any
+// fitting), then fitting runs; cached files whose source size, codec id and resolution match are kept. Returns the
+// number of textures fitted now.
 size_t fit_hair_folder(const std::string& dir, const std::string& cache_dir, const Head& head, const StrandCodec& codec,
                        const HairFolderOptions& options = {}, const ItemCallback& callback = nullptr);
 

@@ -41,14 +41,12 @@ struct Checkpoint {
   std::map<std::string, Tensor> tensors;
   std::string state_json = "{}";
 };
-// Atomic: written beside `path` and renamed, so a crash never leaves a half checkpoint in its place.
-//
-// Python train.write_checkpoint: Write a checkpoint atomically: float32 tensors by name, the step and a JSON state
-// text.
+// Writes a checkpoint (float32 tensors by name, the step and a JSON state text) atomically: written beside `path`
+// and renamed, so a crash never leaves a half checkpoint in its place.
 void write_checkpoint(const std::string& path, const Checkpoint& checkpoint);
-// Throws std::invalid_argument naming the file if it is not a Perm checkpoint.
-//
-// Python train.read_checkpoint: (step, {name: float32 array}, state_json) of a checkpoint.
+// Reads a checkpoint. Throws std::invalid_argument (ValueError in Python) naming the file if it is not a Perm
+// checkpoint.
+// Python: returns (step, {name: float32 array}, state_json).
 Checkpoint read_checkpoint(const std::string& path);
 // dir/<prefix>_<step 8 digits>.safetensors for `step`; the newest such file in dir, or "" if none.
 std::string checkpoint_path(const std::string& dir, const std::string& prefix, uint64_t step);
@@ -57,12 +55,10 @@ std::string latest_checkpoint(const std::string& dir, const std::string& prefix)
 // Deletes all but the newest `keep` checkpoints of prefix in dir.
 void prune_checkpoints(const std::string& dir, const std::string& prefix, size_t keep);
 
-// A contact sheet: one row per texture, one tile per channel (grey, min-max normalised over the hair
-// texels of that texture and channel; bald texels dark blue) plus a tile of the mask. Tiles are
-// nearest-resampled to tile x tile pixels with a 2-pixel gap. RGB image.
-//
-// Python train.texture_contact_sheet: RGB uint8 (H, W, 3) sheet: one row per (coeffs, mask) texture, one tile per
-// channel plus the mask.
+// A contact sheet: one row per (coeffs, mask) texture, one tile per channel (grey, min-max normalised over the hair
+// texels of that texture and channel; bald texels dark blue) plus a tile of the mask. Tiles are nearest-resampled
+// to tile x tile pixels with a 2-pixel gap. RGB image.
+// Python: uint8 (H, W, 3).
 Image texture_contact_sheet(const std::vector<GeometryTexture>& textures, const std::vector<int>& channels = {0, 1, 2},
                             int tile = 128);
 

@@ -375,13 +375,12 @@ struct PipelineResult {
   HeldOutError superres_held_out, vae_held_out;  // on held-out styles (also in the model's "metrics")
   double seconds = 0;
 };
-// Checks everything first (config, steps >= 1, pool >= 1, codec = 64 coefficients in our frame, out_dir
-// writable) and throws std::invalid_argument / std::runtime_error before any long work.
-//
-// Python train.train_all: Train a Perm model on groom-engine textures: codec -> F -> VAE -> G ->
-// out_dir/perm_<config>.safetensors. Resumes from out_dir/checkpoints. Returns {model_path, seconds, results:
-// [{trainer, first_step, last_step, loss_names, losses float64 (steps, columns), seconds}]}. ValueError/RuntimeError
-// on bad inputs, before any long work.
+// Trains a Perm model on groom-engine textures: codec -> F -> VAE -> G -> out_dir/perm_<config>.safetensors;
+// resumes from out_dir/checkpoints. Checks everything first (config, steps >= 1, pool >= 1, codec = 64
+// coefficients in our frame, out_dir writable) and throws std::invalid_argument / std::runtime_error
+// (ValueError / RuntimeError in Python) before any long work.
+// Python: returns {model_path, seconds, results: [{trainer, first_step, last_step, loss_names, losses float64
+// (steps, columns), seconds}]}.
 PipelineResult train_all(const PipelineOptions& options);
 
 }  // namespace perm::train
