@@ -13,10 +13,12 @@
 
 namespace perm {
 
-// Writes `size` bytes at `data` to `path` so that the old file survives any failure (see above): a new file under
-// an unpredictable name (O_EXCL) in path's folder, fsync, rename over path; a symlink at path is replaced, not
-// followed; the mode of the file replaced is kept. Throws std::runtime_error (RuntimeError in Python) naming `path`
-// and the cause (disk full, file size limit, ...); the target is untouched then.
+// Writes bytes to `path` so that the old file survives any failure (see above): a new file under an
+// unpredictable name (O_EXCL) in path's folder, fsync, rename over path; a symlink at path is replaced, not
+// followed; the mode of the file replaced is kept. The error names `path` and the cause (disk full, file size
+// limit, ...); the target is untouched then.
+// C++: `size` bytes at `data`; throws std::runtime_error.
+// Python: raises RuntimeError.
 void write_file_atomic(const std::string& path, const void* data, size_t size);
 inline void write_file_atomic(const std::string& path, const std::string& content) {
   write_file_atomic(path, content.data(), content.size());

@@ -67,9 +67,10 @@ enum class HairFormat { Data, Hair, Ply, Obj, Bin, Npy, Npz, Usda };
 HairFormat hair_format_from_path(const std::string& path);
 const char* hair_format_name(HairFormat f);  // "data", "hair", "ply", "obj", "bin", "npy", "npz", "usda"
 
-// Extras of a Cem Yuksel .hair file: defaults and optional per-point arrays (thickness and transparency #P,
-// colors #P*3 RGB in [0, 1]), empty when the file does not carry them.
-// Python: the arrays are float32, (P,) and (P, 3); assigning an array copies it; sizes are checked when writing.
+// Extras of a Cem Yuksel .hair file: defaults and optional per-point arrays (thickness, transparency, colors
+// RGB in [0, 1]), empty when the file does not carry them.
+// C++: #P, #P and #P*3 floats.
+// Python: float32 (P,), (P,) and (P, 3); assigning an array copies it; sizes are checked when writing.
 struct HairAttributes {
   uint32_t default_segments = 0;                 // segments per strand when there is no segments array
   float default_thickness = 1.0f;                // when there is no thickness array
@@ -80,13 +81,16 @@ struct HairAttributes {
   // Free text, at most 88 bytes in the file (NULs stripped on read).
   std::string info;
   bool has_segments_array = false;               // read: the file had a segments array (write ignores it)
-  // Per-point thickness, #P, or empty.
+  // Per-point thickness, or empty.
+  // C++: #P floats.
   // Python: float32 (P,).
   std::vector<float> thickness;
-  // Per-point transparency, #P, or empty.
+  // Per-point transparency, or empty.
+  // C++: #P floats.
   // Python: float32 (P,).
   std::vector<float> transparency;
-  // Per-point RGB, #P*3, or empty.
+  // Per-point RGB, or empty.
+  // C++: #P*3 floats.
   // Python: float32 (P, 3).
   std::vector<float> colors;
 };

@@ -62,8 +62,8 @@ struct TensorFile {
 // Parse a whole file image. `source` names it in errors. Throws std::invalid_argument on any defect.
 TensorFile parse_safetensors(const uint8_t* bytes, size_t size, const std::string& source = "<memory>");
 // Reads and parses a safetensors file: tensors by name and the metadata (str -> str). BF16 tensors come back as
-// their raw uint16 bits. Every defect is an error naming the file and tensor (std::runtime_error if it cannot be
-// opened).
+// their raw uint16 bits. Every defect is an error naming the file and tensor.
+// C++: std::runtime_error if it cannot be opened.
 // Python: returns (dict name -> numpy array, metadata dict); a defect raises ValueError.
 TensorFile read_safetensors(const std::string& path);
 
@@ -71,7 +71,8 @@ TensorFile read_safetensors(const std::string& path);
 std::vector<uint8_t> serialize_safetensors(const TensorFile& file);
 // Writes tensors by name (bool, u/int 8-64, float16/32/64) and an optional metadata (str -> str) as safetensors,
 // atomically: a temporary file beside `path`, then rename, so a failed write never destroys an existing file.
-// Throws std::runtime_error naming the path.
+// Errors name the path.
+// C++: throws std::runtime_error.
 // Python: the tensors are a dict name -> numpy array, the metadata a dict str -> str.
 void write_safetensors(const std::string& path, const TensorFile& file);
 

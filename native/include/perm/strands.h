@@ -22,7 +22,7 @@ struct Strands {
   // C++: #P*3 floats.
   // Python: a float32 (P, 3) view (no copy).
   std::vector<float> points;
-  // Strand offsets: #C+1, offsets[0] == 0, non-decreasing, back() == #P.
+  // Strand offsets: C+1 of them, offsets[0] == 0, non-decreasing, the last == P (the number of points).
   // Python: an int32 (C+1,) read-only view (no copy): make new Strands to change the topology.
   std::vector<int32_t> offsets{0};
 

@@ -27,9 +27,9 @@ struct SystemInfo {
 // passive waits, -1 = unknown), 'text': all of it as `perm info --system` prints it}.
 SystemInfo system_info();
 
-// Use the kernel set named (one of SystemInfo::kernel_isas; system_info()['kernel_isas'] in Python) from now on,
-// for comparisons and benchmarks; throws std::invalid_argument (ValueError in Python) naming the sets this CPU can
-// run. Not thread-safe: call it between computations. The environment variable PERM_ISA does the same at start-up.
+// Use the kernel set named (one of the system info's kernel_isas) from now on, for comparisons and benchmarks;
+// the error (std::invalid_argument, ValueError in Python) names the sets this CPU can run. Not thread-safe: call
+// it between computations. The environment variable PERM_ISA does the same at start-up.
 void set_kernel_isa(const std::string& isa);
 
 // ---- OpenMP in our processes (cpu/omp_env.cpp) ----

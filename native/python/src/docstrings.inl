@@ -7,21 +7,27 @@
 namespace perm::py::doc {
 
 // native/include/perm/fit/camera.h
-inline constexpr const char Camera__R[] = R"doc((3, 3) world-to-camera rotation)doc";
+inline constexpr const char Camera__R[] = R"doc(World-to-camera rotation.
+
+(3, 3).)doc";
 // native/include/perm/fit/camera.h
 inline constexpr const char Camera__check_in_view[] = R"doc(Raise ValueError if the box [lo, hi] is behind the camera or out of the image.)doc";
 // native/include/perm/fit/camera.h
-inline constexpr const char Camera__from_blender[] = R"doc(Blender camera object: location (m), XYZ Euler (rad), lens / sensor width (mm, sensor fit AUTO).)doc";
+inline constexpr const char Camera__from_blender[] = R"doc(Blender camera object: location (m), rotation_euler XYZ (radians), lens and sensor width (mm, sensor fit AUTO), render resolution. Same conventions as Blender's own renders of that camera.)doc";
 // native/include/perm/fit/camera.h
 inline constexpr const char Camera__from_json[] = R"doc(Camera from JSON text (the camera file format, see docs/FIT.md).)doc";
 // native/include/perm/fit/camera.h
 inline constexpr const char Camera__load[] = R"doc(Read a camera JSON file.)doc";
 // native/include/perm/fit/camera.h
-inline constexpr const char Camera__look_at[] = R"doc(Camera at eye (m) looking at target; fov across the larger image side.)doc";
+inline constexpr const char Camera__look_at[] = R"doc(Camera at `eye` looking at `target` (metres, our frame) with `up` roughly up in the image; fov_deg = full field of view across the larger image side. Throws std::invalid_argument (ValueError in Python) for eye == target, up parallel to the view direction, fov outside (0, 179) or a size outside [1, 16384].)doc";
 // native/include/perm/fit/camera.h
-inline constexpr const char Camera__project[] = R"doc(points (N, 3) m -> (uv (N, 2) px, depth (N,) m, valid (N,) bool[, J (N, 2, 3) d(u,v)/dX]); NaN where not valid.)doc";
+inline constexpr const char Camera__project[] = R"doc(Projects world points (m): uv pixel coordinates, depth (metres) and J = d(u, v) / dX (2x3); a point whose depth is below `near` is not valid.
+
+points (N, 3) -> (uv (N, 2), depth (N,), valid (N,) bool[, J (N, 2, 3)]); NaN where not valid.)doc";
 // native/include/perm/fit/camera.h
-inline constexpr const char Camera__t[] = R"doc((3,) world-to-camera translation, m)doc";
+inline constexpr const char Camera__t[] = R"doc(World-to-camera translation, metres.
+
+(3,).)doc";
 // native/include/perm/groom.h
 inline constexpr const char Environment__grow[] = R"doc(Grow a style at roots (N, 3) [normals (N, 3)]: returns (Strands with N strands of `points` points, has_hair uint8 (N,)); bald roots get 1 mm stubs.)doc";
 // native/include/perm/groom.h
@@ -31,15 +37,23 @@ inline constexpr const char Environment__stats[] = R"doc(Statistics (metres, 1/m
 // native/include/perm/groom.h
 inline constexpr const char Environment__texture[] = R"doc(Geometry texture of a style: (coeffs float32 (K, R, R), mask uint8 (R, R)); no fitting.)doc";
 // native/include/perm/io.h
-inline constexpr const char HairAttributes__colors[] = R"doc(float32 (P, 3) per-point RGB, or empty)doc";
+inline constexpr const char HairAttributes__colors[] = R"doc(Per-point RGB, or empty.
+
+float32 (P, 3).)doc";
 // native/include/perm/io.h
-inline constexpr const char HairAttributes__default_color[] = R"doc((r, g, b) floats)doc";
+inline constexpr const char HairAttributes__default_color[] = R"doc(RGB in [0, 1] when there is no colour array.
+
+(r, g, b) floats.)doc";
 // native/include/perm/io.h
-inline constexpr const char HairAttributes__info[] = R"doc(free text, at most 88 bytes in the file)doc";
+inline constexpr const char HairAttributes__info[] = R"doc(Free text, at most 88 bytes in the file (NULs stripped on read).)doc";
 // native/include/perm/io.h
-inline constexpr const char HairAttributes__thickness[] = R"doc(float32 (P,) per-point thickness, or empty)doc";
+inline constexpr const char HairAttributes__thickness[] = R"doc(Per-point thickness, or empty.
+
+float32 (P,).)doc";
 // native/include/perm/io.h
-inline constexpr const char HairAttributes__transparency[] = R"doc(float32 (P,) per-point transparency, or empty)doc";
+inline constexpr const char HairAttributes__transparency[] = R"doc(Per-point transparency, or empty.
+
+float32 (P,).)doc";
 // native/include/perm/scalp.h
 inline constexpr const char Head__cartesian_to_spherical[] = R"doc((N,3) metres -> (u, v, w) (N,3) around this head's centroid.)doc";
 // native/include/perm/scalp.h
@@ -49,23 +63,27 @@ inline constexpr const char Head__closest_point[] = R"doc((N,3) -> (closest poin
 // native/include/perm/scalp.h
 inline constexpr const char Head__faces[] = R"doc((F,3) int32, counter-clockwise from outside; rows [0, num_scalp_faces) are the scalp)doc";
 // native/include/perm/scalp.h
-inline constexpr const char Head__generate[] = R"doc(Generate the head (deterministic).)doc";
+inline constexpr const char Head__generate[] = R"doc(Generates our head mesh (perm/head.h; deterministic), marks its scalp faces and computes its centroid and scalp bounds.)doc";
 // native/include/perm/scalp.h
-inline constexpr const char Head__load[] = R"doc(Load head.obj + head.json from a directory written by `perm head` (assets/head).)doc";
+inline constexpr const char Head__load[] = R"doc(Loads dir/head.obj and dir/head.json, as written by save() (`perm head` writes assets/head). Errors name the file and the field.)doc";
 // native/include/perm/scalp.h
 inline constexpr const char Head__measure[] = R"doc(Anthropometric measurements in metres (areas m^2, volume m^3).)doc";
 // native/include/perm/scalp.h
 inline constexpr const char Head__raycast[] = R"doc(Closest hits: origins, dirs (N,3) -> (t (N,) float32 in units of |dir|, inf = miss; face (N,) int32, -1 = miss).)doc";
 // native/include/perm/scalp.h
-inline constexpr const char Head__sample_roots[] = R"doc(Roots on the scalp: RootSample(positions (N,3) metres, normals (N,3) unit, spacing: minimum spacing in metres (Poisson) or 0); a named tuple, so `pos, normals, _ = head.sample_roots(n)` works too.)doc";
+inline constexpr const char Head__sample_roots[] = R"doc(Roots over the scalp faces: count in [1, 1e6]. Uniform by area, or Poisson-disk (blue noise; its minimum spacing is returned, metres). mask (optional, 1 channel, any size): keep only roots whose rescaled uv falls on a texel > 127. Deterministic for a given seed. Normals: interpolated vertex normals (unit).
+
+RootSample(positions (N,3) metres, normals (N,3) unit, spacing: minimum spacing in metres (Poisson) or 0); a named tuple, so `pos, normals, _ = head.sample_roots(n)` works too.)doc";
 // native/include/perm/scalp.h
-inline constexpr const char Head__save[] = R"doc(Write head.obj, scalp.obj, scalp_mask.png, head.json, roots_10k.txt into an existing directory.)doc";
+inline constexpr const char Head__save[] = R"doc(Writes head.obj, scalp.obj, scalp_mask.png, head.json and roots_10k.txt (perm::write_roots) into dir (must exist).)doc";
 // native/include/perm/scalp.h
-inline constexpr const char Head__scalp_area[] = R"doc(m^2)doc";
+inline constexpr const char Head__scalp_area[] = R"doc(Scalp area, m^2.)doc";
 // native/include/perm/scalp.h
 inline constexpr const char Head__scalp_bounds[] = R"doc([u_min, u_max, v_min, v_max])doc";
 // native/include/perm/scalp.h
-inline constexpr const char Head__scalp_mask[] = R"doc((size, size) uint8 0/255; rows = v_hat, columns = u_hat.)doc";
+inline constexpr const char Head__scalp_mask[] = R"doc(size x size grey image (0/255): white where the texel's uv maps (ray cast) onto the scalp; made exactly left/right symmetric by OR-ing with its mirror (column j <-> size-1-j). size in [2, 4096].
+
+(size, size) uint8; rows = v_hat, columns = u_hat.)doc";
 // native/include/perm/scalp.h
 inline constexpr const char Head__sdf_gradient[] = R"doc(SdfSample(distances (N,) grid signed distance, gradients (N,3) its trilinear gradient).)doc";
 // native/include/perm/scalp.h
@@ -73,11 +91,15 @@ inline constexpr const char Head__signed_distance[] = R"doc((N,3) metres -> (N,)
 // native/include/perm/scalp.h
 inline constexpr const char Head__spherical_to_cartesian[] = R"doc((N,3) uvw -> exact points; (N,2) uv -> first hit of the ray from the centroid. Returns (points (N,3), hit (N,) bool); misses are NaN rows with hit False.)doc";
 // native/include/perm/scalp.h
-inline constexpr const char Head__vertex_normals[] = R"doc((V,3) unit)doc";
+inline constexpr const char Head__vertex_normals[] = R"doc(Unit vertex normals, area weighted.
+
+(V,3).)doc";
 // native/include/perm/scalp.h
 inline constexpr const char Head__vertices[] = R"doc((V,3) float32 metres)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__backward[] = R"doc(Gradients through the last generate(): grad_points float32 (K, 100, 3) = dL/d strand points of the kept strands, grad_texture optional (64, R, R) -> (dL/dtheta, dL/dbeta), both W+.)doc";
+inline constexpr const char PermModel__backward[] = R"doc(Gradients through the last generate(): grad_points = d loss / d strand points of the kept strands of the last output (the roots are constants); grad_texture (optional, may be empty) = d loss / d texture. Returns (d loss / d θ, d loss / d β), both W+. A stage that the last generate() ran without grad mode is first rerun in grad mode on its cached inputs (the same bits), so backward() is always correct; with set_grad_enabled(true) nothing is rerun. The networks' parameter gradients are not computed (nn::NoParamGrads): Parameter::grad stays as it was.
+
+grad_points float32 (K, 100, 3); grad_texture (64, R, R).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__beta_avg[] = R"doc(W+ (beta_ws, w_dim).)doc";
 // native/include/perm/model/perm.h
@@ -87,33 +109,41 @@ inline constexpr const char PermModel__beta_prior_weights[] = R"doc(None, or the
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__beta_rejection[] = R"doc(None, or the rule by which sample_beta(seed, theta) redraws beta: {'max_share', 'margin', 'min_length', 'max_tries', 'max_curvature', 'kink_min_reach'}. A draw is redrawn (same stream) while more than max_share of the hair strands of M(theta, beta) at the guide roots are shorter than min_length (m), have a point deeper than margin (m) inside the head, a segment jump or (max_curvature > 0) a mean curvature above max_curvature (1/m) on a strand whose tip is kink_min_reach (m) or more from its root; after max_tries draws the least spoilt is kept.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__codec[] = R"doc(The 64-coefficient codec (a copy).)doc";
+inline constexpr const char PermModel__codec[] = R"doc(The 64-coefficient codec (K = 64): the residual network's copy.
+
+returned as a copy.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__encode_beta[] = R"doc(beta (W+) from a residual texture (54, R, R) and mask (R, R) through the VAE encoder (mean).)doc";
+inline constexpr const char PermModel__encode_beta[] = R"doc(β (W+) from a residual texture (54 coefficients) and its mask in [0,1] through the VAE encoder (its mean μ, no sampling).
+
+residual float32 (54, R, R), mask (R, R) -> (beta_ws, w_dim).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__fit3d[] = R"doc(Fit theta, beta (W+) to target strands (perm.Strands, 100 points each, rooted on the head; our frame). progress(step, total, loss) may return False to cancel. Returns the best iterate (Fit3DResult).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__fit_image[] = R"doc(Fit theta, beta (W+) so that M(theta, beta, roots) seen by `camera` (perm.Camera) matches the hair mask (uint8 (H, W[, C]); None = the image's alpha) and the orientation map of `image` (uint8 (H, W[, C])). roots float32 (N, 3), metres, our frame. sdf: head penetration term; occlude: the head hides hair behind it. theta0/beta0: start (None = theta_avg / beta_avg). progress(step, total, terms) may return False to stop. Returns a dict: theta, beta (best iterate, W+), strands (perm.Strands), points (P, 3), offsets (C+1,), best, initial (loss terms), history, best_step, cancelled, seconds.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__generate[] = R"doc(M(theta, beta, roots) -> PermOutput. filter drops strands on bald texels (guide mask < mask_threshold) and strands shorter than min_length metres. The result's strands are its own (no copy is made, and later calls never change them); once the result and every view of its arrays are dropped, the buffer is reused by a later call. timings: ms of the stages this call ran, 'output' (handing the result over) and 'total' (the whole call, from entry to exit of the binding).)doc";
+inline constexpr const char PermModel__generate[] = R"doc(M(θ, β, roots) -> PermOutput. theta, beta: W or W+ (see above); roots in our frame. filter drops strands on bald texels (guide mask < mask_threshold) and strands shorter than min_length metres. Cached per stage (see the file comment).
+
+roots float32 (N, 3). The result's strands are its own (no copy is made, and later calls never change them); once the result and every view of its arrays are dropped, the buffer is reused by a later call. timings: ms of the stages this call ran, 'output' (handing the result over) and 'total' (the whole call, from entry to exit of the binding).)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__generate_points[] = R"doc(The narrow call for front ends: (points float32 (N, points, 3), report, timings). One strand per root in root order; strands the filter drops collapse onto their root; kept strands are arc-length resampled to `points` points, smoothed to their first `coeffs` coefficients when coeffs < 64. Without out: a new array that belongs to the caller (later calls never write into it; its buffer is reused once it is dropped). out: a writeable C-contiguous float32 array of shape (N, points, 3) or (N * points, 3) written in place and returned as given (ValueError naming what does not fit). timings: the model's stages, 'points' (smoothing, resampling), 'output' (inputs and the output buffer) and 'total'.)doc";
+inline constexpr const char PermModel__generate_points[] = R"doc(The narrow call for front ends: M(θ, β, R), one strand per root in root order (a fixed topology: strands the filter drops collapse onto their root), every kept strand arc-length resampled from 100 to `points` points (2..1000; 100: as decoded). coeffs < 64 smooths: the kept strands are decoded from their first `coeffs` coefficients. The same caches as generate(), whose last_output() it leaves behind.
+
+returns (points float32 (N, points, 3), report, timings). Without out: a new array that belongs to the caller (later calls never write into it; its buffer is reused once it is dropped). out: a writeable C-contiguous float32 array of shape (N, points, 3) or (N * points, 3) written in place and returned as given (ValueError naming what does not fit). timings: the model's stages, 'points' (smoothing, resampling), 'output' (inputs and the output buffer) and 'total'.)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__grad_enabled[] = R"doc(Whether generate() keeps what backward() needs (default False: inference keeps no activations, and backward() first reruns the cached stages). Set True around a loop of generate() + backward().)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__guide_penetration_share[] = R"doc(Share of theta's hair guides (mask >= 0.5) with a point deeper than margin (m) inside the head.)doc";
+inline constexpr const char PermModel__guide_penetration_share[] = R"doc(The share of θ's hair guides (W or W+; mask >= 0.5) with a point deeper than margin (m) inside the head (0 without hair guides): what the θ rule judges. Needs set_head(). Runs G (and leaves generate()'s cache to rerun it).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__guide_strands[] = R"doc(perm.Strands (a copy): the guide strands of the last generate / generate_points call's theta.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__hair_artefact_share[] = R"doc(Share of the hair strands of M(theta, beta) at the guide roots that are short, inside the head, flung out or (max_curvature > 0, 1/m) kinked.)doc";
+inline constexpr const char PermModel__hair_artefact_share[] = R"doc(The share of the hair strands of M(θ, β) at the rule's roots (the guide roots that hit the head) that are spoilt by `rule`'s limits: short, inside the head, flung out or (max_curvature > 0, 1/m) kinked (its max_share and max_tries are not used): what the β rule judges. Needs set_head().)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__last_beta_draws[] = R"doc(Draws the last sample_beta made (1 without a rejection rule).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__last_theta_draws[] = R"doc(Draws the last sample_theta made (1 without a rejection rule).)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__load[] = R"doc(Load a model file (ValueError naming the first defect).)doc";
+inline constexpr const char PermModel__load[] = R"doc(Loads a model file (safetensors, see save()). Validates metadata, configuration and every tensor (name, dtype, shape) before changing anything; errors name the file and the first mismatch (ValueError in Python).)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__map[] = R"doc(z float32 (n, z_dim) -> w (n, w_dim) through the mapping network (no truncation).)doc";
+inline constexpr const char PermModel__map[] = R"doc(z (n, z_dim) -> w (n, w_dim), float32, through the mapping network (no truncation).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__parameter_counts[] = R"doc(Trainable parameters of (G, F, D + E).)doc";
 // native/include/perm/model/perm.h
@@ -121,25 +151,25 @@ inline constexpr const char PermModel__random[] = R"doc(Random weights in a name
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__release_buffers[] = R"doc(Free the output buffers kept for reuse (they are kept for the next calls otherwise; at most two of each kind, 120 MB each at 100k strands x 100 points).)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__sample[] = R"doc((theta, beta) in W+. shared_draw=True reproduces the official code: one numpy RandomState(seed).randn vector used as z for theta and as w for beta.)doc";
+inline constexpr const char PermModel__sample[] = R"doc((θ, β), both W+. shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as z for θ and as w for β (the priors are bypassed).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__sample_beta[] = R"doc(beta in W+ by seed: w ~ N(0, I), or the model's beta prior when it has one. With theta and a beta rejection rule (beta_rejection()), redrawn while it spoils theta's haircut.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__sample_theta[] = R"doc(theta in W+ by seed: z ~ N(0, I) through the mapping, truncated; or from the model's theta prior when it has one.)doc";
+inline constexpr const char PermModel__sample_theta[] = R"doc(θ in W+ by seed: z ~ N(0, I) (our Rng, stream "theta") through the mapping, truncation psi on ws [0, cutoff); or the model's θ prior's point for the same z when it has one. Redrawn from the same stream under the θ rejection rule (needs set_head()).)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__save[] = R"doc(Write the model file atomically; metadata (str -> str) is merged into __metadata__.)doc";
+inline constexpr const char PermModel__save[] = R"doc(Writes the model file atomically: tensors "guide.*", "superres.*" (incl. I64 "superres.knn_index"), "residual.*" (decoder, encoder, mean, std), each network's codec "<net>.strand_codec.{mean_shape,blend_shapes}" and the priors' and rules' (perm/model/latent_priors.h); __metadata__ {"format": "perm-model", "version": "1", "config", "frame": "blender", "units": "m", "licence", "source", "metrics"}, into which `metadata` (str -> str) is merged (it overrides). weights = F16 stores the networks' parameters as half floats (half the file; buffers, codecs and the KNN index stay exact); load() widens them back to F32.)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_beta_prior[] = R"doc(Set the beta prior: mean (w_dim,) + axes (k, w_dim), or a mixture: means (K, w_dim), axes (K, k, w_dim), weights (K,). mean=None removes it (beta ~ N(0, I)). Validated; a refused prior changes nothing.)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_beta_rejection[] = R"doc(Reject beta draws that spoil the haircut (see beta_rejection()); max_share=None removes the rule. Validated (ValueError); a refused rule changes nothing.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__set_head[] = R"doc(Ray cast the guide roots on another head.)doc";
+inline constexpr const char PermModel__set_head[] = R"doc(Guide roots: ray casts the guide texels on `head` (the model's or another) from the model's centroid (§5.5). Required before generate(); a ray that misses the head leaves its guide strand at the centroid (reported by guide_misses()).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_theta_prior[] = R"doc(Set the theta prior (see theta_prior()); mean=None removes it (theta through the mapping, as published). Validated; a refused prior changes nothing.)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_theta_rejection[] = R"doc(Reject theta draws whose guides enter the head (see theta_rejection()); max_share=None removes the rule. Validated (ValueError); a refused rule changes nothing.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__theta_avg[] = R"doc(W+ (theta_ws, w_dim).)doc";
+inline constexpr const char PermModel__theta_avg[] = R"doc(θ_avg: W+ (theta_ws, w_dim), w_avg repeated; β_avg = the encoder's w_avg repeated (beta_ws, w_dim).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__theta_prior[] = R"doc(None, or (mean, axes): the Gaussian sample_theta draws from instead of the mapping, theta = mean + truncation * z[:k] @ axes; mean (w_dim,) with axes (k, w_dim) in W, or (theta_ws, w_dim) with (k, theta_ws, w_dim) in W+; in Z (theta_prior_space() 'z'): mean (z_dim,), axes (k, z_dim) and theta = mapping(mean + z[:k] @ axes) truncated as published (rows: principal axes scaled by their standard deviation, largest first).)doc";
 // native/include/perm/model/perm.h
@@ -149,51 +179,79 @@ inline constexpr const char PermModel__theta_prior_space[] = R"doc(None, or wher
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__theta_rejection[] = R"doc(None, or the rule by which sample_theta redraws theta: {'max_share', 'margin', 'max_tries', 'centre_tries', 'shrink'}. A draw is redrawn (same stream) while more than max_share of its hair guides have a point deeper than margin (m) inside the head; after max_tries draws the least penetrating is kept. With a kernel theta prior, centre_tries draws stay around one centre (bandwidth x shrink per redraw) before a new centre is picked.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermOutput__branches_concurrent[] = R"doc(True when G -> F and D ran side by side (one thread each): their timings overlap in time.)doc";
+inline constexpr const char PermOutput__branches_concurrent[] = R"doc(True when this call ran θ's networks (G -> F) and β's (D) side by side, one thread each (2–3 OpenMP threads and both latents changed); "guide" + "superres" then overlap "residual" in time. The floats are the same either way.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermOutput__guide_strands[] = R"doc(perm.Strands: one strand per guide texel.)doc";
+inline constexpr const char PermOutput__guide_strands[] = R"doc(One strand per guide texel: guide_resolution² strands at the guide roots (K = 10 decode).
+
+a perm.Strands.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermOutput__guide_texture[] = R"doc(float32 (10, g, g): the guide coefficient texture.)doc";
+inline constexpr const char PermOutput__guide_texture[] = R"doc(The guide coefficient texture.
+
+float32 (10, g, g).)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermOutput__kept[] = R"doc(int32 (K,): index into the roots of every strand in `strands`.)doc";
+inline constexpr const char PermOutput__kept[] = R"doc(Index into the roots of every strand in `strands`.
+
+int32 (K,).)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermOutput__mask[] = R"doc(float32 (1, g, g): the guide (baldness) mask in (-0.001, 1.001).)doc";
+inline constexpr const char PermOutput__mask[] = R"doc(The guide (baldness) mask, in (-0.001, 1.001).
+
+float32 (1, g, g).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermOutput__report[] = R"doc(dict: roots, kept, bald, short (strand counts of the artefact filter).)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermOutput__strands[] = R"doc(perm.Strands: kept strands, 100 points each.)doc";
+inline constexpr const char PermOutput__strands[] = R"doc(The kept strands, 100 points each, our frame.
+
+a perm.Strands.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermOutput__texture[] = R"doc(float32 (64, R, R): the full coefficient texture.)doc";
+inline constexpr const char PermOutput__texture[] = R"doc(The full coefficient texture.
+
+float32 (64, R, R).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermOutput__timings[] = R"doc(dict stage -> ms: the stages this call ran ('guide', 'superres', 'residual', 'roots', 'decode'), 'output' (handing the result over) and 'total' (the whole native call).)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__StrandCodec[] = R"doc(A codec from its arrays: mean_shape (1, 50, 6), blend_shapes (K, 50, 6) with orthonormal rows (checked to 1e-4), variance_ratio (K,) or None.)doc";
+inline constexpr const char StrandCodec__StrandCodec[] = R"doc(A codec from its arrays: mean_shape [1,50,6], blend_shapes [K,50,6] with rows orthonormal to `tol` (max |B Bᵀ - I|, 1e-4 by default), variance_ratio K values (empty = unknown, stored as zeros). Throws std::invalid_argument (ValueError in Python) naming the offending part.
+
+float32 arrays (1, 50, 6) and (K, 50, 6); variance_ratio (K,) or None.)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__blend_shapes[] = R"doc(float32 (K, 50, 6) copy of the orthonormal basis.)doc";
+inline constexpr const char StrandCodec__blend_shapes[] = R"doc(The orthonormal basis [K,50,6].
+
+a float32 (K, 50, 6) copy.)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__decode[] = R"doc(perm.Strands of 100 points from coefficients (C, k) float32 (k <= K; missing ones are zero) and roots (C, 3) (world positions, the strands' unit).)doc";
+inline constexpr const char StrandCodec__decode[] = R"doc(Strands of 100 points from coefficients (C, k), k <= K (coefficients k.. are taken as zero) and roots (C, 3) (world positions, the strands' unit).
+
+coefficients float32.)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__decode_basis[] = R"doc(float32 (K, 99, 3): irfft of each blend shape (decode = decode_offset + c @ decode_basis).)doc";
+inline constexpr const char StrandCodec__decode_basis[] = R"doc(Spatial bases: decode_basis() is K×297, K × (99, 3) (row k = irfft(B_k)), decode_offset() 297 (irfft(mean)), so decode = decode_offset + c @ decode_basis; encode_basis() is K×297 (E = B·F), encode_offset() K (-B·mean).
+
+float32 (K, 99, 3).)doc";
 // native/include/perm/codec.h
 inline constexpr const char StrandCodec__decode_offset[] = R"doc(float32 (99, 3): irfft of the mean shape.)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__decode_relative[] = R"doc(Root-relative strands (C, 100, 3) float32 (point 0 = 0) from coefficients (C, k).)doc";
+inline constexpr const char StrandCodec__decode_relative[] = R"doc(Root-relative strands (C, 100, 3) (point 0 = zero root) from coefficients (C, k).
+
+returns float32 (C, 100, 3).)doc";
 // native/include/perm/codec.h
 inline constexpr const char StrandCodec__empty[] = R"doc(An empty codec (fit or load one).)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__encode[] = R"doc(Coefficients (C, K) float32 of perm.Strands / an array (C, 100, 3); every strand needs 100 points.)doc";
+inline constexpr const char StrandCodec__encode[] = R"doc(Coefficients (C, K) of every strand. Strands must all have 100 points (else std::invalid_argument, ValueError in Python, telling to resample).
+
+float32, of perm.Strands or of an array (C, 100, 3).)doc";
 // native/include/perm/codec.h
 inline constexpr const char StrandCodec__fit[] = R"doc(Fit the PCA basis (streaming, float64 moments) to perm.Strands / arrays (C, 100, 3), or an iterable of them (each batch is added and released). resample=True sanitizes and resamples each batch to 100 points first; otherwise strands must already have 100 points. Deterministic.)doc";
 // native/include/perm/codec.h
 inline constexpr const char StrandCodec__load[] = R"doc(Read a codec safetensors file; names, dtypes, shapes and orthonormality are checked.)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__mean_shape[] = R"doc(float32 (1, 50, 6) copy of the mean feature.)doc";
+inline constexpr const char StrandCodec__mean_shape[] = R"doc(The mean feature [1,50,6].
+
+a float32 (1, 50, 6) copy.)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__save[] = R"doc(Write as safetensors (atomically).)doc";
+inline constexpr const char StrandCodec__save[] = R"doc(Writes the codec as safetensors, atomically: mean_shape F32 [1,50,6], blend_shapes F32 [K,50,6], variance_ratio F64 [K] and __metadata__ {"format":"perm-codec","version":"1","frame","units","num_strands_fitted"}.)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__truncate[] = R"doc(A codec with the first k blend shapes (hair smoothing: coefficients >= k dropped).)doc";
+inline constexpr const char StrandCodec__truncate[] = R"doc(A codec with only the first k blend shapes (1 <= k <= num_coeffs()): hair smoothing (coefficients >= k dropped).)doc";
 // native/include/perm/codec.h
-inline constexpr const char StrandCodec__variance_ratio[] = R"doc(float64 (K,) explained variance / total variance of each component.)doc";
+inline constexpr const char StrandCodec__variance_ratio[] = R"doc(Explained variance / total variance of each of the K components.
+
+float64 (K,).)doc";
 // native/include/perm/strands.h
 inline constexpr const char Strands__as_array[] = R"doc(float32 (C, N, 3) view (no copy); needs a uniform point count.)doc";
 // native/include/perm/strands.h
@@ -201,35 +259,53 @@ inline constexpr const char Strands__from_array[] = R"doc(Strands of equal lengt
 // native/include/perm/strands.h
 inline constexpr const char Strands__init[] = R"doc(Copy from points (P, 3) and offsets (C+1,); validated.)doc";
 // native/include/perm/strands.h
-inline constexpr const char Strands__offsets[] = R"doc(int32 (C+1,) read-only view of the strand offsets (no copy): make new Strands to change the topology.)doc";
+inline constexpr const char Strands__offsets[] = R"doc(Strand offsets: C+1 of them, offsets[0] == 0, non-decreasing, the last == P (the number of points).
+
+an int32 (C+1,) read-only view (no copy): make new Strands to change the topology.)doc";
 // native/include/perm/strands.h
-inline constexpr const char Strands__points[] = R"doc(float32 (P, 3) view of the positions (no copy).)doc";
+inline constexpr const char Strands__points[] = R"doc(Positions.
+
+a float32 (P, 3) view (no copy).)doc";
 // native/include/perm/strands.h
-inline constexpr const char Strands__uniform_size[] = R"doc(Points per strand if all strands have the same count, else 0.)doc";
+inline constexpr const char Strands__uniform_size[] = R"doc(Points per strand when every strand has exactly that many (the common case after resampling); 0 if there are no strands or the counts differ.)doc";
 // native/include/perm/register.h
-inline constexpr const char UserHead__carry_strands[] = R"doc(In place: template strands (N, P, 3) grown at template_roots(roots) to the user's frame, their roots exactly at roots, pushed out of the user's head.)doc";
+inline constexpr const char UserHead__carry_strands[] = R"doc(In place: template strands grown at template_roots(roots), to the user's frame: every point through to_user_frame, each strand shifted so its root is exactly roots[i], then pushed out of the user's head (follow the leader: a point inside is moved out along the distance gradient, the next segment keeps its length).
+
+strands (N, P, 3) float32.)doc";
 // native/include/perm/register.h
 inline constexpr const char UserHead__closest_point[] = R"doc(On the user's mesh (its frame): (N,3) -> ClosestPoints(points (N,3), distances (N,), faces (N,) int32; scalp_faces[face] says whether it is scalp), a named tuple.)doc";
 // native/include/perm/register.h
-inline constexpr const char UserHead__fit[] = R"doc(Register our head (template) onto a mesh: vertices float32 (V, 3), faces int (F, 3); units auto|m|cm|mm, up auto|z|y; skin_faces (F,) limits it to the faces that may be skin (a vertex group); facing (3,): where the face looks, preferred among orientations that fit nearly as well; progress(stage, done) may return False to cancel. ValueError names what is wrong with a mesh that cannot be a head.)doc";
+inline constexpr const char UserHead__fit[] = R"doc(Registers our head (the template) onto `mesh` (any frame, units, topology). The error (std::invalid_argument, ValueError in Python) names what is wrong with a mesh that cannot be a head (too few faces, non-finite, flat, no scalp found).
+
+vertices float32 (V, 3), faces int (F, 3); units auto|m|cm|mm, up auto|z|y; skin_faces (F,) limits it to the faces that may be skin (a vertex group); facing (3,): where the face looks, preferred among orientations that fit nearly as well; progress(stage, done) may return False to cancel.)doc";
 // native/include/perm/register.h
-inline constexpr const char UserHead__load[] = R"doc(A user-head directory written by save().)doc";
+inline constexpr const char UserHead__load[] = R"doc(A user-head directory as save() writes it: mesh.obj (the user's mesh as given) and registration.safetensors.)doc";
 // native/include/perm/register.h
-inline constexpr const char UserHead__pull_strands[] = R"doc(In place: strands (N, P, 3) grown on the user's head to our head's frame (roots at template_roots).)doc";
+inline constexpr const char UserHead__pull_strands[] = R"doc(The other way, for grooms made on the user's head: strands (user frame) in place to the template frame (our head's), through the similarity's inverse and the field's (fixed-point iterations), each root exactly at template_roots() of its root.
+
+strands (N, P, 3) float32.)doc";
 // native/include/perm/register.h
 inline constexpr const char UserHead__registration[] = R"doc(dict: units, up, body, scale, rotation (9), translation (3), residual_median, residual_p95, text)doc";
 // native/include/perm/register.h
-inline constexpr const char UserHead__sample_roots[] = R"doc(UserRootSample(positions (N, 3), normals (N, 3)) on the user's scalp (a named tuple).)doc";
+inline constexpr const char UserHead__sample_roots[] = R"doc(Roots over the user's scalp, uniform by area, deterministic in seed; normals interpolated. User frame.
+
+UserRootSample(positions (N, 3), normals (N, 3)), a named tuple.)doc";
 // native/include/perm/register.h
 inline constexpr const char UserHead__save[] = R"doc(Write mesh.obj (the mesh as given) and registration.safetensors into dir.)doc";
 // native/include/perm/register.h
-inline constexpr const char UserHead__scalp_area[] = R"doc(in the mesh's units squared)doc";
+inline constexpr const char UserHead__scalp_area[] = R"doc(Scalp area in the mesh's (user) units squared.)doc";
 // native/include/perm/register.h
-inline constexpr const char UserHead__scalp_faces[] = R"doc(uint8 (F,): 1 on the faces hair grows from)doc";
+inline constexpr const char UserHead__scalp_faces[] = R"doc(1 on the faces hair grows from (the scalp).
+
+uint8 (F,).)doc";
 // native/include/perm/register.h
-inline constexpr const char UserHead__set_scalp_faces[] = R"doc(Where hair grows, as painted (F,), instead of the transferred scalp.)doc";
+inline constexpr const char UserHead__set_scalp_faces[] = R"doc(Where hair grows, as the user paints it (a "Scalp" vertex group) instead of the transferred scalp: one value per face, non-zero = scalp; at least one face.
+
+(F,).)doc";
 // native/include/perm/register.h
-inline constexpr const char UserHead__template_roots[] = R"doc(Where roots on the user's mesh sit on our head (template frame, metres).)doc";
+inline constexpr const char UserHead__template_roots[] = R"doc(Where roots on the user's mesh sit on our head (template frame, metres): the same face and barycentrics on the template.
+
+(N, 3).)doc";
 // native/include/perm/register.h
 inline constexpr const char UserHead__to_user_frame[] = R"doc(Template-frame points (N, 3) to the mesh's frame (the similarity and the field).)doc";
 // native/include/perm/fit/camera.h
@@ -237,39 +313,60 @@ inline constexpr const char fit__Camera[] = R"doc(Pinhole camera (perm/fit/camer
 // native/include/perm/fit/fit3d.h
 inline constexpr const char fit__Fit3DResult[] = R"doc(Result of PermModel.fit3d (best iterate; errors in metres, 1/m).)doc";
 // native/include/perm/fit/image_fit.h
-inline constexpr const char fit__fit_points[] = R"doc(Optimise strand points (roots fixed) against a hair mask (H, W) [and an image's orientation map; head: a perm.Head that occludes hair behind it and adds the penetration term; length_weight: inextensibility]. progress(iteration, iterations, terms) may return False to stop. Returns (strands, best terms, history, cancelled).)doc";
+inline constexpr const char fit__fit_points[] = R"doc(Adam on the strand points (roots fixed if asked) against a hair mask (H, W) [and an image's orientation map; the head's SDF occludes hair behind it and adds the penetration term; length_weight: inextensibility]. progress (optional) is called after every iteration and may return false to stop; cancel (optional) is polled every iteration. Returns the best iterate so far in either case.
+
+head is a perm.Head; progress(iteration, iterations, terms); returns (strands, best terms, history, cancelled).)doc";
 // native/include/perm/fit/losses.h
-inline constexpr const char fit__mask_bce_loss[] = R"doc(Mean binary cross-entropy and its gradient.)doc";
+inline constexpr const char fit__mask_bce_loss[] = R"doc(Mean binary cross-entropy over pixels and its gradient, alpha clamped to [1e-6, 1 - 1e-6] (zero gradient where clamped).
+
+returns (loss, gradient).)doc";
 // native/include/perm/fit/losses.h
-inline constexpr const char fit__mask_iou_loss[] = R"doc(Soft IoU loss and its gradient (same shape as alpha).)doc";
+inline constexpr const char fit__mask_iou_loss[] = R"doc(Soft IoU loss: 1 - sum(alpha m) / (sum(alpha) + sum(m) - sum(alpha m) + eps), alpha, target (H, W) in [0, 1], and its gradient (the shape of alpha).
+
+returns (loss, gradient).)doc";
 // native/include/perm/fit/raster.h
-inline constexpr const char fit__occluder_depth[] = R"doc(Depth (H, W) m of the head seen through every pixel centre (inf = miss).)doc";
+inline constexpr const char fit__occluder_depth[] = R"doc(Depth (metres along the camera's -Z) of the head seen through every pixel centre (the first hit of the ray against the mesh's BVH), (H, W), INFINITY where the ray misses. OpenMP.)doc";
 // native/include/perm/fit/orientation.h
-inline constexpr const char fit__orientation_image[] = R"doc(Colour view (H, W, 3) uint8: hue = 2 phi, value = confidence.)doc";
+inline constexpr const char fit__orientation_image[] = R"doc(Colour view (H, W, 3) uint8 of an orientation map, phi (H, W) and confidence (H, W): hue = 2 phi (so opposite directions share a colour), value = confidence.)doc";
 // native/include/perm/fit/losses.h
-inline constexpr const char fit__orientation_loss[] = R"doc(Confidence-weighted 1 - o . (cos 2phi, sin 2phi) inside the mask, and d loss / d orientation (H, W, 2).)doc";
+inline constexpr const char fit__orientation_loss[] = R"doc(Confidence-weighted orientation loss inside the target mask:
+  L = sum_p w_p (1 - o_p . (cos 2phi_p, sin 2phi_p)) / (sum_p w_p + eps),   w_p = confidence_p * mask_p, o = the rendered orientation ((H, W, 2), RasterOutput::orientation, |o| <= 1), phi = the target orientation ((H, W) radians, perm/fit/orientation.h). With |o| = 1 this is 1 - cos 2(phi_rendered - phi); mixed or missing rendered directions (|o| < 1) cost more. Also d L / d o (H, W, 2).
+
+returns (loss, d loss / d orientation).)doc";
 // native/include/perm/fit/orientation.h
-inline constexpr const char fit__orientation_map[] = R"doc(Gabor orientation map of an image ((H, W) float, or uint8 (H, W[, C]) scaled to [0, 1]). Returns (phi (H, W) radians in [0, pi), pixel coordinates with v down; confidence (H, W) in [0, 1]).)doc";
+inline constexpr const char fit__orientation_map[] = R"doc(Gabor orientation map of a grey image (any scale; a PNG as [0, 1]): phi (H, W) radians in [0, pi), pixel coordinates with v down, and confidence (H, W) in [0, 1]. Throws std::invalid_argument (ValueError in Python) for bad sizes/options.
+
+an image (H, W) float, or uint8 (H, W[, C]) scaled to [0, 1]; returns (phi, confidence).)doc";
 // native/include/perm/fit/raster.h
-inline constexpr const char fit__rasterize[] = R"doc(Soft strand rasteriser (perm/fit/raster.h). Returns a dict: alpha (H, W), orientation (H, W, 2) = weighted (cos 2phi, sin 2phi), depth (H, W) m, depth_front (H, W) m, weight (H, W).)doc";
+inline constexpr const char fit__rasterize[] = R"doc(Soft strand rasteriser, forward: alpha (H, W), orientation (H, W, 2) = weighted (cos 2phi, sin 2phi), depth (H, W) m, depth_front (H, W) m, weight (H, W). strands: world points (metres, our frame). Throws std::invalid_argument (ValueError in Python) for invalid strands, camera or options.
+
+returns a dict of those arrays.)doc";
 // native/include/perm/fit/raster.h
-inline constexpr const char fit__rasterize_backward[] = R"doc(d loss / d points (P, 3) from d loss / d alpha (H, W), orientation (H, W, 2), depth (H, W) (None = 0).)doc";
+inline constexpr const char fit__rasterize_backward[] = R"doc(Backward: d loss / d strand points (P, 3) from the output gradients d loss / d alpha (H, W), orientation (H, W, 2), depth (H, W), given the forward output of the same strands, camera and options.
+
+a gradient given as None is 0.)doc";
 // native/include/perm/fit/conditions.h
 inline constexpr const char fit__render_conditions[] = R"doc(Condition renders (hair behind `head`, a perm.Head or perm.UserHead in the camera's frame, hidden) as uint8 arrays: mask (H, W), depth (H, W; near white), lines (H, W), orientation (H, W, 3).)doc";
 // native/include/perm/groom.h
-inline constexpr const char groom__Environment[] = R"doc(What hair grows around: our head's signed-distance grid plus the neck/shoulder proxy (metres, our frame). GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an analytic test head.)doc";
+inline constexpr const char groom__Environment[] = R"doc(What the hair grows around: our head's signed-distance grid plus the neck/shoulder proxy (metres, our frame). centre is the pivot of the comb field and length map (the spherical map's centroid on our head); radius the head's mean scalp radius (m).
+
+GroomEnvironment(head) for a perm.Head; GroomEnvironment.sphere(radius) for an analytic test head.)doc";
 // native/include/perm/groom.h
-inline constexpr const char groom__body_proxy_mesh[] = R"doc(The neck/shoulder proxy as (vertices float32 (V, 3), faces int32 (F, 3)).)doc";
+inline constexpr const char groom__body_proxy_mesh[] = R"doc(The neck/shoulder proxy as a closed triangle mesh (for renders).
+
+(vertices float32 (V, 3), faces int32 (F, 3)).)doc";
 // native/include/perm/groom.h
 inline constexpr const char groom__families[] = R"doc(Names of the style families of the groom prior.)doc";
 // native/include/perm/groom.h
-inline constexpr const char groom__sample_style[] = R"doc(A style from the prior, as JSON text.)doc";
+inline constexpr const char groom__sample_style[] = R"doc(The prior: a random style by seed (family drawn too), or within a family.
+
+returns the style as JSON text.)doc";
 // native/include/perm/groom.h
 inline constexpr const char groom__validate_style[] = R"doc(Parse and validate a style (ValueError naming the bad field); returns it normalised.)doc";
 // native/include/perm/groom.h
 inline constexpr const char groom__with_curl_type[] = R"doc(The same haircut with local parameters typical of curl type 1..6 (I..VI).)doc";
 // native/include/perm/groom.h
-inline constexpr const char groom__with_other_curls[] = R"doc(The same haircut with other curls (another curl type).)doc";
+inline constexpr const char groom__with_other_curls[] = R"doc(Pairs for disentanglement tests: the same haircut (global parameters and per-strand seed) with the curls of another curl type, and the same curls on another haircut.)doc";
 // native/include/perm/groom.h
 inline constexpr const char groom__with_other_haircut[] = R"doc(The same curls on another haircut.)doc";
 // native/include/perm/model/perm.h
@@ -277,9 +374,11 @@ inline constexpr const char model__PermModel[] = R"doc(The Perm model M(theta, b
 // native/include/perm/model/perm.h
 inline constexpr const char model__PermOutput[] = R"doc(Result of PermModel.generate (its own strands, moved out of the model, and copies of the rest; our frame, metres). Later calls never change it; it may outlive the model.)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char model__legacy_randn[] = R"doc(numpy's legacy RandomState(seed).randn(n), float64 (the official sampling).)doc";
+inline constexpr const char model__legacy_randn[] = R"doc(numpy's legacy np.random.RandomState(seed).randn(n) (MT19937 + the polar Gaussian), float64, bit-exact: the official sampling draws (§9.1).)doc";
 // native/include/perm/io.h
-inline constexpr const char perm__HairAttributes[] = R"doc(Extras of a Cem Yuksel ``.hair`` file: defaults and optional per-point arrays (float32; ``thickness`` and ``transparency`` (P,), ``colors`` (P, 3) RGB in [0, 1]; empty arrays when the file has none). Assigning an array copies it; sizes are checked when writing.)doc";
+inline constexpr const char perm__HairAttributes[] = R"doc(Extras of a Cem Yuksel .hair file: defaults and optional per-point arrays (thickness, transparency, colors RGB in [0, 1]), empty when the file does not carry them.
+
+float32 (P,), (P,) and (P, 3); assigning an array copies it; sizes are checked when writing.)doc";
 // native/include/perm/scalp.h
 inline constexpr const char perm__Head[] = R"doc(Our generated head (metres, +Z up, face toward -Y, origin between the tragions) with its scalp.)doc";
 // native/include/perm/codec.h
@@ -289,9 +388,13 @@ inline constexpr const char perm__Strands[] = R"doc(Hair strands as flat buffers
 // native/include/perm/register.h
 inline constexpr const char perm__UserHead[] = R"doc(A user's head mesh with our template head registered onto it (any frame, units and topology): roots on its scalp, where they sit on our head, and strands carried from our head onto it. Points are float32 (N, 3) in the mesh's own frame and units.)doc";
 // native/include/perm/scalp.h
-inline constexpr const char perm__cartesian_to_spherical[] = R"doc(PERM_REFERENCE §5.2 in our frame: points (N,3) float32 metres -> (u, v, w) (N,3); u, v in [0,1], w metres.)doc";
+inline constexpr const char perm__cartesian_to_spherical[] = R"doc(§5.2 in our frame: points xyz (metres) -> (u, v, w), u, v in [0,1], w metres. centroid: 3 floats.
+
+points (N,3) float32 -> (N,3).)doc";
 // native/include/perm/io.h
-inline constexpr const char perm__convert_frame[] = R"doc(A converted copy of Strands or of a float array (..., 3) from frame `src` to `dst` ('blender', 'perm', 'usc'). ``directions=True`` rotates without scaling (normals, tangents). The input is not modified.)doc";
+inline constexpr const char perm__convert_frame[] = R"doc(Converts from frame `src` to `dst` ('blender', 'perm', 'usc'): points are rotated and scaled; directions (normals, tangents: directions = true, and a RootSet's normals) only rotated.
+
+a converted copy of Strands or of a float array (..., 3); the input is not modified.)doc";
 // native/include/perm/hair.h
 inline constexpr const char perm__curvature_error[] = R"doc(Mean |kappa_a - kappa_b| over interior triples (§7.2).)doc";
 // native/include/perm/io.h
@@ -299,94 +402,124 @@ inline constexpr const char perm__encode_hair[] = R"doc(The bytes write_hair wou
 // native/include/perm/train/eval.h
 inline constexpr const char perm__eval_model[] = R"doc(Evaluate a Perm model file on held-out groom styles (as `perm eval`): codec, F, VAE, precision/recall and artefacts of samples per psi, beta-swap disentanglement, full-M time. Returns the JSON report as a dict (SI units; 'targets': {name: {value, target, at_most, pass}}) plus 'report' (the printed text). ValueError on bad options or files, before any long work.)doc";
 // native/include/perm/texture_fit.h
-inline constexpr const char perm__fit_texture[] = R"doc(Fit a geometry texture to strands of 100 points (our frame, metres): nearest root per texel within mask_radius (normalised uv), then Adam on L_geo. Returns a dict: coeffs (K, R, R), mask (R, R), roots_uvw (N, 3), root_texels (N,), refined_texels, position_error_initial/final (m), loss_initial/final.)doc";
+inline constexpr const char perm__fit_texture[] = R"doc(Fits a geometry texture to strands: nearest root per texel within mask_radius (normalised uv), then Adam on L_geo. strands: N >= 1 strands of exactly 100 points (resample first), finite, in the codec's frame (ours, metres). Throws std::invalid_argument (ValueError in Python) naming the problem (empty, wrong point count, bad options, empty codec).
+
+returns a dict: coeffs (K, R, R), mask (R, R), roots_uvw (N, 3), root_texels (N,), refined_texels, position_error_initial/final (m), loss_initial/final.)doc";
 // native/include/perm/io.h
 inline constexpr const char perm__frame_transform[] = R"doc((R float32 (3, 3), scale) with p_dst = scale * R @ p_src. Frames: 'blender' (ours: m, +Z up, face -Y), 'perm' (official: cm, +Y up, face +Z), 'usc' (m, +Y up, face +Z).)doc";
 // native/include/perm/hair.h
 inline constexpr const char perm__geo_loss[] = R"doc(L_geo (§7.1) as a dict pos/rot/cur/total plus grad (P, 3) w.r.t. pred.)doc";
 // native/include/perm/io.h
-inline constexpr const char perm__parse_hair[] = R"doc(Strands from the bytes of a hair file of `format` ('data', 'hair', 'ply', 'obj', 'bin', 'npy', 'npz', 'usda').)doc";
+inline constexpr const char perm__parse_hair[] = R"doc(The same from the bytes of a hair file in memory (fuzzers, network), of `format` ('data', 'hair', 'ply', 'obj', 'bin', 'npy', 'npz', 'usda'); `name` is used in error messages.)doc";
 // native/include/perm/hair.h
-inline constexpr const char perm__position_error[] = R"doc(Mean point distance (PERM_REFERENCE §7.2).)doc";
+inline constexpr const char perm__position_error[] = R"doc(Mean point distance, PERM_REFERENCE §7.2. Both strand sets must have the same uniform point count (>= 3 for curvature).)doc";
 // native/include/perm/io.h
-inline constexpr const char perm__read_hair[] = R"doc(Read a hair file; the format comes from the extension (.data .hair .ply .obj .bin .npy .npz .usda, see docs/FORMATS.md). Points keep the file's units and frame (see convert_frame), except .usda: metres, +Z up. ``points_per_strand``: a .ply with only vertices, or an (M, 3) .npy, is cut into strands of that many points. Returns Strands; with ``attributes=True`` also HairAttributes (.hair extras, .usda widths as thickness); with ``info=True`` also a dict: dialect (str, how the file said where strands start), meters_per_unit (float), meters_per_unit_authored (bool), up_axis ('Y' or 'Z'), up_axis_authored (bool). Order: (strands, attributes, info). Raises RuntimeError naming the file and field for a corrupt file.)doc";
+inline constexpr const char perm__read_hair[] = R"doc(Reads a hair file; the format comes from the extension (.data .hair .ply .obj .bin .npy .npz .usda, see docs/FORMATS.md). Points keep the file's units and frame (see convert_frame), except .usda: metres, +Z up. `attributes` receives the .hair extras (.usda: widths as thickness; for other formats it is reset to defaults); `info` what else the reader found out: dialect (how the file said where strands start), meters_per_unit, meters_per_unit_authored, up_axis ('Y' or 'Z'), up_axis_authored. points_per_strand: a .ply with only vertices, or an (M, 3) .npy, is cut into strands of that many points. A corrupt file is an error naming the file and field.
+
+returns Strands; with ``attributes=True`` also HairAttributes; with ``info=True`` also a dict (dialect str, meters_per_unit float, the *_authored bool, up_axis str). Order: (strands, attributes, info). A corrupt file raises RuntimeError.)doc";
 // native/include/perm/io.h
 inline constexpr const char perm__read_hair_info[] = R"doc(Summary of a hair file: dict with format, strands, points, min_points, max_points, attributes, and what the reader found out (dialect, meters_per_unit(_authored), up_axis(_authored); see read_hair).)doc";
 // native/include/perm/io.h
-inline constexpr const char perm__read_roots[] = R"doc(Read a Perm root file (line 1: N, then 2N lines alternating position and normal). Returns (positions float32 (N, 3), normals float32 (N, 3) unit length), in the file's frame (official files: perm, cm). A zero or non-finite normal does not refuse the file: it is (0, 0, 0); with ``bad_normals=True`` a third item, int64 (B,), lists those roots.)doc";
+inline constexpr const char perm__read_roots[] = R"doc(Reads a Perm root file (PERM_REFERENCE §3.3): line 1 N, then 2N lines "x y z" alternating position and normal, in the file's frame (official files: perm, cm). Normals are normalised on read. A zero or non-finite normal (0 0 0, nan, inf) does not refuse the file: it is left (0, 0, 0) and its root index listed in bad_normals. Non-finite positions are errors.
+
+returns (positions float32 (N, 3), normals float32 (N, 3) unit length); with ``bad_normals=True`` a third item, int64 (B,), lists those roots.)doc";
 // native/include/perm/safetensors.h
-inline constexpr const char perm__read_safetensors[] = R"doc(Read a safetensors file -> (dict name -> numpy array, metadata dict str -> str). BF16 tensors come back as their raw uint16 bits. Every defect raises ValueError naming the file and tensor.)doc";
+inline constexpr const char perm__read_safetensors[] = R"doc(Reads and parses a safetensors file: tensors by name and the metadata (str -> str). BF16 tensors come back as their raw uint16 bits. Every defect is an error naming the file and tensor.
+
+returns (dict name -> numpy array, metadata dict); a defect raises ValueError.)doc";
 // native/include/perm/texture.h
 inline constexpr const char perm__read_texture[] = R"doc(Read a geometry texture file: (coeffs (C, H, W), mask (H, W), metadata dict).)doc";
 // native/include/perm/hair.h
 inline constexpr const char perm__resample[] = R"doc(Arc-length resampling of every strand to n points.)doc";
 // native/include/perm/scalp.h
-inline constexpr const char perm__rescale_uv[] = R"doc(Spherical uv (N,2) -> normalised scalp uv (N,2), clamped to [0,1]; bounds = [u_min, u_max, v_min, v_max].)doc";
+inline constexpr const char perm__rescale_uv[] = R"doc(Spherical uv -> normalised scalp uv_hat by the scalp bounds, clamped to [0,1] (as the official code does).
+
+uv (N,2) float32 -> uv_hat (N,2); bounds = [u_min, u_max, v_min, v_max].)doc";
 // native/include/perm/hair.h
-inline constexpr const char perm__sanitize[] = R"doc(Drop strands with < 2 points, NaN/inf, or length <= min_length. Returns Sanitized(strands, report), a named tuple.)doc";
+inline constexpr const char perm__sanitize[] = R"doc(Drops strands with < 2 points, non-finite coordinates (NaN/inf), or total length <= min_length. Never silent: the report says how many of each kind went.
+
+returns Sanitized(strands, report), a named tuple.)doc";
 // native/include/perm/system.h
-inline constexpr const char perm__set_kernel_isa[] = R"doc(Use the kernel set named (one of system_info()['kernel_isas']) from now on; ValueError names the sets this CPU can run. For comparisons and benchmarks; the environment variable PERM_ISA does it at start-up.)doc";
+inline constexpr const char perm__set_kernel_isa[] = R"doc(Use the kernel set named (one of the system info's kernel_isas) from now on, for comparisons and benchmarks; the error (std::invalid_argument, ValueError in Python) names the sets this CPU can run. Not thread-safe: call it between computations. The environment variable PERM_ISA does the same at start-up.)doc";
 // native/include/perm/scalp.h
-inline constexpr const char perm__spherical_to_cartesian[] = R"doc(§5.3 exact inverse: (u, v, w) (N,3) -> points (N,3) metres.)doc";
+inline constexpr const char perm__spherical_to_cartesian[] = R"doc(§5.3, exact inverse of the above: (u, v, w) -> points xyz (metres).
+
+(N,3) float32 -> (N,3).)doc";
 // native/include/perm/codec.h
-inline constexpr const char perm__strand_features[] = R"doc(Orthonormal rfft (n=99) of root-relative points (C, 99, 3) float32 -> features (C, 50, 6) float32 (columns Re x,y,z | Im x,y,z), PERM_REFERENCE §2.2.)doc";
+inline constexpr const char perm__strand_features[] = R"doc(Orthonormal rfft (n = 99) of root-relative points (xyz) -> features [50,6] (columns Re x,y,z | Im x,y,z), PERM_REFERENCE §2.2.
+
+points (C, 99, 3) float32 -> features (C, 50, 6) float32.)doc";
 // native/include/perm/hair.h
 inline constexpr const char perm__strand_lengths[] = R"doc(Polyline length of every strand, float32 (C,).)doc";
 // native/include/perm/system.h
 inline constexpr const char perm__system_info[] = R"doc(This build and the CPU: {'kernel_isa': the kernel set in use ('x86-64-v4' AVX-512, 'x86-64-v3' AVX2+FMA, 'x86-64-v2' SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or 'native' (-march=native: runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', 'max_threads', 'usable_cpus' (the affinity mask capped by a cgroup CPU quota), 'omp_spin_count' (libgomp's spins before an idle thread sleeps: 0 = passive waits, -1 = unknown), 'text': all of it as `perm info --system` prints it}.)doc";
 // native/include/perm/scalp.h
-inline constexpr const char perm__texel_to_uv[] = R"doc(Centre of texel j: j / (size-1).)doc";
+inline constexpr const char perm__texel_to_uv[] = R"doc(Texel conventions of a size-wide axis (size = r >= 2): centre of texel j, j / (size-1), and (uv_to_texel) the nearest texel of x in [0,1].)doc";
 // native/include/perm/scalp.h
 inline constexpr const char perm__unrescale_uv[] = R"doc(Inverse of rescale_uv (also clamped to [0,1]).)doc";
 // native/include/perm/scalp.h
 inline constexpr const char perm__uv_to_texel[] = R"doc(Nearest texel of normalised coordinate x in [0,1] on a size-wide axis: round(x (size-1)).)doc";
 // native/include/perm/file.h
-inline constexpr const char perm__write_file_atomic[] = R"doc(Write bytes to path so that the old file survives any failure: a new file under an unpredictable name (O_EXCL) in path's folder, fsync, rename over path; a symlink at path is replaced, not followed; the mode of the file replaced is kept. RuntimeError names path and the cause (disk full, file size limit, ...).)doc";
+inline constexpr const char perm__write_file_atomic[] = R"doc(Writes bytes to `path` so that the old file survives any failure (see above): a new file under an unpredictable name (O_EXCL) in path's folder, fsync, rename over path; a symlink at path is replaced, not followed; the mode of the file replaced is kept. The error names `path` and the cause (disk full, file size limit, ...); the target is untouched then.
+
+raises RuntimeError.)doc";
 // native/include/perm/io.h
-inline constexpr const char perm__write_hair[] = R"doc(Write strands in the format of the extension. ``ascii``: .ply as text; ``obj_pairs``: .obj with one ``l i j`` per segment (official Perm style); ``attributes``: HairAttributes for .hair. Floats round-trip exactly in every format. Written to a temporary file and renamed, so a failure leaves the old file intact.)doc";
+inline constexpr const char perm__write_hair[] = R"doc(Writes `strands` (validated first) in the format of the extension. ascii: .ply as text; obj_pairs: .obj with one ``l i j`` per segment (official Perm style); attributes: HairAttributes for .hair. Floats round-trip exactly in every format. Written to a temporary file beside `path` and renamed, so a failed write never leaves a half file in place of the user's (the old file stays intact).)doc";
 // native/include/perm/io.h
-inline constexpr const char perm__write_roots[] = R"doc(Write a Perm root file from positions (N, 3) and non-zero normals (N, 3); floats round-trip exactly.)doc";
+inline constexpr const char perm__write_roots[] = R"doc(Writes a Perm root file from positions (N, 3) and normals (N, 3): one normal per root (unit or not, non-zero). Full float precision (round-trips bit-exactly).)doc";
 // native/include/perm/safetensors.h
-inline constexpr const char perm__write_safetensors[] = R"doc(Write a dict name -> numpy array (bool, u/int 8-64, float16/32/64) and an optional metadata dict str -> str as safetensors, atomically (temporary file + rename).)doc";
+inline constexpr const char perm__write_safetensors[] = R"doc(Writes tensors by name (bool, u/int 8-64, float16/32/64) and an optional metadata (str -> str) as safetensors, atomically: a temporary file beside `path`, then rename, so a failed write never destroys an existing file. Errors name the path.
+
+the tensors are a dict name -> numpy array, the metadata a dict str -> str.)doc";
 // native/include/perm/system.h
 inline constexpr const char perm__write_text_atomic[] = R"doc(write_file_atomic for a str (written as UTF-8).)doc";
 // native/include/perm/texture.h
-inline constexpr const char perm__write_texture[] = R"doc(Write a geometry texture file (safetensors).)doc";
+inline constexpr const char perm__write_texture[] = R"doc(Geometry texture files (safetensors): `texture` F32 [C, H, W], `mask` U8 [1, H, W], and __metadata__ {"format": "perm-texture", "version": "1", ...extra}. Reading validates names, dtypes, shapes and mask values (0/1) and names the file in every error. Writing (this function) is atomic.)doc";
 // native/include/perm/train/dataset.h
-inline constexpr const char train__TextureDataset[] = R"doc(The textures of a pool or cache folder for a trainer. Every file's header is checked when it is made (resolution, channels, the codec it was made with); get(i, mirror) reads one texture as (coeffs (K, R, R), mask (R, R)), mirrored through x = 0 on request; batch(seed, step, n) gives deterministic indices.)doc";
+inline constexpr const char train__TextureDataset[] = R"doc(The textures of a pool or cache folder for a trainer: every file's header is checked up front (channels, resolution, and the codec id where the file records one), textures are read on demand, optionally mirrored through x = 0 (augmentation). Indices are those of list_texture_files(dir).
+
+get(i, mirror) reads one texture as (coeffs (K, R, R), mask (R, R)); batch(seed, step, n) gives deterministic indices.)doc";
 // native/include/perm/train/dataset.h
-inline constexpr const char train__build_texture_pool[] = R"doc(Write dir/texture_<seed>.safetensors for styles first..first+count-1 (existing ones kept). Returns how many were made.)doc";
+inline constexpr const char train__build_texture_pool[] = R"doc(Writes dir/texture_<seed>.safetensors for source indices [first, first + count) and returns how many were made; files already there with the right seed, resolution and codec are kept (resumable: an interrupted run continues where it stopped; writes are atomic, so no half file survives).)doc";
 // native/include/perm/train/dataset.h
-inline constexpr const char train__check_training_codec[] = R"doc(ValueError unless the codec is in our frame (metres) with >= min_coeffs.)doc";
+inline constexpr const char train__check_training_codec[] = R"doc(Checks that the codec can make training textures on our head: in the Blender frame (ours), metres, with at least `min_coeffs` coefficients. Throws std::invalid_argument (ValueError in Python) naming `what` and the mismatch.)doc";
 // native/include/perm/train/codec_train.h
-inline constexpr const char train__eval_codec[] = R"doc(Codec error on held-out styles: dict of coeffs, position_error (m), curvature_error (1/m), styles, strands.)doc";
+inline constexpr const char train__eval_codec[] = R"doc(Codec error on held-out styles held_out_seed(0 .. styles-1), strands_per_style roots each (bald roots dropped): per coeffs, position_error (m) and curvature_error (1/m), with the styles and strands counted.
+
+returns a dict of coeffs, position_error, curvature_error, styles, strands.)doc";
 // native/include/perm/train/dataset.h
-inline constexpr const char train__fit_hair_folder[] = R"doc(Fit and cache the texture of every hair file in dir (all files are checked first). Returns how many were fitted.)doc";
+inline constexpr const char train__fit_hair_folder[] = R"doc(Fits a texture to every hair file of `dir` into cache_dir/<stem>.safetensors (metadata: source file, size, codec id, position errors before/after). First every file is read and checked (so a bad file fails before any fitting), then fitting runs; cached files whose source size, codec id and resolution match are kept. Returns the number of textures fitted now.)doc";
 // native/include/perm/train/dataset.h
 inline constexpr const char train__groom_pair[] = R"doc(Disentanglement pair: (style, same haircut other curls, same curls other haircut) as JSON.)doc";
 // native/include/perm/train/dataset.h
-inline constexpr const char train__held_out_seed[] = R"doc(Seed of held-out style `index` (never trained on).)doc";
+inline constexpr const char train__held_out_seed[] = R"doc(Seed of held-out style `index` (never trained on); index past 2^63 is out of range (IndexError in Python).)doc";
 // native/include/perm/train/progress.h
 inline constexpr const char train__latest_checkpoint[] = R"doc(Newest dir/<prefix>_<step>.safetensors, or '' if none.)doc";
 // native/include/perm/train/dataset.h
-inline constexpr const char train__list_hair_files[] = R"doc(Hair files (.data .hair .ply) in dir, sorted; ValueError if there are none.)doc";
+inline constexpr const char train__list_hair_files[] = R"doc(Hair files (.data .hair .ply) directly in dir, sorted. Throws std::invalid_argument (ValueError in Python) if dir is missing, not a directory or holds no hair file (naming the extensions looked for).)doc";
 // native/include/perm/train/dataset.h
-inline constexpr const char train__load_training_strands[] = R"doc(A hair file converted to our frame, sanitized and resampled to 100 points.)doc";
+inline constexpr const char train__load_training_strands[] = R"doc(A hair file as training strands: read, converted from `frame` to ours, sanitized (drops strands with < 2 points, non-finite points or zero length), resampled to 100 points. Throws naming the file if nothing usable remains.)doc";
 // native/include/perm/train/augment.h
 inline constexpr const char train__mirror_strands[] = R"doc(Strands mirrored through x = 0.)doc";
 // native/include/perm/train/augment.h
-inline constexpr const char train__mirror_texture[] = R"doc(Mirror a texture (K, R, R) + mask (R, R) through x = 0: u -> 1 - u, codes of the mirrored strands.)doc";
+inline constexpr const char train__mirror_texture[] = R"doc(Mirrors a texture (K, R, R) + mask (R, R) through x = 0 (u -> 1 - u), with the codes of the mirrored strands: K <= codec.num_coeffs() (coefficients 0..K-1); bald output texels get the code of the all-zero strand (codec.encode_offset()). bounds: the scalp bounds the texture was made with.)doc";
 // native/include/perm/train/progress.h
-inline constexpr const char train__read_checkpoint[] = R"doc((step, {name: float32 array}, state_json) of a checkpoint.)doc";
+inline constexpr const char train__read_checkpoint[] = R"doc(Reads a checkpoint. Throws std::invalid_argument (ValueError in Python) naming the file if it is not a Perm checkpoint.
+
+returns (step, {name: float32 array}, state_json).)doc";
 // native/include/perm/train/progress.h
-inline constexpr const char train__texture_contact_sheet[] = R"doc(RGB uint8 (H, W, 3) sheet: one row per (coeffs, mask) texture, one tile per channel plus the mask.)doc";
+inline constexpr const char train__texture_contact_sheet[] = R"doc(A contact sheet: one row per (coeffs, mask) texture, one tile per channel (grey, min-max normalised over the hair texels of that texture and channel; bald texels dark blue) plus a tile of the mask. Tiles are nearest-resampled to tile x tile pixels with a 2-pixel gap. RGB image.
+
+uint8 (H, W, 3).)doc";
 // native/include/perm/train/trainers.h
-inline constexpr const char train__train_all[] = R"doc(Train a Perm model on groom-engine textures: codec -> F -> VAE -> G -> out_dir/perm_<config>.safetensors. Resumes from out_dir/checkpoints. Returns {model_path, seconds, results: [{trainer, first_step, last_step, loss_names, losses float64 (steps, columns), seconds}]}. ValueError/RuntimeError on bad inputs, before any long work.)doc";
+inline constexpr const char train__train_all[] = R"doc(Trains a Perm model on groom-engine textures: codec -> F -> VAE -> G -> out_dir/perm_<config>.safetensors; resumes from out_dir/checkpoints. Checks everything first (config, steps >= 1, pool >= 1, codec = 64 coefficients in our frame, out_dir writable) and throws std::invalid_argument / std::runtime_error (ValueError / RuntimeError in Python) before any long work.
+
+returns {model_path, seconds, results: [{trainer, first_step, last_step, loss_names, losses float64 (steps, columns), seconds}]}.)doc";
 // native/include/perm/train/codec_train.h
-inline constexpr const char train__train_codec[] = R"doc(Fit the freq-PCA codec on the strands of training styles first_index.. (closed form, deterministic).)doc";
+inline constexpr const char train__train_codec[] = R"doc(Fits the freq-PCA codec on the strands of training styles first_index.. (closed form). Deterministic: same options, same codec bits (whatever the thread count). callback(done, total, name).)doc";
 // native/include/perm/train/dataset.h
-inline constexpr const char train__training_seed[] = R"doc(Seed of training style `index` (< HELD_OUT_SEED_BASE).)doc";
+inline constexpr const char train__training_seed[] = R"doc(Seed of training style `index`; index >= kHeldOutSeedBase (HELD_OUT_SEED_BASE in Python) is out of range (std::out_of_range, IndexError in Python).)doc";
 // native/include/perm/train/progress.h
-inline constexpr const char train__write_checkpoint[] = R"doc(Write a checkpoint atomically: float32 tensors by name, the step and a JSON state text.)doc";
+inline constexpr const char train__write_checkpoint[] = R"doc(Writes a checkpoint (float32 tensors by name, the step and a JSON state text) atomically: written beside `path` and renamed, so a crash never leaves a half checkpoint in its place.)doc";
 
 }  // namespace perm::py::doc

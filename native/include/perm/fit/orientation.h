@@ -48,7 +48,9 @@ std::vector<float> grey_of(const Image& image);
 
 // Colour view (H, W, 3) RGB: hue = 2 phi (so opposite directions share a colour), value = confidence (x mask if
 // given, (H, W) in [0, 1]).
-// Python: uint8.
+//
+// Python fit.orientation_image: Colour view (H, W, 3) uint8 of an orientation map, phi (H, W) and confidence
+// (H, W): hue = 2 phi (so opposite directions share a colour), value = confidence.
 Image orientation_image(const OrientationMap& map, const std::vector<float>* mask = nullptr);
 // Same colouring for rendered (cos 2phi, sin 2phi) vectors (#H*W*2), value = |vector| x alpha.
 Image orientation_image(const std::vector<float>& vectors, const std::vector<float>& alpha, int width, int height);

@@ -26,10 +26,10 @@ namespace perm::train {
 // ---- seeds: training and held-out styles never meet ----------------------------------------------------
 // Training style i has seed i (i < kHeldOutSeedBase); held-out style i has seed kHeldOutSeedBase + i.
 constexpr uint64_t kHeldOutSeedBase = 1000000000ull;
-// Seed of training style `index`; throws std::out_of_range (IndexError in Python) for index >= kHeldOutSeedBase
-// (HELD_OUT_SEED_BASE in Python).
+// Seed of training style `index`; index >= kHeldOutSeedBase (HELD_OUT_SEED_BASE in Python) is out of range
+// (std::out_of_range, IndexError in Python).
 uint64_t training_seed(uint64_t index);
-// Seed of held-out style `index` (never trained on); throws std::out_of_range past 2^63.
+// Seed of held-out style `index` (never trained on); index past 2^63 is out of range (IndexError in Python).
 uint64_t held_out_seed(uint64_t index);
 bool is_held_out_seed(uint64_t seed);
 
