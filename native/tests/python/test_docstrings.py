@@ -36,10 +36,15 @@ def test_committed_docstrings_are_current(tmp_path):
 def test_the_module_shows_the_header_text():
     g = _load_tool()
     docs = g.collect()
-    # an undecorated comment above the declaration (perm/scalp.h: Head::sample_roots has a `Python` paragraph)
-    text, where, _explicit = [d for d in docs[("Head", "sample_roots")] if d[2]][0]
-    assert where.startswith("native/include/perm/scalp.h:")
+    # the untagged text plus the `Python:` paragraph above the declaration (perm/scalp.h: Head::sample_roots)
+    text, where, explicit = docs[("Head", "sample_roots")][0]
+    assert where.startswith("native/include/perm/scalp.h:") and not explicit
+    assert "named tuple" in text and "*spacing" not in text  # the Python paragraph is in, the C++ one is not
     assert text in perm.Head.sample_roots.__doc__
+    # a `Python Scope.name:` paragraph for a name bound in Python only (Head.vertices: a property)
+    text, where, _explicit = [d for d in docs[("Head", "vertices")] if d[2]][0]
+    assert where.startswith("native/include/perm/scalp.h:")
+    assert text in perm.Head.vertices.__doc__
     # a comment written for both languages (no tag) is the docstring as it stands
     text = docs[("perm", "uv_to_texel")][0][0]
     assert text in perm.scalp.uv_to_texel.__doc__
@@ -107,3 +112,54 @@ def test_a_used_key_without_a_comment_fails(tmp_path, monkeypatch):
         g.render(g.collect(), g.used_keys())
     assert g.main(["--out", str(tmp_path / "out")]) == 2
     assert not (tmp_path / "out" / "docstrings.inl").exists()
+
+
+def test_a_python_paragraph_restating_its_own_declaration_fails(tmp_path, monkeypatch):
+    # one wording per contract: `Python S.f:` above S::f itself duplicates the untagged text's role
+    g = _load_tool()
+    header = """namespace perm {
+
+struct S {
+  // Both languages.
+  //
+  // Python S.f: the same contract again, in other words.
+  int f();
+  // Python S.g: a member documented only for Python, under its own key.
+  float g = 0;
+  // Python S.h: a property bound in Python only, documented next to what it wraps.
+  float wrapped = 0;
+};
+
+// One overload.
+//
+// Python perm.k: the text the binding shows for both overloads.
+int k(int a);
+// The other overload.
+int k(float a);
+
+}  // namespace perm
+"""
+    monkeypatch.setattr(g, "INCLUDE", str(_header_dir(tmp_path, header)))
+    monkeypatch.setattr(g, "NATIVE", str(tmp_path))
+    with pytest.raises(g.DocError) as e:
+        g.collect()
+    lines = str(e.value).splitlines()
+    assert len(lines) == 2, lines
+    assert "include/perm/x.h:4: `Python S.f:`" in lines[0], lines[0]  # file:line of the block, and the key
+    assert "include/perm/x.h:8: `Python S.g:`" in lines[1], lines[1]
+    assert all("names the declaration it documents" in ln for ln in lines)
+    # the legitimate cases pass: a Python-only name beside what it wraps, and the overload pick
+    fixed = header.replace("  //\n  // Python S.f: the same contract again, in other words.\n", "")
+    fixed = fixed.replace("  // Python S.g: a member documented only for Python, under its own key.",
+                          "  // Python: a member documented for Python in its own paragraph.")
+    (tmp_path / "include" / "perm" / "x.h").write_text(fixed, encoding="utf-8")
+    docs = g.collect()
+    assert docs[("S", "f")][0][0] == "Both languages."
+    assert docs[("S", "g")][0][0] == "a member documented for Python in its own paragraph."
+    assert docs[("S", "h")][0][:1] == ("a property bound in Python only, documented next to what it wraps.",)
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "bind_x.cpp").write_text('m.def("k", &k, PERM_DOC(perm, k));\n', encoding="utf-8")
+    monkeypatch.setattr(g, "BIND_DIR", str(src))
+    assert "the text the binding shows for both overloads." in g.render(docs, g.used_keys())
+    assert "very declaration it documents" in g.__doc__  # the tool's docstring states the rule
