@@ -53,12 +53,14 @@ inline void for_runs(const ConvGeom& g, int ky, int kx, int64_t p0, int64_t p1, 
   }
 }
 
-// col [(c-c0)*k*k + ky*k + kx, p-p0] = x[c, iy, ix] (0 outside).
-void im2col(const ConvGeom& g, const float* x, int c0, int c1, int64_t p0, int64_t p1, float* col) {
+// col [(c-c0)*k*k + ky*k + kx, p-p0] = x[c, iy, ix] (0 outside); times scale[c] when scale is given.
+void im2col(const ConvGeom& g, const float* x, int c0, int c1, int64_t p0, int64_t p1, float* col,
+            const float* scale = nullptr) {
   const int64_t L = p1 - p0;
   const int s = g.stride;
   for (int c = c0; c < c1; ++c) {
     const float* xp = x + int64_t(c) * g.in_plane();
+    const float sc = scale ? scale[c] : 1.f;
     for (int ky = 0; ky < g.k; ++ky)
       for (int kx = 0; kx < g.k; ++kx) {
         float* dst = col + (int64_t(c - c0) * g.k * g.k + ky * g.k + kx) * L;
@@ -70,10 +72,16 @@ void im2col(const ConvGeom& g, const float* x, int c0, int c1, int64_t p0, int64
           }
           const float* src = xp + int64_t(iy) * g.w + ix0;
           std::fill(d, d + j_lo, 0.f);
-          if (s == 1)
+          if (scale) {
+            if (s == 1)
+              for (int j = j_lo; j < j_hi; ++j) d[j] = src[j] * sc;
+            else
+              for (int j = j_lo; j < j_hi; ++j) d[j] = src[int64_t(j) * s] * sc;
+          } else if (s == 1) {
             for (int j = j_lo; j < j_hi; ++j) d[j] = src[j];
-          else
+          } else {
             for (int j = j_lo; j < j_hi; ++j) d[j] = src[int64_t(j) * s];
+          }
           std::fill(d + j_hi, d + run, 0.f);
         });
       }
@@ -135,10 +143,13 @@ ConvGeom ConvGeom::make(int cin, int h, int w, int cout, int k, int stride, int 
   return g;
 }
 
-void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y) {
+bool conv_is_pointwise(const ConvGeom& g) { return is_pointwise(g); }
+
+void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y, const float* in_scale) {
   const int64_t K = g.K(), P = g.P(), chunk = pixel_chunk(K, P);
   const int64_t nchunks = (P + chunk - 1) / chunk, tiles = int64_t(n) * nchunks;
   const bool pw = is_pointwise(g);
+  if (pw && in_scale) throw std::logic_error("conv_forward: in_scale needs columns (a 1x1 conv reads x directly)");
   const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
@@ -151,7 +162,7 @@ void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, flo
       if (pw) {  // Y = W [cout, K] * X [K, L] (stride P)
         sgemm(false, false, g.cout, L, K, 1.f, wm, K, xb + p0, P, yb, P, false);
       } else {  // Y = W * columns [K, L]
-        im2col(g, xb, 0, g.cin, p0, p1, col);
+        im2col(g, xb, 0, g.cin, p0, p1, col, in_scale ? in_scale + b * g.cin : nullptr);
         sgemm(false, false, g.cout, L, K, 1.f, wm, K, col, L, yb, P, false);
       }
     }

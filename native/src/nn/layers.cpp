@@ -264,22 +264,31 @@ Tensor ModulatedConv2d::forward(const Tensor& x, const Tensor& styles) {
   s_ = saved(styles);
   Tensor w2 = demodulate ? Tensor({out_channels, in_channels}) : Tensor();
   const Tensor wg = scaled_weight(weight.value, weight_gain, kk, demodulate ? &w2 : nullptr);
-  // u = x * s (input-channel modulation)
-  Tensor u(x.shape());
-#pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
-  for (int64_t pl = 0; pl < n * in_channels; ++pl) {
-    float s = styles[pl];
-    for (int64_t i = 0; i < hw; ++i) u[pl * hw + i] = x[pl * hw + i] * s;
-  }
+  const auto geom = detail::ConvGeom::make(in_channels, int(x.dim(2)), int(x.dim(3)), out_channels, kernel, 1,
+                                           kernel / 2);
   Tensor z;
-  if (up == 1) {
-    z = conv2d(u, wg, Tensor(), 1, kernel / 2);
+  if (up == 1 && !grad_enabled() && !detail::conv_is_pointwise(geom)) {
+    // Inference: the modulation x * s goes into the conv's columns (the same floats), no image-sized u.
+    z = Tensor({n, out_channels, geom.ho, geom.wo});
+    detail::conv_forward(geom, int(n), x.data(), wg.data(), z.data(), styles.data());
+    u_ = Tensor();
   } else {
-    Tensor t = conv_transpose2d(u, wg, 2);
-    z = upfirdn2d(t, fir_, 1, 1, {1, 1, 1, 1}, 4.f);
+    // u = x * s (input-channel modulation)
+    Tensor u(x.shape());
+#pragma omp parallel for schedule(static) if (detail::worth_threads(x.numel()))
+    for (int64_t pl = 0; pl < n * in_channels; ++pl) {
+      float s = styles[pl];
+      for (int64_t i = 0; i < hw; ++i) u[pl * hw + i] = x[pl * hw + i] * s;
+    }
+    if (up == 1) {
+      z = conv2d(u, wg, Tensor(), 1, kernel / 2);
+    } else {
+      Tensor t = conv_transpose2d(u, wg, 2);
+      z = upfirdn2d(t, fir_, 1, 1, {1, 1, 1, 1}, 4.f);
+    }
+    u_ = saved(u);
+    u = Tensor();  // inference: its storage goes back to the pool before y is allocated
   }
-  u_ = saved(u);
-  u = Tensor();  // inference: its storage goes back to the pool before y is allocated
   z_ = saved(z);
   if (!demodulate) {
     w2_ = d_ = Tensor();

@@ -456,6 +456,40 @@ TEST(NnGradMode, ParametersHaveNoGradientStorageUntilFirstUse) {
   EXPECT_EQ(scalar.grad_buffer().numel(), 1);
 }
 
+// Inference folds the modulation x * s into the conv's columns (no image-sized copy) for up = 1, k > 1: the
+// same bits as the training path, per sample, with and without demodulation, on odd and tiny images.
+TEST(NnGradMode, ModulatedConvInferenceFoldsTheStylesWithTheSameBits) {
+  struct Case { int cin, cout, k; bool demod; int h, w; float gain; };
+  const Case cases[] = {{4, 5, 3, true, 6, 7, 0.5f}, {4, 5, 3, false, 6, 7, 1.f}, {3, 2, 3, true, 1, 1, 1.f},
+                        {6, 3, 5, true, 4, 9, 0.25f}, {4, 5, 1, false, 5, 5, 0.5f}};
+  for (const Case& c : cases) {
+    Rng rng(uint64_t(40 + c.k * 7 + c.h));
+    ModulatedConv2d mod(c.cin, c.cout, c.k, c.demod, 1, c.gain);
+    mod.init(rng);
+    const Tensor x = randn({2, c.cin, c.h, c.w}, rng), s = randn({2, c.cin}, rng);
+    const Tensor with_grad = mod.forward(x, s).clone();
+    Tensor without;
+    {
+      NoGrad inference;
+      without = mod.forward(x, s);
+    }
+    EXPECT_TRUE(same_bits(with_grad, without)) << "k " << c.k << " demod " << c.demod << " " << c.h << "x" << c.w;
+    // And it is the modulated conv: sample 1 with sample 0's styles differs (the styles are used per sample).
+    Tensor s_same = s.clone();
+    for (int i = 0; i < c.cin; ++i) s_same.data()[c.cin + i] = s[i];
+    Tensor swapped;
+    {
+      NoGrad inference;
+      swapped = mod.forward(x, s_same);
+    }
+    const int64_t half = without.numel() / 2;
+    double diff = 0;
+    for (int64_t i = half; i < without.numel(); ++i) diff += std::fabs(double(without[i]) - swapped[i]);
+    EXPECT_GT(diff, 0.0) << "sample 1 ignored its own styles";
+    for (int64_t i = 0; i < half; ++i) ASSERT_EQ(without[i], swapped[i]) << "sample 0 changed with sample 1's styles";
+  }
+}
+
 TEST(NnGradMode, NoGradGivesTheSameBitsKeepsNothingAndBackwardThrows) {
   Rng rng(11);
   Conv2d conv(3, 4, 3, 1, -1, true, 0.5f);
