@@ -18,8 +18,6 @@ inline int64_t ceil_div(int64_t a, int64_t b) { return a >= 0 ? (a + b - 1) / b 
 // Input-channel block for the backward kernels (parallel over channel blocks).
 int channel_block(int cin) { return std::clamp(cin / 8, 1, 32); }
 
-bool is_pointwise(const ConvGeom& g) { return g.k == 1 && g.stride == 1 && g.pad == 0; }
-
 // The calling thread's column buffer, at least n floats (~2 MB: see pixel_chunk), kept between calls. Every
 // user writes all of it before reading it (im2col writes the padding zeros; the backward GEMM overwrites), so
 // it is never cleared: a fresh zeroed vector per call cost ~4 % of the compact full M in memset.
@@ -72,16 +70,11 @@ void im2col(const ConvGeom& g, const float* x, int c0, int c1, int64_t p0, int64
           }
           const float* src = xp + int64_t(iy) * g.w + ix0;
           std::fill(d, d + j_lo, 0.f);
-          if (scale) {
-            if (s == 1)
-              for (int j = j_lo; j < j_hi; ++j) d[j] = src[j] * sc;
-            else
-              for (int j = j_lo; j < j_hi; ++j) d[j] = src[int64_t(j) * s] * sc;
-          } else if (s == 1) {
-            for (int j = j_lo; j < j_hi; ++j) d[j] = src[j];
-          } else {
-            for (int j = j_lo; j < j_hi; ++j) d[j] = src[int64_t(j) * s];
-          }
+          // x * 1.f is x, bit for bit (NaN, inf and -0 included): one loop serves both.
+          if (s == 1)
+            for (int j = j_lo; j < j_hi; ++j) d[j] = src[j] * sc;
+          else
+            for (int j = j_lo; j < j_hi; ++j) d[j] = src[int64_t(j) * s] * sc;
           std::fill(d + j_hi, d + run, 0.f);
         });
       }
@@ -143,12 +136,10 @@ ConvGeom ConvGeom::make(int cin, int h, int w, int cout, int k, int stride, int 
   return g;
 }
 
-bool conv_is_pointwise(const ConvGeom& g) { return is_pointwise(g); }
-
 void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y, const float* in_scale) {
   const int64_t K = g.K(), P = g.P(), chunk = pixel_chunk(K, P);
   const int64_t nchunks = (P + chunk - 1) / chunk, tiles = int64_t(n) * nchunks;
-  const bool pw = is_pointwise(g);
+  const bool pw = conv_is_pointwise(g);
   if (pw && in_scale) throw std::logic_error("conv_forward: in_scale needs columns (a 1x1 conv reads x directly)");
   const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
@@ -174,7 +165,7 @@ void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* 
   const int cb = channel_block(g.cin);
   const int64_t nblocks = (g.cin + cb - 1) / cb, tiles = int64_t(n) * nblocks;
   const int64_t chunk = pixel_chunk(cb * kk, P);
-  const bool pw = is_pointwise(g);
+  const bool pw = conv_is_pointwise(g);
   const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
@@ -206,7 +197,7 @@ void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float*
   const int cb = channel_block(g.cin);
   const int64_t nblocks = (g.cin + cb - 1) / cb;
   const int64_t chunk = pixel_chunk(cb * kk, P);
-  const bool pw = is_pointwise(g);
+  const bool pw = conv_is_pointwise(g);
   const auto sgemm = cpu::kernels().sgemm;
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {

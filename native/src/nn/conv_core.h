@@ -25,13 +25,15 @@ struct ConvGeom {
   static ConvGeom make(int cin, int h, int w, int cout, int k, int stride, int pad);
 };
 
+// Whether the kernels read the input straight into the GEMM (1x1, stride 1, no padding: no columns, so no
+// in_scale).
+inline bool conv_is_pointwise(const ConvGeom& g) { return g.k == 1 && g.stride == 1 && g.pad == 0; }
+
 // y[n] = Wm * im2col(x[n]); Wm [Cout, K] row-major; x [N,Cin,H,W]; y [N,Cout,Ho,Wo] (overwritten).
 // in_scale [N,Cin] (optional, not for 1x1 stride-1 unpadded convs): x[n,c] * in_scale[n,c] is what the columns
 // hold, the same floats as scaling x first (the modulated conv's x * s without an image-sized copy).
 void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y,
                   const float* in_scale = nullptr);
-// Whether conv_forward reads the input straight into the GEMM (no columns, so no in_scale).
-bool conv_is_pointwise(const ConvGeom& g);
 // gx[n] = col2im(Wm^T * gy[n]) (overwritten).
 void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx);
 // gwm += sum_n gy[n] * im2col(x[n])^T  (gwm [Cout, K]).

@@ -6,7 +6,6 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
-#include <cstring>
 #include <limits>
 #include <numeric>
 #include <stdexcept>
@@ -38,20 +37,11 @@ void Similarity::apply_inverse(const float* in, size_t n, float* out) const {
 }
 
 namespace {
-// Four floats, of which the first three are a point or a displacement (GCC / Clang vector extensions: SSE on
-// x86-64, NEON on arm64, scalar code elsewhere).
-typedef float F4 __attribute__((vector_size(16)));
-
-inline F4 load4(const float* p) {
-  F4 v;
-  std::memcpy(&v, p, sizeof v);
-  return v;
-}
-
-typedef int I4 __attribute__((vector_size(16)));
-
-inline F4 point4(const float* p) { return F4{p[0], p[1], p[2], 0.f}; }  // the last point of an array
-inline F4 point4_fast(const float* p) { return load4(p); }               // reads p[3] too (the next point)
+using register_detail::F4;
+using register_detail::I4;
+using register_detail::load4;
+using register_detail::point4;
+using register_detail::point4_fast;
 
 // The grid's numbers in locals, so a loop that writes floats need not reload them (the stores might alias them).
 struct FieldView {

@@ -4,6 +4,7 @@
 #include <array>
 #include <cmath>
 #include <cstdint>
+#include <cstring>
 #include <functional>
 #include <vector>
 
@@ -19,6 +20,19 @@ namespace perm::register_detail {
 struct Vec3 {
   float x = 0, y = 0, z = 0;
 };
+
+// Four floats (ints), of which the first three are a point, a displacement or a cell index (GCC / Clang vector
+// extensions: SSE on x86-64, NEON on arm64, scalar code elsewhere); the field and the skin test use them.
+typedef float F4 __attribute__((vector_size(16)));
+typedef int I4 __attribute__((vector_size(16)));
+
+inline F4 load4(const float* p) {
+  F4 v;
+  std::memcpy(&v, p, sizeof v);
+  return v;
+}
+inline F4 point4(const float* p) { return F4{p[0], p[1], p[2], 0.f}; }  // the last point of an array
+inline F4 point4_fast(const float* p) { return load4(p); }               // reads p[3] too (the next point)
 
 double triangle_area(const Mesh& m, size_t f);
 void triangle_normal(const Mesh& m, size_t f, float n[3]);  // unit (0 for a degenerate face)

@@ -1,7 +1,6 @@
 // UserHead (perm/register.h): the registered user's head, its directory, roots, and strands carried onto it.
 #include <algorithm>
 #include <cmath>
-#include <cstring>
 #include <filesystem>
 #include <mutex>
 #include <nlohmann/json.hpp>
@@ -46,8 +45,8 @@ namespace {
 // outside the grid is bounded as SdfGrid::sample values it: its clamped cell's minimum plus its distance to the
 // grid's box (the hair below the head is mostly there). The grid's numbers are copied into the bound, so the loop
 // writing strand points (floats that might alias them) need not reload them.
-typedef float F4 __attribute__((vector_size(16)));
-typedef int I4 __attribute__((vector_size(16)));
+using register_detail::F4;
+using register_detail::I4;
 
 struct SdfBound {
   F4 origin, top, inv, hi;
@@ -82,12 +81,6 @@ struct SdfBound {
     return outside2 > 0 ? m + std::sqrt(outside2) : m;
   }
 };
-
-inline F4 load4(const float* p) {
-  F4 v;
-  std::memcpy(&v, p, sizeof v);
-  return v;
-}
 
 std::vector<float> cell_minima(const SdfGrid& g) {
   if (g.nx < 2 || g.ny < 2 || g.nz < 2) return {};
@@ -242,7 +235,7 @@ void carry_one(const HeadRegistration& reg, const SdfGrid& sdf, const SdfBound& 
     const float* prev = cur - 3;
     // Most points: clear of the skin by the cell's smallest corner value (one lookup), else by the sample. The
     // last point is read as three floats (a 4-wide load would read past the strand).
-    const F4 cur4 = q + 1 < points ? load4(cur) : F4{cur[0], cur[1], cur[2], 0.f};
+    const F4 cur4 = q + 1 < points ? register_detail::point4_fast(cur) : register_detail::point4(cur);
     if (bound && lower_bound(cur4) >= margin + slack) continue;
     if (sdf.sample(cur, nullptr) >= margin) continue;  // without the gradient: most of these are clear too
     float g[3];
