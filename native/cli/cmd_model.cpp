@@ -4,6 +4,7 @@
 #include <cstdio>
 #include <cmath>
 #include <fstream>
+#include <map>
 #include <memory>
 #include <nlohmann/json.hpp>
 #include <stdexcept>
@@ -32,6 +33,39 @@ namespace {
 
 using model::PermModel;
 namespace fs = std::filesystem;
+
+// Metadata as a model file should ship: the codec named by its file name only (a path of the machine that
+// trained the model means nothing on the users'; models written before `perm train` did this carry one).
+std::map<std::string, std::string> shipped_metadata(std::map<std::string, std::string> meta) {
+  auto it = meta.find("codec");
+  if (it != meta.end()) it->second = fs::path(it->second).filename().string();
+  return meta;
+}
+
+// The model's training record (metadata "training") after G was replaced by checkpoint `checkpoint` (step
+// `step`): "guide" describes that checkpoint (and its run's loss log, cut at the step, when the log is beside
+// it), steps.guide is its step; the other trainers' records stay.
+std::string training_with_guide(const std::map<std::string, std::string>& meta, const std::string& checkpoint,
+                                uint64_t step) {
+  nlohmann::json tr = nlohmann::json::object();
+  if (auto it = meta.find("training"); it != meta.end()) {
+    tr = nlohmann::json::parse(it->second, nullptr, false);
+    if (!tr.is_object()) tr = nlohmann::json::object();  // unreadable: a new record
+  }
+  nlohmann::json g = {{"checkpoint", fs::path(checkpoint).filename().string()}, {"step", step},
+                      {"set_by", "perm model set-guide"}};
+  const fs::path log = fs::path(checkpoint).parent_path() / "guide_losses.csv";
+  if (fs::exists(log)) {
+    const train::LossLogSummary s = train::summarise_loss_log(log.string(), 100, step);
+    g["logged_steps"] = s.rows;
+    g["training_seconds"] = s.seconds;
+    for (const auto& [name, v] : s.final_mean) g["final_" + name] = v;  // mean of the last 100 steps
+  }
+  tr["guide"] = g;
+  if (!tr["steps"].is_object()) tr["steps"] = nlohmann::json::object();
+  tr["steps"]["guide"] = step;
+  return tr.dump();
+}
 
 void print_info(const std::string& path) {
   PermModel m = PermModel::load(path);
@@ -574,7 +608,8 @@ void register_model_commands(CLI::App& app) {
         throw std::invalid_argument(c->out + ": OUT is the input file; write to a new file");
       if (fs::exists(c->out) && !c->force)
         throw std::invalid_argument(c->out + ": exists (pass --force to replace it)");
-      const PermModel m = PermModel::load(c->in);
+      PermModel m = PermModel::load(c->in);
+      m.set_metadata(shipped_metadata(m.metadata()));
       m.save(c->out, {}, d);
       std::printf("%s: weights as %s, %.1f MiB (from %.1f MiB)\n", c->out.c_str(), dtype_name(d),
                   double(fs::file_size(c->out)) / (1 << 20), double(fs::file_size(c->in)) / (1 << 20));
@@ -603,9 +638,18 @@ void register_model_commands(CLI::App& app) {
       if (fs::exists(c->out) && !c->force) throw std::invalid_argument(c->out + ": exists (pass --force to replace it)");
       PermModel m = PermModel::load(c->in);
       const uint64_t step = train::load_guide_checkpoint(m, c->checkpoint);
+      auto meta = shipped_metadata(m.metadata());
+      meta["training"] = training_with_guide(meta, c->checkpoint, step);
+      const auto src = meta.find("source");
+      meta["source"] = (src != meta.end() && !src->second.empty() ? src->second + "; " : std::string()) +
+                       "G set from a guide checkpoint by perm model set-guide";
+      m.set_metadata(meta);
       m.save(c->out, {}, d);
       std::printf("%s: G from %s (step %llu), the rest from %s\n", c->out.c_str(), c->checkpoint.c_str(),
                   (unsigned long long)step, c->in.c_str());
+      if (m.priors().has_theta_prior() || m.priors().has_theta_rejection())
+        std::printf("  the theta prior and rule were fitted to the old G: refit them (perm model fit-theta-prior, "
+                    "set-theta-rejection)\n");
     });
   }
   {

@@ -505,7 +505,7 @@ nn::Tensor sum_ws(const nn::Tensor& g) {
 
 }  // namespace detail
 
-LossLogSummary summarise_loss_log(const std::string& path, size_t tail) {
+LossLogSummary summarise_loss_log(const std::string& path, size_t tail, uint64_t up_to_step) {
   std::ifstream in(path);
   if (!in) throw std::runtime_error(path + ": cannot open the loss log");
   auto split = [](const std::string& line) {
@@ -533,10 +533,12 @@ LossLogSummary summarise_loss_log(const std::string& path, size_t tail) {
     if (f.size() != head.size())
       throw std::runtime_error(path + ": row " + std::to_string(rows.size() + 1) + " has " + std::to_string(f.size()) +
                                " fields, the header " + std::to_string(head.size()));
+    const uint64_t step = std::strtoull(f.front().c_str(), nullptr, 10);
+    if (step > up_to_step) continue;
     const double secs = std::strtod(f.back().c_str(), nullptr);
     if (prev >= 0 && secs < prev) s.seconds += prev;  // a resumed run restarted the clock
     prev = secs;
-    s.last_step = std::strtoull(f.front().c_str(), nullptr, 10);
+    s.last_step = step;
     rows.push_back(std::move(f));
   }
   if (prev >= 0) s.seconds += prev;

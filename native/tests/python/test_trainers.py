@@ -135,6 +135,44 @@ def test_probe_script_assembles_and_evaluates_one_guide_checkpoint(perm_cli, tra
     assert r.returncode == 1 and "no guide_00000007.safetensors" in r.stderr, r.stderr
 
 
+def test_set_guide_records_the_checkpoint_and_names_no_machine_path(perm_cli, trained, tmp_path):
+    """`perm model set-guide` puts a guide checkpoint's G into a model and says so in the training record: the
+    checkpoint, its step, its run's loss log cut at that step (a run that went on after it); the other
+    trainers' records stay, and the codec is named by its file name only, not by a path of the training machine."""
+    out, _, _ = trained
+    src = perm.Model.load(str(out / "perm_tiny.safetensors"))
+    before = dict(src.metadata)
+    with_path = tmp_path / "with_path.safetensors"  # as models written before `perm train` named the file only
+    src.save(str(with_path), {"codec": "/home/someone/run/codec.safetensors"})
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    name = "guide_%08d.safetensors" % STEPS
+    (ck / name).write_bytes((out / "checkpoints" / name).read_bytes())
+    rows = (out / "checkpoints" / "guide_losses.csv").read_text().splitlines()
+    width = len(rows[0].split(","))
+    later = [",".join([str(STEPS + i)] + ["1000"] * (width - 2) + ["1.0"]) for i in (1, 2, 3)]
+    (ck / "guide_losses.csv").write_text("\n".join(rows + later) + "\n")
+    dst = tmp_path / "set.safetensors"
+    r = subprocess.run([perm_cli, "model", "set-guide", str(with_path), str(ck / name), str(dst)],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    meta = perm.Model.load(str(dst)).metadata
+    assert meta["codec"] == "codec.safetensors", meta["codec"]
+    assert "set-guide" in meta["source"], meta["source"]
+    tr, tr0 = json.loads(meta["training"]), json.loads(before["training"])
+    g = tr["guide"]
+    assert g["checkpoint"] == name and g["step"] == STEPS and tr["steps"]["guide"] == STEPS, g
+    assert g["logged_steps"] == STEPS, g  # the rows after the checkpoint's step are left out ...
+    assert g["final_loss_g"] < 100 and g["final_loss_g"] == pytest.approx(tr0["guide"]["final_loss_g"]), g  # ... and their 1000s
+    assert tr["superres"] == tr0["superres"] and tr["vae"] == tr0["vae"]
+    # convert names the codec by its file name too
+    conv = tmp_path / "conv.safetensors"
+    r = subprocess.run([perm_cli, "model", "convert", str(with_path), str(conv)], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert perm.Model.load(str(conv)).metadata["codec"] == "codec.safetensors"
+
+
 def test_bad_inputs_fail_fast(perm_cli, tmp_path):
     base = [perm_cli, "train", "all", "--config", "tiny", "--pool", "2"]
     blocker = tmp_path / "file"

@@ -321,15 +321,16 @@ double r1_accumulate(model::GuideDiscriminator& D, const nn::Tensor& texture, co
 
 // Summary of a trainer's loss log (<dir>/<trainer>_losses.csv, every step of every resumed run): the
 // last step, the wall seconds summed over the runs (the "seconds" column restarts at each resume), and each
-// loss column's mean over the last `tail` logged steps (empty fields skipped). Throws std::runtime_error if
-// the file is missing or malformed.
+// loss column's mean over the last `tail` logged steps (empty fields skipped). Rows after `up_to_step` are left
+// out (a checkpoint taken before the run's end). Throws std::runtime_error if the file is missing or malformed.
 struct LossLogSummary {
   uint64_t last_step = 0;
   size_t rows = 0;
   double seconds = 0;
   std::map<std::string, double> final_mean;
 };
-LossLogSummary summarise_loss_log(const std::string& path, size_t tail = 100);
+LossLogSummary summarise_loss_log(const std::string& path, size_t tail = 100,
+                                  uint64_t up_to_step = UINT64_MAX);
 
 // Mean point distance (codec units) and L_geo (centimetre strands) over every hair texel of every item of
 // `pool` (use held-out styles: groom_textures(..., held_out = true)). F: GT guide + mask in, strands decoded
