@@ -222,14 +222,17 @@ def test_a_new_haircut_redraws_the_seeds_own_curls_but_keeps_transferred_ones(ad
     from perm_hair import api, hair
     from perm_hair.core import model
     m = model.get_model("").model
-    a = api.generate(seed_theta=1, seed_beta=2, roots=ROOTS, points=POINTS, name="A")
+    # A Seed β and a haircut (Seed θ) on which the rule redraws that β's first draw.
+    seed_b, seed_t = next(((b, t) for b in range(2, 10) for t in range(20, 60) if not np.array_equal(
+        m.sample_beta(b, m.sample_theta(t, truncation=1.0)), m.sample_beta(b))), (None, None))
+    assert seed_b is not None, "the β rule redraws no β seed 2..9 on any θ seed 20..59"
+    a = api.generate(seed_theta=1, seed_beta=seed_b, roots=ROOTS, points=POINTS, name="A")
     assert a.perm_hair_settings.beta_rule and a["perm_beta_origin"] == "seed"
-    seed_t = next(s for s in range(20, 80) if not np.array_equal(
-        m.sample_beta(2, m.sample_theta(s, truncation=1.0)), m.sample_beta(2)))  # a haircut that redraws β 2
     api.set_params(a, seed_theta=seed_t)
-    np.testing.assert_array_equal(hair.get_latents(a)[1], m.sample_beta(2, m.sample_theta(seed_t, truncation=1.0)))
+    np.testing.assert_array_equal(hair.get_latents(a)[1],
+                                  m.sample_beta(seed_b, m.sample_theta(seed_t, truncation=1.0)))
     api.set_params(a, beta_rule=False)
-    np.testing.assert_array_equal(hair.get_latents(a)[1], m.sample_beta(2))
+    np.testing.assert_array_equal(hair.get_latents(a)[1], m.sample_beta(seed_b))
     assert a.perm_hair_settings.beta_rule is False and hair.get_params(a).beta_rule is False
     api.set_params(a, beta_rule=True)
     b = api.generate(seed_theta=5, seed_beta=9, roots=ROOTS, points=POINTS, name="B")
