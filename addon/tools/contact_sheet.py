@@ -1,13 +1,20 @@
 """Contact sheets of Perm hairstyles rendered with Cycles (the pictures of docs/MODEL_CARD.md):
 
     blender -b --factory-startup -P addon/tools/contact_sheet.py -- --kind random --out docs/images/samples.png \
-        [--model FILE] [--cell 256] [--samples 16] [--roots 10000] [--columns 6] [--first-seed 0]
+        [--model FILE] [--cell 256] [--samples 16] [--supersample 1] [--roots 10000] [--columns 6] [--first-seed 0]
+
+--supersample N renders each cell at N x its size and averages N x N pixels into one: N² x the samples per
+pixel (Debian's Blender has no denoiser), for N² x the render time.
 
 Kinds (each cell is one render of our head with its Perm hair, same camera and lights):
   random    two rows of independent θ/β draws (seed s gives θ seed s, β seed 1000 + s): ψ = 0.7, then ψ = 1.0
   interp    row 1: θ-only interpolation a -> b (β of a kept), row 2: β-only interpolation (θ of a kept)
   transfer  per row: a target, the curliest of the first 32 samples (the β donor), the target with the
             donor's β (θ kept: the same haircut with the donor's curls)
+  grooms    the same for the groom engine the model learnt from: two rows of held-out styles (held_out_seed(i)),
+            grown at the model cells' roots and drawn the same way (what the random sheet should look like)
+  grooms_transfer  per row: a held-out style, the curliest of the first 32 (the donor), the style with the
+            donor's local parameters (curl type, radius, period, frizz, clumps: the engine's own curl transfer)
   heads     one hairstyle (θ seed --first-seed at ψ 0.7) on six heads: ours, ours scaled 1.2 and turned, a child's
             (smaller, rounder), a wide one, ours remeshed (voxel remesh: other topology), Blender's Suzanne
 The sheet is a PNG grid with thin gaps; --json writes which latents each cell shows.
@@ -38,14 +45,18 @@ OUT = os.path.abspath(arg("--out", os.path.join(repo, "docs", "images", "perm_%s
 MODEL = arg("--model", "")
 CELL = arg("--cell", 256, int)
 SAMPLES = arg("--samples", 16, int)
+SUPER = arg("--supersample", 1, int)
 ROOTS = arg("--roots", 10000, int)
 COLS = arg("--columns", 6, int)
 FIRST = arg("--first-seed", 0, int)
 GAP = 4
-if KIND not in ("random", "interp", "transfer", "heads"):
-    sys.exit("contact_sheet: --kind must be random, interp, transfer or heads (got %r)" % KIND)
-if not (64 <= CELL <= 1024 and 1 <= SAMPLES <= 4096 and 1000 <= ROOTS <= 100000 and 2 <= COLS <= 12):
-    sys.exit("contact_sheet: --cell 64..1024, --samples 1..4096, --roots 1000..100000, --columns 2..12")
+KINDS = ("random", "interp", "transfer", "heads", "grooms", "grooms_transfer")
+if KIND not in KINDS:
+    sys.exit("contact_sheet: --kind must be one of %s (got %r)" % (", ".join(KINDS), KIND))
+if not (64 <= CELL <= 1024 and 1 <= SAMPLES <= 4096 and 1000 <= ROOTS <= 100000 and 2 <= COLS <= 12
+        and 1 <= SUPER <= 4):
+    sys.exit("contact_sheet: --cell 64..1024, --samples 1..4096, --roots 1000..100000, --columns 2..12, "
+             "--supersample 1..4")
 
 import perm_hair  # noqa: E402
 from perm_hair import api, hair  # noqa: E402
@@ -96,26 +107,56 @@ def make_head(kind):
     return obj
 
 
+RADIUS = 0.00012  # strand radius (m) of every cell, model's and engine's
+
+
+def groom_file(style_json, path):
+    """The groom engine's style grown on our head at the model cells' roots (ROOTS, root seed 0; 32 points),
+    written as a .data hair file; bald roots (1 mm stubs) are left out."""
+    import perm
+    from perm_hair.core import engine as core_engine
+    roots, normals = core_engine.sample_roots(ROOTS, 0)
+    env = perm.groom.GroomEnvironment(perm.default_head())
+    strands, has_hair = env.grow(style_json, roots, normals, points=32)
+    pts = np.asarray(strands.points, np.float32).reshape(len(roots), 32, 3)[np.asarray(has_hair) > 0]
+    offsets = np.arange(0, 32 * len(pts) + 1, 32, dtype=np.int64)
+    perm.io.write_hair(path, perm.Strands(np.ascontiguousarray(pts.reshape(-1, 3)), offsets))
+    return pts
+
+
 def render_cell(theta, beta, path, head_kind="ours"):
-    """One Cycles still of a head with the hair of (θ, β): float RGB [CELL, CELL, 3], top row first."""
+    """One Cycles still of a head with the hair of (θ, β), or of a groom style when theta is a style's JSON text
+    (beta unused): float RGB [CELL, CELL, 3], top row first."""
     bpy.ops.wm.read_factory_settings(use_empty=True)
     perm_hair.register()
-    p = HairParams(model_path=MODEL, roots=ROOTS, points=32, radius=0.00012)
-    surface = make_head(head_kind)
-    obj = hair.create(p, surface=surface, theta=theta, beta=beta)
+    if isinstance(theta, str):
+        from perm_hair import scene
+        from perm_hair.core.model import head_dir
+        surface = scene.import_head(head_dir(), None)
+        data = os.path.splitext(path)[0] + ".data"
+        groom_file(theta, data)
+        obj, _ = api.import_hair(data, surface=surface, radius=RADIUS)
+        head_obj = surface
+    else:
+        p = HairParams(model_path=MODEL, roots=ROOTS, points=32, radius=RADIUS)
+        surface = make_head(head_kind)
+        obj = hair.create(p, surface=surface, theta=theta, beta=beta)
+        head_obj = obj.parent
     skin = bpy.data.materials.new("skin")
     skin.use_nodes = True
     bsdf = skin.node_tree.nodes.get("Principled BSDF")
     if bsdf is not None:
         bsdf.inputs["Base Color"].default_value = (0.8, 0.6, 0.5, 1.0)
-    obj.parent.data.materials.append(skin)
-    api.render(path, samples=SAMPLES, size=CELL)
+    head_obj.data.materials.append(skin)
+    size = CELL * SUPER
+    api.render(path, samples=SAMPLES, size=size)
     img = bpy.data.images.load(path)
     px = np.empty(img.size[0] * img.size[1] * 4, np.float32)
     img.pixels.foreach_get(px)
     bpy.data.images.remove(img)
     perm_hair.unregister()
-    return px.reshape(CELL, CELL, 4)[::-1, :, :3]  # Blender's pixel rows run bottom-up
+    rgb = px.reshape(size, size, 4)[::-1, :, :3]  # Blender's pixel rows run bottom-up
+    return rgb.reshape(CELL, SUPER, CELL, SUPER, 3).mean(axis=(1, 3))  # N x N blocks -> one pixel
 
 
 def save_sheet(cells, rows, cols, path):
@@ -133,6 +174,15 @@ def save_sheet(cells, rows, cols, path):
     img.filepath_raw = path
     img.file_format = "PNG"
     img.save()
+
+
+def strand_curl(pts):
+    """Arc length / chord of strands [N, P, 3], averaged (1 = straight)."""
+    if len(pts) == 0:
+        return 1.0
+    arc = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(1)
+    chord = np.linalg.norm(pts[:, -1] - pts[:, 0], axis=1)
+    return float(np.mean(arc / np.maximum(chord, 1e-6)))
 
 
 def curl_of(model, theta, beta, roots):
@@ -173,6 +223,35 @@ def main():
                 be = (1 - t) * ba + t * bb if mode == "beta" else ba
                 jobs.append((th.astype(np.float32), be.astype(np.float32)))
                 info.append({"mode": mode, "t": t, "a": FIRST, "b": FIRST + 1, "psi": 0.7})
+    elif KIND == "grooms":
+        import perm
+        rows = 2
+        for k in range(rows * COLS):
+            seed = perm.groom.held_out_seed(FIRST + k)
+            jobs.append((perm.groom.sample_style(seed), None))
+            info.append({"held_out_index": FIRST + k, "style_seed": seed})
+    elif KIND == "grooms_transfer":
+        import perm
+        rows = 3
+        styles = [perm.groom.sample_style(perm.groom.held_out_seed(i)) for i in range(FIRST, FIRST + 32)]
+        curls, longs = [], []
+        with tempfile.TemporaryDirectory() as tmp:
+            for i, st in enumerate(styles):
+                pts = groom_file(st, os.path.join(tmp, "c.data"))
+                curls.append((strand_curl(pts), i))
+                arc = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(1) if len(pts) else np.zeros(1)
+                longs.append(float(np.median(arc)) >= 0.12)
+        donor = max(curls)[1]
+        # the straightest of the styles long enough to hold a curl (12 cm): a buzz cut shows no transfer
+        targets = [i for _, i in sorted(c for c in curls if longs[c[1]] and c[1] != donor)[:rows]]
+        for i in targets:
+            mixed = json.loads(styles[i])
+            mixed["local"] = json.loads(styles[donor])["local"]
+            jobs += [(styles[i], None), (styles[donor], None), (json.dumps(mixed), None)]
+            info += [{"role": "target", "held_out_index": FIRST + i},
+                     {"role": "donor", "held_out_index": FIRST + donor, "curl": max(curls)[0]},
+                     {"role": "target haircut + donor local parameters", "held_out_index": FIRST + i,
+                      "donor": FIRST + donor}]
     elif KIND == "heads":
         rows = 1
         th, be = lat(FIRST, 0.7)
@@ -192,7 +271,7 @@ def main():
             jobs += [(th, be), lat(donor, 0.7), (th, donor_beta)]
             info += [{"role": "target", "seed": s}, {"role": "donor", "seed": donor, "curl": max(curls)[0]},
                      {"role": "target theta + donor beta", "seed": s, "donor": donor}]
-    cols = 3 if KIND == "transfer" else len(HEADS) if KIND == "heads" else COLS
+    cols = 3 if KIND in ("transfer", "grooms_transfer") else len(HEADS) if KIND == "heads" else COLS
     cells = []
     with tempfile.TemporaryDirectory() as tmp:
         for i, job in enumerate(jobs):
@@ -203,7 +282,9 @@ def main():
     if "--json" in argv:
         with open(arg("--json", ""), "w") as f:
             json.dump({"kind": KIND, "model": os.path.basename(MODEL) if MODEL else "default",  # no machine path in docs
-                        "rows": rows, "columns": cols, "cells": info}, f,
+                        "rows": rows, "columns": cols, "cells": info,
+                        "render": {"cell_px": CELL, "cycles_samples": SAMPLES, "supersample": SUPER,
+                                   "strands": ROOTS}}, f,
                       indent=1)
     print("contact_sheet: wrote %s (%d x %d cells of %d px)" % (OUT, rows, cols, CELL))
 
