@@ -185,15 +185,15 @@ def strand_curl(pts):
     return float(np.mean(arc / np.maximum(chord, 1e-6)))
 
 
-def curl_of(model, theta, beta, roots):
-    """Arc length / chord of the generated strands (1 = straight), the curl statistic used to pick a donor."""
+def curl_of(model, theta, beta, roots, with_length=False):
+    """Arc length / chord of the generated strands (1 = straight), the curl statistic used to pick a donor;
+    with_length: (that, the strands' median length in m)."""
     out = model.generate(theta, beta, roots, filter=True)
     pts = np.asarray(out.strands.points, np.float32).reshape(len(out.kept), -1, 3)
-    if len(pts) == 0:
-        return 1.0
-    arc = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(1)
-    chord = np.linalg.norm(pts[:, -1] - pts[:, 0], axis=1)
-    return float(np.mean(arc / np.maximum(chord, 1e-6)))
+    if with_length:
+        arc = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(1) if len(pts) else np.zeros(1)
+        return strand_curl(pts), float(np.median(arc))
+    return strand_curl(pts)
 
 
 def main():
@@ -262,9 +262,12 @@ def main():
         rows = 3
         from perm_hair.core import engine as core_engine
         roots, _ = core_engine.sample_roots(2000, 0)
-        curls = [(curl_of(m, *lat(s, 0.7), roots), s) for s in range(FIRST, FIRST + 32)]
+        measured = {s: curl_of(m, *lat(s, 0.7), roots, with_length=True) for s in range(FIRST, FIRST + 32)}
+        curls = [(c, s) for s, (c, _) in measured.items()]
         donor = max(curls)[1]
-        targets = [s for _, s in sorted(curls)[:rows]]  # the straightest samples show the transfer best
+        # the straightest samples long enough to hold a curl (12 cm) show the transfer best; all if none is
+        longs = [c for c in curls if measured[c[1]][1] >= 0.12 and c[1] != donor] or curls
+        targets = [s for _, s in sorted(longs)[:rows]]
         _, donor_beta = lat(donor, 0.7)
         for s in targets:
             th, be = lat(s, 0.7)
