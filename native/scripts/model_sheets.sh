@@ -7,8 +7,8 @@
 #   bash native/scripts/model_sheets.sh [MODEL] [--quick]
 #
 # MODEL defaults to assets/models/perm_compact.safetensors. --quick makes small sheets (for a look while
-# training). Takes ~15 min on 2 idle cores at full size (16 Cycles samples); PERM_SHEETS_SUPERSAMPLE=2 renders
-# every cell at twice its size and averages 2 x 2 pixels (4x the samples per pixel and the time).
+# training). Takes ~10 min on 2 idle cores at full size: 16 Cycles samples, every cell rendered at twice its size
+# and averaged 2 x 2 (PERM_SHEETS_SUPERSAMPLE, default 2; 1 is 4x faster and grainier; --quick uses 1).
 # PERM_SKIP_EVAL=1: no `perm eval` at the end.
 set -euo pipefail
 here="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
@@ -19,7 +19,8 @@ cell=320; samples=16; roots=30000; cols=6
 if [ "${2:-}" = "--quick" ]; then cell=160; samples=8; roots=6000; cols=4; fi
 out="${PERM_SHEETS_OUT:-$root/docs/images}"
 mkdir -p "$out"
-super="${PERM_SHEETS_SUPERSAMPLE:-1}"
+super="${PERM_SHEETS_SUPERSAMPLE:-2}"
+[ "${2:-}" = "--quick" ] && super=1
 for kind in random interp transfer grooms grooms_transfer; do
   case "$kind" in
     grooms) name="grooms_random" ;;
