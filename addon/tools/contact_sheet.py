@@ -110,12 +110,12 @@ def make_head(kind):
 RADIUS = 0.00012  # strand radius (m) of every cell, model's and engine's
 
 
-def groom_file(style_json, path):
-    """The groom engine's style grown on our head at the model cells' roots (ROOTS, root seed 0; 32 points),
-    written as a .data hair file; bald roots (1 mm stubs) are left out."""
+def groom_file(style_json, path, count=None):
+    """The groom engine's style grown on our head at the model cells' roots (ROOTS, or `count`; root seed 0;
+    32 points), written as a .data hair file; bald roots (1 mm stubs) are left out. Returns the points."""
     import perm
     from perm_hair.core import engine as core_engine
-    roots, normals = core_engine.sample_roots(ROOTS, 0)
+    roots, normals = core_engine.sample_roots(count or ROOTS, 0)
     env = perm.groom.GroomEnvironment(perm.default_head())
     strands, has_hair = env.grow(style_json, roots, normals, points=32)
     pts = np.asarray(strands.points, np.float32).reshape(len(roots), 32, 3)[np.asarray(has_hair) > 0]
@@ -176,24 +176,30 @@ def save_sheet(cells, rows, cols, path):
     img.save()
 
 
-def strand_curl(pts):
-    """Arc length / chord of strands [N, P, 3], averaged (1 = straight)."""
+def strand_stats(pts):
+    """(curl, length) of strands [N, P, 3]: arc length / chord averaged (1 = straight), the median arc length (m)."""
     if len(pts) == 0:
-        return 1.0
+        return 1.0, 0.0
     arc = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(1)
     chord = np.linalg.norm(pts[:, -1] - pts[:, 0], axis=1)
-    return float(np.mean(arc / np.maximum(chord, 1e-6)))
+    return float(np.mean(arc / np.maximum(chord, 1e-6))), float(np.median(arc))
 
 
-def curl_of(model, theta, beta, roots, with_length=False):
-    """Arc length / chord of the generated strands (1 = straight), the curl statistic used to pick a donor;
-    with_length: (that, the strands' median length in m)."""
+def model_stats(model, theta, beta, roots):
+    """strand_stats of the model's hair of (θ, β) at `roots`."""
     out = model.generate(theta, beta, roots, filter=True)
-    pts = np.asarray(out.strands.points, np.float32).reshape(len(out.kept), -1, 3)
-    if with_length:
-        arc = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(1) if len(pts) else np.zeros(1)
-        return strand_curl(pts), float(np.median(arc))
-    return strand_curl(pts)
+    return strand_stats(np.asarray(out.strands.points, np.float32).reshape(len(out.kept), -1, 3))
+
+
+def transfer_pick(stats, rows):
+    """(donor, targets) of a transfer sheet from {key: (curl, length)}: the curliest is the donor, the targets the
+    `rows` straightest of the others long enough to hold a curl (12 cm; all others when none is): a buzz cut
+    shows no transfer."""
+    curls = [(c, k) for k, (c, _) in stats.items()]
+    donor = max(curls)[1]
+    others = [ck for ck in curls if ck[1] != donor]
+    longs = [ck for ck in others if stats[ck[1]][1] >= 0.12] or others
+    return donor, [k for _, k in sorted(longs)[:rows]]
 
 
 def main():
@@ -234,22 +240,15 @@ def main():
         import perm
         rows = 3
         styles = [perm.groom.sample_style(perm.groom.held_out_seed(i)) for i in range(FIRST, FIRST + 32)]
-        curls, longs = [], []
-        with tempfile.TemporaryDirectory() as tmp:
-            for i, st in enumerate(styles):
-                pts = groom_file(st, os.path.join(tmp, "c.data"))
-                curls.append((strand_curl(pts), i))
-                arc = np.linalg.norm(np.diff(pts, axis=1), axis=2).sum(1) if len(pts) else np.zeros(1)
-                longs.append(float(np.median(arc)) >= 0.12)
-        donor = max(curls)[1]
-        # the straightest of the styles long enough to hold a curl (12 cm): a buzz cut shows no transfer
-        targets = [i for _, i in sorted(c for c in curls if longs[c[1]] and c[1] != donor)[:rows]]
+        with tempfile.TemporaryDirectory() as tmp:  # measured at 2 000 roots, as the model's transfer sheet
+            stats = {i: strand_stats(groom_file(st, os.path.join(tmp, "c.data"), 2000)) for i, st in enumerate(styles)}
+        donor, targets = transfer_pick(stats, rows)
         for i in targets:
             mixed = json.loads(styles[i])
             mixed["local"] = json.loads(styles[donor])["local"]
             jobs += [(styles[i], None), (styles[donor], None), (json.dumps(mixed), None)]
             info += [{"role": "target", "held_out_index": FIRST + i},
-                     {"role": "donor", "held_out_index": FIRST + donor, "curl": max(curls)[0]},
+                     {"role": "donor", "held_out_index": FIRST + donor, "curl": stats[donor][0]},
                      {"role": "target haircut + donor local parameters", "held_out_index": FIRST + i,
                       "donor": FIRST + donor}]
     elif KIND == "heads":
@@ -262,17 +261,13 @@ def main():
         rows = 3
         from perm_hair.core import engine as core_engine
         roots, _ = core_engine.sample_roots(2000, 0)
-        measured = {s: curl_of(m, *lat(s, 0.7), roots, with_length=True) for s in range(FIRST, FIRST + 32)}
-        curls = [(c, s) for s, (c, _) in measured.items()]
-        donor = max(curls)[1]
-        # the straightest samples long enough to hold a curl (12 cm) show the transfer best; all if none is
-        longs = [c for c in curls if measured[c[1]][1] >= 0.12 and c[1] != donor] or curls
-        targets = [s for _, s in sorted(longs)[:rows]]
+        stats = {s: model_stats(m, *lat(s, 0.7), roots) for s in range(FIRST, FIRST + 32)}
+        donor, targets = transfer_pick(stats, rows)
         _, donor_beta = lat(donor, 0.7)
         for s in targets:
             th, be = lat(s, 0.7)
             jobs += [(th, be), lat(donor, 0.7), (th, donor_beta)]
-            info += [{"role": "target", "seed": s}, {"role": "donor", "seed": donor, "curl": max(curls)[0]},
+            info += [{"role": "target", "seed": s}, {"role": "donor", "seed": donor, "curl": stats[donor][0]},
                      {"role": "target theta + donor beta", "seed": s, "donor": donor}]
     cols = 3 if KIND in ("transfer", "grooms_transfer") else len(HEADS) if KIND == "heads" else COLS
     cells = []
