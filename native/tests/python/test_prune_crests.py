@@ -23,9 +23,7 @@ def run(perm_cli, *args):
 
 
 def shares(model):
-    spec = importlib.util.spec_from_file_location("prune", SCRIPT)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = load_script()
     centres = np.asarray(model.theta_prior_centres()[0], np.float32)
     roots = np.ascontiguousarray(perm.default_head().sample_roots(ROOTS, 0)[0], np.float32)
     out = []
@@ -34,6 +32,27 @@ def shares(model):
         o = model.generate(theta, np.asarray(model.sample_beta(1000 + k, theta), np.float32), roots, filter=True)
         out.append(mod.upright_share(np.asarray(o.strands.points, np.float32).reshape(len(o.kept), -1, 3)))
     return centres, np.array(out)
+
+
+def load_script():
+    spec = importlib.util.spec_from_file_location("prune", SCRIPT)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_upright_share_counts_long_chords_steeper_than_45_degrees():
+    up = load_script().upright_share
+    z = np.zeros(8, np.float32)
+    t = np.linspace(0, 1, 8, dtype=np.float32)
+    strand = lambda dx, dz: np.stack([dx * t, z, dz * t], 1)  # noqa: E731  root at the origin, metres
+    pts = np.stack([strand(0.0, 0.10),      # straight up, 10 cm: upright
+                    strand(0.05, 0.06),     # 50° above horizontal, 7.8 cm: upright
+                    strand(0.06, 0.05),     # 40°: not
+                    strand(0.0, 0.02),      # straight up but 2 cm: too short
+                    strand(0.0, -0.20)])    # hanging down: not
+    assert up(pts) == pytest.approx(2 / 5)
+    assert up(pts[2:]) == 0.0 and up(pts[:0]) == 0.0
 
 
 def test_prune_drops_the_upright_centres_and_keeps_the_rest(perm_cli, tmp_path):
