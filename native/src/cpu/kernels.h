@@ -22,10 +22,32 @@ using SgemmFn = void (*)(bool trans_a, bool trans_b, int64_t M, int64_t N, int64
 // y[i] = gain * softplus(x[i]) = gain * (max(x, 0) + log1p(exp(-|x|))), n elements (x may equal y).
 using SoftplusFn = void (*)(const float* x, float* y, int64_t n, float gain);
 
+// Direct forward convolution of one band of output rows of one sample, stride 1, from an input band the caller
+// has zero-padded: y[co, r, ox] = sum over (c, ky, kx) of W[co, c, ky, kx] * xs[c, r + ky, ox + kx] for r < rows,
+// ox < wo. xs holds rows + k - 1 rows per channel, each at least direct_conv_lanes * ceil(wo / lanes) + k - 1
+// floats (the lanes past wo read finite values and are not stored). wp holds W packed in blocks of
+// `direct_conv_rows` output channels (the last block may have fewer): block co0 is W[co0 .. co0 + r, :] stored
+// [K][r] at wp + co0 * K, K = cin * k * k. Each output element is one FMA chain over k from 0, so the floats do
+// not depend on how the caller cuts the rows into bands.
+constexpr int kDirectConvMaxK = 7;
+struct DirectConv {
+  int cin, cout, k;
+  int rows, wo;
+  const float* xs;     // padded input band
+  int64_t xs_row, xs_channel;  // its row and channel strides (floats)
+  const float* wp;     // packed weights (above)
+  float* y;            // the band's first output row of channel 0
+  int64_t y_channel;   // output channel stride (floats); rows are wo apart
+};
+using DirectConvFn = void (*)(const DirectConv& d);
+
 struct KernelTable {
   const char* isa;  // "x86-64-v4" (AVX-512), "x86-64-v3" (AVX2+FMA), "x86-64-v2" (SSE4.2) or "generic"
   SgemmFn sgemm;
   SoftplusFn softplus;
+  DirectConvFn direct_conv;  // null where the set has none (SSE4.2, generic): convolutions use im2col + sgemm
+  int direct_conv_rows;      // output channels per packed weight block
+  int direct_conv_lanes;     // output pixels per vector: rows narrower than this are left to im2col
 };
 
 // The table in use: the best one the CPU (and its operating system) supports, or the one PERM_ISA names

@@ -68,9 +68,11 @@ void softplus(const float* x, float* y, int64_t n, float gain) {
   Eigen::Map<Arr>(y, n) = (v.max(0.f) + (-v.abs()).exp().log1p()) * gain;
 }
 
+#include "direct_conv_impl.inc"
+
 }  // namespace
 
 extern const KernelTable table;
-const KernelTable table = {PERM_KERNEL_ISA_NAME, &sgemm, &softplus};
+const KernelTable table = {PERM_KERNEL_ISA_NAME, &sgemm, &softplus, kDirectConv, kDirectConvRows, kDirectConvLanes};
 
 }  // namespace perm::cpu::PERM_KERNEL_NS

@@ -136,7 +136,98 @@ ConvGeom ConvGeom::make(int cin, int h, int w, int cout, int k, int stride, int 
   return g;
 }
 
+bool conv_runs_direct(const ConvGeom& g) {
+  const cpu::KernelTable& kt = cpu::kernels();
+  return kt.direct_conv && g.stride == 1 && !conv_is_pointwise(g) && g.k <= cpu::kDirectConvMaxK &&
+         g.wo >= kt.direct_conv_lanes;
+}
+
+namespace {
+
+// W [cout, K] into the kernel's blocks of `rows` output channels, each [K][r] (cpu::DirectConv).
+void pack_direct_weights(const ConvGeom& g, const float* wm, int rows, int64_t block, float* wp) {
+  const int64_t K = g.K(), co0 = block * rows;
+  const int r = int(std::min<int64_t>(rows, g.cout - co0));
+  const float* src = wm + co0 * K;
+  float* dst = wp + co0 * K;
+  for (int64_t k = 0; k < K; ++k)
+    for (int i = 0; i < r; ++i) dst[k * r + i] = src[int64_t(i) * K + k];
+}
+
+// The calling thread's packed-weight buffer (the threads of its parallel region fill it): one per calling
+// thread, since G -> F and D may run convolutions on two threads at once.
+float* packed_weight_scratch(size_t n) {
+  thread_local std::vector<float> buf;
+  if (buf.size() < n) buf.resize(n);
+  return buf.data();
+}
+
+// The zero-padded input band of output rows [oy0, oy0 + rows): xs[c, r, j] = x[c, oy0 - pad + r, j - pad]
+// (* scale[c]), 0 outside the image, for r < rows + k - 1 and j < row (the kernel's lanes past wo read zeros).
+void pad_band(const ConvGeom& g, const float* x, const float* scale, int oy0, int rows, int64_t row,
+              int64_t channel, float* xs) {
+  const int in_rows = rows + g.k - 1;
+  for (int c = 0; c < g.cin; ++c) {
+    const float* xp = x + int64_t(c) * g.in_plane();
+    const float sc = scale ? scale[c] : 1.f;  // x * 1.f is x, bit for bit
+    for (int r = 0; r < in_rows; ++r) {
+      float* d = xs + int64_t(c) * channel + int64_t(r) * row;
+      const int iy = oy0 - g.pad + r;
+      if (iy < 0 || iy >= g.h) {
+        std::fill(d, d + row, 0.f);
+        continue;
+      }
+      const float* src = xp + int64_t(iy) * g.w;
+      std::fill(d, d + g.pad, 0.f);
+      for (int j = 0; j < g.w; ++j) d[g.pad + j] = src[j] * sc;
+      std::fill(d + g.pad + g.w, d + row, 0.f);
+    }
+  }
+}
+
+void conv_forward_direct(const ConvGeom& g, int n, const float* x, const float* wm, float* y, const float* in_scale) {
+  const cpu::KernelTable& kt = cpu::kernels();
+  const int64_t K = g.K(), P = g.P();
+  const int rows = kt.direct_conv_rows, lanes = kt.direct_conv_lanes;
+  const int64_t blocks = (g.cout + rows - 1) / rows;
+  // The padded band's row: every lane of the last segment inside it; its channel stride is padded by 16 floats
+  // so that channels do not fall on the same cache sets (a 256² plane is 2^18 bytes).
+  const int64_t row = (g.wo + lanes - 1) / lanes * lanes + g.k - 1;
+  // Output rows per tile, from the geometry only (the floats do not depend on it): the band within ~512 KB
+  // (the kernel reads it once per block of output channels), and at least 4 tiles per sample for the threads.
+  const int64_t row_bytes = int64_t(g.cin) * row * int64_t(sizeof(float));
+  const int fit = int(std::max<int64_t>(1, (int64_t(1) << 19) / row_bytes - (g.k - 1)));
+  const int band = std::clamp(fit, 1, std::max(1, (g.ho + 3) / 4));
+  const int64_t channel = int64_t(band + g.k - 1) * row + 16;
+  const int64_t bands = (g.ho + band - 1) / band, tiles = int64_t(n) * bands;
+  float* wp = packed_weight_scratch(size_t(g.cout) * size_t(K));
+#pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
+  {
+    float* xs = column_scratch(size_t(g.cin) * size_t(channel));
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < blocks; ++b) pack_direct_weights(g, wm, rows, b, wp);
+#pragma omp for schedule(static)
+    for (int64_t t = 0; t < tiles; ++t) {
+      const int64_t b = t / bands;
+      const int oy0 = int((t % bands) * band), r = std::min(g.ho - oy0, band);
+      pad_band(g, x + b * g.cin * g.in_plane(), in_scale ? in_scale + b * g.cin : nullptr, oy0, r, row, channel, xs);
+      const cpu::DirectConv d{g.cin, g.cout, g.k, r, g.wo, xs, row, channel, wp, y + b * g.cout * P + int64_t(oy0) * g.wo, P};
+      kt.direct_conv(d);
+    }
+  }
+}
+
+}  // namespace
+
 void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y, const float* in_scale) {
+  if (conv_runs_direct(g))
+    conv_forward_direct(g, n, x, wm, y, in_scale);
+  else
+    conv_forward_columns(g, n, x, wm, y, in_scale);
+}
+
+void conv_forward_columns(const ConvGeom& g, int n, const float* x, const float* wm, float* y,
+                          const float* in_scale) {
   const int64_t K = g.K(), P = g.P(), chunk = pixel_chunk(K, P);
   const int64_t nchunks = (P + chunk - 1) / chunk, tiles = int64_t(n) * nchunks;
   const bool pw = conv_is_pointwise(g);

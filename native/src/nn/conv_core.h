@@ -1,6 +1,7 @@
-// Private conv kernels on raw NCHW buffers: im2col in tiles + serial Eigen GEMM per tile, tiles spread
-// over OpenMP threads. Tiles depend only on the shapes (never on the thread count), and every output
-// element is summed in a fixed order, so results are bitwise identical with any number of threads.
+// Private conv kernels on raw NCHW buffers: im2col in tiles + serial Eigen GEMM per tile (or, forward, the
+// kernel set's direct convolution over bands of output rows), tiles spread over OpenMP threads. Tiles depend
+// only on the shapes (never on the thread count), and every output element is summed in a fixed order, so
+// results are bitwise identical with any number of threads.
 #pragma once
 
 #include <cstdint>
@@ -34,6 +35,12 @@ inline bool conv_is_pointwise(const ConvGeom& g) { return g.k == 1 && g.stride =
 // hold, the same floats as scaling x first (the modulated conv's x * s without an image-sized copy).
 void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y,
                   const float* in_scale = nullptr);
+// Whether conv_forward runs the kernel set's direct convolution (cpu::DirectConv: stride 1, k <= 7, output rows
+// at least one vector wide, not 1x1 unpadded) rather than im2col + GEMM. The two sum in other orders.
+bool conv_runs_direct(const ConvGeom& g);
+// conv_forward through im2col + GEMM always (the path where the direct one does not apply; tests compare them).
+void conv_forward_columns(const ConvGeom& g, int n, const float* x, const float* wm, float* y,
+                          const float* in_scale = nullptr);
 // gx[n] = col2im(Wm^T * gy[n]) (overwritten).
 void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx);
 // gwm += sum_n gy[n] * im2col(x[n])^T  (gwm [Cout, K]).

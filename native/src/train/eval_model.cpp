@@ -350,9 +350,24 @@ void add_errors(StrandErrors& e, const Strands& pred, const Strands& gt) {
 }
 
 // Codec round trip at K = 64 (what the model can produce at best): the held-out reference for descriptors.
-Strands codec_round_trip(const StrandCodec& codec, const Strands& s) {
+// s through the codec; with keep < all, only its first `keep` coefficients (the rest zero).
+// Section 4b's stages as JSON: [{stage, strands, rows: [{measure, model_median, data_median, w1_norm, floor_norm}]}].
+nlohmann::json realism_json(const std::vector<RealismStage>& stages) {
+  nlohmann::json a = nlohmann::json::array();
+  for (const RealismStage& st : stages) {
+    nlohmann::json r = nlohmann::json::array();
+    for (const RealismRow& row : st.rows)
+      r.push_back({{"measure", row.measure}, {"model_median", row.model_median}, {"data_median", row.data_median},
+                   {"w1_norm", row.w1_norm}, {"floor_norm", row.floor_norm}});
+    a.push_back({{"stage", st.stage}, {"strands", st.strands}, {"rows", r}});
+  }
+  return a;
+}
+
+Strands codec_round_trip(const StrandCodec& codec, const Strands& s, int keep = -1) {
   if (s.num_strands() == 0) return s;
-  const RowMatrixXf c = codec.encode(s);
+  RowMatrixXf c = codec.encode(s);
+  if (keep >= 0 && keep < c.cols()) c.rightCols(c.cols() - keep).setZero();
   RowMatrixXf roots(Eigen::Index(s.num_strands()), 3);
   for (size_t j = 0; j < s.num_strands(); ++j)
     for (int d = 0; d < 3; ++d) roots(Eigen::Index(j), d) = s.strand(j)[d];
@@ -546,6 +561,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
   const std::function<float(const float*)> sdf = [&grid](const float* p) { return grid.sample(p); };
   std::vector<StyleDescriptor> real;
   StrandMeasures data_strands, data_other_strands;  // the realism rows' data and the second set for their floor
+  StrandMeasures data_codec, data_low;               // the held-out strands through the codec: all / 10 coefficients
   {
     const groom::Environment env = groom::head_environment(head);
     double max_len = 0, max_ext = 0;
@@ -557,10 +573,16 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       e.held_out_artefacts += count_artefacts(s, sdf, data_limits);
       real.push_back(style_descriptor(codec_round_trip(model.codec(), s), centre));
       data_strands.add(s, &grid);
+      data_codec.add(codec_round_trip(model.codec(), s), &grid);
+      data_low.add(codec_round_trip(model.codec(), s, kGuideCoeffs), &grid);
       data_other_strands.add(groom_strands(head, env, groom::sample_style(held_out_seed(o.held_out + i)), o.roots),
                              &grid);
     }
     e.realism_data_strands = data_strands.size();
+    e.realism_reference = {
+        compare_strands("held-out through the codec", data_codec, data_strands, data_other_strands),
+        compare_strands("held-out, first " + std::to_string(kGuideCoeffs) + " coefficients", data_low, data_strands,
+                        data_other_strands)};
     e.artefact_limits = o.artefacts;
     if (std::isinf(e.artefact_limits.max_length)) e.artefact_limits.max_length = float(1.5 * max_len);
     if (std::isinf(e.artefact_limits.max_extent)) e.artefact_limits.max_extent = float(1.5 * max_ext);
@@ -846,9 +868,8 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
 
   o << "\n4b. per-strand realism against the held-out styles (" << e.realism_data_strands
     << " strands; W1 / the data's inter-quartile range; floor: another set of as many held-out styles)\n";
-  for (const SampleQuality& q : e.samples) {
-    for (const RealismStage& st : q.realism) {
-      o << fmt("   psi %.2f, ", q.psi) << st.stage << " (" << st.strands << " strands)\n";
+  const auto print_stage = [&](const std::string& title, const RealismStage& st) {
+      o << "   " << title << st.stage << " (" << st.strands << " strands)\n";
       o << "      measure        model median   data median   W1/spread   floor\n";
       for (const RealismRow& r : st.rows) {
         const bool angle = r.measure == "root_tilt", per_m = r.measure == "curvature", metres = r.measure == "length" ||
@@ -860,7 +881,12 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
         o << "      " << r.measure << std::string(size_t(std::max(1, 15 - int(r.measure.size()))), ' ') << show(r.model_median)
           << "  " << show(r.data_median) << fmt("   %9.3f", r.w1_norm) << fmt("  %6.3f", r.floor_norm) << "\n";
       }
-    }
+  };
+  // What the representation itself keeps of the data: the floor under the guides (10 coefficients) and under
+  // the full model (all of them).
+  for (const RealismStage& st : e.realism_reference) print_stage("reference: ", st);
+  for (const SampleQuality& q : e.samples) {
+    for (const RealismStage& st : q.realism) print_stage(fmt("psi %.2f, ", q.psi), st);
     if (!q.realism.empty()) {
       const RealismVerdict v = realism_verdict(q.realism.back());
       o << "      full model: worst W1 " << fmt("%.2f", v.worst_ratio) << "x its floor (" << v.worst_measure
@@ -985,20 +1011,10 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
                        {"roots", q.roots},
                        {"descriptor_mean", desc(q.mean)},
                        {"descriptors", rows(q.descriptors)},
-                       {"realism", [&] {
-                          json a = json::array();
-                          for (const RealismStage& st : q.realism) {
-                            json r = json::array();
-                            for (const RealismRow& row : st.rows)
-                              r.push_back({{"measure", row.measure}, {"model_median", row.model_median},
-                                           {"data_median", row.data_median}, {"w1_norm", row.w1_norm},
-                                           {"floor_norm", row.floor_norm}});
-                            a.push_back({{"stage", st.stage}, {"strands", st.strands}, {"rows", r}});
-                          }
-                          return a;
-                        }()}});
+                       {"realism", realism_json(q.realism)}});
   j["samples"] = samples;
   j["realism_data_strands"] = e.realism_data_strands;
+  j["realism_reference"] = realism_json(e.realism_reference);
   j["theta_sampling"] = e.theta_sampling;
   j["beta_sampling"] = e.beta_sampling;
   j["disentanglement"] = {{"pairs", e.pairs.pairs},

@@ -1,16 +1,19 @@
 // The per-instruction-set kernels (src/cpu): every set this CPU can run against naive references, the choice
 // of set, and the layers that run on them giving the same results on every set.
 #include <gtest/gtest.h>
+#include <omp.h>
 
 #include <algorithm>
 #include <cmath>
 #include <cstdlib>
+#include <cstring>
 #include <random>
 #include <stdexcept>
 #include <string>
 #include <vector>
 
 #include "cpu/kernels.h"
+#include "nn/conv_core.h"
 #include "perm/nn/layers.h"
 #include "perm/system.h"
 #include "test_nn_util.h"
@@ -175,4 +178,77 @@ TEST(CpuThreads, TheSpinCountIsTheOneTheEnvironmentAskedFor) {
     EXPECT_GT(spins, 0);
   }
   EXPECT_EQ(perm::system_info().omp_spin_count, spins);
+}
+
+// The direct convolution (cpu::DirectConv, the AVX2 / AVX-512 sets) against a double-precision sum and against
+// the im2col path, on shapes that reach its edges: rows narrower than two vectors and not a multiple of one,
+// odd segment counts, padding wider than the kernel's reach, output-channel counts that leave a partial block,
+// 1x1 with padding, 5x5, batches, and the modulation's in_scale. Then the same bits with 1 and 2 threads.
+TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
+  KernelSetGuard guard;
+  namespace d = perm::nn::detail;
+  struct Case {
+    int n, cin, h, w, cout, k, pad;
+    bool scaled;
+  };
+  const Case cases[] = {{1, 3, 5, 16, 5, 3, 1, false},   {2, 4, 7, 17, 13, 3, 1, true},
+                        {1, 6, 9, 33, 12, 3, 1, false},  {1, 2, 4, 40, 25, 5, 2, true},
+                        {3, 5, 6, 31, 7, 1, 1, false},   {1, 7, 3, 20, 24, 3, 0, true},
+                        {1, 16, 16, 16, 64, 3, 1, true}, {1, 2, 6, 19, 3, 3, 3, false}};
+  bool ran_direct = false;
+  for (const std::string& isa : perm::system_info().kernel_isas) {
+    perm::set_kernel_isa(isa);
+    const perm::cpu::KernelTable& kt = perm::cpu::kernels();
+    for (const Case& c : cases) {
+      const d::ConvGeom g = d::ConvGeom::make(c.cin, c.h, c.w, c.cout, c.k, 1, c.pad);
+      const std::string what = isa + " n" + std::to_string(c.n) + " cin" + std::to_string(c.cin) + " " +
+                               std::to_string(c.h) + "x" + std::to_string(c.w) + " cout" + std::to_string(c.cout) +
+                               " k" + std::to_string(c.k) + " pad" + std::to_string(c.pad);
+      const bool direct = kt.direct_conv && g.wo >= kt.direct_conv_lanes;
+      ASSERT_EQ(d::conv_runs_direct(g), direct) << what;
+      ran_direct = ran_direct || direct;
+      const auto x = random_vector(size_t(c.n) * c.cin * g.in_plane(), 3 + c.cin);
+      const auto w = random_vector(size_t(c.cout) * size_t(g.K()), 5 + c.cout);
+      auto s = random_vector(size_t(c.n) * c.cin, 7);
+      const float* scale = c.scaled ? s.data() : nullptr;
+      const size_t ny = size_t(c.n) * c.cout * size_t(g.P());
+      std::vector<float> y(ny, 1e30f), cols(ny, 1e30f);
+      d::conv_forward(g, c.n, x.data(), w.data(), y.data(), scale);
+      d::conv_forward_columns(g, c.n, x.data(), w.data(), cols.data(), scale);
+      for (int b = 0; b < c.n; ++b)
+        for (int co = 0; co < c.cout; ++co)
+          for (int oy = 0; oy < g.ho; ++oy)
+            for (int ox = 0; ox < g.wo; ++ox) {
+              double ref = 0, mag = 0;
+              for (int ci = 0; ci < c.cin; ++ci)
+                for (int ky = 0; ky < c.k; ++ky)
+                  for (int kx = 0; kx < c.k; ++kx) {
+                    const int iy = oy + ky - c.pad, ix = ox + kx - c.pad;
+                    if (iy < 0 || iy >= c.h || ix < 0 || ix >= c.w) continue;
+                    double v = x[size_t(((int64_t(b) * c.cin + ci) * c.h + iy) * c.w + ix)];
+                    if (scale) v = double(float(v) * scale[size_t(b * c.cin + ci)]);
+                    const double p = v * w[size_t(int64_t(co) * g.K() + (ci * c.k + ky) * c.k + kx)];
+                    ref += p, mag += std::fabs(p);
+                  }
+              const size_t i = size_t(((int64_t(b) * c.cout + co) * g.ho + oy) * g.wo + ox);
+              ASSERT_NEAR(y[i], ref, 1e-6 * mag + 1e-30) << what << " at (" << b << ", " << co << ", " << oy << ", " << ox << ")";
+              ASSERT_NEAR(cols[i], ref, 1e-6 * mag + 1e-30) << what << " (columns)";
+            }
+      // Bands of rows are tiles of fixed size: 1 and 2 threads give the same bits.
+      const int keep = omp_get_max_threads();
+      std::vector<float> y1(ny), y2(ny);
+      omp_set_num_threads(1);
+      d::conv_forward(g, c.n, x.data(), w.data(), y1.data(), scale);
+      omp_set_num_threads(2);
+      d::conv_forward(g, c.n, x.data(), w.data(), y2.data(), scale);
+      omp_set_num_threads(keep);
+      ASSERT_EQ(0, std::memcmp(y1.data(), y2.data(), ny * sizeof(float))) << what << ": 1 and 2 threads differ";
+    }
+  }
+#if defined(__x86_64__)
+  const auto& f = perm::system_info().cpu_features;
+  if (std::find(f.begin(), f.end(), "avx2") != f.end()) {
+    EXPECT_TRUE(ran_direct) << "a CPU with AVX2 never ran the direct convolution";
+  }
+#endif
 }

@@ -268,6 +268,20 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   EXPECT_EQ(j["disentanglement"]["guide_distance_m"].get<double>(), 0.0);
   EXPECT_TRUE(j["targets"]["full_m_ms"].contains("pass"));
   EXPECT_EQ(j["samples"].size(), 2u);
+  // The representation's own floor: the held-out strands through the codec keep their curvature far better
+  // with every coefficient than with the 10 that G and F make (the rest are the curls).
+  ASSERT_EQ(e.realism_reference.size(), 2u);
+  ASSERT_EQ(j["realism_reference"].size(), 2u);
+  const auto curvature_w1 = [](const train::RealismStage& st) {
+    for (const train::RealismRow& r : st.rows)
+      if (r.measure == "curvature") return r.w1_norm;
+    return -1.0;
+  };
+  for (const train::RealismStage& st : e.realism_reference) EXPECT_EQ(st.strands, e.realism_data_strands) << st.stage;
+  EXPECT_GE(curvature_w1(e.realism_reference[0]), 0.0);
+  EXPECT_LT(curvature_w1(e.realism_reference[0]), curvature_w1(e.realism_reference[1]))
+      << "all coefficients must keep the data's curvature better than the first 10";
+  EXPECT_NE(text.find("reference: held-out through the codec"), std::string::npos) << text;
   EXPECT_FALSE(e.beta_rejection);
   EXPECT_NE(j["beta_sampling"].get<std::string>().find("N(0, I)"), std::string::npos) << j["beta_sampling"];
   EXPECT_NE(text.find("beta: N(0, I)"), std::string::npos) << text;

@@ -65,25 +65,30 @@ SHIPPED = REPO / "assets" / "models" / "perm_compact.safetensors"
 @pytest.fixture(scope="module")
 def model_roundtrip(tmp_path_factory, perm_cli):
     """The same round trip through the shipped model: target `perm generate --seed 1 --truncation 0.7`, start
-    θ_avg, β_avg, fit `perm fit-image --model` (20 θ-only + 60 joint steps)."""
+    θ_avg, β_avg, fit `perm fit-image --model` with its default steps (40 θ-only + 150 joint). Shorter fits stop
+    while the depth is still moving: at 20 + 60 steps the ninth model's point-to-point error ended anywhere from
+    26.7 to 36.7 mm (start 39.0) depending only on the kernel set's rounding, at the defaults 23.5-24.5 mm."""
     if BLENDER is None:
         pytest.skip("blender not on PATH (the round trip renders its target with Cycles)")
     assert SHIPPED.is_file(), f"the shipped model {SHIPPED} is missing"
     out = tmp_path_factory.mktemp("roundtrip_model")
-    return fit_roundtrip.run(str(out), perm_cli, BLENDER, size=224, samples=4, strands=2000, iterations=60,
-                             model=str(SHIPPED), model_seed=1, warmup=20)
+    return fit_roundtrip.run(str(out), perm_cli, BLENDER, size=224, samples=4, strands=2000, iterations=150,
+                             model=str(SHIPPED), model_seed=1, warmup=40)
 
 
 def test_model_roundtrip_recovers_mask_and_depth(model_roundtrip):
-    # Measured (docs/FIT.md): fourth shipped model IoU 0.232 -> 0.741, point-to-point 120.4 -> 35.3 mm; third
+    # Measured, ninth model at these settings: IoU 0.355 -> 0.86-0.87, point-to-point 39.0 -> 23.5-24.5 mm, seen
+    # hair to the fit 6.5 -> 5.1-5.6 mm (AVX-512 and AVX2 kernels). Earlier (docs/FIT.md, 20 + 60 steps): fourth
+    # shipped model IoU 0.232 -> 0.741, point-to-point 120.4 -> 35.3 mm; third
     # 0.231 -> 0.727, 120.3 -> 25.5 mm; second 0.539 -> 0.709, 72.6 -> 59.1 mm (the model's prior moves the
     # unseen hair too, unlike the point fit).
     s, f = model_roundtrip["start"], model_roundtrip["fit"]
     assert model_roundtrip["target_pixels"] > 1000, "the Cycles render shows hardly any hair"
     assert s["iou"] < 0.65, f"the averages already match the target ({s['iou']:.3f}): the test proves nothing"
     assert f["iou"] >= 0.62 and f["iou"] > s["iou"] + 0.08, f"mask IoU {s['iou']:.3f} -> {f['iou']:.3f}"
-    assert np.isfinite(f["pos_mm"]) and f["pos_mm"] < s["pos_mm"] - 5.0, \
+    assert np.isfinite(f["pos_mm"]) and f["pos_mm"] < s["pos_mm"] - 8.0, \
         f"3D error {s['pos_mm']:.1f} -> {f['pos_mm']:.1f} mm"
+    assert f["cover_mm"] < s["cover_mm"], f"seen hair to the fit {s['cover_mm']:.1f} -> {f['cover_mm']:.1f} mm"
 
 
 def test_render_script_rejects_a_bad_camera(tmp_path):

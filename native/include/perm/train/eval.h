@@ -207,6 +207,9 @@ struct ModelEval {
   StyleDescriptor held_out_mean;
   std::vector<StyleDescriptor> held_out_descriptors;  // one per held-out style (through the codec)
   size_t realism_data_strands = 0;  // held-out strands the realism rows compare with (another as many: the floor)
+  // The held-out strands themselves through the codec (all coefficients) and cut to the 10 that G and F make:
+  // what the model's stages could reach at best, in the rows of section 4b.
+  std::vector<RealismStage> realism_reference;
   std::vector<SampleQuality> samples;  // section 4, one per ψ
   std::string theta_sampling;     // how sample_theta draws θ (mapping, θ prior, rejection rule), in words
   bool theta_rejection = false;   // the model redraws θ whose guides enter the head
