@@ -18,6 +18,7 @@ struct Simd {
   static V zero() { return _mm512_setzero_ps(); }
   static V set1(float a) { return _mm512_set1_ps(a); }
   static V load(const float* p) { return _mm512_loadu_ps(p); }
+  static V load(M m, const float* p) { return _mm512_maskz_loadu_ps(m, p); }
   static V fmadd(V a, V b, V c) { return _mm512_fmadd_ps(a, b, c); }
   static void store(M m, float* p, V v) { _mm512_mask_storeu_ps(p, m, v); }
 };
@@ -34,6 +35,7 @@ struct Simd {
   static V zero() { return _mm256_setzero_ps(); }
   static V set1(float a) { return _mm256_set1_ps(a); }
   static V load(const float* p) { return _mm256_loadu_ps(p); }
+  static V load(M m, const float* p) { return _mm256_maskload_ps(p, m); }
   static V fmadd(V a, V b, V c) { return _mm256_fmadd_ps(a, b, c); }
   static void store(M m, float* p, V v) { _mm256_maskstore_ps(p, m, v); }
 };
@@ -51,10 +53,17 @@ inline void direct_rows(const DirectConv& d, const int64_t* tap, int64_t in0, in
   const int taps = d.k * d.k;
   const int64_t K = int64_t(d.cin) * taps;
   Simd::V acc[MR][2];
-  for (int i = 0; i < MR; ++i) acc[i][0] = acc[i][1] = Simd::zero();
-  const float* a = d.wp + int64_t(co0) * K;  // [K][MR]
+  if (d.accumulate) {
+    for (int i = 0; i < MR; ++i) {
+      acc[i][0] = Simd::load(mask0, out0 + int64_t(co0 + i) * d.y_channel);
+      acc[i][1] = out1 ? Simd::load(mask1, out1 + int64_t(co0 + i) * d.y_channel) : Simd::zero();
+    }
+  } else {
+    for (int i = 0; i < MR; ++i) acc[i][0] = acc[i][1] = Simd::zero();
+  }
+  const float* a = d.wp + int64_t(co0) * K + int64_t(d.c0) * taps * MR;  // [K][MR] from k = c0 * taps
   const float* xc = d.xs;
-  for (int c = 0; c < d.cin; ++c, xc += d.xs_channel) {
+  for (int c = d.c0; c < d.c1; ++c, xc += d.xs_channel) {
     for (int t = 0; t < taps; ++t, a += MR) {
       const Simd::V b0 = Simd::load(xc + in0 + tap[t]), b1 = Simd::load(xc + in1 + tap[t]);
 #pragma GCC unroll 12

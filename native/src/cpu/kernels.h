@@ -22,18 +22,22 @@ using SgemmFn = void (*)(bool trans_a, bool trans_b, int64_t M, int64_t N, int64
 // y[i] = gain * softplus(x[i]) = gain * (max(x, 0) + log1p(exp(-|x|))), n elements (x may equal y).
 using SoftplusFn = void (*)(const float* x, float* y, int64_t n, float gain);
 
-// Direct forward convolution of one band of output rows of one sample, stride 1, from an input band the caller
-// has zero-padded: y[co, r, ox] = sum over (c, ky, kx) of W[co, c, ky, kx] * xs[c, r + ky, ox + kx] for r < rows,
-// ox < wo. xs holds rows + k - 1 rows per channel, each at least direct_conv_lanes * ceil(wo / lanes) + k - 1
-// floats (the lanes past wo read finite values and are not stored). wp holds W packed in blocks of
-// `direct_conv_rows` output channels (the last block may have fewer): block co0 is W[co0 .. co0 + r, :] stored
-// [K][r] at wp + co0 * K, K = cin * k * k. Each output element is one FMA chain over k from 0, so the floats do
-// not depend on how the caller cuts the rows into bands.
+// Direct forward convolution of one band of output rows of one sample, stride 1, over input channels [c0, c1),
+// from an input band the caller has zero-padded: y[co, r, ox] (+)= sum over c in [c0, c1), ky, kx of
+// W[co, c, ky, kx] * xs[c - c0, r + ky, ox + kx] for r < rows, ox < wo (+= when accumulate, else =). xs holds
+// rows + k - 1 rows per channel, each at least direct_conv_lanes * ceil(wo / lanes) + k - 1 floats (the lanes
+// past wo read finite values and are not stored). wp holds all of W packed in blocks of `direct_conv_rows` output
+// channels (the last block may have fewer): block co0 is W[co0 .. co0 + r, :] stored [K][r] at wp + co0 * K,
+// K = cin * k * k. Each output element is one FMA chain over k from 0 (continued from y when accumulating: the
+// same floats), so the result does not depend on how the caller cuts the rows into bands or the channels into
+// blocks.
 constexpr int kDirectConvMaxK = 7;
 struct DirectConv {
   int cin, cout, k;
   int rows, wo;
-  const float* xs;     // padded input band
+  int c0, c1;          // input channels of this call
+  bool accumulate;     // continue the sums already in y (channels before c0)
+  const float* xs;     // padded input band of channels [c0, c1)
   int64_t xs_row, xs_channel;  // its row and channel strides (floats)
   const float* wp;     // packed weights (above)
   float* y;            // the band's first output row of channel 0

@@ -162,16 +162,17 @@ float* packed_weight_scratch(size_t n) {
   return buf.data();
 }
 
-// The zero-padded input band of output rows [oy0, oy0 + rows): xs[c, r, j] = x[c, oy0 - pad + r, j - pad]
-// (* scale[c]), 0 outside the image, for r < rows + k - 1 and j < row (the kernel's lanes past wo read zeros).
-void pad_band(const ConvGeom& g, const float* x, const float* scale, int oy0, int rows, int64_t row,
+// The zero-padded input band of output rows [oy0, oy0 + rows), channels [c0, c1): xs[c - c0, r, j] =
+// x[c, oy0 - pad + r, j - pad] (* scale[c]), 0 outside the image, for r < rows + k - 1 and j < row (the kernel's
+// lanes past wo read zeros).
+void pad_band(const ConvGeom& g, const float* x, const float* scale, int oy0, int rows, int c0, int c1, int64_t row,
               int64_t channel, float* xs) {
   const int in_rows = rows + g.k - 1;
-  for (int c = 0; c < g.cin; ++c) {
+  for (int c = c0; c < c1; ++c) {
     const float* xp = x + int64_t(c) * g.in_plane();
     const float sc = scale ? scale[c] : 1.f;  // x * 1.f is x, bit for bit
     for (int r = 0; r < in_rows; ++r) {
-      float* d = xs + int64_t(c) * channel + int64_t(r) * row;
+      float* d = xs + int64_t(c - c0) * channel + int64_t(r) * row;
       const int iy = oy0 - g.pad + r;
       if (iy < 0 || iy >= g.h) {
         std::fill(d, d + row, 0.f);
@@ -185,39 +186,72 @@ void pad_band(const ConvGeom& g, const float* x, const float* scale, int oy0, in
   }
 }
 
+// How conv_forward_direct cuts one sample (from the geometry only; the floats do not depend on it).
+struct DirectPlan {
+  int64_t row = 0, channel = 0;  // the padded band's row and channel strides (floats)
+  int band = 1;                  // output rows per tile
+  int cblock = 1;                // input channels per kernel call
+};
+
+DirectPlan direct_plan(const ConvGeom& g, int lanes) {
+  constexpr int64_t kBandBytes = int64_t(1) << 19;  // ~512 KB of padded input per kernel call: L2-resident
+  DirectPlan p;
+  // Every lane of a row's last segment inside the row; the channel stride is padded by 16 floats so that
+  // channels do not fall on the same cache sets (a 256² plane is 2^18 bytes).
+  p.row = (g.wo + lanes - 1) / lanes * lanes + g.k - 1;
+  const int most = std::max(1, (g.ho + 3) / 4);  // at least 4 tiles per sample for the threads
+  const int64_t all_rows = kBandBytes / (int64_t(g.cin) * p.row * int64_t(sizeof(float))) - (g.k - 1);
+  if (all_rows >= std::min(4, most)) {
+    // All channels in one call: the band is read once per block of output channels.
+    p.band = int(std::min<int64_t>(all_rows, most));
+    p.cblock = g.cin;
+  } else {
+    // Wide layers: blocks of input channels over taller bands, so that each block of packed weights serves
+    // more pixels; the sums go on in y from block to block.
+    p.band = std::min(8, most);
+    p.cblock = int(std::clamp<int64_t>(kBandBytes / (int64_t(p.band + g.k - 1) * p.row * int64_t(sizeof(float))), 1,
+                                       g.cin));
+  }
+  p.channel = int64_t(p.band + g.k - 1) * p.row + 16;
+  return p;
+}
+
 void conv_forward_direct(const ConvGeom& g, int n, const float* x, const float* wm, float* y, const float* in_scale) {
   const cpu::KernelTable& kt = cpu::kernels();
   const int64_t K = g.K(), P = g.P();
-  const int rows = kt.direct_conv_rows, lanes = kt.direct_conv_lanes;
+  const int rows = kt.direct_conv_rows;
   const int64_t blocks = (g.cout + rows - 1) / rows;
-  // The padded band's row: every lane of the last segment inside it; its channel stride is padded by 16 floats
-  // so that channels do not fall on the same cache sets (a 256² plane is 2^18 bytes).
-  const int64_t row = (g.wo + lanes - 1) / lanes * lanes + g.k - 1;
-  // Output rows per tile, from the geometry only (the floats do not depend on it): the band within ~512 KB
-  // (the kernel reads it once per block of output channels), and at least 4 tiles per sample for the threads.
-  const int64_t row_bytes = int64_t(g.cin) * row * int64_t(sizeof(float));
-  const int fit = int(std::max<int64_t>(1, (int64_t(1) << 19) / row_bytes - (g.k - 1)));
-  const int band = std::clamp(fit, 1, std::max(1, (g.ho + 3) / 4));
-  const int64_t channel = int64_t(band + g.k - 1) * row + 16;
-  const int64_t bands = (g.ho + band - 1) / band, tiles = int64_t(n) * bands;
+  const DirectPlan plan = direct_plan(g, kt.direct_conv_lanes);
+  const int64_t bands = (g.ho + plan.band - 1) / plan.band, tiles = int64_t(n) * bands;
   float* wp = packed_weight_scratch(size_t(g.cout) * size_t(K));
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
-    float* xs = column_scratch(size_t(g.cin) * size_t(channel));
+    float* xs = column_scratch(size_t(plan.cblock) * size_t(plan.channel));
 #pragma omp for schedule(static)
     for (int64_t b = 0; b < blocks; ++b) pack_direct_weights(g, wm, rows, b, wp);
 #pragma omp for schedule(static)
     for (int64_t t = 0; t < tiles; ++t) {
       const int64_t b = t / bands;
-      const int oy0 = int((t % bands) * band), r = std::min(g.ho - oy0, band);
-      pad_band(g, x + b * g.cin * g.in_plane(), in_scale ? in_scale + b * g.cin : nullptr, oy0, r, row, channel, xs);
-      const cpu::DirectConv d{g.cin, g.cout, g.k, r, g.wo, xs, row, channel, wp, y + b * g.cout * P + int64_t(oy0) * g.wo, P};
-      kt.direct_conv(d);
+      const int oy0 = int((t % bands) * plan.band), r = std::min(g.ho - oy0, plan.band);
+      const float* xb = x + b * g.cin * g.in_plane();
+      for (int c0 = 0; c0 < g.cin; c0 += plan.cblock) {
+        const int c1 = std::min(g.cin, c0 + plan.cblock);
+        pad_band(g, xb, in_scale ? in_scale + b * g.cin : nullptr, oy0, r, c0, c1, plan.row, plan.channel, xs);
+        const cpu::DirectConv d{g.cin, g.cout, g.k, r, g.wo, c0, c1, c0 > 0, xs, plan.row, plan.channel, wp,
+                                y + b * g.cout * P + int64_t(oy0) * g.wo, P};
+        kt.direct_conv(d);
+      }
     }
   }
 }
 
 }  // namespace
+
+int conv_direct_channel_blocks(const ConvGeom& g) {
+  if (!conv_runs_direct(g)) return 0;
+  const int cb = direct_plan(g, cpu::kernels().direct_conv_lanes).cblock;
+  return (g.cin + cb - 1) / cb;
+}
 
 void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y, const float* in_scale) {
   if (conv_runs_direct(g))

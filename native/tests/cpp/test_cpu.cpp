@@ -183,7 +183,8 @@ TEST(CpuThreads, TheSpinCountIsTheOneTheEnvironmentAskedFor) {
 // The direct convolution (cpu::DirectConv, the AVX2 / AVX-512 sets) against a double-precision sum and against
 // the im2col path, on shapes that reach its edges: rows narrower than two vectors and not a multiple of one,
 // odd segment counts, padding wider than the kernel's reach, output-channel counts that leave a partial block,
-// 1x1 with padding, 5x5, batches, and the modulation's in_scale. Then the same bits with 1 and 2 threads.
+// 1x1 with padding, 5x5, batches, the modulation's in_scale, and rows so wide that the sums go on over blocks of
+// input channels. Then the same bits with 1 and 2 threads.
 TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
   KernelSetGuard guard;
   namespace d = perm::nn::detail;
@@ -194,7 +195,8 @@ TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
   const Case cases[] = {{1, 3, 5, 16, 5, 3, 1, false},   {2, 4, 7, 17, 13, 3, 1, true},
                         {1, 6, 9, 33, 12, 3, 1, false},  {1, 2, 4, 40, 25, 5, 2, true},
                         {3, 5, 6, 31, 7, 1, 1, false},   {1, 7, 3, 20, 24, 3, 0, true},
-                        {1, 16, 16, 16, 64, 3, 1, true}, {1, 2, 6, 19, 3, 3, 3, false}};
+                        {1, 16, 16, 16, 64, 3, 1, true}, {1, 2, 6, 19, 3, 3, 3, false},
+                        {2, 400, 6, 200, 13, 3, 1, true}};  // wide rows: the sums go on over input-channel blocks
   bool ran_direct = false;
   for (const std::string& isa : perm::system_info().kernel_isas) {
     perm::set_kernel_isa(isa);
@@ -207,6 +209,9 @@ TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
       const bool direct = kt.direct_conv && g.wo >= kt.direct_conv_lanes;
       ASSERT_EQ(d::conv_runs_direct(g), direct) << what;
       ran_direct = ran_direct || direct;
+      if (direct && c.cin == 400) {
+        EXPECT_GT(d::conv_direct_channel_blocks(g), 1) << what << ": meant to reach the channel-block path";
+      }
       const auto x = random_vector(size_t(c.n) * c.cin * g.in_plane(), 3 + c.cin);
       const auto w = random_vector(size_t(c.cout) * size_t(g.K()), 5 + c.cout);
       auto s = random_vector(size_t(c.n) * c.cin, 7);
