@@ -349,8 +349,6 @@ void add_errors(StrandErrors& e, const Strands& pred, const Strands& gt) {
   ++e.styles;
 }
 
-// Codec round trip at K = 64 (what the model can produce at best): the held-out reference for descriptors.
-// s through the codec; with keep < all, only its first `keep` coefficients (the rest zero).
 // Section 4b's stages as JSON: [{stage, strands, rows: [{measure, model_median, data_median, w1_norm, floor_norm}]}].
 nlohmann::json realism_json(const std::vector<RealismStage>& stages) {
   nlohmann::json a = nlohmann::json::array();
@@ -364,14 +362,23 @@ nlohmann::json realism_json(const std::vector<RealismStage>& stages) {
   return a;
 }
 
-Strands codec_round_trip(const StrandCodec& codec, const Strands& s, int keep = -1) {
-  if (s.num_strands() == 0) return s;
+// s through the codec, from one encode: with every coefficient (K = 64, what the model can produce at best: the
+// held-out reference for descriptors and for section 4b) and with only the first `keep` (the rest zero: what G
+// and F make).
+struct RoundTrips {
+  Strands all, first;
+};
+RoundTrips codec_round_trips(const StrandCodec& codec, const Strands& s, int keep) {
+  if (s.num_strands() == 0) return {s, s};
   RowMatrixXf c = codec.encode(s);
-  if (keep >= 0 && keep < c.cols()) c.rightCols(c.cols() - keep).setZero();
   RowMatrixXf roots(Eigen::Index(s.num_strands()), 3);
   for (size_t j = 0; j < s.num_strands(); ++j)
     for (int d = 0; d < 3; ++d) roots(Eigen::Index(j), d) = s.strand(j)[d];
-  return codec.decode(c, roots);
+  RoundTrips r;
+  r.all = codec.decode(c, roots);
+  if (keep < c.cols()) c.rightCols(c.cols() - keep).setZero();
+  r.first = codec.decode(c, roots);
+  return r;
 }
 
 double max_guide_distance(const Strands& a, const Strands& b) {
@@ -571,10 +578,11 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       const Strands s = groom_strands(head, env, groom::sample_style(held_out_seed(i)), o.roots);
       strand_extent(s, &max_len, &max_ext);
       e.held_out_artefacts += count_artefacts(s, sdf, data_limits);
-      real.push_back(style_descriptor(codec_round_trip(model.codec(), s), centre));
+      const RoundTrips coded = codec_round_trips(model.codec(), s, kGuideCoeffs);
+      real.push_back(style_descriptor(coded.all, centre));
       data_strands.add(s, &grid);
-      data_codec.add(codec_round_trip(model.codec(), s), &grid);
-      data_low.add(codec_round_trip(model.codec(), s, kGuideCoeffs), &grid);
+      data_codec.add(coded.all, &grid);
+      data_low.add(coded.first, &grid);
       data_other_strands.add(groom_strands(head, env, groom::sample_style(held_out_seed(o.held_out + i)), o.roots),
                              &grid);
     }
@@ -869,18 +877,18 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
   o << "\n4b. per-strand realism against the held-out styles (" << e.realism_data_strands
     << " strands; W1 / the data's inter-quartile range; floor: another set of as many held-out styles)\n";
   const auto print_stage = [&](const std::string& title, const RealismStage& st) {
-      o << "   " << title << st.stage << " (" << st.strands << " strands)\n";
-      o << "      measure        model median   data median   W1/spread   floor\n";
-      for (const RealismRow& r : st.rows) {
-        const bool angle = r.measure == "root_tilt", per_m = r.measure == "curvature", metres = r.measure == "length" ||
-                           r.measure == "wavelength";
-        auto show = [&](double v) {
-          return angle ? fmt("%9.1f deg", v * 180.0 / M_PI) : per_m ? fmt("%9.1f 1/m", v) : metres ? fmt("%9.1f cm", 100 * v)
-                                                                                                  : fmt("%13.3f", v);
-        };
-        o << "      " << r.measure << std::string(size_t(std::max(1, 15 - int(r.measure.size()))), ' ') << show(r.model_median)
-          << "  " << show(r.data_median) << fmt("   %9.3f", r.w1_norm) << fmt("  %6.3f", r.floor_norm) << "\n";
-      }
+    o << "   " << title << st.stage << " (" << st.strands << " strands)\n";
+    o << "      measure        model median   data median   W1/spread   floor\n";
+    for (const RealismRow& r : st.rows) {
+      const bool angle = r.measure == "root_tilt", per_m = r.measure == "curvature", metres = r.measure == "length" ||
+                         r.measure == "wavelength";
+      auto show = [&](double v) {
+        return angle ? fmt("%9.1f deg", v * 180.0 / M_PI) : per_m ? fmt("%9.1f 1/m", v) : metres ? fmt("%9.1f cm", 100 * v)
+                                                                                                : fmt("%13.3f", v);
+      };
+      o << "      " << r.measure << std::string(size_t(std::max(1, 15 - int(r.measure.size()))), ' ') << show(r.model_median)
+        << "  " << show(r.data_median) << fmt("   %9.3f", r.w1_norm) << fmt("  %6.3f", r.floor_norm) << "\n";
+    }
   };
   // What the representation itself keeps of the data: the floor under the guides (10 coefficients) and under
   // the full model (all of them).
