@@ -85,6 +85,9 @@ void print_info(const std::string& path) {
     std::printf("  beta prior: %d principal axes (random beta are drawn from it)\n", m.priors().beta_prior_components());
   else
     std::printf("  beta prior: none (random beta ~ N(0, I), as published)\n");
+  if (m.priors().has_beta_centres())
+    std::printf("  beta centres: one beta per theta prior centre, %.2f x the nearest Gaussian around each (random "
+                "beta for a haircut are drawn near its centre's)\n", m.priors().beta_centre_bandwidth());
   if (m.priors().has_theta_prior_centres())
     std::printf("  theta prior: %d kernels in %s (inverted styles), %d principal axes x %.2f around each (random theta "
                 "are drawn from it)\n", m.priors().theta_prior_kernels(), m.priors().theta_prior_in_z() ? "Z" : m.priors().theta_prior_in_wplus() ? "W+" : "W",
@@ -308,6 +311,12 @@ struct PriorJob {
   }
   // entry = null removes the key.
   void save(const std::string& key, const nlohmann::json& entry) {
+    set_entry(key, entry);
+    model.save(args.out, model.metadata(), dtype);
+  }
+  // Removes a training metadata key before save() writes another (a record that no longer holds).
+  void drop(const std::string& key) { set_entry(key, nullptr); }
+  void set_entry(const std::string& key, const nlohmann::json& entry) {
     auto meta = model.metadata();
     nlohmann::json tr = nlohmann::json::object();
     if (meta.count("training")) {
@@ -317,7 +326,7 @@ struct PriorJob {
     if (entry.is_null()) tr.erase(key);
     else tr[key] = entry;
     meta["training"] = tr.dump();
-    model.save(args.out, meta, dtype);
+    model.set_metadata(meta);
   }
   static PermModel load(const PriorArgs& a) {
 #ifdef _OPENMP
@@ -334,7 +343,7 @@ struct PriorJob {
 }  // namespace
 
 void register_model_commands(CLI::App& app) {
-  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert, fit-beta-prior, fit-theta-prior, set-theta-rejection, set-beta-rejection");
+  auto* model = app.add_subcommand("model", "Perm model files: info, random, convert, fit-beta-prior, fit-beta-centres, fit-theta-prior, set-theta-rejection, set-beta-rejection");
   model->require_subcommand(1);
   {
     auto* info = model->add_subcommand("info", "Describe a model file (configuration, sizes, metadata)");
@@ -387,6 +396,49 @@ void register_model_commands(CLI::App& app) {
       job.save("beta_prior", prior);
       std::printf("%s: beta prior refitted on %zu styles, %d Gaussian(s)\n", p->out.c_str(),
                   prior["styles"].get<size_t>(), job.model.priors().beta_prior_mixture_size());
+    });
+  }
+  {
+    auto* fc = model->add_subcommand("fit-beta-centres",
+                                     "Pair every centre of a kernel theta prior with the beta of the training style "
+                                     "whose haircut it reproduces, so that random beta suit the random haircut "
+                                     "(nothing else changes)");
+    auto p = std::make_shared<PriorArgs>();
+    auto bandwidth = std::make_shared<float>(0.5f);
+    add_prior_options(fc, *p, "styles searched for each centre's haircut (evenly spaced over the pool)");
+    fc->add_option("--bandwidth", *bandwidth,
+                   "spread of the draws around each centre's beta, times the beta prior's Gaussian nearest it "
+                   "(0: the centre's own beta)")
+        ->capture_default_str();
+    fc->add_flag("--remove", p->remove, "remove the model's beta centres instead (beta drawn from the beta prior alone)");
+    fc->callback([p, bandwidth] {
+      check_prior_args("fit-beta-centres", *p, !p->remove);
+      if (!(*bandwidth >= 0 && std::isfinite(*bandwidth)))
+        throw std::invalid_argument("fit-beta-centres: --bandwidth must be a finite number >= 0");
+      PriorJob job(*p, false);
+      const model::LatentPriors& pr = job.model.priors();
+      if (p->remove) {
+        job.model.priors().set_beta_centres({}, 0.f);
+        job.save("beta_centres", nullptr);
+        std::printf("%s: beta centres removed\n", p->out.c_str());
+        return;
+      }
+      // The model's checks before the pool is built.
+      if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z())
+        throw std::invalid_argument(p->in + ": fit-beta-centres needs a kernel theta prior in W or W+ (perm model "
+                                    "fit-theta-prior --bandwidth)");
+      if (!pr.has_beta_prior())
+        throw std::invalid_argument(p->in + ": fit-beta-centres needs a beta prior (perm model fit-beta-prior)");
+      const int R = job.model.config().texture_resolution();
+      job.pool = p->textures.empty() ? train::groom_pool(p->pool_dir, Head::load(p->head), job.model.codec(), R, p->pool)
+                                     : train::TrainingPool::from_dir(p->textures, R);
+      const nlohmann::json entry =
+          nlohmann::json::parse(train::refit_beta_centres(job.model, job.pool, p->styles, *bandwidth));
+      job.save("beta_centres", entry);
+      std::printf("%s: %d beta centres from %zu distinct styles of %zu searched, bandwidth %.2f; inversion loss of "
+                  "the matches: median %.3f, worst %.3f\n", p->out.c_str(), pr.theta_prior_kernels(),
+                  entry["distinct_styles"].get<size_t>(), entry["candidates"].get<size_t>(), *bandwidth,
+                  entry["match_loss_median"].get<double>(), entry["match_loss_max"].get<double>());
     });
   }
   {
@@ -450,9 +502,14 @@ void register_model_commands(CLI::App& app) {
         return;
       }
       const Head head = Head::load(p->head);
+      const bool had_centres = job.model.priors().has_beta_centres();
       const nlohmann::json prior =
           nlohmann::json::parse(train::refit_theta_prior(job.model, job.pool, p->theta, &head));
+      if (had_centres) job.drop("beta_centres");
       job.save("theta_prior", prior);
+      if (had_centres)
+        std::printf("%s: its beta centres belonged to the old theta prior and are removed (perm model "
+                    "fit-beta-centres pairs new ones)\n", p->out.c_str());
       std::printf("%s: theta prior fitted on %zu styles (%s), %zu axes; guide error %.2f -> %.2f mm, penetration "
                   "term %.4f\n", p->out.c_str(), prior["styles"].get<size_t>(), p->space.c_str(),
                   prior["axes"].get<size_t>(), 1000 * prior["guide_error_start"].get<double>(),
@@ -557,13 +614,16 @@ void register_model_commands(CLI::App& app) {
       }
       job.model.set_head(Head::load(p->head));
       job.model.priors().set_beta_rejection(rule.get());
-      // The unrejected draws' shares (sample_beta(seed) never redraws) say how often the rule redraws and what
-      // it costs.
+      // The unrejected draws' shares say how often the rule redraws and what it costs.
       size_t pass = 0, draws = 0;
       double first_sum = 0, share_sum = 0;
       for (int s = 0; s < *probe; ++s) {
         const nn::Tensor theta = job.model.sample_theta(uint64_t(s));
-        const double first = job.model.hair_artefact_share(theta, job.model.sample_beta(uint64_t(s)), *rule);
+        // The first draw for θ (near its centre's β when the model has β centres), unrejected.
+        job.model.priors().set_beta_rejection(nullptr);
+        const nn::Tensor beta0 = job.model.sample_beta(uint64_t(s), theta);
+        job.model.priors().set_beta_rejection(rule.get());
+        const double first = job.model.hair_artefact_share(theta, beta0, *rule);
         pass += first <= rule->max_share;
         first_sum += first;
         share_sum += job.model.hair_artefact_share(theta, job.model.sample_beta(uint64_t(s), theta), *rule);

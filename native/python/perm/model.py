@@ -172,6 +172,13 @@ class Model:
     def theta_prior_centres(self):
         return self._m.theta_prior_centres()
 
+    def beta_centres(self):
+        return self._m.beta_centres()
+
+    def set_beta_centres(self, centres, bandwidth: float = 0.5):
+        self._m.set_beta_centres(None if centres is None else np.ascontiguousarray(centres, np.float32),
+                                 float(bandwidth))
+
     def theta_rejection(self):
         return self._m.theta_rejection()
 
@@ -301,7 +308,7 @@ def _native_doc(name: str) -> str:
 # Model's methods that only pass their arguments on (as float32 arrays) show the native method's docstring.
 for _name in ("map", "sample_beta", "beta_rejection", "set_beta_rejection", "hair_artefact_share", "last_beta_draws",
               "beta_prior", "set_beta_prior", "beta_prior_weights", "theta_prior", "theta_prior_space",
-              "set_theta_prior", "theta_prior_centres", "theta_rejection", "set_theta_rejection",
+              "set_theta_prior", "theta_prior_centres", "beta_centres", "set_beta_centres", "theta_rejection", "set_theta_rejection",
               "guide_penetration_share", "last_theta_draws", "sample", "guide_strands", "release_buffers",
               "grad_enabled", "backward", "fit3d", "generate", "theta_avg", "beta_avg", "sample_theta",
               "encode_beta", "parameter_counts", "save"):

@@ -428,6 +428,27 @@ void bind_model(pyb::module_& m) {
             std::copy(c.begin(), c.end(), out.mutable_data());
             return pyb::make_tuple(out, h.model->priors().theta_prior_bandwidth());
           }, PERM_DOC(PermModel, theta_prior_centres))
+      .def("beta_centres", [](ModelHandle& h) -> pyb::object {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            if (!h.model->priors().has_beta_centres()) return pyb::none();
+            const auto& c = h.model->priors().beta_centres();
+            const pyb::ssize_t wd = h.model->config().residual.w_dim, K = pyb::ssize_t(c.size()) / wd;
+            pyb::array_t<float> out(std::vector<pyb::ssize_t>{K, wd});
+            std::copy(c.begin(), c.end(), out.mutable_data());
+            return pyb::make_tuple(out, h.model->priors().beta_centre_bandwidth());
+          }, PERM_DOC(PermModel, beta_centres))
+      .def("set_beta_centres", [](ModelHandle& h, pyb::object centres, float bandwidth) {
+            std::vector<float> c;
+            if (!centres.is_none()) {
+              FArray cc = FArray::ensure(centres);
+              if (cc.ndim() != 2 || cc.shape(1) != h.model->config().residual.w_dim)
+                throw std::invalid_argument("set_beta_centres: centres must be (K, w_dim = " +
+                                            std::to_string(h.model->config().residual.w_dim) + ")");
+              c.assign(cc.data(), cc.data() + cc.size());
+            }
+            std::lock_guard<std::mutex> lock(h.mutex);
+            h.model->priors().set_beta_centres(c, bandwidth);
+          }, pyb::arg("centres"), pyb::arg("bandwidth") = 0.5f, PERM_DOC(PermModel, set_beta_centres))
       .def("theta_prior_space", [](ModelHandle& h) -> pyb::object {
             std::lock_guard<std::mutex> lock(h.mutex);
             if (!h.model->priors().has_theta_prior()) return pyb::none();

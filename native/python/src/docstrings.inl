@@ -103,6 +103,8 @@ grad_points float32 (K, 100, 3); grad_texture (64, R, R).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__beta_avg[] = R"doc(W+ (beta_ws, w_dim).)doc";
 // native/include/perm/model/perm.h
+inline constexpr const char PermModel__beta_centres[] = R"doc(None, or (centres (K, w_dim), bandwidth h): one beta per centre of the kernel theta prior (in its order); sample_beta(seed, theta) draws near the beta of theta's nearest theta prior centre, centre + h * z[:k] @ axes of the beta prior's Gaussian nearest that centre.)doc";
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__beta_prior[] = R"doc(None, or (mean (w_dim,), axes (k, w_dim)): the Gaussian sample_beta draws from, w = mean + z[:k] @ axes (rows: principal axes scaled by their standard deviation, largest first). A mixture prior: (means (K, w_dim), axes (K, k, w_dim)), with beta_prior_weights().)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__beta_prior_weights[] = R"doc(None, or the weights (K,) of the prior's Gaussians (K = 1: one Gaussian), summing to 1.)doc";
@@ -158,6 +160,8 @@ inline constexpr const char PermModel__sample_beta[] = R"doc(beta in W+ by seed:
 inline constexpr const char PermModel__sample_theta[] = R"doc(θ in W+ by seed: z ~ N(0, I) (our Rng, stream "theta") through the mapping, truncation psi on ws [0, cutoff); or the model's θ prior's point for the same z when it has one. Redrawn from the same stream under the θ rejection rule (needs set_head()).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__save[] = R"doc(Writes the model file atomically: tensors "guide.*", "superres.*" (incl. I64 "superres.knn_index"), "residual.*" (decoder, encoder, mean, std), each network's codec "<net>.strand_codec.{mean_shape,blend_shapes}" and the priors' and rules' (perm/model/latent_priors.h); __metadata__ {"format": "perm-model", "version": "1", "config", "frame": "blender", "units": "m", "licence", "source", "metrics"}, into which `metadata` (str -> str) is merged (it overrides). weights = F16 stores the networks' parameters as half floats (half the file; buffers, codecs and the KNN index stay exact); load() widens them back to F32.)doc";
+// native/include/perm/model/perm.h
+inline constexpr const char PermModel__set_beta_centres[] = R"doc(Set the beta centres (K, w_dim), one per centre of the model's kernel theta prior (in W or W+), with bandwidth h >= 0; the model needs a beta prior. centres=None removes them. Validated (ValueError); a refused set changes nothing. Setting a theta prior removes them.)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__set_beta_prior[] = R"doc(Set the beta prior: mean (w_dim,) + axes (k, w_dim), or a mixture: means (K, w_dim), axes (K, k, w_dim), weights (K,). mean=None removes it (beta ~ N(0, I)). Validated; a refused prior changes nothing.)doc";
 // native/include/perm/model/perm.h

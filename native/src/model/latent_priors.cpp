@@ -5,6 +5,7 @@
 #include <algorithm>
 #include <cmath>
 #include <cstdio>
+#include <limits>
 #include <set>
 #include <stdexcept>
 
@@ -123,6 +124,8 @@ void LatentPriors::set_theta_prior(const std::vector<float>& mean, const std::ve
     theta_centres_.clear();
     theta_bandwidth_ = 1.f;
     theta_z_ = false;
+    beta_centres_.clear();
+    beta_centre_bandwidth_ = 0.f;
     return;
   }
   const size_t wd = size_t(guide_w_dim_), nws = size_t(theta_ws_), zd = size_t(z_dim_);
@@ -157,6 +160,9 @@ void LatentPriors::set_theta_prior(const std::vector<float>& mean, const std::ve
   theta_centres_ = centres;
   theta_bandwidth_ = centres.empty() ? 1.f : bandwidth;
   theta_z_ = in_z;
+  // β centres are paired with the old θ prior's centres by index: they do not belong to this one.
+  beta_centres_.clear();
+  beta_centre_bandwidth_ = 0.f;
 }
 
 std::vector<float> LatentPriors::theta_prior_point(const float* z, nn::Rng& rng, float psi, int* centre_io,
@@ -246,6 +252,8 @@ void LatentPriors::set_beta_prior_mixture(const std::vector<float>& weights, con
     beta_mean_.clear();
     beta_axes_.clear();
     beta_weights_.clear();
+    beta_centres_.clear();  // their draws are shaped by the prior's Gaussians
+    beta_centre_bandwidth_ = 0.f;
     return;
   }
   const size_t K = weights.size();
@@ -273,6 +281,101 @@ void LatentPriors::set_beta_prior_mixture(const std::vector<float>& weights, con
   beta_axes_ = axes;
   beta_weights_.resize(K);
   for (size_t c = 0; c < K; ++c) beta_weights_[c] = float(double(weights[c]) / sum);
+}
+
+// ---- β centres -----------------------------------------------------------------------------------------------
+
+void LatentPriors::set_beta_centres(const std::vector<float>& centres, float bandwidth) {
+  if (centres.empty()) {
+    beta_centres_.clear();
+    beta_centre_bandwidth_ = 0.f;
+    return;
+  }
+  const size_t wd = size_t(residual_w_dim_), K = size_t(theta_prior_kernels());
+  if (K == 0 || theta_z_)
+    throw std::invalid_argument("beta centres: they pair with the centres of a kernel theta prior in W or W+, and "
+                                "this model has " + std::string(K == 0 ? "none" : "a theta prior in Z") +
+                                " (perm model fit-theta-prior --bandwidth)");
+  if (!has_beta_prior())
+    throw std::invalid_argument("beta centres: they need a beta prior, whose Gaussians shape the draws around them "
+                                "(perm model fit-beta-prior)");
+  if (centres.size() != K * wd)
+    throw std::invalid_argument("beta centres: expected [" + std::to_string(K) + ", " + std::to_string(wd) +
+                                "] (one w per theta prior centre), got " + std::to_string(centres.size()) + " values");
+  for (float v : centres)
+    if (!std::isfinite(v)) throw std::invalid_argument("beta centres: a centre has a non-finite value");
+  if (!(bandwidth >= 0 && std::isfinite(bandwidth)))
+    throw std::invalid_argument("beta centres: the bandwidth must be a finite number >= 0 (got " +
+                                std::to_string(bandwidth) + ")");
+  beta_centres_ = centres;
+  beta_centre_bandwidth_ = bandwidth;
+}
+
+int LatentPriors::nearest_theta_centre(const float* theta) const {
+  const int K = theta_prior_kernels();
+  if (K == 0 || theta_z_) throw std::logic_error("nearest_theta_centre: no kernel theta prior in W or W+");
+  const int64_t wd = guide_w_dim_, nws = theta_ws_;
+  const int64_t cutoff = truncation_cutoff_ < 0 ? nws : std::min<int64_t>(nws, truncation_cutoff_);
+  const bool all_truncated = cutoff >= nws;
+  const int64_t first = all_truncated ? 0 : cutoff;  // compared: the untruncated ws, or all of them
+  const size_t d = theta_mean_.size();
+  const bool wplus = theta_prior_in_wplus();
+  int best = 0;
+  double best_d2 = std::numeric_limits<double>::infinity();
+  for (int c = 0; c < K; ++c) {
+    const float* centre = theta_centres_.data() + size_t(c) * d;
+    // Untruncated ws: |θ − centre|². All truncated (θ = mean + ψ·(centre − mean + noise) at an unknown ψ):
+    // the distance to the segment from the mean to the centre, |x − t·v|² with x = θ − mean, v = centre − mean,
+    // t = clamp(x·v / v·v, 0, 1).
+    double xv = 0, vv = 0, xx = 0, d2 = 0;
+    for (int64_t l = first; l < nws; ++l) {
+      const size_t off = wplus ? size_t(l * wd) : 0;
+      const float* tl = theta + l * wd;
+      for (int64_t j = 0; j < wd; ++j) {
+        const double x = double(tl[j]) - theta_mean_[off + size_t(j)], v = double(centre[off + size_t(j)]) - theta_mean_[off + size_t(j)];
+        xv += x * v, vv += v * v, xx += x * x;
+        d2 += (x - v) * (x - v);
+      }
+    }
+    if (all_truncated) {
+      const double t = vv > 0 ? std::clamp(xv / vv, 0.0, 1.0) : 0.0;
+      d2 = xx - 2 * t * xv + t * t * vv;
+    }
+    if (d2 < best_d2) best_d2 = d2, best = c;
+  }
+  return best;
+}
+
+int LatentPriors::beta_centre_component(int centre) const {
+  if (centre < 0 || centre >= int(beta_centres_.size() / std::max<size_t>(1, size_t(residual_w_dim_))))
+    throw std::out_of_range("beta_centre_component: no beta centre " + std::to_string(centre));
+  const size_t wd = size_t(residual_w_dim_);
+  const float* b = beta_centres_.data() + size_t(centre) * wd;
+  int best = 0;
+  double best_d2 = std::numeric_limits<double>::infinity();
+  for (size_t m = 0; m < beta_weights_.size(); ++m) {
+    double d2 = 0;
+    for (size_t j = 0; j < wd; ++j) d2 += double(b[j] - beta_mean_[m * wd + j]) * double(b[j] - beta_mean_[m * wd + j]);
+    if (d2 < best_d2) best_d2 = d2, best = int(m);
+  }
+  return best;
+}
+
+std::vector<float> LatentPriors::draw_beta_w_near(nn::Rng& rng, int centre) const {
+  if (!has_beta_centres()) throw std::logic_error("draw_beta_w_near: the model has no beta centres");
+  const int m = beta_centre_component(centre);  // also checks `centre`
+  const int64_t wd = residual_w_dim_;
+  const int k = beta_prior_components();
+  nn::Tensor z({wd});
+  rng.fill_normal(z);
+  const float* b = beta_centres_.data() + size_t(centre) * size_t(wd);
+  std::vector<double> acc(b, b + wd);  // β_c + h_β·Σ_i z_i axes_m,i
+  for (int i = 0; i < k; ++i) {
+    const double zi = double(beta_centre_bandwidth_) * z[i];
+    const float* a = beta_axes_.data() + (size_t(m) * size_t(k) + size_t(i)) * size_t(wd);
+    for (int64_t j = 0; j < wd; ++j) acc[size_t(j)] += zi * a[j];
+  }
+  return std::vector<float>(acc.begin(), acc.end());
 }
 
 // ---- model files --------------------------------------------------------------------------------------------
@@ -306,6 +409,11 @@ void LatentPriors::write(TensorFile& f) const {
       f.tensors["guide.theta_prior.bandwidth"] = perm::Tensor::from<float>({theta_bandwidth_}, {1});
     }
   }
+  if (has_beta_centres()) {
+    f.tensors["residual.beta_prior.centres"] =
+        perm::Tensor::from<float>(beta_centres_, {int64_t(theta_prior_kernels()), residual_w_dim_});
+    f.tensors["residual.beta_prior.centre_bandwidth"] = perm::Tensor::from<float>({beta_centre_bandwidth_}, {1});
+  }
   if (theta_rejection_on_)
     f.tensors["guide.theta_rejection"] = perm::Tensor::from<float>(
         {theta_rejection_.max_share, theta_rejection_.margin, float(theta_rejection_.max_tries),
@@ -326,7 +434,8 @@ bool LatentPriors::is_prior_tensor(const std::string& name) {
       "guide.theta_prior.mean",    "guide.theta_prior.axes",      "guide.theta_prior.z_mean",
       "guide.theta_prior.z_axes",  "guide.theta_prior.centres",   "guide.theta_prior.z_centres",
       "guide.theta_prior.bandwidth", "guide.theta_rejection",     "residual.beta_prior.mean",
-      "residual.beta_prior.axes",  "residual.beta_prior.weights", "residual.beta_rejection"};
+      "residual.beta_prior.axes",  "residual.beta_prior.weights", "residual.beta_rejection",
+      "residual.beta_prior.centres", "residual.beta_prior.centre_bandwidth"};
   return kNames.count(name) > 0;
 }
 
@@ -489,6 +598,25 @@ LatentPriors LatentPriors::read(const TensorFile& f, const PermConfig& cfg) {
     }
   } else {
     p.set_theta_prior({}, {});
+  }
+  // The optional β centres [K, w_dim] and their bandwidth [1], both or neither, after the θ prior they pair
+  // with (values: set_beta_centres).
+  const bool beta_centres = f.has("residual.beta_prior.centres");
+  if (beta_centres != f.has("residual.beta_prior.centre_bandwidth"))
+    throw std::invalid_argument(src + ": beta centres need both 'residual.beta_prior.centres' and "
+                                "'residual.beta_prior.centre_bandwidth' (the file has only one)");
+  if (beta_centres) {
+    if (p.theta_prior_kernels() == 0 || p.theta_prior_in_z())
+      throw std::invalid_argument(src + ": 'residual.beta_prior.centres' without a kernel theta prior in W or W+ "
+                                  "to pair with");
+    f.expect("residual.beta_prior.centres", DType::F32, {int64_t(p.theta_prior_kernels()), int64_t(cfg.residual.w_dim)});
+    f.expect("residual.beta_prior.centre_bandwidth", DType::F32, {1});
+    try {
+      p.set_beta_centres(f.at("residual.beta_prior.centres").as<float>("residual.beta_prior.centres"),
+                         f.at("residual.beta_prior.centre_bandwidth").as<float>("residual.beta_prior.centre_bandwidth")[0]);
+    } catch (const std::invalid_argument& e) {
+      throw std::invalid_argument(src + ": " + e.what());
+    }
   }
   p.set_theta_rejection(theta_rej ? &rej : nullptr);
   p.set_beta_rejection(beta_rej ? &brej : nullptr);

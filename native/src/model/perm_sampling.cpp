@@ -142,7 +142,14 @@ nn::Tensor PermModel::sample_beta(uint64_t seed) {
 
 nn::Tensor PermModel::sample_beta(uint64_t seed, const nn::Tensor& theta) {
   nn::Rng rng(splitmix(seed ^ kBetaStream));
-  nn::Tensor beta = draw_beta(rng);
+  // With β centres, every draw (redraws too) is near the β of θ's nearest θ prior centre.
+  int centre = -1;
+  if (priors_.has_beta_centres()) {
+    const nn::Tensor t = theta_wplus(theta);
+    centre = priors_.nearest_theta_centre(t.data());
+  }
+  auto draw = [&]() { return centre >= 0 ? draw_beta_near(rng, centre) : draw_beta(rng); };
+  nn::Tensor beta = draw();
   last_beta_draws_ = 1;
   if (!priors_.has_beta_rejection()) return beta;
   if (!head_sdf_ || rule_roots_.empty())
@@ -151,7 +158,7 @@ nn::Tensor PermModel::sample_beta(uint64_t seed, const nn::Tensor& theta) {
   const BetaRejection& rule = priors_.beta_rejection();
   double best = hair_artefact_share(theta, beta, rule);
   for (int t = 1; t < rule.max_tries && best > double(rule.max_share); ++t) {
-    nn::Tensor next = draw_beta(rng);
+    nn::Tensor next = draw();
     last_beta_draws_ = t + 1;
     const double share = hair_artefact_share(theta, next, rule);
     if (share < best) best = share, beta = std::move(next);
@@ -176,6 +183,13 @@ double PermModel::hair_artefact_share(const nn::Tensor& theta, const nn::Tensor&
 
 nn::Tensor PermModel::draw_beta(nn::Rng& rng) {
   const std::vector<float> w = priors_.draw_beta_w(rng);
+  nn::Tensor t({cfg_.residual.w_dim});
+  std::memcpy(t.data(), w.data(), sizeof(float) * w.size());
+  return to_wplus(t, cfg_.beta_ws(), cfg_.residual.w_dim, "sample_beta");
+}
+
+nn::Tensor PermModel::draw_beta_near(nn::Rng& rng, int centre) {
+  const std::vector<float> w = priors_.draw_beta_w_near(rng, centre);
   nn::Tensor t({cfg_.residual.w_dim});
   std::memcpy(t.data(), w.data(), sizeof(float) * w.size());
   return to_wplus(t, cfg_.beta_ws(), cfg_.residual.w_dim, "sample_beta");

@@ -9,6 +9,8 @@
 
 #include "perm/model/perm_networks.h"
 #include "perm/model/encoder.h"
+#include "perm/model/stylegan.h"
+#include "perm/nn/module.h"
 #include "perm/nn/tensor.h"
 #include "perm/train/trainers.h"
 #include "trainer_detail.h"
@@ -181,6 +183,110 @@ std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, 
                         {"components_for_90_percent", k90},
                         {"mixture_components", fit.components},
                         {"posterior_noise", posterior_noise}}
+      .dump();
+}
+
+BetaCentresFit fit_beta_centres(model::PermModel& model, const TrainingPool& pool, size_t max_items) {
+  const model::LatentPriors& pr = model.priors();
+  if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z())
+    throw std::invalid_argument("beta centres: the model needs a kernel theta prior in W or W+ (perm model "
+                                "fit-theta-prior --bandwidth)");
+  if (!pr.has_beta_prior())
+    throw std::invalid_argument("beta centres: the model needs a beta prior (perm model fit-beta-prior)");
+  if (pool.size() == 0) throw std::invalid_argument("beta centres: the pool is empty");
+  if (max_items < 1) throw std::invalid_argument("beta centres: needs at least 1 style");
+  const model::PermConfig& cfg = model.config();
+  const int g = cfg.guide_resolution(), nws = cfg.theta_ws(), wd = cfg.guide.w_dim, bwd = cfg.residual.w_dim;
+  const int64_t plane = int64_t(g) * g;
+  const int K = pr.theta_prior_kernels();
+  const size_t n = std::min(max_items, pool.size());
+  nn::NoGrad inference;
+  model::GuideGenerator& G = model::PermNetworks::guide(model);
+  model::Encoder& E = model::PermNetworks::encoder(model);
+  model::ResidualDecoder& D = model::PermNetworks::residual(model);
+  E.set_training(false);
+
+  // G's guides and mask at every centre, θ = the centre itself (W: its w on every layer).
+  const std::vector<float>& tc = pr.theta_prior_centres();
+  const size_t d = tc.size() / size_t(K);
+  std::vector<float> cimage, cmask;
+  const int chunk = 16;
+  for (int c0 = 0; c0 < K; c0 += chunk) {
+    const int cb = std::min(chunk, K - c0);
+    nn::Tensor wp({cb, nws, wd});
+    for (int c = 0; c < cb; ++c)
+      for (int l = 0; l < nws; ++l)
+        std::copy_n(tc.data() + size_t(c0 + c) * d + (d == size_t(wd) ? 0 : size_t(l) * wd), wd,
+                    wp.data() + (int64_t(c) * nws + l) * wd);
+    const model::TextureOutput out = G.synthesize(wp);
+    cimage.insert(cimage.end(), out.image.data(), out.image.data() + out.image.numel());
+    cmask.insert(cmask.end(), out.mask.data(), out.mask.data() + out.mask.numel());
+  }
+
+  // The θ prior's inversion loss of every centre against every candidate style: the style's normalised guide
+  // L1 over its hair texels + the mask's L1 (ThetaPriorOptions' default mask weight).
+  const ChannelStats st = channel_stats(pool);
+  const float mask_weight = ThetaPriorOptions{}.mask_weight;
+  std::vector<double> best(size_t(K), std::numeric_limits<double>::infinity());
+  std::vector<size_t> pick(size_t(K), 0);
+  const size_t batch = 16;
+  for (size_t s = 0; s < n; s += batch) {
+    std::vector<size_t> idx;
+    for (size_t i = s; i < std::min(n, s + batch); ++i) idx.push_back(i * pool.size() / n);
+    const TextureBatch b = make_batch(pool, idx, g);
+    for (size_t k = 0; k < idx.size(); ++k) {
+      const float* gt = b.guide.data() + int64_t(k) * kGuideCoeffs * plane;
+      const float* gm = b.guide_mask.data() + int64_t(k) * plane;
+      std::vector<int32_t> texels;
+      for (int32_t t = 0; t < plane; ++t)
+        if (gm[t] > 0.5f) texels.push_back(t);
+      const double norm = 1.0 / std::max(1.0, double(texels.size()) * kGuideCoeffs);
+      for (int c = 0; c < K; ++c) {
+        const float* im = cimage.data() + int64_t(c) * kGuideCoeffs * plane;
+        const float* mk = cmask.data() + int64_t(c) * plane;
+        double l1 = 0, lm = 0;
+        for (int ch = 0; ch < kGuideCoeffs; ++ch) {
+          const double inv = st.std[size_t(ch)] > 0 ? 1.0 / st.std[size_t(ch)] : 1.0;
+          for (int32_t t : texels) l1 += inv * std::abs(im[ch * plane + t] - gt[ch * plane + t]);
+        }
+        for (int64_t t = 0; t < plane; ++t) lm += std::abs(mk[t] - gm[t]);
+        const double loss = l1 * norm + mask_weight * lm / double(plane);
+        if (loss < best[size_t(c)]) best[size_t(c)] = loss, pick[size_t(c)] = idx[k];
+      }
+    }
+  }
+
+  // The matched styles' β: the encoder's μ, as encode_beta reads it.
+  BetaCentresFit fit;
+  fit.candidates = n;
+  fit.styles = pick;
+  fit.match_loss = best;
+  fit.centres.resize(size_t(K) * size_t(bwd));
+  for (int c0 = 0; c0 < K; c0 += int(batch)) {
+    std::vector<size_t> idx(pick.begin() + c0, pick.begin() + std::min(K, c0 + int(batch)));
+    const TextureBatch b = make_batch(pool, idx, g);
+    const model::EncoderOutput enc = E.forward(model::encoder_input(b.residual, b.mask, D.mean, D.std_dev));
+    for (size_t k = 0; k < idx.size(); ++k)
+      for (int j = 0; j < bwd; ++j) fit.centres[(size_t(c0) + k) * size_t(bwd) + size_t(j)] = enc.mu.at({int64_t(k), j});
+  }
+  std::vector<size_t> sorted = pick;
+  std::sort(sorted.begin(), sorted.end());
+  fit.distinct_styles = size_t(std::unique(sorted.begin(), sorted.end()) - sorted.begin());
+  return fit;
+}
+
+std::string refit_beta_centres(model::PermModel& model, const TrainingPool& pool, size_t max_items, float bandwidth) {
+  if (!(bandwidth >= 0 && std::isfinite(bandwidth)))
+    throw std::invalid_argument("beta centres: the bandwidth must be a finite number >= 0");
+  const BetaCentresFit fit = fit_beta_centres(model, pool, max_items);
+  model.priors().set_beta_centres(fit.centres, bandwidth);
+  std::vector<double> l = fit.match_loss;
+  std::sort(l.begin(), l.end());
+  return nlohmann::json{{"candidates", fit.candidates},
+                        {"distinct_styles", fit.distinct_styles},
+                        {"bandwidth", bandwidth},
+                        {"match_loss_median", l[l.size() / 2]},
+                        {"match_loss_max", l.back()}}
       .dump();
 }
 

@@ -75,6 +75,9 @@ std::vector<float> test_roots(size_t n, uint64_t seed = 3) { return head().sampl
 
 std::string tmp_path(const std::string& name) { return ::testing::TempDir() + "perm_model_" + name; }
 
+// θ as W+ [theta_ws, w_dim] (a copy).
+nn::Tensor theta_wplus_of(const PermModel& m, const nn::Tensor& theta) { return m.theta_wplus(theta); }
+
 std::vector<uint8_t> file_bytes(const std::string& path) {
   std::ifstream in(path, std::ios::binary);
   return {std::istreambuf_iterator<char>(in), std::istreambuf_iterator<char>()};
@@ -1437,6 +1440,121 @@ TEST(ModelPerm, MixtureBetaPriorPicksComponentsByWeightAndRoundTrips) {
   EXPECT_FALSE(read_safetensors(path).has("residual.beta_prior.weights"));
   EXPECT_EQ(read_safetensors(path).at("residual.beta_prior.mean").shape, (std::vector<int64_t>{wd}));
   std::remove(path.c_str());
+}
+
+TEST(ModelPerm, BetaCentresDrawBetaNearTheNearestThetaCentresAndRoundTrip) {
+  PermModel m = tiny_model(6);
+  const int64_t gwd = m.config().guide.w_dim, nws = m.config().theta_ws();
+  const int wd = m.config().residual.w_dim, k = 2, K = 3;
+  // θ kernel prior in W, mean 0: centre c is 100 on the dimensions j ≡ c (mod K), 0 elsewhere (no two centres
+  // in line with the mean); one axis (dimension 0, sd 2), h = 0.25.
+  std::vector<float> tmean(size_t(gwd), 0.f), taxes(size_t(gwd), 0.f), tcentres(size_t(K) * size_t(gwd), 0.f);
+  taxes[0] = 2.f;
+  for (int c = 0; c < K; ++c)
+    for (int64_t j = c; j < gwd; j += K) tcentres[size_t(c) * size_t(gwd) + size_t(j)] = 100.f;
+  // β prior: two Gaussians (means 0 and 1000) with different axes; β centres 10·c + 1000·[c == 2].
+  std::vector<float> bmeans(size_t(2) * wd), baxes(size_t(2) * k * wd, 0.f), bcentres(size_t(K) * wd);
+  for (int j = 0; j < wd; ++j) bmeans[size_t(wd + j)] = 1000.f;
+  baxes[0] = 1.f;                          // Gaussian 0, axis 0: dimension 0
+  baxes[size_t(k * wd) + 1] = 3.f;         // Gaussian 1, axis 0: dimension 1
+  for (int c = 0; c < K; ++c)
+    for (int j = 0; j < wd; ++j) bcentres[size_t(c) * wd + j] = 10.f * float(c) + (c == 2 ? 1000.f : 0.f);
+  // Refused before there is a kernel θ prior or a β prior; a refused set changes nothing.
+  EXPECT_NE(error_of([&] { m.priors().set_beta_centres(bcentres, 0.5f); }).find("kernel theta prior"), std::string::npos);
+  m.priors().set_theta_prior(tmean, taxes, false, tcentres, 0.25f);
+  EXPECT_NE(error_of([&] { m.priors().set_beta_centres(bcentres, 0.5f); }).find("need a beta prior"), std::string::npos);
+  m.priors().set_beta_prior_mixture({1.f, 1.f}, bmeans, baxes);
+  EXPECT_NE(error_of([&] { m.priors().set_beta_centres(std::vector<float>(size_t(2) * wd), 0.5f); }).find("one w per theta prior centre"),
+            std::string::npos);
+  EXPECT_NE(error_of([&] { m.priors().set_beta_centres(bcentres, -1.f); }).find("bandwidth"), std::string::npos);
+  std::vector<float> bad = bcentres;
+  bad[4] = std::nanf("");
+  EXPECT_NE(error_of([&] { m.priors().set_beta_centres(bad, 0.5f); }).find("non-finite"), std::string::npos);
+  EXPECT_FALSE(m.priors().has_beta_centres());
+  const float hb = 0.5f;
+  m.priors().set_beta_centres(bcentres, hb);
+  ASSERT_TRUE(m.priors().has_beta_centres());
+  EXPECT_EQ(m.priors().beta_centre_component(0), 0);
+  EXPECT_EQ(m.priors().beta_centre_component(2), 1);
+
+  // sample_beta(seed, θ) for a θ drawn around centre c is β_c + h_β · z · (the nearest Gaussian's axis), at any ψ.
+  const nn::Tensor z = [&] {  // the draw without any prior: its first values are z
+    PermModel plain = tiny_model(6);
+    return plain.sample_beta(11);
+  }();
+  std::vector<int> seen(size_t(K), 0);
+  for (uint64_t seed = 0; seed < 60; ++seed) {
+    const nn::Tensor theta = m.sample_theta(seed, seed % 2 ? 0.6f : 1.f);
+    const nn::Tensor t1 = m.sample_theta(seed);
+    int c = 0;  // the centre drawn: the one whose dimensions K + c hold 100
+    while (c < K && t1[K + c] < 50.f) ++c;
+    ASSERT_LT(c, K);
+    ASSERT_EQ(m.priors().nearest_theta_centre(theta_wplus_of(m, theta).data()), c) << "seed " << seed;
+    ++seen[size_t(c)];
+    const nn::Tensor b = m.sample_beta(11, theta);
+    ASSERT_EQ(b.dim(0), m.config().beta_ws());
+    const int g = c == 2 ? 1 : 0;
+    for (int j = 0; j < wd; ++j) {
+      double want = bcentres[size_t(c) * wd + j];
+      for (int i = 0; i < k; ++i) want += double(hb) * z.at({0, i}) * baxes[(size_t(g) * k + i) * wd + j];
+      ASSERT_NEAR(b.at({1, j}), want, 1e-4) << "centre " << c << " dim " << j;
+    }
+  }
+  for (int c = 0; c < K; ++c) EXPECT_GT(seen[size_t(c)], 0) << "centre " << c;
+  // Without θ the β prior alone draws, as before centres.
+  PermModel no_centres = tiny_model(6);
+  no_centres.priors().set_beta_prior_mixture({1.f, 1.f}, bmeans, baxes);
+  EXPECT_EQ(m.sample_beta(5).max_abs_diff(no_centres.sample_beta(5)), 0.f);
+  // h_β = 0: the centre's own β.
+  m.priors().set_beta_centres(bcentres, 0.f);
+  {
+    const nn::Tensor theta = m.sample_theta(0);
+    const int c = m.priors().nearest_theta_centre(theta_wplus_of(m, theta).data());
+    const nn::Tensor b = m.sample_beta(3, theta);
+    for (int j = 0; j < wd; ++j) ASSERT_EQ(b.at({0, j}), bcentres[size_t(c) * wd + j]);
+  }
+  m.priors().set_beta_centres(bcentres, hb);
+
+  // Round trip: the tensors, the draws.
+  const std::string path = tmp_path("beta_centres.safetensors");
+  m.save(path);
+  const TensorFile f = read_safetensors(path);
+  EXPECT_EQ(f.at("residual.beta_prior.centres").shape, (std::vector<int64_t>{K, wd}));
+  EXPECT_EQ(f.at("residual.beta_prior.centre_bandwidth").shape, (std::vector<int64_t>{1}));
+  PermModel back = PermModel::load(path);
+  EXPECT_EQ(back.priors().beta_centres(), bcentres);
+  EXPECT_EQ(back.priors().beta_centre_bandwidth(), hb);
+  for (uint64_t seed : {0ull, 9ull}) {
+    const nn::Tensor theta = m.sample_theta(seed);
+    EXPECT_EQ(back.sample_beta(seed, theta).max_abs_diff(m.sample_beta(seed, theta)), 0.f);
+  }
+  // Malformed files are named.
+  auto load_of = [&](TensorFile g) {
+    const auto bytes = serialize_safetensors(g);
+    return error_of([&] { PermModel::load_memory(bytes.data(), bytes.size(), "p.safetensors"); });
+  };
+  {
+    TensorFile g = f;
+    g.tensors.erase("residual.beta_prior.centre_bandwidth");
+    EXPECT_NE(load_of(g).find("need both 'residual.beta_prior.centres'"), std::string::npos) << load_of(g);
+    g = f;
+    g.tensors["residual.beta_prior.centres"] = perm::Tensor::from<float>(std::vector<float>(size_t(2) * wd), {2, wd});
+    EXPECT_NE(load_of(g).find("residual.beta_prior.centres"), std::string::npos) << load_of(g);
+    g = f;
+    g.tensors.erase("guide.theta_prior.centres");
+    g.tensors.erase("guide.theta_prior.bandwidth");
+    EXPECT_NE(load_of(g).find("without a kernel theta prior"), std::string::npos) << load_of(g);
+    g = f;
+    g.tensors["residual.beta_prior.centre_bandwidth"] = perm::Tensor::from<float>({std::nanf("")}, {1});
+    EXPECT_NE(load_of(g).find("bandwidth must be a finite number >= 0"), std::string::npos) << load_of(g);
+  }
+  std::remove(path.c_str());
+  // They pair with one θ prior: a new θ prior or no β prior removes them.
+  m.priors().set_theta_prior(tmean, taxes, false, tcentres, 0.25f);
+  EXPECT_FALSE(m.priors().has_beta_centres());
+  m.priors().set_beta_centres(bcentres, hb);
+  m.priors().set_beta_prior({}, {});
+  EXPECT_FALSE(m.priors().has_beta_centres());
 }
 
 TEST(ModelPerm, BadBetaPriorTensorsInAFileAreNamed) {

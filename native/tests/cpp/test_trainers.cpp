@@ -873,6 +873,71 @@ TEST_F(Trainers, ThetaPriorInversionsReproduceGsOwnGuides) {
   EXPECT_THROW(train::fit_theta_prior(m, pool, bad), std::invalid_argument);
 }
 
+// β centres: styles whose guides are G's own output at θ_k (and whose residuals are groom styles'); a W+ kernel
+// θ prior whose centres are those θ_k in another order. Each centre must find its own style (loss ~0), and its β
+// must be the encoder's β of that style's residual.
+TEST_F(Trainers, BetaCentresAreTheBetaOfTheStyleEachThetaCentreReproduces) {
+  model::PermModel m = tiny_model();
+  const model::PermConfig& cfg = m.config();
+  const int nws = cfg.theta_ws(), wd = cfg.guide.w_dim, bwd = cfg.residual.w_dim, R = cfg.texture_resolution();
+  const int K = 4;
+  std::vector<nn::Tensor> thetas;
+  std::vector<GeometryTexture> tex;
+  const train::TextureBatch groom = train::make_batch(*pool_, {0, 1, 2, 3}, cfg.guide_resolution());
+  for (int k = 0; k < K; ++k) {
+    thetas.push_back(m.sample_theta(200 + uint64_t(k)).reshape({1, nws, wd}));
+    GeometryTexture t = guide_texture_of(m, thetas.back());
+    for (int c = 0; c < kResidualCoeffs; ++c)
+      for (int i = 0; i < R * R; ++i)
+        t.coeffs[size_t(kGuideCoeffs + c) * R * R + size_t(i)] = groom.residual[(int64_t(k) * kResidualCoeffs + c) * R * R + i];
+    tex.push_back(std::move(t));
+  }
+  const train::TrainingPool pool = train::TrainingPool::from_textures(tex);
+  const int order[K] = {2, 0, 3, 1};  // centre j is style order[j]'s θ
+  std::vector<float> centres;
+  for (int j = 0; j < K; ++j) centres.insert(centres.end(), thetas[size_t(order[j])].data(), thetas[size_t(order[j])].data() + nws * wd);
+  std::vector<float> mean(size_t(nws) * wd, 0.f), axes(size_t(nws) * wd, 0.f);
+  axes[0] = 1.f;
+  EXPECT_THROW(train::fit_beta_centres(m, pool), std::invalid_argument);  // no θ kernel prior yet
+  m.priors().set_theta_prior(mean, axes, false, centres, 0.3f);
+  ASSERT_TRUE(m.priors().theta_prior_in_wplus());
+  EXPECT_THROW(train::fit_beta_centres(m, pool), std::invalid_argument);  // no β prior yet
+  train::refit_beta_prior(m, pool, 4, 1);
+  EXPECT_THROW(train::fit_beta_centres(m, pool, 0), std::invalid_argument);
+
+  const train::BetaCentresFit fit = train::fit_beta_centres(m, pool);
+  EXPECT_EQ(fit.candidates, size_t(K));
+  EXPECT_EQ(fit.distinct_styles, size_t(K));
+  ASSERT_EQ(fit.centres.size(), size_t(K) * bwd);
+  const train::TextureBatch b = train::make_batch(pool, {0, 1, 2, 3}, cfg.guide_resolution());
+  for (int j = 0; j < K; ++j) {
+    EXPECT_EQ(fit.styles[size_t(j)], size_t(order[j])) << "centre " << j;
+    nn::Tensor res({1, kResidualCoeffs, R, R}), mask({1, 1, R, R});
+    std::copy_n(b.residual.data() + int64_t(order[j]) * kResidualCoeffs * R * R, kResidualCoeffs * R * R, res.data());
+    std::copy_n(b.mask.data() + int64_t(order[j]) * R * R, R * R, mask.data());
+    const nn::Tensor beta = m.encode_beta(res, mask);
+    for (int i = 0; i < bwd; ++i)
+      ASSERT_NEAR(fit.centres[size_t(j) * bwd + size_t(i)], beta.at({0, i}), 1e-5 * (1 + std::abs(beta.at({0, i}))))
+          << "centre " << j << " dim " << i;
+  }
+  // Searching only part of the pool: every centre takes a style from that part.
+  const train::BetaCentresFit half = train::fit_beta_centres(m, pool, 2);
+  EXPECT_EQ(half.candidates, 2u);
+  for (size_t st : half.styles) EXPECT_TRUE(st == 0 || st == 2) << st;
+  // Centres whose own style is not searched match worse (centre 2 is style 3's θ, centre 3 style 1's).
+  for (int j : {2, 3}) EXPECT_GT(half.match_loss[size_t(j)], fit.match_loss[size_t(j)] + 0.05) << "centre " << j;
+  for (int j : {0, 1}) EXPECT_EQ(half.match_loss[size_t(j)], fit.match_loss[size_t(j)]) << "centre " << j;
+  // refit sets them on the model and summarises the fit; the draws then sit near them.
+  const auto summary = nlohmann::json::parse(train::refit_beta_centres(m, pool, 1024, 0.f));
+  EXPECT_EQ(summary["distinct_styles"].get<size_t>(), size_t(K));
+  EXPECT_DOUBLE_EQ(summary["match_loss_max"].get<double>(), *std::max_element(fit.match_loss.begin(), fit.match_loss.end()));
+  ASSERT_TRUE(m.priors().has_beta_centres());
+  const nn::Tensor theta = thetas[0].reshape({nws, wd});
+  const nn::Tensor beta0 = m.sample_beta(3, theta);  // θ of style 0 = centre 1; h_β 0: its β exactly
+  for (int i = 0; i < bwd; ++i) ASSERT_EQ(beta0.at({0, i}), fit.centres[size_t(1) * bwd + size_t(i)]);
+  EXPECT_THROW(train::refit_beta_centres(m, pool, 1024, -1.f), std::invalid_argument);
+}
+
 // Multi-start inversions: styles that are G's outputs for two of the shared candidate draws must start at
 // those draws (their guides exactly, not w_avg's), and the chosen start's loss is never above the default's.
 TEST_F(Trainers, ThetaPriorInversionsStartAtTheBestCandidate) {

@@ -352,6 +352,69 @@ def test_fit_theta_prior_samples_theta_from_the_inverted_styles(perm_cli, traine
     assert src.stat().st_mtime_ns == before
 
 
+def test_fit_beta_centres_pairs_each_theta_centre_with_a_training_styles_beta(perm_cli, trained, tmp_path):
+    out, _, _ = trained
+    src = out / "perm_tiny.safetensors"
+    pool = tmp_path / "pool"
+    kernel = tmp_path / "kernel.safetensors"
+    # Refused with the problem named while the model has no kernel θ prior; nothing is written.
+    bare = tmp_path / "bare.safetensors"
+    r = subprocess.run([perm_cli, "model", "fit-beta-centres", str(src), str(bare), "--pool-dir", str(pool),
+                        "--pool", "4"], capture_output=True, text=True, timeout=120)
+    assert r.returncode != 0 and "needs a kernel theta prior" in r.stderr, r.stderr
+    assert not bare.exists()
+    r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(src), str(kernel), "--pool-dir", str(pool),
+                        "--pool", "4", "--styles", "4", "--steps", "10", "--space", "w", "--bandwidth", "0.3"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    dst = tmp_path / "centres.safetensors"
+    r = subprocess.run([perm_cli, "model", "fit-beta-centres", str(kernel), str(dst), "--pool-dir", str(pool),
+                        "--pool", "4", "--bandwidth", "0"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "4 beta centres" in r.stdout, r.stdout
+    k, m = perm.Model.load(str(kernel)), perm.Model.load(str(dst))
+    assert k.beta_centres() is None
+    centres, h = m.beta_centres()
+    assert centres.shape == (4, np.asarray(m.sample_beta(0)).shape[1]) and h == 0.0, (centres.shape, h)
+    rec = json.loads(m.metadata["training"])["beta_centres"]
+    assert rec["candidates"] == 4 and 1 <= rec["distinct_styles"] <= 4 and rec["bandwidth"] == 0, rec
+    # Each centre's β is one of the training styles' β through the encoder.
+    styles = []
+    for t in sorted(pool.glob("texture_*.safetensors")):
+        coeffs, mask, _ = perm.io.read_texture(str(t))
+        styles.append(np.asarray(m.encode_beta(coeffs[10:], mask.astype(np.float32)))[0])
+    assert len(styles) == 4
+    for c in centres:
+        assert min(np.abs(c - s).max() for s in styles) < 1e-4 * (1 + np.abs(c).max())
+    # At bandwidth 0 the β drawn for a haircut is its centre's own β; without a θ, the β prior alone draws.
+    theta = m.sample_theta(2)
+    beta = np.asarray(m.sample_beta(7, theta))
+    assert min(np.abs(beta[0] - c).max() for c in centres) == 0.0
+    np.testing.assert_array_equal(m.sample_beta(7), k.sample_beta(7))
+    info = subprocess.run([perm_cli, "model", "info", str(dst)], capture_output=True, text=True)
+    assert "beta centres: one beta per theta prior centre" in info.stdout, info.stdout
+    # Python: a refused set changes nothing; None removes them; a new θ prior removes them.
+    with pytest.raises(ValueError, match="one w per theta prior centre"):
+        m.set_beta_centres(centres[:3], 0.5)
+    with pytest.raises(ValueError, match="bandwidth"):
+        m.set_beta_centres(centres, -1.0)
+    assert m.beta_centres()[1] == 0.0
+    m.set_beta_centres(centres, 0.25)
+    assert m.beta_centres()[1] == 0.25
+    m.set_beta_centres(None)
+    assert m.beta_centres() is None
+    refit = tmp_path / "refit.safetensors"
+    r = subprocess.run([perm_cli, "model", "fit-theta-prior", str(dst), str(refit), "--pool-dir", str(pool),
+                        "--pool", "4", "--styles", "4", "--steps", "5", "--space", "w", "--bandwidth", "0.3"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "beta centres belonged to the old theta prior" in r.stdout, r.stdout + r.stderr
+    assert perm.Model.load(str(refit)).beta_centres() is None
+    assert "beta_centres" not in json.loads(perm.Model.load(str(refit)).metadata["training"])
+    r = subprocess.run([perm_cli, "model", "fit-beta-centres", str(dst), str(tmp_path / "none.safetensors"),
+                        "--remove"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and perm.Model.load(str(tmp_path / "none.safetensors")).beta_centres() is None, r.stderr
+
+
 def test_train_guide_refits_or_drops_the_theta_prior(perm_cli, trained, tmp_path):
     """G changes in `perm train guide --init`, so the init model's θ prior is refitted (--theta-prior-styles N) or
     dropped (the default 0): a prior of inversions through the old G would sample the wrong haircuts."""

@@ -23,6 +23,15 @@
 // more value of the same stream. Tensors "residual.beta_prior.{mean,axes}" ([K, w_dim], [K, k, w_dim] and
 // "residual.beta_prior.weights" [K] for 2 <= K <= kMaxBetaPriorMixture); F32.
 //
+// β centres (a joint kernel prior): one β per centre of a kernel θ prior in W or W+, the encoder's β of the
+// training style whose haircut that centre reproduces (fit_beta_centres, perm/train/trainers.h). θ and β drawn
+// independently put one style's curls on another's haircut, and D never sees the haircut, so the residual
+// cannot restore what the guides' ten coefficients lose (the root's direction, a curly style's coil, the lift an
+// afro's curls carry). With centres, β for a haircut θ is drawn near the β of θ's nearest centre: β = β_c +
+// h_β·Σ_i z_i axes_{m,i}, m the β prior's Gaussian nearest β_c (its shape around the centre, h_β times smaller).
+// Tensors "residual.beta_prior.centres" [K, w_dim] (K = the θ prior's centres, in their order) and
+// "residual.beta_prior.centre_bandwidth" [1]; F32. They belong to one θ prior: setting a θ prior removes them.
+//
 // Rejection rules: see ThetaRejection and BetaRejection below.
 #pragma once
 
@@ -130,6 +139,21 @@ class LatentPriors {
   void set_beta_prior_mixture(const std::vector<float>& weights, const std::vector<float>& means,
                               const std::vector<float>& axes);
 
+  // ---- β centres (see the file comment) ----
+  bool has_beta_centres() const { return !beta_centres_.empty(); }
+  const std::vector<float>& beta_centres() const { return beta_centres_; }  // [K, w_dim], K = theta_prior_kernels()
+  float beta_centre_bandwidth() const { return beta_centre_bandwidth_; }    // h_β (0 without centres)
+  // centres [K, w_dim] (finite) for the K centres of a kernel θ prior in W or W+, bandwidth h_β finite and >= 0
+  // (0: β is the centre's own); needs a β prior (its Gaussians shape the draws). Empty centres: remove them.
+  // Throws std::invalid_argument naming what is wrong; a refused set changes nothing.
+  void set_beta_centres(const std::vector<float>& centres, float bandwidth);
+  // The kernel θ prior's centre nearest θ (W+ [theta_ws, w_dim]), so that a θ drawn at any ψ finds its own
+  // centre: squared distance over the ws the truncation leaves alone; when it truncates every ws, the squared
+  // distance to the segment from the prior's mean to the centre (θ = mean + ψ·(centre − mean + noise)).
+  int nearest_theta_centre(const float* theta) const;
+  // The β prior's Gaussian whose mean is nearest β centre c (0 for one Gaussian).
+  int beta_centre_component(int centre) const;
+
   // ---- rejection rules ----
   bool has_theta_rejection() const { return theta_rejection_on_; }
   const ThetaRejection& theta_rejection() const { return theta_rejection_; }
@@ -146,6 +170,8 @@ class LatentPriors {
   std::vector<float> theta_prior_point(const float* z, nn::Rng& rng, float psi, int* centre_io, double h_scale) const;
   // w [w_dim] from the next w_dim values of rng: N(0, I), or the β prior (+ one value for a mixture's component).
   std::vector<float> draw_beta_w(nn::Rng& rng) const;
+  // w [w_dim] near β centre `centre` from the next w_dim values of rng (see the file comment). Needs centres.
+  std::vector<float> draw_beta_w_near(nn::Rng& rng, int centre) const;
 
   // ---- model files ----
   // Adds the tensors above that are set.
@@ -163,6 +189,8 @@ class LatentPriors {
   float theta_bandwidth_ = 1.f;
   bool theta_z_ = false;
   std::vector<float> beta_mean_, beta_axes_, beta_weights_;
+  std::vector<float> beta_centres_;
+  float beta_centre_bandwidth_ = 0.f;
   ThetaRejection theta_rejection_;
   bool theta_rejection_on_ = false;
   BetaRejection beta_rejection_;

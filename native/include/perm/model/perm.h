@@ -161,6 +161,7 @@ class PermModel {
   nn::Tensor sample_beta(uint64_t seed);
   // β by seed for the haircut θ: sample_beta(seed) without a β rejection rule, else redrawn under it. Needs
   // set_head() when the model has the rule. Runs M at the rule's roots: generate()'s last output is then that.
+  // With β centres (latent_priors.h) every draw is near the β of θ's nearest θ prior centre instead.
   nn::Tensor sample_beta(uint64_t seed, const nn::Tensor& theta);
   // Draws the last sample_theta made (1 without a rejection rule).
   int last_theta_draws() const { return last_theta_draws_; }
@@ -272,6 +273,12 @@ class PermModel {
   // max_share=None removes the rule. Validated (ValueError); a refused rule changes nothing.
   // Python PermModel.theta_prior_centres: None, or (centres (K,) + mean.shape, bandwidth h) of a kernel theta prior:
   // sample_theta picks a centre uniformly and draws mean + truncation * (centre - mean + h * z[:k] @ axes).
+  // Python PermModel.beta_centres: None, or (centres (K, w_dim), bandwidth h): one beta per centre of the kernel
+  // theta prior (in its order); sample_beta(seed, theta) draws near the beta of theta's nearest theta prior centre,
+  // centre + h * z[:k] @ axes of the beta prior's Gaussian nearest that centre.
+  // Python PermModel.set_beta_centres: Set the beta centres (K, w_dim), one per centre of the model's kernel theta
+  // prior (in W or W+), with bandwidth h >= 0; the model needs a beta prior. centres=None removes them. Validated
+  // (ValueError); a refused set changes nothing. Setting a theta prior removes them.
   // Python PermModel.theta_prior_space: None, or where the theta prior lives: 'w', 'w+' or 'z'.
   // Python PermModel.set_theta_prior: Set the theta prior (see theta_prior()); mean=None removes it (theta through
   // the mapping, as published). Validated; a refused prior changes nothing.
@@ -297,6 +304,7 @@ class PermModel {
   void set_codec(const StrandCodec& codec);
   void compute_guide_strands();
   nn::Tensor draw_beta(nn::Rng& rng);  // one β from the next values of rng: N(0, I) or the β prior
+  nn::Tensor draw_beta_near(nn::Rng& rng, int centre);  // one β near β centre `centre` (W+)
   // One θ from rng; *centre (kernel priors): in, a centre to keep (-1: draw one); out, the centre used.
   // h_scale multiplies the kernel bandwidth. The stream advances alike either way.
   nn::Tensor draw_theta(nn::Rng& rng, float psi, int* centre = nullptr, double h_scale = 1.0);

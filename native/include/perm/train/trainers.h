@@ -112,6 +112,23 @@ BetaPriorFit fit_beta_prior(model::PermModel& model, const TrainingPool& pool, s
 std::string refit_beta_prior(model::PermModel& model, const TrainingPool& pool, size_t max_items, int components,
                              double posterior_noise = 1.0);
 
+// β centres (LatentPriors::set_beta_centres): for every centre θ_c of the model's kernel θ prior (in W or W+),
+// the training style among `max_items` evenly spaced pool styles whose guides G(θ_c) reproduces best (the θ
+// prior's inversion loss: L1 of the normalised guide coefficients over the style's hair texels + the mask's
+// L1), and that style's β through the encoder (μ). Needs a kernel θ prior and a β prior; G and E do not change.
+struct BetaCentresFit {
+  std::vector<float> centres;       // [K, w_dim], K = the θ prior's centres, in their order
+  std::vector<size_t> styles;       // [K]: the pool item each centre's β is encoded from
+  std::vector<double> match_loss;   // [K]: its inversion loss against G(θ_c)
+  size_t candidates = 0;            // pool styles searched
+  size_t distinct_styles = 0;       // different styles among `styles`
+};
+BetaCentresFit fit_beta_centres(model::PermModel& model, const TrainingPool& pool, size_t max_items = 1024);
+// fit_beta_centres, then set on the model with bandwidth h_β (replacing any it had). Returns the summary for the
+// model's training metadata, as JSON text: candidates, distinct_styles, bandwidth, match_loss_median,
+// match_loss_max.
+std::string refit_beta_centres(model::PermModel& model, const TrainingPool& pool, size_t max_items, float bandwidth);
+
 // The θ prior of a trained G (PermModel::set_theta_prior): inverts `styles` pool styles (evenly spaced; all
 // when the pool is smaller) into θ, each by `steps` Adam steps (lr, β 0.9 / 0.999) from θ_avg on the L1 of
 // G's guide coefficients (normalised by the pool's channel std) over the style's hair texels, plus
