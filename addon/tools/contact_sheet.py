@@ -13,6 +13,9 @@ Kinds (each cell is one render of our head with its Perm hair, same camera and l
             donor's β (θ kept: the same haircut with the donor's curls)
   grooms    the same for the groom engine the model learnt from: two rows of held-out styles (held_out_seed(i)),
             grown at the model cells' roots and drawn the same way (what the random sheet should look like)
+  grooms_interp    the same for the groom engine (addon/tools/style_mix.py; a: the straightest long style of the
+            first 32 held-out ones, b: the curliest): row 1 the haircut's parameters a -> b (a's curls kept), row 2
+            the curls' parameters (a's haircut kept)
   grooms_transfer  per row: a held-out style, the curliest of the first 32 (the donor), the style with the
             donor's local parameters (curl type, radius, period, frizz, clumps: the engine's own curl transfer)
   heads     one hairstyle (θ seed --first-seed at ψ 0.7) on six heads: ours, ours scaled 1.2 and turned, a child's
@@ -26,7 +29,7 @@ import tempfile
 
 here = os.path.dirname(os.path.abspath(__file__))
 repo = os.path.dirname(os.path.dirname(here))
-for p in (os.environ.get("PERM_PYTHONPATH", os.path.join(repo, "build", "python")), os.path.join(repo, "addon")):
+for p in (os.environ.get("PERM_PYTHONPATH", os.path.join(repo, "build", "python")), os.path.join(repo, "addon"), here):
     if p not in sys.path:
         sys.path.insert(0, p)
 
@@ -50,7 +53,7 @@ ROOTS = arg("--roots", 10000, int)
 COLS = arg("--columns", 6, int)
 FIRST = arg("--first-seed", 0, int)
 GAP = 4
-KINDS = ("random", "interp", "transfer", "heads", "grooms", "grooms_transfer")
+KINDS = ("random", "interp", "transfer", "heads", "grooms", "grooms_interp", "grooms_transfer")
 if KIND not in KINDS:
     sys.exit("contact_sheet: --kind must be one of %s (got %r)" % (", ".join(KINDS), KIND))
 if not (64 <= CELL <= 1024 and 1 <= SAMPLES <= 4096 and 1000 <= ROOTS <= 100000 and 2 <= COLS <= 12
@@ -236,6 +239,21 @@ def main():
             seed = perm.groom.held_out_seed(FIRST + k)
             jobs.append((perm.groom.sample_style(seed), None))
             info.append({"held_out_index": FIRST + k, "style_seed": seed})
+    elif KIND == "grooms_interp":
+        import perm
+        from style_mix import mix_styles
+        rows = 2
+        # a: the straightest long style of the first 32 held-out ones, b: the curliest (as the transfer sheets
+        # pick them), so that both rows change.
+        styles = [perm.groom.sample_style(perm.groom.held_out_seed(i)) for i in range(FIRST, FIRST + 32)]
+        with tempfile.TemporaryDirectory() as tmp:
+            stats = {i: strand_stats(groom_file(st, os.path.join(tmp, "c.data"), 2000)) for i, st in enumerate(styles)}
+        ib, (ia,) = transfer_pick(stats, 1)
+        for part, mode in (("global", "haircut"), ("local", "curls")):
+            for k in range(COLS):
+                t = k / (COLS - 1)
+                jobs.append((mix_styles(styles[ia], styles[ib], t, part), None))
+                info.append({"mode": mode, "t": t, "a_held_out_index": FIRST + ia, "b_held_out_index": FIRST + ib})
     elif KIND == "grooms_transfer":
         import perm
         rows = 3

@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # The model card's pictures: Cycles contact sheets of a Perm model (random samples at psi 0.7 and 1.0,
-# theta-only / beta-only interpolation, curl transfer) into docs/images/, the same random and transfer sheets
-# of the groom engine's held-out styles beside them (grooms_random.png, grooms_transfer.png: what the model's
-# should look like), plus `perm eval` as JSON beside the model.
+# theta-only / beta-only interpolation, curl transfer) into docs/images/, the same three sheets of the groom
+# engine's held-out styles beside them (grooms_random.png, grooms_interp.png, grooms_transfer.png: what the
+# model's should look like), plus `perm eval` as JSON beside the model.
 #
 #   bash native/scripts/model_sheets.sh [MODEL] [--quick]
 #
@@ -21,9 +21,10 @@ out="${PERM_SHEETS_OUT:-$root/docs/images}"
 mkdir -p "$out"
 super="${PERM_SHEETS_SUPERSAMPLE:-2}"
 [ "${2:-}" = "--quick" ] && super=1
-for kind in random interp transfer grooms grooms_transfer; do
+for kind in random interp transfer grooms grooms_interp grooms_transfer; do
   case "$kind" in
     grooms) name="grooms_random" ;;
+    grooms_interp) name="grooms_interp" ;;
     grooms_transfer) name="grooms_transfer" ;;
     *) name="perm_$kind" ;;
   esac
