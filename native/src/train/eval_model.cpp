@@ -157,6 +157,36 @@ Eigen::MatrixXd descriptor_matrix(const std::vector<StyleDescriptor>& d) {
   return m;
 }
 
+// ---- curl transfer -------------------------------------------------------------------------------------------
+
+std::vector<std::pair<size_t, size_t>> curly_transfer_pairs(const std::vector<StyleDescriptor>& d, size_t pairs,
+                                                            double min_length) {
+  std::vector<size_t> by_curl(d.size());
+  for (size_t i = 0; i < d.size(); ++i) by_curl[i] = i;
+  // Most curly first; ties by index, so the choice is deterministic.
+  std::stable_sort(by_curl.begin(), by_curl.end(), [&](size_t a, size_t b) { return d[a].curl_ratio > d[b].curl_ratio; });
+  const size_t nd = std::min(pairs, d.size());
+  std::vector<size_t> rest(by_curl.begin() + nd, by_curl.end()), longs;
+  for (size_t i : rest)
+    if (d[i].length_mean >= min_length) longs.push_back(i);
+  if (longs.empty()) longs = rest;
+  std::stable_sort(longs.begin(), longs.end(), [&](size_t a, size_t b) { return d[a].curl_ratio < d[b].curl_ratio; });
+  std::vector<std::pair<size_t, size_t>> out;
+  for (size_t k = 0; k < nd && k < longs.size(); ++k) out.push_back({by_curl[k], longs[k]});
+  return out;
+}
+
+double moved_toward(const std::vector<double>& c_t, const std::vector<double>& c_d, const std::vector<double>& c_td) {
+  if (c_t.size() != c_d.size() || c_t.size() != c_td.size())
+    throw std::invalid_argument("moved_toward: the curl statistics have different sizes");
+  double num = 0, den = 0;
+  for (size_t j = 0; j < c_t.size(); ++j) {
+    num += (c_td[j] - c_t[j]) * (c_d[j] - c_t[j]);
+    den += (c_d[j] - c_t[j]) * (c_d[j] - c_t[j]);
+  }
+  return den > 0 ? num / den : 0.0;
+}
+
 // ---- precision / recall ------------------------------------------------------------------------------------
 
 namespace {
@@ -596,6 +626,7 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
     std::vector<StyleDescriptor> fake;
     StrandMeasures guide_strands, low_strands, full_strands;  // realism by stage
     nn::Tensor theta_prev, beta_prev;
+    std::vector<nn::Tensor> thetas0, betas0;  // the first ψ's latents, for the curly-donor transfer
     Strands guides_prev;
     StyleDescriptor desc_prev;
     for (size_t i = 0; i < o.samples; ++i) {
@@ -615,6 +646,8 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
       guide_strands.add(hair_guides(u), &grid);
       low_strands.add(without_residual(model, roots), &grid);
       if (pi != 0) continue;
+      thetas0.push_back(theta);
+      betas0.push_back(beta);
       if (i % 2 == 0) {
         theta_prev = theta;
         beta_prev = beta;
@@ -662,6 +695,25 @@ ModelEval evaluate_model(model::PermModel& model, const Head& head, const EvalOp
         q.pr.precision += p.precision / double(q.pr_sets.size());
         q.pr.recall += p.recall / double(q.pr_sets.size());
       }
+    }
+    if (pi == 0) {
+      // Curly donors (Disentanglement::curly_moved): one pair per 8 samples, 1 to 32.
+      const size_t k = std::clamp<size_t>(o.samples / 8, 1, 32);
+      std::vector<double> moved;
+      for (const auto& [dn, tg] : curly_transfer_pairs(fake, k)) {
+        const StyleDescriptor td =
+            style_descriptor(model.generate(thetas0[tg], betas0[dn], roots.positions.data(), roots.size(), user).strands,
+                             centre);
+        const Eigen::MatrixXd rows = standardise(descriptor_matrix({fake[tg], fake[dn], td}), real_m);  // T, D, TD
+        std::vector<double> ct, cd, ctd;
+        for (int j : curl_descriptor_indices()) ct.push_back(rows(0, j)), cd.push_back(rows(1, j)), ctd.push_back(rows(2, j));
+        moved.push_back(moved_toward(ct, cd, ctd));
+      }
+      Disentanglement& d = e.pairs;
+      d.curly_pairs = moved.size();
+      for (double m : moved) d.curly_moved += m / double(moved.size());
+      for (double m : moved) d.curly_moved_sd += (m - d.curly_moved) * (m - d.curly_moved);
+      d.curly_moved_sd = moved.size() > 1 ? std::sqrt(d.curly_moved_sd / double(moved.size() - 1)) : 0.0;
     }
     q.mean = mean_descriptor(fake);
     q.descriptors = std::move(fake);

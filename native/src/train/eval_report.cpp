@@ -219,6 +219,10 @@ std::string eval_report(const ModelEval& e, const EvalTargets& t) {
   o << "   ... and " << fmt("%.3f", d.curl_moved_beta) << " of the way its beta takes it (donor with its own theta vs "
     << "with the target's beta; 1 = beta's effect does not depend on theta); beta makes "
     << fmt("%.0f %%", 100 * d.beta_curl_share) << " of the donor's difference\n";
+  if (d.curly_pairs > 0)
+    o << "   curly donors (the transfer sheet's protocol): the " << d.curly_pairs << " curliest samples' beta on the "
+      << d.curly_pairs << " straightest long ones moved their curl statistics " << fmt("%.3f", d.curly_moved) << " ± "
+      << fmt("%.3f", d.curly_moved_sd) << " of the way (sd over the pairs)\n";
   count(d.guide_distance, 0.0, true);
 
   o << "\n6. full M at " << e.timing.roots << " roots, every stage recomputed: median "
@@ -333,7 +337,10 @@ std::string eval_json(const ModelEval& e, const EvalTargets& t) {
                           {"haircut_change", e.pairs.haircut_change},
                           {"curl_moved", e.pairs.curl_moved},
                           {"curl_moved_beta", e.pairs.curl_moved_beta},
-                          {"beta_curl_share", e.pairs.beta_curl_share}};
+                          {"beta_curl_share", e.pairs.beta_curl_share},
+                          {"curly_pairs", e.pairs.curly_pairs},
+                          {"curly_moved", e.pairs.curly_moved},
+                          {"curly_moved_sd", e.pairs.curly_moved_sd}};
   j["timing"] = {{"roots", e.timing.roots},
                  {"runs_ms", e.timing.runs_ms},
                  {"median_ms", e.timing.median_ms},

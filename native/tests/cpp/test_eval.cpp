@@ -222,6 +222,30 @@ TEST(Eval, OptionsAreCheckedBeforeAnyWork) {
   EXPECT_NO_THROW(train::check_eval_options(train::EvalOptions{}));
 }
 
+TEST(Eval, CurlyTransferPairsTheCurliestDonorsWithTheStraightestLongTargets) {
+  // curl_ratio, length_mean (m) of 7 samples.
+  const double curl[7] = {0.05, 0.40, 0.01, 0.30, 0.02, 0.10, 0.00};
+  const double len[7] = {0.20, 0.20, 0.05, 0.20, 0.15, 0.30, 0.10};
+  std::vector<train::StyleDescriptor> d(7);
+  for (int i = 0; i < 7; ++i) d[size_t(i)].curl_ratio = curl[i], d[size_t(i)].length_mean = len[i];
+  using P = std::vector<std::pair<size_t, size_t>>;
+  // Donors 1, 3 (most curly first); targets: the straightest of those >= 12 cm (4, then 0), not 6 or 2 (short).
+  EXPECT_EQ(train::curly_transfer_pairs(d, 2), (P{{1, 4}, {3, 0}}));
+  // No other sample long enough: all the others, straightest first.
+  EXPECT_EQ(train::curly_transfer_pairs(d, 2, 1.0), (P{{1, 6}, {3, 2}}));
+  // More pairs than targets: as many as there are.
+  EXPECT_EQ(train::curly_transfer_pairs(d, 5), (P{{1, 6}, {3, 2}}));  // donors 1 3 5 0 4; left: 6, 2 (short)
+  EXPECT_TRUE(train::curly_transfer_pairs({}, 3).empty());
+  // moved_toward: 0 at the target, 1 at the donor, the projection in between, 0 for a zero difference.
+  const std::vector<double> t = {0, 0}, dn = {2, 0};
+  EXPECT_EQ(train::moved_toward(t, dn, {0, 0}), 0.0);
+  EXPECT_EQ(train::moved_toward(t, dn, {2, 0}), 1.0);
+  EXPECT_DOUBLE_EQ(train::moved_toward(t, dn, {1, 5}), 0.5);
+  EXPECT_DOUBLE_EQ(train::moved_toward(t, dn, {-1, 0}), -0.5);
+  EXPECT_EQ(train::moved_toward(t, t, {3, 3}), 0.0);
+  EXPECT_THROW(train::moved_toward(t, {1}, t), std::invalid_argument);
+}
+
 TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   const int threads = omp_get_max_threads();
   omp_set_num_threads(1);
@@ -317,6 +341,12 @@ TEST(Eval, WholeEvaluationOnARandomTinyModel) {
   EXPECT_EQ(e3.pairs.beta_curl_share, 0.0);
   EXPECT_EQ(e3.pairs.curl_moved_beta, 0.0);
   EXPECT_EQ(e3.pairs.curl_moved, 0.0);
+  EXPECT_EQ(e3.pairs.curly_pairs, 1u);  // 4 samples: one pair
+  EXPECT_EQ(e3.pairs.curly_moved, 0.0) << "a donor's β that changes nothing moves nothing";
+  EXPECT_EQ(e.pairs.curly_pairs, 1u);
+  EXPECT_TRUE(std::isfinite(e.pairs.curly_moved));
+  EXPECT_EQ(j["disentanglement"]["curly_moved"].get<double>(), e.pairs.curly_moved);
+  EXPECT_NE(text.find("curly donors (the transfer sheet's protocol)"), std::string::npos) << text;
   EXPECT_GT(e.pairs.beta_curl_share, 0.0) << "the random decoder's β changes the curls";
   EXPECT_TRUE(j["disentanglement"].contains("curl_moved_beta"));
   // Per-style descriptors in the JSON: one row per held-out style / sample, averaging to the means reported.

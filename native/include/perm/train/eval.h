@@ -185,7 +185,21 @@ struct Disentanglement {
   // beta_curl_share = Σ |c(BB) - c(BA)|² / Σ |c(BB) - c(AA)|² says how much of the donor's difference is β's.
   double curl_moved_beta = 0;
   double beta_curl_share = 0;
+  // Curly donors, the transfer sheets' protocol (steadier than random pairs, whose curl difference is mostly
+  // θ's): curly_transfer_pairs of the samples at psis[0], T = M(θ_T, β_T), D = the donor, TD = M(θ_T, β_D);
+  // per pair moved_toward(c(T), c(D), c(TD)) on the standardised curl statistics; their mean and sd.
+  size_t curly_pairs = 0;
+  double curly_moved = 0, curly_moved_sd = 0;
 };
+
+// (donor, target) sample indices of the curly-donor transfer: the `pairs` samples with the largest curl_ratio
+// are the donors, most curly first; the targets are the straightest of the others whose length_mean is at
+// least min_length (m; all the others when none is), straightest first; min(pairs, donors, targets) pairs.
+std::vector<std::pair<size_t, size_t>> curly_transfer_pairs(const std::vector<StyleDescriptor>& d, size_t pairs,
+                                                            double min_length = 0.12);
+// How far c_td moved from c_t toward c_d: (c_td − c_t)·(c_d − c_t) / |c_d − c_t|² (1 = all the way; 0 when c_d
+// equals c_t). The three vectors have one size.
+double moved_toward(const std::vector<double>& c_t, const std::vector<double>& c_d, const std::vector<double>& c_td);
 
 struct ModelTiming {
   size_t roots = 0;
