@@ -1,7 +1,7 @@
 // Perm model benchmark: for the `paper` and `compact` configurations, time per stage and for the full
 // M(θ, β, R) at 10k roots (median of --reps runs, every stage recomputed), FLOPs per stage counted from the
 // configuration, the GFLOP/s achieved beside this machine's measured GEMM rate, and the peak memory.
-// Run: build/bin/perm_bench_model [--config paper|compact|tiny|all] [--reps 3] [--roots 10000]
+// Run: build/bin/perm_bench_model [--config paper|compact|tiny|all] [--reps 3] [--roots 10000] [--bf16 auto|off|on]
 // Anchor (issue 4): the official PyTorch code takes ~7.3 s for one full M at 10k roots on these 2 cores.
 #include <algorithm>
 #include <chrono>
@@ -16,6 +16,7 @@
 #include "bench_gemm.h"
 #include "perm/codec.h"
 #include "perm/model/perm.h"
+#include "perm/nn/module.h"
 #include "perm/scalp.h"
 #include "perm/system.h"
 
@@ -98,12 +99,14 @@ double median(std::vector<double> v) {
   return v.empty() ? 0 : v[v.size() / 2];
 }
 
-void run(const std::string& name, int reps, size_t n_roots, const Head& head, const StrandCodec& codec, double rate) {
+void run(const std::string& name, int reps, size_t n_roots, const Head& head, const StrandCodec& codec, double rate,
+         bool bf16) {
   const PermConfig cfg = config_by_name(name);
   const double rss0 = peak_rss_mb();
   PermModel m(cfg);
   m.init(1, codec);
   m.set_head(head);
+  m.set_residual_bf16(bf16);
   const RootSet roots = head.sample_roots(n_roots, 2);
   auto [theta, beta] = m.sample(3, 0.7f);
   const double rss_weights = peak_rss_mb();
@@ -139,8 +142,8 @@ void run(const std::string& name, int reps, size_t n_roots, const Head& head, co
   const double f_guide = synthesis_flops(cfg.guide), f_sr = unet_flops(cfg.superres),
                f_res = synthesis_flops(cfg.residual), f_dec = double(n_roots) * kMaxCoeffs * kSpatialSize * 2;
   const auto counts = m.parameter_counts();
-  std::printf("\n== %s: guide %d², texture %d², theta W+ %dx%d, beta W+ %dx%d; parameters G %lld, F %lld, D+E %lld\n",
-              name.c_str(), cfg.guide_resolution(), cfg.texture_resolution(), cfg.theta_ws(), cfg.guide.w_dim,
+  std::printf("\n== %s%s: guide %d², texture %d², theta W+ %dx%d, beta W+ %dx%d; parameters G %lld, F %lld, D+E %lld\n",
+              name.c_str(), bf16 ? " (D in bfloat16)" : "", cfg.guide_resolution(), cfg.texture_resolution(), cfg.theta_ws(), cfg.guide.w_dim,
               cfg.beta_ws(), cfg.residual.w_dim, (long long)counts[0], (long long)counts[1], (long long)counts[2]);
   std::printf("%-14s %10s %10s %10s %8s\n", "stage", "ms", "GFLOP", "GFLOP/s", "%GEMM");
   double f_total = 0;
@@ -163,6 +166,26 @@ void run(const std::string& name, int reps, size_t n_roots, const Head& head, co
   std::printf("%-14s %10.1f   (cached β: G + F + decode)\n", "theta update", median(theta_only));
   std::printf("memory: peak RSS %.0f MB (weights + buffers %.0f MB, evaluation %.0f MB more)\n", peak,
               rss_weights - rss0, peak - rss_weights);
+  if (bf16) {
+    // What bfloat16 costs: the same (θ, β) through the float32 D, point by point (the same strands: the filter
+    // reads θ's mask only, and the lengths differ by far less than the 1 cm cut).
+    const nn::Tensor b2 = m.sample_beta(7);
+    const std::vector<float> p16 = m.generate(theta, b2, roots.positions.data(), roots.size()).strands.points;
+    m.set_residual_bf16(false);
+    const std::vector<float> p32 = m.generate(theta, b2, roots.positions.data(), roots.size()).strands.points;
+    if (p16.size() == p32.size() && !p16.empty()) {
+      std::vector<double> d(p16.size() / 3);
+      for (size_t i = 0; i < d.size(); ++i)
+        d[i] = 1e3 * std::sqrt(double(p16[3 * i] - p32[3 * i]) * (p16[3 * i] - p32[3 * i]) +
+                               double(p16[3 * i + 1] - p32[3 * i + 1]) * (p16[3 * i + 1] - p32[3 * i + 1]) +
+                               double(p16[3 * i + 2] - p32[3 * i + 2]) * (p16[3 * i + 2] - p32[3 * i + 2]));
+      std::sort(d.begin(), d.end());
+      std::printf("bfloat16 D against float32 (these random weights): points differ by median %.4f mm, p99 %.4f, "
+                  "max %.4f\n", d[d.size() / 2], d[size_t(0.99 * double(d.size() - 1))], d.back());
+    } else {
+      std::printf("bfloat16 D against float32: %zu against %zu points kept\n", p16.size() / 3, p32.size() / 3);
+    }
+  }
   if (name == "paper")
     std::printf("paper target: full M <= 1500 ms (official PyTorch ~7300 ms here): %s, %.1fx faster than the anchor\n",
                 tt <= 1500 ? "met" : "MISSED", 7300.0 / tt);
@@ -177,13 +200,18 @@ int main(int argc, char** argv) {
   std::string which = "all";
   int reps = 3;
   size_t roots = 10000;
+  std::string bf16 = "auto";
   for (int i = 1; i + 1 < argc; i += 2) {
     const std::string a = argv[i];
     if (a == "--config") which = argv[i + 1];
     else if (a == "--reps") reps = std::max(1, std::atoi(argv[i + 1]));
     else if (a == "--roots") roots = size_t(std::max(1, std::atoi(argv[i + 1])));
+    else if (a == "--bf16" && (std::string(argv[i + 1]) == "auto" || std::string(argv[i + 1]) == "off" ||
+                               std::string(argv[i + 1]) == "on"))
+      bf16 = argv[i + 1];
     else {
-      std::fprintf(stderr, "usage: perm_bench_model [--config paper|compact|tiny|all] [--reps N] [--roots N]\n");
+      std::fprintf(stderr, "usage: perm_bench_model [--config paper|compact|tiny|all] [--reps N] [--roots N] "
+                           "[--bf16 auto|off|on]\n");
       return 2;
     }
   }
@@ -192,7 +220,14 @@ int main(int argc, char** argv) {
   const double rate = gemm_rate();
   std::printf("machine GEMM rate (1024³ float, %s kernels, all threads): %.1f GFLOP/s\n",
               system_info().kernel_isa.c_str(), rate);
-  for (const std::string name : {"compact", "paper", "tiny"})
-    if (which == "all" ? name != "tiny" : which == name) run(name, reps, roots, head, codec, rate);
+  // bfloat16 D: "auto" runs each configuration in float32 and, where the CPU has AVX512-BF16, again with D in
+  // bfloat16; "on" only the latter; "off" only float32.
+  const bool has_bf16 = nn::bf16_convolutions_available();
+  if (bf16 == "on" && !has_bf16) std::printf("this CPU has no AVX512-BF16: D runs in float32 (--bf16 on ignored)\n");
+  for (const std::string name : {"compact", "paper", "tiny"}) {
+    if (!(which == "all" ? name != "tiny" : which == name)) continue;
+    if (bf16 != "on" || !has_bf16) run(name, reps, roots, head, codec, rate, false);
+    if (bf16 != "off" && has_bf16) run(name, reps, roots, head, codec, rate, true);
+  }
   return 0;
 }

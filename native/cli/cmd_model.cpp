@@ -23,6 +23,7 @@
 #include "perm/hair.h"
 #include "perm/io.h"
 #include "perm/model/perm.h"
+#include "perm/nn/module.h"
 #include "perm/register.h"
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
@@ -117,13 +118,16 @@ void print_info(const std::string& path) {
 struct GenArgs {
   std::string model, out, head_dir, roots_file, params_out, guides_out, template_dir;
   uint64_t seed = 0, theta_seed = 0, beta_seed = 0;
-  bool has_theta_seed = false, has_beta_seed = false, shared = false, no_filter = false;
+  bool has_theta_seed = false, has_beta_seed = false, shared = false, no_filter = false, bf16 = false;
   float truncation = 1.f, min_length = model::FilterOptions{}.min_length;
   size_t roots = 10000;
 };
 
 void generate(const GenArgs& a) {
   PermModel m = PermModel::load(a.model);
+  if (a.bf16 && !nn::bf16_convolutions_available())
+    std::fprintf(stderr, "perm generate: --bf16: this CPU has no AVX512-BF16; D runs in float32\n");
+  m.set_residual_bf16(a.bf16);
   // --head: our head, or a user head directory (perm head fit): then the model grows on our head (the template)
   // at the places of the user's roots and the hair is carried onto the user's mesh.
   const bool user_head = UserHead::is_user_head_dir(a.head_dir);
@@ -731,6 +735,8 @@ void register_model_commands(CLI::App& app) {
     gen->add_option("--template", a->template_dir, "our head, the model's template (for a user head)")
         ->capture_default_str();
     gen->add_flag("--no-filter", a->no_filter, "keep strands on bald texels and short strands");
+    gen->add_flag("--bf16", a->bf16, "run D's convolutions in bfloat16 where the CPU has AVX512-BF16 (faster 'paper' "
+                                     "models; points move ~0.01 mm, docs/MODEL.md)");
     gen->add_option("--min-length", a->min_length, "drop strands shorter than this (metres)")->capture_default_str();
     gen->add_option("--guides", a->guides_out, "also write the guide strands to this hair file");
     gen->add_option("--params", a->params_out, "write theta, beta (W+) and the seeds as JSON");

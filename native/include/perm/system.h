@@ -14,7 +14,8 @@ struct SystemInfo {
   std::string build_arch;               // "portable" (baseline x86-64-v2 + dispatched kernels) or "native"
   std::string compiler;                 // e.g. "GCC 12.2.0"
   std::string cpu_vendor;               // e.g. "AuthenticAMD" (empty off x86)
-  std::vector<std::string> cpu_features;  // of sse4.2 avx avx2 fma avx512f avx512bw avx512cd avx512dq avx512vl
+  std::vector<std::string> cpu_features;  // of sse4.2 avx avx2 fma avx512f avx512bw avx512cd avx512dq avx512vl avx512bf16
+  bool bf16 = false;                    // bfloat16 convolutions available (AVX512-BF16 with the x86-64-v4 set)
   int max_threads = 1;                  // OpenMP threads a parallel region would use
   int usable_cpus = 1;                  // CPUs this process may use (usable_cpus())
   long long omp_spin_count = -1;        // omp_spin_count(): 0 = passive waits, -1 = unknown
@@ -24,7 +25,8 @@ struct SystemInfo {
 // SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or 'native' (-march=native:
 // runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', 'max_threads', 'usable_cpus' (the
 // affinity mask capped by a cgroup CPU quota), 'omp_spin_count' (libgomp's spins before an idle thread sleeps: 0 =
-// passive waits, -1 = unknown), 'text': all of it as `perm info --system` prints it}.
+// passive waits, -1 = unknown), 'bf16' (bfloat16 convolutions available: PermModel.residual_bf16 takes effect),
+// 'text': all of it as `perm info --system` prints it}.
 SystemInfo system_info();
 
 // Use the kernel set named (one of the system info's kernel_isas) from now on, for comparisons and benchmarks;

@@ -245,6 +245,14 @@ class Model:
     def grad_enabled(self, on: bool):
         self._m.grad_enabled = bool(on)
 
+    @property
+    def residual_bf16(self) -> bool:
+        return self._m.residual_bf16
+
+    @residual_bf16.setter
+    def residual_bf16(self, on: bool):
+        self._m.residual_bf16 = bool(on)
+
     def backward(self, grad_points, grad_texture=None):
         return self._m.backward(np.ascontiguousarray(grad_points, np.float32),
                                 None if grad_texture is None else np.ascontiguousarray(grad_texture, np.float32))
@@ -310,7 +318,7 @@ for _name in ("map", "sample_beta", "beta_rejection", "set_beta_rejection", "hai
               "beta_prior", "set_beta_prior", "beta_prior_weights", "theta_prior", "theta_prior_space",
               "set_theta_prior", "theta_prior_centres", "beta_centres", "set_beta_centres", "theta_rejection", "set_theta_rejection",
               "guide_penetration_share", "last_theta_draws", "sample", "guide_strands", "release_buffers",
-              "grad_enabled", "backward", "fit3d", "generate", "theta_avg", "beta_avg", "sample_theta",
+              "grad_enabled", "residual_bf16", "backward", "fit3d", "generate", "theta_avg", "beta_avg", "sample_theta",
               "encode_beta", "parameter_counts", "save"):
     _attr = Model.__dict__[_name]
     if isinstance(_attr, property):

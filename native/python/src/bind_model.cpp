@@ -221,6 +221,13 @@ void bind_model(pyb::module_& m) {
             h.model->set_grad_enabled(on);
           },
           PERM_DOC(PermModel, grad_enabled))
+      .def_property(
+          "residual_bf16", [](ModelHandle& h) { return h.model->residual_bf16(); },
+          [](ModelHandle& h, bool on) {
+            std::lock_guard<std::mutex> lock(h.mutex);
+            h.model->set_residual_bf16(on);
+          },
+          PERM_DOC(PermModel, residual_bf16))
       .def_property_readonly("config_json", [](ModelHandle& h) { return h.model->config().to_json(); })
       .def_property_readonly("metadata", [](ModelHandle& h) { return h.model->metadata(); })
       .def_property_readonly("name", [](ModelHandle& h) { return h.model->config().name; })

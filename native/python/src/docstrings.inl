@@ -153,6 +153,8 @@ inline constexpr const char PermModel__random[] = R"doc(Random weights in a name
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__release_buffers[] = R"doc(Free the output buffers kept for reuse (they are kept for the next calls otherwise; at most two of each kind, 120 MB each at 100k strands x 100 points).)doc";
 // native/include/perm/model/perm.h
+inline constexpr const char PermModel__residual_bf16[] = R"doc(Whether D's inference runs in bfloat16 (default False): its direct convolutions (the 3x3 stride-1 modulated ones, most of its FLOPs) round their input and weights to bfloat16 and sum in float32 where the CPU has AVX512-BF16 (elsewhere float32 as always). Grad mode (fits, backward()) is always float32: backward() after a bfloat16 generate() differentiates the float32 D at the same beta. What it gains and costs: docs/MODEL.md.)doc";
+// native/include/perm/model/perm.h
 inline constexpr const char PermModel__sample[] = R"doc((θ, β), both W+. shared_draw = the official behaviour (§9.1): one numpy RandomState(seed).randn(z_dim) vector used as z for θ and as w for β (the priors are bypassed).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__sample_beta[] = R"doc(beta in W+ by seed: w ~ N(0, I), or the model's beta prior when it has one. With theta and a beta rejection rule (beta_rejection()), redrawn while it spoils theta's haircut.)doc";
@@ -456,7 +458,7 @@ points (C, 99, 3) float32 -> features (C, 50, 6) float32.)doc";
 // native/include/perm/hair.h
 inline constexpr const char perm__strand_lengths[] = R"doc(Polyline length of every strand, float32 (C,).)doc";
 // native/include/perm/system.h
-inline constexpr const char perm__system_info[] = R"doc(This build and the CPU: {'kernel_isa': the kernel set in use ('x86-64-v4' AVX-512, 'x86-64-v3' AVX2+FMA, 'x86-64-v2' SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or 'native' (-march=native: runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', 'max_threads', 'usable_cpus' (the affinity mask capped by a cgroup CPU quota), 'omp_spin_count' (libgomp's spins before an idle thread sleeps: 0 = passive waits, -1 = unknown), 'text': all of it as `perm info --system` prints it}.)doc";
+inline constexpr const char perm__system_info[] = R"doc(This build and the CPU: {'kernel_isa': the kernel set in use ('x86-64-v4' AVX-512, 'x86-64-v3' AVX2+FMA, 'x86-64-v2' SSE4.2, 'generic'), 'kernel_isas': the sets this CPU can run, 'build_arch': 'portable' or 'native' (-march=native: runs on the build machine's CPU only), 'compiler', 'cpu_vendor', 'cpu_features', 'max_threads', 'usable_cpus' (the affinity mask capped by a cgroup CPU quota), 'omp_spin_count' (libgomp's spins before an idle thread sleeps: 0 = passive waits, -1 = unknown), 'bf16' (bfloat16 convolutions available: PermModel.residual_bf16 takes effect), 'text': all of it as `perm info --system` prints it}.)doc";
 // native/include/perm/scalp.h
 inline constexpr const char perm__texel_to_uv[] = R"doc(Texel conventions of a size-wide axis (size = r >= 2): centre of texel j, j / (size-1), and (uv_to_texel) the nearest texel of x in [0,1].)doc";
 // native/include/perm/scalp.h

@@ -98,6 +98,7 @@ PYBIND11_MODULE(_perm, m) {
         d["max_threads"] = s.max_threads;
         d["usable_cpus"] = s.usable_cpus;
         d["omp_spin_count"] = s.omp_spin_count;
+        d["bf16"] = s.bf16;
         d["text"] = perm::describe_system(s);
         return d;
       },

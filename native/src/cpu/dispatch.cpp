@@ -31,6 +31,9 @@ namespace perm::cpu {
 namespace x86_64_v2 { extern const KernelTable table; }
 namespace x86_64_v3 { extern const KernelTable table; }
 namespace x86_64_v4 { extern const KernelTable table; }
+#ifdef PERM_HAVE_BF16_KERNELS
+namespace x86_64_v4_bf16 { extern const Bf16KernelTable bf16_table; }
+#endif
 #else
 namespace generic { extern const KernelTable table; }
 #endif
@@ -43,6 +46,7 @@ struct CpuFeatures {
   bool avx = false, avx2 = false, fma = false, f16c = false, bmi1 = false, bmi2 = false, lzcnt = false,
        movbe = false;
   bool avx512f = false, avx512bw = false, avx512cd = false, avx512dq = false, avx512vl = false;
+  bool avx512bf16 = false;
 };
 
 #ifdef PERM_X86_64
@@ -108,6 +112,10 @@ CpuFeatures detect() {
     f.avx512cd = (ebx7 & (1u << 28)) && os_zmm;
     f.avx512bw = (ebx7 & (1u << 30)) && os_zmm;
     f.avx512vl = (ebx7 & (1u << 31)) && os_zmm;
+    if (r[0] >= 1) {  // leaf 7's highest sub-leaf
+      cpuid(7, 1, r);
+      f.avx512bf16 = (r[0] & (1u << 5)) && os_zmm;
+    }
   }
   cpuid(0x80000000u, 0, r);
   if (r[0] >= 0x80000001u) {
@@ -174,6 +182,13 @@ std::atomic<const KernelTable*> g_table{nullptr};
 
 }  // namespace
 
+const Bf16KernelTable* bf16_kernels() {
+#if defined(PERM_X86_64) && defined(PERM_HAVE_BF16_KERNELS)
+  if (features().avx512bf16 && &kernels() == &x86_64_v4::table) return &x86_64_v4_bf16::bf16_table;
+#endif
+  return nullptr;
+}
+
 const KernelTable& kernels() {
   const KernelTable* t = g_table.load(std::memory_order_acquire);
   if (!t) {
@@ -214,7 +229,7 @@ SystemInfo system_info() {
   const std::pair<const char*, bool> named[] = {
       {"sse4.2", f.sse42},       {"avx", f.avx},           {"avx2", f.avx2},         {"fma", f.fma},
       {"avx512f", f.avx512f},    {"avx512bw", f.avx512bw}, {"avx512cd", f.avx512cd}, {"avx512dq", f.avx512dq},
-      {"avx512vl", f.avx512vl}};
+      {"avx512vl", f.avx512vl},  {"avx512bf16", f.avx512bf16}};
   for (const auto& [name, has] : named)
     if (has) s.cpu_features.push_back(name);
 #ifdef _OPENMP
@@ -222,6 +237,7 @@ SystemInfo system_info() {
 #endif
   s.usable_cpus = usable_cpus();
   s.omp_spin_count = omp_spin_count();
+  s.bf16 = cpu::bf16_kernels() != nullptr;
   return s;
 }
 
@@ -239,6 +255,7 @@ std::string describe_system(const SystemInfo& s) {
   o += "kernels: " + s.kernel_isa + " (this CPU can run: " + join(s.kernel_isas) + ")\n";
   o += "build: " + s.build_arch + ", " + s.compiler + ", perm " PERM_VERSION "\n";
   o += "cpu: " + (s.cpu_vendor.empty() ? std::string("-") : s.cpu_vendor) + ", " + join(s.cpu_features) + "\n";
+  o += std::string("bfloat16 convolutions: ") + (s.bf16 ? "available" : "not on this CPU / kernel set") + "\n";
   o += "threads: " + std::to_string(s.max_threads) + " (usable CPUs: " + std::to_string(s.usable_cpus) + ")\n";
   o += "openmp waits: " +
        std::string(s.omp_spin_count == 0  ? "passive (spin count 0)"

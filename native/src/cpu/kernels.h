@@ -54,6 +54,41 @@ struct KernelTable {
   int direct_conv_lanes;     // output pixels per vector: rows narrower than this are left to im2col
 };
 
+// bfloat16 direct convolution (kernels_x86_64_v4_bf16.cpp, CPUs with AVX512-BF16): the same bands and blocks
+// as DirectConv, but over pairs of input channels, each pair's two values rounded to bfloat16 (to nearest even)
+// and held in one 32-bit word (channel 2p in the low half, 2p + 1 in the high half; a missing last channel is 0).
+// Sums in float32, one chain over (pair, tap) in order per output element: the result does not depend on the
+// bands either. Relative error ~2^-9 per product: for inference where measured to be harmless.
+struct Bf16Band {        // pad_band: the zero-padded band of output rows [oy0, oy0 + rows), pairs [p0, p1)
+  const float* x;        // one sample [cin, h, w]
+  const float* scale;    // per input channel (the modulation x * s) or null
+  int cin, h, w, k, pad;
+  int oy0, rows, p0, p1;
+  int64_t row, channel;  // the band's row and pair strides (32-bit words); row >= lanes * ceil(wo / lanes) + k - 1
+  uint32_t* xs;
+};
+struct DirectConvBf16 {
+  int cin, cout, k;
+  int rows, wo;
+  int p0, p1;          // input channel pairs of this call
+  bool accumulate;     // continue the sums already in y (pairs before p0)
+  const uint32_t* xs;  // padded band of pairs [p0, p1) (pad_band)
+  int64_t xs_row, xs_channel;
+  const uint32_t* wp;  // packed weights: block co0 of `rows` output channels is [pairs][taps][r] at wp + co0 * Kp
+  float* y;
+  int64_t y_channel;
+};
+struct Bf16KernelTable {
+  const char* isa;
+  // W [cout, cin * k * k] float32 into block `block` of the packed layout above (Kp = ceil(cin / 2) * k * k).
+  void (*pack_weights)(const float* w, int cout, int cin, int k, int64_t block, uint32_t* wp);
+  void (*pad_band)(const Bf16Band& b);
+  void (*direct_conv)(const DirectConvBf16& d);
+  int rows, lanes;
+};
+// The bfloat16 kernels when the CPU (and OS) has AVX512-BF16 and the AVX-512 set is the one in use; else null.
+const Bf16KernelTable* bf16_kernels();
+
 // The table in use: the best one the CPU (and its operating system) supports, or the one PERM_ISA names
 // (x86-64-v2 / v3 / v4 / generic; a set the CPU cannot run is refused with an error on first use).
 const KernelTable& kernels();

@@ -162,6 +162,7 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
   };
   auto beta_branch = [&] {
     nn::GradMode grad(grad_enabled_);
+    nn::Bf16Convolutions bf16(residual_bf16_);  // used only where grad mode is off
     auto t0 = Clock::now();
     high_ = residual_->synthesize(be.reshape({1, cfg_.beta_ws(), cfg_.residual.w_dim})).image;
     ms_residual = ms_since(t0);
@@ -310,6 +311,11 @@ const PermOutput& PermModel::generate(const nn::Tensor& theta, const nn::Tensor&
   out_.report.kept = w;
   out_.timings_ms["decode"] = ms_since(t0);
   return out_;
+}
+
+void PermModel::set_residual_bf16(bool on) {
+  if (on != residual_bf16_) have_beta_ = false;
+  residual_bf16_ = on;
 }
 
 Strands PermModel::take_strands() {

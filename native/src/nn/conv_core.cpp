@@ -7,6 +7,7 @@
 #include <vector>
 
 #include "../cpu/kernels.h"
+#include "perm/nn/module.h"
 
 namespace perm::nn::detail {
 
@@ -245,7 +246,44 @@ void conv_forward_direct(const ConvGeom& g, int n, const float* x, const float* 
   }
 }
 
+// The bfloat16 twin of conv_forward_direct (cpu::Bf16KernelTable): the same plan over channel pairs (a pair is
+// one 32-bit word per pixel, so a band of pairs has the size of a float32 band of as many channels).
+void conv_forward_direct_bf16(const cpu::Bf16KernelTable& bk, const ConvGeom& g, int n, const float* x,
+                              const float* wm, float* y, const float* in_scale) {
+  const int pairs = (g.cin + 1) / 2, taps = g.k * g.k;
+  const int64_t P = g.P(), Kp = int64_t(pairs) * taps;
+  const int64_t blocks = (g.cout + bk.rows - 1) / bk.rows;
+  ConvGeom gp = g;
+  gp.cin = pairs;
+  const DirectPlan plan = direct_plan(gp, bk.lanes);
+  const int64_t bands = (g.ho + plan.band - 1) / plan.band, tiles = int64_t(n) * bands;
+  static_assert(sizeof(float) == sizeof(uint32_t));
+  auto* wp = reinterpret_cast<uint32_t*>(packed_weight_scratch(size_t(g.cout) * size_t(Kp)));
+#pragma omp parallel if (worth_threads(int64_t(n) * P * g.K() * g.cout / 8))
+  {
+    auto* xs = reinterpret_cast<uint32_t*>(column_scratch(size_t(plan.cblock) * size_t(plan.channel)));
+#pragma omp for schedule(static)
+    for (int64_t b = 0; b < blocks; ++b) bk.pack_weights(wm, g.cout, g.cin, g.k, b, wp);
+#pragma omp for schedule(static)
+    for (int64_t t = 0; t < tiles; ++t) {
+      const int64_t b = t / bands;
+      const int oy0 = int((t % bands) * plan.band), r = std::min(g.ho - oy0, plan.band);
+      for (int p0 = 0; p0 < pairs; p0 += plan.cblock) {
+        const int p1 = std::min(pairs, p0 + plan.cblock);
+        bk.pad_band(cpu::Bf16Band{x + b * g.cin * g.in_plane(), in_scale ? in_scale + b * g.cin : nullptr, g.cin, g.h,
+                                  g.w, g.k, g.pad, oy0, r, p0, p1, plan.row, plan.channel, xs});
+        bk.direct_conv(cpu::DirectConvBf16{g.cin, g.cout, g.k, r, g.wo, p0, p1, p0 > 0, xs, plan.row, plan.channel,
+                                           wp, y + b * g.cout * P + int64_t(oy0) * g.wo, P});
+      }
+    }
+  }
+}
+
 }  // namespace
+
+bool conv_runs_bf16(const ConvGeom& g) {
+  return bf16_convolutions_enabled() && !grad_enabled() && cpu::bf16_kernels() && conv_runs_direct(g);
+}
 
 int conv_direct_channel_blocks(const ConvGeom& g) {
   if (!conv_runs_direct(g)) return 0;
@@ -254,7 +292,9 @@ int conv_direct_channel_blocks(const ConvGeom& g) {
 }
 
 void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, float* y, const float* in_scale) {
-  if (conv_runs_direct(g))
+  if (conv_runs_bf16(g))
+    conv_forward_direct_bf16(*cpu::bf16_kernels(), g, n, x, wm, y, in_scale);
+  else if (conv_runs_direct(g))
     conv_forward_direct(g, n, x, wm, y, in_scale);
   else
     conv_forward_columns(g, n, x, wm, y, in_scale);
@@ -350,3 +390,7 @@ void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float*
 }
 
 }  // namespace perm::nn::detail
+
+namespace perm::nn {
+bool bf16_convolutions_available() { return cpu::bf16_kernels() != nullptr; }
+}  // namespace perm::nn

@@ -38,6 +38,9 @@ void conv_forward(const ConvGeom& g, int n, const float* x, const float* wm, flo
 // Whether conv_forward runs the kernel set's direct convolution (cpu::DirectConv: stride 1, k <= 7, output rows
 // at least one vector wide, not 1x1 unpadded) rather than im2col + GEMM. The two sum in other orders.
 bool conv_runs_direct(const ConvGeom& g);
+// Whether conv_forward runs the bfloat16 direct convolution instead: the direct path, grad mode off,
+// bf16_convolutions_enabled() on this thread and the CPU's AVX512-BF16 kernels available.
+bool conv_runs_bf16(const ConvGeom& g);
 // Input-channel blocks the direct convolution sums over in turn (1: all at once; 0: not direct). For tests.
 int conv_direct_channel_blocks(const ConvGeom& g);
 // conv_forward through im2col + GEMM always (the path where the direct one does not apply; tests compare them).

@@ -8,7 +8,11 @@ namespace perm::nn {
 namespace {
 thread_local bool g_grad_enabled = true;
 thread_local bool g_param_grads = true;
+thread_local bool g_bf16_convs = false;
 }  // namespace
+
+bool bf16_convolutions_enabled() { return g_bf16_convs; }
+void set_bf16_convolutions_enabled(bool on) { g_bf16_convs = on; }
 
 bool grad_enabled() { return g_grad_enabled; }
 void set_grad_enabled(bool on) { g_grad_enabled = on; }

@@ -257,3 +257,91 @@ TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
   }
 #endif
 }
+
+namespace {
+// bfloat16 to nearest even, as the bf16 kernels round (finite inputs).
+double to_bf16(float f) {
+  uint32_t u;
+  std::memcpy(&u, &f, 4);
+  u = (u + 0x7fffu + ((u >> 16) & 1u)) & 0xffff0000u;
+  float r;
+  std::memcpy(&r, &u, 4);
+  return r;
+}
+}  // namespace
+
+// The bfloat16 direct convolution (cpu::Bf16KernelTable, CPUs with AVX512-BF16): on the same edge shapes, odd
+// channel counts (the last pair half empty) included, it equals a double sum of the bf16-rounded inputs and
+// weights (the modulation applied in float32 first), and it is not the float32 result; it runs only in its
+// scope, with grad mode off; 1 and 2 threads give the same bits.
+TEST(CpuKernels, Bf16DirectConvolutionSumsTheBf16RoundedInputsAndRunsOnlyInItsScope) {
+  namespace d = perm::nn::detail;
+  if (!perm::cpu::bf16_kernels()) {
+    EXPECT_FALSE(perm::nn::bf16_convolutions_available());
+    GTEST_SKIP() << "this CPU (or kernel set) has no AVX512-BF16";
+  }
+  EXPECT_TRUE(perm::nn::bf16_convolutions_available());
+  struct Case {
+    int n, cin, h, w, cout, k, pad;
+    bool scaled;
+  };
+  const Case cases[] = {{1, 3, 5, 16, 5, 3, 1, false},   {2, 4, 7, 17, 13, 3, 1, true},
+                        {1, 7, 9, 33, 12, 3, 1, false},  {1, 2, 4, 40, 25, 5, 2, true},
+                        {1, 1, 3, 20, 24, 3, 0, true},   {1, 16, 16, 16, 64, 3, 1, true},
+                        {2, 401, 6, 200, 13, 3, 1, true}};  // wide rows: the sums go on over blocks of pairs
+  const perm::nn::NoGrad no_grad;
+  for (const Case& c : cases) {
+    const d::ConvGeom g = d::ConvGeom::make(c.cin, c.h, c.w, c.cout, c.k, 1, c.pad);
+    const std::string what = "n" + std::to_string(c.n) + " cin" + std::to_string(c.cin) + " " + std::to_string(c.h) +
+                             "x" + std::to_string(c.w) + " cout" + std::to_string(c.cout) + " k" + std::to_string(c.k);
+    ASSERT_TRUE(d::conv_runs_direct(g)) << what;
+    const auto x = random_vector(size_t(c.n) * c.cin * g.in_plane(), 3 + c.cin);
+    const auto w = random_vector(size_t(c.cout) * size_t(g.K()), 5 + c.cout);
+    auto s = random_vector(size_t(c.n) * c.cin, 7);
+    const float* scale = c.scaled ? s.data() : nullptr;
+    const size_t ny = size_t(c.n) * c.cout * size_t(g.P());
+    std::vector<float> y(ny, 1e30f), f32(ny, 1e30f);
+    EXPECT_FALSE(d::conv_runs_bf16(g)) << "off outside its scope";
+    d::conv_forward(g, c.n, x.data(), w.data(), f32.data(), scale);
+    {
+      const perm::nn::Bf16Convolutions bf16(true);
+      ASSERT_TRUE(d::conv_runs_bf16(g)) << what;
+      {
+        const perm::nn::GradMode grad(true);
+        EXPECT_FALSE(d::conv_runs_bf16(g)) << "never in grad mode";
+      }
+      d::conv_forward(g, c.n, x.data(), w.data(), y.data(), scale);
+    }
+    double differ = 0;
+    for (int b = 0; b < c.n; ++b)
+      for (int co = 0; co < c.cout; ++co)
+        for (int oy = 0; oy < g.ho; ++oy)
+          for (int ox = 0; ox < g.wo; ++ox) {
+            double ref = 0, mag = 0;
+            for (int ci = 0; ci < c.cin; ++ci)
+              for (int ky = 0; ky < c.k; ++ky)
+                for (int kx = 0; kx < c.k; ++kx) {
+                  const int iy = oy + ky - c.pad, ix = ox + kx - c.pad;
+                  if (iy < 0 || iy >= c.h || ix < 0 || ix >= c.w) continue;
+                  float v = x[size_t(((int64_t(b) * c.cin + ci) * c.h + iy) * c.w + ix)];
+                  if (scale) v = v * scale[size_t(b * c.cin + ci)];
+                  const double p = to_bf16(v) * to_bf16(w[size_t(int64_t(co) * g.K() + (ci * c.k + ky) * c.k + kx)]);
+                  ref += p, mag += std::fabs(p);
+                }
+            const size_t i = size_t(((int64_t(b) * c.cout + co) * g.ho + oy) * g.wo + ox);
+            ASSERT_NEAR(y[i], ref, 1e-6 * mag + 1e-30) << what << " at (" << b << ", " << co << ", " << oy << ", " << ox << ")";
+            differ = std::max(differ, std::fabs(double(y[i]) - f32[i]));
+          }
+    EXPECT_GT(differ, 0.0) << what << ": the bf16 result equals the float32 one (did it run?)";
+    const int keep = omp_get_max_threads();
+    std::vector<float> y1(ny), y2(ny);
+    const perm::nn::Bf16Convolutions bf16(true);
+    omp_set_num_threads(1);
+    d::conv_forward(g, c.n, x.data(), w.data(), y1.data(), scale);
+    omp_set_num_threads(2);
+    d::conv_forward(g, c.n, x.data(), w.data(), y2.data(), scale);
+    omp_set_num_threads(keep);
+    ASSERT_EQ(0, std::memcmp(y1.data(), y2.data(), ny * sizeof(float))) << what << ": 1 and 2 threads differ";
+    ASSERT_EQ(0, std::memcmp(y1.data(), y.data(), ny * sizeof(float))) << what << ": not the same bits again";
+  }
+}

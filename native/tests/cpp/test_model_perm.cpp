@@ -219,6 +219,46 @@ TEST(ModelPerm, CachedStagesGiveTheUncachedResult) {
   EXPECT_EQ(b.generate(t2, b2, r2.data(), 250).strands.points, roots_only);
 }
 
+TEST(ModelPerm, Bf16ResidualStaysCloseToFloat32AndBackwardIsTheFloat32Ones) {
+  // residual_bf16: D's inference in bfloat16 where the CPU has AVX512-BF16. Off: the float32 bits. On: close to
+  // them but not equal (it ran), switching drops the cached β stage, θ's branch is untouched, and backward()
+  // differentiates the float32 D (the decode is linear, so its gradients are those after a float32 generate).
+  PermModel a = tiny_model(), b = tiny_model();
+  auto [t1, b1] = a.sample(1);
+  const auto r = test_roots(300, 1);
+  FilterOptions all;
+  all.enabled = false;  // the same strands in both precisions
+  const std::vector<float> f32 = b.generate(t1, b1, r.data(), 300, all).strands.points;
+  const std::vector<float> guides = b.last_output().guide_strands.points;
+  EXPECT_FALSE(a.residual_bf16());
+  EXPECT_EQ(a.generate(t1, b1, r.data(), 300, all).strands.points, f32);
+  a.set_residual_bf16(true);
+  EXPECT_TRUE(a.residual_bf16());
+  const PermOutput& o = a.generate(t1, b1, r.data(), 300, all);
+  EXPECT_EQ(o.timings_ms.count("residual"), 1u) << "switching must rerun D";
+  EXPECT_EQ(o.timings_ms.count("guide"), 0u) << "and only D";
+  EXPECT_EQ(o.guide_strands.points, guides);
+  ASSERT_EQ(o.strands.points.size(), f32.size());
+  double worst = 0;
+  for (size_t i = 0; i < f32.size(); ++i) worst = std::max(worst, std::fabs(double(o.strands.points[i]) - f32[i]));
+  if (nn::bf16_convolutions_available()) {
+    EXPECT_GT(worst, 0.0) << "bfloat16 D gave the float32 bits: it did not run";
+    EXPECT_LT(worst, 1e-3) << "a point moved more than 1 mm";
+  } else {
+    EXPECT_EQ(worst, 0.0) << "without AVX512-BF16 the setting must change nothing";
+  }
+  std::vector<float> g(f32.size());
+  for (size_t i = 0; i < g.size(); ++i) g[i] = 0.01f * float(int(i % 7) - 3);
+  const auto from16 = a.backward(g.data());
+  const auto from32 = b.backward(g.data());
+  EXPECT_EQ(std::vector<float>(from16.second.begin(), from16.second.end()),
+            std::vector<float>(from32.second.begin(), from32.second.end()));
+  EXPECT_EQ(std::vector<float>(from16.first.begin(), from16.first.end()),
+            std::vector<float>(from32.first.begin(), from32.first.end()));
+  a.set_residual_bf16(false);
+  EXPECT_EQ(a.generate(t1, b1, r.data(), 300, all).strands.points, f32) << "back to the float32 bits";
+}
+
 TEST(ModelPerm, TakenStrandsAreTheOutputsAndReusedStorageGivesTheSameStrands) {
   // take_strands() moves the strands out (front ends hand them over without a copy); reuse_strands() gives
   // the model a used buffer to decode the next call into. The floats must be those of a fresh model.

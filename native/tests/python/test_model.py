@@ -228,6 +228,26 @@ def test_grad_enabled_keeps_the_bits_and_the_gradients(model, roots):
         assert np.array_equal(x, y)
 
 
+def test_residual_bf16_moves_the_shipped_models_points_by_far_less_than_a_millimetre():
+    # D in bfloat16 (PermModel.residual_bf16): on the shipped model at 10k roots, 3 samples. With AVX512-BF16 the
+    # points move (it ran) but by less than 0.5 mm anywhere; without it nothing changes.
+    m = perm.Model.load(perm.default_model_path())
+    pos, _, _ = perm.default_head().sample_roots(10000, seed=5)
+    assert m.residual_bf16 is False
+    worst = 0.0
+    for seed in range(3):
+        theta, beta = m.sample(seed)
+        m.residual_bf16 = False
+        a = m.generate(theta, beta, pos, filter=False).strands.points.copy()
+        m.residual_bf16 = True
+        b = m.generate(theta, beta, pos, filter=False).strands.points.copy()
+        worst = max(worst, float(np.linalg.norm((a - b).reshape(-1, 3), axis=1).max()))
+    if perm.system_info()["bf16"]:
+        assert 0.0 < worst < 5e-4, worst
+    else:
+        assert worst == 0.0
+
+
 def test_save_load_roundtrip_and_bad_files(model, roots, tmp_path):
     path = tmp_path / "m.safetensors"
     model.save(path, {"licence": "test"})

@@ -239,6 +239,13 @@ class PermModel {
   bool grad_enabled() const { return grad_enabled_; }
   // Drop all cached stages (e.g. after editing weights).
   void invalidate();
+  // Set whether D's inference runs in bfloat16 (see residual_bf16()); switching drops the cached β stage.
+  void set_residual_bf16(bool on);
+  // Whether D's inference runs in bfloat16 (default False): its direct convolutions (the 3x3 stride-1 modulated
+  // ones, most of its FLOPs) round their input and weights to bfloat16 and sum in float32 where the CPU has
+  // AVX512-BF16 (elsewhere float32 as always). Grad mode (fits, backward()) is always float32: backward() after a
+  // bfloat16 generate() differentiates the float32 D at the same beta. What it gains and costs: docs/MODEL.md.
+  bool residual_bf16() const { return residual_bf16_; }
 
   // Bound in Python only (native/python/src), documented here:
   // Python PermModel.random: Random weights in a named configuration ('paper', 'compact', 'tiny') or a config JSON
@@ -328,6 +335,7 @@ class PermModel {
   std::vector<float> roots_;
   bool have_theta_ = false, have_beta_ = false, have_roots_ = false;
   bool grad_enabled_ = false;
+  bool residual_bf16_ = false;
   bool theta_saved_ = false, beta_saved_ = false;  // the cached θ / β stage ran in grad mode (backward-ready)
   nn::Tensor low_, high_;          // [1,10,R,R], [1,54,R,R]
   std::vector<int32_t> texels_, guide_texel_of_root_;

@@ -52,6 +52,21 @@ class NoParamGrads {
  private:
   bool prev_;
 };
+// bfloat16 convolutions in the calling thread's inference forwards (off by default): with grad mode off, a
+// stride-1 convolution that runs direct (3x3 ...) rounds its input and weights to bfloat16 and sums in float32
+// where the CPU has AVX512-BF16 (bf16_convolutions_available()); elsewhere, and in grad mode, float32 as always.
+bool bf16_convolutions_enabled();
+void set_bf16_convolutions_enabled(bool on);
+bool bf16_convolutions_available();  // this CPU has the kernels (and the AVX-512 set is the one in use)
+class Bf16Convolutions {
+ public:
+  explicit Bf16Convolutions(bool on) : prev_(bf16_convolutions_enabled()) { set_bf16_convolutions_enabled(on); }
+  ~Bf16Convolutions() { set_bf16_convolutions_enabled(prev_); }
+  Bf16Convolutions(const Bf16Convolutions&) = delete;
+  Bf16Convolutions& operator=(const Bf16Convolutions&) = delete;
+ private:
+  bool prev_;
+};
 // A forward's saved tensor: `t` in grad mode, else empty (so nothing stays referenced).
 inline Tensor saved(const Tensor& t) { return grad_enabled() ? t : Tensor(); }
 // Throws std::logic_error("<who>: backward without a forward in grad mode") unless `t` was saved.
