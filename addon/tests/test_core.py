@@ -473,3 +473,22 @@ def test_engine_results_are_their_own_arrays_and_guides_come_from_the_same_call(
     want = engine.resample_uniform(ref.guide_strands, p.points).reshape(-1, 3)
     np.testing.assert_allclose(r2.guides, eng.head.to_head_frame(np.ascontiguousarray(want)), atol=1e-6)
     assert r2.timings["total"] >= r2.timings["decode"]
+
+
+def test_fast_residual_only_for_paper_models_on_cpus_with_bf16():
+    from perm_hair.core.model import use_fast_residual
+
+    class Stub:
+        def __init__(self, name):
+            self.name, self.residual_bf16 = name, False
+
+    paper, compact = Stub("paper"), Stub("compact")
+    assert use_fast_residual(paper, {"bf16": True}) and paper.residual_bf16 is True
+    assert not use_fast_residual(compact, {"bf16": True}) and compact.residual_bf16 is False
+    other = Stub("paper")
+    assert not use_fast_residual(other, {"bf16": False}) and other.residual_bf16 is False
+    assert not use_fast_residual(Stub("paper"), {})  # a module without the field
+
+    class Old:  # a native module from before the setting
+        name = "paper"
+    assert not use_fast_residual(Old(), {"bf16": True})

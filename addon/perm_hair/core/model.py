@@ -87,6 +87,18 @@ def head_dir():
                        "model), or point PERM_ASSETS_DIR at a checkout's assets/ folder")
 
 
+def use_fast_residual(model, system_info):
+    """Turn D's bfloat16 inference on for a 'paper' model where the CPU has AVX512-BF16; returns whether it did.
+
+    A paper model's D is most of a β update (~0.6 s at 10k strands) and runs ~20 % faster in bfloat16 with
+    points moving < 0.1 mm (docs/MODEL.md, "bfloat16 D"); the compact model gains nothing and stays float32, as do
+    modules from before the setting."""
+    if getattr(model, "name", "") != "paper" or not system_info.get("bf16") or not hasattr(model, "residual_bf16"):
+        return False
+    model.residual_bf16 = True
+    return True
+
+
 def get_model(path=""):
     """ModelEntry for a model file ('' = default). Raises RuntimeError/ValueError naming the file."""
     perm = native.require()
@@ -98,6 +110,7 @@ def get_model(path=""):
         if not os.path.isfile(path):
             raise RuntimeError("%s: model file not found" % path)
         model = perm.Model.load(path, head_dir=head_dir())
+        use_fast_residual(model, perm.system_info() if hasattr(perm, "system_info") else {})
     else:
         model = perm.Model.random(config="compact", seed=0, head_dir=head_dir())
     entry = ModelEntry(model, key)
