@@ -167,29 +167,38 @@ inline void fir_taps(const FirGeom& g, const float* f, int oy, int ox, Fn&& fn) 
 }  // namespace
 
 namespace {
-// Fast path for down == 1 (every StyleGAN2 use): per plane, build the zero-inserted, padded plane
-// [Hp, Wp] in a buffer, then accumulate the taps row by row (vectorisable inner loops).
+// Fast path for down == 1 (every StyleGAN2 use), polyphase: the definition zero-inserts the input (up - 1 zeros
+// between samples), pads it and convolves, so each output sums c_ab * plane[oy + a][ox + b] over all taps, most of
+// them zeros when up > 1. Here output column ox = j * up + q (phase q) reads, for tap b, input column
+// j + (q + b - pad.x0) / up when q + b - pad.x0 is a multiple of up, and nothing otherwise; rows likewise. The
+// nonzero taps are added in the definition's order (a outer, b inner, from 0), and skipping a zero tap adds
+// nothing (y + c * 0 = y), so the floats are those of the zero-inserted convolution, in 1 / up² of its work.
 void fir_plane_forward(const FirGeom& g, const float* f, float gain, const float* xp, float* yp,
                        std::vector<float>& buf) {
-  const int hp = g.ho + g.fh - 1, wp = g.wo + g.fw - 1;
-  buf.assign(size_t(hp) * wp, 0.f);
-  for (int iy = 0; iy < g.h; ++iy) {
-    int Y = iy * g.up + g.pad.y0;
-    if (Y < 0 || Y >= hp) continue;
-    for (int ix = 0; ix < g.w; ++ix) {
-      int X = ix * g.up + g.pad.x0;
-      if (X >= 0 && X < wp) buf[size_t(Y) * wp + X] = xp[int64_t(iy) * g.w + ix];
-    }
-  }
-  std::fill(yp, yp + int64_t(g.ho) * g.wo, 0.f);
+  const int up = g.up;
+  const int jn = (g.wo + up - 1) / up;  // outputs per phase, at most
+  buf.assign(size_t(jn), 0.f);
+  auto floor_div = [](int n, int d) { return n >= 0 ? n / d : -((-n + d - 1) / d); };
   for (int oy = 0; oy < g.ho; ++oy) {
     float* yr = yp + int64_t(oy) * g.wo;
-    for (int a = 0; a < g.fh; ++a) {
-      const float* br = buf.data() + size_t(oy + a) * wp;
-      for (int b = 0; b < g.fw; ++b) {
-        const float c = f[(g.fh - 1 - a) * g.fw + (g.fw - 1 - b)] * gain;
-        for (int ox = 0; ox < g.wo; ++ox) yr[ox] += c * br[ox + b];
+    for (int q = 0; q < up && q < g.wo; ++q) {
+      const int nj = (g.wo - q + up - 1) / up;  // outputs ox = q, q + up, ... < wo
+      float* acc = buf.data();
+      std::fill(acc, acc + nj, 0.f);
+      for (int a = 0; a < g.fh; ++a) {
+        const int Y = oy + a - g.pad.y0;  // row of the zero-inserted, unpadded plane
+        if (Y < 0 || Y % up || Y / up >= g.h) continue;
+        const float* xr = xp + int64_t(Y / up) * g.w;
+        for (int b = 0; b < g.fw; ++b) {
+          const int X0 = q + b - g.pad.x0;  // column of output j = 0 in the zero-inserted plane
+          if (((X0 % up) + up) % up) continue;
+          const int s = floor_div(X0, up);  // input column = j + s
+          const int j0 = std::max(0, -s), j1 = std::min(nj, g.w - s);
+          const float c = f[(g.fh - 1 - a) * g.fw + (g.fw - 1 - b)] * gain;
+          for (int j = j0; j < j1; ++j) acc[j] += c * xr[j + s];
+        }
       }
+      for (int j = 0; j < nj; ++j) yr[q + j * up] = acc[j];
     }
   }
 }

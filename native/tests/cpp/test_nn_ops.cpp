@@ -152,6 +152,41 @@ TEST(NnFir, Upfirdn2dMatchesNaiveDefinitionAndGradient) {
     }
 }
 
+TEST(NnFir, Upfirdn2dIsTheZeroInsertedConvolutionBitForBit) {
+  // upfirdn2d's down == 1 path skips the zero taps of the zero-inserted plane (polyphase): its floats must be
+  // those of the definition computed on that plane, taps in the same order (a outer, b inner).
+  Rng rng(9);
+  struct Case {
+    int h, w, fh, fw, up;
+    FirPad pad;
+  };
+  const Case cases[] = {{5, 4, 4, 4, 2, {2, 1, 2, 1}}, {7, 9, 4, 4, 1, {1, 1, 1, 1}}, {6, 5, 3, 4, 2, {2, 1, 1, 2}},
+                        {4, 7, 4, 3, 3, {0, 3, 4, 1}}, {3, 3, 4, 4, 2, {5, 0, 0, 5}}, {33, 17, 4, 4, 2, {2, 1, 2, 1}}};
+  for (const Case& c : cases) {
+    Tensor x = randn({2, 3, c.h, c.w}, rng), f = randn({c.fh, c.fw}, rng);
+    const Tensor y = upfirdn2d(x, f, c.up, 1, c.pad, 1.7f);
+    const int hp = c.h * c.up + c.pad.y0 + c.pad.y1, wp = c.w * c.up + c.pad.x0 + c.pad.x1;
+    const int ho = hp - c.fh + 1, wo = wp - c.fw + 1;
+    ASSERT_EQ(y.shape(), (Shape{2, 3, ho, wo}));
+    std::vector<float> plane(size_t(hp) * wp), want(size_t(ho) * wo);
+    for (int pl = 0; pl < 6; ++pl) {
+      std::fill(plane.begin(), plane.end(), 0.f);
+      for (int iy = 0; iy < c.h; ++iy)
+        for (int ix = 0; ix < c.w; ++ix)
+          plane[size_t(iy * c.up + c.pad.y0) * wp + size_t(ix * c.up + c.pad.x0)] = x[pl * c.h * c.w + iy * c.w + ix];
+      std::fill(want.begin(), want.end(), 0.f);
+      for (int oy = 0; oy < ho; ++oy)
+        for (int a = 0; a < c.fh; ++a)
+          for (int b = 0; b < c.fw; ++b) {
+            const float k = f[(c.fh - 1 - a) * c.fw + (c.fw - 1 - b)] * 1.7f;
+            for (int ox = 0; ox < wo; ++ox) want[size_t(oy) * wo + ox] += k * plane[size_t(oy + a) * wp + ox + b];
+          }
+      ASSERT_EQ(0, std::memcmp(want.data(), y.data() + int64_t(pl) * ho * wo, want.size() * sizeof(float)))
+          << "up " << c.up << " " << c.h << "x" << c.w << " plane " << pl;
+    }
+  }
+}
+
 // ---- resize and sampling ---------------------------------------------------------------------------------
 TEST(NnResize, BilinearKnownValuesBothConventions) {
   // x = col + 2*row on a 2x2 grid; bilinear interpolation reproduces a linear function exactly, so the
