@@ -7,6 +7,7 @@
 
 #include "bench_gemm.h"
 
+#include "nn/conv_core.h"
 #include "perm/nn/layers.h"
 #include "bench_main.h"
 
@@ -69,8 +70,54 @@ void BM_Conv2d3x3(benchmark::State& state) {
     });
   }
 }
-// (channels, resolution, backward?)
+// (channels, resolution, backward?): the paper's 32² and 256² layers, the compact networks' 32 x 128² and 16 x 256²
 BENCHMARK(BM_Conv2d3x3)->Args({512, 32, 0})->Args({128, 256, 0})->Args({512, 32, 1})->Args({128, 256, 1})
+    ->Args({32, 128, 0})->Args({32, 128, 1})->Args({16, 256, 0})->Args({16, 256, 1})
+    ->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// The data gradient of a 3x3 conv alone, by path: 0 GEMM + col2im, 1 the direct convolution of the adjoint (what
+// conv_backward_data runs where it applies). Batch 4 (the trainers' batch).
+void BM_Conv3x3BackwardData(benchmark::State& state) {
+  namespace d = perm::nn::detail;
+  const int c = int(state.range(0)), r = int(state.range(1)), n = 4;
+  const bool direct = state.range(2) != 0;
+  const d::ConvGeom g = d::ConvGeom::make(c, r, r, c, 3, 1, 1);
+  if (direct && !d::conv_backward_runs_direct(g)) {
+    state.SkipWithError("the direct backward does not apply on this CPU / shape");
+    return;
+  }
+  Rng rng(3);
+  Tensor gy({n, c, r, r}), w({c, c, 3, 3}), gx({n, c, r, r});
+  rng.fill_normal(gy);
+  rng.fill_normal(w, 0.f, 0.02f);
+  run_timed(state, 2.0 * n * c * c * 9.0 * r * r, [&] {
+    if (direct)
+      d::conv_backward_data(g, n, gy.data(), w.data(), gx.data());
+    else
+      d::conv_backward_data_columns(g, n, gy.data(), w.data(), gx.data());
+    benchmark::DoNotOptimize(gx.data());
+  });
+}
+// (channels, resolution, direct?): the compact networks' 16 x 256², 32 x 128², 64 x 64², the paper's 128 x 256²
+BENCHMARK(BM_Conv3x3BackwardData)->Args({16, 256, 0})->Args({16, 256, 1})->Args({32, 128, 0})->Args({32, 128, 1})
+    ->Args({64, 64, 0})->Args({64, 64, 1})->Args({128, 256, 0})->Args({128, 256, 1})
+    ->Unit(benchmark::kMillisecond)->UseRealTime();
+
+// The weight gradient of a 3x3 conv alone (im2col + GEMM), batch 4.
+void BM_Conv3x3BackwardWeight(benchmark::State& state) {
+  namespace d = perm::nn::detail;
+  const int c = int(state.range(0)), r = int(state.range(1)), n = 4;
+  const d::ConvGeom g = d::ConvGeom::make(c, r, r, c, 3, 1, 1);
+  Rng rng(3);
+  Tensor gy({n, c, r, r}), x({n, c, r, r}), gw = Tensor::zeros({c, c, 3, 3});
+  rng.fill_normal(gy);
+  rng.fill_normal(x);
+  run_timed(state, 2.0 * n * c * c * 9.0 * r * r, [&] {
+    d::conv_backward_weight(g, n, x.data(), gy.data(), gw.data());
+    benchmark::DoNotOptimize(gw.data());
+  });
+}
+BENCHMARK(BM_Conv3x3BackwardWeight)->Args({16, 256})->Args({32, 128})->Args({64, 64})->Args({128, 256})
     ->Unit(benchmark::kMillisecond)->UseRealTime();
 
 void BM_ModulatedConv(benchmark::State& state) {

@@ -325,7 +325,45 @@ void conv_forward_columns(const ConvGeom& g, int n, const float* x, const float*
   }
 }
 
+ConvGeom conv_adjoint_geom(const ConvGeom& g) {
+  if (g.stride != 1 || g.pad > g.k - 1) throw std::logic_error("conv_adjoint_geom: stride 1 and pad <= k - 1 only");
+  return ConvGeom::make(g.cout, g.ho, g.wo, g.cin, g.k, 1, g.k - 1 - g.pad);
+}
+
+bool conv_backward_runs_direct(const ConvGeom& g) {
+  return g.stride == 1 && g.pad <= g.k - 1 && !conv_is_pointwise(g) && conv_runs_direct(conv_adjoint_geom(g));
+}
+
+namespace {
+// The calling thread's flipped-kernel buffer (not packed_weight_scratch: conv_forward_direct packs into that).
+float* adjoint_weight_scratch(size_t n) {
+  thread_local std::vector<float> buf;
+  if (buf.size() < n) buf.resize(n);
+  return buf.data();
+}
+}  // namespace
+
 void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx) {
+  if (!conv_backward_runs_direct(g)) {
+    conv_backward_data_columns(g, n, gy, wm, gx);
+    return;
+  }
+  // gx[ci, y, x] = sum_{co, ky, kx} gy[co, y + pad - ky, x + pad - kx] W[co, ci, ky, kx]: a convolution of gy at
+  // pad k - 1 - pad with Wa[ci, co, t'] = W[co, ci, kk - 1 - t] (t = ky k + kx, the kernel turned by 180°).
+  const ConvGeom a = conv_adjoint_geom(g);
+  const int64_t kk = int64_t(g.k) * g.k, K = g.K(), Ka = a.K();
+  float* wa = adjoint_weight_scratch(size_t(g.cin) * size_t(Ka));
+#pragma omp parallel for schedule(static) if (worth_threads(int64_t(g.cin) * Ka))
+  for (int ci = 0; ci < g.cin; ++ci)
+    for (int co = 0; co < g.cout; ++co) {
+      const float* src = wm + int64_t(co) * K + int64_t(ci) * kk;
+      float* dst = wa + int64_t(ci) * Ka + int64_t(co) * kk;
+      for (int64_t t = 0; t < kk; ++t) dst[kk - 1 - t] = src[t];
+    }
+  conv_forward_direct(a, n, gy, wa, gx, nullptr);
+}
+
+void conv_backward_data_columns(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx) {
   const int64_t K = g.K(), P = g.P(), kk = int64_t(g.k) * g.k;
   const int cb = channel_block(g.cin);
   const int64_t nblocks = (g.cin + cb - 1) / cb, tiles = int64_t(n) * nblocks;

@@ -46,8 +46,15 @@ int conv_direct_channel_blocks(const ConvGeom& g);
 // conv_forward through im2col + GEMM always (the path where the direct one does not apply; tests compare them).
 void conv_forward_columns(const ConvGeom& g, int n, const float* x, const float* wm, float* y,
                           const float* in_scale = nullptr);
-// gx[n] = col2im(Wm^T * gy[n]) (overwritten).
+// gx[n] = col2im(Wm^T * gy[n]) (overwritten). Stride 1 with pad <= k - 1 is the stride-1 convolution of gy with
+// the flipped, transposed kernel at pad k - 1 - pad (conv_adjoint_geom); where that runs direct, it does.
 void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx);
+// The adjoint of a stride-1 convolution as a convolution: from gy [Cout,Ho,Wo] to gx [Cin,H,W], pad k - 1 - pad.
+ConvGeom conv_adjoint_geom(const ConvGeom& g);
+// Whether conv_backward_data runs the direct convolution on the adjoint (stride 1, pad <= k - 1, adjoint direct).
+bool conv_backward_runs_direct(const ConvGeom& g);
+// conv_backward_data through GEMM + col2im always (tests compare the two paths).
+void conv_backward_data_columns(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx);
 // gwm += sum_n gy[n] * im2col(x[n])^T  (gwm [Cout, K]).
 void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float* gy, float* gwm);
 

@@ -258,6 +258,82 @@ TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
 #endif
 }
 
+// The data gradient of a stride-1 convolution runs as the direct convolution of gy with the kernel turned by 180°
+// (conv_adjoint_geom) where that applies: on edge shapes (pads 0..k-1, channel-block sums, 5x5) every kernel set
+// equals a double sum of the scatter definition and the GEMM + col2im path; 1 and 2 threads give the same bits;
+// pads beyond k - 1 and narrow images keep the columns.
+TEST(CpuKernels, EverySetsDirectBackwardDataMatchesADoubleSumAndTheColumnsPath) {
+  KernelSetGuard guard;
+  namespace d = perm::nn::detail;
+  struct Case {
+    int n, cin, h, w, cout, k, pad;
+  };
+  const Case cases[] = {{1, 3, 5, 16, 5, 3, 1},  {2, 4, 7, 17, 13, 3, 1},  {1, 6, 9, 33, 12, 3, 0},
+                        {1, 2, 4, 40, 25, 5, 2}, {1, 3, 6, 20, 4, 5, 4},   {1, 5, 6, 31, 7, 1, 1},
+                        {2, 13, 6, 200, 400, 3, 1}, {1, 4, 8, 8, 6, 3, 1}};
+  bool ran_direct = false;
+  for (const std::string& isa : perm::system_info().kernel_isas) {
+    perm::set_kernel_isa(isa);
+    const perm::cpu::KernelTable& kt = perm::cpu::kernels();
+    for (const Case& c : cases) {
+      const d::ConvGeom g = d::ConvGeom::make(c.cin, c.h, c.w, c.cout, c.k, 1, c.pad);
+      const std::string what = isa + " n" + std::to_string(c.n) + " cin" + std::to_string(c.cin) + " " +
+                               std::to_string(c.h) + "x" + std::to_string(c.w) + " cout" + std::to_string(c.cout) +
+                               " k" + std::to_string(c.k) + " pad" + std::to_string(c.pad);
+      const bool direct = kt.direct_conv && c.pad <= c.k - 1 && c.w >= kt.direct_conv_lanes;
+      ASSERT_EQ(d::conv_backward_runs_direct(g), direct) << what;
+      ran_direct = ran_direct || direct;
+      if (direct) {
+        ASSERT_EQ(d::conv_adjoint_geom(g).ho, c.h) << what;
+        ASSERT_EQ(d::conv_adjoint_geom(g).wo, c.w) << what;
+      }
+      if (direct && c.cout == 400) {
+        EXPECT_GT(d::conv_direct_channel_blocks(d::conv_adjoint_geom(g)), 1) << what << ": meant to block channels";
+      }
+      const auto gy = random_vector(size_t(c.n) * c.cout * size_t(g.P()), 3 + c.cout);
+      const auto w = random_vector(size_t(c.cout) * size_t(g.K()), 5 + c.cin);
+      const size_t nx = size_t(c.n) * c.cin * size_t(g.in_plane());
+      std::vector<float> gx(nx, 1e30f), cols(nx, 1e30f);
+      d::conv_backward_data(g, c.n, gy.data(), w.data(), gx.data());
+      d::conv_backward_data_columns(g, c.n, gy.data(), w.data(), cols.data());
+      std::vector<double> ref(nx, 0.0), mag(nx, 0.0);
+      for (int b = 0; b < c.n; ++b)
+        for (int co = 0; co < c.cout; ++co)
+          for (int oy = 0; oy < g.ho; ++oy)
+            for (int ox = 0; ox < g.wo; ++ox) {
+              const double v = gy[size_t(((int64_t(b) * c.cout + co) * g.ho + oy) * g.wo + ox)];
+              for (int ci = 0; ci < c.cin; ++ci)
+                for (int ky = 0; ky < c.k; ++ky)
+                  for (int kx = 0; kx < c.k; ++kx) {
+                    const int iy = oy + ky - c.pad, ix = ox + kx - c.pad;
+                    if (iy < 0 || iy >= c.h || ix < 0 || ix >= c.w) continue;
+                    const double p = v * w[size_t(int64_t(co) * g.K() + (ci * c.k + ky) * c.k + kx)];
+                    const size_t i = size_t(((int64_t(b) * c.cin + ci) * c.h + iy) * c.w + ix);
+                    ref[i] += p, mag[i] += std::fabs(p);
+                  }
+            }
+      for (size_t i = 0; i < nx; ++i) {
+        ASSERT_NEAR(gx[i], ref[i], 1e-6 * mag[i] + 1e-30) << what << " at " << i;
+        ASSERT_NEAR(cols[i], ref[i], 1e-6 * mag[i] + 1e-30) << what << " (columns) at " << i;
+      }
+      const int keep = omp_get_max_threads();
+      std::vector<float> g1(nx), g2(nx);
+      omp_set_num_threads(1);
+      d::conv_backward_data(g, c.n, gy.data(), w.data(), g1.data());
+      omp_set_num_threads(2);
+      d::conv_backward_data(g, c.n, gy.data(), w.data(), g2.data());
+      omp_set_num_threads(keep);
+      ASSERT_EQ(0, std::memcmp(g1.data(), g2.data(), nx * sizeof(float))) << what << ": 1 and 2 threads differ";
+    }
+  }
+#if defined(__x86_64__)
+  const auto& f = perm::system_info().cpu_features;
+  if (std::find(f.begin(), f.end(), "avx2") != f.end()) {
+    EXPECT_TRUE(ran_direct) << "a CPU with AVX2 never ran the direct backward";
+  }
+#endif
+}
+
 namespace {
 // bfloat16 to nearest even, as the bf16 kernels round (finite inputs).
 double to_bf16(float f) {
