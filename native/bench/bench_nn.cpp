@@ -103,22 +103,32 @@ BENCHMARK(BM_Conv3x3BackwardData)->Args({16, 256, 0})->Args({16, 256, 1})->Args(
     ->Args({64, 64, 0})->Args({64, 64, 1})->Args({128, 256, 0})->Args({128, 256, 1})
     ->Unit(benchmark::kMillisecond)->UseRealTime();
 
-// The weight gradient of a 3x3 conv alone (im2col + GEMM), batch 4.
+// The weight gradient of a 3x3 conv alone, by path: 0 im2col + GEMM, 1 the kernel set's direct weight gradient
+// (what conv_backward_weight runs where it applies). Batch 4.
 void BM_Conv3x3BackwardWeight(benchmark::State& state) {
   namespace d = perm::nn::detail;
   const int c = int(state.range(0)), r = int(state.range(1)), n = 4;
+  const bool direct = state.range(2) != 0;
   const d::ConvGeom g = d::ConvGeom::make(c, r, r, c, 3, 1, 1);
+  if (direct && !d::conv_weight_runs_direct(g)) {
+    state.SkipWithError("the direct weight gradient does not apply on this CPU / shape");
+    return;
+  }
   Rng rng(3);
   Tensor gy({n, c, r, r}), x({n, c, r, r}), gw = Tensor::zeros({c, c, 3, 3});
   rng.fill_normal(gy);
   rng.fill_normal(x);
   run_timed(state, 2.0 * n * c * c * 9.0 * r * r, [&] {
-    d::conv_backward_weight(g, n, x.data(), gy.data(), gw.data());
+    if (direct)
+      d::conv_backward_weight(g, n, x.data(), gy.data(), gw.data());
+    else
+      d::conv_backward_weight_columns(g, n, x.data(), gy.data(), gw.data());
     benchmark::DoNotOptimize(gw.data());
   });
 }
-BENCHMARK(BM_Conv3x3BackwardWeight)->Args({16, 256})->Args({32, 128})->Args({64, 64})->Args({128, 256})
-    ->Unit(benchmark::kMillisecond)->UseRealTime();
+BENCHMARK(BM_Conv3x3BackwardWeight)->Args({16, 256, 0})->Args({16, 256, 1})->Args({32, 128, 0})->Args({32, 128, 1})
+    ->Args({64, 64, 0})->Args({64, 64, 1})->Args({128, 256, 0})->Args({128, 256, 1})->Args({512, 32, 0})
+    ->Args({512, 32, 1})->Unit(benchmark::kMillisecond)->UseRealTime();
 
 void BM_ModulatedConv(benchmark::State& state) {
   int c = int(state.range(0)), r = int(state.range(1)), up = int(state.range(2));

@@ -121,9 +121,99 @@ void direct_conv(const DirectConv& d) {
   }
 }
 
+// ---- weight gradient (DirectConvWeight) ----
+// Accumulators are vectors over pixel lanes: acc[i][kx] for R output channels x the K taps of one kernel row ky,
+// reduced once per band. Registers: R * K accumulators, K input vectors, 1 gradient vector.
+inline float hsum256(__m256 v) {
+  __m128 a = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+  a = _mm_add_ps(a, _mm_movehl_ps(a, a));
+  a = _mm_add_ss(a, _mm_movehdup_ps(a));
+  return _mm_cvtss_f32(a);
+}
+#if defined(__AVX512F__)
+constexpr int kWeightRegs = 32;
+inline float hsum(Simd::V v) {  // (GCC 12's _mm512_reduce_add_ps warns of an uninitialised register)
+  const __m256 hi = _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1));
+  return hsum256(_mm256_add_ps(_mm512_castps512_ps256(v), hi));
+}
+#else
+constexpr int kWeightRegs = 16;
+inline float hsum(Simd::V v) { return hsum256(v); }
+#endif
+constexpr int weight_rows_for(int K) {
+  const int r = (kWeightRegs - 4 - K) / K;  // 3 spare: the compiler then keeps the gradient vector in a register
+  return r < 1 ? 1 : (r > 12 ? 12 : r);
+}
+
+// gw rows [co, co + R), input channel c, kernel row ky, over the whole band.
+template <int K, int R>
+inline void weight_block(const DirectConvWeight& d, int co, int c, int ky) {
+  constexpr int L = Simd::lanes;
+  Simd::V acc[R][K];
+  for (int i = 0; i < R; ++i)
+    for (int kx = 0; kx < K; ++kx) acc[i][kx] = Simd::zero();
+  const float* xc = d.xs + int64_t(c - d.c0) * d.xs_channel + int64_t(ky) * d.xs_row;
+  const float* g0 = d.gy + int64_t(co) * d.gy_channel;
+  for (int r = 0; r < d.rows; ++r) {
+    const float* xr = xc + int64_t(r) * d.xs_row;
+    const float* gr = g0 + int64_t(r) * d.gy_row;
+    for (int ox = 0; ox < d.wo; ox += L) {  // gradient lanes past wo are 0: their products vanish
+      Simd::V xv[K];
+#pragma GCC unroll 7
+      for (int kx = 0; kx < K; ++kx) xv[kx] = Simd::load(xr + ox + kx);
+#pragma GCC unroll 12
+      for (int i = 0; i < R; ++i) {
+        const Simd::V gv = Simd::load(gr + int64_t(i) * d.gy_channel + ox);
+#pragma GCC unroll 7
+        for (int kx = 0; kx < K; ++kx) acc[i][kx] = Simd::fmadd(gv, xv[kx], acc[i][kx]);
+      }
+    }
+  }
+  const int64_t Kw = int64_t(d.cin) * d.k * d.k;
+  for (int i = 0; i < R; ++i) {
+    float* w = d.gw + int64_t(co + i) * Kw + (int64_t(c) * d.k + ky) * d.k;
+    for (int kx = 0; kx < K; ++kx) w[kx] += hsum(acc[i][kx]);
+  }
+}
+
+// A block of n <= R rows (the last block of a call may be narrower).
+template <int K, int R>
+inline void weight_block_n(const DirectConvWeight& d, int co, int c, int ky, int n) {
+  if constexpr (R > 1) {
+    if (n < R) return weight_block_n<K, R - 1>(d, co, c, ky, n);
+  }
+  weight_block<K, R>(d, co, c, ky);
+}
+
+template <int K>
+void weight_k(const DirectConvWeight& d) {
+  constexpr int R = weight_rows_for(K);
+  for (int co = d.co0; co < d.co1; co += R) {
+    const int n = imin(R, d.co1 - co);
+    for (int c = d.c0; c < d.c1; ++c)
+      for (int ky = 0; ky < K; ++ky) weight_block_n<K, R>(d, co, c, ky, n);
+  }
+}
+
+void direct_conv_weight(const DirectConvWeight& d) {
+  switch (d.k) {
+    case 1: return weight_k<1>(d);
+    case 2: return weight_k<2>(d);
+    case 3: return weight_k<3>(d);
+    case 4: return weight_k<4>(d);
+    case 5: return weight_k<5>(d);
+    case 6: return weight_k<6>(d);
+    case 7: return weight_k<7>(d);
+    default: return;  // k > kDirectConvMaxK never reaches a direct kernel
+  }
+}
+static_assert(kDirectConvMaxK == 7, "direct_conv_weight's switch covers k = 1 .. 7");
+
 constexpr DirectConvFn kDirectConv = &direct_conv;
+constexpr DirectConvWeightFn kDirectConvWeight = &direct_conv_weight;
 constexpr int kDirectConvRows = Simd::rows, kDirectConvLanes = Simd::lanes;
 #else
 constexpr DirectConvFn kDirectConv = nullptr;  // SSE4.2 and generic: the im2col path
+constexpr DirectConvWeightFn kDirectConvWeight = nullptr;
 constexpr int kDirectConvRows = 0, kDirectConvLanes = 0;
 #endif

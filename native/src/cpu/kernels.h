@@ -45,6 +45,25 @@ struct DirectConv {
 };
 using DirectConvFn = void (*)(const DirectConv& d);
 
+// Direct weight gradient of a stride-1 convolution over one band of output rows of one sample:
+// gw[co, c, ky, kx] += sum over r < rows, ox < wo of gy[co, r, ox] * xs[c - c0, r + ky, ox + kx] for co in
+// [co0, co1), c in [c0, c1); xs is a band as DirectConv reads it; gy a band of the gradient with rows of
+// gy_row >= lanes * ceil(wo / lanes) floats, zero past wo; gw [cout, cin * k * k] row-major. Per element one float is added per call: the band's sum,
+// FMA chains over the band's pixels in a fixed order (lanes, then rows), so the result does not depend on how
+// the caller splits the output channels; it depends on the bands.
+struct DirectConvWeight {
+  int cin, k;
+  int rows, wo;
+  int co0, co1;        // output channels of this call
+  int c0, c1;          // input channels of this call (of the band)
+  const float* xs;     // padded input band of channels [c0, c1)
+  int64_t xs_row, xs_channel;
+  const float* gy;     // the band's first row of output channel 0
+  int64_t gy_row, gy_channel;  // its row and channel strides (floats)
+  float* gw;
+};
+using DirectConvWeightFn = void (*)(const DirectConvWeight& d);
+
 struct KernelTable {
   const char* isa;  // "x86-64-v4" (AVX-512), "x86-64-v3" (AVX2+FMA), "x86-64-v2" (SSE4.2) or "generic"
   SgemmFn sgemm;
@@ -52,6 +71,7 @@ struct KernelTable {
   DirectConvFn direct_conv;  // null where the set has none (SSE4.2, generic): convolutions use im2col + sgemm
   int direct_conv_rows;      // output channels per packed weight block
   int direct_conv_lanes;     // output pixels per vector: rows narrower than this are left to im2col
+  DirectConvWeightFn direct_conv_weight;  // null with direct_conv
 };
 
 // bfloat16 direct convolution (kernels_x86_64_v4_bf16.cpp, CPUs with AVX512-BF16): the same bands and blocks

@@ -73,6 +73,7 @@ void softplus(const float* x, float* y, int64_t n, float gain) {
 }  // namespace
 
 extern const KernelTable table;
-const KernelTable table = {PERM_KERNEL_ISA_NAME, &sgemm, &softplus, kDirectConv, kDirectConvRows, kDirectConvLanes};
+const KernelTable table = {PERM_KERNEL_ISA_NAME, &sgemm,           &softplus,         kDirectConv,
+                           kDirectConvRows,      kDirectConvLanes, kDirectConvWeight};
 
 }  // namespace perm::cpu::PERM_KERNEL_NS

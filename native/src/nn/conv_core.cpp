@@ -1,6 +1,8 @@
 // im2col + GEMM convolution kernels (see conv_core.h for the determinism contract).
 #include "conv_core.h"
 
+#include <omp.h>
+
 #include <algorithm>
 #include <stdexcept>
 #include <string>
@@ -395,7 +397,81 @@ void conv_backward_data_columns(const ConvGeom& g, int n, const float* gy, const
   }
 }
 
+// Where the direct weight gradient beats im2col + GEMM (perm_bench_nn BM_Conv3x3BackwardWeight, AVX-512, batch 4:
+// 16 x 256² 2.2x, 32 x 128² 1.7x, 64 x 64² 1.2x; 128 x 256² even; 512 x 32² 0.5x, its bands' reductions cost
+// more than their sums): few channels on wide rows.
+bool conv_weight_runs_direct(const ConvGeom& g) {
+  return conv_runs_direct(g) && cpu::kernels().direct_conv_weight && std::max(g.cin, g.cout) <= 64 && g.wo >= 64;
+}
+
+namespace {
+// The calling thread's buffers of the direct weight gradient, 64-byte aligned (whole-vector rows load without
+// crossing cache lines): which = 0 the input band, 1 the gradient band.
+float* weight_gradient_scratch(int which, size_t n) {
+  thread_local std::vector<float> buf[2];
+  std::vector<float>& b = buf[which];
+  if (b.size() < n + 16) b.resize(n + 16);
+  const uintptr_t p = reinterpret_cast<uintptr_t>(b.data());
+  return b.data() + ((64 - p % 64) % 64) / sizeof(float);
+}
+
+// gwm += the weight gradient through the kernel set's DirectConvWeight: the bands of conv_forward_direct's plan,
+// each thread a fixed range of output channels (it pads every band itself), the bands and channel blocks in
+// order. Each element's sum is the same whatever the ranges, so the bits do not depend on the thread count.
+void conv_backward_weight_direct(const ConvGeom& g, int n, const float* x, const float* gy, float* gwm) {
+  const cpu::KernelTable& kt = cpu::kernels();
+  const int64_t P = g.P();
+  const int lanes = kt.direct_conv_lanes;
+  DirectPlan plan = direct_plan(g, lanes);
+  plan.row = (plan.row + 15) / 16 * 16;  // rows of whole cache lines; the band grows by under a line per row
+  plan.channel = int64_t(plan.band + g.k - 1) * plan.row + 16;
+  const int bands = (g.ho + plan.band - 1) / plan.band;
+#pragma omp parallel if (worth_threads(int64_t(n) * P * g.K() * g.cout / 8))
+  {
+    const int nt = omp_get_num_threads(), t = omp_get_thread_num();
+    // Output-channel ranges in multiples of 4 (whole register blocks where it divides).
+    const int units = (g.cout + 3) / 4;
+    const int co0 = std::min(g.cout, units * t / nt * 4), co1 = std::min(g.cout, units * (t + 1) / nt * 4);
+    if (co0 < co1) {
+      float* xs = weight_gradient_scratch(0, size_t(plan.cblock) * size_t(plan.channel));
+      // This thread's gradient band: rows padded with zeros to whole vectors, the channel stride off the power
+      // of two (P-strided planes put every channel on the same cache sets).
+      const int64_t grow = (g.wo + lanes - 1) / lanes * lanes, gch = int64_t(plan.band) * grow + 16;
+      float* gb = weight_gradient_scratch(1, size_t(co1 - co0) * size_t(gch));
+      for (int b = 0; b < n; ++b)
+        for (int band = 0; band < bands; ++band) {
+          const int oy0 = band * plan.band, r = std::min(g.ho - oy0, plan.band);
+          for (int co = co0; co < co1; ++co)
+            for (int i = 0; i < r; ++i) {
+              const float* src = gy + (int64_t(b) * g.cout + co) * P + int64_t(oy0 + i) * g.wo;
+              float* dst = gb + int64_t(co - co0) * gch + int64_t(i) * grow;
+              std::copy(src, src + g.wo, dst);
+              std::fill(dst + g.wo, dst + grow, 0.f);
+            }
+          for (int c0 = 0; c0 < g.cin; c0 += plan.cblock) {
+            const int c1 = std::min(g.cin, c0 + plan.cblock);
+            pad_band(g, x + int64_t(b) * g.cin * g.in_plane(), nullptr, oy0, r, c0, c1, plan.row, plan.channel, xs);
+            const cpu::DirectConvWeight d{g.cin, g.k,     r,          g.wo,
+                                          co0,   co1,     c0,         c1,
+                                          xs,    plan.row, plan.channel,
+                                          gb - int64_t(co0) * gch, grow, gch, gwm};
+            kt.direct_conv_weight(d);
+          }
+        }
+    }
+  }
+}
+}  // namespace
+
 void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float* gy, float* gwm) {
+  if (conv_weight_runs_direct(g)) {
+    conv_backward_weight_direct(g, n, x, gy, gwm);
+    return;
+  }
+  conv_backward_weight_columns(g, n, x, gy, gwm);
+}
+
+void conv_backward_weight_columns(const ConvGeom& g, int n, const float* x, const float* gy, float* gwm) {
   const int64_t K = g.K(), P = g.P(), kk = int64_t(g.k) * g.k;
   const int cb = channel_block(g.cin);
   const int64_t nblocks = (g.cin + cb - 1) / cb;

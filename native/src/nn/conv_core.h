@@ -55,7 +55,13 @@ ConvGeom conv_adjoint_geom(const ConvGeom& g);
 bool conv_backward_runs_direct(const ConvGeom& g);
 // conv_backward_data through GEMM + col2im always (tests compare the two paths).
 void conv_backward_data_columns(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx);
-// gwm += sum_n gy[n] * im2col(x[n])^T  (gwm [Cout, K]).
+// gwm += sum_n gy[n] * im2col(x[n])^T  (gwm [Cout, K]). Where the forward runs direct and the kernel set has
+// DirectConvWeight, without columns (sums in another order than the GEMM's).
 void conv_backward_weight(const ConvGeom& g, int n, const float* x, const float* gy, float* gwm);
+// Whether conv_backward_weight runs the kernel set's direct weight gradient (direct forward, channels <= 64,
+// output rows >= 64 wide).
+bool conv_weight_runs_direct(const ConvGeom& g);
+// conv_backward_weight through im2col + GEMM always (tests compare the two paths).
+void conv_backward_weight_columns(const ConvGeom& g, int n, const float* x, const float* gy, float* gwm);
 
 }  // namespace perm::nn::detail

@@ -334,6 +334,78 @@ TEST(CpuKernels, EverySetsDirectBackwardDataMatchesADoubleSumAndTheColumnsPath) 
 #endif
 }
 
+// The weight gradient of a stride-1 convolution through the kernel set's direct weight gradient where it applies
+// (few channels, wide rows): on edge shapes (rows not whole vectors, bands, channel blocks, 5x5, pad 0 and 2) it
+// adds to what the buffer held the same sums as a double sum of the definition and the im2col + GEMM path; 1 and 2
+// threads give the same bits; many channels or narrow rows keep the GEMM.
+TEST(CpuKernels, EverySetsDirectWeightGradientMatchesADoubleSumAndTheColumnsPath) {
+  KernelSetGuard guard;
+  namespace d = perm::nn::detail;
+  struct Case {
+    int n, cin, h, w, cout, k, pad;
+  };
+  const Case cases[] = {{1, 3, 5, 64, 5, 3, 1},  {2, 4, 7, 70, 13, 3, 1}, {1, 6, 9, 97, 12, 3, 0},
+                        {1, 2, 4, 80, 25, 5, 2}, {2, 16, 40, 64, 16, 3, 1}, {1, 3, 6, 20, 4, 3, 1},
+                        {1, 65, 4, 64, 3, 3, 1}, {2, 60, 3, 300, 7, 3, 1},
+                        {1, 64, 3, 2000, 5, 3, 1}};  // wide rows: the band in input-channel blocks
+  bool ran_direct = false;
+  for (const std::string& isa : perm::system_info().kernel_isas) {
+    perm::set_kernel_isa(isa);
+    const perm::cpu::KernelTable& kt = perm::cpu::kernels();
+    for (const Case& c : cases) {
+      const d::ConvGeom g = d::ConvGeom::make(c.cin, c.h, c.w, c.cout, c.k, 1, c.pad);
+      const std::string what = isa + " n" + std::to_string(c.n) + " cin" + std::to_string(c.cin) + " " +
+                               std::to_string(c.h) + "x" + std::to_string(c.w) + " cout" + std::to_string(c.cout) +
+                               " k" + std::to_string(c.k) + " pad" + std::to_string(c.pad);
+      const bool direct = kt.direct_conv_weight && std::max(c.cin, c.cout) <= 64 && g.wo >= 64;
+      ASSERT_EQ(d::conv_weight_runs_direct(g), direct) << what;
+      ran_direct = ran_direct || direct;
+      if (direct && c.w == 2000) {
+        EXPECT_GT(d::conv_direct_channel_blocks(g), 1) << what << ": meant to reach the channel-block path";
+      }
+      const auto x = random_vector(size_t(c.n) * c.cin * size_t(g.in_plane()), 3 + c.cin);
+      const auto gy = random_vector(size_t(c.n) * c.cout * size_t(g.P()), 5 + c.cout);
+      const auto start = random_vector(size_t(c.cout) * size_t(g.K()), 9);  // the sums add to what was there
+      std::vector<float> gw = start, cols = start;
+      d::conv_backward_weight(g, c.n, x.data(), gy.data(), gw.data());
+      d::conv_backward_weight_columns(g, c.n, x.data(), gy.data(), cols.data());
+      for (int co = 0; co < c.cout; ++co)
+        for (int ci = 0; ci < c.cin; ++ci)
+          for (int ky = 0; ky < c.k; ++ky)
+            for (int kx = 0; kx < c.k; ++kx) {
+              double ref = 0, mag = 0;
+              for (int b = 0; b < c.n; ++b)
+                for (int oy = 0; oy < g.ho; ++oy)
+                  for (int ox = 0; ox < g.wo; ++ox) {
+                    const int iy = oy + ky - c.pad, ix = ox + kx - c.pad;
+                    if (iy < 0 || iy >= c.h || ix < 0 || ix >= c.w) continue;
+                    const double p = double(gy[size_t(((int64_t(b) * c.cout + co) * g.ho + oy) * g.wo + ox)]) *
+                                     x[size_t(((int64_t(b) * c.cin + ci) * c.h + iy) * c.w + ix)];
+                    ref += p, mag += std::fabs(p);
+                  }
+              const size_t i = size_t(int64_t(co) * g.K() + (ci * c.k + ky) * c.k + kx);
+              ref += start[i], mag += std::fabs(start[i]);
+              ASSERT_NEAR(gw[i], ref, 1e-6 * mag + 1e-30) << what << " at " << i;
+              ASSERT_NEAR(cols[i], ref, 1e-6 * mag + 1e-30) << what << " (columns) at " << i;
+            }
+      const int keep = omp_get_max_threads();
+      std::vector<float> g1 = start, g2 = start;
+      omp_set_num_threads(1);
+      d::conv_backward_weight(g, c.n, x.data(), gy.data(), g1.data());
+      omp_set_num_threads(2);
+      d::conv_backward_weight(g, c.n, x.data(), gy.data(), g2.data());
+      omp_set_num_threads(keep);
+      ASSERT_EQ(0, std::memcmp(g1.data(), g2.data(), g1.size() * sizeof(float))) << what << ": 1 and 2 threads differ";
+    }
+  }
+#if defined(__x86_64__)
+  const auto& f = perm::system_info().cpu_features;
+  if (std::find(f.begin(), f.end(), "avx2") != f.end()) {
+    EXPECT_TRUE(ran_direct) << "a CPU with AVX2 never ran the direct weight gradient";
+  }
+#endif
+}
+
 namespace {
 // bfloat16 to nearest even, as the bf16 kernels round (finite inputs).
 double to_bf16(float f) {
