@@ -252,7 +252,10 @@ void backward_tile(int tile, const Bins& bins, const std::vector<Seg>& segs, con
     for (int64_t e = bins.start[tile]; e < bins.start[tile + 1]; ++e) {
       const Seg& g = segs[size_t(bins.list[size_t(e)])];
       const float gdx = g.dx, gdy = g.dy, gil = g.inv_len2, gz0 = g.z0, gdz = g.dz, gc0 = g.c0, gc1 = g.c1;
-      float p0x = 0, p0y = 0, p1x = 0, p1y = 0, z0 = 0, z1 = 0, sc0 = 0, sc1 = 0;
+      // Per-lane sums over the entry's rows, reduced once per entry (a reduction per tile row cost more than the
+      // row's own arithmetic): the eight gradient terms of this segment, lane j = tile column j.
+      float P0X[kTile] = {}, P0Y[kTile] = {}, P1X[kTile] = {}, P1Y[kTile] = {}, Z0[kTile] = {}, Z1[kTile] = {},
+            SC0[kTile] = {}, SC1[kTile] = {};
       const int ia = std::max<int>(g.py0, y0), ib = std::min<int>(g.py1, y0 + kTile - 1);
       for (int i = ia; i <= ib; ++i) {
         const float py = float(i) + 0.5f;
@@ -261,7 +264,7 @@ void backward_tile(int tile, const Bins& bins, const std::vector<Seg>& segs, con
         if (jb < x0 || ja > x0 + kTile - 1 || ja > jb) continue;
         const int r = (i - y0) * kTile;
         const float wy = py - g.y0, wx0 = float(x0) + 0.5f - g.x0;
-#pragma omp simd reduction(+ : p0x, p0y, p1x, p1y, z0, z1, sc0, sc1)
+#pragma omp simd
         for (int j = 0; j < kTile; ++j) {
           const int l = r + j;
           const float wx = wx0 + float(j);
@@ -276,8 +279,8 @@ void backward_tile(int tile, const Bins& bins, const std::vector<Seg>& segs, con
           // d alpha / d a_i = prod_{j != i} (1 - a_j) = (1 - alpha) / (1 - a_i).
           const float da = A[l] / (1.0f - a) + (G0[l] * (gc0 - O0[l]) + G1[l] * (gc1 - O1[l])) * inv +
                            GD[l] * (z - D[l]) * inv;
-          sc0 += G0[l] * a * inv;
-          sc1 += G1[l] * a * inv;
+          SC0[j] += G0[l] * a * inv;
+          SC1[j] += G1[l] * a * inv;
           const float dz_pix = GD[l] * a * inv;
           // a(r2): da/dr2 = -3 op s^2 / R^2; with t at the optimum (or clamped), dr2/dp0 = -2 (1-t) r,
           // dr2/dp1 = -2 t r.
@@ -285,13 +288,18 @@ void backward_tile(int tile, const Bins& bins, const std::vector<Seg>& segs, con
           // Interior t: z depends on the end points through t = (w . d) / |d|^2, w = pixel - p0.
           const float qz = (tu > 0.0f && tu < 1.0f) ? dz_pix * gdz * gil : 0.0f;
           const float ax = wx - 2 * t * gdx, ay = wy - 2 * t * gdy;  // (w - 2 t d)
-          p0x += k * (1 - t) * rx + qz * (-gdx - ax);
-          p0y += k * (1 - t) * ry + qz * (-gdy - ay);
-          p1x += k * t * rx + qz * ax;
-          p1y += k * t * ry + qz * ay;
-          z0 += dz_pix * (1 - t);
-          z1 += dz_pix * t;
+          P0X[j] += k * (1 - t) * rx + qz * (-gdx - ax);
+          P0Y[j] += k * (1 - t) * ry + qz * (-gdy - ay);
+          P1X[j] += k * t * rx + qz * ax;
+          P1Y[j] += k * t * ry + qz * ay;
+          Z0[j] += dz_pix * (1 - t);
+          Z1[j] += dz_pix * t;
         }
+      }
+      float p0x = 0, p0y = 0, p1x = 0, p1y = 0, z0 = 0, z1 = 0, sc0 = 0, sc1 = 0;
+      for (int j = 0; j < kTile; ++j) {  // lanes in a fixed order: the same bits with any thread count
+        p0x += P0X[j], p0y += P0Y[j], p1x += P1X[j], p1y += P1Y[j];
+        z0 += Z0[j], z1 += Z1[j], sc0 += SC0[j], sc1 += SC1[j];
       }
       if ((sc0 != 0 || sc1 != 0) && gil > 0) {
         // Through the direction c = ((dx^2 - dy^2), 2 dx dy) / L2 of the segment.
