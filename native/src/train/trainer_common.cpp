@@ -209,6 +209,36 @@ void init_for_training(model::PermModel& model, const ChannelStats& st) {
 
 namespace detail {
 
+GuideCache guide_cache(const TrainingPool& pool, int g) {
+  GuideCache c;
+  c.g = g;
+  c.size = pool.size();
+  const size_t gg = size_t(g) * g;
+  c.guide.resize(c.size * kGuideCoeffs * gg);
+  c.mask.resize(c.size * gg);
+  for (size_t i = 0; i < c.size; ++i) {
+    const TextureBatch b = make_batch(pool, {i}, g);
+    std::copy(b.guide.data(), b.guide.data() + kGuideCoeffs * gg, c.guide.begin() + i * kGuideCoeffs * gg);
+    std::copy(b.guide_mask.data(), b.guide_mask.data() + gg, c.mask.begin() + i * gg);
+  }
+  return c;
+}
+
+TextureBatch guide_batch(const GuideCache& c, const std::vector<size_t>& indices) {
+  const int64_t B = int64_t(indices.size()), gg = int64_t(c.g) * c.g;
+  TextureBatch b;
+  b.guide = nn::Tensor({B, kGuideCoeffs, c.g, c.g});
+  b.guide_mask = nn::Tensor({B, 1, c.g, c.g});
+  for (int64_t n = 0; n < B; ++n) {
+    const size_t i = indices[size_t(n)];
+    if (i >= c.size) throw std::out_of_range("guide_batch: item " + std::to_string(i) + " of a pool of " + std::to_string(c.size));
+    std::copy(c.guide.begin() + int64_t(i) * kGuideCoeffs * gg, c.guide.begin() + (int64_t(i) + 1) * kGuideCoeffs * gg,
+              b.guide.data() + n * kGuideCoeffs * gg);
+    std::copy(c.mask.begin() + int64_t(i) * gg, c.mask.begin() + (int64_t(i) + 1) * gg, b.guide_mask.data() + n * gg);
+  }
+  return b;
+}
+
 nn::Rng step_rng(uint64_t seed, uint64_t step, uint64_t stream) {
   uint64_t z = seed * 0x9E3779B97F4A7C15ull ^ (step + 1) * 0xBF58476D1CE4E5B9ull ^ (stream + 7) * 0x94D049BB133111EBull;
   z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;

@@ -70,6 +70,18 @@ void require_weight(const std::string& what, float value);
 void check_options(const std::string& trainer, const TrainerOptions& options, const TrainingPool& pool,
                    const model::PermModel& model);
 
+// Every pool item's guide texture at g x g (make_batch's nearest downsample, the same floats), read once: G's
+// trainer needs only these, and re-reading 64-channel textures from the pool's files was ~30 % of its step.
+// guide [size, kGuideCoeffs, g, g], mask [size, g, g], item-major.
+struct GuideCache {
+  int g = 0;
+  size_t size = 0;
+  std::vector<float> guide, mask;
+};
+GuideCache guide_cache(const TrainingPool& pool, int g);
+// make_batch's guide and guide_mask of these items from the cache (the other fields of the batch left empty).
+TextureBatch guide_batch(const GuideCache& cache, const std::vector<size_t>& indices);
+
 // Hair texels (mask = 1) of every item of a batch, at most `per_item` each, drawn by rng (all if fewer).
 std::vector<std::vector<int32_t>> sample_hair_texels(const TextureBatch& batch, int per_item, nn::Rng& rng);
 

@@ -251,6 +251,7 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
     detail::load_state(ck, file, "D.", dp, db, &d_adam);
     start = ck.step;
   }
+  const detail::GuideCache guides = detail::guide_cache(pool, g);
   run.begin(start);
   const int64_t B = o.batch, zd = cfg.guide.z_dim;
   double last_r1 = 0;
@@ -265,7 +266,7 @@ TrainResult train_guide(model::PermModel& model, const TrainingPool& pool, const
       gaussian_blur(v.second, sigma);
       return v;
     };
-    TextureBatch b = make_batch(pool, batch_indices(o.seed, step, size_t(B), pool.size()), g);
+    TextureBatch b = detail::guide_batch(guides, batch_indices(o.seed, step, size_t(B), pool.size()));
     nn::Rng rng = detail::step_rng(o.seed, step, 3);
     nn::Tensor zg({B, zd}), zf({B, zd});
     rng.fill_normal(zg);

@@ -22,6 +22,7 @@
 #include "perm/model/perm_networks.h"
 #include "perm/scalp.h"
 #include "perm/train/trainers.h"
+#include "train/trainer_detail.h"
 
 namespace fs = std::filesystem;
 using namespace perm;
@@ -100,6 +101,21 @@ TEST_F(Trainers, BatchSplitsTexturesAsTheNetworksWantThem) {
   EXPECT_EQ(b.low.at({1, 9, 31, 0}), t.at(9, 31, 0));
   EXPECT_EQ(train::batch_indices(5, 7, 4, 6), train::batch_indices(5, 7, 4, 6));
   EXPECT_NE(train::batch_indices(5, 7, 16, 6), train::batch_indices(5, 8, 16, 6));
+}
+
+// G's trainer batches from the guide cache: the same floats as make_batch's guides, for any items in any order.
+TEST_F(Trainers, GuideCacheBatchesAreMakeBatchsGuidesBitForBit) {
+  const train::detail::GuideCache c = train::detail::guide_cache(*pool_, 8);
+  ASSERT_EQ(c.size, pool_->size());
+  for (const std::vector<size_t>& idx : {std::vector<size_t>{1, 4}, std::vector<size_t>{5, 0, 5, 2}}) {
+    const train::TextureBatch want = train::make_batch(*pool_, idx, 8), got = train::detail::guide_batch(c, idx);
+    ASSERT_EQ(got.guide.shape(), want.guide.shape());
+    ASSERT_EQ(got.guide_mask.shape(), want.guide_mask.shape());
+    EXPECT_EQ(0, std::memcmp(got.guide.data(), want.guide.data(), sizeof(float) * want.guide.numel()));
+    EXPECT_EQ(0, std::memcmp(got.guide_mask.data(), want.guide_mask.data(), sizeof(float) * want.guide_mask.numel()));
+    EXPECT_TRUE(got.low.empty() && got.residual.empty());
+  }
+  EXPECT_THROW(train::detail::guide_batch(c, {pool_->size()}), std::out_of_range);
 }
 
 // The supervised trainers on a 1-style pool (every batch holds the same item, so the loss curve shows the
