@@ -203,25 +203,36 @@ void fir_plane_forward(const FirGeom& g, const float* f, float gain, const float
   }
 }
 
+// The adjoint, down == 1, as a gather: the definition scatters c_ab * gy[oy][ox] into the zero-inserted, padded
+// plane at (oy + a, ox + b) (oy outer, then a, b, ox) and keeps its samples at (iy * up + pad.y0, ix * up +
+// pad.x0). Each kept sample is thus the sum over oy ascending, then b ascending, of c_ab * gy[oy][X - b]; here
+// it is summed in that order directly, so the floats are the same, and no plane up² times gx's size is filled.
+// gy's rows are split into their up column phases first (phase r holds columns r, r + up, ...), so that the
+// columns X - b of consecutive ix are consecutive in one phase.
 void fir_plane_backward(const FirGeom& g, const float* f, float gain, const float* gyp, float* gxp,
                         std::vector<float>& buf) {
-  const int hp = g.ho + g.fh - 1, wp = g.wo + g.fw - 1;
-  buf.assign(size_t(hp) * wp, 0.f);
-  for (int oy = 0; oy < g.ho; ++oy) {
-    const float* gr = gyp + int64_t(oy) * g.wo;
-    for (int a = 0; a < g.fh; ++a) {
-      float* br = buf.data() + size_t(oy + a) * wp;
+  const int up = g.up, pn = (g.wo + up - 1) / up;
+  buf.resize(size_t(g.ho) * up * pn);
+  for (int oy = 0; oy < g.ho; ++oy)
+    for (int r = 0; r < up; ++r) {
+      float* ph = buf.data() + (size_t(oy) * up + r) * pn;
+      for (int j = 0; j * up + r < g.wo; ++j) ph[j] = gyp[int64_t(oy) * g.wo + j * up + r];
+    }
+  auto floor_div = [](int n, int d) { return n >= 0 ? n / d : -((-n + d - 1) / d); };
+  for (int iy = 0; iy < g.h; ++iy) {
+    float* gr = gxp + int64_t(iy) * g.w;
+    std::fill(gr, gr + g.w, 0.f);
+    const int Y = iy * up + g.pad.y0;
+    for (int oy = std::max(0, Y - g.fh + 1); oy <= std::min(g.ho - 1, Y); ++oy) {
+      const int a = Y - oy;
       for (int b = 0; b < g.fw; ++b) {
         const float c = f[(g.fh - 1 - a) * g.fw + (g.fw - 1 - b)] * gain;
-        for (int ox = 0; ox < g.wo; ++ox) br[ox + b] += c * gr[ox];
+        const int d = g.pad.x0 - b, s = floor_div(d, up), r = d - s * up;  // column X - b = (ix + s) * up + r
+        const int nr = (g.wo - r + up - 1) / up;                            // columns in phase r
+        const float* ph = buf.data() + (size_t(oy) * up + r) * pn;
+        const int j0 = std::max(0, -s), j1 = std::min(g.w, nr - s);
+        for (int ix = j0; ix < j1; ++ix) gr[ix] += c * ph[ix + s];
       }
-    }
-  }
-  for (int iy = 0; iy < g.h; ++iy) {
-    int Y = iy * g.up + g.pad.y0;
-    for (int ix = 0; ix < g.w; ++ix) {
-      int X = ix * g.up + g.pad.x0;
-      gxp[int64_t(iy) * g.w + ix] = (Y >= 0 && Y < hp && X >= 0 && X < wp) ? buf[size_t(Y) * wp + X] : 0.f;
     }
   }
 }

@@ -187,6 +187,43 @@ TEST(NnFir, Upfirdn2dIsTheZeroInsertedConvolutionBitForBit) {
   }
 }
 
+TEST(NnFir, Upfirdn2dBackwardIsTheZeroInsertedAdjointBitForBit) {
+  // upfirdn2d_backward's down == 1 path gathers what the definition scatters: c_ab * gy into the zero-inserted,
+  // padded plane (oy outer, then a, b, ox), kept at the input's samples. Its floats must be those.
+  Rng rng(10);
+  struct Case {
+    int h, w, fh, fw, up;
+    FirPad pad;
+  };
+  const Case cases[] = {{5, 4, 4, 4, 2, {2, 1, 2, 1}}, {7, 9, 4, 4, 1, {1, 1, 1, 1}}, {6, 5, 3, 4, 2, {2, 1, 1, 2}},
+                        {4, 7, 4, 3, 3, {0, 3, 4, 1}}, {3, 3, 4, 4, 2, {5, 0, 0, 5}}, {33, 17, 4, 4, 2, {2, 1, 2, 1}},
+                        {9, 6, 4, 4, 1, {0, 0, 0, 0}}};
+  for (const Case& c : cases) {
+    const Shape xs{2, 3, c.h, c.w};
+    const int hp = c.h * c.up + c.pad.y0 + c.pad.y1, wp = c.w * c.up + c.pad.x0 + c.pad.x1;
+    const int ho = hp - c.fh + 1, wo = wp - c.fw + 1;
+    Tensor gy = randn({2, 3, ho, wo}, rng), f = randn({c.fh, c.fw}, rng);
+    const Tensor gx = upfirdn2d_backward(gy, xs, f, c.up, 1, c.pad, 1.7f);
+    ASSERT_EQ(gx.shape(), xs);
+    std::vector<float> plane(size_t(hp) * wp), want(size_t(c.h) * c.w);
+    for (int pl = 0; pl < 6; ++pl) {
+      std::fill(plane.begin(), plane.end(), 0.f);
+      for (int oy = 0; oy < ho; ++oy)
+        for (int a = 0; a < c.fh; ++a)
+          for (int b = 0; b < c.fw; ++b) {
+            const float k = f[(c.fh - 1 - a) * c.fw + (c.fw - 1 - b)] * 1.7f;
+            for (int ox = 0; ox < wo; ++ox)
+              plane[size_t(oy + a) * wp + ox + b] += k * gy[int64_t(pl) * ho * wo + int64_t(oy) * wo + ox];
+          }
+      for (int iy = 0; iy < c.h; ++iy)
+        for (int ix = 0; ix < c.w; ++ix)
+          want[size_t(iy) * c.w + ix] = plane[size_t(iy * c.up + c.pad.y0) * wp + size_t(ix * c.up + c.pad.x0)];
+      ASSERT_EQ(0, std::memcmp(want.data(), gx.data() + int64_t(pl) * c.h * c.w, want.size() * sizeof(float)))
+          << "up " << c.up << " " << c.h << "x" << c.w << " plane " << pl;
+    }
+  }
+}
+
 // ---- resize and sampling ---------------------------------------------------------------------------------
 TEST(NnResize, BilinearKnownValuesBothConventions) {
   // x = col + 2*row on a 2x2 grid; bilinear interpolation reproduces a linear function exactly, so the
