@@ -1,7 +1,9 @@
 // im2col + GEMM convolution kernels (see conv_core.h for the determinism contract).
 #include "conv_core.h"
 
+#ifdef _OPENMP  // the fuzzers build without OpenMP
 #include <omp.h>
+#endif
 
 #include <algorithm>
 #include <stdexcept>
@@ -428,7 +430,11 @@ void conv_backward_weight_direct(const ConvGeom& g, int n, const float* x, const
   const int bands = (g.ho + plan.band - 1) / plan.band;
 #pragma omp parallel if (worth_threads(int64_t(n) * P * g.K() * g.cout / 8))
   {
+#ifdef _OPENMP
     const int nt = omp_get_num_threads(), t = omp_get_thread_num();
+#else
+    const int nt = 1, t = 0;
+#endif
     // Output-channel ranges in multiples of 4 (whole register blocks where it divides).
     const int units = (g.cout + 3) / 4;
     const int co0 = std::min(g.cout, units * t / nt * 4), co1 = std::min(g.cout, units * (t + 1) / nt * 4);
