@@ -187,7 +187,10 @@ std::vector<float> LatentPriors::theta_prior_point(const float* z, nn::Rng& rng,
     for (size_t j = 0; j < d; ++j) acc[j] += zi * a[j];
   }
   if (theta_z_) return std::vector<float>(acc.begin(), acc.end());  // z' for the mapping and its truncation
-  // θ = mean + ψ·(that − mean) on the truncated ws (that elsewhere), with the same draw z.
+  // θ = c + ψ·(that − c) on the truncated ws (that elsewhere), with the same draw z; c is the draw's kernel centre
+  // (ψ shrinks the kernel's spread: ψ 0 is an inverted style itself) or, for one Gaussian, its mean. Pulling a
+  // kernel draw toward the global mean instead shrank the haircuts toward one average cut (recall at ψ 0.7 0.34
+  // against 0.56 at ψ 1 on the ninth model; toward the centre 0.56: docs/history/LOG.md).
   const int64_t wd = guide_w_dim_, nws = theta_ws_;
   const int64_t cutoff = truncation_cutoff_ < 0 ? nws : std::min<int64_t>(nws, truncation_cutoff_);
   std::vector<float> theta(size_t(nws * wd));
@@ -195,7 +198,7 @@ std::vector<float> LatentPriors::theta_prior_point(const float* z, nn::Rng& rng,
     const size_t off = theta_prior_in_wplus() ? size_t(l * wd) : 0;
     const double s = l < cutoff ? double(psi) : 1.0;
     for (int64_t j = 0; j < wd; ++j) {
-      const double m = theta_mean_[off + size_t(j)];
+      const double m = centre[off + size_t(j)];
       theta[size_t(l * wd + j)] = float(m + s * (acc[off + size_t(j)] - m));
     }
   }
@@ -315,31 +318,22 @@ int LatentPriors::nearest_theta_centre(const float* theta) const {
   const int K = theta_prior_kernels();
   if (K == 0 || theta_z_) throw std::logic_error("nearest_theta_centre: no kernel theta prior in W or W+");
   const int64_t wd = guide_w_dim_, nws = theta_ws_;
-  const int64_t cutoff = truncation_cutoff_ < 0 ? nws : std::min<int64_t>(nws, truncation_cutoff_);
-  const bool all_truncated = cutoff >= nws;
-  const int64_t first = all_truncated ? 0 : cutoff;  // compared: the untruncated ws, or all of them
   const size_t d = theta_mean_.size();
   const bool wplus = theta_prior_in_wplus();
   int best = 0;
   double best_d2 = std::numeric_limits<double>::infinity();
   for (int c = 0; c < K; ++c) {
+    // |θ − centre|² over every ws: truncation pulls a draw toward its own centre (theta_prior_point), so a
+    // truncated draw is nearer its centre still.
     const float* centre = theta_centres_.data() + size_t(c) * d;
-    // Untruncated ws: |θ − centre|². All truncated (θ = mean + ψ·(centre − mean + noise) at an unknown ψ):
-    // the distance to the segment from the mean to the centre, |x − t·v|² with x = θ − mean, v = centre − mean,
-    // t = clamp(x·v / v·v, 0, 1).
-    double xv = 0, vv = 0, xx = 0, d2 = 0;
-    for (int64_t l = first; l < nws; ++l) {
+    double d2 = 0;
+    for (int64_t l = 0; l < nws; ++l) {
       const size_t off = wplus ? size_t(l * wd) : 0;
       const float* tl = theta + l * wd;
       for (int64_t j = 0; j < wd; ++j) {
-        const double x = double(tl[j]) - theta_mean_[off + size_t(j)], v = double(centre[off + size_t(j)]) - theta_mean_[off + size_t(j)];
-        xv += x * v, vv += v * v, xx += x * x;
-        d2 += (x - v) * (x - v);
+        const double x = double(tl[j]) - double(centre[off + size_t(j)]);
+        d2 += x * x;
       }
-    }
-    if (all_truncated) {
-      const double t = vv > 0 ? std::clamp(xv / vv, 0.0, 1.0) : 0.0;
-      d2 = xx - 2 * t * xv + t * t * vv;
     }
     if (d2 < best_d2) best_d2 = d2, best = c;
   }

@@ -835,9 +835,9 @@ TEST(ModelPerm, KernelThetaPriorDrawsAroundItsCentresAndRoundTrips) {
     const double u = (t[0] - 100.0 * c) / (h * 2.0);
     s0 += u, s00 += u * u;
     for (int64_t l = 0; l < nws; ++l) ASSERT_EQ(t[l * wd], t[0]);
-    // ψ pulls the whole draw (centre included) toward the mean.
-    ASSERT_NEAR(half[1] - 100.f, 0.5f * (t[1] - 100.f), 1e-4);
-    ASSERT_NEAR(half[0] - 100.f, 0.5f * (t[0] - 100.f), 1e-4);
+    // ψ pulls the draw toward its own centre (not toward the prior's mean, 100): the same centre, half the spread.
+    ASSERT_EQ(half[1], t[1]);
+    ASSERT_NEAR(half[0] - 100.f * float(c), 0.5f * (t[0] - 100.f * float(c)), 1e-4);
   }
   for (int c = 0; c < K; ++c) EXPECT_NEAR(count[size_t(c)] / double(n), 1.0 / K, 0.04) << "centre " << c;
   EXPECT_NEAR(s0 / n, 0, 5 / std::sqrt(double(n)));

@@ -10,7 +10,8 @@
 // 1 elsewhere) in W / W+, or θ = mapping(mean + Σ_i u_i axes_i) truncated by ψ as published in Z; 1 <= k <=
 // z_dim. A kernel θ prior shrinks the axes by a bandwidth h around K centres (the inverted styles), because one
 // Gaussian over the inversions mixes codes G never saw together: a draw picks centre c uniformly and gives
-// mean + ψ·(centre_c − mean + h·Σ_i u_i axes_i) (W / W+), or mapping(centre_c + h·Σ_i u_i axes_i) (Z).
+// centre_c + ψ·h·Σ_i u_i axes_i (W / W+: ψ shrinks the kernel, not the haircut toward the average one), or
+// mapping(centre_c + h·Σ_i u_i axes_i) (Z).
 // Tensors "guide.theta_prior.{mean,axes}" (W, W+) or "guide.theta_prior.{z_mean,z_axes}" (Z), with
 // "...centres" [K, mean shape] and "guide.theta_prior.bandwidth" [1] for a kernel prior; F32.
 //
@@ -147,9 +148,8 @@ class LatentPriors {
   // (0: β is the centre's own); needs a β prior (its Gaussians shape the draws). Empty centres: remove them.
   // Throws std::invalid_argument naming what is wrong; a refused set changes nothing.
   void set_beta_centres(const std::vector<float>& centres, float bandwidth);
-  // The kernel θ prior's centre nearest θ (W+ [theta_ws, w_dim]), so that a θ drawn at any ψ finds its own
-  // centre: squared distance over the ws the truncation leaves alone; when it truncates every ws, the squared
-  // distance to the segment from the prior's mean to the centre (θ = mean + ψ·(centre − mean + noise)).
+  // The kernel θ prior's centre nearest θ (W+ [theta_ws, w_dim]), squared distance over every ws: a θ drawn at
+  // any ψ lies around its own centre (θ = centre + ψ·noise on the truncated ws), so it finds that centre.
   int nearest_theta_centre(const float* theta) const;
   // The β prior's Gaussian whose mean is nearest β centre c (0 for one Gaussian).
   int beta_centre_component(int centre) const;
@@ -166,7 +166,8 @@ class LatentPriors {
   // The θ prior's point for the first k values of z (z_dim of them drawn by the caller) and, for a kernel
   // prior, a centre from the next value of rng (*centre_io >= 0 keeps that centre; it returns the centre
   // used); h_scale multiplies the bandwidth. In Z: z' [z_dim] for the mapping. In W / W+: θ W+ [theta_ws,
-  // w_dim] = mean + ψ·(that − mean) on ws [0, cutoff). Needs has_theta_prior().
+  // w_dim] = c + ψ·(that − c) on ws [0, cutoff), c the kernel's centre (one Gaussian: its mean). Needs
+  // has_theta_prior().
   std::vector<float> theta_prior_point(const float* z, nn::Rng& rng, float psi, int* centre_io, double h_scale) const;
   // w [w_dim] from the next w_dim values of rng: N(0, I), or the β prior (+ one value for a mixture's component).
   std::vector<float> draw_beta_w(nn::Rng& rng) const;
