@@ -65,6 +65,9 @@ class PermHairSettings(bpy.types.PropertyGroup):
     seed_theta: IntProperty(name="Seed θ", min=0, default=0, description="Haircut seed", update=_changed("seed_theta"))
     seed_beta: IntProperty(name="Seed β", min=0, default=0, description="Curl seed", update=_changed("seed_beta"))
     truncation: FloatProperty(name="Truncation ψ", min=0.0, max=2.0, soft_max=1.0, default=0.7,
+                              description="How far the haircut strays: 1 samples the model as trained, less keeps "
+                                          "it nearer a typical one (the seed's learnt haircut where the model has a "
+                                          "kernel θ prior, else the average)",
                               update=_changed("truncation"))
     theta_sliders: FloatVectorProperty(name="θ directions", size=MAX_DIRECTIONS, min=-10, max=10, soft_min=-3,
                                        soft_max=3, default=[0.0] * MAX_DIRECTIONS, update=_changed("theta_sliders"))
