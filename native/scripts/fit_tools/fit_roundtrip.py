@@ -169,9 +169,9 @@ def evaluate(out):
 
 def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iterations=60, lr=0.002,
         target=("long_straight", 3), start=("layered", 11), radius_m=0.0008, threads=2, model=None,
-        model_seed=1, warmup=20):
+        model_seed=1, warmup=20, model_truncation=0.7):
     """The whole round trip in folder `out`; returns a dict of metrics (start, fit), timings and paths.
-    model (a model file): the target is `perm generate model --seed model_seed` (truncation 0.7) at `strands`
+    model (a model file): the target is `perm generate model --seed model_seed --truncation model_truncation` at `strands`
     roots, the start its averages θ_avg, β_avg, and the fit `perm fit-image --model` (warmup + iterations
     steps, its own learning rate); strands then correspond by root (the bald filter may drop some)."""
     os.makedirs(out, exist_ok=True)
@@ -184,7 +184,7 @@ def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iteratio
             _run([cli, "groom", "sample", "--seed", str(seed), "--family", family, "--roots-file", f("roots.txt"),
                   "--points", "50", "--head", head_dir, "-o", f(name)], log)
     else:  # fit-image --model and generate both draw their roots as head.sample_roots(strands, 0)
-        _run([cli, "generate", model, "--head", head_dir, "--seed", str(model_seed), "--truncation", "0.7",
+        _run([cli, "generate", model, "--head", head_dir, "--seed", str(model_seed), "--truncation", str(model_truncation),
               "--roots", str(strands), "--out", f("target.data")], log)
     _run([cli, "camera", "--eye", "0.25", "-0.75", "0.05", "--target", "0", "0", "-0.03", "--fov", "32",
           "--width", str(size), "--height", str(size), "--out", f("camera.json")], log)
@@ -211,7 +211,7 @@ def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iteratio
     res = evaluate(out)
     res.update({"render_s": render_s, "fit_s": fit_s, "size": size, "samples": samples, "strands": strands,
                 "iterations": iterations, "lr": lr, "model": model,
-                "target": [model, model_seed] if model else list(target), "start_style": "averages" if model else list(start)})
+                "target": [model, model_seed, model_truncation] if model else list(target), "start_style": "averages" if model else list(start)})
     with open(f("roundtrip.json"), "w") as fh:
         json.dump(res, fh, indent=1)
     return res
@@ -230,9 +230,10 @@ def main(argv=None):
     ap.add_argument("--model", default=None, help="fit a model's own output through theta, beta instead")
     ap.add_argument("--model-seed", type=int, default=1)
     ap.add_argument("--warmup", type=int, default=20, help="with --model: theta-only steps")
+    ap.add_argument("--model-truncation", type=float, default=0.7, help="with --model: the target's truncation psi")
     a = ap.parse_args(argv)
     r = run(a.out, a.cli, a.blender, a.size, a.samples, a.strands, a.iterations, a.lr, model=a.model,
-            model_seed=a.model_seed, warmup=a.warmup)
+            model_seed=a.model_seed, warmup=a.warmup, model_truncation=a.model_truncation)
     print("| | mask IoU | orientation error vs known strands (deg) | vs image Gabor map (deg) | 3D position error, "
           "all points (mm) | seen points (mm) | seen hair to nearest fitted point (mm) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

@@ -615,14 +615,17 @@ def test_kernel_theta_prior_and_theta_rejection_from_the_cli(perm_cli, trained, 
     assert centres.shape == (4, m.w_dim) and h == pytest.approx(0.5)
     np.testing.assert_allclose(centres.mean(0), mean, atol=1e-4)  # the inverted styles, whose mean is the Gaussian's
     assert json.loads(m.metadata["training"])["theta_prior"]["kernel_bandwidth"] == pytest.approx(0.5)
-    # θ = mean + ψ·(centre_c − mean + h·z[:k] @ axes): one centre plus a vector in the axes' span.
+    # θ = centre_c + ψ·h·z[:k] @ axes: one centre plus a vector in the axes' span, which ψ shrinks around that
+    # centre (not around the mean): ψ 0 is the centre itself, and t5 = (t1 + c) / 2.
     basis = axes.T
     for seed in range(4):
         t1 = np.asarray(m.sample_theta(seed))[0]
         t5 = np.asarray(m.sample_theta(seed, truncation=0.5))[0]
-        np.testing.assert_allclose(t5 - mean, 0.5 * (t1 - mean), atol=1e-4)
-        resid = [np.abs(basis @ np.linalg.lstsq(basis, t1 - c, rcond=None)[0] - (t1 - c)).max() for c in centres]
-        assert min(resid) < 1e-4 * (1 + np.abs(t1).max()), resid
+        c = np.asarray(m.sample_theta(seed, truncation=0.0))[0]
+        assert min(np.abs(c - k).max() for k in centres) < 1e-6, "ψ 0 is not one of the centres"
+        assert np.abs(basis @ np.linalg.lstsq(basis, t1 - c, rcond=None)[0] - (t1 - c)).max() < 1e-4 * (1 + np.abs(t1).max())
+        np.testing.assert_allclose(t5 - c, 0.5 * (t1 - c), atol=1e-4)
+        assert np.abs(t5 - mean - 0.5 * (t1 - mean)).max() > 1e-3  # not the old pull toward the mean
     info = subprocess.run([perm_cli, "model", "info", str(kern)], capture_output=True, text=True)
     assert "theta prior: 4 kernels in W" in info.stdout, info.stdout
 
