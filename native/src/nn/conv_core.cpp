@@ -23,14 +23,27 @@ inline int64_t ceil_div(int64_t a, int64_t b) { return a >= 0 ? (a + b - 1) / b 
 // Input-channel block for the backward kernels (parallel over channel blocks).
 int channel_block(int cin) { return std::clamp(cin / 8, 1, 32); }
 
-// The calling thread's column buffer, at least n floats (~2 MB: see pixel_chunk), kept between calls. Every
-// user writes all of it before reading it (im2col writes the padding zeros; the backward GEMM overwrites), so
-// it is never cleared: a fresh zeroed vector per call cost ~4 % of the compact full M in memset.
-float* column_scratch(size_t n) {
-  thread_local std::vector<float> buf;
-  if (buf.size() < n) buf.resize(n);
-  return buf.data();
+// The calling thread's scratch buffers, one per use, at least n floats, 64-byte aligned (whole-vector rows load
+// without crossing cache lines), kept between calls. Every user writes all it reads (im2col writes the padding
+// zeros; the backward GEMM overwrites), so they are never cleared: a fresh zeroed vector per call cost ~4 % of the
+// compact full M in memset. Per thread, since G -> F and D may run convolutions on two threads at once; per use,
+// since one convolution holds several at a time (a direct backward packs weights while holding its flipped
+// kernel).
+enum class Scratch {
+  columns,           // im2col columns (~2 MB: see pixel_chunk), or a direct kernel's padded input band
+  packed_weights,    // the direct convolution's packed weights (the threads of the caller's region fill it)
+  adjoint_weights,   // the data gradient's turned kernel
+  weight_grad_band,  // the direct weight gradient's band of the output gradient
+  count
+};
+float* thread_scratch(Scratch use, size_t n) {
+  thread_local std::vector<float> bufs[size_t(Scratch::count)];
+  std::vector<float>& b = bufs[size_t(use)];
+  if (b.size() < n + 16) b.resize(n + 16);
+  const uintptr_t p = reinterpret_cast<uintptr_t>(b.data());
+  return b.data() + ((64 - p % 64) % 64) / sizeof(float);
 }
+float* column_scratch(size_t n) { return thread_scratch(Scratch::columns, n); }
 
 // Visit, for channel c, kernel tap (ky,kx) and output pixels [p0,p1), the runs of output pixels of one
 // output row: fn(dst_offset, iy_valid, src_row, j_lo, j_hi, run, ix0) where output pixel j of the run
@@ -159,14 +172,6 @@ void pack_direct_weights(const ConvGeom& g, const float* wm, int rows, int64_t b
     for (int i = 0; i < r; ++i) dst[k * r + i] = src[int64_t(i) * K + k];
 }
 
-// The calling thread's packed-weight buffer (the threads of its parallel region fill it): one per calling
-// thread, since G -> F and D may run convolutions on two threads at once.
-float* packed_weight_scratch(size_t n) {
-  thread_local std::vector<float> buf;
-  if (buf.size() < n) buf.resize(n);
-  return buf.data();
-}
-
 // The zero-padded input band of output rows [oy0, oy0 + rows), channels [c0, c1): xs[c - c0, r, j] =
 // x[c, oy0 - pad + r, j - pad] (* scale[c]), 0 outside the image, for r < rows + k - 1 and j < row (the kernel's
 // lanes past wo read zeros).
@@ -198,7 +203,9 @@ struct DirectPlan {
   int cblock = 1;                // input channels per kernel call
 };
 
-DirectPlan direct_plan(const ConvGeom& g, int lanes) {
+// row_multiple: the row stride rounded up to a multiple of it after the band is chosen (the direct weight
+// gradient's whole-cache-line rows; the band and channel blocks stay those of the forward plan).
+DirectPlan direct_plan(const ConvGeom& g, int lanes, int row_multiple = 1) {
   constexpr int64_t kBandBytes = int64_t(1) << 19;  // ~512 KB of padded input per kernel call: L2-resident
   DirectPlan p;
   // Every lane of a row's last segment inside the row; the channel stride is padded by 16 floats so that
@@ -217,6 +224,7 @@ DirectPlan direct_plan(const ConvGeom& g, int lanes) {
     p.cblock = int(std::clamp<int64_t>(kBandBytes / (int64_t(p.band + g.k - 1) * p.row * int64_t(sizeof(float))), 1,
                                        g.cin));
   }
+  p.row = (p.row + row_multiple - 1) / row_multiple * row_multiple;
   p.channel = int64_t(p.band + g.k - 1) * p.row + 16;
   return p;
 }
@@ -228,7 +236,7 @@ void conv_forward_direct(const ConvGeom& g, int n, const float* x, const float* 
   const int64_t blocks = (g.cout + rows - 1) / rows;
   const DirectPlan plan = direct_plan(g, kt.direct_conv_lanes);
   const int64_t bands = (g.ho + plan.band - 1) / plan.band, tiles = int64_t(n) * bands;
-  float* wp = packed_weight_scratch(size_t(g.cout) * size_t(K));
+  float* wp = thread_scratch(Scratch::packed_weights, size_t(g.cout) * size_t(K));
 #pragma omp parallel if (worth_threads(int64_t(n) * P * K * g.cout / 8))
   {
     float* xs = column_scratch(size_t(plan.cblock) * size_t(plan.channel));
@@ -262,7 +270,7 @@ void conv_forward_direct_bf16(const cpu::Bf16KernelTable& bk, const ConvGeom& g,
   const DirectPlan plan = direct_plan(gp, bk.lanes);
   const int64_t bands = (g.ho + plan.band - 1) / plan.band, tiles = int64_t(n) * bands;
   static_assert(sizeof(float) == sizeof(uint32_t));
-  auto* wp = reinterpret_cast<uint32_t*>(packed_weight_scratch(size_t(g.cout) * size_t(Kp)));
+  auto* wp = reinterpret_cast<uint32_t*>(thread_scratch(Scratch::packed_weights, size_t(g.cout) * size_t(Kp)));
 #pragma omp parallel if (worth_threads(int64_t(n) * P * g.K() * g.cout / 8))
   {
     auto* xs = reinterpret_cast<uint32_t*>(column_scratch(size_t(plan.cblock) * size_t(plan.channel)));
@@ -338,15 +346,6 @@ bool conv_backward_runs_direct(const ConvGeom& g) {
   return g.stride == 1 && g.pad <= g.k - 1 && !conv_is_pointwise(g) && conv_runs_direct(conv_adjoint_geom(g));
 }
 
-namespace {
-// The calling thread's flipped-kernel buffer (not packed_weight_scratch: conv_forward_direct packs into that).
-float* adjoint_weight_scratch(size_t n) {
-  thread_local std::vector<float> buf;
-  if (buf.size() < n) buf.resize(n);
-  return buf.data();
-}
-}  // namespace
-
 void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* wm, float* gx) {
   if (!conv_backward_runs_direct(g)) {
     conv_backward_data_columns(g, n, gy, wm, gx);
@@ -356,7 +355,7 @@ void conv_backward_data(const ConvGeom& g, int n, const float* gy, const float* 
   // pad k - 1 - pad with Wa[ci, co, t'] = W[co, ci, kk - 1 - t] (t = ky k + kx, the kernel turned by 180°).
   const ConvGeom a = conv_adjoint_geom(g);
   const int64_t kk = int64_t(g.k) * g.k, K = g.K(), Ka = a.K();
-  float* wa = adjoint_weight_scratch(size_t(g.cin) * size_t(Ka));
+  float* wa = thread_scratch(Scratch::adjoint_weights, size_t(g.cin) * size_t(Ka));
 #pragma omp parallel for schedule(static) if (worth_threads(int64_t(g.cin) * Ka))
   for (int ci = 0; ci < g.cin; ++ci)
     for (int co = 0; co < g.cout; ++co) {
@@ -407,16 +406,6 @@ bool conv_weight_runs_direct(const ConvGeom& g) {
 }
 
 namespace {
-// The calling thread's buffers of the direct weight gradient, 64-byte aligned (whole-vector rows load without
-// crossing cache lines): which = 0 the input band, 1 the gradient band.
-float* weight_gradient_scratch(int which, size_t n) {
-  thread_local std::vector<float> buf[2];
-  std::vector<float>& b = buf[which];
-  if (b.size() < n + 16) b.resize(n + 16);
-  const uintptr_t p = reinterpret_cast<uintptr_t>(b.data());
-  return b.data() + ((64 - p % 64) % 64) / sizeof(float);
-}
-
 // gwm += the weight gradient through the kernel set's DirectConvWeight: the bands of conv_forward_direct's plan,
 // each thread a fixed range of output channels (it pads every band itself), the bands and channel blocks in
 // order. Each element's sum is the same whatever the ranges, so the bits do not depend on the thread count.
@@ -424,9 +413,7 @@ void conv_backward_weight_direct(const ConvGeom& g, int n, const float* x, const
   const cpu::KernelTable& kt = cpu::kernels();
   const int64_t P = g.P();
   const int lanes = kt.direct_conv_lanes;
-  DirectPlan plan = direct_plan(g, lanes);
-  plan.row = (plan.row + 15) / 16 * 16;  // rows of whole cache lines; the band grows by under a line per row
-  plan.channel = int64_t(plan.band + g.k - 1) * plan.row + 16;
+  const DirectPlan plan = direct_plan(g, lanes, 16);  // rows of whole cache lines
   const int bands = (g.ho + plan.band - 1) / plan.band;
 #pragma omp parallel if (worth_threads(int64_t(n) * P * g.K() * g.cout / 8))
   {
@@ -435,15 +422,15 @@ void conv_backward_weight_direct(const ConvGeom& g, int n, const float* x, const
 #else
     const int nt = 1, t = 0;
 #endif
-    // Output-channel ranges in multiples of 4 (whole register blocks where it divides).
+    // Output-channel ranges in multiples of 4 (any ranges give the same floats).
     const int units = (g.cout + 3) / 4;
     const int co0 = std::min(g.cout, units * t / nt * 4), co1 = std::min(g.cout, units * (t + 1) / nt * 4);
     if (co0 < co1) {
-      float* xs = weight_gradient_scratch(0, size_t(plan.cblock) * size_t(plan.channel));
+      float* xs = column_scratch(size_t(plan.cblock) * size_t(plan.channel));
       // This thread's gradient band: rows padded with zeros to whole vectors, the channel stride off the power
       // of two (P-strided planes put every channel on the same cache sets).
       const int64_t grow = (g.wo + lanes - 1) / lanes * lanes, gch = int64_t(plan.band) * grow + 16;
-      float* gb = weight_gradient_scratch(1, size_t(co1 - co0) * size_t(gch));
+      float* gb = thread_scratch(Scratch::weight_grad_band, size_t(co1 - co0) * size_t(gch));
       for (int b = 0; b < n; ++b)
         for (int band = 0; band < bands; ++band) {
           const int oy0 = band * plan.band, r = std::min(g.ho - oy0, plan.band);

@@ -167,6 +167,8 @@ inline void fir_taps(const FirGeom& g, const float* f, int oy, int ox, Fn&& fn) 
 }  // namespace
 
 namespace {
+inline int floor_div(int n, int d) { return n >= 0 ? n / d : -((-n + d - 1) / d); }
+
 // Fast path for down == 1 (every StyleGAN2 use), polyphase: the definition zero-inserts the input (up - 1 zeros
 // between samples), pads it and convolves, so each output sums c_ab * plane[oy + a][ox + b] over all taps, most of
 // them zeros when up > 1. Here output column ox = j * up + q (phase q) reads, for tap b, input column
@@ -178,7 +180,6 @@ void fir_plane_forward(const FirGeom& g, const float* f, float gain, const float
   const int up = g.up;
   const int jn = (g.wo + up - 1) / up;  // outputs per phase, at most
   buf.assign(size_t(jn), 0.f);
-  auto floor_div = [](int n, int d) { return n >= 0 ? n / d : -((-n + d - 1) / d); };
   for (int oy = 0; oy < g.ho; ++oy) {
     float* yr = yp + int64_t(oy) * g.wo;
     for (int q = 0; q < up && q < g.wo; ++q) {
@@ -218,7 +219,6 @@ void fir_plane_backward(const FirGeom& g, const float* f, float gain, const floa
       float* ph = buf.data() + (size_t(oy) * up + r) * pn;
       for (int j = 0; j * up + r < g.wo; ++j) ph[j] = gyp[int64_t(oy) * g.wo + j * up + r];
     }
-  auto floor_div = [](int n, int d) { return n >= 0 ? n / d : -((-n + d - 1) / d); };
   for (int iy = 0; iy < g.h; ++iy) {
     float* gr = gxp + int64_t(iy) * g.w;
     std::fill(gr, gr + g.w, 0.f);

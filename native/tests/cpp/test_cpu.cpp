@@ -34,6 +34,43 @@ std::vector<float> random_vector(size_t n, unsigned seed) {
   return v;
 }
 
+// A stride-1 convolution case of the direct-kernel tests (scaled: with the modulation's in_scale).
+struct ConvCase {
+  int n, cin, h, w, cout, k, pad;
+  bool scaled = false;
+};
+std::string case_name(const std::string& isa, const ConvCase& c) {
+  return isa + " n" + std::to_string(c.n) + " cin" + std::to_string(c.cin) + " " + std::to_string(c.h) + "x" +
+         std::to_string(c.w) + " cout" + std::to_string(c.cout) + " k" + std::to_string(c.k) + " pad" +
+         std::to_string(c.pad);
+}
+
+// fn(out) on a copy of `start` with 1 and with 2 OpenMP threads: the two results, which must have the same bits.
+template <class Fn>
+std::pair<std::vector<float>, std::vector<float>> at_1_and_2_threads(const std::vector<float>& start, Fn&& fn) {
+  const int keep = omp_get_max_threads();
+  std::pair<std::vector<float>, std::vector<float>> r{start, start};
+  omp_set_num_threads(1);
+  fn(r.first.data());
+  omp_set_num_threads(2);
+  fn(r.second.data());
+  omp_set_num_threads(keep);
+  return r;
+}
+bool same_bits(const std::vector<float>& a, const std::vector<float>& b) {
+  return a.size() == b.size() && std::memcmp(a.data(), b.data(), a.size() * sizeof(float)) == 0;
+}
+
+// Whether the CPU has AVX2, where the direct kernels must have run (x86-64 only).
+bool cpu_has_avx2() {
+#if defined(__x86_64__)
+  const auto& f = perm::system_info().cpu_features;
+  return std::find(f.begin(), f.end(), "avx2") != f.end();
+#else
+  return false;
+#endif
+}
+
 // op(A)[i, k] and op(B)[k, j] of the layout of perm::cpu::SgemmFn.
 double a_at(const std::vector<float>& A, bool ta, int64_t lda, int64_t i, int64_t k) {
   return ta ? A[size_t(k * lda + i)] : A[size_t(i * lda + k)];
@@ -188,11 +225,7 @@ TEST(CpuThreads, TheSpinCountIsTheOneTheEnvironmentAskedFor) {
 TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
   KernelSetGuard guard;
   namespace d = perm::nn::detail;
-  struct Case {
-    int n, cin, h, w, cout, k, pad;
-    bool scaled;
-  };
-  const Case cases[] = {{1, 3, 5, 16, 5, 3, 1, false},   {2, 4, 7, 17, 13, 3, 1, true},
+  const ConvCase cases[] = {{1, 3, 5, 16, 5, 3, 1, false},   {2, 4, 7, 17, 13, 3, 1, true},
                         {1, 6, 9, 33, 12, 3, 1, false},  {1, 2, 4, 40, 25, 5, 2, true},
                         {3, 5, 6, 31, 7, 1, 1, false},   {1, 7, 3, 20, 24, 3, 0, true},
                         {1, 16, 16, 16, 64, 3, 1, true}, {1, 2, 6, 19, 3, 3, 3, false},
@@ -201,11 +234,9 @@ TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
   for (const std::string& isa : perm::system_info().kernel_isas) {
     perm::set_kernel_isa(isa);
     const perm::cpu::KernelTable& kt = perm::cpu::kernels();
-    for (const Case& c : cases) {
+    for (const ConvCase& c : cases) {
       const d::ConvGeom g = d::ConvGeom::make(c.cin, c.h, c.w, c.cout, c.k, 1, c.pad);
-      const std::string what = isa + " n" + std::to_string(c.n) + " cin" + std::to_string(c.cin) + " " +
-                               std::to_string(c.h) + "x" + std::to_string(c.w) + " cout" + std::to_string(c.cout) +
-                               " k" + std::to_string(c.k) + " pad" + std::to_string(c.pad);
+      const std::string what = case_name(isa, c);
       const bool direct = kt.direct_conv && g.wo >= kt.direct_conv_lanes;
       ASSERT_EQ(d::conv_runs_direct(g), direct) << what;
       ran_direct = ran_direct || direct;
@@ -240,22 +271,15 @@ TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
               ASSERT_NEAR(cols[i], ref, 1e-6 * mag + 1e-30) << what << " (columns)";
             }
       // Bands of rows are tiles of fixed size: 1 and 2 threads give the same bits.
-      const int keep = omp_get_max_threads();
-      std::vector<float> y1(ny), y2(ny);
-      omp_set_num_threads(1);
-      d::conv_forward(g, c.n, x.data(), w.data(), y1.data(), scale);
-      omp_set_num_threads(2);
-      d::conv_forward(g, c.n, x.data(), w.data(), y2.data(), scale);
-      omp_set_num_threads(keep);
-      ASSERT_EQ(0, std::memcmp(y1.data(), y2.data(), ny * sizeof(float))) << what << ": 1 and 2 threads differ";
+      const auto [y1, y2] = at_1_and_2_threads(std::vector<float>(ny), [&](float* out) {
+        d::conv_forward(g, c.n, x.data(), w.data(), out, scale);
+      });
+      ASSERT_TRUE(same_bits(y1, y2)) << what << ": 1 and 2 threads differ";
     }
   }
-#if defined(__x86_64__)
-  const auto& f = perm::system_info().cpu_features;
-  if (std::find(f.begin(), f.end(), "avx2") != f.end()) {
+  if (cpu_has_avx2()) {
     EXPECT_TRUE(ran_direct) << "a CPU with AVX2 never ran the direct convolution";
   }
-#endif
 }
 
 // The data gradient of a stride-1 convolution runs as the direct convolution of gy with the kernel turned by 180°
@@ -265,21 +289,16 @@ TEST(CpuKernels, EverySetsDirectConvolutionMatchesADoubleSumAndTheColumnsPath) {
 TEST(CpuKernels, EverySetsDirectBackwardDataMatchesADoubleSumAndTheColumnsPath) {
   KernelSetGuard guard;
   namespace d = perm::nn::detail;
-  struct Case {
-    int n, cin, h, w, cout, k, pad;
-  };
-  const Case cases[] = {{1, 3, 5, 16, 5, 3, 1},  {2, 4, 7, 17, 13, 3, 1},  {1, 6, 9, 33, 12, 3, 0},
+  const ConvCase cases[] = {{1, 3, 5, 16, 5, 3, 1},  {2, 4, 7, 17, 13, 3, 1},  {1, 6, 9, 33, 12, 3, 0},
                         {1, 2, 4, 40, 25, 5, 2}, {1, 3, 6, 20, 4, 5, 4},   {1, 5, 6, 31, 7, 1, 1},
                         {2, 13, 6, 200, 400, 3, 1}, {1, 4, 8, 8, 6, 3, 1}};
   bool ran_direct = false;
   for (const std::string& isa : perm::system_info().kernel_isas) {
     perm::set_kernel_isa(isa);
     const perm::cpu::KernelTable& kt = perm::cpu::kernels();
-    for (const Case& c : cases) {
+    for (const ConvCase& c : cases) {
       const d::ConvGeom g = d::ConvGeom::make(c.cin, c.h, c.w, c.cout, c.k, 1, c.pad);
-      const std::string what = isa + " n" + std::to_string(c.n) + " cin" + std::to_string(c.cin) + " " +
-                               std::to_string(c.h) + "x" + std::to_string(c.w) + " cout" + std::to_string(c.cout) +
-                               " k" + std::to_string(c.k) + " pad" + std::to_string(c.pad);
+      const std::string what = case_name(isa, c);
       const bool direct = kt.direct_conv && c.pad <= c.k - 1 && c.w >= kt.direct_conv_lanes;
       ASSERT_EQ(d::conv_backward_runs_direct(g), direct) << what;
       ran_direct = ran_direct || direct;
@@ -316,22 +335,15 @@ TEST(CpuKernels, EverySetsDirectBackwardDataMatchesADoubleSumAndTheColumnsPath) 
         ASSERT_NEAR(gx[i], ref[i], 1e-6 * mag[i] + 1e-30) << what << " at " << i;
         ASSERT_NEAR(cols[i], ref[i], 1e-6 * mag[i] + 1e-30) << what << " (columns) at " << i;
       }
-      const int keep = omp_get_max_threads();
-      std::vector<float> g1(nx), g2(nx);
-      omp_set_num_threads(1);
-      d::conv_backward_data(g, c.n, gy.data(), w.data(), g1.data());
-      omp_set_num_threads(2);
-      d::conv_backward_data(g, c.n, gy.data(), w.data(), g2.data());
-      omp_set_num_threads(keep);
-      ASSERT_EQ(0, std::memcmp(g1.data(), g2.data(), nx * sizeof(float))) << what << ": 1 and 2 threads differ";
+      const auto [g1, g2] = at_1_and_2_threads(std::vector<float>(nx), [&](float* out) {
+        d::conv_backward_data(g, c.n, gy.data(), w.data(), out);
+      });
+      ASSERT_TRUE(same_bits(g1, g2)) << what << ": 1 and 2 threads differ";
     }
   }
-#if defined(__x86_64__)
-  const auto& f = perm::system_info().cpu_features;
-  if (std::find(f.begin(), f.end(), "avx2") != f.end()) {
+  if (cpu_has_avx2()) {
     EXPECT_TRUE(ran_direct) << "a CPU with AVX2 never ran the direct backward";
   }
-#endif
 }
 
 // The weight gradient of a stride-1 convolution through the kernel set's direct weight gradient where it applies
@@ -341,10 +353,7 @@ TEST(CpuKernels, EverySetsDirectBackwardDataMatchesADoubleSumAndTheColumnsPath) 
 TEST(CpuKernels, EverySetsDirectWeightGradientMatchesADoubleSumAndTheColumnsPath) {
   KernelSetGuard guard;
   namespace d = perm::nn::detail;
-  struct Case {
-    int n, cin, h, w, cout, k, pad;
-  };
-  const Case cases[] = {{1, 3, 5, 64, 5, 3, 1},  {2, 4, 7, 70, 13, 3, 1}, {1, 6, 9, 97, 12, 3, 0},
+  const ConvCase cases[] = {{1, 3, 5, 64, 5, 3, 1},  {2, 4, 7, 70, 13, 3, 1}, {1, 6, 9, 97, 12, 3, 0},
                         {1, 2, 4, 80, 25, 5, 2}, {2, 16, 40, 64, 16, 3, 1}, {1, 3, 6, 20, 4, 3, 1},
                         {1, 65, 4, 64, 3, 3, 1}, {2, 60, 3, 300, 7, 3, 1},
                         {1, 64, 3, 2000, 5, 3, 1}};  // wide rows: the band in input-channel blocks
@@ -352,11 +361,9 @@ TEST(CpuKernels, EverySetsDirectWeightGradientMatchesADoubleSumAndTheColumnsPath
   for (const std::string& isa : perm::system_info().kernel_isas) {
     perm::set_kernel_isa(isa);
     const perm::cpu::KernelTable& kt = perm::cpu::kernels();
-    for (const Case& c : cases) {
+    for (const ConvCase& c : cases) {
       const d::ConvGeom g = d::ConvGeom::make(c.cin, c.h, c.w, c.cout, c.k, 1, c.pad);
-      const std::string what = isa + " n" + std::to_string(c.n) + " cin" + std::to_string(c.cin) + " " +
-                               std::to_string(c.h) + "x" + std::to_string(c.w) + " cout" + std::to_string(c.cout) +
-                               " k" + std::to_string(c.k) + " pad" + std::to_string(c.pad);
+      const std::string what = case_name(isa, c);
       const bool direct = kt.direct_conv_weight && std::max(c.cin, c.cout) <= 64 && g.wo >= 64;
       ASSERT_EQ(d::conv_weight_runs_direct(g), direct) << what;
       ran_direct = ran_direct || direct;
@@ -388,22 +395,15 @@ TEST(CpuKernels, EverySetsDirectWeightGradientMatchesADoubleSumAndTheColumnsPath
               ASSERT_NEAR(gw[i], ref, 1e-6 * mag + 1e-30) << what << " at " << i;
               ASSERT_NEAR(cols[i], ref, 1e-6 * mag + 1e-30) << what << " (columns) at " << i;
             }
-      const int keep = omp_get_max_threads();
-      std::vector<float> g1 = start, g2 = start;
-      omp_set_num_threads(1);
-      d::conv_backward_weight(g, c.n, x.data(), gy.data(), g1.data());
-      omp_set_num_threads(2);
-      d::conv_backward_weight(g, c.n, x.data(), gy.data(), g2.data());
-      omp_set_num_threads(keep);
-      ASSERT_EQ(0, std::memcmp(g1.data(), g2.data(), g1.size() * sizeof(float))) << what << ": 1 and 2 threads differ";
+      const auto [g1, g2] = at_1_and_2_threads(start, [&](float* out) {
+        d::conv_backward_weight(g, c.n, x.data(), gy.data(), out);
+      });
+      ASSERT_TRUE(same_bits(g1, g2)) << what << ": 1 and 2 threads differ";
     }
   }
-#if defined(__x86_64__)
-  const auto& f = perm::system_info().cpu_features;
-  if (std::find(f.begin(), f.end(), "avx2") != f.end()) {
+  if (cpu_has_avx2()) {
     EXPECT_TRUE(ran_direct) << "a CPU with AVX2 never ran the direct weight gradient";
   }
-#endif
 }
 
 namespace {
@@ -429,19 +429,14 @@ TEST(CpuKernels, Bf16DirectConvolutionSumsTheBf16RoundedInputsAndRunsOnlyInItsSc
     GTEST_SKIP() << "this CPU (or kernel set) has no AVX512-BF16";
   }
   EXPECT_TRUE(perm::nn::bf16_convolutions_available());
-  struct Case {
-    int n, cin, h, w, cout, k, pad;
-    bool scaled;
-  };
-  const Case cases[] = {{1, 3, 5, 16, 5, 3, 1, false},   {2, 4, 7, 17, 13, 3, 1, true},
+  const ConvCase cases[] = {{1, 3, 5, 16, 5, 3, 1, false},   {2, 4, 7, 17, 13, 3, 1, true},
                         {1, 7, 9, 33, 12, 3, 1, false},  {1, 2, 4, 40, 25, 5, 2, true},
                         {1, 1, 3, 20, 24, 3, 0, true},   {1, 16, 16, 16, 64, 3, 1, true},
                         {2, 401, 6, 200, 13, 3, 1, true}};  // wide rows: the sums go on over blocks of pairs
   const perm::nn::NoGrad no_grad;
-  for (const Case& c : cases) {
+  for (const ConvCase& c : cases) {
     const d::ConvGeom g = d::ConvGeom::make(c.cin, c.h, c.w, c.cout, c.k, 1, c.pad);
-    const std::string what = "n" + std::to_string(c.n) + " cin" + std::to_string(c.cin) + " " + std::to_string(c.h) +
-                             "x" + std::to_string(c.w) + " cout" + std::to_string(c.cout) + " k" + std::to_string(c.k);
+    const std::string what = case_name("bf16", c);
     ASSERT_TRUE(d::conv_runs_direct(g)) << what;
     const auto x = random_vector(size_t(c.n) * c.cin * g.in_plane(), 3 + c.cin);
     const auto w = random_vector(size_t(c.cout) * size_t(g.K()), 5 + c.cout);
@@ -481,15 +476,11 @@ TEST(CpuKernels, Bf16DirectConvolutionSumsTheBf16RoundedInputsAndRunsOnlyInItsSc
             differ = std::max(differ, std::fabs(double(y[i]) - f32[i]));
           }
     EXPECT_GT(differ, 0.0) << what << ": the bf16 result equals the float32 one (did it run?)";
-    const int keep = omp_get_max_threads();
-    std::vector<float> y1(ny), y2(ny);
     const perm::nn::Bf16Convolutions bf16(true);
-    omp_set_num_threads(1);
-    d::conv_forward(g, c.n, x.data(), w.data(), y1.data(), scale);
-    omp_set_num_threads(2);
-    d::conv_forward(g, c.n, x.data(), w.data(), y2.data(), scale);
-    omp_set_num_threads(keep);
-    ASSERT_EQ(0, std::memcmp(y1.data(), y2.data(), ny * sizeof(float))) << what << ": 1 and 2 threads differ";
-    ASSERT_EQ(0, std::memcmp(y1.data(), y.data(), ny * sizeof(float))) << what << ": not the same bits again";
+    const auto [y1, y2] = at_1_and_2_threads(std::vector<float>(ny), [&](float* out) {
+      d::conv_forward(g, c.n, x.data(), w.data(), out, scale);
+    });
+    ASSERT_TRUE(same_bits(y1, y2)) << what << ": 1 and 2 threads differ";
+    ASSERT_TRUE(same_bits(y1, y)) << what << ": not the same bits again";
   }
 }

@@ -152,17 +152,22 @@ TEST(NnFir, Upfirdn2dMatchesNaiveDefinitionAndGradient) {
     }
 }
 
+namespace {
+// Shapes of the bit-for-bit FIR tests (down 1): up 1, 2, 3, pads wider than the filter, tall planes, no pad.
+struct FirCase {
+  int h, w, fh, fw, up;
+  FirPad pad;
+};
+const FirCase kFirCases[] = {{5, 4, 4, 4, 2, {2, 1, 2, 1}},  {7, 9, 4, 4, 1, {1, 1, 1, 1}}, {6, 5, 3, 4, 2, {2, 1, 1, 2}},
+                             {4, 7, 4, 3, 3, {0, 3, 4, 1}},  {3, 3, 4, 4, 2, {5, 0, 0, 5}}, {33, 17, 4, 4, 2, {2, 1, 2, 1}},
+                             {9, 6, 4, 4, 1, {0, 0, 0, 0}}};
+}  // namespace
+
 TEST(NnFir, Upfirdn2dIsTheZeroInsertedConvolutionBitForBit) {
   // upfirdn2d's down == 1 path skips the zero taps of the zero-inserted plane (polyphase): its floats must be
   // those of the definition computed on that plane, taps in the same order (a outer, b inner).
   Rng rng(9);
-  struct Case {
-    int h, w, fh, fw, up;
-    FirPad pad;
-  };
-  const Case cases[] = {{5, 4, 4, 4, 2, {2, 1, 2, 1}}, {7, 9, 4, 4, 1, {1, 1, 1, 1}}, {6, 5, 3, 4, 2, {2, 1, 1, 2}},
-                        {4, 7, 4, 3, 3, {0, 3, 4, 1}}, {3, 3, 4, 4, 2, {5, 0, 0, 5}}, {33, 17, 4, 4, 2, {2, 1, 2, 1}}};
-  for (const Case& c : cases) {
+  for (const FirCase& c : kFirCases) {
     Tensor x = randn({2, 3, c.h, c.w}, rng), f = randn({c.fh, c.fw}, rng);
     const Tensor y = upfirdn2d(x, f, c.up, 1, c.pad, 1.7f);
     const int hp = c.h * c.up + c.pad.y0 + c.pad.y1, wp = c.w * c.up + c.pad.x0 + c.pad.x1;
@@ -191,14 +196,7 @@ TEST(NnFir, Upfirdn2dBackwardIsTheZeroInsertedAdjointBitForBit) {
   // upfirdn2d_backward's down == 1 path gathers what the definition scatters: c_ab * gy into the zero-inserted,
   // padded plane (oy outer, then a, b, ox), kept at the input's samples. Its floats must be those.
   Rng rng(10);
-  struct Case {
-    int h, w, fh, fw, up;
-    FirPad pad;
-  };
-  const Case cases[] = {{5, 4, 4, 4, 2, {2, 1, 2, 1}}, {7, 9, 4, 4, 1, {1, 1, 1, 1}}, {6, 5, 3, 4, 2, {2, 1, 1, 2}},
-                        {4, 7, 4, 3, 3, {0, 3, 4, 1}}, {3, 3, 4, 4, 2, {5, 0, 0, 5}}, {33, 17, 4, 4, 2, {2, 1, 2, 1}},
-                        {9, 6, 4, 4, 1, {0, 0, 0, 0}}};
-  for (const Case& c : cases) {
+  for (const FirCase& c : kFirCases) {
     const Shape xs{2, 3, c.h, c.w};
     const int hp = c.h * c.up + c.pad.y0 + c.pad.y1, wp = c.w * c.up + c.pad.x0 + c.pad.x1;
     const int ho = hp - c.fh + 1, wo = wp - c.fw + 1;
