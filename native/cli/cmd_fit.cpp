@@ -10,6 +10,7 @@
 
 #include "perm/assets.h"
 #include "cli_latents.h"
+#include "cli_outputs.h"
 #include "commands.h"
 #include "perm/fit.h"
 #include "perm/fit/image_fit_model.h"
@@ -153,7 +154,10 @@ void register_fit_commands(CLI::App& app) {
     cmd->add_option("--orientation", o->orientation, "Orientation loss weight (0 = mask only)")->capture_default_str();
     cmd->add_option("--radius", o->radius, "Strand footprint radius, pixels")->capture_default_str();
     cmd->callback([o] {
-      // Everything is read and checked before the long work.
+      // Everything is read and checked before the long work, the outputs first.
+      check_hair_output("--out", o->out);
+      check_output("--overlay", o->overlay);
+      check_output("--params", o->params);
       const fit::Camera cam = fit::read_camera(o->camera);
       const Image img = fit::read_image(o->image);
       Image mask;

@@ -14,6 +14,7 @@
 
 #include "perm/file.h"
 #include "perm/assets.h"
+#include "cli_outputs.h"
 #include "cli_roots.h"
 #include "commands.h"
 #include "perm/codec.h"
@@ -101,7 +102,8 @@ void register_groom_commands(CLI::App& app) {
       } else {
         style = pick_style(o->seed, o->family);
       }
-      hair_format_from_path(o->out);  // fail on a bad extension before any work
+      check_hair_output("--out", o->out);  // a bad extension or folder fails before any work
+      check_output("--params-out", o->params_out);
       const auto t0 = std::chrono::steady_clock::now();
       const Head head = Head::load(o->head);
       const groom::Environment env = groom::head_environment(head);

@@ -6,6 +6,7 @@
 #include <memory>
 #include <string>
 
+#include "cli_outputs.h"
 #include "cli_roots.h"
 #include "commands.h"
 #include "perm/hair.h"
@@ -184,6 +185,7 @@ void run_convert(const ConvertArgs& c) {
 
   if (!c.head.empty()) throw std::invalid_argument("convert: --head applies to root files (.txt)");
   const HairFormat fout = hair_format_from_path(c.out);  // fail on a bad extension before any work
+  check_output("output", c.out);
   const HairFormat fin = hair_format_from_path(c.in);
   if (fin == HairFormat::Usda && reframe && src != Frame::Blender)
     throw std::invalid_argument("convert: " + c.in + " is read in metres, +Z up (USD says its units and up axis); "

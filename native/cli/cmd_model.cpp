@@ -16,6 +16,7 @@
 
 #include "perm/assets.h"
 #include "cli_latents.h"
+#include "cli_outputs.h"
 #include "cli_roots.h"
 #include "commands.h"
 #include "perm/codec.h"
@@ -124,6 +125,9 @@ struct GenArgs {
 };
 
 void generate(const GenArgs& a) {
+  check_hair_output("--out", a.out);
+  if (!a.guides_out.empty()) check_hair_output("--guides", a.guides_out);
+  check_output("--params", a.params_out);
   PermModel m = PermModel::load(a.model);
   if (a.bf16 && !nn::bf16_convolutions_available())
     std::fprintf(stderr, "perm generate: --bf16: this CPU has no AVX512-BF16; D runs in float32\n");
@@ -193,6 +197,8 @@ struct Fit3DArgs {
 };
 
 void fit3d(const Fit3DArgs& a) {
+  check_output("--params", a.params_out);
+  if (!a.hair_out.empty()) check_hair_output("--out", a.hair_out);
   PermModel m = PermModel::load(a.model);
   // --head: our head, or a user head (perm head fit): the groom, made on the user's head, is pulled onto ours,
   // fitted there, and the fitted hair is carried back and judged in the user's frame.
@@ -289,6 +295,7 @@ void check_prior_args(const std::string& cmd, const PriorArgs& p, bool needs_poo
   if (fs::exists(p.out) && fs::equivalent(p.in, p.out, ec))
     throw std::invalid_argument(p.out + ": OUT is the input file; write to a new file");
   if (fs::exists(p.out) && !p.force) throw std::invalid_argument(p.out + ": exists (pass --force to replace it)");
+  check_output("OUT", p.out);
   if (p.weights != "same" && p.weights != "f16" && p.weights != "f32")
     throw std::invalid_argument("--weights: expected same, f16 or f32, got '" + p.weights + "'");
 }

@@ -133,3 +133,33 @@ def test_a_config_asking_for_gigabytes_is_refused_before_building(tmp_path, perm
                        preexec_fn=limit, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert r.returncode != 0 and "needs at least" in r.stderr and "huge.safetensors" in r.stderr, r.stderr
     assert not (tmp_path / "g.data").exists()
+
+
+def test_a_bad_output_path_fails_before_the_work(tmp_path, perm_cli, assets_dir):
+    """An unknown extension or a missing folder is reported, naming the option, before any fitting or sampling
+    (it used to surface after a minute of fit-image, and the fit was lost)."""
+    model = os.path.join(assets_dir, "models", "perm_compact.safetensors")
+    head = os.path.join(assets_dir, "head")
+    img = os.path.join(assets_dir, "test_images")
+    missing = str(tmp_path / "no_such_folder")
+    cases = [
+        (["fit-image", os.path.join(img, "astronaut.png"), "--mask", os.path.join(img, "astronaut_hair_mask.png"),
+          "--camera", os.path.join(img, "astronaut_camera.json"), "--model", model, "--out", str(tmp_path / "f.perm")],
+         "--out: ", "unknown hair file extension 'perm'"),
+        (["fit-image", os.path.join(img, "astronaut.png"), "--mask", os.path.join(img, "astronaut_hair_mask.png"),
+          "--camera", os.path.join(img, "astronaut_camera.json"), "--model", model, "--out", str(tmp_path / "f.ply"),
+          "--overlay", missing + "/o.png"], "--overlay: ", "does not exist"),
+        (["generate", model, "--head", head, "--out", str(tmp_path / "g.data"), "--guides", str(tmp_path / "g.txt")],
+         "--guides: ", "unknown hair file extension 'txt'"),
+        (["generate", model, "--head", head, "--out", str(tmp_path / "g.data"), "--params", missing + "/p.json"],
+         "--params: ", "does not exist"),
+        (["groom", "sample", "--out", str(tmp_path / "s.ply"), "--params-out", missing + "/s.json"],
+         "--params-out: ", "does not exist"),
+        (["model", "fit-theta-prior", model, missing + "/m.safetensors", "--remove"], "OUT: ", "does not exist"),
+    ]
+    for args, option, why in cases:
+        r = _run([perm_cli, *args])
+        assert r.returncode != 0, args
+        assert option in r.stderr and why in r.stderr, (args, r.stderr)
+        assert "step" not in r.stdout and "strands" not in r.stdout, (args, r.stdout)  # no work was done
+    assert sorted(os.listdir(tmp_path)) == [], os.listdir(tmp_path)  # nothing written
