@@ -76,10 +76,11 @@ ImageTarget make_target(const Image& image, const Image* mask, const Camera& cam
 
 ImageLossTerms image_loss(const Strands& strands, const Camera& camera, const ImageTarget& target,
                           const RasterOptions& raster, const ImageLossWeights& w, const SdfGrid* sdf,
-                          const std::vector<float>* rest, std::vector<float>* grad_points, RasterOutput* rendered) {
+                          const std::vector<float>* rest, std::vector<float>* grad_points, RasterOutput* rendered,
+                          RasterWorkspace* workspace) {
   if (camera.width != target.width || camera.height != target.height)
     throw std::invalid_argument("image_loss: camera and target sizes differ");
-  RasterOutput r = rasterize(strands, camera, raster);
+  RasterOutput r = rasterize(strands, camera, raster, workspace);
   const size_t np = size_t(target.width) * target.height;
   ImageLossTerms L;
   RasterGrad g;
@@ -110,7 +111,7 @@ ImageLossTerms image_loss(const Strands& strands, const Camera& camera, const Im
       for (float& v : g.orientation) v *= w.orientation;
     }
   }
-  if (need) rasterize_backward(strands, camera, raster, r, g, *grad_points);
+  if (need) rasterize_backward(strands, camera, raster, r, g, *grad_points, workspace);
   if (sdf && w.penetration != 0) {
     L.penetration = penetration_loss(strands, *sdf, w.penetration_margin, need ? &tmp : nullptr);
     L.total += w.penetration * L.penetration;
@@ -131,6 +132,7 @@ ImageLossTerms image_loss(const Strands& strands, const Camera& camera, const Im
   }
   L.iou = uni ? float(double(inter) / double(uni)) : 1.0f;
   if (rendered) *rendered = std::move(r);
+  else if (workspace) workspace->recycle(std::move(r));
   return L;
 }
 
@@ -150,6 +152,7 @@ PointFitResult fit_points(const Strands& init, const Camera& camera, const Image
       if (init.strand_size(i) > 0) fixed[size_t(init.offsets[i])] = 1;
   const size_t n = s.points.size();
   std::vector<float> m(n, 0), v(n, 0), grad;
+  RasterWorkspace ws;  // the rasteriser's buffers, reused from step to step
   const float b1 = 0.9f, b2 = 0.999f, eps = 1e-8f;
   res.strands = s;
   res.best.total = INFINITY;
@@ -158,7 +161,7 @@ PointFitResult fit_points(const Strands& init, const Camera& camera, const Image
       res.cancelled = true;
       break;
     }
-    const ImageLossTerms L = image_loss(s, camera, target, o.raster, o.weights, sdf, &rest, &grad);
+    const ImageLossTerms L = image_loss(s, camera, target, o.raster, o.weights, sdf, &rest, &grad, nullptr, &ws);
     res.history.push_back(L);
     if (L.total < res.best.total) {
       res.best = L;

@@ -38,17 +38,18 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
   nn::Tensor beta = beta0.empty() ? b_avg.clone() : m.beta_wplus(beta0);
 
   LatentImageFitResult r;
+  RasterWorkspace ws;              // the rasteriser's buffers, reused from step to step
+  std::vector<float> grad_points;  // d loss / d points, #P*3
   auto eval = [&](const nn::Tensor& th, const nn::Tensor& be, nn::Tensor* gt, nn::Tensor* gb) {
     const model::PermOutput& o = m.generate(th, be, roots.data(), n, opt.filter);
-    std::vector<float> grad;
-    const ImageLossTerms terms =
-        image_loss(o.strands, camera, target, opt.raster, opt.weights, sdf, nullptr, gt ? &grad : nullptr);
+    const ImageLossTerms terms = image_loss(o.strands, camera, target, opt.raster, opt.weights, sdf, nullptr,
+                                            gt ? &grad_points : nullptr, nullptr, &ws);
     if (gt) {
       if (o.strands.num_strands() == 0) {
         *gt = nn::Tensor::zeros(th.shape());
         *gb = nn::Tensor::zeros(be.shape());
       } else {
-        std::tie(*gt, *gb) = m.backward(grad.data());
+        std::tie(*gt, *gb) = m.backward(grad_points.data());
       }
     }
     return terms;

@@ -4,6 +4,7 @@
 #include "perm/fit/raster.h"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <stdexcept>
 #include <string>
@@ -18,12 +19,11 @@ constexpr int kTile = 16;
 // Below this much work the threads cost more than they save (and on a loaded machine much more).
 constexpr size_t kParallelMin = 20000;
 
-// A vector of n copies of `value`, with huge pages advised before the first touch (perm/memory.h: fresh
-// pages cost more than this whole pass otherwise).
+// v as n copies of `value`: reusing its capacity (a workspace's buffer from the last step), else on huge pages
+// advised before the first touch (perm/memory.h: fresh pages cost more than this whole pass otherwise).
 template <typename T>
 void fresh(std::vector<T>& v, size_t n, T value) {
-  v.clear();
-  reserve_huge(v, n);
+  grow_huge(v, n);
   v.assign(n, value);
 }
 
@@ -54,21 +54,19 @@ void check(const Strands& s, const Camera& c, const RasterOptions& o) {
     throw std::invalid_argument("rasterize: occluder: expected width*height depths");
 }
 
-Projected project_all(const Strands& s, const Camera& c) {
+void project_all(const Strands& s, const Camera& c, Projected& p) {
   const size_t n = s.num_points();
-  Projected p;
   fresh(p.uv, 2 * n, 0.0f);
   fresh(p.depth, n, 0.0f);
   fresh(p.valid, n, uint8_t(0));
 #pragma omp parallel for schedule(static) if (n > kParallelMin)
   for (long long i = 0; i < (long long)n; ++i)
     p.valid[i] = c.project(&s.points[3 * i], &p.uv[2 * i], &p.depth[i]) ? 1 : 0;
-  return p;
 }
 
-std::vector<Seg> make_segments(const Strands& s, const Projected& p, int w, int h, float radius) {
-  std::vector<Seg> segs;
-  reserve_huge(segs, s.num_points());
+void make_segments(const Strands& s, const Projected& p, int w, int h, float radius, std::vector<Seg>& segs) {
+  grow_huge(segs, s.num_points());
+  segs.clear();
   for (size_t i = 0; i < s.num_strands(); ++i) {
     for (int32_t k = s.offsets[i]; k + 1 < s.offsets[i + 1]; ++k) {
       if (!p.valid[k] || !p.valid[k + 1]) continue;
@@ -101,7 +99,6 @@ std::vector<Seg> make_segments(const Strands& s, const Projected& p, int w, int 
       segs.push_back(g);
     }
   }
-  return segs;
 }
 
 // Columns [ja, jb] of row centre py that the footprint can touch: only segment points with |y - py| < R
@@ -126,10 +123,11 @@ struct Bins {
   int tw = 0, th = 0;
   std::vector<int64_t> start;
   std::vector<int32_t> list;
+  std::vector<int64_t> fill;  // scratch of bin_segments
 };
 
-Bins bin_segments(const std::vector<Seg>& segs, int W, int H) {
-  Bins b;
+
+void bin_segments(const std::vector<Seg>& segs, int W, int H, Bins& b) {
   b.tw = (W + kTile - 1) / kTile;
   b.th = (H + kTile - 1) / kTile;
   b.start.assign(size_t(b.tw) * b.th + 1, 0);
@@ -138,14 +136,47 @@ Bins bin_segments(const std::vector<Seg>& segs, int W, int H) {
       for (int tx = g.px0 / kTile; tx <= g.px1 / kTile; ++tx) ++b.start[size_t(ty) * b.tw + tx + 1];
   for (size_t i = 1; i < b.start.size(); ++i) b.start[i] += b.start[i - 1];
   fresh(b.list, size_t(b.start.back()), int32_t(0));
-  std::vector<int64_t> fill(b.start.begin(), b.start.end() - 1);
+  b.fill.assign(b.start.begin(), b.start.end() - 1);
+  std::vector<int64_t>& fill = b.fill;
   for (size_t i = 0; i < segs.size(); ++i) {
     const Seg& g = segs[i];
     for (int ty = g.py0 / kTile; ty <= g.py1 / kTile; ++ty)
       for (int tx = g.px0 / kTile; tx <= g.px1 / kTile; ++tx) b.list[size_t(fill[size_t(ty) * b.tw + tx]++)] = int32_t(i);
   }
-  return b;
 }
+
+// What a forward pass projects, cuts and bins (the backward pass of the same strands needs the same), with
+// the inputs it was made from.
+struct Geometry {
+  Projected proj;
+  std::vector<Seg> segs;
+  Bins bins;
+  const float* points = nullptr;
+  size_t num_points = 0;
+  int W = 0, H = 0;
+  float radius = 0;
+  uint64_t pass = 0;  // the forward pass that made it (RasterOutput::pass), 0 = none
+  bool valid = false;
+
+  // Made by the forward pass that gave `fwd`, from these strands, camera size and radius.
+  bool made_for(const RasterOutput& fwd, const Strands& s, int w, int h, float r) const {
+    return valid && fwd.pass != 0 && fwd.pass == pass && points == s.points.data() && num_points == s.num_points() &&
+           W == w && H == h && radius == r;
+  }
+  void make(const Strands& s, const Camera& c, float r) {
+    valid = false;
+    project_all(s, c, proj);
+    make_segments(s, proj, c.width, c.height, r, segs);
+    bin_segments(segs, c.width, c.height, bins);
+    points = s.points.data();
+    num_points = s.num_points();
+    W = c.width;
+    H = c.height;
+    radius = r;
+    pass = 0;
+    valid = true;
+  }
+};
 
 }  // namespace
 
@@ -315,25 +346,45 @@ void backward_tile(int tile, const Bins& bins, const std::vector<Seg>& segs, con
 
 }  // namespace
 
-RasterOutput rasterize(const Strands& strands, const Camera& camera, const RasterOptions& opt) {
+struct RasterWorkspace::Impl {
+  Geometry geometry;
+  std::vector<float> eg, sg, guv;  // the backward pass's per-entry, per-segment and per-point sums
+  RasterOutput spare;              // arrays handed back by recycle(), for the next forward pass
+};
+
+RasterWorkspace::RasterWorkspace() : impl_(std::make_unique<Impl>()) {}
+RasterWorkspace::~RasterWorkspace() = default;
+RasterWorkspace::RasterWorkspace(RasterWorkspace&&) noexcept = default;
+RasterWorkspace& RasterWorkspace::operator=(RasterWorkspace&&) noexcept = default;
+
+void RasterWorkspace::recycle(RasterOutput&& out) { impl_->spare = std::move(out); }
+
+RasterOutput rasterize(const Strands& strands, const Camera& camera, const RasterOptions& opt,
+                       RasterWorkspace* workspace) {
   check(strands, camera, opt);
   const int W = camera.width, H = camera.height;
   if (W > 32767 || H > 32767) throw std::invalid_argument("rasterize: camera: image too large");
-  const Projected proj = project_all(strands, camera);
-  const std::vector<Seg> segs = make_segments(strands, proj, W, H, opt.radius_px);
-
-  const Bins bins = bin_segments(segs, W, H);
+  Geometry local;
+  Geometry& geo = workspace ? workspace->impl_->geometry : local;
+  geo.make(strands, camera, opt.radius_px);
+  const std::vector<Seg>& segs = geo.segs;
+  const Bins& bins = geo.bins;
   const int tw = bins.tw, th = bins.th;
 
   RasterOutput out;
+  if (workspace) {
+    out = std::move(workspace->impl_->spare);  // last step's arrays: no fresh pages
+    static std::atomic<uint64_t> passes{0};
+    out.pass = geo.pass = ++passes;
+  }
   out.width = W;
   out.height = H;
   const size_t np = size_t(W) * H;
-  out.alpha.assign(np, 0);
-  out.orientation.assign(2 * np, 0);
-  out.depth.assign(np, 0);
-  out.depth_front.assign(np, 0);
-  out.weight.assign(np, 0);
+  fresh(out.alpha, np, 0.0f);
+  fresh(out.orientation, 2 * np, 0.0f);
+  fresh(out.depth, np, 0.0f);
+  fresh(out.depth_front, np, 0.0f);
+  fresh(out.weight, np, 0.0f);
   const float inv_r2 = 1.0f / (opt.radius_px * opt.radius_px);
   const float op = opt.opacity, half = 0.5f * opt.opacity;
 
@@ -343,7 +394,8 @@ RasterOutput rasterize(const Strands& strands, const Camera& camera, const Raste
 }
 
 void rasterize_backward(const Strands& strands, const Camera& camera, const RasterOptions& opt,
-                        const RasterOutput& fwd, const RasterGrad& grad, std::vector<float>& grad_points) {
+                        const RasterOutput& fwd, const RasterGrad& grad, std::vector<float>& grad_points,
+                        RasterWorkspace* workspace) {
   check(strands, camera, opt);
   const int W = camera.width, H = camera.height;
   const size_t np = size_t(W) * H;
@@ -358,21 +410,27 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
     throw std::invalid_argument("rasterize_backward: grad.depth: expected H*W values");
   const bool gA = !grad.alpha.empty(), gO = !grad.orientation.empty(), gD = !grad.depth.empty();
 
-  const Projected proj = project_all(strands, camera);
-  const std::vector<Seg> segs = make_segments(strands, proj, W, H, opt.radius_px);
+  // The forward pass's projection, segments and bins when the workspace holds those of these strands.
+  Geometry local;
+  Geometry& geo = workspace ? workspace->impl_->geometry : local;
+  if (!geo.made_for(fwd, strands, W, H, opt.radius_px)) geo.make(strands, camera, opt.radius_px);
+  const Projected& proj = geo.proj;
+  const std::vector<Seg>& segs = geo.segs;
+  const Bins& bins = geo.bins;
   const float inv_r2 = 1.0f / (opt.radius_px * opt.radius_px);
   const float op = opt.opacity;
 
-  const Bins bins = bin_segments(segs, W, H);
+  RasterWorkspace::Impl local_buffers;
+  RasterWorkspace::Impl& buf = workspace ? *workspace->impl_ : local_buffers;
   const size_t ne = bins.list.size();
   // Per tile entry (segment e in its tile): d loss / d (u0, v0, u1, v1, z0, z1).
-  std::vector<float> eg;
+  std::vector<float>& eg = buf.eg;
   fresh(eg, 6 * ne, 0.0f);
 #pragma omp parallel for schedule(dynamic, 1) if (segs.size() > kParallelMin / 4)
   for (int tile = 0; tile < bins.tw * bins.th; ++tile)
     backward_tile(tile, bins, segs, opt, fwd, grad, gA, gO, gD, W, H, inv_r2, op, eg.data());
   // Entries -> segments, serially in entry order (deterministic).
-  std::vector<float> sg;
+  std::vector<float>& sg = buf.sg;
   fresh(sg, 6 * segs.size(), 0.0f);
   for (size_t e = 0; e < ne; ++e) {
     float* d = &sg[6 * size_t(bins.list[e])];
@@ -382,7 +440,7 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
 
   // Per point: sum the (at most two) segments it ends, in order, then chain through the projection.
   const size_t n = strands.num_points();
-  std::vector<float> guv;  // (du, dv, dz) per point
+  std::vector<float>& guv = buf.guv;  // (du, dv, dz) per point
   fresh(guv, 3 * n, 0.0f);
   for (size_t si = 0; si < segs.size(); ++si) {
     const float* o = &sg[6 * si];

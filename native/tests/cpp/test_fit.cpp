@@ -319,6 +319,54 @@ TEST(FitRaster, GradientMatchesFiniteDifferences) {
   EXPECT_NEAR(dot, fd, 0.01 * std::fabs(fd) + 1e-3);
 }
 
+// A workspace reused over a loop gives the bits of calls without one: forward, backward (from the forward's own
+// segments), strands moved between steps, a backward whose forward ran without the workspace, other strands.
+TEST(FitRaster, WorkspaceGivesTheSameBitsAsFreshBuffers) {
+  const Camera c = front_camera(48, 40, 30);
+  RasterOptions o;
+  o.radius_px = 2.0f;
+  const size_t np = size_t(c.width) * c.height;
+  std::mt19937 rng(9);
+  std::uniform_real_distribution<float> u(-1, 1);
+  RasterGrad g;
+  g.alpha.resize(np);
+  g.orientation.resize(2 * np);
+  g.depth.resize(np);
+  for (auto& x : g.alpha) x = u(rng);
+  for (auto& x : g.orientation) x = u(rng);
+  for (auto& x : g.depth) x = u(rng);
+  RasterWorkspace ws;
+  perm::Strands s = random_strands(30, 9, 4, 0.05f);
+  for (int step = 0; step < 4; ++step) {
+    const RasterOutput ref = rasterize(s, c, o);
+    std::vector<float> gref, gws;
+    rasterize_backward(s, c, o, ref, g, gref);
+    // The forward output of a call without the workspace, while the workspace still holds the last step's
+    // segments of the same buffer: the backward makes its own.
+    std::vector<float> gother;
+    rasterize_backward(s, c, o, ref, g, gother, &ws);
+    EXPECT_EQ(gother, gref) << "step " << step;
+    const RasterOutput r = rasterize(s, c, o, &ws);
+    EXPECT_NE(r.pass, 0u);
+    EXPECT_EQ(r.alpha, ref.alpha);
+    EXPECT_EQ(r.orientation, ref.orientation);
+    EXPECT_EQ(r.depth, ref.depth);
+    EXPECT_EQ(r.depth_front, ref.depth_front);
+    rasterize_backward(s, c, o, r, g, gws, &ws);
+    EXPECT_EQ(gws, gref) << "step " << step;
+    ws.recycle(RasterOutput(r));
+    for (float& v : s.points) v += 0.002f * u(rng);  // the next step's strands, same buffer
+  }
+  // Other strands (another count) after the workspace held these: nothing stale is used.
+  const perm::Strands t = random_strands(12, 5, 8, 0.05f);
+  const RasterOutput rt = rasterize(t, c, o, &ws);
+  std::vector<float> gt_ws, gt_ref;
+  rasterize_backward(t, c, o, rt, g, gt_ws, &ws);
+  rasterize_backward(t, c, o, rasterize(t, c, o), g, gt_ref);
+  EXPECT_EQ(gt_ws, gt_ref);
+  EXPECT_EQ(gt_ws.size(), t.points.size());
+}
+
 TEST(FitRaster, RejectsBadInput) {
   const Camera c = front_camera();
   perm::Strands s = random_strands(2, 4, 1);

@@ -55,11 +55,12 @@ struct ImageLossTerms {
 };
 
 // Loss of strands seen by `camera` against `target`, and d loss / d points (#P*3) if grad_points != null.
-// sdf may be null (no penetration term); rest may be null (no length term).
+// sdf may be null (no penetration term); rest may be null (no length term). A fit loop passes its
+// RasterWorkspace (perm/fit/raster.h): the same values, without fresh buffers every step.
 ImageLossTerms image_loss(const Strands& strands, const Camera& camera, const ImageTarget& target,
                           const RasterOptions& raster, const ImageLossWeights& weights, const SdfGrid* sdf,
                           const std::vector<float>* rest, std::vector<float>* grad_points,
-                          RasterOutput* rendered = nullptr);
+                          RasterOutput* rendered = nullptr, RasterWorkspace* workspace = nullptr);
 
 struct PointFitOptions {
   int iterations = 150;

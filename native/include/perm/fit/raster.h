@@ -15,6 +15,8 @@
 #pragma once
 
 #include <cstddef>
+#include <cstdint>
+#include <memory>
 #include <vector>
 
 #include "perm/bvh.h"
@@ -44,6 +46,7 @@ struct RasterOutput {
   std::vector<float> depth;        // #H*W metres (0 where nothing is drawn)
   std::vector<float> depth_front;  // #H*W metres, nearest well-covered segment (0 = none)
   std::vector<float> weight;       // #H*W sum_i a_i (kept for the backward pass)
+  uint64_t pass = 0;               // the rasterize() call with a workspace that made it (0: none)
 };
 
 // Gradients of a scalar loss with respect to the outputs (each may be empty = zero).
@@ -53,17 +56,35 @@ struct RasterGrad {
   std::vector<float> depth;        // #H*W
 };
 
+// Buffers a loop of forward / backward passes reuses from step to step (an image fit: no fresh pages per
+// step), and the forward pass's projected, binned segments, which the backward pass of the same strands (same
+// points buffer and count, camera size and radius) takes instead of making them again. One per loop; not for
+// two threads at once. Without one, each call allocates its own.
+class RasterWorkspace {
+ public:
+  RasterWorkspace();
+  ~RasterWorkspace();
+  RasterWorkspace(RasterWorkspace&&) noexcept;
+  RasterWorkspace& operator=(RasterWorkspace&&) noexcept;
+  // Hands a forward output's arrays back for the next rasterize() to fill (the caller is done with it).
+  void recycle(RasterOutput&& out);
+  struct Impl;
+  std::unique_ptr<Impl> impl_;
+};
+
 // Soft strand rasteriser, forward: alpha (H, W), orientation (H, W, 2) = weighted (cos 2phi, sin 2phi), depth
 // (H, W) m, depth_front (H, W) m, weight (H, W). strands: world points (metres, our frame). Throws
 // std::invalid_argument (ValueError in Python) for invalid strands, camera or options.
 // Python: returns a dict of those arrays.
-RasterOutput rasterize(const Strands& strands, const Camera& camera, const RasterOptions& options = {});
+RasterOutput rasterize(const Strands& strands, const Camera& camera, const RasterOptions& options = {},
+                       RasterWorkspace* workspace = nullptr);
 
 // Backward: d loss / d strand points (P, 3) from the output gradients d loss / d alpha (H, W), orientation (H, W,
 // 2), depth (H, W), given the forward output of the same strands, camera and options.
 // C++: written to grad_points (#P*3, resized).
 // Python: a gradient given as None is 0.
 void rasterize_backward(const Strands& strands, const Camera& camera, const RasterOptions& options,
-                        const RasterOutput& forward, const RasterGrad& grad, std::vector<float>& grad_points);
+                        const RasterOutput& forward, const RasterGrad& grad, std::vector<float>& grad_points,
+                        RasterWorkspace* workspace = nullptr);
 
 }  // namespace perm::fit
