@@ -52,7 +52,14 @@ def test_a_theta_slider_nudges_a_fitted_haircut_instead_of_restoring_the_seeds(p
     api.set_params(a, theta_sliders=[0.05])
     entry = _entry(a)
     np.testing.assert_allclose(hair.get_latents(a)[0], fitted + _theta_offset(entry, [0.05]), atol=1e-5)
-    moved = np.abs(_pos(a) - at_fit).max()
+    # A strand whose root's texel turns from bald to hair (or back) at the haircut's edge jumps by its length;
+    # that is the edge moving, not the seed's haircut coming back: compare the strands with hair both times.
+    before, after = at_fit.reshape(ROOTS, POINTS, 3), _pos(a).reshape(ROOTS, POINTS, 3)
+    hair_before = np.linalg.norm(np.diff(before, axis=1), axis=2).sum(1) > 1e-3
+    hair_after = np.linalg.norm(np.diff(after, axis=1), axis=2).sum(1) > 1e-3
+    assert (hair_before != hair_after).sum() <= ROOTS // 100, "a 0.05 σ nudge moved the haircut's edge by many roots"
+    both = hair_before & hair_after
+    moved = np.abs(after[both] - before[both]).max()
     seeds = hair.get_latents(api.generate(seed_theta=1, seed_beta=2, roots=ROOTS, points=POINTS, name="C"))[0]
     assert not np.allclose(hair.get_latents(a)[0], seeds + _theta_offset(entry, [0.05]), atol=1e-3)
     assert moved < 0.05, "a 0.05 σ nudge moved the hair %.3f m: the seed's haircut came back" % moved
