@@ -126,7 +126,6 @@ struct Bins {
   std::vector<int64_t> fill;  // scratch of bin_segments
 };
 
-
 void bin_segments(const std::vector<Seg>& segs, int W, int H, Bins& b) {
   b.tw = (W + kTile - 1) / kTile;
   b.th = (H + kTile - 1) / kTile;
