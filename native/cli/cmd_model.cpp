@@ -765,6 +765,8 @@ void register_model_commands(CLI::App& app) {
     f->add_option("--lr", a->opt.learning_rate, "peak learning rate")->capture_default_str();
     f->add_option("--roots-per-step", a->opt.roots_per_step, "random subset of roots per step (0 = all)")
         ->capture_default_str();
+    f->add_flag("--init-theta-from-prior", a->opt.init_theta_from_prior,
+                "start theta at the kernel theta prior's centre nearest the target (not theta_avg)");
     f->add_option("--noise", a->opt.noise,
                   "latent noise std at the start, fading out by 3/4 of each phase (0: none; a model's own samples "
                   "are recovered best without it, docs/FIT.md)")

@@ -672,8 +672,8 @@ void bind_model(pyb::module_& m) {
           }, pyb::arg("grad_points"), pyb::arg("grad_texture") = pyb::none(),
           PERM_DOC(PermModel, backward))
       .def("fit3d", [](ModelHandle& h, const Strands& target, int warmup, int steps, float lr, float noise,
-                       float texture_weight, size_t roots_per_step, bool encoder_init, uint64_t seed,
-                       pyb::object progress) {
+                       float texture_weight, size_t roots_per_step, bool encoder_init, bool prior_init,
+                       uint64_t seed, pyb::object progress) {
             fit::Fit3DOptions o;
             o.warmup_steps = warmup;
             o.steps = steps;
@@ -682,6 +682,7 @@ void bind_model(pyb::module_& m) {
             o.texture_weight = texture_weight;
             o.roots_per_step = roots_per_step;
             o.init_beta_from_encoder = encoder_init;
+            o.init_theta_from_prior = prior_init;
             o.seed = seed;
             fit::Fit3DCallback cb;
             if (!progress.is_none())
@@ -697,7 +698,7 @@ void bind_model(pyb::module_& m) {
           pyb::arg("steps") = fit::Fit3DOptions{}.steps, pyb::arg("learning_rate") = fit::Fit3DOptions{}.learning_rate,
           pyb::arg("noise") = fit::Fit3DOptions{}.noise, pyb::arg("texture_weight") = fit::Fit3DOptions{}.texture_weight,
           pyb::arg("roots_per_step") = fit::Fit3DOptions{}.roots_per_step, pyb::arg("init_beta_from_encoder") = true,
-          pyb::arg("seed") = fit::Fit3DOptions{}.seed, pyb::arg("progress") = pyb::none(),
+          pyb::arg("init_theta_from_prior") = false, pyb::arg("seed") = fit::Fit3DOptions{}.seed, pyb::arg("progress") = pyb::none(),
           PERM_DOC(PermModel, fit3d))
       .def("fit_image", [](ModelHandle& h, pyb::handle roots, const fit::Camera& camera, pyb::handle image,
                            pyb::object mask, bool sdf, bool occlude, int warmup, int steps, float lr, float wd,

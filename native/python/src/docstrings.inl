@@ -119,7 +119,7 @@ inline constexpr const char PermModel__encode_beta[] = R"doc(β (W+) from a resi
 
 residual float32 (54, R, R), mask (R, R) -> (beta_ws, w_dim).)doc";
 // native/include/perm/model/perm.h
-inline constexpr const char PermModel__fit3d[] = R"doc(Fit theta, beta (W+) to target strands (perm.Strands, 100 points each, rooted on the head; our frame). progress(step, total, loss) may return False to cancel. Returns the best iterate (Fit3DResult).)doc";
+inline constexpr const char PermModel__fit3d[] = R"doc(Fit theta, beta (W+) to target strands (perm.Strands, 100 points each, rooted on the head; our frame). progress(step, total, loss) may return False to cancel. init_theta_from_prior: start theta at the kernel theta prior's centre nearest the target (perm/fit/fit3d.h). Returns the best iterate (Fit3DResult).)doc";
 // native/include/perm/model/perm.h
 inline constexpr const char PermModel__fit_image[] = R"doc(Fit theta, beta (W+) so that M(theta, beta, roots) seen by `camera` (perm.Camera) matches the hair mask (uint8 (H, W[, C]); None = the image's alpha) and the orientation map of `image` (uint8 (H, W[, C])). roots float32 (N, 3), metres, our frame. sdf: head penetration term; occlude: the head hides hair behind it. theta0/beta0: start (None = theta_avg / beta_avg). progress(step, total, terms) may return False to stop. Returns a dict: theta, beta (best iterate, W+), strands (perm.Strands), points (P, 3), offsets (C+1,), best, initial (loss terms), history, best_step, cancelled, seconds.)doc";
 // native/include/perm/model/perm.h

@@ -79,6 +79,36 @@ double evaluate(model::PermModel& m, const Target& tg, const nn::Tensor& theta, 
   return loss;
 }
 
+// The kernel θ prior's centre (as W+) whose hair is nearest the target on every k-th root, or `start` when that is
+// nearer (and when the model's prior has no centres in W / W+).
+nn::Tensor nearest_prior_centre(model::PermModel& m, const Target& tg, const nn::Tensor& start, const nn::Tensor& beta,
+                                const Fit3DOptions& opt) {
+  const model::LatentPriors& pr = m.priors();
+  if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
+  const size_t n = tg.strands->num_strands();
+  const size_t probe = std::clamp<size_t>(opt.prior_probe_roots, 1, n);
+  std::vector<int32_t> idx(probe);
+  for (size_t k = 0; k < probe; ++k) idx[k] = int32_t(k * n / probe);
+  const int K = pr.theta_prior_kernels();
+  const size_t size = pr.theta_prior_centres().size() / size_t(K);
+  const int w = m.config().guide.w_dim;
+  const std::vector<int64_t> shape = pr.theta_prior_in_wplus() ? std::vector<int64_t>{int64_t(size) / w, w}
+                                                                : std::vector<int64_t>{w};
+  nn::Tensor best = start.clone();
+  double best_loss = evaluate(m, tg, start, beta, idx, opt.texture_weight, nullptr, nullptr);
+  for (int c = 0; c < K; ++c) {
+    nn::Tensor t(shape);
+    std::memcpy(t.data(), pr.theta_prior_centres().data() + size_t(c) * size, sizeof(float) * size);
+    const nn::Tensor th = m.theta_wplus(t);
+    const double l = evaluate(m, tg, th, beta, idx, opt.texture_weight, nullptr, nullptr);
+    if (l < best_loss) {
+      best_loss = l;
+      best = th;
+    }
+  }
+  return best;
+}
+
 }  // namespace
 
 Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target, const Fit3DOptions& opt,
@@ -121,6 +151,8 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
     for (int64_t t = 0; t < RR; ++t) mask[t] = tg.mask[t];
     beta = m.encode_beta(res, mask);
   }
+
+  if (opt.init_theta_from_prior) theta = nearest_prior_centre(m, tg, theta, beta, opt);
 
   Fit3DResult r;
   const std::vector<int32_t> all;

@@ -31,3 +31,19 @@ def test_shipped_model_recovers_its_own_sample_below_one_millimetre():
     assert r.position_error < 1e-3, \
         f"self-recovery {1e3 * r.initial_position_error:.1f} -> {1e3 * r.position_error:.3f} mm (target < 1 mm)"
     assert r.curvature_error < r.initial_curvature_error
+
+
+def test_the_prior_start_is_nearer_the_target_than_theta_avg():
+    """fit3d's init_theta_from_prior: the kernel θ prior's centre nearest the target (one G + F pass per centre on
+    500 of the roots) starts the fit much nearer than θ_avg (seed 7: 46.7 -> 14.2 mm with the ninth model; on a
+    512-centre prior it took self-recovery at 60 + 600 steps from 1.50 / 1.07 mm to 0.86 / 0.59 on seeds 7 / 5)."""
+    head = perm.default_head()
+    model = perm.Model.load(str(SHIPPED))
+    roots, _, _ = head.sample_roots(4000, 11)
+    theta, beta = model.sample(7, 0.7)
+    target = model.generate(theta, beta, np.asarray(roots)).strands.copy()
+    avg = model.fit3d(target, warmup_steps=0, steps=0)
+    near = model.fit3d(target, warmup_steps=0, steps=0, init_theta_from_prior=True)
+    assert near.initial_position_error < 0.5 * avg.initial_position_error, \
+        f"prior start {1e3 * near.initial_position_error:.1f} mm against theta_avg {1e3 * avg.initial_position_error:.1f} mm"
+    assert not np.array_equal(near.theta, avg.theta)

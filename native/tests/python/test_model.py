@@ -347,6 +347,17 @@ def test_fit3d_from_python_with_progress_and_cancel(model):
         model.fit3d(perm.Strands.from_array(np.zeros((3, 50, 3), np.float32)))
 
 
+def test_fit3d_prior_start_is_a_no_op_without_kernel_centres(model):
+    """init_theta_from_prior on a model whose θ has no kernel prior (a random one) starts at θ_avg, bit for bit."""
+    pos, _, _ = perm.default_head().sample_roots(200, seed=8)
+    theta, beta = model.sample(31, truncation=0.8)
+    target = model.generate(theta, beta, pos, filter=False).strands
+    a = model.fit3d(target, warmup_steps=0, steps=0)
+    b = model.fit3d(target, warmup_steps=0, steps=0, init_theta_from_prior=True)
+    np.testing.assert_array_equal(a.theta, b.theta)
+    assert a.initial_position_error == b.initial_position_error
+
+
 def test_cli_fit3d(tmp_path, perm_cli, assets_dir):
     import json
     import subprocess

@@ -27,6 +27,11 @@ struct Fit3DOptions {
   float texture_weight = 1.f;  // weight of the texture L1 (0 = off)
   size_t roots_per_step = 4000;  // random subset per step (0 = all roots)
   bool init_beta_from_encoder = true;
+  // Start θ at the kernel θ prior's centre (W or W+) whose hair is nearest the target (L_geo + texture on
+  // prior_probe_roots of the roots, one G + F pass per centre; β and so D stay as they are), or at θ_avg when
+  // that is nearer. Off by default; a model without centres in W / W+ starts at θ_avg either way.
+  bool init_theta_from_prior = false;
+  size_t prior_probe_roots = 500;
   uint64_t seed = 303;         // noise and root subsets (the official default seed)
 };
 
