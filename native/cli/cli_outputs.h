@@ -10,17 +10,8 @@
 
 namespace perm::cli {
 
-// `path`, given as `option`, must name a hair file we can write: a known extension, in a writable folder.
-inline void check_hair_output(const std::string& option, const std::string& path) {
-  try {
-    hair_format_from_path(path);
-    check_writable(path);
-  } catch (const std::exception& e) {
-    throw std::invalid_argument(option + ": " + e.what());
-  }
-}
-
-// Any other output file (JSON, PNG, a model): a writable folder. An empty path (the option not given) passes.
+// Any output file (JSON, PNG, a model), given as `option`: a writable folder. An empty path (the option not
+// given) passes.
 inline void check_output(const std::string& option, const std::string& path) {
   if (path.empty()) return;
   try {
@@ -28,6 +19,16 @@ inline void check_output(const std::string& option, const std::string& path) {
   } catch (const std::exception& e) {
     throw std::invalid_argument(option + ": " + e.what());
   }
+}
+
+// `path`, given as `option`, must name a hair file we can write: a known extension, in a writable folder.
+inline void check_hair_output(const std::string& option, const std::string& path) {
+  try {
+    hair_format_from_path(path);
+  } catch (const std::exception& e) {
+    throw std::invalid_argument(option + ": " + e.what());
+  }
+  check_output(option, path);
 }
 
 }  // namespace perm::cli

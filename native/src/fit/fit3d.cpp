@@ -85,6 +85,7 @@ nn::Tensor nearest_prior_centre(model::PermModel& m, const Target& tg, const nn:
                                 const Fit3DOptions& opt) {
   const model::LatentPriors& pr = m.priors();
   if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
+  const model::PermGradScope inference(m, false);  // no gradients here: keep no activations per centre
   const size_t n = tg.strands->num_strands();
   const size_t probe = std::clamp<size_t>(opt.prior_probe_roots, 1, n);
   std::vector<int32_t> idx(probe);

@@ -152,28 +152,22 @@ struct Geometry {
   Bins bins;
   const float* points = nullptr;
   size_t num_points = 0;
-  int W = 0, H = 0;
   float radius = 0;
-  uint64_t pass = 0;  // the forward pass that made it (RasterOutput::pass), 0 = none
-  bool valid = false;
+  uint64_t pass = 0;  // the forward pass that made it (RasterOutput::pass), 0 = none or being remade
 
-  // Made by the forward pass that gave `fwd`, from these strands, camera size and radius.
-  bool made_for(const RasterOutput& fwd, const Strands& s, int w, int h, float r) const {
-    return valid && fwd.pass != 0 && fwd.pass == pass && points == s.points.data() && num_points == s.num_points() &&
-           W == w && H == h && radius == r;
+  // Made by the forward pass that gave `fwd` (the pass fixes the image size), from these strands and radius.
+  bool made_for(const RasterOutput& fwd, const Strands& s, float r) const {
+    return fwd.pass != 0 && fwd.pass == pass && points == s.points.data() && num_points == s.num_points() &&
+           radius == r;
   }
   void make(const Strands& s, const Camera& c, float r) {
-    valid = false;
+    pass = 0;
     project_all(s, c, proj);
     make_segments(s, proj, c.width, c.height, r, segs);
     bin_segments(segs, c.width, c.height, bins);
     points = s.points.data();
     num_points = s.num_points();
-    W = c.width;
-    H = c.height;
     radius = r;
-    pass = 0;
-    valid = true;
   }
 };
 
@@ -412,7 +406,7 @@ void rasterize_backward(const Strands& strands, const Camera& camera, const Rast
   // The forward pass's projection, segments and bins when the workspace holds those of these strands.
   Geometry local;
   Geometry& geo = workspace ? workspace->impl_->geometry : local;
-  if (!geo.made_for(fwd, strands, W, H, opt.radius_px)) geo.make(strands, camera, opt.radius_px);
+  if (!geo.made_for(fwd, strands, opt.radius_px)) geo.make(strands, camera, opt.radius_px);
   const Projected& proj = geo.proj;
   const std::vector<Seg>& segs = geo.segs;
   const Bins& bins = geo.bins;

@@ -275,6 +275,18 @@ struct RasterProbe {
   }
 };
 
+// Weights uniform in [-1, 1) (the depth's times depth_scale) for an image of np pixels, drawn from rng in the
+// order alpha, orientation, depth.
+RasterProbe random_probe(size_t np, std::mt19937& rng, float depth_scale) {
+  std::uniform_real_distribution<float> u(-1, 1);
+  RasterProbe pr;
+  pr.wa.resize(np); pr.wo.resize(2 * np); pr.wd.resize(np);
+  for (auto& x : pr.wa) x = u(rng);
+  for (auto& x : pr.wo) x = u(rng);
+  for (auto& x : pr.wd) x = depth_scale * u(rng);
+  return pr;
+}
+
 TEST(FitRaster, GradientMatchesFiniteDifferences) {
   const Camera c = front_camera(48, 40, 30);
   perm::Strands s = random_strands(6, 7, 11, 0.04f);
@@ -283,11 +295,7 @@ TEST(FitRaster, GradientMatchesFiniteDifferences) {
   const size_t np = size_t(c.width) * c.height;
   std::mt19937 rng(5);
   std::uniform_real_distribution<float> u(-1, 1);
-  RasterProbe pr;
-  pr.wa.resize(np); pr.wo.resize(2 * np); pr.wd.resize(np);
-  for (auto& x : pr.wa) x = u(rng);
-  for (auto& x : pr.wo) x = u(rng);
-  for (auto& x : pr.wd) x = 5 * u(rng);
+  const RasterProbe pr = random_probe(np, rng, 5.0f);
   const RasterOutput f = rasterize(s, c, o);
   RasterGrad g{pr.wa, pr.wo, pr.wd};
   std::vector<float> grad;
@@ -328,13 +336,8 @@ TEST(FitRaster, WorkspaceGivesTheSameBitsAsFreshBuffers) {
   const size_t np = size_t(c.width) * c.height;
   std::mt19937 rng(9);
   std::uniform_real_distribution<float> u(-1, 1);
-  RasterGrad g;
-  g.alpha.resize(np);
-  g.orientation.resize(2 * np);
-  g.depth.resize(np);
-  for (auto& x : g.alpha) x = u(rng);
-  for (auto& x : g.orientation) x = u(rng);
-  for (auto& x : g.depth) x = u(rng);
+  const RasterProbe pr = random_probe(np, rng, 1.0f);
+  const RasterGrad g{pr.wa, pr.wo, pr.wd};
   RasterWorkspace ws;
   perm::Strands s = random_strands(30, 9, 4, 0.05f);
   for (int step = 0; step < 4; ++step) {
