@@ -240,8 +240,11 @@ class PERM_OT_fit_image(BackgroundJob, bpy.types.Operator):
         params = hair.get_params(obj)
         model = get_model(params.model_path).model
         rgb = np.ascontiguousarray(image[..., :3])
+        # push_out on a user's head: the fit renders its hair as the carry onto that head will show it (pushed out
+        # of the skin), not as our head would hide it.
         opts = dict(warmup_steps=self.warmup_steps, steps=self.steps, learning_rate=self.learning_rate,
-                    orientation_weight=self.orientation_weight, sdf=self.penetration, theta0=theta, beta0=beta)
+                    orientation_weight=self.orientation_weight, sdf=self.penetration, push_out=user is not None,
+                    theta0=theta, beta0=beta)
         name = obj.name
 
         def work(progress, cancel):

@@ -701,7 +701,8 @@ void bind_model(pyb::module_& m) {
           pyb::arg("init_theta_from_prior") = false, pyb::arg("seed") = fit::Fit3DOptions{}.seed, pyb::arg("progress") = pyb::none(),
           PERM_DOC(PermModel, fit3d))
       .def("fit_image", [](ModelHandle& h, pyb::handle roots, const fit::Camera& camera, pyb::handle image,
-                           pyb::object mask, bool sdf, bool occlude, int warmup, int steps, float lr, float wd,
+                           pyb::object mask, bool sdf, bool occlude, bool push_out, int warmup, int steps, float lr,
+                           float wd,
                            float orientation_w, float mask_bce_w, float penetration_w, float radius_px,
                            float opacity, pyb::object theta0, pyb::object beta0, pyb::object progress) {
             // Everything is read and checked here, before the long work (make_target: camera of the
@@ -726,7 +727,8 @@ void bind_model(pyb::module_& m) {
             o.raster.opacity = opacity;
             o.weights.orientation = orientation_w;
             o.weights.mask_bce = mask_bce_w;
-            o.weights.penetration = penetration_w;
+            o.weights.penetration = sdf ? penetration_w : 0.0f;  // sdf=False: no penetration term
+            o.push_out = push_out;
             std::function<bool(int, int, const fit::ImageLossTerms&)> cb;
             if (!progress.is_none())
               cb = [&progress](int step, int total, const fit::ImageLossTerms& t) {
@@ -750,8 +752,8 @@ void bind_model(pyb::module_& m) {
                 occ = fit::occluder_depth(h.head->bvh(), camera);
                 o.raster.occluder = &occ;
               }
-              res = fit::fit_image_latents(*h.model, rv, camera, target, sdf ? &h.head->sdf_grid() : nullptr, o, th,
-                                           be, cb);
+              res = fit::fit_image_latents(*h.model, rv, camera, target,
+                                           sdf || push_out ? &h.head->sdf_grid() : nullptr, o, th, be, cb);
             }
             pyb::dict d;
             d["theta"] = numpy_from(res.theta);
@@ -770,7 +772,7 @@ void bind_model(pyb::module_& m) {
             d["seconds"] = res.seconds;
             return d;
           }, pyb::arg("roots"), pyb::arg("camera"), pyb::arg("image"), pyb::arg("mask") = pyb::none(),
-          pyb::arg("sdf") = true, pyb::arg("occlude") = true,
+          pyb::arg("sdf") = true, pyb::arg("occlude") = true, pyb::arg("push_out") = false,
           pyb::arg("warmup_steps") = fit::LatentImageFitOptions{}.warmup_steps,
           pyb::arg("steps") = fit::LatentImageFitOptions{}.steps,
           pyb::arg("learning_rate") = fit::LatentImageFitOptions{}.learning_rate,

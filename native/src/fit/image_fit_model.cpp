@@ -7,6 +7,8 @@
 #include <stdexcept>
 
 #include "fit_detail.h"
+#include "../scalp/push_out.h"
+#include "perm/fit/losses.h"
 
 namespace perm::fit {
 namespace {
@@ -31,6 +33,9 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
     throw std::invalid_argument("fit_image_latents: learning_rate must be > 0 and weight_decay >= 0");
   if (target.width != camera.width || target.height != camera.height)
     throw std::invalid_argument("fit_image_latents: the target and the camera differ in size");
+  if (opt.push_out && !sdf) throw std::invalid_argument("fit_image_latents: push_out needs the head's sdf");
+  if (opt.push_out && !(opt.push_out_margin >= 0 && opt.push_out_margin < 0.01f))
+    throw std::invalid_argument("fit_image_latents: push_out_margin must be in [0, 0.01) m");
   const size_t n = roots.size() / 3;
   const model::PermGradScope grad(m);  // every step is generate() + backward(): keep the activations
   const nn::Tensor t_avg = m.theta_avg(), b_avg = m.beta_avg();
@@ -40,10 +45,29 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
   LatentImageFitResult r;
   RasterWorkspace ws;              // the rasteriser's buffers, reused from step to step
   std::vector<float> grad_points;  // d loss / d points, #P*3
+  Strands shown;                   // push_out: the strands as the carry will show them
+  ImageLossWeights no_penetration = opt.weights;
+  no_penetration.penetration = 0;
   auto eval = [&](const nn::Tensor& th, const nn::Tensor& be, nn::Tensor* gt, nn::Tensor* gb) {
     const model::PermOutput& o = m.generate(th, be, roots.data(), n, opt.filter);
-    const ImageLossTerms terms = image_loss(o.strands, camera, target, opt.raster, opt.weights, sdf, nullptr,
-                                            gt ? &grad_points : nullptr, nullptr, &ws);
+    ImageLossTerms terms;
+    if (!opt.push_out) {
+      terms = image_loss(o.strands, camera, target, opt.raster, opt.weights, sdf, nullptr,
+                         gt ? &grad_points : nullptr, nullptr, &ws);
+    } else {
+      shown = o.strands;
+      for (size_t s = 0; s < shown.num_strands(); ++s)
+        scalp_detail::push_strand_out(*sdf, shown.points.data() + 3 * size_t(shown.offsets[s]),
+                                      size_t(shown.offsets[s + 1] - shown.offsets[s]), opt.push_out_margin);
+      terms = image_loss(shown, camera, target, opt.raster, no_penetration, nullptr, nullptr,
+                         gt ? &grad_points : nullptr, nullptr, &ws);
+      if (sdf && opt.weights.penetration != 0) {  // on the model's own points
+        std::vector<float> pg;
+        terms.penetration = penetration_loss(o.strands, *sdf, opt.weights.penetration_margin, gt ? &pg : nullptr);
+        terms.total += opt.weights.penetration * terms.penetration;
+        for (size_t i = 0; i < pg.size(); ++i) grad_points[i] += opt.weights.penetration * pg[i];
+      }
+    }
     if (gt) {
       if (o.strands.num_strands() == 0) {
         *gt = nn::Tensor::zeros(th.shape());

@@ -12,6 +12,7 @@
 #include "perm/safetensors.h"
 #include "perm/scalp.h"
 #include "../cpu/target_clones.h"
+#include "../scalp/push_out.h"
 #include "register_detail.h"
 
 namespace fs = std::filesystem;
@@ -229,36 +230,14 @@ void carry_one(const HeadRegistration& reg, const SdfGrid& sdf, const SdfBound& 
   for (int k = 0; k < 3; ++k) shift[k] = root[k] - p[k];
   for (size_t q = 0; q < points; ++q)
     for (int k = 0; k < 3; ++k) p[3 * q + size_t(k)] += shift[k];
-  // Follow the leader: each point out of the head, then back to its segment's length from the previous one.
-  for (size_t q = 1; q < points; ++q) {
-    float* cur = p + 3 * q;
-    const float* prev = cur - 3;
-    // Most points: clear of the skin by the cell's smallest corner value (one lookup), else by the sample. The
-    // last point is read as three floats (a 4-wide load would read past the strand).
+  // Follow the leader: each point out of the head, then back to its segment's length from the previous one. Most
+  // points are clear of the skin by the cell's smallest corner value (one lookup); the last point is read as three
+  // floats (a 4-wide load would read past the strand).
+  scalp_detail::push_strand_out(sdf, p, points, margin, [&](size_t q, const float* cur) {
+    if (!bound) return false;
     const F4 cur4 = q + 1 < points ? register_detail::point4_fast(cur) : register_detail::point4(cur);
-    if (bound && lower_bound(cur4) >= margin + slack) continue;
-    if (sdf.sample(cur, nullptr) >= margin) continue;  // without the gradient: most of these are clear too
-    float g[3];
-    const float d = sdf.sample(cur, g);
-    const float seg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
-    const float len = std::sqrt(seg[0] * seg[0] + seg[1] * seg[1] + seg[2] * seg[2]);
-    const float gl = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
-    if (!(gl > 0)) continue;
-    for (int k = 0; k < 3; ++k) cur[k] += (margin - d) * g[k] / gl;
-    float nseg[3] = {cur[0] - prev[0], cur[1] - prev[1], cur[2] - prev[2]};
-    const float nl = std::sqrt(nseg[0] * nseg[0] + nseg[1] * nseg[1] + nseg[2] * nseg[2]);
-    if (nl > 0)
-      for (int k = 0; k < 3; ++k) cur[k] = prev[k] + nseg[k] * (len / nl);
-    // Keeping the length can tip it back in where the strand runs into the head: then out again, longer.
-    const float d2 = sdf.sample(cur, g);
-    const float g2 = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
-    if (d2 < margin && g2 > 0)
-      for (int k = 0; k < 3; ++k) cur[k] += (margin - d2) * g[k] / g2;
-    // The rest of the strand moves with this point, so the shape beyond it is kept.
-    const float moved[3] = {cur[0] - (prev[0] + seg[0]), cur[1] - (prev[1] + seg[1]), cur[2] - (prev[2] + seg[2])};
-    for (size_t r = q + 1; r < points; ++r)
-      for (int k = 0; k < 3; ++k) p[3 * r + size_t(k)] += moved[k];
-  }
+    return lower_bound(cur4) >= margin + slack;
+  });
 }
 }  // namespace
 

@@ -13,6 +13,7 @@
 #include "perm/fit/raster.h"
 #include "perm/hair.h"
 #include "perm/scalp.h"
+#include "scalp/push_out.h"
 
 using namespace perm;
 
@@ -129,4 +130,68 @@ TEST(FitImageLatents, ApproachesTheModelsOwnRender) {
   fit::ImageTarget bad = tg;
   bad.width = 95;
   EXPECT_THROW(fit::fit_image_latents(m, roots.positions, cam, bad, nullptr, opt), std::invalid_argument);
+}
+
+// push_out (a fit for a user's head): each step renders the model's strands pushed out of the head, as
+// carry_strands will show them, not as the head (the occluder) hides them. A tiny random model's hair enters the
+// head, so the two renders differ; the fit's terms are the pushed render's, penetration on the model's points.
+TEST(FitImageLatents, PushOutRendersTheStrandsAsTheCarryShowsThem) {
+  model::PermModel m = tiny();
+  const RootSet roots = head().sample_roots(400, 6);
+  const float eye[3] = {0.f, -0.9f, 0.03f}, at[3] = {0.f, 0.f, 0.03f}, up[3] = {0.f, 0.f, 1.f};
+  const fit::Camera cam = fit::Camera::look_at(eye, at, up, 30.f, 96, 96);
+  const std::vector<float> occ = fit::occluder_depth(head().bvh(), cam);
+  fit::LatentImageFitOptions opt;
+  opt.warmup_steps = 0;
+  opt.steps = 0;
+  opt.filter.enabled = false;
+  opt.raster.radius_px = 1.5f;
+  opt.raster.occluder = &occ;
+  opt.weights.orientation = 0;
+  fit::ImageTarget tg;
+  tg.width = tg.height = 96;
+  tg.mask.assign(96 * 96, 0.f);
+  for (int y = 20; y < 60; ++y)
+    for (int x = 20; x < 76; ++x) tg.mask[size_t(y) * 96 + size_t(x)] = 1.f;
+  const SdfGrid& sdf = head().sdf_grid();
+  EXPECT_THROW(fit::fit_image_latents(m, roots.positions, cam, tg, nullptr, [&] {
+    auto o = opt;
+    o.push_out = true;
+    return o;
+  }()), std::invalid_argument);  // push_out needs the head
+
+  const auto plain = fit::fit_image_latents(m, roots.positions, cam, tg, &sdf, opt);
+  opt.push_out = true;
+  const auto pushed = fit::fit_image_latents(m, roots.positions, cam, tg, &sdf, opt);
+  // The model's strands are returned either way, and they enter the head.
+  ASSERT_EQ(plain.strands.points, pushed.strands.points);
+  Strands shown = pushed.strands;
+  size_t moved = 0;
+  for (size_t s = 0; s < shown.num_strands(); ++s) {
+    const size_t a = size_t(shown.offsets[s]), b = size_t(shown.offsets[s + 1]);
+    scalp_detail::push_strand_out(sdf, shown.points.data() + 3 * a, b - a, opt.push_out_margin);
+    for (size_t q = a + 1; q < b; ++q) {  // the root stays on the scalp
+      const float d = sdf.sample(&shown.points[3 * q]);
+      EXPECT_GT(d, 0.f) << "strand " << s << " point " << q - a << " is inside the head";
+      moved += shown.points[3 * q] != pushed.strands.points[3 * q];
+      if (!(d > 0.f)) break;
+    }
+  }
+  EXPECT_GT(moved, 100u);
+  fit::ImageLossWeights w = opt.weights;
+  w.penetration = 0;
+  const fit::ImageLossTerms seen = fit::image_loss(shown, cam, tg, opt.raster, w, nullptr, nullptr, nullptr);
+  const fit::ImageLossTerms hidden = fit::image_loss(pushed.strands, cam, tg, opt.raster, w, nullptr, nullptr, nullptr);
+  EXPECT_FLOAT_EQ(pushed.initial.iou, seen.iou);
+  EXPECT_FLOAT_EQ(pushed.initial.mask_iou, seen.mask_iou);
+  EXPECT_FLOAT_EQ(plain.initial.iou, hidden.iou);
+  EXPECT_GT(std::abs(seen.iou - hidden.iou), 0.005f) << "pushing out changed nothing in the render";
+  EXPECT_FLOAT_EQ(pushed.initial.penetration, plain.initial.penetration);  // on the model's own points
+  EXPECT_GT(pushed.initial.penetration, 0.f);
+  // A fit with the push still approaches the target and renders its best iterate the same way.
+  opt.warmup_steps = 5;
+  opt.steps = 10;
+  opt.weights.penetration = 0;
+  const auto fitted = fit::fit_image_latents(m, roots.positions, cam, tg, &sdf, opt);
+  EXPECT_LT(fitted.best.total, fitted.initial.total);
 }

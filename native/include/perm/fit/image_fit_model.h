@@ -21,6 +21,14 @@ struct LatentImageFitOptions {
   RasterOptions raster;
   ImageLossWeights weights;   // its `length` term is unused (strands come from the model)
   model::FilterOptions filter;  // bald/short strands are not drawn
+  // For a user's head, fitted on ours through the registration: render what carry_strands will show there. It
+  // pushes every point out of the head (follow the leader, segment lengths kept), so hair that dips into our head,
+  // hidden by it here, shows on the user's. With push_out each step's strands are pushed out of the head the
+  // same way (the fit's sdf, so it must be given even with the penetration weight 0) before they are rendered,
+  // and the image gradient passes straight through the push to the model's points. The penetration term still
+  // sees the model's own points, and the result's strands are the model's, not pushed.
+  bool push_out = false;
+  float push_out_margin = 0.0005f;  // m above the skin: carry_strands' margin
 };
 
 struct LatentImageFitResult {
@@ -33,7 +41,7 @@ struct LatentImageFitResult {
   double seconds = 0;
 };
 
-// roots: #n*3 on the model's head (our frame). theta0/beta0: start (empty = θ_avg / β_avg). progress(step,
+// roots: #n*3 on the model's head (our frame). sdf: our head's (the penetration term; push_out). theta0/beta0: start (empty = θ_avg / β_avg). progress(step,
 // total, terms) may return false to stop; cancel is polled every step. Returns the best iterate so far.
 LatentImageFitResult fit_image_latents(model::PermModel& model, const std::vector<float>& roots, const Camera& camera,
                                        const ImageTarget& target, const SdfGrid* sdf,
