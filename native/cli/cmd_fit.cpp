@@ -134,7 +134,7 @@ void register_fit_commands(CLI::App& app) {
     auto* cmd = app.add_subcommand("fit-image",
                                    "Fit strands to an image + hair mask seen from a camera (points optimised directly)");
     struct Opts { std::string image, mask, camera, init, out, overlay, head = default_head_dir(), model, params;
-                  int iterations = 150, warmup = 40; size_t roots = 4000;
+                  int iterations = 150, warmup = 40; size_t roots = 4000; bool from_prior = false;
                   float lr = 1e-3f, orientation = 0.1f, radius = 1.5f; };
     auto o = std::make_shared<Opts>();
     cmd->add_option("IMAGE", o->image, "Input PNG (its alpha is the hair mask unless --mask)")->required();
@@ -145,6 +145,8 @@ void register_fit_commands(CLI::App& app) {
     cmd->add_option("--warmup", o->warmup, "with --model: theta-only steps before --iterations joint ones")
         ->capture_default_str();
     cmd->add_option("--params", o->params, "with --model: write theta, beta (W+) as JSON");
+    cmd->add_flag("--init-theta-from-prior", o->from_prior,
+                  "with --model: start theta at the kernel theta prior's centre whose render matches the image best");
     cmd->add_option("--init", o->init, "Initial hair file (our frame), e.g. from perm groom sample (without --model)");
     cmd->add_option("--out", o->out, "Fitted hair file")->required();
     cmd->add_option("--overlay", o->overlay, "Overlay PNG of the fit over the input");
@@ -189,6 +191,7 @@ void register_fit_commands(CLI::App& app) {
         lo.steps = o->iterations;
         lo.raster = fo.raster;
         lo.weights = fo.weights;
+        lo.init_theta_from_prior = o->from_prior;
         const RootSet roots = head.sample_roots(o->roots, 0);
         const fit::LatentImageFitResult r = fit::fit_image_latents(*pm, roots.positions, cam, target, &head.sdf_grid(), lo,
             {}, {}, [](int step, int total, const fit::ImageLossTerms& t) {

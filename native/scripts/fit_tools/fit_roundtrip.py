@@ -169,11 +169,12 @@ def evaluate(out):
 
 def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iterations=60, lr=0.002,
         target=("long_straight", 3), start=("layered", 11), radius_m=0.0008, threads=2, model=None,
-        model_seed=1, warmup=20, model_truncation=0.7):
+        model_seed=1, warmup=20, model_truncation=0.7, fit_args=()):
     """The whole round trip in folder `out`; returns a dict of metrics (start, fit), timings and paths.
     model (a model file): the target is `perm generate model --seed model_seed --truncation model_truncation` at `strands`
     roots, the start its averages θ_avg, β_avg, and the fit `perm fit-image --model` (warmup + iterations
-    steps, its own learning rate); strands then correspond by root (the bald filter may drop some)."""
+    steps, its own learning rate); strands then correspond by root (the bald filter may drop some). fit_args: more
+    `perm fit-image` options for the fit (not the start), e.g. ("--init-theta-from-prior",)."""
     os.makedirs(out, exist_ok=True)
     log = []
     head_dir = os.path.join(_REPO, "assets", "head")
@@ -205,12 +206,12 @@ def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iteratio
                   str(strands), "--head", head_dir]
         _run(common + ["--warmup", "0", "--iterations", "0", "--out", f("start.data")], log)  # θ_avg, β_avg
         _run(common + ["--warmup", str(warmup), "--iterations", str(iterations), "--out", f("fit.data"),
-                       "--overlay", f("overlay.png"), "--params", f("fit.json")], log)
+                       "--overlay", f("overlay.png"), "--params", f("fit.json"), *fit_args], log)
     fit_s = time.time() - t0
 
     res = evaluate(out)
     res.update({"render_s": render_s, "fit_s": fit_s, "size": size, "samples": samples, "strands": strands,
-                "iterations": iterations, "lr": lr, "model": model,
+                "iterations": iterations, "lr": lr, "model": model, "fit_args": list(fit_args),
                 "target": [model, model_seed, model_truncation] if model else list(target), "start_style": "averages" if model else list(start)})
     with open(f("roundtrip.json"), "w") as fh:
         json.dump(res, fh, indent=1)
@@ -231,9 +232,11 @@ def main(argv=None):
     ap.add_argument("--model-seed", type=int, default=1)
     ap.add_argument("--warmup", type=int, default=20, help="with --model: theta-only steps")
     ap.add_argument("--model-truncation", type=float, default=0.7, help="with --model: the target's truncation psi")
+    ap.add_argument("--fit-arg", action="append", default=[], help="with --model: one more perm fit-image option "
+                    "for the fit, e.g. --fit-arg=--init-theta-from-prior (repeatable)")
     a = ap.parse_args(argv)
     r = run(a.out, a.cli, a.blender, a.size, a.samples, a.strands, a.iterations, a.lr, model=a.model,
-            model_seed=a.model_seed, warmup=a.warmup, model_truncation=a.model_truncation)
+            model_seed=a.model_seed, warmup=a.warmup, model_truncation=a.model_truncation, fit_args=a.fit_arg)
     print("| | mask IoU | orientation error vs known strands (deg) | vs image Gabor map (deg) | 3D position error, "
           "all points (mm) | seen points (mm) | seen hair to nearest fitted point (mm) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

@@ -4,6 +4,7 @@
 #include <algorithm>
 #include <chrono>
 #include <cmath>
+#include <cstring>
 #include <stdexcept>
 
 #include "fit_detail.h"
@@ -16,6 +17,39 @@ namespace {
 using detail::fit_phase;
 using detail::lr_ramp;
 using Adam = detail::LatentAdam;
+
+// The kernel θ prior's centre (as W+) whose render has the lowest image loss on every k-th root, or `start` when
+// its own is lower (and when the prior has no centres in W / W+). eval(θ, β, roots, n) is the fit's loss, no
+// gradient.
+template <class Eval>
+nn::Tensor nearest_prior_centre(model::PermModel& m, const std::vector<float>& roots, const nn::Tensor& start,
+                                const nn::Tensor& beta, const LatentImageFitOptions& opt, const Eval& eval) {
+  const model::LatentPriors& pr = m.priors();
+  if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
+  const model::PermGradScope inference(m, false);  // no gradients here: keep no activations per centre
+  const size_t n = roots.size() / 3;
+  const size_t probe = std::clamp<size_t>(opt.prior_probe_roots, 1, n);
+  std::vector<float> sub(3 * probe);
+  for (size_t k = 0; k < probe; ++k) std::memcpy(&sub[3 * k], &roots[3 * (k * n / probe)], sizeof(float) * 3);
+  const int K = pr.theta_prior_kernels();
+  const size_t size = pr.theta_prior_centres().size() / size_t(K);
+  const int w = m.config().guide.w_dim;
+  const std::vector<int64_t> shape = pr.theta_prior_in_wplus() ? std::vector<int64_t>{int64_t(size) / w, w}
+                                                                : std::vector<int64_t>{w};
+  nn::Tensor best = start.clone();
+  float best_loss = eval(start, beta, sub, nullptr, nullptr).total;
+  for (int c = 0; c < K; ++c) {
+    nn::Tensor t(shape);
+    std::memcpy(t.data(), pr.theta_prior_centres().data() + size_t(c) * size, sizeof(float) * size);
+    const nn::Tensor th = m.theta_wplus(t);
+    const float l = eval(th, beta, sub, nullptr, nullptr).total;
+    if (l < best_loss) {
+      best_loss = l;
+      best = th;
+    }
+  }
+  return best;
+}
 
 }  // namespace
 
@@ -36,7 +70,6 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
   if (opt.push_out && !sdf) throw std::invalid_argument("fit_image_latents: push_out needs the head's sdf");
   if (opt.push_out && !(opt.push_out_margin >= 0 && opt.push_out_margin < 0.01f))
     throw std::invalid_argument("fit_image_latents: push_out_margin must be in [0, 0.01) m");
-  const size_t n = roots.size() / 3;
   const model::PermGradScope grad(m);  // every step is generate() + backward(): keep the activations
   const nn::Tensor t_avg = m.theta_avg(), b_avg = m.beta_avg();
   nn::Tensor theta = theta0.empty() ? t_avg.clone() : m.theta_wplus(theta0);
@@ -48,8 +81,9 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
   Strands shown;                   // push_out: the strands as the carry will show them
   ImageLossWeights no_penetration = opt.weights;
   no_penetration.penetration = 0;
-  auto eval = [&](const nn::Tensor& th, const nn::Tensor& be, nn::Tensor* gt, nn::Tensor* gb) {
-    const model::PermOutput& o = m.generate(th, be, roots.data(), n, opt.filter);
+  auto eval_at = [&](const nn::Tensor& th, const nn::Tensor& be, const std::vector<float>& at, nn::Tensor* gt,
+                     nn::Tensor* gb) {
+    const model::PermOutput& o = m.generate(th, be, at.data(), at.size() / 3, opt.filter);
     ImageLossTerms terms;
     if (!opt.push_out) {
       terms = image_loss(o.strands, camera, target, opt.raster, opt.weights, sdf, nullptr,
@@ -78,6 +112,10 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
     }
     return terms;
   };
+  auto eval = [&](const nn::Tensor& th, const nn::Tensor& be, nn::Tensor* gt, nn::Tensor* gb) {
+    return eval_at(th, be, roots, gt, gb);
+  };
+  if (opt.init_theta_from_prior) theta = nearest_prior_centre(m, roots, theta, beta, opt, eval_at);
   r.initial = r.best = eval(theta, beta, nullptr, nullptr);
   r.theta = theta.clone();
   r.beta = beta.clone();

@@ -1484,7 +1484,7 @@ TEST(ModelPerm, MixtureBetaPriorPicksComponentsByWeightAndRoundTrips) {
 
 TEST(ModelPerm, BetaCentresDrawBetaNearTheNearestThetaCentresAndRoundTrip) {
   PermModel m = tiny_model(6);
-  const int64_t gwd = m.config().guide.w_dim, nws = m.config().theta_ws();
+  const int64_t gwd = m.config().guide.w_dim;
   const int wd = m.config().residual.w_dim, k = 2, K = 3;
   // θ kernel prior in W, mean 0: centre c is 100 on the dimensions j ≡ c (mod K), 0 elsewhere (no two centres
   // in line with the mean); one axis (dimension 0, sd 2), h = 0.25.

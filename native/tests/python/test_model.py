@@ -358,6 +358,19 @@ def test_fit3d_prior_start_is_a_no_op_without_kernel_centres(model):
     assert a.initial_position_error == b.initial_position_error
 
 
+def test_the_image_fit_prior_start_is_a_no_op_without_kernel_centres(model):
+    """fit_image's init_theta_from_prior on a model without a kernel θ prior starts at θ_avg, bit for bit."""
+    roots = np.ascontiguousarray(perm.default_head().sample_roots(300, 8)[0], np.float32)
+    cam = perm.Camera.look_at([0.25, -0.75, 0.05], [0, 0, -0.03], [0, 0, 1], 32.0, 64, 64)
+    theta, beta = model.sample(31, truncation=0.8)
+    hair = model.generate(theta, beta, roots, filter=False).strands
+    mask = (np.asarray(perm.fit.rasterize(hair, cam)["alpha"]) > 0.5).astype(np.uint8) * 255
+    a = model.fit_image(roots, cam, mask=mask, warmup_steps=0, steps=0)
+    b = model.fit_image(roots, cam, mask=mask, warmup_steps=0, steps=0, init_theta_from_prior=True)
+    np.testing.assert_array_equal(a["theta"], b["theta"])
+    assert a["initial"]["total"] == b["initial"]["total"]
+
+
 def test_cli_fit3d(tmp_path, perm_cli, assets_dir):
     import json
     import subprocess

@@ -29,12 +29,19 @@ struct LatentImageFitOptions {
   // sees the model's own points, and the result's strands are the model's, not pushed.
   bool push_out = false;
   float push_out_margin = 0.0005f;  // m above the skin: carry_strands' margin
+  // Start θ at the kernel θ prior's centre (W or W+) whose render matches the image best (the image loss on
+  // prior_probe_roots of the roots, one G + F pass per centre, β and so D as they are), or at the given start
+  // (θ_avg) when that matches better. A prior's draws lie around its centres, and the average haircut between
+  // them is one G rarely made: from θ_avg a fit of a long cut whose ends leave the frame grows every strand
+  // beyond it (nothing in the image holds them). A model without centres in W / W+ starts as before.
+  bool init_theta_from_prior = false;
+  size_t prior_probe_roots = 2000;
 };
 
 struct LatentImageFitResult {
   nn::Tensor theta, beta;     // best iterate (W+)
   Strands strands;            // its kept strands
-  ImageLossTerms best, initial;
+  ImageLossTerms best, initial;  // initial: at the start the fit ran from (after the prior's probe)
   int best_step = 0;
   std::vector<ImageLossTerms> history;
   bool cancelled = false;
