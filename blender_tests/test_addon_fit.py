@@ -129,6 +129,26 @@ SHIPPED = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__)
                        "perm_compact.safetensors")
 
 
+def test_fit_to_curves_starts_from_the_nearest_style_of_the_shipped_model(addon):
+    """Fit to Curves' default start (start_from_prior): the shipped model's prior centre nearest the groom, at the
+    centre learning rate. A baked sample of the model, at a short budget: the fit from the nearest style ends
+    nearer the groom than the same fit from the average haircut."""
+    from perm_hair import hair
+    src = _hair(SHIPPED, seed_theta=7, seed_beta=8, truncation=0.7, roots=2000, points=32)
+    baked = hair.bake(src)
+    errors = {}
+    for start in (False, True):
+        _activate(baked)
+        before = set(bpy.data.objects)
+        assert bpy.ops.perm.fit_curves(synchronous=True, model_path=SHIPPED, warmup_steps=5, steps=20,
+                                       roots_per_step=1000, points=POINTS, start_from_prior=start) == {"FINISHED"}
+        new = [o for o in bpy.data.objects if o not in before]
+        fit = json.loads(new[0]["perm_fit"])
+        assert fit["started_at_centre"] == start, fit
+        errors[start] = (fit["initial_position_error"], fit["position_error"])
+    assert errors[True][0] < errors[False][0] and errors[True][1] < errors[False][1], errors
+
+
 def test_fit_to_image_raises_iou_from_the_start(addon, tmp_dir):
     """Fit to Image moves the hair toward another hairstyle's mask. On the shipped (trained) model: a random
     model's hairstyles all hang as near-mean strands, so no latent moves its silhouette measurably."""

@@ -124,7 +124,14 @@ class PERM_OT_fit_curves(BackgroundJob, bpy.types.Operator):
     warmup_steps: IntProperty(name="Warm-up steps", min=0, max=100000, default=20)
     steps: IntProperty(name="Steps", min=0, max=100000, default=80)
     roots_per_step: IntProperty(name="Roots per step", min=0, default=2000, description="0 = all")
-    learning_rate: FloatProperty(name="Learning rate", min=1e-6, max=10.0, default=0.1)
+    learning_rate: FloatProperty(name="Learning rate", min=1e-6, max=10.0, default=0.1,
+                                 description="Peak learning rate from the average haircut")
+    start_from_prior: BoolProperty(
+        name="Start from the nearest style", default=True,
+        description="Start at the model's prior haircut nearest the target (one pass per prior centre) instead of "
+                    "the average one; the fit then runs at the centre learning rate")
+    centre_learning_rate: FloatProperty(name="Centre learning rate", min=1e-6, max=10.0, default=0.02,
+                                        description="Peak learning rate from the nearest style")
     points: IntProperty(name="Points", min=4, max=100, default=32, description="Points per strand of the new hair")
 
     @classmethod
@@ -166,7 +173,8 @@ class PERM_OT_fit_curves(BackgroundJob, bpy.types.Operator):
         entry = get_model(model_path)
         n = len(roots)
         opts = dict(warmup_steps=self.warmup_steps, steps=self.steps, roots_per_step=self.roots_per_step,
-                    learning_rate=self.learning_rate)
+                    learning_rate=self.learning_rate, init_theta_from_prior=self.start_from_prior,
+                    centre_learning_rate=self.centre_learning_rate)
         model = entry.model
         label = "Fit to Curves (%d strands)" % n
         target, rep = t.strands, dict(t.report, head="ours" if user_head is None else user_head.name)

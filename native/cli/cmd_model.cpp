@@ -222,6 +222,8 @@ void fit3d(const Fit3DArgs& a) {
     if (step % 10 == 0 || step == total) std::printf("  step %d/%d  loss %.4f\n", step, total, loss);
     return true;
   });
+  if (r.started_at_centre) std::printf("started at the theta prior's nearest centre (peak lr %g)\n",
+                                       double(a.opt.centre_learning_rate));
   std::printf("position error %.2f mm -> %.2f mm, curvature error %.4f -> %.4f 1/mm (best step %d, %.1f s)\n",
               1e3 * r.initial_position_error, 1e3 * r.position_error, 1e-3 * r.initial_curvature_error,
               1e-3 * r.curvature_error, r.best_step, r.seconds);
@@ -231,10 +233,12 @@ void fit3d(const Fit3DArgs& a) {
   j["position_error_m"] = r.position_error;
   j["curvature_error_per_m"] = r.curvature_error;
   j["best_step"] = r.best_step;
+  j["started_at_centre"] = r.started_at_centre;
   j["options"] = {{"warmup_steps", a.opt.warmup_steps}, {"steps", a.opt.steps},
                   {"learning_rate", a.opt.learning_rate}, {"noise", a.opt.noise},
                   {"texture_weight", a.opt.texture_weight}, {"roots_per_step", a.opt.roots_per_step},
-                  {"seed", a.opt.seed}};
+                  {"seed", a.opt.seed}, {"init_theta_from_prior", a.opt.init_theta_from_prior},
+                  {"centre_learning_rate", a.opt.centre_learning_rate}};
   write_latents_json(a.params_out, m, r.theta, r.beta, j);
   if (!a.hair_out.empty() || user) {
     std::vector<float> roots(3 * t.num_strands());
@@ -767,6 +771,9 @@ void register_model_commands(CLI::App& app) {
         ->capture_default_str();
     f->add_flag("--init-theta-from-prior", a->opt.init_theta_from_prior,
                 "start theta at the kernel theta prior's centre nearest the target (not theta_avg)");
+    f->add_option("--centre-lr", a->opt.centre_learning_rate,
+                  "peak learning rate when the fit starts at a prior centre (--init-theta-from-prior)")
+        ->capture_default_str();
     f->add_option("--noise", a->opt.noise,
                   "latent noise std at the start, fading out by 3/4 of each phase (0: none; a model's own samples "
                   "are recovered best without it, docs/FIT.md)")

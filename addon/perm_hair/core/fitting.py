@@ -128,12 +128,14 @@ def fit_curves(model, target, progress=None, cancel=None, **options):
             "position_error": float(r.position_error), "curvature_error": float(r.curvature_error),
             "initial_position_error": float(r.initial_position_error),
             "initial_curvature_error": float(r.initial_curvature_error),
-            "best_step": int(r.best_step), "seconds": float(r.seconds), "cancelled": bool(r.cancelled)}
+            "best_step": int(r.best_step), "seconds": float(r.seconds), "cancelled": bool(r.cancelled),
+            "started_at_centre": bool(r.started_at_centre)}
 
 
 def curves_report(r):
-    return ("position error %.2f mm (start %.2f mm), curvature error %.3f /m (start %.3f), %.1f s" % (
-        1000 * r["position_error"], 1000 * r["initial_position_error"], r["curvature_error"],
+    return ("position error %.2f mm (start %.2f mm%s), curvature error %.3f /m (start %.3f), %.1f s" % (
+        1000 * r["position_error"], 1000 * r["initial_position_error"],
+        ", the nearest style" if r.get("started_at_centre") else "", r["curvature_error"],
         r["initial_curvature_error"], r["seconds"]))
 
 

@@ -673,7 +673,7 @@ void bind_model(pyb::module_& m) {
           PERM_DOC(PermModel, backward))
       .def("fit3d", [](ModelHandle& h, const Strands& target, int warmup, int steps, float lr, float noise,
                        float texture_weight, size_t roots_per_step, bool encoder_init, bool prior_init,
-                       uint64_t seed, pyb::object progress) {
+                       float centre_lr, uint64_t seed, pyb::object progress) {
             fit::Fit3DOptions o;
             o.warmup_steps = warmup;
             o.steps = steps;
@@ -683,6 +683,7 @@ void bind_model(pyb::module_& m) {
             o.roots_per_step = roots_per_step;
             o.init_beta_from_encoder = encoder_init;
             o.init_theta_from_prior = prior_init;
+            o.centre_learning_rate = centre_lr;
             o.seed = seed;
             fit::Fit3DCallback cb;
             if (!progress.is_none())
@@ -698,7 +699,9 @@ void bind_model(pyb::module_& m) {
           pyb::arg("steps") = fit::Fit3DOptions{}.steps, pyb::arg("learning_rate") = fit::Fit3DOptions{}.learning_rate,
           pyb::arg("noise") = fit::Fit3DOptions{}.noise, pyb::arg("texture_weight") = fit::Fit3DOptions{}.texture_weight,
           pyb::arg("roots_per_step") = fit::Fit3DOptions{}.roots_per_step, pyb::arg("init_beta_from_encoder") = true,
-          pyb::arg("init_theta_from_prior") = false, pyb::arg("seed") = fit::Fit3DOptions{}.seed, pyb::arg("progress") = pyb::none(),
+          pyb::arg("init_theta_from_prior") = false,
+          pyb::arg("centre_learning_rate") = fit::Fit3DOptions{}.centre_learning_rate,
+          pyb::arg("seed") = fit::Fit3DOptions{}.seed, pyb::arg("progress") = pyb::none(),
           PERM_DOC(PermModel, fit3d))
       .def("fit_image", [](ModelHandle& h, pyb::handle roots, const fit::Camera& camera, pyb::handle image,
                            pyb::object mask, bool sdf, bool occlude, bool push_out, bool from_prior, int warmup,
@@ -790,6 +793,7 @@ void bind_model(pyb::module_& m) {
       .def_property_readonly("theta", [](const fit::Fit3DResult& r) { return numpy_from(r.theta); })
       .def_property_readonly("beta", [](const fit::Fit3DResult& r) { return numpy_from(r.beta); })
       .def_readonly("best_step", &fit::Fit3DResult::best_step)
+      .def_readonly("started_at_centre", &fit::Fit3DResult::started_at_centre)
       .def_readonly("best_loss", &fit::Fit3DResult::best_loss)
       .def_readonly("position_error", &fit::Fit3DResult::position_error)
       .def_readonly("curvature_error", &fit::Fit3DResult::curvature_error)

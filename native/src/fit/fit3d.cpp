@@ -80,9 +80,9 @@ double evaluate(model::PermModel& m, const Target& tg, const nn::Tensor& theta, 
 }
 
 // The kernel θ prior's centre (as W+) whose hair is nearest the target on every k-th root, or `start` when that is
-// nearer (and when the model's prior has no centres in W / W+).
+// nearer (and when the model's prior has no centres in W / W+); *at_centre says which.
 nn::Tensor nearest_prior_centre(model::PermModel& m, const Target& tg, const nn::Tensor& start, const nn::Tensor& beta,
-                                const Fit3DOptions& opt) {
+                                const Fit3DOptions& opt, bool* at_centre) {
   const model::LatentPriors& pr = m.priors();
   if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
   const model::PermGradScope inference(m, false);  // no gradients here: keep no activations per centre
@@ -105,6 +105,7 @@ nn::Tensor nearest_prior_centre(model::PermModel& m, const Target& tg, const nn:
     if (l < best_loss) {
       best_loss = l;
       best = th;
+      *at_centre = true;
     }
   }
   return best;
@@ -125,6 +126,8 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
     throw std::invalid_argument("fit_3d: steps must be in [0, 1e6]");
   if (!(opt.learning_rate > 0) || !std::isfinite(opt.learning_rate) || !(opt.noise >= 0) || !(opt.texture_weight >= 0))
     throw std::invalid_argument("fit_3d: learning_rate must be > 0, noise and texture_weight >= 0");
+  if (!(opt.centre_learning_rate > 0) || !std::isfinite(opt.centre_learning_rate))
+    throw std::invalid_argument("fit_3d: centre_learning_rate must be > 0");
   const model::PermGradScope grad(m);  // every step is generate() + backward(): keep the activations
 
   Target tg;
@@ -153,9 +156,10 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
     beta = m.encode_beta(res, mask);
   }
 
-  if (opt.init_theta_from_prior) theta = nearest_prior_centre(m, tg, theta, beta, opt);
-
   Fit3DResult r;
+  if (opt.init_theta_from_prior) theta = nearest_prior_centre(m, tg, theta, beta, opt, &r.started_at_centre);
+  const float peak_lr = r.started_at_centre ? opt.centre_learning_rate : opt.learning_rate;
+
   const std::vector<int32_t> all;
   r.best_loss = evaluate(m, tg, theta, beta, all, opt.texture_weight, nullptr, nullptr);
   r.theta = theta.clone();
@@ -179,7 +183,7 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
       break;
     }
     const auto [warm, t] = fit_phase(step, opt.warmup_steps, opt.steps);
-    const float lr = opt.learning_rate * lr_ramp(t);
+    const float lr = peak_lr * lr_ramp(t);
     const float sigma = opt.noise * std::pow(std::max(0.f, 1.f - t / 0.75f), 2.f);
     nn::Tensor th = theta.clone(), be = beta.clone();
     for (int64_t i = 0; i < th.numel(); ++i) th[i] += sigma * rng.normal();

@@ -32,6 +32,11 @@ struct Fit3DOptions {
   // that is nearer. Off by default; a model without centres in W / W+ starts at θ_avg either way.
   bool init_theta_from_prior = false;
   size_t prior_probe_roots = 500;
+  // Peak learning rate when the fit starts at a prior centre (init_theta_from_prior found one nearer than θ_avg):
+  // such a start is already near the target, and the official 0.1 (tuned for a start at θ_avg) overshoots it.
+  // 512-centre prior, self-recovery seed 7, noise 0: 10 + 40 steps 6.36 mm at 0.1, 2.97 at 0.05, 1.13 at 0.02;
+  // 60 + 600 steps 0.86 / 0.52 / 0.30 mm (docs/FIT.md).
+  float centre_learning_rate = 0.02f;
   uint64_t seed = 303;         // noise and root subsets (the official default seed)
 };
 
@@ -39,6 +44,7 @@ struct Fit3DOptions {
 struct Fit3DResult {
   nn::Tensor theta, beta;      // best iterate, W+ [theta_ws, w_dim], [beta_ws, w_dim]
   int best_step = 0;           // 0 = the initialisation
+  bool started_at_centre = false;  // init_theta_from_prior started θ at a prior centre (centre_learning_rate)
   double best_loss = 0;        // L_geo (cm) + texture term on all roots
   double position_error = 0;   // metres, mean over points (§7.2) of the best iterate vs the target
   double curvature_error = 0;  // 1/metre

@@ -295,8 +295,8 @@ class PermModel {
   // otherwise; at most two of each kind, 120 MB each at 100k strands x 100 points).
   // Python PermModel.fit3d: Fit theta, beta (W+) to target strands (perm.Strands, 100 points each, rooted on the
   // head; our frame). progress(step, total, loss) may return False to cancel. init_theta_from_prior: start
-  // theta at the kernel theta prior's centre nearest the target (perm/fit/fit3d.h). Returns the best iterate
-  // (Fit3DResult).
+  // theta at the kernel theta prior's centre nearest the target (perm/fit/fit3d.h), the fit's peak learning rate
+  // then centre_learning_rate. Returns the best iterate (Fit3DResult; started_at_centre says which start).
   // Python PermModel.fit_image: Fit theta, beta (W+) so that M(theta, beta, roots) seen by `camera` (perm.Camera)
   // matches the hair mask (uint8 (H, W[, C]); None = the image's alpha) and the orientation map of `image` (uint8
   // (H, W[, C])). roots float32 (N, 3), metres, our frame. sdf: head penetration term; occlude: the head hides hair
