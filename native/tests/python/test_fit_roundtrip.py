@@ -64,7 +64,8 @@ SHIPPED = REPO / "assets" / "models" / "perm_compact.safetensors"
 
 @pytest.fixture(scope="module")
 def model_roundtrip(tmp_path_factory, perm_cli):
-    """The same round trip through the shipped model: target `perm generate --seed 2 --truncation 0.7`, start
+    """The same round trip through the shipped model: target `perm generate --seed 1 --truncation 0.7` (of seeds
+    1-4 the one whose silhouette the averages cover least, docs/FIT.md), start
     θ_avg, β_avg, fit `perm fit-image --model` with its default steps (40 θ-only + 150 joint). Shorter fits stop
     while the depth is still moving: at 20 + 60 steps the ninth model's point-to-point error ended anywhere from
     26.7 to 36.7 mm (start 39.0) depending only on the kernel set's rounding, at the defaults 23.5-24.5 mm."""
@@ -73,11 +74,15 @@ def model_roundtrip(tmp_path_factory, perm_cli):
     assert SHIPPED.is_file(), f"the shipped model {SHIPPED} is missing"
     out = tmp_path_factory.mktemp("roundtrip_model")
     return fit_roundtrip.run(str(out), perm_cli, BLENDER, size=224, samples=4, strands=2000, iterations=150,
-                             model=str(SHIPPED), model_seed=2, warmup=40)
+                             model=str(SHIPPED), model_seed=1, warmup=40)
 
 
 def test_model_roundtrip_recovers_mask_and_depth(model_roundtrip):
-    # Measured, ninth model at these settings (truncation around the kernel's centre), seed 2: IoU 0.203 -> 0.815,
+    # Measured, tenth model (its θ prior over 512 styles), seed 1: IoU 0.157 -> 0.896, point-to-point 84.7 -> 21.3 mm,
+    # seen hair to the fit 4.5 -> 4.1 mm; seed 2: 0.305 -> 0.875, 34.8 -> 32.1 mm, 4.7 -> 6.4 mm; seed 3 (hair to
+    # 74 cm, out of the frame): 0.421 -> 0.889 but 185 -> 320 mm (the fit grows strands to 2.2 m where the image
+    # does not see them); seed 4: 0.446 -> 0.823, 72.4 -> 53.7 mm, 11.4 -> 7.2 mm.
+    # Ninth model at these settings (truncation around the kernel's centre), seed 2: IoU 0.203 -> 0.815,
     # point-to-point 77.3 -> 22.6 mm, seen hair to the fit 6.9 -> 5.0 mm; seed 3: 0.304 -> 0.877, 49.8 -> 23.2,
     # 5.7 -> 5.4 mm; seed 1 (the target before, whose sample the rule changed): 0.419 -> 0.869, 41.6 -> 32.9 mm,
     # but its seen hair 5.9 -> 6.7 mm (the averages already cover it; the fit trades that for the silhouette).
