@@ -171,6 +171,30 @@ def test_fit_to_image_raises_iou_from_the_start(addon, tmp_dir):
     assert len(bpy.data.objects) == n_objects
 
 
+def test_fit_to_image_starts_from_the_best_style_of_the_shipped_model(addon, tmp_dir):
+    """Fit to Image's default start (start_from_prior): the shipped model's prior centre whose render matches the
+    mask best, at the centre learning rate. The mask of another of the model's samples, a short budget: from the
+    best style the fit starts and ends nearer the mask (IoU) than the same fit from the hair as it was."""
+    _camera()
+    other = _hair(SHIPPED, seed_theta=2, seed_beta=9, truncation=0.7)
+    _activate(other)
+    out = os.path.join(tmp_dir, "target_sample")
+    assert bpy.ops.perm.render_conditions(directory=out) == {"FINISHED"}
+    bpy.data.objects.remove(other)
+    mask = os.path.join(out, "mask.png")
+    ious = {}
+    for start in (False, True):
+        obj = _hair(SHIPPED)
+        _activate(obj)
+        assert bpy.ops.perm.fit_image(image_path=mask, mask_path=mask, synchronous=True, warmup_steps=6, steps=6,
+                                      orientation_weight=0.0, start_from_prior=start) == {"FINISHED"}
+        fit = json.loads(obj["perm_fit"])
+        assert fit["started_at_centre"] == start, fit
+        ious[start] = (fit["initial"]["iou"], fit["best"]["iou"])
+        bpy.data.objects.remove(obj)
+    assert ious[True][0] > ious[False][0] + 0.05 and ious[True][1] > ious[False][1], ious
+
+
 def test_fit_to_image_cancel_and_worker_thread_leave_the_scene_unchanged(addon, tiny_model, tmp_dir):
     _camera()
     mask = _target_mask(tiny_model, tmp_dir)

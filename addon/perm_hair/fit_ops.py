@@ -216,6 +216,13 @@ class PERM_OT_fit_image(BackgroundJob, bpy.types.Operator):
     orientation_weight: FloatProperty(name="Orientation weight", min=0.0, max=100.0, default=0.1)
     penetration: BoolProperty(name="Head penetration term", default=True,
                               description="Keep strands out of the head (builds the head's SDF grid on first use)")
+    start_from_prior: BoolProperty(
+        name="Start from the best style", default=True,
+        description="Start at the model's prior haircut whose render matches the image best (one render per prior "
+                    "centre), when it matches better than the hair as it is; the fit then runs at the centre "
+                    "learning rate")
+    centre_learning_rate: FloatProperty(name="Centre learning rate", min=1e-6, max=10.0, default=0.02,
+                                        description="Peak learning rate from the best style")
 
     @classmethod
     def poll(cls, context):
@@ -252,6 +259,7 @@ class PERM_OT_fit_image(BackgroundJob, bpy.types.Operator):
         # of the skin), not as our head would hide it.
         opts = dict(warmup_steps=self.warmup_steps, steps=self.steps, learning_rate=self.learning_rate,
                     orientation_weight=self.orientation_weight, sdf=self.penetration, push_out=user is not None,
+                    init_theta_from_prior=self.start_from_prior, centre_learning_rate=self.centre_learning_rate,
                     theta0=theta, beta0=beta)
         name = obj.name
 
@@ -265,6 +273,7 @@ class PERM_OT_fit_image(BackgroundJob, bpy.types.Operator):
             hair.set_bases(o, r["theta"], r["beta"])
             o["perm_fit"] = json.dumps({"image": bpy.path.abspath(self.image_path), "best": r["best"],
                                         "initial": r["initial"], "best_step": r["best_step"],
+                                        "started_at_centre": bool(r.get("started_at_centre")),
                                         "seconds": r["seconds"]})
             return fitting.image_report(r)
 

@@ -135,7 +135,8 @@ void register_fit_commands(CLI::App& app) {
                                    "Fit strands to an image + hair mask seen from a camera (points optimised directly)");
     struct Opts { std::string image, mask, camera, init, out, overlay, head = default_head_dir(), model, params;
                   int iterations = 150, warmup = 40; size_t roots = 4000; bool from_prior = false;
-                  float lr = 1e-3f, orientation = 0.1f, radius = 1.5f; };
+                  float lr = 1e-3f, orientation = 0.1f, radius = 1.5f;
+                  float centre_lr = fit::LatentImageFitOptions{}.centre_learning_rate; };
     auto o = std::make_shared<Opts>();
     cmd->add_option("IMAGE", o->image, "Input PNG (its alpha is the hair mask unless --mask)")->required();
     cmd->add_option("--mask", o->mask, "Hair mask PNG (same size)");
@@ -147,6 +148,9 @@ void register_fit_commands(CLI::App& app) {
     cmd->add_option("--params", o->params, "with --model: write theta, beta (W+) as JSON");
     cmd->add_flag("--init-theta-from-prior", o->from_prior,
                   "with --model: start theta at the kernel theta prior's centre whose render matches the image best");
+    cmd->add_option("--centre-lr", o->centre_lr,
+                    "with --init-theta-from-prior: peak learning rate when the fit starts at a prior centre")
+        ->capture_default_str();
     cmd->add_option("--init", o->init, "Initial hair file (our frame), e.g. from perm groom sample (without --model)");
     cmd->add_option("--out", o->out, "Fitted hair file")->required();
     cmd->add_option("--overlay", o->overlay, "Overlay PNG of the fit over the input");
@@ -192,6 +196,7 @@ void register_fit_commands(CLI::App& app) {
         lo.raster = fo.raster;
         lo.weights = fo.weights;
         lo.init_theta_from_prior = o->from_prior;
+        lo.centre_learning_rate = o->centre_lr;
         const RootSet roots = head.sample_roots(o->roots, 0);
         const fit::LatentImageFitResult r = fit::fit_image_latents(*pm, roots.positions, cam, target, &head.sdf_grid(), lo,
             {}, {}, [](int step, int total, const fit::ImageLossTerms& t) {
@@ -213,8 +218,9 @@ void register_fit_commands(CLI::App& app) {
           j["iou"] = r.best.iou;
           write_latents_json(o->params, *pm, r.theta, r.beta, j);
         }
-        std::printf("wrote %s (IoU %.4f -> %.4f, best step %d, %.1f s)\n", o->out.c_str(), r.initial.iou, r.best.iou,
-                    r.best_step, r.seconds);
+        std::printf("wrote %s (IoU %.4f -> %.4f%s, best step %d, %.1f s)\n", o->out.c_str(), r.initial.iou,
+                    r.best.iou, r.started_at_centre ? " from the theta prior's best centre" : "", r.best_step,
+                    r.seconds);
         return;
       }
       const fit::PointFitResult r = fit::fit_points(init, cam, target, &head.sdf_grid(), fo,

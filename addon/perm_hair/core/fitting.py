@@ -249,9 +249,9 @@ def fit_image(model, roots, camera, image, mask, progress=None, cancel=None, **o
 
 
 def image_report(r):
-    return "IoU %.3f -> %.3f, loss %.4f -> %.4f (best step %d, %.1f s)" % (
-        r["initial"]["iou"], r["best"]["iou"], r["initial"]["total"], r["best"]["total"], r["best_step"],
-        r["seconds"])
+    return "IoU %.3f -> %.3f%s, loss %.4f -> %.4f (best step %d, %.1f s)" % (
+        r["initial"]["iou"], r["best"]["iou"], " (from the best style)" if r.get("started_at_centre") else "",
+        r["initial"]["total"], r["best"]["total"], r["best_step"], r["seconds"])
 
 
 # ---- Render Conditions ----

@@ -704,8 +704,8 @@ void bind_model(pyb::module_& m) {
           pyb::arg("seed") = fit::Fit3DOptions{}.seed, pyb::arg("progress") = pyb::none(),
           PERM_DOC(PermModel, fit3d))
       .def("fit_image", [](ModelHandle& h, pyb::handle roots, const fit::Camera& camera, pyb::handle image,
-                           pyb::object mask, bool sdf, bool occlude, bool push_out, bool from_prior, int warmup,
-                           int steps, float lr, float wd,
+                           pyb::object mask, bool sdf, bool occlude, bool push_out, bool from_prior,
+                           float centre_lr, int warmup, int steps, float lr, float wd,
                            float orientation_w, float mask_bce_w, float penetration_w, float radius_px,
                            float opacity, pyb::object theta0, pyb::object beta0, pyb::object progress) {
             // Everything is read and checked here, before the long work (make_target: camera of the
@@ -733,6 +733,7 @@ void bind_model(pyb::module_& m) {
             o.weights.penetration = sdf ? penetration_w : 0.0f;  // sdf=False: no penetration term
             o.push_out = push_out;
             o.init_theta_from_prior = from_prior;
+            o.centre_learning_rate = centre_lr;
             std::function<bool(int, int, const fit::ImageLossTerms&)> cb;
             if (!progress.is_none())
               cb = [&progress](int step, int total, const fit::ImageLossTerms& t) {
@@ -772,12 +773,14 @@ void bind_model(pyb::module_& m) {
             for (const auto& t : res.history) hist.append(terms_dict(t));
             d["history"] = hist;
             d["best_step"] = res.best_step;
+            d["started_at_centre"] = res.started_at_centre;
             d["cancelled"] = res.cancelled;
             d["seconds"] = res.seconds;
             return d;
           }, pyb::arg("roots"), pyb::arg("camera"), pyb::arg("image"), pyb::arg("mask") = pyb::none(),
           pyb::arg("sdf") = true, pyb::arg("occlude") = true, pyb::arg("push_out") = false,
           pyb::arg("init_theta_from_prior") = false,
+          pyb::arg("centre_learning_rate") = fit::LatentImageFitOptions{}.centre_learning_rate,
           pyb::arg("warmup_steps") = fit::LatentImageFitOptions{}.warmup_steps,
           pyb::arg("steps") = fit::LatentImageFitOptions{}.steps,
           pyb::arg("learning_rate") = fit::LatentImageFitOptions{}.learning_rate,

@@ -23,7 +23,8 @@ using Adam = detail::LatentAdam;
 // gradient.
 template <class Eval>
 nn::Tensor nearest_prior_centre(model::PermModel& m, const std::vector<float>& roots, const nn::Tensor& start,
-                                const nn::Tensor& beta, const LatentImageFitOptions& opt, const Eval& eval) {
+                                const nn::Tensor& beta, const LatentImageFitOptions& opt, const Eval& eval,
+                                bool* at_centre) {
   const model::LatentPriors& pr = m.priors();
   if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
   const model::PermGradScope inference(m, false);  // no gradients here: keep no activations per centre
@@ -46,6 +47,7 @@ nn::Tensor nearest_prior_centre(model::PermModel& m, const std::vector<float>& r
     if (l < best_loss) {
       best_loss = l;
       best = th;
+      *at_centre = true;
     }
   }
   return best;
@@ -63,8 +65,9 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
   if (roots.empty() || roots.size() % 3) throw std::invalid_argument("fit_image_latents: roots must be #n*3, n >= 1");
   if (opt.warmup_steps < 0 || opt.steps < 0 || opt.warmup_steps + opt.steps > 100000)
     throw std::invalid_argument("fit_image_latents: steps must be in [0, 1e5]");
-  if (!(opt.learning_rate > 0) || !(opt.weight_decay >= 0))
-    throw std::invalid_argument("fit_image_latents: learning_rate must be > 0 and weight_decay >= 0");
+  if (!(opt.learning_rate > 0) || !(opt.centre_learning_rate > 0) || !(opt.weight_decay >= 0))
+    throw std::invalid_argument(
+        "fit_image_latents: learning_rate and centre_learning_rate must be > 0, weight_decay >= 0");
   if (target.width != camera.width || target.height != camera.height)
     throw std::invalid_argument("fit_image_latents: the target and the camera differ in size");
   if (opt.push_out && !sdf) throw std::invalid_argument("fit_image_latents: push_out needs the head's sdf");
@@ -115,7 +118,8 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
   auto eval = [&](const nn::Tensor& th, const nn::Tensor& be, nn::Tensor* gt, nn::Tensor* gb) {
     return eval_at(th, be, roots, gt, gb);
   };
-  if (opt.init_theta_from_prior) theta = nearest_prior_centre(m, roots, theta, beta, opt, eval_at);
+  if (opt.init_theta_from_prior) theta = nearest_prior_centre(m, roots, theta, beta, opt, eval_at, &r.started_at_centre);
+  const float peak_lr = r.started_at_centre ? opt.centre_learning_rate : opt.learning_rate;
   r.initial = r.best = eval(theta, beta, nullptr, nullptr);
   r.theta = theta.clone();
   r.beta = beta.clone();
@@ -128,7 +132,7 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
       break;
     }
     const auto [warm, t] = fit_phase(step, opt.warmup_steps, opt.steps);
-    const float lr = opt.learning_rate * lr_ramp(t);
+    const float lr = peak_lr * lr_ramp(t);
     nn::Tensor gt, gb;
     const ImageLossTerms terms = eval(theta, beta, &gt, &gb);
     r.history.push_back(terms);

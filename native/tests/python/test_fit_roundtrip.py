@@ -65,8 +65,9 @@ SHIPPED = REPO / "assets" / "models" / "perm_compact.safetensors"
 @pytest.fixture(scope="module")
 def model_roundtrip(tmp_path_factory, perm_cli):
     """The same round trip through the shipped model: target `perm generate --seed 1 --truncation 0.7` (of seeds
-    1-4 the one whose silhouette the averages cover least, docs/FIT.md), start
-    θ_avg, β_avg, fit `perm fit-image --model` with its default steps (40 θ-only + 150 joint). Shorter fits stop
+    1-4 the one whose silhouette the averages cover least, docs/FIT.md), reference start θ_avg, β_avg, fit
+    `perm fit-image --model --init-theta-from-prior` (as the add-on fits: from the kernel θ prior's best-matching
+    centre at the centre learning rate) with its default steps (40 θ-only + 150 joint). Shorter fits stop
     while the depth is still moving: at 20 + 60 steps the ninth model's point-to-point error ended anywhere from
     26.7 to 36.7 mm (start 39.0) depending only on the kernel set's rounding, at the defaults 23.5-24.5 mm."""
     if BLENDER is None:
@@ -74,11 +75,14 @@ def model_roundtrip(tmp_path_factory, perm_cli):
     assert SHIPPED.is_file(), f"the shipped model {SHIPPED} is missing"
     out = tmp_path_factory.mktemp("roundtrip_model")
     return fit_roundtrip.run(str(out), perm_cli, BLENDER, size=224, samples=4, strands=2000, iterations=150,
-                             model=str(SHIPPED), model_seed=1, warmup=40)
+                             model=str(SHIPPED), model_seed=1, warmup=40, fit_args=("--init-theta-from-prior",))
 
 
 def test_model_roundtrip_recovers_mask_and_depth(model_roundtrip):
-    # Measured, tenth model (its θ prior over 512 styles), seed 1: IoU 0.157 -> 0.896, point-to-point 84.7 -> 21.3 mm,
+    # Measured, tenth model, from the prior's best centre at lr 0.02, seeds 1-4: IoU 0.157 -> 0.903, 0.305 -> 0.902,
+    # 0.421 -> 0.903, 0.446 -> 0.848; point-to-point 84.7 -> 3.7, 34.8 -> 6.4, 185 -> 56.2, 72.4 -> 18.2 mm; seen hair
+    # to the fit 4.5 -> 3.1, 4.7 -> 3.1, 17.0 -> 6.4, 11.4 -> 4.8 mm.
+    # From θ_avg (lr 0.05), tenth model (its θ prior over 512 styles), seed 1: IoU 0.157 -> 0.896, point-to-point 84.7 -> 21.3 mm,
     # seen hair to the fit 4.5 -> 4.1 mm; seed 2: 0.305 -> 0.875, 34.8 -> 32.1 mm, 4.7 -> 6.4 mm; seed 3 (hair to
     # 74 cm, out of the frame): 0.421 -> 0.889 but 185 -> 320 mm (the fit grows strands to 2.2 m where the image
     # does not see them); seed 4: 0.446 -> 0.823, 72.4 -> 53.7 mm, 11.4 -> 7.2 mm.
@@ -95,7 +99,7 @@ def test_model_roundtrip_recovers_mask_and_depth(model_roundtrip):
     assert model_roundtrip["target_pixels"] > 1000, "the Cycles render shows hardly any hair"
     assert s["iou"] < 0.65, f"the averages already match the target ({s['iou']:.3f}): the test proves nothing"
     assert f["iou"] >= 0.62 and f["iou"] > s["iou"] + 0.08, f"mask IoU {s['iou']:.3f} -> {f['iou']:.3f}"
-    assert np.isfinite(f["pos_mm"]) and f["pos_mm"] < s["pos_mm"] - 8.0, \
+    assert np.isfinite(f["pos_mm"]) and f["pos_mm"] < s["pos_mm"] - 8.0 and f["pos_mm"] < 0.5 * s["pos_mm"], \
         f"3D error {s['pos_mm']:.1f} -> {f['pos_mm']:.1f} mm"
     assert f["cover_mm"] < s["cover_mm"], f"seen hair to the fit {s['cover_mm']:.1f} -> {f['cover_mm']:.1f} mm"
 

@@ -36,6 +36,10 @@ struct LatentImageFitOptions {
   // beyond it (nothing in the image holds them). A model without centres in W / W+ starts as before.
   bool init_theta_from_prior = false;
   size_t prior_probe_roots = 2000;
+  // Peak learning rate when the fit starts at a prior centre: such a start is near the target already. The tenth
+  // model's round trip (224², 2 000 roots, 40 + 150 steps, seeds 1-4): 3D error 21 / 32 / 320 / 54 mm from θ_avg
+  // at 0.05, 11 / 14 / 81 / 30 from the centre at 0.05, 3.7 / 6.4 / 56 / 18 at 0.02 (docs/FIT.md).
+  float centre_learning_rate = 0.02f;
 };
 
 struct LatentImageFitResult {
@@ -43,6 +47,7 @@ struct LatentImageFitResult {
   Strands strands;            // its kept strands
   ImageLossTerms best, initial;  // initial: at the start the fit ran from (after the prior's probe)
   int best_step = 0;
+  bool started_at_centre = false;  // init_theta_from_prior started θ at a prior centre (centre_learning_rate)
   std::vector<ImageLossTerms> history;
   bool cancelled = false;
   double seconds = 0;
