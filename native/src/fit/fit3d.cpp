@@ -80,9 +80,11 @@ double evaluate(model::PermModel& m, const Target& tg, const nn::Tensor& theta, 
 }
 
 // The kernel θ prior's centre (as W+) whose hair is nearest the target on every k-th root, or `start` when that is
-// nearer (and when the model's prior has no centres in W / W+); *at_centre says which.
+// nearer (and when the model's prior has no centres in W / W+); *at_centre says which. keep_going(best loss so
+// far) is asked after every centre; false stops the probe there (a cancel).
 nn::Tensor nearest_prior_centre(model::PermModel& m, const Target& tg, const nn::Tensor& start, const nn::Tensor& beta,
-                                const Fit3DOptions& opt, bool* at_centre) {
+                                const Fit3DOptions& opt, bool* at_centre,
+                                const std::function<bool(double)>& keep_going) {
   const model::LatentPriors& pr = m.priors();
   if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
   const model::PermGradScope inference(m, false);  // no gradients here: keep no activations per centre
@@ -97,7 +99,7 @@ nn::Tensor nearest_prior_centre(model::PermModel& m, const Target& tg, const nn:
                                                                 : std::vector<int64_t>{w};
   nn::Tensor best = start.clone();
   double best_loss = evaluate(m, tg, start, beta, idx, opt.texture_weight, nullptr, nullptr);
-  for (int c = 0; c < K; ++c) {
+  for (int c = 0; c < K && keep_going(best_loss); ++c) {
     nn::Tensor t(shape);
     std::memcpy(t.data(), pr.theta_prior_centres().data() + size_t(c) * size, sizeof(float) * size);
     const nn::Tensor th = m.theta_wplus(t);
@@ -157,7 +159,13 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
   }
 
   Fit3DResult r;
-  if (opt.init_theta_from_prior) theta = nearest_prior_centre(m, tg, theta, beta, opt, &r.started_at_centre);
+  const int total = opt.warmup_steps + opt.steps;
+  if (opt.init_theta_from_prior) {  // the callback at step 0 while the probe runs (it may stop the fit)
+    theta = nearest_prior_centre(m, tg, theta, beta, opt, &r.started_at_centre, [&](double best) {
+      r.cancelled = r.cancelled || (cancel && cancel->load()) || (callback && !callback(0, total, best));
+      return !r.cancelled;
+    });
+  }
   const float peak_lr = r.started_at_centre ? opt.centre_learning_rate : opt.learning_rate;
 
   const std::vector<int32_t> all;
@@ -175,9 +183,8 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
   Adam adam_t(size_t(theta.numel())), adam_b(size_t(beta.numel()));
   std::vector<int32_t> order(n);
   std::iota(order.begin(), order.end(), 0);
-  const int total = opt.warmup_steps + opt.steps;
   const int eval_every = std::max(1, total / 20);
-  for (int step = 1; step <= total; ++step) {
+  for (int step = 1; step <= total && !r.cancelled; ++step) {
     if (cancel && cancel->load()) {
       r.cancelled = true;
       break;

@@ -19,12 +19,13 @@ using detail::lr_ramp;
 using Adam = detail::LatentAdam;
 
 // The kernel θ prior's centre (as W+) whose render has the lowest image loss on every k-th root, or `start` when
-// its own is lower (and when the prior has no centres in W / W+). eval(θ, β, roots, n) is the fit's loss, no
-// gradient.
-template <class Eval>
+// its own is lower (and when the prior has no centres in W / W+); *at_centre says which. eval(θ, β, roots,
+// nullptr, nullptr) is the fit's loss at those roots, without gradients. keep_going(best terms so far) is asked
+// after every centre; false stops the probe there (a cancel).
+template <class Eval, class KeepGoing>
 nn::Tensor nearest_prior_centre(model::PermModel& m, const std::vector<float>& roots, const nn::Tensor& start,
                                 const nn::Tensor& beta, const LatentImageFitOptions& opt, const Eval& eval,
-                                bool* at_centre) {
+                                bool* at_centre, const KeepGoing& keep_going) {
   const model::LatentPriors& pr = m.priors();
   if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
   const model::PermGradScope inference(m, false);  // no gradients here: keep no activations per centre
@@ -38,14 +39,14 @@ nn::Tensor nearest_prior_centre(model::PermModel& m, const std::vector<float>& r
   const std::vector<int64_t> shape = pr.theta_prior_in_wplus() ? std::vector<int64_t>{int64_t(size) / w, w}
                                                                 : std::vector<int64_t>{w};
   nn::Tensor best = start.clone();
-  float best_loss = eval(start, beta, sub, nullptr, nullptr).total;
-  for (int c = 0; c < K; ++c) {
+  ImageLossTerms best_terms = eval(start, beta, sub, nullptr, nullptr);
+  for (int c = 0; c < K && keep_going(best_terms); ++c) {
     nn::Tensor t(shape);
     std::memcpy(t.data(), pr.theta_prior_centres().data() + size_t(c) * size, sizeof(float) * size);
     const nn::Tensor th = m.theta_wplus(t);
-    const float l = eval(th, beta, sub, nullptr, nullptr).total;
-    if (l < best_loss) {
-      best_loss = l;
+    const ImageLossTerms l = eval(th, beta, sub, nullptr, nullptr);
+    if (l.total < best_terms.total) {
+      best_terms = l;
       best = th;
       *at_centre = true;
     }
@@ -98,7 +99,7 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
                                       size_t(shown.offsets[s + 1] - shown.offsets[s]), opt.push_out_margin);
       terms = image_loss(shown, camera, target, opt.raster, no_penetration, nullptr, nullptr,
                          gt ? &grad_points : nullptr, nullptr, &ws);
-      if (sdf && opt.weights.penetration != 0) {  // on the model's own points
+      if (opt.weights.penetration != 0) {  // on the model's own points
         std::vector<float> pg;
         terms.penetration = penetration_loss(o.strands, *sdf, opt.weights.penetration_margin, gt ? &pg : nullptr);
         terms.total += opt.weights.penetration * terms.penetration;
@@ -118,15 +119,24 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
   auto eval = [&](const nn::Tensor& th, const nn::Tensor& be, nn::Tensor* gt, nn::Tensor* gb) {
     return eval_at(th, be, roots, gt, gb);
   };
-  if (opt.init_theta_from_prior) theta = nearest_prior_centre(m, roots, theta, beta, opt, eval_at, &r.started_at_centre);
+  const int total = opt.warmup_steps + opt.steps;
+  if (opt.init_theta_from_prior) {  // progress at step 0 while the probe runs (it may stop the fit)
+    bool stopped = false;
+    theta = nearest_prior_centre(m, roots, theta, beta, opt, eval_at, &r.started_at_centre,
+                                 [&](const ImageLossTerms& best) {
+                                   stopped = stopped || (cancel && cancel->load()) ||
+                                             (progress && !progress(0, total, best));
+                                   return !stopped;
+                                 });
+    r.cancelled = stopped;
+  }
   const float peak_lr = r.started_at_centre ? opt.centre_learning_rate : opt.learning_rate;
   r.initial = r.best = eval(theta, beta, nullptr, nullptr);
   r.theta = theta.clone();
   r.beta = beta.clone();
   r.strands = m.last_output().strands;
   Adam at(size_t(theta.numel())), ab(size_t(beta.numel()));
-  const int total = opt.warmup_steps + opt.steps;
-  for (int step = 1; step <= total; ++step) {
+  for (int step = 1; step <= total && !r.cancelled; ++step) {
     if (cancel && cancel->load()) {
       r.cancelled = true;
       break;

@@ -49,3 +49,18 @@ def test_the_prior_start_is_nearer_the_target_than_theta_avg():
         f"prior start {1e3 * near.initial_position_error:.1f} mm against theta_avg {1e3 * avg.initial_position_error:.1f} mm"
     assert not np.array_equal(near.theta, avg.theta)
     assert near.started_at_centre and not avg.started_at_centre
+
+
+def test_a_cancel_during_the_prior_probe_stops_the_fit():
+    """The probe reports at step 0 after every centre (the add-on's progress and cancel): a False stops it after the
+    first centre, and the fit returns at once, cancelled, with no step taken."""
+    head = perm.default_head()
+    model = perm.Model.load(str(SHIPPED))
+    roots, _, _ = head.sample_roots(500, 11)
+    theta, beta = model.sample(7, 0.7)
+    target = model.generate(theta, beta, np.asarray(roots)).strands.copy()
+    calls = []
+    r = model.fit3d(target, warmup_steps=5, steps=5, init_theta_from_prior=True,
+                    progress=lambda step, total, loss: calls.append((step, total)) or False)
+    assert r.cancelled and r.best_step == 0
+    assert calls == [(0, 10)], calls

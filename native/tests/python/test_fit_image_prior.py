@@ -39,3 +39,16 @@ def test_the_prior_start_matches_a_samples_mask_better_than_theta_avg():
             assert np.abs(np.asarray(centres)[:, None, :] - t[None]).max(axis=(1, 2)).min() == 0.0
     assert any(n > a + 0.1 for _, a, n in worst), f"IoU at the start (seed, theta_avg, prior centre): {worst}"
 
+
+
+def test_a_cancel_during_the_image_fits_prior_probe_stops_it():
+    model = perm.Model.load(str(SHIPPED))
+    roots = np.ascontiguousarray(perm.default_head().sample_roots(300, 0)[0], np.float32)
+    cam = _camera(64)
+    theta, beta = model.sample(2, 0.7)
+    mask = _mask_of(model, theta, beta, roots, cam)
+    calls = []
+    r = model.fit_image(roots, cam, mask=mask, warmup_steps=3, steps=3, init_theta_from_prior=True,
+                        progress=lambda step, total, terms: calls.append((step, total)) or False)
+    assert r["cancelled"] and r["best_step"] == 0 and not r["history"]
+    assert calls == [(0, 6)], calls
