@@ -79,40 +79,6 @@ double evaluate(model::PermModel& m, const Target& tg, const nn::Tensor& theta, 
   return loss;
 }
 
-// The kernel θ prior's centre (as W+) whose hair is nearest the target on every k-th root, or `start` when that is
-// nearer (and when the model's prior has no centres in W / W+); *at_centre says which. keep_going(best loss so
-// far) is asked after every centre; false stops the probe there (a cancel).
-nn::Tensor nearest_prior_centre(model::PermModel& m, const Target& tg, const nn::Tensor& start, const nn::Tensor& beta,
-                                const Fit3DOptions& opt, bool* at_centre,
-                                const std::function<bool(double)>& keep_going) {
-  const model::LatentPriors& pr = m.priors();
-  if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
-  const model::PermGradScope inference(m, false);  // no gradients here: keep no activations per centre
-  const size_t n = tg.strands->num_strands();
-  const size_t probe = std::clamp<size_t>(opt.prior_probe_roots, 1, n);
-  std::vector<int32_t> idx(probe);
-  for (size_t k = 0; k < probe; ++k) idx[k] = int32_t(k * n / probe);
-  const int K = pr.theta_prior_kernels();
-  const size_t size = pr.theta_prior_centres().size() / size_t(K);
-  const int w = m.config().guide.w_dim;
-  const std::vector<int64_t> shape = pr.theta_prior_in_wplus() ? std::vector<int64_t>{int64_t(size) / w, w}
-                                                                : std::vector<int64_t>{w};
-  nn::Tensor best = start.clone();
-  double best_loss = evaluate(m, tg, start, beta, idx, opt.texture_weight, nullptr, nullptr);
-  for (int c = 0; c < K && keep_going(best_loss); ++c) {
-    nn::Tensor t(shape);
-    std::memcpy(t.data(), pr.theta_prior_centres().data() + size_t(c) * size, sizeof(float) * size);
-    const nn::Tensor th = m.theta_wplus(t);
-    const double l = evaluate(m, tg, th, beta, idx, opt.texture_weight, nullptr, nullptr);
-    if (l < best_loss) {
-      best_loss = l;
-      best = th;
-      *at_centre = true;
-    }
-  }
-  return best;
-}
-
 }  // namespace
 
 Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target, const Fit3DOptions& opt,
@@ -160,11 +126,19 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
 
   Fit3DResult r;
   const int total = opt.warmup_steps + opt.steps;
-  if (opt.init_theta_from_prior) {  // the callback at step 0 while the probe runs (it may stop the fit)
-    theta = nearest_prior_centre(m, tg, theta, beta, opt, &r.started_at_centre, [&](double best) {
-      r.cancelled = r.cancelled || (cancel && cancel->load()) || (callback && !callback(0, total, best));
-      return !r.cancelled;
-    });
+  if (opt.init_theta_from_prior) {
+    // The centre whose hair is nearest the target on every k-th root (L_geo + texture; β and so D as they are).
+    // The callback runs at step 0 while the probe runs, and may stop the fit.
+    const size_t probe = std::clamp<size_t>(opt.prior_probe_roots, 1, n);
+    std::vector<int32_t> idx(probe);
+    for (size_t k = 0; k < probe; ++k) idx[k] = int32_t(k * n / probe);
+    theta = detail::best_prior_centre(
+        m, theta, [&](const nn::Tensor& th) { return evaluate(m, tg, th, beta, idx, opt.texture_weight, nullptr, nullptr); },
+        [&](double best) {
+          r.cancelled = r.cancelled || (cancel && cancel->load()) || (callback && !callback(0, total, best));
+          return !r.cancelled;
+        },
+        &r.started_at_centre);
   }
   const float peak_lr = r.started_at_centre ? opt.centre_learning_rate : opt.learning_rate;
 

@@ -3,8 +3,10 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstring>
 #include <vector>
 
+#include "perm/model/perm.h"
 #include "perm/nn/tensor.h"
 
 namespace perm::fit::detail {
@@ -47,5 +49,39 @@ struct LatentAdam {
     }
   }
 };
+
+inline double total_of(double loss) { return loss; }
+
+// The start of a fit at the kernel θ prior's centres: the centre (as W+) whose loss(θ) is lowest, or `start` when
+// its own loss is lower (and when the model has no centres in W / W+); *at_centre says which. loss(θ) returns a
+// double or terms with a total (total_of); keep_going(best so far) is asked before every centre, and false stops
+// the probe there (a cancel). No gradient state is kept.
+template <class Loss, class KeepGoing>
+nn::Tensor best_prior_centre(model::PermModel& m, const nn::Tensor& start, const Loss& loss,
+                             const KeepGoing& keep_going, bool* at_centre) {
+  *at_centre = false;
+  const model::LatentPriors& pr = m.priors();
+  if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
+  const model::PermGradScope inference(m, false);  // no activations kept per centre
+  const int K = pr.theta_prior_kernels();
+  const size_t size = pr.theta_prior_centres().size() / size_t(K);
+  const int w = m.config().guide.w_dim;
+  const std::vector<int64_t> shape = pr.theta_prior_in_wplus() ? std::vector<int64_t>{int64_t(size) / w, w}
+                                                                : std::vector<int64_t>{w};
+  nn::Tensor best = start.clone();
+  auto best_loss = loss(start);
+  for (int c = 0; c < K && keep_going(best_loss); ++c) {
+    nn::Tensor t(shape);
+    std::memcpy(t.data(), pr.theta_prior_centres().data() + size_t(c) * size, sizeof(float) * size);
+    const nn::Tensor th = m.theta_wplus(t);
+    auto l = loss(th);
+    if (total_of(l) < total_of(best_loss)) {
+      best_loss = l;
+      best = th;
+      *at_centre = true;
+    }
+  }
+  return best;
+}
 
 }  // namespace perm::fit::detail

@@ -12,47 +12,14 @@
 #include "perm/fit/losses.h"
 
 namespace perm::fit {
+
+inline double total_of(const ImageLossTerms& t) { return t.total; }  // for detail::best_prior_centre
+
 namespace {
 
 using detail::fit_phase;
 using detail::lr_ramp;
 using Adam = detail::LatentAdam;
-
-// The kernel θ prior's centre (as W+) whose render has the lowest image loss on every k-th root, or `start` when
-// its own is lower (and when the prior has no centres in W / W+); *at_centre says which. eval(θ, β, roots,
-// nullptr, nullptr) is the fit's loss at those roots, without gradients. keep_going(best terms so far) is asked
-// after every centre; false stops the probe there (a cancel).
-template <class Eval, class KeepGoing>
-nn::Tensor nearest_prior_centre(model::PermModel& m, const std::vector<float>& roots, const nn::Tensor& start,
-                                const nn::Tensor& beta, const LatentImageFitOptions& opt, const Eval& eval,
-                                bool* at_centre, const KeepGoing& keep_going) {
-  const model::LatentPriors& pr = m.priors();
-  if (!pr.has_theta_prior_centres() || pr.theta_prior_in_z()) return start;
-  const model::PermGradScope inference(m, false);  // no gradients here: keep no activations per centre
-  const size_t n = roots.size() / 3;
-  const size_t probe = std::clamp<size_t>(opt.prior_probe_roots, 1, n);
-  std::vector<float> sub(3 * probe);
-  for (size_t k = 0; k < probe; ++k) std::memcpy(&sub[3 * k], &roots[3 * (k * n / probe)], sizeof(float) * 3);
-  const int K = pr.theta_prior_kernels();
-  const size_t size = pr.theta_prior_centres().size() / size_t(K);
-  const int w = m.config().guide.w_dim;
-  const std::vector<int64_t> shape = pr.theta_prior_in_wplus() ? std::vector<int64_t>{int64_t(size) / w, w}
-                                                                : std::vector<int64_t>{w};
-  nn::Tensor best = start.clone();
-  ImageLossTerms best_terms = eval(start, beta, sub, nullptr, nullptr);
-  for (int c = 0; c < K && keep_going(best_terms); ++c) {
-    nn::Tensor t(shape);
-    std::memcpy(t.data(), pr.theta_prior_centres().data() + size_t(c) * size, sizeof(float) * size);
-    const nn::Tensor th = m.theta_wplus(t);
-    const ImageLossTerms l = eval(th, beta, sub, nullptr, nullptr);
-    if (l.total < best_terms.total) {
-      best_terms = l;
-      best = th;
-      *at_centre = true;
-    }
-  }
-  return best;
-}
 
 }  // namespace
 
@@ -120,15 +87,20 @@ LatentImageFitResult fit_image_latents(model::PermModel& m, const std::vector<fl
     return eval_at(th, be, roots, gt, gb);
   };
   const int total = opt.warmup_steps + opt.steps;
-  if (opt.init_theta_from_prior) {  // progress at step 0 while the probe runs (it may stop the fit)
-    bool stopped = false;
-    theta = nearest_prior_centre(m, roots, theta, beta, opt, eval_at, &r.started_at_centre,
-                                 [&](const ImageLossTerms& best) {
-                                   stopped = stopped || (cancel && cancel->load()) ||
-                                             (progress && !progress(0, total, best));
-                                   return !stopped;
-                                 });
-    r.cancelled = stopped;
+  if (opt.init_theta_from_prior) {
+    // The centre whose render has the lowest image loss on every k-th root (β and so D as they are). Progress
+    // runs at step 0 while the probe runs, and may stop the fit.
+    const size_t probe = std::clamp<size_t>(opt.prior_probe_roots, 1, roots.size() / 3);
+    std::vector<float> sub(3 * probe);
+    for (size_t k = 0; k < probe; ++k)
+      std::memcpy(&sub[3 * k], &roots[3 * (k * (roots.size() / 3) / probe)], sizeof(float) * 3);
+    theta = detail::best_prior_centre(
+        m, theta, [&](const nn::Tensor& th) { return eval_at(th, beta, sub, nullptr, nullptr); },
+        [&](const ImageLossTerms& best) {
+          r.cancelled = r.cancelled || (cancel && cancel->load()) || (progress && !progress(0, total, best));
+          return !r.cancelled;
+        },
+        &r.started_at_centre);
   }
   const float peak_lr = r.started_at_centre ? opt.centre_learning_rate : opt.learning_rate;
   r.initial = r.best = eval(theta, beta, nullptr, nullptr);
