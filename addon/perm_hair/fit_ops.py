@@ -130,8 +130,9 @@ class PERM_OT_fit_curves(BackgroundJob, bpy.types.Operator):
         name="Start from the nearest style", default=True,
         description="Start at the model's prior haircut nearest the target (one pass per prior centre) instead of "
                     "the average one; the fit then runs at the centre learning rate")
-    centre_learning_rate: FloatProperty(name="Centre learning rate", min=1e-6, max=10.0, default=0.02,
-                                        description="Peak learning rate from the nearest style")
+    centre_learning_rate: FloatProperty(name="Centre learning rate", min=1e-6, max=10.0, default=0.05,
+                                        description="Peak learning rate from the nearest style (lower recovers "
+                                                    "the model's own hair more exactly, higher reaches farther)")
     points: IntProperty(name="Points", min=4, max=100, default=32, description="Points per strand of the new hair")
 
     @classmethod

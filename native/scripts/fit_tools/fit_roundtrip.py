@@ -169,12 +169,14 @@ def evaluate(out):
 
 def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iterations=60, lr=0.002,
         target=("long_straight", 3), start=("layered", 11), radius_m=0.0008, threads=2, model=None,
-        model_seed=1, warmup=20, model_truncation=0.7, fit_args=()):
+        model_seed=1, warmup=20, model_truncation=0.7, fit_args=(), target_groom=None):
     """The whole round trip in folder `out`; returns a dict of metrics (start, fit), timings and paths.
     model (a model file): the target is `perm generate model --seed model_seed --truncation model_truncation` at `strands`
     roots, the start its averages θ_avg, β_avg, and the fit `perm fit-image --model` (warmup + iterations
     steps, its own learning rate); strands then correspond by root (the bald filter may drop some). fit_args: more
-    `perm fit-image` options for the fit (not the start), e.g. ("--init-theta-from-prior",)."""
+    `perm fit-image` options for the fit (not the start), e.g. ("--init-theta-from-prior",). target_groom (family,
+    seed), with a model: the target is that groom-engine style at the same roots (100 points) instead of a sample
+    of the model, a target the model did not make."""
     os.makedirs(out, exist_ok=True)
     log = []
     head_dir = os.path.join(_REPO, "assets", "head")
@@ -184,6 +186,10 @@ def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iteratio
         for name, (family, seed) in (("target.data", target), ("start.data", start)):
             _run([cli, "groom", "sample", "--seed", str(seed), "--family", family, "--roots-file", f("roots.txt"),
                   "--points", "50", "--head", head_dir, "-o", f(name)], log)
+    elif target_groom is not None:  # a groom at the roots fit-image --model draws (head.sample_roots(strands, 0))
+        _run([cli, "roots", "--count", str(strands), "--seed", "0", "--out", f("roots.txt")], log)
+        _run([cli, "groom", "sample", "--seed", str(target_groom[1]), "--family", target_groom[0], "--roots-file",
+              f("roots.txt"), "--points", "100", "--head", head_dir, "-o", f("target.data")], log)
     else:  # fit-image --model and generate both draw their roots as head.sample_roots(strands, 0)
         _run([cli, "generate", model, "--head", head_dir, "--seed", str(model_seed), "--truncation", str(model_truncation),
               "--roots", str(strands), "--out", f("target.data")], log)
@@ -212,7 +218,8 @@ def run(out, cli, blender="blender", size=256, samples=8, strands=2000, iteratio
     res = evaluate(out)
     res.update({"render_s": render_s, "fit_s": fit_s, "size": size, "samples": samples, "strands": strands,
                 "iterations": iterations, "lr": lr, "model": model, "fit_args": list(fit_args),
-                "target": [model, model_seed, model_truncation] if model else list(target), "start_style": "averages" if model else list(start)})
+                "target": (list(target_groom) if target_groom else [model, model_seed, model_truncation]) if model
+                else list(target), "start_style": "averages" if model else list(start)})
     with open(f("roundtrip.json"), "w") as fh:
         json.dump(res, fh, indent=1)
     return res
@@ -234,9 +241,16 @@ def main(argv=None):
     ap.add_argument("--model-truncation", type=float, default=0.7, help="with --model: the target's truncation psi")
     ap.add_argument("--fit-arg", action="append", default=[], help="with --model: one more perm fit-image option "
                     "for the fit, e.g. --fit-arg=--init-theta-from-prior (repeatable)")
+    ap.add_argument("--target-groom", default=None, metavar="FAMILY:SEED",
+                    help="with --model: the target is this groom-engine style instead of a sample of the model")
     a = ap.parse_args(argv)
+    groom = None
+    if a.target_groom:
+        fam, _, sd = a.target_groom.partition(":")
+        groom = (fam, int(sd))
     r = run(a.out, a.cli, a.blender, a.size, a.samples, a.strands, a.iterations, a.lr, model=a.model,
-            model_seed=a.model_seed, warmup=a.warmup, model_truncation=a.model_truncation, fit_args=a.fit_arg)
+            model_seed=a.model_seed, warmup=a.warmup, model_truncation=a.model_truncation, fit_args=a.fit_arg,
+            target_groom=groom)
     print("| | mask IoU | orientation error vs known strands (deg) | vs image Gabor map (deg) | 3D position error, "
           "all points (mm) | seen points (mm) | seen hair to nearest fitted point (mm) |")
     print("| --- | --- | --- | --- | --- | --- | --- |")

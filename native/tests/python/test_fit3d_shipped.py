@@ -2,7 +2,8 @@
 parameters recovers it, position error below 1 mm on the compact model").
 
 The target is M(θ*, β*, R) for the sample of seed 7 at ψ = 0.7 on 4 000 roots; the fit starts from the kernel θ
-prior's centre nearest the target (init_theta_from_prior, at the centre learning rate) and β from the encoder of
+prior's centre nearest the target (init_theta_from_prior, at a centre learning rate of 0.02: the model's own samples
+are recovered best at a lower one than the default 0.1, as without latent noise) and β from the encoder of
 the target's texture, and knows nothing of θ*, β*. On the tenth model, 60 + 600 steps without latent noise reach
 0.30 mm on seed 7 and 0.19 on seed 5 from the centre; from θ_avg at the official lr 0.1 1.50 and 1.07 mm (seed 7
 then starts 59 mm away; seeds 8 and 9 0.52 and 0.63 mm): docs/FIT.md, "Self-recovery". ~1.5-4 minutes on 2 cores.
@@ -25,7 +26,8 @@ def test_shipped_model_recovers_its_own_sample_below_one_millimetre():
     theta, beta = model.sample(7, 0.7)
     target = model.generate(theta, beta, np.asarray(roots)).strands.copy()
     assert target.num_strands > 3000, "the sample is mostly bald: the test proves little"
-    r = model.fit3d(target, warmup_steps=60, steps=600, noise=0.0, roots_per_step=0, init_theta_from_prior=True)
+    r = model.fit3d(target, warmup_steps=60, steps=600, noise=0.0, roots_per_step=0, init_theta_from_prior=True,
+                    centre_learning_rate=0.02)
     assert r.started_at_centre
     assert r.initial_position_error > 0.01, \
         f"the start is already {1e3 * r.initial_position_error:.1f} mm from the target: nothing to recover"

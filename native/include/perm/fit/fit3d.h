@@ -32,11 +32,12 @@ struct Fit3DOptions {
   // that is nearer. Off by default; a model without centres in W / W+ starts at θ_avg either way.
   bool init_theta_from_prior = false;
   size_t prior_probe_roots = 500;
-  // Peak learning rate when the fit starts at a prior centre (init_theta_from_prior found one nearer than θ_avg):
-  // such a start is already near the target, and the official 0.1 (tuned for a start at θ_avg) overshoots it.
-  // 512-centre prior, self-recovery seed 7, noise 0: 10 + 40 steps 6.36 mm at 0.1, 2.97 at 0.05, 1.13 at 0.02;
-  // 60 + 600 steps 0.86 / 0.52 / 0.30 mm (docs/FIT.md).
-  float centre_learning_rate = 0.02f;
+  // Peak learning rate when the fit starts at a prior centre (init_theta_from_prior found one nearer than θ_avg).
+  // On the model's own samples a lower one is better (self-recovery seed 7, noise 0, 60 + 600 steps: 0.86 mm at
+  // 0.1, 0.52 at 0.05, 0.30 at 0.02; at short budgets 0.1 may not leave the centre at all); on grooms the model did
+  // not make a higher one is (6 held-out engine styles at the defaults: mean 8.1 mm at 0.1, 8.7 at 0.05, 9.9 at
+  // 0.02, 9.2 from θ_avg at 0.1). 0.05 is better than θ_avg on both (docs/FIT.md).
+  float centre_learning_rate = 0.05f;
   uint64_t seed = 303;         // noise and root subsets (the official default seed)
 };
 
