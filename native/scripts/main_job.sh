@@ -67,7 +67,8 @@ done
 
 step "fit3d: parameterise a held-out groom with the model (theta, beta in W+), from the prior's nearest centre"
 "$perm" fit3d "$out/held_out/style_1000.data" --model "$model" --head "$root/assets/head" \
-  --warmup 20 --steps 60 --init-theta-from-prior --params "$out/fit3d_style_1000.json" --out "$out/fit3d_style_1000.data" | tail -2
+  --warmup 20 --steps 60 --init-theta-from-prior --params "$out/fit3d_style_1000.json" \
+  --out "$out/fit3d_style_1000.data" | tail -2
 
 if [ "${PERM_RENDER:-1}" != 0 ] && command -v blender >/dev/null; then
   step "add-on batch: 4 hairstyles from the model in headless Blender (.blend, hair file, parameters, Cycles PNG)"

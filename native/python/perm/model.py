@@ -268,8 +268,8 @@ class Model:
         bool or float in [0, 1] (None: the image's alpha). cancel: an object with is_set() (threading.Event)
         polled every step. progress(step, total, terms) may return False to stop. options: sdf, occlude,
         push_out (for a user's head: render the hair pushed out of the head, as the carry shows it),
-        init_theta_from_prior (start at the kernel θ prior's centre that matches best), warmup_steps, steps, learning_rate, weight_decay, orientation_weight, mask_bce_weight,
-        penetration_weight, radius_px, opacity, theta0, beta0 (see perm._perm.PermModel.fit_image). Returns its dict."""
+        init_theta_from_prior (start at the kernel θ prior's centre that matches best), centre_learning_rate,
+        warmup_steps, steps, learning_rate, weight_decay, orientation_weight, mask_bce_weight, penetration_weight, radius_px, opacity, theta0, beta0 (see perm._perm.PermModel.fit_image). Returns its dict."""
         if mask is not None:
             m = np.asarray(mask)
             if m.dtype == bool:

@@ -133,7 +133,8 @@ Fit3DResult fit_3d(model::PermModel& m, const Head& head, const Strands& target,
     std::vector<int32_t> idx(probe);
     for (size_t k = 0; k < probe; ++k) idx[k] = int32_t(k * n / probe);
     theta = detail::best_prior_centre(
-        m, theta, [&](const nn::Tensor& th) { return evaluate(m, tg, th, beta, idx, opt.texture_weight, nullptr, nullptr); },
+        m, theta,
+        [&](const nn::Tensor& th) { return evaluate(m, tg, th, beta, idx, opt.texture_weight, nullptr, nullptr); },
         [&](double best) {
           r.cancelled = r.cancelled || (cancel && cancel->load()) || (callback && !callback(0, total, best));
           return !r.cancelled;

@@ -17,7 +17,8 @@ namespace perm::scalp_detail {
 // lookups; it must never return true for a point that is not. Always inlined, so a caller compiled for several
 // instruction sets (carry_strands) gets its own copy (FMA contractions included) of this loop.
 template <class Clear>
-[[gnu::always_inline]] inline void push_strand_out(const SdfGrid& sdf, float* p, size_t points, float margin, Clear&& clear) {
+[[gnu::always_inline]] inline void push_strand_out(const SdfGrid& sdf, float* p, size_t points, float margin,
+                                                   Clear&& clear) {
   for (size_t q = 1; q < points; ++q) {
     float* cur = p + 3 * q;
     const float* prev = cur - 3;
@@ -39,6 +40,7 @@ template <class Clear>
     const float g2 = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
     if (d2 < margin && g2 > 0)
       for (int k = 0; k < 3; ++k) cur[k] += (margin - d2) * g[k] / g2;
+    // The rest of the strand moves with this point, so the shape beyond it is kept.
     const float moved[3] = {cur[0] - (prev[0] + seg[0]), cur[1] - (prev[1] + seg[1]), cur[2] - (prev[2] + seg[2])};
     for (size_t r = q + 1; r < points; ++r)
       for (int k = 0; k < 3; ++k) p[3 * r + size_t(k)] += moved[k];

@@ -53,8 +53,9 @@ struct LatentImageFitResult {
   double seconds = 0;
 };
 
-// roots: #n*3 on the model's head (our frame). sdf: our head's (the penetration term; push_out). theta0/beta0: start (empty = θ_avg / β_avg). progress(step,
-// total, terms) may return false to stop; cancel is polled every step. Returns the best iterate so far.
+// roots: #n*3 on the model's head (our frame). sdf: our head's (the penetration term; push_out). theta0/beta0:
+// start (empty = θ_avg / β_avg). progress(step, total, terms) may return false to stop (step 0: during the prior's
+// probe); cancel is polled every step. Returns the best iterate so far.
 LatentImageFitResult fit_image_latents(model::PermModel& model, const std::vector<float>& roots, const Camera& camera,
                                        const ImageTarget& target, const SdfGrid* sdf,
                                        const LatentImageFitOptions& options, const nn::Tensor& theta0 = {},

@@ -303,8 +303,8 @@ class PermModel {
   // behind it; push_out: render the strands pushed out of the head, as carry_strands shows them on a user's head
   // (perm/fit/image_fit_model.h); init_theta_from_prior: start theta at the kernel theta prior's centre whose
   // render matches best, or at theta0 / theta_avg when that matches better (then the peak learning rate is
-  // centre_learning_rate). theta0/beta0: start (None = theta_avg / beta_avg). progress(step, total, terms) may return False to
-  // stop. Returns a dict: theta, beta (best iterate, W+), strands (perm.Strands), points (P, 3), offsets (C+1,),
+  // centre_learning_rate). theta0/beta0: start (None = theta_avg / beta_avg). progress(step, total, terms) may
+  // return False to stop. Returns a dict: theta, beta (best iterate, W+), strands (perm.Strands), points (P, 3), offsets (C+1,),
   // best, initial (loss terms), history, best_step, started_at_centre, cancelled, seconds.
 
  private:
